@@ -1,0 +1,209 @@
+"""One trajectory type: a chain of Bézier segments that can be evaluated, split and serialised."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+
+from polyhop.planning import bezier
+
+__all__ = ["BezierTrajectory", "states_to_control_points"]
+
+
+def states_to_control_points(x0: np.ndarray, x1: np.ndarray, duration_s: float,
+                             relative_degree: int = 2) -> np.ndarray:
+    """Lemma 1 for a batch of boundary-state pairs.
+
+    Args:
+        x0: ``(..., γ m)`` start states ``[q (m), q' (m), ..., q^(γ-1) (m)]``.
+        x1: ``(..., γ m)`` end states, same layout.
+        duration_s: segment duration ``T``.
+        relative_degree: ``γ``.
+
+    Returns:
+        ``(..., 2γ, m)`` position control points of the unique degree-``2γ-1`` curves.
+    """
+    x0 = np.asarray(x0, dtype=float)
+    x1 = np.asarray(x1, dtype=float)
+    g = relative_degree
+    n = x0.shape[-1]
+    if n % g or x1.shape[-1] != n:
+        raise ValueError(f"state length {n} (and {x1.shape[-1]}) must be a multiple of γ={g}")
+    m = n // g
+    d = bezier.boundary_matrix(g, duration_s)
+    beta = np.concatenate([x0.reshape(x0.shape[:-1] + (g, m)),
+                           x1.reshape(x1.shape[:-1] + (g, m))], axis=-2)  # (..., 2γ, m)
+    return np.einsum("ij,...jm->...im", d, beta)
+
+
+@dataclass(frozen=True)
+class BezierTrajectory:
+    """A C⁰ chain of same-degree Bézier segments starting at ``t = 0``.
+
+    Attributes:
+        control_points: ``(S, p + 1, dim)`` float64, metres, world frame.
+        durations_s: ``(S,)`` float64 seconds, each > 0.
+    """
+
+    control_points: np.ndarray
+    durations_s: np.ndarray
+
+    def __post_init__(self) -> None:
+        cp = np.ascontiguousarray(self.control_points, dtype=float)
+        du = np.ascontiguousarray(self.durations_s, dtype=float).reshape(-1)
+        if cp.ndim != 3 or cp.shape[1] < 1:
+            raise ValueError(f"control_points must be (S, p+1, dim), got shape {cp.shape}")
+        if du.shape[0] != cp.shape[0]:
+            raise ValueError(f"{du.shape[0]} durations for {cp.shape[0]} segments")
+        if not (np.all(np.isfinite(cp)) and np.all(np.isfinite(du))):
+            raise ValueError("trajectory contains NaN or inf")
+        if np.any(du <= 0):
+            raise ValueError(f"segment durations must be > 0, got min {du.min()!r}")
+        cp.setflags(write=False)
+        du.setflags(write=False)
+        object.__setattr__(self, "control_points", cp)
+        object.__setattr__(self, "durations_s", du)
+
+    # -- constructors ---------------------------------------------------------------------
+    @classmethod
+    def from_states(cls, states: np.ndarray, duration_s: float,
+                    relative_degree: int = 2) -> "BezierTrajectory":
+        """Chain the unique minimal-degree curves through consecutive states.
+
+        Args:
+            states: ``(K + 1, γ m)`` boundary states (e.g. ``[x, y, vx, vy]``), ``K >= 1``.
+            duration_s: duration of every segment.
+
+        Raises:
+            ValueError: fewer than two states.
+        """
+        s = np.asarray(states, dtype=float)
+        if s.ndim != 2 or s.shape[0] < 2:
+            raise ValueError(f"need at least two states of shape (K+1, n), got {s.shape}")
+        cp = states_to_control_points(s[:-1], s[1:], duration_s, relative_degree)
+        return cls(cp, np.full(cp.shape[0], float(duration_s)))
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "BezierTrajectory":
+        """Inverse of :meth:`to_dict` (the plan-file ``trajectory`` object)."""
+        segs = data["segments"]
+        if not segs:
+            raise ValueError("trajectory has no segments")
+        cp = np.array([s["control_points"] for s in segs], dtype=float)
+        du = np.array([s["duration"] for s in segs], dtype=float)
+        return cls(cp, du)
+
+    # -- properties -------------------------------------------------------------------------
+    @property
+    def degree(self) -> int:
+        return self.control_points.shape[1] - 1
+
+    @property
+    def n_segments(self) -> int:
+        return self.control_points.shape[0]
+
+    @property
+    def start_times_s(self) -> np.ndarray:
+        """``(S,)`` absolute start time of each segment."""
+        return np.concatenate([[0.0], np.cumsum(self.durations_s)[:-1]])
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.durations_s.sum())
+
+    def path_length_bound_m(self) -> float:
+        """Σ of the control-polygon lengths (Property 2), metres."""
+        return float(bezier.path_length_bound(self.control_points).sum())
+
+    # -- evaluation -------------------------------------------------------------------------
+    def locate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Segment index and local time for absolute times (clamped to the ends)."""
+        t = np.asarray(t, dtype=float)
+        starts = self.start_times_s
+        idx = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, self.n_segments - 1)
+        local = np.clip(t - starts[idx], 0.0, self.durations_s[idx])
+        return idx, local
+
+    def evaluate(self, t: np.ndarray | float, derivative: int = 0) -> np.ndarray:
+        """Value (or derivative) at absolute times ``t`` (s): ``(S, dim)`` or ``(dim,)``.
+
+        Times outside ``[0, duration]`` are held at the end points (derivatives of the end
+        segment are evaluated at its boundary, not zeroed).
+        """
+        scalar = np.ndim(t) == 0
+        tt = np.atleast_1d(np.asarray(t, dtype=float))
+        idx, local = self.locate(tt)
+        out = np.empty((tt.size, self.control_points.shape[2]))
+        p = self.degree
+        for k in np.unique(idx):  # loop over segments present, not over samples
+            sel = idx == k
+            cp = self.control_points[k]
+            du = self.durations_s[k]
+            for j in range(derivative):
+                if p - j < 1:
+                    cp = np.zeros((1, cp.shape[1]))
+                    break
+                cp = bezier.derivative_matrix(p - j, du) @ cp
+            z = bezier.bernstein(cp.shape[0] - 1, local[sel] / du)
+            out[sel] = z @ cp
+        return out[0] if scalar else out
+
+    def sample(self, per_segment: int = 50) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Dense samples of every segment including both ends.
+
+        Returns:
+            ``t (S*n,)``, position, velocity, acceleration ``(S*n, dim)``; vectorised over segments.
+        """
+        s = np.linspace(0.0, 1.0, per_segment)
+        p = self.degree
+        z = bezier.bernstein(p, s)
+        pos = np.einsum("nj,sjd->snd", z, self.control_points)
+        vel = np.zeros_like(pos)
+        acc = np.zeros_like(pos)
+        if p >= 1:
+            # derivative control points scaled per segment duration
+            q1 = p * np.diff(self.control_points, axis=1) / self.durations_s[:, None, None]
+            vel = np.einsum("nj,sjd->snd", bezier.bernstein(p - 1, s), q1)
+            if p >= 2:
+                q2 = (p - 1) * np.diff(q1, axis=1) / self.durations_s[:, None, None]
+                acc = np.einsum("nj,sjd->snd", bezier.bernstein(p - 2, s), q2)
+        t = self.start_times_s[:, None] + s[None, :] * self.durations_s[:, None]
+        d = self.control_points.shape[2]
+        return t.reshape(-1), pos.reshape(-1, d), vel.reshape(-1, d), acc.reshape(-1, d)
+
+    def subdivide(self, dt_s: float) -> "BezierTrajectory":
+        """Split every segment into equal pieces no longer than ``dt_s`` (Property 3).
+
+        Raises:
+            ValueError: a segment duration is not an integer multiple of ``dt_s``
+                (within 1e-9 relative), so the pieces would not all last ``dt_s``.
+        """
+        pieces = self.durations_s / dt_s
+        n = np.rint(pieces).astype(int)
+        if np.any(np.abs(pieces - n) > 1e-9 * np.maximum(1.0, pieces)) or np.any(n < 1):
+            raise ValueError(f"segment durations {np.unique(self.durations_s)} are not "
+                             f"multiples of dt_s={dt_s!r}")
+        # A path has at most a few hundred segments: a loop over segments is fine here.
+        order_cp = np.concatenate([bezier.subdivide_uniform(c, int(k))
+                                   for c, k in zip(self.control_points, n)])
+        order_du = np.repeat(self.durations_s / n, n)
+        return BezierTrajectory(order_cp, order_du)
+
+    def continuity_error(self) -> tuple[float, float]:
+        """Max position and velocity jump between consecutive segments (0 for a C¹ chain)."""
+        if self.n_segments < 2:
+            return 0.0, 0.0
+        cp = self.control_points
+        p = self.degree
+        dpos = np.abs(cp[1:, 0] - cp[:-1, -1]).max()
+        v_end = p * (cp[:-1, -1] - cp[:-1, -2]) / self.durations_s[:-1, None]
+        v_start = p * (cp[1:, 1] - cp[1:, 0]) / self.durations_s[1:, None]
+        return float(dpos), float(np.abs(v_end - v_start).max())
+
+    # -- serialisation ------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """The plan-file form: ``{"segments": [{"duration": T, "control_points": [[x, y], ...]}]}``."""
+        return {"segments": [{"duration": float(d), "control_points": c.tolist()}
+                             for d, c in zip(self.durations_s, self.control_points)]}
