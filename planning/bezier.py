@@ -17,6 +17,7 @@ in DESIGN §2 are what the tests compare against.
 
 from __future__ import annotations
 
+from fractions import Fraction
 from functools import lru_cache
 from math import comb
 
@@ -135,19 +136,40 @@ def hodograph_matrix(p: int, duration_s: float = 1.0, order: int = 1) -> np.ndar
     return np.linalg.matrix_power(h, order)
 
 
+def _exact_inverse(m: list[list[Fraction]]) -> list[list[Fraction]]:
+    """Gauss-Jordan inverse in rational arithmetic (tiny matrices only)."""
+    n = len(m)
+    a = [row[:] + [Fraction(int(i == j)) for j in range(n)] for i, row in enumerate(m)]
+    for c in range(n):
+        piv = next(r for r in range(c, n) if a[r][c] != 0)
+        a[c], a[piv] = a[piv], a[c]
+        inv = 1 / a[c][c]
+        a[c] = [v * inv for v in a[c]]
+        for r in range(n):
+            if r != c and a[r][c] != 0:
+                f = a[r][c]
+                a[r] = [v - f * w for v, w in zip(a[r], a[c])]
+    return [row[n:] for row in a]
+
+
 @lru_cache(maxsize=64)
 def _boundary_matrix(gamma: int, duration_s: float) -> np.ndarray:
     p = 2 * gamma - 1
     # Row k of M evaluates the k-th derivative at t = 0 (first control point of Δ^k P) and at
     # t = T (last control point); M P = [x0; xT] is square and invertible for p = 2γ - 1.
-    m = np.zeros((2 * gamma, p + 1))
-    dk = np.eye(p + 1)
+    # M = diag(s) M_int with integer M_int (finite differences) and s_k = p!/(p-k)! / T^k, so
+    # D = M_int^{-1} diag(1/s) is computed exactly: D maps q0 to P_0 = q0 bit for bit.
+    m_int: list[list[Fraction]] = [[Fraction(0)] * (p + 1) for _ in range(2 * gamma)]
+    scale = np.ones(2 * gamma)
     for k in range(gamma):
-        m[k] = dk[0]
-        m[gamma + k] = dk[-1]
-        if k < gamma - 1:
-            dk = derivative_matrix(p - k, duration_s) @ dk
-    d = np.linalg.solve(m, np.eye(2 * gamma))
+        diff = [Fraction((-1) ** (k - j) * comb(k, j)) for j in range(k + 1)]  # Δ^k stencil
+        for j, c in enumerate(diff):
+            m_int[k][j] = c
+            m_int[gamma + k][p - k + j] = c
+        falling = float(np.prod(np.arange(p - k + 1, p + 1))) if k else 1.0
+        scale[k] = scale[gamma + k] = falling / duration_s**k
+    inv = _exact_inverse(m_int)
+    d = np.array([[float(v) for v in row] for row in inv]) / scale[None, :]
     d.setflags(write=False)
     return d
 
@@ -191,8 +213,9 @@ def evaluate(control_points: np.ndarray, t: np.ndarray | float, duration_s: floa
             return np.zeros(cp.shape[:-2] + np.shape(t) + cp.shape[-1:])
         cp = np.einsum("ij,...jd->...id", derivative_matrix(p - k, duration_s), cp)
     z = bernstein(cp.shape[-2] - 1, np.asarray(t, dtype=float) / duration_s)
-    return np.einsum("...j,bjd->b...d", z, cp.reshape((-1,) + cp.shape[-2:])).reshape(
-        cp.shape[:-2] + np.shape(t) + cp.shape[-1:])
+    if z.ndim == 1:
+        return np.einsum("j,...jd->...d", z, cp)
+    return np.matmul(z, cp)  # (S, p+1) @ (..., p+1, dim) -> (..., S, dim)
 
 
 def de_casteljau_split(control_points: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray]:

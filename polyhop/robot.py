@@ -32,12 +32,10 @@ def _non_negative(name: str, value: float) -> None:
 
 @dataclass(frozen=True, kw_only=True)
 class ReducedOrderConfig:
-    segment_duration_s: float = 0.5  # T of one graph edge
     relative_degree: int = 2  # γ; curves have degree 2γ - 1
     vmax_state_mps: float = 1.2  # per-axis bound on the CoM velocity (state set X_d)
 
     def __post_init__(self) -> None:
-        _positive("segment_duration_s", self.segment_duration_s)
         _positive("vmax_state_mps", self.vmax_state_mps)
         if self.relative_degree != 2:
             raise ValueError(f"relative_degree: only 2 (double integrator) is supported by the "

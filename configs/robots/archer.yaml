@@ -7,7 +7,6 @@
 # The tube is provisional until `polyhop sim characterize` measures it on the MuJoCo model.
 name: archer
 reduced_order:
-  segment_duration_s: 0.5      # T of one graph edge (paper: 0.5 s)
   relative_degree: 2           # double integrator: position output, curves of degree 3
   vmax_state_mps: 1.2          # |v_x|, |v_y| bound on the robot's CoM velocity (X_d)
 tube:                          # tracking invariant E (box half-widths per axis)

@@ -1,0 +1,318 @@
+"""Building the fixed Bézier graph (paper Algorithm 1 line 2, §III-A).
+
+Nodes are reduced-order states ``[x, y, vx, vy]``: a rest-state grid (connectivity everywhere)
+plus seeded uniform samples of position × velocity (faster motion). An edge ``i -> j`` exists iff
+``F [v_i; v_j] <= G``; candidates come from two KD-trees whose keys make every feasible pair lie
+within a Chebyshev radius (:meth:`ReachablePolytope.search_radii`), so no dense N² test is made.
+
+The graph depends only on the polytope, the workspace and :class:`GraphConfig`; it is cached on
+disk under a hash of all of them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from polyhop.config import config_hash
+from polyhop.planning import bezier
+from polyhop.planning.polytope import ReachablePolytope
+from polyhop.planning.trajectory import states_to_control_points
+
+__all__ = ["GraphConfig", "BezierGraph", "build_graph", "edges_from_nodes", "candidate_pairs",
+           "sample_nodes", "default_cache_dir"]
+
+log = logging.getLogger(__name__)
+
+#: Bump when the on-disk format or the build algorithm changes (invalidates caches).
+GRAPH_FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True, kw_only=True)
+class GraphConfig:
+    """What determines the graph besides the polytope and the workspace."""
+
+    segment_duration_s: float = 0.5  # T of every edge (paper: 0.5 s; longer T = longer reach)
+    seed: int = 0  # RNG seed of the sampled nodes
+    n_nodes: Optional[int] = None  # total node count (grid + samples); None: use density
+    density_per_m2: float = 4.0  # sampled moving nodes per m² when n_nodes is None
+    rest_grid: bool = True  # add a grid of rest states
+    rest_grid_spacing_m: Optional[float] = None  # None: 0.98 x the largest rest-to-rest step
+    rest_grid_origin_m: Optional[tuple[float, float]] = None  # a grid point; None: centred
+    velocity_fraction: float = 1.0  # sampled |v_i| up to this fraction of vmax
+    cache: bool = True  # keep built graphs on disk
+    cache_dir: Optional[str] = None  # None: $XDG_CACHE_HOME/polyhop/graphs or ~/.cache/...
+
+    def __post_init__(self) -> None:
+        if not self.segment_duration_s > 0:
+            raise ValueError(f"segment_duration_s must be > 0, got {self.segment_duration_s!r}")
+        if self.n_nodes is not None and self.n_nodes < 2:
+            raise ValueError(f"n_nodes must be >= 2 or null, got {self.n_nodes!r}")
+        if not self.density_per_m2 >= 0:
+            raise ValueError(f"density_per_m2 must be >= 0, got {self.density_per_m2!r}")
+        if self.rest_grid_spacing_m is not None and not self.rest_grid_spacing_m > 0:
+            raise ValueError(f"rest_grid_spacing_m must be > 0, got {self.rest_grid_spacing_m!r}")
+        if not 0.0 <= self.velocity_fraction <= 1.0:
+            raise ValueError(f"velocity_fraction must be in [0, 1], got {self.velocity_fraction!r}")
+
+
+def default_cache_dir() -> Path:
+    """``$XDG_CACHE_HOME/polyhop/graphs`` (XDG's standard location), else ``~/.cache/...``."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "polyhop" / "graphs"
+
+
+@dataclass(frozen=True)
+class BezierGraph:
+    """The fixed graph: nodes and directed edges with their cubic position curves.
+
+    Attributes:
+        nodes: ``(N, 4)`` float64 states ``[x m, y m, vx m/s, vy m/s]``, world frame.
+        src: ``(E,)`` int32 source node of each edge.
+        dst: ``(E,)`` int32 target node of each edge.
+        control_points: ``(E, 4, 2)`` float64 position control points, metres.
+        weights: ``(E,)`` float64 path-length bound of each edge (Property 2), metres.
+        duration_s: duration ``T`` of every edge.
+        key: hash of everything the graph was built from.
+        build_s: wall time of the build (0 when loaded from the cache).
+        from_cache: whether it was loaded from disk.
+    """
+
+    nodes: np.ndarray
+    src: np.ndarray
+    dst: np.ndarray
+    control_points: np.ndarray
+    weights: np.ndarray
+    duration_s: float
+    key: str = ""
+    build_s: float = 0.0
+    from_cache: bool = False
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def n_nodes(self) -> int:
+        return int(self.nodes.shape[0])
+
+    @property
+    def n_edges(self) -> int:
+        return int(self.src.shape[0])
+
+    def save(self, path: Path) -> None:
+        """Write an uncompressed ``.npz`` atomically (fast to load)."""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + f".{os.getpid()}.tmp.npz")
+        np.savez(tmp, nodes=self.nodes, src=self.src, dst=self.dst,
+                 control_points=self.control_points, weights=self.weights,
+                 duration_s=np.float64(self.duration_s), key=np.str_(self.key),
+                 version=np.int64(GRAPH_FORMAT_VERSION))
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: Path) -> "BezierGraph":
+        """Load a graph written by :meth:`save`.
+
+        Raises:
+            ValueError: the file is from another format version or is malformed.
+        """
+        with np.load(path, allow_pickle=False) as z:
+            if int(z["version"]) != GRAPH_FORMAT_VERSION:
+                raise ValueError(f"{path}: graph format {int(z['version'])}, "
+                                 f"expected {GRAPH_FORMAT_VERSION}")
+            return cls(z["nodes"], z["src"], z["dst"], z["control_points"], z["weights"],
+                       float(z["duration_s"]), str(z["key"]), 0.0, True)
+
+
+class _Progress:
+    """A one-line progress bar on stderr, shown only once the work has taken > 1 s."""
+
+    def __init__(self, label: str, total: int) -> None:
+        self.label, self.total = label, max(total, 1)
+        self.t0 = time.perf_counter()
+        self.shown = False
+        self.tty = sys.stderr.isatty()
+
+    def update(self, done: int) -> None:
+        elapsed = time.perf_counter() - self.t0
+        if elapsed < 1.0:
+            return
+        frac = min(done / self.total, 1.0)
+        if self.tty:
+            bar = "#" * int(30 * frac)
+            sys.stderr.write(f"\r{self.label} [{bar:<30}] {100 * frac:5.1f}% {elapsed:5.1f}s")
+            sys.stderr.flush()
+        elif not self.shown or frac >= 1.0:
+            log.info("%s: %.0f%% after %.1f s", self.label, 100 * frac, elapsed)
+        self.shown = True
+
+    def close(self) -> None:
+        if self.shown and self.tty:
+            sys.stderr.write("\n")
+
+
+def _rest_grid(box: np.ndarray, spacing: float, origin: Optional[tuple[float, float]]
+               ) -> np.ndarray:
+    """Rest states on a square grid inside ``box = (xmin, ymin, xmax, ymax)``."""
+    axes = []
+    for i in range(2):
+        lo, hi = box[i], box[i + 2]
+        if origin is None:
+            n = int(np.floor((hi - lo) / spacing + 1e-9)) + 1
+            start = lo + 0.5 * ((hi - lo) - (n - 1) * spacing)
+        else:
+            start = origin[i] + np.ceil((lo - origin[i]) / spacing - 1e-9) * spacing
+            n = int(np.floor((hi - start) / spacing + 1e-9)) + 1
+        axes.append(start + spacing * np.arange(max(n, 0)))
+    gx, gy = np.meshgrid(axes[0], axes[1], indexing="ij")
+    pts = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    pts = pts[(pts >= box[:2]).all(axis=1) & (pts <= box[2:]).all(axis=1)]
+    return np.hstack([pts, np.zeros_like(pts)])
+
+
+def sample_nodes(config: GraphConfig, box: np.ndarray, *, vmax_mps: float,
+                 rest_step_m: float) -> np.ndarray:
+    """All nodes of the graph: the rest grid, then the seeded samples.
+
+    Args:
+        box: ``(4,)`` region nodes' positions must lie in (workspace shrunk by the tube).
+        vmax_mps: per-axis velocity bound of the samples.
+        rest_step_m: largest rest-to-rest step the polytope allows (sets the default spacing).
+
+    Returns:
+        ``(N, 4)`` float64 states.
+
+    Raises:
+        ValueError: ``n_nodes`` is smaller than the rest grid alone.
+    """
+    parts = []
+    if config.rest_grid:
+        spacing = config.rest_grid_spacing_m or 0.98 * rest_step_m
+        parts.append(_rest_grid(box, spacing, config.rest_grid_origin_m))
+    n_grid = sum(len(p) for p in parts)
+    area = float((box[2] - box[0]) * (box[3] - box[1]))
+    if config.n_nodes is not None:
+        n_sampled = config.n_nodes - n_grid
+        if n_sampled < 0:
+            raise ValueError(f"graph.n_nodes={config.n_nodes} is smaller than the rest grid "
+                             f"({n_grid} nodes); raise n_nodes or the grid spacing")
+    else:
+        n_sampled = int(round(config.density_per_m2 * area))
+    rng = np.random.default_rng(config.seed)
+    vs = config.velocity_fraction * vmax_mps
+    samples = np.hstack([rng.uniform(box[:2], box[2:], size=(n_sampled, 2)),
+                         rng.uniform(-vs, vs, size=(n_sampled, 2))])
+    parts.append(samples)
+    return np.ascontiguousarray(np.vstack(parts))
+
+
+def candidate_pairs(nodes_from: np.ndarray, nodes_to: np.ndarray,
+                    polytope: ReachablePolytope) -> tuple[np.ndarray, np.ndarray]:
+    """All ``(i, j)`` that could satisfy ``F [from_i; to_j] <= G`` (a superset, never missing one).
+
+    Returns:
+        ``(i (P,), j (P,))`` int64 indices into ``nodes_from`` / ``nodes_to``.
+    """
+    r_key, r_vel = polytope.search_radii()
+    half_t = 0.5 * polytope.duration_s
+    scale = np.concatenate([1.0 / r_key, 1.0 / r_vel])
+    key_from = np.hstack([nodes_from[:, :2] + half_t * nodes_from[:, 2:], nodes_from[:, 2:]])
+    key_to = np.hstack([nodes_to[:, :2] - half_t * nodes_to[:, 2:], nodes_to[:, 2:]])
+    a = cKDTree(key_from * scale)
+    b = cKDTree(key_to * scale)
+    pairs = a.sparse_distance_matrix(b, 1.0, p=np.inf, output_type="ndarray")
+    return pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
+
+
+def edges_from_nodes(nodes: np.ndarray, polytope: ReachablePolytope
+                     ) -> tuple[np.ndarray, np.ndarray, int]:
+    """Every directed edge ``i -> j`` (``i != j``) with ``F [v_i; v_j] <= G``.
+
+    Returns:
+        ``(src (E,) int32, dst (E,) int32, candidate pair count)``, unsorted.
+    """
+    i, j = candidate_pairs(nodes, nodes, polytope)
+    keep = i != j
+    i, j = i[keep], j[keep]
+    progress = _Progress("building graph", len(i))
+    ok = np.empty(len(i), dtype=bool)
+    chunk = 250_000
+    for a in range(0, len(i), chunk):
+        b = min(a + chunk, len(i))
+        ok[a:b] = polytope.contains(nodes[i[a:b]], nodes[j[a:b]])
+        progress.update(b)
+    progress.close()
+    return i[ok].astype(np.int32), j[ok].astype(np.int32), int(len(i))
+
+
+def _graph_key(config: GraphConfig, polytope: ReachablePolytope, box: np.ndarray) -> str:
+    h = hashlib.sha256()
+    h.update(f"v{GRAPH_FORMAT_VERSION}|{polytope.kind}|{polytope.duration_s!r}|".encode())
+    h.update(np.ascontiguousarray(polytope.F).tobytes())
+    h.update(np.ascontiguousarray(polytope.G).tobytes())
+    h.update(np.ascontiguousarray(box, dtype=float).tobytes())
+    # cache location/switch do not change the graph
+    h.update(config_hash(_replace_cache(config)).encode())
+    return h.hexdigest()[:32]
+
+
+def _replace_cache(config: GraphConfig) -> GraphConfig:
+    from dataclasses import replace
+    return replace(config, cache=True, cache_dir=None)
+
+
+def build_graph(config: GraphConfig, polytope: ReachablePolytope,
+                node_box: tuple[float, float, float, float], *, vmax_mps: float,
+                rest_step_m: float) -> BezierGraph:
+    """Build (or load from the cache) the fixed graph.
+
+    Args:
+        config: node sampling and cache settings.
+        polytope: the edge test ``F, G``.
+        node_box: ``(xmin, ymin, xmax, ymax)`` region for node positions, metres.
+        vmax_mps: velocity bound for sampled nodes.
+        rest_step_m: largest rest-to-rest displacement (default grid spacing).
+
+    Returns:
+        The graph; ``from_cache`` tells whether it was loaded.
+    """
+    box = np.asarray(node_box, dtype=float)
+    key = _graph_key(config, polytope, box)
+    path = Path(config.cache_dir) if config.cache_dir else default_cache_dir()
+    path = path / f"graph-{key}.npz"
+    if config.cache and path.exists():
+        try:
+            t0 = time.perf_counter()
+            g = BezierGraph.load(path)
+            log.debug("graph %s loaded from %s in %.1f ms", key, path,
+                      1e3 * (time.perf_counter() - t0))
+            return g
+        except (OSError, ValueError, KeyError) as exc:  # corrupt cache: rebuild
+            log.warning("ignoring unreadable graph cache %s: %s", path, exc)
+
+    t0 = time.perf_counter()
+    nodes = sample_nodes(config, box, vmax_mps=vmax_mps, rest_step_m=rest_step_m)
+    src, dst, n_candidates = edges_from_nodes(nodes, polytope)
+    order = np.lexsort((dst, src))  # CSR order: by source, then target
+    src, dst = src[order], dst[order]
+    cp = np.ascontiguousarray(states_to_control_points(nodes[src], nodes[dst],
+                                                       polytope.duration_s))
+    weights = bezier.path_length_bound(cp)
+    build_s = time.perf_counter() - t0
+    g = BezierGraph(nodes, src, dst, cp, weights, polytope.duration_s, key, build_s, False,
+                    {"candidate_pairs": n_candidates})
+    log.info("graph built: %d nodes, %d edges (%d candidate pairs) in %.2f s",
+             g.n_nodes, g.n_edges, n_candidates, build_s)
+    if config.cache:
+        try:
+            g.save(path)
+        except OSError as exc:
+            log.warning("could not write graph cache %s: %s", path, exc)
+    return g

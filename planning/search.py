@@ -1,0 +1,133 @@
+"""Shortest path over the kept edges with the true start and goal as temporary nodes (§III-C).
+
+The paper snaps start and goal to their nearest nodes; polyhop instead connects the actual start
+state to every node it can reach with a feasible, collision-free edge (the same ``F, G`` test and
+cut), and every node that can reach the goal state to the goal, so the path starts and ends
+exactly where asked. Dijkstra runs on ``scipy.sparse.csgraph`` over a CSR matrix assembled from
+arrays that are fixed after the build; per tick only a boolean mask and one extra row change.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra
+
+__all__ = ["EdgeCSR", "SearchResult", "shortest_path"]
+
+
+@dataclass(frozen=True)
+class EdgeCSR:
+    """Edges sorted by source, as CSR pieces (built once per graph).
+
+    Attributes:
+        n_nodes: N.
+        src: ``(E,)`` int32, non-decreasing.
+        dst: ``(E,)`` int32.
+        weights: ``(E,)`` float64, > 0.
+    """
+
+    n_nodes: int
+    src: np.ndarray
+    dst: np.ndarray
+    weights: np.ndarray
+
+    @classmethod
+    def from_edges(cls, n_nodes: int, src: np.ndarray, dst: np.ndarray,
+                   weights: np.ndarray) -> "EdgeCSR":
+        if np.any(np.diff(src) < 0):
+            raise ValueError("edges must be sorted by source (BezierGraph builds them so)")
+        # csgraph treats a stored 0 as an edge; keep weights strictly positive anyway so that
+        # ties never depend on storage details.
+        w = np.maximum(np.asarray(weights, dtype=float), 1e-12)
+        return cls(int(n_nodes), np.asarray(src, np.int32), np.asarray(dst, np.int32), w)
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    """Outcome of one search.
+
+    Attributes:
+        found: whether the goal is reachable.
+        cost: path cost (sum of edge weights), metres; inf if not found.
+        nodes: graph node ids on the path, start/goal excluded, in order.
+        edges: ids of graph edges used, in order (``len(nodes) - 1`` of them).
+        start_link: index into the start's out-edge list used (-1 for the direct edge).
+        goal_link: index into the goal's in-edge list used (-1 for the direct edge).
+    """
+
+    found: bool
+    cost: float
+    nodes: np.ndarray
+    edges: np.ndarray
+    start_link: int
+    goal_link: int
+
+
+def shortest_path(csr: EdgeCSR, keep: np.ndarray, start_targets: np.ndarray,
+                  start_weights: np.ndarray, goal_sources: np.ndarray, goal_weights: np.ndarray,
+                  direct_weight: float = np.inf) -> SearchResult:
+    """Dijkstra from a temporary start node to a temporary goal node.
+
+    Args:
+        csr: fixed edge arrays of the graph.
+        keep: ``(E,)`` bool, edges that survived the cut.
+        start_targets: ``(A,)`` node ids the start connects to; ``start_weights`` ``(A,)``.
+        goal_sources: ``(B,)`` node ids connecting to the goal; ``goal_weights`` ``(B,)``.
+        direct_weight: weight of a feasible, collision-free start→goal edge (inf if none).
+
+    Returns:
+        The :class:`SearchResult`.
+    """
+    n = csr.n_nodes
+    k = np.flatnonzero(keep)
+    counts = np.bincount(csr.src[k], minlength=n)
+    indptr = np.empty(n + 2, dtype=np.int64)
+    indptr[0] = 0
+    np.cumsum(counts, out=indptr[1:n + 1])
+    indptr[n + 1] = indptr[n] + len(start_targets)
+    indices = np.concatenate([csr.dst[k], np.asarray(start_targets, np.int32)])
+    data = np.concatenate([csr.weights[k], np.maximum(start_weights, 1e-12)])
+    graph = sp.csr_matrix((data, indices, indptr), shape=(n + 1, n + 1))
+    dist, pred = dijkstra(graph, directed=True, indices=n, return_predecessors=True)
+
+    best, goal_link = direct_weight, -1
+    if len(goal_sources):
+        total = dist[goal_sources] + goal_weights
+        b = int(np.argmin(total))
+        if total[b] < best:
+            best, goal_link = float(total[b]), b
+    if not np.isfinite(best):
+        return SearchResult(False, np.inf, np.empty(0, np.int64), np.empty(0, np.int64), -1, -1)
+    if goal_link < 0:
+        return SearchResult(True, best, np.empty(0, np.int64), np.empty(0, np.int64), -1, -1)
+
+    path = [int(goal_sources[goal_link])]
+    while pred[path[-1]] != n:
+        path.append(int(pred[path[-1]]))
+        if len(path) > n:  # cannot happen with positive weights; guard against a corrupt graph
+            raise RuntimeError("predecessor chain does not end at the start node")
+    path.reverse()
+    nodes = np.asarray(path, dtype=np.int64)
+    start_link = int(np.flatnonzero(np.asarray(start_targets) == nodes[0])
+                     [np.argmin(np.asarray(start_weights)[np.asarray(start_targets) == nodes[0]])])
+    edges = _edge_ids(csr, keep, nodes)
+    return SearchResult(True, best, nodes, edges, start_link, goal_link)
+
+
+def _edge_ids(csr: EdgeCSR, keep: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+    """Id of the kept edge ``nodes[i] -> nodes[i+1]`` for each step (edges are unique pairs)."""
+    if len(nodes) < 2:
+        return np.empty(0, np.int64)
+    a, b = nodes[:-1], nodes[1:]
+    lo = np.searchsorted(csr.src, a, side="left")
+    hi = np.searchsorted(csr.src, a, side="right")
+    out = np.empty(len(a), dtype=np.int64)
+    for s, (l, h, t) in enumerate(zip(lo, hi, b)):  # loop over path steps only
+        cand = l + np.flatnonzero((csr.dst[l:h] == t) & keep[l:h])
+        if len(cand) == 0:
+            raise RuntimeError(f"no kept edge {a[s]} -> {t} on the found path")
+        out[s] = cand[0]
+    return out

@@ -1,0 +1,1 @@
+"""polyhop CLI sub-commands: each module exposes ``register(subparsers)``."""
