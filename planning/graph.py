@@ -29,7 +29,7 @@ from polyhop.planning.polytope import ReachablePolytope
 from polyhop.planning.trajectory import states_to_control_points
 
 __all__ = ["GraphConfig", "BezierGraph", "build_graph", "edges_from_nodes", "candidate_pairs",
-           "sample_nodes", "default_cache_dir"]
+           "sample_nodes", "default_cache_dir", "NodeIndex"]
 
 log = logging.getLogger(__name__)
 
@@ -213,6 +213,15 @@ def sample_nodes(config: GraphConfig, box: np.ndarray, *, vmax_mps: float,
     return np.ascontiguousarray(np.vstack(parts))
 
 
+def _keys(nodes: np.ndarray, polytope: ReachablePolytope, side: str) -> np.ndarray:
+    """KD-tree keys: ``q ± v T/2`` and ``v``, scaled so feasible pairs are within radius 1."""
+    r_key, r_vel = polytope.search_radii()
+    half_t = 0.5 * polytope.duration_s
+    sign = 1.0 if side == "from" else -1.0
+    scale = np.concatenate([1.0 / r_key, 1.0 / r_vel])
+    return np.hstack([nodes[:, :2] + sign * half_t * nodes[:, 2:], nodes[:, 2:]]) * scale
+
+
 def candidate_pairs(nodes_from: np.ndarray, nodes_to: np.ndarray,
                     polytope: ReachablePolytope) -> tuple[np.ndarray, np.ndarray]:
     """All ``(i, j)`` that could satisfy ``F [from_i; to_j] <= G`` (a superset, never missing one).
@@ -220,15 +229,32 @@ def candidate_pairs(nodes_from: np.ndarray, nodes_to: np.ndarray,
     Returns:
         ``(i (P,), j (P,))`` int64 indices into ``nodes_from`` / ``nodes_to``.
     """
-    r_key, r_vel = polytope.search_radii()
-    half_t = 0.5 * polytope.duration_s
-    scale = np.concatenate([1.0 / r_key, 1.0 / r_vel])
-    key_from = np.hstack([nodes_from[:, :2] + half_t * nodes_from[:, 2:], nodes_from[:, 2:]])
-    key_to = np.hstack([nodes_to[:, :2] - half_t * nodes_to[:, 2:], nodes_to[:, 2:]])
-    a = cKDTree(key_from * scale)
-    b = cKDTree(key_to * scale)
+    a = cKDTree(_keys(nodes_from, polytope, "from"))
+    b = cKDTree(_keys(nodes_to, polytope, "to"))
     pairs = a.sparse_distance_matrix(b, 1.0, p=np.inf, output_type="ndarray")
     return pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
+
+
+class NodeIndex:
+    """KD-trees over a graph's nodes, built once, for linking one extra state per tick.
+
+    ``successors(x)`` are the nodes ``j`` that may satisfy ``F [x; v_j] <= G`` and
+    ``predecessors(x)`` the nodes ``i`` that may satisfy ``F [v_i; x] <= G`` (supersets; the
+    caller applies the exact row test).
+    """
+
+    def __init__(self, nodes: np.ndarray, polytope: ReachablePolytope) -> None:
+        self.polytope = polytope
+        self._as_target = cKDTree(_keys(nodes, polytope, "to"))
+        self._as_source = cKDTree(_keys(nodes, polytope, "from"))
+
+    def successors(self, state: np.ndarray) -> np.ndarray:
+        key = _keys(np.asarray(state, float)[None], self.polytope, "from")[0]
+        return np.asarray(self._as_target.query_ball_point(key, 1.0, p=np.inf), dtype=np.int64)
+
+    def predecessors(self, state: np.ndarray) -> np.ndarray:
+        key = _keys(np.asarray(state, float)[None], self.polytope, "to")[0]
+        return np.asarray(self._as_source.query_ball_point(key, 1.0, p=np.inf), dtype=np.int64)
 
 
 def edges_from_nodes(nodes: np.ndarray, polytope: ReachablePolytope

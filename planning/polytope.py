@@ -178,6 +178,11 @@ class ReachablePolytope:
         return out
 
     def search_radii(self) -> tuple[np.ndarray, np.ndarray]:
+        if getattr(self, "_radii", None) is None:
+            object.__setattr__(self, "_radii", self._search_radii())
+        return self._radii
+
+    def _search_radii(self) -> tuple[np.ndarray, np.ndarray]:
         """Bounds that every feasible pair obeys, for a KD-tree candidate search.
 
         For the double integrator ``Δq - (v0 + v1) T / 2 = T² (a(0) - a(T)) / 12`` is small when

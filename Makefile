@@ -1,0 +1,35 @@
+# polyhop: `make demo` and `make test` work on a fresh clone (they create .venv first).
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+PIP    := $(VENV)/bin/pip
+STAMP  := $(VENV)/.installed
+OUT    ?= out
+
+# Headless rendering for MuJoCo (used by the sim parts); harmless elsewhere.
+export MUJOCO_GL ?= egl
+
+.PHONY: venv demo test bench clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PIP) install --upgrade pip >/dev/null
+	# torch: the CPU build, pinned (an unpinned torch pulls a multi-GB CUDA build)
+	$(PIP) install "torch==2.13.0"
+	$(PIP) install -e ".[dev,sim,stack,gpu]"
+	touch $(STAMP)
+
+demo: venv
+	$(PY) -m polyhop.cli plan configs/scenarios/demo-forest.yaml --out plan.json --plot plan.png --check
+
+test: venv
+	$(PY) -m pytest -q -n 2 tests
+
+bench: venv
+	mkdir -p $(OUT)
+	$(PY) -m polyhop.cli bench planning --out $(OUT)/bench-planning.json
+
+clean:
+	rm -rf $(VENV) $(OUT) plan.json plan.png .pytest_cache .hypothesis

@@ -1,0 +1,191 @@
+"""``polyhop bench planning``: build, cut, search and whole-replan timings on benchmark cases.
+
+Every figure is a wall-clock measurement on the machine that runs it (recorded in the output
+with its CPU, core count and library versions); ``docs/benchmarks.md`` quotes them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import platform
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from polyhop.config import load_config
+from polyhop.planning import generators
+from polyhop.planning.cut import Cutter
+from polyhop.planning.obstacles import ObstacleSet
+from polyhop.planning.planfile import resolve_limits
+from polyhop.planning.planner import Planner, PlannerConfig
+from polyhop.planning.scenario import Scenario
+from polyhop.robot import CONFIG_DIR, RobotConfig, load_robot
+
+__all__ = ["machine_info", "bench_planning", "CASES"]
+
+log = logging.getLogger(__name__)
+
+
+def machine_info() -> dict:
+    """Where the numbers came from."""
+    cpu = platform.processor() or ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    info = {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "numpy": np.__version__, "platform": platform.platform()}
+    try:
+        import scipy
+        info["scipy"] = scipy.__version__
+    except ImportError:  # pragma: no cover
+        pass
+    try:
+        import torch
+        info["torch"] = torch.__version__
+        info["cuda"] = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
+    except ImportError:
+        info["torch"] = None
+    return info
+
+
+def _stats(samples_ms: list[float]) -> dict:
+    a = np.asarray(samples_ms, dtype=float)
+    return {"median_ms": round(float(np.median(a)), 4), "p99_ms": round(float(np.percentile(a, 99)), 4),
+            "min_ms": round(float(a.min()), 4), "n": int(a.size)}
+
+
+def _time(fn: Callable[[], object], ticks: int) -> tuple[list[float], object]:
+    out, last = [], None
+    for _ in range(ticks):
+        t0 = time.perf_counter()
+        last = fn()
+        out.append(1e3 * (time.perf_counter() - t0))
+    return out, last
+
+
+def _jittered(scenario: Scenario, ticks: int, seed: int = 0, sigma_m: float = 0.02
+              ) -> list[list[np.ndarray]]:
+    """Obstacle sets that move a little every tick, as a camera would report them."""
+    rng = np.random.default_rng(seed)
+    base = [np.asarray(p) for p in scenario.obstacles]
+    return [[p + rng.normal(0.0, sigma_m, size=2) for p in base] for _ in range(ticks)]
+
+
+def _case_forest() -> tuple[Scenario, Path]:
+    return generators.forest(500, seed=0), CONFIG_DIR / "planner" / "forest.yaml"
+
+
+def _case_maze() -> tuple[Scenario, Path]:
+    return generators.maze(20, 30, seed=0), CONFIG_DIR / "planner" / "maze.yaml"
+
+
+#: name -> (scenario factory). forest-500: 500 obstacles on 20 x 20 m, 5000 nodes;
+#: maze-600: the paper's 20 x 30 cell maze.
+CASES: dict[str, Callable[[], tuple[Scenario, Path]]] = {
+    "forest-500": _case_forest,
+    "maze-600": _case_maze,
+}
+
+
+def _cut_variants(include_paper: bool) -> list[tuple[str, str, str | None]]:
+    variants = [("exact", "numpy", None)]
+    try:
+        import torch
+        variants.append(("exact", "torch", "cpu"))
+        if torch.cuda.is_available():
+            variants.append(("exact", "torch", "cuda"))
+    except ImportError:
+        log.info("torch not installed: torch cut backends skipped")
+    if include_paper:
+        variants.append(("paper", "numpy", None))
+    return variants
+
+
+def bench_case(name: str, scenario: Scenario, config: PlannerConfig, robot: RobotConfig, *,
+               ticks: int = 30, paper_ticks: int = 20) -> dict:
+    """Measure one case; the graph is built cold in a private cache, then loaded warm."""
+    limits = resolve_limits(robot, scenario)
+    tmp = Path(tempfile.mkdtemp(prefix="polyhop-bench-"))
+    try:
+        cfg = dataclasses.replace(config, graph=dataclasses.replace(
+            config.graph, cache=True, cache_dir=str(tmp)))
+        t0 = time.perf_counter()
+        planner = Planner(scenario.workspace, limits, cfg)
+        cold_ms = 1e3 * (time.perf_counter() - t0)
+        graph_build_ms = 1e3 * planner.graph.build_s
+        load_ms, warm = _time(lambda: Planner(scenario.workspace, limits, cfg), 5)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    g = planner.graph
+    ob_sets = _jittered(scenario, ticks)
+    packed = [ObstacleSet.from_polygons(o, limits.margin_m) for o in ob_sets]
+    pack_ms = [0.0]
+    pack_ms, _ = _time(lambda: ObstacleSet.from_polygons(ob_sets[0], limits.margin_m), ticks)
+
+    cuts = {}
+    ref_keep = None
+    for method, backend, device in _cut_variants(include_paper=True):
+        cutter = Cutter(planner.geometry, method=method, backend=backend, device=device)
+        n = paper_ticks if method == "paper" else ticks
+        it = iter(packed * 2)
+        cutter.cut(packed[0])  # warm-up (allocations, torch kernels)
+        samples, res = _time(lambda: cutter.cut(next(it)), n)
+        label = f"{method}/{backend}" + (f"-{device}" if device else "")
+        entry = _stats(samples)
+        res0 = cutter.cut(packed[0])
+        if ref_keep is None:
+            ref_keep = res0.keep
+        entry["edges_kept"] = int(res0.keep.sum())
+        entry["agrees_with_exact_numpy"] = bool(np.array_equal(res0.keep, ref_keep))
+        entry["disagreeing_edges"] = int((res0.keep != ref_keep).sum())
+        cuts[label] = entry
+
+    plan_ms, search_ms, statuses = [], [], []
+    for obs in packed:
+        t0 = time.perf_counter()
+        r = planner.plan(scenario.start, scenario.goal, obs)
+        plan_ms.append(1e3 * (time.perf_counter() - t0))
+        search_ms.append(r.timings_ms.get("search", 0.0))
+        statuses.append(r.status.value)
+    replan = _stats(plan_ms)
+    return {
+        "case": name,
+        "scenario": scenario.name,
+        "obstacles": len(scenario.obstacles),
+        "graph": {"nodes": g.n_nodes, "edges": g.n_edges,
+                  "segment_duration_s": g.duration_s},
+        "build": {"cold_ms": round(cold_ms, 2), "graph_build_ms": round(graph_build_ms, 2),
+                  "cached_load": _stats(load_ms)},
+        "pack_obstacles": _stats(pack_ms),
+        "cut": cuts,
+        "search": _stats(search_ms),
+        "replan": replan,
+        "replan_hz": round(1e3 / replan["median_ms"], 1),
+        "statuses": sorted(set(statuses)),
+    }
+
+
+def bench_planning(cases: list[str] | None = None, *, ticks: int = 30, paper_ticks: int = 20,
+                   robot: RobotConfig | None = None) -> dict:
+    """Run the named cases (default all) and return the JSON-ready report."""
+    robot = robot or load_robot()
+    out = {"machine": machine_info(), "ticks": ticks, "cases": []}
+    for name in cases or list(CASES):
+        if name not in CASES:
+            raise ValueError(f"unknown bench case {name!r}; choose from {sorted(CASES)}")
+        scenario, cfg_path = CASES[name]()
+        config = load_config(PlannerConfig, cfg_path)
+        log.info("bench %s: %s", name, scenario.summary())
+        out["cases"].append(bench_case(name, scenario, config, robot, ticks=ticks,
+                                       paper_ticks=paper_ticks))
+    return out

@@ -1,0 +1,43 @@
+"""``polyhop`` command line: one entry point, one module per subcommand.
+
+Each module in :mod:`polyhop.commands` exposes ``register(subparsers)``; this file only lists
+them (no import-for-side-effect registries) and sets up logging.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from typing import Sequence
+
+from polyhop import __version__
+from polyhop.commands import bench, plan, scenario
+
+COMMANDS = (plan, scenario, bench)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="polyhop",
+        description="Dynamically feasible planning in clutter via reachable Bezier polytopes.")
+    parser.add_argument("--version", action="version", version=f"polyhop {__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0,
+                        help="more log output (-v info, -vv debug)")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for module in COMMANDS:
+        module.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = (logging.WARNING, logging.INFO, logging.DEBUG)[min(args.verbose, 2)]
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

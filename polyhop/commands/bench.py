@@ -1,0 +1,52 @@
+"""``polyhop bench planning --out bench.json``: measured speed, written as JSON.
+
+Timed tests are not used anywhere in polyhop; speed is shown by these benchmarks and quoted in
+``docs/benchmarks.md`` with the machine they ran on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="run a benchmark and write its JSON report")
+    which = p.add_subparsers(dest="bench", metavar="BENCH")
+    which.required = True
+    pl = which.add_parser("planning", help="graph build, cut (exact/paper, numpy/torch), "
+                                           "search and replan on forest-500 and maze-600")
+    pl.add_argument("--out", type=Path, default=Path("bench-planning.json"))
+    pl.add_argument("--cases", default=None,
+                    help="comma-separated subset of: forest-500, maze-600 (default: all)")
+    pl.add_argument("--ticks", type=int, default=30, help="timed ticks per measurement (>= 20)")
+    pl.add_argument("--paper-ticks", type=int, default=20,
+                    help="ticks for the (slow) paper cut method")
+    pl.set_defaults(func=run_planning)
+
+
+def run_planning(args: argparse.Namespace) -> int:
+    from polyhop.planning.bench import bench_planning
+
+    if args.ticks < 20 or args.paper_ticks < 1:
+        raise SystemExit("--ticks must be >= 20 (median and p99 need samples)")
+    cases = args.cases.split(",") if args.cases else None
+    report = bench_planning(cases, ticks=args.ticks, paper_ticks=args.paper_ticks)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=1) + "\n")
+    for c in report["cases"]:
+        cut = c["cut"]["exact/numpy"]
+        print(f"{c['case']}: {c['graph']['nodes']} nodes, {c['graph']['edges']} edges, "
+              f"{c['obstacles']} obstacles | build {c['build']['graph_build_ms']:.0f} ms, "
+              f"cached load {c['build']['cached_load']['median_ms']:.1f} ms | "
+              f"cut exact/numpy median {cut['median_ms']:.2f} ms p99 {cut['p99_ms']:.2f} ms | "
+              f"search {c['search']['median_ms']:.2f} ms | replan {c['replan']['median_ms']:.2f} ms "
+              f"({c['replan_hz']} Hz) {c['statuses']}")
+        for label, e in c["cut"].items():
+            if label != "exact/numpy":
+                print(f"   cut {label}: median {e['median_ms']:.2f} ms p99 {e['p99_ms']:.2f} ms, "
+                      f"agrees with exact/numpy: {e['agrees_with_exact_numpy']}"
+                      f" ({e['disagreeing_edges']} edges differ)")
+    print(f"wrote {args.out}")
+    return 0

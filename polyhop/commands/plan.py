@@ -1,0 +1,82 @@
+"""``polyhop plan SCENARIO --out plan.json [--plot plan.png]``: one plan per the DESIGN §4 contract.
+
+Exit codes: 0 ``ok``; 2 ``invalid_input`` (malformed scenario or config; plan file still
+written); 3 a well-formed problem without a plan (``no_path``, ``start_in_collision``,
+``goal_in_collision``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+from polyhop.commands.common import add_config_args, load_configs
+from polyhop.config import ConfigError
+
+log = logging.getLogger(__name__)
+
+EXIT_OK, EXIT_INVALID, EXIT_NO_PLAN = 0, 2, 3
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("plan", help="plan one scenario file and write plan.json",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("scenario", type=Path, help="scenario YAML/JSON (DESIGN §4)")
+    p.add_argument("--out", type=Path, default=Path("plan.json"), help="plan file to write")
+    p.add_argument("--plot", type=Path, default=None, help="also draw the plan to this PNG")
+    p.add_argument("--check", action="store_true",
+                   help="verify the written trajectories against the contract (dense sampling)")
+    add_config_args(p)
+    p.set_defaults(func=run)
+
+
+def _write(path: Path, doc: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(doc, indent=1) + "\n")
+
+
+def run(args: argparse.Namespace) -> int:
+    from polyhop.planning.planfile import (check_plan, invalid_document, plan_document,
+                                           plan_scenario)
+    from polyhop.planning.scenario import ScenarioError, load_scenario
+
+    try:
+        scenario = load_scenario(args.scenario)
+        robot, planner_cfg = load_configs(args)
+    except (ScenarioError, ConfigError) as exc:
+        _write(args.out, invalid_document(str(exc)))
+        print(f"invalid_input: {exc}")
+        return EXIT_INVALID
+    try:
+        result, planner = plan_scenario(scenario, robot, planner_cfg)
+    except ValueError as exc:  # e.g. limits that leave an empty polytope
+        _write(args.out, invalid_document(str(exc)))
+        print(f"invalid_input: {exc}")
+        return EXIT_INVALID
+    doc = plan_document(result, planner)
+    _write(args.out, doc)
+    print(f"{result.status.value}: {result.message}")
+    print(f"graph {planner.graph.n_nodes} nodes / {planner.graph.n_edges} edges"
+          f"{' (cached)' if planner.graph.from_cache else ''}; timings ms "
+          + ", ".join(f"{k} {v:.1f}" for k, v in doc["timings_ms"].items()))
+    print(f"wrote {args.out}")
+    if args.plot is not None:
+        from polyhop.planning.plot import plot_plan
+        plot_plan(scenario, planner, result, args.plot)
+        print(f"wrote {args.plot}")
+    if args.check and result.ok:
+        bad = []
+        for name in ("graph_trajectory", "trajectory"):
+            traj = getattr(result, name)
+            problems = check_plan(traj, scenario, planner.limits.margin_m).problems(doc["limits"])
+            bad += [f"{name} {p}" for p in problems]
+        if bad:
+            for b in bad:
+                print(f"check FAILED: {b}")
+            return 1
+        print("check passed: both trajectories meet the plan contract")
+    if result.status.value == "invalid_input":
+        return EXIT_INVALID
+    return EXIT_OK if result.ok else EXIT_NO_PLAN
