@@ -13,14 +13,15 @@ Pipeline per tick (everything edge-only is precomputed in :class:`EdgeGeometry`)
 
 1. broad phase: a uniform grid over the edge boxes (CSR, each cell's entries sorted into four
    classes so that every (edge, obstacle) pair is produced once, in the cell holding the lower
-   corner of the two boxes' overlap, with no de-duplication pass), then the exact box test;
-2. certain hits: the point of segment ``P0 P3`` (inside the hull) closest to the obstacle's vertex
-   mean, tested strictly inside ``Q`` with a rounding guard; edges hit here are cut and their other
-   pairs dropped;
-3. exact narrow phase on what is left: obstacle normals first, hull normals on the survivors.
+   corner of the two boxes' overlap, with no de-duplication pass), then the exact box test.
+   This is per pair; the other stages are per edge or per obstacle.
+2. certain hits (per edge): a fixed raster marks, each tick, the cells lying entirely inside some
+   inflated obstacle; an edge whose control points or curve midpoint fall in such a cell is cut
+   and its pairs are dropped (5 lookups per edge);
+3. exact narrow phase on the pairs left: obstacle normals first, hull normals on the survivors.
 
-Stage 2 is a sound filter (it only ever declares true hits, by a margin far above float rounding),
-so the answer is the exact separating-axis answer. With integer or dyadic coordinates and margin
+Stage 2 is a sound filter (it only ever declares true hits, with a clearance far above float
+rounding), so the answer is the exact separating-axis answer. With integer or dyadic coordinates and margin
 every product is exact, so touching configurations are decided exactly.
 
 Array layout: small fixed dimensions (control points, vertex slots, x/y) are leading axes of
@@ -32,6 +33,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Literal
 
@@ -40,7 +42,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from polyhop.planning.obstacles import ObstacleSet
 
-__all__ = ["CutResult", "Cutter", "EdgeGeometry", "EdgeGrid", "hit_matrix", "segments_hit"]
+__all__ = ["CoverRaster", "CutResult", "Cutter", "EdgeGeometry", "EdgeGrid", "hit_matrix",
+           "segments_hit"]
 
 logger = logging.getLogger(__name__)
 
@@ -214,6 +217,104 @@ class EdgeGrid:
         return self.entry_edge[entry[sel]], io, n_cand
 
 
+# ---------------------------------------------------------------------- certain hits: a raster
+@dataclasses.dataclass(frozen=True, eq=False)
+class CoverRaster:
+    """Fixed raster over the edges; per tick, the cells lying entirely inside some inflated obstacle.
+
+    A point in such a cell is inside that obstacle, so an edge with a hull point there is in
+    collision. Each edge samples five hull points: its four control points and the curve's
+    midpoint ``B(1/2)``; their cells are fixed and precomputed, so the per-tick test is five
+    lookups per edge. Cells are accepted with a clearance of ``tol_m`` inside ``Q``, far above
+    float rounding, so the test never declares a false hit.
+
+    Attributes:
+        x0_m, y0_m: origin of cell (0, 0), metres, world frame.
+        cell_m: cell side, metres.
+        nx, ny: cells per axis; the flat index ``row * nx + col``, and ``nx * ny`` is a cell that
+            is never full.
+        point_cells: ``(5, E)`` int64 flat cell of each edge's sample points.
+        tol_m: clearance a cell must keep inside ``Q``, metres.
+    """
+
+    x0_m: float
+    y0_m: float
+    cell_m: float
+    nx: int
+    ny: int
+    point_cells: _I64
+    tol_m: float
+
+    @classmethod
+    def build(cls, pxy: _F64, box: _F64, cell_m: float | None, scale_m: float) -> CoverRaster:
+        """Raster over ``(4, E)`` edge boxes for ``(8, E)`` control points; default cell is a
+        tenth of the median edge box side."""
+        x0, y0 = float(box[0].min()), float(box[1].min())
+        wx, wy = float(box[2].max()) - x0, float(box[3].max()) - y0
+        if cell_m is None:
+            side = np.maximum(box[2] - box[0], box[3] - box[1])
+            cell_m = 0.1 * float(np.median(side))
+        if not np.isfinite(cell_m) or cell_m <= 0.0:
+            cell_m = max(wx, wy, 1.0)
+        cell = float(max(cell_m, np.sqrt(max(wx * wy, 1e-300) / _MAX_CELLS), 1e-9 * max(wx, wy)))
+        nx, ny = int(wx // cell) + 1, int(wy // cell) + 1
+        px, py = pxy[:4], pxy[4:]
+        mid_x = (px[0] + 3.0 * (px[1] + px[2]) + px[3]) * 0.125
+        mid_y = (py[0] + 3.0 * (py[1] + py[2]) + py[3]) * 0.125
+        sx = np.concatenate([px, mid_x[None]])
+        sy = np.concatenate([py, mid_y[None]])
+        col = np.clip((sx - x0) // cell, 0, nx - 1).astype(np.int64)
+        row = np.clip((sy - y0) // cell, 0, ny - 1).astype(np.int64)
+        return cls(x0, y0, cell, nx, ny, np.ascontiguousarray(row * nx + col),
+                   1e-9 * max(1.0, scale_m))
+
+    def full_cells(self, obs: ObstacleSet) -> NDArray[np.bool_]:
+        """``(nx * ny + 1,)`` bool: cells entirely inside some inflated obstacle (with ``tol_m``)."""
+        r, tol, k = self.cell_m, self.tol_m, obs.num_slots
+        full = np.zeros(self.nx * self.ny + 1, dtype=bool)
+        half = 0.5 * r
+        # Rows whose cells fit in the obstacle box in y: y0 + j r >= ymin + tol, y0 + (j+1) r <=
+        # ymax - tol.
+        j0 = np.maximum(-((self.y0_m - obs.ymin - tol) // r), 0).astype(np.int64)
+        j1 = np.minimum((obs.ymax - tol - self.y0_m) // r - 1, self.ny - 1).astype(np.int64)
+        nrow = np.maximum(j1 - j0 + 1, 0)
+        if not nrow.any():
+            return full
+        ends = np.cumsum(nrow)
+        o = np.repeat(np.arange(len(obs)), nrow)
+        row = np.arange(int(ends[-1])) + np.repeat(j0 - (ends - nrow), nrow)
+        cy = self.y0_m + (row + 0.5) * r
+        # Column-centre interval [lo, hi] from the box and each edge half-plane n·c ≤ h - r/2‖n‖₁.
+        lo = obs.xmin[o] + (half + tol)
+        hi = obs.xmax[o] - (half + tol)
+        nx, ny = obs.nx[:, o], obs.ny[:, o]
+        rhs = obs.h[:, o] - (half * (np.abs(nx) + np.abs(ny)) + tol * (1.0 + np.abs(nx) + np.abs(ny))) - ny * cy
+        with np.errstate(divide="ignore", invalid="ignore"):
+            bound = rhs / nx
+        hi = np.minimum(hi, np.where(nx > 0.0, bound, np.inf).min(axis=0))
+        lo = np.maximum(lo, np.where(nx < 0.0, bound, -np.inf).max(axis=0))
+        blocked = ((nx == 0.0) & (rhs < 0.0)).any(axis=0)
+        # Cells whose centre x0 + (i + 1/2) r lies in [lo, hi].
+        i0 = np.maximum(-((self.x0_m + half - lo) // r), 0)
+        i1 = np.minimum((hi - self.x0_m - half) // r, self.nx - 1)
+        ncol = np.where(blocked, 0, np.maximum(i1 - i0 + 1, 0)).astype(np.int64)
+        if ncol.any():
+            cs = np.cumsum(ncol)
+            first = row * self.nx + i0.astype(np.int64)
+            full[np.arange(int(cs[-1])) + np.repeat(first - (cs - ncol), ncol)] = True
+        full[-1] = False
+        return full
+
+    def certain_hits(self, obs: ObstacleSet) -> NDArray[np.bool_]:
+        """``(E,)`` bool: edges with a sample point in a full cell (certainly in collision)."""
+        full = self.full_cells(obs)
+        pc = self.point_cells
+        hit = np.take(full, pc[0], mode="clip")
+        for p in range(1, pc.shape[0]):
+            hit |= np.take(full, pc[p], mode="clip")
+        return hit
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class EdgeGeometry:
     """Everything the cut needs about a fixed set of cubic Bézier edges, computed once.
@@ -225,10 +326,9 @@ class EdgeGeometry:
         hull_ax, hull_ay: ``(4, E)`` float64, metres: outward hull-edge normals (zero = unused).
         hull_c: ``(4, E)`` float64, m²: ``max_j a·P_j`` over all four control points.
         hull_l1: ``(4, E)`` float64, metres: ``‖a‖₁``.
-        seg: ``(5, E)`` float64: ``P0x, P0y`` (m), ``P3 - P0`` (m), ``1/|P3 - P0|²`` (1/m², 0 if
-            ``P3 == P0``) for the certain-hit stage.
         scale_m: largest absolute coordinate, metres (for rounding guards).
         grid: the broad-phase index, or None when built with ``build_index=False``.
+        raster: the certain-hit raster, or None when built with ``build_index=False``.
     """
 
     control_points: _F64
@@ -238,20 +338,23 @@ class EdgeGeometry:
     hull_ay: _F64
     hull_c: _F64
     hull_l1: _F64
-    seg: _F64
     scale_m: float
     grid: EdgeGrid | None
+    raster: CoverRaster | None
     _axes_cache: dict = dataclasses.field(default_factory=dict, repr=False)
 
     @classmethod
     def from_control_points(cls, control_points: ArrayLike, *, cell_m: float | None = None,
-                            build_index: bool = True) -> EdgeGeometry:
-        """Precompute boxes, hull axes and the grid.
+                            raster_m: float | None = None, build_index: bool = True
+                            ) -> EdgeGeometry:
+        """Precompute boxes, hull axes, the grid and the raster.
 
         Args:
             control_points: ``(E, 4, 2)`` float64, metres, world frame, finite.
             cell_m: grid cell side, metres; default the median edge box side.
-            build_index: build the broad-phase grid (not needed for brute-force checks).
+            raster_m: certain-hit raster cell side, metres; default a tenth of ``cell_m``'s
+                default. Both are capped to about 4 million cells.
+            build_index: build the grid and the raster (not needed for brute-force checks).
 
         Raises:
             ValueError: wrong shape or non-finite values.
@@ -271,15 +374,13 @@ class EdgeGeometry:
         c = ax * px[0] + ay * py[0]
         for j in range(1, 4):
             np.maximum(c, ax * px[j] + ay * py[j], out=c)
-        dx, dy = px[3] - px[0], py[3] - py[0]
-        d2 = dx * dx + dy * dy
-        inv = np.divide(1.0, d2, out=np.zeros_like(d2), where=d2 > 0.0)
-        grid = EdgeGrid.build(box, cell_m) if build_index and cp.shape[0] else None
-        return cls(control_points=cp, pxy=np.ascontiguousarray(np.concatenate([px, py])),
-                   box=np.ascontiguousarray(box), hull_ax=ax, hull_ay=ay, hull_c=c,
-                   hull_l1=np.abs(ax) + np.abs(ay),
-                   seg=np.ascontiguousarray(np.stack([px[0], py[0], dx, dy, inv])),
-                   scale_m=float(np.abs(cp).max()) if cp.size else 0.0, grid=grid)
+        pxy = np.ascontiguousarray(np.concatenate([px, py]))
+        scale = float(np.abs(cp).max()) if cp.size else 0.0
+        index = build_index and cp.shape[0] > 0
+        return cls(control_points=cp, pxy=pxy, box=np.ascontiguousarray(box), hull_ax=ax,
+                   hull_ay=ay, hull_c=c, hull_l1=np.abs(ax) + np.abs(ay), scale_m=scale,
+                   grid=EdgeGrid.build(box, cell_m) if index else None,
+                   raster=CoverRaster.build(pxy, box, raster_m, scale) if index else None)
 
     @property
     def num_edges(self) -> int:
@@ -306,11 +407,11 @@ class CutResult:
         keep: ``(E,)`` bool, True where the edge's control-point hull meets no inflated obstacle.
         n_candidates: pairs the grid produced (before the exact box test).
         n_pairs: (edge, obstacle) pairs whose bounding boxes overlap.
-        n_certain_hits: pairs decided as hits by the cheap certain-hit stage.
+        n_certain_edges: edges cut by the certain-hit stage without any pair test.
         n_narrow: pairs that went through the full narrow-phase test.
         n_qp: pairs decided by the Cut-QP (paper method only, else 0).
-        stage_ms: wall time per stage, milliseconds (``broad``, ``certain``, ``narrow``, …, and
-            ``total``); with several threads a stage's time is the slowest thread's.
+        stage_ms: wall time per stage, milliseconds (keys depend on the method; ``total`` is
+            always there); with several threads a stage's time is the slowest thread's.
         method: ``"exact"`` or ``"paper"``.
         backend: ``"numpy"`` or ``"torch"``.
     """
@@ -318,7 +419,7 @@ class CutResult:
     keep: NDArray[np.bool_]
     n_candidates: int
     n_pairs: int
-    n_certain_hits: int
+    n_certain_edges: int
     n_narrow: int
     n_qp: int
     stage_ms: dict[str, float]
@@ -330,51 +431,19 @@ class CutResult:
         return int(np.count_nonzero(self.keep))
 
 
-# ---------------------------------------------------------------------- obstacle-side per tick
-@dataclasses.dataclass(frozen=True)
-class _ObsArrays:
-    """Per-tick obstacle records, fields as rows of ``(F, m)`` C-contiguous arrays.
-
-    ``box``: ``(4, m)`` inflated xmin, ymin, xmax, ymax; ``certain``: ``(3K + 2, m)`` rows
-    ``nx(K), ny(K), h_tight(K), cx, cy`` plus tight box ``(4, m)`` appended (``3K + 6`` rows);
-    ``normals``: ``(3K, m)`` rows ``nx, ny, h``; ``verts``: ``(2K, m)`` rows ``vx, vy``.
-    """
-
-    k: int
-    box: _F64
-    certain: _F64
-    normals: _F64
-    verts: _F64
-
-
-def _obstacle_arrays(obs: ObstacleSet, scale_m: float) -> _ObsArrays:
-    k = obs.num_slots
-    l1 = np.abs(obs.nx) + np.abs(obs.ny)
-    # Rounding guard for the certain-hit stage: products of metre-scale values carry relative
-    # errors ~1e-16, so requiring 1e-9·scale of clearance inside Q cannot be flipped by rounding.
-    tol = 1e-9 * max(1.0, scale_m)
-    box = np.stack([obs.xmin, obs.ymin, obs.xmax, obs.ymax])
-    cx = obs.vx.mean(axis=0)  # a convex combination of the (padded) vertices: inside O
-    cy = obs.vy.mean(axis=0)
-    certain = np.concatenate(
-        [obs.nx, obs.ny, obs.h - tol * l1, cx[None], cy[None],
-         box[:2] + tol, box[2:] - tol]
-    )
-    return _ObsArrays(
-        k=k,
-        box=np.ascontiguousarray(box),
-        certain=np.ascontiguousarray(certain),
-        normals=np.ascontiguousarray(np.concatenate([obs.nx, obs.ny, obs.h])),
-        verts=np.ascontiguousarray(np.concatenate([obs.vx, obs.vy])),
-    )
-
-
-def _slice_obs(o: _ObsArrays, lo: int, hi: int) -> _ObsArrays:
-    return _ObsArrays(o.k, o.box[:, lo:hi], o.certain[:, lo:hi], o.normals[:, lo:hi],
-                      o.verts[:, lo:hi])
-
-
 # ---------------------------------------------------------------------- narrow-phase kernels
+def obstacle_records(obs: ObstacleSet) -> tuple[_F64, _F64, _F64]:
+    """Per-tick obstacle rows for the kernels below.
+
+    Returns:
+        ``(box, normals, verts)``: ``(4, M)`` inflated xmin, ymin, xmax, ymax (metres);
+        ``(3K, M)`` normal x, normal y (metres) and inflated support ``h`` (m²);
+        ``(2K, M)`` vertex x then y (metres). All C-contiguous float64.
+    """
+    box = np.stack([obs.xmin, obs.ymin, obs.xmax, obs.ymax])
+    return box, np.concatenate([obs.nx, obs.ny, obs.h]), np.concatenate([obs.vx, obs.vy])
+
+
 def obstacle_axes_separate(pxy: _F64, nrm: _F64, k: int) -> NDArray[np.bool_]:
     """Separation along the obstacles' outward edge normals.
 
@@ -387,9 +456,13 @@ def obstacle_axes_separate(pxy: _F64, nrm: _F64, k: int) -> NDArray[np.bool_]:
         ``(P,)`` bool, True where some normal has every control point strictly beyond ``h``.
     """
     nx, ny, h = nrm[:k], nrm[k : 2 * k], nrm[2 * k :]
-    lo = nx * pxy[0] + ny * pxy[4]
+    lo = nx * pxy[0]
+    lo += ny * pxy[4]
+    tmp = np.empty_like(lo)
     for j in range(1, 4):
-        np.minimum(lo, nx * pxy[j] + ny * pxy[4 + j], out=lo)
+        np.multiply(nx, pxy[j], out=tmp)
+        tmp += ny * pxy[4 + j]
+        np.minimum(lo, tmp, out=lo)
     return (lo > h).any(axis=0)
 
 
@@ -399,18 +472,19 @@ def hull_axes_separate(axes: _F64, vrt: _F64, k: int) -> NDArray[np.bool_]:
     Args:
         axes: ``(12, P)`` float64: hull normal x (rows 0-3), y (rows 4-7), metres, and the
             inflated offset ``max_j a·P_j + margin·‖a‖₁`` (rows 8-11), m².
-        vrt: ``(2K, P)`` float64, metres: obstacle vertex x (rows ``0..K-1``) and y.
+        vrt: ``(2K, P)`` float64, metres: obstacle vertex x (rows ``0..K-1``) then y.
         k: ``K``, vertex slots.
 
     Returns:
-        ``(P,)`` bool, True where every obstacle vertex lies strictly beyond some hull edge by
-        more than the margin's support (the inflated obstacle is beyond that edge).
+        ``(P,)`` bool, True where the inflated obstacle lies strictly beyond some hull edge.
     """
     vx, vy = vrt[:k], vrt[k:]
     sep = np.zeros(axes.shape[1], dtype=bool)
+    tmp = np.empty_like(vx)
     for a in range(4):
-        lo = (vx * axes[a] + vy * axes[4 + a]).min(axis=0)
-        sep |= lo > axes[8 + a]
+        np.multiply(vx, axes[a], out=tmp)
+        tmp += vy * axes[4 + a]
+        sep |= tmp.min(axis=0) > axes[8 + a]
     return sep
 
 
@@ -419,77 +493,63 @@ def boxes_separate(ebox: _F64, obox: _F64) -> NDArray[np.bool_]:
     return (ebox[2] < obox[0]) | (ebox[0] > obox[2]) | (ebox[3] < obox[1]) | (ebox[1] > obox[3])
 
 
-def _sat_hit(geom: EdgeGeometry, ie: _I64, pxy: _F64, nrm: _F64, vrt_of, k: int,
-             margin_m: float) -> NDArray[np.bool_]:
-    """Exact hit for pairs whose boxes overlap: obstacle normals, then hull normals."""
+def _sat_hit(geom: EdgeGeometry, margin_m: float, ie: _I64, pxy: _F64, nrm: _F64,
+             verts: Callable[[_I64], _F64], k: int) -> NDArray[np.bool_]:
+    """Exact hit of pairs whose boxes overlap: obstacle normals, then hull normals on survivors.
+
+    ``verts(idx)`` returns the ``(2K, len(idx))`` vertex rows of the pairs ``idx``.
+    """
     hit = ~obstacle_axes_separate(pxy, nrm, k)
     idx = np.flatnonzero(hit)
     if idx.size:
         axes = np.take(geom.axes_for_margin(margin_m), ie[idx], axis=1)
-        hit[idx] = ~hull_axes_separate(axes, vrt_of(idx), k)
+        hit[idx] = ~hull_axes_separate(axes, verts(idx), k)
     return hit
 
 
-# ---------------------------------------------------------------------- the numpy exact cut
 def _group_repeat(arr: _F64, io: _I64, m: int) -> _F64:
-    """``arr[:, io]`` for obstacle-sorted ``io`` via ``np.repeat`` (several times cheaper)."""
+    """``arr[:, io]`` for sorted ``io`` via ``np.repeat`` (several times cheaper than a gather)."""
     counts = np.diff(np.searchsorted(io, np.arange(m + 1)))
     return np.repeat(arr, counts, axis=1)
 
 
-def _cut_part(geom: EdgeGeometry, obs: _ObsArrays, margin_m: float
-              ) -> tuple[NDArray[np.bool_], dict[str, float], tuple[int, int, int, int]]:
-    """Exact cut of all edges against one contiguous block of obstacles."""
+# ---------------------------------------------------------------------- the numpy exact cut
+def _cut_part(geom: EdgeGeometry, margin_m: float, k: int, box: _F64, nrm: _F64, vrt: _F64,
+              certain: NDArray[np.bool_]
+              ) -> tuple[NDArray[np.bool_], dict[str, float], tuple[int, int, int]]:
+    """Exact cut of all edges against one block of obstacles (rows of ``(F, m)`` records)."""
     t0 = time.perf_counter()
-    m = obs.box.shape[1]
-    k = obs.k
-    cut = np.zeros(geom.num_edges, dtype=bool)
-    ie, io, n_cand = geom.grid.pairs(obs.box)
+    m = box.shape[1]
+    assert geom.grid is not None
+    ie, io, n_cand = geom.grid.pairs(box)
+    rest = np.flatnonzero(~np.take(certain, ie))
+    ie, io = ie[rest], io[rest]
     t1 = time.perf_counter()
-
-    # Certain hits: closest point of segment P0-P3 to the obstacle's vertex mean, strictly in Q.
-    seg = np.take(geom.seg, ie, axis=1)  # p0x, p0y, dx, dy, 1/|d|²
-    rec = _group_repeat(obs.certain, io, m)
-    nx, ny, ht = rec[:k], rec[k : 2 * k], rec[2 * k : 3 * k]
-    cx, cy, bx0, by0, bx1, by1 = rec[3 * k : 3 * k + 6]
-    t = ((cx - seg[0]) * seg[2] + (cy - seg[1]) * seg[3]) * seg[4]
-    np.clip(t, 0.0, 1.0, out=t)
-    qx = seg[0] + t * seg[2]
-    qy = seg[1] + t * seg[3]
-    inside = ((nx * qx + ny * qy - ht).max(axis=0) <= 0.0)
-    inside &= (qx > bx0) & (qx < bx1) & (qy > by0) & (qy < by1)
-    cut[ie[inside]] = True
-    n_certain = int(np.count_nonzero(inside))
+    cut = np.zeros(geom.num_edges, dtype=bool)
+    if ie.size:
+        hit = _sat_hit(geom, margin_m, ie, np.take(geom.pxy, ie, axis=1),
+                       _group_repeat(nrm, io, m), lambda i: np.take(vrt, io[i], axis=1), k)
+        cut[ie[hit]] = True
     t2 = time.perf_counter()
-
-    # Exact separating-axis test on pairs whose edge is still undecided.
-    rest = np.flatnonzero(~cut[ie])
-    ie2, io2 = ie[rest], io[rest]
-    if rest.size:
-        pxy = np.take(geom.pxy, ie2, axis=1)
-        nrm = _group_repeat(obs.normals, io2, m)
-        hit = _sat_hit(geom, ie2, pxy, nrm, lambda i: np.take(obs.verts, io2[i], axis=1), k,
-                       margin_m)
-        cut[ie2[hit]] = True
-    t3 = time.perf_counter()
-    ms = {"broad": (t1 - t0) * 1e3, "certain": (t2 - t1) * 1e3, "narrow": (t3 - t2) * 1e3}
-    return cut, ms, (n_cand, int(ie.size), n_certain, int(rest.size))
+    ms = {"broad": (t1 - t0) * 1e3, "narrow": (t2 - t1) * 1e3}
+    return cut, ms, (n_cand, int(rest.size + 0), int(ie.size))
 
 
 class Cutter:
     """Set up once for a fixed graph, then :meth:`cut` every tick.
 
     Args:
-        geometry: the precomputed edge geometry.
+        geometry: the precomputed edge geometry (built with ``build_index=True``).
         method: ``"exact"`` (separating axes) or ``"paper"`` (the paper's heuristic + Cut-QP,
             numpy only; see :mod:`polyhop.planning.cut_paper`).
-        backend: ``"numpy"`` or ``"torch"`` (exact method; needs torch installed).
+        backend: ``"numpy"`` or ``"torch"`` (torch needs the optional dependency).
         device: torch device for ``backend="torch"`` (``"cpu"``, ``"cuda"``, …); default CPU.
-        n_threads: numpy backend: split the obstacles over this many threads (numpy releases
-            the GIL in its kernels). 1 keeps the cut on the calling thread.
+        n_threads: numpy exact method: split the obstacles over this many threads (numpy
+            releases the GIL inside its kernels); 1 runs on the calling thread.
 
     Raises:
-        ValueError: unknown ``method``/``backend``, a bad combination, or ``n_threads < 1``.
+        ValueError: unknown ``method``/``backend``, a bad combination, ``n_threads < 1`` or a
+            geometry without index.
         ImportError: ``backend="torch"`` without torch installed.
     """
 
@@ -502,10 +562,12 @@ class Cutter:
         if method == "paper" and backend != "numpy":
             raise ValueError(f"method='paper' runs on backend='numpy' only, got {backend!r}")
         if device is not None and backend != "torch":
-            raise ValueError(f"device is for backend='torch', got device={device!r} "
-                             f"with backend={backend!r}")
+            raise ValueError(f"device is for backend='torch', got device={device!r} with "
+                             f"backend={backend!r}")
         if int(n_threads) < 1:
             raise ValueError(f"n_threads must be >= 1, got {n_threads!r}")
+        if geometry.num_edges and (geometry.grid is None or geometry.raster is None):
+            raise ValueError("geometry has no index: build it with build_index=True")
         self.geometry = geometry
         self.method = method
         self.backend = backend
@@ -539,43 +601,44 @@ class Cutter:
         """Decide every edge against this tick's obstacles.
 
         Args:
-            obstacles: the inflated obstacle set (world frame, metres).
+            obstacles: the inflated obstacles (world frame, metres).
 
         Returns:
-            The :class:`CutResult` (``keep`` is ``(E,)`` bool).
+            The :class:`CutResult`; ``keep`` is ``(E,)`` bool.
         """
         if self._impl is not None:
             return self._impl.cut(obstacles)
         t0 = time.perf_counter()
-        geom = self.geometry
-        m = len(obstacles)
+        geom, m = self.geometry, len(obstacles)
         if m == 0 or geom.num_edges == 0:
             return CutResult(keep=np.ones(geom.num_edges, dtype=bool), n_candidates=0,
-                             n_pairs=0, n_certain_hits=0, n_narrow=0, n_qp=0,
+                             n_pairs=0, n_certain_edges=0, n_narrow=0, n_qp=0,
                              stage_ms={"total": (time.perf_counter() - t0) * 1e3},
                              method="exact", backend="numpy")
-        scale = max(geom.scale_m, float(np.abs(obstacles.vertices).max()))
-        oa = _obstacle_arrays(obstacles, scale)
-        t_prep = time.perf_counter()
-        parts = min(self.n_threads, m)
-        if parts == 1 or self._pool is None:
-            results = [_cut_part(geom, oa, obstacles.margin_m)]
+        certain = geom.raster.certain_hits(obstacles)
+        box, nrm, vrt = obstacle_records(obstacles)
+        t1 = time.perf_counter()
+        args = (geom, obstacles.margin_m, obstacles.num_slots)
+        parts = min(self.n_threads, m) if self._pool is not None else 1
+        if parts == 1:
+            results = [_cut_part(*args, box, nrm, vrt, certain)]
         else:
-            bounds = np.linspace(0, m, parts + 1).astype(int)
-            futs = [self._pool.submit(_cut_part, geom, _slice_obs(oa, lo, hi), obstacles.margin_m)
-                    for lo, hi in zip(bounds[:-1], bounds[1:])]
+            b = np.linspace(0, m, parts + 1).astype(int)
+            futs = [self._pool.submit(_cut_part, *args, box[:, lo:hi], nrm[:, lo:hi],
+                                      vrt[:, lo:hi], certain) for lo, hi in zip(b[:-1], b[1:])]
             results = [f.result() for f in futs]
-        cut = results[0][0]
-        for r in results[1:]:
+        cut = certain.copy()
+        for r in results:
             cut |= r[0]
         counts = np.sum([r[2] for r in results], axis=0)
-        ms = {"prep": (t_prep - t0) * 1e3}
-        for key in ("broad", "certain", "narrow"):
+        ms = {"certain": (t1 - t0) * 1e3}
+        for key in ("broad", "narrow"):
             ms[key] = max(r[1][key] for r in results)
         ms["total"] = (time.perf_counter() - t0) * 1e3
         return CutResult(keep=~cut, n_candidates=int(counts[0]), n_pairs=int(counts[1]),
-                         n_certain_hits=int(counts[2]), n_narrow=int(counts[3]), n_qp=0,
-                         stage_ms=ms, method="exact", backend="numpy")
+                         n_certain_edges=int(np.count_nonzero(certain)),
+                         n_narrow=int(counts[2]), n_qp=0, stage_ms=ms, method="exact",
+                         backend="numpy")
 
 
 # ---------------------------------------------------------------------- brute force
@@ -584,7 +647,7 @@ def hit_matrix(control_points: ArrayLike, obstacles: ObstacleSet) -> NDArray[np.
 
     Args:
         control_points: ``(S, 4, 2)`` float64, metres, world frame.
-        obstacles: the inflated obstacle set.
+        obstacles: the inflated obstacles.
 
     Returns:
         ``(S, M)`` bool, True where segment ``s``'s control-point hull meets inflated obstacle
@@ -595,14 +658,14 @@ def hit_matrix(control_points: ArrayLike, obstacles: ObstacleSet) -> NDArray[np.
     out = np.zeros((s, m), dtype=bool)
     if s == 0 or m == 0:
         return out
-    oa = _obstacle_arrays(obstacles, 1.0)
+    box, nrm, vrt = obstacle_records(obstacles)
     ie = np.repeat(np.arange(s), m)
     io = np.tile(np.arange(m), s)
-    overlap = ~boxes_separate(np.take(geom.box, ie, axis=1), np.take(oa.box, io, axis=1))
-    sel = np.flatnonzero(overlap)
+    sel = np.flatnonzero(~boxes_separate(np.take(geom.box, ie, axis=1), np.take(box, io, axis=1)))
     ie, io = ie[sel], io[sel]
-    hit = _sat_hit(geom, ie, np.take(geom.pxy, ie, axis=1), np.take(oa.normals, io, axis=1),
-                   lambda i: np.take(oa.verts, io[i], axis=1), oa.k, obstacles.margin_m)
+    hit = _sat_hit(geom, obstacles.margin_m, ie, np.take(geom.pxy, ie, axis=1),
+                   np.take(nrm, io, axis=1), lambda i: np.take(vrt, io[i], axis=1),
+                   obstacles.num_slots)
     out[ie[hit], io[hit]] = True
     return out
 
@@ -612,9 +675,9 @@ def segments_hit(control_points: ArrayLike, obstacles: ObstacleSet) -> NDArray[n
 
     Args:
         control_points: ``(S, 4, 2)`` float64, metres, world frame.
-        obstacles: the inflated obstacle set.
+        obstacles: the inflated obstacles.
 
     Returns:
-        ``(S,)`` bool, True = in collision (would be cut).
+        ``(S,)`` bool, True = in collision (the edge would be cut).
     """
     return hit_matrix(control_points, obstacles).any(axis=1)

@@ -1,0 +1,114 @@
+"""Planner: statuses, exact start/goal insertion, and the plan contract on generated scenarios."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from polyhop.planning import generators
+from polyhop.planning.graph import GraphConfig
+from polyhop.planning.planfile import check_plan, plan_document, resolve_limits
+from polyhop.planning.planner import Planner, PlannerConfig, PlanStatus
+from polyhop.planning.polygon import polygon_from_rect
+from polyhop.robot import load_robot
+
+ROBOT = load_robot()
+LIM = ROBOT.reference_limits()
+
+
+@pytest.fixture(scope="module")
+def planner(tmp_path_factory):
+    cfg = PlannerConfig(graph=GraphConfig(cache_dir=str(tmp_path_factory.mktemp("g")),
+                                          density_per_m2=4.0))
+    return Planner((0.0, 0.0, 4.0, 4.0), LIM, cfg)
+
+
+def test_free_space_path_starts_and_ends_exactly(planner):
+    start = [0.5, 0.5, 0.0, 0.0]
+    goal = [3.43, 3.1, 0.0, 0.0]  # not a node
+    r = planner.plan(start, goal, [])
+    assert r.status is PlanStatus.OK, r.message
+    np.testing.assert_array_equal(r.graph_path[0], start)
+    np.testing.assert_array_equal(r.graph_path[-1], goal)
+    traj = r.graph_trajectory
+    assert traj.continuity_error() == (0.0, 0.0) or max(traj.continuity_error()) < 1e-12
+    np.testing.assert_allclose(traj.evaluate(0.0), start[:2])
+    np.testing.assert_allclose(traj.evaluate(traj.duration_s), goal[:2])
+    np.testing.assert_allclose(traj.evaluate(traj.duration_s, 1), goal[2:], atol=1e-12)
+    assert r.cost_m >= np.hypot(goal[0] - start[0], goal[1] - start[1])
+
+
+def test_wall_forces_detour_and_contract_holds(planner):
+    wall = polygon_from_rect(1.8, 0.0, 2.2, 3.2)
+    scen = generators.Scenario(name="wall", workspace=(0, 0, 4, 4), start=(0.5, 0.5, 0, 0),
+                               goal=(3.5, 0.5, 0, 0), obstacles=(wall,))
+    r = planner.plan(scen.start, scen.goal, scen.obstacles)
+    assert r.ok, r.message
+    _, pos, _, _ = r.graph_trajectory.sample(30)
+    assert pos[:, 1].max() > 3.2 + LIM.margin_m  # went over the top of the wall
+    chk = check_plan(r.graph_trajectory, scen, LIM.margin_m)
+    assert chk.problems(LIM.as_plan_dict()) == []
+    assert r.edges_after_cut < planner.graph.n_edges
+
+
+def test_statuses(planner):
+    box = polygon_from_rect(0.3, 0.3, 0.7, 0.7)
+    r = planner.plan([0.5, 0.5, 0, 0], [3, 3, 0, 0], [box])
+    assert r.status is PlanStatus.START_IN_COLLISION and "start" in r.message
+    r = planner.plan([3, 3, 0, 0], [0.5, 0.5, 0, 0], [box])
+    assert r.status is PlanStatus.GOAL_IN_COLLISION
+    # start just outside the obstacle but within the margin: still in collision
+    r = planner.plan([0.75, 0.5, 0, 0], [3, 3, 0, 0], [box])
+    assert r.status is PlanStatus.START_IN_COLLISION
+    wall = polygon_from_rect(1.8, -1.0, 2.2, 5.0)
+    r = planner.plan([0.5, 0.5, 0, 0], [3.5, 3.5, 0, 0], [wall])
+    assert r.status is PlanStatus.NO_PATH and "obstacles cut every path" in r.message
+    r = planner.plan([np.nan, 0.5, 0, 0], [3, 3, 0, 0], [])
+    assert r.status is PlanStatus.INVALID_INPUT and "NaN" in r.message
+    r = planner.plan([0.5, 0.5, 5.0, 0], [3, 3, 0, 0], [])
+    assert r.status is PlanStatus.INVALID_INPUT and "vmax" in r.message
+    r = planner.plan([0.01, 0.5, 0, 0], [3, 3, 0, 0], [])
+    assert r.status is PlanStatus.INVALID_INPUT and "tracking tube" in r.message
+
+
+def test_sparse_graph_reports_disconnection_before_cut(tmp_path, caplog):
+    cfg = PlannerConfig(graph=GraphConfig(cache=False, rest_grid=False, n_nodes=30, seed=2))
+    p = Planner((0.0, 0.0, 4.0, 4.0), LIM, cfg)
+    r = p.plan([0.5, 0.5, 0, 0], [3.5, 3.5, 0, 0], [])
+    assert r.status is PlanStatus.NO_PATH
+    assert "start" in r.message or "disconnected" in r.message
+
+
+def test_moving_start_state_is_respected(planner):
+    start = [1.0, 1.0, 0.6, -0.2]
+    r = planner.plan(start, [3.0, 3.0, 0.0, 0.0], [])
+    if r.ok:  # when the graph offers a successor, the path leaves with exactly that velocity
+        np.testing.assert_allclose(r.graph_trajectory.evaluate(0.0, 1), start[2:], atol=1e-12)
+    else:
+        assert r.status is PlanStatus.NO_PATH and "leaves the start" in r.message
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_forests_meet_the_plan_contract(planner, seed):
+    scen = generators.forest(25, seed=seed, size_m=4.0, radius_m=(0.08, 0.2), clearance_m=0.4)
+    r = planner.plan(scen.start, scen.goal, scen.obstacles)
+    if r.status is PlanStatus.NO_PATH:
+        pytest.fail(f"seed {seed}: {r.message}")
+    assert r.ok
+    chk = check_plan(r.graph_trajectory, scen, LIM.margin_m)
+    assert chk.problems(LIM.as_plan_dict()) == [], chk
+    # independent geometry reference: shapely distance of the dense curve to every obstacle
+    from shapely.geometry import LineString, Polygon
+    _, pos, _, _ = r.graph_trajectory.sample(80)
+    line = LineString(pos)
+    assert min(line.distance(Polygon(o)) for o in scen.obstacles) >= LIM.margin_m - 1e-9
+    doc = plan_document(r, planner)
+    assert doc["status"] == "ok" and doc["graph"]["edges_after_cut"] == r.edges_after_cut
+    assert len(doc["graph_trajectory"]["segments"]) == len(r.graph_path) - 1
+
+
+def test_limits_override_from_scenario():
+    scen = generators.boxes(5, seed=1, vmax_mps=2.0, amax_mps2=3.0)
+    lim = resolve_limits(ROBOT, scen)
+    assert (lim.vmax_mps, lim.amax_mps2) == (2.0, 3.0)
+    assert lim.margin_m == LIM.margin_m
