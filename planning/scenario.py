@@ -492,7 +492,7 @@ def save_scenario(scenario: Scenario, path: str | Path) -> Path:
 
     Args:
         scenario: What to write.
-        path: Destination; its folder must exist.
+        path: Destination; missing parent folders are created.
 
     Returns:
         ``path`` as a :class:`~pathlib.Path`.
@@ -511,5 +511,6 @@ def save_scenario(scenario: Scenario, path: str | Path) -> Path:
         raise ValueError(
             f"save_scenario: path {str(path)!r} must end in .yaml, .yml or .json, got {suffix!r}"
         )
+    p.parent.mkdir(parents=True, exist_ok=True)
     p.write_text(text, encoding="utf-8")
     return p

@@ -24,7 +24,7 @@ class EdgeCSR:
 
     Attributes:
         n_nodes: N.
-        src: ``(E,)`` int32, non-decreasing.
+        src: ``(E,)`` int32; edges sorted by (src, dst), each pair once.
         dst: ``(E,)`` int32.
         weights: ``(E,)`` float64, > 0.
     """
@@ -33,16 +33,19 @@ class EdgeCSR:
     src: np.ndarray
     dst: np.ndarray
     weights: np.ndarray
+    keys: np.ndarray  # (E,) int64 src * N + dst, strictly increasing
 
     @classmethod
     def from_edges(cls, n_nodes: int, src: np.ndarray, dst: np.ndarray,
                    weights: np.ndarray) -> "EdgeCSR":
-        if np.any(np.diff(src) < 0):
-            raise ValueError("edges must be sorted by source (BezierGraph builds them so)")
+        keys = np.asarray(src, np.int64) * int(n_nodes) + np.asarray(dst, np.int64)
+        if np.any(np.diff(keys) <= 0):
+            raise ValueError("edges must be unique and sorted by (source, target) "
+                             "(BezierGraph builds them so)")
         # csgraph treats a stored 0 as an edge; keep weights strictly positive anyway so that
         # ties never depend on storage details.
         w = np.maximum(np.asarray(weights, dtype=float), 1e-12)
-        return cls(int(n_nodes), np.asarray(src, np.int32), np.asarray(dst, np.int32), w)
+        return cls(int(n_nodes), np.asarray(src, np.int32), np.asarray(dst, np.int32), w, keys)
 
 
 @dataclass(frozen=True)
@@ -121,13 +124,11 @@ def _edge_ids(csr: EdgeCSR, keep: np.ndarray, nodes: np.ndarray) -> np.ndarray:
     """Id of the kept edge ``nodes[i] -> nodes[i+1]`` for each step (edges are unique pairs)."""
     if len(nodes) < 2:
         return np.empty(0, np.int64)
-    a, b = nodes[:-1], nodes[1:]
-    lo = np.searchsorted(csr.src, a, side="left")
-    hi = np.searchsorted(csr.src, a, side="right")
-    out = np.empty(len(a), dtype=np.int64)
-    for s, (l, h, t) in enumerate(zip(lo, hi, b)):  # loop over path steps only
-        cand = l + np.flatnonzero((csr.dst[l:h] == t) & keep[l:h])
-        if len(cand) == 0:
-            raise RuntimeError(f"no kept edge {a[s]} -> {t} on the found path")
-        out[s] = cand[0]
-    return out
+    want = nodes[:-1].astype(np.int64) * csr.n_nodes + nodes[1:]
+    ids = np.searchsorted(csr.keys, want)  # keys sorted: edges are sorted by (src, dst)
+    ok = (ids < len(csr.keys))
+    ok[ok] = (csr.keys[ids[ok]] == want[ok]) & keep[ids[ok]]
+    if not ok.all():
+        bad = int(np.flatnonzero(~ok)[0])
+        raise RuntimeError(f"no kept edge {nodes[bad]} -> {nodes[bad + 1]} on the found path")
+    return ids
