@@ -11,21 +11,28 @@ one of these axes separates them strictly,
 
 Pipeline per tick (everything edge-only is precomputed in :class:`EdgeGeometry`):
 
-1. broad phase: a uniform grid over the edge boxes (CSR, each cell's entries sorted into four
+1. certain hits, per edge: a fixed raster marks the cells lying entirely inside some inflated
+   obstacle; an edge whose control points or curve midpoint fall in such a cell is cut without
+   any pair test (five lookups per edge). Cells must keep a clearance far above float rounding,
+   so this stage never declares a false hit.
+2. broad phase: a uniform grid over the edge boxes (CSR; each cell's entries sorted into four
    classes so that every (edge, obstacle) pair is produced once, in the cell holding the lower
-   corner of the two boxes' overlap, with no de-duplication pass), then the exact box test.
-   This is per pair; the other stages are per edge or per obstacle.
-2. certain hits (per edge): a fixed raster marks, each tick, the cells lying entirely inside some
-   inflated obstacle; an edge whose control points or curve midpoint fall in such a cell is cut
-   and its pairs are dropped (5 lookups per edge);
-3. exact narrow phase on the pairs left: obstacle normals first, hull normals on the survivors.
+   corner of the two boxes' overlap, with no de-duplication pass); pairs of edges already cut
+   are dropped, then the exact box test (the x/y axes).
+3. exact narrow phase on the remaining pairs: obstacle normals and hull normals.
 
-Stage 2 is a sound filter (it only ever declares true hits, with a clearance far above float
-rounding), so the answer is the exact separating-axis answer. With integer or dyadic coordinates and margin
-every product is exact, so touching configurations are decided exactly.
+The answer is therefore exactly the separating-axis answer. With integer or dyadic coordinates
+and margin every product and sum is exact in float64, so touching cases are decided exactly.
+
+Obstacles are sorted by vertex count and processed in blocks, each with its own slot count and
+small enough for its temporaries to stay in the L2 cache (measured: past that, every numpy kernel
+runs several times slower per element), optionally on several threads.
 
 Array layout: small fixed dimensions (control points, vertex slots, x/y) are leading axes of
-C-contiguous arrays, pairs are the long trailing axis (see DESIGN.md §5).
+C-contiguous arrays with pairs as the long trailing axis (DESIGN.md §5), except the per-edge
+records gathered per pair, which are row-major and 64-byte aligned: one cache line for the
+control points, two for the hull normals (gathered only for pairs the obstacle normals did not
+separate), instead of one miss per field.
 """
 
 from __future__ import annotations
@@ -33,7 +40,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Literal
 
@@ -42,8 +48,10 @@ from numpy.typing import ArrayLike, NDArray
 
 from polyhop.planning.obstacles import ObstacleSet
 
-__all__ = ["CoverRaster", "CutResult", "Cutter", "EdgeGeometry", "EdgeGrid", "hit_matrix",
-           "segments_hit"]
+__all__ = [
+    "CandidateRows", "CoverRaster", "CutResult", "Cutter", "EdgeGeometry", "EdgeGrid",
+    "boxes_separate", "hit_matrix", "obstacle_records", "sat_hit", "segments_hit",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -56,7 +64,17 @@ _I64 = NDArray[np.int64]
 
 # ---------------------------------------------------------------------- edge-only precomputation
 _PAIRS = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
-_MAX_CELLS = 1 << 22
+_MAX_GRID_CELLS = 1 << 20  # the grid keeps 4 int64 bounds per cell: at most 32 MB
+_MAX_RASTER_CELLS = 1 << 22  # one byte per cell
+
+
+def _aligned_rows(a: _F64) -> _F64:
+    """Copy of a 2-D float64 array whose base is 64-byte aligned (rows of 8 fill one line)."""
+    buf = np.empty(a.size + 8, dtype=np.float64)
+    off = (-buf.ctypes.data % 64) // 8
+    out = buf[off : off + a.size].reshape(a.shape)
+    out[...] = a
+    return out
 
 
 def _hull_axes(px: _F64, py: _F64) -> tuple[_F64, _F64]:
@@ -114,28 +132,47 @@ def _hull_axes(px: _F64, py: _F64) -> tuple[_F64, _F64]:
     return np.ascontiguousarray(ax), np.ascontiguousarray(ay)
 
 
+@dataclasses.dataclass(frozen=True)
+class CandidateRows:
+    """One tick's grid rows: for each (obstacle, cell) the range of grid entries to test.
+
+    Attributes:
+        start, length: ``(R,)`` int64, first entry and entry count of each row (obstacle-major).
+        per_obstacle: ``(m,)`` int64, candidate count of each obstacle.
+        row_end: ``(m,)`` int64, cumulative row count up to and including each obstacle.
+    """
+
+    start: _I64
+    length: _I64
+    per_obstacle: _I64
+    row_end: _I64
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class EdgeGrid:
     """Uniform grid over the edge boxes, CSR by cell, each cell's entries in four classes.
 
     Entry classes inside a cell (in this order): the cell is the edge's first column only; its
     first column and first row; its first row only; neither. The pair (edge, obstacle) is
-    produced only in the cell ``(max(first columns), max(first rows))``, which is a contiguous
-    class range for every obstacle cell, so no pair is produced twice.
+    produced only in the cell ``(max(first columns), max(first rows))`` of the two boxes, which
+    is a contiguous class range for every obstacle cell, so no pair is produced twice.
 
     Attributes:
         x0_m, y0_m: grid origin, metres, world frame.
         cell_m: cell side, metres.
+        inv_cell: ``1 / cell_m``, 1/m; a coordinate's cell is ``floor((x - x0_m) * inv_cell)``
+            for edges and obstacles alike (monotone, so overlapping boxes share that cell).
         nx, ny: cells per axis.
         bounds: ``(4 * nx * ny + 1,)`` int64: class ``c`` of cell ``i`` is entries
             ``bounds[4i + c] : bounds[4i + c + 1]``.
         entry_edge: ``(N,)`` int64 edge index of each entry.
-        entry_box: ``(4, N)`` float64, metres: that edge's xmin, ymin, xmax, ymax.
+        entry_box: ``(N, 4)`` float64, metres, row-major: that edge's xmin, ymin, xmax, ymax.
     """
 
     x0_m: float
     y0_m: float
     cell_m: float
+    inv_cell: float
     nx: int
     ny: int
     bounds: _I64
@@ -144,20 +181,21 @@ class EdgeGrid:
 
     @classmethod
     def build(cls, box: _F64, cell_m: float | None) -> EdgeGrid:
-        """Index ``(4, E)`` edge boxes; ``cell_m`` defaults to the median box side."""
+        """Index ``(4, E)`` edge boxes (metres); ``cell_m`` defaults to half the median box side."""
         x0, y0 = float(box[0].min()), float(box[1].min())
         wx, wy = float(box[2].max()) - x0, float(box[3].max()) - y0
         if cell_m is None:
-            side = np.maximum(box[2] - box[0], box[3] - box[1])
-            cell_m = float(np.median(side)) if side.size else 1.0
+            cell_m = 0.5 * float(np.median(np.maximum(box[2] - box[0], box[3] - box[1])))
         if not np.isfinite(cell_m) or cell_m <= 0.0:
             cell_m = max(wx, wy, 1.0)
-        cell = float(max(cell_m, np.sqrt(max(wx * wy, 1e-300) / _MAX_CELLS), 1e-9 * max(wx, wy)))
-        nx, ny = int(wx // cell) + 1, int(wy // cell) + 1
-        cx0 = ((box[0] - x0) // cell).astype(np.int64)
-        cy0 = ((box[1] - y0) // cell).astype(np.int64)
-        ncx = np.minimum(((box[2] - x0) // cell).astype(np.int64), nx - 1) - cx0 + 1
-        ncy = np.minimum(((box[3] - y0) // cell).astype(np.int64), ny - 1) - cy0 + 1
+        cell = float(max(cell_m, np.sqrt(max(wx * wy, 1e-300) / _MAX_GRID_CELLS),
+                         1e-9 * max(wx, wy), 2.0 * max(wx, wy) / _MAX_GRID_CELLS))
+        inv = 1.0 / cell
+        nx, ny = int(np.floor(wx * inv)) + 1, int(np.floor(wy * inv)) + 1
+        cx0 = np.floor((box[0] - x0) * inv).astype(np.int64)
+        cy0 = np.floor((box[1] - y0) * inv).astype(np.int64)
+        ncx = np.minimum(np.floor((box[2] - x0) * inv).astype(np.int64), nx - 1) - cx0 + 1
+        ncy = np.minimum(np.floor((box[3] - y0) * inv).astype(np.int64), ny - 1) - cy0 + 1
         n = ncx * ncy
         edge = np.repeat(np.arange(box.shape[1]), n)
         local = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
@@ -168,59 +206,68 @@ class EdgeGrid:
         order = np.argsort(key, kind="stable")
         bounds = np.searchsorted(key[order], np.arange(4 * nx * ny + 1)).astype(np.int64)
         entry_edge = edge[order]
-        return cls(x0, y0, cell, nx, ny, bounds, entry_edge,
-                   np.ascontiguousarray(box[:, entry_edge]))
+        return cls(x0, y0, cell, inv, nx, ny, bounds, entry_edge,
+                   _aligned_rows(box[:, entry_edge].T))
 
-    def pairs(self, obox: _F64) -> tuple[_I64, _I64, int]:
-        """All (edge, obstacle) pairs whose boxes overlap (touching included), once each.
-
-        Args:
-            obox: ``(4, m)`` float64, metres: obstacle boxes (xmin, ymin, xmax, ymax rows).
-
-        Returns:
-            ``(ie, io, n_candidates)``: ``(P,)`` int64 edge and obstacle indices sorted by
-            obstacle, and the number of grid candidates before the exact box test.
-        """
-        m = obox.shape[1]
-        empty = np.zeros(0, dtype=np.int64)
-        s = self.cell_m
-        gx0 = np.clip((obox[0] - self.x0_m) // s, 0, self.nx).astype(np.int64)
-        gy0 = np.clip((obox[1] - self.y0_m) // s, 0, self.ny).astype(np.int64)
-        gx1 = np.clip((obox[2] - self.x0_m) // s, -1, self.nx - 1).astype(np.int64)
-        gy1 = np.clip((obox[3] - self.y0_m) // s, -1, self.ny - 1).astype(np.int64)
+    def candidate_rows(self, obox: _F64) -> CandidateRows:
+        """The entry ranges to test for ``(4, m)`` obstacle boxes (metres, xmin..ymax rows)."""
+        inv = self.inv_cell
+        gx0 = np.clip(np.floor((obox[0] - self.x0_m) * inv), 0, self.nx).astype(np.int64)
+        gy0 = np.clip(np.floor((obox[1] - self.y0_m) * inv), 0, self.ny).astype(np.int64)
+        gx1 = np.clip(np.floor((obox[2] - self.x0_m) * inv), -1, self.nx - 1).astype(np.int64)
+        gy1 = np.clip(np.floor((obox[3] - self.y0_m) * inv), -1, self.ny - 1).astype(np.int64)
         ncx = np.maximum(gx1 - gx0 + 1, 0)
-        ncy = np.maximum(gy1 - gy0 + 1, 0)
-        ncell = ncx * ncy
-        if not ncell.any():
-            return empty, empty, 0
-        # One row per (obstacle, cell), obstacle-major.
+        ncell = ncx * np.maximum(gy1 - gy0 + 1, 0)
         ends = np.cumsum(ncell)
-        local = np.arange(int(ends[-1])) - np.repeat(ends - ncell, ncell)
+        local = np.arange(int(ends[-1]) if ends.size else 0) - np.repeat(ends - ncell, ncell)
         rx = np.repeat(ncx, ncell)
-        lx, ly = local % rx, local // rx
+        ly = local // rx
+        lx = local - ly * rx
         base = ((np.repeat(gy0, ncell) + ly) * self.nx + np.repeat(gx0, ncell) + lx) * 4
         fx, fy = lx == 0, ly == 0
-        start = self.bounds[base + (~fy)]
-        stop = self.bounds[base + np.where(fx, np.where(fy, 4, 3), 2)]
-        length = stop - start
+        # First obstacle column/row: every class (w.r.t. that axis); else only the edges whose
+        # first column/row this is.
+        start = self.bounds[base + 1 - fy]
+        length = self.bounds[base + 2 + fx * (1 + fy)] - start
         csum = np.concatenate([[0], np.cumsum(length)])
-        n_cand = int(csum[-1])
-        if n_cand == 0:
-            return empty, empty, 0
         per_obs = csum[ends] - csum[ends - ncell]
-        entry = np.arange(n_cand) + np.repeat(start - csum[:-1], length)
-        eb = np.take(self.entry_box, entry, axis=1)
-        ob = np.repeat(obox, per_obs, axis=1)
-        sel = np.flatnonzero((eb[2] >= ob[0]) & (eb[0] <= ob[2]) & (eb[3] >= ob[1])
-                             & (eb[1] <= ob[3]))
-        io = np.repeat(np.arange(m), per_obs)[sel]
-        return self.entry_edge[entry[sel]], io, n_cand
+        return CandidateRows(start, length, per_obs, ends)
+
+    def block_pairs(self, rows: CandidateRows, o0: int, o1: int, obox: _F64,
+                    skip: NDArray[np.bool_]) -> tuple[_I64, _I64]:
+        """Pairs of obstacles ``o0..o1-1`` with edges not in ``skip`` whose boxes overlap.
+
+        Args:
+            rows: this tick's :meth:`candidate_rows`.
+            o0, o1: the obstacle block.
+            obox: ``(4, o1 - o0)`` float64, metres: the block's obstacle boxes.
+            skip: ``(E,)`` bool, edges already decided.
+
+        Returns:
+            ``(ie, io)``: ``(P,)`` int64 edge indices and block-local obstacle indices (sorted)
+            of the pairs whose boxes overlap or touch.
+        """
+        r0 = int(rows.row_end[o0 - 1]) if o0 else 0
+        r1 = int(rows.row_end[o1 - 1]) if o1 else 0
+        length = rows.length[r0:r1]
+        csum = np.cumsum(length)
+        n = int(csum[-1]) if csum.size else 0
+        entry = np.arange(n) + np.repeat(rows.start[r0:r1] - (csum - length), length)
+        obs = np.repeat(np.arange(o1 - o0), rows.per_obstacle[o0:o1])
+        edge = self.entry_edge[entry]
+        alive = np.flatnonzero(~np.take(skip, edge))
+        entry, edge, obs = entry[alive], edge[alive], obs[alive]
+        eb = np.take(self.entry_box, entry, axis=0)
+        ob = np.repeat(obox, np.bincount(obs, minlength=o1 - o0), axis=1)
+        ok = np.flatnonzero((eb[:, 2] >= ob[0]) & (eb[:, 0] <= ob[2]) & (eb[:, 3] >= ob[1])
+                            & (eb[:, 1] <= ob[3]))
+        return edge[ok], obs[ok]
 
 
 # ---------------------------------------------------------------------- certain hits: a raster
 @dataclasses.dataclass(frozen=True, eq=False)
 class CoverRaster:
-    """Fixed raster over the edges; per tick, the cells lying entirely inside some inflated obstacle.
+    """Fixed raster over the edges; per tick, the cells lying entirely inside an inflated obstacle.
 
     A point in such a cell is inside that obstacle, so an edge with a hull point there is in
     collision. Each edge samples five hull points: its four control points and the curve's
@@ -234,7 +281,8 @@ class CoverRaster:
         nx, ny: cells per axis; the flat index ``row * nx + col``, and ``nx * ny`` is a cell that
             is never full.
         point_cells: ``(5, E)`` int64 flat cell of each edge's sample points.
-        tol_m: clearance a cell must keep inside ``Q``, metres.
+        tol_m: clearance a cell must keep inside ``Q``, metres (``1e-9`` times the largest edge
+            coordinate, at least 1e-9 m; see :meth:`guard_m`).
     """
 
     x0_m: float
@@ -256,54 +304,69 @@ class CoverRaster:
             cell_m = 0.1 * float(np.median(side))
         if not np.isfinite(cell_m) or cell_m <= 0.0:
             cell_m = max(wx, wy, 1.0)
-        cell = float(max(cell_m, np.sqrt(max(wx * wy, 1e-300) / _MAX_CELLS), 1e-9 * max(wx, wy)))
-        nx, ny = int(wx // cell) + 1, int(wy // cell) + 1
+        cell = float(max(cell_m, np.sqrt(max(wx * wy, 1e-300) / _MAX_RASTER_CELLS),
+                         1e-9 * max(wx, wy), 2.0 * max(wx, wy) / _MAX_RASTER_CELLS))
+        inv = 1.0 / cell
+        nx, ny = int(np.floor(wx * inv)) + 1, int(np.floor(wy * inv)) + 1
         px, py = pxy[:4], pxy[4:]
         mid_x = (px[0] + 3.0 * (px[1] + px[2]) + px[3]) * 0.125
         mid_y = (py[0] + 3.0 * (py[1] + py[2]) + py[3]) * 0.125
         sx = np.concatenate([px, mid_x[None]])
         sy = np.concatenate([py, mid_y[None]])
-        col = np.clip((sx - x0) // cell, 0, nx - 1).astype(np.int64)
-        row = np.clip((sy - y0) // cell, 0, ny - 1).astype(np.int64)
+        col = np.clip(np.floor((sx - x0) * inv), 0, nx - 1).astype(np.int64)
+        row = np.clip(np.floor((sy - y0) * inv), 0, ny - 1).astype(np.int64)
         return cls(x0, y0, cell, nx, ny, np.ascontiguousarray(row * nx + col),
                    1e-9 * max(1.0, scale_m))
 
     def full_cells(self, obs: ObstacleSet) -> NDArray[np.bool_]:
-        """``(nx * ny + 1,)`` bool: cells entirely inside some inflated obstacle (with ``tol_m``)."""
-        r, tol, k = self.cell_m, self.tol_m, obs.num_slots
-        full = np.zeros(self.nx * self.ny + 1, dtype=bool)
+        """``(nx * ny + 1,)`` bool: cells inside some inflated obstacle with ``tol_m`` to spare.
+
+        Per (obstacle, raster row) the accepted cells form one interval of columns: a cell is
+        inside ``Q`` iff it is inside ``Q``'s box and, for every normal, ``n·c + (r/2)‖n‖₁ <= h``
+        at its centre ``c``, a bound on ``c_x`` whose side depends on the sign of ``n_x``. The
+        bounds are combined with ±inf penalty rows and ``fmin``/``fmax`` (masked selects cost
+        ten times more here).
+        """
+        r, inv = self.cell_m, 1.0 / self.cell_m
+        tol = self.guard_m(obs)
         half = 0.5 * r
-        # Rows whose cells fit in the obstacle box in y: y0 + j r >= ymin + tol, y0 + (j+1) r <=
-        # ymax - tol.
-        j0 = np.maximum(-((self.y0_m - obs.ymin - tol) // r), 0).astype(np.int64)
-        j1 = np.minimum((obs.ymax - tol - self.y0_m) // r - 1, self.ny - 1).astype(np.int64)
-        nrow = np.maximum(j1 - j0 + 1, 0)
+        full = np.zeros(self.nx * self.ny + 1, dtype=bool)
+        # Rows j with y0 + j r >= ymin + tol and y0 + (j + 1) r <= ymax - tol.
+        j0 = np.clip(np.ceil((obs.ymin + tol - self.y0_m) * inv), 0, self.ny)
+        j1 = np.clip(np.floor((obs.ymax - tol - self.y0_m) * inv) - 1.0, -1, self.ny - 1)
+        nrow = np.maximum(j1 - j0 + 1.0, 0.0).astype(np.int64)
         if not nrow.any():
             return full
+        k = obs.num_slots
+        l1 = np.abs(obs.nx) + np.abs(obs.ny)
+        rec = np.concatenate([
+            obs.nx + 0.0,  # canonical +0.0, so that rhs / nx has the sign of rhs
+            obs.ny, obs.h - (half + tol) * l1 - tol,
+            np.where(obs.nx < 0.0, np.inf, 0.0), np.where(obs.nx >= 0.0, np.inf, 0.0),
+            (obs.xmin + (half + tol))[None], (obs.xmax - (half + tol))[None]])
         ends = np.cumsum(nrow)
-        o = np.repeat(np.arange(len(obs)), nrow)
-        row = np.arange(int(ends[-1])) + np.repeat(j0 - (ends - nrow), nrow)
-        cy = self.y0_m + (row + 0.5) * r
-        # Column-centre interval [lo, hi] from the box and each edge half-plane n·c ≤ h - r/2‖n‖₁.
-        lo = obs.xmin[o] + (half + tol)
-        hi = obs.xmax[o] - (half + tol)
-        nx, ny = obs.nx[:, o], obs.ny[:, o]
-        rhs = obs.h[:, o] - (half * (np.abs(nx) + np.abs(ny)) + tol * (1.0 + np.abs(nx) + np.abs(ny))) - ny * cy
+        rows = np.repeat(rec, nrow, axis=1)
+        row = np.arange(int(ends[-1])) + np.repeat(j0.astype(np.int64) - (ends - nrow), nrow)
+        rhs = rows[2 * k : 3 * k] - rows[k : 2 * k] * (self.y0_m + (row + 0.5) * r)
         with np.errstate(divide="ignore", invalid="ignore"):
-            bound = rhs / nx
-        hi = np.minimum(hi, np.where(nx > 0.0, bound, np.inf).min(axis=0))
-        lo = np.maximum(lo, np.where(nx < 0.0, bound, -np.inf).max(axis=0))
-        blocked = ((nx == 0.0) & (rhs < 0.0)).any(axis=0)
-        # Cells whose centre x0 + (i + 1/2) r lies in [lo, hi].
-        i0 = np.maximum(-((self.x0_m + half - lo) // r), 0)
-        i1 = np.minimum((hi - self.x0_m - half) // r, self.nx - 1)
-        ncol = np.where(blocked, 0, np.maximum(i1 - i0 + 1, 0)).astype(np.int64)
+            bound = rhs / rows[:k]
+            hi = np.fmin(rows[5 * k + 1], np.fmin.reduce(bound + rows[3 * k : 4 * k], axis=0))
+            lo = np.fmax(rows[5 * k], np.fmax.reduce(bound - rows[4 * k : 5 * k], axis=0))
+        # Columns whose centre x0 + (i + 1/2) r lies in [lo, hi].
+        i0 = np.clip(np.ceil((lo - self.x0_m - half) * inv), 0, self.nx)
+        i1 = np.clip(np.floor((hi - self.x0_m - half) * inv), -1, self.nx - 1)
+        ncol = np.maximum(i1 - i0 + 1.0, 0.0).astype(np.int64)
         if ncol.any():
             cs = np.cumsum(ncol)
             first = row * self.nx + i0.astype(np.int64)
             full[np.arange(int(cs[-1])) + np.repeat(first - (cs - ncol), ncol)] = True
-        full[-1] = False
         return full
+
+    def guard_m(self, obs: ObstacleSet) -> float:
+        """Clearance a full cell keeps inside ``Q``, metres: ``tol_m`` scaled by the largest
+        obstacle coordinate too (products of coordinates ``~s`` carry errors ``~1e-16 s``)."""
+        s = float(np.abs(obs.vertices).max()) if len(obs) else 0.0
+        return max(self.tol_m, 1e-9 * s)
 
     def certain_hits(self, obs: ObstacleSet) -> NDArray[np.bool_]:
         """``(E,)`` bool: edges with a sample point in a full cell (certainly in collision)."""
@@ -313,6 +376,7 @@ class CoverRaster:
         for p in range(1, pc.shape[0]):
             hit |= np.take(full, pc[p], mode="clip")
         return hit
+
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -341,7 +405,7 @@ class EdgeGeometry:
     scale_m: float
     grid: EdgeGrid | None
     raster: CoverRaster | None
-    _axes_cache: dict = dataclasses.field(default_factory=dict, repr=False)
+    _records: dict = dataclasses.field(default_factory=dict, repr=False)
 
     @classmethod
     def from_control_points(cls, control_points: ArrayLike, *, cell_m: float | None = None,
@@ -351,9 +415,9 @@ class EdgeGeometry:
 
         Args:
             control_points: ``(E, 4, 2)`` float64, metres, world frame, finite.
-            cell_m: grid cell side, metres; default the median edge box side.
-            raster_m: certain-hit raster cell side, metres; default a tenth of ``cell_m``'s
-                default. Both are capped to about 4 million cells.
+            cell_m: grid cell side, metres; default half the median edge box side.
+            raster_m: certain-hit raster cell side, metres; default a tenth of the median edge
+                box side. Both are enlarged if they would need more than about 4 million cells.
             build_index: build the grid and the raster (not needed for brute-force checks).
 
         Raises:
@@ -386,17 +450,28 @@ class EdgeGeometry:
     def num_edges(self) -> int:
         return int(self.control_points.shape[0])
 
-    def axes_for_margin(self, margin_m: float) -> _F64:
-        """``(12, E)`` rows ``ax, ay, c + margin·‖a‖₁`` for the hull-axis test (cached)."""
+    @property
+    def point_record(self) -> _F64:
+        """``(E, 8)`` float64, metres, row-major and 64-byte aligned: control point x (0-3)
+        then y (4-7); gathering one pair's row touches one cache line."""
+        rec = self._records.get("points")
+        if rec is None:
+            rec = self._records["points"] = _aligned_rows(self.pxy.T)
+        return rec
+
+    def hull_record(self, margin_m: float) -> _F64:
+        """``(E, 16)`` float64, row-major, 64-byte aligned, cached per margin: hull normal x
+        (0-3) and y (4-7), metres; inflated offset ``max_j a·P_j + margin·‖a‖₁`` (8-11), m²;
+        columns 12-15 are padding (two cache lines per row)."""
         key = float(margin_m)
-        out = self._axes_cache.get(key)
-        if out is None:
-            out = np.ascontiguousarray(np.concatenate(
-                [self.hull_ax, self.hull_ay, self.hull_c + key * self.hull_l1]))
-            if len(self._axes_cache) > 8:
-                self._axes_cache.clear()
-            self._axes_cache[key] = out
-        return out
+        rec = self._records.get(key)
+        if rec is None:
+            if len(self._records) > 4:
+                self._records.clear()
+            pad = np.zeros_like(self.hull_ax)
+            rec = self._records[key] = _aligned_rows(np.concatenate(
+                [self.hull_ax, self.hull_ay, self.hull_c + key * self.hull_l1, pad]).T)
+        return rec
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True, eq=False)
@@ -405,20 +480,19 @@ class CutResult:
 
     Attributes:
         keep: ``(E,)`` bool, True where the edge's control-point hull meets no inflated obstacle.
-        n_candidates: pairs the grid produced (before the exact box test).
-        n_pairs: (edge, obstacle) pairs whose bounding boxes overlap.
+        n_candidates: (edge, obstacle) pairs the grid produced, before any filter.
         n_certain_edges: edges cut by the certain-hit stage without any pair test.
-        n_narrow: pairs that went through the full narrow-phase test.
+        n_narrow: pairs that went through the narrow phase (exact test, or the paper's stages).
         n_qp: pairs decided by the Cut-QP (paper method only, else 0).
-        stage_ms: wall time per stage, milliseconds (keys depend on the method; ``total`` is
-            always there); with several threads a stage's time is the slowest thread's.
+        stage_ms: time per stage, milliseconds (keys depend on the method; ``total`` is the
+            wall time). With several threads a stage's time is its summed thread time divided
+            by the thread count.
         method: ``"exact"`` or ``"paper"``.
         backend: ``"numpy"`` or ``"torch"``.
     """
 
     keep: NDArray[np.bool_]
     n_candidates: int
-    n_pairs: int
     n_certain_edges: int
     n_narrow: int
     n_qp: int
@@ -431,61 +505,72 @@ class CutResult:
         return int(np.count_nonzero(self.keep))
 
 
-# ---------------------------------------------------------------------- narrow-phase kernels
-def obstacle_records(obs: ObstacleSet) -> tuple[_F64, _F64, _F64]:
-    """Per-tick obstacle rows for the kernels below.
-
-    Returns:
-        ``(box, normals, verts)``: ``(4, M)`` inflated xmin, ymin, xmax, ymax (metres);
-        ``(3K, M)`` normal x, normal y (metres) and inflated support ``h`` (m²);
-        ``(2K, M)`` vertex x then y (metres). All C-contiguous float64.
-    """
-    box = np.stack([obs.xmin, obs.ymin, obs.xmax, obs.ymax])
-    return box, np.concatenate([obs.nx, obs.ny, obs.h]), np.concatenate([obs.vx, obs.vy])
-
-
-def obstacle_axes_separate(pxy: _F64, nrm: _F64, k: int) -> NDArray[np.bool_]:
-    """Separation along the obstacles' outward edge normals.
+# ---------------------------------------------------------------------- narrow phase
+def obstacle_records(obs: ObstacleSet, order: _I64 | None = None, k: int | None = None
+                     ) -> tuple[_F64, _F64]:
+    """Per-tick obstacle rows for :func:`sat_hit`.
 
     Args:
-        pxy: ``(8, P)`` float64, metres: control point x (rows 0-3) and y (rows 4-7) per pair.
-        nrm: ``(3K, P)`` float64: normal x, normal y (metres) and inflated support ``h`` (m²).
-        k: ``K``, vertex slots.
+        obs: the obstacles.
+        order: optional ``(m,)`` int64 obstacle indices to take (default all, in order).
+        k: vertex slots to keep (default ``K``); must be ``>=`` the largest count taken.
 
     Returns:
-        ``(P,)`` bool, True where some normal has every control point strictly beyond ``h``.
+        ``(box, rec)``: ``(4, m)`` inflated xmin, ymin, xmax, ymax (metres) and ``(5k, m)``
+        rows normal x, normal y (metres), inflated support ``h`` (m²), vertex x, vertex y
+        (metres), ``k`` rows each. C-contiguous float64.
     """
+    k = obs.num_slots if k is None else k
+    box = np.stack([obs.xmin, obs.ymin, obs.xmax, obs.ymax])
+    rec = np.concatenate([obs.nx[:k], obs.ny[:k], obs.h[:k], obs.vx[:k], obs.vy[:k]])
+    if order is not None:
+        box, rec = np.take(box, order, axis=1), np.take(rec, order, axis=1)
+    return box, rec
+
+
+def sat_hit(ie: _I64, io: _I64, points: _F64, hull: _F64, nrm: _F64, vrt: _F64, k: int
+            ) -> NDArray[np.bool_]:
+    """Exact hit of (edge, obstacle) pairs whose bounding boxes overlap (separating axes).
+
+    Args:
+        ie: ``(P,)`` int64 edge index of each pair.
+        io: ``(P,)`` int64 obstacle index of each pair (a column of ``vrt``).
+        points: ``(E, 8)`` :attr:`EdgeGeometry.point_record`.
+        hull: ``(E, 16)`` :meth:`EdgeGeometry.hull_record` for the obstacles' margin.
+        nrm: ``(3k, P)`` float64, each pair's obstacle normal x, y (metres) and inflated
+            support (m²), ``k`` rows each.
+        vrt: ``(2k, m)`` float64, metres: the obstacles' vertex x then y rows.
+        k: vertex slots.
+
+    Returns:
+        ``(P,)`` bool: True unless an obstacle normal has every control point strictly beyond
+        the inflated support, or a hull normal has every obstacle vertex strictly beyond the
+        hull's inflated offset. (The x/y axes are the box test, done by the caller.)
+    """
+    p = np.take(points, ie, axis=0).T.copy()  # (8, P): gather rows, then contiguous fields
     nx, ny, h = nrm[:k], nrm[k : 2 * k], nrm[2 * k :]
-    lo = nx * pxy[0]
-    lo += ny * pxy[4]
+    lo = nx * p[0]
+    lo += ny * p[4]
     tmp = np.empty_like(lo)
     for j in range(1, 4):
-        np.multiply(nx, pxy[j], out=tmp)
-        tmp += ny * pxy[4 + j]
+        np.multiply(nx, p[j], out=tmp)
+        tmp += ny * p[4 + j]
         np.minimum(lo, tmp, out=lo)
-    return (lo > h).any(axis=0)
-
-
-def hull_axes_separate(axes: _F64, vrt: _F64, k: int) -> NDArray[np.bool_]:
-    """Separation along the hulls' outward edge normals.
-
-    Args:
-        axes: ``(12, P)`` float64: hull normal x (rows 0-3), y (rows 4-7), metres, and the
-            inflated offset ``max_j a·P_j + margin·‖a‖₁`` (rows 8-11), m².
-        vrt: ``(2K, P)`` float64, metres: obstacle vertex x (rows ``0..K-1``) then y.
-        k: ``K``, vertex slots.
-
-    Returns:
-        ``(P,)`` bool, True where the inflated obstacle lies strictly beyond some hull edge.
-    """
-    vx, vy = vrt[:k], vrt[k:]
-    sep = np.zeros(axes.shape[1], dtype=bool)
-    tmp = np.empty_like(vx)
-    for a in range(4):
-        np.multiply(vx, axes[a], out=tmp)
-        tmp += vy * axes[4 + a]
-        sep |= tmp.min(axis=0) > axes[8 + a]
-    return sep
+    hit = ~(lo > h).any(axis=0)
+    # Hull normals only where no obstacle normal separated (about half the pairs).
+    idx = np.flatnonzero(hit)
+    if idx.size:
+        a = np.take(hull, np.take(ie, idx), axis=0).T.copy()  # (16, P')
+        v = np.take(vrt, np.take(io, idx), axis=1)
+        vx, vy = v[:k], v[k:]
+        tmp = np.empty_like(vx)
+        sep = np.zeros(idx.size, dtype=bool)
+        for i in range(4):
+            np.multiply(vx, a[i], out=tmp)
+            tmp += vy * a[4 + i]
+            sep |= tmp.min(axis=0) > a[8 + i]
+        hit[idx] = ~sep
+    return hit
 
 
 def boxes_separate(ebox: _F64, obox: _F64) -> NDArray[np.bool_]:
@@ -493,46 +578,32 @@ def boxes_separate(ebox: _F64, obox: _F64) -> NDArray[np.bool_]:
     return (ebox[2] < obox[0]) | (ebox[0] > obox[2]) | (ebox[3] < obox[1]) | (ebox[1] > obox[3])
 
 
-def _sat_hit(geom: EdgeGeometry, margin_m: float, ie: _I64, pxy: _F64, nrm: _F64,
-             verts: Callable[[_I64], _F64], k: int) -> NDArray[np.bool_]:
-    """Exact hit of pairs whose boxes overlap: obstacle normals, then hull normals on survivors.
+_Block = tuple[_I64, float, float, int]
 
-    ``verts(idx)`` returns the ``(2K, len(idx))`` vertex rows of the pairs ``idx``.
+
+def _cut_block(geom: EdgeGeometry, hull: _F64, orec: _F64, box: _F64, k: int,
+               rows: CandidateRows, o0: int, o1: int, certain: NDArray[np.bool_]) -> _Block:
+    """Exact cut of the undecided edges against obstacles ``o0..o1-1``.
+
+    ``orec`` holds ``K`` slots per field; the block uses only the first ``k`` (its obstacles
+    have at most ``k`` vertices, the rest are padding).
+
+    Returns:
+        ``(hit_edges, broad_ms, narrow_ms, n_narrow)``; ``hit_edges`` is ``(H,)`` int64.
     """
-    hit = ~obstacle_axes_separate(pxy, nrm, k)
-    idx = np.flatnonzero(hit)
-    if idx.size:
-        axes = np.take(geom.axes_for_margin(margin_m), ie[idx], axis=1)
-        hit[idx] = ~hull_axes_separate(axes, verts(idx), k)
-    return hit
-
-
-def _group_repeat(arr: _F64, io: _I64, m: int) -> _F64:
-    """``arr[:, io]`` for sorted ``io`` via ``np.repeat`` (several times cheaper than a gather)."""
-    counts = np.diff(np.searchsorted(io, np.arange(m + 1)))
-    return np.repeat(arr, counts, axis=1)
-
-
-# ---------------------------------------------------------------------- the numpy exact cut
-def _cut_part(geom: EdgeGeometry, margin_m: float, k: int, box: _F64, nrm: _F64, vrt: _F64,
-              certain: NDArray[np.bool_]
-              ) -> tuple[NDArray[np.bool_], dict[str, float], tuple[int, int, int]]:
-    """Exact cut of all edges against one block of obstacles (rows of ``(F, m)`` records)."""
     t0 = time.perf_counter()
-    m = box.shape[1]
     assert geom.grid is not None
-    ie, io, n_cand = geom.grid.pairs(box)
-    rest = np.flatnonzero(~np.take(certain, ie))
-    ie, io = ie[rest], io[rest]
+    ie, io = geom.grid.block_pairs(rows, o0, o1, box[:, o0:o1], certain)
     t1 = time.perf_counter()
-    cut = np.zeros(geom.num_edges, dtype=bool)
-    if ie.size:
-        hit = _sat_hit(geom, margin_m, ie, np.take(geom.pxy, ie, axis=1),
-                       _group_repeat(nrm, io, m), lambda i: np.take(vrt, io[i], axis=1), k)
-        cut[ie[hit]] = True
+    if ie.size == 0:
+        return ie, (t1 - t0) * 1e3, 0.0, 0
+    kk = orec.shape[0] // 5
+    slots = (np.arange(5)[:, None] * kk + np.arange(k)).ravel()
+    block = orec[slots, o0:o1]  # (5k, m_block): this block's slot count only
+    nrm = np.repeat(block[: 3 * k], np.bincount(io, minlength=o1 - o0), axis=1)
+    hit = sat_hit(ie, io, geom.point_record, hull, nrm, block[3 * k :], k)
     t2 = time.perf_counter()
-    ms = {"broad": (t1 - t0) * 1e3, "narrow": (t2 - t1) * 1e3}
-    return cut, ms, (n_cand, int(rest.size + 0), int(ie.size))
+    return ie[hit], (t1 - t0) * 1e3, (t2 - t1) * 1e3, int(ie.size)
 
 
 class Cutter:
@@ -544,34 +615,42 @@ class Cutter:
             numpy only; see :mod:`polyhop.planning.cut_paper`).
         backend: ``"numpy"`` or ``"torch"`` (torch needs the optional dependency).
         device: torch device for ``backend="torch"`` (``"cpu"``, ``"cuda"``, …); default CPU.
-        n_threads: numpy exact method: split the obstacles over this many threads (numpy
-            releases the GIL inside its kernels); 1 runs on the calling thread.
+            The numpy backend accepts only ``None`` or ``"cpu"``.
+        n_threads: numpy exact method: blocks of obstacles run on this many threads (numpy
+            releases the GIL inside its kernels); 1 runs on the calling thread. Measured on the
+            2-vCPU VM: 2 threads halve the narrow phase but lose more in GIL hand-offs around
+            the many 5-20 µs kernels (50k edges: 5.2 ms against 4.7 ms), hence the default 1.
+        block_candidates: numpy exact method: grid candidates per block of obstacles, sized
+            so that a block's temporaries stay in the L2 cache.
 
     Raises:
-        ValueError: unknown ``method``/``backend``, a bad combination, ``n_threads < 1`` or a
-            geometry without index.
+        ValueError: unknown ``method``/``backend``, a bad combination or count, or a geometry
+            built without index.
         ImportError: ``backend="torch"`` without torch installed.
     """
 
     def __init__(self, geometry: EdgeGeometry, method: Method = "exact",
-                 backend: Backend = "numpy", device: str | None = None, n_threads: int = 1):
+                 backend: Backend = "numpy", device: str | None = None, n_threads: int = 1,
+                 block_candidates: int = 65536):
         if method not in ("exact", "paper"):
             raise ValueError(f"method must be 'exact' or 'paper', got {method!r}")
         if backend not in ("numpy", "torch"):
             raise ValueError(f"backend must be 'numpy' or 'torch', got {backend!r}")
         if method == "paper" and backend != "numpy":
             raise ValueError(f"method='paper' runs on backend='numpy' only, got {backend!r}")
-        if device is not None and backend != "torch":
-            raise ValueError(f"device is for backend='torch', got device={device!r} with "
-                             f"backend={backend!r}")
+        if device not in (None, "cpu") and backend != "torch":
+            raise ValueError(f"device {device!r} needs backend='torch', got backend={backend!r}")
         if int(n_threads) < 1:
             raise ValueError(f"n_threads must be >= 1, got {n_threads!r}")
+        if int(block_candidates) < 1:
+            raise ValueError(f"block_candidates must be >= 1, got {block_candidates!r}")
         if geometry.num_edges and (geometry.grid is None or geometry.raster is None):
             raise ValueError("geometry has no index: build it with build_index=True")
         self.geometry = geometry
         self.method = method
         self.backend = backend
         self.n_threads = int(n_threads)
+        self.block_candidates = int(block_candidates)
         self._impl = None
         self._pool: ThreadPoolExecutor | None = None
         if backend == "torch":
@@ -612,33 +691,44 @@ class Cutter:
         geom, m = self.geometry, len(obstacles)
         if m == 0 or geom.num_edges == 0:
             return CutResult(keep=np.ones(geom.num_edges, dtype=bool), n_candidates=0,
-                             n_pairs=0, n_certain_edges=0, n_narrow=0, n_qp=0,
+                             n_certain_edges=0, n_narrow=0, n_qp=0,
                              stage_ms={"total": (time.perf_counter() - t0) * 1e3},
                              method="exact", backend="numpy")
         certain = geom.raster.certain_hits(obstacles)
-        box, nrm, vrt = obstacle_records(obstacles)
         t1 = time.perf_counter()
-        args = (geom, obstacles.margin_m, obstacles.num_slots)
-        parts = min(self.n_threads, m) if self._pool is not None else 1
-        if parts == 1:
-            results = [_cut_part(*args, box, nrm, vrt, certain)]
+        # Obstacles sorted by vertex count, so that each block runs with its own slot count.
+        order = np.argsort(obstacles.counts, kind="stable")
+        counts = obstacles.counts[order]
+        box, orec = obstacle_records(obstacles, order)
+        rows = geom.grid.candidate_rows(box)
+        # Blocks of about block_candidates candidates, also split where the count changes.
+        cum = np.cumsum(rows.per_obstacle)
+        n_cand = int(cum[-1])
+        n_blocks = max(self.n_threads if self._pool is not None else 1,
+                       -(-n_cand // self.block_candidates))
+        cuts = np.searchsorted(cum, np.linspace(0, n_cand, n_blocks + 1)[1:-1])
+        changes = np.flatnonzero(np.diff(counts)) + 1
+        edges = np.unique(np.concatenate([[0], cuts, changes, [m]]))
+        hull = geom.hull_record(obstacles.margin_m)
+        jobs = [(geom, hull, orec, box, int(counts[hi - 1]), rows, int(lo), int(hi), certain)
+                for lo, hi in zip(edges[:-1], edges[1:])]
+        t2 = time.perf_counter()
+        if self._pool is None:
+            results = [_cut_block(*job) for job in jobs]
         else:
-            b = np.linspace(0, m, parts + 1).astype(int)
-            futs = [self._pool.submit(_cut_part, *args, box[:, lo:hi], nrm[:, lo:hi],
-                                      vrt[:, lo:hi], certain) for lo, hi in zip(b[:-1], b[1:])]
-            results = [f.result() for f in futs]
+            results = [f.result() for f in [self._pool.submit(_cut_block, *j) for j in jobs]]
         cut = certain.copy()
         for r in results:
-            cut |= r[0]
-        counts = np.sum([r[2] for r in results], axis=0)
-        ms = {"certain": (t1 - t0) * 1e3}
-        for key in ("broad", "narrow"):
-            ms[key] = max(r[1][key] for r in results)
-        ms["total"] = (time.perf_counter() - t0) * 1e3
-        return CutResult(keep=~cut, n_candidates=int(counts[0]), n_pairs=int(counts[1]),
+            cut[r[0]] = True
+        share = 1.0 / (self.n_threads if self._pool is not None else 1)
+        ms = {"certain": (t1 - t0) * 1e3, "rows": (t2 - t1) * 1e3,
+              "broad": sum(r[1] for r in results) * share,
+              "narrow": sum(r[2] for r in results) * share,
+              "total": (time.perf_counter() - t0) * 1e3}
+        return CutResult(keep=~cut, n_candidates=n_cand,
                          n_certain_edges=int(np.count_nonzero(certain)),
-                         n_narrow=int(counts[2]), n_qp=0, stage_ms=ms, method="exact",
-                         backend="numpy")
+                         n_narrow=sum(r[3] for r in results), n_qp=0, stage_ms=ms,
+                         method="exact", backend="numpy")
 
 
 # ---------------------------------------------------------------------- brute force
@@ -658,14 +748,14 @@ def hit_matrix(control_points: ArrayLike, obstacles: ObstacleSet) -> NDArray[np.
     out = np.zeros((s, m), dtype=bool)
     if s == 0 or m == 0:
         return out
-    box, nrm, vrt = obstacle_records(obstacles)
+    box, orec = obstacle_records(obstacles)
     ie = np.repeat(np.arange(s), m)
     io = np.tile(np.arange(m), s)
     sel = np.flatnonzero(~boxes_separate(np.take(geom.box, ie, axis=1), np.take(box, io, axis=1)))
     ie, io = ie[sel], io[sel]
-    hit = _sat_hit(geom, obstacles.margin_m, ie, np.take(geom.pxy, ie, axis=1),
-                   np.take(nrm, io, axis=1), lambda i: np.take(vrt, io[i], axis=1),
-                   obstacles.num_slots)
+    k = obstacles.num_slots
+    hit = sat_hit(ie, io, geom.point_record, geom.hull_record(obstacles.margin_m),
+                  np.take(orec[: 3 * k], io, axis=1), orec[3 * k :], k)
     out[ie[hit], io[hit]] = True
     return out
 
