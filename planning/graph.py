@@ -29,7 +29,7 @@ from polyhop.planning.polytope import ReachablePolytope
 from polyhop.planning.trajectory import states_to_control_points
 
 __all__ = ["GraphConfig", "BezierGraph", "build_graph", "edges_from_nodes", "candidate_pairs",
-           "sample_nodes", "default_cache_dir", "NodeIndex"]
+           "sample_nodes", "rest_grid_spacing", "default_cache_dir", "NodeIndex"]
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +47,7 @@ class GraphConfig:
     density_per_m2: float = 4.0  # sampled moving nodes per m² when n_nodes is None
     rest_grid: bool = True  # add a grid of rest states
     rest_grid_spacing_m: Optional[float] = None  # None: 0.98 x the largest rest-to-rest step
+    rest_grid_period_m: Optional[float] = None  # auto spacing shrunk to divide this (mazes)
     rest_grid_origin_m: Optional[tuple[float, float]] = None  # a grid point; None: centred
     velocity_fraction: float = 1.0  # sampled |v_i| up to this fraction of vmax
     cache: bool = True  # keep built graphs on disk
@@ -61,6 +62,10 @@ class GraphConfig:
             raise ValueError(f"density_per_m2 must be >= 0, got {self.density_per_m2!r}")
         if self.rest_grid_spacing_m is not None and not self.rest_grid_spacing_m > 0:
             raise ValueError(f"rest_grid_spacing_m must be > 0, got {self.rest_grid_spacing_m!r}")
+        if self.rest_grid_period_m is not None and not self.rest_grid_period_m > 0:
+            raise ValueError(f"rest_grid_period_m must be > 0, got {self.rest_grid_period_m!r}")
+        if self.rest_grid_spacing_m is not None and self.rest_grid_period_m is not None:
+            raise ValueError("set rest_grid_spacing_m or rest_grid_period_m, not both")
         if not 0.0 <= self.velocity_fraction <= 1.0:
             raise ValueError(f"velocity_fraction must be in [0, 1], got {self.velocity_fraction!r}")
 
@@ -177,6 +182,27 @@ def _rest_grid(box: np.ndarray, spacing: float, origin: Optional[tuple[float, fl
     return np.hstack([pts, np.zeros_like(pts)])
 
 
+def rest_grid_spacing(config: GraphConfig, rest_step_m: float) -> float:
+    """The rest grid's spacing: explicit, or 0.98 x the largest rest step (optionally shrunk to
+    the largest ``period / k`` below it, so a maze's cell centres are grid points).
+
+    Raises:
+        ValueError: an explicit spacing above the largest rest-to-rest step, which would leave
+            the grid without a single edge.
+    """
+    auto = 0.98 * rest_step_m
+    if config.rest_grid_spacing_m is not None:
+        if config.rest_grid_spacing_m > rest_step_m:
+            raise ValueError(
+                f"graph.rest_grid_spacing_m={config.rest_grid_spacing_m!r} exceeds the largest "
+                f"rest-to-rest step {rest_step_m:.4f} m (amax T^2 / 6): the rest grid would have "
+                f"no edges; use null (auto) or a longer graph.segment_duration_s")
+        return config.rest_grid_spacing_m
+    if config.rest_grid_period_m is not None:
+        return config.rest_grid_period_m / np.ceil(config.rest_grid_period_m / auto - 1e-9)
+    return auto
+
+
 def sample_nodes(config: GraphConfig, box: np.ndarray, *, vmax_mps: float,
                  rest_step_m: float) -> np.ndarray:
     """All nodes of the graph: the rest grid, then the seeded samples.
@@ -194,7 +220,7 @@ def sample_nodes(config: GraphConfig, box: np.ndarray, *, vmax_mps: float,
     """
     parts = []
     if config.rest_grid:
-        spacing = config.rest_grid_spacing_m or 0.98 * rest_step_m
+        spacing = rest_grid_spacing(config, rest_step_m)
         parts.append(_rest_grid(box, spacing, config.rest_grid_origin_m))
     n_grid = sum(len(p) for p in parts)
     area = float((box[2] - box[0]) * (box[3] - box[1]))
@@ -278,9 +304,11 @@ def edges_from_nodes(nodes: np.ndarray, polytope: ReachablePolytope
     return i[ok].astype(np.int32), j[ok].astype(np.int32), int(len(i))
 
 
-def _graph_key(config: GraphConfig, polytope: ReachablePolytope, box: np.ndarray) -> str:
+def _graph_key(config: GraphConfig, polytope: ReachablePolytope, box: np.ndarray,
+               vmax_mps: float, rest_step_m: float) -> str:
     h = hashlib.sha256()
-    h.update(f"v{GRAPH_FORMAT_VERSION}|{polytope.kind}|{polytope.duration_s!r}|".encode())
+    h.update(f"v{GRAPH_FORMAT_VERSION}|{polytope.kind}|{polytope.duration_s!r}|"
+             f"{float(vmax_mps)!r}|{float(rest_step_m)!r}|".encode())
     h.update(np.ascontiguousarray(polytope.F).tobytes())
     h.update(np.ascontiguousarray(polytope.G).tobytes())
     h.update(np.ascontiguousarray(box, dtype=float).tobytes())
@@ -310,7 +338,7 @@ def build_graph(config: GraphConfig, polytope: ReachablePolytope,
         The graph; ``from_cache`` tells whether it was loaded.
     """
     box = np.asarray(node_box, dtype=float)
-    key = _graph_key(config, polytope, box)
+    key = _graph_key(config, polytope, box, vmax_mps, rest_step_m)
     path = Path(config.cache_dir) if config.cache_dir else default_cache_dir()
     path = path / f"graph-{key}.npz"
     if config.cache and path.exists():

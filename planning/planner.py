@@ -7,6 +7,7 @@ Outcomes a robot can meet (no path, start in collision) are statuses, not except
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import logging
 import time
@@ -19,7 +20,7 @@ from polyhop.planning import bezier
 from polyhop.planning.cut import Cutter, EdgeGeometry, segments_hit
 from polyhop.planning.graph import BezierGraph, GraphConfig, NodeIndex, build_graph
 from polyhop.planning.obstacles import ObstacleSet
-from polyhop.planning.polytope import ReachablePolytope
+from polyhop.planning.polytope import ReachablePolytope, max_rest_step
 from polyhop.planning.search import EdgeCSR, shortest_path
 from polyhop.planning.trajectory import BezierTrajectory, states_to_control_points
 from polyhop.robot import ReferenceLimits, RobotConfig
@@ -120,7 +121,6 @@ class Planner:
                 duration_s=T, position_box=self.node_box, vmax_mps=limits.vmax_mps,
                 amax_mps2=limits.amax_mps2)
             node_vmax = limits.vmax_mps
-            rest_step = limits.amax_mps2 * T * T / 6.0  # a(0) = 6Δ/T² for a rest-to-rest cubic
         else:
             pc = config.paper
             q = pc.qmax_m
@@ -128,9 +128,14 @@ class Planner:
             self.polytope = ReachablePolytope.paper_compat(
                 duration_s=T, u_max=pc.u_max, qmax_m=q, vmax_mps=pc.vmax_mps)
             node_vmax = pc.vmax_mps
-            c1 = 1.0 / np.sqrt(4.0 * pc.u_max)
             c2 = 1.0 / (2.0 * (np.sqrt(1.0 + pc.u_max) - 1.0))
-            rest_step = 1.0 / (c1 + 6.0 / (T * T) * c2)
+            # The authors' rows bound |a| by 1/c2 (at the source node) and |v| by vmax: those
+            # are the limits such a plan honours, and the ones the plan file reports.
+            self.limits = dataclasses.replace(limits, vmax_mps=pc.vmax_mps, amax_mps2=1.0 / c2)
+        # binding rows decide it: amax T²/6 (acceleration) or vmax T/2 (velocity), whichever is less
+        centre = (0.5 * (self.node_box[0] + self.node_box[2]),
+                  0.5 * (self.node_box[1] + self.node_box[3]))
+        rest_step = min(max_rest_step(self.polytope, centre, 0), max_rest_step(self.polytope, centre, 1))
         self.graph: BezierGraph = build_graph(config.graph, self.polytope, self.node_box,
                                               vmax_mps=node_vmax, rest_step_m=rest_step)
         self.index = NodeIndex(self.graph.nodes, self.polytope)

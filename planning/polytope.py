@@ -26,7 +26,7 @@ from scipy.optimize import linprog
 
 from polyhop.planning import bezier
 
-__all__ = ["ReachablePolytope", "axis_selection", "control_point_maps"]
+__all__ = ["ReachablePolytope", "axis_selection", "control_point_maps", "max_rest_step"]
 
 
 def axis_selection(axis: int, dims: int, relative_degree: int) -> np.ndarray:
@@ -219,6 +219,37 @@ class ReachablePolytope:
         # relative slack so LP round-off can never drop a feasible pair from the search
         pad = 1e-9 * (1.0 + np.abs(self.G).max())
         return r_key + pad, r_vel + pad
+
+
+def _rest_state_pair(centre: np.ndarray, d: float, axis: int) -> tuple[np.ndarray, np.ndarray]:
+    x0 = np.zeros((1, 4))
+    x0[0, :2] = centre
+    x1 = x0.copy()
+    x1[0, axis] += d
+    return x0, x1
+
+
+def max_rest_step(polytope: "ReachablePolytope", centre: tuple[float, float],
+                  axis: int = 0, upper_m: float = 100.0) -> float:
+    """Largest rest-to-rest displacement along ``axis`` from ``centre`` the rows allow, metres.
+
+    Found by bisection on :meth:`ReachablePolytope.contains` (whatever rows bind: acceleration
+    ``amax T²/6``, velocity ``vmax T/2``, or the paper's diamond rows).
+
+    Raises:
+        ValueError: not even a zero step is feasible (``centre`` outside the position box).
+    """
+    c = np.asarray(centre, dtype=float)
+    if not polytope.contains(*_rest_state_pair(c, 0.0, axis))[0]:
+        raise ValueError(f"a rest state at {tuple(c)} violates the polytope")
+    lo, hi = 0.0, upper_m
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        if polytope.contains(*_rest_state_pair(c, mid, axis))[0]:
+            lo = mid
+        else:
+            hi = mid
+    return lo
 
 
 def _drop_redundant(f: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

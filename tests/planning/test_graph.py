@@ -10,7 +10,7 @@ from polyhop.planning import bezier
 BOX = (0.05, 0.05, 2.95, 2.95)
 POLY = ReachablePolytope.from_bounds(duration_s=0.5, position_box=BOX, vmax_mps=1.0,
                                      amax_mps2=3.1)
-STEP = 3.1 * 0.25 / 6
+STEP = 3.1 * 0.25 / 6  # amax T^2 / 6 binds (vmax T / 2 = 0.25 m is larger)
 
 
 def build(tmp_path, **kw):

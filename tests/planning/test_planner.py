@@ -8,7 +8,9 @@ import pytest
 from polyhop.planning import generators
 from polyhop.planning.graph import GraphConfig
 from polyhop.planning.planfile import check_plan, plan_document, resolve_limits
+from polyhop.planning.cut import Cutter, EdgeGeometry
 from polyhop.planning.planner import Planner, PlannerConfig, PlanStatus
+from polyhop.planning.search import EdgeCSR
 from polyhop.planning.polygon import polygon_from_rect
 from polyhop.robot import load_robot
 
@@ -58,29 +60,42 @@ def test_statuses(planner):
     r = planner.plan([3, 3, 0, 0], [0.5, 0.5, 0, 0], [box])
     assert r.status is PlanStatus.GOAL_IN_COLLISION
     # start just outside the obstacle but within the margin: still in collision
-    r = planner.plan([0.75, 0.5, 0, 0], [3, 3, 0, 0], [box])
+    r = planner.plan([0.7 + 0.5 * LIM.margin_m, 0.5, 0, 0], [3, 3, 0, 0], [box])
     assert r.status is PlanStatus.START_IN_COLLISION
     wall = polygon_from_rect(1.8, -1.0, 2.2, 5.0)
     r = planner.plan([0.5, 0.5, 0, 0], [3.5, 3.5, 0, 0], [wall])
     assert r.status is PlanStatus.NO_PATH and "obstacles cut every path" in r.message
     r = planner.plan([np.nan, 0.5, 0, 0], [3, 3, 0, 0], [])
     assert r.status is PlanStatus.INVALID_INPUT and "NaN" in r.message
-    r = planner.plan([0.5, 0.5, 5.0, 0], [3, 3, 0, 0], [])
+    r = planner.plan([0.5, 0.5, 1.5 * LIM.vmax_mps, 0], [3, 3, 0, 0], [])
     assert r.status is PlanStatus.INVALID_INPUT and "vmax" in r.message
-    r = planner.plan([0.01, 0.5, 0, 0], [3, 3, 0, 0], [])
+    r = planner.plan([0.5 * LIM.tube_position_m, 0.5, 0, 0], [3, 3, 0, 0], [])
     assert r.status is PlanStatus.INVALID_INPUT and "tracking tube" in r.message
 
 
-def test_sparse_graph_reports_disconnection_before_cut(tmp_path, caplog):
-    cfg = PlannerConfig(graph=GraphConfig(cache=False, rest_grid=False, n_nodes=30, seed=2))
+def test_disconnected_graph_is_reported_as_such(tmp_path, caplog):
+    cfg = PlannerConfig(graph=GraphConfig(cache=False, density_per_m2=0.0))
     p = Planner((0.0, 0.0, 4.0, 4.0), LIM, cfg)
-    r = p.plan([0.5, 0.5, 0, 0], [3.5, 3.5, 0, 0], [])
+    # sever every edge crossing x = 2: the graph itself (not any obstacle) separates the halves
+    g = p.graph
+    x0, x1 = g.nodes[g.src, 0], g.nodes[g.dst, 0]
+    keep = ~((x0 < 2.0) ^ (x1 < 2.0))
+    p.csr = EdgeCSR.from_edges(g.n_nodes, g.src[keep], g.dst[keep], g.weights[keep])
+    p.graph = dataclasses.replace(g, src=g.src[keep], dst=g.dst[keep],
+                                  control_points=g.control_points[keep], weights=g.weights[keep])
+    p.geometry = EdgeGeometry.from_control_points(p.graph.control_points)
+    p.cutter = Cutter(p.geometry)
+    with caplog.at_level("WARNING"):
+        r = p.plan([0.5, 0.5, 0, 0], [3.5, 3.5, 0, 0], [])
     assert r.status is PlanStatus.NO_PATH
-    assert "start" in r.message or "disconnected" in r.message
+    assert "disconnected in the graph even without obstacles" in r.message
+    assert any("before any cut" in m for m in caplog.messages)
+    r = p.plan([0.5, 0.5, 0, 0], [1.5, 3.5, 0, 0], [])  # same half: fine
+    assert r.ok
 
 
 def test_moving_start_state_is_respected(planner):
-    start = [1.0, 1.0, 0.6, -0.2]
+    start = [1.0, 1.0, 0.6 * LIM.vmax_mps, -0.2 * LIM.vmax_mps]
     r = planner.plan(start, [3.0, 3.0, 0.0, 0.0], [])
     if r.ok:  # when the graph offers a successor, the path leaves with exactly that velocity
         np.testing.assert_allclose(r.graph_trajectory.evaluate(0.0, 1), start[2:], atol=1e-12)

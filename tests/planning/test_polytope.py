@@ -8,7 +8,7 @@ from hypothesis import given, settings, strategies as st
 
 from polyhop.planning import bezier
 from polyhop.planning.graph import candidate_pairs, edges_from_nodes
-from polyhop.planning.polytope import ReachablePolytope
+from polyhop.planning.polytope import ReachablePolytope, max_rest_step
 from polyhop.planning.trajectory import states_to_control_points
 from polyhop.robot import load_robot
 
@@ -83,7 +83,8 @@ def test_every_feasible_edge_respects_theorem1_bounds_on_dense_samples(seed):
     # input bound: for every error e in the tube box, |K_fb e + K_ff a| <= u_max
     k = ROBOT.tracker
     e_p, e_v = ROBOT.tube.position_m, ROBOT.tube.velocity_mps
-    worst = k.kp_rad_per_m * e_p + k.kv_rad_per_mps * e_v + k.kff_rad_per_mps2 * np.abs(acc).max()
+    worst = (k.kp_rad_per_m * e_p + k.kv_rad_per_mps * e_v + k.kvff_rad_per_mps * np.abs(vel).max()
+             + k.kff_rad_per_mps2 * np.abs(acc).max())
     assert worst <= k.tilt_max_rad + tol
     # workspace shrunk by the tube holds every control point (hence the curve)
     lo, hi = np.array(BOX[:2]), np.array(BOX[2:])
@@ -97,10 +98,12 @@ def test_polytope_rejects_violations():
     fast[0, 2] = LIM.vmax_mps * 1.01
     assert not POLY.contains(zero, fast)[0]
     far = zero.copy()
-    far[0, 0] += LIM.amax_mps2 * T**2 / 6 * 1.01  # just beyond the rest-to-rest step
+    step = min(LIM.amax_mps2 * T**2 / 6, LIM.vmax_mps * T / 2)  # acceleration or velocity binds
+    assert max_rest_step(POLY, (1.0, 1.0)) == pytest.approx(step, rel=1e-9)
+    far[0, 0] += step * 1.01  # just beyond the rest-to-rest step
     assert not POLY.contains(zero, far)[0]
     near = zero.copy()
-    near[0, 0] += LIM.amax_mps2 * T**2 / 6 * 0.99
+    near[0, 0] += step * 0.99
     assert POLY.contains(zero, near)[0]
     outside = np.array([[BOX[0] - 1e-3, 1.0, 0.0, 0.0]])
     assert not POLY.contains(outside, zero)[0]
@@ -134,10 +137,12 @@ def test_robot_limits_derivation_and_config_errors():
     lim = ROBOT.reference_limits()
     r = ROBOT
     assert lim.vmax_mps == pytest.approx(r.reduced_order.vmax_state_mps - r.tube.velocity_mps)
+    # the tilt budget left once the tube error (and the velocity feed-forward) took its share
     assert lim.amax_mps2 == pytest.approx(
         (r.tracker.tilt_max_rad - r.tracker.kp_rad_per_m * r.tube.position_m
-         - r.tracker.kv_rad_per_mps * r.tube.velocity_mps) / r.tracker.kff_rad_per_mps2)
+         - r.tracker.kv_rad_per_mps * r.tube.velocity_mps
+         - r.tracker.kvff_rad_per_mps * lim.vmax_mps) / r.tracker.kff_rad_per_mps2)
     assert lim.margin_m == pytest.approx(r.body.radius_m + r.tube.position_m)
     with pytest.raises(ValueError, match="tilt budget"):
-        dataclasses.replace(r, tube=dataclasses.replace(r.tube, velocity_mps=1.19,
-                                                        position_m=2.0))
+        dataclasses.replace(r, tube=dataclasses.replace(
+            r.tube, velocity_mps=0.5 * r.reduced_order.vmax_state_mps, position_m=100.0))
