@@ -12,9 +12,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from polyhop.config import load_config
+from polyhop.control.config import (AttitudeConfig, ControlConfig, HopConfig, LegConfig,
+                                     WheelsConfig)
+from polyhop.sim.config import SimConfig
 
 __all__ = ["ReducedOrderConfig", "TubeConfig", "TrackerConfig", "BodyConfig", "RobotConfig",
-           "ReferenceLimits", "load_robot", "CONFIG_DIR"]
+           "ReferenceLimits", "MpcConfig", "load_robot", "CONFIG_DIR"]
 
 #: Repository ``configs/`` folder (the package is used from its checkout; see README).
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
@@ -58,10 +61,18 @@ class TrackerConfig:
     kv_rad_per_mps: float = 0.4  # K_fb on velocity error
     kff_rad_per_mps2: float = 0.1  # K_ff on reference acceleration
     tilt_max_rad: float = 0.4  # full-order input bound U (commanded tilt)
+    # Neutral-point lean-back per m/s of reference velocity: the stance sweep of a rigid leg
+    # pushes forward at speed; feed-forward on v_d, so it uses kvff * vmax of the tilt budget.
+    kvff_rad_per_mps: float = 0.0
+    preview_s: float = 0.0  # u_d is read this far ahead: a lean acts only at the next stance
+    ff_window_s: float = 0.0  # and averaged over this window (one hop sees the mean of u_d)
 
     def __post_init__(self) -> None:
         _non_negative("kp_rad_per_m", self.kp_rad_per_m)
         _non_negative("kv_rad_per_mps", self.kv_rad_per_mps)
+        _non_negative("kvff_rad_per_mps", self.kvff_rad_per_mps)
+        _non_negative("preview_s", self.preview_s)
+        _non_negative("ff_window_s", self.ff_window_s)
         _positive("kff_rad_per_mps2", self.kff_rad_per_mps2)
         _positive("tilt_max_rad", self.tilt_max_rad)
 
@@ -74,6 +85,45 @@ class BodyConfig:
     def __post_init__(self) -> None:
         _non_negative("radius_m", self.radius_m)
         _positive("height_m", self.height_m)
+
+
+@dataclass(frozen=True, kw_only=True)
+class MpcConfig:
+    """The refinement MPC (paper §III-D, :mod:`polyhop.planning.mpc`): horizon, weights, solver.
+
+    Weights multiply squared SI quantities (metres, m/s, m/s²); the path-length weight dominates
+    so the MPC shortens the graph path (paper §V) rather than tracking its timing.
+    """
+
+    horizon_steps: int = 50  # N, steps per solve
+    dt_s: float = 0.1  # step duration; must divide the graph's segment duration
+    tracking_position_weight: float = 1.0  # Q on |p_k - r_k|², 1/m²
+    tracking_velocity_weight: float = 0.1  # Q on |v_k - r_k|², s²/m²
+    path_length_weight: float = 100.0  # W on |p_{k+1} - p_k|², 1/m² (dominant)
+    input_weight: float = 0.01  # R on the step's ∫|u(t)|² dt, s³/m²
+    terminal_weight: float = 10.0  # V on |x_N - r_N|² (x_N = r_N is also imposed)
+    sqp_iterations: int = 1  # QP solves per MPC step, each re-linearising the separating lines
+    max_iter: int = 50  # OSQP iterations per solve, run in chunks of 25 while still needed
+    time_limit_s: float = 0.0  # OSQP wall-clock limit per chunk; 0: none
+    eps_abs: float = 1e-4  # OSQP absolute tolerance (the QP is posed in deviations)
+    eps_rel: float = 1e-3  # OSQP relative tolerance
+    max_lines_per_step: int = 6  # K, separating-line slots per step (fixed QP structures)
+    near_m: float = 0.3  # trust-box growth per solve; every obstacle within it gets a line
+    refine_stride_steps: int = 10  # whole-plan refinement: steps kept per receding solve
+    refine_max_iter: int = 500  # whole-plan refinement (offline): OSQP iterations per solve
+    refine_sqp_iterations: int = 2  # whole-plan refinement: QP solves per receding solve
+
+    def __post_init__(self) -> None:
+        for name in ("horizon_steps", "sqp_iterations", "max_iter", "max_lines_per_step",
+                     "refine_stride_steps", "refine_max_iter", "refine_sqp_iterations"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        _positive("dt_s", self.dt_s)
+        for name in ("tracking_position_weight", "tracking_velocity_weight", "path_length_weight",
+                     "input_weight", "terminal_weight", "time_limit_s", "near_m"):
+            _non_negative(name, getattr(self, name))
+        _positive("eps_abs", self.eps_abs)
+        _non_negative("eps_rel", self.eps_rel)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -102,6 +152,14 @@ class RobotConfig:
     tube: TubeConfig = field(default_factory=TubeConfig)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     body: BodyConfig = field(default_factory=BodyConfig)
+    mpc: MpcConfig = field(default_factory=MpcConfig)  # refinement MPC (polyhop.planning.mpc)
+    # Hardware and 1 kHz controller sections (polyhop.control.config, polyhop.sim.config).
+    wheels: WheelsConfig = field(default_factory=WheelsConfig)  # reaction wheels and limits
+    leg: LegConfig = field(default_factory=LegConfig)  # spring leg geometry and limits
+    attitude: AttitudeConfig = field(default_factory=AttitudeConfig)  # wheel attitude PD
+    hop: HopConfig = field(default_factory=HopConfig)  # leg (hop height) controller
+    control: ControlConfig = field(default_factory=ControlConfig)  # loop rate
+    sim: SimConfig = field(default_factory=SimConfig)  # MuJoCo stand-in's physical numbers
 
     def __post_init__(self) -> None:
         lim = self._derived()
@@ -110,14 +168,17 @@ class RobotConfig:
                              f"for the reference (vmax_state_mps={self.reduced_order.vmax_state_mps!r})")
         if lim[1] <= 0:
             raise ValueError("the tracking tube uses the whole tilt budget: tilt_max_rad "
-                             f"{self.tracker.tilt_max_rad!r} <= kp*e_p + kv*e_v; no acceleration left")
+                             f"{self.tracker.tilt_max_rad!r} <= kp*e_p + kv*e_v + kvff*vmax; "
+                             "no acceleration left")
 
     def _derived(self) -> tuple[float, float, float]:
         t, k = self.tube, self.tracker
         vmax = self.reduced_order.vmax_state_mps - t.velocity_mps
-        # max over the tube box of |K_fb e| = kp e_p + kv e_v; what is left bounds K_ff u_d.
+        # max over the tube box of |K_fb e| = kp e_p + kv e_v, and the velocity feed-forward
+        # kvff |v_d| <= kvff vmax; what is left bounds K_ff u_d.
         amax = (k.tilt_max_rad - k.kp_rad_per_m * t.position_m
-                - k.kv_rad_per_mps * t.velocity_mps) / k.kff_rad_per_mps2
+                - k.kv_rad_per_mps * t.velocity_mps
+                - k.kvff_rad_per_mps * vmax) / k.kff_rad_per_mps2
         margin = self.body.radius_m + t.position_m
         return vmax, amax, margin
 

@@ -10,6 +10,8 @@ import argparse
 import json
 from pathlib import Path
 
+from polyhop.commands import bench_control, bench_mpc, bench_perception, bench_stack
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="run a benchmark and write its JSON report")
@@ -24,6 +26,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     pl.add_argument("--paper-ticks", type=int, default=20,
                     help="ticks for the (slow) paper cut method")
     pl.set_defaults(func=run_planning)
+    bench_control.register(which)  # `bench control` (polyhop.commands.bench_control)
+    bench_mpc.register(which)  # `bench mpc` (polyhop.commands.bench_mpc)
+    bench_stack.register(which)  # `bench stack` (polyhop.commands.bench_stack)
+    bench_perception.register(which)  # `bench perception` (polyhop.commands.bench_perception)
 
 
 def run_planning(args: argparse.Namespace) -> int:

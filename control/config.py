@@ -1,0 +1,119 @@
+"""Config sections of :class:`polyhop.robot.RobotConfig` that the 1 kHz controller reads.
+
+All gains of the hopper's layered controller live here and in ``configs/robots/archer.yaml``:
+the wheel and leg hardware limits (shared with the robot side, which enforces them again), the
+attitude PD, the hop (leg) controller and the loop rate. The Raibert-style tracker gains stay in
+``tracker:`` because the planner derives its reference limits from them (see ``polyhop.robot``).
+
+Frames: the torso (body) frame has z along the leg, pointing from the foot to the torso; world z
+is up. Quaternions are scalar-first ``quat_wxyz`` like MuJoCo.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+__all__ = ["WheelsConfig", "LegConfig", "AttitudeConfig", "HopConfig", "ControlConfig"]
+
+Vec3 = tuple[float, float, float]
+
+
+def _check(name: str, ok: bool, value: object) -> None:
+    if not ok:
+        raise ValueError(f"{name}: invalid value {value!r}")
+
+
+def _finite_vec(name: str, v: tuple[float, ...], n: int, positive: bool = False) -> None:
+    _check(name, len(v) == n and all(math.isfinite(x) and (x > 0 or not positive) for x in v), v)
+
+
+@dataclass(frozen=True, kw_only=True)
+class WheelsConfig:
+    # Wheel centres in the torso frame (m); each spin axis points from the torso centre along it.
+    centres_m: tuple[Vec3, Vec3, Vec3] = ((0.0776, 0.0, 0.0547), (-0.0388, 0.0672, 0.0548),
+                                          (-0.0388, -0.0672, 0.0548))
+    torque_max_nm: float = 2.1  # |motor torque| per wheel (sim value; ARCHER hardware 1.5)
+    speed_max_radps: float = 600.0  # no torque that would spin a wheel faster than this
+
+    def __post_init__(self) -> None:
+        _check("centres_m", len(self.centres_m) == 3, self.centres_m)
+        for i, c in enumerate(self.centres_m):
+            _finite_vec(f"centres_m[{i}]", c, 3)
+            _check(f"centres_m[{i}]", math.hypot(*c) > 1e-6, c)
+        _check("torque_max_nm", self.torque_max_nm > 0, self.torque_max_nm)
+        _check("speed_max_radps", self.speed_max_radps > 0, self.speed_max_radps)
+
+
+@dataclass(frozen=True, kw_only=True)
+class LegConfig:
+    length_m: float = 0.36  # torso centre to foot centre with the leg fully extended
+    foot_radius_m: float = 0.02  # foot sphere radius
+    stroke_m: float = 0.10  # prismatic "knee" travel; compression 0 (extended) .. stroke
+    spring_n_per_m: float = 11732.0  # leg spring stiffness, rest at full extension
+    force_max_n: float = 400.0  # |foot motor force| (positive compresses the spring)
+
+    def __post_init__(self) -> None:
+        for name in ("length_m", "foot_radius_m", "stroke_m", "spring_n_per_m", "force_max_n"):
+            _check(name, getattr(self, name) > 0, getattr(self, name))
+
+
+@dataclass(frozen=True, kw_only=True)
+class AttitudeConfig:
+    # Body-frame PD on log(q_d^-1 q): torque = -kp * err - kd * (omega - 0), roll/pitch/yaw.
+    kp_nm_per_rad: Vec3 = (60.0, 60.0, 20.0)  # proportional gain per body axis
+    kd_nms_per_rad: Vec3 = (4.0, 4.0, 2.0)  # rate gain per body axis
+    yaw_d_rad: float = 0.0  # desired heading (world z rotation)
+    active_in_stance: bool = False  # paper: attitude PD off in stance
+    # In stance the foot pins the torso to the ground, so wheel torque there mostly goes into
+    # the ground: the wheels bleed the momentum they absorbed in flight (0 disables).
+    stance_wheel_damping_nms_per_rad: float = 0.1  # stance torque = -this * wheel speed
+
+    def __post_init__(self) -> None:
+        _finite_vec("kp_nm_per_rad", self.kp_nm_per_rad, 3)
+        _finite_vec("kd_nms_per_rad", self.kd_nms_per_rad, 3)
+        _check("kp_nm_per_rad", min(self.kp_nm_per_rad) >= 0, self.kp_nm_per_rad)
+        _check("kd_nms_per_rad", min(self.kd_nms_per_rad) >= 0, self.kd_nms_per_rad)
+        _check("yaw_d_rad", math.isfinite(self.yaw_d_rad), self.yaw_d_rad)
+        _check("stance_wheel_damping_nms_per_rad", self.stance_wheel_damping_nms_per_rad >= 0,
+               self.stance_wheel_damping_nms_per_rad)
+
+
+@dataclass(frozen=True, kw_only=True)
+class HopConfig:
+    apex_target_m: float = 0.45  # desired torso height at the top of each hop
+    preload_m: float = 0.012  # initial spring compression held in flight, released at touchdown
+    preload_min_m: float = 0.0  # lower clip of the adapted preload
+    preload_max_m: float = 0.04  # upper clip of the adapted preload
+    apex_gain: float = 0.05  # preload change per metre of apex error, once per hop
+    retract_s: float = 0.05  # time to ramp the compression set point after liftoff
+    foot_kp_n_per_m: float = 4000.0  # flight PD on compression (plus spring feed-forward)
+    foot_kd_ns_per_m: float = 60.0  # flight PD damping
+    touchdown_excess_m: float = 0.002  # compression above the set point that means ground
+    touchdown_rate_mps: float = 0.2  # and compression rate above this
+    liftoff_compression_m: float = 0.0015  # compression below this (in stance) means airborne
+    min_flight_s: float = 0.05  # debounce: earliest touchdown after liftoff
+    min_stance_s: float = 0.02  # debounce: earliest liftoff after touchdown
+
+    def __post_init__(self) -> None:
+        for name in ("apex_target_m", "retract_s", "foot_kp_n_per_m", "touchdown_rate_mps",
+                     "liftoff_compression_m", "touchdown_excess_m"):
+            _check(name, getattr(self, name) > 0, getattr(self, name))
+        for name in ("preload_min_m", "apex_gain", "foot_kd_ns_per_m", "min_flight_s",
+                     "min_stance_s"):
+            _check(name, getattr(self, name) >= 0, getattr(self, name))
+        _check("preload_max_m", self.preload_max_m >= self.preload_min_m, self.preload_max_m)
+        _check("preload_m", self.preload_min_m <= self.preload_m <= self.preload_max_m,
+               self.preload_m)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ControlConfig:
+    rate_hz: float = 1000.0  # control loop rate (state in, command out)
+    # Real time: sleep until this long before each tick, then busy-wait (costs CPU, buys
+    # jitter: waking from a sleep on a shared VM can take a few hundred microseconds).
+    spin_s: float = 0.0004
+
+    def __post_init__(self) -> None:
+        _check("rate_hz", math.isfinite(self.rate_hz) and self.rate_hz > 0, self.rate_hz)
+        _check("spin_s", 0.0 <= self.spin_s < 1.0 / self.rate_hz, self.spin_s)

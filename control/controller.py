@@ -1,0 +1,165 @@
+"""The layered hopper controller run at 1 kHz: state + reference in, command out.
+
+Per tick (paper §IV): the Raibert-style tracker turns the reference into a desired orientation
+``q_d``; in flight the attitude PD turns ``log(q_d^-1 q)`` into wheel torques (off in stance);
+the leg controller holds or releases the spring. Bad input never raises: an unusable state
+gives the safe command with a status, a bad reference is refused and the previous one kept;
+every such event is counted in :attr:`HopperController.counters`.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from polyhop.control.attitude import AttitudeController, tilt_of
+from polyhop.control.hop import LegController, Phase
+from polyhop.control.raibert import RaibertTracker
+from polyhop.control.reference import (HoldReference, Reference, ReferenceStatus, RefSample,
+                                       check_reference)
+from polyhop.control.state import Mode, RobotCommand, RobotState, state_problem
+from polyhop.robot import RobotConfig
+
+__all__ = ["HopperController", "ControlOutput"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class ControlOutput:
+    """One tick's command and what led to it (for logs).
+
+    Attributes:
+        command: What to send (already within the robot's limits).
+        status: ``"ok"``, ``"no_state"``, ``"non_finite"``, ``"bad_quaternion"``.
+        phase: Detected :class:`~polyhop.control.hop.Phase` (``-1`` when no state).
+        ref: Reference sample at this tick.
+        lean: ``(2,)`` desired lean, rad, world x/y.
+        q_d: ``(4,)`` desired orientation, wxyz.
+        att_err: ``(3,)`` ``log(q_d^-1 q)``, rad, torso frame.
+    """
+
+    command: RobotCommand
+    status: str
+    phase: int
+    ref: RefSample
+    lean: np.ndarray
+    q_d: np.ndarray
+    att_err: np.ndarray
+
+
+_ZERO3 = np.zeros(3)
+_ZERO2 = np.zeros(2)
+_QI = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+@dataclass
+class _Counters:
+    ticks: int = 0
+    bad_state: collections.Counter = field(default_factory=collections.Counter)
+    rejected_reference: collections.Counter = field(default_factory=collections.Counter)
+    lean_clipped: int = 0
+    reference_errors: int = 0
+    touchdowns: int = 0
+    liftoffs: int = 0
+
+
+class HopperController:
+    """Raibert tracker + wheel attitude PD + leg controller.
+
+    Args:
+        robot: Robot config (``tracker``, ``attitude``, ``wheels``, ``leg``, ``hop``).
+    """
+
+    def __init__(self, robot: RobotConfig) -> None:
+        self.robot = robot
+        self.tracker = RaibertTracker(robot.tracker, robot.attitude.yaw_d_rad)
+        self.attitude = AttitudeController(robot.attitude, robot.wheels)
+        self.leg = LegController(robot.hop, robot.leg)
+        self.counters = _Counters()
+        self.reference: Reference = HoldReference(np.zeros(2))
+        self._seq = 0
+
+    def reset(self, t0_s: float = 0.0, hold_xy: np.ndarray | None = None) -> None:
+        """Start over: flight phase, nominal preload, hold ``hold_xy`` (m, world) if given."""
+        self.leg.reset(t0_s)
+        self.counters = _Counters()
+        if hold_xy is not None:
+            self.reference = HoldReference(np.asarray(hold_xy, dtype=float))
+
+    def set_reference(self, ref: Reference, now_s: float) -> ReferenceStatus:
+        """Replace the reference unless it is unusable (then keep the old one and count it)."""
+        status = check_reference(ref, now_s)
+        if status is ReferenceStatus.OK:
+            self.reference = ref
+        else:
+            self.counters.rejected_reference[status.value] += 1
+        return status
+
+    def _feed_forward(self, t_s: float, ref: RefSample) -> np.ndarray:
+        """``u_d`` for the feed-forward: read ``preview_s`` ahead, averaged over
+        ``ff_window_s`` (the mean of u_d over a window is ``Δv_d / window``, still within the
+        reference's acceleration bound)."""
+        c = self.robot.tracker
+        w = c.ff_window_s
+        tc = t_s + c.preview_s
+        if w > 0:
+            a = self.reference.sample(tc - 0.5 * w).vel_mps
+            b = self.reference.sample(tc + 0.5 * w).vel_mps
+            return (b - a) / w
+        return self.reference.sample(tc).acc_mps2 if c.preview_s > 0 else ref.acc_mps2
+
+    def _next_seq(self) -> int:
+        self._seq = (self._seq + 1) & 0xFFFFFFFF
+        return self._seq
+
+    def step(self, state: RobotState | None, t_s: float) -> ControlOutput:
+        """One control tick at controller time ``t_s`` (s) on ``state`` (``None``: link down)."""
+        self.counters.ticks += 1
+        try:
+            ref = self.reference.sample(t_s)
+            acc_ff = self._feed_forward(t_s, ref)
+        except Exception:  # noqa: BLE001 - a broken reference must not stop the 1 kHz loop
+            self.counters.reference_errors += 1
+            if self.counters.reference_errors == 1:
+                log.exception("reference raised; holding zero reference (counted from now on)")
+            ref = RefSample(_ZERO2, _ZERO2, _ZERO2)
+            acc_ff = _ZERO2
+        problem = "no_state" if state is None else state_problem(state)
+        if problem is not None:
+            self.counters.bad_state[problem] += 1
+            cmd = RobotCommand.safe(seq=self._next_seq(), stamp_s=t_s)
+            return ControlOutput(cmd, problem, -1, ref, _ZERO2, _QI, _ZERO3)
+        q = state.quat_wxyz
+        q = q / math.sqrt(float(q @ q))
+        pos, vel = state.pos_m, state.vel_mps
+        lean, clipped = self.tracker.lean(pos[:2], vel[:2], ref, acc_ff)
+        self.counters.lean_clipped += clipped
+        q_d = self.tracker.desired_quat(lean)
+        force, event = self.leg.step(t_s, state.foot_compression_m, state.foot_velocity_mps,
+                                     float(pos[2]), float(vel[2]))
+        if event is not None:
+            if event.kind == "touchdown":
+                self.counters.touchdowns += 1
+            else:
+                self.counters.liftoffs += 1
+        phase = self.leg.phase
+        if phase is Phase.FLIGHT or self.robot.attitude.active_in_stance:
+            tau, err = self.attitude.wheel_torques(q, state.omega_radps, q_d)
+        else:
+            tau = self.attitude.stance_torques(state.wheel_speed_radps)
+            err = self.attitude.error(q, q_d)
+        cmd = RobotCommand(seq=self._next_seq(), stamp_s=t_s, wheel_torque_nm=tau,
+                           foot_force_n=force, mode=Mode.RUN)
+        return ControlOutput(cmd, "ok", int(phase), ref, lean, q_d, err)
+
+    @staticmethod
+    def tilt(state: RobotState) -> float:
+        """Torso tilt from vertical, rad."""
+        q = state.quat_wxyz
+        n = math.sqrt(float(q @ q))
+        return tilt_of(q / n) if n > 0 else math.nan

@@ -1,0 +1,138 @@
+"""Reduced-order references ``x_d(t), u_d(t)`` the tracker follows, on the controller's clock.
+
+A reference is a :class:`~polyhop.planning.trajectory.BezierTrajectory` (position ``(S, 4, 2)``
+control points, metres, world frame) with an absolute start time; before its start it holds the
+first point, after its end the last point with zero velocity and acceleration.
+:func:`check_reference` is how a new one is accepted or refused (NaN, in the past, ...) without
+raising into the control loop.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+
+from polyhop.planning.trajectory import BezierTrajectory
+
+__all__ = ["RefSample", "Reference", "HoldReference", "TrajectoryReference", "ReferenceStatus",
+           "check_reference", "reference_from_plan"]
+
+
+@dataclass(frozen=True, slots=True)
+class RefSample:
+    """``x_d(t)`` and ``u_d(t)`` at one instant: each ``(2,)`` float64, world frame.
+
+    Attributes:
+        pos_m: Reference position, m.
+        vel_mps: Reference velocity, m/s.
+        acc_mps2: Reference acceleration (the reduced-order input ``u_d``), m/s².
+    """
+
+    pos_m: np.ndarray
+    vel_mps: np.ndarray
+    acc_mps2: np.ndarray
+
+
+class Reference:
+    """Base: ``sample(t_s)`` on the controller clock; ``end_s`` after which it holds still."""
+
+    end_s: float = math.inf
+
+    def sample(self, t_s: float) -> RefSample:  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+class HoldReference(Reference):
+    """Stay at ``pos_m`` ``(2,)`` (m, world) with zero velocity: hopping in place."""
+
+    def __init__(self, pos_m: np.ndarray, end_s: float = math.inf) -> None:
+        self._s = RefSample(np.asarray(pos_m, dtype=float).copy(), np.zeros(2), np.zeros(2))
+        self.end_s = end_s
+
+    def sample(self, t_s: float) -> RefSample:
+        return self._s
+
+
+class TrajectoryReference(Reference):
+    """A Bézier chain started at ``start_s`` on the controller clock.
+
+    Args:
+        trajectory: The reference curve (its own time starts at 0): cubic, planar.
+        start_s: Controller time at which the curve's ``t = 0`` is.
+
+    Raises:
+        ValueError: not a cubic chain of 2D points.
+    """
+
+    def __init__(self, trajectory: BezierTrajectory, start_s: float) -> None:
+        if trajectory.degree != 3 or trajectory.control_points.shape[2] != 2:
+            raise ValueError(f"reference must be a planar cubic chain, got control points of "
+                             f"shape {trajectory.control_points.shape}")
+        self.trajectory = trajectory
+        self.start_s = float(start_s)
+        self.end_s = self.start_s + trajectory.duration_s
+        cp = trajectory.control_points
+        p = trajectory.degree
+        du = trajectory.durations_s[:, None, None]
+        # derivative control points per segment, precomputed once (power of the hot path)
+        self._cp0 = cp
+        self._cp1 = p * np.diff(cp, axis=1) / du
+        self._cp2 = (p - 1) * np.diff(self._cp1, axis=1) / du
+        self._starts = trajectory.start_times_s
+        self._du = trajectory.durations_s
+        self._end = RefSample(cp[-1, -1].copy(), np.zeros(2), np.zeros(2))
+        self._first = RefSample(cp[0, 0].copy(), np.zeros(2), np.zeros(2))
+
+    def sample(self, t_s: float) -> RefSample:
+        tau = t_s - self.start_s
+        if tau <= 0.0:
+            return self._first
+        if tau >= self.trajectory.duration_s:
+            return self._end
+        k = int(np.searchsorted(self._starts, tau, side="right") - 1)
+        s = (tau - self._starts[k]) / self._du[k]
+        u = 1.0 - s
+        b3 = np.array([u * u * u, 3 * u * u * s, 3 * u * s * s, s * s * s])
+        b2 = np.array([u * u, 2 * u * s, s * s])
+        b1 = np.array([u, s])
+        return RefSample(b3 @ self._cp0[k], b2 @ self._cp1[k], b1 @ self._cp2[k])
+
+
+class ReferenceStatus(enum.Enum):
+    OK = "ok"
+    NON_FINITE = "non_finite"  # NaN/inf anywhere (also a trajectory that failed to build)
+    IN_PAST = "in_past"  # ends before now: nothing of it is left to track
+
+
+def check_reference(ref: Any, now_s: float) -> ReferenceStatus:
+    """Whether ``ref`` may replace the current reference at controller time ``now_s``."""
+    if isinstance(ref, HoldReference):
+        s = ref.sample(now_s)
+        return ReferenceStatus.OK if np.all(np.isfinite(s.pos_m)) else ReferenceStatus.NON_FINITE
+    if not isinstance(ref, TrajectoryReference):
+        return ReferenceStatus.NON_FINITE
+    tr = ref.trajectory
+    if not (math.isfinite(ref.start_s) and np.all(np.isfinite(tr.control_points))):
+        return ReferenceStatus.NON_FINITE
+    if ref.end_s < now_s:
+        return ReferenceStatus.IN_PAST
+    return ReferenceStatus.OK
+
+
+def reference_from_plan(trajectory: Mapping[str, Any], start_s: float
+                        ) -> tuple[TrajectoryReference | None, ReferenceStatus]:
+    """Build a reference from a plan file's ``trajectory`` object.
+
+    Returns ``(None, NON_FINITE)`` instead of raising when the data are malformed or hold NaN.
+    """
+    try:
+        traj = BezierTrajectory.from_dict(trajectory)
+    except (ValueError, KeyError, TypeError):
+        return None, ReferenceStatus.NON_FINITE
+    if not math.isfinite(start_s):
+        return None, ReferenceStatus.NON_FINITE
+    return TrajectoryReference(traj, start_s), ReferenceStatus.OK

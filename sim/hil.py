@@ -1,0 +1,158 @@
+"""``polyhop sim hil``: MuJoCo in real time behind the robot-link UDP protocol.
+
+The server plays the robot's side of ``docs/robot-link.md`` exactly: at ``rate_hz`` it takes in
+every command datagram waiting on ``bind_host:bind_port`` (decode errors are counted by reason),
+hands valid ones to the firmware stand-in (:class:`~polyhop.sim.robot.SimRobot`: clipping,
+wheel speed limit, 20 ms watchdog → safe command), steps the physics by one period and sends
+one state packet to ``controller_host:controller_port``. Until the first valid command the
+physics is paused (the robot hangs on its stand) but states are streamed, so a controller can
+connect at leisure. A controller cannot tell this from the robot.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+from dataclasses import dataclass
+
+from polyhop.control.loop import FixedRateLoop, WallClock
+from polyhop.control.protocol import PacketError, decode_command, encode_state
+from polyhop.planning.scenario import Scenario
+from polyhop.robot import RobotConfig
+from polyhop.sim.robot import SimRobot
+from polyhop.sim.simulator import HopperSim
+
+__all__ = ["HilConfig", "HilServer"]
+
+log = logging.getLogger(__name__)
+
+_MAX_DRAIN = 64
+
+
+@dataclass(frozen=True, kw_only=True)
+class HilConfig:
+    bind_host: str = "127.0.0.1"  # where commands arrive (the robot's address)
+    bind_port: int = 47001
+    controller_host: str = "127.0.0.1"  # where states go
+    controller_port: int = 47002
+    watchdog_s: float = 0.02  # no valid command for this long → safe command
+    wait_for_command: bool = True  # physics paused until the first valid command
+
+    def __post_init__(self) -> None:
+        for name in ("bind_port", "controller_port"):
+            p = getattr(self, name)
+            if not 0 <= p <= 65535:
+                raise ValueError(f"{name} must be a UDP port 0..65535, got {p!r}")
+        if not self.watchdog_s > 0:
+            raise ValueError(f"watchdog_s must be > 0, got {self.watchdog_s!r}")
+
+
+class HilServer:
+    """The simulated robot on the network.
+
+    Args:
+        robot: Robot config (model, limits, rate).
+        scenario: Obstacles and start (``None``: empty floor at the origin).
+        config: Addresses, watchdog.
+    """
+
+    def __init__(self, robot: RobotConfig, scenario: Scenario | None,
+                 config: HilConfig) -> None:
+        self.robot = robot
+        self.scenario = scenario
+        self.config = config
+        self.sim: HopperSim | None = None
+        self.robot_side: SimRobot | None = None
+        self._sock: socket.socket | None = None
+        self.send_errors = 0
+        self.states_sent = 0
+
+    def open(self) -> "HilServer":
+        if self._sock is None:
+            self.sim = HopperSim(self.robot, self.scenario)
+            self.robot_side = SimRobot(self.sim, watchdog_s=self.config.watchdog_s,
+                                       wait_for_command=self.config.wait_for_command)
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                sock.bind((self.config.bind_host, self.config.bind_port))
+                sock.setblocking(False)
+            except OSError:
+                sock.close()
+                raise
+            self._sock = sock
+        return self
+
+    def close(self) -> None:
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+        if self.sim is not None:
+            self.sim.close()
+
+    def __enter__(self) -> "HilServer":
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def port(self) -> int:
+        """The bound command port (useful with ``bind_port`` 0)."""
+        if self._sock is None:
+            raise RuntimeError("HilServer is not open. Call .open() first.")
+        return self._sock.getsockname()[1]
+
+    def _drain(self, now_s: float) -> None:
+        rs = self.robot_side
+        for _ in range(_MAX_DRAIN):
+            try:
+                data = self._sock.recv(512)
+            except BlockingIOError:
+                return
+            except OSError:
+                continue
+            try:
+                cmd = decode_command(data)
+            except PacketError as e:
+                rs.note_rejected(e.reason)
+                continue
+            rs.offer(cmd, now_s)
+
+    def run(self, *, duration_s: float | None = None,
+            stop: threading.Event | None = None) -> dict:
+        """Serve in real time until ``duration_s`` or ``stop``. Returns a stats dict."""
+        if self._sock is None:
+            raise RuntimeError("HilServer is not open. Call .open() first.")
+        if stop is None:
+            stop = threading.Event()
+        rate = self.robot.control.rate_hz
+        n_steps = max(1, round(1.0 / (rate * self.robot.sim.timestep_s)))
+        dest = (self.config.controller_host, self.config.controller_port)
+        rs, sock = self.robot_side, self._sock
+        loop = FixedRateLoop(rate, WallClock(spin_s=self.robot.control.spin_s))
+
+        done = [0]  # control periods simulated so far
+
+        def tick(k: int, due: float) -> None:
+            self._drain(due)
+            # Physics does not wait: after skipped ticks (a late loop) simulate the missed
+            # periods too, so simulated time keeps up with the wall clock (at most 50 ms).
+            if rs.waiting:  # on its stand: no physics, nothing to catch up later
+                done[0] = k + 1
+            else:
+                behind = max(1, min(k + 1 - done[0], 50))
+                rs.tick(due, n_steps * behind)
+                done[0] = k + 1
+            try:
+                sock.sendto(encode_state(rs.state()), dest)
+                self.states_sent += 1
+            except OSError:
+                self.send_errors += 1
+
+        log.info("hil: commands on %s:%d, states to %s:%d, %.0f Hz", self.config.bind_host,
+                 self.port, *dest, rate)
+        stats = loop.run(tick, duration_s=duration_s, stop=stop)
+        return {"loop": stats.as_dict(), "robot_side": rs.counters.as_dict(),
+                "states_sent": self.states_sent, "send_errors": self.send_errors,
+                "sim_time_s": self.sim.time_s}

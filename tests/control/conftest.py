@@ -1,0 +1,36 @@
+"""Fixtures for polyhop.control tests."""
+
+from __future__ import annotations
+
+import os
+
+# MuJoCo picks its OpenGL backend when it is first imported; headless machines need EGL
+# (or OSMesa). The Makefile exports it too; this covers a bare `pytest`.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pytest  # noqa: E402
+
+from polyhop.robot import RobotConfig, load_robot  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def robot() -> RobotConfig:
+    return load_robot()
+
+
+class FakeClock:
+    """A settable monotonic clock for watchdog tests."""
+
+    def __init__(self, t: float = 100.0) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+    def advance(self, dt: float) -> None:
+        self.t += dt
+
+
+@pytest.fixture
+def clock() -> FakeClock:
+    return FakeClock()

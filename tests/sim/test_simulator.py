@@ -1,0 +1,121 @@
+"""The MJCF model and the simulator: numbers from DESIGN §3, obstacles, contacts, rendering."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from polyhop.control.attitude import wheel_axes
+from polyhop.planning.scenario import scenario_from_dict
+from polyhop.sim.simulator import HopperSim, ObstacleMove
+
+SQUARE = [[1.0, 1.0], [1.4, 1.0], [1.4, 1.4], [1.0, 1.4]]
+TRI = [[-1.5, 0.5], [-1.0, 0.5], [-1.2, 1.0]]
+
+
+def _scenario(**kw):
+    d = {"name": "unit", "workspace": [-2, -2, 2, 2], "start": [0, 0, 0, 0],
+         "goal": [1.5, -1.5, 0, 0], "obstacles": [SQUARE, TRI]}
+    d.update(kw)
+    return scenario_from_dict(d)
+
+
+@pytest.fixture
+def sim(robot):
+    s = HopperSim(robot, _scenario())
+    yield s
+    s.close()
+
+
+def _id(m, kind, name):
+    return mujoco.mj_name2id(m, kind, name)
+
+
+def test_model_numbers(sim, robot):
+    m = sim.model
+    assert m.opt.timestep == pytest.approx(0.001)
+    torso = _id(m, mujoco.mjtObj.mjOBJ_BODY, "torso")
+    assert m.body_subtreemass[torso] == pytest.approx(4.55 + 3 * 0.32 + 0.4)
+    np.testing.assert_allclose(m.body_inertia[torso], robot.sim.torso_inertia_kgm2)
+    # wheels: hinge axes along their centre vectors, torque limits, spin inertia
+    mujoco.mj_forward(m, sim.data)
+    axes = wheel_axes(robot.wheels)
+    for i in range(3):
+        j = _id(m, mujoco.mjtObj.mjOBJ_JOINT, f"wheel_{i}")
+        b = m.jnt_bodyid[j]
+        world_axis = sim.data.xmat[b].reshape(3, 3) @ m.jnt_axis[j]
+        np.testing.assert_allclose(world_axis, axes[:, i], atol=1e-9)
+        np.testing.assert_allclose(sorted(m.body_inertia[b]), [0.00056, 0.00056, 0.00111])
+        a = _id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"wheel_{i}")
+        np.testing.assert_allclose(m.actuator_ctrlrange[a], [-2.1, 2.1])
+    foot = _id(m, mujoco.mjtObj.mjOBJ_JOINT, "foot")
+    np.testing.assert_allclose(m.jnt_range[foot], [0.0, 0.1])
+    assert m.jnt_stiffness[foot] == pytest.approx(11732.0)
+    g = _id(m, mujoco.mjtObj.mjOBJ_GEOM, "torso_geom")
+    np.testing.assert_allclose(m.geom_size[g][:2], [0.05, 0.05])  # r 0.05, half-height 0.05
+
+
+def test_obstacles_are_prisms_where_the_polygons_are(sim, robot):
+    mujoco.mj_forward(sim.model, sim.data)
+    for i, poly in enumerate((SQUARE, TRI)):
+        g = _id(sim.model, mujoco.mjtObj.mjOBJ_GEOM, f"obstacle_{i}")
+        centre = sim.data.geom_xpos[g]
+        np.testing.assert_allclose(centre[:2], np.mean(poly, axis=0), atol=0.03)
+        assert centre[2] == pytest.approx(robot.sim.obstacle_height_m / 2, abs=1e-6)
+    tall = HopperSim(robot, _scenario(), obstacle_height_m=0.5)
+    assert tall.data.geom_xpos[_id(tall.model, mujoco.mjtObj.mjOBJ_GEOM, "obstacle_0")][2] \
+        == pytest.approx(0.25, abs=1e-6)
+
+
+def test_contacts_and_scripted_moves(sim):
+    sim.reset(start_xy=(0.0, 0.0), height_m=0.2)
+    assert sim.contacts() == []
+    # move the square onto the robot: a contact with obstacle 0, reported by geom
+    sim.move_obstacle(0, (0.0, 0.0))
+    sim.step(np.zeros(3), 0.0)
+    cs = sim.contacts()
+    assert cs and {c.obstacle for c in cs} == {0}
+    assert {c.robot_geom for c in cs} <= {"torso_geom", "foot_geom"}
+    np.testing.assert_allclose(np.mean(sim.obstacle_polygons()[0], axis=0), [0, 0], atol=1e-12)
+    # scripted: at t = 0.05 s the triangle jumps and turns
+    sim.reset()
+    sim.schedule([ObstacleMove(time_s=0.05, index=1, xy_m=(1.0, -1.0), yaw_rad=np.pi / 2)])
+    for _ in range(40):
+        sim.step(np.zeros(3), 0.0)
+    np.testing.assert_allclose(sim.obstacle_polygons()[1], TRI)
+    for _ in range(20):
+        sim.step(np.zeros(3), 0.0)
+    moved = sim.obstacle_polygons()[1]
+    np.testing.assert_allclose(moved.mean(axis=0), [1.0, -1.0], atol=1e-12)
+    local = np.array(TRI) - np.mean(TRI, axis=0)
+    np.testing.assert_allclose(moved - [1.0, -1.0], local @ [[0, 1], [-1, 0]], atol=1e-9)
+    sim.reset()  # obstacles home, script rearmed
+    np.testing.assert_allclose(sim.obstacle_polygons()[1], TRI)
+    with pytest.raises(IndexError):
+        sim.move_obstacle(5, (0, 0))
+
+
+def test_measure_is_the_robot_view(sim, robot):
+    sim.reset(start_xy=(0.3, -0.2))
+    s = sim.measure(seq=3)
+    np.testing.assert_allclose(s.pos_m, [0.3, -0.2, robot.sim.initial_height_m])
+    np.testing.assert_allclose(s.quat_wxyz, [1, 0, 0, 0])
+    assert s.seq == 3 and not s.contact and s.foot_compression_m == 0.0
+    touched = []
+    for _ in range(400):  # falls onto its foot: the foot switch closes, the spring compresses
+        sim.step(np.zeros(3), 0.0)
+        s = sim.measure()
+        if s.contact:
+            touched.append(s.foot_compression_m)
+    assert touched and max(touched) > 0.005
+
+
+def test_overhead_camera_renders_the_workspace(sim, robot):
+    img = sim.render()
+    assert img.shape == (robot.sim.camera_height_px, robot.sim.camera_width_px, 3)
+    assert img.dtype == np.uint8 and img.std() > 5
+    # the obstacles are drawn in red, and the robot in blue, somewhere in view
+    r, g, b = (img[..., k].astype(int) for k in range(3))
+    assert np.count_nonzero((r > g + 60) & (r > b + 60)) > 200
+    assert np.count_nonzero((b > r + 60) & (b > g + 30)) > 5
