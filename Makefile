@@ -9,7 +9,7 @@ OUT    ?= out
 # Headless rendering for MuJoCo (used by the sim parts); harmless elsewhere.
 export MUJOCO_GL ?= egl
 
-.PHONY: venv demo test bench clean
+.PHONY: venv demo demo-plan test bench clean
 
 venv: $(STAMP)
 
@@ -21,7 +21,13 @@ $(STAMP): pyproject.toml
 	$(PIP) install -e ".[dev,sim,stack,gpu]"
 	touch $(STAMP)
 
+# The whole sim stack, headless, on the built-in small forest: until the goal is reached or
+# 60 s pass; prints the summary and the recording (view it with `rerun $(OUT)/demo/recording.rrd`).
 demo: venv
+	$(PY) -m polyhop.cli up --mode sim --stop-at-goal --duration 60 --run-dir $(OUT)/demo
+
+# One plan of the larger demo forest, as plan.json and plan.png.
+demo-plan: venv
 	$(PY) -m polyhop.cli plan configs/scenarios/demo-forest.yaml --out plan.json --plot plan.png --check
 
 test: venv

@@ -1,0 +1,13 @@
+# polyhop service control on the robot computer, talking to the real robot (mode hardware).
+# Same fields as control.yaml; only the link differs: the robot's firmware address.
+rate_hz: 1000.0
+state_hz: 200.0
+link:
+  type: udp
+  robot_host: 192.168.10.50   # the robot's embedded board (edit for your robot)
+  robot_port: 47001
+  bind_host: 0.0.0.0          # states arrive from the robot on this machine's interface
+  bind_port: 47002
+  watchdog_s: 0.02            # the real link: tighter than in sim
+reference_timeout_s: 1.0
+record: true                  # with a run dir: every tick (state, reference, command) to control.npz

@@ -1,0 +1,14 @@
+# polyhop service planner for deploy/scenarios/maze-small.yaml (1 m cells): the maze planner
+# (rest grid aligned with the cell centres) with 1.5 s edges and sampled moving states.
+rate_hz: 10.0
+planner_config: configs/planner/maze.yaml
+planner_overrides: [graph.segment_duration_s=1.5, graph.rest_grid_period_m=1.0,
+                    "graph.rest_grid_origin_m=[0.5, 0.5]", graph.density_per_m2=150]
+state_timeout_s: 0.5
+obstacles_timeout_s: 2.0
+replan_on_state: true
+start_from: reference         # reference: continue the last path (stitching); state: from the measurement
+resync_m: 0.10
+reference_timeout_s: 0.5
+start_vmax_fraction: 0.95
+republish_s: 0.5

@@ -1,0 +1,15 @@
+# polyhop service planner for the small stack scenarios (deploy/scenarios/forest-small.yaml):
+# the default planner with 1.5 s edges, so that rest-to-rest steps (amax T^2 / 6, ~0.5-0.8 m at
+# the hopper's characterised amax) keep the graph path near the robot's vmax; the rest grid
+# spacing follows the limits (auto), so the file survives a re-characterised tube.
+rate_hz: 10.0
+planner_config: configs/planner/default.yaml
+planner_overrides: [graph.segment_duration_s=1.5, graph.density_per_m2=150]
+state_timeout_s: 0.5
+obstacles_timeout_s: 2.0
+replan_on_state: true
+start_from: reference         # reference: continue the last path (stitching); state: from the measurement
+resync_m: 0.10
+reference_timeout_s: 0.5
+start_vmax_fraction: 0.95
+republish_s: 0.5

@@ -1,0 +1,416 @@
+"""The zenoh bus: sessions from profiles, namespaced keys, typed publishers and the inbox.
+
+* **Profiles** (``configs/zenoh/<name>.json5``) are plain zenoh configs plus one table,
+  ``metadata.polyhop.listen``: process name → endpoints it listens on. A process listens on its
+  entry and connects to every other entry (full mesh, no router); a process not in the table
+  (the CLI tools) only connects. See ``configs/zenoh/local.json5`` and ``docs/deploy.md``.
+* **Keys**: ``polyhop/<robot>/<kind>`` and ``polyhop/<robot>/status/<service>``.
+* **Publishing**: :class:`TypedPublisher` numbers its messages (``Header.seq``), encodes them and
+  puts with congestion control *drop*, so a slow subscriber can never block a loop.
+* **Receiving**: :class:`Inbox` decodes on zenoh's thread and keeps the latest value of each
+  input with its receive time. A service reads it at its own rate and never waits. A bad
+  payload is dropped, counted (``dropped.<kind>``) and logged once per kind.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Optional, Union
+
+from polyhop.deploy.messages import Header, Message, MessageError, decode, encode, kind_of
+
+__all__ = ["BusError", "BusProfile", "load_profile", "load_profile_text", "key_for", "Bus",
+           "TypedPublisher",
+           "Inbox", "Latest", "DropLog", "PROFILE_DIR"]
+
+log = logging.getLogger(__name__)
+
+PROFILE_DIR = Path(__file__).resolve().parents[1] / "configs" / "zenoh"
+_NAME = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
+class BusError(RuntimeError):
+    """A profile that cannot be used, or a session that cannot be opened."""
+
+
+@dataclass(frozen=True)
+class BusProfile:
+    """A zenoh profile: the config text and its process → listen-endpoints table.
+
+    Attributes:
+        name: profile name or file path it came from.
+        text: the json5 text (a valid zenoh config).
+        listen: process name → endpoints (``"tcp/127.0.0.1:7451"``) it listens on.
+    """
+
+    name: str
+    text: str
+    listen: dict[str, tuple[str, ...]]
+
+    def config_for(self, process: Optional[str], robot: str):
+        """The zenoh config for one process (``None``: a tool that only connects)."""
+        import zenoh
+
+        cfg = zenoh.Config.from_json5(self.text)
+        own = list(self.listen.get(process, ())) if process else []
+        others = [e for p, eps in self.listen.items() if p != process for e in eps]
+        cfg.insert_json5("listen/endpoints", json.dumps(own))
+        cfg.insert_json5("connect/endpoints", json.dumps(others))
+        cfg.insert_json5("metadata", json.dumps(
+            {"polyhop": {"process": process or "tool", "robot": robot}}))
+        return cfg
+
+    def with_listen(self, listen: dict[str, list[str]]) -> "BusProfile":
+        """The same zenoh settings with another listen table (e.g. free ports for a test)."""
+        import zenoh
+
+        cfg = zenoh.Config.from_json5(self.text)
+        cfg.insert_json5("metadata", json.dumps({"polyhop": {"listen": listen}}))
+        return BusProfile(name=f"{self.name}+custom", text=str(cfg),
+                          listen={k: tuple(v) for k, v in listen.items()})
+
+    def save(self, path: Union[str, Path]) -> Path:
+        """Write the profile as a file :func:`load_profile` reads back."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        text = self.text
+        if self.listen != load_profile_text(text, self.name).listen:
+            text = self.with_listen({k: list(v) for k, v in self.listen.items()}).text
+        path.write_text(text)
+        return path
+
+    def endpoints(self) -> list[str]:
+        return [e for eps in self.listen.values() for e in eps]
+
+
+def load_profile(name_or_path: Union[str, Path] = "local") -> BusProfile:
+    """Load ``configs/zenoh/<name>.json5`` or a json5 file path.
+
+    Raises:
+        BusError: missing file, zenoh rejects the config, or a bad ``metadata.polyhop.listen``.
+    """
+    p = Path(name_or_path)
+    if p.suffix != ".json5" and "/" not in str(name_or_path):
+        p = PROFILE_DIR / f"{name_or_path}.json5"
+    if not p.is_file():
+        known = sorted(x.stem for x in PROFILE_DIR.glob("*.json5"))
+        raise BusError(f"zenoh profile {str(name_or_path)!r} not found ({p}); built-in: {known}")
+    return load_profile_text(p.read_text(), str(name_or_path), where=str(p))
+
+
+def load_profile_text(text: str, name: str, where: str = "<text>") -> BusProfile:
+    """Parse a profile from json5 text (see :func:`load_profile`)."""
+    import zenoh
+
+    p = where
+    try:
+        cfg = zenoh.Config.from_json5(text)
+        meta = json.loads(cfg.get_json("metadata") or "null")
+    except Exception as e:  # zenoh raises its own ZError with a precise message
+        raise BusError(f"{p}: not a valid zenoh config: {e}") from None
+    table = (meta or {}).get("polyhop", {}).get("listen") if isinstance(meta, dict) else None
+    if not isinstance(table, dict) or not table:
+        raise BusError(f"{p}: metadata.polyhop.listen must map process names to endpoint lists")
+    listen: dict[str, tuple[str, ...]] = {}
+    for proc, eps in table.items():
+        if not _NAME.match(proc) or not isinstance(eps, list) or \
+                not all(isinstance(e, str) and "/" in e for e in eps):
+            raise BusError(f"{p}: metadata.polyhop.listen.{proc} must be a list of endpoints "
+                           f"like \"tcp/127.0.0.1:7451\", got {eps!r}")
+        listen[proc] = tuple(eps)
+    return BusProfile(name=name, text=text, listen=listen)
+
+
+def key_for(robot: str, kind: str, sub: Optional[str] = None) -> str:
+    """``polyhop/<robot>/<kind>[/<sub>]``; ``sub`` may be ``*`` for a subscription."""
+    for what, v in (("robot", robot), ("kind", kind)):
+        if not _NAME.match(v):
+            raise ValueError(f"{what} name {v!r} must match [A-Za-z0-9_-]+")
+    if sub is not None and sub != "*" and not _NAME.match(sub):
+        raise ValueError(f"key part {sub!r} must match [A-Za-z0-9_-]+")
+    return f"polyhop/{robot}/{kind}" + (f"/{sub}" if sub else "")
+
+
+class DropLog:
+    """Counts dropped messages per kind and logs the first of each kind (then only counts)."""
+
+    def __init__(self, owner: str) -> None:
+        self.owner = owner
+        self.counts: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def drop(self, kind: str, err: Exception) -> None:
+        with self._lock:
+            n = self.counts.get(kind, 0) + 1
+            self.counts[kind] = n
+        if n == 1:
+            log.warning("%s: dropped a bad %s message (%s); further ones are only counted "
+                        "(status counter dropped.%s)", self.owner, kind, err, kind)
+
+    def counters(self) -> dict[str, int]:
+        with self._lock:
+            return {f"dropped.{k}": v for k, v in self.counts.items()}
+
+
+class TypedPublisher:
+    """Publishes one message kind on one key; assigns ``Header.seq`` and ``stamp_ns``."""
+
+    def __init__(self, publisher, key: str, kind: type[Message]) -> None:
+        self._pub = publisher
+        self.key = key
+        self.kind = kind
+        self.seq = 0
+        self.sent = 0
+
+    def header(self) -> Header:
+        """The header for the next message (call once per message)."""
+        h = Header(seq=self.seq, stamp_ns=time.time_ns())
+        self.seq += 1
+        return h
+
+    @property
+    def matched(self) -> bool:
+        """Whether zenoh knows a subscriber for this key (used by one-shot tools)."""
+        try:
+            return bool(self._pub.matching_status.matching)
+        except Exception:
+            return False
+
+    def put(self, msg: Message) -> None:
+        if not isinstance(msg, self.kind):
+            raise TypeError(f"{self.key} publishes {self.kind.__name__}, got "
+                            f"{type(msg).__name__}")
+        self._pub.put(encode(msg))
+        self.sent += 1
+
+    def close(self) -> None:
+        try:
+            self._pub.undeclare()
+        except Exception:  # already closed with the session
+            pass
+
+
+@dataclass(frozen=True)
+class Latest:
+    """What an inbox holds for one input.
+
+    Attributes:
+        msg: the newest valid message (``None`` before the first).
+        received_s: ``time.monotonic()`` at receipt (``-inf`` before the first).
+        received_ns: wall clock at receipt, ns (for cross-process latency figures).
+        age_s: seconds since receipt when read.
+        fresh: a message exists and ``age_s <= timeout_s``.
+        new: it arrived after the previous :meth:`Inbox.get` with ``mark=True``.
+        count: valid messages received on this input so far.
+    """
+
+    msg: Optional[Message]
+    received_s: float
+    received_ns: int
+    age_s: float
+    fresh: bool
+    new: bool
+    count: int
+
+
+class _Slot:
+    __slots__ = ("msg", "t", "t_ns", "count", "seen")
+
+    def __init__(self) -> None:
+        self.msg = None
+        self.t = float("-inf")
+        self.t_ns = 0
+        self.count = 0
+        self.seen = 0
+
+
+class Inbox:
+    """Latest-value inputs of one service, filled on zenoh's threads, read without blocking.
+
+    Args:
+        owner: service name (for logs).
+        drops: shared :class:`DropLog` (the service's status counters).
+    """
+
+    def __init__(self, owner: str, drops: Optional[DropLog] = None) -> None:
+        self.owner = owner
+        self.drops = drops or DropLog(owner)
+        self._lock = threading.Lock()
+        self._slots: dict[str, dict[str, _Slot]] = {}
+        self._timeout: dict[str, float] = {}
+        self._kind: dict[str, type[Message]] = {}
+        self._hooks: dict[str, Callable[[Message, int], None]] = {}
+
+    def declare(self, name: str, kind: Union[str, type[Message]], timeout_s: float,
+                on_message: Optional[Callable[[Message, int], None]] = None) -> None:
+        """Register an input (before subscribing it with :meth:`Bus.subscribe`)."""
+        self._kind[name] = kind_of(kind)
+        self._timeout[name] = float(timeout_s)
+        self._slots[name] = {}
+        if on_message is not None:
+            self._hooks[name] = on_message
+
+    def feed(self, name: str, payload: bytes, subkey: str = "") -> Optional[Message]:
+        """Decode and store one payload (the zenoh callback; also used by tests).
+
+        Returns:
+            The message, or ``None`` if it was dropped. Never raises for bad bytes.
+        """
+        kind = self._kind[name]
+        try:
+            msg = decode(kind, payload)
+        except MessageError as e:
+            self.drops.drop(kind.KIND, e)
+            return None
+        now, now_ns = time.monotonic(), time.time_ns()
+        with self._lock:
+            slot = self._slots[name].get(subkey)
+            if slot is None:
+                slot = self._slots[name][subkey] = _Slot()
+            slot.msg, slot.t, slot.t_ns = msg, now, now_ns
+            slot.count += 1
+        hook = self._hooks.get(name)
+        if hook is not None:
+            try:
+                hook(msg, now_ns)
+            except Exception:  # a hook must not kill zenoh's thread
+                log.exception("%s: on_message hook for %s failed", self.owner, name)
+        return msg
+
+    def get(self, name: str, subkey: str = "", *, mark: bool = True) -> Latest:
+        """The latest message of an input, its age and whether it is new (never blocks)."""
+        now = time.monotonic()
+        with self._lock:
+            slot = self._slots[name].get(subkey)
+            if slot is None:
+                return Latest(None, float("-inf"), 0, float("inf"), False, False, 0)
+            new = slot.count > slot.seen
+            if mark:
+                slot.seen = slot.count
+            age = now - slot.t
+            return Latest(slot.msg, slot.t, slot.t_ns, age, age <= self._timeout[name], new,
+                          slot.count)
+
+    def all(self, name: str, *, mark: bool = True) -> dict[str, Latest]:
+        """Every sub-key of a wildcard input (e.g. each service's status)."""
+        with self._lock:
+            keys = list(self._slots[name])
+        return {k: self.get(name, k, mark=mark) for k in keys}
+
+    def counters(self) -> dict[str, int]:
+        with self._lock:
+            out = {f"received.{n}": sum(s.count for s in slots.values())
+                   for n, slots in self._slots.items()}
+        out.update(self.drops.counters())
+        return out
+
+
+class Bus:
+    """One process's zenoh session.
+
+    The constructor only records the arguments; :meth:`open` connects. ``close()`` is
+    idempotent; both work as a context manager.
+
+    Args:
+        profile: a loaded :class:`BusProfile`.
+        process: this process's name in the profile's listen table (``None``: connect only).
+        robot: robot namespace of every key.
+    """
+
+    def __init__(self, profile: BusProfile, process: Optional[str], robot: str = "archer") -> None:
+        key_for(robot, "x")  # validates the name
+        self.profile = profile
+        self.process = process
+        self.robot = robot
+        self._session = None
+        self._subs: list = []
+        self._pubs: list[TypedPublisher] = []
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def open(self) -> "Bus":
+        import zenoh
+
+        if self._session is not None:
+            return self
+        try:
+            self._session = zenoh.open(self.profile.config_for(self.process, self.robot))
+        except Exception as e:
+            raise BusError(f"cannot open zenoh session for {self.process or 'tool'} with "
+                           f"profile {self.profile.name!r}: {e}") from None
+        return self
+
+    def close(self) -> None:
+        s, self._session = self._session, None
+        if s is None:
+            return
+        for sub in self._subs:
+            try:
+                sub.undeclare()
+            except Exception:
+                pass
+        for p in self._pubs:
+            p.close()
+        self._subs.clear()
+        self._pubs.clear()
+        try:
+            s.close()
+        except Exception:  # closing twice or during interpreter shutdown
+            pass
+
+    def __enter__(self) -> "Bus":
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def session(self):
+        if self._session is None:
+            raise BusError("Bus is not open. Call .open() first.")
+        return self._session
+
+    # -- endpoints ---------------------------------------------------------------------------
+    def key(self, kind: str, sub: Optional[str] = None) -> str:
+        return key_for(self.robot, kind, sub)
+
+    def publisher(self, kind: Union[str, type[Message]], sub: Optional[str] = None, *,
+                  realtime: bool = False) -> TypedPublisher:
+        """A publisher for ``kind`` (``sub``: e.g. the service name of a status key)."""
+        import zenoh
+
+        cls = kind_of(kind)
+        key = self.key(cls.KIND, sub)
+        pub = self.session.declare_publisher(
+            key, congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.REAL_TIME if realtime else zenoh.Priority.DATA,
+            express=realtime)
+        tp = TypedPublisher(pub, key, cls)
+        self._pubs.append(tp)
+        return tp
+
+    def subscribe(self, inbox: Inbox, name: str, kind: Union[str, type[Message]],
+                  sub: Optional[str] = None, *, timeout_s: float = 1.0,
+                  on_message: Optional[Callable[[Message, int], None]] = None) -> None:
+        """Deliver ``kind`` (optionally ``kind/sub``, ``sub="*"``) into ``inbox[name]``."""
+        cls = kind_of(kind)
+        inbox.declare(name, cls, timeout_s, on_message)
+        key = self.key(cls.KIND, sub)
+        prefix = self.key(cls.KIND) + "/"
+
+        def callback(sample) -> None:
+            k = str(sample.key_expr)
+            subkey = k[len(prefix):] if sub == "*" and k.startswith(prefix) else ""
+            try:
+                payload = sample.payload.to_bytes()
+            except Exception as e:  # pragma: no cover - zenoh always gives bytes
+                inbox.drops.drop(cls.KIND, e)
+                return
+            inbox.feed(name, payload, subkey)
+
+        self._subs.append(self.session.declare_subscriber(key, callback))

@@ -1,0 +1,215 @@
+"""``polyhop service control``: the 1 kHz hopper controller over the robot link.
+
+Each tick waits for the robot's next state (the robot sends at 1 kHz, so the link paces the
+loop; at most 1.5 periods), takes the newest state from the
+:class:`polyhop.control.udp.UdpLink` (``None`` after ``link.watchdog_s``: the controller sends
+its safe command and the published state says ``link_ok = False``), runs
+:class:`polyhop.control.controller.HopperController` on the **robot clock** (the state's
+``stamp_s``) and sends the command. A tracking-error figure (torso xy against the reference) is
+kept in the metrics, and with a run directory every fresh tick is recorded
+(:class:`polyhop.control.session.RunLog`: state, reference, command) to ``control.npz``. A new ``reference`` from the inbox replaces the controller's
+(references are on the same robot clock). The newest state goes out on ``state`` at
+``state_hz``.
+
+Latency figure: when a reference derived from a *new* obstacle message first arrives, the time
+from that obstacle message's stamp to its arrival here is one sample of the
+obstacle-change → new-reference-at-control latency (wall clocks; one machine or synced clocks).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import select
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from polyhop.control.link import UdpLinkConfig
+from polyhop.deploy.messages import Reference, State
+from polyhop.deploy.service import Service, ServiceContext, percentiles
+
+__all__ = ["ControlServiceConfig", "ControlService"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ControlServiceConfig:
+    rate_hz: float = 1000.0  # control loop rate
+    state_hz: float = 200.0  # rate of the published reduced + full state
+    # UDP robot link (docs/robot-link.md): commands to robot_host:robot_port, states arrive
+    # on bind_host:bind_port; no valid state for watchdog_s: the link is down
+    link: UdpLinkConfig = field(default_factory=lambda: UdpLinkConfig(watchdog_s=0.05))
+    reference_timeout_s: float = 1.0  # a reference older than this is still tracked (to its end)
+    record: bool = True  # with a run dir: every fresh tick to control.npz (polyhop.control RunLog)
+
+    def __post_init__(self) -> None:
+        if not self.rate_hz > 0 or not self.state_hz > 0:
+            raise ValueError(f"rate_hz and state_hz must be > 0, got {self.rate_hz!r}, "
+                             f"{self.state_hz!r}")
+
+
+class ControlService(Service):
+    NAME = "control"
+    CONFIG = ControlServiceConfig
+    SELF_PACED = True  # each tick waits (≤ 1.5 periods) for the robot's next state
+
+    def __init__(self, config: ControlServiceConfig, ctx: ServiceContext) -> None:
+        super().__init__(config, ctx)
+        self.inbox = ctx.inbox()
+        self.link = None
+        self.controller = None
+        self._state = None  # newest RobotState
+        self._log = None  # RunLog of the fresh ticks (with a run directory)
+        self._last_seq = None
+        self._next_pub = 0.0
+        self._reset = False
+        self._last_obs_seq = -1
+        self._latency_ms: list[float] = []
+        self._ref_age_ms: list[float] = []
+        # obstacle change -> graph path published / -> reference published / -> here, ms
+        self._stages: dict[str, list[float]] = {"planner": [], "mpc": [], "to_control": []}
+        self._err: list[float] = []  # |torso xy - reference xy|, every 10th tick, metres
+        self._err_all: list[float] = []
+        self._err_max = 0.0
+        self._nerr = 0
+
+    def configure(self) -> None:
+        from polyhop.control.controller import HopperController
+        from polyhop.control.link import make_link
+        from polyhop.robot import load_robot
+
+        robot = load_robot(self.ctx.robot_config)
+        self.controller = HopperController(robot)
+        self.link = make_link(self.config.link, robot).open()
+        if self.config.record and self.ctx.run_dir is not None:
+            from polyhop.control.session import RunLog
+
+            self._log = RunLog(capacity=60_000)
+        bus = self.ctx.bus
+        bus.subscribe(self.inbox, "reference", Reference,
+                      timeout_s=self.config.reference_timeout_s)
+        self.pub = bus.publisher(State, realtime=True)
+
+    def step(self, now_s: float) -> None:
+        _wait_readable(self.link, 1.5 / self.config.rate_hz)
+        now_s = time.monotonic()
+        state = self.link.read_state()  # None: link down (no valid state within its watchdog)
+        fresh = state is not None and state.seq != self._last_seq
+        if state is not None:
+            self._state, self._last_seq = state, state.seq
+            self.health = "ok"
+            if not self._reset:  # first state: hop in place where the robot is
+                self.controller.reset(state.stamp_s, hold_xy=np.asarray(state.pos_m[:2]))
+                self._reset = True
+        else:
+            self.counters["ticks_without_state"] += 1
+            self.health = "degraded" if self._state is not None else "starting"
+        if self._state is None:
+            return  # nothing heard from the robot yet: nothing to command
+        t = self._state.stamp_s  # the robot clock (references use it too)
+        ref = self.inbox.get("reference")
+        if ref.new and ref.msg is not None:
+            self._take_reference(ref.msg, ref.received_ns, t)
+        out = self.controller.step(state, t)
+        sent = self.link.send_command(out.command)
+        if fresh and out.status == "ok":
+            self._track_error(state, out)
+        if fresh and self._log is not None:
+            self._log.append(t, state, out, sent)
+        if now_s >= self._next_pub:
+            self._next_pub = now_s + 1.0 / self.config.state_hz
+            self._publish_state(self._state, state is not None)
+            st = self.link.stats
+            self.counters["link_down_events"] = st.link_down_events
+            self.counters["states_rejected"] = sum(st.states_rejected.values())
+
+    def _track_error(self, state, out) -> None:
+        e = math.hypot(state.pos_m[0] - out.ref.pos_m[0], state.pos_m[1] - out.ref.pos_m[1])
+        self._err_max = max(self._err_max, e)
+        self._nerr += 1
+        if self._nerr % 10 == 0:
+            self._err.append(e)
+        if len(self._err) >= 100:
+            self._err_all.extend(self._err)
+            p = percentiles(self._err)
+            self.metrics.update({"tracking_error_m_p50": p["p50"],
+                                 "tracking_error_m_p99": p["p99"],
+                                 "tracking_error_m_max": self._err_max})
+            self._err = []
+
+    def _take_reference(self, msg: Reference, received_ns: int, t: float) -> None:
+        from polyhop.control.reference import ReferenceStatus, TrajectoryReference
+        from polyhop.planning.trajectory import BezierTrajectory
+
+        try:
+            ref = TrajectoryReference(BezierTrajectory(msg.control_points_m, msg.durations_s),
+                                      msg.t0_s)
+        except ValueError as e:
+            self.counters["reference_rejected.shape"] += 1
+            log.debug("control: reference rejected: %s", e)
+            return
+        status = self.controller.set_reference(ref, t)
+        if status is not ReferenceStatus.OK:
+            self.counters[f"reference_rejected.{status.value}"] += 1
+            return
+        self.counters["references"] += 1
+        self._ref_age_ms.append((received_ns - msg.header.stamp_ns) / 1e6)
+        if msg.obstacles_seq >= 0 and msg.obstacles_seq != self._last_obs_seq:
+            if self._last_obs_seq >= 0:  # the first one measures start-up, not a change
+                self._latency_ms.append((received_ns - msg.obstacles_stamp_ns) / 1e6)
+                if msg.graph_stamp_ns > 0:  # where the time went
+                    self._stages["planner"].append(
+                        (msg.graph_stamp_ns - msg.obstacles_stamp_ns) / 1e6)
+                    self._stages["mpc"].append((msg.header.stamp_ns - msg.graph_stamp_ns) / 1e6)
+                    self._stages["to_control"].append(
+                        (received_ns - msg.header.stamp_ns) / 1e6)
+                if len(self._latency_ms) % 10 == 0:
+                    p = percentiles(self._latency_ms[-500:])
+                    self.metrics.update({"latency_ms_p50": p["p50"], "latency_ms_p99": p["p99"],
+                                         "latency_n": len(self._latency_ms)})
+            self._last_obs_seq = msg.obstacles_seq
+
+    def _publish_state(self, s, link_ok: bool) -> None:
+        self.pub.put(State(
+            header=self.pub.header(), t_s=s.stamp_s,
+            reduced=[s.pos_m[0], s.pos_m[1], s.vel_mps[0], s.vel_mps[1]],
+            pos_m=s.pos_m, quat_wxyz=s.quat_wxyz / np.linalg.norm(s.quat_wxyz),
+            vel_mps=s.vel_mps, omega_radps=s.omega_radps,
+            joint_pos=[s.foot_compression_m],
+            joint_vel=np.concatenate([[s.foot_velocity_mps], s.wheel_speed_radps]),
+            in_contact=s.contact, link_ok=link_ok))
+
+    def shutdown(self) -> None:
+        if self.link is not None:
+            self.link.close()
+        if self._log is not None and not self._shut:
+            self._log.save(self.ctx.run_dir / "control.npz")
+        super().shutdown()
+
+    def report(self) -> dict:
+        return {"latency_ms": percentiles(self._latency_ms), "latency_samples_ms":
+                [round(x, 3) for x in self._latency_ms],
+                "latency_stages_ms": {k: percentiles(v) for k, v in self._stages.items()},
+                "reference_transport_ms": percentiles(self._ref_age_ms),
+                "tracking_error_m": {**percentiles(self._err_all + self._err),
+                                     "max": self._err_max}}
+
+
+def _wait_readable(link, timeout_s: float) -> None:
+    """Block until the link has a datagram waiting or ``timeout_s`` passed.
+
+    ``RobotLink`` has no wait call yet; this selects on the UDP link's socket (a private
+    attribute of :class:`polyhop.control.udp.UdpLink`) and falls back to sleeping.
+    """
+    wait = getattr(link, "wait", None)
+    if callable(wait):
+        wait(timeout_s)
+        return
+    sock = getattr(link, "_sock", None)
+    if sock is not None:
+        select.select([sock], [], [], timeout_s)
+    else:
+        time.sleep(timeout_s)

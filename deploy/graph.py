@@ -1,0 +1,344 @@
+"""The process graph (``deploy/graph.yaml``): load it strictly, check it, draw it.
+
+:func:`load_graph` turns the file into :class:`Graph` (an unknown key is an error naming the
+closest valid one); :func:`check_graph` lists every problem (an input without an active
+producer in some mode, a type mismatch, an output name that is not a message kind, a timeout
+that disagrees with the service's config); :func:`mermaid` renders one mode as a Mermaid
+flowchart. The launcher (:mod:`polyhop.deploy.launcher`) reads nothing else.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+import yaml
+
+from polyhop.deploy.messages import MESSAGE_TYPES
+from polyhop.deploy.registry import REPO_ROOT
+
+__all__ = ["GraphError", "InputSpec", "OutputSpec", "RestartSpec", "ServiceSpec", "Graph",
+           "RobotLinkSpec",
+           "load_graph", "check_graph", "graph_warnings", "mermaid", "GRAPH_PATH", "MODES",
+           "EXTERNAL"]
+
+GRAPH_PATH = Path(__file__).resolve().parent / "graph.yaml"
+MODES = ("sim", "hardware")
+EXTERNAL = {"user": {"goal": "Goal"}}
+"""Producers outside the stack and what they publish (``polyhop goal``)."""
+
+_TYPE_NAMES = {cls.__name__: kind for kind, cls in MESSAGE_TYPES.items()}
+
+
+class GraphError(ValueError):
+    """A graph file that cannot be loaded (the message names the file and the entry)."""
+
+
+@dataclass(frozen=True)
+class InputSpec:
+    name: str
+    sources: dict[str, str]  # mode -> "producer/output"
+    type: str  # message class name, e.g. "State"
+    delivery: str = "latest"
+    timeout_s: float = math.inf
+
+    def source(self, mode: str) -> Optional[str]:
+        return self.sources.get(mode)
+
+
+@dataclass(frozen=True)
+class OutputSpec:
+    name: str  # key suffix == message kind
+    type: str
+    rate_hz: float
+
+
+@dataclass(frozen=True)
+class RestartSpec:
+    policy: str = "on-failure"  # on-failure | never
+    max_restarts: int = 3
+    backoff_s: float = 1.0  # first delay; doubles after each restart
+
+
+@dataclass(frozen=True)
+class ServiceSpec:
+    name: str
+    command: tuple[str, ...]
+    configs: dict[str, str]  # mode -> config path (repo-relative)
+    modes: tuple[str, ...]
+    scenario: bool
+    inputs: dict[str, InputSpec]
+    outputs: dict[str, OutputSpec]
+    restart: RestartSpec
+
+    def config(self, mode: str) -> Optional[str]:
+        return self.configs.get(mode)
+
+
+@dataclass(frozen=True)
+class RobotLinkSpec:
+    controller: str  # the service at the controller end
+    robots: dict[str, str]  # mode -> the service at the robot end, or "robot" (hardware)
+    rate_hz: float
+
+
+@dataclass(frozen=True)
+class Graph:
+    path: Path
+    robot: str
+    zenoh: str
+    services: dict[str, ServiceSpec] = field(default_factory=dict)
+    link: Optional[RobotLinkSpec] = None
+
+    def active(self, mode: str) -> list[ServiceSpec]:
+        """Services of ``mode`` in file order (the launcher's start order)."""
+        return [s for s in self.services.values() if mode in s.modes]
+
+
+# ------------------------------------------------------------------------------ loading
+def _keys(where: str, data: Any, allowed: tuple[str, ...], required: tuple[str, ...] = ()
+          ) -> dict:
+    if not isinstance(data, dict):
+        raise GraphError(f"{where}: must be a mapping, got {type(data).__name__}")
+    for k in data:
+        if k not in allowed:
+            near = difflib.get_close_matches(str(k), allowed, n=1)
+            hint = f" (did you mean {near[0]!r}?)" if near else ""
+            raise GraphError(f"{where}: unknown key {k!r}{hint}; valid: {', '.join(allowed)}")
+    for k in required:
+        if k not in data:
+            raise GraphError(f"{where}: missing key {k!r}")
+    return data
+
+
+def _per_mode(where: str, value: Any, modes: tuple[str, ...]) -> dict[str, str]:
+    if isinstance(value, str):
+        return {m: value for m in modes}
+    d = _keys(where, value, MODES)
+    if not all(isinstance(v, str) for v in d.values()):
+        raise GraphError(f"{where}: values must be strings")
+    return dict(d)
+
+
+def _number(where: str, v: Any, *, positive: bool = False) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise GraphError(f"{where}: must be a number, got {v!r}")
+    if v < 0 or (positive and v == 0):
+        raise GraphError(f"{where}: must be {'> 0' if positive else '>= 0'}, got {v!r}")
+    return float(v)
+
+
+def load_graph(path: Path | str = GRAPH_PATH) -> Graph:
+    """Read a graph file strictly.
+
+    Raises:
+        GraphError: unreadable file, unknown or missing key, bad value (names file and entry).
+    """
+    path = Path(path)
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as e:
+        raise GraphError(f"{path}: cannot read: {e}") from None
+    top = _keys(str(path), doc, ("version", "robot", "zenoh", "robot_link", "services"),
+                ("services",))
+    if top.get("version", 1) != 1:
+        raise GraphError(f"{path}: version {top['version']!r} not supported (1)")
+    services: dict[str, ServiceSpec] = {}
+    for name, s in (top["services"] or {}).items():
+        w = f"{path}: services.{name}"
+        s = _keys(w, s, ("command", "config", "modes", "scenario", "inputs", "outputs",
+                         "restart"), ("command", "modes"))
+        modes = tuple(s["modes"])
+        for m in modes:
+            if m not in MODES:
+                raise GraphError(f"{w}.modes: unknown mode {m!r}; valid: {', '.join(MODES)}")
+        cmd = s["command"]
+        if not (isinstance(cmd, list) and cmd and all(isinstance(c, str) for c in cmd)):
+            raise GraphError(f"{w}.command: must be a non-empty list of strings")
+        inputs = {}
+        for iname, spec in (s.get("inputs") or {}).items():
+            wi = f"{w}.inputs.{iname}"
+            spec = _keys(wi, spec, ("from", "type", "delivery", "timeout_s"), ("from", "type"))
+            if spec.get("delivery", "latest") != "latest":
+                raise GraphError(f"{wi}.delivery: only 'latest' is supported, got "
+                                 f"{spec['delivery']!r}")
+            inputs[iname] = InputSpec(iname, _per_mode(f"{wi}.from", spec["from"], modes),
+                                      str(spec["type"]), "latest",
+                                      _number(f"{wi}.timeout_s", spec.get("timeout_s", math.inf),
+                                              positive=True))
+        outputs = {}
+        for oname, spec in (s.get("outputs") or {}).items():
+            wo = f"{w}.outputs.{oname}"
+            spec = _keys(wo, spec, ("type", "rate_hz"), ("type",))
+            outputs[oname] = OutputSpec(oname, str(spec["type"]),
+                                        _number(f"{wo}.rate_hz", spec.get("rate_hz", 0)))
+        r = _keys(f"{w}.restart", s.get("restart") or {}, ("policy", "max_restarts",
+                                                           "backoff_s"))
+        restart = RestartSpec(str(r.get("policy", "on-failure")), int(r.get("max_restarts", 3)),
+                              _number(f"{w}.restart.backoff_s", r.get("backoff_s", 1.0)))
+        if restart.policy not in ("on-failure", "never"):
+            raise GraphError(f"{w}.restart.policy: must be on-failure or never, got "
+                             f"{restart.policy!r}")
+        services[name] = ServiceSpec(name, tuple(cmd), _per_mode(f"{w}.config",
+                                                                 s.get("config", ""), modes),
+                                     modes, bool(s.get("scenario", False)), inputs, outputs,
+                                     restart)
+    link = None
+    if top.get("robot_link") is not None:
+        w = f"{path}: robot_link"
+        lk = _keys(w, top["robot_link"], ("controller", "robot", "rate_hz"),
+                   ("controller", "robot"))
+        link = RobotLinkSpec(str(lk["controller"]), _per_mode(f"{w}.robot", lk["robot"], MODES),
+                             _number(f"{w}.rate_hz", lk.get("rate_hz", 1000), positive=True))
+    return Graph(path, str(top.get("robot", "archer")), str(top.get("zenoh", "local")), services,
+                 link)
+
+
+# ------------------------------------------------------------------------------ checking
+def check_graph(graph: Graph, *, check_configs: bool = True) -> list[str]:
+    """Every problem of the graph, one line each (empty: the graph is valid)."""
+    problems: list[str] = []
+    for s in graph.services.values():
+        for o in s.outputs.values():
+            kind = _TYPE_NAMES.get(o.type)
+            if kind is None:
+                problems.append(f"{s.name}/{o.name}: unknown message type {o.type!r}; known: "
+                                f"{', '.join(sorted(_TYPE_NAMES))}")
+            elif kind != o.name:
+                problems.append(f"{s.name}/{o.name}: type {o.type} travels on key "
+                                f"'{kind}', so the output must be named '{kind}'")
+        for m in s.modes:
+            if s.command[:2] == ("polyhop", "service") and not s.config(m):
+                problems.append(f"{s.name}: no config for mode {m}")
+    for mode in MODES:
+        active = {s.name: s for s in graph.active(mode)}
+        producers: dict[str, list[str]] = {}
+        for s in active.values():
+            for o in s.outputs:
+                producers.setdefault(o, []).append(s.name)
+        for topic, who in producers.items():
+            if len(who) > 1:
+                problems.append(f"[{mode}] key '{topic}' has several producers: {', '.join(who)}")
+        for s in active.values():
+            for i in s.inputs.values():
+                src = i.source(mode)
+                where = f"[{mode}] {s.name}.inputs.{i.name}"
+                if src is None or "/" not in src:
+                    problems.append(f"{where}: 'from' must be producer/output, got {src!r}")
+                    continue
+                prod, out = src.split("/", 1)
+                if prod in EXTERNAL:
+                    have = EXTERNAL[prod].get(out)
+                    if have is None:
+                        problems.append(f"{where}: {prod} publishes no '{out}'")
+                    elif have != i.type:
+                        problems.append(f"{where}: type {i.type} but {src} is {have}")
+                    continue
+                if prod not in graph.services:
+                    problems.append(f"{where}: no service '{prod}' (from {src})")
+                    continue
+                if prod not in active:
+                    problems.append(f"{where}: producer '{prod}' does not run in mode {mode}")
+                    continue
+                o = active[prod].outputs.get(out)
+                if o is None:
+                    problems.append(f"{where}: {prod} has no output '{out}'")
+                elif o.type != i.type:
+                    problems.append(f"{where}: type mismatch, input is {i.type} but {src} is "
+                                    f"{o.type}")
+    lk = graph.link
+    if lk is not None:
+        for mode in MODES:
+            active = {s.name for s in graph.active(mode)}
+            if active and lk.controller not in active:
+                problems.append(f"[{mode}] robot_link.controller '{lk.controller}' does not run")
+            end = lk.robots.get(mode)
+            if end and end != "robot" and end not in active:
+                problems.append(f"[{mode}] robot_link.robot '{end}' does not run in mode {mode}")
+    if check_configs:
+        problems += _check_configs(graph)
+    return problems
+
+
+def _check_configs(graph: Graph) -> list[str]:
+    """Config files exist, load strictly, and their ``<input>_timeout_s`` (or ``timeout_s``)
+    fields agree with the graph's input timeouts."""
+    from polyhop.config import ConfigError, load_config
+    from polyhop.deploy.registry import SERVICES, service_class
+
+    problems = []
+    for s in graph.services.values():
+        if s.name not in SERVICES:
+            continue  # a warning (graph_warnings), not an error: the graph may run ahead
+        cls = service_class(s.name).CONFIG
+        for mode, cfg_path in sorted(set((m, c) for m, c in s.configs.items() if c)):
+            p = REPO_ROOT / cfg_path
+            if not p.is_file():
+                problems.append(f"{s.name} [{mode}]: config {cfg_path} does not exist")
+                continue
+            try:
+                cfg = load_config(cls, p)
+            except ConfigError as e:
+                problems.append(f"{s.name} [{mode}]: {e}")
+                continue
+            for i in s.inputs.values():
+                for fname in (f"{i.name}_timeout_s", "timeout_s"):
+                    if hasattr(cfg, fname):
+                        v = float(getattr(cfg, fname))
+                        if v != i.timeout_s:
+                            problems.append(f"{s.name}.inputs.{i.name}: timeout_s {i.timeout_s:g}"
+                                            f" in the graph but {fname}: {v:g} in {cfg_path}")
+                        break
+    return problems
+
+
+def graph_warnings(graph: Graph) -> list[str]:
+    """Services the graph names that this build cannot start yet."""
+    from polyhop.deploy.registry import SERVICES
+
+    return [f"{s.name}: not implemented yet (no '{s.name}' in polyhop.deploy.registry); "
+            f"`polyhop up --mode {'/'.join(s.modes)}` cannot start it"
+            for s in graph.services.values() if s.name not in SERVICES]
+
+
+# ------------------------------------------------------------------------------ drawing
+def mermaid(graph: Graph, mode: str = "sim") -> str:
+    """A Mermaid flowchart of ``mode``: services as boxes, keys as labelled edges."""
+    lines = ["flowchart LR"]
+    active = graph.active(mode)
+    ext = sorted({i.source(mode).split("/")[0] for s in active for i in s.inputs.values()
+                  if i.source(mode) and i.source(mode).split("/")[0] in EXTERNAL})
+    for e in ext:
+        lines.append(f"  {e}([{e}])")
+    for s in active:
+        rates = ", ".join(f"{o.name} {o.rate_hz:g} Hz" for o in s.outputs.values()
+                          if o.rate_hz > 0)
+        label = s.name + (f"<br/><small>{rates}</small>" if rates else "")
+        lines.append(f'  {s.name}["{label}"]')
+    seen = set()
+    sinks = {s.name for s in active if not s.outputs and len(s.inputs) >= 3}
+    for name in sorted(sinks):  # viz: one edge instead of one per key
+        lines.append(f"  {name}_keys((every key)) -.-> {name}")
+    for s in active:
+        if s.name in sinks:
+            continue
+        for i in s.inputs.values():
+            src = i.source(mode)
+            if not src:
+                continue
+            prod, out = src.split("/", 1)
+            edge = (prod, s.name, out)
+            if edge in seen:
+                continue
+            seen.add(edge)
+            lines.append(f"  {prod} -- {out} --> {s.name}")
+    lk = graph.link
+    if lk is not None and lk.robots.get(mode):
+        end = lk.robots[mode]
+        if end not in {s.name for s in active}:
+            lines.append(f"  {end}[/{end}/]")
+        lines.append(f"  {lk.controller} <-. robot link UDP {lk.rate_hz:g} Hz .-> {end}")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,106 @@
+# polyhop process graph: every service of the running stack, what it consumes and produces.
+#
+# `polyhop up` reads only this file to start the stack; `polyhop graph --check` validates it
+# (every input has a producer active in the same mode, types match, timeouts agree with the
+# service configs); `polyhop graph --mermaid` prints the diagram shown in docs/deploy.md.
+#
+# Per service:
+#   command   argv run by the launcher (it appends --config, --scenario, --run-dir, --zenoh,
+#             --ns, --mode and any --set overrides)
+#   config    service config file, or one per mode ({sim: ..., hardware: ...})
+#   modes     the modes the service runs in
+#   scenario  whether it needs --scenario
+#   inputs    name -> {from: producer/output (or one per mode), type, delivery, timeout_s}
+#             delivery "latest": the newest value is kept with its receive time; older than
+#             timeout_s it is stale (.inf: never)
+#   outputs   name -> {type, rate_hz}; the name is the key suffix polyhop/<robot>/<name>
+#   restart   {policy: on-failure | never, max_restarts, backoff_s (doubles each time)}
+#
+# Every service also publishes its heartbeat on status/<name> (type Status, 2 Hz).
+# The producer "user" is outside the stack (polyhop goal X Y).
+version: 1
+robot: archer
+zenoh: local
+# The 1 kHz UDP robot link (docs/robot-link.md), not a zenoh key: control <-> the robot end.
+robot_link: {controller: control, robot: {sim: sim, hardware: robot}, rate_hz: 1000}
+
+services:
+  sim:
+    command: [polyhop, service, sim]
+    config: configs/services/sim.yaml
+    modes: [sim]
+    scenario: true
+    inputs:
+      goal: {from: user/goal, type: Goal, delivery: latest, timeout_s: .inf}
+      graph_path: {from: planner/graph_path, type: GraphPath, delivery: latest,
+                   timeout_s: .inf}    # only to script "move an obstacle onto the path"
+    outputs:
+      obstacles: {type: Obstacles, rate_hz: 10}
+      camera: {type: Camera, rate_hz: 0}    # reserved for perception in sim mode (off)
+    restart: {policy: on-failure, max_restarts: 3, backoff_s: 1.0}
+
+  perception:
+    command: [polyhop, service, perception]
+    config: configs/services/perception.yaml
+    modes: [hardware]
+    scenario: false
+    inputs: {}
+    outputs:
+      obstacles: {type: Obstacles, rate_hz: 4}
+    restart: {policy: on-failure, max_restarts: 3, backoff_s: 1.0}
+
+  control:
+    command: [polyhop, service, control]
+    config: {sim: configs/services/control.yaml, hardware: configs/services/control-hardware.yaml}
+    modes: [sim, hardware]
+    scenario: false
+    inputs:
+      reference: {from: mpc/reference, type: Reference, delivery: latest, timeout_s: 1.0}
+    outputs:
+      state: {type: State, rate_hz: 200}
+    restart: {policy: on-failure, max_restarts: 3, backoff_s: 0.5}
+
+  planner:
+    command: [polyhop, service, planner]
+    config: configs/services/planner.yaml
+    modes: [sim, hardware]
+    scenario: true
+    inputs:
+      obstacles: {from: {sim: sim/obstacles, hardware: perception/obstacles}, type: Obstacles,
+                  delivery: latest, timeout_s: 2.0}
+      state: {from: control/state, type: State, delivery: latest, timeout_s: 0.5}
+      goal: {from: user/goal, type: Goal, delivery: latest, timeout_s: .inf}
+      reference: {from: mpc/reference, type: Reference, delivery: latest,
+                  timeout_s: 0.5}    # what control tracks: new plans start on it (stitching)
+    outputs:
+      graph_path: {type: GraphPath, rate_hz: 10}
+    restart: {policy: on-failure, max_restarts: 3, backoff_s: 1.0}
+
+  mpc:
+    command: [polyhop, service, mpc]
+    config: configs/services/mpc.yaml
+    modes: [sim, hardware]
+    scenario: true
+    inputs:
+      graph_path: {from: planner/graph_path, type: GraphPath, delivery: latest, timeout_s: .inf}
+      state: {from: control/state, type: State, delivery: latest, timeout_s: 0.5}
+      obstacles: {from: {sim: sim/obstacles, hardware: perception/obstacles}, type: Obstacles,
+                  delivery: latest, timeout_s: 2.0}
+    outputs:
+      reference: {type: Reference, rate_hz: 100}
+    restart: {policy: on-failure, max_restarts: 3, backoff_s: 1.0}
+
+  viz:
+    command: [polyhop, service, viz]
+    config: configs/services/viz.yaml
+    modes: [sim, hardware]
+    scenario: false
+    inputs:
+      state: {from: control/state, type: State, delivery: latest, timeout_s: 2.0}
+      obstacles: {from: {sim: sim/obstacles, hardware: perception/obstacles}, type: Obstacles,
+                  delivery: latest, timeout_s: 2.0}
+      goal: {from: user/goal, type: Goal, delivery: latest, timeout_s: 2.0}
+      graph_path: {from: planner/graph_path, type: GraphPath, delivery: latest, timeout_s: 2.0}
+      reference: {from: mpc/reference, type: Reference, delivery: latest, timeout_s: 2.0}
+    outputs: {}
+    restart: {policy: on-failure, max_restarts: 2, backoff_s: 1.0}

@@ -1,0 +1,369 @@
+"""``polyhop up``: start every service of a mode as its own process, supervise, summarise.
+
+The launcher reads only ``deploy/graph.yaml``. For each service active in the mode it runs the
+service's command (``polyhop …`` becomes ``<this python> -m polyhop.cli …``) with the config of
+that mode and the run's ``--scenario``, ``--run-dir``, ``--zenoh``, ``--ns``, ``--mode`` and
+``--set`` overrides, in a session of its own (so Ctrl-C reaches only the launcher, which then
+stops the children in order). It
+
+* prefixes each child's output lines with ``[name]`` and writes them to ``logs/<name>.log``;
+* restarts a child that exits with a failure after its graph ``backoff_s`` (doubling), up to
+  ``max_restarts``; one more failure gives up: a clear message, the whole stack is stopped and
+  ``polyhop up`` exits 1;
+* stops everything on Ctrl-C / SIGTERM, at ``--duration``, or (``--stop-at-goal``) when the
+  sim's heartbeat says the goal was reached: SIGINT, then SIGTERM, then SIGKILL;
+* writes ``summary.json`` (:mod:`polyhop.deploy.summary`) and prints it.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Optional
+
+from polyhop.deploy.graph import Graph, ServiceSpec, check_graph
+from polyhop.deploy.registry import REPO_ROOT, SERVICES
+
+__all__ = ["LaunchOptions", "Launcher", "LaunchError", "free_ports"]
+
+log = logging.getLogger(__name__)
+
+
+class LaunchError(RuntimeError):
+    """The stack cannot be started (bad graph, unknown service, bad override)."""
+
+
+@dataclass
+class LaunchOptions:
+    """What ``polyhop up`` was asked for.
+
+    Attributes:
+        mode: ``sim`` or ``hardware``.
+        scenario: scenario file (needed by services with ``scenario: true``).
+        run_dir: run directory (created).
+        duration_s: stop after this long (``None``: until Ctrl-C).
+        stop_at_goal: stop once the sim reports the goal reached (held ``goal_hold_s``).
+        zenoh: profile name or path (default: the graph's).
+        overrides: ``SERVICE.key=value`` strings, routed to that service's ``--set``.
+        quiet: do not echo children's output (still in ``logs/``).
+        verbose: pass ``-v`` to the children (INFO logs).
+    """
+
+    mode: str = "sim"
+    scenario: Optional[Path] = None
+    run_dir: Path = Path("runs/latest")
+    duration_s: Optional[float] = None
+    stop_at_goal: bool = False
+    goal_hold_s: float = 1.0
+    zenoh: Optional[str] = None
+    overrides: list[str] = field(default_factory=list)
+    quiet: bool = False
+    verbose: bool = True
+    stop_timeout_s: float = 15.0
+    isolated: bool = False  # free loopback ports for zenoh and the robot link (see isolate())
+
+
+RUN_FILES = ("summary.json", "robot.npz", "obstacles.jsonl", "recording.rrd", "launch.json",
+             "zenoh.json5", "MUJOCO_LOG.TXT")
+
+
+def _clear_run_dir(run_dir: Path) -> None:
+    """Remove the artefacts of an earlier run in the same directory (nothing else)."""
+    for name in RUN_FILES:
+        (run_dir / name).unlink(missing_ok=True)
+    for sub in ("logs", "metrics"):
+        d = run_dir / sub
+        if d.is_dir():
+            for f in d.glob("*.log" if sub == "logs" else "*.json"):
+                f.unlink()
+
+
+def free_ports(n: int, kind: int = socket.SOCK_STREAM) -> list[int]:
+    """``n`` distinct loopback ports that were free a moment ago (TCP or UDP)."""
+    socks = []
+    try:
+        for _ in range(n):
+            sk = socket.socket(socket.AF_INET, kind)
+            sk.bind(("127.0.0.1", 0))
+            socks.append(sk)
+        return [sk.getsockname()[1] for sk in socks]
+    finally:
+        for sk in socks:
+            sk.close()
+
+
+class _Child:
+    """One supervised service process."""
+
+    def __init__(self, spec: ServiceSpec, argv: list[str], log_path: Path,
+                 echo: Optional[IO[str]], lock: threading.Lock) -> None:
+        self.spec = spec
+        self.argv = argv
+        self.log_path = log_path
+        self.echo = echo
+        self.lock = lock
+        self.proc: Optional[subprocess.Popen] = None
+        self.restarts = 0
+        self.next_start = 0.0
+        self.failed = False
+        self._reader: Optional[threading.Thread] = None
+        self._log: Optional[IO[str]] = None
+
+    @property
+    def name(self) -> str:
+        return self.spec.name
+
+    def start(self) -> None:
+        self._log = open(self.log_path, "a", buffering=1)
+        if self.restarts:
+            self._log.write(f"--- restart {self.restarts} ---\n")
+        self.proc = subprocess.Popen(self.argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                     stdin=subprocess.DEVNULL, text=True, bufsize=1,
+                                     start_new_session=True, cwd=self.log_path.parent.parent)
+        self._reader = threading.Thread(target=self._pump, args=(self.proc, self._log),
+                                        name=f"log-{self.name}", daemon=True)
+        self._reader.start()
+
+    def _pump(self, proc: subprocess.Popen, sink: IO[str]) -> None:
+        prefix = f"[{self.name}] "
+        for line in proc.stdout:
+            sink.write(line)
+            if self.echo is not None:
+                with self.lock:
+                    self.echo.write(prefix + line)
+                    self.echo.flush()
+        proc.stdout.close()
+
+    def poll(self) -> Optional[int]:
+        return None if self.proc is None else self.proc.poll()
+
+    def signal(self, sig: int) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            try:
+                os.kill(self.proc.pid, sig)
+            except ProcessLookupError:
+                pass
+
+    def finish(self) -> None:
+        if self._reader is not None:
+            self._reader.join(timeout=2.0)
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+
+
+class Launcher:
+    """Runs one stack (see module docstring)."""
+
+    def __init__(self, graph: Graph, options: LaunchOptions) -> None:
+        self.graph = graph
+        self.opt = options
+        self.children: list[_Child] = []
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self.stopped_by = ""
+        self.gave_up: Optional[str] = None
+
+    # -- argv ----------------------------------------------------------------------------
+    def _routed_overrides(self) -> dict[str, list[str]]:
+        active = {s.name for s in self.graph.active(self.opt.mode)}
+        out: dict[str, list[str]] = {n: [] for n in active}
+        for text in self.opt.overrides:
+            head, _, rest = text.partition(".")
+            if head not in self.graph.services or not rest or "=" not in rest:
+                raise LaunchError(f"--set {text!r}: must be SERVICE.key=value with SERVICE one of "
+                                  f"{', '.join(sorted(active))}")
+            if head in out:
+                out[head].append(rest)
+        return out
+
+    def argv(self, spec: ServiceSpec, overrides: list[str]) -> list[str]:
+        cmd = list(spec.command)
+        if cmd[0] == "polyhop":  # the same interpreter and checkout as the launcher
+            cmd = [sys.executable, "-m", "polyhop.cli"] + (["-v"] if self.opt.verbose else []) \
+                + cmd[1:]
+        cfg = spec.config(self.opt.mode)
+        if cfg:
+            cmd += ["--config", str(REPO_ROOT / cfg)]
+        if spec.scenario:
+            if self.opt.scenario is None:
+                raise LaunchError(f"service {spec.name} needs a scenario: pass --scenario")
+            cmd += ["--scenario", str(Path(self.opt.scenario).resolve())]
+        if cmd[:3] == [sys.executable, "-m", "polyhop.cli"]:
+            cmd.append("--exit-with-parent")
+        cmd += ["--run-dir", str(self.opt.run_dir.resolve()), "--mode", self.opt.mode,
+                "--zenoh", str(self.opt.zenoh or self.graph.zenoh), "--ns", self.graph.robot]
+        for o in overrides:
+            cmd += ["--set", o]
+        return cmd
+
+    def isolate(self) -> None:
+        """Give this run ports of its own: several stacks (tests, benches) can share a machine.
+
+        Writes ``<run_dir>/zenoh.json5`` (the profile with a free 127.0.0.1 port per service)
+        and points the robot link's two UDP ports, on both ends, at free ones via overrides:
+        the controller's ``link.robot_port`` / ``link.bind_port`` and the robot end's
+        ``link.robot_port`` / ``link.controller_port`` (the fields of control.yaml / sim.yaml).
+        """
+        from polyhop.deploy.bus import load_profile
+
+        active = [s.name for s in self.graph.active(self.opt.mode)]
+        tcp = free_ports(len(active), socket.SOCK_STREAM)
+        profile = load_profile(self.opt.zenoh or self.graph.zenoh).with_listen(
+            {name: [f"tcp/127.0.0.1:{port}"] for name, port in zip(active, tcp)})
+        path = profile.save(self.opt.run_dir / "zenoh.json5")
+        self.opt.zenoh = str(path.resolve())
+        lk = self.graph.link
+        end = lk.robots.get(self.opt.mode) if lk is not None else None
+        if lk is not None and end in active and lk.controller in active:
+            robot_port, controller_port = free_ports(2, socket.SOCK_DGRAM)
+            self.opt.overrides = [
+                f"{lk.controller}.link.robot_port={robot_port}",
+                f"{lk.controller}.link.bind_port={controller_port}",
+                f"{end}.link.robot_port={robot_port}",
+                f"{end}.link.controller_port={controller_port}"] + list(self.opt.overrides)
+
+    # -- run -----------------------------------------------------------------------------
+    def stop(self, why: str = "signal") -> None:
+        if not self.stopped_by:
+            self.stopped_by = why
+        self._stop.set()
+
+    def run(self) -> int:
+        """Start, supervise, stop, summarise. Returns the exit status of ``polyhop up``."""
+        problems = check_graph(self.graph, check_configs=False)
+        if problems:
+            raise LaunchError(f"{self.graph.path} is not valid:\n  " + "\n  ".join(problems))
+        active = self.graph.active(self.opt.mode)
+        missing = [s.name for s in active if s.command[:2] == ("polyhop", "service")
+                   and s.command[2] not in SERVICES]
+        if missing:
+            raise LaunchError(f"mode {self.opt.mode} needs {', '.join(missing)}, which this "
+                              f"build does not implement yet")
+        run_dir = self.opt.run_dir
+        _clear_run_dir(run_dir)
+        (run_dir / "logs").mkdir(parents=True, exist_ok=True)
+        if self.opt.isolated:
+            self.isolate()
+        routed = self._routed_overrides()
+        echo = None if self.opt.quiet else sys.stdout
+        self.children = [_Child(s, self.argv(s, routed[s.name]), run_dir / "logs" /
+                                f"{s.name}.log", echo, self._lock) for s in active]
+        (run_dir / "launch.json").write_text(json.dumps(
+            {"mode": self.opt.mode, "scenario": str(self.opt.scenario),
+             "argv": {c.name: c.argv for c in self.children}}, indent=1) + "\n")
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, lambda *_: self.stop("interrupted"))
+            signal.signal(signal.SIGTERM, lambda *_: self.stop("terminated"))
+        watcher = _GoalWatcher(self.graph, self.opt) if self.opt.stop_at_goal else None
+        t0 = time.monotonic()
+        code = 0
+        try:
+            for c in self.children:
+                c.start()
+                log.info("started %s (pid %d)", c.name, c.proc.pid)
+            code = self._supervise(t0, watcher)
+        finally:
+            self._stop_all()
+            if watcher is not None:
+                watcher.close()
+        self.wall_s = time.monotonic() - t0
+        return code
+
+    def _supervise(self, t0: float, watcher: Optional["_GoalWatcher"]) -> int:
+        goal_since = None
+        while not self._stop.wait(0.1):
+            now = time.monotonic()
+            if self.opt.duration_s is not None and now - t0 >= self.opt.duration_s:
+                self.stop(f"duration {self.opt.duration_s:g} s")
+                break
+            if watcher is not None:
+                if watcher.goal_reached():
+                    goal_since = goal_since or now
+                    if now - goal_since >= self.opt.goal_hold_s:
+                        self.stop("goal reached")
+                        break
+                else:
+                    goal_since = None
+            for c in self.children:
+                if c.proc is None:
+                    if now >= c.next_start:
+                        c.start()
+                        log.warning("restarted %s (pid %d), attempt %d of %d", c.name,
+                                    c.proc.pid, c.restarts, c.spec.restart.max_restarts)
+                    continue
+                rc = c.poll()
+                if rc is None:
+                    continue
+                c.finish()
+                if rc == 0:
+                    log.info("%s exited cleanly", c.name)
+                    c.proc = None
+                    c.next_start = float("inf")  # finished its --duration: not restarted
+                    continue
+                r = c.spec.restart
+                if r.policy == "never" or c.restarts >= r.max_restarts:
+                    self.gave_up = (f"service {c.name} failed (exit {rc}) and was restarted "
+                                    f"{c.restarts} times (max {r.max_restarts}); giving up. "
+                                    f"See {c.log_path}")
+                    log.error("%s", self.gave_up)
+                    c.failed = True
+                    self.stop("gave up")
+                    return 1
+                delay = r.backoff_s * (2 ** c.restarts)
+                c.restarts += 1
+                c.proc = None
+                c.next_start = now + delay
+                log.warning("%s exited with %d; restarting in %.1f s", c.name, rc, delay)
+        return 0 if self.gave_up is None else 1
+
+    def _stop_all(self) -> None:
+        live = [c for c in self.children if c.poll() is None and c.proc is not None]
+        for c in reversed(live):  # viz and the planner first, the robot end last
+            c.signal(signal.SIGINT)
+        deadline = time.monotonic() + self.opt.stop_timeout_s
+        for sig, wait in ((None, deadline), (signal.SIGTERM, 3.0), (signal.SIGKILL, 2.0)):
+            if sig is not None:
+                left = [c for c in live if c.poll() is None]
+                if not left:
+                    break
+                log.warning("%s did not stop; sending %s", ", ".join(c.name for c in left),
+                            signal.Signals(sig).name)
+                for c in left:
+                    c.signal(sig)
+                deadline = time.monotonic() + wait
+            while time.monotonic() < deadline and any(c.poll() is None for c in live):
+                time.sleep(0.05)
+        for c in self.children:
+            c.finish()
+
+    @property
+    def restarts(self) -> dict[str, int]:
+        return {c.name: c.restarts for c in self.children}
+
+
+class _GoalWatcher:
+    """Listens to the sim's heartbeat for ``goal_reached`` (a tool session on the bus)."""
+
+    def __init__(self, graph: Graph, opt: LaunchOptions) -> None:
+        from polyhop.deploy.bus import Bus, Inbox, load_profile
+
+        self.bus = Bus(load_profile(opt.zenoh or graph.zenoh), None, graph.robot).open()
+        self.inbox = Inbox("launcher")
+        self.bus.subscribe(self.inbox, "status", "status", sub="sim", timeout_s=2.0)
+
+    def goal_reached(self) -> bool:
+        st = self.inbox.get("status", mark=False)
+        return bool(st.fresh and st.msg is not None and st.msg.metrics.get("goal_reached"))
+
+    def close(self) -> None:
+        self.bus.close()

@@ -1,0 +1,274 @@
+"""``polyhop service planner``: the fixed Bézier graph, cut and searched on every new input.
+
+Inputs (latest value): ``obstacles`` (perception or the sim's ground truth), ``state`` (control),
+``goal`` (user / launcher; the scenario's goal until one arrives), ``reference`` (mpc: what
+control tracks, for stitching). Output: ``graph_path``.
+
+It replans when something changed: an obstacle set whose content differs from the previous one,
+or a new goal, wakes the loop at once (urgent: this dominates the obstacle-change → reference
+latency); a new state replans at most at ``rate_hz``. Identical obstacle sets (perception and the
+sim republish at their own rate) cost nothing. Each path carries the seq and stamp of the
+obstacle message that last *changed* the set, for the latency figure measured at control.
+
+The start is the tracked reference (the MPC's newest, else this planner's previous path) at the
+state's time while the robot is within ``resync_m`` of it (stitching), else the measured
+reduced state; it is clamped into the plannable box and its
+velocity clipped to ``start_vmax_fraction`` of the reference limit (the graph's temporary start
+node must satisfy the polytope). Failures are published as statuses (``no_path``,
+``start_in_collision``, ``stale_input``, …); the MPC keeps the last good path.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import time
+from dataclasses import dataclass
+from typing import Literal, Optional
+
+import numpy as np
+
+from polyhop.config import load_config
+from polyhop.deploy.messages import GraphPath, Obstacles, Reference, State
+from polyhop.deploy.registry import resolve_path
+from polyhop.deploy.service import Service, ServiceContext, percentiles
+
+__all__ = ["PlannerServiceConfig", "PlannerService"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlannerServiceConfig:
+    rate_hz: float = 20.0  # replans driven by new states happen at most this often
+    planner_config: str = "configs/planner/default.yaml"  # graph / cut settings (repo-relative)
+    planner_overrides: tuple[str, ...] = ()  # "graph.n_nodes=1500"-style edits of that file
+    state_timeout_s: float = 0.5  # a state older than this is stale: no plan
+    obstacles_timeout_s: float = 2.0  # obstacles older than this are stale: no plan
+    replan_on_state: bool = True  # replan on every new state (else only obstacles / goal)
+    # reference: start from what control tracks (the newest reference, else the previous path)
+    # at the state's time (stitching: the new path continues it C¹ and the tracker absorbs the
+    # error) while the robot is within resync_m of it; state: always from the measured state.
+    start_from: Literal["reference", "state"] = "reference"
+    resync_m: float = 0.10  # farther than this from the tracked reference: start from the state
+    reference_timeout_s: float = 0.5  # an older reference is not stitched onto
+    start_vmax_fraction: float = 0.95  # start velocity clipped to this fraction of vmax
+    republish_s: float = 0.5  # publish the current answer at least this often
+
+    def __post_init__(self) -> None:
+        if not self.rate_hz > 0:
+            raise ValueError(f"rate_hz must be > 0, got {self.rate_hz!r}")
+        if not 0 < self.start_vmax_fraction <= 1:
+            raise ValueError(f"start_vmax_fraction must be in (0, 1], got "
+                             f"{self.start_vmax_fraction!r}")
+
+
+class PlannerService(Service):
+    NAME = "planner"
+    CONFIG = PlannerServiceConfig
+    WAKE_ON_INPUT = True
+
+    def __init__(self, config: PlannerServiceConfig, ctx: ServiceContext) -> None:
+        super().__init__(config, ctx)
+        self.planner = None
+        self.inbox = ctx.inbox()
+        self.goal: Optional[np.ndarray] = None
+        self._obs_key: Optional[tuple] = None
+        self._obs_set = None
+        self._plan_id = 0
+        self._last_pub = -np.inf
+        self._last_msg: Optional[GraphPath] = None
+        self._good: Optional[GraphPath] = None  # last ok path (the stitching reference)
+        self._good_traj = None
+        self._ref_key: Optional[tuple] = None
+        self._ref_traj = None
+        self._obs_digest = b""
+        self._obs_change = (-1, -1)  # (seq, stamp_ns) of the message that changed the set
+        self._obs_changed = False
+        self._pending = False  # a change (obstacles, goal) not planned for yet
+        self._last_plan = -np.inf
+        self._period = 1.0 / config.rate_hz
+        self._replan_ms: list[float] = []
+        self._cut_ms: list[float] = []
+        self._cut_search_ms: list[float] = []
+
+    def configure(self) -> None:
+        from polyhop.planning.planfile import resolve_limits
+        from polyhop.planning.planner import Planner, PlannerConfig
+        from polyhop.planning.scenario import load_scenario
+        from polyhop.robot import load_robot
+
+        if self.ctx.scenario is None:
+            raise ValueError("the planner needs --scenario (workspace, limits, initial goal)")
+        scenario = load_scenario(self.ctx.scenario)
+        robot = load_robot(self.ctx.robot_config)
+        pcfg = load_config(PlannerConfig, resolve_path(self.config.planner_config),
+                           overrides=list(self.config.planner_overrides))
+        limits = resolve_limits(robot, scenario)
+        t0 = time.perf_counter()
+        self.planner = Planner(scenario.workspace, limits, pcfg)
+        log.info("planner: graph of %d nodes, %d edges ready in %.0f ms",
+                 self.planner.graph.n_nodes, self.planner.graph.n_edges,
+                 1e3 * (time.perf_counter() - t0))
+        self.goal = np.asarray(scenario.goal, dtype=float)
+        self.vmax = limits.vmax_mps if pcfg.polytope == "robot" else pcfg.paper.vmax_mps
+        bus = self.ctx.bus
+        c = self.config
+        bus.subscribe(self.inbox, "obstacles", Obstacles, timeout_s=c.obstacles_timeout_s,
+                      on_message=self._on_obstacles)
+        bus.subscribe(self.inbox, "state", State, timeout_s=c.state_timeout_s)
+        bus.subscribe(self.inbox, "goal", "goal", timeout_s=float("inf"), on_message=self.wake_on)
+        bus.subscribe(self.inbox, "reference", Reference, timeout_s=c.reference_timeout_s)
+        self.pub = bus.publisher(GraphPath)
+        self.metrics["graph_nodes"] = self.planner.graph.n_nodes
+        self.metrics["graph_edges"] = self.planner.graph.n_edges
+
+    def _on_obstacles(self, msg: Obstacles, _recv_ns: int) -> None:
+        """Zenoh thread: a set whose content differs from the last one is a *change*: it wakes
+        the loop at once and becomes the provenance (seq, stamp) of the paths cut against it."""
+        digest = hashlib.blake2b(msg.counts.tobytes() + msg.vertices_m.tobytes(),
+                                 digest_size=16).digest()
+        if digest != self._obs_digest:
+            self._obs_digest = digest
+            self._obs_change = (msg.header.seq, msg.header.stamp_ns)
+            self._obs_changed = True
+            self.wake_on()
+
+    # -- per tick ----------------------------------------------------------------------------
+    def step(self, now_s: float) -> None:
+        obs = self.inbox.get("obstacles")
+        st = self.inbox.get("state")
+        goal = self.inbox.get("goal")
+        if goal.new and goal.msg is not None:
+            self.goal = goal.msg.state
+            self._pending = True
+            log.info("planner: new goal (%.2f, %.2f)", self.goal[0], self.goal[1])
+        # an obstacle or goal change stays pending until a plan has actually been made
+        self._pending |= self._obs_changed
+        self._obs_changed = False
+        changed = self._pending or (st.new and self.config.replan_on_state
+                                    and now_s - self._last_plan >= self._period)
+        if not changed and now_s - self._last_pub < self.config.republish_s:
+            return
+        if not (st.fresh and obs.fresh):
+            missing = [n for n, x in (("state", st), ("obstacles", obs)) if not x.fresh]
+            self.health = "degraded"
+            self._publish(GraphPath(header=self.pub.header(), plan_id=self._plan_id,
+                                    status="stale_input",
+                                    message=f"waiting for fresh {' and '.join(missing)}"), now_s)
+            return
+        if not changed:  # nothing new: republish the current answer for late joiners
+            if self._last_msg is not None:
+                self._publish(self._republished(), now_s)
+            return
+        self._last_plan = now_s
+        self._pending = False
+        self._plan(st.msg, obs.msg, now_s)
+
+    def _obstacle_set(self, msg: Obstacles):
+        from polyhop.planning.obstacles import ObstacleSet
+
+        key = (msg.header.seq, msg.header.stamp_ns)
+        if key != self._obs_key:
+            self._obs_set = ObstacleSet.from_polygons(msg.polygons, self.planner.limits.margin_m)
+            self._obs_key = key
+        return self._obs_set
+
+    def _tracked(self):
+        """``(trajectory, t0_s)`` of what control tracks: the newest reference if fresh, else
+        this planner's last good path (``None`` if neither)."""
+        ref = self.inbox.get("reference", mark=False)
+        if ref.fresh and ref.msg is not None and ref.msg.status != "hold":
+            key = (ref.msg.header.seq, ref.msg.header.stamp_ns)
+            if key != self._ref_key:
+                self._ref_key, self._ref_traj = key, ref.msg.trajectory()
+            return self._ref_traj, ref.msg.t0_s
+        if self._good is not None:
+            return self._good_traj, self._good.t0_s
+        return None
+
+    def _start(self, state: State) -> np.ndarray:
+        """The start state of the next plan (see ``start_from``)."""
+        measured = np.array(state.reduced, dtype=float)
+        tracked = self._tracked() if self.config.start_from == "reference" else None
+        if tracked is None:
+            return measured
+        traj, t0 = tracked
+        tau = state.t_s - t0
+        if tau < 0 or tau > traj.duration_s:
+            return measured
+        p, v = traj.evaluate(tau), traj.evaluate(tau, 1)
+        if np.hypot(*(p - measured[:2])) > self.config.resync_m:
+            self.counters["resyncs"] += 1
+            return measured
+        return np.concatenate([p, v])
+
+    def _clamp(self, start: np.ndarray) -> np.ndarray:
+        """Position into the plannable box, velocity into the graph's vmax (both per axis)."""
+        xmin, ymin, xmax, ymax = self.planner.node_box
+        start[0] = min(max(start[0], xmin), xmax)
+        start[1] = min(max(start[1], ymin), ymax)
+        v = self.config.start_vmax_fraction * self.vmax
+        start[2:] = np.clip(start[2:], -v, v)
+        return start
+
+    def _plan(self, state: State, obstacles: Obstacles, now_s: float) -> None:
+        t0 = time.perf_counter()
+        start = self._clamp(self._start(state))
+        obs_set = self._obstacle_set(obstacles)
+        result = self.planner.plan(start, self.goal, obs_set)
+        if result.status.value == "start_in_collision" and self._good is not None:
+            # the stitched start may sit in a newly moved obstacle: try the measured state
+            self.counters["restarts_from_state"] += 1
+            result = self.planner.plan(self._clamp(np.array(state.reduced, dtype=float)),
+                                       self.goal, obs_set)
+        ms = 1e3 * (time.perf_counter() - t0)
+        self._replan_ms.append(ms)
+        self._cut_ms.append(float(result.timings_ms.get("cut", 0.0)))
+        self._cut_search_ms.append(float(result.timings_ms.get("cut", 0.0))
+                                   + float(result.timings_ms.get("search", 0.0)))
+        self._plan_id += 1
+        self.counters[f"plans.{result.status.value}"] += 1
+        self.health = "ok" if result.ok else "degraded"
+        traj = result.graph_trajectory
+        msg = GraphPath(
+            header=self.pub.header(), plan_id=self._plan_id, status=result.status.value,
+            message=result.message[:4000],
+            nodes=result.graph_path if result.ok else np.zeros((0, 4)),
+            control_points_m=traj.control_points if traj is not None else np.zeros((0, 4, 2)),
+            durations_s=traj.durations_s if traj is not None else np.zeros(0),
+            t0_s=state.t_s, obstacles_seq=self._obs_change[0],
+            obstacles_stamp_ns=self._obs_change[1],
+            cut_ms=float(result.timings_ms.get("cut", 0.0)),
+            search_ms=float(result.timings_ms.get("search", 0.0)))
+        self._publish(msg, now_s)
+        if len(self._replan_ms) % 20 == 0:
+            p = percentiles(self._replan_ms[-200:])
+            self.metrics.update({"replan_ms_p50": p["p50"], "replan_ms_p99": p["p99"],
+                                 "edges_after_cut": result.edges_after_cut,
+                                 "obstacles": len(obstacles.counts)})
+
+    def _republished(self) -> GraphPath:
+        m = self._last_msg
+        return GraphPath(header=self.pub.header(), plan_id=m.plan_id, status=m.status,
+                         message=m.message, nodes=m.nodes, control_points_m=m.control_points_m,
+                         durations_s=m.durations_s, t0_s=m.t0_s, obstacles_seq=m.obstacles_seq,
+                         obstacles_stamp_ns=m.obstacles_stamp_ns, cut_ms=m.cut_ms,
+                         search_ms=m.search_ms)
+
+    def _publish(self, msg: GraphPath, now_s: float) -> None:
+        self.pub.put(msg)
+        self._last_pub = now_s
+        if msg.status != "stale_input":
+            self._last_msg = msg
+        if msg.ok and msg is not self._good:
+            if self._good is None or msg.plan_id != self._good.plan_id:
+                self._good, self._good_traj = msg, msg.trajectory()
+
+    def report(self) -> dict:
+        return {"replan_ms": percentiles(self._replan_ms), "cut_ms": percentiles(self._cut_ms),
+                "cut_search_ms": percentiles(self._cut_search_ms),
+                "replans": len(self._replan_ms),
+                "obstacles": int(self.metrics.get("obstacles", 0)),
+                "graph": {"nodes": self.planner.graph.n_nodes if self.planner else 0,
+                          "edges": self.planner.graph.n_edges if self.planner else 0}}

@@ -1,0 +1,48 @@
+"""Service name → implementation (the one registry of ``polyhop service NAME``).
+
+Entries are ``module:Class`` strings imported on demand, so starting the planner never imports
+MuJoCo and starting the sim never imports rerun.
+"""
+
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+
+__all__ = ["SERVICES", "service_class", "default_config_path", "REPO_ROOT", "resolve_path"]
+
+SERVICES: dict[str, str] = {
+    "planner": "polyhop.deploy.planner_service:PlannerService",
+    "mpc": "polyhop.deploy.mpc_service:MpcService",
+    "control": "polyhop.deploy.control_service:ControlService",
+    "sim": "polyhop.deploy.sim_service:SimService",
+    "viz": "polyhop.deploy.viz_service:VizService",
+    "perception": "polyhop.perception.service:PerceptionService",
+}
+
+#: Repository root (configs/ and deploy/graph.yaml are used from the checkout).
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def service_class(name: str) -> type:
+    """The service class registered as ``name``.
+
+    Raises:
+        KeyError: unknown name (the message lists the known ones).
+    """
+    try:
+        target = SERVICES[name]
+    except KeyError:
+        raise KeyError(f"unknown service {name!r}; known: {sorted(SERVICES)}") from None
+    module, _, cls = target.partition(":")
+    return getattr(importlib.import_module(module), cls)
+
+
+def default_config_path(name: str) -> Path:
+    return REPO_ROOT / "configs" / "services" / f"{name}.yaml"
+
+
+def resolve_path(p: str | Path) -> Path:
+    """A config-file path: absolute as given, relative to the repository root otherwise."""
+    p = Path(p)
+    return p if p.is_absolute() else REPO_ROOT / p

@@ -1,0 +1,85 @@
+"""``polyhop service NAME --config FILE``: run one stack service as this process.
+
+Every box of DESIGN §1 is started this way (the launcher, ``polyhop up``, does it for all of
+them). The process opens its zenoh session from ``--zenoh`` (default profile ``local``), runs
+the service's loop until SIGINT/SIGTERM or ``--duration``, publishes its heartbeat on
+``polyhop/<robot>/status/<NAME>`` and, with ``--run-dir``, writes ``metrics/<NAME>.json``.
+
+Exit status: 0 clean stop, 1 the service failed (the launcher restarts it), 2 bad arguments or
+config.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+
+def add_stack_args(p: argparse.ArgumentParser) -> None:
+    """Options shared by ``polyhop service``, ``up``, ``status`` and ``goal``."""
+    p.add_argument("--zenoh", default="local", metavar="PROFILE",
+                   help="zenoh profile: a name in configs/zenoh/ or a .json5 path (default local)")
+    p.add_argument("--ns", default="archer", metavar="ROBOT",
+                   help="robot namespace of the keys polyhop/<ROBOT>/... (default archer)")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from polyhop.deploy.registry import SERVICES
+
+    p = sub.add_parser("service", help="run one stack service (planner, mpc, control, sim, viz)",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("name", choices=sorted(SERVICES), help="which service")
+    p.add_argument("--config", type=Path, default=None,
+                   help="service config YAML (default configs/services/NAME.yaml)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a service config value, e.g. --set rate_hz=50 (repeatable)")
+    p.add_argument("--robot-config", type=Path, default=None,
+                   help="robot config YAML (default configs/robots/archer.yaml)")
+    p.add_argument("--scenario", type=Path, default=None, help="scenario file (planner, sim)")
+    p.add_argument("--run-dir", type=Path, default=None,
+                   help="write the final report (metrics/NAME.json) and artefacts here")
+    p.add_argument("--mode", choices=("sim", "hardware"), default="sim")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop by itself after S seconds")
+    p.add_argument("--exit-with-parent", action="store_true",
+                   help="stop when the parent process exits (the launcher passes this)")
+    add_stack_args(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from polyhop.config import ConfigError, load_config
+    from polyhop.deploy.bus import Bus, BusError, load_profile
+    from polyhop.deploy.registry import default_config_path, service_class
+    from polyhop.deploy.service import Runner, RunnerConfig, ServiceContext
+
+    cls = service_class(args.name)
+    path = args.config or default_config_path(args.name)
+    try:
+        config = load_config(cls.CONFIG, path if Path(path).exists() else None,
+                             overrides=args.overrides)
+        profile = load_profile(args.zenoh)
+    except (ConfigError, BusError) as e:
+        log.error("%s", e)
+        return 2
+    if args.run_dir is not None:
+        args.run_dir.mkdir(parents=True, exist_ok=True)
+    bus = Bus(profile, args.name, args.ns)
+    try:
+        bus.open()
+    except BusError as e:
+        log.error("%s", e)
+        return 1
+    try:
+        ctx = ServiceContext(name=args.name, bus=bus, robot_config=args.robot_config,
+                             scenario=args.scenario, run_dir=args.run_dir, mode=args.mode)
+        service = cls(config, ctx)
+        runner = Runner(service, RunnerConfig(rate_hz=service.rate_hz,
+                                              duration_s=args.duration,
+                                              exit_with_parent=args.exit_with_parent))
+        return runner.run()
+    finally:
+        bus.close()

@@ -1,0 +1,129 @@
+"""``polyhop up --mode sim --scenario S [--duration D] [--run-dir DIR]``: the whole stack.
+
+Starts every service of the mode (``deploy/graph.yaml``) as its own process, prefixes their
+logs, restarts a crashed one with back-off (and gives up after a few tries), stops everything
+on Ctrl-C, and writes the run directory: ``summary.json``, ``robot.npz``, ``obstacles.jsonl``,
+``recording.rrd`` (view with ``rerun recording.rrd``), ``logs/<service>.log`` and
+``metrics/<service>.json``.
+
+Exit status: 0 the run ended as asked (duration, goal, Ctrl-C); 1 a service kept failing;
+2 bad arguments, graph or config.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import time
+from pathlib import Path
+
+from polyhop.commands.service import add_stack_args
+
+log = logging.getLogger(__name__)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("up", help="start the whole stack (every service a process)",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--mode", choices=("sim", "hardware"), default="sim")
+    p.add_argument("--scenario", type=Path, default=None,
+                   help="scenario file (default: the built-in demo, "
+                        "deploy/scenarios/forest-small.yaml, with its planner config)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after S seconds (default: run until Ctrl-C)")
+    p.add_argument("--stop-at-goal", action="store_true",
+                   help="stop once the simulated robot has reached the goal")
+    p.add_argument("--run-dir", type=Path, default=None,
+                   help="run directory (default: runs/<date>-<time>-<scenario>)")
+    p.add_argument("--graph", type=Path, default=None,
+                   help="process graph (default deploy/graph.yaml)")
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="SERVICE.KEY=VALUE",
+                   help="override a service config value, e.g. --set planner.rate_hz=20")
+    p.add_argument("--config", dest="configs", action="append", default=[],
+                   metavar="SERVICE=PATH",
+                   help="use another config file for a service, e.g. "
+                        "--config planner=configs/services/planner-small.yaml")
+    p.add_argument("--isolated", action="store_true",
+                   help="use free loopback ports for zenoh and the robot link (several stacks "
+                        "on one machine); the profile is written to RUN_DIR/zenoh.json5")
+    p.add_argument("--quiet", action="store_true",
+                   help="do not echo the services' output (it is still in logs/)")
+    add_stack_args(p)
+    p.set_defaults(func=run, zenoh=None)
+
+
+_ROOT = Path(__file__).resolve().parents[2]
+DEMO_SCENARIO = _ROOT / "deploy" / "scenarios" / "forest-small.yaml"  # the built-in demo
+DEMO_PLANNER = _ROOT / "configs" / "services" / "planner-small.yaml"  # and its planner
+
+
+def _with_configs(graph, pairs: list[str], mode: str):
+    """The graph with ``SERVICE=PATH`` config replacements for ``mode``."""
+    services = dict(graph.services)
+    for text in pairs:
+        name, sep, path = text.partition("=")
+        if not sep or name not in services or not path:
+            raise ValueError(f"--config {text!r}: must be SERVICE=PATH with SERVICE one of "
+                             f"{', '.join(services)}")
+        if not Path(path).is_file():
+            raise ValueError(f"--config {text!r}: no such file")
+        spec = services[name]
+        services[name] = dataclasses.replace(
+            spec, configs={**spec.configs, mode: str(Path(path).resolve())})
+    return dataclasses.replace(graph, services=services)
+
+
+def run(args: argparse.Namespace) -> int:
+    from polyhop.deploy.graph import GRAPH_PATH, GraphError, load_graph
+    from polyhop.deploy.launcher import LaunchError, LaunchOptions, Launcher
+    from polyhop.deploy.summary import summarize
+    from polyhop.planning.scenario import ScenarioError, load_scenario
+    from polyhop.robot import load_robot
+
+    scenario_path = args.scenario
+    if scenario_path is None and args.mode == "sim":  # the built-in demo
+        scenario_path = DEMO_SCENARIO
+        if not any(c.startswith("planner=") for c in args.configs):
+            args.configs.append(f"planner={DEMO_PLANNER}")
+    try:
+        graph = load_graph(args.graph or GRAPH_PATH)
+        scenario = load_scenario(scenario_path) if scenario_path is not None else None
+    except (GraphError, ScenarioError, OSError) as e:
+        log.error("%s", e)
+        return 2
+    try:
+        graph = _with_configs(graph, args.configs, args.mode)
+    except ValueError as e:
+        log.error("%s", e)
+        return 2
+    if args.ns != "archer":
+        graph = dataclasses.replace(graph, robot=args.ns)
+    name = scenario.name if scenario is not None else args.mode
+    run_dir = args.run_dir or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{name}"
+    opts = LaunchOptions(mode=args.mode, scenario=Path(scenario_path) if scenario else None,
+                         run_dir=Path(run_dir), duration_s=args.duration,
+                         stop_at_goal=args.stop_at_goal, zenoh=args.zenoh,
+                         overrides=list(args.overrides), quiet=args.quiet,
+                         isolated=args.isolated)
+    launcher = Launcher(graph, opts)
+    print(f"polyhop up: mode {args.mode}, scenario {name}, run directory {run_dir}", flush=True)
+    try:
+        code = launcher.run()
+    except LaunchError as e:
+        log.error("%s", e)
+        return 2
+    summary = summarize(Path(run_dir), scenario=scenario, robot=load_robot(),
+                        restarts=launcher.restarts, wall_s=launcher.wall_s,
+                        extra={"mode": args.mode, "stopped_by": launcher.stopped_by,
+                               "gave_up": launcher.gave_up})
+    print(json.dumps(summary, indent=1))
+    rrd = Path(run_dir) / "recording.rrd"
+    print(f"run directory: {run_dir}")
+    if rrd.is_file():
+        print(f"recording: {rrd}  (view it with: rerun {rrd})")
+    if launcher.gave_up:
+        print(f"polyhop up: {launcher.gave_up}")
+    return code

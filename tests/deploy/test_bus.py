@@ -1,0 +1,118 @@
+"""Bus: profiles, key names, the inbox's drop/staleness rules, and a live loopback round trip."""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+
+import numpy as np
+import pytest
+
+from polyhop.deploy.bus import Bus, BusError, Inbox, key_for, load_profile
+from polyhop.deploy.messages import Goal, State, Status, encode
+
+
+def test_builtin_profiles_load_and_stay_on_loopback() -> None:
+    local = load_profile("local")
+    assert set(local.listen) >= {"planner", "mpc", "control", "sim", "viz"}
+    assert all(e.startswith("tcp/127.0.0.1:") for e in local.endpoints())
+    cfg = local.config_for("planner", "archer")
+    scouting = json.loads(cfg.get_json("scouting"))
+    assert scouting["multicast"]["enabled"] is False and scouting["gossip"]["enabled"] is False
+    assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7451"]
+    connect = json.loads(cfg.get_json("connect/endpoints"))
+    assert "tcp/127.0.0.1:7451" not in connect and "tcp/127.0.0.1:7453" in connect
+    tool = local.config_for(None, "archer")
+    assert json.loads(tool.get_json("listen/endpoints")) == []
+    multi = load_profile("multihost")
+    assert len({e.split("/")[1].rsplit(":", 1)[0] for e in multi.endpoints()}) == 3
+
+
+def test_profile_errors(tmp_path) -> None:
+    with pytest.raises(BusError, match="not found.*built-in"):
+        load_profile("nope")
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: 'peer', bogus: 1 }")
+    with pytest.raises(BusError, match="not a valid zenoh config.*bogus"):
+        load_profile(bad)
+    bad.write_text("{ mode: 'peer' }")
+    with pytest.raises(BusError, match="metadata.polyhop.listen"):
+        load_profile(bad)
+
+
+def test_profile_save_round_trip(tmp_path, make_profile) -> None:
+    p = make_profile(["x", "y"])
+    back = load_profile(p.save(tmp_path / "p.json5"))
+    assert back.listen == p.listen
+
+
+def test_keys() -> None:
+    assert key_for("archer", "state") == "polyhop/archer/state"
+    assert key_for("r2", "status", "planner") == "polyhop/r2/status/planner"
+    assert key_for("r2", "status", "*") == "polyhop/r2/status/*"
+    with pytest.raises(ValueError, match="robot name"):
+        key_for("a/b", "state")
+
+
+def test_inbox_latest_staleness_and_new_flag() -> None:
+    inbox = Inbox("t")
+    inbox.declare("goal", "goal", timeout_s=0.05)
+    assert inbox.get("goal").msg is None and not inbox.get("goal").fresh
+    inbox.feed("goal", encode(Goal(pos_m=[1.0, 2.0])))
+    inbox.feed("goal", encode(Goal(pos_m=[3.0, 4.0])))
+    g = inbox.get("goal")
+    assert g.fresh and g.new and g.count == 2
+    np.testing.assert_array_equal(g.msg.pos_m, [3.0, 4.0])
+    assert not inbox.get("goal").new  # marked as seen
+    time.sleep(0.06)
+    assert not inbox.get("goal").fresh
+
+
+def test_inbox_drops_counts_and_logs_once(caplog) -> None:
+    inbox = Inbox("t")
+    inbox.declare("state", "state", timeout_s=1.0)
+    good = encode(State(t_s=0.0, reduced=np.zeros(4)))
+    with caplog.at_level(logging.WARNING):
+        for bad in (b"", b"junk", good[:-1], encode(Goal(pos_m=[0.0, 0.0]))):
+            assert inbox.feed("state", bad) is None
+    assert inbox.feed("state", good) is not None
+    assert inbox.counters() == {"received.state": 1, "dropped.state": 4}
+    assert sum("dropped a bad state message" in r.message for r in caplog.records) == 1
+
+
+def test_wildcard_inputs_keep_one_slot_per_subkey() -> None:
+    inbox = Inbox("t")
+    inbox.declare("status", "status", timeout_s=1.0)
+    inbox.feed("status", encode(Status(service="a", health="ok")), "a")
+    inbox.feed("status", encode(Status(service="b", health="ok")), "b")
+    assert sorted(inbox.all("status")) == ["a", "b"]
+
+
+def test_closed_bus_is_a_clear_error() -> None:
+    bus = Bus(load_profile("local"), "planner")
+    with pytest.raises(BusError, match="not open. Call .open"):
+        bus.publisher("state")
+    bus.close()
+    bus.close()  # idempotent
+
+
+def test_live_round_trip_over_loopback(make_profile) -> None:
+    profile = make_profile(["a", "b"])
+    with Bus(profile, "a") as a, Bus(profile, "b") as b:
+        inbox = Inbox("b")
+        b.subscribe(inbox, "state", "state", timeout_s=1.0)
+        b.subscribe(inbox, "status", "status", sub="*", timeout_s=1.0)
+        pub = a.publisher("state", realtime=True)
+        spub = a.publisher("status", "a")
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and inbox.get("state", mark=False).count < 5:
+            pub.put(State(header=pub.header(), t_s=1.0, reduced=[1, 2, 3, 4]))
+            spub.put(Status(header=spub.header(), service="a", health="ok"))
+            time.sleep(0.02)
+        got = inbox.get("state")
+        assert got.count >= 5 and got.msg.header.seq >= 4
+        np.testing.assert_array_equal(got.msg.reduced, [1, 2, 3, 4])
+        assert list(inbox.all("status")) == ["a"]
+        with pytest.raises(TypeError, match="publishes State"):
+            pub.put(Goal(pos_m=[0.0, 0.0]))

@@ -1,0 +1,75 @@
+"""CLI of the running stack: graph, status, goal and service argument handling."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+from polyhop.cli import main
+from polyhop.deploy.registry import REPO_ROOT
+
+
+def _run(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "polyhop.cli", *args], capture_output=True,
+                          text=True, timeout=timeout, cwd=REPO_ROOT)
+
+
+def test_graph_check_and_mermaid(capsys) -> None:
+    assert main(["graph", "--check"]) == 0
+    out = capsys.readouterr().out
+    assert "ok (6 services" in out
+    assert main(["graph", "--mermaid", "--mode", "hardware"]) == 0
+    assert "perception -- obstacles --> planner" in capsys.readouterr().out
+
+
+def test_status_and_goal_without_a_stack(tmp_path, make_profile) -> None:
+    profile = make_profile(["planner", "sim"]).save(tmp_path / "p.json5")
+    r = _run("status", "--zenoh", str(profile), "--wait", "0.3")
+    assert r.returncode == 1 and "no service answered" in r.stdout
+    r = _run("goal", "1", "2", "--zenoh", str(profile), "--timeout", "0.3")
+    assert r.returncode == 1 and "nobody subscribes to polyhop/archer/goal" in r.stdout
+    r = _run("goal", "nan", "2", "--zenoh", str(profile))
+    assert r.returncode == 1 and "not_finite" in r.stdout
+
+
+def test_service_rejects_bad_config(tmp_path) -> None:
+    bad = tmp_path / "planner.yaml"
+    bad.write_text("rate_hz: 10\nplaner_config: x\n")
+    r = _run("service", "planner", "--config", str(bad))
+    assert r.returncode == 2 and "planer_config" in r.stderr and "planner_config" in r.stderr
+    r = _run("service", "mpc", "--set", "rate_hz=-1")
+    assert r.returncode == 2 and "rate_hz" in r.stderr
+    r = _run("service", "sim", "--zenoh", "nowhere")
+    assert r.returncode == 2 and "zenoh profile 'nowhere' not found" in r.stderr
+
+
+def test_up_rejects_bad_arguments(tmp_path) -> None:
+    r = _run("up", "--scenario", str(tmp_path / "none.yaml"))
+    assert r.returncode == 2
+    r = _run("up", "--set", "ghost.rate_hz=1", "--run-dir", str(tmp_path / "r"), "--duration", "1")
+    assert r.returncode == 2 and "must be SERVICE.key=value" in r.stderr
+
+
+def test_service_stops_cleanly_on_sigterm(tmp_path, make_profile) -> None:
+    import json
+    import signal
+    import time
+
+    profile = make_profile(["viz"]).save(tmp_path / "p.json5")
+    proc = subprocess.Popen([sys.executable, "-m", "polyhop.cli", "service", "viz",
+                             "--zenoh", str(profile), "--run-dir", str(tmp_path / "run"),
+                             "--duration", "60"], cwd=REPO_ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 30
+        while not (tmp_path / "run").is_dir() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(2.0)  # past configure()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    rep = json.loads((tmp_path / "run" / "metrics" / "viz.json").read_text())
+    assert rep["exit_code"] == 0 and rep["steps"] > 0
+    assert (tmp_path / "run" / "recording.rrd").stat().st_size > 0

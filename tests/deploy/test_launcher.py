@@ -1,0 +1,76 @@
+"""Launcher: supervision (restart with back-off, give up), stop, log files, with stand-in
+processes instead of the real services."""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+
+import yaml
+
+from polyhop.deploy.graph import load_graph
+from polyhop.deploy.launcher import LaunchOptions, Launcher
+
+PY = sys.executable
+SLEEP = "import time; print('hello from child', flush=True); time.sleep(60)"
+
+
+def _graph(tmp_path, services: dict):
+    doc = {"version": 1, "robot": "archer", "zenoh": "local", "services": {}}
+    for name, (code, restart) in services.items():
+        doc["services"][name] = {"command": [PY, "-c", code], "modes": ["sim"],
+                                 "restart": restart}
+    p = tmp_path / "graph.yaml"
+    p.write_text(yaml.safe_dump(doc))
+    return load_graph(p)
+
+
+def _opts(tmp_path, **kw) -> LaunchOptions:
+    return LaunchOptions(run_dir=tmp_path / "run", quiet=True, stop_timeout_s=3.0, **kw)
+
+
+def test_crashing_service_is_restarted_then_given_up(tmp_path) -> None:
+    g = _graph(tmp_path, {"crash": ("import sys; print('dying'); sys.exit(3)",
+                                    {"max_restarts": 2, "backoff_s": 0.05}),
+                          "steady": (SLEEP, {})})
+    launcher = Launcher(g, _opts(tmp_path, duration_s=20))
+    t0 = time.monotonic()
+    assert launcher.run() == 1
+    assert time.monotonic() - t0 < 10
+    assert launcher.restarts == {"crash": 2, "steady": 0}
+    assert "service crash failed (exit 3) and was restarted 2 times" in launcher.gave_up
+    assert all(c.poll() is not None for c in launcher.children)  # the steady one was stopped
+    log = (tmp_path / "run" / "logs" / "crash.log").read_text()
+    assert log.count("dying") == 3 and "--- restart 2 ---" in log
+
+
+def test_restart_recovers_and_stop_ends_everything(tmp_path) -> None:
+    marker = tmp_path / "once"
+    flaky = (f"import pathlib, sys, time; m = pathlib.Path({str(marker)!r})\n"
+             f"if not m.exists(): m.touch(); sys.exit(1)\n"
+             f"print('second life', flush=True); time.sleep(60)")
+    g = _graph(tmp_path, {"flaky": (flaky, {"max_restarts": 3, "backoff_s": 0.05}),
+                          "steady": (SLEEP, {})})
+    launcher = Launcher(g, _opts(tmp_path))
+    result = []
+    th = threading.Thread(target=lambda: result.append(launcher.run()))
+    th.start()
+    deadline = time.monotonic() + 10
+    log = tmp_path / "run" / "logs" / "flaky.log"
+    while time.monotonic() < deadline and not (log.exists() and "second life" in log.read_text()):
+        time.sleep(0.05)
+    launcher.stop("test")
+    th.join(timeout=15)
+    assert result == [0] and launcher.stopped_by == "test"
+    assert launcher.restarts["flaky"] == 1
+    assert all(c.poll() is not None for c in launcher.children)
+    assert "hello from child" in (tmp_path / "run" / "logs" / "steady.log").read_text()
+    assert (tmp_path / "run" / "launch.json").is_file()
+
+
+def test_duration_stops_the_run(tmp_path) -> None:
+    g = _graph(tmp_path, {"steady": (SLEEP, {})})
+    launcher = Launcher(g, _opts(tmp_path, duration_s=0.5))
+    assert launcher.run() == 0
+    assert launcher.stopped_by == "duration 0.5 s" and launcher.wall_s < 6

@@ -1,0 +1,172 @@
+"""Planner and MPC services, one tick at a time (inputs fed to the inbox, outputs captured)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from polyhop.config import load_config
+from polyhop.deploy.bus import Bus
+from polyhop.deploy.messages import GraphPath, Obstacles, State, encode
+from polyhop.deploy.mpc_service import GraphFollower, MpcService, MpcServiceConfig
+from polyhop.deploy.planner_service import PlannerService, PlannerServiceConfig
+from polyhop.deploy.registry import REPO_ROOT
+from polyhop.deploy.service import ServiceContext
+from polyhop.planning.scenario import load_scenario
+
+SCENARIO = REPO_ROOT / "deploy" / "scenarios" / "forest-small.yaml"
+
+
+@pytest.fixture
+def bus(make_profile):
+    b = Bus(make_profile(["planner", "mpc"]), "planner").open()
+    yield b
+    b.close()
+
+
+def _capture(svc) -> list:
+    out: list = []
+    svc.pub.put = out.append
+    return out
+
+
+def _state(t: float, xy=(0.5, 1.25), v=(0.0, 0.0)) -> bytes:
+    return encode(State(t_s=t, reduced=[*xy, *v], pos_m=[*xy, 0.4]))
+
+
+def _obstacles(seq: int, shift: float = 0.0) -> bytes:
+    sc = load_scenario(SCENARIO)
+    polys = [p + np.array([shift, 0.0]) if i == 0 else p for i, p in enumerate(sc.obstacles)]
+    from polyhop.deploy.messages import Header
+    return encode(Obstacles.from_polygons(polys, source="test",
+                                          header=Header(seq=seq, stamp_ns=1000 + seq)))
+
+
+@pytest.fixture
+def planner(bus):
+    cfg = load_config(PlannerServiceConfig, REPO_ROOT / "configs/services/planner-small.yaml")
+    svc = PlannerService(cfg, ServiceContext(name="planner", bus=bus, scenario=SCENARIO))
+    svc.configure()
+    return svc
+
+
+def test_planner_waits_for_inputs_then_plans(planner) -> None:
+    out = _capture(planner)
+    planner.step(1.0)
+    assert out[-1].status == "stale_input" and "state and obstacles" in out[-1].message
+    planner.inbox.feed("state", _state(0.0))
+    planner.inbox.feed("obstacles", _obstacles(0))
+    assert planner.wake.is_set()  # a new obstacle set is urgent
+    planner.step(2.0)
+    gp: GraphPath = out[-1]
+    assert gp.ok and gp.plan_id == 1 and gp.obstacles_seq == 0 and gp.obstacles_stamp_ns == 1000
+    np.testing.assert_allclose(gp.nodes[0, :2], [0.5, 1.25])
+    np.testing.assert_allclose(gp.nodes[-1, :2], [3.0, 1.25])
+    assert gp.trajectory().duration_s > 0
+
+
+def test_planner_ignores_unchanged_obstacles_and_replans_on_change(planner) -> None:
+    out = _capture(planner)
+    planner.inbox.feed("state", _state(0.0))
+    planner.inbox.feed("obstacles", _obstacles(0))
+    planner.step(1.0)
+    planner.wake.clear()
+    n = len(out)
+    planner.inbox.feed("obstacles", _obstacles(1))  # same polygons, new message
+    assert not planner.wake.is_set()
+    planner.step(1.01)  # nothing changed, too soon for a state-driven replan
+    assert len(out) == n
+    planner.inbox.feed("obstacles", _obstacles(2, shift=0.05))
+    assert planner.wake.is_set()
+    planner.step(1.02)
+    assert out[-1].ok and out[-1].obstacles_seq == 2 and out[-1].plan_id == 2
+
+
+def test_planner_stitches_onto_its_last_path(planner) -> None:
+    out = _capture(planner)
+    planner.inbox.feed("state", _state(0.0))
+    planner.inbox.feed("obstacles", _obstacles(0))
+    planner.step(1.0)
+    first = out[-1].trajectory()
+    p = first.evaluate(1.0)
+    planner.inbox.feed("state", _state(1.0, xy=p + 0.02))  # robot 3 cm off its reference
+    planner.step(2.0)
+    second = out[-1]
+    np.testing.assert_allclose(second.nodes[0, :2], p, atol=1e-9)  # starts on the old path
+    np.testing.assert_allclose(second.nodes[0, 2:], first.evaluate(1.0, 1), atol=1e-9)
+
+
+def _path(t0: float) -> GraphPath:
+    from polyhop.planning.trajectory import BezierTrajectory
+
+    states = np.array([[0.5, 1.25, 0, 0], [1.0, 1.25, 0.3, 0], [1.5, 1.25, 0, 0]])
+    tr = BezierTrajectory.from_states(states, 1.5)
+    return GraphPath(plan_id=7, status="ok", nodes=states, control_points_m=tr.control_points,
+                     durations_s=tr.durations_s, t0_s=t0, obstacles_seq=3,
+                     obstacles_stamp_ns=99)
+
+
+def test_graph_follower_trims_passed_segments() -> None:
+    f = GraphFollower()
+    p = _path(10.0)
+    out = f.update(10.1, np.zeros(4), p, None)
+    assert out.status == "fallback" and out.t0_s == 10.0 and len(out.durations_s) == 2
+    out = f.update(11.6, np.zeros(4), p, None)
+    assert out.t0_s == pytest.approx(11.5) and len(out.durations_s) == 1
+    assert f.update(99.0, np.zeros(4), p, None).t0_s == pytest.approx(11.5)  # keeps the last
+    assert f.update(0.0, np.zeros(4), None, None) is None
+
+
+@pytest.mark.parametrize("driver", ["graph", "auto"])
+def test_mpc_service_holds_then_follows(bus, driver) -> None:
+    svc = MpcService(MpcServiceConfig(driver=driver),
+                     ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
+    svc.configure()
+    out = _capture(svc)
+    svc.step(0.0)
+    assert out == []  # no state yet: control keeps what it has
+    svc.inbox.feed("state", _state(10.0))
+    svc.step(0.1)
+    assert out[-1].status == "hold" and out[-1].plan_id == -1
+    np.testing.assert_allclose(out[-1].control_points_m[0], [[0.5, 1.25]] * 4)
+    svc.inbox.feed("graph_path", encode(_path(10.0)))
+    assert svc.wake.is_set()
+    svc.inbox.feed("obstacles", _obstacles(3))
+    svc.step(0.2)
+    ref = out[-1]
+    assert ref.status in ("ok", "fallback") and ref.plan_id == 7
+    assert ref.obstacles_seq == 3 and ref.obstacles_stamp_ns == 99 and ref.graph_stamp_ns > 0
+    assert ref.t0_s <= 10.0 + 1e-3
+    np.testing.assert_allclose(ref.trajectory().evaluate(10.0 - ref.t0_s), [0.5, 1.25],
+                               atol=0.05)
+
+
+def test_planner_keeps_a_change_pending_until_it_can_plan(planner) -> None:
+    out = _capture(planner)
+    planner.inbox.feed("obstacles", _obstacles(0))  # no state yet
+    planner.step(1.0)
+    assert out[-1].status == "stale_input"
+    planner.inbox.feed("state", _state(0.0))
+    planner.step(1.01)  # the change is still pending: plans now, whatever replan_on_state says
+    assert out[-1].ok and out[-1].obstacles_seq == 0
+
+
+def test_planner_stitches_onto_the_tracked_reference(planner) -> None:
+    from polyhop.deploy.messages import Reference
+
+    out = _capture(planner)
+    planner.inbox.feed("state", _state(0.0))
+    planner.inbox.feed("obstacles", _obstacles(0))
+    planner.step(1.0)
+    # the MPC's reference: a straight line at 0.2 m/s, x = 0.5 + 0.2 t (on the robot clock)
+    cp = np.array([[[0.5, 1.25], [0.5 + 0.2 / 3 * 2, 1.25], [0.5 + 0.4 / 3 * 2, 1.25],
+                    [0.9, 1.25]]])
+    planner.inbox.feed("reference", encode(Reference(status="ok", t0_s=0.0,
+                                                     control_points_m=cp, durations_s=[2.0])))
+    planner.inbox.feed("state", _state(1.0, xy=(0.72, 1.26)))
+    planner.step(2.0)
+    np.testing.assert_allclose(out[-1].nodes[0], [0.7, 1.25, 0.2, 0.0], atol=1e-9)
+    planner.inbox.feed("state", _state(1.5, xy=(1.2, 1.25)))  # 0.4 m off: resync to the state
+    planner.step(3.0)
+    np.testing.assert_allclose(out[-1].nodes[0, :2], [1.2, 1.25])
+    assert planner.counters["resyncs"] == 1

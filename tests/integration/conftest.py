@@ -1,0 +1,135 @@
+"""Integration fixtures: the whole stack as real processes over zenoh on loopback.
+
+Every run is ``polyhop up --isolated``: its own free TCP ports (the profile it writes to
+``<run_dir>/zenoh.json5``) and UDP robot-link ports, so runs never meet each other or a stack
+someone started by hand.
+The launcher is always stopped (SIGINT, then SIGKILL of its process group) and every service
+is started with ``--exit-with-parent``, so nothing outlives a test.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import pytest
+
+from polyhop.deploy.bus import load_profile
+from polyhop.deploy.registry import REPO_ROOT
+
+SCENARIOS = REPO_ROOT / "deploy" / "scenarios"
+
+
+@dataclass
+class Stack:
+    """One ``polyhop up`` run in the background."""
+
+    run_dir: Path
+    profile: Path
+    argv: list[str]
+    proc: Optional[subprocess.Popen] = None
+    output: str = ""
+    extra_env: dict = field(default_factory=dict)
+
+    def start(self) -> "Stack":
+        self.log = open(self.run_dir.parent / f"{self.run_dir.name}-up.log", "w")
+        self.proc = subprocess.Popen(self.argv, stdout=self.log, stderr=subprocess.STDOUT,
+                                     cwd=REPO_ROOT, start_new_session=True)
+        return self
+
+    def wait(self, timeout_s: float) -> int:
+        try:
+            return self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.stop()
+            pytest.fail(f"polyhop up did not finish within {timeout_s:.0f} s; "
+                        f"see {self.log.name}")
+
+    def stop(self) -> None:
+        if self.proc is None or self.proc.poll() is not None:
+            return
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            self.proc.wait(timeout=25)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait(timeout=5)
+
+    def summary(self) -> dict:
+        path = self.run_dir / "summary.json"
+        assert path.is_file(), f"no summary.json; launcher output in {self.log.name}"
+        return json.loads(path.read_text())
+
+    def wait_for_profile(self, timeout_s: float = 30.0) -> None:
+        """The launcher writes the isolated profile when it starts."""
+        deadline = time.monotonic() + timeout_s
+        while not self.profile.is_file():
+            if time.monotonic() > deadline or self.proc.poll() is not None:
+                pytest.fail(f"no {self.profile}; see {self.log.name}")
+            time.sleep(0.1)
+
+    def cli(self, *args: str, timeout_s: float = 30.0) -> subprocess.CompletedProcess:
+        """Run another ``polyhop`` command against this stack (same profile)."""
+        return subprocess.run([sys.executable, "-m", "polyhop.cli", *args, "--zenoh",
+                               str(self.profile)], capture_output=True, text=True,
+                              timeout=timeout_s, cwd=REPO_ROOT)
+
+    def wait_for_status(self, service: str, key: str, value: float, timeout_s: float) -> dict:
+        """Watch the heartbeats until ``service`` reports ``metrics[key] >= value``."""
+        from polyhop.deploy.bus import Bus, Inbox
+
+        self.wait_for_profile()
+        bus = Bus(load_profile(self.profile), None).open()
+        try:
+            inbox = Inbox("test")
+            bus.subscribe(inbox, "status", "status", sub=service, timeout_s=5.0)
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline:
+                st = inbox.get("status", mark=False).msg
+                if st is not None and st.metrics.get(key, float("-inf")) >= value:
+                    return dict(st.metrics)
+                if self.proc.poll() is not None:
+                    pytest.fail(f"polyhop up exited early ({self.proc.returncode}); "
+                                f"see {self.log.name}")
+                time.sleep(0.2)
+        finally:
+            bus.close()
+        pytest.fail(f"{service} never reported {key} >= {value} within {timeout_s:.0f} s")
+
+
+@pytest.fixture
+def stack(tmp_path, tmp_path_factory):
+    """``stack(scenario, *up_args)`` → a started :class:`Stack` (stopped at teardown).
+
+    One stack at a time per machine, also under pytest-xdist (a file lock next to the workers'
+    temp dirs): two of them would halve each other's CPU.
+    """
+    started: list[Stack] = []
+    lock = open(tmp_path_factory.getbasetemp().parent / "polyhop-stack.lock", "w")
+    fcntl.flock(lock, fcntl.LOCK_EX)
+
+    def make(scenario: str, *up_args: str, duration_s: float = 90.0) -> Stack:
+        run = tmp_path / f"run{len(started)}"
+        argv = [sys.executable, "-m", "polyhop.cli", "up", "--mode", "sim", "--isolated",
+                "--scenario", str(SCENARIOS / scenario), "--run-dir", str(run),
+                "--duration", str(duration_s), "--quiet", *up_args]
+        s = Stack(run, run / "zenoh.json5", argv).start()
+        started.append(s)
+        return s
+
+    try:
+        yield make
+    finally:
+        for s in started:
+            s.stop()
+            s.log.close()
+        fcntl.flock(lock, fcntl.LOCK_UN)
+        lock.close()

@@ -1,0 +1,85 @@
+"""The running stack end to end: every service a real process, zenoh on loopback, MuJoCo HIL.
+
+Each test runs ``polyhop up --mode sim`` on a small built-in scenario (``deploy/scenarios``)
+and reads the run directory it leaves behind. Runtime: about 25-35 s per test on 2 cores.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.slow
+
+SMALL = ("--config", "planner=configs/services/planner-small.yaml")
+MAZE = ("--config", "planner=configs/services/planner-maze-small.yaml")
+
+
+def _check_run_dir(stack) -> dict:
+    s = stack.summary()
+    run = stack.run_dir
+    for name in ("robot.npz", "obstacles.jsonl", "recording.rrd", "summary.json"):
+        assert (run / name).is_file(), name
+    for svc in ("sim", "control", "planner", "mpc", "viz"):
+        assert (run / "logs" / f"{svc}.log").is_file(), svc
+        m = json.loads((run / "metrics" / f"{svc}.json").read_text())
+        assert m["exit_code"] == 0, (svc, m["last_error"])
+    with np.load(run / "robot.npz") as z:
+        t, pos = z["t"], z["torso_pos"]
+    assert pos.shape == (len(t), 3) and len(t) > 100
+    assert np.median(np.diff(t)) <= 0.01  # ground truth at >= 100 Hz
+    assert s["restarts"] == {k: 0 for k in s["restarts"]}
+    return s
+
+
+def _reached(s: dict, goal_xy) -> None:
+    assert s["goal_reached"], s
+    assert s["stopped_by"] == "goal reached"
+    assert np.hypot(*(np.array(s["final_torso_pos"][:2]) - goal_xy)) < 0.3
+    assert s["contacts"] == 0, s
+    assert s["min_clearance_m"] > 0.0
+
+
+def test_forest_goal_reached_without_contact(stack) -> None:
+    st = stack("forest-small.yaml", "--stop-at-goal", *SMALL)
+    assert st.wait(150) == 0
+    s = _check_run_dir(st)
+    _reached(s, [3.0, 1.25])
+    assert s["rates_hz"]["control"]["achieved_median"] > 300
+    assert s["rates_hz"]["mpc"]["achieved_median"] > 40
+
+
+def test_maze_goal_reached_without_contact(stack) -> None:
+    st = stack("maze-small.yaml", "--stop-at-goal", *MAZE)
+    assert st.wait(150) == 0
+    _reached(_check_run_dir(st), [2.5, 1.5])
+
+
+def test_obstacle_moved_onto_path_forces_replan(stack) -> None:
+    st = stack("forest-small.yaml", "--stop-at-goal", *SMALL,
+               "--set", "sim.moves=[{t_s: 3.0, onto_path_ahead_m: 1.0}]")
+    assert st.wait(150) == 0
+    s = _check_run_dir(st)
+    _reached(s, [3.0, 1.25])
+    assert s["obstacle_changes"] == 1
+    lines = (st.run_dir / "obstacles.jsonl").read_text().splitlines()
+    assert json.loads(lines[1])["event"].startswith("move")
+    # the change reached control through a new plan and a new reference
+    assert s["latency_obstacle_to_reference_ms"]["n"] >= 1
+    planner = json.loads((st.run_dir / "metrics" / "planner.json").read_text())
+    assert planner["counters"].get("plans.ok", 0) > 10
+
+
+def test_new_goal_mid_run_is_followed(stack) -> None:
+    st = stack("forest-small.yaml", "--stop-at-goal", *SMALL)
+    st.wait_for_status("sim", "sim_time_s", 3.0, timeout_s=60)
+    out = st.cli("goal", "0.5", "0.6")
+    assert out.returncode == 0, out.stdout + out.stderr
+    status = st.cli("status")
+    assert status.returncode == 0 and "planner" in status.stdout, status.stdout
+    assert st.wait(150) == 0
+    s = _check_run_dir(st)
+    assert s["goal"] == [0.5, 0.6]
+    _reached(s, [0.5, 0.6])
