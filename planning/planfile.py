@@ -35,12 +35,24 @@ def resolve_limits(robot: RobotConfig, scenario: Scenario) -> ReferenceLimits:
     )
 
 
-def plan_scenario(scenario: Scenario, robot: RobotConfig, config: PlannerConfig
-                  ) -> tuple[PlanResult, Planner]:
-    """Build (or load) the graph for the scenario's workspace and plan start → goal once."""
+def plan_scenario(scenario: Scenario, robot: RobotConfig, config: PlannerConfig,
+                  refine: bool = True) -> tuple[PlanResult, Planner]:
+    """Build (or load) the graph for the scenario's workspace and plan start → goal once.
+
+    With ``refine`` an ``ok`` plan's ``trajectory`` is the MPC's refinement of the graph path
+    (:func:`polyhop.planning.receding.refine_plan`: segments of the MPC's ``dt``, start to
+    goal, checked like the graph path) and ``timings_ms["refine"]`` its time; without it,
+    ``trajectory`` is the graph trajectory.
+    """
     limits = resolve_limits(robot, scenario)
     planner = Planner(scenario.workspace, limits, config)
     result = planner.plan(scenario.start, scenario.goal, list(scenario.obstacles))
+    if refine and result.ok:
+        from polyhop.planning.receding import refine_plan
+
+        out = refine_plan(result, planner, list(scenario.obstacles), robot)
+        result.message += (f"; MPC: {out.length_m:.2f} m (graph {out.graph_length_m:.2f} m)"
+                           if out.refined else f"; MPC kept the graph path ({out.status})")
     return result, planner
 
 

@@ -28,6 +28,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plot", type=Path, default=None, help="also draw the plan to this PNG")
     p.add_argument("--check", action="store_true",
                    help="verify the written trajectories against the contract (dense sampling)")
+    p.add_argument("--no-refine", action="store_true",
+                   help="skip the MPC refinement: `trajectory` is the graph trajectory")
     add_config_args(p)
     p.set_defaults(func=run)
 
@@ -50,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"invalid_input: {exc}")
         return EXIT_INVALID
     try:
-        result, planner = plan_scenario(scenario, robot, planner_cfg)
+        result, planner = plan_scenario(scenario, robot, planner_cfg,
+                                        refine=not args.no_refine)
     except ValueError as exc:  # e.g. limits that leave an empty polytope
         _write(args.out, invalid_document(str(exc)))
         print(f"invalid_input: {exc}")

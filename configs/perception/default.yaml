@@ -1,0 +1,18 @@
+# polyhop perception: overhead camera -> convex obstacle polygons (docs/perception.md).
+camera:                        # frame source: device | video | folder | topic | fake
+  type: device
+  index: 0                     # cv2.VideoCapture index (or `path:` for a URL / device file)
+segmenter:                     # opencv (default) | promptable | sam2
+  type: opencv
+geometry:
+  min_area_px: 30              # drop masks smaller than this
+  min_area_m2: 0.002           # drop polygons smaller than this (m²)
+  max_vertices: 16             # at most this many vertices per obstacle
+  simplify_tol_m: 0.004        # conservative simplification tolerance (m)
+  obstacle_min_height_m: 0.0   # lower bound of obstacle heights; 0 = whole silhouette (safe)
+calibration: null              # calib.yaml from `polyhop calibrate` (required by the service)
+rate_hz: 10.0                  # at most this many frames per second
+ignore_markers: true           # mask the calibration markers out of every frame
+marker_margin: 0.35            # ... enlarged by this fraction of their side on each side
+roi_m: null                    # [xmin, ymin, xmax, ymax]: keep obstacles whose centroid is inside
+prompts_px: []                 # click prompts [[u, v], ...] applied on the first frame

@@ -1,0 +1,146 @@
+"""``polyhop service perception``: camera → obstacles at camera rate, on the bus.
+
+Every tick the service reads the newest frame from its camera (a device in hardware mode, the
+sim's ``camera`` topic in sim mode, a video in replay), runs the
+:class:`~polyhop.perception.pipeline.Perception` pipeline and publishes the ``obstacles``
+message stamped with the frame's time (``t_s``) — so the planner sees obstacles "as of" the
+frame, not as of their arrival. No new frame, no message (the planner's input timeout notices a
+dead camera). The heartbeat carries ``frames``, ``published``, ``lost`` and the latency from
+frame acquisition to publication (``latency_ms_p50/p99``).
+
+A file source (video, folder) that ends stops the service (exit 0) unless ``exit_at_end`` is
+false; ``report()`` adds the latency samples to ``metrics/perception.json``. With a run
+directory, every published obstacle set is also appended to ``obstacles_perception.jsonl``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import signal
+import time
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+import numpy as np
+
+from polyhop.deploy.service import Service, ServiceContext, percentiles
+
+__all__ = ["PerceptionServiceConfig", "PerceptionService"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, kw_only=True)
+class PerceptionServiceConfig:
+    """``configs/services/perception.yaml``."""
+
+    rate_hz: float = 30.0  # loop rate: an upper bound on frames processed per second
+    perception_config: str = "configs/perception/default.yaml"  # repo-relative or absolute
+    perception_overrides: tuple[str, ...] = ()  # edits of that file, e.g. ["camera.index=1"]
+    exit_at_end: bool = True  # a video or folder source that ends stops the service
+    log_obstacles: bool = True  # with a run dir: append each message to obstacles_perception.jsonl
+    wait_for_subscriber_s: float = 0.0  # before the first frame, wait this long for a subscriber
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
+            raise ValueError(f"rate_hz must be finite and > 0, got {self.rate_hz!r}")
+
+
+class PerceptionService(Service):
+    NAME = "perception"
+    CONFIG = PerceptionServiceConfig
+
+    def __init__(self, config: PerceptionServiceConfig, ctx: ServiceContext) -> None:
+        super().__init__(config, ctx)
+        self.camera = None
+        self.perception = None
+        self.pub = None
+        self._latency_ms: list[float] = []
+        self._process_ms: list[float] = []
+        self._log = None
+        self.on_finished: Optional[Callable[[], None]] = None
+
+    def configure(self) -> None:
+        from polyhop.deploy.messages import Obstacles
+        from polyhop.deploy.registry import resolve_path
+        from polyhop.perception.config import load_perception_config
+        from polyhop.perception.pipeline import Perception
+        from polyhop.perception.registry import create
+
+        cfg = load_perception_config(resolve_path(self.config.perception_config),
+                                     overrides=list(self.config.perception_overrides))
+        if cfg.calibration is None:
+            raise ValueError("the perception service needs a calibration (set calibration: in "
+                             f"{self.config.perception_config} or perception_overrides)")
+        self.pcfg = cfg
+        kw = {"bus": self.ctx.bus} if cfg.camera.type == "topic" else {}
+        self.camera = create("camera", cfg.camera, **kw)
+        self.perception = Perception(cfg).open()
+        self.camera.open()
+        self.pub = self.ctx.bus.publisher(Obstacles)
+        if self.config.wait_for_subscriber_s > 0:  # a one-shot replay must not talk to nobody
+            deadline = time.monotonic() + self.config.wait_for_subscriber_s
+            while not self.pub.matched and time.monotonic() < deadline:
+                time.sleep(0.02)
+            if not self.pub.matched:
+                log.warning("perception: no subscriber for obstacles after %.1f s; going on",
+                            self.config.wait_for_subscriber_s)
+        if self.ctx.run_dir is not None and self.config.log_obstacles:
+            self._log = open(self.ctx.run_dir / "obstacles_perception.jsonl", "w")
+        log.info("perception: %s camera, %s segmenter, calibration %s", cfg.camera.type,
+                 cfg.segmenter.type, cfg.calibration)
+
+    def step(self, now_s: float) -> None:
+        frame = self.camera.read()
+        if frame is None:
+            self.counters["no_frame"] += 1
+            if self.camera.finished:
+                self._finished()
+            return
+        self.counters["frames"] += 1
+        result = self.perception.process(frame)
+        msg = result.message(source=self.pcfg.source, header=self.pub.header())
+        self.pub.put(msg)
+        lat = (time.time_ns() - frame.stamp_ns) / 1e6
+        self._latency_ms.append(lat)
+        self._process_ms.append(result.timings_ms["total"])
+        self.counters["published"] += 1
+        if self._log is not None:
+            self._log.write(json.dumps({"index": frame.index, "t_s": frame.t_s, "ids": result.ids,
+                                        "polygons": [np.round(p, 6).tolist()
+                                                     for p in result.polygons]}) + "\n")
+        if len(self._latency_ms) % 10 == 0:
+            p = percentiles(self._latency_ms[-300:])
+            q = percentiles(self._process_ms[-300:])
+            self.metrics.update({"latency_ms_p50": p["p50"], "latency_ms_p99": p["p99"],
+                                 "process_ms_p50": q["p50"], "obstacles": len(result.polygons)})
+        self.counters["lost"] = int(self.camera.counters.get("lost", 0))
+
+    def _finished(self) -> None:
+        if not self.config.exit_at_end or getattr(self, "_done", False):
+            return
+        self._done = True
+        log.info("perception: end of the %s source after %d frames", self.pcfg.camera.type,
+                 self.counters["frames"])
+        if self.on_finished is not None:
+            self.on_finished()
+        else:  # the Runner stops on SIGINT/SIGTERM like on Ctrl-C
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    def shutdown(self) -> None:
+        if self.camera is not None:
+            self.camera.close()
+        if self.perception is not None:
+            self.perception.close()
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+        super().shutdown()
+
+    def report(self) -> dict:
+        return {"latency_ms": percentiles(self._latency_ms),
+                "process_ms": percentiles(self._process_ms),
+                "frames": int(self.counters["frames"]), "published": int(self.counters["published"])}

@@ -1,0 +1,291 @@
+"""``polyhop perception train``: the promptable model, trained on randomised rendered scenes.
+
+Data: ``scenes`` bench scenes (:func:`polyhop.perception.scene.bench_scene`) with a random
+workspace size (so obstacles span 15–120 px), 4–11 convex prisms of random size, height and
+colour on random floors under random lights (shadows included), rendered at 640×480 with their
+ground-truth obstacle-index images; the network sees them at half resolution. Held-out scenes
+use seeds the training never sees.
+
+Training: each sample is one object of one scene, a click inside it (sampled away from its
+edge; sometimes a second positive click or a negative click on a neighbour), cropped to
+128×128 around it, flipped/rotated (an overhead view has no up) and jittered in brightness,
+contrast, colour and noise. Loss: binary cross-entropy + Dice on the logits upsampled to the
+input. Adam with cosine decay; a few minutes on two CPU threads, seconds on a GPU.
+
+The report (held-out IoU at full resolution, one click per object at its most interior
+point) is stored in the weights file next to the state dict.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["TrainOptions", "train", "render_scenes", "evaluate"]
+
+log = logging.getLogger(__name__)
+
+TRAIN_SEED_BASE = 10_000
+HELDOUT_SEED_BASE = 900_000
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainOptions:
+    out: Path | None = None  # weights file (default perception/weights/promptable.pt)
+    scenes: int = 160  # training scenes
+    heldout: int = 8  # held-out scenes for the report
+    steps: int = 1500  # optimiser steps
+    batch: int = 8
+    lr: float = 2e-3
+    crop: int = 128  # training crop side at the network's input resolution
+    threads: int = 2
+    device: str | None = None  # None: cuda when present
+    seed: int = 0
+    cache: Path | None = None  # keep the rendered data set here (npz)
+
+
+def _random_scene(seed: int):
+    """A random bench scene and its polygons (see the module docstring)."""
+    import dataclasses
+
+    from polyhop.perception.scene import bench_scene, random_style
+    from polyhop.planning import generators
+
+    rng = np.random.default_rng(seed)
+    size = float(rng.uniform(2.0, 5.0))
+    n = int(rng.integers(4, 12))
+    r_hi = float(rng.uniform(0.18, 0.35)) * size / 3.0
+    for _ in range(10):
+        try:
+            sc = generators.forest(n, seed=seed, size_m=size, radius_m=(0.35 * r_hi, r_hi),
+                                   min_gap_m=float(rng.uniform(0.01, 0.08)), clearance_m=0.0)
+            break
+        except ValueError:
+            n = max(2, n - 2)
+    inset = 0.08 * size
+    polys = [inset + p * (1 - 2 * inset / size) for p in sc.obstacles]
+    heights = rng.uniform(0.04, 0.45, len(polys))
+    style = random_style(rng, len(polys))
+    scene = bench_scene((0.0, 0.0, size, size), polys, heights_m=heights, style=style,
+                        markers=bool(rng.random() < 0.5))
+    return dataclasses.replace(scene)
+
+
+def render_scenes(seeds: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Renders scenes; returns ``images (N, 480, 640, 3) uint8 RGB`` and ``labels (N, 480,
+    640) int16`` (obstacle index, -1 floor)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from polyhop.perception.scene import SceneRenderer
+
+    imgs, labs = [], []
+    for s in seeds:
+        with SceneRenderer(_random_scene(s)) as r:
+            imgs.append(r.render())
+            labs.append(r.render_labels().astype(np.int16))
+    return np.stack(imgs), np.stack(labs)
+
+
+def _half(images: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    import cv2
+
+    hi = np.stack([cv2.resize(im, (320, 240), interpolation=cv2.INTER_AREA) for im in images])
+    hl = labels[:, ::2, ::2].copy()  # nearest: the label of the top-left sub-pixel
+    return hi, hl
+
+
+def _samples(labels: np.ndarray, min_area: int = 12) -> list[tuple[int, int]]:
+    out = []
+    for i, lab in enumerate(labels):
+        ids, counts = np.unique(lab[lab >= 0], return_counts=True)
+        out += [(i, int(k)) for k, c in zip(ids, counts) if c >= min_area]
+    return out
+
+
+def _make_batch(rng, images, labels, samples, batch: int, crop: int):
+    import cv2
+
+    from polyhop.perception.promptable import interior_point
+
+    xs, ms, pts, lbs = [], [], [], []
+    h, w = labels.shape[1:]
+    for _ in range(batch):
+        i, k = samples[int(rng.integers(len(samples)))]
+        lab = labels[i]
+        mask = lab == k
+        ys, xx = np.nonzero(mask)
+        y0, y1, x0, x1 = ys.min(), ys.max(), xx.min(), xx.max()
+        cy = int(np.clip(rng.integers(max(y1 - crop + 8, 0), min(y0 - 8, h - crop) + 1)
+                         if max(y1 - crop + 8, 0) <= min(y0 - 8, h - crop) else
+                         (y0 + y1) // 2 - crop // 2, 0, h - crop))
+        cx = int(np.clip(rng.integers(max(x1 - crop + 8, 0), min(x0 - 8, w - crop) + 1)
+                         if max(x1 - crop + 8, 0) <= min(x0 - 8, w - crop) else
+                         (x0 + x1) // 2 - crop // 2, 0, w - crop))
+        img = images[i, cy:cy + crop, cx:cx + crop].astype(np.float32) / 255.0
+        m = mask[cy:cy + crop, cx:cx + crop]
+        lab_c = lab[cy:cy + crop, cx:cx + crop]
+        d = cv2.distanceTransform(np.pad(m.astype(np.uint8), 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
+        cand = np.argwhere(d >= max(0.35 * d.max(), 1.0))
+        p = cand[int(rng.integers(len(cand)))]
+        clicks = [(float(p[1]), float(p[0]), 1)]
+        if rng.random() < 0.25:
+            q = cand[int(rng.integers(len(cand)))]
+            clicks.append((float(q[1]), float(q[0]), 1))
+        if rng.random() < 0.25:
+            other = np.argwhere((lab_c != k) & (lab_c >= 0))
+            if len(other):
+                q = other[int(rng.integers(len(other)))]
+                clicks.append((float(q[1]), float(q[0]), 0))
+        # augment: flips and 90° turns (points follow), photometric jitter
+        kk = int(rng.integers(4))
+        flip = bool(rng.random() < 0.5)
+        pts_c = np.array([(u, v) for u, v, _ in clicks], np.float32)
+        for _ in range(kk):
+            img, m = np.rot90(img), np.rot90(m)
+            pts_c = np.c_[pts_c[:, 1], crop - 1 - pts_c[:, 0]]
+        if flip:
+            img, m = img[:, ::-1], m[:, ::-1]
+            pts_c[:, 0] = crop - 1 - pts_c[:, 0]
+        img = img * rng.uniform(0.7, 1.3) * rng.uniform(0.9, 1.1, 3)
+        img = (img - img.mean()) * rng.uniform(0.8, 1.2) + img.mean()
+        img = img + rng.normal(0, rng.uniform(0, 0.02), img.shape)
+        xs.append(np.clip(img, 0, 1).transpose(2, 0, 1))
+        ms.append(m.astype(np.float32))
+        pts.append(pts_c)
+        lbs.append([c[2] for c in clicks])
+    n = max(len(p) for p in pts)
+    P = np.zeros((batch, n, 2), np.float32)
+    L = np.full((batch, n), 2, np.int64)
+    for b, (p, l_) in enumerate(zip(pts, lbs)):
+        P[b, :len(p)] = p
+        L[b, :len(l_)] = l_
+    return (np.ascontiguousarray(np.stack(xs), np.float32), np.stack(ms)[:, None], P, L)
+
+
+def evaluate(segmenter, images: np.ndarray, labels: np.ndarray, *, min_area_px: int = 150
+             ) -> np.ndarray:
+    """IoU of each object of each scene at full resolution, one click at its interior point.
+
+    Args:
+        segmenter: An open :class:`~polyhop.perception.promptable.PromptableSegmenter`.
+        images: ``(N, H, W, 3)`` RGB; labels: ``(N, H, W)`` obstacle indices.
+        min_area_px: Objects smaller than this (e.g. cut by the border) are skipped.
+
+    Returns:
+        ``(M,)`` float64 IoUs.
+    """
+    from polyhop.perception.promptable import interior_point
+    from polyhop.perception.segmenter import Prompt
+
+    ious = []
+    for img, lab in zip(images, labels):
+        bgr = np.ascontiguousarray(img[:, :, ::-1])
+        ids = [k for k in np.unique(lab[lab >= 0]) if (lab == k).sum() >= min_area_px]
+        sets = [[Prompt(*interior_point(lab == k), 1)] for k in ids]
+        logits = segmenter.predict(bgr, sets)
+        for k, lg, ps in zip(ids, logits, sets):
+            from polyhop.perception.promptable import _component_at
+
+            m = _component_at(lg > 0, (ps[0].u_px, ps[0].v_px))
+            if m is not None and segmenter.config.refine_edges:
+                from polyhop.perception.opencv_segmenter import _refine_edges
+
+                m = _refine_edges(bgr, m.astype(np.uint8), 2).astype(bool)
+            gt = lab == k
+            if m is None:
+                ious.append(0.0)
+                continue
+            ious.append(float((m & gt).sum() / max((m | gt).sum(), 1)))
+    return np.array(ious)
+
+
+def train(opts: TrainOptions) -> dict:
+    """Renders the data, trains, evaluates on held-out scenes, writes the weights.
+
+    Returns:
+        The training report (also stored in the weights file).
+    """
+    import torch
+    from torch.nn import functional as F
+
+    from polyhop.perception.promptable import (DEFAULT_WEIGHTS, PromptableSegmenter,
+                                               PromptableSegmenterConfig)
+    from polyhop.perception.promptable_model import MODEL_CONFIG, PromptableNet
+
+    out = Path(opts.out) if opts.out is not None else DEFAULT_WEIGHTS
+    torch.manual_seed(opts.seed)
+    torch.set_num_threads(opts.threads)
+    dev = torch.device(opts.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    t0 = time.perf_counter()
+    cache = Path(opts.cache) if opts.cache else None
+    if cache is not None and (cache / "train.npz").is_file():
+        z = np.load(cache / "train.npz")
+        images, labels = z["images"], z["labels"]
+        zh = np.load(cache / "heldout.npz")
+        h_images, h_labels = zh["images"], zh["labels"]
+    else:
+        images, labels = render_scenes([TRAIN_SEED_BASE + opts.seed * 1000 + i
+                                        for i in range(opts.scenes)])
+        h_images, h_labels = render_scenes([HELDOUT_SEED_BASE + i for i in range(opts.heldout)])
+        if cache is not None:
+            cache.mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(cache / "train.npz", images=images, labels=labels)
+            np.savez_compressed(cache / "heldout.npz", images=h_images, labels=h_labels)
+    render_s = time.perf_counter() - t0
+    log.info("rendered %d + %d scenes in %.0f s", len(images), len(h_images), render_s)
+    small, small_lab = _half(images, labels)
+    samples = _samples(small_lab)
+    net = PromptableNet(**MODEL_CONFIG).to(dev)
+    optim = torch.optim.AdamW(net.parameters(), lr=opts.lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(optim, max_lr=opts.lr, total_steps=opts.steps,
+                                                pct_start=0.1)
+    rng = np.random.default_rng(opts.seed)
+    t1 = time.perf_counter()
+    net.train()
+    losses = []
+    for step in range(opts.steps):
+        x, m, p, lb = _make_batch(rng, small, small_lab, samples, opts.batch, opts.crop)
+        x, m = torch.from_numpy(x).to(dev), torch.from_numpy(m).to(dev)
+        p, lb = torch.from_numpy(p).to(dev), torch.from_numpy(lb).to(dev)
+        logits = net.decode(net.encode(x), p, lb, (opts.crop, opts.crop))
+        logits = F.interpolate(logits, size=m.shape[-2:], mode="bilinear", align_corners=False)
+        bce = F.binary_cross_entropy_with_logits(logits, m)
+        prob = torch.sigmoid(logits)
+        dice = 1 - (2 * (prob * m).sum((1, 2, 3)) + 1) / (prob.sum((1, 2, 3)) + m.sum((1, 2, 3)) + 1)
+        loss = bce + dice.mean()
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        optim.step()
+        sched.step()
+        losses.append(float(loss.detach()))
+        if step % 100 == 0 or step == opts.steps - 1:
+            log.info("step %d/%d loss %.4f (%.0f s)", step, opts.steps,
+                     float(np.mean(losses[-100:])), time.perf_counter() - t1)
+    train_s = time.perf_counter() - t1
+    net.eval().cpu()
+    blob = {"model_config": dict(MODEL_CONFIG), "state_dict": net.state_dict(),
+            "input_size": [320, 240]}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(blob, out)
+    with PromptableSegmenter(PromptableSegmenterConfig(weights=out, device="cpu",
+                                                       threads=opts.threads,
+                                                       auto_prompt="none")) as seg:
+        ious = evaluate(seg, h_images, h_labels)
+    report = {"steps": opts.steps, "batch": opts.batch, "scenes": len(images),
+              "heldout_scenes": len(h_images), "heldout_objects": int(len(ious)),
+              "heldout_iou_mean": float(ious.mean()), "heldout_iou_min": float(ious.min()),
+              "heldout_iou_p10": float(np.percentile(ious, 10)),
+              "final_loss": float(np.mean(losses[-100:])), "render_s": render_s,
+              "train_s": train_s, "device": str(dev), "threads": opts.threads,
+              "params": int(sum(v.numel() for v in net.parameters())), "weights": str(out)}
+    blob["train_report"] = {k: v for k, v in report.items() if k != "weights"}
+    torch.save(blob, out)
+    report["weights_bytes"] = out.stat().st_size
+    (out.with_suffix(".json")).write_text(json.dumps(report, indent=1) + "\n")
+    return report

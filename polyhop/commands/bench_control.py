@@ -1,0 +1,60 @@
+"""``polyhop bench control --out control.json``: the 1 kHz loop against the HIL process.
+
+Registered from :mod:`polyhop.commands.bench`. See :mod:`polyhop.control.bench`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+__all__ = ["register"]
+
+log = logging.getLogger(__name__)
+
+
+def register(which: argparse._SubParsersAction) -> None:
+    """Add ``control`` to the ``bench`` subcommands."""
+    p = which.add_parser("control", help="real-time loop over UDP against `polyhop sim hil` "
+                                         "(rate, misses, jitter) and the lockstep speed")
+    p.add_argument("--out", type=Path, default=Path("bench-control.json"))
+    p.add_argument("--duration", type=float, default=10.0, help="seconds of real-time loop")
+    p.add_argument("--rt-priority", type=int, default=50,
+                   help="SCHED_FIFO priority for both loops (falls back to normal, with a "
+                        "warning, where refused); -1: normal priority")
+    p.add_argument("--robot", type=Path, default=None, help="robot config YAML")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from polyhop.control.bench import bench_control
+    from polyhop.robot import load_robot
+
+    if not args.duration >= 1.0:
+        raise SystemExit("--duration must be >= 1 s")
+    robot = load_robot(args.robot)
+    prio = None if args.rt_priority < 0 else args.rt_priority
+    rep = bench_control(robot, duration_s=args.duration, rt_priority=prio)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(rep, indent=1, default=float) + "\n")
+    lp = rep["realtime_udp"]["loop"]
+    hil = (rep["hil"] or {}).get("loop", {})
+    print(f"control loop over UDP ({rep['duration_s']:.0f} s, SCHED_FIFO "
+          f"{rep['realtime_udp']['rt_priority']}): {lp['achieved_rate_hz']:.1f} Hz, "
+          f"misses {lp['misses']} ({100 * lp['miss_fraction']:.3f} %), jitter p50 "
+          f"{lp['jitter_p50_us']:.0f} us p99 {lp['jitter_p99_us']:.0f} us max "
+          f"{lp['jitter_max_us']:.0f} us, compute p50 {lp['compute_p50_us']:.0f} us p99 "
+          f"{lp['compute_p99_us']:.0f} us")
+    fl = rep["realtime_udp"]["empty_loop_floor"]
+    print(f"empty loop (platform floor): misses {fl['misses']} "
+          f"({100 * fl['miss_fraction']:.3f} %), jitter p99 {fl['jitter_p99_us']:.0f} us max "
+          f"{fl['jitter_max_us']:.0f} us")
+    if hil:
+        print(f"hil loop: {hil['achieved_rate_hz']:.1f} Hz, misses {hil['misses']}, jitter p99 "
+              f"{hil['jitter_p99_us']:.0f} us")
+    print(f"lockstep: real-time factor {rep['lockstep']['realtime_factor']:.1f}; "
+          f"meets targets: {rep['meets_targets']}")
+    print(f"wrote {args.out}")
+    return 0

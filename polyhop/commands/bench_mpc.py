@@ -1,0 +1,57 @@
+"""``polyhop bench mpc --out mpc.json``: MPC step and separating-line times, path quality.
+
+Registered from :mod:`polyhop.commands.bench`. See :mod:`polyhop.planning.bench_mpc`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+__all__ = ["register"]
+
+
+def register(which: argparse._SubParsersAction) -> None:
+    """Add ``mpc`` to the ``bench`` subcommands."""
+    p = which.add_parser("mpc", help="receding-horizon MPC on forest-500 (step time median/p99, "
+                                     "separating lines alone, path-length reduction) and the "
+                                     "boxes-50 quality figures")
+    p.add_argument("--out", type=Path, default=Path("bench-mpc.json"))
+    p.add_argument("--ticks", type=int, default=300, help="timed MPC steps (>= 20)")
+    p.add_argument("--quality-seeds", default="0,1,2,3,4",
+                   help="comma-separated seeds of the boxes-50 fields (empty: skip)")
+    p.add_argument("--robot", type=Path, default=None, help="robot config YAML")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from polyhop.planning.bench_mpc import bench_mpc
+    from polyhop.robot import load_robot
+
+    if args.ticks < 20:
+        raise SystemExit("--ticks must be >= 20 (median and p99 need samples)")
+    seeds = [int(s) for s in args.quality_seeds.split(",") if s.strip()]
+    rep = bench_mpc(ticks=args.ticks, quality_seeds=seeds, robot=load_robot(args.robot))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(rep, indent=1) + "\n")
+    f = rep["forest"]
+    if "mpc_step" in f:
+        s, ln, r = f["mpc_step"], f["separating_lines"], f["refine"]
+        print(f"forest-500 (N={f['horizon_steps']}, {f['obstacles']} obstacles): MPC step median "
+              f"{s['step']['median_ms']:.2f} ms, p99 {s['step']['p99_ms']:.2f} ms over "
+              f"{s['ticks']} steps {s['statuses']}; separating lines median "
+              f"{ln['median_ms']:.3f} ms, p99 {ln['p99_ms']:.3f} ms; path "
+              f"{r['graph_length_m']:.2f} -> {r['refined_length_m']:.2f} m "
+              f"(-{r['reduction_pct']:.1f} %)")
+    else:
+        print(f"forest-500: no plan ({f.get('error', f['plan_status'])})")
+    for row in rep["quality"]["seeds"]:
+        if "refined_length_m" in row:
+            print(f"boxes-50 seed {row['seed']}: graph {row['graph_length_m']:.2f} m -> refined "
+                  f"{row['refined_length_m']:.2f} m, {row['duration_s']:.1f} s "
+                  f"(time-scaled {row['time_scaled_duration_s']:.1f} s)")
+        else:
+            print(f"boxes-50 seed {row['seed']}: {row['status']}")
+    print(f"wrote {args.out}")
+    return 0

@@ -1,0 +1,50 @@
+"""``polyhop bench stack --out stack.json``: rates, latency and CPU of the running stack.
+
+Runs the sim stack twice (a small forest and a 500-obstacle forest), every service a real
+process over zenoh on loopback, and writes achieved rates, obstacle-change → new-reference-at-
+control latency p50/p99 (with its planner / mpc / transport stages), the planner's cut + search
+rate with 500 obstacles and CPU use per service. See :mod:`polyhop.deploy.bench`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def register(which: argparse._SubParsersAction) -> None:
+    p = which.add_parser("stack", help="the running stack: service rates, obstacle-change -> "
+                                       "reference latency, replan Hz with 500 obstacles, CPU",
+                         description=__doc__,
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("stack.json"))
+    p.add_argument("--duration", type=float, default=30.0, metavar="S",
+                   help="length of each run, s (default 30)")
+    p.add_argument("--runs", default=None,
+                   help="comma-separated subset of: forest-small, forest-500 (default: both)")
+    p.add_argument("--run-dir", type=Path, default=None,
+                   help="where the run directories go (default: next to --out)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from polyhop.deploy.bench import bench_stack
+    from polyhop.deploy.service import plain_json
+
+    runs = args.runs.split(",") if args.runs else None
+    out_dir = args.run_dir or args.out.parent / f"{args.out.stem}-runs"
+    report = plain_json(bench_stack(out_dir, duration_s=args.duration, runs=runs))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=1) + "\n")
+    for name, r in report["runs"].items():
+        lat = r["latency_obstacle_to_reference_ms"]
+        rates = ", ".join(f"{k} {v:.0f}" for k, v in sorted(r["rates_hz"].items()) if v)
+        cpu = ", ".join(f"{k} {v:.0f}%" for k, v in sorted(r["cpu_percent"].items()) if v)
+        print(f"{name}: rates Hz [{rates}] | cpu [{cpu}]")
+        print(f"   obstacle change -> reference at control: p50 {lat['p50']} ms, p99 "
+              f"{lat['p99']} ms (n {lat['n']}); planner replan Hz (cut+search) "
+              f"{r['planner']['replan_hz_cut_search']}")
+    print(f"targets met: {report['met']}")
+    print(f"wrote {args.out}")
+    return 0

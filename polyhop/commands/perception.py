@@ -1,0 +1,119 @@
+"""``polyhop perception detect|train``: run segmentation once, or train the promptable model.
+
+Examples:
+
+    polyhop perception detect frame.png --out obstacles.json --overlay overlay.png
+    polyhop perception detect run/video.mkv --calib run/calib.yaml --frame 10 --out obs.json
+    polyhop perception detect frame.png --segmenter promptable --prompt 320,240 --out obs.json
+    polyhop perception train --out perception/weights/promptable.pt --scenes 200
+
+``detect`` prints one line per obstacle and writes the obstacles as JSON: world coordinates in
+metres with ``--calib``, pixel coordinates ``(u, v)`` without (for tuning the segmenter).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+__all__ = ["register", "run_detect", "run_train"]
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("perception", help="perception tools: detect obstacles once, train",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    which = p.add_subparsers(dest="perception_command", metavar="TOOL")
+    which.required = True
+
+    d = which.add_parser("detect", help="segment one image or video frame → obstacles.json")
+    d.add_argument("source", help="image, video or folder of images")
+    d.add_argument("--calib", type=Path, default=None, help="calibration (world coordinates)")
+    d.add_argument("--out", type=Path, required=True, metavar="obstacles.json")
+    d.add_argument("--overlay", type=Path, default=None, metavar="out.png",
+                   help="also write the frame with masks and polygons drawn")
+    d.add_argument("--frame", type=int, default=0, metavar="N", help="frame of a video (default 0)")
+    d.add_argument("--segmenter", default=None, help="opencv | promptable | sam2 (default: config)")
+    d.add_argument("--prompt", action="append", default=[], metavar="U,V[,LABEL]",
+                   help="click prompt in pixels (repeatable; label 1 obstacle, 0 not)")
+    d.add_argument("--config", type=Path, default=None, help="perception config YAML")
+    d.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value, e.g. segmenter.min_chroma=12")
+    d.set_defaults(func=run_detect)
+
+    t = which.add_parser("train", help="train the promptable model on rendered sim scenes")
+    t.add_argument("--out", type=Path, default=None,
+                   help="weights file (default perception/weights/promptable.pt)")
+    t.add_argument("--scenes", type=int, default=160, help="rendered training scenes")
+    t.add_argument("--steps", type=int, default=1500, help="optimiser steps")
+    t.add_argument("--batch", type=int, default=8)
+    t.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    t.add_argument("--device", default=None, help="cpu | cuda (default: cuda when present)")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--cache", type=Path, default=None, help="keep the rendered dataset here")
+    t.set_defaults(func=run_train)
+
+
+def run_detect(args: argparse.Namespace) -> int:
+    import cv2
+
+    from polyhop.config import ConfigError
+    from polyhop.perception.cameras import camera_for_source
+    from polyhop.perception.config import load_perception_config
+    from polyhop.perception.errors import PerceptionError
+    from polyhop.perception.pipeline import Perception, draw_overlay
+    from polyhop.perception.segmenter import parse_prompt
+
+    overrides = list(args.overrides)
+    if args.segmenter:
+        overrides.insert(0, f"segmenter={{type: {args.segmenter}}}")
+    if args.calib is not None:
+        overrides.append(f"calibration={args.calib}")
+    try:
+        cfg = load_perception_config(args.config, overrides=overrides)
+        prompts = [parse_prompt(p) for p in args.prompt]
+        cam = camera_for_source(args.source)
+        with cam:
+            frame = None
+            for _ in range(args.frame + 1):
+                frame = cam.read()
+                if frame is None:
+                    break
+        if frame is None:
+            raise PerceptionError(f"{args.source!r} has no frame {args.frame}")
+        with Perception(cfg) as per:
+            result = per.process(frame, prompts)
+    except (ConfigError, PerceptionError) as e:
+        print(f"polyhop perception detect: error: {e}", file=sys.stderr)
+        return 2
+    result.save_json(args.out, source=str(args.source),
+                     calibration=str(args.calib) if args.calib else None,
+                     segmenter=cfg.segmenter.type)
+    unit = "m" if result.frame == "world" else "px"
+    for i, p in zip(result.ids, result.polygons):
+        c = p.mean(axis=0)
+        print(f"obstacle {i}: {len(p)} vertices, centre ({c[0]:.3f}, {c[1]:.3f}) {unit}")
+    print(f"{len(result.polygons)} obstacles ({result.frame} frame) in "
+          f"{result.timings_ms['total']:.1f} ms; wrote {args.out}")
+    if args.overlay is not None:
+        args.overlay.parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(args.overlay), draw_overlay(frame.image, result, per.calibration)):
+            print(f"polyhop perception detect: error: cannot write {args.overlay}", file=sys.stderr)
+            return 2
+        print(f"wrote {args.overlay}")
+    return 0
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from polyhop.perception.train import TrainOptions, train
+
+    opts = TrainOptions(out=args.out, scenes=args.scenes, steps=args.steps, batch=args.batch,
+                        threads=args.threads, device=args.device, seed=args.seed, cache=args.cache)
+    report = train(opts)
+    print(f"trained {report['steps']} steps in {report['train_s']:.0f} s on {report['device']}; "
+          f"held-out IoU mean {report['heldout_iou_mean']:.3f} (min {report['heldout_iou_min']:.3f})"
+          f"; wrote {report['weights']} ({report['weights_bytes'] / 1e6:.2f} MB)")
+    return 0

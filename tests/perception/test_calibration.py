@@ -1,0 +1,122 @@
+"""Calibration: ArUco markers on the sim floor, manual points, refusals, files, the CLI."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import yaml
+
+from polyhop.cli import main
+from polyhop.perception.calibration import (Calibration, calibrate_markers, calibrate_points,
+                                            load_calibration)
+from polyhop.perception.errors import CalibrationError
+from polyhop.perception.markers import (Intrinsics, MarkerSet, PointSet, load_marker_file,
+                                        marker_set_from_floor_markers)
+
+
+def _markers(scene, **kw) -> MarkerSet:
+    return marker_set_from_floor_markers(scene.markers, scene.dictionary, Intrinsics(fovy_deg=45.0))
+
+
+def test_markers_calibrate_the_sim_camera(sim_frame) -> None:
+    img, scene, K, cam, _ = sim_frame
+    cal = calibrate_markers(img, _markers(scene))
+    assert cal.method == "aruco" and len(cal.marker_ids) == len(scene.markers) >= 4
+    assert cal.rms_error_px < 0.8
+    np.testing.assert_allclose(cal.camera_position_m, cam, atol=0.01)
+    # the floor mapping agrees with the pinhole camera to a fraction of a pixel
+    xy = np.array([[0.3, 0.3], [2.7, 0.4], [1.5, 1.5], [0.2, 2.8]])
+    f, cx, cy = K[0, 0], K[0, 2], K[1, 2]
+    uv = np.c_[cx + f * (xy[:, 0] - cam[0]) / cam[2], cy - f * (xy[:, 1] - cam[1]) / cam[2]]
+    assert np.abs(cal.world_to_pixel(xy) - uv).max() < 0.3
+    np.testing.assert_allclose(cal.pixel_to_world(uv), xy, atol=2e-3)
+
+
+def test_calibration_file_round_trip(tmp_path, sim_frame) -> None:
+    img, scene, *_ = sim_frame
+    cal = calibrate_markers(img, _markers(scene))
+    back = load_calibration(cal.save(tmp_path / "sub" / "calib.yaml"))
+    np.testing.assert_allclose(back.world_from_pixel, cal.world_from_pixel)
+    np.testing.assert_allclose(back.camera_position_m, cal.camera_position_m)
+    assert back.marker_ids == cal.marker_ids and set(back.marker_corners_m) == set(cal.marker_ids)
+    with pytest.raises(CalibrationError, match="does not exist"):
+        load_calibration(tmp_path / "nope.yaml")
+    (tmp_path / "bad.yaml").write_text("world_from_pixel: [[1, 0], [0, 1]]\nimage_size: [640, 480]\n")
+    with pytest.raises(CalibrationError, match="invertible 3x3"):
+        load_calibration(tmp_path / "bad.yaml")
+
+
+def test_manual_points_and_their_errors() -> None:
+    H = np.array([[0.01, 0.001, -3.0], [0.0005, -0.012, 2.5], [1e-5, 2e-5, 1.0]])
+    pix = np.array([[50, 40], [600, 60], [620, 450], [30, 430], [320, 240.0]])
+    w = np.c_[pix, np.ones(5)] @ H.T
+    world = w[:, :2] / w[:, 2:]
+    cal = calibrate_points(PointSet(pix, world), (640, 480))
+    assert cal.rms_error_px < 1e-6 and cal.method == "manual" and cal.camera_position_m is None
+    np.testing.assert_allclose(cal.pixel_to_world(pix), world, atol=1e-9)
+    with pytest.raises(CalibrationError, match="at least 4"):
+        calibrate_points(PointSet(pix[:3], world[:3]), (640, 480))
+    with pytest.raises(CalibrationError, match="collinear"):
+        calibrate_points(PointSet(pix[:4], np.c_[np.arange(4.0), np.arange(4.0)]), (640, 480))
+    with pytest.raises(CalibrationError, match=r"points\[1\]\.pixel \(700, 60\) is outside"):
+        calibrate_points(PointSet(np.array([[50, 40], [700, 60], [620, 450], [30, 430]]),
+                                  world[:4]), (640, 480))
+    noisy = world.copy()
+    noisy[4] += 0.3  # one point 30 cm off: the fit cannot explain it
+    with pytest.raises(CalibrationError, match=r"reprojection error .* above the threshold 1\.5"):
+        calibrate_points(PointSet(pix, noisy), (640, 480))
+
+
+def test_wrong_marker_positions_are_refused_and_no_markers_is_clear(sim_frame) -> None:
+    img, scene, *_ = sim_frame
+    ms = _markers(scene)
+    moved = dict(ms.corners_m)
+    first = sorted(moved)[0]
+    moved[first] = moved[first] + np.array([0.1, 0.0])  # a marker 10 cm off its listed place
+    with pytest.raises(CalibrationError, match="above the threshold"):
+        calibrate_markers(img, MarkerSet(ms.dictionary, moved, ms.intrinsics))
+    blank = np.full_like(img, 180)
+    with pytest.raises(CalibrationError, match="no markers .* detected: none"):
+        calibrate_markers(blank, ms)
+
+
+def _write_markers(path, scene) -> None:
+    from polyhop.sim.markers import FloorMarker
+
+    path.write_text(yaml.safe_dump({
+        "dictionary": scene.dictionary,
+        "markers": [{"id": m.id, "center_m": list(m.center_m), "size_m": m.size_m}
+                    for m in scene.markers],
+        "camera": {"fovy_deg": 45.0}}))
+    assert isinstance(scene.markers[0], FloorMarker)
+
+
+def test_calibrate_cli_reports_and_refuses(tmp_path, sim_frame, capsys) -> None:
+    import cv2
+
+    img, scene, *_ = sim_frame
+    cv2.imwrite(str(tmp_path / "floor.png"), img)
+    _write_markers(tmp_path / "m.yaml", scene)
+    assert load_marker_file(tmp_path / "m.yaml").intrinsics.fovy_deg == 45.0
+    rc = main(["calibrate", str(tmp_path / "floor.png"), "--markers", str(tmp_path / "m.yaml"),
+               "--out", str(tmp_path / "calib.yaml")])
+    out = capsys.readouterr().out
+    assert rc == 0 and "reprojection error" in out and "px RMS" in out
+    assert isinstance(load_calibration(tmp_path / "calib.yaml"), Calibration)
+    rc = main(["calibrate", str(tmp_path / "floor.png"), "--markers", str(tmp_path / "m.yaml"),
+               "--out", str(tmp_path / "strict.yaml"), "--max-error-px", "0.01"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "refused" in err and "above the threshold 0.01" in err
+    assert not (tmp_path / "strict.yaml").exists()
+    blank = tmp_path / "blank.png"
+    cv2.imwrite(str(blank), np.full_like(img, 200))
+    rc = main(["calibrate", str(blank), "--markers", str(tmp_path / "m.yaml"), "--out",
+               str(tmp_path / "c.yaml")])
+    assert rc == 1 and "no markers" in capsys.readouterr().err
+    rc = main(["calibrate", str(tmp_path / "missing.png"), "--markers", str(tmp_path / "m.yaml"),
+               "--out", str(tmp_path / "c.yaml")])
+    assert rc == 2 and "missing.png" in capsys.readouterr().err
+    (tmp_path / "bad.yaml").write_text("markers:\n  - {id: 0, centre_m: [0, 0], size_m: 0.2}\n")
+    rc = main(["calibrate", str(tmp_path / "floor.png"), "--markers", str(tmp_path / "bad.yaml"),
+               "--out", str(tmp_path / "c.yaml")])
+    assert rc == 2 and "unknown key 'centre_m'" in capsys.readouterr().err

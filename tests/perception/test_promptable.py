@@ -1,0 +1,105 @@
+"""The promptable model: the committed weights on held-out rendered scenes, and the segmenter
+interface around it (prompts, ids across frames, automatic prompts, errors)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from polyhop.perception.errors import PromptError, SegmenterError
+from polyhop.perception.promptable import (DEFAULT_WEIGHTS, PromptableSegmenter,
+                                           PromptableSegmenterConfig, interior_point)
+from polyhop.perception.segmenter import Prompt
+
+pytestmark = pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(),
+                                reason=f"no committed weights at {DEFAULT_WEIGHTS}")
+
+
+@pytest.fixture(scope="module")
+def model():
+    with PromptableSegmenter(PromptableSegmenterConfig(device="cpu", auto_prompt="none")) as seg:
+        yield seg
+
+
+def test_committed_weights_are_small() -> None:
+    assert DEFAULT_WEIGHTS.stat().st_size < 3_000_000
+
+
+def test_heldout_rendered_scenes_reach_iou_0_9(model) -> None:
+    from polyhop.perception.train import HELDOUT_SEED_BASE, evaluate, render_scenes
+
+    # seeds neither training nor the training report used
+    images, labels = render_scenes([HELDOUT_SEED_BASE + 500 + i for i in range(5)])
+    ious = evaluate(model, images, labels)
+    assert len(ious) >= 25
+    assert ious.mean() >= 0.9, f"held-out IoU mean {ious.mean():.3f}, min {ious.min():.3f}"
+    assert np.median(ious) >= 0.9
+
+
+def test_prompts_give_ids_that_follow_objects(model, recording_moving) -> None:
+    from polyhop.perception.cameras import VideoCamera, VideoCameraConfig
+    from polyhop.perception.calibration import load_calibration
+    from polyhop.perception.record import load_ground_truth
+
+    cal = load_calibration(recording_moving / "calib.yaml")
+    truth = load_ground_truth(recording_moving)
+    model.reset()
+    with VideoCamera(VideoCameraConfig(path=recording_moving / "video.mkv")) as cam:
+        frames = list(cam)
+    # one click per obstacle on the first frame, at the footprint's centre
+    clicks = [Prompt(*map(float, cal.world_to_pixel(p).mean(axis=0)), obj_id=10 + i)
+              for i, p in enumerate(truth[0]["polygons"])]
+    first = model.segment(frames[0], clicks)
+    assert [d.id for d in first] == [10 + i for i in range(len(clicks))]
+    for f in frames[1::3]:
+        got = model.segment(f)
+        assert [d.id for d in got] == [d.id for d in first]
+    with pytest.raises(PromptError, match="outside the 640x480 image"):
+        model.segment(frames[0], [Prompt(-5.0, 10.0)])
+
+
+def test_automatic_prompts_from_the_floor_model(recording_static) -> None:
+    from polyhop.perception.cameras import VideoCamera, VideoCameraConfig
+    from polyhop.perception.config import load_perception_config
+    from polyhop.perception.metrics import match_obstacles
+    from polyhop.perception.pipeline import Perception
+    from polyhop.perception.record import load_ground_truth
+
+    cfg = load_perception_config(recording_static / "perception.yaml",
+                                 overrides=["segmenter={type: promptable, device: cpu}"])
+    truth = load_ground_truth(recording_static)
+    with VideoCamera(VideoCameraConfig(path=recording_static / "video.mkv")) as cam, \
+            Perception(cfg) as per:
+        for k, (frame, gt) in enumerate(zip(cam, truth)):
+            res = per.process(frame)
+            if k in (0, 5):
+                rep = match_obstacles(res.polygons, gt["polygons"])
+                assert rep.missed == 0 and not rep.false_positives
+                assert rep.iou.min() >= 0.85, rep.iou
+
+
+def test_errors(tmp_path) -> None:
+    with pytest.raises(SegmenterError, match="weights .*nope.pt' do not exist"):
+        PromptableSegmenter(PromptableSegmenterConfig(weights=tmp_path / "nope.pt")).open()
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a torch file")
+    with pytest.raises(SegmenterError, match="cannot load promptable weights"):
+        PromptableSegmenter(PromptableSegmenterConfig(weights=bad)).open()
+    import torch
+
+    if not torch.cuda.is_available():
+        with pytest.raises(SegmenterError, match="no CUDA device"):
+            PromptableSegmenter(PromptableSegmenterConfig(device="cuda")).open()
+    m = np.zeros((20, 30), bool)
+    m[5:15, 2:12] = True
+    assert interior_point(m) in ((6.0, 9.0), (7.0, 9.0), (6.0, 10.0), (7.0, 10.0))
+
+
+@pytest.mark.skipif("not __import__('torch').cuda.is_available()", reason="no CUDA device here")
+def test_runs_on_cuda() -> None:  # pragma: no cover - needs a GPU
+    from polyhop.perception.synthetic import SyntheticScene
+
+    scene = SyntheticScene.random((640, 480), 4, seed=1)
+    with PromptableSegmenter(PromptableSegmenterConfig(device="cuda", auto_prompt="none")) as seg:
+        got = seg.segment(scene.draw(), [Prompt(*p.mean(axis=0)) for p in scene.polygons_px])
+        assert seg.device.startswith("cuda") and len(got) == 4
