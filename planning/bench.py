@@ -21,6 +21,7 @@ import numpy as np
 from polyhop.config import load_config
 from polyhop.planning import generators
 from polyhop.planning.cut import Cutter
+from polyhop.planning.graph import BezierGraph
 from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.planfile import resolve_limits
 from polyhop.planning.planner import Planner, PlannerConfig
@@ -73,9 +74,9 @@ def _time(fn: Callable[[], object], ticks: int) -> tuple[list[float], object]:
     return out, last
 
 
-def _jittered(scenario: Scenario, ticks: int, seed: int = 0, sigma_m: float = 0.02
+def _jittered(scenario: Scenario, ticks: int, seed: int = 0, sigma_m: float = 0.005
               ) -> list[list[np.ndarray]]:
-    """Obstacle sets that move a little every tick, as a camera would report them."""
+    """Obstacle sets that move a little every tick (5 mm rms), as a camera would report them."""
     rng = np.random.default_rng(seed)
     base = [np.asarray(p) for p in scenario.obstacles]
     return [[p + rng.normal(0.0, sigma_m, size=2) for p in base] for _ in range(ticks)]
@@ -124,6 +125,8 @@ def bench_case(name: str, scenario: Scenario, config: PlannerConfig, robot: Robo
         cold_ms = 1e3 * (time.perf_counter() - t0)
         graph_build_ms = 1e3 * planner.graph.build_s
         load_ms, warm = _time(lambda: Planner(scenario.workspace, limits, cfg), 5)
+        cache_file = next(tmp.glob("graph-*.npz"))
+        graph_load_ms, _ = _time(lambda: BezierGraph.load(cache_file), 10)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     g = planner.graph
@@ -135,6 +138,13 @@ def bench_case(name: str, scenario: Scenario, config: PlannerConfig, robot: Robo
     cuts = {}
     ref_keep = None
     for method, backend, device in _cut_variants(include_paper=True):
+        threads = None
+        if backend == "torch" and device == "cpu":
+            # torch's default intra-op pool spins against numpy on 2 cores; one thread is its
+            # best CPU figure here (its value is CUDA)
+            import torch
+            threads = torch.get_num_threads()
+            torch.set_num_threads(1)
         cutter = Cutter(planner.geometry, method=method, backend=backend, device=device)
         n = paper_ticks if method == "paper" else ticks
         it = iter(packed * 2)
@@ -148,7 +158,10 @@ def bench_case(name: str, scenario: Scenario, config: PlannerConfig, robot: Robo
         entry["edges_kept"] = int(res0.keep.sum())
         entry["agrees_with_exact_numpy"] = bool(np.array_equal(res0.keep, ref_keep))
         entry["disagreeing_edges"] = int((res0.keep != ref_keep).sum())
+        entry["stage_ms"] = {k: round(float(v), 3) for k, v in res0.stage_ms.items()}
         cuts[label] = entry
+        if threads is not None:
+            torch.set_num_threads(threads)
 
     plan_ms, search_ms, statuses = [], [], []
     for obs in packed:
@@ -165,7 +178,8 @@ def bench_case(name: str, scenario: Scenario, config: PlannerConfig, robot: Robo
         "graph": {"nodes": g.n_nodes, "edges": g.n_edges,
                   "segment_duration_s": g.duration_s},
         "build": {"cold_ms": round(cold_ms, 2), "graph_build_ms": round(graph_build_ms, 2),
-                  "cached_load": _stats(load_ms)},
+                  "graph_file_load": _stats(graph_load_ms),
+                  "planner_ready_from_cache": _stats(load_ms)},
         "pack_obstacles": _stats(pack_ms),
         "cut": cuts,
         "search": _stats(search_ms),

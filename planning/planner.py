@@ -172,28 +172,37 @@ class Planner:
             bad = self._state_problem(x)
             if bad:
                 return PlanResult(PlanStatus.INVALID_INPUT, f"{name} {bad}", timings_ms=timings)
-        for name, x, status in (("start", s, PlanStatus.START_IN_COLLISION),
-                                ("goal", g, PlanStatus.GOAL_IN_COLLISION)):
-            hit = segments_hit(np.repeat(x[None, None, :2], 4, axis=1), obs)
-            if hit[0]:
+        # Everything about start and goal is one exact hit test (one call, one pass over the
+        # obstacles): the two points, their candidate links and the direct start→goal edge.
+        tl0 = time.perf_counter()
+        s_to, s_cand = self._link_candidates(s, None)
+        g_from, g_cand = self._link_candidates(None, g)
+        direct_cp = states_to_control_points(s, g, self.polytope.duration_s)[None]
+        points = np.repeat(np.stack([s, g])[:, None, :2], 4, axis=1)
+        hits = segments_hit(np.concatenate([points, s_cand, g_cand, direct_cp]), obs)
+        for name, x, hit, status in (("start", s, hits[0], PlanStatus.START_IN_COLLISION),
+                                     ("goal", g, hits[1], PlanStatus.GOAL_IN_COLLISION)):
+            if hit:
                 return PlanResult(status, f"{name} ({x[0]:.3f}, {x[1]:.3f}) is inside an obstacle "
                                   f"inflated by the margin {self.limits.margin_m:g} m",
                                   timings_ms=timings)
+        a, b = 2, 2 + len(s_cand)
+        s_free, g_free = ~hits[a:b], ~hits[b:b + len(g_cand)]
+        s_to, s_cp = s_to[s_free], s_cand[s_free]
+        g_from, g_cp = g_from[g_free], g_cand[g_free]
+        s_w, g_w = bezier.path_length_bound(s_cp), bezier.path_length_bound(g_cp)
+        direct_ok = bool(self.polytope.contains(s[None], g[None])[0] and not hits[-1])
+        direct_w = float(bezier.path_length_bound(direct_cp)[0]) if direct_ok else np.inf
+        link_s = time.perf_counter() - tl0
 
         t0 = time.perf_counter()
         cut = self.cutter.cut(obs)
         keep = cut.keep
         t1 = time.perf_counter()
-        s_to, s_w, s_cp = self._links(s, None, obs)
-        g_from, g_w, g_cp = self._links(None, g, obs)
-        direct_cp = states_to_control_points(s, g, self.polytope.duration_s)[None]
-        direct_ok = bool(self.polytope.contains(s[None], g[None])[0]
-                         and not segments_hit(direct_cp, obs)[0])
-        direct_w = float(bezier.path_length_bound(direct_cp)[0]) if direct_ok else np.inf
         res = shortest_path(self.csr, keep, s_to, s_w, g_from, g_w, direct_w)
         t2 = time.perf_counter()
         timings["cut"] = 1e3 * (t1 - t0)
-        timings["search"] = 1e3 * (t2 - t1)
+        timings["search"] = 1e3 * (t2 - t1 + link_s)  # linking start/goal + Dijkstra
         n_kept = int(keep.sum())
         if not res.found:
             why = self._why_no_path(s, g, len(s_to), len(g_from))
@@ -224,9 +233,13 @@ class Planner:
             return f"velocity ({x[2]:.3f}, {x[3]:.3f}) exceeds vmax {vmax:g} m/s on an axis"
         return ""
 
-    def _links(self, start: Optional[np.ndarray], goal: Optional[np.ndarray],
-               obs: ObstacleSet) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Feasible, collision-free edges start→node (goal None) or node→goal (start None)."""
+    def _link_candidates(self, start: Optional[np.ndarray], goal: Optional[np.ndarray]
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """Feasible edges start→node (``goal`` None) or node→goal (``start`` None).
+
+        Returns:
+            ``(node ids (L,), control points (L, 4, 2))`` satisfying ``F, G`` (not yet cut).
+        """
         nodes = self.graph.nodes
         if goal is None:
             other = self.index.successors(start)
@@ -235,8 +248,12 @@ class Planner:
             other = self.index.predecessors(goal)
             a, b = nodes[other], np.repeat(goal[None], len(other), axis=0)
         ok = self.polytope.contains(a, b)
-        other, a, b = other[ok], a[ok], b[ok]
-        cp = states_to_control_points(a, b, self.polytope.duration_s)
+        return other[ok], states_to_control_points(a[ok], b[ok], self.polytope.duration_s)
+
+    def _links(self, start: Optional[np.ndarray], goal: Optional[np.ndarray],
+               obs: ObstacleSet) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Feasible, collision-free links: ``(node ids, weights, control points)``."""
+        other, cp = self._link_candidates(start, goal)
         free = ~segments_hit(cp, obs) if len(cp) else np.zeros(0, bool)
         cp = cp[free]
         return other[free], bezier.path_length_bound(cp), cp

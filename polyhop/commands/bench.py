@@ -45,7 +45,8 @@ def run_planning(args: argparse.Namespace) -> int:
         cut = c["cut"]["exact/numpy"]
         print(f"{c['case']}: {c['graph']['nodes']} nodes, {c['graph']['edges']} edges, "
               f"{c['obstacles']} obstacles | build {c['build']['graph_build_ms']:.0f} ms, "
-              f"cached load {c['build']['cached_load']['median_ms']:.1f} ms | "
+              f"graph file load {c['build']['graph_file_load']['median_ms']:.1f} ms, planner ready "
+              f"{c['build']['planner_ready_from_cache']['median_ms']:.0f} ms | "
               f"cut exact/numpy median {cut['median_ms']:.2f} ms p99 {cut['p99_ms']:.2f} ms | "
               f"search {c['search']['median_ms']:.2f} ms | replan {c['replan']['median_ms']:.2f} ms "
               f"({c['replan_hz']} Hz) {c['statuses']}")
