@@ -194,44 +194,44 @@ def simplify_conservative(poly: np.ndarray, max_vertices: int, tol: float) -> np
     p = _clean(p)
     while len(p) > 3:
         n = len(p)
-        a = np.roll(p, 1, axis=0)  # vertex i-1
-        b = p  # vertex i
-        c = np.roll(p, -1, axis=0)  # vertex i+1
-        d = np.roll(p, -2, axis=0)  # vertex i+2
+        i = np.arange(n)
+        a, b, c, d = p[i - 1], p, p[(i + 1) % n], p[(i + 2) % n]  # vertices i-1 .. i+2
         d1 = b - a
         d2 = c - d  # edge i+1 reversed: from i+2 back towards i+1
         e = c - b
         den = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
-        # X = b + s d1 = c + t d2  →  s = cross(c - b, d2) / cross(d1, d2)
-        s = (e[:, 0] * d2[:, 1] - e[:, 1] * d2[:, 0]) / np.where(den == 0, np.nan, den)
+        # X = b + s d1 = c + t d2  →  s = cross(c - b, d2) / cross(d1, d2); den < 0: in a CCW
+        # ring the neighbours' lines meet beyond the edge (the two turns sum to < 180°).
+        ok = den < 0
+        s = np.where(ok, (e[:, 0] * d2[:, 1] - e[:, 1] * d2[:, 0]) / np.where(ok, den, -1.0), 0.0)
+        ok &= s > 0
         x = b + s[:, None] * d1
-        elen = np.hypot(e[:, 0], e[:, 1])
-        tri_h = np.abs(e[:, 0] * (x[:, 1] - b[:, 1]) - e[:, 1] * (x[:, 0] - b[:, 0])) / \
-            np.maximum(elen, 1e-300)
-        ok = np.isfinite(s) & (s > 0) & (den < 0)
-        # den < 0: in a CCW ring d1 and the reversed next-next edge converge ahead of the edge.
+        elen = np.maximum(np.hypot(e[:, 0], e[:, 1]), 1e-300)
+        tri_h = np.abs(e[:, 0] * (x[:, 1] - b[:, 1]) - e[:, 1] * (x[:, 0] - b[:, 0])) / elen
         cost = np.where(ok, tri_h, np.inf)
         excess = n - max_vertices
+        if not (cost <= tol).any() and excess <= 0:
+            break
         order = np.argsort(cost, kind="stable")
         chosen: list[int] = []
         blocked = np.zeros(n, dtype=bool)
-        for i in order:
-            ci = cost[i]
-            if not np.isfinite(ci) or (ci > tol and len(chosen) >= excess):
+        for k in order.tolist():
+            ck = cost[k]
+            if not np.isfinite(ck) or (ck > tol and len(chosen) >= excess):
                 break
-            if blocked[i]:
+            if blocked[k]:
                 continue
-            chosen.append(int(i))
-            blocked[i] = blocked[(i - 1) % n] = blocked[(i + 1) % n] = True
+            chosen.append(k)
+            blocked[k] = blocked[k - 1] = blocked[(k + 1) % n] = True
             if n - len(chosen) <= 3:
                 break
         if not chosen:
             break
         keep = np.ones(n, dtype=bool)
         newp = p.copy()
-        for i in chosen:
-            newp[i] = x[i]
-            keep[(i + 1) % n] = False
+        ch = np.array(chosen)
+        newp[ch] = x[ch]
+        keep[(ch + 1) % n] = False
         p = _clean(newp[keep])
     return p
 
@@ -241,24 +241,22 @@ def _clean(p: np.ndarray) -> np.ndarray:
     if len(p) < 3:
         return p
     scale = max(float(np.ptp(p, axis=0).max()), 1e-300)
-    changed = True
-    while changed and len(p) > 3:
-        changed = False
-        nxt = np.roll(p, -1, axis=0)
-        dup = np.hypot(*(nxt - p).T) <= 1e-9 * scale
+    while len(p) > 3:
+        n = len(p)
+        i = np.arange(n)
+        nxt = p[(i + 1) % n]
+        e2 = nxt - p
+        l2 = np.hypot(e2[:, 0], e2[:, 1])
+        dup = l2 <= 1e-9 * scale
         if dup.any():
             p = p[~dup]
-            changed = True
             continue
-        prv = np.roll(p, 1, axis=0)
-        nxt = np.roll(p, -1, axis=0)
-        e1, e2 = p - prv, nxt - p
+        e1 = e2[i - 1]
         cr = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
-        sin = cr / np.maximum(np.hypot(*e1.T) * np.hypot(*e2.T), 1e-300)
-        flat = sin <= 1e-7  # collinear (or a numerically reflex vertex of a hull)
-        if flat.any():
-            p = p[~flat]
-            changed = True
+        flat = cr <= 1e-7 * l2[i - 1] * l2  # collinear (or a numerically reflex hull vertex)
+        if not flat.any():
+            break
+        p = p[~flat]
     return p
 
 

@@ -18,7 +18,7 @@ def area(p: np.ndarray) -> float:
     if len(p) < 3:
         return 0.0
     x, y = p[:, 0] - p[0, 0], p[:, 1] - p[0, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
+    return 0.5 * float(np.dot(x[:-1], y[1:]) - np.dot(x[1:], y[:-1]))  # x[-1]·y[0] = 0 (shifted)
 
 
 def ensure_ccw(p: np.ndarray) -> np.ndarray:

@@ -54,12 +54,12 @@ class OpenCVSegmenterConfig(SegmenterConfig):
     work_scale: float = 0.5  # floor model and classification at this fraction of the size
     background: Path | None = None  # image of the empty floor (None: global floor model)
     floor_degree: int = 4  # polynomial degree of the floor's lightness surface (chroma: <= 2)
-    sample_step_px: int = 10  # sample grid step of the floor fit, pixels (full resolution)
+    sample_step_px: int = 12  # sample grid step of the floor fit, pixels (full resolution)
     trim_fraction: float = 0.5  # fraction of samples (closest to the surface) kept per refit
     light_keep: float = 0.8  # fraction of floor-chroma samples kept for the lightness fit
     local_refine: bool = True  # follow lighting the polynomial misses, from the floor around
     local_sigma: float = 0.06  # scale of that local correction, fraction of the image height
-    local_passes: int = 3  # rounds of local correction (each reclaims floor next to floor)
+    local_passes: int = 4  # rounds of local correction (each reclaims floor next to floor)
     chroma_sigma: float = 5.0  # obstacle: chroma beyond this many robust sigmas of the floor
     min_chroma: float = 9.0  # ... and beyond this CIELAB distance in (a, b)
     dark_ratio: float = 0.45  # obstacle: darker than this fraction of the floor (shadows: above)
@@ -181,33 +181,40 @@ class FloorModel:
         return cls(surf[:, :, 0], surf[:, :, 1:3], sigma_ab)
 
 
-def _local_correction(lab: np.ndarray, floor: FloorModel, mask: np.ndarray,
-                      sigma_frac: float = 0.06) -> FloorModel:
+def _local_correction(lab: np.ndarray, floor: FloorModel, seg: "OpenCVSegmenter",
+                      passes: int, sigma_frac: float = 0.06) -> FloorModel:
     """The floor model corrected by the smoothed residual of the pixels classified floor.
 
-    Normalised convolution at a quarter resolution: ``blur(residual · w) / blur(w)`` with
-    ``w`` the eroded floor pixels, so obstacles never feed the correction while the floor
-    around a misjudged patch (a dark corner, a lamp's spot) pulls the model towards it.
+    Normalised convolution at a quarter of the working resolution: ``blur(residual · w) /
+    blur(w)`` with ``w`` the pixels classified floor, so obstacles never feed the correction
+    while the floor around a misjudged patch (a dark corner, a lamp's spot) pulls the model
+    towards it. Each of ``passes`` rounds re-classifies (at that coarse resolution) and
+    reclaims more floor next to floor; the correction is upsampled once at the end.
     """
     import cv2
 
-    h, w = mask.shape
+    h, w = lab.shape[:2]
     sw, sh = max(w // 4, 8), max(h // 4, 8)
     small = cv2.resize(lab, (sw, sh), interpolation=cv2.INTER_AREA)
-    fl = cv2.resize(floor.l, (sw, sh), interpolation=cv2.INTER_AREA)
-    fab = cv2.resize(floor.ab, (sw, sh), interpolation=cv2.INTER_AREA)
-    wgt = cv2.resize((1 - mask).astype(np.float32), (sw, sh), interpolation=cv2.INTER_AREA)
-    wgt = (wgt > 0.99).astype(np.float32)
-    res = np.empty((sh, sw, 3), np.float32)
-    res[:, :, 0] = np.log((small[:, :, 0] + 1.0) / (fl + 1.0))
-    res[:, :, 1:3] = small[:, :, 1:3] - fab
+    base = FloorModel(cv2.resize(floor.l, (sw, sh), interpolation=cv2.INTER_AREA),
+                      cv2.resize(floor.ab, (sw, sh), interpolation=cv2.INTER_AREA), floor.sigma_ab)
     sig = max(sigma_frac * sh, 1.0)
-    num = cv2.GaussianBlur(res * wgt[:, :, None], (0, 0), sig)
-    den = cv2.GaussianBlur(wgt, (0, 0), sig)
-    corr = np.where(den[:, :, None] > 0.05, num / np.maximum(den, 1e-6)[:, :, None], 0.0)
-    corr = cv2.resize(corr.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
-    l_new = (floor.l + 1.0) * np.exp(corr[:, :, 0]) - 1.0
-    return FloorModel(l_new.astype(np.float32), floor.ab + corr[:, :, 1:3], floor.sigma_ab)
+    corr = np.zeros((sh, sw, 3), np.float32)
+    cur = base
+    for _ in range(max(passes, 1)):
+        wgt = (~seg._classify(small, cur)).astype(np.float32)
+        res = np.empty((sh, sw, 3), np.float32)
+        res[:, :, 0] = np.log((small[:, :, 0] + 1.0) / (base.l + 1.0))
+        res[:, :, 1:3] = small[:, :, 1:3] - base.ab
+        num = cv2.GaussianBlur(res * wgt[:, :, None], (0, 0), sig)
+        den = cv2.GaussianBlur(wgt, (0, 0), sig)
+        corr = np.where(den[:, :, None] > 0.05, num / np.maximum(den, 1e-6)[:, :, None], 0.0)
+        corr = corr.astype(np.float32)
+        cur = FloorModel((base.l + 1.0) * np.exp(corr[:, :, 0]) - 1.0, base.ab + corr[:, :, 1:3],
+                         floor.sigma_ab)
+    up = cv2.resize(corr, (w, h), interpolation=cv2.INTER_LINEAR)
+    l_new = (floor.l + 1.0) * np.exp(up[:, :, 0]) - 1.0
+    return FloorModel(l_new.astype(np.float32), floor.ab + up[:, :, 1:3], floor.sigma_ab)
 
 
 def _lsq(basis: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -283,11 +290,9 @@ class OpenCVSegmenter(Segmenter):
         if floor is None:
             floor = FloorModel.fit(lab, c.floor_degree, max(1, int(c.sample_step_px * c.work_scale)),
                                    c.trim_fraction, c.light_keep)
-        mask = self._classify(lab, floor)
         if c.local_refine and self._background is None:
-            for _ in range(c.local_passes):
-                floor = _local_correction(lab, floor, mask, c.local_sigma)
-                mask = self._classify(lab, floor)
+            floor = _local_correction(lab, floor, self, c.local_passes, c.local_sigma)
+        mask = self._classify(lab, floor)
         self.last_floor = floor
         mask = mask.astype(np.uint8)
         if mask.shape != (h, w):
@@ -350,7 +355,7 @@ class OpenCVSegmenter(Segmenter):
                     chosen.add(best.id)
             self._tracker.select(chosen)
         if only:
-            selected = {t.id for t in self._tracker._tracks if t.selected}
+            selected = self._tracker.selected_ids()
             out = [d for d in out if d.id in selected]
         return out
 

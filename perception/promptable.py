@@ -188,8 +188,6 @@ class PromptableSegmenter(Segmenter):
 
     # -- segmenter ----------------------------------------------------------------------------
     def _segment(self, image: np.ndarray, prompts: list[Prompt]) -> list[Instance]:
-        import cv2
-
         c = self.config
         for p in prompts:
             if p.label == 0:
@@ -235,7 +233,6 @@ class PromptableSegmenter(Segmenter):
             out.append(Instance(o.id, inst.mask, inst.bbox, float(prob.mean())))
             keep.append(o)
         self._objects = keep
-        _ = cv2  # (cv2 used by helpers)
         return out
 
     def _new_id(self) -> int:

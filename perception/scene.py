@@ -64,11 +64,9 @@ def camera_height_m(workspace: Sequence[float], fovy_deg: float, aspect: float) 
 
 
 def _markers_for(workspace: Sequence[float], fovy_deg: float, aspect: float):
-    from polyhop.sim.markers import marker_layout, view_rectangle
+    from polyhop.sim.markers import markers_for_camera
 
-    cz = camera_height_m(workspace, fovy_deg, aspect)
-    cx, cy = (workspace[0] + workspace[2]) / 2.0, (workspace[1] + workspace[3]) / 2.0
-    return marker_layout(workspace, view_rectangle((cx, cy), cz, fovy_deg, aspect))
+    return markers_for_camera(workspace, fovy_deg, aspect)
 
 
 def sim_scene(scenario, robot=None, *, markers: bool = True, shadow_light: bool = True) -> Scene:

@@ -128,6 +128,10 @@ class InstanceTracker:
             if t.id in ids:
                 t.selected = True
 
+    def selected_ids(self) -> set[int]:
+        """Ids of the selected tracks."""
+        return {t.id for t in self._tracks if t.selected}
+
     def deselect(self, ids: set[int]) -> None:
         for t in self._tracks:
             if t.id in ids:

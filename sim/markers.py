@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["FloorMarker", "marker_layout", "marker_corners_m", "marker_png", "add_markers",
-           "DEFAULT_DICTIONARY", "view_rectangle"]
+           "DEFAULT_DICTIONARY", "view_rectangle", "markers_for_camera"]
 
 DEFAULT_DICTIONARY = "DICT_4X4_50"
 _HEIGHT_M = 0.0005  # half-thickness of the marker box; its top sits 1 mm above the floor
@@ -103,6 +103,24 @@ def marker_layout(workspace: Sequence[float], view: Sequence[float], *, per_side
     for k, (x, y) in enumerate(pts):
         out.append(FloorMarker(first_id + k, (float(x), float(y)), float(size)))
     return out
+
+
+def markers_for_camera(workspace: Sequence[float], fovy_deg: float, aspect: float
+                       ) -> list[FloorMarker]:
+    """The default layout for the sim's overhead camera (placed as :mod:`polyhop.sim.model`
+    places it: straight down over the workspace centre, the workspace in view with a 5 %
+    border).
+
+    For :class:`polyhop.sim.simulator.HopperSim` to carry them::
+
+        xml, assets = add_markers(xml, markers_for_camera(ws, s.camera_fovy_deg,
+                                                          s.camera_width_px / s.camera_height_px))
+        model = mujoco.MjModel.from_xml_string(xml, assets)
+    """
+    w, h = workspace[2] - workspace[0], workspace[3] - workspace[1]
+    cz = max(h, w / aspect) / 2.0 * 1.05 / math.tan(math.radians(fovy_deg) / 2.0)
+    cx, cy = (workspace[0] + workspace[2]) / 2.0, (workspace[1] + workspace[3]) / 2.0
+    return marker_layout(workspace, view_rectangle((cx, cy), cz, fovy_deg, aspect))
 
 
 def marker_png(marker_id: int, dictionary: str = DEFAULT_DICTIONARY, *, module_px: int = 16

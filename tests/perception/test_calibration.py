@@ -120,3 +120,20 @@ def test_calibrate_cli_reports_and_refuses(tmp_path, sim_frame, capsys) -> None:
     rc = main(["calibrate", str(tmp_path / "floor.png"), "--markers", str(tmp_path / "bad.yaml"),
                "--out", str(tmp_path / "c.yaml")])
     assert rc == 2 and "unknown key 'centre_m'" in capsys.readouterr().err
+
+
+def test_marker_layout_and_mjcf_insertion() -> None:
+    from polyhop.sim.markers import add_markers, marker_corners_m, marker_layout, markers_for_camera
+
+    ms = markers_for_camera((0.0, 0.0, 3.0, 3.0), 45.0, 4 / 3)
+    assert len(ms) == 6 and all(m.center_m[0] < 0 or m.center_m[0] > 3 for m in ms)  # margins
+    c = marker_corners_m(ms[0])
+    np.testing.assert_allclose(c[1] - c[0], [ms[0].size_m, 0.0])  # TL → TR along +x
+    inside = marker_layout((0, 0, 4, 4), (0, 0, 4, 4))  # no margin: the workspace corners
+    assert len(inside) == 4
+    xml, assets = add_markers("<mujoco><asset></asset><worldbody></worldbody></mujoco>", ms[:2])
+    assert set(assets) == {"aruco_0.png", "aruco_1.png"} and 'contype="0"' in xml
+    with pytest.raises(ValueError, match="needs an MJCF document"):
+        add_markers("<mujoco/>", ms)
+    with pytest.raises(ValueError, match="unknown ArUco dictionary"):
+        add_markers("<mujoco><asset></asset><worldbody></worldbody></mujoco>", ms, "4X4")
