@@ -21,6 +21,7 @@ import numpy as np
 from polyhop.control.state import RobotState
 from polyhop.planning.scenario import Scenario
 from polyhop.robot import RobotConfig
+from polyhop.sim.markers import add_markers, markers_for_camera
 from polyhop.sim.model import ROBOT_COLLISION_GEOMS, WHEEL_NAMES, build_mjcf, obstacle_geometry
 
 __all__ = ["HopperSim", "ObstacleMove", "Contact"]
@@ -69,9 +70,15 @@ class HopperSim:
         self.scenario = scenario
         ws = scenario.workspace if scenario is not None else (-2.0, -2.0, 2.0, 2.0)
         polys = list(scenario.obstacles) if scenario is not None else []
-        self.xml = build_mjcf(robot, workspace=ws, obstacles=polys,
-                              obstacle_height_m=obstacle_height_m)
-        self.model = mujoco.MjModel.from_xml_string(self.xml)
+        xml = build_mjcf(robot, workspace=ws, obstacles=polys,
+                         obstacle_height_m=obstacle_height_m)
+        # ArUco markers on the floor (visual only, contype 0) so the overhead camera is
+        # calibrated exactly as a real one would be (`polyhop calibrate`, docs/perception.md).
+        sim_cfg = robot.sim
+        self.markers = markers_for_camera(ws, sim_cfg.camera_fovy_deg,
+                                          sim_cfg.camera_width_px / sim_cfg.camera_height_px)
+        self.xml, self._assets = add_markers(xml, self.markers)
+        self.model = mujoco.MjModel.from_xml_string(self.xml, self._assets)
         self.data = mujoco.MjData(self.model)
         m = self.model
         name = mujoco.mj_name2id

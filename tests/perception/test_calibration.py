@@ -137,3 +137,28 @@ def test_marker_layout_and_mjcf_insertion() -> None:
         add_markers("<mujoco/>", ms)
     with pytest.raises(ValueError, match="unknown ArUco dictionary"):
         add_markers("<mujoco><asset></asset><worldbody></worldbody></mujoco>", ms, "4X4")
+
+
+def test_live_sim_scene_carries_markers_and_calibrates() -> None:
+    """The running sim (HopperSim) has the floor markers, so its camera calibrates like a real one."""
+    import cv2
+
+    from polyhop.perception.calibration import calibrate_markers
+    from polyhop.perception.markers import MarkerSet
+    from polyhop.planning import generators
+    from polyhop.robot import load_robot
+    from polyhop.sim.markers import DEFAULT_DICTIONARY, marker_corners_m
+    from polyhop.sim.simulator import HopperSim
+
+    scen = generators.forest(4, seed=3, size_m=3.0, radius_m=(0.1, 0.2), clearance_m=0.5)
+    sim = HopperSim(load_robot(), scen)
+    rgb = sim.render()
+    markers = MarkerSet(DEFAULT_DICTIONARY, {m.id: marker_corners_m(m) for m in sim.markers})
+    cal = calibrate_markers(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), markers, min_markers=4)
+    assert cal.rms_error_px < 1.0
+    # the sim camera looks straight down at the workspace centre: the image centre maps there
+    h, w = rgb.shape[:2]
+    centre = cal.pixel_to_world(np.array([[(w - 1) / 2.0, (h - 1) / 2.0]]))[0]
+    np.testing.assert_allclose(centre, [1.5, 1.5], atol=0.02)
+    geoms = [sim.model.geom(i).name for i in range(sim.model.ngeom)]
+    assert sum(n.startswith("aruco") for n in geoms) == len(sim.markers) >= 4
