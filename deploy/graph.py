@@ -26,7 +26,7 @@ __all__ = ["GraphError", "InputSpec", "OutputSpec", "RestartSpec", "ServiceSpec"
            "EXTERNAL"]
 
 GRAPH_PATH = Path(__file__).resolve().parent / "graph.yaml"
-MODES = ("sim", "hardware")
+MODES = ("sim", "hardware", "replay")  # replay: recorded video -> perception, MuJoCo robot
 EXTERNAL = {"user": {"goal": "Goal"}}
 """Producers outside the stack and what they publish (``polyhop goal``)."""
 
@@ -54,6 +54,7 @@ class OutputSpec:
     name: str  # key suffix == message kind
     type: str
     rate_hz: float
+    modes: tuple[str, ...] = MODES  # modes in which the service publishes it (default: all its own)
 
 
 @dataclass(frozen=True)
@@ -172,9 +173,14 @@ def load_graph(path: Path | str = GRAPH_PATH) -> Graph:
         outputs = {}
         for oname, spec in (s.get("outputs") or {}).items():
             wo = f"{w}.outputs.{oname}"
-            spec = _keys(wo, spec, ("type", "rate_hz"), ("type",))
+            spec = _keys(wo, spec, ("type", "rate_hz", "modes"), ("type",))
+            omodes = tuple(spec.get("modes", modes))
+            for m in omodes:
+                if m not in modes:
+                    raise GraphError(f"{wo}.modes: {m!r} is not a mode of {name} "
+                                     f"({', '.join(modes)})")
             outputs[oname] = OutputSpec(oname, str(spec["type"]),
-                                        _number(f"{wo}.rate_hz", spec.get("rate_hz", 0)))
+                                        _number(f"{wo}.rate_hz", spec.get("rate_hz", 0)), omodes)
         r = _keys(f"{w}.restart", s.get("restart") or {}, ("policy", "max_restarts",
                                                            "backoff_s"))
         restart = RestartSpec(str(r.get("policy", "on-failure")), int(r.get("max_restarts", 3)),
@@ -217,8 +223,9 @@ def check_graph(graph: Graph, *, check_configs: bool = True) -> list[str]:
         active = {s.name: s for s in graph.active(mode)}
         producers: dict[str, list[str]] = {}
         for s in active.values():
-            for o in s.outputs:
-                producers.setdefault(o, []).append(s.name)
+            for o in s.outputs.values():
+                if mode in o.modes:
+                    producers.setdefault(o.name, []).append(s.name)
         for topic, who in producers.items():
             if len(who) > 1:
                 problems.append(f"[{mode}] key '{topic}' has several producers: {', '.join(who)}")
@@ -244,8 +251,9 @@ def check_graph(graph: Graph, *, check_configs: bool = True) -> list[str]:
                     problems.append(f"{where}: producer '{prod}' does not run in mode {mode}")
                     continue
                 o = active[prod].outputs.get(out)
-                if o is None:
-                    problems.append(f"{where}: {prod} has no output '{out}'")
+                if o is None or mode not in o.modes:
+                    problems.append(f"{where}: {prod} has no output '{out}'"
+                                    + (f" in mode {mode}" if o is not None else ""))
                 elif o.type != i.type:
                     problems.append(f"{where}: type mismatch, input is {i.type} but {src} is "
                                     f"{o.type}")

@@ -22,27 +22,27 @@ version: 1
 robot: archer
 zenoh: local
 # The 1 kHz UDP robot link (docs/robot-link.md), not a zenoh key: control <-> the robot end.
-robot_link: {controller: control, robot: {sim: sim, hardware: robot}, rate_hz: 1000}
+robot_link: {controller: control, robot: {sim: sim, hardware: robot, replay: sim}, rate_hz: 1000}
 
 services:
   sim:
     command: [polyhop, service, sim]
-    config: configs/services/sim.yaml
-    modes: [sim]
+    config: {sim: configs/services/sim.yaml, replay: configs/services/sim-replay.yaml}
+    modes: [sim, replay]      # replay: the robot end only; obstacles come from the video
     scenario: true
     inputs:
       goal: {from: user/goal, type: Goal, delivery: latest, timeout_s: .inf}
       graph_path: {from: planner/graph_path, type: GraphPath, delivery: latest,
                    timeout_s: .inf}    # only to script "move an obstacle onto the path"
     outputs:
-      obstacles: {type: Obstacles, rate_hz: 10}
-      camera: {type: Camera, rate_hz: 0}    # reserved for perception in sim mode (off)
+      obstacles: {type: Obstacles, rate_hz: 10, modes: [sim]}   # replay: perception's instead
+      camera: {type: Camera, rate_hz: 0, modes: [sim]}    # reserved for perception in sim mode (off)
     restart: {policy: on-failure, max_restarts: 3, backoff_s: 1.0}
 
   perception:
     command: [polyhop, service, perception]
     config: configs/services/perception.yaml
-    modes: [hardware]
+    modes: [hardware, replay]
     scenario: false
     inputs: {}
     outputs:
@@ -51,8 +51,9 @@ services:
 
   control:
     command: [polyhop, service, control]
-    config: {sim: configs/services/control.yaml, hardware: configs/services/control-hardware.yaml}
-    modes: [sim, hardware]
+    config: {sim: configs/services/control.yaml, hardware: configs/services/control-hardware.yaml,
+             replay: configs/services/control.yaml}
+    modes: [sim, hardware, replay]
     scenario: false
     inputs:
       reference: {from: mpc/reference, type: Reference, delivery: latest, timeout_s: 1.0}
@@ -63,10 +64,10 @@ services:
   planner:
     command: [polyhop, service, planner]
     config: configs/services/planner.yaml
-    modes: [sim, hardware]
+    modes: [sim, hardware, replay]
     scenario: true
     inputs:
-      obstacles: {from: {sim: sim/obstacles, hardware: perception/obstacles}, type: Obstacles,
+      obstacles: {from: {sim: sim/obstacles, hardware: perception/obstacles, replay: perception/obstacles}, type: Obstacles,
                   delivery: latest, timeout_s: 2.0}
       state: {from: control/state, type: State, delivery: latest, timeout_s: 0.5}
       goal: {from: user/goal, type: Goal, delivery: latest, timeout_s: .inf}
@@ -79,12 +80,12 @@ services:
   mpc:
     command: [polyhop, service, mpc]
     config: configs/services/mpc.yaml
-    modes: [sim, hardware]
+    modes: [sim, hardware, replay]
     scenario: true
     inputs:
       graph_path: {from: planner/graph_path, type: GraphPath, delivery: latest, timeout_s: .inf}
       state: {from: control/state, type: State, delivery: latest, timeout_s: 0.5}
-      obstacles: {from: {sim: sim/obstacles, hardware: perception/obstacles}, type: Obstacles,
+      obstacles: {from: {sim: sim/obstacles, hardware: perception/obstacles, replay: perception/obstacles}, type: Obstacles,
                   delivery: latest, timeout_s: 2.0}
     outputs:
       reference: {type: Reference, rate_hz: 100}
@@ -93,11 +94,11 @@ services:
   viz:
     command: [polyhop, service, viz]
     config: configs/services/viz.yaml
-    modes: [sim, hardware]
+    modes: [sim, hardware, replay]
     scenario: false
     inputs:
       state: {from: control/state, type: State, delivery: latest, timeout_s: 2.0}
-      obstacles: {from: {sim: sim/obstacles, hardware: perception/obstacles}, type: Obstacles,
+      obstacles: {from: {sim: sim/obstacles, hardware: perception/obstacles, replay: perception/obstacles}, type: Obstacles,
                   delivery: latest, timeout_s: 2.0}
       goal: {from: user/goal, type: Goal, delivery: latest, timeout_s: 2.0}
       graph_path: {from: planner/graph_path, type: GraphPath, delivery: latest, timeout_s: 2.0}

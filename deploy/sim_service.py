@@ -91,6 +91,7 @@ class SimServiceConfig:
     # the newest command, like the real robot.
     sync: Literal["lockstep", "realtime"] = "lockstep"
     obstacles_hz: float = 10.0  # ground-truth obstacle publication rate
+    publish_obstacles: bool = True  # False in replay mode: perception reports the obstacles
     truth_hz: float = 200.0  # ground-truth sampling rate for robot.npz
     goal_tolerance_m: float = 0.15  # torso within this of the goal (xy) counts as reached
     moves: tuple[MoveSpec, ...] = ()  # scripted obstacle motion
@@ -179,7 +180,7 @@ class SimService(Service):
         bus = self.ctx.bus
         bus.subscribe(self.inbox, "goal", "goal", timeout_s=math.inf)
         bus.subscribe(self.inbox, "graph_path", GraphPath, timeout_s=math.inf)
-        self.obs_pub = bus.publisher(Obstacles)
+        self.obs_pub = bus.publisher(Obstacles) if self.config.publish_obstacles else None
         self.cam_pub = bus.publisher(Camera) if self.config.camera_hz > 0 else None
         if self.ctx.run_dir is not None:
             self._obs_log = open(self.ctx.run_dir / "obstacles.jsonl", "w")
@@ -348,6 +349,8 @@ class SimService(Service):
     def _publish_obstacles(self, t: float) -> None:
         if self.config.jitter_m > 0 and self.sim.n_obstacles:
             self._jitter()
+        if self.obs_pub is None:  # replay mode: the obstacles are perception's
+            return
         polys = self.sim.obstacle_polygons()
         self.obs_pub.put(Obstacles.from_polygons(polys, source="sim_truth",
                                                  header=self.obs_pub.header(), t_s=t))

@@ -10,6 +10,7 @@ watchdog_s: 0.05              # no command for this long (sim time): the safe co
 sync: lockstep                # lockstep: wait for the command of each state (never faster than
                               # real time); realtime: step every tick like the real robot
 obstacles_hz: 10.0            # ground-truth obstacle publication (perception runs at ~4-10 Hz)
+publish_obstacles: true       # false in replay mode (perception reports the obstacles)
 truth_hz: 200.0               # robot.npz sampling rate
 goal_tolerance_m: 0.15
 jitter_m: 0.0                 # > 0: nudge a far obstacle before each publication (benchmarks)

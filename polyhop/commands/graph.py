@@ -17,7 +17,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--check", action="store_true", help="validate the graph (exit 1 if bad)")
     what.add_argument("--mermaid", action="store_true", help="print a Mermaid flowchart")
-    p.add_argument("--mode", choices=("sim", "hardware"), default="sim",
+    p.add_argument("--mode", choices=("sim", "hardware", "replay"), default="sim",
                    help="mode to draw (--mermaid)")
     p.add_argument("--graph", type=Path, default=None,
                    help="graph file (default deploy/graph.yaml)")
@@ -25,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from polyhop.deploy.graph import (GRAPH_PATH, GraphError, check_graph, graph_warnings,
+    from polyhop.deploy.graph import (GRAPH_PATH, MODES, GraphError, check_graph, graph_warnings,
                                       load_graph, mermaid)
 
     path = args.graph or GRAPH_PATH
@@ -46,5 +46,5 @@ def run(args: argparse.Namespace) -> int:
     if problems:
         print(f"{path}: {len(problems)} problem(s)")
         return 1
-    print(f"{path}: ok ({n} services, modes sim and hardware)")
+    print(f"{path}: ok ({n} services, modes {', '.join(MODES)})")
     return 0

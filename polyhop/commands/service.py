@@ -41,7 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", type=Path, default=None, help="scenario file (planner, sim)")
     p.add_argument("--run-dir", type=Path, default=None,
                    help="write the final report (metrics/NAME.json) and artefacts here")
-    p.add_argument("--mode", choices=("sim", "hardware"), default="sim")
+    p.add_argument("--mode", choices=("sim", "hardware", "replay"), default="sim")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="stop by itself after S seconds")
     p.add_argument("--exit-with-parent", action="store_true",

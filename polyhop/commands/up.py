@@ -27,7 +27,14 @@ log = logging.getLogger(__name__)
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("up", help="start the whole stack (every service a process)",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--mode", choices=("sim", "hardware"), default="sim")
+    p.add_argument("--mode", choices=("sim", "hardware", "replay"), default="sim",
+                   help="sim: MuJoCo robot and ground-truth obstacles; hardware: the real robot "
+                        "link and the camera; replay: a recorded video through perception, "
+                        "the MuJoCo robot (with the recording's --scenario)")
+    p.add_argument("--video", type=Path, default=None,
+                   help="replay mode: the recorded video (from `polyhop record`)")
+    p.add_argument("--calib", type=Path, default=None,
+                   help="replay mode: its calibration (default: calib.yaml beside the video)")
     p.add_argument("--scenario", type=Path, default=None,
                    help="scenario file (default: the built-in demo, "
                         "deploy/scenarios/forest-small.yaml, with its planner config)")
@@ -76,6 +83,37 @@ def _with_configs(graph, pairs: list[str], mode: str):
     return dataclasses.replace(graph, services=services)
 
 
+def _recorded_scenario(video: Path) -> Path | None:
+    """The scenario named by ``recording.json`` beside a `polyhop record` video, if any."""
+    info = video.parent / "recording.json"
+    try:
+        path = Path(json.loads(info.read_text())["scenario"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return path if path.is_file() else None
+
+
+def _replay_overrides(args: argparse.Namespace) -> list[str]:
+    """``--set`` lines that point the perception service at the recorded video.
+
+    Raises:
+        ValueError: no ``--video``, or a video / calibration file that does not exist.
+    """
+    if args.video is None:
+        raise ValueError("--mode replay needs --video VIDEO (a `polyhop record` video)")
+    video = args.video.resolve()
+    calib = (args.calib or video.parent / "calib.yaml").resolve()
+    for what, path in (("--video", video), ("--calib", calib)):
+        if not path.is_file():
+            raise ValueError(f"{what} {path}: no such file")
+    side = video.parent / "perception.yaml"  # `polyhop record` writes it (prism height, ...)
+    base = [f"perception.perception_config={side}"] if side.is_file() else []
+    # YAML inside YAML: the service's list holds `camera={...}` edits of the perception config
+    # paced like the camera it was, and looped so a short recording keeps the stack fed
+    camera = f"camera={{type: video, path: '{video}', realtime: true, loop: true}}"
+    return base + [f'perception.perception_overrides=["{camera}", "calibration=\'{calib}\'"]']
+
+
 def run(args: argparse.Namespace) -> int:
     from polyhop.deploy.graph import GRAPH_PATH, GraphError, load_graph
     from polyhop.deploy.launcher import LaunchError, LaunchOptions, Launcher
@@ -88,6 +126,18 @@ def run(args: argparse.Namespace) -> int:
         scenario_path = DEMO_SCENARIO
         if not any(c.startswith("planner=") for c in args.configs):
             args.configs.append(f"planner={DEMO_PLANNER}")
+    if args.mode == "replay":
+        try:
+            args.overrides += _replay_overrides(args)
+        except ValueError as e:
+            log.error("%s", e)
+            return 2
+        if scenario_path is None:  # the scenario the recording was made of
+            scenario_path = _recorded_scenario(args.video)
+            if scenario_path is None:
+                log.error("--mode replay needs --scenario S (the recorded scene: workspace, "
+                          "start, goal; no recording.json names it)")
+                return 2
     try:
         graph = load_graph(args.graph or GRAPH_PATH)
         scenario = load_scenario(scenario_path) if scenario_path is not None else None

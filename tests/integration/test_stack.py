@@ -11,9 +11,12 @@ import json
 import numpy as np
 import pytest
 
+from polyhop.deploy.registry import REPO_ROOT
+
 pytestmark = pytest.mark.slow
 
 SMALL = ("--config", "planner=configs/services/planner-small.yaml")
+SCENARIOS_USED = REPO_ROOT / "deploy" / "scenarios"
 MAZE = ("--config", "planner=configs/services/planner-maze-small.yaml")
 
 

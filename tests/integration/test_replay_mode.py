@@ -1,0 +1,30 @@
+"""``polyhop up --mode replay``: a recorded video drives perception, the stack plans on what it
+sees, and the MuJoCo robot (the robot end only: no ground-truth obstacles on the bus) tracks it."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from polyhop.perception.record import RecordOptions, record_sim
+
+from .test_stack import SMALL, SCENARIOS_USED, _reached  # noqa: F401  (shared checks)
+
+pytestmark = pytest.mark.slow
+
+
+def test_replayed_video_drives_the_whole_stack(stack, tmp_path) -> None:
+    rec = tmp_path / "rec"
+    record_sim(RecordOptions(scenario=SCENARIOS_USED / "forest-small.yaml", out=rec,
+                             duration_s=3.0, fps=10.0))
+    st = stack("forest-small.yaml", "--mode", "replay", "--video", str(rec / "video.mkv"),
+               "--stop-at-goal", *SMALL)
+    assert st.wait(150) == 0
+    s = st.summary()
+    assert s["mode"] == "replay"
+    _reached(s, [3.0, 1.25])
+    m = json.loads((st.run_dir / "metrics" / "perception.json").read_text())
+    assert m["exit_code"] == 0, m["last_error"]
+    lines = (st.run_dir / "obstacles_perception.jsonl").read_text().splitlines()
+    assert len(lines) >= 10 and len(json.loads(lines[-1])["polygons"]) == 5
