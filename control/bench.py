@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import platform
 import signal
 import socket
 import subprocess
@@ -29,6 +28,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from polyhop.machine import machine_info
 
 from polyhop.robot import RobotConfig
 
@@ -75,19 +76,6 @@ def stop_process(proc: subprocess.Popen, timeout_s: float = 5.0) -> str:
         proc.kill()
         out, _ = proc.communicate()
     return out or ""
-
-
-def _machine() -> dict:
-    cpu = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpus": os.cpu_count(), "cpu": cpu, "python": platform.python_version(),
-            "platform": platform.platform()}
 
 
 def bench_control(robot: RobotConfig, *, duration_s: float = 10.0,
@@ -140,7 +128,7 @@ def bench_control(robot: RobotConfig, *, duration_s: float = 10.0,
     meets = (lp.achieved_rate_hz >= TARGETS["rate_min_hz"]
              and lp.miss_fraction <= TARGETS["miss_fraction_max"]
              and lp.jitter_p99_us <= TARGETS["jitter_p99_us_max"])
-    return {"machine": _machine(), "duration_s": duration_s, "targets": TARGETS,
+    return {"machine": machine_info(), "duration_s": duration_s, "targets": TARGETS,
             "meets_targets": bool(meets), "realtime_udp": rt, "hil": hil,
             "hil_output_tail": hil_out.strip().splitlines()[-3:],
             "lockstep": {"sim_s": lock.summary["duration_s"],

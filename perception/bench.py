@@ -17,12 +17,13 @@ from __future__ import annotations
 
 import logging
 import os
-import platform
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+from polyhop.machine import machine_info
 
 __all__ = ["bench_perception"]
 
@@ -33,30 +34,6 @@ def _pct(xs: list[float]) -> dict[str, float]:
     a = np.asarray(xs, dtype=float)
     return {"p50": float(np.percentile(a, 50)), "p90": float(np.percentile(a, 90)),
             "p99": float(np.percentile(a, 99)), "mean": float(a.mean())}
-
-
-def _machine() -> dict:
-    cpu = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    info = {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version()}
-    try:
-        info["load_avg_1m"] = os.getloadavg()[0]
-    except OSError:
-        pass
-    try:
-        import torch
-
-        info["torch"] = torch.__version__
-        info["cuda"] = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
-    except ImportError:
-        info["cuda"] = None
-    return info
 
 
 def _frames(tmp: Path):
@@ -169,7 +146,7 @@ def bench_perception(which: list[str] | None = None, *, frames: int = 60) -> dic
     from polyhop.perception.sam2_adapter import Sam2SegmenterConfig, sam2_available
 
     which = which or ["opencv", "promptable", "sam2"]
-    report: dict = {"machine": _machine(), "segmenters": []}
+    report: dict = {"machine": machine_info(), "segmenters": []}
     with tempfile.TemporaryDirectory() as tmp:
         rec = _frames(Path(tmp))
         for name in which:

@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import os
-import platform
 import shutil
 import tempfile
 import time
@@ -19,6 +17,7 @@ from typing import Callable
 import numpy as np
 
 from polyhop.config import load_config
+from polyhop.machine import machine_info
 from polyhop.planning import generators
 from polyhop.planning.cut import Cutter
 from polyhop.planning.graph import BezierGraph
@@ -31,32 +30,6 @@ from polyhop.robot import CONFIG_DIR, RobotConfig, load_robot
 __all__ = ["machine_info", "bench_planning", "CASES"]
 
 log = logging.getLogger(__name__)
-
-
-def machine_info() -> dict:
-    """Where the numbers came from."""
-    cpu = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    info = {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
-            "numpy": np.__version__, "platform": platform.platform()}
-    try:
-        import scipy
-        info["scipy"] = scipy.__version__
-    except ImportError:  # pragma: no cover
-        pass
-    try:
-        import torch
-        info["torch"] = torch.__version__
-        info["cuda"] = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
-    except ImportError:
-        info["torch"] = None
-    return info
 
 
 def _stats(samples_ms: list[float]) -> dict:

@@ -18,13 +18,13 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
-import platform
 import sys
 import time
 from collections.abc import Sequence
 
 import numpy as np
+
+from polyhop.machine import machine_info
 from numpy.typing import NDArray
 
 from polyhop.planning.cut import Cutter, EdgeGeometry
@@ -82,20 +82,6 @@ def _stats(samples_ms: Sequence[float]) -> dict[str, float]:
     return {"median_ms": round(float(np.median(a)), 3),
             "p99_ms": round(float(np.percentile(a, 99)), 3),
             "min_ms": round(float(a.min()), 3), "n": int(a.size)}
-
-
-def _machine() -> dict[str, object]:
-    info: dict[str, object] = {"cores": os.cpu_count(), "python": platform.python_version(),
-                               "numpy": np.__version__, "platform": platform.platform()}
-    try:
-        import torch
-
-        info["torch"] = torch.__version__
-        info["torch_threads"] = torch.get_num_threads()
-        info["cuda"] = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
-    except ImportError:
-        info["torch"] = None
-    return info
 
 
 def _variants(include_paper: bool, numpy_threads: Sequence[int]) -> list[tuple[str, dict]]:
@@ -192,7 +178,7 @@ def bench_cut(n_edges: int = 50_000, n_obstacles: int = 500, margin_m: float = 0
         logger.info("%s: median %.3f ms, p99 %.3f ms", label, entry["median_ms"], entry["p99_ms"])
     return {"case": {"n_edges": n_edges, "n_obstacles": n_obstacles, "margin_m": margin_m,
                      "field_m": field_m, "seed": seed},
-            "machine": _machine(), "setup_ms": setup, "results": results}
+            "machine": machine_info(), "setup_ms": setup, "results": results}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

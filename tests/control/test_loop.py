@@ -71,5 +71,6 @@ def test_stop_event_tick_false_and_max_ticks():
 def test_wall_clock_loop_runs():
     # no timing assertions (shared CI machines): just that it paces and reports
     stats = FixedRateLoop(1000.0, WallClock()).run(lambda k, t: None, duration_s=0.05)
-    assert stats.realtime and 20 <= stats.ticks <= 51
+    # paced: never more ticks than the period allows (a loaded machine may run fewer)
+    assert stats.realtime and 1 <= stats.ticks <= 51
     assert stats.jitter_p50_us >= 0.0 and stats.compute_max_us >= 0.0

@@ -1,4 +1,4 @@
-"""Fixtures for polyhop.control tests."""
+"""Fixtures shared by every test folder (sim, control, perception, deploy, ...)."""
 
 from __future__ import annotations
 
