@@ -338,6 +338,10 @@ class Launcher:
                     break
                 log.warning("%s did not stop; sending %s", ", ".join(c.name for c in left),
                             signal.Signals(sig).name)
+                if sig == signal.SIGKILL:  # first a stack dump into its log (faulthandler)
+                    for c in left:
+                        c.signal(signal.SIGUSR1)
+                    time.sleep(0.3)
                 for c in left:
                     c.signal(sig)
                 deadline = time.monotonic() + wait

@@ -20,6 +20,7 @@ launcher restarts the process.
 from __future__ import annotations
 
 import collections
+import faulthandler
 import json
 import logging
 import math
@@ -200,6 +201,9 @@ class Runner:
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGINT, self.stop)
             signal.signal(signal.SIGTERM, self.stop)
+            # SIGUSR1 dumps every thread's stack to the log (stderr): the launcher sends it to a
+            # service that ignored SIGINT and SIGTERM, before killing it, so a hang is diagnosable
+            faulthandler.register(signal.SIGUSR1, all_threads=True)
 
     # -- heartbeat ---------------------------------------------------------------------------
     def status(self) -> Status:

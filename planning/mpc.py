@@ -470,6 +470,7 @@ class Mpc:
             z, y, info = st.solve(q, l, u, lines.normals[:, :st.k], best.ravel(),
                                   self._dual_guess(st, lines, dual_shift if it == 0 else 0))
             used = int(info.iter)
+            resumes = 0
             while True:
                 solver_status = str(info.status)
                 sol = z.reshape(n + 1, NX)
@@ -480,10 +481,14 @@ class Mpc:
                 sol[n] = terminal
                 th = self._blend(self._rows(sol, self.control_points(sol), lines), rows_w)
                 if (th >= _GOOD_BLEND or solver_status.startswith("solved")
-                        or used + _CHUNK_ITER > self._max_iter):
+                        or used + _CHUNK_ITER > self._max_iter
+                        or resumes > self._max_iter // _CHUNK_ITER):
                     break
                 z, y, info = st.resume()  # anytime: more iterations only where needed
-                used += int(info.iter)
+                resumes += 1
+                # a resume that makes no iteration (e.g. OSQP's time limit already spent) would
+                # otherwise spin here for ever: count it as the whole budget
+                used += int(info.iter) if int(info.iter) > 0 else self._max_iter
             iterations += used
             timings["solve"] += 1e3 * (time.perf_counter() - ts)
             tc = time.perf_counter()
