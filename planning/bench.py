@@ -97,7 +97,7 @@ def bench_case(name: str, scenario: Scenario, config: PlannerConfig, robot: Robo
         planner = Planner(scenario.workspace, limits, cfg)
         cold_ms = 1e3 * (time.perf_counter() - t0)
         graph_build_ms = 1e3 * planner.graph.build_s
-        load_ms, warm = _time(lambda: Planner(scenario.workspace, limits, cfg), 5)
+        load_ms, _ = _time(lambda: Planner(scenario.workspace, limits, cfg), 5)
         cache_file = next(tmp.glob("graph-*.npz"))
         graph_load_ms, _ = _time(lambda: BezierGraph.load(cache_file), 10)
     finally:
@@ -105,7 +105,6 @@ def bench_case(name: str, scenario: Scenario, config: PlannerConfig, robot: Robo
     g = planner.graph
     ob_sets = _jittered(scenario, ticks)
     packed = [ObstacleSet.from_polygons(o, limits.margin_m) for o in ob_sets]
-    pack_ms = [0.0]
     pack_ms, _ = _time(lambda: ObstacleSet.from_polygons(ob_sets[0], limits.margin_m), ticks)
 
     cuts = {}
@@ -122,7 +121,7 @@ def bench_case(name: str, scenario: Scenario, config: PlannerConfig, robot: Robo
         n = paper_ticks if method == "paper" else ticks
         it = iter(packed * 2)
         cutter.cut(packed[0])  # warm-up (allocations, torch kernels)
-        samples, res = _time(lambda: cutter.cut(next(it)), n)
+        samples, _ = _time(lambda: cutter.cut(next(it)), n)
         label = f"{method}/{backend}" + (f"-{device}" if device else "")
         entry = _stats(samples)
         res0 = cutter.cut(packed[0])

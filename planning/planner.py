@@ -120,14 +120,12 @@ class Planner:
             self.polytope = ReachablePolytope.from_bounds(
                 duration_s=T, position_box=self.node_box, vmax_mps=limits.vmax_mps,
                 amax_mps2=limits.amax_mps2)
-            node_vmax = limits.vmax_mps
         else:
             pc = config.paper
             q = pc.qmax_m
             self.node_box = (max(xmin, -q), max(ymin, -q), min(xmax, q), min(ymax, q))
             self.polytope = ReachablePolytope.paper_compat(
                 duration_s=T, u_max=pc.u_max, qmax_m=q, vmax_mps=pc.vmax_mps)
-            node_vmax = pc.vmax_mps
             c2 = 1.0 / (2.0 * (np.sqrt(1.0 + pc.u_max) - 1.0))
             # The authors' rows bound |a| by 1/c2 (at the source node) and |v| by vmax: those
             # are the limits such a plan honours, and the ones the plan file reports.
@@ -137,7 +135,7 @@ class Planner:
                   0.5 * (self.node_box[1] + self.node_box[3]))
         rest_step = min(max_rest_step(self.polytope, centre, 0), max_rest_step(self.polytope, centre, 1))
         self.graph: BezierGraph = build_graph(config.graph, self.polytope, self.node_box,
-                                              vmax_mps=node_vmax, rest_step_m=rest_step)
+                                              vmax_mps=self.limits.vmax_mps, rest_step_m=rest_step)
         self.index = NodeIndex(self.graph.nodes, self.polytope)
         self.geometry = EdgeGeometry.from_control_points(self.graph.control_points)
         self.cutter = Cutter(self.geometry, method=config.cut_method, backend=config.backend,
@@ -228,7 +226,7 @@ class Planner:
             return (f"position ({x[0]:.3f}, {x[1]:.3f}) is outside the plannable box "
                     f"{tuple(round(v, 3) for v in self.node_box)} (workspace shrunk by the "
                     f"tracking tube)")
-        vmax = self.limits.vmax_mps if self.config.polytope == "robot" else self.config.paper.vmax_mps
+        vmax = self.limits.vmax_mps  # the paper polytope's vmax when polytope is "paper"
         if np.any(np.abs(x[2:]) > vmax):
             return f"velocity ({x[2]:.3f}, {x[3]:.3f}) exceeds vmax {vmax:g} m/s on an axis"
         return ""

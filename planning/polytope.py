@@ -178,6 +178,7 @@ class ReachablePolytope:
         return out
 
     def search_radii(self) -> tuple[np.ndarray, np.ndarray]:
+        """Cached :meth:`_search_radii` (the rows never change): ``(r_key, r_vel)``."""
         if getattr(self, "_radii", None) is None:
             object.__setattr__(self, "_radii", self._search_radii())
         return self._radii
