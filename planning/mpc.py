@@ -479,7 +479,9 @@ class Mpc:
                     break
                 sol[0] = np.clip(sol[0], lo0, hi0)
                 sol[n] = terminal
-                th = self._blend(self._rows(sol, self.control_points(sol), lines), rows_w)
+                cp_s = self.control_points(sol)
+                rows_s = self._rows(sol, cp_s, lines)
+                th = self._blend(rows_s, rows_w)
                 if (th >= _GOOD_BLEND or solver_status.startswith("solved")
                         or used + _CHUNK_ITER > self._max_iter
                         or resumes > self._max_iter // _CHUNK_ITER):
@@ -501,11 +503,14 @@ class Mpc:
                                       f"(blend {th:.3f})")
                 timings["check"] += 1e3 * (time.perf_counter() - tc)
                 break
-            cand = best + th * (sol - best)
-            cand[0] = np.clip(cand[0], lo0, hi0)
-            cand[n] = terminal
-            cp_c = self.control_points(cand)
-            rows_c = self._rows(cand, cp_c, lines)
+            if th == 1.0:  # OSQP's iterate as it came: its rows are already known
+                cand, cp_c, rows_c = sol, cp_s, rows_s
+            else:
+                cand = best + th * (sol - best)
+                cand[0] = np.clip(cand[0], lo0, hi0)
+                cand[n] = terminal
+                cp_c = self.control_points(cand)
+                rows_c = self._rows(cand, cp_c, lines)
             chk = self.check(cand, lo0, hi0, terminal, lines, obstacles, _cp=cp_c, _rows=rows_c)
             c_cost = self.cost(cand, ref, _q=q)
             timings["check"] += 1e3 * (time.perf_counter() - tc)

@@ -81,8 +81,10 @@ def inputs_from_states(states: _F64, dt_s: float) -> _F64:
         ``(N, 2, 2)`` float64, m/s²: ``[step, end (0: start, 1: end of the step), axis]``.
     """
     x = np.asarray(states, dtype=float)
-    w = np.concatenate([x[:-1], x[1:]], axis=1)  # (N, 8)
-    return np.einsum("eav,nv->nea", input_maps(dt_s), w)
+    m = input_maps(dt_s)  # (end, axis, 8)
+    # u = M [x_k; x_{k+1}] = M[:, :, :4] x_k + M[:, :, 4:] x_{k+1}, as two small matmuls
+    u = x[:-1] @ m[:, :, :NX].reshape(4, NX).T + x[1:] @ m[:, :, NX:].reshape(4, NX).T
+    return u.reshape(-1, 2, 2)
 
 
 @lru_cache(maxsize=16)

@@ -23,6 +23,7 @@ separating-axis answer.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 from collections.abc import Sequence
 
@@ -215,6 +216,28 @@ class ObstacleSet:
     def num_slots(self) -> int:
         """``K``, the padded vertex slot count."""
         return int(self.vertices.shape[1])
+
+    @functools.cached_property
+    def axes(self) -> NDArray[np.float64]:
+        """Unit separating-axis candidates of every inflated polygon ``Q`` (computed once).
+
+        Returns:
+            ``(M, K + 4, 3)`` float64: rows ``[a_x, a_y, min_Q a·q]`` (unit ``a``, metres) for
+            ``a = -n/|n|`` over the ``K`` edge normals of ``O`` (padding slots repeat the closing
+            edge), then ``+x, -x, +y, -y`` (``Q``'s box sides). Along ``a`` the gap between a
+            point set ``P`` and ``Q`` is ``min_Q a·q - max_P a·p`` (``> 0`` separates).
+        """
+        m, k = self.offsets.shape
+        out = np.empty((m, k + 4, 3))
+        norm = np.hypot(self.normals[:, :, 0], self.normals[:, :, 1])
+        inv = np.divide(-1.0, norm, out=np.zeros_like(norm), where=norm > 0.0)
+        out[:, :k, 0] = self.normals[:, :, 0] * inv
+        out[:, :k, 1] = self.normals[:, :, 1] * inv
+        out[:, :k, 2] = np.where(norm > 0.0, self.offsets * inv, -np.inf)  # degenerate edge: never
+        out[:, k:, 0] = [1.0, -1.0, 0.0, 0.0]
+        out[:, k:, 1] = [0.0, 0.0, 1.0, -1.0]
+        out[:, k:, 2] = np.stack([self.xmin, -self.xmax, self.ymin, -self.ymax], axis=1)
+        return out
 
     def halfplanes(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Exact H-representation of every inflated polygon ``Q``.

@@ -51,8 +51,6 @@ _PAIRS = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
 _PI = np.array([i for i, _ in _PAIRS])
 _PJ = np.array([j for _, j in _PAIRS])
 _REFINE_M = 0.05  # pairs closer than this along Q's normals also try the hull's edge normals
-_BOX_AX = np.array([[1.0], [-1.0], [0.0], [0.0]])
-_BOX_AY = np.array([[0.0], [0.0], [1.0], [-1.0]])
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -185,6 +183,8 @@ def near_pairs(lo: _F64, hi: _F64, obstacles: ObstacleSet, reach_m: float, *, ch
         out_g.append(gap[s, o])
     if not out_s:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+    if len(out_s) == 1:  # one chunk (an MPC horizon): no concatenation
+        return out_s[0].astype(np.int64, copy=False), out_o[0], out_g[0]
     return (np.concatenate(out_s).astype(np.int64), np.concatenate(out_o).astype(np.int64),
             np.concatenate(out_g))
 
@@ -230,23 +230,21 @@ def _select(step: NDArray[np.int64], obs: NDArray[np.int64], gap: _F64, s_count:
     return step[keep], obs[keep], trust, uncovered
 
 
-def _best_axes(px: _F64, py: _F64, lo: _F64, hi: _F64, obstacles: ObstacleSet,
+def _best_axes(px: _F64, py: _F64, obstacles: ObstacleSet,
                obs: NDArray[np.int64]) -> tuple[_F64, _F64, _F64, _F64]:
     """Max-gap separating axis per (segment, obstacle) pair.
 
     Candidate axes ``a`` (unit) and their gap ``min_Q a·q - max_j a·P_j``:
 
-    * ``-n`` for each outward edge normal ``n`` of ``O``: ``(min_j n·P_j - h_Q(n)) / |n|`` with the
-      stored inflated support ``h_Q(n)``;
-    * ``±x``, ``±y``: the signed gaps between the control-point box and ``Q``'s box;
+    * ``Q``'s own edge normals (:attr:`ObstacleSet.axes`, computed once per obstacle set):
+      ``-n/|n|`` for each outward edge normal ``n`` of ``O`` and ``±x``, ``±y`` (``Q``'s box);
     * both normals of the line through each pair of control points (all hull edges among them):
       projections of the control points and of ``O``'s vertices, ``Q``'s support adding
       ``margin (|a_x| + |a_y|)`` — only for pairs whose best gap so far is below ``_REFINE_M``
       (the others are already well separated; for the rest this keeps the test complete).
 
     Args:
-        px, py: ``(4, P)`` control points, metres.
-        lo, hi: ``(P, 2)`` control-point boxes, metres.
+        px, py: ``(P, 4)`` control points of each pair's segment, metres.
         obstacles: the inflated obstacle set.
         obs: ``(P,)`` obstacle of each pair.
 
@@ -254,39 +252,20 @@ def _best_axes(px: _F64, py: _F64, lo: _F64, hi: _F64, obstacles: ObstacleSet,
         ``(ax, ay, gap, s_q)``, each ``(P,)``: the unit axis, its gap (metres, ``> 0`` iff it
         separates) and ``min_Q a·q`` (metres).
     """
-    p = px.shape[1]
-    k_o = obstacles.nx.shape[0]
-    c = k_o + 4
-    gap = np.empty((c, p))
-    sq = np.empty((c, p))
-    ax = np.empty((c, p))
-    ay = np.empty((c, p))
-    # a = -n/|n| for O's normals: gap = (min_j n·P_j - h_Q(n)) / |n|, min_Q a·q = -h_Q(n)/|n|
-    nx, ny, h = obstacles.nx[:, obs], obstacles.ny[:, obs], obstacles.h[:, obs]  # (K_o, P)
-    lo_n = px[0] * nx + py[0] * ny
-    for j in range(1, 4):
-        np.minimum(lo_n, px[j] * nx + py[j] * ny, out=lo_n)
-    inv = np.sqrt(nx * nx + ny * ny)
-    np.divide(-1.0, inv, out=inv, where=inv > 0.0)
-    np.multiply(h - lo_n, inv, out=gap[:k_o])
-    np.multiply(h, inv, out=sq[:k_o])
-    np.multiply(nx, inv, out=ax[:k_o])
-    np.multiply(ny, inv, out=ay[:k_o])
-    # box axes +x, -x, +y, -y against Q's bounding box
-    oxmin, oymin = obstacles.xmin[obs], obstacles.ymin[obs]
-    oxmax, oymax = obstacles.xmax[obs], obstacles.ymax[obs]
-    np.subtract(oxmin, hi[:, 0], out=gap[k_o])
-    np.subtract(lo[:, 0], oxmax, out=gap[k_o + 1])
-    np.subtract(oymin, hi[:, 1], out=gap[k_o + 2])
-    np.subtract(lo[:, 1], oymax, out=gap[k_o + 3])
-    sq[k_o], sq[k_o + 2] = oxmin, oymin
-    np.negative(oxmax, out=sq[k_o + 1])
-    np.negative(oymax, out=sq[k_o + 3])
-    ax[k_o:] = _BOX_AX
-    ay[k_o:] = _BOX_AY
-    best = np.argmax(gap, axis=0)
-    col = np.arange(p)
-    out = [ax[best, col], ay[best, col], gap[best, col], sq[best, col]]
+    tab = obstacles.axes[obs]  # (P, C, 3): a_x, a_y, min_Q a·q
+    tx, ty = tab[:, :, 0], tab[:, :, 1]
+    top = tx * px[:, 0:1]
+    top += ty * py[:, 0:1]
+    for j in range(1, 4):  # max_j a·P_j, (P, C)
+        t = tx * px[:, j:j + 1]
+        t += ty * py[:, j:j + 1]
+        np.maximum(top, t, out=top)
+    gaps = tab[:, :, 2] - top  # (P, C)
+    col = np.arange(obs.size)
+    best = gaps.argmax(axis=1)
+    win = tab[col, best]  # (P, 3)
+    out = [win[:, 0].copy(), win[:, 1].copy(), gaps[col, best], win[:, 2].copy()]
+    px, py = px.T, py.T  # (4, P) for the hull normals below
     # The hull's own edge normals only matter when Q's normals leave a small (or no) gap:
     # evaluate the normals u = (dy, -dx) of the six pairs, both orientations, for those pairs.
     close = np.flatnonzero(out[2] < _REFINE_M)
@@ -308,7 +287,7 @@ def _best_axes(px: _F64, py: _F64, lo: _F64, hi: _F64, obstacles: ObstacleSet,
         vx, vy = obstacles.vx[:, oc], obstacles.vy[:, oc]
         q_min = vx[0] * ux + vy[0] * uy
         q_max = q_min.copy()
-        for i in range(1, k_o):
+        for i in range(1, vx.shape[0]):
             pr = vx[i] * ux + vy[i] * uy
             np.minimum(q_min, pr, out=q_min)
             np.maximum(q_max, pr, out=q_max)
@@ -412,7 +391,6 @@ def separating_lines(control_points: _F64, obstacles: ObstacleSet, *, near_m: fl
     if not buffer_m > 0.0:
         raise ValueError(f"buffer_m must be > 0, got {buffer_m!r}")
     s_count, k = cp.shape[0], int(max_lines)
-    px, py = cp[:, :, 0].T, cp[:, :, 1].T  # (4, S) views
     lo, hi = cp.min(axis=1), cp.max(axis=1)  # (S, 2) control-point boxes
 
     normals = np.zeros((s_count * k, 2))
@@ -429,8 +407,8 @@ def separating_lines(control_points: _F64, obstacles: ObstacleSet, *, near_m: fl
         step, obs, trust, uncovered = _select(step, obs, gap0, s_count, near_m, k)
     box_lo, box_hi = lo - trust[:, None], hi + trust[:, None]
     if len(obstacles) and step.size:
-        ax, ay, gap, s_q = _best_axes(px[:, step], py[:, step], lo[step], hi[step], obstacles,
-                                      obs)
+        sel = cp[step]  # (P, 4, 2)
+        ax, ay, gap, s_q = _best_axes(sel[:, :, 0], sel[:, :, 1], obstacles, obs)
         buf = np.clip(0.5 * gap, 0.0, buffer_m)
         off = s_q - buf
         # A line that the whole trust box satisfies is implied by the box rows: drop it (the

@@ -155,3 +155,19 @@ def test_no_obstacles_and_bad_arguments():
         separating_lines(cp, empty, near_m=0.3, max_lines=0)
     with pytest.raises(ValueError, match="near_m"):
         separating_lines(cp, empty, near_m=-1.0, max_lines=2)
+
+
+@settings(**SETTINGS)
+@given(seed=st.integers(0, 10_000), margin=st.floats(0.0, 0.3))
+def test_axis_table_is_unit_and_its_support_is_the_inflated_polygons(seed: int,
+                                                                   margin: float) -> None:
+    """``ObstacleSet.axes``: unit axes and ``min_Q a·q`` against the explicit inflated hull."""
+    rng = np.random.default_rng(seed)
+    polys = [random_convex(rng, rng.uniform(-3, 3, 2), rng.uniform(0.1, 1.0)) for _ in range(5)]
+    obs = ObstacleSet.from_polygons(polys, margin)
+    tab = obs.axes
+    assert tab.shape == (len(polys), obs.num_slots + 4, 3)
+    np.testing.assert_allclose(np.hypot(tab[:, :, 0], tab[:, :, 1]), 1.0, rtol=1e-12)
+    for m, q in enumerate(obs.inflated_polygons()):
+        support = (tab[m, :, None, 0] * q[None, :, 0] + tab[m, :, None, 1] * q[None, :, 1]).min(1)
+        np.testing.assert_allclose(tab[m, :, 2], support, atol=1e-9)
