@@ -103,7 +103,7 @@ class MpcConfig:
     input_weight: float = 0.01  # R on the step's ∫|u(t)|² dt, s³/m²
     terminal_weight: float = 10.0  # V on |x_N - r_N|² (x_N = r_N is also imposed)
     sqp_iterations: int = 1  # QP solves per MPC step, each re-linearising the separating lines
-    max_iter: int = 50  # OSQP iterations per solve, run in chunks of 25 while still needed
+    max_iter: int = 25  # OSQP iterations per solve, run in chunks of 25 while still needed
     time_limit_s: float = 0.0  # OSQP wall-clock limit per chunk; 0: none
     eps_abs: float = 1e-4  # OSQP absolute tolerance (the QP is posed in deviations)
     eps_rel: float = 1e-3  # OSQP relative tolerance

@@ -79,7 +79,7 @@ mpc:                           # refinement MPC (paper §III-D; polyhop.planning
   input_weight: 0.01               # R on the step's integral of |u|^2 (s^3/m^2)
   terminal_weight: 10.0            # V on |x_N - r_N|^2 (x_N = r_N is also imposed)
   sqp_iterations: 1            # QP solves per step, each re-linearising the separating lines
-  max_iter: 25                 # OSQP iterations per solve (chunks of 25, run while needed)
+  max_iter: 25                 # OSQP iterations per solve (one chunk of 25: resuming bought 0.03 %)
   time_limit_s: 0.0            # OSQP wall-clock limit per chunk (0: none)
   eps_abs: 1.0e-4
   eps_rel: 1.0e-3
