@@ -232,6 +232,10 @@ class CutResult:
             by the thread count.
         method: ``"exact"`` or ``"paper"``.
         backend: ``"numpy"`` or ``"torch"``.
+        update: ``"full"`` (every edge decided), ``"incremental"`` (the previous answer updated
+            for the changed obstacles) or ``"unchanged"`` (same obstacles: no cut at all); see
+            :mod:`polyhop.planning.cut_incremental`.
+        n_changed: obstacles removed plus added since the previous answer (incremental only).
     """
 
     keep: NDArray[np.bool_]
@@ -242,6 +246,8 @@ class CutResult:
     stage_ms: dict[str, float]
     method: str
     backend: str
+    update: str = "full"
+    n_changed: int = 0
 
     @property
     def num_kept(self) -> int:

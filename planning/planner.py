@@ -18,6 +18,7 @@ import numpy as np
 
 from polyhop.planning import bezier
 from polyhop.planning.cut import Cutter, EdgeGeometry, segments_hit
+from polyhop.planning.cut_incremental import IncrementalCutter
 from polyhop.planning.graph import BezierGraph, GraphConfig, NodeIndex, build_graph
 from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.polytope import ReachablePolytope, max_rest_step
@@ -55,6 +56,9 @@ class PlannerConfig:
     cut_method: Literal["exact", "paper"] = "exact"  # separating axes, or 3-stage heuristic
     backend: Literal["numpy", "torch"] = "numpy"  # where the cut runs
     device: Optional[str] = None  # torch device ("cpu", "cuda"); None: cuda if available
+    # exact method: keep the last cut and update it for the obstacles that changed (no cut at
+    # all for the same obstacles); full cut above this share of changed obstacles; 0: always full
+    incremental_max_changed: float = 0.05
 
 
 @dataclass
@@ -70,6 +74,9 @@ class PlanResult:
         edges_after_cut: kept edges this tick.
         cost_m: path-length bound of the graph path.
         timings_ms: ``build`` (graph build or cache load), ``cut``, ``search``, ``refine``.
+        keep: ``(E,)`` bool, the edges kept by this tick's cut (None before the cut).
+        cut_update: how the cut was got: ``"full"``, ``"incremental"`` (the previous cut updated
+            for the changed obstacles) or ``"unchanged"`` (same obstacles: no cut).
     """
 
     status: PlanStatus
@@ -81,6 +88,7 @@ class PlanResult:
     cost_m: float = float("inf")
     timings_ms: dict = field(default_factory=dict)
     keep: Optional[np.ndarray] = None
+    cut_update: str = ""
 
     @property
     def ok(self) -> bool:
@@ -138,8 +146,12 @@ class Planner:
                                               vmax_mps=self.limits.vmax_mps, rest_step_m=rest_step)
         self.index = NodeIndex(self.graph.nodes, self.polytope)
         self.geometry = EdgeGeometry.from_control_points(self.graph.control_points)
-        self.cutter = Cutter(self.geometry, method=config.cut_method, backend=config.backend,
-                             device=config.device)
+        full = Cutter(self.geometry, method=config.cut_method, backend=config.backend,
+                      device=config.device)
+        # the per-tick cut: incremental where it is exact (the same answer as the full cut)
+        self.cutter: Cutter | IncrementalCutter = full
+        if config.cut_method == "exact" and config.incremental_max_changed > 0:
+            self.cutter = IncrementalCutter(full, config.incremental_max_changed)
         self.csr = EdgeCSR.from_edges(self.graph.n_nodes, self.graph.src, self.graph.dst,
                                       self.graph.weights)
         self.build_ms = 1e3 * (time.perf_counter() - t0)
@@ -205,7 +217,7 @@ class Planner:
         if not res.found:
             why = self._why_no_path(s, g, len(s_to), len(g_from))
             return PlanResult(PlanStatus.NO_PATH, why, edges_after_cut=n_kept, timings_ms=timings,
-                              keep=keep)
+                              keep=keep, cut_update=cut.update)
         if res.goal_link < 0:  # the direct edge
             states = np.stack([s, g])
             cps = direct_cp
@@ -217,7 +229,8 @@ class Planner:
         traj = BezierTrajectory(cps, np.full(len(cps), self.polytope.duration_s))
         msg = (f"path of {len(cps)} edges, length bound {res.cost:.2f} m, "
                f"{traj.duration_s:.1f} s; {n_kept}/{self.graph.n_edges} edges kept")
-        return PlanResult(PlanStatus.OK, msg, states, traj, traj, n_kept, res.cost, timings, keep)
+        return PlanResult(PlanStatus.OK, msg, states, traj, traj, n_kept, res.cost, timings, keep,
+                          cut.update)
 
     # -- helpers ----------------------------------------------------------------------------
     def _state_problem(self, x: np.ndarray) -> str:

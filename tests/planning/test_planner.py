@@ -127,3 +127,37 @@ def test_limits_override_from_scenario():
     lim = resolve_limits(ROBOT, scen)
     assert (lim.vmax_mps, lim.amax_mps2) == (2.0, 3.0)
     assert lim.margin_m == LIM.margin_m
+
+
+def test_incremental_cut_plans_exactly_as_the_full_cut(tmp_path):
+    """A replan sequence (one obstacle moved, the same set again, a new start, one obstacle
+    removed, everything moved) gives the same plans with the incremental cut as without."""
+    graph = GraphConfig(cache_dir=str(tmp_path), density_per_m2=4.0)
+    inc = Planner((0.0, 0.0, 4.0, 4.0), LIM, PlannerConfig(graph=graph))
+    full = Planner((0.0, 0.0, 4.0, 4.0), LIM, PlannerConfig(graph=graph,
+                                                              incremental_max_changed=0.0))
+    assert not isinstance(full.cutter, type(inc.cutter))
+    scen = generators.forest(40, seed=3, size_m=4.0, radius_m=(0.08, 0.2), clearance_m=0.4)
+    rng = np.random.default_rng(0)
+    polys = [np.asarray(p) for p in scen.obstacles]
+    start = np.asarray(scen.start, dtype=float)
+    updates = []
+    for tick in range(12):
+        if tick in (1, 2, 5, 8):
+            i = int(rng.integers(len(polys)))
+            polys[i] = polys[i] + rng.normal(0.0, 0.05, 2)
+        elif tick == 4:
+            start = start + np.array([0.05, 0.0, 0.0, 0.0])
+        elif tick == 6:
+            polys.pop(3)
+        elif tick == 10:
+            polys = [p + rng.normal(0.0, 0.005, 2) for p in polys]
+        a, b = inc.plan(start, scen.goal, polys), full.plan(start, scen.goal, polys)
+        assert a.status == b.status and a.message == b.message
+        np.testing.assert_array_equal(a.keep, b.keep)
+        np.testing.assert_array_equal(a.graph_path, b.graph_path)
+        assert a.cost_m == b.cost_m
+        assert b.cut_update == "full"
+        updates.append(a.cut_update)
+    assert updates[0] == "full" and updates[3] == updates[4] == "unchanged"
+    assert updates[1] == updates[6] == "incremental" and updates[10] == "full"
