@@ -16,6 +16,7 @@ Timing is never asserted in tests; this is where speed is shown (``docs/benchmar
 
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
 import os
@@ -78,11 +79,24 @@ def stop_process(proc: subprocess.Popen, timeout_s: float = 5.0) -> str:
     return out or ""
 
 
+def default_cpus() -> tuple[int, int] | None:
+    """``(controller, HIL)`` CPUs: the last two this process may use (None with fewer)."""
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    return (cpus[-1], cpus[-2]) if len(cpus) >= 2 else None
+
+
 def bench_control(robot: RobotConfig, *, duration_s: float = 10.0,
-                  rt_priority: int | None = 50, lockstep_s: float | None = None) -> dict:
-    """Run the benchmark (see module docstring) and return its report."""
+                  rt_priority: int | None = 50, lockstep_s: float | None = None,
+                  cpus: tuple[int, int] | None = None) -> dict:
+    """Run the benchmark (see module docstring) and return its report.
+
+    Args:
+        cpus: ``(controller, HIL)`` CPU to pin each process to, with its memory locked
+            (None: neither pinned nor locked).
+    """
     from polyhop.control.link import UdpLinkConfig, make_link
-    from polyhop.control.loop import FixedRateLoop, WallClock, try_realtime_priority
+    from polyhop.control.loop import (FixedRateLoop, WallClock, try_lock_memory, try_pin_cpu,
+                                      try_realtime_priority)
     from polyhop.control.reference import HoldReference
     from polyhop.control.session import ControlSession
     from polyhop.sim.evaluate import hop_stats
@@ -92,7 +106,10 @@ def bench_control(robot: RobotConfig, *, duration_s: float = 10.0,
     with tempfile.TemporaryDirectory() as tmp:
         stats_path = Path(tmp) / "hil.json"
         proc = start_hil(robot_port, ctl_port, duration_s=duration_s + 30.0,
-                         stats_path=stats_path, rt_priority=rt_priority)
+                         stats_path=stats_path, rt_priority=rt_priority,
+                         extra=() if cpus is None else ("--cpu", str(cpus[1])))
+        affinity = os.sched_getaffinity(0) if cpus is not None else None
+        pinned = locked = False
         hil_out = ""
         try:
             link = make_link(UdpLinkConfig(robot_port=robot_port, bind_port=ctl_port), robot)
@@ -102,6 +119,8 @@ def bench_control(robot: RobotConfig, *, duration_s: float = 10.0,
                     if time.monotonic() - t0 > 20.0 or proc.poll() is not None:
                         raise RuntimeError("HIL process sent no state within 20 s")
                     time.sleep(0.005)
+                if cpus is not None:
+                    pinned, locked = try_pin_cpu(cpus[0]), try_lock_memory()
                 prio = try_realtime_priority(rt_priority) if rt_priority is not None else False
                 try:
                     session = ControlSession(robot, link)
@@ -115,6 +134,10 @@ def bench_control(robot: RobotConfig, *, duration_s: float = 10.0,
                 finally:
                     if prio:  # back to normal for the lockstep part and the rest
                         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+                    if pinned:
+                        os.sched_setaffinity(0, affinity)
+                    if locked:
+                        ctypes.CDLL(None).munlockall()
                 rtt = link.last_rtt_s
         finally:
             hil_out = stop_process(proc)
@@ -123,7 +146,9 @@ def bench_control(robot: RobotConfig, *, duration_s: float = 10.0,
     rt = {"loop": lp.as_dict(), "empty_loop_floor": floor.as_dict(), "link": res.link,
           "controller": res.controller,
           "hop": hop_stats(res.log.arrays(), 1.0), "last_rtt_us": None if rtt is None
-          else rtt * 1e6, "rt_priority": rt_priority if prio else None}
+          else rtt * 1e6, "rt_priority": rt_priority if prio else None,
+          "cpus": {"controller": cpus[0], "hil": cpus[1]} if cpus else None,
+          "memory_locked": locked}
     lock = run_hop(robot, lockstep_s or duration_s)
     meets = (lp.achieved_rate_hz >= TARGETS["rate_min_hz"]
              and lp.miss_fraction <= TARGETS["miss_fraction_max"]

@@ -25,11 +25,12 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 __all__ = ["WallClock", "LockstepClock", "FixedRateLoop", "LoopStats", "set_timer_slack",
-           "try_realtime_priority"]
+           "try_realtime_priority", "try_lock_memory", "try_pin_cpu"]
 
 log = logging.getLogger(__name__)
 
 _PR_SET_TIMERSLACK = 29
+_MCL_CURRENT, _MCL_FUTURE = 1, 2
 
 
 def set_timer_slack(ns: int = 1000) -> bool:
@@ -49,6 +50,33 @@ def try_realtime_priority(priority: int) -> bool:
     except (AttributeError, PermissionError, OSError) as e:
         log.warning("SCHED_FIFO priority %d refused (%s); running at normal priority",
                     priority, e)
+        return False
+
+
+def try_lock_memory() -> bool:
+    """``mlockall(MCL_CURRENT | MCL_FUTURE)``: no page fault of this process waits on the disk
+    (a real-time loop's standard preparation). Logs and returns False where refused."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
+            return True
+        err = ctypes.get_errno()
+        log.warning("mlockall refused (%s); memory stays pageable", os.strerror(err))
+    except (OSError, AttributeError) as e:
+        log.warning("mlockall unavailable (%s)", e)
+    return False
+
+
+def try_pin_cpu(cpu: int) -> bool:
+    """Pin this process to one CPU (fewer migrations and cache refills for the loop).
+
+    Returns False, with a warning, where the CPU does not exist or the call is refused.
+    """
+    try:
+        os.sched_setaffinity(0, {int(cpu)})
+        return True
+    except (AttributeError, OSError, ValueError) as e:
+        log.warning("pinning to CPU %s refused (%s); the scheduler places the loop", cpu, e)
         return False
 
 

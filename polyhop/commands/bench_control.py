@@ -24,8 +24,25 @@ def register(which: argparse._SubParsersAction) -> None:
     p.add_argument("--rt-priority", type=int, default=50,
                    help="SCHED_FIFO priority for both loops (falls back to normal, with a "
                         "warning, where refused); -1: normal priority")
+    p.add_argument("--cpus", default="auto",
+                   help="CONTROLLER,HIL CPUs to pin the two loops to (memory locked too); "
+                        "'auto': the last two CPUs; 'none': no pinning")
     p.add_argument("--robot", type=Path, default=None, help="robot config YAML")
     p.set_defaults(func=run)
+
+
+def _cpus(text: str) -> tuple[int, int] | None:
+    from polyhop.control.bench import default_cpus
+
+    if text == "auto":
+        return default_cpus()
+    if text == "none":
+        return None
+    try:
+        a, b = (int(v) for v in text.split(","))
+    except ValueError:
+        raise SystemExit(f"--cpus must be 'auto', 'none' or two integers A,B; got {text!r}")
+    return a, b
 
 
 def run(args: argparse.Namespace) -> int:
@@ -36,7 +53,8 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit("--duration must be >= 1 s")
     robot = load_robot(args.robot)
     prio = None if args.rt_priority < 0 else args.rt_priority
-    rep = bench_control(robot, duration_s=args.duration, rt_priority=prio)
+    rep = bench_control(robot, duration_s=args.duration, rt_priority=prio,
+                        cpus=_cpus(args.cpus))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(rep, indent=1, default=float) + "\n")
     lp = rep["realtime_udp"]["loop"]

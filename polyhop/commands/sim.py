@@ -72,6 +72,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     hil.add_argument("--stats", type=Path, default=None, help="write loop/link stats (JSON)")
     hil.add_argument("--rt-priority", type=int, default=None,
                      help="run the loop at SCHED_FIFO priority N (Linux; needs CAP_SYS_NICE)")
+    hil.add_argument("--cpu", type=int, default=None,
+                     help="pin the process to this CPU and lock its memory (real time)")
     _robot_args(hil)
     hil.set_defaults(func=run_hil)
 
@@ -250,6 +252,11 @@ def run_hil(args: argparse.Namespace) -> int:
     except (ConfigError, ScenarioError, ValueError) as e:
         print(f"invalid_input: {e}")
         return EXIT_INVALID
+    if args.cpu is not None:
+        from polyhop.control.loop import try_lock_memory, try_pin_cpu
+
+        try_pin_cpu(args.cpu)
+        try_lock_memory()
     if args.rt_priority is not None:
         from polyhop.control.loop import try_realtime_priority
 

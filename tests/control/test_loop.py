@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import logging
+import os
 import threading
 
 import pytest
 
-from polyhop.control.loop import FixedRateLoop, LockstepClock, WallClock
+from polyhop.control.loop import FixedRateLoop, LockstepClock, WallClock, try_pin_cpu
 
 
 class SteppedClock:
@@ -74,3 +76,30 @@ def test_wall_clock_loop_runs():
     # paced: never more ticks than the period allows (a loaded machine may run fewer)
     assert stats.realtime and 1 <= stats.ticks <= 51
     assert stats.jitter_p50_us >= 0.0 and stats.compute_max_us >= 0.0
+
+
+def test_cpu_pinning_applies_and_refuses_cleanly(caplog):
+    if not hasattr(os, "sched_getaffinity"):
+        pytest.skip("no CPU affinity on this platform")
+    before = os.sched_getaffinity(0)
+    try:
+        cpu = max(before)
+        assert try_pin_cpu(cpu) is True
+        assert os.sched_getaffinity(0) == {cpu}
+        with caplog.at_level(logging.WARNING):
+            assert try_pin_cpu(100_000) is False  # no such CPU: a warning, not an exception
+        assert "CPU 100000" in caplog.text
+        assert os.sched_getaffinity(0) == {cpu}
+    finally:
+        os.sched_setaffinity(0, before)
+
+
+def test_default_bench_cpus_are_two_distinct_allowed_cpus():
+    from polyhop.control.bench import default_cpus
+
+    cpus = default_cpus()
+    allowed = os.sched_getaffinity(0)
+    if len(allowed) < 2:
+        assert cpus is None
+    else:
+        assert cpus is not None and cpus[0] != cpus[1] and set(cpus) <= allowed
