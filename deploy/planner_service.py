@@ -7,8 +7,13 @@ control tracks, for stitching). Output: ``graph_path``.
 It replans when something changed: an obstacle set whose content differs from the previous one,
 or a new goal, wakes the loop at once (urgent: this dominates the obstacle-change → reference
 latency); a new state replans at most at ``rate_hz``. Identical obstacle sets (perception and the
-sim republish at their own rate) cost nothing. Each path carries the seq and stamp of the
-obstacle message that last *changed* the set, for the latency figure measured at control.
+sim republish at their own rate) cost nothing: the same :class:`ObstacleSet` is kept, so a
+state-driven replan does no cut at all, and a changed set costs only the incremental cut
+(:mod:`polyhop.planning.cut_incremental`). Whether the set changed is decided in ``step`` from
+the message it actually plans with (the zenoh thread only wakes the loop), so a change that
+arrives during a replan is never marked as planned. Each path carries the seq and stamp of the
+obstacle message that first carried the planned content, for the latency figure measured at
+control.
 
 The start is the tracked reference (the MPC's newest, else this planner's previous path) at the
 state's time while the robot is within ``resync_m`` of it (stitching), else the measured
@@ -67,14 +72,18 @@ class PlannerService(Service):
     NAME = "planner"
     CONFIG = PlannerServiceConfig
     WAKE_ON_INPUT = True
+    # a change is planned at once, however soon after the previous step (wakes come only from
+    # content changes, goals and states while a change waits, so this cannot spin)
+    MIN_INTERVAL_S = 0.0
 
     def __init__(self, config: PlannerServiceConfig, ctx: ServiceContext) -> None:
         super().__init__(config, ctx)
         self.planner = None
         self.inbox = ctx.inbox()
         self.goal: Optional[np.ndarray] = None
-        self._obs_key: Optional[tuple] = None
-        self._obs_set = None
+        self._obs_key: Optional[tuple] = None  # (seq, stamp) of the last obstacle message seen
+        self._obs_set = None  # the ObstacleSet planned with (same object while content is equal)
+        self._set_digest = b""  # content digest of _obs_set
         self._plan_id = 0
         self._last_pub = -np.inf
         self._last_msg: Optional[GraphPath] = None
@@ -82,9 +91,10 @@ class PlannerService(Service):
         self._good_traj = None
         self._ref_key: Optional[tuple] = None
         self._ref_traj = None
-        self._obs_digest = b""
-        self._obs_change = (-1, -1)  # (seq, stamp_ns) of the message that changed the set
-        self._obs_changed = False
+        self._obs_digest = b""  # zenoh thread: digest of the last message received
+        # zenoh thread: (digest, seq, stamp_ns) of the first message with the current content
+        self._first_with: tuple = (b"", -1, -1)
+        self._obs_change = (-1, -1)  # (seq, stamp_ns) of the message that changed _obs_set
         self._pending = False  # a change (obstacles, goal) not planned for yet
         self._last_plan = -np.inf
         self._period = 1.0 / config.rate_hz
@@ -116,22 +126,32 @@ class PlannerService(Service):
         c = self.config
         bus.subscribe(self.inbox, "obstacles", Obstacles, timeout_s=c.obstacles_timeout_s,
                       on_message=self._on_obstacles)
-        bus.subscribe(self.inbox, "state", State, timeout_s=c.state_timeout_s)
+        bus.subscribe(self.inbox, "state", State, timeout_s=c.state_timeout_s,
+                      on_message=self._on_state)
         bus.subscribe(self.inbox, "goal", "goal", timeout_s=float("inf"), on_message=self.wake_on)
         bus.subscribe(self.inbox, "reference", Reference, timeout_s=c.reference_timeout_s)
         self.pub = bus.publisher(GraphPath)
         self.metrics["graph_nodes"] = self.planner.graph.n_nodes
         self.metrics["graph_edges"] = self.planner.graph.n_edges
 
+    @staticmethod
+    def _digest(msg: Obstacles) -> bytes:
+        return hashlib.blake2b(msg.counts.tobytes() + msg.vertices_m.tobytes(),
+                               digest_size=16).digest()
+
     def _on_obstacles(self, msg: Obstacles, _recv_ns: int) -> None:
-        """Zenoh thread: a set whose content differs from the last one is a *change*: it wakes
-        the loop at once and becomes the provenance (seq, stamp) of the paths cut against it."""
-        digest = hashlib.blake2b(msg.counts.tobytes() + msg.vertices_m.tobytes(),
-                                 digest_size=16).digest()
+        """Zenoh thread: a set whose content differs from the last one received is a *change*:
+        it wakes the loop at once and is remembered as the first message with that content (the
+        provenance of the paths planned with it). ``step`` decides what to plan from the inbox."""
+        digest = self._digest(msg)
         if digest != self._obs_digest:
             self._obs_digest = digest
-            self._obs_change = (msg.header.seq, msg.header.stamp_ns)
-            self._obs_changed = True
+            self._first_with = (digest, msg.header.seq, msg.header.stamp_ns)  # one assignment
+            self.wake_on()
+
+    def _on_state(self, _msg: State, _recv_ns: int) -> None:
+        """Zenoh thread: a change waiting for a fresh state is planned as soon as one arrives."""
+        if self._pending:
             self.wake_on()
 
     # -- per tick ----------------------------------------------------------------------------
@@ -144,8 +164,8 @@ class PlannerService(Service):
             self._pending = True
             log.info("planner: new goal (%.2f, %.2f)", self.goal[0], self.goal[1])
         # an obstacle or goal change stays pending until a plan has actually been made
-        self._pending |= self._obs_changed
-        self._obs_changed = False
+        if obs.msg is not None:
+            self._pending |= self._update_obstacles(obs.msg)
         changed = self._pending or (st.new and self.config.replan_on_state
                                     and now_s - self._last_plan >= self._period)
         if not changed and now_s - self._last_pub < self.config.republish_s:
@@ -165,13 +185,44 @@ class PlannerService(Service):
         self._pending = False
         self._plan(st.msg, obs.msg, now_s)
 
-    def _obstacle_set(self, msg: Obstacles):
+    def _update_obstacles(self, msg: Obstacles) -> bool:
+        """Make ``msg`` the set planned with; True if its content differs from the current set.
+
+        A message with the same content keeps the current :class:`ObstacleSet` object (the
+        planner's cut then sees the very same set: no cut at all).
+        """
+        key = (msg.header.seq, msg.header.stamp_ns)
+        if key == self._obs_key:
+            return False
+        self._obs_key = key
+        digest = self._digest(msg)
+        if digest == self._set_digest and self._obs_set is not None:
+            return False
+        self._obs_set = self._pack(msg)
+        self._set_digest = digest
+        first = self._first_with
+        self._obs_change = (first[1], first[2]) if first[0] == digest else key
+        return True
+
+    def _pack(self, msg: Obstacles):
+        """The message's polygons as an inflated :class:`ObstacleSet` (padded in one pass, as
+        :meth:`ObstacleSet.from_polygons` does, without a list of per-polygon arrays)."""
         from polyhop.planning.obstacles import ObstacleSet
 
-        key = (msg.header.seq, msg.header.stamp_ns)
-        if key != self._obs_key:
-            self._obs_set = ObstacleSet.from_polygons(msg.polygons, self.planner.limits.margin_m)
-            self._obs_key = key
+        margin = self.planner.limits.margin_m
+        counts = np.asarray(msg.counts, dtype=np.int64)
+        if counts.size == 0:
+            return ObstacleSet.from_polygons([], margin)
+        k = max(int(counts.max()), 3)
+        starts = np.cumsum(counts) - counts
+        slot = np.minimum(np.arange(k)[None, :], counts[:, None] - 1)
+        verts = np.asarray(msg.vertices_m, dtype=np.float64)
+        return ObstacleSet.from_padded(verts[starts[:, None] + slot], counts, margin)
+
+    def _obstacle_set(self, msg: Obstacles):
+        """The set to plan with (``step`` has already made ``msg`` current)."""
+        if self._obs_set is None or (msg.header.seq, msg.header.stamp_ns) != self._obs_key:
+            self._update_obstacles(msg)
         return self._obs_set
 
     def _tracked(self):
@@ -229,6 +280,8 @@ class PlannerService(Service):
                                    + float(result.timings_ms.get("search", 0.0)))
         self._plan_id += 1
         self.counters[f"plans.{result.status.value}"] += 1
+        if result.cut_update:
+            self.counters[f"cuts.{result.cut_update}"] += 1  # full / incremental / unchanged
         self.health = "ok" if result.ok else "degraded"
         traj = result.graph_trajectory
         msg = GraphPath(

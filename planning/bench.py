@@ -32,10 +32,16 @@ __all__ = ["machine_info", "bench_planning", "CASES"]
 log = logging.getLogger(__name__)
 
 
-def _stats(samples_ms: list[float]) -> dict:
+def _stats(samples_ms: list[float], cpu_ms: list[float] | None = None) -> dict:
     a = np.asarray(samples_ms, dtype=float)
-    return {"median_ms": round(float(np.median(a)), 4), "p99_ms": round(float(np.percentile(a, 99)), 4),
-            "min_ms": round(float(a.min()), 4), "n": int(a.size)}
+    out = {"median_ms": round(float(np.median(a)), 4),
+           "p99_ms": round(float(np.percentile(a, 99)), 4),
+           "min_ms": round(float(a.min()), 4), "n": int(a.size)}
+    if cpu_ms is not None:  # this thread's CPU time: what the other tenants disturb less
+        c = np.asarray(cpu_ms, dtype=float)
+        out.update({"cpu_median_ms": round(float(np.median(c)), 4),
+                    "cpu_p99_ms": round(float(np.percentile(c, 99)), 4)})
+    return out
 
 
 def _time(fn: Callable[[], object], ticks: int) -> tuple[list[float], object]:
@@ -45,6 +51,84 @@ def _time(fn: Callable[[], object], ticks: int) -> tuple[list[float], object]:
         last = fn()
         out.append(1e3 * (time.perf_counter() - t0))
     return out, last
+
+
+def _timed(fn: Callable[[], object]) -> tuple[float, float, object]:
+    """``(wall_ms, cpu_ms, result)`` of one call (CPU = ``time.thread_time``)."""
+    c0, t0 = time.thread_time(), time.perf_counter()
+    r = fn()
+    return 1e3 * (time.perf_counter() - t0), 1e3 * (time.thread_time() - c0), r
+
+
+def _one_moved(scenario: Scenario, ticks: int, seed: int = 1, step_m: float = 0.02
+               ) -> list[list[np.ndarray]]:
+    """Obstacle sets as the running stack sees them: each tick one random obstacle moves by
+    ``step_m`` (the previous moves stay), the other polygons are identical."""
+    rng = np.random.default_rng(seed)
+    polys = [np.asarray(p, dtype=float) for p in scenario.obstacles]
+    out = []
+    for _ in range(ticks):
+        polys = list(polys)
+        i = int(rng.integers(len(polys)))
+        ang = rng.uniform(0.0, 2.0 * np.pi)
+        polys[i] = polys[i] + step_m * np.array([np.cos(ang), np.sin(ang)])
+        out.append(polys)
+    return out
+
+
+def bench_incremental(planner: Planner, scenario: Scenario, margin_m: float, ticks: int) -> dict:
+    """Replans with one obstacle moved per tick (incremental cut) and with the same obstacles
+    (state-driven replans: no cut), against the full cut on the same sequence.
+
+    Every tick's incremental answer is compared with a full cut (outside the timing). ``cut``
+    and ``search`` are the planner's own stage timings (wall); ``replan`` is the whole
+    :meth:`Planner.plan`, wall and this thread's CPU time.
+    """
+    full = getattr(planner.cutter, "cutter", planner.cutter)
+    inc = planner.cutter
+    if full is inc:  # not an incremental planner: nothing to compare
+        return {}
+    seq = [ObstacleSet.from_polygons(p, margin_m) for p in _one_moved(scenario, ticks + 1)]
+    start, goal = np.asarray(scenario.start, float), np.asarray(scenario.goal, float)
+    out: dict = {"ticks": ticks, "moved_per_tick": 1, "step_m": 0.02}
+    for label, cutter in (("full", full), ("incremental", inc)):
+        planner.cutter = cutter
+        try:
+            if cutter is inc:
+                inc.reset()
+            planner.plan(start, goal, seq[0])  # warm-up; the incremental base
+            cut_ms, plan_w, plan_c, search, updates, differ = [], [], [], [], [], 0
+            for obs in seq[1:]:
+                w, c, r = _timed(lambda: planner.plan(start, goal, obs))
+                plan_w.append(w)
+                plan_c.append(c)
+                cut_ms.append(r.timings_ms["cut"])
+                search.append(r.timings_ms["search"])
+                updates.append(r.cut_update)
+                if cutter is inc:  # outside the timing: the answer against a full cut
+                    differ += int(np.count_nonzero(r.keep != full.cut(obs).keep))
+            entry = {"cut": _stats(cut_ms), "search": _stats(search),
+                     "replan": _stats(plan_w, plan_c),
+                     "replan_hz": round(1e3 / float(np.median(plan_w)), 1),
+                     "cut_updates": {u: updates.count(u) for u in sorted(set(updates))}}
+            if cutter is inc:
+                entry["edges_differing_from_full_cut"] = differ
+            out[label] = entry
+        finally:
+            planner.cutter = inc
+    # state-driven replans: the same obstacle set, the start nudged by up to 2 cm each tick
+    planner.plan(start, goal, seq[-1])
+    rng = np.random.default_rng(2)
+    plan_w, plan_c, updates = [], [], []
+    for _ in range(ticks):
+        s = start + np.r_[rng.uniform(-0.02, 0.02, 2), 0.0, 0.0]
+        w, c, r = _timed(lambda: planner.plan(s, goal, seq[-1]))
+        plan_w.append(w)
+        plan_c.append(c)
+        updates.append(r.cut_update)
+    out["same_obstacles"] = {"replan": _stats(plan_w, plan_c),
+                             "cut_updates": {u: updates.count(u) for u in sorted(set(updates))}}
+    return out
 
 
 def _jittered(scenario: Scenario, ticks: int, seed: int = 0, sigma_m: float = 0.005
@@ -143,6 +227,7 @@ def bench_case(name: str, scenario: Scenario, config: PlannerConfig, robot: Robo
         search_ms.append(r.timings_ms.get("search", 0.0))
         statuses.append(r.status.value)
     replan = _stats(plan_ms)
+    incremental = bench_incremental(planner, scenario, limits.margin_m, max(ticks, 100))
     return {
         "case": name,
         "scenario": scenario.name,
@@ -158,6 +243,7 @@ def bench_case(name: str, scenario: Scenario, config: PlannerConfig, robot: Robo
         "replan": replan,
         "replan_hz": round(1e3 / replan["median_ms"], 1),
         "statuses": sorted(set(statuses)),
+        "one_obstacle_moved": incremental,
     }
 
 

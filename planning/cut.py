@@ -65,6 +65,10 @@ _I64 = NDArray[np.int64]
 
 # ---------------------------------------------------------------------- edge-only precomputation
 _PAIRS = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
+_PAIR_I = np.array([p[0] for p in _PAIRS])
+_PAIR_J = np.array([p[1] for p in _PAIRS])
+_PAIR_OTHERS = np.array([[q for q in range(4) if q not in p] for p in _PAIRS]).T  # (2, 6)
+_AXES_CHUNK = 4096
 
 
 def _hull_axes(px: _F64, py: _F64) -> tuple[_F64, _F64]:
@@ -83,30 +87,29 @@ def _hull_axes(px: _F64, py: _F64) -> tuple[_F64, _F64]:
         ``(ax, ay)``, each ``(4, E)`` float64, metres (not unit): the normals' components.
     """
     e = px.shape[1]
-    dup = np.zeros((4, e), dtype=bool)
-    for j in range(1, 4):
-        for i in range(j):
-            dup[j] |= (px[i] == px[j]) & (py[i] == py[j])
-    cand_x = np.zeros((6, e))
-    cand_y = np.zeros((6, e))
-    valid = np.zeros((6, e), dtype=bool)
-    flat = np.zeros((6, e), dtype=bool)
-    for p, (i, j) in enumerate(_PAIRS):
-        dx, dy = px[j] - px[i], py[j] - py[i]
-        ok = ~dup[i] & ~dup[j] & ((dx != 0.0) | (dy != 0.0))
-        side = []
-        for kk in (q for q in range(4) if q not in (i, j)):
-            rx, ry = px[kk] - px[i], py[kk] - py[i]
-            s = dy * rx - dx * ry  # a·(P_k - P_i) with a = (dy, -dx)
-            t = dx * rx + dy * ry
-            ok &= (s != 0.0) | ((t >= 0.0) & (t <= dx * dx + dy * dy))
-            side.append(s)
-        s1, s2 = side
-        ok &= ((s1 <= 0.0) & (s2 <= 0.0)) | ((s1 >= 0.0) & (s2 >= 0.0))
-        sign = np.where((s1 > 0.0) | (s2 > 0.0), -1.0, 1.0)
-        cand_x[p], cand_y[p] = sign * dy, -sign * dx
-        valid[p] = ok
-        flat[p] = ok & (s1 == 0.0) & (s2 == 0.0)
+    if e > _AXES_CHUNK:  # chunks keep the (2, 6, chunk) temporaries in the cache
+        parts = [_hull_axes(px[:, a : a + _AXES_CHUNK], py[:, a : a + _AXES_CHUNK])
+                 for a in range(0, e, _AXES_CHUNK)]
+        return (np.ascontiguousarray(np.concatenate([p[0] for p in parts], axis=1)),
+                np.ascontiguousarray(np.concatenate([p[1] for p in parts], axis=1)))
+    # The six pairs at once, as (6, E) arrays (elementwise the same arithmetic as pair by pair).
+    i, j, others = _PAIR_I, _PAIR_J, _PAIR_OTHERS
+    eq = (px[i] == px[j]) & (py[i] == py[j])  # (6, E): P_j repeats P_i
+    dup = np.zeros((4, e), dtype=bool)  # a point equal to an earlier one
+    dup[1], dup[2], dup[3] = eq[0], eq[1] | eq[3], eq[2] | eq[4] | eq[5]
+    xi, yi = px[i], py[i]
+    dx, dy = px[j] - xi, py[j] - yi
+    ok = ~dup[i] & ~dup[j] & ((dx != 0.0) | (dy != 0.0))
+    rx, ry = px[others] - xi, py[others] - yi  # (2, 6, E): the other two points
+    side = dy * rx - dx * ry  # a·(P_k - P_i) with a = (dy, -dx)
+    t = dx * rx + dy * ry
+    ok &= ((side != 0.0) | ((t >= 0.0) & (t <= dx * dx + dy * dy))).all(axis=0)
+    s1, s2 = side[0], side[1]
+    ok &= ((s1 <= 0.0) & (s2 <= 0.0)) | ((s1 >= 0.0) & (s2 >= 0.0))
+    sign = np.where((s1 > 0.0) | (s2 > 0.0), -1.0, 1.0)
+    cand_x, cand_y = sign * dy, -sign * dx
+    valid = ok
+    flat = ok & (s1 == 0.0) & (s2 == 0.0)
     # Compact the valid pairs into the first slots (at most 4 in exact arithmetic; a rounding
     # artefact beyond that only drops an axis, which is conservative: cut, never a false keep).
     order = np.argsort(~valid, axis=0, kind="stable")[:4]
@@ -116,9 +119,9 @@ def _hull_axes(px: _F64, py: _F64) -> tuple[_F64, _F64]:
     seg = flat.any(axis=0)  # the hull is a segment: its single edge needs both normals
     ax[1] = np.where(seg, -ax[0], ax[1])
     ay[1] = np.where(seg, -ay[0], ay[1])
-    if np.count_nonzero(valid.sum(axis=0) > 4):
-        logger.debug("hull axes: %d edges with more than 4 candidate edges (rounding)",
-                     int(np.count_nonzero(valid.sum(axis=0) > 4)))
+    n_over = int(np.count_nonzero(valid.sum(axis=0) > 4))
+    if n_over:
+        logger.debug("hull axes: %d edges with more than 4 candidate edges (rounding)", n_over)
     return np.ascontiguousarray(ax), np.ascontiguousarray(ay)
 
 
@@ -484,6 +487,9 @@ class Cutter:
 def hit_matrix(control_points: ArrayLike, obstacles: ObstacleSet) -> NDArray[np.bool_]:
     """Exact hit of every segment against every obstacle, no index (for a handful of segments).
 
+    The box test runs on all ``(S, M)`` pairs at once; hull axes are computed only for the
+    segments whose box meets some obstacle's (often none: then no per-segment work at all).
+
     Args:
         control_points: ``(S, 4, 2)`` float64, metres, world frame.
         obstacles: the inflated obstacles.
@@ -492,18 +498,23 @@ def hit_matrix(control_points: ArrayLike, obstacles: ObstacleSet) -> NDArray[np.
         ``(S, M)`` bool, True where segment ``s``'s control-point hull meets inflated obstacle
         ``m`` (touching included).
     """
-    geom = EdgeGeometry.from_control_points(control_points, build_index=False)
-    s, m = geom.num_edges, len(obstacles)
+    cp = np.asarray(control_points, dtype=np.float64)
+    if cp.ndim != 3 or cp.shape[1:] != (4, 2):
+        raise ValueError(f"control_points must have shape (S, 4, 2), got shape {cp.shape}")
+    s, m = cp.shape[0], len(obstacles)
     out = np.zeros((s, m), dtype=bool)
     if s == 0 or m == 0:
         return out
-    box, orec = obstacle_records(obstacles)
-    ie = np.repeat(np.arange(s), m)
-    io = np.tile(np.arange(m), s)
-    sel = np.flatnonzero(~boxes_separate(np.take(geom.box, ie, axis=1), np.take(box, io, axis=1)))
-    ie, io = ie[sel], io[sel]
+    lo, hi = cp.min(axis=1), cp.max(axis=1)  # (S, 2): the segments' boxes
+    ie, io = np.nonzero((hi[:, 0, None] >= obstacles.xmin) & (lo[:, 0, None] <= obstacles.xmax)
+                        & (hi[:, 1, None] >= obstacles.ymin) & (lo[:, 1, None] <= obstacles.ymax))
+    if ie.size == 0:
+        return out
+    used, local = np.unique(ie, return_inverse=True)
+    geom = EdgeGeometry.from_control_points(cp[used], build_index=False)
     k = obstacles.num_slots
-    hit = sat_hit(ie, io, geom.point_record, geom.hull_record(obstacles.margin_m),
+    _, orec = obstacle_records(obstacles)
+    hit = sat_hit(local, io, geom.point_record, geom.hull_record(obstacles.margin_m),
                   np.take(orec[: 3 * k], io, axis=1), orec[3 * k :], k)
     out[ie[hit], io[hit]] = True
     return out

@@ -19,8 +19,8 @@ separating-axis test would also cut). With nothing changed there is no cut at al
 cut, whose answer becomes the base of the next update.
 
 Obstacles are matched by content (bit-for-bit equal canonical vertices and count): position by
-position when the lengths agree, else by trimming the common prefix and suffix and matching the
-rest as a multiset (one dictionary pass over the differing middle).
+position when the lengths agree and few differ, else as multisets by sorting a row hash (all
+vectorised; equal hashes are confirmed by comparing the rows).
 """
 
 from __future__ import annotations
@@ -37,6 +37,8 @@ from polyhop.planning.obstacles import ObstacleSet
 __all__ = ["IncrementalCutter", "obstacle_diff"]
 
 _I64 = NDArray[np.int64]
+# odd multipliers of a row hash (wrapping uint64 arithmetic), repeated for wider rows
+_HASH = np.random.default_rng(0x9E3779B9).integers(1, 2**63, 129, dtype=np.uint64) | np.uint64(1)
 
 
 def _rows(obs: ObstacleSet, k: int) -> NDArray[np.int64]:
@@ -75,24 +77,24 @@ def obstacle_diff(old: ObstacleSet, new: ObstacleSet, positional_up_to: int = 1
         changed = np.flatnonzero((a != b).any(axis=1))
         if changed.size <= max(positional_up_to, 0):  # obstacles replaced in place
             return changed, changed.copy()
-    # Common prefix and suffix, then the differing middles matched by content.
-    n = min(m0, m1)
-    same = (a[:n] == b[:n]).all(axis=1)
-    p = int(np.argmin(same)) if not same.all() else n
-    same_end = (a[m0 - n + p :][::-1] == b[m1 - n + p :][::-1]).all(axis=1)
-    s = int(np.argmin(same_end)) if not same_end.all() else n - p
-    pool: dict[bytes, list[int]] = {}
-    for i in range(p, m0 - s):
-        pool.setdefault(a[i].tobytes(), []).append(i)
-    added = []
-    for j in range(p, m1 - s):
-        hit = pool.get(b[j].tobytes())
-        if hit:
-            hit.pop()
-        else:
-            added.append(j)
-    removed = sorted(i for lst in pool.values() for i in lst)
-    return np.asarray(removed, dtype=np.int64), np.asarray(added, dtype=np.int64)
+    # Match by content: sort both by a hash of the row, pair the r-th old row of a hash value
+    # with the r-th new one, and keep a pair only if the rows are equal (hash collisions).
+    w = np.resize(_HASH, a.shape[1])
+    ha, hb = a.view(np.uint64) @ w, b.view(np.uint64) @ w
+    oa, ob = np.argsort(ha, kind="stable"), np.argsort(hb, kind="stable")
+    sa, sb = ha[oa], hb[ob]
+    first = np.flatnonzero(np.concatenate([[True], sa[1:] != sa[:-1]]))
+    rank = np.arange(m0) - np.repeat(first, np.diff(np.append(first, m0)))
+    cand = np.searchsorted(sb, sa) + rank
+    ok = cand < m1
+    ok[ok] = sb[cand[ok]] == sa[ok]
+    io, jn = oa[ok], ob[cand[ok]]
+    same = (a[io] == b[jn]).all(axis=1)
+    kept_old = np.zeros(m0, dtype=bool)
+    kept_new = np.zeros(m1, dtype=bool)
+    kept_old[io[same]] = True
+    kept_new[jn[same]] = True
+    return np.flatnonzero(~kept_old), np.flatnonzero(~kept_new)
 
 
 class IncrementalCutter:

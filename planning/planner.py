@@ -188,8 +188,11 @@ class Planner:
         s_to, s_cand = self._link_candidates(s, None)
         g_from, g_cand = self._link_candidates(None, g)
         direct_cp = states_to_control_points(s, g, self.polytope.duration_s)[None]
+        # the direct edge (usually long: its box meets many obstacles) only where it is feasible
+        direct_feasible = bool(self.polytope.contains(s[None], g[None])[0])
         points = np.repeat(np.stack([s, g])[:, None, :2], 4, axis=1)
-        hits = segments_hit(np.concatenate([points, s_cand, g_cand, direct_cp]), obs)
+        hits = segments_hit(np.concatenate([points, s_cand, g_cand]
+                                           + ([direct_cp] if direct_feasible else [])), obs)
         for name, x, hit, status in (("start", s, hits[0], PlanStatus.START_IN_COLLISION),
                                      ("goal", g, hits[1], PlanStatus.GOAL_IN_COLLISION)):
             if hit:
@@ -201,7 +204,7 @@ class Planner:
         s_to, s_cp = s_to[s_free], s_cand[s_free]
         g_from, g_cp = g_from[g_free], g_cand[g_free]
         s_w, g_w = bezier.path_length_bound(s_cp), bezier.path_length_bound(g_cp)
-        direct_ok = bool(self.polytope.contains(s[None], g[None])[0] and not hits[-1])
+        direct_ok = direct_feasible and not hits[-1]
         direct_w = float(bezier.path_length_bound(direct_cp)[0]) if direct_ok else np.inf
         link_s = time.perf_counter() - tl0
 

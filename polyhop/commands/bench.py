@@ -50,6 +50,15 @@ def run_planning(args: argparse.Namespace) -> int:
               f"cut exact/numpy median {cut['median_ms']:.2f} ms p99 {cut['p99_ms']:.2f} ms | "
               f"search {c['search']['median_ms']:.2f} ms | replan {c['replan']['median_ms']:.2f} ms "
               f"({c['replan_hz']} Hz) {c['statuses']}")
+        inc = c.get("one_obstacle_moved") or {}
+        if inc:
+            f, i, same = inc["full"], inc["incremental"], inc["same_obstacles"]
+            print(f"   one obstacle moved per tick: cut {f['cut']['median_ms']:.2f} -> "
+                  f"{i['cut']['median_ms']:.2f} ms (incremental, "
+                  f"{i['edges_differing_from_full_cut']} edges differ from the full cut), "
+                  f"replan {f['replan']['median_ms']:.2f} -> {i['replan']['median_ms']:.2f} ms "
+                  f"({i['replan_hz']} Hz); same obstacles: replan "
+                  f"{same['replan']['median_ms']:.2f} ms")
         for label, e in c["cut"].items():
             if label != "exact/numpy":
                 print(f"   cut {label}: median {e['median_ms']:.2f} ms p99 {e['p99_ms']:.2f} ms, "

@@ -170,3 +170,69 @@ def test_planner_stitches_onto_the_tracked_reference(planner) -> None:
     planner.step(3.0)
     np.testing.assert_allclose(out[-1].nodes[0, :2], [1.2, 1.25])
     assert planner.counters["resyncs"] == 1
+
+
+def test_planner_packs_obstacles_like_from_polygons(planner) -> None:
+    from polyhop.deploy.messages import decode
+    from polyhop.planning.obstacles import ObstacleSet
+
+    msg = decode(Obstacles, _obstacles(0, shift=0.01))
+    a = planner._pack(msg)
+    b = ObstacleSet.from_polygons(msg.polygons, planner.planner.limits.margin_m)
+    for f in ("vertices", "counts", "normals", "offsets", "aabb", "vx", "nx", "h", "xmin"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+    assert a.margin_m == b.margin_m
+
+
+def test_planner_same_content_keeps_the_set_and_skips_the_cut(planner) -> None:
+    out = _capture(planner)
+    planner.inbox.feed("state", _state(0.0))
+    planner.inbox.feed("obstacles", _obstacles(0))
+    planner.step(1.0)
+    first = planner._obs_set
+    planner.inbox.feed("obstacles", _obstacles(1))  # same polygons, new message
+    planner.inbox.feed("state", _state(1.0))
+    planner.step(2.0)  # state-driven replan
+    assert planner._obs_set is first and out[-1].obstacles_seq == 0
+    assert planner.counters["cuts.unchanged"] == 1 and planner.counters["cuts.full"] == 1
+    planner.inbox.feed("obstacles", _obstacles(2, shift=0.05))  # one obstacle moved
+    planner.step(2.01)
+    assert out[-1].obstacles_seq == 2 and planner._obs_set is not first
+    assert planner.counters["cuts.full"] + planner.counters["cuts.incremental"] == 2
+
+
+def test_planner_change_arriving_mid_step_is_planned_next(planner, monkeypatch) -> None:
+    """An obstacle message that lands after the step read its inbox is neither lost nor
+    credited to the path planned with the older set."""
+    out = _capture(planner)
+    planner.inbox.feed("state", _state(0.0))
+    planner.inbox.feed("obstacles", _obstacles(0))
+    planner.step(1.0)
+    planner.inbox.feed("obstacles", _obstacles(1, shift=0.05))
+    get = planner.inbox.get
+    late = {"fed": False}
+
+    def get_then_receive(name, *a, **k):
+        r = get(name, *a, **k)
+        if name == "obstacles" and not late["fed"]:
+            late["fed"] = True
+            planner.inbox.feed("obstacles", _obstacles(2, shift=0.1))  # arrives mid-step
+        return r
+
+    monkeypatch.setattr(planner.inbox, "get", get_then_receive)
+    planner.step(1.01)
+    assert out[-1].ok and out[-1].obstacles_seq == 1  # planned with seq 1, credited to it
+    assert planner.wake.is_set()  # the late change woke the loop
+    planner.wake.clear()
+    planner.step(1.02)  # no new state, too soon for a state-driven replan: the change is planned
+    assert out[-1].ok and out[-1].obstacles_seq == 2
+
+
+def test_planner_state_wakes_a_pending_change(planner) -> None:
+    out = _capture(planner)
+    planner.inbox.feed("obstacles", _obstacles(0))
+    planner.wake.clear()
+    planner.step(1.0)  # no state yet: the change waits
+    assert out[-1].status == "stale_input" and not planner.wake.is_set()
+    planner.inbox.feed("state", _state(0.0))
+    assert planner.wake.is_set()

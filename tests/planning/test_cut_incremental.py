@@ -148,6 +148,21 @@ def test_obstacle_diff_is_a_multiset_difference(seed, n_keep, n_old, n_new):
         assert removed.size == added.size == 0
 
 
+def test_obstacle_diff_survives_hash_collisions(monkeypatch):
+    """Every row hashing alike: pairs are confirmed row by row, so the answer stays right."""
+    from polyhop.planning import cut_incremental
+
+    monkeypatch.setattr(cut_incremental, "_HASH", np.zeros(3, dtype=np.uint64))
+    rng = np.random.default_rng(5)
+    pool = [_polygon(rng, 5.0, False) for _ in range(6)]
+    old_l, new_l = pool[:5], [pool[4], pool[1], pool[5], pool[0]]
+    old, new = ObstacleSet.from_polygons(old_l, 0.1), ObstacleSet.from_polygons(new_l, 0.1)
+    removed, added = obstacle_diff(old, new)
+    left = [old_l[i] for i in range(5) if i not in removed]
+    right = [new_l[j] for j in range(4) if j not in added]
+    assert sorted(p.tobytes() for p in left) == sorted(p.tobytes() for p in right)
+
+
 def test_obstacle_diff_common_cases():
     sq = lambda x: np.array([[x, 0.0], [x + 1, 0.0], [x + 1, 1.0], [x, 1.0]])  # noqa: E731
     tri = lambda x: np.array([[x, 0.0], [x + 1, 0.0], [x, 1.0]])  # noqa: E731
