@@ -70,7 +70,12 @@ def _run(name: str, scenario: Path, run_dir: Path, duration_s: float, overrides:
         "latency_obstacle_to_reference_ms": s["latency_obstacle_to_reference_ms"],
         "planner": {"replans": planner.get("replans"), "replan_ms": planner.get("replan_ms"),
                     "cut_ms": planner.get("cut_ms"), "cut_search_ms": cut_search,
-                    "replan_hz_cut_search": (1000.0 / p50) if p50 else None},
+                    "replan_hz_cut_search": (1000.0 / p50) if p50 else None,
+                    "change_stages_ms": planner.get("change_stages_ms"),
+                    "changes_planned": planner.get("changes_planned"),
+                    "cut_updates": {k.split(".", 1)[1]: v for k, v in
+                                    planner.get("counters", {}).items()
+                                    if k.startswith("cuts.")}},
         "mpc_solve_ms": metrics.get("mpc", {}).get("solve_ms"),
         "real_time_factor": s["real_time_factor"], "contacts": s["contacts"],
         "restarts": s["restarts"], "run_dir": str(run_dir),

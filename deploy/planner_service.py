@@ -84,6 +84,7 @@ class PlannerService(Service):
         self._obs_key: Optional[tuple] = None  # (seq, stamp) of the last obstacle message seen
         self._obs_set = None  # the ObstacleSet planned with (same object while content is equal)
         self._set_digest = b""  # content digest of _obs_set
+        self._packed: Optional[tuple] = None  # (set, counts, flat vertices, owner) last packed
         self._plan_id = 0
         self._last_pub = -np.inf
         self._last_msg: Optional[GraphPath] = None
@@ -92,9 +93,16 @@ class PlannerService(Service):
         self._ref_key: Optional[tuple] = None
         self._ref_traj = None
         self._obs_digest = b""  # zenoh thread: digest of the last message received
-        # zenoh thread: (digest, seq, stamp_ns) of the first message with the current content
-        self._first_with: tuple = (b"", -1, -1)
+        # zenoh thread: (digest, seq, stamp_ns, received_ns) of the first message with the
+        # current content
+        self._first_with: tuple = (b"", -1, -1, 0)
         self._obs_change = (-1, -1)  # (seq, stamp_ns) of the message that changed _obs_set
+        self._change_recv_ns = 0  # when that message was received (0: not yet planned for)
+        self._step_ns = 0  # wall clock at the start of the current step
+        # obstacle change -> graph path, per change planned: transport (stamp -> received),
+        # wait (received -> the step that plans it), pack (step start -> plan), plan, total
+        self._change_ms: dict[str, list[float]] = {
+            k: [] for k in ("transport", "wait", "pack", "plan", "total")}
         self._pending = False  # a change (obstacles, goal) not planned for yet
         self._last_plan = -np.inf
         self._period = 1.0 / config.rate_hz
@@ -139,14 +147,14 @@ class PlannerService(Service):
         return hashlib.blake2b(msg.counts.tobytes() + msg.vertices_m.tobytes(),
                                digest_size=16).digest()
 
-    def _on_obstacles(self, msg: Obstacles, _recv_ns: int) -> None:
+    def _on_obstacles(self, msg: Obstacles, recv_ns: int) -> None:
         """Zenoh thread: a set whose content differs from the last one received is a *change*:
         it wakes the loop at once and is remembered as the first message with that content (the
         provenance of the paths planned with it). ``step`` decides what to plan from the inbox."""
         digest = self._digest(msg)
         if digest != self._obs_digest:
             self._obs_digest = digest
-            self._first_with = (digest, msg.header.seq, msg.header.stamp_ns)  # one assignment
+            self._first_with = (digest, msg.header.seq, msg.header.stamp_ns, recv_ns)  # atomic
             self.wake_on()
 
     def _on_state(self, _msg: State, _recv_ns: int) -> None:
@@ -156,6 +164,7 @@ class PlannerService(Service):
 
     # -- per tick ----------------------------------------------------------------------------
     def step(self, now_s: float) -> None:
+        self._step_ns = time.time_ns()
         obs = self.inbox.get("obstacles")
         st = self.inbox.get("state")
         goal = self.inbox.get("goal")
@@ -165,7 +174,7 @@ class PlannerService(Service):
             log.info("planner: new goal (%.2f, %.2f)", self.goal[0], self.goal[1])
         # an obstacle or goal change stays pending until a plan has actually been made
         if obs.msg is not None:
-            self._pending |= self._update_obstacles(obs.msg)
+            self._pending |= self._update_obstacles(obs.msg, obs.received_ns)
         changed = self._pending or (st.new and self.config.replan_on_state
                                     and now_s - self._last_plan >= self._period)
         if not changed and now_s - self._last_pub < self.config.republish_s:
@@ -185,7 +194,7 @@ class PlannerService(Service):
         self._pending = False
         self._plan(st.msg, obs.msg, now_s)
 
-    def _update_obstacles(self, msg: Obstacles) -> bool:
+    def _update_obstacles(self, msg: Obstacles, received_ns: int = 0) -> bool:
         """Make ``msg`` the set planned with; True if its content differs from the current set.
 
         A message with the same content keeps the current :class:`ObstacleSet` object (the
@@ -201,23 +210,68 @@ class PlannerService(Service):
         self._obs_set = self._pack(msg)
         self._set_digest = digest
         first = self._first_with
-        self._obs_change = (first[1], first[2]) if first[0] == digest else key
+        if first[0] == digest:
+            self._obs_change, self._change_recv_ns = (first[1], first[2]), first[3]
+        else:  # its hook has not run yet
+            self._obs_change, self._change_recv_ns = key, received_ns
         return True
 
     def _pack(self, msg: Obstacles):
-        """The message's polygons as an inflated :class:`ObstacleSet` (padded in one pass, as
-        :meth:`ObstacleSet.from_polygons` does, without a list of per-polygon arrays)."""
+        """The message's polygons as an inflated :class:`ObstacleSet`, equal field by field to
+        ``ObstacleSet.from_polygons(msg.polygons, margin)``.
+
+        Padded in one pass (no list of per-polygon arrays). When the vertex counts are those of
+        the previously packed message and only a few polygons differ, only those are packed and
+        spliced into copies of the previous set's arrays (every field of an obstacle depends on
+        that obstacle alone, so the result is the same bit for bit).
+        """
         from polyhop.planning.obstacles import ObstacleSet
 
         margin = self.planner.limits.margin_m
         counts = np.asarray(msg.counts, dtype=np.int64)
+        verts = np.asarray(msg.vertices_m, dtype=np.float64)
+        prev = self._packed
         if counts.size == 0:
+            self._packed = None
             return ObstacleSet.from_polygons([], margin)
+        if (prev is not None and prev[0].margin_m == margin and prev[1].shape == counts.shape
+                and np.array_equal(prev[1], counts) and prev[2].shape == verts.shape):
+            owner = prev[3]  # polygon of each vertex
+            changed = np.unique(owner[(verts != prev[2]).any(axis=1)])
+            if changed.size <= max(1, counts.size // 20):
+                out = self._splice(prev[0], changed, verts, counts)
+                self._packed = (out, counts, verts, owner)
+                return out
         k = max(int(counts.max()), 3)
         starts = np.cumsum(counts) - counts
         slot = np.minimum(np.arange(k)[None, :], counts[:, None] - 1)
-        verts = np.asarray(msg.vertices_m, dtype=np.float64)
-        return ObstacleSet.from_padded(verts[starts[:, None] + slot], counts, margin)
+        out = ObstacleSet.from_padded(verts[starts[:, None] + slot], counts, margin)
+        self._packed = (out, counts, verts, np.repeat(np.arange(counts.size), counts))
+        return out
+
+    @staticmethod
+    def _splice(base, idx: np.ndarray, verts: np.ndarray, counts: np.ndarray):
+        """``base`` with obstacles ``idx`` re-packed from the flat ``verts`` (same counts)."""
+        import dataclasses
+
+        from polyhop.planning.obstacles import ObstacleSet
+
+        if idx.size == 0:
+            return base
+        k = base.num_slots
+        starts = (np.cumsum(counts) - counts)[idx]
+        slot = np.minimum(np.arange(k)[None, :], counts[idx, None] - 1)
+        part = ObstacleSet.from_padded(verts[starts[:, None] + slot], counts[idx], base.margin_m)
+        fields = {}
+        for name in ("vertices", "normals", "offsets", "aabb", "xmin", "ymin", "xmax", "ymax"):
+            a = getattr(base, name).copy()  # obstacle-major: (M, ...)
+            a[idx] = getattr(part, name)
+            fields[name] = a
+        for name in ("vx", "vy", "nx", "ny", "h"):
+            a = getattr(base, name).copy()  # slot-major: (K, M)
+            a[:, idx] = getattr(part, name)
+            fields[name] = a
+        return dataclasses.replace(base, **fields)
 
     def _obstacle_set(self, msg: Obstacles):
         """The set to plan with (``step`` has already made ``msg`` current)."""
@@ -265,6 +319,7 @@ class PlannerService(Service):
 
     def _plan(self, state: State, obstacles: Obstacles, now_s: float) -> None:
         t0 = time.perf_counter()
+        t0_ns = time.time_ns()
         start = self._clamp(self._start(state))
         obs_set = self._obstacle_set(obstacles)
         result = self.planner.plan(start, self.goal, obs_set)
@@ -295,6 +350,14 @@ class PlannerService(Service):
             cut_ms=float(result.timings_ms.get("cut", 0.0)),
             search_ms=float(result.timings_ms.get("search", 0.0)))
         self._publish(msg, now_s)
+        if self._change_recv_ns and self._obs_change[1] > 0:  # the first plan for a change
+            c, recv, step = self._change_ms, self._change_recv_ns, self._step_ns
+            c["transport"].append((recv - self._obs_change[1]) / 1e6)
+            c["wait"].append((step - recv) / 1e6)
+            c["pack"].append((t0_ns - step) / 1e6)
+            c["plan"].append(ms)
+            c["total"].append((msg.header.stamp_ns - self._obs_change[1]) / 1e6)
+        self._change_recv_ns = 0
         if len(self._replan_ms) % 20 == 0:
             p = percentiles(self._replan_ms[-200:])
             self.metrics.update({"replan_ms_p50": p["p50"], "replan_ms_p99": p["p99"],
@@ -322,6 +385,8 @@ class PlannerService(Service):
         return {"replan_ms": percentiles(self._replan_ms), "cut_ms": percentiles(self._cut_ms),
                 "cut_search_ms": percentiles(self._cut_search_ms),
                 "replans": len(self._replan_ms),
+                "change_stages_ms": {k: percentiles(v) for k, v in self._change_ms.items()},
+                "changes_planned": len(self._change_ms["total"]),
                 "obstacles": int(self.metrics.get("obstacles", 0)),
                 "graph": {"nodes": self.planner.graph.n_nodes if self.planner else 0,
                           "edges": self.planner.graph.n_edges if self.planner else 0}}
