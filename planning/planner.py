@@ -216,7 +216,7 @@ class Planner:
         t2 = time.perf_counter()
         timings["cut"] = 1e3 * (t1 - t0)
         timings["search"] = 1e3 * (t2 - t1 + link_s)  # linking start/goal + Dijkstra
-        n_kept = int(keep.sum())
+        n_kept = int(np.count_nonzero(keep))
         if not res.found:
             why = self._why_no_path(s, g, len(s_to), len(g_from))
             return PlanResult(PlanStatus.NO_PATH, why, edges_after_cut=n_kept, timings_ms=timings,

@@ -87,9 +87,10 @@ def shortest_path(csr: EdgeCSR, keep: np.ndarray, start_targets: np.ndarray,
     n = csr.n_nodes
     k = np.flatnonzero(keep)
     counts = np.bincount(csr.src[k], minlength=n)
-    indptr = np.empty(n + 2, dtype=np.int64)
+    # int32 throughout, as csgraph wants it (int64 index arrays are scanned and copied)
+    indptr = np.empty(n + 2, dtype=np.int32)
     indptr[0] = 0
-    np.cumsum(counts, out=indptr[1:n + 1])
+    np.cumsum(counts, out=indptr[1:n + 1], dtype=np.int32)
     indptr[n + 1] = indptr[n] + len(start_targets)
     indices = np.concatenate([csr.dst[k], np.asarray(start_targets, np.int32)])
     data = np.concatenate([csr.weights[k], np.maximum(start_weights, 1e-12)])
