@@ -105,8 +105,8 @@ class IncrementalCutter:
             does every fallback cut.
         max_changed_fraction: above this share of changed obstacles (removed + added, over the
             larger set) the update falls back to the full cut. Measured on forest-500 (2-core
-            VM): an update costs about 0.15 ms + 0.1 ms per changed obstacle against 5 ms for the
-            full cut.
+            VM, 500 obstacles): one obstacle moved (two changes) 0.6-0.7 ms, ten moved 1.7 ms,
+            fifty moved 3.6 ms, against about 5 ms for the full cut.
 
     Raises:
         ValueError: a cutter with the paper method (its pair decisions come from a QP, which
