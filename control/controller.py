@@ -103,14 +103,32 @@ class HopperController:
     def _feed_forward(self, t_s: float, ref: RefSample) -> np.ndarray:
         """``u_d`` for the feed-forward: read ``preview_s`` ahead, averaged over
         ``ff_window_s`` (the mean of u_d over a window is ``Δv_d / window``, still within the
-        reference's acceleration bound)."""
+        reference's acceleration bound).
+
+        For a reference that starts moving, the window is clipped to start no earlier than the
+        reference does. Before its start a reference holds its first point at *zero* velocity,
+        so a window reaching back past the start of a moving curve would read a velocity step
+        ``0 -> v_d`` that the curve does not have: a phantom ``v_d / window`` of forward
+        acceleration. The MPC's references start at most one step (0.1 s) before "now" and are
+        replaced every tick, so with ``preview_s - ff_window_s/2 < 0`` that phantom was there
+        on nearly every tick of the running stack and drove the hopper ahead of its reference
+        (issue #5). A reference that starts at rest keeps the hold as its past
+        (:attr:`~polyhop.control.reference.Reference.past_is_hold`): before a planned start
+        the window previews the start from rest, as it should.
+        """
         c = self.robot.tracker
         w = c.ff_window_s
         tc = t_s + c.preview_s
         if w > 0:
-            a = self.reference.sample(tc - 0.5 * w).vel_mps
-            b = self.reference.sample(tc + 0.5 * w).vel_mps
-            return (b - a) / w
+            lo = tc - 0.5 * w
+            if not self.reference.past_is_hold:
+                lo = max(lo, self.reference.start_s)
+            hi = tc + 0.5 * w
+            if hi - lo < 1e-6:  # the whole window is before the start: the reference holds
+                return _ZERO2
+            a = self.reference.sample(lo).vel_mps
+            b = self.reference.sample(hi).vel_mps
+            return (b - a) / (hi - lo)
         return self.reference.sample(tc).acc_mps2 if c.preview_s > 0 else ref.acc_mps2
 
     def _next_seq(self) -> int:

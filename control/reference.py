@@ -19,7 +19,7 @@ import numpy as np
 from polyhop.planning.trajectory import BezierTrajectory
 
 __all__ = ["RefSample", "Reference", "HoldReference", "TrajectoryReference", "ReferenceStatus",
-           "check_reference", "reference_from_plan"]
+           "check_reference", "reference_from_plan", "REST_TOL_MPS"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -37,10 +37,23 @@ class RefSample:
     acc_mps2: np.ndarray
 
 
-class Reference:
-    """Base: ``sample(t_s)`` on the controller clock; ``end_s`` after which it holds still."""
+#: A curve starting slower than this (per axis, m/s) starts at rest: the hold before it is
+#: continuous with it (up to a velocity step of this size).
+REST_TOL_MPS = 0.02
 
+
+class Reference:
+    """Base: ``sample(t_s)`` on the controller clock; ``end_s`` after which it holds still.
+
+    Before ``start_s`` a reference holds its first point at rest. Where the curve itself starts
+    at rest that hold is its natural past (``past_is_hold``); where it starts moving, the hold
+    is not a past it could have had (a velocity step), only what is read there: a reference
+    cut to start a step before "now" (the MPC's) has simply left its past out.
+    """
+
+    start_s: float = -math.inf
     end_s: float = math.inf
+    past_is_hold: bool = True
 
     def sample(self, t_s: float) -> RefSample:  # pragma: no cover - interface
         raise NotImplementedError
@@ -86,10 +99,11 @@ class TrajectoryReference(Reference):
         self._du = trajectory.durations_s
         self._end = RefSample(cp[-1, -1].copy(), np.zeros(2), np.zeros(2))
         self._first = RefSample(cp[0, 0].copy(), np.zeros(2), np.zeros(2))
+        self.past_is_hold = bool(np.all(np.abs(self._cp1[0, 0]) <= REST_TOL_MPS))
 
     def sample(self, t_s: float) -> RefSample:
         tau = t_s - self.start_s
-        if tau <= 0.0:
+        if tau < 0.0:  # at tau = 0 the curve itself (its velocity, not the hold's zero)
             return self._first
         if tau >= self.trajectory.duration_s:
             return self._end

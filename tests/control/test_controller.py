@@ -123,3 +123,83 @@ def test_no_exception_escapes_on_garbage_reference(robot):
     ctl.reference = Broken(np.zeros(2))
     out = ctl.step(_flying(), 0.0)
     assert out.status == "ok" and np.all(np.isfinite(out.command.wheel_torque_nm))
+
+
+# ---------------------------------------------------------------------- feed-forward (#5)
+def _on(ref, t: float) -> RobotState:
+    """A flying robot exactly on ``ref`` at ``t`` (position and velocity): only the
+    feed-forward terms of the tracker are left in the lean."""
+    s = ref.sample(t)
+    return _flying(pos_m=[*s.pos_m, 0.45], vel_mps=[*s.vel_mps, 0.0])
+
+
+def test_feed_forward_does_not_read_the_hold_before_a_reference_starts(robot):
+    """A reference at constant velocity that starts 50 ms before now (as the MPC's do): the
+    tracker's window reaches back before its start, where the reference holds still. Reading
+    that hold as the curve gave a phantom forward acceleration of v / window (issue #5)."""
+    v = 0.3
+    line = BezierTrajectory.from_states(np.array([[0.0, 0.0, v, 0.0], [v * 10, 0.0, v, 0.0]]),
+                                        10.0)
+    assert robot.tracker.preview_s - 0.5 * robot.tracker.ff_window_s < -0.05  # the case
+    leans = []
+    for start in (9.95, 5.0):  # just started; long running (the whole window on the curve)
+        ctl = HopperController(robot)
+        ref = TrajectoryReference(line, start_s=start)
+        assert ctl.set_reference(ref, 10.0) is ReferenceStatus.OK
+        leans.append(ctl.step(_on(ref, 10.0), 10.0).lean)
+    np.testing.assert_allclose(leans[0], leans[1], atol=1e-9)
+    # no error, no acceleration: only the neutral-point lean-back is left
+    np.testing.assert_allclose(leans[0], [-robot.tracker.kvff_rad_per_mps * v, 0.0], atol=1e-9)
+
+
+def test_feed_forward_is_unchanged_by_references_replaced_every_tick(robot):
+    """The MPC publishes the same chain every tick, cut to start one step before now; the
+    tracker must see the curve, whichever cut it holds. (Where the window is clipped to the
+    cut's start it averages u_d over a shorter span: equal up to part of max |u_d|, where
+    the hold read as the curve was off by ~v / window.)"""
+    dt = 0.1
+    tk = np.arange(0.0, 3.0 + 1e-9, dt)
+    acc = np.where(tk < 1.5, 0.4, -0.4)  # accelerate, then brake
+    vel = np.concatenate([[0.0], np.cumsum(acc[:-1] * dt)])
+    pos = np.concatenate([[0.0], np.cumsum((vel[:-1] + vel[1:]) / 2 * dt)])
+    chain = BezierTrajectory.from_states(np.c_[pos, np.zeros_like(pos), vel, np.zeros_like(vel)],
+                                         dt)
+    whole = HopperController(robot)
+    whole.set_reference(TrajectoryReference(chain, 0.0), 0.0)
+    cut = HopperController(robot)
+    tol = 0.5 * robot.tracker.kff_rad_per_mps2 * np.abs(acc).max()
+    worst = 0.0
+    for t in np.arange(0.55, 2.2, 0.013):
+        k = int(np.ceil(t / dt - 1e-9)) - 1  # the step containing now, as the MPC's output
+        part = BezierTrajectory(chain.control_points[k:], chain.durations_s[k:])
+        assert cut.set_reference(TrajectoryReference(part, k * dt), t) is ReferenceStatus.OK
+        state = _on(whole.reference, t)
+        diff = np.abs(cut.step(state, t).lean - whole.step(state, t).lean).max()
+        worst = max(worst, diff)
+        assert diff <= tol, f"t = {t}: lean differs by {diff:.4f} rad"
+    assert worst > 0.0  # the cuts did clip the window (the case under test happened)
+
+
+def test_reference_at_its_start_has_the_curve_velocity():
+    ref = TrajectoryReference(BezierTrajectory.from_states(
+        np.array([[0.0, 0.0, 0.3, 0.0], [0.6, 0.0, 0.3, 0.0]]), 2.0), start_s=1.0)
+    np.testing.assert_allclose(ref.sample(1.0).vel_mps, [0.3, 0.0], atol=1e-12)
+    np.testing.assert_allclose(ref.sample(0.999).vel_mps, [0.0, 0.0])  # before: the hold
+
+
+def test_feed_forward_previews_a_start_from_rest(robot):
+    """A planned start from rest (a reference that starts in the future at rest): its hold is
+    its past, so the window previews the start just as it would with that rest written out."""
+    go = BezierTrajectory.from_states(np.array([[0.0, 0.0, 0.0, 0.0], [0.1, 0.0, 0.2, 0.0],
+                                                [0.5, 0.0, 0.2, 0.0]]), 1.0)
+    rest = BezierTrajectory(np.zeros((1, 4, 2)), np.array([1.0]))
+    written = BezierTrajectory(np.concatenate([rest.control_points, go.control_points]),
+                               np.r_[rest.durations_s, go.durations_s])
+    for t in (9.8, 9.95, 10.05):
+        a, b = HopperController(robot), HopperController(robot)
+        a.set_reference(TrajectoryReference(go, 10.0), t)
+        b.set_reference(TrajectoryReference(written, 9.0), t)
+        state = _on(b.reference, t)
+        lean = a.step(state, t).lean
+        np.testing.assert_allclose(lean, b.step(state, t).lean, atol=1e-12)
+        assert lean[0] > 0.0  # the start is previewed: lean into it
