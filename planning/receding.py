@@ -29,7 +29,9 @@ the solve at the first grid knot at or after "now", re-solves the same window be
 points (new obstacles, one more SQP iteration) and shifts at a grid point. The reference it
 returns starts one step before the anchor (the segment being tracked now), so the value at "now"
 never jumps, and always passed its checks; when a solve fails, the checked warm start is returned
-instead (status ``fallback``), and when no chain can be certified the last reference is kept.
+instead (status ``fallback``), and when no chain can be certified the last reference of this
+path is kept, or, before there is one, the graph path itself is returned (status ``fallback``:
+feasible and collision-free by construction), so once a path is set it never returns None.
 The measured state is not fed back (tube MPC: the tracker keeps the robot in its tube around
 the reference; the planner replans from the measured state). :func:`make_driver` adapts it to
 the service's messages.
@@ -203,7 +205,8 @@ class RecedingHorizon:
         """Refine the path for clock time ``now_s`` against this tick's obstacles.
 
         Returns:
-            The reference (always a checked chain), or None before any path was set.
+            The reference (a checked chain, or the graph path while none is certified yet),
+            or None before any path was set.
         """
         if self.window is None:
             return None
@@ -215,13 +218,13 @@ class RecedingHorizon:
         warm, prefix = self._warm(j, shift)
         ref = self.window.states(j, n + 1)
         if warm is None or ref is None:
-            return self._keep("the window passes the end of a path whose goal is not at rest")
+            return self._keep(j, "the window passes the end of a path whose goal is not at rest")
         if prefix is not None and self._states is None and not self._feasible(prefix, obstacles):
-            return self._keep("the graph step being tracked now is not feasible")
+            return self._keep(j, "the graph step being tracked now is not feasible")
         res = mpc.solve(warm[0], ref, warm, obstacles, dual_shift=shift)
         self.counts[res.status.value] = self.counts.get(res.status.value, 0) + 1
         if res.trajectory is None:
-            return self._keep(f"MPC input infeasible ({res.message})", res)
+            return self._keep(j, f"MPC input infeasible ({res.message})", res)
         self._j, self._states, self._prefix = j, res.states, prefix
         status = "ok" if res.status is MpcStatus.OK else "fallback"
         self._last = self._output(status, res.message, res)
@@ -254,14 +257,24 @@ class RecedingHorizon:
         return DriverReference(status, cp, np.full(cp.shape[0], self.mpc.dt), t_anchor, message,
                                res)
 
-    def _keep(self, why: str, res: Optional[MpcResult] = None) -> Optional[DriverReference]:
-        """No new certified chain: the last reference stays valid (it was checked)."""
+    def _keep(self, j: int, why: str, res: Optional[MpcResult] = None) -> DriverReference:
+        """No new certified chain: the last reference of this path stays valid (it was
+        checked); before there is one (the first solve after :meth:`set_path` failed), the
+        graph path itself from the step containing ``now`` (anchor ``j``), which is feasible and
+        collision-free by construction (Theorem 1 + cut). It is not remembered as the last
+        reference, so the next tick tries to certify a chain of this path again."""
         self.counts["kept"] = self.counts.get("kept", 0) + 1
         log.debug("receding: %s", why)
-        if self._last is None:
-            return None
-        return dataclasses.replace(self._last, status="fallback",
-                                   message=f"{why}; keeping the last reference", mpc=res)
+        if self._last is not None:
+            return dataclasses.replace(self._last, status="fallback",
+                                       message=f"{why}; keeping the last reference", mpc=res)
+        self.counts["graph"] = self.counts.get("graph", 0) + 1
+        knots = self.window.knots
+        k = min(max(j - 1, 0), knots.shape[0] - 2)  # the step being tracked now
+        cp = self.mpc.control_points(knots[k:])
+        return DriverReference("fallback", cp, np.full(cp.shape[0], self.mpc.dt),
+                               self.path_t0_s + k * self.mpc.dt,
+                               f"{why}; following the graph path", res)
 
 
 # ------------------------------------------------------------------------ whole plans

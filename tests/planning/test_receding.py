@@ -204,6 +204,34 @@ def test_driver_for_the_mpc_service():
     assert driver.horizon.counts.get("ok", 0) > 100
 
 
+def test_driver_follows_the_graph_path_while_no_chain_is_certified():
+    """A new path whose first solve fails (here: its warm start crosses an obstacle the MPC
+    knows about) gives the graph path itself from the step being tracked, not None."""
+    robot = dataclasses.replace(RobotConfig(), mpc=CFG)
+    driver = make_driver(robot, LIM, workspace=(0.0, 0.0, 3.0, 3.0))
+    xy = np.c_[0.5 + 0.1 * np.arange(11), 0.5 + 0.08 * np.arange(11)]
+    graph = BezierTrajectory.from_states(np.c_[xy, np.zeros_like(xy)], 0.5)
+    path = SimpleNamespace(plan_id=1, t0_s=10.0, control_points_m=graph.control_points,
+                           durations_s=graph.durations_s)
+    blocking = [polygon_from_rect(0.95, 0.85, 1.05, 0.95)]  # on the path at 2.5 s
+    assert segments_hit(graph.control_points,
+                        ObstacleSet.from_polygons(blocking, LIM.margin_m)).any()
+    for now in (10.0, 10.23, 10.5):
+        out = driver.update(now, xy[0], path, blocking)
+        assert out is not None and out.status == "fallback", now
+        assert "graph path" in out.message
+        traj = BezierTrajectory(out.control_points_m, out.durations_s)
+        assert out.t0_s <= now <= out.t0_s + DT + 1e-9  # starts with the step being tracked
+        for t in (now, now + 0.37, now + 2.0):  # it is the graph path, on the path's clock
+            np.testing.assert_allclose(traj.evaluate(t - out.t0_s), graph.evaluate(t - 10.0),
+                                       atol=1e-12)
+    assert driver.horizon.counts["graph"] == 3
+    # the obstacle moves away: the next tick certifies a chain of the same path again
+    out = driver.update(10.6, xy[0], path, [polygon_from_rect(2.5, 0.1, 2.8, 0.3)])
+    assert out.status in ("ok", "fallback") and out.mpc is not None
+    assert out.mpc.trajectory is not None
+
+
 # ---------------------------------------------------------------------- time scaling
 def test_time_scale_keeps_the_limits(forest_planner, forest_mpc):
     sc, obs, res = plan_forest(forest_planner, 3)
