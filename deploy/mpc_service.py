@@ -9,18 +9,43 @@ uses the MPC of :mod:`polyhop.planning.receding` when that module provides
 ``driver: graph``) it uses :class:`GraphFollower`, which publishes the remaining part of the
 latest good graph path unchanged (status ``fallback``): dynamically feasible and collision-free
 by construction of the graph (paper Theorem 1 + cut), only not shortened by the MPC. The same
-follower stands in whenever the MPC driver has no certified reference for the current path yet
-(``None``, e.g. its first solve after a new path failed): counted as ``graph_fallbacks``.
+follower stands in whenever a driver returns ``None`` for a path it was given: counted as
+``graph_fallbacks`` (the receding driver itself returns the graph path, status ``fallback``,
+while it has no certified chain of a new path yet, e.g. when its first solve failed).
 
-The robot clock "now" is estimated as ``state.t_s + (time since that state arrived)``.
+Which graph path is followed: the planner replans at up to 10 Hz, stitching each new path onto
+the published reference at the newest state's time. Such a path continues the reference C¹ but
+its near future differs from the reference's (a fresh graph path, then a fresh MPC solve of it,
+typically decelerating right after its anchor towards the graph's average progress), and the
+next one arrives before that future is reached. Control's feed-forward previews the reference
+up to 0.3 s ahead, so it kept reading a future that never came: measured in the stack, the
+tracking error of ~0.06-0.09 m that remained this way fell to ~0.05 m with continuations
+adopted once a second (each adoption is such a switch) and, after the start, to ~0.013 m
+(what tracking one refined plan offline gives) with none. So a continuation is adopted at most
+every ``path_refresh_s`` (default never: with the same obstacles and goal the planner solves
+the same problem, and the time to goal was the same); a path cut against a changed obstacle
+set, for a new goal, or starting off the reference (the planner resynced to the measured
+state: the robot left its tube) replaces the current one at once. Deferring is safe: the
+current path was cut against the same obstacle set and stays valid.
+
+The robot clock "now" is the stamp of the newest state, ``state.t_s``, not extrapolated with
+the wall clock. It is a lower bound of the controller's clock whenever this tick's reference
+reaches it (control stamps states with its own clock, which only moves forward), so the
+reference, which starts at or before "now", always covers the instant control evaluates it.
+Adding the wall time since the state arrived over-estimates the robot clock whenever the robot
+runs slower than real time (the lockstep sim at a real-time factor of 0.5-0.8 on a loaded
+machine, or stalled while control waits for the CPU): the reference then started up to
+0.25 s in the robot's future, where control reads its held first point at zero velocity. The
+price of the lower bound is an anchor a few milliseconds behind on a real-time robot.
 """
 
 from __future__ import annotations
 
+import collections
+import dataclasses
 import importlib
 import logging
 import time
-from dataclasses import dataclass
 from typing import Literal, Optional, Protocol
 
 import numpy as np
@@ -28,12 +53,13 @@ import numpy as np
 from polyhop.deploy.messages import GraphPath, Obstacles, Reference, State
 from polyhop.deploy.service import Service, ServiceContext, percentiles
 
-__all__ = ["MpcServiceConfig", "MpcService", "RecedingDriver", "DriverOutput", "GraphFollower"]
+__all__ = ["MpcServiceConfig", "MpcService", "RecedingDriver", "DriverOutput", "GraphFollower",
+           "continues"]
 
 log = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True, kw_only=True)
+@dataclasses.dataclass(frozen=True, kw_only=True)
 class MpcServiceConfig:
     rate_hz: float = 100.0  # reference publication rate
     driver: Literal["auto", "mpc", "graph"] = "auto"  # auto: the MPC if available, else graph
@@ -45,15 +71,35 @@ class MpcServiceConfig:
     # is already a safe answer to an obstacle change) before the MPC refines it in the same
     # tick: the obstacle-change -> reference latency then does not include the MPC solve.
     graph_first: bool = True
+    # A new graph path that only *continues* the one being followed (same obstacle set and
+    # goal, starting on the published reference: the planner's 10 Hz stitched replans) is
+    # adopted at most this often, robot clock (None: never); one with new obstacles or goal, or
+    # one that starts off the reference (the planner resynced to the measured state), at once.
+    # Adopting every continuation replaced the reference's near future 10 times a second
+    # before the tracker got to it (issue #5, module docstring). 0: adopt every new path.
+    path_refresh_s: Optional[float] = None
+    continue_tol_m: float = 0.01  # a start this close to the reference (position) ...
+    continue_tol_mps: float = 0.1  # ... and velocity, per axis, at the path's t0 continues it
+    # A path that starts at rest is not started before the robot clock is settle_s past the
+    # first state seen (it is shifted in time: hold the start, then go): the hopper is dropped
+    # at the start of a sim run and needs a few hops to settle into its gait, as the offline
+    # track runs give it (their lead_s). Moving off at once lagged the reference by ~0.07 m.
+    settle_s: float = 1.0
+    rest_tol_mps: float = 0.05  # a start this slow (per axis) counts as at rest for settle_s
 
     def __post_init__(self) -> None:
         if not self.rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {self.rate_hz!r}")
+        if self.path_refresh_s is not None and not self.path_refresh_s >= 0:
+            raise ValueError(f"path_refresh_s must be >= 0 or None, got {self.path_refresh_s!r}")
+        for name in ("continue_tol_m", "continue_tol_mps", "settle_s", "rest_tol_mps"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if not self.max_segments >= 1:
             raise ValueError(f"max_segments must be >= 1, got {self.max_segments!r}")
 
 
-@dataclass
+@dataclasses.dataclass
 class DriverOutput:
     """One tick of a :class:`RecedingDriver`.
 
@@ -105,6 +151,41 @@ class GraphFollower:
                             float(self._starts[k]), f"graph path {path.plan_id} (no MPC)")
 
 
+def _start_of(path: GraphPath) -> np.ndarray:
+    """``(4,)`` the first state ``[x, y, vx, vy]`` of a path."""
+    if path.nodes.shape[0]:
+        return np.asarray(path.nodes[0], dtype=float)
+    cp, du = path.control_points_m[0], path.durations_s[0]
+    return np.concatenate([cp[0], 3.0 * (cp[1] - cp[0]) / du])
+
+
+def _goal_of(path: GraphPath) -> np.ndarray:
+    """``(4,)`` the last state of a path (its goal)."""
+    if path.nodes.shape[0]:
+        return np.asarray(path.nodes[-1], dtype=float)
+    cp, du = path.control_points_m[-1], path.durations_s[-1]
+    return np.concatenate([cp[-1], 3.0 * (cp[-1] - cp[-2]) / du])
+
+
+def continues(reference: Optional[DriverOutput], path: GraphPath, tol_m: float,
+              tol_mps: float) -> bool:
+    """Whether ``path`` starts on ``reference``: its first state is within ``tol_m`` /
+    ``tol_mps`` (per axis) of the reference's at the path's ``t0_s`` (robot clock), which is
+    how the planner stitches a replan onto the tracked reference. False without a reference
+    or when ``t0_s`` is outside it (then nothing says the path continues it)."""
+    if reference is None or not len(reference.durations_s):
+        return False
+    from polyhop.planning.trajectory import BezierTrajectory
+
+    traj = BezierTrajectory(reference.control_points_m, reference.durations_s)
+    tau = path.t0_s - reference.t0_s
+    if not 0.0 <= tau <= traj.duration_s:
+        return False
+    start = _start_of(path)
+    return bool(np.all(np.abs(traj.evaluate(tau) - start[:2]) <= tol_m)
+                and np.all(np.abs(traj.evaluate(tau, 1) - start[2:]) <= tol_mps))
+
+
 def _load_mpc_driver(ctx: ServiceContext, scenario_limits, workspace
                      ) -> Optional[RecedingDriver]:
     try:
@@ -131,7 +212,13 @@ class MpcService(Service):
         self.inbox = ctx.inbox()
         self.driver: Optional[RecedingDriver] = None
         self._follower = GraphFollower()
-        self._good: Optional[GraphPath] = None
+        self._good: Optional[GraphPath] = None  # the path being followed
+        self._offered: Optional[GraphPath] = None  # the newest path not adopted yet
+        self._adopted_t = -np.inf  # robot clock when _good was adopted
+        self._deferred_id = -1  # plan_id of the last path counted as deferred
+        self._t_first = None  # robot clock of the first state seen
+        # the recent non-hold references published (the planner stitches onto one of them)
+        self._recent: collections.deque[DriverOutput] = collections.deque(maxlen=64)
         self._hold_xy: Optional[np.ndarray] = None
         self._solve_ms: list[float] = []
 
@@ -166,18 +253,26 @@ class MpcService(Service):
     def step(self, now_s: float) -> None:
         st = self.inbox.get("state")
         gp = self.inbox.get("graph_path")
-        fresh_path = False
         if gp.new and gp.msg is not None:
             if gp.msg.ok and (self._good is None or gp.msg.plan_id != self._good.plan_id):
-                self._good = gp.msg  # a republished plan (same plan_id) changes nothing
-                fresh_path = True
+                self._offered = gp.msg  # a republished plan (same plan_id) changes nothing
             elif not gp.msg.ok:
                 self.counters[f"graph_path.{gp.msg.status}"] += 1
         if not st.fresh:
             self.health = "degraded"
             return  # nothing to anchor the robot clock on; control holds its last reference
         state: State = st.msg
-        t_robot = state.t_s + st.age_s
+        t_robot = state.t_s  # a lower bound of control's clock (module docstring)
+        if self._t_first is None:
+            self._t_first = t_robot
+        fresh_path = False
+        if self._offered is not None:
+            why = self._adoption(self._offered, t_robot)
+            if why is not None:
+                self._good, self._offered = self._settled(self._offered), None
+                self._adopted_t = t_robot
+                self.counters[f"graph_path.adopted.{why}"] += 1
+                fresh_path = True
         if fresh_path and self.config.graph_first and self.driver is not self._follower:
             first = self._follower.update(t_robot, np.asarray(state.reduced), self._good, None)
             if first is not None:
@@ -206,6 +301,37 @@ class MpcService(Service):
             p = percentiles(self._solve_ms[-1000:])
             self.metrics.update({"solve_ms_p50": p["p50"], "solve_ms_p99": p["p99"]})
 
+    def _settled(self, path: GraphPath) -> GraphPath:
+        """``path``, or for one that starts at rest before the robot has settled, the same path
+        shifted to start at ``settle_s`` (holding its start until then is feasible: at rest; a
+        start planned from the measured state of the hopper hopping in place moves at a few
+        mm/s, within ``rest_tol_mps``, which the reference then steps to at ``settle_s``)."""
+        t_go = self._t_first + self.config.settle_s
+        if path.t0_s >= t_go or np.any(np.abs(_start_of(path)[2:]) > self.config.rest_tol_mps):
+            return path
+        self.counters["graph_path.settle_shifts"] += 1
+        return dataclasses.replace(path, t0_s=t_go)
+
+    def _adoption(self, path: GraphPath, t_robot: float) -> Optional[str]:
+        """Why ``path`` replaces the followed one now (``None``: it only continues it and the
+        last adoption is younger than ``path_refresh_s``; see the module docstring)."""
+        c, cur = self.config, self._good
+        if cur is None:
+            return "first"
+        if path.obstacles_seq != cur.obstacles_seq:
+            return "obstacles"
+        if not np.array_equal(_goal_of(path), _goal_of(cur)):
+            return "goal"
+        if c.path_refresh_s is not None and t_robot - self._adopted_t >= c.path_refresh_s:
+            return "refresh"
+        if path.plan_id != self._deferred_id:  # checked and counted once per path
+            if not any(continues(r, path, c.continue_tol_m, c.continue_tol_mps)
+                       for r in reversed(self._recent) if r.t0_s <= path.t0_s):
+                return "resync"
+            self._deferred_id = path.plan_id
+            self.counters["graph_path.deferred"] += 1
+        return None
+
     def _publish(self, out: DriverOutput, solve_ms: float) -> None:
         cp = out.control_points_m[: self.config.max_segments]
         du = out.durations_s[: self.config.max_segments]
@@ -217,6 +343,8 @@ class MpcService(Service):
             obstacles_stamp_ns=src.obstacles_stamp_ns if src else -1,
             graph_stamp_ns=src.header.stamp_ns if src else -1, solve_ms=solve_ms))
         self.counters[f"reference.{out.status}"] += 1
+        if out.status != "hold":
+            self._recent.append(out)
 
     def _hold(self, state: State, t_robot: float) -> DriverOutput:
         if self._hold_xy is None:

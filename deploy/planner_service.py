@@ -281,9 +281,12 @@ class PlannerService(Service):
 
     def _tracked(self):
         """``(trajectory, t0_s)`` of what control tracks: the newest reference if fresh, else
-        this planner's last good path (``None`` if neither)."""
+        this planner's last good path (``None`` if neither, or if the fresh reference is a
+        hold: control holds the measured position, there is no motion to continue)."""
         ref = self.inbox.get("reference", mark=False)
-        if ref.fresh and ref.msg is not None and ref.msg.status != "hold":
+        if ref.fresh and ref.msg is not None and ref.msg.status == "hold":
+            return None
+        if ref.fresh and ref.msg is not None:
             key = (ref.msg.header.seq, ref.msg.header.stamp_ns)
             if key != self._ref_key:
                 self._ref_key, self._ref_traj = key, ref.msg.trajectory()

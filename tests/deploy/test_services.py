@@ -119,7 +119,7 @@ def test_graph_follower_trims_passed_segments() -> None:
 
 @pytest.mark.parametrize("driver", ["graph", "auto"])
 def test_mpc_service_holds_then_follows(bus, driver) -> None:
-    svc = MpcService(MpcServiceConfig(driver=driver),
+    svc = MpcService(MpcServiceConfig(driver=driver, settle_s=0.0),
                      ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
     svc.configure()
     out = _capture(svc)
@@ -249,3 +249,141 @@ def test_planner_state_wakes_a_pending_change(planner) -> None:
     assert out[-1].status == "stale_input" and not planner.wake.is_set()
     planner.inbox.feed("state", _state(0.0))
     assert planner.wake.is_set()
+
+
+def test_mpc_reference_covers_the_robot_clock_of_a_robot_slower_than_real_time(bus) -> None:
+    """The robot clock is not the wall clock: a lockstep sim runs at 0.5-0.8 of real time on a
+    busy machine, or stalls while control waits for the CPU. However long ago the newest state
+    arrived, the reference must start no later than that state's stamp (control's clock has
+    not passed it by less), or control reads its held first point at zero velocity (#5)."""
+    import time
+
+    svc = MpcService(MpcServiceConfig(driver="auto", graph_first=False, settle_s=0.0),
+                     ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
+    svc.configure()
+    out = _capture(svc)
+    svc.inbox.feed("obstacles", _obstacles(3))
+    svc.inbox.feed("graph_path", encode(_path(10.0)))
+    for t_robot in (10.0, 10.06):  # 0.3 s of wall time each: real-time factor 0.2 at most
+        svc.inbox.feed("state", _state(t_robot))
+        time.sleep(0.3)
+        svc.step(0.0)
+        ref = out[-1]
+        assert ref.status in ("ok", "fallback") and ref.plan_id == 7
+        assert ref.t0_s <= t_robot + 1e-9, (ref.t0_s, t_robot)
+        # at the robot's clock the reference is the curve, moving like the path does
+        tau = t_robot - ref.t0_s
+        path = _path(10.0).trajectory()
+        np.testing.assert_allclose(ref.trajectory().evaluate(tau), path.evaluate(t_robot - 10.0),
+                                   atol=0.02)
+
+
+def _continuing(plan_id: int, ref, t0: float, obstacles_seq: int = 3, shift=(0.0, 0.0),
+                goal=(1.5, 1.25)) -> GraphPath:
+    """A path stitched onto ``ref`` (a Reference message) at ``t0``: a straight run from the
+    reference's state there to ``goal`` at rest."""
+    from polyhop.planning.trajectory import BezierTrajectory
+
+    tr = ref.trajectory()
+    start = np.r_[tr.evaluate(t0 - ref.t0_s) + np.asarray(shift), tr.evaluate(t0 - ref.t0_s, 1)]
+    states = np.array([start, [*goal, 0.0, 0.0]])
+    path = BezierTrajectory.from_states(states, 2.0)
+    return GraphPath(plan_id=plan_id, status="ok", nodes=states,
+                     control_points_m=path.control_points, durations_s=path.durations_s,
+                     t0_s=t0, obstacles_seq=obstacles_seq, obstacles_stamp_ns=99)
+
+
+def test_mpc_defers_paths_that_only_continue_the_followed_one(bus) -> None:
+    svc = MpcService(MpcServiceConfig(driver="graph", path_refresh_s=1.0, settle_s=0.0),
+                     ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
+    svc.configure()
+    out = _capture(svc)
+    svc.inbox.feed("state", _state(10.0))
+    svc.inbox.feed("graph_path", encode(_path(10.0)))
+    svc.step(0.0)
+    assert out[-1].plan_id == 7 and svc.counters["graph_path.adopted.first"] == 1
+
+    def offer(path, t_robot):
+        svc.inbox.feed("graph_path", encode(path))
+        svc.inbox.feed("state", _state(t_robot))
+        svc.step(0.0)
+        return out[-1].plan_id
+
+    # stitched onto the reference, same obstacles and goal: kept for later
+    assert offer(_continuing(8, out[-1], 10.2), 10.25) == 7
+    assert svc.counters["graph_path.deferred"] == 1
+    # off the reference (the planner resynced to the measured state): at once
+    assert offer(_continuing(9, out[-1], 10.3, shift=(0.0, 0.05)), 10.35) == 9
+    assert svc.counters["graph_path.adopted.resync"] == 1
+    # new obstacles: at once, even when it continues the reference
+    assert offer(_continuing(10, out[-1], 10.4, obstacles_seq=4), 10.45) == 10
+    # a new goal: at once
+    assert offer(_continuing(11, out[-1], 10.5, obstacles_seq=4, goal=(1.6, 1.0)), 10.55) == 11
+    assert svc.counters["graph_path.adopted.obstacles"] == 1
+    assert svc.counters["graph_path.adopted.goal"] == 1
+    # a continuation waits until path_refresh_s after the last adoption, then is taken
+    assert offer(_continuing(12, out[-1], 10.6, obstacles_seq=4, goal=(1.6, 1.0)), 10.65) == 11
+    svc.inbox.feed("state", _state(11.2))
+    svc.step(0.0)
+    assert out[-1].plan_id == 11  # 0.65 s since the adoption: still deferred
+    svc.inbox.feed("state", _state(11.6))
+    svc.step(0.0)
+    assert out[-1].plan_id == 12 and svc.counters["graph_path.adopted.refresh"] == 1
+
+
+def test_mpc_adopts_every_path_with_refresh_zero(bus) -> None:
+    svc = MpcService(MpcServiceConfig(driver="graph", path_refresh_s=0.0, settle_s=0.0),
+                     ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
+    svc.configure()
+    out = _capture(svc)
+    svc.inbox.feed("state", _state(10.0))
+    svc.inbox.feed("graph_path", encode(_path(10.0)))
+    svc.step(0.0)
+    svc.inbox.feed("graph_path", encode(_continuing(8, out[-1], 10.2)))
+    svc.step(0.0)
+    assert out[-1].plan_id == 8 and svc.counters["graph_path.deferred"] == 0
+
+
+def test_mpc_holds_a_path_from_rest_until_the_robot_has_settled(bus) -> None:
+    """Right after the first state (a sim run drops the hopper), a path that starts at rest is
+    shifted to start settle_s later: the reference holds its start until then."""
+    svc = MpcService(MpcServiceConfig(driver="graph", settle_s=1.0),
+                     ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
+    svc.configure()
+    out = _capture(svc)
+    svc.inbox.feed("state", _state(10.0))
+    svc.step(0.0)  # first state: hold
+    svc.inbox.feed("graph_path", encode(_path(10.2)))
+    svc.inbox.feed("state", _state(10.2))
+    svc.step(0.0)
+    ref = out[-1]
+    assert ref.plan_id == 7 and ref.t0_s == pytest.approx(11.0)
+    path = _path(10.2).trajectory()
+    tr = ref.trajectory()
+    np.testing.assert_allclose(tr.evaluate(0.7), path.evaluate(0.7), atol=1e-12)  # same curve
+    assert svc.counters["graph_path.settle_shifts"] == 1
+    # a path from a moving start is never shifted (it continues what is being tracked)
+    moving = _continuing(8, ref, 11.5, shift=(0.0, 0.05))
+    svc.inbox.feed("graph_path", encode(moving))
+    svc.inbox.feed("state", _state(11.5))
+    svc.step(0.0)
+    assert out[-1].plan_id == 8 and out[-1].t0_s == pytest.approx(11.5)
+
+
+def test_planner_plans_from_the_state_while_control_holds(planner) -> None:
+    """A fresh hold reference (the MPC follows no path yet) means the robot holds where it is:
+    the next plan starts at the measured state, not on the planner's own previous path."""
+    from polyhop.deploy.messages import Reference
+
+    out = _capture(planner)
+    planner.inbox.feed("state", _state(0.0))
+    planner.inbox.feed("obstacles", _obstacles(0))
+    planner.step(1.0)
+    first = out[-1].trajectory()
+    assert np.hypot(*first.evaluate(0.5, 1)) > 0.01  # that path is moving by then
+    hold = np.repeat(np.array([[[0.5, 1.25]]]), 4, axis=1)
+    planner.inbox.feed("reference", encode(Reference(status="hold", t0_s=0.0,
+                                                     control_points_m=hold, durations_s=[1.0])))
+    planner.inbox.feed("state", _state(0.5, xy=(0.51, 1.25)))
+    planner.step(2.0)
+    np.testing.assert_allclose(out[-1].nodes[0], [0.51, 1.25, 0.0, 0.0], atol=1e-9)
