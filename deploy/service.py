@@ -26,6 +26,7 @@ import logging
 import math
 import os
 import signal
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -56,12 +57,19 @@ class RunnerConfig:
     max_consecutive_errors: int = 50  # step exceptions in a row before exiting with status 1
     duration_s: Optional[float] = None  # stop by itself after this long (tests, benches)
     exit_with_parent: bool = False  # stop when the parent process (the launcher) is gone
+    # Python's GIL switch interval (default 5 ms). zenoh delivers messages on its own threads,
+    # which need the GIL: while the loop runs a long call that holds it (an OSQP solve, a cut),
+    # a message waits up to this long before its callback (and the wake-up) can run.
+    gil_switch_interval_s: float = 0.0005
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
             raise ValueError(f"rate_hz must be finite and > 0, got {self.rate_hz!r}")
         if not self.status_hz > 0:
             raise ValueError(f"status_hz must be > 0, got {self.status_hz!r}")
+        if not (math.isfinite(self.gil_switch_interval_s) and self.gil_switch_interval_s > 0):
+            raise ValueError(f"gil_switch_interval_s must be finite and > 0, got "
+                             f"{self.gil_switch_interval_s!r}")
 
 
 @dataclass
@@ -270,6 +278,7 @@ class Runner:
         """Configure, loop, shut down. Returns the process exit status (0 clean, 1 failure)."""
         svc = self.service
         self._install_signals()
+        sys.setswitchinterval(self.config.gil_switch_interval_s)
         bus = svc.ctx.bus
         code = 0
         hb = None
