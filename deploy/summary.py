@@ -5,6 +5,13 @@ CPU, counters; control's latency samples and tracking error; the sim's contacts 
 ``robot.npz`` (ground truth ``t`` (N,), ``torso_pos`` (N, 3), ``foot_pos`` (N, 3), metres, world
 frame, sim clock) and ``obstacles.jsonl`` (every obstacle configuration with its sim time).
 
+Tracking error (``tracking``): the torso's xy against the reference control was tracking at
+that instant, from control's own record ``control.npz`` (every fresh 1 kHz tick: ``t``,
+``torso_pos``, ``ref_pos``, ``status``) when there is one, else from control's metrics: p50,
+p99 and max of the distance, the largest per-axis error, and whether it stayed within the
+robot's position tube (``tube.position_m``, a per-axis box: the margin that obstacles are
+inflated by is the body radius plus this). ``tracking_error_m`` keeps control's own figure.
+
 Minimum clearance is computed here, offline, from the ground truth: at every truth sample the
 signed distance from the torso centre (minus the torso radius) and from the foot centre (minus
 the foot radius) to every obstacle polygon in place at that time; the smallest value over the
@@ -24,7 +31,7 @@ import numpy as np
 
 from polyhop.deploy.service import plain_json
 
-__all__ = ["summarize", "min_clearance_m", "load_obstacle_log"]
+__all__ = ["summarize", "min_clearance_m", "load_obstacle_log", "tracking_summary"]
 
 log = logging.getLogger(__name__)
 
@@ -90,6 +97,43 @@ def min_clearance_m(truth: dict[str, np.ndarray], obstacles: list[tuple[float, l
     return None if math.isinf(best) else best
 
 
+def tracking_summary(run_dir: Path, control_metrics: dict[str, Any],
+                     tube_position_m: Optional[float]) -> dict[str, Any]:
+    """Robot-vs-reference tracking error of a run (see the module docstring).
+
+    Returns:
+        ``{"source", "samples", "p50_m", "p99_m", "max_m", "axis_max_m", "tube_position_m",
+        "within_tube"}``; figures a source lacks are None (``within_tube`` too).
+    """
+    out: dict[str, Any] = {"source": None, "samples": 0, "p50_m": None, "p99_m": None,
+                           "max_m": None, "axis_max_m": None,
+                           "tube_position_m": tube_position_m, "within_tube": None}
+    path = Path(run_dir) / "control.npz"
+    err = None
+    if path.is_file():
+        try:
+            with np.load(path) as z:
+                ok = (z["status"] == 0) & np.all(np.isfinite(z["torso_pos"]), axis=1)
+                err = z["torso_pos"][ok, :2] - z["ref_pos"][ok]
+        except (OSError, KeyError, ValueError) as e:
+            log.warning("summary: cannot read %s: %s", path, e)
+    if err is not None and len(err):
+        dist = np.hypot(err[:, 0], err[:, 1])
+        out.update(source="control.npz", samples=int(len(dist)),
+                   p50_m=float(np.percentile(dist, 50)), p99_m=float(np.percentile(dist, 99)),
+                   max_m=float(dist.max()), axis_max_m=float(np.abs(err).max()))
+        if tube_position_m is not None:
+            out["within_tube"] = bool(out["axis_max_m"] <= tube_position_m)
+        return out
+    m = control_metrics.get("tracking_error_m") or {}
+    if m:
+        out.update(source="metrics", p50_m=m.get("p50"), p99_m=m.get("p99"), max_m=m.get("max"))
+        if tube_position_m is not None and out["max_m"] is not None:
+            # the distance bounds each axis: within the box if the distance is
+            out["within_tube"] = bool(out["max_m"] <= tube_position_m) or None
+    return out
+
+
 def _read(path: Path) -> dict[str, Any]:
     try:
         return json.loads(path.read_text())
@@ -148,6 +192,8 @@ def summarize(run_dir: Path, *, scenario: Any = None, robot: Any = None,
                                              "n": len(ctl.get("latency_samples_ms", [])),
                                              "stages": ctl.get("latency_stages_ms")},
         "tracking_error_m": ctl.get("tracking_error_m"),
+        "tracking": tracking_summary(
+            run_dir, ctl, robot.tube.position_m if robot is not None else None),
         "sim_time_s": sim.get("sim_time_s"),
         "real_time_factor": sim.get("real_time_factor"),
         "restarts": restarts or {},

@@ -12,7 +12,3 @@ obstacles:
 - [[-0.025, 1.975], [3.025, 1.975], [3.025, 2.025], [-0.025, 2.025]]
 - [[-0.025, -0.025], [0.025, -0.025], [0.025, 2.025], [-0.025, 2.025]]
 - [[2.975, -0.025], [3.025, -0.025], [3.025, 2.025], [2.975, 2.025]]
-# The robot-derived margin (body radius + characterised tube, 0.11 m at the time of writing)
-# plus 5 cm: in the running stack (replanning, an obstacle jumping onto the path) the hopper's
-# tracking error has reached 0.12-0.22 m, beyond the characterised 0.06 m tube.
-limits: {margin: 0.16}

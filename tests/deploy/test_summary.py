@@ -56,3 +56,28 @@ def test_summarize_reads_what_the_services_left(tmp_path) -> None:
     assert s["latency_obstacle_to_reference_ms"]["n"] == 2
     assert s["rates_hz"]["sim"]["achieved_median"] == 900
     assert json.loads((tmp_path / "summary.json").read_text()) == s
+
+
+def test_tracking_error_against_the_tube_from_controls_record(tmp_path) -> None:
+    from polyhop.deploy.summary import tracking_summary
+
+    n = 1000
+    t = np.arange(n) * 1e-3
+    ref = np.c_[0.3 * t, np.zeros(n)]
+    torso = np.c_[ref + [0.01, 0.0], np.full(n, 0.4)]
+    torso[500] = [ref[500, 0] + 0.05, 0.05, 0.4]  # one tick 5 cm off on both axes
+    status = np.zeros(n, dtype=np.int8)
+    status[900] = 1  # a tick without a state: not counted
+    torso[900] = np.nan
+    np.savez(tmp_path / "control.npz", t=t, torso_pos=torso, ref_pos=ref, status=status)
+    s = tracking_summary(tmp_path, {}, 0.07)
+    assert s["source"] == "control.npz" and s["samples"] == n - 1
+    assert s["p50_m"] == pytest.approx(0.01)
+    assert s["max_m"] == pytest.approx(np.hypot(0.05, 0.05))  # > 0.07 ...
+    assert s["axis_max_m"] == pytest.approx(0.05) and s["within_tube"]  # ... inside the box
+    assert not tracking_summary(tmp_path, {}, 0.04)["within_tube"]
+    # without control's record: control's own figures
+    s = tracking_summary(tmp_path / "none", {"tracking_error_m": {"p99": 0.02, "max": 0.03}},
+                         0.07)
+    assert s["source"] == "metrics" and s["max_m"] == 0.03 and s["within_tube"]
+    assert tracking_summary(tmp_path / "none", {}, 0.07)["source"] is None

@@ -37,12 +37,20 @@ def _check_run_dir(stack) -> dict:
     return s
 
 
-def _reached(s: dict, goal_xy) -> None:
+def _reached(s: dict, goal_xy, *, tracking_distance_in_tube: bool = True) -> None:
     assert s["goal_reached"], s
     assert s["stopped_by"] == "goal reached"
     assert np.hypot(*(np.array(s["final_torso_pos"][:2]) - goal_xy)) < 0.3
     assert s["contacts"] == 0, s
     assert s["min_clearance_m"] > 0.0
+    # the robot stayed in its tube (a per-axis box; the margin the obstacles are inflated by
+    # is the body radius plus it) around the reference control was tracking, on every 1 kHz
+    # tick (issue #5: it ran 0.08-0.24 m ahead); on steady runs even the distance did
+    tr = s["tracking"]
+    assert tr["source"] == "control.npz" and tr["samples"] > 1000, tr
+    assert tr["within_tube"] and tr["axis_max_m"] <= tr["tube_position_m"], tr
+    if tracking_distance_in_tube:
+        assert tr["max_m"] <= tr["tube_position_m"], tr
 
 
 def test_forest_goal_reached_without_contact(stack) -> None:
@@ -60,10 +68,6 @@ def test_maze_goal_reached_without_contact(stack) -> None:
     _reached(_check_run_dir(st), [2.5, 1.5])
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "known bug, issue #5: tracking MPC references the hopper runs up to 0.2-0.24 m ahead of "
-    "them (tube 0.07 m), so after the replan it grazes the moved obstacle in ~1 of 4 runs "
-    "(2 contact events, clearance -8 mm seen in CI); quarantined, not fixed"))
 def test_obstacle_moved_onto_path_forces_replan(stack) -> None:
     st = stack("forest-small.yaml", "--stop-at-goal", *SMALL,
                "--set", "sim.moves=[{t_s: 3.0, onto_path_ahead_m: 1.0}]")
@@ -89,4 +93,6 @@ def test_new_goal_mid_run_is_followed(stack) -> None:
     assert st.wait(150) == 0
     s = _check_run_dir(st)
     assert s["goal"] == [0.5, 0.6]
-    _reached(s, [0.5, 0.6])
+    # the new goal turns the robot round at once: a reference it cannot preview, 0.03-0.065 m
+    # of overshoot (distance) in three runs; the per-axis tube is what the margin assumes
+    _reached(s, [0.5, 0.6], tracking_distance_in_tube=False)
