@@ -81,6 +81,7 @@ _OSQP_OK = {"solved", "solved inaccurate", "maximum iterations reached",
 _MIN_BLEND = 0.5  # an iterate that must be blended below this is treated as a failed solve
 _CHUNK_ITER = 25  # OSQP runs in chunks of this many iterations ...
 _GOOD_BLEND = 0.95  # ... until its iterate needs no blend below this (or max_iter is spent)
+_HEAD_RAMPS = (1, 4, 12)  # steps over which a kept head tapers into the warm start's tail
 
 
 class MpcStatus(str, enum.Enum):
@@ -213,7 +214,7 @@ class Mpc:
         self._ws_lo = np.array(self.position_box[:2])
         self._ws_hi = np.array(self.position_box[2:])
         self._settings = dict(
-            verbose=False, eps_abs=config.eps_abs, eps_rel=config.eps_rel,
+            verbose=False, eps_abs=config.eps_abs, eps_rel=config.eps_rel, rho=config.rho,
             max_iter=min(_CHUNK_ITER, self._max_iter),
             polishing=False, warm_starting=True, adaptive_rho=True, check_termination=10)
         if config.time_limit_s > 0:
@@ -339,6 +340,55 @@ class Mpc:
         slack = np.maximum(-warm_rows[bad], 0.0)
         theta = min(1.0, float((slack / (slack + sol_rows[bad])).min()))
         return max(0.0, theta * (1.0 - 1e-12))
+
+    def _row_steps(self, k: int) -> NDArray[np.int64]:
+        """Step of every row of :meth:`_rows` for ``k`` line slots (cached)."""
+        cache = self.__dict__.setdefault("_row_steps_cache", {})
+        if k not in cache:
+            s = np.arange(self.N)
+            cache[k] = np.concatenate([np.repeat(s, self.polytope.G.size), np.repeat(s, 4 * k),
+                                       np.repeat(s, 8), np.repeat(s, 8)])
+        return cache[k]
+
+    def _keep_head(self, warm: _F64, sol: _F64, cp_s: _F64, rows_s: _F64, rows_w: _F64,
+                   theta: float, lines: SeparatingLines
+                   ) -> tuple[_F64, _F64, _F64, float]:
+        """A better blend when rows late in the horizon block the plain one.
+
+        The plain blend moves every state by the same ``θ``; one row that the warm start meets
+        with (almost) no slack and the iterate violates forces ``θ ≈ 0`` for the whole chain.
+        That happens where the warm start sits on a limit, typically its last graph piece at
+        ``amax`` next to the pinned ``x_N``, which OSQP's early iterates overshoot a little.
+        This keeps the iterate's *head*: ``d = τ ⊙ (sol - warm)`` with ``τ_k = 1`` before the
+        first step ``s`` with a blocking row and ``0`` from ``x_s`` on (those steps are then
+        exactly the warm start's), and blends along ``d`` instead. Every row is still linear in
+        the blend and holds at the warm start, so the result is feasible; it is checked like any
+        other candidate. The receding horizon executes the head, where the improvement matters.
+
+        Returns:
+            ``(states, control points, rows, θ)`` of the better of the two directions (the
+            states at ``θ = 1``; the caller blends).
+        """
+        bad = rows_s > 0.0
+        slack = np.maximum(-rows_w[bad], 0.0)
+        ratio = slack / (slack + rows_s[bad])
+        blocking = ratio < max(2.0 * theta, _MIN_BLEND)
+        if not blocking.any():
+            return sol, cp_s, rows_s, theta
+        first = int(self._row_steps(lines.max_lines)[np.flatnonzero(bad)[blocking]].min())
+        if first < 1:
+            return sol, cp_s, rows_s, theta
+        best = (sol, cp_s, rows_s, theta)
+        k = np.arange(self.N + 1)[:, None]
+        for ramp in _HEAD_RAMPS:
+            tau = np.clip((first - k) / ramp, 0.0, 1.0)
+            head = warm + tau * (sol - warm)
+            cp_h = self.control_points(head)
+            rows_h = self._rows(head, cp_h, lines)
+            th_h = self._blend(rows_h, rows_w)
+            if th_h > best[3]:
+                best = (head, cp_h, rows_h, th_h)
+        return best
 
     def _bounds(self, st: QpStructure, lo0: _F64, hi0: _F64, terminal: _F64,
                 lines: SeparatingLines) -> tuple[_F64, _F64]:
@@ -494,6 +544,9 @@ class Mpc:
             iterations += used
             timings["solve"] += 1e3 * (time.perf_counter() - ts)
             tc = time.perf_counter()
+            if 0.0 <= th < _GOOD_BLEND:
+                sol, cp_s, rows_s, th = self._keep_head(best, sol, cp_s, rows_s, rows_w, th,
+                                                        lines)
             if th < 0.0:
                 failure = failure or (MpcStatus.FALLBACK_SOLVER_FAILED, f"OSQP: {solver_status}")
                 break

@@ -107,6 +107,10 @@ class MpcConfig:
     time_limit_s: float = 0.0  # OSQP wall-clock limit per chunk; 0: none
     eps_abs: float = 1e-4  # OSQP absolute tolerance (the QP is posed in deviations)
     eps_rel: float = 1e-3  # OSQP relative tolerance
+    # OSQP's initial ADMM step size. Larger: primal feasibility sooner, so fewer iterates the
+    # 25-iteration budget leaves outside the constraints (warm-start fallbacks), at some cost
+    # in shortening (docs/benchmarks.md: 0.1 -> 0.3 cut fallbacks 4x for +0.25 % length).
+    rho: float = 0.3
     max_lines_per_step: int = 6  # K, separating-line slots per step (fixed QP structures)
     near_m: float = 0.3  # trust-box growth per solve; every obstacle within it gets a line
     refine_stride_steps: int = 10  # whole-plan refinement: steps kept per receding solve
@@ -124,6 +128,7 @@ class MpcConfig:
             _non_negative(name, getattr(self, name))
         _positive("eps_abs", self.eps_abs)
         _non_negative("eps_rel", self.eps_rel)
+        _positive("rho", self.rho)
 
 
 @dataclass(frozen=True, kw_only=True)

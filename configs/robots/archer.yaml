@@ -83,6 +83,7 @@ mpc:                           # refinement MPC (paper §III-D; polyhop.planning
   time_limit_s: 0.0            # OSQP wall-clock limit per chunk (0: none)
   eps_abs: 1.0e-4
   eps_rel: 1.0e-3
+  rho: 0.3                     # OSQP's ADMM step: 0.1 left 9-13 % of iterates outside (fallbacks)
   max_lines_per_step: 6        # separating-line slots per step (QP structures for 2, 4, 6)
   near_m: 0.3                  # trust box per solve; every obstacle within it gets a line
   refine_stride_steps: 10      # whole-plan refinement: steps kept per receding solve

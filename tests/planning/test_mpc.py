@@ -248,3 +248,28 @@ def test_initial_tube_lets_x0_move(detour):
     res = mpc.solve(ref[0] + [0.03, 0.0, 0.0, 0.1], ref, ref, obs, initial_tube=tube)
     assert res.ok and res.check.ok
     assert np.all(np.abs(res.states[0] - (ref[0] + [0.03, 0.0, 0.0, 0.1])) <= tube + 1e-12)
+
+
+def test_blocked_tail_keeps_the_iterates_head(detour):
+    """A row violated late in the horizon must not throw the whole iterate away."""
+    x, obs = detour
+    n = 30
+    mpc = Mpc(dataclasses.replace(CFG, max_iter=500), LIM, BOX, horizon_steps=n)
+    warm = x[: n + 1]
+    good = mpc.solve(warm[0], warm, warm, obs)
+    assert good.ok and good.check.ok
+    sol = good.states.copy()
+    sol[n - 1, 2:] += 0.6  # an unconverged last free state: far outside F_dt near x_N
+    cp_w, cp_s = mpc.control_points(warm), mpc.control_points(sol)
+    lines = mpc_module.separating_lines(cp_w, obs, near_m=CFG.near_m, max_lines=mpc.K)
+    rows_w, rows_s = mpc._rows(warm, cp_w, lines), mpc._rows(sol, cp_s, lines)
+    theta = mpc._blend(rows_s, rows_w)
+    head, cp_h, rows_h, theta_h = mpc._keep_head(warm, sol, cp_s, rows_s, rows_w, theta, lines)
+    assert theta < 0.5 < theta_h <= 1.0
+    cand = warm + theta_h * (head - warm)
+    assert np.array_equal(cand[0], warm[0]) and np.allclose(cand[-1], warm[-1], atol=0)
+    chk = mpc.check(cand, warm[0], warm[0], warm[-1], lines, obs)
+    assert chk.ok, chk.summary()
+    # the head moved with the solution, the blocked tail stayed with the warm start
+    assert np.abs(cand[1:10] - warm[1:10]).max() > 0.5 * np.abs(good.states[1:10] - warm[1:10]).max()
+    assert np.array_equal(cand[n - 1], warm[n - 1])
