@@ -544,7 +544,7 @@ class Mpc:
             iterations += used
             timings["solve"] += 1e3 * (time.perf_counter() - ts)
             tc = time.perf_counter()
-            if 0.0 <= th < _GOOD_BLEND:
+            if 0.0 <= th < _MIN_BLEND:
                 sol, cp_s, rows_s, th = self._keep_head(best, sol, cp_s, rows_s, rows_w, th,
                                                         lines)
             if th < 0.0:
