@@ -293,14 +293,21 @@ def _continuing(plan_id: int, ref, t0: float, obstacles_seq: int = 3, shift=(0.0
                      t0_s=t0, obstacles_seq=obstacles_seq, obstacles_stamp_ns=99)
 
 
-def test_mpc_defers_paths_that_only_continue_the_followed_one(bus) -> None:
-    svc = MpcService(MpcServiceConfig(driver="graph", path_refresh_s=1.0, settle_s=0.0),
+def _following_first_path(bus, *, path_refresh_s: float):
+    """A graph-driver MPC service that has adopted its first path (plan 7) at robot time 10 s."""
+    svc = MpcService(MpcServiceConfig(driver="graph", path_refresh_s=path_refresh_s,
+                                      settle_s=0.0),
                      ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
     svc.configure()
     out = _capture(svc)
     svc.inbox.feed("state", _state(10.0))
     svc.inbox.feed("graph_path", encode(_path(10.0)))
     svc.step(0.0)
+    return svc, out
+
+
+def test_mpc_defers_paths_that_only_continue_the_followed_one(bus) -> None:
+    svc, out = _following_first_path(bus, path_refresh_s=1.0)
     assert out[-1].plan_id == 7 and svc.counters["graph_path.adopted.first"] == 1
 
     def offer(path, t_robot):
@@ -332,13 +339,7 @@ def test_mpc_defers_paths_that_only_continue_the_followed_one(bus) -> None:
 
 
 def test_mpc_adopts_every_path_with_refresh_zero(bus) -> None:
-    svc = MpcService(MpcServiceConfig(driver="graph", path_refresh_s=0.0, settle_s=0.0),
-                     ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
-    svc.configure()
-    out = _capture(svc)
-    svc.inbox.feed("state", _state(10.0))
-    svc.inbox.feed("graph_path", encode(_path(10.0)))
-    svc.step(0.0)
+    svc, out = _following_first_path(bus, path_refresh_s=0.0)
     svc.inbox.feed("graph_path", encode(_continuing(8, out[-1], 10.2)))
     svc.step(0.0)
     assert out[-1].plan_id == 8 and svc.counters["graph_path.deferred"] == 0
