@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import math
 import time
 from dataclasses import dataclass
 from typing import Literal, Optional
@@ -37,6 +38,9 @@ from polyhop.config import load_config
 from polyhop.deploy.messages import GraphPath, Obstacles, Reference, State
 from polyhop.deploy.registry import resolve_path
 from polyhop.deploy.service import Service, ServiceContext, percentiles
+from polyhop.planning.cut import segments_hit
+from polyhop.planning.polytope import ReachablePolytope
+from polyhop.planning.trajectory import BezierTrajectory, states_to_control_points
 
 __all__ = ["PlannerServiceConfig", "PlannerService"]
 
@@ -59,10 +63,18 @@ class PlannerServiceConfig:
     reference_timeout_s: float = 0.5  # an older reference is not stitched onto
     start_vmax_fraction: float = 0.95  # start velocity clipped to this fraction of vmax
     republish_s: float = 0.5  # publish the current answer at least this often
+    # (reference only) keep the tracked motion for this long before the new path leaves it:
+    # the path starts with one cubic through the tracked reference's states now and lead_s
+    # later (checked against F and the obstacles; else no lead), so a replan never changes the
+    # next lead_s that the hopper has already committed its hops to. 0: no lead. A multiple of
+    # the MPC's dt (graph segment durations must be).
+    lead_s: float = 0.4
 
     def __post_init__(self) -> None:
         if not self.rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {self.rate_hz!r}")
+        if not (math.isfinite(self.lead_s) and self.lead_s >= 0):
+            raise ValueError(f"lead_s must be finite and >= 0, got {self.lead_s!r}")
         if not 0 < self.start_vmax_fraction <= 1:
             raise ValueError(f"start_vmax_fraction must be in (0, 1], got "
                              f"{self.start_vmax_fraction!r}")
@@ -130,6 +142,9 @@ class PlannerService(Service):
                  1e3 * (time.perf_counter() - t0))
         self.goal = np.asarray(scenario.goal, dtype=float)
         self.vmax = limits.vmax_mps if pcfg.polytope == "robot" else pcfg.paper.vmax_mps
+        # the lead's cubic is checked against the robot's F (the paper polytope has others)
+        self._lead_poly = None
+        self._lead_ok = pcfg.polytope == "robot"
         bus = self.ctx.bus
         c = self.config
         bus.subscribe(self.inbox, "obstacles", Obstacles, timeout_s=c.obstacles_timeout_s,
@@ -311,6 +326,40 @@ class PlannerService(Service):
             return measured
         return np.concatenate([p, v])
 
+    def _lead(self, state: State, obs_set) -> Optional[tuple[np.ndarray, np.ndarray]]:
+        """``(x(now), x(now + lead_s))`` of the tracked reference when the one cubic between them
+        is a feasible, collision-free first segment (None: plan from :meth:`_start`)."""
+        lead = self.config.lead_s
+        if lead <= 0 or self.config.start_from != "reference" or not self._lead_ok:
+            return None
+        tracked = self._tracked()
+        if tracked is None:
+            return None
+        traj, t0 = tracked
+        tau = state.t_s - t0
+        if tau < 0 or tau + lead > traj.duration_s:
+            return None
+        a = np.concatenate([traj.evaluate(tau), traj.evaluate(tau, 1)])
+        b = np.concatenate([traj.evaluate(tau + lead), traj.evaluate(tau + lead, 1)])
+        measured = np.array(state.reduced, dtype=float)
+        if np.hypot(*(a[:2] - measured[:2])) > self.config.resync_m:
+            return None  # off the reference: _start resyncs to the measurement
+        if not np.array_equal(self._clamp(b.copy()), b):
+            self.counters["lead.clamped"] += 1
+            return None  # the path could not start exactly there
+        if self._lead_poly is None:
+            self._lead_poly = ReachablePolytope.from_bounds(
+                duration_s=lead, position_box=self.planner.node_box, vmax_mps=self.vmax,
+                amax_mps2=float(self.planner.limits.amax_mps2))
+        if not self._lead_poly.contains(a[None], b[None])[0]:
+            self.counters["lead.infeasible"] += 1
+            return None
+        cp = states_to_control_points(a, b, lead)[None]
+        if segments_hit(cp, obs_set).any():
+            self.counters["lead.collides"] += 1
+            return None
+        return a, b
+
     def _clamp(self, start: np.ndarray) -> np.ndarray:
         """Position into the plannable box, velocity into the graph's vmax (both per axis)."""
         xmin, ymin, xmax, ymax = self.planner.node_box
@@ -323,9 +372,16 @@ class PlannerService(Service):
     def _plan(self, state: State, obstacles: Obstacles, now_s: float) -> None:
         t0 = time.perf_counter()
         t0_ns = time.time_ns()
-        start = self._clamp(self._start(state))
         obs_set = self._obstacle_set(obstacles)
-        result = self.planner.plan(start, self.goal, obs_set)
+        lead = self._lead(state, obs_set)
+        result = None
+        if lead is not None:
+            result = self.planner.plan(lead[1], self.goal, obs_set)
+            if not result.ok:
+                lead, result = None, None  # e.g. no path from the lead's end: plan from now
+        if result is None:
+            start = self._clamp(self._start(state))
+            result = self.planner.plan(start, self.goal, obs_set)
         if result.status.value == "start_in_collision" and self._good is not None:
             # the stitched start may sit in a newly moved obstacle: try the measured state
             self.counters["restarts_from_state"] += 1
@@ -341,11 +397,17 @@ class PlannerService(Service):
         if result.cut_update:
             self.counters[f"cuts.{result.cut_update}"] += 1  # full / incremental / unchanged
         self.health = "ok" if result.ok else "degraded"
-        traj = result.graph_trajectory
+        traj, nodes = result.graph_trajectory, result.graph_path if result.ok else None
+        if lead is not None and result.ok:
+            first = states_to_control_points(lead[0], lead[1], self.config.lead_s)[None]
+            traj = BezierTrajectory(np.concatenate([first, traj.control_points]),
+                                    np.concatenate([[self.config.lead_s], traj.durations_s]))
+            nodes = np.concatenate([lead[0][None], nodes])
+            self.counters["lead.kept"] += 1
         msg = GraphPath(
             header=self.pub.header(), plan_id=self._plan_id, status=result.status.value,
             message=result.message[:4000],
-            nodes=result.graph_path if result.ok else np.zeros((0, 4)),
+            nodes=nodes if nodes is not None else np.zeros((0, 4)),
             control_points_m=traj.control_points if traj is not None else np.zeros((0, 4, 2)),
             durations_s=traj.durations_s if traj is not None else np.zeros(0),
             t0_s=state.t_s, obstacles_seq=self._obs_change[0],

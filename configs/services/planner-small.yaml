@@ -13,3 +13,4 @@ resync_m: 0.10
 reference_timeout_s: 0.5
 start_vmax_fraction: 0.95
 republish_s: 0.5
+lead_s: 0.4                   # (reference only) the new path keeps the tracked motion this long (0: off)

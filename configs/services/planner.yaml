@@ -10,3 +10,4 @@ resync_m: 0.10                # (reference only) farther than this from the trac
 reference_timeout_s: 0.5      # an older reference is not stitched onto
 start_vmax_fraction: 0.95     # clip the start velocity into the planner's vmax
 republish_s: 0.5              # republish the current answer at least this often
+lead_s: 0.4                   # (reference only) the new path keeps the tracked motion this long (0: off)

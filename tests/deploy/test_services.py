@@ -172,6 +172,75 @@ def test_planner_stitches_onto_the_tracked_reference(planner) -> None:
     assert planner.counters["resyncs"] == 1
 
 
+def _straight_reference(bus_planner) -> None:
+    """The MPC's reference: x = 0.5 + 0.2 t at y = 1.25 for 2 s (robot clock)."""
+    from polyhop.deploy.messages import Reference
+
+    cp = np.array([[[0.5, 1.25], [0.5 + 0.2 / 3 * 2, 1.25], [0.5 + 0.4 / 3 * 2, 1.25],
+                    [0.9, 1.25]]])
+    bus_planner.inbox.feed("reference", encode(Reference(status="ok", t0_s=0.0,
+                                                         control_points_m=cp,
+                                                         durations_s=[2.0])))
+
+
+def test_planner_keeps_the_tracked_motion_for_lead_s(planner) -> None:
+    out = _capture(planner)
+    planner.inbox.feed("state", _state(0.0))
+    planner.inbox.feed("obstacles", _obstacles(0))
+    planner.step(1.0)
+    _straight_reference(planner)
+    planner.inbox.feed("state", _state(1.0, xy=(0.72, 1.26)))
+    planner.step(2.0)
+    gp = out[-1]
+    lead = planner.config.lead_s
+    assert gp.ok and lead > 0 and gp.durations_s[0] == pytest.approx(lead)
+    assert planner.counters["lead.kept"] >= 1
+    np.testing.assert_allclose(gp.nodes[0], [0.7, 1.25, 0.2, 0.0], atol=1e-9)
+    np.testing.assert_allclose(gp.nodes[1], [0.7 + 0.2 * lead, 1.25, 0.2, 0.0], atol=1e-9)
+    t = np.linspace(0.0, lead, 21)
+    tr = gp.trajectory()
+    np.testing.assert_allclose(tr.evaluate(t), np.c_[0.7 + 0.2 * t, np.full_like(t, 1.25)],
+                               atol=1e-9)  # the reference's own motion, unchanged
+    np.testing.assert_allclose(tr.evaluate(lead, 1), [0.2, 0.0], atol=1e-9)  # C¹ onto the graph
+
+
+def test_planner_drops_a_lead_that_would_collide(planner) -> None:
+    from polyhop.deploy.messages import Header
+
+    out = _capture(planner)
+    planner.inbox.feed("state", _state(0.0))
+    planner.inbox.feed("obstacles", _obstacles(0))
+    planner.step(1.0)
+    _straight_reference(planner)
+    polys = list(load_scenario(SCENARIO).obstacles)
+    polys.append(np.array([[0.85, 1.3], [0.95, 1.3], [0.95, 1.4], [0.85, 1.4]]))  # near x(1.4)
+    planner.inbox.feed("obstacles", encode(Obstacles.from_polygons(
+        polys, source="test", header=Header(seq=5, stamp_ns=1005))))
+    planner.inbox.feed("state", _state(1.0, xy=(0.72, 1.26)))
+    planner.step(2.0)
+    assert planner.counters["lead.collides"] == 1 and planner.counters["lead.kept"] == 0
+    gp = out[-1]
+    if gp.ok:  # planned from now instead: the first segment is a graph link, not the lead
+        assert not (gp.durations_s[0] == pytest.approx(planner.config.lead_s)
+                    and np.allclose(gp.nodes[1, 2:], [0.2, 0.0]))
+
+
+def test_planner_without_lead_stitches_at_now(bus) -> None:
+    cfg = load_config(PlannerServiceConfig, REPO_ROOT / "configs/services/planner-small.yaml",
+                      overrides=["lead_s=0"])
+    svc = PlannerService(cfg, ServiceContext(name="planner", bus=bus, scenario=SCENARIO))
+    svc.configure()
+    out = _capture(svc)
+    svc.inbox.feed("state", _state(0.0))
+    svc.inbox.feed("obstacles", _obstacles(0))
+    svc.step(1.0)
+    _straight_reference(svc)
+    svc.inbox.feed("state", _state(1.0, xy=(0.72, 1.26)))
+    svc.step(2.0)
+    assert out[-1].ok and svc.counters["lead.kept"] == 0
+    np.testing.assert_allclose(out[-1].nodes[0], [0.7, 1.25, 0.2, 0.0], atol=1e-9)
+
+
 def test_planner_packs_obstacles_like_from_polygons(planner) -> None:
     """Whole packs and spliced ones (a few polygons changed) equal ObstacleSet.from_polygons."""
     from polyhop.deploy.messages import decode

@@ -9,7 +9,7 @@ import pytest
 
 from polyhop.perception.record import RecordOptions, record_sim
 
-from .test_stack import SMALL, SCENARIOS_USED, _reached  # noqa: F401  (shared checks)
+from .test_stack import SMALL, SCENARIOS_USED, _check_run_dir, _reached  # noqa: F401
 
 pytestmark = pytest.mark.slow
 
@@ -21,7 +21,7 @@ def test_replayed_video_drives_the_whole_stack(stack, tmp_path) -> None:
     st = stack("forest-small.yaml", "--mode", "replay", "--video", str(rec / "video.mkv"),
                "--stop-at-goal", *SMALL)
     assert st.wait(150) == 0
-    s = st.summary()
+    s = _check_run_dir(st)
     assert s["mode"] == "replay"
     _reached(s, [3.0, 1.25])
     m = json.loads((st.run_dir / "metrics" / "perception.json").read_text())

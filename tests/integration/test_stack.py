@@ -27,7 +27,9 @@ def _check_run_dir(stack) -> dict:
         assert (run / name).is_file(), name
     for svc in ("sim", "control", "planner", "mpc", "viz"):
         assert (run / "logs" / f"{svc}.log").is_file(), svc
-        m = json.loads((run / "metrics" / f"{svc}.json").read_text())
+        metrics = run / "metrics" / f"{svc}.json"
+        assert metrics.is_file(), (f"{svc} wrote no final report (killed?)", _tails(stack, svc))
+        m = json.loads(metrics.read_text())
         assert m["exit_code"] == 0, (svc, m["last_error"])
     with np.load(run / "robot.npz") as z:
         t, pos = z["t"], z["torso_pos"]
@@ -35,6 +37,16 @@ def _check_run_dir(stack) -> dict:
     assert np.median(np.diff(t)) <= 0.01  # ground truth at >= 100 Hz
     assert s["restarts"] == {k: 0 for k in s["restarts"]}
     return s
+
+
+def _tails(stack, svc: str, n: int = 25) -> str:
+    """The last lines of the launcher's output and of one service's log (failure messages)."""
+    out = []
+    for path in (stack.run_dir.parent / f"{stack.run_dir.name}-up.log",
+                 stack.run_dir / "logs" / f"{svc}.log"):
+        lines = path.read_text(errors="replace").splitlines() if path.is_file() else ["(none)"]
+        out.append(f"--- {path.name}:\n" + "\n".join(lines[-n:]))
+    return "\n".join(out)
 
 
 def _reached(s: dict, goal_xy, *, tracking_in_tube: bool = True) -> None:
@@ -93,9 +105,7 @@ def test_new_goal_mid_run_is_followed(stack) -> None:
     assert st.wait(150) == 0
     s = _check_run_dir(st)
     assert s["goal"] == [0.5, 0.6]
-    # Not held to the tube: the new goal turns the reference round at once, braking at up to
-    # amax, and the hopper, which changes speed only in stance, overshoots by about a hop at
-    # speed (0.03-0.078 m distance, 0.03-0.068 m per axis in six runs). A change the tracker
-    # cannot preview is outside what the tube was characterised on (docs/deploy.md,
-    # "Replanning and stitching").
-    _reached(s, [0.5, 0.6], tracking_in_tube=False)
+    # Held to the tube since the planner keeps the tracked motion for lead_s before a new path
+    # leaves it: without that, the new goal turned the reference round at once and the hopper,
+    # which changes speed only in stance, overshot by about a hop at speed (0.03-0.078 m).
+    _reached(s, [0.5, 0.6])
