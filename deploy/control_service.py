@@ -23,6 +23,7 @@ import math
 import select
 import time
 from dataclasses import dataclass, field
+from typing import Optional
 
 import numpy as np
 
@@ -44,11 +45,22 @@ class ControlServiceConfig:
     link: UdpLinkConfig = field(default_factory=lambda: UdpLinkConfig(watchdog_s=0.05))
     reference_timeout_s: float = 1.0  # a reference older than this is still tracked (to its end)
     record: bool = True  # with a run dir: every fresh tick to control.npz (polyhop.control RunLog)
+    # Real-time preparation on the robot computer (each falls back, with a warning, where the
+    # OS refuses): SCHED_FIFO priority (None: normal), the CPU to pin the process to (None: any),
+    # and mlockall so that no page fault waits on the disk.
+    rt_priority: Optional[int] = None
+    cpu: Optional[int] = None
+    lock_memory: bool = False
 
     def __post_init__(self) -> None:
         if not self.rate_hz > 0 or not self.state_hz > 0:
             raise ValueError(f"rate_hz and state_hz must be > 0, got {self.rate_hz!r}, "
                              f"{self.state_hz!r}")
+        if self.rt_priority is not None and not 1 <= self.rt_priority <= 99:
+            raise ValueError(f"rt_priority must be in [1, 99] (SCHED_FIFO), got "
+                             f"{self.rt_priority!r}")
+        if self.cpu is not None and self.cpu < 0:
+            raise ValueError(f"cpu must be >= 0, got {self.cpu!r}")
 
 
 class ControlService(Service):
@@ -82,6 +94,7 @@ class ControlService(Service):
         from polyhop.robot import load_robot
 
         robot = load_robot(self.ctx.robot_config)
+        self._realtime_setup()
         self.controller = HopperController(robot)
         self.link = make_link(self.config.link, robot).open()
         if self.config.record and self.ctx.run_dir is not None:
@@ -92,6 +105,18 @@ class ControlService(Service):
         bus.subscribe(self.inbox, "reference", Reference,
                       timeout_s=self.config.reference_timeout_s)
         self.pub = bus.publisher(State, realtime=True)
+
+    def _realtime_setup(self) -> None:
+        from polyhop.control.loop import try_lock_memory, try_pin_cpu, try_realtime_priority
+
+        c = self.config
+        if c.cpu is not None:
+            self.metrics["pinned_cpu"] = float(c.cpu) if try_pin_cpu(c.cpu) else -1.0
+        if c.lock_memory:
+            self.metrics["memory_locked"] = float(try_lock_memory())
+        if c.rt_priority is not None:
+            self.metrics["rt_priority"] = (float(c.rt_priority)
+                                           if try_realtime_priority(c.rt_priority) else 0.0)
 
     def step(self, now_s: float) -> None:
         _wait_readable(self.link, 1.5 / self.config.rate_hz)

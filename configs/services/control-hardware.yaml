@@ -11,3 +11,8 @@ link:
   watchdog_s: 0.02            # the real link: tighter than in sim
 reference_timeout_s: 1.0
 record: true                  # with a run dir: every tick (state, reference, command) to control.npz
+# real-time preparation of this process (docs/benchmarks.md, "Control"); each falls back with a
+# warning where the OS refuses (SCHED_FIFO needs CAP_SYS_NICE or root)
+rt_priority: 50               # SCHED_FIFO priority (null: normal scheduling)
+cpu: null                     # pin to this CPU (null: any); best an isolated core (isolcpus)
+lock_memory: true             # mlockall: no page fault waits on the disk

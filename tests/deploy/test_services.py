@@ -457,3 +457,29 @@ def test_planner_plans_from_the_state_while_control_holds(planner) -> None:
     planner.inbox.feed("state", _state(0.5, xy=(0.51, 1.25)))
     planner.step(2.0)
     np.testing.assert_allclose(out[-1].nodes[0], [0.51, 1.25, 0.0, 0.0], atol=1e-9)
+
+
+def test_control_service_realtime_setup_pins_and_validates(bus) -> None:
+    import os
+
+    from polyhop.deploy.control_service import ControlService, ControlServiceConfig
+
+    with pytest.raises(ValueError, match="rt_priority"):
+        ControlServiceConfig(rt_priority=0)
+    with pytest.raises(ValueError, match="cpu"):
+        ControlServiceConfig(cpu=-1)
+    if not hasattr(os, "sched_getaffinity"):
+        pytest.skip("no CPU affinity on this platform")
+    before = os.sched_getaffinity(0)
+    try:
+        cpu = max(before)
+        svc = ControlService(ControlServiceConfig(cpu=cpu), ServiceContext(name="control",
+                                                                          bus=bus))
+        svc._realtime_setup()
+        assert svc.metrics["pinned_cpu"] == cpu and os.sched_getaffinity(0) == {cpu}
+        svc = ControlService(ControlServiceConfig(cpu=100_000), ServiceContext(name="control",
+                                                                              bus=bus))
+        svc._realtime_setup()  # refused: reported, not raised
+        assert svc.metrics["pinned_cpu"] == -1.0
+    finally:
+        os.sched_setaffinity(0, before)
