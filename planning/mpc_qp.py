@@ -23,6 +23,7 @@ so every non-equality row stays an inequality.
 
 from __future__ import annotations
 
+import signal
 from functools import lru_cache
 from typing import Optional
 
@@ -173,6 +174,19 @@ def cost_matrix(config: MpcConfig, n: int) -> tuple[sparse.csc_matrix, _F64, _F6
     hess = sparse.coo_matrix((2.0 * vals, (rows, cols)), shape=(nv, nv)).tocsc()
     hess.sum_duplicates()
     return hess, q, v
+
+
+def _pass_on_interrupt(info) -> None:
+    """Re-deliver a SIGINT that OSQP swallowed.
+
+    OSQP's solve installs its own SIGINT handler (to stop its iterations) and restores the
+    previous one afterwards, so a Ctrl-C or a launcher's SIGINT that lands during a solve never
+    reaches Python's handler: a service kept running until SIGTERM. The solve then reports
+    ``interrupted``; raising the signal again hands it to whoever handles it in Python (the
+    service runner's clean stop, or ``KeyboardInterrupt`` by default).
+    """
+    if str(getattr(info, "status", "")) == "interrupted":
+        signal.raise_signal(signal.SIGINT)
 
 
 class QpStructure:
@@ -357,6 +371,7 @@ class QpStructure:
         self.solver.warm_start(x=np.zeros_like(z_warm),
                                y=np.zeros(self.m) if y_warm is None else y_warm)
         res = self.solver.solve(raise_error=False)
+        _pass_on_interrupt(res.info)
         self._z_warm = z_warm
         return z_warm + np.array(res.x), np.array(res.y), res.info
 
@@ -367,4 +382,5 @@ class QpStructure:
             ``(z, y, info)`` as :meth:`solve`.
         """
         res = self.solver.solve(raise_error=False)
+        _pass_on_interrupt(res.info)
         return self._z_warm + np.array(res.x), np.array(res.y), res.info

@@ -273,3 +273,58 @@ def test_blocked_tail_keeps_the_iterates_head(detour):
     # the head moved with the solution, the blocked tail stayed with the warm start
     assert np.abs(cand[1:10] - warm[1:10]).max() > 0.5 * np.abs(good.states[1:10] - warm[1:10]).max()
     assert np.array_equal(cand[n - 1], warm[n - 1])
+
+
+_SIGINT_CHILD = r"""
+import signal, sys
+import numpy as np
+from polyhop.planning.mpc import Mpc
+from polyhop.planning.obstacles import ObstacleSet
+from polyhop.planning.polygon import polygon_from_rect
+from polyhop.planning.trajectory import BezierTrajectory
+from polyhop.robot import MpcConfig, ReferenceLimits
+
+stop = []
+signal.signal(signal.SIGINT, lambda *_: stop.append(1))
+lim = ReferenceLimits(vmax_mps=1.0, amax_mps2=3.0, margin_m=0.1, tube_position_m=0.05)
+way = np.array([[0.3, 1.0], [0.42, 1.0], [0.54, 1.05], [0.66, 1.12], [0.78, 1.2],
+                [0.9, 1.3], [1.02, 1.38], [1.14, 1.42], [1.26, 1.42], [1.38, 1.38],
+                [1.5, 1.3], [1.62, 1.2], [1.74, 1.12], [1.86, 1.05], [1.98, 1.0]])
+graph = BezierTrajectory.from_states(np.c_[way, np.zeros_like(way)], 0.5)
+t = np.arange(51) * 0.1
+x = np.c_[graph.evaluate(t), graph.evaluate(t, derivative=1)]
+obs = ObstacleSet.from_polygons([polygon_from_rect(0.9, 0.6, 1.5, 1.1),
+                                 polygon_from_rect(0.2, 1.6, 2.2, 1.9)], lim.margin_m)
+mpc = Mpc(MpcConfig(eps_abs=1e-14, eps_rel=1e-14), lim, (0.05, 0.05, 2.95, 2.95),
+          horizon_steps=50)
+mpc._settings["max_iter"] = 20000  # one long OSQP call per solve (before any structure exists)
+res = mpc.solve(x[0], x, x, obs)
+assert res.iterations > 1000, (res.status, res.message)  # the time is OSQP's
+print("ready", flush=True)
+while not stop:  # nearly all of the time inside OSQP's solve
+    mpc.solve(x[0], x, x, obs)
+print("stopped", flush=True)
+"""
+
+
+def test_sigint_during_an_osqp_solve_reaches_python(tmp_path):
+    """OSQP swallows a SIGINT that lands in its solve; the MPC passes it on (a service that
+    ignored the launcher's SIGINT had to be SIGTERMed)."""
+    import signal
+    import subprocess
+    import sys
+
+    script = tmp_path / "child.py"
+    script.write_text(_SIGINT_CHILD)
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        import time
+
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0 and "stopped" in out
