@@ -222,6 +222,7 @@ class Mpc:
         self._slots = sorted({min(self.K, 2 ** i) for i in range(1, 8)} | {self.K})
         self._structures: dict[int, QpStructure] = {}
         self._dual: Optional[tuple[dict, NDArray[np.int64]]] = None
+        self._row_steps_cache: dict[int, NDArray[np.int64]] = {}
 
     def structure(self, lines_needed: int) -> QpStructure:
         """The QP structure with the fewest line slots ``>= lines_needed`` (built on first use)."""
@@ -343,7 +344,7 @@ class Mpc:
 
     def _row_steps(self, k: int) -> NDArray[np.int64]:
         """Step of every row of :meth:`_rows` for ``k`` line slots (cached)."""
-        cache = self.__dict__.setdefault("_row_steps_cache", {})
+        cache = self._row_steps_cache
         if k not in cache:
             s = np.arange(self.N)
             cache[k] = np.concatenate([np.repeat(s, self.polytope.G.size), np.repeat(s, 4 * k),
