@@ -32,6 +32,7 @@ from typing import IO, Optional
 
 from polyhop.deploy.graph import Graph, ServiceSpec, check_graph
 from polyhop.deploy.registry import REPO_ROOT, SERVICES
+from polyhop.signals import SignalStop
 
 __all__ = ["LaunchOptions", "Launcher", "LaunchError", "free_ports"]
 
@@ -261,21 +262,21 @@ class Launcher:
         (run_dir / "launch.json").write_text(json.dumps(
             {"mode": self.opt.mode, "scenario": str(self.opt.scenario),
              "argv": {c.name: c.argv for c in self.children}}, indent=1) + "\n")
-        if threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGINT, lambda *_: self.stop("interrupted"))
-            signal.signal(signal.SIGTERM, lambda *_: self.stop("terminated"))
         watcher = _GoalWatcher(self.graph, self.opt) if self.opt.stop_at_goal else None
         t0 = time.monotonic()
         code = 0
-        try:
-            for c in self.children:
-                c.start()
-                log.info("started %s (pid %d)", c.name, c.proc.pid)
-            code = self._supervise(t0, watcher)
-        finally:
-            self._stop_all()
-            if watcher is not None:
-                watcher.close()
+        # a signal handler must not take locks (SignalStop: the stop runs on its own thread)
+        with SignalStop(lambda s: self.stop("interrupted" if s == signal.SIGINT
+                                            else "terminated")):
+            try:
+                for c in self.children:
+                    c.start()
+                    log.info("started %s (pid %d)", c.name, c.proc.pid)
+                code = self._supervise(t0, watcher)
+            finally:
+                self._stop_all()
+                if watcher is not None:
+                    watcher.close()
         self.wall_s = time.monotonic() - t0
         return code
 

@@ -35,6 +35,7 @@ from typing import Any, ClassVar, Optional
 
 from polyhop.deploy.bus import Bus, DropLog, Inbox, TypedPublisher
 from polyhop.deploy.messages import Header, Status
+from polyhop.signals import SignalStop
 
 __all__ = ["ServiceContext", "Service", "Runner", "RunnerConfig", "RateMeter", "percentiles",
            "plain_json"]
@@ -205,10 +206,14 @@ class Runner:
         self._stop.set()
         self.service.wake.set()
 
+    def _on_signal(self, signum: int) -> None:
+        """SIGINT / SIGTERM, on :class:`~polyhop.signals.SignalStop`'s thread (never in a
+        handler: the main thread may hold the very event locks that ``stop`` takes)."""
+        log.info("%s: %s: stopping", self.service.NAME, signal.Signals(signum).name)
+        self.stop()
+
     def _install_signals(self) -> None:
         if threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGINT, self.stop)
-            signal.signal(signal.SIGTERM, self.stop)
             # SIGUSR1 dumps every thread's stack to the log (stderr): the launcher sends it to a
             # service that ignored SIGINT and SIGTERM, before killing it, so a hang is diagnosable
             faulthandler.register(signal.SIGUSR1, all_threads=True)
@@ -279,6 +284,10 @@ class Runner:
         svc = self.service
         self._install_signals()
         sys.setswitchinterval(self.config.gil_switch_interval_s)
+        with SignalStop(self._on_signal):
+            return self._run(svc)
+
+    def _run(self, svc: Service) -> int:
         bus = svc.ctx.bus
         code = 0
         hb = None

@@ -18,7 +18,6 @@ import argparse
 import contextlib
 import json
 import logging
-import signal
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -113,21 +112,16 @@ def _load_robot(args: argparse.Namespace):
 def _stop_on_signals() -> Iterator[threading.Event]:
     """SIGINT/SIGTERM set the returned event (the run then ends cleanly and writes its
     outputs); the previous handlers come back afterwards."""
+    from polyhop.signals import SignalStop
+
     stop = threading.Event()
 
-    def handler(signum: int, frame: object) -> None:
+    def on_signal(signum: int) -> None:  # SignalStop's thread: free to log and take locks
         log.info("signal %d: stopping", signum)
         stop.set()
 
-    if threading.current_thread() is not threading.main_thread():
-        yield stop  # signals are delivered to the main thread only
-        return
-    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with SignalStop(on_signal):  # outside the main thread: no signals, nothing installed
         yield stop
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
 
 
 def _write_json(path: Path, doc: dict) -> None:
