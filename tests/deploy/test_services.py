@@ -183,12 +183,18 @@ def _straight_reference(bus_planner) -> None:
                                                          durations_s=[2.0])))
 
 
+def _tracking_a_straight_reference(svc) -> list:
+    """A first plan at t = 0, then the straight reference tracked; returns the captured paths."""
+    out = _capture(svc)
+    svc.inbox.feed("state", _state(0.0))
+    svc.inbox.feed("obstacles", _obstacles(0))
+    svc.step(1.0)
+    _straight_reference(svc)
+    return out
+
+
 def test_planner_keeps_the_tracked_motion_for_lead_s(planner) -> None:
-    out = _capture(planner)
-    planner.inbox.feed("state", _state(0.0))
-    planner.inbox.feed("obstacles", _obstacles(0))
-    planner.step(1.0)
-    _straight_reference(planner)
+    out = _tracking_a_straight_reference(planner)
     planner.inbox.feed("state", _state(1.0, xy=(0.72, 1.26)))
     planner.step(2.0)
     gp = out[-1]
@@ -207,11 +213,7 @@ def test_planner_keeps_the_tracked_motion_for_lead_s(planner) -> None:
 def test_planner_drops_a_lead_that_would_collide(planner) -> None:
     from polyhop.deploy.messages import Header
 
-    out = _capture(planner)
-    planner.inbox.feed("state", _state(0.0))
-    planner.inbox.feed("obstacles", _obstacles(0))
-    planner.step(1.0)
-    _straight_reference(planner)
+    out = _tracking_a_straight_reference(planner)
     polys = list(load_scenario(SCENARIO).obstacles)
     polys.append(np.array([[0.85, 1.3], [0.95, 1.3], [0.95, 1.4], [0.85, 1.4]]))  # near x(1.4)
     planner.inbox.feed("obstacles", encode(Obstacles.from_polygons(
@@ -230,11 +232,7 @@ def test_planner_without_lead_stitches_at_now(bus) -> None:
                       overrides=["lead_s=0"])
     svc = PlannerService(cfg, ServiceContext(name="planner", bus=bus, scenario=SCENARIO))
     svc.configure()
-    out = _capture(svc)
-    svc.inbox.feed("state", _state(0.0))
-    svc.inbox.feed("obstacles", _obstacles(0))
-    svc.step(1.0)
-    _straight_reference(svc)
+    out = _tracking_a_straight_reference(svc)
     svc.inbox.feed("state", _state(1.0, xy=(0.72, 1.26)))
     svc.step(2.0)
     assert out[-1].ok and svc.counters["lead.kept"] == 0
