@@ -310,40 +310,47 @@ class PlannerService(Service):
             return self._good_traj, self._good.t0_s
         return None
 
-    def _start(self, state: State) -> np.ndarray:
-        """The start state of the next plan (see ``start_from``)."""
-        measured = np.array(state.reduced, dtype=float)
+    def _on_reference(self, state: State, span_s: float = 0.0):
+        """Where the plan may stitch onto what control tracks (``start_from: reference``).
+
+        Returns:
+            ``(traj, tau, off)``: the tracked trajectory and the state's time on it when it
+            covers ``[tau, tau + span_s]`` and the robot is within ``resync_m`` of ``traj(tau)``;
+            else ``traj`` None, with ``off`` True when it was only the distance (a resync).
+        """
         tracked = self._tracked() if self.config.start_from == "reference" else None
         if tracked is None:
-            return measured
+            return None, 0.0, False
         traj, t0 = tracked
         tau = state.t_s - t0
-        if tau < 0 or tau > traj.duration_s:
-            return measured
-        p, v = traj.evaluate(tau), traj.evaluate(tau, 1)
-        if np.hypot(*(p - measured[:2])) > self.config.resync_m:
-            self.counters["resyncs"] += 1
-            return measured
-        return np.concatenate([p, v])
+        if tau < 0 or tau + span_s > traj.duration_s:
+            return None, tau, False
+        measured = np.asarray(state.reduced, dtype=float)
+        if np.hypot(*(traj.evaluate(tau) - measured[:2])) > self.config.resync_m:
+            return None, tau, True
+        return traj, tau, False
+
+    def _start(self, state: State) -> np.ndarray:
+        """The start state of the next plan (see ``start_from``)."""
+        traj, tau, off = self._on_reference(state)
+        if traj is None:
+            if off:
+                self.counters["resyncs"] += 1
+            return np.array(state.reduced, dtype=float)
+        return np.concatenate([traj.evaluate(tau), traj.evaluate(tau, 1)])
 
     def _lead(self, state: State, obs_set) -> Optional[tuple[np.ndarray, np.ndarray]]:
         """``(x(now), x(now + lead_s))`` of the tracked reference when the one cubic between them
-        is a feasible, collision-free first segment (None: plan from :meth:`_start`)."""
+        is a feasible, collision-free first segment (None: plan from :meth:`_start`, which also
+        counts a resync)."""
         lead = self.config.lead_s
-        if lead <= 0 or self.config.start_from != "reference" or not self._lead_ok:
+        if lead <= 0 or not self._lead_ok:
             return None
-        tracked = self._tracked()
-        if tracked is None:
-            return None
-        traj, t0 = tracked
-        tau = state.t_s - t0
-        if tau < 0 or tau + lead > traj.duration_s:
+        traj, tau, _ = self._on_reference(state, lead)
+        if traj is None:
             return None
         a = np.concatenate([traj.evaluate(tau), traj.evaluate(tau, 1)])
         b = np.concatenate([traj.evaluate(tau + lead), traj.evaluate(tau + lead, 1)])
-        measured = np.array(state.reduced, dtype=float)
-        if np.hypot(*(a[:2] - measured[:2])) > self.config.resync_m:
-            return None  # off the reference: _start resyncs to the measurement
         if not np.array_equal(self._clamp(b.copy()), b):
             self.counters["lead.clamped"] += 1
             return None  # the path could not start exactly there
