@@ -95,8 +95,7 @@ def bench_control(robot: RobotConfig, *, duration_s: float = 10.0,
             (None: neither pinned nor locked).
     """
     from polyhop.control.link import UdpLinkConfig, make_link
-    from polyhop.control.loop import (FixedRateLoop, WallClock, try_lock_memory, try_pin_cpu,
-                                      try_realtime_priority)
+    from polyhop.control.loop import FixedRateLoop, WallClock, prepare_realtime
     from polyhop.control.reference import HoldReference
     from polyhop.control.session import ControlSession
     from polyhop.sim.evaluate import hop_stats
@@ -119,9 +118,10 @@ def bench_control(robot: RobotConfig, *, duration_s: float = 10.0,
                     if time.monotonic() - t0 > 20.0 or proc.poll() is not None:
                         raise RuntimeError("HIL process sent no state within 20 s")
                     time.sleep(0.005)
-                if cpus is not None:
-                    pinned, locked = try_pin_cpu(cpus[0]), try_lock_memory()
-                prio = try_realtime_priority(rt_priority) if rt_priority is not None else False
+                rt = prepare_realtime(cpu=cpus[0] if cpus is not None else None,
+                                      lock_memory=cpus is not None, priority=rt_priority)
+                pinned, locked = rt["cpu"] is not None, rt["memory_locked"]
+                prio = rt["rt_priority"] is not None
                 try:
                     session = ControlSession(robot, link)
                     session.controller.reset(0.0, hold_xy=np.zeros(2))

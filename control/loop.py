@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 __all__ = ["WallClock", "LockstepClock", "FixedRateLoop", "LoopStats", "set_timer_slack",
-           "try_realtime_priority", "try_lock_memory", "try_pin_cpu"]
+           "try_realtime_priority", "try_lock_memory", "try_pin_cpu", "prepare_realtime"]
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +78,22 @@ def try_pin_cpu(cpu: int) -> bool:
     except (AttributeError, OSError, ValueError) as e:
         log.warning("pinning to CPU %s refused (%s); the scheduler places the loop", cpu, e)
         return False
+
+
+def prepare_realtime(*, cpu: int | None = None, lock_memory: bool = False,
+                     priority: int | None = None) -> dict:
+    """This process's real-time preparation, in order: pin to ``cpu``, ``mlockall``,
+    ``SCHED_FIFO`` at ``priority`` (each only when asked; each refusal is a warning).
+
+    Returns:
+        What took effect: ``{"cpu": int | None, "memory_locked": bool,
+        "rt_priority": int | None}`` (None / False: not asked or refused).
+    """
+    pinned = cpu is not None and try_pin_cpu(cpu)
+    locked = bool(lock_memory) and try_lock_memory()
+    prio = priority is not None and try_realtime_priority(priority)
+    return {"cpu": cpu if pinned else None, "memory_locked": locked,
+            "rt_priority": priority if prio else None}
 
 
 class WallClock:

@@ -107,16 +107,16 @@ class ControlService(Service):
         self.pub = bus.publisher(State, realtime=True)
 
     def _realtime_setup(self) -> None:
-        from polyhop.control.loop import try_lock_memory, try_pin_cpu, try_realtime_priority
+        from polyhop.control.loop import prepare_realtime
 
         c = self.config
+        rt = prepare_realtime(cpu=c.cpu, lock_memory=c.lock_memory, priority=c.rt_priority)
         if c.cpu is not None:
-            self.metrics["pinned_cpu"] = float(c.cpu) if try_pin_cpu(c.cpu) else -1.0
+            self.metrics["pinned_cpu"] = float(c.cpu) if rt["cpu"] is not None else -1.0
         if c.lock_memory:
-            self.metrics["memory_locked"] = float(try_lock_memory())
+            self.metrics["memory_locked"] = float(rt["memory_locked"])
         if c.rt_priority is not None:
-            self.metrics["rt_priority"] = (float(c.rt_priority)
-                                           if try_realtime_priority(c.rt_priority) else 0.0)
+            self.metrics["rt_priority"] = float(rt["rt_priority"] or 0)
 
     def step(self, now_s: float) -> None:
         _wait_readable(self.link, 1.5 / self.config.rate_hz)

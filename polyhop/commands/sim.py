@@ -246,15 +246,11 @@ def run_hil(args: argparse.Namespace) -> int:
     except (ConfigError, ScenarioError, ValueError) as e:
         print(f"invalid_input: {e}")
         return EXIT_INVALID
-    if args.cpu is not None:
-        from polyhop.control.loop import try_lock_memory, try_pin_cpu
+    if args.cpu is not None or args.rt_priority is not None:
+        from polyhop.control.loop import prepare_realtime
 
-        try_pin_cpu(args.cpu)
-        try_lock_memory()
-    if args.rt_priority is not None:
-        from polyhop.control.loop import try_realtime_priority
-
-        try_realtime_priority(args.rt_priority)
+        prepare_realtime(cpu=args.cpu, lock_memory=args.cpu is not None,
+                         priority=args.rt_priority)
     with _stop_on_signals() as stop, HilServer(robot, scenario, cfg) as server:
         print(f"hil: serving on {cfg.bind_host}:{server.port}, states to "
               f"{cfg.controller_host}:{cfg.controller_port}", flush=True)
