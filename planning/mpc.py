@@ -360,9 +360,11 @@ class Mpc:
         with (almost) no slack and the iterate violates forces ``θ ≈ 0`` for the whole chain.
         That happens where the warm start sits on a limit, typically its last graph piece at
         ``amax`` next to the pinned ``x_N``, which OSQP's early iterates overshoot a little.
-        This keeps the iterate's *head*: ``d = τ ⊙ (sol - warm)`` with ``τ_k = 1`` before the
-        first step ``s`` with a blocking row and ``0`` from ``x_s`` on (those steps are then
-        exactly the warm start's), and blends along ``d`` instead. Every row is still linear in
+        This keeps the iterate's *head*: ``d = τ ⊙ (sol - warm)`` with
+        ``τ_k = clip((s - k) / r, 0, 1)``, ``s`` the first step with a blocking row, so ``τ`` is 1
+        well before ``s``, tapers over ``r`` steps (each of ``_HEAD_RAMPS`` is tried) and is 0
+        from ``x_s`` on (those steps are exactly the warm start's); the best of these directions
+        is blended along instead of ``sol - warm``. Every row is still linear in
         the blend and holds at the warm start, so the result is feasible; it is checked like any
         other candidate. The receding horizon executes the head, where the improvement matters.
 
