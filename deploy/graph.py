@@ -19,6 +19,7 @@ import yaml
 
 from polyhop.deploy.messages import MESSAGE_TYPES
 from polyhop.deploy.registry import REPO_ROOT
+from polyhop.priority import Priority
 
 __all__ = ["GraphError", "InputSpec", "OutputSpec", "RestartSpec", "ServiceSpec", "Graph",
            "RobotLinkSpec",
@@ -74,6 +75,7 @@ class ServiceSpec:
     inputs: dict[str, InputSpec]
     outputs: dict[str, OutputSpec]
     restart: RestartSpec
+    priority: Priority = Priority()  # the process's scheduling (graph key ``sched``)
 
     def config(self, mode: str) -> Optional[str]:
         return self.configs.get(mode)
@@ -151,7 +153,7 @@ def load_graph(path: Path | str = GRAPH_PATH) -> Graph:
     for name, s in (top["services"] or {}).items():
         w = f"{path}: services.{name}"
         s = _keys(w, s, ("command", "config", "modes", "scenario", "inputs", "outputs",
-                         "restart"), ("command", "modes"))
+                         "restart", "sched"), ("command", "modes"))
         modes = tuple(s["modes"])
         for m in modes:
             if m not in MODES:
@@ -188,10 +190,18 @@ def load_graph(path: Path | str = GRAPH_PATH) -> Graph:
         if restart.policy not in ("on-failure", "never"):
             raise GraphError(f"{w}.restart.policy: must be on-failure or never, got "
                              f"{restart.policy!r}")
+        pr = _keys(f"{w}.sched", s.get("sched") or {}, ("nice", "rt_priority"))
+        try:
+            priority = Priority(pr.get("nice", 0), pr.get("rt_priority"))
+        except ValueError as e:
+            raise GraphError(f"{w}.sched: {e}") from None
+        if priority.rt_priority is not None and priority.nice != 0:
+            raise GraphError(f"{w}.sched: nice applies to the normal policy only; give either "
+                             f"nice or rt_priority")
         services[name] = ServiceSpec(name, tuple(cmd), _per_mode(f"{w}.config",
                                                                  s.get("config", ""), modes),
                                      modes, bool(s.get("scenario", False)), inputs, outputs,
-                                     restart)
+                                     restart, priority)
     link = None
     if top.get("robot_link") is not None:
         w = f"{path}: robot_link"

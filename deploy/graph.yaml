@@ -15,6 +15,13 @@
 #             timeout_s it is stale (.inf: never)
 #   outputs   name -> {type, rate_hz}; the name is the key suffix polyhop/<robot>/<name>
 #   restart   {policy: on-failure | never, max_restarts, backoff_s (doubles each time)}
+#   sched     the process's scheduling, every thread (polyhop/priority.py): {nice: -20..19} or
+#             {rt_priority: 1..99} (SCHED_FIFO; needs root or CAP_SYS_NICE, else a warning and
+#             normal priority). The event chain obstacles -> planner -> mpc -> control goes
+#             first, the visualiser last: with fewer cores than services, an obstacle change
+#             otherwise queues behind every busy process (docs/benchmarks.md, "The running
+#             stack": latency p50 24-37 -> 16-18 ms on 2 cores). Control's own loop thread may
+#             go higher (control-hardware.yaml: rt_priority 50).
 #
 # Every service also publishes its heartbeat on status/<name> (type Status, 2 Hz).
 # The producer "user" is outside the stack (polyhop goal X Y).
@@ -60,6 +67,7 @@ services:
     outputs:
       state: {type: State, rate_hz: 200}
     restart: {policy: on-failure, max_restarts: 3, backoff_s: 0.5}
+    sched: {rt_priority: 10}
 
   planner:
     command: [polyhop, service, planner]
@@ -76,6 +84,7 @@ services:
     outputs:
       graph_path: {type: GraphPath, rate_hz: 10}
     restart: {policy: on-failure, max_restarts: 3, backoff_s: 1.0}
+    sched: {rt_priority: 30}
 
   mpc:
     command: [polyhop, service, mpc]
@@ -90,6 +99,7 @@ services:
     outputs:
       reference: {type: Reference, rate_hz: 100}
     restart: {policy: on-failure, max_restarts: 3, backoff_s: 1.0}
+    sched: {rt_priority: 20}
 
   viz:
     command: [polyhop, service, viz]
@@ -105,3 +115,4 @@ services:
       reference: {from: mpc/reference, type: Reference, delivery: latest, timeout_s: 2.0}
     outputs: {}
     restart: {policy: on-failure, max_restarts: 2, backoff_s: 1.0}
+    sched: {nice: 10}

@@ -203,6 +203,8 @@ class Launcher:
             cmd.append("--exit-with-parent")
         cmd += ["--run-dir", str(self.opt.run_dir.resolve()), "--mode", self.opt.mode,
                 "--zenoh", str(self.opt.zenoh or self.graph.zenoh), "--ns", self.graph.robot]
+        if cmd[:3] == [sys.executable, "-m", "polyhop.cli"]:
+            cmd += spec.priority.argv()
         for o in overrides:
             cmd += ["--set", o]
         return cmd

@@ -44,6 +44,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", choices=("sim", "hardware", "replay"), default="sim")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="stop by itself after S seconds")
+    p.add_argument("--nice", type=int, default=0, metavar="N",
+                   help="CFS nice value of every thread, -20..19 (negative ones need "
+                        "CAP_SYS_NICE); the graph's sched.nice")
+    p.add_argument("--rt-priority", type=int, default=None, metavar="P",
+                   help="run every thread SCHED_FIFO at priority P, 1..99 (needs "
+                        "CAP_SYS_NICE); the graph's sched.rt_priority")
     p.add_argument("--exit-with-parent", action="store_true",
                    help="stop when the parent process exits (the launcher passes this)")
     add_stack_args(p)
@@ -56,6 +62,16 @@ def run(args: argparse.Namespace) -> int:
     from polyhop.deploy.registry import default_config_path, service_class
     from polyhop.deploy.service import Runner, RunnerConfig, ServiceContext
 
+    from polyhop.priority import Priority, apply_process_priority
+
+    try:
+        priority = Priority(args.nice, args.rt_priority)
+    except ValueError as e:
+        log.error("%s: %s", args.name, e)
+        return 2
+    refused = apply_process_priority(priority)  # before the bus opens: zenoh's threads inherit
+    if refused:
+        log.warning("%s: %s", args.name, refused)
     cls = service_class(args.name)
     path = args.config or default_config_path(args.name)
     try:

@@ -1,0 +1,97 @@
+"""Process scheduling of a stack service: CFS ``nice`` or a ``SCHED_FIFO`` priority (Linux).
+
+``polyhop service NAME --nice N`` / ``--rt-priority P`` call :func:`apply_process_priority`
+first thing, before numpy's or zenoh's threads exist where possible, so that every thread of the
+process runs at the same priority (Linux schedules threads, and a new thread inherits its
+creator's policy and nice value; threads already running are changed one by one from
+``/proc/self/task``). The launcher passes the options from each service's ``sched`` entry in
+``deploy/graph.yaml``: on a machine with fewer cores than services, the event chain obstacles →
+planner → mpc → control must not queue behind the visualiser or the simulator.
+
+Refusals (no ``CAP_SYS_NICE`` for a negative nice or a real-time policy, no Linux) are returned
+as a message and logged as a warning by the caller: the service then runs at normal priority.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Optional
+
+__all__ = ["Priority", "apply_process_priority"]
+
+NICE_RANGE = (-20, 19)
+RT_RANGE = (1, 99)
+
+
+@dataclass(frozen=True)
+class Priority:
+    """What a process asks of the scheduler.
+
+    Attributes:
+        nice: CFS nice value, -20 (most CPU) … 19 (least); 0 is the default. Each step is about
+            1.25× less CPU share against a busy neighbour.
+        rt_priority: ``SCHED_FIFO`` priority 1 … 99 (``None``: the normal policy). A FIFO thread
+            runs as soon as it is runnable, before every normal thread; the kernel's real-time
+            throttling (``sched_rt_runtime_us``, 95 % by default) keeps a runaway one from
+            freezing the machine.
+    """
+
+    nice: int = 0
+    rt_priority: Optional[int] = None
+
+    def __post_init__(self) -> None:
+        if isinstance(self.nice, bool) or not isinstance(self.nice, int) or \
+                not NICE_RANGE[0] <= self.nice <= NICE_RANGE[1]:
+            raise ValueError(f"nice must be an integer in {NICE_RANGE[0]}..{NICE_RANGE[1]}, "
+                             f"got {self.nice!r}")
+        if self.rt_priority is not None and (
+                isinstance(self.rt_priority, bool) or not isinstance(self.rt_priority, int)
+                or not RT_RANGE[0] <= self.rt_priority <= RT_RANGE[1]):
+            raise ValueError(f"rt_priority must be an integer in {RT_RANGE[0]}..{RT_RANGE[1]} "
+                             f"or null, got {self.rt_priority!r}")
+
+    @property
+    def default(self) -> bool:
+        return self.nice == 0 and self.rt_priority is None
+
+    def argv(self) -> list[str]:
+        """The ``polyhop service`` options that ask for this priority."""
+        out = [] if self.nice == 0 else ["--nice", str(self.nice)]
+        if self.rt_priority is not None:
+            out += ["--rt-priority", str(self.rt_priority)]
+        return out
+
+
+def _threads() -> list[int]:
+    try:
+        return sorted(int(t) for t in os.listdir("/proc/self/task"))
+    except OSError:
+        return [0]
+
+
+def apply_process_priority(prio: Priority) -> Optional[str]:
+    """Give every thread of this process ``prio``.
+
+    Returns:
+        ``None`` when everything took effect, else one line saying what was refused and why
+        (the process keeps the priority it had for that part).
+    """
+    if prio.default:
+        return None
+    problems = []
+    tids = _threads()
+    if prio.nice != 0:
+        try:
+            for tid in tids:
+                os.setpriority(os.PRIO_PROCESS, tid, prio.nice)
+        except (AttributeError, OSError) as e:
+            problems.append(f"nice {prio.nice} refused ({e})")
+    if prio.rt_priority is not None:
+        try:
+            for tid in tids:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio.rt_priority))
+        except (AttributeError, OSError) as e:
+            problems.append(f"SCHED_FIFO priority {prio.rt_priority} refused ({e}; needs "
+                            f"CAP_SYS_NICE or an rtprio limit)")
+    return "; ".join(problems) + "; running at normal priority" if problems else None

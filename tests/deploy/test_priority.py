@@ -1,0 +1,97 @@
+"""Process priorities of the stack services: graph ``sched`` → launcher → ``polyhop service``
+→ every thread of the process."""
+
+from __future__ import annotations
+
+import copy
+import subprocess
+import sys
+
+import pytest
+import yaml
+
+from polyhop.deploy.graph import GRAPH_PATH, GraphError, load_graph
+from polyhop.deploy.launcher import LaunchOptions, Launcher
+from polyhop.priority import Priority, apply_process_priority
+
+
+@pytest.mark.parametrize("kw", [{"nice": 20}, {"nice": -21}, {"nice": 1.5}, {"nice": True},
+                                {"rt_priority": 0}, {"rt_priority": 100},
+                                {"rt_priority": "high"}])
+def test_out_of_range_priorities_are_rejected(kw) -> None:
+    with pytest.raises(ValueError, match="nice|rt_priority"):
+        Priority(**kw)
+
+
+def test_argv() -> None:
+    assert Priority().argv() == [] and Priority().default
+    assert Priority(nice=10).argv() == ["--nice", "10"]
+    assert Priority(rt_priority=30).argv() == ["--rt-priority", "30"]
+
+
+def test_every_thread_gets_the_nice_value_new_threads_inherit_it() -> None:
+    # a subprocess: an unprivileged process cannot take a positive nice value back
+    code = """
+import os, threading
+from polyhop.priority import Priority, apply_process_priority
+ready, go = threading.Event(), threading.Event()
+ids = {}
+def early():
+    ids["early"] = threading.get_native_id(); ready.set(); go.wait()
+t = threading.Thread(target=early); t.start(); ready.wait()
+assert apply_process_priority(Priority(nice=7)) is None
+def late():
+    ids["late"] = os.getpriority(os.PRIO_PROCESS, 0)  # 0: the calling thread
+t2 = threading.Thread(target=late); t2.start(); t2.join()
+print(os.getpriority(os.PRIO_PROCESS, 0), os.getpriority(os.PRIO_PROCESS, ids["early"]),
+      ids["late"])
+go.set(); t.join()
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, check=True).stdout.split()
+    assert sorted(out) == ["7", "7", "7"]
+
+
+def test_refusal_is_reported_not_raised(monkeypatch) -> None:
+    import os
+
+    def refuse(*_):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    msg = apply_process_priority(Priority(rt_priority=20))
+    assert msg is not None and "SCHED_FIFO priority 20 refused" in msg \
+        and "normal priority" in msg
+    assert apply_process_priority(Priority()) is None
+
+
+def _write(tmp_path, doc):
+    p = tmp_path / "graph.yaml"
+    p.write_text(yaml.safe_dump(doc))
+    return p
+
+
+def test_graph_sched_is_strict_and_reaches_the_service_argv(tmp_path) -> None:
+    doc = yaml.safe_load(GRAPH_PATH.read_text())
+    g = load_graph()
+    # the shipped graph: the event chain before the visualiser (docs/deploy.md)
+    assert g.services["planner"].priority.rt_priority > g.services["mpc"].priority.rt_priority
+    assert g.services["viz"].priority.nice > 0
+    launcher = Launcher(g, LaunchOptions(mode="sim", scenario=tmp_path / "s.yaml",
+                                         run_dir=tmp_path / "run"))
+    viz = launcher.argv(g.services["viz"], [])
+    assert viz[viz.index("--nice") + 1] == str(g.services["viz"].priority.nice)
+    assert "--rt-priority" not in viz
+    for bad, match in (({"nice": 5, "rt_priority": 10}, "either nice or rt_priority"),
+                       ({"niceness": 5}, "unknown key 'niceness'.*did you mean 'nice'"),
+                       ({"rt_priority": 120}, "sched: rt_priority must be an integer in 1..99")):
+        d = copy.deepcopy(doc)
+        d["services"]["viz"]["sched"] = bad
+        with pytest.raises(GraphError, match=match):
+            load_graph(_write(tmp_path, d))
+
+
+def test_service_cli_rejects_a_bad_priority() -> None:
+    r = subprocess.run([sys.executable, "-m", "polyhop.cli", "service", "viz", "--nice", "40"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "nice must be an integer in -20..19, got 40" in r.stderr
