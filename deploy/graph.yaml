@@ -17,11 +17,12 @@
 #   restart   {policy: on-failure | never, max_restarts, backoff_s (doubles each time)}
 #   sched     the process's scheduling, every thread (polyhop/priority.py): {nice: -20..19} or
 #             {rt_priority: 1..99} (SCHED_FIFO; needs root or CAP_SYS_NICE, else a warning and
-#             normal priority). The event chain obstacles -> planner -> mpc -> control goes
-#             first, the visualiser last: with fewer cores than services, an obstacle change
-#             otherwise queues behind every busy process (docs/benchmarks.md, "The running
-#             stack": latency p50 24-37 -> 16-18 ms on 2 cores). Control's own loop thread may
-#             go higher (control-hardware.yaml: rt_priority 50).
+#             normal priority). The event chain goes first, in its order obstacles -> planner
+#             (30) -> mpc (20) -> control (10), then the sim (5: the robot and the obstacle
+#             source), the visualiser last (nice 10, below everything): with fewer cores than
+#             services an obstacle change otherwise queues behind every busy process
+#             (docs/benchmarks.md, "The running stack": on 2 cores, latency p99 143-194 ->
+#             26-27 ms). Control's own loop thread may go higher (control-hardware.yaml: 50).
 #
 # Every service also publishes its heartbeat on status/<name> (type Status, 2 Hz).
 # The producer "user" is outside the stack (polyhop goal X Y).
@@ -45,13 +46,16 @@ services:
       obstacles: {type: Obstacles, rate_hz: 10, modes: [sim]}   # replay: perception's instead
       camera: {type: Camera, rate_hz: 0, modes: [sim]}    # reserved for perception in sim mode (off)
     restart: {policy: on-failure, max_restarts: 3, backoff_s: 1.0}
+    sched: {rt_priority: 5}
 
   perception:
     command: [polyhop, service, perception]
     config: configs/services/perception.yaml
     modes: [hardware, replay]
     scenario: false
-    inputs: {}
+    inputs:
+      state: {from: control/state, type: State, delivery: latest,
+              timeout_s: 0.2}    # where the robot is: it is dropped from the obstacles (hardware)
     outputs:
       obstacles: {type: Obstacles, rate_hz: 4}
     restart: {policy: on-failure, max_restarts: 3, backoff_s: 1.0}

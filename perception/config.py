@@ -27,6 +27,7 @@ from polyhop.config import ConfigError, apply_overrides, load_dataclass, load_ya
 from polyhop.perception.camera import CameraConfig, FakeCameraConfig
 from polyhop.perception.footprint import GeometryConfig
 from polyhop.perception.registry import config_from_dict
+from polyhop.perception.robot_mask import RobotMaskConfig
 from polyhop.perception.segmenter import SegmenterConfig
 
 __all__ = ["PerceptionConfig", "load_perception_config", "DEFAULT_CONFIG", "perception_from_dict"]
@@ -54,6 +55,9 @@ class PerceptionConfig:
     marker_margin: float = 0.35  # ... enlarged by this fraction of their side on each side
     roi_m: tuple[float, float, float, float] | None = None  # keep obstacles whose centroid is in
     prompts_px: tuple[tuple[float, float], ...] = ()  # clicks (u, v) applied on the first frame
+    # the robot's own silhouette, removed where the caller gives its position (the service
+    # does in hardware mode, from control's state: polyhop.perception.robot_mask)
+    robot_mask: RobotMaskConfig = field(default_factory=RobotMaskConfig)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):

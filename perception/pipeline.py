@@ -23,9 +23,11 @@ import numpy as np
 from polyhop.perception.calibration import Calibration, load_calibration
 from polyhop.perception.camera import Frame
 from polyhop.perception.config import PerceptionConfig
+from polyhop.perception.errors import CalibrationError
 from polyhop.perception.footprint import instance_polygon
 from polyhop.perception.geometry import centroid
 from polyhop.perception.registry import create
+from polyhop.perception.robot_mask import robot_instances_dropped, robot_pixel_mask
 from polyhop.perception.segmenter import Instance, Prompt, Segmenter
 
 __all__ = ["Perception", "PerceptionResult", "draw_overlay"]
@@ -48,6 +50,7 @@ class PerceptionResult:
         instances: The segmenter's instances (after marker masking).
         timings_ms: ``segment``, ``polygons``, ``total``.
         image_size: ``(width, height)``.
+        robot_instances: Instances dropped as the robot itself (``robot_xy_m`` given).
     """
 
     frame_index: int
@@ -59,6 +62,7 @@ class PerceptionResult:
     instances: list[Instance]
     timings_ms: dict[str, float]
     image_size: tuple[int, int]
+    robot_instances: int = 0
 
     def message(self, *, source: str = "perception", header: Any = None):
         """The ``obstacles`` message (world frame only).
@@ -141,17 +145,24 @@ class Perception:
         self._prompted = False
 
     # -- per frame ----------------------------------------------------------------------------
-    def process(self, frame: Frame, prompts: list[Prompt] | None = None) -> PerceptionResult:
+    def process(self, frame: Frame, prompts: list[Prompt] | None = None, *,
+                robot_xy_m=None) -> PerceptionResult:
         """Obstacles of one frame.
 
         Args:
             frame: The camera frame.
             prompts: New clicks on this frame; ``None`` uses ``config.prompts_px`` on the first
                 frame only.
+            robot_xy_m: ``(2,)`` where the robot was when the frame was taken (m, world): an
+                instance lying (almost) wholly inside the robot's silhouette
+                (``config.robot_mask``) is the robot and is dropped; every other instance is
+                kept whole (see :mod:`polyhop.perception.robot_mask`). ``None``: none dropped.
 
         Raises:
-            CalibrationError: The frame size differs from the calibration's.
+            CalibrationError: The frame size differs from the calibration's, or a robot
+                position is given without a calibration.
             PromptError: A prompt outside the image.
+            ValueError: The robot mask cannot be formed (see :func:`robot_silhouette`).
         """
         if not self._opened:
             self.open()
@@ -169,6 +180,13 @@ class Perception:
         instances = self.segmenter.segment(frame, prompts)
         t1 = time.perf_counter()
         instances = self._mask_markers(instances, size)
+        n_robot = 0
+        if robot_xy_m is not None:
+            if cal is None:
+                raise CalibrationError("the robot mask needs a calibration (world positions)")
+            robot = robot_pixel_mask(robot_xy_m, self.config.robot_mask, cal, size)
+            kept = robot_instances_dropped(instances, robot, self.config.robot_mask.min_inside)
+            n_robot, instances = len(instances) - len(kept), kept
         ids, polys = [], []
         g = self.config.geometry
         for inst in instances:
@@ -186,7 +204,7 @@ class Perception:
         return PerceptionResult(frame.index, frame.t_s, frame.stamp_ns, ids, polys,
                                 "world" if cal is not None else "pixel", instances,
                                 {"segment": 1e3 * (t1 - t0), "polygons": 1e3 * (t2 - t1),
-                                 "total": 1e3 * (t2 - t0)}, size)
+                                 "total": 1e3 * (t2 - t0)}, size, n_robot)
 
     def _mask_markers(self, instances: list[Instance], size: tuple[int, int]) -> list[Instance]:
         cal = self.calibration

@@ -8,6 +8,14 @@ frame, not as of their arrival. No new frame, no message (the planner's input ti
 dead camera). The heartbeat carries ``frames``, ``published``, ``lost`` and the latency from
 frame acquisition to publication (``latency_ms_p50/p99``).
 
+The robot itself is in the camera's view on the real robot: in hardware mode (``robot_mask:
+auto``) the service locates it from control's ``state`` — the newest one, moved back by its
+velocity to the frame's acquisition time — and drops the instances that are the robot
+(:mod:`polyhop.perception.robot_mask`; counted as ``robot_mask.dropped``). Without a state
+newer than ``state_timeout_s`` the frame is published unmasked (the robot may then appear as an
+obstacle on itself, so the planner holds it: safe), counted as ``robot_mask.no_state``, health
+``degraded``. Replayed videos were recorded with the robot out of view: no mask there.
+
 A file source (video, folder) that ends stops the service (exit 0) unless ``exit_at_end`` is
 false; ``report()`` adds the latency samples to ``metrics/perception.json``. With a run
 directory, every published obstacle set is also appended to ``obstacles_perception.jsonl``.
@@ -22,7 +30,7 @@ import os
 import signal
 import time
 from dataclasses import dataclass
-from typing import Callable, Optional
+from typing import Callable, Literal, Optional
 
 import numpy as np
 
@@ -43,10 +51,17 @@ class PerceptionServiceConfig:
     exit_at_end: bool = True  # a video or folder source that ends stops the service
     log_obstacles: bool = True  # with a run dir: append each message to obstacles_perception.jsonl
     wait_for_subscriber_s: float = 0.0  # before the first frame, wait this long for a subscriber
+    # drop the robot itself from the obstacles, located from control's state (module
+    # docstring): auto = in hardware mode only
+    robot_mask: Literal["auto", "on", "off"] = "auto"
+    state_timeout_s: float = 0.2  # an older state does not locate the robot (frame unmasked)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
             raise ValueError(f"rate_hz must be finite and > 0, got {self.rate_hz!r}")
+        if not (math.isfinite(self.state_timeout_s) and self.state_timeout_s > 0):
+            raise ValueError(f"state_timeout_s must be finite and > 0, got "
+                             f"{self.state_timeout_s!r}")
 
 
 class PerceptionService(Service):
@@ -62,6 +77,8 @@ class PerceptionService(Service):
         self._process_ms: list[float] = []
         self._log = None
         self.on_finished: Optional[Callable[[], None]] = None
+        self.inbox = ctx.inbox()
+        self.mask_robot = False
 
     def configure(self) -> None:
         from polyhop.deploy.messages import Obstacles
@@ -81,6 +98,17 @@ class PerceptionService(Service):
         self.perception = Perception(cfg).open()
         self.camera.open()
         self.pub = self.ctx.bus.publisher(Obstacles)
+        c = self.config
+        self.mask_robot = c.robot_mask == "on" or (c.robot_mask == "auto"
+                                                   and self.ctx.mode == "hardware")
+        if self.mask_robot:
+            from polyhop.deploy.messages import State
+            from polyhop.perception.robot_mask import robot_silhouette
+
+            # refuse at start what would fail every frame (no camera centre and no lean_m)
+            robot_silhouette((0.0, 0.0), cfg.robot_mask,
+                             self.perception.calibration.camera_position_m)
+            self.ctx.bus.subscribe(self.inbox, "state", State, timeout_s=c.state_timeout_s)
         if self.config.wait_for_subscriber_s > 0:  # a one-shot replay must not talk to nobody
             deadline = time.monotonic() + self.config.wait_for_subscriber_s
             while not self.pub.matched and time.monotonic() < deadline:
@@ -90,8 +118,9 @@ class PerceptionService(Service):
                             self.config.wait_for_subscriber_s)
         if self.ctx.run_dir is not None and self.config.log_obstacles:
             self._log = open(self.ctx.run_dir / "obstacles_perception.jsonl", "w")
-        log.info("perception: %s camera, %s segmenter, calibration %s", cfg.camera.type,
-                 cfg.segmenter.type, cfg.calibration)
+        log.info("perception: %s camera, %s segmenter, calibration %s, robot mask %s",
+                 cfg.camera.type, cfg.segmenter.type, cfg.calibration,
+                 "on" if self.mask_robot else "off")
 
     def step(self, now_s: float) -> None:
         frame = self.camera.read()
@@ -101,7 +130,9 @@ class PerceptionService(Service):
                 self._finished()
             return
         self.counters["frames"] += 1
-        result = self.perception.process(frame)
+        robot_xy = self._robot_at(frame) if self.mask_robot else None
+        result = self.perception.process(frame, robot_xy_m=robot_xy)
+        self.counters["robot_mask.dropped"] += result.robot_instances
         msg = result.message(source=self.pcfg.source, header=self.pub.header())
         self.pub.put(msg)
         lat = (time.time_ns() - frame.stamp_ns) / 1e6
@@ -118,6 +149,21 @@ class PerceptionService(Service):
             self.metrics.update({"latency_ms_p50": p["p50"], "latency_ms_p99": p["p99"],
                                  "process_ms_p50": q["p50"], "obstacles": len(result.polygons)})
         self.counters["lost"] = int(self.camera.counters.get("lost", 0))
+
+    def _robot_at(self, frame) -> Optional[np.ndarray]:
+        """``(2,)`` the robot's position when ``frame`` was taken (the newest state moved back
+        by its velocity over the time between the frame and the state's arrival, both on this
+        machine's clock), or ``None`` without a fresh state."""
+        st = self.inbox.get("state")
+        if not st.fresh or st.msg is None:
+            self.counters["robot_mask.no_state"] += 1
+            self.health = "degraded"
+            self.last_error = (f"robot mask: no state newer than {self.config.state_timeout_s} "
+                               f"s; the robot is not masked out (it may be seen as an obstacle)")
+            return None
+        self.health, self.last_error = "ok", ""
+        dt = (st.received_ns - frame.stamp_ns) / 1e9
+        return np.asarray(st.msg.pos_m[:2], float) - np.asarray(st.msg.vel_mps[:2], float) * dt
 
     def _finished(self) -> None:
         if not self.config.exit_at_end or getattr(self, "_done", False):

@@ -16,3 +16,9 @@ ignore_markers: true           # mask the calibration markers out of every frame
 marker_margin: 0.35            # ... enlarged by this fraction of their side on each side
 roi_m: null                    # [xmin, ymin, xmax, ymax]: keep obstacles whose centroid is inside
 prompts_px: []                 # click prompts [[u, v], ...] applied on the first frame
+robot_mask:                    # the robot's bounding cylinder: an instance >= min_inside within
+  radius_m: 0.13               # its silhouette is the robot and is dropped (the service does it
+  height_m: 0.65               # in hardware mode, from control's state; perception/robot_mask.py)
+  pad_m: 0.03                  # motion between frame and state, calibration error (m)
+  lean_m: 0.0                  # without a camera centre in the calibration: growth for the lean
+  min_inside: 0.9

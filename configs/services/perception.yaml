@@ -4,3 +4,5 @@ perception_config: configs/perception/default.yaml   # camera, segmenter, calibr
 perception_overrides: []       # edits of that file, e.g. ["calibration=calib.yaml", "camera.index=1"]
 exit_at_end: true              # a video or folder source that ends stops the service
 log_obstacles: true            # with --run-dir: obstacles_perception.jsonl
+robot_mask: auto               # drop the robot itself from the obstacles: auto = hardware mode only
+state_timeout_s: 0.2           # (robot mask) an older control state does not locate the robot

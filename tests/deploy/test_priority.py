@@ -75,7 +75,8 @@ def test_graph_sched_is_strict_and_reaches_the_service_argv(tmp_path) -> None:
     doc = yaml.safe_load(GRAPH_PATH.read_text())
     g = load_graph()
     # the shipped graph: the event chain before the visualiser (docs/deploy.md)
-    assert g.services["planner"].priority.rt_priority > g.services["mpc"].priority.rt_priority
+    chain = [g.services[n].priority.rt_priority for n in ("planner", "mpc", "control", "sim")]
+    assert all(p is not None for p in chain) and chain == sorted(chain, reverse=True)
     assert g.services["viz"].priority.nice > 0
     launcher = Launcher(g, LaunchOptions(mode="sim", scenario=tmp_path / "s.yaml",
                                          run_dir=tmp_path / "run"))
