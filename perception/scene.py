@@ -313,9 +313,9 @@ class SceneRenderer:
             m.vis.quality.shadowsize = max(int(m.vis.quality.shadowsize), 4096)
         d = mujoco.MjData(m)
         root = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "root")
-        self._root_adr = int(m.jnt_qposadr[root]) if root >= 0 else -1
-        if root >= 0:  # the sim's hopper: park it far outside the view (set_robot_pose)
-            d.qpos[self._root_adr:self._root_adr + 3] = [1e3, 1e3, 0.5]
+        if root >= 0:  # the sim's hopper: park it far outside the view
+            adr = int(m.jnt_qposadr[root])
+            d.qpos[adr:adr + 3] = [1e3, 1e3, 0.5]
         self._model, self._data = m, d
         self._cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, self.scene.camera)
         if self._cam < 0:
@@ -379,20 +379,6 @@ class SceneRenderer:
         self._data.mocap_pos[mid] = [float(xy_m[0]), float(xy_m[1]), 0.0]
         self._data.mocap_quat[mid] = [math.cos(yaw_rad / 2), 0, 0, math.sin(yaw_rad / 2)]
         self._pose[index] = (np.asarray(xy_m, float).copy(), float(yaw_rad))
-        mujoco.mj_kinematics(self._model, self._data)
-
-    def set_robot_pose(self, xy_m: Sequence[float], height_m: float = 0.45,
-                       tilt_rad: float = 0.0) -> None:
-        """Puts the sim's hopper (parked out of view at open) upright at ``xy_m`` (m, world)
-        with its torso at ``height_m``, tilted by ``tilt_rad`` about +x."""
-        import mujoco
-
-        self._need()
-        if self._root_adr < 0:
-            raise ValueError("this scene has no robot (no joint 'root')")
-        a = self._root_adr
-        self._data.qpos[a:a + 3] = [float(xy_m[0]), float(xy_m[1]), float(height_m)]
-        self._data.qpos[a + 3:a + 7] = [math.cos(tilt_rad / 2), math.sin(tilt_rad / 2), 0, 0]
         mujoco.mj_kinematics(self._model, self._data)
 
     def home_xy(self, index: int) -> np.ndarray:
