@@ -185,11 +185,17 @@ class BezierTrajectory:
         if np.any(np.abs(pieces - n) > 1e-9 * np.maximum(1.0, pieces)) or np.any(n < 1):
             raise ValueError(f"segment durations {np.unique(self.durations_s)} are not "
                              f"multiples of dt_s={dt_s!r}")
-        # A path has at most a few hundred segments: a loop over segments is fine here.
-        order_cp = np.concatenate([bezier.subdivide_uniform(c, int(k))
-                                   for c, k in zip(self.control_points, n)])
-        order_du = np.repeat(self.durations_s / n, n)
-        return BezierTrajectory(order_cp, order_du)
+        # One batched subdivision per distinct piece count (a graph path has one or two: its
+        # edge duration and the planner's lead), each piece written to its place in the chain.
+        # A loop over segments cost 20 ms for a 140 s path, on every path the MPC adopts.
+        first = np.concatenate([[0], np.cumsum(n)[:-1]])
+        cp = self.control_points
+        out = np.empty((int(n.sum()),) + cp.shape[1:])
+        for k in np.unique(n):
+            seg = np.flatnonzero(n == k)
+            rows = (first[seg, None] + np.arange(k)[None, :]).ravel()
+            out[rows] = bezier.subdivide_uniform(cp[seg], int(k)).reshape((-1,) + cp.shape[1:])
+        return BezierTrajectory(out, np.repeat(self.durations_s / n, n))
 
     def continuity_error(self) -> tuple[float, float]:
         """Max position and velocity jump between consecutive segments (0 for a C¹ chain)."""

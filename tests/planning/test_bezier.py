@@ -142,6 +142,26 @@ def test_trajectory_from_states_is_c1_and_roundtrips():
         traj.subdivide(0.3)
 
 
+@settings(max_examples=40, deadline=None)
+@given(pieces=st.lists(st.integers(1, 15), min_size=1, max_size=12), seed=st.integers(0, 1000))
+def test_subdivide_mixed_durations_is_the_same_curve_piece_by_piece(pieces, seed):
+    """Segments of different durations (the planner's 0.4 s lead before 1.4 s edges): every
+    piece lies at its place in the chain, the same curve as the original."""
+    rng = np.random.default_rng(seed)
+    dt = 0.1
+    cp = rng.uniform(-2, 2, (len(pieces), 4, 2))
+    cp[1:, 0] = cp[:-1, 3]  # a C0 chain: a time on a boundary evaluates the same either side
+    traj = BezierTrajectory(cp, dt * np.array(pieces))
+    sub = traj.subdivide(dt)
+    assert sub.n_segments == sum(pieces)
+    np.testing.assert_allclose(sub.durations_s, dt)
+    t = np.linspace(0.0, traj.duration_s, 301)
+    np.testing.assert_allclose(sub.evaluate(t), traj.evaluate(t), atol=1e-12)
+    # piece starts are the original curve at the multiples of dt
+    np.testing.assert_allclose(sub.control_points[:, 0], traj.evaluate(sub.start_times_s),
+                               atol=1e-12)
+
+
 def test_trajectory_rejects_nan_and_bad_durations():
     cp = np.zeros((1, 4, 2))
     with pytest.raises(ValueError, match="NaN"):
