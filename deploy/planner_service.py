@@ -153,7 +153,7 @@ class PlannerService(Service):
                       on_message=self._on_state)
         bus.subscribe(self.inbox, "goal", "goal", timeout_s=float("inf"), on_message=self.wake_on)
         bus.subscribe(self.inbox, "reference", Reference, timeout_s=c.reference_timeout_s)
-        self.pub = bus.publisher(GraphPath)
+        self.pub = bus.publisher(GraphPath, realtime=True)  # on the obstacle -> reference path
         self.metrics["graph_nodes"] = self.planner.graph.n_nodes
         self.metrics["graph_edges"] = self.planner.graph.n_edges
 

@@ -180,7 +180,8 @@ class SimService(Service):
         bus = self.ctx.bus
         bus.subscribe(self.inbox, "goal", "goal", timeout_s=math.inf)
         bus.subscribe(self.inbox, "graph_path", GraphPath, timeout_s=math.inf)
-        self.obs_pub = bus.publisher(Obstacles) if self.config.publish_obstacles else None
+        self.obs_pub = bus.publisher(Obstacles, realtime=True) if self.config.publish_obstacles \
+            else None
         self.cam_pub = bus.publisher(Camera) if self.config.camera_hz > 0 else None
         if self.ctx.run_dir is not None:
             self._obs_log = open(self.ctx.run_dir / "obstacles.jsonl", "w")

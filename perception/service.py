@@ -97,7 +97,7 @@ class PerceptionService(Service):
         self.camera = create("camera", cfg.camera, **kw)
         self.perception = Perception(cfg).open()
         self.camera.open()
-        self.pub = self.ctx.bus.publisher(Obstacles)
+        self.pub = self.ctx.bus.publisher(Obstacles, realtime=True)
         c = self.config
         self.mask_robot = c.robot_mask == "on" or (c.robot_mask == "auto"
                                                    and self.ctx.mode == "hardware")
