@@ -1,7 +1,11 @@
 """``polyhop service mpc``: receding-horizon refinement of the graph path, ≥ 100 Hz.
 
-Inputs (latest value): ``graph_path`` (planner; a new one wakes the loop at once), ``state``
-(control), ``obstacles``. Output: ``reference`` every tick, on the robot clock.
+Inputs (latest value): ``graph_path`` (planner), ``state`` (control), ``obstacles``. Output:
+``reference`` every tick, on the robot clock. A new graph path that replaces the followed one
+(below) is published as the reference on arrival, from zenoh's thread, while the tick in
+progress may still be solving for the old one (``graph_first``; the solve releases the GIL).
+That solve's result is then dropped (``reference.superseded``), never published after the new
+path, and the loop is woken to refine the new path at once.
 
 The refinement itself is a :class:`RecedingDriver` — the small interface below. The service
 uses the MPC of :mod:`polyhop.planning.receding` when that module provides
@@ -45,6 +49,7 @@ import collections
 import dataclasses
 import importlib
 import logging
+import threading
 import time
 from typing import Literal, Optional, Protocol
 
@@ -221,6 +226,11 @@ class MpcService(Service):
         self._recent: collections.deque[DriverOutput] = collections.deque(maxlen=64)
         self._hold_xy: Optional[np.ndarray] = None
         self._solve_ms: list[float] = []
+        # the followed path, its generation and everything published are shared by the loop
+        # and the graph_path hook on zenoh's thread (which adopts and publishes a new path
+        # while the loop's MPC solve, which releases the GIL, is still running)
+        self._lock = threading.Lock()
+        self._gen = 0  # +1 per adopted path: a solve for an older one is not published
 
     def configure(self) -> None:
         c = self.config
@@ -245,58 +255,85 @@ class MpcService(Service):
         log.info("mpc: driver %s", type(self.driver).__name__)
         bus = self.ctx.bus
         bus.subscribe(self.inbox, "graph_path", GraphPath, timeout_s=float("inf"),
-                      on_message=self.wake_on)
+                      on_message=self._on_graph_path)
         bus.subscribe(self.inbox, "state", State, timeout_s=c.state_timeout_s)
         bus.subscribe(self.inbox, "obstacles", Obstacles, timeout_s=c.obstacles_timeout_s)
         self.pub = bus.publisher(Reference, realtime=True)
 
-    def step(self, now_s: float) -> None:
-        st = self.inbox.get("state")
-        gp = self.inbox.get("graph_path")
-        if gp.new and gp.msg is not None:
-            if gp.msg.ok and (self._good is None or gp.msg.plan_id != self._good.plan_id):
-                self._offered = gp.msg  # a republished plan (same plan_id) changes nothing
-            elif not gp.msg.ok:
-                self.counters[f"graph_path.{gp.msg.status}"] += 1
-        if not st.fresh:
-            self.health = "degraded"
-            return  # nothing to anchor the robot clock on; control holds its last reference
-        state: State = st.msg
-        t_robot = state.t_s  # a lower bound of control's clock (module docstring)
+    def _on_graph_path(self, msg: GraphPath, received_ns: int) -> None:
+        """zenoh's thread: a new path that replaces the followed one is adopted and, with
+        ``graph_first``, published at once, not after the tick in progress (its MPC solve
+        releases the GIL, so this runs meanwhile; the solve's result, for the older path, is
+        then dropped). The loop is woken to refine the new path."""
+        with self._lock:
+            self._offer(msg)
+            if self.config.graph_first and self.driver is not self._follower:
+                st = self.inbox.get("state", mark=False)
+                if st.fresh:
+                    self._adopt_offered(st.msg)
+        self.wake.set()
+
+    def _offer(self, msg: GraphPath) -> None:
+        if msg.ok and (self._good is None or msg.plan_id != self._good.plan_id):
+            self._offered = msg  # a republished plan (same plan_id) changes nothing
+        elif not msg.ok:
+            self.counters[f"graph_path.{msg.status}"] += 1
+
+    def _adopt_offered(self, state: State) -> None:
+        """Adopt the offered path if it replaces the followed one now (``_adoption``); with
+        ``graph_first`` publish it at once. Holds ``_lock``."""
+        t_robot = state.t_s
         if self._t_first is None:
             self._t_first = t_robot
-        fresh_path = False
-        if self._offered is not None:
-            why = self._adoption(self._offered, t_robot)
-            if why is not None:
-                self._good, self._offered = self._settled(self._offered), None
-                self._adopted_t = t_robot
-                self.counters[f"graph_path.adopted.{why}"] += 1
-                fresh_path = True
-        if fresh_path and self.config.graph_first and self.driver is not self._follower:
+        if self._offered is None:
+            return
+        why = self._adoption(self._offered, t_robot)
+        if why is None:
+            return
+        self._good, self._offered = self._settled(self._offered), None
+        self._adopted_t = t_robot
+        self._gen += 1
+        self.counters[f"graph_path.adopted.{why}"] += 1
+        if self.config.graph_first and self.driver is not self._follower:
             first = self._follower.update(t_robot, np.asarray(state.reduced), self._good, None)
             if first is not None:
                 first.message = f"{first.message}; MPC refinement follows"
                 self._publish(first, 0.0)
                 self.counters["graph_first"] += 1
+
+    def step(self, now_s: float) -> None:
+        st = self.inbox.get("state")
+        self.inbox.get("graph_path")  # offers are taken by _on_graph_path
+        if not st.fresh:
+            self.health = "degraded"
+            return  # nothing to anchor the robot clock on; control holds its last reference
+        state: State = st.msg
+        t_robot = state.t_s  # a lower bound of control's clock (module docstring)
+        with self._lock:
+            self._adopt_offered(state)  # a deferred continuation, or one offered without state
+            good, gen = self._good, self._gen
         obs = self.inbox.get("obstacles")
         # only a new set is handed over; None tells the driver to keep the set it has
         polys = obs.msg.polygons if obs.new and obs.fresh and obs.msg is not None else None
         t0 = time.perf_counter()
-        out = self.driver.update(t_robot, np.asarray(state.reduced), self._good, polys)
+        out = self.driver.update(t_robot, np.asarray(state.reduced), good, polys)
         solve_ms = 1e3 * (time.perf_counter() - t0)
         self._solve_ms.append(solve_ms)
-        if out is None and self._good is not None and self.driver is not self._follower:
-            # the MPC has nothing certified yet for this path (e.g. its first solve failed):
-            # the graph path itself is feasible and collision-free by construction
-            self.counters["graph_fallbacks"] += 1
-            out = self._follower.update(t_robot, np.asarray(state.reduced), self._good, None)
-        if out is None:
-            out = self._hold(state, t_robot)
-        else:
-            self._hold_xy = None
-        self.health = "ok" if out.status != "hold" else "degraded"
-        self._publish(out, solve_ms)
+        with self._lock:
+            if gen != self._gen:  # a newer path was adopted and published during the solve
+                self.counters["reference.superseded"] += 1
+                return
+            if out is None and good is not None and self.driver is not self._follower:
+                # the MPC has nothing certified yet for this path (e.g. its first solve
+                # failed): the graph path itself is feasible and collision-free by construction
+                self.counters["graph_fallbacks"] += 1
+                out = self._follower.update(t_robot, np.asarray(state.reduced), good, None)
+            if out is None:
+                out = self._hold(state, t_robot)
+            else:
+                self._hold_xy = None
+            self.health = "ok" if out.status != "hold" else "degraded"
+            self._publish(out, solve_ms)
         if len(self._solve_ms) % 100 == 0:
             p = percentiles(self._solve_ms[-1000:])
             self.metrics.update({"solve_ms_p50": p["p50"], "solve_ms_p99": p["p99"]})

@@ -141,6 +141,54 @@ def test_mpc_service_holds_then_follows(bus, driver) -> None:
                                atol=0.05)
 
 
+def test_mpc_publishes_a_new_path_during_a_solve_and_drops_the_stale_result(bus) -> None:
+    """A path for changed obstacles arriving while the MPC solves for the old one is published
+    at once (graph first) from the receiving thread; the old solve's result is never published
+    after it (control would track a path cut against the old obstacles)."""
+    import dataclasses
+    import threading
+
+    from polyhop.deploy.mpc_service import DriverOutput
+
+    svc = MpcService(MpcServiceConfig(driver="auto", settle_s=0.0),
+                     ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
+    svc.configure()
+    entered, release = threading.Event(), threading.Event()
+
+    class Blocking:
+        """Stands in for the MPC: the first solve waits for the test, every one answers the
+        path it was given."""
+
+        def __init__(self) -> None:
+            self.calls = 0
+
+        def update(self, now_s, state, path, obstacles):
+            self.calls += 1
+            if self.calls == 1:
+                entered.set()
+                assert release.wait(10)
+            return DriverOutput("ok", path.control_points_m, path.durations_s, path.t0_s,
+                                f"solved {path.plan_id}")
+
+    svc.driver = Blocking()
+    out = _capture(svc)
+    svc.inbox.feed("state", _state(10.0))
+    svc.inbox.feed("graph_path", encode(_path(10.0)))  # adopted and published on arrival
+    assert [r.plan_id for r in out] == [7] and out[-1].status == "fallback"
+    loop = threading.Thread(target=svc.step, args=(0.0,))
+    loop.start()
+    assert entered.wait(10)  # the loop is solving for plan 7 ...
+    new = dataclasses.replace(_path(10.0), plan_id=8, obstacles_seq=4)
+    svc.inbox.feed("graph_path", encode(new))  # ... when plan 8 arrives for new obstacles
+    assert [(r.plan_id, r.obstacles_seq) for r in out] == [(7, 3), (8, 4)]  # at once
+    release.set()
+    loop.join(10)
+    assert [r.plan_id for r in out] == [7, 8]  # plan 7's solve is not published after 8
+    assert svc.counters["reference.superseded"] == 1 and svc.wake.is_set()
+    svc.step(0.1)
+    assert out[-1].plan_id == 8 and out[-1].message == "solved 8"
+
+
 def test_planner_keeps_a_change_pending_until_it_can_plan(planner) -> None:
     out = _capture(planner)
     planner.inbox.feed("obstacles", _obstacles(0))  # no state yet
