@@ -35,6 +35,7 @@ from typing import Any, ClassVar, Optional
 
 from polyhop.deploy.bus import Bus, DropLog, Inbox, TypedPublisher
 from polyhop.deploy.messages import Header, Status
+from polyhop.priority import current_priority
 from polyhop.signals import SignalStop
 
 __all__ = ["ServiceContext", "Service", "Runner", "RunnerConfig", "RateMeter", "percentiles",
@@ -200,6 +201,7 @@ class Runner:
         self._lock = threading.Lock()
         self._rates: list[float] = []
         self._cpu_samples: list[float] = []
+        self._loop_tid = threading.get_native_id()  # the thread that runs the loop
 
     # -- signals -----------------------------------------------------------------------------
     def stop(self, *_: Any) -> None:
@@ -237,6 +239,7 @@ class Runner:
         metrics = {k: float(v) for k, v in list(svc.metrics.items())
                    if math.isfinite(float(v))}
         metrics.update({k: v for k, v in self.meter.step_stats().items() if math.isfinite(v)})
+        metrics.update(current_priority(self._loop_tid))  # what took effect (polyhop status)
         health = self._phase if self._phase != "running" else svc.health
         pub = self._status_pub
         return Status(header=pub.header() if pub else Header(), service=svc.NAME,
@@ -282,6 +285,7 @@ class Runner:
     def run(self) -> int:
         """Configure, loop, shut down. Returns the process exit status (0 clean, 1 failure)."""
         svc = self.service
+        self._loop_tid = threading.get_native_id()
         self._install_signals()
         sys.setswitchinterval(self.config.gil_switch_interval_s)
         with SignalStop(self._on_signal):

@@ -18,7 +18,7 @@ import os
 from dataclasses import dataclass
 from typing import Optional
 
-__all__ = ["Priority", "apply_process_priority"]
+__all__ = ["Priority", "apply_process_priority", "current_priority", "describe"]
 
 NICE_RANGE = (-20, 19)
 RT_RANGE = (1, 99)
@@ -95,3 +95,22 @@ def apply_process_priority(prio: Priority) -> Optional[str]:
             problems.append(f"SCHED_FIFO priority {prio.rt_priority} refused ({e}; needs "
                             f"CAP_SYS_NICE or an rtprio limit)")
     return "; ".join(problems) + "; running at normal priority" if problems else None
+
+
+def current_priority(tid: int = 0) -> dict[str, float]:
+    """Thread ``tid``'s scheduling (0: the calling thread) as heartbeat gauges: ``sched_fifo``
+    (its SCHED_FIFO/RR priority, 0 for the normal policy) and ``sched_nice``."""
+    out = {"sched_fifo": 0.0, "sched_nice": 0.0}
+    try:
+        if os.sched_getscheduler(tid) in (os.SCHED_FIFO, os.SCHED_RR):
+            out["sched_fifo"] = float(os.sched_getparam(tid).sched_priority)
+        out["sched_nice"] = float(os.getpriority(os.PRIO_PROCESS, tid))
+    except (AttributeError, OSError):
+        pass
+    return out
+
+
+def describe(metrics: dict) -> str:
+    """``"fifo 30"``, ``"nice 10"`` or ``""`` (normal) from :func:`current_priority` gauges."""
+    fifo, nice = int(metrics.get("sched_fifo", 0)), int(metrics.get("sched_nice", 0))
+    return f"fifo {fifo}" if fifo else (f"nice {nice}" if nice else "")

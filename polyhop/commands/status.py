@@ -24,10 +24,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def format_status(st) -> str:
     """One table row for a :class:`~polyhop.deploy.messages.Status`."""
+    from polyhop.priority import describe
+
     drops = sum(v for k, v in st.counters.items() if k.startswith("dropped."))
     err = f"  last error: {st.last_error}" if st.last_error else ""
+    sched = describe(st.metrics) or "normal"
     return (f"{st.service:<11} {st.health:<9} {st.rate_hz:8.1f} / {st.target_hz:<7.1f} Hz  "
-            f"cpu {st.cpu_percent:5.1f}%  up {st.uptime_s:7.1f} s  dropped {drops}{err}")
+            f"cpu {st.cpu_percent:5.1f}%  {sched:<8} up {st.uptime_s:7.1f} s  "
+            f"dropped {drops}{err}")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -96,3 +96,28 @@ def test_service_cli_rejects_a_bad_priority() -> None:
     r = subprocess.run([sys.executable, "-m", "polyhop.cli", "service", "viz", "--nice", "40"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "nice must be an integer in -20..19, got 40" in r.stderr
+
+
+def test_heartbeat_and_status_say_what_took_effect() -> None:
+    """``polyhop status`` shows each service's scheduling as it is, from the heartbeat."""
+    from polyhop.commands.status import format_status
+    from polyhop.deploy.messages import Status
+    from polyhop.priority import current_priority, describe
+
+    code = """
+import os
+from polyhop.priority import Priority, apply_process_priority, current_priority
+apply_process_priority(Priority(nice=4))
+print(current_priority())
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, check=True).stdout
+    assert "'sched_nice': 4.0" in out and "'sched_fifo': 0.0" in out
+    assert describe({"sched_fifo": 30.0, "sched_nice": 0.0}) == "fifo 30"
+    assert describe({"sched_nice": 10.0}) == "nice 10" and describe({}) == ""
+    here = current_priority()
+    st = Status(service="viz", health="ok", rate_hz=10.0, target_hz=10.0,
+                metrics={"sched_nice": 10.0, "sched_fifo": 0.0})
+    assert " nice 10 " in format_status(st)
+    assert " normal " in format_status(Status(service="viz", health="ok"))
+    assert set(here) == {"sched_fifo", "sched_nice"}
