@@ -229,6 +229,9 @@ def check_graph(graph: Graph, *, check_configs: bool = True) -> list[str]:
         for m in s.modes:
             if s.command[:2] == ("polyhop", "service") and not s.config(m):
                 problems.append(f"{s.name}: no config for mode {m}")
+        if not s.priority.default and s.command[:1] != ("polyhop",):
+            problems.append(f"{s.name}: sched applies to polyhop commands only (it is passed "
+                            f"as --nice / --rt-priority); {s.command[0]!r} would run without it")
     for mode in MODES:
         active = {s.name: s for s in graph.active(mode)}
         producers: dict[str, list[str]] = {}

@@ -127,9 +127,16 @@ class _Child:
         self._log = open(self.log_path, "a", buffering=1)
         if self.restarts:
             self._log.write(f"--- restart {self.restarts} ---\n")
+        env = os.environ.copy()
+        if self.spec.priority.rt_priority is not None:
+            # BLAS / OpenMP worker threads poll with sched_yield after each parallel call, which
+            # at SCHED_FIFO never lets a lower priority run: one thread each (unless set)
+            for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+                env.setdefault(k, "1")
         self.proc = subprocess.Popen(self.argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                      stdin=subprocess.DEVNULL, text=True, bufsize=1,
-                                     start_new_session=True, cwd=self.log_path.parent.parent)
+                                     start_new_session=True, cwd=self.log_path.parent.parent,
+                                     env=env)
         self._reader = threading.Thread(target=self._pump, args=(self.proc, self._log),
                                         name=f"log-{self.name}", daemon=True)
         self._reader.start()

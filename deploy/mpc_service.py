@@ -265,13 +265,21 @@ class MpcService(Service):
         ``graph_first``, published at once, not after the tick in progress (its MPC solve
         releases the GIL, so this runs meanwhile; the solve's result, for the older path, is
         then dropped). The loop is woken to refine the new path."""
-        with self._lock:
-            self._offer(msg)
-            if self.config.graph_first and self.driver is not self._follower:
-                st = self.inbox.get("state", mark=False)
-                if st.fresh:
-                    self._adopt_offered(st.msg)
-        self.wake.set()
+        try:
+            with self._lock:
+                self._offer(msg)
+                if self.config.graph_first and self.driver is not self._follower:
+                    st = self.inbox.get("state", mark=False)
+                    if st.fresh:
+                        self._adopt_offered(st.msg)
+        except Exception as e:  # counted like a step error; the loop's tick tries again
+            self.counters["errors"] += 1
+            text = f"graph_path hook: {type(e).__name__}: {e}"
+            if text != self.last_error:  # logged once per distinct error
+                log.exception("mpc: adopting graph path %s on arrival failed", msg.plan_id)
+            self.last_error = text
+        finally:
+            self.wake.set()
 
     def _offer(self, msg: GraphPath) -> None:
         if msg.ok and (self._good is None or msg.plan_id != self._good.plan_id):

@@ -50,7 +50,7 @@ class PerceptionResult:
         instances: The segmenter's instances (after marker masking).
         timings_ms: ``segment``, ``polygons``, ``total``.
         image_size: ``(width, height)``.
-        robot_instances: Instances dropped as the robot itself (``robot_xy_m`` given).
+        robot_instances: Instances dropped as the robot itself (``robot_pose`` given).
     """
 
     frame_index: int
@@ -146,15 +146,15 @@ class Perception:
 
     # -- per frame ----------------------------------------------------------------------------
     def process(self, frame: Frame, prompts: list[Prompt] | None = None, *,
-                robot_xy_m=None) -> PerceptionResult:
+                robot_pose=None) -> PerceptionResult:
         """Obstacles of one frame.
 
         Args:
             frame: The camera frame.
             prompts: New clicks on this frame; ``None`` uses ``config.prompts_px`` on the first
                 frame only.
-            robot_xy_m: ``(2,)`` where the robot was when the frame was taken (m, world): an
-                instance lying (almost) wholly inside the robot's silhouette
+            robot_pose: ``(pos_m (3,), quat_wxyz (4,))``, the robot's torso pose when the frame
+                was taken (m, world): an instance lying wholly inside the robot's silhouette
                 (``config.robot_mask``) is the robot and is dropped; every other instance is
                 kept whole (see :mod:`polyhop.perception.robot_mask`). ``None``: none dropped.
 
@@ -181,11 +181,12 @@ class Perception:
         t1 = time.perf_counter()
         instances = self._mask_markers(instances, size)
         n_robot = 0
-        if robot_xy_m is not None:
+        if robot_pose is not None:
             if cal is None:
                 raise CalibrationError("the robot mask needs a calibration (world positions)")
-            robot = robot_pixel_mask(robot_xy_m, self.config.robot_mask, cal, size)
-            kept = robot_instances_dropped(instances, robot, self.config.robot_mask.min_inside)
+            robot = robot_pixel_mask(*robot_pose, self.config.robot_mask, cal, size)
+            kept = robot_instances_dropped(instances, robot,
+                                           self.config.robot_mask.max_outside_px)
             n_robot, instances = len(instances) - len(kept), kept
         ids, polys = [], []
         g = self.config.geometry

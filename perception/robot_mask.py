@@ -1,30 +1,38 @@
 """The robot itself, masked out of the overhead camera's view (hardware mode).
 
-The camera sees the hopper like any other object; segmented, it would become an obstacle on
-the robot's own position (the planner then reports ``start_in_collision`` and the robot holds
-for ever). The perception service knows where the robot is from control's ``state``, so it
-drops every instance that lies (almost) wholly inside the robot's *silhouette*.
+The camera sees the hopper like any other object. Segmented, it would become an obstacle on
+the robot's own position: the planner then reports ``start_in_collision`` and the robot holds
+for ever. The perception service knows the robot's pose from control's ``state``, so it drops
+every instance that lies wholly inside the robot's *silhouette*.
 
-Only whole instances are dropped, never pixels: erasing the silhouette from every mask would
-also shave the side of a real obstacle next to the robot (measured on the sim camera: an
-obstacle 0.15 m from the robot's axis was reported 0.29 m away). An instance that merges the
-robot with an obstacle is kept whole, robot included, which is safe (the planner reports the
-start in collision and the robot holds) rather than optimistic. The cost of dropping: an
-object small enough to fit inside the silhouette and touching the robot is not seen, which is
-why the default cylinder is the hopper's own size (wheels 0.123 m from the torso axis, top at
-0.55 m at the nominal apex), not a generous one.
+Silhouette. The robot is two convex parts in its body frame (``z_b`` along the leg, up):
 
-Silhouette on the floor plane. The robot is bounded by a vertical cylinder of radius ``r``
-(torso, wheels and the lean of a tilted body) from the floor to height ``H`` (the top at the
-highest hop). The overhead camera's centre is ``C = (n, c)``: nadir ``n`` on the floor,
-height ``c > H``. A point at height ``z`` is seen where its ray from ``C`` meets the floor,
-``n + (p − n) c / (c − z)``, so the cylinder appears on the floor plane as the convex hull of
-its base disc and its top disc scaled by ``k = c / (c − H)`` about ``n`` — the same formula as
-the height-aware obstacle footprint (:mod:`polyhop.perception.footprint`). That region is
-filled in the image through the calibration's homography and removed from every instance.
+* the body, torso and wheels: a cylinder of radius ``body_radius_m`` about ``z_b``, from
+  ``body_below_m`` below the torso centre to ``body_above_m`` above it;
+* the leg and foot: a cylinder of radius ``leg_radius_m`` from the torso centre down to
+  ``leg_length_m``.
 
-Without a camera centre in the calibration (a manual calibration without K), the lean is not
-known: the silhouette is the base disc grown by ``lean_m``, which the config must then give.
+Each part is posed by the state (position and quaternion, so a tilted hopper's leg is where it
+is), grown by ``pad_m``, and projected along the rays from the camera centre ``C = (n, c)`` to
+the floor: a point at height ``z`` lands at ``n + (p − n) c / (c − z)``. The central projection
+of a convex body is the convex hull of its projected points, here the two end rings of each
+cylinder (polygons circumscribing the circles). Both hulls are filled in the image through the
+calibration's homography. Without a camera centre (a manual calibration without K) the lean of
+tall parts is not known: the parts are projected straight down and grown by ``lean_m``, which
+the config must then give.
+
+Only whole instances are dropped, never pixels, and only those with at most
+``max_outside_px`` pixels outside the silhouette:
+
+* Erasing the silhouette's pixels from every mask would also shave a real obstacle next to
+  the robot. Measured on the sim camera, an obstacle 0.15 m from the robot's axis was then
+  reported 0.29 m away.
+* A count, not a fraction: an instance that merges the robot with an obstacle it touches in
+  the image is kept whole, robot included, however small that obstacle is. The planner then
+  reports the start in collision and the robot holds, which is safe rather than optimistic.
+
+What can still go unseen is an object whose image lies wholly inside the silhouette, that is,
+on or against the robot's own image.
 
 An obstacle that the robot partly hides is reported from its visible part only, with or
 without the mask (occlusion).
@@ -40,106 +48,131 @@ import numpy as np
 from polyhop.perception.calibration import Calibration
 from polyhop.perception.geometry import convex_hull
 
-__all__ = ["RobotMaskConfig", "robot_silhouette", "robot_pixel_mask", "robot_instances_dropped"]
+__all__ = ["RobotMaskConfig", "robot_silhouettes", "robot_pixel_mask", "robot_instances_dropped"]
 
-_DISC_VERTICES = 32
+_RING = 32  # vertices of the polygon that circumscribes each circle
 
 
 @dataclass(frozen=True, kw_only=True)
 class RobotMaskConfig:
-    """The robot's bounding cylinder, as the camera sees it (metres)."""
+    """The robot's two parts, body frame, metres (defaults: the hopper of sim/model.py)."""
 
-    # the hopper's horizontal extent about its torso axis: wheels 0.123 m (sim/model.py); a
-    # 0.3 rad tilt swings the thin leg and foot 0.126 m out
-    radius_m: float = 0.13
-    height_m: float = 0.65  # top of the robot above the floor at the highest hop
-    # motion between the camera frame and the state used, and calibration error
-    pad_m: float = 0.03
-    # silhouette growth used instead of the lean when the calibration has no camera centre
-    lean_m: float = 0.0
-    # an instance with at least this fraction of its pixels inside the silhouette is the robot
-    min_inside: float = 0.9
+    body_radius_m: float = 0.125  # torso and wheels about the torso axis (wheel rims 0.123 m)
+    body_below_m: float = 0.05  # torso bottom below the torso centre
+    body_above_m: float = 0.10  # wheel tops above the torso centre
+    leg_length_m: float = 0.38  # torso centre to the foot's bottom, leg extended
+    leg_radius_m: float = 0.02  # foot sphere (the leg itself is 8 mm)
+    pad_m: float = 0.03  # motion between frame and state, calibration error
+    lean_m: float = 0.0  # without a camera centre in the calibration: growth for the lean
+    max_outside_px: int = 12  # an instance with at most this many pixels outside is the robot
 
     def __post_init__(self) -> None:
-        for name in ("radius_m", "height_m"):
+        for name in ("body_radius_m", "body_above_m", "leg_length_m", "leg_radius_m"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"robot_mask.{name} must be finite and > 0, got {v!r}")
-        for name in ("pad_m", "lean_m"):
+        for name in ("body_below_m", "pad_m", "lean_m"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"robot_mask.{name} must be finite and >= 0, got {v!r}")
-        if not 0 < self.min_inside <= 1:
-            raise ValueError(f"robot_mask.min_inside must be in (0, 1], got {self.min_inside!r}")
+        if isinstance(self.max_outside_px, bool) or not isinstance(self.max_outside_px, int) \
+                or self.max_outside_px < 0:
+            raise ValueError(f"robot_mask.max_outside_px must be an integer >= 0, got "
+                             f"{self.max_outside_px!r}")
 
 
-def _disc(centre: np.ndarray, radius: float) -> np.ndarray:
-    """``(32, 2)`` polygon *containing* the disc (its vertices at ``radius / cos(π/32)``)."""
-    a = np.linspace(0.0, 2.0 * math.pi, _DISC_VERTICES, endpoint=False)
-    r = radius / math.cos(math.pi / _DISC_VERTICES)
-    return centre + r * np.stack([np.cos(a), np.sin(a)], axis=1)
+def _rotation(quat_wxyz) -> np.ndarray:
+    w, x, y, z = np.asarray(quat_wxyz, dtype=float) / np.linalg.norm(quat_wxyz)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
-def robot_silhouette(xy_m, config: RobotMaskConfig,
-                     camera_position_m: np.ndarray | None) -> np.ndarray:
-    """Floor-plane region that the robot at ``xy_m`` covers in the overhead view.
+def _cylinder_rings(centre: np.ndarray, axis: np.ndarray, radius: float, z0: float,
+                    z1: float) -> np.ndarray:
+    """``(2 * 32, 3)`` world points: two polygons circumscribing the end circles of the
+    cylinder ``{centre + s axis + r u : z0 <= s <= z1, |r| <= radius, u ⊥ axis}``."""
+    a = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(a, helper)
+    u /= np.linalg.norm(u)
+    v = np.cross(a, u)
+    t = np.linspace(0.0, 2.0 * math.pi, _RING, endpoint=False)
+    r = radius / math.cos(math.pi / _RING)
+    ring = r * (np.cos(t)[:, None] * u + np.sin(t)[:, None] * v)
+    return np.concatenate([centre + z0 * a + ring, centre + z1 * a + ring])
+
+
+def robot_silhouettes(pos_m, quat_wxyz, config: RobotMaskConfig,
+                      camera_position_m: np.ndarray | None) -> list[np.ndarray]:
+    """Floor-plane regions that the robot covers in the overhead view.
 
     Args:
-        xy_m: ``(2,)`` robot position (torso axis), m, world frame.
-        config: the bounding cylinder.
+        pos_m: ``(3,)`` torso centre, m, world frame.
+        quat_wxyz: ``(4,)`` torso orientation, world-from-body (``z_b`` along the leg, up).
+        config: the robot's parts.
         camera_position_m: ``(3,)`` camera centre, m, world (``None``: unknown, use ``lean_m``).
 
     Returns:
-        ``(K, 2)`` float64 convex polygon, CCW, m, world frame, containing the silhouette.
+        ``[body, leg]``: ``(K, 2)`` float64 convex polygons, CCW, m, world frame, each
+        containing the floor image of that part.
 
     Raises:
-        ValueError: non-finite position; camera not above the robot's top; no camera centre
-            and ``lean_m`` 0 (the lean cannot be bounded).
+        ValueError: non-finite pose; the camera not above the robot; no camera centre and
+            ``lean_m`` 0 (the lean cannot be bounded).
     """
-    p = np.asarray(xy_m, dtype=float).reshape(2)
-    if not np.all(np.isfinite(p)):
-        raise ValueError(f"robot position must be finite, got {p.tolist()!r}")
-    r = config.radius_m + config.pad_m
+    p = np.asarray(pos_m, dtype=float).reshape(3)
+    q = np.asarray(quat_wxyz, dtype=float).reshape(4)
+    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q)) and np.linalg.norm(q) > 0.5):
+        raise ValueError(f"robot pose must be finite with a unit quaternion, got "
+                         f"{p.tolist()!r}, {q.tolist()!r}")
+    c = config
+    axis = _rotation(q)[:, 2]
+    grow = c.pad_m + (c.lean_m if camera_position_m is None else 0.0)
+    parts = [_cylinder_rings(p, axis, c.body_radius_m + grow, -c.body_below_m - c.pad_m,
+                             c.body_above_m + c.pad_m),
+             _cylinder_rings(p, axis, c.leg_radius_m + grow, -c.leg_length_m - c.pad_m, 0.0)]
     if camera_position_m is None:
-        if config.lean_m <= 0:
+        if c.lean_m <= 0:
             raise ValueError("robot_mask: the calibration has no camera centre (no camera "
                              "matrix), so the robot's lean in the image is unknown; set "
                              "robot_mask.lean_m or calibrate with ArUco markers and K")
-        return _disc(p, r + config.lean_m)
+        return [convex_hull(pts[:, :2]) for pts in parts]
     cam = np.asarray(camera_position_m, dtype=float).reshape(3)
-    n, c = cam[:2], float(cam[2])
-    if not c > config.height_m:
-        raise ValueError(f"robot_mask: the camera ({c:.2f} m) must be above the robot's top "
-                         f"({config.height_m:.2f} m)")
-    k = c / (c - config.height_m)
-    base = _disc(p, r)
-    return convex_hull(np.concatenate([base, n + k * (base - n)]))
+    top = max(float(pts[:, 2].max()) for pts in parts)
+    if not cam[2] > top:
+        raise ValueError(f"robot_mask: the camera ({cam[2]:.2f} m) must be above the robot's "
+                         f"top ({top:.2f} m)")
+    out = []
+    for pts in parts:
+        k = cam[2] / (cam[2] - pts[:, 2])
+        out.append(convex_hull(cam[:2] + (pts[:, :2] - cam[:2]) * k[:, None]))
+    return out
 
 
-def robot_pixel_mask(xy_m, config: RobotMaskConfig, calibration: Calibration,
+def robot_pixel_mask(pos_m, quat_wxyz, config: RobotMaskConfig, calibration: Calibration,
                      size: tuple[int, int], dilate_px: int = 2) -> np.ndarray:
-    """``(H, W)`` bool: the pixels of the robot's silhouette (dilated by ``dilate_px``)."""
+    """``(H, W)`` bool: the pixels of the robot's silhouettes (dilated by ``dilate_px``)."""
     import cv2
 
-    poly = robot_silhouette(xy_m, config, calibration.camera_position_m)
     w, h = size
     m = np.zeros((h, w), np.uint8)
-    px = calibration.world_to_pixel(poly)
-    cv2.fillPoly(m, [np.round(px * 16).astype(np.int32)], 1, cv2.LINE_8, shift=4)
+    for poly in robot_silhouettes(pos_m, quat_wxyz, config, calibration.camera_position_m):
+        px = calibration.world_to_pixel(poly)
+        cv2.fillPoly(m, [np.round(px * 16).astype(np.int32)], 1, cv2.LINE_8, shift=4)
     if dilate_px > 0:
         m = cv2.dilate(m, np.ones((2 * dilate_px + 1, 2 * dilate_px + 1), np.uint8))
     return m.astype(bool)
 
 
-def robot_instances_dropped(instances: list, robot_px: np.ndarray, min_inside: float) -> list:
-    """``instances`` without those that are the robot: at least ``min_inside`` of their pixels
-    inside ``robot_px`` (``(H, W)`` bool, :func:`robot_pixel_mask`). The others are returned
-    unchanged, whole."""
+def robot_instances_dropped(instances: list, robot_px: np.ndarray, max_outside_px: int) -> list:
+    """``instances`` without those that are the robot: at most ``max_outside_px`` of their
+    pixels outside ``robot_px`` (``(H, W)`` bool, :func:`robot_pixel_mask`). The others are
+    returned unchanged, whole."""
     out = []
     for inst in instances:
         x0, y0, x1, y1 = inst.bbox
-        n = int(inst.mask.sum())
-        inside = int((inst.mask & robot_px[y0:y1, x0:x1]).sum())
-        if n == 0 or inside < min_inside * n:
+        outside = int((inst.mask & ~robot_px[y0:y1, x0:x1]).sum())
+        if not inst.mask.any() or outside > max_outside_px:
             out.append(inst)
     return out

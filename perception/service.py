@@ -9,12 +9,15 @@ dead camera). The heartbeat carries ``frames``, ``published``, ``lost`` and the 
 frame acquisition to publication (``latency_ms_p50/p99``).
 
 The robot itself is in the camera's view on the real robot: in hardware mode (``robot_mask:
-auto``) the service locates it from control's ``state`` — the newest one, moved back by its
-velocity to the frame's acquisition time — and drops the instances that are the robot
-(:mod:`polyhop.perception.robot_mask`; counted as ``robot_mask.dropped``). Without a state
-newer than ``state_timeout_s`` the frame is published unmasked (the robot may then appear as an
-obstacle on itself, so the planner holds it: safe), counted as ``robot_mask.no_state``, health
-``degraded``. Replayed videos were recorded with the robot out of view: no mask there.
+auto``) the service takes its pose from control's ``state`` (position moved back by the
+velocity to the frame's exposure, ``frame.stamp_ns − camera_latency_s``; both clocks are this
+machine's) and drops the instances that are the robot (:mod:`polyhop.perception.robot_mask`;
+counted as ``robot_mask.dropped``). A state that does not locate the robot now — none within
+``state_timeout_s``, one whose robot clock stopped advancing for that long, or one sent with
+the robot link down (``link_ok`` false: control republishes the last state it had) — leaves
+the frame unmasked: the robot may then appear as an obstacle on itself and the planner holds
+it, which is safe. That is counted as ``robot_mask.no_state``, with health ``degraded`` and the
+reason in ``last_error``. Replayed videos were recorded with the robot out of view: no mask.
 
 A file source (video, folder) that ends stops the service (exit 0) unless ``exit_at_end`` is
 false; ``report()`` adds the latency samples to ``metrics/perception.json``. With a run
@@ -55,6 +58,9 @@ class PerceptionServiceConfig:
     # docstring): auto = in hardware mode only
     robot_mask: Literal["auto", "on", "off"] = "auto"
     state_timeout_s: float = 0.2  # an older state does not locate the robot (frame unmasked)
+    # exposure -> read() of a frame (the camera's own latency: measure it, e.g. by filming a
+    # clock); the robot is placed where it was at the exposure
+    camera_latency_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
@@ -62,6 +68,8 @@ class PerceptionServiceConfig:
         if not (math.isfinite(self.state_timeout_s) and self.state_timeout_s > 0):
             raise ValueError(f"state_timeout_s must be finite and > 0, got "
                              f"{self.state_timeout_s!r}")
+        if not (math.isfinite(self.camera_latency_s) and 0 <= self.camera_latency_s < 1):
+            raise ValueError(f"camera_latency_s must be in [0, 1), got {self.camera_latency_s!r}")
 
 
 class PerceptionService(Service):
@@ -79,6 +87,8 @@ class PerceptionService(Service):
         self.on_finished: Optional[Callable[[], None]] = None
         self.inbox = ctx.inbox()
         self.mask_robot = False
+        self._robot_t = (-math.inf, -math.inf)  # (newest robot clock seen, monotonic when)
+        self._mask_degraded = False
 
     def configure(self) -> None:
         from polyhop.deploy.messages import Obstacles
@@ -103,11 +113,11 @@ class PerceptionService(Service):
                                                    and self.ctx.mode == "hardware")
         if self.mask_robot:
             from polyhop.deploy.messages import State
-            from polyhop.perception.robot_mask import robot_silhouette
+            from polyhop.perception.robot_mask import robot_silhouettes
 
             # refuse at start what would fail every frame (no camera centre and no lean_m)
-            robot_silhouette((0.0, 0.0), cfg.robot_mask,
-                             self.perception.calibration.camera_position_m)
+            robot_silhouettes((0.0, 0.0, 0.45), (1.0, 0.0, 0.0, 0.0), cfg.robot_mask,
+                              self.perception.calibration.camera_position_m)
             self.ctx.bus.subscribe(self.inbox, "state", State, timeout_s=c.state_timeout_s)
         if self.config.wait_for_subscriber_s > 0:  # a one-shot replay must not talk to nobody
             deadline = time.monotonic() + self.config.wait_for_subscriber_s
@@ -130,8 +140,8 @@ class PerceptionService(Service):
                 self._finished()
             return
         self.counters["frames"] += 1
-        robot_xy = self._robot_at(frame) if self.mask_robot else None
-        result = self.perception.process(frame, robot_xy_m=robot_xy)
+        pose = self._robot_pose(frame) if self.mask_robot else None
+        result = self.perception.process(frame, robot_pose=pose)
         self.counters["robot_mask.dropped"] += result.robot_instances
         msg = result.message(source=self.pcfg.source, header=self.pub.header())
         self.pub.put(msg)
@@ -150,20 +160,33 @@ class PerceptionService(Service):
                                  "process_ms_p50": q["p50"], "obstacles": len(result.polygons)})
         self.counters["lost"] = int(self.camera.counters.get("lost", 0))
 
-    def _robot_at(self, frame) -> Optional[np.ndarray]:
-        """``(2,)`` the robot's position when ``frame`` was taken (the newest state moved back
-        by its velocity over the time between the frame and the state's arrival, both on this
-        machine's clock), or ``None`` without a fresh state."""
+    def _robot_pose(self, frame) -> Optional[tuple[np.ndarray, np.ndarray]]:
+        """``(pos_m, quat_wxyz)`` of the robot at ``frame``'s exposure, or ``None`` when no
+        state locates it now (module docstring)."""
         st = self.inbox.get("state")
+        now = time.monotonic()
+        why = None
         if not st.fresh or st.msg is None:
+            why = f"no state newer than {self.config.state_timeout_s} s"
+        else:
+            if st.msg.t_s > self._robot_t[0]:
+                self._robot_t = (st.msg.t_s, now)
+            if not st.msg.link_ok:
+                why = "the robot link is down (control republishes its last state)"
+            elif now - self._robot_t[1] > self.config.state_timeout_s:
+                why = f"the robot clock has not advanced for {self.config.state_timeout_s} s"
+        if why is not None:
             self.counters["robot_mask.no_state"] += 1
-            self.health = "degraded"
-            self.last_error = (f"robot mask: no state newer than {self.config.state_timeout_s} "
-                               f"s; the robot is not masked out (it may be seen as an obstacle)")
+            self.health, self._mask_degraded = "degraded", True
+            self.last_error = f"robot mask: {why}; the robot is not masked out (it may be " \
+                              f"seen as an obstacle)"
             return None
-        self.health, self.last_error = "ok", ""
-        dt = (st.received_ns - frame.stamp_ns) / 1e9
-        return np.asarray(st.msg.pos_m[:2], float) - np.asarray(st.msg.vel_mps[:2], float) * dt
+        if self._mask_degraded:  # clear only what the mask itself reported
+            self.health, self.last_error, self._mask_degraded = "ok", "", False
+        exposure_ns = frame.stamp_ns - int(self.config.camera_latency_s * 1e9)
+        dt = (st.received_ns - exposure_ns) / 1e9
+        pos = np.asarray(st.msg.pos_m, float) - np.asarray(st.msg.vel_mps, float) * dt
+        return pos, np.asarray(st.msg.quat_wxyz, float)
 
     def _finished(self) -> None:
         if not self.config.exit_at_end or getattr(self, "_done", False):

@@ -32,9 +32,11 @@ class Priority:
         nice: CFS nice value, -20 (most CPU) … 19 (least); 0 is the default. Each step is about
             1.25× less CPU share against a busy neighbour.
         rt_priority: ``SCHED_FIFO`` priority 1 … 99 (``None``: the normal policy). A FIFO thread
-            runs as soon as it is runnable, before every normal thread; the kernel's real-time
-            throttling (``sched_rt_runtime_us``, 95 % by default) keeps a runaway one from
-            freezing the machine.
+            runs as soon as it is runnable, before every normal thread, until it blocks: normal
+            processes (a shell, the launcher, the visualiser) get only what FIFO ones leave. The
+            kernel's real-time throttling (``sched_rt_runtime_us``, 95 % by default) reserves
+            a little for them, unless it is disabled (-1, common on RT-tuned machines): then a
+            FIFO thread that spins freezes its CPU for everything below it.
     """
 
     nice: int = 0
@@ -73,28 +75,46 @@ def _threads() -> list[int]:
 def apply_process_priority(prio: Priority) -> Optional[str]:
     """Give every thread of this process ``prio``.
 
+    Threads are listed from ``/proc/self/task`` until a pass finds no new one (a thread started
+    meanwhile inherits from its creator, which may not have been changed yet); one that exits
+    meanwhile is skipped.
+
     Returns:
         ``None`` when everything took effect, else one line saying what was refused and why
-        (the process keeps the priority it had for that part).
+        (the threads keep the priority they had for that part).
     """
     if prio.default:
         return None
-    problems = []
-    tids = _threads()
+    done: set[int] = set()
+    calls = []
     if prio.nice != 0:
-        try:
-            for tid in tids:
-                os.setpriority(os.PRIO_PROCESS, tid, prio.nice)
-        except (AttributeError, OSError) as e:
-            problems.append(f"nice {prio.nice} refused ({e})")
+        calls.append((lambda t: os.setpriority(os.PRIO_PROCESS, t, prio.nice),
+                      f"nice {prio.nice}"))
     if prio.rt_priority is not None:
-        try:
-            for tid in tids:
-                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio.rt_priority))
-        except (AttributeError, OSError) as e:
-            problems.append(f"SCHED_FIFO priority {prio.rt_priority} refused ({e}; needs "
-                            f"CAP_SYS_NICE or an rtprio limit)")
-    return "; ".join(problems) + "; running at normal priority" if problems else None
+        param = os.sched_param(prio.rt_priority)
+        calls.append((lambda t: os.sched_setscheduler(t, os.SCHED_FIFO, param),
+                      f"SCHED_FIFO priority {prio.rt_priority}"))
+    refused: dict[str, list] = {}  # what -> [threads refused, first error]
+    for _ in range(10):
+        new = [t for t in _threads() if t not in done]
+        if not new:
+            break
+        for tid in new:
+            done.add(tid)
+            for call, what in calls:
+                try:
+                    call(tid)
+                except ProcessLookupError:  # the thread ended meanwhile
+                    break
+                except (AttributeError, OSError) as e:
+                    refused.setdefault(what, [0, e])[0] += 1
+    if not refused:
+        return None
+    parts = []
+    for what, (n, e) in refused.items():
+        hint = "; needs CAP_SYS_NICE or an rtprio limit" if "FIFO" in what else ""
+        parts.append(f"{what} refused for {n} of {len(done)} threads ({e}{hint})")
+    return "; ".join(parts) + "; those threads keep the priority they had"
 
 
 def current_priority(tid: int = 0) -> dict[str, float]:

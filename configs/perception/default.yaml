@@ -16,9 +16,12 @@ ignore_markers: true           # mask the calibration markers out of every frame
 marker_margin: 0.35            # ... enlarged by this fraction of their side on each side
 roi_m: null                    # [xmin, ymin, xmax, ymax]: keep obstacles whose centroid is inside
 prompts_px: []                 # click prompts [[u, v], ...] applied on the first frame
-robot_mask:                    # the robot's bounding cylinder: an instance >= min_inside within
-  radius_m: 0.13               # its silhouette is the robot and is dropped (the service does it
-  height_m: 0.65               # in hardware mode, from control's state; perception/robot_mask.py)
+robot_mask:                    # the robot's two parts, body frame (perception/robot_mask.py): an
+  body_radius_m: 0.125         # instance with at most max_outside_px pixels outside their
+  body_below_m: 0.05           # silhouette is the robot and is dropped (the service does it in
+  body_above_m: 0.10           # hardware mode, from control's state)
+  leg_length_m: 0.38           # torso centre to the foot's bottom
+  leg_radius_m: 0.02
   pad_m: 0.03                  # motion between frame and state, calibration error (m)
   lean_m: 0.0                  # without a camera centre in the calibration: growth for the lean
-  min_inside: 0.9
+  max_outside_px: 12

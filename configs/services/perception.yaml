@@ -6,3 +6,4 @@ exit_at_end: true              # a video or folder source that ends stops the se
 log_obstacles: true            # with --run-dir: obstacles_perception.jsonl
 robot_mask: auto               # drop the robot itself from the obstacles: auto = hardware mode only
 state_timeout_s: 0.2           # (robot mask) an older control state does not locate the robot
+camera_latency_s: 0.0          # (robot mask) exposure -> frame read; measure it for your camera

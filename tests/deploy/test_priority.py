@@ -60,8 +60,8 @@ def test_refusal_is_reported_not_raised(monkeypatch) -> None:
 
     monkeypatch.setattr(os, "sched_setscheduler", refuse)
     msg = apply_process_priority(Priority(rt_priority=20))
-    assert msg is not None and "SCHED_FIFO priority 20 refused" in msg \
-        and "normal priority" in msg
+    assert msg is not None and "SCHED_FIFO priority 20 refused for" in msg \
+        and "keep the priority they had" in msg
     assert apply_process_priority(Priority()) is None
 
 
@@ -121,3 +121,32 @@ print(current_priority())
     assert " nice 10 " in format_status(st)
     assert " normal " in format_status(Status(service="viz", health="ok"))
     assert set(here) == {"sched_fifo", "sched_nice"}
+
+
+def test_sched_on_a_foreign_command_is_a_graph_problem_and_fifo_children_get_one_blas_thread(
+        tmp_path, monkeypatch) -> None:
+    import threading
+
+    for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"):
+        monkeypatch.delenv(k, raising=False)
+
+    from polyhop.deploy.graph import check_graph
+    from polyhop.deploy.launcher import LaunchError, _Child
+
+    code = ("import os; print(os.environ.get('OPENBLAS_NUM_THREADS'), "
+            "os.environ.get('OMP_NUM_THREADS'))")
+    doc = {"version": 1, "robot": "archer", "zenoh": "local", "services": {
+        "other": {"command": [sys.executable, "-c", code], "modes": ["sim"],
+                  "sched": {"rt_priority": 10}, "restart": {"policy": "never"}}}}
+    g = load_graph(_write(tmp_path, doc))
+    assert any("sched applies to polyhop commands only" in p
+               for p in check_graph(g, check_configs=False))
+    with pytest.raises(LaunchError, match="sched applies to polyhop commands only"):
+        Launcher(g, LaunchOptions(mode="sim", run_dir=tmp_path / "run", quiet=True)).run()
+    (tmp_path / "logs").mkdir()
+    child = _Child(g.services["other"], [sys.executable, "-c", code], tmp_path / "logs" / "o.log",
+                   None, threading.Lock())
+    child.start()
+    child.proc.wait(30)
+    child._reader.join(10)
+    assert (tmp_path / "logs" / "o.log").read_text().split() == ["1", "1"]
