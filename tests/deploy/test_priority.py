@@ -123,7 +123,7 @@ print(current_priority())
     assert set(here) == {"sched_fifo", "sched_nice"}
 
 
-def test_sched_on_a_foreign_command_is_a_graph_problem_and_fifo_children_get_one_blas_thread(
+def test_sched_on_a_foreign_command_is_a_graph_problem_and_children_get_one_blas_thread(
         tmp_path, monkeypatch) -> None:
     import threading
 
@@ -150,3 +150,15 @@ def test_sched_on_a_foreign_command_is_a_graph_problem_and_fifo_children_get_one
     child.proc.wait(30)
     child._reader.join(10)
     assert (tmp_path / "logs" / "o.log").read_text().split() == ["1", "1"]
+    # a normal-priority service: numpy's BLAS pool off too, OpenMP (torch) left alone
+    import dataclasses
+
+    from polyhop.priority import Priority
+
+    spec = dataclasses.replace(g.services["other"], priority=Priority(nice=5))
+    child = _Child(spec, [sys.executable, "-c", code], tmp_path / "logs" / "n.log", None,
+                   threading.Lock())
+    child.start()
+    child.proc.wait(30)
+    child._reader.join(10)
+    assert (tmp_path / "logs" / "n.log").read_text().split() == ["1", "None"]
