@@ -22,8 +22,8 @@
 #             source), the visualiser last (nice 10, below everything): with fewer cores than
 #             services an obstacle change otherwise queues behind every busy process
 #             (docs/benchmarks.md, "The running stack": on 2 cores, latency p99 143-194 ->
-#             26-31 ms from the priorities alone). Control's own loop thread may go higher
-#             (control-hardware.yaml: 50).
+#             26-31 ms from the priorities alone; 16-19 ms with the rest of that section).
+#             Control's own loop thread may go higher (control-hardware.yaml: 50).
 #
 # Every service also publishes its heartbeat on status/<name> (type Status, 2 Hz).
 # The producer "user" is outside the stack (polyhop goal X Y).
