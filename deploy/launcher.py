@@ -9,7 +9,8 @@ stops the children in order). It
 * prefixes each child's output lines with ``[name]`` and writes them to ``logs/<name>.log``;
 * restarts a child that exits with a failure after its graph ``backoff_s`` (doubling), up to
   ``max_restarts``; one more failure gives up: a clear message, the whole stack is stopped and
-  ``polyhop up`` exits 1;
+  ``polyhop up`` exits 1. A ``polyhop`` service that exits 2 (bad arguments or configuration)
+  is not restarted: the launcher gives up at once with the service's reason;
 * stops everything on Ctrl-C / SIGTERM, at ``--duration``, or (``--stop-at-goal``) when the
   sim's heartbeat says the goal was reached: SIGINT, then SIGTERM, then SIGKILL;
 * writes ``summary.json`` (:mod:`polyhop.deploy.summary`) and prints it.
@@ -159,6 +160,15 @@ class _Child:
 
     def poll(self) -> Optional[int]:
         return None if self.proc is None else self.proc.poll()
+
+    def last_line(self) -> str:
+        """The last ERROR line of this run's log (the reason a service gave), or ``""``."""
+        try:
+            lines = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        errors = [ln for ln in lines if " ERROR " in ln]
+        return errors[-1].split(": ", 1)[-1].strip()[:300] if errors else ""
 
     def signal(self, sig: int) -> None:
         if self.proc is not None and self.proc.poll() is None:
@@ -327,6 +337,15 @@ class Launcher:
                     c.next_start = float("inf")  # finished its --duration: not restarted
                     continue
                 r = c.spec.restart
+                if rc == 2 and c.spec.command[:1] == ("polyhop",):
+                    # polyhop service: bad arguments or configuration, the same on every try
+                    self.gave_up = (f"service {c.name} has a configuration error (exit 2): "
+                                    f"{c.last_line() or 'see its log'}; not restarted. "
+                                    f"See {c.log_path}")
+                    log.error("%s", self.gave_up)
+                    c.failed = True
+                    self.stop("gave up")
+                    return 1
                 if r.policy == "never" or c.restarts >= r.max_restarts:
                     self.gave_up = (f"service {c.name} failed (exit {rc}) and was restarted "
                                     f"{c.restarts} times (max {r.max_restarts}); giving up. "

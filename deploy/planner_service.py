@@ -34,7 +34,7 @@ from typing import Literal, Optional
 
 import numpy as np
 
-from polyhop.config import load_config
+from polyhop.config import ConfigError, load_config
 from polyhop.deploy.messages import GraphPath, Obstacles, Reference, State
 from polyhop.deploy.registry import resolve_path
 from polyhop.deploy.service import Service, ServiceContext, percentiles
@@ -129,7 +129,8 @@ class PlannerService(Service):
         from polyhop.robot import load_robot
 
         if self.ctx.scenario is None:
-            raise ValueError("the planner needs --scenario (workspace, limits, initial goal)")
+            raise ConfigError("the planner needs --scenario (workspace, limits, initial goal)",
+                              source="polyhop service planner")
         scenario = load_scenario(self.ctx.scenario)
         robot = load_robot(self.ctx.robot_config)
         pcfg = load_config(PlannerConfig, resolve_path(self.config.planner_config),

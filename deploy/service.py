@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Optional
 
+from polyhop.config import ConfigError
 from polyhop.deploy.bus import Bus, DropLog, Inbox, TypedPublisher
 from polyhop.deploy.messages import Header, Status
 from polyhop.priority import current_priority
@@ -283,7 +284,9 @@ class Runner:
                           self.service.NAME)
 
     def run(self) -> int:
-        """Configure, loop, shut down. Returns the process exit status (0 clean, 1 failure)."""
+        """Configure, loop, shut down. Returns the process exit status (0 clean, 1 failure, 2 a
+        :class:`~polyhop.config.ConfigError` from ``configure``: the launcher does not restart
+        that)."""
         svc = self.service
         self._loop_tid = threading.get_native_id()
         self._install_signals()
@@ -300,7 +303,13 @@ class Runner:
             hb = threading.Thread(target=self._heartbeat, name="heartbeat", daemon=True)
             hb.start()
             self._publish_status()
-            svc.configure()
+            try:
+                svc.configure()
+            except ConfigError as exc:  # permanent: a restart would fail the same way
+                self._error(exc)
+                log.error("%s: configuration error, not worth a restart: %s", svc.NAME, exc)
+                code = 2
+                return code
             self._phase = "running"
             log.info("%s: running at %.0f Hz", svc.NAME, svc.rate_hz)
             code = self._loop()

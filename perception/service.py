@@ -37,6 +37,7 @@ from typing import Callable, Literal, Optional
 
 import numpy as np
 
+from polyhop.config import ConfigError
 from polyhop.deploy.service import Service, ServiceContext, percentiles
 
 __all__ = ["PerceptionServiceConfig", "PerceptionService"]
@@ -100,8 +101,9 @@ class PerceptionService(Service):
         cfg = load_perception_config(resolve_path(self.config.perception_config),
                                      overrides=list(self.config.perception_overrides))
         if cfg.calibration is None:
-            raise ValueError("the perception service needs a calibration (set calibration: in "
-                             f"{self.config.perception_config} or perception_overrides)")
+            raise ConfigError("the perception service needs a calibration (set calibration: in "
+                              f"{self.config.perception_config} or perception_overrides)",
+                              source=str(self.config.perception_config), path="calibration")
         self.pcfg = cfg
         kw = {"bus": self.ctx.bus} if cfg.camera.type == "topic" else {}
         self.camera = create("camera", cfg.camera, **kw)
@@ -116,8 +118,12 @@ class PerceptionService(Service):
             from polyhop.perception.robot_mask import robot_silhouettes
 
             # refuse at start what would fail every frame (no camera centre and no lean_m)
-            robot_silhouettes((0.0, 0.0, 0.45), (1.0, 0.0, 0.0, 0.0), cfg.robot_mask,
-                              self.perception.calibration.camera_position_m)
+            try:
+                robot_silhouettes((0.0, 0.0, 0.45), (1.0, 0.0, 0.0, 0.0), cfg.robot_mask,
+                                  self.perception.calibration.camera_position_m)
+            except ValueError as e:
+                raise ConfigError(str(e), source=str(self.config.perception_config),
+                                  path="robot_mask") from None
             self.ctx.bus.subscribe(self.inbox, "state", State, timeout_s=c.state_timeout_s)
         if self.config.wait_for_subscriber_s > 0:  # a one-shot replay must not talk to nobody
             deadline = time.monotonic() + self.config.wait_for_subscriber_s

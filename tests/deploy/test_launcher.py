@@ -74,3 +74,26 @@ def test_duration_stops_the_run(tmp_path) -> None:
     launcher = Launcher(g, _opts(tmp_path, duration_s=0.5))
     assert launcher.run() == 0
     assert launcher.stopped_by == "duration 0.5 s" and launcher.wall_s < 6
+
+
+def test_a_configuration_error_is_not_restarted(tmp_path) -> None:
+    """exit 2 from a polyhop service (bad arguments or config) fails the same on every try: the
+    launcher gives up at once, with the reason from the service's log."""
+    import os
+
+    from polyhop.deploy.graph import load_graph
+
+    doc = {"version": 1, "robot": "archer", "zenoh": "local", "services": {
+        "planner": {"command": ["polyhop", "service", "planner"], "modes": ["sim"],
+                    "config": "configs/services/planner.yaml", "scenario": False,
+                    "restart": {"max_restarts": 3, "backoff_s": 0.05}}}}
+    p = tmp_path / "graph.yaml"
+    p.write_text(yaml.safe_dump(doc))
+    launcher = Launcher(load_graph(p), _opts(tmp_path, duration_s=60, isolated=True))
+    t0 = time.monotonic()
+    assert launcher.run() == 1
+    assert launcher.restarts == {"planner": 0}
+    assert "configuration error (exit 2)" in launcher.gave_up
+    assert "needs --scenario" in launcher.gave_up and "not restarted" in launcher.gave_up
+    assert time.monotonic() - t0 < 50
+    assert os.path.exists(tmp_path / "run" / "logs" / "planner.log")

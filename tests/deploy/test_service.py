@@ -87,6 +87,25 @@ def test_repeated_step_errors_exit_1_with_last_error(make_profile, tmp_path) -> 
     assert rep["counters"]["errors"] == 5 and "boom" in rep["last_error"]
 
 
+def test_configuration_error_exits_2_other_configure_errors_1(make_profile, tmp_path) -> None:
+    """exit 2 tells the launcher not to restart: a bad configuration fails the same way again."""
+    from polyhop.config import ConfigError
+
+    class _Bad(_Counting):
+        def configure(self) -> None:
+            raise self.config_error
+
+    for exc, code in ((ConfigError("no calibration", source="x.yaml", path="calibration"), 2),
+                      (RuntimeError("camera busy"), 1)):
+        _, ctx = _ctx(make_profile, tmp_path)
+        svc = _Bad(_Cfg(), ctx)
+        svc.config_error = exc
+        assert Runner(svc, RunnerConfig(rate_hz=100, duration_s=5)).run() == code
+        ctx.bus.close()
+        rep = json.loads((tmp_path / "metrics" / "counting.json").read_text())
+        assert rep["exit_code"] == code and str(exc).split(":")[-1].strip() in rep["last_error"]
+
+
 def test_stop_from_another_thread(make_profile, tmp_path) -> None:
     _, ctx = _ctx(make_profile, tmp_path)
     svc = _Counting(_Cfg(), ctx)
