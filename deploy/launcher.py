@@ -337,19 +337,16 @@ class Launcher:
                     c.next_start = float("inf")  # finished its --duration: not restarted
                     continue
                 r = c.spec.restart
+                why = None
                 if rc == 2 and c.spec.command[:1] == ("polyhop",):
                     # polyhop service: bad arguments or configuration, the same on every try
-                    self.gave_up = (f"service {c.name} has a configuration error (exit 2): "
-                                    f"{c.last_line() or 'see its log'}; not restarted. "
-                                    f"See {c.log_path}")
-                    log.error("%s", self.gave_up)
-                    c.failed = True
-                    self.stop("gave up")
-                    return 1
-                if r.policy == "never" or c.restarts >= r.max_restarts:
-                    self.gave_up = (f"service {c.name} failed (exit {rc}) and was restarted "
-                                    f"{c.restarts} times (max {r.max_restarts}); giving up. "
-                                    f"See {c.log_path}")
+                    why = (f"service {c.name} has a configuration error (exit 2): "
+                           f"{c.last_line() or 'see its log'}; not restarted")
+                elif r.policy == "never" or c.restarts >= r.max_restarts:
+                    why = (f"service {c.name} failed (exit {rc}) and was restarted "
+                           f"{c.restarts} times (max {r.max_restarts}); giving up")
+                if why is not None:
+                    self.gave_up = f"{why}. See {c.log_path}"
                     log.error("%s", self.gave_up)
                     c.failed = True
                     self.stop("gave up")
