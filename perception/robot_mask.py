@@ -45,6 +45,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from polyhop.control.attitude import quat_rotate
 from polyhop.perception.calibration import Calibration
 from polyhop.perception.geometry import convex_hull
 
@@ -79,13 +80,6 @@ class RobotMaskConfig:
                 or self.max_outside_px < 0:
             raise ValueError(f"robot_mask.max_outside_px must be an integer >= 0, got "
                              f"{self.max_outside_px!r}")
-
-
-def _rotation(quat_wxyz) -> np.ndarray:
-    w, x, y, z = np.asarray(quat_wxyz, dtype=float) / np.linalg.norm(quat_wxyz)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def _cylinder_rings(centre: np.ndarray, axis: np.ndarray, radius: float, z0: float,
@@ -127,7 +121,7 @@ def robot_silhouettes(pos_m, quat_wxyz, config: RobotMaskConfig,
         raise ValueError(f"robot pose must be finite with a unit quaternion, got "
                          f"{p.tolist()!r}, {q.tolist()!r}")
     c = config
-    axis = _rotation(q)[:, 2]
+    axis = quat_rotate(q / np.linalg.norm(q), np.array([0.0, 0.0, 1.0]))  # body z, world
     grow = c.pad_m + (c.lean_m if camera_position_m is None else 0.0)
     parts = [_cylinder_rings(p, axis, c.body_radius_m + grow, -c.body_below_m - c.pad_m,
                              c.body_above_m + c.pad_m),
