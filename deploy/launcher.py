@@ -161,7 +161,7 @@ class _Child:
     def poll(self) -> Optional[int]:
         return None if self.proc is None else self.proc.poll()
 
-    def last_line(self) -> str:
+    def last_error_line(self) -> str:
         """The last ERROR line of this run's log (the reason a service gave), or ``""``."""
         try:
             lines = self.log_path.read_text(errors="replace").splitlines()
@@ -341,7 +341,7 @@ class Launcher:
                 if rc == 2 and c.spec.command[:1] == ("polyhop",):
                     # polyhop service: bad arguments or configuration, the same on every try
                     why = (f"service {c.name} has a configuration error (exit 2): "
-                           f"{c.last_line() or 'see its log'}; not restarted")
+                           f"{c.last_error_line() or 'see its log'}; not restarted")
                 elif r.policy == "never" or c.restarts >= r.max_restarts:
                     why = (f"service {c.name} failed (exit {rc}) and was restarted "
                            f"{c.restarts} times (max {r.max_restarts}); giving up")
