@@ -22,6 +22,7 @@ fields in declaration order as described in :mod:`polyhop.deploy.wire`.
 from __future__ import annotations
 
 import dataclasses
+import math
 import struct
 import time
 from dataclasses import dataclass, field
@@ -31,6 +32,8 @@ import numpy as np
 
 from polyhop.deploy.wire import (ARRAY, BOOL, BYTES, F64, I64, MAP_F64, MAP_I64, STR, Codec,
                                  Reader, WireError, Writer)
+
+F64_OR_INF = Codec("f64", finite=False)  # NaN is refused in the messages' checks
 
 __all__ = ["MessageError", "Header", "Message", "Obstacles", "State", "Goal", "GraphPath",
            "Reference", "Camera", "Status", "MESSAGE_TYPES", "encode", "decode", "kind_of",
@@ -44,9 +47,12 @@ PLAN_STATUSES = ("ok", "no_path", "invalid_input", "start_in_collision", "goal_i
 """``GraphPath.status``: :class:`polyhop.planning.planner.PlanStatus` values plus the service's
 own ``no_goal`` (nothing to plan to yet) and ``stale_input`` (state or obstacles timed out)."""
 
-REFERENCE_STATUSES = ("ok", "fallback", "hold")
-"""``Reference.status``: ``ok`` MPC solution; ``fallback`` the warm start (the MPC failed its own
-check, DESIGN §2); ``hold`` no usable plan: stop at the given point (a single constant segment)."""
+REFERENCE_STATUSES = ("ok", "fallback", "hold", "stop")
+"""``Reference.status``: ``ok`` MPC solution; ``fallback`` the warm start or the graph path (the
+MPC failed its own check); ``hold`` no path yet: stay where the robot is; ``stop`` the reference
+that would have been published failed its check against the obstacles of now (or the robot left
+its tube, or the obstacles are stale): the certified prefix of what control tracks, then a
+braking segment to rest (:func:`polyhop.planning.safety.certified_stop`)."""
 
 HEALTH_VALUES = ("starting", "ok", "degraded", "error", "stopping")
 CAMERA_FORMATS = {"jpeg": 0, "png": 0, "rgb8": 3, "bgr8": 3, "mono8": 1}
@@ -393,10 +399,17 @@ class Reference(Message):
             (carried through for the obstacle-change → reference latency figure).
         graph_stamp_ns: ``Header.stamp_ns`` of that graph path (``-1``: none).
         solve_ms: MPC solve time of this reference.
+        expires_s: robot clock after which control must not follow it any more: it brakes
+            along it (:mod:`polyhop.control.monitor`) unless a newer one arrived (``inf``:
+            control's own ``reference_timeout_s`` alone).
+        certified: every piece passed :func:`polyhop.planning.safety.check` against the
+            obstacles of its publication (``False`` only for a ``stop`` that no braking point
+            could certify: braking is then still the best the robot can do).
     """
 
     KIND: ClassVar[str] = "reference"
     CODE: ClassVar[int] = 5
+    VERSION: ClassVar[int] = 2  # 2: expires_s, certified, status "stop"
     plan_id: int = _c(I64, default=-1)
     status: str = _c(STR(32))
     message: str = _c(STR(), default="")
@@ -407,8 +420,13 @@ class Reference(Message):
     obstacles_stamp_ns: int = _c(I64, default=-1)
     graph_stamp_ns: int = _c(I64, default=-1)
     solve_ms: float = _c(F64, default=0.0)
+    expires_s: float = _c(F64_OR_INF, default=math.inf)
+    certified: bool = _c(BOOL, default=True)
 
     def _validate(self) -> None:
+        if math.isnan(self.expires_s) or self.expires_s == -math.inf:
+            self._fail("not_finite", f"expires_s must be a time or +inf, got {self.expires_s!r}",
+                       "expires_s")
         if self.status not in REFERENCE_STATUSES:
             self._fail("value", f"status {self.status!r} not in {REFERENCE_STATUSES}", "status")
         if self.control_points_m.shape[0] == 0:

@@ -49,6 +49,7 @@ import collections
 import dataclasses
 import importlib
 import logging
+import math
 import threading
 import time
 from typing import Literal, Optional, Protocol
@@ -57,6 +58,9 @@ import numpy as np
 
 from polyhop.deploy.messages import GraphPath, Obstacles, Reference, State
 from polyhop.deploy.service import Service, ServiceContext, percentiles
+from polyhop.planning.obstacles import ObstacleSet
+from polyhop.planning.safety import Envelope, stop_from_state, vet
+from polyhop.planning.trajectory import BezierTrajectory
 
 __all__ = ["MpcServiceConfig", "MpcService", "RecedingDriver", "DriverOutput", "GraphFollower",
            "continues"]
@@ -68,9 +72,18 @@ log = logging.getLogger(__name__)
 class MpcServiceConfig:
     rate_hz: float = 100.0  # reference publication rate
     driver: Literal["auto", "mpc", "graph"] = "auto"  # auto: the MPC if available, else graph
-    state_timeout_s: float = 0.5  # a state older than this: publish a hold reference
-    obstacles_timeout_s: float = 2.0  # obstacles older than this are ignored by the driver
-    hold_duration_s: float = 1.0  # duration of the single segment of a hold reference
+    state_timeout_s: float = 0.5  # no fresh state: publish nothing (control's expiry acts)
+    obstacles_timeout_s: float = 2.0  # obstacles older than this: publish a certified stop
+    # Every published reference expires this long (robot clock) after the state it was made
+    # from: control brakes along it if no newer one arrived by then (a dead or frozen mpc).
+    reference_expiry_s: float = 0.5
+    # A reference that fails its check against the obstacles of now becomes a certified stop
+    # along what control tracks: braking points every stop_step_s, the latest certified one
+    # within reference_expiry_s (it will expire then anyway).
+    stop_step_s: float = 0.1
+    # The robot must be in its tube box around the reference (robot config `tube`): else the
+    # reference does not certify it, and a stop from the measured state is published instead.
+    tube_check: bool = True
     max_segments: int = 400  # longest reference published (segments beyond are cut off)
     # On a new graph path, publish it at once (it is cut against the newest obstacles, so it
     # is already a safe answer to an obstacle change) before the MPC refines it in the same
@@ -102,6 +115,10 @@ class MpcServiceConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if not self.max_segments >= 1:
             raise ValueError(f"max_segments must be >= 1, got {self.max_segments!r}")
+        for name in ("reference_expiry_s", "stop_step_s", "obstacles_timeout_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {v!r}")
 
 
 @dataclasses.dataclass
@@ -114,6 +131,8 @@ class DriverOutput:
         durations_s: ``(S,)`` float64.
         t0_s: robot clock at which the first segment starts.
         message: one line for a person.
+        certified: it passed its checks (a driver returns only checked references; the
+            service's gate re-checks every one against the obstacles of now).
     """
 
     status: str
@@ -121,6 +140,7 @@ class DriverOutput:
     durations_s: np.ndarray
     t0_s: float
     message: str = ""
+    certified: bool = True
 
 
 class RecedingDriver(Protocol):
@@ -128,10 +148,10 @@ class RecedingDriver(Protocol):
     an outcome: a failed solve returns its warm start with status ``fallback``)."""
 
     def update(self, now_s: float, state: np.ndarray, path: Optional[GraphPath],
-               obstacles: Optional[list[np.ndarray]]) -> Optional[DriverOutput]:
+               obstacles: Optional[ObstacleSet]) -> Optional[DriverOutput]:
         """Args: robot-clock time (s); reduced state ``(4,)`` ``[x, y, vx, vy]``; the latest
-        *good* graph path (``None`` before the first); obstacle polygons ``(k_i, 2)`` (world,
-        metres, not inflated) when a new set arrived, else ``None`` (keep the previous set).
+        *good* graph path (``None`` before the first); the obstacles inflated by the limits'
+        margin when a new set arrived, else ``None`` (keep the previous set).
         Returns ``None`` when it has nothing."""
 
 
@@ -143,7 +163,7 @@ class GraphFollower:
         self._starts = np.zeros(0)
 
     def update(self, now_s: float, state: np.ndarray, path: Optional[GraphPath],
-               obstacles: Optional[list[np.ndarray]]) -> Optional[DriverOutput]:
+               obstacles: Optional[ObstacleSet]) -> Optional[DriverOutput]:
         if path is None:
             return None
         if path is not self._path:
@@ -208,6 +228,8 @@ def _load_mpc_driver(ctx: ServiceContext, scenario_limits, workspace
 
 
 class MpcService(Service):
+    """See the module docstring; every reference goes out through :meth:`_publish`, the gate."""
+
     NAME = "mpc"
     CONFIG = MpcServiceConfig
     WAKE_ON_INPUT = True
@@ -222,10 +244,16 @@ class MpcService(Service):
         self._adopted_t = -np.inf  # robot clock when _good was adopted
         self._deferred_id = -1  # plan_id of the last path counted as deferred
         self._t_first = None  # robot clock of the first state seen
-        # the recent non-hold references published (the planner stitches onto one of them)
+        # the recent references published (the planner stitches onto one of them)
         self._recent: collections.deque[DriverOutput] = collections.deque(maxlen=64)
-        self._hold_xy: Optional[np.ndarray] = None
+        self._hold: Optional[DriverOutput] = None  # the hold before the first path
+        self._tracked: Optional[tuple[BezierTrajectory, float]] = None  # last published
+        self._stopped = False  # the last published reference was a stop: adopt the next path
+        self._obs_set: Optional[ObstacleSet] = None  # the newest obstacles, inflated
+        self._obs_key: Optional[tuple] = None
+        self._driver_obs: Optional[ObstacleSet] = None  # the set the driver was last given
         self._solve_ms: list[float] = []
+        self._gate_ms: list[float] = []
         # the followed path, its generation and everything published are shared by the loop
         # and the graph_path hook on zenoh's thread (which adopts and publishes a new path
         # while the loop's MPC solve, which releases the GIL, is still running)
@@ -233,17 +261,26 @@ class MpcService(Service):
         self._gen = 0  # +1 per adopted path: a solve for an older one is not published
 
     def configure(self) -> None:
-        c = self.config
-        if c.driver in ("auto", "mpc"):
-            limits, workspace = None, None
-            if self.ctx.scenario is not None:
-                from polyhop.planning.planfile import resolve_limits
-                from polyhop.planning.scenario import load_scenario
-                from polyhop.robot import load_robot
+        from polyhop.robot import load_robot
 
-                scenario = load_scenario(self.ctx.scenario)
-                limits = resolve_limits(load_robot(self.ctx.robot_config), scenario)
-                workspace = scenario.workspace
+        c = self.config
+        robot = load_robot(self.ctx.robot_config)
+        limits, workspace = robot.reference_limits(), None
+        if self.ctx.scenario is not None:
+            from polyhop.planning.planfile import resolve_limits
+            from polyhop.planning.scenario import load_scenario
+
+            scenario = load_scenario(self.ctx.scenario)
+            limits = resolve_limits(robot, scenario)
+            workspace = scenario.workspace
+        box = None
+        if workspace is not None:
+            e = limits.tube_position_m
+            box = (workspace[0] + e, workspace[1] + e, workspace[2] - e, workspace[3] - e)
+        self.envelope = Envelope.from_limits(limits, box)
+        self.margin_m = float(limits.margin_m)
+        self.tube = (float(robot.tube.position_m), float(robot.tube.velocity_mps))
+        if c.driver in ("auto", "mpc"):
             self.driver = _load_mpc_driver(self.ctx, limits, workspace)
             if self.driver is None and c.driver == "mpc":
                 raise RuntimeError("driver: mpc, but polyhop.planning.receding.make_driver is "
@@ -306,25 +343,40 @@ class MpcService(Service):
             first = self._follower.update(t_robot, np.asarray(state.reduced), self._good, None)
             if first is not None:
                 first.message = f"{first.message}; MPC refinement follows"
-                self._publish(first, 0.0)
+                self._publish(first, state, 0.0)
                 self.counters["graph_first"] += 1
+
+    def _obstacles_now(self) -> tuple[Optional[ObstacleSet], float]:
+        """The newest obstacle message as an inflated set (built once per message) and its age
+        in seconds (``inf`` before the first). Called by the loop and by the graph_path hook
+        (with ``_lock`` held): whichever publishes first builds it."""
+        obs = self.inbox.get("obstacles", mark=False)
+        if obs.msg is None:
+            return None, math.inf
+        key = (obs.msg.header.seq, obs.msg.header.stamp_ns)
+        if key != self._obs_key:
+            self._obs_set = ObstacleSet.from_flat(obs.msg.vertices_m, obs.msg.counts,
+                                                  self.margin_m)
+            self._obs_key = key
+        return self._obs_set, obs.age_s
 
     def step(self, now_s: float) -> None:
         st = self.inbox.get("state")
         self.inbox.get("graph_path")  # offers are taken by _on_graph_path
+        with self._lock:
+            obs_set, _ = self._obstacles_now()
+        new_obs = obs_set if obs_set is not self._driver_obs else None  # only a new set
+        self._driver_obs = obs_set
         if not st.fresh:
             self.health = "degraded"
-            return  # nothing to anchor the robot clock on; control holds its last reference
+            return  # nothing to anchor the robot clock on; control's expiry brakes it
         state: State = st.msg
         t_robot = state.t_s  # a lower bound of control's clock (module docstring)
         with self._lock:
             self._adopt_offered(state)  # a deferred continuation, or one offered without state
             good, gen = self._good, self._gen
-        obs = self.inbox.get("obstacles")
-        # only a new set is handed over; None tells the driver to keep the set it has
-        polys = obs.msg.polygons if obs.new and obs.fresh and obs.msg is not None else None
         t0 = time.perf_counter()
-        out = self.driver.update(t_robot, np.asarray(state.reduced), good, polys)
+        out = self.driver.update(t_robot, np.asarray(state.reduced), good, new_obs)
         solve_ms = 1e3 * (time.perf_counter() - t0)
         self._solve_ms.append(solve_ms)
         with self._lock:
@@ -337,14 +389,15 @@ class MpcService(Service):
                 self.counters["graph_fallbacks"] += 1
                 out = self._follower.update(t_robot, np.asarray(state.reduced), good, None)
             if out is None:
-                out = self._hold(state, t_robot)
+                out = self._hold_output(state, t_robot)
             else:
-                self._hold_xy = None
-            self.health = "ok" if out.status != "hold" else "degraded"
-            self._publish(out, solve_ms)
+                self._hold = None
+            self._publish(out, state, solve_ms)
         if len(self._solve_ms) % 100 == 0:
             p = percentiles(self._solve_ms[-1000:])
-            self.metrics.update({"solve_ms_p50": p["p50"], "solve_ms_p99": p["p99"]})
+            g = percentiles(self._gate_ms[-1000:])
+            self.metrics.update({"solve_ms_p50": p["p50"], "solve_ms_p99": p["p99"],
+                                 "gate_ms_p50": g["p50"], "gate_ms_p99": g["p99"]})
 
     def _settled(self, path: GraphPath) -> GraphPath:
         """``path``, or for one that starts at rest before the robot has settled, the same path
@@ -363,6 +416,8 @@ class MpcService(Service):
         c, cur = self.config, self._good
         if cur is None:
             return "first"
+        if self._stopped:  # the followed path failed its check: take the next one at once
+            return "after_stop"
         if path.obstacles_seq != cur.obstacles_seq:
             return "obstacles"
         if not np.array_equal(_goal_of(path), _goal_of(cur)):
@@ -377,27 +432,87 @@ class MpcService(Service):
             self.counters["graph_path.deferred"] += 1
         return None
 
-    def _publish(self, out: DriverOutput, solve_ms: float) -> None:
-        cp = out.control_points_m[: self.config.max_segments]
-        du = out.durations_s[: self.config.max_segments]
-        src = self._good if out.status != "hold" else None
+    # -- the gate ------------------------------------------------------------------------
+    def _publish(self, out: DriverOutput, state: State, solve_ms: float) -> None:
+        """Vet ``out`` against the obstacles of now and the robot's tube, then publish it, or
+        the certified stop that replaces it (:func:`polyhop.planning.safety.vet`). Holds
+        ``_lock`` (the loop and the graph_path hook both publish)."""
+        c = self.config
+        t_robot = state.t_s
+        tg = time.perf_counter()
+        cp = out.control_points_m[: c.max_segments]
+        du = out.durations_s[: c.max_segments]
+        status, message, t0 = out.status, out.message, out.t0_s
+        certified = bool(getattr(out, "certified", True))  # a driver returns checked ones
+        obs_set, obs_age = self._obstacles_now()
+        if obs_set is None:  # nothing to certify against: hold, and say so
+            if out.status != "hold":
+                out = self._hold_output(state, t_robot)
+                cp, du, t0 = out.control_points_m, out.durations_s, out.t0_s
+            status, certified = "hold", False
+            message = "waiting for the first obstacle set: hold (not certified)"
+            self.counters["stop.no_obstacles"] += 1
+        else:
+            stale = obs_age > c.obstacles_timeout_s
+            v = vet(BezierTrajectory(cp, du), out.t0_s, t_robot, obs_set, self.envelope,
+                    tracked=self._tracked, state=np.asarray(state.reduced),
+                    tube=self.tube if c.tube_check and out.status != "hold" else None,
+                    stop_delay_s=c.reference_expiry_s, prefer="earliest" if stale else "latest",
+                    step_s=c.stop_step_s,
+                    force_stop=f"obstacles {obs_age:.1f} s old" if stale else None)
+            if not v.passed:
+                reason = "stale_obstacles" if stale else v.reason
+                self.counters[f"stop.{reason}"] += 1
+                if reason == "tube":
+                    self.counters["tube_exits"] += 1
+                if not v.certified:
+                    self.counters["stop.uncertified"] += 1
+                text = f"{v.detail} (instead of {out.status} reference)"
+                if reason != self._last_stop_reason:
+                    log.warning("mpc: %s", text)
+                self._last_stop_reason = reason
+                status, certified, message = "stop", v.certified, text
+                cp, du = v.trajectory.control_points, v.trajectory.durations_s
+                t0 = v.t0_s
+            else:
+                self._last_stop_reason = ""
+        self._gate_ms.append(1e3 * (time.perf_counter() - tg))
+        if status == "stop":
+            self._stopped = True
+            self.health = "degraded"
+        elif status != "hold":
+            self._stopped = False
+            self.health = "ok"
+        else:
+            self.health = "degraded"
+        src = self._good if status not in ("hold",) else None
         self.pub.put(Reference(
-            header=self.pub.header(), plan_id=src.plan_id if src else -1, status=out.status,
-            message=out.message[:4000], t0_s=out.t0_s, control_points_m=cp, durations_s=du,
+            header=self.pub.header(), plan_id=src.plan_id if src else -1, status=status,
+            message=message[:4000], t0_s=t0, control_points_m=cp, durations_s=du,
             obstacles_seq=src.obstacles_seq if src else -1,
             obstacles_stamp_ns=src.obstacles_stamp_ns if src else -1,
-            graph_stamp_ns=src.header.stamp_ns if src else -1, solve_ms=solve_ms))
-        self.counters[f"reference.{out.status}"] += 1
-        if out.status != "hold":
-            self._recent.append(out)
+            graph_stamp_ns=src.header.stamp_ns if src else -1, solve_ms=solve_ms,
+            expires_s=t_robot + c.reference_expiry_s, certified=certified))
+        self.counters[f"reference.{status}"] += 1
+        self._tracked = (BezierTrajectory(cp, du), t0)
+        if status != "hold":
+            self._recent.append(DriverOutput(status, cp, du, t0, message, certified))
 
-    def _hold(self, state: State, t_robot: float) -> DriverOutput:
-        if self._hold_xy is None:
-            self._hold_xy = np.array(state.reduced[:2], dtype=float)
-        cp = np.repeat(self._hold_xy[None, None, :], 4, axis=1)
-        return DriverOutput("hold", cp, np.array([self.config.hold_duration_s]), t_robot,
-                            "no graph path yet: hold position")
+    _last_stop_reason = ""
+
+    def _hold_output(self, state: State, t_robot: float) -> DriverOutput:
+        """Before the first path: stay where the robot was when holding began (a stop from the
+        measured state then, kept: the hold does not creep with the hopping robot)."""
+        if self._hold is None:
+            empty = self._obs_set if self._obs_set is not None else \
+                ObstacleSet.from_polygons([], self.margin_m)
+            stop = stop_from_state(np.asarray(state.reduced), t_robot, empty, self.envelope)
+            self._hold = DriverOutput("hold", stop.trajectory.control_points,
+                                      stop.trajectory.durations_s, t_robot,
+                                      "no graph path yet: hold position", stop.certified)
+        return self._hold
 
     def report(self) -> dict:
-        return {"solve_ms": percentiles(self._solve_ms), "ticks": len(self._solve_ms),
+        return {"solve_ms": percentiles(self._solve_ms), "gate_ms": percentiles(self._gate_ms),
+                "ticks": len(self._solve_ms),
                 "driver": type(self.driver).__name__ if self.driver else None}

@@ -218,26 +218,34 @@ def evaluate(control_points: np.ndarray, t: np.ndarray | float, duration_s: floa
     return np.matmul(z, cp)  # (S, p+1) @ (..., p+1, dim) -> (..., S, dim)
 
 
-def de_casteljau_split(control_points: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray]:
+def de_casteljau_split(control_points: np.ndarray,
+                       s: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Split curves at normalised time ``s`` by de Casteljau's algorithm.
 
     Args:
         control_points: ``(..., p + 1, dim)``.
-        s: split point in ``(0, 1)``.
+        s: split point in ``(0, 1)``: a scalar, or an array of the leading shape ``(...)``
+            (one split point per curve).
 
     Returns:
         ``(left, right)``, each ``(..., p + 1, dim)``: the pieces on ``[0, s]`` and ``[s, 1]``
         (each re-parameterised over its own duration ``s T`` resp. ``(1 - s) T``).
     """
-    if not 0.0 < s < 1.0:
+    sa = np.asarray(s, dtype=float)
+    if not np.all((sa > 0.0) & (sa < 1.0)):
         raise ValueError(f"split point s must lie in (0, 1), got {s!r}")
     pts = np.asarray(control_points, dtype=float)
+    if sa.ndim:
+        if sa.shape != pts.shape[:-2]:
+            raise ValueError(f"split points of shape {sa.shape} for curves of leading shape "
+                             f"{pts.shape[:-2]}")
+        sa = sa[..., None, None]
     n = pts.shape[-2]
     left = [pts[..., 0, :]]
     right = [pts[..., -1, :]]
     level = pts
     for _ in range(n - 1):
-        level = (1.0 - s) * level[..., :-1, :] + s * level[..., 1:, :]
+        level = (1.0 - sa) * level[..., :-1, :] + sa * level[..., 1:, :]
         left.append(level[..., 0, :])
         right.append(level[..., -1, :])
     return np.stack(left, axis=-2), np.stack(right[::-1], axis=-2)

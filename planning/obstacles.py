@@ -114,14 +114,36 @@ class ObstacleSet:
                     f"polygons[{i}] must have shape (k, 2) with k >= 3, got shape {a.shape}"
                 )
         counts = np.array([a.shape[0] for a in arrays], dtype=np.int64)
-        m = len(arrays)
-        k = max(int(counts.max()) if m else _MIN_SLOTS, _MIN_SLOTS)
-        if m == 0:
-            return cls.from_padded(np.zeros((0, k, 2)), counts, margin_m)
-        flat = np.concatenate(arrays, axis=0)
-        starts = np.cumsum(counts) - counts
-        slot = np.minimum(np.arange(k)[None, :], counts[:, None] - 1)  # (M, K)
-        return cls.from_padded(flat[starts[:, None] + slot], counts, margin_m)
+        flat = np.concatenate(arrays, axis=0) if arrays else np.zeros((0, 2))
+        return cls.from_flat(flat, counts, margin_m)
+
+    @classmethod
+    def from_flat(cls, vertices: ArrayLike, counts: ArrayLike, margin_m: float) -> ObstacleSet:
+        """Build from the flat layout of the ``obstacles`` bus message (no list of polygons).
+
+        Args:
+            vertices: ``(V, 2)`` float64, metres, world frame: every polygon's vertices, polygon
+                after polygon, either orientation.
+            counts: ``(M,)`` integer vertex count of each polygon (``>= 3``, sum ``V``).
+            margin_m: inflation half-width, metres, finite and ``>= 0``.
+
+        Returns:
+            The obstacle set, equal field by field to :meth:`from_polygons` of the same polygons.
+
+        Raises:
+            ValueError: ``counts`` do not add up to ``V``, a count below 3, or a bad margin.
+        """
+        v = np.asarray(vertices, dtype=np.float64).reshape(-1, 2)
+        c = np.asarray(counts, dtype=np.int64).reshape(-1)
+        if int(c.sum()) != v.shape[0] or (c.size and int(c.min()) < 3):
+            raise ValueError(f"counts (sum {int(c.sum())}, min {int(c.min()) if c.size else 0}) "
+                             f"do not describe {v.shape[0]} vertices of polygons with >= 3 each")
+        k = max(int(c.max()) if c.size else _MIN_SLOTS, _MIN_SLOTS)
+        if c.size == 0:
+            return cls.from_padded(np.zeros((0, k, 2)), c, margin_m)
+        starts = np.cumsum(c) - c
+        slot = np.minimum(np.arange(k)[None, :], c[:, None] - 1)  # (M, K)
+        return cls.from_padded(v[starts[:, None] + slot], c, margin_m)
 
     @classmethod
     def from_padded(

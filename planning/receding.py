@@ -446,8 +446,8 @@ class MpcDriver:
     Implements ``update(now_s, state, path, obstacles)`` of
     :class:`polyhop.deploy.mpc_service.RecedingDriver`: ``path`` is the latest good
     ``GraphPath`` message (``control_points_m``, ``durations_s``, ``t0_s``), ``obstacles`` the
-    raw polygons (inflated here by the limits' margin) or None when stale (the last fresh set is
-    used). The measured state is not fed back (tube MPC: the tracker keeps the robot within its
+    set inflated by the limits' margin when a new one arrived, or None (the last set is kept).
+    The measured state is not fed back (tube MPC: the tracker keeps the robot within its
     tube of the reference; the planner replans from the measured state).
     """
 
@@ -456,10 +456,9 @@ class MpcDriver:
         self.margin_m = float(margin_m)
         self._path_key: Optional[tuple] = None
         self._obstacles: Optional[ObstacleSet] = None
-        self._polygons: Optional[list] = None  # the list the current set was built from
 
     def update(self, now_s: float, state: _F64, path: Any,
-               obstacles: Optional[list[_F64]]) -> Optional[DriverReference]:
+               obstacles: Optional[ObstacleSet]) -> Optional[DriverReference]:
         if path is None:
             return None
         key = (getattr(path, "plan_id", None), float(path.t0_s), id(path))
@@ -471,9 +470,11 @@ class MpcDriver:
                 log.warning("mpc driver: cannot follow graph path: %s", exc)
                 return None
             self._path_key = key
-        if obstacles is not None and obstacles is not self._polygons:
-            self._obstacles = ObstacleSet.from_polygons(list(obstacles), self.margin_m)
-            self._polygons = obstacles
+        if obstacles is not None:
+            if obstacles.margin_m != self.margin_m:
+                raise ValueError(f"obstacles inflated by {obstacles.margin_m!r} m, the driver's "
+                                 f"margin is {self.margin_m!r} m")
+            self._obstacles = obstacles
         if self._obstacles is None:
             self._obstacles = ObstacleSet.from_polygons([], self.margin_m)
         return self.horizon.step(now_s, self._obstacles)

@@ -1,9 +1,11 @@
 # polyhop service mpc: receding-horizon refinement of the graph path.
 rate_hz: 100.0                # reference publication rate (paper: 100-200 Hz)
 driver: auto                  # auto: polyhop.planning.receding if present, else the graph path
-state_timeout_s: 0.5
-obstacles_timeout_s: 2.0
-hold_duration_s: 1.0
+state_timeout_s: 0.5          # no fresh state: nothing is published (control's expiry acts)
+obstacles_timeout_s: 2.0      # older obstacles: a certified stop is published instead
+reference_expiry_s: 0.5       # control brakes along a reference this long after its state
+stop_step_s: 0.1              # braking points of a certified stop, this far apart
+tube_check: true              # robot outside its tube around the reference: stop from the state
 max_segments: 400
 graph_first: true            # publish a new graph path at once, then the MPC refinement
 # Which graph path is followed (issue #5; deploy/mpc_service.py docstring): a new path with new

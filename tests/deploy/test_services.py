@@ -99,7 +99,7 @@ def test_planner_stitches_onto_its_last_path(planner) -> None:
 def _path(t0: float) -> GraphPath:
     from polyhop.planning.trajectory import BezierTrajectory
 
-    states = np.array([[0.5, 1.25, 0, 0], [1.0, 1.25, 0.3, 0], [1.5, 1.25, 0, 0]])
+    states = np.array([[0.5, 1.25, 0, 0], [0.8, 1.25, 0.2, 0], [1.1, 1.25, 0, 0]])
     tr = BezierTrajectory.from_states(states, 1.5)
     return GraphPath(plan_id=7, status="ok", nodes=states, control_points_m=tr.control_points,
                      durations_s=tr.durations_s, t0_s=t0, obstacles_seq=3,
@@ -119,7 +119,7 @@ def test_graph_follower_trims_passed_segments() -> None:
 
 @pytest.mark.parametrize("driver", ["graph", "auto"])
 def test_mpc_service_holds_then_follows(bus, driver) -> None:
-    svc = MpcService(MpcServiceConfig(driver=driver, settle_s=0.0),
+    svc = MpcService(MpcServiceConfig(tube_check=False, driver=driver, settle_s=0.0),
                      ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
     svc.configure()
     out = _capture(svc)
@@ -150,7 +150,7 @@ def test_mpc_publishes_a_new_path_during_a_solve_and_drops_the_stale_result(bus)
 
     from polyhop.deploy.mpc_service import DriverOutput
 
-    svc = MpcService(MpcServiceConfig(driver="auto", settle_s=0.0),
+    svc = MpcService(MpcServiceConfig(tube_check=False, driver="auto", settle_s=0.0),
                      ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
     svc.configure()
     entered, release = threading.Event(), threading.Event()
@@ -172,6 +172,7 @@ def test_mpc_publishes_a_new_path_during_a_solve_and_drops_the_stale_result(bus)
 
     svc.driver = Blocking()
     out = _capture(svc)
+    svc.inbox.feed("obstacles", _obstacles(3))
     svc.inbox.feed("state", _state(10.0))
     svc.inbox.feed("graph_path", encode(_path(10.0)))  # adopted and published on arrival
     assert [r.plan_id for r in out] == [7] and out[-1].status == "fallback"
@@ -373,7 +374,7 @@ def test_mpc_reference_covers_the_robot_clock_of_a_robot_slower_than_real_time(b
     not passed it by less), or control reads its held first point at zero velocity (#5)."""
     import time
 
-    svc = MpcService(MpcServiceConfig(driver="auto", graph_first=False, settle_s=0.0),
+    svc = MpcService(MpcServiceConfig(tube_check=False, driver="auto", graph_first=False, settle_s=0.0),
                      ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
     svc.configure()
     out = _capture(svc)
@@ -394,7 +395,7 @@ def test_mpc_reference_covers_the_robot_clock_of_a_robot_slower_than_real_time(b
 
 
 def _continuing(plan_id: int, ref, t0: float, obstacles_seq: int = 3, shift=(0.0, 0.0),
-                goal=(1.5, 1.25)) -> GraphPath:
+                goal=(1.1, 1.25)) -> GraphPath:
     """A path stitched onto ``ref`` (a Reference message) at ``t0``: a straight run from the
     reference's state there to ``goal`` at rest."""
     from polyhop.planning.trajectory import BezierTrajectory
@@ -402,7 +403,7 @@ def _continuing(plan_id: int, ref, t0: float, obstacles_seq: int = 3, shift=(0.0
     tr = ref.trajectory()
     start = np.r_[tr.evaluate(t0 - ref.t0_s) + np.asarray(shift), tr.evaluate(t0 - ref.t0_s, 1)]
     states = np.array([start, [*goal, 0.0, 0.0]])
-    path = BezierTrajectory.from_states(states, 2.0)
+    path = BezierTrajectory.from_states(states, 5.0)  # slow enough for vmax
     return GraphPath(plan_id=plan_id, status="ok", nodes=states,
                      control_points_m=path.control_points, durations_s=path.durations_s,
                      t0_s=t0, obstacles_seq=obstacles_seq, obstacles_stamp_ns=99)
@@ -410,11 +411,12 @@ def _continuing(plan_id: int, ref, t0: float, obstacles_seq: int = 3, shift=(0.0
 
 def _following_first_path(bus, *, path_refresh_s: float):
     """A graph-driver MPC service that has adopted its first path (plan 7) at robot time 10 s."""
-    svc = MpcService(MpcServiceConfig(driver="graph", path_refresh_s=path_refresh_s,
+    svc = MpcService(MpcServiceConfig(tube_check=False, driver="graph", path_refresh_s=path_refresh_s,
                                       settle_s=0.0),
                      ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
     svc.configure()
     out = _capture(svc)
+    svc.inbox.feed("obstacles", _obstacles(3))
     svc.inbox.feed("state", _state(10.0))
     svc.inbox.feed("graph_path", encode(_path(10.0)))
     svc.step(0.0)
@@ -440,11 +442,11 @@ def test_mpc_defers_paths_that_only_continue_the_followed_one(bus) -> None:
     # new obstacles: at once, even when it continues the reference
     assert offer(_continuing(10, out[-1], 10.4, obstacles_seq=4), 10.45) == 10
     # a new goal: at once
-    assert offer(_continuing(11, out[-1], 10.5, obstacles_seq=4, goal=(1.6, 1.0)), 10.55) == 11
+    assert offer(_continuing(11, out[-1], 10.5, obstacles_seq=4, goal=(1.3, 1.1)), 10.55) == 11
     assert svc.counters["graph_path.adopted.obstacles"] == 1
     assert svc.counters["graph_path.adopted.goal"] == 1
     # a continuation waits until path_refresh_s after the last adoption, then is taken
-    assert offer(_continuing(12, out[-1], 10.6, obstacles_seq=4, goal=(1.6, 1.0)), 10.65) == 11
+    assert offer(_continuing(12, out[-1], 10.6, obstacles_seq=4, goal=(1.3, 1.1)), 10.65) == 11
     svc.inbox.feed("state", _state(11.2))
     svc.step(0.0)
     assert out[-1].plan_id == 11  # 0.65 s since the adoption: still deferred
@@ -463,10 +465,11 @@ def test_mpc_adopts_every_path_with_refresh_zero(bus) -> None:
 def test_mpc_holds_a_path_from_rest_until_the_robot_has_settled(bus) -> None:
     """Right after the first state (a sim run drops the hopper), a path that starts at rest is
     shifted to start settle_s later: the reference holds its start until then."""
-    svc = MpcService(MpcServiceConfig(driver="graph", settle_s=1.0),
+    svc = MpcService(MpcServiceConfig(tube_check=False, driver="graph", settle_s=1.0),
                      ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
     svc.configure()
     out = _capture(svc)
+    svc.inbox.feed("obstacles", _obstacles(3))
     svc.inbox.feed("state", _state(10.0))
     svc.step(0.0)  # first state: hold
     svc.inbox.feed("graph_path", encode(_path(10.2)))

@@ -187,11 +187,12 @@ def test_driver_for_the_mpc_service():
     path = SimpleNamespace(plan_id=1, t0_s=10.0, control_points_m=graph.control_points,
                            durations_s=graph.durations_s)
     polys = [polygon_from_rect(1.0, 0.2, 1.5, 0.6)]
-    assert driver.update(10.0, way[0], None, polys) is None
+    obs = ObstacleSet.from_polygons(polys, LIM.margin_m)
+    assert driver.update(10.0, way[0], None, obs) is None
     last_value = None
     for k in range(150):  # 100 Hz for 1.5 s, obstacles stale now and then
         now = 10.0 + 0.01 * k
-        out = driver.update(now, way[0], path, polys if k % 7 else None)
+        out = driver.update(now, way[0], path, obs if k % 7 else None)
         assert out.status in ("ok", "fallback")
         traj = BezierTrajectory(out.control_points_m, out.durations_s)
         assert out.t0_s <= now + 1e-9 <= out.t0_s + traj.duration_s
@@ -217,7 +218,8 @@ def test_driver_follows_the_graph_path_while_no_chain_is_certified():
     assert segments_hit(graph.control_points,
                         ObstacleSet.from_polygons(blocking, LIM.margin_m)).any()
     for now in (10.0, 10.23, 10.5):
-        out = driver.update(now, xy[0], path, blocking)
+        out = driver.update(now, xy[0], path,
+                            ObstacleSet.from_polygons(blocking, LIM.margin_m))
         assert out is not None and out.status == "fallback", now
         assert "graph path" in out.message
         traj = BezierTrajectory(out.control_points_m, out.durations_s)
@@ -227,7 +229,8 @@ def test_driver_follows_the_graph_path_while_no_chain_is_certified():
                                        atol=1e-12)
     assert driver.horizon.counts["graph"] == 3
     # the obstacle moves away: the next tick certifies a chain of the same path again
-    out = driver.update(10.6, xy[0], path, [polygon_from_rect(2.5, 0.1, 2.8, 0.3)])
+    out = driver.update(10.6, xy[0], path, ObstacleSet.from_polygons(
+        [polygon_from_rect(2.5, 0.1, 2.8, 0.3)], LIM.margin_m))
     assert out.status in ("ok", "fallback") and out.mpc is not None
     assert out.mpc.trajectory is not None
 

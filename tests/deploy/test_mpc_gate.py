@@ -1,0 +1,224 @@
+"""The MPC service's gate: every reference it publishes is checked against the obstacles of now.
+
+Inputs are fed to the service's inbox, the published references captured. The independent
+check of what was published is the graph cut's exact test (``segments_hit``) against the
+*newest* obstacles, and dense samples against the dynamics bounds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from polyhop.deploy.bus import Bus
+from polyhop.deploy.messages import GraphPath, Header, Obstacles, State, encode
+from polyhop.deploy.mpc_service import MpcService, MpcServiceConfig
+from polyhop.deploy.registry import REPO_ROOT
+from polyhop.deploy.service import ServiceContext
+from polyhop.planning.cut import segments_hit
+from polyhop.planning.obstacles import ObstacleSet
+from polyhop.planning.scenario import load_scenario
+from polyhop.planning.trajectory import BezierTrajectory
+
+SCENARIO = REPO_ROOT / "deploy" / "scenarios" / "forest-small.yaml"
+POLYS = [np.asarray(p) for p in load_scenario(SCENARIO).obstacles]
+
+
+@pytest.fixture
+def bus(make_profile):
+    b = Bus(make_profile(["mpc"]), "mpc").open()
+    yield b
+    b.close()
+
+
+def _svc(bus, **cfg) -> tuple[MpcService, list]:
+    svc = MpcService(MpcServiceConfig(settle_s=0.0, **cfg),
+                     ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
+    svc.configure()
+    out: list = []
+    svc.pub.put = out.append
+    return svc, out
+
+
+def _obstacles(seq: int, extra=()) -> bytes:
+    return encode(Obstacles.from_polygons(POLYS + [np.asarray(p) for p in extra], source="test",
+                                          header=Header(seq=seq, stamp_ns=1000 + seq)))
+
+
+def _box(cx: float, cy: float, h: float) -> np.ndarray:
+    return np.array([[cx - h, cy - h], [cx + h, cy - h], [cx + h, cy + h], [cx - h, cy + h]])
+
+
+# a straight graph path along y = 1.25: rest at 0.5, 0.3 m/s through 0.95, rest at 1.4 (3 s)
+_STATES = np.array([[0.5, 1.25, 0, 0], [0.95, 1.25, 0.3, 0], [1.4, 1.25, 0, 0]])
+_TRAJ = BezierTrajectory.from_states(_STATES, 3.0)
+
+
+def _path(t0: float, plan_id: int = 7, obstacles_seq: int = 3) -> bytes:
+    return encode(GraphPath(plan_id=plan_id, status="ok", nodes=_STATES,
+                            control_points_m=_TRAJ.control_points, durations_s=_TRAJ.durations_s,
+                            t0_s=t0, obstacles_seq=obstacles_seq, obstacles_stamp_ns=99))
+
+
+def _state(t: float, t0: float = 10.0, offset=(0.0, 0.0)) -> bytes:
+    """The robot exactly on the path at robot time t (plus an offset)."""
+    tau = min(max(t - t0, 0.0), _TRAJ.duration_s)
+    p = _TRAJ.evaluate(tau) + np.asarray(offset)
+    v = _TRAJ.evaluate(tau, 1)
+    return encode(State(t_s=t, reduced=[*p, *v], pos_m=[*p, 0.4]))
+
+
+def _assert_safe(ref, polys, now: float) -> None:
+    """What was published misses the given (raw) obstacles from now on and keeps the limits."""
+    from polyhop.planning.safety import window
+
+    tr = ref.trajectory()
+    rest = window(tr, ref.t0_s, now)
+    if rest is None:
+        return
+    obs = ObstacleSet.from_polygons(polys, 0.12)
+    assert not segments_hit(rest[0].control_points, obs).any()
+    _, _, vel, acc = rest[0].sample(40)
+    assert np.abs(vel).max() <= 0.4 + 1e-9 and np.abs(acc).max() <= 1.64 + 1e-9
+
+
+@pytest.mark.parametrize("driver", ["graph", "auto"])
+def test_every_reference_expires_and_is_certified(bus, driver) -> None:
+    svc, out = _svc(bus, driver=driver)
+    svc.inbox.feed("obstacles", _obstacles(3))
+    svc.inbox.feed("graph_path", _path(10.0))
+    for k in range(20):
+        t = 10.0 + 0.05 * k
+        svc.inbox.feed("state", _state(t))
+        svc.step(0.0)
+        ref = out[-1]
+        assert ref.status in ("ok", "fallback"), ref.message
+        assert ref.certified and ref.expires_s == pytest.approx(t + 0.5)
+        _assert_safe(ref, POLYS, t)
+
+
+@pytest.mark.parametrize("driver", ["graph", "auto"])
+def test_a_box_dropped_ahead_gives_a_certified_stop_not_a_colliding_fallback(bus, driver
+                                                                             ) -> None:
+    """The warm start (auto) or the graph path (graph) goes through a 0.1 m box dropped on the
+    path 1.5 s ahead: what is published is a certified stop along the tracked reference that
+    misses the box, never the old reference."""
+    svc, out = _svc(bus, driver=driver)
+    svc.inbox.feed("obstacles", _obstacles(3))
+    svc.inbox.feed("graph_path", _path(10.0))
+    for t in (10.0, 10.5, 11.0):
+        svc.inbox.feed("state", _state(t))
+        svc.step(0.0)
+    before = out[-1]
+    assert before.status in ("ok", "fallback")
+    ahead = _TRAJ.evaluate(1.0 + 1.5)  # on the path 1.5 s ahead of the robot
+    box = _box(*ahead, 0.05)
+    svc.inbox.feed("obstacles", _obstacles(4, extra=[box]))
+    svc.inbox.feed("state", _state(11.01))
+    svc.step(0.0)
+    ref = out[-1]
+    assert ref.status == "stop" and ref.certified, ref.message
+    assert "collision" in ref.message or "meets obstacle" in ref.message
+    assert svc.counters["stop.collision"] == 1
+    _assert_safe(ref, POLYS + [box], 11.01)
+    # it continues what control tracks at now (C1: no jump for the tracker)
+    tr_b, tr_r = before.trajectory(), ref.trajectory()
+    for d in (0, 1):
+        np.testing.assert_allclose(tr_r.evaluate(11.01 - ref.t0_s, d),
+                                   tr_b.evaluate(11.01 - before.t0_s, d), atol=1e-9)
+    # and ends at rest before the box
+    end = tr_r.evaluate(tr_r.duration_s)
+    assert np.abs(tr_r.evaluate(tr_r.duration_s, 1)).max() < 1e-9
+    assert end[0] < box[0, 0] - 0.12
+
+
+def test_after_a_stop_the_next_path_is_adopted_at_once(bus) -> None:
+    svc, out = _svc(bus, driver="graph")
+    svc.inbox.feed("obstacles", _obstacles(3))
+    svc.inbox.feed("graph_path", _path(10.0))
+    svc.inbox.feed("state", _state(10.5))
+    svc.step(0.0)
+    box = _box(*_TRAJ.evaluate(4.5), 0.05)  # on the path, 1.2 m along
+    svc.inbox.feed("obstacles", _obstacles(4, extra=[box]))
+    svc.inbox.feed("state", _state(10.6))
+    svc.step(0.0)
+    assert out[-1].status == "stop"
+    # the planner's next path (same obstacle seq as the one followed: it would otherwise only
+    # be deferred as a continuation) is taken at once; here it detours (a fresh plan)
+    detour = np.array([[*_TRAJ.evaluate(0.6), *_TRAJ.evaluate(0.6, 1)], [1.0, 0.9, 0.0, 0.0]])
+    tr = BezierTrajectory.from_states(detour, 3.0)
+    svc.inbox.feed("graph_path", encode(GraphPath(
+        plan_id=8, status="ok", nodes=detour, control_points_m=tr.control_points,
+        durations_s=tr.durations_s, t0_s=10.6, obstacles_seq=3, obstacles_stamp_ns=99)))
+    svc.inbox.feed("state", _state(10.62))
+    svc.step(0.0)
+    assert out[-1].plan_id == 8 and out[-1].status in ("ok", "fallback"), out[-1].message
+    assert svc.counters["graph_path.adopted.after_stop"] == 1
+
+
+def test_a_robot_outside_its_tube_gets_a_stop_from_where_it_is(bus) -> None:
+    svc, out = _svc(bus, driver="graph")
+    svc.inbox.feed("obstacles", _obstacles(3))
+    svc.inbox.feed("graph_path", _path(10.0))
+    svc.inbox.feed("state", _state(10.5))
+    svc.step(0.0)
+    assert out[-1].status == "fallback"
+    svc.inbox.feed("state", _state(10.6, offset=(0.0, 0.08)))  # 8 cm off: tube is 7 cm
+    svc.step(0.0)
+    ref = out[-1]
+    assert ref.status == "stop" and "tube" in ref.message
+    assert svc.counters["tube_exits"] == 1
+    tr = ref.trajectory()
+    measured = _TRAJ.evaluate(0.6) + [0.0, 0.08]
+    np.testing.assert_allclose(tr.evaluate(0.0), measured, atol=1e-12)  # from the robot
+    np.testing.assert_allclose(tr.evaluate(0.0, 1), _TRAJ.evaluate(0.6, 1), atol=1e-12)
+    np.testing.assert_allclose(tr.evaluate(tr.duration_s, 1), 0.0, atol=1e-12)
+
+
+def test_stale_obstacles_give_a_stop(bus, monkeypatch) -> None:
+    svc, out = _svc(bus, driver="graph", obstacles_timeout_s=0.05)
+    svc.inbox.feed("obstacles", _obstacles(3))
+    svc.inbox.feed("graph_path", _path(10.0))
+    svc.inbox.feed("state", _state(10.5))
+    svc.step(0.0)
+    assert out[-1].status == "fallback"
+    import time
+
+    time.sleep(0.1)
+    svc.inbox.feed("state", _state(10.55))
+    svc.step(0.0)
+    ref = out[-1]
+    assert ref.status == "stop" and "old" in ref.message
+    assert svc.counters["stop.stale_obstacles"] == 1
+    assert ref.certified
+    _assert_safe(ref, POLYS, 10.55)
+
+
+def test_without_obstacles_only_an_uncertified_hold_is_published(bus) -> None:
+    svc, out = _svc(bus, driver="graph")
+    svc.inbox.feed("graph_path", _path(10.0))
+    svc.inbox.feed("state", _state(10.0))
+    svc.step(0.0)
+    ref = out[-1]
+    assert ref.status == "hold" and not ref.certified and "obstacle" in ref.message
+    tr = ref.trajectory()
+    np.testing.assert_allclose(tr.evaluate(0.0, 1), 0.0)
+
+
+def test_graph_first_publication_goes_through_the_gate_too(bus) -> None:
+    """A new path published on arrival (zenoh's thread) is vetted like the loop's output."""
+    svc, out = _svc(bus, driver="auto")
+    svc.inbox.feed("obstacles", _obstacles(3))
+    svc.inbox.feed("state", _state(10.0))
+    svc.inbox.feed("graph_path", _path(10.0))  # adopted and published on arrival
+    assert out and out[-1].plan_id == 7 and out[-1].status == "fallback"
+    # a path that crosses an obstacle (the planner would never send it: a stale or buggy one)
+    bad = dataclasses.replace(GraphPath(plan_id=9, status="ok", nodes=_STATES,
+                                        control_points_m=_TRAJ.control_points + [0.9, 0.0],
+                                        durations_s=_TRAJ.durations_s, t0_s=10.0,
+                                        obstacles_seq=5, obstacles_stamp_ns=99))
+    svc.inbox.feed("graph_path", encode(bad))
+    assert out[-1].status == "stop", out[-1].message
+    _assert_safe(out[-1], POLYS, 10.0)
