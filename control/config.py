@@ -113,7 +113,15 @@ class ControlConfig:
     # Real time: sleep until this long before each tick, then busy-wait (costs CPU, buys
     # jitter: waking from a sleep on a shared VM can take a few hundred microseconds).
     spin_s: float = 0.0004
+    # A fall: torso tilt beyond fall_tilt_rad (far past the tracker's tilt clip: the attitude
+    # loop cannot bring it back) or the torso centre below fall_height_m (lower than any stance
+    # reaches: leg length - stroke + foot radius). The controller then commands the safe mode,
+    # says "fallen", and never again "ok" (latched until the process restarts).
+    fall_tilt_rad: float = 0.8
+    fall_height_m: float = 0.15
 
     def __post_init__(self) -> None:
         _check("rate_hz", math.isfinite(self.rate_hz) and self.rate_hz > 0, self.rate_hz)
         _check("spin_s", 0.0 <= self.spin_s < 1.0 / self.rate_hz, self.spin_s)
+        _check("fall_tilt_rad", 0.0 < self.fall_tilt_rad < math.pi, self.fall_tilt_rad)
+        _check("fall_height_m", math.isfinite(self.fall_height_m), self.fall_height_m)

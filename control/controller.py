@@ -35,7 +35,8 @@ class ControlOutput:
 
     Attributes:
         command: What to send (already within the robot's limits).
-        status: ``"ok"``, ``"no_state"``, ``"non_finite"``, ``"bad_quaternion"``.
+        status: ``"ok"``, ``"no_state"``, ``"non_finite"``, ``"bad_quaternion"``, ``"fallen"``
+            (latched: see :attr:`HopperController.fallen`).
         phase: Detected :class:`~polyhop.control.hop.Phase` (``-1`` when no state).
         ref: Reference sample at this tick.
         lean: ``(2,)`` desired lean, rad, world x/y.
@@ -83,6 +84,7 @@ class HopperController:
         self.counters = _Counters()
         self.reference: Reference = HoldReference(np.zeros(2))
         self._seq = 0
+        self.fallen: str | None = None  # why the robot fell (latched), None while upright
 
     def reset(self, t0_s: float = 0.0, hold_xy: np.ndarray | None = None) -> None:
         """Start over: flight phase, nominal preload, hold ``hold_xy`` (m, world) if given."""
@@ -155,6 +157,11 @@ class HopperController:
         q = state.quat_wxyz
         q = q / math.sqrt(float(q @ q))
         pos, vel = state.pos_m, state.vel_mps
+        if self.fallen is None:
+            self._check_fall(q, float(pos[2]), t_s)
+        if self.fallen is not None:  # latched: nothing but the safe command from now on
+            cmd = RobotCommand.safe(seq=self._next_seq(), stamp_s=t_s)
+            return ControlOutput(cmd, "fallen", -1, ref, _ZERO2, _QI, _ZERO3)
         lean, clipped = self.tracker.lean(pos[:2], vel[:2], ref, acc_ff)
         self.counters.lean_clipped += clipped
         q_d = self.tracker.desired_quat(lean)
@@ -174,6 +181,18 @@ class HopperController:
         cmd = RobotCommand(seq=self._next_seq(), stamp_s=t_s, wheel_torque_nm=tau,
                            foot_force_n=force, mode=Mode.RUN)
         return ControlOutput(cmd, "ok", int(phase), ref, lean, q_d, err)
+
+    def _check_fall(self, q: np.ndarray, z_m: float, t_s: float) -> None:
+        c = self.robot.control
+        tilt = tilt_of(q)
+        if tilt > c.fall_tilt_rad:
+            self.fallen = (f"tilt {tilt:.2f} rad > fall_tilt_rad {c.fall_tilt_rad:.2f} at "
+                           f"t={t_s:.3f} s")
+        elif z_m < c.fall_height_m:
+            self.fallen = (f"torso at {z_m:.3f} m < fall_height_m {c.fall_height_m:.3f} at "
+                           f"t={t_s:.3f} s")
+        if self.fallen is not None:
+            log.error("control: the robot fell (%s): safe mode from now on", self.fallen)
 
     @staticmethod
     def tilt(state: RobotState) -> float:

@@ -54,6 +54,8 @@ class Reference:
     start_s: float = -math.inf
     end_s: float = math.inf
     past_is_hold: bool = True
+    expires_s: float = math.inf  # controller time after which it is not followed any more
+    is_stop: bool = False  # a stop (ends at rest): followed to its end, never expires
 
     def sample(self, t_s: float) -> RefSample:  # pragma: no cover - interface
         raise NotImplementedError
@@ -76,12 +78,18 @@ class TrajectoryReference(Reference):
     Args:
         trajectory: The reference curve (its own time starts at 0): cubic, planar.
         start_s: Controller time at which the curve's ``t = 0`` is.
+        expires_s: Controller time after which it must not be followed any more (control's
+            collision monitor then brakes along it).
+        is_stop: it is a stop (ends at rest): it never expires.
 
     Raises:
         ValueError: not a cubic chain of 2D points.
     """
 
-    def __init__(self, trajectory: BezierTrajectory, start_s: float) -> None:
+    def __init__(self, trajectory: BezierTrajectory, start_s: float, *,
+                 expires_s: float = math.inf, is_stop: bool = False) -> None:
+        self.expires_s = math.inf if is_stop else float(expires_s)
+        self.is_stop = bool(is_stop)
         if trajectory.degree != 3 or trajectory.control_points.shape[2] != 2:
             raise ValueError(f"reference must be a planar cubic chain, got control points of "
                              f"shape {trajectory.control_points.shape}")

@@ -27,7 +27,8 @@ __all__ = ["RunLog", "ControlSession", "SessionResult", "STATUS_CODES"]
 log = logging.getLogger(__name__)
 
 #: Controller status string → code stored in the log's ``status`` array.
-STATUS_CODES = {"ok": 0, "no_state": 1, "non_finite": 2, "bad_quaternion": 3, "error": 4}
+STATUS_CODES = {"ok": 0, "no_state": 1, "non_finite": 2, "bad_quaternion": 3, "error": 4,
+                "fallen": 5}
 _ZERO_REF = RefSample(np.zeros(2), np.zeros(2), np.zeros(2))
 
 _FIELDS = {  # name: (trailing shape, dtype)

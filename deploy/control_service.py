@@ -28,7 +28,8 @@ from typing import Optional
 import numpy as np
 
 from polyhop.control.link import UdpLinkConfig
-from polyhop.deploy.messages import Reference, State
+from polyhop.control.monitor import MonitorConfig
+from polyhop.deploy.messages import Obstacles, Reference, State
 from polyhop.deploy.service import Service, ServiceContext, percentiles
 
 __all__ = ["ControlServiceConfig", "ControlService"]
@@ -43,7 +44,11 @@ class ControlServiceConfig:
     # UDP robot link (docs/robot-link.md): commands to robot_host:robot_port, states arrive
     # on bind_host:bind_port; no valid state for watchdog_s: the link is down
     link: UdpLinkConfig = field(default_factory=lambda: UdpLinkConfig(watchdog_s=0.05))
-    reference_timeout_s: float = 1.0  # a reference older than this is still tracked (to its end)
+    # A reference is followed at most this long (robot clock) after it arrived, and never past
+    # its own expires_s: then the collision monitor brakes along it (a dead or frozen mpc).
+    reference_timeout_s: float = 1.0
+    # The collision monitor (polyhop.control.monitor): what it checks and how often.
+    monitor: MonitorConfig = field(default_factory=MonitorConfig)
     record: bool = True  # with a run dir: every fresh tick to control.npz (polyhop.control RunLog)
     # Real-time preparation on the robot computer (each falls back, with a warning, where the
     # OS refuses): SCHED_FIFO priority (None: normal), the CPU to pin the process to (None: any),
@@ -56,6 +61,9 @@ class ControlServiceConfig:
         if not self.rate_hz > 0 or not self.state_hz > 0:
             raise ValueError(f"rate_hz and state_hz must be > 0, got {self.rate_hz!r}, "
                              f"{self.state_hz!r}")
+        if not (math.isfinite(self.reference_timeout_s) and self.reference_timeout_s > 0):
+            raise ValueError(f"reference_timeout_s must be finite and > 0, got "
+                             f"{self.reference_timeout_s!r}")
         if self.rt_priority is not None and not 1 <= self.rt_priority <= 99:
             raise ValueError(f"rt_priority must be in [1, 99] (SCHED_FIFO), got "
                              f"{self.rt_priority!r}")
@@ -73,6 +81,7 @@ class ControlService(Service):
         self.inbox = ctx.inbox()
         self.link = None
         self.controller = None
+        self.monitor = None
         self._state = None  # newest RobotState
         self._log = None  # RunLog of the fresh ticks (with a run directory)
         self._last_seq = None
@@ -87,15 +96,25 @@ class ControlService(Service):
         self._err_all: list[float] = []
         self._err_max = 0.0
         self._nerr = 0
+        self._braking = ""  # why the monitor is braking ("" while following the mpc)
+        self._brake_ms: dict[str, list[float]] = {}  # reason -> reaction times
+        self._in_tube = True
 
     def configure(self) -> None:
         from polyhop.control.controller import HopperController
         from polyhop.control.link import make_link
+        from polyhop.control.monitor import CollisionMonitor
+        from polyhop.planning.safety import Envelope
         from polyhop.robot import load_robot
 
         robot = load_robot(self.ctx.robot_config)
+        self.robot = robot
         self._realtime_setup()
         self.controller = HopperController(robot)
+        limits = robot.reference_limits()  # the robot's own: a reference may not exceed them
+        self.tube = (robot.tube.position_m, robot.tube.velocity_mps)
+        self.monitor = CollisionMonitor(self.config.monitor, Envelope.from_limits(limits),
+                                        limits.margin_m, self.tube)
         self.link = make_link(self.config.link, robot).open()
         if self.config.record and self.ctx.run_dir is not None:
             from polyhop.control.session import RunLog
@@ -104,7 +123,15 @@ class ControlService(Service):
         bus = self.ctx.bus
         bus.subscribe(self.inbox, "reference", Reference,
                       timeout_s=self.config.reference_timeout_s)
+        bus.subscribe(self.inbox, "obstacles", Obstacles,
+                      timeout_s=self.config.monitor.obstacles_timeout_s,
+                      on_message=self._on_obstacles)
         self.pub = bus.publisher(State, realtime=True)
+
+    def _on_obstacles(self, msg: Obstacles, _received_ns: int) -> None:
+        """zenoh's thread: the monitor rebuilds its set when the content changed (the loop
+        re-checks the tracked reference on its next tick)."""
+        self.monitor.set_obstacles(msg.vertices_m, msg.counts)
 
     def _realtime_setup(self) -> None:
         from polyhop.control.loop import prepare_realtime
@@ -125,36 +152,78 @@ class ControlService(Service):
         fresh = state is not None and state.seq != self._last_seq
         if state is not None:
             self._state, self._last_seq = state, state.seq
-            self.health = "ok"
             if not self._reset:  # first state: hop in place where the robot is
                 self.controller.reset(state.stamp_s, hold_xy=np.asarray(state.pos_m[:2]))
                 self._reset = True
         else:
             self.counters["ticks_without_state"] += 1
-            self.health = "degraded" if self._state is not None else "starting"
         if self._state is None:
+            self.health = "starting"
             return  # nothing heard from the robot yet: nothing to command
         t = self._state.stamp_s  # the robot clock (references use it too)
         ref = self.inbox.get("reference")
         if ref.new and ref.msg is not None:
-            self._take_reference(ref.msg, ref.received_ns, t)
+            self._take_reference(ref.msg, ref.received_ns, t, self._state)
+        decision = self.monitor.watch(self.controller.reference, t)
+        if decision is not None:
+            self._brake(decision, t)
         out = self.controller.step(state, t)
         sent = self.link.send_command(out.command)
         if fresh and out.status == "ok":
             self._track_error(state, out)
         if fresh and self._log is not None:
             self._log.append(t, state, out, sent)
+        self._update_health(state is not None, out.status)
         if now_s >= self._next_pub:
             self._next_pub = now_s + 1.0 / self.config.state_hz
             self._publish_state(self._state, state is not None)
             st = self.link.stats
             self.counters["link_down_events"] = st.link_down_events
             self.counters["states_rejected"] = sum(st.states_rejected.values())
+            for k, v in self.monitor.counters.items():
+                self.counters[f"monitor.{k}"] = v
+
+    def _update_health(self, link_ok: bool, status: str) -> None:
+        fallen = self.controller.fallen
+        if fallen is not None:
+            if self.health != "error":
+                self.counters["falls"] += 1
+            self.health, self.last_error = "error", f"fallen: {fallen}"
+            self.metrics["fallen"] = 1.0
+        elif not link_ok:
+            self.health = "degraded"
+        elif self._braking:
+            self.health = "degraded"
+        else:
+            self.health = "ok"
+
+    def _brake(self, d, t: float) -> None:
+        """The monitor asks to brake: track its stop from now (see polyhop.control.monitor)."""
+        self.controller.reference = d.reference
+        self.counters[f"brakes.{d.reason}"] += 1
+        if not d.certified:
+            self.counters["brakes.uncertified"] += 1
+        if math.isfinite(d.late_ms):
+            self._brake_ms.setdefault(d.reason, []).append(d.late_ms)
+            self.metrics[f"brake_ms_max.{d.reason}"] = max(self._brake_ms[d.reason])
+        if d.reason != self._braking:
+            log.warning("control: braking at t=%.3f s: %s", t, d.detail)
+        self._braking = d.reason
+        self.last_error = f"braking ({d.reason}): {d.detail}"[:1000]
 
     def _track_error(self, state, out) -> None:
         e = math.hypot(state.pos_m[0] - out.ref.pos_m[0], state.pos_m[1] - out.ref.pos_m[1])
         self._err_max = max(self._err_max, e)
         self._nerr += 1
+        ep = max(abs(state.pos_m[0] - out.ref.pos_m[0]), abs(state.pos_m[1] - out.ref.pos_m[1]))
+        ev = max(abs(state.vel_mps[0] - out.ref.vel_mps[0]),
+                 abs(state.vel_mps[1] - out.ref.vel_mps[1]))
+        inside = ep <= self.tube[0] and ev <= self.tube[1]
+        if not inside:
+            self.counters["tube_exit_ticks"] += 1
+            if self._in_tube:
+                self.counters["tube_exits"] += 1
+        self._in_tube = inside
         if self._nerr % 10 == 0:
             self._err.append(e)
         if len(self._err) >= 100:
@@ -165,21 +234,32 @@ class ControlService(Service):
                                  "tracking_error_m_max": self._err_max})
             self._err = []
 
-    def _take_reference(self, msg: Reference, received_ns: int, t: float) -> None:
+    def _take_reference(self, msg: Reference, received_ns: int, t: float, state) -> None:
         from polyhop.control.reference import ReferenceStatus, TrajectoryReference
         from polyhop.planning.trajectory import BezierTrajectory
 
         try:
-            ref = TrajectoryReference(BezierTrajectory(msg.control_points_m, msg.durations_s),
-                                      msg.t0_s)
+            ref = TrajectoryReference(
+                BezierTrajectory(msg.control_points_m, msg.durations_s), msg.t0_s,
+                expires_s=min(msg.expires_s, t + self.config.reference_timeout_s),
+                is_stop=msg.status in ("stop", "hold"))
         except ValueError as e:
             self.counters["reference_rejected.shape"] += 1
             log.debug("control: reference rejected: %s", e)
+            return
+        reduced = np.array([state.pos_m[0], state.pos_m[1], state.vel_mps[0], state.vel_mps[1]])
+        why = self.monitor.refuse(ref, t, reduced)
+        if why is not None:
+            self.counters[f"reference_rejected.{why}"] += 1
             return
         status = self.controller.set_reference(ref, t)
         if status is not ReferenceStatus.OK:
             self.counters[f"reference_rejected.{status.value}"] += 1
             return
+        if self._braking:
+            log.info("control: following the mpc again at t=%.3f s (%s reference)", t,
+                     msg.status)
+        self._braking = ""
         self.counters["references"] += 1
         self._ref_age_ms.append((received_ns - msg.header.stamp_ns) / 1e6)
         if msg.obstacles_seq >= 0 and msg.obstacles_seq != self._last_obs_seq:
@@ -220,7 +300,11 @@ class ControlService(Service):
                 "latency_stages_ms": {k: percentiles(v) for k, v in self._stages.items()},
                 "reference_transport_ms": percentiles(self._ref_age_ms),
                 "tracking_error_m": {**percentiles(self._err_all + self._err),
-                                     "max": self._err_max}}
+                                     "max": self._err_max},
+                "fallen": self.controller.fallen if self.controller else None,
+                "brake_reaction_ms": {k: {**percentiles(v), "max": max(v), "n": len(v)}
+                                      for k, v in self._brake_ms.items()},
+                "tube_exits": int(self.counters["tube_exits"])}
 
 
 def _wait_readable(link, timeout_s: float) -> None:

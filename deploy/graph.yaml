@@ -69,6 +69,8 @@ services:
     scenario: false
     inputs:
       reference: {from: mpc/reference, type: Reference, delivery: latest, timeout_s: 1.0}
+      obstacles: {from: {sim: sim/obstacles, hardware: perception/obstacles, replay: perception/obstacles}, type: Obstacles,
+                  delivery: latest, timeout_s: 2.0}    # the collision monitor's own source
     outputs:
       state: {type: State, rate_hz: 200}
     restart: {policy: on-failure, max_restarts: 3, backoff_s: 0.5}

@@ -59,7 +59,7 @@ import numpy as np
 from polyhop.deploy.messages import GraphPath, Obstacles, Reference, State
 from polyhop.deploy.service import Service, ServiceContext, percentiles
 from polyhop.planning.obstacles import ObstacleSet
-from polyhop.planning.safety import Envelope, stop_from_state, vet
+from polyhop.planning.safety import Envelope, state_at, stop_from_state, tube_excess, vet
 from polyhop.planning.trajectory import BezierTrajectory
 
 __all__ = ["MpcServiceConfig", "MpcService", "RecedingDriver", "DriverOutput", "GraphFollower",
@@ -81,9 +81,13 @@ class MpcServiceConfig:
     # along what control tracks: braking points every stop_step_s, the latest certified one
     # within reference_expiry_s (it will expire then anyway).
     stop_step_s: float = 0.1
-    # The robot must be in its tube box around the reference (robot config `tube`): else the
-    # reference does not certify it, and a stop from the measured state is published instead.
+    # The robot in its tube box around the reference (robot config `tube`) is what certifies
+    # it. Outside (counted as tube_exits) the MPC resyncs: the next path, which the planner
+    # plans from the measured state, is adopted at once. Farther than stop_tube_scale tubes
+    # the reference no longer says where the robot goes: a stop from the measured state is
+    # published instead (control refuses references that far from the robot, too).
     tube_check: bool = True
+    stop_tube_scale: float = 2.0
     max_segments: int = 400  # longest reference published (segments beyond are cut off)
     # On a new graph path, publish it at once (it is cut against the newest obstacles, so it
     # is already a safe answer to an obstacle change) before the MPC refines it in the same
@@ -115,7 +119,8 @@ class MpcServiceConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if not self.max_segments >= 1:
             raise ValueError(f"max_segments must be >= 1, got {self.max_segments!r}")
-        for name in ("reference_expiry_s", "stop_step_s", "obstacles_timeout_s"):
+        for name in ("reference_expiry_s", "stop_step_s", "obstacles_timeout_s",
+                     "stop_tube_scale"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be finite and > 0, got {v!r}")
@@ -249,6 +254,7 @@ class MpcService(Service):
         self._hold: Optional[DriverOutput] = None  # the hold before the first path
         self._tracked: Optional[tuple[BezierTrajectory, float]] = None  # last published
         self._stopped = False  # the last published reference was a stop: adopt the next path
+        self._resync = False  # the robot left its tube: adopt the next path
         self._obs_set: Optional[ObstacleSet] = None  # the newest obstacles, inflated
         self._obs_key: Optional[tuple] = None
         self._driver_obs: Optional[ObstacleSet] = None  # the set the driver was last given
@@ -418,6 +424,9 @@ class MpcService(Service):
             return "first"
         if self._stopped:  # the followed path failed its check: take the next one at once
             return "after_stop"
+        if self._resync:  # the robot left its tube: the planner's next path starts where it is
+            self._resync = False
+            return "resync"
         if path.obstacles_seq != cur.obstacles_seq:
             return "obstacles"
         if not np.array_equal(_goal_of(path), _goal_of(cur)):
@@ -454,17 +463,19 @@ class MpcService(Service):
             self.counters["stop.no_obstacles"] += 1
         else:
             stale = obs_age > c.obstacles_timeout_s
-            v = vet(BezierTrajectory(cp, du), out.t0_s, t_robot, obs_set, self.envelope,
-                    tracked=self._tracked, state=np.asarray(state.reduced),
-                    tube=self.tube if c.tube_check and out.status != "hold" else None,
+            cand = BezierTrajectory(cp, du)
+            tube = None
+            if c.tube_check and out.status != "hold":
+                self._count_tube_exit(state, cand, out.t0_s)
+                tube = (c.stop_tube_scale * self.tube[0], c.stop_tube_scale * self.tube[1])
+            v = vet(cand, out.t0_s, t_robot, obs_set, self.envelope,
+                    tracked=self._tracked, state=np.asarray(state.reduced), tube=tube,
                     stop_delay_s=c.reference_expiry_s, prefer="earliest" if stale else "latest",
                     step_s=c.stop_step_s,
                     force_stop=f"obstacles {obs_age:.1f} s old" if stale else None)
             if not v.passed:
                 reason = "stale_obstacles" if stale else v.reason
                 self.counters[f"stop.{reason}"] += 1
-                if reason == "tube":
-                    self.counters["tube_exits"] += 1
                 if not v.certified:
                     self.counters["stop.uncertified"] += 1
                 text = f"{v.detail} (instead of {out.status} reference)"
@@ -499,6 +510,23 @@ class MpcService(Service):
             self._recent.append(DriverOutput(status, cp, du, t0, message, certified))
 
     _last_stop_reason = ""
+    _in_tube = True
+
+    def _count_tube_exit(self, state: State, ref: BezierTrajectory, t0_s: float) -> None:
+        """Count the robot leaving its tube box around ``ref`` (one exit per excursion) and
+        resync: the next offered path is adopted at once (the planner plans it from the
+        measured state while the robot is outside)."""
+        ep, ev = tube_excess(np.asarray(state.reduced), state_at(ref, t0_s, state.t_s),
+                             *self.tube)
+        inside = ep <= 0.0 and ev <= 0.0
+        if not inside:
+            self.counters["tube_exit_ticks"] += 1
+            self._resync = True
+            if self._in_tube:
+                self.counters["tube_exits"] += 1
+                log.info("mpc: robot left its tube by %.3f m / %.3f m/s: resync", max(ep, 0.0),
+                         max(ev, 0.0))
+        self._in_tube = inside
 
     def _hold_output(self, state: State, t_robot: float) -> DriverOutput:
         """Before the first path: stay where the robot was when holding began (a stop from the

@@ -16,8 +16,9 @@ obstacle message that first carried the planned content, for the latency figure 
 control.
 
 The start is the tracked reference (the MPC's newest, else this planner's previous path) at the
-state's time while the robot is within ``resync_m`` of it (stitching), else the measured
-reduced state; it is clamped into the plannable box and its
+state's time while the robot is inside its tube box around it (robot config ``tube``:
+``|e_p|∞ <= tube.position_m`` and ``|e_v|∞ <= tube.velocity_mps``; stitching), else the measured
+reduced state (a resync, counted); it is clamped into the plannable box and its
 velocity clipped to ``start_vmax_fraction`` of the reference limit (the graph's temporary start
 node must satisfy the polytope). Failures are published as statuses (``no_path``,
 ``start_in_collision``, ``stale_input``, …); the MPC keeps the last good path.
@@ -40,6 +41,7 @@ from polyhop.deploy.registry import resolve_path
 from polyhop.deploy.service import Service, ServiceContext, percentiles
 from polyhop.planning.cut import segments_hit
 from polyhop.planning.polytope import ReachablePolytope
+from polyhop.planning.safety import tube_excess
 from polyhop.planning.trajectory import BezierTrajectory, states_to_control_points
 
 __all__ = ["PlannerServiceConfig", "PlannerService"]
@@ -57,9 +59,9 @@ class PlannerServiceConfig:
     replan_on_state: bool = True  # replan on every new state (else only obstacles / goal)
     # reference: start from what control tracks (the newest reference, else the previous path)
     # at the state's time (stitching: the new path continues it C¹ and the tracker absorbs the
-    # error) while the robot is within resync_m of it; state: always from the measured state.
+    # error) while the robot is inside its tube box around it (the robot config's tube, position
+    # and velocity per axis); state: always from the measured state.
     start_from: Literal["reference", "state"] = "reference"
-    resync_m: float = 0.10  # farther than this from the tracked reference: start from the state
     reference_timeout_s: float = 0.5  # an older reference is not stitched onto
     start_vmax_fraction: float = 0.95  # start velocity clipped to this fraction of vmax
     republish_s: float = 0.5  # publish the current answer at least this often
@@ -142,6 +144,7 @@ class PlannerService(Service):
                  self.planner.graph.n_nodes, self.planner.graph.n_edges,
                  1e3 * (time.perf_counter() - t0))
         self.goal = np.asarray(scenario.goal, dtype=float)
+        self.tube = (float(robot.tube.position_m), float(robot.tube.velocity_mps))
         self.vmax = limits.vmax_mps if pcfg.polytope == "robot" else pcfg.paper.vmax_mps
         # the lead's cubic is checked against the robot's F (the paper polytope has others)
         self._lead_poly = None
@@ -316,8 +319,9 @@ class PlannerService(Service):
 
         Returns:
             ``(traj, tau, off)``: the tracked trajectory and the state's time on it when it
-            covers ``[tau, tau + span_s]`` and the robot is within ``resync_m`` of ``traj(tau)``;
-            else ``traj`` None, with ``off`` True when it was only the distance (a resync).
+            covers ``[tau, tau + span_s]`` and the robot is inside its tube box around
+            ``traj(tau)``; else ``traj`` None, with ``off`` True when it was only the robot
+            outside its tube (a resync).
         """
         tracked = self._tracked() if self.config.start_from == "reference" else None
         if tracked is None:
@@ -327,7 +331,9 @@ class PlannerService(Service):
         if tau < 0 or tau + span_s > traj.duration_s:
             return None, tau, False
         measured = np.asarray(state.reduced, dtype=float)
-        if np.hypot(*(traj.evaluate(tau) - measured[:2])) > self.config.resync_m:
+        ep, ev = tube_excess(measured, np.concatenate([traj.evaluate(tau), traj.evaluate(tau, 1)]),
+                             *self.tube)
+        if ep > 0.0 or ev > 0.0:
             return None, tau, True
         return traj, tau, False
 

@@ -126,28 +126,34 @@ class BezierTrajectory:
         local = np.clip(t - starts[idx], 0.0, self.durations_s[idx])
         return idx, local
 
+    def derivative_points(self, order: int) -> np.ndarray:
+        """``(S, p - order + 1, dim)`` control points of every segment's ``order``-th derivative
+        in its natural degree (zeros of degree 0 beyond the curve's degree); computed once."""
+        cache = self.__dict__.setdefault("_derivatives", {})
+        if order not in cache:
+            cp = self.control_points
+            du = self.durations_s[:, None, None]
+            for j in range(order):
+                q = cp.shape[1] - 1
+                cp = q * np.diff(cp, axis=1) / du if q >= 1 else np.zeros_like(cp[:, :1])
+            cp = np.ascontiguousarray(cp)
+            cp.setflags(write=False)
+            cache[order] = cp
+        return cache[order]
+
     def evaluate(self, t: np.ndarray | float, derivative: int = 0) -> np.ndarray:
         """Value (or derivative) at absolute times ``t`` (s): ``(S, dim)`` or ``(dim,)``.
 
         Times outside ``[0, duration]`` are held at the end points (derivatives of the end
-        segment are evaluated at its boundary, not zeroed).
+        segment are evaluated at its boundary, not zeroed). Vectorised over the samples: one
+        Bernstein basis and one batched product, whatever segments they fall in.
         """
         scalar = np.ndim(t) == 0
         tt = np.atleast_1d(np.asarray(t, dtype=float))
         idx, local = self.locate(tt)
-        out = np.empty((tt.size, self.control_points.shape[2]))
-        p = self.degree
-        for k in np.unique(idx):  # loop over segments present, not over samples
-            sel = idx == k
-            cp = self.control_points[k]
-            du = self.durations_s[k]
-            for j in range(derivative):
-                if p - j < 1:
-                    cp = np.zeros((1, cp.shape[1]))
-                    break
-                cp = bezier.derivative_matrix(p - j, du) @ cp
-            z = bezier.bernstein(cp.shape[0] - 1, local[sel] / du)
-            out[sel] = z @ cp
+        cp = self.derivative_points(derivative)
+        z = bezier.bernstein(cp.shape[1] - 1, local / self.durations_s[idx])
+        out = np.einsum("nj,njd->nd", z, cp[idx])
         return out[0] if scalar else out
 
     def sample(self, per_segment: int = 50) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

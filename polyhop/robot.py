@@ -8,6 +8,7 @@ error ``e`` in the tube ``E``, the robot stays inside its state box and its inpu
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -49,10 +50,16 @@ class ReducedOrderConfig:
 class TubeConfig:
     position_m: float = 0.05  # tracking-error half-width in position, per axis
     velocity_mps: float = 0.2  # tracking-error half-width in velocity, per axis
+    # largest torso tilt from vertical while tracking references within the limits (like the
+    # position and velocity half-widths, a measured invariant: `polyhop sim characterize`): it
+    # bounds where the leg and foot are, which the margin must cover
+    tilt_rad: float = 0.3
 
     def __post_init__(self) -> None:
         _non_negative("position_m", self.position_m)
         _non_negative("velocity_mps", self.velocity_mps)
+        if not 0.0 <= self.tilt_rad < math.pi / 2:
+            raise ValueError(f"tilt_rad must be in [0, pi/2), got {self.tilt_rad!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -137,7 +144,7 @@ class ReferenceLimits:
 
     vmax_mps: float  # |v_i(t)| <= vmax on each axis
     amax_mps2: float  # |a_i(t)| <= amax on each axis
-    margin_m: float  # total inflation of obstacles (body radius + position tube)
+    margin_m: float  # total inflation of obstacles (body cover + position tube)
     tube_position_m: float = 0.0  # workspace shrink applied to position control points
 
     def __post_init__(self) -> None:
@@ -184,8 +191,18 @@ class RobotConfig:
         amax = (k.tilt_max_rad - k.kp_rad_per_m * t.position_m
                 - k.kv_rad_per_mps * t.velocity_mps
                 - k.kvff_rad_per_mps * vmax) / k.kff_rad_per_mps2
-        margin = self.body.radius_m + t.position_m
+        margin = self.body_cover_m() + t.position_m
         return vmax, amax, margin
+
+    def body_cover_m(self) -> float:
+        """Half-width of the axis-aligned square around the centre of mass that holds the whole
+        body at any tilt within the tube: the torso cylinder, and the leg and foot, which are
+        up to ``leg.length_m`` below the torso centre along its axis. Tilted by ``tube.tilt_rad``
+        the foot centre is ``length sin(tilt)`` away horizontally (no more along either axis), so
+        the square of half-width ``max(r_torso, length sin(tilt) + r_foot)`` covers the body
+        (metres). The torso's own tilt adds less than its radius and is left out."""
+        foot = self.leg.length_m * math.sin(self.tube.tilt_rad) + self.leg.foot_radius_m
+        return max(self.body.radius_m, foot)
 
     def reference_limits(self) -> ReferenceLimits:
         """Theorem 1's tightened bounds on the reference (see module docstring)."""

@@ -147,9 +147,12 @@ def characterize(robot: RobotConfig, *, lead_s: float = 1.0, tail_s: float = 1.5
         cases: Subset of case names (default: all).
 
     Returns:
-        ``{"tube": {"position_m", "velocity_mps"}, "configured_tube": {...}, "limits": {...},
-        "cases": [CaseResult as dict, ...], "contained": bool}``; the measured tube is the
-        per-axis maximum over all cases and times.
+        ``{"tube": {"position_m", "velocity_mps", "tilt_rad"}, "configured_tube": {...},
+        "body_cover_m", "limits": {...}, "cases": [CaseResult as dict, ...],
+        "contained": bool}``; the measured tube is the per-axis maximum over all cases and
+        times, ``tilt_rad`` the largest torso tilt (the margin's body cover assumes the
+        configured one for the leg and foot). ``contained``: the configured tube holds all
+        three.
     """
     limits = robot.reference_limits()
     suite = reference_suite(limits)
@@ -177,10 +180,14 @@ def characterize(robot: RobotConfig, *, lead_s: float = 1.0, tail_s: float = 1.5
         results.append(r)
     pos = max(max(r.max_abs_pos_m) for r in results)
     vel = max(max(r.max_abs_vel_mps) for r in results)
+    tilt = max(r.max_tilt_rad for r in results)
     t = robot.tube
-    return {"tube": {"position_m": pos, "velocity_mps": vel},
-            "configured_tube": {"position_m": t.position_m, "velocity_mps": t.velocity_mps},
-            "contained": bool(pos <= t.position_m and vel <= t.velocity_mps),
+    return {"tube": {"position_m": pos, "velocity_mps": vel, "tilt_rad": tilt},
+            "configured_tube": {"position_m": t.position_m, "velocity_mps": t.velocity_mps,
+                                "tilt_rad": t.tilt_rad},
+            "body_cover_m": robot.body_cover_m(),
+            "contained": bool(pos <= t.position_m and vel <= t.velocity_mps
+                              and tilt <= t.tilt_rad),
             "limits": limits.as_plan_dict(),
             "max_speed_mps": max(r.max_speed_mps for r in results),
             "vmax_state_mps": robot.reduced_order.vmax_state_mps,

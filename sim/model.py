@@ -10,8 +10,9 @@ Written from the numbers in DESIGN §3 (no third-party model is used). The kinem
         └── foot (slide along torso +z: compression 0..stroke; spring, motor in parallel)
 
 Names used by :mod:`polyhop.sim.simulator`: joints ``root``, ``wheel_0..2``, ``foot``; actuators
-``wheel_0..2``, ``foot``; sensor ``foot_touch``; geoms ``torso_geom``, ``foot_geom`` (the robot's
-collision geoms), ``obstacle_<i>``; camera ``overhead``.
+``wheel_0..2``, ``foot``; sensor ``foot_touch``; geoms ``torso_geom``, ``leg_upper_geom``,
+``leg_lower_geom``, ``foot_geom`` (the robot's collision geoms), ``obstacle_<i>``; camera
+``overhead``.
 
 Torso frame: origin at the torso centre (its centre of mass), z along the leg from foot to torso.
 A positive foot-joint coordinate compresses the spring (the foot moves towards the torso); a
@@ -29,7 +30,9 @@ from polyhop.robot import RobotConfig
 
 __all__ = ["build_mjcf", "ROBOT_COLLISION_GEOMS", "WHEEL_NAMES", "obstacle_geometry"]
 
-ROBOT_COLLISION_GEOMS = ("torso_geom", "foot_geom")
+ROBOT_COLLISION_GEOMS = ("torso_geom", "leg_upper_geom", "leg_lower_geom", "foot_geom")
+"""The robot's geoms that touch obstacles. The leg rods collide with obstacles only (contype 2,
+matched by the obstacles' conaffinity 3), not with the floor or the robot's own geoms."""
 WHEEL_NAMES = ("wheel_0", "wheel_1", "wheel_2")
 
 
@@ -58,7 +61,7 @@ def _obstacle_xml(i: int, polygon: np.ndarray, height_m: float) -> tuple[str, st
     asset = f'<mesh name="obstacle_{i}_mesh" vertex="{_f(verts.ravel())}"/>'
     body = (f'<body name="obstacle_{i}" mocap="true" pos="{_f([*centre, 0.0])}">'
             f'<geom name="obstacle_{i}" type="mesh" mesh="obstacle_{i}_mesh" '
-            f'material="obstacle" group="1"/></body>')
+            f'material="obstacle" group="1" conaffinity="3"/></body>')
     return asset, body
 
 
@@ -151,8 +154,8 @@ def build_mjcf(robot: RobotConfig, *, workspace: Sequence[float] = (-2.0, -2.0, 
       <inertial pos="0 0 0" mass="{s.torso_mass_kg}" diaginertia="{_f(s.torso_inertia_kgm2)}"/>
       <geom name="torso_geom" type="cylinder" size="{body.radius_m} {body.height_m / 2}"
             material="torso" mass="0"/>
-      <geom type="cylinder" fromto="0 0 0 0 0 {-(leg.length_m - leg.stroke_m)}" size="0.008"
-            contype="0" conaffinity="0" group="2" mass="0" rgba="0.6 0.6 0.6 1"/>
+      <geom name="leg_upper_geom" type="cylinder" fromto="0 0 0 0 0 {-(leg.length_m - leg.stroke_m)}"
+            size="0.008" contype="2" conaffinity="0" group="2" mass="0" rgba="0.6 0.6 0.6 1"/>
       <site name="imu" pos="0 0 0"/>
       {''.join(wheels)}
       <body name="foot" pos="0 0 0">
@@ -160,8 +163,9 @@ def build_mjcf(robot: RobotConfig, *, workspace: Sequence[float] = (-2.0, -2.0, 
                stiffness="{leg.spring_n_per_m}" springref="0" damping="{s.leg_damping_ns_per_m}"/>
         <inertial pos="0 0 {-leg.length_m}" mass="{s.foot_mass_kg}"
                   diaginertia="2e-4 2e-4 2e-4"/>
-        <geom type="cylinder" fromto="0 0 {-leg.length_m} 0 0 {-(leg.length_m - leg.stroke_m)}"
-              size="0.006" contype="0" conaffinity="0" group="2" mass="0" rgba="0.3 0.3 0.3 1"/>
+        <geom name="leg_lower_geom" type="cylinder"
+              fromto="0 0 {-leg.length_m} 0 0 {-(leg.length_m - leg.stroke_m)}"
+              size="0.006" contype="2" conaffinity="0" group="2" mass="0" rgba="0.3 0.3 0.3 1"/>
         <geom name="foot_geom" type="sphere" pos="0 0 {-leg.length_m}" size="{r_foot}"
               material="foot" mass="0"/>
         <site name="foot_site" pos="0 0 {-leg.length_m}" size="{r_foot * 1.05}" group="3"/>

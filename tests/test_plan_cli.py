@@ -81,7 +81,9 @@ def test_config_overrides_and_unknown_key(cache_env, capsys):
                "--set", "robot.tube.position_m=0.06"])
     assert rc == 0
     doc = json.loads(out.read_text())
-    assert doc["limits"]["margin"] == pytest.approx(0.11)
+    from polyhop.robot import load_robot
+
+    assert doc["limits"]["margin"] == pytest.approx(load_robot().body_cover_m() + 0.06)
     rc = main(["plan", str(scen), "--out", str(out), "--set", "planner.graph.densty_per_m2=1"])
     assert rc == 2
     msg = json.loads(out.read_text())["message"]

@@ -2,8 +2,10 @@
 # The reference limits the planner enforces are *derived* from these numbers (polyhop.robot):
 #   vmax = vmax_state_mps - tube.velocity_mps
 #   amax = (tilt_max_rad - kp * tube.position_m - kv * tube.velocity_mps - kvff * vmax) / kff
-#   margin = body.radius_m + tube.position_m
-# With the values below: vmax 0.40 m/s, amax 1.64 m/s^2, margin 0.12 m.
+#   margin = body cover + tube.position_m, body cover = max(body.radius_m,
+#            leg.length_m * sin(tube.tilt_rad) + leg.foot_radius_m)
+#            (the leg and foot at the largest tilt, not only the torso)
+# With the values below: vmax 0.40 m/s, amax 1.64 m/s^2, margin 0.179 m (0.109 + 0.07).
 # The tube is the one `polyhop sim characterize` measured on our MuJoCo model at these limits
 # (docs/benchmarks.md, "Control"), with a little room; tests/sim/test_hop_and_track.py
 # (test_configured_tube_contains_the_measured_one) checks that it still contains it.
@@ -14,6 +16,7 @@ reduced_order:
 tube:                          # tracking invariant E (box half-widths per axis)
   position_m: 0.07             # measured 0.042 at the limits
   velocity_mps: 0.4            # measured 0.29: a hop changes velocity in ~60 ms steps
+  tilt_rad: 0.25               # largest torso tilt: measured 0.21 (the tracker clips commands at 0.30)
 tracker:                       # Raibert-style k = K_fb (Π(x) - x_d) + K_ff u_d -> desired tilt
   kp_rad_per_m: 0.2            # K_fb position gain
   kv_rad_per_mps: 0.25         # K_fb velocity gain (≈ 1/(g T_hop): deadbeat per hop)

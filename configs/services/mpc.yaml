@@ -5,7 +5,8 @@ state_timeout_s: 0.5          # no fresh state: nothing is published (control's 
 obstacles_timeout_s: 2.0      # older obstacles: a certified stop is published instead
 reference_expiry_s: 0.5       # control brakes along a reference this long after its state
 stop_step_s: 0.1              # braking points of a certified stop, this far apart
-tube_check: true              # robot outside its tube around the reference: stop from the state
+tube_check: true              # robot outside its tube: counted, resync (next path adopted at once)
+stop_tube_scale: 2.0          # ... and beyond this many tubes: a stop from the measured state
 max_segments: 400
 graph_first: true            # publish a new graph path at once, then the MPC refinement
 # Which graph path is followed (issue #5; deploy/mpc_service.py docstring): a new path with new

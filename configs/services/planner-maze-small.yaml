@@ -7,8 +7,8 @@ planner_overrides: [graph.segment_duration_s=1.5, graph.rest_grid_period_m=1.0,
 state_timeout_s: 0.5
 obstacles_timeout_s: 2.0
 replan_on_state: true
-start_from: reference         # reference: continue the last path (stitching); state: from the measurement
-resync_m: 0.10
+start_from: reference         # reference: continue the last path (stitching) while the robot is in its
+                              # tube box around it (robot config); state: from the measurement
 reference_timeout_s: 0.5
 start_vmax_fraction: 0.95
 republish_s: 0.5

@@ -5,8 +5,8 @@ planner_overrides: []         # edits of that file, e.g. ["graph.n_nodes=1500"]
 state_timeout_s: 0.5          # no plan from a state older than this
 obstacles_timeout_s: 2.0      # no plan with obstacles older than this
 replan_on_state: true
-start_from: reference         # reference: continue the last path (stitching); state: from the measurement
-resync_m: 0.10                # (reference only) farther than this from the tracked reference: use the state
+start_from: reference         # reference: continue the last path (stitching) while the robot is in its
+                              # tube box around it (robot config); state: from the measurement
 reference_timeout_s: 0.5      # an older reference is not stitched onto
 start_vmax_fraction: 0.95     # clip the start velocity into the planner's vmax
 republish_s: 0.5              # republish the current answer at least this often

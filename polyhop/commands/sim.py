@@ -284,8 +284,9 @@ def run_characterize(args: argparse.Namespace) -> int:
     t, c = res["tube"], res["configured_tube"]
     print(f"characterize at vmax {res['limits']['vmax']:.3f} m/s, amax "
           f"{res['limits']['amax']:.3f} m/s^2: measured tube position {t['position_m']:.3f} m, "
-          f"velocity {t['velocity_mps']:.3f} m/s; configured {c['position_m']} / "
-          f"{c['velocity_mps']}: {'contained' if res['contained'] else 'NOT contained'}")
+          f"velocity {t['velocity_mps']:.3f} m/s, tilt {t['tilt_rad']:.3f} rad; configured "
+          f"{c['position_m']} / {c['velocity_mps']} / {c['tilt_rad']}: "
+          f"{'contained' if res['contained'] else 'NOT contained'}")
     print(f"wrote {args.out}")
     return EXIT_OK if res["contained"] else EXIT_FAILED
 

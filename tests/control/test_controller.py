@@ -203,3 +203,26 @@ def test_feed_forward_previews_a_start_from_rest(robot):
         lean = a.step(state, t).lean
         np.testing.assert_allclose(lean, b.step(state, t).lean, atol=1e-12)
         assert lean[0] > 0.0  # the start is previewed: lean into it
+
+
+def _tilted(angle_rad: float, z: float = 0.45) -> RobotState:
+    return _flying(pos_m=[0.0, 0.0, z], quat_wxyz=[math.cos(angle_rad / 2),
+                                                   math.sin(angle_rad / 2), 0.0, 0.0])
+
+
+@pytest.mark.parametrize("state, what", [(_tilted(1.0), "tilt"), (_tilted(0.0, z=0.06), "torso")])
+def test_a_fall_is_latched_safe_mode(robot, state, what):
+    """Tilt past fall_tilt_rad or a torso below fall_height_m: safe command and status fallen,
+    and never "ok" again, even when the robot reads upright later (a restarted controller sees
+    the fall from the state itself)."""
+    ctl = HopperController(robot)
+    assert ctl.step(_tilted(0.3), 0.0).status == "ok"  # at the tracker's clip: still upright
+    out = ctl.step(state, 0.001)
+    assert out.status == "fallen" and out.command.mode is Mode.SAFE
+    assert np.all(out.command.wheel_torque_nm == 0) and out.command.foot_force_n == 0
+    assert what in ctl.fallen
+    for k in range(5):
+        later = ctl.step(_flying(), 0.002 + 0.001 * k)
+        assert later.status == "fallen" and later.command.mode is Mode.SAFE
+    ctl.reset(1.0, hold_xy=np.zeros(2))
+    assert ctl.step(_flying(), 1.0).status == "fallen"

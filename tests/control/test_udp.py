@@ -141,7 +141,7 @@ def test_nan_or_impossible_state_packet_gives_safe_command(robot, robot_socket, 
         to_link = ("127.0.0.1", link.local_port)
         for seq, kw, status in ((1, {"pos_m": [float("nan"), 0.0, 0.4]}, "non_finite"),
                                 (2, {"quat_wxyz": [0.7, 0.0, 0.0, 0.0]}, "bad_quaternion"),
-                                (3, {}, "ok")):
+                                (3, {"pos_m": [0.0, 0.0, 0.45]}, "ok")):
             robot_socket.sendto(encode_state(RobotState(seq=seq, **kw)), to_link)
             t0 = time.monotonic()
             s = link.read_state()

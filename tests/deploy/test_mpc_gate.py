@@ -21,6 +21,7 @@ from polyhop.planning.cut import segments_hit
 from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.scenario import load_scenario
 from polyhop.planning.trajectory import BezierTrajectory
+from polyhop.robot import load_robot
 
 SCENARIO = REPO_ROOT / "deploy" / "scenarios" / "forest-small.yaml"
 POLYS = [np.asarray(p) for p in load_scenario(SCENARIO).obstacles]
@@ -51,8 +52,9 @@ def _box(cx: float, cy: float, h: float) -> np.ndarray:
     return np.array([[cx - h, cy - h], [cx + h, cy - h], [cx + h, cy + h], [cx - h, cy + h]])
 
 
-# a straight graph path along y = 1.25: rest at 0.5, 0.3 m/s through 0.95, rest at 1.4 (3 s)
-_STATES = np.array([[0.5, 1.25, 0, 0], [0.95, 1.25, 0.3, 0], [1.4, 1.25, 0, 0]])
+# a straight graph path along y = 1.25: rest at 0.5, 0.25 m/s through 0.9, rest at 1.3 (6 s)
+_STATES = np.array([[0.5, 1.25, 0, 0], [0.9, 1.25, 0.25, 0], [1.3, 1.25, 0, 0]])
+MARGIN = load_robot().reference_limits().margin_m
 _TRAJ = BezierTrajectory.from_states(_STATES, 3.0)
 
 
@@ -78,7 +80,7 @@ def _assert_safe(ref, polys, now: float) -> None:
     rest = window(tr, ref.t0_s, now)
     if rest is None:
         return
-    obs = ObstacleSet.from_polygons(polys, 0.12)
+    obs = ObstacleSet.from_polygons(polys, MARGIN)
     assert not segments_hit(rest[0].control_points, obs).any()
     _, _, vel, acc = rest[0].sample(40)
     assert np.abs(vel).max() <= 0.4 + 1e-9 and np.abs(acc).max() <= 1.64 + 1e-9
@@ -103,7 +105,7 @@ def test_every_reference_expires_and_is_certified(bus, driver) -> None:
 def test_a_box_dropped_ahead_gives_a_certified_stop_not_a_colliding_fallback(bus, driver
                                                                              ) -> None:
     """The warm start (auto) or the graph path (graph) goes through a 0.1 m box dropped on the
-    path 1.5 s ahead: what is published is a certified stop along the tracked reference that
+    path 2.5 s ahead: what is published is a certified stop along the tracked reference that
     misses the box, never the old reference."""
     svc, out = _svc(bus, driver=driver)
     svc.inbox.feed("obstacles", _obstacles(3))
@@ -113,7 +115,7 @@ def test_a_box_dropped_ahead_gives_a_certified_stop_not_a_colliding_fallback(bus
         svc.step(0.0)
     before = out[-1]
     assert before.status in ("ok", "fallback")
-    ahead = _TRAJ.evaluate(1.0 + 1.5)  # on the path 1.5 s ahead of the robot
+    ahead = _TRAJ.evaluate(1.0 + 2.5)  # on the path 2.5 s ahead of the robot
     box = _box(*ahead, 0.05)
     svc.inbox.feed("obstacles", _obstacles(4, extra=[box]))
     svc.inbox.feed("state", _state(11.01))
@@ -131,7 +133,7 @@ def test_a_box_dropped_ahead_gives_a_certified_stop_not_a_colliding_fallback(bus
     # and ends at rest before the box
     end = tr_r.evaluate(tr_r.duration_s)
     assert np.abs(tr_r.evaluate(tr_r.duration_s, 1)).max() < 1e-9
-    assert end[0] < box[0, 0] - 0.12
+    assert end[0] < box[0, 0] - MARGIN
 
 
 def test_after_a_stop_the_next_path_is_adopted_at_once(bus) -> None:
@@ -158,22 +160,34 @@ def test_after_a_stop_the_next_path_is_adopted_at_once(bus) -> None:
     assert svc.counters["graph_path.adopted.after_stop"] == 1
 
 
-def test_a_robot_outside_its_tube_gets_a_stop_from_where_it_is(bus) -> None:
+def test_a_robot_outside_its_tube_resyncs_and_far_outside_gets_a_stop(bus) -> None:
     svc, out = _svc(bus, driver="graph")
     svc.inbox.feed("obstacles", _obstacles(3))
     svc.inbox.feed("graph_path", _path(10.0))
     svc.inbox.feed("state", _state(10.5))
     svc.step(0.0)
     assert out[-1].status == "fallback"
-    svc.inbox.feed("state", _state(10.6, offset=(0.0, 0.08)))  # 8 cm off: tube is 7 cm
+    # 8 cm off (the tube is 7 cm): counted, the reference stands, the next path is taken
+    svc.inbox.feed("state", _state(10.6, offset=(0.0, 0.08)))
+    svc.step(0.0)
+    assert out[-1].status == "fallback" and svc.counters["tube_exits"] == 1
+    svc.inbox.feed("state", _state(10.62, offset=(0.0, 0.08)))
+    svc.step(0.0)
+    assert svc.counters["tube_exits"] == 1 and svc.counters["tube_exit_ticks"] == 2
+    svc.inbox.feed("graph_path", _path(10.62, plan_id=8))  # a continuation, would be deferred
+    svc.inbox.feed("state", _state(10.63, offset=(0.0, 0.08)))
+    svc.step(0.0)
+    assert out[-1].plan_id == 8 and svc.counters["graph_path.adopted.resync"] == 1
+    # 15 cm off (beyond two tubes): the reference does not say where the robot goes
+    svc.inbox.feed("state", _state(10.7, t0=10.62, offset=(0.0, 0.15)))
     svc.step(0.0)
     ref = out[-1]
     assert ref.status == "stop" and "tube" in ref.message
-    assert svc.counters["tube_exits"] == 1
+    assert svc.counters["stop.tube"] == 1
     tr = ref.trajectory()
-    measured = _TRAJ.evaluate(0.6) + [0.0, 0.08]
+    measured = _TRAJ.evaluate(0.08) + [0.0, 0.15]
     np.testing.assert_allclose(tr.evaluate(0.0), measured, atol=1e-12)  # from the robot
-    np.testing.assert_allclose(tr.evaluate(0.0, 1), _TRAJ.evaluate(0.6, 1), atol=1e-12)
+    np.testing.assert_allclose(tr.evaluate(0.0, 1), _TRAJ.evaluate(0.08, 1), atol=1e-12)
     np.testing.assert_allclose(tr.evaluate(tr.duration_s, 1), 0.0, atol=1e-12)
 
 

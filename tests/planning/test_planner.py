@@ -105,7 +105,9 @@ def test_moving_start_state_is_respected(planner):
 
 @pytest.mark.parametrize("seed", range(6))
 def test_forests_meet_the_plan_contract(planner, seed):
-    scen = generators.forest(25, seed=seed, size_m=4.0, radius_m=(0.08, 0.2), clearance_m=0.4)
+    # obstacles apart by a little more than two margins: there is room for the inflated ones
+    scen = generators.forest(20, seed=seed, size_m=4.0, radius_m=(0.08, 0.2), clearance_m=0.4,
+                             min_gap_m=2 * LIM.margin_m + 0.05)
     r = planner.plan(scen.start, scen.goal, scen.obstacles)
     if r.status is PlanStatus.NO_PATH:
         pytest.fail(f"seed {seed}: {r.message}")

@@ -1,6 +1,7 @@
 """Reachable polytope F, G: Theorem 1's bounds on dense samples, and the paper's edge counts."""
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -142,7 +143,13 @@ def test_robot_limits_derivation_and_config_errors():
         (r.tracker.tilt_max_rad - r.tracker.kp_rad_per_m * r.tube.position_m
          - r.tracker.kv_rad_per_mps * r.tube.velocity_mps
          - r.tracker.kvff_rad_per_mps * lim.vmax_mps) / r.tracker.kff_rad_per_mps2)
-    assert lim.margin_m == pytest.approx(r.body.radius_m + r.tube.position_m)
+    # the margin covers the whole body: torso, and the leg and foot at the tube's tilt
+    cover = max(r.body.radius_m, r.leg.length_m * math.sin(r.tube.tilt_rad) + r.leg.foot_radius_m)
+    assert lim.margin_m == pytest.approx(cover + r.tube.position_m)
+    assert cover > r.body.radius_m  # ARCHER: the foot, 0.36 m below the torso, sets it
+    upright = dataclasses.replace(r, tube=dataclasses.replace(r.tube, tilt_rad=0.0))
+    assert upright.reference_limits().margin_m == pytest.approx(
+        max(r.body.radius_m, r.leg.foot_radius_m) + r.tube.position_m)
     with pytest.raises(ValueError, match="tilt budget"):
         dataclasses.replace(r, tube=dataclasses.replace(
             r.tube, velocity_mps=0.5 * r.reduced_order.vmax_state_mps, position_m=100.0))

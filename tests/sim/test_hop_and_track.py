@@ -63,7 +63,7 @@ def forest_plan(robot):
 
 def test_planned_path_through_the_forest(robot, forest_plan):
     scenario, traj = forest_plan
-    assert len(scenario.obstacles) == 60
+    assert len(scenario.obstacles) == 50
     out = run_track(robot, scenario, traj)
     s = out.summary
     assert s["contacts"]["count"] == 0 and s["contacts"]["ticks"] == 0
@@ -71,7 +71,7 @@ def test_planned_path_through_the_forest(robot, forest_plan):
     assert s["goal_reached"], s["final_goal_distance_m"]
     # the disc of the body never came closer than the position tube allows
     assert s["min_clearance_m"] > 0.0
-    assert s["hop"]["max_tilt_rad"] < robot.tracker.tilt_max_rad + 0.1
+    assert s["hop"]["max_tilt_rad"] <= robot.tube.tilt_rad  # the body cover of the margin holds
 
 
 def test_configured_tube_contains_the_measured_one(robot):
@@ -82,5 +82,9 @@ def test_configured_tube_contains_the_measured_one(robot):
     assert t["velocity_mps"] <= robot.tube.velocity_mps
     # and the state box X_d of Theorem 1 holds: |v_i| <= vmax_state
     assert res["max_speed_mps"] <= robot.reduced_order.vmax_state_mps
+    # the leg and foot stay within the margin's body cover: the torso never tilted past the
+    # tilt the cover assumes
+    assert t["tilt_rad"] <= robot.tube.tilt_rad
+    assert robot.reference_limits().margin_m == robot.body_cover_m() + robot.tube.position_m
     names = {c["name"] for c in res["cases"]}
     assert {"hold", "line_x", "line_y", "diagonal", "slalom", "stop_and_go"} <= names

@@ -76,7 +76,8 @@ def test_contacts_and_scripted_moves(sim):
     sim.step(np.zeros(3), 0.0)
     cs = sim.contacts()
     assert cs and {c.obstacle for c in cs} == {0}
-    assert {c.robot_geom for c in cs} <= {"torso_geom", "foot_geom"}
+    assert {c.robot_geom for c in cs} <= {"torso_geom", "leg_upper_geom", "leg_lower_geom",
+                                          "foot_geom"}
     np.testing.assert_allclose(np.mean(sim.obstacle_polygons()[0], axis=0), [0, 0], atol=1e-12)
     # scripted: at t = 0.05 s the triangle jumps and turns
     sim.reset()
@@ -119,3 +120,32 @@ def test_overhead_camera_renders_the_workspace(sim, robot):
     r, g, b = (img[..., k].astype(int) for k in range(3))
     assert np.count_nonzero((r > g + 60) & (r > b + 60)) > 200
     assert np.count_nonzero((b > r + 60) & (b > g + 30)) > 5
+
+
+def test_the_leg_touches_obstacles_but_not_the_floor(robot):
+    """The leg rods are collision geoms against obstacles (not the floor): a robot tilted 0.3 rad
+    about y, its leg through a thin wall that neither the torso nor the foot reaches."""
+    import math
+
+    wall = [[-0.06, -0.1], [-0.05, -0.1], [-0.05, 0.1], [-0.06, 0.1]]
+    sim = HopperSim(robot, _scenario(obstacles=[wall]))
+    try:
+        sim.reset(start_xy=(0.0, 0.0), height_m=0.45)
+        a = 0.3
+        sim.data.qpos[3:7] = [math.cos(a / 2), 0.0, math.sin(a / 2), 0.0]  # foot towards -x
+        mujoco.mj_forward(sim.model, sim.data)
+        foot = sim.data.site_xpos[_id(sim.model, mujoco.mjtObj.mjOBJ_SITE, "foot_site")]
+        assert foot[0] < -0.08  # the foot is beyond the wall, the torso before it
+        cs = sim.contacts()
+        assert cs and {c.robot_geom for c in cs} <= {"leg_upper_geom", "leg_lower_geom"}
+        sim.move_obstacle(0, (2.0, 2.0))  # wall gone: the leg meets nothing, not the floor
+        sim.reset(start_xy=(0.0, 0.0), height_m=0.2)
+        mujoco.mj_forward(sim.model, sim.data)
+        floor = _id(sim.model, mujoco.mjtObj.mjOBJ_GEOM, "floor")
+        legs = {_id(sim.model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in ("leg_upper_geom",
+                                                                      "leg_lower_geom")}
+        for k in range(sim.data.ncon):
+            c = sim.data.contact[k]
+            assert not ({int(c.geom1), int(c.geom2)} & legs and floor in (c.geom1, c.geom2))
+    finally:
+        sim.close()
