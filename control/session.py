@@ -105,10 +105,11 @@ class RunLog:
         return self._a[key][: self.n]
 
     def save(self, path: str | Path) -> None:
-        """Write all arrays to an ``.npz`` file."""
+        """Write all arrays to an ``.npz`` file (uncompressed: a minute at 1 kHz is written in
+        tens of milliseconds, so a process told to stop is done within its deadline)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(path, **self.arrays())
+        np.savez(path, **self.arrays())
 
 
 @dataclass

@@ -10,6 +10,11 @@
 * **Receiving**: :class:`Inbox` decodes on zenoh's thread and keeps the latest value of each
   input with its receive time. A service reads it at its own rate and never waits. A bad
   payload is dropped, counted (``dropped.<kind>``) and logged once per kind.
+* **Runs**: every message carries the ``run_id`` of the :class:`Bus` that sent it
+  (``Header.run_id``, chosen by ``polyhop up``); an inbox with a run id drops messages of any
+  other run (counted ``dropped.foreign_run``), so two stacks that meet on a network (or a tool
+  talking to the wrong one) never mix. Tools open their bus with the run id they learnt from the
+  stack's heartbeats or its run directory.
 """
 
 from __future__ import annotations
@@ -159,18 +164,20 @@ class DropLog:
 
 
 class TypedPublisher:
-    """Publishes one message kind on one key; assigns ``Header.seq`` and ``stamp_ns``."""
+    """Publishes one message kind on one key; assigns ``Header.seq``, ``stamp_ns`` and
+    ``run_id``."""
 
-    def __init__(self, publisher, key: str, kind: type[Message]) -> None:
+    def __init__(self, publisher, key: str, kind: type[Message], run_id: int = 0) -> None:
         self._pub = publisher
         self.key = key
         self.kind = kind
+        self.run_id = int(run_id)
         self.seq = 0
         self.sent = 0
 
     def header(self) -> Header:
         """The header for the next message (call once per message)."""
-        h = Header(seq=self.seq, stamp_ns=time.time_ns())
+        h = Header(seq=self.seq, stamp_ns=time.time_ns(), run_id=self.run_id)
         self.seq += 1
         return h
 
@@ -236,11 +243,14 @@ class Inbox:
     Args:
         owner: service name (for logs).
         drops: shared :class:`DropLog` (the service's status counters).
+        run_id: accept only messages of this run (``None``: every run, for tools that look).
     """
 
-    def __init__(self, owner: str, drops: Optional[DropLog] = None) -> None:
+    def __init__(self, owner: str, drops: Optional[DropLog] = None,
+                 run_id: Optional[int] = None) -> None:
         self.owner = owner
         self.drops = drops or DropLog(owner)
+        self.run_id = run_id
         self._lock = threading.Lock()
         self._slots: dict[str, dict[str, _Slot]] = {}
         self._timeout: dict[str, float] = {}
@@ -267,6 +277,11 @@ class Inbox:
             msg = decode(kind, payload)
         except MessageError as e:
             self.drops.drop(kind.KIND, e)
+            return None
+        if self.run_id is not None and msg.header.run_id != self.run_id:
+            self.drops.drop("foreign_run", MessageError(
+                kind.KIND, "run", f"run {msg.header.run_id:016x} is not this run "
+                f"({self.run_id:016x})", "header.run_id"))
             return None
         now, now_ns = time.monotonic(), time.time_ns()
         with self._lock:
@@ -321,13 +336,19 @@ class Bus:
         profile: a loaded :class:`BusProfile`.
         process: this process's name in the profile's listen table (``None``: connect only).
         robot: robot namespace of every key.
+        run_id: stamped on every message published (``Header.run_id``); inboxes made with
+            :meth:`inbox` accept only this run's messages.
     """
 
-    def __init__(self, profile: BusProfile, process: Optional[str], robot: str = "archer") -> None:
+    def __init__(self, profile: BusProfile, process: Optional[str], robot: str = "archer",
+                 run_id: int = 0) -> None:
         key_for(robot, "x")  # validates the name
+        if not 0 <= int(run_id) < 1 << 64:
+            raise ValueError(f"run_id must be a 64-bit unsigned integer, got {run_id!r}")
         self.profile = profile
         self.process = process
         self.robot = robot
+        self.run_id = int(run_id)
         self._session = None
         self._subs: list = []
         self._pubs: list[TypedPublisher] = []
@@ -390,9 +411,13 @@ class Bus:
             key, congestion_control=zenoh.CongestionControl.DROP,
             priority=zenoh.Priority.REAL_TIME if realtime else zenoh.Priority.DATA,
             express=realtime)
-        tp = TypedPublisher(pub, key, cls)
+        tp = TypedPublisher(pub, key, cls, self.run_id)
         self._pubs.append(tp)
         return tp
+
+    def inbox(self, owner: str, drops: Optional[DropLog] = None) -> Inbox:
+        """An inbox that accepts only this bus's run (any run for a bus with run id 0)."""
+        return Inbox(owner, drops, self.run_id if self.run_id else None)
 
     def subscribe(self, inbox: Inbox, name: str, kind: Union[str, type[Message]],
                   sub: Optional[str] = None, *, timeout_s: float = 1.0,

@@ -291,7 +291,7 @@ class ControlService(Service):
         if self.link is not None:
             self.link.close()
         if self._log is not None and not self._shut:
-            self._log.save(self.ctx.run_dir / "control.npz")
+            self._log.save(self.ctx.output_path("control.npz"))
         super().shutdown()
 
     def report(self) -> dict:

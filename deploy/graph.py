@@ -22,7 +22,7 @@ from polyhop.deploy.registry import REPO_ROOT
 from polyhop.priority import Priority
 
 __all__ = ["GraphError", "InputSpec", "OutputSpec", "RestartSpec", "ServiceSpec", "Graph",
-           "RobotLinkSpec",
+           "RobotLinkSpec", "LivenessSpec",
            "load_graph", "check_graph", "graph_warnings", "mermaid", "GRAPH_PATH", "MODES",
            "EXTERNAL"]
 
@@ -66,6 +66,16 @@ class RestartSpec:
 
 
 @dataclass(frozen=True)
+class LivenessSpec:
+    """When the launcher counts a running service as hung (and kills it, then restarts it by
+    its restart policy): no heartbeat for ``heartbeat_timeout_s``, or, once running, a loop that
+    made no step for as long; before the first heartbeat, ``startup_timeout_s`` after start."""
+
+    heartbeat_timeout_s: float = 1.5  # heartbeats come at 2 Hz
+    startup_timeout_s: float = 60.0  # imports, the planner's graph build (cached after once)
+
+
+@dataclass(frozen=True)
 class ServiceSpec:
     name: str
     command: tuple[str, ...]
@@ -76,6 +86,10 @@ class ServiceSpec:
     outputs: dict[str, OutputSpec]
     restart: RestartSpec
     priority: Priority = Priority()  # the process's scheduling (graph key ``sched``)
+    # A critical service is never restarted with reset state: when it dies or hangs the run
+    # stops and fails (the sim: the robot's physical state cannot be restored).
+    critical: bool = False
+    liveness: LivenessSpec = LivenessSpec()
 
     def config(self, mode: str) -> Optional[str]:
         return self.configs.get(mode)
@@ -153,7 +167,7 @@ def load_graph(path: Path | str = GRAPH_PATH) -> Graph:
     for name, s in (top["services"] or {}).items():
         w = f"{path}: services.{name}"
         s = _keys(w, s, ("command", "config", "modes", "scenario", "inputs", "outputs",
-                         "restart", "sched"), ("command", "modes"))
+                         "restart", "sched", "critical", "liveness"), ("command", "modes"))
         modes = tuple(s["modes"])
         for m in modes:
             if m not in MODES:
@@ -198,10 +212,23 @@ def load_graph(path: Path | str = GRAPH_PATH) -> Graph:
         if priority.rt_priority is not None and priority.nice != 0:
             raise GraphError(f"{w}.sched: nice applies to the normal policy only; give either "
                              f"nice or rt_priority")
+        lv = _keys(f"{w}.liveness", s.get("liveness") or {},
+                   ("heartbeat_timeout_s", "startup_timeout_s"))
+        liveness = LivenessSpec(
+            _number(f"{w}.liveness.heartbeat_timeout_s", lv.get("heartbeat_timeout_s", 1.5),
+                    positive=True),
+            _number(f"{w}.liveness.startup_timeout_s", lv.get("startup_timeout_s", 60.0),
+                    positive=True))
+        critical = s.get("critical", False)
+        if not isinstance(critical, bool):
+            raise GraphError(f"{w}.critical: must be true or false, got {critical!r}")
+        if critical and restart.policy != "never":
+            raise GraphError(f"{w}: a critical service is not restarted: give it "
+                             f"restart: {{policy: never}}")
         services[name] = ServiceSpec(name, tuple(cmd), _per_mode(f"{w}.config",
                                                                  s.get("config", ""), modes),
                                      modes, bool(s.get("scenario", False)), inputs, outputs,
-                                     restart, priority)
+                                     restart, priority, critical, liveness)
     link = None
     if top.get("robot_link") is not None:
         w = f"{path}: robot_link"

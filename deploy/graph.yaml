@@ -15,6 +15,13 @@
 #             timeout_s it is stale (.inf: never)
 #   outputs   name -> {type, rate_hz}; the name is the key suffix polyhop/<robot>/<name>
 #   restart   {policy: on-failure | never, max_restarts, backoff_s (doubles each time)}
+#   critical  true: never restarted with reset state; when it dies or hangs the run stops and
+#             fails (the sim: the robot's physical state cannot be restored). A service that is
+#             not critical resumes from the live state when restarted (control reads the robot's
+#             state from the link; the robot end holds its safe command meanwhile)
+#   liveness  {heartbeat_timeout_s (1.5), startup_timeout_s (60)}: a running service whose
+#             heartbeat is that late, or whose loop made no step for as long, is hung: the
+#             launcher kills it (then restarts it, or stops the run if it is critical)
 #   sched     the process's scheduling, every thread (polyhop/priority.py): {nice: -20..19} or
 #             {rt_priority: 1..99} (SCHED_FIFO; needs root or CAP_SYS_NICE, else a warning and
 #             normal priority). The event chain goes first, in its order obstacles -> planner
@@ -40,13 +47,13 @@ services:
     modes: [sim, replay]      # replay: the robot end only; obstacles come from the video
     scenario: true
     inputs:
-      goal: {from: user/goal, type: Goal, delivery: latest, timeout_s: .inf}
       graph_path: {from: planner/graph_path, type: GraphPath, delivery: latest,
-                   timeout_s: .inf}    # only to script "move an obstacle onto the path"
+                   timeout_s: .inf}    # the accepted goal; scripted "obstacle onto the path"
     outputs:
       obstacles: {type: Obstacles, rate_hz: 10, modes: [sim]}   # replay: perception's instead
       camera: {type: Camera, rate_hz: 0, modes: [sim]}    # reserved for perception in sim mode (off)
-    restart: {policy: on-failure, max_restarts: 3, backoff_s: 1.0}
+    restart: {policy: never}
+    critical: true
     sched: {rt_priority: 5}
 
   perception:
@@ -73,7 +80,8 @@ services:
                   delivery: latest, timeout_s: 2.0}    # the collision monitor's own source
     outputs:
       state: {type: State, rate_hz: 200}
-    restart: {policy: on-failure, max_restarts: 3, backoff_s: 0.5}
+    restart: {policy: on-failure, max_restarts: 3, backoff_s: 0.2}
+    liveness: {heartbeat_timeout_s: 1.0}
     sched: {rt_priority: 10}
 
   planner:
@@ -90,7 +98,7 @@ services:
                   timeout_s: 0.5}    # what control tracks: new plans start on it (stitching)
     outputs:
       graph_path: {type: GraphPath, rate_hz: 10}
-    restart: {policy: on-failure, max_restarts: 3, backoff_s: 1.0}
+    restart: {policy: on-failure, max_restarts: 3, backoff_s: 0.2}
     sched: {rt_priority: 30}
 
   mpc:
@@ -105,7 +113,7 @@ services:
                   delivery: latest, timeout_s: 2.0}
     outputs:
       reference: {type: Reference, rate_hz: 100}
-    restart: {policy: on-failure, max_restarts: 3, backoff_s: 1.0}
+    restart: {policy: on-failure, max_restarts: 3, backoff_s: 0.2}
     sched: {rt_priority: 20}
 
   viz:

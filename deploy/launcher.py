@@ -7,12 +7,23 @@ that mode and the run's ``--scenario``, ``--run-dir``, ``--zenoh``, ``--ns``, ``
 stops the children in order). It
 
 * prefixes each child's output lines with ``[name]`` and writes them to ``logs/<name>.log``;
-* restarts a child that exits with a failure after its graph ``backoff_s`` (doubling), up to
-  ``max_restarts``; one more failure gives up: a clear message, the whole stack is stopped and
-  ``polyhop up`` exits 1. A ``polyhop`` service that exits 2 (bad arguments or configuration)
-  is not restarted: the launcher gives up at once with the service's reason;
+* gives the run an identity: a random 64-bit ``run_id`` passed to every service
+  (``--run-id``), stamped on every message, written to ``launch.json``; services drop messages
+  of other runs, and the launcher reads only its own run's heartbeats;
+* refuses to start (:class:`LaunchError`, ``polyhop up`` exits 2) when a port it would use is
+  taken (another stack on the same profile): one message naming the ports;
+* supervises by liveness as well as by exit: a child whose heartbeat is later than its graph
+  ``liveness.heartbeat_timeout_s``, or whose loop stopped stepping, is killed (hung, frozen);
+* restarts a child that exits with a failure (or was killed as hung) after its graph
+  ``backoff_s`` (doubling), up to ``max_restarts``, as ``--instance N`` (it writes numbered files:
+  nothing of the copy before is lost); one more failure gives up: a clear message, the whole
+  stack is stopped and ``polyhop up`` exits 1. A ``critical`` service (the sim) is never
+  restarted: when it dies or hangs the run stops and fails. A ``polyhop`` service that exits 2
+  (bad arguments or configuration) is not restarted: the launcher gives up at once with the
+  service's reason;
 * stops everything on Ctrl-C / SIGTERM, at ``--duration``, or (``--stop-at-goal``) when the
-  sim's heartbeat says the goal was reached: SIGINT, then SIGTERM, then SIGKILL;
+  sim's heartbeat says the goal was reached: SIGINT, then SIGTERM, then SIGKILL. Every child
+  also gets SIGTERM from the kernel if the launcher itself dies (``--exit-with-parent``);
 * writes ``summary.json`` (:mod:`polyhop.deploy.summary`) and prints it.
 """
 
@@ -21,10 +32,12 @@ from __future__ import annotations
 import json
 import logging
 import os
+import secrets
 import signal
 import socket
 import subprocess
 import sys
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -72,6 +85,7 @@ class LaunchOptions:
     verbose: bool = True
     stop_timeout_s: float = 15.0
     isolated: bool = False  # free loopback ports for zenoh and the robot link (see isolate())
+    run_id: int = 0  # 0: a new random one per run
 
 
 RUN_FILES = ("summary.json", "robot.npz", "obstacles.jsonl", "recording.rrd", "launch.json",
@@ -117,6 +131,9 @@ class _Child:
         self.restarts = 0
         self.next_start = 0.0
         self.failed = False
+        self.started_at = 0.0  # monotonic time of the last start
+        self.died_at: Optional[float] = None  # when the previous instance was found dead
+        self.hung = ""  # why the launcher killed it ("" if it did not)
         self._reader: Optional[threading.Thread] = None
         self._log: Optional[IO[str]] = None
 
@@ -140,7 +157,12 @@ class _Child:
             keys += ["OMP_NUM_THREADS", "MKL_NUM_THREADS"]
         for k in keys:
             env.setdefault(k, "1")  # unless the user set it
-        self.proc = subprocess.Popen(self.argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        argv = list(self.argv)
+        if self.restarts and _is_polyhop(argv):
+            argv += ["--instance", str(self.restarts)]
+        self.hung = ""
+        self.started_at = time.monotonic()
+        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                      stdin=subprocess.DEVNULL, text=True, bufsize=1,
                                      start_new_session=True, cwd=self.log_path.parent.parent,
                                      env=env)
@@ -177,6 +199,15 @@ class _Child:
             except ProcessLookupError:
                 pass
 
+    def kill_group(self) -> None:
+        """SIGKILL the child's whole process group (a frozen process too: SIGKILL needs no
+        cooperation, and it is delivered to a stopped process)."""
+        if self.proc is not None and self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+
     def finish(self) -> None:
         if self._reader is not None:
             self._reader.join(timeout=2.0)
@@ -185,17 +216,57 @@ class _Child:
             self._log = None
 
 
+def _is_polyhop(argv: list[str]) -> bool:
+    return argv[:3] == [sys.executable, "-m", "polyhop.cli"]
+
+
+def _endpoint_port(endpoint: str) -> Optional[tuple[str, int]]:
+    """``("127.0.0.1", 7451)`` of ``tcp/127.0.0.1:7451`` (None for other link kinds)."""
+    kind, _, addr = endpoint.partition("/")
+    host, _, port = addr.rpartition(":")
+    if kind not in ("tcp", "tls") or not port.isdigit():
+        return None
+    return host.strip("[]"), int(port)
+
+
+def ports_in_use(tcp: list[tuple[str, str, int]], udp: list[tuple[str, str, int]]
+                 ) -> list[str]:
+    """Which of these ``(owner, host, port)`` cannot be bound now, as ``"owner: tcp h:p"``."""
+    busy = []
+    for kind, items in ((socket.SOCK_STREAM, tcp), (socket.SOCK_DGRAM, udp)):
+        for owner, host, port in items:
+            sk = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, kind)
+            try:
+                sk.bind((host, port))
+            except OSError:
+                busy.append(f"{owner}: {'tcp' if kind == socket.SOCK_STREAM else 'udp'} "
+                            f"{host}:{port}")
+            finally:
+                sk.close()
+    return busy
+
+
 class Launcher:
     """Runs one stack (see module docstring)."""
 
     def __init__(self, graph: Graph, options: LaunchOptions) -> None:
         self.graph = graph
         self.opt = options
+        if not self.opt.run_id:
+            self.opt.run_id = secrets.randbits(64) or 1
         self.children: list[_Child] = []
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self.stopped_by = ""
         self.gave_up: Optional[str] = None
+        self.critical_failure: Optional[str] = None
+        self.hung: dict[str, int] = {}  # service -> times killed as hung
+        self.restart_to_running_s: dict[str, list[float]] = {}
+        self.wall_s = 0.0
+
+    @property
+    def run_id_hex(self) -> str:
+        return f"{self.opt.run_id:016x}"
 
     # -- argv ----------------------------------------------------------------------------
     def _routed_overrides(self) -> dict[str, list[str]]:
@@ -222,11 +293,11 @@ class Launcher:
             if self.opt.scenario is None:
                 raise LaunchError(f"service {spec.name} needs a scenario: pass --scenario")
             cmd += ["--scenario", str(Path(self.opt.scenario).resolve())]
-        if cmd[:3] == [sys.executable, "-m", "polyhop.cli"]:
-            cmd.append("--exit-with-parent")
+        if _is_polyhop(cmd):
+            cmd += ["--exit-with-parent", "--run-id", self.run_id_hex]
         cmd += ["--run-dir", str(self.opt.run_dir.resolve()), "--mode", self.opt.mode,
                 "--zenoh", str(self.opt.zenoh or self.graph.zenoh), "--ns", self.graph.robot]
-        if cmd[:3] == [sys.executable, "-m", "polyhop.cli"]:
+        if _is_polyhop(cmd):
             cmd += spec.priority.argv()
         for o in overrides:
             cmd += ["--set", o]
@@ -258,6 +329,49 @@ class Launcher:
                 f"{end}.link.robot_port={robot_port}",
                 f"{end}.link.controller_port={controller_port}"] + list(self.opt.overrides)
 
+    def _busy_ports(self, routed: dict[str, list[str]]) -> list[str]:
+        """The ports this run would listen on that something else holds (a stack already up).
+
+        TCP: each active service's listen endpoints in the zenoh profile. UDP: the robot link's
+        two ends on this machine (``link.bind_port`` of the controller, ``link.robot_port`` of
+        the sim), read from their configs with the run's overrides.
+        """
+        from polyhop.config import ConfigError, load_config
+        from polyhop.deploy.bus import BusError, load_profile
+        from polyhop.deploy.registry import service_class
+
+        active = {s.name: s for s in self.graph.active(self.opt.mode)}
+        try:
+            profile = load_profile(self.opt.zenoh or self.graph.zenoh)
+        except BusError as e:
+            raise LaunchError(str(e)) from None
+        tcp = []
+        for name in active:
+            for ep in profile.listen.get(name, ()):
+                hp = _endpoint_port(ep)
+                if hp is not None:
+                    tcp.append((name, *hp))
+        udp = []
+        lk = self.graph.link
+        if lk is not None:
+            ends = {lk.controller: ("bind_host", "bind_port"),
+                    lk.robots.get(self.opt.mode, ""): ("bind_host", "robot_port")}
+            for name, (hf, pf) in ends.items():
+                spec = active.get(name)
+                if spec is None or spec.command[:2] != ("polyhop", "service") \
+                        or not spec.config(self.opt.mode):
+                    continue
+                try:
+                    cfg = load_config(service_class(spec.command[2]).CONFIG,
+                                      REPO_ROOT / spec.config(self.opt.mode),
+                                      overrides=routed.get(name, []))
+                except (ConfigError, KeyError, ValueError):
+                    continue  # the service itself reports a bad config, clearly
+                link = getattr(cfg, "link", None)
+                if link is not None and hasattr(link, pf):
+                    udp.append((f"{name} link", getattr(link, hf, "0.0.0.0"), getattr(link, pf)))
+        return ports_in_use(tcp, udp)
+
     # -- run -----------------------------------------------------------------------------
     def stop(self, why: str = "signal") -> None:
         if not self.stopped_by:
@@ -276,18 +390,29 @@ class Launcher:
             raise LaunchError(f"mode {self.opt.mode} needs {', '.join(missing)}, which this "
                               f"build does not implement yet")
         run_dir = self.opt.run_dir
+        if not self.opt.isolated:  # before touching the run directory (it may be the other's)
+            busy = self._busy_ports(self._routed_overrides())
+            if busy:
+                raise LaunchError(
+                    "another process holds ports this stack needs (is a stack already running? "
+                    "`polyhop status` shows it; pass --isolated for free ports): "
+                    + "; ".join(busy))
         _clear_run_dir(run_dir)
         (run_dir / "logs").mkdir(parents=True, exist_ok=True)
         if self.opt.isolated:
             self.isolate()
         routed = self._routed_overrides()
+        argvs = {s.name: self.argv(s, routed[s.name]) for s in active}
         echo = None if self.opt.quiet else sys.stdout
-        self.children = [_Child(s, self.argv(s, routed[s.name]), run_dir / "logs" /
-                                f"{s.name}.log", echo, self._lock) for s in active]
+        self.children = [_Child(s, argvs[s.name], run_dir / "logs" / f"{s.name}.log", echo,
+                                self._lock) for s in active]
         (run_dir / "launch.json").write_text(json.dumps(
             {"mode": self.opt.mode, "scenario": str(self.opt.scenario),
+             "run_id": self.run_id_hex, "zenoh": str(self.opt.zenoh or self.graph.zenoh),
+             "robot": self.graph.robot, "stop_at_goal": self.opt.stop_at_goal,
+             "duration_s": self.opt.duration_s, "launcher_pid": os.getpid(),
              "argv": {c.name: c.argv for c in self.children}}, indent=1) + "\n")
-        watcher = _GoalWatcher(self.graph, self.opt) if self.opt.stop_at_goal else None
+        watch = _Watch(self.graph, self.opt)
         t0 = time.monotonic()
         code = 0
         # a signal handler must not take locks (SignalStop: the stop runs on its own thread)
@@ -297,23 +422,52 @@ class Launcher:
                 for c in self.children:
                     c.start()
                     log.info("started %s (pid %d)", c.name, c.proc.pid)
-                code = self._supervise(t0, watcher)
+                code = self._supervise(t0, watch)
             finally:
                 self._stop_all()
-                if watcher is not None:
-                    watcher.close()
+                watch.close()
         self.wall_s = time.monotonic() - t0
         return code
 
-    def _supervise(self, t0: float, watcher: Optional["_GoalWatcher"]) -> int:
+    def _give_up(self, c: _Child, why: str) -> int:
+        self.gave_up = f"{why}. See {c.log_path}"
+        log.error("%s", self.gave_up)
+        c.failed = True
+        if c.spec.critical:
+            self.critical_failure = c.name
+        self.stop("gave up")
+        return 1
+
+    def _check_liveness(self, c: _Child, watch: "_Watch", now: float) -> None:
+        """Kill ``c`` if it is hung: no heartbeat in time, or a loop that stopped stepping."""
+        if c.hung:
+            return  # killed already, its exit is on the way
+        lv = c.spec.liveness
+        hb = watch.last(c.name, c.proc.pid)
+        why = ""
+        if hb is None:
+            if now - c.started_at > lv.startup_timeout_s:
+                why = f"no heartbeat {now - c.started_at:.1f} s after its start"
+        elif now - hb.received_s > lv.heartbeat_timeout_s:
+            why = f"last heartbeat {now - hb.received_s:.1f} s ago"
+        elif hb.running and now - hb.steps_changed_s > lv.heartbeat_timeout_s:
+            why = f"its loop made no step for {now - hb.steps_changed_s:.1f} s"
+        if why:
+            c.hung = why
+            self.hung[c.name] = self.hung.get(c.name, 0) + 1
+            log.error("%s is hung (%s, limit %.1f s): killing it", c.name, why,
+                      lv.heartbeat_timeout_s)
+            c.kill_group()
+
+    def _supervise(self, t0: float, watch: "_Watch") -> int:
         goal_since = None
-        while not self._stop.wait(0.1):
+        while not self._stop.wait(0.05):
             now = time.monotonic()
             if self.opt.duration_s is not None and now - t0 >= self.opt.duration_s:
                 self.stop(f"duration {self.opt.duration_s:g} s")
                 break
-            if watcher is not None:
-                if watcher.goal_reached():
+            if self.opt.stop_at_goal:
+                if watch.goal_reached():
                     goal_since = goal_since or now
                     if now - goal_since >= self.opt.goal_hold_s:
                         self.stop("goal reached")
@@ -329,33 +483,42 @@ class Launcher:
                     continue
                 rc = c.poll()
                 if rc is None:
+                    if c.died_at is not None and watch.running(c.name, c.proc.pid):
+                        self.restart_to_running_s.setdefault(c.name, []).append(
+                            now - c.died_at)
+                        c.died_at = None
+                    self._check_liveness(c, watch, now)
                     continue
                 c.finish()
-                if rc == 0:
+                if rc == 0 and not c.hung:
                     log.info("%s exited cleanly", c.name)
                     c.proc = None
                     c.next_start = float("inf")  # finished its --duration: not restarted
+                    if c.spec.critical and not self._stop.is_set():
+                        return self._give_up(c, f"critical service {c.name} exited; the run "
+                                                f"cannot go on without it")
                     continue
                 r = c.spec.restart
+                what = f"was hung ({c.hung}) and killed" if c.hung else f"failed (exit {rc})"
                 why = None
-                if rc == 2 and c.spec.command[:1] == ("polyhop",):
+                if rc == 2 and c.spec.command[:1] == ("polyhop",) and not c.hung:
                     # polyhop service: bad arguments or configuration, the same on every try
                     why = (f"service {c.name} has a configuration error (exit 2): "
                            f"{c.last_error_line() or 'see its log'}; not restarted")
+                elif c.spec.critical:
+                    why = (f"critical service {c.name} {what}; it is not restarted with reset "
+                           f"state, so the run stops")
                 elif r.policy == "never" or c.restarts >= r.max_restarts:
-                    why = (f"service {c.name} failed (exit {rc}) and was restarted "
-                           f"{c.restarts} times (max {r.max_restarts}); giving up")
+                    why = (f"service {c.name} {what} and was restarted {c.restarts} times "
+                           f"(max {r.max_restarts}); giving up")
                 if why is not None:
-                    self.gave_up = f"{why}. See {c.log_path}"
-                    log.error("%s", self.gave_up)
-                    c.failed = True
-                    self.stop("gave up")
-                    return 1
+                    return self._give_up(c, why)
                 delay = r.backoff_s * (2 ** c.restarts)
                 c.restarts += 1
                 c.proc = None
                 c.next_start = now + delay
-                log.warning("%s exited with %d; restarting in %.1f s", c.name, rc, delay)
+                c.died_at = now
+                log.warning("%s %s; restarting in %.1f s", c.name, what, delay)
         return 0 if self.gave_up is None else 1
 
     def _stop_all(self) -> None:
@@ -386,20 +549,68 @@ class Launcher:
     def restarts(self) -> dict[str, int]:
         return {c.name: c.restarts for c in self.children}
 
+    def report(self) -> dict:
+        """What the launcher knows that the run directory does not (for ``summary.json``)."""
+        return {"run_id": self.run_id_hex, "restarts": self.restarts,
+                "hung": dict(self.hung), "gave_up": self.gave_up,
+                "critical_failure": self.critical_failure,
+                "restart_to_running_s": {k: [round(x, 3) for x in v]
+                                         for k, v in self.restart_to_running_s.items()},
+                "stopped_by": self.stopped_by, "wall_s": self.wall_s}
 
-class _GoalWatcher:
-    """Listens to the sim's heartbeat for ``goal_reached`` (a tool session on the bus)."""
+
+@dataclass
+class _Beat:
+    """The newest heartbeat of one service process, as the launcher saw it."""
+
+    pid: int
+    received_s: float
+    steps: int
+    steps_changed_s: float
+    running: bool  # past configure (health not "starting")
+
+
+class _Watch:
+    """The launcher's view of its own run's heartbeats (a tool session on the bus, filtered by
+    run id): liveness per service process and the sim's ``goal_reached``."""
 
     def __init__(self, graph: Graph, opt: LaunchOptions) -> None:
-        from polyhop.deploy.bus import Bus, Inbox, load_profile
+        from polyhop.deploy.bus import Bus, load_profile
 
-        self.bus = Bus(load_profile(opt.zenoh or graph.zenoh), None, graph.robot).open()
-        self.inbox = Inbox("launcher")
-        self.bus.subscribe(self.inbox, "status", "status", sub="sim", timeout_s=2.0)
+        self.bus = Bus(load_profile(opt.zenoh or graph.zenoh), None, graph.robot,
+                       run_id=opt.run_id).open()
+        self.inbox = self.bus.inbox("launcher")
+        self._beats: dict[str, _Beat] = {}
+        self._lock = threading.Lock()
+        self._goal = False
+        self.bus.subscribe(self.inbox, "status", "status", sub="*", timeout_s=math.inf,
+                           on_message=self._on_status)
+
+    def _on_status(self, st, _received_ns: int) -> None:
+        now = time.monotonic()
+        steps = int(st.counters.get("steps", 0))
+        running = bool(st.metrics.get("running"))  # configured, in its loop (not stopping)
+        with self._lock:
+            old = self._beats.get(st.service)
+            fresh = (old is None or old.pid != st.pid or old.steps != steps
+                     or running != old.running)  # the loop's clock starts when it runs
+            changed = now if fresh else old.steps_changed_s
+            self._beats[st.service] = _Beat(st.pid, now, steps, changed, running)
+            if st.service == "sim":
+                self._goal = bool(st.metrics.get("goal_reached"))
+
+    def last(self, service: str, pid: int) -> Optional[_Beat]:
+        """The newest heartbeat of ``service`` from process ``pid`` (None: none yet)."""
+        with self._lock:
+            b = self._beats.get(service)
+        return b if b is not None and b.pid == pid else None
+
+    def running(self, service: str, pid: int) -> bool:
+        b = self.last(service, pid)
+        return b is not None and b.running
 
     def goal_reached(self) -> bool:
-        st = self.inbox.get("status", mark=False)
-        return bool(st.fresh and st.msg is not None and st.msg.metrics.get("goal_reached"))
+        return self._goal
 
     def close(self) -> None:
         self.bus.close()

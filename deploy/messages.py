@@ -15,8 +15,10 @@ frame is the planning frame of the scenario: x, y on the floor, z up. Times:
 * ``*.t_s`` / ``t0_s``: the **robot clock** (seconds, from the robot link's state), the time base
   that control evaluates references in. It never needs clock synchronisation.
 
-Wire layout: ``b"PH"``, kind code ``<B``, version ``<B``, ``seq <q``, ``stamp_ns <q``, then the
-fields in declaration order as described in :mod:`polyhop.deploy.wire`.
+Wire layout: ``b"PH"``, kind code ``<B``, version ``<B``, ``run_id <Q``, ``seq <q``,
+``stamp_ns <q``, then the fields in declaration order as described in
+:mod:`polyhop.deploy.wire`. Schema version 2 of every kind added ``run_id`` (and, for
+``reference``, ``expires_s``, ``certified`` and status ``stop``).
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ __all__ = ["MessageError", "Header", "Message", "Obstacles", "State", "Goal", "G
            "PLAN_STATUSES", "REFERENCE_STATUSES", "HEALTH_VALUES", "CAMERA_FORMATS"]
 
 MAGIC = b"PH"
-_PRE = struct.Struct("<2sBBqq")  # magic, kind code, version, seq, stamp_ns
+_PRE = struct.Struct("<2sBBQqq")  # magic, kind code, version, run_id, seq, stamp_ns
 
 PLAN_STATUSES = ("ok", "no_path", "invalid_input", "start_in_collision", "goal_in_collision",
                  "no_goal", "stale_input")
@@ -90,11 +92,14 @@ class Header:
         seq: sender's sequence number for this key (starts at 0, +1 per message).
         stamp_ns: sender's wall clock when the message was made, ns since the Unix epoch.
         version: schema version; ``0`` when building a message means "the current one".
+        run_id: the run this message belongs to (64 bits, chosen by ``polyhop up``; ``0``: a
+            sender outside any run). A service drops every message of another run.
     """
 
     seq: int = 0
     stamp_ns: int = field(default_factory=time.time_ns)
     version: int = 0
+    run_id: int = 0
 
 
 def _c(codec: Codec, **kw: Any) -> Any:
@@ -111,7 +116,7 @@ class Message:
     """Base of every message: header handling, coercion and validation of the fields."""
 
     KIND: ClassVar[str] = ""
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2  # 2: run_id in the header
     CODE: ClassVar[int] = 0
     header: Header = field(default_factory=Header)
 
@@ -119,6 +124,9 @@ class Message:
         h = self.header
         if not isinstance(h, Header):
             raise MessageError(self.KIND, "value", f"header must be a Header, got {h!r}", "header")
+        if not (isinstance(h.run_id, int) and 0 <= h.run_id < 1 << 64):
+            raise MessageError(self.KIND, "value", f"run_id must be a 64-bit unsigned integer, "
+                               f"got {h.run_id!r}", "header.run_id")
         if h.version == 0:
             object.__setattr__(self, "header", dataclasses.replace(h, version=self.VERSION))
         elif h.version != self.VERSION:
@@ -307,12 +315,16 @@ class Goal(Message):
     Attributes:
         pos_m: ``(2,)`` float64 goal position, world frame.
         vel_mps: ``(2,)`` float64 goal velocity, world frame (usually zero).
+        goal_id: the sender's id for this goal (repeats of one goal share it); the planner's
+            paths carry the id of the goal they answer (:attr:`GraphPath.goal_id`), which is
+            how ``polyhop goal`` learns the verdict.
     """
 
     KIND: ClassVar[str] = "goal"
     CODE: ClassVar[int] = 3
     pos_m: np.ndarray = _arr("<f8", (2,))
     vel_mps: np.ndarray = _arr("<f8", (2,), default_factory=lambda: np.zeros(2))
+    goal_id: int = _c(I64, default=0)
 
     @property
     def state(self) -> np.ndarray:
@@ -346,6 +358,11 @@ class GraphPath(Message):
         obstacles_seq: ``Header.seq`` of the obstacle message cut against (``-1``: none).
         obstacles_stamp_ns: that message's ``Header.stamp_ns`` (``-1``: none).
         cut_ms, search_ms: planner timings of this plan.
+        goal_id: :attr:`Goal.goal_id` of the goal planned to (``-1``: the scenario's goal).
+        goal_m: ``(4,)`` that goal ``[x, y, vx, vy]`` (empty before any).
+        goal_accepted: ``False`` only on the answer that rejects a new goal (status
+            ``goal_in_collision`` or ``invalid_input``: outside the workspace); the planner
+            then keeps its previous goal, which the following paths carry again.
     """
 
     KIND: ClassVar[str] = "graph_path"
@@ -362,8 +379,14 @@ class GraphPath(Message):
     obstacles_stamp_ns: int = _c(I64, default=-1)
     cut_ms: float = _c(F64, default=0.0)
     search_ms: float = _c(F64, default=0.0)
+    goal_id: int = _c(I64, default=-1)
+    goal_m: np.ndarray = _arr("<f8", (None,), max_len=4, default_factory=lambda: np.zeros(0))
+    goal_accepted: bool = _c(BOOL, default=True)
 
     def _validate(self) -> None:
+        if self.goal_m.shape[0] not in (0, 4):
+            self._fail("shape", f"goal_m must be empty or [x, y, vx, vy], got "
+                       f"{self.goal_m.shape[0]} values", "goal_m")
         if self.status not in PLAN_STATUSES:
             self._fail("value", f"status {self.status!r} not in {PLAN_STATUSES}", "status")
         _check_segments(self, self.control_points_m, self.durations_s)
@@ -409,7 +432,7 @@ class Reference(Message):
 
     KIND: ClassVar[str] = "reference"
     CODE: ClassVar[int] = 5
-    VERSION: ClassVar[int] = 2  # 2: expires_s, certified, status "stop"
+    VERSION: ClassVar[int] = 2  # 2: run_id, expires_s, certified, status "stop"
     plan_id: int = _c(I64, default=-1)
     status: str = _c(STR(32))
     message: str = _c(STR(), default="")
@@ -537,7 +560,7 @@ def encode(msg: Message) -> bytes:
     """The message as bytes (the only way onto the bus)."""
     cls = type(msg)
     h = msg.header
-    parts = [_PRE.pack(MAGIC, cls.CODE, cls.VERSION, h.seq, h.stamp_ns)]
+    parts = [_PRE.pack(MAGIC, cls.CODE, cls.VERSION, h.run_id, h.seq, h.stamp_ns)]
     w = Writer()
     for f in _codec_fields(cls):
         f.metadata["codec"].write(w, getattr(msg, f.name))
@@ -566,7 +589,7 @@ def decode(kind: Union[str, type[Message]], payload: Any) -> Message:
                            f"payload must be bytes, got {type(payload).__name__}")
     r = Reader(payload)
     try:
-        magic, code, version, seq, stamp = _PRE.unpack(r.take(_PRE.size, "header"))
+        magic, code, version, run_id, seq, stamp = _PRE.unpack(r.take(_PRE.size, "header"))
     except WireError as e:
         raise MessageError(cls.KIND, e.reason, str(e), "header") from None
     if magic != MAGIC:
@@ -590,7 +613,8 @@ def decode(kind: Union[str, type[Message]], payload: Any) -> Message:
     # Every field was read through its codec (dtype, shape, size, finiteness): skip the
     # constructor's coercion and run only the semantic checks.
     msg = object.__new__(cls)
-    object.__setattr__(msg, "header", Header(seq=seq, stamp_ns=stamp, version=version))
+    object.__setattr__(msg, "header", Header(seq=seq, stamp_ns=stamp, version=version,
+                                             run_id=run_id))
     for f in dataclasses.fields(cls):
         object.__setattr__(msg, f.name, values[f.name] if f.name in values else
                            getattr(msg, f.name, None))

@@ -273,7 +273,7 @@ class MpcService(Service):
         robot = load_robot(self.ctx.robot_config)
         limits, workspace = robot.reference_limits(), None
         if self.ctx.scenario is not None:
-            from polyhop.planning.planfile import resolve_limits
+            from polyhop.planning.limits import resolve_limits
             from polyhop.planning.scenario import load_scenario
 
             scenario = load_scenario(self.ctx.scenario)

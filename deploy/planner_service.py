@@ -26,6 +26,7 @@ node must satisfy the polytope). Failures are published as statuses (``no_path``
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import logging
 import math
@@ -45,6 +46,8 @@ from polyhop.planning.safety import tube_excess
 from polyhop.planning.trajectory import BezierTrajectory, states_to_control_points
 
 __all__ = ["PlannerServiceConfig", "PlannerService"]
+
+_REJECTS_GOAL = ("goal_in_collision", "invalid_input")  # a new goal with these is not taken
 
 log = logging.getLogger(__name__)
 
@@ -95,6 +98,9 @@ class PlannerService(Service):
         self.planner = None
         self.inbox = ctx.inbox()
         self.goal: Optional[np.ndarray] = None
+        self._goal_id = -1  # Goal.goal_id of self.goal (-1: the scenario's)
+        self._candidate: Optional[tuple[np.ndarray, int]] = None  # a new goal, not planned yet
+        self._candidate_id = -2  # the last candidate's id (its repeats are not new)
         self._obs_key: Optional[tuple] = None  # (seq, stamp) of the last obstacle message seen
         self._obs_set = None  # the ObstacleSet planned with (same object while content is equal)
         self._set_digest = b""  # content digest of _obs_set
@@ -125,7 +131,7 @@ class PlannerService(Service):
         self._cut_search_ms: list[float] = []
 
     def configure(self) -> None:
-        from polyhop.planning.planfile import resolve_limits
+        from polyhop.planning.limits import resolve_limits
         from polyhop.planning.planner import Planner, PlannerConfig
         from polyhop.planning.scenario import load_scenario
         from polyhop.robot import load_robot
@@ -187,10 +193,13 @@ class PlannerService(Service):
         obs = self.inbox.get("obstacles")
         st = self.inbox.get("state")
         goal = self.inbox.get("goal")
-        if goal.new and goal.msg is not None:
-            self.goal = goal.msg.state
+        if goal.new and goal.msg is not None and goal.msg.goal_id != self._goal_id \
+                and goal.msg.goal_id != self._candidate_id:
+            # a new goal is only a candidate until its first plan says it is usable
+            self._candidate = (goal.msg.state, goal.msg.goal_id)
             self._pending = True
-            log.info("planner: new goal (%.2f, %.2f)", self.goal[0], self.goal[1])
+            log.info("planner: new goal (%.2f, %.2f), id %d", goal.msg.pos_m[0],
+                     goal.msg.pos_m[1], goal.msg.goal_id)
         # an obstacle or goal change stays pending until a plan has actually been made
         if obs.msg is not None:
             self._pending |= self._update_obstacles(obs.msg, obs.received_ns)
@@ -203,7 +212,8 @@ class PlannerService(Service):
             self.health = "degraded"
             self._publish(GraphPath(header=self.pub.header(), plan_id=self._plan_id,
                                     status="stale_input",
-                                    message=f"waiting for fresh {' and '.join(missing)}"), now_s)
+                                    message=f"waiting for fresh {' and '.join(missing)}",
+                                    goal_id=self._goal_id, goal_m=self.goal), now_s)
             return
         if not changed:  # nothing new: republish the current answer for late joiners
             if self._last_msg is not None:
@@ -387,6 +397,11 @@ class PlannerService(Service):
         t0 = time.perf_counter()
         t0_ns = time.time_ns()
         obs_set = self._obstacle_set(obstacles)
+        candidate, self._candidate = self._candidate, None
+        previous = (self.goal, self._goal_id)
+        if candidate is not None:
+            self.goal, self._goal_id = candidate
+            self._candidate_id = candidate[1]
         lead = self._lead(state, obs_set)
         result = None
         if lead is not None:
@@ -401,6 +416,17 @@ class PlannerService(Service):
             self.counters["restarts_from_state"] += 1
             result = self.planner.plan(self._clamp(np.array(state.reduced, dtype=float)),
                                        self.goal, obs_set)
+        accepted = True
+        if candidate is not None and result.status.value in _REJECTS_GOAL:
+            # the goal itself is unusable (inside an obstacle, outside the workspace): say so
+            # in this answer (goal_accepted False) and keep planning to the previous goal
+            accepted = False
+            self.counters["goals.rejected"] += 1
+            log.warning("planner: goal (%.2f, %.2f) rejected (%s): %s; keeping goal "
+                        "(%.2f, %.2f)", candidate[0][0], candidate[0][1], result.status.value,
+                        result.message, previous[0][0], previous[0][1])
+        elif candidate is not None:
+            self.counters["goals.accepted"] += 1
         ms = 1e3 * (time.perf_counter() - t0)
         self._replan_ms.append(ms)
         self._cut_ms.append(float(result.timings_ms.get("cut", 0.0)))
@@ -427,7 +453,14 @@ class PlannerService(Service):
             t0_s=state.t_s, obstacles_seq=self._obs_change[0],
             obstacles_stamp_ns=self._obs_change[1],
             cut_ms=float(result.timings_ms.get("cut", 0.0)),
-            search_ms=float(result.timings_ms.get("search", 0.0)))
+            search_ms=float(result.timings_ms.get("search", 0.0)),
+            goal_id=self._goal_id, goal_m=self.goal, goal_accepted=accepted)
+        if not accepted:
+            msg = dataclasses.replace(msg, message=(
+                f"goal ({self.goal[0]:.2f}, {self.goal[1]:.2f}) rejected: {result.message}; "
+                f"keeping goal ({previous[0][0]:.2f}, {previous[0][1]:.2f})")[:4000])
+            self.goal, self._goal_id = previous
+            self._pending = True  # plan to the kept goal next
         self._publish(msg, now_s)
         if self._change_recv_ns and self._obs_change[1] > 0:  # the first plan for a change
             c, recv, step = self._change_ms, self._change_recv_ns, self._step_ns
@@ -445,16 +478,12 @@ class PlannerService(Service):
 
     def _republished(self) -> GraphPath:
         m = self._last_msg
-        return GraphPath(header=self.pub.header(), plan_id=m.plan_id, status=m.status,
-                         message=m.message, nodes=m.nodes, control_points_m=m.control_points_m,
-                         durations_s=m.durations_s, t0_s=m.t0_s, obstacles_seq=m.obstacles_seq,
-                         obstacles_stamp_ns=m.obstacles_stamp_ns, cut_ms=m.cut_ms,
-                         search_ms=m.search_ms)
+        return dataclasses.replace(m, header=self.pub.header())
 
     def _publish(self, msg: GraphPath, now_s: float) -> None:
         self.pub.put(msg)
         self._last_pub = now_s
-        if msg.status != "stale_input":
+        if msg.status != "stale_input" and msg.goal_accepted:
             self._last_msg = msg
         if msg.ok and msg is not self._good:
             if self._good is None or msg.plan_id != self._good.plan_id:

@@ -86,6 +86,9 @@ class ServiceContext:
         scenario: path of the scenario file (``None`` where the service needs none).
         run_dir: run directory for final reports and logs (``None``: write nothing).
         mode: ``sim`` or ``hardware``.
+        instance: how many times the launcher restarted this service before (0: the first
+            run); a restarted copy writes numbered files (:meth:`output_path`), so nothing of
+            the copies before it is overwritten.
     """
 
     name: str
@@ -95,13 +98,31 @@ class ServiceContext:
     run_dir: Optional[Path] = None
     mode: str = "sim"
     drops: DropLog = field(default=None)  # type: ignore[assignment]
+    instance: int = 0
 
     def __post_init__(self) -> None:
         if self.drops is None:
             self.drops = DropLog(self.name)
 
     def inbox(self) -> Inbox:
-        return Inbox(self.name, self.drops)
+        """An inbox for this service's inputs: this run's messages only."""
+        return self.bus.inbox(self.name, self.drops)
+
+    def output_path(self, name: str) -> Path:
+        """``run_dir / name`` for the first instance, ``run_dir / "stem.N.suffix"`` for the
+        N-th restart (``control.npz``, ``control.1.npz``, ...; also under a sub-folder such as
+        ``metrics/sim.json``).
+
+        Raises:
+            ValueError: the context has no run directory.
+        """
+        if self.run_dir is None:
+            raise ValueError(f"{self.name}: no run directory to write {name} to")
+        p = Path(self.run_dir) / name
+        if self.instance:
+            suffix = "".join(p.suffixes)
+            p = p.with_name(f"{p.name[:len(p.name) - len(suffix)]}.{self.instance}{suffix}")
+        return p
 
 
 class Service:
@@ -241,6 +262,7 @@ class Runner:
                    if math.isfinite(float(v))}
         metrics.update({k: v for k, v in self.meter.step_stats().items() if math.isfinite(v)})
         metrics.update(current_priority(self._loop_tid))  # what took effect (polyhop status)
+        metrics["running"] = 1.0 if self._phase == "running" else 0.0  # the loop runs
         health = self._phase if self._phase != "running" else svc.health
         pub = self._status_pub
         return Status(header=pub.header() if pub else Header(), service=svc.NAME,
@@ -311,6 +333,7 @@ class Runner:
                 code = 2
                 return code
             self._phase = "running"
+            self._publish_status()  # at once: the launcher times restart-to-running on it
             log.info("%s: running at %.0f Hz", svc.NAME, svc.rate_hz)
             code = self._loop()
         except Exception as exc:
@@ -403,7 +426,8 @@ class Runner:
                 "counters": st.counters, "metrics": st.metrics, "last_error": st.last_error,
             }
             doc.update(svc.report())
-            out = Path(run_dir) / "metrics" / f"{svc.NAME}.json"
+            doc["instance"] = svc.ctx.instance
+            out = svc.ctx.output_path(f"metrics/{svc.NAME}.json")
             out.parent.mkdir(parents=True, exist_ok=True)
             out.write_text(json.dumps(plain_json(doc), indent=1, default=_json_default) + "\n")
         except Exception:

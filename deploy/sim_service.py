@@ -15,7 +15,8 @@ What it does, every tick (1 ms of simulated time, paced to the wall clock):
 * ground truth for the run directory: torso and foot positions at ``truth_hz`` →
   ``robot.npz``; every obstacle configuration with its time → ``obstacles.jsonl``;
   robot–obstacle contacts from MuJoCo's contact list; whether and when the goal was reached
-  (status metrics ``goal_reached``, ``time_to_goal_s``: the launcher stops on them).
+  (status metrics ``goal_reached``, ``time_to_goal_s``: the launcher stops on them); the goal
+  is the scenario's until the planner accepts another (``GraphPath.goal_m``).
 
 The robot side (command validation, clipping, wheel speed limit, watchdog, "waiting" until the
 first command) is the hopper issue's :class:`polyhop.sim.robot.SimRobot`, the packets are
@@ -148,6 +149,7 @@ class SimService(Service):
         self._moves: list[MoveSpec] = sorted(config.moves, key=lambda m: m.t_s)
         self._in_contact = False
         self._goal: Optional[np.ndarray] = None
+        self._goal_id = -1  # GraphPath.goal_id of the goal held (-1: the scenario's)
         self._goal_set_t = 0.0
         self._wall_start = None
         self._last_t = 0.0
@@ -178,13 +180,12 @@ class SimService(Service):
         self._sock.setblocking(False)
         self._peer = (c.controller_host, c.controller_port)
         bus = self.ctx.bus
-        bus.subscribe(self.inbox, "goal", "goal", timeout_s=math.inf)
         bus.subscribe(self.inbox, "graph_path", GraphPath, timeout_s=math.inf)
         self.obs_pub = bus.publisher(Obstacles, realtime=True) if self.config.publish_obstacles \
             else None
         self.cam_pub = bus.publisher(Camera) if self.config.camera_hz > 0 else None
         if self.ctx.run_dir is not None:
-            self._obs_log = open(self.ctx.run_dir / "obstacles.jsonl", "w")
+            self._obs_log = open(self.ctx.output_path("obstacles.jsonl"), "w")
         self._log_obstacles("initial")
         self.metrics.update({"goal_reached": 0.0, "contacts": 0.0, "sim_time_s": 0.0})
 
@@ -270,6 +271,12 @@ class SimService(Service):
             h = hits[0]
             log.warning("sim: robot %s touches obstacle %d at t=%.3f s (depth %.4f m)",
                         h.robot_geom, h.obstacle, self.sim.time_s, h.depth_m)
+            if self._obs_log is not None:  # on disk at once: a killed sim still tells it
+                self._obs_log.write(json.dumps({
+                    "t_s": self.sim.time_s, "wall_ns": time.time_ns(), "event": "contact",
+                    "robot_geom": h.robot_geom, "obstacle": int(h.obstacle),
+                    "depth_m": float(h.depth_m)}) + "\n")
+                self._obs_log.flush()
         if hits:
             self.counters["contact_steps"] += 1
         self._in_contact = bool(hits)
@@ -284,13 +291,18 @@ class SimService(Service):
         tr["contact"].append(self._in_contact)
 
     def _check_goal(self, t: float) -> None:
-        g = self.inbox.get("goal")
-        if g.new and g.msg is not None:
-            self._goal = np.asarray(g.msg.pos_m, dtype=float)
-            self._goal_set_t = t
-            self.metrics["goal_reached"] = 0.0
-            self.metrics.pop("time_to_goal_s", None)
-            log.info("sim: new goal (%.2f, %.2f) at t=%.2f s", *self._goal, t)
+        # the goal is the planner's (an accepted goal: a rejected one never becomes it)
+        gp = self.inbox.get("graph_path")
+        if gp.new and gp.msg is not None and gp.msg.goal_accepted and gp.msg.goal_m.size \
+                and gp.msg.goal_id != self._goal_id:
+            self._goal_id = gp.msg.goal_id
+            new = np.asarray(gp.msg.goal_m[:2], dtype=float)
+            if not np.array_equal(new, self._goal):
+                self._goal = new
+                self._goal_set_t = t
+                self.metrics["goal_reached"] = 0.0
+                self.metrics.pop("time_to_goal_s", None)
+                log.info("sim: new goal (%.2f, %.2f) at t=%.2f s", *self._goal, t)
         self.metrics["goal_x"], self.metrics["goal_y"] = float(self._goal[0]), float(self._goal[1])
         if not self._started or self.metrics.get("goal_reached"):
             return
@@ -400,7 +412,7 @@ class SimService(Service):
             self._obs_log = None
         if self.ctx.run_dir is not None and self.sim is not None:
             tr = self._truth
-            np.savez(self.ctx.run_dir / "robot.npz",
+            np.savez(self.ctx.output_path("robot.npz"),
                      t=np.asarray(tr["t"], dtype=float),
                      torso_pos=np.asarray(tr["torso_pos"], dtype=float).reshape(-1, 3),
                      torso_quat=np.asarray(tr["torso_quat"], dtype=float).reshape(-1, 4),

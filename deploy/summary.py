@@ -4,13 +4,19 @@ Inputs (all written by the services themselves): ``metrics/<service>.json`` (ach
 CPU, counters; control's latency samples and tracking error; the sim's contacts and goal),
 ``robot.npz`` (ground truth ``t`` (N,), ``torso_pos`` (N, 3), ``foot_pos`` (N, 3), metres, world
 frame, sim clock) and ``obstacles.jsonl`` (every obstacle configuration with its sim time).
+A restarted service wrote numbered copies beside them (``metrics/control.1.json``,
+``control.1.npz``, ...): every instance is read, nothing of an earlier one is lost.
+
+The ``verdict`` says whether the run succeeded: it fails when the robot fell (control latched
+``fallen``), touched an obstacle (any contact), the launcher gave up (a service kept failing,
+a critical one died) or, for a run that had to reach its goal, did not reach it.
 
 Tracking error (``tracking``): the torso's xy against the reference control was tracking at
 that instant, from control's own record ``control.npz`` (every fresh 1 kHz tick: ``t``,
 ``torso_pos``, ``ref_pos``, ``status``) when there is one, else from control's metrics: p50,
 p99 and max of the distance, the largest per-axis error, and whether it stayed within the
 robot's position tube (``tube.position_m``, a per-axis box: the margin that obstacles are
-inflated by is the body radius plus this). ``tracking_error_m`` keeps control's own figure.
+inflated by is the body cover plus this). ``tracking_error_m`` keeps control's own figure.
 
 Minimum clearance is computed here, offline, from the ground truth: at every truth sample the
 signed distance from the torso centre (minus the torso radius) and from the foot centre (minus
@@ -24,6 +30,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import re
 from pathlib import Path
 from typing import Any, Optional
 
@@ -31,7 +38,8 @@ import numpy as np
 
 from polyhop.deploy.service import plain_json
 
-__all__ = ["summarize", "min_clearance_m", "load_obstacle_log", "tracking_summary"]
+__all__ = ["summarize", "min_clearance_m", "load_obstacle_log", "tracking_summary", "verdict",
+           "verdict_line", "instances"]
 
 log = logging.getLogger(__name__)
 
@@ -108,15 +116,15 @@ def tracking_summary(run_dir: Path, control_metrics: dict[str, Any],
     out: dict[str, Any] = {"source": None, "samples": 0, "p50_m": None, "p99_m": None,
                            "max_m": None, "axis_max_m": None,
                            "tube_position_m": tube_position_m, "within_tube": None}
-    path = Path(run_dir) / "control.npz"
-    err = None
-    if path.is_file():
+    errs = []
+    for path in instances(Path(run_dir), "control.npz"):  # every control instance's record
         try:
             with np.load(path) as z:
                 ok = (z["status"] == 0) & np.all(np.isfinite(z["torso_pos"]), axis=1)
-                err = z["torso_pos"][ok, :2] - z["ref_pos"][ok]
+                errs.append(z["torso_pos"][ok, :2] - z["ref_pos"][ok])
         except (OSError, KeyError, ValueError) as e:
             log.warning("summary: cannot read %s: %s", path, e)
+    err = np.concatenate(errs) if errs else None
     if err is not None and len(err):
         dist = np.hypot(err[:, 0], err[:, 1])
         out.update(source="control.npz", samples=int(len(dist)),
@@ -141,36 +149,136 @@ def _read(path: Path) -> dict[str, Any]:
         return {}
 
 
+_NUMBERED = re.compile(r"^(?P<stem>.+?)(?:\.(?P<n>\d+))?(?P<suffix>\.[a-z0-9]+)$")
+
+
+def instances(run_dir: Path, name: str) -> list[Path]:
+    """``name`` and the numbered files restarted copies wrote beside it (``control.npz``,
+    ``control.1.npz``, ...), in instance order; only those that exist."""
+    p = Path(run_dir) / name
+    m = _NUMBERED.match(p.name)
+    stem, suffix = (m.group("stem"), m.group("suffix")) if m else (p.stem, p.suffix)
+    found = []
+    for f in p.parent.glob(f"{stem}*{suffix}"):
+        mm = _NUMBERED.match(f.name)
+        if mm and mm.group("stem") == stem and mm.group("suffix") == suffix:
+            found.append((int(mm.group("n") or 0), f))
+    return [f for _, f in sorted(found)]
+
+
+def _metrics(run_dir: Path) -> dict[str, list[dict[str, Any]]]:
+    """service -> the final reports of each of its instances (instance order)."""
+    out: dict[str, list[tuple[int, dict]]] = {}
+    for p in (run_dir / "metrics").glob("*.json"):
+        m = _NUMBERED.match(p.name)
+        if not m:
+            continue
+        out.setdefault(m.group("stem"), []).append((int(m.group("n") or 0), _read(p)))
+    return {k: [d for _, d in sorted(v, key=lambda x: x[0])] for k, v in sorted(out.items())}
+
+
+def _truth(run_dir: Path) -> dict[str, np.ndarray]:
+    """Every sim instance's ``robot.npz``, concatenated in time order."""
+    parts: list[dict[str, np.ndarray]] = []
+    for f in instances(run_dir, "robot.npz"):
+        try:
+            with np.load(f) as z:
+                parts.append({k: z[k] for k in z.files})
+        except (OSError, ValueError) as e:
+            log.warning("summary: cannot read %s: %s", f, e)
+    if not parts:
+        return {}
+    keys = set.intersection(*(set(p) for p in parts))
+    return {k: np.concatenate([p[k] for p in parts]) for k in keys}
+
+
+def verdict(summary: dict[str, Any], *, stop_at_goal: bool) -> dict[str, Any]:
+    """Whether the run succeeded, and every reason it did not.
+
+    A run fails when the robot fell, touched an obstacle, the launcher gave up or a critical
+    service died, or (``stop_at_goal``) the goal was not reached.
+    """
+    failures = []
+    if summary.get("fallen"):
+        failures.append(f"the robot fell ({summary['fallen']})")
+    if summary.get("contacts"):
+        failures.append(f"the robot touched obstacles ({summary['contacts']} contacts)")
+    if summary.get("gave_up"):  # a critical service that died says so here
+        failures.append(f"gave up: {summary['gave_up']}")
+    elif summary.get("critical_failure"):
+        failures.append(f"critical service {summary['critical_failure']} died")
+    if stop_at_goal and not summary.get("goal_reached"):
+        failures.append("the goal was not reached")
+    return {"ok": not failures, "failures": failures}
+
+
+def verdict_line(summary: dict[str, Any]) -> str:
+    """One line for a person: success or failure, goal, contacts, time, tracking, restarts."""
+    v = summary.get("verdict") or {}
+    head = "OK" if v.get("ok") else "FAILED (" + "; ".join(v.get("failures", [])) + ")"
+    parts = [head, "goal reached" if summary.get("goal_reached") else "goal not reached"]
+    if summary.get("time_to_goal_s") is not None:
+        parts.append(f"time to goal {summary['time_to_goal_s']:.1f} s")
+    parts.append(f"{summary.get('contacts') or 0} contacts")
+    tr = summary.get("tracking") or {}
+    if tr.get("max_m") is not None:
+        parts.append(f"worst tracking error {tr['max_m']:.3f} m")
+    restarts = sum((summary.get("restarts") or {}).values())
+    parts.append(f"{restarts} restarts")
+    return "polyhop up: " + ", ".join(parts)
+
+
 def summarize(run_dir: Path, *, scenario: Any = None, robot: Any = None,
               restarts: Optional[dict[str, int]] = None, wall_s: Optional[float] = None,
-              extra: Optional[dict] = None) -> dict[str, Any]:
+              extra: Optional[dict] = None, stop_at_goal: Optional[bool] = None
+              ) -> dict[str, Any]:
     """Build (and write) ``run_dir/summary.json``.
+
+    Everything comes from the run directory, so a summary can be rebuilt from it after the
+    fact (``polyhop summary RUN_DIR``; the launcher may have been killed): the services' final
+    reports of every instance (``metrics/<name>.json``, ``metrics/<name>.<N>.json`` of restarted
+    copies), ground truth and control records of every instance, ``launch.json`` and, when the
+    launcher lived to write it, ``launcher.json`` (restarts, hangs, why it stopped).
 
     Args:
         run_dir: the run directory.
         scenario: the :class:`~polyhop.planning.scenario.Scenario` run (name, goal).
         robot: the :class:`~polyhop.robot.RobotConfig` (torso and foot radii).
-        restarts: service → number of restarts by the launcher.
+        restarts: service → number of restarts by the launcher (default: from the files).
         wall_s: wall-clock length of the run.
         extra: more top-level entries (mode, command line, ...).
+        stop_at_goal: the run had to reach its goal (default: from ``launch.json``).
 
     Returns:
-        The summary dict (also written to ``summary.json``).
+        The summary dict (also written to ``summary.json``), with a ``verdict``.
     """
     run_dir = Path(run_dir)
-    metrics = {p.stem: _read(p) for p in sorted((run_dir / "metrics").glob("*.json"))}
-    sim = metrics.get("sim", {})
-    ctl = metrics.get("control", {})
-    truth: dict[str, np.ndarray] = {}
-    if (run_dir / "robot.npz").is_file():
-        with np.load(run_dir / "robot.npz") as z:
-            truth = {k: z[k] for k in z.files}
-    obstacles = load_obstacle_log(run_dir / "obstacles.jsonl")
+    launch = _read(run_dir / "launch.json")
+    launcher = _read(run_dir / "launcher.json")
+    by_service = _metrics(run_dir)
+    metrics = {k: v[0] for k, v in by_service.items() if v}
+    sims = by_service.get("sim", [])
+    sim = sims[-1] if sims else {}
+    controls = by_service.get("control", [])
+    ctl = controls[0] if controls else {}
+    truth = _truth(run_dir)
+    obstacles: list[tuple[float, list[np.ndarray]]] = []
+    for f in instances(run_dir, "obstacles.jsonl"):
+        obstacles += load_obstacle_log(f)
+    obstacles.sort(key=lambda o: o[0])
     torso_r = robot.body.radius_m if robot is not None else 0.05
     foot_r = robot.leg.foot_radius_m if robot is not None and hasattr(robot, "leg") else 0.02
     lat = ctl.get("latency_ms", {})
+    fallen = next((c.get("fallen") for c in controls if c.get("fallen")), None)
+    if restarts is None:
+        restarts = launcher.get("restarts") or {k: len(v) - 1 for k, v in by_service.items()}
+    contacts = sum(int(m.get("contacts", 0)) for m in sims) if sims else None
+    logged = _logged_contacts(run_dir)  # written as they happen: also by a sim that was killed
+    if logged and (contacts is None or len(sims) < len(instances(run_dir, "obstacles.jsonl"))):
+        contacts = max(contacts or 0, logged)
     summary = {
         "scenario": getattr(scenario, "name", None),
+        "run_id": launch.get("run_id"),
         "goal": ([sim["metrics"]["goal_x"], sim["metrics"]["goal_y"]]
                  if "goal_x" in sim.get("metrics", {}) else
                  list(scenario.goal[:2]) if scenario is not None else None),
@@ -179,10 +287,11 @@ def summarize(run_dir: Path, *, scenario: Any = None, robot: Any = None,
                             if len(truth.get("torso_pos", [])) else None),
         "goal_reached": bool(sim.get("goal_reached", False)),
         "time_to_goal_s": sim.get("time_to_goal_s"),
-        "contacts": int(sim.get("contacts", 0)) if sim else None,
-        "contact_steps": int(sim.get("contact_steps", 0)) if sim else None,
+        "contacts": contacts,
+        "contact_steps": sum(int(m.get("contact_steps", 0)) for m in sims) if sims else None,
         "min_clearance_m": min_clearance_m(truth, obstacles, torso_r, foot_r),
         "obstacle_changes": max(0, len(obstacles) - 1),
+        "fallen": fallen,
         "rates_hz": {name: {"target": m.get("target_hz"),
                             "achieved_median": m.get("achieved_hz_median"),
                             "achieved_p1": m.get("achieved_hz_p1")}
@@ -194,16 +303,54 @@ def summarize(run_dir: Path, *, scenario: Any = None, robot: Any = None,
         "tracking_error_m": ctl.get("tracking_error_m"),
         "tracking": tracking_summary(
             run_dir, ctl, robot.tube.position_m if robot is not None else None),
+        "tube_exits": sum(int(c.get("tube_exits", 0)) for c in controls),
+        "brakes": _merged_counters(controls, "brakes."),
+        "brake_reaction_ms": ctl.get("brake_reaction_ms"),
+        "mpc_stops": _merged_counters(by_service.get("mpc", []), "stop."),
         "sim_time_s": sim.get("sim_time_s"),
         "real_time_factor": sim.get("real_time_factor"),
-        "restarts": restarts or {},
-        "exit_codes": {name: m.get("exit_code") for name, m in metrics.items()},
-        "wall_s": wall_s,
+        "restarts": restarts,
+        "instances": {k: len(v) for k, v in by_service.items()},
+        "hung": launcher.get("hung", {}),
+        "restart_to_running_s": launcher.get("restart_to_running_s", {}),
+        "exit_codes": {name: [m.get("exit_code") for m in v] for name, v in by_service.items()},
+        "stopped_by": launcher.get("stopped_by"),
+        "gave_up": launcher.get("gave_up"),
+        "critical_failure": launcher.get("critical_failure"),
+        "wall_s": wall_s if wall_s is not None else launcher.get("wall_s"),
         "truth_samples": int(len(truth.get("t", []))),
         "recording": "recording.rrd" if (run_dir / "recording.rrd").is_file() else None,
     }
+    if not launcher and launch:
+        summary["note"] = ("rebuilt without launcher.json: the launcher did not finish (killed?); "
+                           "restarts are counted from the numbered files")
     if extra:
         summary.update(extra)
+    goal_needed = bool(launch.get("stop_at_goal")) if stop_at_goal is None else stop_at_goal
+    summary["verdict"] = verdict(summary, stop_at_goal=goal_needed)
     summary = plain_json(summary)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     return summary
+
+
+def _logged_contacts(run_dir: Path) -> int:
+    """Contacts the sim logged to ``obstacles.jsonl`` as they happened (every instance)."""
+    n = 0
+    for f in instances(run_dir, "obstacles.jsonl"):
+        for line in f.read_text(errors="replace").splitlines():
+            if '"contact"' in line:
+                try:
+                    n += json.loads(line).get("event") == "contact"
+                except ValueError:
+                    continue
+    return n
+
+
+def _merged_counters(reports: list[dict[str, Any]], prefix: str) -> dict[str, int]:
+    """``counters`` entries starting with ``prefix``, summed over instances (prefix removed)."""
+    out: dict[str, int] = {}
+    for r in reports:
+        for k, v in (r.get("counters") or {}).items():
+            if k.startswith(prefix):
+                out[k[len(prefix):]] = out.get(k[len(prefix):], 0) + int(v)
+    return out

@@ -77,7 +77,7 @@ class VizService(Service):
         rr.init("polyhop", recording_id=f"polyhop-{int(time.time())}", spawn=False)
         sinks = []
         if self.ctx.run_dir is not None:
-            self.path = self.ctx.run_dir / "recording.rrd"
+            self.path = self.ctx.output_path("recording.rrd")
             sinks.append(rr.FileSink(str(self.path)))
         if self.config.live == "connect":
             sinks.append(rr.GrpcSink(self.config.url))

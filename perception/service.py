@@ -133,7 +133,7 @@ class PerceptionService(Service):
                 log.warning("perception: no subscriber for obstacles after %.1f s; going on",
                             self.config.wait_for_subscriber_s)
         if self.ctx.run_dir is not None and self.config.log_obstacles:
-            self._log = open(self.ctx.run_dir / "obstacles_perception.jsonl", "w")
+            self._log = open(self.ctx.output_path("obstacles_perception.jsonl"), "w")
         log.info("perception: %s camera, %s segmenter, calibration %s, robot mask %s",
                  cfg.camera.type, cfg.segmenter.type, cfg.calibration,
                  "on" if self.mask_robot else "off")

@@ -13,6 +13,7 @@ from typing import Any, Optional
 
 import numpy as np
 
+from polyhop.planning.limits import resolve_limits
 from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.planner import Planner, PlannerConfig, PlanResult, PlanStatus
 from polyhop.planning.scenario import Scenario
@@ -21,18 +22,6 @@ from polyhop.robot import ReferenceLimits, RobotConfig
 
 __all__ = ["resolve_limits", "plan_scenario", "plan_document", "invalid_document",
            "check_plan", "PlanCheck"]
-
-
-def resolve_limits(robot: RobotConfig, scenario: Scenario) -> ReferenceLimits:
-    """Robot-derived reference limits with the scenario's ``limits`` overrides applied."""
-    base = robot.reference_limits()
-    lim = scenario.limits
-    return dataclasses.replace(
-        base,
-        vmax_mps=base.vmax_mps if lim.vmax_mps is None else lim.vmax_mps,
-        amax_mps2=base.amax_mps2 if lim.amax_mps2 is None else lim.amax_mps2,
-        margin_m=base.margin_m if lim.margin_m is None else lim.margin_m,
-    )
 
 
 def plan_scenario(scenario: Scenario, robot: RobotConfig, config: PlannerConfig,

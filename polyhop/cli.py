@@ -13,11 +13,11 @@ from typing import Sequence
 
 from polyhop import __version__
 from polyhop.commands import bench, plan, scenario, sim
-from polyhop.commands import goal, graph, service, status, up
+from polyhop.commands import goal, graph, service, status, summary, up
 from polyhop.commands import calibrate, perception, record, replay
 
-COMMANDS = (plan, scenario, bench, service, up, graph, status, goal, sim, calibrate, perception,
-            record, replay)
+COMMANDS = (plan, scenario, bench, service, up, graph, status, goal, summary, sim, calibrate,
+            perception, record, replay)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -24,7 +24,7 @@ import threading
 from collections.abc import Callable, Iterable
 from typing import Any, Optional
 
-__all__ = ["SignalStop"]
+__all__ = ["SignalStop", "die_with_parent"]
 
 log = logging.getLogger(__name__)
 
@@ -95,3 +95,29 @@ class SignalStop:
             self._thread.join(timeout=1.0)
         os.close(r)
         self.active = False
+
+
+def die_with_parent(sig: int = signal.SIGTERM) -> bool:
+    """Ask the kernel to send ``sig`` to this process when its parent dies (Linux
+    ``prctl(PR_SET_PDEATHSIG)``), so that a service outlives a SIGKILLed launcher by no more
+    than its own clean stop. Returns whether it is in place; False where the OS has no such
+    call (then the heartbeat thread's check of the parent pid is the fallback) or the parent is
+    already gone (the caller should stop).
+    """
+    import ctypes
+    import ctypes.util
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return False
+    parent = os.getppid()
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        if libc.prctl(1, int(sig), 0, 0, 0) != 0:  # PR_SET_PDEATHSIG = 1
+            log.warning("prctl(PR_SET_PDEATHSIG) failed: errno %d", ctypes.get_errno())
+            return False
+    except OSError as e:  # no libc to load: not Linux after all
+        log.warning("prctl(PR_SET_PDEATHSIG) unavailable: %s", e)
+        return False
+    # the parent may have died between fork and prctl: then nobody will send the signal
+    return os.getppid() == parent and parent != 1

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from polyhop.config import load_config
-from polyhop.planning.planner import PlannerConfig
 from polyhop.robot import CONFIG_DIR, RobotConfig, load_robot
+
+if TYPE_CHECKING:  # the planner (scipy's KD-tree, ~0.6 s of imports) only when a command runs
+    from polyhop.planning.planner import PlannerConfig
 
 __all__ = ["add_config_args", "load_configs", "DEFAULT_PLANNER"]
 
@@ -24,14 +26,15 @@ def add_config_args(p: argparse.ArgumentParser) -> None:
                         "(e.g. --set planner.graph.n_nodes=8000); repeatable")
 
 
-def load_configs(args: argparse.Namespace) -> tuple[RobotConfig, PlannerConfig]:
+def load_configs(args: argparse.Namespace) -> tuple[RobotConfig, "PlannerConfig"]:
     """Load both configs strictly; overrides are routed by their first key.
 
     Raises:
         polyhop.config.ConfigError: unknown key, bad value, or an override that names neither
             ``robot.`` nor ``planner.``.
     """
-    from polyhop.config import ConfigError
+    from polyhop.config import ConfigError, load_config
+    from polyhop.planning.planner import PlannerConfig
 
     robot_o, planner_o = [], []
     for text in args.overrides:

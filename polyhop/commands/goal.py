@@ -1,16 +1,24 @@
-"""``polyhop goal X Y [--vx VX --vy VY]``: send the planner a new goal (metres, world frame).
+"""``polyhop goal X Y [--vx VX --vy VY] [--run DIR]``: give the planner a new goal, get its verdict.
 
-Waits (up to ``--timeout``) until a subscriber of ``polyhop/<robot>/goal`` is known, then
-publishes the goal a few times (goals are idempotent, repeats cover a late joiner). Exit status
-1 when nobody listened.
+Finds the stack (its run id from the heartbeats, or ``--run DIR``), publishes the goal (a few
+times: repeats of one goal share its id, a late joiner still gets it) and waits for the
+planner's answer to *that* goal (its paths carry the goal's id). The planner keeps a goal it
+cannot use (inside an obstacle, outside the workspace) out: it says so and goes on to the
+previous one.
+
+Exit status: 0 the planner took the goal and has a path to it; 3 it rejected the goal, or has
+no path to it now (it keeps the goal and replans as obstacles change); 1 no stack answered or
+no verdict within ``--timeout``; 2 bad arguments.
 """
 
 from __future__ import annotations
 
 import argparse
+import secrets
 import time
 
 from polyhop.commands.service import add_stack_args
+from polyhop.commands.stack_client import add_target_args
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -20,36 +28,65 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("y", type=float, help="goal y, m (world frame)")
     p.add_argument("--vx", type=float, default=0.0, help="goal velocity x, m/s (default 0)")
     p.add_argument("--vy", type=float, default=0.0, help="goal velocity y, m/s (default 0)")
-    p.add_argument("--timeout", type=float, default=5.0, metavar="S",
-                   help="wait this long for a subscriber")
+    p.add_argument("--timeout", type=float, default=10.0, metavar="S",
+                   help="wait this long for the stack and for the planner's verdict")
+    add_target_args(p)
     add_stack_args(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from polyhop.commands.stack_client import (StackError, listen_heartbeats, one_run,
+                                               target_of)
     from polyhop.deploy.bus import Bus, BusError, load_profile
-    from polyhop.deploy.messages import Goal, MessageError
+    from polyhop.deploy.messages import Goal, GraphPath, MessageError
 
+    goal_id = secrets.randbits(62) + 1
     try:
-        goal = dict(pos_m=[args.x, args.y], vel_mps=[args.vx, args.vy])
+        goal = dict(pos_m=[args.x, args.y], vel_mps=[args.vx, args.vy], goal_id=goal_id)
         Goal(**goal)  # validate before touching the network
-        bus = Bus(load_profile(args.zenoh), None, args.ns).open()
-    except (BusError, MessageError) as e:
+        target = target_of(args)
+    except (MessageError, StackError) as e:
+        print(f"error: {e}")
+        return 2
+    try:
+        deadline = time.monotonic() + args.timeout
+        runs = {}
+        while not runs and time.monotonic() < deadline:
+            runs = {r: s for r, s in listen_heartbeats(target, 1.0).items() if "planner" in s}
+        run_id = one_run(target, runs)
+        bus = Bus(load_profile(target.profile), None, target.robot, run_id=run_id).open()
+    except (StackError, BusError) as e:
         print(f"error: {e}")
         return 1
+    answers: list[GraphPath] = []
     try:
+        inbox = bus.inbox("goal")
+        bus.subscribe(inbox, "graph_path", GraphPath, timeout_s=5.0,
+                      on_message=lambda m, _ns: answers.append(m) if m.goal_id == goal_id
+                      else None)
         pub = bus.publisher(Goal)
-        deadline = time.monotonic() + args.timeout
         while not pub.matched and time.monotonic() < deadline:
             time.sleep(0.05)
-        if not pub.matched:
-            print(f"error: nobody subscribes to {pub.key} (is the stack up, profile "
-                  f"{args.zenoh}?)")
-            return 1
-        for _ in range(3):
-            pub.put(Goal(header=pub.header(), **goal))
+        sent = 0
+        while not answers and time.monotonic() < deadline:
+            if sent < 3:
+                pub.put(Goal(header=pub.header(), **goal))
+                sent += 1
             time.sleep(0.1)
     finally:
         bus.close()
-    print(f"goal ({args.x:g}, {args.y:g}) sent on {pub.key}")
+    where = f"({args.x:g}, {args.y:g})"
+    if not answers:
+        print(f"error: the planner of run {run_id:016x} gave no verdict on goal {where} within "
+              f"{args.timeout:g} s")
+        return 1
+    a = answers[0]
+    if not a.goal_accepted:
+        print(f"{a.message} ({a.status})")
+        return 3
+    if a.status != "ok":
+        print(f"goal {where} taken, but no path to it now ({a.status}): {a.message}")
+        return 3
+    print(f"goal {where} taken by run {run_id:016x}: {a.message}")
     return 0

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 from pathlib import Path
 
 log = logging.getLogger(__name__)
@@ -52,6 +53,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "CAP_SYS_NICE); the graph's sched.rt_priority")
     p.add_argument("--exit-with-parent", action="store_true",
                    help="stop when the parent process exits (the launcher passes this)")
+    p.add_argument("--run-id", default="0", metavar="HEX",
+                   help="the run this process belongs to (64-bit hex, chosen by polyhop up): "
+                        "stamped on every message, messages of other runs are dropped; 0 (the "
+                        "default) accepts every run")
+    p.add_argument("--instance", type=int, default=0, metavar="N",
+                   help="restart number given by the launcher: files are written numbered "
+                        "(control.N.npz, metrics/NAME.N.json) instead of over the earlier ones")
     add_stack_args(p)
     p.set_defaults(func=run)
 
@@ -63,9 +71,17 @@ def run(args: argparse.Namespace) -> int:
     from polyhop.deploy.service import Runner, RunnerConfig, ServiceContext
 
     from polyhop.priority import Priority, apply_process_priority
+    from polyhop.signals import die_with_parent
 
+    if args.exit_with_parent and not die_with_parent() and os.getppid() == 1:
+        log.error("%s: the launcher is already gone; not starting", args.name)
+        return 1
     try:
         priority = Priority(args.nice, args.rt_priority)
+        run_id = int(args.run_id, 16)
+        if not 0 <= run_id < 1 << 64 or args.instance < 0:
+            raise ValueError(f"--run-id {args.run_id!r} must be 64-bit hex and --instance "
+                             f"{args.instance!r} >= 0")
     except ValueError as e:
         log.error("%s: %s", args.name, e)
         return 2
@@ -83,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.run_dir is not None:
         args.run_dir.mkdir(parents=True, exist_ok=True)
-    bus = Bus(profile, args.name, args.ns)
+    bus = Bus(profile, args.name, args.ns, run_id=run_id)
     try:
         bus.open()
     except BusError as e:
@@ -91,7 +107,8 @@ def run(args: argparse.Namespace) -> int:
         return 1
     try:
         ctx = ServiceContext(name=args.name, bus=bus, robot_config=args.robot_config,
-                             scenario=args.scenario, run_dir=args.run_dir, mode=args.mode)
+                             scenario=args.scenario, run_dir=args.run_dir, mode=args.mode,
+                             instance=args.instance)
         service = cls(config, ctx)
         runner = Runner(service, RunnerConfig(rate_hz=service.rate_hz,
                                               duration_s=args.duration,

@@ -1,8 +1,13 @@
-"""``polyhop status [--wait S]``: the live services' heartbeats, one line each.
+"""``polyhop status [--wait S] [--watch] [--run DIR]``: the live services' heartbeats.
 
 Listens on ``polyhop/<robot>/status/*`` for ``--wait`` seconds and prints each service's
-health, achieved and target rate, CPU use, uptime, dropped messages and last error. Exit status
-1 when no service answered.
+health, achieved and target rate, CPU use, scheduling, uptime, dropped messages and last error,
+grouped by run (every message carries its run's id; ``polyhop up`` prints it and writes it to
+``RUN_DIR/launch.json``). ``--run DIR`` talks to that run only (and to an ``--isolated`` run's
+profile); ``--watch`` repeats until Ctrl-C.
+
+Exit status: 0 some service answered; 1 none did (the message says what to pass); 2 bad
+arguments.
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ import argparse
 import time
 
 from polyhop.commands.service import add_stack_args
+from polyhop.commands.stack_client import add_target_args
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -18,6 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--wait", type=float, default=1.5, metavar="S",
                    help="listen this long for heartbeats (they come at 2 Hz)")
+    p.add_argument("--watch", action="store_true", help="print again every --wait seconds")
+    add_target_args(p)
     add_stack_args(p)
     p.set_defaults(func=run)
 
@@ -34,30 +42,46 @@ def format_status(st) -> str:
             f"dropped {drops}{err}")
 
 
-def run(args: argparse.Namespace) -> int:
-    from polyhop.deploy.bus import Bus, BusError, Inbox, load_profile
+def _print_once(target, wait_s: float) -> int:
+    from polyhop.commands.stack_client import StackError, listen_heartbeats, no_answer_hint
 
     try:
-        bus = Bus(load_profile(args.zenoh), None, args.ns).open()
-    except BusError as e:
+        runs = listen_heartbeats(target, wait_s)
+    except StackError as e:
         print(f"error: {e}")
         return 1
-    try:
-        inbox = Inbox("status")
-        bus.subscribe(inbox, "status", "status", sub="*", timeout_s=5.0)
-        time.sleep(max(0.1, args.wait))
-        seen = inbox.all("status")
-    finally:
-        bus.close()
-    if not seen:
-        print(f"no service answered on polyhop/{args.ns}/status/* within {args.wait:g} s "
-              f"(profile {args.zenoh})")
+    if not runs:
+        print(no_answer_hint(target))
         return 1
-    print(f"{'service':<11} {'health':<9} {'rate / target':>19}")
-    for name in sorted(seen):
-        latest = seen[name]
-        line = format_status(latest.msg)
-        if not latest.fresh:
-            line += f"  (last heartbeat {latest.age_s:.1f} s ago)"
-        print(line)
+    if len(runs) > 1:
+        print(f"warning: {len(runs)} runs answer on this profile (pass --run-id or --run to "
+              f"pick one)")
+    for run_id, services in sorted(runs.items()):
+        print(f"run {run_id:016x}")
+        print(f"{'service':<11} {'health':<9} {'rate / target':>19}")
+        for name in sorted(services):
+            msg, age = services[name]
+            line = format_status(msg)
+            if age > 2.0:
+                line += f"  (last heartbeat {age:.1f} s ago)"
+            print(line)
     return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    from polyhop.commands.stack_client import StackError, target_of
+
+    try:
+        target = target_of(args)
+    except StackError as e:
+        print(f"error: {e}")
+        return 2
+    if not args.watch:
+        return _print_once(target, args.wait)
+    try:
+        while True:
+            _print_once(target, args.wait)
+            print()
+            time.sleep(0.1)
+    except KeyboardInterrupt:
+        return 0

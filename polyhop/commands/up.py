@@ -6,8 +6,15 @@ on Ctrl-C, and writes the run directory: ``summary.json``, ``robot.npz``, ``obst
 ``recording.rrd`` (view with ``rerun recording.rrd``), ``logs/<service>.log`` and
 ``metrics/<service>.json``.
 
-Exit status: 0 the run ended as asked (duration, goal, Ctrl-C); 1 a service kept failing;
-2 bad arguments, graph or config.
+Every run has an identity (``run_id``, printed and written to ``launch.json``): its services
+ignore other runs' messages, and ``polyhop status --run DIR`` / ``polyhop goal --run DIR``
+talk to it. A run ends with one verdict line and ``summary.json``; ``polyhop summary DIR``
+rebuilds the summary from the run directory (e.g. after the launcher was killed).
+
+Exit status: 0 the run succeeded; 1 it failed: the robot fell or touched an obstacle, a
+service kept failing or hung, a critical service (the sim) died, or, with ``--stop-at-goal``,
+the goal was not reached; 2 bad arguments, graph or config, or the ports it needs are taken
+(another stack is running: ``polyhop status``; or pass ``--isolated``).
 """
 
 from __future__ import annotations
@@ -117,7 +124,7 @@ def _replay_overrides(args: argparse.Namespace) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     from polyhop.deploy.graph import GRAPH_PATH, GraphError, load_graph
     from polyhop.deploy.launcher import LaunchError, LaunchOptions, Launcher
-    from polyhop.deploy.summary import summarize
+    from polyhop.deploy.summary import summarize, verdict_line
     from polyhop.planning.scenario import ScenarioError, load_scenario
     from polyhop.robot import load_robot
 
@@ -151,6 +158,9 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.ns != "archer":
         graph = dataclasses.replace(graph, robot=args.ns)
+    if args.duration is not None and not args.duration > 0:
+        log.error("--duration %r: must be > 0 seconds", args.duration)
+        return 2
     name = scenario.name if scenario is not None else args.mode
     run_dir = args.run_dir or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{name}"
     opts = LaunchOptions(mode=args.mode, scenario=Path(scenario_path) if scenario else None,
@@ -159,21 +169,20 @@ def run(args: argparse.Namespace) -> int:
                          overrides=list(args.overrides), quiet=args.quiet,
                          isolated=args.isolated)
     launcher = Launcher(graph, opts)
-    print(f"polyhop up: mode {args.mode}, scenario {name}, run directory {run_dir}", flush=True)
+    print(f"polyhop up: mode {args.mode}, scenario {name}, run {launcher.run_id_hex}, run "
+          f"directory {run_dir}", flush=True)
     try:
         code = launcher.run()
     except LaunchError as e:
         log.error("%s", e)
         return 2
+    (Path(run_dir) / "launcher.json").write_text(json.dumps(launcher.report(), indent=1) + "\n")
     summary = summarize(Path(run_dir), scenario=scenario, robot=load_robot(),
                         restarts=launcher.restarts, wall_s=launcher.wall_s,
-                        extra={"mode": args.mode, "stopped_by": launcher.stopped_by,
-                               "gave_up": launcher.gave_up})
-    print(json.dumps(summary, indent=1))
+                        extra={"mode": args.mode}, stop_at_goal=args.stop_at_goal)
     rrd = Path(run_dir) / "recording.rrd"
-    print(f"run directory: {run_dir}")
+    print(f"run directory: {run_dir} (summary.json)")
     if rrd.is_file():
         print(f"recording: {rrd}  (view it with: rerun {rrd})")
-    if launcher.gave_up:
-        print(f"polyhop up: {launcher.gave_up}")
-    return code
+    print(verdict_line(summary), flush=True)
+    return 0 if code == 0 and summary["verdict"]["ok"] else 1

@@ -26,10 +26,13 @@ def test_status_and_goal_without_a_stack(tmp_path, make_profile) -> None:
     profile = make_profile(["planner", "sim"]).save(tmp_path / "p.json5")
     r = _run("status", "--zenoh", str(profile), "--wait", "0.3")
     assert r.returncode == 1 and "no service answered" in r.stdout
+    assert "--run RUN_DIR" in r.stdout  # the hint for an --isolated run
     r = _run("goal", "1", "2", "--zenoh", str(profile), "--timeout", "0.3")
-    assert r.returncode == 1 and "nobody subscribes to polyhop/archer/goal" in r.stdout
+    assert r.returncode == 1 and "no service answered" in r.stdout
     r = _run("goal", "nan", "2", "--zenoh", str(profile))
-    assert r.returncode == 1 and "not_finite" in r.stdout
+    assert r.returncode == 2 and "not_finite" in r.stdout
+    r = _run("status", "--run", str(tmp_path))  # not a run directory
+    assert r.returncode == 2 and "launch.json" in r.stdout
 
 
 def test_service_rejects_bad_config(tmp_path) -> None:
