@@ -80,7 +80,7 @@ services:
                   delivery: latest, timeout_s: 2.0}    # the collision monitor's own source
     outputs:
       state: {type: State, rate_hz: 200}
-    restart: {policy: on-failure, max_restarts: 3, backoff_s: 0.2}
+    restart: {policy: on-failure, max_restarts: 3, backoff_s: 0.1}
     liveness: {heartbeat_timeout_s: 1.0}
     sched: {rt_priority: 10}
 
@@ -98,7 +98,7 @@ services:
                   timeout_s: 0.5}    # what control tracks: new plans start on it (stitching)
     outputs:
       graph_path: {type: GraphPath, rate_hz: 10}
-    restart: {policy: on-failure, max_restarts: 3, backoff_s: 0.2}
+    restart: {policy: on-failure, max_restarts: 3, backoff_s: 0.1}
     sched: {rt_priority: 30}
 
   mpc:
@@ -113,7 +113,7 @@ services:
                   delivery: latest, timeout_s: 2.0}
     outputs:
       reference: {type: Reference, rate_hz: 100}
-    restart: {policy: on-failure, max_restarts: 3, backoff_s: 0.2}
+    restart: {policy: on-failure, max_restarts: 3, backoff_s: 0.1}
     sched: {rt_priority: 20}
 
   viz:

@@ -38,6 +38,7 @@ class Stack:
     proc: Optional[subprocess.Popen] = None
     output: str = ""
     extra_env: dict = field(default_factory=dict)
+    _beats: Optional["Heartbeats"] = None
 
     def start(self) -> "Stack":
         self.log = open(self.run_dir.parent / f"{self.run_dir.name}-up.log", "w")
@@ -54,6 +55,9 @@ class Stack:
                         f"see {self.log.name}")
 
     def stop(self) -> None:
+        if self._beats is not None:
+            self._beats.close()
+            self._beats = None
         if self.proc is None or self.proc.poll() is not None:
             return
         self.proc.send_signal(signal.SIGINT)
@@ -77,10 +81,40 @@ class Stack:
             time.sleep(0.1)
 
     def cli(self, *args: str, timeout_s: float = 30.0) -> subprocess.CompletedProcess:
-        """Run another ``polyhop`` command against this stack (same profile)."""
-        return subprocess.run([sys.executable, "-m", "polyhop.cli", *args, "--zenoh",
-                               str(self.profile)], capture_output=True, text=True,
+        """Run another ``polyhop`` command against this stack (its run directory: profile and
+        run id)."""
+        self.wait_for_launch()
+        return subprocess.run([sys.executable, "-m", "polyhop.cli", *args, "--run",
+                               str(self.run_dir)], capture_output=True, text=True,
                               timeout=timeout_s, cwd=REPO_ROOT)
+
+    def wait_for_launch(self, timeout_s: float = 30.0) -> dict:
+        """``launch.json`` (run id, profile, argv), once the launcher wrote it."""
+        path = self.run_dir / "launch.json"
+        deadline = time.monotonic() + timeout_s
+        while not path.is_file():
+            if time.monotonic() > deadline or self.proc.poll() is not None:
+                pytest.fail(f"no {path}; see {self.log.name}")
+            time.sleep(0.1)
+        return json.loads(path.read_text())
+
+    def heartbeats(self) -> "Heartbeats":
+        """A live view of this run's heartbeats (opened once, closed with the stack)."""
+        if self._beats is None:
+            doc = self.wait_for_launch()
+            self._beats = Heartbeats(doc["zenoh"], int(doc["run_id"], 16))
+        return self._beats
+
+    def signal(self, service: str, sig: int, timeout_s: float = 60.0) -> int:
+        """Send ``sig`` to the service's current process (pid from its heartbeat)."""
+        pid = self.heartbeats().wait(service, timeout_s).pid
+        os.kill(pid, sig)
+        return pid
+
+    def wait_for_sim_time(self, t_s: float, timeout_s: float = 90.0) -> None:
+        self.heartbeats().wait(service="sim", timeout_s=timeout_s,
+                               until=lambda st: st.metrics.get("sim_time_s", 0.0) >= t_s,
+                               proc=self.proc)
 
     def wait_for_status(self, service: str, key: str, value: float, timeout_s: float) -> dict:
         """Watch the heartbeats until ``service`` reports ``metrics[key] >= value``."""
@@ -105,6 +139,44 @@ class Stack:
         pytest.fail(f"{service} never reported {key} >= {value} within {timeout_s:.0f} s")
 
 
+class Heartbeats:
+    """The newest heartbeat of each service of one run."""
+
+    def __init__(self, profile: str, run_id: int) -> None:
+        import threading
+
+        from polyhop.deploy.bus import Bus
+
+        self.bus = Bus(load_profile(profile), None, run_id=run_id).open()
+        self.latest: dict = {}
+        self._cv = threading.Condition()
+        inbox = self.bus.inbox("test")
+        self.bus.subscribe(inbox, "status", "status", sub="*", timeout_s=5.0,
+                           on_message=self._note)
+
+    def _note(self, st, _ns) -> None:
+        with self._cv:
+            self.latest[st.service] = st
+            self._cv.notify_all()
+
+    def wait(self, service: str, timeout_s: float = 60.0, until=None, proc=None):
+        """The newest heartbeat of ``service`` (that satisfies ``until``), within the time."""
+        deadline = time.monotonic() + timeout_s
+        with self._cv:
+            while True:
+                st = self.latest.get(service)
+                if st is not None and st.metrics.get("running") and (until is None or until(st)):
+                    return st
+                left = deadline - time.monotonic()
+                if left <= 0 or (proc is not None and proc.poll() is not None):
+                    pytest.fail(f"no heartbeat of {service} as awaited within {timeout_s:.0f} s"
+                                f" (polyhop up {'exited' if proc and proc.poll() is not None else 'runs'})")
+                self._cv.wait(min(left, 0.2))
+
+    def close(self) -> None:
+        self.bus.close()
+
+
 @pytest.fixture
 def stack(tmp_path, tmp_path_factory):
     """``stack(scenario, *up_args)`` → a started :class:`Stack` (stopped at teardown).
@@ -116,9 +188,11 @@ def stack(tmp_path, tmp_path_factory):
     lock = open(tmp_path_factory.getbasetemp().parent / "polyhop-stack.lock", "w")
     fcntl.flock(lock, fcntl.LOCK_EX)
 
-    def make(scenario: str, *up_args: str, duration_s: float = 90.0) -> Stack:
+    def make(scenario: str, *up_args: str, duration_s: float = 90.0,
+             isolated: bool = True) -> Stack:
         run = tmp_path / f"run{len(started)}"
-        argv = [sys.executable, "-m", "polyhop.cli", "up", "--mode", "sim", "--isolated",
+        argv = [sys.executable, "-m", "polyhop.cli", "up", "--mode", "sim",
+                *(["--isolated"] if isolated else []),
                 "--scenario", str(SCENARIOS / scenario), "--run-dir", str(run),
                 "--duration", str(duration_s), "--quiet", *up_args]
         s = Stack(run, run / "zenoh.json5", argv).start()

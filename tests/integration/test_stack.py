@@ -98,8 +98,10 @@ def test_obstacle_moved_onto_path_forces_replan(stack) -> None:
 def test_new_goal_mid_run_is_followed(stack) -> None:
     st = stack("forest-small.yaml", "--stop-at-goal", *SMALL)
     st.wait_for_status("sim", "sim_time_s", 3.0, timeout_s=60)
+    out = st.cli("goal", "1.75", "1.25")  # inside the central block: rejected, said so
+    assert out.returncode == 3 and "rejected" in out.stdout, out.stdout + out.stderr
     out = st.cli("goal", "0.5", "0.6")
-    assert out.returncode == 0, out.stdout + out.stderr
+    assert out.returncode == 0 and "taken" in out.stdout, out.stdout + out.stderr
     status = st.cli("status")
     assert status.returncode == 0 and "planner" in status.stdout, status.stdout
     assert st.wait(150) == 0
