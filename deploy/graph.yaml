@@ -129,5 +129,5 @@ services:
       graph_path: {from: planner/graph_path, type: GraphPath, delivery: latest, timeout_s: 2.0}
       reference: {from: mpc/reference, type: Reference, delivery: latest, timeout_s: 2.0}
     outputs: {}
-    restart: {policy: on-failure, max_restarts: 2, backoff_s: 1.0}
+    restart: {policy: on-failure, max_restarts: 2, backoff_s: 0.1}
     sched: {nice: 10}

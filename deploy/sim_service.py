@@ -334,11 +334,27 @@ class SimService(Service):
             if idx < 0:
                 cents = np.array([p.mean(axis=0) for p in self.sim.obstacle_polygons()])
                 idx = int(np.argmin(np.hypot(*(cents - target).T)))
+            if self._lands_on_robot(self.sim.obstacle_polygon_at(idx, target, mv.yaw_rad)):
+                # a script that drops an obstacle onto the robot tests nothing a planner or
+                # controller could avoid: said and skipped
+                self.counters["obstacle_moves_skipped"] += 1
+                log.warning("sim: move at t=%.2f skipped: obstacle %d at (%.2f, %.2f) would "
+                            "land on the robot", mv.t_s, idx, *target)
+                continue
             self.sim.move_obstacle(idx, target, mv.yaw_rad)
             self.counters["obstacle_moves"] += 1
             log.info("sim: t=%.2f s obstacle %d moved to (%.2f, %.2f)", t, idx, *target)
             self._log_obstacles(f"move {idx}")
             self._next_obs = 0.0  # publish the change at once
+
+    def _lands_on_robot(self, polygon: np.ndarray) -> bool:
+        """Whether the polygon meets the robot's body cover around its torso now."""
+        from polyhop.planning.cut import segments_hit
+        from polyhop.planning.obstacles import ObstacleSet
+
+        obs = ObstacleSet.from_polygons([polygon], self.robot.body_cover_m())
+        at = np.repeat(self.sim.data.qpos[0:2][None, None, :], 4, axis=1)
+        return bool(segments_hit(at, obs)[0])
 
     def _jitter(self) -> None:
         sim = self.sim

@@ -23,6 +23,8 @@ so every non-equality row stays an inequality.
 
 from __future__ import annotations
 
+import logging
+import os
 import signal
 from functools import lru_cache
 from typing import Optional
@@ -34,6 +36,8 @@ from scipy import sparse
 
 from polyhop.planning.polytope import ReachablePolytope, control_point_maps
 from polyhop.robot import MpcConfig
+
+log = logging.getLogger(__name__)
 
 __all__ = ["NX", "BIG", "transition_matrices", "input_maps", "inputs_from_states", "qp_rows",
            "cost_matrix", "QpStructure"]
@@ -101,18 +105,10 @@ def qp_rows(dt_s: float, box: tuple[float, float, float, float], vmax: float, am
         ``(F (R, 8), lo (R,), hi (R,), shared (R,) bool)``, read-only; ``shared`` marks rows on
         ``x_k`` alone that repeat a row on ``x_{k+1}`` alone (skipped for steps ``k >= 1``).
     """
-    from scipy.optimize import linprog  # here, not at import: a service starts 0.3 s sooner
-
     poly = ReachablePolytope.from_bounds(duration_s=dt_s, position_box=box, vmax_mps=vmax,
                                          amax_mps2=amax)
     f, g = poly.F, poly.G
-    keep = list(range(len(g)))
-    for i in range(len(g)):
-        others = [j for j in keep if j != i]
-        res = linprog(-f[i], A_ub=f[others], b_ub=g[others], bounds=[(None, None)] * f.shape[1],
-                      method="highs")
-        if res.status == 0 and -res.fun <= g[i] + 1e-12 * (1.0 + abs(g[i])):
-            keep = others
+    keep = _irredundant_rows(f, g)
     f, g = f[keep], g[keep]
     pm = control_point_maps(dt_s)[0].reshape(-1, 2 * NX)  # every position control point row
     is_pos = np.array([any(np.array_equal(r, s * p) for p in pm for s in (1.0, -1.0))
@@ -141,6 +137,44 @@ def qp_rows(dt_s: float, box: tuple[float, float, float, float], vmax: float, am
     for a in (fr, lo_a, hi_a, shared):
         a.setflags(write=False)
     return fr, lo_a, hi_a, shared
+
+
+def _irredundant_rows(f: _F64, g: _F64) -> list[int]:
+    """Indices of the rows of ``f z <= g`` that no combination of the others implies (one LP
+    each). The answer depends only on the rows, so it is kept on disk beside the graph cache
+    (``.../polyhop/qp_rows``): a service that restarts then skips scipy.optimize (0.35 s of
+    imports) and the LPs. Deleting the cache is always safe."""
+    import hashlib
+    import json
+
+    from polyhop.planning.graph import default_cache_dir
+
+    key = hashlib.sha256(np.ascontiguousarray(f).tobytes() + np.ascontiguousarray(g).tobytes()
+                         ).hexdigest()[:32]
+    path = default_cache_dir().parent / "qp_rows" / f"{key}.json"
+    try:
+        keep = json.loads(path.read_text())
+        if isinstance(keep, list) and all(isinstance(i, int) and 0 <= i < len(g) for i in keep):
+            return keep
+    except (OSError, ValueError):
+        pass
+    from scipy.optimize import linprog  # here, not at import: a service starts 0.3 s sooner
+
+    keep = list(range(len(g)))
+    for i in range(len(g)):
+        others = [j for j in keep if j != i]
+        res = linprog(-f[i], A_ub=f[others], b_ub=g[others], bounds=[(None, None)] * f.shape[1],
+                      method="highs")
+        if res.status == 0 and -res.fun <= g[i] + 1e-12 * (1.0 + abs(g[i])):
+            keep = others
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(keep))
+        tmp.replace(path)  # atomic: a reader sees the whole list or none
+    except OSError as e:  # a read-only home: compute again next time
+        log.debug("qp_rows: cannot cache %s: %s", path, e)
+    return keep
 
 
 def cost_matrix(config: MpcConfig, n: int) -> tuple[sparse.csc_matrix, _F64, _F64]:

@@ -22,7 +22,6 @@ from dataclasses import dataclass
 from math import sqrt
 
 import numpy as np
-from scipy.optimize import linprog
 
 from polyhop.planning import bezier
 
@@ -198,6 +197,8 @@ class ReachablePolytope:
         Raises:
             ValueError: the LP is infeasible or unbounded (an empty or open polytope).
         """
+        from scipy.optimize import linprog  # only for a graph build: services start sooner
+
         if self.relative_degree != 2:
             raise ValueError("search_radii is derived for relative degree 2 only")
         m = self.dims

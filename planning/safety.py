@@ -513,8 +513,9 @@ def vet(candidate: BezierTrajectory, t0_s: float, now_s: float, obstacles: Obsta
             ep, ev = tube_excess(state, state_at(candidate, t0_s, now_s), *tube)
             if ep > 0.0 or ev > 0.0:
                 reason = "tube"
-                detail = (f"robot outside its tube: position {ep + tube[0]:.3f} m (tube "
-                          f"{tube[0]:.3f}), velocity {ev + tube[1]:.3f} m/s (tube {tube[1]:.3f})")
+                detail = (f"robot off the reference: position error {ep + tube[0]:.3f} m "
+                          f"(limit {tube[0]:.3f}), velocity error {ev + tube[1]:.3f} m/s "
+                          f"(limit {tube[1]:.3f})")
                 from_state = True
         if not reason:
             v = check(candidate, t0_s, now_s, obstacles, envelope, horizon_s=horizon_s)

@@ -218,6 +218,13 @@ class HopperSim:
                       mv.yaw_rad)
             self.move_obstacle(mv.index, mv.xy_m, mv.yaw_rad)
 
+    def obstacle_polygon_at(self, index: int, xy_m: Sequence[float],
+                            yaw_rad: float = 0.0) -> np.ndarray:
+        """``(k, 2)`` footprint obstacle ``index`` would have with its centroid at ``xy_m``
+        (m, world) and turned ``yaw_rad`` from its scenario shape (as :meth:`move_obstacle`)."""
+        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+        return self._local[index] @ np.array([[c, -s], [s, c]]).T + np.asarray(xy_m, float)
+
     def obstacle_polygons(self) -> list[np.ndarray]:
         """Current obstacle footprints: ``(k, 2)`` float64 vertices, m, world frame."""
         out = []

@@ -10,7 +10,8 @@ import argparse
 import json
 from pathlib import Path
 
-from polyhop.commands import bench_control, bench_mpc, bench_perception, bench_stack
+from polyhop.commands import (bench_control, bench_mpc, bench_perception, bench_safety,
+                              bench_stack)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,6 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     bench_mpc.register(which)  # `bench mpc` (polyhop.commands.bench_mpc)
     bench_stack.register(which)  # `bench stack` (polyhop.commands.bench_stack)
     bench_perception.register(which)  # `bench perception` (polyhop.commands.bench_perception)
+    bench_safety.register(which)  # `bench safety` (polyhop.commands.bench_safety)
 
 
 def run_planning(args: argparse.Namespace) -> int:

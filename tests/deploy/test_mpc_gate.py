@@ -182,7 +182,7 @@ def test_a_robot_outside_its_tube_resyncs_and_far_outside_gets_a_stop(bus) -> No
     svc.inbox.feed("state", _state(10.7, t0=10.62, offset=(0.0, 0.15)))
     svc.step(0.0)
     ref = out[-1]
-    assert ref.status == "stop" and "tube" in ref.message
+    assert ref.status == "stop" and "off the reference" in ref.message
     assert svc.counters["stop.tube"] == 1
     tr = ref.trajectory()
     measured = _TRAJ.evaluate(0.08) + [0.0, 0.15]

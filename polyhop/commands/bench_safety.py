@@ -1,0 +1,58 @@
+"""``polyhop bench safety --runs N --out safety.json``: seeded runs with one fault each.
+
+Each run is the sim stack (``polyhop up --isolated --stop-at-goal``) on a seeded small forest
+or the small maze, with obstacles moved onto the path and one random fault (a service killed,
+frozen or crash-looping, the launcher killed, or none). The report gives per run and in total:
+contacts, falls, input-bound violations, braking reaction times and restart-to-running times,
+against the targets (:mod:`polyhop.deploy.bench_safety`). About 30-60 s per run on 2 cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def register(which: argparse._SubParsersAction) -> None:
+    p = which.add_parser("safety", help="seeded stack runs, one fault each: contacts, falls, "
+                                        "braking and restart times",
+                         description=__doc__,
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("safety.json"))
+    p.add_argument("--runs", type=int, default=10, help="number of runs (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first run (default 0)")
+    p.add_argument("--duration", type=float, default=60.0, metavar="S",
+                   help="longest run, s (default 60)")
+    p.add_argument("--run-dir", type=Path, default=None,
+                   help="where the run directories go (default: next to --out)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from polyhop.deploy.bench_safety import bench_safety
+    from polyhop.deploy.service import plain_json
+
+    if args.runs < 1 or not args.duration > 0:
+        print(f"error: --runs must be >= 1 and --duration > 0, got {args.runs}, {args.duration}")
+        return 2
+    out_dir = args.run_dir or args.out.parent / f"{args.out.stem}-runs"
+    report = plain_json(bench_safety(out_dir, runs=args.runs, seed=args.seed,
+                                     duration_s=args.duration))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=1) + "\n")
+    for r in report["runs"]:
+        print(f"run {r['run']:3d} {r['scene']:<6} {r['fault']:<14} exit {r['exit_code']}  "
+              f"contacts {r['contacts']}  fallen {bool(r['fallen'])}  goal "
+              f"{r['goal_reached']}  brakes {r['brakes']}  restarts "
+              f"{sum(r['restarts'].values())}  "
+              f"{'OK' if r['verdict']['ok'] else 'FAILED: ' + '; '.join(r['verdict']['failures'])}")
+    a = report["aggregate"]
+    print(f"total: {a['runs']} runs, {a['contacts']} contacts, {a['falls']} falls "
+          f"({a['falls_not_from_control']} not from a control fault), "
+          f"{a['input_bound_violations']} input-bound violations, restart-to-running max "
+          f"{a['restart_to_running_s']['max']} s, braking reaction max "
+          f"{a['brake_reaction_ms']['max']} ms")
+    print(f"targets met: {report['met']}")
+    print(f"wrote {args.out}")
+    return 0
