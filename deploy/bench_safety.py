@@ -5,17 +5,17 @@ Each run is ``polyhop up --mode sim --isolated --stop-at-goal`` as its own proce
 the launcher itself can be a fault's target), on a seeded scene:
 
 * ``forest``: a random forest on the built-in small forest's field (3.5 x 2.5 m, the same start
-  and goal, 5-7 obstacles), planned with its planner config;
+  and goal, a few obstacles), planned with its planner config;
 * ``maze``: the built-in small maze.
 
 Both get one or two obstacles moved onto the path ahead of the robot at seeded times
 (``sim.moves``: a small box parked in a corner, moved 0.5-1 m ahead of the robot onto its
-path), and one fault drawn from :data:`FAULTS` at a seeded sim time: SIGKILL or
-SIGSTOP (a freeze of seeded length) of a service, an mpc crash loop, the launcher killed, or
-none. Per run it records the outcome (exit code, verdict, contacts, fall), the braking reaction
-times of control's monitor, restart-to-running times, and the input bounds actually kept: the
-commanded tilt against the tracker's clip, the reference's acceleration against ``amax``, and
-the commands the robot side had to clip.
+path), and one fault from :data:`FAULTS` at a seeded sim time: SIGKILL or SIGSTOP (a freeze of
+seeded length) of a service, an mpc crash loop, the launcher killed, or none (every fault once
+per 11 runs, in a seeded order). Per run it records the outcome (exit code, verdict, contacts,
+fall), the braking reaction times of control's monitor, restart-to-running times, and the input
+bounds actually kept: the commanded tilt against the tracker's clip, the reference's
+acceleration against ``amax``, and the commands the robot side had to clip.
 
 Targets: 0 contacts; 0 falls, except where the fault is the controller itself, and then the
 run must fail; 0 input-bound violations; restart-to-running <= 1.5 s; braking within 50 ms of
@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from polyhop.deploy.registry import REPO_ROOT
+from polyhop.signals import process_alive
 
 __all__ = ["bench_safety", "FAULTS", "TARGETS"]
 
@@ -110,13 +111,6 @@ class _Beats:
         self.bus.close()
 
 
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
-
 
 def _inject(fault: str, proc: subprocess.Popen, beats: _Beats, freeze_s: float,
             done: threading.Event) -> dict[str, Any]:
@@ -130,7 +124,7 @@ def _inject(fault: str, proc: subprocess.Popen, beats: _Beats, freeze_s: float,
         pids = [st.pid for st in beats.latest.values()]
         os.kill(proc.pid, signal.SIGKILL)
         t0 = time.monotonic()
-        while any(_alive(p) for p in pids) and time.monotonic() - t0 < 20:
+        while any(process_alive(p) for p in pids) and time.monotonic() - t0 < 20:
             time.sleep(0.02)
         out["children_gone_s"] = round(time.monotonic() - t0, 3)
         return out
@@ -144,14 +138,14 @@ def _inject(fault: str, proc: subprocess.Popen, beats: _Beats, freeze_s: float,
     elif kind == "stop":
         os.kill(st.pid, signal.SIGSTOP)
         done.wait(freeze_s)
-        if _alive(st.pid):
+        if process_alive(st.pid):
             os.kill(st.pid, signal.SIGCONT)
             out["resumed"] = True
     elif kind == "crashloop":
         killed = set()
         while not done.is_set() and proc.poll() is None:
             hb = beats.latest.get(target)
-            if hb is not None and hb.pid not in killed and _alive(hb.pid):
+            if hb is not None and hb.pid not in killed and process_alive(hb.pid):
                 os.kill(hb.pid, signal.SIGKILL)
                 killed.add(hb.pid)
             time.sleep(0.05)
@@ -180,12 +174,11 @@ def _input_bounds(run_dir: Path, robot) -> dict[str, Any]:
             "amax_mps2": amax, "commands_clipped": clipped, "violations": violations}
 
 
-def _one_run(k: int, seed: int, out: Path, duration_s: float) -> dict[str, Any]:
+def _one_run(k: int, seed: int, out: Path, duration_s: float, fault: str) -> dict[str, Any]:
     from polyhop.robot import load_robot
 
     rng = np.random.default_rng(seed)
     kind = ("forest", "maze")[k % 2]
-    fault = FAULTS[int(rng.integers(len(FAULTS)))]
     at = float(rng.uniform(2.0, 5.0))
     freeze = float(rng.uniform(0.5, 6.0))
     scenario, planner, box = _scene(kind, seed, out)
@@ -265,9 +258,12 @@ def bench_safety(out: Path, *, runs: int = 10, seed: int = 0,
 
     out.mkdir(parents=True, exist_ok=True)
     rows = []
+    # every fault once per len(FAULTS) runs, in a seeded order (a draw with replacement left
+    # some out of a short bench)
+    order = [FAULTS[i] for i in np.random.default_rng(seed).permutation(len(FAULTS))]
     for k in range(runs):
         t0 = time.monotonic()
-        row = _one_run(k, seed + k, out, duration_s)
+        row = _one_run(k, seed + k, out, duration_s, order[k % len(order)])
         row["wall_s"] = round(time.monotonic() - t0, 1)
         log.info("bench safety: run %d %s %s: exit %s, %s contacts, fallen %s", k, row["scene"],
                  row["fault"], row["exit_code"], row["contacts"], row["fallen"])

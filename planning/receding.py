@@ -168,9 +168,13 @@ class RecedingHorizon:
             one more SQP iteration) instead of returning the last reference unchanged.
     """
 
-    def __init__(self, mpc: Mpc, *, resolve_within_step: bool = True) -> None:
+    def __init__(self, mpc: Mpc, *, resolve_within_step: bool = True,
+                 tube: Optional[_F64] = None) -> None:
         self.mpc = mpc
         self.resolve_within_step = resolve_within_step
+        # MPC_ic (paper eq. MPC_ic, MpcConfig.initial_constraint "measured"): the tube E as
+        # (4,) half-widths [e_p, e_p, e_v, e_v]; None: the nominal MPC (x_0 = the warm start's)
+        self.tube = None if tube is None else np.broadcast_to(np.asarray(tube, float), (4,))
         self.window: Optional[ReferenceWindow] = None
         self.path_t0_s = 0.0
         self._j = -1  # grid index of the current anchor
@@ -201,8 +205,36 @@ class RecedingHorizon:
         j = math.ceil((now_s - self.path_t0_s) / self.mpc.dt - 1e-9)
         return max(j, self._j, 0)
 
-    def step(self, now_s: float, obstacles: ObstacleSet) -> Optional[DriverReference]:
+    def _initial_box(self, j: int, measured: Optional[tuple[float, _F64]]
+                     ) -> tuple[Optional[_F64], Optional[_F64]]:
+        """MPC_ic: ``(x_init, half-widths)`` of the box ``x_0`` may take at anchor ``j``: the
+        measured state moved to the anchor's time ``t_j`` at constant velocity, widened by the
+        tube and by what that prediction can miss (``amax δ²/2``, ``amax δ``). ``(None, None)``:
+        nominal (no measurement, or the option off)."""
+        if self.tube is None or measured is None:
+            return None, None
+        t_meas, x = measured
+        x = np.asarray(x, dtype=float)
+        delta = max(self.path_t0_s + j * self.mpc.dt - t_meas, 0.0)
+        a = float(self.mpc.limits.amax_mps2)
+        pred = np.concatenate([x[:2] + x[2:] * delta, x[2:]])
+        slack = np.array([0.5 * a * delta ** 2] * 2 + [a * delta] * 2)
+        return pred, self.tube + slack
+
+    def step(self, now_s: float, obstacles: ObstacleSet,
+             measured: Optional[tuple[float, _F64]] = None) -> Optional[DriverReference]:
         """Refine the path for clock time ``now_s`` against this tick's obstacles.
+
+        Args:
+            now_s: clock time.
+            obstacles: inflated obstacles.
+            measured: ``(t_s, (4,) state)`` the robot's measured reduced state; used by MPC_ic
+                (``tube`` given): ``x_0`` is then free in the box around it (paper eq.
+                MPC_ic) instead of pinned to the warm start's ``x_0``. The step being tracked
+                now (from the knot before the anchor to ``x_0``) must stay feasible and
+                collision-free for the new ``x_0``; where it does not, this tick solves the
+                nominal problem (counted ``ic_nominal``). A warm start outside the box (the
+                robot out of its tube) is not certified: ``ic_outside`` and the nominal solve.
 
         Returns:
             The reference (a checked chain, or the graph path while none is certified yet),
@@ -221,7 +253,23 @@ class RecedingHorizon:
             return self._keep(j, "the window passes the end of a path whose goal is not at rest")
         if prefix is not None and self._states is None and not self._feasible(prefix, obstacles):
             return self._keep(j, "the graph step being tracked now is not feasible")
-        res = mpc.solve(warm[0], ref, warm, obstacles, dual_shift=shift)
+        res = None
+        x_init, box = self._initial_box(j, measured)
+        if x_init is not None:
+            if np.all(np.abs(warm[0] - x_init) <= box):
+                res = mpc.solve(x_init, ref, warm, obstacles, initial_tube=box, dual_shift=shift)
+                if res.trajectory is not None and prefix is not None and not np.array_equal(
+                        res.states[0], warm[0]):
+                    moved = np.stack([prefix[0], res.states[0]])
+                    if not self._feasible(moved, obstacles):
+                        self._count("ic_nominal")  # the step being tracked would break
+                        res = None
+                    else:
+                        prefix = moved
+            else:
+                self._count("ic_outside")  # the robot is not in its tube around x_0
+        if res is None:
+            res = mpc.solve(warm[0], ref, warm, obstacles, dual_shift=shift)
         self.counts[res.status.value] = self.counts.get(res.status.value, 0) + 1
         if res.trajectory is None:
             return self._keep(j, f"MPC input infeasible ({res.message})", res)
@@ -229,6 +277,9 @@ class RecedingHorizon:
         status = "ok" if res.status is MpcStatus.OK else "fallback"
         self._last = self._output(status, res.message, res)
         return self._last
+
+    def _count(self, what: str) -> None:
+        self.counts[what] = self.counts.get(what, 0) + 1
 
     def _warm(self, j: int, shift: Optional[int]) -> tuple[Optional[_F64], Optional[_F64]]:
         """Warm start ``(N + 1, 4)`` for anchor ``j`` and the step ``(2, 4)`` before it."""
@@ -477,7 +528,7 @@ class MpcDriver:
             self._obstacles = obstacles
         if self._obstacles is None:
             self._obstacles = ObstacleSet.from_polygons([], self.margin_m)
-        return self.horizon.step(now_s, self._obstacles)
+        return self.horizon.step(now_s, self._obstacles, (now_s, np.asarray(state, float)))
 
 
 def make_driver(robot: RobotConfig, limits: Optional[ReferenceLimits] = None,
@@ -500,4 +551,8 @@ def make_driver(robot: RobotConfig, limits: Optional[ReferenceLimits] = None,
     else:
         e = limits.tube_position_m
         box = (workspace[0] + e, workspace[1] + e, workspace[2] - e, workspace[3] - e)
-    return MpcDriver(RecedingHorizon(Mpc(config, limits, box)), limits.margin_m)
+    tube = None
+    if config.initial_constraint == "measured":
+        t = robot.tube
+        tube = np.array([t.position_m, t.position_m, t.velocity_mps, t.velocity_mps])
+    return MpcDriver(RecedingHorizon(Mpc(config, limits, box), tube=tube), limits.margin_m)

@@ -123,8 +123,15 @@ class MpcConfig:
     refine_stride_steps: int = 10  # whole-plan refinement: steps kept per receding solve
     refine_max_iter: int = 500  # whole-plan refinement (offline): OSQP iterations per solve
     refine_sqp_iterations: int = 2  # whole-plan refinement: QP solves per receding solve
+    # x_0 of each solve: "nominal" pins it to the warm start's (the tracker keeps the robot in
+    # its tube); "measured" frees it in the box Π(x) ⊕ E around the measured state (paper eq.
+    # MPC_ic), as far as the step being tracked now stays feasible (polyhop.planning.receding)
+    initial_constraint: str = "nominal"
 
     def __post_init__(self) -> None:
+        if self.initial_constraint not in ("nominal", "measured"):
+            raise ValueError(f"initial_constraint must be 'nominal' or 'measured', got "
+                             f"{self.initial_constraint!r}")
         for name in ("horizon_steps", "sqp_iterations", "max_iter", "max_lines_per_step",
                      "refine_stride_steps", "refine_max_iter", "refine_sqp_iterations"):
             if int(getattr(self, name)) < 1:

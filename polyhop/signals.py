@@ -24,7 +24,7 @@ import threading
 from collections.abc import Callable, Iterable
 from typing import Any, Optional
 
-__all__ = ["SignalStop", "die_with_parent"]
+__all__ = ["SignalStop", "die_with_parent", "process_alive"]
 
 log = logging.getLogger(__name__)
 
@@ -121,3 +121,13 @@ def die_with_parent(sig: int = signal.SIGTERM) -> bool:
         return False
     # the parent may have died between fork and prctl: then nobody will send the signal
     return os.getppid() == parent and parent != 1
+
+
+def process_alive(pid: int) -> bool:
+    """Whether process ``pid`` exists and has not exited (a zombie counts as gone; Linux
+    ``/proc``)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False

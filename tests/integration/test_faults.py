@@ -19,19 +19,13 @@ import time
 import pytest
 
 from polyhop.deploy.registry import REPO_ROOT
+from polyhop.signals import process_alive
 
 pytestmark = pytest.mark.slow
 
 SMALL = ("--config", "planner=configs/services/planner-small.yaml")
 MOVE = "sim.moves=[{t_s: 3.5, onto_path_ahead_m: 0.6}]"  # an obstacle onto the path ahead
 
-
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
 
 
 def test_frozen_mpc_with_an_obstacle_moved_onto_the_path(stack) -> None:
@@ -42,7 +36,7 @@ def test_frozen_mpc_with_an_obstacle_moved_onto_the_path(stack) -> None:
     st.wait_for_sim_time(2.5)
     pid = st.signal("mpc", signal.SIGSTOP)
     time.sleep(6.0)
-    if _alive(pid):
+    if process_alive(pid):
         os.kill(pid, signal.SIGCONT)
     assert st.wait(150) == 0, st.summary()["verdict"]
     s = st.summary()
@@ -67,7 +61,7 @@ def test_mpc_crash_loop_with_an_obstacle_moved_onto_the_path(stack) -> None:
         killed = set()
         while not done.is_set() and st.proc.poll() is None:
             hb = beats.latest.get("mpc")
-            if hb is not None and hb.pid not in killed and _alive(hb.pid):
+            if hb is not None and hb.pid not in killed and process_alive(hb.pid):
                 os.kill(hb.pid, signal.SIGKILL)
                 killed.add(hb.pid)
             time.sleep(0.05)
@@ -148,10 +142,10 @@ def test_a_killed_launcher_takes_its_services_with_it(stack) -> None:
     os.kill(st.proc.pid, signal.SIGKILL)
     st.proc.wait(10)
     t0 = time.monotonic()
-    while any(_alive(p) for p in pids) and time.monotonic() - t0 < 10:
+    while any(process_alive(p) for p in pids) and time.monotonic() - t0 < 10:
         time.sleep(0.02)
     gone = time.monotonic() - t0
-    assert not any(_alive(p) for p in pids), "services outlived their launcher"
+    assert not any(process_alive(p) for p in pids), "services outlived their launcher"
     assert gone < 3.0, gone  # the target is 1 s; bench safety reports the figure
     # every service wrote its report on the way out, so the summary can be rebuilt
     for name in ("sim", "control", "planner", "mpc", "viz"):

@@ -248,3 +248,62 @@ def test_time_scale_keeps_the_limits(forest_planner, forest_mpc):
     assert max(np.abs(vel).max() / LIM.vmax_mps, np.abs(acc).max() / LIM.amax_mps2) > 0.999
     moving = BezierTrajectory.from_states(np.array([[0.0, 0, 0.1, 0], [0.1, 0, 0.1, 0]]), 1.0)
     assert time_scale(moving, LIM)[1] == 1.0
+
+
+# ---------------------------------------------------------------------- MPC_ic
+def test_measured_initial_constraint_keeps_x0_in_the_tube_and_the_reference_feasible():
+    """Paper eq. MPC_ic: x_0 free in Π(x) ⊕ E around the measured state. Every reference stays
+    C¹, feasible and collision-free (checked by the safety kernel), x_0 stays in the box, and a
+    robot outside its tube is not certified (the nominal problem is solved instead)."""
+    from polyhop.planning.safety import Envelope, check
+
+    left = polygon_from_rect(0.5, 0.8, 1.05, 2.6)
+    right = polygon_from_rect(1.45, 0.8, 2.0, 2.6)
+    obs = ObstacleSet.from_polygons([left, right], LIM.margin_m)
+    knots = np.array([[1.25, 0.3, 0, 0], [1.25, 0.6, 0, 0.5], [1.25, 1.1, 0, 0.5],
+                      [1.25, 1.6, 0, 0.5], [1.25, 2.2, 0, 0.5], [1.25, 2.7, 0, 0.0]])
+    graph = BezierTrajectory.from_states(knots, 1.0)
+    tube = np.array([0.02, 0.02, 0.2, 0.2])
+    rh = RecedingHorizon(Mpc(CFG, LIM, (0.05, 0.05, 2.95, 2.95)), tube=tube)
+    rh.set_path(graph, 0.0)
+    env = Envelope(LIM.vmax_mps, LIM.amax_mps2, (0.05, 0.05, 2.95, 2.95))
+    rng = np.random.default_rng(0)
+    last = None
+    for k in range(60):
+        now = 0.05 * k  # twice per step: the step being tracked is re-solved as well
+        tr = None if last is None else BezierTrajectory(last.control_points_m,
+                                                        last.durations_s)
+        if tr is None:
+            x = graph_knots(graph, DT)[0]
+        else:  # the robot near the last reference, within 0.7 of the tube
+            x = np.r_[tr.evaluate(now - last.t0_s), tr.evaluate(now - last.t0_s, 1)]
+            x = x + rng.uniform(-0.7, 0.7, 4) * tube
+        ref = rh.step(now, obs, (now, x))
+        assert ref is not None and ref.status in ("ok", "fallback"), ref.message
+        traj = BezierTrajectory(ref.control_points_m, ref.durations_s)
+        assert max(traj.continuity_error()) < 1e-9
+        assert check(traj, ref.t0_s, now, obs, env).ok
+        if last is not None:  # the reference at now moves continuously
+            assert np.linalg.norm(traj.evaluate(now - ref.t0_s) - tr.evaluate(now - last.t0_s)
+                                  ) < 0.03
+        last = ref
+    assert rh.counts.get("ic_outside", 0) == 0
+    # a robot 5 tubes off: not in its tube, not certified by MPC_ic
+    n0 = rh.counts.get("ic_outside", 0)
+    far = np.r_[traj.evaluate(3.0 - ref.t0_s), traj.evaluate(3.0 - ref.t0_s, 1)] + 5 * tube
+    rh.step(3.0, obs, (3.0, far))
+    assert rh.counts["ic_outside"] == n0 + 1
+
+
+def test_measured_initial_constraint_box_follows_the_measurement():
+    rh = RecedingHorizon(Mpc(CFG, LIM, (0.05, 0.05, 2.95, 2.95)),
+                         tube=np.array([0.05, 0.05, 0.3, 0.3]))
+    graph = BezierTrajectory.from_states(np.array([[1.0, 1.0, 0, 0], [1.5, 1.0, 0, 0.0]]), 1.0)
+    rh.set_path(graph, 10.0)
+    x0, box = rh._initial_box(3, (10.25, np.array([1.1, 1.0, 0.4, 0.0])))
+    delta = 0.05  # knot 3 is at 10.3 s
+    np.testing.assert_allclose(x0, [1.1 + 0.4 * delta, 1.0, 0.4, 0.0])
+    np.testing.assert_allclose(box, [0.05 + 0.5 * LIM.amax_mps2 * delta**2] * 2
+                               + [0.3 + LIM.amax_mps2 * delta] * 2)
+    nominal = RecedingHorizon(Mpc(CFG, LIM, (0.05, 0.05, 2.95, 2.95)))
+    assert nominal._initial_box(3, (10.25, np.zeros(4))) == (None, None)
