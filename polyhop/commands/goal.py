@@ -51,9 +51,9 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         deadline = time.monotonic() + args.timeout
-        runs = {}
-        while not runs and time.monotonic() < deadline:
-            runs = {r: s for r, s in listen_heartbeats(target, 1.0).items() if "planner" in s}
+        planners = (lambda runs: any("planner" in s for s in runs.values()))
+        runs = listen_heartbeats(target, args.timeout, until=planners)
+        runs = {r: s for r, s in runs.items() if "planner" in s}
         run_id = one_run(target, runs)
         bus = Bus(load_profile(target.profile), None, target.robot, run_id=run_id).open()
     except (StackError, BusError) as e:

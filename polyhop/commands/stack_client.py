@@ -65,9 +65,9 @@ def target_of(args: argparse.Namespace) -> Target:
     return Target(args.zenoh, args.ns, run_id)
 
 
-def listen_heartbeats(target: Target, wait_s: float) -> dict[int, dict[str, tuple]]:
-    """Heartbeats heard within ``wait_s``: run id -> {service: (Status, age_s)} (every run,
-    unless the target names one).
+def listen_heartbeats(target: Target, wait_s: float, until=None) -> dict[int, dict[str, tuple]]:
+    """Heartbeats heard within ``wait_s`` (one session): run id -> {service: (Status, age_s)}
+    (every run, unless the target names one). With ``until(runs)``, return as soon as it holds.
 
     Raises:
         StackError: the profile cannot be used.
@@ -86,12 +86,20 @@ def listen_heartbeats(target: Target, wait_s: float) -> dict[int, dict[str, tupl
             seen[(msg.header.run_id, msg.service)] = (msg, time.monotonic())
 
         bus.subscribe(inbox, "status", "status", sub="*", timeout_s=5.0, on_message=note)
-        time.sleep(max(0.1, wait_s))
+        deadline = time.monotonic() + max(0.1, wait_s)
+        while time.monotonic() < deadline:
+            time.sleep(0.05)
+            if until is not None and until(_runs(seen)):
+                break
     finally:
         bus.close()
+    return _runs(seen)
+
+
+def _runs(seen: dict[tuple[int, str], tuple]) -> dict[int, dict[str, tuple]]:
     now = time.monotonic()
     runs: dict[int, dict[str, tuple]] = {}
-    for (run, service), (msg, t) in seen.items():
+    for (run, service), (msg, t) in list(seen.items()):
         runs.setdefault(run, {})[service] = (msg, now - t)
     return runs
 

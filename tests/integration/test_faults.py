@@ -78,7 +78,10 @@ def test_mpc_crash_loop_with_an_obstacle_moved_onto_the_path(stack) -> None:
 
 
 def test_killed_control_in_lockstep_resumes_from_the_live_state(stack) -> None:
-    st = stack("forest-small.yaml", "--stop-at-goal", *SMALL)
+    """Control killed just before an obstacle lands on the path: the restarted controller
+    resumes from the robot's live state (lockstep: the robot waited) and its monitor and the
+    mpc's gate keep it clear."""
+    st = stack("forest-small.yaml", "--stop-at-goal", *SMALL, "--set", MOVE)
     st.wait_for_sim_time(3.0)
     st.signal("control", signal.SIGKILL)
     assert st.wait(150) == 0
