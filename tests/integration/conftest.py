@@ -149,10 +149,38 @@ class Heartbeats:
 
         self.bus = Bus(load_profile(profile), None, run_id=run_id).open()
         self.latest: dict = {}
+        self._pub = None
+        self._answers: list = []
         self._cv = threading.Condition()
         inbox = self.bus.inbox("test")
         self.bus.subscribe(inbox, "status", "status", sub="*", timeout_s=5.0,
                            on_message=self._note)
+
+    def goal(self, x: float, y: float, timeout_s: float = 60.0):
+        """Publish a goal from this (already connected) process and return the planner's
+        first answer to it (a GraphPath with its goal_id): what ``polyhop goal`` does, without
+        starting a process on a busy machine."""
+        import secrets
+
+        from polyhop.deploy.messages import Goal, GraphPath
+
+        gid = secrets.randbits(62) + 1
+        answers: list = []
+        if self._pub is None:
+            self._pub = self.bus.publisher(Goal)
+            inbox = self.bus.inbox("test-goal")
+            self.bus.subscribe(inbox, "graph_path", GraphPath, timeout_s=5.0,
+                               on_message=lambda m, _ns: self._answers.append(m))
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self._pub.put(Goal(header=self._pub.header(), pos_m=[x, y], goal_id=gid))
+            t_end = time.monotonic() + 0.5
+            while time.monotonic() < t_end:
+                answers = [m for m in list(self._answers) if m.goal_id == gid]
+                if answers:
+                    return answers[0]
+                time.sleep(0.02)
+        pytest.fail(f"no answer of the planner to goal ({x}, {y}) within {timeout_s:.0f} s")
 
     def _note(self, st, _ns) -> None:
         with self._cv:

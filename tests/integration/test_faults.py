@@ -123,7 +123,7 @@ def test_killed_sim_stops_and_fails_the_run(stack) -> None:
 
 
 def test_a_second_stack_on_the_same_ports_is_refused(stack) -> None:
-    first = stack("forest-small.yaml", *SMALL, duration_s=40.0, isolated=False)
+    first = stack("forest-small.yaml", *SMALL, duration_s=90.0, isolated=False)
     first.wait_for_sim_time(1.0)
     second = stack("forest-small.yaml", *SMALL, duration_s=10.0, isolated=False)
     assert second.wait(60) == 2
@@ -131,10 +131,20 @@ def test_a_second_stack_on_the_same_ports_is_refused(stack) -> None:
     assert "another process holds ports" in text and "--isolated" in text
     assert not (second.run_dir / "summary.json").exists()
     # on the default profile only the first run answers
-    r = subprocess.run([sys.executable, "-m", "polyhop.cli", "status"], capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "polyhop.cli", "status", "--wait", "5"],
+                       capture_output=True,
                        text=True, cwd=REPO_ROOT, timeout=60)
     assert r.returncode == 0 and r.stdout.count("run ") == 1, r.stdout
     assert first.wait_for_launch()["run_id"] in r.stdout
+    # polyhop goal finds the run and reports the planner's verdict (this run does not end at
+    # its goal: a slow tool on a busy machine still gets its answer)
+    r = subprocess.run([sys.executable, "-m", "polyhop.cli", "goal", "1.75", "1.25",
+                        "--timeout", "40"], capture_output=True, text=True, cwd=REPO_ROOT,
+                       timeout=60)
+    assert r.returncode == 3 and "rejected" in r.stdout, r.stdout + r.stderr
+    r = subprocess.run([sys.executable, "-m", "polyhop.cli", "goal", "0.5", "0.6", "--timeout",
+                        "40"], capture_output=True, text=True, cwd=REPO_ROOT, timeout=60)
+    assert r.returncode == 0 and "taken" in r.stdout, r.stdout + r.stderr
     first.stop()
 
 

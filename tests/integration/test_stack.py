@@ -97,12 +97,14 @@ def test_obstacle_moved_onto_path_forces_replan(stack) -> None:
 
 def test_new_goal_mid_run_is_followed(stack) -> None:
     st = stack("forest-small.yaml", "--stop-at-goal", *SMALL)
-    st.wait_for_status("sim", "sim_time_s", 3.0, timeout_s=60)
-    out = st.cli("goal", "1.75", "1.25")  # inside the central block: rejected, said so
-    assert out.returncode == 3 and "rejected" in out.stdout, out.stdout + out.stderr
-    out = st.cli("goal", "0.5", "0.6")
-    assert out.returncode == 0 and "taken" in out.stdout, out.stdout + out.stderr
-    status = st.cli("status")
+    st.wait_for_sim_time(3.0)
+    # a goal inside the central block: rejected with the reason, the old goal kept
+    no = st.heartbeats().goal(1.75, 1.25)
+    assert not no.goal_accepted and no.status == "goal_in_collision", no.message
+    assert "keeping goal (3.00, 1.25)" in no.message
+    yes = st.heartbeats().goal(0.5, 0.6)
+    assert yes.goal_accepted and yes.status == "ok", yes.message
+    status = st.cli("status", "--wait", "5", timeout_s=60)
     assert status.returncode == 0 and "planner" in status.stdout, status.stdout
     assert st.wait(150) == 0
     s = _check_run_dir(st)
