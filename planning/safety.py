@@ -158,7 +158,7 @@ def window(traj: BezierTrajectory, t0_s: float, start_s: float,
     Returns:
         ``(pieces, t_start)``: the pieces (split with de Casteljau at the interval's ends) and
         the clock time the first one starts at; ``None`` when the interval is past the curve's
-        end (only the held end point is left).
+        end (only the held end point is left, or a sliver of less than a nanosecond).
     """
     a = max(start_s - t0_s, 0.0)
     b = min(end_s - t0_s, traj.duration_s)

@@ -100,9 +100,10 @@ def test_window_is_the_reference_on_the_interval(seed: int, a: float, length: fl
     traj = reference(np.random.default_rng(seed))
     t0 = 7.0
     part = window(traj, t0, t0 + a, t0 + a + length)
-    if a >= traj.duration_s:
+    if a >= traj.duration_s - 1e-9:  # nothing (or a rounding sliver) left
         assert part is None
         return
+    assert part is not None
     pieces, ts = part
     assert ts == pytest.approx(t0 + a)
     assert pieces.duration_s == pytest.approx(min(length, traj.duration_s - a))
