@@ -108,6 +108,10 @@ class CollisionMonitor:
         self._generation = 0  # +1 per content change
         self._checked_gen = -1
         self._next_check_s = -math.inf
+        self._stop_ref: Optional[TrajectoryReference] = None  # the last stop this monitor made
+        self._stop_gen = -1  # the obstacle set it was made against
+        self._reacted_gen = -1  # the obstacle set whose reaction time was recorded
+        self._last_now_s = -math.inf
         self.counters: dict[str, int] = {}
 
     # -- obstacles (zenoh's thread) --------------------------------------------------------
@@ -145,6 +149,8 @@ class CollisionMonitor:
             return "no_obstacles"
         if self.obstacles_age_s() > self.config.obstacles_timeout_s:
             return "stale_obstacles"
+        if now_s > ref.expires_s:  # it would be braked along on this very tick
+            return "expired"
         if state is not None:
             k = self.config.accept_tube_scale
             ep, ev = tube_excess(state, state_at(ref.trajectory, ref.start_s, now_s),
@@ -162,10 +168,10 @@ class CollisionMonitor:
         if not isinstance(ref, TrajectoryReference):
             return None  # a hold: hopping in place, nothing to brake
         obs = self._obstacles
-        if obs is None:
-            return None
         c = self.config
         age = self.obstacles_age_s()
+        if obs is None:
+            return None
         if not ref.is_stop and age > c.obstacles_timeout_s:
             return self._brake(ref, now_s, obs, "stale_obstacles",
                                f"obstacles {age:.2f} s old (> {c.obstacles_timeout_s} s)",
@@ -174,15 +180,23 @@ class CollisionMonitor:
             return self._brake(ref, now_s, obs, "expired",
                                f"reference expired {1e3 * (now_s - ref.expires_s):.0f} ms ago",
                                1e3 * (now_s - ref.expires_s))
-        gen = self._generation
+        with self._lock:
+            obs, gen, changed_s = self._obstacles, self._generation, self._changed_s
+        if now_s < self._last_now_s:  # the robot clock went back (a reset): check at once
+            self._next_check_s = -math.inf
+        self._last_now_s = now_s
         if gen == self._checked_gen and now_s < self._next_check_s:
             return None
+        if ref.is_stop and ref is self._stop_ref and gen == self._stop_gen:
+            return None  # a stop made against these very obstacles: braking again changes nothing
         self._checked_gen, self._next_check_s = gen, now_s + c.period_s
         self.counters["checks"] = self.counters.get("checks", 0) + 1
         v = check(ref.trajectory, ref.start_s, now_s, obs, self.envelope, horizon_s=c.horizon_s)
         if v.ok:
             return None
-        late = 1e3 * (self.clock() - self._changed_s)
+        # reaction time of the first brake for this obstacle set (not of a repeat)
+        late = 1e3 * (self.clock() - changed_s) if gen != self._reacted_gen else math.nan
+        self._reacted_gen = gen
         return self._brake(ref, now_s, obs, "collision" if v.reason == "collision" else v.reason,
                            f"{v.detail} within {c.horizon_s:.1f} s", late)
 
@@ -195,6 +209,7 @@ class CollisionMonitor:
         if not stop.certified:
             self.counters["brakes.uncertified"] = self.counters.get("brakes.uncertified", 0) + 1
         new = TrajectoryReference(stop.trajectory, stop.t0_s, is_stop=True)
-        self._checked_gen = self._generation  # the stop was just checked against this set
+        self._checked_gen = self._stop_gen = self._generation  # checked against this set
+        self._stop_ref = new
         self._next_check_s = now_s + self.config.period_s
         return Decision(new, reason, f"{detail}; {stop.detail}", stop.certified, late_ms)

@@ -54,6 +54,7 @@ def _run(name: str, scenario: Path, run_dir: Path, duration_s: float, overrides:
     launcher = Launcher(graph, opts)
     log.info("bench stack: %s for %.0f s (run directory %s)", name, duration_s, run_dir)
     code = launcher.run()
+    (run_dir / "launcher.json").write_text(json.dumps(launcher.report(), indent=1) + "\n")
     s = summarize(run_dir, scenario=load_scenario(scenario), robot=load_robot(),
                   restarts=launcher.restarts, wall_s=launcher.wall_s)
     metrics = {p.stem: json.loads(p.read_text()) for p in (run_dir / "metrics").glob("*.json")}

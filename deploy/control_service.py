@@ -97,6 +97,7 @@ class ControlService(Service):
         self._err_max = 0.0
         self._nerr = 0
         self._braking = ""  # why the monitor is braking ("" while following the mpc)
+        self._last_t = -math.inf  # robot clock of the previous tick
         self._brake_ms: dict[str, list[float]] = {}  # reason -> reaction times
         self._in_tube = True
 
@@ -161,6 +162,9 @@ class ControlService(Service):
             self.health = "starting"
             return  # nothing heard from the robot yet: nothing to command
         t = self._state.stamp_s  # the robot clock (references use it too)
+        if t < self._last_t - 1e-3:
+            self._clock_reset(t)
+        self._last_t = t
         ref = self.inbox.get("reference")
         if ref.new and ref.msg is not None:
             self._take_reference(ref.msg, ref.received_ns, t, self._state)
@@ -183,6 +187,19 @@ class ControlService(Service):
             for k, v in self.monitor.counters.items():
                 self.counters[f"monitor.{k}"] = v
 
+    def _clock_reset(self, t: float) -> None:
+        """The robot clock went back (the robot or the sim restarted): no reference or expiry
+        on the old clock means anything now. Hop in place where the robot is until the MPC
+        sends references on the new clock."""
+        from polyhop.control.reference import HoldReference
+
+        self.counters["clock_resets"] += 1
+        log.error("control: the robot clock went back from %.3f to %.3f s: holding position",
+                  self._last_t, t)
+        self.controller.reference = HoldReference(np.asarray(self._state.pos_m[:2], float))
+        self._braking = "clock_reset"
+        self.last_error = f"robot clock went back from {self._last_t:.3f} to {t:.3f} s"
+
     def _update_health(self, link_ok: bool, status: str) -> None:
         fallen = self.controller.fallen
         if fallen is not None:
@@ -203,9 +220,10 @@ class ControlService(Service):
         self.counters[f"brakes.{d.reason}"] += 1
         if not d.certified:
             self.counters["brakes.uncertified"] += 1
-        if math.isfinite(d.late_ms):
+        if math.isfinite(d.late_ms):  # once per cause (the monitor gives nan for repeats)
             self._brake_ms.setdefault(d.reason, []).append(d.late_ms)
-            self.metrics[f"brake_ms_max.{d.reason}"] = max(self._brake_ms[d.reason])
+            key = f"brake_ms_max.{d.reason}"
+            self.metrics[key] = max(self.metrics.get(key, 0.0), d.late_ms)
         if d.reason != self._braking:
             log.warning("control: braking at t=%.3f s: %s", t, d.detail)
         self._braking = d.reason

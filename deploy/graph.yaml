@@ -130,4 +130,5 @@ services:
       reference: {from: mpc/reference, type: Reference, delivery: latest, timeout_s: 2.0}
     outputs: {}
     restart: {policy: on-failure, max_restarts: 2, backoff_s: 0.1}
+    liveness: {heartbeat_timeout_s: 5.0}    # nice 10: a busy machine starves it for a while
     sched: {nice: 10}

@@ -46,6 +46,7 @@ from typing import IO, Optional
 
 from polyhop.deploy.graph import Graph, ServiceSpec, check_graph
 from polyhop.deploy.registry import REPO_ROOT, SERVICES
+from polyhop.priority import apply_to_pid
 from polyhop.signals import SignalStop
 
 __all__ = ["LaunchOptions", "Launcher", "LaunchError", "free_ports"]
@@ -166,6 +167,10 @@ class _Child:
                                      stdin=subprocess.DEVNULL, text=True, bufsize=1,
                                      start_new_session=True, cwd=self.log_path.parent.parent,
                                      env=env)
+        if not self.spec.priority.default:
+            # its start-up (interpreter, imports: most of a restart) at its own priority, not
+            # behind every FIFO service: a restarted planner took 3.6 s to run, not 0.8 s
+            apply_to_pid(self.proc.pid, self.spec.priority)
         self._reader = threading.Thread(target=self._pump, args=(self.proc, self._log),
                                         name=f"log-{self.name}", daemon=True)
         self._reader.start()
@@ -236,6 +241,8 @@ def ports_in_use(tcp: list[tuple[str, str, int]], udp: list[tuple[str, str, int]
     for kind, items in ((socket.SOCK_STREAM, tcp), (socket.SOCK_DGRAM, udp)):
         for owner, host, port in items:
             sk = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, kind)
+            if kind == socket.SOCK_STREAM:  # a port in TIME_WAIT after a stack ended is free
+                sk.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             try:
                 sk.bind((host, port))
             except OSError:

@@ -426,8 +426,10 @@ class Reference(Message):
             along it (:mod:`polyhop.control.monitor`) unless a newer one arrived (``inf``:
             control's own ``reference_timeout_s`` alone).
         certified: every piece passed :func:`polyhop.planning.safety.check` against the
-            obstacles of its publication (``False`` only for a ``stop`` that no braking point
-            could certify: braking is then still the best the robot can do).
+            obstacles of its publication. ``False`` for a ``stop`` that no braking point could
+            certify (braking is then still the best the robot can do) and for the ``hold``
+            published before any obstacle set arrived (nothing to certify against; control
+            follows no reference before it has obstacles of its own).
     """
 
     KIND: ClassVar[str] = "reference"

@@ -372,7 +372,6 @@ class MpcService(Service):
         with self._lock:
             obs_set, _ = self._obstacles_now()
         new_obs = obs_set if obs_set is not self._driver_obs else None  # only a new set
-        self._driver_obs = obs_set
         if not st.fresh:
             self.health = "degraded"
             return  # nothing to anchor the robot clock on; control's expiry brakes it
@@ -383,6 +382,7 @@ class MpcService(Service):
             good, gen = self._good, self._gen
         t0 = time.perf_counter()
         out = self.driver.update(t_robot, np.asarray(state.reduced), good, new_obs)
+        self._driver_obs = obs_set  # handed over (not before: a stale-state tick skips it)
         solve_ms = 1e3 * (time.perf_counter() - t0)
         self._solve_ms.append(solve_ms)
         with self._lock:
@@ -396,8 +396,6 @@ class MpcService(Service):
                 out = self._follower.update(t_robot, np.asarray(state.reduced), good, None)
             if out is None:
                 out = self._hold_output(state, t_robot)
-            else:
-                self._hold = None
             self._publish(out, state, solve_ms)
         if len(self._solve_ms) % 100 == 0:
             p = percentiles(self._solve_ms[-1000:])
@@ -423,6 +421,7 @@ class MpcService(Service):
         if cur is None:
             return "first"
         if self._stopped:  # the followed path failed its check: take the next one at once
+            self._resync = False
             return "after_stop"
         if self._resync:  # the robot left its tube: the planner's next path starts where it is
             self._resync = False
@@ -460,7 +459,7 @@ class MpcService(Service):
                 cp, du, t0 = out.control_points_m, out.durations_s, out.t0_s
             status, certified = "hold", False
             message = "waiting for the first obstacle set: hold (not certified)"
-            self.counters["stop.no_obstacles"] += 1
+            self.counters["hold.no_obstacles"] += 1
         else:
             stale = obs_age > c.obstacles_timeout_s
             cand = BezierTrajectory(cp, du)
@@ -493,6 +492,7 @@ class MpcService(Service):
             self.health = "degraded"
         elif status != "hold":
             self._stopped = False
+            self._hold = None  # a path is followed: a later hold starts where the robot is then
             self.health = "ok"
         else:
             self.health = "degraded"

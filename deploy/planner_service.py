@@ -47,8 +47,6 @@ from polyhop.planning.trajectory import BezierTrajectory, states_to_control_poin
 
 __all__ = ["PlannerServiceConfig", "PlannerService"]
 
-_REJECTS_GOAL = ("goal_in_collision", "invalid_input")  # a new goal with these is not taken
-
 log = logging.getLogger(__name__)
 
 
@@ -100,7 +98,7 @@ class PlannerService(Service):
         self.goal: Optional[np.ndarray] = None
         self._goal_id = -1  # Goal.goal_id of self.goal (-1: the scenario's)
         self._candidate: Optional[tuple[np.ndarray, int]] = None  # a new goal, not planned yet
-        self._candidate_id = -2  # the last candidate's id (its repeats are not new)
+        self._rejected: Optional[GraphPath] = None  # the answer to the last rejected goal
         self._obs_key: Optional[tuple] = None  # (seq, stamp) of the last obstacle message seen
         self._obs_set = None  # the ObstacleSet planned with (same object while content is equal)
         self._set_digest = b""  # content digest of _obs_set
@@ -193,13 +191,8 @@ class PlannerService(Service):
         obs = self.inbox.get("obstacles")
         st = self.inbox.get("state")
         goal = self.inbox.get("goal")
-        if goal.new and goal.msg is not None and goal.msg.goal_id != self._goal_id \
-                and goal.msg.goal_id != self._candidate_id:
-            # a new goal is only a candidate until its first plan says it is usable
-            self._candidate = (goal.msg.state, goal.msg.goal_id)
-            self._pending = True
-            log.info("planner: new goal (%.2f, %.2f), id %d", goal.msg.pos_m[0],
-                     goal.msg.pos_m[1], goal.msg.goal_id)
+        if goal.new and goal.msg is not None:
+            self._take_goal(goal.msg, now_s)
         # an obstacle or goal change stays pending until a plan has actually been made
         if obs.msg is not None:
             self._pending |= self._update_obstacles(obs.msg, obs.received_ns)
@@ -222,6 +215,43 @@ class PlannerService(Service):
         self._last_plan = now_s
         self._pending = False
         self._plan(st.msg, obs.msg, now_s)
+
+    def _take_goal(self, g, now_s: float) -> None:
+        """A goal message: a repeat of the goal planned to changes nothing; a repeat of a
+        rejected goal gets the rejection again (its one answer may have been lost); a goal that
+        cannot be planned to at all (inside an obstacle, outside the workspace) is rejected at
+        once, whatever the start; any other becomes the candidate the next plan answers. A goal
+        without an id (0) is told apart by its content."""
+        gid = g.goal_id
+        same = np.array_equal(g.state, self.goal) if self.goal is not None else False
+        if (gid and gid == self._goal_id) or (not gid and same and self._goal_id <= 0):
+            return
+        rejected = self._rejected
+        if rejected is not None and ((gid and gid == rejected.goal_id)
+                                     or (not gid and np.array_equal(g.state, rejected.goal_m))):
+            self.pub.put(dataclasses.replace(rejected, header=self.pub.header()))
+            return
+        obs = self.inbox.get("obstacles", mark=False)
+        if obs.msg is not None and self.planner is not None:
+            bad = self.planner.goal_problem(g.state, self._obstacle_set(obs.msg))
+            if bad is not None:
+                self._reject(g, bad[0].value, bad[1], now_s)
+                return
+        self._candidate = (np.asarray(g.state, dtype=float), gid)
+        self._pending = True
+        log.info("planner: new goal (%.2f, %.2f), id %d", g.pos_m[0], g.pos_m[1], gid)
+
+    def _reject(self, g, status: str, why: str, now_s: float) -> None:
+        self.counters["goals.rejected"] += 1
+        keep = self.goal if self.goal is not None else np.zeros(4)
+        text = (f"goal ({g.pos_m[0]:.2f}, {g.pos_m[1]:.2f}) rejected: {why}; keeping goal "
+                f"({keep[0]:.2f}, {keep[1]:.2f})")
+        log.warning("planner: %s", text)
+        msg = GraphPath(header=self.pub.header(), plan_id=self._plan_id, status=status,
+                        message=text[:4000], goal_id=g.goal_id, goal_m=g.state,
+                        goal_accepted=False)
+        self._rejected = msg
+        self._publish(msg, now_s)
 
     def _update_obstacles(self, msg: Obstacles, received_ns: int = 0) -> bool:
         """Make ``msg`` the set planned with; True if its content differs from the current set.
@@ -401,7 +431,6 @@ class PlannerService(Service):
         previous = (self.goal, self._goal_id)
         if candidate is not None:
             self.goal, self._goal_id = candidate
-            self._candidate_id = candidate[1]
         lead = self._lead(state, obs_set)
         result = None
         if lead is not None:
@@ -417,7 +446,10 @@ class PlannerService(Service):
             result = self.planner.plan(self._clamp(np.array(state.reduced, dtype=float)),
                                        self.goal, obs_set)
         accepted = True
-        if candidate is not None and result.status.value in _REJECTS_GOAL:
+        goal_fault = (result.status.value == "goal_in_collision"
+                      or (result.status.value == "invalid_input"
+                          and result.message.startswith("goal")))
+        if candidate is not None and goal_fault:
             # the goal itself is unusable (inside an obstacle, outside the workspace): say so
             # in this answer (goal_accepted False) and keep planning to the previous goal
             accepted = False
@@ -460,6 +492,7 @@ class PlannerService(Service):
                 f"goal ({self.goal[0]:.2f}, {self.goal[1]:.2f}) rejected: {result.message}; "
                 f"keeping goal ({previous[0][0]:.2f}, {previous[0][1]:.2f})")[:4000])
             self.goal, self._goal_id = previous
+            self._rejected = msg
             self._pending = True  # plan to the kept goal next
         self._publish(msg, now_s)
         if self._change_recv_ns and self._obs_change[1] > 0:  # the first plan for a change

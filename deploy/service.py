@@ -221,6 +221,7 @@ class Runner:
         self._errors_seen: set[str] = set()
         self._status_pub: Optional[TypedPublisher] = None
         self._lock = threading.Lock()
+        self._status_lock = threading.Lock()
         self._rates: list[float] = []
         self._cpu_samples: list[float] = []
         self._loop_tid = threading.get_native_id()  # the thread that runs the loop
@@ -285,13 +286,14 @@ class Runner:
 
     def _publish_status(self) -> None:
         try:
-            st = self.status()
-            with self._lock:
-                if self._phase == "running" and st.rate_hz > 0:
-                    self._rates.append(st.rate_hz)
-                    self._cpu_samples.append(st.cpu_percent)
-            if self._status_pub is not None:
-                self._status_pub.put(st)
+            with self._status_lock:  # the heartbeat thread and the loop both publish it
+                st = self.status()
+                with self._lock:
+                    if self._phase == "running" and st.rate_hz > 0:
+                        self._rates.append(st.rate_hz)
+                        self._cpu_samples.append(st.cpu_percent)
+                if self._status_pub is not None:
+                    self._status_pub.put(st)
         except Exception:  # the heartbeat must never take the service down
             log.exception("%s: heartbeat failed", self.service.NAME)
 

@@ -195,14 +195,16 @@ def _truth(run_dir: Path) -> dict[str, np.ndarray]:
 def verdict(summary: dict[str, Any], *, stop_at_goal: bool) -> dict[str, Any]:
     """Whether the run succeeded, and every reason it did not.
 
-    A run fails when the robot fell, touched an obstacle, the launcher gave up or a critical
-    service died, or (``stop_at_goal``) the goal was not reached.
+    A run fails when the robot fell, touched an obstacle, the launcher gave up, did not finish
+    (killed) or a critical service died, or (``stop_at_goal``) the goal was not reached.
     """
     failures = []
     if summary.get("fallen"):
         failures.append(f"the robot fell ({summary['fallen']})")
     if summary.get("contacts"):
         failures.append(f"the robot touched obstacles ({summary['contacts']} contacts)")
+    if summary.get("launcher_finished") is False:
+        failures.append("the launcher did not finish (killed?): the run was cut short")
     if summary.get("gave_up"):  # a critical service that died says so here
         failures.append(f"gave up: {summary['gave_up']}")
     elif summary.get("critical_failure"):
@@ -321,6 +323,8 @@ def summarize(run_dir: Path, *, scenario: Any = None, robot: Any = None,
         "truth_samples": int(len(truth.get("t", []))),
         "recording": "recording.rrd" if (run_dir / "recording.rrd").is_file() else None,
     }
+    if launch:
+        summary["launcher_finished"] = bool(launcher)
     if not launcher and launch:
         summary["note"] = ("rebuilt without launcher.json: the launcher did not finish (killed?); "
                            "restarts are counted from the numbered files")

@@ -235,6 +235,26 @@ class Planner:
         return PlanResult(PlanStatus.OK, msg, states, traj, traj, n_kept, res.cost, timings, keep,
                           cut.update)
 
+    def goal_problem(self, goal: Sequence[float], obstacles: ObstacleSet | Sequence
+                     ) -> Optional[tuple[PlanStatus, str]]:
+        """Why ``goal`` cannot be planned to at all, whatever the start: ``(status, message)``
+        (``invalid_input``: not finite, outside the plannable box, too fast;
+        ``goal_in_collision``: inside an inflated obstacle); ``None`` when it can."""
+        try:
+            g = _finite_state("goal", goal)
+        except ValueError as exc:
+            return PlanStatus.INVALID_INPUT, str(exc)
+        bad = self._state_problem(g)
+        if bad:
+            return PlanStatus.INVALID_INPUT, f"goal {bad}"
+        obs = obstacles if isinstance(obstacles, ObstacleSet) else \
+            ObstacleSet.from_polygons(list(obstacles), self.limits.margin_m)
+        if segments_hit(np.repeat(g[None, None, :2], 4, axis=1), obs)[0]:
+            return (PlanStatus.GOAL_IN_COLLISION,
+                    f"goal ({g[0]:.3f}, {g[1]:.3f}) is inside an obstacle inflated by the margin "
+                    f"{self.limits.margin_m:g} m")
+        return None
+
     # -- helpers ----------------------------------------------------------------------------
     def _state_problem(self, x: np.ndarray) -> str:
         xmin, ymin, xmax, ymax = self.node_box

@@ -258,8 +258,10 @@ class RecedingHorizon:
         if x_init is not None:
             if np.all(np.abs(warm[0] - x_init) <= box):
                 res = mpc.solve(x_init, ref, warm, obstacles, initial_tube=box, dual_shift=shift)
-                if res.trajectory is not None and prefix is not None and not np.array_equal(
-                        res.states[0], warm[0]):
+                if res.trajectory is None:
+                    self._count("ic_nominal")  # solve the nominal problem instead
+                    res = None
+                elif prefix is not None and not np.array_equal(res.states[0], warm[0]):
                     moved = np.stack([prefix[0], res.states[0]])
                     if not self._feasible(moved, obstacles):
                         self._count("ic_nominal")  # the step being tracked would break

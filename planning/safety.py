@@ -9,11 +9,14 @@ world frame) started at clock time ``t0_s``; before ``t0_s`` it holds its first 
 end its last point, both at rest (how control evaluates it). :func:`check` certifies the part from
 ``now_s`` on (up to a horizon):
 
-* **dynamics**: every velocity and acceleration control point of the remaining pieces within
+* **dynamics**: every velocity and acceleration control point of the remaining segments within
   ``vmax`` / ``amax`` per axis, and every position control point in the position box. These are
-  exactly the rows of :meth:`ReachablePolytope.from_bounds` (Theorem 1) for each piece's own
-  duration, written on the control points directly, so pieces of any duration (split at ``now``,
-  braking segments) are checked without building a polytope per duration;
+  exactly the rows of :meth:`ReachablePolytope.from_bounds` (Theorem 1) for each segment's own
+  duration, written on the control points directly, so segments of any duration (braking
+  segments too) are checked without building a polytope per duration. A segment split at
+  ``now`` is checked whole for its derivatives (a piece's derivative points lie in the hull of
+  the whole segment's, and a sliver of a millisecond would turn position rounding into
+  acceleration noise: ``Δ²p / du²``);
 * **collision**: the exact separating-axis test of every piece's control-point hull against every
   inflated obstacle, after a box broad phase (:func:`polyhop.planning.separating.collisions`,
   the graph cut's axes and arithmetic per pair; for the few dozen pieces of a reference it is
@@ -160,6 +163,13 @@ def window(traj: BezierTrajectory, t0_s: float, start_s: float,
         the clock time the first one starts at; ``None`` when the interval is past the curve's
         end (only the held end point is left, or a sliver of less than a nanosecond).
     """
+    got = _window(traj, t0_s, start_s, end_s)
+    return None if got is None else got[:2]
+
+
+def _window(traj: BezierTrajectory, t0_s: float, start_s: float, end_s: float
+            ) -> Optional[tuple[BezierTrajectory, float, NDArray[np.int64]]]:
+    """:func:`window`, and ``(S,)`` the segment of ``traj`` each piece was cut from."""
     a = max(start_s - t0_s, 0.0)
     b = min(end_s - t0_s, traj.duration_s)
     if not a < b:
@@ -184,7 +194,8 @@ def window(traj: BezierTrajectory, t0_s: float, start_s: float,
     keep = du > 1e-9  # a sliver left by rounding at a knot
     if not keep.any():
         return None
-    return BezierTrajectory(cp[keep], du[keep]), t0_s + a
+    parent = np.arange(first, last + 1)[keep]
+    return BezierTrajectory(cp[keep], du[keep]), t0_s + a, parent
 
 
 def piece_violations(control_points: _F64, durations_s: _F64,
@@ -217,13 +228,17 @@ def piece_violations(control_points: _F64, durations_s: _F64,
     return v, a, w
 
 
-def _first_failure(cp: _F64, du: _F64, obstacles: ObstacleSet,
-                   envelope: Envelope) -> tuple[int, str, str]:
-    """Index, reason and detail of the first failing piece (``-1`` when all pass)."""
+def _first_failure(cp: _F64, du: _F64, obstacles: ObstacleSet, envelope: Envelope,
+                   dyn: Optional[tuple[_F64, _F64]] = None) -> tuple[int, str, str]:
+    """Index, reason and detail of the first failing piece (``-1`` when all pass).
+
+    ``dyn``: ``(control_points, durations)`` per piece whose derivatives are checked instead of
+    the piece's own (the whole segment a piece was split from)."""
     if not np.all(np.isfinite(cp)):
         i = int(np.flatnonzero(~np.all(np.isfinite(cp), axis=(1, 2)))[0])
         return i, "not_finite", f"piece {i} holds NaN or inf"
-    v, a, w = piece_violations(cp, du, envelope)
+    v, a, _ = piece_violations(*(dyn if dyn is not None else (cp, du)), envelope)
+    _, _, w = piece_violations(cp, du, envelope)
     hit = collisions(cp, obstacles) if len(obstacles) else np.zeros(cp.shape[0], bool)
     fail = {"velocity": v > _TOL, "acceleration": a > _TOL, "workspace": w > 1e-9,
             "collision": hit}
@@ -234,8 +249,9 @@ def _first_failure(cp: _F64, du: _F64, obstacles: ObstacleSet,
     if not why:
         return -1, "", ""
     if why == "collision":
-        m = int(np.flatnonzero(hit_matrix(cp[first:first + 1], obstacles)[0])[0])
-        detail = f"piece {first} meets obstacle {m} (inflated by {obstacles.margin_m:.3f} m)"
+        hits = np.flatnonzero(hit_matrix(cp[first:first + 1], obstacles)[0])
+        which = f"obstacle {int(hits[0])}" if hits.size else "an obstacle"  # touching, rounding
+        detail = f"piece {first} meets {which} (inflated by {obstacles.margin_m:.3f} m)"
     elif why == "velocity":
         detail = f"piece {first} exceeds vmax {envelope.vmax_mps:.3f} m/s"
     elif why == "acceleration":
@@ -265,20 +281,25 @@ def check(traj: BezierTrajectory, t0_s: float, now_s: float, obstacles: Obstacle
     """
     end = now_s + horizon_s
     t_end = t0_s + traj.duration_s
-    part = window(traj, t0_s, now_s, end)
-    cps, dus, starts = [], [], []
+    part = _window(traj, t0_s, now_s, end)
+    cps, dus, starts, dcp, ddu = [], [], [], [], []
     if part is not None:
         cps.append(part[0].control_points)
         dus.append(part[0].durations_s)
         starts.append(part[1] + part[0].start_times_s)
+        dcp.append(traj.control_points[part[2]])
+        ddu.append(traj.durations_s[part[2]])
     if part is None or end >= t_end:  # the held end point (or, before the start, first point)
         held = traj.control_points[0, 0] if end < t0_s else traj.control_points[-1, -1]
         cps.append(np.repeat(held[None, None, :], 4, axis=1))
         dus.append(np.ones(1))
         starts.append(np.array([max(now_s, t_end) if end >= t0_s else now_s]))
+        dcp.append(cps[-1])
+        ddu.append(dus[-1])
     cp, du, t_start = np.concatenate(cps), np.concatenate(dus), np.concatenate(starts)
     until = min(end, t0_s + traj.duration_s)
-    i, why, detail = _first_failure(cp, du, obstacles, envelope)
+    i, why, detail = _first_failure(cp, du, obstacles, envelope,
+                                    (np.concatenate(dcp), np.concatenate(ddu)))
     if i < 0:
         return Verdict(True, checked_until_s=until)
     return Verdict(False, why, detail, float(t_start[i]), until)
@@ -303,13 +324,17 @@ def braking_segment(state: _F64, amax_mps2: float) -> tuple[_F64, float]:
     return np.stack([p, p + v * (t / 3.0), end, end]), t
 
 
-def _pieces_ok(cp: _F64, du: _F64, obstacles: ObstacleSet, envelope: Envelope) -> NDArray:
-    """``(S,)`` bool: each piece within the dynamics rows and free of every obstacle."""
+def _pieces_ok(cp: _F64, du: _F64, obstacles: ObstacleSet, envelope: Envelope,
+               dyn_cp: Optional[_F64] = None, dyn_du: Optional[_F64] = None) -> NDArray:
+    """``(S,)`` bool: each piece within the dynamics rows (of ``dyn_cp``/``dyn_du``, the whole
+    segments the pieces were cut from, when given) and free of every obstacle."""
     if cp.shape[0] == 0:
         return np.ones(0, dtype=bool)
     if not np.all(np.isfinite(cp)):
         return np.zeros(cp.shape[0], dtype=bool)
-    v, a, w = piece_violations(cp, du, envelope)
+    v, a, _ = piece_violations(cp if dyn_cp is None else dyn_cp,
+                               du if dyn_du is None else dyn_du, envelope)
+    _, _, w = piece_violations(cp, du, envelope)
     ok = (v <= _TOL) & (a <= _TOL) & (w <= 1e-9)
     if len(obstacles):
         ok &= ~collisions(cp, obstacles)
@@ -342,7 +367,7 @@ def certified_stop(traj: BezierTrajectory, t0_s: float, now_s: float, obstacles:
     if not (step_s > 0 and max_delay_s >= 0 and prefer in ("earliest", "latest")):
         raise ValueError(f"step_s={step_s!r} must be > 0, max_delay_s={max_delay_s!r} >= 0 and "
                          f"prefer={prefer!r} one of 'earliest', 'latest'")
-    tail = window(traj, t0_s, now_s, now_s + max_delay_s)
+    tail = _window(traj, t0_s, now_s, now_s + max_delay_s)
     delays = np.arange(0.0, max_delay_s + 1e-9, step_s)
     if tail is None or now_s < t0_s:
         # over, or not started yet: the robot holds a point (a reference that starts moving
@@ -350,7 +375,7 @@ def certified_stop(traj: BezierTrajectory, t0_s: float, now_s: float, obstacles:
         delays = delays[:1]
         pieces, ts = None, now_s
     else:
-        pieces, ts = tail
+        pieces, ts, parent = tail
         delays = delays[now_s + delays <= ts + pieces.duration_s + 1e-9]
     tb = now_s + delays  # (C,) braking instants
     # the reference's state at each braking instant, as control reads it (held ends at rest)
@@ -382,12 +407,17 @@ def certified_stop(traj: BezierTrajectory, t0_s: float, now_s: float, obstacles:
                                                 frac[has_part])
             part_cp[has_part] = left
             part_du[has_part] = frac[has_part] * pieces.durations_s[idx[has_part]]
-        full_ok = _pieces_ok(pieces.control_points, pieces.durations_s, obstacles, envelope)
+        full_ok = _pieces_ok(pieces.control_points, pieces.durations_s, obstacles, envelope,
+                             traj.control_points[parent], traj.durations_s[parent])
+        part_dyn_cp = traj.control_points[parent[idx[has_part]]]
+        part_dyn_du = traj.durations_s[parent[idx[has_part]]]
     else:
         full_ok = np.ones(0, dtype=bool)
+        part_dyn_cp, part_dyn_du = np.zeros((0, 4, 2)), np.zeros(0)
     ok_cp = np.concatenate([part_cp[has_part], brake_cp])
     ok_du = np.concatenate([part_du[has_part], brake_du])
-    ok = _pieces_ok(ok_cp, ok_du, obstacles, envelope)
+    ok = _pieces_ok(ok_cp, ok_du, obstacles, envelope, np.concatenate([part_dyn_cp, brake_cp]),
+                    np.concatenate([part_dyn_du, brake_du]))
     part_ok = np.ones(len(tb), dtype=bool)
     part_ok[has_part] = ok[: int(has_part.sum())]
     brake_ok = ok[int(has_part.sum()):]

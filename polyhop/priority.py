@@ -117,6 +117,21 @@ def apply_process_priority(prio: Priority) -> Optional[str]:
     return "; ".join(parts) + "; those threads keep the priority they had"
 
 
+def apply_to_pid(pid: int, prio: Priority) -> bool:
+    """Give a just-started process (its main thread) ``prio`` from outside, so that its own
+    start-up (interpreter, imports) already runs at it; the process applies it to all its
+    threads itself later (:func:`apply_process_priority`). Returns whether it took effect (no
+    privilege: False, and nothing else happens)."""
+    try:
+        if prio.nice != 0:
+            os.setpriority(os.PRIO_PROCESS, pid, prio.nice)
+        if prio.rt_priority is not None:
+            os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(prio.rt_priority))
+        return True
+    except (AttributeError, OSError):
+        return False
+
+
 def current_priority(tid: int = 0) -> dict[str, float]:
     """Thread ``tid``'s scheduling (0: the calling thread) as heartbeat gauges: ``sched_fifo``
     (its SCHED_FIFO/RR priority, 0 for the normal policy) and ``sched_nice``."""

@@ -12,6 +12,8 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from polyhop.config import load_config
 from polyhop.control.config import (AttitudeConfig, ControlConfig, HopConfig, LegConfig,
                                      WheelsConfig)
@@ -203,19 +205,52 @@ class RobotConfig:
 
     def body_cover_m(self) -> float:
         """Half-width of the axis-aligned square around the centre of mass that holds the whole
-        body at any tilt within the tube: the torso cylinder, and the leg and foot, which are
-        up to ``leg.length_m`` below the torso centre along its axis. Tilted by ``tube.tilt_rad``
-        the foot centre is ``length sin(tilt)`` away horizontally (no more along either axis), so
-        the square of half-width ``max(r_torso, length sin(tilt) + r_foot)`` covers the body
-        (metres). The torso's own tilt adds less than its radius and is left out."""
-        foot = self.leg.length_m * math.sin(self.tube.tilt_rad) + self.leg.foot_radius_m
-        return max(self.body.radius_m, foot)
+        body at any tilt within the tube and any heading (metres).
+
+        The body, in its own frame: the torso cylinder, the three reaction-wheel discs (radius
+        ``sim.wheel_radius_m``, each in the plane normal to its centre vector), the leg down to
+        the foot sphere ``leg.length_m`` below the torso centre. Tilted by up to
+        ``tube.tilt_rad`` about any horizontal axis and turned to any heading, the farthest
+        horizontal reach of any of them is the cover (with a free heading the reach along an
+        axis is the reach in the plane). Computed on a fine grid of tilts and rim points.
+        """
+        return _body_cover(self)
 
     def reference_limits(self) -> ReferenceLimits:
         """Theorem 1's tightened bounds on the reference (see module docstring)."""
         vmax, amax, margin = self._derived()
         return ReferenceLimits(vmax_mps=vmax, amax_mps2=amax, margin_m=margin,
                                tube_position_m=self.tube.position_m)
+
+
+def _rim(centre: np.ndarray, normal: np.ndarray, radius: float, n: int = 72) -> np.ndarray:
+    """``(n, 3)`` points of the circle of ``radius`` about ``centre`` normal to ``normal``."""
+    a = normal / np.linalg.norm(normal)
+    u = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    w = np.cross(a, u)
+    phi = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
+    return centre + radius * (np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * w)
+
+
+def _body_cover(robot: "RobotConfig") -> float:
+    b, leg = robot.body, robot.leg
+    pts = [_rim(np.array([0.0, 0.0, z]), np.array([0.0, 0.0, 1.0]), b.radius_m)
+           for z in (-b.height_m / 2, b.height_m / 2)]
+    pts += [_rim(np.asarray(c, float), np.asarray(c, float), robot.sim.wheel_radius_m)
+            for c in robot.wheels.centres_m]
+    body = np.concatenate(pts)  # (P, 3) body frame; the foot is handled with its radius
+    foot = np.array([0.0, 0.0, -leg.length_m])
+    best = 0.0
+    for th in np.linspace(0.0, robot.tube.tilt_rad, 6):
+        for psi in np.linspace(0.0, 2.0 * np.pi, 48, endpoint=False):
+            k = np.array([np.cos(psi), np.sin(psi), 0.0])  # tilt axis, horizontal
+            kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+            rot = np.eye(3) + np.sin(th) * kx + (1.0 - np.cos(th)) * kx @ kx  # Rodrigues
+            reach = np.hypot(*(body @ rot.T)[:, :2].T).max()
+            f = rot @ foot
+            best = max(best, reach, float(np.hypot(f[0], f[1])) + leg.foot_radius_m)
+    return float(best)
 
 
 def load_robot(path: str | Path | None = None, overrides: tuple[str, ...] = ()) -> RobotConfig:

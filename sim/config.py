@@ -22,7 +22,7 @@ class SimConfig:
     wheel_mass_kg: float = 0.32  # each flywheel
     wheel_spin_inertia_kgm2: float = 0.00111  # about the spin axis
     wheel_transverse_inertia_kgm2: float = 0.00056  # about the two other axes
-    wheel_radius_m: float = 0.045  # drawing only (wheels do not collide)
+    wheel_radius_m: float = 0.045  # wheel discs (they collide with obstacles; the margin covers them)
     foot_mass_kg: float = 0.4  # foot and lower leg
     leg_damping_ns_per_m: float = 2.0  # passive damping of the prismatic knee
     friction: float = 1.0  # sliding friction coefficient, foot/floor and robot/obstacle

@@ -30,9 +30,11 @@ from polyhop.robot import RobotConfig
 
 __all__ = ["build_mjcf", "ROBOT_COLLISION_GEOMS", "WHEEL_NAMES", "obstacle_geometry"]
 
-ROBOT_COLLISION_GEOMS = ("torso_geom", "leg_upper_geom", "leg_lower_geom", "foot_geom")
-"""The robot's geoms that touch obstacles. The leg rods collide with obstacles only (contype 2,
-matched by the obstacles' conaffinity 3), not with the floor or the robot's own geoms."""
+ROBOT_COLLISION_GEOMS = ("torso_geom", "leg_upper_geom", "leg_lower_geom", "foot_geom",
+                         "wheel_0_geom", "wheel_1_geom", "wheel_2_geom")
+"""The robot's geoms that touch obstacles (the whole body the margin covers). The leg rods and
+the wheels collide with obstacles only (contype 2, matched by the obstacles' conaffinity 3), not
+with the floor or the robot's own geoms."""
 WHEEL_NAMES = ("wheel_0", "wheel_1", "wheel_2")
 
 
@@ -105,8 +107,8 @@ def build_mjcf(robot: RobotConfig, *, workspace: Sequence[float] = (-2.0, -2.0, 
             f'<body name="{WHEEL_NAMES[i]}" pos="{_f(c)}" zaxis="{_f(axis)}">'
             f'<inertial pos="0 0 0" mass="{s.wheel_mass_kg}" diaginertia="{_f([it, it, isp])}"/>'
             f'<joint name="{WHEEL_NAMES[i]}" type="hinge" axis="0 0 1" damping="0" armature="0"/>'
-            f'<geom type="cylinder" size="{s.wheel_radius_m} 0.006" contype="0" conaffinity="0" '
-            f'group="2" material="wheel"/>'
+            f'<geom name="{WHEEL_NAMES[i]}_geom" type="cylinder" size="{s.wheel_radius_m} 0.006" '
+            f'contype="2" conaffinity="0" group="2" material="wheel"/>'
             f'<geom type="box" pos="{s.wheel_radius_m * 0.6} 0 0.007" size="0.008 0.004 0.002" '
             f'contype="0" conaffinity="0" group="2" material="mark"/></body>')
 

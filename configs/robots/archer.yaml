@@ -2,9 +2,9 @@
 # The reference limits the planner enforces are *derived* from these numbers (polyhop.robot):
 #   vmax = vmax_state_mps - tube.velocity_mps
 #   amax = (tilt_max_rad - kp * tube.position_m - kv * tube.velocity_mps - kvff * vmax) / kff
-#   margin = body cover + tube.position_m, body cover = max(body.radius_m,
-#            leg.length_m * sin(tube.tilt_rad) + leg.foot_radius_m)
-#            (the leg and foot at the largest tilt, not only the torso)
+#   margin = body cover + tube.position_m, body cover = the farthest horizontal reach of the
+#            torso, wheels, leg and foot tilted by tube.tilt_rad (polyhop.robot; ARCHER: the
+#            foot, leg.length_m * sin(tube.tilt_rad) + leg.foot_radius_m)
 # With the values below: vmax 0.40 m/s, amax 1.64 m/s^2, margin 0.179 m (0.109 + 0.07).
 # The tube is the one `polyhop sim characterize` measured on our MuJoCo model at these limits
 # (docs/benchmarks.md, "Control"), with a little room; tests/sim/test_hop_and_track.py

@@ -51,7 +51,15 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         deadline = time.monotonic() + args.timeout
-        planners = (lambda runs: any("planner" in s for s in runs.values()))
+        heard: list[float] = []
+
+        def planners(runs) -> bool:
+            # once a planner answered, one heartbeat period more: a second run would show
+            if any("planner" in s for s in runs.values()) and not heard:
+                heard.append(time.monotonic())
+            return bool(heard) and (target.run_id is not None
+                                    or time.monotonic() - heard[0] > 0.6)
+
         runs = listen_heartbeats(target, args.timeout, until=planners)
         runs = {r: s for r, s in runs.items() if "planner" in s}
         run_id = one_run(target, runs)

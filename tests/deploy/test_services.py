@@ -532,3 +532,53 @@ def test_control_service_realtime_setup_pins_and_validates(bus) -> None:
         assert svc.metrics["pinned_cpu"] == -1.0
     finally:
         os.sched_setaffinity(0, before)
+
+
+def _goal(x: float, y: float, gid: int) -> bytes:
+    from polyhop.deploy.messages import Goal
+
+    return encode(Goal(pos_m=[x, y], goal_id=gid))
+
+
+def test_planner_acknowledges_goals(planner) -> None:
+    """A goal that cannot be used is rejected at once with the reason (the old goal kept), a
+    repeat of it gets the answer again, a usable one is answered by the plan to it."""
+    out = _capture(planner)
+    planner.inbox.feed("state", _state(0.0))
+    planner.inbox.feed("obstacles", _obstacles(0))
+    planner.step(1.0)
+    assert out[-1].ok and out[-1].goal_id == -1
+    planner.inbox.feed("goal", _goal(1.75, 1.25, 11))  # inside the central block
+    planner.step(1.01)
+    no = [m for m in out if m.goal_id == 11]
+    assert len(no) == 1 and not no[0].goal_accepted and no[0].status == "goal_in_collision"
+    assert "keeping goal (3.00, 1.25)" in no[0].message
+    planner.inbox.feed("goal", _goal(1.75, 1.25, 11))  # a repeat: answered again
+    planner.step(1.02)
+    assert len([m for m in out if m.goal_id == 11]) == 2
+    planner.inbox.feed("goal", _goal(9.0, 9.0, 12))  # outside the workspace
+    planner.step(1.03)
+    assert out[-1].goal_id == 12 and out[-1].status == "invalid_input"
+    assert not out[-1].goal_accepted
+    planner.inbox.feed("goal", _goal(0.6, 0.6, 13))
+    planner.step(1.04)
+    yes = out[-1]
+    assert yes.goal_id == 13 and yes.goal_accepted and yes.ok
+    np.testing.assert_allclose(yes.goal_m[:2], [0.6, 0.6])
+    planner.inbox.feed("state", _state(1.0))
+    planner.step(2.0)  # later plans keep answering with the goal's id
+    assert out[-1].goal_id == 13 and out[-1].ok
+
+
+def test_planner_goal_without_an_id_is_told_apart_by_content(planner) -> None:
+    out = _capture(planner)
+    planner.inbox.feed("state", _state(0.0))
+    planner.inbox.feed("obstacles", _obstacles(0))
+    planner.step(1.0)
+    planner.inbox.feed("goal", _goal(0.6, 0.6, 0))
+    planner.step(1.01)
+    np.testing.assert_allclose(out[-1].goal_m[:2], [0.6, 0.6])
+    planner.inbox.feed("goal", _goal(2.0, 0.8, 0))  # another goal, also without an id
+    planner.step(1.02)
+    np.testing.assert_allclose(out[-1].goal_m[:2], [2.0, 0.8])
+    assert out[-1].goal_accepted and out[-1].ok

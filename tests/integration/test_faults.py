@@ -165,6 +165,7 @@ def test_a_killed_launcher_takes_its_services_with_it(stack) -> None:
         assert (st.run_dir / "metrics" / f"{name}.json").is_file(), name
     r = subprocess.run([sys.executable, "-m", "polyhop.cli", "summary", str(st.run_dir)],
                        capture_output=True, text=True, cwd=REPO_ROOT, timeout=60)
-    assert r.returncode in (0, 1) and "polyhop summary:" in r.stdout, r.stdout + r.stderr
+    assert r.returncode == 1 and "polyhop summary:" in r.stdout, r.stdout + r.stderr
     s = st.summary()
     assert "note" in s and s["contacts"] == 0
+    assert any("launcher did not finish" in f for f in s["verdict"]["failures"])

@@ -143,13 +143,18 @@ def test_robot_limits_derivation_and_config_errors():
         (r.tracker.tilt_max_rad - r.tracker.kp_rad_per_m * r.tube.position_m
          - r.tracker.kv_rad_per_mps * r.tube.velocity_mps
          - r.tracker.kvff_rad_per_mps * lim.vmax_mps) / r.tracker.kff_rad_per_mps2)
-    # the margin covers the whole body: torso, and the leg and foot at the tube's tilt
-    cover = max(r.body.radius_m, r.leg.length_m * math.sin(r.tube.tilt_rad) + r.leg.foot_radius_m)
-    assert lim.margin_m == pytest.approx(cover + r.tube.position_m)
-    assert cover > r.body.radius_m  # ARCHER: the foot, 0.36 m below the torso, sets it
+    # the margin covers the whole body; for ARCHER the foot, 0.36 m below the torso, sets it
+    foot = r.leg.length_m * math.sin(r.tube.tilt_rad) + r.leg.foot_radius_m
+    assert r.body_cover_m() == pytest.approx(foot, abs=1e-6)
+    assert lim.margin_m == pytest.approx(r.body_cover_m() + r.tube.position_m)
+    # upright, the wheel discs reach farthest: their centres 0.0776 m out, radius 0.045 m,
+    # each in the plane normal to its centre vector (35 deg above horizontal)
     upright = dataclasses.replace(r, tube=dataclasses.replace(r.tube, tilt_rad=0.0))
-    assert upright.reference_limits().margin_m == pytest.approx(
-        max(r.body.radius_m, r.leg.foot_radius_m) + r.tube.position_m)
+    c = np.array(r.wheels.centres_m[0])
+    tilt_up = math.atan2(c[2], math.hypot(c[0], c[1]))
+    wheel = math.hypot(c[0], c[1]) + r.sim.wheel_radius_m * math.sin(tilt_up)
+    assert upright.body_cover_m() == pytest.approx(wheel, abs=2e-4)
+    assert upright.body_cover_m() > r.body.radius_m
     with pytest.raises(ValueError, match="tilt budget"):
         dataclasses.replace(r, tube=dataclasses.replace(
             r.tube, velocity_mps=0.5 * r.reduced_order.vmax_state_mps, position_m=100.0))

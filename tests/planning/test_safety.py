@@ -257,3 +257,26 @@ def test_non_finite_reference_is_refused_not_raised() -> None:
     assert v.ok
     with pytest.raises(ValueError):
         BezierTrajectory(np.full((1, 4, 2), np.nan), np.ones(1))  # cannot even be built
+
+
+def test_a_reference_at_the_acceleration_limit_passes_at_any_instant():
+    """The MPC's references sit on amax. Split a millisecond before a knot, the remaining
+    sliver's acceleration points were Δ²p/du² of rounding noise and failed the bound: the
+    derivatives are checked on the whole segment instead (review of issue #11)."""
+    a = 1.64
+    x = [np.array([0.0, 0.0, 0.0, 0.0])]
+    for k in range(20):  # constant acceleration a along x for 2 s, then -a
+        acc = a if k < 10 else -a
+        p, v = x[-1][:2], x[-1][2:]
+        x.append(np.r_[p + v * 0.1 + 0.5 * np.array([acc, 0.0]) * 0.01,
+                       v + np.array([acc, 0.0]) * 0.1])
+    traj = BezierTrajectory.from_states(np.array(x), 0.1)
+    env = Envelope(0.4 * 10, a)  # velocity is not the point here
+    none = ObstacleSet.from_polygons([], MARGIN)
+    assert check(traj, 0.0, 0.0, none, env).ok
+    bad = [now for knot in np.arange(1, 20) * 0.1 for now in knot - np.array([1e-6, 1e-4, 1e-3])
+           if not check(traj, 0.0, float(now), none, env, horizon_s=1.0).ok]
+    assert bad == []
+    for now in (0.0999, 0.999, 1.4999):
+        stop = certified_stop(traj, 0.0, now, none, env, step_s=0.05)
+        assert stop.certified, (now, stop.detail)

@@ -76,8 +76,9 @@ def test_contacts_and_scripted_moves(sim):
     sim.step(np.zeros(3), 0.0)
     cs = sim.contacts()
     assert cs and {c.obstacle for c in cs} == {0}
-    assert {c.robot_geom for c in cs} <= {"torso_geom", "leg_upper_geom", "leg_lower_geom",
-                                          "foot_geom"}
+    from polyhop.sim.model import ROBOT_COLLISION_GEOMS
+
+    assert cs and {c.robot_geom for c in cs} <= set(ROBOT_COLLISION_GEOMS)
     np.testing.assert_allclose(np.mean(sim.obstacle_polygons()[0], axis=0), [0, 0], atol=1e-12)
     # scripted: at t = 0.05 s the triangle jumps and turns
     sim.reset()
