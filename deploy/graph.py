@@ -71,7 +71,7 @@ class LivenessSpec:
     its restart policy): no heartbeat for ``heartbeat_timeout_s``, or, once running, a loop that
     made no step for as long; before the first heartbeat, ``startup_timeout_s`` after start."""
 
-    heartbeat_timeout_s: float = 1.5  # heartbeats come at 2 Hz
+    heartbeat_timeout_s: float = 2.0  # heartbeats come at 4 Hz: eight missed
     startup_timeout_s: float = 60.0  # imports, the planner's graph build (cached after once)
 
 
@@ -215,7 +215,7 @@ def load_graph(path: Path | str = GRAPH_PATH) -> Graph:
         lv = _keys(f"{w}.liveness", s.get("liveness") or {},
                    ("heartbeat_timeout_s", "startup_timeout_s"))
         liveness = LivenessSpec(
-            _number(f"{w}.liveness.heartbeat_timeout_s", lv.get("heartbeat_timeout_s", 1.5),
+            _number(f"{w}.liveness.heartbeat_timeout_s", lv.get("heartbeat_timeout_s", 2.0),
                     positive=True),
             _number(f"{w}.liveness.startup_timeout_s", lv.get("startup_timeout_s", 60.0),
                     positive=True))

@@ -19,7 +19,7 @@
 #             fails (the sim: the robot's physical state cannot be restored). A service that is
 #             not critical resumes from the live state when restarted (control reads the robot's
 #             state from the link; the robot end holds its safe command meanwhile)
-#   liveness  {heartbeat_timeout_s (1.5), startup_timeout_s (60)}: a running service whose
+#   liveness  {heartbeat_timeout_s (2.0), startup_timeout_s (60)}: a running service whose
 #             heartbeat is that late, or whose loop made no step for as long, is hung: the
 #             launcher kills it (then restarts it, or stops the run if it is critical)
 #   sched     the process's scheduling, every thread (polyhop/priority.py): {nice: -20..19} or
@@ -32,7 +32,7 @@
 #             26-31 ms from the priorities alone; 16-19 ms with the rest of that section).
 #             Control's own loop thread may go higher (control-hardware.yaml: 50).
 #
-# Every service also publishes its heartbeat on status/<name> (type Status, 2 Hz).
+# Every service also publishes its heartbeat on status/<name> (type Status, 4 Hz).
 # The producer "user" is outside the stack (polyhop goal X Y).
 version: 1
 robot: archer
@@ -66,7 +66,8 @@ services:
               timeout_s: 0.2}    # where the robot is: it is dropped from the obstacles (hardware)
     outputs:
       obstacles: {type: Obstacles, rate_hz: 4}
-    restart: {policy: on-failure, max_restarts: 3, backoff_s: 1.0}
+    restart: {policy: on-failure, max_restarts: 3, backoff_s: 0.1}
+    liveness: {heartbeat_timeout_s: 5.0}    # normal priority below the FIFO services
 
   control:
     command: [polyhop, service, control]
@@ -81,7 +82,7 @@ services:
     outputs:
       state: {type: State, rate_hz: 200}
     restart: {policy: on-failure, max_restarts: 3, backoff_s: 0.1}
-    liveness: {heartbeat_timeout_s: 1.0}
+    liveness: {heartbeat_timeout_s: 2.0}    # a healthy controller killed by mistake is worse
     sched: {rt_priority: 10}
 
   planner:

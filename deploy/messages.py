@@ -507,7 +507,7 @@ class Camera(Message):
 
 @dataclass(frozen=True, kw_only=True, eq=False)
 class Status(Message):
-    """A service heartbeat on ``status/<service>`` (≈ 2 Hz).
+    """A service heartbeat on ``status/<service>`` (≈ 4 Hz).
 
     Attributes:
         service: service name (the key's last part).

@@ -56,7 +56,7 @@ def percentiles(samples: list[float], qs: tuple[float, ...] = (50, 99)) -> dict[
 @dataclass(frozen=True, kw_only=True)
 class RunnerConfig:
     rate_hz: float  # loop rate (an upper bound when the service wakes on input)
-    status_hz: float = 2.0  # heartbeat rate
+    status_hz: float = 4.0  # heartbeat rate (the launcher's liveness check reads it)
     max_consecutive_errors: int = 50  # step exceptions in a row before exiting with status 1
     duration_s: Optional[float] = None  # stop by itself after this long (tests, benches)
     exit_with_parent: bool = False  # stop when the parent process (the launcher) is gone

@@ -23,7 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("status", help="print the live services' rates and health",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--wait", type=float, default=1.5, metavar="S",
-                   help="listen this long for heartbeats (they come at 2 Hz)")
+                   help="listen this long for heartbeats (they come at 4 Hz)")
     p.add_argument("--watch", action="store_true", help="print again every --wait seconds")
     add_target_args(p)
     add_stack_args(p)

@@ -95,19 +95,20 @@ def test_killed_control_in_lockstep_resumes_from_the_live_state(stack) -> None:
     assert s["tracking"]["samples"] > 1000
 
 
-def test_killed_control_in_real_time_is_a_fall_and_a_failed_run(stack) -> None:
-    """The robot does not wait for a dead controller in real time: it falls; the restarted
-    controller sees it, says fallen (never ok again) and the run fails. Before: "ok" for 31 s
-    with the wheels saturated, exit 0."""
+def test_frozen_control_in_real_time_is_a_fall_and_a_failed_run(stack) -> None:
+    """The robot does not wait for a frozen controller in real time: the launcher kills the
+    silent control after its liveness limit (2 s) and restarts it; by then the robot lies on the
+    floor, which the new controller sees and reports (fallen, safe mode, never ok again), and
+    the run fails. Before: the restarted controller said "ok" for 31 s, exit 0."""
     st = stack("forest-small.yaml", "--stop-at-goal", *SMALL, "--set", "sim.sync=realtime",
                duration_s=30.0)
     st.wait_for_sim_time(3.0)
-    st.signal("control", signal.SIGKILL)
+    st.signal("control", signal.SIGSTOP)
     rc = st.wait(120)
     s = st.summary()
     assert rc == 1 and s["fallen"], s
     assert any("fell" in f for f in s["verdict"]["failures"])
-    assert s["restarts"]["control"] == 1
+    assert s["hung"].get("control") == 1 and s["restarts"]["control"] == 1
 
 
 def test_killed_sim_stops_and_fails_the_run(stack) -> None:

@@ -102,10 +102,10 @@ def test_new_goal_mid_run_is_followed(stack) -> None:
     no = st.heartbeats().goal(1.75, 1.25)
     assert not no.goal_accepted and no.status == "goal_in_collision", no.message
     assert "keeping goal (3.00, 1.25)" in no.message
+    # (polyhop status and polyhop goal as processes: test_faults.py, against a run that does
+    # not end at its goal while they start on a busy machine)
     yes = st.heartbeats().goal(0.5, 0.6)
     assert yes.goal_accepted and yes.status == "ok", yes.message
-    status = st.cli("status", "--wait", "5", timeout_s=60)
-    assert status.returncode == 0 and "planner" in status.stdout, status.stdout
     assert st.wait(150) == 0
     s = _check_run_dir(st)
     assert s["goal"] == [0.5, 0.6]
