@@ -128,7 +128,11 @@ def _inject(fault: str, proc: subprocess.Popen, beats: _Beats, freeze_s: float,
             time.sleep(0.02)
         out["children_gone_s"] = round(time.monotonic() - t0, 3)
         return out
+    deadline = time.monotonic() + 30.0  # a low-priority service may still be starting
     st = beats.running(target)
+    while st is None and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+        st = beats.running(target)
     if st is None:
         out["skipped"] = f"{target} not running"
         return out
