@@ -83,6 +83,17 @@ class PlannerServiceConfig:
                              f"{self.start_vmax_fraction!r}")
 
 
+def _knot_states(traj: BezierTrajectory) -> np.ndarray:
+    """``(S + 1, 4)`` states ``[x, y, vx, vy]`` at the piece boundaries of a cubic chain."""
+    cp, du = traj.control_points, traj.durations_s[:, None]
+    out = np.empty((traj.n_segments + 1, 4))
+    out[:-1, :2] = cp[:, 0]
+    out[:-1, 2:] = 3.0 * (cp[:, 1] - cp[:, 0]) / du
+    out[-1, :2] = cp[-1, -1]
+    out[-1, 2:] = 3.0 * (cp[-1, -1] - cp[-1, -2]) / du[-1]
+    return out
+
+
 class PlannerService(Service):
     NAME = "planner"
     CONFIG = PlannerServiceConfig
@@ -415,12 +426,18 @@ class PlannerService(Service):
         return a, b
 
     def _clamp(self, start: np.ndarray) -> np.ndarray:
-        """Position into the plannable box, velocity into the graph's vmax (both per axis)."""
+        """Position into the plannable box, velocity into the graph's vmax (both per axis);
+        a start that had to be moved is counted (``start.clamped``): the new path then does
+        not continue the tracked reference exactly (the MPC adopts it as a resync)."""
         xmin, ymin, xmax, ymax = self.planner.node_box
+        before = start.copy()
         start[0] = min(max(start[0], xmin), xmax)
         start[1] = min(max(start[1], ymin), ymax)
         v = self.config.start_vmax_fraction * self.vmax
         start[2:] = np.clip(start[2:], -v, v)
+        if not np.array_equal(before, start):
+            self.counters["start.clamped"] += 1
+            log.debug("planner: start %s clamped to %s", before.round(4), start.round(4))
         return start
 
     def _plan(self, state: State, obstacles: Obstacles, now_s: float) -> None:
@@ -469,7 +486,10 @@ class PlannerService(Service):
         if result.cut_update:
             self.counters[f"cuts.{result.cut_update}"] += 1  # full / incremental / unchanged
         self.health = "ok" if result.ok else "degraded"
-        traj, nodes = result.graph_trajectory, result.graph_path if result.ok else None
+        # what the robot is to track: the re-timed trajectory (objective time / weighted), else
+        # the graph path; nodes are the states at its piece boundaries
+        traj = result.trajectory if result.ok else None
+        nodes = _knot_states(traj) if traj is not None else None
         if lead is not None and result.ok:
             first = states_to_control_points(lead[0], lead[1], self.config.lead_s)[None]
             traj = BezierTrajectory(np.concatenate([first, traj.control_points]),

@@ -28,15 +28,17 @@ def plan_scenario(scenario: Scenario, robot: RobotConfig, config: PlannerConfig,
                   refine: bool = True) -> tuple[PlanResult, Planner]:
     """Build (or load) the graph for the scenario's workspace and plan start → goal once.
 
-    With ``refine`` an ``ok`` plan's ``trajectory`` is the MPC's refinement of the graph path
-    (:func:`polyhop.planning.receding.refine_plan`: segments of the MPC's ``dt``, start to
-    goal, checked like the graph path) and ``timings_ms["refine"]`` its time; without it,
-    ``trajectory`` is the graph trajectory.
+    With objective ``time`` or ``weighted`` the planner's own re-timed trajectory is the plan's
+    (:mod:`polyhop.planning.retime`; ``timings_ms["refine"]`` its time). With objective
+    ``length`` and ``refine``, an ``ok`` plan's ``trajectory`` is the MPC's refinement of the
+    graph path (:func:`polyhop.planning.receding.refine_plan`: segments of the MPC's ``dt``,
+    start to goal, checked like the graph path, on the graph's clock); without ``refine`` it is
+    the graph trajectory.
     """
     limits = resolve_limits(robot, scenario)
     planner = Planner(scenario.workspace, limits, config)
     result = planner.plan(scenario.start, scenario.goal, list(scenario.obstacles))
-    if refine and result.ok:
+    if refine and result.ok and config.objective == "length":
         from polyhop.planning.receding import refine_plan
 
         out = refine_plan(result, planner, list(scenario.obstacles), robot)

@@ -22,6 +22,8 @@ from polyhop.planning.cut_incremental import IncrementalCutter
 from polyhop.planning.graph import BezierGraph, GraphConfig, NodeIndex, build_graph
 from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.polytope import ReachablePolytope, max_rest_step
+from polyhop.planning.retime import RetimeConfig, RetimeResult, retime
+from polyhop.planning.safety import Envelope
 from polyhop.planning.search import EdgeCSR, shortest_path
 from polyhop.planning.trajectory import BezierTrajectory, states_to_control_points
 from polyhop.robot import ReferenceLimits, RobotConfig
@@ -59,6 +61,20 @@ class PlannerConfig:
     # exact method: keep the last cut and update it for the obstacles that changed (no cut at
     # all for the same obstacles); full cut above this share of changed obstacles; 0: always full
     incremental_max_changed: float = 0.05
+    # What a plan minimises. "length": the paper's edge weight (the path-length bound), and the
+    # trajectory on the graph's clock (plan files refine it with the MPC, which keeps that
+    # clock). "time": the graph path with the fewest edges (the least time on the graph), then
+    # re-timed: shortcut, corners rounded, time-optimal along it, certified
+    # (polyhop.planning.retime). "weighted": edge cost = duration + length_weight * length
+    # bound, then re-timed like "time".
+    objective: Literal["time", "length", "weighted"] = "weighted"
+    length_weight_s_per_m: Optional[float] = None  # weighted: null means 1 / vmax
+    retime: RetimeConfig = field(default_factory=RetimeConfig)  # time and weighted
+
+    def __post_init__(self) -> None:
+        if self.length_weight_s_per_m is not None and not self.length_weight_s_per_m >= 0:
+            raise ValueError(f"length_weight_s_per_m must be >= 0 or null, got "
+                             f"{self.length_weight_s_per_m!r}")
 
 
 @dataclass
@@ -72,11 +88,12 @@ class PlanResult:
         graph_trajectory: the chain of graph edges (None if no path).
         trajectory: the reference to track; equals ``graph_trajectory`` until refined.
         edges_after_cut: kept edges this tick.
-        cost_m: path-length bound of the graph path.
+        cost_m: path-length bound of the graph path, metres.
         timings_ms: ``build`` (graph build or cache load), ``cut``, ``search``, ``refine``.
         keep: ``(E,)`` bool, the edges kept by this tick's cut (None before the cut).
         cut_update: how the cut was got: ``"full"``, ``"incremental"`` (the previous cut updated
             for the changed obstacles) or ``"unchanged"`` (same obstacles: no cut).
+        retime: what re-timing did (objective time or weighted; None for length).
     """
 
     status: PlanStatus
@@ -89,6 +106,7 @@ class PlanResult:
     timings_ms: dict = field(default_factory=dict)
     keep: Optional[np.ndarray] = None
     cut_update: str = ""
+    retime: Optional[RetimeResult] = None
 
     @property
     def ok(self) -> bool:
@@ -153,7 +171,8 @@ class Planner:
         if config.cut_method == "exact" and config.incremental_max_changed > 0:
             self.cutter = IncrementalCutter(full, config.incremental_max_changed)
         self.csr = EdgeCSR.from_edges(self.graph.n_nodes, self.graph.src, self.graph.dst,
-                                      self.graph.weights)
+                                      self._cost(self.graph.weights))
+        self.envelope = Envelope.from_limits(self.limits, self.node_box)
         self.build_ms = 1e3 * (time.perf_counter() - t0)
 
     # -- per tick ---------------------------------------------------------------------------
@@ -203,9 +222,11 @@ class Planner:
         s_free, g_free = ~hits[a:b], ~hits[b:b + len(g_cand)]
         s_to, s_cp = s_to[s_free], s_cand[s_free]
         g_from, g_cp = g_from[g_free], g_cand[g_free]
-        s_w, g_w = bezier.path_length_bound(s_cp), bezier.path_length_bound(g_cp)
+        s_w = self._cost(bezier.path_length_bound(s_cp))
+        g_w = self._cost(bezier.path_length_bound(g_cp))
         direct_ok = direct_feasible and not hits[-1]
-        direct_w = float(bezier.path_length_bound(direct_cp)[0]) if direct_ok else np.inf
+        direct_w = float(self._cost(bezier.path_length_bound(direct_cp))[0]) if direct_ok \
+            else np.inf
         link_s = time.perf_counter() - tl0
 
         t0 = time.perf_counter()
@@ -230,10 +251,33 @@ class Planner:
                                   self.graph.control_points[res.edges],
                                   g_cp[res.goal_link][None]])
         traj = BezierTrajectory(cps, np.full(len(cps), self.polytope.duration_s))
-        msg = (f"path of {len(cps)} edges, length bound {res.cost:.2f} m, "
+        length = float(bezier.path_length_bound(cps).sum())
+        msg = (f"path of {len(cps)} edges, length bound {length:.2f} m, "
                f"{traj.duration_s:.1f} s; {n_kept}/{self.graph.n_edges} edges kept")
-        return PlanResult(PlanStatus.OK, msg, states, traj, traj, n_kept, res.cost, timings, keep,
-                          cut.update)
+        out = PlanResult(PlanStatus.OK, msg, states, traj, traj, n_kept, length, timings, keep,
+                         cut.update)
+        if self.config.objective != "length":
+            tr = time.perf_counter()
+            rt = retime(traj, states, obs, self.envelope, self.config.retime)
+            timings["refine"] = 1e3 * (time.perf_counter() - tr)
+            out.trajectory, out.retime = rt.trajectory, rt
+            out.message = f"{msg}; {rt.message}"
+        return out
+
+    def _cost(self, length_bound: np.ndarray) -> np.ndarray:
+        """Edge weights for the search: the objective's cost of edges of this length bound."""
+        length_bound = np.asarray(length_bound, dtype=float)
+        t = self.polytope.duration_s
+        obj = self.config.objective
+        if obj == "length":
+            return length_bound
+        if obj == "time":
+            # every edge lasts T: the least time is the fewest edges; a hair of length breaks
+            # ties so that equal-time paths are the shorter one
+            return t + 1e-6 * length_bound
+        w = self.config.length_weight_s_per_m
+        w = 1.0 / self.limits.vmax_mps if w is None else w
+        return t + w * length_bound
 
     def goal_problem(self, goal: Sequence[float], obstacles: ObstacleSet | Sequence
                      ) -> Optional[tuple[PlanStatus, str]]:
