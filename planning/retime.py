@@ -41,9 +41,10 @@ from typing import Optional, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg import solve_banded
 
 from polyhop.planning.obstacles import ObstacleSet
-from polyhop.planning.safety import Envelope, check
+from polyhop.planning.safety import Envelope, check, piece_violations
 from polyhop.planning.separating import collisions
 from polyhop.planning.trajectory import BezierTrajectory, states_to_control_points
 
@@ -67,14 +68,22 @@ class RetimeConfig:
     headroom: float = 0.05
     accel_headroom: float = 0.34
     sample_m: float = 0.02  # arc-length step of the speed profile
-    graph_samples: int = 8  # samples per graph edge for the shortcut
+    graph_samples: int = 2  # samples per graph edge for the shortcut
+    window_m: float = 2.0  # the shortcut's first-pass look-ahead (arc length)
+    # new chords keep this clearance: the cubics between the knots stray from the lines and
+    # blends by millimetres, and a chord that grazes an obstacle would fail them all
+    clearance_m: float = 0.01
     blend_m: float = 0.6  # largest corner blend (distance from the corner along each side)
     attempts: int = 6  # certification rounds (each shrinks what failed)
+    # a moving start that cannot be re-timed (too fast for the turn ahead) is tried from the
+    # next graph nodes, up to this many, then from the first node at rest
+    start_nodes: int = 3
 
     def __post_init__(self) -> None:
         if not (self.dt_s > 0 and 0 <= self.headroom < 0.5 and 0 <= self.accel_headroom < 0.9
                 and self.sample_m > 0
-                and self.graph_samples >= 2 and self.blend_m >= 0 and self.attempts >= 1):
+                and self.graph_samples >= 1 and self.window_m > 0 and self.clearance_m >= 0 and self.blend_m >= 0 and self.attempts >= 1
+                and self.start_nodes >= 1):
             raise ValueError(f"retime config out of range: {self}")
 
 
@@ -99,43 +108,94 @@ class RetimeResult:
 
 
 # ------------------------------------------------------------------------------ geometry
-def _segments_free(a: _F64, b: _F64, obstacles: ObstacleSet) -> NDArray[np.bool_]:
-    """``(S,)`` bool: the straight segments ``a[s] -> b[s]`` miss every inflated obstacle."""
+def _segments_free(a: _F64, b: _F64, obstacles: ObstacleSet, clearance_m: float = 0.0
+                   ) -> NDArray[np.bool_]:
+    """``(S,)`` bool: the straight segments ``a[s] -> b[s]``, widened to rectangles
+    ``2 clearance_m`` wide, miss every inflated obstacle."""
     if len(obstacles) == 0:
         return np.ones(len(a), dtype=bool)
-    cp = np.stack([a, a, b, b], axis=1)
+    d = b - a
+    n = np.stack([-d[:, 1], d[:, 0]], axis=1) / np.maximum(np.hypot(d[:, 0], d[:, 1]),
+                                                           1e-12)[:, None] * clearance_m
+    cp = np.stack([a + n, a - n, b - n, b + n], axis=1)
     return ~collisions(cp, obstacles)
 
 
-def shortcut(points: _F64, obstacles: ObstacleSet, *, stride: int = 1) -> _F64:
+def shortcut(points: _F64, obstacles: ObstacleSet, *, window_m: float = 2.0,
+             clearance_m: float = 0.0) -> _F64:
     """Greedy shortcut of a polyline whose consecutive points are joined by free chords.
 
-    From each kept point, the farthest later point (every ``stride``-th, and the next one) that
-    a straight segment reaches without meeting an inflated obstacle is kept next.
+    Every chord from a point to the later points within ``window_m`` of arc length is tested in
+    one batched exact cut; from each kept point the farthest free one is kept next. A second
+    pass over the kept points (each to the next eight) finds the longer chords the window left
+    out. A new chord is free when the rectangle ``2 clearance_m`` wide around it is: the
+    curves later laid along it stray that far from it without meeting an obstacle.
 
     Args:
         points: ``(K, 2)`` metres; consecutive chords must be collision-free.
         obstacles: inflated obstacles.
-        stride: test every ``stride``-th later point (the next one always).
+        window_m: arc length of the first pass's look-ahead, metres.
+        clearance_m: half-width of the tested rectangle, metres.
 
     Returns:
         ``(M, 2)`` the kept points, first and last included.
     """
     pts = np.asarray(points, dtype=float)
-    out = [0]
-    i, k = 0, len(pts)
+    arc = np.r_[0.0, np.cumsum(np.hypot(*np.diff(pts, axis=0).T))]
+    reach = np.searchsorted(arc, arc + window_m, side="right") - 1  # last index in the window
+    kept = pts[_greedy(pts, reach, obstacles, clearance_m)]
+    if len(kept) > 2:
+        reach = np.minimum(np.arange(len(kept)) + 8, len(kept) - 1)
+        kept = kept[_greedy(kept, reach, obstacles, clearance_m)]
+    return kept
+
+
+def _greedy(pts: _F64, reach: NDArray[np.int64], obstacles: ObstacleSet, clearance_m: float,
+            per_row: int = 8) -> NDArray[np.int64]:
+    """Indices of the greedy farthest-free walk. Chords ``i -> j`` for ``i + 1 < j <=
+    reach[i]`` are tested at once, at most ``per_row`` of them per ``i`` (evenly spaced, the
+    last always); ``i -> i + 1`` is kept when none is free."""
+    k = len(pts)
+    idx = np.arange(k)
+    span = np.maximum(reach - idx - 1, 0)  # candidates beyond the next point
+    stride = np.maximum(np.ceil(span / per_row), 1).astype(np.int64)
+    count = np.where(span > 0, np.ceil(span / stride), 0).astype(np.int64)
+    i_idx = np.repeat(idx, count)
+    pos = np.arange(i_idx.size) - np.repeat(np.cumsum(count) - count, count)  # 0 .. count-1
+    # the farthest candidate first, then back by the stride: reach[i], reach[i] - stride, ...
+    j_idx = np.repeat(reach, count) - pos * np.repeat(stride, count)
+    free = _segments_free(pts[i_idx], pts[j_idx], obstacles, clearance_m)
+    best = np.minimum(idx + 1, k - 1)  # default: the next point
+    if free.any():
+        np.maximum.at(best, i_idx[free], j_idx[free])
+    out, i = [0], 0
     while i < k - 1:
-        cand = np.unique(np.r_[np.arange(i + 1, k, stride), k - 1])
-        free = _segments_free(np.repeat(pts[i][None], len(cand), axis=0), pts[cand], obstacles)
-        j = int(cand[free].max()) if free.any() else i + 1
-        out.append(j)
-        i = j
-    return pts[out]
+        i = int(best[i])
+        out.append(i)
+    return np.asarray(out)
+
+
+def _cubic_samples(cp: _F64, intervals: int) -> tuple[_F64, _F64, _F64, _F64]:
+    """Samples of planar cubic Béziers ``cp (J, 4, 2)`` at ``intervals + 1`` equal parameter
+    steps: arc length from each start ``(J, n)``, position, unit tangent and curvature vector
+    ``(J, n, 2)`` (the arc length by chords)."""
+    tau = np.linspace(0.0, 1.0, intervals + 1)[None, :, None]
+    b = 1.0 - tau
+    c0, c1, c2, c3 = (cp[:, i][:, None, :] for i in range(4))
+    q = b ** 3 * c0 + 3 * b * b * tau * c1 + 3 * b * tau * tau * c2 + tau ** 3 * c3
+    dq = 3 * b * b * (c1 - c0) + 6 * b * tau * (c2 - c1) + 3 * tau * tau * (c3 - c2)
+    ddq = 6 * b * (c2 - 2 * c1 + c0) + 6 * tau * (c3 - 2 * c2 + c1)
+    speed = np.maximum(np.hypot(dq[..., 0], dq[..., 1]), 1e-12)[..., None]
+    unit = dq / speed
+    curv = (ddq - np.sum(unit * ddq, axis=-1, keepdims=True) * unit) / speed ** 2
+    chords = np.hypot(*np.moveaxis(np.diff(q, axis=1), -1, 0))
+    s = np.concatenate([np.zeros((len(cp), 1)), np.cumsum(chords, axis=1)], axis=1)
+    return s, q, unit, curv
 
 
 @dataclasses.dataclass
 class Curve:
-    """A C¹ curve of lines and quadratic corner blends, sampled by arc length.
+    """A C¹ curve of lines and cubic pieces, sampled by arc length.
 
     Attributes:
         s: ``(n,)`` arc length of each sample, metres (0 to the length).
@@ -156,9 +216,20 @@ class Curve:
         return float(self.s[-1])
 
     @classmethod
-    def from_polyline(cls, pts: _F64, blends: Sequence[float], step_m: float) -> "Curve":
+    def from_polyline(cls, pts: _F64, blends: Sequence[float], step_m: float,
+                      lead: Optional[_F64] = None, blend_intervals: int = 16) -> "Curve":
         """Lines between the points, corner ``j`` (interior point ``j + 1``) blended over
-        ``blends[j]`` metres each side (0: a kink)."""
+        ``blends[j]`` metres each side (0: a kink).
+
+        Args:
+            pts: ``(m, 2)`` the polyline.
+            blends: ``(m - 2,)`` blend distances.
+            step_m: sample spacing on the lines (along a line the speed profile is exact
+                between any two samples; the spacing only bounds the cubics' knots' error).
+            lead: ``(4, 2)`` a cubic from ``pts[0]`` to a point on the first line (a moving
+                start's lead-in); the first line then starts at its end.
+            blend_intervals: samples per blend (and lead-in), evenly in its parameter.
+        """
         pts = np.asarray(pts, dtype=float)
         m = len(pts)
         dirs = np.diff(pts, axis=0)
@@ -166,99 +237,123 @@ class Curve:
         units = dirs / np.maximum(lens, 1e-12)[:, None]
         d = np.zeros(m)
         d[1:-1] = np.asarray(blends, dtype=float)
+        # cubic blend A, B, B, C at each blended corner (B the corner): its curvature is 0 at
+        # both ends, so the curve is G2 with the lines and the acceleration has no jumps there
+        bj = np.flatnonzero(d[1:-1] > 0) + 1  # blended corners (point indices)
+        cubes = np.stack([pts[bj] - d[bj, None] * units[bj - 1], pts[bj], pts[bj],
+                          pts[bj] + d[bj, None] * units[bj]], axis=1)
+        if lead is not None:
+            cubes = np.concatenate([np.asarray(lead, dtype=float)[None], cubes])
+        cs, cq, cu, ck = _cubic_samples(cubes, blend_intervals) if len(cubes) else (None,) * 4
+        line_a = pts[:-1] + d[:-1, None] * units
+        if lead is not None:
+            line_a[0] = lead[-1]
+        line_b = pts[1:] - d[1:, None] * units
+        line_len = np.hypot(*(line_b - line_a).T)
+        nl = np.maximum(np.ceil(line_len / step_m).astype(np.int64), 1)
+        # the pieces in order, each without its first sample but for the very first piece
         s_out, p_out, t_out, k_out, kink_out = [], [], [], [], []
-        s0 = 0.0
+        s0, c = 0.0, 0
+        blended = np.zeros(m, dtype=bool)
+        blended[bj] = True
+
+        def add_cubic(first: bool) -> None:
+            nonlocal s0, c
+            sl = slice(0 if first else 1, None)
+            s_out.append(s0 + cs[c, sl])
+            p_out.append(cq[c, sl])
+            t_out.append(cu[c, sl])
+            k_out.append(ck[c, sl])
+            kink_out.append(np.zeros(len(cs[c, sl]), dtype=bool))
+            s0 += float(cs[c, -1])
+            c += 1
+
+        if lead is not None:
+            add_cubic(True)
         for seg in range(m - 1):  # a line, then the blend at its end (m - 1 pieces, small m)
-            a = pts[seg] + d[seg] * units[seg]
-            b = pts[seg + 1] - d[seg + 1] * units[seg]
-            ln = float(np.hypot(*(b - a)))
-            n = max(int(math.ceil(ln / step_m)), 1)
-            tt = np.linspace(0.0, 1.0, n + 1)
-            if seg > 0:
-                tt = tt[1:]  # the blend before ended at a
-            s_out.append(s0 + tt * ln)
-            p_out.append(a + tt[:, None] * (b - a))
-            t_out.append(np.repeat(units[seg][None], len(tt), axis=0))
+            tt = np.linspace(0.0, 1.0, nl[seg] + 1)
+            if s_out:
+                tt = tt[1:]
+            s_out.append(s0 + tt * line_len[seg])
+            p_out.append(line_a[seg] + tt[:, None] * (line_b[seg] - line_a[seg]))
+            t_out.append(np.broadcast_to(units[seg], (len(tt), 2)))
             k_out.append(np.zeros((len(tt), 2)))
             kk = np.zeros(len(tt), dtype=bool)
-            if seg > 0 and d[seg] == 0.0 and len(kk):
-                kink_out[-1][-1] = True  # the corner at the start of this line
             kink_out.append(kk)
-            s0 += ln
-            if seg == m - 2:
-                break
-            j = seg + 1
-            if d[j] == 0.0:
-                continue  # a kink at pts[j]: the next line starts there
-            # cubic blend A, B, B, C (B the corner): its curvature is 0 at both ends, so the
-            # curve is G2 with the lines and the acceleration along it has no jumps there
-            A, B, C = pts[j] - d[j] * units[seg], pts[j], pts[j] + d[j] * units[j]
-            tau = np.linspace(0.0, 1.0, 4 * max(int(math.ceil(2 * d[j] / step_m)), 4) + 1)
-            w0, w1, w3 = (1 - tau) ** 3, 3 * (1 - tau) ** 2 * tau + 3 * (1 - tau) * tau ** 2, \
-                tau ** 3
-            q = w0[:, None] * A + w1[:, None] * B + w3[:, None] * C
-            dq = 3 * ((1 - tau) ** 2)[:, None] * (B - A) + 3 * (tau ** 2)[:, None] * (C - B)
-            ddq = 6 * (1 - tau)[:, None] * (A - B) + 6 * tau[:, None] * (C - B)
-            speed = np.hypot(dq[:, 0], dq[:, 1])
-            unit = dq / speed[:, None]
-            curv = (ddq - (np.einsum("ij,ij->i", unit, ddq))[:, None] * unit) / (speed ** 2)[:, None]
-            ds = 0.5 * (speed[1:] + speed[:-1]) * np.diff(tau)
-            sb = s0 + np.r_[0.0, np.cumsum(ds)]
-            s_out.append(sb[1:])
-            p_out.append(q[1:])
-            t_out.append(unit[1:])
-            k_out.append(curv[1:])
-            kink_out.append(np.zeros(len(tau) - 1, dtype=bool))
-            s0 = float(sb[-1])
-        return cls(np.concatenate(s_out), np.concatenate(p_out), np.concatenate(t_out),
-                   np.concatenate(k_out), np.concatenate(kink_out))
+            s0 += float(line_len[seg])
+            if seg < m - 2:
+                if blended[seg + 1]:
+                    add_cubic(False)
+                else:
+                    kk[-1] = True  # a kink at pts[seg + 1]: the next line starts there
+        s, kink = np.concatenate(s_out), np.concatenate(kink_out)
+        # a line that the blends at both its ends use up has no length: its samples repeat
+        keep = np.r_[True, np.diff(s) > 1e-12]
+        if not keep.all():
+            kink = np.logical_or.reduceat(kink, np.flatnonzero(keep))
+        return cls(s[keep], np.concatenate(p_out)[keep], np.concatenate(t_out)[keep],
+                   np.concatenate(k_out)[keep], kink)
 
 
 # ------------------------------------------------------------------------------ speed
-def speed_profile(curve: Curve, vmax: float, amax: float) -> _F64:
-    """``(n,)`` the fastest ``x = ṡ²`` at each sample, from rest to rest, per-axis bounds.
+def speed_profile(curve: Curve, vmax: float | _F64, amax: float | _F64, x0: float = 0.0
+                  ) -> Optional[_F64]:
+    """``(n,)`` the fastest ``x = ṡ²`` at each sample, from ``x0`` to rest, per-axis bounds.
 
-    Forward pass at the largest ``s̈`` the four acceleration rows allow, backward pass at the
-    smallest, both capped by the maximum-velocity curve (``vmax`` per axis, and the speed at
-    which the curvature alone uses ``amax``); zero at kinks and at both ends.
+    With ``p' = dp/ds`` and ``p''`` the bounds per axis ``i`` are ``|p'_i| √x <= vmax`` and
+    ``|p''_i x + p'_i u| <= amax`` (``u = s̈``): ``u`` lies in
+    ``[-A_i - B_i x, A_i - B_i x]`` with ``A_i = amax / |p'_i|``, ``B_i = p''_i / p'_i``.
+    Forward pass at the largest ``u``, backward pass at the smallest, both capped by the
+    maximum-velocity curve (``vmax``, and the speed at which the curvature alone uses
+    ``amax``); zero at kinks and at the end.
+
+    Args:
+        curve: the path.
+        vmax, amax: per-axis bounds (m/s, m/s²), scalars or ``(n,)`` per sample.
+        x0: the squared speed at the start (a moving start: ``|v0|²``).
+
+    Returns:
+        The profile, or None when no profile within the bounds starts at ``x0`` (the start is
+        faster than the curve allows there, or too fast to brake for what follows).
     """
     n = len(curve.s)
-    d1x, d1y = curve.d1[:, 0].tolist(), curve.d1[:, 1].tolist()
-    d2x, d2y = curve.d2[:, 0].tolist(), curve.d2[:, 1].tolist()
-    ds = np.diff(curve.s).tolist()
-    mvc = []
-    for k in range(n):
-        lim = math.inf
-        for a1, a2 in ((d1x[k], d2x[k]), (d1y[k], d2y[k])):
-            if abs(a1) > 1e-12:
-                lim = min(lim, (vmax / abs(a1)) ** 2)
-            if abs(a2) > 1e-12:
-                lim = min(lim, amax / abs(a2))  # with s̈ = 0 the curvature alone may not exceed
-        mvc.append(0.0 if curve.kink[k] else lim)
-    mvc[0] = mvc[-1] = 0.0
-
-    def u_range(k: int, x: float) -> tuple[float, float]:
-        lo, hi = -math.inf, math.inf
-        for a1, a2 in ((d1x[k], d2x[k]), (d1y[k], d2y[k])):
-            c = a2 * x
-            if abs(a1) > 1e-12:
-                u1, u2 = (-amax - c) / a1, (amax - c) / a1
-                if u1 > u2:
-                    u1, u2 = u2, u1
-                lo, hi = max(lo, u1), min(hi, u2)
-        return lo, hi
-
-    fwd = [0.0] * n
-    for k in range(n - 1):
-        _, hi = u_range(k, fwd[k])
-        nxt = fwd[k] + 2.0 * ds[k] * max(hi, 0.0) if math.isfinite(hi) else mvc[k + 1]
-        fwd[k + 1] = min(max(nxt, 0.0), mvc[k + 1])
-    x = fwd[:]
-    x[-1] = 0.0
-    for k in range(n - 2, -1, -1):
-        lo, _ = u_range(k + 1, x[k + 1])
-        prev = x[k + 1] - 2.0 * ds[k] * min(lo, 0.0) if math.isfinite(lo) else mvc[k]
-        x[k] = min(x[k], max(prev, 0.0))
+    vmax = np.broadcast_to(np.asarray(vmax, dtype=float), (n,))[:, None]
+    amax = np.broadcast_to(np.asarray(amax, dtype=float), (n,))[:, None]
+    a1 = np.abs(curve.d1)
+    a2 = np.abs(curve.d2)
+    on = a1 > 1e-12
+    safe1 = np.where(on, a1, 1.0)
+    lim_v = np.where(on, (vmax / safe1) ** 2, np.inf).min(axis=1)
+    lim_a = np.where(a2 > 1e-12, amax / np.where(a2 > 1e-12, a2, 1.0), np.inf).min(axis=1)
+    mvc = np.minimum(lim_v, lim_a)  # with s̈ = 0 the curvature alone may not exceed amax
+    mvc[curve.kink] = 0.0
+    mvc[-1] = 0.0
+    if x0 > mvc[0] * (1 + 1e-9) + 1e-12:
+        return None
+    mvc[0] = x0
+    big = 1e300  # an axis the tangent does not move along bounds nothing
+    A = np.where(on, amax / safe1, big)
+    B = np.where(on, curve.d2 / np.where(on, curve.d1, 1.0), 0.0)
+    ax, ay, bx, by = A[:, 0].tolist(), A[:, 1].tolist(), B[:, 0].tolist(), B[:, 1].tolist()
+    cap = mvc.tolist()
+    ds2 = (2.0 * np.diff(curve.s)).tolist()
+    x = [0.0] * n
+    x[0] = xk = x0
+    for k in range(n - 1):  # forward: u = min_i(A_i - B_i x), at least 0 (never brake here)
+        hi = min(ax[k] - bx[k] * xk, ay[k] - by[k] * xk)
+        xk = xk + ds2[k] * hi if hi > 0.0 else xk
+        if xk > cap[k + 1]:
+            xk = cap[k + 1]
+        x[k + 1] = xk
+    x[-1] = xk = 0.0
+    for k in range(n - 2, -1, -1):  # backward from rest: u = max_i(-A_i - B_i x) at k + 1
+        lo = max(-ax[k + 1] - bx[k + 1] * xk, -ay[k + 1] - by[k + 1] * xk)
+        prev = xk - ds2[k] * lo if lo < 0.0 else xk
+        xk = x[k] if x[k] < prev else prev
+        x[k] = xk
+    if x[0] < x0 * (1 - 1e-6) - 1e-12:
+        return None  # cannot brake in time from the start speed
+    x[0] = x0
     return np.asarray(x)
 
 
@@ -270,9 +365,21 @@ def bang_bang_time(distance_m: float, vmax: float, amax: float) -> float:
     return d / vmax + vmax / amax
 
 
-def _timed_states(curve: Curve, x: _F64, dt: float) -> Optional[_F64]:
-    """States ``[p, v]`` at every multiple of ``dt`` along the profile, the whole motion
-    slowed uniformly so that it ends exactly on a multiple (``(J + 1, 4)``)."""
+def _timed_states(curve: Curve, x: _F64, dt: float, v0: Optional[_F64] = None
+                  ) -> Optional[tuple[_F64, _F64]]:
+    """States ``[p, v]`` at every multiple of ``dt`` along the profile (``(J + 1, 4)``), and
+    their arc lengths ``(J + 1,)``.
+
+    The curve is cut at its kinks (the robot stops there) into sections from rest (or ``v0``)
+    to rest. Each section's profile time ``T`` is stretched to the next multiple of ``dt``,
+    ``J dt``, by the warp ``t = g(τ) = τ - c τ²`` (``g(J dt) = T``): ``g'(0) = 1`` keeps the
+    start speed, every later one only shrinks (``g' <= 1``), and the warp adds an acceleration
+    ``-2 c ṡ`` along the path. The knots are the positions the profile reaches at those
+    times; their velocities are those of the C² cubic spline through them (end velocities
+    fixed): the chain's acceleration is then continuous, where the profile's own knot states
+    would make a cubic overshoot the profile's acceleration steps by up to 5/3 (a switch from
+    full acceleration to full braking inside one piece).
+    """
     s = curve.s
     v = np.sqrt(np.maximum(x, 0.0))
     ds = np.diff(s)
@@ -281,24 +388,47 @@ def _timed_states(curve: Curve, x: _F64, dt: float) -> Optional[_F64]:
         return None  # two consecutive samples at rest: a stall (a kink next to an end)
     dts = 2.0 * ds / vs
     t = np.r_[0.0, np.cumsum(dts)]
-    total = float(t[-1])
-    steps = max(int(math.ceil(total / dt - 1e-9)), 1)
-    sigma = steps * dt / total  # >= 1: the whole motion slowed a little
-    tq = np.arange(steps + 1) * dt / sigma  # the profile's own times of the knots
-    k = np.clip(np.searchsorted(t, tq, side="right") - 1, 0, len(s) - 2)
-    tau = tq - t[k]
-    u = (x[k + 1] - x[k]) / (2.0 * ds[k])  # constant s̈ over the interval
-    sq = s[k] + v[k] * tau + 0.5 * u * tau * tau
-    sq = np.clip(sq, s[k], s[k + 1])
-    vq = np.clip(v[k] + u * tau, 0.0, None) / sigma
-    f = (sq - s[k]) / ds[k]
-    p = curve.p[k] + f[:, None] * (curve.p[k + 1] - curve.p[k])
-    tan = curve.d1[k] + f[:, None] * (curve.d1[k + 1] - curve.d1[k])
-    tan /= np.maximum(np.hypot(tan[:, 0], tan[:, 1]), 1e-12)[:, None]
-    out = np.concatenate([p, tan * vq[:, None]], axis=1)
-    out[0, :2], out[-1, :2] = curve.p[0], curve.p[-1]
-    out[0, 2:] = out[-1, 2:] = 0.0
-    return out
+    cuts = np.unique(np.r_[0, np.flatnonzero(curve.kink), len(s) - 1])
+    states, arcs = [], []
+    for n_sec, (a, b) in enumerate(zip(cuts[:-1], cuts[1:])):
+        t0, total = float(t[a]), float(t[b] - t[a])
+        steps = max(int(math.ceil(total / dt - 1e-9)), 1)
+        span = steps * dt
+        c = (span - total) / (span * span)  # in [0, 1 / (2 span)): g' > 0 on [0, span]
+        tau_knots = np.arange(steps + 1) * dt
+        tq = t0 + tau_knots - c * tau_knots ** 2  # the profile's own times of the knots
+        k = np.clip(np.searchsorted(t, tq, side="right") - 1, a, b - 1)
+        tau = tq - t[k]
+        u = (x[k + 1] - x[k]) / (2.0 * ds[k])  # constant s̈ over the interval
+        sq = np.clip(s[k] + v[k] * tau + 0.5 * u * tau * tau, s[k], s[k + 1])
+        f = (sq - s[k]) / ds[k]
+        p = curve.p[k] + f[:, None] * (curve.p[k + 1] - curve.p[k])
+        p[0], p[-1] = curve.p[a], curve.p[b]
+        start_v = v0 if (n_sec == 0 and v0 is not None) else np.zeros(2)
+        vel = _spline_velocities(p, dt, start_v, np.zeros(2))
+        sec = np.concatenate([p, vel], axis=1)
+        states.append(sec if n_sec == 0 else sec[1:])
+        arcs.append(sq if n_sec == 0 else sq[1:])
+    return np.concatenate(states), np.concatenate(arcs)
+
+
+def _spline_velocities(p: _F64, dt: float, v_start: _F64, v_end: _F64) -> _F64:
+    """``(J + 1, 2)`` knot velocities of the C² cubic spline through ``p (J + 1, 2)`` at
+    spacing ``dt``, with the end velocities given: ``v_{k-1} + 4 v_k + v_{k+1} =
+    3 (p_{k+1} - p_{k-1}) / dt`` at the interior knots (tridiagonal, solved banded)."""
+    n = len(p)
+    vel = np.empty((n, 2))
+    vel[0], vel[-1] = v_start, v_end
+    if n <= 2:
+        return vel
+    rhs = 3.0 * (p[2:] - p[:-2]) / dt
+    rhs[0] -= v_start
+    rhs[-1] -= v_end
+    m = n - 2
+    ab = np.empty((3, m))
+    ab[0], ab[1], ab[2] = 1.0, 4.0, 1.0
+    vel[1:-1] = solve_banded((1, 1), ab, rhs)
+    return vel
 
 
 def _chain(states: _F64, dt: float) -> BezierTrajectory:
@@ -307,15 +437,18 @@ def _chain(states: _F64, dt: float) -> BezierTrajectory:
 
 
 # ------------------------------------------------------------------------------ the pipeline
-def _rest_span(graph_states: _F64) -> tuple[int, int]:
-    """First and last node index of the graph path that is at rest (-1, -1: none)."""
-    rest = np.flatnonzero(np.all(np.abs(graph_states[:, 2:]) <= _REST, axis=1))
-    return (int(rest[0]), int(rest[-1])) if rest.size else (-1, -1)
+def _is_rest(states: _F64) -> NDArray[np.bool_]:
+    return np.all(np.abs(states[:, 2:]) <= _REST, axis=1)
 
 
 def retime(graph: BezierTrajectory, graph_states: _F64, obstacles: ObstacleSet,
            envelope: Envelope, config: RetimeConfig = RetimeConfig()) -> RetimeResult:
     """A fast certified trajectory along a graph path (module docstring).
+
+    The re-timed part starts at the path's start, moving or not; when no certified profile
+    starts there (too fast for the turn ahead), at the next graph node, and so on for
+    ``config.start_nodes`` nodes, then at the first node at rest. The graph edges before it are
+    kept. It ends at the goal (at rest), or at the last node at rest of a path that ends moving.
 
     Args:
         graph: the graph trajectory (one cubic per edge), collision-free and inside F.
@@ -329,10 +462,42 @@ def retime(graph: BezierTrajectory, graph_states: _F64, obstacles: ObstacleSet,
         trajectory is returned when the re-timed one would be, or fails its certification).
     """
     states = np.asarray(graph_states, dtype=float)
-    first, last = _rest_span(states)
-    if first < 0 or last <= first:
-        return RetimeResult(graph, False, "no stretch between rest states to re-time")
-    starts = np.r_[0.0, np.cumsum(graph.durations_s)]
+    rest = np.flatnonzero(_is_rest(states))
+    last = len(states) - 1
+    if not _is_rest(states[-1:])[0]:
+        if rest.size == 0:
+            return RetimeResult(graph, False, "the path ends moving and has no rest state")
+        last = int(rest[-1])
+    firsts = list(range(min(config.start_nodes, last)))
+    later_rest = rest[(rest >= len(firsts)) & (rest < last)]
+    if later_rest.size:
+        firsts.append(int(later_rest[0]))
+    message = "no stretch to re-time"
+    for first in firsts:
+        out, start_failed = _span(graph, states, first, last, obstacles, envelope, config)
+        if out.retimed:
+            if out.trajectory.duration_s >= graph.duration_s - 1e-9:
+                return RetimeResult(graph, False, f"the re-timed path is not faster "
+                                    f"({out.trajectory.duration_s:.1f} s)", out.corners,
+                                    out.stops, out.attempts)
+            out.message = (f"re-timed from node {first}: {graph.duration_s:.1f} -> "
+                           f"{out.trajectory.duration_s:.1f} s, {out.corners} corners "
+                           f"({out.stops} stops)")
+            return out
+        message = out.message
+        if not start_failed:
+            break
+    return RetimeResult(graph, False, f"{message}; keeping the graph path")
+
+
+def _span(graph: BezierTrajectory, states: _F64, first: int, last: int,
+          obstacles: ObstacleSet, envelope: Envelope, config: RetimeConfig
+          ) -> tuple[RetimeResult, bool]:
+    """Re-time graph nodes ``first .. last`` (the whole chain when it passes).
+
+    Returns:
+        The result, and whether its failure was the start's (a later start may pass).
+    """
     middle = BezierTrajectory(graph.control_points[first:last], graph.durations_s[first:last])
     # dense samples of the certified curve: consecutive chords lie in its collision-free hulls
     t = np.linspace(0.0, middle.duration_s, middle.n_segments * config.graph_samples + 1)
@@ -340,75 +505,138 @@ def retime(graph: BezierTrajectory, graph_states: _F64, obstacles: ObstacleSet,
     keep = np.r_[True, np.hypot(*np.diff(pts, axis=0).T) > 1e-9]
     pts = pts[keep]
     if len(pts) < 2:
-        return RetimeResult(graph, False, "the path between rest states has no length")
-    poly = shortcut(pts, obstacles, stride=2)
-    corners = len(poly) - 2
-    blends = _initial_blends(poly, config.blend_m)
+        return RetimeResult(graph, False, f"the path from node {first} has no length"), True
+    v0 = states[first, 2:]
+    speed0 = float(np.hypot(*v0))
+    moving = speed0 > _REST
     headroom = config.headroom
-    message = ""
+    vmax = envelope.vmax_mps
+    if moving and np.abs(v0).max() > vmax * (1 - headroom) * (1 + 1e-9):
+        return RetimeResult(graph, False, f"node {first} is faster than the re-timing's "
+                            f"{1 - headroom:g} vmax"), True
+    poly = shortcut(pts, obstacles, window_m=config.window_m,
+                    clearance_m=config.clearance_m)
+    corners = len(poly) - 2
+    lead = None
+    first_len = float(np.hypot(*(poly[1] - poly[0])))
+    if moving:
+        lead = _lead_in(poly, v0 / speed0, 0.5 * first_len, obstacles)
+        if lead is None:
+            return RetimeResult(graph, False, f"no free lead-in from node {first}"), True
+    blends = np.asarray(_initial_blends(poly, config.blend_m,
+                                        None if lead is None else lead[-1]))
+    vmax_r = vmax * (1 - headroom)
+    amax_r = envelope.amax_mps2 * (1 - max(headroom, config.accel_headroom))
+    slow_s, slow_f = np.zeros(0), np.zeros(0)  # local slow-downs: arc length, factor
+    message, curve, rebuild = "", None, True
     for attempt in range(1, config.attempts + 1):
-        blends = _free_blends(poly, blends, obstacles)
-        curve = Curve.from_polyline(poly, blends, config.sample_m)
-        x = speed_profile(curve, envelope.vmax_mps * (1 - headroom),
-                          envelope.amax_mps2 * (1 - max(headroom, config.accel_headroom)))
-        timed = _timed_states(curve, x, config.dt_s)
+        if rebuild:
+            old = curve
+            blends = _free_blends(poly, blends, obstacles)
+            curve = Curve.from_polyline(poly, blends, config.sample_m, lead)
+            if old is not None and slow_s.size:  # carry the slow-downs over by arc length
+                slow_f = np.interp(curve.s, old.s, slow_f)
+            else:
+                slow_f = np.ones(len(curve.s))
+            rebuild = False
+        x = speed_profile(curve, vmax_r * slow_f, amax_r * slow_f, speed0 * speed0)
+        if x is None:
+            return RetimeResult(graph, False, f"node {first} is too fast for the path ahead"), \
+                True
+        timed = _timed_states(curve, x, config.dt_s, v0 if moving else None)
         if timed is None:
-            message = "the speed profile stalls"
+            return RetimeResult(graph, False, "the speed profile stalls"), False
+        knots, s_knots = timed
+        mid = _chain(knots, config.dt_s)
+        stops = int(np.sum(blends == 0))
+        # every failing piece at once (the kernel's own tests), then the certification
+        vel, acc, box = piece_violations(mid.control_points, mid.durations_s, envelope)
+        hit = collisions(mid.control_points, obstacles) if len(obstacles) else \
+            np.zeros(mid.n_segments, bool)
+        dyn = (vel > 0) | (acc > 0)
+        if not (dyn.any() or hit.any() or (box > 0).any()):
+            v = check(mid, 0.0, 0.0, obstacles, envelope)
+            if v.ok:
+                return RetimeResult(_join(graph, first, last, mid), True, "", corners, stops,
+                                    attempt), False
+            message = f"attempt {attempt} from node {first}: {v.reason}: {v.detail}"
             break
-        mid = _chain(timed, config.dt_s)
-        v = check(mid, 0.0, 0.0, obstacles, envelope)
-        if v.ok:
-            out = _join(graph, first, last, mid)
-            if out.duration_s >= graph.duration_s - 1e-9:
-                return RetimeResult(graph, False, f"the re-timed path is not faster "
-                                    f"({out.duration_s:.1f} s)", corners,
-                                    int(np.sum(np.asarray(blends) == 0)), attempt)
-            stops = int(np.sum(np.asarray(blends) == 0))
-            return RetimeResult(out, True, f"re-timed: {graph.duration_s:.1f} -> "
-                                f"{out.duration_s:.1f} s, {corners} corners ({stops} stops)",
-                                corners, stops, attempt)
-        message = f"attempt {attempt}: {v.reason}: {v.detail}"
+        message = (f"attempt {attempt} from node {first}: {int(dyn.sum())} pieces beyond the "
+                   f"bounds, {int(hit.sum())} meeting an obstacle, "
+                   f"{int((box > 0).sum())} leaving the box")
         log.debug("retime: %s", message)
-        if v.reason == "collision":  # shrink the blend nearest the failing piece
-            where = mid.evaluate(v.t_fail_s)
-            j = int(np.argmin(np.hypot(*(poly[1:-1] - where).T))) if corners else -1
-            if j >= 0:
-                blends[j] = 0.0 if blends[j] < 0.02 else 0.5 * blends[j]
-        else:  # a bound: more headroom for the cubics between the knots
-            headroom = min(0.5 * (1 + headroom), headroom + 0.05)
-    return RetimeResult(graph, False, f"not certified after {config.attempts} attempts "
-                        f"({message}); keeping the graph path", corners, 0, config.attempts)
+        if (box > 0).any():
+            break  # the polyline lies in the box (the graph does): rounding; not fixable here
+        if dyn.any():  # slow down around each failing piece (0.1 m either side)
+            i = np.flatnonzero(dyn)
+            lo, hi = s_knots[i] - 0.1, s_knots[i + 1] + 0.1
+            near = np.zeros(len(curve.s), dtype=bool)
+            for a_, b_ in zip(lo, hi):
+                near |= (curve.s >= a_) & (curve.s <= b_)
+            slow_f = np.where(near, 0.85 * slow_f, slow_f)
+            slow_s = curve.s
+        if hit.any():  # shrink the blends nearest the failing pieces
+            where = mid.control_points[hit].mean(axis=1)
+            if not corners:
+                break
+            j = np.unique(np.argmin(np.hypot(poly[None, 1:-1, 0] - where[:, None, 0],
+                                             poly[None, 1:-1, 1] - where[:, None, 1]), axis=1))
+            j = j[blends[j] > 0]
+            if j.size == 0:  # on a line or the lead-in: nothing to shrink there
+                return RetimeResult(graph, False, message, corners, stops, attempt), \
+                    lead is not None
+            blends[j] = np.where(blends[j] < 0.02, 0.0, 0.5 * blends[j])
+            rebuild = True
+    return RetimeResult(graph, False, f"not certified after {attempt} attempts ({message})",
+                        corners, 0, attempt), False
 
 
-def _initial_blends(poly: _F64, limit: float) -> list[float]:
-    """Blend distance at each corner: at most ``limit`` and half of either side."""
+def _lead_in(poly: _F64, e0: _F64, reach_m: float, obstacles: ObstacleSet) -> Optional[_F64]:
+    """``(4, 2)`` a cubic from ``poly[0]`` leaving along ``e0`` and joining the first line at
+    a point ``Q`` up to ``reach_m`` along it (tangent to it there), its hull free of every
+    obstacle; ``Q`` halved towards the start until it is (None: no free one)."""
+    p0 = poly[0]
+    u = poly[1] - poly[0]
+    u = u / max(float(np.hypot(*u)), 1e-12)
+    lengths = reach_m * 0.5 ** np.arange(6)
+    q = p0[None] + lengths[:, None] * u[None]
+    cps = np.stack([np.repeat(p0[None], len(q), 0), p0 + (lengths / 3)[:, None] * e0,
+                    q - (lengths / 3)[:, None] * u, q], axis=1)
+    hit = collisions(cps, obstacles) if len(obstacles) else np.zeros(len(q), bool)
+    free = np.flatnonzero(~hit)
+    return cps[free[0]] if free.size else None
+
+
+def _initial_blends(poly: _F64, limit: float, lead_end: Optional[_F64] = None) -> list[float]:
+    """Blend distance at each corner: at most ``limit`` and half of either side (the first
+    side measured from the lead-in's end when there is one)."""
     lens = np.hypot(*np.diff(poly, axis=0).T)
+    if lead_end is not None and len(lens):
+        lens[0] = float(np.hypot(*(poly[1] - lead_end))) * 2.0  # the lead-in took half
     return [float(min(limit, 0.5 * lens[j], 0.5 * lens[j + 1])) for j in range(len(poly) - 2)]
 
 
-def _free_blends(poly: _F64, blends: list[float], obstacles: ObstacleSet) -> list[float]:
-    """Each corner's blend halved until its hull (the triangle ``A, corner, C``) misses every
-    obstacle (at most 6 halvings, then 0: stop at the corner). One batched test per round."""
-    out = list(blends)
-    if not out:
+def _free_blends(poly: _F64, blends: _F64, obstacles: ObstacleSet) -> _F64:
+    """Each corner's blend halved until its hull (the triangle ``A, corner, C`` of the cubic
+    ``A, B, B, C``) misses every obstacle (at most 6 halvings, then 0: stop at the corner).
+    One batched test per round."""
+    out = np.array(blends, dtype=float)
+    if out.size == 0 or len(obstacles) == 0:
         return out
     dirs = np.diff(poly, axis=0)
     units = dirs / np.maximum(np.hypot(dirs[:, 0], dirs[:, 1]), 1e-12)[:, None]
     for _ in range(7):
-        todo = [j for j, d in enumerate(out) if d > 0.0]
-        if not todo:
+        idx = np.flatnonzero(out > 0.0)
+        if idx.size == 0:
             break
-        idx = np.array(todo)
         corner = poly[idx + 1]
-        a = corner - np.asarray(out)[idx, None] * units[idx]
-        c = corner + np.asarray(out)[idx, None] * units[idx + 1]
-        cp = np.stack([a, (a + 2 * corner) / 3, (c + 2 * corner) / 3, c], axis=1)
-        hit = collisions(cp, obstacles) if len(obstacles) else np.zeros(len(idx), bool)
+        a = corner - out[idx, None] * units[idx]
+        c = corner + out[idx, None] * units[idx + 1]
+        hit = collisions(np.stack([a, corner, corner, c], axis=1), obstacles)
         if not hit.any():
             break
-        for j, h in zip(todo, hit):
-            if h:
-                out[j] = 0.0 if out[j] < 0.02 else 0.5 * out[j]
+        j = idx[hit]
+        out[j] = np.where(out[j] < 0.02, 0.0, 0.5 * out[j])
     return out
 
 
