@@ -4,7 +4,8 @@
 # spacing follows the limits (auto), so the file survives a re-characterised tube.
 rate_hz: 10.0
 planner_config: configs/planner/default.yaml
-planner_overrides: [graph.segment_duration_s=1.5, graph.density_per_m2=150]
+# objective=length: see configs/services/planner.yaml
+planner_overrides: [objective=length, graph.segment_duration_s=1.5, graph.density_per_m2=150]
 state_timeout_s: 0.5
 obstacles_timeout_s: 2.0
 replan_on_state: true

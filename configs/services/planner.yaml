@@ -1,7 +1,9 @@
 # polyhop service planner: the fixed graph, cut + searched on every new input.
 rate_hz: 10.0                 # state-driven replans at most this often (obstacles/goal: at once)
 planner_config: configs/planner/default.yaml   # graph and cut settings (repo-relative path)
-planner_overrides: []         # edits of that file, e.g. ["graph.n_nodes=1500"]
+# objective=length: the stack drives the graph path on its own clock until its tracking tube is
+# re-characterised at the re-timed plans' speeds (they leave the 0.07 m tube today)
+planner_overrides: [objective=length]   # edits of that file, e.g. ["graph.n_nodes=1500"]
 state_timeout_s: 0.5          # no plan from a state older than this
 obstacles_timeout_s: 2.0      # no plan with obstacles older than this
 replan_on_state: true
