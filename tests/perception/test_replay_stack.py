@@ -3,6 +3,7 @@ recording's obstacles over zenoh; the planner service plans around them."""
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 import time
@@ -37,6 +38,9 @@ def test_replay_feeds_the_planner_service(small_recording, tmp_path, make_profil
     bus = Bus(profile, "planner").open()
     try:
         cfg = load_config(PlannerServiceConfig, REPO_ROOT / "configs/services/planner-small.yaml")
+        # the replay process ends (interpreter shutdown included) before the planner steps: on a
+        # loaded machine that can pass the 2 s obstacle timeout, which this test does not test
+        cfg = dataclasses.replace(cfg, obstacles_timeout_s=60.0)
         planner = PlannerService(cfg, ServiceContext(name="planner", bus=bus, scenario=SCENARIO))
         planner.configure()
         out: list = []
