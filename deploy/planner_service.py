@@ -85,13 +85,8 @@ class PlannerServiceConfig:
 
 def _knot_states(traj: BezierTrajectory) -> np.ndarray:
     """``(S + 1, 4)`` states ``[x, y, vx, vy]`` at the piece boundaries of a cubic chain."""
-    cp, du = traj.control_points, traj.durations_s[:, None]
-    out = np.empty((traj.n_segments + 1, 4))
-    out[:-1, :2] = cp[:, 0]
-    out[:-1, 2:] = 3.0 * (cp[:, 1] - cp[:, 0]) / du
-    out[-1, :2] = cp[-1, -1]
-    out[-1, 2:] = 3.0 * (cp[-1, -1] - cp[-1, -2]) / du[-1]
-    return out
+    t = np.r_[traj.start_times_s, traj.duration_s]
+    return np.concatenate([traj.evaluate(t), traj.evaluate(t, 1)], axis=1)
 
 
 class PlannerService(Service):

@@ -527,17 +527,15 @@ def _span(graph: BezierTrajectory, states: _F64, first: int, last: int,
                                         None if lead is None else lead[-1]))
     vmax_r = vmax * (1 - headroom)
     amax_r = envelope.amax_mps2 * (1 - max(headroom, config.accel_headroom))
-    slow_s, slow_f = np.zeros(0), np.zeros(0)  # local slow-downs: arc length, factor
+    slow_f = np.zeros(0)  # local slow-downs: a factor at each curve sample
     message, curve, rebuild = "", None, True
     for attempt in range(1, config.attempts + 1):
         if rebuild:
             old = curve
             blends = _free_blends(poly, blends, obstacles)
             curve = Curve.from_polyline(poly, blends, config.sample_m, lead)
-            if old is not None and slow_s.size:  # carry the slow-downs over by arc length
-                slow_f = np.interp(curve.s, old.s, slow_f)
-            else:
-                slow_f = np.ones(len(curve.s))
+            # carry the slow-downs over to the new curve by arc length
+            slow_f = np.ones(len(curve.s)) if old is None else np.interp(curve.s, old.s, slow_f)
             rebuild = False
         x = speed_profile(curve, vmax_r * slow_f, amax_r * slow_f, speed0 * speed0)
         if x is None:
@@ -549,16 +547,16 @@ def _span(graph: BezierTrajectory, states: _F64, first: int, last: int,
         knots, s_knots = timed
         mid = _chain(knots, config.dt_s)
         stops = int(np.sum(blends == 0))
-        # every failing piece at once (the kernel's own tests), then the certification
+        # the certification; on a failure, every failing piece at once (the kernel's own tests)
+        v = check(mid, 0.0, 0.0, obstacles, envelope)
+        if v.ok:
+            return RetimeResult(_join(graph, first, last, mid), True, "", corners, stops,
+                                attempt), False
         vel, acc, box = piece_violations(mid.control_points, mid.durations_s, envelope)
         hit = collisions(mid.control_points, obstacles) if len(obstacles) else \
             np.zeros(mid.n_segments, bool)
         dyn = (vel > 0) | (acc > 0)
         if not (dyn.any() or hit.any() or (box > 0).any()):
-            v = check(mid, 0.0, 0.0, obstacles, envelope)
-            if v.ok:
-                return RetimeResult(_join(graph, first, last, mid), True, "", corners, stops,
-                                    attempt), False
             message = f"attempt {attempt} from node {first}: {v.reason}: {v.detail}"
             break
         message = (f"attempt {attempt} from node {first}: {int(dyn.sum())} pieces beyond the "
@@ -574,7 +572,6 @@ def _span(graph: BezierTrajectory, states: _F64, first: int, last: int,
             for a_, b_ in zip(lo, hi):
                 near |= (curve.s >= a_) & (curve.s <= b_)
             slow_f = np.where(near, 0.85 * slow_f, slow_f)
-            slow_s = curve.s
         if hit.any():  # shrink the blends nearest the failing pieces
             where = mid.control_points[hit].mean(axis=1)
             if not corners:
