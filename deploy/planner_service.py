@@ -64,7 +64,7 @@ class PlannerServiceConfig:
     # and velocity per axis); state: always from the measured state.
     start_from: Literal["reference", "state"] = "reference"
     reference_timeout_s: float = 0.5  # an older reference is not stitched onto
-    start_vmax_fraction: float = 0.95  # start velocity clipped to this fraction of vmax
+    start_vmax_fraction: float = 1.0  # start velocity clipped to this fraction of vmax
     republish_s: float = 0.5  # publish the current answer at least this often
     # (reference only) keep the tracked motion for this long before the new path leaves it:
     # the path starts with one cubic through the tracked reference's states now and lead_s

@@ -49,7 +49,7 @@ from polyhop.planning.separating import collisions
 from polyhop.planning.trajectory import BezierTrajectory, states_to_control_points
 
 __all__ = ["RetimeConfig", "RetimeResult", "retime", "shortcut", "Curve", "speed_profile",
-           "bang_bang_time"]
+           "bang_bang_time", "line_knots"]
 
 log = logging.getLogger(__name__)
 
@@ -63,8 +63,7 @@ class RetimeConfig:
     # the speed profile keeps this fraction of vmax and amax in hand: the cubic through two
     # knots has a linear acceleration, so where the profile switches from full acceleration to
     # cruising inside a piece the cubic's end accelerations overshoot it (up to 1.5x)
-    # (the velocity headroom also keeps a stitched replan's start inside the planner service's
-    # start_vmax_fraction, 0.95: its start is then never clamped)
+    # (a straight section from rest to rest needs none: :func:`line_knots` is exact there)
     headroom: float = 0.05
     accel_headroom: float = 0.34
     sample_m: float = 0.02  # arc-length step of the speed profile
@@ -365,7 +364,38 @@ def bang_bang_time(distance_m: float, vmax: float, amax: float) -> float:
     return d / vmax + vmax / amax
 
 
-def _timed_states(curve: Curve, x: _F64, dt: float, v0: Optional[_F64] = None
+def line_knots(length_m: float, vmax: float, amax: float, dt: float) -> tuple[_F64, _F64]:
+    """The fastest rest-to-rest motion over ``length_m`` whose acceleration is constant on
+    every ``dt`` step: knot arc lengths and speeds ``(J + 1,)`` each.
+
+    ``k`` steps at ``+a``, ``m`` at the cruise speed ``a k dt``, ``k`` at ``-a``, with
+    ``a = L / (k (k + m) dt²)``: the least ``J = 2k + m`` with ``a <= amax`` and
+    ``a k dt <= vmax``. On a line the cubics through these states are the motion itself (each
+    piece a quadratic in time), so the chain meets the bounds exactly; it is at most ``2 dt``
+    slower than the bang-bang time (:func:`bang_bang_time`).
+    """
+    L = float(length_m)
+    kmax = int(math.ceil(math.sqrt(L / amax) / dt)) + 1
+    k = np.arange(1, kmax + 1)
+    # k + m >= L / (vmax dt) (cruise speed) and >= L / (amax k dt²) (acceleration)
+    km = np.maximum(np.ceil(np.maximum(L / (vmax * dt), L / (amax * k * dt * dt)) * (1 - 1e-12)),
+                    k).astype(np.int64)
+    km = np.where(L / (k * km * dt * dt) <= amax * (1 + 1e-12), km, km + 1)
+    km = np.where(L / (km * dt) <= vmax * (1 + 1e-12), km, km + 1)
+    J = k + km
+    i = int(np.argmin(J))
+    k_, m_ = int(k[i]), int(km[i] - k[i])
+    a = L / (k_ * (k_ + m_) * dt * dt)
+    acc = np.r_[np.full(k_, a), np.zeros(m_), np.full(k_, -a)]
+    v = np.r_[0.0, np.cumsum(acc * dt)]
+    s = np.r_[0.0, np.cumsum(v[:-1] * dt + 0.5 * acc * dt * dt)]
+    v[-1] = 0.0
+    s[-1] = L
+    return s, v
+
+
+def _timed_states(curve: Curve, x: _F64, dt: float, v0: Optional[_F64] = None,
+                  line_limits: Optional[tuple[_F64, _F64]] = None
                   ) -> Optional[tuple[_F64, _F64]]:
     """States ``[p, v]`` at every multiple of ``dt`` along the profile (``(J + 1, 4)``), and
     their arc lengths ``(J + 1,)``.
@@ -379,6 +409,10 @@ def _timed_states(curve: Curve, x: _F64, dt: float, v0: Optional[_F64] = None
     fixed): the chain's acceleration is then continuous, where the profile's own knot states
     would make a cubic overshoot the profile's acceleration steps by up to 5/3 (a switch from
     full acceleration to full braking inside one piece).
+
+    A section that is one straight line from rest to rest takes :func:`line_knots` instead,
+    with ``line_limits`` (per-sample ``vmax``, ``amax``: the limits without the headroom, which
+    exists only for the cubics' overshoot) scaled to the line's direction: exact, no headroom.
     """
     s = curve.s
     v = np.sqrt(np.maximum(x, 0.0))
@@ -391,6 +425,18 @@ def _timed_states(curve: Curve, x: _F64, dt: float, v0: Optional[_F64] = None
     cuts = np.unique(np.r_[0, np.flatnonzero(curve.kink), len(s) - 1])
     states, arcs = [], []
     for n_sec, (a, b) in enumerate(zip(cuts[:-1], cuts[1:])):
+        start_v = v0 if (n_sec == 0 and v0 is not None) else np.zeros(2)
+        if (line_limits is not None and not start_v.any()
+                and not np.any(curve.d2[a:b + 1])):
+            u = curve.d1[a]
+            big = float(np.abs(u).max())
+            sl, vl = line_knots(float(s[b] - s[a]), float(np.min(line_limits[0][a:b + 1])) / big,
+                                float(np.min(line_limits[1][a:b + 1])) / big, dt)
+            sec = np.concatenate([curve.p[a] + sl[:, None] * u, vl[:, None] * u], axis=1)
+            sec[-1, :2] = curve.p[b]
+            states.append(sec if n_sec == 0 else sec[1:])
+            arcs.append(s[a] + (sl if n_sec == 0 else sl[1:]))
+            continue
         t0, total = float(t[a]), float(t[b] - t[a])
         steps = max(int(math.ceil(total / dt - 1e-9)), 1)
         span = steps * dt
@@ -404,7 +450,6 @@ def _timed_states(curve: Curve, x: _F64, dt: float, v0: Optional[_F64] = None
         f = (sq - s[k]) / ds[k]
         p = curve.p[k] + f[:, None] * (curve.p[k + 1] - curve.p[k])
         p[0], p[-1] = curve.p[a], curve.p[b]
-        start_v = v0 if (n_sec == 0 and v0 is not None) else np.zeros(2)
         vel = _spline_velocities(p, dt, start_v, np.zeros(2))
         sec = np.concatenate([p, vel], axis=1)
         states.append(sec if n_sec == 0 else sec[1:])
@@ -541,7 +586,8 @@ def _span(graph: BezierTrajectory, states: _F64, first: int, last: int,
         if x is None:
             return RetimeResult(graph, False, f"node {first} is too fast for the path ahead"), \
                 True
-        timed = _timed_states(curve, x, config.dt_s, v0 if moving else None)
+        timed = _timed_states(curve, x, config.dt_s, v0 if moving else None,
+                              (vmax * slow_f, envelope.amax_mps2 * slow_f))
         if timed is None:
             return RetimeResult(graph, False, "the speed profile stalls"), False
         knots, s_knots = timed

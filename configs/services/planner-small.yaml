@@ -12,6 +12,6 @@ replan_on_state: true
 start_from: reference         # reference: continue the last path (stitching) while the robot is in its
                               # tube box around it (robot config); state: from the measurement
 reference_timeout_s: 0.5
-start_vmax_fraction: 0.95
+start_vmax_fraction: 1.0
 republish_s: 0.5
 lead_s: 0.4                   # (reference only) the new path keeps the tracked motion this long (0: off)

@@ -10,6 +10,6 @@ replan_on_state: true
 start_from: reference         # reference: continue the last path (stitching) while the robot is in its
                               # tube box around it (robot config); state: from the measurement
 reference_timeout_s: 0.5      # an older reference is not stitched onto
-start_vmax_fraction: 0.95     # clip the start velocity into the planner's vmax
+start_vmax_fraction: 1.0      # clip the start velocity into the planner's vmax (the graph takes starts at vmax)
 republish_s: 0.5              # republish the current answer at least this often
 lead_s: 0.4                   # (reference only) the new path keeps the tracked motion this long (0: off)
