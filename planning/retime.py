@@ -386,11 +386,13 @@ def line_knots(length_m: float, vmax: float, amax: float, dt: float) -> tuple[_F
     i = int(np.argmin(J))
     k_, m_ = int(k[i]), int(km[i] - k[i])
     a = L / (k_ * (k_ + m_) * dt * dt)
-    acc = np.r_[np.full(k_, a), np.zeros(m_), np.full(k_, -a)]
-    v = np.r_[0.0, np.cumsum(acc * dt)]
-    s = np.r_[0.0, np.cumsum(v[:-1] * dt + 0.5 * acc * dt * dt)]
-    v[-1] = 0.0
-    s[-1] = L
+    J = 2 * k_ + m_
+    j = np.arange(J + 1, dtype=float)
+    back = J - j  # the braking part measured from the end: exact at the goal
+    h = 0.5 * a * dt * dt
+    s = np.where(j <= k_, h * j * j, np.where(back <= k_, L - h * back * back,
+                                              h * k_ * (2.0 * j - k_)))
+    v = a * dt * np.minimum(np.minimum(j, back), k_)
     return s, v
 
 

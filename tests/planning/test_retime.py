@@ -48,3 +48,114 @@ def test_retime_from_moving_starts_keeps_the_start_state(demo):
         assert r.ok, r.message
         _certified(r.trajectory, start, np.asarray(sc.goal), obs, planner)
         assert r.trajectory.duration_s <= r.graph_trajectory.duration_s
+
+
+# ------------------------------------------------------------------ closed forms, independent judge
+from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
+
+from polyhop.planning.judge import judge  # noqa: E402
+from polyhop.planning.retime import bang_bang_time, line_knots  # noqa: E402
+from polyhop.planning.scenario import Limits, Scenario  # noqa: E402
+from polyhop.planning.trajectory import BezierTrajectory, states_to_control_points  # noqa: E402
+from polyhop.planning.graph import GraphConfig  # noqa: E402
+from polyhop.robot import ReferenceLimits  # noqa: E402
+
+BENCH = ReferenceLimits(vmax_mps=0.5, amax_mps2=1.0, margin_m=0.1)  # the issue's comparison limits
+FIELD = (0.0, 0.0, 6.0, 6.0)
+
+
+def _judged(traj, sc, lim=BENCH):
+    j = judge(traj, obstacles=sc.obstacles, margin_m=lim.margin_m, vmax_mps=lim.vmax_mps,
+              amax_mps2=lim.amax_mps2, start=sc.start, goal=sc.goal, workspace=sc.workspace)
+    assert j.ok, j.failures
+    return j
+
+
+@pytest.fixture(scope="module")
+def field_planners(tmp_path_factory):
+    """One 6 x 6 m graph, searched for time (re-timed) and for length (the graph path)."""
+    g = GraphConfig(cache_dir=str(tmp_path_factory.mktemp("g")), segment_duration_s=0.8,
+                    density_per_m2=2.0)
+    return {o: Planner(FIELD, BENCH, PlannerConfig(graph=g, objective=o))
+            for o in ("time", "length", "weighted")}
+
+
+@given(length=st.floats(0.05, 30.0), vmax=st.floats(0.1, 3.0), amax=st.floats(0.1, 5.0))
+def test_line_knots_is_the_quantised_bang_bang(length, vmax, amax):
+    dt = 0.1
+    s, v = line_knots(length, vmax, amax, dt)
+    assert s[0] == 0 and s[-1] == length and v[0] == 0 and v[-1] == 0
+    cp = states_to_control_points(np.c_[s[:-1], v[:-1]], np.c_[s[1:], v[1:]], dt)
+    traj = BezierTrajectory(cp, np.full(len(cp), dt))
+    t = np.linspace(0, traj.duration_s, 20 * len(cp) + 1)
+    assert np.abs(traj.evaluate(t, 1)).max() <= vmax * (1 + 1e-9)
+    assert np.abs(traj.evaluate(t, 2)).max() <= amax * (1 + 1e-9)
+    bb = bang_bang_time(length, vmax, amax)
+    assert bb - 1e-9 <= traj.duration_s <= bb + 2 * dt + 1e-9
+
+
+@pytest.mark.parametrize("goal", [(5.5, 1.0), (5.5, 5.5), (1.7, 5.5)])
+def test_straight_corridor_within_two_percent_of_bang_bang(field_planners, goal):
+    """Rest to rest along a free line: the per-axis bang-bang time (the axis that moves most
+    sets it), within 2 % once the line is long against dt."""
+    sc = Scenario(name="line", workspace=FIELD, start=(0.5, 1.0, 0, 0), goal=(*goal, 0, 0))
+    r = field_planners["weighted"].plan(sc.start, sc.goal, [])
+    assert r.ok and r.retime.retimed, r.message
+    d = np.subtract(goal, sc.start[:2])
+    big = np.abs(d).max() / np.hypot(*d)  # the direction's largest axis component
+    bb = bang_bang_time(float(np.hypot(*d)), BENCH.vmax_mps / big, BENCH.amax_mps2 / big)
+    assert bb - 1e-9 <= r.trajectory.duration_s <= 1.02 * bb
+    _judged(r.trajectory, sc)
+
+
+def test_right_angle_turn_between_its_closed_form_bounds(field_planners):
+    """Down a 1.2 m wide corridor and right: no path beats the per-axis bang-bang of the longer
+    leg, and stopping at the corner (two bang-bangs) is what rounding it must beat."""
+    wall = np.array([[1.6, 1.6], [6.0, 1.6], [6.0, 6.0], [1.6, 6.0]])
+    sc = Scenario(name="turn", workspace=FIELD, start=(0.8, 5.4, 0, 0), goal=(5.4, 0.8, 0, 0),
+                  obstacles=(wall,))
+    obs = ObstacleSet.from_polygons([wall], BENCH.margin_m)
+    r = field_planners["weighted"].plan(sc.start, sc.goal, obs)
+    assert r.ok and r.retime.retimed, r.message
+    leg = 4.6
+    lower = bang_bang_time(leg, BENCH.vmax_mps, BENCH.amax_mps2)
+    stop_at_corner = 2 * lower
+    assert lower <= r.trajectory.duration_s <= stop_at_corner
+    assert r.retime.corners >= 1 and r.retime.stops == 0
+    _judged(r.trajectory, sc)
+
+
+def _random_field(seed: int, n: int) -> Scenario:
+    rng = np.random.default_rng(seed)
+    polys = []
+    while len(polys) < n:
+        c = rng.uniform(0.8, 5.2, 2)
+        if min(np.hypot(*(c - (0.5, 0.5))), np.hypot(*(c - (5.5, 5.5)))) < 0.8:
+            continue
+        k = int(rng.integers(3, 7))
+        ang = np.sort(rng.uniform(0, 2 * np.pi, k))
+        r = rng.uniform(0.1, 0.35)
+        polys.append(c + r * np.c_[np.cos(ang), np.sin(ang)])
+    return Scenario(name=f"field-{seed}", workspace=FIELD, start=(0.5, 0.5, 0, 0),
+                    goal=(5.5, 5.5, 0, 0), obstacles=tuple(polys))
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 10_000), n=st.integers(0, 25))
+def test_every_retimed_piece_is_certified_and_never_slower_than_length(field_planners, seed, n):
+    """Random clutter: every re-timed piece inside F and G and missing every inflated obstacle
+    (the safety kernel), the independent judge agrees against the original obstacles, and the
+    time objective is never slower than the length objective on the same graph."""
+    sc = _random_field(seed, n)
+    obs = ObstacleSet.from_polygons(list(sc.obstacles), BENCH.margin_m)
+    by = {o: p.plan(sc.start, sc.goal, obs) for o, p in field_planners.items()}
+    if not by["length"].ok:
+        assert not by["time"].ok  # the same graph: no path for one is no path for the other
+        return
+    for o in ("time", "weighted"):
+        r = by[o]
+        assert r.ok, r.message
+        _certified(r.trajectory, np.asarray(sc.start), np.asarray(sc.goal), obs,
+                   field_planners[o])
+        _judged(r.trajectory, sc)
+    assert by["time"].trajectory.duration_s <= by["length"].trajectory.duration_s + 1e-9

@@ -1,0 +1,210 @@
+"""An independent judge of planar trajectories: any planner's, polyhop's or a peer's.
+
+It shares no code with the planner's own certification (:mod:`polyhop.planning.safety`, the
+exact cut, the reachable polytopes): a trajectory is sampled densely in time and each sample is
+measured directly —
+
+* the distance from the position to the nearest *original* (not inflated) obstacle, by
+  shapely (GEOS) through an STR-tree, against the margin;
+* per-axis speed and acceleration from the trajectory's own derivatives, against the limits;
+* position and velocity jumps across every piece boundary (left and right limits);
+* the start and goal states, and the workspace.
+
+Sampling cannot see between samples: the report carries ``clearance_lower_bound_m``, the
+smallest sampled distance less half the largest step between samples (the distance to a set is
+1-Lipschitz, so no point between two samples is closer than that). The pass test is on the
+samples themselves (``min_clearance_m >= margin - tol``) with samples at most ``max_step_m``
+apart, by default 1 mm.
+
+shapely is used rather than polyhop's own polygon code so that the two can disagree: it is in
+the ``dev`` and ``bench`` extras (it is not needed to run the stack).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional, Protocol, Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = ["Sampleable", "Judgement", "judge", "PiecewisePolynomial"]
+
+_F64 = NDArray[np.float64]
+
+
+class Sampleable(Protocol):
+    """What the judge needs of a trajectory: its span and its derivatives at any time."""
+
+    @property
+    def duration_s(self) -> float: ...
+
+    def evaluate(self, t: ArrayLike, derivative: int = 0) -> _F64:
+        """``(n, 2)`` (or ``(2,)`` for a scalar ``t``) derivative of the position at ``t``,
+        seconds from the trajectory's start."""
+        ...
+
+
+@dataclasses.dataclass(frozen=True)
+class PiecewisePolynomial:
+    """A planar trajectory from polynomial pieces in power form (a peer's output, converted).
+
+    Attributes:
+        breaks_s: ``(J + 1,)`` increasing piece boundaries from 0, seconds.
+        coefficients: ``(J, d + 1, 2)``: piece ``j`` is ``sum_k c[j, k] (t - breaks[j])^k``.
+    """
+
+    breaks_s: _F64
+    coefficients: _F64
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.breaks_s[-1] - self.breaks_s[0])
+
+    @property
+    def interior_breaks_s(self) -> _F64:
+        return np.asarray(self.breaks_s[1:-1], dtype=float)
+
+    def evaluate(self, t: ArrayLike, derivative: int = 0) -> _F64:
+        tt = np.atleast_1d(np.asarray(t, dtype=float))
+        j = np.clip(np.searchsorted(self.breaks_s, tt, side="right") - 1, 0,
+                    len(self.coefficients) - 1)
+        tau = tt - self.breaks_s[j]
+        c = self.coefficients[j]  # (n, d + 1, 2)
+        d = c.shape[1] - 1
+        out = np.zeros((len(tt), 2))
+        for k in range(derivative, d + 1):
+            f = float(np.prod(np.arange(k - derivative + 1, k + 1))) if derivative else 1.0
+            out += f * c[:, k] * (tau ** (k - derivative))[:, None]
+        return out[0] if np.ndim(t) == 0 else out
+
+
+@dataclasses.dataclass
+class Judgement:
+    """The judge's findings for one trajectory (all SI units).
+
+    Attributes:
+        ok: every check passed.
+        failures: one line per failed check.
+        length_m: arc length (by the samples).
+        duration_s: the trajectory's span.
+        min_clearance_m: smallest sampled distance to an original obstacle (inf: none).
+        clearance_lower_bound_m: a bound below every point's distance (module docstring).
+        max_speed_mps: largest per-axis ``|v|`` sampled; ``max_accel_mps2`` likewise ``|a|``.
+        position_jump_m, velocity_jump_mps: largest jump across a piece boundary.
+        start_error, goal_error: ``max |state - wanted|`` over ``(x, y, vx, vy)``.
+        samples: how many times were sampled.
+    """
+
+    ok: bool
+    failures: list[str]
+    length_m: float
+    duration_s: float
+    min_clearance_m: float
+    clearance_lower_bound_m: float
+    max_speed_mps: float
+    max_accel_mps2: float
+    position_jump_m: float
+    velocity_jump_mps: float
+    start_error: float
+    goal_error: float
+    samples: int
+
+    def as_dict(self) -> dict:
+        return {k: (round(v, 6) if isinstance(v, float) and np.isfinite(v) else v)
+                for k, v in dataclasses.asdict(self).items()}
+
+
+def judge(trajectory: Sampleable, *, obstacles: Sequence[ArrayLike], margin_m: float,
+          vmax_mps: float, amax_mps2: float, start: Sequence[float], goal: Sequence[float],
+          workspace: Optional[Sequence[float]] = None,
+          breaks_s: Optional[ArrayLike] = None, max_step_m: float = 1e-3,
+          tol: float = 1e-6) -> Judgement:
+    """Judge ``trajectory`` against the original obstacles and the limits (module docstring).
+
+    Args:
+        trajectory: any :class:`Sampleable` (a ``BezierTrajectory``, a
+            :class:`PiecewisePolynomial`, an adapter around a peer's object).
+        obstacles: original convex (or any simple) polygons ``(k_i, 2)``, metres.
+        margin_m: the distance every position must keep from them, metres.
+        vmax_mps, amax_mps2: per-axis limits.
+        start, goal: wanted ``(x, y, vx, vy)`` at the ends.
+        workspace: ``(xmin, ymin, xmax, ymax)`` every position must stay in (None: unchecked).
+        breaks_s: interior piece boundaries, seconds from the start, where the continuity is
+            checked (None: ``trajectory.interior_breaks_s`` or, for a ``BezierTrajectory``, its
+            knots; none if it has neither).
+        max_step_m: largest distance between consecutive samples, metres.
+        tol: absolute tolerance of every check (SI units).
+    """
+    import shapely  # the bench and dev extras; see the module docstring
+
+    T = float(trajectory.duration_s)
+    failures: list[str] = []
+    if not np.isfinite(T) or T <= 0:
+        return Judgement(False, [f"duration {T!r} is not positive"], 0.0, T, float("nan"),
+                         float("nan"), float("nan"), float("nan"), float("nan"), float("nan"),
+                         float("nan"), float("nan"), 0)
+    # sample times: first coarse, to find the speed, then fine enough for max_step_m
+    coarse = np.linspace(0.0, T, 2001)
+    speed = float(np.abs(trajectory.evaluate(coarse, 1)).max()) * np.sqrt(2.0)
+    n = int(min(max(2001, np.ceil(1.5 * speed * T / max_step_m) + 1), 2_000_000))
+    t = np.linspace(0.0, T, n)
+    p = trajectory.evaluate(t)
+    v = trajectory.evaluate(t, 1)
+    a = trajectory.evaluate(t, 2)
+    steps = np.hypot(*np.diff(p, axis=0).T)
+    length = float(steps.sum())
+    if steps.max(initial=0.0) > max_step_m * 1.0001:  # the speed estimate missed a peak
+        failures.append(f"samples {steps.max():.2g} m apart (more than {max_step_m:g} m)")
+
+    polys = [shapely.Polygon(np.asarray(o, dtype=float)) for o in obstacles]
+    if polys:
+        tree = shapely.STRtree(polys)
+        _, dist = tree.query_nearest(shapely.points(p), return_distance=True, all_matches=False)
+        clear = float(dist.min())
+    else:
+        clear = float("inf")
+    lower = clear - 0.5 * float(steps.max(initial=0.0))
+    if clear < margin_m - tol:
+        k = int(np.argmin(dist))
+        failures.append(f"{clear:.4f} m from an obstacle (margin {margin_m:g} m) at "
+                        f"t = {t[k]:.3f} s, ({p[k, 0]:.3f}, {p[k, 1]:.3f})")
+    vm = float(np.abs(v).max())
+    am = float(np.abs(a).max())
+    if vm > vmax_mps + tol:
+        failures.append(f"per-axis speed {vm:.4f} m/s above {vmax_mps:g}")
+    if am > amax_mps2 + tol:
+        failures.append(f"per-axis acceleration {am:.4f} m/s² above {amax_mps2:g}")
+    if workspace is not None:
+        xmin, ymin, xmax, ymax = (float(w) for w in workspace)
+        out = ((p[:, 0] < xmin - tol) | (p[:, 0] > xmax + tol) | (p[:, 1] < ymin - tol)
+               | (p[:, 1] > ymax + tol))
+        if out.any():
+            failures.append(f"{int(out.sum())} samples outside the workspace")
+
+    if breaks_s is None:
+        breaks_s = getattr(trajectory, "interior_breaks_s", None)
+        durations = getattr(trajectory, "durations_s", None)
+        if breaks_s is None and durations is not None:
+            breaks_s = np.cumsum(np.asarray(durations, dtype=float))[:-1]
+    b = np.asarray([] if breaks_s is None else breaks_s, dtype=float)
+    pj = vj = 0.0
+    if b.size:
+        eps = 1e-11 * max(T, 1.0)
+        lo, hi = np.clip(b - eps, 0, T), np.clip(b + eps, 0, T)
+        pj = float(np.abs(trajectory.evaluate(hi) - trajectory.evaluate(lo)).max())
+        vj = float(np.abs(trajectory.evaluate(hi, 1) - trajectory.evaluate(lo, 1)).max())
+        # what the derivatives themselves move over 2 eps is far below tol
+        if pj > tol:
+            failures.append(f"position jumps {pj:.3g} m at a piece boundary")
+        if vj > tol:
+            failures.append(f"velocity jumps {vj:.3g} m/s at a piece boundary")
+
+    s_err = float(np.abs(np.r_[p[0], v[0]] - np.asarray(start, dtype=float)).max())
+    g_err = float(np.abs(np.r_[p[-1], v[-1]] - np.asarray(goal, dtype=float)).max())
+    if s_err > 1e-4:
+        failures.append(f"starts {s_err:.3g} from the start state")
+    if g_err > 1e-4:
+        failures.append(f"ends {g_err:.3g} from the goal state")
+    return Judgement(not failures, failures, length, T, clear, lower, vm, am, pj, vj, s_err,
+                     g_err, n)
