@@ -72,10 +72,16 @@ class PlannerServiceConfig:
     # next lead_s that the hopper has already committed its hops to. 0: no lead. A multiple of
     # the MPC's dt (graph segment durations must be).
     lead_s: float = 0.4
+    # a path that starts at rest (the first one, a resync) holds still this long first: it
+    # is stamped with the state's time and reaches control after planning, MPC and the bus, so
+    # a path that set off at once would be ahead of the robot before it arrives (0: off)
+    rest_hold_s: float = 0.3
 
     def __post_init__(self) -> None:
         if not self.rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {self.rate_hz!r}")
+        if not (math.isfinite(self.rest_hold_s) and self.rest_hold_s >= 0):
+            raise ValueError(f"rest_hold_s must be finite and >= 0, got {self.rest_hold_s!r}")
         if not (math.isfinite(self.lead_s) and self.lead_s >= 0):
             raise ValueError(f"lead_s must be finite and >= 0, got {self.lead_s!r}")
         if not 0 < self.start_vmax_fraction <= 1:
@@ -485,6 +491,19 @@ class PlannerService(Service):
         # the graph path; nodes are the states at its piece boundaries
         traj = result.trajectory if result.ok else None
         nodes = _knot_states(traj) if traj is not None else None
+        if traj is not None and "plan_duration_s" not in self.metrics:
+            # the first plan, from the start: what the run's time to goal is compared with
+            self.metrics["plan_duration_s"] = float(traj.duration_s)
+            self.metrics["graph_duration_s"] = float(result.graph_trajectory.duration_s)
+        hold = self.config.rest_hold_s
+        if (lead is None and traj is not None and hold > 0
+                and not np.any(traj.evaluate(0.0, 1))):
+            # a stationary piece at the start (inside F, at a free position: the path's own)
+            still = np.repeat(traj.control_points[:1, :1], 4, axis=1)
+            traj = BezierTrajectory(np.concatenate([still, traj.control_points]),
+                                    np.concatenate([[hold], traj.durations_s]))
+            nodes = np.concatenate([nodes[:1], nodes])
+            self.counters["rest_hold"] += 1
         if lead is not None and result.ok:
             first = states_to_control_points(lead[0], lead[1], self.config.lead_s)[None]
             traj = BezierTrajectory(np.concatenate([first, traj.control_points]),

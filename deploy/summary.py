@@ -220,7 +220,9 @@ def verdict_line(summary: dict[str, Any]) -> str:
     head = "OK" if v.get("ok") else "FAILED (" + "; ".join(v.get("failures", [])) + ")"
     parts = [head, "goal reached" if summary.get("goal_reached") else "goal not reached"]
     if summary.get("time_to_goal_s") is not None:
-        parts.append(f"time to goal {summary['time_to_goal_s']:.1f} s")
+        plan = summary.get("plan_duration_s")
+        parts.append(f"time to goal {summary['time_to_goal_s']:.1f} s"
+                     + (f" (first plan {plan:.1f} s)" if plan is not None else ""))
     parts.append(f"{summary.get('contacts') or 0} contacts")
     tr = summary.get("tracking") or {}
     if tr.get("max_m") is not None:
@@ -289,6 +291,10 @@ def summarize(run_dir: Path, *, scenario: Any = None, robot: Any = None,
                             if len(truth.get("torso_pos", [])) else None),
         "goal_reached": bool(sim.get("goal_reached", False)),
         "time_to_goal_s": sim.get("time_to_goal_s"),
+        # the first plan's own duration from the start (re-timed, or the graph path's) and the
+        # graph path's: the time to goal is the plan's plus start-up and tracking
+        "plan_duration_s": _first_planner_metric(by_service, "plan_duration_s"),
+        "graph_duration_s": _first_planner_metric(by_service, "graph_duration_s"),
         "contacts": contacts,
         "contact_steps": sum(int(m.get("contact_steps", 0)) for m in sims) if sims else None,
         "min_clearance_m": min_clearance_m(truth, obstacles, torso_r, foot_r),
@@ -348,6 +354,15 @@ def _logged_contacts(run_dir: Path) -> int:
                 except ValueError:
                     continue
     return n
+
+
+def _first_planner_metric(by_service: dict[str, list[dict[str, Any]]], key: str
+                          ) -> Optional[float]:
+    for m in by_service.get("planner", []):  # instances in order: the first that planned
+        v = (m.get("metrics") or {}).get(key)
+        if v is not None:
+            return float(v)
+    return None
 
 
 def _merged_counters(reports: list[dict[str, Any]], prefix: str) -> dict[str, int]:

@@ -15,3 +15,4 @@ reference_timeout_s: 0.5
 start_vmax_fraction: 1.0
 republish_s: 0.5
 lead_s: 0.4                   # (reference only) the new path keeps the tracked motion this long (0: off)
+rest_hold_s: 0.3               # a path from rest holds still this long first (it is late at control by planning + MPC + bus)
