@@ -10,8 +10,8 @@ import argparse
 import json
 from pathlib import Path
 
-from polyhop.commands import (bench_control, bench_mpc, bench_perception, bench_safety,
-                              bench_stack)
+from polyhop.commands import (bench_control, bench_mpc, bench_perception, bench_quality,
+                              bench_safety, bench_stack)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -32,6 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     bench_stack.register(which)  # `bench stack` (polyhop.commands.bench_stack)
     bench_perception.register(which)  # `bench perception` (polyhop.commands.bench_perception)
     bench_safety.register(which)  # `bench safety` (polyhop.commands.bench_safety)
+    bench_quality.register(which)  # `bench quality` (polyhop.commands.bench_quality)
 
 
 def run_planning(args: argparse.Namespace) -> int:
