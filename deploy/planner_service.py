@@ -89,6 +89,16 @@ class PlannerServiceConfig:
                              f"{self.start_vmax_fraction!r}")
 
 
+def _prepend(traj: BezierTrajectory, nodes: np.ndarray, a: np.ndarray, b: np.ndarray,
+             duration_s: float) -> tuple[BezierTrajectory, np.ndarray]:
+    """``traj`` after one cubic from state ``a`` to ``b`` (``b`` its start) over ``duration_s``,
+    and its node states ``(K + 2, 4)``."""
+    first = states_to_control_points(a, b, duration_s)[None]
+    return (BezierTrajectory(np.concatenate([first, traj.control_points]),
+                             np.concatenate([[duration_s], traj.durations_s])),
+            np.concatenate([np.asarray(a, dtype=float)[None], nodes]))
+
+
 def _knot_states(traj: BezierTrajectory) -> np.ndarray:
     """``(S + 1, 4)`` states ``[x, y, vx, vy]`` at the piece boundaries of a cubic chain."""
     t = np.r_[traj.start_times_s, traj.duration_s]
@@ -495,21 +505,13 @@ class PlannerService(Service):
             # the first plan, from the start: what the run's time to goal is compared with
             self.metrics["plan_duration_s"] = float(traj.duration_s)
             self.metrics["graph_duration_s"] = float(result.graph_trajectory.duration_s)
-        hold = self.config.rest_hold_s
-        if (lead is None and traj is not None and hold > 0
-                and not np.any(traj.evaluate(0.0, 1))):
-            # a stationary piece at the start (inside F, at a free position: the path's own)
-            still = np.repeat(traj.control_points[:1, :1], 4, axis=1)
-            traj = BezierTrajectory(np.concatenate([still, traj.control_points]),
-                                    np.concatenate([[hold], traj.durations_s]))
-            nodes = np.concatenate([nodes[:1], nodes])
-            self.counters["rest_hold"] += 1
-        if lead is not None and result.ok:
-            first = states_to_control_points(lead[0], lead[1], self.config.lead_s)[None]
-            traj = BezierTrajectory(np.concatenate([first, traj.control_points]),
-                                    np.concatenate([[self.config.lead_s], traj.durations_s]))
-            nodes = np.concatenate([lead[0][None], nodes])
+        if traj is not None and lead is not None:
+            traj, nodes = _prepend(traj, nodes, lead[0], lead[1], self.config.lead_s)
             self.counters["lead.kept"] += 1
+        elif traj is not None and self.config.rest_hold_s > 0 and not np.any(nodes[0, 2:]):
+            # a stationary piece at the start (inside F, at a free position: the path's own)
+            traj, nodes = _prepend(traj, nodes, nodes[0], nodes[0], self.config.rest_hold_s)
+            self.counters["rest_hold"] += 1
         msg = GraphPath(
             header=self.pub.header(), plan_id=self._plan_id, status=result.status.value,
             message=result.message[:4000],

@@ -30,9 +30,9 @@ from polyhop.planning.limits import resolve_limits
 from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.planner import Planner, PlannerConfig
 from polyhop.planning.scenario import Limits, Scenario
-from polyhop.robot import CONFIG_DIR, load_robot
+from polyhop.robot import CONFIG_DIR, RobotConfig, load_robot
 
-__all__ = ["LIMITS", "SCENARIOS", "bench_quality", "TARGET_ONLINE_MS"]
+__all__ = ["LIMITS", "SCENARIOS", "bench_quality", "unknown_scenarios", "TARGET_ONLINE_MS"]
 
 log = logging.getLogger(__name__)
 
@@ -56,9 +56,9 @@ SCENARIOS: dict[str, tuple[Callable[[], Scenario], str]] = {
     "maze-20x30": (lambda: generators.maze(20, 30, seed=0, limits=LIMITS), "maze.yaml"),
     "forest-200": (lambda: generators.forest(200, seed=0, limits=LIMITS), "forest.yaml"),
     "forest-500": (lambda: generators.forest(500, seed=0, limits=LIMITS), "forest.yaml"),
-    **{f"boxes-50-s{s}": ((lambda s=s: generators.boxes(50, seed=s, vmax_mps=0.5, amax_mps2=1.0,
-                                                        margin_m=0.1)), "default.yaml")
-       for s in range(5)},
+    **{f"boxes-50-s{s}": ((lambda s=s: generators.boxes(
+        50, seed=s, vmax_mps=LIMITS.vmax_mps, amax_mps2=LIMITS.amax_mps2,
+        margin_m=LIMITS.margin_m)), "default.yaml") for s in range(5)},
     **{f"movingai-random-32-r{k}": (_movingai("random-32-32-20.map",
                                               "random-32-32-20-random-1.scen", 0.4, k),
                                     "default.yaml") for k in range(2)},
@@ -81,10 +81,11 @@ def _peers() -> dict[str, str]:
 
 
 def bench_one(name: str, scenario: Scenario, config_file: str, *, repeats: int = 5,
-              cache_dir: Optional[str] = None) -> dict:
+              cache_dir: Optional[str] = None, robot: Optional[RobotConfig] = None) -> dict:
     """Plan ``scenario`` with polyhop (objective from the config: weighted by default), time
-    it, judge the trajectory; one report entry."""
-    robot = load_robot()
+    it, judge the trajectory; one report entry. ``robot``: the default robot config if None
+    (the scenario's limits override its own)."""
+    robot = load_robot() if robot is None else robot
     # a full cut on every repeat: the incremental cutter would answer "unchanged" after the first
     overrides = ["incremental_max_changed=0"]
     if cache_dir is not None:
@@ -95,13 +96,11 @@ def bench_one(name: str, scenario: Scenario, config_file: str, *, repeats: int =
     planner = Planner(scenario.workspace, lim, cfg)
     ready_ms = 1e3 * (time.perf_counter() - t0)
     obs = ObstacleSet.from_polygons(list(scenario.obstacles), lim.margin_m)
-    walls, results = [], []
+    walls = []
     for _ in range(max(1, repeats)):
         t0 = time.perf_counter()
         r = planner.plan(scenario.start, scenario.goal, obs)
         walls.append(1e3 * (time.perf_counter() - t0))
-        results.append(r)
-    r = results[-1]
     entry: dict = {"scenario": name, "obstacles": len(scenario.obstacles),
                    "workspace": list(scenario.workspace), "planner_config": config_file,
                    "objective": cfg.objective,
@@ -126,18 +125,26 @@ def bench_one(name: str, scenario: Scenario, config_file: str, *, repeats: int =
     return entry
 
 
+def unknown_scenarios(names: list[str]) -> str:
+    """The error for names that are not in :data:`SCENARIOS` ("" when all are)."""
+    unknown = [n for n in names if n not in SCENARIOS]
+    return f"unknown scenarios {unknown}; known: {', '.join(SCENARIOS)}" if unknown else ""
+
+
 def bench_quality(names: Optional[list[str]] = None, *, repeats: int = 5,
                   cache_dir: Optional[str] = None) -> dict:
     """Every scenario of ``names`` (default all of :data:`SCENARIOS`): the JSON report."""
     names = list(SCENARIOS) if names is None else names
-    unknown = [n for n in names if n not in SCENARIOS]
-    if unknown:
-        raise ValueError(f"unknown scenarios {unknown}; known: {list(SCENARIOS)}")
+    problem = unknown_scenarios(names)
+    if problem:
+        raise ValueError(problem)
+    robot = load_robot()
     cases = []
     for n in names:
         make, cfg = SCENARIOS[n]
         log.info("bench quality: %s", n)
-        cases.append(bench_one(n, make(), cfg, repeats=repeats, cache_dir=cache_dir))
+        cases.append(bench_one(n, make(), cfg, repeats=repeats, cache_dir=cache_dir,
+                               robot=robot))
     targets = {}
     for n in ("maze-20x30", "forest-500"):
         c = next((c for c in cases if c["scenario"] == n and "online_ms" in c), None)

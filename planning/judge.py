@@ -28,7 +28,7 @@ from typing import Optional, Protocol, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["Sampleable", "Judgement", "judge", "PiecewisePolynomial"]
+__all__ = ["Sampleable", "Judgement", "judge"]
 
 _F64 = NDArray[np.float64]
 
@@ -43,40 +43,6 @@ class Sampleable(Protocol):
         """``(n, 2)`` (or ``(2,)`` for a scalar ``t``) derivative of the position at ``t``,
         seconds from the trajectory's start."""
         ...
-
-
-@dataclasses.dataclass(frozen=True)
-class PiecewisePolynomial:
-    """A planar trajectory from polynomial pieces in power form (a peer's output, converted).
-
-    Attributes:
-        breaks_s: ``(J + 1,)`` increasing piece boundaries from 0, seconds.
-        coefficients: ``(J, d + 1, 2)``: piece ``j`` is ``sum_k c[j, k] (t - breaks[j])^k``.
-    """
-
-    breaks_s: _F64
-    coefficients: _F64
-
-    @property
-    def duration_s(self) -> float:
-        return float(self.breaks_s[-1] - self.breaks_s[0])
-
-    @property
-    def interior_breaks_s(self) -> _F64:
-        return np.asarray(self.breaks_s[1:-1], dtype=float)
-
-    def evaluate(self, t: ArrayLike, derivative: int = 0) -> _F64:
-        tt = np.atleast_1d(np.asarray(t, dtype=float))
-        j = np.clip(np.searchsorted(self.breaks_s, tt, side="right") - 1, 0,
-                    len(self.coefficients) - 1)
-        tau = tt - self.breaks_s[j]
-        c = self.coefficients[j]  # (n, d + 1, 2)
-        d = c.shape[1] - 1
-        out = np.zeros((len(tt), 2))
-        for k in range(derivative, d + 1):
-            f = float(np.prod(np.arange(k - derivative + 1, k + 1))) if derivative else 1.0
-            out += f * c[:, k] * (tau ** (k - derivative))[:, None]
-        return out[0] if np.ndim(t) == 0 else out
 
 
 @dataclasses.dataclass
@@ -119,22 +85,24 @@ def judge(trajectory: Sampleable, *, obstacles: Sequence[ArrayLike], margin_m: f
           vmax_mps: float, amax_mps2: float, start: Sequence[float], goal: Sequence[float],
           workspace: Optional[Sequence[float]] = None,
           breaks_s: Optional[ArrayLike] = None, max_step_m: float = 1e-3,
-          tol: float = 1e-6) -> Judgement:
+          tol: float = 1e-6, state_tol: float = 1e-4) -> Judgement:
     """Judge ``trajectory`` against the original obstacles and the limits (module docstring).
 
     Args:
-        trajectory: any :class:`Sampleable` (a ``BezierTrajectory``, a
-            :class:`PiecewisePolynomial`, an adapter around a peer's object).
+        trajectory: any :class:`Sampleable` (a ``BezierTrajectory``, an adapter around a
+            peer's object, e.g. scipy's ``PPoly`` behind ``evaluate``).
         obstacles: original convex (or any simple) polygons ``(k_i, 2)``, metres.
         margin_m: the distance every position must keep from them, metres.
         vmax_mps, amax_mps2: per-axis limits.
         start, goal: wanted ``(x, y, vx, vy)`` at the ends.
         workspace: ``(xmin, ymin, xmax, ymax)`` every position must stay in (None: unchecked).
         breaks_s: interior piece boundaries, seconds from the start, where the continuity is
-            checked (None: ``trajectory.interior_breaks_s`` or, for a ``BezierTrajectory``, its
-            knots; none if it has neither).
+            checked (None: the knots of a trajectory with ``durations_s``, a
+            ``BezierTrajectory``; else none).
         max_step_m: largest distance between consecutive samples, metres.
-        tol: absolute tolerance of every check (SI units).
+        tol: absolute tolerance of the clearance, limit, workspace and continuity checks (SI
+            units).
+        state_tol: largest ``|state - wanted|`` at the start and the goal (m, m/s).
     """
     import shapely  # the bench and dev extras; see the module docstring
 
@@ -183,9 +151,8 @@ def judge(trajectory: Sampleable, *, obstacles: Sequence[ArrayLike], margin_m: f
             failures.append(f"{int(out.sum())} samples outside the workspace")
 
     if breaks_s is None:
-        breaks_s = getattr(trajectory, "interior_breaks_s", None)
         durations = getattr(trajectory, "durations_s", None)
-        if breaks_s is None and durations is not None:
+        if durations is not None:
             breaks_s = np.cumsum(np.asarray(durations, dtype=float))[:-1]
     b = np.asarray([] if breaks_s is None else breaks_s, dtype=float)
     pj = vj = 0.0
@@ -202,9 +169,9 @@ def judge(trajectory: Sampleable, *, obstacles: Sequence[ArrayLike], margin_m: f
 
     s_err = float(np.abs(np.r_[p[0], v[0]] - np.asarray(start, dtype=float)).max())
     g_err = float(np.abs(np.r_[p[-1], v[-1]] - np.asarray(goal, dtype=float)).max())
-    if s_err > 1e-4:
+    if s_err > state_tol:
         failures.append(f"starts {s_err:.3g} from the start state")
-    if g_err > 1e-4:
+    if g_err > state_tol:
         failures.append(f"ends {g_err:.3g} from the goal state")
     return Judgement(not failures, failures, length, T, clear, lower, vm, am, pj, vj, s_err,
                      g_err, n)

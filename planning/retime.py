@@ -382,8 +382,7 @@ def line_knots(length_m: float, vmax: float, amax: float, dt: float) -> tuple[_F
                     k).astype(np.int64)
     km = np.where(L / (k * km * dt * dt) <= amax * (1 + 1e-12), km, km + 1)
     km = np.where(L / (km * dt) <= vmax * (1 + 1e-12), km, km + 1)
-    J = k + km
-    i = int(np.argmin(J))
+    i = int(np.argmin(k + km))  # J = 2k + m
     k_, m_ = int(k[i]), int(km[i] - k[i])
     a = L / (k_ * (k_ + m_) * dt * dt)
     J = 2 * k_ + m_

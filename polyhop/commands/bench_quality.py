@@ -26,16 +26,14 @@ def register(which: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from polyhop.planning.bench_quality import SCENARIOS, bench_quality
+    from polyhop.planning.bench_quality import bench_quality, unknown_scenarios
 
     if args.repeats < 1:
         raise SystemExit("--repeats must be >= 1")
     names = [n.strip() for n in args.scenarios.split(",") if n.strip()] if args.scenarios \
         else None
-    if names:
-        unknown = [n for n in names if n not in SCENARIOS]
-        if unknown:
-            raise SystemExit(f"unknown scenarios {unknown}; known: {', '.join(SCENARIOS)}")
+    if names and unknown_scenarios(names):
+        raise SystemExit(unknown_scenarios(names))
     rep = bench_quality(names, repeats=args.repeats)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(rep, indent=1) + "\n")

@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from polyhop.cli import main
 from polyhop.planning.bench_quality import SCENARIOS, bench_one
 
@@ -29,6 +31,5 @@ def test_cli_writes_the_report_and_names_every_peer(tmp_path, capsys):
 
 
 def test_unknown_scenario_is_a_clear_error(tmp_path):
-    import pytest
     with pytest.raises(SystemExit, match="unknown scenarios"):
         main(["bench", "quality", "--scenarios", "nope", "--out", str(tmp_path / "q.json")])

@@ -2,14 +2,20 @@
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
 
 from polyhop.config import load_config
+from polyhop.planning import generators
+from polyhop.planning.graph import GraphConfig
+from polyhop.planning.judge import judge
 from polyhop.planning.limits import resolve_limits
 from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.planner import Planner, PlannerConfig
+from polyhop.planning.retime import bang_bang_time, line_knots
 from polyhop.planning.safety import check
-from polyhop.planning.scenario import load_scenario
-from polyhop.robot import CONFIG_DIR, load_robot
+from polyhop.planning.scenario import Scenario, load_scenario
+from polyhop.planning.trajectory import BezierTrajectory, states_to_control_points
+from polyhop.robot import CONFIG_DIR, ReferenceLimits, load_robot
 
 
 @pytest.fixture(scope="module")
@@ -51,14 +57,6 @@ def test_retime_from_moving_starts_keeps_the_start_state(demo):
 
 
 # ------------------------------------------------------------------ closed forms, independent judge
-from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
-
-from polyhop.planning.judge import judge  # noqa: E402
-from polyhop.planning.retime import bang_bang_time, line_knots  # noqa: E402
-from polyhop.planning.scenario import Limits, Scenario  # noqa: E402
-from polyhop.planning.trajectory import BezierTrajectory, states_to_control_points  # noqa: E402
-from polyhop.planning.graph import GraphConfig  # noqa: E402
-from polyhop.robot import ReferenceLimits  # noqa: E402
 
 BENCH = ReferenceLimits(vmax_mps=0.5, amax_mps2=1.0, margin_m=0.1)  # the issue's comparison limits
 FIELD = (0.0, 0.0, 6.0, 6.0)
@@ -125,28 +123,13 @@ def test_right_angle_turn_between_its_closed_form_bounds(field_planners):
     _judged(r.trajectory, sc)
 
 
-def _random_field(seed: int, n: int) -> Scenario:
-    rng = np.random.default_rng(seed)
-    polys = []
-    while len(polys) < n:
-        c = rng.uniform(0.8, 5.2, 2)
-        if min(np.hypot(*(c - (0.5, 0.5))), np.hypot(*(c - (5.5, 5.5)))) < 0.8:
-            continue
-        k = int(rng.integers(3, 7))
-        ang = np.sort(rng.uniform(0, 2 * np.pi, k))
-        r = rng.uniform(0.1, 0.35)
-        polys.append(c + r * np.c_[np.cos(ang), np.sin(ang)])
-    return Scenario(name=f"field-{seed}", workspace=FIELD, start=(0.5, 0.5, 0, 0),
-                    goal=(5.5, 5.5, 0, 0), obstacles=tuple(polys))
-
-
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(seed=st.integers(0, 10_000), n=st.integers(0, 25))
 def test_every_retimed_piece_is_certified_and_never_slower_than_length(field_planners, seed, n):
     """Random clutter: every re-timed piece inside F and G and missing every inflated obstacle
     (the safety kernel), the independent judge agrees against the original obstacles, and the
     time objective is never slower than the length objective on the same graph."""
-    sc = _random_field(seed, n)
+    sc = generators.forest(n, seed=seed, size_m=FIELD[2], clearance_m=0.8)
     obs = ObstacleSet.from_polygons(list(sc.obstacles), BENCH.margin_m)
     by = {o: p.plan(sc.start, sc.goal, obs) for o, p in field_planners.items()}
     if not by["length"].ok:
