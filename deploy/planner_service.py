@@ -72,9 +72,10 @@ class PlannerServiceConfig:
     # next lead_s that the hopper has already committed its hops to. 0: no lead. A multiple of
     # the MPC's dt (graph segment durations must be).
     lead_s: float = 0.4
-    # a path that starts at rest (the first one, a resync) holds still this long first: it
-    # is stamped with the state's time and reaches control after planning, MPC and the bus, so
-    # a path that set off at once would be ahead of the robot before it arrives (0: off)
+    # a path whose start is exactly at rest (stitched onto a reference that holds still, or a
+    # state at rest) and has no lead holds still this long first, so that control's
+    # feed-forward previews the start coming instead of meeting a step in acceleration one hop
+    # late (measured under load: worst tracking error 0.011-0.053 -> 0.014-0.035 m) (0: off)
     rest_hold_s: float = 0.3
 
     def __post_init__(self) -> None:

@@ -65,6 +65,31 @@ def test_planner_waits_for_inputs_then_plans(planner) -> None:
     assert gp.trajectory().duration_s > 0
 
 
+@pytest.mark.parametrize("v, hold", [((0.0, 0.0), 0.3), ((0.1, 0.0), 0.0)])
+def test_planner_holds_a_path_from_rest_still_for_rest_hold_s(bus, v, hold) -> None:
+    """From a start exactly at rest the path begins with a stationary piece of rest_hold_s,
+    then the plan itself; from a moving start it begins at once."""
+    cfg = load_config(PlannerServiceConfig, REPO_ROOT / "configs/services/planner-small.yaml",
+                      overrides=["rest_hold_s=0.3"])
+    svc = PlannerService(cfg, ServiceContext(name="planner", bus=bus, scenario=SCENARIO))
+    svc.configure()
+    out = _capture(svc)
+    svc.inbox.feed("state", _state(0.0, v=v))
+    svc.inbox.feed("obstacles", _obstacles(0))
+    svc.step(1.0)
+    gp: GraphPath = out[-1]
+    assert gp.ok, gp.message
+    tr = gp.trajectory()
+    if hold:
+        np.testing.assert_array_equal(tr.control_points[0], np.repeat(gp.nodes[:1, :2], 4, 0))
+        assert tr.durations_s[0] == hold and svc.counters["rest_hold"] == 1
+        np.testing.assert_array_equal(gp.nodes[0], gp.nodes[1])
+    else:
+        assert svc.counters["rest_hold"] == 0
+        np.testing.assert_allclose(tr.evaluate(0.0, 1), v, atol=1e-9)
+    assert svc.metrics["plan_duration_s"] == pytest.approx(tr.duration_s - hold)
+
+
 def test_planner_ignores_unchanged_obstacles_and_replans_on_change(planner) -> None:
     out = _capture(planner)
     planner.inbox.feed("state", _state(0.0))
