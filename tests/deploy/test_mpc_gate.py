@@ -43,6 +43,16 @@ def _svc(bus, **cfg) -> tuple[MpcService, list]:
     return svc, out
 
 
+def _following(bus, **cfg) -> tuple[MpcService, list]:
+    """An MPC service following path 7 (from 10.0 s) at robot time 10.5 s, obstacle set 3."""
+    svc, out = _svc(bus, **cfg)
+    svc.inbox.feed("obstacles", _obstacles(3))
+    svc.inbox.feed("graph_path", _path(10.0))
+    svc.inbox.feed("state", _state(10.5))
+    svc.step(0.0)
+    return svc, out
+
+
 def _obstacles(seq: int, extra=()) -> bytes:
     return encode(Obstacles.from_polygons(POLYS + [np.asarray(p) for p in extra], source="test",
                                           header=Header(seq=seq, stamp_ns=1000 + seq)))
@@ -137,11 +147,7 @@ def test_a_box_dropped_ahead_gives_a_certified_stop_not_a_colliding_fallback(bus
 
 
 def test_after_a_stop_the_next_path_is_adopted_at_once(bus) -> None:
-    svc, out = _svc(bus, driver="graph")
-    svc.inbox.feed("obstacles", _obstacles(3))
-    svc.inbox.feed("graph_path", _path(10.0))
-    svc.inbox.feed("state", _state(10.5))
-    svc.step(0.0)
+    svc, out = _following(bus, driver="graph")
     box = _box(*_TRAJ.evaluate(4.5), 0.05)  # on the path, 1.2 m along
     svc.inbox.feed("obstacles", _obstacles(4, extra=[box]))
     svc.inbox.feed("state", _state(10.6))
@@ -161,11 +167,7 @@ def test_after_a_stop_the_next_path_is_adopted_at_once(bus) -> None:
 
 
 def test_a_robot_outside_its_tube_resyncs_and_far_outside_gets_a_stop(bus) -> None:
-    svc, out = _svc(bus, driver="graph")
-    svc.inbox.feed("obstacles", _obstacles(3))
-    svc.inbox.feed("graph_path", _path(10.0))
-    svc.inbox.feed("state", _state(10.5))
-    svc.step(0.0)
+    svc, out = _following(bus, driver="graph")
     assert out[-1].status == "fallback"
     # 8 cm off (the tube is 7 cm): counted, the reference stands, the next path is taken
     svc.inbox.feed("state", _state(10.6, offset=(0.0, 0.08)))
@@ -192,11 +194,7 @@ def test_a_robot_outside_its_tube_resyncs_and_far_outside_gets_a_stop(bus) -> No
 
 
 def test_stale_obstacles_give_a_stop(bus, monkeypatch) -> None:
-    svc, out = _svc(bus, driver="graph", obstacles_timeout_s=0.05)
-    svc.inbox.feed("obstacles", _obstacles(3))
-    svc.inbox.feed("graph_path", _path(10.0))
-    svc.inbox.feed("state", _state(10.5))
-    svc.step(0.0)
+    svc, out = _following(bus, driver="graph", obstacles_timeout_s=0.05)
     assert out[-1].status == "fallback"
     import time
 

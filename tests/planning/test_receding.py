@@ -161,14 +161,19 @@ def test_closed_loop_reaches_the_goal_safely(forest_planner, online_mpc, seed):
     assert arc_length(executed) < arc_length(res.graph_trajectory)
 
 
-def test_closed_loop_through_a_corridor():
-    """Two obstacles on both sides of every step of a straight run."""
+def _corridor() -> tuple[ObstacleSet, BezierTrajectory]:
+    """Two walls on both sides of a straight 2.4 m run north, and the graph path along it."""
     left = polygon_from_rect(0.5, 0.8, 1.05, 2.6)
     right = polygon_from_rect(1.45, 0.8, 2.0, 2.6)
     obs = ObstacleSet.from_polygons([left, right], LIM.margin_m)
     knots = np.array([[1.25, 0.3, 0, 0], [1.25, 0.6, 0, 0.5], [1.25, 1.1, 0, 0.5],
                       [1.25, 1.6, 0, 0.5], [1.25, 2.2, 0, 0.5], [1.25, 2.7, 0, 0.0]])
-    graph = BezierTrajectory.from_states(knots, 1.0)
+    return obs, BezierTrajectory.from_states(knots, 1.0)
+
+
+def test_closed_loop_through_a_corridor():
+    """Two obstacles on both sides of every step of a straight run."""
+    obs, graph = _corridor()
     assert not segments_hit(graph.control_points, obs).any()
     mpc = Mpc(CFG, LIM, (0.05, 0.05, 2.95, 2.95))
     cps, state, goal, statuses = run_closed_loop(mpc, graph, obs)
@@ -257,12 +262,7 @@ def test_measured_initial_constraint_keeps_x0_in_the_tube_and_the_reference_feas
     robot outside its tube is not certified (the nominal problem is solved instead)."""
     from polyhop.planning.safety import Envelope, check
 
-    left = polygon_from_rect(0.5, 0.8, 1.05, 2.6)
-    right = polygon_from_rect(1.45, 0.8, 2.0, 2.6)
-    obs = ObstacleSet.from_polygons([left, right], LIM.margin_m)
-    knots = np.array([[1.25, 0.3, 0, 0], [1.25, 0.6, 0, 0.5], [1.25, 1.1, 0, 0.5],
-                      [1.25, 1.6, 0, 0.5], [1.25, 2.2, 0, 0.5], [1.25, 2.7, 0, 0.0]])
-    graph = BezierTrajectory.from_states(knots, 1.0)
+    obs, graph = _corridor()
     tube = np.array([0.02, 0.02, 0.2, 0.2])
     rh = RecedingHorizon(Mpc(CFG, LIM, (0.05, 0.05, 2.95, 2.95)), tube=tube)
     rh.set_path(graph, 0.0)
