@@ -69,6 +69,7 @@ class RetimeConfig:
     sample_m: float = 0.02  # arc-length step of the speed profile
     graph_samples: int = 2  # samples per graph edge for the shortcut
     window_m: float = 2.0  # the shortcut's first-pass look-ahead (arc length)
+    shortcut_chords: int = 4  # chords the first pass tests from each point (in the window)
     # new chords keep this clearance: the cubics between the knots stray from the lines and
     # blends by millimetres, and a chord that grazes an obstacle would fail them all
     clearance_m: float = 0.01
@@ -81,7 +82,7 @@ class RetimeConfig:
     def __post_init__(self) -> None:
         if not (self.dt_s > 0 and 0 <= self.headroom < 0.5 and 0 <= self.accel_headroom < 0.9
                 and self.sample_m > 0
-                and self.graph_samples >= 1 and self.window_m > 0 and self.clearance_m >= 0 and self.blend_m >= 0 and self.attempts >= 1
+                and self.graph_samples >= 1 and self.window_m > 0 and self.shortcut_chords >= 1 and self.clearance_m >= 0 and self.blend_m >= 0 and self.attempts >= 1
                 and self.start_nodes >= 1):
             raise ValueError(f"retime config out of range: {self}")
 
@@ -121,11 +122,12 @@ def _segments_free(a: _F64, b: _F64, obstacles: ObstacleSet, clearance_m: float 
 
 
 def shortcut(points: _F64, obstacles: ObstacleSet, *, window_m: float = 2.0,
-             clearance_m: float = 0.0) -> _F64:
+             clearance_m: float = 0.0, per_point: int = 8) -> _F64:
     """Greedy shortcut of a polyline whose consecutive points are joined by free chords.
 
     Every chord from a point to the later points within ``window_m`` of arc length is tested in
-    one batched exact cut; from each kept point the farthest free one is kept next. A second
+    one batched exact cut (at most ``per_point`` of them from each point, evenly spaced); from
+    each kept point the farthest free one is kept next. A second
     pass over the kept points (each to the next eight) finds the longer chords the window left
     out. A new chord is free when the rectangle ``2 clearance_m`` wide around it is: the
     curves later laid along it stray that far from it without meeting an obstacle.
@@ -135,6 +137,7 @@ def shortcut(points: _F64, obstacles: ObstacleSet, *, window_m: float = 2.0,
         obstacles: inflated obstacles.
         window_m: arc length of the first pass's look-ahead, metres.
         clearance_m: half-width of the tested rectangle, metres.
+        per_point: chords tested from each point in the first pass.
 
     Returns:
         ``(M, 2)`` the kept points, first and last included.
@@ -142,7 +145,7 @@ def shortcut(points: _F64, obstacles: ObstacleSet, *, window_m: float = 2.0,
     pts = np.asarray(points, dtype=float)
     arc = np.r_[0.0, np.cumsum(np.hypot(*np.diff(pts, axis=0).T))]
     reach = np.searchsorted(arc, arc + window_m, side="right") - 1  # last index in the window
-    kept = pts[_greedy(pts, reach, obstacles, clearance_m)]
+    kept = pts[_greedy(pts, reach, obstacles, clearance_m, per_point)]
     if len(kept) > 2:
         reach = np.minimum(np.arange(len(kept)) + 8, len(kept) - 1)
         kept = kept[_greedy(kept, reach, obstacles, clearance_m)]
@@ -561,7 +564,7 @@ def _span(graph: BezierTrajectory, states: _F64, first: int, last: int,
         return RetimeResult(graph, False, f"node {first} is faster than the re-timing's "
                             f"{1 - headroom:g} vmax"), True
     poly = shortcut(pts, obstacles, window_m=config.window_m,
-                    clearance_m=config.clearance_m)
+                    clearance_m=config.clearance_m, per_point=config.shortcut_chords)
     corners = len(poly) - 2
     lead = None
     first_len = float(np.hypot(*(poly[1] - poly[0])))

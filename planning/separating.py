@@ -39,8 +39,10 @@ import logging
 import numpy as np
 from numpy.typing import NDArray
 
+from polyhop.planning.cut_index import EdgeGrid
 from polyhop.planning.obstacles import ObstacleSet
 
+_GRID_MIN_SEGMENTS = 512  # batches this large take the grid broad phase in collisions()
 __all__ = ["SeparatingLines", "separating_lines", "aabb_gaps", "near_pairs", "hull_hits",
            "collisions"]
 
@@ -342,6 +344,10 @@ def hull_hits(control_points: _F64, obstacles: ObstacleSet, step: NDArray[np.int
     for j in range(1, 4):
         np.minimum(lo_n, nx * px[j] + ny * py[j], out=lo_n)
     sep |= (lo_n > h).any(axis=0)
+    # the hull's own axes only for the pairs that the obstacle's axes did not separate
+    left = np.flatnonzero(~sep)
+    if left.size < sep.size:
+        px, py, obs = px[:, left], py[:, left], obs[left]
     ux = py[_PJ] - py[_PI]  # (6, P), u = (dy, -dx)
     uy = px[_PI] - px[_PJ]
     p_min = ux * px[0] + uy * py[0]
@@ -358,8 +364,9 @@ def hull_hits(control_points: _F64, obstacles: ObstacleSet, step: NDArray[np.int
         np.minimum(q_min, pr, out=q_min)
         np.maximum(q_max, pr, out=q_max)
     l1 = obstacles.margin_m * (np.abs(ux) + np.abs(uy))
-    sep |= ((q_min - l1 > p_max) | (q_max + l1 < p_min)).any(axis=0)
-    return ~sep
+    hit = ~sep
+    hit[left] = ~((q_min - l1 > p_max) | (q_max + l1 < p_min)).any(axis=0)
+    return hit
 
 
 def separating_lines(control_points: _F64, obstacles: ObstacleSet, *, near_m: float,
@@ -460,7 +467,19 @@ def collisions(control_points: _F64, obstacles: ObstacleSet,
     if len(obstacles) == 0 or sel.size == 0:
         return out
     c = cp[sel]
-    seg, obs, _ = near_pairs(c.min(axis=1), c.max(axis=1), obstacles, 0.0)
+    lo, hi = c.min(axis=1), c.max(axis=1)
+    if sel.size >= _GRID_MIN_SEGMENTS:
+        # many segments spread over the map (a shortcut's chords): the cut's uniform grid,
+        # one vectorised pass; a few segments (an MPC horizon) keep the chunked scan
+        # cells the size of a typical obstacle (or segment, if larger): few cells per pair
+        obox = np.stack([obstacles.xmin, obstacles.ymin, obstacles.xmax, obstacles.ymax])
+        cell = max(float(np.median(np.maximum(obox[2] - obox[0], obox[3] - obox[1]))),
+                   float(np.median((hi - lo).max(axis=1))))
+        grid = EdgeGrid.build(np.stack([lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]]), cell)
+        seg, obs = grid.block_pairs(grid.candidate_rows(obox), 0, len(obstacles), obox,
+                                    np.zeros(sel.size, dtype=bool))
+    else:
+        seg, obs, _ = near_pairs(lo, hi, obstacles, 0.0)
     if seg.size:
         hit = hull_hits(c, obstacles, seg, obs)
         out[sel[seg[hit]]] = True

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from polyhop.planning.cut import hit_matrix, segments_hit
 from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.polygon import polygon_from_rect
-from polyhop.planning.separating import hull_hits, separating_lines
+from polyhop.planning.separating import _GRID_MIN_SEGMENTS, collisions, hull_hits, separating_lines
 
 SETTINGS = dict(deadline=None, max_examples=40, suppress_health_check=[HealthCheck.too_slow])
 
@@ -71,6 +71,22 @@ def test_hull_hits_is_the_exact_cut(seed, margin, dyadic):
     ref = hit_matrix(cp, obs)
     s, o = np.nonzero(np.ones_like(ref))
     assert np.array_equal(hull_hits(cp, obs, s, o).reshape(ref.shape), ref)
+
+
+@settings(**SETTINGS)
+@given(seed=st.integers(0, 2**31 - 1), margin=st.sampled_from([0.0, 0.1]),
+       dyadic=st.booleans(), many=st.booleans())
+def test_collisions_is_the_exact_cut_on_both_broad_phases(seed, margin, dyadic, many):
+    """Few segments take the chunked scan, many the uniform grid: both give the cut's answer
+    (any obstacle meeting the segment's hull), ``only`` included."""
+    n_seg = _GRID_MIN_SEGMENTS + 40 if many else 30
+    cp, polys = scene(seed, n_obs=40, n_seg=n_seg, field=6.0, dyadic=dyadic)
+    obs = ObstacleSet.from_polygons(polys, margin)
+    ref = hit_matrix(cp, obs).any(axis=1)
+    assert ref.any() and not ref.all()
+    assert np.array_equal(collisions(cp, obs), ref)
+    only = np.random.default_rng(seed).random(n_seg) < 0.5
+    assert np.array_equal(collisions(cp, obs, only), ref & only)
 
 
 @settings(**SETTINGS)
