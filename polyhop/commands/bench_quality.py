@@ -22,19 +22,37 @@ def register(which: argparse._SubParsersAction) -> None:
     p.add_argument("--scenarios", default=None,
                    help="comma-separated subset (default: all; see the report's names)")
     p.add_argument("--repeats", type=int, default=5, help="timed plans per scenario (>= 1)")
+    p.add_argument("--peers", default="all",
+                   help="peers to run beside polyhop: all (default; those not installed are "
+                        "reported skipped), none, or a comma-separated subset of drake_gcs, "
+                        "fastpathplanning, ompl_bitstar")
+    p.add_argument("--peer-time-limit", default="120", metavar="S[,NAME=S]",
+                   help="seconds each peer's solve may take per scenario: S for every peer "
+                        "and/or NAME=S for one, comma-separated (default 120)")
+    p.add_argument("--bitstar-budget", type=float, default=2.0, metavar="S",
+                   help="BIT*'s planning time per scenario, seconds (default 2)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from polyhop.planning.bench_quality import bench_quality, unknown_scenarios
+    from polyhop.planning.bench_quality import (bench_quality, peer_time_limits, select_peers,
+                                                unknown_scenarios)
 
     if args.repeats < 1:
         raise SystemExit("--repeats must be >= 1")
+    if not args.bitstar_budget > 0:
+        raise SystemExit("--bitstar-budget must be > 0")
     names = [n.strip() for n in args.scenarios.split(",") if n.strip()] if args.scenarios \
         else None
     if names and unknown_scenarios(names):
         raise SystemExit(unknown_scenarios(names))
-    rep = bench_quality(names, repeats=args.repeats)
+    try:
+        peers = select_peers(args.peers)
+        limits_s = peer_time_limits(args.peer_time_limit)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
+    rep = bench_quality(names, repeats=args.repeats, peers=peers, peer_time_limit_s=limits_s,
+                        bitstar_budget_s=args.bitstar_budget)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(rep, indent=1) + "\n")
     for c in rep["cases"]:
@@ -49,10 +67,35 @@ def run(args: argparse.Namespace) -> int:
               f"{'ok' if j['ok'] else 'FAILED: ' + '; '.join(j['failures'])} (clearance "
               f"{j['min_clearance_m']:.3f} m, |v| {j['max_speed_mps']:.3f}, |a| "
               f"{j['max_accel_mps2']:.3f})")
+        for peer, e in c.get("peers", {}).items():
+            if e["status"] == "skipped":
+                continue
+            if "judge" not in e:
+                print(f"  {peer}: {e['status']}: {e['message']}")
+                continue
+            pj = e["judge"]
+            print(f"  {peer}: {e['length_m']:.2f} m, {e['duration_s']:.1f} s | online "
+                  f"{e['online_ms']:.0f} ms, preprocessing "
+                  f"{sum(e['preprocessing_ms'].values()):.0f} ms | judge "
+                  f"{'ok' if pj['ok'] else 'FAILED: ' + '; '.join(pj['failures'])}")
     for name, note in rep["peers"].items():
         print(f"peer {name}: {note}")
     for name, t in rep["targets"].items():
-        print(f"target {name}: {t['median']:.1f} ms (<= {t['target']:.0f}: "
-              f"{'met' if t['met'] else 'missed by ' + str(t['over_by']) + ' ms'})")
+        print(f"target {name}: {_target_line(t)}")
     print(f"wrote {args.out}")
     return 0 if rep["all_judged_ok"] else 1
+
+
+def _target_line(t: dict) -> str:
+    if t.get("met") is None:
+        return t.get("note", "not measured")
+    verdict = "met" if t["met"] else "missed"
+    if "median" in t:
+        return (f"{t['median']:.1f} ms (<= {t['target']:.0f}: "
+                f"{'met' if t['met'] else 'missed by ' + str(t['over_by']) + ' ms'})")
+    if "gcs_s" in t:
+        return (f"{t['polyhop_s']:.1f} s vs GCS {t['gcs_s']:.1f} s (ratio {t['ratio']:.3f}): "
+                f"{verdict}" + ("" if t["met"] else f" by {t['over_by_s']} s"))
+    return (f"{t['polyhop_m']:.2f} m vs {t['shortest_peer']} {t['shortest_peer_m']:.2f} m (ratio "
+            f"{t['ratio']:.3f}, target <= {t['target_ratio']}): {verdict}"
+            + ("" if t["met"] else f" by {t['over_by_m']} m"))

@@ -5,6 +5,7 @@ import json
 import pytest
 
 from polyhop.cli import main
+from polyhop.planning import bench_peers
 from polyhop.planning.bench_quality import SCENARIOS, bench_one
 
 
@@ -19,7 +20,9 @@ def test_one_scenario_is_planned_timed_and_judged():
     assert e["online_ms"]["n"] == 1 and "planner_ready" in e["preprocessing_ms"]
 
 
-def test_cli_writes_the_report_and_names_every_peer(tmp_path, capsys):
+def test_cli_writes_the_report_and_names_every_peer(tmp_path, capsys, monkeypatch):
+    # as on CI, whatever this machine has installed: no peer
+    monkeypatch.setattr(bench_peers, "_find_spec", lambda module: None)
     out = tmp_path / "q.json"
     assert main(["bench", "quality", "--scenarios", "movingai-arena-r1", "--repeats", "1",
                  "--out", str(out)]) == 0
