@@ -57,7 +57,14 @@ class PlannerServiceConfig:
     planner_overrides: tuple[str, ...] = ()  # "graph.n_nodes=1500"-style edits of that file
     state_timeout_s: float = 0.5  # a state older than this is stale: no plan
     obstacles_timeout_s: float = 2.0  # obstacles older than this are stale: no plan
-    replan_on_state: bool = True  # replan on every new state (else only obstacles / goal)
+    # what a new state may trigger (obstacle and goal changes are always planned at once):
+    # always: a replan on every state (at most rate_hz), stitched onto what control tracks;
+    # off_track: only when the robot has left its tube box around it, when control follows no
+    # path (none yet, the last answer failed, or control holds or brakes on a "hold" or "stop"
+    # reference), or when the tracked path ended short of the goal; never: states plan nothing. A replan changes the reference
+    # beyond the lead, which the hopper meets one hop late: on re-timed plans, replanning on
+    # every state doubled the worst tracking error (0.04-0.08 m against 0.02-0.04 m)
+    replan_on_state: Literal["always", "off_track", "never"] = "off_track"
     # reference: start from what control tracks (the newest reference, else the previous path)
     # at the state's time (stitching: the new path continues it C¹ and the tracker absorbs the
     # error) while the robot is inside its tube box around it (the robot config's tube, position
@@ -219,8 +226,8 @@ class PlannerService(Service):
         # an obstacle or goal change stays pending until a plan has actually been made
         if obs.msg is not None:
             self._pending |= self._update_obstacles(obs.msg, obs.received_ns)
-        changed = self._pending or (st.new and self.config.replan_on_state
-                                    and now_s - self._last_plan >= self._period)
+        changed = self._pending or (st.new and now_s - self._last_plan >= self._period
+                                    and self._state_wants_plan(st.msg))
         if not changed and now_s - self._last_pub < self.config.republish_s:
             return
         if not (st.fresh and obs.fresh):
@@ -238,6 +245,32 @@ class PlannerService(Service):
         self._last_plan = now_s
         self._pending = False
         self._plan(st.msg, obs.msg, now_s)
+
+    def _state_wants_plan(self, state: State) -> bool:
+        """Whether a new state calls for a replan (``replan_on_state``)."""
+        mode = self.config.replan_on_state
+        if mode != "off_track":
+            return mode == "always"
+        last = self._last_msg
+        if last is None or not last.ok or self.goal is None:
+            return True  # nothing (good) to follow yet: keep trying
+        ref = self.inbox.get("reference", mark=False)
+        if ref.fresh and ref.msg is not None and ref.msg.status in ("hold", "stop"):
+            self.counters["replans.after_stop"] += 1
+            return True  # control holds or brakes (the MPC's stop): not following a path
+        traj, tau, off = self._on_reference(state)
+        if traj is not None:
+            return False  # on track: the path being followed stays
+        if off:
+            self.counters["replans.off_track"] += 1
+            return True
+        tracked = self._tracked()
+        if tracked is None:
+            return True  # control holds: plan from the state
+        tr = tracked[0]
+        # before or past the tracked path: replan unless it has ended at the goal
+        return not (tau > tr.duration_s and np.allclose(tr.evaluate(tr.duration_s),
+                                                         self.goal[:2], atol=1e-6))
 
     def _take_goal(self, g, now_s: float) -> None:
         """A goal message: a repeat of the goal planned to changes nothing; a repeat of a

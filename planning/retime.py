@@ -66,6 +66,11 @@ class RetimeConfig:
     # (a straight section from rest to rest needs none: :func:`line_knots` is exact there)
     headroom: float = 0.05
     accel_headroom: float = 0.34
+    # the share of the planner's vmax and amax the re-timed plan may use (the headrooms come
+    # on top): 1 for the fastest plan; a tracker that lags sudden changes (a hopper, which
+    # changes speed only in stance) stays closer to gentler plans
+    speed_fraction: float = 1.0
+    accel_fraction: float = 1.0
     sample_m: float = 0.02  # arc-length step of the speed profile
     graph_samples: int = 2  # samples per graph edge for the shortcut
     window_m: float = 2.0  # the shortcut's first-pass look-ahead (arc length)
@@ -81,8 +86,10 @@ class RetimeConfig:
 
     def __post_init__(self) -> None:
         if not (self.dt_s > 0 and 0 <= self.headroom < 0.5 and 0 <= self.accel_headroom < 0.9
+                and 0 < self.speed_fraction <= 1 and 0 < self.accel_fraction <= 1
                 and self.sample_m > 0
-                and self.graph_samples >= 1 and self.window_m > 0 and self.shortcut_chords >= 1 and self.clearance_m >= 0 and self.blend_m >= 0 and self.attempts >= 1
+                and self.graph_samples >= 1 and self.window_m > 0 and self.shortcut_chords >= 1
+                and self.clearance_m >= 0 and self.blend_m >= 0 and self.attempts >= 1
                 and self.start_nodes >= 1):
             raise ValueError(f"retime config out of range: {self}")
 
@@ -559,7 +566,8 @@ def _span(graph: BezierTrajectory, states: _F64, first: int, last: int,
     speed0 = float(np.hypot(*v0))
     moving = speed0 > _REST
     headroom = config.headroom
-    vmax = envelope.vmax_mps
+    vmax = envelope.vmax_mps * config.speed_fraction
+    amax = envelope.amax_mps2 * config.accel_fraction
     if moving and np.abs(v0).max() > vmax * (1 - headroom) * (1 + 1e-9):
         return RetimeResult(graph, False, f"node {first} is faster than the re-timing's "
                             f"{1 - headroom:g} vmax"), True
@@ -575,7 +583,7 @@ def _span(graph: BezierTrajectory, states: _F64, first: int, last: int,
     blends = np.asarray(_initial_blends(poly, config.blend_m,
                                         None if lead is None else lead[-1]))
     vmax_r = vmax * (1 - headroom)
-    amax_r = envelope.amax_mps2 * (1 - max(headroom, config.accel_headroom))
+    amax_r = amax * (1 - max(headroom, config.accel_headroom))
     slow_f = np.zeros(0)  # local slow-downs: a factor at each curve sample
     message, curve, rebuild = "", None, True
     for attempt in range(1, config.attempts + 1):
@@ -591,7 +599,7 @@ def _span(graph: BezierTrajectory, states: _F64, first: int, last: int,
             return RetimeResult(graph, False, f"node {first} is too fast for the path ahead"), \
                 True
         timed = _timed_states(curve, x, config.dt_s, v0 if moving else None,
-                              (vmax * slow_f, envelope.amax_mps2 * slow_f))
+                              (vmax * slow_f, amax * slow_f))
         if timed is None:
             return RetimeResult(graph, False, "the speed profile stalls"), False
         knots, s_knots = timed

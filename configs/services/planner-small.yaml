@@ -4,11 +4,11 @@
 # spacing follows the limits (auto), so the file survives a re-characterised tube.
 rate_hz: 10.0
 planner_config: configs/planner/default.yaml
-# objective=length: see configs/services/planner.yaml
-planner_overrides: [objective=length, graph.segment_duration_s=1.5, graph.density_per_m2=150]
+# objective: see configs/services/planner.yaml
+planner_overrides: [objective=weighted, graph.segment_duration_s=1.5, graph.density_per_m2=150]
 state_timeout_s: 0.5
 obstacles_timeout_s: 2.0
-replan_on_state: true
+replan_on_state: off_track     # new states replan only when the robot left its tube (always | off_track | never)
 start_from: reference         # reference: continue the last path (stitching) while the robot is in its
                               # tube box around it (robot config); state: from the measurement
 reference_timeout_s: 0.5

@@ -42,12 +42,24 @@ def _obstacles(seq: int, shift: float = 0.0) -> bytes:
                                           header=Header(seq=seq, stamp_ns=1000 + seq)))
 
 
-@pytest.fixture
-def planner(bus):
-    cfg = load_config(PlannerServiceConfig, REPO_ROOT / "configs/services/planner-small.yaml")
+def _planner(bus, *overrides: str) -> PlannerService:
+    cfg = load_config(PlannerServiceConfig, REPO_ROOT / "configs/services/planner-small.yaml",
+                      overrides=list(overrides))
     svc = PlannerService(cfg, ServiceContext(name="planner", bus=bus, scenario=SCENARIO))
     svc.configure()
     return svc
+
+
+@pytest.fixture
+def planner(bus):
+    """The shipped small-scenario planner (new states replan only off track)."""
+    return _planner(bus)
+
+
+@pytest.fixture
+def stitcher(bus):
+    """A planner that replans on every new state, stitched onto what control tracks."""
+    return _planner(bus, "replan_on_state=always")
 
 
 def test_planner_waits_for_inputs_then_plans(planner) -> None:
@@ -107,15 +119,15 @@ def test_planner_ignores_unchanged_obstacles_and_replans_on_change(planner) -> N
     assert out[-1].ok and out[-1].obstacles_seq == 2 and out[-1].plan_id == 2
 
 
-def test_planner_stitches_onto_its_last_path(planner) -> None:
-    out = _capture(planner)
-    planner.inbox.feed("state", _state(0.0))
-    planner.inbox.feed("obstacles", _obstacles(0))
-    planner.step(1.0)
+def test_planner_stitches_onto_its_last_path(stitcher) -> None:
+    out = _capture(stitcher)
+    stitcher.inbox.feed("state", _state(0.0))
+    stitcher.inbox.feed("obstacles", _obstacles(0))
+    stitcher.step(1.0)
     first = out[-1].trajectory()
     p = first.evaluate(1.0)
-    planner.inbox.feed("state", _state(1.0, xy=p + 0.02))  # robot 3 cm off its reference
-    planner.step(2.0)
+    stitcher.inbox.feed("state", _state(1.0, xy=p + 0.02))  # robot 3 cm off its reference
+    stitcher.step(2.0)
     second = out[-1]
     np.testing.assert_allclose(second.nodes[0, :2], p, atol=1e-9)  # starts on the old path
     np.testing.assert_allclose(second.nodes[0, 2:], first.evaluate(1.0, 1), atol=1e-9)
@@ -225,25 +237,25 @@ def test_planner_keeps_a_change_pending_until_it_can_plan(planner) -> None:
     assert out[-1].ok and out[-1].obstacles_seq == 0
 
 
-def test_planner_stitches_onto_the_tracked_reference(planner) -> None:
+def test_planner_stitches_onto_the_tracked_reference(stitcher) -> None:
     from polyhop.deploy.messages import Reference
 
-    out = _capture(planner)
-    planner.inbox.feed("state", _state(0.0))
-    planner.inbox.feed("obstacles", _obstacles(0))
-    planner.step(1.0)
+    out = _capture(stitcher)
+    stitcher.inbox.feed("state", _state(0.0))
+    stitcher.inbox.feed("obstacles", _obstacles(0))
+    stitcher.step(1.0)
     # the MPC's reference: a straight line at 0.2 m/s, x = 0.5 + 0.2 t (on the robot clock)
     cp = np.array([[[0.5, 1.25], [0.5 + 0.2 / 3 * 2, 1.25], [0.5 + 0.4 / 3 * 2, 1.25],
                     [0.9, 1.25]]])
-    planner.inbox.feed("reference", encode(Reference(status="ok", t0_s=0.0,
+    stitcher.inbox.feed("reference", encode(Reference(status="ok", t0_s=0.0,
                                                      control_points_m=cp, durations_s=[2.0])))
-    planner.inbox.feed("state", _state(1.0, xy=(0.72, 1.26)))
-    planner.step(2.0)
+    stitcher.inbox.feed("state", _state(1.0, xy=(0.72, 1.26)))
+    stitcher.step(2.0)
     np.testing.assert_allclose(out[-1].nodes[0], [0.7, 1.25, 0.2, 0.0], atol=1e-9)
-    planner.inbox.feed("state", _state(1.5, xy=(1.2, 1.25)))  # 0.4 m off: resync to the state
-    planner.step(3.0)
+    stitcher.inbox.feed("state", _state(1.5, xy=(1.2, 1.25)))  # 0.4 m off: resync to the state
+    stitcher.step(3.0)
     np.testing.assert_allclose(out[-1].nodes[0, :2], [1.2, 1.25])
-    assert planner.counters["resyncs"] == 1
+    assert stitcher.counters["resyncs"] == 1
 
 
 def _straight_reference(bus_planner) -> None:
@@ -267,14 +279,14 @@ def _tracking_a_straight_reference(svc) -> list:
     return out
 
 
-def test_planner_keeps_the_tracked_motion_for_lead_s(planner) -> None:
-    out = _tracking_a_straight_reference(planner)
-    planner.inbox.feed("state", _state(1.0, xy=(0.72, 1.26)))
-    planner.step(2.0)
+def test_planner_keeps_the_tracked_motion_for_lead_s(stitcher) -> None:
+    out = _tracking_a_straight_reference(stitcher)
+    stitcher.inbox.feed("state", _state(1.0, xy=(0.72, 1.26)))
+    stitcher.step(2.0)
     gp = out[-1]
-    lead = planner.config.lead_s
+    lead = stitcher.config.lead_s
     assert gp.ok and lead > 0 and gp.durations_s[0] == pytest.approx(lead)
-    assert planner.counters["lead.kept"] >= 1
+    assert stitcher.counters["lead.kept"] >= 1
     np.testing.assert_allclose(gp.nodes[0], [0.7, 1.25, 0.2, 0.0], atol=1e-9)
     np.testing.assert_allclose(gp.nodes[1], [0.7 + 0.2 * lead, 1.25, 0.2, 0.0], atol=1e-9)
     t = np.linspace(0.0, lead, 21)
@@ -303,7 +315,7 @@ def test_planner_drops_a_lead_that_would_collide(planner) -> None:
 
 def test_planner_without_lead_stitches_at_now(bus) -> None:
     cfg = load_config(PlannerServiceConfig, REPO_ROOT / "configs/services/planner-small.yaml",
-                      overrides=["lead_s=0"])
+                      overrides=["lead_s=0", "replan_on_state=always"])
     svc = PlannerService(cfg, ServiceContext(name="planner", bus=bus, scenario=SCENARIO))
     svc.configure()
     out = _tracking_a_straight_reference(svc)
@@ -607,3 +619,73 @@ def test_planner_goal_without_an_id_is_told_apart_by_content(planner) -> None:
     planner.step(1.02)
     np.testing.assert_allclose(out[-1].goal_m[:2], [2.0, 0.8])
     assert out[-1].goal_accepted and out[-1].ok
+
+
+def test_planner_off_track_replans_only_when_the_robot_leaves_its_path(planner) -> None:
+    """replan_on_state=off_track (the shipped setting): states on the followed path plan
+    nothing (its reference, which the hopper has committed its hops to, stays); a state
+    outside the tube box plans from the measured state; a hold or stop reference (control is
+    not following a path) plans again; and a state past a path that ended at the goal does
+    not."""
+    from polyhop.deploy.messages import Reference
+
+    assert planner.config.replan_on_state == "off_track"
+    out = _capture(planner)
+    planner.inbox.feed("state", _state(0.0))
+    planner.inbox.feed("obstacles", _obstacles(0))
+    planner.step(1.0)
+    first = out[-1]
+    tr = first.trajectory()
+    assert first.ok and first.plan_id == 1
+    tube = planner.tube[0]  # per-axis position half-width, m
+    # on the path, inside the tube: 1 s later the same plan is republished, not replanned
+    p = tr.evaluate(1.0)
+    planner.inbox.feed("state", _state(1.0, xy=p + 0.5 * tube, v=tr.evaluate(1.0, 1)))
+    planner.step(2.0)
+    assert [m.plan_id for m in out] == [1, 1] and planner.counters["plans.ok"] == 1
+    # out of the tube: a new plan from the measured state
+    planner.inbox.feed("state", _state(1.2, xy=tr.evaluate(1.2) + 2.0 * tube))
+    planner.step(3.0)
+    assert out[-1].plan_id == 2 and planner.counters["replans.off_track"] == 1
+    np.testing.assert_allclose(out[-1].nodes[0, :2], tr.evaluate(1.2) + 2.0 * tube)
+    # control brakes on a stop reference: plan again even though the robot is on it
+    second = out[-1].trajectory()
+    stop = np.repeat(second.evaluate(0.3)[None, None], 4, axis=1)
+    planner.inbox.feed("reference", encode(Reference(status="stop", t0_s=1.2,
+                                                     control_points_m=stop,
+                                                     durations_s=[1.0])))
+    planner.inbox.feed("state", _state(1.5, xy=second.evaluate(0.3)))
+    planner.step(4.0)
+    assert out[-1].plan_id == 3 and planner.counters["replans.after_stop"] == 1
+    # past the end of a path that reached the goal (the MPC following it): nothing to do
+    third = out[-1]
+    end = third.trajectory().duration_s
+    planner.inbox.feed("reference", encode(Reference(
+        status="ok", t0_s=third.t0_s, control_points_m=third.control_points_m,
+        durations_s=third.durations_s)))
+    planner.inbox.feed("state", _state(third.t0_s + end + 1.0, xy=third.nodes[-1, :2]))
+    planner.step(5.0)
+    assert out[-1].plan_id == 3
+
+
+@pytest.mark.parametrize("mode, plans", [("always", 2), ("never", 1)])
+def test_planner_replan_on_state_always_and_never(bus, mode, plans) -> None:
+    svc = _planner(bus, f"replan_on_state={mode}")
+    out = _capture(svc)
+    svc.inbox.feed("state", _state(0.0))
+    svc.inbox.feed("obstacles", _obstacles(0))
+    svc.step(1.0)
+    tr = out[-1].trajectory()
+    svc.inbox.feed("state", _state(1.2, xy=tr.evaluate(1.2) + 0.5))  # far off its path
+    svc.step(2.0)
+    assert svc.counters["plans.ok"] == plans
+    svc.inbox.feed("obstacles", _obstacles(2, shift=0.05))  # a change plans in every mode
+    svc.step(3.0)
+    assert svc.counters["plans.ok"] == plans + 1
+
+
+def test_planner_rejects_an_unknown_replan_mode(bus) -> None:
+    from polyhop.config import ConfigError
+
+    with pytest.raises(ConfigError, match="replan_on_state"):
+        _planner(bus, "replan_on_state=true")

@@ -92,7 +92,10 @@ def test_obstacle_moved_onto_path_forces_replan(stack) -> None:
     # the change reached control through a new plan and a new reference
     assert s["latency_obstacle_to_reference_ms"]["n"] >= 1
     planner = json.loads((st.run_dir / "metrics" / "planner.json").read_text())
-    assert planner["counters"].get("plans.ok", 0) > 10
+    # planned at the start and again for the change (a cut of the moved set, not a reuse)
+    c = planner["counters"]
+    assert c.get("plans.ok", 0) >= 2, c
+    assert c.get("cuts.full", 0) + c.get("cuts.incremental", 0) >= 2, c
 
 
 def test_new_goal_mid_run_is_followed(stack) -> None:

@@ -142,3 +142,32 @@ def test_every_retimed_piece_is_certified_and_never_slower_than_length(field_pla
                    field_planners[o])
         _judged(r.trajectory, sc)
     assert by["time"].trajectory.duration_s <= by["length"].trajectory.duration_s + 1e-9
+
+
+@pytest.mark.parametrize("speed, accel", [(0.6, 1.0), (1.0, 0.5), (0.7, 0.4)])
+def test_speed_and_accel_fractions_bound_the_plan(speed, accel, tmp_path):
+    """retime.speed_fraction / accel_fraction: the judge holds the plan to that share of the
+    limits (dense samples), and the gentler plan is slower than the full one on the same
+    graph, but still faster than the graph path."""
+    g = GraphConfig(cache_dir=str(tmp_path), segment_duration_s=0.8, density_per_m2=2.0)
+    sc = generators.forest(12, seed=3, size_m=FIELD[2], clearance_m=0.8)
+    obs = ObstacleSet.from_polygons(list(sc.obstacles), BENCH.margin_m)
+    full = Planner(FIELD, BENCH, PlannerConfig(graph=g)).plan(sc.start, sc.goal, obs)
+    cfg = load_config(PlannerConfig, CONFIG_DIR / "planner" / "default.yaml", overrides=[
+        f"graph.cache_dir={tmp_path}", "graph.segment_duration_s=0.8",
+        "graph.density_per_m2=2.0", f"retime.speed_fraction={speed}",
+        f"retime.accel_fraction={accel}"])
+    r = Planner(FIELD, BENCH, cfg).plan(sc.start, sc.goal, obs)
+    assert full.ok and r.ok and r.retime.retimed, r.message
+    scaled = ReferenceLimits(vmax_mps=speed * BENCH.vmax_mps,
+                             amax_mps2=accel * BENCH.amax_mps2, margin_m=BENCH.margin_m)
+    _judged(r.trajectory, sc, scaled)
+    assert full.trajectory.duration_s < r.trajectory.duration_s < r.graph_trajectory.duration_s
+
+
+def test_retime_fractions_out_of_range_are_refused():
+    from polyhop.planning.retime import RetimeConfig
+
+    for bad in ({"speed_fraction": 0.0}, {"accel_fraction": 1.5}):
+        with pytest.raises(ValueError, match="retime config"):
+            RetimeConfig(**bad)
