@@ -24,8 +24,8 @@ from polyhop.planning.trajectory import BezierTrajectory, states_to_control_poin
 from polyhop.robot import ReferenceLimits, RobotConfig
 from polyhop.sim.evaluate import hop_stats, tracking_errors
 
-__all__ = ["chain_from_accelerations", "reference_suite", "random_pieces", "characterize",
-           "CaseResult"]
+__all__ = ["chain_from_accelerations", "reference_suite", "random_pieces", "retimed_plans",
+           "characterize", "CaseResult"]
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +59,8 @@ def reference_suite(limits: ReferenceLimits, cruise_s: float = 3.0, n_random: in
     """References at the limits ``vmax``, ``amax`` (per axis, as the planner allows them):
     hold, full-speed lines along x, y and both diagonals (``cruise_s`` at full speed), a
     velocity reversal, a slalom (bang-bang ``amax`` across), stop-and-go rest-to-rest steps,
-    and ``n_random`` seeded random ones. ``None`` stands for hopping in place.
+    ``n_random`` seeded random ones, and two re-timed plans (:func:`retimed_plans`). ``None``
+    stands for hopping in place.
     """
     v, a = limits.vmax_mps, limits.amax_mps2
     ta = v / a
@@ -82,7 +83,43 @@ def reference_suite(limits: ReferenceLimits, cruise_s: float = 3.0, n_random: in
     for seed in range(n_random):
         cases.append((f"random_{seed}", chain_from_accelerations(
             origin, random_pieces(limits, seed, random_s))))
+    cases.extend(retimed_plans(limits))
     return cases
+
+
+def retimed_plans(limits: ReferenceLimits, seed: int = 0) -> list[tuple[str, BezierTrajectory]]:
+    """What the stack drives (the planner's re-timed plans, objective ``weighted``) through a
+    seeded 4 m forest at ``limits``: corner to corner (``retimed_forest``), and the same plan
+    left at full speed halfway for a new goal behind the robot (``retimed_reversal``, the
+    stack's worst case: a replan from the moving reference). Shifted to start at the origin
+    (the suite's hold point); the obstacles only shape the plans, the sim has none."""
+    from polyhop.config import load_config
+    from polyhop.planning.generators import forest
+    from polyhop.planning.obstacles import ObstacleSet
+    from polyhop.planning.planner import Planner, PlannerConfig
+    from polyhop.robot import CONFIG_DIR
+
+    sc = forest(12, seed=seed, size_m=4.0, clearance_m=0.5)
+    cfg = load_config(PlannerConfig, CONFIG_DIR / "planner" / "default.yaml",
+                      overrides=["objective=weighted"])
+    planner = Planner(sc.workspace, limits, cfg)
+    obs = ObstacleSet.from_polygons(list(sc.obstacles), limits.margin_m)
+    first = planner.plan(sc.start, sc.goal, obs)
+    if not (first.ok and first.retime is not None and first.retime.retimed):
+        raise RuntimeError(f"characterisation forest: no re-timed plan ({first.message})")
+    t = first.trajectory
+    half = 0.5 * t.duration_s
+    cut = int(np.searchsorted(np.cumsum(t.durations_s), half - 1e-9)) + 1  # whole pieces
+    head = BezierTrajectory(t.control_points[:cut], t.durations_s[:cut])
+    x = np.concatenate([head.evaluate(head.duration_s), head.evaluate(head.duration_s, 1)])
+    back = planner.plan(x, sc.start, obs)  # back to where it came from
+    if not back.ok:
+        raise RuntimeError(f"characterisation forest: no plan back ({back.message})")
+    rev = BezierTrajectory(np.concatenate([head.control_points, back.trajectory.control_points]),
+                           np.concatenate([head.durations_s, back.trajectory.durations_s]))
+    p0 = np.asarray(sc.start[:2], dtype=float)
+    return [(name, BezierTrajectory(tr.control_points - p0, tr.durations_s))
+            for name, tr in (("retimed_forest", t), ("retimed_reversal", rev))]
 
 
 def random_pieces(limits: ReferenceLimits, seed: int, duration_s: float = 8.0

@@ -87,4 +87,5 @@ def test_configured_tube_contains_the_measured_one(robot):
     assert t["tilt_rad"] <= robot.tube.tilt_rad
     assert robot.reference_limits().margin_m == robot.body_cover_m() + robot.tube.position_m
     names = {c["name"] for c in res["cases"]}
-    assert {"hold", "line_x", "line_y", "diagonal", "slalom", "stop_and_go"} <= names
+    assert {"hold", "line_x", "line_y", "diagonal", "slalom", "stop_and_go",
+            "retimed_forest", "retimed_reversal"} <= names
