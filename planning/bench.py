@@ -140,14 +140,16 @@ def _jittered(scenario: Scenario, ticks: int, seed: int = 0, sigma_m: float = 0.
 
 
 def _case_forest() -> tuple[Scenario, Path]:
-    return generators.forest(500, seed=0), CONFIG_DIR / "planner" / "forest.yaml"
+    # 22 m, not the generator's 20 m square: at the robot's margin (0.179 m, body cover + tube)
+    # the 20 m forest of seed 0 has no path from start to goal
+    return generators.forest(500, seed=0, size_m=22.0), CONFIG_DIR / "planner" / "forest.yaml"
 
 
 def _case_maze() -> tuple[Scenario, Path]:
     return generators.maze(20, 30, seed=0), CONFIG_DIR / "planner" / "maze.yaml"
 
 
-#: name -> (scenario factory). forest-500: 500 obstacles on 20 x 20 m, 5000 nodes;
+#: name -> (scenario factory). forest-500: 500 obstacles on 22 x 22 m;
 #: maze-600: the paper's 20 x 30 cell maze.
 CASES: dict[str, Callable[[], tuple[Scenario, Path]]] = {
     "forest-500": _case_forest,
