@@ -333,8 +333,11 @@ def _gcs_child(report: Callable[[dict], None], *, start: list, goal: list, lower
     t0 = time.perf_counter()
     regions = [HPolyhedron.MakeBox(lo, hi) for lo, hi in zip(lower, upper)]
     pairs = [(int(i), int(j)) for i, j in edges] + [(int(j), int(i)) for i, j in edges]
-    # the longest a piece may last: the box's diagonal at full speed plus a stop and a start
-    h_max = float(np.hypot(*(upper - lower).T).max() / vmax + 2 * vmax / amax + 1.0)
+    # the longest a piece may last: a cubic from rest to rest along a box's diagonal d keeps its
+    # velocity control points (3 (P_i+1 - P_i) / h) within vmax only if h >= order d / vmax
+    # (the maze's corridors end in corners, where the thin boxes leave almost no speed), plus a
+    # stop and a start; with d / vmax alone GCS found the maze infeasible
+    h_max = float(order * np.hypot(*(upper - lower).T).max() / vmax + 2 * vmax / amax + 1.0)
     gcs = GcsTrajectoryOptimization(2)
     free = gcs.AddRegions(regions, pairs, order, _GCS_H_MIN_S, h_max, "free")
     source = gcs.AddRegions([Point(np.asarray(start[:2], dtype=float))], 0, name="start")
