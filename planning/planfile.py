@@ -7,7 +7,6 @@ dense sampling (used by the tests and by ``polyhop plan --check``).
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Any, Optional
 
@@ -18,7 +17,7 @@ from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.planner import Planner, PlannerConfig, PlanResult, PlanStatus
 from polyhop.planning.scenario import Scenario
 from polyhop.planning.trajectory import BezierTrajectory
-from polyhop.robot import ReferenceLimits, RobotConfig
+from polyhop.robot import RobotConfig
 
 __all__ = ["resolve_limits", "plan_scenario", "plan_document", "invalid_document",
            "check_plan", "PlanCheck"]

@@ -26,7 +26,7 @@ from polyhop.planning.retime import RetimeConfig, RetimeResult, retime
 from polyhop.planning.safety import Envelope
 from polyhop.planning.search import EdgeCSR, shortest_path
 from polyhop.planning.trajectory import BezierTrajectory, states_to_control_points
-from polyhop.robot import ReferenceLimits, RobotConfig
+from polyhop.robot import ReferenceLimits
 
 __all__ = ["PlanStatus", "PlanResult", "PaperCompatConfig", "PlannerConfig", "Planner"]
 
