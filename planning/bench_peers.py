@@ -3,8 +3,9 @@
 Every adapter is a function ``(scenario, limits, boxes) -> PeerResult`` (:data:`ADAPTERS`):
 the scenario and limits are the ones polyhop plans with, ``boxes`` the free boxes of
 :mod:`polyhop.planning.free_boxes` (the safe set of the two box-based peers; BIT* ignores it).
-Each peer runs in a child Python process so that its solve can be stopped at a time limit and
-its libraries never load into the bench itself; the child reports when its preprocessing
+Each peer runs in a child Python process so that its solve can be stopped at a time limit,
+its memory capped (:data:`MEMORY_CAP_BYTES`) and its libraries never load into the bench
+itself; the child reports when its preprocessing
 is done, and the limit counts from then. The trajectory comes back as Bézier pieces wrapped in
 :class:`BezierPieces`, which is the judge's :class:`~polyhop.planning.judge.Sampleable` (with
 ``durations_s``, so the judge checks continuity at the piece boundaries, as it does polyhop's).
@@ -58,6 +59,7 @@ from polyhop.planning.free_boxes import FreeBoxes
 from polyhop.planning.scenario import Limits, Scenario
 
 __all__ = ["PEERS", "ADAPTERS", "PeerResult", "BezierPieces", "rest_to_rest", "missing",
+           "MEMORY_CAP_BYTES",
            "drake_gcs", "fastpathplanning", "ompl_bitstar", "DEFAULT_TIME_LIMIT_S",
            "DEFAULT_BITSTAR_BUDGET_S", "settings"]
 
@@ -69,6 +71,7 @@ PEERS: dict[str, str] = {"drake_gcs": "pydrake", "fastpathplanning": "fastpathpl
 DEFAULT_TIME_LIMIT_S = 120.0  # per peer and scenario, from the end of its preprocessing
 DEFAULT_BITSTAR_BUDGET_S = 2.0
 _SETUP_LIMIT_S = 600.0  # a child's imports and preprocessing
+MEMORY_CAP_BYTES = 10 << 30  # address space of a peer's process (RLIMIT_AS)
 _FPP_ALPHA = (0.0, 0.0, 1.0)
 _GCS_H_MIN_S = 0.01  # shortest piece; Drake's 1e-6 default lets SNOPT's tolerance show (below)
 _GCS_FEASIBILITY_TOL = 1e-9
@@ -238,6 +241,11 @@ def _child_entry(fd: int) -> None:  # pragma: no cover - runs in the child proce
     """The child's main: ``(target, kwargs)`` pickled on stdin; messages ("ready", ms dict)
     when the peer's preprocessing is done, then ("done", result dict), length-prefixed pickles
     on ``fd``."""
+    import resource
+
+    # a peer that outgrows the cap fails alone instead of sending the machine into the OOM
+    # killer (GCS on forest-500 reached 24 GB)
+    resource.setrlimit(resource.RLIMIT_AS, (MEMORY_CAP_BYTES, MEMORY_CAP_BYTES))
     out = os.fdopen(fd, "wb")
 
     def send(kind: str, payload: dict) -> None:
@@ -248,6 +256,9 @@ def _child_entry(fd: int) -> None:  # pragma: no cover - runs in the child proce
     try:
         target, kwargs = pickle.load(sys.stdin.buffer)
         result = globals()[target](lambda prep: send("ready", prep), **kwargs)
+    except MemoryError as e:
+        result = {"status": "failed", "message": f"MemoryError (capped at "
+                                                 f"{MEMORY_CAP_BYTES >> 30} GiB): {e}"}
     except BaseException as e:  # noqa: BLE001 - whatever a peer raises is its failure
         result = {"status": "failed", "message": f"{type(e).__name__}: {e}"}
     try:
@@ -312,7 +323,8 @@ def _run_isolated(target: str, kwargs: dict, *, time_limit_s: float,
                 if not chunk:
                     proc.wait(5)
                     return {"status": "failed", "preprocessing_ms": prep,
-                            "message": f"the peer's process ended (exit code {proc.returncode})"
+                            "message": f"the peer's process ended (exit code {proc.returncode}; "
+                                       f"its memory is capped at {MEMORY_CAP_BYTES >> 30} GiB)"
                                        + tail()}
                 buf += chunk
     finally:
@@ -333,11 +345,12 @@ def _gcs_child(report: Callable[[dict], None], *, start: list, goal: list, lower
     t0 = time.perf_counter()
     regions = [HPolyhedron.MakeBox(lo, hi) for lo, hi in zip(lower, upper)]
     pairs = [(int(i), int(j)) for i, j in edges] + [(int(j), int(i)) for i, j in edges]
-    # the longest a piece may last: a cubic from rest to rest along a box's diagonal d keeps its
-    # velocity control points (3 (P_i+1 - P_i) / h) within vmax only if h >= order d / vmax
-    # (the maze's corridors end in corners, where the thin boxes leave almost no speed), plus a
-    # stop and a start; with d / vmax alone GCS found the maze infeasible
-    h_max = float(order * np.hypot(*(upper - lower).T).max() / vmax + 2 * vmax / amax + 1.0)
+    # the longest a piece may last: a cubic from rest to rest across a box keeps its velocity
+    # control points (order (P_i+1 - P_i) / h, per axis) within vmax only if h >= order L / vmax
+    # for the box's longest side L (the maze's corridors end in corners, where the thin boxes
+    # leave almost no speed), plus a stop and a start; with diagonal / vmax GCS found the
+    # maze's relaxation infeasible
+    h_max = float(order * (upper - lower).max() / vmax + 2 * vmax / amax + 1.0)
     gcs = GcsTrajectoryOptimization(2)
     free = gcs.AddRegions(regions, pairs, order, _GCS_H_MIN_S, h_max, "free")
     source = gcs.AddRegions([Point(np.asarray(start[:2], dtype=float))], 0, name="start")
