@@ -25,9 +25,13 @@
 #   sched     the process's scheduling, every thread (polyhop/priority.py): {nice: -20..19} or
 #             {rt_priority: 1..99} (SCHED_FIFO; needs root or CAP_SYS_NICE, else a warning and
 #             normal priority). The event chain goes first, in its order obstacles -> planner
-#             (30) -> mpc (20) -> control (10), then the sim (5: the robot and the obstacle
-#             source), the visualiser last (nice 10, below everything): with fewer cores than
-#             services an obstacle change otherwise queues behind every busy process
+#             (30) -> mpc (20) -> control (10), then the sim (5: the robot end and, in sim
+#             mode, the obstacle source), perception (3: the obstacle source in the other
+#             modes; at normal priority a loaded machine gave it 7 % of a core and the obstacles
+#             went stale), the visualiser last (normal scheduling, below
+#             every FIFO service; at nice 10 a busy machine starved it past its liveness limit
+#             and its recording was lost): with fewer cores than services an obstacle change
+#             otherwise queues behind every busy process
 #             (docs/benchmarks.md, "The running stack": on 2 cores, latency p99 143-194 ->
 #             26-31 ms from the priorities alone; 16-19 ms with the rest of that section).
 #             Control's own loop thread may go higher (control-hardware.yaml: 50).
@@ -67,7 +71,8 @@ services:
     outputs:
       obstacles: {type: Obstacles, rate_hz: 4}
     restart: {policy: on-failure, max_restarts: 3, backoff_s: 0.1}
-    liveness: {heartbeat_timeout_s: 5.0}    # normal priority below the FIFO services
+    liveness: {heartbeat_timeout_s: 5.0}
+    sched: {rt_priority: 3}    # the obstacle source: above every normal process, below the robot end
 
   control:
     command: [polyhop, service, control]
@@ -131,5 +136,4 @@ services:
       reference: {from: mpc/reference, type: Reference, delivery: latest, timeout_s: 2.0}
     outputs: {}
     restart: {policy: on-failure, max_restarts: 2, backoff_s: 0.1}
-    liveness: {heartbeat_timeout_s: 5.0}    # nice 10: a busy machine starves it for a while
-    sched: {nice: 10}
+    liveness: {heartbeat_timeout_s: 5.0}    # below the FIFO services: a busy machine starves it

@@ -265,6 +265,7 @@ class MpcService(Service):
         # while the loop's MPC solve, which releases the GIL, is still running)
         self._lock = threading.Lock()
         self._gen = 0  # +1 per adopted path: a solve for an older one is not published
+        self._solved_t, self._solved_gen = -math.inf, -1  # robot clock, path of the last solve
 
     def configure(self) -> None:
         from polyhop.robot import load_robot
@@ -380,6 +381,9 @@ class MpcService(Service):
         with self._lock:
             self._adopt_offered(state)  # a deferred continuation, or one offered without state
             good, gen = self._good, self._gen
+        if self._robot_clock_idle(t_robot, gen, new_obs):
+            return
+        self._solved_t, self._solved_gen = t_robot, gen
         t0 = time.perf_counter()
         out = self.driver.update(t_robot, np.asarray(state.reduced), good, new_obs)
         self._driver_obs = obs_set  # handed over (not before: a stale-state tick skips it)
@@ -402,6 +406,23 @@ class MpcService(Service):
             g = percentiles(self._gate_ms[-1000:])
             self.metrics.update({"solve_ms_p50": p["p50"], "solve_ms_p99": p["p99"],
                                  "gate_ms_p50": g["p50"], "gate_ms_p99": g["p99"]})
+
+    def _robot_clock_idle(self, t_robot: float, gen: int, new_obs) -> bool:
+        """Whether this tick has nothing to do: the robot clock moved less than half a period
+        since the last solve, and neither the path nor the obstacles changed, nor are they
+        stale. The loop runs on the wall clock; a robot slower than real time (the lockstep sim
+        on a loaded machine) would otherwise get several solves per robot period, each taking
+        the CPU the simulation needs to advance, so the slower it ran the more the MPC took
+        (measured on 2 cores: 94 % of a core at a real-time factor of 0.1). Skipped ticks are
+        counted (``ticks.robot_clock_idle``); on a real-time robot none is skipped."""
+        if gen != self._solved_gen or new_obs is not None or self._stopped:
+            return False
+        if t_robot - self._solved_t >= 0.5 / self.config.rate_hz - 1e-9:
+            return False
+        if self.inbox.get("obstacles", mark=False).age_s > self.config.obstacles_timeout_s:
+            return False
+        self.counters["ticks.robot_clock_idle"] += 1
+        return True
 
     def _settled(self, path: GraphPath) -> GraphPath:
         """``path``, or for one that starts at rest before the robot has settled, the same path

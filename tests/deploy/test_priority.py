@@ -75,14 +75,22 @@ def test_graph_sched_is_strict_and_reaches_the_service_argv(tmp_path) -> None:
     doc = yaml.safe_load(GRAPH_PATH.read_text())
     g = load_graph()
     # the shipped graph: the event chain before the visualiser (docs/deploy.md)
-    chain = [g.services[n].priority.rt_priority for n in ("planner", "mpc", "control", "sim")]
+    chain = [g.services[n].priority.rt_priority
+             for n in ("planner", "mpc", "control", "sim", "perception")]
     assert all(p is not None for p in chain) and chain == sorted(chain, reverse=True)
-    assert g.services["viz"].priority.nice > 0
+    assert g.services["viz"].priority.default  # below every FIFO service
     launcher = Launcher(g, LaunchOptions(mode="sim", scenario=tmp_path / "s.yaml",
                                          run_dir=tmp_path / "run"))
     viz = launcher.argv(g.services["viz"], [])
-    assert viz[viz.index("--nice") + 1] == str(g.services["viz"].priority.nice)
-    assert "--rt-priority" not in viz
+    assert "--rt-priority" not in viz and "--nice" not in viz
+    mpc = launcher.argv(g.services["mpc"], [])
+    assert mpc[mpc.index("--rt-priority") + 1] == str(g.services["mpc"].priority.rt_priority)
+    d = copy.deepcopy(doc)
+    d["services"]["viz"]["sched"] = {"nice": 10}
+    viz = Launcher(load_graph(_write(tmp_path, d)), LaunchOptions(
+        mode="sim", scenario=tmp_path / "s.yaml", run_dir=tmp_path / "run")).argv(
+        load_graph(_write(tmp_path, d)).services["viz"], [])
+    assert viz[viz.index("--nice") + 1] == "10"
     for bad, match in (({"nice": 5, "rt_priority": 10}, "either nice or rt_priority"),
                        ({"niceness": 5}, "unknown key 'niceness'.*did you mean 'nice'"),
                        ({"rt_priority": 120}, "sched: rt_priority must be an integer in 1..99")):

@@ -689,3 +689,42 @@ def test_planner_rejects_an_unknown_replan_mode(bus) -> None:
 
     with pytest.raises(ConfigError, match="replan_on_state"):
         _planner(bus, "replan_on_state=true")
+
+
+def test_mpc_solves_once_per_period_of_the_robot_clock(bus) -> None:
+    """The loop runs on the wall clock; a robot slower than real time gets one solve per half
+    period of its own clock, not one per wall tick (which took the CPU the lockstep sim needed
+    to advance). A new obstacle set or a new path is solved for at once."""
+    import dataclasses
+
+    from polyhop.deploy.mpc_service import DriverOutput
+
+    svc = MpcService(MpcServiceConfig(tube_check=False, driver="auto", graph_first=False,
+                                      settle_s=0.0),
+                     ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
+    svc.configure()
+    solves: list[float] = []
+
+    class Counting:
+        def update(self, now_s, state, path, obstacles):
+            solves.append(now_s)
+            return DriverOutput("ok", path.control_points_m, path.durations_s, path.t0_s, "")
+
+    svc.driver = Counting()
+    out = _capture(svc)
+    svc.inbox.feed("obstacles", _obstacles(3))
+    svc.inbox.feed("graph_path", encode(_path(10.0)))
+    for k in range(20):  # 1 ms of robot clock per wall tick (real-time factor 0.1 at 100 Hz)
+        svc.inbox.feed("state", _state(10.0 + 1e-3 * k))
+        svc.step(0.0)
+    assert solves == pytest.approx([10.0, 10.005, 10.010, 10.015])
+    assert svc.counters["ticks.robot_clock_idle"] == 16 and len(out) == 4
+    svc.inbox.feed("obstacles", _obstacles(4, shift=0.01))  # a new set: solved at once
+    svc.inbox.feed("state", _state(10.0201))
+    svc.step(0.0)
+    assert len(solves) == 5
+    svc.inbox.feed("graph_path", encode(dataclasses.replace(_path(10.0), plan_id=8,
+                                                            obstacles_seq=4)))
+    svc.inbox.feed("state", _state(10.0202))
+    svc.step(0.0)
+    assert len(solves) == 6 and out[-1].plan_id == 8

@@ -124,7 +124,9 @@ def test_killed_sim_stops_and_fails_the_run(stack) -> None:
 
 
 def test_a_second_stack_on_the_same_ports_is_refused(stack) -> None:
-    first = stack("forest-small.yaml", *SMALL, duration_s=90.0, isolated=False)
+    # (stopped at teardown: its wall-clock duration only has to outlast the test, which on a
+    # loaded CI machine took more than 90 s)
+    first = stack("forest-small.yaml", *SMALL, duration_s=400.0, isolated=False)
     first.wait_for_sim_time(1.0)
     second = stack("forest-small.yaml", *SMALL, duration_s=10.0, isolated=False)
     assert second.wait(60) == 2
