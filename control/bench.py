@@ -50,12 +50,14 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
-def start_hil(robot_port: int, controller_port: int, *, duration_s: float | None = None,
-              stats_path: Path | None = None, rt_priority: int | None = None,
+def start_hil(robot_port: int, controller_port: int, key_file: Path, *,
+              duration_s: float | None = None, stats_path: Path | None = None,
+              rt_priority: int | None = None,
               extra: tuple[str, ...] = ()) -> subprocess.Popen:
-    """Start ``python -m polyhop.cli sim hil`` on loopback; the caller must stop it."""
+    """Start ``python -m polyhop.cli sim hil`` on loopback with the link key ``key_file``; the
+    caller must stop it."""
     cmd = [sys.executable, "-m", "polyhop.cli", "sim", "hil", "--port", str(robot_port),
-           "--controller-port", str(controller_port)]
+           "--controller-port", str(controller_port), "--key-file", str(key_file)]
     if duration_s is not None:
         cmd += ["--duration", str(duration_s)]
     if stats_path is not None:
@@ -101,17 +103,22 @@ def bench_control(robot: RobotConfig, *, duration_s: float = 10.0,
     from polyhop.sim.evaluate import hop_stats
     from polyhop.sim.runs import run_hop
 
+    from polyhop.control.protocol import write_key
+
     robot_port, ctl_port = free_udp_port(), free_udp_port()
     with tempfile.TemporaryDirectory() as tmp:
         stats_path = Path(tmp) / "hil.json"
-        proc = start_hil(robot_port, ctl_port, duration_s=duration_s + 30.0,
+        key_file = Path(tmp) / "link.key"
+        write_key(key_file)
+        proc = start_hil(robot_port, ctl_port, key_file, duration_s=duration_s + 30.0,
                          stats_path=stats_path, rt_priority=rt_priority,
                          extra=() if cpus is None else ("--cpu", str(cpus[1])))
         affinity = os.sched_getaffinity(0) if cpus is not None else None
         pinned = locked = False
         hil_out = ""
         try:
-            link = make_link(UdpLinkConfig(robot_port=robot_port, bind_port=ctl_port), robot)
+            link = make_link(UdpLinkConfig(robot_port=robot_port, bind_port=ctl_port,
+                                           key_file=key_file), robot)
             with link:
                 t0 = time.monotonic()
                 while link.read_state() is None:

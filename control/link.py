@@ -72,6 +72,8 @@ class LinkStats:
     commands_clipped: int = 0  # sent after clipping to the limits
     commands_replaced: int = 0  # non-finite: the safe command was sent instead
     send_errors: int = 0  # transport refused the datagram (counted, not raised)
+    handshakes_sent: int = 0  # SAFE commands that answered a robot not yet in session
+    handshakes_received: int = 0  # states of a robot not yet in session (never acted on)
 
     def as_dict(self) -> dict:
         return {"states_received": self.states_received,
@@ -79,7 +81,9 @@ class LinkStats:
                 "link_down_events": self.link_down_events,
                 "link_down_reads": self.link_down_reads, "commands_sent": self.commands_sent,
                 "commands_clipped": self.commands_clipped,
-                "commands_replaced": self.commands_replaced, "send_errors": self.send_errors}
+                "commands_replaced": self.commands_replaced, "send_errors": self.send_errors,
+                "handshakes_sent": self.handshakes_sent,
+                "handshakes_received": self.handshakes_received}
 
 
 class RobotLink:
@@ -207,14 +211,25 @@ class FakeLinkConfig:
     pos_m: tuple[float, float, float] = (0.0, 0.0, 0.45)  # pose of the default (idle) state
 
 
+#: Bind addresses that listen on every interface: refused where ``allow_wildcard`` is off.
+WILDCARD_HOSTS = frozenset({"0.0.0.0", "", "::", "*"})
+
+
 @dataclass(frozen=True, kw_only=True)
 class UdpLinkConfig:
     type: Literal["udp"] = "udp"
-    robot_host: str = "127.0.0.1"  # where commands go
+    robot_host: str = "127.0.0.1"  # where commands go, and the only source states come from
     robot_port: int = 47001
     bind_host: str = "127.0.0.1"  # where states arrive (loopback by default)
     bind_port: int = 47002
     watchdog_s: float = 0.02  # no valid state for this long → link down
+    # the link key both ends hold (docs/robot-link.md; `polyhop link keygen FILE`): every
+    # packet is authenticated with it. None: the link cannot open (`polyhop up` makes one per
+    # run in sim and replay modes)
+    key_file: Path | None = None
+    seq_window: int = 1000  # largest forward step of the robot's seq accepted while live
+    # bind_host 0.0.0.0 listens on every interface: refused unless this is set
+    allow_wildcard: bool = False
 
     def __post_init__(self) -> None:
         for name in ("robot_port", "bind_port"):
@@ -223,6 +238,12 @@ class UdpLinkConfig:
                 raise ValueError(f"{name} must be a UDP port 0..65535, got {p!r}")
         if not self.watchdog_s > 0:
             raise ValueError(f"watchdog_s must be > 0, got {self.watchdog_s!r}")
+        if not 1 <= self.seq_window < 2**31:
+            raise ValueError(f"seq_window must be in 1 .. 2^31 - 1, got {self.seq_window!r}")
+        if self.bind_host in WILDCARD_HOSTS and not self.allow_wildcard:
+            raise ValueError(f"bind_host {self.bind_host!r} listens on every interface: bind "
+                             f"the address of the interface the robot is on (or set "
+                             f"allow_wildcard: true)")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -1,63 +1,168 @@
-"""Binary robot-link protocol v1 (``docs/robot-link.md``): encode and decode the two packets.
+"""Binary robot-link protocol v2 (``docs/robot-link.md``): authenticated packets and the one
+rule both ends use to accept them.
 
-Little-endian, fixed size, no padding, CRC-32 (IEEE 802.3 / zlib) over every byte before it::
+Little-endian, fixed size, no padding. Every packet ends with a MAC: the first 16 bytes of
+HMAC-SHA256 under the link key (32 bytes, from a key file both ends hold) over every byte
+before it::
 
-    header  16 B: magic u16 = 0x4850 ("PH"), version u8 = 1, kind u8 (1 state, 2 command),
-                  seq u32, stamp_ns u64 (sender's monotonic clock)
+    header  32 B: magic u16 = 0x4850 ("PH"), version u8 = 2, kind u8 (1 state, 2 command),
+                  seq u32, stamp_ns u64 (sender's clock),
+                  session u64 (the sender's, random and non-zero, new at every start),
+                  peer_session u64 (the receiver's session this packet answers; 0: none yet)
     state   92 B: pos f32x3, quat_wxyz f32x4, vel f32x3, omega f32x3, wheel_speed f32x3,
                   wheel_torque f32x3, foot_compression f32, foot_velocity f32,
                   contact u8, flags u8, reserved u16, last_command_seq u32
     command 20 B: wheel_torque f32x3, foot_force f32, mode u8, reserved u8x3
-    crc      4 B: u32
+    mac     16 B
 
-Total: state 112 bytes, command 40 bytes. :func:`decode_state` / :func:`decode_command` raise
-:class:`PacketError` with a short ``reason`` (used as a counter key) for anything malformed;
-semantic checks (NaN, impossible quaternion, limits) are the receiver's, not the codec's.
+Total: state 140 bytes, command 68 bytes. The MAC is what makes a packet the peer's: without
+the key nobody can make one, and a changed byte fails it. The sessions bind each packet to the
+two processes talking now: :class:`SessionGuard` (the acceptance rule, one implementation for
+the controller and the robot end) acts only on packets that answer its own session, with a
+sequence number that moves forward, so a packet recorded earlier — in this session or an
+older one — is never acted on again.
+
+:func:`decode_state` / :func:`decode_command` raise :class:`PacketError` with a short ``reason``
+(a counter key) for anything malformed or unauthenticated; semantic checks (NaN, impossible
+quaternion, limits) are the receiver's, not the codec's.
+
+Why the standard library and not a security library: HMAC-SHA256 (``hmac``, ``hashlib``) is all
+the protocol needs, firmware can implement it from any crypto library or from FIPS 198-1 itself,
+and it adds no dependency to the 1 kHz path (one MAC costs ~2 µs here). Confidentiality is not a
+goal: the packets carry no secret, only commands that must not be forged.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import hmac
+import math
+import os
+import secrets
+import stat
 import struct
-import zlib
+import time
+from pathlib import Path
+from typing import Callable, Optional
 
 import numpy as np
 
 from polyhop.control.state import Mode, RobotCommand, RobotState
 
 __all__ = ["MAGIC", "VERSION", "KIND_STATE", "KIND_COMMAND", "STATE_SIZE", "COMMAND_SIZE",
-           "PacketError", "encode_state", "decode_state", "encode_command", "decode_command",
-           "peek_kind"]
+           "KEY_BYTES", "MAC_BYTES", "PacketError", "KeyFileError", "PacketMeta", "SessionGuard",
+           "encode_state", "decode_state", "encode_command", "decode_command", "peek_kind",
+           "load_key", "write_key", "new_session"]
 
 MAGIC = 0x4850
-VERSION = 1
+VERSION = 2
 KIND_STATE = 1
 KIND_COMMAND = 2
+KEY_BYTES = 32
+MAC_BYTES = 16
 
-_HEADER = struct.Struct("<HBBIQ")
+_HEADER = struct.Struct("<HBBIQQQ")
 _STATE_TAIL = struct.Struct("<BBHI")  # after the 21 float32
 _COMMAND_TAIL = struct.Struct("<B3x")  # after the 4 float32
-_CRC = struct.Struct("<I")
 _F32 = np.dtype("<f4")
 _STATE_FLOATS = struct.Struct("<21f")
 _COMMAND_FLOATS = struct.Struct("<4f")
 
-STATE_SIZE = _HEADER.size + 21 * 4 + _STATE_TAIL.size + _CRC.size
-COMMAND_SIZE = _HEADER.size + 4 * 4 + _COMMAND_TAIL.size + _CRC.size
+STATE_SIZE = _HEADER.size + 21 * 4 + _STATE_TAIL.size + MAC_BYTES
+COMMAND_SIZE = _HEADER.size + 4 * 4 + _COMMAND_TAIL.size + MAC_BYTES
 _MODES = frozenset(int(m) for m in Mode)
+_U64 = 2**64 - 1
 
 
 class PacketError(ValueError):
     """A packet that cannot be decoded. ``reason`` is one of ``length``, ``magic``,
-    ``version``, ``kind``, ``checksum``, ``mode``."""
+    ``version``, ``kind``, ``mac``, ``session``, ``mode``."""
 
     def __init__(self, reason: str, detail: str = "") -> None:
         self.reason = reason
         super().__init__(f"{reason}: {detail}" if detail else reason)
 
 
+class KeyFileError(ValueError):
+    """The link key file is missing, unreadable, malformed or readable by others."""
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class PacketMeta:
+    """The header fields the acceptance rule looks at.
+
+    Attributes:
+        seq: the sender's packet counter (+1 per packet, modulo 2³²).
+        session: the sender's session (non-zero).
+        peer_session: the receiver's session the sender answers (0: none yet).
+    """
+
+    seq: int
+    session: int
+    peer_session: int
+
+
+# ------------------------------------------------------------------------------- the key
+def load_key(path: str | os.PathLike) -> bytes:
+    """The 32-byte link key from ``path``: 64 hex digits (whitespace around them allowed).
+
+    Raises:
+        KeyFileError: not a regular file, unreadable, larger than 1 KiB, not 64 hex digits, or
+            readable or writable by group or others (``chmod 600 FILE``).
+    """
+    p = Path(path)
+    try:
+        st = os.stat(p)
+    except OSError as e:
+        raise KeyFileError(f"link key file {p}: {e.strerror or e}; make one with "
+                           f"`polyhop link keygen {p}` and give both ends the same file") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise KeyFileError(f"link key file {p}: not a regular file")
+    if st.st_mode & 0o077:
+        raise KeyFileError(f"link key file {p}: readable or writable by others (mode "
+                           f"{stat.S_IMODE(st.st_mode):04o}); run `chmod 600 {p}`")
+    if st.st_size > 1024:
+        raise KeyFileError(f"link key file {p}: {st.st_size} bytes, expected 64 hex digits")
+    try:
+        text = p.read_text(encoding="ascii").strip()
+        key = bytes.fromhex(text)
+    except (OSError, UnicodeDecodeError, ValueError):
+        raise KeyFileError(f"link key file {p}: expected 64 hex digits (32 bytes)") from None
+    if len(key) != KEY_BYTES:
+        raise KeyFileError(f"link key file {p}: {len(key)} bytes, expected {KEY_BYTES} "
+                           f"(64 hex digits)")
+    return key
+
+
+def write_key(path: str | os.PathLike, key: Optional[bytes] = None) -> bytes:
+    """Write a new random key (or ``key``) to ``path``, created with mode 0600; an existing file
+    is never overwritten. Returns the key.
+
+    Raises:
+        FileExistsError: ``path`` exists.
+    """
+    key = secrets.token_bytes(KEY_BYTES) if key is None else bytes(key)
+    if len(key) != KEY_BYTES:
+        raise ValueError(f"a link key is {KEY_BYTES} bytes, got {len(key)}")
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w", encoding="ascii") as f:
+        f.write(key.hex() + "\n")
+    return key
+
+
+def new_session() -> int:
+    """A random non-zero 64-bit session number."""
+    while True:
+        s = secrets.randbits(64)
+        if s:
+            return s
+
+
+# ------------------------------------------------------------------------------- packets
 def _stamp_ns(stamp_s: float) -> int:
-    ns = int(round(stamp_s * 1e9)) if np.isfinite(stamp_s) else 0
-    return min(max(ns, 0), 2**64 - 1)
+    ns = int(round(stamp_s * 1e9)) if math.isfinite(stamp_s) else 0
+    return min(max(ns, 0), _U64)
 
 
 def _pack_f32(fmt: struct.Struct, values: list) -> bytes:
@@ -68,43 +173,57 @@ def _pack_f32(fmt: struct.Struct, values: list) -> bytes:
             return np.array(values, dtype=float).astype(_F32).tobytes()
 
 
-def _finish(head_and_body: bytes) -> bytes:
-    return head_and_body + _CRC.pack(zlib.crc32(head_and_body))
+def _mac(key: bytes, data: bytes) -> bytes:
+    return hmac.new(key, data, hashlib.sha256).digest()[:MAC_BYTES]
 
 
-def encode_state(s: RobotState) -> bytes:
-    """State → 112-byte packet (floats rounded to float32)."""
-    head = _HEADER.pack(MAGIC, VERSION, KIND_STATE, s.seq & 0xFFFFFFFF, _stamp_ns(s.stamp_s))
+def _header(kind: int, seq: int, stamp_s: float, session: int, peer_session: int) -> bytes:
+    if not 0 < session <= _U64 or not 0 <= peer_session <= _U64:
+        raise ValueError(f"session must be a non-zero u64 and peer_session a u64, got "
+                         f"{session!r}, {peer_session!r}")
+    return _HEADER.pack(MAGIC, VERSION, kind, seq & 0xFFFFFFFF, _stamp_ns(stamp_s), session,
+                        peer_session)
+
+
+def encode_state(s: RobotState, key: bytes, session: int, peer_session: int,
+                 seq: Optional[int] = None) -> bytes:
+    """State → 140-byte packet (floats rounded to float32), MAC under ``key``; the header's
+    ``seq`` is ``seq`` when given (the sender's packet counter), else ``s.seq``."""
     floats = (s.pos_m.tolist() + s.quat_wxyz.tolist() + s.vel_mps.tolist()
               + s.omega_radps.tolist() + s.wheel_speed_radps.tolist()
               + s.wheel_torque_nm.tolist() + [s.foot_compression_m, s.foot_velocity_mps])
-    body = _pack_f32(_STATE_FLOATS, floats)
-    tail = _STATE_TAIL.pack(1 if s.contact else 0, s.flags & 0xFF, 0,
-                            s.last_command_seq & 0xFFFFFFFF)
-    return _finish(head + body + tail)
+    data = (_header(KIND_STATE, s.seq if seq is None else seq, s.stamp_s, session, peer_session)
+            + _pack_f32(_STATE_FLOATS, floats)
+            + _STATE_TAIL.pack(1 if s.contact else 0, s.flags & 0xFF, 0,
+                               s.last_command_seq & 0xFFFFFFFF))
+    return data + _mac(key, data)
 
 
-def encode_command(c: RobotCommand) -> bytes:
-    """Command → 40-byte packet."""
-    head = _HEADER.pack(MAGIC, VERSION, KIND_COMMAND, c.seq & 0xFFFFFFFF, _stamp_ns(c.stamp_s))
-    body = _pack_f32(_COMMAND_FLOATS, c.wheel_torque_nm.tolist() + [c.foot_force_n])
-    return _finish(head + body + _COMMAND_TAIL.pack(int(c.mode)))
+def encode_command(c: RobotCommand, key: bytes, session: int, peer_session: int,
+                   seq: Optional[int] = None) -> bytes:
+    """Command → 68-byte packet, MAC under ``key``; ``seq`` as in :func:`encode_state`."""
+    data = (_header(KIND_COMMAND, c.seq if seq is None else seq, c.stamp_s, session,
+                    peer_session)
+            + _pack_f32(_COMMAND_FLOATS, c.wheel_torque_nm.tolist() + [c.foot_force_n])
+            + _COMMAND_TAIL.pack(int(c.mode)))
+    return data + _mac(key, data)
 
 
-def _check(data: bytes, size: int, kind: int) -> tuple[int, int]:
+def _check(data: bytes, size: int, kind: int, key: bytes) -> tuple[int, int, PacketMeta]:
     if len(data) != size:
         raise PacketError("length", f"{len(data)} bytes, expected {size}")
-    (crc,) = _CRC.unpack_from(data, size - 4)
-    if zlib.crc32(data[: size - 4]) != crc:
-        raise PacketError("checksum")
-    magic, version, k, seq, stamp = _HEADER.unpack_from(data, 0)
+    if not hmac.compare_digest(_mac(key, data[:-MAC_BYTES]), data[-MAC_BYTES:]):
+        raise PacketError("mac")  # forged, corrupted, or made with another key
+    magic, version, k, seq, stamp, session, peer = _HEADER.unpack_from(data, 0)
     if magic != MAGIC:
         raise PacketError("magic", hex(magic))
     if version != VERSION:
         raise PacketError("version", str(version))
     if k != kind:
         raise PacketError("kind", str(k))
-    return seq, stamp
+    if session == 0:
+        raise PacketError("session", "session 0")
+    return seq, stamp, PacketMeta(seq, session, peer)
 
 
 def peek_kind(data: bytes) -> int | None:
@@ -112,9 +231,9 @@ def peek_kind(data: bytes) -> int | None:
     return data[3] if len(data) >= 4 else None
 
 
-def decode_state(data: bytes) -> RobotState:
-    """112-byte packet → state. Raises :class:`PacketError`."""
-    seq, stamp = _check(data, STATE_SIZE, KIND_STATE)
+def decode_state(data: bytes, key: bytes) -> tuple[RobotState, PacketMeta]:
+    """140-byte packet → state and its header. Raises :class:`PacketError`."""
+    seq, stamp, meta = _check(data, STATE_SIZE, KIND_STATE, key)
     f = _STATE_FLOATS.unpack_from(data, _HEADER.size)
     contact, flags, _, last = _STATE_TAIL.unpack_from(data, _HEADER.size + 84)
     arr = np.array
@@ -122,15 +241,83 @@ def decode_state(data: bytes) -> RobotState:
                       vel_mps=arr(f[7:10]), omega_radps=arr(f[10:13]),
                       wheel_speed_radps=arr(f[13:16]), wheel_torque_nm=arr(f[16:19]),
                       foot_compression_m=f[19], foot_velocity_mps=f[20], contact=bool(contact),
-                      flags=flags, last_command_seq=last)
+                      flags=flags, last_command_seq=last), meta
 
 
-def decode_command(data: bytes) -> RobotCommand:
-    """40-byte packet → command. Raises :class:`PacketError`."""
-    seq, stamp = _check(data, COMMAND_SIZE, KIND_COMMAND)
+def decode_command(data: bytes, key: bytes) -> tuple[RobotCommand, PacketMeta]:
+    """68-byte packet → command and its header. Raises :class:`PacketError`."""
+    seq, stamp, meta = _check(data, COMMAND_SIZE, KIND_COMMAND, key)
     f = np.frombuffer(data, dtype=_F32, count=4, offset=_HEADER.size).astype(float)
     (mode,) = _COMMAND_TAIL.unpack_from(data, _HEADER.size + 16)
     if mode not in _MODES:
         raise PacketError("mode", str(mode))
     return RobotCommand(seq=seq, stamp_s=stamp * 1e-9, wheel_torque_nm=f[0:3],
-                        foot_force_n=float(f[3]), mode=Mode(mode))
+                        foot_force_n=float(f[3]), mode=Mode(mode)), meta
+
+
+# ------------------------------------------------------------------------ the acceptance rule
+class SessionGuard:
+    """Which authenticated packets from the peer one end acts on; both ends use this one rule.
+
+    A packet is acted on when it answers this end's session (its ``peer_session`` is
+    :attr:`session`) and
+
+    * it comes from the peer session being followed with a ``seq`` that moves forward
+      (``(seq - last) mod 2³²`` in ``1 … window`` while the session is live, in ``1 … 2³¹ − 1``
+      after a lapse: never backward, so no packet of this session is acted on twice), or
+    * it starts a new peer session while the followed one has lapsed (nothing accepted for
+      ``lapse_s``: the peer restarted).
+
+    A packet that does not answer this end's session is a *handshake* (the peer does not know
+    this session yet, or it is a recording of an older one): never acted on, but while no peer
+    session is live, this end answers it — :attr:`peer` (echoed in every packet sent) becomes
+    its session, and the peer's next packets answer this one. Rejections return their reason:
+    ``handshake``, ``wrong_session`` (another session while one is live), ``replay`` (``seq``
+    not forward), ``seq_jump`` (forward by more than ``window`` while live).
+
+    Args:
+        lapse_s: how long after the last accepted packet a peer session counts as lapsed (the
+            link's watchdog).
+        window: the largest forward step of ``seq`` accepted while live (1 s of packets at
+            1 kHz by default: more than any loss the watchdog lets pass).
+        clock: monotonic seconds (tests pass a fake).
+    """
+
+    def __init__(self, lapse_s: float, window: int = 1000,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        if not (lapse_s > 0 and 1 <= window < 2**31):
+            raise ValueError(f"lapse_s must be > 0 and window in 1 .. 2^31 - 1, got "
+                             f"{lapse_s!r}, {window!r}")
+        self.lapse_s = float(lapse_s)
+        self.window = int(window)
+        self.clock = clock
+        self.session = new_session()  # this end's, in every packet it sends
+        self.peer = 0  # the peer session this end answers (in every packet it sends)
+        self._followed = 0  # the peer session whose packets are acted on
+        self._last_seq = 0
+        self._last_s = -math.inf
+
+    @property
+    def live(self) -> bool:
+        """A packet of the followed peer session was accepted within ``lapse_s``."""
+        return self.clock() - self._last_s <= self.lapse_s
+
+    def check(self, meta: PacketMeta) -> Optional[str]:
+        """``None`` to act on the packet (and follow its session), else the reason not to."""
+        live = self.live
+        if meta.peer_session != self.session:
+            if not live:
+                self.peer = meta.session  # answer it: the peer's next packets answer us
+            return "handshake"
+        if meta.session == self._followed:
+            d = (meta.seq - self._last_seq) & 0xFFFFFFFF
+            if d == 0 or d >= 0x80000000:
+                return "replay"
+            if live and d > self.window:
+                return "seq_jump"
+        elif live:
+            return "wrong_session"
+        self._followed = self.peer = meta.session
+        self._last_seq = meta.seq
+        self._last_s = self.clock()
+        return None

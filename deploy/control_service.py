@@ -100,6 +100,8 @@ class ControlService(Service):
         self._last_t = -math.inf  # robot clock of the previous tick
         self._brake_ms: dict[str, list[float]] = {}  # reason -> reaction times
         self._in_tube = True
+        self._robot_watchdog = False  # the robot's WATCHDOG flag is set
+        self._rejected_run = 0  # consecutive fresh states with the REJECTED flag
 
     def configure(self) -> None:
         from polyhop.control.controller import HopperController
@@ -116,7 +118,7 @@ class ControlService(Service):
         self.tube = (robot.tube.position_m, robot.tube.velocity_mps)
         self.monitor = CollisionMonitor(self.config.monitor, Envelope.from_limits(limits),
                                         limits.margin_m, self.tube)
-        self.link = make_link(self.config.link, robot).open()
+        self.link = self._open_link(make_link(self.config.link, robot))
         if self.config.record and self.ctx.run_dir is not None:
             from polyhop.control.session import RunLog
 
@@ -128,6 +130,22 @@ class ControlService(Service):
                       timeout_s=self.config.monitor.obstacles_timeout_s,
                       on_message=self._on_obstacles)
         self.pub = bus.publisher(State, realtime=True)
+
+    def _open_link(self, link):
+        """Open the robot link; a missing key or an address this machine does not have is a
+        configuration error (exit 2: a restart would fail the same way)."""
+        from polyhop.config import ConfigError
+        from polyhop.control.protocol import KeyFileError
+
+        c = self.config.link
+        try:
+            return link.open()
+        except KeyFileError as e:
+            raise ConfigError(f"control link: {e}") from None
+        except OSError as e:
+            raise ConfigError(f"control link: cannot bind {c.bind_host}:{c.bind_port} "
+                              f"({e.strerror or e}); set link.bind_host to this machine's "
+                              f"address on the robot's network") from None
 
     def _on_obstacles(self, msg: Obstacles, _received_ns: int) -> None:
         """zenoh's thread: the monitor rebuilds its set when the content changed (the loop
@@ -165,6 +183,8 @@ class ControlService(Service):
         if t < self._last_t - 1e-3:
             self._clock_reset(t)
         self._last_t = t
+        if fresh:
+            self._robot_flags(state, t)
         ref = self.inbox.get("reference")
         if ref.new and ref.msg is not None:
             self._take_reference(ref.msg, ref.received_ns, t, self._state)
@@ -187,6 +207,40 @@ class ControlService(Service):
             for k, v in self.monitor.counters.items():
                 self.counters[f"monitor.{k}"] = v
 
+    def _robot_flags(self, state, t: float) -> None:
+        """Act on the flags of a fresh state (docs/robot-link.md, "The robot's flags").
+
+        WATCHDOG: the robot applies its safe command, our commands do not reach it; when it
+        clears, the reference tracked meanwhile ran on without the robot: hop in place where it
+        is until the MPC's next reference is accepted. REJECTED: the robot dropped a command;
+        on more than ``REJECTED_LIMIT`` states in a row the link is misconfigured (health
+        ``error``)."""
+        from polyhop.control.reference import HoldReference
+        from polyhop.control.state import StateFlag
+
+        flags = StateFlag(state.flags)
+        if flags & StateFlag.WATCHDOG:
+            self.counters["robot_watchdog_ticks"] += 1
+            if not self._robot_watchdog:
+                self.counters["robot_watchdog_events"] += 1
+                log.warning("control: the robot applies its safe command at t=%.3f s: our "
+                            "commands do not reach it", t)
+            self._robot_watchdog = True
+        elif self._robot_watchdog and not flags & StateFlag.WAITING:
+            self._robot_watchdog = False
+            self.controller.reference = HoldReference(np.asarray(state.pos_m[:2], float))
+            self._braking = "robot_watchdog"
+            self.last_error = "the robot's watchdog tripped: holding until the next reference"
+            log.warning("control: the robot takes our commands again at t=%.3f s: holding "
+                        "position until the next reference", t)
+        if flags & StateFlag.REJECTED:
+            self.counters["robot_rejected"] += 1
+            self._rejected_run += 1
+        else:
+            self._rejected_run = 0
+
+    REJECTED_LIMIT = 50  # consecutive states with REJECTED (50 ms at 1 kHz): misconfigured
+
     def _clock_reset(self, t: float) -> None:
         """The robot clock went back (the robot or the sim restarted): no reference or expiry
         on the old clock means anything now. Hop in place where the robot is until the MPC
@@ -207,7 +261,12 @@ class ControlService(Service):
                 self.counters["falls"] += 1
             self.health, self.last_error = "error", f"fallen: {fallen}"
             self.metrics["fallen"] = 1.0
-        elif not link_ok:
+        elif self._rejected_run > self.REJECTED_LIMIT:
+            self.health = "error"
+            self.last_error = (f"the robot rejected our commands on {self._rejected_run} "
+                               f"states in a row: another link key, or a wrong address or "
+                               f"port (docs/robot-link.md)")
+        elif not link_ok or self._robot_watchdog:
             self.health = "degraded"
         elif self._braking:
             self.health = "degraded"

@@ -90,7 +90,7 @@ class LaunchOptions:
 
 
 RUN_FILES = ("summary.json", "robot.npz", "obstacles.jsonl", "recording.rrd", "launch.json",
-             "zenoh.json5", "MUJOCO_LOG.TXT")
+             "zenoh.json5", "MUJOCO_LOG.TXT", "link.key")
 
 
 def _clear_run_dir(run_dir: Path) -> None:
@@ -336,6 +336,25 @@ class Launcher:
                 f"{end}.link.robot_port={robot_port}",
                 f"{end}.link.controller_port={controller_port}"] + list(self.opt.overrides)
 
+    def link_key(self) -> None:
+        """Where this run starts the robot end itself (sim, replay), a fresh link key for the
+        run: ``<run_dir>/link.key`` (mode 0600), handed to both ends as ``link.key_file``
+        unless an override names one. Against a real robot (hardware) the configured key is
+        used: the robot's firmware holds it."""
+        from polyhop.control.protocol import write_key
+
+        lk = self.graph.link
+        active = {s.name for s in self.graph.active(self.opt.mode)}
+        end = lk.robots.get(self.opt.mode) if lk is not None else None
+        if lk is None or end not in active or lk.controller not in active:
+            return
+        if any(".link.key_file=" in o for o in self.opt.overrides):
+            return
+        path = (self.opt.run_dir / "link.key").resolve()
+        write_key(path)
+        self.opt.overrides = [f"{lk.controller}.link.key_file={path}",
+                              f"{end}.link.key_file={path}"] + list(self.opt.overrides)
+
     def _busy_ports(self, routed: dict[str, list[str]]) -> list[str]:
         """The ports this run would listen on that something else holds (a stack already up).
 
@@ -408,6 +427,7 @@ class Launcher:
         (run_dir / "logs").mkdir(parents=True, exist_ok=True)
         if self.opt.isolated:
             self.isolate()
+        self.link_key()
         routed = self._routed_overrides()
         argvs = {s.name: self.argv(s, routed[s.name]) for s in active}
         echo = None if self.opt.quiet else sys.stdout

@@ -30,14 +30,13 @@ import json
 import logging
 import math
 import select
-import socket
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal, Optional
 
 import numpy as np
 
-from polyhop.control.protocol import PacketError, decode_command, encode_state
 from polyhop.deploy.messages import Camera, GraphPath, Obstacles
 from polyhop.deploy.service import Service, ServiceContext
 
@@ -72,6 +71,8 @@ class RobotEndConfig:
     robot_port: int = 47001  # ... on this port (the controller's link.robot_port)
     controller_host: str = "127.0.0.1"  # states go to the controller here ...
     controller_port: int = 47002  # ... on this port (the controller's link.bind_port)
+    key_file: Optional[Path] = None  # the controller's link.key_file (docs/robot-link.md)
+    seq_window: int = 1000  # largest forward step of the controller's seq accepted while live
 
     def __post_init__(self) -> None:
         for name in ("robot_port", "controller_port"):
@@ -138,7 +139,7 @@ class SimService(Service):
         self.inbox = ctx.inbox()
         self.sim = None
         self.robot_side = None
-        self._sock: Optional[socket.socket] = None
+        self._port = None  # RobotPort: the robot end of the UDP link
         self._started = False
         self._truth: dict[str, list] = {"t": [], "torso_pos": [], "foot_pos": [],
                                         "torso_quat": [], "contact": []}
@@ -175,10 +176,16 @@ class SimService(Service):
         self._foot_site = mujoco.mj_name2id(self.sim.model, mujoco.mjtObj.mjOBJ_SITE, "foot_site")
         self._goal = np.asarray(self.scenario.goal[:2], dtype=float)
         c = self.config.link
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._sock.bind((c.bind_host, c.robot_port))
-        self._sock.setblocking(False)
-        self._peer = (c.controller_host, c.controller_port)
+        from polyhop.config import ConfigError
+        from polyhop.control.protocol import KeyFileError
+        from polyhop.control.udp import RobotPort
+
+        try:
+            self._port = RobotPort(c.bind_host, c.robot_port, c.controller_host,
+                                   c.controller_port, c.key_file, self.config.watchdog_s,
+                                   seq_window=c.seq_window)
+        except (KeyFileError, ValueError) as e:
+            raise ConfigError(f"sim link: {e}") from None
         bus = self.ctx.bus
         bus.subscribe(self.inbox, "graph_path", GraphPath, timeout_s=math.inf)
         self.obs_pub = bus.publisher(Obstacles, realtime=True) if self.config.publish_obstacles \
@@ -209,7 +216,8 @@ class SimService(Service):
             self.last_error = "MuJoCo reset the simulation (unstable: NaN/huge accelerations)"
             log.error("sim: %s at t=%.3f s", self.last_error, self._last_t)
         self._last_t = sim.time_s
-        self._send(encode_state(rs.state()))
+        if not self._port.send(rs.state()):
+            self.counters["states_unsent"] += 1
         t = sim.time_s
         if t >= self._next_truth:
             self._next_truth = t + 1.0 / c.truth_hz
@@ -226,31 +234,20 @@ class SimService(Service):
         if self._started and now > self._wall_start:
             self.metrics["real_time_factor"] = t / (now - self._wall_start)
 
-    def _send(self, packet: bytes) -> None:
-        try:
-            self._sock.sendto(packet, self._peer)
-        except OSError:  # nobody listening yet: a lost packet, not an error
-            self.counters["states_unsent"] += 1
-
     def _receive(self, match_t: Optional[float] = None) -> bool:
         """Offer every waiting command to the robot side; whether one computed from the state
         at sim time ``match_t`` (default: now) was among them."""
         t = self.sim.time_s if match_t is None else match_t
         matched = False
-        while True:
-            try:
-                data = self._sock.recv(512)
-            except (BlockingIOError, InterruptedError):
-                return matched
-            except OSError:
-                continue  # ECONNREFUSED echoed from an earlier send
-            try:
-                cmd = decode_command(data)
-            except PacketError as e:
-                self.robot_side.note_rejected(e.reason)
-                continue
+        for cmd in self._port.receive(max_packets=256, on_reject=self._rejected):
             if self.robot_side.offer(cmd, self.sim.time_s) and abs(cmd.stamp_s - t) < 1e-6:
                 matched = True
+        return matched
+
+    def _rejected(self, reason: str) -> None:
+        """A command packet the link refused: REJECTED in the next state, counted by reason."""
+        self.counters[f"link_rejected.{reason}"] += 1
+        self.robot_side.note_rejected(reason)
 
     def _await_command(self, t: float, deadline: float) -> bool:
         """Lockstep: wait for the command computed from the state at sim time ``t``."""
@@ -259,7 +256,7 @@ class SimService(Service):
             if left <= 0:
                 self.counters["lockstep_timeouts"] += 1
                 return False
-            r, _, _ = select.select([self._sock], [], [], left)
+            r, _, _ = select.select([self._port.sock], [], [], left)
             if r and self._receive(t):
                 return True
 
@@ -420,9 +417,9 @@ class SimService(Service):
     def shutdown(self) -> None:
         if self._shut:
             return
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
+        if self._port is not None:
+            self._port.close()
+            self._port = None
         if self._obs_log is not None:
             self._obs_log.close()
             self._obs_log = None

@@ -1,10 +1,11 @@
 """``polyhop sim hil``: MuJoCo in real time behind the robot-link UDP protocol.
 
 The server plays the robot's side of ``docs/robot-link.md`` exactly: at ``rate_hz`` it takes in
-every command datagram waiting on ``bind_host:bind_port`` (decode errors are counted by reason),
-hands valid ones to the firmware stand-in (:class:`~polyhop.sim.robot.SimRobot`: clipping,
+every command datagram waiting on ``bind_host:bind_port`` through
+:class:`polyhop.control.udp.RobotPort` (source, MAC and session checks; rejections counted by
+reason), hands the accepted ones to the firmware stand-in (:class:`~polyhop.sim.robot.SimRobot`: clipping,
 wheel speed limit, 20 ms watchdog → safe command), steps the physics by one period and sends
-one state packet to ``controller_host:controller_port``. Until the first valid command the
+one state packet to ``controller_host:controller_port``. Until the first valid RUN command the
 physics is paused (the robot hangs on its stand) but states are streamed, so a controller can
 connect at leisure. A controller cannot tell this from the robot.
 """
@@ -12,12 +13,12 @@ connect at leisure. A controller cannot tell this from the robot.
 from __future__ import annotations
 
 import logging
-import socket
 import threading
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
 
 from polyhop.control.loop import FixedRateLoop, WallClock
-from polyhop.control.protocol import PacketError, decode_command, encode_state
 from polyhop.planning.scenario import Scenario
 from polyhop.robot import RobotConfig
 from polyhop.sim.robot import SimRobot
@@ -37,7 +38,8 @@ class HilConfig:
     controller_host: str = "127.0.0.1"  # where states go
     controller_port: int = 47002
     watchdog_s: float = 0.02  # no valid command for this long → safe command
-    wait_for_command: bool = True  # physics paused until the first valid command
+    wait_for_command: bool = True  # physics paused until the first valid RUN command
+    key_file: Optional[Path] = None  # the link key (docs/robot-link.md): required
 
     def __post_init__(self) -> None:
         for name in ("bind_port", "controller_port"):
@@ -64,29 +66,24 @@ class HilServer:
         self.config = config
         self.sim: HopperSim | None = None
         self.robot_side: SimRobot | None = None
-        self._sock: socket.socket | None = None
-        self.send_errors = 0
-        self.states_sent = 0
+        self._port = None  # RobotPort once open
 
     def open(self) -> "HilServer":
-        if self._sock is None:
+        if self._port is None:
+            from polyhop.control.udp import RobotPort
+
+            c = self.config
+            self._port = RobotPort(c.bind_host, c.bind_port, c.controller_host,
+                                   c.controller_port, c.key_file, c.watchdog_s)
             self.sim = HopperSim(self.robot, self.scenario)
-            self.robot_side = SimRobot(self.sim, watchdog_s=self.config.watchdog_s,
-                                       wait_for_command=self.config.wait_for_command)
-            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            try:
-                sock.bind((self.config.bind_host, self.config.bind_port))
-                sock.setblocking(False)
-            except OSError:
-                sock.close()
-                raise
-            self._sock = sock
+            self.robot_side = SimRobot(self.sim, watchdog_s=c.watchdog_s,
+                                       wait_for_command=c.wait_for_command)
         return self
 
     def close(self) -> None:
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
+        if self._port is not None:
+            self._port.close()
+            self._port = None
         if self.sim is not None:
             self.sim.close()
 
@@ -99,37 +96,33 @@ class HilServer:
     @property
     def port(self) -> int:
         """The bound command port (useful with ``bind_port`` 0)."""
-        if self._sock is None:
+        if self._port is None:
             raise RuntimeError("HilServer is not open. Call .open() first.")
-        return self._sock.getsockname()[1]
+        return self._port.port
+
+    @property
+    def link(self):
+        """The robot end's transport (:class:`polyhop.control.udp.RobotPort`)."""
+        return self._port
+
+    def _rejected(self, reason: str) -> None:
+        self.robot_side.note_rejected(reason)
 
     def _drain(self, now_s: float) -> None:
-        rs = self.robot_side
-        for _ in range(_MAX_DRAIN):
-            try:
-                data = self._sock.recv(512)
-            except BlockingIOError:
-                return
-            except OSError:
-                continue
-            try:
-                cmd = decode_command(data)
-            except PacketError as e:
-                rs.note_rejected(e.reason)
-                continue
-            rs.offer(cmd, now_s)
+        for cmd in self._port.receive(_MAX_DRAIN, on_reject=self._rejected):
+            self.robot_side.offer(cmd, now_s)
 
     def run(self, *, duration_s: float | None = None,
             stop: threading.Event | None = None) -> dict:
         """Serve in real time until ``duration_s`` or ``stop``. Returns a stats dict."""
-        if self._sock is None:
+        if self._port is None:
             raise RuntimeError("HilServer is not open. Call .open() first.")
         if stop is None:
             stop = threading.Event()
         rate = self.robot.control.rate_hz
         n_steps = max(1, round(1.0 / (rate * self.robot.sim.timestep_s)))
         dest = (self.config.controller_host, self.config.controller_port)
-        rs, sock = self.robot_side, self._sock
+        rs, port = self.robot_side, self._port
         loop = FixedRateLoop(rate, WallClock(spin_s=self.robot.control.spin_s))
 
         done = [0]  # control periods simulated so far
@@ -144,15 +137,12 @@ class HilServer:
                 behind = max(1, min(k + 1 - done[0], 50))
                 rs.tick(due, n_steps * behind)
                 done[0] = k + 1
-            try:
-                sock.sendto(encode_state(rs.state()), dest)
-                self.states_sent += 1
-            except OSError:
-                self.send_errors += 1
+            port.send(rs.state())
 
         log.info("hil: commands on %s:%d, states to %s:%d, %.0f Hz", self.config.bind_host,
                  self.port, *dest, rate)
         stats = loop.run(tick, duration_s=duration_s, stop=stop)
         return {"loop": stats.as_dict(), "robot_side": rs.counters.as_dict(),
-                "states_sent": self.states_sent, "send_errors": self.send_errors,
+                "states_sent": port.stats.states_sent, "send_errors": port.stats.send_errors,
+                "commands_rejected": dict(port.stats.commands_rejected),
                 "sim_time_s": self.sim.time_s}

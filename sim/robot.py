@@ -64,6 +64,7 @@ class SimRobot:
     def reset(self) -> None:
         self._cmd = RobotCommand.safe()
         self._last_valid_s: float | None = None  # robot-clock time of the last valid command
+        self._run_seen = False  # a valid RUN command arrived (ends the wait on the stand)
         self._tripped = False
         self._rejected_since_state = False
         self._clipped = False
@@ -72,11 +73,14 @@ class SimRobot:
 
     @property
     def waiting(self) -> bool:
-        """No valid command yet (and configured to wait for one)."""
-        return self.wait_for_command and self._last_valid_s is None
+        """No valid RUN command yet (and configured to wait for one): a SAFE command, such as
+        the controller's handshake, leaves the robot on its stand."""
+        return self.wait_for_command and not self._run_seen
 
     def offer(self, cmd: RobotCommand, now_s: float) -> bool:
-        """A command arrived at robot time ``now_s``: accept (clipped) or reject it.
+        """A command arrived at robot time ``now_s``: accept (clipped) or reject it. Which
+        packets get here at all (authenticated, from the controller's session, sequence
+        forward) is the transport's :class:`polyhop.control.protocol.SessionGuard`.
 
         Returns:
             Whether it was accepted.
@@ -85,18 +89,12 @@ class SimRobot:
             self.counters.commands_rejected["non_finite"] += 1
             self._rejected_since_state = True
             return False
-        if self._last_valid_s is not None and now_s - self._last_valid_s <= self.watchdog_s:
-            # (after a watchdog period any seq is taken: the controller may have restarted)
-            d = (cmd.seq - self._cmd.seq) & 0xFFFFFFFF
-            if d == 0 or d >= 0x80000000:  # duplicate or older than the one we hold
-                self.counters.commands_rejected["stale_seq"] += 1
-                self._rejected_since_state = True
-                return False
         cmd, self._clipped = cmd.clipped(self.torque_max_nm, self.force_max_n)
         self.counters.commands_clipped += self._clipped
         self.counters.commands_accepted += 1
         self._cmd = cmd
         self._last_valid_s = now_s
+        self._run_seen |= cmd.mode is Mode.RUN
         return True
 
     def note_rejected(self, reason: str) -> None:

@@ -6,9 +6,12 @@ link:
   type: udp
   robot_host: 192.168.10.50   # the robot's embedded board (edit for your robot)
   robot_port: 47001
-  bind_host: 0.0.0.0          # states arrive from the robot on this machine's interface
+  bind_host: 192.168.10.1     # this machine's address on the robot's network (edit): states
+                              # arrive there, and only from robot_host:robot_port
   bind_port: 47002
   watchdog_s: 0.02            # the real link: tighter than in sim
+  key_file: null              # REQUIRED: the link key the robot's firmware holds
+                              # (`polyhop link keygen FILE`, docs/robot-link.md)
 reference_timeout_s: 1.0
 record: true                  # with a run dir: every tick (state, reference, command) to control.npz
 # real-time preparation of this process (docs/benchmarks.md, "Control"); each falls back with a

@@ -8,5 +8,6 @@ link:                         # polyhop.control.link.UdpLinkConfig (docs/robot-l
   bind_host: 127.0.0.1        # ... and this process receives its states here
   bind_port: 47002
   watchdog_s: 0.05            # no valid state for this long: safe command, link_ok false
+  key_file: null              # the link key (polyhop up makes one per run: <run-dir>/link.key)
 reference_timeout_s: 1.0
 record: true                  # with a run dir: every tick (state, reference, command) to control.npz

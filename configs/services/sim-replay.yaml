@@ -7,6 +7,7 @@ link:                         # the robot end of the UDP link (mirrors control.y
   robot_port: 47001           # commands arrive here
   controller_host: 127.0.0.1
   controller_port: 47002      # states go here
+  key_file: null              # the controller's link key (polyhop up makes one per run)
 watchdog_s: 0.05              # no command for this long (sim time): the safe command
 sync: lockstep                # lockstep: wait for the command of each state (never faster than
                               # real time); realtime: step every tick like the real robot

@@ -65,6 +65,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     hil.add_argument("--controller-host", default="127.0.0.1", help="where states go")
     hil.add_argument("--controller-port", type=int, default=47002, help="state port")
     hil.add_argument("--watchdog", type=float, default=0.02, help="command watchdog, s")
+    hil.add_argument("--key-file", type=Path, required=True,
+                     help="the link key both ends hold (`polyhop link keygen FILE`)")
     hil.add_argument("--no-wait", action="store_true",
                      help="start the physics at once (default: on the first command)")
     hil.add_argument("--duration", type=float, default=None, help="stop after this many s")
@@ -242,7 +244,10 @@ def run_hil(args: argparse.Namespace) -> int:
         cfg = HilConfig(bind_host=args.host, bind_port=args.port,
                         controller_host=args.controller_host,
                         controller_port=args.controller_port, watchdog_s=args.watchdog,
-                        wait_for_command=not args.no_wait)
+                        wait_for_command=not args.no_wait, key_file=args.key_file)
+        from polyhop.control.protocol import load_key
+
+        load_key(args.key_file)  # a clear error now, not from inside the server
     except (ConfigError, ScenarioError, ValueError) as e:
         print(f"invalid_input: {e}")
         return EXIT_INVALID

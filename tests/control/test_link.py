@@ -22,8 +22,15 @@ def test_registry_builds_every_type_without_touching_anything(robot):
         make_link(type("Cfg", (), {"type": "udp"})(), robot)
 
 
-def test_closed_link_raises_clearly_and_lifecycle_is_idempotent(robot):
-    link = make_link(UdpLinkConfig(bind_port=0), robot)
+def test_closed_link_raises_clearly_and_lifecycle_is_idempotent(robot, tmp_path):
+    from polyhop.control.protocol import KeyFileError, write_key
+
+    with pytest.raises(KeyFileError, match="link.key_file is not set"):
+        make_link(UdpLinkConfig(bind_port=0), robot).open()
+    with pytest.raises(ValueError, match="listens on every interface"):
+        UdpLinkConfig(bind_host="0.0.0.0")
+    write_key(tmp_path / "k")
+    link = make_link(UdpLinkConfig(bind_port=0, key_file=tmp_path / "k"), robot)
     with pytest.raises(LinkNotOpenError, match=r"UdpLink is not open\. Call \.open\(\) first\."):
         link.read_state()
     with pytest.raises(LinkNotOpenError):

@@ -1,6 +1,8 @@
-"""UDP robot link on loopback: round trip, checksum rejection, both watchdogs.
+"""UDP robot link on loopback: the handshake, round trip, rejection, both watchdogs.
 
-Everything binds 127.0.0.1, loops are bounded, and threads are joined in ``finally``.
+Everything binds 127.0.0.1, loops are bounded, and threads are joined in ``finally``. The
+robot is either :class:`FakeRobot` (a raw socket speaking protocol v2 by hand) or the HIL
+server.
 """
 
 from __future__ import annotations
@@ -13,91 +15,146 @@ import numpy as np
 import pytest
 
 from polyhop.control.bench import free_udp_port
-from polyhop.control.link import UdpLinkConfig, make_link
-from polyhop.control.protocol import decode_command, encode_command, encode_state
+from polyhop.control.link import LinkLimits, UdpLinkConfig, make_link
+from polyhop.control.protocol import (decode_command, encode_command, encode_state,
+                                      new_session, write_key)
 from polyhop.control.state import Mode, RobotCommand, RobotState, StateFlag
 from polyhop.control.udp import UdpLink
-from polyhop.control.link import LinkLimits
 from polyhop.sim.hil import HilConfig, HilServer
 
 
+class FakeRobot:
+    """The robot's end by hand: its own session, the controller session it learned."""
+
+    def __init__(self, key: bytes) -> None:
+        self.key = key
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(1.0)
+        self.session = new_session()
+        self.peer = 0  # the controller session (from its commands)
+        self.to = None
+
+    @property
+    def port(self) -> int:
+        return self.sock.getsockname()[1]
+
+    def send(self, state: RobotState, peer: int | None = None, key: bytes | None = None,
+             session: int | None = None) -> bytes:
+        pkt = encode_state(state, key or self.key, session or self.session,
+                           self.peer if peer is None else peer)
+        self.sock.sendto(pkt, self.to)
+        return pkt
+
+    def recv(self):
+        cmd, meta = decode_command(self.sock.recv(512), self.key)
+        assert meta.peer_session == self.session
+        self.peer = meta.session
+        return cmd, meta
+
+    def close(self) -> None:
+        self.sock.close()
+
+
 @pytest.fixture
-def robot_socket():
-    """A raw UDP socket standing in for the robot."""
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    s.settimeout(1.0)
-    yield s
-    s.close()
+def key_file(tmp_path):
+    path = tmp_path / "link.key"
+    write_key(path)
+    return path
 
 
-def _wait_state(link, timeout_s: float = 1.0):
+@pytest.fixture
+def fake_robot(key_file):
+    from polyhop.control.protocol import load_key
+
+    r = FakeRobot(load_key(key_file))
+    yield r
+    r.close()
+
+
+def _link(robot, fake_robot, key_file, clock=time.monotonic) -> UdpLink:
+    return UdpLink(UdpLinkConfig(robot_port=fake_robot.port, bind_port=0, key_file=key_file),
+                   LinkLimits.of(robot), clock=clock)
+
+
+def _wait_state(link, timeout_s: float = 1.0, seq: int | None = None):
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout_s:
         s = link.read_state()
-        if s is not None:
+        if s is not None and (seq is None or s.seq == seq):
             return s
         time.sleep(0.001)
     return None
 
 
-def test_round_trip_and_checksum_rejection(robot, robot_socket, clock):
-    link = UdpLink(UdpLinkConfig(robot_port=robot_socket.getsockname()[1], bind_port=0),
-                   LinkLimits.of(robot), clock=clock)
+def _session(link, fake_robot, seq: int = 1) -> None:
+    """The handshake: the robot's first state is answered with a SAFE command, after which
+    the robot's states answer the controller's session."""
+    fake_robot.to = ("127.0.0.1", link.local_port)
+    fake_robot.send(RobotState(seq=seq, stamp_s=0.25))
+    t0 = time.monotonic()
+    while link.stats.handshakes_sent == 0 and time.monotonic() - t0 < 1.0:
+        assert link.read_state() is None  # a handshake is never acted on
+        time.sleep(0.001)
+    hello, meta = fake_robot.recv()
+    assert hello.mode is Mode.SAFE and hello.stamp_s == pytest.approx(0.25)
+    assert meta.session == link.session and link.stats.handshakes_received == 1
+
+
+def test_handshake_round_trip_and_rejection(robot, fake_robot, key_file, clock):
+    link = _link(robot, fake_robot, key_file, clock)
     with link:
-        to_link = ("127.0.0.1", link.local_port)
         assert link.read_state() is None  # nothing yet: down
-        robot_socket.sendto(encode_state(RobotState(seq=1, pos_m=[1.0, 2.0, 0.4],
-                                                    last_command_seq=0)), to_link)
+        _session(link, fake_robot)
+        fake_robot.send(RobotState(seq=2, pos_m=[1.0, 2.0, 0.4], last_command_seq=0))
         s = _wait_state(link)
-        assert s is not None and s.seq == 1 and s.pos_m[1] == pytest.approx(2.0)
+        assert s is not None and s.seq == 2 and s.pos_m[1] == pytest.approx(2.0)
         # command out, decoded by the robot; clipped to the limits on the way
         sent = link.send_command(RobotCommand(seq=5, wheel_torque_nm=[9.0, 0.1, 0.0],
                                               foot_force_n=10.0, mode=Mode.RUN))
-        got = decode_command(robot_socket.recv(512))
-        assert got.seq == 5 and got.mode is Mode.RUN
+        got, meta = fake_robot.recv()
+        assert got.mode is Mode.RUN and meta.seq == 2  # the link's own packet counter
         np.testing.assert_allclose(got.wheel_torque_nm, sent.wheel_torque_nm, atol=1e-6)
         assert got.wheel_torque_nm[0] == pytest.approx(robot.wheels.torque_max_nm)
-        # corrupted, truncated and stale packets are dropped and counted
-        good = bytearray(encode_state(RobotState(seq=2, pos_m=[9.0, 9.0, 9.0])))
-        good[20] ^= 0x40
-        robot_socket.sendto(bytes(good), to_link)
-        robot_socket.sendto(b"\x50\x48\x01", to_link)
-        robot_socket.sendto(encode_state(RobotState(seq=1, pos_m=[7.0, 7.0, 7.0])), to_link)
-        robot_socket.sendto(encode_state(RobotState(seq=3, pos_m=[3.0, 0.0, 0.4],
-                                                    last_command_seq=5)), to_link)
-        t0 = time.monotonic()
-        while link.stats.states_received < 2 and time.monotonic() - t0 < 1.0:
-            link.read_state()
-            time.sleep(0.001)
-        s = link.read_state()
-        assert s.seq == 3 and s.pos_m[0] == pytest.approx(3.0)
-        assert link.stats.states_rejected == {"checksum": 1, "length": 1, "stale_seq": 1}
-        assert link.last_rtt_s is not None  # the robot echoed command seq 5
+        # corrupted, truncated and replayed packets are dropped and counted
+        good = bytearray(encode_state(RobotState(seq=3, pos_m=[9.0, 9.0, 9.0]), fake_robot.key,
+                                      fake_robot.session, fake_robot.peer))
+        good[40] ^= 0x40
+        fake_robot.sock.sendto(bytes(good), fake_robot.to)
+        fake_robot.sock.sendto(b"\x50\x48\x02", fake_robot.to)
+        fake_robot.send(RobotState(seq=2, pos_m=[7.0, 7.0, 7.0]))
+        fake_robot.send(RobotState(seq=4, pos_m=[3.0, 0.0, 0.4], last_command_seq=2))
+        s = _wait_state(link, seq=4)
+        assert s.pos_m[0] == pytest.approx(3.0)
+        rej = link.stats.states_rejected
+        assert (rej["mac"], rej["length"], rej["replay"]) == (1, 1, 1), rej
+        assert link.last_rtt_s is not None  # the robot echoed command packet 2
 
 
-def test_controller_watchdog_reports_link_down(robot, robot_socket, clock):
-    link = UdpLink(UdpLinkConfig(robot_port=robot_socket.getsockname()[1], bind_port=0),
-                   LinkLimits.of(robot), clock=clock)
+def test_controller_watchdog_reports_link_down(robot, fake_robot, key_file, clock):
+    link = _link(robot, fake_robot, key_file, clock)
     with link:
-        robot_socket.sendto(encode_state(RobotState(seq=1)), ("127.0.0.1", link.local_port))
+        _session(link, fake_robot)
+        fake_robot.send(RobotState(seq=2))
         assert _wait_state(link) is not None
         clock.advance(0.019)
         assert link.read_state() is not None  # 19 ms: still up
         clock.advance(0.002)
         assert link.read_state() is None  # 21 ms without a state: down, as a value
         assert link.stats.link_down and link.stats.link_down_events == 1
-        robot_socket.sendto(encode_state(RobotState(seq=2)), ("127.0.0.1", link.local_port))
-        assert _wait_state(link).seq == 2 and not link.stats.link_down
+        fake_robot.send(RobotState(seq=3))
+        assert _wait_state(link).seq == 3 and not link.stats.link_down
 
 
-def test_robot_watchdog_applies_safe_command(robot):
-    """HIL server in a thread: valid commands, then silence → safe command + WATCHDOG flag;
-    a corrupted command is rejected and counted."""
+def test_robot_watchdog_applies_safe_command(robot, key_file):
+    """HIL server in a thread: the handshake, valid commands, then silence → safe command +
+    WATCHDOG flag; a corrupted command is rejected and counted."""
     cmd_port, state_port = free_udp_port(), free_udp_port()
-    server = HilServer(robot, None, HilConfig(bind_port=cmd_port, controller_port=state_port))
+    server = HilServer(robot, None, HilConfig(bind_port=cmd_port, controller_port=state_port,
+                                              key_file=key_file))
     stop = threading.Event()
-    link = make_link(UdpLinkConfig(robot_port=cmd_port, bind_port=state_port), robot)
+    link = make_link(UdpLinkConfig(robot_port=cmd_port, bind_port=state_port,
+                                   key_file=key_file), robot)
     with server, link:
         th = threading.Thread(target=server.run, kwargs={"duration_s": 5.0, "stop": stop})
         th.start()
@@ -108,8 +165,8 @@ def test_robot_watchdog_applies_safe_command(robot):
                 link.send_command(RobotCommand(seq=k, wheel_torque_nm=[0.5, 0, 0],
                                                mode=Mode.RUN))
                 time.sleep(0.001)
-            bad = bytearray(encode_command(RobotCommand(seq=100, mode=Mode.RUN)))
-            bad[-1] ^= 0xFF
+            bad = bytearray(encode_command(RobotCommand(seq=100, mode=Mode.RUN), b"\0" * 32,
+                                           link.session, link.guard.peer))
             link._sock.sendto(bytes(bad), ("127.0.0.1", cmd_port))
             saw_torque = saw_watchdog = False
             t0 = time.monotonic()
@@ -127,27 +184,22 @@ def test_robot_watchdog_applies_safe_command(robot):
             th.join(5.0)
     assert not th.is_alive()
     c = server.robot_side.counters
-    assert c.watchdog_trips >= 1 and c.commands_rejected.get("checksum") == 1
+    assert c.watchdog_trips >= 1 and c.commands_rejected.get("mac") == 1
     assert c.commands_accepted >= 30
 
 
-def test_nan_or_impossible_state_packet_gives_safe_command(robot, robot_socket, clock):
+def test_nan_or_impossible_state_packet_gives_safe_command(robot, fake_robot, key_file, clock):
     from polyhop.control.controller import HopperController
 
-    link = UdpLink(UdpLinkConfig(robot_port=robot_socket.getsockname()[1], bind_port=0),
-                   LinkLimits.of(robot), clock=clock)
+    link = _link(robot, fake_robot, key_file, clock)
     ctl = HopperController(robot)
     with link:
-        to_link = ("127.0.0.1", link.local_port)
-        for seq, kw, status in ((1, {"pos_m": [float("nan"), 0.0, 0.4]}, "non_finite"),
-                                (2, {"quat_wxyz": [0.7, 0.0, 0.0, 0.0]}, "bad_quaternion"),
-                                (3, {"pos_m": [0.0, 0.0, 0.45]}, "ok")):
-            robot_socket.sendto(encode_state(RobotState(seq=seq, **kw)), to_link)
-            t0 = time.monotonic()
-            s = link.read_state()
-            while (s is None or s.seq != seq) and time.monotonic() - t0 < 1.0:
-                time.sleep(0.001)
-                s = link.read_state()
+        _session(link, fake_robot)
+        for seq, kw, status in ((2, {"pos_m": [float("nan"), 0.0, 0.4]}, "non_finite"),
+                                (3, {"quat_wxyz": [0.7, 0.0, 0.0, 0.0]}, "bad_quaternion"),
+                                (4, {"pos_m": [0.0, 0.0, 0.45]}, "ok")):
+            fake_robot.send(RobotState(seq=seq, **kw))
+            s = _wait_state(link, seq=seq)
             out = ctl.step(s, 0.0)
             assert out.status == status
             sent = link.send_command(out.command)
@@ -167,11 +219,11 @@ def test_robot_side_clips_over_limit_torque_and_flags_it(robot):
     np.testing.assert_allclose(s.wheel_torque_nm, [robot.wheels.torque_max_nm,
                                                    -robot.wheels.torque_max_nm, 0.0])
     assert s.flags & StateFlag.CLIPPED and rs.counters.commands_clipped == 1
-    assert not rs.offer(RobotCommand(seq=1, mode=Mode.RUN), 0.0005)  # duplicate seq
-    assert rs.counters.commands_rejected["stale_seq"] == 1
+    assert not rs.offer(RobotCommand(seq=2, foot_force_n=float("nan"), mode=Mode.RUN), 0.0005)
+    assert rs.counters.commands_rejected["non_finite"] == 1
     assert rs.state().flags & StateFlag.REJECTED
     # mode SAFE: zero output whatever the numbers say
-    rs.offer(RobotCommand(seq=2, wheel_torque_nm=[1.0, 1.0, 1.0], mode=Mode.SAFE), 0.001)
+    rs.offer(RobotCommand(seq=3, wheel_torque_nm=[1.0, 1.0, 1.0], mode=Mode.SAFE), 0.001)
     rs.tick(0.001)
     assert np.all(rs.state().wheel_torque_nm == 0) and rs.counters.safe_ticks == 1
     # watchdog on simulated time: 20 ms without a valid command
@@ -179,11 +231,10 @@ def test_robot_side_clips_over_limit_torque_and_flags_it(robot):
     assert rs.state().flags & StateFlag.WATCHDOG and rs.counters.watchdog_trips == 1
 
 
-def test_wait_blocks_until_a_state_arrives(robot, robot_socket):
-    link = UdpLink(UdpLinkConfig(robot_port=robot_socket.getsockname()[1], bind_port=0),
-                   LinkLimits.of(robot))
+def test_wait_blocks_until_a_state_arrives(robot, fake_robot, key_file):
+    link = _link(robot, fake_robot, key_file)
     with link:
         assert link.wait(0.01) is False
-        robot_socket.sendto(encode_state(RobotState(seq=1)), ("127.0.0.1", link.local_port))
+        fake_robot.to = ("127.0.0.1", link.local_port)
+        fake_robot.send(RobotState(seq=1))
         assert link.wait(1.0) is True
-        assert link.read_state().seq == 1

@@ -728,3 +728,51 @@ def test_mpc_solves_once_per_period_of_the_robot_clock(bus) -> None:
     svc.inbox.feed("state", _state(10.0202))
     svc.step(0.0)
     assert len(solves) == 6 and out[-1].plan_id == 8
+
+
+def test_control_service_acts_on_the_robots_flags(bus, tmp_path) -> None:
+    """WATCHDOG: counted, degraded, and when it clears the controller holds where the robot is
+    (the reference ran on while the motors were off); REJECTED on more than 50 states in a row:
+    health error naming the likely causes. A missing link key is a configuration error."""
+    from polyhop.config import ConfigError
+    from polyhop.control.link import UdpLinkConfig
+    from polyhop.control.protocol import write_key
+    from polyhop.control.reference import HoldReference, TrajectoryReference
+    from polyhop.control.state import RobotState, StateFlag
+    from polyhop.deploy.control_service import ControlService, ControlServiceConfig
+    from polyhop.planning.trajectory import BezierTrajectory
+
+    ctx = ServiceContext(name="control", bus=bus)
+    svc = ControlService(ControlServiceConfig(link=UdpLinkConfig(bind_port=0)), ctx)
+    with pytest.raises(ConfigError, match="link.key_file is not set"):
+        svc.configure()
+    write_key(tmp_path / "k")
+    svc = ControlService(ControlServiceConfig(
+        link=UdpLinkConfig(bind_port=0, key_file=tmp_path / "k")), ctx)
+    svc.configure()
+    try:
+        traj = BezierTrajectory.from_states(np.array([[0, 0, 0, 0], [1, 0, 0, 0.0]]), 5.0)
+        svc.controller.reference = TrajectoryReference(traj, 0.0)
+        wd = RobotState(pos_m=[0.3, 0.1, 0.45], flags=int(StateFlag.WATCHDOG))
+        for k in range(3):
+            svc._robot_flags(wd, 1.0 + k * 1e-3)
+        svc._update_health(True, "ok")
+        assert svc.counters["robot_watchdog_events"] == 1
+        assert svc.counters["robot_watchdog_ticks"] == 3 and svc.health == "degraded"
+        assert isinstance(svc.controller.reference, TrajectoryReference)  # still tracked
+        svc._robot_flags(RobotState(pos_m=[0.3, 0.1, 0.45]), 1.01)  # the commands get through
+        ref = svc.controller.reference
+        assert isinstance(ref, HoldReference)
+        np.testing.assert_allclose(ref.sample(2.0).pos_m, [0.3, 0.1])
+        rej = RobotState(pos_m=[0.3, 0.1, 0.45], flags=int(StateFlag.REJECTED))
+        for k in range(50):
+            svc._robot_flags(rej, 2.0 + k * 1e-3)
+        svc._update_health(True, "ok")
+        assert svc.health == "degraded"  # 50 in a row (and holding): not yet an error ...
+        svc._robot_flags(rej, 2.1)
+        svc._update_health(True, "ok")
+        assert svc.health == "error" and "another link key" in svc.last_error
+        svc._robot_flags(RobotState(pos_m=[0.3, 0.1, 0.45]), 2.2)
+        assert svc._rejected_run == 0 and svc.counters["robot_rejected"] == 51
+    finally:
+        svc.link.close()

@@ -14,6 +14,7 @@ import pytest
 
 from polyhop.control.bench import free_udp_port, start_hil, stop_process
 from polyhop.control.link import UdpLinkConfig, make_link
+from polyhop.control.protocol import write_key
 from polyhop.control.reference import HoldReference
 from polyhop.control.session import ControlSession
 from polyhop.control.state import StateFlag
@@ -24,16 +25,19 @@ from polyhop.sim.evaluate import hop_stats, tilt_series
 def hil(tmp_path):
     robot_port, controller_port = free_udp_port(), free_udp_port()
     stats = tmp_path / "hil.json"
-    proc = start_hil(robot_port, controller_port, duration_s=60.0, stats_path=stats)
+    key = tmp_path / "link.key"
+    write_key(key)
+    proc = start_hil(robot_port, controller_port, key, duration_s=60.0, stats_path=stats)
     try:
-        yield proc, robot_port, controller_port, stats
+        yield proc, robot_port, controller_port, stats, key
     finally:
         stop_process(proc)
 
 
 def test_controller_hops_the_hil_robot_over_udp(robot, hil):
-    proc, robot_port, controller_port, stats_path = hil
-    link = make_link(UdpLinkConfig(robot_port=robot_port, bind_port=controller_port), robot)
+    proc, robot_port, controller_port, stats_path, key = hil
+    link = make_link(UdpLinkConfig(robot_port=robot_port, bind_port=controller_port,
+                                   key_file=key), robot)
     with link:
         first = None
         t0 = time.monotonic()
