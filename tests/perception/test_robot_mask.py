@@ -226,8 +226,8 @@ def test_service_masks_the_robot_from_the_state_and_says_when_it_cannot(robot_in
         assert svc.counters["robot_mask.no_state"] == 3 and "not advanced" in svc.last_error
         # the position is taken back to the exposure: frame read at t, exposed latency earlier
         svc.config = dataclasses.replace(cfg, camera_latency_s=0.2)
+        frame = svc.camera.read()  # first: the state must be fresh (0.2 s) when it is used
         svc.inbox.feed("state", encode(_st(3.0, vel_mps=[0.5, 0.0, 0.0])))
-        frame = svc.camera.read()
         pos, _ = svc._robot_pose(frame)
         assert 0.5 * 0.2 - 0.02 <= ROBOT_XY[0] - pos[0] <= 0.5 * 0.2 + 0.02
         svc.shutdown()
