@@ -167,11 +167,16 @@ class PlannerService(Service):
         if self.ctx.scenario is None:
             raise ConfigError("the planner needs --scenario (workspace, limits, initial goal)",
                               source="polyhop service planner")
-        scenario = load_scenario(self.ctx.scenario)
+        from polyhop.planning.scenario import ScenarioError
+
         robot = load_robot(self.ctx.robot_config)
+        try:
+            scenario = load_scenario(self.ctx.scenario)
+            limits = resolve_limits(robot, scenario)  # only ever tighter than the robot's
+        except ScenarioError as e:  # permanent: a restart would fail the same way
+            raise ConfigError(e.problem, source=str(self.ctx.scenario), path=e.field) from None
         pcfg = load_config(PlannerConfig, resolve_path(self.config.planner_config),
                            overrides=list(self.config.planner_overrides))
-        limits = resolve_limits(robot, scenario)
         t0 = time.perf_counter()
         self.planner = Planner(scenario.workspace, limits, pcfg)
         log.info("planner: graph of %d nodes, %d edges ready in %.0f ms",

@@ -115,7 +115,7 @@ def _time_lines(warm_cps: list[np.ndarray], obs: ObstacleSet, near_m: float, k: 
 
 
 def _planner(scenario, cfg_path, robot: RobotConfig) -> tuple[Planner, object]:
-    limits = resolve_limits(robot, scenario)
+    limits = resolve_limits(robot, scenario, point_mass=True)  # the field's own limits
     planner = Planner(scenario.workspace, limits, load_config(PlannerConfig, cfg_path))
     return planner, planner.plan(scenario.start, scenario.goal, list(scenario.obstacles))
 
@@ -153,7 +153,7 @@ def bench_forest(robot: RobotConfig, ticks: int = 300, warmup: int = 20) -> dict
 def bench_quality(robot: RobotConfig, seeds: Sequence[int]) -> dict:
     rows = []
     for seed in seeds:
-        scenario = generators.boxes(50, seed=int(seed))
+        scenario = generators.boxes(50, seed=int(seed), vmax_mps=2.0, amax_mps2=3.0)
         planner, plan = _planner(scenario, CONFIG_DIR / "planner" / "default.yaml", robot)
         row = {"seed": int(seed), "status": plan.status.value}
         if plan.ok:
@@ -172,7 +172,9 @@ def bench_quality(robot: RobotConfig, seeds: Sequence[int]) -> dict:
     if ok:
         for key in ("graph_length_m", "refined_length_m", "duration_s"):
             summary[f"mean_{key}"] = round(float(np.mean([r[key] for r in ok])), 3)
-    limits = resolve_limits(robot, generators.boxes(50, seed=int(seeds[0]))) if seeds else None
+    limits = resolve_limits(robot, generators.boxes(50, seed=int(seeds[0]), vmax_mps=2.0,
+                                                    amax_mps2=3.0),
+                            point_mass=True) if seeds else None
     return {"case": "boxes-50", "limits": limits.as_plan_dict() if limits else {},
             "seeds": rows, "summary": summary}
 

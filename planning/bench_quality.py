@@ -4,7 +4,9 @@ trajectory judged by :mod:`polyhop.planning.judge` (not by the planner's own che
 The scenarios are the paper's maze (20 x 30 cells), Moving AI maps (the two in
 ``tests/data/movingai``, two long problems each), 50-box 10 m fields (5 seeds) and a
 200-obstacle forest, all at the comparison limits ``|v_i| <= 0.5 m/s``, ``|a_i| <= 1 m/s²``,
-margin 0.1 m (``LIMITS``). Online time is the whole ``Planner.plan`` call (cut, search,
+margin 0.1 m (``LIMITS``): a point-mass study, above the robot's own speed and below its margin
+(:func:`polyhop.planning.limits.resolve_limits` with ``point_mass``; the report says
+``"point_mass": true``). Online time is the whole ``Planner.plan`` call (cut, search,
 re-timing; median of ``repeats``) and is reported apart from the preprocessing (graph build or
 cache load, planner construction).
 
@@ -151,7 +153,7 @@ def bench_peers_on(name: str, scenario: Scenario, selected: list[str], *,
     """Every peer on ``scenario`` (the limits polyhop plans with); ``(peers entry, free-box
     facts or None)``. Peers not in ``selected`` or not installed are reported skipped."""
     robot = load_robot() if robot is None else robot
-    lim = resolve_limits(robot, scenario)
+    lim = resolve_limits(robot, scenario, point_mass=True)  # LIMITS: a point
     run = [n for n in selected if bench_peers.missing(n) is None]
     boxes: Optional[FreeBoxes] = None
     box_facts = None
@@ -258,7 +260,7 @@ def bench_one(name: str, scenario: Scenario, config_file: str, *, repeats: int =
     if cache_dir is not None:
         overrides.append(f"graph.cache_dir={cache_dir}")
     cfg = load_config(PlannerConfig, CONFIG_DIR / "planner" / config_file, overrides=overrides)
-    lim = resolve_limits(robot, scenario)
+    lim = resolve_limits(robot, scenario, point_mass=True)  # LIMITS: a point
     t0 = time.perf_counter()
     planner = Planner(scenario.workspace, lim, cfg)
     ready_ms = 1e3 * (time.perf_counter() - t0)
@@ -336,7 +338,8 @@ def bench_quality(names: Optional[list[str]] = None, *, repeats: int = 5,
             targets[f"{n}_online_ms"] = {"median": med, "target": TARGET_ONLINE_MS,
                                          "met": med <= TARGET_ONLINE_MS,
                                          "over_by": round(max(0.0, med - TARGET_ONLINE_MS), 2)}
-    return {"machine": machine_info(), "limits": {"vmax_mps": LIMITS.vmax_mps,
+    return {"machine": machine_info(), "point_mass": True,
+            "limits": {"vmax_mps": LIMITS.vmax_mps,
                                                   "amax_mps2": LIMITS.amax_mps2,
                                                   "margin_m": LIMITS.margin_m},
             "peers": _peers(selected),

@@ -162,8 +162,8 @@ def boxes(
     size_m: float = 10.0,
     side_m: tuple[float, float] = (0.2, 1.0),
     clearance_m: float = 0.4,
-    vmax_mps: float | None = 2.0,
-    amax_mps2: float | None = 3.0,
+    vmax_mps: float | None = None,
+    amax_mps2: float | None = None,
     margin_m: float | None = None,
     max_tries: int = 1000,
 ) -> Scenario:
@@ -180,7 +180,7 @@ def boxes(
         side_m: Range of box side lengths, metres.
         clearance_m: Free distance around the start and the goal, metres.
         vmax_mps, amax_mps2, margin_m: Limit overrides stored in the scenario (``None``: the
-            robot's value). Defaults vmax 2 m/s, amax 3 m/s².
+            robot's value; a scenario may only tighten the robot's limits).
         max_tries: Placement attempts per box.
 
     Returns:

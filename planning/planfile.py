@@ -24,7 +24,7 @@ __all__ = ["resolve_limits", "plan_scenario", "plan_document", "invalid_document
 
 
 def plan_scenario(scenario: Scenario, robot: RobotConfig, config: PlannerConfig,
-                  refine: bool = True) -> tuple[PlanResult, Planner]:
+                  refine: bool = True, point_mass: bool = False) -> tuple[PlanResult, Planner]:
     """Build (or load) the graph for the scenario's workspace and plan start → goal once.
 
     With objective ``time`` or ``weighted`` the planner's own re-timed trajectory is the plan's
@@ -32,11 +32,19 @@ def plan_scenario(scenario: Scenario, robot: RobotConfig, config: PlannerConfig,
     ``length`` and ``refine``, an ``ok`` plan's ``trajectory`` is the MPC's refinement of the
     graph path (:func:`polyhop.planning.receding.refine_plan`: segments of the MPC's ``dt``,
     start to goal, checked like the graph path, on the graph's clock); without ``refine`` it is
-    the graph trajectory.
+    the graph trajectory. ``point_mass``: the scenario's limits as given
+    (:func:`polyhop.planning.limits.resolve_limits`); the message says so.
+
+    Raises:
+        ScenarioError: scenario limits that loosen the robot's, without ``point_mass``.
     """
-    limits = resolve_limits(robot, scenario)
+    limits = resolve_limits(robot, scenario, point_mass=point_mass)
     planner = Planner(scenario.workspace, limits, config)
     result = planner.plan(scenario.start, scenario.goal, list(scenario.obstacles))
+    if point_mass:
+        from polyhop.planning.limits import POINT_MASS_NOTE
+
+        result.message = f"{POINT_MASS_NOTE}: {result.message}"
     if refine and result.ok and config.objective == "length":
         from polyhop.planning.receding import refine_plan
 

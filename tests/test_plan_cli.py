@@ -48,6 +48,10 @@ def test_plan_demo_scenario_writes_contract(cache_env, capsys):
     ("workspace: [0, 0, 4, 4]\nstart: [1, 1, 0, 0]\nobstacles: []\n", "goal"),
     ("workspace: [0, 0, 4, 4]\nstart: [1, 1, 0, 0]\ngoal: [3, 3, 0, 0]\nobstacles: []\n"
      "limits: {vmax: -1}\n", "limits.vmax"),
+    ("workspace: [0, 0, 4, 4]\nstart: [1, 1, 0, 0]\ngoal: [3, 3, 0, 0]\nobstacles: []\n"
+     "limits: {vmax: 1.0e300}\n", "limits.vmax"),  # beyond the robot's 0.4 m/s
+    ("workspace: [0, 0, 4, 4]\nstart: [1, 1, 0, 0]\ngoal: [3, 3, 0, 0]\nobstacles: []\n"
+     "limits: {margin: 0.01}\n", "limits.margin"),  # below the robot's body-plus-tube cover
 ])
 def test_bad_scenario_gives_invalid_input_naming_the_field(cache_env, capsys, text, field):
     scen = cache_env / "bad.yaml"
@@ -113,3 +117,39 @@ def test_console_script_entry_point(cache_env):
                        text=True, check=True)
     for cmd in ("plan", "scenario", "bench"):
         assert cmd in r.stdout
+
+
+FAST = ("name: fast\nworkspace: [0, 0, 4, 4]\nstart: [0.5, 0.5, 0, 0]\ngoal: [3.5, 3.5, 0, 0]\n"
+        "obstacles: []\nlimits: {vmax: 1.0, amax: 3.0, margin: 0.05}\n")
+
+
+def test_point_mass_takes_the_scenarios_limits_and_says_so(cache_env, capsys):
+    scen = cache_env / "fast.yaml"
+    scen.write_text(FAST)
+    out = cache_env / "plan.json"
+    assert main(["plan", str(scen), "--out", str(out)]) == 2
+    assert "may only tighten" in capsys.readouterr().out
+    assert main(["plan", str(scen), "--out", str(out), "--point-mass"]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["limits"] == {"vmax": 1.0, "amax": 3.0, "margin": 0.05}
+    assert doc["message"].startswith("point-mass study")
+    assert main(["scenario", "check", str(scen)]) == 1  # named by check as well
+
+
+@pytest.mark.parametrize("text, words", [
+    (FAST, "limits.vmax: 1 m/s exceeds the robot's 0.4 m/s"),
+    ("name: s\nworkspace: [0, 0, 4, 4]\nstart: [1, 1, 0, 0]\ngoal: [3.5, 3.5, 0, 0]\n"
+     "obstacles: [[[0.9, 0.9], [1.1, 0.9], [1.1, 1.1], [0.9, 1.1]]]\n",
+     "start: (1, 1) is inside an obstacle"),
+    ("name: s\nworkspace: [0, 0, 4, 4]\nstart: [1, 1, 0, 0]\ngoal: [3.1, 3.1, 0, 0]\n"
+     "obstacles: [[[3.0, 3.0], [3.5, 3.0], [3.5, 3.5], [3.0, 3.5]]]\n",
+     "goal: (3.1, 3.1) is inside an obstacle"),
+])
+def test_up_refuses_a_scenario_the_robot_cannot_run_at_once(tmp_path, text, words):
+    scen = tmp_path / "s.yaml"
+    scen.write_text(text)
+    r = subprocess.run([sys.executable, "-m", "polyhop.cli", "up", "--mode", "sim", "--scenario",
+                        str(scen), "--run-dir", str(tmp_path / "run"), "--quiet"],
+                       capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert r.returncode == 2 and words in r.stderr, r.stderr
+    assert not (tmp_path / "run").exists()  # nothing started

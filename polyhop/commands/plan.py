@@ -1,7 +1,7 @@
 """``polyhop plan SCENARIO --out plan.json [--plot plan.png]``: one plan per the DESIGN §4 contract.
 
-Exit codes: 0 ``ok``; 2 ``invalid_input`` (malformed scenario or config; plan file still
-written); 3 a well-formed problem without a plan (``no_path``, ``start_in_collision``,
+Exit codes: 0 ``ok``; 2 ``invalid_input`` (malformed scenario or config, or scenario limits
+that loosen the robot's without ``--point-mass``; plan file still written); 3 a well-formed problem without a plan (``no_path``, ``start_in_collision``,
 ``goal_in_collision``).
 """
 
@@ -30,6 +30,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="verify the written trajectories against the contract (dense sampling)")
     p.add_argument("--no-refine", action="store_true",
                    help="skip the MPC refinement: `trajectory` is the graph trajectory")
+    p.add_argument("--point-mass", action="store_true",
+                   help="a point-mass study: take the scenario's limits as given, also where "
+                        "they exceed the robot's (otherwise an error); said in the plan's "
+                        "message")
     add_config_args(p)
     p.set_defaults(func=run)
 
@@ -53,8 +57,8 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_INVALID
     try:
         result, planner = plan_scenario(scenario, robot, planner_cfg,
-                                        refine=not args.no_refine)
-    except ValueError as exc:  # e.g. limits that leave an empty polytope
+                                        refine=not args.no_refine, point_mass=args.point_mass)
+    except ValueError as exc:  # limits that loosen the robot's, or leave an empty polytope
         _write(args.out, invalid_document(str(exc)))
         print(f"invalid_input: {exc}")
         return EXIT_INVALID

@@ -143,7 +143,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--size", type=_positive_float, default=10.0, metavar="M",
                    help="side of the square field, m (default: 10)")
     _add_out(p)
-    _add_limits(p, vmax=2.0, amax=3.0)
+    _add_limits(p)
 
     p = sub.add_parser("maze", help="perfect maze of merged thin walls (paper Fig. 5)")
     p.add_argument("--cells", type=_cells, default=(20, 30), metavar="ROWSxCOLS",
@@ -174,9 +174,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _check(files: list[Path]) -> int:
     rc = 0
+    from polyhop.planning.limits import resolve_limits
+    from polyhop.robot import load_robot
+
+    robot = load_robot()
     for path in files:
         try:
             scenario = load_scenario(path)
+            resolve_limits(robot, scenario)  # limits beyond the robot's: named here too
         except ScenarioError as e:
             print(f"invalid: {e}", file=sys.stderr)
             rc = 1

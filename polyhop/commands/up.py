@@ -90,6 +90,31 @@ def _with_configs(graph, pairs: list[str], mode: str):
     return dataclasses.replace(graph, services=services)
 
 
+def _check_scenario_for_the_robot(scenario, robot) -> None:
+    """What a run would find out only once the robot stands there: limits beyond the robot's,
+    a start or goal inside an obstacle inflated by the margin (the planner's own exact test).
+
+    Raises:
+        ScenarioError: naming the field.
+    """
+    import numpy as np
+
+    from polyhop.planning.cut import segments_hit
+    from polyhop.planning.limits import resolve_limits
+    from polyhop.planning.obstacles import ObstacleSet
+    from polyhop.planning.scenario import ScenarioError
+
+    limits = resolve_limits(robot, scenario)  # a robot drives these plans: its limits at most
+    obs = ObstacleSet.from_polygons(list(scenario.obstacles), limits.margin_m)
+    pts = np.array([scenario.start[:2], scenario.goal[:2]], dtype=float)
+    hits = segments_hit(np.repeat(pts[:, None, :], 4, axis=1), obs) if len(obs) else [0, 0]
+    for name, hit, xy in (("start", hits[0], pts[0]), ("goal", hits[1], pts[1])):
+        if hit:
+            raise ScenarioError(f"({xy[0]:g}, {xy[1]:g}) is inside an obstacle inflated by the "
+                                f"robot's margin {limits.margin_m:.3f} m: the robot would touch "
+                                f"it", field=name, source=f"scenario {scenario.name}")
+
+
 def _recorded_scenario(video: Path) -> Path | None:
     """The scenario named by ``recording.json`` beside a `polyhop record` video, if any."""
     info = video.parent / "recording.json"
@@ -148,6 +173,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         graph = load_graph(args.graph or GRAPH_PATH)
         scenario = load_scenario(scenario_path) if scenario_path is not None else None
+        if scenario is not None:
+            _check_scenario_for_the_robot(scenario, load_robot())
     except (GraphError, ScenarioError, OSError) as e:
         log.error("%s", e)
         return 2

@@ -120,7 +120,7 @@ def test_boxes_defaults():
     assert s.name == "boxes-50-s0" and len(s.obstacles) == 50
     assert s.workspace == (0.0, 0.0, 10.0, 10.0)
     assert s.start == (0.5, 0.5, 0.0, 0.0) and s.goal == (9.5, 9.5, 0.0, 0.0)
-    assert s.limits == Limits(vmax_mps=2.0, amax_mps2=3.0)
+    assert s.limits == Limits()  # the robot's: a scenario may only tighten them
     for o in s.obstacles:  # axis-aligned rectangles
         assert len(o) == 4 and len(set(o[:, 0])) == 2 and len(set(o[:, 1])) == 2
     b = _bounds(s)

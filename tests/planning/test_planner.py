@@ -124,11 +124,22 @@ def test_forests_meet_the_plan_contract(planner, seed):
     assert len(doc["graph_trajectory"]["segments"]) == len(r.graph_path) - 1
 
 
-def test_limits_override_from_scenario():
-    scen = generators.boxes(5, seed=1, vmax_mps=2.0, amax_mps2=3.0)
+def test_scenario_limits_may_only_tighten_the_robots_unless_a_point_mass_study():
+    from polyhop.planning.scenario import ScenarioError
+
+    base = ROBOT.reference_limits()
+    scen = generators.boxes(5, seed=1, vmax_mps=0.3, amax_mps2=1.0, margin_m=0.25)
     lim = resolve_limits(ROBOT, scen)
-    assert (lim.vmax_mps, lim.amax_mps2) == (2.0, 3.0)
-    assert lim.margin_m == LIM.margin_m
+    assert (lim.vmax_mps, lim.amax_mps2, lim.margin_m) == (0.3, 1.0, 0.25)
+    assert resolve_limits(ROBOT, generators.boxes(5, seed=1)).vmax_mps == base.vmax_mps
+    for kw, field in (({"vmax_mps": 1e300}, "limits.vmax"), ({"amax_mps2": 3.0}, "limits.amax"),
+                      ({"margin_m": 0.05}, "limits.margin")):
+        scen = generators.boxes(5, seed=1, **kw)
+        with pytest.raises(ScenarioError, match="may only tighten.*--point-mass") as e:
+            resolve_limits(ROBOT, scen)
+        assert e.value.field == field
+        lim = resolve_limits(ROBOT, scen, point_mass=True)  # taken as given
+        assert getattr(lim, next(iter(kw))) == next(iter(kw.values()))
 
 
 def test_incremental_cut_plans_exactly_as_the_full_cut(tmp_path):
