@@ -1,6 +1,6 @@
 """Flight/stance detection from the robot's own signals, and the leg (hop) controller.
 
-Phase detection uses only what the robot reports about itself (DESIGN §2 "Control"): the
+Phase detection uses only what the robot reports about itself: the
 spring's compression and compression rate and the torso's vertical velocity. Never a
 simulator contact. In flight the foot motor holds the spring compressed by a *preload*; at
 touchdown the ground pushes the foot further in, quickly, while the torso is falling: that is

@@ -1,4 +1,4 @@
-"""Every message of the running stack: one frozen dataclass per zenoh key (DESIGN §1).
+"""Every message of the running stack: one frozen dataclass per zenoh key (docs/deploy.md).
 
 ``encode(msg) -> bytes`` and ``decode(kind, payload) -> msg`` are the only way to and from bytes.
 Each message has a key suffix (``KIND``, e.g. ``"state"``; the full key is
@@ -408,7 +408,7 @@ class GraphPath(Message):
 
 @dataclass(frozen=True, kw_only=True, eq=False)
 class Reference(Message):
-    """The reference x_d(·) for the tracking controller (MPC output, DESIGN §2).
+    """The reference x_d(·) for the tracking controller (MPC output).
 
     Attributes:
         plan_id: the graph path this refines (``-1``: none).

@@ -1,6 +1,6 @@
 """Bézier curve algebra: Bernstein basis, derivative and elevation matrices, boundary matrix D.
 
-Conventions (see DESIGN §2 and the paper §II-B):
+Conventions (the paper §II-B):
 
 * A curve of degree ``p`` on ``[0, T]`` has control points stored as **rows**,
   ``P: (p + 1, dim)``, and is ``b(t) = z(t / T) @ P`` with ``z`` the Bernstein basis.
@@ -12,7 +12,7 @@ Conventions (see DESIGN §2 and the paper §II-B):
   ``P[:, i] = D @ [q_i(0), q_i'(0), ..., q_i^(γ-1)(0), q_i(T), ..., q_i^(γ-1)(T)]``.
 
 All matrices are built for any degree from the Bernstein definitions; the cubic closed forms
-in DESIGN §2 are what the tests compare against.
+in the paper are what the tests compare against.
 """
 
 from __future__ import annotations

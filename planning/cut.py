@@ -29,7 +29,7 @@ small enough for its temporaries to stay in the L2 cache (measured: past that, e
 runs several times slower per element), optionally on several threads.
 
 Array layout: small fixed dimensions (control points, vertex slots, x/y) are leading axes of
-C-contiguous arrays with pairs as the long trailing axis (DESIGN.md §5), except the per-edge
+C-contiguous arrays with pairs as the long trailing axis, except the per-edge
 records gathered per pair, which are row-major and 64-byte aligned: one cache line for the
 control points, two for the hull normals (gathered only for pairs the obstacle normals did not
 separate), instead of one miss per field.

@@ -338,7 +338,7 @@ def maze(
 # ----------------------------------------------------------------------------- Moving AI
 
 _PASSABLE = b".GS"  # free, free, swamp (passable from regular terrain)
-_BLOCKED = b"@OTW"  # out of bounds, out of bounds, trees, water (blocked per DESIGN §4)
+_BLOCKED = b"@OTW"  # out of bounds, out of bounds, trees, water (blocked)
 
 
 class MovingAIError(ValueError):

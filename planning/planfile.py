@@ -1,4 +1,4 @@
-"""The plan-file contract (DESIGN §4): scenario in, ``plan.json`` out, and its checker.
+"""The plan-file contract (README, "Scenario file"): scenario in, ``plan.json`` out, and its checker.
 
 ``plan_scenario`` is what ``polyhop plan`` runs; ``plan_document`` turns its result into the
 exact JSON the acceptance checks read; ``check_plan`` verifies a plan against its scenario with
@@ -59,7 +59,7 @@ def _traj(t: Optional[BezierTrajectory]) -> dict[str, Any]:
 
 
 def plan_document(result: PlanResult, planner: Planner) -> dict[str, Any]:
-    """The plan file's JSON object, keys exactly as DESIGN §4."""
+    """The plan file's JSON object, keys exactly as the plan file contract."""
     return {
         "status": result.status.value,
         "message": result.message,

@@ -1,4 +1,4 @@
-"""Validation and small helpers for convex obstacle polygons (DESIGN §4).
+"""Validation and small helpers for convex obstacle polygons (README, "Scenario file").
 
 Every obstacle in polyhop is a convex polygon given as its vertex list, in metres, in the world
 frame. Files may list the vertices in either orientation; everything downstream receives them

@@ -1,4 +1,4 @@
-"""Bézier reachable polytopes ``F [x0; xT] <= G`` (paper Theorem 1, DESIGN §2).
+"""Bézier reachable polytopes ``F [x0; xT] <= G`` (paper Theorem 1).
 
 For the double integrator (γ = 2, cubic curves) the control points of position, velocity and
 acceleration are linear in the boundary states (Lemma 1 plus the hodograph matrix ``H``), so any
@@ -126,7 +126,7 @@ class ReachablePolytope:
     @classmethod
     def paper_compat(cls, *, duration_s: float = 0.5, u_max: float = 5.0,
                      qmax_m: float = 4.0, vmax_mps: float = 4.0) -> "ReachablePolytope":
-        """The authors' code's rows (DESIGN §2), kept for regression.
+        """The authors' code's rows (the paper's construction), kept for regression.
 
         Per axis ``i`` and control point ``j``: ``±c1 (q_ij - q̄_i) ± c2 q̈_ij <= 1`` with ``q̄`` the
         source node, ``c1 = 1/sqrt(4 u_max)`` (= 1/√20), ``c2 = 1/σ2`` with

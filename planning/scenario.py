@@ -1,4 +1,4 @@
-"""Planning scenarios: the input file contract of DESIGN §4, loaded strictly.
+"""Planning scenarios: the input file contract (README, "Scenario file"), loaded strictly.
 
 A scenario file (YAML; JSON accepted) looks like::
 
@@ -130,7 +130,7 @@ def _positive(value: object, field: str, *, allow_zero: bool = False) -> float |
 class Limits:
     """Per-scenario overrides of the robot's planning limits; ``None`` keeps the robot's value.
 
-    In files the keys are ``vmax``, ``amax`` and ``margin`` (DESIGN §4).
+    In files the keys are ``vmax``, ``amax`` and ``margin`` (README, "Scenario file").
     """
 
     vmax_mps: float | None = None  # bound on each velocity component |v_x|, |v_y|, m/s; > 0
@@ -296,7 +296,7 @@ class Scenario:
 
 
 def scenario_from_dict(data: object, *, source: str = "<dict>") -> Scenario:
-    """Builds a scenario from the parsed file form (DESIGN §4).
+    """Builds a scenario from the parsed file form (README, "Scenario file").
 
     Args:
         data: Mapping with keys ``workspace``, ``start``, ``goal``, ``obstacles`` (required)

@@ -27,7 +27,7 @@ gap is a warm start in collision (:attr:`SeparatingLines.collided`). The line si
 
 :func:`hull_hits` / :func:`collisions` are the cut's exact test run per (segment, obstacle) pair
 after a box broad phase, for the MPC's checks. Everything is vectorised over pairs; the only
-Python loops run over the four control points and the obstacles' vertex slots (DESIGN §5: small
+Python loops run over the four control points and the obstacles' vertex slots (small
 fixed dimensions as separate arrays).
 """
 

@@ -3,7 +3,7 @@
 The planner never reads raw gains; it asks :meth:`RobotConfig.reference_limits` for the bounds
 that every planned reference must satisfy so that, tracked by ``k = K_fb e + K_ff u_d`` with any
 error ``e`` in the tube ``E``, the robot stays inside its state box and its input bound
-(paper Theorem 1, DESIGN §2).
+(paper Theorem 1).
 """
 
 from __future__ import annotations
@@ -149,7 +149,7 @@ class MpcConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class ReferenceLimits:
-    """Bounds on the *reference* curve, the ones the plan contract checks (DESIGN §4)."""
+    """Bounds on the *reference* curve, the ones the plan contract checks (README, "Scenario file")."""
 
     vmax_mps: float  # |v_i(t)| <= vmax on each axis
     amax_mps2: float  # |a_i(t)| <= amax on each axis

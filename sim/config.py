@@ -1,6 +1,6 @@
 """``sim:`` section of the robot config: the physical numbers of the MuJoCo stand-in.
 
-Masses and inertias are ARCHER's public numbers (DESIGN §3). Geometry shared with the
+Masses and inertias are ARCHER's public numbers. Geometry shared with the
 controller (wheel centres, leg length, spring) is in ``wheels:`` and ``leg:``; the torso collision
 cylinder is ``body:``.
 """

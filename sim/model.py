@@ -1,6 +1,6 @@
 """MJCF of an ARCHER-like 3D hopper, a floor, an overhead camera and the scenario's obstacles.
 
-Written from the numbers in DESIGN §3 (no third-party model is used). The kinematic tree::
+Written from ARCHER's published numbers (no third-party model is used). The kinematic tree::
 
     world
     ├── floor (plane), overhead camera, light

@@ -1,4 +1,4 @@
-# ARCHER-like 3D hopper (DESIGN §3): what the planner and the tracker need to know.
+# ARCHER-like 3D hopper: what the planner and the tracker need to know.
 # The reference limits the planner enforces are *derived* from these numbers (polyhop.robot):
 #   vmax = vmax_state_mps - tube.velocity_mps
 #   amax = (tilt_max_rad - kp * tube.position_m - kv * tube.velocity_mps - kvff * vmax) / kff
@@ -61,7 +61,7 @@ hop:                           # leg controller: hold a preload in flight, relea
 control:
   rate_hz: 1000.0              # state in, command out
   spin_s: 0.0004               # real time: busy-wait this long before each tick (jitter)
-sim:                           # MuJoCo stand-in (DESIGN §3 masses and inertias)
+sim:                           # MuJoCo stand-in (ARCHER's masses and inertias)
   timestep_s: 0.001
   torso_mass_kg: 4.55
   torso_inertia_kgm2: [0.04131, 0.04093, 0.02210]

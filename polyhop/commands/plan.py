@@ -1,4 +1,4 @@
-"""``polyhop plan SCENARIO --out plan.json [--plot plan.png]``: one plan per the DESIGN §4 contract.
+"""``polyhop plan SCENARIO --out plan.json [--plot plan.png]``: one plan per the plan file contract.
 
 Exit codes: 0 ``ok``; 2 ``invalid_input`` (malformed scenario or config, or scenario limits
 that loosen the robot's without ``--point-mass``; plan file still written); 3 a well-formed problem without a plan (``no_path``, ``start_in_collision``,
@@ -23,7 +23,7 @@ EXIT_OK, EXIT_INVALID, EXIT_NO_PLAN = 0, 2, 3
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("plan", help="plan one scenario file and write plan.json",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("scenario", type=Path, help="scenario YAML/JSON (DESIGN §4)")
+    p.add_argument("scenario", type=Path, help="scenario YAML/JSON (README, 'Scenario file')")
     p.add_argument("--out", type=Path, default=Path("plan.json"), help="plan file to write")
     p.add_argument("--plot", type=Path, default=None, help="also draw the plan to this PNG")
     p.add_argument("--check", action="store_true",

@@ -1,6 +1,6 @@
 """``polyhop service NAME --config FILE``: run one stack service as this process.
 
-Every box of DESIGN §1 is started this way (the launcher, ``polyhop up``, does it for all of
+Every service of the process graph (docs/deploy.md) is started this way (the launcher, ``polyhop up``, does it for all of
 them). The process opens its zenoh session from ``--zenoh`` (default profile ``local``), runs
 the service's loop until SIGINT/SIGTERM or ``--duration``, publishes its heartbeat on
 ``polyhop/<robot>/status/<NAME>`` and, with ``--run-dir``, writes ``metrics/<NAME>.json``.

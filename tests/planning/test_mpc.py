@@ -52,7 +52,7 @@ def test_bezier_step_is_the_exact_double_integrator_with_linear_input(seed, dt):
 
 
 def test_constant_input_step_is_the_cubic_through_its_end_states():
-    """The zero-order hold is the special case u(0) = u(dt) (DESIGN §2 claim, checked)."""
+    """The zero-order hold is the special case u(0) = u(dt) (a claim of the method, checked)."""
     a, b0, b1 = transition_matrices(DT)
     x0, u = np.array([0.3, -0.2, 0.5, 0.1]), np.array([1.5, -0.7])
     x1 = a @ x0 + (b0 + b1) @ u

@@ -1,4 +1,4 @@
-"""Tests for polyhop.planning.scenario: the scenario file contract (DESIGN §4)."""
+"""Tests for polyhop.planning.scenario: the scenario file contract (README, "Scenario file")."""
 
 from __future__ import annotations
 

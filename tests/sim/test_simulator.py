@@ -1,4 +1,4 @@
-"""The MJCF model and the simulator: numbers from DESIGN §3, obstacles, contacts, rendering."""
+"""The MJCF model and the simulator: ARCHER's numbers, obstacles, contacts, rendering."""
 
 from __future__ import annotations
 
