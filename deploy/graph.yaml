@@ -58,6 +58,9 @@ services:
       camera: {type: Camera, rate_hz: 0, modes: [sim]}    # reserved for perception in sim mode (off)
     restart: {policy: never}
     critical: true
+    # below the chain: a restarted control's start-up (at FIFO 10) and the mpc starved it for
+    # 2.6 s on 2 cores, and a critical service killed as hung ends the run
+    liveness: {heartbeat_timeout_s: 5.0}
     sched: {rt_priority: 5}
 
   perception:
@@ -136,4 +139,4 @@ services:
       reference: {from: mpc/reference, type: Reference, delivery: latest, timeout_s: 2.0}
     outputs: {}
     restart: {policy: on-failure, max_restarts: 2, backoff_s: 0.1}
-    liveness: {heartbeat_timeout_s: 5.0}    # below the FIFO services: a busy machine starves it
+    liveness: {heartbeat_timeout_s: 15.0}    # below the FIFO services: a busy machine starves it

@@ -43,8 +43,11 @@ def _obstacles(seq: int, shift: float = 0.0) -> bytes:
 
 
 def _planner(bus, *overrides: str) -> PlannerService:
+    # inputs never go stale by the wall clock here: on a loaded CI machine one plan can take
+    # longer than the shipped 0.5 s, and these tests are about what is planned, not when
     cfg = load_config(PlannerServiceConfig, REPO_ROOT / "configs/services/planner-small.yaml",
-                      overrides=list(overrides))
+                      overrides=["state_timeout_s=60", "obstacles_timeout_s=60",
+                                 "reference_timeout_s=60", *overrides])
     svc = PlannerService(cfg, ServiceContext(name="planner", bus=bus, scenario=SCENARIO))
     svc.configure()
     return svc

@@ -70,7 +70,9 @@ def test_forest_goal_reached_without_contact(stack) -> None:
     assert st.wait(150) == 0
     s = _check_run_dir(st)
     _reached(s, [3.0, 1.25])
-    assert s["rates_hz"]["control"]["achieved_median"] > 300
+    # lockstep: the loop runs at the sim's pace, which the machine's load sets (280-600 Hz on
+    # the loaded 2-core CI machine); this only catches a loop that stalled
+    assert s["rates_hz"]["control"]["achieved_median"] > 100
     assert s["rates_hz"]["mpc"]["achieved_median"] > 40
 
 

@@ -349,14 +349,14 @@ def _cli(argv: list[str]) -> int:
 def test_cli_generates_loadable_files(tmp_path, capsys):
     out = {k: tmp_path / f"{k}.yaml" for k in ("forest", "boxes", "maze", "movingai")}
     assert _cli(["scenario", "forest", "--obstacles", "30", "--seed", "2",
-                 "--out", str(out["forest"]), "--size", "7", "--margin", "0.1"]) == 0
+                 "--out", str(out["forest"]), "--size", "7", "--margin", "0.3"]) == 0
     assert _cli(["scenario", "boxes", "--seed", "1", "--out", str(out["boxes"])]) == 0
     assert _cli(["scenario", "maze", "--cells", "5x7", "--out", str(out["maze"]),
                  "--cell", "0.5", "--wall", "0.1"]) == 0
     assert _cli(["scenario", "movingai", str(ARENA[0]), str(ARENA[1]), "--row", "3",
                  "--cell", "0.2", "--out", str(out["movingai"])]) == 0
     assert load_scenario(out["forest"]) == forest(30, seed=2, size_m=7.0,
-                                                  limits=Limits(margin_m=0.1))
+                                                  limits=Limits(margin_m=0.3))
     assert load_scenario(out["boxes"]) == boxes(seed=1)
     assert load_scenario(out["maze"]) == maze(5, 7, cell_m=0.5, wall_m=0.1)
     assert load_scenario(out["movingai"]) == from_movingai(*ARENA, row=3, cell_m=0.2)
