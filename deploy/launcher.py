@@ -336,6 +336,28 @@ class Launcher:
                 f"{end}.link.robot_port={robot_port}",
                 f"{end}.link.controller_port={controller_port}"] + list(self.opt.overrides)
 
+    def check_configs(self, routed: dict[str, list[str]]) -> None:
+        """Load every active service's config with the run's overrides, as the service will:
+        an unknown key or a bad value is a :class:`LaunchError` (``up`` exits 2) before any
+        process starts, not a service that fails seconds later.
+
+        Raises:
+            LaunchError: naming the service and the problem.
+        """
+        from polyhop.config import ConfigError, load_config
+        from polyhop.deploy.registry import service_class
+
+        for spec in self.graph.active(self.opt.mode):
+            if spec.command[:2] != ("polyhop", "service") or spec.command[2] not in SERVICES:
+                continue
+            path = spec.config(self.opt.mode)
+            try:
+                load_config(service_class(spec.command[2]).CONFIG,
+                            REPO_ROOT / path if path else None,
+                            overrides=routed.get(spec.name, []))
+            except (ConfigError, ValueError) as e:
+                raise LaunchError(f"service {spec.name}: {e}") from None
+
     def link_key(self) -> None:
         """Where this run starts the robot end itself (sim, replay), a fresh link key for the
         run: ``<run_dir>/link.key`` (mode 0600), handed to both ends as ``link.key_file``
@@ -416,6 +438,7 @@ class Launcher:
             raise LaunchError(f"mode {self.opt.mode} needs {', '.join(missing)}, which this "
                               f"build does not implement yet")
         run_dir = self.opt.run_dir
+        self.check_configs(self._routed_overrides())  # exit 2 at once, nothing started
         if not self.opt.isolated:  # before touching the run directory (it may be the other's)
             busy = self._busy_ports(self._routed_overrides())
             if busy:

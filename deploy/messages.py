@@ -32,6 +32,8 @@ from typing import Any, ClassVar, Optional, Union
 
 import numpy as np
 
+from polyhop.planning.polygon import MAX_OBSTACLES as MAX_POLYGONS  # the shared bounds
+from polyhop.planning.polygon import MAX_VERTICES
 from polyhop.deploy.wire import (ARRAY, BOOL, BYTES, F64, I64, MAP_F64, MAP_I64, STR, Codec,
                                  Reader, WireError, Writer)
 
@@ -60,8 +62,6 @@ HEALTH_VALUES = ("starting", "ok", "degraded", "error", "stopping")
 CAMERA_FORMATS = {"jpeg": 0, "png": 0, "rgb8": 3, "bgr8": 3, "mono8": 1}
 """Camera ``format`` → bytes per pixel for raw formats (0: encoded, any length)."""
 
-MAX_POLYGONS = 20_000
-MAX_VERTICES = 64
 _REPEAT_RTOL = 1e-9
 _COLLINEAR_SIN = 1e-9
 

@@ -178,7 +178,10 @@ class PlannerService(Service):
         pcfg = load_config(PlannerConfig, resolve_path(self.config.planner_config),
                            overrides=list(self.config.planner_overrides))
         t0 = time.perf_counter()
-        self.planner = Planner(scenario.workspace, limits, pcfg)
+        try:
+            self.planner = Planner(scenario.workspace, limits, pcfg)
+        except ValueError as e:  # e.g. a workspace whose graph exceeds graph.max_nodes
+            raise ConfigError(str(e), source=str(self.ctx.scenario)) from None
         log.info("planner: graph of %d nodes, %d edges ready in %.0f ms",
                  self.planner.graph.n_nodes, self.planner.graph.n_edges,
                  1e3 * (time.perf_counter() - t0))

@@ -11,6 +11,8 @@ disk under a hash of all of them.
 
 from __future__ import annotations
 
+import math
+
 import hashlib
 import logging
 import os
@@ -52,6 +54,9 @@ class GraphConfig:
     velocity_fraction: float = 1.0  # sampled |v_i| up to this fraction of vmax
     cache: bool = True  # keep built graphs on disk
     cache_dir: Optional[str] = None  # None: $XDG_CACHE_HOME/polyhop/graphs or ~/.cache/...
+    # most nodes a graph may have (checked before anything is allocated): a 1e5 x 1e5 m
+    # workspace at the default density asked for 2.96 TiB
+    max_nodes: int = 150_000
 
     def __post_init__(self) -> None:
         if not self.segment_duration_s > 0:
@@ -64,6 +69,8 @@ class GraphConfig:
             raise ValueError(f"rest_grid_spacing_m must be > 0, got {self.rest_grid_spacing_m!r}")
         if self.rest_grid_period_m is not None and not self.rest_grid_period_m > 0:
             raise ValueError(f"rest_grid_period_m must be > 0, got {self.rest_grid_period_m!r}")
+        if not self.max_nodes >= 2:
+            raise ValueError(f"max_nodes must be >= 2, got {self.max_nodes!r}")
         if self.rest_grid_spacing_m is not None and self.rest_grid_period_m is not None:
             raise ValueError("set rest_grid_spacing_m or rest_grid_period_m, not both")
         if not 0.0 <= self.velocity_fraction <= 1.0:
@@ -219,11 +226,21 @@ def sample_nodes(config: GraphConfig, box: np.ndarray, *, vmax_mps: float,
         ValueError: ``n_nodes`` is smaller than the rest grid alone.
     """
     parts = []
+    area = float((box[2] - box[0]) * (box[3] - box[1]))
+    spacing = rest_grid_spacing(config, rest_step_m) if config.rest_grid else math.inf
+    w, h = float(box[2] - box[0]), float(box[3] - box[1])
+    n_grid_max = (int(w / spacing) + 1) * (int(h / spacing) + 1) if config.rest_grid else 0
+    n_total = config.n_nodes if config.n_nodes is not None else \
+        n_grid_max + int(round(config.density_per_m2 * area))
+    if max(n_total, n_grid_max) > config.max_nodes:
+        raise ValueError(f"graph: a {w:g} x {h:g} m workspace gives {max(n_total, n_grid_max)} "
+                         f"nodes (rest grid every {spacing:.3g} m, {config.density_per_m2:g} "
+                         f"samples per m²), more than graph.max_nodes = {config.max_nodes}: "
+                         f"plan a smaller workspace, or raise graph.max_nodes if the machine "
+                         f"has the memory")
     if config.rest_grid:
-        spacing = rest_grid_spacing(config, rest_step_m)
         parts.append(_rest_grid(box, spacing, config.rest_grid_origin_m))
     n_grid = sum(len(p) for p in parts)
-    area = float((box[2] - box[0]) * (box[3] - box[1]))
     if config.n_nodes is not None:
         n_sampled = config.n_nodes - n_grid
         if n_sampled < 0:

@@ -210,6 +210,13 @@ def _first_crossing(p: np.ndarray, scale: float) -> tuple[int, int] | None:
     return int(i[bad[0]]), int(j[bad[0]])
 
 
+#: Input bounds shared by the scenario loader, the sim, the bus messages and the planner (one
+#: place, so a polygon the scenario check accepts is one every process can carry): vertices per
+#: polygon, polygons per scenario or obstacle message.
+MAX_VERTICES = 64
+MAX_OBSTACLES = 2_000
+
+
 def validate_convex_polygon(points: object, *, where: str) -> np.ndarray:
     """Checks a vertex list and returns it as a CCW convex polygon.
 
@@ -227,6 +234,8 @@ def validate_convex_polygon(points: object, *, where: str) -> np.ndarray:
         PolygonError: See the module docstring for every ``reason``; the message starts with
             ``where`` and quotes the offending vertex indices and coordinates.
     """
+    if hasattr(points, "__len__") and len(points) > MAX_VERTICES:  # before any conversion
+        raise PolygonError(where, "too_many", f"{len(points)} vertices, at most {MAX_VERTICES}")
     p = _as_points(points, where)
     k = len(p)
     if k < 3:

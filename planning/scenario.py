@@ -26,7 +26,9 @@ import difflib
 import json
 import math
 import numbers
+import os
 import re
+import stat
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
@@ -34,7 +36,8 @@ from typing import Any, ClassVar
 import numpy as np
 import yaml
 
-from polyhop.planning.polygon import PolygonError, validate_convex_polygon
+from polyhop.planning.polygon import (MAX_OBSTACLES, PolygonError,
+                                      validate_convex_polygon)
 
 __all__ = [
     "Limits",
@@ -61,6 +64,10 @@ def _short_repr(value: object, limit: int = 100) -> str:
         value = value.tolist()
     text = repr(value)
     return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+#: Largest scenario file read (checked before reading).
+MAX_FILE_BYTES = 8 << 20
 
 
 class ScenarioError(ValueError):
@@ -257,6 +264,9 @@ class Scenario:
                 field="obstacles",
                 value=self.obstacles,
             )
+        if len(self.obstacles) > MAX_OBSTACLES:
+            raise ScenarioError(f"{len(self.obstacles)} obstacles, at most {MAX_OBSTACLES}",
+                                field="obstacles")
         polygons = []
         for i, points in enumerate(self.obstacles):
             try:
@@ -434,6 +444,17 @@ def load_scenario(path: str | Path) -> Scenario:
     source = str(path)
     p = Path(path)
     try:
+        try:
+            st = os.stat(p)
+        except FileNotFoundError:
+            raise ScenarioError("file not found") from None
+        except OSError as e:
+            raise ScenarioError(f"cannot read file: {e.strerror or e}") from None
+        if not stat.S_ISREG(st.st_mode):  # a FIFO would hang the reader, /dev/zero never end
+            raise ScenarioError("not a regular file")
+        if st.st_size > MAX_FILE_BYTES:
+            raise ScenarioError(f"{st.st_size} bytes, at most {MAX_FILE_BYTES} (a scenario of "
+                                f"{MAX_OBSTACLES} polygons of 64 vertices fits in a tenth of it)")
         try:
             text = p.read_text(encoding="utf-8")
         except FileNotFoundError:

@@ -266,7 +266,7 @@ def test_bad_files(tmp_path, name, text, field, needle):
 def test_missing_file_and_directory(tmp_path):
     with pytest.raises(ScenarioError, match="file not found"):
         load_scenario(tmp_path / "nope.yaml")
-    with pytest.raises(ScenarioError, match="cannot read"):
+    with pytest.raises(ScenarioError, match="not a regular file"):
         load_scenario(tmp_path)
 
 
