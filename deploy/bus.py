@@ -226,6 +226,14 @@ class Latest:
     count: int
 
 
+#: Most messages per second one input takes in (a token bucket of ``RATE_BURST`` messages):
+#: above what any producer of the stack sends (200 Hz), below a flood. What exceeds it is dropped
+#: before it is decoded and counted (``dropped.rate.<input>``): a 10 kHz flood of one key made
+#: the planner report stale inputs for 2 s.
+MAX_RATE_HZ = 1000.0
+RATE_BURST = 100.0
+
+
 class _Slot:
     __slots__ = ("msg", "t", "t_ns", "count", "seen")
 
@@ -256,6 +264,24 @@ class Inbox:
         self._timeout: dict[str, float] = {}
         self._kind: dict[str, type[Message]] = {}
         self._hooks: dict[str, Callable[[Message, int], None]] = {}
+        self._bucket: dict[str, list[float]] = {}  # input -> [tokens, last refill (monotonic)]
+        self._rate: dict[str, float] = {}
+        self.rate_dropped: dict[str, int] = {}
+
+    def _admit(self, name: str, now: float) -> bool:
+        """Token bucket of one input: whether one more message may be decoded now."""
+        b = self._bucket[name]
+        rate = self._rate[name]
+        b[0] = min(RATE_BURST, b[0] + (now - b[1]) * rate)
+        b[1] = now
+        if b[0] >= 1.0:
+            b[0] -= 1.0
+            return True
+        self.rate_dropped[name] = self.rate_dropped.get(name, 0) + 1
+        if self.rate_dropped[name] == 1:
+            log.warning("%s: input %s above %.0f messages/s: the excess is dropped (counted as "
+                        "dropped.rate.%s)", self.owner, name, rate, name)
+        return False
 
     def declare(self, name: str, kind: Union[str, type[Message]], timeout_s: float,
                 on_message: Optional[Callable[[Message, int], None]] = None) -> None:
@@ -263,6 +289,8 @@ class Inbox:
         self._kind[name] = kind_of(kind)
         self._timeout[name] = float(timeout_s)
         self._slots[name] = {}
+        self._rate[name] = MAX_RATE_HZ
+        self._bucket[name] = [RATE_BURST, time.monotonic()]
         if on_message is not None:
             self._hooks[name] = on_message
 
@@ -273,6 +301,10 @@ class Inbox:
             The message, or ``None`` if it was dropped. Never raises for bad bytes.
         """
         kind = self._kind[name]
+        with self._lock:
+            admitted = self._admit(name, time.monotonic())
+        if not admitted:
+            return None
         try:
             msg = decode(kind, payload)
         except MessageError as e:
@@ -323,6 +355,7 @@ class Inbox:
             out = {f"received.{n}": sum(s.count for s in slots.values())
                    for n, slots in self._slots.items()}
         out.update(self.drops.counters())
+        out.update({f"dropped.rate.{n}": c for n, c in self.rate_dropped.items()})
         return out
 
 

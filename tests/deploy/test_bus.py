@@ -116,3 +116,36 @@ def test_live_round_trip_over_loopback(make_profile) -> None:
         assert list(inbox.all("status")) == ["a"]
         with pytest.raises(TypeError, match="publishes State"):
             pub.put(Goal(pos_m=[0.0, 0.0]))
+
+
+def test_a_flood_of_one_input_is_dropped_before_decoding(monkeypatch) -> None:
+    """A token bucket per input (MAX_RATE_HZ, a burst of RATE_BURST): a flood far above any
+    producer's rate is dropped before it is decoded, counted, and the latest admitted message
+    is kept; the input recovers once the flood stops. Other inputs are not affected."""
+    import polyhop.deploy.bus as bus_mod
+
+    clock = [100.0]
+    monkeypatch.setattr(bus_mod.time, "monotonic", lambda: clock[0])
+    decoded = []
+    real = bus_mod.decode
+    monkeypatch.setattr(bus_mod, "decode", lambda k, p: decoded.append(1) or real(k, p))
+    inbox = Inbox("t")
+    inbox.declare("goal", "goal", timeout_s=10.0)
+    inbox.declare("state", "state", timeout_s=10.0)
+    flood = encode(Goal(pos_m=[9.0, 9.0]))
+    for k in range(10_000):  # 10,000 messages within 1 s: a 10 kHz flood
+        clock[0] += 1e-4
+        inbox.feed("goal", flood)
+    admitted = bus_mod.RATE_BURST + bus_mod.MAX_RATE_HZ * 1.0
+    assert len(decoded) == pytest.approx(admitted, abs=2)
+    assert inbox.counters()["dropped.rate.goal"] == pytest.approx(10_000 - admitted, abs=2)
+    assert inbox.feed("state", encode(State(t_s=1.0, reduced=[0.0, 0.0, 0.0, 0.0]))) is not None
+    clock[0] += 1.0  # the flood stopped: admitted again
+    assert inbox.feed("goal", encode(Goal(pos_m=[1.0, 1.0]))) is not None
+    np.testing.assert_array_equal(inbox.get("goal").msg.pos_m, [1.0, 1.0])
+
+
+def test_profiles_bound_the_message_size() -> None:
+    for name in ("local", "multihost"):
+        cfg = load_profile(name).config_for("planner", "archer")
+        assert json.loads(cfg.get_json("transport/link/rx/max_message_size")) == 16 << 20

@@ -414,7 +414,8 @@ def test_mpc_reference_covers_the_robot_clock_of_a_robot_slower_than_real_time(b
     not passed it by less), or control reads its held first point at zero velocity (#5)."""
     import time
 
-    svc = MpcService(MpcServiceConfig(tube_check=False, driver="auto", graph_first=False, settle_s=0.0),
+    svc = MpcService(MpcServiceConfig(tube_check=False, driver="auto", graph_first=False, settle_s=0.0,
+                                      state_timeout_s=5.0),
                      ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
     svc.configure()
     out = _capture(svc)
