@@ -470,6 +470,8 @@ class Launcher:
                                             else "terminated")):
             try:
                 for c in self.children:
+                    if self._stop.is_set():  # interrupted during the start: start no more
+                        break
                     c.start()
                     log.info("started %s (pid %d)", c.name, c.proc.pid)
                 code = self._supervise(t0, watch)

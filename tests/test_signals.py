@@ -83,3 +83,31 @@ def test_a_stop_signal_during_event_calls_never_deadlocks(tmp_path) -> None:
                 proc.kill()
                 proc.wait()
         assert proc.returncode == 0 and "stopped" in out
+
+
+@pytest.mark.parametrize("delay_s", [0.6, 2.5])
+def test_sigint_at_any_moment_of_up_stops_cleanly(tmp_path, delay_s) -> None:
+    """Ctrl-C while `polyhop up` sets up (before the stack starts) or while it starts its
+    services: a clean end, no traceback, nothing left running. (Started with Popen, not from a
+    shell's background job: a non-interactive shell starts those with SIGINT ignored.)"""
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    run = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-m", "polyhop.cli", "up", "--mode", "sim",
+                          "--isolated", "--quiet", "--duration", "60", "--run-dir", str(run)],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=repo,
+                         start_new_session=True)
+    try:
+        time.sleep(delay_s)
+        p.send_signal(signal.SIGINT)
+        out, _ = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    assert p.returncode in (0, 130), out
+    assert "Traceback" not in out, out
+    assert "interrupted" in out or "polyhop up: OK" in out, out
+    left = subprocess.run(["pgrep", "-f", str(run)], capture_output=True, text=True).stdout
+    assert left.strip() == "", f"still running: {left}"

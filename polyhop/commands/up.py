@@ -147,6 +147,25 @@ def _replay_overrides(args: argparse.Namespace) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    """The command, with SIGINT / SIGTERM honoured from its first line: a signal before the
+    launcher runs ends the command without starting anything (exit 130), one after it stops the
+    stack cleanly (the launcher's own handling)."""
+    import signal as _signal
+
+    from polyhop.signals import SignalStop
+
+    state: dict = {"launcher": None, "signal": None}
+
+    def on_signal(signum: int) -> None:
+        state["signal"] = signum
+        if state["launcher"] is not None:
+            state["launcher"].stop("interrupted" if signum == _signal.SIGINT else "terminated")
+
+    with SignalStop(on_signal):
+        return _run(args, state)
+
+
+def _run(args: argparse.Namespace, state: dict) -> int:
     from polyhop.deploy.graph import GRAPH_PATH, GraphError, load_graph
     from polyhop.deploy.launcher import LaunchError, LaunchOptions, Launcher
     from polyhop.deploy.summary import summarize, verdict_line
@@ -196,6 +215,10 @@ def run(args: argparse.Namespace) -> int:
                          overrides=list(args.overrides), quiet=args.quiet,
                          isolated=args.isolated)
     launcher = Launcher(graph, opts)
+    state["launcher"] = launcher
+    if state["signal"] is not None:  # interrupted while setting up: nothing was started
+        print("polyhop up: interrupted before the stack started", flush=True)
+        return 130
     print(f"polyhop up: mode {args.mode}, scenario {name}, run {launcher.run_id_hex}, run "
           f"directory {run_dir}", flush=True)
     try:
