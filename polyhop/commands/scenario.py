@@ -194,6 +194,11 @@ def run(args: argparse.Namespace) -> int:
     """Runs ``polyhop scenario KIND ...``; returns the exit code (0 ok, 1 failure)."""
     if args.scenario_command == "check":
         return _check(args.files)
+    parent = Path(args.out).parent
+    if not parent.is_dir():  # a typo in a path should not become a tree of new folders
+        print(f"polyhop scenario {args.scenario_command}: error: --out {args.out}: the folder "
+              f"{parent} does not exist", file=sys.stderr)
+        return 1
     try:
         scenario = _GENERATORS[args.scenario_command](args)
         save_scenario(scenario, args.out)

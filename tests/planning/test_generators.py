@@ -397,3 +397,9 @@ def test_cli_bad_arguments_are_argparse_errors(argv, needle, capsys):
         _cli(["scenario", *argv])
     assert info.value.code == 2
     assert needle in capsys.readouterr().err
+
+
+def test_cli_refuses_an_out_path_in_a_missing_folder(tmp_path, capsys):
+    out = tmp_path / "no" / "such" / "f.yaml"
+    assert _cli(["scenario", "forest", "--obstacles", "5", "--out", str(out)]) == 1
+    assert "does not exist" in capsys.readouterr().err and not (tmp_path / "no").exists()
