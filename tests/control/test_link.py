@@ -95,3 +95,21 @@ def test_mujoco_link_lockstep_and_robot_side_limits(robot):
         link.send_command(RobotCommand(seq=3, wheel_torque_nm=[0, 2.0, 0], mode=Mode.RUN))
         assert link.read_state().wheel_torque_nm[1] == 0.0
         assert link.robot_side.counters.speed_limited == 1
+
+
+def test_link_keygen_and_check_cli(tmp_path, capsys):
+    import os
+
+    from polyhop.cli import main
+
+    key = tmp_path / "robot-link.key"
+    assert main(["link", "keygen", str(key)]) == 0
+    made = capsys.readouterr().out
+    assert os.stat(key).st_mode & 0o777 == 0o600 and "fingerprint" in made
+    assert main(["link", "keygen", str(key)]) == 1  # never overwritten
+    assert "never overwritten" in capsys.readouterr().out
+    assert main(["link", "check", str(key)]) == 0
+    assert made.split("fingerprint ")[1].strip() in capsys.readouterr().out  # same key
+    key.chmod(0o644)
+    assert main(["link", "check", str(key)]) == 1
+    assert "chmod 600" in capsys.readouterr().out
