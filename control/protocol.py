@@ -272,8 +272,9 @@ class SessionGuard:
     this session yet, or it is a recording of an older one): never acted on, but while no peer
     session is live, this end answers it — :attr:`peer` (echoed in every packet sent) becomes
     its session, and the peer's next packets answer this one. Rejections return their reason:
-    ``handshake``, ``wrong_session`` (another session while one is live), ``replay`` (``seq``
-    not forward), ``seq_jump`` (forward by more than ``window`` while live).
+    ``handshake``, ``wrong_session`` (another session while one is live), ``retired_session``
+    (a peer session followed before: a recording from before the peer restarted), ``replay``
+    (``seq`` not forward), ``seq_jump`` (forward by more than ``window`` while live).
 
     Args:
         lapse_s: how long after the last accepted packet a peer session counts as lapsed (the
@@ -294,6 +295,9 @@ class SessionGuard:
         self.session = new_session()  # this end's, in every packet it sends
         self.peer = 0  # the peer session this end answers (in every packet it sends)
         self._followed = 0  # the peer session whose packets are acted on
+        # peer sessions followed before (a peer that restarted never reuses one): packets of
+        # these answer this end's session too, and must never be acted on again
+        self._retired: set[int] = set()
         self._last_seq = 0
         self._last_s = -math.inf
 
@@ -309,6 +313,8 @@ class SessionGuard:
             if not live:
                 self.peer = meta.session  # answer it: the peer's next packets answer us
             return "handshake"
+        if meta.session in self._retired:
+            return "retired_session"
         if meta.session == self._followed:
             d = (meta.seq - self._last_seq) & 0xFFFFFFFF
             if d == 0 or d >= 0x80000000:
@@ -317,6 +323,10 @@ class SessionGuard:
                 return "seq_jump"
         elif live:
             return "wrong_session"
+        if self._followed and meta.session != self._followed:
+            if len(self._retired) >= 4096:  # bounded: the oldest are no longer a live risk
+                self._retired.clear()
+            self._retired.add(self._followed)
         self._followed = self.peer = meta.session
         self._last_seq = meta.seq
         self._last_s = self.clock()

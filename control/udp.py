@@ -44,7 +44,12 @@ from polyhop.control.protocol import (PacketError, SessionGuard, decode_command,
                                       encode_command, encode_state, load_key)
 from polyhop.control.state import RobotCommand, RobotState
 
-__all__ = ["UdpLink", "RobotPort", "resolve_host"]
+__all__ = ["UdpLink", "RobotPort", "resolve_host", "UNAUTHENTICATED"]
+
+#: Rejection reasons of packets that did not pass the MAC: anyone on the network can cause them,
+#: so they are counted but never raise the robot's REJECTED flag (which says the controller's own
+#: commands are refused).
+UNAUTHENTICATED = frozenset({"source", "length", "mac"})
 
 log = logging.getLogger(__name__)
 
@@ -219,7 +224,7 @@ class RobotPort:
             accepted only from there.
         key_file: the link key (the controller's ``link.key_file``).
         watchdog_s: the robot's command watchdog (a controller session lapses after it).
-        clock: monotonic seconds for the guard (the sim passes its simulated clock: lockstep).
+        clock: monotonic seconds for the guard's lapse (wall clock: the same as the controller's).
 
     Raises:
         KeyFileError: no key file, or one that cannot be used.

@@ -245,9 +245,13 @@ class SimService(Service):
         return matched
 
     def _rejected(self, reason: str) -> None:
-        """A command packet the link refused: REJECTED in the next state, counted by reason."""
+        """A command packet the link refused: counted by reason; REJECTED in the next state
+        when it was authenticated (the controller's own command, refused)."""
+        from polyhop.control.udp import UNAUTHENTICATED
+
         self.counters[f"link_rejected.{reason}"] += 1
-        self.robot_side.note_rejected(reason)
+        if reason not in UNAUTHENTICATED:  # anyone can send junk: it must not raise REJECTED
+            self.robot_side.note_rejected(reason)
 
     def _await_command(self, t: float, deadline: float) -> bool:
         """Lockstep: wait for the command computed from the state at sim time ``t``."""

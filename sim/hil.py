@@ -106,7 +106,10 @@ class HilServer:
         return self._port
 
     def _rejected(self, reason: str) -> None:
-        self.robot_side.note_rejected(reason)
+        from polyhop.control.udp import UNAUTHENTICATED
+
+        if reason not in UNAUTHENTICATED:  # anyone can send junk: it must not raise REJECTED
+            self.robot_side.note_rejected(reason)
 
     def _drain(self, now_s: float) -> None:
         for cmd in self._port.receive(_MAX_DRAIN, on_reject=self._rejected):

@@ -181,7 +181,7 @@ def test_guard_follows_a_restarted_peer_after_a_lapse_only():
     clock.t += 0.03
     assert g.check(PacketMeta(2, new_robot, 0)) == "handshake" and g.peer == new_robot
     assert g.check(PacketMeta(3, new_robot, g.session)) is None
-    assert g.check(PacketMeta(9, ROBOT, g.session)) == "wrong_session"  # the old one is gone
+    assert g.check(PacketMeta(9, ROBOT, g.session)) == "retired_session"  # the old one is gone
 
 
 def test_packets_of_an_older_session_of_ours_are_never_acted_on():
@@ -234,3 +234,17 @@ def test_key_files(tmp_path):
     os.mkfifo(fifo, 0o600)
     with pytest.raises(KeyFileError, match="not a regular file"):
         load_key(fifo)  # refused without opening it (a FIFO would hang the reader)
+
+
+def test_a_recording_of_a_peer_session_followed_before_is_never_acted_on():
+    """The controller restarted (session A, then B): A's recorded commands still answer this
+    end's session, but A was retired when B was followed, also after any later lapse."""
+    g, clock = _guard()
+    a, b = 0xA, 0xB
+    assert g.check(PacketMeta(1, a, g.session)) is None
+    clock.t += 0.05
+    assert g.check(PacketMeta(1, b, g.session)) is None  # the peer restarted: B followed
+    clock.t += 0.05  # B lapses (a blip): a replay of A's stream must not take over
+    for seq in (2, 3, 4):
+        assert g.check(PacketMeta(seq, a, g.session)) == "retired_session"
+    assert g.check(PacketMeta(2, b, g.session)) is None

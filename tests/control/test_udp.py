@@ -179,12 +179,14 @@ def test_robot_watchdog_applies_safe_command(robot, key_file):
                     assert np.all(s.wheel_torque_nm == 0)
                 time.sleep(0.001)
             assert saw_torque and saw_watchdog
+            assert server.link.stats.commands_rejected["mac"] == 1  # counted at the port
         finally:
             stop.set()
             th.join(5.0)
     assert not th.is_alive()
     c = server.robot_side.counters
-    assert c.watchdog_trips >= 1 and c.commands_rejected.get("mac") == 1
+    assert c.watchdog_trips >= 1
+    assert "mac" not in c.commands_rejected  # junk does not raise the robot's REJECTED flag
     assert c.commands_accepted >= 30
 
 
