@@ -107,27 +107,40 @@ class PacketMeta:
 def load_key(path: str | os.PathLike) -> bytes:
     """The 32-byte link key from ``path``: 64 hex digits (whitespace around them allowed).
 
+    The file is opened once, without following a symbolic link, and checked on that open file
+    (no window between the check and the read).
+
     Raises:
-        KeyFileError: not a regular file, unreadable, larger than 1 KiB, not 64 hex digits, or
-            readable or writable by group or others (``chmod 600 FILE``).
+        KeyFileError: missing, a symbolic link, not a regular file, not owned by this user,
+            readable or writable by group or others (``chmod 600 FILE``), larger than 1 KiB, or
+            not 64 hex digits.
     """
     p = Path(path)
     try:
-        st = os.stat(p)
+        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
     except OSError as e:
+        if getattr(e, "errno", None) == 40:  # ELOOP: a symbolic link
+            raise KeyFileError(f"link key file {p}: a symbolic link; give the file itself") \
+                from None
         raise KeyFileError(f"link key file {p}: {e.strerror or e}; make one with "
                            f"`polyhop link keygen {p}` and give both ends the same file") from None
+    st = os.fstat(fd)
     if not stat.S_ISREG(st.st_mode):
+        os.close(fd)
         raise KeyFileError(f"link key file {p}: not a regular file")
-    if st.st_mode & 0o077:
-        raise KeyFileError(f"link key file {p}: readable or writable by others (mode "
-                           f"{stat.S_IMODE(st.st_mode):04o}); run `chmod 600 {p}`")
-    if st.st_size > 1024:
-        raise KeyFileError(f"link key file {p}: {st.st_size} bytes, expected 64 hex digits")
+    with os.fdopen(fd, "rb") as f:
+        if hasattr(os, "geteuid") and st.st_uid != os.geteuid():
+            raise KeyFileError(f"link key file {p}: owned by uid {st.st_uid}, not by this user "
+                               f"({os.geteuid()})")
+        if st.st_mode & 0o077:
+            raise KeyFileError(f"link key file {p}: readable or writable by others (mode "
+                               f"{stat.S_IMODE(st.st_mode):04o}); run `chmod 600 {p}`")
+        if st.st_size > 1024:
+            raise KeyFileError(f"link key file {p}: {st.st_size} bytes, expected 64 hex digits")
+        data = f.read(1025)
     try:
-        text = p.read_text(encoding="ascii").strip()
-        key = bytes.fromhex(text)
-    except (OSError, UnicodeDecodeError, ValueError):
+        key = bytes.fromhex(data.decode("ascii").strip())
+    except (UnicodeDecodeError, ValueError):
         raise KeyFileError(f"link key file {p}: expected 64 hex digits (32 bytes)") from None
     if len(key) != KEY_BYTES:
         raise KeyFileError(f"link key file {p}: {len(key)} bytes, expected {KEY_BYTES} "

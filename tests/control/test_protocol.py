@@ -233,7 +233,12 @@ def test_key_files(tmp_path):
     fifo = tmp_path / "fifo"
     os.mkfifo(fifo, 0o600)
     with pytest.raises(KeyFileError, match="not a regular file"):
-        load_key(fifo)  # refused without opening it (a FIFO would hang the reader)
+        load_key(fifo)  # opened non-blocking and refused (a FIFO would hang the reader)
+    p.chmod(0o600)
+    link = tmp_path / "link"
+    link.symlink_to(p)
+    with pytest.raises(KeyFileError, match="a symbolic link"):
+        load_key(link)  # someone who can write the folder must not point it at their key
 
 
 def test_a_recording_of_a_peer_session_followed_before_is_never_acted_on():
