@@ -377,16 +377,15 @@ class Launcher:
         self.opt.overrides = [f"{lk.controller}.link.key_file={path}",
                               f"{end}.link.key_file={path}"] + list(self.opt.overrides)
 
-    def _busy_ports(self, routed: dict[str, list[str]]) -> list[str]:
+    def _busy_ports(self, configs: dict[str, object]) -> list[str]:
         """The ports this run would listen on that something else holds (a stack already up).
 
         TCP: each active service's listen endpoints in the zenoh profile. UDP: the robot link's
         two ends on this machine (``link.bind_port`` of the controller, ``link.robot_port`` of
-        the sim), read from their configs with the run's overrides.
+        the sim), read from their configs as loaded with the run's overrides
+        (:meth:`check_configs`).
         """
-        from polyhop.config import ConfigError, load_config
         from polyhop.deploy.bus import BusError, load_profile
-        from polyhop.deploy.registry import service_class
 
         active = {s.name: s for s in self.graph.active(self.opt.mode)}
         try:
@@ -405,17 +404,7 @@ class Launcher:
             ends = {lk.controller: ("bind_host", "bind_port"),
                     lk.robots.get(self.opt.mode, ""): ("bind_host", "robot_port")}
             for name, (hf, pf) in ends.items():
-                spec = active.get(name)
-                if spec is None or spec.command[:2] != ("polyhop", "service") \
-                        or not spec.config(self.opt.mode):
-                    continue
-                try:
-                    cfg = load_config(service_class(spec.command[2]).CONFIG,
-                                      REPO_ROOT / spec.config(self.opt.mode),
-                                      overrides=routed.get(name, []))
-                except (ConfigError, KeyError, ValueError):
-                    continue  # the service itself reports a bad config, clearly
-                link = getattr(cfg, "link", None)
+                link = getattr(configs.get(name), "link", None)
                 if link is not None and hasattr(link, pf):
                     udp.append((f"{name} link", getattr(link, hf, "0.0.0.0"), getattr(link, pf)))
         return ports_in_use(tcp, udp)

@@ -274,16 +274,7 @@ class MpcService(Service):
         robot = load_robot(self.ctx.robot_config)
         limits, workspace = robot.reference_limits(), None
         if self.ctx.scenario is not None:
-            from polyhop.config import ConfigError
-            from polyhop.planning.limits import resolve_limits
-            from polyhop.planning.scenario import ScenarioError, load_scenario
-
-            try:
-                scenario = load_scenario(self.ctx.scenario)
-                limits = resolve_limits(robot, scenario)
-            except ScenarioError as e:  # permanent: a restart would fail the same way
-                raise ConfigError(e.problem, source=str(self.ctx.scenario),
-                                  path=e.field) from None
+            scenario, limits = self.ctx.scenario_and_limits(robot)
             workspace = scenario.workspace
         box = None
         if workspace is not None:

@@ -159,22 +159,14 @@ class PlannerService(Service):
         self._cut_search_ms: list[float] = []
 
     def configure(self) -> None:
-        from polyhop.planning.limits import resolve_limits
         from polyhop.planning.planner import Planner, PlannerConfig
-        from polyhop.planning.scenario import load_scenario
         from polyhop.robot import load_robot
 
         if self.ctx.scenario is None:
             raise ConfigError("the planner needs --scenario (workspace, limits, initial goal)",
                               source="polyhop service planner")
-        from polyhop.planning.scenario import ScenarioError
-
         robot = load_robot(self.ctx.robot_config)
-        try:
-            scenario = load_scenario(self.ctx.scenario)
-            limits = resolve_limits(robot, scenario)  # only ever tighter than the robot's
-        except ScenarioError as e:  # permanent: a restart would fail the same way
-            raise ConfigError(e.problem, source=str(self.ctx.scenario), path=e.field) from None
+        scenario, limits = self.ctx.scenario_and_limits(robot)
         pcfg = load_config(PlannerConfig, resolve_path(self.config.planner_config),
                            overrides=list(self.config.planner_overrides))
         t0 = time.perf_counter()

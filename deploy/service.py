@@ -108,6 +108,23 @@ class ServiceContext:
         """An inbox for this service's inputs: this run's messages only."""
         return self.bus.inbox(self.name, self.drops)
 
+    def scenario_and_limits(self, robot):
+        """The run's scenario and the limits it plans with (the robot's, only ever tightened by
+        the scenario: :func:`polyhop.planning.limits.resolve_limits`).
+
+        Raises:
+            ConfigError: no usable scenario, or limits beyond the robot's: permanent, so the
+                launcher does not restart the service for it.
+        """
+        from polyhop.planning.limits import resolve_limits
+        from polyhop.planning.scenario import ScenarioError, load_scenario
+
+        try:
+            scenario = load_scenario(self.scenario)
+            return scenario, resolve_limits(robot, scenario)
+        except ScenarioError as e:
+            raise ConfigError(e.problem, source=str(self.scenario), path=e.field) from None
+
     def output_path(self, name: str) -> Path:
         """``run_dir / name`` for the first instance, ``run_dir / "stem.N.suffix"`` for the
         N-th restart (``control.npz``, ``control.1.npz``, ...; also under a sub-folder such as
