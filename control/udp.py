@@ -40,8 +40,8 @@ from collections.abc import Callable
 from typing import Optional
 
 from polyhop.control.link import LinkLimits, RobotLink, UdpLinkConfig
-from polyhop.control.protocol import (PacketError, SessionGuard, decode_command, decode_state,
-                                      encode_command, encode_state, load_key)
+from polyhop.control.protocol import (KeyFileError, PacketError, SessionGuard, decode_command,
+                                      decode_state, encode_command, encode_state, load_key)
 from polyhop.control.state import RobotCommand, RobotState
 
 __all__ = ["UdpLink", "RobotPort", "resolve_host", "UNAUTHENTICATED"]
@@ -116,8 +116,6 @@ class UdpLink(RobotLink):
     def _do_open(self) -> None:
         c = self.config
         if c.key_file is None:
-            from polyhop.control.protocol import KeyFileError
-
             raise KeyFileError("link.key_file is not set: the robot link authenticates every "
                                "packet with a key both ends hold; make one with `polyhop link "
                                "keygen FILE` and set link.key_file on both ends")
@@ -234,8 +232,6 @@ class RobotPort:
     def __init__(self, bind_host: str, robot_port: int, controller_host: str,
                  controller_port: int, key_file, watchdog_s: float, *, seq_window: int = 1000,
                  clock: Callable[[], float] = time.monotonic) -> None:
-        from polyhop.control.protocol import KeyFileError
-
         if key_file is None:
             raise KeyFileError("link.key_file is not set: the robot end needs the controller's "
                                "link key (`polyhop link keygen FILE`)")
