@@ -192,7 +192,10 @@ def test_service_masks_the_robot_from_the_state_and_says_when_it_cannot(robot_in
         f"camera: {{type: folder, path: {d / 'frames'}, loop: true}}\n"
         f"calibration: {d / 'calib.yaml'}\n")
     cfg = load_config(PerceptionServiceConfig, REPO_ROOT / "configs/services/perception.yaml",
-                      overrides=[f"perception_config={d / 'perception.yaml'}"])
+                      # 1 s, not 0.2: one segmentation on a loaded CI machine took longer
+                      # than 0.2 s between feeding a state and using it
+                      overrides=[f"perception_config={d / 'perception.yaml'}",
+                                 "state_timeout_s=1.0"])
     bus = Bus(make_profile(["perception"]), "perception").open()
     try:
         svc = PerceptionService(cfg, ServiceContext(name="perception", bus=bus,
