@@ -40,7 +40,6 @@ import hmac
 import math
 import os
 import secrets
-import stat
 import struct
 import time
 from pathlib import Path
@@ -49,6 +48,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from polyhop.control.state import Mode, RobotCommand, RobotState
+from polyhop.secret_file import SecretFileError, read_secret, write_secret
 
 __all__ = ["MAGIC", "VERSION", "KIND_STATE", "KIND_COMMAND", "STATE_SIZE", "COMMAND_SIZE",
            "KEY_BYTES", "MAC_BYTES", "PacketError", "KeyFileError", "PacketMeta", "SessionGuard",
@@ -84,7 +84,7 @@ class PacketError(ValueError):
         super().__init__(f"{reason}: {detail}" if detail else reason)
 
 
-class KeyFileError(ValueError):
+class KeyFileError(SecretFileError):
     """The link key file is missing, unreadable, malformed or readable by others."""
 
 
@@ -107,8 +107,8 @@ class PacketMeta:
 def load_key(path: str | os.PathLike) -> bytes:
     """The 32-byte link key from ``path``: 64 hex digits (whitespace around them allowed).
 
-    The file is opened once, without following a symbolic link, and checked on that open file
-    (no window between the check and the read).
+    Read with :func:`polyhop.secret_file.read_secret` (opened once without following a symbolic
+    link, checked on that open file).
 
     Raises:
         KeyFileError: missing, a symbolic link, not a regular file, not owned by this user,
@@ -117,27 +117,11 @@ def load_key(path: str | os.PathLike) -> bytes:
     """
     p = Path(path)
     try:
-        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
-    except OSError as e:
-        if getattr(e, "errno", None) == 40:  # ELOOP: a symbolic link
-            raise KeyFileError(f"link key file {p}: a symbolic link; give the file itself") \
-                from None
-        raise KeyFileError(f"link key file {p}: {e.strerror or e}; make one with "
-                           f"`polyhop link keygen {p}` and give both ends the same file") from None
-    st = os.fstat(fd)
-    if not stat.S_ISREG(st.st_mode):
-        os.close(fd)
-        raise KeyFileError(f"link key file {p}: not a regular file")
-    with os.fdopen(fd, "rb") as f:
-        if hasattr(os, "geteuid") and st.st_uid != os.geteuid():
-            raise KeyFileError(f"link key file {p}: owned by uid {st.st_uid}, not by this user "
-                               f"({os.geteuid()})")
-        if st.st_mode & 0o077:
-            raise KeyFileError(f"link key file {p}: readable or writable by others (mode "
-                               f"{stat.S_IMODE(st.st_mode):04o}); run `chmod 600 {p}`")
-        if st.st_size > 1024:
-            raise KeyFileError(f"link key file {p}: {st.st_size} bytes, expected 64 hex digits")
-        data = f.read(1025)
+        data = read_secret(p, "link key file", max_bytes=1024,
+                           missing_hint=f"make one with `polyhop link keygen {p}` and give both "
+                                        f"ends the same file")
+    except SecretFileError as e:
+        raise KeyFileError(str(e)) from None
     try:
         key = bytes.fromhex(data.decode("ascii").strip())
     except (UnicodeDecodeError, ValueError):
@@ -158,9 +142,7 @@ def write_key(path: str | os.PathLike, key: Optional[bytes] = None) -> bytes:
     key = secrets.token_bytes(KEY_BYTES) if key is None else bytes(key)
     if len(key) != KEY_BYTES:
         raise ValueError(f"a link key is {KEY_BYTES} bytes, got {len(key)}")
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    with os.fdopen(fd, "w", encoding="ascii") as f:
-        f.write(key.hex() + "\n")
+    write_secret(path, key.hex() + "\n")
     return key
 
 

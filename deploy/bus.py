@@ -4,6 +4,9 @@
   ``metadata.polyhop.listen``: process name → endpoints it listens on. A process listens on its
   entry and connects to every other entry (full mesh, no router); a process not in the table
   (the CLI tools) only connects. See ``configs/zenoh/local.json5`` and ``docs/deploy.md``.
+  An optional ``metadata.polyhop.tls.dir`` makes every link mutual TLS with the certificates of
+  that folder and gives each process access control over who may publish which key
+  (:mod:`polyhop.deploy.bus_access`; the ``multihost`` profile does).
 * **Keys**: ``polyhop/<robot>/<kind>`` and ``polyhop/<robot>/status/<service>``.
 * **Publishing**: :class:`TypedPublisher` numbers its messages (``Header.seq``), encodes them and
   puts with congestion control *drop*, so a slow subscriber can never block a loop.
@@ -52,15 +55,29 @@ class BusProfile:
         name: profile name or file path it came from.
         text: the json5 text (a valid zenoh config).
         listen: process name → endpoints (``"tcp/127.0.0.1:7451"``) it listens on.
+        tls_dir: the folder of the bus's certificates (``None``: links are not authenticated,
+            as on the loopback-only ``local`` profile).
     """
 
     name: str
     text: str
     listen: dict[str, tuple[str, ...]]
+    tls_dir: Optional[Path] = None
 
-    def config_for(self, process: Optional[str], robot: str):
-        """The zenoh config for one process (``None``: a tool that only connects)."""
+    def config_for(self, process: Optional[str], robot: str,
+                   owners: Optional[dict[str, set[str]]] = None):
+        """The zenoh config for one process (``None``: a tool that only connects).
+
+        Args:
+            owners: identity -> the keys it may publish (:func:`~polyhop.deploy.bus_access.
+                key_owners`); needed when the profile has a TLS folder.
+
+        Raises:
+            BusError: the TLS folder lacks this process's files, or ``owners`` is missing.
+        """
         import zenoh
+
+        from polyhop.deploy import bus_access
 
         cfg = zenoh.Config.from_json5(self.text)
         own = list(self.listen.get(process, ())) if process else []
@@ -69,6 +86,17 @@ class BusProfile:
         cfg.insert_json5("connect/endpoints", json.dumps(others))
         cfg.insert_json5("metadata", json.dumps(
             {"polyhop": {"process": process or "tool", "robot": robot}}))
+        if self.tls_dir is not None:
+            if owners is None:
+                raise BusError(f"profile {self.name!r} authenticates the bus: the key owners "
+                               f"are needed to open it")
+            try:
+                tls = bus_access.tls_settings(self.tls_dir, bus_access.identity_of(process))
+            except bus_access.BusAccessError as e:
+                raise BusError(str(e)) from None
+            cfg.insert_json5("transport/link/tls", json.dumps(tls))
+            cfg.insert_json5("access_control",
+                             json.dumps(bus_access.access_control(owners, robot)))
         return cfg
 
     def with_listen(self, listen: dict[str, list[str]]) -> "BusProfile":
@@ -76,9 +104,11 @@ class BusProfile:
         import zenoh
 
         cfg = zenoh.Config.from_json5(self.text)
-        cfg.insert_json5("metadata", json.dumps({"polyhop": {"listen": listen}}))
-        return BusProfile(name=f"{self.name}+custom", text=str(cfg),
-                          listen={k: tuple(v) for k, v in listen.items()})
+        meta: dict = {"listen": listen}
+        if self.tls_dir is not None:
+            meta["tls"] = {"dir": str(self.tls_dir)}
+        cfg.insert_json5("metadata", json.dumps({"polyhop": meta}))
+        return load_profile_text(str(cfg), f"{self.name}+custom")
 
     def save(self, path: Union[str, Path]) -> Path:
         """Write the profile as a file :func:`load_profile` reads back."""
@@ -129,7 +159,20 @@ def load_profile_text(text: str, name: str, where: str = "<text>") -> BusProfile
             raise BusError(f"{p}: metadata.polyhop.listen.{proc} must be a list of endpoints "
                            f"like \"tcp/127.0.0.1:7451\", got {eps!r}")
         listen[proc] = tuple(eps)
-    return BusProfile(name=name, text=text, listen=listen)
+    tls = meta.get("polyhop", {}).get("tls")
+    tls_dir = None
+    if tls is not None:
+        d = tls.get("dir") if isinstance(tls, dict) else None
+        if not isinstance(d, str) or not Path(d).expanduser().is_absolute() or \
+                set(tls) - {"dir"}:
+            raise BusError(f"{p}: metadata.polyhop.tls must be {{dir: \"/absolute/folder\"}} "
+                           f"(the folder `polyhop bus keygen` wrote), got {tls!r}")
+        tls_dir = Path(d).expanduser()
+        plain = [e for eps in listen.values() for e in eps if not e.startswith("tls/")]
+        if plain:
+            raise BusError(f"{p}: with metadata.polyhop.tls every endpoint must be tls/..., "
+                           f"got {plain[0]!r} (a plain link would bypass the authentication)")
+    return BusProfile(name=name, text=text, listen=listen, tls_dir=tls_dir)
 
 
 def key_for(robot: str, kind: str, sub: Optional[str] = None) -> str:
@@ -371,10 +414,14 @@ class Bus:
         robot: robot namespace of every key.
         run_id: stamped on every message published (``Header.run_id``); inboxes made with
             :meth:`inbox` accept only this run's messages.
+        mode, graph: on a profile with a TLS folder, whose keys this session accepts from whom
+            (:func:`~polyhop.deploy.bus_access.key_owners` of that process graph, default
+            ``deploy/graph.yaml``, in that mode; ``None``: any mode).
     """
 
     def __init__(self, profile: BusProfile, process: Optional[str], robot: str = "archer",
-                 run_id: int = 0) -> None:
+                 run_id: int = 0, *, mode: Optional[str] = None,
+                 graph: Optional[Path] = None) -> None:
         key_for(robot, "x")  # validates the name
         if not 0 <= int(run_id) < 1 << 64:
             raise ValueError(f"run_id must be a 64-bit unsigned integer, got {run_id!r}")
@@ -382,6 +429,8 @@ class Bus:
         self.process = process
         self.robot = robot
         self.run_id = int(run_id)
+        self.mode = mode
+        self.graph = graph
         self._session = None
         self._subs: list = []
         self._pubs: list[TypedPublisher] = []
@@ -392,8 +441,19 @@ class Bus:
 
         if self._session is not None:
             return self
+        owners = None
+        if self.profile.tls_dir is not None:
+            from polyhop.deploy.bus_access import key_owners
+            from polyhop.deploy.graph import GRAPH_PATH, GraphError, load_graph
+
+            try:
+                owners = key_owners(load_graph(self.graph or GRAPH_PATH), self.mode)
+            except GraphError as e:
+                raise BusError(f"the bus's access rules come from the process graph: {e}") \
+                    from None
+        config = self.profile.config_for(self.process, self.robot, owners)
         try:
-            self._session = zenoh.open(self.profile.config_for(self.process, self.robot))
+            self._session = zenoh.open(config)
         except Exception as e:
             raise BusError(f"cannot open zenoh session for {self.process or 'tool'} with "
                            f"profile {self.profile.name!r}: {e}") from None

@@ -305,7 +305,7 @@ class Launcher:
         cmd += ["--run-dir", str(self.opt.run_dir.resolve()), "--mode", self.opt.mode,
                 "--zenoh", str(self.opt.zenoh or self.graph.zenoh), "--ns", self.graph.robot]
         if _is_polyhop(cmd):
-            cmd += spec.priority.argv()
+            cmd += spec.priority.argv() + ["--graph", str(self.graph.path)]
         for o in overrides:
             cmd += ["--set", o]
         return cmd
@@ -322,8 +322,10 @@ class Launcher:
 
         active = [s.name for s in self.graph.active(self.opt.mode)]
         tcp = free_ports(len(active), socket.SOCK_STREAM)
-        profile = load_profile(self.opt.zenoh or self.graph.zenoh).with_listen(
-            {name: [f"tcp/127.0.0.1:{port}"] for name, port in zip(active, tcp)})
+        base = load_profile(self.opt.zenoh or self.graph.zenoh)
+        profile = base.with_listen(
+            {name: [f"{'tls' if base.tls_dir else 'tcp'}/127.0.0.1:{port}"]
+             for name, port in zip(active, tcp)})
         path = profile.save(self.opt.run_dir / "zenoh.json5")
         self.opt.zenoh = str(path.resolve())
         lk = self.graph.link
@@ -619,7 +621,7 @@ class _Watch:
         from polyhop.deploy.bus import Bus, load_profile
 
         self.bus = Bus(load_profile(opt.zenoh or graph.zenoh), None, graph.robot,
-                       run_id=opt.run_id).open()
+                       run_id=opt.run_id, mode=opt.mode, graph=graph.path).open()
         self.inbox = self.bus.inbox("launcher")
         self._beats: dict[str, _Beat] = {}
         self._lock = threading.Lock()

@@ -40,7 +40,7 @@ from polyhop.deploy.wire import (ARRAY, BOOL, BYTES, F64, I64, MAP_F64, MAP_I64,
 F64_OR_INF = Codec("f64", finite=False)  # NaN is refused in the messages' checks
 
 __all__ = ["MessageError", "Header", "Message", "Obstacles", "State", "Goal", "GraphPath",
-           "Reference", "Camera", "Status", "MESSAGE_TYPES", "encode", "decode", "kind_of",
+           "Reference", "Camera", "Status", "MESSAGE_TYPES", "MAX_CAMERA_BYTES", "encode", "decode", "kind_of",
            "PLAN_STATUSES", "REFERENCE_STATUSES", "HEALTH_VALUES", "CAMERA_FORMATS"]
 
 MAGIC = b"PH"
@@ -61,6 +61,11 @@ braking segment to rest (:func:`polyhop.planning.safety.certified_stop`)."""
 HEALTH_VALUES = ("starting", "ok", "degraded", "error", "stopping")
 CAMERA_FORMATS = {"jpeg": 0, "png": 0, "rgb8": 3, "bgr8": 3, "mono8": 1}
 """Camera ``format`` → bytes per pixel for raw formats (0: encoded, any length)."""
+
+MAX_CAMERA_BYTES = 2048 * 2048 * 3
+"""The largest camera frame on the bus (a 2048 x 2048 rgb8 frame, 12 MiB): with 2,000 obstacles
+of 64 vertices (2 MB) the largest legal message, which the zenoh profiles'
+``max_message_size`` (16 MiB) is sized to."""
 
 _REPEAT_RTOL = 1e-9
 _COLLINEAR_SIN = 1e-9
@@ -479,7 +484,7 @@ class Camera(Message):
     format: str = _c(STR(16))
     width: int = _c(I64)
     height: int = _c(I64)
-    data: bytes = _c(BYTES(64 << 20))
+    data: bytes = _c(BYTES(MAX_CAMERA_BYTES))
     t_s: float = _c(F64, default=-1.0)
 
     def _validate(self) -> None:

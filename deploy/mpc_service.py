@@ -59,7 +59,8 @@ import numpy as np
 from polyhop.deploy.messages import GraphPath, Obstacles, Reference, State
 from polyhop.deploy.service import Service, ServiceContext, percentiles
 from polyhop.planning.obstacles import ObstacleSet
-from polyhop.planning.safety import Envelope, state_at, stop_from_state, tube_excess, vet
+from polyhop.planning.safety import (Envelope, resync_needed, state_at, stop_from_state,
+                                     tube_excess, vet)
 from polyhop.planning.trajectory import BezierTrajectory
 
 __all__ = ["MpcServiceConfig", "MpcService", "RecedingDriver", "DriverOutput", "GraphFollower",
@@ -82,8 +83,9 @@ class MpcServiceConfig:
     # within reference_expiry_s (it will expire then anyway).
     stop_step_s: float = 0.1
     # The robot in its tube box around the reference (robot config `tube`) is what certifies
-    # it. Outside (counted as tube_exits) the MPC resyncs: the next path, which the planner
-    # plans from the measured state, is adopted at once. Farther than stop_tube_scale tubes
+    # it. Outside (counted as tube_exits) with its position (a velocity error alone is the
+    # tracker's to correct at the next stance: planning.safety.resync_needed) the MPC resyncs:
+    # the next path, which the planner plans from the measured state, is adopted at once. Farther than stop_tube_scale tubes
     # the reference no longer says where the robot goes: a stop from the measured state is
     # published instead (control refuses references that far from the robot, too).
     tube_check: bool = True
@@ -530,19 +532,21 @@ class MpcService(Service):
     _in_tube = True
 
     def _count_tube_exit(self, state: State, ref: BezierTrajectory, t0_s: float) -> None:
-        """Count the robot leaving its tube box around ``ref`` (one exit per excursion) and
-        resync: the next offered path is adopted at once (the planner plans it from the
-        measured state while the robot is outside)."""
-        ep, ev = tube_excess(np.asarray(state.reduced), state_at(ref, t0_s, state.t_s),
-                             *self.tube)
+        """Count the robot leaving its tube box around ``ref`` (one exit per excursion) and,
+        when its position is outside (:func:`~polyhop.planning.safety.resync_needed`), resync:
+        the next offered path is adopted at once (the planner plans it from the measured state
+        while the robot is outside). A velocity error alone is counted only."""
+        measured, ref_state = np.asarray(state.reduced), state_at(ref, t0_s, state.t_s)
+        ep, ev = tube_excess(measured, ref_state, *self.tube)
         inside = ep <= 0.0 and ev <= 0.0
         if not inside:
             self.counters["tube_exit_ticks"] += 1
-            self._resync = True
+            if resync_needed(measured, ref_state, self.tube[0]):
+                self._resync = True
             if self._in_tube:
                 self.counters["tube_exits"] += 1
-                log.info("mpc: robot left its tube by %.3f m / %.3f m/s: resync", max(ep, 0.0),
-                         max(ev, 0.0))
+                log.info("mpc: robot left its tube by %.3f m / %.3f m/s%s", max(ep, 0.0),
+                         max(ev, 0.0), ": resync" if self._resync else " (velocity only)")
         self._in_tube = inside
 
     def _hold_output(self, state: State, t_robot: float) -> DriverOutput:

@@ -16,9 +16,10 @@ obstacle message that first carried the planned content, for the latency figure 
 control.
 
 The start is the tracked reference (the MPC's newest, else this planner's previous path) at the
-state's time while the robot is inside its tube box around it (robot config ``tube``:
-``|e_p|∞ <= tube.position_m`` and ``|e_v|∞ <= tube.velocity_mps``; stitching), else the measured
-reduced state (a resync, counted); it is clamped into the plannable box and its
+state's time while the robot is inside its tube around it (``|e_p|∞ <= tube.position_m`` of the
+robot config; stitching: a velocity error alone is the tracker's to correct, see
+:func:`polyhop.planning.safety.resync_needed`), else the measured reduced state (a resync,
+counted); it is clamped into the plannable box and its
 velocity clipped to ``start_vmax_fraction`` of the reference limit (the graph's temporary start
 node must satisfy the polytope). Failures are published as statuses (``no_path``,
 ``start_in_collision``, ``stale_input``, …); the MPC keeps the last good path.
@@ -42,7 +43,7 @@ from polyhop.deploy.registry import resolve_path
 from polyhop.deploy.service import Service, ServiceContext, percentiles
 from polyhop.planning.cut import segments_hit
 from polyhop.planning.polytope import ReachablePolytope
-from polyhop.planning.safety import tube_excess
+from polyhop.planning.safety import resync_needed
 from polyhop.planning.trajectory import BezierTrajectory, states_to_control_points
 
 __all__ = ["PlannerServiceConfig", "PlannerService"]
@@ -67,8 +68,9 @@ class PlannerServiceConfig:
     replan_on_state: Literal["always", "off_track", "never"] = "off_track"
     # reference: start from what control tracks (the newest reference, else the previous path)
     # at the state's time (stitching: the new path continues it C¹ and the tracker absorbs the
-    # error) while the robot is inside its tube box around it (the robot config's tube, position
-    # and velocity per axis); state: always from the measured state.
+    # error) while the robot's position is inside its tube around it (the robot config's
+    # tube.position_m per axis; planning.safety.resync_needed); state: always from the
+    # measured state.
     start_from: Literal["reference", "state"] = "reference"
     reference_timeout_s: float = 0.5  # an older reference is not stitched onto
     start_vmax_fraction: float = 1.0  # start velocity clipped to this fraction of vmax
@@ -415,9 +417,9 @@ class PlannerService(Service):
 
         Returns:
             ``(traj, tau, off)``: the tracked trajectory and the state's time on it when it
-            covers ``[tau, tau + span_s]`` and the robot is inside its tube box around
-            ``traj(tau)``; else ``traj`` None, with ``off`` True when it was only the robot
-            outside its tube (a resync).
+            covers ``[tau, tau + span_s]`` and the robot is inside its tube around
+            ``traj(tau)`` (:func:`~polyhop.planning.safety.resync_needed`); else ``traj``
+            None, with ``off`` True when it was only the robot outside its tube (a resync).
         """
         tracked = self._tracked() if self.config.start_from == "reference" else None
         if tracked is None:
@@ -426,10 +428,8 @@ class PlannerService(Service):
         tau = state.t_s - t0
         if tau < 0 or tau + span_s > traj.duration_s:
             return None, tau, False
-        measured = np.asarray(state.reduced, dtype=float)
-        ep, ev = tube_excess(measured, np.concatenate([traj.evaluate(tau), traj.evaluate(tau, 1)]),
-                             *self.tube)
-        if ep > 0.0 or ev > 0.0:
+        ref_state = np.concatenate([traj.evaluate(tau), traj.evaluate(tau, 1)])
+        if resync_needed(np.asarray(state.reduced, dtype=float), ref_state, self.tube[0]):
             return None, tau, True
         return traj, tau, False
 

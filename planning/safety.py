@@ -52,7 +52,7 @@ from polyhop.planning.trajectory import BezierTrajectory
 
 __all__ = ["Envelope", "Verdict", "Stop", "Vetted", "window", "state_at", "check",
            "braking_segment", "certified_stop", "stop_from_state", "piece_violations",
-           "tube_excess", "vet"]
+           "resync_needed", "tube_excess", "vet"]
 
 _F64 = NDArray[np.float64]
 _TOL = 1e-9  # relative tolerance of the dynamics rows (rounding of subdivided control points)
@@ -485,6 +485,27 @@ def tube_excess(state: _F64, reference_state: _F64, tube_position_m: float,
     e = np.asarray(state, dtype=float) - np.asarray(reference_state, dtype=float)
     return (float(np.abs(e[:2]).max()) - tube_position_m,
             float(np.abs(e[2:]).max()) - tube_velocity_mps)
+
+
+def resync_needed(state: _F64, reference_state: _F64, tube_position_m: float) -> bool:
+    """Whether the robot has left its tube around the reference so far that the next path must
+    start from its measured state (a resync) instead of continuing the reference.
+
+    The position half-width decides, not the velocity's: the hopper changes its horizontal
+    velocity only in stance, so in flight a reference that brakes or turns leaves the measured
+    velocity behind by up to ``amax`` times the flight time while the position is still well
+    inside (a reversal at 0.4 m/s: 0.3-0.45 m/s for a few ticks). A path planned from that
+    mid-flight velocity jumped the reference onto the robot's old motion while the hop it had
+    committed to still followed the previous one, and took the robot out of its position tube
+    (0.07-0.073 m against 0.07). The tracker corrects a velocity error at the next stance; a
+    position error beyond the tube is what the obstacles' margin does not cover.
+
+    Args:
+        state, reference_state: ``(4,)`` measured and reference ``[x, y, vx, vy]``.
+        tube_position_m: the tube's position half-width.
+    """
+    ep, _ = tube_excess(state, reference_state, tube_position_m, np.inf)
+    return ep > 0.0
 
 
 @dataclasses.dataclass(frozen=True)

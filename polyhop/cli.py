@@ -14,10 +14,10 @@ from typing import Sequence
 from polyhop import __version__
 from polyhop.commands import bench, plan, scenario, sim
 from polyhop.commands import goal, graph, service, status, summary, up
-from polyhop.commands import calibrate, link, perception, record, replay
+from polyhop.commands import bus, calibrate, link, perception, record, replay
 
 COMMANDS = (plan, scenario, bench, service, up, graph, status, goal, summary, sim, calibrate,
-            perception, record, replay, link)
+            perception, record, replay, link, bus)
 
 
 def build_parser() -> argparse.ArgumentParser:

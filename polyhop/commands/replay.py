@@ -118,7 +118,7 @@ def _replay_bus(args: argparse.Namespace, cfg_path: Path, overrides: list[str]) 
         return 2
     if args.run_dir is not None:
         args.run_dir.mkdir(parents=True, exist_ok=True)
-    bus = Bus(profile, "perception", args.ns)
+    bus = Bus(profile, "perception", args.ns, mode="replay")
     try:
         bus.open()
     except BusError as e:

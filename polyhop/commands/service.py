@@ -43,6 +43,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--run-dir", type=Path, default=None,
                    help="write the final report (metrics/NAME.json) and artefacts here")
     p.add_argument("--mode", choices=("sim", "hardware", "replay"), default="sim")
+    p.add_argument("--graph", type=Path, default=None,
+                   help="process graph whose outputs say who may publish which key on an "
+                        "authenticated bus (default deploy/graph.yaml; the launcher passes its own)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="stop by itself after S seconds")
     p.add_argument("--nice", type=int, default=0, metavar="N",
@@ -99,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.run_dir is not None:
         args.run_dir.mkdir(parents=True, exist_ok=True)
-    bus = Bus(profile, args.name, args.ns, run_id=run_id)
+    bus = Bus(profile, args.name, args.ns, run_id=run_id, mode=args.mode, graph=args.graph)
     try:
         bus.open()
     except BusError as e:

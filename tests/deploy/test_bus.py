@@ -8,9 +8,10 @@ import time
 
 import numpy as np
 import pytest
+import zenoh
 
 from polyhop.deploy.bus import Bus, BusError, Inbox, key_for, load_profile
-from polyhop.deploy.messages import Goal, State, Status, encode
+from polyhop.deploy.messages import Goal, MessageError, State, Status, encode
 
 
 def test_builtin_profiles_load_and_stay_on_loopback() -> None:
@@ -146,6 +147,22 @@ def test_a_flood_of_one_input_is_dropped_before_decoding(monkeypatch) -> None:
 
 
 def test_profiles_bound_the_message_size() -> None:
+    """max_message_size fits the largest legal message (a full camera frame; 2,000 obstacles of
+    64 vertices) and not much more: zenoh's default would let a peer send 1 GiB."""
+    from polyhop.deploy.messages import MAX_CAMERA_BYTES, Camera, Obstacles
+    from polyhop.planning.polygon import MAX_OBSTACLES, MAX_VERTICES
+
+    side = int(round((MAX_CAMERA_BYTES / 3) ** 0.5))
+    frame = encode(Camera(format="rgb8", width=side, height=side, data=bytes(MAX_CAMERA_BYTES)))
+    t = np.linspace(0, 2 * np.pi, MAX_VERTICES, endpoint=False)
+    ring = np.c_[np.cos(t), np.sin(t)]
+    obstacles = encode(Obstacles.from_polygons([ring + 3 * i for i in range(MAX_OBSTACLES)],
+                                               source="test"))
+    largest = max(len(frame), len(obstacles))
+    with pytest.raises(MessageError):  # one row more is not a legal frame
+        encode(Camera(format="rgb8", width=side, height=side + 1,
+                      data=bytes(side * (side + 1) * 3)))
     for name in ("local", "multihost"):
-        cfg = load_profile(name).config_for("planner", "archer")
-        assert json.loads(cfg.get_json("transport/link/rx/max_message_size")) == 16 << 20
+        cfg = zenoh.Config.from_json5(load_profile(name).text)
+        bound = json.loads(cfg.get_json("transport/link/rx/max_message_size"))
+        assert largest < bound <= 1.5 * largest, (name, bound, largest)

@@ -166,6 +166,25 @@ def test_after_a_stop_the_next_path_is_adopted_at_once(bus) -> None:
     assert svc.counters["graph_path.adopted.after_stop"] == 1
 
 
+def _state_v(t: float, dv) -> bytes:
+    """The robot on the path at robot time t, its velocity off by ``dv``."""
+    tau = t - 10.0
+    p, v = _TRAJ.evaluate(tau), _TRAJ.evaluate(tau, 1) + np.asarray(dv)
+    return encode(State(t_s=t, reduced=[*p, *v], pos_m=[*p, 0.4]))
+
+
+def test_a_velocity_error_alone_is_counted_but_does_not_resync(bus) -> None:
+    svc, out = _following(bus, driver="graph")
+    svc.inbox.feed("state", _state_v(10.6, (0.5, 0.0)))  # the velocity tube is 0.4 m/s
+    svc.step(0.0)
+    assert svc.counters["tube_exits"] == 1
+    svc.inbox.feed("graph_path", _path(10.62, plan_id=8))  # a continuation: deferred as usual
+    svc.inbox.feed("state", _state_v(10.63, (0.5, 0.0)))
+    svc.step(0.0)
+    assert svc.counters["graph_path.adopted.resync"] == 0
+    assert svc.counters["graph_path.deferred"] == 1
+
+
 def test_a_robot_outside_its_tube_resyncs_and_far_outside_gets_a_stop(bus) -> None:
     svc, out = _following(bus, driver="graph")
     assert out[-1].status == "fallback"

@@ -255,6 +255,12 @@ def test_planner_stitches_onto_the_tracked_reference(stitcher) -> None:
     stitcher.inbox.feed("state", _state(1.0, xy=(0.72, 1.26)))
     stitcher.step(2.0)
     np.testing.assert_allclose(out[-1].nodes[0], [0.7, 1.25, 0.2, 0.0], atol=1e-9)
+    # in flight behind a braking reference: 0.5 m/s off (the velocity tube is 0.4) but 1 cm
+    # from it: still stitched, the tracker corrects the velocity at the next stance
+    stitcher.inbox.feed("state", _state(1.2, xy=(0.75, 1.25), v=(0.7, 0.0)))
+    stitcher.step(2.5)
+    np.testing.assert_allclose(out[-1].nodes[0], [0.74, 1.25, 0.2, 0.0], atol=1e-9)
+    assert stitcher.counters["resyncs"] == 0
     stitcher.inbox.feed("state", _state(1.5, xy=(1.2, 1.25)))  # 0.4 m off: resync to the state
     stitcher.step(3.0)
     np.testing.assert_allclose(out[-1].nodes[0, :2], [1.2, 1.25])
