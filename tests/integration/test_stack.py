@@ -118,3 +118,32 @@ def test_new_goal_mid_run_is_followed(stack) -> None:
     # leaves it: without that, the new goal turned the reference round at once and the hopper,
     # which changes speed only in stance, overshot by about a hop at speed (0.03-0.078 m).
     _reached(s, [0.5, 0.6])
+
+
+def test_the_stack_runs_on_an_authenticated_bus(stack, tmp_path) -> None:
+    """Every link mutual TLS with per-key access rules (the multihost profile's setting) on
+    loopback: the stack reaches a goal sent by the operator's tool is followed."""
+    import shutil
+
+    if shutil.which("openssl") is None:
+        pytest.skip("needs openssl")
+    import zenoh
+
+    from polyhop.cli import main
+    from polyhop.deploy.bus import load_profile
+
+    cfg = zenoh.Config.from_json5(load_profile("local").text)
+    listen = {n: [f"tls/127.0.0.1:{7600 + i}"] for i, n in enumerate(
+        ("sim", "control", "planner", "mpc", "viz", "perception"))}
+    cfg.insert_json5("metadata", json.dumps({"polyhop": {"tls": {"dir": str(tmp_path / "tls")},
+                                                         "listen": listen}}))
+    profile = tmp_path / "secure.json5"
+    profile.write_text(str(cfg))
+    assert main(["bus", "keygen", str(tmp_path / "tls"), "--zenoh", str(profile)]) == 0
+    st = stack("forest-small.yaml", "--stop-at-goal", *SMALL, "--zenoh", str(profile))
+    st.wait_for_sim_time(2.0)
+    assert load_profile(st.profile).tls_dir == tmp_path / "tls"  # the run's copy keeps TLS
+    yes = st.heartbeats().goal(3.2, 1.6)
+    assert yes.goal_accepted and yes.status == "ok", yes.message
+    assert st.wait(150) == 0
+    _reached(_check_run_dir(st), [3.2, 1.6])
