@@ -29,6 +29,7 @@ stops the children in order). It
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
@@ -236,7 +237,8 @@ def _endpoint_port(endpoint: str) -> Optional[tuple[str, int]]:
 
 def ports_in_use(tcp: list[tuple[str, str, int]], udp: list[tuple[str, str, int]]
                  ) -> list[str]:
-    """Which of these ``(owner, host, port)`` cannot be bound now, as ``"owner: tcp h:p"``."""
+    """Which of these ``(owner, host, port)`` cannot be bound now, as ``"owner: tcp h:p"``
+    (``"owner: tcp h:p (not an address of this machine)"`` when the host is not local)."""
     busy = []
     for kind, items in ((socket.SOCK_STREAM, tcp), (socket.SOCK_DGRAM, udp)):
         for owner, host, port in items:
@@ -245,9 +247,11 @@ def ports_in_use(tcp: list[tuple[str, str, int]], udp: list[tuple[str, str, int]
                 sk.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             try:
                 sk.bind((host, port))
-            except OSError:
+            except OSError as e:
+                why = " (not an address of this machine)" \
+                    if e.errno == errno.EADDRNOTAVAIL else ""
                 busy.append(f"{owner}: {'tcp' if kind == socket.SOCK_STREAM else 'udp'} "
-                            f"{host}:{port}")
+                            f"{host}:{port}{why}")
             finally:
                 sk.close()
     return busy
@@ -417,8 +421,15 @@ class Launcher:
             self.stopped_by = why
         self._stop.set()
 
-    def run(self) -> int:
-        """Start, supervise, stop, summarise. Returns the exit status of ``polyhop up``."""
+    def preflight(self) -> list[str]:
+        """Everything a run is checked for before anything starts or is written: the graph, the
+        services this build has, every service config with its overrides, the bus's TLS files
+        (a profile with a TLS folder) and, unless isolated, that the ports are free. Returns
+        the active services' names.
+
+        Raises:
+            LaunchError: the first problem, with what to do.
+        """
         problems = check_graph(self.graph, check_configs=False)
         if problems:
             raise LaunchError(f"{self.graph.path} is not valid:\n  " + "\n  ".join(problems))
@@ -428,15 +439,45 @@ class Launcher:
         if missing:
             raise LaunchError(f"mode {self.opt.mode} needs {', '.join(missing)}, which this "
                               f"build does not implement yet")
-        run_dir = self.opt.run_dir
         self.check_configs(self._routed_overrides())  # exit 2 at once, nothing started
         if not self.opt.isolated:  # before touching the run directory (it may be the other's)
             busy = self._busy_ports(self._routed_overrides())
             if busy:
+                foreign = [b for b in busy if b.endswith("(not an address of this machine)")]
+                if foreign:
+                    raise LaunchError(
+                        "the zenoh profile or the link config has services listen on addresses "
+                        "of other machines (run each service on its own machine with `polyhop "
+                        "service NAME`, docs/deploy.md, or use a profile for this one): "
+                        + "; ".join(foreign))
                 raise LaunchError(
                     "another process holds ports this stack needs (is a stack already running? "
                     "`polyhop status` shows it; pass --isolated for free ports): "
                     + "; ".join(busy))
+        self._check_bus_access(active)
+        return [s.name for s in active]
+
+    def _check_bus_access(self, active) -> None:
+        from polyhop.deploy.bus import BusError, load_profile
+        from polyhop.deploy.bus_access import OPERATOR, BusAccessError, check_dir
+
+        try:
+            profile = load_profile(self.opt.zenoh or self.graph.zenoh)
+        except BusError as e:
+            raise LaunchError(str(e)) from None
+        if profile.tls_dir is None:
+            return
+        for name in [s.name for s in active] + [OPERATOR]:
+            try:
+                check_dir(profile.tls_dir, name)
+            except BusAccessError as e:
+                raise LaunchError(str(e)) from None
+
+    def run(self) -> int:
+        """Start, supervise, stop, summarise. Returns the exit status of ``polyhop up``."""
+        active = self.graph.active(self.opt.mode)
+        self.preflight()
+        run_dir = self.opt.run_dir
         _clear_run_dir(run_dir)
         (run_dir / "logs").mkdir(parents=True, exist_ok=True)
         if self.opt.isolated:
@@ -472,14 +513,14 @@ class Launcher:
         self.wall_s = time.monotonic() - t0
         return code
 
-    def _give_up(self, c: _Child, why: str) -> int:
+    def _give_up(self, c: _Child, why: str, code: int = 1) -> int:
         self.gave_up = f"{why}. See {c.log_path}"
         log.error("%s", self.gave_up)
         c.failed = True
         if c.spec.critical:
             self.critical_failure = c.name
         self.stop("gave up")
-        return 1
+        return code
 
     def _check_liveness(self, c: _Child, watch: "_Watch", now: float) -> None:
         """Kill ``c`` if it is hung: no heartbeat in time, or a loop that stopped stepping."""
@@ -543,11 +584,12 @@ class Launcher:
                     continue
                 r = c.spec.restart
                 what = f"was hung ({c.hung}) and killed" if c.hung else f"failed (exit {rc})"
-                why = None
+                why, code = None, 1
                 if rc == 2 and c.spec.command[:1] == ("polyhop",) and not c.hung:
-                    # polyhop service: bad arguments or configuration, the same on every try
-                    why = (f"service {c.name} has a configuration error (exit 2): "
-                           f"{c.last_error_line() or 'see its log'}; not restarted")
+                    # polyhop service: bad arguments or configuration, the same on every try;
+                    # `up` ends with that code too
+                    why, code = (f"service {c.name} has a configuration error (exit 2): "
+                                 f"{c.last_error_line() or 'see its log'}; not restarted"), 2
                 elif c.spec.critical:
                     why = (f"critical service {c.name} {what}; it is not restarted with reset "
                            f"state, so the run stops")
@@ -555,7 +597,7 @@ class Launcher:
                     why = (f"service {c.name} {what} and was restarted {c.restarts} times "
                            f"(max {r.max_restarts}); giving up")
                 if why is not None:
-                    return self._give_up(c, why)
+                    return self._give_up(c, why, code)
                 delay = r.backoff_s * (2 ** c.restarts)
                 c.restarts += 1
                 c.proc = None

@@ -1,5 +1,7 @@
 """A fuzz corpus through the user-facing commands: whatever a scenario file holds, `scenario
-check` and `plan` answer with an exit code and a message, never a traceback.
+check`, `plan` and `up` answer with an exit code and a message, never a traceback (`up` through
+its `--check` preflight, which is what runs before a stack starts: a hostile file never gets
+as far as starting a service).
 
 Files are built from a valid scenario by replacing one entry with a hostile value (wrong types,
 NaN / inf / huge numbers, nesting, too many vertices, empty, text), or are raw bytes.
@@ -93,3 +95,36 @@ def test_named_hostile_files(tmp_path, monkeypatch, key, value, words) -> None:
     out = tmp_path / "plan.json"
     assert main(["plan", str(f), "--out", str(out)]) == 2
     assert words in json.loads(out.read_text())["message"]
+
+
+@settings(max_examples=40, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(mutation)
+def test_up_refuses_every_bad_file_before_starting(tmp_path, capsys, caplog, mut) -> None:
+    """`up --check` exits 0 exactly when `scenario check` accepts the file and the robot can run
+    it (limits within its own, start and goal clear of the inflated obstacles), else 2 with
+    the reason logged; nothing is started or written."""
+    f = tmp_path / "s.json"
+    f.write_text(_doc(*mut))
+    run = tmp_path / "run"
+    caplog.clear()
+    rc = main(["up", "--check", "--isolated", "--scenario", str(f), "--run-dir", str(run)])
+    out = capsys.readouterr()
+    assert rc in (0, 2) and "Traceback" not in out.out + out.err
+    assert not run.exists()
+    if rc == 2:
+        assert caplog.records and caplog.records[-1].levelname == "ERROR"
+    else:
+        assert main(["scenario", "check", str(f)]) == 0
+
+
+@pytest.mark.parametrize("key, value, words", [
+    ("obstacles", [[[0, 0], [1, 0], [1, 1]]] * 2001, "2001 obstacles"),
+    ("limits", {"vmax": 1e300}, "limits.vmax"),
+    ("start", [1.6, 1.6, 0, 0], "inside an obstacle"),
+    ("obstacles", [[[float(i % 7), float(i // 7)] for i in range(65)]], "65 vertices"),
+])
+def test_up_names_what_is_wrong_with_a_file(tmp_path, caplog, key, value, words) -> None:
+    f = tmp_path / "s.json"
+    f.write_text(_doc(key, value))
+    assert main(["up", "--check", "--isolated", "--scenario", str(f)]) == 2
+    assert words in caplog.text

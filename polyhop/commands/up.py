@@ -13,8 +13,13 @@ rebuilds the summary from the run directory (e.g. after the launcher was killed)
 
 Exit status: 0 the run succeeded; 1 it failed: the robot fell or touched an obstacle, a
 service kept failing or hung, a critical service (the sim) died, or, with ``--stop-at-goal``,
-the goal was not reached; 2 bad arguments, graph or config, or the ports it needs are taken
-(another stack is running: ``polyhop status``; or pass ``--isolated``).
+the goal was not reached; 2 bad arguments, graph or config (also a service that refused its
+configuration once started, e.g. a workspace too large for the planner's graph), a scenario the
+robot cannot run
+(limits beyond its own, a start or goal inside an obstacle), missing bus certificates, or the
+ports it needs are taken (another stack is running: ``polyhop status``; or pass
+``--isolated``); 130 interrupted before the stack started. ``--check`` runs every one of those
+checks and exits 0 (ready) or 2 without starting or writing anything.
 """
 
 from __future__ import annotations
@@ -63,6 +68,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--isolated", action="store_true",
                    help="use free loopback ports for zenoh and the robot link (several stacks "
                         "on one machine); the profile is written to RUN_DIR/zenoh.json5")
+    p.add_argument("--check", action="store_true",
+                   help="check everything a run needs (graph, every service config with the "
+                        "overrides, the scenario for the robot, the bus's TLS files, free ports) "
+                        "and exit without starting or writing anything")
     p.add_argument("--quiet", action="store_true",
                    help="do not echo the services' output (it is still in logs/)")
     add_stack_args(p)
@@ -215,6 +224,15 @@ def _run(args: argparse.Namespace, state: dict) -> int:
                          overrides=list(args.overrides), quiet=args.quiet,
                          isolated=args.isolated)
     launcher = Launcher(graph, opts)
+    if args.check:
+        try:
+            names = launcher.preflight()
+        except LaunchError as e:
+            log.error("%s", e)
+            return 2
+        print(f"polyhop up --check: ready: mode {args.mode}, scenario {name}, services "
+              f"{', '.join(names)}", flush=True)
+        return 0
     state["launcher"] = launcher
     if state["signal"] is not None:  # interrupted while setting up: nothing was started
         print("polyhop up: interrupted before the stack started", flush=True)
@@ -235,4 +253,6 @@ def _run(args: argparse.Namespace, state: dict) -> int:
     if rrd.is_file():
         print(f"recording: {rrd}  (view it with: rerun {rrd})")
     print(verdict_line(summary), flush=True)
+    if code == 2:  # a service refused its configuration (e.g. a workspace too large to plan)
+        return 2
     return 0 if code == 0 and summary["verdict"]["ok"] else 1

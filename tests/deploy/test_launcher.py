@@ -91,7 +91,7 @@ def test_a_configuration_error_is_not_restarted(tmp_path) -> None:
     p.write_text(yaml.safe_dump(doc))
     launcher = Launcher(load_graph(p), _opts(tmp_path, duration_s=60, isolated=True))
     t0 = time.monotonic()
-    assert launcher.run() == 1
+    assert launcher.run() == 2  # `up` exits with it
     assert launcher.restarts == {"planner": 0}
     assert "configuration error (exit 2)" in launcher.gave_up
     assert "needs --scenario" in launcher.gave_up and "not restarted" in launcher.gave_up
