@@ -53,9 +53,11 @@ from polyhop.secret_file import SecretFileError, read_secret, write_secret
 __all__ = ["MAGIC", "VERSION", "KIND_STATE", "KIND_COMMAND", "STATE_SIZE", "COMMAND_SIZE",
            "KEY_BYTES", "MAC_BYTES", "PacketError", "KeyFileError", "PacketMeta", "SessionGuard",
            "encode_state", "decode_state", "encode_command", "decode_command", "peek_kind",
-           "load_key", "write_key", "new_session"]
+           "load_key", "write_key", "new_session", "MAX_SEQ"]
 
 MAGIC = 0x4850
+MAX_SEQ = 2**31 - 1
+"""The last packet number of a session (then the sender starts a new one)."""
 VERSION = 2
 KIND_STATE = 1
 KIND_COMMAND = 2
@@ -258,8 +260,8 @@ class SessionGuard:
     :attr:`session`) and
 
     * it comes from the peer session being followed with a ``seq`` that moves forward
-      (``(seq - last) mod 2³²`` in ``1 … window`` while the session is live, in ``1 … 2³¹ − 1``
-      after a lapse: never backward, so no packet of this session is acted on twice), or
+      (``seq - last`` in ``1 … window`` while the session is live, any forward step after a
+      lapse: never backward, so no packet of this session is acted on twice), or
     * it starts a new peer session while the followed one has lapsed (nothing accepted for
       ``lapse_s``: the peer restarted).
 
@@ -269,7 +271,12 @@ class SessionGuard:
     its session, and the peer's next packets answer this one. Rejections return their reason:
     ``handshake``, ``wrong_session`` (another session while one is live), ``retired_session``
     (a peer session followed before: a recording from before the peer restarted), ``replay``
-    (``seq`` not forward), ``seq_jump`` (forward by more than ``window`` while live).
+    (``seq`` not forward), ``seq_jump`` (forward by more than ``window`` while live),
+    ``seq_range`` (``seq`` 0 or beyond :data:`MAX_SEQ`).
+
+    ``seq`` never wraps within a session (so a packet recorded at its start can never look new
+    again): :meth:`next_seq` numbers this end's packets ``1 … MAX_SEQ`` and then renews
+    :attr:`session`, which the peer picks up like a restart (24.8 days at 1 kHz).
 
     Args:
         lapse_s: how long after the last accepted packet a peer session counts as lapsed (the
@@ -295,6 +302,16 @@ class SessionGuard:
         self._retired: set[int] = set()
         self._last_seq = 0
         self._last_s = -math.inf
+        self._tx_seq = 0  # this end's last packet number in its session
+
+    def next_seq(self) -> int:
+        """The ``seq`` of this end's next packet (``1 … MAX_SEQ``); past the last one a new
+        :attr:`session` begins, numbered from 1 again."""
+        if self._tx_seq >= MAX_SEQ:
+            self.session = new_session()
+            self._tx_seq = 0
+        self._tx_seq += 1
+        return self._tx_seq
 
     @property
     def live(self) -> bool:
@@ -310,9 +327,11 @@ class SessionGuard:
             return "handshake"
         if meta.session in self._retired:
             return "retired_session"
+        if not 1 <= meta.seq <= MAX_SEQ:
+            return "seq_range"
         if meta.session == self._followed:
-            d = (meta.seq - self._last_seq) & 0xFFFFFFFF
-            if d == 0 or d >= 0x80000000:
+            d = meta.seq - self._last_seq
+            if d <= 0:
                 return "replay"
             if live and d > self.window:
                 return "seq_jump"

@@ -187,7 +187,7 @@ class UdpLink(RobotLink):
         self._send(RobotCommand.safe(stamp_s=stamp_s))
 
     def _send(self, cmd: RobotCommand) -> bool:
-        self._tx_seq = (self._tx_seq + 1) & 0xFFFFFFFF
+        self._tx_seq = self.guard.next_seq()
         try:
             self._sock.sendto(encode_command(cmd, self._key, self.guard.session,
                                              self.guard.peer, seq=self._tx_seq), self._peer)
@@ -291,7 +291,7 @@ class RobotPort:
 
     def send(self, state: RobotState) -> bool:
         """Send a state (its ``seq`` is this end's packet counter) to the controller."""
-        self._seq = (self._seq + 1) & 0xFFFFFFFF
+        self._seq = self.guard.next_seq()
         try:
             self.sock.sendto(encode_state(state, self._key, self.guard.session, self.guard.peer,
                                           seq=self._seq), self.controller)

@@ -207,6 +207,89 @@ def test_no_packet_is_acted_on_twice(packets):
     assert accepted == sorted(set(accepted))
 
 
+def test_seq_never_wraps_within_a_session():
+    from polyhop.control.protocol import MAX_SEQ
+
+    g, clock = _guard()
+    g.check(PacketMeta(1, ROBOT, 0))
+    assert g.check(PacketMeta(0, ROBOT, g.session)) == "seq_range"
+    assert g.check(PacketMeta(MAX_SEQ + 1, ROBOT, g.session)) == "seq_range"
+    assert g.check(PacketMeta(MAX_SEQ - 5, ROBOT, g.session)) is None
+    clock.t += 1.0
+    # a recording from the session's start can never look new again (no wrap-around)
+    assert g.check(PacketMeta(3, ROBOT, g.session)) == "replay"
+    # this end numbers its packets 1 .. MAX_SEQ, then starts a new session
+    g._tx_seq = MAX_SEQ - 1
+    first = g.session
+    assert g.next_seq() == MAX_SEQ and g.session == first
+    assert g.next_seq() == 1 and g.session not in (first, 0)
+
+
+class _End:
+    """One end of the link at the protocol level: its guard and what it accepted."""
+
+    def __init__(self, clock) -> None:
+        self.guard = SessionGuard(0.02, window=1000, clock=clock)
+        self.accepted: list[tuple[int, int]] = []
+
+    def packet(self) -> PacketMeta:
+        seq = self.guard.next_seq()
+        return PacketMeta(seq, self.guard.session, self.guard.peer)
+
+    def receive(self, meta: PacketMeta) -> None:
+        if self.guard.check(meta) is None:
+            self.accepted.append((meta.session, meta.seq))
+
+
+def _exchange(robot: _End, ctrl: _End, clock, ticks: int, attack=()) -> list[bool]:
+    """1 kHz: the robot's state, then the controller's command; ``attack`` packets (to the
+    robot, to the controller) arrive before each. Returns per tick whether both ends are
+    live."""
+    out = []
+    for _ in range(ticks):
+        clock.t += 0.001
+        for to_robot, to_ctrl in attack:
+            robot.receive(to_robot)
+            ctrl.receive(to_ctrl)
+        ctrl.receive(robot.packet())
+        robot.receive(ctrl.packet())
+        out.append(robot.guard.live and ctrl.guard.live)
+    return out
+
+
+def test_a_session_renewal_is_picked_up_like_a_restart():
+    from polyhop.control.protocol import MAX_SEQ
+
+    clock = Clock()
+    robot, ctrl = _End(clock), _End(clock)
+    ctrl.guard._tx_seq = MAX_SEQ - 100  # 24.8 days after the controller's start
+    first = ctrl.guard.session
+    live = _exchange(robot, ctrl, clock, 300)
+    assert ctrl.guard.session != first and all(live[-100:])
+    sessions = [sess for sess, _ in robot.accepted]
+    old = max(i for i, sess in enumerate(sessions) if sess == first)
+    new = min(i for i, sess in enumerate(sessions) if sess == ctrl.guard.session)
+    assert new == old + 1  # the new session is followed next ...
+    # ... within one watchdog period (20 packets) of commands the robot could not take
+    assert len(robot.accepted) >= 300 - 5 - 21
+    for end in (robot, ctrl):
+        assert len(end.accepted) == len(set(end.accepted))  # nothing acted on twice
+
+
+def test_replayed_handshakes_do_not_keep_the_ends_apart():
+    """A keyless attacker replays, ten per tick, packets recorded from earlier sessions of both
+    ends (which answer sessions that no longer exist) while a fresh pair shakes hands: each end
+    may answer them while it is not live, but the pair still goes live at once and stays."""
+    clock = Clock()
+    robot, ctrl = _End(clock), _End(clock)
+    old = [(PacketMeta(7 + i, 0x0DDC, 0x01D0), PacketMeta(9 + i, 0x01D0, 0x0DDC))
+           for i in range(10)]
+    live = _exchange(robot, ctrl, clock, 300, attack=old)
+    assert all(live[5:])
+    assert {s for s, _ in robot.accepted} == {ctrl.guard.session}
+    assert {s for s, _ in ctrl.accepted} == {robot.guard.session}
+
+
 # ------------------------------------------------------------------------------ key files
 def test_key_files(tmp_path):
     p = tmp_path / "k"
