@@ -166,3 +166,25 @@ def test_profiles_bound_the_message_size() -> None:
         cfg = zenoh.Config.from_json5(load_profile(name).text)
         bound = json.loads(cfg.get_json("transport/link/rx/max_message_size"))
         assert largest < bound <= 1.5 * largest, (name, bound, largest)
+
+
+def test_a_message_over_the_bound_is_dropped_and_the_link_lives_on(make_profile) -> None:
+    """Live over loopback: a peer's 17 MiB and 20 MiB puts never reach a subscriber, the
+    messages before and after them do (zenoh drops the oversized one, the link stays up)."""
+    profile = make_profile(["a", "b"])
+    got: list[int] = []
+    with Bus(profile, "a") as a, Bus(profile, "b") as b:
+        b.session.declare_subscriber("polyhop/archer/camera",
+                                     lambda s: got.append(len(s.payload.to_bytes())))
+        deadline = time.monotonic() + 10.0
+        while not got and time.monotonic() < deadline:  # the link is up
+            a.session.put("polyhop/archer/camera", bytes(10))
+            time.sleep(0.05)
+        got.clear()
+        for n in (1 << 20, 17 << 20, 1000, 20 << 20, 2000):
+            a.session.put("polyhop/archer/camera", bytes(n))
+            time.sleep(0.3)
+        deadline = time.monotonic() + 5.0
+        while 2000 not in got and time.monotonic() < deadline:
+            time.sleep(0.05)
+    assert got == [1 << 20, 1000, 2000]
