@@ -53,9 +53,13 @@ from polyhop.secret_file import SecretFileError, read_secret, write_secret
 __all__ = ["MAGIC", "VERSION", "KIND_STATE", "KIND_COMMAND", "STATE_SIZE", "COMMAND_SIZE",
            "KEY_BYTES", "MAC_BYTES", "PacketError", "KeyFileError", "PacketMeta", "SessionGuard",
            "encode_state", "decode_state", "encode_command", "decode_command", "peek_kind",
-           "load_key", "write_key", "new_session", "MAX_SEQ"]
+           "load_key", "write_key", "new_session", "MAX_SEQ", "UNAUTHENTICATED"]
 
 MAGIC = 0x4850
+UNAUTHENTICATED = frozenset({"source", "length", "mac"})
+"""Rejection reasons of packets that did not pass the MAC: anyone on the network can cause them,
+so they are counted but never raise the robot's REJECTED flag (which says the controller's own
+commands are refused)."""
 MAX_SEQ = 2**31 - 1
 """The last packet number of a session (then the sender starts a new one)."""
 VERSION = 2

@@ -42,14 +42,11 @@ from typing import Optional
 from polyhop.control.link import LinkLimits, RobotLink, UdpLinkConfig
 from polyhop.control.protocol import (KeyFileError, PacketError, SessionGuard, decode_command,
                                       decode_state, encode_command, encode_state, load_key)
+from polyhop.control.protocol import UNAUTHENTICATED  # noqa: F401  (re-exported)
 from polyhop.control.state import RobotCommand, RobotState
 
 __all__ = ["UdpLink", "RobotPort", "resolve_host", "UNAUTHENTICATED"]
 
-#: Rejection reasons of packets that did not pass the MAC: anyone on the network can cause them,
-#: so they are counted but never raise the robot's REJECTED flag (which says the controller's own
-#: commands are refused).
-UNAUTHENTICATED = frozenset({"source", "length", "mac"})
 
 log = logging.getLogger(__name__)
 

@@ -245,13 +245,10 @@ class SimService(Service):
         return matched
 
     def _rejected(self, reason: str) -> None:
-        """A command packet the link refused: counted by reason; REJECTED in the next state
-        when it was authenticated (the controller's own command, refused)."""
-        from polyhop.control.udp import UNAUTHENTICATED
-
+        """A command packet the link refused: counted here by reason, and by the robot end
+        (which raises REJECTED for an authenticated one: :meth:`SimRobot.note_rejected`)."""
         self.counters[f"link_rejected.{reason}"] += 1
-        if reason not in UNAUTHENTICATED:  # anyone can send junk: it must not raise REJECTED
-            self.robot_side.note_rejected(reason)
+        self.robot_side.note_rejected(reason)
 
     def _await_command(self, t: float, deadline: float) -> bool:
         """Lockstep: wait for the command computed from the state at sim time ``t``."""
@@ -350,12 +347,11 @@ class SimService(Service):
 
     def _lands_on_robot(self, polygon: np.ndarray) -> bool:
         """Whether the polygon meets the robot's body cover around its torso now."""
-        from polyhop.planning.cut import segments_hit
+        from polyhop.planning.cut import points_hit
         from polyhop.planning.obstacles import ObstacleSet
 
         obs = ObstacleSet.from_polygons([polygon], self.robot.body_cover_m())
-        at = np.repeat(self.sim.data.qpos[0:2][None, None, :], 4, axis=1)
-        return bool(segments_hit(at, obs)[0])
+        return bool(points_hit(self.sim.data.qpos[0:2], obs)[0])
 
     def _jitter(self) -> None:
         sim = self.sim

@@ -51,7 +51,7 @@ from polyhop.planning.obstacles import ObstacleSet
 
 __all__ = [
     "CandidateRows", "CoverRaster", "CutResult", "Cutter", "EdgeGeometry", "EdgeGrid",
-    "boxes_separate", "hit_matrix", "obstacle_records", "sat_hit", "segments_hit",
+    "boxes_separate", "hit_matrix", "obstacle_records", "points_hit", "sat_hit", "segments_hit",
 ]
 
 logger = logging.getLogger(__name__)
@@ -518,6 +518,24 @@ def hit_matrix(control_points: ArrayLike, obstacles: ObstacleSet) -> NDArray[np.
                   np.take(orec[: 3 * k], io, axis=1), orec[3 * k :], k)
     out[ie[hit], io[hit]] = True
     return out
+
+
+def points_hit(points: ArrayLike, obstacles: ObstacleSet) -> NDArray[np.bool_]:
+    """Whether each point is inside (or on) an inflated obstacle: :func:`segments_hit` of the
+    segment that stays at the point, so a start, goal or robot position is judged by the same
+    test as every edge.
+
+    Args:
+        points: ``(N, 2)`` float64, metres, world frame.
+        obstacles: the inflated obstacles (none: nothing is hit).
+
+    Returns:
+        ``(N,)`` bool.
+    """
+    p = np.asarray(points, dtype=float).reshape(-1, 2)
+    if len(obstacles) == 0:
+        return np.zeros(len(p), dtype=bool)
+    return segments_hit(np.repeat(p[:, None, :], 4, axis=1), obstacles)
 
 
 def segments_hit(control_points: ArrayLike, obstacles: ObstacleSet) -> NDArray[np.bool_]:

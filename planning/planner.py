@@ -17,7 +17,7 @@ from typing import Literal, Optional, Sequence
 import numpy as np
 
 from polyhop.planning import bezier
-from polyhop.planning.cut import Cutter, EdgeGeometry, segments_hit
+from polyhop.planning.cut import Cutter, EdgeGeometry, points_hit, segments_hit
 from polyhop.planning.cut_incremental import IncrementalCutter
 from polyhop.planning.graph import BezierGraph, GraphConfig, NodeIndex, build_graph
 from polyhop.planning.obstacles import ObstacleSet
@@ -293,7 +293,7 @@ class Planner:
             return PlanStatus.INVALID_INPUT, f"goal {bad}"
         obs = obstacles if isinstance(obstacles, ObstacleSet) else \
             ObstacleSet.from_polygons(list(obstacles), self.limits.margin_m)
-        if segments_hit(np.repeat(g[None, None, :2], 4, axis=1), obs)[0]:
+        if points_hit(g[None, :2], obs)[0]:
             return (PlanStatus.GOAL_IN_COLLISION,
                     f"goal ({g[0]:.3f}, {g[1]:.3f}) is inside an obstacle inflated by the margin "
                     f"{self.limits.margin_m:g} m")

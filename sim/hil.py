@@ -105,14 +105,8 @@ class HilServer:
         """The robot end's transport (:class:`polyhop.control.udp.RobotPort`)."""
         return self._port
 
-    def _rejected(self, reason: str) -> None:
-        from polyhop.control.udp import UNAUTHENTICATED
-
-        if reason not in UNAUTHENTICATED:  # anyone can send junk: it must not raise REJECTED
-            self.robot_side.note_rejected(reason)
-
     def _drain(self, now_s: float) -> None:
-        for cmd in self._port.receive(_MAX_DRAIN, on_reject=self._rejected):
+        for cmd in self._port.receive(_MAX_DRAIN, on_reject=self.robot_side.note_rejected):
             self.robot_side.offer(cmd, now_s)
 
     def run(self, *, duration_s: float | None = None,

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from polyhop.control.protocol import UNAUTHENTICATED
 from polyhop.control.state import Mode, RobotCommand, RobotState, StateFlag
 from polyhop.sim.simulator import HopperSim
 
@@ -98,9 +99,12 @@ class SimRobot:
         return True
 
     def note_rejected(self, reason: str) -> None:
-        """Count a packet the transport could not decode (bad checksum, length, ...)."""
+        """Count a packet the link refused (by reason); REJECTED in the next state when it
+        passed the MAC (the controller's own command, refused): junk anyone can send
+        (:data:`~polyhop.control.protocol.UNAUTHENTICATED`) must not raise it."""
         self.counters.commands_rejected[reason] += 1
-        self._rejected_since_state = True
+        if reason not in UNAUTHENTICATED:
+            self._rejected_since_state = True
 
     def _effective(self, now_s: float) -> tuple[np.ndarray, float, bool]:
         stale = self._last_valid_s is None or now_s - self._last_valid_s > self.watchdog_s

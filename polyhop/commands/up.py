@@ -108,7 +108,7 @@ def _check_scenario_for_the_robot(scenario, robot) -> None:
     """
     import numpy as np
 
-    from polyhop.planning.cut import segments_hit
+    from polyhop.planning.cut import points_hit
     from polyhop.planning.limits import resolve_limits
     from polyhop.planning.obstacles import ObstacleSet
     from polyhop.planning.scenario import ScenarioError
@@ -116,7 +116,7 @@ def _check_scenario_for_the_robot(scenario, robot) -> None:
     limits = resolve_limits(robot, scenario)  # a robot drives these plans: its limits at most
     obs = ObstacleSet.from_polygons(list(scenario.obstacles), limits.margin_m)
     pts = np.array([scenario.start[:2], scenario.goal[:2]], dtype=float)
-    hits = segments_hit(np.repeat(pts[:, None, :], 4, axis=1), obs) if len(obs) else [0, 0]
+    hits = points_hit(pts, obs)
     for name, hit, xy in (("start", hits[0], pts[0]), ("goal", hits[1], pts[1])):
         if hit:
             raise ScenarioError(f"({xy[0]:g}, {xy[1]:g}) is inside an obstacle inflated by the "

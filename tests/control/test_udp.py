@@ -168,10 +168,11 @@ def test_robot_watchdog_applies_safe_command(robot, key_file):
             bad = bytearray(encode_command(RobotCommand(seq=100, mode=Mode.RUN), b"\0" * 32,
                                            link.session, link.guard.peer))
             link._sock.sendto(bytes(bad), ("127.0.0.1", cmd_port))
-            saw_torque = saw_watchdog = False
+            saw_torque = saw_watchdog = saw_rejected = False
             t0 = time.monotonic()
             while time.monotonic() - t0 < 2.0 and not saw_watchdog:
                 s = link.read_state()
+                saw_rejected |= s is not None and bool(s.flags & StateFlag.REJECTED)
                 if s is not None and not s.flags & StateFlag.WATCHDOG:
                     saw_torque |= s.wheel_torque_nm[0] == pytest.approx(0.5)
                 if s is not None and s.flags & StateFlag.WATCHDOG:
@@ -186,7 +187,8 @@ def test_robot_watchdog_applies_safe_command(robot, key_file):
     assert not th.is_alive()
     c = server.robot_side.counters
     assert c.watchdog_trips >= 1
-    assert "mac" not in c.commands_rejected  # junk does not raise the robot's REJECTED flag
+    assert c.commands_rejected["mac"] == 1  # counted by the robot end too ...
+    assert not saw_rejected  # ... but junk does not raise the robot's REJECTED flag
     assert c.commands_accepted >= 30
 
 

@@ -399,3 +399,18 @@ def test_paper_stats_and_no_obstacles():
     assert Cutter(geom, method="paper").cut(ObstacleSet.from_polygons([], 0.1)).keep.all()
     with pytest.raises(ValueError, match="paper.*'torch'"):
         Cutter(geom, method="paper", backend="torch")
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(int_polygon(), min_size=0, max_size=4), margins,
+       st.lists(st.tuples(st.floats(-8, 8), st.floats(-8, 8)), min_size=1, max_size=12))
+def test_points_hit_matches_the_reference(polys, margin, pts):
+    """A start, goal or robot position is in collision iff shapely says it meets an inflated
+    obstacle (the same test as every edge: a segment that stays at the point)."""
+    from polyhop.planning.cut import points_hit
+
+    p = np.asarray(pts, dtype=float)
+    got = points_hit(p, ObstacleSet.from_polygons(polys, margin))
+    want = [any(inflated_reference(q, margin).intersects(shapely.Point(*x)) for q in polys)
+            for x in p]
+    assert list(got) == want
