@@ -7,12 +7,15 @@ progress may still be solving for the old one (``graph_first``; the solve releas
 That solve's result is then dropped (``reference.superseded``), never published after the new
 path, and the loop is woken to refine the new path at once.
 
-The refinement itself is a :class:`RecedingDriver` — the small interface below. The service
-uses the MPC of :mod:`polyhop.planning.receding` when that module provides
-``make_driver(robot, limits, config, workspace) -> RecedingDriver``; without it (or with
-``driver: graph``) it uses :class:`GraphFollower`, which publishes the remaining part of the
-latest good graph path unchanged (status ``fallback``): dynamically feasible and collision-free
-by construction of the graph (paper Theorem 1 + cut), only not shortened by the MPC. The same
+The refinement itself is a :class:`RecedingDriver` — the small interface below: with
+``driver: mpc`` (the default) the MPC of :mod:`polyhop.planning.receding`
+(``make_driver(robot, limits, config, workspace)``; if it cannot be built, e.g. OSQP is missing,
+the service stops with a configuration error saying why: never a silent downgrade). Only
+``driver: graph``, asked for explicitly, uses :class:`GraphFollower`, which publishes the
+remaining part of the latest good graph path unchanged (status ``fallback``): dynamically
+feasible and collision-free by construction of the graph (paper Theorem 1 + cut), only not
+shortened by the MPC; the service then logs a warning and reports health ``degraded`` with
+``driver_is_mpc`` 0 (``polyhop status`` shows "graph follower"). The same
 follower stands in whenever a driver returns ``None`` for a path it was given: counted as
 ``graph_fallbacks`` (the receding driver itself returns the graph path, status ``fallback``,
 while it has no certified chain of a new path yet, e.g. when its first solve failed).
@@ -47,7 +50,6 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import importlib
 import logging
 import math
 import threading
@@ -72,7 +74,9 @@ log = logging.getLogger(__name__)
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class MpcServiceConfig:
     rate_hz: float = 100.0  # reference publication rate
-    driver: Literal["auto", "mpc", "graph"] = "auto"  # auto: the MPC if available, else graph
+    # mpc: the receding-horizon MPC (a configuration error if it cannot be built); graph: follow
+    # the graph path unrefined (explicitly only: logged, health degraded)
+    driver: Literal["mpc", "graph"] = "mpc"
     state_timeout_s: float = 0.5  # no fresh state: publish nothing (control's expiry acts)
     obstacles_timeout_s: float = 2.0  # obstacles older than this: publish a certified stop
     # Every published reference expires this long (robot clock) after the state it was made
@@ -218,20 +222,23 @@ def continues(reference: Optional[DriverOutput], path: GraphPath, tol_m: float,
                 and np.all(np.abs(traj.evaluate(tau, 1) - start[2:]) <= tol_mps))
 
 
-def _load_mpc_driver(ctx: ServiceContext, scenario_limits, workspace
-                     ) -> Optional[RecedingDriver]:
-    try:
-        mod = importlib.import_module("polyhop.planning.receding")
-    except ImportError:
-        return None
-    make = getattr(mod, "make_driver", None)
-    if make is None:
-        log.warning("mpc: polyhop.planning.receding has no make_driver(robot, limits, config); "
-                    "using the graph follower")
-        return None
-    from polyhop.robot import load_robot
+def _load_mpc_driver(ctx: ServiceContext, scenario_limits, workspace) -> RecedingDriver:
+    """The MPC driver of :mod:`polyhop.planning.receding`.
 
-    return make(load_robot(ctx.robot_config), scenario_limits, None, workspace)
+    Raises:
+        ConfigError: it cannot be imported or built (the reason, e.g. a missing solver).
+    """
+    from polyhop.config import ConfigError
+
+    try:
+        from polyhop.planning.receding import make_driver
+        from polyhop.robot import load_robot
+
+        return make_driver(load_robot(ctx.robot_config), scenario_limits, None, workspace)
+    except (ImportError, ValueError) as e:
+        raise ConfigError(f"the MPC cannot be built ({type(e).__name__}: {e}); fix that, or "
+                          f"set driver: graph to follow the graph path unrefined",
+                          source="mpc service", path="driver") from None
 
 
 class MpcService(Service):
@@ -285,14 +292,14 @@ class MpcService(Service):
         self.envelope = Envelope.from_limits(limits, box)
         self.margin_m = float(limits.margin_m)
         self.tube = (float(robot.tube.position_m), float(robot.tube.velocity_mps))
-        if c.driver in ("auto", "mpc"):
-            self.driver = _load_mpc_driver(self.ctx, limits, workspace)
-            if self.driver is None and c.driver == "mpc":
-                raise RuntimeError("driver: mpc, but polyhop.planning.receding.make_driver is "
-                                   "not available")
         self._follower = GraphFollower()
-        if self.driver is None:
+        if c.driver == "mpc":
+            self.driver = _load_mpc_driver(self.ctx, limits, workspace)
+        else:
             self.driver = self._follower
+            self.health = "degraded"
+            log.warning("mpc: driver: graph: the graph path is followed unrefined (no MPC); "
+                        "health degraded")
         self.metrics["driver_is_mpc"] = float(self.driver is not self._follower)
         log.info("mpc: driver %s", type(self.driver).__name__)
         bus = self.ctx.bus
@@ -512,7 +519,8 @@ class MpcService(Service):
         elif status != "hold":
             self._stopped = False
             self._hold = None  # a path is followed: a later hold starts where the robot is then
-            self.health = "ok"
+            # driver: graph was asked for, but it is not the stack at its best
+            self.health = "ok" if self.driver is not self._follower else "degraded"
         else:
             self.health = "degraded"
         src = self._good if status not in ("hold",) else None

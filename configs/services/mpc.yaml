@@ -1,6 +1,6 @@
 # polyhop service mpc: receding-horizon refinement of the graph path.
 rate_hz: 100.0                # reference publication rate (paper: 100-200 Hz)
-driver: auto                  # auto: polyhop.planning.receding if present, else the graph path
+driver: mpc                   # mpc (a configuration error if it cannot be built) | graph (follow the graph path unrefined: degraded)
 state_timeout_s: 0.5          # no fresh state: nothing is published (control's expiry acts)
 obstacles_timeout_s: 2.0      # older obstacles: a certified stop is published instead
 reference_expiry_s: 0.5       # control brakes along a reference this long after its state

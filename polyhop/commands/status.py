@@ -6,8 +6,9 @@ grouped by run (every message carries its run's id; ``polyhop up`` prints it and
 ``RUN_DIR/launch.json``). ``--run DIR`` talks to that run only (and to an ``--isolated`` run's
 profile); ``--watch`` repeats until Ctrl-C.
 
-Exit status: 0 some service answered; 1 none did (the message says what to pass); 2 bad
-arguments.
+Exit status: 0 some service answered (``--watch``: stopped with Ctrl-C); 1 none did (the
+message says what to pass), or the zenoh profile cannot be loaded or opened; 2 bad arguments
+(a malformed ``--run-id``, a ``--run`` that is not a run directory).
 """
 
 from __future__ import annotations
@@ -36,6 +37,8 @@ def format_status(st) -> str:
 
     drops = sum(v for k, v in st.counters.items() if k.startswith("dropped."))
     err = f"  last error: {st.last_error}" if st.last_error else ""
+    if st.metrics.get("driver_is_mpc") == 0.0:  # the mpc service asked to follow the graph
+        err = "  driver: graph follower (not refined by the MPC)" + err
     sched = describe(st.metrics) or "normal"
     return (f"{st.service:<11} {st.health:<9} {st.rate_hz:8.1f} / {st.target_hz:<7.1f} Hz  "
             f"cpu {st.cpu_percent:5.1f}%  {sched:<8} up {st.uptime_s:7.1f} s  "

@@ -96,7 +96,7 @@ def _assert_safe(ref, polys, now: float) -> None:
     assert np.abs(vel).max() <= 0.4 + 1e-9 and np.abs(acc).max() <= 1.64 + 1e-9
 
 
-@pytest.mark.parametrize("driver", ["graph", "auto"])
+@pytest.mark.parametrize("driver", ["graph", "mpc"])
 def test_every_reference_expires_and_is_certified(bus, driver) -> None:
     svc, out = _svc(bus, driver=driver)
     svc.inbox.feed("obstacles", _obstacles(3))
@@ -111,7 +111,7 @@ def test_every_reference_expires_and_is_certified(bus, driver) -> None:
         _assert_safe(ref, POLYS, t)
 
 
-@pytest.mark.parametrize("driver", ["graph", "auto"])
+@pytest.mark.parametrize("driver", ["graph", "mpc"])
 def test_a_box_dropped_ahead_gives_a_certified_stop_not_a_colliding_fallback(bus, driver
                                                                              ) -> None:
     """The warm start (auto) or the graph path (graph) goes through a 0.1 m box dropped on the
@@ -240,7 +240,7 @@ def test_without_obstacles_only_an_uncertified_hold_is_published(bus) -> None:
 
 def test_graph_first_publication_goes_through_the_gate_too(bus) -> None:
     """A new path published on arrival (zenoh's thread) is vetted like the loop's output."""
-    svc, out = _svc(bus, driver="auto")
+    svc, out = _svc(bus, driver="mpc")
     svc.inbox.feed("obstacles", _obstacles(3))
     svc.inbox.feed("state", _state(10.0))
     svc.inbox.feed("graph_path", _path(10.0))  # adopted and published on arrival
@@ -253,3 +253,29 @@ def test_graph_first_publication_goes_through_the_gate_too(bus) -> None:
     svc.inbox.feed("graph_path", encode(bad))
     assert out[-1].status == "stop", out[-1].message
     _assert_safe(out[-1], POLYS, 10.0)
+
+
+def test_no_silent_downgrade_of_the_mpc(bus, monkeypatch) -> None:
+    """An MPC that cannot be built is a configuration error naming the reason; following the
+    graph path unrefined happens only when asked for, and then shows (health degraded,
+    driver_is_mpc 0, and in `polyhop status`)."""
+    import polyhop.planning.receding as receding
+    from polyhop.commands.status import format_status
+    from polyhop.config import ConfigError
+    from polyhop.deploy.messages import Status
+
+    def broken(*a, **k):
+        raise ImportError("No module named 'osqp'")
+
+    monkeypatch.setattr(receding, "make_driver", broken)
+    with pytest.raises(ConfigError, match="osqp.*driver: graph"):
+        _svc(bus, driver="mpc")
+    monkeypatch.undo()
+    from polyhop.config import load_config
+
+    with pytest.raises(ConfigError, match="driver"):  # the old silent choice is gone
+        load_config(MpcServiceConfig, None, overrides=["driver=auto"])
+    svc, out = _following(bus, driver="graph")
+    assert svc.health == "degraded" and svc.metrics["driver_is_mpc"] == 0.0
+    line = format_status(Status(service="mpc", health=svc.health, metrics=svc.metrics))
+    assert "degraded" in line and "graph follower" in line

@@ -157,7 +157,7 @@ def test_graph_follower_trims_passed_segments() -> None:
     assert f.update(0.0, np.zeros(4), None, None) is None
 
 
-@pytest.mark.parametrize("driver", ["graph", "auto"])
+@pytest.mark.parametrize("driver", ["graph", "mpc"])
 def test_mpc_service_holds_then_follows(bus, driver) -> None:
     svc = MpcService(MpcServiceConfig(tube_check=False, driver=driver, settle_s=0.0),
                      ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
@@ -190,7 +190,7 @@ def test_mpc_publishes_a_new_path_during_a_solve_and_drops_the_stale_result(bus)
 
     from polyhop.deploy.mpc_service import DriverOutput
 
-    svc = MpcService(MpcServiceConfig(tube_check=False, driver="auto", settle_s=0.0),
+    svc = MpcService(MpcServiceConfig(tube_check=False, driver="mpc", settle_s=0.0),
                      ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
     svc.configure()
     entered, release = threading.Event(), threading.Event()
@@ -420,7 +420,7 @@ def test_mpc_reference_covers_the_robot_clock_of_a_robot_slower_than_real_time(b
     not passed it by less), or control reads its held first point at zero velocity (#5)."""
     import time
 
-    svc = MpcService(MpcServiceConfig(tube_check=False, driver="auto", graph_first=False, settle_s=0.0,
+    svc = MpcService(MpcServiceConfig(tube_check=False, driver="mpc", graph_first=False, settle_s=0.0,
                                       state_timeout_s=5.0),
                      ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
     svc.configure()
@@ -709,7 +709,7 @@ def test_mpc_solves_once_per_period_of_the_robot_clock(bus) -> None:
 
     from polyhop.deploy.mpc_service import DriverOutput
 
-    svc = MpcService(MpcServiceConfig(tube_check=False, driver="auto", graph_first=False,
+    svc = MpcService(MpcServiceConfig(tube_check=False, driver="mpc", graph_first=False,
                                       settle_s=0.0),
                      ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
     svc.configure()
