@@ -1,7 +1,21 @@
-"""``polyhop bench planning --out bench.json``: measured speed, written as JSON.
+"""``polyhop bench BENCH --out FILE.json``: measured speed, written as JSON.
 
+``bench planning`` is here; every other BENCH has its module (``polyhop.commands.bench_*``).
 Timed tests are not used anywhere in polyhop; speed is shown by these benchmarks and quoted in
 ``docs/benchmarks.md`` with the machine they ran on.
+
+Exit status (2 is also every bad argument; ``polyhop bench BENCH --help`` for one bench):
+
+* ``planning``, ``mpc``, ``perception``: 0 the report was written; 1 a bad ``--ticks``,
+  ``--paper-ticks`` or ``--frames`` (too few samples; the message is printed).
+* ``control``: 0 the report was written, targets met or not (its ``meets_targets``); 1
+  ``--duration`` below 1 s or a malformed ``--cpus``.
+* ``quality``: 0 every trajectory passed the independent judge; 1 some did not (the report is
+  still written), or a bad ``--repeats``, ``--bitstar-budget``, ``--scenarios``, ``--peers`` or
+  ``--peer-time-limit``.
+* ``safety``: 0 the report was written, targets met or not (its ``met``); 2 ``--runs`` below 1
+  or ``--duration`` not above 0.
+* ``stack``: 0 the report was written, targets met or not (its ``met``).
 """
 
 from __future__ import annotations
@@ -13,13 +27,23 @@ from pathlib import Path
 from polyhop.commands import (bench_control, bench_mpc, bench_perception, bench_quality,
                               bench_safety, bench_stack)
 
+PLANNING_DOC = """``polyhop bench planning --out bench.json``: graph build, cut (exact/paper,
+numpy/torch), search and replan on forest-500 and maze-600, written as JSON.
+
+Exit status: 0 the report was written; 1 --ticks below 20 or --paper-ticks below 1 (the message
+is printed); 2 bad arguments.
+"""
+
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("bench", help="run a benchmark and write its JSON report")
+    p = sub.add_parser("bench", help="run a benchmark and write its JSON report",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     which = p.add_subparsers(dest="bench", metavar="BENCH")
     which.required = True
     pl = which.add_parser("planning", help="graph build, cut (exact/paper, numpy/torch), "
-                                           "search and replan on forest-500 and maze-600")
+                                           "search and replan on forest-500 and maze-600",
+                            description=PLANNING_DOC,
+                            formatter_class=argparse.RawDescriptionHelpFormatter)
     pl.add_argument("--out", type=Path, default=Path("bench-planning.json"))
     pl.add_argument("--cases", default=None,
                     help="comma-separated subset of: forest-500, maze-600 (default: all)")

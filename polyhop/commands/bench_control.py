@@ -1,6 +1,9 @@
 """``polyhop bench control --out control.json``: the 1 kHz loop against the HIL process.
 
 Registered from :mod:`polyhop.commands.bench`. See :mod:`polyhop.control.bench`.
+
+Exit status: 0 the report was written, targets met or not (its ``meets_targets``); 1
+``--duration`` below 1 s or a malformed ``--cpus`` (the message is printed); 2 bad arguments.
 """
 
 from __future__ import annotations
@@ -18,7 +21,9 @@ log = logging.getLogger(__name__)
 def register(which: argparse._SubParsersAction) -> None:
     """Add ``control`` to the ``bench`` subcommands."""
     p = which.add_parser("control", help="real-time loop over UDP against `polyhop sim hil` "
-                                         "(rate, misses, jitter) and the lockstep speed")
+                                         "(rate, misses, jitter) and the lockstep speed",
+                         description=__doc__,
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("bench-control.json"))
     p.add_argument("--duration", type=float, default=10.0, help="seconds of real-time loop")
     p.add_argument("--rt-priority", type=int, default=50,

@@ -1,6 +1,9 @@
 """``polyhop bench mpc --out mpc.json``: MPC step and separating-line times, path quality.
 
 Registered from :mod:`polyhop.commands.bench`. See :mod:`polyhop.planning.bench_mpc`.
+
+Exit status: 0 the report was written (a case without a plan is reported in it); 1 ``--ticks``
+below 20 (the message is printed); 2 bad arguments.
 """
 
 from __future__ import annotations
@@ -16,7 +19,9 @@ def register(which: argparse._SubParsersAction) -> None:
     """Add ``mpc`` to the ``bench`` subcommands."""
     p = which.add_parser("mpc", help="receding-horizon MPC on forest-500 (step time median/p99, "
                                      "separating lines alone, path-length reduction) and the "
-                                     "boxes-50 quality figures")
+                                     "boxes-50 quality figures",
+                         description=__doc__,
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("bench-mpc.json"))
     p.add_argument("--ticks", type=int, default=300, help="timed MPC steps (>= 20)")
     p.add_argument("--quality-seeds", default="0,1,2,3,4",

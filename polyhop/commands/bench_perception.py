@@ -1,6 +1,9 @@
 """``polyhop bench perception --out perception.json``: segmenter fps and frame → obstacles latency.
 
 See :mod:`polyhop.perception.bench`; the figures are quoted in ``docs/benchmarks.md``.
+
+Exit status: 0 the report was written (a segmenter that cannot run here is reported skipped);
+1 ``--frames`` below 20 (the message is printed); 2 bad arguments.
 """
 
 from __future__ import annotations
@@ -14,7 +17,9 @@ __all__ = ["register", "run"]
 def register(which: argparse._SubParsersAction) -> None:
     """Adds ``polyhop bench perception`` to the ``bench`` command's sub-parsers."""
     b = which.add_parser("perception", help="segmenter fps at 640x480 and frame → obstacles "
-                                            "latency, on CPU (and CUDA when present)")
+                                            "latency, on CPU (and CUDA when present)",
+                         description=__doc__,
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
     b.add_argument("--out", type=Path, default=Path("bench-perception.json"))
     b.add_argument("--frames", type=int, default=60, help="timed frames per segmenter (>= 20)")
     b.add_argument("--segmenters", default=None,

@@ -2,6 +2,11 @@
 shared scenarios, every trajectory judged by an independent checker.
 
 Registered from :mod:`polyhop.commands.bench`. See :mod:`polyhop.planning.bench_quality`.
+
+Exit status: 0 every trajectory passed the independent judge; 1 some did not (the report is
+still written), or ``--repeats`` below 1, ``--bitstar-budget`` not above 0, an unknown name in
+``--scenarios`` or ``--peers``, or a malformed ``--peer-time-limit`` (the message is printed);
+2 bad arguments.
 """
 
 from __future__ import annotations
@@ -17,7 +22,9 @@ def register(which: argparse._SubParsersAction) -> None:
     """Add ``quality`` to the ``bench`` subcommands."""
     p = which.add_parser("quality", help="plan length / duration / online time on the maze, "
                                          "Moving AI maps, 50-box fields and forests, judged "
-                                         "independently (shapely)")
+                                         "independently (shapely)",
+                         description=__doc__,
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("bench-quality.json"))
     p.add_argument("--scenarios", default=None,
                    help="comma-separated subset (default: all; see the report's names)")

@@ -5,6 +5,9 @@ or the small maze, with obstacles moved onto the path and one random fault (a se
 frozen or crash-looping, the launcher killed, or none). The report gives per run and in total:
 contacts, falls, input-bound violations, braking reaction times and restart-to-running times,
 against the targets (:mod:`polyhop.deploy.bench_safety`). About 30-60 s per run on 2 cores.
+
+Exit status: 0 the report was written, targets met or not (its ``met``); 2 ``--runs`` below 1,
+``--duration`` not above 0, or bad arguments.
 """
 
 from __future__ import annotations

@@ -4,6 +4,8 @@ Runs the sim stack twice (a small forest and a 500-obstacle forest), every servi
 process over zenoh on loopback, and writes achieved rates, obstacle-change → new-reference-at-
 control latency p50/p99 (with its planner / mpc / transport stages), the planner's cut + search
 rate with 500 obstacles and CPU use per service. See :mod:`polyhop.deploy.bench`.
+
+Exit status: 0 the report was written, targets met or not (its ``met``); 2 bad arguments.
 """
 
 from __future__ import annotations

@@ -18,13 +18,22 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+KEYGEN_DOC = """Write a new private CA and, for every process of the graph and for the operator, a
+certificate and key (mode 0600) into DIR (new or empty).
+
+Exit status: 0 written; 1 DIR is not empty or openssl failed; 2 --days below 1, an unknown
+profile or graph, or bad arguments.
+"""
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bus", help="make the certificates of an authenticated bus",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     which = p.add_subparsers(dest="bus_command", metavar="ACTION")
     which.required = True
-    k = which.add_parser("keygen", help="write a CA and one certificate per process")
+    k = which.add_parser("keygen", help="write a CA and one certificate per process",
+                         description=KEYGEN_DOC,
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
     k.add_argument("dir", type=Path, help="folder to write (new or empty)")
     k.add_argument("--zenoh", default="multihost", metavar="PROFILE",
                    help="profile whose listen addresses go into the certificates "

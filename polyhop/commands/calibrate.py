@@ -5,9 +5,13 @@ device index. The markers file gives the ArUco markers' floor positions (and opt
 camera intrinsics, which add the camera position to the calibration); ``--points P.yaml``
 calibrates from four or more manual pixel ↔ floor correspondences instead.
 
-Prints the RMS and worst reprojection error; refuses (exit 1, nothing written) a calibration
-whose RMS error is above ``--max-error-px``, a frame with no known marker, or a degenerate
-point set. Exit 2: unreadable SOURCE or marker file.
+Prints the RMS and worst reprojection error; refuses (nothing written) a calibration whose RMS
+error is above ``--max-error-px``, a frame with no known marker, or a degenerate point set.
+
+Exit status: 0 the calibration was written; 1 refused, nothing written (RMS error above
+``--max-error-px``, no known marker in the frames looked at, no frame could be read, a
+degenerate point set); 2 a missing or unreadable SOURCE, marker or points file,
+``--max-error-px`` not above 0, or bad arguments.
 """
 
 from __future__ import annotations

@@ -8,7 +8,9 @@ previous one.
 
 Exit status: 0 the planner took the goal and has a path to it; 3 it rejected the goal, or has
 no path to it now (it keeps the goal and replans as obstacles change); 1 no stack answered or
-no verdict within ``--timeout``; 2 bad arguments.
+no verdict within ``--timeout``, or the zenoh profile cannot be loaded or opened; 2 bad
+arguments (a goal that is not finite, a malformed ``--run-id``, a ``--run`` that is not a run
+directory).
 """
 
 from __future__ import annotations

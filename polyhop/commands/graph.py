@@ -3,6 +3,10 @@
 ``--check`` reports every input without a producer in some mode, type mismatches, output names
 that are not message kinds, and timeouts that disagree with the service configs (exit 1 if any).
 ``--mermaid`` prints the process graph of a mode as a Mermaid flowchart (docs/deploy.md shows it).
+
+Exit status: 0 the graph is valid (``--check``) or was drawn (``--mermaid``); 1 ``--check``
+found problems, or the graph file cannot be read or parsed (with either option); 2 bad
+arguments.
 """
 
 from __future__ import annotations

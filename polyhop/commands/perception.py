@@ -9,6 +9,13 @@ Examples:
 
 ``detect`` prints one line per obstacle and writes the obstacles as JSON: world coordinates in
 metres with ``--calib``, pixel coordinates ``(u, v)`` without (for tuning the segmenter).
+
+Exit status:
+
+* ``detect``: 0 the obstacles were written; 2 a bad config, ``--set``, ``--segmenter`` or
+  ``--prompt``, a missing or unreadable source or calibration, no frame ``--frame``, the
+  overlay cannot be written, or bad arguments.
+* ``train``: 0 the weights were written; 2 bad arguments.
 """
 
 from __future__ import annotations
@@ -22,6 +29,19 @@ log = logging.getLogger(__name__)
 
 __all__ = ["register", "run_detect", "run_train"]
 
+DETECT_DOC = """Segment one image or video frame and write the obstacles as JSON (world coordinates
+with --calib, pixels without).
+
+Exit status: 0 the obstacles were written; 2 a bad config, --set, --segmenter or --prompt, a
+missing or unreadable source or calibration, no frame --frame, the overlay cannot be written,
+or bad arguments.
+"""
+
+TRAIN_DOC = """Train the promptable segmentation model on rendered sim scenes.
+
+Exit status: 0 the weights were written; 2 bad arguments.
+"""
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("perception", help="perception tools: detect obstacles once, train",
@@ -29,7 +49,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     which = p.add_subparsers(dest="perception_command", metavar="TOOL")
     which.required = True
 
-    d = which.add_parser("detect", help="segment one image or video frame → obstacles.json")
+    d = which.add_parser("detect", help="segment one image or video frame → obstacles.json",
+                         description=DETECT_DOC,
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
     d.add_argument("source", help="image, video or folder of images")
     d.add_argument("--calib", type=Path, default=None, help="calibration (world coordinates)")
     d.add_argument("--out", type=Path, required=True, metavar="obstacles.json")
@@ -44,7 +66,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="override a config value, e.g. segmenter.min_chroma=12")
     d.set_defaults(func=run_detect)
 
-    t = which.add_parser("train", help="train the promptable model on rendered sim scenes")
+    t = which.add_parser("train", help="train the promptable model on rendered sim scenes",
+                         description=TRAIN_DOC,
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
     t.add_argument("--out", type=Path, default=None,
                    help="weights file (default perception/weights/promptable.pt)")
     t.add_argument("--scenes", type=int, default=160, help="rendered training scenes")

@@ -1,8 +1,10 @@
 """``polyhop plan SCENARIO --out plan.json [--plot plan.png]``: one plan per the plan file contract.
 
-Exit codes: 0 ``ok``; 2 ``invalid_input`` (malformed scenario or config, or scenario limits
-that loosen the robot's without ``--point-mass``; plan file still written); 3 a well-formed problem without a plan (``no_path``, ``start_in_collision``,
-``goal_in_collision``).
+Exit status: 0 ``ok`` (with ``--check``: and both trajectories meet the contract); 1
+``--check`` found a written trajectory that breaks the contract; 2 ``invalid_input``, the plan
+file still written (a missing or malformed scenario or config file, a bad ``--set``, scenario
+limits that loosen the robot's without ``--point-mass``), or bad arguments; 3 a well-formed
+problem without a plan (``no_path``, ``start_in_collision``, ``goal_in_collision``).
 """
 
 from __future__ import annotations

@@ -9,6 +9,10 @@ Examples:
 
     polyhop record --source sim --scenario configs/scenarios/demo-forest.yaml --duration 5 --out rec
     polyhop record --source sim --scenario S --duration 8 --moving 3 --lighting varying --out rec2
+
+Exit status: 0 recorded; 2 a bad scenario or robot config, an option value out of range
+(``--duration`` not above 0, ``--fps`` outside (0, 120], ``--moving`` below 0), the video cannot
+be written or its first frame cannot be calibrated, or bad arguments.
 """
 
 from __future__ import annotations

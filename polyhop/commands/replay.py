@@ -8,7 +8,9 @@ perception config defaults to ``perception.yaml`` next to the video (``polyhop r
 one), else ``configs/perception/default.yaml``. ``--out FILE.jsonl`` also writes every frame's
 obstacles; ``--no-bus`` only does that (no zenoh).
 
-Exit status: 0 the video was replayed; 2 missing/corrupt video, bad calibration or config.
+Exit status: 0 the video was replayed; 1 the bus cannot be opened, or the perception service
+failed while replaying; 2 a missing or corrupt video, a bad calibration, config or zenoh
+profile, ``--no-bus`` without ``--out``, or bad arguments.
 """
 
 from __future__ import annotations

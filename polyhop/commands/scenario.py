@@ -7,6 +7,16 @@ Examples:
     polyhop scenario maze --cells 20x30 --seed 0 --out maze.yaml
     polyhop scenario movingai arena.map arena.map.scen --row 12 --cell 0.2 --out arena.yaml
     polyhop scenario check forest.yaml maze.yaml
+
+Exit status:
+
+* ``check``: 0 every file is a valid scenario; 1 some file is missing, unreadable or invalid
+  (each one named on stderr, with the field); 2 bad arguments.
+* ``forest``, ``boxes``, ``maze``, ``movingai``: 0 the scenario was written; 1 the generator
+  refused its parameters (more obstacles than fit, a ``--size`` too small), a Moving AI file is
+  missing or malformed or has no such ``--row``, or the ``--out`` folder does not exist or cannot
+  be written; 2 bad arguments (a malformed or out-of-range number, an ``--out`` not ending in
+  .yaml, .yml or .json).
 """
 
 from __future__ import annotations
@@ -24,6 +34,23 @@ from polyhop.planning.scenario import Limits, Scenario, ScenarioError, load_scen
 __all__ = ["register", "run"]
 
 _SUFFIXES = (".yaml", ".yml", ".json")
+
+_GENERATOR_EXIT = """Exit status: 0 the scenario was written; 1 the generator refused its parameters
+(more obstacles than fit, a --size too small), a Moving AI file is missing or malformed or has
+no such --row, or the --out folder does not exist or cannot be written; 2 bad arguments (a
+malformed or out-of-range number, an --out not ending in .yaml, .yml or .json).
+"""
+
+_CHECK_EXIT = """Exit status: 0 every file is a valid scenario; 1 some file is missing, unreadable
+or invalid (each one named on stderr, with the field); 2 bad arguments.
+"""
+
+
+def _described(sub: argparse._SubParsersAction, name: str, help: str,
+               exit_status: str) -> argparse.ArgumentParser:
+    """A sub-command whose ``--help`` says what it does and its exit status."""
+    return sub.add_parser(name, help=help, description=f"{help[0].upper()}{help[1:]}.\n\n"
+                          f"{exit_status}", formatter_class=argparse.RawDescriptionHelpFormatter)
 
 
 def _number(text: str, *, allow_zero: bool) -> float:
@@ -127,7 +154,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
     sub = parser.add_subparsers(dest="scenario_command", required=True, metavar="KIND")
 
-    p = sub.add_parser("forest", help="random non-overlapping convex polygons (paper Fig. 4)")
+    p = _described(sub, "forest", "random non-overlapping convex polygons (paper Fig. 4)",
+                   _GENERATOR_EXIT)
     p.add_argument("--obstacles", type=_count, default=500, metavar="N",
                    help="number of obstacles (default: 500)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
@@ -136,7 +164,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _add_out(p)
     _add_limits(p)
 
-    p = sub.add_parser("boxes", help="random axis-aligned boxes in a 10 m field")
+    p = _described(sub, "boxes", "random axis-aligned boxes in a 10 m field", _GENERATOR_EXIT)
     p.add_argument("--obstacles", type=_count, default=50, metavar="N",
                    help="number of boxes (default: 50)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
@@ -145,7 +173,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _add_out(p)
     _add_limits(p)
 
-    p = sub.add_parser("maze", help="perfect maze of merged thin walls (paper Fig. 5)")
+    p = _described(sub, "maze", "perfect maze of merged thin walls (paper Fig. 5)",
+                   _GENERATOR_EXIT)
     p.add_argument("--cells", type=_cells, default=(20, 30), metavar="ROWSxCOLS",
                    help="maze size in cells, rows along y (default: 20x30)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
@@ -158,7 +187,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _add_out(p)
     _add_limits(p)
 
-    p = sub.add_parser("movingai", help="a Moving AI benchmark map and scenario row, in metres")
+    p = _described(sub, "movingai", "a Moving AI benchmark map and scenario row, in metres",
+                   _GENERATOR_EXIT)
     p.add_argument("map", type=Path, help="the .map file")
     p.add_argument("scen", type=Path, help="the .scen file")
     p.add_argument("--row", type=_count, required=True, metavar="K",
@@ -168,7 +198,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _add_out(p)
     _add_limits(p)
 
-    p = sub.add_parser("check", help="validate scenario files and print a summary of each")
+    p = _described(sub, "check", "validate scenario files and print a summary of each",
+                   _CHECK_EXIT)
     p.add_argument("files", type=Path, nargs="+", metavar="FILE")
 
 

@@ -7,9 +7,20 @@
 * ``sim characterize --out tube.yaml``: measure the tracking tube at the reference limits.
 * ``sim render --scenario S --out frame.png``: one overhead camera frame.
 
-Exit codes: 0 success; 1 the run did not meet its bar (``track``: contacts, goal not reached;
-``characterize``: measured tube not inside the configured one); 2 bad input.
 SIGINT/SIGTERM end a run cleanly (logs and summaries are still written).
+
+Exit status (2 is also every bad argument):
+
+* ``hop``: 0 the run ended (its figures are printed, not judged); 2 a bad robot config or
+  ``--set``, or ``--duration`` not above 0.
+* ``track``: 0 the goal was reached without a contact; 1 a contact, or the goal not reached;
+  2 a bad robot config, ``--set`` or scenario, or a plan file that is unreadable, malformed or
+  not ``ok``.
+* ``hil``: 0 served until ``--duration`` or SIGINT/SIGTERM; 2 a bad robot config, ``--set``,
+  scenario, option value or link key file.
+* ``characterize``: 0 the measured tube lies inside the configured one; 1 it does not; 2 a bad
+  robot config or ``--set``, or an unknown case in ``--cases``.
+* ``render``: 0 the frame was written; 2 a bad robot config, ``--set`` or scenario.
 """
 
 from __future__ import annotations
@@ -18,6 +29,7 @@ import argparse
 import contextlib
 import json
 import logging
+import textwrap
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -28,6 +40,27 @@ log = logging.getLogger(__name__)
 
 EXIT_OK, EXIT_FAILED, EXIT_INVALID = 0, 1, 2
 
+_EXIT_STATUS = {  # each sub-command's --help (the module docstring lists them all)
+    "hop": "0 the run ended (its figures are printed, not judged); 2 a bad robot config or "
+           "--set, or --duration not above 0, or bad arguments.",
+    "track": "0 the goal was reached without a contact; 1 a contact, or the goal not reached; "
+             "2 a bad robot config, --set or scenario, a plan file that is unreadable, "
+             "malformed or not ok, or bad arguments.",
+    "hil": "0 served until --duration or SIGINT/SIGTERM; 2 a bad robot config, --set, "
+           "scenario, option value or link key file, or bad arguments.",
+    "characterize": "0 the measured tube lies inside the configured one; 1 it does not; 2 a bad "
+                    "robot config or --set, an unknown case in --cases, or bad arguments.",
+    "render": "0 the frame was written; 2 a bad robot config, --set or scenario, or bad "
+              "arguments.",
+}
+
+
+def _add(which: argparse._SubParsersAction, name: str, help: str) -> argparse.ArgumentParser:
+    """A sub-command whose ``--help`` says what it does and its exit status."""
+    text = textwrap.fill(f"Exit status: {_EXIT_STATUS[name]}", width=92)
+    return which.add_parser(name, help=help, description=f"{help[0].upper()}{help[1:]}.\n\n{text}",
+                            formatter_class=argparse.RawDescriptionHelpFormatter)
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("sim", help="MuJoCo hopper: hop, track a plan, HIL server, tube",
@@ -35,7 +68,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     which = p.add_subparsers(dest="sim_command", metavar="SIM_COMMAND")
     which.required = True
 
-    hop = which.add_parser("hop", help="hop in place")
+    hop = _add(which, "hop", "hop in place")
     hop.add_argument("--duration", type=float, default=20.0, help="simulated seconds")
     hop.add_argument("--log", type=Path, default=None, help="write the run log (.npz)")
     hop.add_argument("--summary", type=Path, default=None, help="write a JSON summary")
@@ -45,7 +78,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     _robot_args(hop)
     hop.set_defaults(func=run_hop)
 
-    tr = which.add_parser("track", help="track a plan's trajectory (lockstep MuJoCo)")
+    tr = _add(which, "track", "track a plan's trajectory (lockstep MuJoCo)")
     tr.add_argument("plan", type=Path, help="plan JSON (polyhop plan --out)")
     tr.add_argument("--scenario", type=Path, required=True, help="the plan's scenario")
     tr.add_argument("--log", type=Path, default=None, help="write the run log (.npz)")
@@ -58,7 +91,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     _robot_args(tr)
     tr.set_defaults(func=run_track)
 
-    hil = which.add_parser("hil", help="serve the UDP robot-link protocol from MuJoCo")
+    hil = _add(which, "hil", "serve the UDP robot-link protocol from MuJoCo")
     hil.add_argument("--scenario", type=Path, default=None, help="obstacles and start")
     hil.add_argument("--host", default="127.0.0.1", help="address to receive commands on")
     hil.add_argument("--port", type=int, default=47001, help="command port")
@@ -78,13 +111,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     _robot_args(hil)
     hil.set_defaults(func=run_hil)
 
-    ch = which.add_parser("characterize", help="measure the tracking tube at the limits")
+    ch = _add(which, "characterize", "measure the tracking tube at the limits")
     ch.add_argument("--out", type=Path, default=Path("tube.yaml"), help="YAML report")
     ch.add_argument("--cases", default=None, help="comma-separated subset of the suite")
     _robot_args(ch)
     ch.set_defaults(func=run_characterize)
 
-    rd = which.add_parser("render", help="render the overhead camera to a PNG")
+    rd = _add(which, "render", "render the overhead camera to a PNG")
     rd.add_argument("--scenario", type=Path, default=None)
     rd.add_argument("--out", type=Path, default=Path("frame.png"))
     _robot_args(rd)

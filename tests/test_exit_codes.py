@@ -1,0 +1,334 @@
+"""Every ``polyhop`` command documents its exit status in ``--help``, and returns what it says.
+
+The first tests walk the parser (a new command or sub-command without an "Exit status"
+paragraph fails here). The table below then triggers, in-process and in well under a second or
+two each, every documented code that needs neither the running stack, nor a long MuJoCo run,
+nor a training run, nor a benchmark: success where it is cheap, refusals, bad input files and
+bad option values. Codes that need the stack or a long run (``up`` 0/1, ``sim track`` 0/1,
+``sim characterize`` 0/1, ``bench`` 0, ``goal`` 0/3, ...) are the integration tests' business.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from polyhop import cli
+from polyhop.cli import build_parser, main
+from tests.test_bounds import HEAD  # workspace [0, 0, 4, 4], start (0.5, 0.5), goal (3.5, 3.5)
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+# ------------------------------------------------------------------ every --help says it
+
+
+def _commands(parser: argparse.ArgumentParser, path: tuple[str, ...] = ()):
+    """``(("plan",), parser), (("scenario",), ...), (("scenario", "forest"), ...), ...``"""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield (*path, name), sub
+                yield from _commands(sub, (*path, name))
+
+
+COMMANDS = list(_commands(build_parser()))
+LEAVES = [(path, p) for path, p in COMMANDS
+          if not any(isinstance(a, argparse._SubParsersAction) for a in p._actions)]
+
+
+def test_the_walk_sees_every_registered_command():
+    top = {path[0] for path, _ in COMMANDS}
+    assert len(top) == len(cli.COMMANDS) and {"plan", "scenario", "bench", "sim"} <= top
+    assert ("bench", "quality") in {path for path, _ in LEAVES}
+
+
+@pytest.mark.parametrize("path, parser", COMMANDS, ids=[" ".join(p) for p, _ in COMMANDS])
+def test_every_command_documents_its_exit_status(path, parser):
+    text = parser.format_help()
+    assert "Exit status" in text, f"`polyhop {' '.join(path)} --help` has no 'Exit status'"
+    assert "0 " in text.split("Exit status", 1)[1], "the paragraph names no code"
+
+
+@pytest.mark.parametrize("path", [p for p, _ in LEAVES], ids=[" ".join(p) for p, _ in LEAVES])
+def test_every_command_exits_2_on_a_bad_argument(path, capsys):
+    with pytest.raises(SystemExit) as info:
+        main([*path, "--no-such-option"])  # argparse: before the command runs
+    assert info.value.code == 2
+    assert "error:" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ inputs for the table
+
+
+def _free_ports(n: int) -> list[int]:
+    socks = [socket.socket() for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+@pytest.fixture
+def inputs(tmp_path, monkeypatch):
+    """Files the table's ``{name}`` placeholders refer to (``{tmp}``: the test's folder)."""
+    import cv2
+    import numpy as np
+
+    from polyhop.control.protocol import write_key
+    from polyhop.deploy.bus import load_profile
+    from polyhop.deploy.graph import GRAPH_PATH
+    from polyhop.planning.planfile import invalid_document
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))  # plan's graph cache
+    f: dict[str, str] = {"tmp": str(tmp_path)}
+
+    def write(name: str, text: str) -> None:
+        (tmp_path / name).write_text(text)
+        f[name.split(".")[0]] = str(tmp_path / name)
+
+    write("ok.yaml", HEAD + "obstacles: []\n")
+    write("bad.yaml", "workspace: [0, 0, 4, 4]\nstart: [1, 1, 0, 0]\nobstacles: []\n")  # no goal
+    write("wall.yaml", HEAD + "obstacles: [[[1.9, -1], [2.1, -1], [2.1, 5], [1.9, 5]]]\n")
+    write("goal_hit.yaml", HEAD + "obstacles: [[[3.3, 3.3], [3.7, 3.3], [3.7, 3.7], [3.3, 3.7]]]\n")
+    write("robot_bad.yaml", "nosuchkey: 1\n")
+    seg = {"duration": 1.0, "control_points": [[0.5, 0.5]] * 4}
+    write("plan_no_path.json", json.dumps({"status": "no_path",
+                                           "trajectory": {"segments": [seg]}}))
+    write("plan_invalid.json", json.dumps(invalid_document("bad scenario")))
+    # calibration: a plain grey frame, four manual points (good and collinear), markers
+    cv2.imwrite(str(tmp_path / "grey.png"), np.full((480, 640, 3), 128, np.uint8))
+    f["grey"] = str(tmp_path / "grey.png")
+    corners = [(100, 100), (500, 100), (500, 400), (100, 400)]
+    write("points.yaml", "points:\n" + "".join(
+        f"  - {{pixel: [{u}, {v}], world: [{u / 100}, {v / 100}]}}\n" for u, v in corners))
+    off = [*corners, (300, 250)]  # the fifth point's floor position 0.5 m off
+    write("points_off.yaml", "points:\n" + "".join(
+        f"  - {{pixel: [{u}, {v}], world: [{u / 100}, {v / 100 + 0.5 * (u == 300)}]}}\n"
+        for u, v in off))
+    write("points_line.yaml", "points:\n" + "".join(
+        f"  - {{pixel: [{u}, {u}], world: [{u / 100}, {u / 100}]}}\n" for u in (1, 2, 3, 4)))
+    write("markers.yaml", "markers:\n  - {id: 0, center_m: [0, 0], size_m: 0.2}\n")
+    write("markers_bad.yaml", "bogus: 1\n")
+    # link keys
+    write_key(tmp_path / "good.key")
+    f["good"] = str(tmp_path / "good.key")
+    write("short.key", "abcd\n")
+    os.chmod(tmp_path / "short.key", 0o600)
+    shutil.copy(tmp_path / "good.key", tmp_path / "open.key")
+    os.chmod(tmp_path / "open.key", 0o644)
+    f["open"] = str(tmp_path / "open.key")
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "x").write_text("x")
+    # a process graph with a problem
+    doc = yaml.safe_load(GRAPH_PATH.read_text())
+    doc["services"]["planner"]["inputs"]["state"]["from"] = "ghost/state"
+    write("graph_ghost.yaml", yaml.safe_dump(doc))
+    # run directories: finished (launcher.json) and cut short (none)
+    for name, launcher in (("run_ok", True), ("run_cut", False)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "launch.json").write_text(json.dumps({"mode": "sim"}))
+        if launcher:
+            (tmp_path / name / "launcher.json").write_text(json.dumps({"stopped_by": "duration"}))
+        f[name] = str(tmp_path / name)
+    # zenoh: a profile on free ports nobody listens on, and one whose port is taken
+    ports = _free_ports(2)
+    f["profile"] = str(load_profile("local").with_listen(
+        {"planner": [f"tcp/127.0.0.1:{ports[0]}"], "sim": [f"tcp/127.0.0.1:{ports[1]}"]}
+    ).save(tmp_path / "nobody.json5"))
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    f["busy"] = str(load_profile("local").with_listen(
+        {"mpc": [f"tcp/127.0.0.1:{taken.getsockname()[1]}"]}).save(tmp_path / "busy.json5"))
+    yield f
+    taken.close()
+
+
+def _exit_status(argv: list[str], capsys, caplog) -> tuple[int, str]:
+    """What ``polyhop ARGV`` exits with, and all it printed or logged."""
+    try:
+        code = main(argv)
+    except SystemExit as e:  # argparse (2), or a command's SystemExit("message")
+        if e.code is None or isinstance(e.code, int):
+            code = e.code or 0
+        else:  # what the interpreter does with it: the message on stderr, status 1
+            print(e.code, file=sys.stderr)
+            code = 1
+    cap = capsys.readouterr()
+    return code, cap.out + cap.err + caplog.text
+
+
+needs_openssl = pytest.mark.skipif(shutil.which("openssl") is None, reason="no openssl")
+
+# (argv, exit status, a word of the message); {name}: a file of the `inputs` fixture
+CASES = [
+    # plan: 0 ok, 2 invalid_input, 3 no plan (1: --check fails, below)
+    (["plan", "{ok}", "--out", "{tmp}/p.json"], 0, "ok:"),
+    (["plan", "{tmp}/none.yaml", "--out", "{tmp}/p.json"], 2, "file not found"),
+    (["plan", "{bad}", "--out", "{tmp}/p.json"], 2, "goal"),
+    (["plan", "{ok}", "--out", "{tmp}/p.json", "--robot", "{robot_bad}"], 2, "nosuchkey"),
+    (["plan", "{ok}", "--out", "{tmp}/p.json", "--set", "graph.n=1"], 2, "planner."),
+    (["plan", "{wall}", "--out", "{tmp}/p.json"], 3, "no_path"),
+    (["plan", "{goal_hit}", "--out", "{tmp}/p.json"], 3, "goal_in_collision"),
+    # scenario: check 0 / 1; generators 0 / 1
+    (["scenario", "check", "{ok}"], 0, "ok:"),
+    (["scenario", "check", "{ok}", "{bad}"], 1, "missing required key 'goal'"),
+    (["scenario", "check", "{tmp}/none.yaml"], 1, "file not found"),
+    (["scenario", "forest", "--obstacles", "5", "--out", "{tmp}/f.yaml"], 0, "wrote"),
+    (["scenario", "forest", "--size", "1", "--out", "{tmp}/f.yaml"], 1, "size_m"),
+    (["scenario", "boxes", "--out", "{tmp}/no/b.yaml"], 1, "does not exist"),
+    (["scenario", "movingai", "{tmp}/x.map", "{tmp}/x.scen", "--row", "0", "--cell", "0.2",
+      "--out", "{tmp}/m.yaml"], 1, "not found"),
+    (["scenario", "forest", "--size", "-1", "--out", "{tmp}/f.yaml"], 2, "positive"),
+    # bench: only the refusals (a bench itself takes minutes)
+    (["bench", "planning", "--ticks", "5", "--out", "{tmp}/b.json"], 1, "--ticks"),
+    (["bench", "control", "--duration", "0.5", "--out", "{tmp}/b.json"], 1, "--duration"),
+    (["bench", "control", "--cpus", "x", "--out", "{tmp}/b.json"], 1, "--cpus"),
+    (["bench", "mpc", "--ticks", "5", "--out", "{tmp}/b.json"], 1, "--ticks"),
+    (["bench", "perception", "--frames", "5", "--out", "{tmp}/b.json"], 1, "--frames"),
+    (["bench", "quality", "--repeats", "0", "--out", "{tmp}/b.json"], 1, "--repeats"),
+    (["bench", "quality", "--scenarios", "nowhere", "--out", "{tmp}/b.json"], 1, "unknown"),
+    (["bench", "quality", "--peers", "nobody", "--out", "{tmp}/b.json"], 1, "unknown peers"),
+    (["bench", "quality", "--peer-time-limit", "x", "--out", "{tmp}/b.json"], 1, "time limit"),
+    (["bench", "quality", "--bitstar-budget", "0", "--out", "{tmp}/b.json"], 1, "budget"),
+    (["bench", "safety", "--runs", "0", "--out", "{tmp}/s.json"], 2, "--runs"),
+    (["bench", "safety", "--duration", "0", "--out", "{tmp}/s.json"], 2, "--duration"),
+    (["bench", "stack", "--duration", "x"], 2, "invalid float"),
+    # sim: 0 for a 0.3 s hop; every 2 (track / characterize 0 and 1 need long runs)
+    (["sim", "hop", "--duration", "0.3"], 0, "hops"),
+    (["sim", "hop", "--duration", "0"], 2, "--duration"),
+    (["sim", "hop", "--set", "tube.position_m=1"], 2, "robot."),
+    (["sim", "track", "{tmp}/none.json", "--scenario", "{ok}"], 2, "plan"),
+    (["sim", "track", "{plan_invalid}", "--scenario", "{ok}"], 2, "no segments"),
+    (["sim", "track", "{plan_no_path}", "--scenario", "{ok}"], 2, "nothing to track"),
+    (["sim", "track", "{plan_no_path}", "--scenario", "{bad}"], 2, "goal"),
+    (["sim", "hil", "--key-file", "{tmp}/none.key"], 2, "link keygen"),
+    (["sim", "hil", "--key-file", "{good}", "--scenario", "{bad}"], 2, "goal"),
+    (["sim", "characterize", "--cases", "nosuch", "--out", "{tmp}/t.yaml"], 2, "nosuch"),
+    (["sim", "characterize", "--robot", "{robot_bad}"], 2, "nosuchkey"),
+    (["sim", "render", "--scenario", "{tmp}/none.yaml"], 2, "file not found"),
+    # calibrate: 0 written, 1 refused, 2 unreadable input
+    (["calibrate", "{grey}", "--points", "{points}", "--out", "{tmp}/c.yaml"], 0, "calibration ok"),
+    (["calibrate", "{grey}", "--points", "{points_line}", "--out", "{tmp}/c.yaml"], 1,
+     "collinear"),
+    (["calibrate", "{grey}", "--points", "{points_off}", "--out", "{tmp}/c.yaml"], 1,
+     "above the threshold"),
+    (["calibrate", "{grey}", "--markers", "{markers}", "--out", "{tmp}/c.yaml"], 1, "no markers"),
+    (["calibrate", "{tmp}/none.png", "--markers", "{markers}", "--out", "{tmp}/c.yaml"], 2,
+     "does not exist"),
+    (["calibrate", "{grey}", "--markers", "{markers_bad}", "--out", "{tmp}/c.yaml"], 2, "bogus"),
+    (["calibrate", "{grey}", "--points", "{points}", "--out", "{tmp}/c.yaml",
+      "--max-error-px", "0"], 2, "--max-error-px"),
+    # perception detect: 0 / 2 (train: a training run)
+    (["perception", "detect", "{grey}", "--out", "{tmp}/o.json"], 0, "0 obstacles"),
+    (["perception", "detect", "{tmp}/none.png", "--out", "{tmp}/o.json"], 2, "does not exist"),
+    (["perception", "detect", "{grey}", "--frame", "3", "--out", "{tmp}/o.json"], 2, "no frame"),
+    (["perception", "detect", "{grey}", "--segmenter", "nosuch", "--out", "{tmp}/o.json"], 2,
+     "nosuch"),
+    (["perception", "detect", "{grey}", "--prompt", "x", "--out", "{tmp}/o.json"], 2, "prompt"),
+    (["perception", "detect", "{grey}", "--calib", "{tmp}/none.yaml", "--out", "{tmp}/o.json"],
+     2, "calibration"),
+    # record, replay: 2 (a recording renders MuJoCo frames; a replay needs a video)
+    (["record", "--scenario", "{tmp}/none.yaml", "--duration", "1", "--out", "{tmp}/r"], 2,
+     "file not found"),
+    (["record", "--scenario", "{ok}", "--duration", "0", "--out", "{tmp}/r"], 2, "duration"),
+    (["record", "--scenario", "{ok}", "--duration", "1", "--fps", "500", "--out", "{tmp}/r"], 2,
+     "fps"),
+    (["replay", "{grey}", "--calib", "{tmp}/none.yaml", "--no-bus", "--out", "{tmp}/r.jsonl"], 2,
+     "calibration"),
+    (["replay", "{grey}", "--calib", "{tmp}/none.yaml", "--no-bus"], 2, "--no-bus needs --out"),
+    # link: 0 / 1
+    (["link", "keygen", "{tmp}/new.key"], 0, "fingerprint"),
+    (["link", "keygen", "{good}"], 1, "exists"),
+    (["link", "keygen", "{tmp}/no/new.key"], 1, "cannot create"),
+    (["link", "check", "{good}"], 0, "usable"),
+    (["link", "check", "{short}"], 1, "hex digits"),
+    (["link", "check", "{open}"], 1, "chmod 600"),
+    (["link", "check", "{tmp}/none.key"], 1, "link keygen"),
+    # bus keygen: 0 / 1 / 2
+    pytest.param(["bus", "keygen", "{tmp}/certs"], 0, "operator", marks=needs_openssl),
+    (["bus", "keygen", "{tmp}/full"], 1, "not empty"),
+    (["bus", "keygen", "{tmp}/certs", "--days", "0"], 2, "--days"),
+    (["bus", "keygen", "{tmp}/certs", "--zenoh", "nowhere"], 2, "nowhere"),
+    (["bus", "keygen", "{tmp}/certs", "--graph", "{tmp}/none.yaml"], 2, "cannot read"),
+    # graph: 0 / 1
+    (["graph", "--mermaid", "--mode", "replay"], 0, "flowchart"),
+    (["graph", "--check", "--graph", "{graph_ghost}"], 1, "ghost"),
+    (["graph", "--mermaid", "--graph", "{tmp}/none.yaml"], 1, "cannot read"),
+    # summary: 0 / 1 / 2
+    (["summary", "{run_ok}"], 0, "OK"),
+    (["summary", "{run_cut}"], 1, "did not finish"),
+    (["summary", "{tmp}"], 2, "not a run directory"),
+    # status, goal: nobody answers on free ports (a fraction of a second), bad arguments
+    (["status", "--zenoh", "{profile}", "--wait", "0.2"], 1, "no service answered"),
+    (["status", "--zenoh", "nowhere"], 1, "nowhere"),
+    (["status", "--run-id", "xyz"], 2, "hexadecimal"),
+    (["goal", "1", "2", "--zenoh", "{profile}", "--timeout", "0.2"], 1, "no service answered"),
+    (["goal", "1", "2", "--vx", "inf"], 2, "not_finite"),
+    (["goal", "1", "2", "--run", "{tmp}"], 2, "launch.json"),
+    # service: 2 before the bus opens, 1 when it cannot (its port is taken)
+    (["service", "planner", "--run-id", "xyz"], 2, "base 16"),
+    (["service", "planner", "--instance", "-1"], 2, "--instance"),
+    (["service", "mpc", "--set", "nosuch_key=1"], 2, "nosuch_key"),
+    (["service", "viz", "--zenoh", "nowhere"], 2, "nowhere"),
+    (["service", "mpc", "--zenoh", "{busy}", "--duration", "1"], 1, "cannot open zenoh session"),
+    # up: 2 before anything starts
+    (["up", "--mode", "replay", "--video", "{tmp}/none.mkv"], 2, "no such file"),
+    (["up", "--scenario", "{bad}", "--run-dir", "{tmp}/run"], 2, "goal"),
+]
+
+
+def _case_id(case) -> str:
+    argv = case.values[0] if hasattr(case, "values") else case[0]
+    return " ".join(argv)
+
+
+@pytest.mark.parametrize("argv, code, word", CASES, ids=[_case_id(c) for c in CASES])
+def test_exit_status(argv, code, word, inputs, capsys, caplog):
+    got, text = _exit_status([a.format(**inputs) for a in argv], capsys, caplog)
+    assert "Traceback" not in text
+    assert got == code, text
+    assert word in text, text
+
+
+def test_plan_check_failure_exits_1(inputs, capsys, monkeypatch):
+    class Broken:  # check_plan's report of a trajectory that breaks the contract
+        def problems(self, limits):
+            return ["|v| 9 m/s above vmax"]
+
+    monkeypatch.setattr("polyhop.planning.planfile.check_plan", lambda *a, **k: Broken())
+    assert main(["plan", inputs["ok"], "--out", f"{inputs['tmp']}/p.json", "--check"]) == 1
+    assert "check FAILED: graph_trajectory |v| 9 m/s above vmax" in capsys.readouterr().out
+
+
+def test_ctrl_c_in_a_command_is_130_without_a_traceback(monkeypatch, capsys):
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("polyhop.commands.graph.run", interrupted)
+    assert main(["graph", "--check"]) == 130
+    err = capsys.readouterr().err
+    assert "polyhop graph: interrupted" in err and "Traceback" not in err
+
+
+def test_a_commands_own_refusal_is_status_1_from_the_shell(tmp_path):
+    """``raise SystemExit("message")`` (the benches' option checks): the interpreter prints the
+    message and exits 1, as the table assumes."""
+    r = subprocess.run([sys.executable, "-m", "polyhop.cli", "bench", "mpc", "--ticks", "5",
+                        "--out", str(tmp_path / "b.json")], capture_output=True, text=True,
+                       timeout=60, cwd=REPO)
+    assert r.returncode == 1 and "--ticks must be >= 20" in r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "b.json").exists()
