@@ -16,6 +16,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from polyhop.planning.bezier import bernstein
 from polyhop.planning.trajectory import BezierTrajectory
 
 __all__ = ["RefSample", "Reference", "HoldReference", "TrajectoryReference", "ReferenceStatus",
@@ -97,12 +98,10 @@ class TrajectoryReference(Reference):
         self.start_s = float(start_s)
         self.end_s = self.start_s + trajectory.duration_s
         cp = trajectory.control_points
-        p = trajectory.degree
-        du = trajectory.durations_s[:, None, None]
-        # derivative control points per segment, precomputed once (power of the hot path)
+        # derivative control points per segment, computed once (the hot path only evaluates)
         self._cp0 = cp
-        self._cp1 = p * np.diff(cp, axis=1) / du
-        self._cp2 = (p - 1) * np.diff(self._cp1, axis=1) / du
+        self._cp1 = trajectory.derivative_points(1)
+        self._cp2 = trajectory.derivative_points(2)
         self._starts = trajectory.start_times_s
         self._du = trajectory.durations_s
         self._end = RefSample(cp[-1, -1].copy(), np.zeros(2), np.zeros(2))
@@ -116,12 +115,9 @@ class TrajectoryReference(Reference):
         if tau >= self.trajectory.duration_s:
             return self._end
         k = int(np.searchsorted(self._starts, tau, side="right") - 1)
-        s = (tau - self._starts[k]) / self._du[k]
-        u = 1.0 - s
-        b3 = np.array([u * u * u, 3 * u * u * s, 3 * u * s * s, s * s * s])
-        b2 = np.array([u * u, 2 * u * s, s * s])
-        b1 = np.array([u, s])
-        return RefSample(b3 @ self._cp0[k], b2 @ self._cp1[k], b1 @ self._cp2[k])
+        s = float((tau - self._starts[k]) / self._du[k])
+        return RefSample(bernstein(3, s) @ self._cp0[k], bernstein(2, s) @ self._cp1[k],
+                         bernstein(1, s) @ self._cp2[k])
 
 
 class ReferenceStatus(enum.Enum):

@@ -119,9 +119,9 @@ class SimServiceConfig:
 def _point_along(cp: np.ndarray, robot_xy: np.ndarray, ahead_m: float) -> Optional[np.ndarray]:
     """The point ``ahead_m`` along the sampled chain ``cp (S, 4, 2)`` from the sample nearest
     ``robot_xy``; ``None`` if the path ends sooner."""
-    s = np.linspace(0.0, 1.0, 16)
-    u = 1.0 - s
-    b = np.stack([u ** 3, 3 * u * u * s, 3 * u * s * s, s ** 3], axis=1)
+    from polyhop.planning.bezier import bernstein
+
+    b = bernstein(cp.shape[1] - 1, np.linspace(0.0, 1.0, 16))
     pts = np.einsum("nj,sjd->snd", b, cp).reshape(-1, 2)
     i0 = int(np.argmin(np.hypot(*(pts - robot_xy).T)))
     seg = np.hypot(*np.diff(pts[i0:], axis=0).T)

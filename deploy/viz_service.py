@@ -24,6 +24,7 @@ import numpy as np
 
 from polyhop.deploy.messages import GraphPath, Obstacles, Reference, State, Status
 from polyhop.deploy.service import Service, ServiceContext
+from polyhop.planning.bezier import bernstein
 
 __all__ = ["VizServiceConfig", "VizService"]
 
@@ -45,14 +46,10 @@ class VizServiceConfig:
 
 
 def _sample_curve(cp: np.ndarray, n: int) -> np.ndarray:
-    """``(S, 4, 2)`` cubic control points → ``(S * n, 2)`` points along the chain."""
+    """``(S, p + 1, 2)`` control points → ``(S * n, 2)`` points along the chain."""
     if len(cp) == 0:
         return np.zeros((0, 2))
-    s = np.linspace(0.0, 1.0, n)
-    u = 1.0 - s
-    b = np.stack([u ** 3, 3 * u * u * s, 3 * u * s * s, s ** 3], axis=1)  # (n, 4)
-    if cp.shape[1] != 4:  # other degrees: straight control polygon
-        return cp.reshape(-1, 2)
+    b = bernstein(cp.shape[1] - 1, np.linspace(0.0, 1.0, n))  # (n, p + 1)
     return np.einsum("nj,sjd->snd", b, cp).reshape(-1, 2)
 
 

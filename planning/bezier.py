@@ -56,11 +56,35 @@ def bernstein(p: int, s: np.ndarray | float) -> np.ndarray:
     Returns:
         ``(*S, p + 1)`` float64, ``z_i(s) = C(p, i) s^i (1 - s)^(p - i)``.
     """
-    _check_degree(p)
+    if isinstance(s, float) and p in _SCALAR:  # one time, low degree: the 1 kHz loop's case
+        return np.array(_SCALAR[p](s, 1.0 - s))
+    coeff, i, j = _basis_terms(p)
     s = np.asarray(s, dtype=float)[..., None]
+    return coeff * s**i * (1.0 - s) ** j
+
+
+# The same basis written out for one time and degree <= 3: the control loop samples its
+# reference every tick, where the general form's array arithmetic costs 14 µs and this 1 µs.
+_SCALAR = {
+    0: lambda s, u: (1.0,),
+    1: lambda s, u: (u, s),
+    2: lambda s, u: (u * u, 2.0 * u * s, s * s),
+    3: lambda s, u: (u * u * u, 3.0 * u * u * s, 3.0 * u * s * s, s * s * s),
+}
+
+
+@lru_cache(maxsize=16)
+def _basis_terms(p: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``C(p, i)``, ``i`` and ``p - i`` of the degree-``p`` basis (computed once per degree: the
+    1 kHz control loop evaluates the basis every tick)."""
+    _check_degree(p)
     i = np.arange(p + 1)
     coeff = np.array([comb(p, k) for k in range(p + 1)], dtype=float)
-    return coeff * s**i * (1.0 - s) ** (p - i)
+    for a in (coeff, i):
+        a.setflags(write=False)
+    j = p - i
+    j.setflags(write=False)
+    return coeff, i, j
 
 
 @lru_cache(maxsize=64)

@@ -66,7 +66,7 @@ from polyhop.planning.mpc_qp import (NX, TIGHTEN_Z, QpStructure, cost_matrix,
 from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.polytope import ReachablePolytope
 from polyhop.planning.separating import SeparatingLines, collisions, separating_lines
-from polyhop.planning.trajectory import BezierTrajectory
+from polyhop.planning.trajectory import BezierTrajectory, states_to_control_points
 from polyhop.robot import MpcConfig, ReferenceLimits
 
 __all__ = ["MpcStatus", "MpcResult", "ChainCheck", "Mpc"]
@@ -234,19 +234,10 @@ class Mpc:
 
     # ------------------------------------------------------------------ chain evaluation
     def control_points(self, states: _F64) -> _F64:
-        """``(N, 4, 2)`` position control points of the chain through ``(N + 1, 4)`` states.
-
-        Lemma 1 for γ = 2 written out: ``[p_k, p_k + v_k dt/3, p_{k+1} - v_{k+1} dt/3, p_{k+1}]``
-        (equal to :func:`~polyhop.planning.trajectory.states_to_control_points`).
-        """
+        """``(N, 4, 2)`` position control points of the chain through ``(N + 1, 4)`` states
+        (Lemma 1: :func:`~polyhop.planning.trajectory.states_to_control_points`)."""
         x = np.asarray(states, dtype=float)
-        cp = np.empty((x.shape[0] - 1, 4, 2))
-        h = self.dt / 3.0
-        cp[:, 0] = x[:-1, :2]
-        cp[:, 1] = x[:-1, :2] + h * x[:-1, 2:]
-        cp[:, 2] = x[1:, :2] - h * x[1:, 2:]
-        cp[:, 3] = x[1:, :2]
-        return cp
+        return states_to_control_points(x[:-1], x[1:], self.dt)
 
     def cost(self, states: _F64, reference: _F64, *, _q: Optional[_F64] = None) -> float:
         """The QP objective ``½ zᵀ P z + qᵀ z`` (without its constant) of a state chain."""

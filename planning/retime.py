@@ -43,6 +43,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import solve_banded
 
+from polyhop.planning import bezier
 from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.safety import Envelope, check, piece_violations
 from polyhop.planning.separating import collisions
@@ -188,12 +189,8 @@ def _cubic_samples(cp: _F64, intervals: int) -> tuple[_F64, _F64, _F64, _F64]:
     """Samples of planar cubic Béziers ``cp (J, 4, 2)`` at ``intervals + 1`` equal parameter
     steps: arc length from each start ``(J, n)``, position, unit tangent and curvature vector
     ``(J, n, 2)`` (the arc length by chords)."""
-    tau = np.linspace(0.0, 1.0, intervals + 1)[None, :, None]
-    b = 1.0 - tau
-    c0, c1, c2, c3 = (cp[:, i][:, None, :] for i in range(4))
-    q = b ** 3 * c0 + 3 * b * b * tau * c1 + 3 * b * tau * tau * c2 + tau ** 3 * c3
-    dq = 3 * b * b * (c1 - c0) + 6 * b * tau * (c2 - c1) + 3 * tau * tau * (c3 - c2)
-    ddq = 6 * b * (c2 - 2 * c1 + c0) + 6 * tau * (c3 - 2 * c2 + c1)
+    tau = np.linspace(0.0, 1.0, intervals + 1)  # per unit parameter (duration 1)
+    q, dq, ddq = (bezier.evaluate(cp, tau, 1.0, k) for k in range(3))
     speed = np.maximum(np.hypot(dq[..., 0], dq[..., 1]), 1e-12)[..., None]
     unit = dq / speed
     curv = (ddq - np.sum(unit * ddq, axis=-1, keepdims=True) * unit) / speed ** 2
