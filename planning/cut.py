@@ -51,7 +51,7 @@ from polyhop.planning.obstacles import ObstacleSet
 
 __all__ = [
     "CandidateRows", "CoverRaster", "CutResult", "Cutter", "EdgeGeometry", "EdgeGrid",
-    "boxes_separate", "hit_matrix", "obstacle_records", "points_hit", "sat_hit", "segments_hit",
+    "boxes_separate", "hit_matrix", "line_axes_record", "obstacle_records", "pair_hits", "points_hit", "sat_hit", "segments_hit",
 ]
 
 logger = logging.getLogger(__name__)
@@ -69,6 +69,7 @@ _PAIR_I = np.array([p[0] for p in _PAIRS])
 _PAIR_J = np.array([p[1] for p in _PAIRS])
 _PAIR_OTHERS = np.array([[q for q in range(4) if q not in p] for p in _PAIRS]).T  # (2, 6)
 _AXES_CHUNK = 4096
+_SMALL_SAT = 4096  # sat_hit tests (pairs x hull axes) up to this many in one broadcast
 
 
 def _hull_axes(px: _F64, py: _F64) -> tuple[_F64, _F64]:
@@ -280,19 +281,28 @@ def obstacle_records(obs: ObstacleSet, order: _I64 | None = None, k: int | None 
     return box, rec
 
 
-def sat_hit(ie: _I64, io: _I64, points: _F64, hull: _F64, nrm: _F64, vrt: _F64, k: int
-            ) -> NDArray[np.bool_]:
+def sat_hit(ie: _I64, io: _I64, points: _F64, hull: _F64, nrm: _F64, vrt: _F64, k: int,
+            n_axes: int = 4) -> NDArray[np.bool_]:
     """Exact hit of (edge, obstacle) pairs whose bounding boxes overlap (separating axes).
+
+    The one implementation of the collision test: the graph cut, its incremental form, the
+    shortcut and speed-profile checks and the MPC's checks all call it (the torch twin in
+    :mod:`polyhop.planning.cut_torch` is tested bit-identical to it).
 
     Args:
         ie: ``(P,)`` int64 edge index of each pair.
         io: ``(P,)`` int64 obstacle index of each pair (a column of ``vrt``).
         points: ``(E, 8)`` :attr:`EdgeGeometry.point_record`.
-        hull: ``(E, 16)`` :meth:`EdgeGeometry.hull_record` for the obstacles' margin.
+        hull: ``(E, >= 3 n_axes)`` per edge, the hull-side axes: normal x (``n_axes`` columns),
+            normal y, inflated offset ``max_j a·P_j + margin·‖a‖₁``: the hull's own edge
+            normals (:meth:`EdgeGeometry.hull_record`, 4 axes) or the normals of all six lines
+            through pairs of control points, both orientations (:func:`line_axes_record`, 12
+            axes: the hull's edges are among them, so the answer is the same).
         nrm: ``(3k, P)`` float64, each pair's obstacle normal x, y (metres) and inflated
             support (m²), ``k`` rows each.
         vrt: ``(2k, m)`` float64, metres: the obstacles' vertex x then y rows.
         k: vertex slots.
+        n_axes: hull-side axes per edge in ``hull``.
 
     Returns:
         ``(P,)`` bool: True unless an obstacle normal has every control point strictly beyond
@@ -315,14 +325,48 @@ def sat_hit(ie: _I64, io: _I64, points: _F64, hull: _F64, nrm: _F64, vrt: _F64, 
         a = np.take(hull, np.take(ie, idx), axis=0).T.copy()  # (16, P')
         v = np.take(vrt, np.take(io, idx), axis=1)
         vx, vy = v[:k], v[k:]
-        tmp = np.empty_like(vx)
-        sep = np.zeros(idx.size, dtype=bool)
-        for i in range(4):
-            np.multiply(vx, a[i], out=tmp)
-            tmp += vy * a[4 + i]
-            sep |= tmp.min(axis=0) > a[8 + i]
+        if idx.size * n_axes <= _SMALL_SAT:  # a few pairs: all axes at once (fewer numpy calls)
+            proj = vx[None] * a[:n_axes, None] + vy[None] * a[n_axes : 2 * n_axes, None]
+            sep = (proj.min(axis=1) > a[2 * n_axes : 3 * n_axes]).any(axis=0)
+        else:  # many: one axis at a time, in place (the temporaries stay in the cache)
+            tmp = np.empty_like(vx)
+            sep = np.zeros(idx.size, dtype=bool)
+            for i in range(n_axes):
+                np.multiply(vx, a[i], out=tmp)
+                tmp += vy * a[n_axes + i]
+                sep |= tmp.min(axis=0) > a[2 * n_axes + i]
         hit[idx] = ~sep
     return hit
+
+
+def line_axes_record(control_points: _F64, margin_m: float) -> tuple[_F64, _F64]:
+    """``(points, hull)`` records of :func:`sat_hit` for a few edges, without the hull-edge
+    search of :class:`EdgeGeometry` (which pays off only for a graph's many edges): the
+    normals ``(dy, -dx)`` of the six lines through pairs of control points and their
+    opposites, 12 axes (a repeated point gives a zero normal, which never separates).
+
+    Args:
+        control_points: ``(E, 4, 2)`` float64, metres.
+        margin_m: the obstacles' margin.
+
+    Returns:
+        ``(E, 8)`` control point x then y; ``(E, 36)`` normal x (12), normal y (12), inflated
+        offset (12).
+    """
+    px = np.ascontiguousarray(control_points[:, :, 0].T)  # (4, E)
+    py = np.ascontiguousarray(control_points[:, :, 1].T)
+    ux = py[_PAIR_J] - py[_PAIR_I]  # (6, E)
+    uy = px[_PAIR_I] - px[_PAIR_J]
+    hi = ux * px[0] + uy * py[0]
+    lo = hi.copy()
+    for j in range(1, 4):
+        pr = ux * px[j] + uy * py[j]
+        np.maximum(hi, pr, out=hi)
+        np.minimum(lo, pr, out=lo)
+    l1 = margin_m * (np.abs(ux) + np.abs(uy))
+    hull = np.concatenate([ux, -ux, uy, -uy, hi + l1, l1 - lo]).T
+    return np.concatenate([px, py]).T.copy(), np.ascontiguousarray(hull)
+
 
 
 def boxes_separate(ebox: _F64, obox: _F64) -> NDArray[np.bool_]:
@@ -484,6 +528,52 @@ class Cutter:
 
 
 # ---------------------------------------------------------------------- brute force
+def pair_hits(control_points: ArrayLike, obstacles: ObstacleSet, step: ArrayLike,
+              obs: ArrayLike) -> NDArray[np.bool_]:
+    """Exact hit of given (segment, obstacle) pairs: the cut's test (boxes, then separating
+    axes: :func:`sat_hit`), for callers with their own broad phase (the MPC's checks).
+
+    Args:
+        control_points: ``(S, 4, 2)`` float64, metres, world frame.
+        obstacles: the inflated obstacles.
+        step: ``(P,)`` int, the segment of each pair.
+        obs: ``(P,)`` int, the obstacle of each pair.
+
+    Returns:
+        ``(P,)`` bool, True where the pair's control-point hull meets the inflated obstacle
+        (touching included).
+    """
+    cp = np.asarray(control_points, dtype=np.float64)
+    if cp.ndim != 3 or cp.shape[1:] != (4, 2):
+        raise ValueError(f"control_points must have shape (S, 4, 2), got shape {cp.shape}")
+    ie = np.asarray(step, dtype=np.int64).reshape(-1)
+    io = np.asarray(obs, dtype=np.int64).reshape(-1)
+    out = np.zeros(ie.size, dtype=bool)
+    if ie.size == 0:
+        return out
+    lo, hi = cp.min(axis=1), cp.max(axis=1)  # (S, 2): the segments' boxes
+    meet = np.flatnonzero((hi[ie, 0] >= obstacles.xmin[io]) & (lo[ie, 0] <= obstacles.xmax[io])
+                          & (hi[ie, 1] >= obstacles.ymin[io]) & (lo[ie, 1] <= obstacles.ymax[io]))
+    if meet.size:
+        out[meet] = _sat_pairs(cp, obstacles, ie[meet], io[meet])
+    return out
+
+
+def _sat_pairs(cp: _F64, obstacles: ObstacleSet, ie: _I64, io: _I64) -> NDArray[np.bool_]:
+    """:func:`sat_hit` of pairs whose boxes meet, with the line axes of just their segments."""
+    if ie.size >= cp.shape[0]:  # the axes of every segment: cheaper than finding the used ones
+        local, seg = ie, cp
+    else:
+        used, local = np.unique(ie, return_inverse=True)
+        seg = cp[used]
+    points, hull = line_axes_record(seg, obstacles.margin_m)
+    o = obstacles
+    k = o.num_slots
+    nrm = np.concatenate([o.nx[:k, io], o.ny[:k, io], o.h[:k, io]])
+    return sat_hit(local.reshape(-1), io, points, hull, nrm,
+                   np.concatenate([o.vx[:k], o.vy[:k]]), k, n_axes=12)
+
+
 def hit_matrix(control_points: ArrayLike, obstacles: ObstacleSet) -> NDArray[np.bool_]:
     """Exact hit of every segment against every obstacle, no index (for a handful of segments).
 
@@ -510,12 +600,7 @@ def hit_matrix(control_points: ArrayLike, obstacles: ObstacleSet) -> NDArray[np.
                         & (hi[:, 1, None] >= obstacles.ymin) & (lo[:, 1, None] <= obstacles.ymax))
     if ie.size == 0:
         return out
-    used, local = np.unique(ie, return_inverse=True)
-    geom = EdgeGeometry.from_control_points(cp[used], build_index=False)
-    k = obstacles.num_slots
-    _, orec = obstacle_records(obstacles)
-    hit = sat_hit(local, io, geom.point_record, geom.hull_record(obstacles.margin_m),
-                  np.take(orec[: 3 * k], io, axis=1), orec[3 * k :], k)
+    hit = _sat_pairs(cp, obstacles, ie, io)
     out[ie[hit], io[hit]] = True
     return out
 

@@ -25,8 +25,8 @@ through pairs of control points): the one with the largest gap between the contr
 gap is a warm start in collision (:attr:`SeparatingLines.collided`). The line sits on ``Q``'s side
 (tangent to ``Q`` up to ``buffer``), which leaves the solution the whole half-plane up to it.
 
-:func:`hull_hits` / :func:`collisions` are the cut's exact test run per (segment, obstacle) pair
-after a box broad phase, for the MPC's checks. Everything is vectorised over pairs; the only
+:func:`collisions` is the cut's exact test (:func:`polyhop.planning.cut.pair_hits`) run per
+(segment, obstacle) pair after a box broad phase, for the MPC's checks. Everything is vectorised over pairs; the only
 Python loops run over the four control points and the obstacles' vertex slots (small
 fixed dimensions as separate arrays).
 """
@@ -39,11 +39,12 @@ import logging
 import numpy as np
 from numpy.typing import NDArray
 
+from polyhop.planning.cut import pair_hits
 from polyhop.planning.cut_index import EdgeGrid
 from polyhop.planning.obstacles import ObstacleSet
 
 _GRID_MIN_SEGMENTS = 512  # batches this large take the grid broad phase in collisions()
-__all__ = ["SeparatingLines", "separating_lines", "aabb_gaps", "near_pairs", "hull_hits",
+__all__ = ["SeparatingLines", "separating_lines", "aabb_gaps", "near_pairs",
            "collisions"]
 
 log = logging.getLogger(__name__)
@@ -311,64 +312,6 @@ def _best_axes(px: _F64, py: _F64, obstacles: ObstacleSet,
     return out[0], out[1], out[2], out[3]
 
 
-def hull_hits(control_points: _F64, obstacles: ObstacleSet, step: NDArray[np.int64],
-              obs: NDArray[np.int64]) -> NDArray[np.bool_]:
-    """Exact separating-axis test of (segment, obstacle) pairs, the cut's test per pair.
-
-    The hull of a segment's four control points and the inflated obstacle ``Q`` are disjoint
-    iff they are strictly separated along one of ``Q``'s edge normals (``O``'s normals and
-    ``±x, ±y``) or the hull's edge normals (among the normals of the six lines through pairs of
-    control points, both orientations). Normals are not normalised, so with dyadic inputs every
-    product is exact and touching counts as a hit, as in :mod:`polyhop.planning.cut`.
-
-    Args:
-        control_points: ``(S, 4, 2)`` float64, metres.
-        obstacles: inflated obstacle set.
-        step: ``(P,)`` segment of each pair.
-        obs: ``(P,)`` obstacle of each pair.
-
-    Returns:
-        ``(P,)`` bool, True where the pair's hull and inflated obstacle meet.
-    """
-    cp = np.asarray(control_points, dtype=float)
-    px = np.ascontiguousarray(cp[step, :, 0].T)  # (4, P)
-    py = np.ascontiguousarray(cp[step, :, 1].T)
-    lo_x = np.minimum(np.minimum(px[0], px[1]), np.minimum(px[2], px[3]))
-    hi_x = np.maximum(np.maximum(px[0], px[1]), np.maximum(px[2], px[3]))
-    lo_y = np.minimum(np.minimum(py[0], py[1]), np.minimum(py[2], py[3]))
-    hi_y = np.maximum(np.maximum(py[0], py[1]), np.maximum(py[2], py[3]))
-    sep = ((hi_x < obstacles.xmin[obs]) | (lo_x > obstacles.xmax[obs])
-           | (hi_y < obstacles.ymin[obs]) | (lo_y > obstacles.ymax[obs]))
-    nx, ny, h = obstacles.nx[:, obs], obstacles.ny[:, obs], obstacles.h[:, obs]
-    lo_n = nx * px[0] + ny * py[0]
-    for j in range(1, 4):
-        np.minimum(lo_n, nx * px[j] + ny * py[j], out=lo_n)
-    sep |= (lo_n > h).any(axis=0)
-    # the hull's own axes only for the pairs that the obstacle's axes did not separate
-    left = np.flatnonzero(~sep)
-    if left.size < sep.size:
-        px, py, obs = px[:, left], py[:, left], obs[left]
-    ux = py[_PJ] - py[_PI]  # (6, P), u = (dy, -dx)
-    uy = px[_PI] - px[_PJ]
-    p_min = ux * px[0] + uy * py[0]
-    p_max = p_min.copy()
-    for j in range(1, 4):
-        pr = ux * px[j] + uy * py[j]
-        np.minimum(p_min, pr, out=p_min)
-        np.maximum(p_max, pr, out=p_max)
-    vx, vy = obstacles.vx[:, obs], obstacles.vy[:, obs]
-    q_min = ux * vx[0] + uy * vy[0]
-    q_max = q_min.copy()
-    for i in range(1, vx.shape[0]):
-        pr = ux * vx[i] + uy * vy[i]
-        np.minimum(q_min, pr, out=q_min)
-        np.maximum(q_max, pr, out=q_max)
-    l1 = obstacles.margin_m * (np.abs(ux) + np.abs(uy))
-    hit = ~sep
-    hit[left] = ~((q_min - l1 > p_max) | (q_max + l1 < p_min)).any(axis=0)
-    return hit
-
-
 def separating_lines(control_points: _F64, obstacles: ObstacleSet, *, near_m: float,
                      max_lines: int, buffer_m: float = 1e-6) -> SeparatingLines:
     """Trust boxes and one separating line per (step, nearby obstacle) for a warm start.
@@ -448,9 +391,8 @@ def collisions(control_points: _F64, obstacles: ObstacleSet,
     """Exact cut test of segments against all obstacles, with a box broad phase.
 
     Every (segment, obstacle) pair whose boxes meet goes through the cut's exact
-    separating-axis test (:func:`hull_hits`, the same axes and
-    arithmetic as :func:`polyhop.planning.cut.hit_matrix`, run per pair); pairs whose boxes
-    are disjoint cannot meet.
+    separating-axis test (:func:`polyhop.planning.cut.pair_hits`: the planner's own kernel, run
+    per pair); pairs whose boxes are disjoint cannot meet.
 
     Args:
         control_points: ``(S, 4, 2)`` float64, metres.
@@ -481,6 +423,6 @@ def collisions(control_points: _F64, obstacles: ObstacleSet,
     else:
         seg, obs, _ = near_pairs(lo, hi, obstacles, 0.0)
     if seg.size:
-        hit = hull_hits(c, obstacles, seg, obs)
+        hit = pair_hits(c, obstacles, seg, obs)
         out[sel[seg[hit]]] = True
     return out

@@ -15,7 +15,8 @@ from hypothesis import strategies as st
 from polyhop.planning.cut import hit_matrix, segments_hit
 from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.polygon import polygon_from_rect
-from polyhop.planning.separating import _GRID_MIN_SEGMENTS, collisions, hull_hits, separating_lines
+from polyhop.planning.cut import pair_hits
+from polyhop.planning.separating import _GRID_MIN_SEGMENTS, collisions, separating_lines
 
 SETTINGS = dict(deadline=None, max_examples=40, suppress_health_check=[HealthCheck.too_slow])
 
@@ -65,12 +66,14 @@ def sample_inside(rng, lines, s: int, count: int) -> np.ndarray:
 @settings(**SETTINGS)
 @given(seed=st.integers(0, 2**31 - 1), margin=st.sampled_from([0.0, 0.1, 0.125]),
        dyadic=st.booleans())
-def test_hull_hits_is_the_exact_cut(seed, margin, dyadic):
+def test_pair_hits_of_every_pair_is_the_hit_matrix(seed, margin, dyadic):
+    """The MPC's per-pair form (its own broad phase, the six-line axes) against the cut's
+    matrix form (the hull's own edges); both are checked against shapely in test_cut.py."""
     cp, polys = scene(seed, dyadic=dyadic)
     obs = ObstacleSet.from_polygons(polys, margin)
     ref = hit_matrix(cp, obs)
     s, o = np.nonzero(np.ones_like(ref))
-    assert np.array_equal(hull_hits(cp, obs, s, o).reshape(ref.shape), ref)
+    assert np.array_equal(pair_hits(cp, obs, s, o).reshape(ref.shape), ref)
 
 
 @settings(**SETTINGS)
