@@ -334,61 +334,29 @@ class PlannerService(Service):
         return True
 
     def _pack(self, msg: Obstacles):
-        """The message's polygons as an inflated :class:`ObstacleSet`, equal field by field to
-        ``ObstacleSet.from_polygons(msg.polygons, margin)``.
-
-        Padded in one pass (no list of per-polygon arrays). When the vertex counts are those of
-        the previously packed message and only a few polygons differ, only those are packed and
-        spliced into copies of the previous set's arrays (every field of an obstacle depends on
-        that obstacle alone, so the result is the same bit for bit).
-        """
+        """The message's polygons as an inflated :class:`ObstacleSet`
+        (:meth:`~polyhop.planning.obstacles.ObstacleSet.from_flat`); when the vertex counts are
+        those of the previously packed message and only a few polygons differ, only those are
+        re-packed (:meth:`~polyhop.planning.obstacles.ObstacleSet.with_replaced`, the same set
+        bit for bit)."""
         from polyhop.planning.obstacles import ObstacleSet
 
         margin = self.planner.limits.margin_m
         counts = np.asarray(msg.counts, dtype=np.int64)
         verts = np.asarray(msg.vertices_m, dtype=np.float64)
         prev = self._packed
-        if counts.size == 0:
-            self._packed = None
-            return ObstacleSet.from_polygons([], margin)
         if (prev is not None and prev[0].margin_m == margin and prev[1].shape == counts.shape
                 and np.array_equal(prev[1], counts) and prev[2].shape == verts.shape):
             owner = prev[3]  # polygon of each vertex
             changed = np.unique(owner[(verts != prev[2]).any(axis=1)])
             if changed.size <= max(1, counts.size // 20):
-                out = self._splice(prev[0], changed, verts, counts)
+                out = prev[0].with_replaced(changed, verts, counts)
                 self._packed = (out, counts, verts, owner)
                 return out
-        k = max(int(counts.max()), 3)
-        starts = np.cumsum(counts) - counts
-        slot = np.minimum(np.arange(k)[None, :], counts[:, None] - 1)
-        out = ObstacleSet.from_padded(verts[starts[:, None] + slot], counts, margin)
-        self._packed = (out, counts, verts, np.repeat(np.arange(counts.size), counts))
+        out = ObstacleSet.from_flat(verts, counts, margin)
+        self._packed = (out, counts, verts, np.repeat(np.arange(counts.size), counts)) \
+            if counts.size else None
         return out
-
-    @staticmethod
-    def _splice(base, idx: np.ndarray, verts: np.ndarray, counts: np.ndarray):
-        """``base`` with obstacles ``idx`` re-packed from the flat ``verts`` (same counts)."""
-        import dataclasses
-
-        from polyhop.planning.obstacles import ObstacleSet
-
-        if idx.size == 0:
-            return base
-        k = base.num_slots
-        starts = (np.cumsum(counts) - counts)[idx]
-        slot = np.minimum(np.arange(k)[None, :], counts[idx, None] - 1)
-        part = ObstacleSet.from_padded(verts[starts[:, None] + slot], counts[idx], base.margin_m)
-        fields = {}
-        for name in ("vertices", "normals", "offsets", "aabb", "xmin", "ymin", "xmax", "ymax"):
-            a = getattr(base, name).copy()  # obstacle-major: (M, ...)
-            a[idx] = getattr(part, name)
-            fields[name] = a
-        for name in ("vx", "vy", "nx", "ny", "h"):
-            a = getattr(base, name).copy()  # slot-major: (K, M)
-            a[:, idx] = getattr(part, name)
-            fields[name] = a
-        return dataclasses.replace(base, **fields)
 
     def _obstacle_set(self, msg: Obstacles):
         """The set to plan with (``step`` has already made ``msg`` current)."""

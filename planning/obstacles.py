@@ -145,6 +145,42 @@ class ObstacleSet:
         slot = np.minimum(np.arange(k)[None, :], c[:, None] - 1)  # (M, K)
         return cls.from_padded(v[starts[:, None] + slot], c, margin_m)
 
+    def with_replaced(self, idx: ArrayLike, vertices: ArrayLike, counts: ArrayLike
+                      ) -> ObstacleSet:
+        """This set with obstacles ``idx`` re-built from the flat layout of a whole new message
+        whose vertex counts equal this set's (a few obstacles moved): every field of an obstacle
+        depends on that obstacle alone, so the result equals :meth:`from_flat` of the message
+        bit for bit, at the cost of the changed obstacles only.
+
+        Args:
+            idx: ``(n,)`` indices of the obstacles that changed.
+            vertices, counts: the new message's flat vertices ``(V, 2)`` and counts ``(M,)``.
+
+        Raises:
+            ValueError: the counts are not this set's.
+        """
+        i = np.asarray(idx, dtype=np.int64).reshape(-1)
+        c = np.asarray(counts, dtype=np.int64).reshape(-1)
+        if not np.array_equal(c, self.counts):
+            raise ValueError("with_replaced needs the same vertex counts as the set it changes")
+        if i.size == 0:
+            return self
+        v = np.asarray(vertices, dtype=np.float64).reshape(-1, 2)
+        k = self.num_slots
+        starts = (np.cumsum(c) - c)[i]
+        slot = np.minimum(np.arange(k)[None, :], c[i, None] - 1)
+        part = ObstacleSet.from_padded(v[starts[:, None] + slot], c[i], self.margin_m)
+        fields = {}
+        for name in ("vertices", "normals", "offsets", "aabb", "xmin", "ymin", "xmax", "ymax"):
+            a = getattr(self, name).copy()  # obstacle-major: (M, ...)
+            a[i] = getattr(part, name)
+            fields[name] = a
+        for name in ("vx", "vy", "nx", "ny", "h"):
+            a = getattr(self, name).copy()  # slot-major: (K, M)
+            a[:, i] = getattr(part, name)
+            fields[name] = a
+        return dataclasses.replace(self, **fields)
+
     @classmethod
     def from_padded(
         cls, vertices: ArrayLike, counts: ArrayLike, margin_m: float

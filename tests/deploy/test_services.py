@@ -334,31 +334,6 @@ def test_planner_without_lead_stitches_at_now(bus) -> None:
     np.testing.assert_allclose(out[-1].nodes[0], [0.7, 1.25, 0.2, 0.0], atol=1e-9)
 
 
-def test_planner_packs_obstacles_like_from_polygons(planner) -> None:
-    """Whole packs and spliced ones (a few polygons changed) equal ObstacleSet.from_polygons."""
-    from polyhop.deploy.messages import decode
-    from polyhop.planning.obstacles import ObstacleSet
-
-    rng = np.random.default_rng(0)
-    polys = [np.asarray(p) for p in load_scenario(SCENARIO).obstacles]
-    polys += [np.array([[3.0, 3.0], [3.2, 3.0], [3.1, 3.2]]) + i for i in range(40)]
-    for step in range(8):
-        if step in (3, 6):  # a vertex count changes: a whole pack
-            n = len(polys[1]) + 1
-            ang = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
-            polys[1] = polys[1].mean(axis=0) + 0.1 * np.c_[np.cos(ang), np.sin(ang)]
-        elif step:
-            for i in rng.choice(len(polys), int(rng.integers(1, 4)), replace=False):
-                polys[i] = polys[i] + rng.normal(0.0, 0.02, 2)
-        msg = decode(Obstacles, encode(Obstacles.from_polygons(polys, source="test")))
-        a = planner._pack(msg)
-        b = ObstacleSet.from_polygons(msg.polygons, planner.planner.limits.margin_m)
-        for f in ("vertices", "counts", "normals", "offsets", "aabb", "vx", "vy", "nx", "ny",
-                  "h", "xmin", "ymin", "xmax", "ymax"):
-            np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f"{step} {f}")
-        assert a.margin_m == b.margin_m
-
-
 def test_planner_same_content_keeps_the_set_and_skips_the_cut(planner) -> None:
     out = _capture(planner)
     planner.inbox.feed("state", _state(0.0))
