@@ -65,6 +65,7 @@ class _Counters:
     rejected_reference: collections.Counter = field(default_factory=collections.Counter)
     lean_clipped: int = 0
     reference_errors: int = 0
+    tick_errors: int = 0  # ticks whose computation raised: the safe command was sent
     touchdowns: int = 0
     liftoffs: int = 0
 
@@ -138,8 +139,24 @@ class HopperController:
         return self._seq
 
     def step(self, state: RobotState | None, t_s: float) -> ControlOutput:
-        """One control tick at controller time ``t_s`` (s) on ``state`` (``None``: link down)."""
+        """One control tick at controller time ``t_s`` (s) on ``state`` (``None``: link down).
+
+        Never raises: the control tick's one error policy (every loop that drives the robot
+        calls this) is that a tick whose computation raises sends the safe command, status
+        ``"error"``, counted in ``tick_errors`` (the first one logged with its traceback)."""
         self.counters.ticks += 1
+        try:
+            return self._step(state, t_s)
+        except Exception:  # noqa: BLE001 - last line of defence: safe command, counted
+            self.counters.tick_errors += 1
+            if self.counters.tick_errors == 1:
+                log.exception("control tick raised; sending the safe command (counted from now "
+                              "on)")
+            cmd = RobotCommand.safe(seq=self._next_seq(), stamp_s=t_s)
+            return ControlOutput(cmd, "error", -1, RefSample(_ZERO2, _ZERO2, _ZERO2), _ZERO2,
+                                 _QI, _ZERO3)
+
+    def _step(self, state: RobotState | None, t_s: float) -> ControlOutput:
         try:
             ref = self.reference.sample(t_s)
             acc_ff = self._feed_forward(t_s, ref)

@@ -18,7 +18,7 @@ import numpy as np
 from polyhop.control.controller import ControlOutput, HopperController
 from polyhop.control.link import RobotLink
 from polyhop.control.loop import FixedRateLoop, LockstepClock, LoopStats, WallClock
-from polyhop.control.reference import Reference, RefSample
+from polyhop.control.reference import Reference
 from polyhop.control.state import RobotCommand, RobotState
 from polyhop.robot import RobotConfig
 
@@ -29,7 +29,6 @@ log = logging.getLogger(__name__)
 #: Controller status string → code stored in the log's ``status`` array.
 STATUS_CODES = {"ok": 0, "no_state": 1, "non_finite": 2, "bad_quaternion": 3, "error": 4,
                 "fallen": 5}
-_ZERO_REF = RefSample(np.zeros(2), np.zeros(2), np.zeros(2))
 
 _FIELDS = {  # name: (trailing shape, dtype)
     "t": ((), float), "torso_pos": ((3,), float), "torso_vel": ((3,), float),
@@ -163,21 +162,10 @@ class ControlSession:
         loop = FixedRateLoop(rate, self.clock)
         t0 = self.clock.now()
 
-        errors = [0]
-
         def tick(k: int, due: float) -> bool | None:
             t = due - t0
-            try:
-                state = link.read_state()
-                out = ctl.step(state, t)
-            except Exception:  # noqa: BLE001 - last line of defence: safe command, counted
-                errors[0] += 1
-                if errors[0] == 1:
-                    log.exception("control tick raised; sending the safe command")
-                state = None
-                out = ControlOutput(RobotCommand.safe(stamp_s=t), "error", -1,
-                                    _ZERO_REF, np.zeros(2), np.array([1.0, 0, 0, 0]),
-                                    np.zeros(3))
+            state = link.read_state()
+            out = ctl.step(state, t)  # never raises: a failed tick is the safe command, counted
             sent = link.send_command(out.command)
             if rec is not None:
                 rec.append(t, state, out, sent)
@@ -189,7 +177,7 @@ class ControlSession:
         c = ctl.counters
         counters = {"ticks": c.ticks, "bad_state": dict(c.bad_state),
                     "rejected_reference": dict(c.rejected_reference),
-                    "reference_errors": c.reference_errors, "tick_errors": errors[0],
+                    "reference_errors": c.reference_errors, "tick_errors": c.tick_errors,
                     "lean_clipped": c.lean_clipped, "touchdowns": c.touchdowns,
                     "liftoffs": c.liftoffs}
         return SessionResult(stats, rec if rec is not None else RunLog(16),

@@ -206,6 +206,9 @@ class ControlService(Service):
             self.counters["states_rejected"] = sum(st.states_rejected.values())
             for k, v in self.monitor.counters.items():
                 self.counters[f"monitor.{k}"] = v
+            cc = self.controller.counters  # tick_errors: ticks that sent the safe command
+            self.counters["tick_errors"] = cc.tick_errors
+            self.counters["reference_errors"] = cc.reference_errors
 
     def _robot_flags(self, state, t: float) -> None:
         """Act on the flags of a fresh state (docs/robot-link.md, "The robot's flags").

@@ -24,11 +24,11 @@ def test_session_records_and_survives_a_lost_link_and_a_crashing_controller(robo
     clock = _Clock()
     link = FakeLink(FakeLinkConfig(), LinkLimits.of(robot), clock=clock)
 
-    class Flaky(HopperController):
-        def step(self, state, t_s):
+    class Flaky(HopperController):  # a bug inside the tick's computation
+        def _step(self, state, t_s):
             if 0.03 <= t_s < 0.035:
                 raise RuntimeError("bug")
-            return super().step(state, t_s)
+            return super()._step(state, t_s)
 
     def on_tick(t, state, out):
         if t >= 0.05:
@@ -48,3 +48,20 @@ def test_session_records_and_survives_a_lost_link_and_a_crashing_controller(robo
     # every tick sent something; the bad ones sent the safe command
     assert len(link.sent) == 100
     assert all(c.mode == 0 for c, s in zip(link.sent, a["status"]) if s != 0)
+
+
+def test_a_raising_tick_is_the_safe_command_in_every_loop() -> None:
+    """ControlService.step and ControlSession.run both call HopperController.step, which holds the (one
+    implementation, HopperController.step): a raising tick sends the safe command, counted."""
+    from polyhop.robot import load_robot
+
+    robot = load_robot()
+
+    class Broken(HopperController):
+        def _step(self, state, t_s):
+            raise RuntimeError("bug")
+
+    ctl = Broken(robot)
+    out = ctl.step(None, 1.0)
+    assert out.status == "error" and out.command.mode == 0 and ctl.counters.tick_errors == 1
+    assert ctl.step(None, 1.001).status == "error" and ctl.counters.tick_errors == 2
