@@ -51,8 +51,8 @@ def test_session_records_and_survives_a_lost_link_and_a_crashing_controller(robo
 
 
 def test_a_raising_tick_is_the_safe_command_in_every_loop() -> None:
-    """ControlService.step and ControlSession.run both call HopperController.step, which holds the (one
-    implementation, HopperController.step): a raising tick sends the safe command, counted."""
+    """ControlService.step and ControlSession.run both call HopperController.step, the one
+    error policy: a raising tick sends the safe command, counted."""
     from polyhop.robot import load_robot
 
     robot = load_robot()
