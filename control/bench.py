@@ -97,7 +97,8 @@ def bench_control(robot: RobotConfig, *, duration_s: float = 10.0,
             (None: neither pinned nor locked).
     """
     from polyhop.control.link import UdpLinkConfig, make_link
-    from polyhop.control.loop import FixedRateLoop, WallClock, prepare_realtime
+    from polyhop.control.loop import FixedRateLoop, WallClock
+    from polyhop.priority import prepare_realtime
     from polyhop.control.reference import HoldReference
     from polyhop.control.session import ControlSession
     from polyhop.sim.evaluate import hop_stats

@@ -12,11 +12,9 @@ factor.
 
 from __future__ import annotations
 
-import ctypes
 import gc
 import logging
 import math
-import os
 import threading
 import time
 from collections.abc import Callable
@@ -24,77 +22,11 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-__all__ = ["WallClock", "LockstepClock", "FixedRateLoop", "LoopStats", "set_timer_slack",
-           "try_realtime_priority", "try_lock_memory", "try_pin_cpu", "prepare_realtime"]
+from polyhop.priority import prepare_realtime, set_timer_slack  # noqa: F401 (prepare_realtime: until polyhop/commands/sim.py imports it from polyhop.priority)
+
+__all__ = ["WallClock", "LockstepClock", "FixedRateLoop", "LoopStats"]
 
 log = logging.getLogger(__name__)
-
-_PR_SET_TIMERSLACK = 29
-_MCL_CURRENT, _MCL_FUTURE = 1, 2
-
-
-def set_timer_slack(ns: int = 1000) -> bool:
-    """Ask Linux for a small timer slack (default 50 µs) so sleeps end closer to their time."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        return libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(ns), 0, 0, 0) == 0
-    except (OSError, AttributeError):
-        return False
-
-
-def try_realtime_priority(priority: int) -> bool:
-    """Try ``SCHED_FIFO`` at ``priority`` for this process; log and return False if refused."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        return True
-    except (AttributeError, PermissionError, OSError) as e:
-        log.warning("SCHED_FIFO priority %d refused (%s); running at normal priority",
-                    priority, e)
-        return False
-
-
-def try_lock_memory() -> bool:
-    """``mlockall(MCL_CURRENT | MCL_FUTURE)``: no page fault of this process waits on the disk
-    (a real-time loop's standard preparation). Logs and returns False where refused."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
-            return True
-        err = ctypes.get_errno()
-        log.warning("mlockall refused (%s); memory stays pageable", os.strerror(err))
-    except (OSError, AttributeError) as e:
-        log.warning("mlockall unavailable (%s)", e)
-    return False
-
-
-def try_pin_cpu(cpu: int) -> bool:
-    """Pin this process to one CPU (fewer migrations and cache refills for the loop).
-
-    Returns False, with a warning, where the CPU does not exist or the call is refused.
-    """
-    try:
-        os.sched_setaffinity(0, {int(cpu)})
-        return True
-    except (AttributeError, OSError, ValueError) as e:
-        log.warning("pinning to CPU %s refused (%s); the scheduler places the loop", cpu, e)
-        return False
-
-
-def prepare_realtime(*, cpu: int | None = None, lock_memory: bool = False,
-                     priority: int | None = None) -> dict:
-    """This process's real-time preparation, in order: pin to ``cpu``, ``mlockall``,
-    ``SCHED_FIFO`` at ``priority`` (each only when asked; each refusal is a warning).
-
-    Returns:
-        What took effect: ``{"cpu": int | None, "memory_locked": bool,
-        "rt_priority": int | None}`` (None / False: not asked or refused).
-    """
-    pinned = cpu is not None and try_pin_cpu(cpu)
-    locked = bool(lock_memory) and try_lock_memory()
-    prio = priority is not None and try_realtime_priority(priority)
-    return {"cpu": cpu if pinned else None, "memory_locked": locked,
-            "rt_priority": priority if prio else None}
-
 
 class WallClock:
     """Monotonic wall clock; waits by sleeping, then spinning for the last ``spin_s``.

@@ -153,7 +153,7 @@ class ControlService(Service):
         self.monitor.set_obstacles(msg.vertices_m, msg.counts)
 
     def _realtime_setup(self) -> None:
-        from polyhop.control.loop import prepare_realtime
+        from polyhop.priority import prepare_realtime
 
         c = self.config
         rt = prepare_realtime(cpu=c.cpu, lock_memory=c.lock_memory, priority=c.rt_priority)

@@ -1,4 +1,6 @@
-"""Process scheduling of a stack service: CFS ``nice`` or a ``SCHED_FIFO`` priority (Linux).
+"""Process scheduling and real-time settings (Linux): CFS ``nice`` or a ``SCHED_FIFO``
+priority for a stack service, and the real-time loop's preparation (CPU pinning, ``mlockall``,
+a FIFO priority for the loop's thread, timer slack). The one home of these system calls.
 
 ``polyhop service NAME --nice N`` / ``--rt-priority P`` call :func:`apply_process_priority`
 first thing, before numpy's or zenoh's threads exist where possible, so that every thread of the
@@ -14,11 +16,17 @@ as a message and logged as a warning by the caller: the service then runs at nor
 
 from __future__ import annotations
 
+import ctypes
+import logging
 import os
 from dataclasses import dataclass
 from typing import Optional
 
-__all__ = ["Priority", "apply_process_priority", "current_priority", "describe"]
+__all__ = ["Priority", "apply_process_priority", "current_priority", "describe",
+           "set_timer_slack", "try_realtime_priority", "try_lock_memory", "try_pin_cpu",
+           "prepare_realtime"]
+
+log = logging.getLogger(__name__)
 
 NICE_RANGE = (-20, 19)
 RT_RANGE = (1, 99)
@@ -65,6 +73,20 @@ class Priority:
         return out
 
 
+def _fifo_or_raise(tid: int, prio: Priority) -> None:
+    """The one ``SCHED_FIFO`` call (``tid`` 0: the calling thread)."""
+    os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio.rt_priority))
+
+
+def _set_fifo(tid: int, prio: Priority) -> Optional[str]:
+    """:func:`_fifo_or_raise`; ``None`` when it took effect, else why not."""
+    try:
+        _fifo_or_raise(tid, prio)
+        return None
+    except (AttributeError, OSError) as e:
+        return f"{e}; needs CAP_SYS_NICE or an rtprio limit"
+
+
 def _threads() -> list[int]:
     try:
         return sorted(int(t) for t in os.listdir("/proc/self/task"))
@@ -91,8 +113,7 @@ def apply_process_priority(prio: Priority) -> Optional[str]:
         calls.append((lambda t: os.setpriority(os.PRIO_PROCESS, t, prio.nice),
                       f"nice {prio.nice}"))
     if prio.rt_priority is not None:
-        param = os.sched_param(prio.rt_priority)
-        calls.append((lambda t: os.sched_setscheduler(t, os.SCHED_FIFO, param),
+        calls.append((lambda t: _fifo_or_raise(t, prio),
                       f"SCHED_FIFO priority {prio.rt_priority}"))
     refused: dict[str, list] = {}  # what -> [threads refused, first error]
     for _ in range(10):
@@ -126,7 +147,7 @@ def apply_to_pid(pid: int, prio: Priority) -> bool:
         if prio.nice != 0:
             os.setpriority(os.PRIO_PROCESS, pid, prio.nice)
         if prio.rt_priority is not None:
-            os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(prio.rt_priority))
+            _fifo_or_raise(pid, prio)
         return True
     except (AttributeError, OSError):
         return False
@@ -149,3 +170,71 @@ def describe(metrics: dict) -> str:
     """``"fifo 30"``, ``"nice 10"`` or ``""`` (normal) from :func:`current_priority` gauges."""
     fifo, nice = int(metrics.get("sched_fifo", 0)), int(metrics.get("sched_nice", 0))
     return f"fifo {fifo}" if fifo else (f"nice {nice}" if nice else "")
+
+
+# ------------------------------------------------------------- the real-time loop's setup
+_PR_SET_TIMERSLACK = 29
+_MCL_CURRENT, _MCL_FUTURE = 1, 2
+
+
+def set_timer_slack(ns: int = 1000) -> bool:
+    """Ask Linux for a small timer slack (default 50 µs) so sleeps end closer to their time."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(ns), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def try_realtime_priority(priority: int) -> bool:
+    """``SCHED_FIFO`` at ``priority`` for the calling thread (the loop's: a higher priority than
+    the rest of its process, :func:`apply_process_priority`); logs and returns False where
+    refused."""
+    why = _set_fifo(0, Priority(rt_priority=priority))
+    if why is not None:
+        log.warning("SCHED_FIFO priority %d refused (%s); running at normal priority",
+                    priority, why)
+    return why is None
+
+
+def try_lock_memory() -> bool:
+    """``mlockall(MCL_CURRENT | MCL_FUTURE)``: no page fault of this process waits on the disk
+    (a real-time loop's standard preparation). Logs and returns False where refused."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
+            return True
+        err = ctypes.get_errno()
+        log.warning("mlockall refused (%s); memory stays pageable", os.strerror(err))
+    except (OSError, AttributeError) as e:
+        log.warning("mlockall unavailable (%s)", e)
+    return False
+
+
+def try_pin_cpu(cpu: int) -> bool:
+    """Pin this process to one CPU (fewer migrations and cache refills for the loop).
+
+    Returns False, with a warning, where the CPU does not exist or the call is refused.
+    """
+    try:
+        os.sched_setaffinity(0, {int(cpu)})
+        return True
+    except (AttributeError, OSError, ValueError) as e:
+        log.warning("pinning to CPU %s refused (%s); the scheduler places the loop", cpu, e)
+        return False
+
+
+def prepare_realtime(*, cpu: int | None = None, lock_memory: bool = False,
+                     priority: int | None = None) -> dict:
+    """This process's real-time preparation, in order: pin to ``cpu``, ``mlockall``,
+    ``SCHED_FIFO`` at ``priority`` (each only when asked; each refusal is a warning).
+
+    Returns:
+        What took effect: ``{"cpu": int | None, "memory_locked": bool,
+        "rt_priority": int | None}`` (None / False: not asked or refused).
+    """
+    pinned = cpu is not None and try_pin_cpu(cpu)
+    locked = bool(lock_memory) and try_lock_memory()
+    prio = priority is not None and try_realtime_priority(priority)
+    return {"cpu": cpu if pinned else None, "memory_locked": locked,
+            "rt_priority": priority if prio else None}

@@ -8,7 +8,8 @@ import threading
 
 import pytest
 
-from polyhop.control.loop import FixedRateLoop, LockstepClock, WallClock, try_pin_cpu
+from polyhop.control.loop import FixedRateLoop, LockstepClock, WallClock
+from polyhop.priority import try_pin_cpu
 
 
 class SteppedClock:
