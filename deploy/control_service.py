@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import logging
 import math
-import select
 import time
 from dataclasses import dataclass, field
 from typing import Optional
@@ -165,7 +164,7 @@ class ControlService(Service):
             self.metrics["rt_priority"] = float(rt["rt_priority"] or 0)
 
     def step(self, now_s: float) -> None:
-        _wait_readable(self.link, 1.5 / self.config.rate_hz)
+        self.link.wait(1.5 / self.config.rate_hz)  # paced by the robot's 1 kHz states
         now_s = time.monotonic()
         state = self.link.read_state()  # None: link down (no valid state within its watchdog)
         fresh = state is not None and state.seq != self._last_seq
@@ -385,20 +384,3 @@ class ControlService(Service):
                 "brake_reaction_ms": {k: {**percentiles(v), "max": max(v), "n": len(v)}
                                       for k, v in self._brake_ms.items()},
                 "tube_exits": int(self.counters["tube_exits"])}
-
-
-def _wait_readable(link, timeout_s: float) -> None:
-    """Block until the link has a datagram waiting or ``timeout_s`` passed.
-
-    ``RobotLink`` has no wait call yet; this selects on the UDP link's socket (a private
-    attribute of :class:`polyhop.control.udp.UdpLink`) and falls back to sleeping.
-    """
-    wait = getattr(link, "wait", None)
-    if callable(wait):
-        wait(timeout_s)
-        return
-    sock = getattr(link, "_sock", None)
-    if sock is not None:
-        select.select([sock], [], [], timeout_s)
-    else:
-        time.sleep(timeout_s)
