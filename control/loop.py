@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from polyhop.priority import prepare_realtime, set_timer_slack  # noqa: F401 (prepare_realtime: until polyhop/commands/sim.py imports it from polyhop.priority)
+from polyhop.priority import set_timer_slack
 
 __all__ = ["WallClock", "LockstepClock", "FixedRateLoop", "LoopStats"]
 

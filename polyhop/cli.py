@@ -20,10 +20,25 @@ COMMANDS = (plan, scenario, bench, service, up, graph, status, goal, summary, si
             perception, record, replay, link, bus)
 
 
+EPILOG = """\
+Exit status (every command; `polyhop COMMAND --help` says what each code means for it):
+  0    success
+  1    what was asked for failed or was refused: a run failed, a check found problems,
+       the judge failed, a key file is unusable, a folder is not empty
+  2    bad arguments, config or input file: also an option value out of range, an unknown
+       name in a list option, an output path that cannot be written (its folder does not
+       exist, where the command does not create it, or cannot be written)
+  3    a well-formed question without an answer (no_path and the like)
+  130  interrupted (Ctrl-C)
+No input ends in a Python traceback; the message names the option or file at fault.
+"""
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="polyhop",
-        description="Dynamically feasible planning in clutter via reachable Bezier polytopes.")
+        description="Dynamically feasible planning in clutter via reachable Bezier polytopes.",
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="version", version=f"polyhop {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0,
                         help="more log output (-v info, -vv debug)")

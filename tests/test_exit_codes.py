@@ -143,6 +143,21 @@ def inputs(tmp_path, monkeypatch):
         if launcher:
             (tmp_path / name / "launcher.json").write_text(json.dumps({"stopped_by": "duration"}))
         f[name] = str(tmp_path / name)
+    # ... and folders that are not: launch.json a list, a bare {}, launcher.json a list
+    for name, launch, launcher in (("run_list", "[]", None), ("run_empty", "{}", None),
+                                   ("run_bad_launcher", '{"mode": "sim"}', "[1]")):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "launch.json").write_text(launch)
+        if launcher is not None:
+            (tmp_path / name / "launcher.json").write_text(launcher)
+        f[name] = str(tmp_path / name)
+    # a bare {} beside what a run's services left: summarised
+    (tmp_path / "run_bare").mkdir()
+    (tmp_path / "run_bare" / "launch.json").write_text("{}")
+    (tmp_path / "run_bare" / "launcher.json").write_text(json.dumps({"stopped_by": "duration"}))
+    f["run_bare"] = str(tmp_path / "run_bare")
+    # an output path under a file: cannot be written, whoever runs the test (root too)
+    f["unwritable"] = str(tmp_path / "full" / "x" / "sub")
     # zenoh: a profile on free ports nobody listens on, and one whose port is taken
     ports = _free_ports(2)
     f["profile"] = str(load_profile("local").with_listen(
@@ -153,8 +168,13 @@ def inputs(tmp_path, monkeypatch):
     taken.listen()
     f["busy"] = str(load_profile("local").with_listen(
         {"mpc": [f"tcp/127.0.0.1:{taken.getsockname()[1]}"]}).save(tmp_path / "busy.json5"))
+    # a UDP port in use (sim hil --port)
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    udp.bind(("127.0.0.1", 0))
+    f["udp_busy"] = str(udp.getsockname()[1])
     yield f
     taken.close()
+    udp.close()
 
 
 def _exit_status(argv: list[str], capsys, caplog) -> tuple[int, str]:
@@ -183,30 +203,56 @@ CASES = [
     (["plan", "{ok}", "--out", "{tmp}/p.json", "--set", "graph.n=1"], 2, "planner."),
     (["plan", "{wall}", "--out", "{tmp}/p.json"], 3, "no_path"),
     (["plan", "{goal_hit}", "--out", "{tmp}/p.json"], 3, "goal_in_collision"),
-    # scenario: check 0 / 1; generators 0 / 1
+    (["plan", "{ok}", "--out", "{unwritable}/p.json"], 2, "--out"),
+    (["plan", "{ok}", "--out", "{tmp}/p.json", "--plot", "{unwritable}/p.png"], 2, "--plot"),
+    (["plan", "{ok}", "--out", "{tmp}/p.json", "--plot", "{tmp}/p.nosuchformat"], 2,
+     "matplotlib cannot write"),
+    (["plan", "{ok}", "--out", "{tmp}/full"], 2, "is a folder"),
+    # scenario: check 0 / 1; generators 0 / 2
     (["scenario", "check", "{ok}"], 0, "ok:"),
     (["scenario", "check", "{ok}", "{bad}"], 1, "missing required key 'goal'"),
     (["scenario", "check", "{tmp}/none.yaml"], 1, "file not found"),
     (["scenario", "forest", "--obstacles", "5", "--out", "{tmp}/f.yaml"], 0, "wrote"),
-    (["scenario", "forest", "--size", "1", "--out", "{tmp}/f.yaml"], 1, "size_m"),
-    (["scenario", "boxes", "--out", "{tmp}/no/b.yaml"], 1, "does not exist"),
+    (["scenario", "forest", "--size", "1", "--out", "{tmp}/f.yaml"], 2, "size_m"),
+    (["scenario", "boxes", "--out", "{tmp}/no/b.yaml"], 2, "does not exist"),
     (["scenario", "movingai", "{tmp}/x.map", "{tmp}/x.scen", "--row", "0", "--cell", "0.2",
-      "--out", "{tmp}/m.yaml"], 1, "not found"),
+      "--out", "{tmp}/m.yaml"], 2, "not found"),
     (["scenario", "forest", "--size", "-1", "--out", "{tmp}/f.yaml"], 2, "positive"),
-    # bench: only the refusals (a bench itself takes minutes)
-    (["bench", "planning", "--ticks", "5", "--out", "{tmp}/b.json"], 1, "--ticks"),
-    (["bench", "control", "--duration", "0.5", "--out", "{tmp}/b.json"], 1, "--duration"),
-    (["bench", "control", "--cpus", "x", "--out", "{tmp}/b.json"], 1, "--cpus"),
-    (["bench", "mpc", "--ticks", "5", "--out", "{tmp}/b.json"], 1, "--ticks"),
-    (["bench", "perception", "--frames", "5", "--out", "{tmp}/b.json"], 1, "--frames"),
-    (["bench", "quality", "--repeats", "0", "--out", "{tmp}/b.json"], 1, "--repeats"),
-    (["bench", "quality", "--scenarios", "nowhere", "--out", "{tmp}/b.json"], 1, "unknown"),
-    (["bench", "quality", "--peers", "nobody", "--out", "{tmp}/b.json"], 1, "unknown peers"),
-    (["bench", "quality", "--peer-time-limit", "x", "--out", "{tmp}/b.json"], 1, "time limit"),
-    (["bench", "quality", "--bitstar-budget", "0", "--out", "{tmp}/b.json"], 1, "budget"),
+    # bench: only the refusals (a bench itself takes minutes), each before the bench starts
+    (["bench", "planning", "--ticks", "5", "--out", "{tmp}/b.json"], 2, "--ticks must be"),
+    (["bench", "planning", "--paper-ticks", "0", "--out", "{tmp}/b.json"], 2,
+     "--paper-ticks must be >= 1"),
+    (["bench", "planning", "--cases", "bogus", "--out", "{tmp}/b.json"], 2, "'bogus'"),
+    (["bench", "planning", "--cases", "forest-500,bogus", "--out", "{tmp}/b.json"], 2,
+     "--cases"),
+    (["bench", "planning", "--out", "{unwritable}/b.json"], 2, "--out"),
+    (["bench", "control", "--duration", "0.5", "--out", "{tmp}/b.json"], 2, "--duration"),
+    (["bench", "control", "--cpus", "x", "--out", "{tmp}/b.json"], 2, "--cpus"),
+    (["bench", "control", "--robot", "{robot_bad}", "--out", "{tmp}/b.json"], 2, "nosuchkey"),
+    (["bench", "control", "--out", "{unwritable}/b.json"], 2, "--out"),
+    (["bench", "mpc", "--ticks", "5", "--out", "{tmp}/b.json"], 2, "--ticks"),
+    (["bench", "mpc", "--robot", "{robot_bad}", "--out", "{tmp}/b.json"], 2, "nosuchkey"),
+    (["bench", "mpc", "--quality-seeds", "x", "--out", "{tmp}/b.json"], 2, "--quality-seeds"),
+    (["bench", "mpc", "--quality-seeds", "0,-1", "--out", "{tmp}/b.json"], 2,
+     "--quality-seeds"),
+    (["bench", "perception", "--frames", "5", "--out", "{tmp}/b.json"], 2, "--frames"),
+    (["bench", "perception", "--segmenters", "bogus", "--out", "{tmp}/b.json"], 2, "'bogus'"),
+    (["bench", "perception", "--out", "{unwritable}/b.json"], 2, "--out"),
+    (["bench", "quality", "--repeats", "0", "--out", "{tmp}/b.json"], 2, "--repeats"),
+    (["bench", "quality", "--scenarios", "nowhere", "--out", "{tmp}/b.json"], 2, "unknown"),
+    (["bench", "quality", "--peers", "nobody", "--out", "{tmp}/b.json"], 2, "unknown peers"),
+    (["bench", "quality", "--peer-time-limit", "x", "--out", "{tmp}/b.json"], 2, "time limit"),
+    (["bench", "quality", "--bitstar-budget", "0", "--out", "{tmp}/b.json"], 2, "budget"),
+    (["bench", "quality", "--out", "{unwritable}/b.json"], 2, "--out"),
     (["bench", "safety", "--runs", "0", "--out", "{tmp}/s.json"], 2, "--runs"),
     (["bench", "safety", "--duration", "0", "--out", "{tmp}/s.json"], 2, "--duration"),
+    (["bench", "safety", "--out", "{unwritable}/s.json"], 2, "--out"),
     (["bench", "stack", "--duration", "x"], 2, "invalid float"),
+    (["bench", "stack", "--duration", "0", "--out", "{tmp}/s.json"], 2, "--duration"),
+    (["bench", "stack", "--duration", "-5", "--out", "{tmp}/s.json"], 2, "--duration"),
+    (["bench", "stack", "--runs", "bogus", "--out", "{tmp}/s.json"], 2, "'bogus'"),
+    (["bench", "stack", "--runs", "forest-small,bogus", "--out", "{tmp}/s.json"], 2, "--runs"),
+    (["bench", "stack", "--run-dir", "{unwritable}", "--out", "{tmp}/s.json"], 2, "--run-dir"),
     # sim: 0 for a 0.3 s hop; every 2 (track / characterize 0 and 1 need long runs)
     (["sim", "hop", "--duration", "0.3"], 0, "hops"),
     (["sim", "hop", "--duration", "0"], 2, "--duration"),
@@ -217,6 +263,10 @@ CASES = [
     (["sim", "track", "{plan_no_path}", "--scenario", "{bad}"], 2, "goal"),
     (["sim", "hil", "--key-file", "{tmp}/none.key"], 2, "link keygen"),
     (["sim", "hil", "--key-file", "{good}", "--scenario", "{bad}"], 2, "goal"),
+    (["sim", "hil", "--key-file", "{good}", "--port", "{udp_busy}"], 2, "already in use"),
+    (["sim", "hil", "--key-file", "{good}", "--port", "70000"], 2, "--port"),
+    (["sim", "hil", "--key-file", "{good}", "--controller-host", "no.such.host.invalid"], 2,
+     "--controller-host"),
     (["sim", "characterize", "--cases", "nosuch", "--out", "{tmp}/t.yaml"], 2, "nosuch"),
     (["sim", "characterize", "--robot", "{robot_bad}"], 2, "nosuchkey"),
     (["sim", "render", "--scenario", "{tmp}/none.yaml"], 2, "file not found"),
@@ -232,7 +282,23 @@ CASES = [
     (["calibrate", "{grey}", "--markers", "{markers_bad}", "--out", "{tmp}/c.yaml"], 2, "bogus"),
     (["calibrate", "{grey}", "--points", "{points}", "--out", "{tmp}/c.yaml",
       "--max-error-px", "0"], 2, "--max-error-px"),
-    # perception detect: 0 / 2 (train: a training run)
+    (["calibrate", "{grey}", "--points", "{points}", "--out", "{unwritable}/c.yaml"], 2,
+     "--out"),
+    # perception detect: 0 / 2; train: only the refusals (0 is a training run)
+    (["perception", "detect", "{grey}", "--out", "{unwritable}/o.json"], 2, "--out"),
+    (["perception", "detect", "{grey}", "--out", "{tmp}/o.json", "--overlay",
+      "{unwritable}/o.png"], 2, "--overlay"),
+    (["perception", "detect", "{grey}", "--out", "{tmp}/o.json", "--overlay", "{tmp}/o.nope"],
+     2, "cv2 cannot write"),
+    (["perception", "train", "--device", "bogus"], 2, "cpu, cuda, cuda:N or mps"),
+    (["perception", "train", "--device", "cuda:x"], 2, "--device"),
+    (["perception", "train", "--steps", "0"], 2, "--steps"),
+    (["perception", "train", "--scenes", "-1"], 2, "--scenes"),
+    (["perception", "train", "--batch", "x"], 2, "--batch"),
+    (["perception", "train", "--threads", "0"], 2, "--threads"),
+    (["perception", "train", "--seed", "-1"], 2, "--seed"),
+    (["perception", "train", "--device", "cpu", "--out", "{unwritable}/w.pt"], 2, "--out"),
+    (["perception", "train", "--device", "cpu", "--cache", "{unwritable}"], 2, "--cache"),
     (["perception", "detect", "{grey}", "--out", "{tmp}/o.json"], 0, "0 obstacles"),
     (["perception", "detect", "{tmp}/none.png", "--out", "{tmp}/o.json"], 2, "does not exist"),
     (["perception", "detect", "{grey}", "--frame", "3", "--out", "{tmp}/o.json"], 2, "no frame"),
@@ -247,6 +313,7 @@ CASES = [
     (["record", "--scenario", "{ok}", "--duration", "0", "--out", "{tmp}/r"], 2, "duration"),
     (["record", "--scenario", "{ok}", "--duration", "1", "--fps", "500", "--out", "{tmp}/r"], 2,
      "fps"),
+    (["record", "--scenario", "{ok}", "--duration", "1", "--out", "{unwritable}"], 2, "--out"),
     (["replay", "{grey}", "--calib", "{tmp}/none.yaml", "--no-bus", "--out", "{tmp}/r.jsonl"], 2,
      "calibration"),
     (["replay", "{grey}", "--calib", "{tmp}/none.yaml", "--no-bus"], 2, "--no-bus needs --out"),
@@ -264,23 +331,32 @@ CASES = [
     (["bus", "keygen", "{tmp}/certs", "--days", "0"], 2, "--days"),
     (["bus", "keygen", "{tmp}/certs", "--zenoh", "nowhere"], 2, "nowhere"),
     (["bus", "keygen", "{tmp}/certs", "--graph", "{tmp}/none.yaml"], 2, "cannot read"),
-    # graph: 0 / 1
+    # graph: 0 / 1 / 2
     (["graph", "--mermaid", "--mode", "replay"], 0, "flowchart"),
     (["graph", "--check", "--graph", "{graph_ghost}"], 1, "ghost"),
-    (["graph", "--mermaid", "--graph", "{tmp}/none.yaml"], 1, "cannot read"),
+    (["graph", "--mermaid", "--graph", "{tmp}/none.yaml"], 2, "cannot read"),
+    (["graph", "--check", "--graph", "{tmp}/none.yaml"], 2, "cannot read"),
+    (["graph", "--check", "--graph", "{points}"], 2, "points"),
     # summary: 0 / 1 / 2
     (["summary", "{run_ok}"], 0, "OK"),
     (["summary", "{run_cut}"], 1, "did not finish"),
     (["summary", "{tmp}"], 2, "not a run directory"),
+    (["summary", "{run_list}"], 2, "not an object"),
+    (["summary", "{run_empty}"], 2, "not a run directory"),
+    (["summary", "{run_bad_launcher}"], 2, "launcher.json holds a JSON list"),
+    (["summary", "{run_bare}"], 0, "OK"),
+    (["summary", "{tmp}/none"], 2, "not a run directory"),
     # status, goal: nobody answers on free ports (a fraction of a second), bad arguments
     (["status", "--zenoh", "{profile}", "--wait", "0.2"], 1, "no service answered"),
-    (["status", "--zenoh", "nowhere"], 1, "nowhere"),
+    (["status", "--zenoh", "nowhere"], 2, "nowhere"),
     (["status", "--run-id", "xyz"], 2, "hexadecimal"),
     (["goal", "1", "2", "--zenoh", "{profile}", "--timeout", "0.2"], 1, "no service answered"),
     (["goal", "1", "2", "--vx", "inf"], 2, "not_finite"),
     (["goal", "1", "2", "--run", "{tmp}"], 2, "launch.json"),
+    (["goal", "1", "2", "--zenoh", "nowhere"], 2, "nowhere"),
     # service: 2 before the bus opens, 1 when it cannot (its port is taken)
-    (["service", "planner", "--run-id", "xyz"], 2, "base 16"),
+    (["service", "planner", "--run-id", "xyz"], 2, "--run-id 'xyz'"),
+    (["service", "planner", "--run-id", "1" + "0" * 16], 2, "64-bit"),
     (["service", "planner", "--instance", "-1"], 2, "--instance"),
     (["service", "mpc", "--set", "nosuch_key=1"], 2, "nosuch_key"),
     (["service", "viz", "--zenoh", "nowhere"], 2, "nowhere"),
@@ -324,11 +400,96 @@ def test_ctrl_c_in_a_command_is_130_without_a_traceback(monkeypatch, capsys):
     assert "polyhop graph: interrupted" in err and "Traceback" not in err
 
 
-def test_a_commands_own_refusal_is_status_1_from_the_shell(tmp_path):
-    """``raise SystemExit("message")`` (the benches' option checks): the interpreter prints the
-    message and exits 1, as the table assumes."""
+def test_a_bench_refusal_is_status_2_from_the_shell(tmp_path):
+    """A refused option value of a bench is a bad argument: ``error: ...`` and status 2 from the
+    shell too (no ``SystemExit("message")``, which the interpreter turns into 1)."""
     r = subprocess.run([sys.executable, "-m", "polyhop.cli", "bench", "mpc", "--ticks", "5",
                         "--out", str(tmp_path / "b.json")], capture_output=True, text=True,
                        timeout=60, cwd=REPO)
-    assert r.returncode == 1 and "--ticks must be >= 20" in r.stderr
+    assert r.returncode == 2 and "error: --ticks must be >= 20" in r.stderr
     assert "Traceback" not in r.stderr and not (tmp_path / "b.json").exists()
+
+
+def test_top_level_help_states_the_convention(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["--help"])
+    assert info.value.code == 0
+    text = capsys.readouterr().out.split("Exit status", 1)[1]
+    for code, words in (("0", "success"), ("1", "failed or was refused"),
+                        ("2", "bad arguments, config or input file"), ("3", "no_path"),
+                        ("130", "Ctrl-C")):
+        assert f"  {code} " in text and words in text, (code, text)
+
+
+def _must_not_run(*args, **kwargs):
+    raise AssertionError("the expensive work started before the arguments were checked")
+
+
+# (argv, the expensive function that must not be reached): each refused before it starts
+BEFORE_THE_WORK = [
+    (["bench", "planning", "--cases", "bogus"], "polyhop.planning.bench.bench_planning"),
+    (["bench", "planning", "--out", "{unwritable}/b.json"],
+     "polyhop.planning.bench.bench_planning"),
+    (["bench", "perception", "--segmenters", "opencv,bogus"],
+     "polyhop.perception.bench.bench_perception"),
+    (["bench", "perception", "--segmenters", "opencv,bogus"],
+     "polyhop.perception.bench._frames"),
+    (["bench", "stack", "--runs", "bogus"], "polyhop.deploy.bench.bench_stack"),
+    (["bench", "stack", "--duration", "0"], "polyhop.deploy.bench.bench_stack"),
+    (["bench", "control", "--robot", "{robot_bad}"], "polyhop.control.bench.bench_control"),
+    (["bench", "mpc", "--quality-seeds", "x"], "polyhop.planning.bench_mpc.bench_mpc"),
+    (["bench", "quality", "--out", "{unwritable}/q.json"],
+     "polyhop.planning.bench_quality.bench_quality"),
+    (["perception", "train", "--device", "cpu", "--out", "{unwritable}/w.pt"],
+     "polyhop.perception.train.train"),
+    (["plan", "{ok}", "--out", "{tmp}/p.json", "--plot", "{unwritable}/p.png"],
+     "polyhop.planning.planfile.plan_scenario"),
+    (["calibrate", "{grey}", "--points", "{points}", "--out", "{unwritable}/c.yaml"],
+     "polyhop.perception.cameras.camera_for_source"),
+    (["perception", "detect", "{grey}", "--out", "{tmp}/o.json", "--overlay",
+      "{unwritable}/o.png"], "polyhop.perception.cameras.camera_for_source"),
+]
+
+
+@pytest.mark.parametrize("argv, target", BEFORE_THE_WORK,
+                         ids=[" ".join(a) for a, _ in BEFORE_THE_WORK])
+def test_bad_arguments_are_refused_before_the_work(argv, target, inputs, capsys, caplog,
+                                                   monkeypatch):
+    monkeypatch.setattr(target, _must_not_run)
+    got, text = _exit_status([a.format(**inputs) for a in argv], capsys, caplog)
+    assert got == 2 and "error:" in text and "Traceback" not in text, text
+
+
+@pytest.fixture
+def fake_torch(monkeypatch):
+    """A torch without CUDA or MPS (one CUDA device with ``cuda_devices=1``), so that the
+    ``--device`` checks neither import the real torch (seconds) nor train on a GPU machine."""
+    import types
+
+    def make(cuda_devices: int = 0) -> types.ModuleType:
+        torch = types.ModuleType("torch")
+        torch.__version__ = "0.0+fake"
+        torch.version = types.SimpleNamespace(cuda="12.1" if cuda_devices else None)
+        torch.cuda = types.SimpleNamespace(is_available=lambda: cuda_devices > 0,
+                                           device_count=lambda: cuda_devices)
+        mps = types.SimpleNamespace(is_available=lambda: False)
+        torch.backends = types.SimpleNamespace(mps=mps)
+        monkeypatch.setitem(sys.modules, "torch", torch)
+        monkeypatch.setattr("polyhop.perception.train.train", _must_not_run)
+        return torch
+
+    return make
+
+
+@pytest.mark.parametrize("device, devices, words", [
+    ("cuda", 0, "CUDA is not available here"),
+    ("cuda:0", 0, "CUDA is not available here"),
+    ("cuda:3", 1, "there are 1 CUDA device(s) here"),
+    ("mps", 0, "MPS (Apple GPU) is not available here"),
+])
+def test_perception_train_refuses_a_device_that_is_not_here(device, devices, words, fake_torch,
+                                                            capsys):
+    fake_torch(devices)
+    assert main(["perception", "train", "--device", device]) == 2
+    err = capsys.readouterr().err
+    assert f"error: --device {device}: {words}" in err, err

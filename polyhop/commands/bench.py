@@ -4,24 +4,30 @@
 Timed tests are not used anywhere in polyhop; speed is shown by these benchmarks and quoted in
 ``docs/benchmarks.md`` with the machine they ran on.
 
-Exit status (2 is also every bad argument; ``polyhop bench BENCH --help`` for one bench):
+Exit status (2 is also every bad argument; ``polyhop bench BENCH --help`` for one bench). Every
+option is checked, and ``--out`` is checked to be writable, before the bench starts: a refused
+value exits 2 with ``error: ...`` naming the option, and nothing runs.
 
-* ``planning``, ``mpc``, ``perception``: 0 the report was written; 1 a bad ``--ticks``,
-  ``--paper-ticks`` or ``--frames`` (too few samples; the message is printed).
-* ``control``: 0 the report was written, targets met or not (its ``meets_targets``); 1
-  ``--duration`` below 1 s or a malformed ``--cpus``.
+* ``planning``, ``mpc``, ``perception``: 0 the report was written; 2 a bad ``--ticks``,
+  ``--paper-ticks`` or ``--frames`` (too few samples), an unknown name in ``--cases`` or
+  ``--segmenters``, a malformed ``--quality-seeds``, a bad ``--robot``, an ``--out`` that
+  cannot be written.
+* ``control``: 0 the report was written, targets met or not (its ``meets_targets``); 2
+  ``--duration`` below 1 s, a malformed ``--cpus``, a bad ``--robot``, an unwritable ``--out``.
 * ``quality``: 0 every trajectory passed the independent judge; 1 some did not (the report is
-  still written), or a bad ``--repeats``, ``--bitstar-budget``, ``--scenarios``, ``--peers`` or
-  ``--peer-time-limit``.
-* ``safety``: 0 the report was written, targets met or not (its ``met``); 2 ``--runs`` below 1
-  or ``--duration`` not above 0.
-* ``stack``: 0 the report was written, targets met or not (its ``met``).
+  still written); 2 a bad ``--repeats``, ``--bitstar-budget``, ``--scenarios``, ``--peers`` or
+  ``--peer-time-limit``, an unwritable ``--out``.
+* ``safety``: 0 the report was written, targets met or not (its ``met``); 2 ``--runs`` below 1,
+  ``--duration`` not above 0, an unwritable ``--out``.
+* ``stack``: 0 the report was written, targets met or not (its ``met``); 2 an unknown name in
+  ``--runs``, ``--duration`` not above 0, an unwritable ``--out``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from polyhop.commands import (bench_control, bench_mpc, bench_perception, bench_quality,
@@ -30,8 +36,9 @@ from polyhop.commands import (bench_control, bench_mpc, bench_perception, bench_
 PLANNING_DOC = """``polyhop bench planning --out bench.json``: graph build, cut (exact/paper,
 numpy/torch), search and replan on forest-500 and maze-600, written as JSON.
 
-Exit status: 0 the report was written; 1 --ticks below 20 or --paper-ticks below 1 (the message
-is printed); 2 bad arguments.
+Exit status: 0 the report was written; 2 --ticks below 20, --paper-ticks below 1, an unknown
+name in --cases, an --out that cannot be written (each checked before the bench starts, the
+message printed), or bad arguments.
 """
 
 
@@ -59,15 +66,47 @@ def register(sub: argparse._SubParsersAction) -> None:
     bench_quality.register(which)  # `bench quality` (polyhop.commands.bench_quality)
 
 
-def run_planning(args: argparse.Namespace) -> int:
-    from polyhop.planning.bench import bench_planning
+def error(bench: str, message: str) -> int:
+    """Print ``polyhop bench BENCH: error: MESSAGE`` (stderr); the exit status of a bad option
+    value (2)."""
+    print(f"polyhop bench {bench}: error: {message}", file=sys.stderr)
+    return 2
 
-    if args.ticks < 20 or args.paper_ticks < 1:
-        raise SystemExit("--ticks must be >= 20 (median and p99 need samples)")
-    cases = args.cases.split(",") if args.cases else None
+
+def write_report(bench: str, path: Path, text: str) -> int:
+    """Write a bench's report to ``--out``: 0, or 2 with the reason printed."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+    except OSError as e:
+        return error(bench, f"--out {path}: cannot write: {e.strerror or e}")
+    return 0
+
+
+def run_planning(args: argparse.Namespace) -> int:
+    from polyhop.commands.common import output_problem
+
+    if args.ticks < 20:
+        return error("planning", f"--ticks must be >= 20 (median and p99 need samples), got "
+                                 f"{args.ticks}")
+    if args.paper_ticks < 1:
+        return error("planning", f"--paper-ticks must be >= 1, got {args.paper_ticks}")
+    why = output_problem(args.out, "--out")
+    if why:
+        return error("planning", why)
+    from polyhop.planning.bench import CASES, bench_planning
+
+    cases = None
+    if args.cases:
+        cases = [c.strip() for c in args.cases.split(",") if c.strip()]
+        unknown = [c for c in cases if c not in CASES]
+        if unknown or not cases:
+            what = f"unknown case(s) {', '.join(map(repr, unknown))}" if unknown else \
+                f"{args.cases!r} names no case"
+            return error("planning", f"--cases: {what}; choose from {', '.join(CASES)}")
     report = bench_planning(cases, ticks=args.ticks, paper_ticks=args.paper_ticks)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=1) + "\n")
+    if write_report("planning", args.out, json.dumps(report, indent=1) + "\n"):
+        return 2
     for c in report["cases"]:
         cut = c["cut"]["exact/numpy"]
         print(f"{c['case']}: {c['graph']['nodes']} nodes, {c['graph']['edges']} edges, "

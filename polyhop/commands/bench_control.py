@@ -2,8 +2,10 @@
 
 Registered from :mod:`polyhop.commands.bench`. See :mod:`polyhop.control.bench`.
 
-Exit status: 0 the report was written, targets met or not (its ``meets_targets``); 1
-``--duration`` below 1 s or a malformed ``--cpus`` (the message is printed); 2 bad arguments.
+Exit status: 0 the report was written, targets met or not (its ``meets_targets``); 2
+``--duration`` below 1 s, a malformed ``--cpus``, a bad ``--robot`` config, an ``--out`` that
+cannot be written (each checked before the bench starts, the message printed), or bad
+arguments.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 from pathlib import Path
 
 __all__ = ["register"]
@@ -37,6 +40,11 @@ def register(which: argparse._SubParsersAction) -> None:
 
 
 def _cpus(text: str) -> tuple[int, int] | None:
+    """``--cpus``: ``auto`` (the last two CPUs), ``none`` or ``A,B``.
+
+    Raises:
+        ValueError: anything else (the message names the option).
+    """
     from polyhop.control.bench import default_cpus
 
     if text == "auto":
@@ -46,22 +54,37 @@ def _cpus(text: str) -> tuple[int, int] | None:
     try:
         a, b = (int(v) for v in text.split(","))
     except ValueError:
-        raise SystemExit(f"--cpus must be 'auto', 'none' or two integers A,B; got {text!r}")
+        raise ValueError(f"--cpus must be 'auto', 'none' or two integers A,B; got {text!r}") \
+            from None
+    if a < 0 or b < 0:
+        raise ValueError(f"--cpus must name CPUs (integers >= 0); got {text!r}")
     return a, b
 
 
 def run(args: argparse.Namespace) -> int:
-    from polyhop.control.bench import bench_control
+    from polyhop.commands.bench import error, write_report
+    from polyhop.commands.common import output_problem
+    from polyhop.config import ConfigError
     from polyhop.robot import load_robot
 
-    if not args.duration >= 1.0:
-        raise SystemExit("--duration must be >= 1 s")
-    robot = load_robot(args.robot)
+    if not 1.0 <= args.duration < math.inf:
+        return error("control", f"--duration must be >= 1 s (and finite), got {args.duration}")
+    try:
+        cpus = _cpus(args.cpus)
+        robot = load_robot(args.robot)
+    except ConfigError as e:
+        return error("control", f"--robot: {e}")
+    except ValueError as e:
+        return error("control", str(e))
+    why = output_problem(args.out, "--out")
+    if why:
+        return error("control", why)
+    from polyhop.control.bench import bench_control
+
     prio = None if args.rt_priority < 0 else args.rt_priority
-    rep = bench_control(robot, duration_s=args.duration, rt_priority=prio,
-                        cpus=_cpus(args.cpus))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(rep, indent=1, default=float) + "\n")
+    rep = bench_control(robot, duration_s=args.duration, rt_priority=prio, cpus=cpus)
+    if write_report("control", args.out, json.dumps(rep, indent=1, default=float) + "\n"):
+        return 2
     lp = rep["realtime_udp"]["loop"]
     hil = (rep["hil"] or {}).get("loop", {})
     print(f"control loop over UDP ({rep['duration_s']:.0f} s, SCHED_FIFO "

@@ -2,8 +2,9 @@
 
 Registered from :mod:`polyhop.commands.bench`. See :mod:`polyhop.planning.bench_mpc`.
 
-Exit status: 0 the report was written (a case without a plan is reported in it); 1 ``--ticks``
-below 20 (the message is printed); 2 bad arguments.
+Exit status: 0 the report was written (a case without a plan is reported in it); 2 ``--ticks``
+below 20, a malformed ``--quality-seeds``, a bad ``--robot`` config, an ``--out`` that cannot
+be written (each checked before the bench starts, the message printed), or bad arguments.
 """
 
 from __future__ import annotations
@@ -30,16 +31,51 @@ def register(which: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _seeds(text: str) -> list[int]:
+    """``--quality-seeds``: comma-separated integers >= 0 (empty: none).
+
+    Raises:
+        ValueError: anything else (the message names the option).
+    """
+    seeds = []
+    for item in (t.strip() for t in text.split(",")):
+        if not item:
+            continue
+        try:
+            seed = int(item)
+        except ValueError:
+            seed = -1
+        if seed < 0:
+            raise ValueError(f"--quality-seeds must be comma-separated integers >= 0, got "
+                             f"{text!r}" + (f" ({item!r})" if item != text.strip() else ""))
+        seeds.append(seed)
+    return seeds
+
+
 def run(args: argparse.Namespace) -> int:
-    from polyhop.planning.bench_mpc import bench_mpc
+    from polyhop.commands.bench import error, write_report
+    from polyhop.commands.common import output_problem
+    from polyhop.config import ConfigError
     from polyhop.robot import load_robot
 
     if args.ticks < 20:
-        raise SystemExit("--ticks must be >= 20 (median and p99 need samples)")
-    seeds = [int(s) for s in args.quality_seeds.split(",") if s.strip()]
-    rep = bench_mpc(ticks=args.ticks, quality_seeds=seeds, robot=load_robot(args.robot))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(rep, indent=1) + "\n")
+        return error("mpc", f"--ticks must be >= 20 (median and p99 need samples), got "
+                            f"{args.ticks}")
+    try:
+        seeds = _seeds(args.quality_seeds)
+        robot = load_robot(args.robot)
+    except ConfigError as e:
+        return error("mpc", f"--robot: {e}")
+    except ValueError as e:
+        return error("mpc", str(e))
+    why = output_problem(args.out, "--out")
+    if why:
+        return error("mpc", why)
+    from polyhop.planning.bench_mpc import bench_mpc
+
+    rep = bench_mpc(ticks=args.ticks, quality_seeds=seeds, robot=robot)
+    if write_report("mpc", args.out, json.dumps(rep, indent=1) + "\n"):
+        return 2
     f = rep["forest"]
     if "mpc_step" in f:
         s, ln, r = f["mpc_step"], f["separating_lines"], f["refine"]

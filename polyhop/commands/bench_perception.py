@@ -3,7 +3,8 @@
 See :mod:`polyhop.perception.bench`; the figures are quoted in ``docs/benchmarks.md``.
 
 Exit status: 0 the report was written (a segmenter that cannot run here is reported skipped);
-1 ``--frames`` below 20 (the message is printed); 2 bad arguments.
+2 ``--frames`` below 20, an unknown name in ``--segmenters``, an ``--out`` that cannot be
+written (each checked before any frame is rendered, the message printed), or bad arguments.
 """
 
 from __future__ import annotations
@@ -11,7 +12,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-__all__ = ["register", "run"]
+__all__ = ["register", "run", "SEGMENTERS"]
+
+#: what ``--segmenters`` may name (:func:`polyhop.perception.bench.bench_perception`)
+SEGMENTERS = ("opencv", "promptable", "sam2")
 
 
 def register(which: argparse._SubParsersAction) -> None:
@@ -23,21 +27,36 @@ def register(which: argparse._SubParsersAction) -> None:
     b.add_argument("--out", type=Path, default=Path("bench-perception.json"))
     b.add_argument("--frames", type=int, default=60, help="timed frames per segmenter (>= 20)")
     b.add_argument("--segmenters", default=None,
-                   help="comma-separated subset of opencv, promptable, sam2 (default: all usable)")
+                   help=f"comma-separated subset of {', '.join(SEGMENTERS)} (default: all usable)")
     b.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     import json
 
-    from polyhop.perception.bench import bench_perception
+    from polyhop.commands.bench import error, write_report
+    from polyhop.commands.common import output_problem
 
     if args.frames < 20:
-        raise SystemExit("--frames must be >= 20 (median and p99 need samples)")
-    which = args.segmenters.split(",") if args.segmenters else None
+        return error("perception", f"--frames must be >= 20 (median and p99 need samples), "
+                                   f"got {args.frames}")
+    which = None
+    if args.segmenters:
+        which = [n.strip() for n in args.segmenters.split(",") if n.strip()]
+        unknown = [n for n in which if n not in SEGMENTERS]
+        if unknown or not which:
+            what = f"unknown segmenter(s) {', '.join(map(repr, unknown))}" if unknown else \
+                f"{args.segmenters!r} names no segmenter"
+            return error("perception", f"--segmenters: {what}; choose from "
+                                       f"{', '.join(SEGMENTERS)}")
+    why = output_problem(args.out, "--out")
+    if why:
+        return error("perception", why)
+    from polyhop.perception.bench import bench_perception
+
     report = bench_perception(which, frames=args.frames)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=1) + "\n")
+    if write_report("perception", args.out, json.dumps(report, indent=1) + "\n"):
+        return 2
     for row in report["segmenters"]:
         if row.get("skipped"):
             print(f"{row['segmenter']}: skipped ({row['skipped']})")

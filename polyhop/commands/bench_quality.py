@@ -4,15 +4,16 @@ shared scenarios, every trajectory judged by an independent checker.
 Registered from :mod:`polyhop.commands.bench`. See :mod:`polyhop.planning.bench_quality`.
 
 Exit status: 0 every trajectory passed the independent judge; 1 some did not (the report is
-still written), or ``--repeats`` below 1, ``--bitstar-budget`` not above 0, an unknown name in
-``--scenarios`` or ``--peers``, or a malformed ``--peer-time-limit`` (the message is printed);
-2 bad arguments.
+still written); 2 ``--repeats`` below 1, ``--bitstar-budget`` not above 0, an unknown name in
+``--scenarios`` or ``--peers``, a malformed ``--peer-time-limit``, an ``--out`` that cannot be
+written (each checked before the bench starts, the message printed), or bad arguments.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 __all__ = ["register"]
@@ -42,26 +43,38 @@ def register(which: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from polyhop.commands.bench import error, write_report
+    from polyhop.commands.common import output_problem
+
+    if args.repeats < 1:
+        return error("quality", f"--repeats must be >= 1, got {args.repeats}")
+    if not 0 < args.bitstar_budget < math.inf:
+        return error("quality", f"--bitstar-budget must be > 0 s (and finite), got "
+                                f"{args.bitstar_budget}")
+    why = output_problem(args.out, "--out")
+    if why:
+        return error("quality", why)
     from polyhop.planning.bench_quality import (bench_quality, peer_time_limits, select_peers,
                                                 unknown_scenarios)
 
-    if args.repeats < 1:
-        raise SystemExit("--repeats must be >= 1")
-    if not args.bitstar_budget > 0:
-        raise SystemExit("--bitstar-budget must be > 0")
-    names = [n.strip() for n in args.scenarios.split(",") if n.strip()] if args.scenarios \
-        else None
-    if names and unknown_scenarios(names):
-        raise SystemExit(unknown_scenarios(names))
+    names = None
+    if args.scenarios:
+        names = [n.strip() for n in args.scenarios.split(",") if n.strip()]
+        problem = unknown_scenarios(names) if names else f"unknown scenarios [{args.scenarios!r}]"
+        if problem:
+            return error("quality", f"--scenarios: {problem}")
     try:
         peers = select_peers(args.peers)
+    except ValueError as e:
+        return error("quality", f"--peers: {e}")
+    try:
         limits_s = peer_time_limits(args.peer_time_limit)
     except ValueError as e:
-        raise SystemExit(str(e)) from None
+        return error("quality", f"--peer-time-limit: {e}")
     rep = bench_quality(names, repeats=args.repeats, peers=peers, peer_time_limit_s=limits_s,
                         bitstar_budget_s=args.bitstar_budget)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(rep, indent=1) + "\n")
+    if write_report("quality", args.out, json.dumps(rep, indent=1) + "\n"):
+        return 2
     for c in rep["cases"]:
         if "judge" not in c:
             print(f"{c['scenario']}: {c['status']}: {c['message']}")

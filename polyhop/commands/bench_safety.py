@@ -7,13 +7,15 @@ contacts, falls, input-bound violations, braking reaction times and restart-to-r
 against the targets (:mod:`polyhop.deploy.bench_safety`). About 30-60 s per run on 2 cores.
 
 Exit status: 0 the report was written, targets met or not (its ``met``); 2 ``--runs`` below 1,
-``--duration`` not above 0, or bad arguments.
+``--duration`` not above 0, an ``--out`` or ``--run-dir`` that cannot be written (each checked
+before any run starts, the message printed), or bad arguments.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 
@@ -33,17 +35,25 @@ def register(which: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from polyhop.commands.bench import error, write_report
+    from polyhop.commands.common import output_problem
+
+    if args.runs < 1:
+        return error("safety", f"--runs must be >= 1, got {args.runs}")
+    if not 0 < args.duration < math.inf:
+        return error("safety", f"--duration must be > 0 s (and finite), got {args.duration}")
+    out_dir = args.run_dir or args.out.parent / f"{args.out.stem}-runs"
+    why = (output_problem(args.out, "--out")
+           or output_problem(out_dir, "--run-dir" if args.run_dir else "--out", folder=True))
+    if why:
+        return error("safety", why)
     from polyhop.deploy.bench_safety import bench_safety
     from polyhop.deploy.service import plain_json
 
-    if args.runs < 1 or not args.duration > 0:
-        print(f"error: --runs must be >= 1 and --duration > 0, got {args.runs}, {args.duration}")
-        return 2
-    out_dir = args.run_dir or args.out.parent / f"{args.out.stem}-runs"
     report = plain_json(bench_safety(out_dir, runs=args.runs, seed=args.seed,
                                      duration_s=args.duration))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=1) + "\n")
+    if write_report("safety", args.out, json.dumps(report, indent=1) + "\n"):
+        return 2
     for r in report["runs"]:
         print(f"run {r['run']:3d} {r['scene']:<6} {r['fault']:<14} exit {r['exit_code']}  "
               f"contacts {r['contacts']}  fallen {bool(r['fallen'])}  goal "

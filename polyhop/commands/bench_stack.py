@@ -5,14 +5,20 @@ process over zenoh on loopback, and writes achieved rates, obstacle-change → n
 control latency p50/p99 (with its planner / mpc / transport stages), the planner's cut + search
 rate with 500 obstacles and CPU use per service. See :mod:`polyhop.deploy.bench`.
 
-Exit status: 0 the report was written, targets met or not (its ``met``); 2 bad arguments.
+Exit status: 0 the report was written, targets met or not (its ``met``); 2 an unknown name in
+``--runs``, ``--duration`` not above 0, an ``--out`` or ``--run-dir`` that cannot be written
+(each checked before any run starts, the message printed), or bad arguments.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
+
+#: what ``--runs`` may name (:func:`polyhop.deploy.bench.bench_stack`)
+RUNS = ("forest-small", "forest-500")
 
 
 def register(which: argparse._SubParsersAction) -> None:
@@ -24,21 +30,37 @@ def register(which: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, default=30.0, metavar="S",
                    help="length of each run, s (default 30)")
     p.add_argument("--runs", default=None,
-                   help="comma-separated subset of: forest-small, forest-500 (default: both)")
+                   help=f"comma-separated subset of: {', '.join(RUNS)} (default: both)")
     p.add_argument("--run-dir", type=Path, default=None,
                    help="where the run directories go (default: next to --out)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from polyhop.commands.bench import error, write_report
+    from polyhop.commands.common import output_problem
+
+    if not 0 < args.duration < math.inf:
+        return error("stack", f"--duration must be > 0 s (and finite), got {args.duration}")
+    runs = None
+    if args.runs:
+        runs = [r.strip() for r in args.runs.split(",") if r.strip()]
+        unknown = [r for r in runs if r not in RUNS]
+        if unknown or not runs:
+            what = f"unknown run(s) {', '.join(map(repr, unknown))}" if unknown else \
+                f"{args.runs!r} names no run"
+            return error("stack", f"--runs: {what}; choose from {', '.join(RUNS)}")
+    out_dir = args.run_dir or args.out.parent / f"{args.out.stem}-runs"
+    why = (output_problem(args.out, "--out")
+           or output_problem(out_dir, "--run-dir" if args.run_dir else "--out", folder=True))
+    if why:
+        return error("stack", why)
     from polyhop.deploy.bench import bench_stack
     from polyhop.deploy.service import plain_json
 
-    runs = args.runs.split(",") if args.runs else None
-    out_dir = args.run_dir or args.out.parent / f"{args.out.stem}-runs"
     report = plain_json(bench_stack(out_dir, duration_s=args.duration, runs=runs))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=1) + "\n")
+    if write_report("stack", args.out, json.dumps(report, indent=1) + "\n"):
+        return 2
     for name, r in report["runs"].items():
         lat = r["latency_obstacle_to_reference_ms"]
         rates = ", ".join(f"{k} {v:.0f}" for k, v in sorted(r["rates_hz"].items()) if v)

@@ -11,7 +11,8 @@ error is above ``--max-error-px``, a frame with no known marker, or a degenerate
 Exit status: 0 the calibration was written; 1 refused, nothing written (RMS error above
 ``--max-error-px``, no known marker in the frames looked at, no frame could be read, a
 degenerate point set); 2 a missing or unreadable SOURCE, marker or points file,
-``--max-error-px`` not above 0, or bad arguments.
+``--max-error-px`` not above 0, an ``--out`` that cannot be written (checked before the
+frames are read), or bad arguments.
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from polyhop.commands.common import output_problem
     from polyhop.perception.calibration import (DEFAULT_MAX_ERROR_PX, calibrate_markers,
                                                 calibrate_points)
     from polyhop.perception.cameras import camera_for_source
@@ -52,6 +54,10 @@ def run(args: argparse.Namespace) -> int:
     limit = DEFAULT_MAX_ERROR_PX if args.max_error_px is None else args.max_error_px
     if not limit > 0:
         print(f"polyhop calibrate: error: --max-error-px must be > 0, got {limit}", file=sys.stderr)
+        return 2
+    why = output_problem(args.out, "--out")
+    if why:
+        print(f"polyhop calibrate: error: {why}", file=sys.stderr)
         return 2
     try:
         spec = load_marker_file(args.markers) if args.markers else load_points_file(args.points)
@@ -88,7 +94,12 @@ def run(args: argparse.Namespace) -> int:
         why = last or CalibrationError(f"no frame could be read from {args.source!r}")
         print(f"polyhop calibrate: refused: {why}", file=sys.stderr)
         return 1
-    calib.save(args.out)
+    try:
+        calib.save(args.out)
+    except OSError as e:
+        print(f"polyhop calibrate: error: --out {args.out}: cannot write: {e.strerror or e}",
+              file=sys.stderr)
+        return 2
     pos = calib.camera_position_m
     where = "" if pos is None else (f"; camera at ({pos[0]:.3f}, {pos[1]:.3f}, {pos[2]:.3f}) m")
     print(f"calibration ok: {calib.n_points} points ({calib.method}"

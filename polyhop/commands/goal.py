@@ -8,9 +8,9 @@ previous one.
 
 Exit status: 0 the planner took the goal and has a path to it; 3 it rejected the goal, or has
 no path to it now (it keeps the goal and replans as obstacles change); 1 no stack answered or
-no verdict within ``--timeout``, or the zenoh profile cannot be loaded or opened; 2 bad
-arguments (a goal that is not finite, a malformed ``--run-id``, a ``--run`` that is not a run
-directory).
+no verdict within ``--timeout``, or the zenoh session cannot be opened; 2 bad arguments (a goal
+that is not finite, an unknown or malformed ``--zenoh`` profile or the one a ``--run`` names, a
+malformed ``--run-id``, a ``--run`` that is not a run directory).
 """
 
 from __future__ import annotations
@@ -48,7 +48,8 @@ def run(args: argparse.Namespace) -> int:
         goal = dict(pos_m=[args.x, args.y], vel_mps=[args.vx, args.vy], goal_id=goal_id)
         Goal(**goal)  # validate before touching the network
         target = target_of(args)
-    except (MessageError, StackError) as e:
+        profile = load_profile(target.profile)  # a bad profile is a bad argument
+    except (MessageError, StackError, BusError) as e:
         print(f"error: {e}")
         return 2
     try:
@@ -65,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
         runs = listen_heartbeats(target, args.timeout, until=planners)
         runs = {r: s for r, s in runs.items() if "planner" in s}
         run_id = one_run(target, runs)
-        bus = Bus(load_profile(target.profile), None, target.robot, run_id=run_id).open()
+        bus = Bus(profile, None, target.robot, run_id=run_id).open()
     except (StackError, BusError) as e:
         print(f"error: {e}")
         return 1

@@ -5,8 +5,8 @@ that are not message kinds, and timeouts that disagree with the service configs 
 ``--mermaid`` prints the process graph of a mode as a Mermaid flowchart (docs/deploy.md shows it).
 
 Exit status: 0 the graph is valid (``--check``) or was drawn (``--mermaid``); 1 ``--check``
-found problems, or the graph file cannot be read or parsed (with either option); 2 bad
-arguments.
+found problems in a graph file that loads; 2 the graph file cannot be read, parsed or loaded
+(with either option: bad input), or bad arguments.
 """
 
 from __future__ import annotations
@@ -35,9 +35,9 @@ def run(args: argparse.Namespace) -> int:
     path = args.graph or GRAPH_PATH
     try:
         graph = load_graph(path)
-    except GraphError as e:
+    except GraphError as e:  # unreadable, not YAML, or not the graph schema: bad input
         print(f"error: {e}")
-        return 1
+        return 2
     if args.mermaid:
         print(mermaid(graph, args.mode), end="")
         return 0

@@ -13,15 +13,20 @@ metres with ``--calib``, pixel coordinates ``(u, v)`` without (for tuning the se
 Exit status:
 
 * ``detect``: 0 the obstacles were written; 2 a bad config, ``--set``, ``--segmenter`` or
-  ``--prompt``, a missing or unreadable source or calibration, no frame ``--frame``, the
-  overlay cannot be written, or bad arguments.
-* ``train``: 0 the weights were written; 2 bad arguments.
+  ``--prompt``, a missing or unreadable source or calibration, no frame ``--frame``, an
+  ``--out`` or ``--overlay`` that cannot be written (checked before segmenting), or bad
+  arguments.
+* ``train``: 0 the weights were written; 2 bad arguments, checked before anything is rendered:
+  a ``--device`` that is not cpu, cuda, cuda:N or mps or is not available here, a
+  ``--scenes``, ``--steps``, ``--batch`` or ``--threads`` below 1, a negative ``--seed``, an
+  ``--out`` or ``--cache`` that cannot be written.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import re
 import sys
 from pathlib import Path
 
@@ -33,14 +38,38 @@ DETECT_DOC = """Segment one image or video frame and write the obstacles as JSON
 with --calib, pixels without).
 
 Exit status: 0 the obstacles were written; 2 a bad config, --set, --segmenter or --prompt, a
-missing or unreadable source or calibration, no frame --frame, the overlay cannot be written,
-or bad arguments.
+missing or unreadable source or calibration, no frame --frame, an --out or --overlay that
+cannot be written (checked before segmenting), or bad arguments.
 """
 
 TRAIN_DOC = """Train the promptable segmentation model on rendered sim scenes.
 
-Exit status: 0 the weights were written; 2 bad arguments.
+Exit status: 0 the weights were written; 2 bad arguments, checked before anything is rendered:
+a --device that is not cpu, cuda, cuda:N or mps or is not available here, a --scenes, --steps,
+--batch or --threads below 1, a negative --seed, an --out or --cache that cannot be written.
 """
+
+_DEVICE = re.compile(r"cpu|cuda(:\d+)?|mps")
+
+
+def _device(text: str) -> str:
+    """``--device``: cpu, cuda, cuda:N or mps (whether it is there: :func:`_device_problem`)."""
+    if not _DEVICE.fullmatch(text):
+        raise argparse.ArgumentTypeError(f"expected cpu, cuda, cuda:N or mps, got {text!r}")
+    return text
+
+
+def _at_least(low: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
+        return value
+
+    return parse
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -71,12 +100,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                          formatter_class=argparse.RawDescriptionHelpFormatter)
     t.add_argument("--out", type=Path, default=None,
                    help="weights file (default perception/weights/promptable.pt)")
-    t.add_argument("--scenes", type=int, default=160, help="rendered training scenes")
-    t.add_argument("--steps", type=int, default=1500, help="optimiser steps")
-    t.add_argument("--batch", type=int, default=8)
-    t.add_argument("--threads", type=int, default=2, help="torch CPU threads")
-    t.add_argument("--device", default=None, help="cpu | cuda (default: cuda when present)")
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--scenes", type=_at_least(1), default=160, help="rendered training scenes")
+    t.add_argument("--steps", type=_at_least(1), default=1500, help="optimiser steps")
+    t.add_argument("--batch", type=_at_least(1), default=8)
+    t.add_argument("--threads", type=_at_least(1), default=2, help="torch CPU threads")
+    t.add_argument("--device", type=_device, default=None,
+                   help="cpu | cuda | cuda:N | mps (default: cuda when present)")
+    t.add_argument("--seed", type=_at_least(0), default=0)
     t.add_argument("--cache", type=Path, default=None, help="keep the rendered dataset here")
     t.set_defaults(func=run_train)
 
@@ -84,6 +114,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_detect(args: argparse.Namespace) -> int:
     import cv2
 
+    from polyhop.commands.common import output_problem
     from polyhop.config import ConfigError
     from polyhop.perception.cameras import camera_for_source
     from polyhop.perception.config import load_perception_config
@@ -91,6 +122,15 @@ def run_detect(args: argparse.Namespace) -> int:
     from polyhop.perception.pipeline import Perception, draw_overlay
     from polyhop.perception.segmenter import parse_prompt
 
+    why = output_problem(args.out, "--out")
+    if why is None and args.overlay is not None:
+        why = output_problem(args.overlay, "--overlay")
+        if why is None and not cv2.haveImageWriter(str(args.overlay)):
+            kind = repr(args.overlay.suffix) if args.overlay.suffix else "a name without suffix"
+            why = f"--overlay {args.overlay}: cv2 cannot write {kind} (use .png or .jpg)"
+    if why:
+        print(f"polyhop perception detect: error: {why}", file=sys.stderr)
+        return 2
     overrides = list(args.overrides)
     if args.segmenter:
         overrides.insert(0, f"segmenter={{type: {args.segmenter}}}")
@@ -113,9 +153,14 @@ def run_detect(args: argparse.Namespace) -> int:
     except (ConfigError, PerceptionError) as e:
         print(f"polyhop perception detect: error: {e}", file=sys.stderr)
         return 2
-    result.save_json(args.out, source=str(args.source),
-                     calibration=str(args.calib) if args.calib else None,
-                     segmenter=cfg.segmenter.type)
+    try:
+        result.save_json(args.out, source=str(args.source),
+                         calibration=str(args.calib) if args.calib else None,
+                         segmenter=cfg.segmenter.type)
+    except OSError as e:
+        print(f"polyhop perception detect: error: --out {args.out}: cannot write: "
+              f"{e.strerror or e}", file=sys.stderr)
+        return 2
     unit = "m" if result.frame == "world" else "px"
     for i, p in zip(result.ids, result.polygons):
         c = p.mean(axis=0)
@@ -123,15 +168,52 @@ def run_detect(args: argparse.Namespace) -> int:
     print(f"{len(result.polygons)} obstacles ({result.frame} frame) in "
           f"{result.timings_ms['total']:.1f} ms; wrote {args.out}")
     if args.overlay is not None:
-        args.overlay.parent.mkdir(parents=True, exist_ok=True)
-        if not cv2.imwrite(str(args.overlay), draw_overlay(frame.image, result, per.calibration)):
-            print(f"polyhop perception detect: error: cannot write {args.overlay}", file=sys.stderr)
+        try:
+            args.overlay.parent.mkdir(parents=True, exist_ok=True)
+            written = cv2.imwrite(str(args.overlay),
+                                  draw_overlay(frame.image, result, per.calibration))
+        except OSError as e:
+            log.debug("overlay: %s", e)
+            written = False
+        if not written:
+            print(f"polyhop perception detect: error: --overlay {args.overlay}: cannot write",
+                  file=sys.stderr)
             return 2
         print(f"wrote {args.overlay}")
     return 0
 
 
+def _device_problem(device: str | None) -> str | None:
+    """Why ``--device`` cannot be used here (torch is imported only for cuda and mps)."""
+    if device is None or device == "cpu":
+        return None
+    try:
+        import torch
+    except ImportError:
+        return f"--device {device}: torch is not installed here (the perception extra)"
+
+    if device.startswith("cuda"):
+        if not torch.cuda.is_available():
+            return (f"--device {device}: CUDA is not available here (torch {torch.__version__}"
+                    f"{' built without CUDA' if torch.version.cuda is None else ', no GPU'}); "
+                    f"use --device cpu")
+        n = torch.cuda.device_count()
+        if ":" in device and int(device.split(":")[1]) >= n:
+            return f"--device {device}: there are {n} CUDA device(s) here (cuda:0..cuda:{n - 1})"
+    elif device == "mps" and not torch.backends.mps.is_available():
+        return f"--device {device}: MPS (Apple GPU) is not available here; use --device cpu"
+    return None
+
+
 def run_train(args: argparse.Namespace) -> int:
+    from polyhop.commands.common import output_problem
+
+    why = ((args.out is not None and output_problem(args.out, "--out"))
+           or (args.cache is not None and output_problem(args.cache, "--cache", folder=True))
+           or _device_problem(args.device))
+    if why:
+        print(f"polyhop perception train: error: {why}", file=sys.stderr)
+        return 2
     from polyhop.perception.train import TrainOptions, train
 
     opts = TrainOptions(out=args.out, scenes=args.scenes, steps=args.steps, batch=args.batch,

@@ -3,8 +3,10 @@
 Exit status: 0 ``ok`` (with ``--check``: and both trajectories meet the contract); 1
 ``--check`` found a written trajectory that breaks the contract; 2 ``invalid_input``, the plan
 file still written (a missing or malformed scenario or config file, a bad ``--set``, scenario
-limits that loosen the robot's without ``--point-mass``), or bad arguments; 3 a well-formed
-problem without a plan (``no_path``, ``start_in_collision``, ``goal_in_collision``).
+limits that loosen the robot's without ``--point-mass``), or bad arguments, among them an
+``--out`` or ``--plot`` that cannot be written or a ``--plot`` format matplotlib cannot write
+(checked before planning; nothing is written); 3 a well-formed problem without a plan
+(``no_path``, ``start_in_collision``, ``goal_in_collision``).
 """
 
 from __future__ import annotations
@@ -12,9 +14,10 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 from pathlib import Path
 
-from polyhop.commands.common import add_config_args, load_configs
+from polyhop.commands.common import add_config_args, load_configs, output_problem
 from polyhop.config import ConfigError
 
 log = logging.getLogger(__name__)
@@ -40,12 +43,38 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _write(path: Path, doc: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(doc, indent=1) + "\n")
+def _plot_format_problem(path: Path) -> str | None:
+    """``--plot x.foo``: matplotlib refuses the format only when it saves (after planning)."""
+    if not path.suffix:
+        return None  # matplotlib's default format (png)
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    kinds = FigureCanvasBase.get_supported_filetypes()
+    if path.suffix[1:].lower() not in kinds:
+        return f"--plot {path}: matplotlib cannot write {path.suffix!r} (use one of " \
+               f"{', '.join('.' + k for k in sorted(kinds))})"
+    return None
+
+
+def _write(path: Path, doc: dict) -> bool:
+    """Write the plan file; False (the reason printed) when it cannot be written."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(doc, indent=1) + "\n")
+    except OSError as e:
+        print(f"error: --out {path}: cannot write: {e.strerror or e}", file=sys.stderr)
+        return False
+    return True
 
 
 def run(args: argparse.Namespace) -> int:
+    # the outputs first: a path that cannot be written should not cost a plan
+    why = output_problem(args.out, "--out")
+    if why is None and args.plot is not None:
+        why = output_problem(args.plot, "--plot") or _plot_format_problem(args.plot)
+    if why:
+        print(f"error: {why}", file=sys.stderr)
+        return EXIT_INVALID
     from polyhop.planning.planfile import (check_plan, invalid_document, plan_document,
                                            plan_scenario)
     from polyhop.planning.scenario import ScenarioError, load_scenario
@@ -65,7 +94,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"invalid_input: {exc}")
         return EXIT_INVALID
     doc = plan_document(result, planner)
-    _write(args.out, doc)
+    if not _write(args.out, doc):
+        return EXIT_INVALID
     print(f"{result.status.value}: {result.message}")
     print(f"graph {planner.graph.n_nodes} nodes / {planner.graph.n_edges} edges"
           f"{' (cached)' if planner.graph.from_cache else ''}; timings ms "
@@ -73,7 +103,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"wrote {args.out}")
     if args.plot is not None:
         from polyhop.planning.plot import plot_plan
-        plot_plan(scenario, planner, result, args.plot)
+        try:
+            plot_plan(scenario, planner, result, args.plot)
+        except OSError as e:
+            print(f"error: --plot {args.plot}: cannot write: {e.strerror or e}", file=sys.stderr)
+            return EXIT_INVALID
         print(f"wrote {args.plot}")
     if args.check and result.ok:
         bad = []

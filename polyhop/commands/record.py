@@ -11,8 +11,9 @@ Examples:
     polyhop record --source sim --scenario S --duration 8 --moving 3 --lighting varying --out rec2
 
 Exit status: 0 recorded; 2 a bad scenario or robot config, an option value out of range
-(``--duration`` not above 0, ``--fps`` outside (0, 120], ``--moving`` below 0), the video cannot
-be written or its first frame cannot be calibrated, or bad arguments.
+(``--duration`` not above 0, ``--fps`` outside (0, 120], ``--moving`` below 0), an ``--out``
+folder that cannot be created or written (checked before rendering), the video cannot be
+written or its first frame cannot be calibrated, or bad arguments.
 """
 
 from __future__ import annotations
@@ -45,6 +46,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import os
 
+    from polyhop.commands.common import output_problem
+
+    why = output_problem(args.out, "--out", folder=True)
+    if why:
+        print(f"polyhop record: error: {why}", file=sys.stderr)
+        return 2
     os.environ.setdefault("MUJOCO_GL", "egl")
     from polyhop.perception.errors import PerceptionError
     from polyhop.perception.record import RecordOptions, record_sim

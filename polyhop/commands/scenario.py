@@ -12,17 +12,18 @@ Exit status:
 
 * ``check``: 0 every file is a valid scenario; 1 some file is missing, unreadable or invalid
   (each one named on stderr, with the field); 2 bad arguments.
-* ``forest``, ``boxes``, ``maze``, ``movingai``: 0 the scenario was written; 1 the generator
+* ``forest``, ``boxes``, ``maze``, ``movingai``: 0 the scenario was written; 2 the generator
   refused its parameters (more obstacles than fit, a ``--size`` too small), a Moving AI file is
-  missing or malformed or has no such ``--row``, or the ``--out`` folder does not exist or cannot
-  be written; 2 bad arguments (a malformed or out-of-range number, an ``--out`` not ending in
-  .yaml, .yml or .json).
+  missing or malformed or has no such ``--row``, the ``--out`` folder does not exist or cannot
+  be written, or bad arguments (a malformed or out-of-range number, an ``--out`` not ending in
+  .yaml, .yml or .json). Nothing is written then.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import re
 import sys
 from collections.abc import Callable
@@ -35,9 +36,9 @@ __all__ = ["register", "run"]
 
 _SUFFIXES = (".yaml", ".yml", ".json")
 
-_GENERATOR_EXIT = """Exit status: 0 the scenario was written; 1 the generator refused its parameters
+_GENERATOR_EXIT = """Exit status: 0 the scenario was written; 2 the generator refused its parameters
 (more obstacles than fit, a --size too small), a Moving AI file is missing or malformed or has
-no such --row, or the --out folder does not exist or cannot be written; 2 bad arguments (a
+no such --row, the --out folder does not exist or cannot be written, or bad arguments (a
 malformed or out-of-range number, an --out not ending in .yaml, .yml or .json).
 """
 
@@ -221,20 +222,38 @@ def _check(files: list[Path]) -> int:
     return rc
 
 
+def _out_problem(out: Path) -> str | None:
+    """Why ``--out`` cannot be written (its folder is not created: a typo in a path should not
+    become a tree of new folders), or None."""
+    parent = out.parent
+    if not parent.is_dir():
+        return f"--out {out}: the folder {parent} does not exist"
+    if out.is_dir():
+        return f"--out {out}: is a folder, not a file"
+    if not os.access(parent, os.W_OK | os.X_OK) or (out.exists() and not os.access(out, os.W_OK)):
+        return f"--out {out}: cannot be written (permissions)"
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
-    """Runs ``polyhop scenario KIND ...``; returns the exit code (0 ok, 1 failure)."""
+    """Runs ``polyhop scenario KIND ...``; returns the exit code (check: 0 ok, 1 a file is
+    invalid; generators: 0 written, 2 refused or bad input)."""
     if args.scenario_command == "check":
         return _check(args.files)
-    parent = Path(args.out).parent
-    if not parent.is_dir():  # a typo in a path should not become a tree of new folders
-        print(f"polyhop scenario {args.scenario_command}: error: --out {args.out}: the folder "
-              f"{parent} does not exist", file=sys.stderr)
-        return 1
+    why = _out_problem(Path(args.out))
+    if why:
+        print(f"polyhop scenario {args.scenario_command}: error: {why}", file=sys.stderr)
+        return 2
     try:
         scenario = _GENERATORS[args.scenario_command](args)
-        save_scenario(scenario, args.out)
-    except (OSError, ValueError) as e:
+    except (OSError, ValueError) as e:  # refused parameters; a missing or malformed Moving AI file
         print(f"polyhop scenario {args.scenario_command}: error: {e}", file=sys.stderr)
-        return 1
+        return 2
+    try:
+        save_scenario(scenario, args.out)
+    except OSError as e:
+        print(f"polyhop scenario {args.scenario_command}: error: --out {args.out}: cannot "
+              f"write: {e.strerror or e}", file=sys.stderr)
+        return 2
     print(f"wrote {args.out}: {scenario.summary()}")
     return 0

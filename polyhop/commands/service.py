@@ -5,8 +5,9 @@ them). The process opens its zenoh session from ``--zenoh`` (default profile ``l
 the service's loop until SIGINT/SIGTERM or ``--duration``, publishes its heartbeat on
 ``polyhop/<robot>/status/<NAME>`` and, with ``--run-dir``, writes ``metrics/<NAME>.json``.
 
-Exit status: 0 clean stop, 1 the service failed (the launcher restarts it), 2 bad arguments or
-config.
+Exit status: 0 clean stop, 1 the service failed (the launcher restarts it) or its zenoh session
+cannot be opened, 2 bad arguments or config (among them a malformed ``--run-id``, a negative
+``--instance``, an unknown ``--zenoh`` profile), checked before the bus opens.
 """
 
 from __future__ import annotations
@@ -81,10 +82,14 @@ def run(args: argparse.Namespace) -> int:
         return 1
     try:
         priority = Priority(args.nice, args.rt_priority)
-        run_id = int(args.run_id, 16)
-        if not 0 <= run_id < 1 << 64 or args.instance < 0:
-            raise ValueError(f"--run-id {args.run_id!r} must be 64-bit hex and --instance "
-                             f"{args.instance!r} >= 0")
+        try:
+            run_id = int(args.run_id, 16)
+        except ValueError:
+            run_id = -1
+        if not 0 <= run_id < 1 << 64:
+            raise ValueError(f"--run-id {args.run_id!r}: not a 64-bit hexadecimal run id")
+        if args.instance < 0:
+            raise ValueError(f"--instance {args.instance!r} must be >= 0")
     except ValueError as e:
         log.error("%s: %s", args.name, e)
         return 2

@@ -17,7 +17,8 @@ Exit status (2 is also every bad argument):
   2 a bad robot config, ``--set`` or scenario, or a plan file that is unreadable, malformed or
   not ``ok``.
 * ``hil``: 0 served until ``--duration`` or SIGINT/SIGTERM; 2 a bad robot config, ``--set``,
-  scenario, option value or link key file.
+  scenario, option value or link key file, or a ``--host``/``--port`` it cannot bind (the port
+  already in use, an address not of this machine).
 * ``characterize``: 0 the measured tube lies inside the configured one; 1 it does not; 2 a bad
   robot config or ``--set``, or an unknown case in ``--cases``.
 * ``render``: 0 the frame was written; 2 a bad robot config, ``--set`` or scenario.
@@ -47,7 +48,8 @@ _EXIT_STATUS = {  # each sub-command's --help (the module docstring lists them a
              "2 a bad robot config, --set or scenario, a plan file that is unreadable, "
              "malformed or not ok, or bad arguments.",
     "hil": "0 served until --duration or SIGINT/SIGTERM; 2 a bad robot config, --set, "
-           "scenario, option value or link key file, or bad arguments.",
+           "scenario, option value or link key file, a --host/--port it cannot bind (the port "
+           "already in use, an address not of this machine), or bad arguments.",
     "characterize": "0 the measured tube lies inside the configured one; 1 it does not; 2 a bad "
                     "robot config or --set, an unknown case in --cases, or bad arguments.",
     "render": "0 the frame was written; 2 a bad robot config, --set or scenario, or bad "
@@ -94,9 +96,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     hil = _add(which, "hil", "serve the UDP robot-link protocol from MuJoCo")
     hil.add_argument("--scenario", type=Path, default=None, help="obstacles and start")
     hil.add_argument("--host", default="127.0.0.1", help="address to receive commands on")
-    hil.add_argument("--port", type=int, default=47001, help="command port")
+    hil.add_argument("--port", type=_udp_port, default=47001, help="command port")
     hil.add_argument("--controller-host", default="127.0.0.1", help="where states go")
-    hil.add_argument("--controller-port", type=int, default=47002, help="state port")
+    hil.add_argument("--controller-port", type=_udp_port, default=47002, help="state port")
     hil.add_argument("--watchdog", type=float, default=0.02, help="command watchdog, s")
     hil.add_argument("--key-file", type=Path, required=True,
                      help="the link key both ends hold (`polyhop link keygen FILE`)")
@@ -122,6 +124,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     rd.add_argument("--out", type=Path, default=Path("frame.png"))
     _robot_args(rd)
     rd.set_defaults(func=run_render)
+
+
+def _udp_port(text: str) -> int:
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a UDP port 0..65535, got {text!r}") from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a UDP port 0..65535, got {port}")
+    return port
 
 
 def _robot_args(p: argparse.ArgumentParser) -> None:
@@ -279,17 +291,29 @@ def run_hil(args: argparse.Namespace) -> int:
                         controller_port=args.controller_port, watchdog_s=args.watchdog,
                         wait_for_command=not args.no_wait, key_file=args.key_file)
         from polyhop.control.protocol import load_key
+        from polyhop.control.udp import resolve_host
 
         load_key(args.key_file)  # a clear error now, not from inside the server
+        try:
+            resolve_host(args.controller_host)
+        except ValueError as e:
+            raise ValueError(f"--controller-host: {e}") from None
     except (ConfigError, ScenarioError, ValueError) as e:
         print(f"invalid_input: {e}")
         return EXIT_INVALID
+    server = HilServer(robot, scenario, cfg)
+    try:
+        server.open()  # binds the command port first
+    except OSError as e:
+        server.close()
+        print(f"invalid_input: {_bind_problem(args, e)}")
+        return EXIT_INVALID
     if args.cpu is not None or args.rt_priority is not None:
-        from polyhop.control.loop import prepare_realtime
+        from polyhop.priority import prepare_realtime
 
         prepare_realtime(cpu=args.cpu, lock_memory=args.cpu is not None,
                          priority=args.rt_priority)
-    with _stop_on_signals() as stop, HilServer(robot, scenario, cfg) as server:
+    with _stop_on_signals() as stop, server:
         print(f"hil: serving on {cfg.bind_host}:{server.port}, states to "
               f"{cfg.controller_host}:{cfg.controller_port}", flush=True)
         stats = server.run(duration_s=args.duration, stop=stop)
@@ -300,6 +324,24 @@ def run_hil(args: argparse.Namespace) -> int:
     if args.stats:
         _write_json(args.stats, stats)
     return EXIT_OK
+
+
+def _bind_problem(args: argparse.Namespace, e: OSError) -> str:
+    """What a refused bind of ``--host``:``--port`` means, naming the options."""
+    import errno
+    import socket
+
+    where = f"{args.host}:{args.port}"
+    if isinstance(e, socket.gaierror):  # its errno is an EAI_* code, not an errno one
+        return f"--host {args.host}: cannot resolve it ({e.strerror or e})"
+    if e.errno == errno.EADDRINUSE:
+        return (f"--port {args.port}: UDP port {where} is already in use (another `polyhop sim "
+                f"hil`?); stop it or pass another --port")
+    if e.errno == errno.EADDRNOTAVAIL:
+        return f"--host {args.host}: not an address of this machine ({e.strerror})"
+    if e.errno == errno.EACCES:
+        return f"--port {args.port}: binding {where} is not permitted ({e.strerror})"
+    return f"--host/--port {where}: cannot bind the command port: {e.strerror or e}"
 
 
 def run_characterize(args: argparse.Namespace) -> int:

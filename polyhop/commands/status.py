@@ -7,8 +7,9 @@ grouped by run (every message carries its run's id; ``polyhop up`` prints it and
 profile); ``--watch`` repeats until Ctrl-C.
 
 Exit status: 0 some service answered (``--watch``: stopped with Ctrl-C); 1 none did (the
-message says what to pass), or the zenoh profile cannot be loaded or opened; 2 bad arguments
-(a malformed ``--run-id``, a ``--run`` that is not a run directory).
+message says what to pass), or the zenoh session cannot be opened; 2 bad arguments (an unknown
+or malformed ``--zenoh`` profile, or the one a ``--run`` names; a malformed ``--run-id``; a
+``--run`` that is not a run directory).
 """
 
 from __future__ import annotations
@@ -73,10 +74,12 @@ def _print_once(target, wait_s: float) -> int:
 
 def run(args: argparse.Namespace) -> int:
     from polyhop.commands.stack_client import StackError, target_of
+    from polyhop.deploy.bus import BusError, load_profile
 
     try:
         target = target_of(args)
-    except StackError as e:
+        load_profile(target.profile)  # a bad profile is a bad argument; opening it is later
+    except (StackError, BusError) as e:
         print(f"error: {e}")
         return 2
     if not args.watch:

@@ -109,9 +109,9 @@ def test_peers_option():
         bench_quality.select_peers("gcs")
 
 
-def test_cli_rejects_an_unknown_peer(tmp_path):
-    with pytest.raises(SystemExit, match="unknown peers"):
-        main(["bench", "quality", "--peers", "rrt", "--out", str(tmp_path / "q.json")])
+def test_cli_rejects_an_unknown_peer(tmp_path, capsys):
+    assert main(["bench", "quality", "--peers", "rrt", "--out", str(tmp_path / "q.json")]) == 2
+    assert "unknown peers" in capsys.readouterr().err
 
 
 def _fake_adapters(monkeypatch, calls):

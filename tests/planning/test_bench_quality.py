@@ -2,7 +2,6 @@
 
 import json
 
-import pytest
 
 from polyhop.cli import main
 from polyhop.planning import bench_peers
@@ -33,6 +32,6 @@ def test_cli_writes_the_report_and_names_every_peer(tmp_path, capsys, monkeypatc
     assert "movingai-arena-r1" in capsys.readouterr().out
 
 
-def test_unknown_scenario_is_a_clear_error(tmp_path):
-    with pytest.raises(SystemExit, match="unknown scenarios"):
-        main(["bench", "quality", "--scenarios", "nope", "--out", str(tmp_path / "q.json")])
+def test_unknown_scenario_is_a_clear_error(tmp_path, capsys):
+    assert main(["bench", "quality", "--scenarios", "nope", "--out", str(tmp_path / "q.json")]) == 2
+    assert "unknown scenarios" in capsys.readouterr().err

@@ -376,10 +376,11 @@ def test_cli_check_reports_errors(tmp_path, capsys):
     assert "goal[1]" in err and str(bad) in err and len(err.strip().splitlines()) == 1
 
 
-def test_cli_generator_failure_exits_1(tmp_path, capsys):
+def test_cli_generator_refusal_exits_2(tmp_path, capsys):
     rc = _cli(["scenario", "movingai", str(ARENA[0]), str(ARENA[1]), "--row", "999",
                "--cell", "0.2", "--out", str(tmp_path / "x.yaml")])
-    assert rc == 1 and "out of range" in capsys.readouterr().err
+    assert rc == 2 and "out of range" in capsys.readouterr().err
+    assert not (tmp_path / "x.yaml").exists()
 
 
 @pytest.mark.parametrize(
@@ -401,5 +402,12 @@ def test_cli_bad_arguments_are_argparse_errors(argv, needle, capsys):
 
 def test_cli_refuses_an_out_path_in_a_missing_folder(tmp_path, capsys):
     out = tmp_path / "no" / "such" / "f.yaml"
-    assert _cli(["scenario", "forest", "--obstacles", "5", "--out", str(out)]) == 1
+    assert _cli(["scenario", "forest", "--obstacles", "5", "--out", str(out)]) == 2
     assert "does not exist" in capsys.readouterr().err and not (tmp_path / "no").exists()
+
+
+def test_cli_refuses_an_out_path_that_is_a_folder(tmp_path, capsys):
+    (tmp_path / "d.yaml").mkdir()
+    assert _cli(["scenario", "forest", "--obstacles", "5", "--out",
+                 str(tmp_path / "d.yaml")]) == 2
+    assert "is a folder" in capsys.readouterr().err
