@@ -353,6 +353,8 @@ CASES = [
     (["goal", "1", "2", "--zenoh", "{profile}", "--timeout", "0.2"], 1, "no service answered"),
     (["goal", "1", "2", "--vx", "inf"], 2, "not_finite"),
     (["goal", "1", "2", "--run", "{tmp}"], 2, "launch.json"),
+    (["goal", "1", "2", "--run", "{run_list}"], 2, "not a polyhop up launch file"),
+    (["status", "--run", "{run_list}"], 2, "not a polyhop up launch file"),
     (["goal", "1", "2", "--zenoh", "nowhere"], 2, "nowhere"),
     # service: 2 before the bus opens, 1 when it cannot (its port is taken)
     (["service", "planner", "--run-id", "xyz"], 2, "--run-id 'xyz'"),

@@ -60,8 +60,14 @@ def target_of(args: argparse.Namespace) -> Target:
         except (OSError, ValueError) as e:
             raise StackError(f"--run {args.run}: cannot read {path} ({e}); is it the run "
                              f"directory of a polyhop up?") from None
-        return Target(str(doc.get("zenoh", args.zenoh)), str(doc.get("robot", args.ns)),
-                      int(doc["run_id"], 16) if "run_id" in doc else run_id)
+        try:
+            if not isinstance(doc, dict):
+                raise ValueError("not a JSON object")
+            rid = int(doc["run_id"], 16) if "run_id" in doc else run_id
+        except (TypeError, ValueError) as e:
+            raise StackError(f"--run {args.run}: {path} is not a polyhop up launch file ({e})") \
+                from None
+        return Target(str(doc.get("zenoh", args.zenoh)), str(doc.get("robot", args.ns)), rid)
     return Target(args.zenoh, args.ns, run_id)
 
 
