@@ -99,6 +99,22 @@ class BusProfile:
                              json.dumps(bus_access.access_control(owners, robot)))
         return cfg
 
+    def check_identity(self, process: Optional[str]) -> None:
+        """On a profile with a TLS folder, that it holds this process's certificate and private
+        key (tools: ``operator``'s): a configuration problem found before the bus opens.
+
+        Raises:
+            BusError: saying which file is missing or unsafe and how to make it.
+        """
+        if self.tls_dir is None:
+            return
+        from polyhop.deploy import bus_access
+
+        try:
+            bus_access.check_dir(self.tls_dir, bus_access.identity_of(process))
+        except bus_access.BusAccessError as e:
+            raise BusError(str(e)) from None
+
     def with_listen(self, listen: dict[str, list[str]]) -> "BusProfile":
         """The same zenoh settings with another listen table (e.g. free ports for a test)."""
         import zenoh

@@ -186,8 +186,9 @@ def keygen(folder: Path, hosts: Mapping[str, Iterable[str]], *, days: int = _DAY
                      f"/CN={who}", cwd=t)
             key.chmod(0o600)
             _openssl("x509", "-req", "-in", f"{who}.csr", "-CA", str(folder / CA_FILE),
-                     "-CAkey", "ca.key", "-CAcreateserial", "-out", str(folder / f"{who}.pem"),
-                     "-days", str(days), "-extfile", str(ext), cwd=t)
+                     "-CAkey", "ca.key", "-CAserial", "ca.srl", "-CAcreateserial",
+                     "-out", str(folder / f"{who}.pem"), "-days", str(days), "-extfile",
+                     str(ext), cwd=t)
             written += [folder / f"{who}.pem", key]
     return written
 

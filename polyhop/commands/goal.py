@@ -49,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
         Goal(**goal)  # validate before touching the network
         target = target_of(args)
         profile = load_profile(target.profile)  # a bad profile is a bad argument
+        profile.check_identity(None)  # ... and so are missing bus certificates
     except (MessageError, StackError, BusError) as e:
         print(f"error: {e}")
         return 2

@@ -115,6 +115,7 @@ def _replay_bus(args: argparse.Namespace, cfg_path: Path, overrides: list[str]) 
                                      wait_for_subscriber_s=max(args.wait_subscriber, 0.0))
     try:
         profile = load_profile(args.zenoh)
+        profile.check_identity("perception")  # replay publishes as perception
     except BusError as e:
         print(f"polyhop replay: error: {e}", file=sys.stderr)
         return 2

@@ -102,6 +102,7 @@ def run(args: argparse.Namespace) -> int:
         config = load_config(cls.CONFIG, path if Path(path).exists() else None,
                              overrides=args.overrides)
         profile = load_profile(args.zenoh)
+        profile.check_identity(args.name)  # the bus's certificates, where it has them
     except (ConfigError, BusError) as e:
         log.error("%s", e)
         return 2

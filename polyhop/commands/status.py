@@ -78,7 +78,8 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         target = target_of(args)
-        load_profile(target.profile)  # a bad profile is a bad argument; opening it is later
+        # a bad profile or a missing bus certificate is a bad argument; opening it is later
+        load_profile(target.profile).check_identity(None)
     except (StackError, BusError) as e:
         print(f"error: {e}")
         return 2

@@ -216,3 +216,21 @@ def test_the_operator_may_send_goals_and_nothing_else(secure) -> None:
             time.sleep(0.005)
         time.sleep(0.5)
         assert inbox.get("reference", mark=False).count == 0
+
+
+def test_missing_certificates_are_a_configuration_error(tmp_path, capsys) -> None:
+    """Every command that joins an authenticated bus says which file is missing, exit 2,
+    before it opens anything; keygen leaves nothing but the CA certificate and the pairs."""
+    from polyhop.cli import main as cli
+
+    text = _profile_text(tmp_path / "nowhere", {"planner": free_ports(1)[0]})
+    prof = tmp_path / "p.json5"
+    prof.write_text(text)
+    assert cli(["service", "planner", "--zenoh", str(prof), "--duration", "1"]) == 2
+    assert cli(["status", "--zenoh", str(prof), "--wait", "0.1"]) == 2
+    assert cli(["goal", "1", "1", "--zenoh", str(prof), "--timeout", "0.1"]) == 2
+    assert "no ca.pem" in capsys.readouterr().out
+    assert cli(["bus", "keygen", str(tmp_path / "tls"), "--zenoh", str(prof)]) == 0
+    left = {p.name for p in (tmp_path / "tls").iterdir()}
+    assert left == {"ca.pem"} | {f"{n}.{e}" for n in [*load_graph_services(), "operator"]
+                                 for e in ("pem", "key")}
