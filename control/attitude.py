@@ -21,7 +21,7 @@ import math
 
 import numpy as np
 
-from polyhop.control.config import AttitudeConfig, WheelsConfig
+from polyhop.hardware import AttitudeConfig, WheelsConfig
 
 __all__ = ["qmul", "qlog", "qexp", "quat_mul", "quat_conj", "quat_log", "quat_from_rotvec",
            "quat_rotate", "quat_from_yaw", "tilt_of", "wheel_axes", "AttitudeController"]

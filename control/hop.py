@@ -15,7 +15,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
-from polyhop.control.config import HopConfig, LegConfig
+from polyhop.hardware import HopConfig, LegConfig
 
 __all__ = ["Phase", "PhaseDetector", "LegController", "HopEvent"]
 

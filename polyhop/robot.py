@@ -15,9 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from polyhop.config import load_config
-from polyhop.control.config import (AttitudeConfig, ControlConfig, HopConfig, LegConfig,
-                                     WheelsConfig)
-from polyhop.sim.config import SimConfig
+from polyhop.hardware import (AttitudeConfig, ControlConfig, HopConfig, LegConfig, SimConfig,
+                              WheelsConfig)
 
 __all__ = ["ReducedOrderConfig", "TubeConfig", "TrackerConfig", "BodyConfig", "RobotConfig",
            "ReferenceLimits", "MpcConfig", "load_robot", "CONFIG_DIR"]
@@ -174,7 +173,7 @@ class RobotConfig:
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     body: BodyConfig = field(default_factory=BodyConfig)
     mpc: MpcConfig = field(default_factory=MpcConfig)  # refinement MPC (polyhop.planning.mpc)
-    # Hardware and 1 kHz controller sections (polyhop.control.config, polyhop.sim.config).
+    # Hardware and 1 kHz controller sections (polyhop.hardware).
     wheels: WheelsConfig = field(default_factory=WheelsConfig)  # reaction wheels and limits
     leg: LegConfig = field(default_factory=LegConfig)  # spring leg geometry and limits
     attitude: AttitudeConfig = field(default_factory=AttitudeConfig)  # wheel attitude PD

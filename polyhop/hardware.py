@@ -1,9 +1,14 @@
-"""Config sections of :class:`polyhop.robot.RobotConfig` that the 1 kHz controller reads.
+"""The robot's hardware and loop sections of :class:`polyhop.robot.RobotConfig`: value types only.
 
-All gains of the hopper's layered controller live here and in ``configs/robots/archer.yaml``:
-the wheel and leg hardware limits (shared with the robot side, which enforces them again), the
-attitude PD, the hop (leg) controller and the loop rate. The Raibert-style tracker gains stay in
-``tracker:`` because the planner derives its reference limits from them (see ``polyhop.robot``).
+``wheels:``, ``leg:``, ``attitude:``, ``hop:`` and ``control:`` are what the 1 kHz controller
+reads (the wheel and leg limits are shared with the robot side, which enforces them again);
+``sim:`` holds the MuJoCo stand-in's physical numbers (ARCHER's public masses and inertias; the
+geometry shared with the controller is in ``wheels:`` and ``leg:``, the torso cylinder in
+``body:``). The Raibert-style tracker gains stay in ``tracker:`` (:mod:`polyhop.robot`) because
+the planner derives its reference limits from them.
+
+They live in the core layer, beside :mod:`polyhop.robot`, because the robot file is one document
+and every layer reads it; this module imports nothing of polyhop.
 
 Frames: the torso (body) frame has z along the leg, pointing from the foot to the torso; world z
 is up. Quaternions are scalar-first ``quat_wxyz`` like MuJoCo.
@@ -14,7 +19,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-__all__ = ["WheelsConfig", "LegConfig", "AttitudeConfig", "HopConfig", "ControlConfig"]
+__all__ = ["WheelsConfig", "LegConfig", "AttitudeConfig", "HopConfig", "ControlConfig",
+           "SimConfig"]
 
 Vec3 = tuple[float, float, float]
 
@@ -125,3 +131,44 @@ class ControlConfig:
         _check("spin_s", 0.0 <= self.spin_s < 1.0 / self.rate_hz, self.spin_s)
         _check("fall_tilt_rad", 0.0 < self.fall_tilt_rad < math.pi, self.fall_tilt_rad)
         _check("fall_height_m", math.isfinite(self.fall_height_m), self.fall_height_m)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SimConfig:
+    timestep_s: float = 0.001  # MuJoCo integration step
+    torso_mass_kg: float = 4.55  # torso (frame, electronics, motors)
+    # principal inertia about the torso centre, torso frame
+    torso_inertia_kgm2: tuple[float, float, float] = (0.04131, 0.04093, 0.02210)
+    wheel_mass_kg: float = 0.32  # each flywheel
+    wheel_spin_inertia_kgm2: float = 0.00111  # about the spin axis
+    wheel_transverse_inertia_kgm2: float = 0.00056  # about the two other axes
+    wheel_radius_m: float = 0.045  # wheel discs (they collide with obstacles; the margin covers them)
+    foot_mass_kg: float = 0.4  # foot and lower leg
+    leg_damping_ns_per_m: float = 2.0  # passive damping of the prismatic knee
+    friction: float = 1.0  # sliding friction coefficient, foot/floor and robot/obstacle
+    foot_touch_threshold_n: float = 1.0  # the foot switch reports contact above this force
+    initial_height_m: float = 0.45  # torso height at reset (the robot is dropped from rest)
+    obstacle_height_m: float = 0.3  # height of the prisms built from the scenario polygons
+    camera_width_px: int = 640  # overhead camera image
+    camera_height_px: int = 480
+    camera_fovy_deg: float = 45.0  # vertical field of view; height chosen to see the workspace
+
+    def __post_init__(self) -> None:
+        for name in ("timestep_s", "torso_mass_kg", "wheel_mass_kg", "wheel_spin_inertia_kgm2",
+                     "wheel_transverse_inertia_kgm2", "wheel_radius_m", "foot_mass_kg",
+                     "initial_height_m", "obstacle_height_m", "camera_fovy_deg"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {v!r}")
+        for name in ("leg_damping_ns_per_m", "friction", "foot_touch_threshold_n"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
+        if len(self.torso_inertia_kgm2) != 3 or min(self.torso_inertia_kgm2) <= 0:
+            raise ValueError(f"torso_inertia_kgm2 must be 3 positive numbers, "
+                             f"got {self.torso_inertia_kgm2!r}")
+        if self.camera_width_px < 16 or self.camera_height_px < 16:
+            raise ValueError(f"camera size too small: {self.camera_width_px}x"
+                             f"{self.camera_height_px}")
+        if not self.camera_fovy_deg < 170:
+            raise ValueError(f"camera_fovy_deg must be < 170, got {self.camera_fovy_deg!r}")
