@@ -17,7 +17,7 @@ SERVICES: dict[str, str] = {
     "control": "polyhop.deploy.control_service:ControlService",
     "sim": "polyhop.deploy.sim_service:SimService",
     "viz": "polyhop.deploy.viz_service:VizService",
-    "perception": "polyhop.perception.service:PerceptionService",
+    "perception": "polyhop.deploy.perception_service:PerceptionService",
 }
 
 #: Repository root (configs/ and deploy/graph.yaml are used from the checkout).

@@ -100,7 +100,7 @@ def _service_latency(rec: Path) -> dict:
 
     from polyhop.deploy.bus import Bus, Inbox, load_profile
     from polyhop.deploy.service import Runner, RunnerConfig, ServiceContext
-    from polyhop.perception.service import PerceptionService, PerceptionServiceConfig
+    from polyhop.deploy.perception_service import PerceptionService, PerceptionServiceConfig
 
     socks = [socket.socket() for _ in range(2)]
     for s in socks:

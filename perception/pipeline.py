@@ -1,11 +1,11 @@
-"""One frame → obstacles: segment, mask out markers, polygons, filters, the ``obstacles`` message.
+"""One frame → obstacles: segment, mask out markers, polygons, filters.
 
 :class:`Perception` owns a segmenter and a calibration (either may be given ready-made); the
 camera is the caller's (the service, ``replay``, ``detect`` each read frames their own way).
 :meth:`Perception.process` returns a :class:`PerceptionResult` with the polygons (world frame,
 metres; pixel coordinates without a calibration), the instances they came from, and timings;
-:meth:`PerceptionResult.message` packs it as :class:`polyhop.deploy.messages.Obstacles` with the
-frame's timestamp.
+:class:`polyhop.deploy.perception_service.PerceptionService` packs it as the ``obstacles``
+message with the frame's timestamp (:func:`~polyhop.deploy.perception_service.obstacles_message`).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import dataclasses
 import json
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -63,19 +63,6 @@ class PerceptionResult:
     timings_ms: dict[str, float]
     image_size: tuple[int, int]
     robot_instances: int = 0
-
-    def message(self, *, source: str = "perception", header: Any = None):
-        """The ``obstacles`` message (world frame only).
-
-        Raises:
-            ValueError: The polygons are in pixels (no calibration).
-        """
-        from polyhop.deploy.messages import Header, Obstacles
-
-        if self.frame != "world":
-            raise ValueError("obstacles messages carry world-frame polygons: give a calibration")
-        return Obstacles.from_polygons(self.polygons, source=source, header=header or Header(),
-                                       t_s=self.t_s)
 
     def to_json(self) -> dict[str, Any]:
         unit = "m" if self.frame == "world" else "px"

@@ -106,7 +106,6 @@ def record_sim(opts: RecordOptions) -> dict:
         ScenarioError: Bad scenario. CameraError: The video cannot be written.
         CalibrationError: The first frame cannot be calibrated (markers not visible).
     """
-    import cv2
     import yaml
 
     from polyhop.perception.calibration import calibrate_markers

@@ -32,7 +32,7 @@ REGISTRY: dict[str, dict[str, str]] = {
         "device": "polyhop.perception.cameras:DeviceCamera",
         "video": "polyhop.perception.cameras:VideoCamera",
         "folder": "polyhop.perception.cameras:FolderCamera",
-        "topic": "polyhop.perception.cameras:TopicCamera",
+        "topic": "polyhop.deploy.topic_camera:TopicCamera",
         "fake": "polyhop.perception.camera:FakeCamera",
     },
     "segmenter": {

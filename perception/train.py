@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 import time
 from dataclasses import dataclass
@@ -110,8 +109,6 @@ def _samples(labels: np.ndarray, min_area: int = 12) -> list[tuple[int, int]]:
 
 def _make_batch(rng, images, labels, samples, batch: int, crop: int):
     import cv2
-
-    from polyhop.perception.promptable import interior_point
 
     xs, ms, pts, lbs = [], [], [], []
     h, w = labels.shape[1:]

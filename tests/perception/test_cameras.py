@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from polyhop.perception.camera import FakeCamera, FakeCameraConfig, Frame
+from polyhop.deploy.topic_camera import TopicCamera, TopicCameraConfig
 from polyhop.perception.cameras import (DeviceCamera, DeviceCameraConfig, FolderCamera,
-                                        FolderCameraConfig, TopicCamera, TopicCameraConfig,
-                                        VideoCamera, VideoCameraConfig, camera_for_source)
+                                        FolderCameraConfig, VideoCamera, VideoCameraConfig,
+                                        camera_for_source)
 from polyhop.perception.errors import CameraError, NotOpenError
 from polyhop.perception.record import open_writer
 from polyhop.perception.registry import config_from_dict, create, kinds

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from polyhop.cli import main
+from polyhop.deploy.perception_service import obstacles_message
 from polyhop.perception.camera import Frame
 from polyhop.perception.cameras import VideoCamera, VideoCameraConfig
 from polyhop.perception.config import load_perception_config
@@ -26,7 +27,7 @@ def _evaluate(folder):
         for frame, gt in zip(cam, truth):
             assert frame.t_s == pytest.approx(gt["t_s"])
             res = per.process(frame)
-            msg = res.message()
+            msg = obstacles_message(res)
             assert msg.t_s == pytest.approx(gt["t_s"]) and msg.source == "perception"
             reports.append(match_obstacles(res.polygons, gt["polygons"]))
     assert len(reports) == len(truth)

@@ -182,7 +182,7 @@ def test_service_masks_the_robot_from_the_state_and_says_when_it_cannot(robot_in
     from polyhop.deploy.messages import State, encode
     from polyhop.deploy.registry import REPO_ROOT
     from polyhop.deploy.service import ServiceContext
-    from polyhop.perception.service import PerceptionService, PerceptionServiceConfig
+    from polyhop.deploy.perception_service import PerceptionService, PerceptionServiceConfig
 
     _, _, truth, d, _ = robot_in_view
 

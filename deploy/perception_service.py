@@ -38,11 +38,24 @@ from typing import Callable, Literal, Optional
 import numpy as np
 
 from polyhop.config import ConfigError
+from polyhop.deploy.messages import Header, Obstacles
 from polyhop.deploy.service import Service, ServiceContext, percentiles
 
 __all__ = ["PerceptionServiceConfig", "PerceptionService"]
 
 log = logging.getLogger(__name__)
+
+
+def obstacles_message(result, *, source: str = "perception", header=None) -> Obstacles:
+    """A :class:`~polyhop.perception.pipeline.PerceptionResult` as the ``obstacles`` message.
+
+    Raises:
+        ValueError: the polygons are in pixels (no calibration).
+    """
+    if result.frame != "world":
+        raise ValueError("obstacles messages carry world-frame polygons: give a calibration")
+    return Obstacles.from_polygons(result.polygons, source=source, header=header or Header(),
+                                   t_s=result.t_s)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -92,7 +105,6 @@ class PerceptionService(Service):
         self._mask_degraded = False
 
     def configure(self) -> None:
-        from polyhop.deploy.messages import Obstacles
         from polyhop.deploy.registry import resolve_path
         from polyhop.perception.config import load_perception_config
         from polyhop.perception.pipeline import Perception
@@ -149,7 +161,7 @@ class PerceptionService(Service):
         pose = self._robot_pose(frame) if self.mask_robot else None
         result = self.perception.process(frame, robot_pose=pose)
         self.counters["robot_mask.dropped"] += result.robot_instances
-        msg = result.message(source=self.pcfg.source, header=self.pub.header())
+        msg = obstacles_message(result, source=self.pcfg.source, header=self.pub.header())
         self.pub.put(msg)
         lat = (time.time_ns() - frame.stamp_ns) / 1e6
         self._latency_ms.append(lat)
