@@ -9,7 +9,7 @@ OUT    ?= out
 # Headless rendering for MuJoCo (used by the sim parts); harmless elsewhere.
 export MUJOCO_GL ?= egl
 
-.PHONY: venv demo demo-plan test bench clean
+.PHONY: venv demo demo-plan test lint bench clean
 
 venv: $(STAMP)
 
@@ -32,6 +32,11 @@ demo-plan: venv
 
 test: venv
 	$(PY) -m pytest -q -n 2 tests
+
+# ruff's lint rules and the import layers (pyproject.toml); both also run in `make test`
+lint: venv
+	$(VENV)/bin/ruff check .
+	$(PY) -m pytest -q tests/test_architecture.py
 
 bench: venv
 	mkdir -p $(OUT)

@@ -19,8 +19,13 @@ import numpy as np
 from polyhop.control.attitude import AttitudeController, tilt_of
 from polyhop.control.hop import LegController, Phase
 from polyhop.control.raibert import RaibertTracker
-from polyhop.control.reference import (HoldReference, Reference, ReferenceStatus, RefSample,
-                                       check_reference)
+from polyhop.control.reference import (
+    HoldReference,
+    Reference,
+    ReferenceStatus,
+    RefSample,
+    check_reference,
+)
 from polyhop.control.state import Mode, RobotCommand, RobotState, state_problem
 from polyhop.robot import RobotConfig
 

@@ -40,9 +40,17 @@ from collections.abc import Callable
 from typing import Optional
 
 from polyhop.control.link import LinkLimits, RobotLink, UdpLinkConfig
-from polyhop.control.protocol import (KeyFileError, PacketError, SessionGuard, decode_command,
-                                      decode_state, encode_command, encode_state, load_key)
-from polyhop.control.protocol import UNAUTHENTICATED  # noqa: F401  (re-exported)
+from polyhop.control.protocol import (
+    UNAUTHENTICATED,  # noqa: F401  (re-exported)
+    KeyFileError,
+    PacketError,
+    SessionGuard,
+    decode_command,
+    decode_state,
+    encode_command,
+    encode_state,
+    load_key,
+)
 from polyhop.control.state import RobotCommand, RobotState
 
 __all__ = ["UdpLink", "RobotPort", "resolve_host", "UNAUTHENTICATED"]

@@ -32,13 +32,13 @@ from __future__ import annotations
 import errno
 import json
 import logging
+import math
 import os
 import secrets
 import signal
 import socket
 import subprocess
 import sys
-import math
 import threading
 import time
 from dataclasses import dataclass, field

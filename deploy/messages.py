@@ -32,10 +32,22 @@ from typing import Any, ClassVar, Optional, Union
 
 import numpy as np
 
+from polyhop.deploy.wire import (
+    ARRAY,
+    BOOL,
+    BYTES,
+    F64,
+    I64,
+    MAP_F64,
+    MAP_I64,
+    STR,
+    Codec,
+    Reader,
+    WireError,
+    Writer,
+)
 from polyhop.planning.polygon import MAX_OBSTACLES as MAX_POLYGONS  # the shared bounds
 from polyhop.planning.polygon import MAX_VERTICES
-from polyhop.deploy.wire import (ARRAY, BOOL, BYTES, F64, I64, MAP_F64, MAP_I64, STR, Codec,
-                                 Reader, WireError, Writer)
 
 F64_OR_INF = Codec("f64", finite=False)  # NaN is refused in the messages' checks
 
@@ -171,7 +183,7 @@ def _codec_fields(cls: type) -> tuple[dataclasses.Field, ...]:
     cached = cls.__dict__.get("_FIELDS_CACHE")
     if cached is None:
         cached = tuple(f for f in dataclasses.fields(cls) if "codec" in f.metadata)
-        setattr(cls, "_FIELDS_CACHE", cached)
+        cls._FIELDS_CACHE = cached
     return cached
 
 

@@ -61,8 +61,14 @@ import numpy as np
 from polyhop.deploy.messages import GraphPath, Obstacles, Reference, State
 from polyhop.deploy.service import Service, ServiceContext, percentiles
 from polyhop.planning.obstacles import ObstacleSet
-from polyhop.planning.safety import (Envelope, resync_needed, state_at, stop_from_state,
-                                     tube_excess, vet)
+from polyhop.planning.safety import (
+    Envelope,
+    resync_needed,
+    state_at,
+    stop_from_state,
+    tube_excess,
+    vet,
+)
 from polyhop.planning.trajectory import BezierTrajectory
 
 __all__ = ["MpcServiceConfig", "MpcService", "RecedingDriver", "DriverOutput", "GraphFollower",

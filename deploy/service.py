@@ -168,7 +168,7 @@ class Service:
 
     @property
     def rate_hz(self) -> float:
-        return float(getattr(self.config, "rate_hz"))
+        return float(self.config.rate_hz)
 
     def configure(self) -> None:
         """Load, allocate, open. Default: nothing."""

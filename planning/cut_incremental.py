@@ -31,7 +31,7 @@ from typing import Optional
 import numpy as np
 from numpy.typing import NDArray
 
-from polyhop.planning.cut import Cutter, CutResult, boxes_separate, obstacle_records, sat_hit
+from polyhop.planning.cut import CutResult, Cutter, boxes_separate, obstacle_records, sat_hit
 from polyhop.planning.obstacles import ObstacleSet
 
 __all__ = ["IncrementalCutter", "obstacle_diff"]

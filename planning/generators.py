@@ -121,7 +121,7 @@ def forest(
             2.0 * math.pi * (np.arange(k) + rng.uniform(-0.2, 0.2, k)) / k
         )
         shape = r * np.column_stack([np.cos(angles), np.sin(angles)])
-        for tries in range(1, max_tries + 1):
+        for tries in range(1, max_tries + 1):  # noqa: B007 (counted after the loop)
             c = rng.uniform(r, size - r, 2)
             if (
                 np.hypot(*(c - start)) >= r + clearance_m

@@ -11,10 +11,9 @@ disk under a hash of all of them.
 
 from __future__ import annotations
 
-import math
-
 import hashlib
 import logging
+import math
 import os
 import sys
 import time

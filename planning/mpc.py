@@ -61,8 +61,15 @@ from typing import Optional
 import numpy as np
 from numpy.typing import NDArray
 
-from polyhop.planning.mpc_qp import (NX, TIGHTEN_Z, QpStructure, cost_matrix,
-                                     inputs_from_states, qp_rows, transition_matrices)
+from polyhop.planning.mpc_qp import (
+    NX,
+    TIGHTEN_Z,
+    QpStructure,
+    cost_matrix,
+    inputs_from_states,
+    qp_rows,
+    transition_matrices,
+)
 from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.polytope import ReachablePolytope
 from polyhop.planning.separating import SeparatingLines, collisions, separating_lines

@@ -46,8 +46,8 @@ from numpy.typing import NDArray
 
 from polyhop.planning import bezier
 from polyhop.planning.cut import hit_matrix
-from polyhop.planning.separating import collisions
 from polyhop.planning.obstacles import ObstacleSet
+from polyhop.planning.separating import collisions
 from polyhop.planning.trajectory import BezierTrajectory
 
 __all__ = ["Envelope", "Verdict", "Stop", "Vetted", "window", "state_at", "check",

@@ -36,8 +36,7 @@ from typing import Any, ClassVar
 import numpy as np
 import yaml
 
-from polyhop.planning.polygon import (MAX_OBSTACLES, PolygonError,
-                                      validate_convex_polygon)
+from polyhop.planning.polygon import MAX_OBSTACLES, PolygonError, validate_convex_polygon
 
 __all__ = [
     "Limits",

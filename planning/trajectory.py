@@ -133,7 +133,7 @@ class BezierTrajectory:
         if order not in cache:
             cp = self.control_points
             du = self.durations_s[:, None, None]
-            for j in range(order):
+            for _ in range(order):
                 q = cp.shape[1] - 1
                 cp = q * np.diff(cp, axis=1) / du if q >= 1 else np.zeros_like(cp[:, :1])
             cp = np.ascontiguousarray(cp)

@@ -12,9 +12,24 @@ import sys
 from typing import Sequence
 
 from polyhop import __version__
-from polyhop.commands import bench, plan, scenario, sim
-from polyhop.commands import goal, graph, service, status, summary, up
-from polyhop.commands import bus, calibrate, link, perception, record, replay
+from polyhop.commands import (
+    bench,
+    bus,
+    calibrate,
+    goal,
+    graph,
+    link,
+    perception,
+    plan,
+    record,
+    replay,
+    scenario,
+    service,
+    sim,
+    status,
+    summary,
+    up,
+)
 
 COMMANDS = (plan, scenario, bench, service, up, graph, status, goal, summary, sim, calibrate,
             perception, record, replay, link, bus)

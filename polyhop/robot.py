@@ -15,8 +15,14 @@ from pathlib import Path
 import numpy as np
 
 from polyhop.config import load_config
-from polyhop.hardware import (AttitudeConfig, ControlConfig, HopConfig, LegConfig, SimConfig,
-                              WheelsConfig)
+from polyhop.hardware import (
+    AttitudeConfig,
+    ControlConfig,
+    HopConfig,
+    LegConfig,
+    SimConfig,
+    WheelsConfig,
+)
 
 __all__ = ["ReducedOrderConfig", "TubeConfig", "TrackerConfig", "BodyConfig", "RobotConfig",
            "ReferenceLimits", "MpcConfig", "load_robot", "CONFIG_DIR"]

@@ -429,21 +429,21 @@ def _must_not_run(*args, **kwargs):
 
 # (argv, the expensive function that must not be reached): each refused before it starts
 BEFORE_THE_WORK = [
-    (["bench", "planning", "--cases", "bogus"], "polyhop.planning.bench.bench_planning"),
+    (["bench", "planning", "--cases", "bogus"], "polyhop.tools.bench_planning.bench_planning"),
     (["bench", "planning", "--out", "{unwritable}/b.json"],
-     "polyhop.planning.bench.bench_planning"),
+     "polyhop.tools.bench_planning.bench_planning"),
     (["bench", "perception", "--segmenters", "opencv,bogus"],
-     "polyhop.perception.bench.bench_perception"),
+     "polyhop.tools.bench_perception.bench_perception"),
     (["bench", "perception", "--segmenters", "opencv,bogus"],
-     "polyhop.perception.bench._frames"),
-    (["bench", "stack", "--runs", "bogus"], "polyhop.deploy.bench.bench_stack"),
-    (["bench", "stack", "--duration", "0"], "polyhop.deploy.bench.bench_stack"),
-    (["bench", "control", "--robot", "{robot_bad}"], "polyhop.control.bench.bench_control"),
-    (["bench", "mpc", "--quality-seeds", "x"], "polyhop.planning.bench_mpc.bench_mpc"),
+     "polyhop.tools.bench_perception._frames"),
+    (["bench", "stack", "--runs", "bogus"], "polyhop.tools.bench_stack.bench_stack"),
+    (["bench", "stack", "--duration", "0"], "polyhop.tools.bench_stack.bench_stack"),
+    (["bench", "control", "--robot", "{robot_bad}"], "polyhop.tools.bench_control.bench_control"),
+    (["bench", "mpc", "--quality-seeds", "x"], "polyhop.tools.bench_mpc.bench_mpc"),
     (["bench", "quality", "--out", "{unwritable}/q.json"],
-     "polyhop.planning.bench_quality.bench_quality"),
+     "polyhop.tools.bench_quality.bench_quality"),
     (["perception", "train", "--device", "cpu", "--out", "{unwritable}/w.pt"],
-     "polyhop.perception.train.train"),
+     "polyhop.tools.train.train"),
     (["plan", "{ok}", "--out", "{tmp}/p.json", "--plot", "{unwritable}/p.png"],
      "polyhop.planning.planfile.plan_scenario"),
     (["calibrate", "{grey}", "--points", "{points}", "--out", "{unwritable}/c.yaml"],
@@ -477,7 +477,7 @@ def fake_torch(monkeypatch):
         mps = types.SimpleNamespace(is_available=lambda: False)
         torch.backends = types.SimpleNamespace(mps=mps)
         monkeypatch.setitem(sys.modules, "torch", torch)
-        monkeypatch.setattr("polyhop.perception.train.train", _must_not_run)
+        monkeypatch.setattr("polyhop.tools.train.train", _must_not_run)
         return torch
 
     return make

@@ -30,8 +30,14 @@ import json
 import sys
 from pathlib import Path
 
-from polyhop.commands import (bench_control, bench_mpc, bench_perception, bench_quality,
-                              bench_safety, bench_stack)
+from polyhop.commands import (
+    bench_control,
+    bench_mpc,
+    bench_perception,
+    bench_quality,
+    bench_safety,
+    bench_stack,
+)
 
 PLANNING_DOC = """``polyhop bench planning --out bench.json``: graph build, cut (exact/paper,
 numpy/torch), search and replan on forest-500 and maze-600, written as JSON.
@@ -94,7 +100,7 @@ def run_planning(args: argparse.Namespace) -> int:
     why = output_problem(args.out, "--out")
     if why:
         return error("planning", why)
-    from polyhop.planning.bench import CASES, bench_planning
+    from polyhop.tools.bench_planning import CASES, bench_planning
 
     cases = None
     if args.cases:

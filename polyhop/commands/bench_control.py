@@ -1,6 +1,6 @@
 """``polyhop bench control --out control.json``: the 1 kHz loop against the HIL process.
 
-Registered from :mod:`polyhop.commands.bench`. See :mod:`polyhop.control.bench`.
+Registered from :mod:`polyhop.commands.bench`. See :mod:`polyhop.tools.bench_control`.
 
 Exit status: 0 the report was written, targets met or not (its ``meets_targets``); 2
 ``--duration`` below 1 s, a malformed ``--cpus``, a bad ``--robot`` config, an ``--out`` that
@@ -45,7 +45,7 @@ def _cpus(text: str) -> tuple[int, int] | None:
     Raises:
         ValueError: anything else (the message names the option).
     """
-    from polyhop.control.bench import default_cpus
+    from polyhop.tools.bench_control import default_cpus
 
     if text == "auto":
         return default_cpus()
@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     why = output_problem(args.out, "--out")
     if why:
         return error("control", why)
-    from polyhop.control.bench import bench_control
+    from polyhop.tools.bench_control import bench_control
 
     prio = None if args.rt_priority < 0 else args.rt_priority
     rep = bench_control(robot, duration_s=args.duration, rt_priority=prio, cpus=cpus)

@@ -1,6 +1,6 @@
 """``polyhop bench mpc --out mpc.json``: MPC step and separating-line times, path quality.
 
-Registered from :mod:`polyhop.commands.bench`. See :mod:`polyhop.planning.bench_mpc`.
+Registered from :mod:`polyhop.commands.bench`. See :mod:`polyhop.tools.bench_mpc`.
 
 Exit status: 0 the report was written (a case without a plan is reported in it); 2 ``--ticks``
 below 20, a malformed ``--quality-seeds``, a bad ``--robot`` config, an ``--out`` that cannot
@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     why = output_problem(args.out, "--out")
     if why:
         return error("mpc", why)
-    from polyhop.planning.bench_mpc import bench_mpc
+    from polyhop.tools.bench_mpc import bench_mpc
 
     rep = bench_mpc(ticks=args.ticks, quality_seeds=seeds, robot=robot)
     if write_report("mpc", args.out, json.dumps(rep, indent=1) + "\n"):

@@ -1,6 +1,6 @@
 """``polyhop bench perception --out perception.json``: segmenter fps and frame → obstacles latency.
 
-See :mod:`polyhop.perception.bench`; the figures are quoted in ``docs/benchmarks.md``.
+See :mod:`polyhop.tools.bench_perception`; the figures are quoted in ``docs/benchmarks.md``.
 
 Exit status: 0 the report was written (a segmenter that cannot run here is reported skipped);
 2 ``--frames`` below 20, an unknown name in ``--segmenters``, an ``--out`` that cannot be
@@ -14,7 +14,7 @@ from pathlib import Path
 
 __all__ = ["register", "run", "SEGMENTERS"]
 
-#: what ``--segmenters`` may name (:func:`polyhop.perception.bench.bench_perception`)
+#: what ``--segmenters`` may name (:func:`polyhop.tools.bench_perception.bench_perception`)
 SEGMENTERS = ("opencv", "promptable", "sam2")
 
 
@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     why = output_problem(args.out, "--out")
     if why:
         return error("perception", why)
-    from polyhop.perception.bench import bench_perception
+    from polyhop.tools.bench_perception import bench_perception
 
     report = bench_perception(which, frames=args.frames)
     if write_report("perception", args.out, json.dumps(report, indent=1) + "\n"):

@@ -1,7 +1,7 @@
 """``polyhop bench quality --out quality.json``: length, duration and online planning time on
 shared scenarios, every trajectory judged by an independent checker.
 
-Registered from :mod:`polyhop.commands.bench`. See :mod:`polyhop.planning.bench_quality`.
+Registered from :mod:`polyhop.commands.bench`. See :mod:`polyhop.tools.bench_quality`.
 
 Exit status: 0 every trajectory passed the independent judge; 1 some did not (the report is
 still written); 2 ``--repeats`` below 1, ``--bitstar-budget`` not above 0, an unknown name in
@@ -54,8 +54,12 @@ def run(args: argparse.Namespace) -> int:
     why = output_problem(args.out, "--out")
     if why:
         return error("quality", why)
-    from polyhop.planning.bench_quality import (bench_quality, peer_time_limits, select_peers,
-                                                unknown_scenarios)
+    from polyhop.tools.bench_quality import (
+        bench_quality,
+        peer_time_limits,
+        select_peers,
+        unknown_scenarios,
+    )
 
     names = None
     if args.scenarios:

@@ -4,7 +4,7 @@ Each run is the sim stack (``polyhop up --isolated --stop-at-goal``) on a seeded
 or the small maze, with obstacles moved onto the path and one random fault (a service killed,
 frozen or crash-looping, the launcher killed, or none). The report gives per run and in total:
 contacts, falls, input-bound violations, braking reaction times and restart-to-running times,
-against the targets (:mod:`polyhop.deploy.bench_safety`). About 30-60 s per run on 2 cores.
+against the targets (:mod:`polyhop.tools.bench_safety`). About 30-60 s per run on 2 cores.
 
 Exit status: 0 the report was written, targets met or not (its ``met``); 2 ``--runs`` below 1,
 ``--duration`` not above 0, an ``--out`` or ``--run-dir`` that cannot be written (each checked
@@ -47,8 +47,8 @@ def run(args: argparse.Namespace) -> int:
            or output_problem(out_dir, "--run-dir" if args.run_dir else "--out", folder=True))
     if why:
         return error("safety", why)
-    from polyhop.deploy.bench_safety import bench_safety
     from polyhop.deploy.service import plain_json
+    from polyhop.tools.bench_safety import bench_safety
 
     report = plain_json(bench_safety(out_dir, runs=args.runs, seed=args.seed,
                                      duration_s=args.duration))

@@ -3,7 +3,7 @@
 Runs the sim stack twice (a small forest and a 500-obstacle forest), every service a real
 process over zenoh on loopback, and writes achieved rates, obstacle-change → new-reference-at-
 control latency p50/p99 (with its planner / mpc / transport stages), the planner's cut + search
-rate with 500 obstacles and CPU use per service. See :mod:`polyhop.deploy.bench`.
+rate with 500 obstacles and CPU use per service. See :mod:`polyhop.tools.bench_stack`.
 
 Exit status: 0 the report was written, targets met or not (its ``met``); 2 an unknown name in
 ``--runs``, ``--duration`` not above 0, an ``--out`` or ``--run-dir`` that cannot be written
@@ -17,7 +17,7 @@ import json
 import math
 from pathlib import Path
 
-#: what ``--runs`` may name (:func:`polyhop.deploy.bench.bench_stack`)
+#: what ``--runs`` may name (:func:`polyhop.tools.bench_stack.bench_stack`)
 RUNS = ("forest-small", "forest-500")
 
 
@@ -55,8 +55,8 @@ def run(args: argparse.Namespace) -> int:
            or output_problem(out_dir, "--run-dir" if args.run_dir else "--out", folder=True))
     if why:
         return error("stack", why)
-    from polyhop.deploy.bench import bench_stack
     from polyhop.deploy.service import plain_json
+    from polyhop.tools.bench_stack import bench_stack
 
     report = plain_json(bench_stack(out_dir, duration_s=args.duration, runs=runs))
     if write_report("stack", args.out, json.dumps(report, indent=1) + "\n"):

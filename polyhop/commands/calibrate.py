@@ -45,8 +45,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from polyhop.commands.common import output_problem
-    from polyhop.perception.calibration import (DEFAULT_MAX_ERROR_PX, calibrate_markers,
-                                                calibrate_points)
+    from polyhop.perception.calibration import (
+        DEFAULT_MAX_ERROR_PX,
+        calibrate_markers,
+        calibrate_points,
+    )
     from polyhop.perception.cameras import camera_for_source
     from polyhop.perception.errors import CalibrationError, CameraError
     from polyhop.perception.markers import load_marker_file, load_points_file
@@ -69,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     calib = None
     last: Exception | None = None
     try:
-        for k in range(max(args.frames, 1)):
+        for _ in range(max(args.frames, 1)):
             frame = cam.read()
             if frame is None:
                 if cam.finished:

@@ -38,8 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from polyhop.commands.stack_client import (StackError, listen_heartbeats, one_run,
-                                               target_of)
+    from polyhop.commands.stack_client import StackError, listen_heartbeats, one_run, target_of
     from polyhop.deploy.bus import Bus, BusError, load_profile
     from polyhop.deploy.messages import Goal, GraphPath, MessageError
 

@@ -29,8 +29,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from polyhop.deploy.graph import (GRAPH_PATH, MODES, GraphError, check_graph, graph_warnings,
-                                      load_graph, mermaid)
+    from polyhop.deploy.graph import (
+        GRAPH_PATH,
+        MODES,
+        GraphError,
+        check_graph,
+        graph_warnings,
+        load_graph,
+        mermaid,
+    )
 
     path = args.graph or GRAPH_PATH
     try:

@@ -214,7 +214,7 @@ def run_train(args: argparse.Namespace) -> int:
     if why:
         print(f"polyhop perception train: error: {why}", file=sys.stderr)
         return 2
-    from polyhop.perception.train import TrainOptions, train
+    from polyhop.tools.train import TrainOptions, train
 
     opts = TrainOptions(out=args.out, scenes=args.scenes, steps=args.steps, batch=args.batch,
                         threads=args.threads, device=args.device, seed=args.seed, cache=args.cache)

@@ -75,8 +75,7 @@ def run(args: argparse.Namespace) -> int:
     if why:
         print(f"error: {why}", file=sys.stderr)
         return EXIT_INVALID
-    from polyhop.planning.planfile import (check_plan, invalid_document, plan_document,
-                                           plan_scenario)
+    from polyhop.planning.planfile import check_plan, invalid_document, plan_document, plan_scenario
     from polyhop.planning.scenario import ScenarioError, load_scenario
 
     try:

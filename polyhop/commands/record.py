@@ -54,8 +54,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     os.environ.setdefault("MUJOCO_GL", "egl")
     from polyhop.perception.errors import PerceptionError
-    from polyhop.perception.record import RecordOptions, record_sim
     from polyhop.planning.scenario import ScenarioError
+    from polyhop.tools.record import RecordOptions, record_sim
 
     try:
         opts = RecordOptions(scenario=args.scenario, out=args.out, duration_s=args.duration,

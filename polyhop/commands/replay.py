@@ -106,8 +106,8 @@ def _replay_offline(cfg, out: Path) -> int:
 
 def _replay_bus(args: argparse.Namespace, cfg_path: Path, overrides: list[str]) -> int:
     from polyhop.deploy.bus import Bus, BusError, load_profile
-    from polyhop.deploy.service import Runner, RunnerConfig, ServiceContext
     from polyhop.deploy.perception_service import PerceptionService, PerceptionServiceConfig
+    from polyhop.deploy.service import Runner, RunnerConfig, ServiceContext
 
     config = PerceptionServiceConfig(rate_hz=60.0 if args.realtime else 1000.0,
                                      perception_config=str(cfg_path.resolve()),

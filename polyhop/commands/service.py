@@ -73,7 +73,6 @@ def run(args: argparse.Namespace) -> int:
     from polyhop.deploy.bus import Bus, BusError, load_profile
     from polyhop.deploy.registry import default_config_path, service_class
     from polyhop.deploy.service import Runner, RunnerConfig, ServiceContext
-
     from polyhop.priority import Priority, apply_process_priority
     from polyhop.signals import die_with_parent
 

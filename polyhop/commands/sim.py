@@ -347,7 +347,7 @@ def _bind_problem(args: argparse.Namespace, e: OSError) -> str:
 def run_characterize(args: argparse.Namespace) -> int:
     import yaml
 
-    from polyhop.sim.characterize import characterize
+    from polyhop.tools.characterize import characterize
 
     try:
         robot = _load_robot(args)

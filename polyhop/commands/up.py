@@ -176,7 +176,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace, state: dict) -> int:
     from polyhop.deploy.graph import GRAPH_PATH, GraphError, load_graph
-    from polyhop.deploy.launcher import LaunchError, LaunchOptions, Launcher
+    from polyhop.deploy.launcher import Launcher, LaunchError, LaunchOptions
     from polyhop.deploy.summary import summarize, verdict_line
     from polyhop.planning.scenario import ScenarioError, load_scenario
     from polyhop.robot import load_robot

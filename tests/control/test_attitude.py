@@ -8,8 +8,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from polyhop.control.attitude import (AttitudeController, quat_conj, quat_from_rotvec,
-                                      quat_log, quat_mul, quat_rotate, tilt_of, wheel_axes)
+from polyhop.control.attitude import (
+    AttitudeController,
+    quat_conj,
+    quat_from_rotvec,
+    quat_log,
+    quat_mul,
+    quat_rotate,
+    tilt_of,
+    wheel_axes,
+)
 from polyhop.control.raibert import RaibertTracker
 from polyhop.control.reference import RefSample
 

@@ -9,8 +9,12 @@ import pytest
 
 from polyhop.control.controller import HopperController
 from polyhop.control.hop import HopEvent, LegController, Phase, PhaseDetector
-from polyhop.control.reference import (HoldReference, ReferenceStatus, TrajectoryReference,
-                                       reference_from_plan)
+from polyhop.control.reference import (
+    HoldReference,
+    ReferenceStatus,
+    TrajectoryReference,
+    reference_from_plan,
+)
 from polyhop.control.state import Mode, RobotState
 from polyhop.planning.trajectory import BezierTrajectory
 

@@ -7,13 +7,21 @@ import math
 import numpy as np
 import pytest
 
-from polyhop.control.link import (LINK_TYPES, FakeLink, FakeLinkConfig, LinkLimits,
-                                  LinkNotOpenError, MujocoLinkConfig, UdpLinkConfig, make_link)
+from polyhop.control.link import (
+    LINK_TYPES,
+    FakeLink,
+    FakeLinkConfig,
+    LinkLimits,
+    LinkNotOpenError,
+    MujocoLinkConfig,
+    UdpLinkConfig,
+    make_link,
+)
 from polyhop.control.state import Mode, RobotCommand, RobotState
 
 
 def test_registry_builds_every_type_without_touching_anything(robot):
-    for name, (cfg_cls, _) in LINK_TYPES.items():
+    for cfg_cls, _ in LINK_TYPES.values():
         link = make_link(cfg_cls(), robot)
         assert not link.is_open  # constructors never open sockets or simulators
     with pytest.raises(ValueError, match="unknown link type"):

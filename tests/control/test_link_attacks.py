@@ -14,8 +14,14 @@ import time
 import pytest
 
 from polyhop.control.link import LinkLimits, UdpLinkConfig
-from polyhop.control.protocol import (decode_command, encode_command, encode_state, load_key,
-                                      new_session, write_key)
+from polyhop.control.protocol import (
+    decode_command,
+    encode_command,
+    encode_state,
+    load_key,
+    new_session,
+    write_key,
+)
 from polyhop.control.state import Mode, RobotCommand, RobotState
 from polyhop.control.udp import RobotPort, UdpLink
 

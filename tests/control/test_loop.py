@@ -96,7 +96,7 @@ def test_cpu_pinning_applies_and_refuses_cleanly(caplog):
 
 
 def test_default_bench_cpus_are_two_distinct_allowed_cpus():
-    from polyhop.control.bench import default_cpus
+    from polyhop.tools.bench_control import default_cpus
 
     cpus = default_cpus()
     allowed = os.sched_getaffinity(0)

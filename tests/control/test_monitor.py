@@ -39,7 +39,7 @@ def _flat(polys):
     return np.concatenate(polys), np.array([len(p) for p in polys], dtype=np.int32)
 
 
-def _monitor(polys=(_box(3.0, 2.0, 0.1),), **cfg):
+def _monitor(polys=(_box(3.0, 2.0, 0.1),), **cfg):  # noqa: B008 (an immutable tuple)
     clock = Clock()
     m = CollisionMonitor(MonitorConfig(**cfg), Envelope(0.4, 1.64), MARGIN, (0.07, 0.4), clock)
     m.set_obstacles(*_flat(list(polys)))

@@ -13,10 +13,22 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from polyhop.control.protocol import (COMMAND_SIZE, MAC_BYTES, MAGIC, STATE_SIZE, KeyFileError,
-                                      PacketError, PacketMeta, SessionGuard, decode_command,
-                                      decode_state, encode_command, encode_state, load_key,
-                                      write_key)
+from polyhop.control.protocol import (
+    COMMAND_SIZE,
+    MAC_BYTES,
+    MAGIC,
+    STATE_SIZE,
+    KeyFileError,
+    PacketError,
+    PacketMeta,
+    SessionGuard,
+    decode_command,
+    decode_state,
+    encode_command,
+    encode_state,
+    load_key,
+    write_key,
+)
 from polyhop.control.state import Mode, RobotCommand, RobotState, StateFlag
 
 KEY = bytes(range(32))

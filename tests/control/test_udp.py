@@ -14,13 +14,18 @@ import time
 import numpy as np
 import pytest
 
-from polyhop.control.bench import free_udp_port
 from polyhop.control.link import LinkLimits, UdpLinkConfig, make_link
-from polyhop.control.protocol import (decode_command, encode_command, encode_state,
-                                      new_session, write_key)
+from polyhop.control.protocol import (
+    decode_command,
+    encode_command,
+    encode_state,
+    new_session,
+    write_key,
+)
 from polyhop.control.state import Mode, RobotCommand, RobotState, StateFlag
 from polyhop.control.udp import UdpLink
 from polyhop.sim.hil import HilConfig, HilServer
+from polyhop.tools.bench_control import free_udp_port
 
 
 class FakeRobot:

@@ -134,7 +134,7 @@ def test_a_flood_of_one_input_is_dropped_before_decoding(monkeypatch) -> None:
     inbox.declare("goal", "goal", timeout_s=10.0)
     inbox.declare("state", "state", timeout_s=10.0)
     flood = encode(Goal(pos_m=[9.0, 9.0]))
-    for k in range(10_000):  # 10,000 messages within 1 s: a 10 kHz flood
+    for _ in range(10_000):  # 10,000 messages within 1 s: a 10 kHz flood
         clock[0] += 1e-4
         inbox.feed("goal", flood)
     admitted = bus_mod.RATE_BURST + bus_mod.MAX_RATE_HZ * 1.0

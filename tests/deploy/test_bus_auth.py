@@ -20,7 +20,6 @@ import pytest
 from polyhop.cli import main
 from polyhop.deploy.bus import Bus, BusError, Inbox, load_profile, load_profile_text
 from polyhop.deploy.messages import Goal, GraphPath, Reference, State
-
 from tests.deploy.conftest import free_ports
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl")

@@ -7,8 +7,14 @@ import copy
 import pytest
 import yaml
 
-from polyhop.deploy.graph import (GRAPH_PATH, GraphError, check_graph, graph_warnings,
-                                  load_graph, mermaid)
+from polyhop.deploy.graph import (
+    GRAPH_PATH,
+    GraphError,
+    check_graph,
+    graph_warnings,
+    load_graph,
+    mermaid,
+)
 
 
 def _write(tmp_path, doc) -> str:

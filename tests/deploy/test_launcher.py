@@ -10,7 +10,7 @@ import time
 import yaml
 
 from polyhop.deploy.graph import load_graph
-from polyhop.deploy.launcher import LaunchOptions, Launcher
+from polyhop.deploy.launcher import Launcher, LaunchOptions
 
 PY = sys.executable
 SLEEP = "import time; print('hello from child', flush=True); time.sleep(60)"

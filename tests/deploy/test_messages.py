@@ -9,9 +9,20 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from polyhop.deploy.messages import (MESSAGE_TYPES, Camera, Goal, GraphPath, Header,
-                                     MessageError, Obstacles, Reference, State, Status, decode,
-                                     encode)
+from polyhop.deploy.messages import (
+    MESSAGE_TYPES,
+    Camera,
+    Goal,
+    GraphPath,
+    Header,
+    MessageError,
+    Obstacles,
+    Reference,
+    State,
+    Status,
+    decode,
+    encode,
+)
 
 SQUARE = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
 TRI_CW = np.array([[2.0, 2.0], [2.5, 3.0], [3.0, 2.0]])

@@ -11,7 +11,7 @@ import pytest
 import yaml
 
 from polyhop.deploy.graph import GRAPH_PATH, GraphError, load_graph
-from polyhop.deploy.launcher import LaunchOptions, Launcher
+from polyhop.deploy.launcher import Launcher, LaunchOptions
 from polyhop.priority import Priority, apply_process_priority
 
 

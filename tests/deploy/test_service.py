@@ -10,8 +10,14 @@ from dataclasses import dataclass
 import pytest
 
 from polyhop.deploy.bus import Bus, Inbox
-from polyhop.deploy.service import (Runner, RunnerConfig, Service, ServiceContext, percentiles,
-                                    plain_json)
+from polyhop.deploy.service import (
+    Runner,
+    RunnerConfig,
+    Service,
+    ServiceContext,
+    percentiles,
+    plain_json,
+)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -7,9 +7,9 @@ import json
 
 import pytest
 
-from polyhop.perception.record import RecordOptions, record_sim
+from polyhop.tools.record import RecordOptions, record_sim
 
-from .test_stack import SMALL, SCENARIOS_USED, _check_run_dir, _reached  # noqa: F401
+from .test_stack import SCENARIOS_USED, SMALL, _check_run_dir, _reached  # noqa: F401
 
 pytestmark = pytest.mark.slow
 

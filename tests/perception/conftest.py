@@ -47,7 +47,7 @@ def sim_frame():
 
 
 def _record(out: Path, scenario: Path, **kw) -> Path:
-    from polyhop.perception.record import RecordOptions, record_sim
+    from polyhop.tools.record import RecordOptions, record_sim
 
     record_sim(RecordOptions(scenario=scenario, out=out, **kw))
     return out

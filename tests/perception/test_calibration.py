@@ -7,11 +7,20 @@ import pytest
 import yaml
 
 from polyhop.cli import main
-from polyhop.perception.calibration import (Calibration, calibrate_markers, calibrate_points,
-                                            load_calibration)
+from polyhop.perception.calibration import (
+    Calibration,
+    calibrate_markers,
+    calibrate_points,
+    load_calibration,
+)
 from polyhop.perception.errors import CalibrationError
-from polyhop.perception.markers import (Intrinsics, MarkerSet, PointSet, load_marker_file,
-                                        marker_set_from_floor_markers)
+from polyhop.perception.markers import (
+    Intrinsics,
+    MarkerSet,
+    PointSet,
+    load_marker_file,
+    marker_set_from_floor_markers,
+)
 
 
 def _markers(scene, **kw) -> MarkerSet:

@@ -8,14 +8,20 @@ import cv2
 import numpy as np
 import pytest
 
-from polyhop.perception.camera import FakeCamera, FakeCameraConfig, Frame
 from polyhop.deploy.topic_camera import TopicCamera, TopicCameraConfig
-from polyhop.perception.cameras import (DeviceCamera, DeviceCameraConfig, FolderCamera,
-                                        FolderCameraConfig, VideoCamera, VideoCameraConfig,
-                                        camera_for_source)
+from polyhop.perception.camera import FakeCamera, FakeCameraConfig, Frame
+from polyhop.perception.cameras import (
+    DeviceCamera,
+    DeviceCameraConfig,
+    FolderCamera,
+    FolderCameraConfig,
+    VideoCamera,
+    VideoCameraConfig,
+    camera_for_source,
+)
 from polyhop.perception.errors import CameraError, NotOpenError
-from polyhop.perception.record import open_writer
 from polyhop.perception.registry import config_from_dict, create, kinds
+from polyhop.tools.record import open_writer
 
 
 def _frames(n=5, size=(64, 48)):

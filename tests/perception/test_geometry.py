@@ -9,10 +9,22 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from polyhop.perception.footprint import (GeometryConfig, height_aware, instance_polygon,
-                                          pixel_hull, simplify_conservative)
-from polyhop.perception.geometry import (area, centroid, clip_convex, convex_hull, convex_iou,
-                                         hausdorff_convex, point_polygon_distance)
+from polyhop.perception.footprint import (
+    GeometryConfig,
+    height_aware,
+    instance_polygon,
+    pixel_hull,
+    simplify_conservative,
+)
+from polyhop.perception.geometry import (
+    area,
+    centroid,
+    clip_convex,
+    convex_hull,
+    convex_iou,
+    hausdorff_convex,
+    point_polygon_distance,
+)
 from polyhop.perception.segmenter import Instance
 from polyhop.planning.polygon import validate_convex_polygon
 

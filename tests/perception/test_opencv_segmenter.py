@@ -8,10 +8,10 @@ import pytest
 
 from polyhop.perception.errors import NotOpenError, PromptError
 from polyhop.perception.footprint import GeometryConfig, instances_to_polygons
-from polyhop.perception.metrics import match_obstacles
 from polyhop.perception.opencv_segmenter import OpenCVSegmenter, OpenCVSegmenterConfig
 from polyhop.perception.segmenter import Prompt, parse_prompt
 from polyhop.perception.synthetic import SyntheticScene
+from polyhop.tools.perception_metrics import match_obstacles
 
 
 @pytest.fixture(scope="module")

@@ -7,8 +7,12 @@ import numpy as np
 import pytest
 
 from polyhop.perception.errors import PromptError, SegmenterError
-from polyhop.perception.promptable import (DEFAULT_WEIGHTS, PromptableSegmenter,
-                                           PromptableSegmenterConfig, interior_point)
+from polyhop.perception.promptable import (
+    DEFAULT_WEIGHTS,
+    PromptableSegmenter,
+    PromptableSegmenterConfig,
+    interior_point,
+)
 from polyhop.perception.segmenter import Prompt
 
 pytestmark = pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(),
@@ -26,7 +30,7 @@ def test_committed_weights_are_small() -> None:
 
 
 def test_heldout_rendered_scenes_reach_iou_0_9(model) -> None:
-    from polyhop.perception.train import HELDOUT_SEED_BASE, evaluate, render_scenes
+    from polyhop.tools.train import HELDOUT_SEED_BASE, evaluate, render_scenes
 
     # seeds neither training nor the training report used
     images, labels = render_scenes([HELDOUT_SEED_BASE + 500 + i for i in range(5)])
@@ -37,9 +41,9 @@ def test_heldout_rendered_scenes_reach_iou_0_9(model) -> None:
 
 
 def test_prompts_give_ids_that_follow_objects(model, recording_moving) -> None:
-    from polyhop.perception.cameras import VideoCamera, VideoCameraConfig
     from polyhop.perception.calibration import load_calibration
-    from polyhop.perception.record import load_ground_truth
+    from polyhop.perception.cameras import VideoCamera, VideoCameraConfig
+    from polyhop.tools.record import load_ground_truth
 
     cal = load_calibration(recording_moving / "calib.yaml")
     truth = load_ground_truth(recording_moving)
@@ -61,9 +65,9 @@ def test_prompts_give_ids_that_follow_objects(model, recording_moving) -> None:
 def test_automatic_prompts_from_the_floor_model(recording_static) -> None:
     from polyhop.perception.cameras import VideoCamera, VideoCameraConfig
     from polyhop.perception.config import load_perception_config
-    from polyhop.perception.metrics import match_obstacles
     from polyhop.perception.pipeline import Perception
-    from polyhop.perception.record import load_ground_truth
+    from polyhop.tools.perception_metrics import match_obstacles
+    from polyhop.tools.record import load_ground_truth
 
     cfg = load_perception_config(recording_static / "perception.yaml",
                                  overrides=["segmenter={type: promptable, device: cpu}"])

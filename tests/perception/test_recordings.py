@@ -13,9 +13,9 @@ from polyhop.deploy.perception_service import obstacles_message
 from polyhop.perception.camera import Frame
 from polyhop.perception.cameras import VideoCamera, VideoCameraConfig
 from polyhop.perception.config import load_perception_config
-from polyhop.perception.metrics import match_obstacles
 from polyhop.perception.pipeline import Perception
-from polyhop.perception.record import load_ground_truth
+from polyhop.tools.perception_metrics import match_obstacles
+from polyhop.tools.record import load_ground_truth
 
 
 def _evaluate(folder):

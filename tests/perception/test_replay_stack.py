@@ -17,15 +17,15 @@ from polyhop.deploy.messages import State, encode
 from polyhop.deploy.planner_service import PlannerService, PlannerServiceConfig
 from polyhop.deploy.registry import REPO_ROOT
 from polyhop.deploy.service import ServiceContext
-from polyhop.perception.metrics import match_obstacles
 from polyhop.planning.scenario import load_scenario
+from polyhop.tools.perception_metrics import match_obstacles
 
 SCENARIO = REPO_ROOT / "deploy" / "scenarios" / "forest-small.yaml"
 
 
 @pytest.fixture(scope="module")
 def small_recording(tmp_path_factory):
-    from polyhop.perception.record import RecordOptions, record_sim
+    from polyhop.tools.record import RecordOptions, record_sim
 
     out = tmp_path_factory.mktemp("small") / "rec"
     record_sim(RecordOptions(scenario=SCENARIO, out=out, duration_s=1.0, fps=10.0))

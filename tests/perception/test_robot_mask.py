@@ -14,8 +14,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from polyhop.perception.geometry import point_polygon_distance
-from polyhop.perception.robot_mask import (RobotMaskConfig, robot_instances_dropped,
-                                           robot_silhouettes)
+from polyhop.perception.robot_mask import (
+    RobotMaskConfig,
+    robot_instances_dropped,
+    robot_silhouettes,
+)
 from polyhop.perception.segmenter import Instance
 
 from .conftest import bench_scenario
@@ -144,8 +147,8 @@ def robot_in_view(tmp_path_factory):
 def test_the_hopper_in_view_is_dropped_and_the_obstacles_stay_whole(robot_in_view) -> None:
     from polyhop.perception.camera import Frame
     from polyhop.perception.config import PerceptionConfig
-    from polyhop.perception.metrics import match_obstacles
     from polyhop.perception.pipeline import Perception
+    from polyhop.tools.perception_metrics import match_obstacles
 
     bgr, cal, truth, _, tilted = robot_in_view
     per = Perception(PerceptionConfig(), calibration=cal).open()
@@ -180,9 +183,9 @@ def test_service_masks_the_robot_from_the_state_and_says_when_it_cannot(robot_in
     from polyhop.config import load_config
     from polyhop.deploy.bus import Bus
     from polyhop.deploy.messages import State, encode
+    from polyhop.deploy.perception_service import PerceptionService, PerceptionServiceConfig
     from polyhop.deploy.registry import REPO_ROOT
     from polyhop.deploy.service import ServiceContext
-    from polyhop.deploy.perception_service import PerceptionService, PerceptionServiceConfig
 
     _, _, truth, d, _ = robot_in_view
 

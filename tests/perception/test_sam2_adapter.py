@@ -39,9 +39,9 @@ def test_without_sam2_open_says_how_to_install() -> None:
 def test_sam2_video_mode_on_a_recording(recording_static) -> None:  # pragma: no cover
     from polyhop.perception.cameras import VideoCamera, VideoCameraConfig
     from polyhop.perception.config import load_perception_config
-    from polyhop.perception.metrics import match_obstacles
     from polyhop.perception.pipeline import Perception
-    from polyhop.perception.record import load_ground_truth
+    from polyhop.tools.perception_metrics import match_obstacles
+    from polyhop.tools.record import load_ground_truth
 
     truth = load_ground_truth(recording_static)
     cfg = load_perception_config(recording_static / "perception.yaml")

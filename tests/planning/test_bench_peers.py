@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from polyhop.cli import main
-from polyhop.planning import bench_peers, bench_quality
-from polyhop.planning.bench_peers import BezierPieces, PeerResult, rest_to_rest
-from polyhop.planning.free_boxes import free_boxes
 from polyhop.planning.generators import boxes
-from polyhop.planning.judge import judge
 from polyhop.planning.scenario import Limits, Scenario
+from polyhop.tools import bench_peers, bench_quality
+from polyhop.tools.bench_peers import BezierPieces, PeerResult, rest_to_rest
+from polyhop.tools.free_boxes import free_boxes
+from polyhop.tools.judge import judge
 
 LIM = Limits(vmax_mps=0.5, amax_mps2=1.0, margin_m=0.1)
 EMPTY = Scenario(name="empty", workspace=(0.0, 0.0, 4.0, 4.0), start=(0.5, 0.5, 0.0, 0.0),

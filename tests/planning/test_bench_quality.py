@@ -2,10 +2,9 @@
 
 import json
 
-
 from polyhop.cli import main
-from polyhop.planning import bench_peers
-from polyhop.planning.bench_quality import SCENARIOS, bench_one
+from polyhop.tools import bench_peers
+from polyhop.tools.bench_quality import SCENARIOS, bench_one
 
 
 def test_one_scenario_is_planned_timed_and_judged():

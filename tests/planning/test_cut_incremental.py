@@ -174,7 +174,7 @@ def test_obstacle_diff_common_cases():
     assert r.tolist() == [1] and a.tolist() == [1]
     r, a = obstacle_diff(o(base), o([sq(0), tri(2), sq(9), sq(4), tri(6)]))  # inserted
     assert r.tolist() == [] and a.tolist() == [2]
-    r, a = obstacle_diff(o(base), o([tri(2), sq(4), tri(6)]))  # first removed 
+    r, a = obstacle_diff(o(base), o([tri(2), sq(4), tri(6)]))  # first removed
     assert r.tolist() == [0] and a.tolist() == []
     r, a = obstacle_diff(o(base), o([tri(6), sq(4), tri(2), sq(0)]))  # reordered
     assert r.size == a.size == 0

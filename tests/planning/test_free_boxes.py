@@ -11,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.sparse.csgraph import connected_components
 
-from polyhop.planning.free_boxes import MIN_OVERLAP_M, box_polygon_distance, free_boxes
 from polyhop.planning.generators import boxes, forest, maze
+from polyhop.tools.free_boxes import MIN_OVERLAP_M, box_polygon_distance, free_boxes
 
 MARGIN = 0.1
 

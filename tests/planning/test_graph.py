@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
+from polyhop.planning import bezier
 from polyhop.planning.graph import GraphConfig, build_graph, sample_nodes
 from polyhop.planning.polytope import ReachablePolytope
-from polyhop.planning import bezier
 
 BOX = (0.05, 0.05, 2.95, 2.95)
 POLY = ReachablePolytope.from_bounds(duration_s=0.5, position_box=BOX, vmax_mps=1.0,

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 from polyhop.planning import generators
+from polyhop.planning.cut import Cutter, EdgeGeometry
 from polyhop.planning.graph import GraphConfig
 from polyhop.planning.planfile import check_plan, plan_document, resolve_limits
-from polyhop.planning.cut import Cutter, EdgeGeometry
 from polyhop.planning.planner import Planner, PlannerConfig, PlanStatus
-from polyhop.planning.search import EdgeCSR
 from polyhop.planning.polygon import polygon_from_rect
+from polyhop.planning.search import EdgeCSR
 from polyhop.robot import load_robot
 
 ROBOT = load_robot()

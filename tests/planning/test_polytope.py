@@ -5,7 +5,8 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from polyhop.planning import bezier
 from polyhop.planning.graph import candidate_pairs, edges_from_nodes

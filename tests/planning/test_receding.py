@@ -17,9 +17,17 @@ from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.planfile import check_plan
 from polyhop.planning.planner import Planner, PlannerConfig
 from polyhop.planning.polygon import polygon_from_rect
-from polyhop.planning.receding import (RecedingHorizon, ReferenceWindow, arc_length,
-                                       graph_knots, make_driver, offline_config, refine_plan,
-                                       refine_trajectory, time_scale)
+from polyhop.planning.receding import (
+    RecedingHorizon,
+    ReferenceWindow,
+    arc_length,
+    graph_knots,
+    make_driver,
+    offline_config,
+    refine_plan,
+    refine_trajectory,
+    time_scale,
+)
 from polyhop.planning.trajectory import BezierTrajectory
 from polyhop.robot import MpcConfig, ReferenceLimits, RobotConfig
 

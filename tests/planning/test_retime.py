@@ -2,12 +2,12 @@
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from polyhop.config import load_config
 from polyhop.planning import generators
 from polyhop.planning.graph import GraphConfig
-from polyhop.planning.judge import judge
 from polyhop.planning.limits import resolve_limits
 from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.planner import Planner, PlannerConfig
@@ -16,6 +16,7 @@ from polyhop.planning.safety import check
 from polyhop.planning.scenario import Scenario, load_scenario
 from polyhop.planning.trajectory import BezierTrajectory, states_to_control_points
 from polyhop.robot import CONFIG_DIR, ReferenceLimits, load_robot
+from polyhop.tools.judge import judge
 
 
 @pytest.fixture(scope="module")

@@ -19,8 +19,16 @@ from hypothesis import strategies as st
 
 from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.polytope import ReachablePolytope
-from polyhop.planning.safety import (Envelope, braking_segment, certified_stop, check,
-                                     piece_violations, state_at, stop_from_state, window)
+from polyhop.planning.safety import (
+    Envelope,
+    braking_segment,
+    certified_stop,
+    check,
+    piece_violations,
+    state_at,
+    stop_from_state,
+    window,
+)
 from polyhop.planning.trajectory import BezierTrajectory, states_to_control_points
 
 CORNERS = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])

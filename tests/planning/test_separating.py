@@ -12,10 +12,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from polyhop.planning.cut import hit_matrix, segments_hit
+from polyhop.planning.cut import hit_matrix, pair_hits, segments_hit
 from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.polygon import polygon_from_rect
-from polyhop.planning.cut import pair_hits
 from polyhop.planning.separating import _GRID_MIN_SEGMENTS, collisions, separating_lines
 
 SETTINGS = dict(deadline=None, max_examples=40, suppress_health_check=[HealthCheck.too_slow])

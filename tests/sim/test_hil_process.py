@@ -12,13 +12,13 @@ import time
 import numpy as np
 import pytest
 
-from polyhop.control.bench import free_udp_port, start_hil, stop_process
 from polyhop.control.link import UdpLinkConfig, make_link
 from polyhop.control.protocol import write_key
 from polyhop.control.reference import HoldReference
 from polyhop.control.session import ControlSession
 from polyhop.control.state import StateFlag
 from polyhop.sim.evaluate import hop_stats, tilt_series
+from polyhop.tools.bench_control import free_udp_port, start_hil, stop_process
 
 
 @pytest.fixture

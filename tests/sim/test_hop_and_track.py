@@ -13,9 +13,9 @@ from polyhop.planning.planfile import plan_scenario
 from polyhop.planning.planner import PlannerConfig
 from polyhop.planning.scenario import load_scenario, scenario_from_dict
 from polyhop.robot import CONFIG_DIR
-from polyhop.sim.characterize import chain_from_accelerations, characterize
 from polyhop.sim.evaluate import tilt_series
 from polyhop.sim.runs import run_hop, run_track
+from polyhop.tools.characterize import chain_from_accelerations, characterize
 
 
 def test_hops_in_place_for_20_s(robot):

@@ -41,9 +41,9 @@ def _frames(tmp: Path):
     os.environ.setdefault("MUJOCO_GL", "egl")
     import dataclasses
 
-    from polyhop.perception.record import RecordOptions, record_sim
     from polyhop.planning import generators
     from polyhop.planning.scenario import save_scenario
+    from polyhop.tools.record import RecordOptions, record_sim
 
     sc = generators.forest(7, seed=4, size_m=2.6, min_gap_m=0.08, clearance_m=0.25,
                            radius_m=(0.13, 0.3))
@@ -72,7 +72,7 @@ def _run_segmenter(name: str, seg_cfg, rec: Path, frames: int, prompted: bool) -
     with Perception(cfg, segmenter=seg) as per:
         prompts = None
         if prompted:
-            from polyhop.perception.record import load_ground_truth
+            from polyhop.tools.record import load_ground_truth
 
             gt = load_ground_truth(rec)[0]["polygons"]
             prompts = [Prompt(*map(float, per.calibration.world_to_pixel(p).mean(axis=0)))
@@ -99,8 +99,8 @@ def _service_latency(rec: Path) -> dict:
     import threading
 
     from polyhop.deploy.bus import Bus, Inbox, load_profile
-    from polyhop.deploy.service import Runner, RunnerConfig, ServiceContext
     from polyhop.deploy.perception_service import PerceptionService, PerceptionServiceConfig
+    from polyhop.deploy.service import Runner, RunnerConfig, ServiceContext
 
     socks = [socket.socket() for _ in range(2)]
     for s in socks:

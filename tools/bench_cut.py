@@ -9,7 +9,7 @@ orientation), a fresh obstacle set every tick. Each configuration gets a warm-up
 is compared with. Torch runs last: its OpenMP worker threads keep spinning after a kernel and
 would slow the numpy timings that follow them.
 
-Use from code (``bench_cut(...) -> dict``) or ``python -m polyhop.planning.bench_cut`` (JSON on
+Use from code (``bench_cut(...) -> dict``) or ``python -m polyhop.tools.bench_cut`` (JSON on
 stdout).
 """
 
@@ -23,10 +23,9 @@ import time
 from collections.abc import Sequence
 
 import numpy as np
-
-from polyhop.machine import machine_info
 from numpy.typing import NDArray
 
+from polyhop.machine import machine_info
 from polyhop.planning.cut import Cutter, EdgeGeometry
 from polyhop.planning.obstacles import ObstacleSet
 

@@ -2,12 +2,12 @@
 
 Every adapter is a function ``(scenario, limits, boxes) -> PeerResult`` (:data:`ADAPTERS`):
 the scenario and limits are the ones polyhop plans with, ``boxes`` the free boxes of
-:mod:`polyhop.planning.free_boxes` (the safe set of the two box-based peers; BIT* ignores it).
+:mod:`polyhop.tools.free_boxes` (the safe set of the two box-based peers; BIT* ignores it).
 Each peer runs in a child Python process so that its solve can be stopped at a time limit,
 its memory capped (:data:`MEMORY_CAP_BYTES`) and its libraries never load into the bench
 itself; the child reports when its preprocessing
 is done, and the limit counts from then. The trajectory comes back as Bézier pieces wrapped in
-:class:`BezierPieces`, which is the judge's :class:`~polyhop.planning.judge.Sampleable` (with
+:class:`BezierPieces`, which is the judge's :class:`~polyhop.tools.judge.Sampleable` (with
 ``durations_s``, so the judge checks continuity at the piece boundaries, as it does polyhop's).
 
 The peers, as set up here:
@@ -55,8 +55,8 @@ from typing import Any, Optional
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from polyhop.planning.free_boxes import FreeBoxes
 from polyhop.planning.scenario import Limits, Scenario
+from polyhop.tools.free_boxes import FreeBoxes
 
 __all__ = ["PEERS", "ADAPTERS", "PeerResult", "BezierPieces", "rest_to_rest", "missing",
            "MEMORY_CAP_BYTES",
@@ -279,7 +279,7 @@ def _run_isolated(target: str, kwargs: dict, *, time_limit_s: float,
     dropped; the tail of its stderr is quoted when it fails."""
     rfd, wfd = os.pipe()
     err = tempfile.TemporaryFile()
-    code = ("import sys; from polyhop.planning.bench_peers import _child_entry; "
+    code = ("import sys; from polyhop.tools.bench_peers import _child_entry; "
             "_child_entry(int(sys.argv[1]))")
     proc = subprocess.Popen([sys.executable, "-c", code, str(wfd)], stdin=subprocess.PIPE,
                             stdout=subprocess.DEVNULL, stderr=err, pass_fds=(wfd,))

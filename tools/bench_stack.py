@@ -38,7 +38,7 @@ def _run(name: str, scenario: Path, run_dir: Path, duration_s: float, overrides:
     import json
 
     from polyhop.deploy.graph import load_graph
-    from polyhop.deploy.launcher import LaunchOptions, Launcher
+    from polyhop.deploy.launcher import Launcher, LaunchOptions
     from polyhop.deploy.summary import summarize
     from polyhop.planning.scenario import load_scenario
     from polyhop.robot import load_robot
@@ -95,9 +95,9 @@ def bench_stack(out_dir: Path, *, duration_s: float = 30.0, runs: Optional[list[
             service config's 10 Hz; a high cap keeps the planner busy, which measures its
             throughput but makes every obstacle change wait for the replan in progress).
     """
-    from polyhop.planning.bench import machine_info
     from polyhop.planning.generators import forest
     from polyhop.planning.scenario import save_scenario
+    from polyhop.tools.bench_planning import machine_info
 
     runs = runs or ["forest-small", "forest-500"]
     out_dir = Path(out_dir)

@@ -1,5 +1,5 @@
 """``polyhop bench quality``: plan length, duration and online time on shared scenarios, every
-trajectory judged by :mod:`polyhop.planning.judge` (not by the planner's own checks).
+trajectory judged by :mod:`polyhop.tools.judge` (not by the planner's own checks).
 
 The scenarios are the paper's maze (20 x 30 cells), Moving AI maps (the two in
 ``tests/data/movingai``, two long problems each), 50-box 10 m fields (5 seeds) and a
@@ -10,9 +10,9 @@ margin 0.1 m (``LIMITS``): a point-mass study, above the robot's own speed and b
 re-timing; median of ``repeats``) and is reported apart from the preprocessing (graph build or
 cache load, planner construction).
 
-Peers (:mod:`polyhop.planning.bench_peers`: Drake's GCS, fastpathplanning, OMPL's BIT*) run on
+Peers (:mod:`polyhop.tools.bench_peers`: Drake's GCS, fastpathplanning, OMPL's BIT*) run on
 the same scenario, limits and margin, each in a child process with a solve time limit; the
-box-based two plan through one shared :func:`~polyhop.planning.free_boxes.free_boxes`
+box-based two plan through one shared :func:`~polyhop.tools.free_boxes.free_boxes`
 decomposition. Every peer trajectory goes through the same :func:`judge` call as polyhop's. A
 peer that is not installed is reported ``skipped: <module> is not installed`` (not left out).
 Per scenario, ``targets`` compares polyhop with them: its duration against GCS's, its length
@@ -32,14 +32,15 @@ import numpy as np
 
 from polyhop.config import load_config
 from polyhop.machine import machine_info
-from polyhop.planning import bench_peers, generators
-from polyhop.planning.free_boxes import FreeBoxes, free_boxes
-from polyhop.planning.judge import judge
+from polyhop.planning import generators
 from polyhop.planning.limits import resolve_limits
 from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.planner import Planner, PlannerConfig
 from polyhop.planning.scenario import Limits, Scenario
 from polyhop.robot import CONFIG_DIR, RobotConfig, load_robot
+from polyhop.tools import bench_peers
+from polyhop.tools.free_boxes import FreeBoxes, free_boxes
+from polyhop.tools.judge import judge
 
 __all__ = ["LIMITS", "SCENARIOS", "bench_quality", "unknown_scenarios", "TARGET_ONLINE_MS",
            "TARGET_LENGTH_RATIO", "select_peers", "peer_time_limits", "bench_peers_on"]

@@ -3,7 +3,7 @@ rectangles that box-based planners (Drake's GCS, fastpathplanning) take as their
 
 A box is *free* when every point of it is at Euclidean distance ``>= margin_m`` from every
 obstacle, i.e. it misses the round inflation ``O ⊕ disc(margin_m)`` of each original convex
-polygon ``O`` — the same criterion as :mod:`polyhop.planning.judge` (which measures distances
+polygon ``O`` — the same criterion as :mod:`polyhop.tools.judge` (which measures distances
 to the original obstacles). polyhop's own planner avoids the larger square inflation
 ``O ⊕ [-margin, margin]²`` (:mod:`polyhop.planning.obstacles`), so peers planning in these
 boxes get slightly more room at obstacle corners than polyhop does, never less.

@@ -211,8 +211,11 @@ def train(opts: TrainOptions) -> dict:
     import torch
     from torch.nn import functional as F
 
-    from polyhop.perception.promptable import (DEFAULT_WEIGHTS, PromptableSegmenter,
-                                               PromptableSegmenterConfig)
+    from polyhop.perception.promptable import (
+        DEFAULT_WEIGHTS,
+        PromptableSegmenter,
+        PromptableSegmenterConfig,
+    )
     from polyhop.perception.promptable_model import MODEL_CONFIG, PromptableNet
 
     out = Path(opts.out) if opts.out is not None else DEFAULT_WEIGHTS

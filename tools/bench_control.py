@@ -31,7 +31,6 @@ from pathlib import Path
 import numpy as np
 
 from polyhop.machine import machine_info
-
 from polyhop.robot import RobotConfig
 
 __all__ = ["free_udp_port", "start_hil", "stop_process", "bench_control", "TARGETS"]
@@ -98,13 +97,12 @@ def bench_control(robot: RobotConfig, *, duration_s: float = 10.0,
     """
     from polyhop.control.link import UdpLinkConfig, make_link
     from polyhop.control.loop import FixedRateLoop, WallClock
-    from polyhop.priority import prepare_realtime
+    from polyhop.control.protocol import write_key
     from polyhop.control.reference import HoldReference
     from polyhop.control.session import ControlSession
+    from polyhop.priority import prepare_realtime
     from polyhop.sim.evaluate import hop_stats
     from polyhop.sim.runs import run_hop
-
-    from polyhop.control.protocol import write_key
 
     robot_port, ctl_port = free_udp_port(), free_udp_port()
     with tempfile.TemporaryDirectory() as tmp:

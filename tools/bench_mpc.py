@@ -27,16 +27,21 @@ import numpy as np
 
 from polyhop.config import load_config
 from polyhop.planning import generators
-from polyhop.planning.bench import CASES, machine_info
 from polyhop.planning.mpc import Mpc
 from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.planfile import resolve_limits
 from polyhop.planning.planner import Planner, PlannerConfig
-from polyhop.planning.receding import (RecedingHorizon, arc_length, offline_config,
-                                       refine_trajectory, time_scale)
+from polyhop.planning.receding import (
+    RecedingHorizon,
+    arc_length,
+    offline_config,
+    refine_trajectory,
+    time_scale,
+)
 from polyhop.planning.separating import separating_lines
 from polyhop.planning.trajectory import BezierTrajectory
 from polyhop.robot import CONFIG_DIR, RobotConfig, load_robot
+from polyhop.tools.bench_planning import CASES, machine_info
 
 __all__ = ["bench_mpc", "TARGETS_MS"]
 
