@@ -90,7 +90,11 @@ services:
     outputs:
       state: {type: State, rate_hz: 200}
     restart: {policy: on-failure, max_restarts: 3, backoff_s: 0.1}
-    liveness: {heartbeat_timeout_s: 2.0}    # a healthy controller killed by mistake is worse
+    # A healthy controller killed by mistake is worse than a hung one found late: the robot's
+    # own watchdog applies its safe command 20 ms after commands stop, the launcher only
+    # restarts. On 2 cores the planner's and the MPC's start-up (FIFO 30 / 20) starved it for
+    # 2.1 s once, and a 2 s limit killed it.
+    liveness: {heartbeat_timeout_s: 5.0}
     sched: {rt_priority: 10}
 
   planner:

@@ -351,7 +351,7 @@ def test_hash_stable_across_key_order_and_sensitive_to_values():
     b = load_dataclass(Robot, {"limits": {"b": 2.0, "a": 1.0}, "rate_hz": 500})
     c = load_dataclass(Robot, {"rate_hz": 501, "limits": {"a": 1.0, "b": 2.0}})
     assert config_hash(a) == config_hash(b)
-    assert len(config_hash(a)) == 64 and int(config_hash(a), 16) >= 0
+    assert len(config_hash(a)) == 64 and set(config_hash(a)) <= set("0123456789abcdef")
     assert config_hash(a) != config_hash(c)
     d = load_dataclass(Robot, {"reduced_order": {"tube": {"position_m": 0.1 + 1e-12}}})
     assert config_hash(d) != config_hash(Robot())

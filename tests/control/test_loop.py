@@ -76,7 +76,10 @@ def test_wall_clock_loop_runs():
     stats = FixedRateLoop(1000.0, WallClock()).run(lambda k, t: None, duration_s=0.05)
     # paced: never more ticks than the period allows (a loaded machine may run fewer)
     assert stats.realtime and 1 <= stats.ticks <= 51
-    assert stats.jitter_p50_us >= 0.0 and stats.compute_max_us >= 0.0
+    # the statistics are consistent with one another (each is a percentile of the same samples)
+    assert 0.0 <= stats.jitter_p50_us <= stats.jitter_p99_us <= stats.jitter_max_us
+    assert 0.0 <= stats.compute_p50_us <= stats.compute_p99_us <= stats.compute_max_us
+    assert stats.achieved_rate_hz == pytest.approx(stats.ticks / stats.duration_s)
 
 
 def test_cpu_pinning_applies_and_refuses_cleanly(caplog):

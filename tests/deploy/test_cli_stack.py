@@ -6,12 +6,30 @@ import subprocess
 import sys
 
 from polyhop.cli import main
+from polyhop.deploy.bus import Bus, Inbox, load_profile
+from polyhop.deploy.messages import Status
 from polyhop.deploy.registry import REPO_ROOT
 
 
 def _run(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "polyhop.cli", *args], capture_output=True,
                           text=True, timeout=timeout, cwd=REPO_ROOT)
+
+
+def _wait_until_stepping(profile, service: str, timeout_s: float) -> None:
+    """Until ``service``'s heartbeat says its loop runs and has stepped (past configure())."""
+    import time
+
+    inbox = Inbox("test")
+    with Bus(profile, None) as bus:
+        bus.subscribe(inbox, "status", Status, sub="*", timeout_s=5.0)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            st = inbox.all("status").get(service)
+            if st is not None and st.msg.metrics.get("running") == 1.0 and st.msg.rate_hz > 0:
+                return
+            time.sleep(0.05)
+    raise AssertionError(f"{service} did not start stepping within {timeout_s:.0f} s")
 
 
 def test_graph_check_and_mermaid(capsys) -> None:
@@ -56,7 +74,6 @@ def test_up_rejects_bad_arguments(tmp_path) -> None:
 def test_service_stops_cleanly_on_sigterm(tmp_path, make_profile) -> None:
     import json
     import signal
-    import time
 
     profile = make_profile(["viz"]).save(tmp_path / "p.json5")
     proc = subprocess.Popen([sys.executable, "-m", "polyhop.cli", "service", "viz",
@@ -64,10 +81,7 @@ def test_service_stops_cleanly_on_sigterm(tmp_path, make_profile) -> None:
                              "--duration", "60"], cwd=REPO_ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT)
     try:
-        deadline = time.monotonic() + 30
-        while not (tmp_path / "run").is_dir() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        time.sleep(2.0)  # past configure()
+        _wait_until_stepping(load_profile(profile), "viz", timeout_s=60.0)
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=20) == 0
     finally:

@@ -1,6 +1,5 @@
 """Bézier algebra against closed forms and finite differences."""
 
-from math import comb
 
 import numpy as np
 import pytest
@@ -26,7 +25,6 @@ def test_bernstein_closed_form_and_partition_of_unity():
     for p in range(0, 8):
         np.testing.assert_allclose(bezier.bernstein(p, s).sum(axis=1), 1.0, atol=1e-13)
         assert bezier.bernstein(p, 0.3).shape == (p + 1,)
-    assert comb(5, 2) == 10  # sanity of the coefficient source
 
 
 @pytest.mark.parametrize("p", [1, 2, 3, 4, 6])

@@ -32,28 +32,46 @@ def _id(m, kind, name):
     return mujoco.mj_name2id(m, kind, name)
 
 
-def test_model_numbers(sim, robot):
-    m = sim.model
-    assert m.opt.timestep == pytest.approx(0.001)
-    torso = _id(m, mujoco.mjtObj.mjOBJ_BODY, "torso")
-    assert m.body_subtreemass[torso] == pytest.approx(4.55 + 3 * 0.32 + 0.4)
-    np.testing.assert_allclose(m.body_inertia[torso], robot.sim.torso_inertia_kgm2)
-    # wheels: hinge axes along their centre vectors, torque limits, spin inertia
-    mujoco.mj_forward(m, sim.data)
-    axes = wheel_axes(robot.wheels)
-    for i in range(3):
-        j = _id(m, mujoco.mjtObj.mjOBJ_JOINT, f"wheel_{i}")
-        b = m.jnt_bodyid[j]
-        world_axis = sim.data.xmat[b].reshape(3, 3) @ m.jnt_axis[j]
-        np.testing.assert_allclose(world_axis, axes[:, i], atol=1e-9)
-        np.testing.assert_allclose(sorted(m.body_inertia[b]), [0.00056, 0.00056, 0.00111])
-        a = _id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"wheel_{i}")
-        np.testing.assert_allclose(m.actuator_ctrlrange[a], [-2.1, 2.1])
-    foot = _id(m, mujoco.mjtObj.mjOBJ_JOINT, "foot")
-    np.testing.assert_allclose(m.jnt_range[foot], [0.0, 0.1])
-    assert m.jnt_stiffness[foot] == pytest.approx(11732.0)
-    g = _id(m, mujoco.mjtObj.mjOBJ_GEOM, "torso_geom")
-    np.testing.assert_allclose(m.geom_size[g][:2], [0.05, 0.05])  # r 0.05, half-height 0.05
+@pytest.mark.parametrize("overrides", [(), ("sim.timestep_s=0.002", "sim.torso_mass_kg=5.0",
+                                        "sim.wheel_spin_inertia_kgm2=0.001",
+                                        "wheels.torque_max_nm=1.5", "leg.stroke_m=0.08",
+                                        "leg.spring_n_per_m=9000.0", "body.radius_m=0.06")])
+def test_the_model_is_built_from_the_robot_config(overrides):
+    """Every number of the MJCF comes from the robot config (the shipped one, and one with
+    other values): nothing is written into the model twice."""
+    from polyhop.robot import load_robot
+
+    robot = load_robot(overrides=overrides)
+    c = robot.sim
+    sim = HopperSim(robot, _scenario())
+    try:
+        m = sim.model
+        assert m.opt.timestep == pytest.approx(c.timestep_s)
+        torso = _id(m, mujoco.mjtObj.mjOBJ_BODY, "torso")
+        assert m.body_subtreemass[torso] == pytest.approx(
+            c.torso_mass_kg + 3 * c.wheel_mass_kg + c.foot_mass_kg)
+        np.testing.assert_allclose(m.body_inertia[torso], c.torso_inertia_kgm2)
+        # wheels: hinge axes along their centre vectors, torque limits, spin inertia
+        mujoco.mj_forward(m, sim.data)
+        axes = wheel_axes(robot.wheels)
+        for i in range(3):
+            j = _id(m, mujoco.mjtObj.mjOBJ_JOINT, f"wheel_{i}")
+            b = m.jnt_bodyid[j]
+            world_axis = sim.data.xmat[b].reshape(3, 3) @ m.jnt_axis[j]
+            np.testing.assert_allclose(world_axis, axes[:, i], atol=1e-9)
+            np.testing.assert_allclose(sorted(m.body_inertia[b]), sorted(
+                [c.wheel_transverse_inertia_kgm2] * 2 + [c.wheel_spin_inertia_kgm2]))
+            a = _id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"wheel_{i}")
+            t = robot.wheels.torque_max_nm
+            np.testing.assert_allclose(m.actuator_ctrlrange[a], [-t, t])
+        foot = _id(m, mujoco.mjtObj.mjOBJ_JOINT, "foot")
+        np.testing.assert_allclose(m.jnt_range[foot], [0.0, robot.leg.stroke_m])
+        assert m.jnt_stiffness[foot] == pytest.approx(robot.leg.spring_n_per_m)
+        g = _id(m, mujoco.mjtObj.mjOBJ_GEOM, "torso_geom")
+        np.testing.assert_allclose(m.geom_size[g][:2],
+                                   [robot.body.radius_m, robot.body.height_m / 2])
+    finally:
+        sim.close()
 
 
 def test_obstacles_are_prisms_where_the_polygons_are(sim, robot):
