@@ -8,10 +8,22 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
 from typing import Sequence
 
-from polyhop import __version__
+
+def _quiet_interrupt(signum, frame) -> None:
+    """Ctrl-C while the command line is still starting (imports, the parser): exit 130 with
+    one line, not a traceback from wherever the interpreter happened to be."""
+    print("polyhop: interrupted", file=sys.stderr)
+    sys.exit(130)
+
+
+if __name__ == "__main__":  # run as `python -m polyhop.cli`: quiet until main() takes over
+    signal.signal(signal.SIGINT, _quiet_interrupt)
+
+from polyhop import __version__  # after the start-up handler above
 from polyhop.commands import (
     bench,
     bus,
@@ -65,7 +77,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    try:
+        parser = build_parser()
+    except KeyboardInterrupt:
+        print("polyhop: interrupted", file=sys.stderr)
+        return 130
+    if signal.getsignal(signal.SIGINT) is _quiet_interrupt:  # from here on: KeyboardInterrupt
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     args = parser.parse_args(argv)
     level = (logging.WARNING, logging.INFO, logging.DEBUG)[min(args.verbose, 2)]
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")

@@ -85,7 +85,7 @@ def test_a_stop_signal_during_event_calls_never_deadlocks(tmp_path) -> None:
         assert proc.returncode == 0 and "stopped" in out
 
 
-@pytest.mark.parametrize("delay_s", [0.6, 2.5])
+@pytest.mark.parametrize("delay_s", [0.3, 0.6, 2.5])
 def test_sigint_at_any_moment_of_up_stops_cleanly(tmp_path, delay_s) -> None:
     """Ctrl-C while `polyhop up` sets up (before the stack starts) or while it starts its
     services: a clean end, no traceback, nothing left running. (Started with Popen, not from a
