@@ -33,9 +33,10 @@ demo-plan: venv
 test: venv
 	$(PY) -m pytest -q -n 2 tests
 
-# ruff's lint rules and the import layers (pyproject.toml); both also run in `make test`
+# ruff's lint rules and format, and the import layers (pyproject.toml); all also run in `make test`
 lint: venv
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 	$(PY) -m pytest -q tests/test_architecture.py
 
 bench: venv

@@ -23,8 +23,20 @@ import numpy as np
 
 from polyhop.hardware import AttitudeConfig, WheelsConfig
 
-__all__ = ["qmul", "qlog", "qexp", "quat_mul", "quat_conj", "quat_log", "quat_from_rotvec",
-           "quat_rotate", "quat_from_yaw", "tilt_of", "wheel_axes", "AttitudeController"]
+__all__ = [
+    "qmul",
+    "qlog",
+    "qexp",
+    "quat_mul",
+    "quat_conj",
+    "quat_log",
+    "quat_from_rotvec",
+    "quat_rotate",
+    "quat_from_yaw",
+    "tilt_of",
+    "wheel_axes",
+    "AttitudeController",
+]
 
 
 def qmul(a: tuple, b: tuple) -> tuple:
@@ -32,10 +44,12 @@ def qmul(a: tuple, b: tuple) -> tuple:
     this size than the arithmetic)."""
     aw, ax, ay, az = a
     bw, bx, by, bz = b
-    return (aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw)
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    )
 
 
 def qlog(q: tuple) -> tuple:
@@ -95,9 +109,13 @@ def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     tx = 2.0 * (y * vz - z * vy)
     ty = 2.0 * (z * vx - x * vz)
     tz = 2.0 * (x * vy - y * vx)
-    return np.array([vx + w * tx + (y * tz - z * ty),
-                     vy + w * ty + (z * tx - x * tz),
-                     vz + w * tz + (x * ty - y * tx)])
+    return np.array(
+        [
+            vx + w * tx + (y * tz - z * ty),
+            vy + w * ty + (z * tx - x * tz),
+            vz + w * tz + (x * ty - y * tx),
+        ]
+    )
 
 
 def tilt_of(q: np.ndarray) -> float:
@@ -145,8 +163,9 @@ class AttitudeController:
         w, x, y, z = q_d.tolist()
         return np.array(qlog(qmul((w, -x, -y, -z), tuple(q.tolist()))))
 
-    def wheel_torques(self, q: np.ndarray, omega_radps: np.ndarray,
-                      q_d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def wheel_torques(
+        self, q: np.ndarray, omega_radps: np.ndarray, q_d: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Wheel motor torques for the PD.
 
         Args:

@@ -155,11 +155,11 @@ class HopperController:
         except Exception:  # noqa: BLE001 - last line of defence: safe command, counted
             self.counters.tick_errors += 1
             if self.counters.tick_errors == 1:
-                log.exception("control tick raised; sending the safe command (counted from now "
-                              "on)")
+                log.exception("control tick raised; sending the safe command (counted from now on)")
             cmd = RobotCommand.safe(seq=self._next_seq(), stamp_s=t_s)
-            return ControlOutput(cmd, "error", -1, RefSample(_ZERO2, _ZERO2, _ZERO2), _ZERO2,
-                                 _QI, _ZERO3)
+            return ControlOutput(
+                cmd, "error", -1, RefSample(_ZERO2, _ZERO2, _ZERO2), _ZERO2, _QI, _ZERO3
+            )
 
     def _step(self, state: RobotState | None, t_s: float) -> ControlOutput:
         try:
@@ -187,8 +187,9 @@ class HopperController:
         lean, clipped = self.tracker.lean(pos[:2], vel[:2], ref, acc_ff)
         self.counters.lean_clipped += clipped
         q_d = self.tracker.desired_quat(lean)
-        force, event = self.leg.step(t_s, state.foot_compression_m, state.foot_velocity_mps,
-                                     float(pos[2]), float(vel[2]))
+        force, event = self.leg.step(
+            t_s, state.foot_compression_m, state.foot_velocity_mps, float(pos[2]), float(vel[2])
+        )
         if event is not None:
             if event.kind == "touchdown":
                 self.counters.touchdowns += 1
@@ -200,19 +201,26 @@ class HopperController:
         else:
             tau = self.attitude.stance_torques(state.wheel_speed_radps)
             err = self.attitude.error(q, q_d)
-        cmd = RobotCommand(seq=self._next_seq(), stamp_s=t_s, wheel_torque_nm=tau,
-                           foot_force_n=force, mode=Mode.RUN)
+        cmd = RobotCommand(
+            seq=self._next_seq(),
+            stamp_s=t_s,
+            wheel_torque_nm=tau,
+            foot_force_n=force,
+            mode=Mode.RUN,
+        )
         return ControlOutput(cmd, "ok", int(phase), ref, lean, q_d, err)
 
     def _check_fall(self, q: np.ndarray, z_m: float, t_s: float) -> None:
         c = self.robot.control
         tilt = tilt_of(q)
         if tilt > c.fall_tilt_rad:
-            self.fallen = (f"tilt {tilt:.2f} rad > fall_tilt_rad {c.fall_tilt_rad:.2f} at "
-                           f"t={t_s:.3f} s")
+            self.fallen = (
+                f"tilt {tilt:.2f} rad > fall_tilt_rad {c.fall_tilt_rad:.2f} at t={t_s:.3f} s"
+            )
         elif z_m < c.fall_height_m:
-            self.fallen = (f"torso at {z_m:.3f} m < fall_height_m {c.fall_height_m:.3f} at "
-                           f"t={t_s:.3f} s")
+            self.fallen = (
+                f"torso at {z_m:.3f} m < fall_height_m {c.fall_height_m:.3f} at t={t_s:.3f} s"
+            )
         if self.fallen is not None:
             log.error("control: the robot fell (%s): safe mode from now on", self.fallen)
 

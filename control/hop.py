@@ -49,13 +49,18 @@ class PhaseDetector:
         self.phase = Phase.FLIGHT
         self.since_s = t0_s
 
-    def update(self, t_s: float, x: float, xd: float, vz: float,
-               setpoint_m: float) -> HopEvent | None:
+    def update(
+        self, t_s: float, x: float, xd: float, vz: float, setpoint_m: float
+    ) -> HopEvent | None:
         c = self.config
         dwell = t_s - self.since_s
         if self.phase is Phase.FLIGHT:
-            if (dwell >= c.min_flight_s and x > setpoint_m + c.touchdown_excess_m
-                    and xd > c.touchdown_rate_mps and vz <= 0.0):
+            if (
+                dwell >= c.min_flight_s
+                and x > setpoint_m + c.touchdown_excess_m
+                and xd > c.touchdown_rate_mps
+                and vz <= 0.0
+            ):
                 self.phase, self.since_s = Phase.STANCE, t_s
                 return HopEvent("touchdown", t_s)
         elif dwell >= c.min_stance_s and x < c.liftoff_compression_m:
@@ -91,8 +96,9 @@ class LegController:
     def phase(self) -> Phase:
         return self.detector.phase
 
-    def step(self, t_s: float, x: float, xd: float, z: float, vz: float
-             ) -> tuple[float, HopEvent | None]:
+    def step(
+        self, t_s: float, x: float, xd: float, z: float, vz: float
+    ) -> tuple[float, HopEvent | None]:
         """One tick.
 
         Args:
@@ -111,8 +117,9 @@ class LegController:
                 if self.apex_m > float("-inf"):
                     self.last_apex_m = self.apex_m
                     err = c.apex_target_m - self.apex_m
-                    self.preload_m = min(max(self.preload_m + c.apex_gain * err,
-                                             c.preload_min_m), c.preload_max_m)
+                    self.preload_m = min(
+                        max(self.preload_m + c.apex_gain * err, c.preload_min_m), c.preload_max_m
+                    )
                 self.hops += 1
             else:
                 self._liftoff_s = t_s
@@ -123,7 +130,10 @@ class LegController:
         self.apex_m = max(self.apex_m, z)
         ramp = min(1.0, (t_s - self._liftoff_s) / c.retract_s) if c.retract_s > 0 else 1.0
         self.setpoint_m = self.preload_m * ramp
-        f = (self.leg.spring_n_per_m * self.setpoint_m
-             + c.foot_kp_n_per_m * (self.setpoint_m - x) - c.foot_kd_ns_per_m * xd)
+        f = (
+            self.leg.spring_n_per_m * self.setpoint_m
+            + c.foot_kp_n_per_m * (self.setpoint_m - x)
+            - c.foot_kd_ns_per_m * xd
+        )
         fmax = self.leg.force_max_n
         return min(max(f, -fmax), fmax), event

@@ -36,9 +36,19 @@ import numpy as np
 from polyhop.control.state import RobotCommand, RobotState
 from polyhop.robot import RobotConfig
 
-__all__ = ["RobotLink", "LinkStats", "LinkLimits", "LinkNotOpenError", "FakeLinkConfig",
-           "FakeLink", "UdpLinkConfig", "MujocoLinkConfig", "LinkConfig", "LINK_TYPES",
-           "make_link"]
+__all__ = [
+    "RobotLink",
+    "LinkStats",
+    "LinkLimits",
+    "LinkNotOpenError",
+    "FakeLinkConfig",
+    "FakeLink",
+    "UdpLinkConfig",
+    "MujocoLinkConfig",
+    "LinkConfig",
+    "LINK_TYPES",
+    "make_link",
+]
 
 log = logging.getLogger(__name__)
 
@@ -76,14 +86,19 @@ class LinkStats:
     handshakes_received: int = 0  # states of a robot not yet in session (never acted on)
 
     def as_dict(self) -> dict:
-        return {"states_received": self.states_received,
-                "states_rejected": dict(self.states_rejected), "link_down": self.link_down,
-                "link_down_events": self.link_down_events,
-                "link_down_reads": self.link_down_reads, "commands_sent": self.commands_sent,
-                "commands_clipped": self.commands_clipped,
-                "commands_replaced": self.commands_replaced, "send_errors": self.send_errors,
-                "handshakes_sent": self.handshakes_sent,
-                "handshakes_received": self.handshakes_received}
+        return {
+            "states_received": self.states_received,
+            "states_rejected": dict(self.states_rejected),
+            "link_down": self.link_down,
+            "link_down_events": self.link_down_events,
+            "link_down_reads": self.link_down_reads,
+            "commands_sent": self.commands_sent,
+            "commands_clipped": self.commands_clipped,
+            "commands_replaced": self.commands_replaced,
+            "send_errors": self.send_errors,
+            "handshakes_sent": self.handshakes_sent,
+            "handshakes_received": self.handshakes_received,
+        }
 
 
 class RobotLink:
@@ -166,8 +181,9 @@ class RobotLink:
         self._require_open()
         if not cmd.finite():
             self.stats.commands_replaced += 1
-            cmd = RobotCommand.safe(seq=cmd.seq, stamp_s=cmd.stamp_s if math.isfinite(
-                cmd.stamp_s) else 0.0)
+            cmd = RobotCommand.safe(
+                seq=cmd.seq, stamp_s=cmd.stamp_s if math.isfinite(cmd.stamp_s) else 0.0
+            )
         cmd, clipped = cmd.clipped(self.limits.torque_max_nm, self.limits.force_max_n)
         self.stats.commands_clipped += clipped
         if self._send(cmd):
@@ -241,9 +257,11 @@ class UdpLinkConfig:
         if not 1 <= self.seq_window < 2**31:
             raise ValueError(f"seq_window must be in 1 .. 2^31 - 1, got {self.seq_window!r}")
         if self.bind_host in WILDCARD_HOSTS and not self.allow_wildcard:
-            raise ValueError(f"bind_host {self.bind_host!r} listens on every interface: bind "
-                             f"the address of the interface the robot is on (or set "
-                             f"allow_wildcard: true)")
+            raise ValueError(
+                f"bind_host {self.bind_host!r} listens on every interface: bind "
+                f"the address of the interface the robot is on (or set "
+                f"allow_wildcard: true)"
+            )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -273,11 +291,13 @@ def make_link(config: LinkConfig, robot: RobotConfig, **kwargs: object) -> Robot
     try:
         cfg_cls, target = LINK_TYPES[config.type]
     except (KeyError, AttributeError):
-        raise ValueError(f"unknown link type {getattr(config, 'type', None)!r}; "
-                         f"known: {', '.join(LINK_TYPES)}") from None
+        raise ValueError(
+            f"unknown link type {getattr(config, 'type', None)!r}; known: {', '.join(LINK_TYPES)}"
+        ) from None
     if not isinstance(config, cfg_cls):
-        raise ValueError(f"link type {config.type!r} needs a {cfg_cls.__name__}, "
-                         f"got {type(config).__name__}")
+        raise ValueError(
+            f"link type {config.type!r} needs a {cfg_cls.__name__}, got {type(config).__name__}"
+        )
     module, cls_name = target.split(":")
     cls = getattr(importlib.import_module(module), cls_name)
     if "robot" in inspect.signature(cls).parameters:  # the simulator needs the whole model
@@ -302,8 +322,12 @@ class FakeLink(RobotLink):
         clock: Time source in seconds (tests pass a fake clock).
     """
 
-    def __init__(self, config: FakeLinkConfig, limits: LinkLimits,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        config: FakeLinkConfig,
+        limits: LinkLimits,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         super().__init__(config, limits)
         self._clock = clock
         self.sent: list[RobotCommand] = []

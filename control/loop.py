@@ -28,6 +28,7 @@ __all__ = ["WallClock", "LockstepClock", "FixedRateLoop", "LoopStats"]
 
 log = logging.getLogger(__name__)
 
+
 class WallClock:
     """Monotonic wall clock; waits by sleeping, then spinning for the last ``spin_s``.
 
@@ -117,8 +118,9 @@ class FixedRateLoop:
         max_samples: Per-tick samples kept for the percentiles (the most recent ones).
     """
 
-    def __init__(self, rate_hz: float, clock: WallClock | LockstepClock, *,
-                 max_samples: int = 1_200_000) -> None:
+    def __init__(
+        self, rate_hz: float, clock: WallClock | LockstepClock, *, max_samples: int = 1_200_000
+    ) -> None:
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"rate_hz must be finite and > 0, got {rate_hz!r}")
         self.rate_hz = float(rate_hz)
@@ -127,8 +129,14 @@ class FixedRateLoop:
         self._jitter = np.zeros(max_samples)
         self._compute = np.zeros(max_samples)
 
-    def run(self, tick: Callable[[int, float], bool | None], *, duration_s: float | None = None,
-            max_ticks: int | None = None, stop: threading.Event | None = None) -> LoopStats:
+    def run(
+        self,
+        tick: Callable[[int, float], bool | None],
+        *,
+        duration_s: float | None = None,
+        max_ticks: int | None = None,
+        stop: threading.Event | None = None,
+    ) -> LoopStats:
         """Run until ``duration_s`` of loop time, ``max_ticks`` ticks, ``stop`` is set, or
         ``tick`` returns ``False``. ``tick`` gets the tick index and its due time (s, clock)."""
         if duration_s is None and max_ticks is None and stop is None:
@@ -145,8 +153,13 @@ class FixedRateLoop:
             if pause_gc:
                 gc.enable()
 
-    def _run(self, tick: Callable[[int, float], bool | None], duration_s: float | None,
-             max_ticks: int | None, stop: threading.Event | None) -> LoopStats:
+    def _run(
+        self,
+        tick: Callable[[int, float], bool | None],
+        duration_s: float | None,
+        max_ticks: int | None,
+        stop: threading.Event | None,
+    ) -> LoopStats:
         clock, period = self.clock, self.period_s
         perf = time.perf_counter
         cap = self._jitter.size
@@ -185,14 +198,22 @@ class FixedRateLoop:
         n = min(ticks, cap)
         jit = self._jitter[:n] * 1e6
         cmp_ = self._compute[:n] * 1e6
-        pct = (lambda a, q: float(np.percentile(a, q)) if a.size else 0.0)
+        pct = lambda a, q: float(np.percentile(a, q)) if a.size else 0.0
         return LoopStats(
-            rate_hz=self.rate_hz, ticks=ticks, misses=misses, skipped=skipped,
-            duration_s=duration, wall_s=wall,
+            rate_hz=self.rate_hz,
+            ticks=ticks,
+            misses=misses,
+            skipped=skipped,
+            duration_s=duration,
+            wall_s=wall,
             achieved_rate_hz=ticks / duration if duration > 0 else 0.0,
             miss_fraction=misses / ticks if ticks else 0.0,
-            jitter_p50_us=pct(jit, 50), jitter_p99_us=pct(jit, 99),
+            jitter_p50_us=pct(jit, 50),
+            jitter_p99_us=pct(jit, 99),
             jitter_max_us=float(jit.max()) if n else 0.0,
-            compute_p50_us=pct(cmp_, 50), compute_p99_us=pct(cmp_, 99),
+            compute_p50_us=pct(cmp_, 50),
+            compute_p99_us=pct(cmp_, 99),
             compute_max_us=float(cmp_.max()) if n else 0.0,
-            realtime_factor=duration / wall if wall > 0 else 0.0, realtime=clock.realtime)
+            realtime_factor=duration / wall if wall > 0 else 0.0,
+            realtime=clock.realtime,
+        )

@@ -54,8 +54,13 @@ class MonitorConfig:
     stop_step_s: float = 0.05  # braking points of a stop, this far apart along the reference
 
     def __post_init__(self) -> None:
-        for name in ("horizon_s", "period_s", "obstacles_timeout_s", "accept_tube_scale",
-                     "stop_step_s"):
+        for name in (
+            "horizon_s",
+            "period_s",
+            "obstacles_timeout_s",
+            "accept_tube_scale",
+            "stop_step_s",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"monitor.{name} must be finite and > 0, got {v!r}")
@@ -93,8 +98,14 @@ class CollisionMonitor:
         clock: wall clock for the obstacles' age (``time.monotonic``; tests pass a fake).
     """
 
-    def __init__(self, config: MonitorConfig, envelope: Envelope, margin_m: float,
-                 tube: tuple[float, float], clock=time.monotonic) -> None:
+    def __init__(
+        self,
+        config: MonitorConfig,
+        envelope: Envelope,
+        margin_m: float,
+        tube: tuple[float, float],
+        clock=time.monotonic,
+    ) -> None:
         self.config = config
         self.envelope = envelope
         self.margin_m = float(margin_m)
@@ -115,14 +126,16 @@ class CollisionMonitor:
         self.counters: dict[str, int] = {}
 
     # -- obstacles (zenoh's thread) --------------------------------------------------------
-    def set_obstacles(self, vertices_m: np.ndarray, counts: np.ndarray,
-                      received_s: Optional[float] = None) -> bool:
+    def set_obstacles(
+        self, vertices_m: np.ndarray, counts: np.ndarray, received_s: Optional[float] = None
+    ) -> bool:
         """A new obstacle message (flat layout, raw polygons). Returns whether its content
         changed (then the set is rebuilt and the tracked reference re-checked next tick)."""
         now = self.clock() if received_s is None else received_s
-        digest = hashlib.blake2b(np.ascontiguousarray(counts).tobytes()
-                                 + np.ascontiguousarray(vertices_m).tobytes(),
-                                 digest_size=16).digest()
+        digest = hashlib.blake2b(
+            np.ascontiguousarray(counts).tobytes() + np.ascontiguousarray(vertices_m).tobytes(),
+            digest_size=16,
+        ).digest()
         if digest == self._digest:
             self._received_s = now
             return False
@@ -141,8 +154,9 @@ class CollisionMonitor:
         return self.clock() - self._received_s
 
     # -- a new reference -------------------------------------------------------------------
-    def refuse(self, ref: TrajectoryReference, now_s: float,
-               state: Optional[np.ndarray]) -> Optional[str]:
+    def refuse(
+        self, ref: TrajectoryReference, now_s: float, state: Optional[np.ndarray]
+    ) -> Optional[str]:
         """Why a new reference may not replace the tracked one (``None``: it may)."""
         obs = self._obstacles
         if obs is None:
@@ -153,12 +167,17 @@ class CollisionMonitor:
             return "expired"
         if state is not None:
             k = self.config.accept_tube_scale
-            ep, ev = tube_excess(state, state_at(ref.trajectory, ref.start_s, now_s),
-                                 k * self.tube[0], k * self.tube[1])
+            ep, ev = tube_excess(
+                state,
+                state_at(ref.trajectory, ref.start_s, now_s),
+                k * self.tube[0],
+                k * self.tube[1],
+            )
             if ep > 0.0 or ev > 0.0:
                 return "off_tube"
-        v = check(ref.trajectory, ref.start_s, now_s, obs, self.envelope,
-                  horizon_s=self.config.horizon_s)
+        v = check(
+            ref.trajectory, ref.start_s, now_s, obs, self.envelope, horizon_s=self.config.horizon_s
+        )
         return None if v.ok else v.reason
 
     # -- every tick ------------------------------------------------------------------------
@@ -173,13 +192,23 @@ class CollisionMonitor:
         if obs is None:
             return None
         if not ref.is_stop and age > c.obstacles_timeout_s:
-            return self._brake(ref, now_s, obs, "stale_obstacles",
-                               f"obstacles {age:.2f} s old (> {c.obstacles_timeout_s} s)",
-                               math.nan)
+            return self._brake(
+                ref,
+                now_s,
+                obs,
+                "stale_obstacles",
+                f"obstacles {age:.2f} s old (> {c.obstacles_timeout_s} s)",
+                math.nan,
+            )
         if not ref.is_stop and now_s > ref.expires_s:
-            return self._brake(ref, now_s, obs, "expired",
-                               f"reference expired {1e3 * (now_s - ref.expires_s):.0f} ms ago",
-                               1e3 * (now_s - ref.expires_s))
+            return self._brake(
+                ref,
+                now_s,
+                obs,
+                "expired",
+                f"reference expired {1e3 * (now_s - ref.expires_s):.0f} ms ago",
+                1e3 * (now_s - ref.expires_s),
+            )
         with self._lock:
             obs, gen, changed_s = self._obstacles, self._generation, self._changed_s
         if now_s < self._last_now_s:  # the robot clock went back (a reset): check at once
@@ -197,14 +226,34 @@ class CollisionMonitor:
         # reaction time of the first brake for this obstacle set (not of a repeat)
         late = 1e3 * (self.clock() - changed_s) if gen != self._reacted_gen else math.nan
         self._reacted_gen = gen
-        return self._brake(ref, now_s, obs, "collision" if v.reason == "collision" else v.reason,
-                           f"{v.detail} within {c.horizon_s:.1f} s", late)
+        return self._brake(
+            ref,
+            now_s,
+            obs,
+            "collision" if v.reason == "collision" else v.reason,
+            f"{v.detail} within {c.horizon_s:.1f} s",
+            late,
+        )
 
-    def _brake(self, ref: TrajectoryReference, now_s: float, obs: ObstacleSet, reason: str,
-               detail: str, late_ms: float) -> Decision:
-        stop = certified_stop(ref.trajectory, ref.start_s, now_s, obs, self.envelope,
-                              step_s=self.config.stop_step_s,
-                              max_delay_s=self.config.horizon_s, prefer="earliest")
+    def _brake(
+        self,
+        ref: TrajectoryReference,
+        now_s: float,
+        obs: ObstacleSet,
+        reason: str,
+        detail: str,
+        late_ms: float,
+    ) -> Decision:
+        stop = certified_stop(
+            ref.trajectory,
+            ref.start_s,
+            now_s,
+            obs,
+            self.envelope,
+            step_s=self.config.stop_step_s,
+            max_delay_s=self.config.horizon_s,
+            prefer="earliest",
+        )
         self.counters[f"brakes.{reason}"] = self.counters.get(f"brakes.{reason}", 0) + 1
         if not stop.certified:
             self.counters["brakes.uncertified"] = self.counters.get("brakes.uncertified", 0) + 1

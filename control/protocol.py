@@ -50,10 +50,30 @@ import numpy as np
 from polyhop.control.state import Mode, RobotCommand, RobotState
 from polyhop.secret_file import SecretFileError, read_secret, write_secret
 
-__all__ = ["MAGIC", "VERSION", "KIND_STATE", "KIND_COMMAND", "STATE_SIZE", "COMMAND_SIZE",
-           "KEY_BYTES", "MAC_BYTES", "PacketError", "KeyFileError", "PacketMeta", "SessionGuard",
-           "encode_state", "decode_state", "encode_command", "decode_command", "peek_kind",
-           "load_key", "write_key", "new_session", "MAX_SEQ", "UNAUTHENTICATED"]
+__all__ = [
+    "MAGIC",
+    "VERSION",
+    "KIND_STATE",
+    "KIND_COMMAND",
+    "STATE_SIZE",
+    "COMMAND_SIZE",
+    "KEY_BYTES",
+    "MAC_BYTES",
+    "PacketError",
+    "KeyFileError",
+    "PacketMeta",
+    "SessionGuard",
+    "encode_state",
+    "decode_state",
+    "encode_command",
+    "decode_command",
+    "peek_kind",
+    "load_key",
+    "write_key",
+    "new_session",
+    "MAX_SEQ",
+    "UNAUTHENTICATED",
+]
 
 MAGIC = 0x4850
 UNAUTHENTICATED = frozenset({"source", "length", "mac"})
@@ -123,9 +143,13 @@ def load_key(path: str | os.PathLike) -> bytes:
     """
     p = Path(path)
     try:
-        data = read_secret(p, "link key file", max_bytes=1024,
-                           missing_hint=f"make one with `polyhop link keygen {p}` and give both "
-                                        f"ends the same file")
+        data = read_secret(
+            p,
+            "link key file",
+            max_bytes=1024,
+            missing_hint=f"make one with `polyhop link keygen {p}` and give both "
+            f"ends the same file",
+        )
     except SecretFileError as e:
         raise KeyFileError(str(e)) from None
     try:
@@ -133,8 +157,9 @@ def load_key(path: str | os.PathLike) -> bytes:
     except (UnicodeDecodeError, ValueError):
         raise KeyFileError(f"link key file {p}: expected 64 hex digits (32 bytes)") from None
     if len(key) != KEY_BYTES:
-        raise KeyFileError(f"link key file {p}: {len(key)} bytes, expected {KEY_BYTES} "
-                           f"(64 hex digits)")
+        raise KeyFileError(
+            f"link key file {p}: {len(key)} bytes, expected {KEY_BYTES} (64 hex digits)"
+        )
     return key
 
 
@@ -180,33 +205,48 @@ def _mac(key: bytes, data: bytes) -> bytes:
 
 def _header(kind: int, seq: int, stamp_s: float, session: int, peer_session: int) -> bytes:
     if not 0 < session <= _U64 or not 0 <= peer_session <= _U64:
-        raise ValueError(f"session must be a non-zero u64 and peer_session a u64, got "
-                         f"{session!r}, {peer_session!r}")
-    return _HEADER.pack(MAGIC, VERSION, kind, seq & 0xFFFFFFFF, _stamp_ns(stamp_s), session,
-                        peer_session)
+        raise ValueError(
+            f"session must be a non-zero u64 and peer_session a u64, got "
+            f"{session!r}, {peer_session!r}"
+        )
+    return _HEADER.pack(
+        MAGIC, VERSION, kind, seq & 0xFFFFFFFF, _stamp_ns(stamp_s), session, peer_session
+    )
 
 
-def encode_state(s: RobotState, key: bytes, session: int, peer_session: int,
-                 seq: Optional[int] = None) -> bytes:
+def encode_state(
+    s: RobotState, key: bytes, session: int, peer_session: int, seq: Optional[int] = None
+) -> bytes:
     """State → 140-byte packet (floats rounded to float32), MAC under ``key``; the header's
     ``seq`` is ``seq`` when given (the sender's packet counter), else ``s.seq``."""
-    floats = (s.pos_m.tolist() + s.quat_wxyz.tolist() + s.vel_mps.tolist()
-              + s.omega_radps.tolist() + s.wheel_speed_radps.tolist()
-              + s.wheel_torque_nm.tolist() + [s.foot_compression_m, s.foot_velocity_mps])
-    data = (_header(KIND_STATE, s.seq if seq is None else seq, s.stamp_s, session, peer_session)
-            + _pack_f32(_STATE_FLOATS, floats)
-            + _STATE_TAIL.pack(1 if s.contact else 0, s.flags & 0xFF, 0,
-                               s.last_command_seq & 0xFFFFFFFF))
+    floats = (
+        s.pos_m.tolist()
+        + s.quat_wxyz.tolist()
+        + s.vel_mps.tolist()
+        + s.omega_radps.tolist()
+        + s.wheel_speed_radps.tolist()
+        + s.wheel_torque_nm.tolist()
+        + [s.foot_compression_m, s.foot_velocity_mps]
+    )
+    data = (
+        _header(KIND_STATE, s.seq if seq is None else seq, s.stamp_s, session, peer_session)
+        + _pack_f32(_STATE_FLOATS, floats)
+        + _STATE_TAIL.pack(
+            1 if s.contact else 0, s.flags & 0xFF, 0, s.last_command_seq & 0xFFFFFFFF
+        )
+    )
     return data + _mac(key, data)
 
 
-def encode_command(c: RobotCommand, key: bytes, session: int, peer_session: int,
-                   seq: Optional[int] = None) -> bytes:
+def encode_command(
+    c: RobotCommand, key: bytes, session: int, peer_session: int, seq: Optional[int] = None
+) -> bytes:
     """Command → 68-byte packet, MAC under ``key``; ``seq`` as in :func:`encode_state`."""
-    data = (_header(KIND_COMMAND, c.seq if seq is None else seq, c.stamp_s, session,
-                    peer_session)
-            + _pack_f32(_COMMAND_FLOATS, c.wheel_torque_nm.tolist() + [c.foot_force_n])
-            + _COMMAND_TAIL.pack(int(c.mode)))
+    data = (
+        _header(KIND_COMMAND, c.seq if seq is None else seq, c.stamp_s, session, peer_session)
+        + _pack_f32(_COMMAND_FLOATS, c.wheel_torque_nm.tolist() + [c.foot_force_n])
+        + _COMMAND_TAIL.pack(int(c.mode))
+    )
     return data + _mac(key, data)
 
 
@@ -238,11 +278,21 @@ def decode_state(data: bytes, key: bytes) -> tuple[RobotState, PacketMeta]:
     f = _STATE_FLOATS.unpack_from(data, _HEADER.size)
     contact, flags, _, last = _STATE_TAIL.unpack_from(data, _HEADER.size + 84)
     arr = np.array
-    return RobotState(seq=seq, stamp_s=stamp * 1e-9, pos_m=arr(f[0:3]), quat_wxyz=arr(f[3:7]),
-                      vel_mps=arr(f[7:10]), omega_radps=arr(f[10:13]),
-                      wheel_speed_radps=arr(f[13:16]), wheel_torque_nm=arr(f[16:19]),
-                      foot_compression_m=f[19], foot_velocity_mps=f[20], contact=bool(contact),
-                      flags=flags, last_command_seq=last), meta
+    return RobotState(
+        seq=seq,
+        stamp_s=stamp * 1e-9,
+        pos_m=arr(f[0:3]),
+        quat_wxyz=arr(f[3:7]),
+        vel_mps=arr(f[7:10]),
+        omega_radps=arr(f[10:13]),
+        wheel_speed_radps=arr(f[13:16]),
+        wheel_torque_nm=arr(f[16:19]),
+        foot_compression_m=f[19],
+        foot_velocity_mps=f[20],
+        contact=bool(contact),
+        flags=flags,
+        last_command_seq=last,
+    ), meta
 
 
 def decode_command(data: bytes, key: bytes) -> tuple[RobotCommand, PacketMeta]:
@@ -252,8 +302,13 @@ def decode_command(data: bytes, key: bytes) -> tuple[RobotCommand, PacketMeta]:
     (mode,) = _COMMAND_TAIL.unpack_from(data, _HEADER.size + 16)
     if mode not in _MODES:
         raise PacketError("mode", str(mode))
-    return RobotCommand(seq=seq, stamp_s=stamp * 1e-9, wheel_torque_nm=f[0:3],
-                        foot_force_n=float(f[3]), mode=Mode(mode)), meta
+    return RobotCommand(
+        seq=seq,
+        stamp_s=stamp * 1e-9,
+        wheel_torque_nm=f[0:3],
+        foot_force_n=float(f[3]),
+        mode=Mode(mode),
+    ), meta
 
 
 # ------------------------------------------------------------------------ the acceptance rule
@@ -290,11 +345,13 @@ class SessionGuard:
         clock: monotonic seconds (tests pass a fake).
     """
 
-    def __init__(self, lapse_s: float, window: int = 1000,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self, lapse_s: float, window: int = 1000, clock: Callable[[], float] = time.monotonic
+    ) -> None:
         if not (lapse_s > 0 and 1 <= window < 2**31):
-            raise ValueError(f"lapse_s must be > 0 and window in 1 .. 2^31 - 1, got "
-                             f"{lapse_s!r}, {window!r}")
+            raise ValueError(
+                f"lapse_s must be > 0 and window in 1 .. 2^31 - 1, got {lapse_s!r}, {window!r}"
+            )
         self.lapse_s = float(lapse_s)
         self.window = int(window)
         self.clock = clock

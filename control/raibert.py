@@ -51,8 +51,9 @@ class RaibertTracker:
     def preview_s(self) -> float:
         return self.config.preview_s
 
-    def lean(self, pos_xy: np.ndarray, vel_xy: np.ndarray, ref: RefSample,
-             acc_ff_mps2: np.ndarray) -> tuple[np.ndarray, bool]:
+    def lean(
+        self, pos_xy: np.ndarray, vel_xy: np.ndarray, ref: RefSample, acc_ff_mps2: np.ndarray
+    ) -> tuple[np.ndarray, bool]:
         """Desired lean ``(2,)`` (rad, world x/y) and whether it was clipped.
 
         Args:
@@ -61,8 +62,12 @@ class RaibertTracker:
             ref: ``x_d(t)`` (its position and velocity are used).
             acc_ff_mps2: ``(2,)`` ``u_d(t + preview_s)``, m/s², world frame.
         """
-        raw = (-self._kp * (pos_xy - ref.pos_m) - self._kv * (vel_xy - ref.vel_mps)
-               + self._kff * acc_ff_mps2 - self._kvff * ref.vel_mps)
+        raw = (
+            -self._kp * (pos_xy - ref.pos_m)
+            - self._kv * (vel_xy - ref.vel_mps)
+            + self._kff * acc_ff_mps2
+            - self._kvff * ref.vel_mps
+        )
         c = self._clip
         x, y = raw.tolist()
         if -c <= x <= c and -c <= y <= c:

@@ -19,8 +19,16 @@ import numpy as np
 from polyhop.planning.bezier import bernstein
 from polyhop.planning.trajectory import BezierTrajectory
 
-__all__ = ["RefSample", "Reference", "HoldReference", "TrajectoryReference", "ReferenceStatus",
-           "check_reference", "reference_from_plan", "REST_TOL_MPS"]
+__all__ = [
+    "RefSample",
+    "Reference",
+    "HoldReference",
+    "TrajectoryReference",
+    "ReferenceStatus",
+    "check_reference",
+    "reference_from_plan",
+    "REST_TOL_MPS",
+]
 
 
 @dataclass(frozen=True, slots=True)
@@ -87,13 +95,21 @@ class TrajectoryReference(Reference):
         ValueError: not a cubic chain of 2D points.
     """
 
-    def __init__(self, trajectory: BezierTrajectory, start_s: float, *,
-                 expires_s: float = math.inf, is_stop: bool = False) -> None:
+    def __init__(
+        self,
+        trajectory: BezierTrajectory,
+        start_s: float,
+        *,
+        expires_s: float = math.inf,
+        is_stop: bool = False,
+    ) -> None:
         self.expires_s = math.inf if is_stop else float(expires_s)
         self.is_stop = bool(is_stop)
         if trajectory.degree != 3 or trajectory.control_points.shape[2] != 2:
-            raise ValueError(f"reference must be a planar cubic chain, got control points of "
-                             f"shape {trajectory.control_points.shape}")
+            raise ValueError(
+                f"reference must be a planar cubic chain, got control points of "
+                f"shape {trajectory.control_points.shape}"
+            )
         self.trajectory = trajectory
         self.start_s = float(start_s)
         self.end_s = self.start_s + trajectory.duration_s
@@ -116,8 +132,11 @@ class TrajectoryReference(Reference):
             return self._end
         k = int(np.searchsorted(self._starts, tau, side="right") - 1)
         s = float((tau - self._starts[k]) / self._du[k])
-        return RefSample(bernstein(3, s) @ self._cp0[k], bernstein(2, s) @ self._cp1[k],
-                         bernstein(1, s) @ self._cp2[k])
+        return RefSample(
+            bernstein(3, s) @ self._cp0[k],
+            bernstein(2, s) @ self._cp1[k],
+            bernstein(1, s) @ self._cp2[k],
+        )
 
 
 class ReferenceStatus(enum.Enum):
@@ -141,8 +160,9 @@ def check_reference(ref: Any, now_s: float) -> ReferenceStatus:
     return ReferenceStatus.OK
 
 
-def reference_from_plan(trajectory: Mapping[str, Any], start_s: float
-                        ) -> tuple[TrajectoryReference | None, ReferenceStatus]:
+def reference_from_plan(
+    trajectory: Mapping[str, Any], start_s: float
+) -> tuple[TrajectoryReference | None, ReferenceStatus]:
     """Build a reference from a plan file's ``trajectory`` object.
 
     Returns ``(None, NON_FINITE)`` instead of raising when the data are malformed or hold NaN.

@@ -27,17 +27,35 @@ __all__ = ["RunLog", "ControlSession", "SessionResult", "STATUS_CODES"]
 log = logging.getLogger(__name__)
 
 #: Controller status string → code stored in the log's ``status`` array.
-STATUS_CODES = {"ok": 0, "no_state": 1, "non_finite": 2, "bad_quaternion": 3, "error": 4,
-                "fallen": 5}
+STATUS_CODES = {
+    "ok": 0,
+    "no_state": 1,
+    "non_finite": 2,
+    "bad_quaternion": 3,
+    "error": 4,
+    "fallen": 5,
+}
 
 _FIELDS = {  # name: (trailing shape, dtype)
-    "t": ((), float), "torso_pos": ((3,), float), "torso_vel": ((3,), float),
-    "quat": ((4,), float), "omega": ((3,), float), "wheel_speed": ((3,), float),
-    "wheel_torque": ((3,), float), "wheel_torque_cmd": ((3,), float),
-    "foot_compression": ((), float), "foot_velocity": ((), float),
-    "foot_force_cmd": ((), float), "contact": ((), bool), "phase": ((), np.int8),
-    "status": ((), np.int8), "ref_pos": ((2,), float), "ref_vel": ((2,), float),
-    "ref_acc": ((2,), float), "lean": ((2,), float), "q_d": ((4,), float),
+    "t": ((), float),
+    "torso_pos": ((3,), float),
+    "torso_vel": ((3,), float),
+    "quat": ((4,), float),
+    "omega": ((3,), float),
+    "wheel_speed": ((3,), float),
+    "wheel_torque": ((3,), float),
+    "wheel_torque_cmd": ((3,), float),
+    "foot_compression": ((), float),
+    "foot_velocity": ((), float),
+    "foot_force_cmd": ((), float),
+    "contact": ((), bool),
+    "phase": ((), np.int8),
+    "status": ((), np.int8),
+    "ref_pos": ((2,), float),
+    "ref_vel": ((2,), float),
+    "ref_acc": ((2,), float),
+    "lean": ((2,), float),
+    "q_d": ((4,), float),
 }
 
 
@@ -64,15 +82,24 @@ class RunLog:
             b[: self.n] = a[: self.n]
             self._a[k] = b
 
-    def append(self, t: float, state: RobotState | None, out: ControlOutput,
-               sent: RobotCommand) -> None:
+    def append(
+        self, t: float, state: RobotState | None, out: ControlOutput, sent: RobotCommand
+    ) -> None:
         if self.n >= self._a["t"].shape[0]:
             self._grow()
         i, a = self.n, self._a
         a["t"][i] = t
         if state is None:
-            for k in ("torso_pos", "torso_vel", "quat", "omega", "wheel_speed", "wheel_torque",
-                      "foot_compression", "foot_velocity"):
+            for k in (
+                "torso_pos",
+                "torso_vel",
+                "quat",
+                "omega",
+                "wheel_speed",
+                "wheel_torque",
+                "foot_compression",
+                "foot_velocity",
+            ):
                 a[k][i] = np.nan
             a["contact"][i] = False
         else:
@@ -130,22 +157,35 @@ class ControlSession:
         record: Keep a :class:`RunLog`.
     """
 
-    def __init__(self, robot: RobotConfig, link: RobotLink, *,
-                 controller: HopperController | None = None,
-                 clock: WallClock | LockstepClock | None = None, record: bool = True) -> None:
+    def __init__(
+        self,
+        robot: RobotConfig,
+        link: RobotLink,
+        *,
+        controller: HopperController | None = None,
+        clock: WallClock | LockstepClock | None = None,
+        record: bool = True,
+    ) -> None:
         self.robot = robot
         self.link = link
         self.controller = controller or HopperController(robot)
         if clock is None:
-            clock = (LockstepClock(link.time_s()) if link.lockstep
-                     else WallClock(spin_s=robot.control.spin_s))
+            clock = (
+                LockstepClock(link.time_s())
+                if link.lockstep
+                else WallClock(spin_s=robot.control.spin_s)
+            )
         self.clock = clock
         self.record = record
 
-    def run(self, reference: Reference | None, duration_s: float, *,
-            stop: threading.Event | None = None,
-            on_tick: Callable[[float, RobotState | None, ControlOutput], bool | None] | None
-            = None) -> SessionResult:
+    def run(
+        self,
+        reference: Reference | None,
+        duration_s: float,
+        *,
+        stop: threading.Event | None = None,
+        on_tick: Callable[[float, RobotState | None, ControlOutput], bool | None] | None = None,
+    ) -> SessionResult:
         """Run for ``duration_s`` of session time (or until ``stop``/``on_tick`` → False).
 
         Args:
@@ -175,10 +215,16 @@ class ControlSession:
 
         stats = loop.run(tick, duration_s=duration_s, stop=stop)
         c = ctl.counters
-        counters = {"ticks": c.ticks, "bad_state": dict(c.bad_state),
-                    "rejected_reference": dict(c.rejected_reference),
-                    "reference_errors": c.reference_errors, "tick_errors": c.tick_errors,
-                    "lean_clipped": c.lean_clipped, "touchdowns": c.touchdowns,
-                    "liftoffs": c.liftoffs}
-        return SessionResult(stats, rec if rec is not None else RunLog(16),
-                             link.stats.as_dict(), counters)
+        counters = {
+            "ticks": c.ticks,
+            "bad_state": dict(c.bad_state),
+            "rejected_reference": dict(c.rejected_reference),
+            "reference_errors": c.reference_errors,
+            "tick_errors": c.tick_errors,
+            "lean_clipped": c.lean_clipped,
+            "touchdowns": c.touchdowns,
+            "liftoffs": c.liftoffs,
+        }
+        return SessionResult(
+            stats, rec if rec is not None else RunLog(16), link.stats.as_dict(), counters
+        )

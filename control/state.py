@@ -81,8 +81,14 @@ class RobotState:
     last_command_seq: int = 0
 
     def __post_init__(self) -> None:
-        for name, n in (("pos_m", 3), ("quat_wxyz", 4), ("vel_mps", 3), ("omega_radps", 3),
-                        ("wheel_speed_radps", 3), ("wheel_torque_nm", 3)):
+        for name, n in (
+            ("pos_m", 3),
+            ("quat_wxyz", 4),
+            ("vel_mps", 3),
+            ("omega_radps", 3),
+            ("wheel_speed_radps", 3),
+            ("wheel_torque_nm", 3),
+        ):
             object.__setattr__(self, name, _vec(getattr(self, name), n))
 
 
@@ -115,20 +121,24 @@ class RobotCommand:
 
     def finite(self) -> bool:
         # a sum is NaN/inf if any term is (finite values near 1e308 would also fail: fine)
-        return math.isfinite(sum(self.wheel_torque_nm.tolist()) + self.foot_force_n
-                             + self.stamp_s)
+        return math.isfinite(sum(self.wheel_torque_nm.tolist()) + self.foot_force_n + self.stamp_s)
 
     def clipped(self, torque_max_nm: float, force_max_n: float) -> tuple["RobotCommand", bool]:
         """This command with torques and force clipped to ``±limits``, and whether any was."""
         t0, t1, t2 = self.wheel_torque_nm.tolist()
         f = self.foot_force_n
-        if (-torque_max_nm <= t0 <= torque_max_nm and -torque_max_nm <= t1 <= torque_max_nm
-                and -torque_max_nm <= t2 <= torque_max_nm and -force_max_n <= f <= force_max_n):
+        if (
+            -torque_max_nm <= t0 <= torque_max_nm
+            and -torque_max_nm <= t1 <= torque_max_nm
+            and -torque_max_nm <= t2 <= torque_max_nm
+            and -force_max_n <= f <= force_max_n
+        ):
             return self, False
         tau = np.clip(self.wheel_torque_nm, -torque_max_nm, torque_max_nm)
         f = min(max(f, -force_max_n), force_max_n)
-        return RobotCommand(seq=self.seq, stamp_s=self.stamp_s, wheel_torque_nm=tau,
-                            foot_force_n=f, mode=self.mode), True
+        return RobotCommand(
+            seq=self.seq, stamp_s=self.stamp_s, wheel_torque_nm=tau, foot_force_n=f, mode=self.mode
+        ), True
 
 
 def state_problem(state: RobotState) -> str | None:
@@ -137,10 +147,17 @@ def state_problem(state: RobotState) -> str | None:
     Checks: every number finite and the quaternion's norm within :data:`QUAT_NORM_TOL` of 1.
     """
     q = state.quat_wxyz.tolist()
-    total = (sum(state.pos_m.tolist()) + sum(q) + sum(state.vel_mps.tolist())
-             + sum(state.omega_radps.tolist()) + sum(state.wheel_speed_radps.tolist())
-             + sum(state.wheel_torque_nm.tolist()) + state.foot_compression_m
-             + state.foot_velocity_mps + state.stamp_s)
+    total = (
+        sum(state.pos_m.tolist())
+        + sum(q)
+        + sum(state.vel_mps.tolist())
+        + sum(state.omega_radps.tolist())
+        + sum(state.wheel_speed_radps.tolist())
+        + sum(state.wheel_torque_nm.tolist())
+        + state.foot_compression_m
+        + state.foot_velocity_mps
+        + state.stamp_s
+    )
     if not math.isfinite(total):  # NaN or inf anywhere makes the sum non-finite
         return "non_finite"
     n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])

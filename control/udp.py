@@ -81,8 +81,9 @@ class UdpLink(RobotLink):
         KeyFileError: no ``key_file`` set, or it cannot be used.
     """
 
-    def __init__(self, config: UdpLinkConfig, limits: LinkLimits,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self, config: UdpLinkConfig, limits: LinkLimits, clock: Callable[[], float] = time.monotonic
+    ) -> None:
         super().__init__(config, limits)
         self._clock = clock
         self._sock: socket.socket | None = None
@@ -121,9 +122,11 @@ class UdpLink(RobotLink):
     def _do_open(self) -> None:
         c = self.config
         if c.key_file is None:
-            raise KeyFileError("link.key_file is not set: the robot link authenticates every "
-                               "packet with a key both ends hold; make one with `polyhop link "
-                               "keygen FILE` and set link.key_file on both ends")
+            raise KeyFileError(
+                "link.key_file is not set: the robot link authenticates every "
+                "packet with a key both ends hold; make one with `polyhop link "
+                "keygen FILE` and set link.key_file on both ends"
+            )
         self._key = load_key(c.key_file)
         self._peer = (resolve_host(c.robot_host), c.robot_port)
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -194,8 +197,12 @@ class UdpLink(RobotLink):
     def _send(self, cmd: RobotCommand) -> bool:
         self._tx_seq = self.guard.next_seq()
         try:
-            self._sock.sendto(encode_command(cmd, self._key, self.guard.session,
-                                             self.guard.peer, seq=self._tx_seq), self._peer)
+            self._sock.sendto(
+                encode_command(
+                    cmd, self._key, self.guard.session, self.guard.peer, seq=self._tx_seq
+                ),
+                self._peer,
+            )
         except OSError as e:
             log.debug("send: %s", e)
             return False
@@ -209,8 +216,7 @@ class UdpLink(RobotLink):
 class PortStats:
     """What the robot end's transport has seen (since open)."""
 
-    commands_rejected: collections.Counter = dataclasses.field(
-        default_factory=collections.Counter)
+    commands_rejected: collections.Counter = dataclasses.field(default_factory=collections.Counter)
     states_sent: int = 0
     send_errors: int = 0
     handshakes_received: int = 0  # commands of a controller not yet in session (not acted on)
@@ -234,12 +240,23 @@ class RobotPort:
         OSError: the port cannot be bound.
     """
 
-    def __init__(self, bind_host: str, robot_port: int, controller_host: str,
-                 controller_port: int, key_file, watchdog_s: float, *, seq_window: int = 1000,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        bind_host: str,
+        robot_port: int,
+        controller_host: str,
+        controller_port: int,
+        key_file,
+        watchdog_s: float,
+        *,
+        seq_window: int = 1000,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         if key_file is None:
-            raise KeyFileError("link.key_file is not set: the robot end needs the controller's "
-                               "link key (`polyhop link keygen FILE`)")
+            raise KeyFileError(
+                "link.key_file is not set: the robot end needs the controller's "
+                "link key (`polyhop link keygen FILE`)"
+            )
         self._key = load_key(key_file)
         self.guard = SessionGuard(watchdog_s, seq_window, clock=clock)
         self.controller = (resolve_host(controller_host), int(controller_port))
@@ -261,8 +278,9 @@ class RobotPort:
     def close(self) -> None:
         self.sock.close()
 
-    def receive(self, max_packets: int = 64,
-                on_reject: Optional[Callable[[str], None]] = None) -> list[RobotCommand]:
+    def receive(
+        self, max_packets: int = 64, on_reject: Optional[Callable[[str], None]] = None
+    ) -> list[RobotCommand]:
         """Every command waiting that passes the source, MAC and session checks, in order of
         arrival; the others are counted in ``stats.commands_rejected`` by reason (and handed to
         ``on_reject``)."""
@@ -298,8 +316,10 @@ class RobotPort:
         """Send a state (its ``seq`` is this end's packet counter) to the controller."""
         self._seq = self.guard.next_seq()
         try:
-            self.sock.sendto(encode_state(state, self._key, self.guard.session, self.guard.peer,
-                                          seq=self._seq), self.controller)
+            self.sock.sendto(
+                encode_state(state, self._key, self.guard.session, self.guard.peer, seq=self._seq),
+                self.controller,
+            )
         except OSError:  # nobody listening yet: a lost packet, not an error
             self.stats.send_errors += 1
             return False

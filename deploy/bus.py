@@ -33,9 +33,19 @@ from typing import Callable, Optional, Union
 
 from polyhop.deploy.messages import Header, Message, MessageError, decode, encode, kind_of
 
-__all__ = ["BusError", "BusProfile", "load_profile", "load_profile_text", "key_for", "Bus",
-           "TypedPublisher",
-           "Inbox", "Latest", "DropLog", "PROFILE_DIR"]
+__all__ = [
+    "BusError",
+    "BusProfile",
+    "load_profile",
+    "load_profile_text",
+    "key_for",
+    "Bus",
+    "TypedPublisher",
+    "Inbox",
+    "Latest",
+    "DropLog",
+    "PROFILE_DIR",
+]
 
 log = logging.getLogger(__name__)
 
@@ -64,8 +74,9 @@ class BusProfile:
     listen: dict[str, tuple[str, ...]]
     tls_dir: Optional[Path] = None
 
-    def config_for(self, process: Optional[str], robot: str,
-                   owners: Optional[dict[str, set[str]]] = None):
+    def config_for(
+        self, process: Optional[str], robot: str, owners: Optional[dict[str, set[str]]] = None
+    ):
         """The zenoh config for one process (``None``: a tool that only connects).
 
         Args:
@@ -84,19 +95,21 @@ class BusProfile:
         others = [e for p, eps in self.listen.items() if p != process for e in eps]
         cfg.insert_json5("listen/endpoints", json.dumps(own))
         cfg.insert_json5("connect/endpoints", json.dumps(others))
-        cfg.insert_json5("metadata", json.dumps(
-            {"polyhop": {"process": process or "tool", "robot": robot}}))
+        cfg.insert_json5(
+            "metadata", json.dumps({"polyhop": {"process": process or "tool", "robot": robot}})
+        )
         if self.tls_dir is not None:
             if owners is None:
-                raise BusError(f"profile {self.name!r} authenticates the bus: the key owners "
-                               f"are needed to open it")
+                raise BusError(
+                    f"profile {self.name!r} authenticates the bus: the key owners "
+                    f"are needed to open it"
+                )
             try:
                 tls = bus_access.tls_settings(self.tls_dir, bus_access.identity_of(process))
             except bus_access.BusAccessError as e:
                 raise BusError(str(e)) from None
             cfg.insert_json5("transport/link/tls", json.dumps(tls))
-            cfg.insert_json5("access_control",
-                             json.dumps(bus_access.access_control(owners, robot)))
+            cfg.insert_json5("access_control", json.dumps(bus_access.access_control(owners, robot)))
         return cfg
 
     def check_identity(self, process: Optional[str]) -> None:
@@ -170,24 +183,32 @@ def load_profile_text(text: str, name: str, where: str = "<text>") -> BusProfile
         raise BusError(f"{p}: metadata.polyhop.listen must map process names to endpoint lists")
     listen: dict[str, tuple[str, ...]] = {}
     for proc, eps in table.items():
-        if not _NAME.match(proc) or not isinstance(eps, list) or \
-                not all(isinstance(e, str) and "/" in e for e in eps):
-            raise BusError(f"{p}: metadata.polyhop.listen.{proc} must be a list of endpoints "
-                           f"like \"tcp/127.0.0.1:7451\", got {eps!r}")
+        if (
+            not _NAME.match(proc)
+            or not isinstance(eps, list)
+            or not all(isinstance(e, str) and "/" in e for e in eps)
+        ):
+            raise BusError(
+                f"{p}: metadata.polyhop.listen.{proc} must be a list of endpoints "
+                f'like "tcp/127.0.0.1:7451", got {eps!r}'
+            )
         listen[proc] = tuple(eps)
     tls = meta.get("polyhop", {}).get("tls")
     tls_dir = None
     if tls is not None:
         d = tls.get("dir") if isinstance(tls, dict) else None
-        if not isinstance(d, str) or not Path(d).expanduser().is_absolute() or \
-                set(tls) - {"dir"}:
-            raise BusError(f"{p}: metadata.polyhop.tls must be {{dir: \"/absolute/folder\"}} "
-                           f"(the folder `polyhop bus keygen` wrote), got {tls!r}")
+        if not isinstance(d, str) or not Path(d).expanduser().is_absolute() or set(tls) - {"dir"}:
+            raise BusError(
+                f'{p}: metadata.polyhop.tls must be {{dir: "/absolute/folder"}} '
+                f"(the folder `polyhop bus keygen` wrote), got {tls!r}"
+            )
         tls_dir = Path(d).expanduser()
         plain = [e for eps in listen.values() for e in eps if not e.startswith("tls/")]
         if plain:
-            raise BusError(f"{p}: with metadata.polyhop.tls every endpoint must be tls/..., "
-                           f"got {plain[0]!r} (a plain link would bypass the authentication)")
+            raise BusError(
+                f"{p}: with metadata.polyhop.tls every endpoint must be tls/..., "
+                f"got {plain[0]!r} (a plain link would bypass the authentication)"
+            )
     return BusProfile(name=name, text=text, listen=listen, tls_dir=tls_dir)
 
 
@@ -214,8 +235,14 @@ class DropLog:
             n = self.counts.get(kind, 0) + 1
             self.counts[kind] = n
         if n == 1:
-            log.warning("%s: dropped a bad %s message (%s); further ones are only counted "
-                        "(status counter dropped.%s)", self.owner, kind, err, kind)
+            log.warning(
+                "%s: dropped a bad %s message (%s); further ones are only counted "
+                "(status counter dropped.%s)",
+                self.owner,
+                kind,
+                err,
+                kind,
+            )
 
     def counters(self) -> dict[str, int]:
         with self._lock:
@@ -250,8 +277,7 @@ class TypedPublisher:
 
     def put(self, msg: Message) -> None:
         if not isinstance(msg, self.kind):
-            raise TypeError(f"{self.key} publishes {self.kind.__name__}, got "
-                            f"{type(msg).__name__}")
+            raise TypeError(f"{self.key} publishes {self.kind.__name__}, got {type(msg).__name__}")
         self._pub.put(encode(msg))
         self.sent += 1
 
@@ -313,8 +339,9 @@ class Inbox:
         run_id: accept only messages of this run (``None``: every run, for tools that look).
     """
 
-    def __init__(self, owner: str, drops: Optional[DropLog] = None,
-                 run_id: Optional[int] = None) -> None:
+    def __init__(
+        self, owner: str, drops: Optional[DropLog] = None, run_id: Optional[int] = None
+    ) -> None:
         self.owner = owner
         self.drops = drops or DropLog(owner)
         self.run_id = run_id
@@ -338,12 +365,23 @@ class Inbox:
             return True
         self.rate_dropped[name] = self.rate_dropped.get(name, 0) + 1
         if self.rate_dropped[name] == 1:
-            log.warning("%s: input %s above %.0f messages/s: the excess is dropped (counted as "
-                        "dropped.rate.%s)", self.owner, name, rate, name)
+            log.warning(
+                "%s: input %s above %.0f messages/s: the excess is dropped (counted as "
+                "dropped.rate.%s)",
+                self.owner,
+                name,
+                rate,
+                name,
+            )
         return False
 
-    def declare(self, name: str, kind: Union[str, type[Message]], timeout_s: float,
-                on_message: Optional[Callable[[Message, int], None]] = None) -> None:
+    def declare(
+        self,
+        name: str,
+        kind: Union[str, type[Message]],
+        timeout_s: float,
+        on_message: Optional[Callable[[Message, int], None]] = None,
+    ) -> None:
         """Register an input (before subscribing it with :meth:`Bus.subscribe`)."""
         self._kind[name] = kind_of(kind)
         self._timeout[name] = float(timeout_s)
@@ -370,9 +408,15 @@ class Inbox:
             self.drops.drop(kind.KIND, e)
             return None
         if self.run_id is not None and msg.header.run_id != self.run_id:
-            self.drops.drop("foreign_run", MessageError(
-                kind.KIND, "run", f"run {msg.header.run_id:016x} is not this run "
-                f"({self.run_id:016x})", "header.run_id"))
+            self.drops.drop(
+                "foreign_run",
+                MessageError(
+                    kind.KIND,
+                    "run",
+                    f"run {msg.header.run_id:016x} is not this run ({self.run_id:016x})",
+                    "header.run_id",
+                ),
+            )
             return None
         now, now_ns = time.monotonic(), time.time_ns()
         with self._lock:
@@ -400,8 +444,9 @@ class Inbox:
             if mark:
                 slot.seen = slot.count
             age = now - slot.t
-            return Latest(slot.msg, slot.t, slot.t_ns, age, age <= self._timeout[name], new,
-                          slot.count)
+            return Latest(
+                slot.msg, slot.t, slot.t_ns, age, age <= self._timeout[name], new, slot.count
+            )
 
     def all(self, name: str, *, mark: bool = True) -> dict[str, Latest]:
         """Every sub-key of a wildcard input (e.g. each service's status)."""
@@ -411,8 +456,10 @@ class Inbox:
 
     def counters(self) -> dict[str, int]:
         with self._lock:
-            out = {f"received.{n}": sum(s.count for s in slots.values())
-                   for n, slots in self._slots.items()}
+            out = {
+                f"received.{n}": sum(s.count for s in slots.values())
+                for n, slots in self._slots.items()
+            }
         out.update(self.drops.counters())
         out.update({f"dropped.rate.{n}": c for n, c in self.rate_dropped.items()})
         return out
@@ -435,9 +482,16 @@ class Bus:
             ``deploy/graph.yaml``, in that mode; ``None``: any mode).
     """
 
-    def __init__(self, profile: BusProfile, process: Optional[str], robot: str = "archer",
-                 run_id: int = 0, *, mode: Optional[str] = None,
-                 graph: Optional[Path] = None) -> None:
+    def __init__(
+        self,
+        profile: BusProfile,
+        process: Optional[str],
+        robot: str = "archer",
+        run_id: int = 0,
+        *,
+        mode: Optional[str] = None,
+        graph: Optional[Path] = None,
+    ) -> None:
         key_for(robot, "x")  # validates the name
         if not 0 <= int(run_id) < 1 << 64:
             raise ValueError(f"run_id must be a 64-bit unsigned integer, got {run_id!r}")
@@ -465,14 +519,15 @@ class Bus:
             try:
                 owners = key_owners(load_graph(self.graph or GRAPH_PATH), self.mode)
             except GraphError as e:
-                raise BusError(f"the bus's access rules come from the process graph: {e}") \
-                    from None
+                raise BusError(f"the bus's access rules come from the process graph: {e}") from None
         config = self.profile.config_for(self.process, self.robot, owners)
         try:
             self._session = zenoh.open(config)
         except Exception as e:
-            raise BusError(f"cannot open zenoh session for {self.process or 'tool'} with "
-                           f"profile {self.profile.name!r}: {e}") from None
+            raise BusError(
+                f"cannot open zenoh session for {self.process or 'tool'} with "
+                f"profile {self.profile.name!r}: {e}"
+            ) from None
         return self
 
     def close(self) -> None:
@@ -509,17 +564,20 @@ class Bus:
     def key(self, kind: str, sub: Optional[str] = None) -> str:
         return key_for(self.robot, kind, sub)
 
-    def publisher(self, kind: Union[str, type[Message]], sub: Optional[str] = None, *,
-                  realtime: bool = False) -> TypedPublisher:
+    def publisher(
+        self, kind: Union[str, type[Message]], sub: Optional[str] = None, *, realtime: bool = False
+    ) -> TypedPublisher:
         """A publisher for ``kind`` (``sub``: e.g. the service name of a status key)."""
         import zenoh
 
         cls = kind_of(kind)
         key = self.key(cls.KIND, sub)
         pub = self.session.declare_publisher(
-            key, congestion_control=zenoh.CongestionControl.DROP,
+            key,
+            congestion_control=zenoh.CongestionControl.DROP,
             priority=zenoh.Priority.REAL_TIME if realtime else zenoh.Priority.DATA,
-            express=realtime)
+            express=realtime,
+        )
         tp = TypedPublisher(pub, key, cls, self.run_id)
         self._pubs.append(tp)
         return tp
@@ -528,9 +586,16 @@ class Bus:
         """An inbox that accepts only this bus's run (any run for a bus with run id 0)."""
         return Inbox(owner, drops, self.run_id if self.run_id else None)
 
-    def subscribe(self, inbox: Inbox, name: str, kind: Union[str, type[Message]],
-                  sub: Optional[str] = None, *, timeout_s: float = 1.0,
-                  on_message: Optional[Callable[[Message, int], None]] = None) -> None:
+    def subscribe(
+        self,
+        inbox: Inbox,
+        name: str,
+        kind: Union[str, type[Message]],
+        sub: Optional[str] = None,
+        *,
+        timeout_s: float = 1.0,
+        on_message: Optional[Callable[[Message, int], None]] = None,
+    ) -> None:
         """Deliver ``kind`` (optionally ``kind/sub``, ``sub="*"``) into ``inbox[name]``."""
         cls = kind_of(kind)
         inbox.declare(name, cls, timeout_s, on_message)
@@ -539,7 +604,7 @@ class Bus:
 
         def callback(sample) -> None:
             k = str(sample.key_expr)
-            subkey = k[len(prefix):] if sub == "*" and k.startswith(prefix) else ""
+            subkey = k[len(prefix) :] if sub == "*" and k.startswith(prefix) else ""
             try:
                 payload = sample.payload.to_bytes()
             except Exception as e:  # pragma: no cover - zenoh always gives bytes

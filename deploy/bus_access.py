@@ -37,8 +37,17 @@ from typing import Iterable, Mapping, Optional
 
 from polyhop.secret_file import SecretFileError, read_secret
 
-__all__ = ["OPERATOR", "BusAccessError", "key_owners", "access_control", "tls_settings",
-           "identity_of", "keygen", "check_dir", "profile_hosts"]
+__all__ = [
+    "OPERATOR",
+    "BusAccessError",
+    "key_owners",
+    "access_control",
+    "tls_settings",
+    "identity_of",
+    "keygen",
+    "check_dir",
+    "profile_hosts",
+]
 
 OPERATOR = "operator"
 """The identity of the command-line tools (``polyhop goal`` / ``status``, the launcher)."""
@@ -89,12 +98,24 @@ def access_control(owners: Mapping[str, Iterable[str]], robot: str) -> dict:
         foreign = [f"polyhop/{robot}/{k}" for k in everyone if k not in keys]
         if not foreign:
             continue
-        rules.append({"id": f"not-{who}", "permission": "deny", "flows": ["ingress"],
-                      "messages": ["put", "delete"], "key_exprs": foreign})
+        rules.append(
+            {
+                "id": f"not-{who}",
+                "permission": "deny",
+                "flows": ["ingress"],
+                "messages": ["put", "delete"],
+                "key_exprs": foreign,
+            }
+        )
         subjects.append({"id": who, "cert_common_names": [who]})
         policies.append({"rules": [f"not-{who}"], "subjects": [who]})
-    return {"enabled": True, "default_permission": "allow", "rules": rules,
-            "subjects": subjects, "policies": policies}
+    return {
+        "enabled": True,
+        "default_permission": "allow",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
 
 
 def tls_settings(folder: Path, identity: str) -> dict:
@@ -106,10 +127,15 @@ def tls_settings(folder: Path, identity: str) -> dict:
     """
     check_dir(folder, identity)
     key, cert = str(folder / f"{identity}.key"), str(folder / f"{identity}.pem")
-    return {"root_ca_certificate": str(folder / CA_FILE),
-            "listen_private_key": key, "listen_certificate": cert,
-            "connect_private_key": key, "connect_certificate": cert,
-            "enable_mtls": True, "verify_name_on_connect": True}
+    return {
+        "root_ca_certificate": str(folder / CA_FILE),
+        "listen_private_key": key,
+        "listen_certificate": cert,
+        "connect_private_key": key,
+        "connect_certificate": cert,
+        "enable_mtls": True,
+        "verify_name_on_connect": True,
+    }
 
 
 def check_dir(folder: Path, identity: str) -> None:
@@ -120,8 +146,9 @@ def check_dir(folder: Path, identity: str) -> None:
         if not (folder / name).is_file():
             raise BusAccessError(f"bus TLS folder {folder}: no {name}; {hint}")
     try:
-        read_secret(folder / f"{identity}.key", "bus private key", max_bytes=16384,
-                    missing_hint=hint)
+        read_secret(
+            folder / f"{identity}.key", "bus private key", max_bytes=16384, missing_hint=hint
+        )
     except SecretFileError as e:
         raise BusAccessError(str(e)) from None
 
@@ -129,8 +156,7 @@ def check_dir(folder: Path, identity: str) -> None:
 def _openssl(*args: str, cwd: Path) -> None:
     exe = shutil.which("openssl")
     if exe is None:
-        raise BusAccessError("`polyhop bus keygen` needs the openssl command (apt install "
-                             "openssl)")
+        raise BusAccessError("`polyhop bus keygen` needs the openssl command (apt install openssl)")
     r = subprocess.run([exe, *args], cwd=cwd, capture_output=True, text=True, timeout=60)
     if r.returncode != 0:
         raise BusAccessError(f"openssl {args[0]} failed: {r.stderr.strip()[-400:]}")
@@ -163,16 +189,29 @@ def keygen(folder: Path, hosts: Mapping[str, Iterable[str]], *, days: int = _DAY
     """
     folder = Path(folder)
     if folder.exists() and any(folder.iterdir()):
-        raise BusAccessError(f"{folder}: not empty; keygen writes a new folder (every machine "
-                             f"then needs its copy)")
+        raise BusAccessError(
+            f"{folder}: not empty; keygen writes a new folder (every machine then needs its copy)"
+        )
     folder.mkdir(parents=True, exist_ok=True)
     folder.chmod(0o700)
     ec = ("-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes")
     written = []
     with tempfile.TemporaryDirectory(prefix="polyhop-ca-") as tmp:
         t = Path(tmp)
-        _openssl("req", "-x509", *ec, "-keyout", "ca.key", "-out", str(folder / CA_FILE),
-                 "-days", str(days), "-subj", "/CN=polyhop bus CA", cwd=t)
+        _openssl(
+            "req",
+            "-x509",
+            *ec,
+            "-keyout",
+            "ca.key",
+            "-out",
+            str(folder / CA_FILE),
+            "-days",
+            str(days),
+            "-subj",
+            "/CN=polyhop bus CA",
+            cwd=t,
+        )
         written.append(folder / CA_FILE)
         for who, names in sorted(hosts.items()):
             ext = t / f"{who}.ext"
@@ -182,13 +221,30 @@ def keygen(folder: Path, hosts: Mapping[str, Iterable[str]], *, days: int = _DAY
                 lines.append(f"subjectAltName={san}")
             ext.write_text("\n".join(lines) + "\n")
             key = folder / f"{who}.key"
-            _openssl("req", *ec, "-keyout", str(key), "-out", f"{who}.csr", "-subj",
-                     f"/CN={who}", cwd=t)
+            _openssl(
+                "req", *ec, "-keyout", str(key), "-out", f"{who}.csr", "-subj", f"/CN={who}", cwd=t
+            )
             key.chmod(0o600)
-            _openssl("x509", "-req", "-in", f"{who}.csr", "-CA", str(folder / CA_FILE),
-                     "-CAkey", "ca.key", "-CAserial", "ca.srl", "-CAcreateserial",
-                     "-out", str(folder / f"{who}.pem"), "-days", str(days), "-extfile",
-                     str(ext), cwd=t)
+            _openssl(
+                "x509",
+                "-req",
+                "-in",
+                f"{who}.csr",
+                "-CA",
+                str(folder / CA_FILE),
+                "-CAkey",
+                "ca.key",
+                "-CAserial",
+                "ca.srl",
+                "-CAcreateserial",
+                "-out",
+                str(folder / f"{who}.pem"),
+                "-days",
+                str(days),
+                "-extfile",
+                str(ext),
+                cwd=t,
+            )
             written += [folder / f"{who}.pem", key]
     return written
 

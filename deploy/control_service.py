@@ -58,14 +58,17 @@ class ControlServiceConfig:
 
     def __post_init__(self) -> None:
         if not self.rate_hz > 0 or not self.state_hz > 0:
-            raise ValueError(f"rate_hz and state_hz must be > 0, got {self.rate_hz!r}, "
-                             f"{self.state_hz!r}")
+            raise ValueError(
+                f"rate_hz and state_hz must be > 0, got {self.rate_hz!r}, {self.state_hz!r}"
+            )
         if not (math.isfinite(self.reference_timeout_s) and self.reference_timeout_s > 0):
-            raise ValueError(f"reference_timeout_s must be finite and > 0, got "
-                             f"{self.reference_timeout_s!r}")
+            raise ValueError(
+                f"reference_timeout_s must be finite and > 0, got {self.reference_timeout_s!r}"
+            )
         if self.rt_priority is not None and not 1 <= self.rt_priority <= 99:
-            raise ValueError(f"rt_priority must be in [1, 99] (SCHED_FIFO), got "
-                             f"{self.rt_priority!r}")
+            raise ValueError(
+                f"rt_priority must be in [1, 99] (SCHED_FIFO), got {self.rt_priority!r}"
+            )
         if self.cpu is not None and self.cpu < 0:
             raise ValueError(f"cpu must be >= 0, got {self.cpu!r}")
 
@@ -115,19 +118,23 @@ class ControlService(Service):
         self.controller = HopperController(robot)
         limits = robot.reference_limits()  # the robot's own: a reference may not exceed them
         self.tube = (robot.tube.position_m, robot.tube.velocity_mps)
-        self.monitor = CollisionMonitor(self.config.monitor, Envelope.from_limits(limits),
-                                        limits.margin_m, self.tube)
+        self.monitor = CollisionMonitor(
+            self.config.monitor, Envelope.from_limits(limits), limits.margin_m, self.tube
+        )
         self.link = self._open_link(make_link(self.config.link, robot))
         if self.config.record and self.ctx.run_dir is not None:
             from polyhop.control.session import RunLog
 
             self._log = RunLog(capacity=60_000)
         bus = self.ctx.bus
-        bus.subscribe(self.inbox, "reference", Reference,
-                      timeout_s=self.config.reference_timeout_s)
-        bus.subscribe(self.inbox, "obstacles", Obstacles,
-                      timeout_s=self.config.monitor.obstacles_timeout_s,
-                      on_message=self._on_obstacles)
+        bus.subscribe(self.inbox, "reference", Reference, timeout_s=self.config.reference_timeout_s)
+        bus.subscribe(
+            self.inbox,
+            "obstacles",
+            Obstacles,
+            timeout_s=self.config.monitor.obstacles_timeout_s,
+            on_message=self._on_obstacles,
+        )
         self.pub = bus.publisher(State, realtime=True)
 
     def _open_link(self, link):
@@ -142,9 +149,11 @@ class ControlService(Service):
         except KeyFileError as e:
             raise ConfigError(f"control link: {e}") from None
         except OSError as e:
-            raise ConfigError(f"control link: cannot bind {c.bind_host}:{c.bind_port} "
-                              f"({e.strerror or e}); set link.bind_host to this machine's "
-                              f"address on the robot's network") from None
+            raise ConfigError(
+                f"control link: cannot bind {c.bind_host}:{c.bind_port} "
+                f"({e.strerror or e}); set link.bind_host to this machine's "
+                f"address on the robot's network"
+            ) from None
 
     def _on_obstacles(self, msg: Obstacles, _received_ns: int) -> None:
         """zenoh's thread: the monitor rebuilds its set when the content changed (the loop
@@ -225,16 +234,22 @@ class ControlService(Service):
             self.counters["robot_watchdog_ticks"] += 1
             if not self._robot_watchdog:
                 self.counters["robot_watchdog_events"] += 1
-                log.warning("control: the robot applies its safe command at t=%.3f s: our "
-                            "commands do not reach it", t)
+                log.warning(
+                    "control: the robot applies its safe command at t=%.3f s: our "
+                    "commands do not reach it",
+                    t,
+                )
             self._robot_watchdog = True
         elif self._robot_watchdog and not flags & StateFlag.WAITING:
             self._robot_watchdog = False
             self.controller.reference = HoldReference(np.asarray(state.pos_m[:2], float))
             self._braking = "robot_watchdog"
             self.last_error = "the robot's watchdog tripped: holding until the next reference"
-            log.warning("control: the robot takes our commands again at t=%.3f s: holding "
-                        "position until the next reference", t)
+            log.warning(
+                "control: the robot takes our commands again at t=%.3f s: holding "
+                "position until the next reference",
+                t,
+            )
         if flags & StateFlag.REJECTED:
             self.counters["robot_rejected"] += 1
             self._rejected_run += 1
@@ -250,8 +265,11 @@ class ControlService(Service):
         from polyhop.control.reference import HoldReference
 
         self.counters["clock_resets"] += 1
-        log.error("control: the robot clock went back from %.3f to %.3f s: holding position",
-                  self._last_t, t)
+        log.error(
+            "control: the robot clock went back from %.3f to %.3f s: holding position",
+            self._last_t,
+            t,
+        )
         self.controller.reference = HoldReference(np.asarray(self._state.pos_m[:2], float))
         self._braking = "clock_reset"
         self.last_error = f"robot clock went back from {self._last_t:.3f} to {t:.3f} s"
@@ -265,9 +283,11 @@ class ControlService(Service):
             self.metrics["fallen"] = 1.0
         elif self._rejected_run > self.REJECTED_LIMIT:
             self.health = "error"
-            self.last_error = (f"the robot rejected our commands on {self._rejected_run} "
-                               f"states in a row: another link key, or a wrong address or "
-                               f"port (docs/robot-link.md)")
+            self.last_error = (
+                f"the robot rejected our commands on {self._rejected_run} "
+                f"states in a row: another link key, or a wrong address or "
+                f"port (docs/robot-link.md)"
+            )
         elif not link_ok or self._robot_watchdog:
             self.health = "degraded"
         elif self._braking:
@@ -295,8 +315,9 @@ class ControlService(Service):
         self._err_max = max(self._err_max, e)
         self._nerr += 1
         ep = max(abs(state.pos_m[0] - out.ref.pos_m[0]), abs(state.pos_m[1] - out.ref.pos_m[1]))
-        ev = max(abs(state.vel_mps[0] - out.ref.vel_mps[0]),
-                 abs(state.vel_mps[1] - out.ref.vel_mps[1]))
+        ev = max(
+            abs(state.vel_mps[0] - out.ref.vel_mps[0]), abs(state.vel_mps[1] - out.ref.vel_mps[1])
+        )
         inside = ep <= self.tube[0] and ev <= self.tube[1]
         if not inside:
             self.counters["tube_exit_ticks"] += 1
@@ -308,9 +329,13 @@ class ControlService(Service):
         if len(self._err) >= 100:
             self._err_all.extend(self._err)
             p = percentiles(self._err)
-            self.metrics.update({"tracking_error_m_p50": p["p50"],
-                                 "tracking_error_m_p99": p["p99"],
-                                 "tracking_error_m_max": self._err_max})
+            self.metrics.update(
+                {
+                    "tracking_error_m_p50": p["p50"],
+                    "tracking_error_m_p99": p["p99"],
+                    "tracking_error_m_max": self._err_max,
+                }
+            )
             self._err = []
 
     def _take_reference(self, msg: Reference, received_ns: int, t: float, state) -> None:
@@ -319,9 +344,11 @@ class ControlService(Service):
 
         try:
             ref = TrajectoryReference(
-                BezierTrajectory(msg.control_points_m, msg.durations_s), msg.t0_s,
+                BezierTrajectory(msg.control_points_m, msg.durations_s),
+                msg.t0_s,
                 expires_s=min(msg.expires_s, t + self.config.reference_timeout_s),
-                is_stop=msg.status in ("stop", "hold"))
+                is_stop=msg.status in ("stop", "hold"),
+            )
         except ValueError as e:
             self.counters["reference_rejected.shape"] += 1
             log.debug("control: reference rejected: %s", e)
@@ -336,8 +363,7 @@ class ControlService(Service):
             self.counters[f"reference_rejected.{status.value}"] += 1
             return
         if self._braking:
-            log.info("control: following the mpc again at t=%.3f s (%s reference)", t,
-                     msg.status)
+            log.info("control: following the mpc again at t=%.3f s (%s reference)", t, msg.status)
         self._braking = ""
         self.counters["references"] += 1
         self._ref_age_ms.append((received_ns - msg.header.stamp_ns) / 1e6)
@@ -346,25 +372,37 @@ class ControlService(Service):
                 self._latency_ms.append((received_ns - msg.obstacles_stamp_ns) / 1e6)
                 if msg.graph_stamp_ns > 0:  # where the time went
                     self._stages["planner"].append(
-                        (msg.graph_stamp_ns - msg.obstacles_stamp_ns) / 1e6)
+                        (msg.graph_stamp_ns - msg.obstacles_stamp_ns) / 1e6
+                    )
                     self._stages["mpc"].append((msg.header.stamp_ns - msg.graph_stamp_ns) / 1e6)
-                    self._stages["to_control"].append(
-                        (received_ns - msg.header.stamp_ns) / 1e6)
+                    self._stages["to_control"].append((received_ns - msg.header.stamp_ns) / 1e6)
                 if len(self._latency_ms) % 10 == 0:
                     p = percentiles(self._latency_ms[-500:])
-                    self.metrics.update({"latency_ms_p50": p["p50"], "latency_ms_p99": p["p99"],
-                                         "latency_n": len(self._latency_ms)})
+                    self.metrics.update(
+                        {
+                            "latency_ms_p50": p["p50"],
+                            "latency_ms_p99": p["p99"],
+                            "latency_n": len(self._latency_ms),
+                        }
+                    )
             self._last_obs_seq = msg.obstacles_seq
 
     def _publish_state(self, s, link_ok: bool) -> None:
-        self.pub.put(State(
-            header=self.pub.header(), t_s=s.stamp_s,
-            reduced=[s.pos_m[0], s.pos_m[1], s.vel_mps[0], s.vel_mps[1]],
-            pos_m=s.pos_m, quat_wxyz=s.quat_wxyz / np.linalg.norm(s.quat_wxyz),
-            vel_mps=s.vel_mps, omega_radps=s.omega_radps,
-            joint_pos=[s.foot_compression_m],
-            joint_vel=np.concatenate([[s.foot_velocity_mps], s.wheel_speed_radps]),
-            in_contact=s.contact, link_ok=link_ok))
+        self.pub.put(
+            State(
+                header=self.pub.header(),
+                t_s=s.stamp_s,
+                reduced=[s.pos_m[0], s.pos_m[1], s.vel_mps[0], s.vel_mps[1]],
+                pos_m=s.pos_m,
+                quat_wxyz=s.quat_wxyz / np.linalg.norm(s.quat_wxyz),
+                vel_mps=s.vel_mps,
+                omega_radps=s.omega_radps,
+                joint_pos=[s.foot_compression_m],
+                joint_vel=np.concatenate([[s.foot_velocity_mps], s.wheel_speed_radps]),
+                in_contact=s.contact,
+                link_ok=link_ok,
+            )
+        )
 
     def shutdown(self) -> None:
         if self.link is not None:
@@ -374,13 +412,15 @@ class ControlService(Service):
         super().shutdown()
 
     def report(self) -> dict:
-        return {"latency_ms": percentiles(self._latency_ms), "latency_samples_ms":
-                [round(x, 3) for x in self._latency_ms],
-                "latency_stages_ms": {k: percentiles(v) for k, v in self._stages.items()},
-                "reference_transport_ms": percentiles(self._ref_age_ms),
-                "tracking_error_m": {**percentiles(self._err_all + self._err),
-                                     "max": self._err_max},
-                "fallen": self.controller.fallen if self.controller else None,
-                "brake_reaction_ms": {k: {**percentiles(v), "max": max(v), "n": len(v)}
-                                      for k, v in self._brake_ms.items()},
-                "tube_exits": int(self.counters["tube_exits"])}
+        return {
+            "latency_ms": percentiles(self._latency_ms),
+            "latency_samples_ms": [round(x, 3) for x in self._latency_ms],
+            "latency_stages_ms": {k: percentiles(v) for k, v in self._stages.items()},
+            "reference_transport_ms": percentiles(self._ref_age_ms),
+            "tracking_error_m": {**percentiles(self._err_all + self._err), "max": self._err_max},
+            "fallen": self.controller.fallen if self.controller else None,
+            "brake_reaction_ms": {
+                k: {**percentiles(v), "max": max(v), "n": len(v)} for k, v in self._brake_ms.items()
+            },
+            "tube_exits": int(self.counters["tube_exits"]),
+        }

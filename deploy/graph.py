@@ -21,10 +21,23 @@ from polyhop.deploy.messages import MESSAGE_TYPES
 from polyhop.deploy.registry import REPO_ROOT
 from polyhop.priority import Priority
 
-__all__ = ["GraphError", "InputSpec", "OutputSpec", "RestartSpec", "ServiceSpec", "Graph",
-           "RobotLinkSpec", "LivenessSpec",
-           "load_graph", "check_graph", "graph_warnings", "mermaid", "GRAPH_PATH", "MODES",
-           "EXTERNAL"]
+__all__ = [
+    "GraphError",
+    "InputSpec",
+    "OutputSpec",
+    "RestartSpec",
+    "ServiceSpec",
+    "Graph",
+    "RobotLinkSpec",
+    "LivenessSpec",
+    "load_graph",
+    "check_graph",
+    "graph_warnings",
+    "mermaid",
+    "GRAPH_PATH",
+    "MODES",
+    "EXTERNAL",
+]
 
 GRAPH_PATH = Path(__file__).resolve().parent / "graph.yaml"
 MODES = ("sim", "hardware", "replay")  # replay: recorded video -> perception, MuJoCo robot
@@ -116,8 +129,7 @@ class Graph:
 
 
 # ------------------------------------------------------------------------------ loading
-def _keys(where: str, data: Any, allowed: tuple[str, ...], required: tuple[str, ...] = ()
-          ) -> dict:
+def _keys(where: str, data: Any, allowed: tuple[str, ...], required: tuple[str, ...] = ()) -> dict:
     if not isinstance(data, dict):
         raise GraphError(f"{where}: must be a mapping, got {type(data).__name__}")
     for k in data:
@@ -159,15 +171,31 @@ def load_graph(path: Path | str = GRAPH_PATH) -> Graph:
         doc = yaml.safe_load(path.read_text())
     except (OSError, yaml.YAMLError) as e:
         raise GraphError(f"{path}: cannot read: {e}") from None
-    top = _keys(str(path), doc, ("version", "robot", "zenoh", "robot_link", "services"),
-                ("services",))
+    top = _keys(
+        str(path), doc, ("version", "robot", "zenoh", "robot_link", "services"), ("services",)
+    )
     if top.get("version", 1) != 1:
         raise GraphError(f"{path}: version {top['version']!r} not supported (1)")
     services: dict[str, ServiceSpec] = {}
     for name, s in (top["services"] or {}).items():
         w = f"{path}: services.{name}"
-        s = _keys(w, s, ("command", "config", "modes", "scenario", "inputs", "outputs",
-                         "restart", "sched", "critical", "liveness"), ("command", "modes"))
+        s = _keys(
+            w,
+            s,
+            (
+                "command",
+                "config",
+                "modes",
+                "scenario",
+                "inputs",
+                "outputs",
+                "restart",
+                "sched",
+                "critical",
+                "liveness",
+            ),
+            ("command", "modes"),
+        )
         modes = tuple(s["modes"])
         for m in modes:
             if m not in MODES:
@@ -180,12 +208,16 @@ def load_graph(path: Path | str = GRAPH_PATH) -> Graph:
             wi = f"{w}.inputs.{iname}"
             spec = _keys(wi, spec, ("from", "type", "delivery", "timeout_s"), ("from", "type"))
             if spec.get("delivery", "latest") != "latest":
-                raise GraphError(f"{wi}.delivery: only 'latest' is supported, got "
-                                 f"{spec['delivery']!r}")
-            inputs[iname] = InputSpec(iname, _per_mode(f"{wi}.from", spec["from"], modes),
-                                      str(spec["type"]), "latest",
-                                      _number(f"{wi}.timeout_s", spec.get("timeout_s", math.inf),
-                                              positive=True))
+                raise GraphError(
+                    f"{wi}.delivery: only 'latest' is supported, got {spec['delivery']!r}"
+                )
+            inputs[iname] = InputSpec(
+                iname,
+                _per_mode(f"{wi}.from", spec["from"], modes),
+                str(spec["type"]),
+                "latest",
+                _number(f"{wi}.timeout_s", spec.get("timeout_s", math.inf), positive=True),
+            )
         outputs = {}
         for oname, spec in (s.get("outputs") or {}).items():
             wo = f"{w}.outputs.{oname}"
@@ -193,51 +225,79 @@ def load_graph(path: Path | str = GRAPH_PATH) -> Graph:
             omodes = tuple(spec.get("modes", modes))
             for m in omodes:
                 if m not in modes:
-                    raise GraphError(f"{wo}.modes: {m!r} is not a mode of {name} "
-                                     f"({', '.join(modes)})")
-            outputs[oname] = OutputSpec(oname, str(spec["type"]),
-                                        _number(f"{wo}.rate_hz", spec.get("rate_hz", 0)), omodes)
-        r = _keys(f"{w}.restart", s.get("restart") or {}, ("policy", "max_restarts",
-                                                           "backoff_s"))
-        restart = RestartSpec(str(r.get("policy", "on-failure")), int(r.get("max_restarts", 3)),
-                              _number(f"{w}.restart.backoff_s", r.get("backoff_s", 1.0)))
+                    raise GraphError(
+                        f"{wo}.modes: {m!r} is not a mode of {name} ({', '.join(modes)})"
+                    )
+            outputs[oname] = OutputSpec(
+                oname, str(spec["type"]), _number(f"{wo}.rate_hz", spec.get("rate_hz", 0)), omodes
+            )
+        r = _keys(f"{w}.restart", s.get("restart") or {}, ("policy", "max_restarts", "backoff_s"))
+        restart = RestartSpec(
+            str(r.get("policy", "on-failure")),
+            int(r.get("max_restarts", 3)),
+            _number(f"{w}.restart.backoff_s", r.get("backoff_s", 1.0)),
+        )
         if restart.policy not in ("on-failure", "never"):
-            raise GraphError(f"{w}.restart.policy: must be on-failure or never, got "
-                             f"{restart.policy!r}")
+            raise GraphError(
+                f"{w}.restart.policy: must be on-failure or never, got {restart.policy!r}"
+            )
         pr = _keys(f"{w}.sched", s.get("sched") or {}, ("nice", "rt_priority"))
         try:
             priority = Priority(pr.get("nice", 0), pr.get("rt_priority"))
         except ValueError as e:
             raise GraphError(f"{w}.sched: {e}") from None
         if priority.rt_priority is not None and priority.nice != 0:
-            raise GraphError(f"{w}.sched: nice applies to the normal policy only; give either "
-                             f"nice or rt_priority")
-        lv = _keys(f"{w}.liveness", s.get("liveness") or {},
-                   ("heartbeat_timeout_s", "startup_timeout_s"))
+            raise GraphError(
+                f"{w}.sched: nice applies to the normal policy only; give either "
+                f"nice or rt_priority"
+            )
+        lv = _keys(
+            f"{w}.liveness", s.get("liveness") or {}, ("heartbeat_timeout_s", "startup_timeout_s")
+        )
         liveness = LivenessSpec(
-            _number(f"{w}.liveness.heartbeat_timeout_s", lv.get("heartbeat_timeout_s", 2.0),
-                    positive=True),
-            _number(f"{w}.liveness.startup_timeout_s", lv.get("startup_timeout_s", 60.0),
-                    positive=True))
+            _number(
+                f"{w}.liveness.heartbeat_timeout_s",
+                lv.get("heartbeat_timeout_s", 2.0),
+                positive=True,
+            ),
+            _number(
+                f"{w}.liveness.startup_timeout_s", lv.get("startup_timeout_s", 60.0), positive=True
+            ),
+        )
         critical = s.get("critical", False)
         if not isinstance(critical, bool):
             raise GraphError(f"{w}.critical: must be true or false, got {critical!r}")
         if critical and restart.policy != "never":
-            raise GraphError(f"{w}: a critical service is not restarted: give it "
-                             f"restart: {{policy: never}}")
-        services[name] = ServiceSpec(name, tuple(cmd), _per_mode(f"{w}.config",
-                                                                 s.get("config", ""), modes),
-                                     modes, bool(s.get("scenario", False)), inputs, outputs,
-                                     restart, priority, critical, liveness)
+            raise GraphError(
+                f"{w}: a critical service is not restarted: give it restart: {{policy: never}}"
+            )
+        services[name] = ServiceSpec(
+            name,
+            tuple(cmd),
+            _per_mode(f"{w}.config", s.get("config", ""), modes),
+            modes,
+            bool(s.get("scenario", False)),
+            inputs,
+            outputs,
+            restart,
+            priority,
+            critical,
+            liveness,
+        )
     link = None
     if top.get("robot_link") is not None:
         w = f"{path}: robot_link"
-        lk = _keys(w, top["robot_link"], ("controller", "robot", "rate_hz"),
-                   ("controller", "robot"))
-        link = RobotLinkSpec(str(lk["controller"]), _per_mode(f"{w}.robot", lk["robot"], MODES),
-                             _number(f"{w}.rate_hz", lk.get("rate_hz", 1000), positive=True))
-    return Graph(path, str(top.get("robot", "archer")), str(top.get("zenoh", "local")), services,
-                 link)
+        lk = _keys(
+            w, top["robot_link"], ("controller", "robot", "rate_hz"), ("controller", "robot")
+        )
+        link = RobotLinkSpec(
+            str(lk["controller"]),
+            _per_mode(f"{w}.robot", lk["robot"], MODES),
+            _number(f"{w}.rate_hz", lk.get("rate_hz", 1000), positive=True),
+        )
+    return Graph(
+        path, str(top.get("robot", "archer")), str(top.get("zenoh", "local")), services, link
+    )
 
 
 # ------------------------------------------------------------------------------ checking
@@ -248,17 +308,23 @@ def check_graph(graph: Graph, *, check_configs: bool = True) -> list[str]:
         for o in s.outputs.values():
             kind = _TYPE_NAMES.get(o.type)
             if kind is None:
-                problems.append(f"{s.name}/{o.name}: unknown message type {o.type!r}; known: "
-                                f"{', '.join(sorted(_TYPE_NAMES))}")
+                problems.append(
+                    f"{s.name}/{o.name}: unknown message type {o.type!r}; known: "
+                    f"{', '.join(sorted(_TYPE_NAMES))}"
+                )
             elif kind != o.name:
-                problems.append(f"{s.name}/{o.name}: type {o.type} travels on key "
-                                f"'{kind}', so the output must be named '{kind}'")
+                problems.append(
+                    f"{s.name}/{o.name}: type {o.type} travels on key "
+                    f"'{kind}', so the output must be named '{kind}'"
+                )
         for m in s.modes:
             if s.command[:2] == ("polyhop", "service") and not s.config(m):
                 problems.append(f"{s.name}: no config for mode {m}")
         if not s.priority.default and s.command[:1] != ("polyhop",):
-            problems.append(f"{s.name}: sched applies to polyhop commands only (it is passed "
-                            f"as --nice / --rt-priority); {s.command[0]!r} would run without it")
+            problems.append(
+                f"{s.name}: sched applies to polyhop commands only (it is passed "
+                f"as --nice / --rt-priority); {s.command[0]!r} would run without it"
+            )
     for mode in MODES:
         active = {s.name: s for s in graph.active(mode)}
         producers: dict[str, list[str]] = {}
@@ -292,11 +358,14 @@ def check_graph(graph: Graph, *, check_configs: bool = True) -> list[str]:
                     continue
                 o = active[prod].outputs.get(out)
                 if o is None or mode not in o.modes:
-                    problems.append(f"{where}: {prod} has no output '{out}'"
-                                    + (f" in mode {mode}" if o is not None else ""))
+                    problems.append(
+                        f"{where}: {prod} has no output '{out}'"
+                        + (f" in mode {mode}" if o is not None else "")
+                    )
                 elif o.type != i.type:
-                    problems.append(f"{where}: type mismatch, input is {i.type} but {src} is "
-                                    f"{o.type}")
+                    problems.append(
+                        f"{where}: type mismatch, input is {i.type} but {src} is {o.type}"
+                    )
     lk = graph.link
     if lk is not None:
         for mode in MODES:
@@ -337,8 +406,10 @@ def _check_configs(graph: Graph) -> list[str]:
                     if hasattr(cfg, fname):
                         v = float(getattr(cfg, fname))
                         if v != i.timeout_s:
-                            problems.append(f"{s.name}.inputs.{i.name}: timeout_s {i.timeout_s:g}"
-                                            f" in the graph but {fname}: {v:g} in {cfg_path}")
+                            problems.append(
+                                f"{s.name}.inputs.{i.name}: timeout_s {i.timeout_s:g}"
+                                f" in the graph but {fname}: {v:g} in {cfg_path}"
+                            )
                         break
     return problems
 
@@ -347,9 +418,12 @@ def graph_warnings(graph: Graph) -> list[str]:
     """Services the graph names that this build cannot start yet."""
     from polyhop.deploy.registry import SERVICES
 
-    return [f"{s.name}: not implemented yet (no '{s.name}' in polyhop.deploy.registry); "
-            f"`polyhop up --mode {'/'.join(s.modes)}` cannot start it"
-            for s in graph.services.values() if s.name not in SERVICES]
+    return [
+        f"{s.name}: not implemented yet (no '{s.name}' in polyhop.deploy.registry); "
+        f"`polyhop up --mode {'/'.join(s.modes)}` cannot start it"
+        for s in graph.services.values()
+        if s.name not in SERVICES
+    ]
 
 
 # ------------------------------------------------------------------------------ drawing
@@ -357,13 +431,18 @@ def mermaid(graph: Graph, mode: str = "sim") -> str:
     """A Mermaid flowchart of ``mode``: services as boxes, keys as labelled edges."""
     lines = ["flowchart LR"]
     active = graph.active(mode)
-    ext = sorted({i.source(mode).split("/")[0] for s in active for i in s.inputs.values()
-                  if i.source(mode) and i.source(mode).split("/")[0] in EXTERNAL})
+    ext = sorted(
+        {
+            i.source(mode).split("/")[0]
+            for s in active
+            for i in s.inputs.values()
+            if i.source(mode) and i.source(mode).split("/")[0] in EXTERNAL
+        }
+    )
     for e in ext:
         lines.append(f"  {e}([{e}])")
     for s in active:
-        rates = ", ".join(f"{o.name} {o.rate_hz:g} Hz" for o in s.outputs.values()
-                          if o.rate_hz > 0)
+        rates = ", ".join(f"{o.name} {o.rate_hz:g} Hz" for o in s.outputs.values() if o.rate_hz > 0)
         label = s.name + (f"<br/><small>{rates}</small>" if rates else "")
         lines.append(f'  {s.name}["{label}"]')
     seen = set()

@@ -90,8 +90,16 @@ class LaunchOptions:
     run_id: int = 0  # 0: a new random one per run
 
 
-RUN_FILES = ("summary.json", "robot.npz", "obstacles.jsonl", "recording.rrd", "launch.json",
-             "zenoh.json5", "MUJOCO_LOG.TXT", "link.key")
+RUN_FILES = (
+    "summary.json",
+    "robot.npz",
+    "obstacles.jsonl",
+    "recording.rrd",
+    "launch.json",
+    "zenoh.json5",
+    "MUJOCO_LOG.TXT",
+    "link.key",
+)
 
 
 def _clear_run_dir(run_dir: Path) -> None:
@@ -122,8 +130,14 @@ def free_ports(n: int, kind: int = socket.SOCK_STREAM) -> list[int]:
 class _Child:
     """One supervised service process."""
 
-    def __init__(self, spec: ServiceSpec, argv: list[str], log_path: Path,
-                 echo: Optional[IO[str]], lock: threading.Lock) -> None:
+    def __init__(
+        self,
+        spec: ServiceSpec,
+        argv: list[str],
+        log_path: Path,
+        echo: Optional[IO[str]],
+        lock: threading.Lock,
+    ) -> None:
         self.spec = spec
         self.argv = argv
         self.log_path = log_path
@@ -164,16 +178,24 @@ class _Child:
             argv += ["--instance", str(self.restarts)]
         self.hung = ""
         self.started_at = time.monotonic()
-        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                     stdin=subprocess.DEVNULL, text=True, bufsize=1,
-                                     start_new_session=True, cwd=self.log_path.parent.parent,
-                                     env=env)
+        self.proc = subprocess.Popen(
+            argv,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            text=True,
+            bufsize=1,
+            start_new_session=True,
+            cwd=self.log_path.parent.parent,
+            env=env,
+        )
         if not self.spec.priority.default:
             # its start-up (interpreter, imports: most of a restart) at its own priority, not
             # behind every FIFO service: a restarted planner took 3.6 s to run, not 0.8 s
             apply_to_pid(self.proc.pid, self.spec.priority)
-        self._reader = threading.Thread(target=self._pump, args=(self.proc, self._log),
-                                        name=f"log-{self.name}", daemon=True)
+        self._reader = threading.Thread(
+            target=self._pump, args=(self.proc, self._log), name=f"log-{self.name}", daemon=True
+        )
         self._reader.start()
 
     def _pump(self, proc: subprocess.Popen, sink: IO[str]) -> None:
@@ -235,8 +257,7 @@ def _endpoint_port(endpoint: str) -> Optional[tuple[str, int]]:
     return host.strip("[]"), int(port)
 
 
-def ports_in_use(tcp: list[tuple[str, str, int]], udp: list[tuple[str, str, int]]
-                 ) -> list[str]:
+def ports_in_use(tcp: list[tuple[str, str, int]], udp: list[tuple[str, str, int]]) -> list[str]:
     """Which of these ``(owner, host, port)`` cannot be bound now, as ``"owner: tcp h:p"``
     (``"owner: tcp h:p (not an address of this machine)"`` when the host is not local)."""
     busy = []
@@ -248,10 +269,10 @@ def ports_in_use(tcp: list[tuple[str, str, int]], udp: list[tuple[str, str, int]
             try:
                 sk.bind((host, port))
             except OSError as e:
-                why = " (not an address of this machine)" \
-                    if e.errno == errno.EADDRNOTAVAIL else ""
-                busy.append(f"{owner}: {'tcp' if kind == socket.SOCK_STREAM else 'udp'} "
-                            f"{host}:{port}{why}")
+                why = " (not an address of this machine)" if e.errno == errno.EADDRNOTAVAIL else ""
+                busy.append(
+                    f"{owner}: {'tcp' if kind == socket.SOCK_STREAM else 'udp'} {host}:{port}{why}"
+                )
             finally:
                 sk.close()
     return busy
@@ -286,8 +307,10 @@ class Launcher:
         for text in self.opt.overrides:
             head, _, rest = text.partition(".")
             if head not in self.graph.services or not rest or "=" not in rest:
-                raise LaunchError(f"--set {text!r}: must be SERVICE.key=value with SERVICE one of "
-                                  f"{', '.join(sorted(active))}")
+                raise LaunchError(
+                    f"--set {text!r}: must be SERVICE.key=value with SERVICE one of "
+                    f"{', '.join(sorted(active))}"
+                )
             if head in out:
                 out[head].append(rest)
         return out
@@ -295,8 +318,11 @@ class Launcher:
     def argv(self, spec: ServiceSpec, overrides: list[str]) -> list[str]:
         cmd = list(spec.command)
         if cmd[0] == "polyhop":  # the same interpreter and checkout as the launcher
-            cmd = [sys.executable, "-m", "polyhop.cli"] + (["-v"] if self.opt.verbose else []) \
+            cmd = (
+                [sys.executable, "-m", "polyhop.cli"]
+                + (["-v"] if self.opt.verbose else [])
                 + cmd[1:]
+            )
         cfg = spec.config(self.opt.mode)
         if cfg:
             cmd += ["--config", str(REPO_ROOT / cfg)]
@@ -306,8 +332,16 @@ class Launcher:
             cmd += ["--scenario", str(Path(self.opt.scenario).resolve())]
         if _is_polyhop(cmd):
             cmd += ["--exit-with-parent", "--run-id", self.run_id_hex]
-        cmd += ["--run-dir", str(self.opt.run_dir.resolve()), "--mode", self.opt.mode,
-                "--zenoh", str(self.opt.zenoh or self.graph.zenoh), "--ns", self.graph.robot]
+        cmd += [
+            "--run-dir",
+            str(self.opt.run_dir.resolve()),
+            "--mode",
+            self.opt.mode,
+            "--zenoh",
+            str(self.opt.zenoh or self.graph.zenoh),
+            "--ns",
+            self.graph.robot,
+        ]
         if _is_polyhop(cmd):
             cmd += spec.priority.argv() + ["--graph", str(self.graph.path)]
         for o in overrides:
@@ -328,8 +362,11 @@ class Launcher:
         tcp = free_ports(len(active), socket.SOCK_STREAM)
         base = load_profile(self.opt.zenoh or self.graph.zenoh)
         profile = base.with_listen(
-            {name: [f"{'tls' if base.tls_dir else 'tcp'}/127.0.0.1:{port}"]
-             for name, port in zip(active, tcp)})
+            {
+                name: [f"{'tls' if base.tls_dir else 'tcp'}/127.0.0.1:{port}"]
+                for name, port in zip(active, tcp)
+            }
+        )
         path = profile.save(self.opt.run_dir / "zenoh.json5")
         self.opt.zenoh = str(path.resolve())
         lk = self.graph.link
@@ -340,7 +377,8 @@ class Launcher:
                 f"{lk.controller}.link.robot_port={robot_port}",
                 f"{lk.controller}.link.bind_port={controller_port}",
                 f"{end}.link.robot_port={robot_port}",
-                f"{end}.link.controller_port={controller_port}"] + list(self.opt.overrides)
+                f"{end}.link.controller_port={controller_port}",
+            ] + list(self.opt.overrides)
 
     def check_configs(self, routed: dict[str, list[str]]) -> None:
         """Load every active service's config with the run's overrides, as the service will:
@@ -358,9 +396,11 @@ class Launcher:
                 continue
             path = spec.config(self.opt.mode)
             try:
-                load_config(service_class(spec.command[2]).CONFIG,
-                            REPO_ROOT / path if path else None,
-                            overrides=routed.get(spec.name, []))
+                load_config(
+                    service_class(spec.command[2]).CONFIG,
+                    REPO_ROOT / path if path else None,
+                    overrides=routed.get(spec.name, []),
+                )
             except (ConfigError, ValueError) as e:
                 raise LaunchError(f"service {spec.name}: {e}") from None
 
@@ -380,8 +420,10 @@ class Launcher:
             return
         path = (self.opt.run_dir / "link.key").resolve()
         write_key(path)
-        self.opt.overrides = [f"{lk.controller}.link.key_file={path}",
-                              f"{end}.link.key_file={path}"] + list(self.opt.overrides)
+        self.opt.overrides = [
+            f"{lk.controller}.link.key_file={path}",
+            f"{end}.link.key_file={path}",
+        ] + list(self.opt.overrides)
 
     def _busy_ports(self, configs: dict[str, object]) -> list[str]:
         """The ports this run would listen on that something else holds (a stack already up).
@@ -407,8 +449,10 @@ class Launcher:
         udp = []
         lk = self.graph.link
         if lk is not None:
-            ends = {lk.controller: ("bind_host", "bind_port"),
-                    lk.robots.get(self.opt.mode, ""): ("bind_host", "robot_port")}
+            ends = {
+                lk.controller: ("bind_host", "bind_port"),
+                lk.robots.get(self.opt.mode, ""): ("bind_host", "robot_port"),
+            }
             for name, (hf, pf) in ends.items():
                 link = getattr(configs.get(name), "link", None)
                 if link is not None and hasattr(link, pf):
@@ -434,11 +478,16 @@ class Launcher:
         if problems:
             raise LaunchError(f"{self.graph.path} is not valid:\n  " + "\n  ".join(problems))
         active = self.graph.active(self.opt.mode)
-        missing = [s.name for s in active if s.command[:2] == ("polyhop", "service")
-                   and s.command[2] not in SERVICES]
+        missing = [
+            s.name
+            for s in active
+            if s.command[:2] == ("polyhop", "service") and s.command[2] not in SERVICES
+        ]
         if missing:
-            raise LaunchError(f"mode {self.opt.mode} needs {', '.join(missing)}, which this "
-                              f"build does not implement yet")
+            raise LaunchError(
+                f"mode {self.opt.mode} needs {', '.join(missing)}, which this "
+                f"build does not implement yet"
+            )
         self.check_configs(self._routed_overrides())  # exit 2 at once, nothing started
         if not self.opt.isolated:  # before touching the run directory (it may be the other's)
             busy = self._busy_ports(self._routed_overrides())
@@ -449,11 +498,12 @@ class Launcher:
                         "the zenoh profile or the link config has services listen on addresses "
                         "of other machines (run each service on its own machine with `polyhop "
                         "service NAME`, docs/deploy.md, or use a profile for this one): "
-                        + "; ".join(foreign))
+                        + "; ".join(foreign)
+                    )
                 raise LaunchError(
                     "another process holds ports this stack needs (is a stack already running? "
-                    "`polyhop status` shows it; pass --isolated for free ports): "
-                    + "; ".join(busy))
+                    "`polyhop status` shows it; pass --isolated for free ports): " + "; ".join(busy)
+                )
         self._check_bus_access(active)
         return [s.name for s in active]
 
@@ -486,20 +536,32 @@ class Launcher:
         routed = self._routed_overrides()
         argvs = {s.name: self.argv(s, routed[s.name]) for s in active}
         echo = None if self.opt.quiet else sys.stdout
-        self.children = [_Child(s, argvs[s.name], run_dir / "logs" / f"{s.name}.log", echo,
-                                self._lock) for s in active]
-        (run_dir / "launch.json").write_text(json.dumps(
-            {"mode": self.opt.mode, "scenario": str(self.opt.scenario),
-             "run_id": self.run_id_hex, "zenoh": str(self.opt.zenoh or self.graph.zenoh),
-             "robot": self.graph.robot, "stop_at_goal": self.opt.stop_at_goal,
-             "duration_s": self.opt.duration_s, "launcher_pid": os.getpid(),
-             "argv": {c.name: c.argv for c in self.children}}, indent=1) + "\n")
+        self.children = [
+            _Child(s, argvs[s.name], run_dir / "logs" / f"{s.name}.log", echo, self._lock)
+            for s in active
+        ]
+        (run_dir / "launch.json").write_text(
+            json.dumps(
+                {
+                    "mode": self.opt.mode,
+                    "scenario": str(self.opt.scenario),
+                    "run_id": self.run_id_hex,
+                    "zenoh": str(self.opt.zenoh or self.graph.zenoh),
+                    "robot": self.graph.robot,
+                    "stop_at_goal": self.opt.stop_at_goal,
+                    "duration_s": self.opt.duration_s,
+                    "launcher_pid": os.getpid(),
+                    "argv": {c.name: c.argv for c in self.children},
+                },
+                indent=1,
+            )
+            + "\n"
+        )
         watch = _Watch(self.graph, self.opt)
         t0 = time.monotonic()
         code = 0
         # a signal handler must not take locks (SignalStop: the stop runs on its own thread)
-        with SignalStop(lambda s: self.stop("interrupted" if s == signal.SIGINT
-                                            else "terminated")):
+        with SignalStop(lambda s: self.stop("interrupted" if s == signal.SIGINT else "terminated")):
             try:
                 for c in self.children:
                     if self._stop.is_set():  # interrupted during the start: start no more
@@ -539,8 +601,9 @@ class Launcher:
         if why:
             c.hung = why
             self.hung[c.name] = self.hung.get(c.name, 0) + 1
-            log.error("%s is hung (%s, limit %.1f s): killing it", c.name, why,
-                      lv.heartbeat_timeout_s)
+            log.error(
+                "%s is hung (%s, limit %.1f s): killing it", c.name, why, lv.heartbeat_timeout_s
+            )
             c.kill_group()
 
     def _supervise(self, t0: float, watch: "_Watch") -> int:
@@ -562,14 +625,18 @@ class Launcher:
                 if c.proc is None:
                     if now >= c.next_start:
                         c.start()
-                        log.warning("restarted %s (pid %d), attempt %d of %d", c.name,
-                                    c.proc.pid, c.restarts, c.spec.restart.max_restarts)
+                        log.warning(
+                            "restarted %s (pid %d), attempt %d of %d",
+                            c.name,
+                            c.proc.pid,
+                            c.restarts,
+                            c.spec.restart.max_restarts,
+                        )
                     continue
                 rc = c.poll()
                 if rc is None:
                     if c.died_at is not None and watch.running(c.name, c.proc.pid):
-                        self.restart_to_running_s.setdefault(c.name, []).append(
-                            now - c.died_at)
+                        self.restart_to_running_s.setdefault(c.name, []).append(now - c.died_at)
                         c.died_at = None
                     self._check_liveness(c, watch, now)
                     continue
@@ -579,8 +646,9 @@ class Launcher:
                     c.proc = None
                     c.next_start = float("inf")  # finished its --duration: not restarted
                     if c.spec.critical and not self._stop.is_set():
-                        return self._give_up(c, f"critical service {c.name} exited; the run "
-                                                f"cannot go on without it")
+                        return self._give_up(
+                            c, f"critical service {c.name} exited; the run cannot go on without it"
+                        )
                     continue
                 r = c.spec.restart
                 what = f"was hung ({c.hung}) and killed" if c.hung else f"failed (exit {rc})"
@@ -588,17 +656,26 @@ class Launcher:
                 if rc == 2 and c.spec.command[:1] == ("polyhop",) and not c.hung:
                     # polyhop service: bad arguments or configuration, the same on every try;
                     # `up` ends with that code too
-                    why, code = (f"service {c.name} has a configuration error (exit 2): "
-                                 f"{c.last_error_line() or 'see its log'}; not restarted"), 2
+                    why, code = (
+                        (
+                            f"service {c.name} has a configuration error (exit 2): "
+                            f"{c.last_error_line() or 'see its log'}; not restarted"
+                        ),
+                        2,
+                    )
                 elif c.spec.critical:
-                    why = (f"critical service {c.name} {what}; it is not restarted with reset "
-                           f"state, so the run stops")
+                    why = (
+                        f"critical service {c.name} {what}; it is not restarted with reset "
+                        f"state, so the run stops"
+                    )
                 elif r.policy == "never" or c.restarts >= r.max_restarts:
-                    why = (f"service {c.name} {what} and was restarted {c.restarts} times "
-                           f"(max {r.max_restarts}); giving up")
+                    why = (
+                        f"service {c.name} {what} and was restarted {c.restarts} times "
+                        f"(max {r.max_restarts}); giving up"
+                    )
                 if why is not None:
                     return self._give_up(c, why, code)
-                delay = r.backoff_s * (2 ** c.restarts)
+                delay = r.backoff_s * (2**c.restarts)
                 c.restarts += 1
                 c.proc = None
                 c.next_start = now + delay
@@ -616,8 +693,11 @@ class Launcher:
                 left = [c for c in live if c.poll() is None]
                 if not left:
                     break
-                log.warning("%s did not stop; sending %s", ", ".join(c.name for c in left),
-                            signal.Signals(sig).name)
+                log.warning(
+                    "%s did not stop; sending %s",
+                    ", ".join(c.name for c in left),
+                    signal.Signals(sig).name,
+                )
                 if sig == signal.SIGKILL:  # first a stack dump into its log (faulthandler)
                     for c in left:
                         c.signal(signal.SIGUSR1)
@@ -636,12 +716,18 @@ class Launcher:
 
     def report(self) -> dict:
         """What the launcher knows that the run directory does not (for ``summary.json``)."""
-        return {"run_id": self.run_id_hex, "restarts": self.restarts,
-                "hung": dict(self.hung), "gave_up": self.gave_up,
-                "critical_failure": self.critical_failure,
-                "restart_to_running_s": {k: [round(x, 3) for x in v]
-                                         for k, v in self.restart_to_running_s.items()},
-                "stopped_by": self.stopped_by, "wall_s": self.wall_s}
+        return {
+            "run_id": self.run_id_hex,
+            "restarts": self.restarts,
+            "hung": dict(self.hung),
+            "gave_up": self.gave_up,
+            "critical_failure": self.critical_failure,
+            "restart_to_running_s": {
+                k: [round(x, 3) for x in v] for k, v in self.restart_to_running_s.items()
+            },
+            "stopped_by": self.stopped_by,
+            "wall_s": self.wall_s,
+        }
 
 
 @dataclass
@@ -662,14 +748,21 @@ class _Watch:
     def __init__(self, graph: Graph, opt: LaunchOptions) -> None:
         from polyhop.deploy.bus import Bus, load_profile
 
-        self.bus = Bus(load_profile(opt.zenoh or graph.zenoh), None, graph.robot,
-                       run_id=opt.run_id, mode=opt.mode, graph=graph.path).open()
+        self.bus = Bus(
+            load_profile(opt.zenoh or graph.zenoh),
+            None,
+            graph.robot,
+            run_id=opt.run_id,
+            mode=opt.mode,
+            graph=graph.path,
+        ).open()
         self.inbox = self.bus.inbox("launcher")
         self._beats: dict[str, _Beat] = {}
         self._lock = threading.Lock()
         self._goal = False
-        self.bus.subscribe(self.inbox, "status", "status", sub="*", timeout_s=math.inf,
-                           on_message=self._on_status)
+        self.bus.subscribe(
+            self.inbox, "status", "status", sub="*", timeout_s=math.inf, on_message=self._on_status
+        )
 
     def _on_status(self, st, _received_ns: int) -> None:
         now = time.monotonic()
@@ -677,8 +770,9 @@ class _Watch:
         running = bool(st.metrics.get("running"))  # configured, in its loop (not stopping)
         with self._lock:
             old = self._beats.get(st.service)
-            fresh = (old is None or old.pid != st.pid or old.steps != steps
-                     or running != old.running)  # the loop's clock starts when it runs
+            fresh = (
+                old is None or old.pid != st.pid or old.steps != steps or running != old.running
+            )  # the loop's clock starts when it runs
             changed = now if fresh else old.steps_changed_s
             self._beats[st.service] = _Beat(st.pid, now, steps, changed, running)
             if st.service == "sim":

@@ -51,15 +51,40 @@ from polyhop.planning.polygon import MAX_VERTICES
 
 F64_OR_INF = Codec("f64", finite=False)  # NaN is refused in the messages' checks
 
-__all__ = ["MessageError", "Header", "Message", "Obstacles", "State", "Goal", "GraphPath",
-           "Reference", "Camera", "Status", "MESSAGE_TYPES", "MAX_CAMERA_BYTES", "encode", "decode", "kind_of",
-           "PLAN_STATUSES", "REFERENCE_STATUSES", "HEALTH_VALUES", "CAMERA_FORMATS"]
+__all__ = [
+    "MessageError",
+    "Header",
+    "Message",
+    "Obstacles",
+    "State",
+    "Goal",
+    "GraphPath",
+    "Reference",
+    "Camera",
+    "Status",
+    "MESSAGE_TYPES",
+    "MAX_CAMERA_BYTES",
+    "encode",
+    "decode",
+    "kind_of",
+    "PLAN_STATUSES",
+    "REFERENCE_STATUSES",
+    "HEALTH_VALUES",
+    "CAMERA_FORMATS",
+]
 
 MAGIC = b"PH"
 _PRE = struct.Struct("<2sBBQqq")  # magic, kind code, version, run_id, seq, stamp_ns
 
-PLAN_STATUSES = ("ok", "no_path", "invalid_input", "start_in_collision", "goal_in_collision",
-                 "no_goal", "stale_input")
+PLAN_STATUSES = (
+    "ok",
+    "no_path",
+    "invalid_input",
+    "start_in_collision",
+    "goal_in_collision",
+    "no_goal",
+    "stale_input",
+)
 """``GraphPath.status``: :class:`polyhop.planning.planner.PlanStatus` values plus the service's
 own ``no_goal`` (nothing to plan to yet) and ``stale_input`` (state or obstacles timed out)."""
 
@@ -142,19 +167,28 @@ class Message:
         if not isinstance(h, Header):
             raise MessageError(self.KIND, "value", f"header must be a Header, got {h!r}", "header")
         if not (isinstance(h.run_id, int) and 0 <= h.run_id < 1 << 64):
-            raise MessageError(self.KIND, "value", f"run_id must be a 64-bit unsigned integer, "
-                               f"got {h.run_id!r}", "header.run_id")
+            raise MessageError(
+                self.KIND,
+                "value",
+                f"run_id must be a 64-bit unsigned integer, got {h.run_id!r}",
+                "header.run_id",
+            )
         if h.version == 0:
             object.__setattr__(self, "header", dataclasses.replace(h, version=self.VERSION))
         elif h.version != self.VERSION:
-            raise MessageError(self.KIND, "version", f"schema version {h.version}, this build "
-                               f"reads {self.VERSION}", "header.version")
+            raise MessageError(
+                self.KIND,
+                "version",
+                f"schema version {h.version}, this build reads {self.VERSION}",
+                "header.version",
+            )
         for f in _codec_fields(type(self)):
             try:
                 value = f.metadata["codec"].coerce(getattr(self, f.name), f.name)
             except WireError as e:
-                raise MessageError(self.KIND, e.reason, str(e).partition(": ")[2] or str(e),
-                                   f.name) from None
+                raise MessageError(
+                    self.KIND, e.reason, str(e).partition(": ")[2] or str(e), f.name
+                ) from None
             object.__setattr__(self, f.name, value)
         self._validate()
 
@@ -213,30 +247,36 @@ class Obstacles(Message):
     t_s: float = _c(F64, default=-1.0)
 
     @classmethod
-    def from_polygons(cls, polygons: list, *, source: str, header: Optional[Header] = None,
-                      t_s: float = -1.0) -> "Obstacles":
+    def from_polygons(
+        cls, polygons: list, *, source: str, header: Optional[Header] = None, t_s: float = -1.0
+    ) -> "Obstacles":
         """Pack ragged ``(k_i, 2)`` polygons (metres, world frame)."""
         arrays = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in polygons]
         verts = np.concatenate(arrays) if arrays else np.zeros((0, 2))
         counts = np.array([len(a) for a in arrays], dtype=np.int32)
-        return cls(header=header or Header(), vertices_m=verts, counts=counts, source=source,
-                   t_s=t_s)
+        return cls(
+            header=header or Header(), vertices_m=verts, counts=counts, source=source, t_s=t_s
+        )
 
     @property
     def polygons(self) -> list[np.ndarray]:
         """The polygons as a list of read-only ``(k_i, 2)`` views."""
         ends = np.cumsum(self.counts)
-        return [self.vertices_m[e - k:e] for e, k in zip(ends.tolist(), self.counts.tolist())]
+        return [self.vertices_m[e - k : e] for e, k in zip(ends.tolist(), self.counts.tolist())]
 
     def _validate(self) -> None:
         c = self.counts
         if np.any(c < 3) or np.any(c > MAX_VERTICES):
             i = int(np.flatnonzero((c < 3) | (c > MAX_VERTICES))[0])
-            self._fail("polygon", f"polygon {i} has {int(c[i])} vertices (3..{MAX_VERTICES})",
-                       "counts")
+            self._fail(
+                "polygon", f"polygon {i} has {int(c[i])} vertices (3..{MAX_VERTICES})", "counts"
+            )
         if int(c.sum()) != len(self.vertices_m):
-            self._fail("shape", f"counts sum to {int(c.sum())} but there are "
-                       f"{len(self.vertices_m)} vertices", "counts")
+            self._fail(
+                "shape",
+                f"counts sum to {int(c.sum())} but there are {len(self.vertices_m)} vertices",
+                "counts",
+            )
         bad = _bad_polygons(self.vertices_m, c)
         if bad is not None:
             self._fail("polygon", f"polygon {bad[0]} {bad[1]}", "vertices_m")
@@ -353,8 +393,9 @@ def _check_segments(msg: Message, cp: np.ndarray, du: np.ndarray) -> None:
     if cp.shape[0] != du.shape[0]:
         msg._fail("shape", f"{cp.shape[0]} segments but {du.shape[0]} durations", "durations_s")
     if cp.shape[0] and cp.shape[1] < 2:
-        msg._fail("shape", f"segments need >= 2 control points, got {cp.shape[1]}",
-                  "control_points_m")
+        msg._fail(
+            "shape", f"segments need >= 2 control points, got {cp.shape[1]}", "control_points_m"
+        )
     if np.any(du <= 0):
         msg._fail("value", f"durations must be > 0, min {float(du.min())!r}", "durations_s")
 
@@ -388,8 +429,9 @@ class GraphPath(Message):
     status: str = _c(STR(32))
     message: str = _c(STR(), default="")
     nodes: np.ndarray = _arr("<f8", (None, 4), default_factory=lambda: np.zeros((0, 4)))
-    control_points_m: np.ndarray = _arr("<f8", (None, None, 2),
-                                        default_factory=lambda: np.zeros((0, 4, 2)))
+    control_points_m: np.ndarray = _arr(
+        "<f8", (None, None, 2), default_factory=lambda: np.zeros((0, 4, 2))
+    )
     durations_s: np.ndarray = _arr("<f8", (None,), default_factory=lambda: np.zeros(0))
     t0_s: float = _c(F64, default=0.0)
     obstacles_seq: int = _c(I64, default=-1)
@@ -402,8 +444,11 @@ class GraphPath(Message):
 
     def _validate(self) -> None:
         if self.goal_m.shape[0] not in (0, 4):
-            self._fail("shape", f"goal_m must be empty or [x, y, vx, vy], got "
-                       f"{self.goal_m.shape[0]} values", "goal_m")
+            self._fail(
+                "shape",
+                f"goal_m must be empty or [x, y, vx, vy], got {self.goal_m.shape[0]} values",
+                "goal_m",
+            )
         if self.status not in PLAN_STATUSES:
             self._fail("value", f"status {self.status!r} not in {PLAN_STATUSES}", "status")
         _check_segments(self, self.control_points_m, self.durations_s)
@@ -420,6 +465,7 @@ class GraphPath(Message):
 
     def trajectory(self):  # -> BezierTrajectory (imported lazily: planning is heavier)
         from polyhop.planning.trajectory import BezierTrajectory
+
         return BezierTrajectory(self.control_points_m, self.durations_s)
 
 
@@ -467,8 +513,11 @@ class Reference(Message):
 
     def _validate(self) -> None:
         if math.isnan(self.expires_s) or self.expires_s == -math.inf:
-            self._fail("not_finite", f"expires_s must be a time or +inf, got {self.expires_s!r}",
-                       "expires_s")
+            self._fail(
+                "not_finite",
+                f"expires_s must be a time or +inf, got {self.expires_s!r}",
+                "expires_s",
+            )
         if self.status not in REFERENCE_STATUSES:
             self._fail("value", f"status {self.status!r} not in {REFERENCE_STATUSES}", "status")
         if self.control_points_m.shape[0] == 0:
@@ -477,6 +526,7 @@ class Reference(Message):
 
     def trajectory(self):  # -> BezierTrajectory
         from polyhop.planning.trajectory import BezierTrajectory
+
         return BezierTrajectory(self.control_points_m, self.durations_s)
 
 
@@ -501,14 +551,17 @@ class Camera(Message):
 
     def _validate(self) -> None:
         if self.format not in CAMERA_FORMATS:
-            self._fail("value", f"format {self.format!r} not in {sorted(CAMERA_FORMATS)}",
-                       "format")
+            self._fail("value", f"format {self.format!r} not in {sorted(CAMERA_FORMATS)}", "format")
         if not (0 < self.width <= 16384 and 0 < self.height <= 16384):
             self._fail("value", f"size {self.width}x{self.height} out of range", "width")
         bpp = CAMERA_FORMATS[self.format]
         if bpp and len(self.data) != self.width * self.height * bpp:
-            self._fail("shape", f"{self.format} {self.width}x{self.height} needs "
-                       f"{self.width * self.height * bpp} bytes, got {len(self.data)}", "data")
+            self._fail(
+                "shape",
+                f"{self.format} {self.width}x{self.height} needs "
+                f"{self.width * self.height * bpp} bytes, got {len(self.data)}",
+                "data",
+            )
         if not bpp and not self.data:
             self._fail("shape", "empty encoded frame", "data")
 
@@ -518,8 +571,11 @@ class Camera(Message):
         if not bpp:
             raise ValueError(f"{self.format} frames must be decoded (e.g. cv2.imdecode)")
         a = np.frombuffer(self.data, np.uint8)
-        return a.reshape(self.height, self.width) if bpp == 1 else \
-            a.reshape(self.height, self.width, bpp)
+        return (
+            a.reshape(self.height, self.width)
+            if bpp == 1
+            else a.reshape(self.height, self.width, bpp)
+        )
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -556,12 +612,14 @@ class Status(Message):
         if self.health not in HEALTH_VALUES:
             self._fail("value", f"health {self.health!r} not in {HEALTH_VALUES}", "health")
         if not self.service or "/" in self.service:
-            self._fail("value", f"service name {self.service!r} must be non-empty, no '/'",
-                       "service")
+            self._fail(
+                "value", f"service name {self.service!r} must be non-empty, no '/'", "service"
+            )
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    c.KIND: c for c in (Obstacles, State, Goal, GraphPath, Reference, Camera, Status)}
+    c.KIND: c for c in (Obstacles, State, Goal, GraphPath, Reference, Camera, Status)
+}
 _BY_CODE = {c.CODE: c for c in MESSAGE_TYPES.values()}
 
 
@@ -604,8 +662,9 @@ def decode(kind: Union[str, type[Message]], payload: Any) -> Message:
     """
     cls = kind_of(kind)
     if not isinstance(payload, (bytes, bytearray, memoryview)):
-        raise MessageError(cls.KIND, "value",
-                           f"payload must be bytes, got {type(payload).__name__}")
+        raise MessageError(
+            cls.KIND, "value", f"payload must be bytes, got {type(payload).__name__}"
+        )
     r = Reader(payload)
     try:
         magic, code, version, run_id, seq, stamp = _PRE.unpack(r.take(_PRE.size, "header"))
@@ -615,27 +674,35 @@ def decode(kind: Union[str, type[Message]], payload: Any) -> Message:
         raise MessageError(cls.KIND, "magic", f"starts with {bytes(magic)!r}, not {MAGIC!r}")
     if code != cls.CODE:
         other = _BY_CODE.get(code)
-        raise MessageError(cls.KIND, "kind", f"payload is a {other.KIND if other else code!r} "
-                           f"message")
+        raise MessageError(
+            cls.KIND, "kind", f"payload is a {other.KIND if other else code!r} message"
+        )
     if version != cls.VERSION:
-        raise MessageError(cls.KIND, "version", f"schema version {version}, this build reads "
-                           f"{cls.VERSION}", "header.version")
+        raise MessageError(
+            cls.KIND,
+            "version",
+            f"schema version {version}, this build reads {cls.VERSION}",
+            "header.version",
+        )
     values: dict[str, Any] = {}
     for f in _codec_fields(cls):
         try:
             values[f.name] = f.metadata["codec"].read(r, f.name)
         except WireError as e:
-            raise MessageError(cls.KIND, e.reason, str(e).partition(": ")[2] or str(e),
-                               f.name) from None
+            raise MessageError(
+                cls.KIND, e.reason, str(e).partition(": ")[2] or str(e), f.name
+            ) from None
     if r.remaining():
         raise MessageError(cls.KIND, "trailing", f"{r.remaining()} bytes after the last field")
     # Every field was read through its codec (dtype, shape, size, finiteness): skip the
     # constructor's coercion and run only the semantic checks.
     msg = object.__new__(cls)
-    object.__setattr__(msg, "header", Header(seq=seq, stamp_ns=stamp, version=version,
-                                             run_id=run_id))
+    object.__setattr__(
+        msg, "header", Header(seq=seq, stamp_ns=stamp, version=version, run_id=run_id)
+    )
     for f in dataclasses.fields(cls):
-        object.__setattr__(msg, f.name, values[f.name] if f.name in values else
-                           getattr(msg, f.name, None))
+        object.__setattr__(
+            msg, f.name, values[f.name] if f.name in values else getattr(msg, f.name, None)
+        )
     msg._validate()
     return msg

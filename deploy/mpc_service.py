@@ -71,8 +71,14 @@ from polyhop.planning.safety import (
 )
 from polyhop.planning.trajectory import BezierTrajectory
 
-__all__ = ["MpcServiceConfig", "MpcService", "RecedingDriver", "DriverOutput", "GraphFollower",
-           "continues"]
+__all__ = [
+    "MpcServiceConfig",
+    "MpcService",
+    "RecedingDriver",
+    "DriverOutput",
+    "GraphFollower",
+    "continues",
+]
 
 log = logging.getLogger(__name__)
 
@@ -131,8 +137,7 @@ class MpcServiceConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if not self.max_segments >= 1:
             raise ValueError(f"max_segments must be >= 1, got {self.max_segments!r}")
-        for name in ("reference_expiry_s", "stop_step_s", "obstacles_timeout_s",
-                     "stop_tube_scale"):
+        for name in ("reference_expiry_s", "stop_step_s", "obstacles_timeout_s", "stop_tube_scale"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be finite and > 0, got {v!r}")
@@ -164,8 +169,13 @@ class RecedingDriver(Protocol):
     """The interface the MPC service drives (one call per tick, bounded time, never raises for
     an outcome: a failed solve returns its warm start with status ``fallback``)."""
 
-    def update(self, now_s: float, state: np.ndarray, path: Optional[GraphPath],
-               obstacles: Optional[ObstacleSet]) -> Optional[DriverOutput]:
+    def update(
+        self,
+        now_s: float,
+        state: np.ndarray,
+        path: Optional[GraphPath],
+        obstacles: Optional[ObstacleSet],
+    ) -> Optional[DriverOutput]:
         """Args: robot-clock time (s); reduced state ``(4,)`` ``[x, y, vx, vy]``; the latest
         *good* graph path (``None`` before the first); the obstacles inflated by the limits'
         margin when a new set arrived, else ``None`` (keep the previous set).
@@ -179,18 +189,31 @@ class GraphFollower:
         self._path: Optional[GraphPath] = None
         self._starts = np.zeros(0)
 
-    def update(self, now_s: float, state: np.ndarray, path: Optional[GraphPath],
-               obstacles: Optional[ObstacleSet]) -> Optional[DriverOutput]:
+    def update(
+        self,
+        now_s: float,
+        state: np.ndarray,
+        path: Optional[GraphPath],
+        obstacles: Optional[ObstacleSet],
+    ) -> Optional[DriverOutput]:
         if path is None:
             return None
         if path is not self._path:
             self._path = path
             self._starts = path.t0_s + np.concatenate([[0.0], np.cumsum(path.durations_s)])
         # drop segments that ended before now (keep the last one: it holds the goal)
-        k = int(np.clip(np.searchsorted(self._starts, now_s, side="right") - 1, 0,
-                        len(path.durations_s) - 1))
-        return DriverOutput("fallback", path.control_points_m[k:], path.durations_s[k:],
-                            float(self._starts[k]), f"graph path {path.plan_id} (no MPC)")
+        k = int(
+            np.clip(
+                np.searchsorted(self._starts, now_s, side="right") - 1, 0, len(path.durations_s) - 1
+            )
+        )
+        return DriverOutput(
+            "fallback",
+            path.control_points_m[k:],
+            path.durations_s[k:],
+            float(self._starts[k]),
+            f"graph path {path.plan_id} (no MPC)",
+        )
 
 
 def _start_of(path: GraphPath) -> np.ndarray:
@@ -209,8 +232,9 @@ def _goal_of(path: GraphPath) -> np.ndarray:
     return np.concatenate([cp[-1], 3.0 * (cp[-1] - cp[-2]) / du])
 
 
-def continues(reference: Optional[DriverOutput], path: GraphPath, tol_m: float,
-              tol_mps: float) -> bool:
+def continues(
+    reference: Optional[DriverOutput], path: GraphPath, tol_m: float, tol_mps: float
+) -> bool:
     """Whether ``path`` starts on ``reference``: its first state is within ``tol_m`` /
     ``tol_mps`` (per axis) of the reference's at the path's ``t0_s`` (robot clock), which is
     how the planner stitches a replan onto the tracked reference. False without a reference
@@ -224,8 +248,10 @@ def continues(reference: Optional[DriverOutput], path: GraphPath, tol_m: float,
     if not 0.0 <= tau <= traj.duration_s:
         return False
     start = _start_of(path)
-    return bool(np.all(np.abs(traj.evaluate(tau) - start[:2]) <= tol_m)
-                and np.all(np.abs(traj.evaluate(tau, 1) - start[2:]) <= tol_mps))
+    return bool(
+        np.all(np.abs(traj.evaluate(tau) - start[:2]) <= tol_m)
+        and np.all(np.abs(traj.evaluate(tau, 1) - start[2:]) <= tol_mps)
+    )
 
 
 def _load_mpc_driver(ctx: ServiceContext, scenario_limits, workspace) -> RecedingDriver:
@@ -242,9 +268,12 @@ def _load_mpc_driver(ctx: ServiceContext, scenario_limits, workspace) -> Recedin
 
         return make_driver(load_robot(ctx.robot_config), scenario_limits, None, workspace)
     except (ImportError, ValueError) as e:
-        raise ConfigError(f"the MPC cannot be built ({type(e).__name__}: {e}); fix that, or "
-                          f"set driver: graph to follow the graph path unrefined",
-                          source="mpc service", path="driver") from None
+        raise ConfigError(
+            f"the MPC cannot be built ({type(e).__name__}: {e}); fix that, or "
+            f"set driver: graph to follow the graph path unrefined",
+            source="mpc service",
+            path="driver",
+        ) from None
 
 
 class MpcService(Service):
@@ -304,13 +333,19 @@ class MpcService(Service):
         else:
             self.driver = self._follower
             self.health = "degraded"
-            log.warning("mpc: driver: graph: the graph path is followed unrefined (no MPC); "
-                        "health degraded")
+            log.warning(
+                "mpc: driver: graph: the graph path is followed unrefined (no MPC); health degraded"
+            )
         self.metrics["driver_is_mpc"] = float(self.driver is not self._follower)
         log.info("mpc: driver %s", type(self.driver).__name__)
         bus = self.ctx.bus
-        bus.subscribe(self.inbox, "graph_path", GraphPath, timeout_s=float("inf"),
-                      on_message=self._on_graph_path)
+        bus.subscribe(
+            self.inbox,
+            "graph_path",
+            GraphPath,
+            timeout_s=float("inf"),
+            on_message=self._on_graph_path,
+        )
         bus.subscribe(self.inbox, "state", State, timeout_s=c.state_timeout_s)
         bus.subscribe(self.inbox, "obstacles", Obstacles, timeout_s=c.obstacles_timeout_s)
         self.pub = bus.publisher(Reference, realtime=True)
@@ -373,8 +408,7 @@ class MpcService(Service):
             return None, math.inf
         key = (obs.msg.header.seq, obs.msg.header.stamp_ns)
         if key != self._obs_key:
-            self._obs_set = ObstacleSet.from_flat(obs.msg.vertices_m, obs.msg.counts,
-                                                  self.margin_m)
+            self._obs_set = ObstacleSet.from_flat(obs.msg.vertices_m, obs.msg.counts, self.margin_m)
             self._obs_key = key
         return self._obs_set, obs.age_s
 
@@ -415,8 +449,14 @@ class MpcService(Service):
         if len(self._solve_ms) % 100 == 0:
             p = percentiles(self._solve_ms[-1000:])
             g = percentiles(self._gate_ms[-1000:])
-            self.metrics.update({"solve_ms_p50": p["p50"], "solve_ms_p99": p["p99"],
-                                 "gate_ms_p50": g["p50"], "gate_ms_p99": g["p99"]})
+            self.metrics.update(
+                {
+                    "solve_ms_p50": p["p50"],
+                    "solve_ms_p99": p["p99"],
+                    "gate_ms_p50": g["p50"],
+                    "gate_ms_p99": g["p99"],
+                }
+            )
 
     def _robot_clock_idle(self, t_robot: float, gen: int, new_obs) -> bool:
         """Whether this tick has nothing to do: the robot clock moved less than half a period
@@ -465,8 +505,11 @@ class MpcService(Service):
         if c.path_refresh_s is not None and t_robot - self._adopted_t >= c.path_refresh_s:
             return "refresh"
         if path.plan_id != self._deferred_id:  # checked and counted once per path
-            if not any(continues(r, path, c.continue_tol_m, c.continue_tol_mps)
-                       for r in reversed(self._recent) if r.t0_s <= path.t0_s):
+            if not any(
+                continues(r, path, c.continue_tol_m, c.continue_tol_mps)
+                for r in reversed(self._recent)
+                if r.t0_s <= path.t0_s
+            ):
                 return "resync"
             self._deferred_id = path.plan_id
             self.counters["graph_path.deferred"] += 1
@@ -499,11 +542,20 @@ class MpcService(Service):
             if c.tube_check and out.status != "hold":
                 self._count_tube_exit(state, cand, out.t0_s)
                 tube = (c.stop_tube_scale * self.tube[0], c.stop_tube_scale * self.tube[1])
-            v = vet(cand, out.t0_s, t_robot, obs_set, self.envelope,
-                    tracked=self._tracked, state=np.asarray(state.reduced), tube=tube,
-                    stop_delay_s=c.reference_expiry_s, prefer="earliest" if stale else "latest",
-                    step_s=c.stop_step_s,
-                    force_stop=f"obstacles {obs_age:.1f} s old" if stale else None)
+            v = vet(
+                cand,
+                out.t0_s,
+                t_robot,
+                obs_set,
+                self.envelope,
+                tracked=self._tracked,
+                state=np.asarray(state.reduced),
+                tube=tube,
+                stop_delay_s=c.reference_expiry_s,
+                prefer="earliest" if stale else "latest",
+                step_s=c.stop_step_s,
+                force_stop=f"obstacles {obs_age:.1f} s old" if stale else None,
+            )
             if not v.passed:
                 reason = "stale_obstacles" if stale else v.reason
                 self.counters[f"stop.{reason}"] += 1
@@ -530,13 +582,23 @@ class MpcService(Service):
         else:
             self.health = "degraded"
         src = self._good if status not in ("hold",) else None
-        self.pub.put(Reference(
-            header=self.pub.header(), plan_id=src.plan_id if src else -1, status=status,
-            message=message[:4000], t0_s=t0, control_points_m=cp, durations_s=du,
-            obstacles_seq=src.obstacles_seq if src else -1,
-            obstacles_stamp_ns=src.obstacles_stamp_ns if src else -1,
-            graph_stamp_ns=src.header.stamp_ns if src else -1, solve_ms=solve_ms,
-            expires_s=t_robot + c.reference_expiry_s, certified=certified))
+        self.pub.put(
+            Reference(
+                header=self.pub.header(),
+                plan_id=src.plan_id if src else -1,
+                status=status,
+                message=message[:4000],
+                t0_s=t0,
+                control_points_m=cp,
+                durations_s=du,
+                obstacles_seq=src.obstacles_seq if src else -1,
+                obstacles_stamp_ns=src.obstacles_stamp_ns if src else -1,
+                graph_stamp_ns=src.header.stamp_ns if src else -1,
+                solve_ms=solve_ms,
+                expires_s=t_robot + c.reference_expiry_s,
+                certified=certified,
+            )
+        )
         self.counters[f"reference.{status}"] += 1
         self._tracked = (BezierTrajectory(cp, du), t0)
         if status != "hold":
@@ -559,23 +621,38 @@ class MpcService(Service):
                 self._resync = True
             if self._in_tube:
                 self.counters["tube_exits"] += 1
-                log.info("mpc: robot left its tube by %.3f m / %.3f m/s%s", max(ep, 0.0),
-                         max(ev, 0.0), ": resync" if self._resync else " (velocity only)")
+                log.info(
+                    "mpc: robot left its tube by %.3f m / %.3f m/s%s",
+                    max(ep, 0.0),
+                    max(ev, 0.0),
+                    ": resync" if self._resync else " (velocity only)",
+                )
         self._in_tube = inside
 
     def _hold_output(self, state: State, t_robot: float) -> DriverOutput:
         """Before the first path: stay where the robot was when holding began (a stop from the
         measured state then, kept: the hold does not creep with the hopping robot)."""
         if self._hold is None:
-            empty = self._obs_set if self._obs_set is not None else \
-                ObstacleSet.from_polygons([], self.margin_m)
+            empty = (
+                self._obs_set
+                if self._obs_set is not None
+                else ObstacleSet.from_polygons([], self.margin_m)
+            )
             stop = stop_from_state(np.asarray(state.reduced), t_robot, empty, self.envelope)
-            self._hold = DriverOutput("hold", stop.trajectory.control_points,
-                                      stop.trajectory.durations_s, t_robot,
-                                      "no graph path yet: hold position", stop.certified)
+            self._hold = DriverOutput(
+                "hold",
+                stop.trajectory.control_points,
+                stop.trajectory.durations_s,
+                t_robot,
+                "no graph path yet: hold position",
+                stop.certified,
+            )
         return self._hold
 
     def report(self) -> dict:
-        return {"solve_ms": percentiles(self._solve_ms), "gate_ms": percentiles(self._gate_ms),
-                "ticks": len(self._solve_ms),
-                "driver": type(self.driver).__name__ if self.driver else None}
+        return {
+            "solve_ms": percentiles(self._solve_ms),
+            "gate_ms": percentiles(self._gate_ms),
+            "ticks": len(self._solve_ms),
+            "driver": type(self.driver).__name__ if self.driver else None,
+        }

@@ -54,8 +54,9 @@ def obstacles_message(result, *, source: str = "perception", header=None) -> Obs
     """
     if result.frame != "world":
         raise ValueError("obstacles messages carry world-frame polygons: give a calibration")
-    return Obstacles.from_polygons(result.polygons, source=source, header=header or Header(),
-                                   t_s=result.t_s)
+    return Obstacles.from_polygons(
+        result.polygons, source=source, header=header or Header(), t_s=result.t_s
+    )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -80,8 +81,9 @@ class PerceptionServiceConfig:
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
             raise ValueError(f"rate_hz must be finite and > 0, got {self.rate_hz!r}")
         if not (math.isfinite(self.state_timeout_s) and self.state_timeout_s > 0):
-            raise ValueError(f"state_timeout_s must be finite and > 0, got "
-                             f"{self.state_timeout_s!r}")
+            raise ValueError(
+                f"state_timeout_s must be finite and > 0, got {self.state_timeout_s!r}"
+            )
         if not (math.isfinite(self.camera_latency_s) and 0 <= self.camera_latency_s < 1):
             raise ValueError(f"camera_latency_s must be in [0, 1), got {self.camera_latency_s!r}")
 
@@ -110,12 +112,17 @@ class PerceptionService(Service):
         from polyhop.perception.pipeline import Perception
         from polyhop.perception.registry import create
 
-        cfg = load_perception_config(resolve_path(self.config.perception_config),
-                                     overrides=list(self.config.perception_overrides))
+        cfg = load_perception_config(
+            resolve_path(self.config.perception_config),
+            overrides=list(self.config.perception_overrides),
+        )
         if cfg.calibration is None:
-            raise ConfigError("the perception service needs a calibration (set calibration: in "
-                              f"{self.config.perception_config} or perception_overrides)",
-                              source=str(self.config.perception_config), path="calibration")
+            raise ConfigError(
+                "the perception service needs a calibration (set calibration: in "
+                f"{self.config.perception_config} or perception_overrides)",
+                source=str(self.config.perception_config),
+                path="calibration",
+            )
         self.pcfg = cfg
         kw = {"bus": self.ctx.bus} if cfg.camera.type == "topic" else {}
         self.camera = create("camera", cfg.camera, **kw)
@@ -123,32 +130,44 @@ class PerceptionService(Service):
         self.camera.open()
         self.pub = self.ctx.bus.publisher(Obstacles, realtime=True)
         c = self.config
-        self.mask_robot = c.robot_mask == "on" or (c.robot_mask == "auto"
-                                                   and self.ctx.mode == "hardware")
+        self.mask_robot = c.robot_mask == "on" or (
+            c.robot_mask == "auto" and self.ctx.mode == "hardware"
+        )
         if self.mask_robot:
             from polyhop.deploy.messages import State
             from polyhop.perception.robot_mask import robot_silhouettes
 
             # refuse at start what would fail every frame (no camera centre and no lean_m)
             try:
-                robot_silhouettes((0.0, 0.0, 0.45), (1.0, 0.0, 0.0, 0.0), cfg.robot_mask,
-                                  self.perception.calibration.camera_position_m)
+                robot_silhouettes(
+                    (0.0, 0.0, 0.45),
+                    (1.0, 0.0, 0.0, 0.0),
+                    cfg.robot_mask,
+                    self.perception.calibration.camera_position_m,
+                )
             except ValueError as e:
-                raise ConfigError(str(e), source=str(self.config.perception_config),
-                                  path="robot_mask") from None
+                raise ConfigError(
+                    str(e), source=str(self.config.perception_config), path="robot_mask"
+                ) from None
             self.ctx.bus.subscribe(self.inbox, "state", State, timeout_s=c.state_timeout_s)
         if self.config.wait_for_subscriber_s > 0:  # a one-shot replay must not talk to nobody
             deadline = time.monotonic() + self.config.wait_for_subscriber_s
             while not self.pub.matched and time.monotonic() < deadline:
                 time.sleep(0.02)
             if not self.pub.matched:
-                log.warning("perception: no subscriber for obstacles after %.1f s; going on",
-                            self.config.wait_for_subscriber_s)
+                log.warning(
+                    "perception: no subscriber for obstacles after %.1f s; going on",
+                    self.config.wait_for_subscriber_s,
+                )
         if self.ctx.run_dir is not None and self.config.log_obstacles:
             self._log = open(self.ctx.output_path("obstacles_perception.jsonl"), "w")
-        log.info("perception: %s camera, %s segmenter, calibration %s, robot mask %s",
-                 cfg.camera.type, cfg.segmenter.type, cfg.calibration,
-                 "on" if self.mask_robot else "off")
+        log.info(
+            "perception: %s camera, %s segmenter, calibration %s, robot mask %s",
+            cfg.camera.type,
+            cfg.segmenter.type,
+            cfg.calibration,
+            "on" if self.mask_robot else "off",
+        )
 
     def step(self, now_s: float) -> None:
         frame = self.camera.read()
@@ -168,14 +187,28 @@ class PerceptionService(Service):
         self._process_ms.append(result.timings_ms["total"])
         self.counters["published"] += 1
         if self._log is not None:
-            self._log.write(json.dumps({"index": frame.index, "t_s": frame.t_s, "ids": result.ids,
-                                        "polygons": [np.round(p, 6).tolist()
-                                                     for p in result.polygons]}) + "\n")
+            self._log.write(
+                json.dumps(
+                    {
+                        "index": frame.index,
+                        "t_s": frame.t_s,
+                        "ids": result.ids,
+                        "polygons": [np.round(p, 6).tolist() for p in result.polygons],
+                    }
+                )
+                + "\n"
+            )
         if len(self._latency_ms) % 10 == 0:
             p = percentiles(self._latency_ms[-300:])
             q = percentiles(self._process_ms[-300:])
-            self.metrics.update({"latency_ms_p50": p["p50"], "latency_ms_p99": p["p99"],
-                                 "process_ms_p50": q["p50"], "obstacles": len(result.polygons)})
+            self.metrics.update(
+                {
+                    "latency_ms_p50": p["p50"],
+                    "latency_ms_p99": p["p99"],
+                    "process_ms_p50": q["p50"],
+                    "obstacles": len(result.polygons),
+                }
+            )
         self.counters["lost"] = int(self.camera.counters.get("lost", 0))
 
     def _robot_pose(self, frame) -> Optional[tuple[np.ndarray, np.ndarray]]:
@@ -196,8 +229,9 @@ class PerceptionService(Service):
         if why is not None:
             self.counters["robot_mask.no_state"] += 1
             self.health, self._mask_degraded = "degraded", True
-            self.last_error = f"robot mask: {why}; the robot is not masked out (it may be " \
-                              f"seen as an obstacle)"
+            self.last_error = (
+                f"robot mask: {why}; the robot is not masked out (it may be seen as an obstacle)"
+            )
             return None
         if self._mask_degraded:  # clear only what the mask itself reported
             self.health, self.last_error, self._mask_degraded = "ok", "", False
@@ -210,8 +244,11 @@ class PerceptionService(Service):
         if not self.config.exit_at_end or getattr(self, "_done", False):
             return
         self._done = True
-        log.info("perception: end of the %s source after %d frames", self.pcfg.camera.type,
-                 self.counters["frames"])
+        log.info(
+            "perception: end of the %s source after %d frames",
+            self.pcfg.camera.type,
+            self.counters["frames"],
+        )
         if self.on_finished is not None:
             self.on_finished()
         else:  # the Runner stops on SIGINT/SIGTERM like on Ctrl-C
@@ -228,6 +265,9 @@ class PerceptionService(Service):
         super().shutdown()
 
     def report(self) -> dict:
-        return {"latency_ms": percentiles(self._latency_ms),
-                "process_ms": percentiles(self._process_ms),
-                "frames": int(self.counters["frames"]), "published": int(self.counters["published"])}
+        return {
+            "latency_ms": percentiles(self._latency_ms),
+            "process_ms": percentiles(self._process_ms),
+            "frames": int(self.counters["frames"]),
+            "published": int(self.counters["published"]),
+        }

@@ -95,18 +95,24 @@ class PlannerServiceConfig:
         if not (math.isfinite(self.lead_s) and self.lead_s >= 0):
             raise ValueError(f"lead_s must be finite and >= 0, got {self.lead_s!r}")
         if not 0 < self.start_vmax_fraction <= 1:
-            raise ValueError(f"start_vmax_fraction must be in (0, 1], got "
-                             f"{self.start_vmax_fraction!r}")
+            raise ValueError(
+                f"start_vmax_fraction must be in (0, 1], got {self.start_vmax_fraction!r}"
+            )
 
 
-def _prepend(traj: BezierTrajectory, nodes: np.ndarray, a: np.ndarray, b: np.ndarray,
-             duration_s: float) -> tuple[BezierTrajectory, np.ndarray]:
+def _prepend(
+    traj: BezierTrajectory, nodes: np.ndarray, a: np.ndarray, b: np.ndarray, duration_s: float
+) -> tuple[BezierTrajectory, np.ndarray]:
     """``traj`` after one cubic from state ``a`` to ``b`` (``b`` its start) over ``duration_s``,
     and its node states ``(K + 2, 4)``."""
     first = states_to_control_points(a, b, duration_s)[None]
-    return (BezierTrajectory(np.concatenate([first, traj.control_points]),
-                             np.concatenate([[duration_s], traj.durations_s])),
-            np.concatenate([np.asarray(a, dtype=float)[None], nodes]))
+    return (
+        BezierTrajectory(
+            np.concatenate([first, traj.control_points]),
+            np.concatenate([[duration_s], traj.durations_s]),
+        ),
+        np.concatenate([np.asarray(a, dtype=float)[None], nodes]),
+    )
 
 
 def _knot_states(traj: BezierTrajectory) -> np.ndarray:
@@ -152,7 +158,8 @@ class PlannerService(Service):
         # obstacle change -> graph path, per change planned: transport (stamp -> received),
         # wait (received -> the step that plans it), pack (step start -> plan), plan, total
         self._change_ms: dict[str, list[float]] = {
-            k: [] for k in ("transport", "wait", "pack", "plan", "total")}
+            k: [] for k in ("transport", "wait", "pack", "plan", "total")
+        }
         self._pending = False  # a change (obstacles, goal) not planned for yet
         self._last_plan = -np.inf
         self._period = 1.0 / config.rate_hz
@@ -165,20 +172,28 @@ class PlannerService(Service):
         from polyhop.robot import load_robot
 
         if self.ctx.scenario is None:
-            raise ConfigError("the planner needs --scenario (workspace, limits, initial goal)",
-                              source="polyhop service planner")
+            raise ConfigError(
+                "the planner needs --scenario (workspace, limits, initial goal)",
+                source="polyhop service planner",
+            )
         robot = load_robot(self.ctx.robot_config)
         scenario, limits = self.ctx.scenario_and_limits(robot)
-        pcfg = load_config(PlannerConfig, resolve_path(self.config.planner_config),
-                           overrides=list(self.config.planner_overrides))
+        pcfg = load_config(
+            PlannerConfig,
+            resolve_path(self.config.planner_config),
+            overrides=list(self.config.planner_overrides),
+        )
         t0 = time.perf_counter()
         try:
             self.planner = Planner(scenario.workspace, limits, pcfg)
         except ValueError as e:  # e.g. a workspace whose graph exceeds graph.max_nodes
             raise ConfigError(str(e), source=str(self.ctx.scenario)) from None
-        log.info("planner: graph of %d nodes, %d edges ready in %.0f ms",
-                 self.planner.graph.n_nodes, self.planner.graph.n_edges,
-                 1e3 * (time.perf_counter() - t0))
+        log.info(
+            "planner: graph of %d nodes, %d edges ready in %.0f ms",
+            self.planner.graph.n_nodes,
+            self.planner.graph.n_edges,
+            1e3 * (time.perf_counter() - t0),
+        )
         self.goal = np.asarray(scenario.goal, dtype=float)
         self.tube = (float(robot.tube.position_m), float(robot.tube.velocity_mps))
         self.vmax = limits.vmax_mps if pcfg.polytope == "robot" else pcfg.paper.vmax_mps
@@ -187,10 +202,16 @@ class PlannerService(Service):
         self._lead_ok = pcfg.polytope == "robot"
         bus = self.ctx.bus
         c = self.config
-        bus.subscribe(self.inbox, "obstacles", Obstacles, timeout_s=c.obstacles_timeout_s,
-                      on_message=self._on_obstacles)
-        bus.subscribe(self.inbox, "state", State, timeout_s=c.state_timeout_s,
-                      on_message=self._on_state)
+        bus.subscribe(
+            self.inbox,
+            "obstacles",
+            Obstacles,
+            timeout_s=c.obstacles_timeout_s,
+            on_message=self._on_obstacles,
+        )
+        bus.subscribe(
+            self.inbox, "state", State, timeout_s=c.state_timeout_s, on_message=self._on_state
+        )
         bus.subscribe(self.inbox, "goal", "goal", timeout_s=float("inf"), on_message=self.wake_on)
         bus.subscribe(self.inbox, "reference", Reference, timeout_s=c.reference_timeout_s)
         self.pub = bus.publisher(GraphPath, realtime=True)  # on the obstacle -> reference path
@@ -199,8 +220,9 @@ class PlannerService(Service):
 
     @staticmethod
     def _digest(msg: Obstacles) -> bytes:
-        return hashlib.blake2b(msg.counts.tobytes() + msg.vertices_m.tobytes(),
-                               digest_size=16).digest()
+        return hashlib.blake2b(
+            msg.counts.tobytes() + msg.vertices_m.tobytes(), digest_size=16
+        ).digest()
 
     def _on_obstacles(self, msg: Obstacles, recv_ns: int) -> None:
         """Zenoh thread: a set whose content differs from the last one received is a *change*:
@@ -228,17 +250,25 @@ class PlannerService(Service):
         # an obstacle or goal change stays pending until a plan has actually been made
         if obs.msg is not None:
             self._pending |= self._update_obstacles(obs.msg, obs.received_ns)
-        changed = self._pending or (st.new and now_s - self._last_plan >= self._period
-                                    and self._state_wants_plan(st.msg))
+        changed = self._pending or (
+            st.new and now_s - self._last_plan >= self._period and self._state_wants_plan(st.msg)
+        )
         if not changed and now_s - self._last_pub < self.config.republish_s:
             return
         if not (st.fresh and obs.fresh):
             missing = [n for n, x in (("state", st), ("obstacles", obs)) if not x.fresh]
             self.health = "degraded"
-            self._publish(GraphPath(header=self.pub.header(), plan_id=self._plan_id,
-                                    status="stale_input",
-                                    message=f"waiting for fresh {' and '.join(missing)}",
-                                    goal_id=self._goal_id, goal_m=self.goal), now_s)
+            self._publish(
+                GraphPath(
+                    header=self.pub.header(),
+                    plan_id=self._plan_id,
+                    status="stale_input",
+                    message=f"waiting for fresh {' and '.join(missing)}",
+                    goal_id=self._goal_id,
+                    goal_m=self.goal,
+                ),
+                now_s,
+            )
             return
         if not changed:  # nothing new: republish the current answer for late joiners
             if self._last_msg is not None:
@@ -271,8 +301,10 @@ class PlannerService(Service):
             return True  # control holds: plan from the state
         tr = tracked[0]
         # before or past the tracked path: replan unless it has ended at the goal
-        return not (tau > tr.duration_s and np.allclose(tr.evaluate(tr.duration_s),
-                                                         self.goal[:2], atol=1e-6))
+        return not (
+            tau > tr.duration_s
+            and np.allclose(tr.evaluate(tr.duration_s), self.goal[:2], atol=1e-6)
+        )
 
     def _take_goal(self, g, now_s: float) -> None:
         """A goal message: a repeat of the goal planned to changes nothing; a repeat of a
@@ -285,8 +317,10 @@ class PlannerService(Service):
         if (gid and gid == self._goal_id) or (not gid and same and self._goal_id <= 0):
             return
         rejected = self._rejected
-        if rejected is not None and ((gid and gid == rejected.goal_id)
-                                     or (not gid and np.array_equal(g.state, rejected.goal_m))):
+        if rejected is not None and (
+            (gid and gid == rejected.goal_id)
+            or (not gid and np.array_equal(g.state, rejected.goal_m))
+        ):
             self.pub.put(dataclasses.replace(rejected, header=self.pub.header()))
             return
         obs = self.inbox.get("obstacles", mark=False)
@@ -302,12 +336,20 @@ class PlannerService(Service):
     def _reject(self, g, status: str, why: str, now_s: float) -> None:
         self.counters["goals.rejected"] += 1
         keep = self.goal if self.goal is not None else np.zeros(4)
-        text = (f"goal ({g.pos_m[0]:.2f}, {g.pos_m[1]:.2f}) rejected: {why}; keeping goal "
-                f"({keep[0]:.2f}, {keep[1]:.2f})")
+        text = (
+            f"goal ({g.pos_m[0]:.2f}, {g.pos_m[1]:.2f}) rejected: {why}; keeping goal "
+            f"({keep[0]:.2f}, {keep[1]:.2f})"
+        )
         log.warning("planner: %s", text)
-        msg = GraphPath(header=self.pub.header(), plan_id=self._plan_id, status=status,
-                        message=text[:4000], goal_id=g.goal_id, goal_m=g.state,
-                        goal_accepted=False)
+        msg = GraphPath(
+            header=self.pub.header(),
+            plan_id=self._plan_id,
+            status=status,
+            message=text[:4000],
+            goal_id=g.goal_id,
+            goal_m=g.state,
+            goal_accepted=False,
+        )
         self._rejected = msg
         self._publish(msg, now_s)
 
@@ -345,8 +387,13 @@ class PlannerService(Service):
         counts = np.asarray(msg.counts, dtype=np.int64)
         verts = np.asarray(msg.vertices_m, dtype=np.float64)
         prev = self._packed
-        if (prev is not None and prev[0].margin_m == margin and prev[1].shape == counts.shape
-                and np.array_equal(prev[1], counts) and prev[2].shape == verts.shape):
+        if (
+            prev is not None
+            and prev[0].margin_m == margin
+            and prev[1].shape == counts.shape
+            and np.array_equal(prev[1], counts)
+            and prev[2].shape == verts.shape
+        ):
             owner = prev[3]  # polygon of each vertex
             changed = np.unique(owner[(verts != prev[2]).any(axis=1)])
             if changed.size <= max(1, counts.size // 20):
@@ -354,8 +401,9 @@ class PlannerService(Service):
                 self._packed = (out, counts, verts, owner)
                 return out
         out = ObstacleSet.from_flat(verts, counts, margin)
-        self._packed = (out, counts, verts, np.repeat(np.arange(counts.size), counts)) \
-            if counts.size else None
+        self._packed = (
+            (out, counts, verts, np.repeat(np.arange(counts.size), counts)) if counts.size else None
+        )
         return out
 
     def _obstacle_set(self, msg: Obstacles):
@@ -427,8 +475,11 @@ class PlannerService(Service):
             return None  # the path could not start exactly there
         if self._lead_poly is None:
             self._lead_poly = ReachablePolytope.from_bounds(
-                duration_s=lead, position_box=self.planner.node_box, vmax_mps=self.vmax,
-                amax_mps2=float(self.planner.limits.amax_mps2))
+                duration_s=lead,
+                position_box=self.planner.node_box,
+                vmax_mps=self.vmax,
+                amax_mps2=float(self.planner.limits.amax_mps2),
+            )
         if not self._lead_poly.contains(a[None], b[None])[0]:
             self.counters["lead.infeasible"] += 1
             return None
@@ -473,27 +524,35 @@ class PlannerService(Service):
         if result.status.value == "start_in_collision" and self._good is not None:
             # the stitched start may sit in a newly moved obstacle: try the measured state
             self.counters["restarts_from_state"] += 1
-            result = self.planner.plan(self._clamp(np.array(state.reduced, dtype=float)),
-                                       self.goal, obs_set)
+            result = self.planner.plan(
+                self._clamp(np.array(state.reduced, dtype=float)), self.goal, obs_set
+            )
         accepted = True
-        goal_fault = (result.status.value == "goal_in_collision"
-                      or (result.status.value == "invalid_input"
-                          and result.message.startswith("goal")))
+        goal_fault = result.status.value == "goal_in_collision" or (
+            result.status.value == "invalid_input" and result.message.startswith("goal")
+        )
         if candidate is not None and goal_fault:
             # the goal itself is unusable (inside an obstacle, outside the workspace): say so
             # in this answer (goal_accepted False) and keep planning to the previous goal
             accepted = False
             self.counters["goals.rejected"] += 1
-            log.warning("planner: goal (%.2f, %.2f) rejected (%s): %s; keeping goal "
-                        "(%.2f, %.2f)", candidate[0][0], candidate[0][1], result.status.value,
-                        result.message, previous[0][0], previous[0][1])
+            log.warning(
+                "planner: goal (%.2f, %.2f) rejected (%s): %s; keeping goal (%.2f, %.2f)",
+                candidate[0][0],
+                candidate[0][1],
+                result.status.value,
+                result.message,
+                previous[0][0],
+                previous[0][1],
+            )
         elif candidate is not None:
             self.counters["goals.accepted"] += 1
         ms = 1e3 * (time.perf_counter() - t0)
         self._replan_ms.append(ms)
         self._cut_ms.append(float(result.timings_ms.get("cut", 0.0)))
-        self._cut_search_ms.append(float(result.timings_ms.get("cut", 0.0))
-                                   + float(result.timings_ms.get("search", 0.0)))
+        self._cut_search_ms.append(
+            float(result.timings_ms.get("cut", 0.0)) + float(result.timings_ms.get("search", 0.0))
+        )
         self._plan_id += 1
         self.counters[f"plans.{result.status.value}"] += 1
         if result.cut_update:
@@ -515,20 +574,30 @@ class PlannerService(Service):
             traj, nodes = _prepend(traj, nodes, nodes[0], nodes[0], self.config.rest_hold_s)
             self.counters["rest_hold"] += 1
         msg = GraphPath(
-            header=self.pub.header(), plan_id=self._plan_id, status=result.status.value,
+            header=self.pub.header(),
+            plan_id=self._plan_id,
+            status=result.status.value,
             message=result.message[:4000],
             nodes=nodes if nodes is not None else np.zeros((0, 4)),
             control_points_m=traj.control_points if traj is not None else np.zeros((0, 4, 2)),
             durations_s=traj.durations_s if traj is not None else np.zeros(0),
-            t0_s=state.t_s, obstacles_seq=self._obs_change[0],
+            t0_s=state.t_s,
+            obstacles_seq=self._obs_change[0],
             obstacles_stamp_ns=self._obs_change[1],
             cut_ms=float(result.timings_ms.get("cut", 0.0)),
             search_ms=float(result.timings_ms.get("search", 0.0)),
-            goal_id=self._goal_id, goal_m=self.goal, goal_accepted=accepted)
+            goal_id=self._goal_id,
+            goal_m=self.goal,
+            goal_accepted=accepted,
+        )
         if not accepted:
-            msg = dataclasses.replace(msg, message=(
-                f"goal ({self.goal[0]:.2f}, {self.goal[1]:.2f}) rejected: {result.message}; "
-                f"keeping goal ({previous[0][0]:.2f}, {previous[0][1]:.2f})")[:4000])
+            msg = dataclasses.replace(
+                msg,
+                message=(
+                    f"goal ({self.goal[0]:.2f}, {self.goal[1]:.2f}) rejected: {result.message}; "
+                    f"keeping goal ({previous[0][0]:.2f}, {previous[0][1]:.2f})"
+                )[:4000],
+            )
             self.goal, self._goal_id = previous
             self._rejected = msg
             self._pending = True  # plan to the kept goal next
@@ -543,9 +612,14 @@ class PlannerService(Service):
         self._change_recv_ns = 0
         if len(self._replan_ms) % 20 == 0:
             p = percentiles(self._replan_ms[-200:])
-            self.metrics.update({"replan_ms_p50": p["p50"], "replan_ms_p99": p["p99"],
-                                 "edges_after_cut": result.edges_after_cut,
-                                 "obstacles": len(obstacles.counts)})
+            self.metrics.update(
+                {
+                    "replan_ms_p50": p["p50"],
+                    "replan_ms_p99": p["p99"],
+                    "edges_after_cut": result.edges_after_cut,
+                    "obstacles": len(obstacles.counts),
+                }
+            )
 
     def _republished(self) -> GraphPath:
         m = self._last_msg
@@ -561,11 +635,16 @@ class PlannerService(Service):
                 self._good, self._good_traj = msg, msg.trajectory()
 
     def report(self) -> dict:
-        return {"replan_ms": percentiles(self._replan_ms), "cut_ms": percentiles(self._cut_ms),
-                "cut_search_ms": percentiles(self._cut_search_ms),
-                "replans": len(self._replan_ms),
-                "change_stages_ms": {k: percentiles(v) for k, v in self._change_ms.items()},
-                "changes_planned": len(self._change_ms["total"]),
-                "obstacles": int(self.metrics.get("obstacles", 0)),
-                "graph": {"nodes": self.planner.graph.n_nodes if self.planner else 0,
-                          "edges": self.planner.graph.n_edges if self.planner else 0}}
+        return {
+            "replan_ms": percentiles(self._replan_ms),
+            "cut_ms": percentiles(self._cut_ms),
+            "cut_search_ms": percentiles(self._cut_search_ms),
+            "replans": len(self._replan_ms),
+            "change_stages_ms": {k: percentiles(v) for k, v in self._change_ms.items()},
+            "changes_planned": len(self._change_ms["total"]),
+            "obstacles": int(self.metrics.get("obstacles", 0)),
+            "graph": {
+                "nodes": self.planner.graph.n_nodes if self.planner else 0,
+                "edges": self.planner.graph.n_edges if self.planner else 0,
+            },
+        }

@@ -39,8 +39,15 @@ from polyhop.deploy.messages import Header, Status
 from polyhop.priority import current_priority
 from polyhop.signals import SignalStop
 
-__all__ = ["ServiceContext", "Service", "Runner", "RunnerConfig", "RateMeter", "percentiles",
-           "plain_json"]
+__all__ = [
+    "ServiceContext",
+    "Service",
+    "Runner",
+    "RunnerConfig",
+    "RateMeter",
+    "percentiles",
+    "plain_json",
+]
 
 log = logging.getLogger(__name__)
 
@@ -71,8 +78,9 @@ class RunnerConfig:
         if not self.status_hz > 0:
             raise ValueError(f"status_hz must be > 0, got {self.status_hz!r}")
         if not (math.isfinite(self.gil_switch_interval_s) and self.gil_switch_interval_s > 0):
-            raise ValueError(f"gil_switch_interval_s must be finite and > 0, got "
-                             f"{self.gil_switch_interval_s!r}")
+            raise ValueError(
+                f"gil_switch_interval_s must be finite and > 0, got {self.gil_switch_interval_s!r}"
+            )
 
 
 @dataclass
@@ -138,7 +146,7 @@ class ServiceContext:
         p = Path(self.run_dir) / name
         if self.instance:
             suffix = "".join(p.suffixes)
-            p = p.with_name(f"{p.name[:len(p.name) - len(suffix)]}.{self.instance}{suffix}")
+            p = p.with_name(f"{p.name[: len(p.name) - len(suffix)]}.{self.instance}{suffix}")
         return p
 
 
@@ -276,20 +284,25 @@ class Runner:
         if isinstance(inbox, Inbox):
             counters.update(inbox.counters())
         counters.update(svc.ctx.drops.counters())
-        metrics = {k: float(v) for k, v in list(svc.metrics.items())
-                   if math.isfinite(float(v))}
+        metrics = {k: float(v) for k, v in list(svc.metrics.items()) if math.isfinite(float(v))}
         metrics.update({k: v for k, v in self.meter.step_stats().items() if math.isfinite(v)})
         metrics.update(current_priority(self._loop_tid))  # what took effect (polyhop status)
         metrics["running"] = 1.0 if self._phase == "running" else 0.0  # the loop runs
         health = self._phase if self._phase != "running" else svc.health
         pub = self._status_pub
-        return Status(header=pub.header() if pub else Header(), service=svc.NAME,
-                      health=health, pid=os.getpid(),
-                      rate_hz=self.meter.rate_hz(now), target_hz=svc.rate_hz,
-                      uptime_s=now - self._t_start, cpu_percent=self._cpu_percent,
-                      counters=dict(list(counters.items())[:256]),
-                      metrics=dict(list(metrics.items())[:256]),
-                      last_error=(self._last_error or svc.last_error)[:1000])
+        return Status(
+            header=pub.header() if pub else Header(),
+            service=svc.NAME,
+            health=health,
+            pid=os.getpid(),
+            rate_hz=self.meter.rate_hz(now),
+            target_hz=svc.rate_hz,
+            uptime_s=now - self._t_start,
+            cpu_percent=self._cpu_percent,
+            counters=dict(list(counters.items())[:256]),
+            metrics=dict(list(metrics.items())[:256]),
+            last_error=(self._last_error or svc.last_error)[:1000],
+        )
 
     def _heartbeat(self) -> None:
         period = 1.0 / self.config.status_hz
@@ -297,8 +310,7 @@ class Runner:
         while not self._stop.wait(period):
             self._publish_status()
             if self.config.exit_with_parent and os.getppid() != parent:
-                log.error("%s: the launcher (pid %d) is gone; stopping", self.service.NAME,
-                          parent)
+                log.error("%s: the launcher (pid %d) is gone; stopping", self.service.NAME, parent)
                 self.stop()
 
     def _publish_status(self) -> None:
@@ -321,8 +333,9 @@ class Runner:
         self.service.counters["errors"] += 1
         if text not in self._errors_seen:
             self._errors_seen.add(text)
-            log.exception("%s: step failed (further identical errors are only counted)",
-                          self.service.NAME)
+            log.exception(
+                "%s: step failed (further identical errors are only counted)", self.service.NAME
+            )
 
     def run(self) -> int:
         """Configure, loop, shut down. Returns the process exit status (0 clean, 1 failure, 2 a
@@ -406,8 +419,12 @@ class Runner:
                 consecutive += 1
                 self._error(exc)
                 if consecutive >= self.config.max_consecutive_errors:
-                    log.error("%s: %d step errors in a row, exiting so that the launcher can "
-                              "restart the service", svc.NAME, consecutive)
+                    log.error(
+                        "%s: %d step errors in a row, exiting so that the launcher can "
+                        "restart the service",
+                        svc.NAME,
+                        consecutive,
+                    )
                     return 1
             t1 = time.monotonic()
             last_step = t
@@ -436,13 +453,19 @@ class Runner:
                 rates = list(self._rates)
                 cpu = list(self._cpu_samples)
             doc = {
-                "service": svc.NAME, "pid": os.getpid(), "exit_code": code,
-                "target_hz": svc.rate_hz, "steps": self.meter.total, "wall_s": wall,
+                "service": svc.NAME,
+                "pid": os.getpid(),
+                "exit_code": code,
+                "target_hz": svc.rate_hz,
+                "steps": self.meter.total,
+                "wall_s": wall,
                 "achieved_hz_median": percentiles(rates, (50,))["p50"] if rates else 0.0,
                 "achieved_hz_p1": percentiles(rates, (1,))["p1"] if rates else 0.0,
                 "cpu_percent_mean": sum(cpu) / len(cpu) if cpu else 0.0,
                 "cpu_s": time.process_time(),
-                "counters": st.counters, "metrics": st.metrics, "last_error": st.last_error,
+                "counters": st.counters,
+                "metrics": st.metrics,
+                "last_error": st.last_error,
             }
             doc.update(svc.report())
             doc["instance"] = svc.ctx.instance

@@ -107,8 +107,10 @@ class SimServiceConfig:
 
     def __post_init__(self) -> None:
         if not (self.camera_hz >= 0 and 1 <= self.jpeg_quality <= 100):
-            raise ValueError(f"camera_hz must be >= 0 and jpeg_quality in 1..100, got "
-                             f"{self.camera_hz!r}, {self.jpeg_quality!r}")
+            raise ValueError(
+                f"camera_hz must be >= 0 and jpeg_quality in 1..100, got "
+                f"{self.camera_hz!r}, {self.jpeg_quality!r}"
+            )
         for name in ("rate_hz", "obstacles_hz", "truth_hz", "watchdog_s", "goal_tolerance_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
@@ -141,8 +143,13 @@ class SimService(Service):
         self.robot_side = None
         self._port = None  # RobotPort: the robot end of the UDP link
         self._started = False
-        self._truth: dict[str, list] = {"t": [], "torso_pos": [], "foot_pos": [],
-                                        "torso_quat": [], "contact": []}
+        self._truth: dict[str, list] = {
+            "t": [],
+            "torso_pos": [],
+            "foot_pos": [],
+            "torso_quat": [],
+            "contact": [],
+        }
         self._next_truth = 0.0
         self._next_obs = 0.0
         self._next_cam = 0.0
@@ -171,8 +178,9 @@ class SimService(Service):
         self.scenario = load_scenario(self.ctx.scenario)
         self.robot = load_robot(self.ctx.robot_config)
         self.sim = HopperSim(self.robot, self.scenario)
-        self.robot_side = SimRobot(self.sim, watchdog_s=self.config.watchdog_s,
-                                   wait_for_command=True)
+        self.robot_side = SimRobot(
+            self.sim, watchdog_s=self.config.watchdog_s, wait_for_command=True
+        )
         self._foot_site = mujoco.mj_name2id(self.sim.model, mujoco.mjtObj.mjOBJ_SITE, "foot_site")
         self._goal = np.asarray(self.scenario.goal[:2], dtype=float)
         c = self.config.link
@@ -181,15 +189,22 @@ class SimService(Service):
         from polyhop.control.udp import RobotPort
 
         try:
-            self._port = RobotPort(c.bind_host, c.robot_port, c.controller_host,
-                                   c.controller_port, c.key_file, self.config.watchdog_s,
-                                   seq_window=c.seq_window)
+            self._port = RobotPort(
+                c.bind_host,
+                c.robot_port,
+                c.controller_host,
+                c.controller_port,
+                c.key_file,
+                self.config.watchdog_s,
+                seq_window=c.seq_window,
+            )
         except (KeyFileError, ValueError) as e:
             raise ConfigError(f"sim link: {e}") from None
         bus = self.ctx.bus
         bus.subscribe(self.inbox, "graph_path", GraphPath, timeout_s=math.inf)
-        self.obs_pub = bus.publisher(Obstacles, realtime=True) if self.config.publish_obstacles \
-            else None
+        self.obs_pub = (
+            bus.publisher(Obstacles, realtime=True) if self.config.publish_obstacles else None
+        )
         self.cam_pub = bus.publisher(Camera) if self.config.camera_hz > 0 else None
         if self.ctx.run_dir is not None:
             self._obs_log = open(self.ctx.output_path("obstacles.jsonl"), "w")
@@ -267,13 +282,27 @@ class SimService(Service):
             self.counters["contacts"] += 1
             self.metrics["contacts"] = float(self.counters["contacts"])
             h = hits[0]
-            log.warning("sim: robot %s touches obstacle %d at t=%.3f s (depth %.4f m)",
-                        h.robot_geom, h.obstacle, self.sim.time_s, h.depth_m)
+            log.warning(
+                "sim: robot %s touches obstacle %d at t=%.3f s (depth %.4f m)",
+                h.robot_geom,
+                h.obstacle,
+                self.sim.time_s,
+                h.depth_m,
+            )
             if self._obs_log is not None:  # on disk at once: a killed sim still tells it
-                self._obs_log.write(json.dumps({
-                    "t_s": self.sim.time_s, "wall_ns": time.time_ns(), "event": "contact",
-                    "robot_geom": h.robot_geom, "obstacle": int(h.obstacle),
-                    "depth_m": float(h.depth_m)}) + "\n")
+                self._obs_log.write(
+                    json.dumps(
+                        {
+                            "t_s": self.sim.time_s,
+                            "wall_ns": time.time_ns(),
+                            "event": "contact",
+                            "robot_geom": h.robot_geom,
+                            "obstacle": int(h.obstacle),
+                            "depth_m": float(h.depth_m),
+                        }
+                    )
+                    + "\n"
+                )
                 self._obs_log.flush()
         if hits:
             self.counters["contact_steps"] += 1
@@ -291,8 +320,13 @@ class SimService(Service):
     def _check_goal(self, t: float) -> None:
         # the goal is the planner's (an accepted goal: a rejected one never becomes it)
         gp = self.inbox.get("graph_path")
-        if gp.new and gp.msg is not None and gp.msg.goal_accepted and gp.msg.goal_m.size \
-                and gp.msg.goal_id != self._goal_id:
+        if (
+            gp.new
+            and gp.msg is not None
+            and gp.msg.goal_accepted
+            and gp.msg.goal_m.size
+            and gp.msg.goal_id != self._goal_id
+        ):
             self._goal_id = gp.msg.goal_id
             new = np.asarray(gp.msg.goal_m[:2], dtype=float)
             if not np.array_equal(new, self._goal):
@@ -305,8 +339,7 @@ class SimService(Service):
         if not self._started or self.metrics.get("goal_reached"):
             return
         xy = self.sim.data.qpos[0:2]
-        if math.hypot(xy[0] - self._goal[0], xy[1] - self._goal[1]) <= \
-                self.config.goal_tolerance_m:
+        if math.hypot(xy[0] - self._goal[0], xy[1] - self._goal[1]) <= self.config.goal_tolerance_m:
             self.metrics["goal_reached"] = 1.0
             self.metrics["time_to_goal_s"] = t - self._goal_set_t
             log.info("sim: goal reached after %.2f s", t - self._goal_set_t)
@@ -322,11 +355,17 @@ class SimService(Service):
                 if gp is None or not gp.ok:
                     log.warning("sim: move at t=%.2f skipped: no current path", mv.t_s)
                     continue
-                target = _point_along(np.asarray(gp.control_points_m),
-                                      self.sim.data.qpos[0:2].copy(), mv.onto_path_ahead_m)
+                target = _point_along(
+                    np.asarray(gp.control_points_m),
+                    self.sim.data.qpos[0:2].copy(),
+                    mv.onto_path_ahead_m,
+                )
                 if target is None:
-                    log.warning("sim: move at t=%.2f skipped: path shorter than %.2f m",
-                                mv.t_s, mv.onto_path_ahead_m)
+                    log.warning(
+                        "sim: move at t=%.2f skipped: path shorter than %.2f m",
+                        mv.t_s,
+                        mv.onto_path_ahead_m,
+                    )
                     continue
             idx = mv.index
             if idx < 0:
@@ -336,8 +375,13 @@ class SimService(Service):
                 # a script that drops an obstacle onto the robot tests nothing a planner or
                 # controller could avoid: said and skipped
                 self.counters["obstacle_moves_skipped"] += 1
-                log.warning("sim: move at t=%.2f skipped: obstacle %d at (%.2f, %.2f) would "
-                            "land on the robot", mv.t_s, idx, *target)
+                log.warning(
+                    "sim: move at t=%.2f skipped: obstacle %d at (%.2f, %.2f) would "
+                    "land on the robot",
+                    mv.t_s,
+                    idx,
+                    *target,
+                )
                 continue
             self.sim.move_obstacle(idx, target, mv.yaw_rad)
             self.counters["obstacle_moves"] += 1
@@ -368,9 +412,18 @@ class SimService(Service):
         self.counters["obstacle_jitters"] += 1
         if self._obs_log is not None:
             poly = sim.obstacle_polygons()[self._jitter_idx]
-            self._obs_log.write(json.dumps({"t_s": sim.time_s, "wall_ns": time.time_ns(),
-                                            "event": "jitter", "index": self._jitter_idx,
-                                            "polygon": np.round(poly, 6).tolist()}) + "\n")
+            self._obs_log.write(
+                json.dumps(
+                    {
+                        "t_s": sim.time_s,
+                        "wall_ns": time.time_ns(),
+                        "event": "jitter",
+                        "index": self._jitter_idx,
+                        "polygon": np.round(poly, 6).tolist(),
+                    }
+                )
+                + "\n"
+            )
 
     def _publish_obstacles(self, t: float) -> None:
         if self.config.jitter_m > 0 and self.sim.n_obstacles:
@@ -378,8 +431,9 @@ class SimService(Service):
         if self.obs_pub is None:  # replay mode: the obstacles are perception's
             return
         polys = self.sim.obstacle_polygons()
-        self.obs_pub.put(Obstacles.from_polygons(polys, source="sim_truth",
-                                                 header=self.obs_pub.header(), t_s=t))
+        self.obs_pub.put(
+            Obstacles.from_polygons(polys, source="sim_truth", header=self.obs_pub.header(), t_s=t)
+        )
 
     def _publish_camera(self, t: float) -> None:
         """Render the overhead camera (needs MUJOCO_GL=egl or osmesa when headless)."""
@@ -389,8 +443,9 @@ class SimService(Service):
             if self.config.camera_format == "jpeg":
                 import cv2
 
-                ok, buf = cv2.imencode(".jpg", rgb[:, :, ::-1],
-                                       [cv2.IMWRITE_JPEG_QUALITY, self.config.jpeg_quality])
+                ok, buf = cv2.imencode(
+                    ".jpg", rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, self.config.jpeg_quality]
+                )
                 if not ok:
                     raise RuntimeError("cv2.imencode failed")
                 data, fmt = buf.tobytes(), "jpeg"
@@ -401,16 +456,21 @@ class SimService(Service):
             self.last_error = f"camera: {e}"
             self.cam_pub = None
             return
-        self.cam_pub.put(Camera(header=self.cam_pub.header(), format=fmt, width=w, height=h,
-                                data=data, t_s=t))
+        self.cam_pub.put(
+            Camera(header=self.cam_pub.header(), format=fmt, width=w, height=h, data=data, t_s=t)
+        )
         self.counters["camera_frames"] += 1
 
     def _log_obstacles(self, why: str) -> None:
         if self._obs_log is None:
             return
         polys = [np.round(p, 6).tolist() for p in self.sim.obstacle_polygons()]
-        self._obs_log.write(json.dumps({"t_s": self.sim.time_s, "wall_ns": time.time_ns(),
-                                        "event": why, "polygons": polys}) + "\n")
+        self._obs_log.write(
+            json.dumps(
+                {"t_s": self.sim.time_s, "wall_ns": time.time_ns(), "event": why, "polygons": polys}
+            )
+            + "\n"
+        )
         self._obs_log.flush()
 
     # -- end ---------------------------------------------------------------------------------
@@ -425,21 +485,26 @@ class SimService(Service):
             self._obs_log = None
         if self.ctx.run_dir is not None and self.sim is not None:
             tr = self._truth
-            np.savez(self.ctx.output_path("robot.npz"),
-                     t=np.asarray(tr["t"], dtype=float),
-                     torso_pos=np.asarray(tr["torso_pos"], dtype=float).reshape(-1, 3),
-                     torso_quat=np.asarray(tr["torso_quat"], dtype=float).reshape(-1, 4),
-                     foot_pos=np.asarray(tr["foot_pos"], dtype=float).reshape(-1, 3),
-                     contact=np.asarray(tr["contact"], dtype=bool))
+            np.savez(
+                self.ctx.output_path("robot.npz"),
+                t=np.asarray(tr["t"], dtype=float),
+                torso_pos=np.asarray(tr["torso_pos"], dtype=float).reshape(-1, 3),
+                torso_quat=np.asarray(tr["torso_quat"], dtype=float).reshape(-1, 4),
+                foot_pos=np.asarray(tr["foot_pos"], dtype=float).reshape(-1, 3),
+                contact=np.asarray(tr["contact"], dtype=bool),
+            )
         if self.sim is not None:
             self.sim.close()
         super().shutdown()
 
     def report(self) -> dict:
         robot_side = self.robot_side.counters.as_dict() if self.robot_side else {}
-        return {"robot_side": robot_side, "contacts": int(self.counters["contacts"]),
-                "contact_steps": int(self.counters["contact_steps"]),
-                "goal_reached": bool(self.metrics.get("goal_reached")),
-                "time_to_goal_s": self.metrics.get("time_to_goal_s"),
-                "sim_time_s": self.metrics.get("sim_time_s", 0.0),
-                "real_time_factor": self.metrics.get("real_time_factor")}
+        return {
+            "robot_side": robot_side,
+            "contacts": int(self.counters["contacts"]),
+            "contact_steps": int(self.counters["contact_steps"]),
+            "goal_reached": bool(self.metrics.get("goal_reached")),
+            "time_to_goal_s": self.metrics.get("time_to_goal_s"),
+            "sim_time_s": self.metrics.get("sim_time_s", 0.0),
+            "real_time_factor": self.metrics.get("real_time_factor"),
+        }

@@ -38,8 +38,15 @@ import numpy as np
 
 from polyhop.deploy.service import plain_json
 
-__all__ = ["summarize", "min_clearance_m", "load_obstacle_log", "tracking_summary", "verdict",
-           "verdict_line", "instances"]
+__all__ = [
+    "summarize",
+    "min_clearance_m",
+    "load_obstacle_log",
+    "tracking_summary",
+    "verdict",
+    "verdict_line",
+    "instances",
+]
 
 log = logging.getLogger(__name__)
 
@@ -84,8 +91,12 @@ def _signed_distance(points: np.ndarray, polygons: list[np.ndarray]) -> np.ndarr
     return best
 
 
-def min_clearance_m(truth: dict[str, np.ndarray], obstacles: list[tuple[float, list]],
-                    torso_radius_m: float, foot_radius_m: float) -> Optional[float]:
+def min_clearance_m(
+    truth: dict[str, np.ndarray],
+    obstacles: list[tuple[float, list]],
+    torso_radius_m: float,
+    foot_radius_m: float,
+) -> Optional[float]:
     """Smallest body-to-obstacle clearance over the run (see module docstring)."""
     t = truth.get("t")
     if t is None or not len(t) or not obstacles:
@@ -105,17 +116,25 @@ def min_clearance_m(truth: dict[str, np.ndarray], obstacles: list[tuple[float, l
     return None if math.isinf(best) else best
 
 
-def tracking_summary(run_dir: Path, control_metrics: dict[str, Any],
-                     tube_position_m: Optional[float]) -> dict[str, Any]:
+def tracking_summary(
+    run_dir: Path, control_metrics: dict[str, Any], tube_position_m: Optional[float]
+) -> dict[str, Any]:
     """Robot-vs-reference tracking error of a run (see the module docstring).
 
     Returns:
         ``{"source", "samples", "p50_m", "p99_m", "max_m", "axis_max_m", "tube_position_m",
         "within_tube"}``; figures a source lacks are None (``within_tube`` too).
     """
-    out: dict[str, Any] = {"source": None, "samples": 0, "p50_m": None, "p99_m": None,
-                           "max_m": None, "axis_max_m": None,
-                           "tube_position_m": tube_position_m, "within_tube": None}
+    out: dict[str, Any] = {
+        "source": None,
+        "samples": 0,
+        "p50_m": None,
+        "p99_m": None,
+        "max_m": None,
+        "axis_max_m": None,
+        "tube_position_m": tube_position_m,
+        "within_tube": None,
+    }
     errs = []
     for path in instances(Path(run_dir), "control.npz"):  # every control instance's record
         try:
@@ -127,9 +146,14 @@ def tracking_summary(run_dir: Path, control_metrics: dict[str, Any],
     err = np.concatenate(errs) if errs else None
     if err is not None and len(err):
         dist = np.hypot(err[:, 0], err[:, 1])
-        out.update(source="control.npz", samples=int(len(dist)),
-                   p50_m=float(np.percentile(dist, 50)), p99_m=float(np.percentile(dist, 99)),
-                   max_m=float(dist.max()), axis_max_m=float(np.abs(err).max()))
+        out.update(
+            source="control.npz",
+            samples=int(len(dist)),
+            p50_m=float(np.percentile(dist, 50)),
+            p99_m=float(np.percentile(dist, 99)),
+            max_m=float(dist.max()),
+            axis_max_m=float(np.abs(err).max()),
+        )
         if tube_position_m is not None:
             out["within_tube"] = bool(out["axis_max_m"] <= tube_position_m)
         return out
@@ -221,8 +245,10 @@ def verdict_line(summary: dict[str, Any]) -> str:
     parts = [head, "goal reached" if summary.get("goal_reached") else "goal not reached"]
     if summary.get("time_to_goal_s") is not None:
         plan = summary.get("plan_duration_s")
-        parts.append(f"time to goal {summary['time_to_goal_s']:.1f} s"
-                     + (f" (first plan {plan:.1f} s)" if plan is not None else ""))
+        parts.append(
+            f"time to goal {summary['time_to_goal_s']:.1f} s"
+            + (f" (first plan {plan:.1f} s)" if plan is not None else "")
+        )
     parts.append(f"{summary.get('contacts') or 0} contacts")
     tr = summary.get("tracking") or {}
     if tr.get("max_m") is not None:
@@ -232,10 +258,16 @@ def verdict_line(summary: dict[str, Any]) -> str:
     return "polyhop up: " + ", ".join(parts)
 
 
-def summarize(run_dir: Path, *, scenario: Any = None, robot: Any = None,
-              restarts: Optional[dict[str, int]] = None, wall_s: Optional[float] = None,
-              extra: Optional[dict] = None, stop_at_goal: Optional[bool] = None
-              ) -> dict[str, Any]:
+def summarize(
+    run_dir: Path,
+    *,
+    scenario: Any = None,
+    robot: Any = None,
+    restarts: Optional[dict[str, int]] = None,
+    wall_s: Optional[float] = None,
+    extra: Optional[dict] = None,
+    stop_at_goal: Optional[bool] = None,
+) -> dict[str, Any]:
     """Build (and write) ``run_dir/summary.json``.
 
     Everything comes from the run directory, so a summary can be rebuilt from it after the
@@ -283,12 +315,17 @@ def summarize(run_dir: Path, *, scenario: Any = None, robot: Any = None,
     summary = {
         "scenario": getattr(scenario, "name", None),
         "run_id": launch.get("run_id"),
-        "goal": ([sim["metrics"]["goal_x"], sim["metrics"]["goal_y"]]
-                 if "goal_x" in sim.get("metrics", {}) else
-                 list(scenario.goal[:2]) if scenario is not None else None),
+        "goal": (
+            [sim["metrics"]["goal_x"], sim["metrics"]["goal_y"]]
+            if "goal_x" in sim.get("metrics", {})
+            else list(scenario.goal[:2])
+            if scenario is not None
+            else None
+        ),
         "scenario_goal": list(scenario.goal[:2]) if scenario is not None else None,
-        "final_torso_pos": (np.asarray(truth["torso_pos"])[-1].tolist()
-                            if len(truth.get("torso_pos", [])) else None),
+        "final_torso_pos": (
+            np.asarray(truth["torso_pos"])[-1].tolist() if len(truth.get("torso_pos", [])) else None
+        ),
         "goal_reached": bool(sim.get("goal_reached", False)),
         "time_to_goal_s": sim.get("time_to_goal_s"),
         # the first plan's own duration from the start (re-timed, or the graph path's) and the
@@ -300,17 +337,25 @@ def summarize(run_dir: Path, *, scenario: Any = None, robot: Any = None,
         "min_clearance_m": min_clearance_m(truth, obstacles, torso_r, foot_r),
         "obstacle_changes": max(0, len(obstacles) - 1),
         "fallen": fallen,
-        "rates_hz": {name: {"target": m.get("target_hz"),
-                            "achieved_median": m.get("achieved_hz_median"),
-                            "achieved_p1": m.get("achieved_hz_p1")}
-                     for name, m in metrics.items()},
+        "rates_hz": {
+            name: {
+                "target": m.get("target_hz"),
+                "achieved_median": m.get("achieved_hz_median"),
+                "achieved_p1": m.get("achieved_hz_p1"),
+            }
+            for name, m in metrics.items()
+        },
         "cpu_percent": {name: m.get("cpu_percent_mean") for name, m in metrics.items()},
-        "latency_obstacle_to_reference_ms": {"p50": lat.get("p50"), "p99": lat.get("p99"),
-                                             "n": len(ctl.get("latency_samples_ms", [])),
-                                             "stages": ctl.get("latency_stages_ms")},
+        "latency_obstacle_to_reference_ms": {
+            "p50": lat.get("p50"),
+            "p99": lat.get("p99"),
+            "n": len(ctl.get("latency_samples_ms", [])),
+            "stages": ctl.get("latency_stages_ms"),
+        },
         "tracking_error_m": ctl.get("tracking_error_m"),
         "tracking": tracking_summary(
-            run_dir, ctl, robot.tube.position_m if robot is not None else None),
+            run_dir, ctl, robot.tube.position_m if robot is not None else None
+        ),
         "tube_exits": sum(int(c.get("tube_exits", 0)) for c in controls),
         "brakes": _merged_counters(controls, "brakes."),
         "brake_reaction_ms": ctl.get("brake_reaction_ms"),
@@ -332,8 +377,10 @@ def summarize(run_dir: Path, *, scenario: Any = None, robot: Any = None,
     if launch:
         summary["launcher_finished"] = bool(launcher)
     if not launcher and launch:
-        summary["note"] = ("rebuilt without launcher.json: the launcher did not finish (killed?); "
-                           "restarts are counted from the numbered files")
+        summary["note"] = (
+            "rebuilt without launcher.json: the launcher did not finish (killed?); "
+            "restarts are counted from the numbered files"
+        )
     if extra:
         summary.update(extra)
     goal_needed = bool(launch.get("stop_at_goal")) if stop_at_goal is None else stop_at_goal
@@ -356,8 +403,7 @@ def _logged_contacts(run_dir: Path) -> int:
     return n
 
 
-def _first_planner_metric(by_service: dict[str, list[dict[str, Any]]], key: str
-                          ) -> Optional[float]:
+def _first_planner_metric(by_service: dict[str, list[dict[str, Any]]], key: str) -> Optional[float]:
     for m in by_service.get("planner", []):  # instances in order: the first that planned
         v = (m.get("metrics") or {}).get(key)
         if v is not None:
@@ -371,5 +417,5 @@ def _merged_counters(reports: list[dict[str, Any]], prefix: str) -> dict[str, in
     for r in reports:
         for k, v in (r.get("counters") or {}).items():
             if k.startswith(prefix):
-                out[k[len(prefix):]] = out.get(k[len(prefix):], 0) + int(v)
+                out[k[len(prefix) :]] = out.get(k[len(prefix) :], 0) + int(v)
     return out

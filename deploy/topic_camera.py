@@ -77,8 +77,13 @@ class TopicCamera(Camera):
             raise CameraError("the topic camera needs a bus (TopicCamera(config, bus=...))")
         if self._inbox is None:
             self._inbox = Inbox("perception-camera")
-        self._bus.subscribe(self._inbox, "camera", "camera", timeout_s=math.inf,
-                            on_message=lambda *_: self._event.set())
+        self._bus.subscribe(
+            self._inbox,
+            "camera",
+            "camera",
+            timeout_s=math.inf,
+            on_message=lambda *_: self._event.set(),
+        )
 
     def _close(self) -> None:
         pass
@@ -86,8 +91,9 @@ class TopicCamera(Camera):
     def _ensure_inbox(self):
         if self._inbox is None:
             self._inbox = Inbox("perception-camera")
-            self._inbox.declare("camera", "camera", math.inf,
-                                on_message=lambda *_: self._event.set())
+            self._inbox.declare(
+                "camera", "camera", math.inf, on_message=lambda *_: self._event.set()
+            )
         return self._inbox
 
     def feed(self, payload: bytes) -> None:

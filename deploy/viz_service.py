@@ -88,15 +88,18 @@ class VizService(Service):
         c = self.config
         bus = self.ctx.bus
         bus.subscribe(self.inbox, "state", State, timeout_s=c.timeout_s, on_message=self._on_state)
-        for name, kind in (("obstacles", Obstacles), ("goal", "goal"),
-                           ("graph_path", GraphPath), ("reference", Reference)):
+        for name, kind in (
+            ("obstacles", Obstacles),
+            ("goal", "goal"),
+            ("graph_path", GraphPath),
+            ("reference", Reference),
+        ):
             bus.subscribe(self.inbox, name, kind, timeout_s=c.timeout_s)
         bus.subscribe(self.inbox, "status", Status, sub="*", timeout_s=c.timeout_s)
 
     def _on_state(self, msg: State, _recv_ns: int) -> None:
         # zenoh thread: only keep the trail (every sample); drawing happens in step()
-        self._trail.append((msg.t_s, float(msg.pos_m[0]), float(msg.pos_m[1]),
-                            float(msg.pos_m[2])))
+        self._trail.append((msg.t_s, float(msg.pos_m[0]), float(msg.pos_m[1]), float(msg.pos_m[2])))
         while self._trail and self._trail[0][0] < msg.t_s - self.config.trail_s:
             self._trail.popleft()
 

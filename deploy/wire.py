@@ -35,8 +35,21 @@ from typing import Any, Optional
 
 import numpy as np
 
-__all__ = ["WireError", "Reader", "Writer", "Codec", "F64", "I64", "BOOL", "STR", "BYTES",
-           "ARRAY", "MAP_F64", "MAP_I64", "DTYPES"]
+__all__ = [
+    "WireError",
+    "Reader",
+    "Writer",
+    "Codec",
+    "F64",
+    "I64",
+    "BOOL",
+    "STR",
+    "BYTES",
+    "ARRAY",
+    "MAP_F64",
+    "MAP_I64",
+    "DTYPES",
+]
 
 DTYPES: tuple[str, ...] = ("<f8", "<f4", "<i8", "<i4", "<i2", "<u1", "<u2", "<u4", "<u8", "|b1")
 """Array dtypes that may travel; the wire carries the index into this tuple."""
@@ -86,9 +99,12 @@ class Reader:
 
     def take(self, n: int, field: str) -> memoryview:
         if n < 0 or self.pos + n > len(self.buf):
-            raise WireError("truncated", f"needs {n} bytes at offset {self.pos}, payload has "
-                            f"{len(self.buf)}", field)
-        out = self.buf[self.pos:self.pos + n]
+            raise WireError(
+                "truncated",
+                f"needs {n} bytes at offset {self.pos}, payload has {len(self.buf)}",
+                field,
+            )
+        out = self.buf[self.pos : self.pos + n]
         self.pos += n
         return out
 
@@ -127,8 +143,9 @@ class Codec:
         """
         k = self.kind
         if k == "f64":
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating,
-                                                                 np.integer)):
+            if isinstance(value, bool) or not isinstance(
+                value, (int, float, np.floating, np.integer)
+            ):
                 raise WireError("value", f"must be a number, got {value!r}", field)
             v = float(value)
             if self.finite and not math.isfinite(v):
@@ -167,8 +184,10 @@ class Codec:
                 raise WireError("too_large", f"{len(value)} entries exceed {self.max_len}", field)
             sub = Codec("f64" if k == "map_f64" else "i64", finite=self.finite)
             str_codec = Codec("str", max_len=256)
-            return {str_codec.coerce(key, f"{field} key"): sub.coerce(v, f"{field}[{key!r}]")
-                    for key, v in value.items()}
+            return {
+                str_codec.coerce(key, f"{field} key"): sub.coerce(v, f"{field}[{key!r}]")
+                for key, v in value.items()
+            }
         raise AssertionError(f"unknown codec kind {k!r}")
 
     def _coerce_array(self, value: Any, field: str) -> np.ndarray:
@@ -217,8 +236,11 @@ class Codec:
             w.raw(b)
         elif k == "array":
             a: np.ndarray = value
-            w.raw(_B.pack(_DTYPE_CODE[a.dtype.str]) + _B.pack(a.ndim)
-                  + struct.pack(f"<{a.ndim}I", *a.shape))
+            w.raw(
+                _B.pack(_DTYPE_CODE[a.dtype.str])
+                + _B.pack(a.ndim)
+                + struct.pack(f"<{a.ndim}I", *a.shape)
+            )
             w.raw(a.tobytes())
         else:
             w.raw(_H.pack(len(value)))
@@ -298,8 +320,9 @@ def BYTES(max_len: int) -> Codec:  # noqa: N802
     return Codec("bytes", max_len=max_len)
 
 
-def ARRAY(dtype: str, shape: tuple[Optional[int], ...], max_len: int = 1 << 22,
-          finite: bool = True) -> Codec:  # noqa: N802
+def ARRAY(
+    dtype: str, shape: tuple[Optional[int], ...], max_len: int = 1 << 22, finite: bool = True
+) -> Codec:  # noqa: N802
     return Codec("array", dtype=np.dtype(dtype).str, shape=shape, max_len=max_len, finite=finite)
 
 

@@ -27,8 +27,13 @@ import numpy as np
 from polyhop.perception.errors import CalibrationError
 from polyhop.perception.markers import Intrinsics, MarkerSet, PointSet, detect_markers
 
-__all__ = ["Calibration", "calibrate_markers", "calibrate_points", "load_calibration",
-           "DEFAULT_MAX_ERROR_PX"]
+__all__ = [
+    "Calibration",
+    "calibrate_markers",
+    "calibrate_points",
+    "load_calibration",
+    "DEFAULT_MAX_ERROR_PX",
+]
 
 DEFAULT_MAX_ERROR_PX = 1.5
 """Largest accepted RMS reprojection error, pixels."""
@@ -77,8 +82,11 @@ class Calibration:
     camera_position_m: np.ndarray | None = None
     marker_ids: tuple[int, ...] = ()
     marker_corners_m: dict[int, np.ndarray] = field(default_factory=dict)
-    created: str = field(default_factory=lambda: datetime.datetime.now(
-        datetime.timezone.utc).isoformat(timespec="seconds"))
+    created: str = field(
+        default_factory=lambda: datetime.datetime.now(datetime.timezone.utc).isoformat(
+            timespec="seconds"
+        )
+    )
 
     @property
     def pixel_from_world(self) -> np.ndarray:
@@ -119,8 +127,10 @@ class Calibration:
     def check_image(self, size: tuple[int, int], what: str = "image") -> None:
         """Raises :class:`CalibrationError` if ``size`` differs from :attr:`image_size`."""
         if tuple(size) != tuple(self.image_size):
-            raise CalibrationError(f"{what} is {size[0]}x{size[1]} px but the calibration is for "
-                                   f"{self.image_size[0]}x{self.image_size[1]} px")
+            raise CalibrationError(
+                f"{what} is {size[0]}x{size[1]} px but the calibration is for "
+                f"{self.image_size[0]}x{self.image_size[1]} px"
+            )
 
     # -- files --------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
@@ -142,8 +152,9 @@ class Calibration:
         if self.camera_position_m is not None:
             out["camera_position_m"] = np.asarray(self.camera_position_m).tolist()
         if self.marker_corners_m:
-            out["marker_corners_m"] = {int(k): np.round(v, 9).tolist()
-                                       for k, v in sorted(self.marker_corners_m.items())}
+            out["marker_corners_m"] = {
+                int(k): np.round(v, 9).tolist() for k, v in sorted(self.marker_corners_m.items())
+            }
         return out
 
     def save(self, path: str | Path) -> Path:
@@ -152,8 +163,10 @@ class Calibration:
 
         p = Path(path)
         p.parent.mkdir(parents=True, exist_ok=True)
-        text = ("# polyhop floor calibration: undistorted pixel (u, v) -> world floor (x, y) m\n"
-                + yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None))
+        text = (
+            "# polyhop floor calibration: undistorted pixel (u, v) -> world floor (x, y) m\n"
+            + yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None)
+        )
         p.write_text(text, encoding="utf-8")
         return p
 
@@ -167,8 +180,9 @@ class Calibration:
             return data[key]
 
         if get("version", FILE_VERSION) != FILE_VERSION:
-            raise CalibrationError(f"{source}: version {data['version']!r}, this build reads "
-                                   f"{FILE_VERSION}")
+            raise CalibrationError(
+                f"{source}: version {data['version']!r}, this build reads {FILE_VERSION}"
+            )
         try:
             H = np.array(get("world_from_pixel"), dtype=float)
             size = tuple(int(v) for v in get("image_size"))
@@ -176,8 +190,10 @@ class Calibration:
             K = None if K is None else np.array(K, dtype=float)
             cam = data.get("camera_position_m")
             cam = None if cam is None else np.array(cam, dtype=float)
-            mc = {int(k): np.array(v, dtype=float).reshape(4, 2)
-                  for k, v in (data.get("marker_corners_m") or {}).items()}
+            mc = {
+                int(k): np.array(v, dtype=float).reshape(4, 2)
+                for k, v in (data.get("marker_corners_m") or {}).items()
+            }
         except (TypeError, ValueError) as e:
             raise CalibrationError(f"{source}: malformed value: {e}") from None
         if H.shape != (3, 3) or not np.isfinite(H).all() or abs(np.linalg.det(H)) < 1e-300:
@@ -188,14 +204,20 @@ class Calibration:
             raise CalibrationError(f"{source}: camera_matrix must be 3x3")
         if cam is not None and cam.shape != (3,):
             raise CalibrationError(f"{source}: camera_position_m must be [x, y, z]")
-        return cls(world_from_pixel=H, image_size=(size[0], size[1]),
-                   rms_error_px=float(get("rms_error_px", math.nan)),
-                   max_point_error_px=float(get("max_point_error_px", math.nan)),
-                   n_points=int(get("n_points", 0)), method=str(get("method", "manual")),
-                   camera_matrix=K, distortion=tuple(float(v) for v in data.get("distortion", ())),
-                   camera_position_m=cam,
-                   marker_ids=tuple(int(i) for i in data.get("marker_ids", ())),
-                   marker_corners_m=mc, created=str(data.get("created", "")))
+        return cls(
+            world_from_pixel=H,
+            image_size=(size[0], size[1]),
+            rms_error_px=float(get("rms_error_px", math.nan)),
+            max_point_error_px=float(get("max_point_error_px", math.nan)),
+            n_points=int(get("n_points", 0)),
+            method=str(get("method", "manual")),
+            camera_matrix=K,
+            distortion=tuple(float(v) for v in data.get("distortion", ())),
+            camera_position_m=cam,
+            marker_ids=tuple(int(i) for i in data.get("marker_ids", ())),
+            marker_corners_m=mc,
+            created=str(data.get("created", "")),
+        )
 
 
 def load_calibration(path: str | Path) -> Calibration:
@@ -223,9 +245,15 @@ def load_calibration(path: str | Path) -> Calibration:
 # ----------------------------------------------------------------------------- fitting
 
 
-def _fit(pixel: np.ndarray, world: np.ndarray, size: tuple[int, int], method: str,
-         intrinsics: Intrinsics | None, max_error_px: float, ids: tuple[int, ...] = ()
-         ) -> Calibration:
+def _fit(
+    pixel: np.ndarray,
+    world: np.ndarray,
+    size: tuple[int, int],
+    method: str,
+    intrinsics: Intrinsics | None,
+    max_error_px: float,
+    ids: tuple[int, ...] = (),
+) -> Calibration:
     """Least-squares homography (+ camera pose with intrinsics); refuses a poor fit."""
     import cv2
 
@@ -243,8 +271,10 @@ def _fit(pixel: np.ndarray, world: np.ndarray, size: tuple[int, int], method: st
     centred = world - world.mean(axis=0)
     sv = np.linalg.svd(centred, compute_uv=False)
     if sv[-1] < 1e-6 * max(sv[0], 1e-12):
-        raise CalibrationError(f"the {n} world points are (nearly) collinear: a floor homography "
-                               f"needs points spread over an area")
+        raise CalibrationError(
+            f"the {n} world points are (nearly) collinear: a floor homography "
+            f"needs points spread over an area"
+        )
     # Image → floor, fitted so that the *pixel* reprojection error is least squares: fit the
     # floor → image map (the error lives in the image), then invert it.
     H_img, _ = cv2.findHomography(world, und, 0)
@@ -252,22 +282,35 @@ def _fit(pixel: np.ndarray, world: np.ndarray, size: tuple[int, int], method: st
         raise CalibrationError(f"cannot fit a homography to the {n} points (degenerate layout)")
     H_img = _refine(H_img, world, und)
     err = np.hypot(*(_apply(H_img, world) - und).T)
-    rms = float(np.sqrt(np.mean(err ** 2)))
+    rms = float(np.sqrt(np.mean(err**2)))
     worst = float(err.max())
     if not rms <= max_error_px:
-        raise CalibrationError(f"reprojection error {rms:.3f} px RMS (worst point {worst:.3f} px) "
-                               f"is above the threshold {max_error_px:g} px: check the marker "
-                               f"positions in the marker file, or that they lie flat")
+        raise CalibrationError(
+            f"reprojection error {rms:.3f} px RMS (worst point {worst:.3f} px) "
+            f"is above the threshold {max_error_px:g} px: check the marker "
+            f"positions in the marker file, or that they lie flat"
+        )
     cam = None
     if K is not None:
         obj = np.c_[world, np.zeros(n)].astype(np.float64)
-        ok, rvec, tvec = cv2.solvePnP(obj, pixel.reshape(-1, 1, 2), K,
-                                      np.array(dist) if dist else None,
-                                      flags=cv2.SOLVEPNP_IPPE if n >= 4 else 0)
+        ok, rvec, tvec = cv2.solvePnP(
+            obj,
+            pixel.reshape(-1, 1, 2),
+            K,
+            np.array(dist) if dist else None,
+            flags=cv2.SOLVEPNP_IPPE if n >= 4 else 0,
+        )
         if ok:
-            ok, rvec, tvec = cv2.solvePnP(obj, pixel.reshape(-1, 1, 2), K,
-                                          np.array(dist) if dist else None, rvec, tvec,
-                                          useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+            ok, rvec, tvec = cv2.solvePnP(
+                obj,
+                pixel.reshape(-1, 1, 2),
+                K,
+                np.array(dist) if dist else None,
+                rvec,
+                tvec,
+                useExtrinsicGuess=True,
+                flags=cv2.SOLVEPNP_ITERATIVE,
+            )
         if ok:
             R, _ = cv2.Rodrigues(rvec)
             cam = (-R.T @ tvec).ravel()
@@ -275,11 +318,19 @@ def _fit(pixel: np.ndarray, world: np.ndarray, size: tuple[int, int], method: st
                 cam = None
     H = np.linalg.inv(H_img)
     H = H / H[2, 2]
-    return Calibration(world_from_pixel=H, image_size=(int(size[0]), int(size[1])),
-                       rms_error_px=rms, max_point_error_px=worst, n_points=n, method=method,
-                       camera_matrix=K, distortion=dist, camera_position_m=cam, marker_ids=ids,
-                       marker_corners_m={i: world[4 * k:4 * k + 4].copy()
-                                         for k, i in enumerate(ids)})
+    return Calibration(
+        world_from_pixel=H,
+        image_size=(int(size[0]), int(size[1])),
+        rms_error_px=rms,
+        max_point_error_px=worst,
+        n_points=n,
+        method=method,
+        camera_matrix=K,
+        distortion=dist,
+        camera_position_m=cam,
+        marker_ids=ids,
+        marker_corners_m={i: world[4 * k : 4 * k + 4].copy() for k, i in enumerate(ids)},
+    )
 
 
 def _refine(H: np.ndarray, world: np.ndarray, pixel: np.ndarray) -> np.ndarray:
@@ -295,9 +346,14 @@ def _refine(H: np.ndarray, world: np.ndarray, pixel: np.ndarray) -> np.ndarray:
     return np.append(sol.x, 1.0).reshape(3, 3)
 
 
-def calibrate_markers(image: np.ndarray, markers: MarkerSet, *,
-                      max_error_px: float = DEFAULT_MAX_ERROR_PX, min_markers: int = 1,
-                      intrinsics: Intrinsics | None = None) -> Calibration:
+def calibrate_markers(
+    image: np.ndarray,
+    markers: MarkerSet,
+    *,
+    max_error_px: float = DEFAULT_MAX_ERROR_PX,
+    min_markers: int = 1,
+    intrinsics: Intrinsics | None = None,
+) -> Calibration:
     """Calibrates from the ArUco markers of ``markers`` visible in ``image``.
 
     Args:
@@ -318,19 +374,27 @@ def calibrate_markers(image: np.ndarray, markers: MarkerSet, *,
         seen = f"ids {sorted(found)} (none of them in the marker file)" if found else "none"
         raise CalibrationError(
             f"no markers of {markers.source} found in the {size[0]}x{size[1]} image (dictionary "
-            f"{markers.dictionary}, expected ids {sorted(markers.corners_m)}; detected: {seen})")
+            f"{markers.dictionary}, expected ids {sorted(markers.corners_m)}; detected: {seen})"
+        )
     if len(known) < min_markers:
-        raise CalibrationError(f"only {len(known)} of the {len(markers.corners_m)} markers seen "
-                               f"(ids {known}); need at least {min_markers}")
+        raise CalibrationError(
+            f"only {len(known)} of the {len(markers.corners_m)} markers seen "
+            f"(ids {known}); need at least {min_markers}"
+        )
     pixel = np.concatenate([found[i] for i in known])
     world = np.concatenate([markers.corners_m[i] for i in known])
-    return _fit(pixel, world, size, "aruco", intrinsics or markers.intrinsics, max_error_px,
-                tuple(known))
+    return _fit(
+        pixel, world, size, "aruco", intrinsics or markers.intrinsics, max_error_px, tuple(known)
+    )
 
 
-def calibrate_points(points: PointSet, image_size: tuple[int, int], *,
-                     max_error_px: float = DEFAULT_MAX_ERROR_PX,
-                     intrinsics: Intrinsics | None = None) -> Calibration:
+def calibrate_points(
+    points: PointSet,
+    image_size: tuple[int, int],
+    *,
+    max_error_px: float = DEFAULT_MAX_ERROR_PX,
+    intrinsics: Intrinsics | None = None,
+) -> Calibration:
     """Calibrates from four or more manual pixel ↔ floor correspondences.
 
     Raises:
@@ -338,11 +402,17 @@ def calibrate_points(points: PointSet, image_size: tuple[int, int], *,
             or an RMS error above ``max_error_px``.
     """
     w, h = image_size
-    bad = np.flatnonzero((points.pixel[:, 0] < -0.5) | (points.pixel[:, 0] > w - 0.5) |
-                         (points.pixel[:, 1] < -0.5) | (points.pixel[:, 1] > h - 0.5))
+    bad = np.flatnonzero(
+        (points.pixel[:, 0] < -0.5)
+        | (points.pixel[:, 0] > w - 0.5)
+        | (points.pixel[:, 1] < -0.5)
+        | (points.pixel[:, 1] > h - 0.5)
+    )
     if bad.size:
         u, v = points.pixel[bad[0]]
-        raise CalibrationError(f"{points.source}: points[{bad[0]}].pixel ({u:g}, {v:g}) is outside "
-                               f"the {w}x{h} image")
-    return _fit(points.pixel, points.world, (w, h), "manual", intrinsics or points.intrinsics,
-                max_error_px)
+        raise CalibrationError(
+            f"{points.source}: points[{bad[0]}].pixel ({u:g}, {v:g}) is outside the {w}x{h} image"
+        )
+    return _fit(
+        points.pixel, points.world, (w, h), "manual", intrinsics or points.intrinsics, max_error_px
+    )

@@ -187,11 +187,13 @@ class FakeCameraConfig(CameraConfig):
 
     def __post_init__(self) -> None:
         if self.width_px < 64 or self.height_px < 64:
-            raise ValueError(f"fake camera size must be >= 64x64, got {self.width_px}x"
-                             f"{self.height_px}")
+            raise ValueError(
+                f"fake camera size must be >= 64x64, got {self.width_px}x{self.height_px}"
+            )
         if self.n_frames < 0 or self.n_obstacles < 0:
-            raise ValueError(f"n_frames and n_obstacles must be >= 0, got {self.n_frames}, "
-                             f"{self.n_obstacles}")
+            raise ValueError(
+                f"n_frames and n_obstacles must be >= 0, got {self.n_frames}, {self.n_obstacles}"
+            )
         if not self.fps > 0:
             raise ValueError(f"fps must be > 0, got {self.fps!r}")
 

@@ -26,8 +26,16 @@ import numpy as np
 from polyhop.perception.camera import Camera, CameraConfig, as_bgr
 from polyhop.perception.errors import CameraError
 
-__all__ = ["DeviceCameraConfig", "DeviceCamera", "VideoCameraConfig", "VideoCamera",
-           "FolderCameraConfig", "FolderCamera", "IMAGE_SUFFIXES", "camera_for_source"]
+__all__ = [
+    "DeviceCameraConfig",
+    "DeviceCamera",
+    "VideoCameraConfig",
+    "VideoCamera",
+    "FolderCameraConfig",
+    "FolderCamera",
+    "IMAGE_SUFFIXES",
+    "camera_for_source",
+]
 
 log = logging.getLogger(__name__)
 
@@ -96,8 +104,11 @@ class DeviceCamera(Camera):
             self.counters["lost"] += 1
             self._failures += 1
             if self._failures == self.config.max_failures:
-                log.error("camera device %s: %d reads failed in a row", self.config.path or
-                          self.config.index, self._failures)
+                log.error(
+                    "camera device %s: %d reads failed in a row",
+                    self.config.path or self.config.index,
+                    self._failures,
+                )
             return None
         self._failures = 0
         return as_bgr(img), time.monotonic() - self._t0
@@ -145,8 +156,10 @@ class VideoCamera(Camera):
             raise CameraError(f"video file {str(p)!r} does not exist")
         cap = cv2.VideoCapture(str(p))
         if not cap.isOpened():
-            raise CameraError(f"cannot open video {str(p)!r}: not a video OpenCV can decode "
-                              f"(corrupt, truncated or an unsupported codec)")
+            raise CameraError(
+                f"cannot open video {str(p)!r}: not a video OpenCV can decode "
+                f"(corrupt, truncated or an unsupported codec)"
+            )
         ok, first = cap.read()
         if not ok or first is None:
             cap.release()
@@ -197,8 +210,9 @@ def _sidecar_times(video: Path) -> list[float] | None:
     if not side.is_file():
         return None
     try:
-        times = [float(json.loads(line)["t_s"]) for line in side.read_text().splitlines()
-                 if line.strip()]
+        times = [
+            float(json.loads(line)["t_s"]) for line in side.read_text().splitlines() if line.strip()
+        ]
     except (ValueError, KeyError, TypeError) as e:
         log.warning("ignoring %s: %s", side, e)
         return None
@@ -242,11 +256,16 @@ class FolderCamera(Camera):
         p = Path(self.config.path)
         if not p.is_dir():
             raise CameraError(f"image folder {str(p)!r} does not exist")
-        files = sorted(f for f in p.glob(self.config.pattern)
-                       if f.suffix.lower() in IMAGE_SUFFIXES and f.is_file())
+        files = sorted(
+            f
+            for f in p.glob(self.config.pattern)
+            if f.suffix.lower() in IMAGE_SUFFIXES and f.is_file()
+        )
         if not files:
-            raise CameraError(f"image folder {str(p)!r} has no images matching "
-                              f"{self.config.pattern!r} ({', '.join(IMAGE_SUFFIXES)})")
+            raise CameraError(
+                f"image folder {str(p)!r} has no images matching "
+                f"{self.config.pattern!r} ({', '.join(IMAGE_SUFFIXES)})"
+            )
         self._files = files
         self._wall0 = time.monotonic()
         self._k = 0
@@ -289,8 +308,10 @@ def camera_for_source(source: str | Path, *, realtime: bool = False) -> Camera:
     if p.is_dir():
         return FolderCamera(FolderCameraConfig(path=p, realtime=realtime))
     if not p.exists():
-        raise CameraError(f"source {text!r} does not exist (give an image, a video, a folder of "
-                          f"images or a device index)")
+        raise CameraError(
+            f"source {text!r} does not exist (give an image, a video, a folder of "
+            f"images or a device index)"
+        )
     if p.suffix.lower() in IMAGE_SUFFIXES:
         return FolderCamera(FolderCameraConfig(path=p.parent, pattern=p.name))
     return VideoCamera(VideoCameraConfig(path=p, realtime=realtime))

@@ -67,8 +67,10 @@ class PerceptionConfig:
         if self.roi_m is not None:
             x0, y0, x1, y1 = self.roi_m
             if not (x0 < x1 and y0 < y1):
-                raise ValueError(f"roi_m must be [xmin, ymin, xmax, ymax] with min < max, got "
-                                 f"{list(self.roi_m)!r}")
+                raise ValueError(
+                    f"roi_m must be [xmin, ymin, xmax, ymax] with min < max, got "
+                    f"{list(self.roi_m)!r}"
+                )
 
 
 _TYPED = ("camera", "segmenter")
@@ -86,16 +88,21 @@ def perception_from_dict(data: dict[str, Any], *, source: str = "<dict>") -> Per
         if key in data:
             section = data.pop(key)
             if section is not None and not isinstance(section, dict):
-                raise ConfigError(f"{key}: expected a mapping with a type, got {section!r}",
-                                  source=source, path=key)
-            typed[key] = config_from_dict(key, section, source=source, path=key,
-                                          default_type=default)
+                raise ConfigError(
+                    f"{key}: expected a mapping with a type, got {section!r}",
+                    source=source,
+                    path=key,
+                )
+            typed[key] = config_from_dict(
+                key, section, source=source, path=key, default_type=default
+            )
     cfg = load_dataclass(PerceptionConfig, data, source=source)
     return dataclasses.replace(cfg, **typed) if typed else cfg
 
 
-def load_perception_config(path: str | Path | None = None, *, overrides: Sequence[str] = ()
-                           ) -> PerceptionConfig:
+def load_perception_config(
+    path: str | Path | None = None, *, overrides: Sequence[str] = ()
+) -> PerceptionConfig:
     """Loads a perception config file (default :data:`DEFAULT_CONFIG`) with ``--set`` overrides.
 
     A relative ``calibration`` or ``camera.path`` in the file is taken relative to the file.
@@ -113,8 +120,9 @@ def load_perception_config(path: str | Path | None = None, *, overrides: Sequenc
     except ConfigError as e:
         for text in reversed(list(overrides)):
             key = text.partition("=")[0].strip()
-            if e.path and (e.path == key or e.path.startswith(key + ".")
-                           or key.startswith(e.path + ".")):
+            if e.path and (
+                e.path == key or e.path.startswith(key + ".") or key.startswith(e.path + ".")
+            ):
                 raise ConfigError(e.detail, source=f"--set {text}", path=e.path) from e
         raise
 
@@ -124,10 +132,18 @@ def _relative_paths(data: dict[str, Any], base: Path) -> dict[str, Any]:
     cal = out.get("calibration")
     if isinstance(cal, str) and not Path(cal).is_absolute():
         out["calibration"] = str(base / cal)
-    for sec, key in (("camera", "path"), ("segmenter", "weights"), ("segmenter", "checkpoint"),
-                     ("segmenter", "background")):
+    for sec, key in (
+        ("camera", "path"),
+        ("segmenter", "weights"),
+        ("segmenter", "checkpoint"),
+        ("segmenter", "background"),
+    ):
         s = out.get(sec)
-        if isinstance(s, dict) and isinstance(s.get(key), str) and not Path(s[key]).is_absolute() \
-                and (base / s[key]).exists():
+        if (
+            isinstance(s, dict)
+            and isinstance(s.get(key), str)
+            and not Path(s[key]).is_absolute()
+            and (base / s[key]).exists()
+        ):
             out[sec] = dict(s, **{key: str(base / s[key])})
     return out

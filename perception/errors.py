@@ -6,8 +6,14 @@ that a person reading ``polyhop calibrate: error: ...`` knows what to change.
 
 from __future__ import annotations
 
-__all__ = ["PerceptionError", "CameraError", "CalibrationError", "PromptError",
-           "SegmenterError", "NotOpenError"]
+__all__ = [
+    "PerceptionError",
+    "CameraError",
+    "CalibrationError",
+    "PromptError",
+    "SegmenterError",
+    "NotOpenError",
+]
 
 
 class PerceptionError(ValueError):

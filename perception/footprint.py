@@ -44,8 +44,14 @@ from polyhop.perception.errors import CalibrationError
 from polyhop.perception.geometry import area, clip_convex, ensure_ccw
 from polyhop.perception.segmenter import Instance
 
-__all__ = ["GeometryConfig", "pixel_hull", "height_aware", "simplify_conservative",
-           "instance_polygon", "instances_to_polygons"]
+__all__ = [
+    "GeometryConfig",
+    "pixel_hull",
+    "height_aware",
+    "simplify_conservative",
+    "instance_polygon",
+    "instances_to_polygons",
+]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -68,8 +74,9 @@ class GeometryConfig:
         if not (math.isfinite(self.simplify_tol_m) and self.simplify_tol_m >= 0):
             raise ValueError(f"simplify_tol_m must be >= 0, got {self.simplify_tol_m!r}")
         if not (math.isfinite(self.obstacle_min_height_m) and self.obstacle_min_height_m >= 0):
-            raise ValueError(f"obstacle_min_height_m must be >= 0, got "
-                             f"{self.obstacle_min_height_m!r}")
+            raise ValueError(
+                f"obstacle_min_height_m must be >= 0, got {self.obstacle_min_height_m!r}"
+            )
 
 
 _CORNERS = np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]])
@@ -101,8 +108,12 @@ def pixel_hull(inst: Instance, calib: Calibration | None = None) -> np.ndarray |
     return hull if len(hull) >= 3 else None
 
 
-def height_aware(polygon: np.ndarray, camera_m: np.ndarray, height_m: float,
-                 open_sides: list[tuple[np.ndarray, np.ndarray]] = ()) -> np.ndarray:
+def height_aware(
+    polygon: np.ndarray,
+    camera_m: np.ndarray,
+    height_m: float,
+    open_sides: list[tuple[np.ndarray, np.ndarray]] = (),
+) -> np.ndarray:
     """Footprint of a prism of height >= ``height_m`` from its floor-plane silhouette.
 
     Args:
@@ -123,8 +134,10 @@ def height_aware(polygon: np.ndarray, camera_m: np.ndarray, height_m: float,
     """
     c = float(camera_m[2])
     if not c > height_m:
-        raise CalibrationError(f"obstacle_min_height_m {height_m:g} m is not below the camera "
-                               f"({c:.3f} m above the floor)")
+        raise CalibrationError(
+            f"obstacle_min_height_m {height_m:g} m is not below the camera "
+            f"({c:.3f} m above the floor)"
+        )
     s = ensure_ccw(polygon)
     if height_m <= 0:
         return s
@@ -137,8 +150,9 @@ def height_aware(polygon: np.ndarray, camera_m: np.ndarray, height_m: float,
         a2, b2 = n + (np.asarray(a) - n) / k, n + (np.asarray(b) - n) / k
         d = (b2 - a2) / max(np.hypot(*(b2 - a2)), 1e-300)
         right = np.array([d[1], -d[0]])  # unseen side
-        half = np.array([a2 - far * d, b2 + far * d, b2 + far * d + far * right,
-                         a2 - far * d + far * right])
+        half = np.array(
+            [a2 - far * d, b2 + far * d, b2 + far * d + far * right, a2 - far * d + far * right]
+        )
         parts.append(clip_convex(s, ensure_ccw(half)))
     pts = np.concatenate([p for p in parts if len(p)] or [s])
     if len(parts) == 1:
@@ -159,8 +173,12 @@ def _open_sides(inst: Instance, calib: Calibration) -> list[tuple[np.ndarray, np
     sides = []
     # Image borders walked clockwise on screen (v down): top, right, bottom, left; the
     # outside is on the left of each in pixel space.
-    for touch, (i, j) in ((y0 <= 0, (0, 1)), (x1 >= w, (1, 2)), (y1 >= h, (2, 3)),
-                          (x0 <= 0, (3, 0))):
+    for touch, (i, j) in (
+        (y0 <= 0, (0, 1)),
+        (x1 >= w, (1, 2)),
+        (y1 >= h, (2, 3)),
+        (x0 <= 0, (3, 0)),
+    ):
         if touch:
             a, b = calib.pixel_to_world(corners[[i, j]])
             centre = calib.pixel_to_world(np.array([[w / 2.0, h / 2.0]]))[0]
@@ -260,8 +278,9 @@ def _clean(p: np.ndarray) -> np.ndarray:
     return p
 
 
-def instance_polygon(inst: Instance, calib: Calibration | None, cfg: GeometryConfig
-                     ) -> np.ndarray | None:
+def instance_polygon(
+    inst: Instance, calib: Calibration | None, cfg: GeometryConfig
+) -> np.ndarray | None:
     """One instance → its obstacle polygon (module docstring), or ``None`` if filtered out.
 
     Returns:
@@ -283,9 +302,11 @@ def instance_polygon(inst: Instance, calib: Calibration | None, cfg: GeometryCon
             if calib.camera_position_m is None:
                 raise CalibrationError(
                     "obstacle_min_height_m > 0 needs the camera position: calibrate with camera "
-                    "intrinsics (camera: {fovy_deg: ...} or matrix in the marker file)")
-            poly = height_aware(poly, calib.camera_position_m, cfg.obstacle_min_height_m,
-                                _open_sides(inst, calib))
+                    "intrinsics (camera: {fovy_deg: ...} or matrix in the marker file)"
+                )
+            poly = height_aware(
+                poly, calib.camera_position_m, cfg.obstacle_min_height_m, _open_sides(inst, calib)
+            )
         tol, min_area = cfg.simplify_tol_m, cfg.min_area_m2
     poly = simplify_conservative(poly, cfg.max_vertices, tol)
     if len(poly) < 3 or abs(area(poly)) < max(min_area, 1e-12):
@@ -293,8 +314,9 @@ def instance_polygon(inst: Instance, calib: Calibration | None, cfg: GeometryCon
     return poly
 
 
-def instances_to_polygons(instances: list[Instance], calib: Calibration | None,
-                          cfg: GeometryConfig) -> tuple[list[int], list[np.ndarray]]:
+def instances_to_polygons(
+    instances: list[Instance], calib: Calibration | None, cfg: GeometryConfig
+) -> tuple[list[int], list[np.ndarray]]:
     """Every instance's polygon; returns ``(ids, polygons)`` of those that pass the filters."""
     ids, polys = [], []
     for inst in instances:

@@ -9,8 +9,16 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["area", "centroid", "clip_convex", "convex_iou", "point_polygon_distance",
-           "hausdorff_convex", "convex_hull", "ensure_ccw"]
+__all__ = [
+    "area",
+    "centroid",
+    "clip_convex",
+    "convex_iou",
+    "point_polygon_distance",
+    "hausdorff_convex",
+    "convex_hull",
+    "ensure_ccw",
+]
 
 
 def area(p: np.ndarray) -> float:

@@ -32,8 +32,15 @@ import numpy as np
 
 from polyhop.perception.errors import CalibrationError
 
-__all__ = ["MarkerSet", "Intrinsics", "PointSet", "detect_markers", "load_marker_file",
-           "load_points_file", "marker_set_from_floor_markers"]
+__all__ = [
+    "MarkerSet",
+    "Intrinsics",
+    "PointSet",
+    "detect_markers",
+    "load_marker_file",
+    "load_points_file",
+    "marker_set_from_floor_markers",
+]
 
 
 @dataclass(frozen=True)
@@ -76,8 +83,9 @@ def _intrinsics(data: Any, where: str) -> Intrinsics | None:
         raise CalibrationError(f"{where}: must be a mapping with fovy_deg or matrix, got {data!r}")
     unknown = set(data) - {"fovy_deg", "matrix", "distortion"}
     if unknown:
-        raise CalibrationError(f"{where}: unknown key {sorted(unknown)[0]!r} (valid: fovy_deg, "
-                               f"matrix, distortion)")
+        raise CalibrationError(
+            f"{where}: unknown key {sorted(unknown)[0]!r} (valid: fovy_deg, matrix, distortion)"
+        )
     fovy, mat = data.get("fovy_deg"), data.get("matrix")
     if (fovy is None) == (mat is None):
         raise CalibrationError(f"{where}: give exactly one of fovy_deg and matrix")
@@ -97,7 +105,9 @@ def _intrinsics(data: Any, where: str) -> Intrinsics | None:
     except (TypeError, ValueError):
         raise CalibrationError(f"{where}.distortion must be numbers, got {dist!r}") from None
     if len(dist) not in (0, 4, 5, 8, 12, 14):
-        raise CalibrationError(f"{where}.distortion needs 4, 5, 8, 12 or 14 values, got {len(dist)}")
+        raise CalibrationError(
+            f"{where}.distortion needs 4, 5, 8, 12 or 14 values, got {len(dist)}"
+        )
     return Intrinsics(float(fovy) if fovy is not None else None, mat, dist)
 
 
@@ -118,21 +128,27 @@ class MarkerSet:
     source: str = "<markers>"
 
     def to_dict(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"dictionary": self.dictionary, "markers": [
-            {"id": int(i), "corners_m": np.round(c, 9).tolist()}
-            for i, c in sorted(self.corners_m.items())]}
+        out: dict[str, Any] = {
+            "dictionary": self.dictionary,
+            "markers": [
+                {"id": int(i), "corners_m": np.round(c, 9).tolist()}
+                for i, c in sorted(self.corners_m.items())
+            ],
+        }
         if self.intrinsics is not None:
             out["camera"] = self.intrinsics.to_dict()
         return out
 
 
-def marker_set_from_floor_markers(markers: Sequence, dictionary: str,
-                                  intrinsics: Intrinsics | None = None) -> MarkerSet:
+def marker_set_from_floor_markers(
+    markers: Sequence, dictionary: str, intrinsics: Intrinsics | None = None
+) -> MarkerSet:
     """A :class:`MarkerSet` from :class:`polyhop.sim.markers.FloorMarker` objects."""
     from polyhop.sim.markers import marker_corners_m
 
-    return MarkerSet(dictionary, {int(m.id): marker_corners_m(m) for m in markers}, intrinsics,
-                     "<sim scene>")
+    return MarkerSet(
+        dictionary, {int(m.id): marker_corners_m(m) for m in markers}, intrinsics, "<sim scene>"
+    )
 
 
 def _read_yaml(path: str | Path) -> dict:
@@ -173,8 +189,9 @@ def load_marker_file(path: str | Path) -> MarkerSet:
     data = _read_yaml(path)
     unknown = set(data) - {"dictionary", "markers", "camera"}
     if unknown:
-        raise CalibrationError(f"{src}: unknown key {sorted(unknown)[0]!r} (valid: dictionary, "
-                               f"markers, camera)")
+        raise CalibrationError(
+            f"{src}: unknown key {sorted(unknown)[0]!r} (valid: dictionary, markers, camera)"
+        )
     name = str(data.get("dictionary", "DICT_4X4_50"))
     try:
         aruco_dictionary(name)
@@ -241,12 +258,14 @@ def load_points_file(path: str | Path) -> PointSet:
     pix, wld = [], []
     for k, p in enumerate(pts):
         if not isinstance(p, Mapping) or set(p) != {"pixel", "world"}:
-            raise CalibrationError(f"{src}: points[{k}] must be {{pixel: [u, v], world: [x, y]}}, "
-                                   f"got {p!r}")
+            raise CalibrationError(
+                f"{src}: points[{k}] must be {{pixel: [u, v], world: [x, y]}}, got {p!r}"
+            )
         pix.append(_pair(p["pixel"], f"{src}: points[{k}].pixel"))
         wld.append(_pair(p["world"], f"{src}: points[{k}].world"))
-    return PointSet(np.array(pix), np.array(wld), _intrinsics(data.get("camera"), f"{src}: camera"),
-                    src)
+    return PointSet(
+        np.array(pix), np.array(wld), _intrinsics(data.get("camera"), f"{src}: camera"), src
+    )
 
 
 def detect_markers(image: np.ndarray, dictionary: str) -> dict[int, np.ndarray]:

@@ -84,8 +84,10 @@ class OpenCVSegmenterConfig(SegmenterConfig):
         if not 0.1 <= self.trim_fraction <= 1.0:
             raise ValueError(f"trim_fraction must be in [0.1, 1], got {self.trim_fraction!r}")
         if not 0 < self.dark_ratio < 1 < self.bright_ratio:
-            raise ValueError(f"need 0 < dark_ratio < 1 < bright_ratio, got {self.dark_ratio!r}, "
-                             f"{self.bright_ratio!r}")
+            raise ValueError(
+                f"need 0 < dark_ratio < 1 < bright_ratio, got {self.dark_ratio!r}, "
+                f"{self.bright_ratio!r}"
+            )
         if self.open_px < 1 or self.open_px % 2 == 0:
             raise ValueError(f"open_px must be odd and >= 1, got {self.open_px!r}")
         for name in ("blur_px", "chroma_sigma", "min_chroma", "prompt_radius_px", "max_jump_px"):
@@ -131,8 +133,9 @@ class FloorModel:
         return cls(lab[:, :, 0].copy(), lab[:, :, 1:3].copy(), 1.5)
 
     @classmethod
-    def fit(cls, lab: np.ndarray, degree: int, step: int, trim: float,
-            light_keep: float = 0.8) -> "FloorModel":
+    def fit(
+        cls, lab: np.ndarray, degree: int, step: int, trim: float, light_keep: float = 0.8
+    ) -> "FloorModel":
         """Robust global fit of smooth surfaces to the frame (module docstring, step 2).
 
         Chroma first: lighting and shadows change the floor's lightness much more than its
@@ -143,7 +146,7 @@ class FloorModel:
         import cv2
 
         h, w = lab.shape[:2]
-        sample = lab[step // 2::step, step // 2::step]
+        sample = lab[step // 2 :: step, step // 2 :: step]
         sh, sw = sample.shape[:2]
         gy, gx = np.mgrid[0:sh, 0:sw]
         u = ((gx.ravel() * step + step // 2) / max(w - 1, 1)) * 2 - 1
@@ -176,13 +179,19 @@ class FloorModel:
         surf = np.empty((ch * cw, 3))
         surf[:, 0] = np.expm1(_basis(cu, cv_, degree) @ coef_l)
         surf[:, 1:3] = _basis(cu, cv_, min(degree, 2)) @ coef_c
-        surf = cv2.resize(surf.reshape(ch, cw, 3).astype(np.float32), (w, h),
-                          interpolation=cv2.INTER_LINEAR)
+        surf = cv2.resize(
+            surf.reshape(ch, cw, 3).astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR
+        )
         return cls(surf[:, :, 0], surf[:, :, 1:3], sigma_ab)
 
 
-def _local_correction(lab: np.ndarray, floor: FloorModel, seg: "OpenCVSegmenter",
-                      passes: int, sigma_frac: float = 0.06) -> FloorModel:
+def _local_correction(
+    lab: np.ndarray,
+    floor: FloorModel,
+    seg: "OpenCVSegmenter",
+    passes: int,
+    sigma_frac: float = 0.06,
+) -> FloorModel:
     """The floor model corrected by the smoothed residual of the pixels classified floor.
 
     Normalised convolution at a quarter of the working resolution: ``blur(residual · w) /
@@ -196,8 +205,11 @@ def _local_correction(lab: np.ndarray, floor: FloorModel, seg: "OpenCVSegmenter"
     h, w = lab.shape[:2]
     sw, sh = max(w // 4, 8), max(h // 4, 8)
     small = cv2.resize(lab, (sw, sh), interpolation=cv2.INTER_AREA)
-    base = FloorModel(cv2.resize(floor.l, (sw, sh), interpolation=cv2.INTER_AREA),
-                      cv2.resize(floor.ab, (sw, sh), interpolation=cv2.INTER_AREA), floor.sigma_ab)
+    base = FloorModel(
+        cv2.resize(floor.l, (sw, sh), interpolation=cv2.INTER_AREA),
+        cv2.resize(floor.ab, (sw, sh), interpolation=cv2.INTER_AREA),
+        floor.sigma_ab,
+    )
     sig = max(sigma_frac * sh, 1.0)
     corr = np.zeros((sh, sw, 3), np.float32)
     cur = base
@@ -210,8 +222,9 @@ def _local_correction(lab: np.ndarray, floor: FloorModel, seg: "OpenCVSegmenter"
         den = cv2.GaussianBlur(wgt, (0, 0), sig)
         corr = np.where(den[:, :, None] > 0.05, num / np.maximum(den, 1e-6)[:, :, None], 0.0)
         corr = corr.astype(np.float32)
-        cur = FloorModel((base.l + 1.0) * np.exp(corr[:, :, 0]) - 1.0, base.ab + corr[:, :, 1:3],
-                         floor.sigma_ab)
+        cur = FloorModel(
+            (base.l + 1.0) * np.exp(corr[:, :, 0]) - 1.0, base.ab + corr[:, :, 1:3], floor.sigma_ab
+        )
     up = cv2.resize(corr, (w, h), interpolation=cv2.INTER_LINEAR)
     l_new = (floor.l + 1.0) * np.exp(up[:, :, 0]) - 1.0
     return FloorModel(l_new.astype(np.float32), floor.ab + up[:, :, 1:3], floor.sigma_ab)
@@ -240,8 +253,9 @@ class OpenCVSegmenter(Segmenter):
 
     def __init__(self, config: OpenCVSegmenterConfig) -> None:
         super().__init__(config)
-        self._tracker = InstanceTracker(max_missed=config.max_missed,
-                                        max_jump_px=config.max_jump_px)
+        self._tracker = InstanceTracker(
+            max_missed=config.max_missed, max_jump_px=config.max_jump_px
+        )
         self._background: FloorModel | None = None
         self._negative: list[Prompt] = []
         self.last_mask: np.ndarray | None = None
@@ -257,8 +271,9 @@ class OpenCVSegmenter(Segmenter):
             if img is None:
                 raise SegmenterError(f"background image {str(path)!r} is missing or unreadable")
             if c.work_scale < 1.0:
-                img = cv2.resize(img, None, fx=c.work_scale, fy=c.work_scale,
-                                 interpolation=cv2.INTER_AREA)
+                img = cv2.resize(
+                    img, None, fx=c.work_scale, fy=c.work_scale, interpolation=cv2.INTER_AREA
+                )
             self._background = FloorModel.from_background(_lab(img, c.blur_px * c.work_scale))
 
     def reset(self) -> None:
@@ -279,17 +294,26 @@ class OpenCVSegmenter(Segmenter):
         h, w = image.shape[:2]
         small = image
         if c.work_scale < 1.0:
-            small = cv2.resize(image, (max(int(round(w * c.work_scale)), 8),
-                                       max(int(round(h * c.work_scale)), 8)),
-                               interpolation=cv2.INTER_NEAREST)  # no mixing of neighbours
+            small = cv2.resize(
+                image,
+                (max(int(round(w * c.work_scale)), 8), max(int(round(h * c.work_scale)), 8)),
+                interpolation=cv2.INTER_NEAREST,
+            )  # no mixing of neighbours
         lab = _lab(small, c.blur_px * c.work_scale)
         floor = self._background
         if floor is not None and floor.l.shape != lab.shape[:2]:
-            raise SegmenterError(f"background image is {floor.l.shape[1]}x{floor.l.shape[0]} "
-                                 f"at work scale but the frame is {lab.shape[1]}x{lab.shape[0]}")
+            raise SegmenterError(
+                f"background image is {floor.l.shape[1]}x{floor.l.shape[0]} "
+                f"at work scale but the frame is {lab.shape[1]}x{lab.shape[0]}"
+            )
         if floor is None:
-            floor = FloorModel.fit(lab, c.floor_degree, max(1, int(c.sample_step_px * c.work_scale)),
-                                   c.trim_fraction, c.light_keep)
+            floor = FloorModel.fit(
+                lab,
+                c.floor_degree,
+                max(1, int(c.sample_step_px * c.work_scale)),
+                c.trim_fraction,
+                c.light_keep,
+            )
         if c.local_refine and self._background is None:
             floor = _local_correction(lab, floor, self, c.local_passes, c.local_sigma)
         mask = self._classify(lab, floor)
@@ -305,8 +329,11 @@ class OpenCVSegmenter(Segmenter):
         dab = lab[:, :, 1:3] - floor.ab
         chroma2 = dab[:, :, 0] * dab[:, :, 0] + dab[:, :, 1] * dab[:, :, 1]
         thr = max(c.min_chroma, c.chroma_sigma * floor.sigma_ab)
-        return (chroma2 > thr * thr) | (light < c.dark_ratio * floor.l) | \
-            (light > c.bright_ratio * floor.l)
+        return (
+            (chroma2 > thr * thr)
+            | (light < c.dark_ratio * floor.l)
+            | (light > c.bright_ratio * floor.l)
+        )
 
     def _segment(self, image: np.ndarray, prompts: list[Prompt]) -> list[Instance]:
         import cv2
@@ -329,7 +356,7 @@ class OpenCVSegmenter(Segmenter):
             x, y, w, h, a = (int(v) for v in stats[j])
             if a < c.min_area_px:
                 continue
-            crop = labels[y:y + h, x:x + w] == j
+            crop = labels[y : y + h, x : x + w] == j
             parts = [crop]
             if c.split_neck_px > 0 and a >= 2 * c.min_area_px and _solidity(crop) < 0.92:
                 parts = _split_necks(crop, c.split_neck_px, c.min_area_px)
@@ -340,8 +367,7 @@ class OpenCVSegmenter(Segmenter):
                     dets.append(Instance(-1, inst.mask, (x0 + x, y0 + y, x1 + x, y1 + y)))
         positive = [p for p in prompts if p.label == 1]
         self._negative += [p for p in prompts if p.label == 0]
-        dets = [d for d in dets if not any(_hits(d, p, c.prompt_radius_px)
-                                           for p in self._negative)]
+        dets = [d for d in dets if not any(_hits(d, p, c.prompt_radius_px) for p in self._negative)]
         only = self._tracker.has_selection or bool(positive)
         out = self._tracker.update(dets, only_selected=False)
         if positive:
@@ -349,8 +375,12 @@ class OpenCVSegmenter(Segmenter):
             for p in positive:
                 best = _closest(out, p, c.prompt_radius_px)
                 if best is None:
-                    log.warning("prompt (%.0f, %.0f) is on no obstacle blob (nearest farther than "
-                                "%.0f px)", p.u_px, p.v_px, c.prompt_radius_px)
+                    log.warning(
+                        "prompt (%.0f, %.0f) is on no obstacle blob (nearest farther than %.0f px)",
+                        p.u_px,
+                        p.v_px,
+                        c.prompt_radius_px,
+                    )
                 else:
                     chosen.add(best.id)
             self._tracker.select(chosen)
@@ -395,10 +425,12 @@ def _refine_edges(image: np.ndarray, mask: np.ndarray, band: int) -> np.ndarray:
         fout = (1 - out_m).astype(np.float32)
         o_w = cv2.boxFilter(fin, -1, win, normalize=False, borderType=cv2.BORDER_CONSTANT)
         f_w = cv2.boxFilter(fout, -1, win, normalize=False, borderType=cv2.BORDER_CONSTANT)
-        o = cv2.boxFilter(img * fin[:, :, None], -1, win, normalize=False,
-                          borderType=cv2.BORDER_CONSTANT)
-        f = cv2.boxFilter(img * fout[:, :, None], -1, win, normalize=False,
-                          borderType=cv2.BORDER_CONSTANT)
+        o = cv2.boxFilter(
+            img * fin[:, :, None], -1, win, normalize=False, borderType=cv2.BORDER_CONSTANT
+        )
+        f = cv2.boxFilter(
+            img * fout[:, :, None], -1, win, normalize=False, borderType=cv2.BORDER_CONSTANT
+        )
         ys, xs = np.nonzero(ring)
         ow, fw = o_w[ys, xs], f_w[ys, xs]
         oc = o[ys, xs] / np.maximum(ow, 1e-6)[:, None]
@@ -415,8 +447,7 @@ def _solidity(blob: np.ndarray) -> float:
     """Area over convex-hull area of a blob (1 for a convex one; two touching objects: less)."""
     import cv2
 
-    contours, _ = cv2.findContours(blob.view(np.uint8), cv2.RETR_EXTERNAL,
-                                   cv2.CHAIN_APPROX_SIMPLE)
+    contours, _ = cv2.findContours(blob.view(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     pts = np.concatenate([c.reshape(-1, 2) for c in contours])
     hull = cv2.convexHull(pts)
     ha = cv2.contourArea(hull) + 0.5 * cv2.arcLength(hull, True) + 1.0  # pixel-square hull
@@ -441,8 +472,9 @@ def _split_necks(blob: np.ndarray, neck_px: float, min_area: int) -> list[np.nda
     if len(big) < 2:
         return [blob]
     seeds = np.isin(lab, big)
-    _, nearest = cv2.distanceTransformWithLabels((~seeds).astype(np.uint8), cv2.DIST_L2, 3,
-                                                 labelType=cv2.DIST_LABEL_CCOMP)
+    _, nearest = cv2.distanceTransformWithLabels(
+        (~seeds).astype(np.uint8), cv2.DIST_L2, 3, labelType=cv2.DIST_LABEL_CCOMP
+    )
     # nearest: label of the nearest seed component (numbered by distanceTransformWithLabels);
     # map each back through one seed pixel.
     inside = padded > 0
@@ -473,7 +505,7 @@ def _distance(d: Instance, p: Prompt) -> float:
     u, v = int(round(p.u_px)), int(round(p.v_px))
     if x0 <= u < x1 and y0 <= v < y1 and d.mask[v - y0, u - x0]:
         return 0.0
-    if (u < x0 - 100 or u > x1 + 100 or v < y0 - 100 or v > y1 + 100):
+    if u < x0 - 100 or u > x1 + 100 or v < y0 - 100 or v > y1 + 100:
         return math.inf
     ys, xs = np.nonzero(d.mask)
     return float(np.min(np.hypot(xs + x0 - p.u_px, ys + y0 - p.v_px)))

@@ -67,11 +67,19 @@ class PerceptionResult:
     def to_json(self) -> dict[str, Any]:
         unit = "m" if self.frame == "world" else "px"
         return {
-            "frame": self.frame, "unit": unit, "frame_index": self.frame_index, "t_s": self.t_s,
+            "frame": self.frame,
+            "unit": unit,
+            "frame_index": self.frame_index,
+            "t_s": self.t_s,
             "image_size": list(self.image_size),
-            "obstacles": [{"id": int(i), "polygon": np.round(p, 6).tolist(),
-                           "centroid": np.round(centroid(p), 6).tolist()}
-                          for i, p in zip(self.ids, self.polygons)],
+            "obstacles": [
+                {
+                    "id": int(i),
+                    "polygon": np.round(p, 6).tolist(),
+                    "centroid": np.round(centroid(p), 6).tolist(),
+                }
+                for i, p in zip(self.ids, self.polygons)
+            ],
             "timings_ms": {k: round(v, 3) for k, v in self.timings_ms.items()},
         }
 
@@ -92,8 +100,13 @@ class Perception:
         segmenter: A ready segmenter (default: built from ``config.segmenter``).
     """
 
-    def __init__(self, config: PerceptionConfig, *, calibration: Calibration | None = None,
-                 segmenter: Segmenter | None = None) -> None:
+    def __init__(
+        self,
+        config: PerceptionConfig,
+        *,
+        calibration: Calibration | None = None,
+        segmenter: Segmenter | None = None,
+    ) -> None:
         self.config = config
         self.calibration = calibration
         self.segmenter = segmenter
@@ -132,8 +145,9 @@ class Perception:
         self._prompted = False
 
     # -- per frame ----------------------------------------------------------------------------
-    def process(self, frame: Frame, prompts: list[Prompt] | None = None, *,
-                robot_pose=None) -> PerceptionResult:
+    def process(
+        self, frame: Frame, prompts: list[Prompt] | None = None, *, robot_pose=None
+    ) -> PerceptionResult:
         """Obstacles of one frame.
 
         Args:
@@ -172,8 +186,7 @@ class Perception:
             if cal is None:
                 raise CalibrationError("the robot mask needs a calibration (world positions)")
             robot = robot_pixel_mask(*robot_pose, self.config.robot_mask, cal, size)
-            kept = robot_instances_dropped(instances, robot,
-                                           self.config.robot_mask.max_outside_px)
+            kept = robot_instances_dropped(instances, robot, self.config.robot_mask.max_outside_px)
             n_robot, instances = len(instances) - len(kept), kept
         ids, polys = [], []
         g = self.config.geometry
@@ -189,10 +202,18 @@ class Perception:
             ids.append(inst.id)
             polys.append(p)
         t2 = time.perf_counter()
-        return PerceptionResult(frame.index, frame.t_s, frame.stamp_ns, ids, polys,
-                                "world" if cal is not None else "pixel", instances,
-                                {"segment": 1e3 * (t1 - t0), "polygons": 1e3 * (t2 - t1),
-                                 "total": 1e3 * (t2 - t0)}, size, n_robot)
+        return PerceptionResult(
+            frame.index,
+            frame.t_s,
+            frame.stamp_ns,
+            ids,
+            polys,
+            "world" if cal is not None else "pixel",
+            instances,
+            {"segment": 1e3 * (t1 - t0), "polygons": 1e3 * (t2 - t1), "total": 1e3 * (t2 - t0)},
+            size,
+            n_robot,
+        )
 
     def _mask_markers(self, instances: list[Instance], size: tuple[int, int]) -> list[Instance]:
         cal = self.calibration
@@ -233,8 +254,9 @@ def _marker_mask(cal: Calibration, size: tuple[int, int], margin: float) -> np.n
     return m.astype(bool)
 
 
-def draw_overlay(image_bgr: np.ndarray, result: PerceptionResult,
-                 calibration: Calibration | None = None) -> np.ndarray:
+def draw_overlay(
+    image_bgr: np.ndarray, result: PerceptionResult, calibration: Calibration | None = None
+) -> np.ndarray:
     """The frame with masks (tinted), polygons (outlined) and ids, for people tuning it.
 
     Returns:
@@ -252,9 +274,18 @@ def draw_overlay(image_bgr: np.ndarray, result: PerceptionResult,
         roi[inst.mask] = (0.55 * roi[inst.mask] + 0.45 * col).astype(np.uint8)
     for i, p in zip(result.ids, result.polygons):
         px = p if result.frame == "pixel" else calibration.world_to_pixel(p)
-        cv2.polylines(out, [np.round(px * 16).astype(np.int32)], True, (255, 255, 255), 1,
-                      cv2.LINE_AA, 4)
+        cv2.polylines(
+            out, [np.round(px * 16).astype(np.int32)], True, (255, 255, 255), 1, cv2.LINE_AA, 4
+        )
         c = px.mean(axis=0)
-        cv2.putText(out, str(i), (int(c[0]) - 6, int(c[1]) + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                    (255, 255, 255), 1, cv2.LINE_AA)
+        cv2.putText(
+            out,
+            str(i),
+            (int(c[0]) - 6, int(c[1]) + 5),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.45,
+            (255, 255, 255),
+            1,
+            cv2.LINE_AA,
+        )
     return out

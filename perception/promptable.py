@@ -31,8 +31,7 @@ import numpy as np
 from polyhop.perception.errors import SegmenterError
 from polyhop.perception.segmenter import Instance, Prompt, Segmenter, SegmenterConfig
 
-__all__ = ["PromptableSegmenterConfig", "PromptableSegmenter", "DEFAULT_WEIGHTS",
-           "interior_point"]
+__all__ = ["PromptableSegmenterConfig", "PromptableSegmenter", "DEFAULT_WEIGHTS", "interior_point"]
 
 log = logging.getLogger(__name__)
 
@@ -105,8 +104,10 @@ class PromptableSegmenter(Segmenter):
         c = self.config
         path = Path(c.weights) if c.weights is not None else DEFAULT_WEIGHTS
         if not path.is_file():
-            raise SegmenterError(f"promptable weights {str(path)!r} do not exist (train them with "
-                                 f"`polyhop perception train --out {path}`)")
+            raise SegmenterError(
+                f"promptable weights {str(path)!r} do not exist (train them with "
+                f"`polyhop perception train --out {path}`)"
+            )
         try:
             blob = torch.load(path, map_location="cpu", weights_only=True)
             net = PromptableNet(**blob["model_config"])
@@ -180,10 +181,15 @@ class PromptableSegmenter(Segmenter):
                 lab[i, j] = p.label
         with torch.inference_mode():
             feats = self._net.encode(x)
-            logits = self._net.decode(feats, torch.from_numpy(pts).to(self._device),
-                                      torch.from_numpy(lab).to(self._device), (ih, iw))
-            logits = torch.nn.functional.interpolate(logits, size=(h, w), mode="bilinear",
-                                                     align_corners=False)
+            logits = self._net.decode(
+                feats,
+                torch.from_numpy(pts).to(self._device),
+                torch.from_numpy(lab).to(self._device),
+                (ih, iw),
+            )
+            logits = torch.nn.functional.interpolate(
+                logits, size=(h, w), mode="bilinear", align_corners=False
+            )
         return logits[:, 0].float().cpu().numpy()
 
     # -- segmenter ----------------------------------------------------------------------------
@@ -204,8 +210,10 @@ class PromptableSegmenter(Segmenter):
             self._propose(image)
         if not self._objects:
             return []
-        sets = [[Prompt(u, v, 1) for u, v in o.positive] + [Prompt(u, v, 0) for u, v in o.negative]
-                for o in self._objects]
+        sets = [
+            [Prompt(u, v, 1) for u, v in o.positive] + [Prompt(u, v, 0) for u, v in o.negative]
+            for o in self._objects
+        ]
         logits = self.predict(image, sets)
         out: list[Instance] = []
         keep: list[_Object] = []
@@ -245,8 +253,11 @@ class PromptableSegmenter(Segmenter):
         for b in blobs:
             u, v = interior_point(b.mask)
             u, v = u + b.bbox[0], v + b.bbox[1]
-            near = any(math.hypot(u - o.positive[0][0], v - o.positive[0][1]) <
-                       0.5 * math.sqrt(b.area_px) + 4 for o in self._objects)
+            near = any(
+                math.hypot(u - o.positive[0][0], v - o.positive[0][1])
+                < 0.5 * math.sqrt(b.area_px) + 4
+                for o in self._objects
+            )
             if not near:
                 self._objects.append(_Object(self._new_id(), [(u, v)], list(self._negative)))
 

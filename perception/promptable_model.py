@@ -33,9 +33,11 @@ MODEL_CONFIG = {"dim": 48, "depth": 2, "heads": 4, "fourier": 24, "c1": 12, "c2"
 
 
 def _block(cin: int, cout: int, stride: int = 1, dilation: int = 1) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, padding=dilation, dilation=dilation,
-                                   bias=False),
-                         nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, 3, stride, padding=dilation, dilation=dilation, bias=False),
+        nn.BatchNorm2d(cout),
+        nn.ReLU(inplace=True),
+    )
 
 
 class ImageEncoder(nn.Module):
@@ -75,13 +77,19 @@ class TwoWayBlock(nn.Module):
         self.self_attn = nn.MultiheadAttention(dim, heads, batch_first=True)
         self.t2i = nn.MultiheadAttention(dim, heads, batch_first=True)
         self.i2t = nn.MultiheadAttention(dim, heads, batch_first=True)
-        self.mlp = nn.Sequential(nn.Linear(dim, 2 * dim), nn.ReLU(inplace=True),
-                                 nn.Linear(2 * dim, dim))
+        self.mlp = nn.Sequential(
+            nn.Linear(dim, 2 * dim), nn.ReLU(inplace=True), nn.Linear(2 * dim, dim)
+        )
         self.n1, self.n2, self.n3, self.n4 = (nn.LayerNorm(dim) for _ in range(4))
 
-    def forward(self, tok: torch.Tensor, img: torch.Tensor, tok_pe: torch.Tensor,
-                img_pe: torch.Tensor, pad: torch.Tensor | None
-                ) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self,
+        tok: torch.Tensor,
+        img: torch.Tensor,
+        tok_pe: torch.Tensor,
+        img_pe: torch.Tensor,
+        pad: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         q = tok + tok_pe
         tok = self.n1(tok + self.self_attn(q, q, tok, key_padding_mask=pad)[0])
         tok = self.n2(tok + self.t2i(tok + tok_pe, img + img_pe, img)[0])
@@ -93,8 +101,15 @@ class TwoWayBlock(nn.Module):
 class PromptableNet(nn.Module):
     """The whole network (module docstring)."""
 
-    def __init__(self, dim: int = 48, depth: int = 2, heads: int = 4, fourier: int = 24,
-                 c1: int = 12, c2: int = 24) -> None:
+    def __init__(
+        self,
+        dim: int = 48,
+        depth: int = 2,
+        heads: int = 4,
+        fourier: int = 24,
+        c1: int = 12,
+        c2: int = 24,
+    ) -> None:
         super().__init__()
         self.encoder = ImageEncoder(dim, c1, c2)
         self.pe = PositionEncoding(fourier, dim)
@@ -113,8 +128,13 @@ class PromptableNet(nn.Module):
         mean = images.new_tensor([0.45, 0.45, 0.45]).view(1, 3, 1, 1)
         return self.encoder((images - mean) / 0.25)
 
-    def decode(self, feats: tuple[torch.Tensor, ...], points: torch.Tensor,
-               labels: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    def decode(
+        self,
+        feats: tuple[torch.Tensor, ...],
+        points: torch.Tensor,
+        labels: torch.Tensor,
+        size: tuple[int, int],
+    ) -> torch.Tensor:
         """Mask logits for prompts.
 
         Args:

@@ -65,7 +65,9 @@ def implementation(kind: str, type_name: str) -> type:
     if target is None:
         close = difflib.get_close_matches(str(type_name), table, n=1)
         hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise KeyError(f"unknown {kind} type {type_name!r}{hint} (known: {', '.join(sorted(table))})")
+        raise KeyError(
+            f"unknown {kind} type {type_name!r}{hint} (known: {', '.join(sorted(table))})"
+        )
     module, _, cls = target.partition(":")
     return getattr(importlib.import_module(module), cls)
 
@@ -75,8 +77,14 @@ def config_class(kind: str, type_name: str) -> type:
     return implementation(kind, type_name).CONFIG
 
 
-def config_from_dict(kind: str, data: Mapping[str, Any] | None, *, source: str = "<dict>",
-                     path: str = "", default_type: str | None = None) -> Any:
+def config_from_dict(
+    kind: str,
+    data: Mapping[str, Any] | None,
+    *,
+    source: str = "<dict>",
+    path: str = "",
+    default_type: str | None = None,
+) -> Any:
     """Builds the typed config of the implementation named by ``data["type"]``, strictly.
 
     Args:
@@ -94,8 +102,11 @@ def config_from_dict(kind: str, data: Mapping[str, Any] | None, *, source: str =
     type_name = data.get("type", default_type)
     where = f"{path}.type" if path else "type"
     if type_name is None:
-        raise ConfigError(f"missing required key {where!r} (one of {', '.join(kinds(kind))})",
-                          source=source, path=where)
+        raise ConfigError(
+            f"missing required key {where!r} (one of {', '.join(kinds(kind))})",
+            source=source,
+            path=where,
+        )
     try:
         cls = config_class(kind, str(type_name))
     except KeyError as e:
@@ -107,8 +118,9 @@ def config_from_dict(kind: str, data: Mapping[str, Any] | None, *, source: str =
         full = f"{path}.{e.path}" if path and e.path else (path or e.path)
         detail = e.detail.replace(f"'{e.path}'", f"'{full}'") if e.path else e.detail
         if path:
-            detail = re.sub(r"did you mean '([^']+)'", lambda m: f"did you mean '{path}.{m[1]}'",
-                            detail)
+            detail = re.sub(
+                r"did you mean '([^']+)'", lambda m: f"did you mean '{path}.{m[1]}'", detail
+            )
         raise ConfigError(detail, source=source, path=full) from None
 
 
@@ -124,6 +136,7 @@ def create(kind: str, config: Any, **kwargs: Any) -> Any:
         raise TypeError(f"create({kind!r}, ...) needs a config dataclass, got {config!r}")
     cls = implementation(kind, config.type)
     if not isinstance(config, cls.CONFIG):
-        raise TypeError(f"{cls.__name__} needs a {cls.CONFIG.__name__}, got "
-                        f"{type(config).__name__}")
+        raise TypeError(
+            f"{cls.__name__} needs a {cls.CONFIG.__name__}, got {type(config).__name__}"
+        )
     return cls(config, **kwargs)

@@ -76,14 +76,19 @@ class RobotMaskConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"robot_mask.{name} must be finite and >= 0, got {v!r}")
-        if isinstance(self.max_outside_px, bool) or not isinstance(self.max_outside_px, int) \
-                or self.max_outside_px < 0:
-            raise ValueError(f"robot_mask.max_outside_px must be an integer >= 0, got "
-                             f"{self.max_outside_px!r}")
+        if (
+            isinstance(self.max_outside_px, bool)
+            or not isinstance(self.max_outside_px, int)
+            or self.max_outside_px < 0
+        ):
+            raise ValueError(
+                f"robot_mask.max_outside_px must be an integer >= 0, got {self.max_outside_px!r}"
+            )
 
 
-def _cylinder_rings(centre: np.ndarray, axis: np.ndarray, radius: float, z0: float,
-                    z1: float) -> np.ndarray:
+def _cylinder_rings(
+    centre: np.ndarray, axis: np.ndarray, radius: float, z0: float, z1: float
+) -> np.ndarray:
     """``(2 * 32, 3)`` world points: two polygons circumscribing the end circles of the
     cylinder ``{centre + s axis + r u : z0 <= s <= z1, |r| <= radius, u ⊥ axis}``."""
     a = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
@@ -97,8 +102,9 @@ def _cylinder_rings(centre: np.ndarray, axis: np.ndarray, radius: float, z0: flo
     return np.concatenate([centre + z0 * a + ring, centre + z1 * a + ring])
 
 
-def robot_silhouettes(pos_m, quat_wxyz, config: RobotMaskConfig,
-                      camera_position_m: np.ndarray | None) -> list[np.ndarray]:
+def robot_silhouettes(
+    pos_m, quat_wxyz, config: RobotMaskConfig, camera_position_m: np.ndarray | None
+) -> list[np.ndarray]:
     """Floor-plane regions that the robot covers in the overhead view.
 
     Args:
@@ -118,25 +124,32 @@ def robot_silhouettes(pos_m, quat_wxyz, config: RobotMaskConfig,
     p = np.asarray(pos_m, dtype=float).reshape(3)
     q = np.asarray(quat_wxyz, dtype=float).reshape(4)
     if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q)) and np.linalg.norm(q) > 0.5):
-        raise ValueError(f"robot pose must be finite with a unit quaternion, got "
-                         f"{p.tolist()!r}, {q.tolist()!r}")
+        raise ValueError(
+            f"robot pose must be finite with a unit quaternion, got {p.tolist()!r}, {q.tolist()!r}"
+        )
     c = config
     axis = quat_rotate(q / np.linalg.norm(q), np.array([0.0, 0.0, 1.0]))  # body z, world
     grow = c.pad_m + (c.lean_m if camera_position_m is None else 0.0)
-    parts = [_cylinder_rings(p, axis, c.body_radius_m + grow, -c.body_below_m - c.pad_m,
-                             c.body_above_m + c.pad_m),
-             _cylinder_rings(p, axis, c.leg_radius_m + grow, -c.leg_length_m - c.pad_m, 0.0)]
+    parts = [
+        _cylinder_rings(
+            p, axis, c.body_radius_m + grow, -c.body_below_m - c.pad_m, c.body_above_m + c.pad_m
+        ),
+        _cylinder_rings(p, axis, c.leg_radius_m + grow, -c.leg_length_m - c.pad_m, 0.0),
+    ]
     if camera_position_m is None:
         if c.lean_m <= 0:
-            raise ValueError("robot_mask: the calibration has no camera centre (no camera "
-                             "matrix), so the robot's lean in the image is unknown; set "
-                             "robot_mask.lean_m or calibrate with ArUco markers and K")
+            raise ValueError(
+                "robot_mask: the calibration has no camera centre (no camera "
+                "matrix), so the robot's lean in the image is unknown; set "
+                "robot_mask.lean_m or calibrate with ArUco markers and K"
+            )
         return [convex_hull(pts[:, :2]) for pts in parts]
     cam = np.asarray(camera_position_m, dtype=float).reshape(3)
     top = max(float(pts[:, 2].max()) for pts in parts)
     if not cam[2] > top:
-        raise ValueError(f"robot_mask: the camera ({cam[2]:.2f} m) must be above the robot's "
-                         f"top ({top:.2f} m)")
+        raise ValueError(
+            f"robot_mask: the camera ({cam[2]:.2f} m) must be above the robot's top ({top:.2f} m)"
+        )
     out = []
     for pts in parts:
         k = cam[2] / (cam[2] - pts[:, 2])
@@ -144,8 +157,14 @@ def robot_silhouettes(pos_m, quat_wxyz, config: RobotMaskConfig,
     return out
 
 
-def robot_pixel_mask(pos_m, quat_wxyz, config: RobotMaskConfig, calibration: Calibration,
-                     size: tuple[int, int], dilate_px: int = 2) -> np.ndarray:
+def robot_pixel_mask(
+    pos_m,
+    quat_wxyz,
+    config: RobotMaskConfig,
+    calibration: Calibration,
+    size: tuple[int, int],
+    dilate_px: int = 2,
+) -> np.ndarray:
     """``(H, W)`` bool: the pixels of the robot's silhouettes (dilated by ``dilate_px``)."""
     import cv2
 

@@ -44,9 +44,11 @@ __all__ = ["Sam2SegmenterConfig", "Sam2Segmenter", "sam2_available", "INSTALL_HI
 
 log = logging.getLogger(__name__)
 
-INSTALL_HINT = ("the sam2 segmenter needs Meta's `sam2` package, which is optional and not "
-                "installed: pip install 'git+https://github.com/facebookresearch/sam2' and give "
-                "segmenter.checkpoint and segmenter.model_cfg")
+INSTALL_HINT = (
+    "the sam2 segmenter needs Meta's `sam2` package, which is optional and not "
+    "installed: pip install 'git+https://github.com/facebookresearch/sam2' and give "
+    "segmenter.checkpoint and segmenter.model_cfg"
+)
 
 
 def sam2_available() -> bool:
@@ -101,11 +103,15 @@ class Sam2Segmenter(Segmenter):
         if not sam2_available():
             raise SegmenterError(INSTALL_HINT)
         if c.checkpoint is None or not Path(c.checkpoint).expanduser().is_file():
-            raise SegmenterError(f"segmenter.checkpoint {str(c.checkpoint)!r} is not a file: "
-                                 f"download a SAM 2 checkpoint yourself and point to it")
+            raise SegmenterError(
+                f"segmenter.checkpoint {str(c.checkpoint)!r} is not a file: "
+                f"download a SAM 2 checkpoint yourself and point to it"
+            )
         if c.mode == "video" and (c.video is None or not Path(c.video).is_file()):
-            raise SegmenterError(f"sam2 mode 'video' needs segmenter.video, the video file "
-                                 f"(got {str(c.video)!r}); use mode 'image' for a live camera")
+            raise SegmenterError(
+                f"sam2 mode 'video' needs segmenter.video, the video file "
+                f"(got {str(c.video)!r}); use mode 'image' for a live camera"
+            )
         import torch
 
         dev = c.device if c.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
@@ -122,7 +128,9 @@ class Sam2Segmenter(Segmenter):
 
                 self._predictor = SAM2ImagePredictor(build_sam2(c.model_cfg, ckpt, device=dev))
         except Exception as e:
-            raise SegmenterError(f"cannot build SAM 2 from {ckpt!r} / {c.model_cfg!r}: {e}") from None
+            raise SegmenterError(
+                f"cannot build SAM 2 from {ckpt!r} / {c.model_cfg!r}: {e}"
+            ) from None
         log.info("sam2: %s mode on %s", c.mode, dev)
 
     def _close(self) -> None:
@@ -158,12 +166,15 @@ class Sam2Segmenter(Segmenter):
                     oid = q.obj_id if q.obj_id is not None else self._new_id()
                     pts = np.array([(q.u_px, q.v_px)] + negatives, np.float32)
                     lab = np.array([1] + [0] * len(negatives), np.int32)
-                    p.add_new_points_or_box(self._state, frame_idx=k, obj_id=oid, points=pts,
-                                            labels=lab)
+                    p.add_new_points_or_box(
+                        self._state, frame_idx=k, obj_id=oid, points=pts, labels=lab
+                    )
                 masklets: dict[int, dict[int, np.ndarray]] = {}
                 for f_idx, obj_ids, logits in p.propagate_in_video(self._state):
-                    masklets[int(f_idx)] = {int(o): (logits[i, 0] > self.config.threshold)
-                                            .cpu().numpy() for i, o in enumerate(obj_ids)}
+                    masklets[int(f_idx)] = {
+                        int(o): (logits[i, 0] > self.config.threshold).cpu().numpy()
+                        for i, o in enumerate(obj_ids)
+                    }
             self._masklets = masklets
         if self._masklets is None:
             return []
@@ -195,8 +206,9 @@ class Sam2Segmenter(Segmenter):
             for t in self._tracks:
                 pts = np.array([t.point] + t.negative, np.float32)
                 lab = np.array([1] + [0] * len(t.negative), np.int32)
-                masks, scores, _ = self._predictor.predict(point_coords=pts, point_labels=lab,
-                                                           multimask_output=False)
+                masks, scores, _ = self._predictor.predict(
+                    point_coords=pts, point_labels=lab, multimask_output=False
+                )
                 m = np.asarray(masks[0]) > 0.5
                 inst = Instance.from_full_mask(t.id, m, float(np.asarray(scores).ravel()[0]))
                 if inst is None or inst.area_px < self.config.min_area_px:

@@ -26,8 +26,15 @@ import numpy as np
 
 from polyhop.perception.errors import NotOpenError
 
-__all__ = ["Scene", "SceneStyle", "SceneRenderer", "sim_scene", "bench_scene", "random_style",
-           "camera_height_m"]
+__all__ = [
+    "Scene",
+    "SceneStyle",
+    "SceneRenderer",
+    "sim_scene",
+    "bench_scene",
+    "random_style",
+    "camera_height_m",
+]
 
 
 @dataclass(frozen=True)
@@ -88,26 +95,38 @@ def sim_scene(scenario, robot=None, *, markers: bool = True, shadow_light: bool 
     assets: dict[str, bytes] = {}
     placed = ()
     if markers:
-        placed = tuple(_markers_for(scenario.workspace, s.camera_fovy_deg,
-                                    s.camera_width_px / s.camera_height_px))
+        placed = tuple(
+            _markers_for(
+                scenario.workspace, s.camera_fovy_deg, s.camera_width_px / s.camera_height_px
+            )
+        )
         xml, assets = add_markers(xml, placed, DEFAULT_DICTIONARY)
     if shadow_light:
         xml = xml.replace("</worldbody>", _shadow_light(scenario.workspace) + "</worldbody>", 1)
-    return Scene(xml=xml, assets=assets, polygons=tuple(np.asarray(p) for p in scenario.obstacles),
-                 heights_m=tuple(s.obstacle_height_m for _ in scenario.obstacles),
-                 markers=placed, width_px=s.camera_width_px, height_px=s.camera_height_px)
+    return Scene(
+        xml=xml,
+        assets=assets,
+        polygons=tuple(np.asarray(p) for p in scenario.obstacles),
+        heights_m=tuple(s.obstacle_height_m for _ in scenario.obstacles),
+        markers=placed,
+        width_px=s.camera_width_px,
+        height_px=s.camera_height_px,
+    )
 
 
-def _shadow_light(workspace: Sequence[float], direction=(0.35, 0.25, -1.0),
-                  diffuse: float = 0.25) -> str:
+def _shadow_light(
+    workspace: Sequence[float], direction=(0.35, 0.25, -1.0), diffuse: float = 0.25
+) -> str:
     """An off-axis directional light that casts shadows. Its position sets the shadow map's
     frustum: a low one (1.5 m) keeps the map tight on the scene, without shadow acne."""
     cx, cy = (workspace[0] + workspace[2]) / 2.0, (workspace[1] + workspace[3]) / 2.0
     d = np.asarray(direction, float)
     d = d / np.linalg.norm(d)
-    return (f'<light name="shadow_light" directional="true" castshadow="true" '
-            f'pos="{cx:.6g} {cy:.6g} 1.5" dir="{d[0]:.6g} {d[1]:.6g} {d[2]:.6g}" '
-            f'diffuse="{diffuse:.3g} {diffuse:.3g} {diffuse:.3g}" specular="0 0 0"/>')
+    return (
+        f'<light name="shadow_light" directional="true" castshadow="true" '
+        f'pos="{cx:.6g} {cy:.6g} 1.5" dir="{d[0]:.6g} {d[1]:.6g} {d[2]:.6g}" '
+        f'diffuse="{diffuse:.3g} {diffuse:.3g} {diffuse:.3g}" specular="0 0 0"/>'
+    )
 
 
 @dataclass(frozen=True)
@@ -136,8 +155,13 @@ class SceneStyle:
     random_fraction: float = 0.0
 
 
-def random_style(rng: np.random.Generator, n_obstacles: int, *, min_delta_e: float = 25.0,
-                 max_shadow_depth: float = 0.4) -> SceneStyle:
+def random_style(
+    rng: np.random.Generator,
+    n_obstacles: int,
+    *,
+    min_delta_e: float = 25.0,
+    max_shadow_depth: float = 0.4,
+) -> SceneStyle:
     """A random plausible look: grey/beige floors (checker, speckle, gradient, flat), varied
     obstacle colours, one to three lights from random directions, one of which may cast
     shadows, random ambient and highlights.
@@ -159,8 +183,11 @@ def random_style(rng: np.random.Generator, n_obstacles: int, *, min_delta_e: flo
         if rng.random() < 0.75:  # saturated
             rgb = _hsv_to_rgb(rng.uniform(0, 360), rng.uniform(0.5, 1.0), rng.uniform(0.35, 0.95))
         else:  # dull: dark grey, cardboard, white-ish
-            rgb = _hsv_to_rgb(rng.uniform(20, 40), rng.uniform(0.0, 0.45),
-                              float(rng.choice([rng.uniform(0.05, 0.15), rng.uniform(0.45, 0.95)])))
+            rgb = _hsv_to_rgb(
+                rng.uniform(20, 40),
+                rng.uniform(0.0, 0.45),
+                float(rng.choice([rng.uniform(0.05, 0.15), rng.uniform(0.45, 0.95)])),
+            )
         if min(np.linalg.norm(_rgb_to_lab(rgb) - f) for f in floor_lab) >= min_delta_e:
             cols.append(tuple(float(c) for c in rgb))
     n_lights = int(rng.integers(1, 4))
@@ -179,13 +206,18 @@ def random_style(rng: np.random.Generator, n_obstacles: int, *, min_delta_e: flo
         az = rng.uniform(0, 2 * math.pi)
         d = (tilt * math.cos(az), tilt * math.sin(az), -1.0)
         lights.append((d, float(shares[k]), bool(k == 0 and shadow)))
-    return SceneStyle(floor=str(kind), floor_rgb1=tuple(float(c) for c in base),
-                      floor_rgb2=tuple(float(c) for c in other),
-                      floor_repeat_per_m=float(rng.uniform(0.5, 4.0)), obstacle_rgb=tuple(cols),
-                      lights=tuple(lights), ambient=ambient,
-                      specular=float(rng.uniform(0.0, 0.5)),
-                      mark=str(rng.choice(["none", "random"])),
-                      random_fraction=float(rng.uniform(0.02, 0.15)))
+    return SceneStyle(
+        floor=str(kind),
+        floor_rgb1=tuple(float(c) for c in base),
+        floor_rgb2=tuple(float(c) for c in other),
+        floor_repeat_per_m=float(rng.uniform(0.5, 4.0)),
+        obstacle_rgb=tuple(cols),
+        lights=tuple(lights),
+        ambient=ambient,
+        specular=float(rng.uniform(0.0, 0.5)),
+        mark=str(rng.choice(["none", "random"])),
+        random_fraction=float(rng.uniform(0.02, 0.15)),
+    )
 
 
 def _rgb_to_lab(rgb) -> np.ndarray:
@@ -207,10 +239,17 @@ def _f(values) -> str:
     return " ".join(f"{float(v):.6g}" for v in values)
 
 
-def bench_scene(workspace: Sequence[float], polygons: Sequence[np.ndarray], *,
-                heights_m: Sequence[float] | float = 0.3, style: SceneStyle | None = None,
-                markers: bool = True, width_px: int = 640, height_px: int = 480,
-                fovy_deg: float = 45.0) -> Scene:
+def bench_scene(
+    workspace: Sequence[float],
+    polygons: Sequence[np.ndarray],
+    *,
+    heights_m: Sequence[float] | float = 0.3,
+    style: SceneStyle | None = None,
+    markers: bool = True,
+    width_px: int = 640,
+    height_px: int = 480,
+    fovy_deg: float = 45.0,
+) -> Scene:
     """A scene with the sim's camera geometry and a chosen look.
 
     Args:
@@ -225,7 +264,9 @@ def bench_scene(workspace: Sequence[float], polygons: Sequence[np.ndarray], *,
 
     style = style or SceneStyle()
     polys = [np.asarray(p, dtype=float) for p in polygons]
-    hs = [float(heights_m)] * len(polys) if np.isscalar(heights_m) else [float(h) for h in heights_m]
+    hs = (
+        [float(heights_m)] * len(polys) if np.isscalar(heights_m) else [float(h) for h in heights_m]
+    )
     if len(hs) != len(polys):
         raise ValueError(f"heights_m has {len(hs)} values for {len(polys)} polygons")
     aspect = width_px / height_px
@@ -233,27 +274,42 @@ def bench_scene(workspace: Sequence[float], polygons: Sequence[np.ndarray], *,
     cx, cy = (workspace[0] + workspace[2]) / 2.0, (workspace[1] + workspace[3]) / 2.0
     half = max(workspace[2] - workspace[0], workspace[3] - workspace[1]) / 2.0 + 2.0
     rep = 2 * half * style.floor_repeat_per_m
-    mark = "" if style.mark == "none" else (f' mark="random" random="{style.random_fraction:.3g}"'
-                                            f' markrgb="{_f(np.array(style.floor_rgb2) * 0.8)}"')
+    mark = (
+        ""
+        if style.mark == "none"
+        else (
+            f' mark="random" random="{style.random_fraction:.3g}"'
+            f' markrgb="{_f(np.array(style.floor_rgb2) * 0.8)}"'
+        )
+    )
     assets_xml, bodies = [], []
     for i, (p, h) in enumerate(zip(polys, hs)):
         c = p.mean(axis=0)
         loc = p - c
         verts = np.concatenate([np.c_[loc, np.zeros(len(loc))], np.c_[loc, np.full(len(loc), h)]])
         rgb = style.obstacle_rgb[i % len(style.obstacle_rgb)]
-        assets_xml.append(f'<mesh name="obstacle_{i}_mesh" vertex="{_f(verts.ravel())}"/>'
-                          f'<material name="obstacle_{i}" rgba="{_f(rgb)} 1" specular="0.2"/>')
-        bodies.append(f'<body name="obstacle_{i}" mocap="true" pos="{_f([*c, 0.0])}">'
-                      f'<geom name="obstacle_{i}" type="mesh" mesh="obstacle_{i}_mesh" '
-                      f'material="obstacle_{i}"/></body>')
+        assets_xml.append(
+            f'<mesh name="obstacle_{i}_mesh" vertex="{_f(verts.ravel())}"/>'
+            f'<material name="obstacle_{i}" rgba="{_f(rgb)} 1" specular="0.2"/>'
+        )
+        bodies.append(
+            f'<body name="obstacle_{i}" mocap="true" pos="{_f([*c, 0.0])}">'
+            f'<geom name="obstacle_{i}" type="mesh" mesh="obstacle_{i}_mesh" '
+            f'material="obstacle_{i}"/></body>'
+        )
     lights = []
     for k, (d, diffuse, shadow) in enumerate(style.lights):
         d = np.asarray(d, float) / np.linalg.norm(d)
-        lights.append(f'<light name="light_{k}" directional="true" pos="{_f([cx, cy, 1.5])}" '
-                      f'dir="{_f(d)}" diffuse="{_f([diffuse] * 3)}" specular="{_f([0.3] * 3)}" '
-                      f'castshadow="{"true" if shadow else "false"}"/>')
-    tex = "checker" if style.floor == "checker" else ("gradient" if style.floor == "gradient"
-                                                        else "flat")
+        lights.append(
+            f'<light name="light_{k}" directional="true" pos="{_f([cx, cy, 1.5])}" '
+            f'dir="{_f(d)}" diffuse="{_f([diffuse] * 3)}" specular="{_f([0.3] * 3)}" '
+            f'castshadow="{"true" if shadow else "false"}"/>'
+        )
+    tex = (
+        "checker"
+        if style.floor == "checker"
+        else ("gradient" if style.floor == "gradient" else "flat")
+    )
     xml = f"""<mujoco model="perception_bench">
   <visual>
     <global offwidth="{width_px}" offheight="{height_px}"/>
@@ -266,14 +322,14 @@ def bench_scene(workspace: Sequence[float], polygons: Sequence[np.ndarray], *,
              rgb2="{_f(style.floor_rgb2)}" width="256" height="256"{mark}/>
     <material name="floor" texture="floor" texrepeat="{rep:.3f} {rep:.3f}"
               specular="{style.specular:.3g}" shininess="0.3"/>
-    {''.join(assets_xml)}
+    {"".join(assets_xml)}
   </asset>
   <worldbody>
-    {''.join(lights)}
+    {"".join(lights)}
     <geom name="floor" type="plane" pos="{_f([cx, cy, 0])}" size="{half:.3f} {half:.3f} 0.1"
           material="floor"/>
     <camera name="overhead" pos="{_f([cx, cy, cz])}" quat="1 0 0 0" fovy="{fovy_deg}"/>
-    {''.join(bodies)}
+    {"".join(bodies)}
   </worldbody>
 </mujoco>
 """
@@ -282,8 +338,15 @@ def bench_scene(workspace: Sequence[float], polygons: Sequence[np.ndarray], *,
     if markers:
         placed = tuple(_markers_for(workspace, fovy_deg, aspect))
         xml, assets = add_markers(xml, placed, DEFAULT_DICTIONARY)
-    return Scene(xml=xml, assets=assets, polygons=tuple(polys), heights_m=tuple(hs),
-                 markers=placed, width_px=width_px, height_px=height_px)
+    return Scene(
+        xml=xml,
+        assets=assets,
+        polygons=tuple(polys),
+        heights_m=tuple(hs),
+        markers=placed,
+        width_px=width_px,
+        height_px=height_px,
+    )
 
 
 @dataclass
@@ -315,7 +378,7 @@ class SceneRenderer:
         root = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "root")
         if root >= 0:  # the sim's hopper: park it far outside the view
             adr = int(m.jnt_qposadr[root])
-            d.qpos[adr:adr + 3] = [1e3, 1e3, 0.5]
+            d.qpos[adr : adr + 3] = [1e3, 1e3, 0.5]
         self._model, self._data = m, d
         self._cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, self.scene.camera)
         if self._cam < 0:
@@ -335,8 +398,10 @@ class SceneRenderer:
         flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(self.shadows)
         flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = 0
-        self._light0 = (m.light_diffuse.copy(), m.light_dir.copy() if hasattr(m, "light_dir")
-                        else None)
+        self._light0 = (
+            m.light_diffuse.copy(),
+            m.light_dir.copy() if hasattr(m, "light_dir") else None,
+        )
         return self
 
     def close(self) -> None:

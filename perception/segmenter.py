@@ -27,8 +27,16 @@ import numpy as np
 from polyhop.perception.camera import Frame, as_bgr
 from polyhop.perception.errors import NotOpenError, PromptError
 
-__all__ = ["Prompt", "Instance", "Segmenter", "SegmenterConfig", "FakeSegmenterConfig",
-           "FakeSegmenter", "check_prompts", "parse_prompt"]
+__all__ = [
+    "Prompt",
+    "Instance",
+    "Segmenter",
+    "SegmenterConfig",
+    "FakeSegmenterConfig",
+    "FakeSegmenter",
+    "check_prompts",
+    "parse_prompt",
+]
 
 
 @dataclass(frozen=True)
@@ -82,8 +90,10 @@ def check_prompts(prompts: Sequence[Prompt], size: tuple[int, int]) -> list[Prom
         if not (math.isfinite(p.u_px) and math.isfinite(p.v_px)):
             raise PromptError(f"prompts[{i}] = ({p.u_px}, {p.v_px}) is not finite")
         if not (-0.5 <= p.u_px < w - 0.5 and -0.5 <= p.v_px < h - 0.5):
-            raise PromptError(f"prompts[{i}] = ({p.u_px:g}, {p.v_px:g}) px is outside the "
-                              f"{w}x{h} image (u in [0, {w - 1}], v in [0, {h - 1}])")
+            raise PromptError(
+                f"prompts[{i}] = ({p.u_px:g}, {p.v_px:g}) px is outside the "
+                f"{w}x{h} image (u in [0, {w - 1}], v in [0, {h - 1}])"
+            )
         if p.label not in (0, 1):
             raise PromptError(f"prompts[{i}].label must be 1 or 0, got {p.label!r}")
         out.append(p)
@@ -235,8 +245,13 @@ class FakeSegmenter(Segmenter):
         out = []
         for i, poly in enumerate(self.config.polygons_px):
             mask = np.zeros(image.shape[:2], np.uint8)
-            cv2.fillPoly(mask, [np.round(np.asarray(poly) * 16).astype(np.int32)], 1,
-                         lineType=cv2.LINE_8, shift=4)
+            cv2.fillPoly(
+                mask,
+                [np.round(np.asarray(poly) * 16).astype(np.int32)],
+                1,
+                lineType=cv2.LINE_8,
+                shift=4,
+            )
             inst = Instance.from_full_mask(i, mask.astype(bool))
             if inst is not None:
                 out.append(inst)

@@ -59,9 +59,16 @@ class SyntheticScene:
     seed: int = 0
 
     @classmethod
-    def random(cls, size: tuple[int, int], n_objects: int, *, seed: int = 0,
-               floor: str | None = None, close_pairs: int = 1, min_delta_e: float = 25.0
-               ) -> "SyntheticScene":
+    def random(
+        cls,
+        size: tuple[int, int],
+        n_objects: int,
+        *,
+        seed: int = 0,
+        floor: str | None = None,
+        close_pairs: int = 1,
+        min_delta_e: float = 25.0,
+    ) -> "SyntheticScene":
         """A random scene: ``n_objects`` non-overlapping convex polygons (radius 18–55 px),
         ``close_pairs`` of them placed 4–8 px from a neighbour."""
         rng = np.random.default_rng(seed)
@@ -74,8 +81,10 @@ class SyntheticScene:
             tries += 1
             r = float(rng.uniform(18, 55) * min(w, h) / 480)
             k = int(rng.integers(3, 7))
-            ang = rng.uniform(0, 2 * math.pi) + 2 * math.pi * (np.arange(k) +
-                                                                rng.uniform(-0.2, 0.2, k)) / k
+            ang = (
+                rng.uniform(0, 2 * math.pi)
+                + 2 * math.pi * (np.arange(k) + rng.uniform(-0.2, 0.2, k)) / k
+            )
             shape = r * np.c_[np.cos(ang), np.sin(ang)]
             if centres and len(polys) <= close_pairs * 2 and len(polys) % 2 == 1:
                 # next to the previous object, a few pixels apart along a random direction
@@ -83,16 +92,21 @@ class SyntheticScene:
                 d = rng.uniform(0, 2 * math.pi)
                 dirv = np.array([math.cos(d), math.sin(d)])
                 gap = rng.uniform(4, 8)
-                c = prev.mean(axis=0) + dirv * (np.max(prev @ dirv - prev.mean(axis=0) @ dirv)
-                                                + np.max(-(shape @ dirv)) + gap)
+                c = prev.mean(axis=0) + dirv * (
+                    np.max(prev @ dirv - prev.mean(axis=0) @ dirv) + np.max(-(shape @ dirv)) + gap
+                )
                 cand = shape + c
                 ok = _separated(cand, polys, gap * 0.8)
             else:
                 c = rng.uniform([r + 8, r + 8], [w - r - 8, h - r - 8])
                 cand = shape + c
                 ok = all(math.hypot(c[0] - cx, c[1] - cy) > r + cr + 14 for cx, cy, cr in centres)
-            inside = (cand[:, 0] > 4).all() and (cand[:, 0] < w - 5).all() and \
-                (cand[:, 1] > 4).all() and (cand[:, 1] < h - 5).all()
+            inside = (
+                (cand[:, 0] > 4).all()
+                and (cand[:, 0] < w - 5).all()
+                and (cand[:, 1] > 4).all()
+                and (cand[:, 1] < h - 5).all()
+            )
             if ok and inside:
                 polys.append(cand)
                 centres.append((float(c[0]), float(c[1]), r))
@@ -100,16 +114,28 @@ class SyntheticScene:
         # Objects must differ from the floor: drop palette colours too close to its mean
         # (cardboard on a wood floor is a job for background subtraction, not a floor model).
         mean = floor_img.reshape(-1, 3).mean(axis=0) * 255.0
-        palette = [col for col in OBJECT_COLOURS_BGR
-                   if _delta_e(np.array(col, np.float32), mean) >= min_delta_e]
+        palette = [
+            col
+            for col in OBJECT_COLOURS_BGR
+            if _delta_e(np.array(col, np.float32), mean) >= min_delta_e
+        ]
         cols = [palette[int(i)] for i in rng.permutation(len(palette))]
         cols = [cols[i % len(cols)] for i in range(len(polys))]
-        return cls(size=(w, h), polygons_px=polys, colours_bgr=cols, floor=floor_img,
-                   shadow_offset_px=(float(rng.uniform(3, 8)), float(rng.uniform(2, 7))),
-                   big_shadow=(float(rng.uniform(0, w)), float(rng.uniform(0, h)),
-                               float(rng.uniform(0.2, 0.4) * w), float(rng.uniform(0.2, 0.4) * h)),
-                   lamp=(float(rng.uniform(0.2, 0.8) * w), float(rng.uniform(0.2, 0.8) * h)),
-                   seed=seed)
+        return cls(
+            size=(w, h),
+            polygons_px=polys,
+            colours_bgr=cols,
+            floor=floor_img,
+            shadow_offset_px=(float(rng.uniform(3, 8)), float(rng.uniform(2, 7))),
+            big_shadow=(
+                float(rng.uniform(0, w)),
+                float(rng.uniform(0, h)),
+                float(rng.uniform(0.2, 0.4) * w),
+                float(rng.uniform(0.2, 0.4) * h),
+            ),
+            lamp=(float(rng.uniform(0.2, 0.8) * w), float(rng.uniform(0.2, 0.8) * h)),
+            seed=seed,
+        )
 
     def masks(self) -> list[np.ndarray]:
         """``(H, W)`` bool ground-truth mask of each object."""
@@ -151,8 +177,9 @@ class SyntheticScene:
         cast = np.zeros((h, w), np.float32)
         du, dv = self.shadow_offset_px
         for p in self.polygons_px:
-            cv2.fillPoly(cast, [np.round((p + (du, dv)) * 16).astype(np.int32)], 1.0,
-                         cv2.LINE_AA, shift=4)
+            cv2.fillPoly(
+                cast, [np.round((p + (du, dv)) * 16).astype(np.int32)], 1.0, cv2.LINE_AA, shift=4
+            )
         cast = cv2.GaussianBlur(cast, (0, 0), 2.5)
         shadow *= 1.0 - 0.4 * cast
         img = self.floor * (gain * shadow)[:, :, None]
@@ -163,8 +190,7 @@ class SyntheticScene:
             cv2.fillPoly(m, [np.round(p * 16).astype(np.int32)], 1.0, cv2.LINE_AA, shift=4)
             c = p.mean(axis=0)
             grad = 1.0 + 0.12 * ((xx - c[0]) + (yy - c[1])) / (np.ptp(p) + 1)
-            obj = (np.array(col, np.float32) / 255.0)[None, None, :] * \
-                (gain * grad)[:, :, None]
+            obj = (np.array(col, np.float32) / 255.0)[None, None, :] * (gain * grad)[:, :, None]
             img = img * (1 - m[:, :, None]) + obj * m[:, :, None]
         img = img + rng.normal(0, 0.012, img.shape).astype(np.float32)
         return np.clip(img * 255.0, 0, 255).astype(np.uint8)
@@ -181,7 +207,10 @@ def _separated(cand: np.ndarray, polys: list[np.ndarray], gap: float) -> bool:
     from polyhop.perception.geometry import point_polygon_distance
 
     for p in polys:
-        if point_polygon_distance(cand, p).min() < gap or point_polygon_distance(p, cand).min() < gap:
+        if (
+            point_polygon_distance(cand, p).min() < gap
+            or point_polygon_distance(p, cand).min() < gap
+        ):
             return False
     return True
 
@@ -189,8 +218,9 @@ def _separated(cand: np.ndarray, polys: list[np.ndarray], gap: float) -> bool:
 def _floor(kind: str, w: int, h: int, rng: np.random.Generator) -> np.ndarray:
     import cv2
 
-    base = np.array(rng.choice([[0.62, 0.64, 0.66], [0.55, 0.62, 0.70], [0.66, 0.66, 0.62]]),
-                    np.float32)
+    base = np.array(
+        rng.choice([[0.62, 0.64, 0.66], [0.55, 0.62, 0.70], [0.66, 0.66, 0.62]]), np.float32
+    )
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     if kind == "tiles":
         t = int(rng.integers(50, 90))

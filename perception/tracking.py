@@ -30,8 +30,8 @@ def mask_iou(a: Instance, b: Instance) -> float:
     x0, y0, x1, y1 = max(ax0, bx0), max(ay0, by0), min(ax1, bx1), min(ay1, by1)
     if x0 >= x1 or y0 >= y1:
         return 0.0
-    ma = a.mask[y0 - ay0:y1 - ay0, x0 - ax0:x1 - ax0]
-    mb = b.mask[y0 - by0:y1 - by0, x0 - bx0:x1 - bx0]
+    ma = a.mask[y0 - ay0 : y1 - ay0, x0 - ax0 : x1 - ax0]
+    mb = b.mask[y0 - by0 : y1 - by0, x0 - bx0 : x1 - bx0]
     inter = int(np.count_nonzero(ma & mb))
     union = a.area_px + b.area_px - inter
     return inter / union if union else 0.0
@@ -57,8 +57,9 @@ class InstanceTracker:
         max_missed: Frames a track survives unseen.
     """
 
-    def __init__(self, *, min_iou: float = 0.2, max_jump_px: float = 40.0,
-                 max_missed: int = 10) -> None:
+    def __init__(
+        self, *, min_iou: float = 0.2, max_jump_px: float = 40.0, max_missed: int = 10
+    ) -> None:
         self.min_iou = min_iou
         self.max_jump_px = max_jump_px
         self.max_missed = max_missed
@@ -73,8 +74,7 @@ class InstanceTracker:
     def has_selection(self) -> bool:
         return any(t.selected for t in self._tracks)
 
-    def update(self, detections: list[Instance], *, only_selected: bool = False
-               ) -> list[Instance]:
+    def update(self, detections: list[Instance], *, only_selected: bool = False) -> list[Instance]:
         """Gives ``detections`` (their ``id`` is ignored) the ids of matching tracks.
 
         Returns:

@@ -216,8 +216,9 @@ def boundary_matrix(relative_degree: int, duration_s: float) -> np.ndarray:
     return _boundary_matrix(int(relative_degree), float(duration_s))
 
 
-def evaluate(control_points: np.ndarray, t: np.ndarray | float, duration_s: float,
-             derivative: int = 0) -> np.ndarray:
+def evaluate(
+    control_points: np.ndarray, t: np.ndarray | float, duration_s: float, derivative: int = 0
+) -> np.ndarray:
     """Evaluate a Bézier curve (or a batch of curves) or one of its derivatives.
 
     Args:
@@ -242,8 +243,9 @@ def evaluate(control_points: np.ndarray, t: np.ndarray | float, duration_s: floa
     return np.matmul(z, cp)  # (S, p+1) @ (..., p+1, dim) -> (..., S, dim)
 
 
-def de_casteljau_split(control_points: np.ndarray,
-                       s: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def de_casteljau_split(
+    control_points: np.ndarray, s: float | np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Split curves at normalised time ``s`` by de Casteljau's algorithm.
 
     Args:
@@ -261,8 +263,9 @@ def de_casteljau_split(control_points: np.ndarray,
     pts = np.asarray(control_points, dtype=float)
     if sa.ndim:
         if sa.shape != pts.shape[:-2]:
-            raise ValueError(f"split points of shape {sa.shape} for curves of leading shape "
-                             f"{pts.shape[:-2]}")
+            raise ValueError(
+                f"split points of shape {sa.shape} for curves of leading shape {pts.shape[:-2]}"
+            )
         sa = sa[..., None, None]
     n = pts.shape[-2]
     left = [pts[..., 0, :]]

@@ -50,8 +50,20 @@ from polyhop.planning.cut_index import CandidateRows, CoverRaster, EdgeGrid, _al
 from polyhop.planning.obstacles import ObstacleSet
 
 __all__ = [
-    "CandidateRows", "CoverRaster", "CutResult", "Cutter", "EdgeGeometry", "EdgeGrid",
-    "boxes_separate", "hit_matrix", "line_axes_record", "obstacle_records", "pair_hits", "points_hit", "sat_hit", "segments_hit",
+    "CandidateRows",
+    "CoverRaster",
+    "CutResult",
+    "Cutter",
+    "EdgeGeometry",
+    "EdgeGrid",
+    "boxes_separate",
+    "hit_matrix",
+    "line_axes_record",
+    "obstacle_records",
+    "pair_hits",
+    "points_hit",
+    "sat_hit",
+    "segments_hit",
 ]
 
 logger = logging.getLogger(__name__)
@@ -89,10 +101,14 @@ def _hull_axes(px: _F64, py: _F64) -> tuple[_F64, _F64]:
     """
     e = px.shape[1]
     if e > _AXES_CHUNK:  # chunks keep the (2, 6, chunk) temporaries in the cache
-        parts = [_hull_axes(px[:, a : a + _AXES_CHUNK], py[:, a : a + _AXES_CHUNK])
-                 for a in range(0, e, _AXES_CHUNK)]
-        return (np.ascontiguousarray(np.concatenate([p[0] for p in parts], axis=1)),
-                np.ascontiguousarray(np.concatenate([p[1] for p in parts], axis=1)))
+        parts = [
+            _hull_axes(px[:, a : a + _AXES_CHUNK], py[:, a : a + _AXES_CHUNK])
+            for a in range(0, e, _AXES_CHUNK)
+        ]
+        return (
+            np.ascontiguousarray(np.concatenate([p[0] for p in parts], axis=1)),
+            np.ascontiguousarray(np.concatenate([p[1] for p in parts], axis=1)),
+        )
     # The six pairs at once, as (6, E) arrays (elementwise the same arithmetic as pair by pair).
     i, j, others = _PAIR_I, _PAIR_J, _PAIR_OTHERS
     eq = (px[i] == px[j]) & (py[i] == py[j])  # (6, E): P_j repeats P_i
@@ -155,9 +171,14 @@ class EdgeGeometry:
     _records: dict = dataclasses.field(default_factory=dict, repr=False)
 
     @classmethod
-    def from_control_points(cls, control_points: ArrayLike, *, cell_m: float | None = None,
-                            raster_m: float | None = None, build_index: bool = True
-                            ) -> EdgeGeometry:
+    def from_control_points(
+        cls,
+        control_points: ArrayLike,
+        *,
+        cell_m: float | None = None,
+        raster_m: float | None = None,
+        build_index: bool = True,
+    ) -> EdgeGeometry:
         """Precompute boxes, hull axes, the grid and the raster.
 
         Args:
@@ -177,10 +198,14 @@ class EdgeGeometry:
             raise ValueError("control_points must be finite, got NaN or inf")
         px = np.ascontiguousarray(cp[:, :, 0].T)
         py = np.ascontiguousarray(cp[:, :, 1].T)
-        box = np.stack([np.minimum(np.minimum(px[0], px[1]), np.minimum(px[2], px[3])),
-                        np.minimum(np.minimum(py[0], py[1]), np.minimum(py[2], py[3])),
-                        np.maximum(np.maximum(px[0], px[1]), np.maximum(px[2], px[3])),
-                        np.maximum(np.maximum(py[0], py[1]), np.maximum(py[2], py[3]))])
+        box = np.stack(
+            [
+                np.minimum(np.minimum(px[0], px[1]), np.minimum(px[2], px[3])),
+                np.minimum(np.minimum(py[0], py[1]), np.minimum(py[2], py[3])),
+                np.maximum(np.maximum(px[0], px[1]), np.maximum(px[2], px[3])),
+                np.maximum(np.maximum(py[0], py[1]), np.maximum(py[2], py[3])),
+            ]
+        )
         ax, ay = _hull_axes(px, py)
         c = ax * px[0] + ay * py[0]
         for j in range(1, 4):
@@ -188,10 +213,18 @@ class EdgeGeometry:
         pxy = np.ascontiguousarray(np.concatenate([px, py]))
         scale = float(np.abs(cp).max()) if cp.size else 0.0
         index = build_index and cp.shape[0] > 0
-        return cls(control_points=cp, pxy=pxy, box=np.ascontiguousarray(box), hull_ax=ax,
-                   hull_ay=ay, hull_c=c, hull_l1=np.abs(ax) + np.abs(ay), scale_m=scale,
-                   grid=EdgeGrid.build(box, cell_m) if index else None,
-                   raster=CoverRaster.build(pxy, box, raster_m, scale) if index else None)
+        return cls(
+            control_points=cp,
+            pxy=pxy,
+            box=np.ascontiguousarray(box),
+            hull_ax=ax,
+            hull_ay=ay,
+            hull_c=c,
+            hull_l1=np.abs(ax) + np.abs(ay),
+            scale_m=scale,
+            grid=EdgeGrid.build(box, cell_m) if index else None,
+            raster=CoverRaster.build(pxy, box, raster_m, scale) if index else None,
+        )
 
     @property
     def num_edges(self) -> int:
@@ -216,8 +249,11 @@ class EdgeGeometry:
             if len(self._records) > 4:
                 self._records.clear()
             pad = np.zeros_like(self.hull_ax)
-            rec = self._records[key] = _aligned_rows(np.concatenate(
-                [self.hull_ax, self.hull_ay, self.hull_c + key * self.hull_l1, pad]).T)
+            rec = self._records[key] = _aligned_rows(
+                np.concatenate(
+                    [self.hull_ax, self.hull_ay, self.hull_c + key * self.hull_l1, pad]
+                ).T
+            )
         return rec
 
 
@@ -259,8 +295,9 @@ class CutResult:
 
 
 # ---------------------------------------------------------------------- narrow phase
-def obstacle_records(obs: ObstacleSet, order: _I64 | None = None, k: int | None = None
-                     ) -> tuple[_F64, _F64]:
+def obstacle_records(
+    obs: ObstacleSet, order: _I64 | None = None, k: int | None = None
+) -> tuple[_F64, _F64]:
     """Per-tick obstacle rows for :func:`sat_hit`.
 
     Args:
@@ -281,8 +318,9 @@ def obstacle_records(obs: ObstacleSet, order: _I64 | None = None, k: int | None 
     return box, rec
 
 
-def sat_hit(ie: _I64, io: _I64, points: _F64, hull: _F64, nrm: _F64, vrt: _F64, k: int,
-            n_axes: int = 4) -> NDArray[np.bool_]:
+def sat_hit(
+    ie: _I64, io: _I64, points: _F64, hull: _F64, nrm: _F64, vrt: _F64, k: int, n_axes: int = 4
+) -> NDArray[np.bool_]:
     """Exact hit of (edge, obstacle) pairs whose bounding boxes overlap (separating axes).
 
     The one implementation of the collision test: the graph cut, its incremental form, the
@@ -368,7 +406,6 @@ def line_axes_record(control_points: _F64, margin_m: float) -> tuple[_F64, _F64]
     return np.concatenate([px, py]).T.copy(), np.ascontiguousarray(hull)
 
 
-
 def boxes_separate(ebox: _F64, obox: _F64) -> NDArray[np.bool_]:
     """Strict separation of ``(4, P)`` boxes (xmin, ymin, xmax, ymax rows, metres)."""
     return (ebox[2] < obox[0]) | (ebox[0] > obox[2]) | (ebox[3] < obox[1]) | (ebox[1] > obox[3])
@@ -377,8 +414,17 @@ def boxes_separate(ebox: _F64, obox: _F64) -> NDArray[np.bool_]:
 _Block = tuple[_I64, float, float, int]
 
 
-def _cut_block(geom: EdgeGeometry, hull: _F64, orec: _F64, box: _F64, k: int,
-               rows: CandidateRows, o0: int, o1: int, certain: NDArray[np.bool_]) -> _Block:
+def _cut_block(
+    geom: EdgeGeometry,
+    hull: _F64,
+    orec: _F64,
+    box: _F64,
+    k: int,
+    rows: CandidateRows,
+    o0: int,
+    o1: int,
+    certain: NDArray[np.bool_],
+) -> _Block:
     """Exact cut of the undecided edges against obstacles ``o0..o1-1``.
 
     ``orec`` holds ``K`` slots per field; the block uses only the first ``k`` (its obstacles
@@ -425,9 +471,15 @@ class Cutter:
         ImportError: ``backend="torch"`` without torch installed.
     """
 
-    def __init__(self, geometry: EdgeGeometry, method: Method = "exact",
-                 backend: Backend = "numpy", device: str | None = None, n_threads: int = 1,
-                 block_candidates: int = 65536):
+    def __init__(
+        self,
+        geometry: EdgeGeometry,
+        method: Method = "exact",
+        backend: Backend = "numpy",
+        device: str | None = None,
+        n_threads: int = 1,
+        block_candidates: int = 65536,
+    ):
         if method not in ("exact", "paper"):
             raise ValueError(f"method must be 'exact' or 'paper', got {method!r}")
         if backend not in ("numpy", "torch"):
@@ -486,10 +538,16 @@ class Cutter:
         t0 = time.perf_counter()
         geom, m = self.geometry, len(obstacles)
         if m == 0 or geom.num_edges == 0:
-            return CutResult(keep=np.ones(geom.num_edges, dtype=bool), n_candidates=0,
-                             n_certain_edges=0, n_narrow=0, n_qp=0,
-                             stage_ms={"total": (time.perf_counter() - t0) * 1e3},
-                             method="exact", backend="numpy")
+            return CutResult(
+                keep=np.ones(geom.num_edges, dtype=bool),
+                n_candidates=0,
+                n_certain_edges=0,
+                n_narrow=0,
+                n_qp=0,
+                stage_ms={"total": (time.perf_counter() - t0) * 1e3},
+                method="exact",
+                backend="numpy",
+            )
         certain = geom.raster.certain_hits(obstacles)
         t1 = time.perf_counter()
         # Obstacles sorted by vertex count, so that each block runs with its own slot count.
@@ -500,14 +558,17 @@ class Cutter:
         # Blocks of about block_candidates candidates, also split where the count changes.
         cum = np.cumsum(rows.per_obstacle)
         n_cand = int(cum[-1])
-        n_blocks = max(self.n_threads if self._pool is not None else 1,
-                       -(-n_cand // self.block_candidates))
+        n_blocks = max(
+            self.n_threads if self._pool is not None else 1, -(-n_cand // self.block_candidates)
+        )
         cuts = np.searchsorted(cum, np.linspace(0, n_cand, n_blocks + 1)[1:-1])
         changes = np.flatnonzero(np.diff(counts)) + 1
         edges = np.unique(np.concatenate([[0], cuts, changes, [m]]))
         hull = geom.hull_record(obstacles.margin_m)
-        jobs = [(geom, hull, orec, box, int(counts[hi - 1]), rows, int(lo), int(hi), certain)
-                for lo, hi in zip(edges[:-1], edges[1:])]
+        jobs = [
+            (geom, hull, orec, box, int(counts[hi - 1]), rows, int(lo), int(hi), certain)
+            for lo, hi in zip(edges[:-1], edges[1:])
+        ]
         t2 = time.perf_counter()
         if self._pool is None:
             results = [_cut_block(*job) for job in jobs]
@@ -517,19 +578,29 @@ class Cutter:
         for r in results:
             cut[r[0]] = True
         share = 1.0 / (self.n_threads if self._pool is not None else 1)
-        ms = {"certain": (t1 - t0) * 1e3, "rows": (t2 - t1) * 1e3,
-              "broad": sum(r[1] for r in results) * share,
-              "narrow": sum(r[2] for r in results) * share,
-              "total": (time.perf_counter() - t0) * 1e3}
-        return CutResult(keep=~cut, n_candidates=n_cand,
-                         n_certain_edges=int(np.count_nonzero(certain)),
-                         n_narrow=sum(r[3] for r in results), n_qp=0, stage_ms=ms,
-                         method="exact", backend="numpy")
+        ms = {
+            "certain": (t1 - t0) * 1e3,
+            "rows": (t2 - t1) * 1e3,
+            "broad": sum(r[1] for r in results) * share,
+            "narrow": sum(r[2] for r in results) * share,
+            "total": (time.perf_counter() - t0) * 1e3,
+        }
+        return CutResult(
+            keep=~cut,
+            n_candidates=n_cand,
+            n_certain_edges=int(np.count_nonzero(certain)),
+            n_narrow=sum(r[3] for r in results),
+            n_qp=0,
+            stage_ms=ms,
+            method="exact",
+            backend="numpy",
+        )
 
 
 # ---------------------------------------------------------------------- brute force
-def pair_hits(control_points: ArrayLike, obstacles: ObstacleSet, step: ArrayLike,
-              obs: ArrayLike) -> NDArray[np.bool_]:
+def pair_hits(
+    control_points: ArrayLike, obstacles: ObstacleSet, step: ArrayLike, obs: ArrayLike
+) -> NDArray[np.bool_]:
     """Exact hit of given (segment, obstacle) pairs: the cut's test (boxes, then separating
     axes: :func:`sat_hit`), for callers with their own broad phase (the MPC's checks).
 
@@ -552,8 +623,12 @@ def pair_hits(control_points: ArrayLike, obstacles: ObstacleSet, step: ArrayLike
     if ie.size == 0:
         return out
     lo, hi = cp.min(axis=1), cp.max(axis=1)  # (S, 2): the segments' boxes
-    meet = np.flatnonzero((hi[ie, 0] >= obstacles.xmin[io]) & (lo[ie, 0] <= obstacles.xmax[io])
-                          & (hi[ie, 1] >= obstacles.ymin[io]) & (lo[ie, 1] <= obstacles.ymax[io]))
+    meet = np.flatnonzero(
+        (hi[ie, 0] >= obstacles.xmin[io])
+        & (lo[ie, 0] <= obstacles.xmax[io])
+        & (hi[ie, 1] >= obstacles.ymin[io])
+        & (lo[ie, 1] <= obstacles.ymax[io])
+    )
     if meet.size:
         out[meet] = _sat_pairs(cp, obstacles, ie[meet], io[meet])
     return out
@@ -570,8 +645,9 @@ def _sat_pairs(cp: _F64, obstacles: ObstacleSet, ie: _I64, io: _I64) -> NDArray[
     o = obstacles
     k = o.num_slots
     nrm = np.concatenate([o.nx[:k, io], o.ny[:k, io], o.h[:k, io]])
-    return sat_hit(local.reshape(-1), io, points, hull, nrm,
-                   np.concatenate([o.vx[:k], o.vy[:k]]), k, n_axes=12)
+    return sat_hit(
+        local.reshape(-1), io, points, hull, nrm, np.concatenate([o.vx[:k], o.vy[:k]]), k, n_axes=12
+    )
 
 
 def hit_matrix(control_points: ArrayLike, obstacles: ObstacleSet) -> NDArray[np.bool_]:
@@ -596,8 +672,12 @@ def hit_matrix(control_points: ArrayLike, obstacles: ObstacleSet) -> NDArray[np.
     if s == 0 or m == 0:
         return out
     lo, hi = cp.min(axis=1), cp.max(axis=1)  # (S, 2): the segments' boxes
-    ie, io = np.nonzero((hi[:, 0, None] >= obstacles.xmin) & (lo[:, 0, None] <= obstacles.xmax)
-                        & (hi[:, 1, None] >= obstacles.ymin) & (lo[:, 1, None] <= obstacles.ymax))
+    ie, io = np.nonzero(
+        (hi[:, 0, None] >= obstacles.xmin)
+        & (lo[:, 0, None] <= obstacles.xmax)
+        & (hi[:, 1, None] >= obstacles.ymin)
+        & (lo[:, 1, None] <= obstacles.ymax)
+    )
     if ie.size == 0:
         return out
     hit = _sat_pairs(cp, obstacles, ie, io)

@@ -53,8 +53,9 @@ def _rows(obs: ObstacleSet, k: int) -> NDArray[np.int64]:
     return out
 
 
-def obstacle_diff(old: ObstacleSet, new: ObstacleSet, positional_up_to: int = 1
-                  ) -> tuple[_I64, _I64]:
+def obstacle_diff(
+    old: ObstacleSet, new: ObstacleSet, positional_up_to: int = 1
+) -> tuple[_I64, _I64]:
     """Which obstacles of ``old`` are gone and which of ``new`` are new (as multisets).
 
     Args:
@@ -117,8 +118,9 @@ class IncrementalCutter:
         if cutter.method != "exact":
             raise ValueError(f"incremental cut needs method='exact', got {cutter.method!r}")
         if not 0.0 <= float(max_changed_fraction) <= 1.0:
-            raise ValueError(f"max_changed_fraction must be in [0, 1], got "
-                             f"{max_changed_fraction!r}")
+            raise ValueError(
+                f"max_changed_fraction must be in [0, 1], got {max_changed_fraction!r}"
+            )
         self.cutter = cutter
         self.geometry = cutter.geometry
         self.max_changed_fraction = float(max_changed_fraction)
@@ -157,9 +159,17 @@ class IncrementalCutter:
             if n_changed == 0:
                 self._obs = obstacles
                 ms = (time.perf_counter() - t0) * 1e3
-                return CutResult(keep=~self._cut, n_candidates=0, n_certain_edges=0, n_narrow=0,
-                                 n_qp=0, stage_ms={"diff": ms, "total": ms}, method="exact",
-                                 backend=self.cutter.backend, update="unchanged")
+                return CutResult(
+                    keep=~self._cut,
+                    n_candidates=0,
+                    n_certain_edges=0,
+                    n_narrow=0,
+                    n_qp=0,
+                    stage_ms={"diff": ms, "total": ms},
+                    method="exact",
+                    backend=self.cutter.backend,
+                    update="unchanged",
+                )
             if n_changed <= limit:
                 return self._update(old, obstacles, removed, added, t0)
         res = self.cutter.cut(obstacles)
@@ -167,8 +177,9 @@ class IncrementalCutter:
         return res
 
     # ------------------------------------------------------------------ the update
-    def _hit_pairs(self, obs: ObstacleSet, idx: _I64, skip: NDArray[np.bool_]
-                   ) -> tuple[_I64, _I64, int, int]:
+    def _hit_pairs(
+        self, obs: ObstacleSet, idx: _I64, skip: NDArray[np.bool_]
+    ) -> tuple[_I64, _I64, int, int]:
         """Exact hits of obstacles ``obs[idx]`` with the edges not in ``skip``.
 
         Returns:
@@ -199,10 +210,20 @@ class IncrementalCutter:
         geom = self.geometry
         starts = np.flatnonzero(np.concatenate([[True], group[1:] != group[:-1]]))
         eb = np.take(geom.box, ie, axis=1)
-        gb = np.stack([np.minimum.reduceat(eb[0], starts), np.minimum.reduceat(eb[1], starts),
-                       np.maximum.reduceat(eb[2], starts), np.maximum.reduceat(eb[3], starts)])
-        ov = ((gb[2][:, None] >= obs.xmin[None]) & (gb[0][:, None] <= obs.xmax[None])
-              & (gb[3][:, None] >= obs.ymin[None]) & (gb[1][:, None] <= obs.ymax[None]))
+        gb = np.stack(
+            [
+                np.minimum.reduceat(eb[0], starts),
+                np.minimum.reduceat(eb[1], starts),
+                np.maximum.reduceat(eb[2], starts),
+                np.maximum.reduceat(eb[3], starts),
+            ]
+        )
+        ov = (
+            (gb[2][:, None] >= obs.xmin[None])
+            & (gb[0][:, None] <= obs.xmax[None])
+            & (gb[3][:, None] >= obs.ymin[None])
+            & (gb[1][:, None] <= obs.ymax[None])
+        )
         g_obs, o_idx = np.nonzero(ov)  # row-major: each group's obstacles contiguous
         a = np.diff(np.append(starts, ie.size))  # edges per group
         b = np.bincount(g_obs, minlength=starts.size)  # obstacles per group
@@ -216,18 +237,27 @@ class IncrementalCutter:
         pe = ie[starts[gid] + t // bg]
         po = o_idx[(np.cumsum(b) - b)[gid] + t % bg]
         box, rec = obstacle_records(obs)
-        sel = np.flatnonzero(~boxes_separate(np.take(geom.box, pe, axis=1),
-                                             np.take(box, po, axis=1)))
+        sel = np.flatnonzero(
+            ~boxes_separate(np.take(geom.box, pe, axis=1), np.take(box, po, axis=1))
+        )
         pe, po = pe[sel], po[sel]
         if pe.size == 0:
             return pe, 0
         k = obs.num_slots
-        hit = sat_hit(pe, po, geom.point_record, self._hull,
-                      np.take(rec[: 3 * k], po, axis=1), rec[3 * k :], k)
+        hit = sat_hit(
+            pe,
+            po,
+            geom.point_record,
+            self._hull,
+            np.take(rec[: 3 * k], po, axis=1),
+            rec[3 * k :],
+            k,
+        )
         return pe[hit], int(pe.size)
 
-    def _update(self, old: ObstacleSet, new: ObstacleSet, removed: _I64, added: _I64,
-                t0: float) -> CutResult:
+    def _update(
+        self, old: ObstacleSet, new: ObstacleSet, removed: _I64, added: _I64, t0: float
+    ) -> CutResult:
         self._hull = self.geometry.hull_record(new.margin_m)
         cut = self._cut.copy()
         t1 = time.perf_counter()
@@ -250,8 +280,21 @@ class IncrementalCutter:
             cut[ie] = True
         t3 = time.perf_counter()
         self._obs, self._cut = new, cut
-        ms = {"diff": (t1 - t0) * 1e3, "removed": (t2 - t1) * 1e3, "added": (t3 - t2) * 1e3,
-              "total": (time.perf_counter() - t0) * 1e3}
-        return CutResult(keep=~cut, n_candidates=n_cand, n_certain_edges=0, n_narrow=n_narrow,
-                         n_qp=0, stage_ms=ms, method="exact", backend="numpy",
-                         update="incremental", n_changed=int(removed.size + added.size))
+        ms = {
+            "diff": (t1 - t0) * 1e3,
+            "removed": (t2 - t1) * 1e3,
+            "added": (t3 - t2) * 1e3,
+            "total": (time.perf_counter() - t0) * 1e3,
+        }
+        return CutResult(
+            keep=~cut,
+            n_candidates=n_cand,
+            n_certain_edges=0,
+            n_narrow=n_narrow,
+            n_qp=0,
+            stage_ms=ms,
+            method="exact",
+            backend="numpy",
+            update="incremental",
+            n_changed=int(removed.size + added.size),
+        )

@@ -91,8 +91,14 @@ class EdgeGrid:
             cell_m = 0.5 * float(np.median(np.maximum(box[2] - box[0], box[3] - box[1])))
         if not np.isfinite(cell_m) or cell_m <= 0.0:
             cell_m = max(wx, wy, 1.0)
-        cell = float(max(cell_m, np.sqrt(max(wx * wy, 1e-300) / _MAX_GRID_CELLS),
-                         1e-9 * max(wx, wy), 2.0 * max(wx, wy) / _MAX_GRID_CELLS))
+        cell = float(
+            max(
+                cell_m,
+                np.sqrt(max(wx * wy, 1e-300) / _MAX_GRID_CELLS),
+                1e-9 * max(wx, wy),
+                2.0 * max(wx, wy) / _MAX_GRID_CELLS,
+            )
+        )
         inv = 1.0 / cell
         nx, ny = int(np.floor(wx * inv)) + 1, int(np.floor(wy * inv)) + 1
         cx0 = np.floor((box[0] - x0) * inv).astype(np.int64)
@@ -109,8 +115,9 @@ class EdgeGrid:
         order = np.argsort(key, kind="stable")
         bounds = np.searchsorted(key[order], np.arange(4 * nx * ny + 1)).astype(np.int64)
         entry_edge = edge[order]
-        return cls(x0, y0, cell, inv, nx, ny, bounds, entry_edge,
-                   _aligned_rows(box[:, entry_edge].T))
+        return cls(
+            x0, y0, cell, inv, nx, ny, bounds, entry_edge, _aligned_rows(box[:, entry_edge].T)
+        )
 
     def candidate_rows(self, obox: _F64) -> CandidateRows:
         """The entry ranges to test for ``(4, m)`` obstacle boxes (metres, xmin..ymax rows)."""
@@ -136,8 +143,9 @@ class EdgeGrid:
         per_obs = csum[ends] - csum[ends - ncell]
         return CandidateRows(start, length, per_obs, ends)
 
-    def block_pairs(self, rows: CandidateRows, o0: int, o1: int, obox: _F64,
-                    skip: NDArray[np.bool_]) -> tuple[_I64, _I64]:
+    def block_pairs(
+        self, rows: CandidateRows, o0: int, o1: int, obox: _F64, skip: NDArray[np.bool_]
+    ) -> tuple[_I64, _I64]:
         """Pairs of obstacles ``o0..o1-1`` with edges not in ``skip`` whose boxes overlap.
 
         Args:
@@ -162,8 +170,9 @@ class EdgeGrid:
         entry, edge, obs = entry[alive], edge[alive], obs[alive]
         eb = np.take(self.entry_box, entry, axis=0)
         ob = np.repeat(obox, np.bincount(obs, minlength=o1 - o0), axis=1)
-        ok = np.flatnonzero((eb[:, 2] >= ob[0]) & (eb[:, 0] <= ob[2]) & (eb[:, 3] >= ob[1])
-                            & (eb[:, 1] <= ob[3]))
+        ok = np.flatnonzero(
+            (eb[:, 2] >= ob[0]) & (eb[:, 0] <= ob[2]) & (eb[:, 3] >= ob[1]) & (eb[:, 1] <= ob[3])
+        )
         return edge[ok], obs[ok]
 
 
@@ -207,8 +216,14 @@ class CoverRaster:
             cell_m = 0.1 * float(np.median(side))
         if not np.isfinite(cell_m) or cell_m <= 0.0:
             cell_m = max(wx, wy, 1.0)
-        cell = float(max(cell_m, np.sqrt(max(wx * wy, 1e-300) / _MAX_RASTER_CELLS),
-                         1e-9 * max(wx, wy), 2.0 * max(wx, wy) / _MAX_RASTER_CELLS))
+        cell = float(
+            max(
+                cell_m,
+                np.sqrt(max(wx * wy, 1e-300) / _MAX_RASTER_CELLS),
+                1e-9 * max(wx, wy),
+                2.0 * max(wx, wy) / _MAX_RASTER_CELLS,
+            )
+        )
         inv = 1.0 / cell
         nx, ny = int(np.floor(wx * inv)) + 1, int(np.floor(wy * inv)) + 1
         px, py = pxy[:4], pxy[4:]
@@ -218,8 +233,9 @@ class CoverRaster:
         sy = np.concatenate([py, mid_y[None]])
         col = np.clip(np.floor((sx - x0) * inv), 0, nx - 1).astype(np.int64)
         row = np.clip(np.floor((sy - y0) * inv), 0, ny - 1).astype(np.int64)
-        return cls(x0, y0, cell, nx, ny, np.ascontiguousarray(row * nx + col),
-                   1e-9 * max(1.0, scale_m))
+        return cls(
+            x0, y0, cell, nx, ny, np.ascontiguousarray(row * nx + col), 1e-9 * max(1.0, scale_m)
+        )
 
     def full_cells(self, obs: ObstacleSet) -> NDArray[np.bool_]:
         """``(nx * ny + 1,)`` bool: cells inside some inflated obstacle with ``tol_m`` to spare.
@@ -242,11 +258,17 @@ class CoverRaster:
             return full
         k = obs.num_slots
         l1 = np.abs(obs.nx) + np.abs(obs.ny)
-        rec = np.concatenate([
-            obs.nx + 0.0,  # canonical +0.0, so that rhs / nx has the sign of rhs
-            obs.ny, obs.h - (half + tol) * l1 - tol,
-            np.where(obs.nx < 0.0, np.inf, 0.0), np.where(obs.nx >= 0.0, np.inf, 0.0),
-            (obs.xmin + (half + tol))[None], (obs.xmax - (half + tol))[None]])
+        rec = np.concatenate(
+            [
+                obs.nx + 0.0,  # canonical +0.0, so that rhs / nx has the sign of rhs
+                obs.ny,
+                obs.h - (half + tol) * l1 - tol,
+                np.where(obs.nx < 0.0, np.inf, 0.0),
+                np.where(obs.nx >= 0.0, np.inf, 0.0),
+                (obs.xmin + (half + tol))[None],
+                (obs.xmax - (half + tol))[None],
+            ]
+        )
         ends = np.cumsum(nrow)
         rows = np.repeat(rec, nrow, axis=1)
         row = np.arange(int(ends[-1])) + np.repeat(j0.astype(np.int64) - (ends - nrow), nrow)

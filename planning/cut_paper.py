@@ -54,8 +54,9 @@ def _beyond(gx: _F64, gy: _F64, px: _F64, py: _F64, level: _F64) -> NDArray[np.b
     return (px * gx + py * gy).min(axis=0) > level
 
 
-def _boundary_segments(vx: _F64, vy: _F64, nx: _F64, ny: _F64, margin: float
-                       ) -> tuple[_F64, _F64, _F64, _F64]:
+def _boundary_segments(
+    vx: _F64, vy: _F64, nx: _F64, ny: _F64, margin: float
+) -> tuple[_F64, _F64, _F64, _F64]:
     """Segments covering ``∂Q`` and lying in ``Q``: each edge of ``O`` shifted to the square corner
     extreme along its normal, and the square's four sides around every vertex.
 
@@ -105,8 +106,16 @@ def _hull_segments(px: _F64, py: _F64) -> tuple[_F64, _F64, _F64, _F64]:
     return px[i], py[i], px[j], py[j]
 
 
-def cut_qp(px: _F64, py: _F64, a: _F64, b: _F64, *, eps: float = 1e-5, max_iter: int = 400,
-           polishing: bool = True) -> tuple[_F64, _F64, str]:
+def cut_qp(
+    px: _F64,
+    py: _F64,
+    a: _F64,
+    b: _F64,
+    *,
+    eps: float = 1e-5,
+    max_iter: int = 400,
+    polishing: bool = True,
+) -> tuple[_F64, _F64, str]:
     """Solve ``P`` Cut-QPs as one block-diagonal OSQP problem.
 
     Args:
@@ -131,30 +140,53 @@ def cut_qp(px: _F64, py: _F64, a: _F64, b: _F64, *, eps: float = 1e-5, max_iter:
     row0 = (np.arange(p) * nc)[:, None, None]
     ri = np.arange(n)[None, :, None]
     # Block entries: coef (n x 4), -I (n x n), ones (1 x 4), I (4 x 4).
-    rows = [np.broadcast_to(row0 + ri, (p, n, 4)), row0[:, :, 0] + np.arange(n)[None],
-            np.broadcast_to(row0 + n, (p, 1, 4)), row0[:, :, 0] + n + 1 + np.arange(4)[None]]
-    cols = [np.broadcast_to(var0 + np.arange(4)[None, None], (p, n, 4)),
-            var0[:, :, 0] + 4 + np.arange(n)[None],
-            np.broadcast_to(var0 + np.arange(4)[None, None], (p, 1, 4)),
-            var0[:, :, 0] + np.arange(4)[None]]
+    rows = [
+        np.broadcast_to(row0 + ri, (p, n, 4)),
+        row0[:, :, 0] + np.arange(n)[None],
+        np.broadcast_to(row0 + n, (p, 1, 4)),
+        row0[:, :, 0] + n + 1 + np.arange(4)[None],
+    ]
+    cols = [
+        np.broadcast_to(var0 + np.arange(4)[None, None], (p, n, 4)),
+        var0[:, :, 0] + 4 + np.arange(n)[None],
+        np.broadcast_to(var0 + np.arange(4)[None, None], (p, 1, 4)),
+        var0[:, :, 0] + np.arange(4)[None],
+    ]
     vals = [coef, -np.ones((p, n)), np.ones((p, 1, 4)), np.ones((p, 4))]
     amat = sp.csc_matrix(
-        (np.concatenate([v.ravel() for v in vals]),
-         (np.concatenate([r.ravel() for r in rows]), np.concatenate([c.ravel() for c in cols]))),
-        shape=(p * nc, p * nv))
+        (
+            np.concatenate([v.ravel() for v in vals]),
+            (np.concatenate([r.ravel() for r in rows]), np.concatenate([c.ravel() for c in cols])),
+        ),
+        shape=(p * nc, p * nv),
+    )
     pdiag = np.tile(np.r_[np.zeros(4), np.ones(n)], p)
     pmat = sp.diags(pdiag, format="csc")
     lower = np.tile(np.r_[np.full(n, -np.inf), 1.0, np.zeros(4)], (p, 1))
     upper = np.concatenate([b, np.ones((p, 1)), np.full((p, 4), np.inf)], axis=1)
     solver = osqp.OSQP()
-    solver.setup(pmat, np.zeros(p * nv), amat, lower.ravel(), upper.ravel(), verbose=False,
-                 eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=polishing)
+    solver.setup(
+        pmat,
+        np.zeros(p * nv),
+        amat,
+        lower.ravel(),
+        upper.ravel(),
+        verbose=False,
+        eps_abs=eps,
+        eps_rel=eps,
+        max_iter=max_iter,
+        polishing=polishing,
+    )
     res = solver.solve(raise_error=False)
     status = str(getattr(res.info, "status", ""))
     x = res.x if res.x is not None else np.full(p * nv, np.nan)
     x = np.asarray(x, dtype=np.float64).reshape(p, nv)
-    logger.debug("Cut-QP: %d pairs, OSQP status %r after %s iterations", p, status,
-                 getattr(res.info, "iter", "?"))
+    logger.debug(
+        "Cut-QP: %d pairs, OSQP status %r after %s iterations",
+        p,
+        status,
+        getattr(res.info, "iter", "?"),
+    )
     return x[:, :4], x[:, 4:], status
 
 
@@ -170,8 +202,14 @@ class PaperCutter:
         **qp_settings: passed to :func:`cut_qp` (``eps``, ``max_iter``, ``polishing``).
     """
 
-    def __init__(self, geometry: EdgeGeometry, qp_tol_m: float = 1e-6, block_pairs: int = 4096,
-                 refine_steps: int = 4, **qp_settings: float):
+    def __init__(
+        self,
+        geometry: EdgeGeometry,
+        qp_tol_m: float = 1e-6,
+        block_pairs: int = 4096,
+        refine_steps: int = 4,
+        **qp_settings: float,
+    ):
         if not np.isfinite(qp_tol_m) or qp_tol_m <= 0.0:
             raise ValueError(f"qp_tol_m must be finite and > 0, got {qp_tol_m!r}")
         self.geometry = geometry
@@ -187,10 +225,16 @@ class PaperCutter:
         geom, m, k = self.geometry, len(obstacles), obstacles.num_slots
         e, margin = geom.num_edges, obstacles.margin_m
         if m == 0 or e == 0:
-            return CutResult(keep=np.ones(e, dtype=bool), n_candidates=0, n_certain_edges=0,
-                             n_narrow=0, n_qp=0,
-                             stage_ms={"total": (time.perf_counter() - t0) * 1e3},
-                             method="paper", backend="numpy")
+            return CutResult(
+                keep=np.ones(e, dtype=bool),
+                n_candidates=0,
+                n_certain_edges=0,
+                n_narrow=0,
+                n_qp=0,
+                stage_ms={"total": (time.perf_counter() - t0) * 1e3},
+                method="paper",
+                backend="numpy",
+            )
         box, orec = obstacle_records(obstacles)
         rows = geom.grid.candidate_rows(box)
         ie, io = geom.grid.block_pairs(rows, 0, m, box, np.zeros(e, dtype=bool))
@@ -212,11 +256,23 @@ class PaperCutter:
         t3 = time.perf_counter()
         cut = np.zeros(e, dtype=bool)
         cut[ie[hit]] = True
-        ms = {"broad": (t1 - t0) * 1e3, "inside": ms12[0], "hyperplane": ms12[1],
-              "qp": (t3 - t2) * 1e3, "total": (time.perf_counter() - t0) * 1e3}
-        return CutResult(keep=~cut, n_candidates=int(rows.per_obstacle.sum()), n_certain_edges=0,
-                         n_narrow=int(ie.size), n_qp=int(q.size), stage_ms=ms, method="paper",
-                         backend="numpy")
+        ms = {
+            "broad": (t1 - t0) * 1e3,
+            "inside": ms12[0],
+            "hyperplane": ms12[1],
+            "qp": (t3 - t2) * 1e3,
+            "total": (time.perf_counter() - t0) * 1e3,
+        }
+        return CutResult(
+            keep=~cut,
+            n_candidates=int(rows.per_obstacle.sum()),
+            n_certain_edges=0,
+            n_narrow=int(ie.size),
+            n_qp=int(q.size),
+            stage_ms=ms,
+            method="paper",
+            backend="numpy",
+        )
 
     def _stages12(self, ie, io, orec, box, seg, k, margin):
         """Stages 1 and 2 on one block: ``(hit1, hit2, undecided, (ms1, ms2))``."""
@@ -226,8 +282,13 @@ class PaperCutter:
         o = np.take(orec, io, axis=1)
         nx, ny, h, vx, vy = (o[i * k : (i + 1) * k] for i in range(5))
         bx = np.take(box, io, axis=1)
-        inside = lambda x, y: (((nx * x + ny * y) <= h).all(axis=0)  # noqa: E731
-                               & (x >= bx[0]) & (x <= bx[2]) & (y >= bx[1]) & (y <= bx[3]))
+        inside = lambda x, y: (
+            ((nx * x + ny * y) <= h).all(axis=0)  # noqa: E731
+            & (x >= bx[0])
+            & (x <= bx[2])
+            & (y >= bx[1])
+            & (y <= bx[3])
+        )
         hit1 = np.zeros(ie.size, dtype=bool)
         for j in range(4):
             hit1 |= inside(px[j], py[j])
@@ -240,8 +301,13 @@ class PaperCutter:
         tc = time.perf_counter()
         return hit1, hit2, undecided, ((tb - ta) * 1e3, (tc - tb) * 1e3)
 
-    def _qp_clear(self, ie: NDArray[np.int64], io: NDArray[np.int64], obs: ObstacleSet,
-                  seg: tuple[_F64, _F64, _F64, _F64]) -> NDArray[np.bool_]:
+    def _qp_clear(
+        self,
+        ie: NDArray[np.int64],
+        io: NDArray[np.int64],
+        obs: ObstacleSet,
+        seg: tuple[_F64, _F64, _F64, _F64],
+    ) -> NDArray[np.bool_]:
         """Stage 3 for ``(P,)`` pairs: True where the Cut-QP's solution certifies a clear pair.
 
         Each certificate is an exact support-function test along one direction: the gradient

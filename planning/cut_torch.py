@@ -103,22 +103,43 @@ class TorchExactCutter:
         nx, ny, h = o["nx"], o["ny"], o["h"]
         l1 = t.abs(nx) + t.abs(ny)
         zero, inf = t.zeros_like(nx), t.full_like(nx, float("inf"))
-        rec = t.cat([nx + 0.0, ny, h - (half + tol) * l1 - tol,
-                     t.where(nx < 0.0, inf, zero), t.where(nx >= 0.0, inf, zero),
-                     (o["xmin"] + (half + tol))[None], (o["xmax"] - (half + tol))[None]])
+        rec = t.cat(
+            [
+                nx + 0.0,
+                ny,
+                h - (half + tol) * l1 - tol,
+                t.where(nx < 0.0, inf, zero),
+                t.where(nx >= 0.0, inf, zero),
+                (o["xmin"] + (half + tol))[None],
+                (o["xmax"] - (half + tol))[None],
+            ]
+        )
         ends = t.cumsum(nrow, 0)
         rows = t.repeat_interleave(rec, nrow, dim=1, output_size=n_rows)
         row = t.arange(n_rows, device=self.device) + t.repeat_interleave(
-            j0.to(t.int64) - (ends - nrow), nrow, output_size=n_rows)
+            j0.to(t.int64) - (ends - nrow), nrow, output_size=n_rows
+        )
         # (int64 tensor + python float would be float32 in torch: convert first.)
         rhs = rows[2 * k : 3 * k] - rows[k : 2 * k] * (rs.y0_m + (row.to(t.float64) + 0.5) * r)
         bound = rhs / rows[:k]
-        hi = t.fmin(rows[5 * k + 1], t.nan_to_num(bound + rows[3 * k : 4 * k], nan=float("inf"),
-                                                  posinf=float("inf"), neginf=-float("inf"))
-                    .amin(0))
-        lo = t.fmax(rows[5 * k], t.nan_to_num(bound - rows[4 * k : 5 * k], nan=-float("inf"),
-                                              posinf=float("inf"), neginf=-float("inf"))
-                    .amax(0))
+        hi = t.fmin(
+            rows[5 * k + 1],
+            t.nan_to_num(
+                bound + rows[3 * k : 4 * k],
+                nan=float("inf"),
+                posinf=float("inf"),
+                neginf=-float("inf"),
+            ).amin(0),
+        )
+        lo = t.fmax(
+            rows[5 * k],
+            t.nan_to_num(
+                bound - rows[4 * k : 5 * k],
+                nan=-float("inf"),
+                posinf=float("inf"),
+                neginf=-float("inf"),
+            ).amax(0),
+        )
         i0 = t.clamp(t.ceil((lo - rs.x0_m - half) * inv), 0, rs.nx)
         i1 = t.clamp(t.floor((hi - rs.x0_m - half) * inv), -1, rs.nx - 1)
         ncol = t.clamp(i1 - i0 + 1.0, min=0.0).to(t.int64)
@@ -126,16 +147,20 @@ class TorchExactCutter:
         if n_cells:
             cs = t.cumsum(ncol, 0)
             first = row * rs.nx + i0.to(t.int64)
-            full[t.arange(n_cells, device=self.device)
-                 + t.repeat_interleave(first - (cs - ncol), ncol, output_size=n_cells)] = True
+            full[
+                t.arange(n_cells, device=self.device)
+                + t.repeat_interleave(first - (cs - ncol), ncol, output_size=n_cells)
+            ] = True
         return full
 
-    def _pairs(self, o: dict[str, torch.Tensor], skip: torch.Tensor
-               ) -> tuple[torch.Tensor, torch.Tensor, int]:
+    def _pairs(
+        self, o: dict[str, torch.Tensor], skip: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, int]:
         """Torch twin of :meth:`EdgeGrid.candidate_rows` + :meth:`EdgeGrid.block_pairs`."""
         t, g, dev = self._t, self.geometry.grid, self.device
         m = o["xmin"].shape[0]
         inv = g.inv_cell
+
         def cell(v: torch.Tensor, x0: float, lo: int, hi: int) -> torch.Tensor:
             return t.clamp(t.floor((v - x0) * inv), lo, hi).to(t.int64)
 
@@ -150,13 +175,17 @@ class TorchExactCutter:
         if n_rows == 0:
             return empty, empty, 0
         ends = t.cumsum(ncell, 0)
-        local = t.arange(n_rows, device=dev) - t.repeat_interleave(ends - ncell, ncell,
-                                                                   output_size=n_rows)
+        local = t.arange(n_rows, device=dev) - t.repeat_interleave(
+            ends - ncell, ncell, output_size=n_rows
+        )
         rx = t.repeat_interleave(ncx, ncell, output_size=n_rows)
         ly = t.div(local, rx, rounding_mode="floor")
         lx = local - ly * rx
-        base = ((t.repeat_interleave(gy0, ncell, output_size=n_rows) + ly) * g.nx
-                + t.repeat_interleave(gx0, ncell, output_size=n_rows) + lx) * 4
+        base = (
+            (t.repeat_interleave(gy0, ncell, output_size=n_rows) + ly) * g.nx
+            + t.repeat_interleave(gx0, ncell, output_size=n_rows)
+            + lx
+        ) * 4
         fx, fy = (lx == 0).to(t.int64), (ly == 0).to(t.int64)
         start = self._bounds[base + 1 - fy]
         length = self._bounds[base + 2 + fx * (1 + fy)] - start
@@ -164,21 +193,29 @@ class TorchExactCutter:
         if n_cand == 0:
             return empty, empty, 0
         csum = t.cumsum(length, 0)
-        entry = t.arange(n_cand, device=dev) + t.repeat_interleave(start - (csum - length),
-                                                                   length, output_size=n_cand)
-        obs = t.repeat_interleave(t.repeat_interleave(t.arange(m, device=dev), ncell,
-                                                      output_size=n_rows),
-                                  length, output_size=n_cand)
+        entry = t.arange(n_cand, device=dev) + t.repeat_interleave(
+            start - (csum - length), length, output_size=n_cand
+        )
+        obs = t.repeat_interleave(
+            t.repeat_interleave(t.arange(m, device=dev), ncell, output_size=n_rows),
+            length,
+            output_size=n_cand,
+        )
         edge = self._entry_edge[entry]
         alive = t.nonzero(~skip[edge]).squeeze(1)
         entry, edge, obs = entry[alive], edge[alive], obs[alive]
         eb = self._entry_box[entry]
-        ok = t.nonzero((eb[:, 2] >= o["xmin"][obs]) & (eb[:, 0] <= o["xmax"][obs])
-                       & (eb[:, 3] >= o["ymin"][obs]) & (eb[:, 1] <= o["ymax"][obs])).squeeze(1)
+        ok = t.nonzero(
+            (eb[:, 2] >= o["xmin"][obs])
+            & (eb[:, 0] <= o["xmax"][obs])
+            & (eb[:, 3] >= o["ymin"][obs])
+            & (eb[:, 1] <= o["ymax"][obs])
+        ).squeeze(1)
         return edge[ok], obs[ok], n_cand
 
-    def _sat_hit(self, ie: torch.Tensor, io: torch.Tensor, o: dict[str, torch.Tensor],
-                 hull: torch.Tensor) -> torch.Tensor:
+    def _sat_hit(
+        self, ie: torch.Tensor, io: torch.Tensor, o: dict[str, torch.Tensor], hull: torch.Tensor
+    ) -> torch.Tensor:
         """Torch twin of :func:`polyhop.planning.cut.sat_hit` (same operation order)."""
         t = self._t
         p = self._points[ie].T  # (8, P)
@@ -204,13 +241,26 @@ class TorchExactCutter:
         t0 = time.perf_counter()
         e, m, k = self.geometry.num_edges, len(obstacles), obstacles.num_slots
         if m == 0 or e == 0:
-            return CutResult(keep=np.ones(e, dtype=bool), n_candidates=0, n_certain_edges=0,
-                             n_narrow=0, n_qp=0,
-                             stage_ms={"total": (time.perf_counter() - t0) * 1e3},
-                             method="exact", backend="torch")
-        host = np.concatenate([obstacles.nx, obstacles.ny, obstacles.h, obstacles.vx,
-                               obstacles.vy, np.stack([obstacles.xmin, obstacles.ymin,
-                                                       obstacles.xmax, obstacles.ymax])])
+            return CutResult(
+                keep=np.ones(e, dtype=bool),
+                n_candidates=0,
+                n_certain_edges=0,
+                n_narrow=0,
+                n_qp=0,
+                stage_ms={"total": (time.perf_counter() - t0) * 1e3},
+                method="exact",
+                backend="torch",
+            )
+        host = np.concatenate(
+            [
+                obstacles.nx,
+                obstacles.ny,
+                obstacles.h,
+                obstacles.vx,
+                obstacles.vy,
+                np.stack([obstacles.xmin, obstacles.ymin, obstacles.xmax, obstacles.ymax]),
+            ]
+        )
         dev = t.from_numpy(host).to(self.device)
         o = {name: dev[i * k : (i + 1) * k] for i, name in enumerate(("nx", "ny", "h", "vx", "vy"))}
         o.update(xmin=dev[5 * k], ymin=dev[5 * k + 1], xmax=dev[5 * k + 2], ymax=dev[5 * k + 3])
@@ -227,8 +277,18 @@ class TorchExactCutter:
             cut[ie[hit]] = True
         keep = (~cut).cpu().numpy()
         t3 = time.perf_counter()
-        return CutResult(keep=keep, n_candidates=n_cand,
-                         n_certain_edges=int(certain.sum()), n_narrow=int(ie.numel()), n_qp=0,
-                         stage_ms={"certain": (t1 - t0) * 1e3, "broad": (t2 - t1) * 1e3,
-                                   "narrow": (t3 - t2) * 1e3, "total": (t3 - t0) * 1e3},
-                         method="exact", backend="torch")
+        return CutResult(
+            keep=keep,
+            n_candidates=n_cand,
+            n_certain_edges=int(certain.sum()),
+            n_narrow=int(ie.numel()),
+            n_qp=0,
+            stage_ms={
+                "certain": (t1 - t0) * 1e3,
+                "broad": (t2 - t1) * 1e3,
+                "narrow": (t3 - t2) * 1e3,
+                "total": (t3 - t0) * 1e3,
+            },
+            method="exact",
+            backend="torch",
+        )

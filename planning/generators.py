@@ -94,18 +94,24 @@ def forest(
         ValueError: A bad argument, or an obstacle that cannot be placed in ``max_tries``
             attempts (the forest is too dense for the workspace).
     """
-    _require(int(n_obstacles) == n_obstacles and n_obstacles >= 0,
-             f"forest: n_obstacles must be an integer >= 0, got {n_obstacles!r}")
+    _require(
+        int(n_obstacles) == n_obstacles and n_obstacles >= 0,
+        f"forest: n_obstacles must be an integer >= 0, got {n_obstacles!r}",
+    )
     n = int(n_obstacles)
     size = max(math.sqrt(0.8 * n), 4.0) if size_m is None else float(size_m)
     _require(math.isfinite(size) and size > 2.0, f"forest: size_m must be > 2 m, got {size_m!r}")
     _check_range("forest: radius_m", radius_m)
-    _require(3 <= vertices[0] <= vertices[1] <= 12,
-             f"forest: vertices must be a range within 3..12, got {vertices!r}")
+    _require(
+        3 <= vertices[0] <= vertices[1] <= 12,
+        f"forest: vertices must be a range within 3..12, got {vertices!r}",
+    )
     _require(2 * radius_m[1] < size, f"forest: radius_m {radius_m!r} does not fit in {size} m")
-    _require(clearance_m >= 0 and min_gap_m >= 0 and max_tries >= 1,
-             f"forest: clearance_m, min_gap_m must be >= 0 and max_tries >= 1, got "
-             f"{clearance_m!r}, {min_gap_m!r}, {max_tries!r}")
+    _require(
+        clearance_m >= 0 and min_gap_m >= 0 and max_tries >= 1,
+        f"forest: clearance_m, min_gap_m must be >= 0 and max_tries >= 1, got "
+        f"{clearance_m!r}, {min_gap_m!r}, {max_tries!r}",
+    )
 
     rng = np.random.default_rng(seed)
     start = np.array([1.0, 1.0])
@@ -126,9 +132,7 @@ def forest(
             if (
                 np.hypot(*(c - start)) >= r + clearance_m
                 and np.hypot(*(c - goal)) >= r + clearance_m
-                and np.all(
-                    np.hypot(*(centres[:i] - c).T) > radii[:i] + r + min_gap_m
-                )
+                and np.all(np.hypot(*(centres[:i] - c).T) > radii[:i] + r + min_gap_m)
             ):
                 break
         else:
@@ -195,9 +199,10 @@ def boxes(
     _require(math.isfinite(size) and size > 1.0, f"boxes: size_m must be > 1 m, got {size_m!r}")
     _check_range("boxes: side_m", side_m)
     _require(side_m[1] < size, f"boxes: side_m {side_m!r} does not fit in {size} m")
-    _require(clearance_m >= 0 and max_tries >= 1,
-             f"boxes: need clearance_m >= 0 and max_tries >= 1, got {clearance_m!r}, "
-             f"{max_tries!r}")
+    _require(
+        clearance_m >= 0 and max_tries >= 1,
+        f"boxes: need clearance_m >= 0 and max_tries >= 1, got {clearance_m!r}, {max_tries!r}",
+    )
     limits = Limits(vmax_mps=vmax_mps, amax_mps2=amax_mps2, margin_m=margin_m)
     rng = np.random.default_rng(seed)
     points = np.array([[0.5, 0.5], [size - 0.5, size - 0.5]])
@@ -304,12 +309,16 @@ def maze(
     Raises:
         ValueError: A bad argument.
     """
-    _require(int(rows) == rows >= 1 and int(cols) == cols >= 1,
-             f"maze: rows and cols must be integers >= 1, got {rows!r} x {cols!r}")
+    _require(
+        int(rows) == rows >= 1 and int(cols) == cols >= 1,
+        f"maze: rows and cols must be integers >= 1, got {rows!r} x {cols!r}",
+    )
     rows, cols = int(rows), int(cols)
     _require(math.isfinite(cell_m) and cell_m > 0, f"maze: cell_m must be > 0, got {cell_m!r}")
-    _require(math.isfinite(wall_m) and 0 < wall_m < cell_m,
-             f"maze: wall_m must satisfy 0 < wall_m < cell_m = {cell_m!r}, got {wall_m!r}")
+    _require(
+        math.isfinite(wall_m) and 0 < wall_m < cell_m,
+        f"maze: wall_m must satisfy 0 < wall_m < cell_m = {cell_m!r}, got {wall_m!r}",
+    )
     ox, oy = (float(v) for v in origin)
     h_wall, v_wall = _carve_maze(rows, cols, np.random.default_rng(seed))
     half = 0.5 * wall_m
@@ -317,13 +326,19 @@ def maze(
     for r in range(rows + 1):
         y = oy + r * cell_m
         for a, b in _runs(h_wall[r]):
-            walls.append(polygon_from_rect(
-                ox + a * cell_m - half, y - half, ox + b * cell_m + half, y + half))
+            walls.append(
+                polygon_from_rect(
+                    ox + a * cell_m - half, y - half, ox + b * cell_m + half, y + half
+                )
+            )
     for c in range(cols + 1):
         x = ox + c * cell_m
         for a, b in _runs(v_wall[:, c]):
-            walls.append(polygon_from_rect(
-                x - half, oy + a * cell_m - half, x + half, oy + b * cell_m + half))
+            walls.append(
+                polygon_from_rect(
+                    x - half, oy + a * cell_m - half, x + half, oy + b * cell_m + half
+                )
+            )
     log.debug("maze %dx%d: %d merged walls", rows, cols, len(walls))
     return Scenario(
         name=f"maze-{rows}x{cols}-s{seed}",
@@ -443,11 +458,17 @@ def read_movingai_scen(path: str | Path) -> tuple[MovingAIEntry, ...]:
         try:
             if len(f) != 9:
                 raise ValueError(f"{len(f)} fields")
-            entries.append(MovingAIEntry(
-                bucket=int(f[0]), map_name=f[1], width=int(f[2]), height=int(f[3]),
-                start_xy=(int(f[4]), int(f[5])), goal_xy=(int(f[6]), int(f[7])),
-                optimal_length=float(f[8]),
-            ))
+            entries.append(
+                MovingAIEntry(
+                    bucket=int(f[0]),
+                    map_name=f[1],
+                    width=int(f[2]),
+                    height=int(f[3]),
+                    start_xy=(int(f[4]), int(f[5])),
+                    goal_xy=(int(f[6]), int(f[7])),
+                    optimal_length=float(f[8]),
+                )
+            )
         except ValueError as e:
             raise MovingAIError(
                 f"{path}: line {number}: expected 9 fields 'bucket map width height start_x "

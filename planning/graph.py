@@ -29,8 +29,17 @@ from polyhop.planning import bezier
 from polyhop.planning.polytope import ReachablePolytope
 from polyhop.planning.trajectory import states_to_control_points
 
-__all__ = ["GraphConfig", "BezierGraph", "build_graph", "edges_from_nodes", "candidate_pairs",
-           "sample_nodes", "rest_grid_spacing", "default_cache_dir", "NodeIndex"]
+__all__ = [
+    "GraphConfig",
+    "BezierGraph",
+    "build_graph",
+    "edges_from_nodes",
+    "candidate_pairs",
+    "sample_nodes",
+    "rest_grid_spacing",
+    "default_cache_dir",
+    "NodeIndex",
+]
 
 log = logging.getLogger(__name__)
 
@@ -121,10 +130,17 @@ class BezierGraph:
         """Write an uncompressed ``.npz`` atomically (fast to load)."""
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + f".{os.getpid()}.tmp.npz")
-        np.savez(tmp, nodes=self.nodes, src=self.src, dst=self.dst,
-                 control_points=self.control_points, weights=self.weights,
-                 duration_s=np.float64(self.duration_s), key=np.str_(self.key),
-                 version=np.int64(GRAPH_FORMAT_VERSION))
+        np.savez(
+            tmp,
+            nodes=self.nodes,
+            src=self.src,
+            dst=self.dst,
+            control_points=self.control_points,
+            weights=self.weights,
+            duration_s=np.float64(self.duration_s),
+            key=np.str_(self.key),
+            version=np.int64(GRAPH_FORMAT_VERSION),
+        )
         os.replace(tmp, path)
 
     @classmethod
@@ -136,10 +152,20 @@ class BezierGraph:
         """
         with np.load(path, allow_pickle=False) as z:
             if int(z["version"]) != GRAPH_FORMAT_VERSION:
-                raise ValueError(f"{path}: graph format {int(z['version'])}, "
-                                 f"expected {GRAPH_FORMAT_VERSION}")
-            return cls(z["nodes"], z["src"], z["dst"], z["control_points"], z["weights"],
-                       float(z["duration_s"]), str(z["key"]), 0.0, True)
+                raise ValueError(
+                    f"{path}: graph format {int(z['version'])}, expected {GRAPH_FORMAT_VERSION}"
+                )
+            return cls(
+                z["nodes"],
+                z["src"],
+                z["dst"],
+                z["control_points"],
+                z["weights"],
+                float(z["duration_s"]),
+                str(z["key"]),
+                0.0,
+                True,
+            )
 
 
 class _Progress:
@@ -169,8 +195,9 @@ class _Progress:
             sys.stderr.write("\n")
 
 
-def _rest_grid(box: np.ndarray, spacing: float, origin: Optional[tuple[float, float]]
-               ) -> np.ndarray:
+def _rest_grid(
+    box: np.ndarray, spacing: float, origin: Optional[tuple[float, float]]
+) -> np.ndarray:
     """Rest states on a square grid inside ``box = (xmin, ymin, xmax, ymax)``."""
     axes = []
     for i in range(2):
@@ -202,15 +229,17 @@ def rest_grid_spacing(config: GraphConfig, rest_step_m: float) -> float:
             raise ValueError(
                 f"graph.rest_grid_spacing_m={config.rest_grid_spacing_m!r} exceeds the largest "
                 f"rest-to-rest step {rest_step_m:.4f} m (amax T^2 / 6): the rest grid would have "
-                f"no edges; use null (auto) or a longer graph.segment_duration_s")
+                f"no edges; use null (auto) or a longer graph.segment_duration_s"
+            )
         return config.rest_grid_spacing_m
     if config.rest_grid_period_m is not None:
         return config.rest_grid_period_m / np.ceil(config.rest_grid_period_m / auto - 1e-9)
     return auto
 
 
-def sample_nodes(config: GraphConfig, box: np.ndarray, *, vmax_mps: float,
-                 rest_step_m: float) -> np.ndarray:
+def sample_nodes(
+    config: GraphConfig, box: np.ndarray, *, vmax_mps: float, rest_step_m: float
+) -> np.ndarray:
     """All nodes of the graph: the rest grid, then the seeded samples.
 
     Args:
@@ -229,28 +258,39 @@ def sample_nodes(config: GraphConfig, box: np.ndarray, *, vmax_mps: float,
     spacing = rest_grid_spacing(config, rest_step_m) if config.rest_grid else math.inf
     w, h = float(box[2] - box[0]), float(box[3] - box[1])
     n_grid_max = (int(w / spacing) + 1) * (int(h / spacing) + 1) if config.rest_grid else 0
-    n_total = config.n_nodes if config.n_nodes is not None else \
-        n_grid_max + int(round(config.density_per_m2 * area))
+    n_total = (
+        config.n_nodes
+        if config.n_nodes is not None
+        else n_grid_max + int(round(config.density_per_m2 * area))
+    )
     if max(n_total, n_grid_max) > config.max_nodes:
-        raise ValueError(f"graph: a {w:g} x {h:g} m workspace gives {max(n_total, n_grid_max)} "
-                         f"nodes (rest grid every {spacing:.3g} m, {config.density_per_m2:g} "
-                         f"samples per m²), more than graph.max_nodes = {config.max_nodes}: "
-                         f"plan a smaller workspace, or raise graph.max_nodes if the machine "
-                         f"has the memory")
+        raise ValueError(
+            f"graph: a {w:g} x {h:g} m workspace gives {max(n_total, n_grid_max)} "
+            f"nodes (rest grid every {spacing:.3g} m, {config.density_per_m2:g} "
+            f"samples per m²), more than graph.max_nodes = {config.max_nodes}: "
+            f"plan a smaller workspace, or raise graph.max_nodes if the machine "
+            f"has the memory"
+        )
     if config.rest_grid:
         parts.append(_rest_grid(box, spacing, config.rest_grid_origin_m))
     n_grid = sum(len(p) for p in parts)
     if config.n_nodes is not None:
         n_sampled = config.n_nodes - n_grid
         if n_sampled < 0:
-            raise ValueError(f"graph.n_nodes={config.n_nodes} is smaller than the rest grid "
-                             f"({n_grid} nodes); raise n_nodes or the grid spacing")
+            raise ValueError(
+                f"graph.n_nodes={config.n_nodes} is smaller than the rest grid "
+                f"({n_grid} nodes); raise n_nodes or the grid spacing"
+            )
     else:
         n_sampled = int(round(config.density_per_m2 * area))
     rng = np.random.default_rng(config.seed)
     vs = config.velocity_fraction * vmax_mps
-    samples = np.hstack([rng.uniform(box[:2], box[2:], size=(n_sampled, 2)),
-                         rng.uniform(-vs, vs, size=(n_sampled, 2))])
+    samples = np.hstack(
+        [
+            rng.uniform(box[:2], box[2:], size=(n_sampled, 2)),
+            rng.uniform(-vs, vs, size=(n_sampled, 2)),
+        ]
+    )
     parts.append(samples)
     return np.ascontiguousarray(np.vstack(parts))
 
@@ -264,8 +304,9 @@ def _keys(nodes: np.ndarray, polytope: ReachablePolytope, side: str) -> np.ndarr
     return np.hstack([nodes[:, :2] + sign * half_t * nodes[:, 2:], nodes[:, 2:]]) * scale
 
 
-def candidate_pairs(nodes_from: np.ndarray, nodes_to: np.ndarray,
-                    polytope: ReachablePolytope) -> tuple[np.ndarray, np.ndarray]:
+def candidate_pairs(
+    nodes_from: np.ndarray, nodes_to: np.ndarray, polytope: ReachablePolytope
+) -> tuple[np.ndarray, np.ndarray]:
     """All ``(i, j)`` that could satisfy ``F [from_i; to_j] <= G`` (a superset, never missing one).
 
     Returns:
@@ -299,8 +340,9 @@ class NodeIndex:
         return np.asarray(self._as_source.query_ball_point(key, 1.0, p=np.inf), dtype=np.int64)
 
 
-def edges_from_nodes(nodes: np.ndarray, polytope: ReachablePolytope
-                     ) -> tuple[np.ndarray, np.ndarray, int]:
+def edges_from_nodes(
+    nodes: np.ndarray, polytope: ReachablePolytope
+) -> tuple[np.ndarray, np.ndarray, int]:
     """Every directed edge ``i -> j`` (``i != j``) with ``F [v_i; v_j] <= G``.
 
     Returns:
@@ -320,11 +362,18 @@ def edges_from_nodes(nodes: np.ndarray, polytope: ReachablePolytope
     return i[ok].astype(np.int32), j[ok].astype(np.int32), int(len(i))
 
 
-def _graph_key(config: GraphConfig, polytope: ReachablePolytope, box: np.ndarray,
-               vmax_mps: float, rest_step_m: float) -> str:
+def _graph_key(
+    config: GraphConfig,
+    polytope: ReachablePolytope,
+    box: np.ndarray,
+    vmax_mps: float,
+    rest_step_m: float,
+) -> str:
     h = hashlib.sha256()
-    h.update(f"v{GRAPH_FORMAT_VERSION}|{polytope.kind}|{polytope.duration_s!r}|"
-             f"{float(vmax_mps)!r}|{float(rest_step_m)!r}|".encode())
+    h.update(
+        f"v{GRAPH_FORMAT_VERSION}|{polytope.kind}|{polytope.duration_s!r}|"
+        f"{float(vmax_mps)!r}|{float(rest_step_m)!r}|".encode()
+    )
     h.update(np.ascontiguousarray(polytope.F).tobytes())
     h.update(np.ascontiguousarray(polytope.G).tobytes())
     h.update(np.ascontiguousarray(box, dtype=float).tobytes())
@@ -335,12 +384,18 @@ def _graph_key(config: GraphConfig, polytope: ReachablePolytope, box: np.ndarray
 
 def _replace_cache(config: GraphConfig) -> GraphConfig:
     from dataclasses import replace
+
     return replace(config, cache=True, cache_dir=None)
 
 
-def build_graph(config: GraphConfig, polytope: ReachablePolytope,
-                node_box: tuple[float, float, float, float], *, vmax_mps: float,
-                rest_step_m: float) -> BezierGraph:
+def build_graph(
+    config: GraphConfig,
+    polytope: ReachablePolytope,
+    node_box: tuple[float, float, float, float],
+    *,
+    vmax_mps: float,
+    rest_step_m: float,
+) -> BezierGraph:
     """Build (or load from the cache) the fixed graph.
 
     Args:
@@ -361,8 +416,9 @@ def build_graph(config: GraphConfig, polytope: ReachablePolytope,
         try:
             t0 = time.perf_counter()
             g = BezierGraph.load(path)
-            log.debug("graph %s loaded from %s in %.1f ms", key, path,
-                      1e3 * (time.perf_counter() - t0))
+            log.debug(
+                "graph %s loaded from %s in %.1f ms", key, path, 1e3 * (time.perf_counter() - t0)
+            )
             return g
         except (OSError, ValueError, KeyError) as exc:  # corrupt cache: rebuild
             log.warning("ignoring unreadable graph cache %s: %s", path, exc)
@@ -372,14 +428,28 @@ def build_graph(config: GraphConfig, polytope: ReachablePolytope,
     src, dst, n_candidates = edges_from_nodes(nodes, polytope)
     order = np.lexsort((dst, src))  # CSR order: by source, then target
     src, dst = src[order], dst[order]
-    cp = np.ascontiguousarray(states_to_control_points(nodes[src], nodes[dst],
-                                                       polytope.duration_s))
+    cp = np.ascontiguousarray(states_to_control_points(nodes[src], nodes[dst], polytope.duration_s))
     weights = bezier.path_length_bound(cp)
     build_s = time.perf_counter() - t0
-    g = BezierGraph(nodes, src, dst, cp, weights, polytope.duration_s, key, build_s, False,
-                    {"candidate_pairs": n_candidates})
-    log.info("graph built: %d nodes, %d edges (%d candidate pairs) in %.2f s",
-             g.n_nodes, g.n_edges, n_candidates, build_s)
+    g = BezierGraph(
+        nodes,
+        src,
+        dst,
+        cp,
+        weights,
+        polytope.duration_s,
+        key,
+        build_s,
+        False,
+        {"candidate_pairs": n_candidates},
+    )
+    log.info(
+        "graph built: %d nodes, %d edges (%d candidate pairs) in %.2f s",
+        g.n_nodes,
+        g.n_edges,
+        n_candidates,
+        build_s,
+    )
     if config.cache:
         try:
             g.save(path)

@@ -28,8 +28,9 @@ log = logging.getLogger(__name__)
 POINT_MASS_NOTE = "point-mass study (the scenario's limits as given, not the robot's)"
 
 
-def resolve_limits(robot: RobotConfig, scenario: Scenario, *,
-                   point_mass: bool = False) -> ReferenceLimits:
+def resolve_limits(
+    robot: RobotConfig, scenario: Scenario, *, point_mass: bool = False
+) -> ReferenceLimits:
     """The robot's reference limits with the scenario's ``limits`` applied.
 
     Raises:
@@ -39,23 +40,33 @@ def resolve_limits(robot: RobotConfig, scenario: Scenario, *,
     base = robot.reference_limits()
     lim = scenario.limits
     if not point_mass:
-        tighten = "a scenario may only tighten the robot's limits (lower vmax or amax, a wider " \
-                  "margin); pass --point-mass for a study of a point with no tracker"
+        tighten = (
+            "a scenario may only tighten the robot's limits (lower vmax or amax, a wider "
+            "margin); pass --point-mass for a study of a point with no tracker"
+        )
         for key, value, robot_value, worse, unit in (
-                ("vmax", lim.vmax_mps, base.vmax_mps, "exceeds", "m/s"),
-                ("amax", lim.amax_mps2, base.amax_mps2, "exceeds", "m/s^2"),
-                ("margin", lim.margin_m, base.margin_m, "is below", "m")):
+            ("vmax", lim.vmax_mps, base.vmax_mps, "exceeds", "m/s"),
+            ("amax", lim.amax_mps2, base.amax_mps2, "exceeds", "m/s^2"),
+            ("margin", lim.margin_m, base.margin_m, "is below", "m"),
+        ):
             if value is None:
                 continue
             loosens = value > robot_value if key != "margin" else value < robot_value
             if loosens:
-                raise ScenarioError(f"{value:g} {unit} {worse} the robot's "
-                                    f"{robot_value:.4g} {unit}: {tighten}",
-                                    field=f"limits.{key}", source=f"scenario {scenario.name}")
+                raise ScenarioError(
+                    f"{value:g} {unit} {worse} the robot's {robot_value:.4g} {unit}: {tighten}",
+                    field=f"limits.{key}",
+                    source=f"scenario {scenario.name}",
+                )
     elif any(v is not None for v in (lim.vmax_mps, lim.amax_mps2, lim.margin_m)):
-        log.warning("%s: vmax %s, amax %s, margin %s; the robot %s cannot be expected to "
-                    "follow this plan", POINT_MASS_NOTE, lim.vmax_mps, lim.amax_mps2,
-                    lim.margin_m, robot.name)
+        log.warning(
+            "%s: vmax %s, amax %s, margin %s; the robot %s cannot be expected to follow this plan",
+            POINT_MASS_NOTE,
+            lim.vmax_mps,
+            lim.amax_mps2,
+            lim.margin_m,
+            robot.name,
+        )
     return dataclasses.replace(
         base,
         vmax_mps=base.vmax_mps if lim.vmax_mps is None else lim.vmax_mps,

@@ -83,8 +83,7 @@ log = logging.getLogger(__name__)
 _F64 = NDArray[np.float64]
 _TOL = 1e-9  # check tolerance of the linear rows (relative to 1 + |bound| for F_dt)
 _CERTAIN_M = 1e-9  # a warm-start line slack above this certifies separation without the cut
-_OSQP_OK = {"solved", "solved inaccurate", "maximum iterations reached",
-            "run time limit reached"}
+_OSQP_OK = {"solved", "solved inaccurate", "maximum iterations reached", "run time limit reached"}
 _MIN_BLEND = 0.5  # an iterate that must be blended below this is treated as a failed solve
 _CHUNK_ITER = 25  # OSQP runs in chunks of this many iterations ...
 _GOOD_BLEND = 0.95  # ... until its iterate needs no blend below this (or max_iter is spent)
@@ -125,14 +124,22 @@ class ChainCheck:
 
     @property
     def ok(self) -> bool:
-        return (self.initial <= _TOL and self.terminal <= _TOL and self.polytope <= _TOL
-                and self.lines_m <= _TOL and self.box_m <= _TOL and self.dynamics <= 1e-8
-                and self.collisions == 0)
+        return (
+            self.initial <= _TOL
+            and self.terminal <= _TOL
+            and self.polytope <= _TOL
+            and self.lines_m <= _TOL
+            and self.box_m <= _TOL
+            and self.dynamics <= 1e-8
+            and self.collisions == 0
+        )
 
     def summary(self) -> str:
-        return (f"initial {self.initial:.2e}, terminal {self.terminal:.2e}, polytope "
-                f"{self.polytope:.2e}, lines {self.lines_m:.2e} m, box {self.box_m:.2e} m, "
-                f"dynamics {self.dynamics:.2e}, {self.collisions} colliding segments")
+        return (
+            f"initial {self.initial:.2e}, terminal {self.terminal:.2e}, polytope "
+            f"{self.polytope:.2e}, lines {self.lines_m:.2e} m, box {self.box_m:.2e} m, "
+            f"dynamics {self.dynamics:.2e}, {self.collisions} colliding segments"
+        )
 
 
 @dataclasses.dataclass
@@ -199,9 +206,15 @@ class Mpc:
         ValueError: a bad box, limits or horizon.
     """
 
-    def __init__(self, config: MpcConfig, limits: ReferenceLimits,
-                 position_box: tuple[float, float, float, float], *,
-                 horizon_steps: Optional[int] = None, max_iter: Optional[int] = None) -> None:
+    def __init__(
+        self,
+        config: MpcConfig,
+        limits: ReferenceLimits,
+        position_box: tuple[float, float, float, float],
+        *,
+        horizon_steps: Optional[int] = None,
+        max_iter: Optional[int] = None,
+    ) -> None:
         self.config = config
         self.limits = limits
         self.N = int(horizon_steps if horizon_steps is not None else config.horizon_steps)
@@ -212,21 +225,32 @@ class Mpc:
         self.position_box = tuple(float(v) for v in position_box)
         self._max_iter = int(max_iter if max_iter is not None else config.max_iter)
         self.polytope = ReachablePolytope.from_bounds(
-            duration_s=self.dt, position_box=self.position_box, vmax_mps=limits.vmax_mps,
-            amax_mps2=limits.amax_mps2)
-        self._poly = qp_rows(self.dt, self.position_box, float(limits.vmax_mps),
-                             float(limits.amax_mps2))
+            duration_s=self.dt,
+            position_box=self.position_box,
+            vmax_mps=limits.vmax_mps,
+            amax_mps2=limits.amax_mps2,
+        )
+        self._poly = qp_rows(
+            self.dt, self.position_box, float(limits.vmax_mps), float(limits.amax_mps2)
+        )
         self._P, self._Q, self._V = cost_matrix(config, self.N)
         self._g_scale = 1.0 / (1.0 + np.abs(self.polytope.G))
         self._ws_lo = np.array(self.position_box[:2])
         self._ws_hi = np.array(self.position_box[2:])
         self._settings = dict(
-            verbose=False, eps_abs=config.eps_abs, eps_rel=config.eps_rel, rho=config.rho,
+            verbose=False,
+            eps_abs=config.eps_abs,
+            eps_rel=config.eps_rel,
+            rho=config.rho,
             max_iter=min(_CHUNK_ITER, self._max_iter),
-            polishing=False, warm_starting=True, adaptive_rho=True, check_termination=10)
+            polishing=False,
+            warm_starting=True,
+            adaptive_rho=True,
+            check_termination=10,
+        )
         if config.time_limit_s > 0:
             self._settings["time_limit"] = float(config.time_limit_s)
-        self._slots = sorted({min(self.K, 2 ** i) for i in range(1, 8)} | {self.K})
+        self._slots = sorted({min(self.K, 2**i) for i in range(1, 8)} | {self.K})
         self._structures: dict[int, QpStructure] = {}
         self._dual: Optional[tuple[dict, NDArray[np.int64]]] = None
         self._row_steps_cache: dict[int, NDArray[np.int64]] = {}
@@ -235,8 +259,9 @@ class Mpc:
         """The QP structure with the fewest line slots ``>= lines_needed`` (built on first use)."""
         k = next(s for s in self._slots if s >= lines_needed)
         if k not in self._structures:
-            self._structures[k] = QpStructure(self.N, k, self.dt, self._P, self._poly,
-                                              self._settings)
+            self._structures[k] = QpStructure(
+                self.N, k, self.dt, self._P, self._poly, self._settings
+            )
         return self._structures[k]
 
     # ------------------------------------------------------------------ chain evaluation
@@ -275,9 +300,14 @@ class Mpc:
         nx, ny = lines.normals[:, :, 0:1], lines.normals[:, :, 1:2]
         ln = nx * cp[:, None, :, 0] + ny * cp[:, None, :, 1] - lines.offsets[:, :, None]
         ln[~lines.active] = -np.inf
-        return np.concatenate([poly.ravel(), ln.ravel(),
-                               (lines.box_lo[:, None, :] - cp).ravel(),
-                               (cp - lines.box_hi[:, None, :]).ravel()])
+        return np.concatenate(
+            [
+                poly.ravel(),
+                ln.ravel(),
+                (lines.box_lo[:, None, :] - cp).ravel(),
+                (cp - lines.box_hi[:, None, :]).ravel(),
+            ]
+        )
 
     def _families(self, rows: _F64, k: int) -> tuple[_F64, _F64, _F64]:
         """Split :meth:`_rows` into ``(F_dt rows, line rows, box rows)`` for ``k`` line slots."""
@@ -285,10 +315,19 @@ class Mpc:
         b = a + 4 * self.N * k
         return rows[:a], rows[a:b], rows[b:]
 
-    def check(self, states: _F64, initial_lo: _F64, initial_hi: _F64, terminal: _F64,
-              lines: SeparatingLines, obstacles: ObstacleSet,
-              exact: Optional[NDArray[np.bool_]] = None, *, _cp: Optional[_F64] = None,
-              _rows: Optional[_F64] = None) -> ChainCheck:
+    def check(
+        self,
+        states: _F64,
+        initial_lo: _F64,
+        initial_hi: _F64,
+        terminal: _F64,
+        lines: SeparatingLines,
+        obstacles: ObstacleSet,
+        exact: Optional[NDArray[np.bool_]] = None,
+        *,
+        _cp: Optional[_F64] = None,
+        _rows: Optional[_F64] = None,
+    ) -> ChainCheck:
         """Measure a chain against every constraint of this MPC and the exact cut.
 
         Args:
@@ -315,7 +354,8 @@ class Mpc:
             lines_m=float(ln.max()) if ln.size else -np.inf,
             box_m=float(max(box.max(), 0.0)),
             dynamics=float(np.abs(dyn).max()),
-            collisions=int(collisions(cp, obstacles, exact).sum()))
+            collisions=int(collisions(cp, obstacles, exact).sum()),
+        )
 
     def feasible(self, states: _F64, obstacles: ObstacleSet) -> bool:
         """Whether the chain through ``(S + 1, 4)`` states (any ``S``) meets ``F_dt`` (up to the
@@ -323,8 +363,11 @@ class Mpc:
         x = np.asarray(states, dtype=float)
         w = np.concatenate([x[:-1], x[1:]], axis=1)
         rows = (w @ self.polytope.F.T - self.polytope.G) * self._g_scale
-        return bool(np.all(np.isfinite(x)) and rows.max(initial=-np.inf) <= _TOL
-                    and not collisions(self.control_points(x), obstacles).any())
+        return bool(
+            np.all(np.isfinite(x))
+            and rows.max(initial=-np.inf) <= _TOL
+            and not collisions(self.control_points(x), obstacles).any()
+        )
 
     @staticmethod
     def _blend(sol_rows: _F64, warm_rows: _F64) -> float:
@@ -345,13 +388,26 @@ class Mpc:
         cache = self._row_steps_cache
         if k not in cache:
             s = np.arange(self.N)
-            cache[k] = np.concatenate([np.repeat(s, self.polytope.G.size), np.repeat(s, 4 * k),
-                                       np.repeat(s, 8), np.repeat(s, 8)])
+            cache[k] = np.concatenate(
+                [
+                    np.repeat(s, self.polytope.G.size),
+                    np.repeat(s, 4 * k),
+                    np.repeat(s, 8),
+                    np.repeat(s, 8),
+                ]
+            )
         return cache[k]
 
-    def _keep_head(self, warm: _F64, sol: _F64, cp_s: _F64, rows_s: _F64, rows_w: _F64,
-                   theta: float, lines: SeparatingLines
-                   ) -> tuple[_F64, _F64, _F64, float]:
+    def _keep_head(
+        self,
+        warm: _F64,
+        sol: _F64,
+        cp_s: _F64,
+        rows_s: _F64,
+        rows_w: _F64,
+        theta: float,
+        lines: SeparatingLines,
+    ) -> tuple[_F64, _F64, _F64, float]:
         """A better blend when rows late in the horizon block the plain one.
 
         The plain blend moves every state by the same ``θ``; one row that the warm start meets
@@ -391,8 +447,9 @@ class Mpc:
                 best = (head, cp_h, rows_h, th_h)
         return best
 
-    def _bounds(self, st: QpStructure, lo0: _F64, hi0: _F64, terminal: _F64,
-                lines: SeparatingLines) -> tuple[_F64, _F64]:
+    def _bounds(
+        self, st: QpStructure, lo0: _F64, hi0: _F64, terminal: _F64, lines: SeparatingLines
+    ) -> tuple[_F64, _F64]:
         """``l, u`` for this solve: the true bounds, every inequality row tightened by
         ``max(TIGHTEN_Z · ‖row‖₁, 2 eps_abs)``.
 
@@ -404,8 +461,8 @@ class Mpc:
         otherwise get no tightening and every solution near it would have to be blended away.
         """
         l, u = st.l0.copy(), st.u0.copy()
-        l[st.r_init:st.r_init + NX], u[st.r_init:st.r_init + NX] = lo0, hi0
-        l[st.r_term:st.r_term + NX] = u[st.r_term:st.r_term + NX] = terminal
+        l[st.r_init : st.r_init + NX], u[st.r_init : st.r_init + NX] = lo0, hi0
+        l[st.r_term : st.r_term + NX] = u[st.r_term : st.r_term + NX] = terminal
         a, b = st.r_poly, st.r_poly + st.n_poly
         l[a:b] += st.tighten_poly
         u[a:b] -= st.tighten_poly
@@ -420,29 +477,37 @@ class Mpc:
         l1 = nrm[:, :, 0:1] * st.line_l1[0] + nrm[:, :, 1:2] * st.line_l1[1]  # (N, k, 4)
         a, b = st.r_line, st.r_line + 4 * self.N * k
         tl = np.where(st.tighten_line > 0.0, np.maximum(TIGHTEN_Z * l1, st.tighten_line), 0.0)
-        u[a:b] = np.where(act, lines.offsets[:, :k, None] - tl,
-                          u[a:b].reshape(act.shape[0], k, 4)).ravel()
+        u[a:b] = np.where(
+            act, lines.offsets[:, :k, None] - tl, u[a:b].reshape(act.shape[0], k, 4)
+        ).ravel()
         return l, u
 
     # ------------------------------------------------------------------ solve
     def _lines(self, cp: _F64, obstacles: ObstacleSet, timings: dict) -> SeparatingLines:
         t = time.perf_counter()
-        lines = separating_lines(cp, obstacles,
-                                 near_m=self.config.near_m, max_lines=self.K)
+        lines = separating_lines(cp, obstacles, near_m=self.config.near_m, max_lines=self.K)
         timings["lines"] += 1e3 * (time.perf_counter() - t)
         return lines
 
-    def _dual_guess(self, st: QpStructure, lines: SeparatingLines,
-                    shift: Optional[int]) -> Optional[_F64]:
+    def _dual_guess(
+        self, st: QpStructure, lines: SeparatingLines, shift: Optional[int]
+    ) -> Optional[_F64]:
         """Duals of the last accepted solve moved ``shift`` steps earlier (None: no guess)."""
         if shift is None or self._dual is None or shift >= self.N:
             return None
         old, old_obs = self._dual
-        return st.shifted_dual(old, old_obs, lines.obstacle[:, :st.k], shift)
+        return st.shifted_dual(old, old_obs, lines.obstacle[:, : st.k], shift)
 
-    def solve(self, x_init: _F64, reference: _F64, warm_states: _F64, obstacles: ObstacleSet,
-              *, initial_tube: Optional[_F64] = None,
-              dual_shift: Optional[int] = None) -> MpcResult:
+    def solve(
+        self,
+        x_init: _F64,
+        reference: _F64,
+        warm_states: _F64,
+        obstacles: ObstacleSet,
+        *,
+        initial_tube: Optional[_F64] = None,
+        dual_shift: Optional[int] = None,
+    ) -> MpcResult:
         """One MPC step.
 
         Args:
@@ -467,23 +532,47 @@ class Mpc:
         x_init = np.asarray(x_init, dtype=float).reshape(-1)
         ref = np.asarray(reference, dtype=float)
         warm = np.array(warm_states, dtype=float)
-        tube = np.zeros(NX) if initial_tube is None else np.broadcast_to(
-            np.asarray(initial_tube, dtype=float), (NX,))
+        tube = (
+            np.zeros(NX)
+            if initial_tube is None
+            else np.broadcast_to(np.asarray(initial_tube, dtype=float), (NX,))
+        )
 
         def result(status: MpcStatus, msg: str, states: Optional[_F64], **kw) -> MpcResult:
             timings["total"] = 1e3 * (time.perf_counter() - t_start)
             if states is None:
-                return MpcResult(status, msg, None, np.empty((0, NX)), np.empty((0, 2, 2)),
-                                 timings_ms=timings, **kw)
+                return MpcResult(
+                    status,
+                    msg,
+                    None,
+                    np.empty((0, NX)),
+                    np.empty((0, 2, 2)),
+                    timings_ms=timings,
+                    **kw,
+                )
             traj = BezierTrajectory(self.control_points(states), np.full(n, self.dt))
-            return MpcResult(status, msg, traj, states, inputs_from_states(states, self.dt),
-                             timings_ms=timings, **kw)
+            return MpcResult(
+                status,
+                msg,
+                traj,
+                states,
+                inputs_from_states(states, self.dt),
+                timings_ms=timings,
+                **kw,
+            )
 
-        if not (x_init.shape == (NX,) and ref.shape == (n + 1, NX) and warm.shape == ref.shape
-                and all(np.all(np.isfinite(a)) for a in (x_init, ref, warm, tube))):
-            return result(MpcStatus.INFEASIBLE_INPUT,
-                          f"need finite x_init (4,), reference and warm start ({n + 1}, 4), got "
-                          f"{x_init.shape}, {ref.shape}, {warm.shape}", None)
+        if not (
+            x_init.shape == (NX,)
+            and ref.shape == (n + 1, NX)
+            and warm.shape == ref.shape
+            and all(np.all(np.isfinite(a)) for a in (x_init, ref, warm, tube))
+        ):
+            return result(
+                MpcStatus.INFEASIBLE_INPUT,
+                f"need finite x_init (4,), reference and warm start ({n + 1}, 4), got "
+                f"{x_init.shape}, {ref.shape}, {warm.shape}",
+                None,
+            )
         lo0, hi0 = x_init - tube, x_init + tube
         terminal = ref[n]
         cp_w = self.control_points(warm)
@@ -493,15 +582,18 @@ class Mpc:
         # The lines' separating axes certify the warm start where its clearance is far above
         # rounding; the rest (and steps whose box held more obstacles than slots) go through the
         # exact cut.
-        unsure = (lines.uncovered > 0) | np.any(lines.active & (lines.gap_m <= _CERTAIN_M),
-                                                axis=1)
-        warm_check = self.check(warm, lo0, hi0, terminal, lines, obstacles, unsure, _cp=cp_w,
-                                _rows=rows_w)
+        unsure = (lines.uncovered > 0) | np.any(lines.active & (lines.gap_m <= _CERTAIN_M), axis=1)
+        warm_check = self.check(
+            warm, lo0, hi0, terminal, lines, obstacles, unsure, _cp=cp_w, _rows=rows_w
+        )
         timings["check"] += 1e3 * (time.perf_counter() - tc)
         if not warm_check.ok or lines.collided.any():
-            return result(MpcStatus.INFEASIBLE_INPUT,
-                          f"warm start is not feasible: {warm_check.summary()}", None,
-                          check=warm_check)
+            return result(
+                MpcStatus.INFEASIBLE_INPUT,
+                f"warm start is not feasible: {warm_check.summary()}",
+                None,
+                check=warm_check,
+            )
         q = self._q(ref)
         warm_cost = self.cost(warm, ref, _q=q)
         best, best_check, best_cost, best_lines = warm, warm_check, warm_cost, lines
@@ -518,8 +610,14 @@ class Mpc:
             st = self.structure(int(lines.active.sum(axis=1).max(initial=0)))
             slots = st.k
             l, u = self._bounds(st, lo0, hi0, terminal, lines)
-            z, y, info = st.solve(q, l, u, lines.normals[:, :st.k], best.ravel(),
-                                  self._dual_guess(st, lines, dual_shift if it == 0 else 0))
+            z, y, info = st.solve(
+                q,
+                l,
+                u,
+                lines.normals[:, : st.k],
+                best.ravel(),
+                self._dual_guess(st, lines, dual_shift if it == 0 else 0),
+            )
             used = int(info.iter)
             resumes = 0
             while True:
@@ -533,9 +631,12 @@ class Mpc:
                 cp_s = self.control_points(sol)
                 rows_s = self._rows(sol, cp_s, lines)
                 th = self._blend(rows_s, rows_w)
-                if (th >= _GOOD_BLEND or solver_status.startswith("solved")
-                        or used + _CHUNK_ITER > self._max_iter
-                        or resumes > self._max_iter // _CHUNK_ITER):
+                if (
+                    th >= _GOOD_BLEND
+                    or solver_status.startswith("solved")
+                    or used + _CHUNK_ITER > self._max_iter
+                    or resumes > self._max_iter // _CHUNK_ITER
+                ):
                     break
                 z, y, info = st.resume()  # anytime: more iterations only where needed
                 resumes += 1
@@ -546,15 +647,15 @@ class Mpc:
             timings["solve"] += 1e3 * (time.perf_counter() - ts)
             tc = time.perf_counter()
             if 0.0 <= th < _MIN_BLEND:
-                sol, cp_s, rows_s, th = self._keep_head(best, sol, cp_s, rows_s, rows_w, th,
-                                                        lines)
+                sol, cp_s, rows_s, th = self._keep_head(best, sol, cp_s, rows_s, rows_w, th, lines)
             if th < 0.0:
                 failure = failure or (MpcStatus.FALLBACK_SOLVER_FAILED, f"OSQP: {solver_status}")
                 break
             if th < _MIN_BLEND:
-                failure = failure or (MpcStatus.FALLBACK_SOLVER_FAILED,
-                                      f"OSQP: {solver_status}, iterate violates its constraints "
-                                      f"(blend {th:.3f})")
+                failure = failure or (
+                    MpcStatus.FALLBACK_SOLVER_FAILED,
+                    f"OSQP: {solver_status}, iterate violates its constraints (blend {th:.3f})",
+                )
                 timings["check"] += 1e3 * (time.perf_counter() - tc)
                 break
             if th == 1.0:  # OSQP's iterate as it came: its rows are already known
@@ -569,31 +670,46 @@ class Mpc:
             c_cost = self.cost(cand, ref, _q=q)
             timings["check"] += 1e3 * (time.perf_counter() - tc)
             if not chk.ok:
-                failure = failure or (MpcStatus.FALLBACK_CHECK_FAILED,
-                                      f"solution failed its check: {chk.summary()}")
+                failure = failure or (
+                    MpcStatus.FALLBACK_CHECK_FAILED,
+                    f"solution failed its check: {chk.summary()}",
+                )
                 log.debug("mpc: %s", failure[1])
                 break
             if c_cost > best_cost - 1e-12 * (1.0 + abs(best_cost)):
                 settled = True  # the warm start is (numerically) optimal already: keep it
                 if accepted == 0 and np.all(np.isfinite(y)):
-                    self._dual = (st.split_dual(y, len(self._poly[0])), lines.obstacle[:, :st.k])
+                    self._dual = (st.split_dual(y, len(self._poly[0])), lines.obstacle[:, : st.k])
                 break
             best, best_check, best_cost, best_lines, theta = cand, chk, c_cost, lines, th
             rows_w = rows_c
             accepted += 1
             if np.all(np.isfinite(y)):
-                self._dual = (st.split_dual(y, len(self._poly[0])), lines.obstacle[:, :st.k])
-        common = dict(solver_status=solver_status, iterations=iterations, warm_cost=warm_cost,
-                      n_lines=best_lines.n_pairs, line_slots=slots, check=best_check,
-                      cost=best_cost)
+                self._dual = (st.split_dual(y, len(self._poly[0])), lines.obstacle[:, : st.k])
+        common = dict(
+            solver_status=solver_status,
+            iterations=iterations,
+            warm_cost=warm_cost,
+            n_lines=best_lines.n_pairs,
+            line_slots=slots,
+            check=best_check,
+            cost=best_cost,
+        )
         if accepted == 0 and not settled:
             self._dual = None  # the next warm start is this one shifted: no duals match it
         if accepted == 0 and settled:
-            return result(MpcStatus.OK, f"OSQP: {solver_status}; the warm start is optimal",
-                          warm, blend=0.0, **common)
+            return result(
+                MpcStatus.OK,
+                f"OSQP: {solver_status}; the warm start is optimal",
+                warm,
+                blend=0.0,
+                **common,
+            )
         if accepted == 0:
             status, why = failure or (MpcStatus.FALLBACK_SOLVER_FAILED, "no improving solution")
             return result(status, f"{why}; returning the warm start", warm, blend=0.0, **common)
-        msg = (f"{accepted} SQP iteration(s), {iterations} OSQP iterations, cost "
-               f"{warm_cost:.6g} -> {best_cost:.6g}, blend {theta:.3f}")
+        msg = (
+            f"{accepted} SQP iteration(s), {iterations} OSQP iterations, cost "
+            f"{warm_cost:.6g} -> {best_cost:.6g}, blend {theta:.3f}"
+        )
         return result(MpcStatus.OK, msg, best, sqp_iterations=accepted, blend=theta, **common)

@@ -39,8 +39,16 @@ from polyhop.robot import MpcConfig
 
 log = logging.getLogger(__name__)
 
-__all__ = ["NX", "BIG", "transition_matrices", "input_maps", "inputs_from_states", "qp_rows",
-           "cost_matrix", "QpStructure"]
+__all__ = [
+    "NX",
+    "BIG",
+    "transition_matrices",
+    "input_maps",
+    "inputs_from_states",
+    "qp_rows",
+    "cost_matrix",
+    "QpStructure",
+]
 
 _F64 = NDArray[np.float64]
 NX = 4  # state size [p_x, p_y, v_x, v_y]
@@ -92,8 +100,9 @@ def inputs_from_states(states: _F64, dt_s: float) -> _F64:
 
 
 @lru_cache(maxsize=16)
-def qp_rows(dt_s: float, box: tuple[float, float, float, float], vmax: float, amax: float
-            ) -> tuple[_F64, _F64, _F64, NDArray[np.bool_]]:
+def qp_rows(
+    dt_s: float, box: tuple[float, float, float, float], vmax: float, amax: float
+) -> tuple[_F64, _F64, _F64, NDArray[np.bool_]]:
     """The velocity and acceleration rows of ``F_dt`` as the QP uses them.
 
     ``F z <= G`` is reduced without changing the polytope: rows implied by the others (one LP
@@ -105,14 +114,14 @@ def qp_rows(dt_s: float, box: tuple[float, float, float, float], vmax: float, am
         ``(F (R, 8), lo (R,), hi (R,), shared (R,) bool)``, read-only; ``shared`` marks rows on
         ``x_k`` alone that repeat a row on ``x_{k+1}`` alone (skipped for steps ``k >= 1``).
     """
-    poly = ReachablePolytope.from_bounds(duration_s=dt_s, position_box=box, vmax_mps=vmax,
-                                         amax_mps2=amax)
+    poly = ReachablePolytope.from_bounds(
+        duration_s=dt_s, position_box=box, vmax_mps=vmax, amax_mps2=amax
+    )
     f, g = poly.F, poly.G
     keep = _irredundant_rows(f, g)
     f, g = f[keep], g[keep]
     pm = control_point_maps(dt_s)[0].reshape(-1, 2 * NX)  # every position control point row
-    is_pos = np.array([any(np.array_equal(r, s * p) for p in pm for s in (1.0, -1.0))
-                       for r in f])
+    is_pos = np.array([any(np.array_equal(r, s * p) for p in pm for s in (1.0, -1.0)) for r in f])
     f, g = f[~is_pos], g[~is_pos]
     rows, lo, hi, used = [], [], [], np.zeros(len(g), dtype=bool)
     for i in range(len(g)):
@@ -132,8 +141,13 @@ def qp_rows(dt_s: float, box: tuple[float, float, float, float], vmax: float, am
     for i in range(len(fr)):
         if np.any(fr[i, NX:] != 0.0):
             continue
-        shared[i] = any(np.all(fr[j, :NX] == 0.0) and np.array_equal(fr[j, NX:], fr[i, :NX])
-                        and lo_a[j] == lo_a[i] and hi_a[j] == hi_a[i] for j in range(len(fr)))
+        shared[i] = any(
+            np.all(fr[j, :NX] == 0.0)
+            and np.array_equal(fr[j, NX:], fr[i, :NX])
+            and lo_a[j] == lo_a[i]
+            and hi_a[j] == hi_a[i]
+            for j in range(len(fr))
+        )
     for a in (fr, lo_a, hi_a, shared):
         a.setflags(write=False)
     return fr, lo_a, hi_a, shared
@@ -149,8 +163,9 @@ def _irredundant_rows(f: _F64, g: _F64) -> list[int]:
 
     from polyhop.planning.graph import default_cache_dir
 
-    key = hashlib.sha256(np.ascontiguousarray(f).tobytes() + np.ascontiguousarray(g).tobytes()
-                         ).hexdigest()[:32]
+    key = hashlib.sha256(
+        np.ascontiguousarray(f).tobytes() + np.ascontiguousarray(g).tobytes()
+    ).hexdigest()[:32]
     path = default_cache_dir().parent / "qp_rows" / f"{key}.json"
     try:
         keep = json.loads(path.read_text())
@@ -163,8 +178,13 @@ def _irredundant_rows(f: _F64, g: _F64) -> list[int]:
     keep = list(range(len(g)))
     for i in range(len(g)):
         others = [j for j in keep if j != i]
-        res = linprog(-f[i], A_ub=f[others], b_ub=g[others], bounds=[(None, None)] * f.shape[1],
-                      method="highs")
+        res = linprog(
+            -f[i],
+            A_ub=f[others],
+            b_ub=g[others],
+            bounds=[(None, None)] * f.shape[1],
+            method="highs",
+        )
         if res.status == 0 and -res.fun <= g[i] + 1e-12 * (1.0 + abs(g[i])):
             keep = others
     try:
@@ -195,8 +215,9 @@ def cost_matrix(config: MpcConfig, n: int) -> tuple[sparse.csc_matrix, _F64, _F6
     m = input_maps(dt)
     for ax in range(2):
         m0, m1 = m[0, ax], m[1, ax]
-        step = step + c.input_weight * dt / 3.0 * (np.outer(m0, m0) + np.outer(m1, m1)
-                                                   + 0.5 * (np.outer(m0, m1) + np.outer(m1, m0)))
+        step = step + c.input_weight * dt / 3.0 * (
+            np.outer(m0, m0) + np.outer(m1, m1) + 0.5 * (np.outer(m0, m1) + np.outer(m1, m0))
+        )
     step = step.copy()
     step[:NX, :NX] += q
     nv = NX * (n + 1)
@@ -236,8 +257,15 @@ class QpStructure:
         settings: OSQP settings.
     """
 
-    def __init__(self, n: int, k: int, dt_s: float, p_full: sparse.csc_matrix,
-                 poly: tuple[_F64, _F64, _F64, NDArray[np.bool_]], settings: dict) -> None:
+    def __init__(
+        self,
+        n: int,
+        k: int,
+        dt_s: float,
+        p_full: sparse.csc_matrix,
+        poly: tuple[_F64, _F64, _F64, NDArray[np.bool_]],
+        settings: dict,
+    ) -> None:
         self.n, self.k = n, k
         fr, flo, fhi, shared = poly
         pm = control_point_maps(dt_s)[0]  # (axis, cp, 8)
@@ -305,7 +333,7 @@ class QpStructure:
         data = np.empty(rows_a.size)
         data[pos_of] = vals_a
         self.A = sparse.csc_matrix((data, a_ids.indices, a_ids.indptr), shape=a_ids.shape)
-        line_pos = pos_of[rows_a.size - line_rows.size:]
+        line_pos = pos_of[rows_a.size - line_rows.size :]
         self._line_order = np.argsort(line_pos, kind="stable")
         self._line_pos = np.ascontiguousarray(line_pos[self._line_order])
         self.l0, self.u0 = np.concatenate(lo), np.concatenate(hi)
@@ -317,8 +345,9 @@ class QpStructure:
         tol = 2.0 * float(settings.get("eps_abs", 1e-3))
         self.tighten_poly = np.maximum(TIGHTEN_Z * np.abs(fr[self.poly_r]).sum(axis=1), tol)
         f_sel = fr[self.poly_r]
-        pinned = (((self.poly_k == 0) & ~np.any(f_sel[:, NX:] != 0.0, axis=1))
-                  | ((self.poly_k == n - 1) & ~np.any(f_sel[:, :NX] != 0.0, axis=1)))
+        pinned = ((self.poly_k == 0) & ~np.any(f_sel[:, NX:] != 0.0, axis=1)) | (
+            (self.poly_k == n - 1) & ~np.any(f_sel[:, :NX] != 0.0, axis=1)
+        )
         self.tighten_poly[pinned] = 0.0
         box_t = np.maximum(TIGHTEN_Z * np.abs(box_block).sum(axis=1), tol).reshape(4, 2)
         self.tighten_box = np.broadcast_to(box_t, (n, 4, 2)).copy()  # (step, cp, axis)
@@ -328,8 +357,14 @@ class QpStructure:
         self.line_l1 = np.array([[np.abs(pm[ax, j]).sum() for j in range(4)] for ax in range(2)])
         self.P = p_full
         self.solver = osqp.OSQP()
-        self.solver.setup(sparse.triu(p_full, format="csc"), np.zeros(NX * (n + 1)), self.A,
-                          self.l0, self.u0, **settings)
+        self.solver.setup(
+            sparse.triu(p_full, format="csc"),
+            np.zeros(NX * (n + 1)),
+            self.A,
+            self.l0,
+            self.u0,
+            **settings,
+        )
 
     def line_values(self, normals: _F64) -> _F64:
         """``A`` values of the line entries for ``(N, K, 2)`` unit normals, in CSC order."""
@@ -340,24 +375,32 @@ class QpStructure:
         """OSQP's ``y`` by block: ``init (4,)``, ``term (4,)``, ``poly (N, R)`` (zeros where a
         step has no row), ``box (N, 8)``, ``line (N, K, 4)``."""
         poly = np.zeros((self.n, n_poly_rows))
-        poly[self.poly_k, self.poly_r] = y[self.r_poly:self.r_poly + self.n_poly]
-        return {"init": y[self.r_init:self.r_init + NX].copy(),
-                "term": y[self.r_term:self.r_term + NX].copy(), "poly": poly,
-                "box": y[self.r_box:self.r_box + 8 * self.n].reshape(self.n, 8).copy(),
-                "line": y[self.r_line:].reshape(self.n, self.k, 4).copy()}
+        poly[self.poly_k, self.poly_r] = y[self.r_poly : self.r_poly + self.n_poly]
+        return {
+            "init": y[self.r_init : self.r_init + NX].copy(),
+            "term": y[self.r_term : self.r_term + NX].copy(),
+            "poly": poly,
+            "box": y[self.r_box : self.r_box + 8 * self.n].reshape(self.n, 8).copy(),
+            "line": y[self.r_line :].reshape(self.n, self.k, 4).copy(),
+        }
 
     def join_dual(self, parts: dict[str, _F64]) -> _F64:
         """Inverse of :meth:`split_dual` (``line`` given as ``(N, K, 4)`` for this ``K``)."""
         y = np.zeros(self.m)
-        y[self.r_init:self.r_init + NX] = parts["init"]
-        y[self.r_term:self.r_term + NX] = parts["term"]
-        y[self.r_poly:self.r_poly + self.n_poly] = parts["poly"][self.poly_k, self.poly_r]
-        y[self.r_box:self.r_box + 8 * self.n] = parts["box"].ravel()
-        y[self.r_line:] = parts["line"].ravel()
+        y[self.r_init : self.r_init + NX] = parts["init"]
+        y[self.r_term : self.r_term + NX] = parts["term"]
+        y[self.r_poly : self.r_poly + self.n_poly] = parts["poly"][self.poly_k, self.poly_r]
+        y[self.r_box : self.r_box + 8 * self.n] = parts["box"].ravel()
+        y[self.r_line :] = parts["line"].ravel()
         return y
 
-    def shifted_dual(self, old: dict[str, _F64], old_obstacles: NDArray[np.int64],
-                     obstacles: NDArray[np.int64], shift: int) -> _F64:
+    def shifted_dual(
+        self,
+        old: dict[str, _F64],
+        old_obstacles: NDArray[np.int64],
+        obstacles: NDArray[np.int64],
+        shift: int,
+    ) -> _F64:
         """A dual warm start from the blocks of an earlier solve, moved ``shift`` steps.
 
         Rows of step ``k`` take the duals of old step ``k + shift``; a line takes the duals of
@@ -368,10 +411,10 @@ class QpStructure:
         parts = {"init": old["init"], "term": old["term"]}
         for name in ("poly", "box"):
             a = np.zeros_like(old[name])
-            a[:n - shift] = old[name][shift:]
+            a[: n - shift] = old[name][shift:]
             parts[name] = a
         line = np.zeros((n, k, 4))
-        new = obstacles[:n - shift]
+        new = obstacles[: n - shift]
         match = (new[:, :, None] == old_obstacles[shift:, None, :]) & (new[:, :, None] >= 0)
         kk = np.nonzero(match.any(axis=2))
         src = np.argmax(match, axis=2)
@@ -379,8 +422,9 @@ class QpStructure:
         parts["line"] = line
         return self.join_dual(parts)
 
-    def solve(self, q: _F64, l: _F64, u: _F64, normals: _F64, z_warm: _F64,
-              y_warm: Optional[_F64] = None):
+    def solve(
+        self, q: _F64, l: _F64, u: _F64, normals: _F64, z_warm: _F64, y_warm: Optional[_F64] = None
+    ):
         """Update the values and solve for the step ``δz = z - z_warm`` away from the warm start.
 
         The QP is posed in deviations from the warm start, ``l - A z_w <= A δz <= u - A z_w``
@@ -401,10 +445,12 @@ class QpStructure:
         vals = self.line_values(normals)
         self.A.data[self._line_pos] = vals
         az = self.A @ z_warm
-        self.solver.update(q=self.P @ z_warm + q, l=l - az, u=u - az, Ax=vals,
-                           Ax_idx=self._line_pos)
-        self.solver.warm_start(x=np.zeros_like(z_warm),
-                               y=np.zeros(self.m) if y_warm is None else y_warm)
+        self.solver.update(
+            q=self.P @ z_warm + q, l=l - az, u=u - az, Ax=vals, Ax_idx=self._line_pos
+        )
+        self.solver.warm_start(
+            x=np.zeros_like(z_warm), y=np.zeros(self.m) if y_warm is None else y_warm
+        )
         res = self.solver.solve(raise_error=False)
         _pass_on_interrupt(res.info)
         self._z_warm = z_warm

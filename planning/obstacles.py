@@ -136,8 +136,10 @@ class ObstacleSet:
         v = np.asarray(vertices, dtype=np.float64).reshape(-1, 2)
         c = np.asarray(counts, dtype=np.int64).reshape(-1)
         if int(c.sum()) != v.shape[0] or (c.size and int(c.min()) < 3):
-            raise ValueError(f"counts (sum {int(c.sum())}, min {int(c.min()) if c.size else 0}) "
-                             f"do not describe {v.shape[0]} vertices of polygons with >= 3 each")
+            raise ValueError(
+                f"counts (sum {int(c.sum())}, min {int(c.min()) if c.size else 0}) "
+                f"do not describe {v.shape[0]} vertices of polygons with >= 3 each"
+            )
         k = max(int(c.max()) if c.size else _MIN_SLOTS, _MIN_SLOTS)
         if c.size == 0:
             return cls.from_padded(np.zeros((0, k, 2)), c, margin_m)
@@ -145,8 +147,7 @@ class ObstacleSet:
         slot = np.minimum(np.arange(k)[None, :], c[:, None] - 1)  # (M, K)
         return cls.from_padded(v[starts[:, None] + slot], c, margin_m)
 
-    def with_replaced(self, idx: ArrayLike, vertices: ArrayLike, counts: ArrayLike
-                      ) -> ObstacleSet:
+    def with_replaced(self, idx: ArrayLike, vertices: ArrayLike, counts: ArrayLike) -> ObstacleSet:
         """This set with obstacles ``idx`` re-built from the flat layout of a whole new message
         whose vertex counts equal this set's (a few obstacles moved): every field of an obstacle
         depends on that obstacle alone, so the result equals :meth:`from_flat` of the message
@@ -182,9 +183,7 @@ class ObstacleSet:
         return dataclasses.replace(self, **fields)
 
     @classmethod
-    def from_padded(
-        cls, vertices: ArrayLike, counts: ArrayLike, margin_m: float
-    ) -> ObstacleSet:
+    def from_padded(cls, vertices: ArrayLike, counts: ArrayLike, margin_m: float) -> ObstacleSet:
         """Build from polygons already padded to a common slot count.
 
         Args:
@@ -242,8 +241,12 @@ class ObstacleSet:
 
         if m:
             aabb = np.stack(
-                [vx.min(axis=1) - margin, vy.min(axis=1) - margin,
-                 vx.max(axis=1) + margin, vy.max(axis=1) + margin],
+                [
+                    vx.min(axis=1) - margin,
+                    vy.min(axis=1) - margin,
+                    vx.max(axis=1) + margin,
+                    vy.max(axis=1) + margin,
+                ],
                 axis=1,
             )
         else:
@@ -307,8 +310,9 @@ class ObstacleSet:
             Padding rows duplicate the closing edge's row.
         """
         m, k = self.offsets.shape
-        box_a = np.broadcast_to(np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]]),
-                                (m, 4, 2))
+        box_a = np.broadcast_to(
+            np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]]), (m, 4, 2)
+        )
         a = np.concatenate([self.normals, box_a], axis=1)
         box_b = np.stack([self.xmax, self.ymax, -self.xmin, -self.ymin], axis=1)
         b = np.concatenate([self.offsets, box_b.reshape(m, 4)], axis=1)

@@ -19,12 +19,23 @@ from polyhop.planning.scenario import Scenario
 from polyhop.planning.trajectory import BezierTrajectory
 from polyhop.robot import RobotConfig
 
-__all__ = ["resolve_limits", "plan_scenario", "plan_document", "invalid_document",
-           "check_plan", "PlanCheck"]
+__all__ = [
+    "resolve_limits",
+    "plan_scenario",
+    "plan_document",
+    "invalid_document",
+    "check_plan",
+    "PlanCheck",
+]
 
 
-def plan_scenario(scenario: Scenario, robot: RobotConfig, config: PlannerConfig,
-                  refine: bool = True, point_mass: bool = False) -> tuple[PlanResult, Planner]:
+def plan_scenario(
+    scenario: Scenario,
+    robot: RobotConfig,
+    config: PlannerConfig,
+    refine: bool = True,
+    point_mass: bool = False,
+) -> tuple[PlanResult, Planner]:
     """Build (or load) the graph for the scenario's workspace and plan start → goal once.
 
     With objective ``time`` or ``weighted`` the planner's own re-timed trajectory is the plan's
@@ -49,8 +60,11 @@ def plan_scenario(scenario: Scenario, robot: RobotConfig, config: PlannerConfig,
         from polyhop.planning.receding import refine_plan
 
         out = refine_plan(result, planner, list(scenario.obstacles), robot)
-        result.message += (f"; MPC: {out.length_m:.2f} m (graph {out.graph_length_m:.2f} m)"
-                           if out.refined else f"; MPC kept the graph path ({out.status})")
+        result.message += (
+            f"; MPC: {out.length_m:.2f} m (graph {out.graph_length_m:.2f} m)"
+            if out.refined
+            else f"; MPC kept the graph path ({out.status})"
+        )
     return result, planner
 
 
@@ -64,13 +78,18 @@ def plan_document(result: PlanResult, planner: Planner) -> dict[str, Any]:
         "status": result.status.value,
         "message": result.message,
         "limits": planner.limits.as_plan_dict(),
-        "graph": {"nodes": planner.graph.n_nodes, "edges": planner.graph.n_edges,
-                  "edges_after_cut": result.edges_after_cut},
+        "graph": {
+            "nodes": planner.graph.n_nodes,
+            "edges": planner.graph.n_edges,
+            "edges_after_cut": result.edges_after_cut,
+        },
         "graph_path": np.asarray(result.graph_path).tolist(),
         "graph_trajectory": _traj(result.graph_trajectory),
         "trajectory": _traj(result.trajectory),
-        "timings_ms": {k: round(float(result.timings_ms.get(k, 0.0)), 3)
-                       for k in ("build", "cut", "search", "refine")},
+        "timings_ms": {
+            k: round(float(result.timings_ms.get(k, 0.0)), 3)
+            for k in ("build", "cut", "search", "refine")
+        },
     }
 
 
@@ -133,8 +152,9 @@ def _point_polygon_distance(pts: np.ndarray, poly: np.ndarray) -> np.ndarray:
     return np.where(inside, 0.0, d)
 
 
-def check_plan(traj: BezierTrajectory, scenario: Scenario, margin_m: float,
-               per_segment: int = 60) -> PlanCheck:
+def check_plan(
+    traj: BezierTrajectory, scenario: Scenario, margin_m: float, per_segment: int = 60
+) -> PlanCheck:
     """Measure a trajectory against the plan contract with dense sampling."""
     from polyhop.planning.cut import segments_hit
 
@@ -150,7 +170,10 @@ def check_plan(traj: BezierTrajectory, scenario: Scenario, margin_m: float,
     return PlanCheck(
         start_error=float(np.abs(state0 - np.asarray(scenario.start)).max()),
         goal_error=float(np.abs(state1 - np.asarray(scenario.goal)).max()),
-        c1_position_jump_m=dp, c1_velocity_jump_mps=dv,
+        c1_position_jump_m=dp,
+        c1_velocity_jump_mps=dv,
         max_speed_axis_mps=float(np.abs(vel).max()),
         max_accel_axis_mps2=float(np.abs(acc).max()),
-        min_clearance_m=clearance, hull_hits=hits)
+        min_clearance_m=clearance,
+        hull_hits=hits,
+    )

@@ -73,8 +73,9 @@ class PlannerConfig:
 
     def __post_init__(self) -> None:
         if self.length_weight_s_per_m is not None and not self.length_weight_s_per_m >= 0:
-            raise ValueError(f"length_weight_s_per_m must be >= 0 or null, got "
-                             f"{self.length_weight_s_per_m!r}")
+            raise ValueError(
+                f"length_weight_s_per_m must be >= 0 or null, got {self.length_weight_s_per_m!r}"
+            )
 
 
 @dataclass
@@ -132,8 +133,12 @@ class Planner:
         config: graph, polytope and cut settings.
     """
 
-    def __init__(self, workspace: Sequence[float], limits: ReferenceLimits,
-                 config: PlannerConfig = PlannerConfig()) -> None:
+    def __init__(
+        self,
+        workspace: Sequence[float],
+        limits: ReferenceLimits,
+        config: PlannerConfig = PlannerConfig(),
+    ) -> None:
         t0 = time.perf_counter()
         self.workspace = tuple(float(v) for v in workspace)
         self.limits = limits
@@ -144,40 +149,59 @@ class Planner:
         if config.polytope == "robot":
             self.node_box = (xmin + e, ymin + e, xmax - e, ymax - e)
             self.polytope = ReachablePolytope.from_bounds(
-                duration_s=T, position_box=self.node_box, vmax_mps=limits.vmax_mps,
-                amax_mps2=limits.amax_mps2)
+                duration_s=T,
+                position_box=self.node_box,
+                vmax_mps=limits.vmax_mps,
+                amax_mps2=limits.amax_mps2,
+            )
         else:
             pc = config.paper
             q = pc.qmax_m
             self.node_box = (max(xmin, -q), max(ymin, -q), min(xmax, q), min(ymax, q))
             self.polytope = ReachablePolytope.paper_compat(
-                duration_s=T, u_max=pc.u_max, qmax_m=q, vmax_mps=pc.vmax_mps)
+                duration_s=T, u_max=pc.u_max, qmax_m=q, vmax_mps=pc.vmax_mps
+            )
             c2 = 1.0 / (2.0 * (np.sqrt(1.0 + pc.u_max) - 1.0))
             # The authors' rows bound |a| by 1/c2 (at the source node) and |v| by vmax: those
             # are the limits such a plan honours, and the ones the plan file reports.
             self.limits = dataclasses.replace(limits, vmax_mps=pc.vmax_mps, amax_mps2=1.0 / c2)
         # binding rows decide it: amax T²/6 (acceleration) or vmax T/2 (velocity), whichever is less
-        centre = (0.5 * (self.node_box[0] + self.node_box[2]),
-                  0.5 * (self.node_box[1] + self.node_box[3]))
-        rest_step = min(max_rest_step(self.polytope, centre, 0), max_rest_step(self.polytope, centre, 1))
-        self.graph: BezierGraph = build_graph(config.graph, self.polytope, self.node_box,
-                                              vmax_mps=self.limits.vmax_mps, rest_step_m=rest_step)
+        centre = (
+            0.5 * (self.node_box[0] + self.node_box[2]),
+            0.5 * (self.node_box[1] + self.node_box[3]),
+        )
+        rest_step = min(
+            max_rest_step(self.polytope, centre, 0), max_rest_step(self.polytope, centre, 1)
+        )
+        self.graph: BezierGraph = build_graph(
+            config.graph,
+            self.polytope,
+            self.node_box,
+            vmax_mps=self.limits.vmax_mps,
+            rest_step_m=rest_step,
+        )
         self.index = NodeIndex(self.graph.nodes, self.polytope)
         self.geometry = EdgeGeometry.from_control_points(self.graph.control_points)
-        full = Cutter(self.geometry, method=config.cut_method, backend=config.backend,
-                      device=config.device)
+        full = Cutter(
+            self.geometry, method=config.cut_method, backend=config.backend, device=config.device
+        )
         # the per-tick cut: incremental where it is exact (the same answer as the full cut)
         self.cutter: Cutter | IncrementalCutter = full
         if config.cut_method == "exact" and config.incremental_max_changed > 0:
             self.cutter = IncrementalCutter(full, config.incremental_max_changed)
-        self.csr = EdgeCSR.from_edges(self.graph.n_nodes, self.graph.src, self.graph.dst,
-                                      self._cost(self.graph.weights))
+        self.csr = EdgeCSR.from_edges(
+            self.graph.n_nodes, self.graph.src, self.graph.dst, self._cost(self.graph.weights)
+        )
         self.envelope = Envelope.from_limits(self.limits, self.node_box)
         self.build_ms = 1e3 * (time.perf_counter() - t0)
 
     # -- per tick ---------------------------------------------------------------------------
-    def plan(self, start: Sequence[float], goal: Sequence[float],
-             obstacles: ObstacleSet | Sequence[np.ndarray]) -> PlanResult:
+    def plan(
+        self,
+        start: Sequence[float],
+        goal: Sequence[float],
+        obstacles: ObstacleSet | Sequence[np.ndarray],
+    ) -> PlanResult:
         """Cut the graph against ``obstacles`` and search from ``start`` to ``goal``.
 
         Args:
@@ -193,8 +217,11 @@ class Planner:
         try:
             s = _finite_state("start", start)
             g = _finite_state("goal", goal)
-            obs = obstacles if isinstance(obstacles, ObstacleSet) else \
-                ObstacleSet.from_polygons(list(obstacles), self.limits.margin_m)
+            obs = (
+                obstacles
+                if isinstance(obstacles, ObstacleSet)
+                else ObstacleSet.from_polygons(list(obstacles), self.limits.margin_m)
+            )
         except ValueError as exc:
             return PlanResult(PlanStatus.INVALID_INPUT, str(exc), timings_ms=timings)
         for name, x in (("start", s), ("goal", g)):
@@ -210,23 +237,30 @@ class Planner:
         # the direct edge (usually long: its box meets many obstacles) only where it is feasible
         direct_feasible = bool(self.polytope.contains(s[None], g[None])[0])
         points = np.repeat(np.stack([s, g])[:, None, :2], 4, axis=1)
-        hits = segments_hit(np.concatenate([points, s_cand, g_cand]
-                                           + ([direct_cp] if direct_feasible else [])), obs)
-        for name, x, hit, status in (("start", s, hits[0], PlanStatus.START_IN_COLLISION),
-                                     ("goal", g, hits[1], PlanStatus.GOAL_IN_COLLISION)):
+        hits = segments_hit(
+            np.concatenate([points, s_cand, g_cand] + ([direct_cp] if direct_feasible else [])), obs
+        )
+        for name, x, hit, status in (
+            ("start", s, hits[0], PlanStatus.START_IN_COLLISION),
+            ("goal", g, hits[1], PlanStatus.GOAL_IN_COLLISION),
+        ):
             if hit:
-                return PlanResult(status, f"{name} ({x[0]:.3f}, {x[1]:.3f}) is inside an obstacle "
-                                  f"inflated by the margin {self.limits.margin_m:g} m",
-                                  timings_ms=timings)
+                return PlanResult(
+                    status,
+                    f"{name} ({x[0]:.3f}, {x[1]:.3f}) is inside an obstacle "
+                    f"inflated by the margin {self.limits.margin_m:g} m",
+                    timings_ms=timings,
+                )
         a, b = 2, 2 + len(s_cand)
-        s_free, g_free = ~hits[a:b], ~hits[b:b + len(g_cand)]
+        s_free, g_free = ~hits[a:b], ~hits[b : b + len(g_cand)]
         s_to, s_cp = s_to[s_free], s_cand[s_free]
         g_from, g_cp = g_from[g_free], g_cand[g_free]
         s_w = self._cost(bezier.path_length_bound(s_cp))
         g_w = self._cost(bezier.path_length_bound(g_cp))
         direct_ok = direct_feasible and not hits[-1]
-        direct_w = float(self._cost(bezier.path_length_bound(direct_cp))[0]) if direct_ok \
-            else np.inf
+        direct_w = (
+            float(self._cost(bezier.path_length_bound(direct_cp))[0]) if direct_ok else np.inf
+        )
         link_s = time.perf_counter() - tl0
 
         t0 = time.perf_counter()
@@ -240,22 +274,35 @@ class Planner:
         n_kept = int(np.count_nonzero(keep))
         if not res.found:
             why = self._why_no_path(s, g, len(s_to), len(g_from))
-            return PlanResult(PlanStatus.NO_PATH, why, edges_after_cut=n_kept, timings_ms=timings,
-                              keep=keep, cut_update=cut.update)
+            return PlanResult(
+                PlanStatus.NO_PATH,
+                why,
+                edges_after_cut=n_kept,
+                timings_ms=timings,
+                keep=keep,
+                cut_update=cut.update,
+            )
         if res.goal_link < 0:  # the direct edge
             states = np.stack([s, g])
             cps = direct_cp
         else:
             states = np.vstack([s, self.graph.nodes[res.nodes], g])
-            cps = np.concatenate([s_cp[res.start_link][None],
-                                  self.graph.control_points[res.edges],
-                                  g_cp[res.goal_link][None]])
+            cps = np.concatenate(
+                [
+                    s_cp[res.start_link][None],
+                    self.graph.control_points[res.edges],
+                    g_cp[res.goal_link][None],
+                ]
+            )
         traj = BezierTrajectory(cps, np.full(len(cps), self.polytope.duration_s))
         length = float(bezier.path_length_bound(cps).sum())
-        msg = (f"path of {len(cps)} edges, length bound {length:.2f} m, "
-               f"{traj.duration_s:.1f} s; {n_kept}/{self.graph.n_edges} edges kept")
-        out = PlanResult(PlanStatus.OK, msg, states, traj, traj, n_kept, length, timings, keep,
-                         cut.update)
+        msg = (
+            f"path of {len(cps)} edges, length bound {length:.2f} m, "
+            f"{traj.duration_s:.1f} s; {n_kept}/{self.graph.n_edges} edges kept"
+        )
+        out = PlanResult(
+            PlanStatus.OK, msg, states, traj, traj, n_kept, length, timings, keep, cut.update
+        )
         if self.config.objective != "length":
             tr = time.perf_counter()
             rt = retime(traj, states, obs, self.envelope, self.config.retime)
@@ -279,8 +326,9 @@ class Planner:
         w = 1.0 / self.limits.vmax_mps if w is None else w
         return t + w * length_bound
 
-    def goal_problem(self, goal: Sequence[float], obstacles: ObstacleSet | Sequence
-                     ) -> Optional[tuple[PlanStatus, str]]:
+    def goal_problem(
+        self, goal: Sequence[float], obstacles: ObstacleSet | Sequence
+    ) -> Optional[tuple[PlanStatus, str]]:
         """Why ``goal`` cannot be planned to at all, whatever the start: ``(status, message)``
         (``invalid_input``: not finite, outside the plannable box, too fast;
         ``goal_in_collision``: inside an inflated obstacle); ``None`` when it can."""
@@ -291,28 +339,36 @@ class Planner:
         bad = self._state_problem(g)
         if bad:
             return PlanStatus.INVALID_INPUT, f"goal {bad}"
-        obs = obstacles if isinstance(obstacles, ObstacleSet) else \
-            ObstacleSet.from_polygons(list(obstacles), self.limits.margin_m)
+        obs = (
+            obstacles
+            if isinstance(obstacles, ObstacleSet)
+            else ObstacleSet.from_polygons(list(obstacles), self.limits.margin_m)
+        )
         if points_hit(g[None, :2], obs)[0]:
-            return (PlanStatus.GOAL_IN_COLLISION,
-                    f"goal ({g[0]:.3f}, {g[1]:.3f}) is inside an obstacle inflated by the margin "
-                    f"{self.limits.margin_m:g} m")
+            return (
+                PlanStatus.GOAL_IN_COLLISION,
+                f"goal ({g[0]:.3f}, {g[1]:.3f}) is inside an obstacle inflated by the margin "
+                f"{self.limits.margin_m:g} m",
+            )
         return None
 
     # -- helpers ----------------------------------------------------------------------------
     def _state_problem(self, x: np.ndarray) -> str:
         xmin, ymin, xmax, ymax = self.node_box
         if not (xmin <= x[0] <= xmax and ymin <= x[1] <= ymax):
-            return (f"position ({x[0]:.3f}, {x[1]:.3f}) is outside the plannable box "
-                    f"{tuple(round(v, 3) for v in self.node_box)} (workspace shrunk by the "
-                    f"tracking tube)")
+            return (
+                f"position ({x[0]:.3f}, {x[1]:.3f}) is outside the plannable box "
+                f"{tuple(round(v, 3) for v in self.node_box)} (workspace shrunk by the "
+                f"tracking tube)"
+            )
         vmax = self.limits.vmax_mps  # the paper polytope's vmax when polytope is "paper"
         if np.any(np.abs(x[2:]) > vmax):
             return f"velocity ({x[2]:.3f}, {x[3]:.3f}) exceeds vmax {vmax:g} m/s on an axis"
         return ""
 
-    def _link_candidates(self, start: Optional[np.ndarray], goal: Optional[np.ndarray]
-                         ) -> tuple[np.ndarray, np.ndarray]:
+    def _link_candidates(
+        self, start: Optional[np.ndarray], goal: Optional[np.ndarray]
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Feasible edges start→node (``goal`` None) or node→goal (``start`` None).
 
         Returns:
@@ -328,8 +384,9 @@ class Planner:
         ok = self.polytope.contains(a, b)
         return other[ok], states_to_control_points(a[ok], b[ok], self.polytope.duration_s)
 
-    def _links(self, start: Optional[np.ndarray], goal: Optional[np.ndarray],
-               obs: ObstacleSet) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _links(
+        self, start: Optional[np.ndarray], goal: Optional[np.ndarray], obs: ObstacleSet
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Feasible, collision-free links: ``(node ids, weights, control points)``."""
         other, cp = self._link_candidates(start, goal)
         free = ~segments_hit(cp, obs) if len(cp) else np.zeros(0, bool)
@@ -347,8 +404,12 @@ class Planner:
         g_from, g_w, _ = self._links(None, g, empty)
         free = shortest_path(self.csr, np.ones(self.graph.n_edges, bool), s_to, s_w, g_from, g_w)
         if not free.found:
-            log.warning("start and goal are disconnected in the graph before any cut: "
-                        "add nodes (graph.density_per_m2 / graph.n_nodes) or a finer rest grid")
-            return ("start and goal are disconnected in the graph even without obstacles; "
-                    "the graph is too sparse (raise graph.n_nodes or density_per_m2)")
+            log.warning(
+                "start and goal are disconnected in the graph before any cut: "
+                "add nodes (graph.density_per_m2 / graph.n_nodes) or a finer rest grid"
+            )
+            return (
+                "start and goal are disconnected in the graph even without obstacles; "
+                "the graph is too sparse (raise graph.n_nodes or density_per_m2)"
+            )
         return "the obstacles cut every path between start and goal"

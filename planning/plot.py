@@ -11,8 +11,9 @@ from polyhop.planning.scenario import Scenario
 __all__ = ["plot_plan"]
 
 
-def plot_plan(scenario: Scenario, planner, result, path: Path, *, max_edges: int = 60_000,
-              dpi: int = 130) -> None:
+def plot_plan(
+    scenario: Scenario, planner, result, path: Path, *, max_edges: int = 60_000, dpi: int = 130
+) -> None:
     """Write a PNG of one plan.
 
     Args:
@@ -41,17 +42,22 @@ def plot_plan(scenario: Scenario, planner, result, path: Path, *, max_edges: int
     if len(idx):
         ts = np.linspace(0.0, 1.0, 6)
         from polyhop.planning import bezier
+
         curves = bezier.bernstein(3, ts) @ g.control_points[idx]
-        ax.add_collection(LineCollection(curves, colors="0.55", linewidths=0.25, alpha=0.35,
-                                         zorder=1))
+        ax.add_collection(
+            LineCollection(curves, colors="0.55", linewidths=0.25, alpha=0.35, zorder=1)
+        )
     obs = list(scenario.obstacles)
     if obs:
         inflated = ObstacleSet.from_polygons(obs, planner.limits.margin_m).inflated_polygons()
-        ax.add_collection(PolyCollection(inflated, facecolors="#f4b183", edgecolors="none",
-                                         alpha=0.45, zorder=2))
+        ax.add_collection(
+            PolyCollection(inflated, facecolors="#f4b183", edgecolors="none", alpha=0.45, zorder=2)
+        )
         ax.add_collection(PolyCollection(obs, facecolors="#7f3f00", edgecolors="none", zorder=3))
-    for traj, colour, label, lw in ((result.graph_trajectory, "#00b7eb", "graph path", 2.2),
-                                    (result.trajectory, "#1f3fff", "refined", 1.4)):
+    for traj, colour, label, lw in (
+        (result.graph_trajectory, "#00b7eb", "graph path", 2.2),
+        (result.trajectory, "#1f3fff", "refined", 1.4),
+    ):
         if traj is None or (label == "refined" and traj is result.graph_trajectory):
             continue
         _, pos, _, _ = traj.sample(20)
@@ -63,8 +69,11 @@ def plot_plan(scenario: Scenario, planner, result, path: Path, *, max_edges: int
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.set_title(f"{scenario.name}: {result.status.value} — {g.n_nodes} nodes, "
-                 f"{int(keep.sum())}/{g.n_edges} edges kept", fontsize=10)
+    ax.set_title(
+        f"{scenario.name}: {result.status.value} — {g.n_nodes} nodes, "
+        f"{int(keep.sum())}/{g.n_edges} edges kept",
+        fontsize=10,
+    )
     ax.legend(loc="upper left", fontsize=8, framealpha=0.85)
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)

@@ -163,9 +163,7 @@ def polygon_from_rect(xmin: float, ymin: float, xmax: float, ymax: float) -> np.
         raise PolygonError(where, "not_finite", "bounds must be finite")
     if not (xmin < xmax and ymin < ymax):
         raise PolygonError(where, "degenerate", "needs xmin < xmax and ymin < ymax")
-    return np.array(
-        [[xmin, ymin], [xmax, ymin], [xmax, ymax], [xmin, ymax]], dtype=np.float64
-    )
+    return np.array([[xmin, ymin], [xmax, ymin], [xmax, ymax], [xmin, ymax]], dtype=np.float64)
 
 
 def _first_crossing(p: np.ndarray, scale: float) -> tuple[int, int] | None:

@@ -43,8 +43,7 @@ def axis_selection(axis: int, dims: int, relative_degree: int) -> np.ndarray:
     return s
 
 
-def control_point_maps(duration_s: float, dims: int = 2, relative_degree: int = 2
-                       ) -> np.ndarray:
+def control_point_maps(duration_s: float, dims: int = 2, relative_degree: int = 2) -> np.ndarray:
     """Linear maps from ``z = [x0; xT]`` to every derivative's control points.
 
     Returns:
@@ -92,8 +91,14 @@ class ReachablePolytope:
 
     # -- constructors ---------------------------------------------------------------------
     @classmethod
-    def from_bounds(cls, *, duration_s: float, position_box: tuple[float, float, float, float],
-                    vmax_mps: float, amax_mps2: float) -> "ReachablePolytope":
+    def from_bounds(
+        cls,
+        *,
+        duration_s: float,
+        position_box: tuple[float, float, float, float],
+        vmax_mps: float,
+        amax_mps2: float,
+    ) -> "ReachablePolytope":
         """Theorem 1 rows for the planar double integrator.
 
         Args:
@@ -108,7 +113,9 @@ class ReachablePolytope:
         """
         xmin, ymin, xmax, ymax = (float(v) for v in position_box)
         if not (xmin < xmax and ymin < ymax):
-            raise ValueError(f"position_box {position_box!r} is empty (tube larger than workspace?)")
+            raise ValueError(
+                f"position_box {position_box!r} is empty (tube larger than workspace?)"
+            )
         if not vmax_mps > 0 or not amax_mps2 > 0:
             raise ValueError(f"vmax_mps={vmax_mps!r} and amax_mps2={amax_mps2!r} must be > 0")
         maps = control_point_maps(duration_s)  # (3, 2, 4, 8)
@@ -118,14 +125,26 @@ class ReachablePolytope:
         for i in range(2):
             pos, vel, acc = maps[0, i], maps[1, i], maps[2, i]
             rows += [pos, -pos, vel, -vel, acc, -acc]
-            rhs += [np.full(4, hi[i]), np.full(4, -lo[i]), np.full(4, vmax_mps),
-                    np.full(4, vmax_mps), np.full(4, amax_mps2), np.full(4, amax_mps2)]
+            rhs += [
+                np.full(4, hi[i]),
+                np.full(4, -lo[i]),
+                np.full(4, vmax_mps),
+                np.full(4, vmax_mps),
+                np.full(4, amax_mps2),
+                np.full(4, amax_mps2),
+            ]
         f, g = _drop_redundant(np.vstack(rows), np.concatenate(rhs))
         return cls(f, g, float(duration_s), kind="robot")
 
     @classmethod
-    def paper_compat(cls, *, duration_s: float = 0.5, u_max: float = 5.0,
-                     qmax_m: float = 4.0, vmax_mps: float = 4.0) -> "ReachablePolytope":
+    def paper_compat(
+        cls,
+        *,
+        duration_s: float = 0.5,
+        u_max: float = 5.0,
+        qmax_m: float = 4.0,
+        vmax_mps: float = 4.0,
+    ) -> "ReachablePolytope":
         """The authors' code's rows (the paper's construction), kept for regression.
 
         Per axis ``i`` and control point ``j``: ``±c1 (q_ij - q̄_i) ± c2 q̈_ij <= 1`` with ``q̄`` the
@@ -213,8 +232,13 @@ class ReachablePolytope:
             vel[n + m + i], vel[m + i] = 1.0, -1.0
             for target, c in ((r_key, key), (r_vel, vel)):
                 for sign in (1.0, -1.0):
-                    res = linprog(-sign * c, A_ub=self.F, b_ub=self.G,
-                                  bounds=[(None, None)] * (2 * n), method="highs")
+                    res = linprog(
+                        -sign * c,
+                        A_ub=self.F,
+                        b_ub=self.G,
+                        bounds=[(None, None)] * (2 * n),
+                        method="highs",
+                    )
                     if res.status != 0:
                         raise ValueError(f"search-radius LP (axis {i}) failed: {res.message}")
                     target[i] = max(target[i], -res.fun)
@@ -231,8 +255,12 @@ def _rest_state_pair(centre: np.ndarray, d: float, axis: int) -> tuple[np.ndarra
     return x0, x1
 
 
-def max_rest_step(polytope: "ReachablePolytope", centre: tuple[float, float],
-                  axis: int = 0, upper_m: float = 100.0) -> float:
+def max_rest_step(
+    polytope: "ReachablePolytope",
+    centre: tuple[float, float],
+    axis: int = 0,
+    upper_m: float = 100.0,
+) -> float:
     """Largest rest-to-rest displacement along ``axis`` from ``centre`` the rows allow, metres.
 
     Found by bisection on :meth:`ReachablePolytope.contains` (whatever rows bind: acceleration

@@ -61,9 +61,19 @@ from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.trajectory import BezierTrajectory
 from polyhop.robot import MpcConfig, ReferenceLimits, RobotConfig
 
-__all__ = ["graph_knots", "ReferenceWindow", "DriverReference", "RecedingHorizon",
-           "RefineResult", "refine_plan", "refine_trajectory", "offline_config", "time_scale",
-           "arc_length", "make_driver"]
+__all__ = [
+    "graph_knots",
+    "ReferenceWindow",
+    "DriverReference",
+    "RecedingHorizon",
+    "RefineResult",
+    "refine_plan",
+    "refine_trajectory",
+    "offline_config",
+    "time_scale",
+    "arc_length",
+    "make_driver",
+]
 
 log = logging.getLogger(__name__)
 
@@ -168,8 +178,9 @@ class RecedingHorizon:
             one more SQP iteration) instead of returning the last reference unchanged.
     """
 
-    def __init__(self, mpc: Mpc, *, resolve_within_step: bool = True,
-                 tube: Optional[_F64] = None) -> None:
+    def __init__(
+        self, mpc: Mpc, *, resolve_within_step: bool = True, tube: Optional[_F64] = None
+    ) -> None:
         self.mpc = mpc
         self.resolve_within_step = resolve_within_step
         # MPC_ic (paper eq. MPC_ic, MpcConfig.initial_constraint "measured"): the tube E as
@@ -205,8 +216,9 @@ class RecedingHorizon:
         j = math.ceil((now_s - self.path_t0_s) / self.mpc.dt - 1e-9)
         return max(j, self._j, 0)
 
-    def _initial_box(self, j: int, measured: Optional[tuple[float, _F64]]
-                     ) -> tuple[Optional[_F64], Optional[_F64]]:
+    def _initial_box(
+        self, j: int, measured: Optional[tuple[float, _F64]]
+    ) -> tuple[Optional[_F64], Optional[_F64]]:
         """MPC_ic: ``(x_init, half-widths)`` of the box ``x_0`` may take at anchor ``j``: the
         measured state moved to the anchor's time ``t_j`` at constant velocity, widened by the
         tube and by what that prediction can miss (``amax δ²/2``, ``amax δ``). ``(None, None)``:
@@ -218,11 +230,12 @@ class RecedingHorizon:
         delta = max(self.path_t0_s + j * self.mpc.dt - t_meas, 0.0)
         a = float(self.mpc.limits.amax_mps2)
         pred = np.concatenate([x[:2] + x[2:] * delta, x[2:]])
-        slack = np.array([0.5 * a * delta ** 2] * 2 + [a * delta] * 2)
+        slack = np.array([0.5 * a * delta**2] * 2 + [a * delta] * 2)
         return pred, self.tube + slack
 
-    def step(self, now_s: float, obstacles: ObstacleSet,
-             measured: Optional[tuple[float, _F64]] = None) -> Optional[DriverReference]:
+    def step(
+        self, now_s: float, obstacles: ObstacleSet, measured: Optional[tuple[float, _F64]] = None
+    ) -> Optional[DriverReference]:
         """Refine the path for clock time ``now_s`` against this tick's obstacles.
 
         Args:
@@ -294,7 +307,7 @@ class RecedingHorizon:
         if tail is None:
             return None, None
         warm = np.concatenate([self._states[shift:], tail])
-        prefix = self._states[shift - 1:shift + 1] if shift else self._prefix
+        prefix = self._states[shift - 1 : shift + 1] if shift else self._prefix
         return warm, prefix
 
     def _feasible(self, states: _F64, obstacles: ObstacleSet) -> bool:
@@ -307,8 +320,9 @@ class RecedingHorizon:
         if self._prefix is not None:
             cp = np.concatenate([self.mpc.control_points(self._prefix), cp])
             t_anchor -= self.mpc.dt
-        return DriverReference(status, cp, np.full(cp.shape[0], self.mpc.dt), t_anchor, message,
-                               res)
+        return DriverReference(
+            status, cp, np.full(cp.shape[0], self.mpc.dt), t_anchor, message, res
+        )
 
     def _keep(self, j: int, why: str, res: Optional[MpcResult] = None) -> DriverReference:
         """No new certified chain: the last reference of this path stays valid (it was
@@ -319,15 +333,21 @@ class RecedingHorizon:
         self.counts["kept"] = self.counts.get("kept", 0) + 1
         log.debug("receding: %s", why)
         if self._last is not None:
-            return dataclasses.replace(self._last, status="fallback",
-                                       message=f"{why}; keeping the last reference", mpc=res)
+            return dataclasses.replace(
+                self._last, status="fallback", message=f"{why}; keeping the last reference", mpc=res
+            )
         self.counts["graph"] = self.counts.get("graph", 0) + 1
         knots = self.window.knots
         k = min(max(j - 1, 0), knots.shape[0] - 2)  # the step being tracked now
         cp = self.mpc.control_points(knots[k:])
-        return DriverReference("fallback", cp, np.full(cp.shape[0], self.mpc.dt),
-                               self.path_t0_s + k * self.mpc.dt,
-                               f"{why}; following the graph path", res)
+        return DriverReference(
+            "fallback",
+            cp,
+            np.full(cp.shape[0], self.mpc.dt),
+            self.path_t0_s + k * self.mpc.dt,
+            f"{why}; following the graph path",
+            res,
+        )
 
 
 # ------------------------------------------------------------------------ whole plans
@@ -361,8 +381,9 @@ class RefineResult:
     elapsed_ms: float
 
 
-def refine_trajectory(graph: BezierTrajectory, mpc: Mpc, obstacles: ObstacleSet, *,
-                      stride: Optional[int] = None) -> RefineResult:
+def refine_trajectory(
+    graph: BezierTrajectory, mpc: Mpc, obstacles: ObstacleSet, *, stride: Optional[int] = None
+) -> RefineResult:
     """Refine a whole graph trajectory, start to goal, with the receding-horizon MPC.
 
     The driver runs on the exact double integrator: each solve keeps its first ``stride``
@@ -399,8 +420,9 @@ def refine_trajectory(graph: BezierTrajectory, mpc: Mpc, obstacles: ObstacleSet,
         else:  # the previous solution from this anchor on, then the graph (exactly feasible)
             shift = j - j_prev
             warm = np.concatenate([states[shift:], window.states(j_prev + n + 1, shift)])
-        res = mpc.solve(warm[0], ref, warm, obstacles,
-                        dual_shift=None if states is None else j - j_prev)
+        res = mpc.solve(
+            warm[0], ref, warm, obstacles, dual_shift=None if states is None else j - j_prev
+        )
         solves += 1
         if res.trajectory is None:  # not for a feasible graph path; keep the graph then
             status = res.status.value
@@ -412,7 +434,7 @@ def refine_trajectory(graph: BezierTrajectory, mpc: Mpc, obstacles: ObstacleSet,
             kept.append(states[1:])
             break
         nxt = min(j + stride, m - n)
-        kept.append(states[1:nxt - j + 1])
+        kept.append(states[1 : nxt - j + 1])
         j_prev, j = j, nxt
     graph_len = arc_length(graph)
     elapsed = 1e3 * (time.perf_counter() - t0)
@@ -431,12 +453,19 @@ def refine_trajectory(graph: BezierTrajectory, mpc: Mpc, obstacles: ObstacleSet,
 def offline_config(config: MpcConfig) -> MpcConfig:
     """The MPC settings for refining a whole plan: no real-time budget, so the ``refine_*``
     iteration limits replace the per-tick ones."""
-    return dataclasses.replace(config, max_iter=config.refine_max_iter,
-                               sqp_iterations=config.refine_sqp_iterations)
+    return dataclasses.replace(
+        config, max_iter=config.refine_max_iter, sqp_iterations=config.refine_sqp_iterations
+    )
 
 
-def refine_plan(result: Any, planner: Any, obstacles: ObstacleSet | Sequence[_F64],
-                robot: RobotConfig, *, stride: Optional[int] = None) -> RefineResult:
+def refine_plan(
+    result: Any,
+    planner: Any,
+    obstacles: ObstacleSet | Sequence[_F64],
+    robot: RobotConfig,
+    *,
+    stride: Optional[int] = None,
+) -> RefineResult:
     """Refine a :class:`~polyhop.planning.planner.PlanResult` in place (``trajectory``).
 
     Args:
@@ -451,16 +480,20 @@ def refine_plan(result: Any, planner: Any, obstacles: ObstacleSet | Sequence[_F6
     """
     t0 = time.perf_counter()
     graph = result.graph_trajectory
-    obs = obstacles if isinstance(obstacles, ObstacleSet) else ObstacleSet.from_polygons(
-        list(obstacles), planner.limits.margin_m)
+    obs = (
+        obstacles
+        if isinstance(obstacles, ObstacleSet)
+        else ObstacleSet.from_polygons(list(obstacles), planner.limits.margin_m)
+    )
     try:
         mpc = Mpc(offline_config(robot.mpc), planner.limits, planner.node_box)
         out = refine_trajectory(graph, mpc, obs, stride=stride)
     except ValueError as exc:  # e.g. edge durations that are not multiples of dt
         log.warning("refine_plan: keeping the graph trajectory: %s", exc)
         length = arc_length(graph)
-        out = RefineResult(graph, False, str(exc), length, length, 0,
-                           1e3 * (time.perf_counter() - t0))
+        out = RefineResult(
+            graph, False, str(exc), length, length, 0, 1e3 * (time.perf_counter() - t0)
+        )
     result.trajectory = out.trajectory
     result.timings_ms["refine"] = out.elapsed_ms
     return out
@@ -484,8 +517,10 @@ def time_scale(traj: BezierTrajectory, limits: ReferenceLimits) -> tuple[BezierT
     if np.abs(vel[0, 0]).max() > 0.0 or np.abs(vel[-1, -1]).max() > 0.0:
         return traj, 1.0
     vm, am = float(np.abs(vel).max()), float(np.abs(acc).max())
-    sigma = min(limits.vmax_mps / vm if vm > 0 else np.inf,
-                math.sqrt(limits.amax_mps2 / am) if am > 0 else np.inf)
+    sigma = min(
+        limits.vmax_mps / vm if vm > 0 else np.inf,
+        math.sqrt(limits.amax_mps2 / am) if am > 0 else np.inf,
+    )
     sigma = float(sigma * (1.0 - 1e-12))
     if not np.isfinite(sigma) or sigma <= 1.0:
         return traj, 1.0
@@ -510,32 +545,39 @@ class MpcDriver:
         self._path_key: Optional[tuple] = None
         self._obstacles: Optional[ObstacleSet] = None
 
-    def update(self, now_s: float, state: _F64, path: Any,
-               obstacles: Optional[ObstacleSet]) -> Optional[DriverReference]:
+    def update(
+        self, now_s: float, state: _F64, path: Any, obstacles: Optional[ObstacleSet]
+    ) -> Optional[DriverReference]:
         if path is None:
             return None
         key = (getattr(path, "plan_id", None), float(path.t0_s), id(path))
         if key != self._path_key:
             try:
-                self.horizon.set_path(BezierTrajectory(path.control_points_m, path.durations_s),
-                                      path.t0_s)
+                self.horizon.set_path(
+                    BezierTrajectory(path.control_points_m, path.durations_s), path.t0_s
+                )
             except ValueError as exc:
                 log.warning("mpc driver: cannot follow graph path: %s", exc)
                 return None
             self._path_key = key
         if obstacles is not None:
             if obstacles.margin_m != self.margin_m:
-                raise ValueError(f"obstacles inflated by {obstacles.margin_m!r} m, the driver's "
-                                 f"margin is {self.margin_m!r} m")
+                raise ValueError(
+                    f"obstacles inflated by {obstacles.margin_m!r} m, the driver's "
+                    f"margin is {self.margin_m!r} m"
+                )
             self._obstacles = obstacles
         if self._obstacles is None:
             self._obstacles = ObstacleSet.from_polygons([], self.margin_m)
         return self.horizon.step(now_s, self._obstacles, (now_s, np.asarray(state, float)))
 
 
-def make_driver(robot: RobotConfig, limits: Optional[ReferenceLimits] = None,
-                config: Optional[MpcConfig] = None,
-                workspace: Optional[Sequence[float]] = None) -> MpcDriver:
+def make_driver(
+    robot: RobotConfig,
+    limits: Optional[ReferenceLimits] = None,
+    config: Optional[MpcConfig] = None,
+    workspace: Optional[Sequence[float]] = None,
+) -> MpcDriver:
     """The MPC service's driver (see :mod:`polyhop.deploy.mpc_service`).
 
     Args:

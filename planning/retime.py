@@ -49,8 +49,16 @@ from polyhop.planning.safety import Envelope, check, piece_violations
 from polyhop.planning.separating import collisions
 from polyhop.planning.trajectory import BezierTrajectory, states_to_control_points
 
-__all__ = ["RetimeConfig", "RetimeResult", "retime", "shortcut", "Curve", "speed_profile",
-           "bang_bang_time", "line_knots"]
+__all__ = [
+    "RetimeConfig",
+    "RetimeResult",
+    "retime",
+    "shortcut",
+    "Curve",
+    "speed_profile",
+    "bang_bang_time",
+    "line_knots",
+]
 
 log = logging.getLogger(__name__)
 
@@ -86,12 +94,21 @@ class RetimeConfig:
     start_nodes: int = 3
 
     def __post_init__(self) -> None:
-        if not (self.dt_s > 0 and 0 <= self.headroom < 0.5 and 0 <= self.accel_headroom < 0.9
-                and 0 < self.speed_fraction <= 1 and 0 < self.accel_fraction <= 1
-                and self.sample_m > 0
-                and self.graph_samples >= 1 and self.window_m > 0 and self.shortcut_chords >= 1
-                and self.clearance_m >= 0 and self.blend_m >= 0 and self.attempts >= 1
-                and self.start_nodes >= 1):
+        if not (
+            self.dt_s > 0
+            and 0 <= self.headroom < 0.5
+            and 0 <= self.accel_headroom < 0.9
+            and 0 < self.speed_fraction <= 1
+            and 0 < self.accel_fraction <= 1
+            and self.sample_m > 0
+            and self.graph_samples >= 1
+            and self.window_m > 0
+            and self.shortcut_chords >= 1
+            and self.clearance_m >= 0
+            and self.blend_m >= 0
+            and self.attempts >= 1
+            and self.start_nodes >= 1
+        ):
             raise ValueError(f"retime config out of range: {self}")
 
 
@@ -116,21 +133,31 @@ class RetimeResult:
 
 
 # ------------------------------------------------------------------------------ geometry
-def _segments_free(a: _F64, b: _F64, obstacles: ObstacleSet, clearance_m: float = 0.0
-                   ) -> NDArray[np.bool_]:
+def _segments_free(
+    a: _F64, b: _F64, obstacles: ObstacleSet, clearance_m: float = 0.0
+) -> NDArray[np.bool_]:
     """``(S,)`` bool: the straight segments ``a[s] -> b[s]``, widened to rectangles
     ``2 clearance_m`` wide, miss every inflated obstacle."""
     if len(obstacles) == 0:
         return np.ones(len(a), dtype=bool)
     d = b - a
-    n = np.stack([-d[:, 1], d[:, 0]], axis=1) / np.maximum(np.hypot(d[:, 0], d[:, 1]),
-                                                           1e-12)[:, None] * clearance_m
+    n = (
+        np.stack([-d[:, 1], d[:, 0]], axis=1)
+        / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)[:, None]
+        * clearance_m
+    )
     cp = np.stack([a + n, a - n, b - n, b + n], axis=1)
     return ~collisions(cp, obstacles)
 
 
-def shortcut(points: _F64, obstacles: ObstacleSet, *, window_m: float = 2.0,
-             clearance_m: float = 0.0, per_point: int = 8) -> _F64:
+def shortcut(
+    points: _F64,
+    obstacles: ObstacleSet,
+    *,
+    window_m: float = 2.0,
+    clearance_m: float = 0.0,
+    per_point: int = 8,
+) -> _F64:
     """Greedy shortcut of a polyline whose consecutive points are joined by free chords.
 
     Every chord from a point to the later points within ``window_m`` of arc length is tested in
@@ -160,8 +187,13 @@ def shortcut(points: _F64, obstacles: ObstacleSet, *, window_m: float = 2.0,
     return kept
 
 
-def _greedy(pts: _F64, reach: NDArray[np.int64], obstacles: ObstacleSet, clearance_m: float,
-            per_row: int = 8) -> NDArray[np.int64]:
+def _greedy(
+    pts: _F64,
+    reach: NDArray[np.int64],
+    obstacles: ObstacleSet,
+    clearance_m: float,
+    per_row: int = 8,
+) -> NDArray[np.int64]:
     """Indices of the greedy farthest-free walk. Chords ``i -> j`` for ``i + 1 < j <=
     reach[i]`` are tested at once, at most ``per_row`` of them per ``i`` (evenly spaced, the
     last always); ``i -> i + 1`` is kept when none is free."""
@@ -193,7 +225,7 @@ def _cubic_samples(cp: _F64, intervals: int) -> tuple[_F64, _F64, _F64, _F64]:
     q, dq, ddq = (bezier.evaluate(cp, tau, 1.0, k) for k in range(3))
     speed = np.maximum(np.hypot(dq[..., 0], dq[..., 1]), 1e-12)[..., None]
     unit = dq / speed
-    curv = (ddq - np.sum(unit * ddq, axis=-1, keepdims=True) * unit) / speed ** 2
+    curv = (ddq - np.sum(unit * ddq, axis=-1, keepdims=True) * unit) / speed**2
     chords = np.hypot(*np.moveaxis(np.diff(q, axis=1), -1, 0))
     s = np.concatenate([np.zeros((len(cp), 1)), np.cumsum(chords, axis=1)], axis=1)
     return s, q, unit, curv
@@ -222,8 +254,14 @@ class Curve:
         return float(self.s[-1])
 
     @classmethod
-    def from_polyline(cls, pts: _F64, blends: Sequence[float], step_m: float,
-                      lead: Optional[_F64] = None, blend_intervals: int = 16) -> "Curve":
+    def from_polyline(
+        cls,
+        pts: _F64,
+        blends: Sequence[float],
+        step_m: float,
+        lead: Optional[_F64] = None,
+        blend_intervals: int = 16,
+    ) -> "Curve":
         """Lines between the points, corner ``j`` (interior point ``j + 1``) blended over
         ``blends[j]`` metres each side (0: a kink).
 
@@ -246,8 +284,15 @@ class Curve:
         # cubic blend A, B, B, C at each blended corner (B the corner): its curvature is 0 at
         # both ends, so the curve is G2 with the lines and the acceleration has no jumps there
         bj = np.flatnonzero(d[1:-1] > 0) + 1  # blended corners (point indices)
-        cubes = np.stack([pts[bj] - d[bj, None] * units[bj - 1], pts[bj], pts[bj],
-                          pts[bj] + d[bj, None] * units[bj]], axis=1)
+        cubes = np.stack(
+            [
+                pts[bj] - d[bj, None] * units[bj - 1],
+                pts[bj],
+                pts[bj],
+                pts[bj] + d[bj, None] * units[bj],
+            ],
+            axis=1,
+        )
         if lead is not None:
             cubes = np.concatenate([np.asarray(lead, dtype=float)[None], cubes])
         cs, cq, cu, ck = _cubic_samples(cubes, blend_intervals) if len(cubes) else (None,) * 4
@@ -297,13 +342,19 @@ class Curve:
         keep = np.r_[True, np.diff(s) > 1e-12]
         if not keep.all():
             kink = np.logical_or.reduceat(kink, np.flatnonzero(keep))
-        return cls(s[keep], np.concatenate(p_out)[keep], np.concatenate(t_out)[keep],
-                   np.concatenate(k_out)[keep], kink)
+        return cls(
+            s[keep],
+            np.concatenate(p_out)[keep],
+            np.concatenate(t_out)[keep],
+            np.concatenate(k_out)[keep],
+            kink,
+        )
 
 
 # ------------------------------------------------------------------------------ speed
-def speed_profile(curve: Curve, vmax: float | _F64, amax: float | _F64, x0: float = 0.0
-                  ) -> Optional[_F64]:
+def speed_profile(
+    curve: Curve, vmax: float | _F64, amax: float | _F64, x0: float = 0.0
+) -> Optional[_F64]:
     """``(n,)`` the fastest ``x = ṡ²`` at each sample, from ``x0`` to rest, per-axis bounds.
 
     With ``p' = dp/ds`` and ``p''`` the bounds per axis ``i`` are ``|p'_i| √x <= vmax`` and
@@ -385,8 +436,9 @@ def line_knots(length_m: float, vmax: float, amax: float, dt: float) -> tuple[_F
     kmax = int(math.ceil(math.sqrt(L / amax) / dt)) + 1
     k = np.arange(1, kmax + 1)
     # k + m >= L / (vmax dt) (cruise speed) and >= L / (amax k dt²) (acceleration)
-    km = np.maximum(np.ceil(np.maximum(L / (vmax * dt), L / (amax * k * dt * dt)) * (1 - 1e-12)),
-                    k).astype(np.int64)
+    km = np.maximum(
+        np.ceil(np.maximum(L / (vmax * dt), L / (amax * k * dt * dt)) * (1 - 1e-12)), k
+    ).astype(np.int64)
     km = np.where(L / (k * km * dt * dt) <= amax * (1 + 1e-12), km, km + 1)
     km = np.where(L / (km * dt) <= vmax * (1 + 1e-12), km, km + 1)
     i = int(np.argmin(k + km))  # J = 2k + m
@@ -396,15 +448,20 @@ def line_knots(length_m: float, vmax: float, amax: float, dt: float) -> tuple[_F
     j = np.arange(J + 1, dtype=float)
     back = J - j  # the braking part measured from the end: exact at the goal
     h = 0.5 * a * dt * dt
-    s = np.where(j <= k_, h * j * j, np.where(back <= k_, L - h * back * back,
-                                              h * k_ * (2.0 * j - k_)))
+    s = np.where(
+        j <= k_, h * j * j, np.where(back <= k_, L - h * back * back, h * k_ * (2.0 * j - k_))
+    )
     v = a * dt * np.minimum(np.minimum(j, back), k_)
     return s, v
 
 
-def _timed_states(curve: Curve, x: _F64, dt: float, v0: Optional[_F64] = None,
-                  line_limits: Optional[tuple[_F64, _F64]] = None
-                  ) -> Optional[tuple[_F64, _F64]]:
+def _timed_states(
+    curve: Curve,
+    x: _F64,
+    dt: float,
+    v0: Optional[_F64] = None,
+    line_limits: Optional[tuple[_F64, _F64]] = None,
+) -> Optional[tuple[_F64, _F64]]:
     """States ``[p, v]`` at every multiple of ``dt`` along the profile (``(J + 1, 4)``), and
     their arc lengths ``(J + 1,)``.
 
@@ -434,12 +491,15 @@ def _timed_states(curve: Curve, x: _F64, dt: float, v0: Optional[_F64] = None,
     states, arcs = [], []
     for n_sec, (a, b) in enumerate(zip(cuts[:-1], cuts[1:])):
         start_v = v0 if (n_sec == 0 and v0 is not None) else np.zeros(2)
-        if (line_limits is not None and not start_v.any()
-                and not np.any(curve.d2[a:b + 1])):
+        if line_limits is not None and not start_v.any() and not np.any(curve.d2[a : b + 1]):
             u = curve.d1[a]
             big = float(np.abs(u).max())
-            sl, vl = line_knots(float(s[b] - s[a]), float(np.min(line_limits[0][a:b + 1])) / big,
-                                float(np.min(line_limits[1][a:b + 1])) / big, dt)
+            sl, vl = line_knots(
+                float(s[b] - s[a]),
+                float(np.min(line_limits[0][a : b + 1])) / big,
+                float(np.min(line_limits[1][a : b + 1])) / big,
+                dt,
+            )
             sec = np.concatenate([curve.p[a] + sl[:, None] * u, vl[:, None] * u], axis=1)
             sec[-1, :2] = curve.p[b]
             states.append(sec if n_sec == 0 else sec[1:])
@@ -450,7 +510,7 @@ def _timed_states(curve: Curve, x: _F64, dt: float, v0: Optional[_F64] = None,
         span = steps * dt
         c = (span - total) / (span * span)  # in [0, 1 / (2 span)): g' > 0 on [0, span]
         tau_knots = np.arange(steps + 1) * dt
-        tq = t0 + tau_knots - c * tau_knots ** 2  # the profile's own times of the knots
+        tq = t0 + tau_knots - c * tau_knots**2  # the profile's own times of the knots
         k = np.clip(np.searchsorted(t, tq, side="right") - 1, a, b - 1)
         tau = tq - t[k]
         u = (x[k + 1] - x[k]) / (2.0 * ds[k])  # constant s̈ over the interval
@@ -494,8 +554,13 @@ def _is_rest(states: _F64) -> NDArray[np.bool_]:
     return np.all(np.abs(states[:, 2:]) <= _REST, axis=1)
 
 
-def retime(graph: BezierTrajectory, graph_states: _F64, obstacles: ObstacleSet,
-           envelope: Envelope, config: RetimeConfig = RetimeConfig()) -> RetimeResult:
+def retime(
+    graph: BezierTrajectory,
+    graph_states: _F64,
+    obstacles: ObstacleSet,
+    envelope: Envelope,
+    config: RetimeConfig = RetimeConfig(),
+) -> RetimeResult:
     """A fast certified trajectory along a graph path (module docstring).
 
     The re-timed part starts at the path's start, moving or not; when no certified profile
@@ -530,12 +595,19 @@ def retime(graph: BezierTrajectory, graph_states: _F64, obstacles: ObstacleSet,
         out, start_failed = _span(graph, states, first, last, obstacles, envelope, config)
         if out.retimed:
             if out.trajectory.duration_s >= graph.duration_s - 1e-9:
-                return RetimeResult(graph, False, f"the re-timed path is not faster "
-                                    f"({out.trajectory.duration_s:.1f} s)", out.corners,
-                                    out.stops, out.attempts)
-            out.message = (f"re-timed from node {first}: {graph.duration_s:.1f} -> "
-                           f"{out.trajectory.duration_s:.1f} s, {out.corners} corners "
-                           f"({out.stops} stops)")
+                return RetimeResult(
+                    graph,
+                    False,
+                    f"the re-timed path is not faster ({out.trajectory.duration_s:.1f} s)",
+                    out.corners,
+                    out.stops,
+                    out.attempts,
+                )
+            out.message = (
+                f"re-timed from node {first}: {graph.duration_s:.1f} -> "
+                f"{out.trajectory.duration_s:.1f} s, {out.corners} corners "
+                f"({out.stops} stops)"
+            )
             return out
         message = out.message
         if not start_failed:
@@ -543,9 +615,15 @@ def retime(graph: BezierTrajectory, graph_states: _F64, obstacles: ObstacleSet,
     return RetimeResult(graph, False, f"{message}; keeping the graph path")
 
 
-def _span(graph: BezierTrajectory, states: _F64, first: int, last: int,
-          obstacles: ObstacleSet, envelope: Envelope, config: RetimeConfig
-          ) -> tuple[RetimeResult, bool]:
+def _span(
+    graph: BezierTrajectory,
+    states: _F64,
+    first: int,
+    last: int,
+    obstacles: ObstacleSet,
+    envelope: Envelope,
+    config: RetimeConfig,
+) -> tuple[RetimeResult, bool]:
     """Re-time graph nodes ``first .. last`` (the whole chain when it passes).
 
     Returns:
@@ -566,10 +644,16 @@ def _span(graph: BezierTrajectory, states: _F64, first: int, last: int,
     vmax = envelope.vmax_mps * config.speed_fraction
     amax = envelope.amax_mps2 * config.accel_fraction
     if moving and np.abs(v0).max() > vmax * (1 - headroom) * (1 + 1e-9):
-        return RetimeResult(graph, False, f"node {first} is faster than the re-timing's "
-                            f"{1 - headroom:g} vmax"), True
-    poly = shortcut(pts, obstacles, window_m=config.window_m,
-                    clearance_m=config.clearance_m, per_point=config.shortcut_chords)
+        return RetimeResult(
+            graph, False, f"node {first} is faster than the re-timing's {1 - headroom:g} vmax"
+        ), True
+    poly = shortcut(
+        pts,
+        obstacles,
+        window_m=config.window_m,
+        clearance_m=config.clearance_m,
+        per_point=config.shortcut_chords,
+    )
     corners = len(poly) - 2
     lead = None
     first_len = float(np.hypot(*(poly[1] - poly[0])))
@@ -577,8 +661,7 @@ def _span(graph: BezierTrajectory, states: _F64, first: int, last: int,
         lead = _lead_in(poly, v0 / speed0, 0.5 * first_len, obstacles)
         if lead is None:
             return RetimeResult(graph, False, f"no free lead-in from node {first}"), True
-    blends = np.asarray(_initial_blends(poly, config.blend_m,
-                                        None if lead is None else lead[-1]))
+    blends = np.asarray(_initial_blends(poly, config.blend_m, None if lead is None else lead[-1]))
     vmax_r = vmax * (1 - headroom)
     amax_r = amax * (1 - max(headroom, config.accel_headroom))
     slow_f = np.zeros(0)  # local slow-downs: a factor at each curve sample
@@ -593,10 +676,10 @@ def _span(graph: BezierTrajectory, states: _F64, first: int, last: int,
             rebuild = False
         x = speed_profile(curve, vmax_r * slow_f, amax_r * slow_f, speed0 * speed0)
         if x is None:
-            return RetimeResult(graph, False, f"node {first} is too fast for the path ahead"), \
-                True
-        timed = _timed_states(curve, x, config.dt_s, v0 if moving else None,
-                              (vmax * slow_f, amax * slow_f))
+            return RetimeResult(graph, False, f"node {first} is too fast for the path ahead"), True
+        timed = _timed_states(
+            curve, x, config.dt_s, v0 if moving else None, (vmax * slow_f, amax * slow_f)
+        )
         if timed is None:
             return RetimeResult(graph, False, "the speed profile stalls"), False
         knots, s_knots = timed
@@ -605,18 +688,24 @@ def _span(graph: BezierTrajectory, states: _F64, first: int, last: int,
         # the certification; on a failure, every failing piece at once (the kernel's own tests)
         v = check(mid, 0.0, 0.0, obstacles, envelope)
         if v.ok:
-            return RetimeResult(_join(graph, first, last, mid), True, "", corners, stops,
-                                attempt), False
+            return RetimeResult(
+                _join(graph, first, last, mid), True, "", corners, stops, attempt
+            ), False
         vel, acc, box = piece_violations(mid.control_points, mid.durations_s, envelope)
-        hit = collisions(mid.control_points, obstacles) if len(obstacles) else \
-            np.zeros(mid.n_segments, bool)
+        hit = (
+            collisions(mid.control_points, obstacles)
+            if len(obstacles)
+            else np.zeros(mid.n_segments, bool)
+        )
         dyn = (vel > 0) | (acc > 0)
         if not (dyn.any() or hit.any() or (box > 0).any()):
             message = f"attempt {attempt} from node {first}: {v.reason}: {v.detail}"
             break
-        message = (f"attempt {attempt} from node {first}: {int(dyn.sum())} pieces beyond the "
-                   f"bounds, {int(hit.sum())} meeting an obstacle, "
-                   f"{int((box > 0).sum())} leaving the box")
+        message = (
+            f"attempt {attempt} from node {first}: {int(dyn.sum())} pieces beyond the "
+            f"bounds, {int(hit.sum())} meeting an obstacle, "
+            f"{int((box > 0).sum())} leaving the box"
+        )
         log.debug("retime: %s", message)
         if (box > 0).any():
             break  # the polyline lies in the box (the graph does): rounding; not fixable here
@@ -631,16 +720,25 @@ def _span(graph: BezierTrajectory, states: _F64, first: int, last: int,
             where = mid.control_points[hit].mean(axis=1)
             if not corners:
                 break
-            j = np.unique(np.argmin(np.hypot(poly[None, 1:-1, 0] - where[:, None, 0],
-                                             poly[None, 1:-1, 1] - where[:, None, 1]), axis=1))
+            j = np.unique(
+                np.argmin(
+                    np.hypot(
+                        poly[None, 1:-1, 0] - where[:, None, 0],
+                        poly[None, 1:-1, 1] - where[:, None, 1],
+                    ),
+                    axis=1,
+                )
+            )
             j = j[blends[j] > 0]
             if j.size == 0:  # on a line or the lead-in: nothing to shrink there
-                return RetimeResult(graph, False, message, corners, stops, attempt), \
-                    lead is not None
+                return RetimeResult(
+                    graph, False, message, corners, stops, attempt
+                ), lead is not None
             blends[j] = np.where(blends[j] < 0.02, 0.0, 0.5 * blends[j])
             rebuild = True
-    return RetimeResult(graph, False, f"not certified after {attempt} attempts ({message})",
-                        corners, 0, attempt), False
+    return RetimeResult(
+        graph, False, f"not certified after {attempt} attempts ({message})", corners, 0, attempt
+    ), False
 
 
 def _lead_in(poly: _F64, e0: _F64, reach_m: float, obstacles: ObstacleSet) -> Optional[_F64]:
@@ -652,8 +750,15 @@ def _lead_in(poly: _F64, e0: _F64, reach_m: float, obstacles: ObstacleSet) -> Op
     u = u / max(float(np.hypot(*u)), 1e-12)
     lengths = reach_m * 0.5 ** np.arange(6)
     q = p0[None] + lengths[:, None] * u[None]
-    cps = np.stack([np.repeat(p0[None], len(q), 0), p0 + (lengths / 3)[:, None] * e0,
-                    q - (lengths / 3)[:, None] * u, q], axis=1)
+    cps = np.stack(
+        [
+            np.repeat(p0[None], len(q), 0),
+            p0 + (lengths / 3)[:, None] * e0,
+            q - (lengths / 3)[:, None] * u,
+            q,
+        ],
+        axis=1,
+    )
     hit = collisions(cps, obstacles) if len(obstacles) else np.zeros(len(q), bool)
     free = np.flatnonzero(~hit)
     return cps[free[0]] if free.size else None
@@ -692,8 +797,9 @@ def _free_blends(poly: _F64, blends: _F64, obstacles: ObstacleSet) -> _F64:
     return out
 
 
-def _join(graph: BezierTrajectory, first: int, last: int,
-          mid: BezierTrajectory) -> BezierTrajectory:
+def _join(
+    graph: BezierTrajectory, first: int, last: int, mid: BezierTrajectory
+) -> BezierTrajectory:
     """The graph edges before node ``first``, the re-timed middle, the edges after ``last``."""
     cps = [graph.control_points[:first], mid.control_points, graph.control_points[last:]]
     dus = [graph.durations_s[:first], mid.durations_s, graph.durations_s[last:]]

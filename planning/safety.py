@@ -50,9 +50,22 @@ from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.separating import collisions
 from polyhop.planning.trajectory import BezierTrajectory
 
-__all__ = ["Envelope", "Verdict", "Stop", "Vetted", "window", "state_at", "check",
-           "braking_segment", "certified_stop", "stop_from_state", "piece_violations",
-           "resync_needed", "tube_excess", "vet"]
+__all__ = [
+    "Envelope",
+    "Verdict",
+    "Stop",
+    "Vetted",
+    "window",
+    "state_at",
+    "check",
+    "braking_segment",
+    "certified_stop",
+    "stop_from_state",
+    "piece_violations",
+    "resync_needed",
+    "tube_excess",
+    "vet",
+]
 
 _F64 = NDArray[np.float64]
 _TOL = 1e-9  # relative tolerance of the dynamics rows (rounding of subdivided control points)
@@ -80,8 +93,9 @@ class Envelope:
 
     def __post_init__(self) -> None:
         if not (self.vmax_mps > 0 and self.amax_mps2 > 0):
-            raise ValueError(f"vmax_mps={self.vmax_mps!r} and amax_mps2={self.amax_mps2!r} "
-                             f"must be > 0")
+            raise ValueError(
+                f"vmax_mps={self.vmax_mps!r} and amax_mps2={self.amax_mps2!r} must be > 0"
+            )
         b = self.position_box
         if len(b) != 4 or not (b[0] < b[2] and b[1] < b[3]):
             raise ValueError(f"position_box {b!r} must be (xmin, ymin, xmax, ymax), non-empty")
@@ -89,9 +103,11 @@ class Envelope:
     @classmethod
     def from_limits(cls, limits, position_box=None) -> "Envelope":
         """From :class:`~polyhop.robot.ReferenceLimits` (and a position box, default none)."""
-        return cls(float(limits.vmax_mps), float(limits.amax_mps2),
-                   tuple(float(v) for v in position_box) if position_box is not None
-                   else _UNBOUNDED)
+        return cls(
+            float(limits.vmax_mps),
+            float(limits.amax_mps2),
+            tuple(float(v) for v in position_box) if position_box is not None else _UNBOUNDED,
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,8 +164,9 @@ def state_at(traj: BezierTrajectory, t0_s: float, t_s: float) -> _F64:
     return np.concatenate([traj.evaluate(tau), traj.evaluate(tau, 1)])
 
 
-def window(traj: BezierTrajectory, t0_s: float, start_s: float,
-           end_s: float = math.inf) -> Optional[tuple[BezierTrajectory, float]]:
+def window(
+    traj: BezierTrajectory, t0_s: float, start_s: float, end_s: float = math.inf
+) -> Optional[tuple[BezierTrajectory, float]]:
     """The part of a reference on the clock interval ``[start_s, end_s]``.
 
     Args:
@@ -167,8 +184,9 @@ def window(traj: BezierTrajectory, t0_s: float, start_s: float,
     return None if got is None else got[:2]
 
 
-def _window(traj: BezierTrajectory, t0_s: float, start_s: float, end_s: float
-            ) -> Optional[tuple[BezierTrajectory, float, NDArray[np.int64]]]:
+def _window(
+    traj: BezierTrajectory, t0_s: float, start_s: float, end_s: float
+) -> Optional[tuple[BezierTrajectory, float, NDArray[np.int64]]]:
     """:func:`window`, and ``(S,)`` the segment of ``traj`` each piece was cut from."""
     a = max(start_s - t0_s, 0.0)
     b = min(end_s - t0_s, traj.duration_s)
@@ -180,8 +198,8 @@ def _window(traj: BezierTrajectory, t0_s: float, start_s: float, end_s: float
     last = int(np.searchsorted(starts, b, side="left")) - 1
     first = min(first, traj.n_segments - 1)
     last = max(last, first)
-    cp = np.array(traj.control_points[first:last + 1])
-    du = np.array(traj.durations_s[first:last + 1])
+    cp = np.array(traj.control_points[first : last + 1])
+    du = np.array(traj.durations_s[first : last + 1])
     # cut the last piece at b, then the first at a (same piece when first == last)
     cut_b = (b - starts[last]) / du[-1]
     if cut_b < 1.0 - 1e-12:
@@ -198,8 +216,9 @@ def _window(traj: BezierTrajectory, t0_s: float, start_s: float, end_s: float
     return BezierTrajectory(cp[keep], du[keep]), t0_s + a, parent
 
 
-def piece_violations(control_points: _F64, durations_s: _F64,
-                     envelope: Envelope) -> tuple[_F64, _F64, _F64]:
+def piece_violations(
+    control_points: _F64, durations_s: _F64, envelope: Envelope
+) -> tuple[_F64, _F64, _F64]:
     """How far each piece exceeds the envelope's dynamics rows (``<= 0``: within).
 
     Args:
@@ -218,7 +237,7 @@ def piece_violations(control_points: _F64, durations_s: _F64,
     # (the elevated velocity points are convex combinations of the degree-2 ones: a tighter
     # hull, so a graph edge inside F can have a degree-2 velocity point beyond vmax)
     vel = np.einsum("ij,sjd->sid", _H1, cp) / du  # (S, 4, 2)
-    acc = np.einsum("ij,sjd->sid", _H2, cp) / du ** 2
+    acc = np.einsum("ij,sjd->sid", _H2, cp) / du**2
     e = envelope
     v = (np.abs(vel).max(axis=(1, 2)) - e.vmax_mps) / (1.0 + e.vmax_mps)
     a = (np.abs(acc).max(axis=(1, 2)) - e.amax_mps2) / (1.0 + e.amax_mps2)
@@ -228,8 +247,13 @@ def piece_violations(control_points: _F64, durations_s: _F64,
     return v, a, w
 
 
-def _first_failure(cp: _F64, du: _F64, obstacles: ObstacleSet, envelope: Envelope,
-                   dyn: Optional[tuple[_F64, _F64]] = None) -> tuple[int, str, str]:
+def _first_failure(
+    cp: _F64,
+    du: _F64,
+    obstacles: ObstacleSet,
+    envelope: Envelope,
+    dyn: Optional[tuple[_F64, _F64]] = None,
+) -> tuple[int, str, str]:
     """Index, reason and detail of the first failing piece (``-1`` when all pass).
 
     ``dyn``: ``(control_points, durations)`` per piece whose derivatives are checked instead of
@@ -240,8 +264,7 @@ def _first_failure(cp: _F64, du: _F64, obstacles: ObstacleSet, envelope: Envelop
     v, a, _ = piece_violations(*(dyn if dyn is not None else (cp, du)), envelope)
     _, _, w = piece_violations(cp, du, envelope)
     hit = collisions(cp, obstacles) if len(obstacles) else np.zeros(cp.shape[0], bool)
-    fail = {"velocity": v > _TOL, "acceleration": a > _TOL, "workspace": w > 1e-9,
-            "collision": hit}
+    fail = {"velocity": v > _TOL, "acceleration": a > _TOL, "workspace": w > 1e-9, "collision": hit}
     first, why = cp.shape[0], ""
     for name, bad in fail.items():
         if bad.any() and int(np.argmax(bad)) < first:
@@ -249,7 +272,7 @@ def _first_failure(cp: _F64, du: _F64, obstacles: ObstacleSet, envelope: Envelop
     if not why:
         return -1, "", ""
     if why == "collision":
-        hits = np.flatnonzero(hit_matrix(cp[first:first + 1], obstacles)[0])
+        hits = np.flatnonzero(hit_matrix(cp[first : first + 1], obstacles)[0])
         which = f"obstacle {int(hits[0])}" if hits.size else "an obstacle"  # touching, rounding
         detail = f"piece {first} meets {which} (inflated by {obstacles.margin_m:.3f} m)"
     elif why == "velocity":
@@ -261,8 +284,15 @@ def _first_failure(cp: _F64, du: _F64, obstacles: ObstacleSet, envelope: Envelop
     return first, why, detail
 
 
-def check(traj: BezierTrajectory, t0_s: float, now_s: float, obstacles: ObstacleSet,
-          envelope: Envelope, *, horizon_s: float = math.inf) -> Verdict:
+def check(
+    traj: BezierTrajectory,
+    t0_s: float,
+    now_s: float,
+    obstacles: ObstacleSet,
+    envelope: Envelope,
+    *,
+    horizon_s: float = math.inf,
+) -> Verdict:
     """Certify a reference from ``now_s`` over ``horizon_s`` (see the module docstring).
 
     Past its end the reference holds its last point: that point is checked for collision too
@@ -298,8 +328,9 @@ def check(traj: BezierTrajectory, t0_s: float, now_s: float, obstacles: Obstacle
         ddu.append(dus[-1])
     cp, du, t_start = np.concatenate(cps), np.concatenate(dus), np.concatenate(starts)
     until = min(end, t0_s + traj.duration_s)
-    i, why, detail = _first_failure(cp, du, obstacles, envelope,
-                                    (np.concatenate(dcp), np.concatenate(ddu)))
+    i, why, detail = _first_failure(
+        cp, du, obstacles, envelope, (np.concatenate(dcp), np.concatenate(ddu))
+    )
     if i < 0:
         return Verdict(True, checked_until_s=until)
     return Verdict(False, why, detail, float(t_start[i]), until)
@@ -324,16 +355,23 @@ def braking_segment(state: _F64, amax_mps2: float) -> tuple[_F64, float]:
     return np.stack([p, p + v * (t / 3.0), end, end]), t
 
 
-def _pieces_ok(cp: _F64, du: _F64, obstacles: ObstacleSet, envelope: Envelope,
-               dyn_cp: Optional[_F64] = None, dyn_du: Optional[_F64] = None) -> NDArray:
+def _pieces_ok(
+    cp: _F64,
+    du: _F64,
+    obstacles: ObstacleSet,
+    envelope: Envelope,
+    dyn_cp: Optional[_F64] = None,
+    dyn_du: Optional[_F64] = None,
+) -> NDArray:
     """``(S,)`` bool: each piece within the dynamics rows (of ``dyn_cp``/``dyn_du``, the whole
     segments the pieces were cut from, when given) and free of every obstacle."""
     if cp.shape[0] == 0:
         return np.ones(0, dtype=bool)
     if not np.all(np.isfinite(cp)):
         return np.zeros(cp.shape[0], dtype=bool)
-    v, a, _ = piece_violations(cp if dyn_cp is None else dyn_cp,
-                               du if dyn_du is None else dyn_du, envelope)
+    v, a, _ = piece_violations(
+        cp if dyn_cp is None else dyn_cp, du if dyn_du is None else dyn_du, envelope
+    )
     _, _, w = piece_violations(cp, du, envelope)
     ok = (v <= _TOL) & (a <= _TOL) & (w <= 1e-9)
     if len(obstacles):
@@ -341,9 +379,17 @@ def _pieces_ok(cp: _F64, du: _F64, obstacles: ObstacleSet, envelope: Envelope,
     return ok
 
 
-def certified_stop(traj: BezierTrajectory, t0_s: float, now_s: float, obstacles: ObstacleSet,
-                   envelope: Envelope, *, step_s: float = 0.1, max_delay_s: float = 1.0,
-                   prefer: str = "earliest") -> Stop:
+def certified_stop(
+    traj: BezierTrajectory,
+    t0_s: float,
+    now_s: float,
+    obstacles: ObstacleSet,
+    envelope: Envelope,
+    *,
+    step_s: float = 0.1,
+    max_delay_s: float = 1.0,
+    prefer: str = "earliest",
+) -> Stop:
     """Stop along a reference: its certified prefix, then brake at the acceleration limit.
 
     Args:
@@ -365,8 +411,10 @@ def certified_stop(traj: BezierTrajectory, t0_s: float, now_s: float, obstacles:
         ValueError: bad ``step_s``, ``max_delay_s`` or ``prefer``.
     """
     if not (step_s > 0 and max_delay_s >= 0 and prefer in ("earliest", "latest")):
-        raise ValueError(f"step_s={step_s!r} must be > 0, max_delay_s={max_delay_s!r} >= 0 and "
-                         f"prefer={prefer!r} one of 'earliest', 'latest'")
+        raise ValueError(
+            f"step_s={step_s!r} must be > 0, max_delay_s={max_delay_s!r} >= 0 and "
+            f"prefer={prefer!r} one of 'earliest', 'latest'"
+        )
     tail = _window(traj, t0_s, now_s, now_s + max_delay_s)
     delays = np.arange(0.0, max_delay_s + 1e-9, step_s)
     if tail is None or now_s < t0_s:
@@ -383,8 +431,9 @@ def certified_stop(traj: BezierTrajectory, t0_s: float, now_s: float, obstacles:
     inside = (tau >= 0.0) & (tau < traj.duration_s)
     pos = traj.evaluate(np.clip(tau, 0.0, traj.duration_s))
     vel = np.where(inside[:, None], traj.evaluate(np.clip(tau, 0.0, traj.duration_s), 1), 0.0)
-    brakes = [braking_segment(np.concatenate([p, v]), envelope.amax_mps2)
-              for p, v in zip(pos, vel)]  # C <= max_delay_s / step_s + 1 (11): not a hot loop
+    brakes = [
+        braking_segment(np.concatenate([p, v]), envelope.amax_mps2) for p, v in zip(pos, vel)
+    ]  # C <= max_delay_s / step_s + 1 (11): not a hot loop
     brake_cp = np.stack([b[0] for b in brakes])
     brake_du = np.array([b[1] for b in brakes])
     # prefix of candidate c: the window's pieces before the one holding tb[c], then that piece
@@ -396,19 +445,25 @@ def certified_stop(traj: BezierTrajectory, t0_s: float, now_s: float, obstacles:
     if pieces is not None:
         starts = pieces.start_times_s
         local = tb - ts
-        idx = np.clip(np.searchsorted(starts, local, side="right") - 1, 0,
-                      pieces.n_segments - 1)
+        idx = np.clip(np.searchsorted(starts, local, side="right") - 1, 0, pieces.n_segments - 1)
         frac = np.where(local > 0.0, (local - starts[idx]) / pieces.durations_s[idx], 0.0)
         whole = frac >= 1.0 - 1e-9
         n_full = np.where(local > 0.0, idx + whole, 0)
         has_part = (local > 0.0) & (frac > 1e-9) & ~whole
         if has_part.any():
-            left, _ = bezier.de_casteljau_split(pieces.control_points[idx[has_part]],
-                                                frac[has_part])
+            left, _ = bezier.de_casteljau_split(
+                pieces.control_points[idx[has_part]], frac[has_part]
+            )
             part_cp[has_part] = left
             part_du[has_part] = frac[has_part] * pieces.durations_s[idx[has_part]]
-        full_ok = _pieces_ok(pieces.control_points, pieces.durations_s, obstacles, envelope,
-                             traj.control_points[parent], traj.durations_s[parent])
+        full_ok = _pieces_ok(
+            pieces.control_points,
+            pieces.durations_s,
+            obstacles,
+            envelope,
+            traj.control_points[parent],
+            traj.durations_s[parent],
+        )
         part_dyn_cp = traj.control_points[parent[idx[has_part]]]
         part_dyn_du = traj.durations_s[parent[idx[has_part]]]
     else:
@@ -416,11 +471,17 @@ def certified_stop(traj: BezierTrajectory, t0_s: float, now_s: float, obstacles:
         part_dyn_cp, part_dyn_du = np.zeros((0, 4, 2)), np.zeros(0)
     ok_cp = np.concatenate([part_cp[has_part], brake_cp])
     ok_du = np.concatenate([part_du[has_part], brake_du])
-    ok = _pieces_ok(ok_cp, ok_du, obstacles, envelope, np.concatenate([part_dyn_cp, brake_cp]),
-                    np.concatenate([part_dyn_du, brake_du]))
+    ok = _pieces_ok(
+        ok_cp,
+        ok_du,
+        obstacles,
+        envelope,
+        np.concatenate([part_dyn_cp, brake_cp]),
+        np.concatenate([part_dyn_du, brake_du]),
+    )
     part_ok = np.ones(len(tb), dtype=bool)
     part_ok[has_part] = ok[: int(has_part.sum())]
-    brake_ok = ok[int(has_part.sum()):]
+    brake_ok = ok[int(has_part.sum()) :]
     prefix_ok = np.concatenate([[True], np.cumprod(full_ok).astype(bool)])[n_full]
     good = np.flatnonzero(prefix_ok & part_ok & brake_ok)
     pick = (good[0] if prefer == "earliest" else good[-1]) if good.size else 0
@@ -441,16 +502,24 @@ def certified_stop(traj: BezierTrajectory, t0_s: float, now_s: float, obstacles:
     dus.append(brake_du[pick])
     stop = BezierTrajectory(np.stack(cps), np.array(dus))
     if good.size:
-        return Stop(stop, now_s, float(tb[pick]), True,
-                    f"certified stop: braking {tb[pick] - now_s:.2f} s from now, at rest after "
-                    f"{stop.duration_s:.2f} s")
-    return Stop(stop, now_s, now_s, False,
-                "no certified stop: every braking point tried meets an obstacle or a bound; "
-                "braking now")
+        return Stop(
+            stop,
+            now_s,
+            float(tb[pick]),
+            True,
+            f"certified stop: braking {tb[pick] - now_s:.2f} s from now, at rest after "
+            f"{stop.duration_s:.2f} s",
+        )
+    return Stop(
+        stop,
+        now_s,
+        now_s,
+        False,
+        "no certified stop: every braking point tried meets an obstacle or a bound; braking now",
+    )
 
 
-def stop_from_state(state: _F64, now_s: float, obstacles: ObstacleSet,
-                    envelope: Envelope) -> Stop:
+def stop_from_state(state: _F64, now_s: float, obstacles: ObstacleSet, envelope: Envelope) -> Stop:
     """Brake from a measured state (no reference to stop along).
 
     The velocity is clipped into ``vmax`` per axis first (a measured state may exceed what a
@@ -465,13 +534,15 @@ def stop_from_state(state: _F64, now_s: float, obstacles: ObstacleSet,
     note = " (measured velocity clipped to vmax)" if clipped else ""
     if i < 0:
         return Stop(traj, now_s, now_s, True, f"certified stop from the measured state{note}")
-    return Stop(traj, now_s, now_s, False,
-                f"no certified stop from the measured state: {detail}{note}")
+    return Stop(
+        traj, now_s, now_s, False, f"no certified stop from the measured state: {detail}{note}"
+    )
 
 
 # ---------------------------------------------------------------------------- the gate
-def tube_excess(state: _F64, reference_state: _F64, tube_position_m: float,
-                tube_velocity_mps: float) -> tuple[float, float]:
+def tube_excess(
+    state: _F64, reference_state: _F64, tube_position_m: float, tube_velocity_mps: float
+) -> tuple[float, float]:
     """How far the measured reduced state is outside the tube box around the reference's.
 
     Args:
@@ -483,8 +554,10 @@ def tube_excess(state: _F64, reference_state: _F64, tube_position_m: float,
         ``(position, velocity)`` excess ``max_i |e_i| - tube`` (``<= 0``: inside), m and m/s.
     """
     e = np.asarray(state, dtype=float) - np.asarray(reference_state, dtype=float)
-    return (float(np.abs(e[:2]).max()) - tube_position_m,
-            float(np.abs(e[2:]).max()) - tube_velocity_mps)
+    return (
+        float(np.abs(e[:2]).max()) - tube_position_m,
+        float(np.abs(e[2:]).max()) - tube_velocity_mps,
+    )
 
 
 def resync_needed(state: _F64, reference_state: _F64, tube_position_m: float) -> bool:
@@ -530,11 +603,22 @@ class Vetted:
     detail: str
 
 
-def vet(candidate: BezierTrajectory, t0_s: float, now_s: float, obstacles: ObstacleSet,
-        envelope: Envelope, *, tracked: Optional[tuple[BezierTrajectory, float]] = None,
-        state: Optional[_F64] = None, tube: Optional[tuple[float, float]] = None,
-        horizon_s: float = math.inf, stop_delay_s: float = 1.0, prefer: str = "latest",
-        step_s: float = 0.1, force_stop: Optional[str] = None) -> Vetted:
+def vet(
+    candidate: BezierTrajectory,
+    t0_s: float,
+    now_s: float,
+    obstacles: ObstacleSet,
+    envelope: Envelope,
+    *,
+    tracked: Optional[tuple[BezierTrajectory, float]] = None,
+    state: Optional[_F64] = None,
+    tube: Optional[tuple[float, float]] = None,
+    horizon_s: float = math.inf,
+    stop_delay_s: float = 1.0,
+    prefer: str = "latest",
+    step_s: float = 0.1,
+    force_stop: Optional[str] = None,
+) -> Vetted:
     """The candidate if it is certified now, else the certified stop (one decision, one place).
 
     Args:
@@ -564,9 +648,11 @@ def vet(candidate: BezierTrajectory, t0_s: float, now_s: float, obstacles: Obsta
             ep, ev = tube_excess(state, state_at(candidate, t0_s, now_s), *tube)
             if ep > 0.0 or ev > 0.0:
                 reason = "tube"
-                detail = (f"robot off the reference: position error {ep + tube[0]:.3f} m "
-                          f"(limit {tube[0]:.3f}), velocity error {ev + tube[1]:.3f} m/s "
-                          f"(limit {tube[1]:.3f})")
+                detail = (
+                    f"robot off the reference: position error {ep + tube[0]:.3f} m "
+                    f"(limit {tube[0]:.3f}), velocity error {ev + tube[1]:.3f} m/s "
+                    f"(limit {tube[1]:.3f})"
+                )
                 from_state = True
         if not reason:
             v = check(candidate, t0_s, now_s, obstacles, envelope, horizon_s=horizon_s)
@@ -576,12 +662,29 @@ def vet(candidate: BezierTrajectory, t0_s: float, now_s: float, obstacles: Obsta
     if from_state and state is not None:
         stop = stop_from_state(state, now_s, obstacles, envelope)
     elif tracked is not None:
-        stop = certified_stop(tracked[0], tracked[1], now_s, obstacles, envelope, step_s=step_s,
-                              max_delay_s=stop_delay_s, prefer=prefer)
+        stop = certified_stop(
+            tracked[0],
+            tracked[1],
+            now_s,
+            obstacles,
+            envelope,
+            step_s=step_s,
+            max_delay_s=stop_delay_s,
+            prefer=prefer,
+        )
     elif state is not None:
         stop = stop_from_state(state, now_s, obstacles, envelope)
     else:
-        stop = certified_stop(candidate, t0_s, now_s, obstacles, envelope, step_s=step_s,
-                              max_delay_s=stop_delay_s, prefer=prefer)
-    return Vetted(stop.trajectory, stop.t0_s, False, stop.certified, reason,
-                  f"{detail}; {stop.detail}")
+        stop = certified_stop(
+            candidate,
+            t0_s,
+            now_s,
+            obstacles,
+            envelope,
+            step_s=step_s,
+            max_delay_s=stop_delay_s,
+            prefer=prefer,
+        )
+    return Vetted(
+        stop.trajectory, stop.t0_s, False, stop.certified, reason, f"{detail}; {stop.detail}"
+    )

@@ -264,8 +264,9 @@ class Scenario:
                 value=self.obstacles,
             )
         if len(self.obstacles) > MAX_OBSTACLES:
-            raise ScenarioError(f"{len(self.obstacles)} obstacles, at most {MAX_OBSTACLES}",
-                                field="obstacles")
+            raise ScenarioError(
+                f"{len(self.obstacles)} obstacles, at most {MAX_OBSTACLES}", field="obstacles"
+            )
         polygons = []
         for i, points in enumerate(self.obstacles):
             try:
@@ -452,8 +453,10 @@ def load_scenario(path: str | Path) -> Scenario:
         if not stat.S_ISREG(st.st_mode):  # a FIFO would hang the reader, /dev/zero never end
             raise ScenarioError("not a regular file")
         if st.st_size > MAX_FILE_BYTES:
-            raise ScenarioError(f"{st.st_size} bytes, at most {MAX_FILE_BYTES} (a scenario of "
-                                f"{MAX_OBSTACLES} polygons of 64 vertices fits in a tenth of it)")
+            raise ScenarioError(
+                f"{st.st_size} bytes, at most {MAX_FILE_BYTES} (a scenario of "
+                f"{MAX_OBSTACLES} polygons of 64 vertices fits in a tenth of it)"
+            )
         try:
             text = p.read_text(encoding="utf-8")
         except FileNotFoundError:
@@ -488,9 +491,7 @@ def _to_yaml(data: dict[str, Any]) -> str:
     for key in ("workspace", "start", "goal"):
         data[key] = _Flow(data[key])
     data["obstacles"] = [_Flow(poly) for poly in data["obstacles"]]
-    return yaml.dump(
-        data, Dumper=_Dumper, sort_keys=False, default_flow_style=False, width=1 << 30
-    )
+    return yaml.dump(data, Dumper=_Dumper, sort_keys=False, default_flow_style=False, width=1 << 30)
 
 
 def _to_json(data: dict[str, Any]) -> str:

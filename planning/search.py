@@ -36,12 +36,14 @@ class EdgeCSR:
     keys: np.ndarray  # (E,) int64 src * N + dst, strictly increasing
 
     @classmethod
-    def from_edges(cls, n_nodes: int, src: np.ndarray, dst: np.ndarray,
-                   weights: np.ndarray) -> "EdgeCSR":
+    def from_edges(
+        cls, n_nodes: int, src: np.ndarray, dst: np.ndarray, weights: np.ndarray
+    ) -> "EdgeCSR":
         keys = np.asarray(src, np.int64) * int(n_nodes) + np.asarray(dst, np.int64)
         if np.any(np.diff(keys) <= 0):
-            raise ValueError("edges must be unique and sorted by (source, target) "
-                             "(BezierGraph builds them so)")
+            raise ValueError(
+                "edges must be unique and sorted by (source, target) (BezierGraph builds them so)"
+            )
         # csgraph treats a stored 0 as an edge; keep weights strictly positive anyway so that
         # ties never depend on storage details.
         w = np.maximum(np.asarray(weights, dtype=float), 1e-12)
@@ -69,9 +71,15 @@ class SearchResult:
     goal_link: int
 
 
-def shortest_path(csr: EdgeCSR, keep: np.ndarray, start_targets: np.ndarray,
-                  start_weights: np.ndarray, goal_sources: np.ndarray, goal_weights: np.ndarray,
-                  direct_weight: float = np.inf) -> SearchResult:
+def shortest_path(
+    csr: EdgeCSR,
+    keep: np.ndarray,
+    start_targets: np.ndarray,
+    start_weights: np.ndarray,
+    goal_sources: np.ndarray,
+    goal_weights: np.ndarray,
+    direct_weight: float = np.inf,
+) -> SearchResult:
     """Dijkstra from a temporary start node to a temporary goal node.
 
     Args:
@@ -90,7 +98,7 @@ def shortest_path(csr: EdgeCSR, keep: np.ndarray, start_targets: np.ndarray,
     # int32 throughout, as csgraph wants it (int64 index arrays are scanned and copied)
     indptr = np.empty(n + 2, dtype=np.int32)
     indptr[0] = 0
-    np.cumsum(counts, out=indptr[1:n + 1], dtype=np.int32)
+    np.cumsum(counts, out=indptr[1 : n + 1], dtype=np.int32)
     indptr[n + 1] = indptr[n] + len(start_targets)
     indices = np.concatenate([csr.dst[k], np.asarray(start_targets, np.int32)])
     data = np.concatenate([csr.weights[k], np.maximum(start_weights, 1e-12)])
@@ -115,8 +123,11 @@ def shortest_path(csr: EdgeCSR, keep: np.ndarray, start_targets: np.ndarray,
             raise RuntimeError("predecessor chain does not end at the start node")
     path.reverse()
     nodes = np.asarray(path, dtype=np.int64)
-    start_link = int(np.flatnonzero(np.asarray(start_targets) == nodes[0])
-                     [np.argmin(np.asarray(start_weights)[np.asarray(start_targets) == nodes[0]])])
+    start_link = int(
+        np.flatnonzero(np.asarray(start_targets) == nodes[0])[
+            np.argmin(np.asarray(start_weights)[np.asarray(start_targets) == nodes[0]])
+        ]
+    )
     edges = _edge_ids(csr, keep, nodes)
     return SearchResult(True, best, nodes, edges, start_link, goal_link)
 
@@ -127,7 +138,7 @@ def _edge_ids(csr: EdgeCSR, keep: np.ndarray, nodes: np.ndarray) -> np.ndarray:
         return np.empty(0, np.int64)
     want = nodes[:-1].astype(np.int64) * csr.n_nodes + nodes[1:]
     ids = np.searchsorted(csr.keys, want)  # keys sorted: edges are sorted by (src, dst)
-    ok = (ids < len(csr.keys))
+    ok = ids < len(csr.keys)
     ok[ok] = (csr.keys[ids[ok]] == want[ok]) & keep[ids[ok]]
     if not ok.all():
         bad = int(np.flatnonzero(~ok)[0])

@@ -44,8 +44,7 @@ from polyhop.planning.cut_index import EdgeGrid
 from polyhop.planning.obstacles import ObstacleSet
 
 _GRID_MIN_SEGMENTS = 512  # batches this large take the grid broad phase in collisions()
-__all__ = ["SeparatingLines", "separating_lines", "aabb_gaps", "near_pairs",
-           "collisions"]
+__all__ = ["SeparatingLines", "separating_lines", "aabb_gaps", "near_pairs", "collisions"]
 
 log = logging.getLogger(__name__)
 
@@ -127,8 +126,9 @@ class SeparatingLines:
         return line_m, float(max(out.max(), 0.0)) if out.size else 0.0
 
 
-def aabb_gaps(lo: _F64, hi: _F64, obstacles: ObstacleSet,
-              index: NDArray[np.int64] | None = None) -> _F64:
+def aabb_gaps(
+    lo: _F64, hi: _F64, obstacles: ObstacleSet, index: NDArray[np.int64] | None = None
+) -> _F64:
     """Chebyshev gap between boxes and the obstacles' inflated bounding boxes.
 
     Args:
@@ -152,8 +152,9 @@ def aabb_gaps(lo: _F64, hi: _F64, obstacles: ObstacleSet,
     return np.maximum(dx, dy)
 
 
-def near_pairs(lo: _F64, hi: _F64, obstacles: ObstacleSet, reach_m: float, *, chunk: int = 64
-               ) -> tuple[NDArray[np.int64], NDArray[np.int64], _F64]:
+def near_pairs(
+    lo: _F64, hi: _F64, obstacles: ObstacleSet, reach_m: float, *, chunk: int = 64
+) -> tuple[NDArray[np.int64], NDArray[np.int64], _F64]:
     """(box, obstacle) pairs whose boxes come within ``reach_m`` (broad phase).
 
     Steps are taken in chunks; each chunk first keeps the obstacles whose box meets the chunk's
@@ -175,8 +176,12 @@ def near_pairs(lo: _F64, hi: _F64, obstacles: ObstacleSet, reach_m: float, *, ch
         b = min(a + chunk, lo.shape[0])
         ulo = lo[a:b].min(axis=0) - reach_m
         uhi = hi[a:b].max(axis=0) + reach_m
-        idx = np.flatnonzero((obstacles.xmin <= uhi[0]) & (obstacles.xmax >= ulo[0])
-                             & (obstacles.ymin <= uhi[1]) & (obstacles.ymax >= ulo[1]))
+        idx = np.flatnonzero(
+            (obstacles.xmin <= uhi[0])
+            & (obstacles.xmax >= ulo[0])
+            & (obstacles.ymin <= uhi[1])
+            & (obstacles.ymax >= ulo[1])
+        )
         if idx.size == 0:
             continue
         gap = aabb_gaps(lo[a:b], hi[a:b], obstacles, idx)
@@ -188,13 +193,16 @@ def near_pairs(lo: _F64, hi: _F64, obstacles: ObstacleSet, reach_m: float, *, ch
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
     if len(out_s) == 1:  # one chunk (an MPC horizon): no concatenation
         return out_s[0].astype(np.int64, copy=False), out_o[0], out_g[0]
-    return (np.concatenate(out_s).astype(np.int64), np.concatenate(out_o).astype(np.int64),
-            np.concatenate(out_g))
+    return (
+        np.concatenate(out_s).astype(np.int64),
+        np.concatenate(out_o).astype(np.int64),
+        np.concatenate(out_g),
+    )
 
 
-def _select(step: NDArray[np.int64], obs: NDArray[np.int64], gap: _F64, s_count: int,
-            near_m: float, k: int) -> tuple[NDArray[np.int64], NDArray[np.int64], _F64,
-                                            NDArray[np.int64]]:
+def _select(
+    step: NDArray[np.int64], obs: NDArray[np.int64], gap: _F64, s_count: int, near_m: float, k: int
+) -> tuple[NDArray[np.int64], NDArray[np.int64], _F64, NDArray[np.int64]]:
     """Keep at most ``k`` pairs per step, shrinking that step's ``ρ`` to exclude the rest.
 
     Args:
@@ -228,13 +236,17 @@ def _select(step: NDArray[np.int64], obs: NDArray[np.int64], gap: _F64, s_count:
             keep[a:b] = kk
             uncovered[s] = int(np.count_nonzero(g[k:] <= 0.0))
     if uncovered.any():
-        log.debug("separating lines: %d steps whose warm-start box meets more than %d "
-                  "obstacles", int(np.count_nonzero(uncovered)), k)
+        log.debug(
+            "separating lines: %d steps whose warm-start box meets more than %d obstacles",
+            int(np.count_nonzero(uncovered)),
+            k,
+        )
     return step[keep], obs[keep], trust, uncovered
 
 
-def _best_axes(px: _F64, py: _F64, obstacles: ObstacleSet,
-               obs: NDArray[np.int64]) -> tuple[_F64, _F64, _F64, _F64]:
+def _best_axes(
+    px: _F64, py: _F64, obstacles: ObstacleSet, obs: NDArray[np.int64]
+) -> tuple[_F64, _F64, _F64, _F64]:
     """Max-gap separating axis per (segment, obstacle) pair.
 
     Candidate axes ``a`` (unit) and their gap ``min_Q a·q - max_j a·P_j``:
@@ -260,8 +272,8 @@ def _best_axes(px: _F64, py: _F64, obstacles: ObstacleSet,
     top = tx * px[:, 0:1]
     top += ty * py[:, 0:1]
     for j in range(1, 4):  # max_j a·P_j, (P, C)
-        t = tx * px[:, j:j + 1]
-        t += ty * py[:, j:j + 1]
+        t = tx * px[:, j : j + 1]
+        t += ty * py[:, j : j + 1]
         np.maximum(top, t, out=top)
     gaps = tab[:, :, 2] - top  # (P, C)
     col = np.arange(obs.size)
@@ -312,8 +324,14 @@ def _best_axes(px: _F64, py: _F64, obstacles: ObstacleSet,
     return out[0], out[1], out[2], out[3]
 
 
-def separating_lines(control_points: _F64, obstacles: ObstacleSet, *, near_m: float,
-                     max_lines: int, buffer_m: float = 1e-6) -> SeparatingLines:
+def separating_lines(
+    control_points: _F64,
+    obstacles: ObstacleSet,
+    *,
+    near_m: float,
+    max_lines: int,
+    buffer_m: float = 1e-6,
+) -> SeparatingLines:
     """Trust boxes and one separating line per (step, nearby obstacle) for a warm start.
 
     Args:
@@ -365,8 +383,12 @@ def separating_lines(control_points: _F64, obstacles: ObstacleSet, *, near_m: fl
         # box then lies in the free half-plane, so it misses the obstacle by itself).
         centre = 0.5 * (box_lo + box_hi)[step]
         half = 0.5 * (box_hi - box_lo)[step]
-        top = (ax * centre[:, 0] + ay * centre[:, 1] + np.abs(ax) * half[:, 0]
-               + np.abs(ay) * half[:, 1])
+        top = (
+            ax * centre[:, 0]
+            + ay * centre[:, 1]
+            + np.abs(ax) * half[:, 0]
+            + np.abs(ay) * half[:, 1]
+        )
         keep = np.flatnonzero((top > off) | (gap <= 0.0))
         n_implied = int(step.size - keep.size)
         step, obs = step[keep], obs[keep]
@@ -380,14 +402,26 @@ def separating_lines(control_points: _F64, obstacles: ObstacleSet, *, near_m: fl
         collided = np.bincount(step[vals[4] <= 0.0], minlength=s_count) > 0
         n_pairs = int(step.size)
     shape = (s_count, k)
-    return SeparatingLines(normals.reshape(s_count, k, 2), rest[0].reshape(shape),
-                           active.reshape(shape), obstacle.reshape(shape), rest[1].reshape(shape),
-                           rest[2].reshape(shape), box_lo, box_hi, trust, collided, uncovered,
-                           n_pairs, n_implied)
+    return SeparatingLines(
+        normals.reshape(s_count, k, 2),
+        rest[0].reshape(shape),
+        active.reshape(shape),
+        obstacle.reshape(shape),
+        rest[1].reshape(shape),
+        rest[2].reshape(shape),
+        box_lo,
+        box_hi,
+        trust,
+        collided,
+        uncovered,
+        n_pairs,
+        n_implied,
+    )
 
 
-def collisions(control_points: _F64, obstacles: ObstacleSet,
-               only: NDArray[np.bool_] | None = None) -> NDArray[np.bool_]:
+def collisions(
+    control_points: _F64, obstacles: ObstacleSet, only: NDArray[np.bool_] | None = None
+) -> NDArray[np.bool_]:
     """Exact cut test of segments against all obstacles, with a box broad phase.
 
     Every (segment, obstacle) pair whose boxes meet goes through the cut's exact
@@ -415,11 +449,14 @@ def collisions(control_points: _F64, obstacles: ObstacleSet,
         # one vectorised pass; a few segments (an MPC horizon) keep the chunked scan
         # cells the size of a typical obstacle (or segment, if larger): few cells per pair
         obox = np.stack([obstacles.xmin, obstacles.ymin, obstacles.xmax, obstacles.ymax])
-        cell = max(float(np.median(np.maximum(obox[2] - obox[0], obox[3] - obox[1]))),
-                   float(np.median((hi - lo).max(axis=1))))
+        cell = max(
+            float(np.median(np.maximum(obox[2] - obox[0], obox[3] - obox[1]))),
+            float(np.median((hi - lo).max(axis=1))),
+        )
         grid = EdgeGrid.build(np.stack([lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]]), cell)
-        seg, obs = grid.block_pairs(grid.candidate_rows(obox), 0, len(obstacles), obox,
-                                    np.zeros(sel.size, dtype=bool))
+        seg, obs = grid.block_pairs(
+            grid.candidate_rows(obox), 0, len(obstacles), obox, np.zeros(sel.size, dtype=bool)
+        )
     else:
         seg, obs, _ = near_pairs(lo, hi, obstacles, 0.0)
     if seg.size:

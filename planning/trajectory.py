@@ -12,8 +12,9 @@ from polyhop.planning import bezier
 __all__ = ["BezierTrajectory", "states_to_control_points"]
 
 
-def states_to_control_points(x0: np.ndarray, x1: np.ndarray, duration_s: float,
-                             relative_degree: int = 2) -> np.ndarray:
+def states_to_control_points(
+    x0: np.ndarray, x1: np.ndarray, duration_s: float, relative_degree: int = 2
+) -> np.ndarray:
     """Lemma 1 for a batch of boundary-state pairs.
 
     Args:
@@ -33,8 +34,9 @@ def states_to_control_points(x0: np.ndarray, x1: np.ndarray, duration_s: float,
         raise ValueError(f"state length {n} (and {x1.shape[-1]}) must be a multiple of γ={g}")
     m = n // g
     d = bezier.boundary_matrix(g, duration_s)
-    beta = np.concatenate([x0.reshape(x0.shape[:-1] + (g, m)),
-                           x1.reshape(x1.shape[:-1] + (g, m))], axis=-2)  # (..., 2γ, m)
+    beta = np.concatenate(
+        [x0.reshape(x0.shape[:-1] + (g, m)), x1.reshape(x1.shape[:-1] + (g, m))], axis=-2
+    )  # (..., 2γ, m)
     return np.einsum("ij,...jm->...im", d, beta)
 
 
@@ -68,8 +70,9 @@ class BezierTrajectory:
 
     # -- constructors ---------------------------------------------------------------------
     @classmethod
-    def from_states(cls, states: np.ndarray, duration_s: float,
-                    relative_degree: int = 2) -> "BezierTrajectory":
+    def from_states(
+        cls, states: np.ndarray, duration_s: float, relative_degree: int = 2
+    ) -> "BezierTrajectory":
         """Chain the unique minimal-degree curves through consecutive states.
 
         Args:
@@ -156,7 +159,9 @@ class BezierTrajectory:
         out = np.einsum("nj,njd->nd", z, cp[idx])
         return out[0] if scalar else out
 
-    def sample(self, per_segment: int = 50) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def sample(
+        self, per_segment: int = 50
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Dense samples of every segment including both ends.
 
         Returns:
@@ -189,8 +194,10 @@ class BezierTrajectory:
         pieces = self.durations_s / dt_s
         n = np.rint(pieces).astype(int)
         if np.any(np.abs(pieces - n) > 1e-9 * np.maximum(1.0, pieces)) or np.any(n < 1):
-            raise ValueError(f"segment durations {np.unique(self.durations_s)} are not "
-                             f"multiples of dt_s={dt_s!r}")
+            raise ValueError(
+                f"segment durations {np.unique(self.durations_s)} are not "
+                f"multiples of dt_s={dt_s!r}"
+            )
         # One batched subdivision per distinct piece count (a graph path has one or two: its
         # edge duration and the planner's lead), each piece written to its place in the chain.
         # A loop over segments cost 20 ms for a 140 s path, on every path the MPC adopts.
@@ -217,5 +224,9 @@ class BezierTrajectory:
     # -- serialisation ------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         """The plan-file form: ``{"segments": [{"duration": T, "control_points": [[x, y], ...]}]}``."""
-        return {"segments": [{"duration": float(d), "control_points": c.tolist()}
-                             for d, c in zip(self.durations_s, self.control_points)]}
+        return {
+            "segments": [
+                {"duration": float(d), "control_points": c.tolist()}
+                for d, c in zip(self.durations_s, self.control_points)
+            ]
+        }

@@ -43,8 +43,24 @@ from polyhop.commands import (
     up,
 )
 
-COMMANDS = (plan, scenario, bench, service, up, graph, status, goal, summary, sim, calibrate,
-            perception, record, replay, link, bus)
+COMMANDS = (
+    plan,
+    scenario,
+    bench,
+    service,
+    up,
+    graph,
+    status,
+    goal,
+    summary,
+    sim,
+    calibrate,
+    perception,
+    record,
+    replay,
+    link,
+    bus,
+)
 
 
 EPILOG = """\
@@ -65,10 +81,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="polyhop",
         description="Dynamically feasible planning in clutter via reachable Bezier polytopes.",
-        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--version", action="version", version=f"polyhop {__version__}")
-    parser.add_argument("-v", "--verbose", action="count", default=0,
-                        help="more log output (-v info, -vv debug)")
+    parser.add_argument(
+        "-v", "--verbose", action="count", default=0, help="more log output (-v info, -vv debug)"
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for module in COMMANDS:

@@ -39,8 +39,14 @@ from typing import Any, TypeVar
 import yaml
 
 __all__ = [
-    "ConfigError", "apply_overrides", "config_hash", "config_to_dict", "load_config",
-    "load_dataclass", "load_yaml", "parse_override",
+    "ConfigError",
+    "apply_overrides",
+    "config_hash",
+    "config_to_dict",
+    "load_config",
+    "load_dataclass",
+    "load_yaml",
+    "parse_override",
 ]
 
 T = TypeVar("T")
@@ -123,9 +129,7 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
     if data is None:
         return {}
     if not isinstance(data, dict):
-        raise ConfigError(
-            f"top level must be a mapping, got {type(data).__name__}", source=source
-        )
+        raise ConfigError(f"top level must be a mapping, got {type(data).__name__}", source=source)
     return data
 
 
@@ -322,8 +326,10 @@ def _build(cls: type, data: Any, path: str, source: str) -> Any:
         if key not in names:
             bad = _join(path, key)
             close = difflib.get_close_matches(str(key), names, n=1)
-            hint = f"did you mean {_join(path, close[0])!r}?" if close else (
-                f"valid keys: {', '.join(names)}" if names else f"{cls.__name__} has no keys"
+            hint = (
+                f"did you mean {_join(path, close[0])!r}?"
+                if close
+                else (f"valid keys: {', '.join(names)}" if names else f"{cls.__name__} has no keys")
             )
             raise ConfigError(f"unknown key {bad!r} ({hint})", source=source, path=bad)
     kwargs = {}

@@ -19,8 +19,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-__all__ = ["WheelsConfig", "LegConfig", "AttitudeConfig", "HopConfig", "ControlConfig",
-           "SimConfig"]
+__all__ = ["WheelsConfig", "LegConfig", "AttitudeConfig", "HopConfig", "ControlConfig", "SimConfig"]
 
 Vec3 = tuple[float, float, float]
 
@@ -37,8 +36,11 @@ def _finite_vec(name: str, v: tuple[float, ...], n: int, positive: bool = False)
 @dataclass(frozen=True, kw_only=True)
 class WheelsConfig:
     # Wheel centres in the torso frame (m); each spin axis points from the torso centre along it.
-    centres_m: tuple[Vec3, Vec3, Vec3] = ((0.0776, 0.0, 0.0547), (-0.0388, 0.0672, 0.0548),
-                                          (-0.0388, -0.0672, 0.0548))
+    centres_m: tuple[Vec3, Vec3, Vec3] = (
+        (0.0776, 0.0, 0.0547),
+        (-0.0388, 0.0672, 0.0548),
+        (-0.0388, -0.0672, 0.0548),
+    )
     torque_max_nm: float = 2.1  # |motor torque| per wheel (sim value; ARCHER hardware 1.5)
     speed_max_radps: float = 600.0  # no torque that would spin a wheel faster than this
 
@@ -81,8 +83,11 @@ class AttitudeConfig:
         _check("kp_nm_per_rad", min(self.kp_nm_per_rad) >= 0, self.kp_nm_per_rad)
         _check("kd_nms_per_rad", min(self.kd_nms_per_rad) >= 0, self.kd_nms_per_rad)
         _check("yaw_d_rad", math.isfinite(self.yaw_d_rad), self.yaw_d_rad)
-        _check("stance_wheel_damping_nms_per_rad", self.stance_wheel_damping_nms_per_rad >= 0,
-               self.stance_wheel_damping_nms_per_rad)
+        _check(
+            "stance_wheel_damping_nms_per_rad",
+            self.stance_wheel_damping_nms_per_rad >= 0,
+            self.stance_wheel_damping_nms_per_rad,
+        )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -102,15 +107,27 @@ class HopConfig:
     min_stance_s: float = 0.02  # debounce: earliest liftoff after touchdown
 
     def __post_init__(self) -> None:
-        for name in ("apex_target_m", "retract_s", "foot_kp_n_per_m", "touchdown_rate_mps",
-                     "liftoff_compression_m", "touchdown_excess_m"):
+        for name in (
+            "apex_target_m",
+            "retract_s",
+            "foot_kp_n_per_m",
+            "touchdown_rate_mps",
+            "liftoff_compression_m",
+            "touchdown_excess_m",
+        ):
             _check(name, getattr(self, name) > 0, getattr(self, name))
-        for name in ("preload_min_m", "apex_gain", "foot_kd_ns_per_m", "min_flight_s",
-                     "min_stance_s"):
+        for name in (
+            "preload_min_m",
+            "apex_gain",
+            "foot_kd_ns_per_m",
+            "min_flight_s",
+            "min_stance_s",
+        ):
             _check(name, getattr(self, name) >= 0, getattr(self, name))
         _check("preload_max_m", self.preload_max_m >= self.preload_min_m, self.preload_max_m)
-        _check("preload_m", self.preload_min_m <= self.preload_m <= self.preload_max_m,
-               self.preload_m)
+        _check(
+            "preload_m", self.preload_min_m <= self.preload_m <= self.preload_max_m, self.preload_m
+        )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -142,7 +159,9 @@ class SimConfig:
     wheel_mass_kg: float = 0.32  # each flywheel
     wheel_spin_inertia_kgm2: float = 0.00111  # about the spin axis
     wheel_transverse_inertia_kgm2: float = 0.00056  # about the two other axes
-    wheel_radius_m: float = 0.045  # wheel discs (they collide with obstacles; the margin covers them)
+    wheel_radius_m: float = (
+        0.045  # wheel discs (they collide with obstacles; the margin covers them)
+    )
     foot_mass_kg: float = 0.4  # foot and lower leg
     leg_damping_ns_per_m: float = 2.0  # passive damping of the prismatic knee
     friction: float = 1.0  # sliding friction coefficient, foot/floor and robot/obstacle
@@ -154,9 +173,18 @@ class SimConfig:
     camera_fovy_deg: float = 45.0  # vertical field of view; height chosen to see the workspace
 
     def __post_init__(self) -> None:
-        for name in ("timestep_s", "torso_mass_kg", "wheel_mass_kg", "wheel_spin_inertia_kgm2",
-                     "wheel_transverse_inertia_kgm2", "wheel_radius_m", "foot_mass_kg",
-                     "initial_height_m", "obstacle_height_m", "camera_fovy_deg"):
+        for name in (
+            "timestep_s",
+            "torso_mass_kg",
+            "wheel_mass_kg",
+            "wheel_spin_inertia_kgm2",
+            "wheel_transverse_inertia_kgm2",
+            "wheel_radius_m",
+            "foot_mass_kg",
+            "initial_height_m",
+            "obstacle_height_m",
+            "camera_fovy_deg",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be finite and > 0, got {v!r}")
@@ -165,10 +193,12 @@ class SimConfig:
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
         if len(self.torso_inertia_kgm2) != 3 or min(self.torso_inertia_kgm2) <= 0:
-            raise ValueError(f"torso_inertia_kgm2 must be 3 positive numbers, "
-                             f"got {self.torso_inertia_kgm2!r}")
+            raise ValueError(
+                f"torso_inertia_kgm2 must be 3 positive numbers, got {self.torso_inertia_kgm2!r}"
+            )
         if self.camera_width_px < 16 or self.camera_height_px < 16:
-            raise ValueError(f"camera size too small: {self.camera_width_px}x"
-                             f"{self.camera_height_px}")
+            raise ValueError(
+                f"camera size too small: {self.camera_width_px}x{self.camera_height_px}"
+            )
         if not self.camera_fovy_deg < 170:
             raise ValueError(f"camera_fovy_deg must be < 170, got {self.camera_fovy_deg!r}")

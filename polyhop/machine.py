@@ -21,19 +21,26 @@ def machine_info() -> dict:
                 break
     except OSError:
         pass
-    info: dict = {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
-                  "numpy": np.__version__, "platform": platform.platform()}
+    info: dict = {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "platform": platform.platform(),
+    }
     try:
         info["load_avg_1m"] = round(os.getloadavg()[0], 2)
     except OSError:
         pass
     try:
         import scipy
+
         info["scipy"] = scipy.__version__
     except ImportError:  # pragma: no cover
         pass
     try:
         import torch
+
         info["torch"] = torch.__version__
         info["torch_threads"] = torch.get_num_threads()
         info["cuda"] = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None

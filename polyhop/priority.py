@@ -22,9 +22,17 @@ import os
 from dataclasses import dataclass
 from typing import Optional
 
-__all__ = ["Priority", "apply_process_priority", "current_priority", "describe",
-           "set_timer_slack", "try_realtime_priority", "try_lock_memory", "try_pin_cpu",
-           "prepare_realtime"]
+__all__ = [
+    "Priority",
+    "apply_process_priority",
+    "current_priority",
+    "describe",
+    "set_timer_slack",
+    "try_realtime_priority",
+    "try_lock_memory",
+    "try_pin_cpu",
+    "prepare_realtime",
+]
 
 log = logging.getLogger(__name__)
 
@@ -51,15 +59,23 @@ class Priority:
     rt_priority: Optional[int] = None
 
     def __post_init__(self) -> None:
-        if isinstance(self.nice, bool) or not isinstance(self.nice, int) or \
-                not NICE_RANGE[0] <= self.nice <= NICE_RANGE[1]:
-            raise ValueError(f"nice must be an integer in {NICE_RANGE[0]}..{NICE_RANGE[1]}, "
-                             f"got {self.nice!r}")
+        if (
+            isinstance(self.nice, bool)
+            or not isinstance(self.nice, int)
+            or not NICE_RANGE[0] <= self.nice <= NICE_RANGE[1]
+        ):
+            raise ValueError(
+                f"nice must be an integer in {NICE_RANGE[0]}..{NICE_RANGE[1]}, got {self.nice!r}"
+            )
         if self.rt_priority is not None and (
-                isinstance(self.rt_priority, bool) or not isinstance(self.rt_priority, int)
-                or not RT_RANGE[0] <= self.rt_priority <= RT_RANGE[1]):
-            raise ValueError(f"rt_priority must be an integer in {RT_RANGE[0]}..{RT_RANGE[1]} "
-                             f"or null, got {self.rt_priority!r}")
+            isinstance(self.rt_priority, bool)
+            or not isinstance(self.rt_priority, int)
+            or not RT_RANGE[0] <= self.rt_priority <= RT_RANGE[1]
+        ):
+            raise ValueError(
+                f"rt_priority must be an integer in {RT_RANGE[0]}..{RT_RANGE[1]} "
+                f"or null, got {self.rt_priority!r}"
+            )
 
     @property
     def default(self) -> bool:
@@ -110,11 +126,9 @@ def apply_process_priority(prio: Priority) -> Optional[str]:
     done: set[int] = set()
     calls = []
     if prio.nice != 0:
-        calls.append((lambda t: os.setpriority(os.PRIO_PROCESS, t, prio.nice),
-                      f"nice {prio.nice}"))
+        calls.append((lambda t: os.setpriority(os.PRIO_PROCESS, t, prio.nice), f"nice {prio.nice}"))
     if prio.rt_priority is not None:
-        calls.append((lambda t: _fifo_or_raise(t, prio),
-                      f"SCHED_FIFO priority {prio.rt_priority}"))
+        calls.append((lambda t: _fifo_or_raise(t, prio), f"SCHED_FIFO priority {prio.rt_priority}"))
     refused: dict[str, list] = {}  # what -> [threads refused, first error]
     for _ in range(10):
         new = [t for t in _threads() if t not in done]
@@ -192,8 +206,9 @@ def try_realtime_priority(priority: int) -> bool:
     refused."""
     why = _set_fifo(0, Priority(rt_priority=priority))
     if why is not None:
-        log.warning("SCHED_FIFO priority %d refused (%s); running at normal priority",
-                    priority, why)
+        log.warning(
+            "SCHED_FIFO priority %d refused (%s); running at normal priority", priority, why
+        )
     return why is None
 
 
@@ -224,8 +239,9 @@ def try_pin_cpu(cpu: int) -> bool:
         return False
 
 
-def prepare_realtime(*, cpu: int | None = None, lock_memory: bool = False,
-                     priority: int | None = None) -> dict:
+def prepare_realtime(
+    *, cpu: int | None = None, lock_memory: bool = False, priority: int | None = None
+) -> dict:
     """This process's real-time preparation, in order: pin to ``cpu``, ``mlockall``,
     ``SCHED_FIFO`` at ``priority`` (each only when asked; each refusal is a warning).
 
@@ -236,5 +252,8 @@ def prepare_realtime(*, cpu: int | None = None, lock_memory: bool = False,
     pinned = cpu is not None and try_pin_cpu(cpu)
     locked = bool(lock_memory) and try_lock_memory()
     prio = priority is not None and try_realtime_priority(priority)
-    return {"cpu": cpu if pinned else None, "memory_locked": locked,
-            "rt_priority": priority if prio else None}
+    return {
+        "cpu": cpu if pinned else None,
+        "memory_locked": locked,
+        "rt_priority": priority if prio else None,
+    }

@@ -24,8 +24,17 @@ from polyhop.hardware import (
     WheelsConfig,
 )
 
-__all__ = ["ReducedOrderConfig", "TubeConfig", "TrackerConfig", "BodyConfig", "RobotConfig",
-           "ReferenceLimits", "MpcConfig", "load_robot", "CONFIG_DIR"]
+__all__ = [
+    "ReducedOrderConfig",
+    "TubeConfig",
+    "TrackerConfig",
+    "BodyConfig",
+    "RobotConfig",
+    "ReferenceLimits",
+    "MpcConfig",
+    "load_robot",
+    "CONFIG_DIR",
+]
 
 #: Repository ``configs/`` folder (the package is used from its checkout; see README).
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
@@ -49,8 +58,10 @@ class ReducedOrderConfig:
     def __post_init__(self) -> None:
         _positive("vmax_state_mps", self.vmax_state_mps)
         if self.relative_degree != 2:
-            raise ValueError(f"relative_degree: only 2 (double integrator) is supported by the "
-                             f"planner, got {self.relative_degree!r}")
+            raise ValueError(
+                f"relative_degree: only 2 (double integrator) is supported by the "
+                f"planner, got {self.relative_degree!r}"
+            )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -137,15 +148,31 @@ class MpcConfig:
 
     def __post_init__(self) -> None:
         if self.initial_constraint not in ("nominal", "measured"):
-            raise ValueError(f"initial_constraint must be 'nominal' or 'measured', got "
-                             f"{self.initial_constraint!r}")
-        for name in ("horizon_steps", "sqp_iterations", "max_iter", "max_lines_per_step",
-                     "refine_stride_steps", "refine_max_iter", "refine_sqp_iterations"):
+            raise ValueError(
+                f"initial_constraint must be 'nominal' or 'measured', got "
+                f"{self.initial_constraint!r}"
+            )
+        for name in (
+            "horizon_steps",
+            "sqp_iterations",
+            "max_iter",
+            "max_lines_per_step",
+            "refine_stride_steps",
+            "refine_max_iter",
+            "refine_sqp_iterations",
+        ):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
         _positive("dt_s", self.dt_s)
-        for name in ("tracking_position_weight", "tracking_velocity_weight", "path_length_weight",
-                     "input_weight", "terminal_weight", "time_limit_s", "near_m"):
+        for name in (
+            "tracking_position_weight",
+            "tracking_velocity_weight",
+            "path_length_weight",
+            "input_weight",
+            "terminal_weight",
+            "time_limit_s",
+            "near_m",
+        ):
             _non_negative(name, getattr(self, name))
         _positive("eps_abs", self.eps_abs)
         _non_negative("eps_rel", self.eps_rel)
@@ -190,21 +217,28 @@ class RobotConfig:
     def __post_init__(self) -> None:
         lim = self._derived()
         if lim[0] <= 0:
-            raise ValueError(f"tube.velocity_mps={self.tube.velocity_mps!r} leaves no velocity "
-                             f"for the reference (vmax_state_mps={self.reduced_order.vmax_state_mps!r})")
+            raise ValueError(
+                f"tube.velocity_mps={self.tube.velocity_mps!r} leaves no velocity "
+                f"for the reference (vmax_state_mps={self.reduced_order.vmax_state_mps!r})"
+            )
         if lim[1] <= 0:
-            raise ValueError("the tracking tube uses the whole tilt budget: tilt_max_rad "
-                             f"{self.tracker.tilt_max_rad!r} <= kp*e_p + kv*e_v + kvff*vmax; "
-                             "no acceleration left")
+            raise ValueError(
+                "the tracking tube uses the whole tilt budget: tilt_max_rad "
+                f"{self.tracker.tilt_max_rad!r} <= kp*e_p + kv*e_v + kvff*vmax; "
+                "no acceleration left"
+            )
 
     def _derived(self) -> tuple[float, float, float]:
         t, k = self.tube, self.tracker
         vmax = self.reduced_order.vmax_state_mps - t.velocity_mps
         # max over the tube box of |K_fb e| = kp e_p + kv e_v, and the velocity feed-forward
         # kvff |v_d| <= kvff vmax; what is left bounds K_ff u_d.
-        amax = (k.tilt_max_rad - k.kp_rad_per_m * t.position_m
-                - k.kv_rad_per_mps * t.velocity_mps
-                - k.kvff_rad_per_mps * vmax) / k.kff_rad_per_mps2
+        amax = (
+            k.tilt_max_rad
+            - k.kp_rad_per_m * t.position_m
+            - k.kv_rad_per_mps * t.velocity_mps
+            - k.kvff_rad_per_mps * vmax
+        ) / k.kff_rad_per_mps2
         margin = self.body_cover_m() + t.position_m
         return vmax, amax, margin
 
@@ -224,8 +258,9 @@ class RobotConfig:
     def reference_limits(self) -> ReferenceLimits:
         """Theorem 1's tightened bounds on the reference (see module docstring)."""
         vmax, amax, margin = self._derived()
-        return ReferenceLimits(vmax_mps=vmax, amax_mps2=amax, margin_m=margin,
-                               tube_position_m=self.tube.position_m)
+        return ReferenceLimits(
+            vmax_mps=vmax, amax_mps2=amax, margin_m=margin, tube_position_m=self.tube.position_m
+        )
 
 
 def _rim(centre: np.ndarray, normal: np.ndarray, radius: float, n: int = 72) -> np.ndarray:
@@ -240,10 +275,14 @@ def _rim(centre: np.ndarray, normal: np.ndarray, radius: float, n: int = 72) -> 
 
 def _body_cover(robot: "RobotConfig") -> float:
     b, leg = robot.body, robot.leg
-    pts = [_rim(np.array([0.0, 0.0, z]), np.array([0.0, 0.0, 1.0]), b.radius_m)
-           for z in (-b.height_m / 2, b.height_m / 2)]
-    pts += [_rim(np.asarray(c, float), np.asarray(c, float), robot.sim.wheel_radius_m)
-            for c in robot.wheels.centres_m]
+    pts = [
+        _rim(np.array([0.0, 0.0, z]), np.array([0.0, 0.0, 1.0]), b.radius_m)
+        for z in (-b.height_m / 2, b.height_m / 2)
+    ]
+    pts += [
+        _rim(np.asarray(c, float), np.asarray(c, float), robot.sim.wheel_radius_m)
+        for c in robot.wheels.centres_m
+    ]
     body = np.concatenate(pts)  # (P, 3) body frame; the foot is handled with its radius
     foot = np.array([0.0, 0.0, -leg.length_m])
     best = 0.0

@@ -29,8 +29,9 @@ class SecretFileError(ValueError):
     or malformed. The message names the file and what to do."""
 
 
-def read_secret(path: str | os.PathLike, what: str, *, max_bytes: int = 4096,
-                missing_hint: str = "") -> bytes:
+def read_secret(
+    path: str | os.PathLike, what: str, *, max_bytes: int = 4096, missing_hint: str = ""
+) -> bytes:
     """The bytes of the secret file ``path``.
 
     Args:
@@ -48,19 +49,23 @@ def read_secret(path: str | os.PathLike, what: str, *, max_bytes: int = 4096,
     except OSError as e:
         if e.errno == errno.ELOOP:
             raise SecretFileError(f"{what} {p}: a symbolic link; give the file itself") from None
-        raise SecretFileError(f"{what} {p}: {e.strerror or e}"
-                              + (f"; {missing_hint}" if missing_hint else "")) from None
+        raise SecretFileError(
+            f"{what} {p}: {e.strerror or e}" + (f"; {missing_hint}" if missing_hint else "")
+        ) from None
     st = os.fstat(fd)
     if not stat.S_ISREG(st.st_mode):
         os.close(fd)
         raise SecretFileError(f"{what} {p}: not a regular file")
     with os.fdopen(fd, "rb") as f:
         if hasattr(os, "geteuid") and st.st_uid != os.geteuid():
-            raise SecretFileError(f"{what} {p}: owned by uid {st.st_uid}, not by this user "
-                                  f"({os.geteuid()})")
+            raise SecretFileError(
+                f"{what} {p}: owned by uid {st.st_uid}, not by this user ({os.geteuid()})"
+            )
         if st.st_mode & 0o077:
-            raise SecretFileError(f"{what} {p}: readable or writable by others (mode "
-                                  f"{stat.S_IMODE(st.st_mode):04o}); run `chmod 600 {p}`")
+            raise SecretFileError(
+                f"{what} {p}: readable or writable by others (mode "
+                f"{stat.S_IMODE(st.st_mode):04o}); run `chmod 600 {p}`"
+            )
         if st.st_size > max_bytes:
             raise SecretFileError(f"{what} {p}: {st.st_size} bytes, at most {max_bytes} expected")
         return f.read(max_bytes + 1)

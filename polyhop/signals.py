@@ -40,8 +40,11 @@ class SignalStop:
     The previous handlers and wakeup fd come back on exit.
     """
 
-    def __init__(self, on_signal: Callable[[int], Any],
-                 signals: Iterable[int] = (signal.SIGINT, signal.SIGTERM)) -> None:
+    def __init__(
+        self,
+        on_signal: Callable[[int], Any],
+        signals: Iterable[int] = (signal.SIGINT, signal.SIGTERM),
+    ) -> None:
         self.on_signal = on_signal
         self.signals = tuple(int(s) for s in signals)
         self.active = False
@@ -62,8 +65,7 @@ class SignalStop:
         self._fds = (r, w)
         self._old_fd = signal.set_wakeup_fd(w, warn_on_full_buffer=False)
         self._old = {s: signal.signal(s, self._noop) for s in self.signals}
-        self._thread = threading.Thread(target=self._watch, args=(r,), name="signals",
-                                        daemon=True)
+        self._thread = threading.Thread(target=self._watch, args=(r,), name="signals", daemon=True)
         self._thread.start()
         self.active = True
         return self

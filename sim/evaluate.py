@@ -29,14 +29,23 @@ def tracking_errors(log: dict[str, np.ndarray], t_from_s: float = -math.inf) -> 
     ev = log["torso_vel"][sel, :2] - log["ref_vel"][sel]
     if ep.shape[0] == 0:
         nan2 = [math.nan, math.nan]
-        return {"max_abs_pos_m": nan2, "max_abs_vel_mps": nan2, "max_pos_m": math.nan,
-                "max_vel_mps": math.nan, "rms_pos_m": math.nan, "rms_vel_mps": math.nan}
+        return {
+            "max_abs_pos_m": nan2,
+            "max_abs_vel_mps": nan2,
+            "max_pos_m": math.nan,
+            "max_vel_mps": math.nan,
+            "rms_pos_m": math.nan,
+            "rms_vel_mps": math.nan,
+        }
     np_, nv = np.hypot(ep[:, 0], ep[:, 1]), np.hypot(ev[:, 0], ev[:, 1])
-    return {"max_abs_pos_m": np.abs(ep).max(axis=0).tolist(),
-            "max_abs_vel_mps": np.abs(ev).max(axis=0).tolist(),
-            "max_pos_m": float(np_.max()), "max_vel_mps": float(nv.max()),
-            "rms_pos_m": float(np.sqrt(np.mean(np_ ** 2))),
-            "rms_vel_mps": float(np.sqrt(np.mean(nv ** 2)))}
+    return {
+        "max_abs_pos_m": np.abs(ep).max(axis=0).tolist(),
+        "max_abs_vel_mps": np.abs(ev).max(axis=0).tolist(),
+        "max_pos_m": float(np_.max()),
+        "max_vel_mps": float(nv.max()),
+        "rms_pos_m": float(np.sqrt(np.mean(np_**2))),
+        "rms_vel_mps": float(np.sqrt(np.mean(nv**2))),
+    }
 
 
 def tilt_series(quat: np.ndarray) -> np.ndarray:
@@ -65,16 +74,22 @@ def hop_stats(log: dict[str, np.ndarray], t_from_s: float = 0.0) -> dict:
     for a in lo:  # flights: liftoff to the next touchdown
         nxt = td[td > a]
         if nxt.size:
-            apex.append(float(np.nanmax(z[a:nxt[0]])))
+            apex.append(float(np.nanmax(z[a : nxt[0]])))
     tilt = tilt_series(log["quat"][sel])
-    med = (lambda v: float(np.median(v)) if len(v) else math.nan)
-    return {"hops": int(td.size), "period_s": med(periods), "stance_s": med(stance),
-            "apex_m": med(apex), "apex_min_m": float(min(apex)) if apex else math.nan,
-            "apex_max_m": float(max(apex)) if apex else math.nan,
-            "min_height_m": float(np.nanmin(z[sel])) if sel.any() else math.nan,
-            "max_tilt_rad": float(np.nanmax(tilt)) if tilt.size else math.nan,
-            "max_wheel_speed_radps": float(np.nanmax(np.abs(log["wheel_speed"][sel])))
-            if sel.any() else math.nan}
+    med = lambda v: float(np.median(v)) if len(v) else math.nan
+    return {
+        "hops": int(td.size),
+        "period_s": med(periods),
+        "stance_s": med(stance),
+        "apex_m": med(apex),
+        "apex_min_m": float(min(apex)) if apex else math.nan,
+        "apex_max_m": float(max(apex)) if apex else math.nan,
+        "min_height_m": float(np.nanmin(z[sel])) if sel.any() else math.nan,
+        "max_tilt_rad": float(np.nanmax(tilt)) if tilt.size else math.nan,
+        "max_wheel_speed_radps": float(np.nanmax(np.abs(log["wheel_speed"][sel])))
+        if sel.any()
+        else math.nan,
+    }
 
 
 def polygon_distance(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
@@ -100,8 +115,9 @@ def polygon_distance(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
     return np.where(inside, -d, d)
 
 
-def min_clearance(points: np.ndarray, polygons: Sequence[np.ndarray],
-                  body_radius_m: float) -> tuple[float, float]:
+def min_clearance(
+    points: np.ndarray, polygons: Sequence[np.ndarray], body_radius_m: float
+) -> tuple[float, float]:
     """Smallest centre-to-obstacle distance over all points and polygons, and that minus the
     body radius (the clearance of the robot's disc). ``(inf, inf)`` with no obstacles."""
     pts = np.asarray(points, dtype=float)

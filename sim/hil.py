@@ -59,8 +59,7 @@ class HilServer:
         config: Addresses, watchdog.
     """
 
-    def __init__(self, robot: RobotConfig, scenario: Scenario | None,
-                 config: HilConfig) -> None:
+    def __init__(self, robot: RobotConfig, scenario: Scenario | None, config: HilConfig) -> None:
         self.robot = robot
         self.scenario = scenario
         self.config = config
@@ -73,11 +72,18 @@ class HilServer:
             from polyhop.control.udp import RobotPort
 
             c = self.config
-            self._port = RobotPort(c.bind_host, c.bind_port, c.controller_host,
-                                   c.controller_port, c.key_file, c.watchdog_s)
+            self._port = RobotPort(
+                c.bind_host,
+                c.bind_port,
+                c.controller_host,
+                c.controller_port,
+                c.key_file,
+                c.watchdog_s,
+            )
             self.sim = HopperSim(self.robot, self.scenario)
-            self.robot_side = SimRobot(self.sim, watchdog_s=c.watchdog_s,
-                                       wait_for_command=c.wait_for_command)
+            self.robot_side = SimRobot(
+                self.sim, watchdog_s=c.watchdog_s, wait_for_command=c.wait_for_command
+            )
         return self
 
     def close(self) -> None:
@@ -109,8 +115,7 @@ class HilServer:
         for cmd in self._port.receive(_MAX_DRAIN, on_reject=self.robot_side.note_rejected):
             self.robot_side.offer(cmd, now_s)
 
-    def run(self, *, duration_s: float | None = None,
-            stop: threading.Event | None = None) -> dict:
+    def run(self, *, duration_s: float | None = None, stop: threading.Event | None = None) -> dict:
         """Serve in real time until ``duration_s`` or ``stop``. Returns a stats dict."""
         if self._port is None:
             raise RuntimeError("HilServer is not open. Call .open() first.")
@@ -136,10 +141,19 @@ class HilServer:
                 done[0] = k + 1
             port.send(rs.state())
 
-        log.info("hil: commands on %s:%d, states to %s:%d, %.0f Hz", self.config.bind_host,
-                 self.port, *dest, rate)
+        log.info(
+            "hil: commands on %s:%d, states to %s:%d, %.0f Hz",
+            self.config.bind_host,
+            self.port,
+            *dest,
+            rate,
+        )
         stats = loop.run(tick, duration_s=duration_s, stop=stop)
-        return {"loop": stats.as_dict(), "robot_side": rs.counters.as_dict(),
-                "states_sent": port.stats.states_sent, "send_errors": port.stats.send_errors,
-                "commands_rejected": dict(port.stats.commands_rejected),
-                "sim_time_s": self.sim.time_s}
+        return {
+            "loop": stats.as_dict(),
+            "robot_side": rs.counters.as_dict(),
+            "states_sent": port.stats.states_sent,
+            "send_errors": port.stats.send_errors,
+            "commands_rejected": dict(port.stats.commands_rejected),
+            "sim_time_s": self.sim.time_s,
+        }

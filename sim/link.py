@@ -33,9 +33,15 @@ class MujocoLink(RobotLink):
 
     lockstep = True
 
-    def __init__(self, config: MujocoLinkConfig, limits: LinkLimits, *,
-                 robot: RobotConfig, scenario: Scenario | None = None,
-                 rate_hz: float | None = None) -> None:
+    def __init__(
+        self,
+        config: MujocoLinkConfig,
+        limits: LinkLimits,
+        *,
+        robot: RobotConfig,
+        scenario: Scenario | None = None,
+        rate_hz: float | None = None,
+    ) -> None:
         super().__init__(config, limits)
         self._robot = robot
         self._scenario = scenario
@@ -53,8 +59,7 @@ class MujocoLink(RobotLink):
         scenario = self._scenario
         if scenario is None and self.config.scenario is not None:
             scenario = load_scenario(self.config.scenario)
-        self.sim = HopperSim(self._robot, scenario,
-                             obstacle_height_m=self.config.obstacle_height_m)
+        self.sim = HopperSim(self._robot, scenario, obstacle_height_m=self.config.obstacle_height_m)
         n = self._robot.sim.timestep_s * self._rate_hz
         self._n = max(1, round(1.0 / n))
         self.robot_side = SimRobot(self.sim, watchdog_s=self.config.watchdog_s)

@@ -21,8 +21,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["FloorMarker", "marker_layout", "marker_corners_m", "marker_png", "add_markers",
-           "DEFAULT_DICTIONARY", "view_rectangle", "markers_for_camera"]
+__all__ = [
+    "FloorMarker",
+    "marker_layout",
+    "marker_corners_m",
+    "marker_png",
+    "add_markers",
+    "DEFAULT_DICTIONARY",
+    "view_rectangle",
+    "markers_for_camera",
+]
 
 DEFAULT_DICTIONARY = "DICT_4X4_50"
 _HEIGHT_M = 0.0005  # half-thickness of the marker box; its top sits 1 mm above the floor
@@ -51,8 +59,9 @@ def marker_corners_m(marker: FloorMarker) -> np.ndarray:
     return local @ rot.T + np.asarray(marker.center_m, dtype=float)
 
 
-def view_rectangle(center_xy: Sequence[float], cam_height_m: float, fovy_deg: float,
-                   aspect: float) -> tuple[float, float, float, float]:
+def view_rectangle(
+    center_xy: Sequence[float], cam_height_m: float, fovy_deg: float, aspect: float
+) -> tuple[float, float, float, float]:
     """Floor area seen by a camera looking straight down: ``(xmin, ymin, xmax, ymax)`` m."""
     hy = cam_height_m * math.tan(math.radians(fovy_deg) / 2.0)
     hx = hy * aspect
@@ -60,8 +69,14 @@ def view_rectangle(center_xy: Sequence[float], cam_height_m: float, fovy_deg: fl
     return cx - hx, cy - hy, cx + hx, cy + hy
 
 
-def marker_layout(workspace: Sequence[float], view: Sequence[float], *, per_side: int = 3,
-                  max_size_m: float = 0.3, first_id: int = 0) -> list[FloorMarker]:
+def marker_layout(
+    workspace: Sequence[float],
+    view: Sequence[float],
+    *,
+    per_side: int = 3,
+    max_size_m: float = 0.3,
+    first_id: int = 0,
+) -> list[FloorMarker]:
     """Markers in the floor margin between ``workspace`` and the camera's ``view``.
 
     The two opposite margins (left/right or bottom/top) that are wider get ``per_side``
@@ -105,8 +120,9 @@ def marker_layout(workspace: Sequence[float], view: Sequence[float], *, per_side
     return out
 
 
-def markers_for_camera(workspace: Sequence[float], fovy_deg: float, aspect: float
-                       ) -> list[FloorMarker]:
+def markers_for_camera(
+    workspace: Sequence[float], fovy_deg: float, aspect: float
+) -> list[FloorMarker]:
     """The default layout for the sim's overhead camera (placed as :mod:`polyhop.sim.model`
     places it: straight down over the workspace centre, the workspace in view with a 5 %
     border).
@@ -123,8 +139,9 @@ def markers_for_camera(workspace: Sequence[float], fovy_deg: float, aspect: floa
     return marker_layout(workspace, view_rectangle((cx, cy), cz, fovy_deg, aspect))
 
 
-def marker_png(marker_id: int, dictionary: str = DEFAULT_DICTIONARY, *, module_px: int = 16
-               ) -> bytes:
+def marker_png(
+    marker_id: int, dictionary: str = DEFAULT_DICTIONARY, *, module_px: int = 16
+) -> bytes:
     """PNG bytes of the marker with a one-module white quiet zone (RGB, square).
 
     Raises:
@@ -135,11 +152,13 @@ def marker_png(marker_id: int, dictionary: str = DEFAULT_DICTIONARY, *, module_p
     d = aruco_dictionary(dictionary)
     n = d.markerSize + 2
     if not 0 <= marker_id < d.bytesList.shape[0]:
-        raise ValueError(f"marker id {marker_id} is not in {dictionary} "
-                         f"(0..{d.bytesList.shape[0] - 1})")
+        raise ValueError(
+            f"marker id {marker_id} is not in {dictionary} (0..{d.bytesList.shape[0] - 1})"
+        )
     img = cv2.aruco.generateImageMarker(d, int(marker_id), n * module_px, borderBits=1)
-    img = cv2.copyMakeBorder(img, module_px, module_px, module_px, module_px,
-                             cv2.BORDER_CONSTANT, value=255)
+    img = cv2.copyMakeBorder(
+        img, module_px, module_px, module_px, module_px, cv2.BORDER_CONSTANT, value=255
+    )
     ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_GRAY2RGB))
     assert ok
     return png.tobytes()
@@ -155,8 +174,9 @@ def aruco_dictionary(name: str):
     return cv2.aruco.getPredefinedDictionary(code)
 
 
-def add_markers(xml: str, markers: Sequence[FloorMarker], dictionary: str = DEFAULT_DICTIONARY
-                ) -> tuple[str, dict[str, bytes]]:
+def add_markers(
+    xml: str, markers: Sequence[FloorMarker], dictionary: str = DEFAULT_DICTIONARY
+) -> tuple[str, dict[str, bytes]]:
     """Inserts floor markers into an MJCF document.
 
     Args:
@@ -180,14 +200,18 @@ def add_markers(xml: str, markers: Sequence[FloorMarker], dictionary: str = DEFA
     for m in markers:
         name = f"aruco_{m.id}"
         assets[f"{name}.png"] = marker_png(m.id, dictionary)
-        tex.append(f'<texture name="{name}" type="2d" file="{name}.png"/>'
-                   f'<material name="{name}" texture="{name}" specular="0" shininess="0"/>')
+        tex.append(
+            f'<texture name="{name}" type="2d" file="{name}.png"/>'
+            f'<material name="{name}" texture="{name}" specular="0" shininess="0"/>'
+        )
         half = m.size_m * quiet / 2.0
         qw, qz = math.cos(m.yaw_rad / 2.0), math.sin(m.yaw_rad / 2.0)
-        geoms.append(f'<geom name="{name}" type="box" material="{name}" contype="0" '
-                     f'conaffinity="0" group="0" pos="{m.center_m[0]:.9g} {m.center_m[1]:.9g} '
-                     f'{_HEIGHT_M:.9g}" quat="{qw:.9g} 0 0 {qz:.9g}" '
-                     f'size="{half:.9g} {half:.9g} {_HEIGHT_M:.9g}"/>')
+        geoms.append(
+            f'<geom name="{name}" type="box" material="{name}" contype="0" '
+            f'conaffinity="0" group="0" pos="{m.center_m[0]:.9g} {m.center_m[1]:.9g} '
+            f'{_HEIGHT_M:.9g}" quat="{qw:.9g} 0 0 {qz:.9g}" '
+            f'size="{half:.9g} {half:.9g} {_HEIGHT_M:.9g}"/>'
+        )
     xml = xml.replace("</asset>", "".join(tex) + "</asset>", 1)
     xml = xml.replace("</worldbody>", "".join(geoms) + "</worldbody>", 1)
     return xml, assets

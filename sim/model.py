@@ -30,8 +30,15 @@ from polyhop.robot import RobotConfig
 
 __all__ = ["build_mjcf", "ROBOT_COLLISION_GEOMS", "WHEEL_NAMES", "obstacle_geometry"]
 
-ROBOT_COLLISION_GEOMS = ("torso_geom", "leg_upper_geom", "leg_lower_geom", "foot_geom",
-                         "wheel_0_geom", "wheel_1_geom", "wheel_2_geom")
+ROBOT_COLLISION_GEOMS = (
+    "torso_geom",
+    "leg_upper_geom",
+    "leg_lower_geom",
+    "foot_geom",
+    "wheel_0_geom",
+    "wheel_1_geom",
+    "wheel_2_geom",
+)
 """The robot's geoms that touch obstacles (the whole body the margin covers). The leg rods and
 the wheels collide with obstacles only (contype 2, matched by the obstacles' conaffinity 3), not
 with the floor or the robot's own geoms."""
@@ -58,12 +65,15 @@ def obstacle_geometry(polygon: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _obstacle_xml(i: int, polygon: np.ndarray, height_m: float) -> tuple[str, str]:
     centre, local = obstacle_geometry(polygon)
-    verts = np.concatenate([np.c_[local, np.zeros(len(local))],
-                            np.c_[local, np.full(len(local), height_m)]])
+    verts = np.concatenate(
+        [np.c_[local, np.zeros(len(local))], np.c_[local, np.full(len(local), height_m)]]
+    )
     asset = f'<mesh name="obstacle_{i}_mesh" vertex="{_f(verts.ravel())}"/>'
-    body = (f'<body name="obstacle_{i}" mocap="true" pos="{_f([*centre, 0.0])}">'
-            f'<geom name="obstacle_{i}" type="mesh" mesh="obstacle_{i}_mesh" '
-            f'material="obstacle" group="1" conaffinity="3"/></body>')
+    body = (
+        f'<body name="obstacle_{i}" mocap="true" pos="{_f([*centre, 0.0])}">'
+        f'<geom name="obstacle_{i}" type="mesh" mesh="obstacle_{i}_mesh" '
+        f'material="obstacle" group="1" conaffinity="3"/></body>'
+    )
     return asset, body
 
 
@@ -75,9 +85,13 @@ def _camera_height(workspace: Sequence[float], fovy_deg: float, aspect: float) -
     return need_vertical / math.tan(half_fov)
 
 
-def build_mjcf(robot: RobotConfig, *, workspace: Sequence[float] = (-2.0, -2.0, 2.0, 2.0),
-               obstacles: Sequence[np.ndarray] = (),
-               obstacle_height_m: float | None = None) -> str:
+def build_mjcf(
+    robot: RobotConfig,
+    *,
+    workspace: Sequence[float] = (-2.0, -2.0, 2.0, 2.0),
+    obstacles: Sequence[np.ndarray] = (),
+    obstacle_height_m: float | None = None,
+) -> str:
     """The whole MJCF document as a string.
 
     Args:
@@ -110,7 +124,8 @@ def build_mjcf(robot: RobotConfig, *, workspace: Sequence[float] = (-2.0, -2.0, 
             f'<geom name="{WHEEL_NAMES[i]}_geom" type="cylinder" size="{s.wheel_radius_m} 0.006" '
             f'contype="2" conaffinity="0" group="2" material="wheel"/>'
             f'<geom type="box" pos="{s.wheel_radius_m * 0.6} 0 0.007" size="0.008 0.004 0.002" '
-            f'contype="0" conaffinity="0" group="2" material="mark"/></body>')
+            f'contype="0" conaffinity="0" group="2" material="mark"/></body>'
+        )
 
     assets, bodies = [], []
     for i, poly in enumerate(obstacles):
@@ -142,7 +157,7 @@ def build_mjcf(robot: RobotConfig, *, workspace: Sequence[float] = (-2.0, -2.0, 
     <material name="wheel" rgba="0.2 0.2 0.2 1"/>
     <material name="mark" rgba="1.0 0.9 0.1 1"/>
     <material name="foot" rgba="0.1 0.1 0.1 1"/>
-    {''.join(assets)}
+    {"".join(assets)}
   </asset>
   <worldbody>
     <light name="sun" pos="{_f([cx, cy, cam_z])}" dir="0 0 -1" directional="true"
@@ -150,16 +165,18 @@ def build_mjcf(robot: RobotConfig, *, workspace: Sequence[float] = (-2.0, -2.0, 
     <geom name="floor" type="plane" pos="{_f([cx, cy, 0])}" size="{half:.3f} {half:.3f} 0.1"
           material="floor"/>
     <camera name="overhead" pos="{_f([cx, cy, cam_z])}" quat="1 0 0 0" fovy="{s.camera_fovy_deg}"/>
-    {''.join(bodies)}
+    {"".join(bodies)}
     <body name="torso" pos="{_f([cx, cy, z0])}">
       <freejoint name="root"/>
       <inertial pos="0 0 0" mass="{s.torso_mass_kg}" diaginertia="{_f(s.torso_inertia_kgm2)}"/>
       <geom name="torso_geom" type="cylinder" size="{body.radius_m} {body.height_m / 2}"
             material="torso" mass="0"/>
-      <geom name="leg_upper_geom" type="cylinder" fromto="0 0 0 0 0 {-(leg.length_m - leg.stroke_m)}"
+      <geom name="leg_upper_geom" type="cylinder" fromto="0 0 0 0 0 {
+        -(leg.length_m - leg.stroke_m)
+    }"
             size="0.008" contype="2" conaffinity="0" group="2" mass="0" rgba="0.6 0.6 0.6 1"/>
       <site name="imu" pos="0 0 0"/>
-      {''.join(wheels)}
+      {"".join(wheels)}
       <body name="foot" pos="0 0 0">
         <joint name="foot" type="slide" axis="0 0 1" range="0 {leg.stroke_m}"
                stiffness="{leg.spring_n_per_m}" springref="0" damping="{s.leg_damping_ns_per_m}"/>
@@ -175,8 +192,12 @@ def build_mjcf(robot: RobotConfig, *, workspace: Sequence[float] = (-2.0, -2.0, 
     </body>
   </worldbody>
   <actuator>
-    {''.join(f'<motor name="{n}" joint="{n}" ctrlrange="{-wh.torque_max_nm} {wh.torque_max_nm}"/>'
-             for n in WHEEL_NAMES)}
+    {
+        "".join(
+            f'<motor name="{n}" joint="{n}" ctrlrange="{-wh.torque_max_nm} {wh.torque_max_nm}"/>'
+            for n in WHEEL_NAMES
+        )
+    }
     <motor name="foot" joint="foot" ctrlrange="{-leg.force_max_n} {leg.force_max_n}"/>
   </actuator>
   <sensor>

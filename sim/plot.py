@@ -14,9 +14,17 @@ from polyhop.sim.evaluate import tilt_series
 __all__ = ["plot_run"]
 
 
-def plot_run(log: dict[str, np.ndarray], robot: RobotConfig, path: str | Path, *,
-             scenario: Scenario | None = None, plan_xy: np.ndarray | None = None,
-             contacts_xy: np.ndarray | None = None, title: str = "", dpi: int = 110) -> None:
+def plot_run(
+    log: dict[str, np.ndarray],
+    robot: RobotConfig,
+    path: str | Path,
+    *,
+    scenario: Scenario | None = None,
+    plan_xy: np.ndarray | None = None,
+    contacts_xy: np.ndarray | None = None,
+    title: str = "",
+    dpi: int = 110,
+) -> None:
     """Write the run figure.
 
     Args:
@@ -49,8 +57,15 @@ def plot_run(log: dict[str, np.ndarray], robot: RobotConfig, path: str | Path, *
         if obs:
             margin = robot.reference_limits().margin_m
             infl = ObstacleSet.from_polygons(obs, margin).inflated_polygons()
-            ax.add_collection(PolyCollection(infl, facecolors="#f4b183", edgecolors="none",
-                                             alpha=0.45, label=f"margin {margin:.2f} m"))
+            ax.add_collection(
+                PolyCollection(
+                    infl,
+                    facecolors="#f4b183",
+                    edgecolors="none",
+                    alpha=0.45,
+                    label=f"margin {margin:.2f} m",
+                )
+            )
             ax.add_collection(PolyCollection(obs, facecolors="#7f3f00", edgecolors="none"))
         ax.plot(*scenario.goal[:2], "*", color="#d00000", ms=13, label="goal")
     if plan_xy is not None:
@@ -85,8 +100,13 @@ def plot_run(log: dict[str, np.ndarray], robot: RobotConfig, path: str | Path, *
     a3 = fig.add_subplot(gs[2, 1], sharex=a1)
     a3.plot(t, tilt_series(log["quat"]), lw=0.8, color="k", label="tilt [rad]")
     a3.plot(t, pos[:, 2], lw=0.8, color="g", label="torso z [m]")
-    a3.plot(t, np.abs(log["wheel_speed"]).max(axis=1) / robot.wheels.speed_max_radps, lw=0.8,
-            color="m", label="max |wheel| / limit")
+    a3.plot(
+        t,
+        np.abs(log["wheel_speed"]).max(axis=1) / robot.wheels.speed_max_radps,
+        lw=0.8,
+        color="m",
+        label="max |wheel| / limit",
+    )
     a3.set_xlabel("t [s]")
     a3.legend(fontsize=8, loc="upper right")
     for a in (a1, a2, a3):

@@ -34,10 +34,14 @@ class RobotSideCounters:
     safe_ticks: int = 0  # ticks spent applying the safe command (watchdog or mode SAFE)
 
     def as_dict(self) -> dict:
-        return {"commands_accepted": self.commands_accepted,
-                "commands_rejected": dict(self.commands_rejected),
-                "commands_clipped": self.commands_clipped, "speed_limited": self.speed_limited,
-                "watchdog_trips": self.watchdog_trips, "safe_ticks": self.safe_ticks}
+        return {
+            "commands_accepted": self.commands_accepted,
+            "commands_rejected": dict(self.commands_rejected),
+            "commands_clipped": self.commands_clipped,
+            "speed_limited": self.speed_limited,
+            "watchdog_trips": self.watchdog_trips,
+            "safe_ticks": self.safe_ticks,
+        }
 
 
 class SimRobot:
@@ -50,8 +54,9 @@ class SimRobot:
             command, as the HIL server does so a controller can connect at leisure.
     """
 
-    def __init__(self, sim: HopperSim, *, watchdog_s: float = 0.02,
-                 wait_for_command: bool = False) -> None:
+    def __init__(
+        self, sim: HopperSim, *, watchdog_s: float = 0.02, wait_for_command: bool = False
+    ) -> None:
         self.sim = sim
         r = sim.robot
         self.torque_max_nm = r.wheels.torque_max_nm
@@ -144,5 +149,9 @@ class SimRobot:
             flags |= StateFlag.REJECTED
         self._rejected_since_state = False
         self._seq = (self._seq + 1) & 0xFFFFFFFF
-        return self.sim.measure(self._seq, wheel_torque_nm=self._applied, flags=int(flags),
-                                last_command_seq=self._cmd.seq)
+        return self.sim.measure(
+            self._seq,
+            wheel_torque_nm=self._applied,
+            flags=int(flags),
+            last_command_seq=self._cmd.seq,
+        )

@@ -34,8 +34,9 @@ class RunOutcome:
     contacts_xy: np.ndarray  # (K, 2) torso xy at the onset of each contact episode
 
 
-def run_hop(robot: RobotConfig, duration_s: float, *,
-            stop: threading.Event | None = None) -> RunOutcome:
+def run_hop(
+    robot: RobotConfig, duration_s: float, *, stop: threading.Event | None = None
+) -> RunOutcome:
     """Hop in place at the origin for ``duration_s`` of simulated time."""
     link = make_link(MujocoLinkConfig(), robot)
     with link:
@@ -43,18 +44,29 @@ def run_hop(robot: RobotConfig, duration_s: float, *,
         session.controller.reset(0.0, hold_xy=np.zeros(2))
         res = session.run(HoldReference(np.zeros(2)), duration_s, stop=stop)
     arr = res.log.arrays()
-    summary = {"kind": "hop", "duration_s": float(arr["t"][-1]) if len(arr["t"]) else 0.0,
-               "hop": hop_stats(arr, t_from_s=1.0),
-               "drift_m": float(np.nanmax(np.hypot(arr["torso_pos"][:, 0],
-                                                   arr["torso_pos"][:, 1]))),
-               "loop": res.loop.as_dict(), "link": res.link, "controller": res.controller}
+    summary = {
+        "kind": "hop",
+        "duration_s": float(arr["t"][-1]) if len(arr["t"]) else 0.0,
+        "hop": hop_stats(arr, t_from_s=1.0),
+        "drift_m": float(np.nanmax(np.hypot(arr["torso_pos"][:, 0], arr["torso_pos"][:, 1]))),
+        "loop": res.loop.as_dict(),
+        "link": res.link,
+        "controller": res.controller,
+    }
     return RunOutcome(res.log, summary, np.zeros((0, 2)))
 
 
-def run_track(robot: RobotConfig, scenario: Scenario, trajectory: BezierTrajectory, *,
-              lead_s: float = 1.0, tail_s: float = 2.0, goal_tolerance_m: float | None = None,
-              moves: tuple[ObstacleMove, ...] = (), stop: threading.Event | None = None
-              ) -> RunOutcome:
+def run_track(
+    robot: RobotConfig,
+    scenario: Scenario,
+    trajectory: BezierTrajectory,
+    *,
+    lead_s: float = 1.0,
+    tail_s: float = 2.0,
+    goal_tolerance_m: float | None = None,
+    moves: tuple[ObstacleMove, ...] = (),
+    stop: threading.Event | None = None,
+) -> RunOutcome:
     """Track ``trajectory`` (plan time 0 = ``lead_s`` into the run) among the scenario's
     obstacles, starting at rest at the trajectory's first point.
 
@@ -94,8 +106,7 @@ def run_track(robot: RobotConfig, scenario: Scenario, trajectory: BezierTrajecto
         session = ControlSession(robot, link)
         session.controller.reset(0.0, hold_xy=start_xy)
         ref = TrajectoryReference(trajectory, lead_s)
-        res = session.run(ref, lead_s + trajectory.duration_s + tail_s, stop=stop,
-                          on_tick=on_tick)
+        res = session.run(ref, lead_s + trajectory.duration_s + tail_s, stop=stop, on_tick=on_tick)
         polygons = sim.obstacle_polygons()
     arr = res.log.arrays()
     err = tracking_errors(arr)
@@ -105,22 +116,33 @@ def run_track(robot: RobotConfig, scenario: Scenario, trajectory: BezierTrajecto
     tol = tube.position_m if goal_tolerance_m is None else goal_tolerance_m
     d_centre, clearance = min_clearance(arr["torso_pos"][:, :2], polygons, robot.body.radius_m)
     summary = {
-        "kind": "track", "duration_s": float(arr["t"][-1]) if len(arr["t"]) else 0.0,
-        "reference_duration_s": trajectory.duration_s, "lead_s": lead_s, "tail_s": tail_s,
+        "kind": "track",
+        "duration_s": float(arr["t"][-1]) if len(arr["t"]) else 0.0,
+        "reference_duration_s": trajectory.duration_s,
+        "lead_s": lead_s,
+        "tail_s": tail_s,
         "tracking": err,
         "tube": {"position_m": tube.position_m, "velocity_mps": tube.velocity_mps},
-        "within_tube": bool(max(err["max_abs_pos_m"]) <= tube.position_m
-                            and max(err["max_abs_vel_mps"]) <= tube.velocity_mps),
-        "contacts": {"count": int(sum(episodes.values())), "ticks": contact_steps,
-                     "by_obstacle": {str(k): v for k, v in sorted(episodes.items())}},
+        "within_tube": bool(
+            max(err["max_abs_pos_m"]) <= tube.position_m
+            and max(err["max_abs_vel_mps"]) <= tube.velocity_mps
+        ),
+        "contacts": {
+            "count": int(sum(episodes.values())),
+            "ticks": contact_steps,
+            "by_obstacle": {str(k): v for k, v in sorted(episodes.items())},
+        },
         "min_clearance_m": clearance if math.isfinite(clearance) else None,
         "min_centre_distance_m": d_centre if math.isfinite(d_centre) else None,
         "margin_m": robot.reference_limits().margin_m,
-        "goal": goal.tolist(), "final_position_m": final.tolist(),
+        "goal": goal.tolist(),
+        "final_position_m": final.tolist(),
         "final_goal_distance_m": float(np.hypot(*(final - goal))),
         "goal_tolerance_m": tol,
         "goal_reached": bool(np.hypot(*(final - goal)) <= tol),
-        "hop": hop_stats(arr), "loop": res.loop.as_dict(), "link": res.link,
+        "hop": hop_stats(arr),
+        "loop": res.loop.as_dict(),
+        "link": res.link,
         "controller": res.controller,
     }
     return RunOutcome(res.log, summary, np.array(onset_xy).reshape(-1, 2))

@@ -64,26 +64,35 @@ class HopperSim:
         obstacle_height_m: Prism height; ``None`` uses ``robot.sim.obstacle_height_m``.
     """
 
-    def __init__(self, robot: RobotConfig, scenario: Scenario | None = None, *,
-                 obstacle_height_m: float | None = None) -> None:
+    def __init__(
+        self,
+        robot: RobotConfig,
+        scenario: Scenario | None = None,
+        *,
+        obstacle_height_m: float | None = None,
+    ) -> None:
         self.robot = robot
         self.scenario = scenario
         ws = scenario.workspace if scenario is not None else (-2.0, -2.0, 2.0, 2.0)
         polys = list(scenario.obstacles) if scenario is not None else []
-        xml = build_mjcf(robot, workspace=ws, obstacles=polys,
-                         obstacle_height_m=obstacle_height_m)
+        xml = build_mjcf(robot, workspace=ws, obstacles=polys, obstacle_height_m=obstacle_height_m)
         # ArUco markers on the floor (visual only, contype 0) so the overhead camera is
         # calibrated exactly as a real one would be (`polyhop calibrate`, docs/perception.md).
         sim_cfg = robot.sim
-        self.markers = markers_for_camera(ws, sim_cfg.camera_fovy_deg,
-                                          sim_cfg.camera_width_px / sim_cfg.camera_height_px)
+        self.markers = markers_for_camera(
+            ws, sim_cfg.camera_fovy_deg, sim_cfg.camera_width_px / sim_cfg.camera_height_px
+        )
         self.xml, self._assets = add_markers(xml, self.markers)
         self.model = mujoco.MjModel.from_xml_string(self.xml, self._assets)
         self.data = mujoco.MjData(self.model)
         m = self.model
         name = mujoco.mj_name2id
-        J, G, B, A = (mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_GEOM,
-                      mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_ACTUATOR)
+        J, G, B, A = (
+            mujoco.mjtObj.mjOBJ_JOINT,
+            mujoco.mjtObj.mjOBJ_GEOM,
+            mujoco.mjtObj.mjOBJ_BODY,
+            mujoco.mjtObj.mjOBJ_ACTUATOR,
+        )
         self._wheel_qvel = np.array([m.jnt_dofadr[name(m, J, n)] for n in WHEEL_NAMES])
         foot_j = name(m, J, "foot")
         self._foot_qpos = int(m.jnt_qposadr[foot_j])
@@ -93,8 +102,9 @@ class HopperSim:
         self._touch = int(m.sensor_adr[name(m, mujoco.mjtObj.mjOBJ_SENSOR, "foot_touch")])
         self._robot_geoms = {name(m, G, n): n for n in ROBOT_COLLISION_GEOMS}
         self._obstacle_geoms = {name(m, G, f"obstacle_{i}"): i for i in range(len(polys))}
-        self._obstacle_mocap = [int(m.body_mocapid[name(m, B, f"obstacle_{i}")])
-                                for i in range(len(polys))]
+        self._obstacle_mocap = [
+            int(m.body_mocapid[name(m, B, f"obstacle_{i}")]) for i in range(len(polys))
+        ]
         self._local = [obstacle_geometry(p)[1] for p in polys]
         self._home = np.array([obstacle_geometry(p)[0] for p in polys]).reshape(-1, 2)
         self._script: list[ObstacleMove] = []
@@ -115,8 +125,12 @@ class HopperSim:
     def n_obstacles(self) -> int:
         return len(self._local)
 
-    def reset(self, start_xy: Sequence[float] | None = None, height_m: float | None = None,
-              yaw_rad: float = 0.0) -> None:
+    def reset(
+        self,
+        start_xy: Sequence[float] | None = None,
+        height_m: float | None = None,
+        yaw_rad: float = 0.0,
+    ) -> None:
         """Robot at rest at ``start_xy`` (m, world), torso at ``height_m``, leg extended;
         obstacles back home; time 0; script kept (its moves run again)."""
         mujoco.mj_resetData(self.model, self.data)
@@ -152,8 +166,14 @@ class HopperSim:
         """``(3,)`` wheel speeds relative to the torso, rad/s."""
         return self.data.qvel[self._wheel_qvel].copy()
 
-    def measure(self, seq: int = 0, *, wheel_torque_nm: np.ndarray | None = None,
-                flags: int = 0, last_command_seq: int = 0) -> RobotState:
+    def measure(
+        self,
+        seq: int = 0,
+        *,
+        wheel_torque_nm: np.ndarray | None = None,
+        flags: int = 0,
+        last_command_seq: int = 0,
+    ) -> RobotState:
         """The state the robot's sensors report (perfect measurement of the torso pose/twist,
         encoders, foot switch). ``stamp_s`` is simulated time."""
         d = self.data
@@ -161,13 +181,20 @@ class HopperSim:
         v = d.qvel
         tau = d.ctrl[self._wheel_act] if wheel_torque_nm is None else wheel_torque_nm
         return RobotState(
-            seq=seq, stamp_s=float(d.time), pos_m=q[0:3].copy(), quat_wxyz=q[3:7].copy(),
-            vel_mps=v[0:3].copy(), omega_radps=v[3:6].copy(),
-            wheel_speed_radps=v[self._wheel_qvel].copy(), wheel_torque_nm=np.array(tau),
+            seq=seq,
+            stamp_s=float(d.time),
+            pos_m=q[0:3].copy(),
+            quat_wxyz=q[3:7].copy(),
+            vel_mps=v[0:3].copy(),
+            omega_radps=v[3:6].copy(),
+            wheel_speed_radps=v[self._wheel_qvel].copy(),
+            wheel_torque_nm=np.array(tau),
             foot_compression_m=float(q[self._foot_qpos]),
             foot_velocity_mps=float(v[self._foot_qvel]),
             contact=bool(d.sensordata[self._touch] > self.robot.sim.foot_touch_threshold_n),
-            flags=flags, last_command_seq=last_command_seq)
+            flags=flags,
+            last_command_seq=last_command_seq,
+        )
 
     def contacts(self) -> list[Contact]:
         """Robot–obstacle contacts active now (MuJoCo's contact list; floor ignored)."""
@@ -178,8 +205,11 @@ class HopperSim:
             g1, g2 = int(c.geom1), int(c.geom2)
             for a, b in ((g1, g2), (g2, g1)):
                 if a in self._robot_geoms and b in self._obstacle_geoms:
-                    out.append(Contact(self._obstacle_geoms[b], self._robot_geoms[a],
-                                       max(0.0, -float(c.dist))))
+                    out.append(
+                        Contact(
+                            self._obstacle_geoms[b], self._robot_geoms[a], max(0.0, -float(c.dist))
+                        )
+                    )
         return out
 
     # -- obstacles -------------------------------------------------------------------------
@@ -208,18 +238,21 @@ class HopperSim:
             if not 0 <= mv.index < self.n_obstacles:
                 raise IndexError(f"scripted move for obstacle {mv.index}: out of range")
         self._script = list(moves)
-        self._pending = sorted((mv for mv in self._script if mv.time_s >= self.time_s),
-                               key=lambda mv: mv.time_s)
+        self._pending = sorted(
+            (mv for mv in self._script if mv.time_s >= self.time_s), key=lambda mv: mv.time_s
+        )
 
     def _apply_due_moves(self) -> None:
         while self._pending and self._pending[0].time_s <= self.data.time:
             mv = self._pending.pop(0)
-            log.debug("t=%.3f: obstacle %d -> %s yaw %.2f", self.data.time, mv.index, mv.xy_m,
-                      mv.yaw_rad)
+            log.debug(
+                "t=%.3f: obstacle %d -> %s yaw %.2f", self.data.time, mv.index, mv.xy_m, mv.yaw_rad
+            )
             self.move_obstacle(mv.index, mv.xy_m, mv.yaw_rad)
 
-    def obstacle_polygon_at(self, index: int, xy_m: Sequence[float],
-                            yaw_rad: float = 0.0) -> np.ndarray:
+    def obstacle_polygon_at(
+        self, index: int, xy_m: Sequence[float], yaw_rad: float = 0.0
+    ) -> np.ndarray:
         """``(k, 2)`` footprint obstacle ``index`` would have with its centroid at ``xy_m``
         (m, world) and turned ``yaw_rad`` from its scenario shape (as :meth:`move_obstacle`)."""
         c, s = math.cos(yaw_rad), math.sin(yaw_rad)
@@ -248,8 +281,11 @@ class HopperSim:
             s = self.robot.sim
             self._renderer = mujoco.Renderer(self.model, s.camera_height_px, s.camera_width_px)
             flags = self._renderer.scene.flags
-            for f in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
-                      mujoco.mjtRndFlag.mjRND_SKYBOX):
+            for f in (
+                mujoco.mjtRndFlag.mjRND_SHADOW,
+                mujoco.mjtRndFlag.mjRND_REFLECTION,
+                mujoco.mjtRndFlag.mjRND_SKYBOX,
+            ):
                 flags[f] = 0
         self._renderer.update_scene(self.data, camera)
         return self._renderer.render()

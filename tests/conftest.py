@@ -13,8 +13,7 @@ from hypothesis import HealthCheck, settings  # noqa: E402
 
 # No hypothesis test asserts a duration: a deadline is a timing assertion, and on the 2-core CI
 # machine beside a running stack an example can take seconds (issue: DeadlineExceeded in CI).
-settings.register_profile("polyhop", deadline=None,
-                          suppress_health_check=[HealthCheck.too_slow])
+settings.register_profile("polyhop", deadline=None, suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile("polyhop")
 
 from polyhop.robot import RobotConfig, load_robot  # noqa: E402

@@ -48,7 +48,9 @@ def test_polygon_and_obstacle_counts_are_bounded(tmp_path):
     assert len(load_scenario(ok).obstacles[0]) == MAX_VERTICES
     many = tmp_path / "many.yaml"
     many.write_text(HEAD + f"obstacles: [{_circle(MAX_VERTICES + 1)}]\n")
-    with pytest.raises(ScenarioError, match=rf"obstacles\[0\].*65 vertices, at most {MAX_VERTICES}"):
+    with pytest.raises(
+        ScenarioError, match=rf"obstacles\[0\].*65 vertices, at most {MAX_VERTICES}"
+    ):
         load_scenario(many)
     tri = "[[3.9, 0.0], [4.0, 0.0], [4.0, 0.1]]"
     crowd = tmp_path / "crowd.yaml"
@@ -66,8 +68,10 @@ def test_polygon_and_obstacle_counts_are_bounded(tmp_path):
 def test_a_huge_workspace_is_refused_before_the_graph_is_allocated(tmp_path, monkeypatch):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     scen = tmp_path / "huge.yaml"
-    scen.write_text("name: huge\nworkspace: [0, 0, 100000, 100000]\nstart: [1, 1, 0, 0]\n"
-                    "goal: [99999, 99999, 0, 0]\nobstacles: []\n")
+    scen.write_text(
+        "name: huge\nworkspace: [0, 0, 100000, 100000]\nstart: [1, 1, 0, 0]\n"
+        "goal: [99999, 99999, 0, 0]\nobstacles: []\n"
+    )
     t0 = time.monotonic()
     assert main(["plan", str(scen), "--out", str(tmp_path / "p.json")]) == 2
     assert time.monotonic() - t0 < 60
@@ -76,9 +80,25 @@ def test_a_huge_workspace_is_refused_before_the_graph_is_allocated(tmp_path, mon
 
 
 def test_up_refuses_an_unknown_key_at_once(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "polyhop.cli", "up", "--mode", "sim", "--run-dir",
-                        str(tmp_path / "run"), "--quiet", "--set", "planner.nonexistent_key=3"],
-                       capture_output=True, text=True, timeout=120, cwd=REPO)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "polyhop.cli",
+            "up",
+            "--mode",
+            "sim",
+            "--run-dir",
+            str(tmp_path / "run"),
+            "--quiet",
+            "--set",
+            "planner.nonexistent_key=3",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO,
+    )
     assert r.returncode == 2, r.stdout + r.stderr
     assert "service planner" in r.stderr and "nonexistent_key" in r.stderr
     assert not (tmp_path / "run" / "logs").exists()  # nothing started
@@ -88,12 +108,32 @@ def test_up_ends_with_code_2_when_the_planner_refuses_a_huge_workspace(tmp_path)
     """The planner refuses the graph size at its start (a configuration error): not restarted,
     and `up` exits 2 naming the limit (was: three restarts and exit 0)."""
     scen = tmp_path / "huge.yaml"
-    scen.write_text("name: huge\nworkspace: [0, 0, 100000, 100000]\nstart: [1, 1, 0, 0]\n"
-                    "goal: [99999, 99999, 0, 0]\nobstacles: []\n")
-    r = subprocess.run([sys.executable, "-m", "polyhop.cli", "up", "--mode", "sim", "--run-dir",
-                        str(tmp_path / "run"), "--quiet", "--isolated", "--duration", "60",
-                        "--scenario", str(scen)],
-                       capture_output=True, text=True, timeout=120, cwd=REPO)
+    scen.write_text(
+        "name: huge\nworkspace: [0, 0, 100000, 100000]\nstart: [1, 1, 0, 0]\n"
+        "goal: [99999, 99999, 0, 0]\nobstacles: []\n"
+    )
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "polyhop.cli",
+            "up",
+            "--mode",
+            "sim",
+            "--run-dir",
+            str(tmp_path / "run"),
+            "--quiet",
+            "--isolated",
+            "--duration",
+            "60",
+            "--scenario",
+            str(scen),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO,
+    )
     assert r.returncode == 2, r.stdout + r.stderr
     assert "more than graph.max_nodes" in r.stdout + r.stderr
     s = json.loads((tmp_path / "run" / "summary.json").read_text())
@@ -105,6 +145,8 @@ def test_up_check_runs_the_preflight_and_starts_nothing(tmp_path):
     assert main(["up", "--check", "--isolated", "--run-dir", str(run)]) == 0
     assert not run.exists()
     bad = tmp_path / "s.yaml"
-    bad.write_text("name: s\nworkspace: [0, 0, 4, 4]\nstart: [2, 2, 0, 0]\ngoal: [3.5, 3.5, 0, 0]\n"
-                   "obstacles: [[[1.9, 1.9], [2.1, 1.9], [2.1, 2.1], [1.9, 2.1]]]\n")
+    bad.write_text(
+        "name: s\nworkspace: [0, 0, 4, 4]\nstart: [2, 2, 0, 0]\ngoal: [3.5, 3.5, 0, 0]\n"
+        "obstacles: [[[1.9, 1.9], [2.1, 1.9], [2.1, 2.1], [1.9, 2.1]]]\n"
+    )
     assert main(["up", "--check", "--isolated", "--scenario", str(bad)]) == 2

@@ -42,8 +42,11 @@ def _commands(parser: argparse.ArgumentParser, path: tuple[str, ...] = ()):
 
 
 COMMANDS = list(_commands(build_parser()))
-LEAVES = [(path, p) for path, p in COMMANDS
-          if not any(isinstance(a, argparse._SubParsersAction) for a in p._actions)]
+LEAVES = [
+    (path, p)
+    for path, p in COMMANDS
+    if not any(isinstance(a, argparse._SubParsersAction) for a in p._actions)
+]
 
 
 def test_the_walk_sees_every_registered_command():
@@ -105,21 +108,35 @@ def inputs(tmp_path, monkeypatch):
     write("goal_hit.yaml", HEAD + "obstacles: [[[3.3, 3.3], [3.7, 3.3], [3.7, 3.7], [3.3, 3.7]]]\n")
     write("robot_bad.yaml", "nosuchkey: 1\n")
     seg = {"duration": 1.0, "control_points": [[0.5, 0.5]] * 4}
-    write("plan_no_path.json", json.dumps({"status": "no_path",
-                                           "trajectory": {"segments": [seg]}}))
+    write("plan_no_path.json", json.dumps({"status": "no_path", "trajectory": {"segments": [seg]}}))
     write("plan_invalid.json", json.dumps(invalid_document("bad scenario")))
     # calibration: a plain grey frame, four manual points (good and collinear), markers
     cv2.imwrite(str(tmp_path / "grey.png"), np.full((480, 640, 3), 128, np.uint8))
     f["grey"] = str(tmp_path / "grey.png")
     corners = [(100, 100), (500, 100), (500, 400), (100, 400)]
-    write("points.yaml", "points:\n" + "".join(
-        f"  - {{pixel: [{u}, {v}], world: [{u / 100}, {v / 100}]}}\n" for u, v in corners))
+    write(
+        "points.yaml",
+        "points:\n"
+        + "".join(
+            f"  - {{pixel: [{u}, {v}], world: [{u / 100}, {v / 100}]}}\n" for u, v in corners
+        ),
+    )
     off = [*corners, (300, 250)]  # the fifth point's floor position 0.5 m off
-    write("points_off.yaml", "points:\n" + "".join(
-        f"  - {{pixel: [{u}, {v}], world: [{u / 100}, {v / 100 + 0.5 * (u == 300)}]}}\n"
-        for u, v in off))
-    write("points_line.yaml", "points:\n" + "".join(
-        f"  - {{pixel: [{u}, {u}], world: [{u / 100}, {u / 100}]}}\n" for u in (1, 2, 3, 4)))
+    write(
+        "points_off.yaml",
+        "points:\n"
+        + "".join(
+            f"  - {{pixel: [{u}, {v}], world: [{u / 100}, {v / 100 + 0.5 * (u == 300)}]}}\n"
+            for u, v in off
+        ),
+    )
+    write(
+        "points_line.yaml",
+        "points:\n"
+        + "".join(
+            f"  - {{pixel: [{u}, {u}], world: [{u / 100}, {u / 100}]}}\n" for u in (1, 2, 3, 4)
+        ),
+    )
     write("markers.yaml", "markers:\n  - {id: 0, center_m: [0, 0], size_m: 0.2}\n")
     write("markers_bad.yaml", "bogus: 1\n")
     # link keys
@@ -144,8 +161,11 @@ def inputs(tmp_path, monkeypatch):
             (tmp_path / name / "launcher.json").write_text(json.dumps({"stopped_by": "duration"}))
         f[name] = str(tmp_path / name)
     # ... and folders that are not: launch.json a list, a bare {}, launcher.json a list
-    for name, launch, launcher in (("run_list", "[]", None), ("run_empty", "{}", None),
-                                   ("run_bad_launcher", '{"mode": "sim"}', "[1]")):
+    for name, launch, launcher in (
+        ("run_list", "[]", None),
+        ("run_empty", "{}", None),
+        ("run_bad_launcher", '{"mode": "sim"}', "[1]"),
+    ):
         (tmp_path / name).mkdir()
         (tmp_path / name / "launch.json").write_text(launch)
         if launcher is not None:
@@ -160,14 +180,21 @@ def inputs(tmp_path, monkeypatch):
     f["unwritable"] = str(tmp_path / "full" / "x" / "sub")
     # zenoh: a profile on free ports nobody listens on, and one whose port is taken
     ports = _free_ports(2)
-    f["profile"] = str(load_profile("local").with_listen(
-        {"planner": [f"tcp/127.0.0.1:{ports[0]}"], "sim": [f"tcp/127.0.0.1:{ports[1]}"]}
-    ).save(tmp_path / "nobody.json5"))
+    f["profile"] = str(
+        load_profile("local")
+        .with_listen(
+            {"planner": [f"tcp/127.0.0.1:{ports[0]}"], "sim": [f"tcp/127.0.0.1:{ports[1]}"]}
+        )
+        .save(tmp_path / "nobody.json5")
+    )
     taken = socket.socket()
     taken.bind(("127.0.0.1", 0))
     taken.listen()
-    f["busy"] = str(load_profile("local").with_listen(
-        {"mpc": [f"tcp/127.0.0.1:{taken.getsockname()[1]}"]}).save(tmp_path / "busy.json5"))
+    f["busy"] = str(
+        load_profile("local")
+        .with_listen({"mpc": [f"tcp/127.0.0.1:{taken.getsockname()[1]}"]})
+        .save(tmp_path / "busy.json5")
+    )
     # a UDP port in use (sim hil --port)
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     udp.bind(("127.0.0.1", 0))
@@ -205,8 +232,11 @@ CASES = [
     (["plan", "{goal_hit}", "--out", "{tmp}/p.json"], 3, "goal_in_collision"),
     (["plan", "{ok}", "--out", "{unwritable}/p.json"], 2, "--out"),
     (["plan", "{ok}", "--out", "{tmp}/p.json", "--plot", "{unwritable}/p.png"], 2, "--plot"),
-    (["plan", "{ok}", "--out", "{tmp}/p.json", "--plot", "{tmp}/p.nosuchformat"], 2,
-     "matplotlib cannot write"),
+    (
+        ["plan", "{ok}", "--out", "{tmp}/p.json", "--plot", "{tmp}/p.nosuchformat"],
+        2,
+        "matplotlib cannot write",
+    ),
     (["plan", "{ok}", "--out", "{tmp}/full"], 2, "is a folder"),
     # scenario: check 0 / 1; generators 0 / 2
     (["scenario", "check", "{ok}"], 0, "ok:"),
@@ -215,16 +245,32 @@ CASES = [
     (["scenario", "forest", "--obstacles", "5", "--out", "{tmp}/f.yaml"], 0, "wrote"),
     (["scenario", "forest", "--size", "1", "--out", "{tmp}/f.yaml"], 2, "size_m"),
     (["scenario", "boxes", "--out", "{tmp}/no/b.yaml"], 2, "does not exist"),
-    (["scenario", "movingai", "{tmp}/x.map", "{tmp}/x.scen", "--row", "0", "--cell", "0.2",
-      "--out", "{tmp}/m.yaml"], 2, "not found"),
+    (
+        [
+            "scenario",
+            "movingai",
+            "{tmp}/x.map",
+            "{tmp}/x.scen",
+            "--row",
+            "0",
+            "--cell",
+            "0.2",
+            "--out",
+            "{tmp}/m.yaml",
+        ],
+        2,
+        "not found",
+    ),
     (["scenario", "forest", "--size", "-1", "--out", "{tmp}/f.yaml"], 2, "positive"),
     # bench: only the refusals (a bench itself takes minutes), each before the bench starts
     (["bench", "planning", "--ticks", "5", "--out", "{tmp}/b.json"], 2, "--ticks must be"),
-    (["bench", "planning", "--paper-ticks", "0", "--out", "{tmp}/b.json"], 2,
-     "--paper-ticks must be >= 1"),
+    (
+        ["bench", "planning", "--paper-ticks", "0", "--out", "{tmp}/b.json"],
+        2,
+        "--paper-ticks must be >= 1",
+    ),
     (["bench", "planning", "--cases", "bogus", "--out", "{tmp}/b.json"], 2, "'bogus'"),
-    (["bench", "planning", "--cases", "forest-500,bogus", "--out", "{tmp}/b.json"], 2,
-     "--cases"),
+    (["bench", "planning", "--cases", "forest-500,bogus", "--out", "{tmp}/b.json"], 2, "--cases"),
     (["bench", "planning", "--out", "{unwritable}/b.json"], 2, "--out"),
     (["bench", "control", "--duration", "0.5", "--out", "{tmp}/b.json"], 2, "--duration"),
     (["bench", "control", "--cpus", "x", "--out", "{tmp}/b.json"], 2, "--cpus"),
@@ -233,8 +279,7 @@ CASES = [
     (["bench", "mpc", "--ticks", "5", "--out", "{tmp}/b.json"], 2, "--ticks"),
     (["bench", "mpc", "--robot", "{robot_bad}", "--out", "{tmp}/b.json"], 2, "nosuchkey"),
     (["bench", "mpc", "--quality-seeds", "x", "--out", "{tmp}/b.json"], 2, "--quality-seeds"),
-    (["bench", "mpc", "--quality-seeds", "0,-1", "--out", "{tmp}/b.json"], 2,
-     "--quality-seeds"),
+    (["bench", "mpc", "--quality-seeds", "0,-1", "--out", "{tmp}/b.json"], 2, "--quality-seeds"),
     (["bench", "perception", "--frames", "5", "--out", "{tmp}/b.json"], 2, "--frames"),
     (["bench", "perception", "--segmenters", "bogus", "--out", "{tmp}/b.json"], 2, "'bogus'"),
     (["bench", "perception", "--out", "{unwritable}/b.json"], 2, "--out"),
@@ -265,31 +310,64 @@ CASES = [
     (["sim", "hil", "--key-file", "{good}", "--scenario", "{bad}"], 2, "goal"),
     (["sim", "hil", "--key-file", "{good}", "--port", "{udp_busy}"], 2, "already in use"),
     (["sim", "hil", "--key-file", "{good}", "--port", "70000"], 2, "--port"),
-    (["sim", "hil", "--key-file", "{good}", "--controller-host", "no.such.host.invalid"], 2,
-     "--controller-host"),
+    (
+        ["sim", "hil", "--key-file", "{good}", "--controller-host", "no.such.host.invalid"],
+        2,
+        "--controller-host",
+    ),
     (["sim", "characterize", "--cases", "nosuch", "--out", "{tmp}/t.yaml"], 2, "nosuch"),
     (["sim", "characterize", "--robot", "{robot_bad}"], 2, "nosuchkey"),
     (["sim", "render", "--scenario", "{tmp}/none.yaml"], 2, "file not found"),
     # calibrate: 0 written, 1 refused, 2 unreadable input
     (["calibrate", "{grey}", "--points", "{points}", "--out", "{tmp}/c.yaml"], 0, "calibration ok"),
-    (["calibrate", "{grey}", "--points", "{points_line}", "--out", "{tmp}/c.yaml"], 1,
-     "collinear"),
-    (["calibrate", "{grey}", "--points", "{points_off}", "--out", "{tmp}/c.yaml"], 1,
-     "above the threshold"),
+    (["calibrate", "{grey}", "--points", "{points_line}", "--out", "{tmp}/c.yaml"], 1, "collinear"),
+    (
+        ["calibrate", "{grey}", "--points", "{points_off}", "--out", "{tmp}/c.yaml"],
+        1,
+        "above the threshold",
+    ),
     (["calibrate", "{grey}", "--markers", "{markers}", "--out", "{tmp}/c.yaml"], 1, "no markers"),
-    (["calibrate", "{tmp}/none.png", "--markers", "{markers}", "--out", "{tmp}/c.yaml"], 2,
-     "does not exist"),
+    (
+        ["calibrate", "{tmp}/none.png", "--markers", "{markers}", "--out", "{tmp}/c.yaml"],
+        2,
+        "does not exist",
+    ),
     (["calibrate", "{grey}", "--markers", "{markers_bad}", "--out", "{tmp}/c.yaml"], 2, "bogus"),
-    (["calibrate", "{grey}", "--points", "{points}", "--out", "{tmp}/c.yaml",
-      "--max-error-px", "0"], 2, "--max-error-px"),
-    (["calibrate", "{grey}", "--points", "{points}", "--out", "{unwritable}/c.yaml"], 2,
-     "--out"),
+    (
+        [
+            "calibrate",
+            "{grey}",
+            "--points",
+            "{points}",
+            "--out",
+            "{tmp}/c.yaml",
+            "--max-error-px",
+            "0",
+        ],
+        2,
+        "--max-error-px",
+    ),
+    (["calibrate", "{grey}", "--points", "{points}", "--out", "{unwritable}/c.yaml"], 2, "--out"),
     # perception detect: 0 / 2; train: only the refusals (0 is a training run)
     (["perception", "detect", "{grey}", "--out", "{unwritable}/o.json"], 2, "--out"),
-    (["perception", "detect", "{grey}", "--out", "{tmp}/o.json", "--overlay",
-      "{unwritable}/o.png"], 2, "--overlay"),
-    (["perception", "detect", "{grey}", "--out", "{tmp}/o.json", "--overlay", "{tmp}/o.nope"],
-     2, "cv2 cannot write"),
+    (
+        [
+            "perception",
+            "detect",
+            "{grey}",
+            "--out",
+            "{tmp}/o.json",
+            "--overlay",
+            "{unwritable}/o.png",
+        ],
+        2,
+        "--overlay",
+    ),
+    (
+        ["perception", "detect", "{grey}", "--out", "{tmp}/o.json", "--overlay", "{tmp}/o.nope"],
+        2,
+        "cv2 cannot write",
+    ),
     (["perception", "train", "--device", "bogus"], 2, "cpu, cuda, cuda:N or mps"),
     (["perception", "train", "--device", "cuda:x"], 2, "--device"),
     (["perception", "train", "--steps", "0"], 2, "--steps"),
@@ -302,20 +380,35 @@ CASES = [
     (["perception", "detect", "{grey}", "--out", "{tmp}/o.json"], 0, "0 obstacles"),
     (["perception", "detect", "{tmp}/none.png", "--out", "{tmp}/o.json"], 2, "does not exist"),
     (["perception", "detect", "{grey}", "--frame", "3", "--out", "{tmp}/o.json"], 2, "no frame"),
-    (["perception", "detect", "{grey}", "--segmenter", "nosuch", "--out", "{tmp}/o.json"], 2,
-     "nosuch"),
+    (
+        ["perception", "detect", "{grey}", "--segmenter", "nosuch", "--out", "{tmp}/o.json"],
+        2,
+        "nosuch",
+    ),
     (["perception", "detect", "{grey}", "--prompt", "x", "--out", "{tmp}/o.json"], 2, "prompt"),
-    (["perception", "detect", "{grey}", "--calib", "{tmp}/none.yaml", "--out", "{tmp}/o.json"],
-     2, "calibration"),
+    (
+        ["perception", "detect", "{grey}", "--calib", "{tmp}/none.yaml", "--out", "{tmp}/o.json"],
+        2,
+        "calibration",
+    ),
     # record, replay: 2 (a recording renders MuJoCo frames; a replay needs a video)
-    (["record", "--scenario", "{tmp}/none.yaml", "--duration", "1", "--out", "{tmp}/r"], 2,
-     "file not found"),
+    (
+        ["record", "--scenario", "{tmp}/none.yaml", "--duration", "1", "--out", "{tmp}/r"],
+        2,
+        "file not found",
+    ),
     (["record", "--scenario", "{ok}", "--duration", "0", "--out", "{tmp}/r"], 2, "duration"),
-    (["record", "--scenario", "{ok}", "--duration", "1", "--fps", "500", "--out", "{tmp}/r"], 2,
-     "fps"),
+    (
+        ["record", "--scenario", "{ok}", "--duration", "1", "--fps", "500", "--out", "{tmp}/r"],
+        2,
+        "fps",
+    ),
     (["record", "--scenario", "{ok}", "--duration", "1", "--out", "{unwritable}"], 2, "--out"),
-    (["replay", "{grey}", "--calib", "{tmp}/none.yaml", "--no-bus", "--out", "{tmp}/r.jsonl"], 2,
-     "calibration"),
+    (
+        ["replay", "{grey}", "--calib", "{tmp}/none.yaml", "--no-bus", "--out", "{tmp}/r.jsonl"],
+        2,
+        "calibration",
+    ),
     (["replay", "{grey}", "--calib", "{tmp}/none.yaml", "--no-bus"], 2, "--no-bus needs --out"),
     # link: 0 / 1
     (["link", "keygen", "{tmp}/new.key"], 0, "fingerprint"),
@@ -405,9 +498,23 @@ def test_ctrl_c_in_a_command_is_130_without_a_traceback(monkeypatch, capsys):
 def test_a_bench_refusal_is_status_2_from_the_shell(tmp_path):
     """A refused option value of a bench is a bad argument: ``error: ...`` and status 2 from the
     shell too (no ``SystemExit("message")``, which the interpreter turns into 1)."""
-    r = subprocess.run([sys.executable, "-m", "polyhop.cli", "bench", "mpc", "--ticks", "5",
-                        "--out", str(tmp_path / "b.json")], capture_output=True, text=True,
-                       timeout=60, cwd=REPO)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "polyhop.cli",
+            "bench",
+            "mpc",
+            "--ticks",
+            "5",
+            "--out",
+            str(tmp_path / "b.json"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO,
+    )
     assert r.returncode == 2 and "error: --ticks must be >= 20" in r.stderr
     assert "Traceback" not in r.stderr and not (tmp_path / "b.json").exists()
 
@@ -417,9 +524,13 @@ def test_top_level_help_states_the_convention(capsys):
         main(["--help"])
     assert info.value.code == 0
     text = capsys.readouterr().out.split("Exit status", 1)[1]
-    for code, words in (("0", "success"), ("1", "failed or was refused"),
-                        ("2", "bad arguments, config or input file"), ("3", "no_path"),
-                        ("130", "Ctrl-C")):
+    for code, words in (
+        ("0", "success"),
+        ("1", "failed or was refused"),
+        ("2", "bad arguments, config or input file"),
+        ("3", "no_path"),
+        ("130", "Ctrl-C"),
+    ):
         assert f"  {code} " in text and words in text, (code, text)
 
 
@@ -430,33 +541,59 @@ def _must_not_run(*args, **kwargs):
 # (argv, the expensive function that must not be reached): each refused before it starts
 BEFORE_THE_WORK = [
     (["bench", "planning", "--cases", "bogus"], "polyhop.tools.bench_planning.bench_planning"),
-    (["bench", "planning", "--out", "{unwritable}/b.json"],
-     "polyhop.tools.bench_planning.bench_planning"),
-    (["bench", "perception", "--segmenters", "opencv,bogus"],
-     "polyhop.tools.bench_perception.bench_perception"),
-    (["bench", "perception", "--segmenters", "opencv,bogus"],
-     "polyhop.tools.bench_perception._frames"),
+    (
+        ["bench", "planning", "--out", "{unwritable}/b.json"],
+        "polyhop.tools.bench_planning.bench_planning",
+    ),
+    (
+        ["bench", "perception", "--segmenters", "opencv,bogus"],
+        "polyhop.tools.bench_perception.bench_perception",
+    ),
+    (
+        ["bench", "perception", "--segmenters", "opencv,bogus"],
+        "polyhop.tools.bench_perception._frames",
+    ),
     (["bench", "stack", "--runs", "bogus"], "polyhop.tools.bench_stack.bench_stack"),
     (["bench", "stack", "--duration", "0"], "polyhop.tools.bench_stack.bench_stack"),
     (["bench", "control", "--robot", "{robot_bad}"], "polyhop.tools.bench_control.bench_control"),
     (["bench", "mpc", "--quality-seeds", "x"], "polyhop.tools.bench_mpc.bench_mpc"),
-    (["bench", "quality", "--out", "{unwritable}/q.json"],
-     "polyhop.tools.bench_quality.bench_quality"),
-    (["perception", "train", "--device", "cpu", "--out", "{unwritable}/w.pt"],
-     "polyhop.tools.train.train"),
-    (["plan", "{ok}", "--out", "{tmp}/p.json", "--plot", "{unwritable}/p.png"],
-     "polyhop.planning.planfile.plan_scenario"),
-    (["calibrate", "{grey}", "--points", "{points}", "--out", "{unwritable}/c.yaml"],
-     "polyhop.perception.cameras.camera_for_source"),
-    (["perception", "detect", "{grey}", "--out", "{tmp}/o.json", "--overlay",
-      "{unwritable}/o.png"], "polyhop.perception.cameras.camera_for_source"),
+    (
+        ["bench", "quality", "--out", "{unwritable}/q.json"],
+        "polyhop.tools.bench_quality.bench_quality",
+    ),
+    (
+        ["perception", "train", "--device", "cpu", "--out", "{unwritable}/w.pt"],
+        "polyhop.tools.train.train",
+    ),
+    (
+        ["plan", "{ok}", "--out", "{tmp}/p.json", "--plot", "{unwritable}/p.png"],
+        "polyhop.planning.planfile.plan_scenario",
+    ),
+    (
+        ["calibrate", "{grey}", "--points", "{points}", "--out", "{unwritable}/c.yaml"],
+        "polyhop.perception.cameras.camera_for_source",
+    ),
+    (
+        [
+            "perception",
+            "detect",
+            "{grey}",
+            "--out",
+            "{tmp}/o.json",
+            "--overlay",
+            "{unwritable}/o.png",
+        ],
+        "polyhop.perception.cameras.camera_for_source",
+    ),
 ]
 
 
-@pytest.mark.parametrize("argv, target", BEFORE_THE_WORK,
-                         ids=[" ".join(a) for a, _ in BEFORE_THE_WORK])
-def test_bad_arguments_are_refused_before_the_work(argv, target, inputs, capsys, caplog,
-                                                   monkeypatch):
+@pytest.mark.parametrize(
+    "argv, target", BEFORE_THE_WORK, ids=[" ".join(a) for a, _ in BEFORE_THE_WORK]
+)
+def test_bad_arguments_are_refused_before_the_work(
+    argv, target, inputs, capsys, caplog, monkeypatch
+):
     monkeypatch.setattr(target, _must_not_run)
     got, text = _exit_status([a.format(**inputs) for a in argv], capsys, caplog)
     assert got == 2 and "error:" in text and "Traceback" not in text, text
@@ -472,8 +609,9 @@ def fake_torch(monkeypatch):
         torch = types.ModuleType("torch")
         torch.__version__ = "0.0+fake"
         torch.version = types.SimpleNamespace(cuda="12.1" if cuda_devices else None)
-        torch.cuda = types.SimpleNamespace(is_available=lambda: cuda_devices > 0,
-                                           device_count=lambda: cuda_devices)
+        torch.cuda = types.SimpleNamespace(
+            is_available=lambda: cuda_devices > 0, device_count=lambda: cuda_devices
+        )
         mps = types.SimpleNamespace(is_available=lambda: False)
         torch.backends = types.SimpleNamespace(mps=mps)
         monkeypatch.setitem(sys.modules, "torch", torch)
@@ -483,14 +621,18 @@ def fake_torch(monkeypatch):
     return make
 
 
-@pytest.mark.parametrize("device, devices, words", [
-    ("cuda", 0, "CUDA is not available here"),
-    ("cuda:0", 0, "CUDA is not available here"),
-    ("cuda:3", 1, "there are 1 CUDA device(s) here"),
-    ("mps", 0, "MPS (Apple GPU) is not available here"),
-])
-def test_perception_train_refuses_a_device_that_is_not_here(device, devices, words, fake_torch,
-                                                            capsys):
+@pytest.mark.parametrize(
+    "device, devices, words",
+    [
+        ("cuda", 0, "CUDA is not available here"),
+        ("cuda:0", 0, "CUDA is not available here"),
+        ("cuda:3", 1, "there are 1 CUDA device(s) here"),
+        ("mps", 0, "MPS (Apple GPU) is not available here"),
+    ],
+)
+def test_perception_train_refuses_a_device_that_is_not_here(
+    device, devices, words, fake_torch, capsys
+):
     fake_torch(devices)
     assert main(["perception", "train", "--device", device]) == 2
     err = capsys.readouterr().err

@@ -17,24 +17,43 @@ from hypothesis import strategies as st
 
 from polyhop.cli import main
 
-VALID = {"name": "fuzz", "workspace": [0, 0, 4, 4], "start": [0.5, 0.5, 0, 0],
-         "goal": [3.5, 3.5, 0, 0],
-         "obstacles": [[[1.5, 1.5], [2.5, 1.5], [2.5, 2.5], [1.5, 2.5]]],
-         "limits": {"vmax": 0.3}}
+VALID = {
+    "name": "fuzz",
+    "workspace": [0, 0, 4, 4],
+    "start": [0.5, 0.5, 0, 0],
+    "goal": [3.5, 3.5, 0, 0],
+    "obstacles": [[[1.5, 1.5], [2.5, 1.5], [2.5, 2.5], [1.5, 2.5]]],
+    "limits": {"vmax": 0.3},
+}
 
 hostile_scalar = st.one_of(
-    st.none(), st.booleans(), st.integers(-10**30, 10**30), st.text(max_size=20),
-    st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([1e300, -1e300, 0.0, -0.0]))
-hostile = st.recursive(hostile_scalar, lambda inner: st.one_of(
-    st.lists(inner, max_size=6), st.dictionaries(st.text(max_size=8), inner, max_size=4)),
-    max_leaves=30)
-polygon = st.lists(st.lists(st.floats(-10, 10, allow_nan=False), min_size=2, max_size=2),
-                   min_size=0, max_size=70)
+    st.none(),
+    st.booleans(),
+    st.integers(-(10**30), 10**30),
+    st.text(max_size=20),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.sampled_from([1e300, -1e300, 0.0, -0.0]),
+)
+hostile = st.recursive(
+    hostile_scalar,
+    lambda inner: st.one_of(
+        st.lists(inner, max_size=6), st.dictionaries(st.text(max_size=8), inner, max_size=4)
+    ),
+    max_leaves=30,
+)
+polygon = st.lists(
+    st.lists(st.floats(-10, 10, allow_nan=False), min_size=2, max_size=2), min_size=0, max_size=70
+)
 mutation = st.one_of(
     st.tuples(st.sampled_from(sorted(VALID) + ["extra_key"]), hostile),
     st.tuples(st.just("obstacles"), st.lists(polygon, max_size=4)),
-    st.tuples(st.just("limits"), st.dictionaries(st.sampled_from(["vmax", "amax", "margin", "x"]),
-                                                 hostile_scalar, max_size=3)))
+    st.tuples(
+        st.just("limits"),
+        st.dictionaries(
+            st.sampled_from(["vmax", "amax", "margin", "x"]), hostile_scalar, max_size=3
+        ),
+    ),
+)
 
 
 def _doc(key, value) -> str:
@@ -77,17 +96,23 @@ def test_plan_answers_every_file_with_a_documented_code(tmp_path, capsys, monkey
     rc = main(["plan", str(f), "--out", str(out)])
     assert rc in (0, 2, 3)
     doc = json.loads(out.read_text())  # a plan file is written in every case
-    assert doc["status"] in ("ok", "no_path", "invalid_input", "start_in_collision",
-                             "goal_in_collision") and doc["message"]
+    assert (
+        doc["status"]
+        in ("ok", "no_path", "invalid_input", "start_in_collision", "goal_in_collision")
+        and doc["message"]
+    )
     assert (rc == 2) == (doc["status"] == "invalid_input")
 
 
-@pytest.mark.parametrize("key, value, words", [
-    ("obstacles", [[[0, 0], [1, 0], [1, 1]]] * 2001, "2001 obstacles"),
-    ("workspace", [0, 0, 1e5, 1e5], "graph.max_nodes"),
-    ("limits", {"vmax": 1e300}, "limits.vmax"),
-    ("start", [float("nan"), 0, 0, 0], "start"),
-])
+@pytest.mark.parametrize(
+    "key, value, words",
+    [
+        ("obstacles", [[[0, 0], [1, 0], [1, 1]]] * 2001, "2001 obstacles"),
+        ("workspace", [0, 0, 1e5, 1e5], "graph.max_nodes"),
+        ("limits", {"vmax": 1e300}, "limits.vmax"),
+        ("start", [float("nan"), 0, 0, 0], "start"),
+    ],
+)
 def test_named_hostile_files(tmp_path, monkeypatch, key, value, words) -> None:
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     f = tmp_path / "s.json"
@@ -117,12 +142,15 @@ def test_up_refuses_every_bad_file_before_starting(tmp_path, capsys, caplog, mut
         assert main(["scenario", "check", str(f)]) == 0
 
 
-@pytest.mark.parametrize("key, value, words", [
-    ("obstacles", [[[0, 0], [1, 0], [1, 1]]] * 2001, "2001 obstacles"),
-    ("limits", {"vmax": 1e300}, "limits.vmax"),
-    ("start", [1.6, 1.6, 0, 0], "inside an obstacle"),
-    ("obstacles", [[[float(i % 7), float(i // 7)] for i in range(65)]], "65 vertices"),
-])
+@pytest.mark.parametrize(
+    "key, value, words",
+    [
+        ("obstacles", [[[0, 0], [1, 0], [1, 1]]] * 2001, "2001 obstacles"),
+        ("limits", {"vmax": 1e300}, "limits.vmax"),
+        ("start", [1.6, 1.6, 0, 0], "inside an obstacle"),
+        ("obstacles", [[[float(i % 7), float(i // 7)] for i in range(65)]], "65 vertices"),
+    ],
+)
 def test_up_names_what_is_wrong_with_a_file(tmp_path, caplog, key, value, words) -> None:
     f = tmp_path / "s.json"
     f.write_text(_doc(key, value))

@@ -10,8 +10,16 @@ import pytest
 from polyhop.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
-KEYS = {"status", "message", "limits", "graph", "graph_path", "graph_trajectory", "trajectory",
-        "timings_ms"}
+KEYS = {
+    "status",
+    "message",
+    "limits",
+    "graph",
+    "graph_path",
+    "graph_trajectory",
+    "trajectory",
+    "timings_ms",
+}
 
 
 @pytest.fixture()
@@ -23,8 +31,17 @@ def cache_env(tmp_path, monkeypatch):
 def test_plan_demo_scenario_writes_contract(cache_env, capsys):
     out = cache_env / "plan.json"
     png = cache_env / "plan.png"
-    rc = main(["plan", str(REPO / "configs/scenarios/demo-forest.yaml"), "--out", str(out),
-               "--plot", str(png), "--check"])
+    rc = main(
+        [
+            "plan",
+            str(REPO / "configs/scenarios/demo-forest.yaml"),
+            "--out",
+            str(out),
+            "--plot",
+            str(png),
+            "--check",
+        ]
+    )
     assert rc == 0, capsys.readouterr().out
     doc = json.loads(out.read_text())
     assert set(doc) == KEYS
@@ -39,20 +56,40 @@ def test_plan_demo_scenario_writes_contract(cache_env, capsys):
     assert "check passed" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("text, field", [
-    ("workspace: [0, 0, 4, 4]\nstart: [1, 1, 0, 0]\ngoal: [3, 3, 0, 0]\n"
-     "obstacles: [[[1, 1], [2, 1], [1.5, 1.5], [2, 2], [1, 2]]]\n", "obstacles[0]"),
-    ("workspace: [0, 0, 4, 4]\nstart: [1, .nan, 0, 0]\ngoal: [3, 3, 0, 0]\nobstacles: []\n",
-     "start"),
-    ("workspace: [0, 0, 4, 4]\nstart: [9, 1, 0, 0]\ngoal: [3, 3, 0, 0]\nobstacles: []\n", "start"),
-    ("workspace: [0, 0, 4, 4]\nstart: [1, 1, 0, 0]\nobstacles: []\n", "goal"),
-    ("workspace: [0, 0, 4, 4]\nstart: [1, 1, 0, 0]\ngoal: [3, 3, 0, 0]\nobstacles: []\n"
-     "limits: {vmax: -1}\n", "limits.vmax"),
-    ("workspace: [0, 0, 4, 4]\nstart: [1, 1, 0, 0]\ngoal: [3, 3, 0, 0]\nobstacles: []\n"
-     "limits: {vmax: 1.0e300}\n", "limits.vmax"),  # beyond the robot's 0.4 m/s
-    ("workspace: [0, 0, 4, 4]\nstart: [1, 1, 0, 0]\ngoal: [3, 3, 0, 0]\nobstacles: []\n"
-     "limits: {margin: 0.01}\n", "limits.margin"),  # below the robot's body-plus-tube cover
-])
+@pytest.mark.parametrize(
+    "text, field",
+    [
+        (
+            "workspace: [0, 0, 4, 4]\nstart: [1, 1, 0, 0]\ngoal: [3, 3, 0, 0]\n"
+            "obstacles: [[[1, 1], [2, 1], [1.5, 1.5], [2, 2], [1, 2]]]\n",
+            "obstacles[0]",
+        ),
+        (
+            "workspace: [0, 0, 4, 4]\nstart: [1, .nan, 0, 0]\ngoal: [3, 3, 0, 0]\nobstacles: []\n",
+            "start",
+        ),
+        (
+            "workspace: [0, 0, 4, 4]\nstart: [9, 1, 0, 0]\ngoal: [3, 3, 0, 0]\nobstacles: []\n",
+            "start",
+        ),
+        ("workspace: [0, 0, 4, 4]\nstart: [1, 1, 0, 0]\nobstacles: []\n", "goal"),
+        (
+            "workspace: [0, 0, 4, 4]\nstart: [1, 1, 0, 0]\ngoal: [3, 3, 0, 0]\nobstacles: []\n"
+            "limits: {vmax: -1}\n",
+            "limits.vmax",
+        ),
+        (
+            "workspace: [0, 0, 4, 4]\nstart: [1, 1, 0, 0]\ngoal: [3, 3, 0, 0]\nobstacles: []\n"
+            "limits: {vmax: 1.0e300}\n",
+            "limits.vmax",
+        ),  # beyond the robot's 0.4 m/s
+        (
+            "workspace: [0, 0, 4, 4]\nstart: [1, 1, 0, 0]\ngoal: [3, 3, 0, 0]\nobstacles: []\n"
+            "limits: {margin: 0.01}\n",
+            "limits.margin",
+        ),  # below the robot's body-plus-tube cover
+    ],
+)
 def test_bad_scenario_gives_invalid_input_naming_the_field(cache_env, capsys, text, field):
     scen = cache_env / "bad.yaml"
     scen.write_text(text)
@@ -67,13 +104,17 @@ def test_bad_scenario_gives_invalid_input_naming_the_field(cache_env, capsys, te
 
 def test_no_path_and_collision_exit_codes(cache_env):
     scen = cache_env / "wall.yaml"
-    scen.write_text("workspace: [0, 0, 3, 3]\nstart: [0.5, 0.5, 0, 0]\ngoal: [2.5, 2.5, 0, 0]\n"
-                    "obstacles: [[[1.4, -1], [1.6, -1], [1.6, 4], [1.4, 4]]]\n")
+    scen.write_text(
+        "workspace: [0, 0, 3, 3]\nstart: [0.5, 0.5, 0, 0]\ngoal: [2.5, 2.5, 0, 0]\n"
+        "obstacles: [[[1.4, -1], [1.6, -1], [1.6, 4], [1.4, 4]]]\n"
+    )
     out = cache_env / "plan.json"
     assert main(["plan", str(scen), "--out", str(out)]) == 3
     assert json.loads(out.read_text())["status"] == "no_path"
-    scen.write_text("workspace: [0, 0, 3, 3]\nstart: [0.5, 0.5, 0, 0]\ngoal: [2.5, 2.5, 0, 0]\n"
-                    "obstacles: [[[0.4, 0.4], [0.6, 0.4], [0.6, 0.6], [0.4, 0.6]]]\n")
+    scen.write_text(
+        "workspace: [0, 0, 3, 3]\nstart: [0.5, 0.5, 0, 0]\ngoal: [2.5, 2.5, 0, 0]\n"
+        "obstacles: [[[0.4, 0.4], [0.6, 0.4], [0.6, 0.6], [0.4, 0.6]]]\n"
+    )
     assert main(["plan", str(scen), "--out", str(out)]) == 3
     assert json.loads(out.read_text())["status"] == "start_in_collision"
 
@@ -81,8 +122,18 @@ def test_no_path_and_collision_exit_codes(cache_env):
 def test_config_overrides_and_unknown_key(cache_env, capsys):
     scen = REPO / "configs/scenarios/demo-forest.yaml"
     out = cache_env / "plan.json"
-    rc = main(["plan", str(scen), "--out", str(out), "--set", "planner.graph.density_per_m2=1.0",
-               "--set", "robot.tube.position_m=0.06"])
+    rc = main(
+        [
+            "plan",
+            str(scen),
+            "--out",
+            str(out),
+            "--set",
+            "planner.graph.density_per_m2=1.0",
+            "--set",
+            "robot.tube.position_m=0.06",
+        ]
+    )
     assert rc == 0
     doc = json.loads(out.read_text())
     from polyhop.robot import load_robot
@@ -96,12 +147,26 @@ def test_config_overrides_and_unknown_key(cache_env, capsys):
 
 def test_paper_polytope_and_paper_cut_method(cache_env):
     scen = cache_env / "p.yaml"
-    scen.write_text("workspace: [-2, -2, 2, 2]\nstart: [-1.5, -1.5, 0, 0]\ngoal: [1.5, 1.5, 0, 0]\n"
-                    "obstacles: [[[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]]]\n")
+    scen.write_text(
+        "workspace: [-2, -2, 2, 2]\nstart: [-1.5, -1.5, 0, 0]\ngoal: [1.5, 1.5, 0, 0]\n"
+        "obstacles: [[[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]]]\n"
+    )
     out = cache_env / "plan.json"
-    rc = main(["plan", str(scen), "--out", str(out), "--set", "planner.polytope=paper",
-               "--set", "planner.cut_method=paper", "--set", "planner.graph.density_per_m2=0",
-               "--check"])
+    rc = main(
+        [
+            "plan",
+            str(scen),
+            "--out",
+            str(out),
+            "--set",
+            "planner.polytope=paper",
+            "--set",
+            "planner.cut_method=paper",
+            "--set",
+            "planner.graph.density_per_m2=0",
+            "--check",
+        ]
+    )
     assert rc == 0
     assert json.loads(out.read_text())["status"] == "ok"
 
@@ -113,14 +178,17 @@ def test_scenario_generators_via_cli(cache_env):
 
 
 def test_console_script_entry_point(cache_env):
-    r = subprocess.run([sys.executable, "-m", "polyhop.cli", "--help"], capture_output=True,
-                       text=True, check=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "polyhop.cli", "--help"], capture_output=True, text=True, check=True
+    )
     for cmd in ("plan", "scenario", "bench"):
         assert cmd in r.stdout
 
 
-FAST = ("name: fast\nworkspace: [0, 0, 4, 4]\nstart: [0.5, 0.5, 0, 0]\ngoal: [3.5, 3.5, 0, 0]\n"
-        "obstacles: []\nlimits: {vmax: 1.0, amax: 3.0, margin: 0.05}\n")
+FAST = (
+    "name: fast\nworkspace: [0, 0, 4, 4]\nstart: [0.5, 0.5, 0, 0]\ngoal: [3.5, 3.5, 0, 0]\n"
+    "obstacles: []\nlimits: {vmax: 1.0, amax: 3.0, margin: 0.05}\n"
+)
 
 
 def test_point_mass_takes_the_scenarios_limits_and_says_so(cache_env, capsys):
@@ -136,20 +204,43 @@ def test_point_mass_takes_the_scenarios_limits_and_says_so(cache_env, capsys):
     assert main(["scenario", "check", str(scen)]) == 1  # named by check as well
 
 
-@pytest.mark.parametrize("text, words", [
-    (FAST, "limits.vmax: 1 m/s exceeds the robot's 0.4 m/s"),
-    ("name: s\nworkspace: [0, 0, 4, 4]\nstart: [1, 1, 0, 0]\ngoal: [3.5, 3.5, 0, 0]\n"
-     "obstacles: [[[0.9, 0.9], [1.1, 0.9], [1.1, 1.1], [0.9, 1.1]]]\n",
-     "start: (1, 1) is inside an obstacle"),
-    ("name: s\nworkspace: [0, 0, 4, 4]\nstart: [1, 1, 0, 0]\ngoal: [3.1, 3.1, 0, 0]\n"
-     "obstacles: [[[3.0, 3.0], [3.5, 3.0], [3.5, 3.5], [3.0, 3.5]]]\n",
-     "goal: (3.1, 3.1) is inside an obstacle"),
-])
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        (FAST, "limits.vmax: 1 m/s exceeds the robot's 0.4 m/s"),
+        (
+            "name: s\nworkspace: [0, 0, 4, 4]\nstart: [1, 1, 0, 0]\ngoal: [3.5, 3.5, 0, 0]\n"
+            "obstacles: [[[0.9, 0.9], [1.1, 0.9], [1.1, 1.1], [0.9, 1.1]]]\n",
+            "start: (1, 1) is inside an obstacle",
+        ),
+        (
+            "name: s\nworkspace: [0, 0, 4, 4]\nstart: [1, 1, 0, 0]\ngoal: [3.1, 3.1, 0, 0]\n"
+            "obstacles: [[[3.0, 3.0], [3.5, 3.0], [3.5, 3.5], [3.0, 3.5]]]\n",
+            "goal: (3.1, 3.1) is inside an obstacle",
+        ),
+    ],
+)
 def test_up_refuses_a_scenario_the_robot_cannot_run_at_once(tmp_path, text, words):
     scen = tmp_path / "s.yaml"
     scen.write_text(text)
-    r = subprocess.run([sys.executable, "-m", "polyhop.cli", "up", "--mode", "sim", "--scenario",
-                        str(scen), "--run-dir", str(tmp_path / "run"), "--quiet"],
-                       capture_output=True, text=True, timeout=120, cwd=REPO)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "polyhop.cli",
+            "up",
+            "--mode",
+            "sim",
+            "--scenario",
+            str(scen),
+            "--run-dir",
+            str(tmp_path / "run"),
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO,
+    )
     assert r.returncode == 2 and words in r.stderr, r.stderr
     assert not (tmp_path / "run").exists()  # nothing started

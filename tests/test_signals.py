@@ -69,8 +69,7 @@ def test_a_stop_signal_during_event_calls_never_deadlocks(tmp_path) -> None:
     script = tmp_path / "child.py"
     script.write_text(_CHILD.format(root=root))
     for _ in range(3):
-        proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE,
-                                text=True)
+        proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
         try:
             assert proc.stdout.readline().strip() == "ready"
             time.sleep(0.2)
@@ -94,10 +93,27 @@ def test_sigint_at_any_moment_of_up_stops_cleanly(tmp_path, delay_s) -> None:
 
     repo = Path(__file__).resolve().parents[1]
     run = tmp_path / "run"
-    p = subprocess.Popen([sys.executable, "-m", "polyhop.cli", "up", "--mode", "sim",
-                          "--isolated", "--quiet", "--duration", "60", "--run-dir", str(run)],
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=repo,
-                         start_new_session=True)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "polyhop.cli",
+            "up",
+            "--mode",
+            "sim",
+            "--isolated",
+            "--quiet",
+            "--duration",
+            "60",
+            "--run-dir",
+            str(run),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        cwd=repo,
+        start_new_session=True,
+    )
     try:
         time.sleep(delay_s)
         p.send_signal(signal.SIGINT)

@@ -38,8 +38,12 @@ __all__ = ["free_udp_port", "start_hil", "stop_process", "bench_control", "TARGE
 log = logging.getLogger(__name__)
 
 #: The issue's target for the real-time loop (2 cores).
-TARGETS = {"rate_hz": 1000.0, "rate_min_hz": 995.0, "miss_fraction_max": 0.001,
-           "jitter_p99_us_max": 200.0}
+TARGETS = {
+    "rate_hz": 1000.0,
+    "rate_min_hz": 995.0,
+    "miss_fraction_max": 0.001,
+    "jitter_p99_us_max": 200.0,
+}
 
 
 def free_udp_port(host: str = "127.0.0.1") -> int:
@@ -49,14 +53,31 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
-def start_hil(robot_port: int, controller_port: int, key_file: Path, *,
-              duration_s: float | None = None, stats_path: Path | None = None,
-              rt_priority: int | None = None,
-              extra: tuple[str, ...] = ()) -> subprocess.Popen:
+def start_hil(
+    robot_port: int,
+    controller_port: int,
+    key_file: Path,
+    *,
+    duration_s: float | None = None,
+    stats_path: Path | None = None,
+    rt_priority: int | None = None,
+    extra: tuple[str, ...] = (),
+) -> subprocess.Popen:
     """Start ``python -m polyhop.cli sim hil`` on loopback with the link key ``key_file``; the
     caller must stop it."""
-    cmd = [sys.executable, "-m", "polyhop.cli", "sim", "hil", "--port", str(robot_port),
-           "--controller-port", str(controller_port), "--key-file", str(key_file)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "polyhop.cli",
+        "sim",
+        "hil",
+        "--port",
+        str(robot_port),
+        "--controller-port",
+        str(controller_port),
+        "--key-file",
+        str(key_file),
+    ]
     if duration_s is not None:
         cmd += ["--duration", str(duration_s)]
     if stats_path is not None:
@@ -86,9 +107,14 @@ def default_cpus() -> tuple[int, int] | None:
     return (cpus[-1], cpus[-2]) if len(cpus) >= 2 else None
 
 
-def bench_control(robot: RobotConfig, *, duration_s: float = 10.0,
-                  rt_priority: int | None = 50, lockstep_s: float | None = None,
-                  cpus: tuple[int, int] | None = None) -> dict:
+def bench_control(
+    robot: RobotConfig,
+    *,
+    duration_s: float = 10.0,
+    rt_priority: int | None = 50,
+    lockstep_s: float | None = None,
+    cpus: tuple[int, int] | None = None,
+) -> dict:
     """Run the benchmark (see module docstring) and return its report.
 
     Args:
@@ -109,23 +135,33 @@ def bench_control(robot: RobotConfig, *, duration_s: float = 10.0,
         stats_path = Path(tmp) / "hil.json"
         key_file = Path(tmp) / "link.key"
         write_key(key_file)
-        proc = start_hil(robot_port, ctl_port, key_file, duration_s=duration_s + 30.0,
-                         stats_path=stats_path, rt_priority=rt_priority,
-                         extra=() if cpus is None else ("--cpu", str(cpus[1])))
+        proc = start_hil(
+            robot_port,
+            ctl_port,
+            key_file,
+            duration_s=duration_s + 30.0,
+            stats_path=stats_path,
+            rt_priority=rt_priority,
+            extra=() if cpus is None else ("--cpu", str(cpus[1])),
+        )
         affinity = os.sched_getaffinity(0) if cpus is not None else None
         pinned = locked = False
         hil_out = ""
         try:
-            link = make_link(UdpLinkConfig(robot_port=robot_port, bind_port=ctl_port,
-                                           key_file=key_file), robot)
+            link = make_link(
+                UdpLinkConfig(robot_port=robot_port, bind_port=ctl_port, key_file=key_file), robot
+            )
             with link:
                 t0 = time.monotonic()
                 while link.read_state() is None:
                     if time.monotonic() - t0 > 20.0 or proc.poll() is not None:
                         raise RuntimeError("HIL process sent no state within 20 s")
                     time.sleep(0.005)
-                rt = prepare_realtime(cpu=cpus[0] if cpus is not None else None,
-                                      lock_memory=cpus is not None, priority=rt_priority)
+                rt = prepare_realtime(
+                    cpu=cpus[0] if cpus is not None else None,
+                    lock_memory=cpus is not None,
+                    priority=rt_priority,
+                )
                 pinned, locked = rt["cpu"] is not None, rt["memory_locked"]
                 prio = rt["rt_priority"] is not None
                 try:
@@ -134,9 +170,9 @@ def bench_control(robot: RobotConfig, *, duration_s: float = 10.0,
                     res = session.run(HoldReference(np.zeros(2)), duration_s)
                     # the platform's floor: the same loop with nothing to do (same priority,
                     # same spin), while the HIL keeps running
-                    floor = FixedRateLoop(robot.control.rate_hz,
-                                          WallClock(spin_s=robot.control.spin_s)).run(
-                        lambda k, t: None, duration_s=duration_s / 2)
+                    floor = FixedRateLoop(
+                        robot.control.rate_hz, WallClock(spin_s=robot.control.spin_s)
+                    ).run(lambda k, t: None, duration_s=duration_s / 2)
                 finally:
                     if prio:  # back to normal for the lockstep part and the rest
                         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
@@ -149,20 +185,35 @@ def bench_control(robot: RobotConfig, *, duration_s: float = 10.0,
             hil_out = stop_process(proc)
         hil = json.loads(stats_path.read_text()) if stats_path.exists() else None
     lp = res.loop
-    rt = {"loop": lp.as_dict(), "empty_loop_floor": floor.as_dict(), "link": res.link,
-          "controller": res.controller,
-          "hop": hop_stats(res.log.arrays(), 1.0), "last_rtt_us": None if rtt is None
-          else rtt * 1e6, "rt_priority": rt_priority if prio else None,
-          "cpus": {"controller": cpus[0], "hil": cpus[1]} if cpus else None,
-          "memory_locked": locked}
+    rt = {
+        "loop": lp.as_dict(),
+        "empty_loop_floor": floor.as_dict(),
+        "link": res.link,
+        "controller": res.controller,
+        "hop": hop_stats(res.log.arrays(), 1.0),
+        "last_rtt_us": None if rtt is None else rtt * 1e6,
+        "rt_priority": rt_priority if prio else None,
+        "cpus": {"controller": cpus[0], "hil": cpus[1]} if cpus else None,
+        "memory_locked": locked,
+    }
     lock = run_hop(robot, lockstep_s or duration_s)
-    meets = (lp.achieved_rate_hz >= TARGETS["rate_min_hz"]
-             and lp.miss_fraction <= TARGETS["miss_fraction_max"]
-             and lp.jitter_p99_us <= TARGETS["jitter_p99_us_max"])
-    return {"machine": machine_info(), "duration_s": duration_s, "targets": TARGETS,
-            "meets_targets": bool(meets), "realtime_udp": rt, "hil": hil,
-            "hil_output_tail": hil_out.strip().splitlines()[-3:],
-            "lockstep": {"sim_s": lock.summary["duration_s"],
-                         "realtime_factor": lock.summary["loop"]["realtime_factor"],
-                         "compute_p50_us": lock.summary["loop"]["compute_p50_us"],
-                         "compute_p99_us": lock.summary["loop"]["compute_p99_us"]}}
+    meets = (
+        lp.achieved_rate_hz >= TARGETS["rate_min_hz"]
+        and lp.miss_fraction <= TARGETS["miss_fraction_max"]
+        and lp.jitter_p99_us <= TARGETS["jitter_p99_us_max"]
+    )
+    return {
+        "machine": machine_info(),
+        "duration_s": duration_s,
+        "targets": TARGETS,
+        "meets_targets": bool(meets),
+        "realtime_udp": rt,
+        "hil": hil,
+        "hil_output_tail": hil_out.strip().splitlines()[-3:],
+        "lockstep": {
+            "sim_s": lock.summary["duration_s"],
+            "realtime_factor": lock.summary["loop"]["realtime_factor"],
+            "compute_p50_us": lock.summary["loop"]["compute_p50_us"],
+            "compute_p99_us": lock.summary["loop"]["compute_p99_us"],
+        },
+    }

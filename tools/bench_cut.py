@@ -34,9 +34,14 @@ __all__ = ["bench_cut", "synthetic_edges", "synthetic_obstacles"]
 logger = logging.getLogger(__name__)
 
 
-def synthetic_edges(rng: np.random.Generator, n_edges: int, field_m: float = 20.0,
-                    step_m: float = 0.5, duration_s: float = 0.5, vmax_mps: float = 1.0
-                    ) -> NDArray[np.float64]:
+def synthetic_edges(
+    rng: np.random.Generator,
+    n_edges: int,
+    field_m: float = 20.0,
+    step_m: float = 0.5,
+    duration_s: float = 0.5,
+    vmax_mps: float = 1.0,
+) -> NDArray[np.float64]:
     """Random cubic Bézier edges.
 
     Returns:
@@ -49,16 +54,23 @@ def synthetic_edges(rng: np.random.Generator, n_edges: int, field_m: float = 20.
 
     def velocity() -> NDArray[np.float64]:
         a = rng.uniform(0.0, 2.0 * np.pi, n_edges)
-        return vmax_mps * np.sqrt(rng.uniform(0.0, 1.0, n_edges))[:, None] * np.c_[np.cos(a),
-                                                                                   np.sin(a)]
+        return (
+            vmax_mps
+            * np.sqrt(rng.uniform(0.0, 1.0, n_edges))[:, None]
+            * np.c_[np.cos(a), np.sin(a)]
+        )
 
     t3 = duration_s / 3.0
     return np.stack([p0, p0 + velocity() * t3, p3 - velocity() * t3, p3], axis=1)
 
 
-def synthetic_obstacles(rng: np.random.Generator, n_obstacles: int, field_m: float = 20.0,
-                        radius_m: tuple[float, float] = (0.1, 0.35),
-                        vertices: tuple[int, int] = (3, 6)) -> list[NDArray[np.float64]]:
+def synthetic_obstacles(
+    rng: np.random.Generator,
+    n_obstacles: int,
+    field_m: float = 20.0,
+    radius_m: tuple[float, float] = (0.1, 0.35),
+    vertices: tuple[int, int] = (3, 6),
+) -> list[NDArray[np.float64]]:
     """Random convex polygons (vertices on a circle, sorted by angle), either orientation.
 
     Returns:
@@ -70,22 +82,31 @@ def synthetic_obstacles(rng: np.random.Generator, n_obstacles: int, field_m: flo
         ang = np.sort(rng.uniform(0.0, 2.0 * np.pi, k))
         while np.max(np.diff(np.r_[ang, ang[0] + 2.0 * np.pi])) >= np.pi:  # keep it 2-D
             ang = np.sort(rng.uniform(0.0, 2.0 * np.pi, k))
-        poly = rng.uniform(0.0, field_m, 2) + rng.uniform(*radius_m) * np.c_[np.cos(ang),
-                                                                              np.sin(ang)]
+        poly = (
+            rng.uniform(0.0, field_m, 2) + rng.uniform(*radius_m) * np.c_[np.cos(ang), np.sin(ang)]
+        )
         out.append(poly[::-1].copy() if rng.random() < 0.5 else poly)
     return out
 
 
 def _stats(samples_ms: Sequence[float]) -> dict[str, float]:
     a = np.asarray(samples_ms, dtype=float)
-    return {"median_ms": round(float(np.median(a)), 3),
-            "p99_ms": round(float(np.percentile(a, 99)), 3),
-            "min_ms": round(float(a.min()), 3), "n": int(a.size)}
+    return {
+        "median_ms": round(float(np.median(a)), 3),
+        "p99_ms": round(float(np.percentile(a, 99)), 3),
+        "min_ms": round(float(a.min()), 3),
+        "n": int(a.size),
+    }
 
 
 def _variants(include_paper: bool, numpy_threads: Sequence[int]) -> list[tuple[str, dict]]:
-    out = [("exact/numpy" + ("" if n == 1 else f"-{n}threads"),
-            {"method": "exact", "backend": "numpy", "n_threads": n}) for n in numpy_threads]
+    out = [
+        (
+            "exact/numpy" + ("" if n == 1 else f"-{n}threads"),
+            {"method": "exact", "backend": "numpy", "n_threads": n},
+        )
+        for n in numpy_threads
+    ]
     if include_paper:
         out.append(("paper/numpy", {"method": "paper", "backend": "numpy"}))
     try:
@@ -99,10 +120,18 @@ def _variants(include_paper: bool, numpy_threads: Sequence[int]) -> list[tuple[s
     return out
 
 
-def bench_cut(n_edges: int = 50_000, n_obstacles: int = 500, margin_m: float = 0.1,
-              ticks: int = 30, paper_ticks: int = 20, seed: int = 0, field_m: float = 20.0,
-              include_paper: bool = True, numpy_threads: Sequence[int] = (1,),
-              torch_cpu_threads: int | None = 1) -> dict[str, object]:
+def bench_cut(
+    n_edges: int = 50_000,
+    n_obstacles: int = 500,
+    margin_m: float = 0.1,
+    ticks: int = 30,
+    paper_ticks: int = 20,
+    seed: int = 0,
+    field_m: float = 20.0,
+    include_paper: bool = True,
+    numpy_threads: Sequence[int] = (1,),
+    torch_cpu_threads: int | None = 1,
+) -> dict[str, object]:
     """Time every cut configuration on the synthetic forest.
 
     Args:
@@ -164,20 +193,32 @@ def bench_cut(n_edges: int = 50_000, n_obstacles: int = 500, margin_m: float = 0
         entry: dict[str, object] = _stats(samples)
         if restore is not None:
             entry["torch_threads"] = int(torch_cpu_threads)
-        entry["stage_median_ms"] = {k: round(float(np.median([o.stage_ms[k] for o in outs])), 3)
-                                    for k in outs[0].stage_ms}
+        entry["stage_median_ms"] = {
+            k: round(float(np.median([o.stage_ms[k] for o in outs])), 3) for k in outs[0].stage_ms
+        }
         for key in ("n_candidates", "n_certain_edges", "n_narrow", "n_qp"):
             entry[key] = int(np.mean([getattr(o, key) for o in outs]))
         entry["edges_kept"] = int(np.mean([o.num_kept for o in outs]))
-        entry["disagreeing_edges"] = int(sum(int(np.count_nonzero(o.keep != r))
-                                             for o, r in zip(outs, reference)))
-        entry["false_keeps"] = int(sum(int(np.count_nonzero(o.keep & ~r))
-                                       for o, r in zip(outs, reference)))
+        entry["disagreeing_edges"] = int(
+            sum(int(np.count_nonzero(o.keep != r)) for o, r in zip(outs, reference))
+        )
+        entry["false_keeps"] = int(
+            sum(int(np.count_nonzero(o.keep & ~r)) for o, r in zip(outs, reference))
+        )
         results[label] = entry
         logger.info("%s: median %.3f ms, p99 %.3f ms", label, entry["median_ms"], entry["p99_ms"])
-    return {"case": {"n_edges": n_edges, "n_obstacles": n_obstacles, "margin_m": margin_m,
-                     "field_m": field_m, "seed": seed},
-            "machine": machine_info(), "setup_ms": setup, "results": results}
+    return {
+        "case": {
+            "n_edges": n_edges,
+            "n_obstacles": n_obstacles,
+            "margin_m": margin_m,
+            "field_m": field_m,
+            "seed": seed,
+        },
+        "machine": machine_info(),
+        "setup_ms": setup,
+        "results": results,
+    }
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -192,8 +233,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    out = bench_cut(a.edges, a.obstacles, a.margin, a.ticks, a.paper_ticks, a.seed,
-                    include_paper=not a.no_paper, numpy_threads=a.threads)
+    out = bench_cut(
+        a.edges,
+        a.obstacles,
+        a.margin,
+        a.ticks,
+        a.paper_ticks,
+        a.seed,
+        include_paper=not a.no_paper,
+        numpy_threads=a.threads,
+    )
     sys.stdout.write(json.dumps(out, indent=2) + "\n")
     return 0
 

@@ -53,13 +53,17 @@ TARGETS_MS = {"separating_lines_median": 0.2, "mpc_step_p99": 3.0}
 
 def _stats(samples: Sequence[float]) -> dict:
     a = np.asarray(samples, dtype=float)
-    return {"median_ms": round(float(np.median(a)), 4),
-            "p99_ms": round(float(np.percentile(a, 99)), 4),
-            "max_ms": round(float(a.max()), 4), "n": int(a.size)}
+    return {
+        "median_ms": round(float(np.median(a)), 4),
+        "p99_ms": round(float(np.percentile(a, 99)), 4),
+        "max_ms": round(float(a.max()), 4),
+        "n": int(a.size),
+    }
 
 
-def _closed_loop(mpc: Mpc, graph: BezierTrajectory, obs: ObstacleSet, ticks: int,
-                 warmup: int) -> dict:
+def _closed_loop(
+    mpc: Mpc, graph: BezierTrajectory, obs: ObstacleSet, ticks: int, warmup: int
+) -> dict:
     """Run the receding horizon on the exact double integrator; time every step."""
     rh = RecedingHorizon(mpc, resolve_within_step=False)
     rh.set_path(graph, 0.0)
@@ -94,8 +98,11 @@ def _closed_loop(mpc: Mpc, graph: BezierTrajectory, obs: ObstacleSet, ticks: int
         "step": _stats(wall),
         "step_cpu": _stats(cpu),  # this thread's CPU time: less sensitive to other load
         "parts": {k: _stats(v) for k, v in parts.items()},
-        "osqp_iterations": {"median": float(np.median(iters)),
-                            "p99": float(np.percentile(iters, 99)), "max": int(max(iters))},
+        "osqp_iterations": {
+            "median": float(np.median(iters)),
+            "p99": float(np.percentile(iters, 99)),
+            "max": int(max(iters)),
+        },
         "statuses": statuses,
         "lines_per_solve_median": float(np.median(lines_n)),
         "executed_length_m": round(arc_length(executed), 4),
@@ -103,8 +110,9 @@ def _closed_loop(mpc: Mpc, graph: BezierTrajectory, obs: ObstacleSet, ticks: int
     }
 
 
-def _time_lines(warm_cps: list[np.ndarray], obs: ObstacleSet, near_m: float, k: int,
-                repeats: int = 5) -> dict:
+def _time_lines(
+    warm_cps: list[np.ndarray], obs: ObstacleSet, near_m: float, k: int, repeats: int = 5
+) -> dict:
     """The separating lines alone, on the closed loop's warm starts (N steps x all obstacles)."""
     samples, cpu = [], []
     for _ in range(repeats):
@@ -128,8 +136,13 @@ def _planner(scenario, cfg_path, robot: RobotConfig) -> tuple[Planner, object]:
 def bench_forest(robot: RobotConfig, ticks: int = 300, warmup: int = 20) -> dict:
     scenario, cfg_path = CASES["forest-500"]()
     planner, plan = _planner(scenario, cfg_path, robot)
-    out = {"case": "forest-500", "scenario": scenario.name, "obstacles": len(scenario.obstacles),
-           "limits": planner.limits.as_plan_dict(), "plan_status": plan.status.value}
+    out = {
+        "case": "forest-500",
+        "scenario": scenario.name,
+        "obstacles": len(scenario.obstacles),
+        "limits": planner.limits.as_plan_dict(),
+        "plan_status": plan.status.value,
+    }
     if not plan.ok:
         out["error"] = plan.message
         return out
@@ -140,18 +153,24 @@ def bench_forest(robot: RobotConfig, ticks: int = 300, warmup: int = 20) -> dict
     out["horizon_steps"], out["dt_s"] = mpc.N, mpc.dt
     out["mpc_step"] = loop
     out["separating_lines"] = _time_lines(warm_cps, obs, robot.mpc.near_m, mpc.K)
-    ref = refine_trajectory(plan.graph_trajectory,
-                            Mpc(offline_config(robot.mpc), planner.limits, planner.node_box), obs)
-    out["refine"] = {"graph_length_m": round(ref.graph_length_m, 4),
-                     "refined_length_m": round(ref.length_m, 4),
-                     "reduction_pct": round(100.0 * (1.0 - ref.length_m / ref.graph_length_m), 2),
-                     "duration_s": round(ref.trajectory.duration_s, 2), "solves": ref.solves,
-                     "elapsed_ms": round(ref.elapsed_ms, 1), "status": ref.status}
+    ref = refine_trajectory(
+        plan.graph_trajectory, Mpc(offline_config(robot.mpc), planner.limits, planner.node_box), obs
+    )
+    out["refine"] = {
+        "graph_length_m": round(ref.graph_length_m, 4),
+        "refined_length_m": round(ref.length_m, 4),
+        "reduction_pct": round(100.0 * (1.0 - ref.length_m / ref.graph_length_m), 2),
+        "duration_s": round(ref.trajectory.duration_s, 2),
+        "solves": ref.solves,
+        "elapsed_ms": round(ref.elapsed_ms, 1),
+        "status": ref.status,
+    }
     out["targets_ms"] = dict(TARGETS_MS)
     out["meets_targets"] = {
         "separating_lines_median": out["separating_lines"]["median_ms"]
         <= TARGETS_MS["separating_lines_median"],
-        "mpc_step_p99": loop["step"]["p99_ms"] <= TARGETS_MS["mpc_step_p99"]}
+        "mpc_step_p99": loop["step"]["p99_ms"] <= TARGETS_MS["mpc_step_p99"],
+    }
     return out
 
 
@@ -166,29 +185,46 @@ def bench_quality(robot: RobotConfig, seeds: Sequence[int]) -> dict:
             mpc = Mpc(offline_config(robot.mpc), planner.limits, planner.node_box)
             ref = refine_trajectory(plan.graph_trajectory, mpc, obs)
             fast, sigma = time_scale(ref.trajectory, planner.limits)
-            row.update(graph_length_m=round(ref.graph_length_m, 3),
-                       refined_length_m=round(ref.length_m, 3),
-                       duration_s=round(ref.trajectory.duration_s, 2),
-                       time_scaled_duration_s=round(fast.duration_s, 2),
-                       refine_ms=round(ref.elapsed_ms, 1), refined=ref.refined)
+            row.update(
+                graph_length_m=round(ref.graph_length_m, 3),
+                refined_length_m=round(ref.length_m, 3),
+                duration_s=round(ref.trajectory.duration_s, 2),
+                time_scaled_duration_s=round(fast.duration_s, 2),
+                refine_ms=round(ref.elapsed_ms, 1),
+                refined=ref.refined,
+            )
         rows.append(row)
     ok = [r for r in rows if "refined_length_m" in r]
     summary = {}
     if ok:
         for key in ("graph_length_m", "refined_length_m", "duration_s"):
             summary[f"mean_{key}"] = round(float(np.mean([r[key] for r in ok])), 3)
-    limits = resolve_limits(robot, generators.boxes(50, seed=int(seeds[0]), vmax_mps=2.0,
-                                                    amax_mps2=3.0),
-                            point_mass=True) if seeds else None
-    return {"case": "boxes-50", "limits": limits.as_plan_dict() if limits else {},
-            "seeds": rows, "summary": summary}
+    limits = (
+        resolve_limits(
+            robot,
+            generators.boxes(50, seed=int(seeds[0]), vmax_mps=2.0, amax_mps2=3.0),
+            point_mass=True,
+        )
+        if seeds
+        else None
+    )
+    return {
+        "case": "boxes-50",
+        "limits": limits.as_plan_dict() if limits else {},
+        "seeds": rows,
+        "summary": summary,
+    }
 
 
-def bench_mpc(*, ticks: int = 300, quality_seeds: Sequence[int] = range(5),
-              robot: RobotConfig | None = None) -> dict:
+def bench_mpc(
+    *, ticks: int = 300, quality_seeds: Sequence[int] = range(5), robot: RobotConfig | None = None
+) -> dict:
     """Run both cases and return the JSON-ready report."""
     robot = robot or load_robot()
-    return {"machine": machine_info(), "load_average": list(os.getloadavg()),
-            "mpc_config": dataclasses.asdict(robot.mpc),
-            "forest": bench_forest(robot, ticks=ticks),
-            "quality": bench_quality(robot, list(quality_seeds))}
+    return {
+        "machine": machine_info(),
+        "load_average": list(os.getloadavg()),
+        "mpc_config": dataclasses.asdict(robot.mpc),
+        "forest": bench_forest(robot, ticks=ticks),
+        "quality": bench_quality(robot, list(quality_seeds)),
+    }

@@ -58,16 +58,30 @@ from numpy.typing import ArrayLike, NDArray
 from polyhop.planning.scenario import Limits, Scenario
 from polyhop.tools.free_boxes import FreeBoxes
 
-__all__ = ["PEERS", "ADAPTERS", "PeerResult", "BezierPieces", "rest_to_rest", "missing",
-           "MEMORY_CAP_BYTES",
-           "drake_gcs", "fastpathplanning", "ompl_bitstar", "DEFAULT_TIME_LIMIT_S",
-           "DEFAULT_BITSTAR_BUDGET_S", "settings"]
+__all__ = [
+    "PEERS",
+    "ADAPTERS",
+    "PeerResult",
+    "BezierPieces",
+    "rest_to_rest",
+    "missing",
+    "MEMORY_CAP_BYTES",
+    "drake_gcs",
+    "fastpathplanning",
+    "ompl_bitstar",
+    "DEFAULT_TIME_LIMIT_S",
+    "DEFAULT_BITSTAR_BUDGET_S",
+    "settings",
+]
 
 _F64 = NDArray[np.float64]
 
 #: peer name -> the module that must be importable
-PEERS: dict[str, str] = {"drake_gcs": "pydrake", "fastpathplanning": "fastpathplanning",
-                         "ompl_bitstar": "ompl"}
+PEERS: dict[str, str] = {
+    "drake_gcs": "pydrake",
+    "fastpathplanning": "fastpathplanning",
+    "ompl_bitstar": "ompl",
+}
 DEFAULT_TIME_LIMIT_S = 120.0  # per peer and scenario, from the end of its preprocessing
 DEFAULT_BITSTAR_BUDGET_S = 2.0
 _SETUP_LIMIT_S = 600.0  # a child's imports and preprocessing
@@ -257,8 +271,10 @@ def _child_entry(fd: int) -> None:  # pragma: no cover - runs in the child proce
         target, kwargs = pickle.load(sys.stdin.buffer)
         result = globals()[target](lambda prep: send("ready", prep), **kwargs)
     except MemoryError as e:
-        result = {"status": "failed", "message": f"MemoryError (capped at "
-                                                 f"{MEMORY_CAP_BYTES >> 30} GiB): {e}"}
+        result = {
+            "status": "failed",
+            "message": f"MemoryError (capped at {MEMORY_CAP_BYTES >> 30} GiB): {e}",
+        }
     except BaseException as e:  # noqa: BLE001 - whatever a peer raises is its failure
         result = {"status": "failed", "message": f"{type(e).__name__}: {e}"}
     try:
@@ -270,8 +286,9 @@ def _child_entry(fd: int) -> None:  # pragma: no cover - runs in the child proce
         os._exit(0)
 
 
-def _run_isolated(target: str, kwargs: dict, *, time_limit_s: float,
-                  setup_limit_s: float = _SETUP_LIMIT_S) -> dict:
+def _run_isolated(
+    target: str, kwargs: dict, *, time_limit_s: float, setup_limit_s: float = _SETUP_LIMIT_S
+) -> dict:
     """``target(report, **kwargs)`` in a child Python (``sys.executable``), its solve bounded by
     ``time_limit_s`` counted from its "ready" message, the imports and preprocessing before it
     by ``setup_limit_s``. Returns the child's result dict (or a failed / timeout one) with
@@ -279,10 +296,17 @@ def _run_isolated(target: str, kwargs: dict, *, time_limit_s: float,
     dropped; the tail of its stderr is quoted when it fails."""
     rfd, wfd = os.pipe()
     err = tempfile.TemporaryFile()
-    code = ("import sys; from polyhop.tools.bench_peers import _child_entry; "
-            "_child_entry(int(sys.argv[1]))")
-    proc = subprocess.Popen([sys.executable, "-c", code, str(wfd)], stdin=subprocess.PIPE,
-                            stdout=subprocess.DEVNULL, stderr=err, pass_fds=(wfd,))
+    code = (
+        "import sys; from polyhop.tools.bench_peers import _child_entry; "
+        "_child_entry(int(sys.argv[1]))"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code, str(wfd)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.DEVNULL,
+        stderr=err,
+        pass_fds=(wfd,),
+    )
     os.close(wfd)
     prep: dict = {}
     buf = b""
@@ -300,8 +324,8 @@ def _run_isolated(target: str, kwargs: dict, *, time_limit_s: float,
         while True:
             while len(buf) >= 8 and len(buf) >= 8 + struct.unpack("<Q", buf[:8])[0]:
                 n = struct.unpack("<Q", buf[:8])[0]
-                kind, payload = pickle.loads(buf[8:8 + n])
-                buf = buf[8 + n:]
+                kind, payload = pickle.loads(buf[8 : 8 + n])
+                buf = buf[8 + n :]
                 if kind == "ready":
                     prep, stage = payload, "solve"
                     deadline = time.monotonic() + time_limit_s
@@ -322,10 +346,12 @@ def _run_isolated(target: str, kwargs: dict, *, time_limit_s: float,
                 chunk = os.read(rfd, 1 << 20)
                 if not chunk:
                     proc.wait(5)
-                    return {"status": "failed", "preprocessing_ms": prep,
-                            "message": f"the peer's process ended (exit code {proc.returncode}; "
-                                       f"its memory is capped at {MEMORY_CAP_BYTES >> 30} GiB)"
-                                       + tail()}
+                    return {
+                        "status": "failed",
+                        "preprocessing_ms": prep,
+                        "message": f"the peer's process ended (exit code {proc.returncode}; "
+                        f"its memory is capped at {MEMORY_CAP_BYTES >> 30} GiB)" + tail(),
+                    }
                 buf += chunk
     finally:
         if proc.poll() is None:
@@ -335,9 +361,18 @@ def _run_isolated(target: str, kwargs: dict, *, time_limit_s: float,
         err.close()
 
 
-def _gcs_child(report: Callable[[dict], None], *, start: list, goal: list, lower: _F64,
-               upper: _F64, edges: NDArray[np.int64], vmax: float, amax: float,
-               order: int = 3) -> dict:  # pragma: no cover - needs pydrake
+def _gcs_child(
+    report: Callable[[dict], None],
+    *,
+    start: list,
+    goal: list,
+    lower: _F64,
+    upper: _F64,
+    edges: NDArray[np.int64],
+    vmax: float,
+    amax: float,
+    order: int = 3,
+) -> dict:  # pragma: no cover - needs pydrake
     from pydrake.geometry.optimization import GraphOfConvexSetsOptions, HPolyhedron, Point
     from pydrake.planning import GcsTrajectoryOptimization
     from pydrake.solvers import SnoptSolver, SolverOptions
@@ -381,13 +416,20 @@ def _gcs_child(report: Callable[[dict], None], *, start: list, goal: list, lower
     t1 = time.perf_counter()
     traj, result = gcs.SolvePath(source, target, options)
     online_ms = 1e3 * (time.perf_counter() - t1)
-    info = {"regions": len(regions), "edges": len(pairs) + len(e_src.Edges())
-            + len(e_dst.Edges()), "h_max_s": round(h_max, 2),
-            "solver": result.get_solver_id().name(),
-            "solution_result": str(result.get_solution_result())}
+    info = {
+        "regions": len(regions),
+        "edges": len(pairs) + len(e_src.Edges()) + len(e_dst.Edges()),
+        "h_max_s": round(h_max, 2),
+        "solver": result.get_solver_id().name(),
+        "solution_result": str(result.get_solution_result()),
+    }
     if not result.is_success():
-        return {"status": "failed", "online_ms": online_ms, "info": info,
-                "message": f"SolvePath: {result.get_solution_result()}"}
+        return {
+            "status": "failed",
+            "online_ms": online_ms,
+            "info": info,
+            "message": f"SolvePath: {result.get_solution_result()}",
+        }
     breaks, pts = [], []
     for i in range(traj.get_number_of_segments()):
         seg = traj.segment(i)
@@ -398,12 +440,23 @@ def _gcs_child(report: Callable[[dict], None], *, start: list, goal: list, lower
             breaks.append(seg.start_time())
         pts.append(cp)
         breaks.append(seg.end_time())
-    return {"status": "ok", "online_ms": online_ms, "info": info,
-            "trajectory": {"breaks_s": np.asarray(breaks), "pieces": pts}}
+    return {
+        "status": "ok",
+        "online_ms": online_ms,
+        "info": info,
+        "trajectory": {"breaks_s": np.asarray(breaks), "pieces": pts},
+    }
 
 
-def _fpp_child(report: Callable[[dict], None], *, start: list, goal: list, lower: _F64,
-               upper: _F64, vmax: float) -> dict:  # pragma: no cover - needs fastpathplanning
+def _fpp_child(
+    report: Callable[[dict], None],
+    *,
+    start: list,
+    goal: list,
+    lower: _F64,
+    upper: _F64,
+    vmax: float,
+) -> dict:  # pragma: no cover - needs fastpathplanning
     import fastpathplanning as fpp
 
     t0 = time.perf_counter()
@@ -414,20 +467,41 @@ def _fpp_child(report: Callable[[dict], None], *, start: list, goal: list, lower
     zero = np.zeros(2)
     # the total time only scales the answer (one cost term): any value, retimed afterwards
     total = max(1.0, 2.0 * float(np.hypot(*(p1 - p0))) / vmax)
-    info = {"boxes": int(len(lower)), "line_graph_vertices": int(safe.G.number_of_nodes()),
-            "line_graph_edges": int(safe.G.number_of_edges())}
+    info = {
+        "boxes": int(len(lower)),
+        "line_graph_vertices": int(safe.G.number_of_nodes()),
+        "line_graph_edges": int(safe.G.number_of_edges()),
+    }
     t1 = time.perf_counter()
     try:
-        path = fpp.plan(safe, p0, p1, total, list(_FPP_ALPHA), der_init={1: zero},
-                        der_term={1: zero}, verbose=False)
+        path = fpp.plan(
+            safe,
+            p0,
+            p1,
+            total,
+            list(_FPP_ALPHA),
+            der_init={1: zero},
+            der_term={1: zero},
+            verbose=False,
+        )
         reverse = False
     except KeyError as e:
         # fpp 0.1.2's box-sequence reconstruction (LineGraph._succ_to_box_sequence) can step
         # onto the goal's own node and raise KeyError; the problem reversed is the same one
-        info["note"] = (f"fpp.plan raised KeyError {e} start->goal (its box-sequence "
-                        f"reconstruction); planned goal->start and reversed")
-        path = fpp.plan(safe, p1, p0, total, list(_FPP_ALPHA), der_init={1: zero},
-                        der_term={1: zero}, verbose=False)
+        info["note"] = (
+            f"fpp.plan raised KeyError {e} start->goal (its box-sequence "
+            f"reconstruction); planned goal->start and reversed"
+        )
+        path = fpp.plan(
+            safe,
+            p1,
+            p0,
+            total,
+            list(_FPP_ALPHA),
+            der_init={1: zero},
+            der_term={1: zero},
+            verbose=False,
+        )
         reverse = True
     online_ms = 1e3 * (time.perf_counter() - t1)
     breaks = np.asarray([path.beziers[0].a] + [b.b for b in path.beziers], dtype=float)
@@ -436,13 +510,24 @@ def _fpp_child(report: Callable[[dict], None], *, start: list, goal: list, lower
         breaks = breaks[-1] - breaks[::-1]
         pts = [p[::-1] for p in pts[::-1]]
     info["pieces"] = len(pts)
-    return {"status": "ok", "online_ms": online_ms, "info": info,
-            "trajectory": {"breaks_s": breaks, "pieces": pts}}
+    return {
+        "status": "ok",
+        "online_ms": online_ms,
+        "info": info,
+        "trajectory": {"breaks_s": breaks, "pieces": pts},
+    }
 
 
-def _ompl_child(report: Callable[[dict], None], *, workspace: list, obstacles: list,
-                start: list, goal: list, margin: float,
-                budget_s: float) -> dict:  # pragma: no cover - needs ompl
+def _ompl_child(
+    report: Callable[[dict], None],
+    *,
+    workspace: list,
+    obstacles: list,
+    start: list,
+    goal: list,
+    margin: float,
+    budget_s: float,
+) -> dict:  # pragma: no cover - needs ompl
     import shapely
     from ompl import base as ob
     from ompl import geometric as og
@@ -461,8 +546,7 @@ def _ompl_child(report: Callable[[dict], None], *, workspace: list, obstacles: l
     si = ob.SpaceInformation(space)
 
     def valid(s) -> bool:
-        return tree.query(shapely.Point(s[0], s[1]), predicate="dwithin",
-                          distance=clear).size == 0
+        return tree.query(shapely.Point(s[0], s[1]), predicate="dwithin", distance=clear).size == 0
 
     class Segments(ob.MotionValidator):
         """Exact: the whole segment keeps the margin (not states at a resolution)."""
@@ -491,11 +575,18 @@ def _ompl_child(report: Callable[[dict], None], *, workspace: list, obstacles: l
     t1 = time.perf_counter()
     status = setup.solve(float(budget_s))
     online_ms = 1e3 * (time.perf_counter() - t1)
-    info = {"budget_s": budget_s, "planner_status": str(status),
-            "motions_checked": Segments.checked}
+    info = {
+        "budget_s": budget_s,
+        "planner_status": str(status),
+        "motions_checked": Segments.checked,
+    }
     if not setup.haveExactSolutionPath():
-        return {"status": "failed", "online_ms": online_ms, "info": info,
-                "message": f"BIT* found no exact solution in {budget_s:g} s ({status})"}
+        return {
+            "status": "failed",
+            "online_ms": online_ms,
+            "info": info,
+            "message": f"BIT* found no exact solution in {budget_s:g} s ({status})",
+        }
     path = setup.getSolutionPath()
     pts = np.array([[s[0], s[1]] for s in path.getStates()], dtype=float)
     info["geometric_length_m"] = round(float(path.length()), 4)
@@ -510,10 +601,13 @@ def _result(out: dict, boxes: Optional[FreeBoxes]) -> PeerResult:
     prep = dict(out.get("preprocessing_ms") or {})
     if boxes is not None:
         prep = {"free_boxes": round(boxes.build_ms, 1), **prep}
-    r = PeerResult(status=out.get("status", "failed"), message=out.get("message", ""),
-                   online_ms=(None if out.get("online_ms") is None
-                              else round(float(out["online_ms"]), 1)),
-                   preprocessing_ms=prep, info=dict(out.get("info") or {}))
+    r = PeerResult(
+        status=out.get("status", "failed"),
+        message=out.get("message", ""),
+        online_ms=(None if out.get("online_ms") is None else round(float(out["online_ms"]), 1)),
+        preprocessing_ms=prep,
+        info=dict(out.get("info") or {}),
+    )
     if boxes is not None:
         r.info.setdefault("boxes", len(boxes))
     tr = out.get("trajectory")
@@ -534,8 +628,13 @@ def _boxes_usable(scenario: Scenario, boxes: Optional[FreeBoxes]) -> Optional[st
     return None
 
 
-def drake_gcs(scenario: Scenario, limits: Limits, boxes: FreeBoxes, *,
-              time_limit_s: float = DEFAULT_TIME_LIMIT_S) -> PeerResult:
+def drake_gcs(
+    scenario: Scenario,
+    limits: Limits,
+    boxes: FreeBoxes,
+    *,
+    time_limit_s: float = DEFAULT_TIME_LIMIT_S,
+) -> PeerResult:
     """Drake's ``GcsTrajectoryOptimization`` through the free boxes (module docstring)."""
     skip = missing("drake_gcs")
     if skip:
@@ -546,20 +645,37 @@ def drake_gcs(scenario: Scenario, limits: Limits, boxes: FreeBoxes, *,
     t0 = time.perf_counter()
     edges = boxes.overlaps()
     overlap_ms = 1e3 * (time.perf_counter() - t0)
-    out = _run_isolated("_gcs_child", dict(
-        start=list(scenario.start), goal=list(scenario.goal), lower=boxes.lower,
-        upper=boxes.upper, edges=edges, vmax=float(limits.vmax_mps),
-        amax=float(limits.amax_mps2)), time_limit_s=time_limit_s)
+    out = _run_isolated(
+        "_gcs_child",
+        dict(
+            start=list(scenario.start),
+            goal=list(scenario.goal),
+            lower=boxes.lower,
+            upper=boxes.upper,
+            edges=edges,
+            vmax=float(limits.vmax_mps),
+            amax=float(limits.amax_mps2),
+        ),
+        time_limit_s=time_limit_s,
+    )
     r = _result(out, boxes)
-    r.preprocessing_ms = {"free_boxes": r.preprocessing_ms.pop("free_boxes"),
-                          "box_overlaps": round(overlap_ms, 1), **r.preprocessing_ms}
+    r.preprocessing_ms = {
+        "free_boxes": r.preprocessing_ms.pop("free_boxes"),
+        "box_overlaps": round(overlap_ms, 1),
+        **r.preprocessing_ms,
+    }
     r.info.setdefault("regions", len(boxes))
     r.info.setdefault("region_edges", 2 * int(len(edges)))  # both directions, start/goal apart
     return r
 
 
-def fastpathplanning(scenario: Scenario, limits: Limits, boxes: FreeBoxes, *,
-                     time_limit_s: float = DEFAULT_TIME_LIMIT_S) -> PeerResult:
+def fastpathplanning(
+    scenario: Scenario,
+    limits: Limits,
+    boxes: FreeBoxes,
+    *,
+    time_limit_s: float = DEFAULT_TIME_LIMIT_S,
+) -> PeerResult:
     """fastpathplanning through the free boxes, retimed uniformly to the limits (module
     docstring)."""
     skip = missing("fastpathplanning")
@@ -568,9 +684,17 @@ def fastpathplanning(scenario: Scenario, limits: Limits, boxes: FreeBoxes, *,
     bad = _boxes_usable(scenario, boxes)
     if bad:
         return PeerResult("failed", bad, preprocessing_ms={"free_boxes": round(boxes.build_ms, 1)})
-    out = _run_isolated("_fpp_child", dict(
-        start=list(scenario.start), goal=list(scenario.goal), lower=boxes.lower,
-        upper=boxes.upper, vmax=float(limits.vmax_mps)), time_limit_s=time_limit_s)
+    out = _run_isolated(
+        "_fpp_child",
+        dict(
+            start=list(scenario.start),
+            goal=list(scenario.goal),
+            lower=boxes.lower,
+            upper=boxes.upper,
+            vmax=float(limits.vmax_mps),
+        ),
+        time_limit_s=time_limit_s,
+    )
     r = _result(out, boxes)
     if r.trajectory is not None:
         k = _limits_scale(r.trajectory, limits.vmax_mps, limits.amax_mps2) * _RETIME_SAFETY
@@ -580,18 +704,31 @@ def fastpathplanning(scenario: Scenario, limits: Limits, boxes: FreeBoxes, *,
     return r
 
 
-def ompl_bitstar(scenario: Scenario, limits: Limits, boxes: Optional[FreeBoxes] = None, *,
-                 time_limit_s: float = DEFAULT_TIME_LIMIT_S,
-                 budget_s: float = DEFAULT_BITSTAR_BUDGET_S) -> PeerResult:
+def ompl_bitstar(
+    scenario: Scenario,
+    limits: Limits,
+    boxes: Optional[FreeBoxes] = None,
+    *,
+    time_limit_s: float = DEFAULT_TIME_LIMIT_S,
+    budget_s: float = DEFAULT_BITSTAR_BUDGET_S,
+) -> PeerResult:
     """OMPL BIT*, a geometric reference timed rest to rest per segment (module docstring).
     ``boxes`` is not used."""
     skip = missing("ompl_bitstar")
     if skip:
         return PeerResult("skipped", skip)
-    out = _run_isolated("_ompl_child", dict(
-        workspace=list(scenario.workspace), obstacles=[np.asarray(o) for o in scenario.obstacles],
-        start=list(scenario.start), goal=list(scenario.goal), margin=float(limits.margin_m),
-        budget_s=float(budget_s)), time_limit_s=max(time_limit_s, budget_s + 30.0))
+    out = _run_isolated(
+        "_ompl_child",
+        dict(
+            workspace=list(scenario.workspace),
+            obstacles=[np.asarray(o) for o in scenario.obstacles],
+            start=list(scenario.start),
+            goal=list(scenario.goal),
+            margin=float(limits.margin_m),
+            budget_s=float(budget_s),
+        ),
+        time_limit_s=max(time_limit_s, budget_s + 30.0),
+    )
     r = _result(out, None)
     if r.status == "ok":
         r.trajectory = rest_to_rest(out["polyline"], limits.vmax_mps, limits.amax_mps2)
@@ -601,24 +738,34 @@ def ompl_bitstar(scenario: Scenario, limits: Limits, boxes: Optional[FreeBoxes] 
 
 #: peer name -> adapter
 ADAPTERS: dict[str, Callable[..., PeerResult]] = {
-    "drake_gcs": drake_gcs, "fastpathplanning": fastpathplanning, "ompl_bitstar": ompl_bitstar}
+    "drake_gcs": drake_gcs,
+    "fastpathplanning": fastpathplanning,
+    "ompl_bitstar": ompl_bitstar,
+}
 
 
 def settings(time_limit_s: "float | dict[str, float]", budget_s: float) -> dict[str, str]:
     """One line per peer: how it is set up (for the report); ``time_limit_s`` per peer or
     for all."""
-    lim = (time_limit_s if isinstance(time_limit_s, dict)
-           else {n: float(time_limit_s) for n in PEERS})
+    lim = (
+        time_limit_s if isinstance(time_limit_s, dict) else {n: float(time_limit_s) for n in PEERS}
+    )
     return {
-        "drake_gcs": (f"GcsTrajectoryOptimization over the free boxes, order 3, AddTimeCost(1) + "
-                      f"AddPathLengthCost(1), velocity bounds, nonlinear acceleration bounds, C1 "
-                      f"(AddContinuityConstraints(1)), zero velocity at source/target, convex "
-                      f"relaxation + up to 5 rounded paths (Clarabel, then SNOPT); solve limit "
-                      f"{lim['drake_gcs']:g} s"),
-        "fastpathplanning": (f"fpp.SafeSet(free boxes) + fpp.plan, alpha {list(_FPP_ALPHA)}, zero "
-                             f"end velocities; retimed uniformly to the limits (x "
-                             f"{_RETIME_SAFETY:g}); solve limit {lim['fastpathplanning']:g} s"),
-        "ompl_bitstar": (f"BIT*, path length objective, {budget_s:g} s budget, exact shapely "
-                         f"state and segment checks; timed rest to rest per segment at the "
-                         f"limits (a bound, BIT* has no timing)"),
+        "drake_gcs": (
+            f"GcsTrajectoryOptimization over the free boxes, order 3, AddTimeCost(1) + "
+            f"AddPathLengthCost(1), velocity bounds, nonlinear acceleration bounds, C1 "
+            f"(AddContinuityConstraints(1)), zero velocity at source/target, convex "
+            f"relaxation + up to 5 rounded paths (Clarabel, then SNOPT); solve limit "
+            f"{lim['drake_gcs']:g} s"
+        ),
+        "fastpathplanning": (
+            f"fpp.SafeSet(free boxes) + fpp.plan, alpha {list(_FPP_ALPHA)}, zero "
+            f"end velocities; retimed uniformly to the limits (x "
+            f"{_RETIME_SAFETY:g}); solve limit {lim['fastpathplanning']:g} s"
+        ),
+        "ompl_bitstar": (
+            f"BIT*, path length objective, {budget_s:g} s budget, exact shapely "
+            f"state and segment checks; timed rest to rest per segment at the "
+            f"limits (a bound, BIT* has no timing)"
+        ),
     }

@@ -32,8 +32,12 @@ log = logging.getLogger(__name__)
 
 def _pct(xs: list[float]) -> dict[str, float]:
     a = np.asarray(xs, dtype=float)
-    return {"p50": float(np.percentile(a, 50)), "p90": float(np.percentile(a, 90)),
-            "p99": float(np.percentile(a, 99)), "mean": float(a.mean())}
+    return {
+        "p50": float(np.percentile(a, 50)),
+        "p90": float(np.percentile(a, 90)),
+        "p99": float(np.percentile(a, 99)),
+        "mean": float(a.mean()),
+    }
 
 
 def _frames(tmp: Path):
@@ -45,15 +49,28 @@ def _frames(tmp: Path):
     from polyhop.planning.scenario import save_scenario
     from polyhop.tools.record import RecordOptions, record_sim
 
-    sc = generators.forest(7, seed=4, size_m=2.6, min_gap_m=0.08, clearance_m=0.25,
-                           radius_m=(0.13, 0.3))
-    sc = dataclasses.replace(sc, workspace=(0.0, 0.0, 3.0, 3.0),
-                             obstacles=tuple(p + 0.2 for p in sc.obstacles),
-                             start=(0.45, 0.45, 0.0, 0.0), goal=(2.55, 2.55, 0.0, 0.0))
+    sc = generators.forest(
+        7, seed=4, size_m=2.6, min_gap_m=0.08, clearance_m=0.25, radius_m=(0.13, 0.3)
+    )
+    sc = dataclasses.replace(
+        sc,
+        workspace=(0.0, 0.0, 3.0, 3.0),
+        obstacles=tuple(p + 0.2 for p in sc.obstacles),
+        start=(0.45, 0.45, 0.0, 0.0),
+        goal=(2.55, 2.55, 0.0, 0.0),
+    )
     save_scenario(sc, tmp / "scenario.yaml")
     rec = tmp / "rec"
-    record_sim(RecordOptions(scenario=tmp / "scenario.yaml", out=rec, duration_s=3.0, fps=10.0,
-                             moving=3, lighting="varying"))
+    record_sim(
+        RecordOptions(
+            scenario=tmp / "scenario.yaml",
+            out=rec,
+            duration_s=3.0,
+            fps=10.0,
+            moving=3,
+            lighting="varying",
+        )
+    )
     return rec
 
 
@@ -75,8 +92,9 @@ def _run_segmenter(name: str, seg_cfg, rec: Path, frames: int, prompted: bool) -
             from polyhop.tools.record import load_ground_truth
 
             gt = load_ground_truth(rec)[0]["polygons"]
-            prompts = [Prompt(*map(float, per.calibration.world_to_pixel(p).mean(axis=0)))
-                       for p in gt]
+            prompts = [
+                Prompt(*map(float, per.calibration.world_to_pixel(p).mean(axis=0))) for p in gt
+            ]
         per.process(images[0], prompts)  # warm-up (and the prompts)
         per.process(images[1])
         seg_ms, poly_ms, total = [], [], []
@@ -87,10 +105,17 @@ def _run_segmenter(name: str, seg_cfg, rec: Path, frames: int, prompted: bool) -
             total.append(1e3 * (time.perf_counter() - t0))
             seg_ms.append(res.timings_ms["segment"])
             poly_ms.append(res.timings_ms["polygons"])
-    return {"segmenter": name, "device": getattr(seg, "device", "cpu"), "frames": frames,
-            "size": [640, 480], "fps": 1e3 / float(np.median(total)),
-            "segment_ms": _pct(seg_ms), "polygons_ms": _pct(poly_ms), "latency_ms": _pct(total),
-            "obstacles": len(res.polygons)}
+    return {
+        "segmenter": name,
+        "device": getattr(seg, "device", "cpu"),
+        "frames": frames,
+        "size": [640, 480],
+        "fps": 1e3 / float(np.median(total)),
+        "segment_ms": _pct(seg_ms),
+        "polygons_ms": _pct(poly_ms),
+        "latency_ms": _pct(total),
+        "obstacles": len(res.polygons),
+    }
 
 
 def _service_latency(rec: Path) -> dict:
@@ -108,20 +133,29 @@ def _service_latency(rec: Path) -> dict:
     ports = [s.getsockname()[1] for s in socks]
     for s in socks:
         s.close()
-    profile = load_profile("local").with_listen({"perception": [f"tcp/127.0.0.1:{ports[0]}"],
-                                                 "bench": [f"tcp/127.0.0.1:{ports[1]}"]})
+    profile = load_profile("local").with_listen(
+        {"perception": [f"tcp/127.0.0.1:{ports[0]}"], "bench": [f"tcp/127.0.0.1:{ports[1]}"]}
+    )
     received: list[float] = []
     inbox = Inbox("bench")
     sub = Bus(profile, "bench").open()
-    sub.subscribe(inbox, "obstacles", "obstacles", timeout_s=10.0,
-                  on_message=lambda msg, ns: received.append((ns - msg.header.stamp_ns) / 1e6))
+    sub.subscribe(
+        inbox,
+        "obstacles",
+        "obstacles",
+        timeout_s=10.0,
+        on_message=lambda msg, ns: received.append((ns - msg.header.stamp_ns) / 1e6),
+    )
     bus = Bus(profile, "perception").open()
     try:
         cfg = PerceptionServiceConfig(
-            rate_hz=60.0, perception_config=str(rec / "perception.yaml"),
-            perception_overrides=(f"camera={{type: video, path: '{rec / 'video.mkv'}', "
-                                  f"realtime: true}}",),
-            wait_for_subscriber_s=5.0)
+            rate_hz=60.0,
+            perception_config=str(rec / "perception.yaml"),
+            perception_overrides=(
+                f"camera={{type: video, path: '{rec / 'video.mkv'}', realtime: true}}",
+            ),
+            wait_for_subscriber_s=5.0,
+        )
         svc = PerceptionService(cfg, ServiceContext(name="perception", bus=bus))
         runner = Runner(svc, RunnerConfig(rate_hz=cfg.rate_hz))
         svc.on_finished = runner.stop
@@ -133,10 +167,13 @@ def _service_latency(rec: Path) -> dict:
         bus.close()
         sub.close()
     rep = svc.report()
-    return {"frames": rep["frames"], "fps_video": 10.0,
-            "latency_ms": rep["latency_ms"],  # frame acquired -> obstacles published
-            "transport_ms": _pct(received) if received else None,
-            "process_ms": rep["process_ms"]}
+    return {
+        "frames": rep["frames"],
+        "fps_video": 10.0,
+        "latency_ms": rep["latency_ms"],  # frame acquired -> obstacles published
+        "transport_ms": _pct(received) if received else None,
+        "process_ms": rep["process_ms"],
+    }
 
 
 def bench_perception(which: list[str] | None = None, *, frames: int = 60) -> dict:
@@ -151,16 +188,24 @@ def bench_perception(which: list[str] | None = None, *, frames: int = 60) -> dic
         rec = _frames(Path(tmp))
         for name in which:
             if name == "opencv":
-                report["segmenters"].append(_run_segmenter("opencv", OpenCVSegmenterConfig(),
-                                                           rec, frames, False))
+                report["segmenters"].append(
+                    _run_segmenter("opencv", OpenCVSegmenterConfig(), rec, frames, False)
+                )
             elif name == "promptable":
                 if not DEFAULT_WEIGHTS.is_file():
-                    report["segmenters"].append({"segmenter": name,
-                                                 "skipped": f"no weights at {DEFAULT_WEIGHTS}"})
+                    report["segmenters"].append(
+                        {"segmenter": name, "skipped": f"no weights at {DEFAULT_WEIGHTS}"}
+                    )
                     continue
-                report["segmenters"].append(_run_segmenter(
-                    "promptable", PromptableSegmenterConfig(device="cpu", auto_prompt="none"),
-                    rec, frames, True))
+                report["segmenters"].append(
+                    _run_segmenter(
+                        "promptable",
+                        PromptableSegmenterConfig(device="cpu", auto_prompt="none"),
+                        rec,
+                        frames,
+                        True,
+                    )
+                )
                 try:
                     import torch
 
@@ -168,18 +213,36 @@ def bench_perception(which: list[str] | None = None, *, frames: int = 60) -> dic
                 except ImportError:
                     cuda = False
                 if cuda:
-                    report["segmenters"].append(_run_segmenter(
-                        "promptable", PromptableSegmenterConfig(device="cuda", auto_prompt="none"),
-                        rec, frames, True))
+                    report["segmenters"].append(
+                        _run_segmenter(
+                            "promptable",
+                            PromptableSegmenterConfig(device="cuda", auto_prompt="none"),
+                            rec,
+                            frames,
+                            True,
+                        )
+                    )
             elif name == "sam2":
                 ckpt = os.environ.get("POLYHOP_SAM2_CHECKPOINT")
                 if not sam2_available() or not ckpt:
-                    report["segmenters"].append({"segmenter": "sam2", "skipped": (
-                        "sam2 not installed" if not sam2_available() else
-                        "POLYHOP_SAM2_CHECKPOINT not set")})
+                    report["segmenters"].append(
+                        {
+                            "segmenter": "sam2",
+                            "skipped": (
+                                "sam2 not installed"
+                                if not sam2_available()
+                                else "POLYHOP_SAM2_CHECKPOINT not set"
+                            ),
+                        }
+                    )
                     continue
-                cfg = Sam2SegmenterConfig(checkpoint=Path(ckpt), mode="image", model_cfg=os.environ.get(
-                    "POLYHOP_SAM2_MODEL_CFG", "configs/sam2.1/sam2.1_hiera_s.yaml"))
+                cfg = Sam2SegmenterConfig(
+                    checkpoint=Path(ckpt),
+                    mode="image",
+                    model_cfg=os.environ.get(
+                        "POLYHOP_SAM2_MODEL_CFG", "configs/sam2.1/sam2.1_hiera_s.yaml"
+                    ),
+                )
                 report["segmenters"].append(_run_segmenter("sam2", cfg, rec, frames, True))
             else:
                 raise ValueError(f"unknown segmenter {name!r} (opencv, promptable, sam2)")

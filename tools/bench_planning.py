@@ -34,13 +34,20 @@ log = logging.getLogger(__name__)
 
 def _stats(samples_ms: list[float], cpu_ms: list[float] | None = None) -> dict:
     a = np.asarray(samples_ms, dtype=float)
-    out = {"median_ms": round(float(np.median(a)), 4),
-           "p99_ms": round(float(np.percentile(a, 99)), 4),
-           "min_ms": round(float(a.min()), 4), "n": int(a.size)}
+    out = {
+        "median_ms": round(float(np.median(a)), 4),
+        "p99_ms": round(float(np.percentile(a, 99)), 4),
+        "min_ms": round(float(a.min()), 4),
+        "n": int(a.size),
+    }
     if cpu_ms is not None:  # this thread's CPU time: what the other tenants disturb less
         c = np.asarray(cpu_ms, dtype=float)
-        out.update({"cpu_median_ms": round(float(np.median(c)), 4),
-                    "cpu_p99_ms": round(float(np.percentile(c, 99)), 4)})
+        out.update(
+            {
+                "cpu_median_ms": round(float(np.median(c)), 4),
+                "cpu_p99_ms": round(float(np.percentile(c, 99)), 4),
+            }
+        )
     return out
 
 
@@ -60,8 +67,9 @@ def _timed(fn: Callable[[], object]) -> tuple[float, float, object]:
     return 1e3 * (time.perf_counter() - t0), 1e3 * (time.thread_time() - c0), r
 
 
-def _one_moved(scenario: Scenario, ticks: int, seed: int = 1, step_m: float = 0.02
-               ) -> list[list[np.ndarray]]:
+def _one_moved(
+    scenario: Scenario, ticks: int, seed: int = 1, step_m: float = 0.02
+) -> list[list[np.ndarray]]:
     """Obstacle sets as the running stack sees them: each tick one random obstacle moves by
     ``step_m`` (the previous moves stay), the other polygons are identical."""
     rng = np.random.default_rng(seed)
@@ -107,10 +115,13 @@ def bench_incremental(planner: Planner, scenario: Scenario, margin_m: float, tic
                 updates.append(r.cut_update)
                 if cutter is inc:  # outside the timing: the answer against a full cut
                     differ += int(np.count_nonzero(r.keep != full.cut(obs).keep))
-            entry = {"cut": _stats(cut_ms), "search": _stats(search),
-                     "replan": _stats(plan_w, plan_c),
-                     "replan_hz": round(1e3 / float(np.median(plan_w)), 1),
-                     "cut_updates": {u: updates.count(u) for u in sorted(set(updates))}}
+            entry = {
+                "cut": _stats(cut_ms),
+                "search": _stats(search),
+                "replan": _stats(plan_w, plan_c),
+                "replan_hz": round(1e3 / float(np.median(plan_w)), 1),
+                "cut_updates": {u: updates.count(u) for u in sorted(set(updates))},
+            }
             if cutter is inc:
                 entry["edges_differing_from_full_cut"] = differ
             out[label] = entry
@@ -126,13 +137,16 @@ def bench_incremental(planner: Planner, scenario: Scenario, margin_m: float, tic
         plan_w.append(w)
         plan_c.append(c)
         updates.append(r.cut_update)
-    out["same_obstacles"] = {"replan": _stats(plan_w, plan_c),
-                             "cut_updates": {u: updates.count(u) for u in sorted(set(updates))}}
+    out["same_obstacles"] = {
+        "replan": _stats(plan_w, plan_c),
+        "cut_updates": {u: updates.count(u) for u in sorted(set(updates))},
+    }
     return out
 
 
-def _jittered(scenario: Scenario, ticks: int, seed: int = 0, sigma_m: float = 0.005
-              ) -> list[list[np.ndarray]]:
+def _jittered(
+    scenario: Scenario, ticks: int, seed: int = 0, sigma_m: float = 0.005
+) -> list[list[np.ndarray]]:
     """Obstacle sets that move a little every tick (5 mm rms), as a camera would report them."""
     rng = np.random.default_rng(seed)
     base = [np.asarray(p) for p in scenario.obstacles]
@@ -161,6 +175,7 @@ def _cut_variants(include_paper: bool) -> list[tuple[str, str, str | None]]:
     variants = [("exact", "numpy", None)]
     try:
         import torch
+
         variants.append(("exact", "torch", "cpu"))
         if torch.cuda.is_available():
             variants.append(("exact", "torch", "cuda"))
@@ -171,14 +186,22 @@ def _cut_variants(include_paper: bool) -> list[tuple[str, str, str | None]]:
     return variants
 
 
-def bench_case(name: str, scenario: Scenario, config: PlannerConfig, robot: RobotConfig, *,
-               ticks: int = 30, paper_ticks: int = 20) -> dict:
+def bench_case(
+    name: str,
+    scenario: Scenario,
+    config: PlannerConfig,
+    robot: RobotConfig,
+    *,
+    ticks: int = 30,
+    paper_ticks: int = 20,
+) -> dict:
     """Measure one case; the graph is built cold in a private cache, then loaded warm."""
     limits = resolve_limits(robot, scenario)
     tmp = Path(tempfile.mkdtemp(prefix="polyhop-bench-"))
     try:
-        cfg = dataclasses.replace(config, graph=dataclasses.replace(
-            config.graph, cache=True, cache_dir=str(tmp)))
+        cfg = dataclasses.replace(
+            config, graph=dataclasses.replace(config.graph, cache=True, cache_dir=str(tmp))
+        )
         t0 = time.perf_counter()
         planner = Planner(scenario.workspace, limits, cfg)
         cold_ms = 1e3 * (time.perf_counter() - t0)
@@ -201,6 +224,7 @@ def bench_case(name: str, scenario: Scenario, config: PlannerConfig, robot: Robo
             # torch's default intra-op pool spins against numpy on 2 cores; one thread is its
             # best CPU figure here (its value is CUDA)
             import torch
+
             threads = torch.get_num_threads()
             torch.set_num_threads(1)
         cutter = Cutter(planner.geometry, method=method, backend=backend, device=device)
@@ -234,11 +258,13 @@ def bench_case(name: str, scenario: Scenario, config: PlannerConfig, robot: Robo
         "case": name,
         "scenario": scenario.name,
         "obstacles": len(scenario.obstacles),
-        "graph": {"nodes": g.n_nodes, "edges": g.n_edges,
-                  "segment_duration_s": g.duration_s},
-        "build": {"cold_ms": round(cold_ms, 2), "graph_build_ms": round(graph_build_ms, 2),
-                  "graph_file_load": _stats(graph_load_ms),
-                  "planner_ready_from_cache": _stats(load_ms)},
+        "graph": {"nodes": g.n_nodes, "edges": g.n_edges, "segment_duration_s": g.duration_s},
+        "build": {
+            "cold_ms": round(cold_ms, 2),
+            "graph_build_ms": round(graph_build_ms, 2),
+            "graph_file_load": _stats(graph_load_ms),
+            "planner_ready_from_cache": _stats(load_ms),
+        },
         "pack_obstacles": _stats(pack_ms),
         "cut": cuts,
         "search": _stats(search_ms),
@@ -249,8 +275,13 @@ def bench_case(name: str, scenario: Scenario, config: PlannerConfig, robot: Robo
     }
 
 
-def bench_planning(cases: list[str] | None = None, *, ticks: int = 30, paper_ticks: int = 20,
-                   robot: RobotConfig | None = None) -> dict:
+def bench_planning(
+    cases: list[str] | None = None,
+    *,
+    ticks: int = 30,
+    paper_ticks: int = 20,
+    robot: RobotConfig | None = None,
+) -> dict:
     """Run the named cases (default all) and return the JSON-ready report."""
     robot = robot or load_robot()
     out = {"machine": machine_info(), "ticks": ticks, "cases": []}
@@ -260,6 +291,7 @@ def bench_planning(cases: list[str] | None = None, *, ticks: int = 30, paper_tic
         scenario, cfg_path = CASES[name]()
         config = load_config(PlannerConfig, cfg_path)
         log.info("bench %s: %s", name, scenario.summary())
-        out["cases"].append(bench_case(name, scenario, config, robot, ticks=ticks,
-                                       paper_ticks=paper_ticks))
+        out["cases"].append(
+            bench_case(name, scenario, config, robot, ticks=ticks, paper_ticks=paper_ticks)
+        )
     return out

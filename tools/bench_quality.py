@@ -42,8 +42,17 @@ from polyhop.tools import bench_peers
 from polyhop.tools.free_boxes import FreeBoxes, free_boxes
 from polyhop.tools.judge import judge
 
-__all__ = ["LIMITS", "SCENARIOS", "bench_quality", "unknown_scenarios", "TARGET_ONLINE_MS",
-           "TARGET_LENGTH_RATIO", "select_peers", "peer_time_limits", "bench_peers_on"]
+__all__ = [
+    "LIMITS",
+    "SCENARIOS",
+    "bench_quality",
+    "unknown_scenarios",
+    "TARGET_ONLINE_MS",
+    "TARGET_LENGTH_RATIO",
+    "select_peers",
+    "peer_time_limits",
+    "bench_peers_on",
+]
 
 log = logging.getLogger(__name__)
 
@@ -61,8 +70,10 @@ def _movingai(stem: str, scen: str, cell_m: float, rank: int) -> Callable[[], Sc
     def make() -> Scenario:
         rows = generators.read_movingai_scen(_DATA / scen)
         order = np.argsort([-r.optimal_length for r in rows], kind="stable")
-        return generators.from_movingai(_DATA / stem, _DATA / scen, row=int(order[rank]),
-                                        cell_m=cell_m, limits=LIMITS)
+        return generators.from_movingai(
+            _DATA / stem, _DATA / scen, row=int(order[rank]), cell_m=cell_m, limits=LIMITS
+        )
+
     return make
 
 
@@ -71,15 +82,34 @@ SCENARIOS: dict[str, tuple[Callable[[], Scenario], str]] = {
     "maze-20x30": (lambda: generators.maze(20, 30, seed=0, limits=LIMITS), "maze.yaml"),
     "forest-200": (lambda: generators.forest(200, seed=0, limits=LIMITS), "forest.yaml"),
     "forest-500": (lambda: generators.forest(500, seed=0, limits=LIMITS), "forest.yaml"),
-    **{f"boxes-50-s{s}": ((lambda s=s: generators.boxes(
-        50, seed=s, vmax_mps=LIMITS.vmax_mps, amax_mps2=LIMITS.amax_mps2,
-        margin_m=LIMITS.margin_m)), "default.yaml") for s in range(5)},
-    **{f"movingai-random-32-r{k}": (_movingai("random-32-32-20.map",
-                                              "random-32-32-20-random-1.scen", 0.4, k),
-                                    "default.yaml") for k in range(2)},
-    **{f"movingai-arena-r{k}": (_movingai("arena.map", "arena.map.scen", 0.25, k),
-                                "default.yaml") for k in range(2)},
+    **{
+        f"boxes-50-s{s}": (
+            (
+                lambda s=s: generators.boxes(
+                    50,
+                    seed=s,
+                    vmax_mps=LIMITS.vmax_mps,
+                    amax_mps2=LIMITS.amax_mps2,
+                    margin_m=LIMITS.margin_m,
+                )
+            ),
+            "default.yaml",
+        )
+        for s in range(5)
+    },
+    **{
+        f"movingai-random-32-r{k}": (
+            _movingai("random-32-32-20.map", "random-32-32-20-random-1.scen", 0.4, k),
+            "default.yaml",
+        )
+        for k in range(2)
+    },
+    **{
+        f"movingai-arena-r{k}": (_movingai("arena.map", "arena.map.scen", 0.25, k), "default.yaml")
+        for k in range(2)
+    },
 }
+
 
 def select_peers(spec: Optional[str]) -> list[str]:
     """Peer names from ``--peers``: ``all`` / None (every peer; missing ones are reported
@@ -91,8 +121,9 @@ def select_peers(spec: Optional[str]) -> list[str]:
     names = [n.strip() for n in spec.split(",") if n.strip()]
     unknown = [n for n in names if n not in bench_peers.PEERS]
     if unknown:
-        raise ValueError(f"unknown peers {unknown}; known: {', '.join(bench_peers.PEERS)}, all, "
-                         f"none")
+        raise ValueError(
+            f"unknown peers {unknown}; known: {', '.join(bench_peers.PEERS)}, all, none"
+        )
     return names
 
 
@@ -119,9 +150,16 @@ def _version(module: str) -> str:
 
 
 def _judged(traj, scenario: Scenario, lim) -> dict:
-    return judge(traj, obstacles=scenario.obstacles, margin_m=lim.margin_m,
-                 vmax_mps=lim.vmax_mps, amax_mps2=lim.amax_mps2, start=scenario.start,
-                 goal=scenario.goal, workspace=scenario.workspace).as_dict()
+    return judge(
+        traj,
+        obstacles=scenario.obstacles,
+        margin_m=lim.margin_m,
+        vmax_mps=lim.vmax_mps,
+        amax_mps2=lim.amax_mps2,
+        start=scenario.start,
+        goal=scenario.goal,
+        workspace=scenario.workspace,
+    ).as_dict()
 
 
 def peer_time_limits(spec: Optional[str]) -> dict[str, float]:
@@ -140,17 +178,23 @@ def peer_time_limits(spec: Optional[str]) -> dict[str, float]:
         if not seconds > 0:
             raise ValueError(f"peer time limit {item!r} must be > 0 s")
         if name and name not in bench_peers.PEERS:
-            raise ValueError(f"unknown peer {name!r} in {item!r}; known: "
-                             f"{', '.join(bench_peers.PEERS)}")
-        for n in ([name] if name else out):
+            raise ValueError(
+                f"unknown peer {name!r} in {item!r}; known: {', '.join(bench_peers.PEERS)}"
+            )
+        for n in [name] if name else out:
             out[n] = seconds
     return out
 
 
-def bench_peers_on(name: str, scenario: Scenario, selected: list[str], *,
-                   time_limit_s: "float | dict[str, float]" = bench_peers.DEFAULT_TIME_LIMIT_S,
-                   bitstar_budget_s: float = bench_peers.DEFAULT_BITSTAR_BUDGET_S,
-                   robot: Optional[RobotConfig] = None) -> tuple[dict, Optional[dict]]:
+def bench_peers_on(
+    name: str,
+    scenario: Scenario,
+    selected: list[str],
+    *,
+    time_limit_s: "float | dict[str, float]" = bench_peers.DEFAULT_TIME_LIMIT_S,
+    bitstar_budget_s: float = bench_peers.DEFAULT_BITSTAR_BUDGET_S,
+    robot: Optional[RobotConfig] = None,
+) -> tuple[dict, Optional[dict]]:
     """Every peer on ``scenario`` (the limits polyhop plans with); ``(peers entry, free-box
     facts or None)``. Peers not in ``selected`` or not installed are reported skipped."""
     robot = load_robot() if robot is None else robot
@@ -159,13 +203,21 @@ def bench_peers_on(name: str, scenario: Scenario, selected: list[str], *,
     boxes: Optional[FreeBoxes] = None
     box_facts = None
     if any(n in ("drake_gcs", "fastpathplanning") for n in run):
-        boxes = free_boxes(scenario.workspace, scenario.obstacles, lim.margin_m,
-                           resolution_m=BOX_RESOLUTION_M.get(name),
-                           points=[scenario.start[:2], scenario.goal[:2]])
-        box_facts = {"boxes": len(boxes), "resolution_m": round(boxes.resolution_m[0], 4),
-                     "grid": list(boxes.grid_shape), "overlaps": int(len(boxes.overlaps())),
-                     "build_ms": round(boxes.build_ms, 1),
-                     "uncovered_points": boxes.uncovered.tolist()}
+        boxes = free_boxes(
+            scenario.workspace,
+            scenario.obstacles,
+            lim.margin_m,
+            resolution_m=BOX_RESOLUTION_M.get(name),
+            points=[scenario.start[:2], scenario.goal[:2]],
+        )
+        box_facts = {
+            "boxes": len(boxes),
+            "resolution_m": round(boxes.resolution_m[0], 4),
+            "grid": list(boxes.grid_shape),
+            "overlaps": int(len(boxes.overlaps())),
+            "build_ms": round(boxes.build_ms, 1),
+            "uncovered_points": boxes.uncovered.tolist(),
+        }
     out: dict = {}
     for peer in bench_peers.PEERS:
         skip = bench_peers.missing(peer)
@@ -175,17 +227,30 @@ def bench_peers_on(name: str, scenario: Scenario, selected: list[str], *,
             out[peer] = {"status": "skipped", "message": skip}
             continue
         log.info("bench quality: %s: %s", name, peer)
-        kw: dict = {"time_limit_s": (time_limit_s[peer] if isinstance(time_limit_s, dict)
-                                     else float(time_limit_s))}
+        kw: dict = {
+            "time_limit_s": (
+                time_limit_s[peer] if isinstance(time_limit_s, dict) else float(time_limit_s)
+            )
+        }
         if peer == "ompl_bitstar":
             kw["budget_s"] = bitstar_budget_s
         r = bench_peers.ADAPTERS[peer](scenario, lim, boxes, **kw)
-        e: dict = {"status": r.status, "message": r.message, "online_ms": r.online_ms,
-                   "preprocessing_ms": r.preprocessing_ms, "info": r.info}
+        e: dict = {
+            "status": r.status,
+            "message": r.message,
+            "online_ms": r.online_ms,
+            "preprocessing_ms": r.preprocessing_ms,
+            "info": r.info,
+        }
         if r.trajectory is not None:
             j = _judged(r.trajectory, scenario, lim)
-            e.update({"length_m": round(j["length_m"], 3),
-                      "duration_s": round(j["duration_s"], 3), "judge": j})
+            e.update(
+                {
+                    "length_m": round(j["length_m"], 3),
+                    "duration_s": round(j["duration_s"], 3),
+                    "judge": j,
+                }
+            )
         out[peer] = e
     return out, box_facts
 
@@ -208,8 +273,9 @@ def _peer_targets(case: dict) -> dict:
     peer's whole judgement passed)."""
     n = case["scenario"]
     peers = case.get("peers", {})
-    answered = {k: v for k, v in peers.items()
-                if v.get("status") == "ok" and v.get("judge", {}).get("ok")}
+    answered = {
+        k: v for k, v in peers.items() if v.get("status") == "ok" and v.get("judge", {}).get("ok")
+    }
     paths = {k: v for k, v in peers.items() if v.get("status") == "ok" and _path_valid(v)}
 
     def why_none(names: list[str]) -> str:
@@ -217,11 +283,14 @@ def _peer_targets(case: dict) -> dict:
         for k in names:
             v = peers.get(k, {"status": "skipped", "message": "not run"})
             if v.get("status") == "ok":
-                parts.append(f"{k}: its trajectory failed the judge: "
-                             + "; ".join(v.get("judge", {}).get("failures", [])))
+                parts.append(
+                    f"{k}: its trajectory failed the judge: "
+                    + "; ".join(v.get("judge", {}).get("failures", []))
+                )
             else:
-                parts.append(f"{k}: {v.get('status')}"
-                             + (f" ({v['message']})" if v.get("message") else ""))
+                parts.append(
+                    f"{k}: {v.get('status')}" + (f" ({v['message']})" if v.get("message") else "")
+                )
         return "no peer answer (" + "; ".join(parts) + ")" if parts else "no peer answer"
 
     out: dict = {}
@@ -229,29 +298,50 @@ def _peer_targets(case: dict) -> dict:
     g = answered.get("drake_gcs")
     if g is None or not have:
         out[f"{n}_duration_vs_gcs"] = {
-            "met": None, "note": why_none(["drake_gcs"]) if have else "polyhop did not answer"}
+            "met": None,
+            "note": why_none(["drake_gcs"]) if have else "polyhop did not answer",
+        }
     else:
         d, gd = case["duration_s"], g["duration_s"]
-        out[f"{n}_duration_vs_gcs"] = {"polyhop_s": d, "gcs_s": gd, "ratio": round(d / gd, 4),
-                                       "met": d <= gd, "over_by_s": round(max(0.0, d - gd), 3)}
+        out[f"{n}_duration_vs_gcs"] = {
+            "polyhop_s": d,
+            "gcs_s": gd,
+            "ratio": round(d / gd, 4),
+            "met": d <= gd,
+            "over_by_s": round(max(0.0, d - gd), 3),
+        }
     if not paths or not have:
         out[f"{n}_length_vs_peers"] = {
-            "met": None, "note": why_none(list(peers)) if have else "polyhop did not answer"}
+            "met": None,
+            "note": why_none(list(peers)) if have else "polyhop did not answer",
+        }
     else:
         best = min(paths, key=lambda k: paths[k]["length_m"])
         lp, length = paths[best]["length_m"], case["length_m"]
         bound = TARGET_LENGTH_RATIO * lp
         out[f"{n}_length_vs_peers"] = {
-            "polyhop_m": length, "shortest_peer_m": lp, "shortest_peer": best,
+            "polyhop_m": length,
+            "shortest_peer_m": lp,
+            "shortest_peer": best,
             "shortest_peer_judge_ok": bool(paths[best]["judge"]["ok"]),
-            "ratio": round(length / lp, 4), "target_ratio": TARGET_LENGTH_RATIO,
-            "met": length <= bound, "over_by_m": round(max(0.0, length - bound), 3),
-            "over_by_ratio": round(max(0.0, length / lp - TARGET_LENGTH_RATIO), 4)}
+            "ratio": round(length / lp, 4),
+            "target_ratio": TARGET_LENGTH_RATIO,
+            "met": length <= bound,
+            "over_by_m": round(max(0.0, length - bound), 3),
+            "over_by_ratio": round(max(0.0, length / lp - TARGET_LENGTH_RATIO), 4),
+        }
     return out
 
 
-def bench_one(name: str, scenario: Scenario, config_file: str, *, repeats: int = 5,
-              cache_dir: Optional[str] = None, robot: Optional[RobotConfig] = None) -> dict:
+def bench_one(
+    name: str,
+    scenario: Scenario,
+    config_file: str,
+    *,
+    repeats: int = 5,
+    cache_dir: Optional[str] = None,
+    robot: Optional[RobotConfig] = None,
+) -> dict:
     """Plan ``scenario`` with polyhop (objective from the config: weighted by default), time
     it, judge the trajectory; one report entry. ``robot``: the default robot config if None
     (the scenario's limits override its own)."""
@@ -271,27 +361,46 @@ def bench_one(name: str, scenario: Scenario, config_file: str, *, repeats: int =
         t0 = time.perf_counter()
         r = planner.plan(scenario.start, scenario.goal, obs)
         walls.append(1e3 * (time.perf_counter() - t0))
-    entry: dict = {"scenario": name, "obstacles": len(scenario.obstacles),
-                   "workspace": list(scenario.workspace), "planner_config": config_file,
-                   "objective": cfg.objective,
-                   "preprocessing_ms": {"planner_ready": round(ready_ms, 1),
-                                        "graph_build_or_load": round(planner.build_ms, 1)},
-                   "graph": {"nodes": planner.graph.n_nodes,
-                             "edges": int(len(planner.graph.src))},
-                   "status": r.status.value, "message": r.message}
+    entry: dict = {
+        "scenario": name,
+        "obstacles": len(scenario.obstacles),
+        "workspace": list(scenario.workspace),
+        "planner_config": config_file,
+        "objective": cfg.objective,
+        "preprocessing_ms": {
+            "planner_ready": round(ready_ms, 1),
+            "graph_build_or_load": round(planner.build_ms, 1),
+        },
+        "graph": {"nodes": planner.graph.n_nodes, "edges": int(len(planner.graph.src))},
+        "status": r.status.value,
+        "message": r.message,
+    }
     if not r.ok:
         return entry
-    j = judge(r.trajectory, obstacles=scenario.obstacles, margin_m=lim.margin_m,
-              vmax_mps=lim.vmax_mps, amax_mps2=lim.amax_mps2, start=scenario.start,
-              goal=scenario.goal, workspace=scenario.workspace)
-    entry.update({
-        "length_m": round(j.length_m, 3), "duration_s": round(j.duration_s, 3),
-        "graph_path_duration_s": round(r.graph_trajectory.duration_s, 3),
-        "online_ms": {"median": round(float(np.median(walls)), 2),
-                      "min": round(float(np.min(walls)), 2), "n": len(walls),
-                      "stages_last": {k: round(float(v), 2) for k, v in r.timings_ms.items()}},
-        "judge": j.as_dict(),
-    })
+    j = judge(
+        r.trajectory,
+        obstacles=scenario.obstacles,
+        margin_m=lim.margin_m,
+        vmax_mps=lim.vmax_mps,
+        amax_mps2=lim.amax_mps2,
+        start=scenario.start,
+        goal=scenario.goal,
+        workspace=scenario.workspace,
+    )
+    entry.update(
+        {
+            "length_m": round(j.length_m, 3),
+            "duration_s": round(j.duration_s, 3),
+            "graph_path_duration_s": round(r.graph_trajectory.duration_s, 3),
+            "online_ms": {
+                "median": round(float(np.median(walls)), 2),
+                "min": round(float(np.min(walls)), 2),
+                "n": len(walls),
+                "stages_last": {k: round(float(v), 2) for k, v in r.timings_ms.items()},
+            },
+            "judge": j.as_dict(),
+        }
+    )
     return entry
 
 
@@ -301,10 +410,15 @@ def unknown_scenarios(names: list[str]) -> str:
     return f"unknown scenarios {unknown}; known: {', '.join(SCENARIOS)}" if unknown else ""
 
 
-def bench_quality(names: Optional[list[str]] = None, *, repeats: int = 5,
-                  cache_dir: Optional[str] = None, peers: Optional[list[str]] = None,
-                  peer_time_limit_s: "float | dict[str, float]" = bench_peers.DEFAULT_TIME_LIMIT_S,
-                  bitstar_budget_s: float = bench_peers.DEFAULT_BITSTAR_BUDGET_S) -> dict:
+def bench_quality(
+    names: Optional[list[str]] = None,
+    *,
+    repeats: int = 5,
+    cache_dir: Optional[str] = None,
+    peers: Optional[list[str]] = None,
+    peer_time_limit_s: "float | dict[str, float]" = bench_peers.DEFAULT_TIME_LIMIT_S,
+    bitstar_budget_s: float = bench_peers.DEFAULT_BITSTAR_BUDGET_S,
+) -> dict:
     """Every scenario of ``names`` (default all of :data:`SCENARIOS`): the JSON report.
 
     ``peers``: the peers to run (default every one; those not installed are reported skipped),
@@ -315,8 +429,11 @@ def bench_quality(names: Optional[list[str]] = None, *, repeats: int = 5,
     if problem:
         raise ValueError(problem)
     selected = list(bench_peers.PEERS) if peers is None else list(peers)
-    limits_s = (dict(peer_time_limit_s) if isinstance(peer_time_limit_s, dict)
-                else {n: float(peer_time_limit_s) for n in bench_peers.PEERS})
+    limits_s = (
+        dict(peer_time_limit_s)
+        if isinstance(peer_time_limit_s, dict)
+        else {n: float(peer_time_limit_s) for n in bench_peers.PEERS}
+    )
     robot = load_robot()
     cases = []
     targets: dict = {}
@@ -326,8 +443,13 @@ def bench_quality(names: Optional[list[str]] = None, *, repeats: int = 5,
         scenario = make()
         case = bench_one(n, scenario, cfg, repeats=repeats, cache_dir=cache_dir, robot=robot)
         case["peers"], box_facts = bench_peers_on(
-            n, scenario, selected, time_limit_s=limits_s,
-            bitstar_budget_s=bitstar_budget_s, robot=robot)
+            n,
+            scenario,
+            selected,
+            time_limit_s=limits_s,
+            bitstar_budget_s=bitstar_budget_s,
+            robot=robot,
+        )
         if box_facts is not None:
             case["free_boxes"] = box_facts
         cases.append(case)
@@ -336,18 +458,33 @@ def bench_quality(names: Optional[list[str]] = None, *, repeats: int = 5,
         c = next((c for c in cases if c["scenario"] == n and "online_ms" in c), None)
         if c is not None:
             med = c["online_ms"]["median"]
-            targets[f"{n}_online_ms"] = {"median": med, "target": TARGET_ONLINE_MS,
-                                         "met": med <= TARGET_ONLINE_MS,
-                                         "over_by": round(max(0.0, med - TARGET_ONLINE_MS), 2)}
-    return {"machine": machine_info(), "point_mass": True,
-            "limits": {"vmax_mps": LIMITS.vmax_mps,
-                                                  "amax_mps2": LIMITS.amax_mps2,
-                                                  "margin_m": LIMITS.margin_m},
-            "peers": _peers(selected),
-            "peer_settings": bench_peers.settings(limits_s, bitstar_budget_s),
-            "cases": cases, "targets": targets,
-            "all_judged_ok": all(c.get("judge", {}).get("ok", False) for c in cases
-                                 if c["status"] == "ok"),
-            "peers_judged": {p: {c["scenario"]: c["peers"][p]["judge"]["ok"] for c in cases
-                                 if "judge" in c["peers"].get(p, {})}
-                             for p in bench_peers.PEERS}}
+            targets[f"{n}_online_ms"] = {
+                "median": med,
+                "target": TARGET_ONLINE_MS,
+                "met": med <= TARGET_ONLINE_MS,
+                "over_by": round(max(0.0, med - TARGET_ONLINE_MS), 2),
+            }
+    return {
+        "machine": machine_info(),
+        "point_mass": True,
+        "limits": {
+            "vmax_mps": LIMITS.vmax_mps,
+            "amax_mps2": LIMITS.amax_mps2,
+            "margin_m": LIMITS.margin_m,
+        },
+        "peers": _peers(selected),
+        "peer_settings": bench_peers.settings(limits_s, bitstar_budget_s),
+        "cases": cases,
+        "targets": targets,
+        "all_judged_ok": all(
+            c.get("judge", {}).get("ok", False) for c in cases if c["status"] == "ok"
+        ),
+        "peers_judged": {
+            p: {
+                c["scenario"]: c["peers"][p]["judge"]["ok"]
+                for c in cases
+                if "judge" in c["peers"].get(p, {})
+            }
+            for p in bench_peers.PEERS
+        },
+    }

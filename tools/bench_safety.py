@@ -44,14 +44,30 @@ __all__ = ["bench_safety", "FAULTS", "TARGETS"]
 
 log = logging.getLogger(__name__)
 
-FAULTS = ("none", "kill:mpc", "stop:mpc", "crashloop:mpc", "kill:planner", "stop:planner",
-          "kill:control", "stop:control", "kill:viz", "kill:sim", "kill:launcher")
-TARGETS = {"contacts": 0, "falls_not_from_control": 0, "input_bound_violations": 0,
-           "restart_to_running_s": 1.5, "brake_reaction_ms": 50.0}
-_SCENES = {"forest": ("deploy/scenarios/forest-small.yaml",
-                      "configs/services/planner-small.yaml"),
-           "maze": ("deploy/scenarios/maze-small.yaml",
-                    "configs/services/planner-maze-small.yaml")}
+FAULTS = (
+    "none",
+    "kill:mpc",
+    "stop:mpc",
+    "crashloop:mpc",
+    "kill:planner",
+    "stop:planner",
+    "kill:control",
+    "stop:control",
+    "kill:viz",
+    "kill:sim",
+    "kill:launcher",
+)
+TARGETS = {
+    "contacts": 0,
+    "falls_not_from_control": 0,
+    "input_bound_violations": 0,
+    "restart_to_running_s": 1.5,
+    "brake_reaction_ms": 50.0,
+}
+_SCENES = {
+    "forest": ("deploy/scenarios/forest-small.yaml", "configs/services/planner-small.yaml"),
+    "maze": ("deploy/scenarios/maze-small.yaml", "configs/services/planner-maze-small.yaml"),
+}
 
 
 #: The movable obstacle every scene gets: a 0.1 m box parked in a corner, which the moves put
@@ -73,18 +89,30 @@ def _scene(kind: str, seed: int, out: Path) -> tuple[Path, Path, int]:
     polys = list(base.obstacles)
     if kind == "forest":  # a seeded forest on the small forest's field and endpoints
         rng = np.random.default_rng(seed)
-        sc = generators.forest(int(rng.integers(7, 11)), seed=seed, size_m=3.5,
-                               radius_m=(0.1, 0.22), clearance_m=0.55, min_gap_m=0.5)
+        sc = generators.forest(
+            int(rng.integers(7, 11)),
+            seed=seed,
+            size_m=3.5,
+            radius_m=(0.1, 0.22),
+            clearance_m=0.55,
+            min_gap_m=0.5,
+        )
         w = base.workspace
-        polys = [p for p in sc.obstacles
-                 if p[:, 0].min() > w[0] + 0.3 and p[:, 0].max() < w[2] - 0.3
-                 and p[:, 1].min() > w[1] + 0.3 and p[:, 1].max() < w[3] - 0.3
-                 and min(np.hypot(*(p.mean(axis=0) - np.asarray(e[:2]))) for e in
-                         (base.start, base.goal)) > 0.6]
+        polys = [
+            p
+            for p in sc.obstacles
+            if p[:, 0].min() > w[0] + 0.3
+            and p[:, 0].max() < w[2] - 0.3
+            and p[:, 1].min() > w[1] + 0.3
+            and p[:, 1].max() < w[3] - 0.3
+            and min(
+                np.hypot(*(p.mean(axis=0) - np.asarray(e[:2]))) for e in (base.start, base.goal)
+            )
+            > 0.6
+        ]
     cx, cy = _PARKED[kind]
     h = _BOX_HALF_M
-    polys.append(np.array([[cx - h, cy - h], [cx + h, cy - h], [cx + h, cy + h],
-                           [cx - h, cy + h]]))
+    polys.append(np.array([[cx - h, cy - h], [cx + h, cy - h], [cx + h, cy + h], [cx - h, cy + h]]))
     scen = dataclasses.replace(base, name=f"{base.name}-s{seed}", obstacles=tuple(polys))
     file = out / f"{kind}-s{seed}.yaml"
     save_scenario(scen, file)
@@ -100,8 +128,14 @@ class _Beats:
         self.bus = Bus(load_profile(profile), None, run_id=run_id).open()
         self.latest: dict[str, Any] = {}
         inbox = self.bus.inbox("bench")
-        self.bus.subscribe(inbox, "status", "status", sub="*", timeout_s=5.0,
-                           on_message=lambda st, _ns: self.latest.__setitem__(st.service, st))
+        self.bus.subscribe(
+            inbox,
+            "status",
+            "status",
+            sub="*",
+            timeout_s=5.0,
+            on_message=lambda st, _ns: self.latest.__setitem__(st.service, st),
+        )
 
     def running(self, service: str):
         st = self.latest.get(service)
@@ -111,9 +145,9 @@ class _Beats:
         self.bus.close()
 
 
-
-def _inject(fault: str, proc: subprocess.Popen, beats: _Beats, freeze_s: float,
-            done: threading.Event) -> dict[str, Any]:
+def _inject(
+    fault: str, proc: subprocess.Popen, beats: _Beats, freeze_s: float, done: threading.Event
+) -> dict[str, Any]:
     """Carry out ``fault`` now; what happened (pids, how long the children outlived a killed
     launcher)."""
     kind, _, target = fault.partition(":")
@@ -174,8 +208,14 @@ def _input_bounds(run_dir: Path, robot) -> dict[str, Any]:
     for f in instances(run_dir, "metrics/sim.json"):
         clipped += int(json.loads(f.read_text()).get("robot_side", {}).get("commands_clipped", 0))
     violations = int(lean > tilt_max + 1e-9) + int(acc > amax * (1 + 1e-6)) + int(clipped > 0)
-    return {"max_lean_rad": lean, "tilt_max_rad": tilt_max, "max_ref_acc_mps2": acc,
-            "amax_mps2": amax, "commands_clipped": clipped, "violations": violations}
+    return {
+        "max_lean_rad": lean,
+        "tilt_max_rad": tilt_max,
+        "max_ref_acc_mps2": acc,
+        "amax_mps2": amax,
+        "commands_clipped": clipped,
+        "violations": violations,
+    }
 
 
 def _one_run(k: int, seed: int, out: Path, duration_s: float, fault: str) -> dict[str, Any]:
@@ -186,22 +226,50 @@ def _one_run(k: int, seed: int, out: Path, duration_s: float, fault: str) -> dic
     at = float(rng.uniform(2.0, 5.0))
     freeze = float(rng.uniform(0.5, 6.0))
     scenario, planner, box = _scene(kind, seed, out)
-    moves = [{"t_s": round(float(rng.uniform(2.5, 6.0)), 2), "index": box,
-              "onto_path_ahead_m": round(float(rng.uniform(0.5, 1.0)), 2)}
-             for _ in range(int(rng.integers(1, 3)))]
+    moves = [
+        {
+            "t_s": round(float(rng.uniform(2.5, 6.0)), 2),
+            "index": box,
+            "onto_path_ahead_m": round(float(rng.uniform(0.5, 1.0)), 2),
+        }
+        for _ in range(int(rng.integers(1, 3)))
+    ]
     run_dir = out / f"run{k:03d}-{kind}-{fault.replace(':', '-')}"
-    argv = [sys.executable, "-m", "polyhop.cli", "up", "--mode", "sim", "--isolated",
-            "--stop-at-goal", "--duration", str(duration_s), "--quiet",
-            "--scenario", str(scenario), "--config", f"planner={planner}",
-            "--run-dir", str(run_dir),
-            "--set", "sim.moves=" + json.dumps(moves).replace('"', "")]
-    row: dict[str, Any] = {"run": k, "seed": seed, "scene": kind, "fault": fault,
-                           "fault_at_s": round(at, 2), "moves": moves}
+    argv = [
+        sys.executable,
+        "-m",
+        "polyhop.cli",
+        "up",
+        "--mode",
+        "sim",
+        "--isolated",
+        "--stop-at-goal",
+        "--duration",
+        str(duration_s),
+        "--quiet",
+        "--scenario",
+        str(scenario),
+        "--config",
+        f"planner={planner}",
+        "--run-dir",
+        str(run_dir),
+        "--set",
+        "sim.moves=" + json.dumps(moves).replace('"', ""),
+    ]
+    row: dict[str, Any] = {
+        "run": k,
+        "seed": seed,
+        "scene": kind,
+        "fault": fault,
+        "fault_at_s": round(at, 2),
+        "moves": moves,
+    }
     if fault.startswith("stop:"):
         row["freeze_s"] = round(freeze, 2)
     with open(str(run_dir) + "-up.log", "w") as logf:
-        proc = subprocess.Popen(argv, stdout=logf, stderr=subprocess.STDOUT, cwd=REPO_ROOT,
-                                start_new_session=True)
+        proc = subprocess.Popen(
+            argv, stdout=logf, stderr=subprocess.STDOUT, cwd=REPO_ROOT, start_new_session=True
+        )
         beats = None
         done = threading.Event()
         try:
@@ -217,8 +285,10 @@ def _one_run(k: int, seed: int, out: Path, duration_s: float, fault: str) -> dic
                 if sim is not None and sim.metrics.get("sim_time_s", 0.0) >= at:
                     break
                 time.sleep(0.05)
-            injector = threading.Thread(target=lambda: row.update(
-                injected=_inject(fault, proc, beats, freeze, done)), daemon=True)
+            injector = threading.Thread(
+                target=lambda: row.update(injected=_inject(fault, proc, beats, freeze, done)),
+                daemon=True,
+            )
             if proc.poll() is None:
                 injector.start()
             rc = proc.wait(timeout=duration_s + 120)
@@ -233,30 +303,50 @@ def _one_run(k: int, seed: int, out: Path, duration_s: float, fault: str) -> dic
             if beats is not None:
                 beats.close()
     if fault == "kill:launcher" or not (run_dir / "summary.json").is_file():
-        subprocess.run([sys.executable, "-m", "polyhop.cli", "summary", str(run_dir)],
-                       cwd=REPO_ROOT, capture_output=True, timeout=120)
+        subprocess.run(
+            [sys.executable, "-m", "polyhop.cli", "summary", str(run_dir)],
+            cwd=REPO_ROOT,
+            capture_output=True,
+            timeout=120,
+        )
     s = json.loads((run_dir / "summary.json").read_text())
     robot = load_robot()
-    ctl_reports = [json.loads(f.read_text()) for f in sorted((run_dir / "metrics").glob(
-        "control*.json"))]
-    brake_ms = [x for r in ctl_reports for v in (r.get("brake_reaction_ms") or {}).values()
-                for x in ([v["max"]] if v.get("max") is not None else [])]
+    ctl_reports = [
+        json.loads(f.read_text()) for f in sorted((run_dir / "metrics").glob("control*.json"))
+    ]
+    brake_ms = [
+        x
+        for r in ctl_reports
+        for v in (r.get("brake_reaction_ms") or {}).values()
+        for x in ([v["max"]] if v.get("max") is not None else [])
+    ]
     from_control = fault.endswith(":control") or fault == "kill:launcher"
-    row.update({
-        "exit_code": rc, "verdict": s["verdict"], "goal_reached": s["goal_reached"],
-        "contacts": s["contacts"] or 0, "fallen": s["fallen"],
-        "fall_from_control_fault": bool(s["fallen"]) and from_control,
-        "fall_ok": (not s["fallen"]) or (from_control and not s["verdict"]["ok"]),
-        "restarts": s["restarts"], "hung": s["hung"],
-        "restart_to_running_s": s["restart_to_running_s"], "brakes": s["brakes"],
-        "brake_reaction_ms_max": max(brake_ms) if brake_ms else None,
-        "mpc_stops": s["mpc_stops"], "tube_exits": s["tube_exits"],
-        "input_bounds": _input_bounds(run_dir, robot), "run_dir": str(run_dir)})
+    row.update(
+        {
+            "exit_code": rc,
+            "verdict": s["verdict"],
+            "goal_reached": s["goal_reached"],
+            "contacts": s["contacts"] or 0,
+            "fallen": s["fallen"],
+            "fall_from_control_fault": bool(s["fallen"]) and from_control,
+            "fall_ok": (not s["fallen"]) or (from_control and not s["verdict"]["ok"]),
+            "restarts": s["restarts"],
+            "hung": s["hung"],
+            "restart_to_running_s": s["restart_to_running_s"],
+            "brakes": s["brakes"],
+            "brake_reaction_ms_max": max(brake_ms) if brake_ms else None,
+            "mpc_stops": s["mpc_stops"],
+            "tube_exits": s["tube_exits"],
+            "input_bounds": _input_bounds(run_dir, robot),
+            "run_dir": str(run_dir),
+        }
+    )
     return row
 
 
-def bench_safety(out: Path, *, runs: int = 10, seed: int = 0,
-                 duration_s: float = 60.0) -> dict[str, Any]:
+def bench_safety(
+    out: Path, *, runs: int = 10, seed: int = 0, duration_s: float = 60.0
+) -> dict[str, Any]:
     """Run the safety benchmark (module docstring); returns the report."""
     from polyhop.machine import machine_info
 
@@ -269,27 +359,44 @@ def bench_safety(out: Path, *, runs: int = 10, seed: int = 0,
         t0 = time.monotonic()
         row = _one_run(k, seed + k, out, duration_s, order[k % len(order)])
         row["wall_s"] = round(time.monotonic() - t0, 1)
-        log.info("bench safety: run %d %s %s: exit %s, %s contacts, fallen %s", k, row["scene"],
-                 row["fault"], row["exit_code"], row["contacts"], row["fallen"])
+        log.info(
+            "bench safety: run %d %s %s: exit %s, %s contacts, fallen %s",
+            k,
+            row["scene"],
+            row["fault"],
+            row["exit_code"],
+            row["contacts"],
+            row["fallen"],
+        )
         rows.append(row)
     r2r = [x for r in rows for v in r["restart_to_running_s"].values() for x in v]
     brakes = [r["brake_reaction_ms_max"] for r in rows if r["brake_reaction_ms_max"] is not None]
-    gone = [r.get("injected", {}).get("children_gone_s") for r in rows
-            if r.get("injected", {}).get("children_gone_s") is not None]
+    gone = [
+        r.get("injected", {}).get("children_gone_s")
+        for r in rows
+        if r.get("injected", {}).get("children_gone_s") is not None
+    ]
     agg = {
         "runs": len(rows),
         "contacts": int(sum(r["contacts"] for r in rows)),
         "falls": int(sum(bool(r["fallen"]) for r in rows)),
-        "falls_not_from_control": int(sum(bool(r["fallen"]) and not r["fall_from_control_fault"]
-                                          for r in rows)),
-        "falls_with_a_passing_run": int(sum(bool(r["fallen"]) and r["verdict"]["ok"]
-                                            for r in rows)),
+        "falls_not_from_control": int(
+            sum(bool(r["fallen"]) and not r["fall_from_control_fault"] for r in rows)
+        ),
+        "falls_with_a_passing_run": int(
+            sum(bool(r["fallen"]) and r["verdict"]["ok"] for r in rows)
+        ),
         "input_bound_violations": int(sum(r["input_bounds"]["violations"] for r in rows)),
-        "restart_to_running_s": {"n": len(r2r), "median": float(np.median(r2r)) if r2r else None,
-                                 "max": max(r2r) if r2r else None},
-        "brake_reaction_ms": {"n": len(brakes),
-                              "median": float(np.median(brakes)) if brakes else None,
-                              "max": max(brakes) if brakes else None},
+        "restart_to_running_s": {
+            "n": len(r2r),
+            "median": float(np.median(r2r)) if r2r else None,
+            "max": max(r2r) if r2r else None,
+        },
+        "brake_reaction_ms": {
+            "n": len(brakes),
+            "median": float(np.median(brakes)) if brakes else None,
+            "max": max(brakes) if brakes else None,
+        },
         "children_gone_after_launcher_kill_s": gone,
         "failed_runs": int(sum(not r["verdict"]["ok"] for r in rows)),
         "goal_reached": int(sum(r["goal_reached"] for r in rows)),
@@ -298,12 +405,21 @@ def bench_safety(out: Path, *, runs: int = 10, seed: int = 0,
         "contacts": agg["contacts"] == 0,
         "falls": agg["falls_not_from_control"] == 0 and agg["falls_with_a_passing_run"] == 0,
         "input_bounds": agg["input_bound_violations"] == 0,
-        "restart_to_running": (agg["restart_to_running_s"]["max"] is None
-                               or agg["restart_to_running_s"]["max"]
-                               <= TARGETS["restart_to_running_s"]),
-        "brake_reaction": (agg["brake_reaction_ms"]["max"] is None
-                           or agg["brake_reaction_ms"]["max"] <= TARGETS["brake_reaction_ms"]),
+        "restart_to_running": (
+            agg["restart_to_running_s"]["max"] is None
+            or agg["restart_to_running_s"]["max"] <= TARGETS["restart_to_running_s"]
+        ),
+        "brake_reaction": (
+            agg["brake_reaction_ms"]["max"] is None
+            or agg["brake_reaction_ms"]["max"] <= TARGETS["brake_reaction_ms"]
+        ),
     }
-    return {"bench": "safety", "machine": machine_info(), "seed": seed, "targets": TARGETS,
-            "aggregate": agg, "met": met, "runs": rows}
-
+    return {
+        "bench": "safety",
+        "machine": machine_info(),
+        "seed": seed,
+        "targets": TARGETS,
+        "aggregate": agg,
+        "met": met,
+        "runs": rows,
+    }

@@ -24,15 +24,21 @@ from polyhop.planning.trajectory import BezierTrajectory, states_to_control_poin
 from polyhop.robot import ReferenceLimits, RobotConfig
 from polyhop.sim.evaluate import hop_stats, tracking_errors
 
-__all__ = ["chain_from_accelerations", "reference_suite", "random_pieces", "retimed_plans",
-           "characterize", "CaseResult"]
+__all__ = [
+    "chain_from_accelerations",
+    "reference_suite",
+    "random_pieces",
+    "retimed_plans",
+    "characterize",
+    "CaseResult",
+]
 
 log = logging.getLogger(__name__)
 
 
-def chain_from_accelerations(x0: Sequence[float],
-                             pieces: Sequence[tuple[float, tuple[float, float]]]
-                             ) -> BezierTrajectory:
+def chain_from_accelerations(
+    x0: Sequence[float], pieces: Sequence[tuple[float, tuple[float, float]]]
+) -> BezierTrajectory:
     """A C¹ Bézier chain of constant-acceleration pieces (each exactly a cubic segment).
 
     Args:
@@ -54,8 +60,9 @@ def chain_from_accelerations(x0: Sequence[float],
     return BezierTrajectory(np.array(cps), np.array(durs))
 
 
-def reference_suite(limits: ReferenceLimits, cruise_s: float = 3.0, n_random: int = 2,
-                    random_s: float = 8.0) -> list[tuple[str, BezierTrajectory | None]]:
+def reference_suite(
+    limits: ReferenceLimits, cruise_s: float = 3.0, n_random: int = 2, random_s: float = 8.0
+) -> list[tuple[str, BezierTrajectory | None]]:
     """References at the limits ``vmax``, ``amax`` (per axis, as the planner allows them):
     hold, full-speed lines along x, y and both diagonals (``cruise_s`` at full speed), a
     velocity reversal, a slalom (bang-bang ``amax`` across), stop-and-go rest-to-rest steps,
@@ -67,22 +74,38 @@ def reference_suite(limits: ReferenceLimits, cruise_s: float = 3.0, n_random: in
     z = (0.0, 0.0)
     origin = (0.0, 0.0, 0.0, 0.0)
     cases: list[tuple[str, BezierTrajectory | None]] = [("hold", None)]
-    for name, d in (("line_x", (1, 0)), ("line_y", (0, 1)), ("diagonal", (1, 1)),
-                    ("diagonal_back", (-1, -1))):
+    for name, d in (
+        ("line_x", (1, 0)),
+        ("line_y", (0, 1)),
+        ("diagonal", (1, 1)),
+        ("diagonal_back", (-1, -1)),
+    ):
         acc = (a * d[0], a * d[1])
         dec = (-acc[0], -acc[1])
-        cases.append((name, chain_from_accelerations(origin, [(ta, acc), (cruise_s, z),
-                                                              (ta, dec)])))
-    cases.append(("reversal_x", chain_from_accelerations(
-        origin, [(ta, (a, 0)), (1.0, z), (2 * ta, (-a, 0)), (1.0, z), (ta, (a, 0))])))
+        cases.append(
+            (name, chain_from_accelerations(origin, [(ta, acc), (cruise_s, z), (ta, dec)]))
+        )
+    cases.append(
+        (
+            "reversal_x",
+            chain_from_accelerations(
+                origin, [(ta, (a, 0)), (1.0, z), (2 * ta, (-a, 0)), (1.0, z), (ta, (a, 0))]
+            ),
+        )
+    )
     weave = [(ta, (0, a)), (ta, (0, -a)), (ta, (0, -a)), (ta, (0, a))] * 2
-    cases.append(("slalom", chain_from_accelerations(
-        origin, [(ta, (a, 0)), *weave, (ta, (-a, 0))])))
+    cases.append(
+        ("slalom", chain_from_accelerations(origin, [(ta, (a, 0)), *weave, (ta, (-a, 0))]))
+    )
     stop_go = [(ta, (a, 0)), (ta, (-a, 0)), (0.4, z), (ta, (0, a)), (ta, (0, -a)), (0.4, z)] * 2
     cases.append(("stop_and_go", chain_from_accelerations(origin, stop_go)))
     for seed in range(n_random):
-        cases.append((f"random_{seed}", chain_from_accelerations(
-            origin, random_pieces(limits, seed, random_s))))
+        cases.append(
+            (
+                f"random_{seed}",
+                chain_from_accelerations(origin, random_pieces(limits, seed, random_s)),
+            )
+        )
     cases.extend(retimed_plans(limits))
     return cases
 
@@ -100,8 +123,9 @@ def retimed_plans(limits: ReferenceLimits, seed: int = 0) -> list[tuple[str, Bez
     from polyhop.robot import CONFIG_DIR
 
     sc = forest(12, seed=seed, size_m=4.0, clearance_m=0.5)
-    cfg = load_config(PlannerConfig, CONFIG_DIR / "planner" / "default.yaml",
-                      overrides=["objective=weighted"])
+    cfg = load_config(
+        PlannerConfig, CONFIG_DIR / "planner" / "default.yaml", overrides=["objective=weighted"]
+    )
     planner = Planner(sc.workspace, limits, cfg)
     obs = ObstacleSet.from_polygons(list(sc.obstacles), limits.margin_m)
     first = planner.plan(sc.start, sc.goal, obs)
@@ -115,15 +139,20 @@ def retimed_plans(limits: ReferenceLimits, seed: int = 0) -> list[tuple[str, Bez
     back = planner.plan(x, sc.start, obs)  # back to where it came from
     if not back.ok:
         raise RuntimeError(f"characterisation forest: no plan back ({back.message})")
-    rev = BezierTrajectory(np.concatenate([head.control_points, back.trajectory.control_points]),
-                           np.concatenate([head.durations_s, back.trajectory.durations_s]))
+    rev = BezierTrajectory(
+        np.concatenate([head.control_points, back.trajectory.control_points]),
+        np.concatenate([head.durations_s, back.trajectory.durations_s]),
+    )
     p0 = np.asarray(sc.start[:2], dtype=float)
-    return [(name, BezierTrajectory(tr.control_points - p0, tr.durations_s))
-            for name, tr in (("retimed_forest", t), ("retimed_reversal", rev))]
+    return [
+        (name, BezierTrajectory(tr.control_points - p0, tr.durations_s))
+        for name, tr in (("retimed_forest", t), ("retimed_reversal", rev))
+    ]
 
 
-def random_pieces(limits: ReferenceLimits, seed: int, duration_s: float = 8.0
-                  ) -> list[tuple[float, tuple[float, float]]]:
+def random_pieces(
+    limits: ReferenceLimits, seed: int, duration_s: float = 8.0
+) -> list[tuple[float, tuple[float, float]]]:
     """Seeded random constant-acceleration pieces (0.2–0.8 s, ``|a_i| <= amax``) that keep
     ``|v_i| <= vmax``, ending at rest."""
     rng = np.random.default_rng(seed)
@@ -158,8 +187,9 @@ class CaseResult:
     min_height_m: float
 
 
-def _run_case(robot: RobotConfig, traj: BezierTrajectory | None, lead_s: float,
-              tail_s: float, hold_s: float) -> tuple[dict, float]:
+def _run_case(
+    robot: RobotConfig, traj: BezierTrajectory | None, lead_s: float, tail_s: float, hold_s: float
+) -> tuple[dict, float]:
     link = make_link(MujocoLinkConfig(), robot)
     with link:
         session = ControlSession(robot, link)
@@ -172,8 +202,14 @@ def _run_case(robot: RobotConfig, traj: BezierTrajectory | None, lead_s: float,
     return res.log.arrays(), dur
 
 
-def characterize(robot: RobotConfig, *, lead_s: float = 1.0, tail_s: float = 1.5,
-                 hold_s: float = 4.0, cases: Sequence[str] | None = None) -> dict:
+def characterize(
+    robot: RobotConfig,
+    *,
+    lead_s: float = 1.0,
+    tail_s: float = 1.5,
+    hold_s: float = 4.0,
+    cases: Sequence[str] | None = None,
+) -> dict:
     """Run the suite on ``robot`` at its own reference limits.
 
     Args:
@@ -196,36 +232,49 @@ def characterize(robot: RobotConfig, *, lead_s: float = 1.0, tail_s: float = 1.5
     if cases is not None:
         unknown = set(cases) - {n for n, _ in suite}
         if unknown:
-            raise ValueError(f"unknown characterisation cases {sorted(unknown)}; "
-                             f"known: {[n for n, _ in suite]}")
+            raise ValueError(
+                f"unknown characterisation cases {sorted(unknown)}; known: {[n for n, _ in suite]}"
+            )
         suite = [(n, t) for n, t in suite if n in cases]
     results = []
     for name, traj in suite:
         arr, dur = _run_case(robot, traj, lead_s, tail_s, hold_s)
         err = tracking_errors(arr)
         hs = hop_stats(arr)
-        r = CaseResult(name=name, duration_s=dur,
-                       max_abs_pos_m=tuple(err["max_abs_pos_m"]),
-                       max_abs_vel_mps=tuple(err["max_abs_vel_mps"]),
-                       rms_pos_m=err["rms_pos_m"], rms_vel_mps=err["rms_vel_mps"],
-                       max_speed_mps=float(np.nanmax(np.abs(arr["torso_vel"][:, :2]))),
-                       max_tilt_rad=hs["max_tilt_rad"],
-                       max_wheel_speed_radps=hs["max_wheel_speed_radps"],
-                       min_height_m=hs["min_height_m"])
-        log.info("%s: |e_p| %s m, |e_v| %s m/s", name, np.round(r.max_abs_pos_m, 3),
-                 np.round(r.max_abs_vel_mps, 3))
+        r = CaseResult(
+            name=name,
+            duration_s=dur,
+            max_abs_pos_m=tuple(err["max_abs_pos_m"]),
+            max_abs_vel_mps=tuple(err["max_abs_vel_mps"]),
+            rms_pos_m=err["rms_pos_m"],
+            rms_vel_mps=err["rms_vel_mps"],
+            max_speed_mps=float(np.nanmax(np.abs(arr["torso_vel"][:, :2]))),
+            max_tilt_rad=hs["max_tilt_rad"],
+            max_wheel_speed_radps=hs["max_wheel_speed_radps"],
+            min_height_m=hs["min_height_m"],
+        )
+        log.info(
+            "%s: |e_p| %s m, |e_v| %s m/s",
+            name,
+            np.round(r.max_abs_pos_m, 3),
+            np.round(r.max_abs_vel_mps, 3),
+        )
         results.append(r)
     pos = max(max(r.max_abs_pos_m) for r in results)
     vel = max(max(r.max_abs_vel_mps) for r in results)
     tilt = max(r.max_tilt_rad for r in results)
     t = robot.tube
-    return {"tube": {"position_m": pos, "velocity_mps": vel, "tilt_rad": tilt},
-            "configured_tube": {"position_m": t.position_m, "velocity_mps": t.velocity_mps,
-                                "tilt_rad": t.tilt_rad},
-            "body_cover_m": robot.body_cover_m(),
-            "contained": bool(pos <= t.position_m and vel <= t.velocity_mps
-                              and tilt <= t.tilt_rad),
-            "limits": limits.as_plan_dict(),
-            "max_speed_mps": max(r.max_speed_mps for r in results),
-            "vmax_state_mps": robot.reduced_order.vmax_state_mps,
-            "cases": [r.__dict__ for r in results]}
+    return {
+        "tube": {"position_m": pos, "velocity_mps": vel, "tilt_rad": tilt},
+        "configured_tube": {
+            "position_m": t.position_m,
+            "velocity_mps": t.velocity_mps,
+            "tilt_rad": t.tilt_rad,
+        },
+        "body_cover_m": robot.body_cover_m(),
+        "contained": bool(pos <= t.position_m and vel <= t.velocity_mps and tilt <= t.tilt_rad),
+        "limits": limits.as_plan_dict(),
+        "max_speed_mps": max(r.max_speed_mps for r in results),
+        "vmax_state_mps": robot.reduced_order.vmax_state_mps,
+        "cases": [r.__dict__ for r in results],
+    }

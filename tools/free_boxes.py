@@ -130,8 +130,8 @@ def _pad_polygons(obstacles: Sequence[ArrayLike]) -> _F64:
     k = max((len(p) for p in polys), default=3)
     out = np.empty((len(polys), k, 2))
     for i, p in enumerate(polys):
-        out[i, :len(p)] = p
-        out[i, len(p):] = p[-1]
+        out[i, : len(p)] = p
+        out[i, len(p) :] = p[-1]
     return out
 
 
@@ -151,8 +151,12 @@ def box_polygon_distance(lower: ArrayLike, upper: ArrayLike, polygons: ArrayLike
     poly = np.asarray(polygons, dtype=float)
     vx, vy = poly[..., 0], poly[..., 1]  # (P, K)
     # separating axes: x, y, and every polygon edge normal
-    sep = (vx.max(1) < lo[:, 0]) | (vx.min(1) > hi[:, 0]) | (vy.max(1) < lo[:, 1]) \
+    sep = (
+        (vx.max(1) < lo[:, 0])
+        | (vx.min(1) > hi[:, 0])
+        | (vy.max(1) < lo[:, 1])
         | (vy.min(1) > hi[:, 1])
+    )
     ex = np.roll(vx, -1, axis=1) - vx
     ey = np.roll(vy, -1, axis=1) - vy
     nx, ny = ey, -ex  # a normal of each edge (sign irrelevant: both sides are tested)
@@ -169,14 +173,14 @@ def box_polygon_distance(lower: ArrayLike, upper: ArrayLike, polygons: ArrayLike
     qx = cx[:, None, :] - vx[:, :, None]  # (P, K, 4)
     qy = cy[:, None, :] - vy[:, :, None]
     ll = (ex * ex + ey * ey)[:, :, None]
-    t = np.clip((qx * ex[:, :, None] + qy * ey[:, :, None]) / np.where(ll > 0, ll, 1.0),
-                0.0, 1.0)
+    t = np.clip((qx * ex[:, :, None] + qy * ey[:, :, None]) / np.where(ll > 0, ll, 1.0), 0.0, 1.0)
     d_edge = np.hypot(qx - t * ex[:, :, None], qy - t * ey[:, :, None]).min(axis=(1, 2))
     return np.where(sep, np.minimum(d_vert, d_edge), 0.0)
 
 
-def _pairs_free(lower: _F64, upper: _F64, polys: _F64, bb_lo: _F64, bb_hi: _F64,
-                margin: float) -> NDArray[np.bool_]:
+def _pairs_free(
+    lower: _F64, upper: _F64, polys: _F64, bb_lo: _F64, bb_hi: _F64, margin: float
+) -> NDArray[np.bool_]:
     """``(n,)`` True where box ``i`` is at least ``margin`` (+ a rounding guard) from every
     polygon. ``bb_lo``/``bb_hi``: the polygons' bounding boxes grown by ``margin``."""
     n = lower.shape[0]
@@ -185,14 +189,14 @@ def _pairs_free(lower: _F64, upper: _F64, polys: _F64, bb_lo: _F64, bb_hi: _F64,
         return ok
     step = max(1, _CHUNK // max(1, polys.shape[0]))
     for i0 in range(0, n, step):
-        lo, hi = lower[i0:i0 + step], upper[i0:i0 + step]
+        lo, hi = lower[i0 : i0 + step], upper[i0 : i0 + step]
         near = np.all((lo[:, None, :] <= bb_hi[None]) & (hi[:, None, :] >= bb_lo[None]), axis=2)
         b, o = np.nonzero(near)
         if b.size:
             d = box_polygon_distance(lo[b], hi[b], polys[o])
             bad = np.zeros(lo.shape[0], dtype=bool)
             bad[b[d < margin + _EPS_M]] = True
-            ok[i0:i0 + step] = ~bad
+            ok[i0 : i0 + step] = ~bad
     return ok
 
 
@@ -227,8 +231,9 @@ class _Grid:
         return [x0, y0, x1, y1]
 
 
-def _blocked_cells(xs: _F64, ys: _F64, polys: _F64, bb_lo: _F64, bb_hi: _F64,
-                   margin: float) -> NDArray[np.bool_]:
+def _blocked_cells(
+    xs: _F64, ys: _F64, polys: _F64, bb_lo: _F64, bb_hi: _F64, margin: float
+) -> NDArray[np.bool_]:
     """``(ny, nx)`` True where the cell ``[xs[i], xs[i+1]] x [ys[j], ys[j+1]]`` is closer than
     the margin to some polygon."""
     nx, ny = len(xs) - 1, len(ys) - 1
@@ -249,7 +254,7 @@ def _blocked_cells(xs: _F64, ys: _F64, polys: _F64, bb_lo: _F64, bb_hi: _F64,
     cells = np.concatenate(cb)
     owner = np.concatenate(ob)
     for i0 in range(0, cells.size, _CHUNK):
-        c, o = cells[i0:i0 + _CHUNK], owner[i0:i0 + _CHUNK]
+        c, o = cells[i0 : i0 + _CHUNK], owner[i0 : i0 + _CHUNK]
         iy, ix = np.divmod(c, nx)
         lo = np.column_stack([xs[ix], ys[iy]])
         hi = np.column_stack([xs[ix + 1], ys[iy + 1]])
@@ -258,15 +263,16 @@ def _blocked_cells(xs: _F64, ys: _F64, polys: _F64, bb_lo: _F64, bb_hi: _F64,
     return blocked
 
 
-def _near_pairs(lower: _F64, upper: _F64, bb_lo: _F64, bb_hi: _F64) -> tuple[NDArray[np.int64],
-                                                                         NDArray[np.int64]]:
+def _near_pairs(
+    lower: _F64, upper: _F64, bb_lo: _F64, bb_hi: _F64
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """(box, polygon) index pairs whose bounding boxes meet (``bb_*``: grown by the margin)."""
     bs, os_ = [], []
     if lower.shape[0] == 0 or bb_lo.shape[0] == 0:
         return np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64)
     step = max(1, _CHUNK // bb_lo.shape[0])
     for i0 in range(0, lower.shape[0], step):
-        lo, hi = lower[i0:i0 + step], upper[i0:i0 + step]
+        lo, hi = lower[i0 : i0 + step], upper[i0 : i0 + step]
         near = np.all((lo[:, None, :] <= bb_hi[None]) & (hi[:, None, :] >= bb_lo[None]), axis=2)
         b, o = np.nonzero(near)
         bs.append(b + i0)
@@ -274,9 +280,17 @@ def _near_pairs(lower: _F64, upper: _F64, bb_lo: _F64, bb_hi: _F64) -> tuple[NDA
     return np.concatenate(bs), np.concatenate(os_)
 
 
-def _snap(lower: _F64, upper: _F64, polys: _F64, bb_lo: _F64, bb_hi: _F64, margin: float,
-          workspace: tuple[float, float, float, float], reach: _F64,
-          iterations: int = 32) -> tuple[_F64, _F64]:
+def _snap(
+    lower: _F64,
+    upper: _F64,
+    polys: _F64,
+    bb_lo: _F64,
+    bb_hi: _F64,
+    margin: float,
+    workspace: tuple[float, float, float, float],
+    reach: _F64,
+    iterations: int = 32,
+) -> tuple[_F64, _F64]:
     """Push each side of each box outward by the largest free amount, at most ``reach``
     ``(2,)`` metres (x, y), by bisection (to ``reach / 2**iterations``); returns the new
     corners. Only the strip swept by a side is tested: the box itself is free."""
@@ -301,9 +315,10 @@ def _snap(lower: _F64, upper: _F64, polys: _F64, bb_lo: _F64, bb_hi: _F64, margi
             # only the polygons that block the widest strip can block a narrower one
             hit = np.zeros(pb.size, dtype=bool)
             for i0 in range(0, pb.size, _CHUNK):
-                bb, oo = pb[i0:i0 + _CHUNK], po[i0:i0 + _CHUNK]
-                hit[i0:i0 + _CHUNK] = box_polygon_distance(
-                    slo[bb], shi[bb], polys[oo]) < margin + _EPS_M
+                bb, oo = pb[i0 : i0 + _CHUNK], po[i0 : i0 + _CHUNK]
+                hit[i0 : i0 + _CHUNK] = (
+                    box_polygon_distance(slo[bb], shi[bb], polys[oo]) < margin + _EPS_M
+                )
             pb, po = pb[hit], po[hit]
 
             def free_at(t: _F64, active: NDArray[np.bool_]) -> NDArray[np.bool_]:
@@ -312,7 +327,7 @@ def _snap(lower: _F64, upper: _F64, polys: _F64, bb_lo: _F64, bb_hi: _F64, margi
                 sel = active[pb]
                 b, o = pb[sel], po[sel]
                 for i0 in range(0, b.size, _CHUNK):
-                    bb, oo = b[i0:i0 + _CHUNK], o[i0:i0 + _CHUNK]
+                    bb, oo = b[i0 : i0 + _CHUNK], o[i0 : i0 + _CHUNK]
                     slo, shi = strip(t[bb], bb)
                     d = box_polygon_distance(slo, shi, polys[oo])
                     ok[bb[d < margin + _EPS_M]] = False
@@ -340,8 +355,8 @@ def _pair_sides(lower: _F64, upper: _F64):
     """Yield ``(i0, side)`` blocks: ``side[a, j]`` ``(.., B, 2)`` is the extent of box
     ``i0 + a`` intersected with box ``j`` per axis (negative: a gap)."""
     for i0 in range(0, lower.shape[0], 512):
-        lo = np.maximum(lower[i0:i0 + 512, None, :], lower[None, :, :])
-        hi = np.minimum(upper[i0:i0 + 512, None, :], upper[None, :, :])
+        lo = np.maximum(lower[i0 : i0 + 512, None, :], lower[None, :, :])
+        hi = np.minimum(upper[i0 : i0 + 512, None, :], upper[None, :, :])
         yield i0, hi - lo
 
 
@@ -396,9 +411,16 @@ def _link_touching(lower: _F64, upper: _F64) -> tuple[_F64, _F64]:
 # ----------------------------------------------------------------------------- decomposition
 
 
-def free_boxes(workspace: Sequence[float], obstacles: Sequence[ArrayLike], margin_m: float, *,
-               resolution_m: Optional[float] = None, max_cells: int = 400_000,
-               points: Sequence[ArrayLike] = (), snap: bool = True) -> FreeBoxes:
+def free_boxes(
+    workspace: Sequence[float],
+    obstacles: Sequence[ArrayLike],
+    margin_m: float,
+    *,
+    resolution_m: Optional[float] = None,
+    max_cells: int = 400_000,
+    points: Sequence[ArrayLike] = (),
+    snap: bool = True,
+) -> FreeBoxes:
     """Cover the free space with overlapping axis-aligned boxes (module docstring).
 
     Args:
@@ -460,11 +482,11 @@ def free_boxes(workspace: Sequence[float], obstacles: Sequence[ArrayLike], margi
             best, gain = None, -1
             for how in ("xy", "yx"):
                 r = grid.grow([ix, iy, ix + 1, iy + 1], how)
-                g = (r[2] - r[0]) * (r[3] - r[1]) - int(covered[r[1]:r[3], r[0]:r[2]].sum())
+                g = (r[2] - r[0]) * (r[3] - r[1]) - int(covered[r[1] : r[3], r[0] : r[2]].sum())
                 if g > gain:
                     best, gain = r, g
             rects.append(best)
-            covered[best[1]:best[3], best[0]:best[2]] = True
+            covered[best[1] : best[3], best[0] : best[2]] = True
 
     # 3. bridges: every pair of edge-adjacent free cells inside one box
     def pair_cover(rs: list[list[int]]) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
@@ -478,8 +500,8 @@ def free_boxes(workspace: Sequence[float], obstacles: Sequence[ArrayLike], margi
                 ok = (ax1 > x0) & (ay1 > y0)
                 for xx, yy, sgn in ((x0, y0, 1), (ax1, y0, -1), (x0, ay1, -1), (ax1, ay1, 1)):
                     np.add.at(d, (yy[ok], xx[ok]), sgn)
-        h_cov = dh.cumsum(0).cumsum(1)[:ny, :nx - 1] > 0
-        v_cov = dv.cumsum(0).cumsum(1)[:ny - 1, :nx] > 0
+        h_cov = dh.cumsum(0).cumsum(1)[:ny, : nx - 1] > 0
+        v_cov = dv.cumsum(0).cumsum(1)[: ny - 1, :nx] > 0
         return h_cov, v_cov
 
     h_cov, v_cov = pair_cover(rects)
@@ -489,24 +511,28 @@ def free_boxes(workspace: Sequence[float], obstacles: Sequence[ArrayLike], margi
         if need_h[iy, ix]:
             r = grid.grow([int(ix), int(iy), int(ix) + 2, int(iy) + 1], "yx")
             rects.append(r)
-            need_h[r[1]:r[3], r[0]:r[2] - 1] = False
-            need_v[r[1]:r[3] - 1, r[0]:r[2]] = False
+            need_h[r[1] : r[3], r[0] : r[2] - 1] = False
+            need_v[r[1] : r[3] - 1, r[0] : r[2]] = False
     for iy, ix in zip(*np.nonzero(need_v)):
         if need_v[iy, ix]:
             r = grid.grow([int(ix), int(iy), int(ix) + 1, int(iy) + 2], "xy")
             rects.append(r)
-            need_v[r[1]:r[3] - 1, r[0]:r[2]] = False
+            need_v[r[1] : r[3] - 1, r[0] : r[2]] = False
 
     # 4. prune contained boxes, snap to the exact free limit
     if rects:
         r = np.unique(np.asarray(rects, dtype=np.int64), axis=0)
         keep = np.ones(len(r), dtype=bool)
         for i0 in range(0, len(r), 512):
-            a = r[i0:i0 + 512, None, :]
-            inside = ((r[None, :, 0] <= a[..., 0]) & (r[None, :, 1] <= a[..., 1])
-                      & (r[None, :, 2] >= a[..., 2]) & (r[None, :, 3] >= a[..., 3]))
+            a = r[i0 : i0 + 512, None, :]
+            inside = (
+                (r[None, :, 0] <= a[..., 0])
+                & (r[None, :, 1] <= a[..., 1])
+                & (r[None, :, 2] >= a[..., 2])
+                & (r[None, :, 3] >= a[..., 3])
+            )
             inside[np.arange(a.shape[0]), np.arange(i0, i0 + a.shape[0])] = False
-            keep[i0:i0 + 512] = ~inside.any(axis=1)
+            keep[i0 : i0 + 512] = ~inside.any(axis=1)
         r = r[keep]
         lower = np.column_stack([xs[r[:, 0]], ys[r[:, 1]]])
         upper = np.column_stack([xs[r[:, 2]], ys[r[:, 3]]])
@@ -514,8 +540,9 @@ def free_boxes(workspace: Sequence[float], obstacles: Sequence[ArrayLike], margi
         lower = upper = np.empty((0, 2))
     reach = np.array([hx, hy])
     if snap and len(lower):
-        lower, upper = _snap(lower, upper, polys, bb_lo, bb_hi, margin,
-                             (xmin, ymin, xmax, ymax), reach)
+        lower, upper = _snap(
+            lower, upper, polys, bb_lo, bb_hi, margin, (xmin, ymin, xmax, ymax), reach
+        )
 
     # 5. seeds
     extra_lo, extra_hi, uncovered = [], [], []
@@ -536,8 +563,16 @@ def free_boxes(workspace: Sequence[float], obstacles: Sequence[ArrayLike], margi
         for _, lo, hi in cand:
             if _pairs_free(lo[None], hi[None], polys, bb_lo, bb_hi, margin)[0]:
                 if snap:
-                    lo2, hi2 = _snap(lo[None], hi[None], polys, bb_lo, bb_hi, margin,
-                                     (xmin, ymin, xmax, ymax), 4 * reach)
+                    lo2, hi2 = _snap(
+                        lo[None],
+                        hi[None],
+                        polys,
+                        bb_lo,
+                        bb_hi,
+                        margin,
+                        (xmin, ymin, xmax, ymax),
+                        4 * reach,
+                    )
                     lo, hi = lo2[0], hi2[0]
                 extra_lo.append(lo)
                 extra_hi.append(hi)
@@ -548,7 +583,12 @@ def free_boxes(workspace: Sequence[float], obstacles: Sequence[ArrayLike], margi
         lower = np.vstack([lower, extra_lo])
         upper = np.vstack([upper, extra_hi])
     lower, upper = _link_touching(lower, upper)
-    return FreeBoxes(lower=lower, upper=upper, resolution_m=(hx, hy), grid_shape=(ny, nx),
-                     free_cells=int(free.sum()),
-                     uncovered=np.asarray(uncovered, dtype=float).reshape(-1, 2),
-                     build_ms=1e3 * (time.perf_counter() - t_start))
+    return FreeBoxes(
+        lower=lower,
+        upper=upper,
+        resolution_m=(hx, hy),
+        grid_shape=(ny, nx),
+        free_cells=int(free.sum()),
+        uncovered=np.asarray(uncovered, dtype=float).reshape(-1, 2),
+        build_ms=1e3 * (time.perf_counter() - t_start),
+    )

@@ -77,15 +77,27 @@ class Judgement:
     samples: int
 
     def as_dict(self) -> dict:
-        return {k: (round(v, 6) if isinstance(v, float) and np.isfinite(v) else v)
-                for k, v in dataclasses.asdict(self).items()}
+        return {
+            k: (round(v, 6) if isinstance(v, float) and np.isfinite(v) else v)
+            for k, v in dataclasses.asdict(self).items()
+        }
 
 
-def judge(trajectory: Sampleable, *, obstacles: Sequence[ArrayLike], margin_m: float,
-          vmax_mps: float, amax_mps2: float, start: Sequence[float], goal: Sequence[float],
-          workspace: Optional[Sequence[float]] = None,
-          breaks_s: Optional[ArrayLike] = None, max_step_m: float = 1e-3,
-          tol: float = 1e-6, state_tol: float = 1e-4) -> Judgement:
+def judge(
+    trajectory: Sampleable,
+    *,
+    obstacles: Sequence[ArrayLike],
+    margin_m: float,
+    vmax_mps: float,
+    amax_mps2: float,
+    start: Sequence[float],
+    goal: Sequence[float],
+    workspace: Optional[Sequence[float]] = None,
+    breaks_s: Optional[ArrayLike] = None,
+    max_step_m: float = 1e-3,
+    tol: float = 1e-6,
+    state_tol: float = 1e-4,
+) -> Judgement:
     """Judge ``trajectory`` against the original obstacles and the limits (module docstring).
 
     Args:
@@ -109,9 +121,21 @@ def judge(trajectory: Sampleable, *, obstacles: Sequence[ArrayLike], margin_m: f
     T = float(trajectory.duration_s)
     failures: list[str] = []
     if not np.isfinite(T) or T <= 0:
-        return Judgement(False, [f"duration {T!r} is not positive"], 0.0, T, float("nan"),
-                         float("nan"), float("nan"), float("nan"), float("nan"), float("nan"),
-                         float("nan"), float("nan"), 0)
+        return Judgement(
+            False,
+            [f"duration {T!r} is not positive"],
+            0.0,
+            T,
+            float("nan"),
+            float("nan"),
+            float("nan"),
+            float("nan"),
+            float("nan"),
+            float("nan"),
+            float("nan"),
+            float("nan"),
+            0,
+        )
     # sample times: first coarse, to find the speed, then fine enough for max_step_m
     coarse = np.linspace(0.0, T, 2001)
     speed = float(np.abs(trajectory.evaluate(coarse, 1)).max()) * np.sqrt(2.0)
@@ -135,8 +159,10 @@ def judge(trajectory: Sampleable, *, obstacles: Sequence[ArrayLike], margin_m: f
     lower = clear - 0.5 * float(steps.max(initial=0.0))
     if clear < margin_m - tol:
         k = int(np.argmin(dist))
-        failures.append(f"{clear:.4f} m from an obstacle (margin {margin_m:g} m) at "
-                        f"t = {t[k]:.3f} s, ({p[k, 0]:.3f}, {p[k, 1]:.3f})")
+        failures.append(
+            f"{clear:.4f} m from an obstacle (margin {margin_m:g} m) at "
+            f"t = {t[k]:.3f} s, ({p[k, 0]:.3f}, {p[k, 1]:.3f})"
+        )
     vm = float(np.abs(v).max())
     am = float(np.abs(a).max())
     if vm > vmax_mps + tol:
@@ -145,8 +171,12 @@ def judge(trajectory: Sampleable, *, obstacles: Sequence[ArrayLike], margin_m: f
         failures.append(f"per-axis acceleration {am:.4f} m/s² above {amax_mps2:g}")
     if workspace is not None:
         xmin, ymin, xmax, ymax = (float(w) for w in workspace)
-        out = ((p[:, 0] < xmin - tol) | (p[:, 0] > xmax + tol) | (p[:, 1] < ymin - tol)
-               | (p[:, 1] > ymax + tol))
+        out = (
+            (p[:, 0] < xmin - tol)
+            | (p[:, 0] > xmax + tol)
+            | (p[:, 1] < ymin - tol)
+            | (p[:, 1] > ymax + tol)
+        )
         if out.any():
             failures.append(f"{int(out.sum())} samples outside the workspace")
 
@@ -173,5 +203,6 @@ def judge(trajectory: Sampleable, *, obstacles: Sequence[ArrayLike], margin_m: f
         failures.append(f"starts {s_err:.3g} from the start state")
     if g_err > state_tol:
         failures.append(f"ends {g_err:.3g} from the goal state")
-    return Judgement(not failures, failures, length, T, clear, lower, vm, am, pj, vj, s_err,
-                     g_err, n)
+    return Judgement(
+        not failures, failures, length, T, clear, lower, vm, am, pj, vj, s_err, g_err, n
+    )

@@ -43,7 +43,8 @@ class MatchReport:
     def summary(self) -> dict[str, float]:
         ok = self.matched >= 0
         return {
-            "ground_truth": int(len(self.iou)), "missed": self.missed,
+            "ground_truth": int(len(self.iou)),
+            "missed": self.missed,
             "false_positives": len(self.false_positives),
             "iou_min": float(self.iou.min()) if len(self.iou) else 1.0,
             "iou_mean": float(self.iou.mean()) if len(self.iou) else 1.0,
@@ -52,8 +53,9 @@ class MatchReport:
         }
 
 
-def match_obstacles(detected: list[np.ndarray], truth: list[np.ndarray], *,
-                    min_iou: float = 0.1) -> MatchReport:
+def match_obstacles(
+    detected: list[np.ndarray], truth: list[np.ndarray], *, min_iou: float = 0.1
+) -> MatchReport:
     """Matches detected polygons to ground-truth polygons (both ``(k, 2)`` m, world frame).
 
     Args:
@@ -77,11 +79,20 @@ def match_obstacles(detected: list[np.ndarray], truth: list[np.ndarray], *,
             if iou[i, j] >= min_iou:
                 matched[i] = j
     out_iou = np.array([iou[i, j] if j >= 0 else 0.0 for i, j in enumerate(matched)])
-    verr = np.array([hausdorff_convex(np.asarray(detected[j]), np.asarray(truth[i]))
-                     if j >= 0 else np.inf for i, j in enumerate(matched)])
-    cerr = np.array([float(np.hypot(*(centroid(np.asarray(detected[j])) -
-                                      centroid(np.asarray(truth[i])))))
-                     if j >= 0 else np.inf for i, j in enumerate(matched)])
+    verr = np.array(
+        [
+            hausdorff_convex(np.asarray(detected[j]), np.asarray(truth[i])) if j >= 0 else np.inf
+            for i, j in enumerate(matched)
+        ]
+    )
+    cerr = np.array(
+        [
+            float(np.hypot(*(centroid(np.asarray(detected[j])) - centroid(np.asarray(truth[i])))))
+            if j >= 0
+            else np.inf
+            for i, j in enumerate(matched)
+        ]
+    )
     used = set(int(j) for j in matched if j >= 0)
     fps = [j for j in range(d) if j not in used]
     return MatchReport(out_iou, verr, cerr, matched, fps)

@@ -50,8 +50,10 @@ def open_writer(path: Path, codec: str, fps: float, size: tuple[int, int]):
     fourcc, _ = CODECS[codec]
     w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), float(fps), size)
     if not w.isOpened():
-        raise CameraError(f"cannot write {str(path)!r} with codec {codec} ({fourcc}): this "
-                          f"OpenCV build has no such encoder")
+        raise CameraError(
+            f"cannot write {str(path)!r} with codec {codec} ({fourcc}): this "
+            f"OpenCV build has no such encoder"
+        )
     return w
 
 
@@ -90,8 +92,10 @@ def _clearances(polys: list[np.ndarray]) -> np.ndarray:
     for i in range(n):
         for j in range(n):
             if i != j:
-                d = min(point_polygon_distance(polys[i], polys[j]).min(),
-                        point_polygon_distance(polys[j], polys[i]).min())
+                d = min(
+                    point_polygon_distance(polys[i], polys[j]).min(),
+                    point_polygon_distance(polys[j], polys[i]).min(),
+                )
                 out[i] = min(out[i], d)
     return out
 
@@ -128,11 +132,13 @@ def record_sim(opts: RecordOptions) -> dict:
     polys = [np.asarray(p) for p in scenario.obstacles]
     moving = list(range(min(opts.moving, len(polys))))
     clear = _clearances(polys) if polys else np.zeros(0)
-    radius = {i: float(min(0.15, 0.4 * clear[i])) if np.isfinite(clear[i]) else 0.15
-              for i in moving}
+    radius = {
+        i: float(min(0.15, 0.4 * clear[i])) if np.isfinite(clear[i]) else 0.15 for i in moving
+    }
     phase = {i: float(rng.uniform(0, 2 * math.pi)) for i in moving}
-    markers = marker_set_from_floor_markers(scene.markers, scene.dictionary,
-                                            Intrinsics(fovy_deg=robot.sim.camera_fovy_deg))
+    markers = marker_set_from_floor_markers(
+        scene.markers, scene.dictionary, Intrinsics(fovy_deg=robot.sim.camera_fovy_deg)
+    )
     t0 = time.perf_counter()
     calib = None
     with SceneRenderer(scene) as r, (out / "frames.jsonl").open("w") as fj:
@@ -143,35 +149,68 @@ def record_sim(opts: RecordOptions) -> dict:
                 w = 2 * math.pi * min(2.0, max(1.0, opts.duration_s / 4.0)) / opts.duration_s
                 home = r.home_xy(i)
                 a = phase[i] + w * t
-                xy = home + radius[i] * np.array([math.cos(a), math.sin(a)]) - \
-                    radius[i] * np.array([math.cos(phase[i]), math.sin(phase[i])])
+                xy = (
+                    home
+                    + radius[i] * np.array([math.cos(a), math.sin(a)])
+                    - radius[i] * np.array([math.cos(phase[i]), math.sin(phase[i])])
+                )
                 r.set_obstacle_pose(i, xy, 0.35 * math.sin(w * t))
             if opts.lighting == "varying":
-                g = 0.8 + 0.25 * (0.5 + 0.5 * math.sin(2 * math.pi * t / max(opts.duration_s, 1e-3)))
-                r.set_lighting(gain=g, shadow_diffuse=0.1 + 0.25 * (0.5 + 0.5 * math.cos(
-                    2 * math.pi * t / max(opts.duration_s, 1e-3))))
+                g = 0.8 + 0.25 * (
+                    0.5 + 0.5 * math.sin(2 * math.pi * t / max(opts.duration_s, 1e-3))
+                )
+                r.set_lighting(
+                    gain=g,
+                    shadow_diffuse=0.1
+                    + 0.25 * (0.5 + 0.5 * math.cos(2 * math.pi * t / max(opts.duration_s, 1e-3))),
+                )
             bgr = np.ascontiguousarray(r.render()[:, :, ::-1])
             if calib is None:
                 calib = calibrate_markers(bgr, markers)
             writer.write(bgr)
-            fj.write(json.dumps({"index": k, "t_s": round(t, 9), "polygons": [
-                np.round(p, 6).tolist() for p in r.polygons()]}) + "\n")
+            fj.write(
+                json.dumps(
+                    {
+                        "index": k,
+                        "t_s": round(t, 9),
+                        "polygons": [np.round(p, 6).tolist() for p in r.polygons()],
+                    }
+                )
+                + "\n"
+            )
     writer.release()
     if not video.is_file() or video.stat().st_size == 0:
         raise CameraError(f"the video writer produced no file at {str(video)!r}")
     calib.save(out / "calib.yaml")
     (out / "markers.yaml").write_text(
         "# floor markers of the recorded sim scene (polyhop calibrate --markers)\n"
-        + yaml.safe_dump(markers.to_dict(), sort_keys=False, default_flow_style=None))
+        + yaml.safe_dump(markers.to_dict(), sort_keys=False, default_flow_style=None)
+    )
     (out / "perception.yaml").write_text(
         "# perception settings for this recording (polyhop replay picks this file up)\n"
-        + yaml.safe_dump({"calibration": "calib.yaml", "geometry": {
-            "obstacle_min_height_m": float(robot.sim.obstacle_height_m)}}, sort_keys=False))
-    info = {"scenario": str(opts.scenario), "video": video.name, "codec": opts.codec,
-            "fps": opts.fps, "frames": n_frames, "duration_s": opts.duration_s,
-            "size": list(size), "moving": moving, "lighting": opts.lighting, "seed": opts.seed,
-            "obstacle_height_m": float(robot.sim.obstacle_height_m),
-            "calibration_rms_px": calib.rms_error_px, "render_s": time.perf_counter() - t0}
+        + yaml.safe_dump(
+            {
+                "calibration": "calib.yaml",
+                "geometry": {"obstacle_min_height_m": float(robot.sim.obstacle_height_m)},
+            },
+            sort_keys=False,
+        )
+    )
+    info = {
+        "scenario": str(opts.scenario),
+        "video": video.name,
+        "codec": opts.codec,
+        "fps": opts.fps,
+        "frames": n_frames,
+        "duration_s": opts.duration_s,
+        "size": list(size),
+        "moving": moving,
+        "lighting": opts.lighting,
+        "seed": opts.seed,
+        "obstacle_height_m": float(robot.sim.obstacle_height_m),
+        "calibration_rms_px": calib.rms_error_px,
+        "render_s": time.perf_counter() - t0,
+    }
     (out / "recording.json").write_text(json.dumps(info, indent=1) + "\n")
     return info
 

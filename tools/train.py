@@ -63,8 +63,14 @@ def _random_scene(seed: int):
     r_hi = float(rng.uniform(0.18, 0.35)) * size / 3.0
     for _ in range(10):
         try:
-            sc = generators.forest(n, seed=seed, size_m=size, radius_m=(0.35 * r_hi, r_hi),
-                                   min_gap_m=float(rng.uniform(0.01, 0.08)), clearance_m=0.0)
+            sc = generators.forest(
+                n,
+                seed=seed,
+                size_m=size,
+                radius_m=(0.35 * r_hi, r_hi),
+                min_gap_m=float(rng.uniform(0.01, 0.08)),
+                clearance_m=0.0,
+            )
             break
         except ValueError:
             n = max(2, n - 2)
@@ -72,8 +78,13 @@ def _random_scene(seed: int):
     polys = [inset + p * (1 - 2 * inset / size) for p in sc.obstacles]
     heights = rng.uniform(0.04, 0.45, len(polys))
     style = random_style(rng, len(polys))
-    scene = bench_scene((0.0, 0.0, size, size), polys, heights_m=heights, style=style,
-                        markers=bool(rng.random() < 0.5))
+    scene = bench_scene(
+        (0.0, 0.0, size, size),
+        polys,
+        heights_m=heights,
+        style=style,
+        markers=bool(rng.random() < 0.5),
+    )
     return dataclasses.replace(scene)
 
 
@@ -118,15 +129,27 @@ def _make_batch(rng, images, labels, samples, batch: int, crop: int):
         mask = lab == k
         ys, xx = np.nonzero(mask)
         y0, y1, x0, x1 = ys.min(), ys.max(), xx.min(), xx.max()
-        cy = int(np.clip(rng.integers(max(y1 - crop + 8, 0), min(y0 - 8, h - crop) + 1)
-                         if max(y1 - crop + 8, 0) <= min(y0 - 8, h - crop) else
-                         (y0 + y1) // 2 - crop // 2, 0, h - crop))
-        cx = int(np.clip(rng.integers(max(x1 - crop + 8, 0), min(x0 - 8, w - crop) + 1)
-                         if max(x1 - crop + 8, 0) <= min(x0 - 8, w - crop) else
-                         (x0 + x1) // 2 - crop // 2, 0, w - crop))
-        img = images[i, cy:cy + crop, cx:cx + crop].astype(np.float32) / 255.0
-        m = mask[cy:cy + crop, cx:cx + crop]
-        lab_c = lab[cy:cy + crop, cx:cx + crop]
+        cy = int(
+            np.clip(
+                rng.integers(max(y1 - crop + 8, 0), min(y0 - 8, h - crop) + 1)
+                if max(y1 - crop + 8, 0) <= min(y0 - 8, h - crop)
+                else (y0 + y1) // 2 - crop // 2,
+                0,
+                h - crop,
+            )
+        )
+        cx = int(
+            np.clip(
+                rng.integers(max(x1 - crop + 8, 0), min(x0 - 8, w - crop) + 1)
+                if max(x1 - crop + 8, 0) <= min(x0 - 8, w - crop)
+                else (x0 + x1) // 2 - crop // 2,
+                0,
+                w - crop,
+            )
+        )
+        img = images[i, cy : cy + crop, cx : cx + crop].astype(np.float32) / 255.0
+        m = mask[cy : cy + crop, cx : cx + crop]
+        lab_c = lab[cy : cy + crop, cx : cx + crop]
         d = cv2.distanceTransform(np.pad(m.astype(np.uint8), 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
         cand = np.argwhere(d >= max(0.35 * d.max(), 1.0))
         p = cand[int(rng.integers(len(cand)))]
@@ -160,13 +183,14 @@ def _make_batch(rng, images, labels, samples, batch: int, crop: int):
     P = np.zeros((batch, n, 2), np.float32)
     L = np.full((batch, n), 2, np.int64)
     for b, (p, l_) in enumerate(zip(pts, lbs)):
-        P[b, :len(p)] = p
-        L[b, :len(l_)] = l_
+        P[b, : len(p)] = p
+        L[b, : len(l_)] = l_
     return (np.ascontiguousarray(np.stack(xs), np.float32), np.stack(ms)[:, None], P, L)
 
 
-def evaluate(segmenter, images: np.ndarray, labels: np.ndarray, *, min_area_px: int = 150
-             ) -> np.ndarray:
+def evaluate(
+    segmenter, images: np.ndarray, labels: np.ndarray, *, min_area_px: int = 150
+) -> np.ndarray:
     """IoU of each object of each scene at full resolution, one click at its interior point.
 
     Args:
@@ -230,8 +254,9 @@ def train(opts: TrainOptions) -> dict:
         zh = np.load(cache / "heldout.npz")
         h_images, h_labels = zh["images"], zh["labels"]
     else:
-        images, labels = render_scenes([TRAIN_SEED_BASE + opts.seed * 1000 + i
-                                        for i in range(opts.scenes)])
+        images, labels = render_scenes(
+            [TRAIN_SEED_BASE + opts.seed * 1000 + i for i in range(opts.scenes)]
+        )
         h_images, h_labels = render_scenes([HELDOUT_SEED_BASE + i for i in range(opts.heldout)])
         if cache is not None:
             cache.mkdir(parents=True, exist_ok=True)
@@ -243,8 +268,9 @@ def train(opts: TrainOptions) -> dict:
     samples = _samples(small_lab)
     net = PromptableNet(**MODEL_CONFIG).to(dev)
     optim = torch.optim.AdamW(net.parameters(), lr=opts.lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(optim, max_lr=opts.lr, total_steps=opts.steps,
-                                                pct_start=0.1)
+    sched = torch.optim.lr_scheduler.OneCycleLR(
+        optim, max_lr=opts.lr, total_steps=opts.steps, pct_start=0.1
+    )
     rng = np.random.default_rng(opts.seed)
     t1 = time.perf_counter()
     net.train()
@@ -257,7 +283,9 @@ def train(opts: TrainOptions) -> dict:
         logits = F.interpolate(logits, size=m.shape[-2:], mode="bilinear", align_corners=False)
         bce = F.binary_cross_entropy_with_logits(logits, m)
         prob = torch.sigmoid(logits)
-        dice = 1 - (2 * (prob * m).sum((1, 2, 3)) + 1) / (prob.sum((1, 2, 3)) + m.sum((1, 2, 3)) + 1)
+        dice = 1 - (2 * (prob * m).sum((1, 2, 3)) + 1) / (
+            prob.sum((1, 2, 3)) + m.sum((1, 2, 3)) + 1
+        )
         loss = bce + dice.mean()
         optim.zero_grad(set_to_none=True)
         loss.backward()
@@ -265,25 +293,45 @@ def train(opts: TrainOptions) -> dict:
         sched.step()
         losses.append(float(loss.detach()))
         if step % 100 == 0 or step == opts.steps - 1:
-            log.info("step %d/%d loss %.4f (%.0f s)", step, opts.steps,
-                     float(np.mean(losses[-100:])), time.perf_counter() - t1)
+            log.info(
+                "step %d/%d loss %.4f (%.0f s)",
+                step,
+                opts.steps,
+                float(np.mean(losses[-100:])),
+                time.perf_counter() - t1,
+            )
     train_s = time.perf_counter() - t1
     net.eval().cpu()
-    blob = {"model_config": dict(MODEL_CONFIG), "state_dict": net.state_dict(),
-            "input_size": [320, 240]}
+    blob = {
+        "model_config": dict(MODEL_CONFIG),
+        "state_dict": net.state_dict(),
+        "input_size": [320, 240],
+    }
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.save(blob, out)
-    with PromptableSegmenter(PromptableSegmenterConfig(weights=out, device="cpu",
-                                                       threads=opts.threads,
-                                                       auto_prompt="none")) as seg:
+    with PromptableSegmenter(
+        PromptableSegmenterConfig(
+            weights=out, device="cpu", threads=opts.threads, auto_prompt="none"
+        )
+    ) as seg:
         ious = evaluate(seg, h_images, h_labels)
-    report = {"steps": opts.steps, "batch": opts.batch, "scenes": len(images),
-              "heldout_scenes": len(h_images), "heldout_objects": int(len(ious)),
-              "heldout_iou_mean": float(ious.mean()), "heldout_iou_min": float(ious.min()),
-              "heldout_iou_p10": float(np.percentile(ious, 10)),
-              "final_loss": float(np.mean(losses[-100:])), "render_s": render_s,
-              "train_s": train_s, "device": str(dev), "threads": opts.threads,
-              "params": int(sum(v.numel() for v in net.parameters())), "weights": str(out)}
+    report = {
+        "steps": opts.steps,
+        "batch": opts.batch,
+        "scenes": len(images),
+        "heldout_scenes": len(h_images),
+        "heldout_objects": int(len(ious)),
+        "heldout_iou_mean": float(ious.mean()),
+        "heldout_iou_min": float(ious.min()),
+        "heldout_iou_p10": float(np.percentile(ious, 10)),
+        "final_loss": float(np.mean(losses[-100:])),
+        "render_s": render_s,
+        "train_s": train_s,
+        "device": str(dev),
+        "threads": opts.threads,
+        "params": int(sum(v.numel() for v in net.parameters())),
+        "weights": str(out),
+    }
     blob["train_report"] = {k: v for k, v in report.items() if k != "weights"}
     torch.save(blob, out)
     report["weights_bytes"] = out.stat().st_size

@@ -49,20 +49,31 @@ message printed), or bad arguments.
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("bench", help="run a benchmark and write its JSON report",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser(
+        "bench",
+        help="run a benchmark and write its JSON report",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     which = p.add_subparsers(dest="bench", metavar="BENCH")
     which.required = True
-    pl = which.add_parser("planning", help="graph build, cut (exact/paper, numpy/torch), "
-                                           "search and replan on forest-500 and maze-600",
-                            description=PLANNING_DOC,
-                            formatter_class=argparse.RawDescriptionHelpFormatter)
+    pl = which.add_parser(
+        "planning",
+        help="graph build, cut (exact/paper, numpy/torch), "
+        "search and replan on forest-500 and maze-600",
+        description=PLANNING_DOC,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     pl.add_argument("--out", type=Path, default=Path("bench-planning.json"))
-    pl.add_argument("--cases", default=None,
-                    help="comma-separated subset of: forest-500, maze-600 (default: all)")
+    pl.add_argument(
+        "--cases",
+        default=None,
+        help="comma-separated subset of: forest-500, maze-600 (default: all)",
+    )
     pl.add_argument("--ticks", type=int, default=30, help="timed ticks per measurement (>= 20)")
-    pl.add_argument("--paper-ticks", type=int, default=20,
-                    help="ticks for the (slow) paper cut method")
+    pl.add_argument(
+        "--paper-ticks", type=int, default=20, help="ticks for the (slow) paper cut method"
+    )
     pl.set_defaults(func=run_planning)
     bench_control.register(which)  # `bench control` (polyhop.commands.bench_control)
     bench_mpc.register(which)  # `bench mpc` (polyhop.commands.bench_mpc)
@@ -93,8 +104,9 @@ def run_planning(args: argparse.Namespace) -> int:
     from polyhop.commands.common import output_problem
 
     if args.ticks < 20:
-        return error("planning", f"--ticks must be >= 20 (median and p99 need samples), got "
-                                 f"{args.ticks}")
+        return error(
+            "planning", f"--ticks must be >= 20 (median and p99 need samples), got {args.ticks}"
+        )
     if args.paper_ticks < 1:
         return error("planning", f"--paper-ticks must be >= 1, got {args.paper_ticks}")
     why = output_problem(args.out, "--out")
@@ -107,34 +119,43 @@ def run_planning(args: argparse.Namespace) -> int:
         cases = [c.strip() for c in args.cases.split(",") if c.strip()]
         unknown = [c for c in cases if c not in CASES]
         if unknown or not cases:
-            what = f"unknown case(s) {', '.join(map(repr, unknown))}" if unknown else \
-                f"{args.cases!r} names no case"
+            what = (
+                f"unknown case(s) {', '.join(map(repr, unknown))}"
+                if unknown
+                else f"{args.cases!r} names no case"
+            )
             return error("planning", f"--cases: {what}; choose from {', '.join(CASES)}")
     report = bench_planning(cases, ticks=args.ticks, paper_ticks=args.paper_ticks)
     if write_report("planning", args.out, json.dumps(report, indent=1) + "\n"):
         return 2
     for c in report["cases"]:
         cut = c["cut"]["exact/numpy"]
-        print(f"{c['case']}: {c['graph']['nodes']} nodes, {c['graph']['edges']} edges, "
-              f"{c['obstacles']} obstacles | build {c['build']['graph_build_ms']:.0f} ms, "
-              f"graph file load {c['build']['graph_file_load']['median_ms']:.1f} ms, planner ready "
-              f"{c['build']['planner_ready_from_cache']['median_ms']:.0f} ms | "
-              f"cut exact/numpy median {cut['median_ms']:.2f} ms p99 {cut['p99_ms']:.2f} ms | "
-              f"search {c['search']['median_ms']:.2f} ms | replan {c['replan']['median_ms']:.2f} ms "
-              f"({c['replan_hz']} Hz) {c['statuses']}")
+        print(
+            f"{c['case']}: {c['graph']['nodes']} nodes, {c['graph']['edges']} edges, "
+            f"{c['obstacles']} obstacles | build {c['build']['graph_build_ms']:.0f} ms, "
+            f"graph file load {c['build']['graph_file_load']['median_ms']:.1f} ms, planner ready "
+            f"{c['build']['planner_ready_from_cache']['median_ms']:.0f} ms | "
+            f"cut exact/numpy median {cut['median_ms']:.2f} ms p99 {cut['p99_ms']:.2f} ms | "
+            f"search {c['search']['median_ms']:.2f} ms | replan {c['replan']['median_ms']:.2f} ms "
+            f"({c['replan_hz']} Hz) {c['statuses']}"
+        )
         inc = c.get("one_obstacle_moved") or {}
         if inc:
             f, i, same = inc["full"], inc["incremental"], inc["same_obstacles"]
-            print(f"   one obstacle moved per tick: cut {f['cut']['median_ms']:.2f} -> "
-                  f"{i['cut']['median_ms']:.2f} ms (incremental, "
-                  f"{i['edges_differing_from_full_cut']} edges differ from the full cut), "
-                  f"replan {f['replan']['median_ms']:.2f} -> {i['replan']['median_ms']:.2f} ms "
-                  f"({i['replan_hz']} Hz); same obstacles: replan "
-                  f"{same['replan']['median_ms']:.2f} ms")
+            print(
+                f"   one obstacle moved per tick: cut {f['cut']['median_ms']:.2f} -> "
+                f"{i['cut']['median_ms']:.2f} ms (incremental, "
+                f"{i['edges_differing_from_full_cut']} edges differ from the full cut), "
+                f"replan {f['replan']['median_ms']:.2f} -> {i['replan']['median_ms']:.2f} ms "
+                f"({i['replan_hz']} Hz); same obstacles: replan "
+                f"{same['replan']['median_ms']:.2f} ms"
+            )
         for label, e in c["cut"].items():
             if label != "exact/numpy":
-                print(f"   cut {label}: median {e['median_ms']:.2f} ms p99 {e['p99_ms']:.2f} ms, "
-                      f"agrees with exact/numpy: {e['agrees_with_exact_numpy']}"
-                      f" ({e['disagreeing_edges']} edges differ)")
+                print(
+                    f"   cut {label}: median {e['median_ms']:.2f} ms p99 {e['p99_ms']:.2f} ms, "
+                    f"agrees with exact/numpy: {e['agrees_with_exact_numpy']}"
+                    f" ({e['disagreeing_edges']} edges differ)"
+                )
     print(f"wrote {args.out}")
     return 0

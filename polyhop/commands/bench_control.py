@@ -23,18 +23,28 @@ log = logging.getLogger(__name__)
 
 def register(which: argparse._SubParsersAction) -> None:
     """Add ``control`` to the ``bench`` subcommands."""
-    p = which.add_parser("control", help="real-time loop over UDP against `polyhop sim hil` "
-                                         "(rate, misses, jitter) and the lockstep speed",
-                         description=__doc__,
-                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = which.add_parser(
+        "control",
+        help="real-time loop over UDP against `polyhop sim hil` "
+        "(rate, misses, jitter) and the lockstep speed",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--out", type=Path, default=Path("bench-control.json"))
     p.add_argument("--duration", type=float, default=10.0, help="seconds of real-time loop")
-    p.add_argument("--rt-priority", type=int, default=50,
-                   help="SCHED_FIFO priority for both loops (falls back to normal, with a "
-                        "warning, where refused); -1: normal priority")
-    p.add_argument("--cpus", default="auto",
-                   help="CONTROLLER,HIL CPUs to pin the two loops to (memory locked too); "
-                        "'auto': the last two CPUs; 'none': no pinning")
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=50,
+        help="SCHED_FIFO priority for both loops (falls back to normal, with a "
+        "warning, where refused); -1: normal priority",
+    )
+    p.add_argument(
+        "--cpus",
+        default="auto",
+        help="CONTROLLER,HIL CPUs to pin the two loops to (memory locked too); "
+        "'auto': the last two CPUs; 'none': no pinning",
+    )
     p.add_argument("--robot", type=Path, default=None, help="robot config YAML")
     p.set_defaults(func=run)
 
@@ -54,8 +64,9 @@ def _cpus(text: str) -> tuple[int, int] | None:
     try:
         a, b = (int(v) for v in text.split(","))
     except ValueError:
-        raise ValueError(f"--cpus must be 'auto', 'none' or two integers A,B; got {text!r}") \
-            from None
+        raise ValueError(
+            f"--cpus must be 'auto', 'none' or two integers A,B; got {text!r}"
+        ) from None
     if a < 0 or b < 0:
         raise ValueError(f"--cpus must name CPUs (integers >= 0); got {text!r}")
     return a, b
@@ -87,20 +98,28 @@ def run(args: argparse.Namespace) -> int:
         return 2
     lp = rep["realtime_udp"]["loop"]
     hil = (rep["hil"] or {}).get("loop", {})
-    print(f"control loop over UDP ({rep['duration_s']:.0f} s, SCHED_FIFO "
-          f"{rep['realtime_udp']['rt_priority']}): {lp['achieved_rate_hz']:.1f} Hz, "
-          f"misses {lp['misses']} ({100 * lp['miss_fraction']:.3f} %), jitter p50 "
-          f"{lp['jitter_p50_us']:.0f} us p99 {lp['jitter_p99_us']:.0f} us max "
-          f"{lp['jitter_max_us']:.0f} us, compute p50 {lp['compute_p50_us']:.0f} us p99 "
-          f"{lp['compute_p99_us']:.0f} us")
+    print(
+        f"control loop over UDP ({rep['duration_s']:.0f} s, SCHED_FIFO "
+        f"{rep['realtime_udp']['rt_priority']}): {lp['achieved_rate_hz']:.1f} Hz, "
+        f"misses {lp['misses']} ({100 * lp['miss_fraction']:.3f} %), jitter p50 "
+        f"{lp['jitter_p50_us']:.0f} us p99 {lp['jitter_p99_us']:.0f} us max "
+        f"{lp['jitter_max_us']:.0f} us, compute p50 {lp['compute_p50_us']:.0f} us p99 "
+        f"{lp['compute_p99_us']:.0f} us"
+    )
     fl = rep["realtime_udp"]["empty_loop_floor"]
-    print(f"empty loop (platform floor): misses {fl['misses']} "
-          f"({100 * fl['miss_fraction']:.3f} %), jitter p99 {fl['jitter_p99_us']:.0f} us max "
-          f"{fl['jitter_max_us']:.0f} us")
+    print(
+        f"empty loop (platform floor): misses {fl['misses']} "
+        f"({100 * fl['miss_fraction']:.3f} %), jitter p99 {fl['jitter_p99_us']:.0f} us max "
+        f"{fl['jitter_max_us']:.0f} us"
+    )
     if hil:
-        print(f"hil loop: {hil['achieved_rate_hz']:.1f} Hz, misses {hil['misses']}, jitter p99 "
-              f"{hil['jitter_p99_us']:.0f} us")
-    print(f"lockstep: real-time factor {rep['lockstep']['realtime_factor']:.1f}; "
-          f"meets targets: {rep['meets_targets']}")
+        print(
+            f"hil loop: {hil['achieved_rate_hz']:.1f} Hz, misses {hil['misses']}, jitter p99 "
+            f"{hil['jitter_p99_us']:.0f} us"
+        )
+    print(
+        f"lockstep: real-time factor {rep['lockstep']['realtime_factor']:.1f}; "
+        f"meets targets: {rep['meets_targets']}"
+    )
     print(f"wrote {args.out}")
     return 0

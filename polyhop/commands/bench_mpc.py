@@ -18,15 +18,21 @@ __all__ = ["register"]
 
 def register(which: argparse._SubParsersAction) -> None:
     """Add ``mpc`` to the ``bench`` subcommands."""
-    p = which.add_parser("mpc", help="receding-horizon MPC on forest-500 (step time median/p99, "
-                                     "separating lines alone, path-length reduction) and the "
-                                     "boxes-50 quality figures",
-                         description=__doc__,
-                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = which.add_parser(
+        "mpc",
+        help="receding-horizon MPC on forest-500 (step time median/p99, "
+        "separating lines alone, path-length reduction) and the "
+        "boxes-50 quality figures",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--out", type=Path, default=Path("bench-mpc.json"))
     p.add_argument("--ticks", type=int, default=300, help="timed MPC steps (>= 20)")
-    p.add_argument("--quality-seeds", default="0,1,2,3,4",
-                   help="comma-separated seeds of the boxes-50 fields (empty: skip)")
+    p.add_argument(
+        "--quality-seeds",
+        default="0,1,2,3,4",
+        help="comma-separated seeds of the boxes-50 fields (empty: skip)",
+    )
     p.add_argument("--robot", type=Path, default=None, help="robot config YAML")
     p.set_defaults(func=run)
 
@@ -46,8 +52,10 @@ def _seeds(text: str) -> list[int]:
         except ValueError:
             seed = -1
         if seed < 0:
-            raise ValueError(f"--quality-seeds must be comma-separated integers >= 0, got "
-                             f"{text!r}" + (f" ({item!r})" if item != text.strip() else ""))
+            raise ValueError(
+                f"--quality-seeds must be comma-separated integers >= 0, got "
+                f"{text!r}" + (f" ({item!r})" if item != text.strip() else "")
+            )
         seeds.append(seed)
     return seeds
 
@@ -59,8 +67,9 @@ def run(args: argparse.Namespace) -> int:
     from polyhop.robot import load_robot
 
     if args.ticks < 20:
-        return error("mpc", f"--ticks must be >= 20 (median and p99 need samples), got "
-                            f"{args.ticks}")
+        return error(
+            "mpc", f"--ticks must be >= 20 (median and p99 need samples), got {args.ticks}"
+        )
     try:
         seeds = _seeds(args.quality_seeds)
         robot = load_robot(args.robot)
@@ -79,19 +88,23 @@ def run(args: argparse.Namespace) -> int:
     f = rep["forest"]
     if "mpc_step" in f:
         s, ln, r = f["mpc_step"], f["separating_lines"], f["refine"]
-        print(f"forest-500 (N={f['horizon_steps']}, {f['obstacles']} obstacles): MPC step median "
-              f"{s['step']['median_ms']:.2f} ms, p99 {s['step']['p99_ms']:.2f} ms over "
-              f"{s['ticks']} steps {s['statuses']}; separating lines median "
-              f"{ln['median_ms']:.3f} ms, p99 {ln['p99_ms']:.3f} ms; path "
-              f"{r['graph_length_m']:.2f} -> {r['refined_length_m']:.2f} m "
-              f"(-{r['reduction_pct']:.1f} %)")
+        print(
+            f"forest-500 (N={f['horizon_steps']}, {f['obstacles']} obstacles): MPC step median "
+            f"{s['step']['median_ms']:.2f} ms, p99 {s['step']['p99_ms']:.2f} ms over "
+            f"{s['ticks']} steps {s['statuses']}; separating lines median "
+            f"{ln['median_ms']:.3f} ms, p99 {ln['p99_ms']:.3f} ms; path "
+            f"{r['graph_length_m']:.2f} -> {r['refined_length_m']:.2f} m "
+            f"(-{r['reduction_pct']:.1f} %)"
+        )
     else:
         print(f"forest-500: no plan ({f.get('error', f['plan_status'])})")
     for row in rep["quality"]["seeds"]:
         if "refined_length_m" in row:
-            print(f"boxes-50 seed {row['seed']}: graph {row['graph_length_m']:.2f} m -> refined "
-                  f"{row['refined_length_m']:.2f} m, {row['duration_s']:.1f} s "
-                  f"(time-scaled {row['time_scaled_duration_s']:.1f} s)")
+            print(
+                f"boxes-50 seed {row['seed']}: graph {row['graph_length_m']:.2f} m -> refined "
+                f"{row['refined_length_m']:.2f} m, {row['duration_s']:.1f} s "
+                f"(time-scaled {row['time_scaled_duration_s']:.1f} s)"
+            )
         else:
             print(f"boxes-50 seed {row['seed']}: {row['status']}")
     print(f"wrote {args.out}")

@@ -20,14 +20,20 @@ SEGMENTERS = ("opencv", "promptable", "sam2")
 
 def register(which: argparse._SubParsersAction) -> None:
     """Adds ``polyhop bench perception`` to the ``bench`` command's sub-parsers."""
-    b = which.add_parser("perception", help="segmenter fps at 640x480 and frame → obstacles "
-                                            "latency, on CPU (and CUDA when present)",
-                         description=__doc__,
-                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    b = which.add_parser(
+        "perception",
+        help="segmenter fps at 640x480 and frame → obstacles "
+        "latency, on CPU (and CUDA when present)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     b.add_argument("--out", type=Path, default=Path("bench-perception.json"))
     b.add_argument("--frames", type=int, default=60, help="timed frames per segmenter (>= 20)")
-    b.add_argument("--segmenters", default=None,
-                   help=f"comma-separated subset of {', '.join(SEGMENTERS)} (default: all usable)")
+    b.add_argument(
+        "--segmenters",
+        default=None,
+        help=f"comma-separated subset of {', '.join(SEGMENTERS)} (default: all usable)",
+    )
     b.set_defaults(func=run)
 
 
@@ -38,17 +44,20 @@ def run(args: argparse.Namespace) -> int:
     from polyhop.commands.common import output_problem
 
     if args.frames < 20:
-        return error("perception", f"--frames must be >= 20 (median and p99 need samples), "
-                                   f"got {args.frames}")
+        return error(
+            "perception", f"--frames must be >= 20 (median and p99 need samples), got {args.frames}"
+        )
     which = None
     if args.segmenters:
         which = [n.strip() for n in args.segmenters.split(",") if n.strip()]
         unknown = [n for n in which if n not in SEGMENTERS]
         if unknown or not which:
-            what = f"unknown segmenter(s) {', '.join(map(repr, unknown))}" if unknown else \
-                f"{args.segmenters!r} names no segmenter"
-            return error("perception", f"--segmenters: {what}; choose from "
-                                       f"{', '.join(SEGMENTERS)}")
+            what = (
+                f"unknown segmenter(s) {', '.join(map(repr, unknown))}"
+                if unknown
+                else f"{args.segmenters!r} names no segmenter"
+            )
+            return error("perception", f"--segmenters: {what}; choose from {', '.join(SEGMENTERS)}")
     why = output_problem(args.out, "--out")
     if why:
         return error("perception", why)
@@ -61,12 +70,16 @@ def run(args: argparse.Namespace) -> int:
         if row.get("skipped"):
             print(f"{row['segmenter']}: skipped ({row['skipped']})")
             continue
-        print(f"{row['segmenter']} on {row['device']}: {row['fps']:.1f} fps "
-              f"(segment median {row['segment_ms']['p50']:.1f} ms, frame → obstacles "
-              f"p50 {row['latency_ms']['p50']:.1f} ms p99 {row['latency_ms']['p99']:.1f} ms)")
+        print(
+            f"{row['segmenter']} on {row['device']}: {row['fps']:.1f} fps "
+            f"(segment median {row['segment_ms']['p50']:.1f} ms, frame → obstacles "
+            f"p50 {row['latency_ms']['p50']:.1f} ms p99 {row['latency_ms']['p99']:.1f} ms)"
+        )
     if report.get("service"):
         s = report["service"]
-        print(f"service (opencv, over zenoh): camera frame → obstacles published p50 "
-              f"{s['latency_ms']['p50']:.1f} ms, p99 {s['latency_ms']['p99']:.1f} ms")
+        print(
+            f"service (opencv, over zenoh): camera frame → obstacles published p50 "
+            f"{s['latency_ms']['p50']:.1f} ms, p99 {s['latency_ms']['p99']:.1f} ms"
+        )
     print(f"wrote {args.out}")
     return 0

@@ -22,17 +22,30 @@ RUNS = ("forest-small", "forest-500")
 
 
 def register(which: argparse._SubParsersAction) -> None:
-    p = which.add_parser("stack", help="the running stack: service rates, obstacle-change -> "
-                                       "reference latency, replan Hz with 500 obstacles, CPU",
-                         description=__doc__,
-                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = which.add_parser(
+        "stack",
+        help="the running stack: service rates, obstacle-change -> "
+        "reference latency, replan Hz with 500 obstacles, CPU",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--out", type=Path, default=Path("stack.json"))
-    p.add_argument("--duration", type=float, default=30.0, metavar="S",
-                   help="length of each run, s (default 30)")
-    p.add_argument("--runs", default=None,
-                   help=f"comma-separated subset of: {', '.join(RUNS)} (default: both)")
-    p.add_argument("--run-dir", type=Path, default=None,
-                   help="where the run directories go (default: next to --out)")
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="length of each run, s (default 30)",
+    )
+    p.add_argument(
+        "--runs", default=None, help=f"comma-separated subset of: {', '.join(RUNS)} (default: both)"
+    )
+    p.add_argument(
+        "--run-dir",
+        type=Path,
+        default=None,
+        help="where the run directories go (default: next to --out)",
+    )
     p.set_defaults(func=run)
 
 
@@ -47,12 +60,16 @@ def run(args: argparse.Namespace) -> int:
         runs = [r.strip() for r in args.runs.split(",") if r.strip()]
         unknown = [r for r in runs if r not in RUNS]
         if unknown or not runs:
-            what = f"unknown run(s) {', '.join(map(repr, unknown))}" if unknown else \
-                f"{args.runs!r} names no run"
+            what = (
+                f"unknown run(s) {', '.join(map(repr, unknown))}"
+                if unknown
+                else f"{args.runs!r} names no run"
+            )
             return error("stack", f"--runs: {what}; choose from {', '.join(RUNS)}")
     out_dir = args.run_dir or args.out.parent / f"{args.out.stem}-runs"
-    why = (output_problem(args.out, "--out")
-           or output_problem(out_dir, "--run-dir" if args.run_dir else "--out", folder=True))
+    why = output_problem(args.out, "--out") or output_problem(
+        out_dir, "--run-dir" if args.run_dir else "--out", folder=True
+    )
     if why:
         return error("stack", why)
     from polyhop.deploy.service import plain_json
@@ -66,9 +83,11 @@ def run(args: argparse.Namespace) -> int:
         rates = ", ".join(f"{k} {v:.0f}" for k, v in sorted(r["rates_hz"].items()) if v)
         cpu = ", ".join(f"{k} {v:.0f}%" for k, v in sorted(r["cpu_percent"].items()) if v)
         print(f"{name}: rates Hz [{rates}] | cpu [{cpu}]")
-        print(f"   obstacle change -> reference at control: p50 {lat['p50']} ms, p99 "
-              f"{lat['p99']} ms (n {lat['n']}); planner replan Hz (cut+search) "
-              f"{r['planner']['replan_hz_cut_search']}")
+        print(
+            f"   obstacle change -> reference at control: p50 {lat['p50']} ms, p99 "
+            f"{lat['p99']} ms (n {lat['n']}); planner replan Hz (cut+search) "
+            f"{r['planner']['replan_hz_cut_search']}"
+        )
     print(f"targets met: {report['met']}")
     print(f"wrote {args.out}")
     return 0

@@ -27,19 +27,33 @@ profile or graph, or bad arguments.
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("bus", help="make the certificates of an authenticated bus",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser(
+        "bus",
+        help="make the certificates of an authenticated bus",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     which = p.add_subparsers(dest="bus_command", metavar="ACTION")
     which.required = True
-    k = which.add_parser("keygen", help="write a CA and one certificate per process",
-                         description=KEYGEN_DOC,
-                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    k = which.add_parser(
+        "keygen",
+        help="write a CA and one certificate per process",
+        description=KEYGEN_DOC,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     k.add_argument("dir", type=Path, help="folder to write (new or empty)")
-    k.add_argument("--zenoh", default="multihost", metavar="PROFILE",
-                   help="profile whose listen addresses go into the certificates "
-                        "(default multihost)")
-    k.add_argument("--graph", type=Path, default=None,
-                   help="process graph naming the processes (default deploy/graph.yaml)")
+    k.add_argument(
+        "--zenoh",
+        default="multihost",
+        metavar="PROFILE",
+        help="profile whose listen addresses go into the certificates (default multihost)",
+    )
+    k.add_argument(
+        "--graph",
+        type=Path,
+        default=None,
+        help="process graph naming the processes (default deploy/graph.yaml)",
+    )
     k.add_argument("--days", type=int, default=3650, help="validity (default 3650)")
     k.set_defaults(func=run_keygen)
 
@@ -68,6 +82,7 @@ def run_keygen(args: argparse.Namespace) -> int:
         return 1
     print(f"wrote {args.dir}: {len(files)} files, identities {', '.join(sorted(hosts))}")
     if profile.tls_dir is not None and profile.tls_dir.resolve() != args.dir.resolve():
-        print(f"copy it to {profile.tls_dir} on every machine (profile {args.zenoh!r} reads it "
-              f"there)")
+        print(
+            f"copy it to {profile.tls_dir} on every machine (profile {args.zenoh!r} reads it there)"
+        )
     return 0

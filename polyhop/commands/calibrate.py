@@ -28,18 +28,36 @@ __all__ = ["register", "run"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("calibrate", help="floor calibration from ArUco markers or manual points",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser(
+        "calibrate",
+        help="floor calibration from ArUco markers or manual points",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("source", help="image, video, folder of images or camera index")
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--markers", type=Path, metavar="M.yaml", help="ArUco marker floor positions")
-    g.add_argument("--points", type=Path, metavar="P.yaml",
-                   help="manual correspondences {pixel: [u, v], world: [x, y]} (>= 4)")
+    g.add_argument(
+        "--points",
+        type=Path,
+        metavar="P.yaml",
+        help="manual correspondences {pixel: [u, v], world: [x, y]} (>= 4)",
+    )
     p.add_argument("--out", type=Path, required=True, metavar="calib.yaml")
-    p.add_argument("--max-error-px", type=float, default=None, metavar="PX",
-                   help="refuse above this RMS reprojection error (default 1.5)")
-    p.add_argument("--frames", type=int, default=30, metavar="N",
-                   help="look at up to N frames of a video or device for the markers (default 30)")
+    p.add_argument(
+        "--max-error-px",
+        type=float,
+        default=None,
+        metavar="PX",
+        help="refuse above this RMS reprojection error (default 1.5)",
+    )
+    p.add_argument(
+        "--frames",
+        type=int,
+        default=30,
+        metavar="N",
+        help="look at up to N frames of a video or device for the markers (default 30)",
+    )
     p.set_defaults(func=run)
 
 
@@ -100,14 +118,18 @@ def run(args: argparse.Namespace) -> int:
     try:
         calib.save(args.out)
     except OSError as e:
-        print(f"polyhop calibrate: error: --out {args.out}: cannot write: {e.strerror or e}",
-              file=sys.stderr)
+        print(
+            f"polyhop calibrate: error: --out {args.out}: cannot write: {e.strerror or e}",
+            file=sys.stderr,
+        )
         return 2
     pos = calib.camera_position_m
     where = "" if pos is None else (f"; camera at ({pos[0]:.3f}, {pos[1]:.3f}, {pos[2]:.3f}) m")
-    print(f"calibration ok: {calib.n_points} points ({calib.method}"
-          f"{', markers ' + str(list(calib.marker_ids)) if calib.marker_ids else ''}), "
-          f"reprojection error {calib.rms_error_px:.3f} px RMS, worst {calib.max_point_error_px:.3f}"
-          f" px (threshold {limit:g} px){where}")
+    print(
+        f"calibration ok: {calib.n_points} points ({calib.method}"
+        f"{', markers ' + str(list(calib.marker_ids)) if calib.marker_ids else ''}), "
+        f"reprojection error {calib.rms_error_px:.3f} px RMS, worst {calib.max_point_error_px:.3f}"
+        f" px (threshold {limit:g} px){where}"
+    )
     print(f"wrote {args.out}")
     return 0

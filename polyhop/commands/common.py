@@ -18,13 +18,27 @@ DEFAULT_PLANNER = CONFIG_DIR / "planner" / "default.yaml"
 
 
 def add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--robot", type=Path, default=None,
-                   help="robot config YAML (default configs/robots/archer.yaml)")
-    p.add_argument("--planner", type=Path, default=None,
-                   help="planner config YAML (default configs/planner/default.yaml)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config value: robot.<key>=... or planner.<key>=... "
-                        "(e.g. --set planner.graph.n_nodes=8000); repeatable")
+    p.add_argument(
+        "--robot",
+        type=Path,
+        default=None,
+        help="robot config YAML (default configs/robots/archer.yaml)",
+    )
+    p.add_argument(
+        "--planner",
+        type=Path,
+        default=None,
+        help="planner config YAML (default configs/planner/default.yaml)",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config value: robot.<key>=... or planner.<key>=... "
+        "(e.g. --set planner.graph.n_nodes=8000); repeatable",
+    )
 
 
 def load_configs(args: argparse.Namespace) -> tuple[RobotConfig, "PlannerConfig"]:
@@ -45,8 +59,11 @@ def load_configs(args: argparse.Namespace) -> tuple[RobotConfig, "PlannerConfig"
         elif head == "planner" and rest:
             planner_o.append(rest)
         else:
-            raise ConfigError(f"override must start with 'robot.' or 'planner.', got {text!r}",
-                              source="--set", path="")
+            raise ConfigError(
+                f"override must start with 'robot.' or 'planner.', got {text!r}",
+                source="--set",
+                path="",
+            )
     robot = load_robot(args.robot, overrides=tuple(robot_o))
     planner = load_config(PlannerConfig, args.planner or DEFAULT_PLANNER, overrides=planner_o)
     return robot, planner

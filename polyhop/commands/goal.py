@@ -24,14 +24,23 @@ from polyhop.commands.stack_client import add_target_args
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("goal", help="send a new goal X Y to the running stack",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser(
+        "goal",
+        help="send a new goal X Y to the running stack",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("x", type=float, help="goal x, m (world frame)")
     p.add_argument("y", type=float, help="goal y, m (world frame)")
     p.add_argument("--vx", type=float, default=0.0, help="goal velocity x, m/s (default 0)")
     p.add_argument("--vy", type=float, default=0.0, help="goal velocity y, m/s (default 0)")
-    p.add_argument("--timeout", type=float, default=10.0, metavar="S",
-                   help="wait this long for the stack and for the planner's verdict")
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="wait this long for the stack and for the planner's verdict",
+    )
     add_target_args(p)
     add_stack_args(p)
     p.set_defaults(func=run)
@@ -60,8 +69,7 @@ def run(args: argparse.Namespace) -> int:
             # once a planner answered, one heartbeat period more: a second run would show
             if any("planner" in s for s in runs.values()) and not heard:
                 heard.append(time.monotonic())
-            return bool(heard) and (target.run_id is not None
-                                    or time.monotonic() - heard[0] > 0.6)
+            return bool(heard) and (target.run_id is not None or time.monotonic() - heard[0] > 0.6)
 
         runs = listen_heartbeats(target, args.timeout, until=planners)
         runs = {r: s for r, s in runs.items() if "planner" in s}
@@ -73,9 +81,13 @@ def run(args: argparse.Namespace) -> int:
     answers: list[GraphPath] = []
     try:
         inbox = bus.inbox("goal")
-        bus.subscribe(inbox, "graph_path", GraphPath, timeout_s=5.0,
-                      on_message=lambda m, _ns: answers.append(m) if m.goal_id == goal_id
-                      else None)
+        bus.subscribe(
+            inbox,
+            "graph_path",
+            GraphPath,
+            timeout_s=5.0,
+            on_message=lambda m, _ns: answers.append(m) if m.goal_id == goal_id else None,
+        )
         pub = bus.publisher(Goal)
         while not pub.matched and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -89,8 +101,10 @@ def run(args: argparse.Namespace) -> int:
         bus.close()
     where = f"({args.x:g}, {args.y:g})"
     if not answers:
-        print(f"error: the planner of run {run_id:016x} gave no verdict on goal {where} within "
-              f"{args.timeout:g} s")
+        print(
+            f"error: the planner of run {run_id:016x} gave no verdict on goal {where} within "
+            f"{args.timeout:g} s"
+        )
         return 1
     a = answers[0]
     if not a.goal_accepted:

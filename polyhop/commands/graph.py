@@ -16,15 +16,24 @@ from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("graph", help="check or draw the process graph (deploy/graph.yaml)",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser(
+        "graph",
+        help="check or draw the process graph (deploy/graph.yaml)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--check", action="store_true", help="validate the graph (exit 1 if bad)")
     what.add_argument("--mermaid", action="store_true", help="print a Mermaid flowchart")
-    p.add_argument("--mode", choices=("sim", "hardware", "replay"), default="sim",
-                   help="mode to draw (--mermaid)")
-    p.add_argument("--graph", type=Path, default=None,
-                   help="graph file (default deploy/graph.yaml)")
+    p.add_argument(
+        "--mode",
+        choices=("sim", "hardware", "replay"),
+        default="sim",
+        help="mode to draw (--mermaid)",
+    )
+    p.add_argument(
+        "--graph", type=Path, default=None, help="graph file (default deploy/graph.yaml)"
+    )
     p.set_defaults(func=run)
 
 

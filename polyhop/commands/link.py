@@ -30,18 +30,28 @@ yours, readable or writable by others, too large, or not 64 hex digits; 2 bad ar
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("link", help="make or check the robot link's key",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser(
+        "link",
+        help="make or check the robot link's key",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     which = p.add_subparsers(dest="link_command", metavar="ACTION")
     which.required = True
-    k = which.add_parser("keygen", help="write a new random link key (mode 0600)",
-                         description=KEYGEN_DOC,
-                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    k = which.add_parser(
+        "keygen",
+        help="write a new random link key (mode 0600)",
+        description=KEYGEN_DOC,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     k.add_argument("file", type=Path, help="where to write it (must not exist)")
     k.set_defaults(func=run_keygen)
-    c = which.add_parser("check", help="check a link key file and print its fingerprint",
-                         description=CHECK_DOC,
-                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    c = which.add_parser(
+        "check",
+        help="check a link key file and print its fingerprint",
+        description=CHECK_DOC,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     c.add_argument("file", type=Path)
     c.set_defaults(func=run_check)
 
@@ -56,8 +66,10 @@ def run_keygen(args: argparse.Namespace) -> int:
     try:
         key = write_key(args.file)
     except FileExistsError:
-        print(f"error: {args.file} exists; a link key is never overwritten (remove it first, "
-              f"and give both ends the new one)")
+        print(
+            f"error: {args.file} exists; a link key is never overwritten (remove it first, "
+            f"and give both ends the new one)"
+        )
         return 1
     except OSError as e:
         print(f"error: cannot create {args.file}: {e.strerror or e}")

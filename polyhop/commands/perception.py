@@ -73,39 +73,73 @@ def _at_least(low: int):
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("perception", help="perception tools: detect obstacles once, train",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser(
+        "perception",
+        help="perception tools: detect obstacles once, train",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     which = p.add_subparsers(dest="perception_command", metavar="TOOL")
     which.required = True
 
-    d = which.add_parser("detect", help="segment one image or video frame → obstacles.json",
-                         description=DETECT_DOC,
-                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    d = which.add_parser(
+        "detect",
+        help="segment one image or video frame → obstacles.json",
+        description=DETECT_DOC,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     d.add_argument("source", help="image, video or folder of images")
     d.add_argument("--calib", type=Path, default=None, help="calibration (world coordinates)")
     d.add_argument("--out", type=Path, required=True, metavar="obstacles.json")
-    d.add_argument("--overlay", type=Path, default=None, metavar="out.png",
-                   help="also write the frame with masks and polygons drawn")
+    d.add_argument(
+        "--overlay",
+        type=Path,
+        default=None,
+        metavar="out.png",
+        help="also write the frame with masks and polygons drawn",
+    )
     d.add_argument("--frame", type=int, default=0, metavar="N", help="frame of a video (default 0)")
     d.add_argument("--segmenter", default=None, help="opencv | promptable | sam2 (default: config)")
-    d.add_argument("--prompt", action="append", default=[], metavar="U,V[,LABEL]",
-                   help="click prompt in pixels (repeatable; label 1 obstacle, 0 not)")
+    d.add_argument(
+        "--prompt",
+        action="append",
+        default=[],
+        metavar="U,V[,LABEL]",
+        help="click prompt in pixels (repeatable; label 1 obstacle, 0 not)",
+    )
     d.add_argument("--config", type=Path, default=None, help="perception config YAML")
-    d.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config value, e.g. segmenter.min_chroma=12")
+    d.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config value, e.g. segmenter.min_chroma=12",
+    )
     d.set_defaults(func=run_detect)
 
-    t = which.add_parser("train", help="train the promptable model on rendered sim scenes",
-                         description=TRAIN_DOC,
-                         formatter_class=argparse.RawDescriptionHelpFormatter)
-    t.add_argument("--out", type=Path, default=None,
-                   help="weights file (default perception/weights/promptable.pt)")
+    t = which.add_parser(
+        "train",
+        help="train the promptable model on rendered sim scenes",
+        description=TRAIN_DOC,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    t.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="weights file (default perception/weights/promptable.pt)",
+    )
     t.add_argument("--scenes", type=_at_least(1), default=160, help="rendered training scenes")
     t.add_argument("--steps", type=_at_least(1), default=1500, help="optimiser steps")
     t.add_argument("--batch", type=_at_least(1), default=8)
     t.add_argument("--threads", type=_at_least(1), default=2, help="torch CPU threads")
-    t.add_argument("--device", type=_device, default=None,
-                   help="cpu | cuda | cuda:N | mps (default: cuda when present)")
+    t.add_argument(
+        "--device",
+        type=_device,
+        default=None,
+        help="cpu | cuda | cuda:N | mps (default: cuda when present)",
+    )
     t.add_argument("--seed", type=_at_least(0), default=0)
     t.add_argument("--cache", type=Path, default=None, help="keep the rendered dataset here")
     t.set_defaults(func=run_train)
@@ -154,30 +188,40 @@ def run_detect(args: argparse.Namespace) -> int:
         print(f"polyhop perception detect: error: {e}", file=sys.stderr)
         return 2
     try:
-        result.save_json(args.out, source=str(args.source),
-                         calibration=str(args.calib) if args.calib else None,
-                         segmenter=cfg.segmenter.type)
+        result.save_json(
+            args.out,
+            source=str(args.source),
+            calibration=str(args.calib) if args.calib else None,
+            segmenter=cfg.segmenter.type,
+        )
     except OSError as e:
-        print(f"polyhop perception detect: error: --out {args.out}: cannot write: "
-              f"{e.strerror or e}", file=sys.stderr)
+        print(
+            f"polyhop perception detect: error: --out {args.out}: cannot write: {e.strerror or e}",
+            file=sys.stderr,
+        )
         return 2
     unit = "m" if result.frame == "world" else "px"
     for i, p in zip(result.ids, result.polygons):
         c = p.mean(axis=0)
         print(f"obstacle {i}: {len(p)} vertices, centre ({c[0]:.3f}, {c[1]:.3f}) {unit}")
-    print(f"{len(result.polygons)} obstacles ({result.frame} frame) in "
-          f"{result.timings_ms['total']:.1f} ms; wrote {args.out}")
+    print(
+        f"{len(result.polygons)} obstacles ({result.frame} frame) in "
+        f"{result.timings_ms['total']:.1f} ms; wrote {args.out}"
+    )
     if args.overlay is not None:
         try:
             args.overlay.parent.mkdir(parents=True, exist_ok=True)
-            written = cv2.imwrite(str(args.overlay),
-                                  draw_overlay(frame.image, result, per.calibration))
+            written = cv2.imwrite(
+                str(args.overlay), draw_overlay(frame.image, result, per.calibration)
+            )
         except OSError as e:
             log.debug("overlay: %s", e)
             written = False
         if not written:
-            print(f"polyhop perception detect: error: --overlay {args.overlay}: cannot write",
-                  file=sys.stderr)
+            print(
+                f"polyhop perception detect: error: --overlay {args.overlay}: cannot write",
+                file=sys.stderr,
+            )
             return 2
         print(f"wrote {args.overlay}")
     return 0
@@ -194,9 +238,11 @@ def _device_problem(device: str | None) -> str | None:
 
     if device.startswith("cuda"):
         if not torch.cuda.is_available():
-            return (f"--device {device}: CUDA is not available here (torch {torch.__version__}"
-                    f"{' built without CUDA' if torch.version.cuda is None else ', no GPU'}); "
-                    f"use --device cpu")
+            return (
+                f"--device {device}: CUDA is not available here (torch {torch.__version__}"
+                f"{' built without CUDA' if torch.version.cuda is None else ', no GPU'}); "
+                f"use --device cpu"
+            )
         n = torch.cuda.device_count()
         if ":" in device and int(device.split(":")[1]) >= n:
             return f"--device {device}: there are {n} CUDA device(s) here (cuda:0..cuda:{n - 1})"
@@ -208,18 +254,30 @@ def _device_problem(device: str | None) -> str | None:
 def run_train(args: argparse.Namespace) -> int:
     from polyhop.commands.common import output_problem
 
-    why = ((args.out is not None and output_problem(args.out, "--out"))
-           or (args.cache is not None and output_problem(args.cache, "--cache", folder=True))
-           or _device_problem(args.device))
+    why = (
+        (args.out is not None and output_problem(args.out, "--out"))
+        or (args.cache is not None and output_problem(args.cache, "--cache", folder=True))
+        or _device_problem(args.device)
+    )
     if why:
         print(f"polyhop perception train: error: {why}", file=sys.stderr)
         return 2
     from polyhop.tools.train import TrainOptions, train
 
-    opts = TrainOptions(out=args.out, scenes=args.scenes, steps=args.steps, batch=args.batch,
-                        threads=args.threads, device=args.device, seed=args.seed, cache=args.cache)
+    opts = TrainOptions(
+        out=args.out,
+        scenes=args.scenes,
+        steps=args.steps,
+        batch=args.batch,
+        threads=args.threads,
+        device=args.device,
+        seed=args.seed,
+        cache=args.cache,
+    )
     report = train(opts)
-    print(f"trained {report['steps']} steps in {report['train_s']:.0f} s on {report['device']}; "
-          f"held-out IoU mean {report['heldout_iou_mean']:.3f} (min {report['heldout_iou_min']:.3f})"
-          f"; wrote {report['weights']} ({report['weights_bytes'] / 1e6:.2f} MB)")
+    print(
+        f"trained {report['steps']} steps in {report['train_s']:.0f} s on {report['device']}; "
+        f"held-out IoU mean {report['heldout_iou_mean']:.3f} (min {report['heldout_iou_min']:.3f})"
+        f"; wrote {report['weights']} ({report['weights_bytes'] / 1e6:.2f} MB)"
+    )
     return 0

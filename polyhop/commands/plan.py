@@ -26,19 +26,32 @@ EXIT_OK, EXIT_INVALID, EXIT_NO_PLAN = 0, 2, 3
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("plan", help="plan one scenario file and write plan.json",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser(
+        "plan",
+        help="plan one scenario file and write plan.json",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("scenario", type=Path, help="scenario YAML/JSON (README, 'Scenario file')")
     p.add_argument("--out", type=Path, default=Path("plan.json"), help="plan file to write")
     p.add_argument("--plot", type=Path, default=None, help="also draw the plan to this PNG")
-    p.add_argument("--check", action="store_true",
-                   help="verify the written trajectories against the contract (dense sampling)")
-    p.add_argument("--no-refine", action="store_true",
-                   help="skip the MPC refinement: `trajectory` is the graph trajectory")
-    p.add_argument("--point-mass", action="store_true",
-                   help="a point-mass study: take the scenario's limits as given, also where "
-                        "they exceed the robot's (otherwise an error); said in the plan's "
-                        "message")
+    p.add_argument(
+        "--check",
+        action="store_true",
+        help="verify the written trajectories against the contract (dense sampling)",
+    )
+    p.add_argument(
+        "--no-refine",
+        action="store_true",
+        help="skip the MPC refinement: `trajectory` is the graph trajectory",
+    )
+    p.add_argument(
+        "--point-mass",
+        action="store_true",
+        help="a point-mass study: take the scenario's limits as given, also where "
+        "they exceed the robot's (otherwise an error); said in the plan's "
+        "message",
+    )
     add_config_args(p)
     p.set_defaults(func=run)
 
@@ -51,8 +64,10 @@ def _plot_format_problem(path: Path) -> str | None:
 
     kinds = FigureCanvasBase.get_supported_filetypes()
     if path.suffix[1:].lower() not in kinds:
-        return f"--plot {path}: matplotlib cannot write {path.suffix!r} (use one of " \
-               f"{', '.join('.' + k for k in sorted(kinds))})"
+        return (
+            f"--plot {path}: matplotlib cannot write {path.suffix!r} (use one of "
+            f"{', '.join('.' + k for k in sorted(kinds))})"
+        )
     return None
 
 
@@ -86,8 +101,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"invalid_input: {exc}")
         return EXIT_INVALID
     try:
-        result, planner = plan_scenario(scenario, robot, planner_cfg,
-                                        refine=not args.no_refine, point_mass=args.point_mass)
+        result, planner = plan_scenario(
+            scenario, robot, planner_cfg, refine=not args.no_refine, point_mass=args.point_mass
+        )
     except ValueError as exc:  # limits that loosen the robot's, or leave an empty polytope
         _write(args.out, invalid_document(str(exc)))
         print(f"invalid_input: {exc}")
@@ -96,12 +112,15 @@ def run(args: argparse.Namespace) -> int:
     if not _write(args.out, doc):
         return EXIT_INVALID
     print(f"{result.status.value}: {result.message}")
-    print(f"graph {planner.graph.n_nodes} nodes / {planner.graph.n_edges} edges"
-          f"{' (cached)' if planner.graph.from_cache else ''}; timings ms "
-          + ", ".join(f"{k} {v:.1f}" for k, v in doc["timings_ms"].items()))
+    print(
+        f"graph {planner.graph.n_nodes} nodes / {planner.graph.n_edges} edges"
+        f"{' (cached)' if planner.graph.from_cache else ''}; timings ms "
+        + ", ".join(f"{k} {v:.1f}" for k, v in doc["timings_ms"].items())
+    )
     print(f"wrote {args.out}")
     if args.plot is not None:
         from polyhop.planning.plot import plot_plan
+
         try:
             plot_plan(scenario, planner, result, args.plot)
         except OSError as e:

@@ -26,16 +26,29 @@ __all__ = ["register", "run"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("record", help="record a sim scene: video, calibration, ground truth",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--source", choices=("sim",), default="sim",
-                   help="what to record (sim: render the scenario's sim scene)")
+    p = sub.add_parser(
+        "record",
+        help="record a sim scene: video, calibration, ground truth",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--source",
+        choices=("sim",),
+        default="sim",
+        help="what to record (sim: render the scenario's sim scene)",
+    )
     p.add_argument("--scenario", type=Path, required=True)
     p.add_argument("--duration", type=float, required=True, metavar="S", help="seconds")
     p.add_argument("--out", type=Path, required=True, metavar="DIR")
     p.add_argument("--fps", type=float, default=10.0, help="frames per second (default 10)")
-    p.add_argument("--moving", type=int, default=0, metavar="N",
-                   help="the first N obstacles move (default 0: static)")
+    p.add_argument(
+        "--moving",
+        type=int,
+        default=0,
+        metavar="N",
+        help="the first N obstacles move (default 0: static)",
+    )
     p.add_argument("--lighting", choices=("fixed", "varying"), default="fixed")
     p.add_argument("--codec", choices=("ffv1", "mjpg", "mp4v"), default="ffv1")
     p.add_argument("--seed", type=int, default=0)
@@ -58,14 +71,24 @@ def run(args: argparse.Namespace) -> int:
     from polyhop.tools.record import RecordOptions, record_sim
 
     try:
-        opts = RecordOptions(scenario=args.scenario, out=args.out, duration_s=args.duration,
-                             fps=args.fps, moving=args.moving, lighting=args.lighting,
-                             codec=args.codec, seed=args.seed, robot=args.robot)
+        opts = RecordOptions(
+            scenario=args.scenario,
+            out=args.out,
+            duration_s=args.duration,
+            fps=args.fps,
+            moving=args.moving,
+            lighting=args.lighting,
+            codec=args.codec,
+            seed=args.seed,
+            robot=args.robot,
+        )
         info = record_sim(opts)
     except (ValueError, ScenarioError, PerceptionError) as e:
         print(f"polyhop record: error: {e}", file=sys.stderr)
         return 2
-    print(f"recorded {info['frames']} frames ({info['size'][0]}x{info['size'][1]}, "
-          f"{info['fps']:g} fps, {info['codec']}) in {info['render_s']:.1f} s; calibration "
-          f"{info['calibration_rms_px']:.3f} px RMS; wrote {args.out}/")
+    print(
+        f"recorded {info['frames']} frames ({info['size'][0]}x{info['size'][1]}, "
+        f"{info['fps']:g} fps, {info['codec']}) in {info['render_s']:.1f} s; calibration "
+        f"{info['calibration_rms_px']:.3f} px RMS; wrote {args.out}/"
+    )
     return 0

@@ -27,24 +27,50 @@ __all__ = ["register", "run"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("replay", help="feed a recorded video through perception, publish obstacles",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser(
+        "replay",
+        help="feed a recorded video through perception, publish obstacles",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("video", type=Path)
     p.add_argument("--calib", type=Path, required=True, metavar="C", help="calibration YAML")
     pace = p.add_mutually_exclusive_group()
-    pace.add_argument("--realtime", dest="realtime", action="store_true", default=True,
-                      help="pace frames to the video's clock (default)")
-    pace.add_argument("--fast", dest="realtime", action="store_false",
-                      help="process frames as fast as possible")
+    pace.add_argument(
+        "--realtime",
+        dest="realtime",
+        action="store_true",
+        default=True,
+        help="pace frames to the video's clock (default)",
+    )
+    pace.add_argument(
+        "--fast", dest="realtime", action="store_false", help="process frames as fast as possible"
+    )
     p.add_argument("--config", type=Path, default=None, help="perception config YAML")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a perception config value (repeatable)")
-    p.add_argument("--out", type=Path, default=None, metavar="FILE.jsonl",
-                   help="write every frame's obstacles (world frame) here")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a perception config value (repeatable)",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        metavar="FILE.jsonl",
+        help="write every frame's obstacles (world frame) here",
+    )
     p.add_argument("--no-bus", action="store_true", help="do not publish (with --out)")
     p.add_argument("--run-dir", type=Path, default=None, help="write metrics/perception.json")
-    p.add_argument("--wait-subscriber", type=float, default=0.0, metavar="S",
-                   help="wait up to S seconds for a subscriber of obstacles before starting")
+    p.add_argument(
+        "--wait-subscriber",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="wait up to S seconds for a subscriber of obstacles before starting",
+    )
     p.add_argument("--zenoh", default="local", metavar="PROFILE")
     p.add_argument("--ns", default="archer", metavar="ROBOT")
     p.set_defaults(func=run)
@@ -71,9 +97,11 @@ def run(args: argparse.Namespace) -> int:
         print("polyhop replay: error: --no-bus needs --out", file=sys.stderr)
         return 2
     cfg_path = _config_path(args)
-    overrides = [f"camera={{type: video, path: '{args.video}', realtime: "
-                 f"{'true' if args.realtime else 'false'}}}",
-                 f"calibration='{args.calib}'"] + list(args.overrides)
+    overrides = [
+        f"camera={{type: video, path: '{args.video}', realtime: "
+        f"{'true' if args.realtime else 'false'}}}",
+        f"calibration='{args.calib}'",
+    ] + list(args.overrides)
     try:
         from polyhop.perception.cameras import VideoCamera
         from polyhop.perception.config import load_perception_config
@@ -109,10 +137,12 @@ def _replay_bus(args: argparse.Namespace, cfg_path: Path, overrides: list[str]) 
     from polyhop.deploy.perception_service import PerceptionService, PerceptionServiceConfig
     from polyhop.deploy.service import Runner, RunnerConfig, ServiceContext
 
-    config = PerceptionServiceConfig(rate_hz=60.0 if args.realtime else 1000.0,
-                                     perception_config=str(cfg_path.resolve()),
-                                     perception_overrides=tuple(overrides),
-                                     wait_for_subscriber_s=max(args.wait_subscriber, 0.0))
+    config = PerceptionServiceConfig(
+        rate_hz=60.0 if args.realtime else 1000.0,
+        perception_config=str(cfg_path.resolve()),
+        perception_overrides=tuple(overrides),
+        wait_for_subscriber_s=max(args.wait_subscriber, 0.0),
+    )
     try:
         profile = load_profile(args.zenoh)
         profile.check_identity("perception")  # replay publishes as perception
@@ -141,8 +171,10 @@ def _replay_bus(args: argparse.Namespace, cfg_path: Path, overrides: list[str]) 
         bus.close()
         if out is not None:
             out.close()
-    print(f"replayed {service.counters['frames']} frames, published "
-          f"{service.counters['published']} obstacle sets")
+    print(
+        f"replayed {service.counters['frames']} frames, published "
+        f"{service.counters['published']} obstacle sets"
+    )
     return code
 
 

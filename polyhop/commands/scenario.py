@@ -47,11 +47,16 @@ or invalid (each one named on stderr, with the field); 2 bad arguments.
 """
 
 
-def _described(sub: argparse._SubParsersAction, name: str, help: str,
-               exit_status: str) -> argparse.ArgumentParser:
+def _described(
+    sub: argparse._SubParsersAction, name: str, help: str, exit_status: str
+) -> argparse.ArgumentParser:
     """A sub-command whose ``--help`` says what it does and its exit status."""
-    return sub.add_parser(name, help=help, description=f"{help[0].upper()}{help[1:]}.\n\n"
-                          f"{exit_status}", formatter_class=argparse.RawDescriptionHelpFormatter)
+    return sub.add_parser(
+        name,
+        help=help,
+        description=f"{help[0].upper()}{help[1:]}.\n\n{exit_status}",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
 
 
 def _number(text: str, *, allow_zero: bool) -> float:
@@ -98,19 +103,40 @@ def _out_path(text: str) -> Path:
 
 
 def _add_out(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", type=_out_path, required=True, metavar="FILE",
-                   help="scenario file to write (.yaml, .yml or .json)")
+    p.add_argument(
+        "--out",
+        type=_out_path,
+        required=True,
+        metavar="FILE",
+        help="scenario file to write (.yaml, .yml or .json)",
+    )
 
 
-def _add_limits(p: argparse.ArgumentParser, vmax: float | None = None,
-                amax: float | None = None) -> None:
+def _add_limits(
+    p: argparse.ArgumentParser, vmax: float | None = None, amax: float | None = None
+) -> None:
     g = p.add_argument_group("limit overrides stored in the scenario (default: the robot's)")
-    g.add_argument("--vmax", type=_positive_float, default=vmax, metavar="MPS",
-                   help=f"per-axis speed bound, m/s (default: {vmax or 'robot'})")
-    g.add_argument("--amax", type=_positive_float, default=amax, metavar="MPS2",
-                   help=f"per-axis acceleration bound, m/s² (default: {amax or 'robot'})")
-    g.add_argument("--margin", type=_nonneg_float, default=None, metavar="M",
-                   help="total obstacle inflation, m (default: robot)")
+    g.add_argument(
+        "--vmax",
+        type=_positive_float,
+        default=vmax,
+        metavar="MPS",
+        help=f"per-axis speed bound, m/s (default: {vmax or 'robot'})",
+    )
+    g.add_argument(
+        "--amax",
+        type=_positive_float,
+        default=amax,
+        metavar="MPS2",
+        help=f"per-axis acceleration bound, m/s² (default: {amax or 'robot'})",
+    )
+    g.add_argument(
+        "--margin",
+        type=_nonneg_float,
+        default=None,
+        metavar="M",
+        help="total obstacle inflation, m (default: robot)",
+    )
 
 
 def _limits(args: argparse.Namespace) -> Limits:
@@ -118,24 +144,37 @@ def _limits(args: argparse.Namespace) -> Limits:
 
 
 def _forest(args: argparse.Namespace) -> Scenario:
-    return generators.forest(args.obstacles, seed=args.seed, size_m=args.size,
-                             limits=_limits(args))
+    return generators.forest(args.obstacles, seed=args.seed, size_m=args.size, limits=_limits(args))
 
 
 def _boxes(args: argparse.Namespace) -> Scenario:
-    return generators.boxes(args.obstacles, seed=args.seed, size_m=args.size,
-                            vmax_mps=args.vmax, amax_mps2=args.amax, margin_m=args.margin)
+    return generators.boxes(
+        args.obstacles,
+        seed=args.seed,
+        size_m=args.size,
+        vmax_mps=args.vmax,
+        amax_mps2=args.amax,
+        margin_m=args.margin,
+    )
 
 
 def _maze(args: argparse.Namespace) -> Scenario:
     rows, cols = args.cells
-    return generators.maze(rows, cols, seed=args.seed, cell_m=args.cell, wall_m=args.wall,
-                           origin=tuple(args.origin), limits=_limits(args))
+    return generators.maze(
+        rows,
+        cols,
+        seed=args.seed,
+        cell_m=args.cell,
+        wall_m=args.wall,
+        origin=tuple(args.origin),
+        limits=_limits(args),
+    )
 
 
 def _movingai(args: argparse.Namespace) -> Scenario:
-    return generators.from_movingai(args.map, args.scen, row=args.row, cell_m=args.cell,
-                                    limits=_limits(args))
+    return generators.from_movingai(
+        args.map, args.scen, row=args.row, cell_m=args.cell, limits=_limits(args)
+    )
 
 
 _GENERATORS: dict[str, Callable[[argparse.Namespace], Scenario]] = {
@@ -149,58 +188,99 @@ _GENERATORS: dict[str, Callable[[argparse.Namespace], Scenario]] = {
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Adds the ``scenario`` command and its sub-commands to the top-level parser."""
     parser = subparsers.add_parser(
-        "scenario", help="write benchmark scenarios or check scenario files",
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+        "scenario",
+        help="write benchmark scenarios or check scenario files",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.set_defaults(func=run)
     sub = parser.add_subparsers(dest="scenario_command", required=True, metavar="KIND")
 
-    p = _described(sub, "forest", "random non-overlapping convex polygons (paper Fig. 4)",
-                   _GENERATOR_EXIT)
-    p.add_argument("--obstacles", type=_count, default=500, metavar="N",
-                   help="number of obstacles (default: 500)")
+    p = _described(
+        sub, "forest", "random non-overlapping convex polygons (paper Fig. 4)", _GENERATOR_EXIT
+    )
+    p.add_argument(
+        "--obstacles",
+        type=_count,
+        default=500,
+        metavar="N",
+        help="number of obstacles (default: 500)",
+    )
     p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
-    p.add_argument("--size", type=_positive_float, default=None, metavar="M",
-                   help="side of the square workspace, m (default: sqrt(0.8 N))")
+    p.add_argument(
+        "--size",
+        type=_positive_float,
+        default=None,
+        metavar="M",
+        help="side of the square workspace, m (default: sqrt(0.8 N))",
+    )
     _add_out(p)
     _add_limits(p)
 
     p = _described(sub, "boxes", "random axis-aligned boxes in a 10 m field", _GENERATOR_EXIT)
-    p.add_argument("--obstacles", type=_count, default=50, metavar="N",
-                   help="number of boxes (default: 50)")
+    p.add_argument(
+        "--obstacles", type=_count, default=50, metavar="N", help="number of boxes (default: 50)"
+    )
     p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
-    p.add_argument("--size", type=_positive_float, default=10.0, metavar="M",
-                   help="side of the square field, m (default: 10)")
+    p.add_argument(
+        "--size",
+        type=_positive_float,
+        default=10.0,
+        metavar="M",
+        help="side of the square field, m (default: 10)",
+    )
     _add_out(p)
     _add_limits(p)
 
-    p = _described(sub, "maze", "perfect maze of merged thin walls (paper Fig. 5)",
-                   _GENERATOR_EXIT)
-    p.add_argument("--cells", type=_cells, default=(20, 30), metavar="ROWSxCOLS",
-                   help="maze size in cells, rows along y (default: 20x30)")
+    p = _described(sub, "maze", "perfect maze of merged thin walls (paper Fig. 5)", _GENERATOR_EXIT)
+    p.add_argument(
+        "--cells",
+        type=_cells,
+        default=(20, 30),
+        metavar="ROWSxCOLS",
+        help="maze size in cells, rows along y (default: 20x30)",
+    )
     p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
-    p.add_argument("--cell", type=_positive_float, default=0.4, metavar="M",
-                   help="cell side, m (default: 0.4)")
-    p.add_argument("--wall", type=_positive_float, default=0.05, metavar="M",
-                   help="wall thickness, m (default: 0.05)")
-    p.add_argument("--origin", type=float, nargs=2, default=(0.0, 0.0), metavar=("X", "Y"),
-                   help="lower-left corner, m (default: 0 0; -6 -4 matches the paper's graph)")
+    p.add_argument(
+        "--cell", type=_positive_float, default=0.4, metavar="M", help="cell side, m (default: 0.4)"
+    )
+    p.add_argument(
+        "--wall",
+        type=_positive_float,
+        default=0.05,
+        metavar="M",
+        help="wall thickness, m (default: 0.05)",
+    )
+    p.add_argument(
+        "--origin",
+        type=float,
+        nargs=2,
+        default=(0.0, 0.0),
+        metavar=("X", "Y"),
+        help="lower-left corner, m (default: 0 0; -6 -4 matches the paper's graph)",
+    )
     _add_out(p)
     _add_limits(p)
 
-    p = _described(sub, "movingai", "a Moving AI benchmark map and scenario row, in metres",
-                   _GENERATOR_EXIT)
+    p = _described(
+        sub, "movingai", "a Moving AI benchmark map and scenario row, in metres", _GENERATOR_EXIT
+    )
     p.add_argument("map", type=Path, help="the .map file")
     p.add_argument("scen", type=Path, help="the .scen file")
-    p.add_argument("--row", type=_count, required=True, metavar="K",
-                   help="problem index in the .scen file, 0 = first")
-    p.add_argument("--cell", type=_positive_float, required=True, metavar="METRES",
-                   help="grid cell side, m")
+    p.add_argument(
+        "--row",
+        type=_count,
+        required=True,
+        metavar="K",
+        help="problem index in the .scen file, 0 = first",
+    )
+    p.add_argument(
+        "--cell", type=_positive_float, required=True, metavar="METRES", help="grid cell side, m"
+    )
     _add_out(p)
     _add_limits(p)
 
-    p = _described(sub, "check", "validate scenario files and print a summary of each",
-                   _CHECK_EXIT)
+    p = _described(sub, "check", "validate scenario files and print a summary of each", _CHECK_EXIT)
     p.add_argument("files", type=Path, nargs="+", metavar="FILE")
 
 
@@ -252,8 +332,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         save_scenario(scenario, args.out)
     except OSError as e:
-        print(f"polyhop scenario {args.scenario_command}: error: --out {args.out}: cannot "
-              f"write: {e.strerror or e}", file=sys.stderr)
+        print(
+            f"polyhop scenario {args.scenario_command}: error: --out {args.out}: cannot "
+            f"write: {e.strerror or e}",
+            file=sys.stderr,
+        )
         return 2
     print(f"wrote {args.out}: {scenario.summary()}")
     return 0

@@ -22,48 +22,105 @@ log = logging.getLogger(__name__)
 
 def add_stack_args(p: argparse.ArgumentParser) -> None:
     """Options shared by ``polyhop service``, ``up``, ``status`` and ``goal``."""
-    p.add_argument("--zenoh", default="local", metavar="PROFILE",
-                   help="zenoh profile: a name in configs/zenoh/ or a .json5 path (default local)")
-    p.add_argument("--ns", default="archer", metavar="ROBOT",
-                   help="robot namespace of the keys polyhop/<ROBOT>/... (default archer)")
+    p.add_argument(
+        "--zenoh",
+        default="local",
+        metavar="PROFILE",
+        help="zenoh profile: a name in configs/zenoh/ or a .json5 path (default local)",
+    )
+    p.add_argument(
+        "--ns",
+        default="archer",
+        metavar="ROBOT",
+        help="robot namespace of the keys polyhop/<ROBOT>/... (default archer)",
+    )
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     from polyhop.deploy.registry import SERVICES
 
-    p = sub.add_parser("service", help="run one stack service (planner, mpc, control, sim, viz)",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser(
+        "service",
+        help="run one stack service (planner, mpc, control, sim, viz)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("name", choices=sorted(SERVICES), help="which service")
-    p.add_argument("--config", type=Path, default=None,
-                   help="service config YAML (default configs/services/NAME.yaml)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a service config value, e.g. --set rate_hz=50 (repeatable)")
-    p.add_argument("--robot-config", type=Path, default=None,
-                   help="robot config YAML (default configs/robots/archer.yaml)")
+    p.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="service config YAML (default configs/services/NAME.yaml)",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a service config value, e.g. --set rate_hz=50 (repeatable)",
+    )
+    p.add_argument(
+        "--robot-config",
+        type=Path,
+        default=None,
+        help="robot config YAML (default configs/robots/archer.yaml)",
+    )
     p.add_argument("--scenario", type=Path, default=None, help="scenario file (planner, sim)")
-    p.add_argument("--run-dir", type=Path, default=None,
-                   help="write the final report (metrics/NAME.json) and artefacts here")
+    p.add_argument(
+        "--run-dir",
+        type=Path,
+        default=None,
+        help="write the final report (metrics/NAME.json) and artefacts here",
+    )
     p.add_argument("--mode", choices=("sim", "hardware", "replay"), default="sim")
-    p.add_argument("--graph", type=Path, default=None,
-                   help="process graph whose outputs say who may publish which key on an "
-                        "authenticated bus (default deploy/graph.yaml; the launcher passes its own)")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="stop by itself after S seconds")
-    p.add_argument("--nice", type=int, default=0, metavar="N",
-                   help="CFS nice value of every thread, -20..19 (negative ones need "
-                        "CAP_SYS_NICE); the graph's sched.nice")
-    p.add_argument("--rt-priority", type=int, default=None, metavar="P",
-                   help="run every thread SCHED_FIFO at priority P, 1..99 (needs "
-                        "CAP_SYS_NICE); the graph's sched.rt_priority")
-    p.add_argument("--exit-with-parent", action="store_true",
-                   help="stop when the parent process exits (the launcher passes this)")
-    p.add_argument("--run-id", default="0", metavar="HEX",
-                   help="the run this process belongs to (64-bit hex, chosen by polyhop up): "
-                        "stamped on every message, messages of other runs are dropped; 0 (the "
-                        "default) accepts every run")
-    p.add_argument("--instance", type=int, default=0, metavar="N",
-                   help="restart number given by the launcher: files are written numbered "
-                        "(control.N.npz, metrics/NAME.N.json) instead of over the earlier ones")
+    p.add_argument(
+        "--graph",
+        type=Path,
+        default=None,
+        help="process graph whose outputs say who may publish which key on an "
+        "authenticated bus (default deploy/graph.yaml; the launcher passes its own)",
+    )
+    p.add_argument(
+        "--duration", type=float, default=None, metavar="S", help="stop by itself after S seconds"
+    )
+    p.add_argument(
+        "--nice",
+        type=int,
+        default=0,
+        metavar="N",
+        help="CFS nice value of every thread, -20..19 (negative ones need "
+        "CAP_SYS_NICE); the graph's sched.nice",
+    )
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=None,
+        metavar="P",
+        help="run every thread SCHED_FIFO at priority P, 1..99 (needs "
+        "CAP_SYS_NICE); the graph's sched.rt_priority",
+    )
+    p.add_argument(
+        "--exit-with-parent",
+        action="store_true",
+        help="stop when the parent process exits (the launcher passes this)",
+    )
+    p.add_argument(
+        "--run-id",
+        default="0",
+        metavar="HEX",
+        help="the run this process belongs to (64-bit hex, chosen by polyhop up): "
+        "stamped on every message, messages of other runs are dropped; 0 (the "
+        "default) accepts every run",
+    )
+    p.add_argument(
+        "--instance",
+        type=int,
+        default=0,
+        metavar="N",
+        help="restart number given by the launcher: files are written numbered "
+        "(control.N.npz, metrics/NAME.N.json) instead of over the earlier ones",
+    )
     add_stack_args(p)
     p.set_defaults(func=run)
 
@@ -98,8 +155,9 @@ def run(args: argparse.Namespace) -> int:
     cls = service_class(args.name)
     path = args.config or default_config_path(args.name)
     try:
-        config = load_config(cls.CONFIG, path if Path(path).exists() else None,
-                             overrides=args.overrides)
+        config = load_config(
+            cls.CONFIG, path if Path(path).exists() else None, overrides=args.overrides
+        )
         profile = load_profile(args.zenoh)
         profile.check_identity(args.name)  # the bus's certificates, where it has them
     except (ConfigError, BusError) as e:
@@ -114,13 +172,24 @@ def run(args: argparse.Namespace) -> int:
         log.error("%s", e)
         return 1
     try:
-        ctx = ServiceContext(name=args.name, bus=bus, robot_config=args.robot_config,
-                             scenario=args.scenario, run_dir=args.run_dir, mode=args.mode,
-                             instance=args.instance)
+        ctx = ServiceContext(
+            name=args.name,
+            bus=bus,
+            robot_config=args.robot_config,
+            scenario=args.scenario,
+            run_dir=args.run_dir,
+            mode=args.mode,
+            instance=args.instance,
+        )
         service = cls(config, ctx)
-        runner = Runner(service, RunnerConfig(rate_hz=service.rate_hz,
-                                              duration_s=args.duration,
-                                              exit_with_parent=args.exit_with_parent))
+        runner = Runner(
+            service,
+            RunnerConfig(
+                rate_hz=service.rate_hz,
+                duration_s=args.duration,
+                exit_with_parent=args.exit_with_parent,
+            ),
+        )
         return runner.run()
     finally:
         bus.close()

@@ -43,30 +43,37 @@ EXIT_OK, EXIT_FAILED, EXIT_INVALID = 0, 1, 2
 
 _EXIT_STATUS = {  # each sub-command's --help (the module docstring lists them all)
     "hop": "0 the run ended (its figures are printed, not judged); 2 a bad robot config or "
-           "--set, or --duration not above 0, or bad arguments.",
+    "--set, or --duration not above 0, or bad arguments.",
     "track": "0 the goal was reached without a contact; 1 a contact, or the goal not reached; "
-             "2 a bad robot config, --set or scenario, a plan file that is unreadable, "
-             "malformed or not ok, or bad arguments.",
+    "2 a bad robot config, --set or scenario, a plan file that is unreadable, "
+    "malformed or not ok, or bad arguments.",
     "hil": "0 served until --duration or SIGINT/SIGTERM; 2 a bad robot config, --set, "
-           "scenario, option value or link key file, a --host/--port it cannot bind (the port "
-           "already in use, an address not of this machine), or bad arguments.",
+    "scenario, option value or link key file, a --host/--port it cannot bind (the port "
+    "already in use, an address not of this machine), or bad arguments.",
     "characterize": "0 the measured tube lies inside the configured one; 1 it does not; 2 a bad "
-                    "robot config or --set, an unknown case in --cases, or bad arguments.",
-    "render": "0 the frame was written; 2 a bad robot config, --set or scenario, or bad "
-              "arguments.",
+    "robot config or --set, an unknown case in --cases, or bad arguments.",
+    "render": "0 the frame was written; 2 a bad robot config, --set or scenario, or bad arguments.",
 }
 
 
 def _add(which: argparse._SubParsersAction, name: str, help: str) -> argparse.ArgumentParser:
     """A sub-command whose ``--help`` says what it does and its exit status."""
     text = textwrap.fill(f"Exit status: {_EXIT_STATUS[name]}", width=92)
-    return which.add_parser(name, help=help, description=f"{help[0].upper()}{help[1:]}.\n\n{text}",
-                            formatter_class=argparse.RawDescriptionHelpFormatter)
+    return which.add_parser(
+        name,
+        help=help,
+        description=f"{help[0].upper()}{help[1:]}.\n\n{text}",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("sim", help="MuJoCo hopper: hop, track a plan, HIL server, tube",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser(
+        "sim",
+        help="MuJoCo hopper: hop, track a plan, HIL server, tube",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     which = p.add_subparsers(dest="sim_command", metavar="SIM_COMMAND")
     which.required = True
 
@@ -75,8 +82,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     hop.add_argument("--log", type=Path, default=None, help="write the run log (.npz)")
     hop.add_argument("--summary", type=Path, default=None, help="write a JSON summary")
     hop.add_argument("--plot", type=Path, default=None, help="write a PNG of the run")
-    hop.add_argument("--realtime", action="store_true",
-                     help="pace the in-process simulator at real time (default: lockstep)")
+    hop.add_argument(
+        "--realtime",
+        action="store_true",
+        help="pace the in-process simulator at real time (default: lockstep)",
+    )
     _robot_args(hop)
     hop.set_defaults(func=run_hop)
 
@@ -88,8 +98,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--plot", type=Path, default=None, help="write a PNG of run and plan")
     tr.add_argument("--lead", type=float, default=1.0, help="seconds of hopping before")
     tr.add_argument("--tail", type=float, default=2.0, help="seconds after the reference")
-    tr.add_argument("--goal-tol", type=float, default=None,
-                    help="goal distance that counts as reached, m (default: tube position)")
+    tr.add_argument(
+        "--goal-tol",
+        type=float,
+        default=None,
+        help="goal distance that counts as reached, m (default: tube position)",
+    )
     _robot_args(tr)
     tr.set_defaults(func=run_track)
 
@@ -100,16 +114,31 @@ def register(sub: argparse._SubParsersAction) -> None:
     hil.add_argument("--controller-host", default="127.0.0.1", help="where states go")
     hil.add_argument("--controller-port", type=_udp_port, default=47002, help="state port")
     hil.add_argument("--watchdog", type=float, default=0.02, help="command watchdog, s")
-    hil.add_argument("--key-file", type=Path, required=True,
-                     help="the link key both ends hold (`polyhop link keygen FILE`)")
-    hil.add_argument("--no-wait", action="store_true",
-                     help="start the physics at once (default: on the first command)")
+    hil.add_argument(
+        "--key-file",
+        type=Path,
+        required=True,
+        help="the link key both ends hold (`polyhop link keygen FILE`)",
+    )
+    hil.add_argument(
+        "--no-wait",
+        action="store_true",
+        help="start the physics at once (default: on the first command)",
+    )
     hil.add_argument("--duration", type=float, default=None, help="stop after this many s")
     hil.add_argument("--stats", type=Path, default=None, help="write loop/link stats (JSON)")
-    hil.add_argument("--rt-priority", type=int, default=None,
-                     help="run the loop at SCHED_FIFO priority N (Linux; needs CAP_SYS_NICE)")
-    hil.add_argument("--cpu", type=int, default=None,
-                     help="pin the process to this CPU and lock its memory (real time)")
+    hil.add_argument(
+        "--rt-priority",
+        type=int,
+        default=None,
+        help="run the loop at SCHED_FIFO priority N (Linux; needs CAP_SYS_NICE)",
+    )
+    hil.add_argument(
+        "--cpu",
+        type=int,
+        default=None,
+        help="pin the process to this CPU and lock its memory (real time)",
+    )
     _robot_args(hil)
     hil.set_defaults(func=run_hil)
 
@@ -137,10 +166,20 @@ def _udp_port(text: str) -> int:
 
 
 def _robot_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--robot", type=Path, default=None,
-                   help="robot config YAML (default configs/robots/archer.yaml)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a robot config value, e.g. robot.tracker.kp_rad_per_m=0.3")
+    p.add_argument(
+        "--robot",
+        type=Path,
+        default=None,
+        help="robot config YAML (default configs/robots/archer.yaml)",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a robot config value, e.g. robot.tracker.kp_rad_per_m=0.3",
+    )
 
 
 def _load_robot(args: argparse.Namespace):
@@ -188,10 +227,12 @@ def run_hop(args: argparse.Namespace) -> int:
     with _stop_on_signals() as stop:
         runlog, summary = _hop(robot, args, stop)
     h = summary["hop"]
-    print(f"hop: {h['hops']} hops, period {h['period_s']:.3f} s, stance {h['stance_s']:.3f} s, "
-          f"apex {h['apex_m']:.3f} m, min height {h['min_height_m']:.3f} m, "
-          f"max tilt {h['max_tilt_rad']:.3f} rad; loop {summary['loop']['achieved_rate_hz']:.0f}"
-          f" Hz, real-time factor {summary['loop']['realtime_factor']:.1f}")
+    print(
+        f"hop: {h['hops']} hops, period {h['period_s']:.3f} s, stance {h['stance_s']:.3f} s, "
+        f"apex {h['apex_m']:.3f} m, min height {h['min_height_m']:.3f} m, "
+        f"max tilt {h['max_tilt_rad']:.3f} rad; loop {summary['loop']['achieved_rate_hz']:.0f}"
+        f" Hz, real-time factor {summary['loop']['realtime_factor']:.1f}"
+    )
     if args.log:
         runlog.save(args.log)
         print(f"wrote {args.log}")
@@ -222,8 +263,13 @@ def _hop(robot, args: argparse.Namespace, stop: threading.Event) -> tuple:
             session.controller.reset(0.0, hold_xy=np.zeros(2))
             res = session.run(HoldReference(np.zeros(2)), args.duration, stop=stop)
         runlog = res.log
-        summary = {"kind": "hop", "hop": hop_stats(runlog.arrays(), 1.0),
-                   "loop": res.loop.as_dict(), "link": res.link, "controller": res.controller}
+        summary = {
+            "kind": "hop",
+            "hop": hop_stats(runlog.arrays(), 1.0),
+            "loop": res.loop.as_dict(),
+            "link": res.link,
+            "controller": res.controller,
+        }
     else:
         from polyhop.sim.runs import run_hop as hop
 
@@ -253,15 +299,24 @@ def run_track(args: argparse.Namespace) -> int:
     from polyhop.sim.runs import run_track as track
 
     with _stop_on_signals() as stop:
-        out = track(robot, scenario, traj, lead_s=args.lead, tail_s=args.tail,
-                    goal_tolerance_m=args.goal_tol, stop=stop)
+        out = track(
+            robot,
+            scenario,
+            traj,
+            lead_s=args.lead,
+            tail_s=args.tail,
+            goal_tolerance_m=args.goal_tol,
+            stop=stop,
+        )
     s = out.summary
     e = s["tracking"]
-    print(f"track: {s['reference_duration_s']:.1f} s reference; max |e_p| "
-          f"{max(e['max_abs_pos_m']):.3f} m (tube {s['tube']['position_m']}), max |e_v| "
-          f"{max(e['max_abs_vel_mps']):.3f} m/s (tube {s['tube']['velocity_mps']}); "
-          f"contacts {s['contacts']['count']}; min clearance {s['min_clearance_m']} m; "
-          f"goal reached {s['goal_reached']} ({s['final_goal_distance_m']:.3f} m)")
+    print(
+        f"track: {s['reference_duration_s']:.1f} s reference; max |e_p| "
+        f"{max(e['max_abs_pos_m']):.3f} m (tube {s['tube']['position_m']}), max |e_v| "
+        f"{max(e['max_abs_vel_mps']):.3f} m/s (tube {s['tube']['velocity_mps']}); "
+        f"contacts {s['contacts']['count']}; min clearance {s['min_clearance_m']} m; "
+        f"goal reached {s['goal_reached']} ({s['final_goal_distance_m']:.3f} m)"
+    )
     if args.log:
         out.log.save(args.log)
         print(f"wrote {args.log}")
@@ -272,8 +327,15 @@ def run_track(args: argparse.Namespace) -> int:
         from polyhop.sim.plot import plot_run
 
         _, plan_xy, _, _ = traj.sample(20)
-        plot_run(out.log.arrays(), robot, args.plot, scenario=scenario, plan_xy=plan_xy,
-                 contacts_xy=out.contacts_xy, title=f"{scenario.name}: plan and run")
+        plot_run(
+            out.log.arrays(),
+            robot,
+            args.plot,
+            scenario=scenario,
+            plan_xy=plan_xy,
+            contacts_xy=out.contacts_xy,
+            title=f"{scenario.name}: plan and run",
+        )
         print(f"wrote {args.plot}")
     ok = s["contacts"]["count"] == 0 and s["goal_reached"]
     return EXIT_OK if ok else EXIT_FAILED
@@ -286,10 +348,15 @@ def run_hil(args: argparse.Namespace) -> int:
     try:
         robot = _load_robot(args)
         scenario = load_scenario(args.scenario) if args.scenario else None
-        cfg = HilConfig(bind_host=args.host, bind_port=args.port,
-                        controller_host=args.controller_host,
-                        controller_port=args.controller_port, watchdog_s=args.watchdog,
-                        wait_for_command=not args.no_wait, key_file=args.key_file)
+        cfg = HilConfig(
+            bind_host=args.host,
+            bind_port=args.port,
+            controller_host=args.controller_host,
+            controller_port=args.controller_port,
+            watchdog_s=args.watchdog,
+            wait_for_command=not args.no_wait,
+            key_file=args.key_file,
+        )
         from polyhop.control.protocol import load_key
         from polyhop.control.udp import resolve_host
 
@@ -311,16 +378,20 @@ def run_hil(args: argparse.Namespace) -> int:
     if args.cpu is not None or args.rt_priority is not None:
         from polyhop.priority import prepare_realtime
 
-        prepare_realtime(cpu=args.cpu, lock_memory=args.cpu is not None,
-                         priority=args.rt_priority)
+        prepare_realtime(cpu=args.cpu, lock_memory=args.cpu is not None, priority=args.rt_priority)
     with _stop_on_signals() as stop, server:
-        print(f"hil: serving on {cfg.bind_host}:{server.port}, states to "
-              f"{cfg.controller_host}:{cfg.controller_port}", flush=True)
+        print(
+            f"hil: serving on {cfg.bind_host}:{server.port}, states to "
+            f"{cfg.controller_host}:{cfg.controller_port}",
+            flush=True,
+        )
         stats = server.run(duration_s=args.duration, stop=stop)
     lp = stats["loop"]
-    print(f"hil: {lp['ticks']} ticks at {lp['achieved_rate_hz']:.1f} Hz, misses {lp['misses']}, "
-          f"jitter p99 {lp['jitter_p99_us']:.0f} us; robot side {stats['robot_side']}",
-          flush=True)
+    print(
+        f"hil: {lp['ticks']} ticks at {lp['achieved_rate_hz']:.1f} Hz, misses {lp['misses']}, "
+        f"jitter p99 {lp['jitter_p99_us']:.0f} us; robot side {stats['robot_side']}",
+        flush=True,
+    )
     if args.stats:
         _write_json(args.stats, stats)
     return EXIT_OK
@@ -335,8 +406,10 @@ def _bind_problem(args: argparse.Namespace, e: OSError) -> str:
     if isinstance(e, socket.gaierror):  # its errno is an EAI_* code, not an errno one
         return f"--host {args.host}: cannot resolve it ({e.strerror or e})"
     if e.errno == errno.EADDRINUSE:
-        return (f"--port {args.port}: UDP port {where} is already in use (another `polyhop sim "
-                f"hil`?); stop it or pass another --port")
+        return (
+            f"--port {args.port}: UDP port {where} is already in use (another `polyhop sim "
+            f"hil`?); stop it or pass another --port"
+        )
     if e.errno == errno.EADDRNOTAVAIL:
         return f"--host {args.host}: not an address of this machine ({e.strerror})"
     if e.errno == errno.EACCES:
@@ -357,16 +430,20 @@ def run_characterize(args: argparse.Namespace) -> int:
         print(f"invalid_input: {e}")
         return EXIT_INVALID
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    text = ("# Empirical tracking tube (per-axis max error) of polyhop's controller on the\n"
-            "# MuJoCo hopper over the reference suite at the limits below.\n"
-            + yaml.safe_dump(json.loads(json.dumps(res, default=float)), sort_keys=False))
+    text = (
+        "# Empirical tracking tube (per-axis max error) of polyhop's controller on the\n"
+        "# MuJoCo hopper over the reference suite at the limits below.\n"
+        + yaml.safe_dump(json.loads(json.dumps(res, default=float)), sort_keys=False)
+    )
     args.out.write_text(text)
     t, c = res["tube"], res["configured_tube"]
-    print(f"characterize at vmax {res['limits']['vmax']:.3f} m/s, amax "
-          f"{res['limits']['amax']:.3f} m/s^2: measured tube position {t['position_m']:.3f} m, "
-          f"velocity {t['velocity_mps']:.3f} m/s, tilt {t['tilt_rad']:.3f} rad; configured "
-          f"{c['position_m']} / {c['velocity_mps']} / {c['tilt_rad']}: "
-          f"{'contained' if res['contained'] else 'NOT contained'}")
+    print(
+        f"characterize at vmax {res['limits']['vmax']:.3f} m/s, amax "
+        f"{res['limits']['amax']:.3f} m/s^2: measured tube position {t['position_m']:.3f} m, "
+        f"velocity {t['velocity_mps']:.3f} m/s, tilt {t['tilt_rad']:.3f} rad; configured "
+        f"{c['position_m']} / {c['velocity_mps']} / {c['tilt_rad']}: "
+        f"{'contained' if res['contained'] else 'NOT contained'}"
+    )
     print(f"wrote {args.out}")
     return EXIT_OK if res["contained"] else EXIT_FAILED
 

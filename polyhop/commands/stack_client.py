@@ -18,8 +18,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
-__all__ = ["add_target_args", "Target", "target_of", "listen_heartbeats", "one_run",
-           "StackError", "no_answer_hint"]
+__all__ = [
+    "add_target_args",
+    "Target",
+    "target_of",
+    "listen_heartbeats",
+    "one_run",
+    "StackError",
+    "no_answer_hint",
+]
 
 
 class StackError(RuntimeError):
@@ -27,11 +34,20 @@ class StackError(RuntimeError):
 
 
 def add_target_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--run", type=Path, default=None, metavar="DIR",
-                   help="the run directory of the stack (polyhop up --run-dir): its profile "
-                        "and run id (needed for an --isolated run)")
-    p.add_argument("--run-id", default=None, metavar="HEX",
-                   help="which run to talk to when several answer on the profile")
+    p.add_argument(
+        "--run",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="the run directory of the stack (polyhop up --run-dir): its profile "
+        "and run id (needed for an --isolated run)",
+    )
+    p.add_argument(
+        "--run-id",
+        default=None,
+        metavar="HEX",
+        help="which run to talk to when several answer on the profile",
+    )
 
 
 @dataclass(frozen=True)
@@ -58,15 +74,18 @@ def target_of(args: argparse.Namespace) -> Target:
         try:
             doc = json.loads(path.read_text())
         except (OSError, ValueError) as e:
-            raise StackError(f"--run {args.run}: cannot read {path} ({e}); is it the run "
-                             f"directory of a polyhop up?") from None
+            raise StackError(
+                f"--run {args.run}: cannot read {path} ({e}); is it the run "
+                f"directory of a polyhop up?"
+            ) from None
         try:
             if not isinstance(doc, dict):
                 raise ValueError("not a JSON object")
             rid = int(doc["run_id"], 16) if "run_id" in doc else run_id
         except (TypeError, ValueError) as e:
-            raise StackError(f"--run {args.run}: {path} is not a polyhop up launch file ({e})") \
-                from None
+            raise StackError(
+                f"--run {args.run}: {path} is not a polyhop up launch file ({e})"
+            ) from None
         return Target(str(doc.get("zenoh", args.zenoh)), str(doc.get("robot", args.ns)), rid)
     return Target(args.zenoh, args.ns, run_id)
 
@@ -123,13 +142,17 @@ def one_run(target: Target, runs: dict[int, dict]) -> int:
     if not runs:
         raise StackError(no_answer_hint(target))
     if len(runs) > 1:
-        raise StackError("several runs answer on this profile: "
-                         + ", ".join(f"{r:016x}" for r in runs)
-                         + "; pass --run-id HEX or --run RUN_DIR")
+        raise StackError(
+            "several runs answer on this profile: "
+            + ", ".join(f"{r:016x}" for r in runs)
+            + "; pass --run-id HEX or --run RUN_DIR"
+        )
     return next(iter(runs))
 
 
 def no_answer_hint(target: Target) -> str:
-    return (f"no service answered on profile {target.profile} (namespace {target.robot}). Is "
-            f"the stack up? For a run started with --isolated pass --run RUN_DIR (its profile "
-            f"is RUN_DIR/zenoh.json5).")
+    return (
+        f"no service answered on profile {target.profile} (namespace {target.robot}). Is "
+        f"the stack up? For a run started with --isolated pass --run RUN_DIR (its profile "
+        f"is RUN_DIR/zenoh.json5)."
+    )

@@ -22,10 +22,19 @@ from polyhop.commands.stack_client import add_target_args
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("status", help="print the live services' rates and health",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--wait", type=float, default=1.5, metavar="S",
-                   help="listen this long for heartbeats (they come at 4 Hz)")
+    p = sub.add_parser(
+        "status",
+        help="print the live services' rates and health",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--wait",
+        type=float,
+        default=1.5,
+        metavar="S",
+        help="listen this long for heartbeats (they come at 4 Hz)",
+    )
     p.add_argument("--watch", action="store_true", help="print again every --wait seconds")
     add_target_args(p)
     add_stack_args(p)
@@ -41,9 +50,11 @@ def format_status(st) -> str:
     if st.metrics.get("driver_is_mpc") == 0.0:  # the mpc service asked to follow the graph
         err = "  driver: graph follower (not refined by the MPC)" + err
     sched = describe(st.metrics) or "normal"
-    return (f"{st.service:<11} {st.health:<9} {st.rate_hz:8.1f} / {st.target_hz:<7.1f} Hz  "
-            f"cpu {st.cpu_percent:5.1f}%  {sched:<8} up {st.uptime_s:7.1f} s  "
-            f"dropped {drops}{err}")
+    return (
+        f"{st.service:<11} {st.health:<9} {st.rate_hz:8.1f} / {st.target_hz:<7.1f} Hz  "
+        f"cpu {st.cpu_percent:5.1f}%  {sched:<8} up {st.uptime_s:7.1f} s  "
+        f"dropped {drops}{err}"
+    )
 
 
 def _print_once(target, wait_s: float) -> int:
@@ -58,8 +69,9 @@ def _print_once(target, wait_s: float) -> int:
         print(no_answer_hint(target))
         return 1
     if len(runs) > 1:
-        print(f"warning: {len(runs)} runs answer on this profile (pass --run-id or --run to "
-              f"pick one)")
+        print(
+            f"warning: {len(runs)} runs answer on this profile (pass --run-id or --run to pick one)"
+        )
     for run_id, services in sorted(runs.items()):
         print(f"run {run_id:016x}")
         print(f"{'service':<11} {'health':<9} {'rate / target':>19}")

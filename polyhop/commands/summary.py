@@ -23,17 +23,24 @@ from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("summary", help="rebuild a run directory's summary.json and verdict",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser(
+        "summary",
+        help="rebuild a run directory's summary.json and verdict",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a polyhop up run directory")
     p.set_defaults(func=run)
 
 
 def _run_files(run_dir: Path) -> list[Path]:
     """What a run's launcher and services leave in its directory (any instance)."""
-    return ([p for p in (run_dir / "launcher.json",) if p.is_file()]
-            + sorted((run_dir / "metrics").glob("*.json"))
-            + sorted(run_dir.glob("robot*.npz")) + sorted(run_dir.glob("obstacles*.jsonl")))
+    return (
+        [p for p in (run_dir / "launcher.json",) if p.is_file()]
+        + sorted((run_dir / "metrics").glob("*.json"))
+        + sorted(run_dir.glob("robot*.npz"))
+        + sorted(run_dir.glob("obstacles*.jsonl"))
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -48,14 +55,18 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {args.run_dir} is not a run directory: cannot read {launch} ({e})")
         return 2
     if not isinstance(doc, dict):
-        print(f"error: {args.run_dir} is not a run directory: {launch} holds a JSON "
-              f"{type(doc).__name__}, not an object (polyhop up writes the run's mode, run id, "
-              f"scenario and profile there)")
+        print(
+            f"error: {args.run_dir} is not a run directory: {launch} holds a JSON "
+            f"{type(doc).__name__}, not an object (polyhop up writes the run's mode, run id, "
+            f"scenario and profile there)"
+        )
         return 2
     if not {"mode", "run_id"} & doc.keys() and not _run_files(args.run_dir):
-        print(f"error: {args.run_dir} is not a run directory: {launch} names no run (no mode, "
-              f"no run_id) and nothing a run leaves is there (launcher.json, metrics/*.json, "
-              f"robot.npz, obstacles.jsonl)")
+        print(
+            f"error: {args.run_dir} is not a run directory: {launch} names no run (no mode, "
+            f"no run_id) and nothing a run leaves is there (launcher.json, metrics/*.json, "
+            f"robot.npz, obstacles.jsonl)"
+        )
         return 2
     for f in [args.run_dir / "launcher.json", *sorted((args.run_dir / "metrics").glob("*.json"))]:
         try:
@@ -63,8 +74,10 @@ def run(args: argparse.Namespace) -> int:
         except (OSError, ValueError):
             continue  # missing or cut short (a killed writer): the summary reads it as empty
         if not isinstance(other, dict):
-            print(f"error: {args.run_dir} is not a run directory: {f} holds a JSON "
-                  f"{type(other).__name__}, not the object a run writes")
+            print(
+                f"error: {args.run_dir} is not a run directory: {f} holds a JSON "
+                f"{type(other).__name__}, not the object a run writes"
+            )
             return 2
     scenario = None
     name = doc.get("scenario")
@@ -76,8 +89,9 @@ def run(args: argparse.Namespace) -> int:
     elif name is not None:
         print(f"warning: {launch}: scenario {name!r} is not a path; summarising without it")
     try:
-        s = summarize(args.run_dir, scenario=scenario, robot=load_robot(),
-                      extra={"mode": doc.get("mode")})
+        s = summarize(
+            args.run_dir, scenario=scenario, robot=load_robot(), extra={"mode": doc.get("mode")}
+        )
     except OSError as e:  # summary.json is written into the run directory
         print(f"error: {args.run_dir}: cannot write summary.json: {e.strerror or e}")
         return 2

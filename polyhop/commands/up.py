@@ -37,43 +37,95 @@ log = logging.getLogger(__name__)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("up", help="start the whole stack (every service a process)",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--mode", choices=("sim", "hardware", "replay"), default="sim",
-                   help="sim: MuJoCo robot and ground-truth obstacles; hardware: the real robot "
-                        "link and the camera; replay: a recorded video through perception, "
-                        "the MuJoCo robot (with the recording's --scenario)")
-    p.add_argument("--video", type=Path, default=None,
-                   help="replay mode: the recorded video (from `polyhop record`)")
-    p.add_argument("--calib", type=Path, default=None,
-                   help="replay mode: its calibration (default: calib.yaml beside the video)")
-    p.add_argument("--scenario", type=Path, default=None,
-                   help="scenario file (default: the built-in demo, "
-                        "deploy/scenarios/forest-small.yaml, with its planner config)")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="stop after S seconds (default: run until Ctrl-C)")
-    p.add_argument("--stop-at-goal", action="store_true",
-                   help="stop once the simulated robot has reached the goal")
-    p.add_argument("--run-dir", type=Path, default=None,
-                   help="run directory (default: runs/<date>-<time>-<scenario>)")
-    p.add_argument("--graph", type=Path, default=None,
-                   help="process graph (default deploy/graph.yaml)")
-    p.add_argument("--set", dest="overrides", action="append", default=[],
-                   metavar="SERVICE.KEY=VALUE",
-                   help="override a service config value, e.g. --set planner.rate_hz=20")
-    p.add_argument("--config", dest="configs", action="append", default=[],
-                   metavar="SERVICE=PATH",
-                   help="use another config file for a service, e.g. "
-                        "--config planner=configs/services/planner-small.yaml")
-    p.add_argument("--isolated", action="store_true",
-                   help="use free loopback ports for zenoh and the robot link (several stacks "
-                        "on one machine); the profile is written to RUN_DIR/zenoh.json5")
-    p.add_argument("--check", action="store_true",
-                   help="check everything a run needs (graph, every service config with the "
-                        "overrides, the scenario for the robot, the bus's TLS files, free ports) "
-                        "and exit without starting or writing anything")
-    p.add_argument("--quiet", action="store_true",
-                   help="do not echo the services' output (it is still in logs/)")
+    p = sub.add_parser(
+        "up",
+        help="start the whole stack (every service a process)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--mode",
+        choices=("sim", "hardware", "replay"),
+        default="sim",
+        help="sim: MuJoCo robot and ground-truth obstacles; hardware: the real robot "
+        "link and the camera; replay: a recorded video through perception, "
+        "the MuJoCo robot (with the recording's --scenario)",
+    )
+    p.add_argument(
+        "--video",
+        type=Path,
+        default=None,
+        help="replay mode: the recorded video (from `polyhop record`)",
+    )
+    p.add_argument(
+        "--calib",
+        type=Path,
+        default=None,
+        help="replay mode: its calibration (default: calib.yaml beside the video)",
+    )
+    p.add_argument(
+        "--scenario",
+        type=Path,
+        default=None,
+        help="scenario file (default: the built-in demo, "
+        "deploy/scenarios/forest-small.yaml, with its planner config)",
+    )
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop after S seconds (default: run until Ctrl-C)",
+    )
+    p.add_argument(
+        "--stop-at-goal",
+        action="store_true",
+        help="stop once the simulated robot has reached the goal",
+    )
+    p.add_argument(
+        "--run-dir",
+        type=Path,
+        default=None,
+        help="run directory (default: runs/<date>-<time>-<scenario>)",
+    )
+    p.add_argument(
+        "--graph", type=Path, default=None, help="process graph (default deploy/graph.yaml)"
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="SERVICE.KEY=VALUE",
+        help="override a service config value, e.g. --set planner.rate_hz=20",
+    )
+    p.add_argument(
+        "--config",
+        dest="configs",
+        action="append",
+        default=[],
+        metavar="SERVICE=PATH",
+        help="use another config file for a service, e.g. "
+        "--config planner=configs/services/planner-small.yaml",
+    )
+    p.add_argument(
+        "--isolated",
+        action="store_true",
+        help="use free loopback ports for zenoh and the robot link (several stacks "
+        "on one machine); the profile is written to RUN_DIR/zenoh.json5",
+    )
+    p.add_argument(
+        "--check",
+        action="store_true",
+        help="check everything a run needs (graph, every service config with the "
+        "overrides, the scenario for the robot, the bus's TLS files, free ports) "
+        "and exit without starting or writing anything",
+    )
+    p.add_argument(
+        "--quiet",
+        action="store_true",
+        help="do not echo the services' output (it is still in logs/)",
+    )
     add_stack_args(p)
     p.set_defaults(func=run, zenoh=None)
 
@@ -89,13 +141,15 @@ def _with_configs(graph, pairs: list[str], mode: str):
     for text in pairs:
         name, sep, path = text.partition("=")
         if not sep or name not in services or not path:
-            raise ValueError(f"--config {text!r}: must be SERVICE=PATH with SERVICE one of "
-                             f"{', '.join(services)}")
+            raise ValueError(
+                f"--config {text!r}: must be SERVICE=PATH with SERVICE one of {', '.join(services)}"
+            )
         if not Path(path).is_file():
             raise ValueError(f"--config {text!r}: no such file")
         spec = services[name]
         services[name] = dataclasses.replace(
-            spec, configs={**spec.configs, mode: str(Path(path).resolve())})
+            spec, configs={**spec.configs, mode: str(Path(path).resolve())}
+        )
     return dataclasses.replace(graph, services=services)
 
 
@@ -119,9 +173,13 @@ def _check_scenario_for_the_robot(scenario, robot) -> None:
     hits = points_hit(pts, obs)
     for name, hit, xy in (("start", hits[0], pts[0]), ("goal", hits[1], pts[1])):
         if hit:
-            raise ScenarioError(f"({xy[0]:g}, {xy[1]:g}) is inside an obstacle inflated by the "
-                                f"robot's margin {limits.margin_m:.3f} m: the robot would touch "
-                                f"it", field=name, source=f"scenario {scenario.name}")
+            raise ScenarioError(
+                f"({xy[0]:g}, {xy[1]:g}) is inside an obstacle inflated by the "
+                f"robot's margin {limits.margin_m:.3f} m: the robot would touch "
+                f"it",
+                field=name,
+                source=f"scenario {scenario.name}",
+            )
 
 
 def _recorded_scenario(video: Path) -> Path | None:
@@ -195,8 +253,10 @@ def _run(args: argparse.Namespace, state: dict) -> int:
         if scenario_path is None:  # the scenario the recording was made of
             scenario_path = _recorded_scenario(args.video)
             if scenario_path is None:
-                log.error("--mode replay needs --scenario S (the recorded scene: workspace, "
-                          "start, goal; no recording.json names it)")
+                log.error(
+                    "--mode replay needs --scenario S (the recorded scene: workspace, "
+                    "start, goal; no recording.json names it)"
+                )
                 return 2
     try:
         graph = load_graph(args.graph or GRAPH_PATH)
@@ -218,11 +278,17 @@ def _run(args: argparse.Namespace, state: dict) -> int:
         return 2
     name = scenario.name if scenario is not None else args.mode
     run_dir = args.run_dir or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{name}"
-    opts = LaunchOptions(mode=args.mode, scenario=Path(scenario_path) if scenario else None,
-                         run_dir=Path(run_dir), duration_s=args.duration,
-                         stop_at_goal=args.stop_at_goal, zenoh=args.zenoh,
-                         overrides=list(args.overrides), quiet=args.quiet,
-                         isolated=args.isolated)
+    opts = LaunchOptions(
+        mode=args.mode,
+        scenario=Path(scenario_path) if scenario else None,
+        run_dir=Path(run_dir),
+        duration_s=args.duration,
+        stop_at_goal=args.stop_at_goal,
+        zenoh=args.zenoh,
+        overrides=list(args.overrides),
+        quiet=args.quiet,
+        isolated=args.isolated,
+    )
     launcher = Launcher(graph, opts)
     if args.check:
         try:
@@ -230,24 +296,36 @@ def _run(args: argparse.Namespace, state: dict) -> int:
         except LaunchError as e:
             log.error("%s", e)
             return 2
-        print(f"polyhop up --check: ready: mode {args.mode}, scenario {name}, services "
-              f"{', '.join(names)}", flush=True)
+        print(
+            f"polyhop up --check: ready: mode {args.mode}, scenario {name}, services "
+            f"{', '.join(names)}",
+            flush=True,
+        )
         return 0
     state["launcher"] = launcher
     if state["signal"] is not None:  # interrupted while setting up: nothing was started
         print("polyhop up: interrupted before the stack started", flush=True)
         return 130
-    print(f"polyhop up: mode {args.mode}, scenario {name}, run {launcher.run_id_hex}, run "
-          f"directory {run_dir}", flush=True)
+    print(
+        f"polyhop up: mode {args.mode}, scenario {name}, run {launcher.run_id_hex}, run "
+        f"directory {run_dir}",
+        flush=True,
+    )
     try:
         code = launcher.run()
     except LaunchError as e:
         log.error("%s", e)
         return 2
     (Path(run_dir) / "launcher.json").write_text(json.dumps(launcher.report(), indent=1) + "\n")
-    summary = summarize(Path(run_dir), scenario=scenario, robot=load_robot(),
-                        restarts=launcher.restarts, wall_s=launcher.wall_s,
-                        extra={"mode": args.mode}, stop_at_goal=args.stop_at_goal)
+    summary = summarize(
+        Path(run_dir),
+        scenario=scenario,
+        robot=load_robot(),
+        restarts=launcher.restarts,
+        wall_s=launcher.wall_s,
+        extra={"mode": args.mode},
+        stop_at_goal=args.stop_at_goal,
+    )
     rrd = Path(run_dir) / "recording.rrd"
     print(f"run directory: {run_dir} (summary.json)")
     if rrd.is_file():

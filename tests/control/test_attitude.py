@@ -32,8 +32,9 @@ def test_quaternions_match_scipy(a, b):
     np.testing.assert_allclose(np.abs(qa @ ra.as_quat(scalar_first=True)), 1.0, atol=1e-9)
     prod = Rotation.from_quat(quat_mul(qa, qb), scalar_first=True)
     assert (prod * (ra * rb).inv()).magnitude() < 1e-9
-    np.testing.assert_allclose(quat_rotate(qa, np.array([0.1, 0.2, 0.3])),
-                               ra.apply([0.1, 0.2, 0.3]), atol=1e-9)
+    np.testing.assert_allclose(
+        quat_rotate(qa, np.array([0.1, 0.2, 0.3])), ra.apply([0.1, 0.2, 0.3]), atol=1e-9
+    )
     if np.linalg.norm(a) < np.pi - 1e-6:
         np.testing.assert_allclose(quat_log(qa), a, atol=1e-8)
         np.testing.assert_allclose(quat_log(-qa), a, atol=1e-8)  # q and -q: same rotation
@@ -65,10 +66,10 @@ def test_pd_saturates_keeping_direction(robot):
     q = quat_from_rotvec(np.array([0.0, 0.6, 0.0]))
     tau, _ = att.wheel_torques(q, np.zeros(3), np.array([1.0, 0, 0, 0]))
     assert np.max(np.abs(tau)) == pytest.approx(robot.wheels.torque_max_nm)
-    small, _ = att.wheel_torques(quat_from_rotvec(np.array([0.0, 1e-3, 0.0])), np.zeros(3),
-                                 np.array([1.0, 0, 0, 0]))
-    np.testing.assert_allclose(tau / np.linalg.norm(tau), small / np.linalg.norm(small),
-                               atol=1e-9)
+    small, _ = att.wheel_torques(
+        quat_from_rotvec(np.array([0.0, 1e-3, 0.0])), np.zeros(3), np.array([1.0, 0, 0, 0])
+    )
+    np.testing.assert_allclose(tau / np.linalg.norm(tau), small / np.linalg.norm(small), atol=1e-9)
 
 
 def test_stance_torques_bleed_wheel_speed(robot):
@@ -87,8 +88,7 @@ def test_raibert_lean_signs_clip_and_quaternion(robot):
     assert lean[0] == pytest.approx(k.kp_rad_per_m * 0.1) and not clipped
     lean, _ = tr.lean(zero, zero, RefSample(zero, zero, zero), np.array([0.0, 1.0]))
     assert lean[1] == pytest.approx(k.kff_rad_per_mps2)  # feed-forward on u_d
-    lean, _ = tr.lean(zero, np.array([0.4, 0.0]), RefSample(zero, np.array([0.4, 0.0]), zero),
-                      zero)
+    lean, _ = tr.lean(zero, np.array([0.4, 0.0]), RefSample(zero, np.array([0.4, 0.0]), zero), zero)
     assert lean[0] == pytest.approx(-k.kvff_rad_per_mps * 0.4)  # neutral-point lean-back
     lean, clipped = tr.lean(np.array([-50.0, 50.0]), zero, RefSample(zero, zero, zero), zero)
     assert clipped and np.allclose(np.abs(lean), k.tilt_max_rad)

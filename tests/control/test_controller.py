@@ -25,13 +25,16 @@ def _flying(**kw) -> RobotState:
     return RobotState(**base)
 
 
-@pytest.mark.parametrize("state, status", [
-    (None, "no_state"),
-    (_flying(pos_m=[math.nan, 0.0, 0.45]), "non_finite"),
-    (_flying(omega_radps=[0.0, math.inf, 0.0]), "non_finite"),
-    (_flying(quat_wxyz=[0.5, 0.0, 0.0, 0.0]), "bad_quaternion"),
-    (_flying(quat_wxyz=[0.0, 0.0, 0.0, 0.0]), "bad_quaternion"),
-])
+@pytest.mark.parametrize(
+    "state, status",
+    [
+        (None, "no_state"),
+        (_flying(pos_m=[math.nan, 0.0, 0.45]), "non_finite"),
+        (_flying(omega_radps=[0.0, math.inf, 0.0]), "non_finite"),
+        (_flying(quat_wxyz=[0.5, 0.0, 0.0, 0.0]), "bad_quaternion"),
+        (_flying(quat_wxyz=[0.0, 0.0, 0.0, 0.0]), "bad_quaternion"),
+    ],
+)
 def test_bad_state_gives_safe_command_with_status(robot, state, status):
     ctl = HopperController(robot)
     out = ctl.step(state, 0.0)
@@ -44,24 +47,28 @@ def test_bad_state_gives_safe_command_with_status(robot, state, status):
 
 
 def _line(duration: float = 1.0) -> BezierTrajectory:
-    return BezierTrajectory.from_states(np.array([[0, 0, 0, 0], [0.2, 0, 0, 0]], float),
-                                        duration)
+    return BezierTrajectory.from_states(np.array([[0, 0, 0, 0], [0.2, 0, 0, 0]], float), duration)
 
 
 def test_reference_in_the_past_or_nan_is_refused_and_counted(robot):
     ctl = HopperController(robot)
     ctl.reset(0.0, hold_xy=np.array([0.5, 0.5]))
     held = ctl.reference
-    assert ctl.set_reference(TrajectoryReference(_line(), start_s=-5.0), now_s=10.0) \
+    assert (
+        ctl.set_reference(TrajectoryReference(_line(), start_s=-5.0), now_s=10.0)
         is ReferenceStatus.IN_PAST
-    bad = {"segments": [{"duration": 1.0, "control_points": [[0, 0], [math.nan, 0], [1, 0],
-                                                              [1, 0]]}]}
+    )
+    bad = {
+        "segments": [{"duration": 1.0, "control_points": [[0, 0], [math.nan, 0], [1, 0], [1, 0]]}]
+    }
     ref, status = reference_from_plan(bad, start_s=0.0)
     assert ref is None and status is ReferenceStatus.NON_FINITE
     ref, status = reference_from_plan({"segments": []}, start_s=0.0)
     assert status is ReferenceStatus.NON_FINITE
-    assert ctl.set_reference(HoldReference(np.array([math.nan, 0.0])), 0.0) \
+    assert (
+        ctl.set_reference(HoldReference(np.array([math.nan, 0.0])), 0.0)
         is ReferenceStatus.NON_FINITE
+    )
     assert ctl.reference is held
     assert ctl.counters.rejected_reference == {"in_past": 1, "non_finite": 1}
     ok = TrajectoryReference(_line(), start_s=9.5)
@@ -142,8 +149,7 @@ def test_feed_forward_does_not_read_the_hold_before_a_reference_starts(robot):
     tracker's window reaches back before its start, where the reference holds still. Reading
     that hold as the curve gave a phantom forward acceleration of v / window (issue #5)."""
     v = 0.3
-    line = BezierTrajectory.from_states(np.array([[0.0, 0.0, v, 0.0], [v * 10, 0.0, v, 0.0]]),
-                                        10.0)
+    line = BezierTrajectory.from_states(np.array([[0.0, 0.0, v, 0.0], [v * 10, 0.0, v, 0.0]]), 10.0)
     assert robot.tracker.preview_s - 0.5 * robot.tracker.ff_window_s < -0.05  # the case
     leans = []
     for start in (9.95, 5.0):  # just started; long running (the whole window on the curve)
@@ -166,8 +172,9 @@ def test_feed_forward_is_unchanged_by_references_replaced_every_tick(robot):
     acc = np.where(tk < 1.5, 0.4, -0.4)  # accelerate, then brake
     vel = np.concatenate([[0.0], np.cumsum(acc[:-1] * dt)])
     pos = np.concatenate([[0.0], np.cumsum((vel[:-1] + vel[1:]) / 2 * dt)])
-    chain = BezierTrajectory.from_states(np.c_[pos, np.zeros_like(pos), vel, np.zeros_like(vel)],
-                                         dt)
+    chain = BezierTrajectory.from_states(
+        np.c_[pos, np.zeros_like(pos), vel, np.zeros_like(vel)], dt
+    )
     whole = HopperController(robot)
     whole.set_reference(TrajectoryReference(chain, 0.0), 0.0)
     cut = HopperController(robot)
@@ -185,8 +192,10 @@ def test_feed_forward_is_unchanged_by_references_replaced_every_tick(robot):
 
 
 def test_reference_at_its_start_has_the_curve_velocity():
-    ref = TrajectoryReference(BezierTrajectory.from_states(
-        np.array([[0.0, 0.0, 0.3, 0.0], [0.6, 0.0, 0.3, 0.0]]), 2.0), start_s=1.0)
+    ref = TrajectoryReference(
+        BezierTrajectory.from_states(np.array([[0.0, 0.0, 0.3, 0.0], [0.6, 0.0, 0.3, 0.0]]), 2.0),
+        start_s=1.0,
+    )
     np.testing.assert_allclose(ref.sample(1.0).vel_mps, [0.3, 0.0], atol=1e-12)
     np.testing.assert_allclose(ref.sample(0.999).vel_mps, [0.0, 0.0])  # before: the hold
 
@@ -194,11 +203,14 @@ def test_reference_at_its_start_has_the_curve_velocity():
 def test_feed_forward_previews_a_start_from_rest(robot):
     """A planned start from rest (a reference that starts in the future at rest): its hold is
     its past, so the window previews the start just as it would with that rest written out."""
-    go = BezierTrajectory.from_states(np.array([[0.0, 0.0, 0.0, 0.0], [0.1, 0.0, 0.2, 0.0],
-                                                [0.5, 0.0, 0.2, 0.0]]), 1.0)
+    go = BezierTrajectory.from_states(
+        np.array([[0.0, 0.0, 0.0, 0.0], [0.1, 0.0, 0.2, 0.0], [0.5, 0.0, 0.2, 0.0]]), 1.0
+    )
     rest = BezierTrajectory(np.zeros((1, 4, 2)), np.array([1.0]))
-    written = BezierTrajectory(np.concatenate([rest.control_points, go.control_points]),
-                               np.r_[rest.durations_s, go.durations_s])
+    written = BezierTrajectory(
+        np.concatenate([rest.control_points, go.control_points]),
+        np.r_[rest.durations_s, go.durations_s],
+    )
     for t in (9.8, 9.95, 10.05):
         a, b = HopperController(robot), HopperController(robot)
         a.set_reference(TrajectoryReference(go, 10.0), t)
@@ -210,8 +222,9 @@ def test_feed_forward_previews_a_start_from_rest(robot):
 
 
 def _tilted(angle_rad: float, z: float = 0.45) -> RobotState:
-    return _flying(pos_m=[0.0, 0.0, z], quat_wxyz=[math.cos(angle_rad / 2),
-                                                   math.sin(angle_rad / 2), 0.0, 0.0])
+    return _flying(
+        pos_m=[0.0, 0.0, z], quat_wxyz=[math.cos(angle_rad / 2), math.sin(angle_rad / 2), 0.0, 0.0]
+    )
 
 
 @pytest.mark.parametrize("state, what", [(_tilted(1.0), "tilt"), (_tilted(0.0, z=0.06), "torso")])

@@ -74,12 +74,12 @@ def test_send_command_clips_and_replaces_non_finite(robot):
     link = FakeLink(FakeLinkConfig(), LinkLimits.of(robot))
     tmax, fmax = robot.wheels.torque_max_nm, robot.leg.force_max_n
     with link:
-        sent = link.send_command(RobotCommand(wheel_torque_nm=[10.0, -0.5, -99.0],
-                                              foot_force_n=1e4, mode=Mode.RUN))
+        sent = link.send_command(
+            RobotCommand(wheel_torque_nm=[10.0, -0.5, -99.0], foot_force_n=1e4, mode=Mode.RUN)
+        )
         np.testing.assert_allclose(sent.wheel_torque_nm, [tmax, -0.5, -tmax])
         assert sent.foot_force_n == fmax and link.sent[-1] is sent
-        bad = link.send_command(RobotCommand(wheel_torque_nm=[math.nan, 0, 0],
-                                             mode=Mode.RUN))
+        bad = link.send_command(RobotCommand(wheel_torque_nm=[math.nan, 0, 0], mode=Mode.RUN))
         assert bad.mode is Mode.SAFE and np.all(bad.wheel_torque_nm == 0)
         assert link.stats.commands_clipped == 1 and link.stats.commands_replaced == 1
         assert link.stats.commands_sent == 2

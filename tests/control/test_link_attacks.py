@@ -47,10 +47,15 @@ class ControllerUnderAttack:
         self.key = load_key(key_file)
         self.robot_sock, self.attacker = _sock(), _sock()
         self.session = new_session()
-        self.link = UdpLink(UdpLinkConfig(robot_port=self.robot_sock.getsockname()[1],
-                                          bind_port=0, key_file=key_file,
-                                          watchdog_s=0.2),
-                            LinkLimits.of(robot)).open()
+        self.link = UdpLink(
+            UdpLinkConfig(
+                robot_port=self.robot_sock.getsockname()[1],
+                bind_port=0,
+                key_file=key_file,
+                watchdog_s=0.2,
+            ),
+            LinkLimits.of(robot),
+        ).open()
         self.to = ("127.0.0.1", self.link.local_port)
         self.seq = 0
         self.robot(RobotState(), peer=0)  # handshake
@@ -64,13 +69,21 @@ class ControllerUnderAttack:
         if seq is None:
             self.seq += 1
             seq = self.seq
-        return encode_state(RobotState(seq=seq, pos_m=list(pos)), key or self.key,
-                            session or self.session, self.peer if peer is None else peer)
+        return encode_state(
+            RobotState(seq=seq, pos_m=list(pos)),
+            key or self.key,
+            session or self.session,
+            self.peer if peer is None else peer,
+        )
 
     def robot(self, state: RobotState, peer=None) -> bytes:
         self.seq += 1
-        pkt = encode_state(RobotState(seq=self.seq, pos_m=state.pos_m), self.key, self.session,
-                           getattr(self, "peer", 0) if peer is None else peer)
+        pkt = encode_state(
+            RobotState(seq=self.seq, pos_m=state.pos_m),
+            self.key,
+            self.session,
+            getattr(self, "peer", 0) if peer is None else peer,
+        )
         self.robot_sock.sendto(pkt, self.to)
         return pkt
 
@@ -144,14 +157,16 @@ class RobotUnderAttack:
     def __init__(self, key_file, lapse_s: float = 0.5) -> None:
         self.key = load_key(key_file)
         self.ctl, self.attacker = _sock(), _sock()
-        self.port = RobotPort("127.0.0.1", 0, "127.0.0.1", self.ctl.getsockname()[1], key_file,
-                              lapse_s)
+        self.port = RobotPort(
+            "127.0.0.1", 0, "127.0.0.1", self.ctl.getsockname()[1], key_file, lapse_s
+        )
         self.to = ("127.0.0.1", self.port.port)
         self.session = new_session()
         self.seq = 0
         self.port.send(RobotState())  # the robot streams: learn its session
         _, meta = __import__("polyhop.control.protocol", fromlist=["x"]).decode_state(
-            self.ctl.recv(512), self.key)
+            self.ctl.recv(512), self.key
+        )
         self.robot_session = meta.session
         self.recorded = self.command(0.5)
         self.ctl.sendto(self.recorded, self.to)
@@ -161,10 +176,12 @@ class RobotUnderAttack:
         if seq is None:
             self.seq += 1
             seq = self.seq
-        return encode_command(RobotCommand(seq=seq, wheel_torque_nm=[torque, 0, 0],
-                                           mode=Mode.RUN), key or self.key,
-                              session or self.session,
-                              self.robot_session if peer is None else peer)
+        return encode_command(
+            RobotCommand(seq=seq, wheel_torque_nm=[torque, 0, 0], mode=Mode.RUN),
+            key or self.key,
+            session or self.session,
+            self.robot_session if peer is None else peer,
+        )
 
     def accepted(self):
         time.sleep(0.02)
@@ -196,8 +213,7 @@ def test_robot_end_refuses_forged_corrupt_foreign_and_replayed_commands(robot_en
     r.ctl.sendto(r.command(0.25), r.to)  # the real controller, next packet
     assert [c.wheel_torque_nm[0] for c in r.accepted()] == [0.25]
     rej = r.port.stats.commands_rejected
-    assert dict(rej) == {"source": 1, "mac": 2, "replay": 1, "wrong_session": 1,
-                         "seq_jump": 1}, rej
+    assert dict(rej) == {"source": 1, "mac": 2, "replay": 1, "wrong_session": 1, "seq_jump": 1}, rej
 
 
 def test_robot_end_refuses_commands_of_an_older_robot_session(key_file):

@@ -62,8 +62,7 @@ def test_stop_event_tick_false_and_max_ticks():
             stop.set()
 
     assert FixedRateLoop(100.0, LockstepClock()).run(tick, stop=stop).ticks == 8
-    assert FixedRateLoop(100.0, LockstepClock()).run(lambda k, t: k < 4,
-                                                     duration_s=10).ticks == 5
+    assert FixedRateLoop(100.0, LockstepClock()).run(lambda k, t: k < 4, duration_s=10).ticks == 5
     assert FixedRateLoop(100.0, LockstepClock()).run(lambda k, t: None, max_ticks=3).ticks == 3
     with pytest.raises(ValueError):
         FixedRateLoop(100.0, LockstepClock()).run(lambda k, t: None)

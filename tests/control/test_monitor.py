@@ -58,16 +58,17 @@ def _assert_stop_along(decision, ref: TrajectoryReference, now: float, polys) ->
     stop = decision.reference
     assert stop.is_stop and math.isinf(stop.expires_s)
     tr = stop.trajectory
-    np.testing.assert_allclose(state_at(tr, stop.start_s, now), state_at(ref.trajectory,
-                                                                          ref.start_s, now),
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        state_at(tr, stop.start_s, now), state_at(ref.trajectory, ref.start_s, now), atol=1e-9
+    )
     np.testing.assert_allclose(tr.evaluate(tr.duration_s, 1), 0.0, atol=1e-12)
     if decision.certified:
         _, pos, vel, acc = tr.sample(40)
         pts = shapely.points(pos)
         for p in polys:
-            q = shapely.MultiPoint((p[:, None, :] + MARGIN * CORNERS[None]).reshape(-1, 2)
-                                   ).convex_hull
+            q = shapely.MultiPoint(
+                (p[:, None, :] + MARGIN * CORNERS[None]).reshape(-1, 2)
+            ).convex_hull
             assert not shapely.intersects(q, pts).any()
         assert np.abs(vel).max() <= 0.4 + 1e-9 and np.abs(acc).max() <= 1.64 + 1e-9
 

@@ -36,12 +36,21 @@ ROBOT, CONTROLLER = 0x1111_2222_3333_4444, 0x5555_6666_7777_8888
 
 
 def _state(**kw) -> RobotState:
-    base = dict(seq=7, stamp_s=12.345, pos_m=[1.0, -2.0, 0.45],
-                quat_wxyz=[0.99, 0.1, -0.05, 0.0], vel_mps=[0.3, -0.1, 1.2],
-                omega_radps=[0.5, -0.6, 0.1], wheel_speed_radps=[100.0, -50.0, 3.0],
-                wheel_torque_nm=[2.1, -1.0, 0.0], foot_compression_m=0.012,
-                foot_velocity_mps=-0.3, contact=True, flags=int(StateFlag.CLIPPED),
-                last_command_seq=41)
+    base = dict(
+        seq=7,
+        stamp_s=12.345,
+        pos_m=[1.0, -2.0, 0.45],
+        quat_wxyz=[0.99, 0.1, -0.05, 0.0],
+        vel_mps=[0.3, -0.1, 1.2],
+        omega_radps=[0.5, -0.6, 0.1],
+        wheel_speed_radps=[100.0, -50.0, 3.0],
+        wheel_torque_nm=[2.1, -1.0, 0.0],
+        foot_compression_m=0.012,
+        foot_velocity_mps=-0.3,
+        contact=True,
+        flags=int(StateFlag.CLIPPED),
+        last_command_seq=41,
+    )
     base.update(kw)
     return RobotState(**base)
 
@@ -60,15 +69,22 @@ def test_sizes_and_the_mac_is_truncated_hmac_sha256():
 
 
 # the documented test vectors (docs/robot-link.md): key 00 01 .. 1f, sessions as above
-VECTOR_COMMAND = dict(seq=1, stamp_s=0.5, wheel_torque_nm=[0.25, -0.5, 0.0], foot_force_n=120.0,
-                      mode=Mode.RUN)
-VECTOR_STATE = dict(seq=1, stamp_s=0.5, pos_m=[1.0, 2.0, 0.5], quat_wxyz=[1.0, 0.0, 0.0, 0.0],
-                    contact=True, flags=int(StateFlag.WAITING), last_command_seq=0)
+VECTOR_COMMAND = dict(
+    seq=1, stamp_s=0.5, wheel_torque_nm=[0.25, -0.5, 0.0], foot_force_n=120.0, mode=Mode.RUN
+)
+VECTOR_STATE = dict(
+    seq=1,
+    stamp_s=0.5,
+    pos_m=[1.0, 2.0, 0.5],
+    quat_wxyz=[1.0, 0.0, 0.0, 0.0],
+    contact=True,
+    flags=int(StateFlag.WAITING),
+    last_command_seq=0,
+)
 
 
 def test_vectors_of_the_docs():
-    doc = (__import__("pathlib").Path(__file__).parents[2] / "docs" / "robot-link.md"
-           ).read_text()
+    doc = (__import__("pathlib").Path(__file__).parents[2] / "docs" / "robot-link.md").read_text()
     cmd = encode_command(RobotCommand(**VECTOR_COMMAND), KEY, CONTROLLER, ROBOT).hex()
     state = encode_state(RobotState(**VECTOR_STATE), KEY, ROBOT, 0).hex()
     flat = "".join(doc.split())
@@ -81,18 +97,36 @@ def test_state_round_trip_within_float32():
     assert meta == PacketMeta(7, ROBOT, CONTROLLER)
     assert d.seq == 7 and d.last_command_seq == 41 and d.contact and d.flags == 4
     assert d.stamp_s == pytest.approx(12.345, abs=1e-9)
-    for name in ("pos_m", "quat_wxyz", "vel_mps", "omega_radps", "wheel_speed_radps",
-                 "wheel_torque_nm"):
+    for name in (
+        "pos_m",
+        "quat_wxyz",
+        "vel_mps",
+        "omega_radps",
+        "wheel_speed_radps",
+        "wheel_torque_nm",
+    ):
         np.testing.assert_allclose(getattr(d, name), getattr(s, name), rtol=1e-6, atol=1e-6)
     assert d.foot_compression_m == pytest.approx(0.012, rel=1e-6)
 
 
 def test_command_round_trip_and_layout():
-    c = RobotCommand(seq=0xFFFFFFFF, stamp_s=3.0, wheel_torque_nm=[0.5, -2.0, 1.0],
-                     foot_force_n=150.0, mode=Mode.RUN)
+    c = RobotCommand(
+        seq=0xFFFFFFFF,
+        stamp_s=3.0,
+        wheel_torque_nm=[0.5, -2.0, 1.0],
+        foot_force_n=150.0,
+        mode=Mode.RUN,
+    )
     b = encode_command(c, KEY, CONTROLLER, ROBOT)
-    assert struct.unpack_from("<HBBIQQQ", b, 0) == (MAGIC, 2, 2, 0xFFFFFFFF, 3_000_000_000,
-                                                    CONTROLLER, ROBOT)
+    assert struct.unpack_from("<HBBIQQQ", b, 0) == (
+        MAGIC,
+        2,
+        2,
+        0xFFFFFFFF,
+        3_000_000_000,
+        CONTROLLER,
+        ROBOT,
+    )
     assert b[:2] == b"PH"  # 0x4850 little-endian: bytes 50 48
     assert struct.unpack_from("<4f", b, 32) == (0.5, -2.0, 1.0, 150.0)
     assert b[48] == 1
@@ -103,18 +137,21 @@ def test_command_round_trip_and_layout():
     assert decode_command(encode_command(c, KEY, CONTROLLER, ROBOT, seq=5), KEY)[1].seq == 5
 
 
-@pytest.mark.parametrize("mutate, reason", [
-    (lambda b: b[:-1], "length"),
-    (lambda b: b + b"\0", "length"),
-    (lambda b: bytes([b[0] ^ 0xFF]) + b[1:], "mac"),
-    (lambda b: b[:50] + bytes([b[50] ^ 0x01]) + b[51:], "mac"),
-    (lambda b: b[:-1] + bytes([b[-1] ^ 0x01]), "mac"),
-    (lambda b: _remac(bytearray(b"XX" + b[2:])), "magic"),
-    (lambda b: _remac(bytearray(b[:2] + b"\x01" + b[3:])), "version"),
-    (lambda b: _remac(bytearray(b[:3] + b"\x02" + b[4:])), "kind"),
-    (lambda b: _remac(bytearray(b[:16] + bytes(8) + b[24:])), "session"),
-    (lambda b: _remac(bytearray(b), key=bytes(32)), "mac"),  # signed with another key
-])
+@pytest.mark.parametrize(
+    "mutate, reason",
+    [
+        (lambda b: b[:-1], "length"),
+        (lambda b: b + b"\0", "length"),
+        (lambda b: bytes([b[0] ^ 0xFF]) + b[1:], "mac"),
+        (lambda b: b[:50] + bytes([b[50] ^ 0x01]) + b[51:], "mac"),
+        (lambda b: b[:-1] + bytes([b[-1] ^ 0x01]), "mac"),
+        (lambda b: _remac(bytearray(b"XX" + b[2:])), "magic"),
+        (lambda b: _remac(bytearray(b[:2] + b"\x01" + b[3:])), "version"),
+        (lambda b: _remac(bytearray(b[:3] + b"\x02" + b[4:])), "kind"),
+        (lambda b: _remac(bytearray(b[:16] + bytes(8) + b[24:])), "session"),
+        (lambda b: _remac(bytearray(b), key=bytes(32)), "mac"),  # signed with another key
+    ],
+)
 def test_corrupted_or_forged_state_rejected(mutate, reason):
     with pytest.raises(PacketError) as e:
         decode_state(mutate(encode_state(_state(), KEY, ROBOT, CONTROLLER)), KEY)
@@ -136,8 +173,9 @@ def test_nan_and_huge_values_survive_the_codec():
     s = _state(pos_m=[math.nan, 0.0, 1e40])
     d, _ = decode_state(encode_state(s, KEY, ROBOT, 0), KEY)
     assert math.isnan(d.pos_m[0]) and math.isinf(d.pos_m[2])
-    c, _ = decode_command(encode_command(RobotCommand(foot_force_n=math.inf), KEY, CONTROLLER,
-                                         ROBOT), KEY)
+    c, _ = decode_command(
+        encode_command(RobotCommand(foot_force_n=math.inf), KEY, CONTROLLER, ROBOT), KEY
+    )
     assert math.isinf(c.foot_force_n)
 
 
@@ -204,8 +242,7 @@ def test_packets_of_an_older_session_of_ours_are_never_acted_on():
 
 
 @settings(max_examples=100)
-@given(st.lists(st.tuples(st.integers(0, 3000), st.floats(0.0, 0.05)), min_size=1,
-                max_size=60))
+@given(st.lists(st.tuples(st.integers(0, 3000), st.floats(0.0, 0.05)), min_size=1, max_size=60))
 def test_no_packet_is_acted_on_twice(packets):
     """Whatever order and timing packets of one session arrive in (replays included), each
     (session, seq) is acted on at most once and accepted seqs only move forward."""
@@ -294,8 +331,9 @@ def test_replayed_handshakes_do_not_keep_the_ends_apart():
     may answer them while it is not live, but the pair still goes live at once and stays."""
     clock = Clock()
     robot, ctrl = _End(clock), _End(clock)
-    old = [(PacketMeta(7 + i, 0x0DDC, 0x01D0), PacketMeta(9 + i, 0x01D0, 0x0DDC))
-           for i in range(10)]
+    old = [
+        (PacketMeta(7 + i, 0x0DDC, 0x01D0), PacketMeta(9 + i, 0x01D0, 0x0DDC)) for i in range(10)
+    ]
     live = _exchange(robot, ctrl, clock, 300, attack=old)
     assert all(live[5:])
     assert {s for s, _ in robot.accepted} == {ctrl.guard.session}
@@ -309,14 +347,18 @@ def test_key_files(tmp_path):
     assert os.stat(p).st_mode & 0o777 == 0o600 and load_key(p) == key
     with pytest.raises(FileExistsError):
         write_key(p)  # never overwritten
-    cases = {"missing": (tmp_path / "none", "make one with `polyhop link keygen"),
-             "dir": (tmp_path, "not a regular file")}
+    cases = {
+        "missing": (tmp_path / "none", "make one with `polyhop link keygen"),
+        "dir": (tmp_path, "not a regular file"),
+    }
     for path, match in cases.values():
         with pytest.raises(KeyFileError, match=match):
             load_key(path)
-    for name, text, match in (("short", "00" * 16, "16 bytes, expected 32"),
-                              ("nothex", "zz" * 32, "expected 64 hex digits"),
-                              ("big", "0" * 2000, "2000 bytes")):
+    for name, text, match in (
+        ("short", "00" * 16, "16 bytes, expected 32"),
+        ("nothex", "zz" * 32, "expected 64 hex digits"),
+        ("big", "0" * 2000, "2000 bytes"),
+    ):
         f = tmp_path / name
         f.write_text(text)
         f.chmod(0o600)

@@ -44,10 +44,16 @@ class FakeRobot:
     def port(self) -> int:
         return self.sock.getsockname()[1]
 
-    def send(self, state: RobotState, peer: int | None = None, key: bytes | None = None,
-             session: int | None = None) -> bytes:
-        pkt = encode_state(state, key or self.key, session or self.session,
-                           self.peer if peer is None else peer)
+    def send(
+        self,
+        state: RobotState,
+        peer: int | None = None,
+        key: bytes | None = None,
+        session: int | None = None,
+    ) -> bytes:
+        pkt = encode_state(
+            state, key or self.key, session or self.session, self.peer if peer is None else peer
+        )
         self.sock.sendto(pkt, self.to)
         return pkt
 
@@ -78,8 +84,11 @@ def fake_robot(key_file):
 
 
 def _link(robot, fake_robot, key_file, clock=time.monotonic) -> UdpLink:
-    return UdpLink(UdpLinkConfig(robot_port=fake_robot.port, bind_port=0, key_file=key_file),
-                   LinkLimits.of(robot), clock=clock)
+    return UdpLink(
+        UdpLinkConfig(robot_port=fake_robot.port, bind_port=0, key_file=key_file),
+        LinkLimits.of(robot),
+        clock=clock,
+    )
 
 
 def _wait_state(link, timeout_s: float = 1.0, seq: int | None = None):
@@ -115,15 +124,22 @@ def test_handshake_round_trip_and_rejection(robot, fake_robot, key_file, clock):
         s = _wait_state(link)
         assert s is not None and s.seq == 2 and s.pos_m[1] == pytest.approx(2.0)
         # command out, decoded by the robot; clipped to the limits on the way
-        sent = link.send_command(RobotCommand(seq=5, wheel_torque_nm=[9.0, 0.1, 0.0],
-                                              foot_force_n=10.0, mode=Mode.RUN))
+        sent = link.send_command(
+            RobotCommand(seq=5, wheel_torque_nm=[9.0, 0.1, 0.0], foot_force_n=10.0, mode=Mode.RUN)
+        )
         got, meta = fake_robot.recv()
         assert got.mode is Mode.RUN and meta.seq == 2  # the link's own packet counter
         np.testing.assert_allclose(got.wheel_torque_nm, sent.wheel_torque_nm, atol=1e-6)
         assert got.wheel_torque_nm[0] == pytest.approx(robot.wheels.torque_max_nm)
         # corrupted, truncated and replayed packets are dropped and counted
-        good = bytearray(encode_state(RobotState(seq=3, pos_m=[9.0, 9.0, 9.0]), fake_robot.key,
-                                      fake_robot.session, fake_robot.peer))
+        good = bytearray(
+            encode_state(
+                RobotState(seq=3, pos_m=[9.0, 9.0, 9.0]),
+                fake_robot.key,
+                fake_robot.session,
+                fake_robot.peer,
+            )
+        )
         good[40] ^= 0x40
         fake_robot.sock.sendto(bytes(good), fake_robot.to)
         fake_robot.sock.sendto(b"\x50\x48\x02", fake_robot.to)
@@ -155,11 +171,13 @@ def test_robot_watchdog_applies_safe_command(robot, key_file):
     """HIL server in a thread: the handshake, valid commands, then silence → safe command +
     WATCHDOG flag; a corrupted command is rejected and counted."""
     cmd_port, state_port = free_udp_port(), free_udp_port()
-    server = HilServer(robot, None, HilConfig(bind_port=cmd_port, controller_port=state_port,
-                                              key_file=key_file))
+    server = HilServer(
+        robot, None, HilConfig(bind_port=cmd_port, controller_port=state_port, key_file=key_file)
+    )
     stop = threading.Event()
-    link = make_link(UdpLinkConfig(robot_port=cmd_port, bind_port=state_port,
-                                   key_file=key_file), robot)
+    link = make_link(
+        UdpLinkConfig(robot_port=cmd_port, bind_port=state_port, key_file=key_file), robot
+    )
     with server, link:
         th = threading.Thread(target=server.run, kwargs={"duration_s": 5.0, "stop": stop})
         th.start()
@@ -167,11 +185,13 @@ def test_robot_watchdog_applies_safe_command(robot, key_file):
             s = _wait_state(link, 3.0)
             assert s is not None and s.flags & StateFlag.WAITING  # on its stand
             for k in range(1, 40):  # ~40 ms of commands at 1 kHz
-                link.send_command(RobotCommand(seq=k, wheel_torque_nm=[0.5, 0, 0],
-                                               mode=Mode.RUN))
+                link.send_command(RobotCommand(seq=k, wheel_torque_nm=[0.5, 0, 0], mode=Mode.RUN))
                 time.sleep(0.001)
-            bad = bytearray(encode_command(RobotCommand(seq=100, mode=Mode.RUN), b"\0" * 32,
-                                           link.session, link.guard.peer))
+            bad = bytearray(
+                encode_command(
+                    RobotCommand(seq=100, mode=Mode.RUN), b"\0" * 32, link.session, link.guard.peer
+                )
+            )
             link._sock.sendto(bytes(bad), ("127.0.0.1", cmd_port))
             saw_torque = saw_watchdog = saw_rejected = False
             t0 = time.monotonic()
@@ -204,9 +224,11 @@ def test_nan_or_impossible_state_packet_gives_safe_command(robot, fake_robot, ke
     ctl = HopperController(robot)
     with link:
         _session(link, fake_robot)
-        for seq, kw, status in ((2, {"pos_m": [float("nan"), 0.0, 0.4]}, "non_finite"),
-                                (3, {"quat_wxyz": [0.7, 0.0, 0.0, 0.0]}, "bad_quaternion"),
-                                (4, {"pos_m": [0.0, 0.0, 0.45]}, "ok")):
+        for seq, kw, status in (
+            (2, {"pos_m": [float("nan"), 0.0, 0.4]}, "non_finite"),
+            (3, {"quat_wxyz": [0.7, 0.0, 0.0, 0.0]}, "bad_quaternion"),
+            (4, {"pos_m": [0.0, 0.0, 0.45]}, "ok"),
+        ):
             fake_robot.send(RobotState(seq=seq, **kw))
             s = _wait_state(link, seq=seq)
             out = ctl.step(s, 0.0)
@@ -221,12 +243,15 @@ def test_robot_side_clips_over_limit_torque_and_flags_it(robot):
     from polyhop.sim.simulator import HopperSim
 
     rs = SimRobot(HopperSim(robot))
-    assert rs.offer(RobotCommand(seq=1, wheel_torque_nm=[50.0, -50.0, 0.0],
-                                 foot_force_n=-1e5, mode=Mode.RUN), 0.0)
+    assert rs.offer(
+        RobotCommand(seq=1, wheel_torque_nm=[50.0, -50.0, 0.0], foot_force_n=-1e5, mode=Mode.RUN),
+        0.0,
+    )
     rs.tick(0.0)
     s = rs.state()
-    np.testing.assert_allclose(s.wheel_torque_nm, [robot.wheels.torque_max_nm,
-                                                   -robot.wheels.torque_max_nm, 0.0])
+    np.testing.assert_allclose(
+        s.wheel_torque_nm, [robot.wheels.torque_max_nm, -robot.wheels.torque_max_nm, 0.0]
+    )
     assert s.flags & StateFlag.CLIPPED and rs.counters.commands_clipped == 1
     assert not rs.offer(RobotCommand(seq=2, foot_force_n=float("nan"), mode=Mode.RUN), 0.0005)
     assert rs.counters.commands_rejected["non_finite"] == 1

@@ -27,7 +27,8 @@ def free_ports(n: int, kind: int = socket.SOCK_STREAM) -> list[int]:
 def local_profile(processes: list[str]) -> BusProfile:
     ports = free_ports(len(processes))
     return load_profile("local").with_listen(
-        {p: [f"tcp/127.0.0.1:{port}"] for p, port in zip(processes, ports)})
+        {p: [f"tcp/127.0.0.1:{port}"] for p, port in zip(processes, ports)}
+    )
 
 
 @pytest.fixture

@@ -156,12 +156,14 @@ def test_profiles_bound_the_message_size() -> None:
     frame = encode(Camera(format="rgb8", width=side, height=side, data=bytes(MAX_CAMERA_BYTES)))
     t = np.linspace(0, 2 * np.pi, MAX_VERTICES, endpoint=False)
     ring = np.c_[np.cos(t), np.sin(t)]
-    obstacles = encode(Obstacles.from_polygons([ring + 3 * i for i in range(MAX_OBSTACLES)],
-                                               source="test"))
+    obstacles = encode(
+        Obstacles.from_polygons([ring + 3 * i for i in range(MAX_OBSTACLES)], source="test")
+    )
     largest = max(len(frame), len(obstacles))
     with pytest.raises(MessageError):  # one row more is not a legal frame
-        encode(Camera(format="rgb8", width=side, height=side + 1,
-                      data=bytes(side * (side + 1) * 3)))
+        encode(
+            Camera(format="rgb8", width=side, height=side + 1, data=bytes(side * (side + 1) * 3))
+        )
     for name in ("local", "multihost"):
         cfg = zenoh.Config.from_json5(load_profile(name).text)
         bound = json.loads(cfg.get_json("transport/link/rx/max_message_size"))
@@ -174,8 +176,9 @@ def test_a_message_over_the_bound_is_dropped_and_the_link_lives_on(make_profile)
     profile = make_profile(["a", "b"])
     got: list[int] = []
     with Bus(profile, "a") as a, Bus(profile, "b") as b:
-        b.session.declare_subscriber("polyhop/archer/camera",
-                                     lambda s: got.append(len(s.payload.to_bytes())))
+        b.session.declare_subscriber(
+            "polyhop/archer/camera", lambda s: got.append(len(s.payload.to_bytes()))
+        )
         deadline = time.monotonic() + 10.0
         while not got and time.monotonic() < deadline:  # the link is up
             a.session.put("polyhop/archer/camera", bytes(10))

@@ -33,8 +33,9 @@ def _profile_text(tls_dir: Path, ports: dict[str, int]) -> str:
     import zenoh
 
     cfg = zenoh.Config.from_json5(base.text)
-    cfg.insert_json5("metadata", json.dumps({"polyhop": {"tls": {"dir": str(tls_dir)},
-                                                         "listen": listen}}))
+    cfg.insert_json5(
+        "metadata", json.dumps({"polyhop": {"tls": {"dir": str(tls_dir)}, "listen": listen}})
+    )
     return str(cfg)
 
 
@@ -56,12 +57,26 @@ def test_keygen_writes_a_ca_and_one_private_pair_per_process(secure, capsys) -> 
     assert not (tls / "ca.key").exists()  # nobody can mint another identity from the folder
     for n in names:
         assert stat.S_IMODE((tls / f"{n}.key").stat().st_mode) == 0o600
-        r = subprocess.run(["openssl", "verify", "-CAfile", str(tls / "ca.pem"),
-                            str(tls / f"{n}.pem")], capture_output=True, text=True)
+        r = subprocess.run(
+            ["openssl", "verify", "-CAfile", str(tls / "ca.pem"), str(tls / f"{n}.pem")],
+            capture_output=True,
+            text=True,
+        )
         assert r.returncode == 0, r.stderr
-        subj = subprocess.run(["openssl", "x509", "-in", str(tls / f"{n}.pem"), "-noout",
-                               "-subject", "-ext", "subjectAltName"], capture_output=True,
-                              text=True).stdout
+        subj = subprocess.run(
+            [
+                "openssl",
+                "x509",
+                "-in",
+                str(tls / f"{n}.pem"),
+                "-noout",
+                "-subject",
+                "-ext",
+                "subjectAltName",
+            ],
+            capture_output=True,
+            text=True,
+        ).stdout
         assert f"CN = {n}" in subj or f"CN={n}" in subj
         if n == "planner":
             assert "IP Address:127.0.0.1" in subj  # where it listens in the profile
@@ -114,13 +129,26 @@ def _wait(pred, timeout_s: float = 10.0) -> bool:
 
 def _path_msg(pub) -> GraphPath:
     cp = np.zeros((1, 4, 2))
-    return GraphPath(header=pub.header(), plan_id=1, status="ok", nodes=np.zeros((2, 4)),
-                     control_points_m=cp, durations_s=[1.0], t0_s=0.0)
+    return GraphPath(
+        header=pub.header(),
+        plan_id=1,
+        status="ok",
+        nodes=np.zeros((2, 4)),
+        control_points_m=cp,
+        durations_s=[1.0],
+        t0_s=0.0,
+    )
 
 
 def _ref_msg(pub, plan_id: int = 1) -> Reference:
-    return Reference(header=pub.header(), status="ok", t0_s=0.0, plan_id=plan_id,
-                     control_points_m=np.zeros((1, 4, 2)), durations_s=[1.0])
+    return Reference(
+        header=pub.header(),
+        status="ok",
+        t0_s=0.0,
+        plan_id=plan_id,
+        control_points_m=np.zeros((1, 4, 2)),
+        durations_s=[1.0],
+    )
 
 
 FORGED = 666
@@ -129,12 +157,20 @@ FORGED = 666
 def test_each_process_publishes_only_its_own_keys(secure) -> None:
     path, _ = secure
     prof = load_profile(path)
-    with Bus(prof, "planner", mode="sim") as planner, Bus(prof, "mpc", mode="sim") as mpc, \
-            Bus(prof, "control", mode="sim") as control:
+    with (
+        Bus(prof, "planner", mode="sim") as planner,
+        Bus(prof, "mpc", mode="sim") as mpc,
+        Bus(prof, "control", mode="sim") as control,
+    ):
         refs: list[int] = []
         inbox = Inbox("control")
-        control.subscribe(inbox, "reference", Reference, timeout_s=5.0,
-                          on_message=lambda m, _n: refs.append(m.plan_id))
+        control.subscribe(
+            inbox,
+            "reference",
+            Reference,
+            timeout_s=5.0,
+            on_message=lambda m, _n: refs.append(m.plan_id),
+        )
         mpc_in = Inbox("mpc")
         mpc.subscribe(mpc_in, "graph_path", GraphPath, timeout_s=5.0)
         mpc.subscribe(mpc_in, "state", State, timeout_s=5.0)
@@ -142,8 +178,9 @@ def test_each_process_publishes_only_its_own_keys(secure) -> None:
         gp = planner.publisher(GraphPath)
         spoof_state = planner.publisher(State)
         # the planner's own key arrives: the link is up and authenticated
-        assert _wait(lambda: (gp.put(_path_msg(gp)), mpc_in.get("graph_path",
-                                                                 mark=False).count)[1] > 0)
+        assert _wait(
+            lambda: (gp.put(_path_msg(gp)), mpc_in.get("graph_path", mark=False).count)[1] > 0
+        )
         # the mpc's reference arrives at control ...
         assert _wait(lambda: (own.put(_ref_msg(own)), len(refs))[1] > 0)
         # ... the planner's forged ones on the mpc's key and on control's never do
@@ -168,21 +205,25 @@ def test_a_peer_without_a_certificate_gets_nothing_and_reaches_nobody(secure) ->
         planner.subscribe(inbox, "goal", Goal, timeout_s=5.0)
         planner.subscribe(inbox, "state", State, timeout_s=5.0)
         own = mpc.publisher(Reference)
-        assert _wait(lambda: (own.put(_ref_msg(own)), inbox.get("reference",
-                                                                mark=False).count)[1] > 0)
+        assert _wait(
+            lambda: (own.put(_ref_msg(own)), inbox.get("reference", mark=False).count)[1] > 0
+        )
         n0 = inbox.get("reference", mark=False).count
         got: list = []
         for scheme in ("tls", "tcp"):  # no certificate over TLS, and plain TCP to the TLS port
             cfg = zenoh.Config.from_json5(prof.text)
             cfg.insert_json5("metadata", "{}")
             cfg.insert_json5("listen/endpoints", "[]")
-            cfg.insert_json5("connect/endpoints", json.dumps(
-                [e.replace("tls/", f"{scheme}/") for e in prof.endpoints()]))
+            cfg.insert_json5(
+                "connect/endpoints",
+                json.dumps([e.replace("tls/", f"{scheme}/") for e in prof.endpoints()]),
+            )
             intruder = zenoh.open(cfg)
             try:
                 # what the mpc publishes (the intruder's own puts would be delivered to it locally)
-                intruder.declare_subscriber("polyhop/archer/reference",
-                                            lambda s: got.append(str(s.key_expr)))
+                intruder.declare_subscriber(
+                    "polyhop/archer/reference", lambda s: got.append(str(s.key_expr))
+                )
                 time.sleep(1.0)
                 for _ in range(20):
                     own.put(_ref_msg(own))
@@ -208,8 +249,15 @@ def test_the_operator_may_send_goals_and_nothing_else(secure) -> None:
         planner.subscribe(inbox, "goal", Goal, timeout_s=5.0)
         planner.subscribe(inbox, "reference", Reference, timeout_s=5.0)
         g, r = tool.publisher(Goal), tool.publisher(Reference)
-        assert _wait(lambda: (g.put(Goal(header=g.header(), pos_m=[1.0, 2.0])),
-                              inbox.get("goal", mark=False).count)[1] > 0)
+        assert _wait(
+            lambda: (
+                (
+                    g.put(Goal(header=g.header(), pos_m=[1.0, 2.0])),
+                    inbox.get("goal", mark=False).count,
+                )[1]
+                > 0
+            )
+        )
         for _ in range(30):
             r.put(_ref_msg(r, FORGED))
             time.sleep(0.005)
@@ -231,5 +279,6 @@ def test_missing_certificates_are_a_configuration_error(tmp_path, capsys) -> Non
     assert "no ca.pem" in capsys.readouterr().out
     assert cli(["bus", "keygen", str(tmp_path / "tls"), "--zenoh", str(prof)]) == 0
     left = {p.name for p in (tmp_path / "tls").iterdir()}
-    assert left == {"ca.pem"} | {f"{n}.{e}" for n in [*load_graph_services(), "operator"]
-                                 for e in ("pem", "key")}
+    assert left == {"ca.pem"} | {
+        f"{n}.{e}" for n in [*load_graph_services(), "operator"] for e in ("pem", "key")
+    }

@@ -12,8 +12,13 @@ from polyhop.deploy.registry import REPO_ROOT
 
 
 def _run(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "polyhop.cli", *args], capture_output=True,
-                          text=True, timeout=timeout, cwd=REPO_ROOT)
+    return subprocess.run(
+        [sys.executable, "-m", "polyhop.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=REPO_ROOT,
+    )
 
 
 def _wait_until_stepping(profile, service: str, timeout_s: float) -> None:
@@ -76,10 +81,24 @@ def test_service_stops_cleanly_on_sigterm(tmp_path, make_profile) -> None:
     import signal
 
     profile = make_profile(["viz"]).save(tmp_path / "p.json5")
-    proc = subprocess.Popen([sys.executable, "-m", "polyhop.cli", "service", "viz",
-                             "--zenoh", str(profile), "--run-dir", str(tmp_path / "run"),
-                             "--duration", "60"], cwd=REPO_ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "polyhop.cli",
+            "service",
+            "viz",
+            "--zenoh",
+            str(profile),
+            "--run-dir",
+            str(tmp_path / "run"),
+            "--duration",
+            "60",
+        ],
+        cwd=REPO_ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
     try:
         _wait_until_stepping(load_profile(profile), "viz", timeout_s=60.0)
         proc.send_signal(signal.SIGTERM)

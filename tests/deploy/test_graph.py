@@ -37,17 +37,24 @@ def test_shipped_graph_is_valid() -> None:
     assert "perception" in hw and "sim" not in hw
     assert g.services["planner"].inputs["obstacles"].source("hardware") == "perception/obstacles"
     from polyhop.deploy.registry import SERVICES
-    assert [w.split(":")[0] for w in graph_warnings(g)] == [n for n in g.services
-                                                           if n not in SERVICES]
+
+    assert [w.split(":")[0] for w in graph_warnings(g)] == [
+        n for n in g.services if n not in SERVICES
+    ]
 
 
 def test_mermaid_has_every_edge() -> None:
     text = mermaid(load_graph(), "sim")
     assert text.startswith("flowchart LR")
-    for edge in ("sim -- obstacles --> planner", "control -- state --> planner",
-                 "planner -- graph_path --> mpc", "mpc -- reference --> control",
-                 "user -- goal --> planner", "control <-. robot link UDP 1000 Hz .-> sim",
-                 "viz_keys((every key)) -.-> viz"):
+    for edge in (
+        "sim -- obstacles --> planner",
+        "control -- state --> planner",
+        "planner -- graph_path --> mpc",
+        "mpc -- reference --> control",
+        "user -- goal --> planner",
+        "control <-. robot link UDP 1000 Hz .-> sim",
+        "viz_keys((every key)) -.-> viz",
+    ):
         assert edge in text
     assert "perception -- obstacles --> planner" in mermaid(load_graph(), "hardware")
 
@@ -65,8 +72,10 @@ def test_missing_producer(tmp_path, doc) -> None:
 def test_type_mismatch_and_bad_output_name(tmp_path, doc) -> None:
     d = copy.deepcopy(doc)
     d["services"]["mpc"]["inputs"]["state"]["type"] = "Goal"
-    assert any("type mismatch, input is Goal but control/state is State" in p
-               for p in check_graph(load_graph(_write(tmp_path, d))))
+    assert any(
+        "type mismatch, input is Goal but control/state is State" in p
+        for p in check_graph(load_graph(_write(tmp_path, d)))
+    )
     d = copy.deepcopy(doc)
     d["services"]["control"]["outputs"] = {"pose": {"type": "State", "rate_hz": 200}}
     probs = check_graph(load_graph(_write(tmp_path, d)))
@@ -78,8 +87,10 @@ def test_timeout_disagreeing_with_config(tmp_path, doc) -> None:
     d = copy.deepcopy(doc)
     d["services"]["planner"]["inputs"]["state"]["timeout_s"] = 3.0
     probs = check_graph(load_graph(_write(tmp_path, d)))
-    assert any("planner.inputs.state: timeout_s 3 in the graph but state_timeout_s: 0.5" in p
-               for p in probs)
+    assert any(
+        "planner.inputs.state: timeout_s 3 in the graph but state_timeout_s: 0.5" in p
+        for p in probs
+    )
 
 
 def test_strict_keys(tmp_path, doc) -> None:

@@ -19,8 +19,7 @@ SLEEP = "import time; print('hello from child', flush=True); time.sleep(60)"
 def _graph(tmp_path, services: dict):
     doc = {"version": 1, "robot": "archer", "zenoh": "local", "services": {}}
     for name, (code, restart) in services.items():
-        doc["services"][name] = {"command": [PY, "-c", code], "modes": ["sim"],
-                                 "restart": restart}
+        doc["services"][name] = {"command": [PY, "-c", code], "modes": ["sim"], "restart": restart}
     p = tmp_path / "graph.yaml"
     p.write_text(yaml.safe_dump(doc))
     return load_graph(p)
@@ -31,9 +30,16 @@ def _opts(tmp_path, **kw) -> LaunchOptions:
 
 
 def test_crashing_service_is_restarted_then_given_up(tmp_path) -> None:
-    g = _graph(tmp_path, {"crash": ("import sys; print('dying'); sys.exit(3)",
-                                    {"max_restarts": 2, "backoff_s": 0.05}),
-                          "steady": (SLEEP, {})})
+    g = _graph(
+        tmp_path,
+        {
+            "crash": (
+                "import sys; print('dying'); sys.exit(3)",
+                {"max_restarts": 2, "backoff_s": 0.05},
+            ),
+            "steady": (SLEEP, {}),
+        },
+    )
     launcher = Launcher(g, _opts(tmp_path, duration_s=20))
     t0 = time.monotonic()
     assert launcher.run() == 1
@@ -47,11 +53,14 @@ def test_crashing_service_is_restarted_then_given_up(tmp_path) -> None:
 
 def test_restart_recovers_and_stop_ends_everything(tmp_path) -> None:
     marker = tmp_path / "once"
-    flaky = (f"import pathlib, sys, time; m = pathlib.Path({str(marker)!r})\n"
-             f"if not m.exists(): m.touch(); sys.exit(1)\n"
-             f"print('second life', flush=True); time.sleep(60)")
-    g = _graph(tmp_path, {"flaky": (flaky, {"max_restarts": 3, "backoff_s": 0.05}),
-                          "steady": (SLEEP, {})})
+    flaky = (
+        f"import pathlib, sys, time; m = pathlib.Path({str(marker)!r})\n"
+        f"if not m.exists(): m.touch(); sys.exit(1)\n"
+        f"print('second life', flush=True); time.sleep(60)"
+    )
+    g = _graph(
+        tmp_path, {"flaky": (flaky, {"max_restarts": 3, "backoff_s": 0.05}), "steady": (SLEEP, {})}
+    )
     launcher = Launcher(g, _opts(tmp_path))
     result = []
     th = threading.Thread(target=lambda: result.append(launcher.run()))
@@ -83,10 +92,20 @@ def test_a_configuration_error_is_not_restarted(tmp_path) -> None:
 
     from polyhop.deploy.graph import load_graph
 
-    doc = {"version": 1, "robot": "archer", "zenoh": "local", "services": {
-        "planner": {"command": ["polyhop", "service", "planner"], "modes": ["sim"],
-                    "config": "configs/services/planner.yaml", "scenario": False,
-                    "restart": {"max_restarts": 3, "backoff_s": 0.05}}}}
+    doc = {
+        "version": 1,
+        "robot": "archer",
+        "zenoh": "local",
+        "services": {
+            "planner": {
+                "command": ["polyhop", "service", "planner"],
+                "modes": ["sim"],
+                "config": "configs/services/planner.yaml",
+                "scenario": False,
+                "restart": {"max_restarts": 3, "backoff_s": 0.05},
+            }
+        },
+    }
     p = tmp_path / "graph.yaml"
     p.write_text(yaml.safe_dump(doc))
     launcher = Launcher(load_graph(p), _opts(tmp_path, duration_s=60, isolated=True))

@@ -31,21 +31,50 @@ TRI_CW = np.array([[2.0, 2.0], [2.5, 3.0], [3.0, 2.0]])
 def samples() -> dict[str, object]:
     cp = np.arange(2 * 4 * 2, dtype=float).reshape(2, 4, 2)
     return {
-        "obstacles": Obstacles.from_polygons([SQUARE, TRI_CW], source="sim_truth", t_s=1.5,
-                                             header=Header(seq=7, stamp_ns=123)),
-        "state": State(t_s=2.0, reduced=[1, 2, 0.1, -0.2], pos_m=[1, 2, 0.4],
-                       quat_wxyz=[1, 0, 0, 0], joint_pos=np.zeros(4), joint_vel=np.ones(4),
-                       in_contact=True),
+        "obstacles": Obstacles.from_polygons(
+            [SQUARE, TRI_CW], source="sim_truth", t_s=1.5, header=Header(seq=7, stamp_ns=123)
+        ),
+        "state": State(
+            t_s=2.0,
+            reduced=[1, 2, 0.1, -0.2],
+            pos_m=[1, 2, 0.4],
+            quat_wxyz=[1, 0, 0, 0],
+            joint_pos=np.zeros(4),
+            joint_vel=np.ones(4),
+            in_contact=True,
+        ),
         "goal": Goal(pos_m=[3.0, 4.0]),
-        "graph_path": GraphPath(plan_id=3, status="ok", message="m", nodes=np.zeros((3, 4)),
-                                control_points_m=cp, durations_s=[0.5, 0.5], t0_s=1.0,
-                                obstacles_seq=7, obstacles_stamp_ns=123, cut_ms=1.0),
-        "reference": Reference(plan_id=3, status="ok", t0_s=2.0, control_points_m=cp,
-                               durations_s=[0.1, 0.1], solve_ms=0.3),
+        "graph_path": GraphPath(
+            plan_id=3,
+            status="ok",
+            message="m",
+            nodes=np.zeros((3, 4)),
+            control_points_m=cp,
+            durations_s=[0.5, 0.5],
+            t0_s=1.0,
+            obstacles_seq=7,
+            obstacles_stamp_ns=123,
+            cut_ms=1.0,
+        ),
+        "reference": Reference(
+            plan_id=3,
+            status="ok",
+            t0_s=2.0,
+            control_points_m=cp,
+            durations_s=[0.1, 0.1],
+            solve_ms=0.3,
+        ),
         "camera": Camera(format="rgb8", width=4, height=2, data=bytes(24), t_s=0.1),
-        "status": Status(service="planner", health="ok", pid=11, rate_hz=49.5, target_hz=50,
-                         counters={"steps": 10, "dropped.state": 1},
-                         metrics={"step_ms_p99": 3.2}, last_error="x"),
+        "status": Status(
+            service="planner",
+            health="ok",
+            pid=11,
+            rate_hz=49.5,
+            target_hz=50,
+            counters={"steps": 10, "dropped.state": 1},
+            metrics={"step_ms_p99": 3.2},
+            last_error="x",
+        ),
     }
 
 
@@ -129,8 +158,9 @@ def test_nan_rejected_on_decode_and_construct() -> None:
     with pytest.raises(MessageError, match=r"state\.reduced.*not_finite"):
         decode("state", bad)
     with pytest.raises(MessageError, match="not_finite"):
-        decode("state", _patch_f64(encode(State(t_s=0.375, reduced=np.zeros(4))), 0.375,
-                                   float("inf")))
+        decode(
+            "state", _patch_f64(encode(State(t_s=0.375, reduced=np.zeros(4))), 0.375, float("inf"))
+        )
     with pytest.raises(MessageError, match="not_finite"):
         Goal(pos_m=[np.nan, 0.0])
 
@@ -141,9 +171,13 @@ def test_polygon_sanity() -> None:
     collinear = [[0, 0], [1, 0], [2, 0], [2, 2]]
     repeated = [[0, 0], [1, 0], [1, 0], [0, 1]]
     star = [[np.cos(a), np.sin(a)] for a in np.arange(5) * 4 * np.pi / 5]
-    for poly, reason in ((bowtie, "not convex"), (notch, "not convex"),
-                         (collinear, "collinear"), (repeated, "repeated"),
-                         (star, "winds around")):
+    for poly, reason in (
+        (bowtie, "not convex"),
+        (notch, "not convex"),
+        (collinear, "collinear"),
+        (repeated, "repeated"),
+        (star, "winds around"),
+    ):
         with pytest.raises(MessageError, match=reason):
             Obstacles.from_polygons([SQUARE, poly], source="t")
     with pytest.raises(MessageError, match=r"has 2 vertices \(3\.\.64\)"):
@@ -155,7 +189,7 @@ def test_polygon_sanity() -> None:
     bad = _patch_f64(good, 4.0, 0.5)  # first 4.0 is vertex 1's x: (0.5, 0) keeps it convex …
     decode("obstacles", bad)
     idx = good.index(struct.pack("<d", 4.0) * 2)  # vertex 2 = (4, 4) -> (1, 1): reflex
-    bad = good[:idx] + struct.pack("<dd", 1.0, 1.0) + good[idx + 16:]
+    bad = good[:idx] + struct.pack("<dd", 1.0, 1.0) + good[idx + 16 :]
     with pytest.raises(MessageError, match="polygon 0 is not convex"):
         decode("obstacles", bad)
 
@@ -169,8 +203,9 @@ def test_semantic_checks() -> None:
     with pytest.raises(MessageError, match="durations"):
         Reference(status="ok", t0_s=0, control_points_m=cp, durations_s=[0.0])
     with pytest.raises(MessageError, match="nodes"):
-        GraphPath(plan_id=0, status="ok", nodes=np.zeros((1, 4)), control_points_m=cp,
-                  durations_s=[0.5])
+        GraphPath(
+            plan_id=0, status="ok", nodes=np.zeros((1, 4)), control_points_m=cp, durations_s=[0.5]
+        )
     GraphPath(plan_id=0, status="no_path")  # empty path is fine when not ok
     with pytest.raises(MessageError, match="quaternion"):
         State(t_s=0, reduced=np.zeros(4), quat_wxyz=[2, 0, 0, 0])
@@ -194,10 +229,11 @@ def test_string_and_size_limits() -> None:
     with pytest.raises(MessageError, match="too_large"):
         Status(service="s" * 65, health="ok")
     # a declared array far larger than the payload must not allocate or over-read
-    payload = bytearray(encode(State(t_s=0.0, reduced=np.zeros(4), joint_pos=np.zeros(2),
-                                     joint_vel=np.zeros(2))))
+    payload = bytearray(
+        encode(State(t_s=0.0, reduced=np.zeros(4), joint_pos=np.zeros(2), joint_vel=np.zeros(2)))
+    )
     idx = payload.index(struct.pack("<BBI", 0, 1, 2))  # joint_pos header: f8, ndim 1, shape 2
-    payload[idx + 2:idx + 6] = struct.pack("<I", 10**9)
+    payload[idx + 2 : idx + 6] = struct.pack("<I", 10**9)
     with pytest.raises(MessageError, match="too_large"):
         decode("state", bytes(payload))
 
@@ -217,12 +253,21 @@ def test_corrupted_payloads_never_raise_anything_else(kind: str, data: st.DataOb
 
 
 @settings(max_examples=100, deadline=None)
-@given(st.lists(st.tuples(st.floats(-50, 50), st.floats(-50, 50), st.floats(0.05, 3),
-                          st.integers(3, 12)), min_size=0, max_size=30))
+@given(
+    st.lists(
+        st.tuples(st.floats(-50, 50), st.floats(-50, 50), st.floats(0.05, 3), st.integers(3, 12)),
+        min_size=0,
+        max_size=30,
+    )
+)
 def test_random_convex_polygons_round_trip(specs: list) -> None:
-    polys = [np.c_[cx + r * np.cos(np.linspace(0, 2 * np.pi, k, endpoint=False)),
-                   cy + r * np.sin(np.linspace(0, 2 * np.pi, k, endpoint=False))]
-             for cx, cy, r, k in specs]
+    polys = [
+        np.c_[
+            cx + r * np.cos(np.linspace(0, 2 * np.pi, k, endpoint=False)),
+            cy + r * np.sin(np.linspace(0, 2 * np.pi, k, endpoint=False)),
+        ]
+        for cx, cy, r, k in specs
+    ]
     msg = Obstacles.from_polygons(polys, source="hyp")
     back = decode("obstacles", encode(msg))
     assert len(back.polygons) == len(polys)

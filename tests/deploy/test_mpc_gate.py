@@ -35,8 +35,10 @@ def bus(make_profile):
 
 
 def _svc(bus, **cfg) -> tuple[MpcService, list]:
-    svc = MpcService(MpcServiceConfig(settle_s=0.0, **cfg),
-                     ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
+    svc = MpcService(
+        MpcServiceConfig(settle_s=0.0, **cfg),
+        ServiceContext(name="mpc", bus=bus, scenario=SCENARIO),
+    )
     svc.configure()
     out: list = []
     svc.pub.put = out.append
@@ -54,8 +56,13 @@ def _following(bus, **cfg) -> tuple[MpcService, list]:
 
 
 def _obstacles(seq: int, extra=()) -> bytes:
-    return encode(Obstacles.from_polygons(POLYS + [np.asarray(p) for p in extra], source="test",
-                                          header=Header(seq=seq, stamp_ns=1000 + seq)))
+    return encode(
+        Obstacles.from_polygons(
+            POLYS + [np.asarray(p) for p in extra],
+            source="test",
+            header=Header(seq=seq, stamp_ns=1000 + seq),
+        )
+    )
 
 
 def _box(cx: float, cy: float, h: float) -> np.ndarray:
@@ -69,9 +76,18 @@ _TRAJ = BezierTrajectory.from_states(_STATES, 3.0)
 
 
 def _path(t0: float, plan_id: int = 7, obstacles_seq: int = 3) -> bytes:
-    return encode(GraphPath(plan_id=plan_id, status="ok", nodes=_STATES,
-                            control_points_m=_TRAJ.control_points, durations_s=_TRAJ.durations_s,
-                            t0_s=t0, obstacles_seq=obstacles_seq, obstacles_stamp_ns=99))
+    return encode(
+        GraphPath(
+            plan_id=plan_id,
+            status="ok",
+            nodes=_STATES,
+            control_points_m=_TRAJ.control_points,
+            durations_s=_TRAJ.durations_s,
+            t0_s=t0,
+            obstacles_seq=obstacles_seq,
+            obstacles_stamp_ns=99,
+        )
+    )
 
 
 def _state(t: float, t0: float = 10.0, offset=(0.0, 0.0)) -> bytes:
@@ -112,8 +128,7 @@ def test_every_reference_expires_and_is_certified(bus, driver) -> None:
 
 
 @pytest.mark.parametrize("driver", ["graph", "mpc"])
-def test_a_box_dropped_ahead_gives_a_certified_stop_not_a_colliding_fallback(bus, driver
-                                                                             ) -> None:
+def test_a_box_dropped_ahead_gives_a_certified_stop_not_a_colliding_fallback(bus, driver) -> None:
     """The warm start (auto) or the graph path (graph) goes through a 0.1 m box dropped on the
     path 2.5 s ahead: what is published is a certified stop along the tracked reference that
     misses the box, never the old reference."""
@@ -138,8 +153,9 @@ def test_a_box_dropped_ahead_gives_a_certified_stop_not_a_colliding_fallback(bus
     # it continues what control tracks at now (C1: no jump for the tracker)
     tr_b, tr_r = before.trajectory(), ref.trajectory()
     for d in (0, 1):
-        np.testing.assert_allclose(tr_r.evaluate(11.01 - ref.t0_s, d),
-                                   tr_b.evaluate(11.01 - before.t0_s, d), atol=1e-9)
+        np.testing.assert_allclose(
+            tr_r.evaluate(11.01 - ref.t0_s, d), tr_b.evaluate(11.01 - before.t0_s, d), atol=1e-9
+        )
     # and ends at rest before the box
     end = tr_r.evaluate(tr_r.duration_s)
     assert np.abs(tr_r.evaluate(tr_r.duration_s, 1)).max() < 1e-9
@@ -157,9 +173,21 @@ def test_after_a_stop_the_next_path_is_adopted_at_once(bus) -> None:
     # be deferred as a continuation) is taken at once; here it detours (a fresh plan)
     detour = np.array([[*_TRAJ.evaluate(0.6), *_TRAJ.evaluate(0.6, 1)], [1.0, 0.9, 0.0, 0.0]])
     tr = BezierTrajectory.from_states(detour, 3.0)
-    svc.inbox.feed("graph_path", encode(GraphPath(
-        plan_id=8, status="ok", nodes=detour, control_points_m=tr.control_points,
-        durations_s=tr.durations_s, t0_s=10.6, obstacles_seq=3, obstacles_stamp_ns=99)))
+    svc.inbox.feed(
+        "graph_path",
+        encode(
+            GraphPath(
+                plan_id=8,
+                status="ok",
+                nodes=detour,
+                control_points_m=tr.control_points,
+                durations_s=tr.durations_s,
+                t0_s=10.6,
+                obstacles_seq=3,
+                obstacles_stamp_ns=99,
+            )
+        ),
+    )
     svc.inbox.feed("state", _state(10.62))
     svc.step(0.0)
     assert out[-1].plan_id == 8 and out[-1].status in ("ok", "fallback"), out[-1].message
@@ -246,10 +274,18 @@ def test_graph_first_publication_goes_through_the_gate_too(bus) -> None:
     svc.inbox.feed("graph_path", _path(10.0))  # adopted and published on arrival
     assert out and out[-1].plan_id == 7 and out[-1].status == "fallback"
     # a path that crosses an obstacle (the planner would never send it: a stale or buggy one)
-    bad = dataclasses.replace(GraphPath(plan_id=9, status="ok", nodes=_STATES,
-                                        control_points_m=_TRAJ.control_points + [0.9, 0.0],
-                                        durations_s=_TRAJ.durations_s, t0_s=10.0,
-                                        obstacles_seq=5, obstacles_stamp_ns=99))
+    bad = dataclasses.replace(
+        GraphPath(
+            plan_id=9,
+            status="ok",
+            nodes=_STATES,
+            control_points_m=_TRAJ.control_points + [0.9, 0.0],
+            durations_s=_TRAJ.durations_s,
+            t0_s=10.0,
+            obstacles_seq=5,
+            obstacles_stamp_ns=99,
+        )
+    )
     svc.inbox.feed("graph_path", encode(bad))
     assert out[-1].status == "stop", out[-1].message
     _assert_safe(out[-1], POLYS, 10.0)

@@ -61,8 +61,10 @@ def _ctx(make_profile, tmp_path, name="counting"):
 
 def test_percentiles_and_plain_json() -> None:
     assert percentiles([3.0, 1.0, 2.0]) == {"p50": 2.0, "p99": 3.0}
-    assert plain_json({"a": float("nan"), "b": [1.0, float("inf")]}) == {"a": None,
-                                                                          "b": [1.0, None]}
+    assert plain_json({"a": float("nan"), "b": [1.0, float("inf")]}) == {
+        "a": None,
+        "b": [1.0, None],
+    }
 
 
 def test_runs_at_rate_publishes_heartbeat_and_writes_report(make_profile, tmp_path) -> None:
@@ -101,8 +103,10 @@ def test_configuration_error_exits_2_other_configure_errors_1(make_profile, tmp_
         def configure(self) -> None:
             raise self.config_error
 
-    for exc, code in ((ConfigError("no calibration", source="x.yaml", path="calibration"), 2),
-                      (RuntimeError("camera busy"), 1)):
+    for exc, code in (
+        (ConfigError("no calibration", source="x.yaml", path="calibration"), 2),
+        (RuntimeError("camera busy"), 1),
+    ):
         _, ctx = _ctx(make_profile, tmp_path)
         svc = _Bad(_Cfg(), ctx)
         svc.config_error = exc

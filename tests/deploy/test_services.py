@@ -38,16 +38,25 @@ def _obstacles(seq: int, shift: float = 0.0) -> bytes:
     sc = load_scenario(SCENARIO)
     polys = [p + np.array([shift, 0.0]) if i == 0 else p for i, p in enumerate(sc.obstacles)]
     from polyhop.deploy.messages import Header
-    return encode(Obstacles.from_polygons(polys, source="test",
-                                          header=Header(seq=seq, stamp_ns=1000 + seq)))
+
+    return encode(
+        Obstacles.from_polygons(polys, source="test", header=Header(seq=seq, stamp_ns=1000 + seq))
+    )
 
 
 def _planner(bus, *overrides: str) -> PlannerService:
     # inputs never go stale by the wall clock here: on a loaded CI machine one plan can take
     # longer than the shipped 0.5 s, and these tests are about what is planned, not when
-    cfg = load_config(PlannerServiceConfig, REPO_ROOT / "configs/services/planner-small.yaml",
-                      overrides=["state_timeout_s=60", "obstacles_timeout_s=60",
-                                 "reference_timeout_s=60", *overrides])
+    cfg = load_config(
+        PlannerServiceConfig,
+        REPO_ROOT / "configs/services/planner-small.yaml",
+        overrides=[
+            "state_timeout_s=60",
+            "obstacles_timeout_s=60",
+            "reference_timeout_s=60",
+            *overrides,
+        ],
+    )
     svc = PlannerService(cfg, ServiceContext(name="planner", bus=bus, scenario=SCENARIO))
     svc.configure()
     return svc
@@ -84,8 +93,11 @@ def test_planner_waits_for_inputs_then_plans(planner) -> None:
 def test_planner_holds_a_path_from_rest_still_for_rest_hold_s(bus, v, hold) -> None:
     """From a start exactly at rest the path begins with a stationary piece of rest_hold_s,
     then the plan itself; from a moving start it begins at once."""
-    cfg = load_config(PlannerServiceConfig, REPO_ROOT / "configs/services/planner-small.yaml",
-                      overrides=["rest_hold_s=0.3"])
+    cfg = load_config(
+        PlannerServiceConfig,
+        REPO_ROOT / "configs/services/planner-small.yaml",
+        overrides=["rest_hold_s=0.3"],
+    )
     svc = PlannerService(cfg, ServiceContext(name="planner", bus=bus, scenario=SCENARIO))
     svc.configure()
     out = _capture(svc)
@@ -141,9 +153,16 @@ def _path(t0: float) -> GraphPath:
 
     states = np.array([[0.5, 1.25, 0, 0], [0.8, 1.25, 0.2, 0], [1.1, 1.25, 0, 0]])
     tr = BezierTrajectory.from_states(states, 1.5)
-    return GraphPath(plan_id=7, status="ok", nodes=states, control_points_m=tr.control_points,
-                     durations_s=tr.durations_s, t0_s=t0, obstacles_seq=3,
-                     obstacles_stamp_ns=99)
+    return GraphPath(
+        plan_id=7,
+        status="ok",
+        nodes=states,
+        control_points_m=tr.control_points,
+        durations_s=tr.durations_s,
+        t0_s=t0,
+        obstacles_seq=3,
+        obstacles_stamp_ns=99,
+    )
 
 
 def test_graph_follower_trims_passed_segments() -> None:
@@ -159,8 +178,10 @@ def test_graph_follower_trims_passed_segments() -> None:
 
 @pytest.mark.parametrize("driver", ["graph", "mpc"])
 def test_mpc_service_holds_then_follows(bus, driver) -> None:
-    svc = MpcService(MpcServiceConfig(tube_check=False, driver=driver, settle_s=0.0),
-                     ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
+    svc = MpcService(
+        MpcServiceConfig(tube_check=False, driver=driver, settle_s=0.0),
+        ServiceContext(name="mpc", bus=bus, scenario=SCENARIO),
+    )
     svc.configure()
     out = _capture(svc)
     svc.step(0.0)
@@ -177,8 +198,7 @@ def test_mpc_service_holds_then_follows(bus, driver) -> None:
     assert ref.status in ("ok", "fallback") and ref.plan_id == 7
     assert ref.obstacles_seq == 3 and ref.obstacles_stamp_ns == 99 and ref.graph_stamp_ns > 0
     assert ref.t0_s <= 10.0 + 1e-3
-    np.testing.assert_allclose(ref.trajectory().evaluate(10.0 - ref.t0_s), [0.5, 1.25],
-                               atol=0.05)
+    np.testing.assert_allclose(ref.trajectory().evaluate(10.0 - ref.t0_s), [0.5, 1.25], atol=0.05)
 
 
 def test_mpc_publishes_a_new_path_during_a_solve_and_drops_the_stale_result(bus) -> None:
@@ -190,8 +210,10 @@ def test_mpc_publishes_a_new_path_during_a_solve_and_drops_the_stale_result(bus)
 
     from polyhop.deploy.mpc_service import DriverOutput
 
-    svc = MpcService(MpcServiceConfig(tube_check=False, driver="mpc", settle_s=0.0),
-                     ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
+    svc = MpcService(
+        MpcServiceConfig(tube_check=False, driver="mpc", settle_s=0.0),
+        ServiceContext(name="mpc", bus=bus, scenario=SCENARIO),
+    )
     svc.configure()
     entered, release = threading.Event(), threading.Event()
 
@@ -207,8 +229,9 @@ def test_mpc_publishes_a_new_path_during_a_solve_and_drops_the_stale_result(bus)
             if self.calls == 1:
                 entered.set()
                 assert release.wait(10)
-            return DriverOutput("ok", path.control_points_m, path.durations_s, path.t0_s,
-                                f"solved {path.plan_id}")
+            return DriverOutput(
+                "ok", path.control_points_m, path.durations_s, path.t0_s, f"solved {path.plan_id}"
+            )
 
     svc.driver = Blocking()
     out = _capture(svc)
@@ -248,10 +271,13 @@ def test_planner_stitches_onto_the_tracked_reference(stitcher) -> None:
     stitcher.inbox.feed("obstacles", _obstacles(0))
     stitcher.step(1.0)
     # the MPC's reference: a straight line at 0.2 m/s, x = 0.5 + 0.2 t (on the robot clock)
-    cp = np.array([[[0.5, 1.25], [0.5 + 0.2 / 3 * 2, 1.25], [0.5 + 0.4 / 3 * 2, 1.25],
-                    [0.9, 1.25]]])
-    stitcher.inbox.feed("reference", encode(Reference(status="ok", t0_s=0.0,
-                                                     control_points_m=cp, durations_s=[2.0])))
+    cp = np.array(
+        [[[0.5, 1.25], [0.5 + 0.2 / 3 * 2, 1.25], [0.5 + 0.4 / 3 * 2, 1.25], [0.9, 1.25]]]
+    )
+    stitcher.inbox.feed(
+        "reference",
+        encode(Reference(status="ok", t0_s=0.0, control_points_m=cp, durations_s=[2.0])),
+    )
     stitcher.inbox.feed("state", _state(1.0, xy=(0.72, 1.26)))
     stitcher.step(2.0)
     np.testing.assert_allclose(out[-1].nodes[0], [0.7, 1.25, 0.2, 0.0], atol=1e-9)
@@ -271,11 +297,13 @@ def _straight_reference(bus_planner) -> None:
     """The MPC's reference: x = 0.5 + 0.2 t at y = 1.25 for 2 s (robot clock)."""
     from polyhop.deploy.messages import Reference
 
-    cp = np.array([[[0.5, 1.25], [0.5 + 0.2 / 3 * 2, 1.25], [0.5 + 0.4 / 3 * 2, 1.25],
-                    [0.9, 1.25]]])
-    bus_planner.inbox.feed("reference", encode(Reference(status="ok", t0_s=0.0,
-                                                         control_points_m=cp,
-                                                         durations_s=[2.0])))
+    cp = np.array(
+        [[[0.5, 1.25], [0.5 + 0.2 / 3 * 2, 1.25], [0.5 + 0.4 / 3 * 2, 1.25], [0.9, 1.25]]]
+    )
+    bus_planner.inbox.feed(
+        "reference",
+        encode(Reference(status="ok", t0_s=0.0, control_points_m=cp, durations_s=[2.0])),
+    )
 
 
 def _tracking_a_straight_reference(svc) -> list:
@@ -300,8 +328,9 @@ def test_planner_keeps_the_tracked_motion_for_lead_s(stitcher) -> None:
     np.testing.assert_allclose(gp.nodes[1], [0.7 + 0.2 * lead, 1.25, 0.2, 0.0], atol=1e-9)
     t = np.linspace(0.0, lead, 21)
     tr = gp.trajectory()
-    np.testing.assert_allclose(tr.evaluate(t), np.c_[0.7 + 0.2 * t, np.full_like(t, 1.25)],
-                               atol=1e-9)  # the reference's own motion, unchanged
+    np.testing.assert_allclose(
+        tr.evaluate(t), np.c_[0.7 + 0.2 * t, np.full_like(t, 1.25)], atol=1e-9
+    )  # the reference's own motion, unchanged
     np.testing.assert_allclose(tr.evaluate(lead, 1), [0.2, 0.0], atol=1e-9)  # C¹ onto the graph
 
 
@@ -311,20 +340,27 @@ def test_planner_drops_a_lead_that_would_collide(planner) -> None:
     out = _tracking_a_straight_reference(planner)
     polys = list(load_scenario(SCENARIO).obstacles)
     polys.append(np.array([[0.85, 1.3], [0.95, 1.3], [0.95, 1.4], [0.85, 1.4]]))  # near x(1.4)
-    planner.inbox.feed("obstacles", encode(Obstacles.from_polygons(
-        polys, source="test", header=Header(seq=5, stamp_ns=1005))))
+    planner.inbox.feed(
+        "obstacles",
+        encode(Obstacles.from_polygons(polys, source="test", header=Header(seq=5, stamp_ns=1005))),
+    )
     planner.inbox.feed("state", _state(1.0, xy=(0.72, 1.26)))
     planner.step(2.0)
     assert planner.counters["lead.collides"] == 1 and planner.counters["lead.kept"] == 0
     gp = out[-1]
     if gp.ok:  # planned from now instead: the first segment is a graph link, not the lead
-        assert not (gp.durations_s[0] == pytest.approx(planner.config.lead_s)
-                    and np.allclose(gp.nodes[1, 2:], [0.2, 0.0]))
+        assert not (
+            gp.durations_s[0] == pytest.approx(planner.config.lead_s)
+            and np.allclose(gp.nodes[1, 2:], [0.2, 0.0])
+        )
 
 
 def test_planner_without_lead_stitches_at_now(bus) -> None:
-    cfg = load_config(PlannerServiceConfig, REPO_ROOT / "configs/services/planner-small.yaml",
-                      overrides=["lead_s=0", "replan_on_state=always"])
+    cfg = load_config(
+        PlannerServiceConfig,
+        REPO_ROOT / "configs/services/planner-small.yaml",
+        overrides=["lead_s=0", "replan_on_state=always"],
+    )
     svc = PlannerService(cfg, ServiceContext(name="planner", bus=bus, scenario=SCENARIO))
     svc.configure()
     out = _tracking_a_straight_reference(svc)
@@ -395,9 +431,12 @@ def test_mpc_reference_covers_the_robot_clock_of_a_robot_slower_than_real_time(b
     not passed it by less), or control reads its held first point at zero velocity (#5)."""
     import time
 
-    svc = MpcService(MpcServiceConfig(tube_check=False, driver="mpc", graph_first=False, settle_s=0.0,
-                                      state_timeout_s=5.0),
-                     ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
+    svc = MpcService(
+        MpcServiceConfig(
+            tube_check=False, driver="mpc", graph_first=False, settle_s=0.0, state_timeout_s=5.0
+        ),
+        ServiceContext(name="mpc", bus=bus, scenario=SCENARIO),
+    )
     svc.configure()
     out = _capture(svc)
     svc.inbox.feed("obstacles", _obstacles(3))
@@ -412,12 +451,14 @@ def test_mpc_reference_covers_the_robot_clock_of_a_robot_slower_than_real_time(b
         # at the robot's clock the reference is the curve, moving like the path does
         tau = t_robot - ref.t0_s
         path = _path(10.0).trajectory()
-        np.testing.assert_allclose(ref.trajectory().evaluate(tau), path.evaluate(t_robot - 10.0),
-                                   atol=0.02)
+        np.testing.assert_allclose(
+            ref.trajectory().evaluate(tau), path.evaluate(t_robot - 10.0), atol=0.02
+        )
 
 
-def _continuing(plan_id: int, ref, t0: float, obstacles_seq: int = 3, shift=(0.0, 0.0),
-                goal=(1.1, 1.25)) -> GraphPath:
+def _continuing(
+    plan_id: int, ref, t0: float, obstacles_seq: int = 3, shift=(0.0, 0.0), goal=(1.1, 1.25)
+) -> GraphPath:
     """A path stitched onto ``ref`` (a Reference message) at ``t0``: a straight run from the
     reference's state there to ``goal`` at rest."""
     from polyhop.planning.trajectory import BezierTrajectory
@@ -426,16 +467,26 @@ def _continuing(plan_id: int, ref, t0: float, obstacles_seq: int = 3, shift=(0.0
     start = np.r_[tr.evaluate(t0 - ref.t0_s) + np.asarray(shift), tr.evaluate(t0 - ref.t0_s, 1)]
     states = np.array([start, [*goal, 0.0, 0.0]])
     path = BezierTrajectory.from_states(states, 5.0)  # slow enough for vmax
-    return GraphPath(plan_id=plan_id, status="ok", nodes=states,
-                     control_points_m=path.control_points, durations_s=path.durations_s,
-                     t0_s=t0, obstacles_seq=obstacles_seq, obstacles_stamp_ns=99)
+    return GraphPath(
+        plan_id=plan_id,
+        status="ok",
+        nodes=states,
+        control_points_m=path.control_points,
+        durations_s=path.durations_s,
+        t0_s=t0,
+        obstacles_seq=obstacles_seq,
+        obstacles_stamp_ns=99,
+    )
 
 
 def _following_first_path(bus, *, path_refresh_s: float):
     """A graph-driver MPC service that has adopted its first path (plan 7) at robot time 10 s."""
-    svc = MpcService(MpcServiceConfig(tube_check=False, driver="graph", path_refresh_s=path_refresh_s,
-                                      settle_s=0.0),
-                     ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
+    svc = MpcService(
+        MpcServiceConfig(
+            tube_check=False, driver="graph", path_refresh_s=path_refresh_s, settle_s=0.0
+        ),
+        ServiceContext(name="mpc", bus=bus, scenario=SCENARIO),
+    )
     svc.configure()
     out = _capture(svc)
     svc.inbox.feed("obstacles", _obstacles(3))
@@ -487,8 +538,10 @@ def test_mpc_adopts_every_path_with_refresh_zero(bus) -> None:
 def test_mpc_holds_a_path_from_rest_until_the_robot_has_settled(bus) -> None:
     """Right after the first state (a sim run drops the hopper), a path that starts at rest is
     shifted to start settle_s later: the reference holds its start until then."""
-    svc = MpcService(MpcServiceConfig(tube_check=False, driver="graph", settle_s=1.0),
-                     ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
+    svc = MpcService(
+        MpcServiceConfig(tube_check=False, driver="graph", settle_s=1.0),
+        ServiceContext(name="mpc", bus=bus, scenario=SCENARIO),
+    )
     svc.configure()
     out = _capture(svc)
     svc.inbox.feed("obstacles", _obstacles(3))
@@ -523,8 +576,10 @@ def test_planner_plans_from_the_state_while_control_holds(planner) -> None:
     first = out[-1].trajectory()
     assert np.hypot(*first.evaluate(0.5, 1)) > 0.01  # that path is moving by then
     hold = np.repeat(np.array([[[0.5, 1.25]]]), 4, axis=1)
-    planner.inbox.feed("reference", encode(Reference(status="hold", t0_s=0.0,
-                                                     control_points_m=hold, durations_s=[1.0])))
+    planner.inbox.feed(
+        "reference",
+        encode(Reference(status="hold", t0_s=0.0, control_points_m=hold, durations_s=[1.0])),
+    )
     planner.inbox.feed("state", _state(0.5, xy=(0.51, 1.25)))
     planner.step(2.0)
     np.testing.assert_allclose(out[-1].nodes[0], [0.51, 1.25, 0.0, 0.0], atol=1e-9)
@@ -544,12 +599,12 @@ def test_control_service_realtime_setup_pins_and_validates(bus) -> None:
     before = os.sched_getaffinity(0)
     try:
         cpu = max(before)
-        svc = ControlService(ControlServiceConfig(cpu=cpu), ServiceContext(name="control",
-                                                                          bus=bus))
+        svc = ControlService(ControlServiceConfig(cpu=cpu), ServiceContext(name="control", bus=bus))
         svc._realtime_setup()
         assert svc.metrics["pinned_cpu"] == cpu and os.sched_getaffinity(0) == {cpu}
-        svc = ControlService(ControlServiceConfig(cpu=100_000), ServiceContext(name="control",
-                                                                              bus=bus))
+        svc = ControlService(
+            ControlServiceConfig(cpu=100_000), ServiceContext(name="control", bus=bus)
+        )
         svc._realtime_setup()  # refused: reported, not raised
         assert svc.metrics["pinned_cpu"] == -1.0
     finally:
@@ -636,18 +691,27 @@ def test_planner_off_track_replans_only_when_the_robot_leaves_its_path(planner) 
     # control brakes on a stop reference: plan again even though the robot is on it
     second = out[-1].trajectory()
     stop = np.repeat(second.evaluate(0.3)[None, None], 4, axis=1)
-    planner.inbox.feed("reference", encode(Reference(status="stop", t0_s=1.2,
-                                                     control_points_m=stop,
-                                                     durations_s=[1.0])))
+    planner.inbox.feed(
+        "reference",
+        encode(Reference(status="stop", t0_s=1.2, control_points_m=stop, durations_s=[1.0])),
+    )
     planner.inbox.feed("state", _state(1.5, xy=second.evaluate(0.3)))
     planner.step(4.0)
     assert out[-1].plan_id == 3 and planner.counters["replans.after_stop"] == 1
     # past the end of a path that reached the goal (the MPC following it): nothing to do
     third = out[-1]
     end = third.trajectory().duration_s
-    planner.inbox.feed("reference", encode(Reference(
-        status="ok", t0_s=third.t0_s, control_points_m=third.control_points_m,
-        durations_s=third.durations_s)))
+    planner.inbox.feed(
+        "reference",
+        encode(
+            Reference(
+                status="ok",
+                t0_s=third.t0_s,
+                control_points_m=third.control_points_m,
+                durations_s=third.durations_s,
+            )
+        ),
+    )
     planner.inbox.feed("state", _state(third.t0_s + end + 1.0, xy=third.nodes[-1, :2]))
     planner.step(5.0)
     assert out[-1].plan_id == 3
@@ -684,9 +748,10 @@ def test_mpc_solves_once_per_period_of_the_robot_clock(bus) -> None:
 
     from polyhop.deploy.mpc_service import DriverOutput
 
-    svc = MpcService(MpcServiceConfig(tube_check=False, driver="mpc", graph_first=False,
-                                      settle_s=0.0),
-                     ServiceContext(name="mpc", bus=bus, scenario=SCENARIO))
+    svc = MpcService(
+        MpcServiceConfig(tube_check=False, driver="mpc", graph_first=False, settle_s=0.0),
+        ServiceContext(name="mpc", bus=bus, scenario=SCENARIO),
+    )
     svc.configure()
     solves: list[float] = []
 
@@ -708,8 +773,9 @@ def test_mpc_solves_once_per_period_of_the_robot_clock(bus) -> None:
     svc.inbox.feed("state", _state(10.0201))
     svc.step(0.0)
     assert len(solves) == 5
-    svc.inbox.feed("graph_path", encode(dataclasses.replace(_path(10.0), plan_id=8,
-                                                            obstacles_seq=4)))
+    svc.inbox.feed(
+        "graph_path", encode(dataclasses.replace(_path(10.0), plan_id=8, obstacles_seq=4))
+    )
     svc.inbox.feed("state", _state(10.0202))
     svc.step(0.0)
     assert len(solves) == 6 and out[-1].plan_id == 8
@@ -732,8 +798,9 @@ def test_control_service_acts_on_the_robots_flags(bus, tmp_path) -> None:
     with pytest.raises(ConfigError, match="link.key_file is not set"):
         svc.configure()
     write_key(tmp_path / "k")
-    svc = ControlService(ControlServiceConfig(
-        link=UdpLinkConfig(bind_port=0, key_file=tmp_path / "k")), ctx)
+    svc = ControlService(
+        ControlServiceConfig(link=UdpLinkConfig(bind_port=0, key_file=tmp_path / "k")), ctx
+    )
     svc.configure()
     try:
         traj = BezierTrajectory.from_states(np.array([[0, 0, 0, 0], [1, 0, 0, 0.0]]), 5.0)

@@ -42,8 +42,13 @@ class Stack:
 
     def start(self) -> "Stack":
         self.log = open(self.run_dir.parent / f"{self.run_dir.name}-up.log", "w")
-        self.proc = subprocess.Popen(self.argv, stdout=self.log, stderr=subprocess.STDOUT,
-                                     cwd=REPO_ROOT, start_new_session=True)
+        self.proc = subprocess.Popen(
+            self.argv,
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+            cwd=REPO_ROOT,
+            start_new_session=True,
+        )
         return self
 
     def wait(self, timeout_s: float) -> int:
@@ -51,8 +56,7 @@ class Stack:
             return self.proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             self.stop()
-            pytest.fail(f"polyhop up did not finish within {timeout_s:.0f} s; "
-                        f"see {self.log.name}")
+            pytest.fail(f"polyhop up did not finish within {timeout_s:.0f} s; see {self.log.name}")
 
     def stop(self) -> None:
         if self._beats is not None:
@@ -84,9 +88,13 @@ class Stack:
         """Run another ``polyhop`` command against this stack (its run directory: profile and
         run id)."""
         self.wait_for_launch()
-        return subprocess.run([sys.executable, "-m", "polyhop.cli", *args, "--run",
-                               str(self.run_dir)], capture_output=True, text=True,
-                              timeout=timeout_s, cwd=REPO_ROOT)
+        return subprocess.run(
+            [sys.executable, "-m", "polyhop.cli", *args, "--run", str(self.run_dir)],
+            capture_output=True,
+            text=True,
+            timeout=timeout_s,
+            cwd=REPO_ROOT,
+        )
 
     def wait_for_launch(self, timeout_s: float = 30.0) -> dict:
         """``launch.json`` (run id, profile, argv), once the launcher wrote it."""
@@ -112,9 +120,12 @@ class Stack:
         return pid
 
     def wait_for_sim_time(self, t_s: float, timeout_s: float = 90.0) -> None:
-        self.heartbeats().wait(service="sim", timeout_s=timeout_s,
-                               until=lambda st: st.metrics.get("sim_time_s", 0.0) >= t_s,
-                               proc=self.proc)
+        self.heartbeats().wait(
+            service="sim",
+            timeout_s=timeout_s,
+            until=lambda st: st.metrics.get("sim_time_s", 0.0) >= t_s,
+            proc=self.proc,
+        )
 
     def wait_for_status(self, service: str, key: str, value: float, timeout_s: float) -> dict:
         """Watch the heartbeats until ``service`` reports ``metrics[key] >= value``."""
@@ -131,8 +142,9 @@ class Stack:
                 if st is not None and st.metrics.get(key, float("-inf")) >= value:
                     return dict(st.metrics)
                 if self.proc.poll() is not None:
-                    pytest.fail(f"polyhop up exited early ({self.proc.returncode}); "
-                                f"see {self.log.name}")
+                    pytest.fail(
+                        f"polyhop up exited early ({self.proc.returncode}); see {self.log.name}"
+                    )
                 time.sleep(0.2)
         finally:
             bus.close()
@@ -153,8 +165,7 @@ class Heartbeats:
         self._answers: list = []
         self._cv = threading.Condition()
         inbox = self.bus.inbox("test")
-        self.bus.subscribe(inbox, "status", "status", sub="*", timeout_s=5.0,
-                           on_message=self._note)
+        self.bus.subscribe(inbox, "status", "status", sub="*", timeout_s=5.0, on_message=self._note)
 
     def goal(self, x: float, y: float, timeout_s: float = 60.0):
         """Publish a goal from this (already connected) process and return the planner's
@@ -169,8 +180,13 @@ class Heartbeats:
         if self._pub is None:
             self._pub = self.bus.publisher(Goal)
             inbox = self.bus.inbox("test-goal")
-            self.bus.subscribe(inbox, "graph_path", GraphPath, timeout_s=5.0,
-                               on_message=lambda m, _ns: self._answers.append(m))
+            self.bus.subscribe(
+                inbox,
+                "graph_path",
+                GraphPath,
+                timeout_s=5.0,
+                on_message=lambda m, _ns: self._answers.append(m),
+            )
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             self._pub.put(Goal(header=self._pub.header(), pos_m=[x, y], goal_id=gid))
@@ -197,8 +213,10 @@ class Heartbeats:
                     return st
                 left = deadline - time.monotonic()
                 if left <= 0 or (proc is not None and proc.poll() is not None):
-                    pytest.fail(f"no heartbeat of {service} as awaited within {timeout_s:.0f} s"
-                                f" (polyhop up {'exited' if proc and proc.poll() is not None else 'runs'})")
+                    pytest.fail(
+                        f"no heartbeat of {service} as awaited within {timeout_s:.0f} s"
+                        f" (polyhop up {'exited' if proc and proc.poll() is not None else 'runs'})"
+                    )
                 self._cv.wait(min(left, 0.2))
 
     def close(self) -> None:
@@ -216,13 +234,27 @@ def stack(tmp_path, tmp_path_factory):
     lock = open(tmp_path_factory.getbasetemp().parent / "polyhop-stack.lock", "w")
     fcntl.flock(lock, fcntl.LOCK_EX)
 
-    def make(scenario: str, *up_args: str, duration_s: float = 90.0,
-             isolated: bool = True) -> Stack:
+    def make(
+        scenario: str, *up_args: str, duration_s: float = 90.0, isolated: bool = True
+    ) -> Stack:
         run = tmp_path / f"run{len(started)}"
-        argv = [sys.executable, "-m", "polyhop.cli", "up", "--mode", "sim",
-                *(["--isolated"] if isolated else []),
-                "--scenario", str(SCENARIOS / scenario), "--run-dir", str(run),
-                "--duration", str(duration_s), "--quiet", *up_args]
+        argv = [
+            sys.executable,
+            "-m",
+            "polyhop.cli",
+            "up",
+            "--mode",
+            "sim",
+            *(["--isolated"] if isolated else []),
+            "--scenario",
+            str(SCENARIOS / scenario),
+            "--run-dir",
+            str(run),
+            "--duration",
+            str(duration_s),
+            "--quiet",
+            *up_args,
+        ]
         s = Stack(run, run / "zenoh.json5", argv).start()
         started.append(s)
         return s

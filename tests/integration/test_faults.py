@@ -27,7 +27,6 @@ SMALL = ("--config", "planner=configs/services/planner-small.yaml")
 MOVE = "sim.moves=[{t_s: 3.5, onto_path_ahead_m: 0.6}]"  # an obstacle onto the path ahead
 
 
-
 def test_frozen_mpc_with_an_obstacle_moved_onto_the_path(stack) -> None:
     """The mpc frozen (SIGSTOP) while an obstacle lands on the path: control's monitor brakes
     on its own obstacles, the launcher kills the silent mpc and restarts it, the robot goes on
@@ -100,8 +99,9 @@ def test_frozen_control_in_real_time_is_a_fall_and_a_failed_run(stack) -> None:
     silent control after its liveness limit (2 s) and restarts it; by then the robot lies on the
     floor, which the new controller sees and reports (fallen, safe mode, never ok again), and
     the run fails. Before: the restarted controller said "ok" for 31 s, exit 0."""
-    st = stack("forest-small.yaml", "--stop-at-goal", *SMALL, "--set", "sim.sync=realtime",
-               duration_s=30.0)
+    st = stack(
+        "forest-small.yaml", "--stop-at-goal", *SMALL, "--set", "sim.sync=realtime", duration_s=30.0
+    )
     st.wait_for_sim_time(3.0)
     st.signal("control", signal.SIGSTOP)
     rc = st.wait(120)
@@ -134,19 +134,32 @@ def test_a_second_stack_on_the_same_ports_is_refused(stack) -> None:
     assert "another process holds ports" in text and "--isolated" in text
     assert not (second.run_dir / "summary.json").exists()
     # on the default profile only the first run answers
-    r = subprocess.run([sys.executable, "-m", "polyhop.cli", "status", "--wait", "5"],
-                       capture_output=True,
-                       text=True, cwd=REPO_ROOT, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "polyhop.cli", "status", "--wait", "5"],
+        capture_output=True,
+        text=True,
+        cwd=REPO_ROOT,
+        timeout=60,
+    )
     assert r.returncode == 0 and r.stdout.count("run ") == 1, r.stdout
     assert first.wait_for_launch()["run_id"] in r.stdout
     # polyhop goal finds the run and reports the planner's verdict (this run does not end at
     # its goal: a slow tool on a busy machine still gets its answer)
-    r = subprocess.run([sys.executable, "-m", "polyhop.cli", "goal", "1.75", "1.25",
-                        "--timeout", "40"], capture_output=True, text=True, cwd=REPO_ROOT,
-                       timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "polyhop.cli", "goal", "1.75", "1.25", "--timeout", "40"],
+        capture_output=True,
+        text=True,
+        cwd=REPO_ROOT,
+        timeout=60,
+    )
     assert r.returncode == 3 and "rejected" in r.stdout, r.stdout + r.stderr
-    r = subprocess.run([sys.executable, "-m", "polyhop.cli", "goal", "0.5", "0.6", "--timeout",
-                        "40"], capture_output=True, text=True, cwd=REPO_ROOT, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "polyhop.cli", "goal", "0.5", "0.6", "--timeout", "40"],
+        capture_output=True,
+        text=True,
+        cwd=REPO_ROOT,
+        timeout=60,
+    )
     assert r.returncode == 0 and "taken" in r.stdout, r.stdout + r.stderr
     first.stop()
 
@@ -166,8 +179,13 @@ def test_a_killed_launcher_takes_its_services_with_it(stack) -> None:
     # every service wrote its report on the way out, so the summary can be rebuilt
     for name in ("sim", "control", "planner", "mpc", "viz"):
         assert (st.run_dir / "metrics" / f"{name}.json").is_file(), name
-    r = subprocess.run([sys.executable, "-m", "polyhop.cli", "summary", str(st.run_dir)],
-                       capture_output=True, text=True, cwd=REPO_ROOT, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "polyhop.cli", "summary", str(st.run_dir)],
+        capture_output=True,
+        text=True,
+        cwd=REPO_ROOT,
+        timeout=60,
+    )
     assert r.returncode == 1 and "polyhop summary:" in r.stdout, r.stdout + r.stderr
     s = st.summary()
     assert "note" in s and s["contacts"] == 0

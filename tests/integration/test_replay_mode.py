@@ -16,10 +16,20 @@ pytestmark = pytest.mark.slow
 
 def test_replayed_video_drives_the_whole_stack(stack, tmp_path) -> None:
     rec = tmp_path / "rec"
-    record_sim(RecordOptions(scenario=SCENARIOS_USED / "forest-small.yaml", out=rec,
-                             duration_s=3.0, fps=10.0))
-    st = stack("forest-small.yaml", "--mode", "replay", "--video", str(rec / "video.mkv"),
-               "--stop-at-goal", *SMALL)
+    record_sim(
+        RecordOptions(
+            scenario=SCENARIOS_USED / "forest-small.yaml", out=rec, duration_s=3.0, fps=10.0
+        )
+    )
+    st = stack(
+        "forest-small.yaml",
+        "--mode",
+        "replay",
+        "--video",
+        str(rec / "video.mkv"),
+        "--stop-at-goal",
+        *SMALL,
+    )
     assert st.wait(150) == 0
     s = _check_run_dir(st)
     assert s["mode"] == "replay"

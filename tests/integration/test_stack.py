@@ -42,8 +42,10 @@ def _check_run_dir(stack) -> dict:
 def _tails(stack, svc: str, n: int = 25) -> str:
     """The last lines of the launcher's output and of one service's log (failure messages)."""
     out = []
-    for path in (stack.run_dir.parent / f"{stack.run_dir.name}-up.log",
-                 stack.run_dir / "logs" / f"{svc}.log"):
+    for path in (
+        stack.run_dir.parent / f"{stack.run_dir.name}-up.log",
+        stack.run_dir / "logs" / f"{svc}.log",
+    ):
         lines = path.read_text(errors="replace").splitlines() if path.is_file() else ["(none)"]
         out.append(f"--- {path.name}:\n" + "\n".join(lines[-n:]))
     return "\n".join(out)
@@ -83,8 +85,13 @@ def test_maze_goal_reached_without_contact(stack) -> None:
 
 
 def test_obstacle_moved_onto_path_forces_replan(stack) -> None:
-    st = stack("forest-small.yaml", "--stop-at-goal", *SMALL,
-               "--set", "sim.moves=[{t_s: 3.0, onto_path_ahead_m: 1.0}]")
+    st = stack(
+        "forest-small.yaml",
+        "--stop-at-goal",
+        *SMALL,
+        "--set",
+        "sim.moves=[{t_s: 3.0, onto_path_ahead_m: 1.0}]",
+    )
     assert st.wait(150) == 0
     s = _check_run_dir(st)
     _reached(s, [3.0, 1.25])
@@ -133,10 +140,14 @@ def test_the_stack_runs_on_an_authenticated_bus(stack, tmp_path) -> None:
     from polyhop.deploy.bus import load_profile
 
     cfg = zenoh.Config.from_json5(load_profile("local").text)
-    listen = {n: [f"tls/127.0.0.1:{7600 + i}"] for i, n in enumerate(
-        ("sim", "control", "planner", "mpc", "viz", "perception"))}
-    cfg.insert_json5("metadata", json.dumps({"polyhop": {"tls": {"dir": str(tmp_path / "tls")},
-                                                         "listen": listen}}))
+    listen = {
+        n: [f"tls/127.0.0.1:{7600 + i}"]
+        for i, n in enumerate(("sim", "control", "planner", "mpc", "viz", "perception"))
+    }
+    cfg.insert_json5(
+        "metadata",
+        json.dumps({"polyhop": {"tls": {"dir": str(tmp_path / "tls")}, "listen": listen}}),
+    )
     profile = tmp_path / "secure.json5"
     profile.write_text(str(cfg))
     assert main(["bus", "keygen", str(tmp_path / "tls"), "--zenoh", str(profile)]) == 0

@@ -19,11 +19,17 @@ def bench_scenario(seed: int = 4, n: int = 7):
     workspace, so the camera sees their tops whole."""
     from polyhop.planning import generators
 
-    sc = generators.forest(n, seed=seed, size_m=2.6, min_gap_m=0.08, clearance_m=0.25,
-                           radius_m=(0.13, 0.3))
-    return dataclasses.replace(sc, name=f"perception-bench-s{seed}", workspace=(0.0, 0.0, 3.0, 3.0),
-                               obstacles=tuple(p + 0.2 for p in sc.obstacles),
-                               start=(0.45, 0.45, 0.0, 0.0), goal=(2.55, 2.55, 0.0, 0.0))
+    sc = generators.forest(
+        n, seed=seed, size_m=2.6, min_gap_m=0.08, clearance_m=0.25, radius_m=(0.13, 0.3)
+    )
+    return dataclasses.replace(
+        sc,
+        name=f"perception-bench-s{seed}",
+        workspace=(0.0, 0.0, 3.0, 3.0),
+        obstacles=tuple(p + 0.2 for p in sc.obstacles),
+        start=(0.45, 0.45, 0.0, 0.0),
+        goal=(2.55, 2.55, 0.0, 0.0),
+    )
 
 
 @pytest.fixture(scope="session")
@@ -55,15 +61,23 @@ def _record(out: Path, scenario: Path, **kw) -> Path:
 
 @pytest.fixture(scope="session")
 def recording_static(tmp_path_factory, scenario_file) -> Path:
-    return _record(tmp_path_factory.mktemp("rec") / "static", scenario_file, duration_s=1.0,
-                   fps=10.0)
+    return _record(
+        tmp_path_factory.mktemp("rec") / "static", scenario_file, duration_s=1.0, fps=10.0
+    )
 
 
 @pytest.fixture(scope="session")
 def recording_moving(tmp_path_factory, scenario_file) -> Path:
     """Three moving obstacles and varying lighting (intensity and the shadow light)."""
-    return _record(tmp_path_factory.mktemp("rec") / "moving", scenario_file, duration_s=3.0,
-                   fps=10.0, moving=3, lighting="varying", seed=1)
+    return _record(
+        tmp_path_factory.mktemp("rec") / "moving",
+        scenario_file,
+        duration_s=3.0,
+        fps=10.0,
+        moving=3,
+        lighting="varying",
+        seed=1,
+    )
 
 
 @pytest.fixture
@@ -85,6 +99,7 @@ def make_profile():
             for s in socks:
                 s.close()
         return load_profile("local").with_listen(
-            {p: [f"tcp/127.0.0.1:{port}"] for p, port in zip(processes, ports)})
+            {p: [f"tcp/127.0.0.1:{port}"] for p, port in zip(processes, ports)}
+        )
 
     return make

@@ -50,7 +50,9 @@ def test_calibration_file_round_trip(tmp_path, sim_frame) -> None:
     assert back.marker_ids == cal.marker_ids and set(back.marker_corners_m) == set(cal.marker_ids)
     with pytest.raises(CalibrationError, match="does not exist"):
         load_calibration(tmp_path / "nope.yaml")
-    (tmp_path / "bad.yaml").write_text("world_from_pixel: [[1, 0], [0, 1]]\nimage_size: [640, 480]\n")
+    (tmp_path / "bad.yaml").write_text(
+        "world_from_pixel: [[1, 0], [0, 1]]\nimage_size: [640, 480]\n"
+    )
     with pytest.raises(CalibrationError, match="invertible 3x3"):
         load_calibration(tmp_path / "bad.yaml")
 
@@ -68,8 +70,9 @@ def test_manual_points_and_their_errors() -> None:
     with pytest.raises(CalibrationError, match="collinear"):
         calibrate_points(PointSet(pix[:4], np.c_[np.arange(4.0), np.arange(4.0)]), (640, 480))
     with pytest.raises(CalibrationError, match=r"points\[1\]\.pixel \(700, 60\) is outside"):
-        calibrate_points(PointSet(np.array([[50, 40], [700, 60], [620, 450], [30, 430]]),
-                                  world[:4]), (640, 480))
+        calibrate_points(
+            PointSet(np.array([[50, 40], [700, 60], [620, 450], [30, 430]]), world[:4]), (640, 480)
+        )
     noisy = world.copy()
     noisy[4] += 0.3  # one point 30 cm off: the fit cannot explain it
     with pytest.raises(CalibrationError, match=r"reprojection error .* above the threshold 1\.5"):
@@ -92,11 +95,18 @@ def test_wrong_marker_positions_are_refused_and_no_markers_is_clear(sim_frame) -
 def _write_markers(path, scene) -> None:
     from polyhop.sim.markers import FloorMarker
 
-    path.write_text(yaml.safe_dump({
-        "dictionary": scene.dictionary,
-        "markers": [{"id": m.id, "center_m": list(m.center_m), "size_m": m.size_m}
-                    for m in scene.markers],
-        "camera": {"fovy_deg": 45.0}}))
+    path.write_text(
+        yaml.safe_dump(
+            {
+                "dictionary": scene.dictionary,
+                "markers": [
+                    {"id": m.id, "center_m": list(m.center_m), "size_m": m.size_m}
+                    for m in scene.markers
+                ],
+                "camera": {"fovy_deg": 45.0},
+            }
+        )
+    )
     assert isinstance(scene.markers[0], FloorMarker)
 
 
@@ -107,27 +117,69 @@ def test_calibrate_cli_reports_and_refuses(tmp_path, sim_frame, capsys) -> None:
     cv2.imwrite(str(tmp_path / "floor.png"), img)
     _write_markers(tmp_path / "m.yaml", scene)
     assert load_marker_file(tmp_path / "m.yaml").intrinsics.fovy_deg == 45.0
-    rc = main(["calibrate", str(tmp_path / "floor.png"), "--markers", str(tmp_path / "m.yaml"),
-               "--out", str(tmp_path / "calib.yaml")])
+    rc = main(
+        [
+            "calibrate",
+            str(tmp_path / "floor.png"),
+            "--markers",
+            str(tmp_path / "m.yaml"),
+            "--out",
+            str(tmp_path / "calib.yaml"),
+        ]
+    )
     out = capsys.readouterr().out
     assert rc == 0 and "reprojection error" in out and "px RMS" in out
     assert isinstance(load_calibration(tmp_path / "calib.yaml"), Calibration)
-    rc = main(["calibrate", str(tmp_path / "floor.png"), "--markers", str(tmp_path / "m.yaml"),
-               "--out", str(tmp_path / "strict.yaml"), "--max-error-px", "0.01"])
+    rc = main(
+        [
+            "calibrate",
+            str(tmp_path / "floor.png"),
+            "--markers",
+            str(tmp_path / "m.yaml"),
+            "--out",
+            str(tmp_path / "strict.yaml"),
+            "--max-error-px",
+            "0.01",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 1 and "refused" in err and "above the threshold 0.01" in err
     assert not (tmp_path / "strict.yaml").exists()
     blank = tmp_path / "blank.png"
     cv2.imwrite(str(blank), np.full_like(img, 200))
-    rc = main(["calibrate", str(blank), "--markers", str(tmp_path / "m.yaml"), "--out",
-               str(tmp_path / "c.yaml")])
+    rc = main(
+        [
+            "calibrate",
+            str(blank),
+            "--markers",
+            str(tmp_path / "m.yaml"),
+            "--out",
+            str(tmp_path / "c.yaml"),
+        ]
+    )
     assert rc == 1 and "no markers" in capsys.readouterr().err
-    rc = main(["calibrate", str(tmp_path / "missing.png"), "--markers", str(tmp_path / "m.yaml"),
-               "--out", str(tmp_path / "c.yaml")])
+    rc = main(
+        [
+            "calibrate",
+            str(tmp_path / "missing.png"),
+            "--markers",
+            str(tmp_path / "m.yaml"),
+            "--out",
+            str(tmp_path / "c.yaml"),
+        ]
+    )
     assert rc == 2 and "missing.png" in capsys.readouterr().err
     (tmp_path / "bad.yaml").write_text("markers:\n  - {id: 0, centre_m: [0, 0], size_m: 0.2}\n")
-    rc = main(["calibrate", str(tmp_path / "floor.png"), "--markers", str(tmp_path / "bad.yaml"),
-               "--out", str(tmp_path / "c.yaml")])
+    rc = main(
+        [
+            "calibrate",
+            str(tmp_path / "floor.png"),
+            "--markers",
+            str(tmp_path / "bad.yaml"),
+            "--out",
+            str(tmp_path / "c.yaml"),
+        ]
+    )
     assert rc == 2 and "unknown key 'centre_m'" in capsys.readouterr().err
 
 

@@ -43,8 +43,9 @@ def test_video_camera_yields_frames_with_timestamps(tmp_path) -> None:
     assert frames[3].image[0, 0, 0] == 90 and cam.finished
     cam.close()  # idempotent
     # a recording's frames.jsonl next to the video gives the exact times
-    (tmp_path / "frames.jsonl").write_text("".join(json.dumps({"t_s": 5 + 0.25 * i}) + "\n"
-                                                   for i in range(5)))
+    (tmp_path / "frames.jsonl").write_text(
+        "".join(json.dumps({"t_s": 5 + 0.25 * i}) + "\n" for i in range(5))
+    )
     with VideoCamera(VideoCameraConfig(path=tmp_path / "v.mkv")) as cam:
         assert [f.t_s for f in cam] == pytest.approx([5, 5.25, 5.5, 5.75, 6])
 

@@ -38,7 +38,9 @@ def test_errors_name_the_file_the_path_and_the_closest_key(tmp_path) -> None:
     with pytest.raises(ConfigError, match=r"p\.yaml.*segmenter\.min_chroam.*segmenter\.min_chroma"):
         load_perception_config(f)
     f.write_text("segmenter: {type: opencvv}\n")
-    with pytest.raises(ConfigError, match="unknown segmenter type 'opencvv'; did you mean 'opencv'"):
+    with pytest.raises(
+        ConfigError, match="unknown segmenter type 'opencvv'; did you mean 'opencv'"
+    ):
         load_perception_config(f)
     f.write_text("geometry: {max_vertices: 99}\n")
     with pytest.raises(ConfigError, match="max_vertices must be in 3..64"):

@@ -36,8 +36,12 @@ def _random_convex(seed: int, n: int) -> np.ndarray:
 
 
 @settings(max_examples=60, deadline=None)
-@given(seed=st.integers(0, 10_000), n=st.integers(5, 200), max_v=st.integers(3, 16),
-       tol=st.sampled_from([0.0, 1e-3, 0.05]))
+@given(
+    seed=st.integers(0, 10_000),
+    n=st.integers(5, 200),
+    max_v=st.integers(3, 16),
+    tol=st.sampled_from([0.0, 1e-3, 0.05]),
+)
 def test_simplification_never_shrinks_and_bounds_vertices(seed, n, max_v, tol) -> None:
     p = _random_convex(seed, n)
     if len(p) < 3:
@@ -54,12 +58,15 @@ def test_simplification_never_shrinks_and_bounds_vertices(seed, n, max_v, tol) -
 
 
 def test_simplification_restores_a_cut_corner() -> None:
-    chamfered = np.array([[0.1, 0], [0.9, 0], [1, 0.1], [1, 0.9], [0.9, 1], [0.1, 1], [0, 0.9],
-                          [0, 0.1]])
+    chamfered = np.array(
+        [[0.1, 0], [0.9, 0], [1, 0.1], [1, 0.9], [0.9, 1], [0.1, 1], [0, 0.9], [0, 0.1]]
+    )
     q = simplify_conservative(chamfered, 4, 0.0)
     assert len(q) == 4 and area(q) == pytest.approx(1.0)
-    circle = np.c_[np.cos(np.linspace(0, 2 * np.pi, 300, endpoint=False)),
-                   np.sin(np.linspace(0, 2 * np.pi, 300, endpoint=False))]
+    circle = np.c_[
+        np.cos(np.linspace(0, 2 * np.pi, 300, endpoint=False)),
+        np.sin(np.linspace(0, 2 * np.pi, 300, endpoint=False)),
+    ]
     q = simplify_conservative(circle, 16, 0.0)
     assert len(q) <= 16 and point_polygon_distance(circle, q).max() < 1e-12
     assert hausdorff_convex(q, circle) < 0.04  # a 16-gon around the unit circle (optimum 0.02)

@@ -24,11 +24,13 @@ def segmenter():
 def test_photographs_every_object_found_none_invented(segmenter, floor) -> None:
     ious, errs = [], []
     for seed in range(6):
-        scene = SyntheticScene.random((640, 480), 7, seed=100 * seed + len(floor), floor=floor,
-                                      close_pairs=2)
+        scene = SyntheticScene.random(
+            (640, 480), 7, seed=100 * seed + len(floor), floor=floor, close_pairs=2
+        )
         segmenter.reset()
-        _, polys = instances_to_polygons(segmenter.segment(scene.draw(0.4 * seed)), None,
-                                         GeometryConfig())
+        _, polys = instances_to_polygons(
+            segmenter.segment(scene.draw(0.4 * seed)), None, GeometryConfig()
+        )
         rep = match_obstacles(polys, scene.polygons_px)
         assert rep.missed == 0 and not rep.false_positives, (floor, seed, rep.summary())
         ious += list(rep.iou)
@@ -51,8 +53,9 @@ def test_ids_are_stable_while_objects_move(segmenter) -> None:
     segmenter.reset()
     history = []
     for k in range(6):
-        scene.polygons_px = [p + (4.0 * (i % 2), -3.0 * (i % 3 == 0)) for i, p in
-                             enumerate(scene.polygons_px)]
+        scene.polygons_px = [
+            p + (4.0 * (i % 2), -3.0 * (i % 3 == 0)) for i, p in enumerate(scene.polygons_px)
+        ]
         inst = segmenter.segment(scene.draw(0.2 * k))
         by_pos = sorted(inst, key=lambda d: tuple(np.round(d.centroid_px / 80)))
         history.append([d.id for d in by_pos])

@@ -15,8 +15,9 @@ from polyhop.perception.promptable import (
 )
 from polyhop.perception.segmenter import Prompt
 
-pytestmark = pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(),
-                                reason=f"no committed weights at {DEFAULT_WEIGHTS}")
+pytestmark = pytest.mark.skipif(
+    not DEFAULT_WEIGHTS.is_file(), reason=f"no committed weights at {DEFAULT_WEIGHTS}"
+)
 
 
 @pytest.fixture(scope="module")
@@ -51,8 +52,10 @@ def test_prompts_give_ids_that_follow_objects(model, recording_moving) -> None:
     with VideoCamera(VideoCameraConfig(path=recording_moving / "video.mkv")) as cam:
         frames = list(cam)
     # one click per obstacle on the first frame, at the footprint's centre
-    clicks = [Prompt(*map(float, cal.world_to_pixel(p).mean(axis=0)), obj_id=10 + i)
-              for i, p in enumerate(truth[0]["polygons"])]
+    clicks = [
+        Prompt(*map(float, cal.world_to_pixel(p).mean(axis=0)), obj_id=10 + i)
+        for i, p in enumerate(truth[0]["polygons"])
+    ]
     first = model.segment(frames[0], clicks)
     assert [d.id for d in first] == [10 + i for i in range(len(clicks))]
     for f in frames[1::3]:
@@ -69,11 +72,15 @@ def test_automatic_prompts_from_the_floor_model(recording_static) -> None:
     from polyhop.tools.perception_metrics import match_obstacles
     from polyhop.tools.record import load_ground_truth
 
-    cfg = load_perception_config(recording_static / "perception.yaml",
-                                 overrides=["segmenter={type: promptable, device: cpu}"])
+    cfg = load_perception_config(
+        recording_static / "perception.yaml",
+        overrides=["segmenter={type: promptable, device: cpu}"],
+    )
     truth = load_ground_truth(recording_static)
-    with VideoCamera(VideoCameraConfig(path=recording_static / "video.mkv")) as cam, \
-            Perception(cfg) as per:
+    with (
+        VideoCamera(VideoCameraConfig(path=recording_static / "video.mkv")) as cam,
+        Perception(cfg) as per,
+    ):
         for k, (frame, gt) in enumerate(zip(cam, truth)):
             res = per.process(frame)
             if k in (0, 5):

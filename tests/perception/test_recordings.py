@@ -62,8 +62,10 @@ def test_moving_obstacles_and_changing_light_meet_accuracy(recording_moving) -> 
 def test_ids_follow_moving_obstacles(recording_moving) -> None:
     cfg = load_perception_config(recording_moving / "perception.yaml")
     ids_per_frame = []
-    with VideoCamera(VideoCameraConfig(path=recording_moving / "video.mkv")) as cam, \
-            Perception(cfg) as per:
+    with (
+        VideoCamera(VideoCameraConfig(path=recording_moving / "video.mkv")) as cam,
+        Perception(cfg) as per,
+    ):
         for frame in cam:
             ids_per_frame.append(sorted(per.process(frame).ids))
     assert all(ids == ids_per_frame[0] for ids in ids_per_frame)
@@ -72,9 +74,23 @@ def test_ids_follow_moving_obstacles(recording_moving) -> None:
 def test_detect_cli_world_and_pixel(recording_static, tmp_path, capsys) -> None:
     video = recording_static / "video.mkv"
     out = tmp_path / "obs.json"
-    rc = main(["perception", "detect", str(video), "--calib", str(recording_static / "calib.yaml"),
-               "--set", "geometry.obstacle_min_height_m=0.3", "--frame", "3", "--out", str(out),
-               "--overlay", str(tmp_path / "ov.png")])
+    rc = main(
+        [
+            "perception",
+            "detect",
+            str(video),
+            "--calib",
+            str(recording_static / "calib.yaml"),
+            "--set",
+            "geometry.obstacle_min_height_m=0.3",
+            "--frame",
+            "3",
+            "--out",
+            str(out),
+            "--overlay",
+            str(tmp_path / "ov.png"),
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     doc = json.loads(out.read_text())
     truth = load_ground_truth(recording_static)[3]["polygons"]
@@ -92,27 +108,75 @@ def test_detect_cli_world_and_pixel(recording_static, tmp_path, capsys) -> None:
 
 def test_replay_offline_and_its_errors(recording_static, tmp_path, capsys) -> None:
     out = tmp_path / "det.jsonl"
-    rc = main(["replay", str(recording_static / "video.mkv"), "--calib",
-               str(recording_static / "calib.yaml"), "--fast", "--no-bus", "--out", str(out)])
+    rc = main(
+        [
+            "replay",
+            str(recording_static / "video.mkv"),
+            "--calib",
+            str(recording_static / "calib.yaml"),
+            "--fast",
+            "--no-bus",
+            "--out",
+            str(out),
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     rows = [json.loads(line) for line in out.read_text().splitlines()]
     assert len(rows) == 10 and all(r["frame"] == "world" for r in rows)
-    rc = main(["replay", str(tmp_path / "missing.mkv"), "--calib",
-               str(recording_static / "calib.yaml"), "--no-bus", "--out", str(out)])
+    rc = main(
+        [
+            "replay",
+            str(tmp_path / "missing.mkv"),
+            "--calib",
+            str(recording_static / "calib.yaml"),
+            "--no-bus",
+            "--out",
+            str(out),
+        ]
+    )
     assert rc == 2 and "missing.mkv' does not exist" in capsys.readouterr().err
     corrupt = tmp_path / "corrupt.mkv"
     corrupt.write_bytes((recording_static / "video.mkv").read_bytes()[:300])
-    rc = main(["replay", str(corrupt), "--calib", str(recording_static / "calib.yaml"),
-               "--no-bus", "--out", str(out)])
+    rc = main(
+        [
+            "replay",
+            str(corrupt),
+            "--calib",
+            str(recording_static / "calib.yaml"),
+            "--no-bus",
+            "--out",
+            str(out),
+        ]
+    )
     assert rc == 2 and "corrupt.mkv" in capsys.readouterr().err
-    rc = main(["replay", str(recording_static / "video.mkv"), "--calib", str(tmp_path / "c.yaml"),
-               "--no-bus", "--out", str(out)])
+    rc = main(
+        [
+            "replay",
+            str(recording_static / "video.mkv"),
+            "--calib",
+            str(tmp_path / "c.yaml"),
+            "--no-bus",
+            "--out",
+            str(out),
+        ]
+    )
     assert rc == 2 and "c.yaml' does not exist" in capsys.readouterr().err
 
 
 def test_record_cli_errors(tmp_path, capsys) -> None:
-    rc = main(["record", "--source", "sim", "--scenario", str(tmp_path / "none.yaml"),
-               "--duration", "1", "--out", str(tmp_path / "r")])
+    rc = main(
+        [
+            "record",
+            "--source",
+            "sim",
+            "--scenario",
+            str(tmp_path / "none.yaml"),
+            "--duration",
+            "1",
+            "--out",
+            str(tmp_path / "r"),
+        ]
+    )
     assert rc == 2 and "none.yaml" in capsys.readouterr().err
 
 
@@ -121,6 +185,7 @@ def test_frame_of_the_wrong_size_is_refused(recording_static) -> None:
 
     cfg = load_perception_config(recording_static / "perception.yaml")
     with Perception(cfg) as per:
-        with pytest.raises(CalibrationError, match="frame 0 is 320x240 px but the calibration "
-                                                   "is for 640x480"):
+        with pytest.raises(
+            CalibrationError, match="frame 0 is 320x240 px but the calibration is for 640x480"
+        ):
             per.process(Frame(np.zeros((240, 320, 3), np.uint8), 0.0, 0))

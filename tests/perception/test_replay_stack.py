@@ -46,10 +46,26 @@ def test_replay_feeds_the_planner_service(small_recording, tmp_path, make_profil
         out: list = []
         planner.pub.put = out.append
         proc = subprocess.run(
-            [sys.executable, "-m", "polyhop.cli", "replay", str(small_recording / "video.mkv"),
-             "--calib", str(small_recording / "calib.yaml"), "--fast", "--zenoh", str(path),
-             "--wait-subscriber", "10", "--run-dir", str(tmp_path / "run")],
-            capture_output=True, text=True, timeout=120)
+            [
+                sys.executable,
+                "-m",
+                "polyhop.cli",
+                "replay",
+                str(small_recording / "video.mkv"),
+                "--calib",
+                str(small_recording / "calib.yaml"),
+                "--fast",
+                "--zenoh",
+                str(path),
+                "--wait-subscriber",
+                "10",
+                "--run-dir",
+                str(tmp_path / "run"),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert proc.returncode == 0, proc.stderr[-2000:]
         assert "published 10 obstacle sets" in proc.stdout
         deadline = time.monotonic() + 5.0
@@ -60,8 +76,9 @@ def test_replay_feeds_the_planner_service(small_recording, tmp_path, make_profil
         truth = load_scenario(SCENARIO).obstacles
         rep = match_obstacles(got.msg.polygons, list(truth))
         assert rep.missed == 0 and not rep.false_positives and rep.iou.min() > 0.85
-        planner.inbox.feed("state", encode(State(t_s=0.0, reduced=[0.5, 1.25, 0.0, 0.0],
-                                                 pos_m=[0.5, 1.25, 0.4])))
+        planner.inbox.feed(
+            "state", encode(State(t_s=0.0, reduced=[0.5, 1.25, 0.0, 0.0], pos_m=[0.5, 1.25, 0.4]))
+        )
         planner.step(time.monotonic())
         gp = out[-1]
         assert gp.ok, gp.message

@@ -30,8 +30,9 @@ UPRIGHT = np.array([1.0, 0.0, 0.0, 0.0])
 def _inside(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
     """Point in convex CCW polygon (independent of point_polygon_distance's sign rules)."""
     a, b = poly, np.roll(poly, -1, axis=0)
-    cross = ((b[:, 0] - a[:, 0])[None] * (points[:, 1, None] - a[:, 1][None])
-             - (b[:, 1] - a[:, 1])[None] * (points[:, 0, None] - a[:, 0][None]))
+    cross = (b[:, 0] - a[:, 0])[None] * (points[:, 1, None] - a[:, 1][None]) - (b[:, 1] - a[:, 1])[
+        None
+    ] * (points[:, 0, None] - a[:, 0][None])
     return np.all(cross >= -1e-9, axis=1)
 
 
@@ -50,11 +51,20 @@ def _surface(centre, rot, radius, z0, z1):
 
 
 @settings(max_examples=60, deadline=None)
-@given(x=st.floats(-3, 3), y=st.floats(-3, 3), z=st.floats(0.3, 0.6), cx=st.floats(-1, 1),
-       cy=st.floats(-1, 1), cz=st.floats(1.5, 6.0), ax=st.floats(-1, 1), ay=st.floats(-1, 1),
-       tilt=st.floats(0.0, 0.4))
-def test_silhouettes_contain_both_parts_as_the_camera_sees_them(x, y, z, cx, cy, cz, ax, ay,
-                                                                tilt) -> None:
+@given(
+    x=st.floats(-3, 3),
+    y=st.floats(-3, 3),
+    z=st.floats(0.3, 0.6),
+    cx=st.floats(-1, 1),
+    cy=st.floats(-1, 1),
+    cz=st.floats(1.5, 6.0),
+    ax=st.floats(-1, 1),
+    ay=st.floats(-1, 1),
+    tilt=st.floats(0.0, 0.4),
+)
+def test_silhouettes_contain_both_parts_as_the_camera_sees_them(
+    x, y, z, cx, cy, cz, ax, ay, tilt
+) -> None:
     from scipy.spatial.transform import Rotation
 
     cfg = RobotMaskConfig(pad_m=0.0)
@@ -62,8 +72,10 @@ def test_silhouettes_contain_both_parts_as_the_camera_sees_them(x, y, z, cx, cy,
     body, leg = robot_silhouettes((x, y, z), quat, cfg, np.array([cx, cy, cz]))
     rot = Rotation.from_quat(np.r_[quat[1:], quat[0]]).as_matrix()  # scipy: scalar last
     cam = np.array([cx, cy, cz])
-    for poly, (r, z0, z1) in ((body, (cfg.body_radius_m, -cfg.body_below_m, cfg.body_above_m)),
-                              (leg, (cfg.leg_radius_m, -cfg.leg_length_m, 0.0))):
+    for poly, (r, z0, z1) in (
+        (body, (cfg.body_radius_m, -cfg.body_below_m, cfg.body_above_m)),
+        (leg, (cfg.leg_radius_m, -cfg.leg_length_m, 0.0)),
+    ):
         p = _surface(np.array([x, y, z]), rot, r, z0, z1)
         floor = cam[:2] + (p[:, :2] - cam[:2]) * (cz / (cz - p[:, 2]))[:, None]
         assert _inside(floor, poly).all()
@@ -83,10 +95,16 @@ def test_silhouette_refusals() -> None:
     with pytest.raises(ValueError, match="finite"):
         robot_silhouettes((np.nan, 0, 0.45), up, cfg, np.array([0, 0, 3.0]))
     grown = robot_silhouettes((1, 1, 0.45), up, dataclasses.replace(cfg, lean_m=0.2), None)[0]
-    assert np.linalg.norm(grown - [1, 1], axis=1).min() >= \
-        cfg.body_radius_m + cfg.pad_m + 0.2 - 1e-9
-    for bad in ({"body_radius_m": 0}, {"leg_length_m": math.inf}, {"pad_m": -0.1},
-                {"max_outside_px": -1}, {"max_outside_px": 2.5}):
+    assert (
+        np.linalg.norm(grown - [1, 1], axis=1).min() >= cfg.body_radius_m + cfg.pad_m + 0.2 - 1e-9
+    )
+    for bad in (
+        {"body_radius_m": 0},
+        {"leg_length_m": math.inf},
+        {"pad_m": -0.1},
+        {"max_outside_px": -1},
+        {"max_outside_px": 2.5},
+    ):
         with pytest.raises(ValueError, match="robot_mask"):
             RobotMaskConfig(**bad)
 
@@ -127,16 +145,22 @@ def robot_in_view(tmp_path_factory):
     sc = dataclasses.replace(bench_scenario(), start=(*ROBOT_XY, 0.0, 0.0))
     sim = HopperSim(robot, sc)
     bgr = cv2.cvtColor(sim.render(), cv2.COLOR_RGB2BGR)
-    markers = MarkerSet(DEFAULT_DICTIONARY, {m.id: marker_corners_m(m) for m in sim.markers},
-                        Intrinsics(fovy_deg=robot.sim.camera_fovy_deg))
+    markers = MarkerSet(
+        DEFAULT_DICTIONARY,
+        {m.id: marker_corners_m(m) for m in sim.markers},
+        Intrinsics(fovy_deg=robot.sim.camera_fovy_deg),
+    )
     cal = calibrate_markers(bgr, markers, min_markers=4)
     import mujoco
 
     sim.data.qpos[2] = 0.40  # tilted by 0.3 rad (the hop-in-place bound): leg and foot swing out
     sim.data.qpos[3:7] = _quat([1.0, 0.0, 0.0], 0.3)
     mujoco.mj_forward(sim.model, sim.data)
-    tilted = (cv2.cvtColor(sim.render(), cv2.COLOR_RGB2BGR), sim.data.qpos[:3].copy(),
-              sim.data.qpos[3:7].copy())
+    tilted = (
+        cv2.cvtColor(sim.render(), cv2.COLOR_RGB2BGR),
+        sim.data.qpos[:3].copy(),
+        sim.data.qpos[3:7].copy(),
+    )
     d = tmp_path_factory.mktemp("robot_view")
     (d / "frames").mkdir()
     cv2.imwrite(str(d / "frames" / "f000.png"), bgr)
@@ -178,8 +202,9 @@ def test_the_hopper_in_view_is_dropped_and_the_obstacles_stay_whole(robot_in_vie
     assert all(point_polygon_distance(pos[None, :2], p)[0] > 0.1 for p in lean.polygons)
 
 
-def test_service_masks_the_robot_from_the_state_and_says_when_it_cannot(robot_in_view,
-                                                                        make_profile) -> None:
+def test_service_masks_the_robot_from_the_state_and_says_when_it_cannot(
+    robot_in_view, make_profile
+) -> None:
     from polyhop.config import load_config
     from polyhop.deploy.bus import Bus
     from polyhop.deploy.messages import State, encode
@@ -191,18 +216,21 @@ def test_service_masks_the_robot_from_the_state_and_says_when_it_cannot(robot_in
 
     def _st(t, **kw):
         return State(t_s=t, reduced=[*ROBOT_XY, 0.0, 0.0], pos_m=[*ROBOT_XY, 0.45], **kw)
+
     (d / "perception.yaml").write_text(
         f"camera: {{type: folder, path: {d / 'frames'}, loop: true}}\n"
-        f"calibration: {d / 'calib.yaml'}\n")
-    cfg = load_config(PerceptionServiceConfig, REPO_ROOT / "configs/services/perception.yaml",
-                      # 1 s, not 0.2: one segmentation on a loaded CI machine took longer
-                      # than 0.2 s between feeding a state and using it
-                      overrides=[f"perception_config={d / 'perception.yaml'}",
-                                 "state_timeout_s=1.0"])
+        f"calibration: {d / 'calib.yaml'}\n"
+    )
+    cfg = load_config(
+        PerceptionServiceConfig,
+        REPO_ROOT / "configs/services/perception.yaml",
+        # 1 s, not 0.2: one segmentation on a loaded CI machine took longer
+        # than 0.2 s between feeding a state and using it
+        overrides=[f"perception_config={d / 'perception.yaml'}", "state_timeout_s=1.0"],
+    )
     bus = Bus(make_profile(["perception"]), "perception").open()
     try:
-        svc = PerceptionService(cfg, ServiceContext(name="perception", bus=bus,
-                                                    mode="hardware"))
+        svc = PerceptionService(cfg, ServiceContext(name="perception", bus=bus, mode="hardware"))
         svc.configure()
         assert svc.mask_robot
         out: list = []
@@ -211,8 +239,9 @@ def test_service_masks_the_robot_from_the_state_and_says_when_it_cannot(robot_in
         assert svc.counters["robot_mask.no_state"] == 1 and svc.health == "degraded"
         assert "not masked out" in svc.last_error
         assert min(point_polygon_distance(ROBOT_XY[None], p)[0] for p in out[-1].polygons) == 0
-        svc.inbox.feed("state", encode(State(t_s=1.0, reduced=[*ROBOT_XY, 0.0, 0.0],
-                                             pos_m=[*ROBOT_XY, 0.45])))
+        svc.inbox.feed(
+            "state", encode(State(t_s=1.0, reduced=[*ROBOT_XY, 0.0, 0.0], pos_m=[*ROBOT_XY, 0.45]))
+        )
         svc.step(0.1)
         assert svc.counters["robot_mask.dropped"] >= 1 and svc.health == "ok"
         assert svc.last_error == ""

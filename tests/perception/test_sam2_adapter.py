@@ -17,7 +17,8 @@ from polyhop.perception.sam2_adapter import INSTALL_HINT, Sam2SegmenterConfig, s
 NEEDS_SAM2 = pytest.mark.skipif(
     not sam2_available() or not os.environ.get("POLYHOP_SAM2_CHECKPOINT"),
     reason="SAM 2 is optional: install Meta's `sam2` package and set POLYHOP_SAM2_CHECKPOINT "
-           "(and POLYHOP_SAM2_MODEL_CFG) to run the SAM 2 adapter on a recording")
+    "(and POLYHOP_SAM2_MODEL_CFG) to run the SAM 2 adapter on a recording",
+)
 
 
 def test_config_is_typed_and_loads_without_sam2() -> None:
@@ -45,12 +46,21 @@ def test_sam2_video_mode_on_a_recording(recording_static) -> None:  # pragma: no
 
     truth = load_ground_truth(recording_static)
     cfg = load_perception_config(recording_static / "perception.yaml")
-    seg = create("segmenter", Sam2SegmenterConfig(
-        checkpoint=Path(os.environ["POLYHOP_SAM2_CHECKPOINT"]),
-        model_cfg=os.environ.get("POLYHOP_SAM2_MODEL_CFG", "configs/sam2.1/sam2.1_hiera_s.yaml"),
-        mode="video", video=recording_static / "video.mkv"))
-    with VideoCamera(VideoCameraConfig(path=recording_static / "video.mkv")) as cam, \
-            Perception(cfg, segmenter=seg) as per:
+    seg = create(
+        "segmenter",
+        Sam2SegmenterConfig(
+            checkpoint=Path(os.environ["POLYHOP_SAM2_CHECKPOINT"]),
+            model_cfg=os.environ.get(
+                "POLYHOP_SAM2_MODEL_CFG", "configs/sam2.1/sam2.1_hiera_s.yaml"
+            ),
+            mode="video",
+            video=recording_static / "video.mkv",
+        ),
+    )
+    with (
+        VideoCamera(VideoCameraConfig(path=recording_static / "video.mkv")) as cam,
+        Perception(cfg, segmenter=seg) as per,
+    ):
         first = True
         for frame, gt in zip(cam, truth):
             prompts = None

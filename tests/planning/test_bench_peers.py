@@ -18,13 +18,27 @@ from polyhop.tools.free_boxes import free_boxes
 from polyhop.tools.judge import judge
 
 LIM = Limits(vmax_mps=0.5, amax_mps2=1.0, margin_m=0.1)
-EMPTY = Scenario(name="empty", workspace=(0.0, 0.0, 4.0, 4.0), start=(0.5, 0.5, 0.0, 0.0),
-                 goal=(3.5, 3.5, 0.0, 0.0), obstacles=(), limits=LIM)
+EMPTY = Scenario(
+    name="empty",
+    workspace=(0.0, 0.0, 4.0, 4.0),
+    start=(0.5, 0.5, 0.0, 0.0),
+    goal=(3.5, 3.5, 0.0, 0.0),
+    obstacles=(),
+    limits=LIM,
+)
 
 
 def _judge(traj, sc=EMPTY):
-    return judge(traj, obstacles=sc.obstacles, margin_m=0.1, vmax_mps=0.5, amax_mps2=1.0,
-                 start=sc.start, goal=sc.goal, workspace=sc.workspace)
+    return judge(
+        traj,
+        obstacles=sc.obstacles,
+        margin_m=0.1,
+        vmax_mps=0.5,
+        amax_mps2=1.0,
+        start=sc.start,
+        goal=sc.goal,
+        workspace=sc.workspace,
+    )
 
 
 @pytest.fixture
@@ -65,7 +79,9 @@ def test_bezier_pieces_elevate_and_retime():
     np.testing.assert_allclose(slow.evaluate(0.5, 1), 0.5 * b.evaluate(0.25, 1))
     np.testing.assert_allclose(slow.evaluate(0.5, 2), 0.25 * b.evaluate(0.25, 2))
     back = BezierPieces.from_payload(b.to_payload())
-    np.testing.assert_allclose(back.evaluate(np.linspace(0, 3, 7)), b.evaluate(np.linspace(0, 3, 7)))
+    np.testing.assert_allclose(
+        back.evaluate(np.linspace(0, 3, 7)), b.evaluate(np.linspace(0, 3, 7))
+    )
     with pytest.raises(ValueError):
         BezierPieces([0.0, 1.0, 1.0], [line, cubic])
 
@@ -82,8 +98,12 @@ def test_missing_peers_are_skipped_with_the_install_hint(no_peers):
 
 def test_report_structure_with_peers_skipped(no_peers, tmp_path):
     out = tmp_path / "q.json"
-    assert main(["bench", "quality", "--scenarios", "boxes-50-s1", "--repeats", "1",
-                 "--out", str(out)]) == 0
+    assert (
+        main(
+            ["bench", "quality", "--scenarios", "boxes-50-s1", "--repeats", "1", "--out", str(out)]
+        )
+        == 0
+    )
     rep = json.loads(out.read_text())
     assert set(rep["peers"]) == set(bench_peers.PEERS)
     assert all(v.startswith("skipped: ") for v in rep["peers"].values())
@@ -95,8 +115,10 @@ def test_report_structure_with_peers_skipped(no_peers, tmp_path):
     for key in ("boxes-50-s1_duration_vs_gcs", "boxes-50-s1_length_vs_peers"):
         t = rep["targets"][key]
         assert t["met"] is None and t["note"].startswith("no peer answer (")
-    assert "drake_gcs: skipped (skipped: pydrake is not installed" in \
-        rep["targets"]["boxes-50-s1_duration_vs_gcs"]["note"]
+    assert (
+        "drake_gcs: skipped (skipped: pydrake is not installed"
+        in rep["targets"]["boxes-50-s1_duration_vs_gcs"]["note"]
+    )
     assert rep["peers_judged"] == {p: {} for p in bench_peers.PEERS}
 
 
@@ -122,23 +144,36 @@ def _fake_adapters(monkeypatch, calls):
     def fake(name, traj, status="ok"):
         def adapter(scenario, limits, boxes, **kw):
             calls.append((name, boxes is not None, kw))
-            return PeerResult(status, "" if status == "ok" else "fake", traj, 12.0,
-                              {"free_boxes": 1.0}, {"fake": True})
+            return PeerResult(
+                status,
+                "" if status == "ok" else "fake",
+                traj,
+                12.0,
+                {"free_boxes": 1.0},
+                {"fake": True},
+            )
+
         return adapter
 
     monkeypatch.setattr(bench_peers, "_find_spec", lambda module: object())
-    monkeypatch.setattr(bench_peers, "ADAPTERS", {
-        "drake_gcs": fake("drake_gcs", detour),
-        "fastpathplanning": fake("fastpathplanning", through_wall),
-        "ompl_bitstar": fake("ompl_bitstar", straight)})
+    monkeypatch.setattr(
+        bench_peers,
+        "ADAPTERS",
+        {
+            "drake_gcs": fake("drake_gcs", detour),
+            "fastpathplanning": fake("fastpathplanning", through_wall),
+            "ompl_bitstar": fake("ompl_bitstar", straight),
+        },
+    )
     return straight, detour
 
 
 def test_peer_entries_are_judged_and_targets_compare(monkeypatch):
     calls = []
     straight, detour = _fake_adapters(monkeypatch, calls)
-    peers, facts = bench_quality.bench_peers_on("empty", EMPTY, list(bench_peers.PEERS),
-                                                time_limit_s=7.0, bitstar_budget_s=0.5)
+    peers, facts = bench_quality.bench_peers_on(
+        "empty", EMPTY, list(bench_peers.PEERS), time_limit_s=7.0, bitstar_budget_s=0.5
+    )
     assert facts["boxes"] == 1 and facts["uncovered_points"] == []
     assert [c[0] for c in calls] == list(bench_peers.PEERS)
     assert calls[0][2] == {"time_limit_s": 7.0} and calls[2][2]["budget_s"] == 0.5
@@ -154,8 +189,9 @@ def test_peer_entries_are_judged_and_targets_compare(monkeypatch):
     ln = t["empty_length_vs_peers"]
     assert ln["shortest_peer"] == "ompl_bitstar"  # fpp's shorter-looking answer failed the judge
     assert ln["met"] is False and ln["ratio"] == pytest.approx(4.5 / (3 * np.sqrt(2)), abs=1e-3)
-    assert ln["over_by_m"] == pytest.approx(4.5 - 1.02 * peers["ompl_bitstar"]["length_m"],
-                                           abs=1e-3)
+    assert ln["over_by_m"] == pytest.approx(
+        4.5 - 1.02 * peers["ompl_bitstar"]["length_m"], abs=1e-3
+    )
     # GCS without an answer: the duration target says so
     peers["drake_gcs"] = {"status": "timeout", "message": "no answer within 7 s"}
     t = bench_quality._peer_targets(case)
@@ -169,8 +205,7 @@ def test_unselected_peers_are_skipped(monkeypatch):
     peers, facts = bench_quality.bench_peers_on("empty", EMPTY, ["ompl_bitstar"])
     assert facts is None  # BIT* needs no boxes
     assert [c[0] for c in calls] == ["ompl_bitstar"]
-    assert peers["drake_gcs"] == {"status": "skipped",
-                                  "message": "skipped: not selected (--peers)"}
+    assert peers["drake_gcs"] == {"status": "skipped", "message": "skipped: not selected (--peers)"}
 
 
 # ----------------------------------------------------------------------------- real adapters
@@ -217,13 +252,23 @@ def test_ompl_bitstar_on_a_tiny_scenario():
 
 def test_length_target_counts_paths_that_fail_only_timing_checks():
     def peer(length, failures):
-        return {"status": "ok", "length_m": length, "duration_s": 10.0,
-                "judge": {"ok": not failures, "failures": failures}}
+        return {
+            "status": "ok",
+            "length_m": length,
+            "duration_s": 10.0,
+            "judge": {"ok": not failures, "failures": failures},
+        }
 
-    case = {"scenario": "s", "length_m": 10.0, "duration_s": 9.0, "peers": {
-        "drake_gcs": peer(9.0, ["velocity jumps 1e-05 m/s at a piece boundary"]),
-        "fastpathplanning": peer(8.0, ["0.0900 m from an obstacle (margin 0.1 m) at t = 1 s"]),
-        "ompl_bitstar": peer(9.9, [])}}
+    case = {
+        "scenario": "s",
+        "length_m": 10.0,
+        "duration_s": 9.0,
+        "peers": {
+            "drake_gcs": peer(9.0, ["velocity jumps 1e-05 m/s at a piece boundary"]),
+            "fastpathplanning": peer(8.0, ["0.0900 m from an obstacle (margin 0.1 m) at t = 1 s"]),
+            "ompl_bitstar": peer(9.9, []),
+        },
+    }
     t = bench_quality._peer_targets(case)
     ln = t["s_length_vs_peers"]
     assert ln["shortest_peer"] == "drake_gcs" and ln["shortest_peer_judge_ok"] is False

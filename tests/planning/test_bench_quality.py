@@ -22,8 +22,21 @@ def test_cli_writes_the_report_and_names_every_peer(tmp_path, capsys, monkeypatc
     # as on CI, whatever this machine has installed: no peer
     monkeypatch.setattr(bench_peers, "_find_spec", lambda module: None)
     out = tmp_path / "q.json"
-    assert main(["bench", "quality", "--scenarios", "movingai-arena-r1", "--repeats", "1",
-                 "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "bench",
+                "quality",
+                "--scenarios",
+                "movingai-arena-r1",
+                "--repeats",
+                "1",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     rep = json.loads(out.read_text())
     assert set(rep["peers"]) == {"drake_gcs", "fastpathplanning", "ompl_bitstar"}
     assert all(v.startswith("skipped: ") for v in rep["peers"].values())

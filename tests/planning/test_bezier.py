@@ -1,6 +1,5 @@
 """Bézier algebra against closed forms and finite differences."""
 
-
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -43,8 +42,9 @@ def test_derivative_matrix_matches_finite_differences(p, T):
 @given(P=cps(3), s=st.floats(0, 1))
 def test_elevation_preserves_the_curve(P, s):
     E = bezier.elevation_matrix(3)
-    np.testing.assert_allclose(bezier.evaluate(E @ P, s, 1.0), bezier.evaluate(P, s, 1.0),
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        bezier.evaluate(E @ P, s, 1.0), bezier.evaluate(P, s, 1.0), atol=1e-9
+    )
 
 
 @pytest.mark.parametrize("order", [0, 1, 2, 3])
@@ -54,8 +54,9 @@ def test_hodograph_powers_are_derivatives_in_degree_p(order):
     P = rng.normal(size=(6, 2))
     Hk = bezier.hodograph_matrix(5, T, order)
     t = np.linspace(0, T, 9)
-    np.testing.assert_allclose(bezier.evaluate(Hk @ P, t, T),
-                               bezier.evaluate(P, t, T, derivative=order), atol=1e-9)
+    np.testing.assert_allclose(
+        bezier.evaluate(Hk @ P, t, T), bezier.evaluate(P, t, T, derivative=order), atol=1e-9
+    )
 
 
 def test_boundary_matrix_cubic_closed_forms():
@@ -65,11 +66,15 @@ def test_boundary_matrix_cubic_closed_forms():
     np.testing.assert_allclose(P, [q0, q0 + v0 * T / 3, q1 - v1 * T / 3, q1], atol=1e-14)
     d = q1 - q0
     V = bezier.hodograph_matrix(3, T) @ P
-    np.testing.assert_allclose(V, [v0, 2 * d / T - (v0 + 2 * v1) / 3,
-                                   2 * d / T - (2 * v0 + v1) / 3, v1], atol=1e-12)
+    np.testing.assert_allclose(
+        V, [v0, 2 * d / T - (v0 + 2 * v1) / 3, 2 * d / T - (2 * v0 + v1) / 3, v1], atol=1e-12
+    )
     A = bezier.hodograph_matrix(3, T, 2) @ P
-    np.testing.assert_allclose(A[[0, -1]], [6 * d / T**2 - (4 * v0 + 2 * v1) / T,
-                                            -6 * d / T**2 + (2 * v0 + 4 * v1) / T], atol=1e-12)
+    np.testing.assert_allclose(
+        A[[0, -1]],
+        [6 * d / T**2 - (4 * v0 + 2 * v1) / T, -6 * d / T**2 + (2 * v0 + 4 * v1) / T],
+        atol=1e-12,
+    )
 
 
 @pytest.mark.parametrize("gamma", [1, 2, 3, 4])
@@ -81,18 +86,21 @@ def test_boundary_matrix_meets_boundary_conditions_any_relative_degree(gamma):
     assert P.shape == (2 * gamma,)
     for k in range(gamma):
         np.testing.assert_allclose(bezier.evaluate(P[:, None], 0.0, T, k)[0], beta[k], atol=1e-9)
-        np.testing.assert_allclose(bezier.evaluate(P[:, None], T, T, k)[0], beta[gamma + k],
-                                   atol=1e-9)
+        np.testing.assert_allclose(
+            bezier.evaluate(P[:, None], T, T, k)[0], beta[gamma + k], atol=1e-9
+        )
 
 
 @given(P=cps(3), s=st.floats(0.01, 0.99))
 def test_de_casteljau_pieces_trace_the_curve(P, s):
     left, right = bezier.de_casteljau_split(P, s)
     u = np.linspace(0, 1, 7)
-    np.testing.assert_allclose(bezier.evaluate(left, u, 1.0), bezier.evaluate(P, s * u, 1.0),
-                               atol=1e-9)
-    np.testing.assert_allclose(bezier.evaluate(right, u, 1.0),
-                               bezier.evaluate(P, s + (1 - s) * u, 1.0), atol=1e-9)
+    np.testing.assert_allclose(
+        bezier.evaluate(left, u, 1.0), bezier.evaluate(P, s * u, 1.0), atol=1e-9
+    )
+    np.testing.assert_allclose(
+        bezier.evaluate(right, u, 1.0), bezier.evaluate(P, s + (1 - s) * u, 1.0), atol=1e-9
+    )
 
 
 def test_subdivide_uniform_and_bad_split():
@@ -102,8 +110,9 @@ def test_subdivide_uniform_and_bad_split():
     assert pieces.shape == (5, 4, 2)
     for k in range(5):
         u = np.linspace(0, 1, 4)
-        np.testing.assert_allclose(bezier.evaluate(pieces[k], u, 1.0),
-                                   bezier.evaluate(P, (k + u) / 5, 1.0), atol=1e-12)
+        np.testing.assert_allclose(
+            bezier.evaluate(pieces[k], u, 1.0), bezier.evaluate(P, (k + u) / 5, 1.0), atol=1e-12
+        )
     with pytest.raises(ValueError, match="split point"):
         bezier.de_casteljau_split(P, 1.0)
     with pytest.raises(ValueError, match="duration_s"):
@@ -157,8 +166,9 @@ def test_subdivide_mixed_durations_is_the_same_curve_piece_by_piece(pieces, seed
     t = np.linspace(0.0, traj.duration_s, 301)
     np.testing.assert_allclose(sub.evaluate(t), traj.evaluate(t), atol=1e-12)
     # piece starts are the original curve at the multiples of dt
-    np.testing.assert_allclose(sub.control_points[:, 0], traj.evaluate(sub.start_times_s),
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        sub.control_points[:, 0], traj.evaluate(sub.start_times_s), atol=1e-12
+    )
 
 
 def test_trajectory_rejects_nan_and_bad_durations():

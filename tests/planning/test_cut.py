@@ -43,7 +43,8 @@ def reference_hits(cp: np.ndarray, polys: list[np.ndarray], margin: float) -> np
     hulls = [shapely.MultiPoint(c).convex_hull for c in cp]
     q = [inflated_reference(p, margin) for p in polys]
     return np.array([[h.intersects(o) for o in q] for h in hulls], dtype=bool).reshape(
-        len(cp), len(polys))
+        len(cp), len(polys)
+    )
 
 
 def random_convex(rng: np.random.Generator, n: int, center, radius: float) -> np.ndarray:
@@ -153,9 +154,12 @@ def test_obstacle_set_empty_and_errors():
 
 # ---------------------------------------------------------------------- exact: brute force
 @settings(max_examples=800, **SETTINGS)
-@given(st.lists(int_edge(), min_size=1, max_size=8),
-       st.lists(int_polygon(), min_size=1, max_size=4), margins,
-       st.sampled_from([1.0, 0.25, 0.125]))
+@given(
+    st.lists(int_edge(), min_size=1, max_size=8),
+    st.lists(int_polygon(), min_size=1, max_size=4),
+    margins,
+    st.sampled_from([1.0, 0.25, 0.125]),
+)
 def test_exact_integer_and_dyadic_touching(edges, polys, margin, scale):
     """Integer grids (scaled by a power of two) make touching, coincident and collinear control
     points, and hulls inside obstacles or around them, frequent and exactly decidable."""
@@ -167,9 +171,14 @@ def test_exact_integer_and_dyadic_touching(edges, polys, margin, scale):
 
 
 @settings(max_examples=400, **SETTINGS)
-@given(int_polygon(), margins, st.integers(0, 30), st.booleans(),
-       st.lists(st.tuples(st.integers(-3, 3), st.integers(-3, 3)), min_size=3, max_size=3),
-       st.permutations(range(4)))
+@given(
+    int_polygon(),
+    margins,
+    st.integers(0, 30),
+    st.booleans(),
+    st.lists(st.tuples(st.integers(-3, 3), st.integers(-3, 3)), min_size=3, max_size=3),
+    st.permutations(range(4)),
+)
 def test_exact_touching_by_construction(poly, margin, edge_i, at_vertex, dirs, order):
     """A hull touching Q at a boundary point w (a vertex or an edge midpoint of Q, all other
     control points on the outer side of that edge's line) is a hit; shifted 1/16 along the
@@ -199,11 +208,13 @@ def test_exact_random_float_scenes(seed):
     rng = np.random.default_rng(seed)
     cp = random_edges(rng, 12, 4.0, rng.choice([0.2, 0.6, 2.0]))
     if rng.random() < 0.3:  # degenerate hulls: coincident / collinear control points
-        cp[: 4, 1] = cp[: 4, 0]
+        cp[:4, 1] = cp[:4, 0]
         t = rng.uniform(0, 1, (4, 1))
         cp[4:8, 1:3] = cp[4:8, :1] + t[:, None] * (cp[4:8, 3:] - cp[4:8, :1])
-    polys = [random_convex(rng, int(rng.integers(3, 7)), rng.uniform(0, 4, 2),
-                           rng.uniform(0.05, 1.0)) for _ in range(5)]
+    polys = [
+        random_convex(rng, int(rng.integers(3, 7)), rng.uniform(0, 4, 2), rng.uniform(0.05, 1.0))
+        for _ in range(5)
+    ]
     if rng.random() < 0.3:  # slivers
         polys.append(np.array([[0.0, 0.0], [3.0, 1.0], [3.0, 1.0 + 1e-3]]) + rng.uniform(0, 2, 2))
     margin = float(rng.choice([0.0, 0.05, 0.1, 0.3]))
@@ -214,17 +225,19 @@ def test_exact_random_float_scenes(seed):
 def test_exact_named_cases():
     sq = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
     obs = ObstacleSet.from_polygons([sq, sq[::-1] + 10.0], 0.25)
-    cp = np.array([
-        [[1.25, 2.0], [1.25, 3.0], [1.25, 4.0], [1.25, 5.0]],   # collinear, 0.75 m clear
-        [[1.25, 0.5]] * 4,                                      # one point on the inflated edge
-        [[1.26, 0.5]] * 4,                                      # one point just outside
-        [[0.4, 0.4], [0.6, 0.4], [0.6, 0.6], [0.4, 0.6]],       # fully inside
-        [[-5.0, -5.0], [20.0, -5.0], [20.0, 20.0], [-5.0, 20.0]],  # obstacles inside the hull
-        [[1.5, 0.0], [0.0, 1.5], [0.0, 1.5], [1.5, 0.0]],       # segment crossing a corner
-        [[2.5, 0.0], [0.0, 2.5], [2.5, 0.0], [0.0, 2.5]],       # touches corner (1.25, 1.25)
-        [[2.625, 0.0], [0.0, 2.625], [0.0, 2.625], [2.625, 0.0]],  # 1/8 beyond that corner
-        [[1.5, 1.5], [3.0, 3.0], [2.0, 2.0], [1.5, 1.5]],       # diagonal, clear of the corner
-    ])
+    cp = np.array(
+        [
+            [[1.25, 2.0], [1.25, 3.0], [1.25, 4.0], [1.25, 5.0]],  # collinear, 0.75 m clear
+            [[1.25, 0.5]] * 4,  # one point on the inflated edge
+            [[1.26, 0.5]] * 4,  # one point just outside
+            [[0.4, 0.4], [0.6, 0.4], [0.6, 0.6], [0.4, 0.6]],  # fully inside
+            [[-5.0, -5.0], [20.0, -5.0], [20.0, 20.0], [-5.0, 20.0]],  # obstacles inside the hull
+            [[1.5, 0.0], [0.0, 1.5], [0.0, 1.5], [1.5, 0.0]],  # segment crossing a corner
+            [[2.5, 0.0], [0.0, 2.5], [2.5, 0.0], [0.0, 2.5]],  # touches corner (1.25, 1.25)
+            [[2.625, 0.0], [0.0, 2.625], [0.0, 2.625], [2.625, 0.0]],  # 1/8 beyond that corner
+            [[1.5, 1.5], [3.0, 3.0], [2.0, 2.0], [1.5, 1.5]],  # diagonal, clear of the corner
+        ]
+    )
     expect = reference_hits(cp, [sq, sq[::-1] + 10.0], 0.25)
     got = hit_matrix(cp, obs)
     np.testing.assert_array_equal(got, expect)
@@ -265,8 +278,10 @@ def test_cutter_matches_brute_force_and_shapely(seed, integer):
         margin = float(rng.choice([0.0, 0.25, 0.5]))
     else:
         cp = random_edges(rng, 300, 8.0, 0.5)
-        polys = [random_convex(rng, int(rng.integers(3, 7)), rng.uniform(0, 8, 2),
-                               rng.uniform(0.1, 0.6)) for _ in range(25)]
+        polys = [
+            random_convex(rng, int(rng.integers(3, 7)), rng.uniform(0, 8, 2), rng.uniform(0.1, 0.6))
+            for _ in range(25)
+        ]
         margin = 0.1
     obs = ObstacleSet.from_polygons(polys, margin)
     geom = EdgeGeometry.from_control_points(cp, cell_m=float(rng.choice([0.2, 0.5, 1.0])))
@@ -281,8 +296,10 @@ def test_cutter_matches_brute_force_and_shapely(seed, integer):
 def test_cutter_large_scene_and_stats():
     rng = np.random.default_rng(7)
     cp = random_edges(rng, 4000, 20.0, 0.5)
-    polys = [random_convex(rng, int(rng.integers(3, 7)), rng.uniform(0, 20, 2),
-                           rng.uniform(0.1, 0.35)) for _ in range(300)]
+    polys = [
+        random_convex(rng, int(rng.integers(3, 7)), rng.uniform(0, 20, 2), rng.uniform(0.1, 0.35))
+        for _ in range(300)
+    ]
     obs = ObstacleSet.from_polygons(polys, 0.1)
     cutter = Cutter(EdgeGeometry.from_control_points(cp))
     res = cutter.cut(obs)
@@ -316,13 +333,19 @@ def test_torch_equals_numpy(seed, integer):
     if integer:
         cp = rng.integers(0, 40, (400, 4, 2)).astype(float) * 0.25
         cp[:, 1:] = cp[:, :1] + np.clip(cp[:, 1:] - cp[:, :1], -1.0, 1.0)
-        polys = [np.array([[0, 0], [4, 0], [4, 2], [1, 3]]) * 0.25 + rng.integers(0, 40, 2) * 0.25
-                 for _ in range(30)]
+        polys = [
+            np.array([[0, 0], [4, 0], [4, 2], [1, 3]]) * 0.25 + rng.integers(0, 40, 2) * 0.25
+            for _ in range(30)
+        ]
         margin = 0.25
     else:
         cp = random_edges(rng, 2000, 10.0, 0.5)
-        polys = [random_convex(rng, int(rng.integers(3, 7)), rng.uniform(0, 10, 2),
-                               rng.uniform(0.1, 0.35)) for _ in range(80)]
+        polys = [
+            random_convex(
+                rng, int(rng.integers(3, 7)), rng.uniform(0, 10, 2), rng.uniform(0.1, 0.35)
+            )
+            for _ in range(80)
+        ]
         margin = 0.1
     geom = EdgeGeometry.from_control_points(cp)
     obs = ObstacleSet.from_polygons(polys, margin)
@@ -330,7 +353,10 @@ def test_torch_equals_numpy(seed, integer):
     b = Cutter(geom, backend="torch", device="cpu").cut(obs)
     np.testing.assert_array_equal(a.keep, b.keep)
     assert (a.n_candidates, a.n_certain_edges, a.n_narrow) == (
-        b.n_candidates, b.n_certain_edges, b.n_narrow)
+        b.n_candidates,
+        b.n_certain_edges,
+        b.n_narrow,
+    )
 
 
 @pytest.mark.skipif(not HAVE_TORCH, reason="torch is not installed (optional 'gpu' extra)")
@@ -357,8 +383,10 @@ def test_cut_imports_without_torch_and_torch_backend_says_why(monkeypatch):
 def test_paper_never_keeps_a_colliding_edge(seed):
     rng = np.random.default_rng(seed)
     cp = random_edges(rng, 40, 4.0, 0.6)
-    polys = [random_convex(rng, int(rng.integers(3, 7)), rng.uniform(0, 4, 2),
-                           rng.uniform(0.1, 0.5)) for _ in range(8)]
+    polys = [
+        random_convex(rng, int(rng.integers(3, 7)), rng.uniform(0, 4, 2), rng.uniform(0.1, 0.5))
+        for _ in range(8)
+    ]
     obs = ObstacleSet.from_polygons(polys, 0.1)
     geom = EdgeGeometry.from_control_points(cp)
     paper = Cutter(geom, method="paper").cut(obs)
@@ -373,8 +401,11 @@ def test_paper_never_keeps_a_colliding_edge(seed):
 
 
 @settings(max_examples=150, **SETTINGS)
-@given(st.lists(int_edge(), min_size=1, max_size=6),
-       st.lists(int_polygon(), min_size=1, max_size=3), margins)
+@given(
+    st.lists(int_edge(), min_size=1, max_size=6),
+    st.lists(int_polygon(), min_size=1, max_size=3),
+    margins,
+)
 def test_paper_integer_touching_is_a_hit(edges, polys, margin):
     cp = np.stack(edges)
     obs = ObstacleSet.from_polygons(polys, margin)
@@ -387,8 +418,10 @@ def test_paper_integer_touching_is_a_hit(edges, polys, margin):
 def test_paper_stats_and_no_obstacles():
     rng = np.random.default_rng(3)
     cp = random_edges(rng, 1500, 10.0, 0.5)
-    polys = [random_convex(rng, int(rng.integers(3, 7)), rng.uniform(0, 10, 2),
-                           rng.uniform(0.1, 0.35)) for _ in range(100)]
+    polys = [
+        random_convex(rng, int(rng.integers(3, 7)), rng.uniform(0, 10, 2), rng.uniform(0.1, 0.35))
+        for _ in range(100)
+    ]
     geom = EdgeGeometry.from_control_points(cp)
     obs = ObstacleSet.from_polygons(polys, 0.1)
     res = Cutter(geom, method="paper").cut(obs)
@@ -402,8 +435,11 @@ def test_paper_stats_and_no_obstacles():
 
 
 @settings(max_examples=80, deadline=None)
-@given(st.lists(int_polygon(), min_size=0, max_size=4), margins,
-       st.lists(st.tuples(st.floats(-8, 8), st.floats(-8, 8)), min_size=1, max_size=12))
+@given(
+    st.lists(int_polygon(), min_size=0, max_size=4),
+    margins,
+    st.lists(st.tuples(st.floats(-8, 8), st.floats(-8, 8)), min_size=1, max_size=12),
+)
 def test_points_hit_matches_the_reference(polys, margin, pts):
     """A start, goal or robot position is in collision iff shapely says it meets an inflated
     obstacle (the same test as every edge: a segment that stays at the point)."""
@@ -411,6 +447,7 @@ def test_points_hit_matches_the_reference(polys, margin, pts):
 
     p = np.asarray(pts, dtype=float)
     got = points_hit(p, ObstacleSet.from_polygons(polys, margin))
-    want = [any(inflated_reference(q, margin).intersects(shapely.Point(*x)) for q in polys)
-            for x in p]
+    want = [
+        any(inflated_reference(q, margin).intersects(shapely.Point(*x)) for q in polys) for x in p
+    ]
     assert list(got) == want

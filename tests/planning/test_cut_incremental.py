@@ -23,8 +23,9 @@ def _polygon(rng: np.random.Generator, field: float, integer: bool) -> np.ndarra
             pts = c + rng.integers(-4, 5, (int(rng.integers(3, 8)), 2)) * 0.25
         else:
             ang = np.sort(rng.uniform(0.0, 2 * np.pi, int(rng.integers(3, 8))))
-            pts = rng.uniform(0.0, field, 2) + rng.uniform(0.1, 0.8) * np.c_[np.cos(ang),
-                                                                             np.sin(ang)]
+            pts = (
+                rng.uniform(0.0, field, 2) + rng.uniform(0.1, 0.8) * np.c_[np.cos(ang), np.sin(ang)]
+            )
         hull = shapely.MultiPoint(pts).convex_hull
         if hull.geom_type == "Polygon" and hull.area > 1e-3:
             out = np.asarray(hull.exterior.coords)[:-1]
@@ -42,14 +43,31 @@ def _edges(rng: np.random.Generator, n: int, field: float, integer: bool) -> np.
     return np.stack([p0, p0 + 0.2 * v0, p3 - 0.2 * v1, p3], axis=1)
 
 
-OPS = ["move", "move", "move", "add", "remove", "replace", "same", "same_object", "shuffle",
-       "duplicate", "rebuild", "margin", "clear", "move_many"]
+OPS = [
+    "move",
+    "move",
+    "move",
+    "add",
+    "remove",
+    "replace",
+    "same",
+    "same_object",
+    "shuffle",
+    "duplicate",
+    "rebuild",
+    "margin",
+    "clear",
+    "move_many",
+]
 
 
 @settings(max_examples=100, **SETTINGS)
-@given(st.integers(0, 2**32 - 1), st.booleans(),
-       st.lists(st.sampled_from(OPS), min_size=1, max_size=12),
-       st.sampled_from([0.05, 0.3, 1.0]))
+@given(
+    st.integers(0, 2**32 - 1),
+    st.booleans(),
+    st.lists(st.sampled_from(OPS), min_size=1, max_size=12),
+    st.sampled_from([0.05, 0.3, 1.0]),
+)
 def test_incremental_equals_full_cut_after_any_sequence(seed, integer, ops, fraction):
     """Random add / remove / move / reorder sequences against a full recompute every step."""
     rng = np.random.default_rng(seed)
@@ -57,8 +75,9 @@ def test_incremental_equals_full_cut_after_any_sequence(seed, integer, ops, frac
     cp = _edges(rng, 400, field, integer)
     geom = EdgeGeometry.from_control_points(cp, cell_m=float(rng.choice([0.25, 0.5, 1.0])))
     full = Cutter(geom)
-    inc = IncrementalCutter(Cutter(geom, block_candidates=int(rng.choice([64, 65536]))),
-                            max_changed_fraction=fraction)
+    inc = IncrementalCutter(
+        Cutter(geom, block_candidates=int(rng.choice([64, 65536]))), max_changed_fraction=fraction
+    )
     margin = float(rng.choice([0.0, 0.25])) if integer else 0.1
     polys = [_polygon(rng, field, integer) for _ in range(int(rng.integers(0, 20)))]
     obs = ObstacleSet.from_polygons(polys, margin)
@@ -70,8 +89,9 @@ def test_incremental_equals_full_cut_after_any_sequence(seed, integer, ops, frac
             polys[i] = polys[i] + step
         elif op == "move_many" and polys:
             for i in rng.choice(len(polys), min(len(polys), 3), replace=False):
-                polys[i] = polys[i] + (rng.integers(-2, 3, 2) * 0.25 if integer
-                                       else rng.normal(0.0, 0.05, 2))
+                polys[i] = polys[i] + (
+                    rng.integers(-2, 3, 2) * 0.25 if integer else rng.normal(0.0, 0.05, 2)
+                )
         elif op == "add":
             polys.insert(int(rng.integers(len(polys) + 1)), _polygon(rng, field, integer))
         elif op == "remove" and polys:
@@ -104,8 +124,10 @@ def test_incremental_on_a_large_scene_uses_each_path():
     geom = EdgeGeometry.from_control_points(cp)
     full = Cutter(geom)
     inc = IncrementalCutter(Cutter(geom), max_changed_fraction=0.05)
-    polys = [_polygon(rng, field, False) * np.array([0.5, 0.5]) + rng.uniform(0, 10, 2)
-             for _ in range(200)]
+    polys = [
+        _polygon(rng, field, False) * np.array([0.5, 0.5]) + rng.uniform(0, 10, 2)
+        for _ in range(200)
+    ]
     seen = []
     for step in range(8):
         if step == 5:  # every obstacle moves: a full cut

@@ -65,8 +65,9 @@ def test_distance_is_exact_against_shapely():
         ang = np.sort(rng.uniform(0, 2 * np.pi, k))
         polys.append(rng.uniform(-1, 1, 2) + rng.uniform(0.1, 1) * np.c_[np.cos(ang), np.sin(ang)])
     d = box_polygon_distance(lo, hi, np.array(polys))
-    ref = shapely.distance(shapely.box(lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]),
-                           shapely.polygons(np.array(polys)))
+    ref = shapely.distance(
+        shapely.box(lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]), shapely.polygons(np.array(polys))
+    )
     np.testing.assert_allclose(d, ref, atol=1e-12)
 
 
@@ -105,12 +106,17 @@ def _components_set(fb):
 
 
 @settings(max_examples=15, deadline=None)
-@given(n=st.integers(0, 25), seed=st.integers(0, 10_000), margin=st.sampled_from([0.0, 0.05, 0.1]),
-       res=st.sampled_from([None, 0.07, 0.13]))
+@given(
+    n=st.integers(0, 25),
+    seed=st.integers(0, 10_000),
+    margin=st.sampled_from([0.0, 0.05, 0.1]),
+    res=st.sampled_from([None, 0.07, 0.13]),
+)
 def test_random_forests_and_boxes(n, seed, margin, res):
     sc = forest(n, seed=seed, size_m=5.0) if seed % 2 else boxes(n, seed=seed, size_m=5.0)
-    fb = free_boxes(sc.workspace, sc.obstacles, margin, resolution_m=res,
-                    points=[sc.start[:2], sc.goal[:2]])
+    fb = free_boxes(
+        sc.workspace, sc.obstacles, margin, resolution_m=res, points=[sc.start[:2], sc.goal[:2]]
+    )
     _check_safe(fb, sc, margin)
     _check_touching_linked(fb)
     for p in (sc.start, sc.goal):  # both have clearance > margin + a cell in these generators

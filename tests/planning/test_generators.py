@@ -348,15 +348,63 @@ def _cli(argv: list[str]) -> int:
 
 def test_cli_generates_loadable_files(tmp_path, capsys):
     out = {k: tmp_path / f"{k}.yaml" for k in ("forest", "boxes", "maze", "movingai")}
-    assert _cli(["scenario", "forest", "--obstacles", "30", "--seed", "2",
-                 "--out", str(out["forest"]), "--size", "7", "--margin", "0.3"]) == 0
+    assert (
+        _cli(
+            [
+                "scenario",
+                "forest",
+                "--obstacles",
+                "30",
+                "--seed",
+                "2",
+                "--out",
+                str(out["forest"]),
+                "--size",
+                "7",
+                "--margin",
+                "0.3",
+            ]
+        )
+        == 0
+    )
     assert _cli(["scenario", "boxes", "--seed", "1", "--out", str(out["boxes"])]) == 0
-    assert _cli(["scenario", "maze", "--cells", "5x7", "--out", str(out["maze"]),
-                 "--cell", "0.5", "--wall", "0.1"]) == 0
-    assert _cli(["scenario", "movingai", str(ARENA[0]), str(ARENA[1]), "--row", "3",
-                 "--cell", "0.2", "--out", str(out["movingai"])]) == 0
-    assert load_scenario(out["forest"]) == forest(30, seed=2, size_m=7.0,
-                                                  limits=Limits(margin_m=0.3))
+    assert (
+        _cli(
+            [
+                "scenario",
+                "maze",
+                "--cells",
+                "5x7",
+                "--out",
+                str(out["maze"]),
+                "--cell",
+                "0.5",
+                "--wall",
+                "0.1",
+            ]
+        )
+        == 0
+    )
+    assert (
+        _cli(
+            [
+                "scenario",
+                "movingai",
+                str(ARENA[0]),
+                str(ARENA[1]),
+                "--row",
+                "3",
+                "--cell",
+                "0.2",
+                "--out",
+                str(out["movingai"]),
+            ]
+        )
+        == 0
+    )
+    assert load_scenario(out["forest"]) == forest(
+        30, seed=2, size_m=7.0, limits=Limits(margin_m=0.3)
+    )
     assert load_scenario(out["boxes"]) == boxes(seed=1)
     assert load_scenario(out["maze"]) == maze(5, 7, cell_m=0.5, wall_m=0.1)
     assert load_scenario(out["movingai"]) == from_movingai(*ARENA, row=3, cell_m=0.2)
@@ -369,16 +417,29 @@ def test_cli_generates_loadable_files(tmp_path, capsys):
 
 def test_cli_check_reports_errors(tmp_path, capsys):
     bad = tmp_path / "bad.yaml"
-    bad.write_text("workspace: [0, 0, 1, 1]\nstart: [0, 0, 0, 0]\ngoal: [1, 2, 0, 0]\n"
-                   "obstacles: []\n")
+    bad.write_text(
+        "workspace: [0, 0, 1, 1]\nstart: [0, 0, 0, 0]\ngoal: [1, 2, 0, 0]\nobstacles: []\n"
+    )
     assert _cli(["scenario", "check", str(bad)]) == 1
     err = capsys.readouterr().err
     assert "goal[1]" in err and str(bad) in err and len(err.strip().splitlines()) == 1
 
 
 def test_cli_generator_refusal_exits_2(tmp_path, capsys):
-    rc = _cli(["scenario", "movingai", str(ARENA[0]), str(ARENA[1]), "--row", "999",
-               "--cell", "0.2", "--out", str(tmp_path / "x.yaml")])
+    rc = _cli(
+        [
+            "scenario",
+            "movingai",
+            str(ARENA[0]),
+            str(ARENA[1]),
+            "--row",
+            "999",
+            "--cell",
+            "0.2",
+            "--out",
+            str(tmp_path / "x.yaml"),
+        ]
+    )
     assert rc == 2 and "out of range" in capsys.readouterr().err
     assert not (tmp_path / "x.yaml").exists()
 
@@ -408,6 +469,5 @@ def test_cli_refuses_an_out_path_in_a_missing_folder(tmp_path, capsys):
 
 def test_cli_refuses_an_out_path_that_is_a_folder(tmp_path, capsys):
     (tmp_path / "d.yaml").mkdir()
-    assert _cli(["scenario", "forest", "--obstacles", "5", "--out",
-                 str(tmp_path / "d.yaml")]) == 2
+    assert _cli(["scenario", "forest", "--obstacles", "5", "--out", str(tmp_path / "d.yaml")]) == 2
     assert "is a folder" in capsys.readouterr().err

@@ -8,8 +8,7 @@ from polyhop.planning.graph import GraphConfig, build_graph, sample_nodes
 from polyhop.planning.polytope import ReachablePolytope
 
 BOX = (0.05, 0.05, 2.95, 2.95)
-POLY = ReachablePolytope.from_bounds(duration_s=0.5, position_box=BOX, vmax_mps=1.0,
-                                     amax_mps2=3.1)
+POLY = ReachablePolytope.from_bounds(duration_s=0.5, position_box=BOX, vmax_mps=1.0, amax_mps2=3.1)
 STEP = 3.1 * 0.25 / 6  # amax T^2 / 6 binds (vmax T / 2 = 0.25 m is larger)
 
 
@@ -38,7 +37,9 @@ def test_graph_has_exactly_the_feasible_edges(tmp_path):
 def test_rest_grid_is_8_connected_and_inside_box(tmp_path):
     g = build(tmp_path, density_per_m2=0.0)
     assert np.all(g.nodes[:, 2:] == 0)
-    assert (g.nodes[:, :2] >= np.array(BOX[:2])).all() and (g.nodes[:, :2] <= np.array(BOX[2:])).all()
+    assert (g.nodes[:, :2] >= np.array(BOX[:2])).all() and (
+        g.nodes[:, :2] <= np.array(BOX[2:])
+    ).all()
     spacing = np.diff(np.unique(g.nodes[:, 0]))
     assert spacing.max() <= STEP
     side = len(np.unique(g.nodes[:, 0]))
@@ -49,8 +50,12 @@ def test_node_count_explicit_density_and_errors():
     cfg = GraphConfig(n_nodes=2000, seed=1)
     nodes = sample_nodes(cfg, np.array(BOX), vmax_mps=1.0, rest_step_m=STEP)
     assert len(nodes) == 2000
-    dense = sample_nodes(GraphConfig(density_per_m2=10.0, rest_grid=False), np.array(BOX),
-                         vmax_mps=1.0, rest_step_m=STEP)
+    dense = sample_nodes(
+        GraphConfig(density_per_m2=10.0, rest_grid=False),
+        np.array(BOX),
+        vmax_mps=1.0,
+        rest_step_m=STEP,
+    )
     assert len(dense) == round(10.0 * 2.9 * 2.9)
     assert np.abs(dense[:, 2:]).max() <= 1.0
     with pytest.raises(ValueError, match="smaller than the rest grid"):
@@ -79,6 +84,11 @@ def test_cache_roundtrip_and_key(tmp_path):
 
 
 def test_cache_disabled_writes_nothing(tmp_path):
-    g = build_graph(GraphConfig(cache=False, cache_dir=str(tmp_path), n_nodes=1200), POLY, BOX,
-                    vmax_mps=1.0, rest_step_m=STEP)
+    g = build_graph(
+        GraphConfig(cache=False, cache_dir=str(tmp_path), n_nodes=1200),
+        POLY,
+        BOX,
+        vmax_mps=1.0,
+        rest_step_m=STEP,
+    )
     assert g.n_nodes == 1200 and not list(tmp_path.iterdir())

@@ -76,8 +76,9 @@ def test_subdivided_graph_edge_is_not_zero_order_hold():
 # ---------------------------------------------------------------------- the reduced QP rows
 def test_qp_rows_describe_the_same_polytope():
     fr, lo, hi, shared = qp_rows(DT, BOX, LIM.vmax_mps, LIM.amax_mps2)
-    full = ReachablePolytope.from_bounds(duration_s=DT, position_box=BOX, vmax_mps=LIM.vmax_mps,
-                                         amax_mps2=LIM.amax_mps2)
+    full = ReachablePolytope.from_bounds(
+        duration_s=DT, position_box=BOX, vmax_mps=LIM.vmax_mps, amax_mps2=LIM.amax_mps2
+    )
     pos = control_point_maps(DT)[0].reshape(-1, 8)
     rng = np.random.default_rng(3)
     a, b0, b1 = transition_matrices(DT)
@@ -86,8 +87,9 @@ def test_qp_rows_describe_the_same_polytope():
     x1 = x0 @ a.T + u0 @ b0.T + u1 @ b1.T
     z = np.c_[x0, x1]
     box_lo, box_hi = np.tile(BOX[:2], 4), np.tile(BOX[2:], 4)
-    reduced = (np.all((z @ fr.T >= lo) & (z @ fr.T <= hi), axis=1)
-               & np.all((z @ pos.T >= box_lo) & (z @ pos.T <= box_hi), axis=1))
+    reduced = np.all((z @ fr.T >= lo) & (z @ fr.T <= hi), axis=1) & np.all(
+        (z @ pos.T >= box_lo) & (z @ pos.T <= box_hi), axis=1
+    )
     ok = full.contains(x0, x1)
     assert np.array_equal(reduced, ok) and 0.1 < ok.mean() < 0.9
     assert shared.sum() > 0 and len(fr) < len(full.G)
@@ -113,12 +115,29 @@ def test_control_points_and_cost_formula():
 @pytest.fixture(scope="module")
 def detour():
     """A graph-like warm start: rest-to-rest edges around a box, and its obstacles."""
-    way = np.array([[0.3, 1.0], [0.42, 1.0], [0.54, 1.05], [0.66, 1.12], [0.78, 1.2],
-                    [0.9, 1.3], [1.02, 1.38], [1.14, 1.42], [1.26, 1.42], [1.38, 1.38],
-                    [1.5, 1.3], [1.62, 1.2], [1.74, 1.12], [1.86, 1.05], [1.98, 1.0]])
+    way = np.array(
+        [
+            [0.3, 1.0],
+            [0.42, 1.0],
+            [0.54, 1.05],
+            [0.66, 1.12],
+            [0.78, 1.2],
+            [0.9, 1.3],
+            [1.02, 1.38],
+            [1.14, 1.42],
+            [1.26, 1.42],
+            [1.38, 1.38],
+            [1.5, 1.3],
+            [1.62, 1.2],
+            [1.74, 1.12],
+            [1.86, 1.05],
+            [1.98, 1.0],
+        ]
+    )
     graph = BezierTrajectory.from_states(np.c_[way, np.zeros_like(way)], 0.5)
-    obs = ObstacleSet.from_polygons([polygon_from_rect(0.9, 0.6, 1.5, 1.1),
-                                     polygon_from_rect(0.2, 1.6, 2.2, 1.9)], LIM.margin_m)
+    obs = ObstacleSet.from_polygons(
+        [polygon_from_rect(0.9, 0.6, 1.5, 1.1), polygon_from_rect(0.2, 1.6, 2.2, 1.9)], LIM.margin_m
+    )
     assert not segments_hit(graph.control_points, obs).any()
     return states_of(graph.subdivide(DT), DT), obs
 
@@ -175,8 +194,9 @@ def test_corridor_between_two_obstacles():
     warm = np.c_[np.full(n + 1, 1.25), 0.4 + 0.5 * t, np.zeros(n + 1), np.full(n + 1, 0.5)]
     ref = warm.copy()
     ref[:-1, 0] = 0.8  # inside the left wall: tracking pulls the path into it
-    cfg = dataclasses.replace(CFG, tracking_position_weight=100.0, path_length_weight=1.0,
-                              max_iter=500)
+    cfg = dataclasses.replace(
+        CFG, tracking_position_weight=100.0, path_length_weight=1.0, max_iter=500
+    )
     for k in (1, 2, 6):
         mpc = Mpc(dataclasses.replace(cfg, max_lines_per_step=k), LIM, BOX, horizon_steps=n)
         res = mpc.solve(warm[0], ref, warm, obs)
@@ -233,8 +253,13 @@ def test_infeasible_inputs_are_statuses_not_exceptions(detour):
     crash[10:14, :2] = [1.2, 0.9]  # through the box
     fast = ref.copy()
     fast[5, 2] = 2.0  # over vmax
-    for warm, x0, r in ((crash, ref[0], ref), (fast, ref[0], ref), (ref, ref[1], ref),
-                        (ref[:10], ref[0], ref), (ref, ref[0], np.full_like(ref, np.nan))):
+    for warm, x0, r in (
+        (crash, ref[0], ref),
+        (fast, ref[0], ref),
+        (ref, ref[1], ref),
+        (ref[:10], ref[0], ref),
+        (ref, ref[0], np.full_like(ref, np.nan)),
+    ):
         res = mpc.solve(x0, r, warm, obs)
         assert res.status is MpcStatus.INFEASIBLE_INPUT and res.trajectory is None
         assert not res.ok and res.message
@@ -271,7 +296,9 @@ def test_blocked_tail_keeps_the_iterates_head(detour):
     chk = mpc.check(cand, warm[0], warm[0], warm[-1], lines, obs)
     assert chk.ok, chk.summary()
     # the head moved with the solution, the blocked tail stayed with the warm start
-    assert np.abs(cand[1:10] - warm[1:10]).max() > 0.5 * np.abs(good.states[1:10] - warm[1:10]).max()
+    assert (
+        np.abs(cand[1:10] - warm[1:10]).max() > 0.5 * np.abs(good.states[1:10] - warm[1:10]).max()
+    )
     assert np.array_equal(cand[n - 1], warm[n - 1])
 
 

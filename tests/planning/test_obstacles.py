@@ -9,8 +9,22 @@ from hypothesis import strategies as st
 
 from polyhop.planning.obstacles import ObstacleSet
 
-FIELDS = ("vertices", "counts", "normals", "offsets", "aabb", "vx", "vy", "nx", "ny", "h",
-          "xmin", "ymin", "xmax", "ymax")
+FIELDS = (
+    "vertices",
+    "counts",
+    "normals",
+    "offsets",
+    "aabb",
+    "vx",
+    "vy",
+    "nx",
+    "ny",
+    "h",
+    "xmin",
+    "ymin",
+    "xmax",
+    "ymax",
+)
 
 
 def _ngon(rng, n: int, centre) -> np.ndarray:
@@ -34,8 +48,10 @@ def _equal(a: ObstacleSet, b: ObstacleSet) -> None:
 @given(st.integers(0, 2**32 - 1), st.sampled_from([0.0, 0.1, 0.179]))
 def test_with_replaced_equals_a_whole_build(seed, margin) -> None:
     rng = np.random.default_rng(seed)
-    polys = [_ngon(rng, int(rng.integers(3, 9)), rng.uniform(0, 5, 2))
-             for _ in range(int(rng.integers(1, 30)))]
+    polys = [
+        _ngon(rng, int(rng.integers(3, 9)), rng.uniform(0, 5, 2))
+        for _ in range(int(rng.integers(1, 30)))
+    ]
     base = ObstacleSet.from_flat(*_flat(polys), margin)
     _equal(base, ObstacleSet.from_polygons(polys, margin))
     moved = rng.choice(len(polys), int(rng.integers(0, min(4, len(polys)) + 1)), replace=False)

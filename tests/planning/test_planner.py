@@ -20,8 +20,9 @@ LIM = ROBOT.reference_limits()
 
 @pytest.fixture(scope="module")
 def planner(tmp_path_factory):
-    cfg = PlannerConfig(graph=GraphConfig(cache_dir=str(tmp_path_factory.mktemp("g")),
-                                          density_per_m2=4.0))
+    cfg = PlannerConfig(
+        graph=GraphConfig(cache_dir=str(tmp_path_factory.mktemp("g")), density_per_m2=4.0)
+    )
     return Planner((0.0, 0.0, 4.0, 4.0), LIM, cfg)
 
 
@@ -42,8 +43,13 @@ def test_free_space_path_starts_and_ends_exactly(planner):
 
 def test_wall_forces_detour_and_contract_holds(planner):
     wall = polygon_from_rect(1.8, 0.0, 2.2, 3.2)
-    scen = generators.Scenario(name="wall", workspace=(0, 0, 4, 4), start=(0.5, 0.5, 0, 0),
-                               goal=(3.5, 0.5, 0, 0), obstacles=(wall,))
+    scen = generators.Scenario(
+        name="wall",
+        workspace=(0, 0, 4, 4),
+        start=(0.5, 0.5, 0, 0),
+        goal=(3.5, 0.5, 0, 0),
+        obstacles=(wall,),
+    )
     r = planner.plan(scen.start, scen.goal, scen.obstacles)
     assert r.ok, r.message
     _, pos, _, _ = r.graph_trajectory.sample(30)
@@ -81,8 +87,13 @@ def test_disconnected_graph_is_reported_as_such(tmp_path, caplog):
     x0, x1 = g.nodes[g.src, 0], g.nodes[g.dst, 0]
     keep = ~((x0 < 2.0) ^ (x1 < 2.0))
     p.csr = EdgeCSR.from_edges(g.n_nodes, g.src[keep], g.dst[keep], g.weights[keep])
-    p.graph = dataclasses.replace(g, src=g.src[keep], dst=g.dst[keep],
-                                  control_points=g.control_points[keep], weights=g.weights[keep])
+    p.graph = dataclasses.replace(
+        g,
+        src=g.src[keep],
+        dst=g.dst[keep],
+        control_points=g.control_points[keep],
+        weights=g.weights[keep],
+    )
     p.geometry = EdgeGeometry.from_control_points(p.graph.control_points)
     p.cutter = Cutter(p.geometry)
     with caplog.at_level("WARNING"):
@@ -106,8 +117,14 @@ def test_moving_start_state_is_respected(planner):
 @pytest.mark.parametrize("seed", range(6))
 def test_forests_meet_the_plan_contract(planner, seed):
     # obstacles apart by a little more than two margins: there is room for the inflated ones
-    scen = generators.forest(20, seed=seed, size_m=4.0, radius_m=(0.08, 0.2), clearance_m=0.4,
-                             min_gap_m=2 * LIM.margin_m + 0.05)
+    scen = generators.forest(
+        20,
+        seed=seed,
+        size_m=4.0,
+        radius_m=(0.08, 0.2),
+        clearance_m=0.4,
+        min_gap_m=2 * LIM.margin_m + 0.05,
+    )
     r = planner.plan(scen.start, scen.goal, scen.obstacles)
     if r.status is PlanStatus.NO_PATH:
         pytest.fail(f"seed {seed}: {r.message}")
@@ -116,6 +133,7 @@ def test_forests_meet_the_plan_contract(planner, seed):
     assert chk.problems(LIM.as_plan_dict()) == [], chk
     # independent geometry reference: shapely distance of the dense curve to every obstacle
     from shapely.geometry import LineString, Polygon
+
     _, pos, _, _ = r.graph_trajectory.sample(80)
     line = LineString(pos)
     assert min(line.distance(Polygon(o)) for o in scen.obstacles) >= LIM.margin_m - 1e-9
@@ -132,8 +150,11 @@ def test_scenario_limits_may_only_tighten_the_robots_unless_a_point_mass_study()
     lim = resolve_limits(ROBOT, scen)
     assert (lim.vmax_mps, lim.amax_mps2, lim.margin_m) == (0.3, 1.0, 0.25)
     assert resolve_limits(ROBOT, generators.boxes(5, seed=1)).vmax_mps == base.vmax_mps
-    for kw, field in (({"vmax_mps": 1e300}, "limits.vmax"), ({"amax_mps2": 3.0}, "limits.amax"),
-                      ({"margin_m": 0.05}, "limits.margin")):
+    for kw, field in (
+        ({"vmax_mps": 1e300}, "limits.vmax"),
+        ({"amax_mps2": 3.0}, "limits.amax"),
+        ({"margin_m": 0.05}, "limits.margin"),
+    ):
         scen = generators.boxes(5, seed=1, **kw)
         with pytest.raises(ScenarioError, match="may only tighten.*--point-mass") as e:
             resolve_limits(ROBOT, scen)
@@ -147,8 +168,9 @@ def test_incremental_cut_plans_exactly_as_the_full_cut(tmp_path):
     removed, everything moved) gives the same plans with the incremental cut as without."""
     graph = GraphConfig(cache_dir=str(tmp_path), density_per_m2=4.0)
     inc = Planner((0.0, 0.0, 4.0, 4.0), LIM, PlannerConfig(graph=graph))
-    full = Planner((0.0, 0.0, 4.0, 4.0), LIM, PlannerConfig(graph=graph,
-                                                              incremental_max_changed=0.0))
+    full = Planner(
+        (0.0, 0.0, 4.0, 4.0), LIM, PlannerConfig(graph=graph, incremental_max_changed=0.0)
+    )
     assert not isinstance(full.cutter, type(inc.cutter))
     scen = generators.forest(40, seed=3, size_m=4.0, radius_m=(0.08, 0.2), clearance_m=0.4)
     rng = np.random.default_rng(0)

@@ -22,12 +22,19 @@ def rest_grid(xs, ys):
     return n
 
 
-@pytest.mark.parametrize("xs, ys, qmax, expected", [
-    (np.linspace(-4, 4, 71), np.linspace(-4, 4, 71), 4.0, 39_480),
-    (-6 + np.sqrt(96 / 7000) * np.arange(103), -4 + np.sqrt(96 / 7000) * np.arange(69), 6.0,
-     55_828),
-    (np.linspace(-6, 6, 103), np.linspace(-4, 4, 69), 6.0, 0),
-])
+@pytest.mark.parametrize(
+    "xs, ys, qmax, expected",
+    [
+        (np.linspace(-4, 4, 71), np.linspace(-4, 4, 71), 4.0, 39_480),
+        (
+            -6 + np.sqrt(96 / 7000) * np.arange(103),
+            -4 + np.sqrt(96 / 7000) * np.arange(69),
+            6.0,
+            55_828,
+        ),
+        (np.linspace(-6, 6, 103), np.linspace(-4, 4, 69), 6.0, 0),
+    ],
+)
 def test_paper_compat_edge_counts(xs, ys, qmax, expected):
     poly = ReachablePolytope.paper_compat(qmax_m=qmax, vmax_mps=qmax)
     src, dst, _ = edges_from_nodes(rest_grid(xs, ys), poly)
@@ -50,20 +57,26 @@ def test_paper_compat_largest_rest_step():
 
 ROBOT = load_robot()
 LIM = ROBOT.reference_limits()
-BOX = (0.0 + LIM.tube_position_m, 0.0 + LIM.tube_position_m, 3.0 - LIM.tube_position_m,
-       3.0 - LIM.tube_position_m)
+BOX = (
+    0.0 + LIM.tube_position_m,
+    0.0 + LIM.tube_position_m,
+    3.0 - LIM.tube_position_m,
+    3.0 - LIM.tube_position_m,
+)
 T = 0.5
-POLY = ReachablePolytope.from_bounds(duration_s=T, position_box=BOX, vmax_mps=LIM.vmax_mps,
-                                     amax_mps2=LIM.amax_mps2)
+POLY = ReachablePolytope.from_bounds(
+    duration_s=T, position_box=BOX, vmax_mps=LIM.vmax_mps, amax_mps2=LIM.amax_mps2
+)
 
 
 def _feasible_pairs(seed, n=4000):
     rng = np.random.default_rng(seed)
-    nodes = np.hstack([rng.uniform(BOX[:2], BOX[2:], (n, 2)),
-                       rng.uniform(-LIM.vmax_mps, LIM.vmax_mps, (n, 2))])
+    nodes = np.hstack(
+        [rng.uniform(BOX[:2], BOX[2:], (n, 2)), rng.uniform(-LIM.vmax_mps, LIM.vmax_mps, (n, 2))]
+    )
     # include rest states and states at the velocity bound (corner cases of the box)
     nodes[: n // 4, 2:] = 0.0
-    nodes[n // 4: n // 3, 2:] = np.sign(nodes[n // 4: n // 3, 2:]) * LIM.vmax_mps
+    nodes[n // 4 : n // 3, 2:] = np.sign(nodes[n // 4 : n // 3, 2:]) * LIM.vmax_mps
     src, dst, _ = edges_from_nodes(nodes, POLY)
     pick = rng.permutation(len(src))[:3000]
     return nodes[src[pick]], nodes[dst[pick]]
@@ -85,8 +98,12 @@ def test_every_feasible_edge_respects_theorem1_bounds_on_dense_samples(seed):
     # input bound: for every error e in the tube box, |K_fb e + K_ff a| <= u_max
     k = ROBOT.tracker
     e_p, e_v = ROBOT.tube.position_m, ROBOT.tube.velocity_mps
-    worst = (k.kp_rad_per_m * e_p + k.kv_rad_per_mps * e_v + k.kvff_rad_per_mps * np.abs(vel).max()
-             + k.kff_rad_per_mps2 * np.abs(acc).max())
+    worst = (
+        k.kp_rad_per_m * e_p
+        + k.kv_rad_per_mps * e_v
+        + k.kvff_rad_per_mps * np.abs(vel).max()
+        + k.kff_rad_per_mps2 * np.abs(acc).max()
+    )
     assert worst <= k.tilt_max_rad + tol
     # workspace shrunk by the tube holds every control point (hence the curve)
     lo, hi = np.array(BOX[:2]), np.array(BOX[2:])
@@ -114,8 +131,12 @@ def test_polytope_rejects_violations():
 def test_search_radii_never_miss_a_feasible_pair():
     rng = np.random.default_rng(1)
     n = 1500
-    nodes = np.hstack([rng.uniform(BOX[:2], BOX[2:], (n, 2)) * 0.3 + 1.0,
-                       rng.uniform(-LIM.vmax_mps, LIM.vmax_mps, (n, 2))])
+    nodes = np.hstack(
+        [
+            rng.uniform(BOX[:2], BOX[2:], (n, 2)) * 0.3 + 1.0,
+            rng.uniform(-LIM.vmax_mps, LIM.vmax_mps, (n, 2)),
+        ]
+    )
     i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
     i, j = i.ravel(), j.ravel()
     brute = POLY.contains(nodes[i], nodes[j]) & (i != j)
@@ -128,11 +149,13 @@ def test_search_radii_never_miss_a_feasible_pair():
 
 def test_bad_bounds_raise():
     with pytest.raises(ValueError, match="empty"):
-        ReachablePolytope.from_bounds(duration_s=T, position_box=(1, 0, 0, 1), vmax_mps=1,
-                                      amax_mps2=1)
+        ReachablePolytope.from_bounds(
+            duration_s=T, position_box=(1, 0, 0, 1), vmax_mps=1, amax_mps2=1
+        )
     with pytest.raises(ValueError, match="vmax_mps"):
-        ReachablePolytope.from_bounds(duration_s=T, position_box=(0, 0, 1, 1), vmax_mps=0,
-                                      amax_mps2=1)
+        ReachablePolytope.from_bounds(
+            duration_s=T, position_box=(0, 0, 1, 1), vmax_mps=0, amax_mps2=1
+        )
 
 
 def test_robot_limits_derivation_and_config_errors():
@@ -141,9 +164,14 @@ def test_robot_limits_derivation_and_config_errors():
     assert lim.vmax_mps == pytest.approx(r.reduced_order.vmax_state_mps - r.tube.velocity_mps)
     # the tilt budget left once the tube error (and the velocity feed-forward) took its share
     assert lim.amax_mps2 == pytest.approx(
-        (r.tracker.tilt_max_rad - r.tracker.kp_rad_per_m * r.tube.position_m
-         - r.tracker.kv_rad_per_mps * r.tube.velocity_mps
-         - r.tracker.kvff_rad_per_mps * lim.vmax_mps) / r.tracker.kff_rad_per_mps2)
+        (
+            r.tracker.tilt_max_rad
+            - r.tracker.kp_rad_per_m * r.tube.position_m
+            - r.tracker.kv_rad_per_mps * r.tube.velocity_mps
+            - r.tracker.kvff_rad_per_mps * lim.vmax_mps
+        )
+        / r.tracker.kff_rad_per_mps2
+    )
     # the margin covers the whole body; for ARCHER the foot, 0.36 m below the torso, sets it
     foot = r.leg.length_m * math.sin(r.tube.tilt_rad) + r.leg.foot_radius_m
     assert r.body_cover_m() == pytest.approx(foot, abs=1e-6)
@@ -157,5 +185,9 @@ def test_robot_limits_derivation_and_config_errors():
     assert upright.body_cover_m() == pytest.approx(wheel, abs=2e-4)
     assert upright.body_cover_m() > r.body.radius_m
     with pytest.raises(ValueError, match="tilt budget"):
-        dataclasses.replace(r, tube=dataclasses.replace(
-            r.tube, velocity_mps=0.5 * r.reduced_order.vmax_state_mps, position_m=100.0))
+        dataclasses.replace(
+            r,
+            tube=dataclasses.replace(
+                r.tube, velocity_mps=0.5 * r.reduced_order.vmax_state_mps, position_m=100.0
+            ),
+        )

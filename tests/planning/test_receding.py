@@ -42,8 +42,9 @@ FOREST_SEEDS = range(50)
 def forest_planner(tmp_path_factory):
     """One graph for every 6 x 6 m forest (the workspace is the same for all seeds)."""
     cache = tmp_path_factory.mktemp("graphs")
-    return Planner((0.0, 0.0, 6.0, 6.0), LIM,
-                   PlannerConfig(graph=GraphConfig(cache_dir=str(cache))))
+    return Planner(
+        (0.0, 0.0, 6.0, 6.0), LIM, PlannerConfig(graph=GraphConfig(cache_dir=str(cache)))
+    )
 
 
 @pytest.fixture(scope="module")
@@ -86,12 +87,14 @@ def test_graph_knots_are_the_subdivided_graph():
 
 
 def test_window_holds_a_resting_goal_only():
-    rest = ReferenceWindow.from_graph(BezierTrajectory.from_states(
-        np.array([[0.0, 0, 0, 0], [0.1, 0, 0, 0]]), 0.5), DT)
+    rest = ReferenceWindow.from_graph(
+        BezierTrajectory.from_states(np.array([[0.0, 0, 0, 0], [0.1, 0, 0, 0]]), 0.5), DT
+    )
     w = rest.states(3, 6)
     assert np.array_equal(w[2:], np.repeat(rest.knots[-1:], 4, axis=0))
-    moving = ReferenceWindow.from_graph(BezierTrajectory.from_states(
-        np.array([[0.0, 0, 0, 0], [0.1, 0, 0.2, 0]]), 0.5), DT)
+    moving = ReferenceWindow.from_graph(
+        BezierTrajectory.from_states(np.array([[0.0, 0, 0, 0], [0.1, 0, 0.2, 0]]), 0.5), DT
+    )
     assert moving.states(0, 6) is not None and moving.states(3, 6) is None
 
 
@@ -109,9 +112,16 @@ def test_refined_forest_plans_meet_the_contract(forest_planner, forest_mpc, seed
 
 def test_refined_maze_plan_meets_the_contract(tmp_path):
     sc = generators.maze(6, 8, seed=1)
-    cfg = PlannerConfig(graph=GraphConfig(
-        segment_duration_s=0.6, density_per_m2=0.0, rest_grid=True,
-        rest_grid_spacing_m=0.4 / 3, rest_grid_origin_m=(0.2, 0.2), cache_dir=str(tmp_path)))
+    cfg = PlannerConfig(
+        graph=GraphConfig(
+            segment_duration_s=0.6,
+            density_per_m2=0.0,
+            rest_grid=True,
+            rest_grid_spacing_m=0.4 / 3,
+            rest_grid_origin_m=(0.2, 0.2),
+            cache_dir=str(tmp_path),
+        )
+    )
     planner = Planner(sc.workspace, LIM, cfg)
     res = planner.plan(sc.start, sc.goal, list(sc.obstacles))
     assert res.ok, res.message
@@ -123,8 +133,9 @@ def test_refined_maze_plan_meets_the_contract(tmp_path):
 
 
 def test_short_path_gets_a_horizon_of_its_own(forest_mpc):
-    graph = BezierTrajectory.from_states(np.array([[1.0, 1.0, 0, 0], [1.1, 1.05, 0.2, 0],
-                                                   [1.25, 1.1, 0, 0]]), 0.5)
+    graph = BezierTrajectory.from_states(
+        np.array([[1.0, 1.0, 0, 0], [1.1, 1.05, 0.2, 0], [1.25, 1.1, 0, 0]]), 0.5
+    )
     out = refine_trajectory(graph, forest_mpc, ObstacleSet.from_polygons([], LIM.margin_m))
     assert out.refined and out.solves == 1 and out.trajectory.n_segments == 10
     assert np.allclose(out.trajectory.evaluate(out.trajectory.duration_s), [1.25, 1.1])
@@ -174,8 +185,16 @@ def _corridor() -> tuple[ObstacleSet, BezierTrajectory]:
     left = polygon_from_rect(0.5, 0.8, 1.05, 2.6)
     right = polygon_from_rect(1.45, 0.8, 2.0, 2.6)
     obs = ObstacleSet.from_polygons([left, right], LIM.margin_m)
-    knots = np.array([[1.25, 0.3, 0, 0], [1.25, 0.6, 0, 0.5], [1.25, 1.1, 0, 0.5],
-                      [1.25, 1.6, 0, 0.5], [1.25, 2.2, 0, 0.5], [1.25, 2.7, 0, 0.0]])
+    knots = np.array(
+        [
+            [1.25, 0.3, 0, 0],
+            [1.25, 0.6, 0, 0.5],
+            [1.25, 1.1, 0, 0.5],
+            [1.25, 1.6, 0, 0.5],
+            [1.25, 2.2, 0, 0.5],
+            [1.25, 2.7, 0, 0.0],
+        ]
+    )
     return obs, BezierTrajectory.from_states(knots, 1.0)
 
 
@@ -197,8 +216,9 @@ def test_driver_for_the_mpc_service():
     xy = np.c_[0.5 + 0.1 * np.arange(11), 0.5 + 0.08 * np.arange(11)]
     way = np.c_[xy, np.zeros_like(xy)]  # rest-to-rest edges, like a rest-grid graph path
     graph = BezierTrajectory.from_states(way, 0.5)
-    path = SimpleNamespace(plan_id=1, t0_s=10.0, control_points_m=graph.control_points,
-                           durations_s=graph.durations_s)
+    path = SimpleNamespace(
+        plan_id=1, t0_s=10.0, control_points_m=graph.control_points, durations_s=graph.durations_s
+    )
     polys = [polygon_from_rect(1.0, 0.2, 1.5, 0.6)]
     obs = ObstacleSet.from_polygons(polys, LIM.margin_m)
     assert driver.update(10.0, way[0], None, obs) is None
@@ -213,8 +233,9 @@ def test_driver_for_the_mpc_service():
         if last_value is not None:  # the reference at "now" moves continuously
             assert np.linalg.norm(value - last_value) < 0.05
         last_value = value
-        assert not segments_hit(traj.control_points,
-                                ObstacleSet.from_polygons(polys, LIM.margin_m)).any()
+        assert not segments_hit(
+            traj.control_points, ObstacleSet.from_polygons(polys, LIM.margin_m)
+        ).any()
     assert driver.horizon.counts.get("ok", 0) > 100
 
 
@@ -225,25 +246,31 @@ def test_driver_follows_the_graph_path_while_no_chain_is_certified():
     driver = make_driver(robot, LIM, workspace=(0.0, 0.0, 3.0, 3.0))
     xy = np.c_[0.5 + 0.1 * np.arange(11), 0.5 + 0.08 * np.arange(11)]
     graph = BezierTrajectory.from_states(np.c_[xy, np.zeros_like(xy)], 0.5)
-    path = SimpleNamespace(plan_id=1, t0_s=10.0, control_points_m=graph.control_points,
-                           durations_s=graph.durations_s)
+    path = SimpleNamespace(
+        plan_id=1, t0_s=10.0, control_points_m=graph.control_points, durations_s=graph.durations_s
+    )
     blocking = [polygon_from_rect(0.95, 0.85, 1.05, 0.95)]  # on the path at 2.5 s
-    assert segments_hit(graph.control_points,
-                        ObstacleSet.from_polygons(blocking, LIM.margin_m)).any()
+    assert segments_hit(
+        graph.control_points, ObstacleSet.from_polygons(blocking, LIM.margin_m)
+    ).any()
     for now in (10.0, 10.23, 10.5):
-        out = driver.update(now, xy[0], path,
-                            ObstacleSet.from_polygons(blocking, LIM.margin_m))
+        out = driver.update(now, xy[0], path, ObstacleSet.from_polygons(blocking, LIM.margin_m))
         assert out is not None and out.status == "fallback", now
         assert "graph path" in out.message
         traj = BezierTrajectory(out.control_points_m, out.durations_s)
         assert out.t0_s <= now <= out.t0_s + DT + 1e-9  # starts with the step being tracked
         for t in (now, now + 0.37, now + 2.0):  # it is the graph path, on the path's clock
-            np.testing.assert_allclose(traj.evaluate(t - out.t0_s), graph.evaluate(t - 10.0),
-                                       atol=1e-12)
+            np.testing.assert_allclose(
+                traj.evaluate(t - out.t0_s), graph.evaluate(t - 10.0), atol=1e-12
+            )
     assert driver.horizon.counts["graph"] == 3
     # the obstacle moves away: the next tick certifies a chain of the same path again
-    out = driver.update(10.6, xy[0], path, ObstacleSet.from_polygons(
-        [polygon_from_rect(2.5, 0.1, 2.8, 0.3)], LIM.margin_m))
+    out = driver.update(
+        10.6,
+        xy[0],
+        path,
+        ObstacleSet.from_polygons([polygon_from_rect(2.5, 0.1, 2.8, 0.3)], LIM.margin_m),
+    )
     assert out.status in ("ok", "fallback") and out.mpc is not None
     assert out.mpc.trajectory is not None
 
@@ -279,8 +306,7 @@ def test_measured_initial_constraint_keeps_x0_in_the_tube_and_the_reference_feas
     last = None
     for k in range(60):
         now = 0.05 * k  # twice per step: the step being tracked is re-solved as well
-        tr = None if last is None else BezierTrajectory(last.control_points_m,
-                                                        last.durations_s)
+        tr = None if last is None else BezierTrajectory(last.control_points_m, last.durations_s)
         if tr is None:
             x = graph_knots(graph, DT)[0]
         else:  # the robot near the last reference, within 0.7 of the tube
@@ -292,8 +318,9 @@ def test_measured_initial_constraint_keeps_x0_in_the_tube_and_the_reference_feas
         assert max(traj.continuity_error()) < 1e-9
         assert check(traj, ref.t0_s, now, obs, env).ok
         if last is not None:  # the reference at now moves continuously
-            assert np.linalg.norm(traj.evaluate(now - ref.t0_s) - tr.evaluate(now - last.t0_s)
-                                  ) < 0.03
+            assert (
+                np.linalg.norm(traj.evaluate(now - ref.t0_s) - tr.evaluate(now - last.t0_s)) < 0.03
+            )
         last = ref
     assert rh.counts.get("ic_outside", 0) == 0
     # a robot 5 tubes off: not in its tube, not certified by MPC_ic
@@ -304,14 +331,16 @@ def test_measured_initial_constraint_keeps_x0_in_the_tube_and_the_reference_feas
 
 
 def test_measured_initial_constraint_box_follows_the_measurement():
-    rh = RecedingHorizon(Mpc(CFG, LIM, (0.05, 0.05, 2.95, 2.95)),
-                         tube=np.array([0.05, 0.05, 0.3, 0.3]))
+    rh = RecedingHorizon(
+        Mpc(CFG, LIM, (0.05, 0.05, 2.95, 2.95)), tube=np.array([0.05, 0.05, 0.3, 0.3])
+    )
     graph = BezierTrajectory.from_states(np.array([[1.0, 1.0, 0, 0], [1.5, 1.0, 0, 0.0]]), 1.0)
     rh.set_path(graph, 10.0)
     x0, box = rh._initial_box(3, (10.25, np.array([1.1, 1.0, 0.4, 0.0])))
     delta = 0.05  # knot 3 is at 10.3 s
     np.testing.assert_allclose(x0, [1.1 + 0.4 * delta, 1.0, 0.4, 0.0])
-    np.testing.assert_allclose(box, [0.05 + 0.5 * LIM.amax_mps2 * delta**2] * 2
-                               + [0.3 + LIM.amax_mps2 * delta] * 2)
+    np.testing.assert_allclose(
+        box, [0.05 + 0.5 * LIM.amax_mps2 * delta**2] * 2 + [0.3 + LIM.amax_mps2 * delta] * 2
+    )
     nominal = RecedingHorizon(Mpc(CFG, LIM, (0.05, 0.05, 2.95, 2.95)))
     assert nominal._initial_box(3, (10.25, np.zeros(4))) == (None, None)

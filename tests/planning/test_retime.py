@@ -64,8 +64,16 @@ FIELD = (0.0, 0.0, 6.0, 6.0)
 
 
 def _judged(traj, sc, lim=BENCH):
-    j = judge(traj, obstacles=sc.obstacles, margin_m=lim.margin_m, vmax_mps=lim.vmax_mps,
-              amax_mps2=lim.amax_mps2, start=sc.start, goal=sc.goal, workspace=sc.workspace)
+    j = judge(
+        traj,
+        obstacles=sc.obstacles,
+        margin_m=lim.margin_m,
+        vmax_mps=lim.vmax_mps,
+        amax_mps2=lim.amax_mps2,
+        start=sc.start,
+        goal=sc.goal,
+        workspace=sc.workspace,
+    )
     assert j.ok, j.failures
     return j
 
@@ -73,10 +81,13 @@ def _judged(traj, sc, lim=BENCH):
 @pytest.fixture(scope="module")
 def field_planners(tmp_path_factory):
     """One 6 x 6 m graph, searched for time (re-timed) and for length (the graph path)."""
-    g = GraphConfig(cache_dir=str(tmp_path_factory.mktemp("g")), segment_duration_s=0.8,
-                    density_per_m2=2.0)
-    return {o: Planner(FIELD, BENCH, PlannerConfig(graph=g, objective=o))
-            for o in ("time", "length", "weighted")}
+    g = GraphConfig(
+        cache_dir=str(tmp_path_factory.mktemp("g")), segment_duration_s=0.8, density_per_m2=2.0
+    )
+    return {
+        o: Planner(FIELD, BENCH, PlannerConfig(graph=g, objective=o))
+        for o in ("time", "length", "weighted")
+    }
 
 
 @given(length=st.floats(0.05, 30.0), vmax=st.floats(0.1, 3.0), amax=st.floats(0.1, 5.0))
@@ -111,8 +122,13 @@ def test_right_angle_turn_between_its_closed_form_bounds(field_planners):
     """Down a 1.2 m wide corridor and right: no path beats the per-axis bang-bang of the longer
     leg, and stopping at the corner (two bang-bangs) is what rounding it must beat."""
     wall = np.array([[1.6, 1.6], [6.0, 1.6], [6.0, 6.0], [1.6, 6.0]])
-    sc = Scenario(name="turn", workspace=FIELD, start=(0.8, 5.4, 0, 0), goal=(5.4, 0.8, 0, 0),
-                  obstacles=(wall,))
+    sc = Scenario(
+        name="turn",
+        workspace=FIELD,
+        start=(0.8, 5.4, 0, 0),
+        goal=(5.4, 0.8, 0, 0),
+        obstacles=(wall,),
+    )
     obs = ObstacleSet.from_polygons([wall], BENCH.margin_m)
     r = field_planners["weighted"].plan(sc.start, sc.goal, obs)
     assert r.ok and r.retime.retimed, r.message
@@ -124,7 +140,9 @@ def test_right_angle_turn_between_its_closed_form_bounds(field_planners):
     _judged(r.trajectory, sc)
 
 
-@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(
+    max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
 @given(seed=st.integers(0, 10_000), n=st.integers(0, 25))
 def test_every_retimed_piece_is_certified_and_never_slower_than_length(field_planners, seed, n):
     """Random clutter: every re-timed piece inside F and G and missing every inflated obstacle
@@ -139,8 +157,7 @@ def test_every_retimed_piece_is_certified_and_never_slower_than_length(field_pla
     for o in ("time", "weighted"):
         r = by[o]
         assert r.ok, r.message
-        _certified(r.trajectory, np.asarray(sc.start), np.asarray(sc.goal), obs,
-                   field_planners[o])
+        _certified(r.trajectory, np.asarray(sc.start), np.asarray(sc.goal), obs, field_planners[o])
         _judged(r.trajectory, sc)
     assert by["time"].trajectory.duration_s <= by["length"].trajectory.duration_s + 1e-9
 
@@ -154,14 +171,22 @@ def test_speed_and_accel_fractions_bound_the_plan(speed, accel, tmp_path):
     sc = generators.forest(12, seed=3, size_m=FIELD[2], clearance_m=0.8)
     obs = ObstacleSet.from_polygons(list(sc.obstacles), BENCH.margin_m)
     full = Planner(FIELD, BENCH, PlannerConfig(graph=g)).plan(sc.start, sc.goal, obs)
-    cfg = load_config(PlannerConfig, CONFIG_DIR / "planner" / "default.yaml", overrides=[
-        f"graph.cache_dir={tmp_path}", "graph.segment_duration_s=0.8",
-        "graph.density_per_m2=2.0", f"retime.speed_fraction={speed}",
-        f"retime.accel_fraction={accel}"])
+    cfg = load_config(
+        PlannerConfig,
+        CONFIG_DIR / "planner" / "default.yaml",
+        overrides=[
+            f"graph.cache_dir={tmp_path}",
+            "graph.segment_duration_s=0.8",
+            "graph.density_per_m2=2.0",
+            f"retime.speed_fraction={speed}",
+            f"retime.accel_fraction={accel}",
+        ],
+    )
     r = Planner(FIELD, BENCH, cfg).plan(sc.start, sc.goal, obs)
     assert full.ok and r.ok and r.retime.retimed, r.message
-    scaled = ReferenceLimits(vmax_mps=speed * BENCH.vmax_mps,
-                             amax_mps2=accel * BENCH.amax_mps2, margin_m=BENCH.margin_m)
+    scaled = ReferenceLimits(
+        vmax_mps=speed * BENCH.vmax_mps, amax_mps2=accel * BENCH.amax_mps2, margin_m=BENCH.margin_m
+    )
     _judged(r.trajectory, sc, scaled)
     assert full.trajectory.duration_s < r.trajectory.duration_s < r.graph_trajectory.duration_s
 

@@ -38,12 +38,14 @@ MARGIN = 0.12
 
 
 def inflated(poly: np.ndarray, margin: float) -> shapely.Geometry:
-    return shapely.MultiPoint((poly[:, None, :] + margin * CORNERS[None]).reshape(-1, 2)
-                              ).convex_hull
+    return shapely.MultiPoint(
+        (poly[:, None, :] + margin * CORNERS[None]).reshape(-1, 2)
+    ).convex_hull
 
 
-def samples_inside(traj: BezierTrajectory, polys: list[np.ndarray], margin: float,
-                   per_segment: int = 40) -> bool:
+def samples_inside(
+    traj: BezierTrajectory, polys: list[np.ndarray], margin: float, per_segment: int = 40
+) -> bool:
     _, pos, _, _ = traj.sample(per_segment)
     pts = shapely.points(pos)
     return any(shapely.intersects(inflated(p, margin), pts).any() for p in polys)
@@ -68,7 +70,8 @@ def box(cx: float, cy: float, h: float) -> np.ndarray:
 
 
 STRAIGHT = BezierTrajectory.from_states(
-    np.array([[0.03 * k, 0.0, 0.3, 0.0] for k in range(51)]), 0.1)  # 0.3 m/s along x for 5 s
+    np.array([[0.03 * k, 0.0, 0.3, 0.0] for k in range(51)]), 0.1
+)  # 0.3 m/s along x for 5 s
 
 
 def test_check_finds_the_first_colliding_piece_and_its_time() -> None:
@@ -83,12 +86,16 @@ def test_check_finds_the_first_colliding_piece_and_its_time() -> None:
 def test_check_catches_each_dynamics_bound() -> None:
     none = ObstacleSet.from_polygons([], MARGIN)
     assert check(STRAIGHT, 0.0, 0.0, none, Envelope(0.29, 1.64)).reason == "velocity"
-    fast_turn = BezierTrajectory(states_to_control_points(np.array([0, 0, 0.3, 0.0]),
-                                                          np.array([0, 0, -0.3, 0.0]), 0.1)[None],
-                                 np.array([0.1]))
+    fast_turn = BezierTrajectory(
+        states_to_control_points(np.array([0, 0, 0.3, 0.0]), np.array([0, 0, -0.3, 0.0]), 0.1)[
+            None
+        ],
+        np.array([0.1]),
+    )
     assert check(fast_turn, 0.0, 0.0, none, ENV).reason == "acceleration"
-    assert check(STRAIGHT, 0.0, 0.0, none, Envelope(0.4, 1.64, (-1, -1, 1.0, 1))).reason \
-        == "workspace"
+    assert (
+        check(STRAIGHT, 0.0, 0.0, none, Envelope(0.4, 1.64, (-1, -1, 1.0, 1))).reason == "workspace"
+    )
 
 
 def test_check_covers_the_held_points_outside_the_curve() -> None:
@@ -129,8 +136,9 @@ def test_piece_violations_are_the_reachable_polytope_rows(seed: int) -> None:
     x0 = rng.uniform([-1, -1, -0.5, -0.5], [1, 1, 0.5, 0.5], (200, 4))
     x1 = rng.uniform([-1, -1, -0.5, -0.5], [1, 1, 0.5, 0.5], (200, 4))
     bx = (-0.9, -0.9, 0.9, 0.9)
-    poly = ReachablePolytope.from_bounds(duration_s=t, position_box=bx, vmax_mps=0.4,
-                                         amax_mps2=1.64)
+    poly = ReachablePolytope.from_bounds(
+        duration_s=t, position_box=bx, vmax_mps=0.4, amax_mps2=1.64
+    )
     inside = poly.contains(x0, x1)
     cp = states_to_control_points(x0, x1, t)
     v, a, w = piece_violations(cp, np.full(200, t), Envelope(0.4, 1.64, bx))
@@ -170,8 +178,15 @@ def test_braking_segment_is_the_stop_at_the_acceleration_limit() -> None:
     assert t0 > 0 and np.all(cp0 == [1.0, 2.0])  # from rest: a hold
 
 
-def _assert_stop(stop, traj: BezierTrajectory, t0: float, now: float, polys, env: Envelope,
-                 margin: float = MARGIN) -> None:
+def _assert_stop(
+    stop,
+    traj: BezierTrajectory,
+    t0: float,
+    now: float,
+    polys,
+    env: Envelope,
+    margin: float = MARGIN,
+) -> None:
     s = stop.trajectory
     assert stop.t0_s == now
     np.testing.assert_allclose(state_at(s, now, now), state_at(traj, t0, now), atol=1e-9)
@@ -182,8 +197,9 @@ def _assert_stop(stop, traj: BezierTrajectory, t0: float, now: float, polys, env
     np.testing.assert_allclose(vel[-1], 0.0, atol=1e-12)  # at rest at its end
     # the prefix is the reference itself up to the braking instant
     tp = np.linspace(now, stop.brake_s, 25)
-    np.testing.assert_allclose(s.evaluate(tp - now), [state_at(traj, t0, t)[:2] for t in tp],
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        s.evaluate(tp - now), [state_at(traj, t0, t)[:2] for t in tp], atol=1e-9
+    )
     if stop.certified:
         assert not samples_inside(s, polys, margin)
 
@@ -223,8 +239,9 @@ def test_stop_brakes_later_when_braking_now_would_hit() -> None:
     obs = ObstacleSet.from_polygons([wall], 0.0)
     assert check(traj, 0.0, 0.0, obs, ENV).ok  # the reference itself passes above the wall
     brake_now, _ = braking_segment(x[0], ENV.amax_mps2)
-    assert not check(BezierTrajectory(brake_now[None], np.ones(1)), 0.0, 0.0, obs,
-                     Envelope(10.0, 100.0)).ok
+    assert not check(
+        BezierTrajectory(brake_now[None], np.ones(1)), 0.0, 0.0, obs, Envelope(10.0, 100.0)
+    ).ok
     stop = certified_stop(traj, 0.0, 0.0, obs, ENV, step_s=0.05)
     assert stop.certified, stop.detail
     assert stop.brake_s == pytest.approx(0.05)
@@ -276,14 +293,19 @@ def test_a_reference_at_the_acceleration_limit_passes_at_any_instant():
     for k in range(20):  # constant acceleration a along x for 2 s, then -a
         acc = a if k < 10 else -a
         p, v = x[-1][:2], x[-1][2:]
-        x.append(np.r_[p + v * 0.1 + 0.5 * np.array([acc, 0.0]) * 0.01,
-                       v + np.array([acc, 0.0]) * 0.1])
+        x.append(
+            np.r_[p + v * 0.1 + 0.5 * np.array([acc, 0.0]) * 0.01, v + np.array([acc, 0.0]) * 0.1]
+        )
     traj = BezierTrajectory.from_states(np.array(x), 0.1)
     env = Envelope(0.4 * 10, a)  # velocity is not the point here
     none = ObstacleSet.from_polygons([], MARGIN)
     assert check(traj, 0.0, 0.0, none, env).ok
-    bad = [now for knot in np.arange(1, 20) * 0.1 for now in knot - np.array([1e-6, 1e-4, 1e-3])
-           if not check(traj, 0.0, float(now), none, env, horizon_s=1.0).ok]
+    bad = [
+        now
+        for knot in np.arange(1, 20) * 0.1
+        for now in knot - np.array([1e-6, 1e-4, 1e-3])
+        if not check(traj, 0.0, float(now), none, env, horizon_s=1.0).ok
+    ]
     assert bad == []
     for now in (0.0999, 0.999, 1.4999):
         stop = certified_stop(traj, 0.0, now, none, env, step_s=0.05)

@@ -35,11 +35,13 @@ def strictly_convex(p: np.ndarray) -> bool:
     return bool(np.all(cross > 1e-9) or np.all(cross < -1e-9))
 
 
-def scene(seed: int, n_obs: int = 12, n_seg: int = 30, field: float = 4.0,
-          dyadic: bool = False) -> tuple[np.ndarray, list[np.ndarray]]:
+def scene(
+    seed: int, n_obs: int = 12, n_seg: int = 30, field: float = 4.0, dyadic: bool = False
+) -> tuple[np.ndarray, list[np.ndarray]]:
     rng = np.random.default_rng(seed)
-    polys = [random_convex(rng, rng.uniform(0, field, 2), rng.uniform(0.1, 0.4))
-             for _ in range(n_obs)]
+    polys = [
+        random_convex(rng, rng.uniform(0, field, 2), rng.uniform(0.1, 0.4)) for _ in range(n_obs)
+    ]
     cp = rng.uniform(0, field, (n_seg, 1, 2)) + rng.normal(0, 0.05, (n_seg, 4, 2))
     if dyadic:  # touching configurations become exact and common
         cp = np.round(cp * 32) / 32
@@ -63,8 +65,9 @@ def sample_inside(rng, lines, s: int, count: int) -> np.ndarray:
 
 
 @settings(**SETTINGS)
-@given(seed=st.integers(0, 2**31 - 1), margin=st.sampled_from([0.0, 0.1, 0.125]),
-       dyadic=st.booleans())
+@given(
+    seed=st.integers(0, 2**31 - 1), margin=st.sampled_from([0.0, 0.1, 0.125]), dyadic=st.booleans()
+)
 def test_pair_hits_of_every_pair_is_the_hit_matrix(seed, margin, dyadic):
     """The MPC's per-pair form (its own broad phase, the six-line axes) against the cut's
     matrix form (the hull's own edges); both are checked against shapely in test_cut.py."""
@@ -76,8 +79,12 @@ def test_pair_hits_of_every_pair_is_the_hit_matrix(seed, margin, dyadic):
 
 
 @settings(**SETTINGS)
-@given(seed=st.integers(0, 2**31 - 1), margin=st.sampled_from([0.0, 0.1]),
-       dyadic=st.booleans(), many=st.booleans())
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    margin=st.sampled_from([0.0, 0.1]),
+    dyadic=st.booleans(),
+    many=st.booleans(),
+)
 def test_collisions_is_the_exact_cut_on_both_broad_phases(seed, margin, dyadic, many):
     """Few segments take the chunked scan, many the uniform grid: both give the cut's answer
     (any obstacle meeting the segment's hull), ``only`` included."""
@@ -92,8 +99,12 @@ def test_collisions_is_the_exact_cut_on_both_broad_phases(seed, margin, dyadic, 
 
 
 @settings(**SETTINGS)
-@given(seed=st.integers(0, 2**31 - 1), margin=st.sampled_from([0.05, 0.1]),
-       near=st.sampled_from([0.1, 0.3, 0.6]), k=st.integers(1, 6))
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    margin=st.sampled_from([0.05, 0.1]),
+    near=st.sampled_from([0.1, 0.3, 0.6]),
+    k=st.integers(1, 6),
+)
 def test_lines_separate_and_any_point_satisfying_them_is_safe(seed, margin, near, k):
     cp, polys = scene(seed, n_obs=25)
     obs = ObstacleSet.from_polygons(polys, margin)
@@ -140,9 +151,12 @@ def test_two_obstacles_on_both_sides_of_a_step():
 
 
 def test_crowded_step_shrinks_its_trust_box():
-    polys = [polygon_from_rect(x, y, x + 0.1, y + 0.1)
-             for x in np.arange(-0.6, 0.7, 0.3) for y in np.arange(-0.6, 0.7, 0.3)
-             if max(abs(x + 0.05), abs(y + 0.05)) > 0.2]
+    polys = [
+        polygon_from_rect(x, y, x + 0.1, y + 0.1)
+        for x in np.arange(-0.6, 0.7, 0.3)
+        for y in np.arange(-0.6, 0.7, 0.3)
+        if max(abs(x + 0.05), abs(y + 0.05)) > 0.2
+    ]
     obs = ObstacleSet.from_polygons(polys, 0.02)
     cp = np.full((1, 4, 2), 0.0) + np.array([[0.0, 0.0], [0.01, 0.0], [0.02, 0.0], [0.03, 0.0]])
     lines = separating_lines(cp, obs, near_m=0.5, max_lines=3)
@@ -155,8 +169,12 @@ def test_crowded_step_shrinks_its_trust_box():
 
 def test_colliding_warm_start_is_reported():
     obs = ObstacleSet.from_polygons([polygon_from_rect(0.0, 0.0, 1.0, 1.0)], 0.1)
-    cp = np.array([[[0.5, 1.05], [0.6, 1.05], [0.7, 1.05], [0.8, 1.05]],
-                   [[0.5, 1.5], [0.6, 1.5], [0.7, 1.5], [0.8, 1.5]]])
+    cp = np.array(
+        [
+            [[0.5, 1.05], [0.6, 1.05], [0.7, 1.05], [0.8, 1.05]],
+            [[0.5, 1.5], [0.6, 1.5], [0.7, 1.5], [0.8, 1.5]],
+        ]
+    )
     lines = separating_lines(cp, obs, near_m=0.3, max_lines=2)
     assert lines.collided.tolist() == [True, False]
 
@@ -177,8 +195,9 @@ def test_no_obstacles_and_bad_arguments():
 
 @settings(**SETTINGS)
 @given(seed=st.integers(0, 10_000), margin=st.floats(0.0, 0.3))
-def test_axis_table_is_unit_and_its_support_is_the_inflated_polygons(seed: int,
-                                                                   margin: float) -> None:
+def test_axis_table_is_unit_and_its_support_is_the_inflated_polygons(
+    seed: int, margin: float
+) -> None:
     """``ObstacleSet.axes``: unit axes and ``min_Q a·q`` against the explicit inflated hull."""
     rng = np.random.default_rng(seed)
     polys = [random_convex(rng, rng.uniform(-3, 3, 2), rng.uniform(0.1, 1.0)) for _ in range(5)]

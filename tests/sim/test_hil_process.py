@@ -36,8 +36,9 @@ def hil(tmp_path):
 
 def test_controller_hops_the_hil_robot_over_udp(robot, hil):
     proc, robot_port, controller_port, stats_path, key = hil
-    link = make_link(UdpLinkConfig(robot_port=robot_port, bind_port=controller_port,
-                                   key_file=key), robot)
+    link = make_link(
+        UdpLinkConfig(robot_port=robot_port, bind_port=controller_port, key_file=key), robot
+    )
     with link:
         first = None
         t0 = time.monotonic()

@@ -34,8 +34,15 @@ def test_hops_in_place_for_20_s(robot):
 
 
 def _open_field(goal):
-    return scenario_from_dict({"name": "open", "workspace": [-1, -1, 3, 1], "start": [0, 0, 0, 0],
-                               "goal": goal, "obstacles": []})
+    return scenario_from_dict(
+        {
+            "name": "open",
+            "workspace": [-1, -1, 3, 1],
+            "start": [0, 0, 0, 0],
+            "goal": goal,
+            "obstacles": [],
+        }
+    )
 
 
 def test_straight_2m_at_the_velocity_limit(robot):
@@ -43,8 +50,7 @@ def test_straight_2m_at_the_velocity_limit(robot):
     v, a = lim.vmax_mps, lim.amax_mps2
     ta = v / a
     cruise = (2.0 - v * ta) / v
-    traj = chain_from_accelerations((0, 0, 0, 0), [(ta, (a, 0)), (cruise, (0, 0)),
-                                                   (ta, (-a, 0))])
+    traj = chain_from_accelerations((0, 0, 0, 0), [(ta, (a, 0)), (cruise, (0, 0)), (ta, (-a, 0))])
     assert traj.evaluate(traj.duration_s)[0] == pytest.approx(2.0)
     out = run_track(robot, _open_field([2.0, 0.0, 0.0, 0.0]), traj)
     s = out.summary
@@ -87,5 +93,13 @@ def test_configured_tube_contains_the_measured_one(robot):
     assert t["tilt_rad"] <= robot.tube.tilt_rad
     assert robot.reference_limits().margin_m == robot.body_cover_m() + robot.tube.position_m
     names = {c["name"] for c in res["cases"]}
-    assert {"hold", "line_x", "line_y", "diagonal", "slalom", "stop_and_go",
-            "retimed_forest", "retimed_reversal"} <= names
+    assert {
+        "hold",
+        "line_x",
+        "line_y",
+        "diagonal",
+        "slalom",
+        "stop_and_go",
+        "retimed_forest",
+        "retimed_reversal",
+    } <= names

@@ -15,8 +15,13 @@ TRI = [[-1.5, 0.5], [-1.0, 0.5], [-1.2, 1.0]]
 
 
 def _scenario(**kw):
-    d = {"name": "unit", "workspace": [-2, -2, 2, 2], "start": [0, 0, 0, 0],
-         "goal": [1.5, -1.5, 0, 0], "obstacles": [SQUARE, TRI]}
+    d = {
+        "name": "unit",
+        "workspace": [-2, -2, 2, 2],
+        "start": [0, 0, 0, 0],
+        "goal": [1.5, -1.5, 0, 0],
+        "obstacles": [SQUARE, TRI],
+    }
     d.update(kw)
     return scenario_from_dict(d)
 
@@ -32,10 +37,21 @@ def _id(m, kind, name):
     return mujoco.mj_name2id(m, kind, name)
 
 
-@pytest.mark.parametrize("overrides", [(), ("sim.timestep_s=0.002", "sim.torso_mass_kg=5.0",
-                                        "sim.wheel_spin_inertia_kgm2=0.001",
-                                        "wheels.torque_max_nm=1.5", "leg.stroke_m=0.08",
-                                        "leg.spring_n_per_m=9000.0", "body.radius_m=0.06")])
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        (),
+        (
+            "sim.timestep_s=0.002",
+            "sim.torso_mass_kg=5.0",
+            "sim.wheel_spin_inertia_kgm2=0.001",
+            "wheels.torque_max_nm=1.5",
+            "leg.stroke_m=0.08",
+            "leg.spring_n_per_m=9000.0",
+            "body.radius_m=0.06",
+        ),
+    ],
+)
 def test_the_model_is_built_from_the_robot_config(overrides):
     """Every number of the MJCF comes from the robot config (the shipped one, and one with
     other values): nothing is written into the model twice."""
@@ -49,7 +65,8 @@ def test_the_model_is_built_from_the_robot_config(overrides):
         assert m.opt.timestep == pytest.approx(c.timestep_s)
         torso = _id(m, mujoco.mjtObj.mjOBJ_BODY, "torso")
         assert m.body_subtreemass[torso] == pytest.approx(
-            c.torso_mass_kg + 3 * c.wheel_mass_kg + c.foot_mass_kg)
+            c.torso_mass_kg + 3 * c.wheel_mass_kg + c.foot_mass_kg
+        )
         np.testing.assert_allclose(m.body_inertia[torso], c.torso_inertia_kgm2)
         # wheels: hinge axes along their centre vectors, torque limits, spin inertia
         mujoco.mj_forward(m, sim.data)
@@ -59,8 +76,10 @@ def test_the_model_is_built_from_the_robot_config(overrides):
             b = m.jnt_bodyid[j]
             world_axis = sim.data.xmat[b].reshape(3, 3) @ m.jnt_axis[j]
             np.testing.assert_allclose(world_axis, axes[:, i], atol=1e-9)
-            np.testing.assert_allclose(sorted(m.body_inertia[b]), sorted(
-                [c.wheel_transverse_inertia_kgm2] * 2 + [c.wheel_spin_inertia_kgm2]))
+            np.testing.assert_allclose(
+                sorted(m.body_inertia[b]),
+                sorted([c.wheel_transverse_inertia_kgm2] * 2 + [c.wheel_spin_inertia_kgm2]),
+            )
             a = _id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"wheel_{i}")
             t = robot.wheels.torque_max_nm
             np.testing.assert_allclose(m.actuator_ctrlrange[a], [-t, t])
@@ -68,8 +87,9 @@ def test_the_model_is_built_from_the_robot_config(overrides):
         np.testing.assert_allclose(m.jnt_range[foot], [0.0, robot.leg.stroke_m])
         assert m.jnt_stiffness[foot] == pytest.approx(robot.leg.spring_n_per_m)
         g = _id(m, mujoco.mjtObj.mjOBJ_GEOM, "torso_geom")
-        np.testing.assert_allclose(m.geom_size[g][:2],
-                                   [robot.body.radius_m, robot.body.height_m / 2])
+        np.testing.assert_allclose(
+            m.geom_size[g][:2], [robot.body.radius_m, robot.body.height_m / 2]
+        )
     finally:
         sim.close()
 
@@ -82,8 +102,9 @@ def test_obstacles_are_prisms_where_the_polygons_are(sim, robot):
         np.testing.assert_allclose(centre[:2], np.mean(poly, axis=0), atol=0.03)
         assert centre[2] == pytest.approx(robot.sim.obstacle_height_m / 2, abs=1e-6)
     tall = HopperSim(robot, _scenario(), obstacle_height_m=0.5)
-    assert tall.data.geom_xpos[_id(tall.model, mujoco.mjtObj.mjOBJ_GEOM, "obstacle_0")][2] \
-        == pytest.approx(0.25, abs=1e-6)
+    assert tall.data.geom_xpos[_id(tall.model, mujoco.mjtObj.mjOBJ_GEOM, "obstacle_0")][
+        2
+    ] == pytest.approx(0.25, abs=1e-6)
 
 
 def test_contacts_and_scripted_moves(sim):
@@ -161,8 +182,10 @@ def test_the_leg_touches_obstacles_but_not_the_floor(robot):
         sim.reset(start_xy=(0.0, 0.0), height_m=0.2)
         mujoco.mj_forward(sim.model, sim.data)
         floor = _id(sim.model, mujoco.mjtObj.mjOBJ_GEOM, "floor")
-        legs = {_id(sim.model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in ("leg_upper_geom",
-                                                                      "leg_lower_geom")}
+        legs = {
+            _id(sim.model, mujoco.mjtObj.mjOBJ_GEOM, n)
+            for n in ("leg_upper_geom", "leg_lower_geom")
+        }
         for k in range(sim.data.ncon):
             c = sim.data.contact[k]
             assert not ({int(c.geom1), int(c.geom2)} & legs and floor in (c.geom1, c.geom2))
