@@ -13,6 +13,8 @@ Conventions (the paper §II-B):
 
 All matrices are built for any degree from the Bernstein definitions; the cubic closed forms
 in the paper are what the tests compare against.
+
+The mathematics and what differs from the paper: docs/design.md §1.
 """
 
 from __future__ import annotations

@@ -33,6 +33,8 @@ C-contiguous arrays with pairs as the long trailing axis, except the per-edge
 records gathered per pair, which are row-major and 64-byte aligned: one cache line for the
 control points, two for the hull normals (gathered only for pairs the obstacle normals did not
 separate), instead of one miss per field.
+
+The mathematics and what differs from the paper: docs/design.md §3.
 """
 
 from __future__ import annotations

@@ -7,6 +7,8 @@ within a Chebyshev radius (:meth:`ReachablePolytope.search_radii`), so no dense 
 
 The graph depends only on the polytope, the workspace and :class:`GraphConfig`; it is cached on
 disk under a hash of all of them.
+
+The mathematics and what differs from the paper: docs/design.md §3.
 """
 
 from __future__ import annotations

@@ -48,6 +48,8 @@ exact separating-axis test against *all* obstacles). An iterate that needs a ble
 counts as a solver failure ("hit its iteration limit with violations"); a failed solver or check
 returns the checked warm start with a ``fallback_*`` status; a warm start that is not feasible
 is ``infeasible_input`` with no trajectory. A trajectory that failed its check is never returned.
+
+The mathematics and what differs from the paper: docs/design.md §5.
 """
 
 from __future__ import annotations

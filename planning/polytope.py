@@ -14,6 +14,8 @@ The paper-compatibility rows (``paper_compat``) reproduce how the authors' code 
 ("diamond" rows ``±c1 (q_j - q̄) ± c2 q̈_j <= 1``) for regression against their edge counts.
 
 State layout everywhere: ``x = [p_x, p_y, v_x, v_y]`` (positions of all axes, then velocities).
+
+The mathematics and what differs from the paper: docs/design.md §2.
 """
 
 from __future__ import annotations

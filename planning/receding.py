@@ -43,6 +43,8 @@ pieces share their boundary state, and the last one ends at ``x_N = r_N`` = the 
 A single solve over the whole path was the alternative; it needs a QP structure per plan length
 and, with hundreds of steps, many more ADMM iterations, while the receding solves reuse the
 50-step structure the robot runs.
+
+The mathematics and what differs from the paper: docs/design.md §5.
 """
 
 from __future__ import annotations

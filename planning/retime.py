@@ -30,6 +30,8 @@ along it:
 Only the part of the path between rest states is re-timed: a path that starts moving (a
 stitched replan) keeps its graph edges up to its first node at rest, one that ends moving keeps
 them from its last.
+
+The mathematics and what differs from the paper: docs/design.md §4.
 """
 
 from __future__ import annotations

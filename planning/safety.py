@@ -33,6 +33,8 @@ constant acceleration ``-v / T`` are inside the limits by construction, its hull
 from ``p`` to ``p + v T / 2``. Braking points are tried every ``step_s`` from ``now`` along the
 certified prefix (the earliest that works: the shortest stop); the first whose prefix, split piece
 and braking segment all pass :func:`check`'s tests is the stop.
+
+The mathematics and what differs from the paper: docs/design.md §6.
 """
 
 from __future__ import annotations

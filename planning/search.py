@@ -5,6 +5,8 @@ state to every node it can reach with a feasible, collision-free edge (the same 
 cut), and every node that can reach the goal state to the goal, so the path starts and ends
 exactly where asked. Dijkstra runs on ``scipy.sparse.csgraph`` over a CSR matrix assembled from
 arrays that are fixed after the build; per tick only a boolean mask and one extra row change.
+
+The mathematics and what differs from the paper: docs/design.md §3.
 """
 
 from __future__ import annotations
