@@ -30,8 +30,12 @@ demo: venv
 demo-plan: venv
 	$(PY) -m polyhop.cli plan configs/scenarios/demo-forest.yaml --out plan.json --plot plan.png --check
 
+# Two phases: the unit and component tests on both cores, then the whole-stack runs
+# (tests/integration) one at a time with the machine to themselves: on 2 cores a stack run
+# beside the other worker's tests starved its processes (tracking, liveness) now and then.
 test: venv
-	$(PY) -m pytest -q -n 2 tests
+	$(PY) -m pytest -q -n 2 tests --ignore=tests/integration
+	$(PY) -m pytest -q tests/integration
 
 # ruff's lint rules and format, and the import layers (pyproject.toml); all also run in `make test`
 lint: venv
