@@ -17,6 +17,7 @@ from typing import Any, Optional
 
 import yaml
 
+from polyhop.config import DuplicateKeyError, parse_yaml
 from polyhop.deploy.messages import MESSAGE_TYPES
 from polyhop.deploy.registry import REPO_ROOT
 from polyhop.priority import Priority
@@ -168,8 +169,8 @@ def load_graph(path: Path | str = GRAPH_PATH) -> Graph:
     """
     path = Path(path)
     try:
-        doc = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as e:
+        doc = parse_yaml(path.read_text())
+    except (OSError, yaml.YAMLError, DuplicateKeyError) as e:
         raise GraphError(f"{path}: cannot read: {e}") from None
     top = _keys(
         str(path), doc, ("version", "robot", "zenoh", "robot_link", "services"), ("services",)

@@ -228,9 +228,13 @@ def load_calibration(path: str | Path) -> Calibration:
     """
     import yaml
 
+    from polyhop.config import DuplicateKeyError, parse_yaml
+
     src = str(path)
     try:
-        data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
+        data = parse_yaml(Path(path).read_text(encoding="utf-8"))
+    except DuplicateKeyError as e:
+        raise CalibrationError(f"calibration {src!r}: {e}") from None
     except FileNotFoundError:
         raise CalibrationError(f"calibration file {src!r} does not exist") from None
     except OSError as e:

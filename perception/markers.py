@@ -154,9 +154,13 @@ def marker_set_from_floor_markers(
 def _read_yaml(path: str | Path) -> dict:
     import yaml
 
+    from polyhop.config import DuplicateKeyError, parse_yaml
+
     p = Path(path)
     try:
-        data = yaml.safe_load(p.read_text(encoding="utf-8"))
+        data = parse_yaml(p.read_text(encoding="utf-8"))
+    except DuplicateKeyError as e:
+        raise CalibrationError(f"{str(path)!r}: {e}") from None
     except OSError as e:
         raise CalibrationError(f"cannot read {str(path)!r}: {e.strerror or e}") from None
     except yaml.YAMLError as e:

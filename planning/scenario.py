@@ -27,7 +27,6 @@ import json
 import math
 import numbers
 import os
-import re
 import stat
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -36,6 +35,7 @@ from typing import Any, ClassVar
 import numpy as np
 import yaml
 
+from polyhop.config import DuplicateKeyError, parse_json, parse_yaml
 from polyhop.planning.polygon import MAX_OBSTACLES, PolygonError, validate_convex_polygon
 
 __all__ = [
@@ -360,33 +360,6 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
 # ----------------------------------------------------------------------------- YAML / JSON
 
 
-class _Loader(yaml.SafeLoader):
-    """``SafeLoader`` that rejects duplicate keys and reads ``1e-3`` as a float (YAML 1.2)."""
-
-    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
-        self.flatten_mapping(node)
-        seen: set = set()
-        for key_node, _ in node.value:
-            key = self.construct_object(key_node, deep=True)
-            try:
-                duplicate = key in seen
-            except TypeError:  # unhashable: the base class reports it
-                continue
-            if duplicate:
-                raise ScenarioError(
-                    f"duplicate key {key!r} at line {key_node.start_mark.line + 1}", field=str(key)
-                )
-            seen.add(key)
-        return super().construct_mapping(node, deep=deep)
-
-
-_Loader.add_implicit_resolver(
-    "tag:yaml.org,2002:float",
-    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
-    list("-+0123456789."),
-)
-
-
 class _Flow(list):
     """A list that YAML writes on one line (``[a, b, c]``)."""
 
@@ -400,18 +373,11 @@ _Dumper.add_representer(
 )
 
 
-def _json_pairs(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for key, value in pairs:
-        if key in out:
-            raise ScenarioError(f"duplicate key {key!r}", field=key)
-        out[key] = value
-    return out
-
-
 def _parse_json(text: str) -> Any:
     try:
-        return json.loads(text, object_pairs_hook=_json_pairs)
+        return parse_json(text)
+    except DuplicateKeyError as e:
+        raise ScenarioError(str(e), field=str(e.key)) from None
     except json.JSONDecodeError as e:
         raise ScenarioError(
             f"could not parse JSON at line {e.lineno}, column {e.colno}: {e.msg}"
@@ -420,7 +386,9 @@ def _parse_json(text: str) -> Any:
 
 def _parse_yaml(text: str) -> Any:
     try:
-        return yaml.load(text, Loader=_Loader)  # noqa: S506 - _Loader is a SafeLoader
+        return parse_yaml(text)
+    except DuplicateKeyError as e:
+        raise ScenarioError(str(e), field=str(e.key)) from None
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""

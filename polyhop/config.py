@@ -40,6 +40,10 @@ import yaml
 
 __all__ = [
     "ConfigError",
+    "DuplicateKeyError",
+    "StrictLoader",
+    "parse_json",
+    "parse_yaml",
     "apply_overrides",
     "config_hash",
     "config_to_dict",
@@ -70,24 +74,77 @@ class ConfigError(ValueError):
         super().__init__(f"{source}: {detail}")
 
 
-class _Loader(yaml.SafeLoader):
-    """``SafeLoader`` that also reads ``1e-3`` and ``5e2`` as floats.
+class DuplicateKeyError(ValueError):
+    """A mapping that names one key twice (YAML or JSON): an error everywhere polyhop reads
+    YAML or JSON, never "the last one wins".
+
+    Attributes:
+        key: the key.
+        line: 1-based line of the second occurrence (``None`` for JSON).
+    """
+
+    def __init__(self, key: Any, line: int | None = None) -> None:
+        self.key = key
+        self.line = line
+        super().__init__(f"duplicate key {key!r}" + (f" at line {line}" if line else ""))
+
+
+class StrictLoader(yaml.SafeLoader):
+    """``SafeLoader`` that rejects duplicate keys and also reads ``1e-3`` and ``5e2`` as floats.
 
     PyYAML follows YAML 1.1, where a float needs a dot, so ``dt_s: 1e-3`` would load as the
     *string* ``"1e-3"`` and then fail type checking. Exponent notation is everywhere in robotics
-    configs, so we add a YAML 1.2-style float resolver; nothing else differs from ``safe_load``.
+    configs, so a YAML 1.2-style float resolver is added. The one YAML loader of polyhop: configs,
+    scenarios, calibrations and the process graph all parse with :func:`parse_yaml`.
     """
 
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+        self.flatten_mapping(node)
+        seen: set = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)
+            try:
+                duplicate = key in seen
+            except TypeError:  # unhashable: the base class reports it
+                continue
+            if duplicate:
+                raise DuplicateKeyError(key, key_node.start_mark.line + 1)
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
 
-_Loader.add_implicit_resolver(
+
+StrictLoader.add_implicit_resolver(
     "tag:yaml.org,2002:float",
     re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
     list("-+0123456789."),
 )
 
 
-def _yaml_parse(text: str) -> Any:
-    return yaml.load(text, Loader=_Loader)  # noqa: S506 - _Loader is a SafeLoader
+def parse_yaml(text: str) -> Any:
+    """Parse YAML text with :class:`StrictLoader`.
+
+    Raises:
+        DuplicateKeyError: a key twice in one mapping. yaml.YAMLError: not YAML.
+    """
+    return yaml.load(text, Loader=StrictLoader)  # noqa: S506 - StrictLoader is a SafeLoader
+
+
+def _json_pairs(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise DuplicateKeyError(key)
+        out[key] = value
+    return out
+
+
+def parse_json(text: str) -> Any:
+    """Parse JSON text, duplicate keys refused.
+
+    Raises:
+        DuplicateKeyError: a key twice in one object. json.JSONDecodeError: not JSON.
+    """
+    return json.loads(text, object_pairs_hook=_json_pairs)
 
 
 # ----------------------------------------------------------------------------- file loading
@@ -113,14 +170,18 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"cannot read config file: {e.strerror or e}", source=source) from e
     if Path(path).suffix.lower() == ".json":
         try:
-            data = json.loads(text) if text.strip() else None
+            data = parse_json(text) if text.strip() else None
         except json.JSONDecodeError as e:
             raise ConfigError(
                 f"line {e.lineno}, column {e.colno}: invalid JSON: {e.msg}", source=source
             ) from e
+        except DuplicateKeyError as e:
+            raise ConfigError(str(e), source=source, path=str(e.key)) from e
     else:
         try:
-            data = _yaml_parse(text)
+            data = parse_yaml(text)
+        except DuplicateKeyError as e:
+            raise ConfigError(str(e), source=source, path=str(e.key)) from e
         except yaml.YAMLError as e:
             mark = getattr(e, "problem_mark", None)
             where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
@@ -160,8 +221,8 @@ def parse_override(text: str, *, source: str = "<override>") -> tuple[str, Any]:
     if not key or any(not part.strip() for part in key.split(".")):
         raise ConfigError(f"override {text!r} has an empty key or key segment", source=source)
     try:
-        value = _yaml_parse(raw)
-    except yaml.YAMLError as e:
+        value = parse_yaml(raw)
+    except (yaml.YAMLError, DuplicateKeyError) as e:
         raise ConfigError(
             f"override {text!r}: value {raw!r} is not valid YAML", source=source, path=key
         ) from e

@@ -400,3 +400,33 @@ def test_hypothesis_round_trip(data):
     again = load_dataclass(Robot, json.loads(json.dumps(plain)))
     assert again == cfg
     assert config_hash(again) == config_hash(cfg)
+
+
+def test_a_duplicate_key_is_an_error_in_every_file_polyhop_reads(tmp_path) -> None:
+    """One YAML loader (polyhop.config.parse_yaml): configs, scenarios, calibrations, marker
+    layouts and the process graph all refuse a key given twice, naming it."""
+    from polyhop.config import ConfigError, DuplicateKeyError, load_yaml, parse_json, parse_yaml
+    from polyhop.deploy.graph import GraphError, load_graph
+    from polyhop.perception.calibration import load_calibration
+    from polyhop.perception.errors import CalibrationError
+    from polyhop.planning.scenario import ScenarioError, load_scenario
+
+    with pytest.raises(DuplicateKeyError, match="duplicate key 'a' at line 2"):
+        parse_yaml("a: 1\na: 2\n")
+    with pytest.raises(DuplicateKeyError, match="duplicate key 'a'"):
+        parse_json('{"a": 1, "a": 2}')
+    assert parse_yaml("dt: 1e-3")["dt"] == 1e-3  # the YAML 1.2 float rule
+    f = tmp_path / "c.yaml"
+    f.write_text("rate_hz: 1\nrate_hz: 2\n")
+    with pytest.raises(ConfigError, match="duplicate key 'rate_hz'"):
+        load_yaml(f)
+    with pytest.raises(CalibrationError, match="duplicate key"):
+        load_calibration(f)
+    scen = tmp_path / "s.yaml"
+    scen.write_text("name: a\nname: b\nworkspace: [0, 0, 1, 1]\n")
+    with pytest.raises(ScenarioError, match="duplicate key 'name'"):
+        load_scenario(scen)
+    graph = tmp_path / "g.yaml"
+    graph.write_text("version: 1\nversion: 1\n")
+    with pytest.raises(GraphError, match="duplicate key 'version'"):
+        load_graph(graph)
