@@ -508,20 +508,15 @@ class Launcher:
         return [s.name for s in active]
 
     def _check_bus_access(self, active) -> None:
+        """Every active service's bus certificate, and the launcher's own (the operator's)."""
         from polyhop.deploy.bus import BusError, load_profile
-        from polyhop.deploy.bus_access import OPERATOR, BusAccessError, check_dir
 
         try:
             profile = load_profile(self.opt.zenoh or self.graph.zenoh)
+            for name in [s.name for s in active] + [None]:  # None: a tool, the operator
+                profile.check_identity(name)
         except BusError as e:
             raise LaunchError(str(e)) from None
-        if profile.tls_dir is None:
-            return
-        for name in [s.name for s in active] + [OPERATOR]:
-            try:
-                check_dir(profile.tls_dir, name)
-            except BusAccessError as e:
-                raise LaunchError(str(e)) from None
 
     def run(self) -> int:
         """Start, supervise, stop, summarise. Returns the exit status of ``polyhop up``."""

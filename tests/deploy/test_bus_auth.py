@@ -276,6 +276,7 @@ def test_missing_certificates_are_a_configuration_error(tmp_path, capsys) -> Non
     assert cli(["service", "planner", "--zenoh", str(prof), "--duration", "1"]) == 2
     assert cli(["status", "--zenoh", str(prof), "--wait", "0.1"]) == 2
     assert cli(["goal", "1", "1", "--zenoh", str(prof), "--timeout", "0.1"]) == 2
+    assert cli(["up", "--check", "--isolated", "--zenoh", str(prof)]) == 2  # the preflight
     assert "no ca.pem" in capsys.readouterr().out
     assert cli(["bus", "keygen", str(tmp_path / "tls"), "--zenoh", str(prof)]) == 0
     left = {p.name for p in (tmp_path / "tls").iterdir()}
