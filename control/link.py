@@ -21,7 +21,6 @@ raises for it. ``send_command`` returns the command actually sent, after clippin
 from __future__ import annotations
 
 import collections
-import importlib
 import inspect
 import logging
 import math
@@ -33,6 +32,7 @@ from typing import Literal
 
 import numpy as np
 
+from polyhop import plugins
 from polyhop.control.state import RobotCommand, RobotState
 from polyhop.robot import RobotConfig
 
@@ -286,20 +286,21 @@ def make_link(config: LinkConfig, robot: RobotConfig, **kwargs: object) -> Robot
     """Construct (not open) the link named by ``config.type``.
 
     Raises:
-        ValueError: unknown ``type``, or a config of the wrong class for it.
+        ValueError: unknown ``type`` (the message lists the known ones and the closest), or a
+            config of the wrong class for it.
+        ImportError: the implementation cannot be imported (the message names the target and
+            the cause).
     """
+    type_name = getattr(config, "type", None)
     try:
-        cfg_cls, target = LINK_TYPES[config.type]
-    except (KeyError, AttributeError):
-        raise ValueError(
-            f"unknown link type {getattr(config, 'type', None)!r}; known: {', '.join(LINK_TYPES)}"
-        ) from None
+        cfg_cls, target = plugins.lookup(LINK_TYPES, type_name, what="link type")
+    except plugins.UnknownNameError as e:
+        raise ValueError(str(e)) from None
     if not isinstance(config, cfg_cls):
         raise ValueError(
-            f"link type {config.type!r} needs a {cfg_cls.__name__}, got {type(config).__name__}"
+            f"link type {type_name!r} needs a {cfg_cls.__name__}, got {type(config).__name__}"
         )
-    module, cls_name = target.split(":")
-    cls = getattr(importlib.import_module(module), cls_name)
+    cls = plugins.load(target, what=f"link type {type_name!r}")
     if "robot" in inspect.signature(cls).parameters:  # the simulator needs the whole model
         kwargs.setdefault("robot", robot)
     return cls(config, LinkLimits.of(robot), **kwargs)

@@ -1,13 +1,14 @@
 """Service name → implementation (the one registry of ``polyhop service NAME``).
 
-Entries are ``module:Class`` strings imported on demand, so starting the planner never imports
-MuJoCo and starting the sim never imports rerun.
+Entries are ``module:Class`` strings imported on demand (:mod:`polyhop.plugins`), so starting
+the planner never imports MuJoCo and starting the sim never imports rerun.
 """
 
 from __future__ import annotations
 
-import importlib
 from pathlib import Path
+
+from polyhop.plugins import resolve
 
 __all__ = ["SERVICES", "service_class", "default_config_path", "REPO_ROOT", "resolve_path"]
 
@@ -28,14 +29,11 @@ def service_class(name: str) -> type:
     """The service class registered as ``name``.
 
     Raises:
-        KeyError: unknown name (the message lists the known ones).
+        KeyError: unknown name (the message lists the known ones and the closest).
+        ImportError: the implementation cannot be imported (the message names the target and
+            the cause).
     """
-    try:
-        target = SERVICES[name]
-    except KeyError:
-        raise KeyError(f"unknown service {name!r}; known: {sorted(SERVICES)}") from None
-    module, _, cls = target.partition(":")
-    return getattr(importlib.import_module(module), cls)
+    return resolve(SERVICES, name, what="service")
 
 
 def default_config_path(name: str) -> Path:

@@ -1,7 +1,7 @@
 """The one registry of perception devices: a config's ``type`` → its implementation class.
 
-Entries are ``"module:Class"`` strings imported on first use (as in
-:mod:`polyhop.deploy.registry`), so choosing the ``opencv`` segmenter never imports torch and a
+Entries are ``"module:Class"`` strings imported on first use (by :mod:`polyhop.plugins`, as
+every registry's), so choosing the ``opencv`` segmenter never imports torch and a
 machine without the optional ``sam2`` package can still list and load every config. Each
 implementation class carries its typed config as ``CONFIG``; that config's ``type`` field is
 the registry key.
@@ -17,13 +17,12 @@ Typical use::
 from __future__ import annotations
 
 import dataclasses
-import difflib
-import importlib
 import re
 from collections.abc import Mapping
 from typing import Any
 
 from polyhop.config import ConfigError, load_dataclass
+from polyhop.plugins import lookup, resolve
 
 __all__ = ["REGISTRY", "implementation", "config_class", "config_from_dict", "create", "kinds"]
 
@@ -47,29 +46,19 @@ REGISTRY: dict[str, dict[str, str]] = {
 
 def kinds(kind: str) -> list[str]:
     """The registered ``type`` names of a device kind (``"camera"`` or ``"segmenter"``)."""
-    if kind not in REGISTRY:
-        raise KeyError(f"unknown device kind {kind!r}; known: {sorted(REGISTRY)}")
-    return sorted(REGISTRY[kind])
+    return sorted(lookup(REGISTRY, kind, what="device kind"))
 
 
 def implementation(kind: str, type_name: str) -> type:
     """The class registered for ``type_name`` (imports its module on first use).
 
     Raises:
-        KeyError: Unknown kind or type; the message suggests the closest registered type.
+        KeyError: Unknown kind or type; the message suggests the closest registered one.
+        ImportError: The implementation cannot be imported (the message names the target and
+            the cause).
     """
-    table = REGISTRY.get(kind)
-    if table is None:
-        raise KeyError(f"unknown device kind {kind!r}; known: {sorted(REGISTRY)}")
-    target = table.get(type_name)
-    if target is None:
-        close = difflib.get_close_matches(str(type_name), table, n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise KeyError(
-            f"unknown {kind} type {type_name!r}{hint} (known: {', '.join(sorted(table))})"
-        )
-    module, _, cls = target.partition(":")
-    return getattr(importlib.import_module(module), cls)
+    table = lookup(REGISTRY, kind, what="device kind")
+    return resolve(table, type_name, what=f"{kind} type")
 
 
 def config_class(kind: str, type_name: str) -> type:
