@@ -21,7 +21,7 @@ from polyhop.control.hop import LegController, Phase
 from polyhop.control.raibert import RaibertTracker
 from polyhop.control.reference import (
     HoldReference,
-    Reference,
+    ReferenceSignal,
     ReferenceStatus,
     RefSample,
     check_reference,
@@ -88,7 +88,7 @@ class HopperController:
         self.attitude = AttitudeController(robot.attitude, robot.wheels)
         self.leg = LegController(robot.hop, robot.leg)
         self.counters = _Counters()
-        self.reference: Reference = HoldReference(np.zeros(2))
+        self.reference: ReferenceSignal = HoldReference(np.zeros(2))
         self._seq = 0
         self.fallen: str | None = None  # why the robot fell (latched), None while upright
 
@@ -99,7 +99,7 @@ class HopperController:
         if hold_xy is not None:
             self.reference = HoldReference(np.asarray(hold_xy, dtype=float))
 
-    def set_reference(self, ref: Reference, now_s: float) -> ReferenceStatus:
+    def set_reference(self, ref: ReferenceSignal, now_s: float) -> ReferenceStatus:
         """Replace the reference unless it is unusable (then keep the old one and count it)."""
         status = check_reference(ref, now_s)
         if status is ReferenceStatus.OK:
@@ -121,7 +121,7 @@ class HopperController:
         replaced every tick, so with ``preview_s - ff_window_s/2 < 0`` that phantom was there
         on nearly every tick of the running stack and drove the hopper ahead of its reference
         (issue #5). A reference that starts at rest keeps the hold as its past
-        (:attr:`~polyhop.control.reference.Reference.past_is_hold`): before a planned start
+        (:attr:`~polyhop.control.reference.ReferenceSignal.past_is_hold`): before a planned start
         the window previews the start from rest, as it should.
         """
         c = self.robot.tracker

@@ -34,7 +34,7 @@ from typing import Optional
 
 import numpy as np
 
-from polyhop.control.reference import Reference, TrajectoryReference
+from polyhop.control.reference import ReferenceSignal, TrajectoryReference
 from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.safety import Envelope, certified_stop, check, state_at, tube_excess
 
@@ -169,19 +169,17 @@ class CollisionMonitor:
             k = self.config.accept_tube_scale
             ep, ev = tube_excess(
                 state,
-                state_at(ref.trajectory, ref.start_s, now_s),
+                state_at(ref.trajectory, now_s),
                 k * self.tube[0],
                 k * self.tube[1],
             )
             if ep > 0.0 or ev > 0.0:
                 return "off_tube"
-        v = check(
-            ref.trajectory, ref.start_s, now_s, obs, self.envelope, horizon_s=self.config.horizon_s
-        )
+        v = check(ref.trajectory, now_s, obs, self.envelope, horizon_s=self.config.horizon_s)
         return None if v.ok else v.reason
 
     # -- every tick ------------------------------------------------------------------------
-    def watch(self, ref: Reference, now_s: float) -> Optional[Decision]:
+    def watch(self, ref: ReferenceSignal, now_s: float) -> Optional[Decision]:
         """Whether to brake along the tracked reference now (called every control tick; it
         does real work only when a check is due, on new obstacles or at an expiry)."""
         if not isinstance(ref, TrajectoryReference):
@@ -220,7 +218,7 @@ class CollisionMonitor:
             return None  # a stop made against these very obstacles: braking again changes nothing
         self._checked_gen, self._next_check_s = gen, now_s + c.period_s
         self.counters["checks"] = self.counters.get("checks", 0) + 1
-        v = check(ref.trajectory, ref.start_s, now_s, obs, self.envelope, horizon_s=c.horizon_s)
+        v = check(ref.trajectory, now_s, obs, self.envelope, horizon_s=c.horizon_s)
         if v.ok:
             return None
         # reaction time of the first brake for this obstacle set (not of a repeat)
@@ -246,7 +244,6 @@ class CollisionMonitor:
     ) -> Decision:
         stop = certified_stop(
             ref.trajectory,
-            ref.start_s,
             now_s,
             obs,
             self.envelope,
@@ -257,7 +254,7 @@ class CollisionMonitor:
         self.counters[f"brakes.{reason}"] = self.counters.get(f"brakes.{reason}", 0) + 1
         if not stop.certified:
             self.counters["brakes.uncertified"] = self.counters.get("brakes.uncertified", 0) + 1
-        new = TrajectoryReference(stop.trajectory, stop.t0_s, is_stop=True)
+        new = TrajectoryReference(stop.trajectory, is_stop=True)
         self._checked_gen = self._stop_gen = self._generation  # checked against this set
         self._stop_ref = new
         self._next_check_s = now_s + self.config.period_s

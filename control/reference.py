@@ -1,8 +1,11 @@
 """Reduced-order references ``x_d(t), u_d(t)`` the tracker follows, on the controller's clock.
 
-A reference is a :class:`~polyhop.planning.trajectory.BezierTrajectory` (position ``(S, 4, 2)``
-control points, metres, world frame) with an absolute start time; before its start it holds the
-first point, after its end the last point with zero velocity and acceleration.
+A reference signal is a :class:`HoldReference` (a point) or a :class:`TrajectoryReference`: a
+:class:`~polyhop.planning.trajectory.BezierTrajectory` (position ``(S, 4, 2)`` control points,
+metres, world frame) that starts at its own ``t0_s`` on the controller's clock; before its start it
+holds the first point, after its end the last point with zero velocity and acceleration. (The bus
+message that carries one is :class:`polyhop.deploy.messages.Reference`; this is what the tracker
+samples.)
 :func:`check_reference` is how a new one is accepted or refused (NaN, in the past, ...) without
 raising into the control loop.
 """
@@ -21,7 +24,7 @@ from polyhop.planning.trajectory import BezierTrajectory
 
 __all__ = [
     "RefSample",
-    "Reference",
+    "ReferenceSignal",
     "HoldReference",
     "TrajectoryReference",
     "ReferenceStatus",
@@ -51,7 +54,7 @@ class RefSample:
 REST_TOL_MPS = 0.02
 
 
-class Reference:
+class ReferenceSignal:
     """Base: ``sample(t_s)`` on the controller clock; ``end_s`` after which it holds still.
 
     Before ``start_s`` a reference holds its first point at rest. Where the curve itself starts
@@ -70,7 +73,7 @@ class Reference:
         raise NotImplementedError
 
 
-class HoldReference(Reference):
+class HoldReference(ReferenceSignal):
     """Stay at ``pos_m`` ``(2,)`` (m, world) with zero velocity: hopping in place."""
 
     def __init__(self, pos_m: np.ndarray, end_s: float = math.inf) -> None:
@@ -81,12 +84,11 @@ class HoldReference(Reference):
         return self._s
 
 
-class TrajectoryReference(Reference):
-    """A Bézier chain started at ``start_s`` on the controller clock.
+class TrajectoryReference(ReferenceSignal):
+    """A Bézier chain on the controller clock, from its ``t0_s`` (= :attr:`start_s`).
 
     Args:
-        trajectory: The reference curve (its own time starts at 0): cubic, planar.
-        start_s: Controller time at which the curve's ``t = 0`` is.
+        trajectory: The reference curve: cubic, planar, started at its ``t0_s``.
         expires_s: Controller time after which it must not be followed any more (control's
             collision monitor then brakes along it).
         is_stop: it is a stop (ends at rest): it never expires.
@@ -98,7 +100,6 @@ class TrajectoryReference(Reference):
     def __init__(
         self,
         trajectory: BezierTrajectory,
-        start_s: float,
         *,
         expires_s: float = math.inf,
         is_stop: bool = False,
@@ -111,8 +112,8 @@ class TrajectoryReference(Reference):
                 f"shape {trajectory.control_points.shape}"
             )
         self.trajectory = trajectory
-        self.start_s = float(start_s)
-        self.end_s = self.start_s + trajectory.duration_s
+        self.start_s = trajectory.t0_s
+        self.end_s = trajectory.end_s
         cp = trajectory.control_points
         # derivative control points per segment, computed once (the hot path only evaluates)
         self._cp0 = cp
@@ -125,13 +126,12 @@ class TrajectoryReference(Reference):
         self.past_is_hold = bool(np.all(np.abs(self._cp1[0, 0]) <= REST_TOL_MPS))
 
     def sample(self, t_s: float) -> RefSample:
-        tau = t_s - self.start_s
-        if tau < 0.0:  # at tau = 0 the curve itself (its velocity, not the hold's zero)
+        if t_s < self.start_s:  # at the start the curve itself (its velocity, not the hold's 0)
             return self._first
-        if tau >= self.trajectory.duration_s:
+        if t_s >= self.end_s:
             return self._end
-        k = int(np.searchsorted(self._starts, tau, side="right") - 1)
-        s = float((tau - self._starts[k]) / self._du[k])
+        k = int(np.searchsorted(self._starts, t_s, side="right") - 1)
+        s = float((t_s - self._starts[k]) / self._du[k])
         return RefSample(
             bernstein(3, s) @ self._cp0[k],
             bernstein(2, s) @ self._cp1[k],
@@ -167,10 +167,10 @@ def reference_from_plan(
 
     Returns ``(None, NON_FINITE)`` instead of raising when the data are malformed or hold NaN.
     """
-    try:
-        traj = BezierTrajectory.from_dict(trajectory)
-    except (ValueError, KeyError, TypeError):
-        return None, ReferenceStatus.NON_FINITE
     if not math.isfinite(start_s):
         return None, ReferenceStatus.NON_FINITE
-    return TrajectoryReference(traj, start_s), ReferenceStatus.OK
+    try:
+        traj = BezierTrajectory.from_dict(trajectory, start_s)
+    except (ValueError, KeyError, TypeError):
+        return None, ReferenceStatus.NON_FINITE
+    return TrajectoryReference(traj), ReferenceStatus.OK

@@ -18,7 +18,7 @@ import numpy as np
 from polyhop.control.controller import ControlOutput, HopperController
 from polyhop.control.link import RobotLink
 from polyhop.control.loop import FixedRateLoop, LockstepClock, LoopStats, WallClock
-from polyhop.control.reference import Reference
+from polyhop.control.reference import ReferenceSignal
 from polyhop.control.state import RobotCommand, RobotState
 from polyhop.robot import RobotConfig
 
@@ -180,7 +180,7 @@ class ControlSession:
 
     def run(
         self,
-        reference: Reference | None,
+        reference: ReferenceSignal | None,
         duration_s: float,
         *,
         stop: threading.Event | None = None,

@@ -340,12 +340,10 @@ class ControlService(Service):
 
     def _take_reference(self, msg: Reference, received_ns: int, t: float, state) -> None:
         from polyhop.control.reference import ReferenceStatus, TrajectoryReference
-        from polyhop.planning.trajectory import BezierTrajectory
 
         try:
             ref = TrajectoryReference(
-                BezierTrajectory(msg.control_points_m, msg.durations_s),
-                msg.t0_s,
+                msg.trajectory(),
                 expires_s=min(msg.expires_s, t + self.config.reference_timeout_s),
                 is_stop=msg.status in ("stop", "hold"),
             )

@@ -28,7 +28,7 @@ import math
 import struct
 import time
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Optional, Union
+from typing import TYPE_CHECKING, Any, ClassVar, Optional, Union
 
 import numpy as np
 
@@ -48,6 +48,9 @@ from polyhop.deploy.wire import (
 )
 from polyhop.planning.polygon import MAX_OBSTACLES as MAX_POLYGONS  # the shared bounds
 from polyhop.planning.polygon import MAX_VERTICES
+
+if TYPE_CHECKING:
+    from polyhop.planning.trajectory import BezierTrajectory
 
 F64_OR_INF = Codec("f64", finite=False)  # NaN is refused in the messages' checks
 
@@ -463,10 +466,11 @@ class GraphPath(Message):
     def ok(self) -> bool:
         return self.status == "ok"
 
-    def trajectory(self):  # -> BezierTrajectory (imported lazily: planning is heavier)
-        from polyhop.planning.trajectory import BezierTrajectory
+    def trajectory(self) -> "BezierTrajectory":
+        """The path as a trajectory started at :attr:`t0_s` (robot clock)."""
+        from polyhop.planning.trajectory import BezierTrajectory  # lazily: planning is heavier
 
-        return BezierTrajectory(self.control_points_m, self.durations_s)
+        return BezierTrajectory(self.control_points_m, self.durations_s, self.t0_s)
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -524,10 +528,11 @@ class Reference(Message):
             self._fail("shape", "a reference needs at least one segment", "control_points_m")
         _check_segments(self, self.control_points_m, self.durations_s)
 
-    def trajectory(self):  # -> BezierTrajectory
+    def trajectory(self) -> "BezierTrajectory":
+        """The reference as a trajectory started at :attr:`t0_s` (robot clock)."""
         from polyhop.planning.trajectory import BezierTrajectory
 
-        return BezierTrajectory(self.control_points_m, self.durations_s)
+        return BezierTrajectory(self.control_points_m, self.durations_s, self.t0_s)
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)

@@ -61,6 +61,7 @@ import numpy as np
 from polyhop.deploy.messages import GraphPath, Obstacles, Reference, State
 from polyhop.deploy.service import Service, ServiceContext, percentiles
 from polyhop.planning.obstacles import ObstacleSet
+from polyhop.planning.receding import DriverReference
 from polyhop.planning.safety import (
     Envelope,
     resync_needed,
@@ -75,7 +76,7 @@ __all__ = [
     "MpcServiceConfig",
     "MpcService",
     "RecedingDriver",
-    "DriverOutput",
+    "DriverReference",
     "GraphFollower",
     "continues",
 ]
@@ -143,28 +144,6 @@ class MpcServiceConfig:
                 raise ValueError(f"{name} must be finite and > 0, got {v!r}")
 
 
-@dataclasses.dataclass
-class DriverOutput:
-    """One tick of a :class:`RecedingDriver`.
-
-    Attributes:
-        status: ``ok`` (refined), ``fallback`` (warm start / graph path), ``hold`` (no plan).
-        control_points_m: ``(S, 4, 2)`` float64, metres, world frame.
-        durations_s: ``(S,)`` float64.
-        t0_s: robot clock at which the first segment starts.
-        message: one line for a person.
-        certified: it passed its checks (a driver returns only checked references; the
-            service's gate re-checks every one against the obstacles of now).
-    """
-
-    status: str
-    control_points_m: np.ndarray
-    durations_s: np.ndarray
-    t0_s: float
-    message: str = ""
-    certified: bool = True
-
-
 class RecedingDriver(Protocol):
     """The interface the MPC service drives (one call per tick, bounded time, never raises for
     an outcome: a failed solve returns its warm start with status ``fallback``)."""
@@ -175,7 +154,7 @@ class RecedingDriver(Protocol):
         state: np.ndarray,
         path: Optional[GraphPath],
         obstacles: Optional[ObstacleSet],
-    ) -> Optional[DriverOutput]:
+    ) -> Optional[DriverReference]:
         """Args: robot-clock time (s); reduced state ``(4,)`` ``[x, y, vx, vy]``; the latest
         *good* graph path (``None`` before the first); the obstacles inflated by the limits'
         margin when a new set arrived, else ``None`` (keep the previous set).
@@ -187,7 +166,7 @@ class GraphFollower:
 
     def __init__(self) -> None:
         self._path: Optional[GraphPath] = None
-        self._starts = np.zeros(0)
+        self._traj: Optional[BezierTrajectory] = None
 
     def update(
         self,
@@ -195,25 +174,18 @@ class GraphFollower:
         state: np.ndarray,
         path: Optional[GraphPath],
         obstacles: Optional[ObstacleSet],
-    ) -> Optional[DriverOutput]:
+    ) -> Optional[DriverReference]:
         if path is None:
             return None
-        if path is not self._path:
-            self._path = path
-            self._starts = path.t0_s + np.concatenate([[0.0], np.cumsum(path.durations_s)])
+        if path is not self._path or self._traj is None:
+            self._path, self._traj = path, path.trajectory()
+        traj = self._traj
         # drop segments that ended before now (keep the last one: it holds the goal)
-        k = int(
-            np.clip(
-                np.searchsorted(self._starts, now_s, side="right") - 1, 0, len(path.durations_s) - 1
-            )
+        k = int(traj.locate(np.array([now_s]))[0][0])
+        rest = BezierTrajectory(
+            traj.control_points[k:], traj.durations_s[k:], float(traj.start_times_s[k])
         )
-        return DriverOutput(
-            "fallback",
-            path.control_points_m[k:],
-            path.durations_s[k:],
-            float(self._starts[k]),
-            f"graph path {path.plan_id} (no MPC)",
-        )
+        return DriverReference("fallback", rest, f"graph path {path.plan_id} (no MPC)")
 
 
 def _start_of(path: GraphPath) -> np.ndarray:
@@ -233,25 +205,16 @@ def _goal_of(path: GraphPath) -> np.ndarray:
 
 
 def continues(
-    reference: Optional[DriverOutput], path: GraphPath, tol_m: float, tol_mps: float
+    reference: Optional[BezierTrajectory], path: GraphPath, tol_m: float, tol_mps: float
 ) -> bool:
     """Whether ``path`` starts on ``reference``: its first state is within ``tol_m`` /
     ``tol_mps`` (per axis) of the reference's at the path's ``t0_s`` (robot clock), which is
     how the planner stitches a replan onto the tracked reference. False without a reference
     or when ``t0_s`` is outside it (then nothing says the path continues it)."""
-    if reference is None or not len(reference.durations_s):
+    if reference is None or not reference.t0_s <= path.t0_s <= reference.end_s:
         return False
-    from polyhop.planning.trajectory import BezierTrajectory
-
-    traj = BezierTrajectory(reference.control_points_m, reference.durations_s)
-    tau = path.t0_s - reference.t0_s
-    if not 0.0 <= tau <= traj.duration_s:
-        return False
-    start = _start_of(path)
-    return bool(
-        np.all(np.abs(traj.evaluate(tau) - start[:2]) <= tol_m)
-        and np.all(np.abs(traj.evaluate(tau, 1) - start[2:]) <= tol_mps)
-    )
+    e = np.abs(reference.state(path.t0_s) - _start_of(path))
+    return bool(np.all(e[:2] <= tol_m) and np.all(e[2:] <= tol_mps))
 
 
 def _load_mpc_driver(ctx: ServiceContext, scenario_limits, workspace) -> RecedingDriver:
@@ -294,9 +257,9 @@ class MpcService(Service):
         self._deferred_id = -1  # plan_id of the last path counted as deferred
         self._t_first = None  # robot clock of the first state seen
         # the recent references published (the planner stitches onto one of them)
-        self._recent: collections.deque[DriverOutput] = collections.deque(maxlen=64)
-        self._hold: Optional[DriverOutput] = None  # the hold before the first path
-        self._tracked: Optional[tuple[BezierTrajectory, float]] = None  # last published
+        self._recent: collections.deque[BezierTrajectory] = collections.deque(maxlen=64)
+        self._hold: Optional[DriverReference] = None  # the hold before the first path
+        self._tracked: Optional[BezierTrajectory] = None  # the last one published
         self._stopped = False  # the last published reference was a stop: adopt the next path
         self._resync = False  # the robot left its tube: adopt the next path
         self._obs_set: Optional[ObstacleSet] = None  # the newest obstacles, inflated
@@ -516,35 +479,35 @@ class MpcService(Service):
         return None
 
     # -- the gate ------------------------------------------------------------------------
-    def _publish(self, out: DriverOutput, state: State, solve_ms: float) -> None:
+    def _publish(self, out: DriverReference, state: State, solve_ms: float) -> None:
         """Vet ``out`` against the obstacles of now and the robot's tube, then publish it, or
         the certified stop that replaces it (:func:`polyhop.planning.safety.vet`). Holds
         ``_lock`` (the loop and the graph_path hook both publish)."""
         c = self.config
         t_robot = state.t_s
         tg = time.perf_counter()
-        cp = out.control_points_m[: c.max_segments]
-        du = out.durations_s[: c.max_segments]
-        status, message, t0 = out.status, out.message, out.t0_s
-        certified = bool(getattr(out, "certified", True))  # a driver returns checked ones
+        cand = out.trajectory
+        if cand.n_segments > c.max_segments:
+            cand = BezierTrajectory(
+                cand.control_points[: c.max_segments], cand.durations_s[: c.max_segments], cand.t0_s
+            )
+        status, message, certified = out.status, out.message, out.certified
         obs_set, obs_age = self._obstacles_now()
         if obs_set is None:  # nothing to certify against: hold, and say so
             if out.status != "hold":
                 out = self._hold_output(state, t_robot)
-                cp, du, t0 = out.control_points_m, out.durations_s, out.t0_s
+                cand = out.trajectory
             status, certified = "hold", False
             message = "waiting for the first obstacle set: hold (not certified)"
             self.counters["hold.no_obstacles"] += 1
         else:
             stale = obs_age > c.obstacles_timeout_s
-            cand = BezierTrajectory(cp, du)
             tube = None
             if c.tube_check and out.status != "hold":
-                self._count_tube_exit(state, cand, out.t0_s)
+                self._count_tube_exit(state, cand)
                 tube = (c.stop_tube_scale * self.tube[0], c.stop_tube_scale * self.tube[1])
             v = vet(
                 cand,
-                out.t0_s,
                 t_robot,
                 obs_set,
                 self.envelope,
@@ -566,8 +529,7 @@ class MpcService(Service):
                     log.warning("mpc: %s", text)
                 self._last_stop_reason = reason
                 status, certified, message = "stop", v.certified, text
-                cp, du = v.trajectory.control_points, v.trajectory.durations_s
-                t0 = v.t0_s
+                cand = v.trajectory
             else:
                 self._last_stop_reason = ""
         self._gate_ms.append(1e3 * (time.perf_counter() - tg))
@@ -588,9 +550,9 @@ class MpcService(Service):
                 plan_id=src.plan_id if src else -1,
                 status=status,
                 message=message[:4000],
-                t0_s=t0,
-                control_points_m=cp,
-                durations_s=du,
+                t0_s=cand.t0_s,
+                control_points_m=cand.control_points,
+                durations_s=cand.durations_s,
                 obstacles_seq=src.obstacles_seq if src else -1,
                 obstacles_stamp_ns=src.obstacles_stamp_ns if src else -1,
                 graph_stamp_ns=src.header.stamp_ns if src else -1,
@@ -600,19 +562,19 @@ class MpcService(Service):
             )
         )
         self.counters[f"reference.{status}"] += 1
-        self._tracked = (BezierTrajectory(cp, du), t0)
+        self._tracked = cand
         if status != "hold":
-            self._recent.append(DriverOutput(status, cp, du, t0, message, certified))
+            self._recent.append(cand)
 
     _last_stop_reason = ""
     _in_tube = True
 
-    def _count_tube_exit(self, state: State, ref: BezierTrajectory, t0_s: float) -> None:
+    def _count_tube_exit(self, state: State, ref: BezierTrajectory) -> None:
         """Count the robot leaving its tube box around ``ref`` (one exit per excursion) and,
         when its position is outside (:func:`~polyhop.planning.safety.resync_needed`), resync:
         the next offered path is adopted at once (the planner plans it from the measured state
         while the robot is outside). A velocity error alone is counted only."""
-        measured, ref_state = np.asarray(state.reduced), state_at(ref, t0_s, state.t_s)
+        measured, ref_state = np.asarray(state.reduced), state_at(ref, state.t_s)
         ep, ev = tube_excess(measured, ref_state, *self.tube)
         inside = ep <= 0.0 and ev <= 0.0
         if not inside:
@@ -629,7 +591,7 @@ class MpcService(Service):
                 )
         self._in_tube = inside
 
-    def _hold_output(self, state: State, t_robot: float) -> DriverOutput:
+    def _hold_output(self, state: State, t_robot: float) -> DriverReference:
         """Before the first path: stay where the robot was when holding began (a stop from the
         measured state then, kept: the hold does not creep with the hopping robot)."""
         if self._hold is None:
@@ -639,13 +601,8 @@ class MpcService(Service):
                 else ObstacleSet.from_polygons([], self.margin_m)
             )
             stop = stop_from_state(np.asarray(state.reduced), t_robot, empty, self.envelope)
-            self._hold = DriverOutput(
-                "hold",
-                stop.trajectory.control_points,
-                stop.trajectory.durations_s,
-                t_robot,
-                "no graph path yet: hold position",
-                stop.certified,
+            self._hold = DriverReference(
+                "hold", stop.trajectory, "no graph path yet: hold position", stop.certified
             )
         return self._hold
 

@@ -117,7 +117,7 @@ def _prepend(
 
 def _knot_states(traj: BezierTrajectory) -> np.ndarray:
     """``(S + 1, 4)`` states ``[x, y, vx, vy]`` at the piece boundaries of a cubic chain."""
-    t = np.r_[traj.start_times_s, traj.duration_s]
+    t = np.r_[traj.start_times_s, traj.end_s]
     return np.concatenate([traj.evaluate(t), traj.evaluate(t, 1)], axis=1)
 
 
@@ -290,20 +290,18 @@ class PlannerService(Service):
         if ref.fresh and ref.msg is not None and ref.msg.status in ("hold", "stop"):
             self.counters["replans.after_stop"] += 1
             return True  # control holds or brakes (the MPC's stop): not following a path
-        traj, tau, off = self._on_reference(state)
+        traj, off = self._on_reference(state)
         if traj is not None:
             return False  # on track: the path being followed stays
         if off:
             self.counters["replans.off_track"] += 1
             return True
-        tracked = self._tracked()
-        if tracked is None:
+        tr = self._tracked()
+        if tr is None:
             return True  # control holds: plan from the state
-        tr = tracked[0]
         # before or past the tracked path: replan unless it has ended at the goal
         return not (
-            tau > tr.duration_s
-            and np.allclose(tr.evaluate(tr.duration_s), self.goal[:2], atol=1e-6)
+            state.t_s > tr.end_s and np.allclose(tr.evaluate(tr.end_s), self.goal[:2], atol=1e-6)
         )
 
     def _take_goal(self, g, now_s: float) -> None:
@@ -412,8 +410,8 @@ class PlannerService(Service):
             self._update_obstacles(msg)
         return self._obs_set
 
-    def _tracked(self):
-        """``(trajectory, t0_s)`` of what control tracks: the newest reference if fresh, else
+    def _tracked(self) -> Optional[BezierTrajectory]:
+        """What control tracks (robot clock): the newest reference if fresh, else
         this planner's last good path (``None`` if neither, or if the fresh reference is a
         hold: control holds the measured position, there is no motion to continue)."""
         ref = self.inbox.get("reference", mark=False)
@@ -423,40 +421,38 @@ class PlannerService(Service):
             key = (ref.msg.header.seq, ref.msg.header.stamp_ns)
             if key != self._ref_key:
                 self._ref_key, self._ref_traj = key, ref.msg.trajectory()
-            return self._ref_traj, ref.msg.t0_s
+            return self._ref_traj
         if self._good is not None:
-            return self._good_traj, self._good.t0_s
+            return self._good_traj
         return None
 
     def _on_reference(self, state: State, span_s: float = 0.0):
         """Where the plan may stitch onto what control tracks (``start_from: reference``).
 
         Returns:
-            ``(traj, tau, off)``: the tracked trajectory and the state's time on it when it
-            covers ``[tau, tau + span_s]`` and the robot is inside its tube around
-            ``traj(tau)`` (:func:`~polyhop.planning.safety.resync_needed`); else ``traj``
-            None, with ``off`` True when it was only the robot outside its tube (a resync).
+            ``(traj, off)``: the tracked trajectory when it covers ``[t, t + span_s]`` (``t``
+            the state's robot-clock time) and the robot is inside its tube around ``traj(t)``
+            (:func:`~polyhop.planning.safety.resync_needed`); else ``traj`` None, with ``off``
+            True when it was only the robot outside its tube (a resync).
         """
-        tracked = self._tracked() if self.config.start_from == "reference" else None
-        if tracked is None:
-            return None, 0.0, False
-        traj, t0 = tracked
-        tau = state.t_s - t0
-        if tau < 0 or tau + span_s > traj.duration_s:
-            return None, tau, False
-        ref_state = np.concatenate([traj.evaluate(tau), traj.evaluate(tau, 1)])
-        if resync_needed(np.asarray(state.reduced, dtype=float), ref_state, self.tube[0]):
-            return None, tau, True
-        return traj, tau, False
+        traj = self._tracked() if self.config.start_from == "reference" else None
+        if traj is None:
+            return None, False
+        t = state.t_s
+        if t < traj.t0_s or t + span_s > traj.end_s:
+            return None, False
+        if resync_needed(np.asarray(state.reduced, dtype=float), traj.state(t), self.tube[0]):
+            return None, True
+        return traj, False
 
     def _start(self, state: State) -> np.ndarray:
         """The start state of the next plan (see ``start_from``)."""
-        traj, tau, off = self._on_reference(state)
+        traj, off = self._on_reference(state)
         if traj is None:
             if off:
                 self.counters["resyncs"] += 1
             return np.array(state.reduced, dtype=float)
-        return np.concatenate([traj.evaluate(tau), traj.evaluate(tau, 1)])
+        return traj.state(state.t_s)
 
     def _lead(self, state: State, obs_set) -> Optional[tuple[np.ndarray, np.ndarray]]:
         """``(x(now), x(now + lead_s))`` of the tracked reference when the one cubic between them
@@ -465,11 +461,10 @@ class PlannerService(Service):
         lead = self.config.lead_s
         if lead <= 0 or not self._lead_ok:
             return None
-        traj, tau, _ = self._on_reference(state, lead)
+        traj, _ = self._on_reference(state, lead)
         if traj is None:
             return None
-        a = np.concatenate([traj.evaluate(tau), traj.evaluate(tau, 1)])
-        b = np.concatenate([traj.evaluate(tau + lead), traj.evaluate(tau + lead, 1)])
+        a, b = traj.state(state.t_s), traj.state(state.t_s + lead)
         if not np.array_equal(self._clamp(b.copy()), b):
             self.counters["lead.clamped"] += 1
             return None  # the path could not start exactly there

@@ -152,22 +152,23 @@ class ReferenceWindow:
 
 @dataclasses.dataclass
 class DriverReference:
-    """What the driver hands the tracker (field names as the MPC service's ``DriverOutput``).
+    """One tick of a receding-horizon driver: what it hands the tracker (through the MPC
+    service's gate, which re-checks it against the obstacles of now).
 
     Attributes:
-        status: ``ok`` (refined), ``fallback`` (a checked warm start or the previous reference).
-        control_points_m: ``(S, 4, 2)`` float64, metres, world frame.
-        durations_s: ``(S,)`` float64 seconds.
-        t0_s: clock time at which the first segment starts (one step before the anchor).
+        status: ``ok`` (refined), ``fallback`` (a checked warm start, the previous reference or
+            the graph path), ``hold`` (no plan: hold a point).
+        trajectory: ``(S, 4, 2)`` cubic pieces, metres, world frame, started at its ``t0_s``
+            on the robot clock (one step before the anchor for the MPC's).
         message: one line for a person.
+        certified: it passed its checks (a driver returns only checked references).
         mpc: the MPC result behind it (None when no solve ran).
     """
 
     status: str
-    control_points_m: _F64
-    durations_s: _F64
-    t0_s: float
+    trajectory: BezierTrajectory
     message: str = ""
+    certified: bool = True
     mpc: Optional[MpcResult] = None
 
 
@@ -202,14 +203,14 @@ class RecedingHorizon:
         return self._states
 
     # -- inputs --------------------------------------------------------------------------
-    def set_path(self, graph: BezierTrajectory, t0_s: float) -> None:
-        """Start following a new graph path whose ``t = 0`` is clock time ``t0_s``.
+    def set_path(self, graph: BezierTrajectory) -> None:
+        """Start following a new graph path (from its ``t0_s`` on the clock).
 
         Raises:
             ValueError: its segment durations are not multiples of ``dt``.
         """
         self.window = ReferenceWindow.from_graph(graph, self.mpc.dt)
-        self.path_t0_s = float(t0_s)
+        self.path_t0_s = graph.t0_s
         self._j, self._states, self._prefix, self._last = -1, None, None, None
 
     # -- one tick ------------------------------------------------------------------------
@@ -323,7 +324,10 @@ class RecedingHorizon:
             cp = np.concatenate([self.mpc.control_points(self._prefix), cp])
             t_anchor -= self.mpc.dt
         return DriverReference(
-            status, cp, np.full(cp.shape[0], self.mpc.dt), t_anchor, message, res
+            status,
+            BezierTrajectory(cp, np.full(cp.shape[0], self.mpc.dt), t_anchor),
+            message,
+            mpc=res,
         )
 
     def _keep(self, j: int, why: str, res: Optional[MpcResult] = None) -> DriverReference:
@@ -344,11 +348,11 @@ class RecedingHorizon:
         cp = self.mpc.control_points(knots[k:])
         return DriverReference(
             "fallback",
-            cp,
-            np.full(cp.shape[0], self.mpc.dt),
-            self.path_t0_s + k * self.mpc.dt,
+            BezierTrajectory(
+                cp, np.full(cp.shape[0], self.mpc.dt), self.path_t0_s + k * self.mpc.dt
+            ),
             f"{why}; following the graph path",
-            res,
+            mpc=res,
         )
 
 
@@ -555,9 +559,7 @@ class MpcDriver:
         key = (getattr(path, "plan_id", None), float(path.t0_s), id(path))
         if key != self._path_key:
             try:
-                self.horizon.set_path(
-                    BezierTrajectory(path.control_points_m, path.durations_s), path.t0_s
-                )
+                self.horizon.set_path(path.trajectory())
             except ValueError as exc:
                 log.warning("mpc driver: cannot follow graph path: %s", exc)
                 return None

@@ -688,7 +688,7 @@ def _span(
         mid = _chain(knots, config.dt_s)
         stops = int(np.sum(blends == 0))
         # the certification; on a failure, every failing piece at once (the kernel's own tests)
-        v = check(mid, 0.0, 0.0, obstacles, envelope)
+        v = check(mid, 0.0, obstacles, envelope)
         if v.ok:
             return RetimeResult(
                 _join(graph, first, last, mid), True, "", corners, stops, attempt

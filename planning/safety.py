@@ -5,8 +5,8 @@ it on everything it publishes (solve, fallback, hold) and control's collision mo
 what it tracks, at its own rate and on every new obstacle set.
 
 A reference is a :class:`~polyhop.planning.trajectory.BezierTrajectory` (cubic, planar, metres,
-world frame) started at clock time ``t0_s``; before ``t0_s`` it holds its first point, after its
-end its last point, both at rest (how control evaluates it). :func:`check` certifies the part from
+world frame) that carries its start time ``t0_s`` on the robot clock; before ``t0_s`` it holds its
+first point, after its end its last point, both at rest (how control evaluates it). :func:`check` certifies the part from
 ``now_s`` on (up to a horizon):
 
 * **dynamics**: every velocity and acceleration control point of the remaining segments within
@@ -137,8 +137,7 @@ class Stop:
     """A stop reference from :func:`certified_stop` or :func:`stop_from_state`.
 
     Attributes:
-        trajectory: prefix pieces then the braking segment (ends at rest).
-        t0_s: clock time of its start (``now``).
+        trajectory: prefix pieces then the braking segment (ends at rest), starting at ``now``.
         brake_s: clock time at which braking starts.
         certified: every piece passed the dynamics and collision tests. ``False`` only when no
             candidate passed: then it is the braking segment from ``now`` anyway (stopping is
@@ -147,54 +146,52 @@ class Stop:
     """
 
     trajectory: BezierTrajectory
-    t0_s: float
     brake_s: float
     certified: bool
     detail: str
 
 
 # ---------------------------------------------------------------------------- evaluation
-def state_at(traj: BezierTrajectory, t0_s: float, t_s: float) -> _F64:
+def state_at(traj: BezierTrajectory, t_s: float) -> _F64:
     """``(4,)`` reference state ``[x, y, vx, vy]`` at clock time ``t_s`` as control reads it
     (the first or last point at rest outside the curve's time span)."""
-    tau = t_s - t0_s
     cp = traj.control_points
-    if tau < 0.0:
+    if t_s < traj.t0_s:
         return np.concatenate([cp[0, 0], [0.0, 0.0]])
-    if tau >= traj.duration_s:
+    if t_s >= traj.end_s:
         return np.concatenate([cp[-1, -1], [0.0, 0.0]])
-    return np.concatenate([traj.evaluate(tau), traj.evaluate(tau, 1)])
+    return traj.state(t_s)
 
 
 def window(
-    traj: BezierTrajectory, t0_s: float, start_s: float, end_s: float = math.inf
-) -> Optional[tuple[BezierTrajectory, float]]:
+    traj: BezierTrajectory, start_s: float, end_s: float = math.inf
+) -> Optional[BezierTrajectory]:
     """The part of a reference on the clock interval ``[start_s, end_s]``.
 
     Args:
-        traj: the reference curve (its own time starts at 0).
-        t0_s: clock time of its start.
+        traj: the reference curve, started at its ``t0_s``.
         start_s, end_s: clock interval; before ``t0_s`` nothing is added (the held first point
             is the curve's first control point).
 
     Returns:
-        ``(pieces, t_start)``: the pieces (split with de Casteljau at the interval's ends) and
-        the clock time the first one starts at; ``None`` when the interval is past the curve's
-        end (only the held end point is left, or a sliver of less than a nanosecond).
+        The pieces (split with de Casteljau at the interval's ends), started at the clock time
+        of the first; ``None`` when the interval is past the curve's end (only the held end
+        point is left, or a sliver of less than a nanosecond).
     """
-    got = _window(traj, t0_s, start_s, end_s)
-    return None if got is None else got[:2]
+    got = _window(traj, start_s, end_s)
+    return None if got is None else got[0]
 
 
 def _window(
-    traj: BezierTrajectory, t0_s: float, start_s: float, end_s: float
-) -> Optional[tuple[BezierTrajectory, float, NDArray[np.int64]]]:
+    traj: BezierTrajectory, start_s: float, end_s: float
+) -> Optional[tuple[BezierTrajectory, NDArray[np.int64]]]:
     """:func:`window`, and ``(S,)`` the segment of ``traj`` each piece was cut from."""
-    a = max(start_s - t0_s, 0.0)
+    t0_s = traj.t0_s
+    a = max(start_s - t0_s, 0.0)  # times into the curve
     b = min(end_s - t0_s, traj.duration_s)
     if not a < b:
         return None
-    starts = traj.start_times_s
+    starts = traj.start_times_s - t0_s
     ends = starts + traj.durations_s
     first = int(np.searchsorted(ends, a, side="right"))
     last = int(np.searchsorted(starts, b, side="left")) - 1
@@ -215,7 +212,7 @@ def _window(
     if not keep.any():
         return None
     parent = np.arange(first, last + 1)[keep]
-    return BezierTrajectory(cp[keep], du[keep]), t0_s + a, parent
+    return BezierTrajectory(cp[keep], du[keep], t0_s + a), parent
 
 
 def piece_violations(
@@ -288,7 +285,6 @@ def _first_failure(
 
 def check(
     traj: BezierTrajectory,
-    t0_s: float,
     now_s: float,
     obstacles: ObstacleSet,
     envelope: Envelope,
@@ -301,8 +297,7 @@ def check(
     (as a zero-length piece) when the horizon reaches it.
 
     Args:
-        traj: the reference curve: cubic, planar.
-        t0_s: clock time of its start.
+        traj: the reference curve: cubic, planar, started at its ``t0_s``.
         now_s: clock time from which it is checked.
         obstacles: the obstacles as they are now, inflated by the margin.
         envelope: dynamics bounds and position box.
@@ -312,15 +307,15 @@ def check(
         The :class:`Verdict`; it never raises for a bad curve (reason ``not_finite``).
     """
     end = now_s + horizon_s
-    t_end = t0_s + traj.duration_s
-    part = _window(traj, t0_s, now_s, end)
+    t0_s, t_end = traj.t0_s, traj.end_s
+    part = _window(traj, now_s, end)
     cps, dus, starts, dcp, ddu = [], [], [], [], []
     if part is not None:
         cps.append(part[0].control_points)
         dus.append(part[0].durations_s)
-        starts.append(part[1] + part[0].start_times_s)
-        dcp.append(traj.control_points[part[2]])
-        ddu.append(traj.durations_s[part[2]])
+        starts.append(part[0].start_times_s)
+        dcp.append(traj.control_points[part[1]])
+        ddu.append(traj.durations_s[part[1]])
     if part is None or end >= t_end:  # the held end point (or, before the start, first point)
         held = traj.control_points[0, 0] if end < t0_s else traj.control_points[-1, -1]
         cps.append(np.repeat(held[None, None, :], 4, axis=1))
@@ -329,7 +324,7 @@ def check(
         dcp.append(cps[-1])
         ddu.append(dus[-1])
     cp, du, t_start = np.concatenate(cps), np.concatenate(dus), np.concatenate(starts)
-    until = min(end, t0_s + traj.duration_s)
+    until = min(end, t_end)
     i, why, detail = _first_failure(
         cp, du, obstacles, envelope, (np.concatenate(dcp), np.concatenate(ddu))
     )
@@ -383,7 +378,6 @@ def _pieces_ok(
 
 def certified_stop(
     traj: BezierTrajectory,
-    t0_s: float,
     now_s: float,
     obstacles: ObstacleSet,
     envelope: Envelope,
@@ -395,7 +389,7 @@ def certified_stop(
     """Stop along a reference: its certified prefix, then brake at the acceleration limit.
 
     Args:
-        traj, t0_s: the reference being tracked (clock time of its start).
+        traj: the reference being tracked (started at its ``t0_s``).
         now_s: clock time of the stop's start.
         obstacles: the obstacles as they are now (inflated).
         envelope: dynamics bounds and position box.
@@ -417,7 +411,8 @@ def certified_stop(
             f"step_s={step_s!r} must be > 0, max_delay_s={max_delay_s!r} >= 0 and "
             f"prefer={prefer!r} one of 'earliest', 'latest'"
         )
-    tail = _window(traj, t0_s, now_s, now_s + max_delay_s)
+    t0_s = traj.t0_s
+    tail = _window(traj, now_s, now_s + max_delay_s)
     delays = np.arange(0.0, max_delay_s + 1e-9, step_s)
     if tail is None or now_s < t0_s:
         # over, or not started yet: the robot holds a point (a reference that starts moving
@@ -425,14 +420,14 @@ def certified_stop(
         delays = delays[:1]
         pieces, ts = None, now_s
     else:
-        pieces, ts, parent = tail
+        pieces, parent = tail
+        ts = pieces.t0_s
         delays = delays[now_s + delays <= ts + pieces.duration_s + 1e-9]
     tb = now_s + delays  # (C,) braking instants
     # the reference's state at each braking instant, as control reads it (held ends at rest)
-    tau = tb - t0_s
-    inside = (tau >= 0.0) & (tau < traj.duration_s)
-    pos = traj.evaluate(np.clip(tau, 0.0, traj.duration_s))
-    vel = np.where(inside[:, None], traj.evaluate(np.clip(tau, 0.0, traj.duration_s), 1), 0.0)
+    inside = (tb >= t0_s) & (tb < traj.end_s)
+    pos = traj.evaluate(tb)  # held at the ends
+    vel = np.where(inside[:, None], traj.evaluate(tb, 1), 0.0)
     brakes = [
         braking_segment(np.concatenate([p, v]), envelope.amax_mps2) for p, v in zip(pos, vel)
     ]  # C <= max_delay_s / step_s + 1 (11): not a hot loop
@@ -445,7 +440,7 @@ def certified_stop(
     part_du = np.zeros(len(tb))
     has_part = np.zeros(len(tb), dtype=bool)
     if pieces is not None:
-        starts = pieces.start_times_s
+        starts = pieces.start_times_s - ts
         local = tb - ts
         idx = np.clip(np.searchsorted(starts, local, side="right") - 1, 0, pieces.n_segments - 1)
         frac = np.where(local > 0.0, (local - starts[idx]) / pieces.durations_s[idx], 0.0)
@@ -502,11 +497,10 @@ def certified_stop(
             dus.append(part_du[pick])
     cps.append(brake_cp[pick])
     dus.append(brake_du[pick])
-    stop = BezierTrajectory(np.stack(cps), np.array(dus))
+    stop = BezierTrajectory(np.stack(cps), np.array(dus), now_s)
     if good.size:
         return Stop(
             stop,
-            now_s,
             float(tb[pick]),
             True,
             f"certified stop: braking {tb[pick] - now_s:.2f} s from now, at rest after "
@@ -514,7 +508,6 @@ def certified_stop(
         )
     return Stop(
         stop,
-        now_s,
         now_s,
         False,
         "no certified stop: every braking point tried meets an obstacle or a bound; braking now",
@@ -531,14 +524,12 @@ def stop_from_state(state: _F64, now_s: float, obstacles: ObstacleSet, envelope:
     clipped = bool(np.any(np.abs(x[2:]) > envelope.vmax_mps))
     x[2:] = np.clip(x[2:], -envelope.vmax_mps, envelope.vmax_mps)
     cp, t = braking_segment(x, envelope.amax_mps2)
-    traj = BezierTrajectory(cp[None], np.array([t]))
+    traj = BezierTrajectory(cp[None], np.array([t]), now_s)
     i, why, detail = _first_failure(traj.control_points, traj.durations_s, obstacles, envelope)
     note = " (measured velocity clipped to vmax)" if clipped else ""
     if i < 0:
-        return Stop(traj, now_s, now_s, True, f"certified stop from the measured state{note}")
-    return Stop(
-        traj, now_s, now_s, False, f"no certified stop from the measured state: {detail}{note}"
-    )
+        return Stop(traj, now_s, True, f"certified stop from the measured state{note}")
+    return Stop(traj, now_s, False, f"no certified stop from the measured state: {detail}{note}")
 
 
 # ---------------------------------------------------------------------------- the gate
@@ -588,7 +579,8 @@ class Vetted:
     """What :func:`vet` lets through.
 
     Attributes:
-        trajectory, t0_s: the reference to hand the robot (the candidate, or a stop).
+        trajectory: the reference to hand the robot (the candidate, or a stop), with its start
+            time.
         passed: the candidate itself passed (``trajectory`` is the candidate).
         certified: ``trajectory`` passed the tests (a stop that none could certify: ``False``).
         reason: ``""`` when passed, else why it did not: ``collision``, ``velocity``,
@@ -598,7 +590,6 @@ class Vetted:
     """
 
     trajectory: BezierTrajectory
-    t0_s: float
     passed: bool
     certified: bool
     reason: str
@@ -607,12 +598,11 @@ class Vetted:
 
 def vet(
     candidate: BezierTrajectory,
-    t0_s: float,
     now_s: float,
     obstacles: ObstacleSet,
     envelope: Envelope,
     *,
-    tracked: Optional[tuple[BezierTrajectory, float]] = None,
+    tracked: Optional[BezierTrajectory] = None,
     state: Optional[_F64] = None,
     tube: Optional[tuple[float, float]] = None,
     horizon_s: float = math.inf,
@@ -624,11 +614,11 @@ def vet(
     """The candidate if it is certified now, else the certified stop (one decision, one place).
 
     Args:
-        candidate, t0_s: the reference about to be handed to the robot.
+        candidate: the reference about to be handed to the robot (with its start time).
         now_s: clock time it takes effect (the robot clock).
         obstacles: the obstacles as they are now (inflated).
         envelope: dynamics bounds and position box.
-        tracked: ``(trajectory, t0_s)`` of what the robot tracks now: a stop goes along it.
+        tracked: what the robot tracks now: a stop goes along it.
             Without it, the stop starts from ``state`` (or, without that, along the candidate's
             certified prefix).
         state: ``(4,)`` measured reduced state; with ``tube``, a robot outside the tube box
@@ -647,7 +637,7 @@ def vet(
         reason, detail = force_stop, f"stop: {force_stop}"
     else:
         if state is not None and tube is not None:
-            ep, ev = tube_excess(state, state_at(candidate, t0_s, now_s), *tube)
+            ep, ev = tube_excess(state, state_at(candidate, now_s), *tube)
             if ep > 0.0 or ev > 0.0:
                 reason = "tube"
                 detail = (
@@ -657,16 +647,15 @@ def vet(
                 )
                 from_state = True
         if not reason:
-            v = check(candidate, t0_s, now_s, obstacles, envelope, horizon_s=horizon_s)
+            v = check(candidate, now_s, obstacles, envelope, horizon_s=horizon_s)
             if v.ok:
-                return Vetted(candidate, t0_s, True, True, "", "")
+                return Vetted(candidate, True, True, "", "")
             reason, detail = v.reason, v.detail
     if from_state and state is not None:
         stop = stop_from_state(state, now_s, obstacles, envelope)
     elif tracked is not None:
         stop = certified_stop(
-            tracked[0],
-            tracked[1],
+            tracked,
             now_s,
             obstacles,
             envelope,
@@ -679,7 +668,6 @@ def vet(
     else:
         stop = certified_stop(
             candidate,
-            t0_s,
             now_s,
             obstacles,
             envelope,
@@ -687,6 +675,4 @@ def vet(
             max_delay_s=stop_delay_s,
             prefer=prefer,
         )
-    return Vetted(
-        stop.trajectory, stop.t0_s, False, stop.certified, reason, f"{detail}; {stop.detail}"
-    )
+    return Vetted(stop.trajectory, False, stop.certified, reason, f"{detail}; {stop.detail}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -42,15 +43,22 @@ def states_to_control_points(
 
 @dataclass(frozen=True)
 class BezierTrajectory:
-    """A C⁰ chain of same-degree Bézier segments starting at ``t = 0``.
+    """A C⁰ chain of same-degree Bézier segments over the clock interval
+    ``[t0_s, t0_s + Σ durations_s]``.
+
+    The trajectory knows its time span (Drake's habit): every time it takes or returns is on
+    the clock its ``t0_s`` is on (the robot clock for a reference, plan time 0 for a plan), so
+    a curve and its start time never travel apart.
 
     Attributes:
         control_points: ``(S, p + 1, dim)`` float64, metres, world frame.
         durations_s: ``(S,)`` float64 seconds, each > 0.
+        t0_s: clock time at which the first segment starts, seconds (default 0).
     """
 
     control_points: np.ndarray
     durations_s: np.ndarray
+    t0_s: float = 0.0
 
     def __post_init__(self) -> None:
         cp = np.ascontiguousarray(self.control_points, dtype=float)
@@ -63,21 +71,30 @@ class BezierTrajectory:
             raise ValueError("trajectory contains NaN or inf")
         if np.any(du <= 0):
             raise ValueError(f"segment durations must be > 0, got min {du.min()!r}")
+        if not math.isfinite(self.t0_s):
+            raise ValueError(f"t0_s must be finite, got {self.t0_s!r}")
         cp.setflags(write=False)
         du.setflags(write=False)
         object.__setattr__(self, "control_points", cp)
         object.__setattr__(self, "durations_s", du)
+        object.__setattr__(self, "t0_s", float(self.t0_s))
 
     # -- constructors ---------------------------------------------------------------------
     @classmethod
     def from_states(
-        cls, states: np.ndarray, duration_s: float, relative_degree: int = 2
+        cls,
+        states: np.ndarray,
+        duration_s: float,
+        relative_degree: int = 2,
+        *,
+        t0_s: float = 0.0,
     ) -> "BezierTrajectory":
         """Chain the unique minimal-degree curves through consecutive states.
 
         Args:
             states: ``(K + 1, γ m)`` boundary states (e.g. ``[x, y, vx, vy]``), ``K >= 1``.
             duration_s: duration of every segment.
+            t0_s: clock time of the first state.
 
         Raises:
             ValueError: fewer than two states.
@@ -86,17 +103,22 @@ class BezierTrajectory:
         if s.ndim != 2 or s.shape[0] < 2:
             raise ValueError(f"need at least two states of shape (K+1, n), got {s.shape}")
         cp = states_to_control_points(s[:-1], s[1:], duration_s, relative_degree)
-        return cls(cp, np.full(cp.shape[0], float(duration_s)))
+        return cls(cp, np.full(cp.shape[0], float(duration_s)), t0_s)
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "BezierTrajectory":
-        """Inverse of :meth:`to_dict` (the plan-file ``trajectory`` object)."""
+    def from_dict(cls, data: Mapping[str, Any], t0_s: float = 0.0) -> "BezierTrajectory":
+        """Inverse of :meth:`to_dict` (the plan-file ``trajectory`` object), started at
+        ``t0_s``."""
         segs = data["segments"]
         if not segs:
             raise ValueError("trajectory has no segments")
         cp = np.array([s["control_points"] for s in segs], dtype=float)
         du = np.array([s["duration"] for s in segs], dtype=float)
-        return cls(cp, du)
+        return cls(cp, du, t0_s)
+
+    def starting_at(self, t0_s: float) -> "BezierTrajectory":
+        """The same curve started at clock time ``t0_s``."""
+        return BezierTrajectory(self.control_points, self.durations_s, t0_s)
 
     # -- properties -------------------------------------------------------------------------
     @property
@@ -109,12 +131,22 @@ class BezierTrajectory:
 
     @property
     def start_times_s(self) -> np.ndarray:
-        """``(S,)`` absolute start time of each segment."""
-        return np.concatenate([[0.0], np.cumsum(self.durations_s)[:-1]])
+        """``(S,)`` clock time at which each segment starts (the first at ``t0_s``)."""
+        cache = self.__dict__
+        if "_starts" not in cache:
+            starts = self.t0_s + np.concatenate([[0.0], np.cumsum(self.durations_s)[:-1]])
+            starts.setflags(write=False)
+            cache["_starts"] = starts
+        return cache["_starts"]
 
     @property
     def duration_s(self) -> float:
         return float(self.durations_s.sum())
+
+    @property
+    def end_s(self) -> float:
+        """Clock time at which the last segment ends."""
+        return self.t0_s + self.duration_s
 
     def path_length_bound_m(self) -> float:
         """Σ of the control-polygon lengths (Property 2), metres."""
@@ -122,7 +154,7 @@ class BezierTrajectory:
 
     # -- evaluation -------------------------------------------------------------------------
     def locate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Segment index and local time for absolute times (clamped to the ends)."""
+        """Segment index and time into it for clock times ``t`` (clamped to the ends)."""
         t = np.asarray(t, dtype=float)
         starts = self.start_times_s
         idx = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, self.n_segments - 1)
@@ -145,9 +177,9 @@ class BezierTrajectory:
         return cache[order]
 
     def evaluate(self, t: np.ndarray | float, derivative: int = 0) -> np.ndarray:
-        """Value (or derivative) at absolute times ``t`` (s): ``(S, dim)`` or ``(dim,)``.
+        """Value (or derivative) at clock times ``t`` (s): ``(S, dim)`` or ``(dim,)``.
 
-        Times outside ``[0, duration]`` are held at the end points (derivatives of the end
+        Times outside ``[t0_s, end_s]`` are held at the end points (derivatives of the end
         segment are evaluated at its boundary, not zeroed). Vectorised over the samples: one
         Bernstein basis and one batched product, whatever segments they fall in.
         """
@@ -158,6 +190,11 @@ class BezierTrajectory:
         z = bezier.bernstein(cp.shape[1] - 1, local / self.durations_s[idx])
         out = np.einsum("nj,njd->nd", z, cp[idx])
         return out[0] if scalar else out
+
+    def state(self, t_s: float) -> np.ndarray:
+        """``(2 dim,)`` position and velocity ``[x, y, vx, vy]`` at clock time ``t_s`` (held at
+        the end points' values outside the time span, velocity included)."""
+        return np.concatenate([self.evaluate(t_s), self.evaluate(t_s, 1)])
 
     def sample(
         self, per_segment: int = 50
@@ -208,7 +245,7 @@ class BezierTrajectory:
             seg = np.flatnonzero(n == k)
             rows = (first[seg, None] + np.arange(k)[None, :]).ravel()
             out[rows] = bezier.subdivide_uniform(cp[seg], int(k)).reshape((-1,) + cp.shape[1:])
-        return BezierTrajectory(out, np.repeat(self.durations_s / n, n))
+        return BezierTrajectory(out, np.repeat(self.durations_s / n, n), self.t0_s)
 
     def continuity_error(self) -> tuple[float, float]:
         """Max position and velocity jump between consecutive segments (0 for a C¹ chain)."""
@@ -223,7 +260,10 @@ class BezierTrajectory:
 
     # -- serialisation ------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        """The plan-file form: ``{"segments": [{"duration": T, "control_points": [[x, y], ...]}]}``."""
+        """The plan-file form: ``{"segments": [{"duration": T, "control_points": [[x, y], ...]}]}``.
+
+        The plan file's trajectory starts at plan time 0 (its contract has no start time):
+        ``t0_s`` is not written; :meth:`from_dict` takes it back as an argument."""
         return {
             "segments": [
                 {"duration": float(d), "control_points": c.tolist()}

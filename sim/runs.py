@@ -105,7 +105,7 @@ def run_track(
 
         session = ControlSession(robot, link)
         session.controller.reset(0.0, hold_xy=start_xy)
-        ref = TrajectoryReference(trajectory, lead_s)
+        ref = TrajectoryReference(trajectory.starting_at(lead_s))
         res = session.run(ref, lead_s + trajectory.duration_s + tail_s, stop=stop, on_tick=on_tick)
         polygons = sim.obstacle_polygons()
     arr = res.log.arrays()

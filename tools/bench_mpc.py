@@ -66,7 +66,7 @@ def _closed_loop(
 ) -> dict:
     """Run the receding horizon on the exact double integrator; time every step."""
     rh = RecedingHorizon(mpc, resolve_within_step=False)
-    rh.set_path(graph, 0.0)
+    rh.set_path(graph)
     wall, cpu, parts, iters, statuses, lines_n, warm_cps = [], [], {}, [], {}, [], []
     applied = []
     for k in range(ticks + warmup):
@@ -78,8 +78,8 @@ def _closed_loop(
         if ref is None or ref.mpc is None:
             break
         res = ref.mpc
-        traj = BezierTrajectory(ref.control_points_m, ref.durations_s)
-        applied.append(traj.control_points[int(round((now - ref.t0_s) / mpc.dt))])
+        traj = ref.trajectory
+        applied.append(traj.control_points[int(round((now - traj.t0_s) / mpc.dt))])
         if k < warmup:
             continue
         wall.append(wall_ms)

@@ -197,7 +197,10 @@ def _run_case(
         if traj is None:
             ref, dur = HoldReference(np.zeros(2)), hold_s
         else:
-            ref, dur = TrajectoryReference(traj, lead_s), lead_s + traj.duration_s + tail_s
+            ref, dur = (
+                TrajectoryReference(traj.starting_at(lead_s)),
+                lead_s + traj.duration_s + tail_s,
+            )
         res = session.run(ref, dur)
     return res.log.arrays(), dur
 

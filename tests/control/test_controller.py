@@ -55,7 +55,7 @@ def test_reference_in_the_past_or_nan_is_refused_and_counted(robot):
     ctl.reset(0.0, hold_xy=np.array([0.5, 0.5]))
     held = ctl.reference
     assert (
-        ctl.set_reference(TrajectoryReference(_line(), start_s=-5.0), now_s=10.0)
+        ctl.set_reference(TrajectoryReference(_line().starting_at(-5.0)), now_s=10.0)
         is ReferenceStatus.IN_PAST
     )
     bad = {
@@ -71,12 +71,12 @@ def test_reference_in_the_past_or_nan_is_refused_and_counted(robot):
     )
     assert ctl.reference is held
     assert ctl.counters.rejected_reference == {"in_past": 1, "non_finite": 1}
-    ok = TrajectoryReference(_line(), start_s=9.5)
+    ok = TrajectoryReference(_line().starting_at(9.5))
     assert ctl.set_reference(ok, now_s=10.0) is ReferenceStatus.OK and ctl.reference is ok
 
 
 def test_trajectory_reference_holds_before_and_after():
-    ref = TrajectoryReference(_line(1.0), start_s=2.0)
+    ref = TrajectoryReference(_line(1.0).starting_at(2.0))
     before, mid, after = ref.sample(0.0), ref.sample(2.5), ref.sample(10.0)
     np.testing.assert_allclose(before.pos_m, [0, 0])
     np.testing.assert_allclose(mid.pos_m, [0.1, 0], atol=1e-12)
@@ -154,7 +154,7 @@ def test_feed_forward_does_not_read_the_hold_before_a_reference_starts(robot):
     leans = []
     for start in (9.95, 5.0):  # just started; long running (the whole window on the curve)
         ctl = HopperController(robot)
-        ref = TrajectoryReference(line, start_s=start)
+        ref = TrajectoryReference(line.starting_at(start))
         assert ctl.set_reference(ref, 10.0) is ReferenceStatus.OK
         leans.append(ctl.step(_on(ref, 10.0), 10.0).lean)
     np.testing.assert_allclose(leans[0], leans[1], atol=1e-9)
@@ -176,14 +176,17 @@ def test_feed_forward_is_unchanged_by_references_replaced_every_tick(robot):
         np.c_[pos, np.zeros_like(pos), vel, np.zeros_like(vel)], dt
     )
     whole = HopperController(robot)
-    whole.set_reference(TrajectoryReference(chain, 0.0), 0.0)
+    whole.set_reference(TrajectoryReference(chain), 0.0)
     cut = HopperController(robot)
     tol = 0.5 * robot.tracker.kff_rad_per_mps2 * np.abs(acc).max()
     worst = 0.0
     for t in np.arange(0.55, 2.2, 0.013):
         k = int(np.ceil(t / dt - 1e-9)) - 1  # the step containing now, as the MPC's output
         part = BezierTrajectory(chain.control_points[k:], chain.durations_s[k:])
-        assert cut.set_reference(TrajectoryReference(part, k * dt), t) is ReferenceStatus.OK
+        assert (
+            cut.set_reference(TrajectoryReference(part.starting_at(k * dt)), t)
+            is ReferenceStatus.OK
+        )
         state = _on(whole.reference, t)
         diff = np.abs(cut.step(state, t).lean - whole.step(state, t).lean).max()
         worst = max(worst, diff)
@@ -193,8 +196,9 @@ def test_feed_forward_is_unchanged_by_references_replaced_every_tick(robot):
 
 def test_reference_at_its_start_has_the_curve_velocity():
     ref = TrajectoryReference(
-        BezierTrajectory.from_states(np.array([[0.0, 0.0, 0.3, 0.0], [0.6, 0.0, 0.3, 0.0]]), 2.0),
-        start_s=1.0,
+        BezierTrajectory.from_states(
+            np.array([[0.0, 0.0, 0.3, 0.0], [0.6, 0.0, 0.3, 0.0]]), 2.0, t0_s=1.0
+        ),
     )
     np.testing.assert_allclose(ref.sample(1.0).vel_mps, [0.3, 0.0], atol=1e-12)
     np.testing.assert_allclose(ref.sample(0.999).vel_mps, [0.0, 0.0])  # before: the hold
@@ -213,8 +217,8 @@ def test_feed_forward_previews_a_start_from_rest(robot):
     )
     for t in (9.8, 9.95, 10.05):
         a, b = HopperController(robot), HopperController(robot)
-        a.set_reference(TrajectoryReference(go, 10.0), t)
-        b.set_reference(TrajectoryReference(written, 9.0), t)
+        a.set_reference(TrajectoryReference(go.starting_at(10.0)), t)
+        b.set_reference(TrajectoryReference(written.starting_at(9.0)), t)
         state = _on(b.reference, t)
         lean = a.step(state, t).lean
         np.testing.assert_allclose(lean, b.step(state, t).lean, atol=1e-12)

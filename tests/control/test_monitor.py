@@ -47,21 +47,19 @@ def _monitor(polys=(_box(3.0, 2.0, 0.1),), **cfg):  # noqa: B008 (an immutable t
 
 
 def _ref(expires_s: float = math.inf) -> TrajectoryReference:
-    return TrajectoryReference(LINE, 10.0, expires_s=expires_s)
+    return TrajectoryReference(LINE.starting_at(10.0), expires_s=expires_s)
 
 
 def _on_line(t: float) -> np.ndarray:
-    return state_at(LINE, 10.0, t)
+    return state_at(LINE.starting_at(10.0), t)
 
 
 def _assert_stop_along(decision, ref: TrajectoryReference, now: float, polys) -> None:
     stop = decision.reference
     assert stop.is_stop and math.isinf(stop.expires_s)
     tr = stop.trajectory
-    np.testing.assert_allclose(
-        state_at(tr, stop.start_s, now), state_at(ref.trajectory, ref.start_s, now), atol=1e-9
-    )
-    np.testing.assert_allclose(tr.evaluate(tr.duration_s, 1), 0.0, atol=1e-12)
+    np.testing.assert_allclose(state_at(tr, now), state_at(ref.trajectory, now), atol=1e-9)
+    np.testing.assert_allclose(tr.evaluate(tr.end_s, 1), 0.0, atol=1e-12)
     if decision.certified:
         _, pos, vel, acc = tr.sample(40)
         pts = shapely.points(pos)
@@ -137,11 +135,11 @@ def test_a_stop_is_watched_too() -> None:
     m, _ = _monitor(period_s=10.0)
     d = m.watch(_ref(expires_s=10.5), 10.6)
     stop = d.reference
-    end = stop.trajectory.evaluate(stop.trajectory.duration_s)
+    end = stop.trajectory.evaluate(stop.trajectory.end_s)
     m.set_obstacles(*_flat([_box(end[0], 0.0, 0.01)]))  # onto where the stop comes to rest
     d2 = m.watch(stop, 10.61)
     assert d2 is not None and d2.reason == "collision"
-    assert d2.reference.trajectory.evaluate(d2.reference.trajectory.duration_s)[0] < end[0]
+    assert d2.reference.trajectory.evaluate(d2.reference.trajectory.end_s)[0] < end[0]
 
 
 def test_a_hold_is_left_alone() -> None:

@@ -103,12 +103,12 @@ def _assert_safe(ref, polys, now: float) -> None:
     from polyhop.planning.safety import window
 
     tr = ref.trajectory()
-    rest = window(tr, ref.t0_s, now)
+    rest = window(tr, now)
     if rest is None:
         return
     obs = ObstacleSet.from_polygons(polys, MARGIN)
-    assert not segments_hit(rest[0].control_points, obs).any()
-    _, _, vel, acc = rest[0].sample(40)
+    assert not segments_hit(rest.control_points, obs).any()
+    _, _, vel, acc = rest.sample(40)
     assert np.abs(vel).max() <= 0.4 + 1e-9 and np.abs(acc).max() <= 1.64 + 1e-9
 
 
@@ -153,12 +153,10 @@ def test_a_box_dropped_ahead_gives_a_certified_stop_not_a_colliding_fallback(bus
     # it continues what control tracks at now (C1: no jump for the tracker)
     tr_b, tr_r = before.trajectory(), ref.trajectory()
     for d in (0, 1):
-        np.testing.assert_allclose(
-            tr_r.evaluate(11.01 - ref.t0_s, d), tr_b.evaluate(11.01 - before.t0_s, d), atol=1e-9
-        )
+        np.testing.assert_allclose(tr_r.evaluate(11.01, d), tr_b.evaluate(11.01, d), atol=1e-9)
     # and ends at rest before the box
-    end = tr_r.evaluate(tr_r.duration_s)
-    assert np.abs(tr_r.evaluate(tr_r.duration_s, 1)).max() < 1e-9
+    end = tr_r.evaluate(tr_r.end_s)
+    assert np.abs(tr_r.evaluate(tr_r.end_s, 1)).max() < 1e-9
     assert end[0] < box[0, 0] - MARGIN
 
 
@@ -235,9 +233,9 @@ def test_a_robot_outside_its_tube_resyncs_and_far_outside_gets_a_stop(bus) -> No
     assert svc.counters["stop.tube"] == 1
     tr = ref.trajectory()
     measured = _TRAJ.evaluate(0.08) + [0.0, 0.15]
-    np.testing.assert_allclose(tr.evaluate(0.0), measured, atol=1e-12)  # from the robot
-    np.testing.assert_allclose(tr.evaluate(0.0, 1), _TRAJ.evaluate(0.08, 1), atol=1e-12)
-    np.testing.assert_allclose(tr.evaluate(tr.duration_s, 1), 0.0, atol=1e-12)
+    np.testing.assert_allclose(tr.evaluate(tr.t0_s), measured, atol=1e-12)  # from the robot
+    np.testing.assert_allclose(tr.evaluate(tr.t0_s, 1), _TRAJ.evaluate(0.08, 1), atol=1e-12)
+    np.testing.assert_allclose(tr.evaluate(tr.end_s, 1), 0.0, atol=1e-12)
 
 
 def test_stale_obstacles_give_a_stop(bus, monkeypatch) -> None:
@@ -263,7 +261,7 @@ def test_without_obstacles_only_an_uncertified_hold_is_published(bus) -> None:
     ref = out[-1]
     assert ref.status == "hold" and not ref.certified and "obstacle" in ref.message
     tr = ref.trajectory()
-    np.testing.assert_allclose(tr.evaluate(0.0, 1), 0.0)
+    np.testing.assert_allclose(tr.evaluate(tr.t0_s, 1), 0.0)
 
 
 def test_graph_first_publication_goes_through_the_gate_too(bus) -> None:

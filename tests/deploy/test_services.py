@@ -168,11 +168,12 @@ def _path(t0: float) -> GraphPath:
 def test_graph_follower_trims_passed_segments() -> None:
     f = GraphFollower()
     p = _path(10.0)
-    out = f.update(10.1, np.zeros(4), p, None)
-    assert out.status == "fallback" and out.t0_s == 10.0 and len(out.durations_s) == 2
-    out = f.update(11.6, np.zeros(4), p, None)
-    assert out.t0_s == pytest.approx(11.5) and len(out.durations_s) == 1
-    assert f.update(99.0, np.zeros(4), p, None).t0_s == pytest.approx(11.5)  # keeps the last
+    out = f.update(10.1, np.zeros(4), p, None).trajectory
+    assert out.t0_s == 10.0 and out.n_segments == 2
+    assert f.update(10.1, np.zeros(4), p, None).status == "fallback"
+    out = f.update(11.6, np.zeros(4), p, None).trajectory
+    assert out.t0_s == pytest.approx(11.5) and out.n_segments == 1
+    assert f.update(99.0, np.zeros(4), p, None).trajectory.t0_s == pytest.approx(11.5)  # the last
     assert f.update(0.0, np.zeros(4), None, None) is None
 
 
@@ -198,7 +199,7 @@ def test_mpc_service_holds_then_follows(bus, driver) -> None:
     assert ref.status in ("ok", "fallback") and ref.plan_id == 7
     assert ref.obstacles_seq == 3 and ref.obstacles_stamp_ns == 99 and ref.graph_stamp_ns > 0
     assert ref.t0_s <= 10.0 + 1e-3
-    np.testing.assert_allclose(ref.trajectory().evaluate(10.0 - ref.t0_s), [0.5, 1.25], atol=0.05)
+    np.testing.assert_allclose(ref.trajectory().evaluate(10.0), [0.5, 1.25], atol=0.05)
 
 
 def test_mpc_publishes_a_new_path_during_a_solve_and_drops_the_stale_result(bus) -> None:
@@ -208,7 +209,7 @@ def test_mpc_publishes_a_new_path_during_a_solve_and_drops_the_stale_result(bus)
     import dataclasses
     import threading
 
-    from polyhop.deploy.mpc_service import DriverOutput
+    from polyhop.deploy.mpc_service import DriverReference
 
     svc = MpcService(
         MpcServiceConfig(tube_check=False, driver="mpc", settle_s=0.0),
@@ -229,9 +230,7 @@ def test_mpc_publishes_a_new_path_during_a_solve_and_drops_the_stale_result(bus)
             if self.calls == 1:
                 entered.set()
                 assert release.wait(10)
-            return DriverOutput(
-                "ok", path.control_points_m, path.durations_s, path.t0_s, f"solved {path.plan_id}"
-            )
+            return DriverReference("ok", path.trajectory(), f"solved {path.plan_id}")
 
     svc.driver = Blocking()
     out = _capture(svc)
@@ -329,9 +328,9 @@ def test_planner_keeps_the_tracked_motion_for_lead_s(stitcher) -> None:
     t = np.linspace(0.0, lead, 21)
     tr = gp.trajectory()
     np.testing.assert_allclose(
-        tr.evaluate(t), np.c_[0.7 + 0.2 * t, np.full_like(t, 1.25)], atol=1e-9
+        tr.evaluate(gp.t0_s + t), np.c_[0.7 + 0.2 * t, np.full_like(t, 1.25)], atol=1e-9
     )  # the reference's own motion, unchanged
-    np.testing.assert_allclose(tr.evaluate(lead, 1), [0.2, 0.0], atol=1e-9)  # C¹ onto the graph
+    np.testing.assert_allclose(tr.evaluate(gp.t0_s + lead, 1), [0.2, 0.0], atol=1e-9)  # C¹ on
 
 
 def test_planner_drops_a_lead_that_would_collide(planner) -> None:
@@ -449,10 +448,9 @@ def test_mpc_reference_covers_the_robot_clock_of_a_robot_slower_than_real_time(b
         assert ref.status in ("ok", "fallback") and ref.plan_id == 7
         assert ref.t0_s <= t_robot + 1e-9, (ref.t0_s, t_robot)
         # at the robot's clock the reference is the curve, moving like the path does
-        tau = t_robot - ref.t0_s
         path = _path(10.0).trajectory()
         np.testing.assert_allclose(
-            ref.trajectory().evaluate(tau), path.evaluate(t_robot - 10.0), atol=0.02
+            ref.trajectory().evaluate(t_robot), path.evaluate(t_robot), atol=0.02
         )
 
 
@@ -464,7 +462,7 @@ def _continuing(
     from polyhop.planning.trajectory import BezierTrajectory
 
     tr = ref.trajectory()
-    start = np.r_[tr.evaluate(t0 - ref.t0_s) + np.asarray(shift), tr.evaluate(t0 - ref.t0_s, 1)]
+    start = np.r_[tr.evaluate(t0) + np.asarray(shift), tr.evaluate(t0, 1)]
     states = np.array([start, [*goal, 0.0, 0.0]])
     path = BezierTrajectory.from_states(states, 5.0)  # slow enough for vmax
     return GraphPath(
@@ -554,7 +552,7 @@ def test_mpc_holds_a_path_from_rest_until_the_robot_has_settled(bus) -> None:
     assert ref.plan_id == 7 and ref.t0_s == pytest.approx(11.0)
     path = _path(10.2).trajectory()
     tr = ref.trajectory()
-    np.testing.assert_allclose(tr.evaluate(0.7), path.evaluate(0.7), atol=1e-12)  # same curve
+    np.testing.assert_allclose(tr.evaluate(11.7), path.evaluate(10.9), atol=1e-12)  # same curve
     assert svc.counters["graph_path.settle_shifts"] == 1
     # a path from a moving start is never shifted (it continues what is being tracked)
     moving = _continuing(8, ref, 11.5, shift=(0.0, 0.05))
@@ -690,12 +688,12 @@ def test_planner_off_track_replans_only_when_the_robot_leaves_its_path(planner) 
     np.testing.assert_allclose(out[-1].nodes[0, :2], tr.evaluate(1.2) + 2.0 * tube)
     # control brakes on a stop reference: plan again even though the robot is on it
     second = out[-1].trajectory()
-    stop = np.repeat(second.evaluate(0.3)[None, None], 4, axis=1)
+    stop = np.repeat(second.evaluate(1.5)[None, None], 4, axis=1)
     planner.inbox.feed(
         "reference",
         encode(Reference(status="stop", t0_s=1.2, control_points_m=stop, durations_s=[1.0])),
     )
-    planner.inbox.feed("state", _state(1.5, xy=second.evaluate(0.3)))
+    planner.inbox.feed("state", _state(1.5, xy=second.evaluate(1.5)))
     planner.step(4.0)
     assert out[-1].plan_id == 3 and planner.counters["replans.after_stop"] == 1
     # past the end of a path that reached the goal (the MPC following it): nothing to do
@@ -746,7 +744,7 @@ def test_mpc_solves_once_per_period_of_the_robot_clock(bus) -> None:
     to advance). A new obstacle set or a new path is solved for at once."""
     import dataclasses
 
-    from polyhop.deploy.mpc_service import DriverOutput
+    from polyhop.deploy.mpc_service import DriverReference
 
     svc = MpcService(
         MpcServiceConfig(tube_check=False, driver="mpc", graph_first=False, settle_s=0.0),
@@ -758,7 +756,7 @@ def test_mpc_solves_once_per_period_of_the_robot_clock(bus) -> None:
     class Counting:
         def update(self, now_s, state, path, obstacles):
             solves.append(now_s)
-            return DriverOutput("ok", path.control_points_m, path.durations_s, path.t0_s, "")
+            return DriverReference("ok", path.trajectory())
 
     svc.driver = Counting()
     out = _capture(svc)
@@ -804,7 +802,7 @@ def test_control_service_acts_on_the_robots_flags(bus, tmp_path) -> None:
     svc.configure()
     try:
         traj = BezierTrajectory.from_states(np.array([[0, 0, 0, 0], [1, 0, 0, 0.0]]), 5.0)
-        svc.controller.reference = TrajectoryReference(traj, 0.0)
+        svc.controller.reference = TrajectoryReference(traj)
         wd = RobotState(pos_m=[0.3, 0.1, 0.45], flags=int(StateFlag.WATCHDOG))
         for k in range(3):
             svc._robot_flags(wd, 1.0 + k * 1e-3)

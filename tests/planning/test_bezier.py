@@ -185,3 +185,31 @@ def test_states_to_control_points_batch():
     cp = states_to_control_points(x0, x1, 0.5)
     assert cp.shape == (2, 4, 2)
     np.testing.assert_allclose(cp[0, :, 0], [0, 0.5 / 3, 0.5 - 0.5 / 3, 0.5])
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.floats(-1e3, 1e3))
+def test_trajectory_carries_its_start_time(seed, t0):
+    """A curve started at ``t0`` is the same curve shifted in time: evaluation, states, segment
+    starts, the end, subdivision and the plan-file round trip all keep the start time."""
+    rng = np.random.default_rng(seed)
+    states = np.c_[rng.uniform(0, 3, (5, 2)), rng.uniform(-0.3, 0.3, (5, 2))]
+    base = BezierTrajectory.from_states(states, 0.5)
+    moved = base.starting_at(t0)
+    assert moved.t0_s == t0 and moved.end_s == pytest.approx(t0 + base.duration_s)
+    tau = np.linspace(-0.2, base.duration_s + 0.2, 53)  # past both ends too: held there
+    for d in range(3):
+        np.testing.assert_allclose(moved.evaluate(t0 + tau, d), base.evaluate(tau, d), atol=1e-9)
+    np.testing.assert_allclose(moved.state(t0 + 0.7), base.state(0.7), atol=1e-9)
+    np.testing.assert_allclose(moved.start_times_s, t0 + base.start_times_s, atol=1e-12)
+    sub = moved.subdivide(0.1)
+    assert sub.t0_s == t0
+    np.testing.assert_allclose(sub.evaluate(t0 + tau), base.evaluate(tau), atol=1e-9)
+    t, pos, _, _ = moved.sample(5)
+    assert t[0] == pytest.approx(t0) and t[-1] == pytest.approx(moved.end_s)
+    again = BezierTrajectory.from_dict(moved.to_dict(), t0)
+    np.testing.assert_array_equal(again.control_points, moved.control_points)
+    assert again.t0_s == t0
+    assert BezierTrajectory.from_states(states, 0.5, t0_s=t0).t0_s == t0
+    with pytest.raises(ValueError, match="t0_s"):
+        base.starting_at(float("nan"))

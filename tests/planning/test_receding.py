@@ -145,7 +145,7 @@ def test_short_path_gets_a_horizon_of_its_own(forest_mpc):
 def run_closed_loop(mpc, graph, obs, max_ticks=None):
     """Apply the first step of every solve to the exact double integrator, until the goal."""
     rh = RecedingHorizon(mpc)
-    rh.set_path(graph, 0.0)
+    rh.set_path(graph)
     goal = graph_knots(graph, DT)[-1]
     state = graph_knots(graph, DT)[0]
     applied, statuses = [], []
@@ -153,10 +153,10 @@ def run_closed_loop(mpc, graph, obs, max_ticks=None):
     for k in range(max_ticks):
         now = k * DT
         ref = rh.step(now, obs)
-        assert ref is not None and ref.t0_s <= now + 1e-12
+        assert ref is not None and ref.trajectory.t0_s <= now + 1e-12
         statuses.append(ref.mpc.status if ref.mpc else None)
-        traj = BezierTrajectory(ref.control_points_m, ref.durations_s)
-        i = int(round((now - ref.t0_s) / DT))
+        traj = ref.trajectory
+        i = int(round((now - traj.t0_s) / DT))
         seg = traj.control_points[i]  # the step the robot executes now: u linear over dt
         assert np.allclose(seg[0], state[:2], atol=1e-12)
         state = np.r_[seg[3], 3.0 * (seg[3] - seg[2]) / DT]
@@ -216,9 +216,7 @@ def test_driver_for_the_mpc_service():
     xy = np.c_[0.5 + 0.1 * np.arange(11), 0.5 + 0.08 * np.arange(11)]
     way = np.c_[xy, np.zeros_like(xy)]  # rest-to-rest edges, like a rest-grid graph path
     graph = BezierTrajectory.from_states(way, 0.5)
-    path = SimpleNamespace(
-        plan_id=1, t0_s=10.0, control_points_m=graph.control_points, durations_s=graph.durations_s
-    )
+    path = SimpleNamespace(plan_id=1, t0_s=10.0, trajectory=lambda: graph.starting_at(10.0))
     polys = [polygon_from_rect(1.0, 0.2, 1.5, 0.6)]
     obs = ObstacleSet.from_polygons(polys, LIM.margin_m)
     assert driver.update(10.0, way[0], None, obs) is None
@@ -227,9 +225,9 @@ def test_driver_for_the_mpc_service():
         now = 10.0 + 0.01 * k
         out = driver.update(now, way[0], path, obs if k % 7 else None)
         assert out.status in ("ok", "fallback")
-        traj = BezierTrajectory(out.control_points_m, out.durations_s)
-        assert out.t0_s <= now + 1e-9 <= out.t0_s + traj.duration_s
-        value = traj.evaluate(now - out.t0_s)
+        traj = out.trajectory
+        assert traj.t0_s <= now + 1e-9 <= traj.end_s
+        value = traj.evaluate(now)
         if last_value is not None:  # the reference at "now" moves continuously
             assert np.linalg.norm(value - last_value) < 0.05
         last_value = value
@@ -246,9 +244,7 @@ def test_driver_follows_the_graph_path_while_no_chain_is_certified():
     driver = make_driver(robot, LIM, workspace=(0.0, 0.0, 3.0, 3.0))
     xy = np.c_[0.5 + 0.1 * np.arange(11), 0.5 + 0.08 * np.arange(11)]
     graph = BezierTrajectory.from_states(np.c_[xy, np.zeros_like(xy)], 0.5)
-    path = SimpleNamespace(
-        plan_id=1, t0_s=10.0, control_points_m=graph.control_points, durations_s=graph.durations_s
-    )
+    path = SimpleNamespace(plan_id=1, t0_s=10.0, trajectory=lambda: graph.starting_at(10.0))
     blocking = [polygon_from_rect(0.95, 0.85, 1.05, 0.95)]  # on the path at 2.5 s
     assert segments_hit(
         graph.control_points, ObstacleSet.from_polygons(blocking, LIM.margin_m)
@@ -257,12 +253,10 @@ def test_driver_follows_the_graph_path_while_no_chain_is_certified():
         out = driver.update(now, xy[0], path, ObstacleSet.from_polygons(blocking, LIM.margin_m))
         assert out is not None and out.status == "fallback", now
         assert "graph path" in out.message
-        traj = BezierTrajectory(out.control_points_m, out.durations_s)
-        assert out.t0_s <= now <= out.t0_s + DT + 1e-9  # starts with the step being tracked
+        traj = out.trajectory
+        assert traj.t0_s <= now <= traj.t0_s + DT + 1e-9  # starts with the step being tracked
         for t in (now, now + 0.37, now + 2.0):  # it is the graph path, on the path's clock
-            np.testing.assert_allclose(
-                traj.evaluate(t - out.t0_s), graph.evaluate(t - 10.0), atol=1e-12
-            )
+            np.testing.assert_allclose(traj.evaluate(t), graph.evaluate(t - 10.0), atol=1e-12)
     assert driver.horizon.counts["graph"] == 3
     # the obstacle moves away: the next tick certifies a chain of the same path again
     out = driver.update(
@@ -300,32 +294,30 @@ def test_measured_initial_constraint_keeps_x0_in_the_tube_and_the_reference_feas
     obs, graph = _corridor()
     tube = np.array([0.02, 0.02, 0.2, 0.2])
     rh = RecedingHorizon(Mpc(CFG, LIM, (0.05, 0.05, 2.95, 2.95)), tube=tube)
-    rh.set_path(graph, 0.0)
+    rh.set_path(graph)
     env = Envelope(LIM.vmax_mps, LIM.amax_mps2, (0.05, 0.05, 2.95, 2.95))
     rng = np.random.default_rng(0)
     last = None
     for k in range(60):
         now = 0.05 * k  # twice per step: the step being tracked is re-solved as well
-        tr = None if last is None else BezierTrajectory(last.control_points_m, last.durations_s)
+        tr = None if last is None else last.trajectory
         if tr is None:
             x = graph_knots(graph, DT)[0]
         else:  # the robot near the last reference, within 0.7 of the tube
-            x = np.r_[tr.evaluate(now - last.t0_s), tr.evaluate(now - last.t0_s, 1)]
+            x = np.r_[tr.evaluate(now), tr.evaluate(now, 1)]
             x = x + rng.uniform(-0.7, 0.7, 4) * tube
         ref = rh.step(now, obs, (now, x))
         assert ref is not None and ref.status in ("ok", "fallback"), ref.message
-        traj = BezierTrajectory(ref.control_points_m, ref.durations_s)
+        traj = ref.trajectory
         assert max(traj.continuity_error()) < 1e-9
-        assert check(traj, ref.t0_s, now, obs, env).ok
+        assert check(traj, now, obs, env).ok
         if last is not None:  # the reference at now moves continuously
-            assert (
-                np.linalg.norm(traj.evaluate(now - ref.t0_s) - tr.evaluate(now - last.t0_s)) < 0.03
-            )
+            assert np.linalg.norm(traj.evaluate(now) - tr.evaluate(now)) < 0.03
         last = ref
     assert rh.counts.get("ic_outside", 0) == 0
     # a robot 5 tubes off: not in its tube, not certified by MPC_ic
     n0 = rh.counts.get("ic_outside", 0)
-    far = np.r_[traj.evaluate(3.0 - ref.t0_s), traj.evaluate(3.0 - ref.t0_s, 1)] + 5 * tube
+    far = np.r_[traj.evaluate(3.0), traj.evaluate(3.0, 1)] + 5 * tube
     rh.step(3.0, obs, (3.0, far))
     assert rh.counts["ic_outside"] == n0 + 1
 
@@ -335,7 +327,7 @@ def test_measured_initial_constraint_box_follows_the_measurement():
         Mpc(CFG, LIM, (0.05, 0.05, 2.95, 2.95)), tube=np.array([0.05, 0.05, 0.3, 0.3])
     )
     graph = BezierTrajectory.from_states(np.array([[1.0, 1.0, 0, 0], [1.5, 1.0, 0, 0.0]]), 1.0)
-    rh.set_path(graph, 10.0)
+    rh.set_path(graph.starting_at(10.0))
     x0, box = rh._initial_box(3, (10.25, np.array([1.1, 1.0, 0.4, 0.0])))
     delta = 0.05  # knot 3 is at 10.3 s
     np.testing.assert_allclose(x0, [1.1 + 0.4 * delta, 1.0, 0.4, 0.0])

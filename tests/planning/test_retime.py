@@ -29,7 +29,7 @@ def demo():
 
 
 def _certified(traj, start, goal, obs, planner):
-    assert check(traj, 0.0, 0.0, obs, planner.envelope).ok
+    assert check(traj, 0.0, obs, planner.envelope).ok
     dp, dv = traj.continuity_error()
     assert dp < 1e-9 and dv < 1e-9
     np.testing.assert_allclose(traj.evaluate(0.0), start[:2], atol=1e-9)

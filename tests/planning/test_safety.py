@@ -76,37 +76,37 @@ STRAIGHT = BezierTrajectory.from_states(
 
 def test_check_finds_the_first_colliding_piece_and_its_time() -> None:
     obs = ObstacleSet.from_polygons([box(1.1, 0.0, 0.1)], MARGIN)
-    v = check(STRAIGHT, 10.0, 10.5, obs, ENV)
+    v = check(STRAIGHT.starting_at(10.0), 10.5, obs, ENV)
     assert not v.ok and v.reason == "collision"
     # the inflated box starts at x = 0.88: the piece [0.87, 0.90] (t = 12.9 s) is the first
     assert v.t_fail_s == pytest.approx(12.9)
-    assert check(STRAIGHT, 10.0, 10.5, obs, ENV, horizon_s=1.0).ok  # x <= 0.45 within 1 s
+    assert check(
+        STRAIGHT.starting_at(10.0), 10.5, obs, ENV, horizon_s=1.0
+    ).ok  # x <= 0.45 within 1 s
 
 
 def test_check_catches_each_dynamics_bound() -> None:
     none = ObstacleSet.from_polygons([], MARGIN)
-    assert check(STRAIGHT, 0.0, 0.0, none, Envelope(0.29, 1.64)).reason == "velocity"
+    assert check(STRAIGHT, 0.0, none, Envelope(0.29, 1.64)).reason == "velocity"
     fast_turn = BezierTrajectory(
         states_to_control_points(np.array([0, 0, 0.3, 0.0]), np.array([0, 0, -0.3, 0.0]), 0.1)[
             None
         ],
         np.array([0.1]),
     )
-    assert check(fast_turn, 0.0, 0.0, none, ENV).reason == "acceleration"
-    assert (
-        check(STRAIGHT, 0.0, 0.0, none, Envelope(0.4, 1.64, (-1, -1, 1.0, 1))).reason == "workspace"
-    )
+    assert check(fast_turn, 0.0, none, ENV).reason == "acceleration"
+    assert check(STRAIGHT, 0.0, none, Envelope(0.4, 1.64, (-1, -1, 1.0, 1))).reason == "workspace"
 
 
 def test_check_covers_the_held_points_outside_the_curve() -> None:
     traj = BezierTrajectory.from_states(np.array([[0, 0, 0, 0], [0.5, 0, 0, 0.0]]), 2.0)
     end_box = ObstacleSet.from_polygons([box(0.5, 0.0, 0.01)], 0.0)
     # long after the end the robot holds (0.5, 0): that point is checked
-    assert check(traj, 0.0, 100.0, end_box, ENV).reason == "collision"
+    assert check(traj, 100.0, end_box, ENV).reason == "collision"
     start_box = ObstacleSet.from_polygons([box(0.0, 0.0, 0.01)], 0.0)
     # long before the start it holds (0, 0): a short horizon still sees it
-    assert check(traj, 50.0, 0.0, start_box, ENV, horizon_s=1.0).reason == "collision"
-    assert check(traj, 50.0, 0.0, end_box, ENV, horizon_s=1.0).ok
+    assert check(traj.starting_at(50.0), 0.0, start_box, ENV, horizon_s=1.0).reason == "collision"
+    assert check(traj.starting_at(50.0), 0.0, end_box, ENV, horizon_s=1.0).ok
 
 
 @given(st.integers(0, 2**32 - 1), st.floats(0.0, 3.5), st.floats(0.05, 3.0))
@@ -114,17 +114,17 @@ def test_check_covers_the_held_points_outside_the_curve() -> None:
 def test_window_is_the_reference_on_the_interval(seed: int, a: float, length: float) -> None:
     traj = reference(np.random.default_rng(seed))
     t0 = 7.0
-    part = window(traj, t0, t0 + a, t0 + a + length)
+    part = window(traj.starting_at(t0), t0 + a, t0 + a + length)
     if a >= traj.duration_s - 1e-9:  # nothing (or a rounding sliver) left
         assert part is None
         return
     assert part is not None
-    pieces, ts = part
-    assert ts == pytest.approx(t0 + a)
+    pieces = part
+    assert pieces.t0_s == pytest.approx(t0 + a)
     assert pieces.duration_s == pytest.approx(min(length, traj.duration_s - a))
     t = np.linspace(0.0, pieces.duration_s, 97)
-    np.testing.assert_allclose(pieces.evaluate(t), traj.evaluate(a + t), atol=1e-9)
-    np.testing.assert_allclose(pieces.evaluate(t, 1), traj.evaluate(a + t, 1), atol=1e-8)
+    np.testing.assert_allclose(pieces.evaluate(t0 + a + t), traj.evaluate(a + t), atol=1e-9)
+    np.testing.assert_allclose(pieces.evaluate(t0 + a + t, 1), traj.evaluate(a + t, 1), atol=1e-8)
 
 
 @given(st.integers(0, 2**32 - 1))
@@ -157,8 +157,8 @@ def test_a_certified_reference_is_free_by_dense_samples(seed: int) -> None:
     polys = [box(*rng.uniform(0.0, 2.5, 2), rng.uniform(0.03, 0.2)) for _ in range(6)]
     obs = ObstacleSet.from_polygons(polys, MARGIN)
     now = float(rng.uniform(0.0, 2.0))
-    v = check(traj, 0.0, now, obs, ENV)
-    rest = window(traj, 0.0, now)[0]
+    v = check(traj, now, obs, ENV)
+    rest = window(traj, now)
     hit = samples_inside(rest, polys, MARGIN)
     if v.ok:
         assert not hit
@@ -188,8 +188,9 @@ def _assert_stop(
     margin: float = MARGIN,
 ) -> None:
     s = stop.trajectory
-    assert stop.t0_s == now
-    np.testing.assert_allclose(state_at(s, now, now), state_at(traj, t0, now), atol=1e-9)
+    assert s.t0_s == now
+    traj = traj.starting_at(t0)
+    np.testing.assert_allclose(state_at(s, now), state_at(traj, now), atol=1e-9)
     assert max(s.continuity_error()) < 1e-9
     _, pos, vel, acc = s.sample(60)
     assert np.abs(vel).max() <= env.vmax_mps + 1e-9
@@ -197,9 +198,7 @@ def _assert_stop(
     np.testing.assert_allclose(vel[-1], 0.0, atol=1e-12)  # at rest at its end
     # the prefix is the reference itself up to the braking instant
     tp = np.linspace(now, stop.brake_s, 25)
-    np.testing.assert_allclose(
-        s.evaluate(tp - now), [state_at(traj, t0, t)[:2] for t in tp], atol=1e-9
-    )
+    np.testing.assert_allclose(s.evaluate(tp), [state_at(traj, t)[:2] for t in tp], atol=1e-9)
     if stop.certified:
         assert not samples_inside(s, polys, margin)
 
@@ -213,15 +212,15 @@ def test_certified_stop_properties(seed: int, prefer: str) -> None:
     obs = ObstacleSet.from_polygons(polys, MARGIN)
     t0 = 3.0
     now = t0 + float(rng.uniform(-0.5, 3.2))
-    stop = certified_stop(traj, t0, now, obs, ENV, prefer=prefer)
+    stop = certified_stop(traj.starting_at(t0), now, obs, ENV, prefer=prefer)
     _assert_stop(stop, traj, t0, now, polys, ENV)
 
 
 def test_earliest_brakes_now_and_latest_keeps_the_certified_prefix() -> None:
     obs = ObstacleSet.from_polygons([box(1.1, 0.0, 0.1)], MARGIN)  # hit at t = 2.9 s
-    early = certified_stop(STRAIGHT, 0.0, 0.5, obs, ENV)
+    early = certified_stop(STRAIGHT, 0.5, obs, ENV)
     assert early.certified and early.brake_s == 0.5
-    late = certified_stop(STRAIGHT, 0.0, 0.5, obs, ENV, prefer="latest", max_delay_s=3.0)
+    late = certified_stop(STRAIGHT, 0.5, obs, ENV, prefer="latest", max_delay_s=3.0)
     # the last braking point whose stop ends before the inflated box (x = 0.88): from x = 0.84
     assert late.certified and late.brake_s == pytest.approx(2.8)
     _assert_stop(late, STRAIGHT, 0.0, 0.5, [box(1.1, 0.0, 0.1)], ENV)
@@ -237,12 +236,12 @@ def test_stop_brakes_later_when_braking_now_would_hit() -> None:
     traj = BezierTrajectory.from_states(x, 0.01)
     wall = np.array([[0.02, -0.2], [0.3, -0.2], [0.3, 0.0008], [0.02, 0.0008]])
     obs = ObstacleSet.from_polygons([wall], 0.0)
-    assert check(traj, 0.0, 0.0, obs, ENV).ok  # the reference itself passes above the wall
+    assert check(traj, 0.0, obs, ENV).ok  # the reference itself passes above the wall
     brake_now, _ = braking_segment(x[0], ENV.amax_mps2)
     assert not check(
-        BezierTrajectory(brake_now[None], np.ones(1)), 0.0, 0.0, obs, Envelope(10.0, 100.0)
+        BezierTrajectory(brake_now[None], np.ones(1)), 0.0, obs, Envelope(10.0, 100.0)
     ).ok
-    stop = certified_stop(traj, 0.0, 0.0, obs, ENV, step_s=0.05)
+    stop = certified_stop(traj, 0.0, obs, ENV, step_s=0.05)
     assert stop.certified, stop.detail
     assert stop.brake_s == pytest.approx(0.05)
     _assert_stop(stop, traj, 0.0, 0.0, [wall], ENV, 0.0)
@@ -250,18 +249,18 @@ def test_stop_brakes_later_when_braking_now_would_hit() -> None:
 
 def test_no_certified_stop_is_said_and_still_brakes() -> None:
     on_top = ObstacleSet.from_polygons([box(0.2, 0.0, 0.5)], MARGIN)
-    stop = certified_stop(STRAIGHT, 0.0, 0.5, on_top, ENV)
+    stop = certified_stop(STRAIGHT, 0.5, on_top, ENV)
     assert not stop.certified and "no certified stop" in stop.detail
     assert stop.brake_s == 0.5
-    np.testing.assert_allclose(state_at(stop.trajectory, 0.5, 10.0)[2:], 0.0)
+    np.testing.assert_allclose(state_at(stop.trajectory, 10.0)[2:], 0.0)
 
 
 def test_stop_before_the_reference_starts_and_after_it_ends_is_a_hold() -> None:
     none = ObstacleSet.from_polygons([], MARGIN)
-    before = certified_stop(STRAIGHT, 5.0, 1.0, none, ENV)
+    before = certified_stop(STRAIGHT.starting_at(5.0), 1.0, none, ENV)
     assert before.certified
     np.testing.assert_allclose(before.trajectory.control_points, 0.0, atol=1e-12)
-    after = certified_stop(STRAIGHT, 0.0, 100.0, none, ENV)
+    after = certified_stop(STRAIGHT, 100.0, none, ENV)
     np.testing.assert_allclose(after.trajectory.control_points[-1, -1], [1.5, 0.0])
 
 
@@ -269,7 +268,7 @@ def test_stop_from_state_says_when_it_clipped_the_velocity() -> None:
     none = ObstacleSet.from_polygons([], MARGIN)
     s = stop_from_state(np.array([0.0, 0.0, 0.6, 0.0]), 2.0, none, ENV)
     assert s.certified and "clipped" in s.detail
-    assert math.isclose(s.trajectory.evaluate(0.0, 1)[0], 0.4)
+    assert s.trajectory.t0_s == 2.0 and math.isclose(s.trajectory.evaluate(2.0, 1)[0], 0.4)
     blocked = ObstacleSet.from_polygons([box(0.0, 0.0, 0.05)], MARGIN)
     assert not stop_from_state(np.zeros(4), 2.0, blocked, ENV).certified
 
@@ -278,7 +277,7 @@ def test_non_finite_reference_is_refused_not_raised() -> None:
     none = ObstacleSet.from_polygons([], MARGIN)
     cp = np.array(STRAIGHT.control_points)
     traj = BezierTrajectory(cp, STRAIGHT.durations_s)
-    v = check(traj, 0.0, 0.0, none, ENV)
+    v = check(traj, 0.0, none, ENV)
     assert v.ok
     with pytest.raises(ValueError):
         BezierTrajectory(np.full((1, 4, 2), np.nan), np.ones(1))  # cannot even be built
@@ -299,14 +298,14 @@ def test_a_reference_at_the_acceleration_limit_passes_at_any_instant():
     traj = BezierTrajectory.from_states(np.array(x), 0.1)
     env = Envelope(0.4 * 10, a)  # velocity is not the point here
     none = ObstacleSet.from_polygons([], MARGIN)
-    assert check(traj, 0.0, 0.0, none, env).ok
+    assert check(traj, 0.0, none, env).ok
     bad = [
         now
         for knot in np.arange(1, 20) * 0.1
         for now in knot - np.array([1e-6, 1e-4, 1e-3])
-        if not check(traj, 0.0, float(now), none, env, horizon_s=1.0).ok
+        if not check(traj, float(now), none, env, horizon_s=1.0).ok
     ]
     assert bad == []
     for now in (0.0999, 0.999, 1.4999):
-        stop = certified_stop(traj, 0.0, now, none, env, step_s=0.05)
+        stop = certified_stop(traj, now, none, env, step_s=0.05)
         assert stop.certified, (now, stop.detail)
