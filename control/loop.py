@@ -3,11 +3,12 @@
 Tick ``k`` is due at ``t0 + k / rate``. The loop waits for that time, runs the tick, and records
 its *jitter* (start minus due time) and its compute time. A tick that is still running when the
 next one is due is a *miss*; the loop then skips the ticks whose due time has passed instead of
-running a burst to catch up (skips are counted too). On :class:`WallClock` this is the real-time
-loop; on :class:`LockstepClock` waiting is free (virtual time jumps to the due time), so a loop
-driving an in-process simulator runs faster than real time and its jitter is zero by
-construction; compute time is always measured on the wall clock, which also gives the real-time
-factor.
+running a burst to catch up (skips are counted too); that deadline policy is
+:class:`polyhop.rate.Schedule`, the one every fixed-rate loop of the project keeps. On
+:class:`WallClock` this is the real-time loop; on :class:`LockstepClock` waiting is free
+(virtual time jumps to the due time), so a loop driving an in-process simulator runs faster than
+real time and its jitter is zero by construction; compute time is always measured on the wall
+clock, which also gives the real-time factor.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from polyhop.priority import set_timer_slack
+from polyhop.rate import Schedule
 
 __all__ = ["WallClock", "LockstepClock", "FixedRateLoop", "LoopStats"]
 
@@ -160,15 +162,16 @@ class FixedRateLoop:
         max_ticks: int | None,
         stop: threading.Event | None,
     ) -> LoopStats:
-        clock, period = self.clock, self.period_s
+        clock = self.clock
         perf = time.perf_counter
         cap = self._jitter.size
         wall0 = perf()
-        t0 = clock.now()
+        sched = Schedule(self.period_s, clock.now(), realtime=clock.realtime)
+        t0, period, realtime = sched.t0_s, sched.period_s, sched.realtime
         end_t = math.inf if duration_s is None else t0 + duration_s
-        k = ticks = misses = skipped = 0
+        k = ticks = 0
+        due = t0
         while True:
-            due = t0 + k * period
             if due >= end_t - 1e-12 or (max_ticks is not None and ticks >= max_ticks):
                 break
             if stop is not None and stop.is_set():
@@ -182,19 +185,21 @@ class FixedRateLoop:
             self._jitter[i] = start - due
             self._compute[i] = c1 - c0
             ticks += 1
+            # Schedule.advance with its on-time half inline (a call per tick costs ~0.1 µs): a
+            # tick still running when the next is due is a miss; the schedule skips and counts
+            # the due times that passed, and says which tick is next.
             end = clock.now()
-            if clock.realtime and end > due + period:
-                misses += 1
-                k_next = int((end - t0) // period) + 1
-                skipped += k_next - (k + 1)
-                k = k_next
+            if realtime and end > due + period:
+                k = sched.miss(end, k)
             else:
                 k += 1
+            due = t0 + k * period
             if go_on is False:
                 break
         wall = perf() - wall0
+        misses, skipped = sched.misses, sched.skipped
         # loop time covered: up to the next due time after the last tick
-        duration = (clock.now() - t0) if clock.realtime else (k * period)
+        duration = (clock.now() - t0) if realtime else (k * period)
         n = min(ticks, cap)
         jit = self._jitter[:n] * 1e6
         cmp_ = self._compute[:n] * 1e6

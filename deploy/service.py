@@ -37,6 +37,7 @@ from polyhop.config import ConfigError
 from polyhop.deploy.bus import Bus, DropLog, Inbox, TypedPublisher
 from polyhop.deploy.messages import Header, Status
 from polyhop.priority import current_priority
+from polyhop.rate import Schedule
 from polyhop.signals import SignalStop
 
 __all__ = [
@@ -387,30 +388,28 @@ class Runner:
 
     def _loop(self) -> int:
         svc = self.service
-        period = 1.0 / svc.rate_hz
         end = None if self.config.duration_s is None else time.monotonic() + self.config.duration_s
         consecutive = 0
-        next_t = time.monotonic()
+        # the periodic ticks' deadlines (a self-paced step is always due and has none)
+        schedule = Schedule(1.0 / svc.rate_hz, time.monotonic())
         last_step = -math.inf
         while not self._stop.is_set():
             now = time.monotonic()
             if end is not None and now >= end:
                 break
-            if svc.SELF_PACED:
-                next_t = now
+            due = svc.SELF_PACED or now >= schedule.due_s
             urgent = svc.wake.is_set()
             if urgent and now - last_step < svc.MIN_INTERVAL_S:
                 self._stop.wait(svc.MIN_INTERVAL_S - (now - last_step))
                 continue
-            if not urgent and now < next_t:
-                self._sleep(next_t - now)
+            if not urgent and not due:
+                self._sleep(schedule.due_s - now)
                 continue
             svc.wake.clear()
-            if now >= next_t:
-                next_t += period
-                if now - next_t > period:  # more than a tick late: count it, do not catch up
-                    svc.counters["overruns"] += 1
-                    next_t = now + period
+            # a periodic tick starting more than a period late is an overrun: the due times
+            # that passed are skipped, not caught up with a burst
+            if due and not svc.SELF_PACED and schedule.advance(now):
+                svc.counters["overruns"] += 1
             t = time.monotonic()
             try:
                 svc.step(t)

@@ -145,6 +145,24 @@ def test_urgent_input_starts_a_step_at_once(make_profile, tmp_path) -> None:
     assert any(0 <= s - pokes[0] < 0.05 for s in svc.stamps), (svc.stamps, pokes)
 
 
+def test_a_stalled_step_is_an_overrun_and_is_not_caught_up(make_profile, tmp_path) -> None:
+    class _Stall(_Counting):
+        def step(self, now_s: float) -> None:
+            super().step(now_s)
+            if self.steps == 3:
+                time.sleep(0.3)  # 30 periods at 100 Hz
+
+    _, ctx = _ctx(make_profile, tmp_path)
+    svc = _Stall(_Cfg(rate_hz=100.0), ctx)
+    assert Runner(svc, RunnerConfig(rate_hz=100.0, duration_s=0.5)).run() == 0
+    ctx.bus.close()
+    # one-sided bounds only (a busy machine makes steps later and fewer, never more): the
+    # step after the stall starts 30 periods late, and the 30 due times it missed are dropped,
+    # not run in a burst (50 periods in all: at most 20 + the stalled one + the boundaries)
+    assert svc.counters["overruns"] >= 1
+    assert svc.steps <= 24
+
+
 def test_runner_config_validation() -> None:
     with pytest.raises(ValueError, match="rate_hz"):
         RunnerConfig(rate_hz=0)
