@@ -92,7 +92,46 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     for module in COMMANDS:
         module.register(sub)
+    _verbose_everywhere(parser)
     return parser
+
+
+def _subparsers(
+    parser: argparse.ArgumentParser, depth: int = 1
+) -> list[tuple[int, argparse.ArgumentParser]]:
+    """Every (sub)command parser below ``parser`` with its depth, depth first."""
+    found = []
+    for action in parser._actions:  # argparse has no public walk of its subcommands
+        if isinstance(action, argparse._SubParsersAction):
+            for child in dict.fromkeys(action.choices.values()):  # aliases share a parser
+                found.append((depth, child))
+                found.extend(_subparsers(child, depth + 1))
+    return found
+
+
+def _verbose_everywhere(parser: argparse.ArgumentParser) -> None:
+    """``-v`` / ``-vv`` after any (sub)command too: ``polyhop plan S --out p.json -v``.
+
+    Each level counts into its own attribute (argparse copies a subcommand's namespace over
+    its parent's, so one shared counter would lose the parent's count); :func:`verbosity`
+    adds them up.
+    """
+    for depth, child in _subparsers(parser):
+        if any("-v" in a.option_strings for a in child._actions):
+            continue
+        child.add_argument(
+            "-v",
+            "--verbose",
+            action="count",
+            default=argparse.SUPPRESS,
+            dest=f"verbose_{depth}",
+            help="more log output (-v info, -vv debug); also before the command",
+        )
+
+
+def verbosity(args: argparse.Namespace) -> int:
+    """The total count of ``-v`` given anywhere on the command line."""
+    return sum(v for k, v in vars(args).items() if k == "verbose" or k.startswith("verbose_"))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -104,7 +143,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if signal.getsignal(signal.SIGINT) is _quiet_interrupt:  # from here on: KeyboardInterrupt
         signal.signal(signal.SIGINT, signal.default_int_handler)
     args = parser.parse_args(argv)
-    level = (logging.WARNING, logging.INFO, logging.DEBUG)[min(args.verbose, 2)]
+    level = (logging.WARNING, logging.INFO, logging.DEBUG)[min(verbosity(args), 2)]
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args) or 0)
