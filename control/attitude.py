@@ -20,8 +20,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numpy.typing import NDArray
 
 from polyhop.hardware import AttitudeConfig, WheelsConfig
+
+_F64 = NDArray[np.float64]
+Quat = tuple[float, float, float, float]  # wxyz, plain floats
+Vec3 = tuple[float, float, float]
 
 __all__ = [
     "qmul",
@@ -39,7 +44,7 @@ __all__ = [
 ]
 
 
-def qmul(a: tuple, b: tuple) -> tuple:
+def qmul(a: Quat, b: Quat) -> Quat:
     """Hamilton product of wxyz 4-tuples (plain floats: the 1 kHz path; numpy costs more at
     this size than the arithmetic)."""
     aw, ax, ay, az = a
@@ -52,7 +57,7 @@ def qmul(a: tuple, b: tuple) -> tuple:
     )
 
 
-def qlog(q: tuple) -> tuple:
+def qlog(q: Quat) -> Vec3:
     """Rotation vector 3-tuple of a unit wxyz 4-tuple (shortest rotation)."""
     w, x, y, z = q
     if w < 0.0:
@@ -64,7 +69,7 @@ def qlog(q: tuple) -> tuple:
     return (k * x, k * y, k * z)
 
 
-def qexp(rx: float, ry: float, rz: float) -> tuple:
+def qexp(rx: float, ry: float, rz: float) -> Quat:
     """Unit wxyz 4-tuple of the rotation vector ``(rx, ry, rz)`` (rad)."""
     angle = math.sqrt(rx * rx + ry * ry + rz * rz)
     if angle < 1e-12:
@@ -128,8 +133,9 @@ def tilt_of(q: np.ndarray) -> float:
 def wheel_axes(wheels: WheelsConfig) -> np.ndarray:
     """``(3, 3)`` float64 matrix ``A`` whose column ``i`` is wheel ``i``'s unit spin axis
     (torso frame)."""
-    c = np.asarray(wheels.centres_m, dtype=float)
-    return (c / np.linalg.norm(c, axis=1, keepdims=True)).T
+    c = np.asarray(wheels.centres_m, dtype=np.float64)
+    axes: _F64 = (c / np.linalg.norm(c, axis=1, keepdims=True)).T
+    return axes
 
 
 class AttitudeController:

@@ -130,7 +130,7 @@ class PacketMeta:
 
 
 # ------------------------------------------------------------------------------- the key
-def load_key(path: str | os.PathLike) -> bytes:
+def load_key(path: str | os.PathLike[str]) -> bytes:
     """The 32-byte link key from ``path``: 64 hex digits (whitespace around them allowed).
 
     Read with :func:`polyhop.secret_file.read_secret` (opened once without following a symbolic
@@ -163,7 +163,7 @@ def load_key(path: str | os.PathLike) -> bytes:
     return key
 
 
-def write_key(path: str | os.PathLike, key: Optional[bytes] = None) -> bytes:
+def write_key(path: str | os.PathLike[str], key: Optional[bytes] = None) -> bytes:
     """Write a new random key (or ``key``) to ``path``, created with mode 0600; an existing file
     is never overwritten. Returns the key.
 
@@ -191,7 +191,7 @@ def _stamp_ns(stamp_s: float) -> int:
     return min(max(ns, 0), _U64)
 
 
-def _pack_f32(fmt: struct.Struct, values: list) -> bytes:
+def _pack_f32(fmt: struct.Struct, values: list[float]) -> bytes:
     try:
         return fmt.pack(*values)
     except OverflowError:  # a finite value beyond float32: numpy makes it inf, like C would

@@ -19,11 +19,16 @@ The mathematics and what differs from the paper: docs/design.md §1.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from fractions import Fraction
 from functools import lru_cache
 from math import comb
 
 import numpy as np
+from numpy.typing import NDArray
+
+_F64 = NDArray[np.float64]
+_INT = NDArray[np.int_]
 
 __all__ = [
     "bernstein",
@@ -61,13 +66,13 @@ def bernstein(p: int, s: np.ndarray | float) -> np.ndarray:
     if isinstance(s, float) and p in _SCALAR:  # one time, low degree: the 1 kHz loop's case
         return np.array(_SCALAR[p](s, 1.0 - s))
     coeff, i, j = _basis_terms(p)
-    s = np.asarray(s, dtype=float)[..., None]
-    return coeff * s**i * (1.0 - s) ** j
+    sa = np.asarray(s, dtype=np.float64)[..., None]
+    return coeff * sa**i * (1.0 - sa) ** j
 
 
 # The same basis written out for one time and degree <= 3: the control loop samples its
 # reference every tick, where the general form's array arithmetic costs 14 µs and this 1 µs.
-_SCALAR = {
+_SCALAR: dict[int, Callable[[float, float], tuple[float, ...]]] = {
     0: lambda s, u: (1.0,),
     1: lambda s, u: (u, s),
     2: lambda s, u: (u * u, 2.0 * u * s, s * s),
@@ -76,7 +81,7 @@ _SCALAR = {
 
 
 @lru_cache(maxsize=16)
-def _basis_terms(p: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _basis_terms(p: int) -> tuple[_F64, _INT, _INT]:
     """``C(p, i)``, ``i`` and ``p - i`` of the degree-``p`` basis (computed once per degree: the
     1 kHz control loop evaluates the basis every tick)."""
     _check_degree(p)
@@ -186,7 +191,7 @@ def _boundary_matrix(gamma: int, duration_s: float) -> np.ndarray:
     # M = diag(s) M_int with integer M_int (finite differences) and s_k = p!/(p-k)! / T^k, so
     # D = M_int^{-1} diag(1/s) is computed exactly: D maps q0 to P_0 = q0 bit for bit.
     m_int: list[list[Fraction]] = [[Fraction(0)] * (p + 1) for _ in range(2 * gamma)]
-    scale = np.ones(2 * gamma)
+    scale: _F64 = np.ones(2 * gamma)
     for k in range(gamma):
         diff = [Fraction((-1) ** (k - j) * comb(k, j)) for j in range(k + 1)]  # Δ^k stencil
         for j, c in enumerate(diff):
@@ -195,7 +200,7 @@ def _boundary_matrix(gamma: int, duration_s: float) -> np.ndarray:
         falling = float(np.prod(np.arange(p - k + 1, p + 1))) if k else 1.0
         scale[k] = scale[gamma + k] = falling / duration_s**k
     inv = _exact_inverse(m_int)
-    d = np.array([[float(v) for v in row] for row in inv]) / scale[None, :]
+    d: _F64 = np.array([[float(v) for v in row] for row in inv]) / scale[None, :]
     d.setflags(write=False)
     return d
 
@@ -240,9 +245,12 @@ def evaluate(
             return np.zeros(cp.shape[:-2] + np.shape(t) + cp.shape[-1:])
         cp = np.einsum("ij,...jd->...id", derivative_matrix(p - k, duration_s), cp)
     z = bernstein(cp.shape[-2] - 1, np.asarray(t, dtype=float) / duration_s)
-    if z.ndim == 1:
-        return np.einsum("j,...jd->...d", z, cp)
-    return np.matmul(z, cp)  # (S, p+1) @ (..., p+1, dim) -> (..., S, dim)
+    value: _F64 = (
+        np.einsum("j,...jd->...d", z, cp)
+        if z.ndim == 1
+        else np.matmul(z, cp)  # (S, p+1) @ (..., p+1, dim) -> (..., S, dim)
+    )
+    return value
 
 
 def de_casteljau_split(
@@ -311,4 +319,5 @@ def path_length_bound(control_points: np.ndarray) -> np.ndarray:
         ``(...)`` metres, >= the true arc length of each curve.
     """
     cp = np.asarray(control_points, dtype=float)
-    return np.linalg.norm(np.diff(cp, axis=-2), axis=-1).sum(axis=-1)
+    lengths: _F64 = np.linalg.norm(np.diff(cp, axis=-2), axis=-1).sum(axis=-1)
+    return lengths

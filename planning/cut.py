@@ -43,7 +43,7 @@ import dataclasses
 import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
-from typing import Literal
+from typing import Literal, Protocol, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -75,6 +75,7 @@ Backend = Literal["numpy", "torch"]
 
 _F64 = NDArray[np.float64]
 _I64 = NDArray[np.int64]
+_S = TypeVar("_S", bound=np.generic)
 
 
 # ---------------------------------------------------------------------- edge-only precomputation
@@ -132,7 +133,10 @@ def _hull_axes(px: _F64, py: _F64) -> tuple[_F64, _F64]:
     # Compact the valid pairs into the first slots (at most 4 in exact arithmetic; a rounding
     # artefact beyond that only drops an axis, which is conservative: cut, never a false keep).
     order = np.argsort(~valid, axis=0, kind="stable")[:4]
-    take = lambda a: np.take_along_axis(a, order, axis=0)  # noqa: E731
+
+    def take(a: NDArray[_S]) -> NDArray[_S]:
+        return np.take_along_axis(a, order, axis=0)
+
     vmask = take(valid)
     ax, ay = np.where(vmask, take(cand_x), 0.0), np.where(vmask, take(cand_y), 0.0)
     seg = flat.any(axis=0)  # the hull is a segment: its single edge needs both normals
@@ -170,7 +174,8 @@ class EdgeGeometry:
     scale_m: float
     grid: EdgeGrid | None
     raster: CoverRaster | None
-    _records: dict = dataclasses.field(default_factory=dict, repr=False)
+    # "points" -> point_record, a margin -> hull_record(margin)
+    _records: dict[str | float, _F64] = dataclasses.field(default_factory=dict, repr=False)
 
     @classmethod
     def from_control_points(
@@ -358,7 +363,7 @@ def sat_hit(
         np.multiply(nx, p[j], out=tmp)
         tmp += ny * p[4 + j]
         np.minimum(lo, tmp, out=lo)
-    hit = ~(lo > h).any(axis=0)
+    hit: NDArray[np.bool_] = ~(lo > h).any(axis=0)
     # Hull normals only where no obstacle normal separated (about half the pairs).
     idx = np.flatnonzero(hit)
     if idx.size:
@@ -410,7 +415,10 @@ def line_axes_record(control_points: _F64, margin_m: float) -> tuple[_F64, _F64]
 
 def boxes_separate(ebox: _F64, obox: _F64) -> NDArray[np.bool_]:
     """Strict separation of ``(4, P)`` boxes (xmin, ymin, xmax, ymax rows, metres)."""
-    return (ebox[2] < obox[0]) | (ebox[0] > obox[2]) | (ebox[3] < obox[1]) | (ebox[1] > obox[3])
+    apart: NDArray[np.bool_] = (
+        (ebox[2] < obox[0]) | (ebox[0] > obox[2]) | (ebox[3] < obox[1]) | (ebox[1] > obox[3])
+    )
+    return apart
 
 
 _Block = tuple[_I64, float, float, int]
@@ -448,6 +456,12 @@ def _cut_block(
     hit = sat_hit(ie, io, geom.point_record, hull, nrm, block[3 * k :], k)
     t2 = time.perf_counter()
     return ie[hit], (t1 - t0) * 1e3, (t2 - t1) * 1e3, int(ie.size)
+
+
+class _CutBackend(Protocol):
+    """What :class:`Cutter` hands a whole cut to (the torch and the paper's cutters)."""
+
+    def cut(self, obstacles: ObstacleSet) -> CutResult: ...
 
 
 class Cutter:
@@ -501,7 +515,7 @@ class Cutter:
         self.backend = backend
         self.n_threads = int(n_threads)
         self.block_candidates = int(block_candidates)
-        self._impl = None
+        self._impl: _CutBackend | None = None
         self._pool: ThreadPoolExecutor | None = None
         if backend == "torch":
             from polyhop.planning.cut_torch import TorchExactCutter
@@ -550,6 +564,8 @@ class Cutter:
                 method="exact",
                 backend="numpy",
             )
+        # the constructor refused a geometry with edges but no index
+        assert geom.raster is not None and geom.grid is not None
         certain = geom.raster.certain_hits(obstacles)
         t1 = time.perf_counter()
         # Obstacles sorted by vertex count, so that each block runs with its own slot count.
@@ -715,4 +731,5 @@ def segments_hit(control_points: ArrayLike, obstacles: ObstacleSet) -> NDArray[n
     Returns:
         ``(S,)`` bool, True = in collision (the edge would be cut).
     """
-    return hit_matrix(control_points, obstacles).any(axis=1)
+    hits: NDArray[np.bool_] = np.any(hit_matrix(control_points, obstacles), axis=1)
+    return hits

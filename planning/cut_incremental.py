@@ -126,7 +126,6 @@ class IncrementalCutter:
         self.max_changed_fraction = float(max_changed_fraction)
         self._obs: Optional[ObstacleSet] = None
         self._cut: Optional[NDArray[np.bool_]] = None  # (E,) the last answer's cut edges
-        self._hull: Optional[NDArray[np.float64]] = None  # hull records for the margin in use
 
     @property
     def method(self) -> str:
@@ -148,8 +147,13 @@ class IncrementalCutter:
             (``"full"``, ``"incremental"`` or ``"unchanged"``); ``keep`` is a fresh array.
         """
         t0 = time.perf_counter()
-        old = self._obs
-        if old is not None and old.margin_m == obstacles.margin_m and self.geometry.num_edges:
+        old, last_cut = self._obs, self._cut  # set together
+        if (
+            old is not None
+            and last_cut is not None
+            and old.margin_m == obstacles.margin_m
+            and self.geometry.num_edges
+        ):
             limit = self.max_changed_fraction * max(len(old), len(obstacles))
             if obstacles is old:
                 removed = added = np.empty(0, np.int64)
@@ -160,7 +164,7 @@ class IncrementalCutter:
                 self._obs = obstacles
                 ms = (time.perf_counter() - t0) * 1e3
                 return CutResult(
-                    keep=~self._cut,
+                    keep=~last_cut,
                     n_candidates=0,
                     n_certain_edges=0,
                     n_narrow=0,
@@ -171,22 +175,24 @@ class IncrementalCutter:
                     update="unchanged",
                 )
             if n_changed <= limit:
-                return self._update(old, obstacles, removed, added, t0)
+                return self._update(old, obstacles, last_cut, removed, added, t0)
         res = self.cutter.cut(obstacles)
         self._obs, self._cut = obstacles, ~res.keep
         return res
 
     # ------------------------------------------------------------------ the update
     def _hit_pairs(
-        self, obs: ObstacleSet, idx: _I64, skip: NDArray[np.bool_]
+        self, obs: ObstacleSet, idx: _I64, skip: NDArray[np.bool_], hull: NDArray[np.float64]
     ) -> tuple[_I64, _I64, int, int]:
-        """Exact hits of obstacles ``obs[idx]`` with the edges not in ``skip``.
+        """Exact hits of obstacles ``obs[idx]`` with the edges not in ``skip`` (``hull``: the
+        edges' hull records for the obstacles' margin).
 
         Returns:
             ``(ie, io, n_candidates, n_tested)``: hit pairs (``io`` indexes ``idx``, sorted),
             grid candidates, pairs through the narrow phase.
         """
         geom = self.geometry
+        assert geom.grid is not None  # the Cutter refuses a geometry with edges but no index
         k = int(obs.counts[idx].max())
         box, rec = obstacle_records(obs, idx, k)
         rows = geom.grid.candidate_rows(box)
@@ -195,10 +201,12 @@ class IncrementalCutter:
         if ie.size == 0:
             return ie, io, n_cand, 0
         nrm = np.repeat(rec[: 3 * k], np.bincount(io, minlength=idx.size), axis=1)
-        hit = sat_hit(ie, io, geom.point_record, self._hull, nrm, rec[3 * k :], k)
+        hit = sat_hit(ie, io, geom.point_record, hull, nrm, rec[3 * k :], k)
         return ie[hit], io[hit], n_cand, int(ie.size)
 
-    def _retest(self, ie: _I64, group: _I64, obs: ObstacleSet) -> tuple[_I64, int]:
+    def _retest(
+        self, ie: _I64, group: _I64, obs: ObstacleSet, hull: NDArray[np.float64]
+    ) -> tuple[_I64, int]:
         """Edges ``ie`` (grouped by the sorted ``group``) that some obstacle of ``obs`` hits.
 
         Only obstacles whose boxes meet the union of a group's edge boxes are paired with that
@@ -248,7 +256,7 @@ class IncrementalCutter:
             pe,
             po,
             geom.point_record,
-            self._hull,
+            hull,
             np.take(rec[: 3 * k], po, axis=1),
             rec[3 * k :],
             k,
@@ -256,25 +264,31 @@ class IncrementalCutter:
         return pe[hit], int(pe.size)
 
     def _update(
-        self, old: ObstacleSet, new: ObstacleSet, removed: _I64, added: _I64, t0: float
+        self,
+        old: ObstacleSet,
+        new: ObstacleSet,
+        last_cut: NDArray[np.bool_],
+        removed: _I64,
+        added: _I64,
+        t0: float,
     ) -> CutResult:
-        self._hull = self.geometry.hull_record(new.margin_m)
-        cut = self._cut.copy()
+        hull = self.geometry.hull_record(new.margin_m)
+        cut = last_cut.copy()
         t1 = time.perf_counter()
         n_cand = n_narrow = 0
         if removed.size:
             # edges the removed obstacles hit (only cut edges can be), re-decided from scratch
-            ie, io, c, n = self._hit_pairs(old, removed, ~cut)
+            ie, io, c, n = self._hit_pairs(old, removed, ~cut, hull)
             n_cand += c
             n_narrow += n
             cut[ie] = False
             if ie.size and len(new):
-                again, n = self._retest(ie, io, new)
+                again, n = self._retest(ie, io, new, hull)
                 cut[again] = True
                 n_narrow += n
         t2 = time.perf_counter()
         if added.size:
-            ie, _, c, n = self._hit_pairs(new, added, cut)
+            ie, _, c, n = self._hit_pairs(new, added, cut, hull)
             n_cand += c
             n_narrow += n
             cut[ie] = True

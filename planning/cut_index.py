@@ -297,7 +297,7 @@ class CoverRaster:
         """``(E,)`` bool: edges with a sample point in a full cell (certainly in collision)."""
         full = self.full_cells(obs)
         pc = self.point_cells
-        hit = np.take(full, pc[0], mode="clip")
+        hit: NDArray[np.bool_] = np.take(full, pc[0], mode="clip")
         for p in range(1, pc.shape[0]):
             hit |= np.take(full, pc[p], mode="clip")
         return hit

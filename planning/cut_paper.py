@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import logging
 import time
+from typing import TypedDict, Unpack
 
 import numpy as np
 import scipy.sparse as sp
@@ -46,12 +47,14 @@ _SQUARE = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
 
 def _support(gx: _F64, gy: _F64, vx: _F64, vy: _F64, margin: float) -> _F64:
     """``h_Q(g)`` for ``(P,)`` directions and ``(K, P)`` vertices (metres)."""
-    return (vx * gx + vy * gy).max(axis=0) + margin * (np.abs(gx) + np.abs(gy))
+    h: _F64 = (vx * gx + vy * gy).max(axis=0) + margin * (np.abs(gx) + np.abs(gy))
+    return h
 
 
 def _beyond(gx: _F64, gy: _F64, px: _F64, py: _F64, level: _F64) -> NDArray[np.bool_]:
     """Every control point (``(4, P)`` rows) strictly beyond ``g·x = level``."""
-    return (px * gx + py * gy).min(axis=0) > level
+    beyond: NDArray[np.bool_] = (px * gx + py * gy).min(axis=0) > level
+    return beyond
 
 
 def _boundary_segments(
@@ -78,7 +81,7 @@ def _boundary_segments(
         ay.append(vy + margin * _SQUARE[c, 1])
         bx.append(vx + margin * _SQUARE[d, 0])
         by.append(vy + margin * _SQUARE[d, 1])
-    return tuple(np.concatenate(s) for s in (ax, ay, bx, by))  # type: ignore[return-value]
+    return np.concatenate(ax), np.concatenate(ay), np.concatenate(bx), np.concatenate(by)
 
 
 def _closest_on(cx: _F64, cy: _F64, seg: tuple[_F64, _F64, _F64, _F64]) -> tuple[_F64, _F64]:
@@ -190,6 +193,14 @@ def cut_qp(
     return x[:, :4], x[:, 4:], status
 
 
+class CutQpSettings(TypedDict, total=False):
+    """The keyword arguments of :func:`cut_qp` that :class:`PaperCutter` passes on."""
+
+    eps: float
+    max_iter: int
+    polishing: bool
+
+
 class PaperCutter:
     """The paper's three-stage heuristic; see the module docstring.
 
@@ -208,7 +219,7 @@ class PaperCutter:
         qp_tol_m: float = 1e-6,
         block_pairs: int = 4096,
         refine_steps: int = 4,
-        **qp_settings: float,
+        **qp_settings: Unpack[CutQpSettings],
     ):
         if not np.isfinite(qp_tol_m) or qp_tol_m <= 0.0:
             raise ValueError(f"qp_tol_m must be finite and > 0, got {qp_tol_m!r}")
@@ -236,6 +247,7 @@ class PaperCutter:
                 backend="numpy",
             )
         box, orec = obstacle_records(obstacles)
+        assert geom.grid is not None  # the Cutter refuses a geometry with edges but no index
         rows = geom.grid.candidate_rows(box)
         ie, io = geom.grid.block_pairs(rows, 0, m, box, np.zeros(e, dtype=bool))
         t1 = time.perf_counter()
@@ -274,7 +286,16 @@ class PaperCutter:
             backend="numpy",
         )
 
-    def _stages12(self, ie, io, orec, box, seg, k, margin):
+    def _stages12(
+        self,
+        ie: NDArray[np.int64],
+        io: NDArray[np.int64],
+        orec: _F64,
+        box: _F64,
+        seg: tuple[_F64, _F64, _F64, _F64],
+        k: int,
+        margin: float,
+    ) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.bool_], tuple[float, float]]:
         """Stages 1 and 2 on one block: ``(hit1, hit2, undecided, (ms1, ms2))``."""
         ta = time.perf_counter()
         pts = np.take(self.geometry.point_record, ie, axis=0).T  # (8, P)
@@ -282,20 +303,25 @@ class PaperCutter:
         o = np.take(orec, io, axis=1)
         nx, ny, h, vx, vy = (o[i * k : (i + 1) * k] for i in range(5))
         bx = np.take(box, io, axis=1)
-        inside = lambda x, y: (
-            ((nx * x + ny * y) <= h).all(axis=0)  # noqa: E731
-            & (x >= bx[0])
-            & (x <= bx[2])
-            & (y >= bx[1])
-            & (y <= bx[3])
-        )
+
+        def inside(x: _F64, y: _F64) -> NDArray[np.bool_]:
+            within: NDArray[np.bool_] = (
+                ((nx * x + ny * y) <= h).all(axis=0)
+                & (x >= bx[0])
+                & (x <= bx[2])
+                & (y >= bx[1])
+                & (y <= bx[3])
+            )
+            return within
+
         hit1 = np.zeros(ie.size, dtype=bool)
         for j in range(4):
             hit1 |= inside(px[j], py[j])
         tb = time.perf_counter()
         cx, cy = px.mean(axis=0), py.mean(axis=0)
         hit2 = ~hit1 & inside(cx, cy)
-        ux, uy = _away_from_q(cx, cy, tuple(np.take(s_, io, axis=1) for s_ in seg))
+        sx, sy, tx, ty = (np.take(s_, io, axis=1) for s_ in seg)
+        ux, uy = _away_from_q(cx, cy, (sx, sy, tx, ty))
         clear = _beyond(ux, uy, px, py, _support(ux, uy, vx, vy, margin))
         undecided = ~(hit1 | hit2 | clear)
         tc = time.perf_counter()
@@ -335,12 +361,13 @@ class PaperCutter:
         lam = np.clip(np.nan_to_num(lam, nan=0.25), 0.0, None)
         lam /= np.maximum(lam.sum(axis=1, keepdims=True), 1e-300)
         xs, ys = np.einsum("pj,jp->p", lam, px), np.einsum("pj,jp->p", lam, py)
-        qseg = tuple(np.take(s_, io, axis=1) for s_ in seg)
+        sx, sy, tx, ty = (np.take(s_, io, axis=1) for s_ in seg)
+        qseg = (sx, sy, tx, ty)
         hseg = _hull_segments(px, py)
         for _ in range(self.refine_steps):
             vx_, vy_ = _closest_on(xs, ys, qseg)
             ux, uy = xs - vx_, ys - vy_
             ok |= _beyond(ux, uy, px, py, _support(ux, uy, vx, vy, margin))
             xs, ys = _closest_on(vx_, vy_, hseg)
-        big = np.linalg.norm(dpos, axis=1) > self.qp_tol_m
+        big: NDArray[np.bool_] = np.linalg.norm(dpos, axis=1) > self.qp_tol_m
         return big & ok

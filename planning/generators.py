@@ -149,8 +149,8 @@ def forest(
     return Scenario(
         name=name,
         workspace=(0.0, 0.0, size, size),
-        start=(*start, 0.0, 0.0),
-        goal=(*goal, 0.0, 0.0),
+        start=(float(start[0]), float(start[1]), 0.0, 0.0),
+        goal=(float(goal[0]), float(goal[1]), 0.0, 0.0),
         obstacles=tuple(obstacles),
         limits=limits or Limits(),
     )
@@ -223,8 +223,8 @@ def boxes(
     return Scenario(
         name=f"boxes-{n}-s{seed}",
         workspace=(0.0, 0.0, size, size),
-        start=(*points[0], 0.0, 0.0),
-        goal=(*points[1], 0.0, 0.0),
+        start=(float(points[0, 0]), float(points[0, 1]), 0.0, 0.0),
+        goal=(float(points[1, 0]), float(points[1, 1]), 0.0, 0.0),
         obstacles=tuple(obstacles),
         limits=limits,
     )

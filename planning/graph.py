@@ -21,9 +21,10 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
 import numpy as np
+from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from polyhop.config import config_hash
@@ -118,7 +119,7 @@ class BezierGraph:
     key: str = ""
     build_s: float = 0.0
     from_cache: bool = False
-    stats: dict = field(default_factory=dict)
+    stats: dict[str, Any] = field(default_factory=dict)
 
     @property
     def n_nodes(self) -> int:
@@ -235,7 +236,7 @@ def rest_grid_spacing(config: GraphConfig, rest_step_m: float) -> float:
             )
         return config.rest_grid_spacing_m
     if config.rest_grid_period_m is not None:
-        return config.rest_grid_period_m / np.ceil(config.rest_grid_period_m / auto - 1e-9)
+        return config.rest_grid_period_m / math.ceil(config.rest_grid_period_m / auto - 1e-9)
     return auto
 
 
@@ -303,7 +304,10 @@ def _keys(nodes: np.ndarray, polytope: ReachablePolytope, side: str) -> np.ndarr
     half_t = 0.5 * polytope.duration_s
     sign = 1.0 if side == "from" else -1.0
     scale = np.concatenate([1.0 / r_key, 1.0 / r_vel])
-    return np.hstack([nodes[:, :2] + sign * half_t * nodes[:, 2:], nodes[:, 2:]]) * scale
+    keys: NDArray[np.float64] = (
+        np.hstack([nodes[:, :2] + sign * half_t * nodes[:, 2:], nodes[:, 2:]]) * scale
+    )
+    return keys
 
 
 def candidate_pairs(

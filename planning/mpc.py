@@ -58,7 +58,7 @@ import dataclasses
 import enum
 import logging
 import time
-from typing import Optional
+from typing import Any, Optional
 
 import numpy as np
 from numpy.typing import NDArray
@@ -66,6 +66,7 @@ from numpy.typing import NDArray
 from polyhop.planning.mpc_qp import (
     NX,
     TIGHTEN_Z,
+    OsqpSettings,
     QpStructure,
     cost_matrix,
     inputs_from_states,
@@ -180,7 +181,7 @@ class MpcResult:
     warm_cost: float = float("nan")
     n_lines: int = 0
     line_slots: int = 0
-    timings_ms: dict = dataclasses.field(default_factory=dict)
+    timings_ms: dict[str, float] = dataclasses.field(default_factory=dict)
     check: Optional[ChainCheck] = None
 
     @property
@@ -224,7 +225,8 @@ class Mpc:
             raise ValueError(f"horizon_steps must be >= 1, got {horizon_steps!r}")
         self.dt = float(config.dt_s)
         self.K = int(config.max_lines_per_step)
-        self.position_box = tuple(float(v) for v in position_box)
+        xmin, ymin, xmax, ymax = (float(v) for v in position_box)
+        self.position_box = (xmin, ymin, xmax, ymax)
         self._max_iter = int(max_iter if max_iter is not None else config.max_iter)
         self.polytope = ReachablePolytope.from_bounds(
             duration_s=self.dt,
@@ -239,7 +241,7 @@ class Mpc:
         self._g_scale = 1.0 / (1.0 + np.abs(self.polytope.G))
         self._ws_lo = np.array(self.position_box[:2])
         self._ws_hi = np.array(self.position_box[2:])
-        self._settings = dict(
+        self._settings: OsqpSettings = dict(
             verbose=False,
             eps_abs=config.eps_abs,
             eps_rel=config.eps_rel,
@@ -254,7 +256,7 @@ class Mpc:
             self._settings["time_limit"] = float(config.time_limit_s)
         self._slots = sorted({min(self.K, 2**i) for i in range(1, 8)} | {self.K})
         self._structures: dict[int, QpStructure] = {}
-        self._dual: Optional[tuple[dict, NDArray[np.int64]]] = None
+        self._dual: Optional[tuple[dict[str, _F64], NDArray[np.int64]]] = None
         self._row_steps_cache: dict[int, NDArray[np.int64]] = {}
 
     def structure(self, lines_needed: int) -> QpStructure:
@@ -485,7 +487,9 @@ class Mpc:
         return l, u
 
     # ------------------------------------------------------------------ solve
-    def _lines(self, cp: _F64, obstacles: ObstacleSet, timings: dict) -> SeparatingLines:
+    def _lines(
+        self, cp: _F64, obstacles: ObstacleSet, timings: dict[str, float]
+    ) -> SeparatingLines:
         t = time.perf_counter()
         lines = separating_lines(cp, obstacles, near_m=self.config.near_m, max_lines=self.K)
         timings["lines"] += 1e3 * (time.perf_counter() - t)
@@ -540,7 +544,7 @@ class Mpc:
             else np.broadcast_to(np.asarray(initial_tube, dtype=float), (NX,))
         )
 
-        def result(status: MpcStatus, msg: str, states: Optional[_F64], **kw) -> MpcResult:
+        def result(status: MpcStatus, msg: str, states: Optional[_F64], **kw: Any) -> MpcResult:
             timings["total"] = 1e3 * (time.perf_counter() - t_start)
             if states is None:
                 return MpcResult(

@@ -27,7 +27,7 @@ import logging
 import os
 import signal
 from functools import lru_cache
-from typing import Optional
+from typing import Any, Optional
 
 import numpy as np
 import osqp
@@ -51,6 +51,10 @@ __all__ = [
 ]
 
 _F64 = NDArray[np.float64]
+# OSQP's solve info (``status``, ``iter``, ...): osqp has no type information
+OsqpInfo = Any
+# OSQP's settings by name (floats, ints and flags)
+OsqpSettings = dict[str, float | int | bool]
 NX = 4  # state size [p_x, p_y, v_x, v_y]
 BIG = 1e9  # "unbounded" that OSQP still treats as an inequality (see module docstring)
 TIGHTEN_Z = 2e-5  # inequality rows are tightened by what this error on every variable can cost
@@ -92,7 +96,7 @@ def inputs_from_states(states: _F64, dt_s: float) -> _F64:
     Returns:
         ``(N, 2, 2)`` float64, m/s²: ``[step, end (0: start, 1: end of the step), axis]``.
     """
-    x = np.asarray(states, dtype=float)
+    x = np.asarray(states, dtype=np.float64)
     m = input_maps(dt_s)  # (end, axis, 8)
     # u = M [x_k; x_{k+1}] = M[:, :, :4] x_k + M[:, :, 4:] x_{k+1}, as two small matmuls
     u = x[:-1] @ m[:, :, :NX].reshape(4, NX).T + x[1:] @ m[:, :, NX:].reshape(4, NX).T
@@ -232,7 +236,7 @@ def cost_matrix(config: MpcConfig, n: int) -> tuple[sparse.csc_matrix, _F64, _F6
     return hess, q, v
 
 
-def _pass_on_interrupt(info) -> None:
+def _pass_on_interrupt(info: object) -> None:
     """Re-deliver a SIGINT that OSQP swallowed.
 
     OSQP's solve installs its own SIGINT handler (to stop its iterations) and restores the
@@ -264,12 +268,16 @@ class QpStructure:
         dt_s: float,
         p_full: sparse.csc_matrix,
         poly: tuple[_F64, _F64, _F64, NDArray[np.bool_]],
-        settings: dict,
+        settings: OsqpSettings,
     ) -> None:
         self.n, self.k = n, k
         fr, flo, fhi, shared = poly
         pm = control_point_maps(dt_s)[0]  # (axis, cp, 8)
-        rows, cols, vals, lo, hi = [], [], [], [], []
+        rows: list[NDArray[np.intp]] = []
+        cols: list[NDArray[np.intp]] = []
+        vals: list[_F64] = []
+        lo: list[_F64] = []
+        hi: list[_F64] = []
         r = 0
 
         def add(block: _F64, col0: int, l: _F64, u: _F64) -> int:
@@ -281,7 +289,7 @@ class QpStructure:
             lo.append(np.asarray(l, dtype=float))
             hi.append(np.asarray(u, dtype=float))
             r += block.shape[0]
-            return r - block.shape[0]
+            return int(r - block.shape[0])
 
         eye = np.eye(NX)
         self.r_init = add(eye, 0, np.zeros(NX), np.zeros(NX))
@@ -369,7 +377,8 @@ class QpStructure:
     def line_values(self, normals: _F64) -> _F64:
         """``A`` values of the line entries for ``(N, K, 2)`` unit normals, in CSC order."""
         nx, ny = normals[:, :, 0:1], normals[:, :, 1:2]
-        return (nx * self.ent_cx + ny * self.ent_cy).ravel()[self._line_order]
+        values: _F64 = (nx * self.ent_cx + ny * self.ent_cy).ravel()[self._line_order]
+        return values
 
     def split_dual(self, y: _F64, n_poly_rows: int) -> dict[str, _F64]:
         """OSQP's ``y`` by block: ``init (4,)``, ``term (4,)``, ``poly (N, R)`` (zeros where a
@@ -424,7 +433,7 @@ class QpStructure:
 
     def solve(
         self, q: _F64, l: _F64, u: _F64, normals: _F64, z_warm: _F64, y_warm: Optional[_F64] = None
-    ):
+    ) -> tuple[_F64, _F64, OsqpInfo]:
         """Update the values and solve for the step ``δz = z - z_warm`` away from the warm start.
 
         The QP is posed in deviations from the warm start, ``l - A z_w <= A δz <= u - A z_w``
@@ -456,7 +465,7 @@ class QpStructure:
         self._z_warm = z_warm
         return z_warm + np.array(res.x), np.array(res.y), res.info
 
-    def resume(self):
+    def resume(self) -> tuple[_F64, _F64, OsqpInfo]:
         """Run OSQP on from its last iterate (same data): another ``max_iter`` iterations.
 
         Returns:

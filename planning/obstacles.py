@@ -49,7 +49,10 @@ def _signed_area2(vx: NDArray[np.float64], vy: NDArray[np.float64]) -> NDArray[n
         product with itself), and the cyclic wrap from slot ``K-1`` (= last vertex) to slot 0 is
         the polygon's real closing edge.
     """
-    return np.sum(vx * np.roll(vy, -1, axis=1) - np.roll(vx, -1, axis=1) * vy, axis=1)
+    area2: NDArray[np.float64] = np.sum(
+        vx * np.roll(vy, -1, axis=1) - np.roll(vx, -1, axis=1) * vy, axis=1
+    )
+    return area2
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True, eq=False)

@@ -93,7 +93,7 @@ def plan_document(result: PlanResult, planner: Planner) -> dict[str, Any]:
     }
 
 
-def invalid_document(message: str, limits: Optional[dict] = None) -> dict[str, Any]:
+def invalid_document(message: str, limits: Optional[dict[str, Any]] = None) -> dict[str, Any]:
     """Plan file for input that never reached the planner (a malformed scenario)."""
     return {
         "status": PlanStatus.INVALID_INPUT.value,

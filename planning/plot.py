@@ -3,16 +3,26 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from polyhop.planning.scenario import Scenario
 
+if TYPE_CHECKING:
+    from polyhop.planning.planner import Planner, PlanResult
+
 __all__ = ["plot_plan"]
 
 
 def plot_plan(
-    scenario: Scenario, planner, result, path: Path, *, max_edges: int = 60_000, dpi: int = 130
+    scenario: Scenario,
+    planner: Planner,
+    result: PlanResult,
+    path: Path,
+    *,
+    max_edges: int = 60_000,
+    dpi: int = 130,
 ) -> None:
     """Write a PNG of one plan.
 

@@ -37,6 +37,7 @@ import numbers
 from collections.abc import Sequence
 
 import numpy as np
+from numpy.typing import NDArray
 
 __all__ = [
     "COLLINEAR_SIN_TOL",
@@ -192,7 +193,8 @@ def _first_crossing(p: np.ndarray, scale: float) -> tuple[int, int] | None:
     def within(q: np.ndarray) -> np.ndarray:
         # within(q)[i, j]: point q_j lies in the bounding box of edge i.
         qq = q[None, :, :]
-        return np.all((qq >= lo - slack) & (qq <= hi + slack), axis=2)
+        inside: NDArray[np.bool_] = np.all((qq >= lo - slack) & (qq <= hi + slack), axis=2)
+        return inside
 
     in_a, in_b = within(a), within(b)
     proper = (o1 * o2 < 0) & (o1.T * o2.T < 0)

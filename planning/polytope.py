@@ -21,6 +21,7 @@ The mathematics and what differs from the paper: docs/design.md §2.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from math import sqrt
 
 import numpy as np
@@ -199,9 +200,13 @@ class ReachablePolytope:
 
     def search_radii(self) -> tuple[np.ndarray, np.ndarray]:
         """Cached :meth:`_search_radii` (the rows never change): ``(r_key, r_vel)``."""
-        if getattr(self, "_radii", None) is None:
-            object.__setattr__(self, "_radii", self._search_radii())
         return self._radii
+
+    @cached_property
+    def _radii(self) -> tuple[np.ndarray, np.ndarray]:
+        # cached_property writes the instance's __dict__ itself, so the frozen dataclass's
+        # __setattr__ does not refuse it
+        return self._search_radii()
 
     def _search_radii(self) -> tuple[np.ndarray, np.ndarray]:
         """Bounds that every feasible pair obeys, for a KD-tree candidate search.

@@ -30,7 +30,7 @@ import os
 import stat
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeGuard
 
 import numpy as np
 import yaml
@@ -104,11 +104,11 @@ class ScenarioError(ValueError):
         return ScenarioError(self.problem, field=self.field, value=self._value, source=source)
 
 
-def _is_real(x: object) -> bool:
+def _is_real(x: object) -> TypeGuard[numbers.Real]:
     return isinstance(x, numbers.Real) and not isinstance(x, bool)
 
 
-def _is_list(x: object) -> bool:
+def _is_list(x: object) -> TypeGuard[Sequence[object] | np.ndarray]:
     return isinstance(x, (Sequence, np.ndarray)) and not isinstance(x, (str, bytes))
 
 
@@ -360,11 +360,11 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
 # ----------------------------------------------------------------------------- YAML / JSON
 
 
-class _Flow(list):
+class _Flow(list[Any]):
     """A list that YAML writes on one line (``[a, b, c]``)."""
 
 
-class _Dumper(yaml.SafeDumper):
+class _Dumper(yaml.SafeDumper):  # type: ignore[misc]  # no PyYAML stubs: its base is Any
     pass
 
 
@@ -459,7 +459,10 @@ def _to_yaml(data: dict[str, Any]) -> str:
     for key in ("workspace", "start", "goal"):
         data[key] = _Flow(data[key])
     data["obstacles"] = [_Flow(poly) for poly in data["obstacles"]]
-    return yaml.dump(data, Dumper=_Dumper, sort_keys=False, default_flow_style=False, width=1 << 30)
+    text: str = yaml.dump(
+        data, Dumper=_Dumper, sort_keys=False, default_flow_style=False, width=1 << 30
+    )
+    return text
 
 
 def _to_json(data: dict[str, Any]) -> str:

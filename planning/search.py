@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+from numpy.typing import NDArray
 from scipy.sparse.csgraph import dijkstra
 
 __all__ = ["EdgeCSR", "SearchResult", "shortest_path"]
@@ -139,7 +140,9 @@ def _edge_ids(csr: EdgeCSR, keep: np.ndarray, nodes: np.ndarray) -> np.ndarray:
     if len(nodes) < 2:
         return np.empty(0, np.int64)
     want = nodes[:-1].astype(np.int64) * csr.n_nodes + nodes[1:]
-    ids = np.searchsorted(csr.keys, want)  # keys sorted: edges are sorted by (src, dst)
+    ids: NDArray[np.intp] = np.searchsorted(
+        csr.keys, want
+    )  # keys sorted: edges are sorted by (src, dst)
     ok = ids < len(csr.keys)
     ok[ok] = (csr.keys[ids[ok]] == want[ok]) & keep[ids[ok]]
     if not ok.all():
