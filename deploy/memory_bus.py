@@ -260,6 +260,7 @@ class Recorder:
     def __init__(self, expr: str) -> None:
         self.expr = expr
         self.samples: list[tuple[str, bytes]] = []
+        self._decoded: dict[type[Message], list[Message]] = {}  # kind -> samples decoded so far
         self._lock = threading.Lock()
 
     def _on_sample(self, sample) -> None:
@@ -272,14 +273,18 @@ class Recorder:
 
     def messages(self, kind: Union[str, type[Message]]) -> list[Message]:
         """Every payload decoded as ``kind`` (:func:`~polyhop.deploy.messages.decode`: a
-        payload that is not a valid ``kind`` message raises its ``MessageError``)."""
+        payload that is not a valid ``kind`` message raises its ``MessageError``). Each payload
+        is decoded once (messages are immutable); the list returned is the caller's."""
+        cls = kind_of(kind)
         with self._lock:
-            samples = list(self.samples)
-        return [decode(kind, p) for _, p in samples]
+            done = self._decoded.setdefault(cls, [])
+            done.extend(decode(cls, p) for _, p in self.samples[len(done) :])
+            return list(done)
 
     def clear(self) -> None:
         with self._lock:
             self.samples.clear()
+            self._decoded.clear()
 
 
 class MemoryBus(Bus):
