@@ -78,6 +78,9 @@ class ScenarioError(ValueError):
         problem: What is wrong, without the source and field.
         value: The offending value, or ``None`` when there is none to show.
         source: The file path (or ``"<dict>"``), or ``None`` when not known yet.
+        problems: Every problem found in the same value, this one first (``scenario check``
+            reports them all; the message is the first one's). Independent entries are all
+            checked: a bad start does not hide a bad obstacle.
     """
 
     def __init__(
@@ -93,15 +96,27 @@ class ScenarioError(ValueError):
         self._value = value
         self.value = None if value is _MISSING else value
         self.source = source
+        self.problems: list[ScenarioError] = [self]
         parts = [p for p in (source, field) if p]
         text = ": ".join([*parts, problem])
         if value is not _MISSING:
             text += f" (got {_short_repr(value)})"
         super().__init__(text)
 
-    def with_source(self, source: str) -> ScenarioError:
-        """The same error, its message prefixed with ``source`` (a file path)."""
+    def _copy(self, source: str | None) -> ScenarioError:
         return ScenarioError(self.problem, field=self.field, value=self._value, source=source)
+
+    def with_source(self, source: str) -> ScenarioError:
+        """The same error (and every other problem it carries), prefixed with ``source``."""
+        return ScenarioError.of([p._copy(source) for p in self.problems])
+
+    @staticmethod
+    def of(problems: Sequence[ScenarioError]) -> ScenarioError:
+        """One error for several problems (the first raised, all in ``problems``)."""
+        flat = [q for p in problems for q in p.problems]
+        first = flat[0]._copy(flat[0].source)
+        first.problems = [first, *flat[1:]]
+        return first
 
 
 def _is_real(x: object) -> TypeGuard[numbers.Real]:
@@ -175,9 +190,19 @@ class Limits:
                     field="limits",
                     value=data,
                 )
-            for key in data:
-                if key not in cls.FILE_KEYS:
-                    raise _unknown_key_error(key, list(cls.FILE_KEYS), "limits.")
+            problems = [
+                _unknown_key_error(key, list(cls.FILE_KEYS), "limits.")
+                for key in data
+                if key not in cls.FILE_KEYS
+            ]
+            for key, value in data.items():  # each value on its own: every bad one reported
+                if key in cls.FILE_KEYS:
+                    try:
+                        _positive(value, f"limits.{key}", allow_zero=key == "margin")
+                    except ScenarioError as e:
+                        problems.append(e)
+            if problems:
+                raise ScenarioError.of(problems)
             return cls(**{cls.FILE_KEYS[k]: v for k, v in data.items()})
         except ScenarioError as e:
             raise (e.with_source(source) if source else e) from None
@@ -237,47 +262,75 @@ class Scenario:
     limits: Limits = dataclasses.field(default_factory=Limits)  # overrides of the robot limits
 
     def __post_init__(self) -> None:
+        # Every independent entry is checked and every problem kept (ScenarioError.problems):
+        # `polyhop scenario check` reports them all at once.
+        problems: list[ScenarioError] = []
         if not isinstance(self.name, str) or not self.name.strip():
-            raise ScenarioError("must be a non-empty string", field="name", value=self.name)
-        workspace = _vector(self.workspace, "workspace")
-        xmin, ymin, xmax, ymax = workspace
-        if not (xmin < xmax and ymin < ymax):
-            raise ScenarioError(
-                "must satisfy xmin < xmax and ymin < ymax", field="workspace", value=workspace
+            problems.append(
+                ScenarioError("must be a non-empty string", field="name", value=self.name)
             )
-        object.__setattr__(self, "workspace", workspace)
+        workspace: tuple[float, ...] | None = None
+        try:
+            workspace = _vector(self.workspace, "workspace")
+            xmin, ymin, xmax, ymax = workspace
+            if not (xmin < xmax and ymin < ymax):
+                workspace = None
+                raise ScenarioError(
+                    "must satisfy xmin < xmax and ymin < ymax",
+                    field="workspace",
+                    value=self.workspace,
+                )
+            object.__setattr__(self, "workspace", workspace)
+        except ScenarioError as e:
+            problems.append(e)
         for which in ("start", "goal"):
-            state = _vector(getattr(self, which), which)
-            for axis, (lo, hi) in enumerate(((xmin, xmax), (ymin, ymax))):
-                if not lo <= state[axis] <= hi:
-                    raise ScenarioError(
-                        f"{which} {'xy'[axis]} = {state[axis]:g} is outside the workspace "
-                        f"[{lo:g}, {hi:g}]",
-                        field=f"{which}[{axis}]",
-                        value=state[axis],
-                    )
+            try:
+                state = _vector(getattr(self, which), which)
+            except ScenarioError as e:
+                problems.append(e)
+                continue
+            if workspace is not None:
+                xmin, ymin, xmax, ymax = workspace
+                for axis, (lo, hi) in enumerate(((xmin, xmax), (ymin, ymax))):
+                    if not lo <= state[axis] <= hi:
+                        problems.append(
+                            ScenarioError(
+                                f"{which} {'xy'[axis]} = {state[axis]:g} is outside the "
+                                f"workspace [{lo:g}, {hi:g}]",
+                                field=f"{which}[{axis}]",
+                                value=state[axis],
+                            )
+                        )
             object.__setattr__(self, which, state)
         if not _is_list(self.obstacles):
-            raise ScenarioError(
-                "must be a list of polygons (use [] for none)",
-                field="obstacles",
-                value=self.obstacles,
+            problems.append(
+                ScenarioError(
+                    "must be a list of polygons (use [] for none)",
+                    field="obstacles",
+                    value=self.obstacles,
+                )
             )
-        if len(self.obstacles) > MAX_OBSTACLES:
-            raise ScenarioError(
-                f"{len(self.obstacles)} obstacles, at most {MAX_OBSTACLES}", field="obstacles"
+        elif len(self.obstacles) > MAX_OBSTACLES:
+            problems.append(
+                ScenarioError(
+                    f"{len(self.obstacles)} obstacles, at most {MAX_OBSTACLES}", field="obstacles"
+                )
             )
-        polygons = []
-        for i, points in enumerate(self.obstacles):
-            try:
-                poly = validate_convex_polygon(points, where=f"obstacles[{i}]")
-            except PolygonError as e:
-                raise ScenarioError(e.problem, field=e.where, value=points) from None
-            poly.setflags(write=False)
-            polygons.append(poly)
-        object.__setattr__(self, "obstacles", tuple(polygons))
+        else:
+            polygons = []
+            for i, points in enumerate(self.obstacles):
+                try:
+                    poly = validate_convex_polygon(points, where=f"obstacles[{i}]")
+                except PolygonError as e:
+                    problems.append(ScenarioError(e.problem, field=e.where, value=points))
+                    continue
+                poly.setflags(write=False)
+                polygons.append(poly)
+            object.__setattr__(self, "obstacles", tuple(polygons))
         if not isinstance(self.limits, Limits):
-            raise ScenarioError("must be a Limits", field="limits", value=self.limits)
+            problems.append(ScenarioError("must be a Limits", field="limits", value=self.limits))
+        if problems:
+            raise ScenarioError.of(problems)
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Scenario):
@@ -322,22 +375,35 @@ def scenario_from_dict(data: object, *, source: str = "<dict>") -> Scenario:
                 f"top level must be a mapping with keys {', '.join(_REQUIRED_KEYS)}, "
                 f"got {type(data).__name__}"
             )
-        for key in data:
-            if key not in _TOP_KEYS:
-                raise _unknown_key_error(key, _TOP_KEYS, "")
-        for key in _REQUIRED_KEYS:
-            if key not in data:
-                raise ScenarioError(f"missing required key {key!r}", field=key)
+        problems = [_unknown_key_error(key, _TOP_KEYS, "") for key in data if key not in _TOP_KEYS]
+        problems += [
+            ScenarioError(f"missing required key {key!r}", field=key)
+            for key in _REQUIRED_KEYS
+            if key not in data
+        ]
         default_name = "unnamed" if source.startswith("<") else Path(source).stem
-        limits = Limits.from_dict(data["limits"]) if "limits" in data else Limits()
-        return Scenario(
-            name=data.get("name", default_name),
-            workspace=data["workspace"],
-            start=data["start"],
-            goal=data["goal"],
-            obstacles=data["obstacles"],
-            limits=limits,
-        )
+        limits = Limits()
+        if "limits" in data:
+            try:
+                limits = Limits.from_dict(data["limits"])
+            except ScenarioError as e:
+                problems.append(e)
+        if any(key not in data for key in _REQUIRED_KEYS):
+            raise ScenarioError.of(problems)
+        try:
+            scenario = Scenario(
+                name=data.get("name", default_name),
+                workspace=data["workspace"],
+                start=data["start"],
+                goal=data["goal"],
+                obstacles=data["obstacles"],
+                limits=limits,
+            )
+        except ScenarioError as e:
+            problems.append(e)
+        if problems:
+            raise ScenarioError.of(problems)
+        return scenario
     except ScenarioError as e:
         raise e.with_source(source) from None
 

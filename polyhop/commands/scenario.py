@@ -295,7 +295,11 @@ def _check(files: list[Path]) -> int:
             scenario = load_scenario(path)
             resolve_limits(robot, scenario)  # limits beyond the robot's: named here too
         except ScenarioError as e:
-            print(f"invalid: {e}", file=sys.stderr)
+            n = len(e.problems)
+            head = f" ({n} problems)" if n > 1 else ""
+            print(f"invalid{head}: {e.problems[0]}", file=sys.stderr)
+            for p in e.problems[1:]:
+                print(f"invalid: {p}", file=sys.stderr)
             rc = 1
         else:
             print(f"ok: {path}: {scenario.summary()}")

@@ -340,3 +340,44 @@ def test_saved_yaml_is_compact(tmp_path):
 def test_save_rejects_unknown_suffix(tmp_path):
     with pytest.raises(ValueError, match=r"\.yaml, \.yml or \.json"):
         save_scenario(scenario_from_dict(VALID), tmp_path / "s.txt")
+
+
+def test_every_independent_problem_is_reported():
+    """A bad start does not hide a bad obstacle: the error carries every problem of the file,
+    each with its source and field (what `polyhop scenario check` prints)."""
+    data = copy.deepcopy(VALID)
+    data["extra"] = 1
+    data["start"] = [20, 1, 0, 0]
+    data["goal"] = [1, 1, 0]
+    data["obstacles"][1] = [[5, 1], [5, 1], [5, 1]]
+    data["obstacles"].append("bad")
+    data["limits"] = {"vmax": -1, "bogus": 3}
+    err = _error(data)
+    fields = [p.field for p in err.problems]
+    assert fields == [
+        "extra",
+        "limits.bogus",
+        "limits.vmax",
+        "start[0]",
+        "goal",
+        "obstacles[1]",
+        "obstacles[2]",
+    ]
+    assert all(str(p).startswith("scen.yaml: ") for p in err.problems)
+    assert err.problems[0] is err and err.field == "extra"
+    one = _error(_with("start", [20, 1, 0, 0]))  # a single problem is a list of one
+    assert [p.field for p in one.problems] == ["start[0]"]
+
+
+def test_scenario_check_prints_every_problem(tmp_path, capsys):
+    from polyhop.cli import main
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(
+        "workspace: [0, 0, 5, 5]\nstart: [9, 1, 0, 0]\ngoal: [1, 1, 0, 0]\n"
+        "obstacles: [[[1, 1], [1, 1], [1, 1]]]\nlimits: {amax: 0}\n"
+    )
+    assert main(["scenario", "check", str(bad)]) == 1
+    err = capsys.readouterr().err.splitlines()
+    assert err[0].startswith("invalid (3 problems): ")
+    assert [line.split(": ")[2] for line in err] == ["limits.amax", "start[0]", "obstacles[0]"]
