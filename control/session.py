@@ -12,6 +12,7 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -135,15 +136,16 @@ class RunLog:
         tens of milliseconds, so a process told to stop is done within its deadline)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(path, **self.arrays())
+        # numpy's stub lets a ** mapping's values bind allow_pickle (bool); the names are ours
+        np.savez(path, **self.arrays())  # type: ignore[arg-type]
 
 
 @dataclass
 class SessionResult:
     loop: LoopStats
     log: RunLog
-    link: dict
-    controller: dict
+    link: dict[str, Any]  # the link's counters (RobotLink.stats.as_dict())
+    controller: dict[str, Any]  # the controller's counters
 
 
 class ControlSession:

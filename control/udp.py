@@ -33,6 +33,7 @@ import collections
 import dataclasses
 import errno
 import logging
+import os
 import select
 import socket
 import time
@@ -81,6 +82,8 @@ class UdpLink(RobotLink):
         KeyFileError: no ``key_file`` set, or it cannot be used.
     """
 
+    config: UdpLinkConfig
+
     def __init__(
         self, config: UdpLinkConfig, limits: LinkLimits, clock: Callable[[], float] = time.monotonic
     ) -> None:
@@ -102,12 +105,15 @@ class UdpLink(RobotLink):
     def local_port(self) -> int:
         """The bound state port (useful when ``bind_port`` is 0)."""
         self._require_open()
-        return self._sock.getsockname()[1]
+        assert self._sock is not None  # set by open
+        port: int = self._sock.getsockname()[1]
+        return port
 
     @property
     def session(self) -> int:
         """This controller's session number (new at every open)."""
         self._require_open()
+        assert self.guard is not None  # set by open
         return self.guard.session
 
     def time_s(self) -> float:
@@ -116,6 +122,7 @@ class UdpLink(RobotLink):
     def wait(self, timeout_s: float) -> bool:
         """Block until a datagram is waiting on the state socket or ``timeout_s`` passes."""
         self._require_open()
+        assert self._sock is not None  # set by open
         ready, _, _ = select.select([self._sock], [], [], max(0.0, timeout_s))
         return bool(ready)
 
@@ -151,6 +158,7 @@ class UdpLink(RobotLink):
 
     def _read(self) -> RobotState | None:
         sock, guard, rejected = self._sock, self.guard, self.stats.states_rejected
+        assert sock is not None and guard is not None  # set by open
         for _ in range(_MAX_DRAIN):
             try:
                 data, src = sock.recvfrom(512)
@@ -195,12 +203,12 @@ class UdpLink(RobotLink):
         self._send(RobotCommand.safe(stamp_s=stamp_s))
 
     def _send(self, cmd: RobotCommand) -> bool:
-        self._tx_seq = self.guard.next_seq()
+        sock, guard = self._sock, self.guard
+        assert sock is not None and guard is not None  # set by open
+        self._tx_seq = guard.next_seq()
         try:
-            self._sock.sendto(
-                encode_command(
-                    cmd, self._key, self.guard.session, self.guard.peer, seq=self._tx_seq
-                ),
+            sock.sendto(
+                encode_command(cmd, self._key, guard.session, guard.peer, seq=self._tx_seq),
                 self._peer,
             )
         except OSError as e:
@@ -216,7 +224,9 @@ class UdpLink(RobotLink):
 class PortStats:
     """What the robot end's transport has seen (since open)."""
 
-    commands_rejected: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+    commands_rejected: collections.Counter[str] = dataclasses.field(
+        default_factory=collections.Counter
+    )
     states_sent: int = 0
     send_errors: int = 0
     handshakes_received: int = 0  # commands of a controller not yet in session (not acted on)
@@ -246,7 +256,7 @@ class RobotPort:
         robot_port: int,
         controller_host: str,
         controller_port: int,
-        key_file,
+        key_file: str | os.PathLike[str] | None,
         watchdog_s: float,
         *,
         seq_window: int = 1000,
@@ -273,7 +283,8 @@ class RobotPort:
 
     @property
     def port(self) -> int:
-        return self.sock.getsockname()[1]
+        port: int = self.sock.getsockname()[1]
+        return port
 
     def close(self) -> None:
         self.sock.close()

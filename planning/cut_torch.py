@@ -19,6 +19,7 @@ import time
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from polyhop.planning.cut import CutResult, EdgeGeometry
 from polyhop.planning.obstacles import ObstacleSet
@@ -56,18 +57,22 @@ class TorchExactCutter:
     """
 
     def __init__(self, geometry: EdgeGeometry, device: str | None = None):
-        torch = require_torch()
-        self._t = torch
+        # the torch module (Any: imported here only, so that torch stays optional)
+        tm = self._t = require_torch()
         try:
-            self.device = torch.device(device or "cpu")
-            torch.zeros(1, device=self.device)
+            self.device = tm.device(device or "cpu")
+            tm.zeros(1, device=self.device)
         except (RuntimeError, AssertionError) as exc:
             raise ValueError(f"device {device!r} is not available to torch: {exc}") from exc
         if geometry.num_edges and (geometry.grid is None or geometry.raster is None):
             raise ValueError("geometry has no index: build it with build_index=True")
         self.geometry = geometry
         dev = self.device
-        up = lambda a: torch.from_numpy(np.ascontiguousarray(a)).to(dev)  # noqa: E731
+
+        def up(a: NDArray[Any]) -> torch.Tensor:
+            tensor: torch.Tensor = tm.from_numpy(np.ascontiguousarray(a)).to(dev)
+            return tensor
+
         self._points = up(geometry.point_record)  # (E, 8)
         self._hull_base = up(np.concatenate([geometry.hull_ax, geometry.hull_ay]))  # (8, E)
         self._hull_c, self._hull_l1 = up(geometry.hull_c), up(geometry.hull_l1)
@@ -84,16 +89,18 @@ class TorchExactCutter:
         key = float(margin_m)
         out = self._hull_cache.get(key)
         if out is None:
-            out = self._t.cat([self._hull_base, self._hull_c + key * self._hull_l1])
-            self._hull_cache = {key: out}
+            new: torch.Tensor = self._t.cat([self._hull_base, self._hull_c + key * self._hull_l1])
+            self._hull_cache = {key: new}
+            return new
         return out
 
     def _full_cells(self, o: dict[str, Any], k: int) -> torch.Tensor:
         """Torch twin of :meth:`CoverRaster.full_cells`."""
         t, rs = self._t, self.geometry.raster
+        assert rs is not None  # the constructor refused a geometry with edges but no index
         r, tol, inv = rs.cell_m, o["guard_m"], 1.0 / rs.cell_m
         half = 0.5 * r
-        full = t.zeros(rs.nx * rs.ny + 1, dtype=t.bool, device=self.device)
+        full: torch.Tensor = t.zeros(rs.nx * rs.ny + 1, dtype=t.bool, device=self.device)
         j0 = t.clamp(t.ceil((o["ymin"] + tol - rs.y0_m) * inv), 0, rs.ny)
         j1 = t.clamp(t.floor((o["ymax"] - tol - rs.y0_m) * inv) - 1.0, -1, rs.ny - 1)
         nrow = t.clamp(j1 - j0 + 1.0, min=0.0).to(t.int64)
@@ -158,11 +165,13 @@ class TorchExactCutter:
     ) -> tuple[torch.Tensor, torch.Tensor, int]:
         """Torch twin of :meth:`EdgeGrid.candidate_rows` + :meth:`EdgeGrid.block_pairs`."""
         t, g, dev = self._t, self.geometry.grid, self.device
+        assert g is not None  # the constructor refused a geometry with edges but no index
         m = o["xmin"].shape[0]
         inv = g.inv_cell
 
         def cell(v: torch.Tensor, x0: float, lo: int, hi: int) -> torch.Tensor:
-            return t.clamp(t.floor((v - x0) * inv), lo, hi).to(t.int64)
+            c: torch.Tensor = t.clamp(t.floor((v - x0) * inv), lo, hi).to(t.int64)
+            return c
 
         gx0 = cell(o["xmin"], g.x0_m, 0, g.nx)
         gy0 = cell(o["ymin"], g.y0_m, 0, g.ny)
@@ -223,7 +232,7 @@ class TorchExactCutter:
         lo = nx * p[0] + ny * p[4]
         for j in range(1, 4):
             lo = t.minimum(lo, nx * p[j] + ny * p[4 + j])
-        hit = ~(lo > h).any(0)
+        hit: torch.Tensor = ~(lo > h).any(0)
         idx = t.nonzero(hit).squeeze(1)
         if idx.numel():
             a = hull[:, ie[idx]]
@@ -264,7 +273,9 @@ class TorchExactCutter:
         dev = t.from_numpy(host).to(self.device)
         o = {name: dev[i * k : (i + 1) * k] for i, name in enumerate(("nx", "ny", "h", "vx", "vy"))}
         o.update(xmin=dev[5 * k], ymin=dev[5 * k + 1], xmax=dev[5 * k + 2], ymax=dev[5 * k + 3])
-        o["guard_m"] = self.geometry.raster.guard_m(obstacles)  # a float, same as numpy
+        raster = self.geometry.raster
+        assert raster is not None  # the constructor refused a geometry with edges but no index
+        o["guard_m"] = raster.guard_m(obstacles)  # a float, same as numpy
         full = self._full_cells(o, k)
         pc = self._point_cells
         certain = full[pc[0]] | full[pc[1]] | full[pc[2]] | full[pc[3]] | full[pc[4]]

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Literal, Optional, Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from polyhop.planning import bezier
 from polyhop.planning.cut import Cutter, EdgeGeometry, points_hit, segments_hit
@@ -104,7 +105,7 @@ class PlanResult:
     trajectory: Optional[BezierTrajectory] = None
     edges_after_cut: int = 0
     cost_m: float = float("inf")
-    timings_ms: dict = field(default_factory=dict)
+    timings_ms: dict[str, float] = field(default_factory=dict)
     keep: Optional[np.ndarray] = None
     cut_update: str = ""
     retime: Optional[RetimeResult] = None
@@ -313,21 +314,21 @@ class Planner:
 
     def _cost(self, length_bound: np.ndarray) -> np.ndarray:
         """Edge weights for the search: the objective's cost of edges of this length bound."""
-        length_bound = np.asarray(length_bound, dtype=float)
+        lb = np.asarray(length_bound, dtype=np.float64)
         t = self.polytope.duration_s
         obj = self.config.objective
         if obj == "length":
-            return length_bound
+            return lb
         if obj == "time":
             # every edge lasts T: the least time is the fewest edges; a hair of length breaks
             # ties so that equal-time paths are the shorter one
-            return t + 1e-6 * length_bound
+            return t + 1e-6 * lb
         w = self.config.length_weight_s_per_m
         w = 1.0 / self.limits.vmax_mps if w is None else w
-        return t + w * length_bound
+        return t + w * lb
 
     def goal_problem(
-        self, goal: Sequence[float], obstacles: ObstacleSet | Sequence
+        self, goal: Sequence[float], obstacles: ObstacleSet | Sequence[ArrayLike]
     ) -> Optional[tuple[PlanStatus, str]]:
         """Why ``goal`` cannot be planned to at all, whatever the start: ``(status, message)``
         (``invalid_input``: not finite, outside the plannable box, too fast;
@@ -376,6 +377,7 @@ class Planner:
         """
         nodes = self.graph.nodes
         if goal is None:
+            assert start is not None  # one end is given
             other = self.index.successors(start)
             a, b = np.repeat(start[None], len(other), axis=0), nodes[other]
         else:

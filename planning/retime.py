@@ -39,10 +39,10 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-from typing import Optional, Sequence
+from typing import Optional
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import solve_banded
 
 from polyhop.planning import bezier
@@ -259,7 +259,7 @@ class Curve:
     def from_polyline(
         cls,
         pts: _F64,
-        blends: Sequence[float],
+        blends: ArrayLike,
         step_m: float,
         lead: Optional[_F64] = None,
         blend_intervals: int = 16,
@@ -297,7 +297,7 @@ class Curve:
         )
         if lead is not None:
             cubes = np.concatenate([np.asarray(lead, dtype=float)[None], cubes])
-        cs, cq, cu, ck = _cubic_samples(cubes, blend_intervals) if len(cubes) else (None,) * 4
+        samples = _cubic_samples(cubes, blend_intervals) if len(cubes) else None
         line_a = pts[:-1] + d[:-1, None] * units
         if lead is not None:
             line_a[0] = lead[-1]
@@ -312,6 +312,8 @@ class Curve:
 
         def add_cubic(first: bool) -> None:
             nonlocal s0, c
+            assert samples is not None  # called once per cubic piece
+            cs, cq, cu, ck = samples
             sl = slice(0 if first else 1, None)
             s_out.append(s0 + cs[c, sl])
             p_out.append(cq[c, sl])
@@ -553,7 +555,8 @@ def _chain(states: _F64, dt: float) -> BezierTrajectory:
 
 # ------------------------------------------------------------------------------ the pipeline
 def _is_rest(states: _F64) -> NDArray[np.bool_]:
-    return np.all(np.abs(states[:, 2:]) <= _REST, axis=1)
+    rest: NDArray[np.bool_] = np.all(np.abs(states[:, 2:]) <= _REST, axis=1)
+    return rest
 
 
 def retime(
@@ -667,7 +670,8 @@ def _span(
     vmax_r = vmax * (1 - headroom)
     amax_r = amax * (1 - max(headroom, config.accel_headroom))
     slow_f = np.zeros(0)  # local slow-downs: a factor at each curve sample
-    message, curve, rebuild = "", None, True
+    message, rebuild = "", True
+    curve: Curve | None = None
     for attempt in range(1, config.attempts + 1):
         if rebuild:
             old = curve
@@ -676,6 +680,7 @@ def _span(
             # carry the slow-downs over to the new curve by arc length
             slow_f = np.ones(len(curve.s)) if old is None else np.interp(curve.s, old.s, slow_f)
             rebuild = False
+        assert curve is not None  # built on the first attempt
         x = speed_profile(curve, vmax_r * slow_f, amax_r * slow_f, speed0 * speed0)
         if x is None:
             return RetimeResult(graph, False, f"node {first} is too fast for the path ahead"), True
