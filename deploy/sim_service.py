@@ -166,6 +166,15 @@ class SimService(Service):
         self._jitter_sign = 1.0
 
     def configure(self) -> None:
+        from polyhop.config import ConfigError
+
+        if self.config.camera_hz > 0:
+            from polyhop.headless import HeadlessGLError, ensure_headless_gl
+
+            try:
+                ensure_headless_gl()  # before mujoco is imported: it picks its GL backend then
+            except HeadlessGLError as e:
+                raise ConfigError(f"camera_hz {self.config.camera_hz:g}: {e}") from None
         import mujoco
 
         from polyhop.planning.scenario import load_scenario
@@ -184,7 +193,6 @@ class SimService(Service):
         self._foot_site = mujoco.mj_name2id(self.sim.model, mujoco.mjtObj.mjOBJ_SITE, "foot_site")
         self._goal = np.asarray(self.scenario.goal[:2], dtype=float)
         c = self.config.link
-        from polyhop.config import ConfigError
         from polyhop.control.protocol import KeyFileError
         from polyhop.control.udp import RobotPort
 
@@ -436,7 +444,7 @@ class SimService(Service):
         )
 
     def _publish_camera(self, t: float) -> None:
-        """Render the overhead camera (needs MUJOCO_GL=egl or osmesa when headless)."""
+        """Render the overhead camera (headless: the backend :func:`configure` chose)."""
         try:
             rgb = self.sim.render()
             h, w = rgb.shape[:2]

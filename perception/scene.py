@@ -18,12 +18,12 @@ obstacle-index images. Its :meth:`SceneRenderer.camera_matrix` and
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from polyhop.headless import ensure_headless_gl
 from polyhop.perception.errors import NotOpenError
 
 __all__ = [
@@ -368,7 +368,7 @@ class SceneRenderer:
     def open(self) -> "SceneRenderer":
         if self._renderer is not None:
             return self
-        os.environ.setdefault("MUJOCO_GL", "egl")
+        ensure_headless_gl()  # before mujoco is imported
         import mujoco
 
         m = mujoco.MjModel.from_xml_string(self.scene.xml, self.scene.assets)

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from polyhop.headless import ensure_headless_gl
 from polyhop.machine import machine_info
 
 __all__ = ["bench_perception"]
@@ -42,7 +43,7 @@ def _pct(xs: list[float]) -> dict[str, float]:
 
 def _frames(tmp: Path):
     """Rendered sim frames (a static and a moving recording) with their calibration."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
+    ensure_headless_gl()
     import dataclasses
 
     from polyhop.planning import generators

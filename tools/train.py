@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -91,7 +90,6 @@ def _random_scene(seed: int):
 def render_scenes(seeds: list[int]) -> tuple[np.ndarray, np.ndarray]:
     """Renders scenes; returns ``images (N, 480, 640, 3) uint8 RGB`` and ``labels (N, 480,
     640) int16`` (obstacle index, -1 floor)."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
     from polyhop.perception.scene import SceneRenderer
 
     imgs, labs = [], []

@@ -57,7 +57,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import os
 
     from polyhop.commands.common import output_problem
 
@@ -65,7 +64,13 @@ def run(args: argparse.Namespace) -> int:
     if why:
         print(f"polyhop record: error: {why}", file=sys.stderr)
         return 2
-    os.environ.setdefault("MUJOCO_GL", "egl")
+    from polyhop.headless import HeadlessGLError, ensure_headless_gl
+
+    try:
+        ensure_headless_gl()
+    except HeadlessGLError as e:
+        print(f"polyhop record: error: {e}", file=sys.stderr)
+        return 1
     from polyhop.perception.errors import PerceptionError
     from polyhop.planning.scenario import ScenarioError
     from polyhop.tools.record import RecordOptions, record_sim

@@ -30,6 +30,7 @@ import argparse
 import contextlib
 import json
 import logging
+import sys
 import textwrap
 import threading
 from collections.abc import Iterator
@@ -449,7 +450,14 @@ def run_characterize(args: argparse.Namespace) -> int:
 
 
 def run_render(args: argparse.Namespace) -> int:
+    from polyhop.headless import HeadlessGLError, ensure_headless_gl
     from polyhop.planning.scenario import ScenarioError, load_scenario
+
+    try:
+        ensure_headless_gl()  # before the sim imports mujoco
+    except HeadlessGLError as e:
+        print(f"polyhop sim render: error: {e}", file=sys.stderr)
+        return EXIT_FAILED
 
     try:
         robot = _load_robot(args)
