@@ -17,7 +17,6 @@ import hashlib
 import logging
 import math
 import os
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,6 +30,7 @@ from polyhop.config import config_hash
 from polyhop.planning import bezier
 from polyhop.planning.polytope import ReachablePolytope
 from polyhop.planning.trajectory import states_to_control_points
+from polyhop.progress import counter
 
 __all__ = [
     "GraphConfig",
@@ -169,33 +169,6 @@ class BezierGraph:
                 0.0,
                 True,
             )
-
-
-class _Progress:
-    """A one-line progress bar on stderr, shown only once the work has taken > 1 s."""
-
-    def __init__(self, label: str, total: int) -> None:
-        self.label, self.total = label, max(total, 1)
-        self.t0 = time.perf_counter()
-        self.shown = False
-        self.tty = sys.stderr.isatty()
-
-    def update(self, done: int) -> None:
-        elapsed = time.perf_counter() - self.t0
-        if elapsed < 1.0:
-            return
-        frac = min(done / self.total, 1.0)
-        if self.tty:
-            bar = "#" * int(30 * frac)
-            sys.stderr.write(f"\r{self.label} [{bar:<30}] {100 * frac:5.1f}% {elapsed:5.1f}s")
-            sys.stderr.flush()
-        elif not self.shown or frac >= 1.0:
-            log.info("%s: %.0f%% after %.1f s", self.label, 100 * frac, elapsed)
-        self.shown = True
-
-    def close(self) -> None:
-        if self.shown and self.tty:
-            sys.stderr.write("\n")
 
 
 def _rest_grid(
@@ -357,14 +330,13 @@ def edges_from_nodes(
     i, j = candidate_pairs(nodes, nodes, polytope)
     keep = i != j
     i, j = i[keep], j[keep]
-    progress = _Progress("building graph", len(i))
     ok = np.empty(len(i), dtype=bool)
     chunk = 250_000
-    for a in range(0, len(i), chunk):
-        b = min(a + chunk, len(i))
-        ok[a:b] = polytope.contains(nodes[i[a:b]], nodes[j[a:b]])
-        progress.update(b)
-    progress.close()
+    with counter("building graph", len(i), unit="pair") as bar:
+        for a in range(0, len(i), chunk):
+            b = min(a + chunk, len(i))
+            ok[a:b] = polytope.contains(nodes[i[a:b]], nodes[j[a:b]])
+            bar.update(b - a)
     return i[ok].astype(np.int32), j[ok].astype(np.int32), int(len(i))
 
 

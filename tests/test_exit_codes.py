@@ -377,6 +377,7 @@ CASES = [
     (["perception", "train", "--seed", "-1"], 2, "--seed"),
     (["perception", "train", "--device", "cpu", "--out", "{unwritable}/w.pt"], 2, "--out"),
     (["perception", "train", "--device", "cpu", "--cache", "{unwritable}"], 2, "--cache"),
+    (["perception", "train", "--device", "cpu", "--out", "{ok}"], 2, "--overwrite"),
     (["perception", "detect", "{grey}", "--out", "{tmp}/o.json"], 0, "0 obstacles"),
     (["perception", "detect", "{tmp}/none.png", "--out", "{tmp}/o.json"], 2, "does not exist"),
     (["perception", "detect", "{grey}", "--frame", "3", "--out", "{tmp}/o.json"], 2, "no frame"),

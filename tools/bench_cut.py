@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from polyhop.machine import machine_info
 from polyhop.planning.cut import Cutter, EdgeGeometry
 from polyhop.planning.obstacles import ObstacleSet
+from polyhop.progress import progress
 
 __all__ = ["bench_cut", "synthetic_edges", "synthetic_obstacles"]
 
@@ -169,7 +170,9 @@ def bench_cut(
 
     results: dict[str, dict] = {}
     reference: list[NDArray[np.bool_]] = []
-    for label, kwargs in _variants(include_paper, numpy_threads):
+    for label, kwargs in progress(
+        _variants(include_paper, numpy_threads), "bench cut", unit="variant"
+    ):
         n = paper_ticks if kwargs["method"] == "paper" else ticks
         restore = None
         if kwargs.get("device") == "cpu" and torch_cpu_threads is not None:

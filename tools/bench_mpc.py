@@ -40,6 +40,7 @@ from polyhop.planning.receding import (
 )
 from polyhop.planning.separating import separating_lines
 from polyhop.planning.trajectory import BezierTrajectory
+from polyhop.progress import progress
 from polyhop.robot import CONFIG_DIR, RobotConfig, load_robot
 from polyhop.tools.bench_planning import CASES, machine_info
 
@@ -176,7 +177,7 @@ def bench_forest(robot: RobotConfig, ticks: int = 300, warmup: int = 20) -> dict
 
 def bench_quality(robot: RobotConfig, seeds: Sequence[int]) -> dict:
     rows = []
-    for seed in seeds:
+    for seed in progress(seeds, "bench quality", unit="seed"):
         scenario = generators.boxes(50, seed=int(seed), vmax_mps=2.0, amax_mps2=3.0)
         planner, plan = _planner(scenario, CONFIG_DIR / "planner" / "default.yaml", robot)
         row = {"seed": int(seed), "status": plan.status.value}

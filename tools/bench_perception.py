@@ -25,6 +25,7 @@ import numpy as np
 
 from polyhop.headless import ensure_headless_gl
 from polyhop.machine import machine_info
+from polyhop.progress import progress
 
 __all__ = ["bench_perception"]
 
@@ -187,7 +188,7 @@ def bench_perception(which: list[str] | None = None, *, frames: int = 60) -> dic
     report: dict = {"machine": machine_info(), "segmenters": []}
     with tempfile.TemporaryDirectory() as tmp:
         rec = _frames(Path(tmp))
-        for name in which:
+        for name in progress(which, "bench perception", unit="segmenter"):
             if name == "opencv":
                 report["segmenters"].append(
                     _run_segmenter("opencv", OpenCVSegmenterConfig(), rec, frames, False)

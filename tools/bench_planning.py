@@ -25,6 +25,7 @@ from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.planfile import resolve_limits
 from polyhop.planning.planner import Planner, PlannerConfig
 from polyhop.planning.scenario import Scenario
+from polyhop.progress import progress
 from polyhop.robot import CONFIG_DIR, RobotConfig, load_robot
 
 __all__ = ["machine_info", "bench_planning", "CASES"]
@@ -285,7 +286,7 @@ def bench_planning(
     """Run the named cases (default all) and return the JSON-ready report."""
     robot = robot or load_robot()
     out = {"machine": machine_info(), "ticks": ticks, "cases": []}
-    for name in cases or list(CASES):
+    for name in progress(cases or list(CASES), "bench planning", unit="case"):
         if name not in CASES:
             raise ValueError(f"unknown bench case {name!r}; choose from {sorted(CASES)}")
         scenario, cfg_path = CASES[name]()

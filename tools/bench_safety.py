@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from polyhop.deploy.registry import REPO_ROOT
+from polyhop.progress import progress
 from polyhop.signals import process_alive
 
 __all__ = ["bench_safety", "FAULTS", "TARGETS"]
@@ -355,7 +356,7 @@ def bench_safety(
     # every fault once per len(FAULTS) runs, in a seeded order (a draw with replacement left
     # some out of a short bench)
     order = [FAULTS[i] for i in np.random.default_rng(seed).permutation(len(FAULTS))]
-    for k in range(runs):
+    for k in progress(range(runs), "bench safety", unit="run"):
         t0 = time.monotonic()
         row = _one_run(k, seed + k, out, duration_s, order[k % len(order)])
         row["wall_s"] = round(time.monotonic() - t0, 1)

@@ -21,6 +21,7 @@ from polyhop.control.link import MujocoLinkConfig, make_link
 from polyhop.control.reference import HoldReference, TrajectoryReference
 from polyhop.control.session import ControlSession
 from polyhop.planning.trajectory import BezierTrajectory, states_to_control_points
+from polyhop.progress import progress
 from polyhop.robot import ReferenceLimits, RobotConfig
 from polyhop.sim.evaluate import hop_stats, tracking_errors
 
@@ -240,7 +241,7 @@ def characterize(
             )
         suite = [(n, t) for n, t in suite if n in cases]
     results = []
-    for name, traj in suite:
+    for name, traj in progress(suite, "characterising", unit="case"):
         arr, dur = _run_case(robot, traj, lead_s, tail_s, hold_s)
         err = tracking_errors(arr)
         hs = hop_stats(arr)

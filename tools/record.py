@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from polyhop.perception.errors import CameraError, PerceptionError
+from polyhop.progress import progress
 
 __all__ = ["RecordOptions", "record_sim", "CODECS", "open_writer", "load_ground_truth"]
 
@@ -142,7 +143,7 @@ def record_sim(opts: RecordOptions) -> dict:
     t0 = time.perf_counter()
     calib = None
     with SceneRenderer(scene) as r, (out / "frames.jsonl").open("w") as fj:
-        for k in range(n_frames):
+        for k in progress(range(n_frames), "recording", unit="frame"):
             t = k / opts.fps
             for i in moving:
                 # a circle of `radius` in `duration` (at most two turns), yaw swinging ±0.35 rad

@@ -26,9 +26,23 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["TrainOptions", "train", "render_scenes", "evaluate"]
+from polyhop.progress import progress
+
+__all__ = ["TrainOptions", "train", "render_scenes", "evaluate", "new_weights_path"]
 
 log = logging.getLogger(__name__)
+
+
+def new_weights_path(folder: Path = Path(".")) -> Path:
+    """``promptable-YYYYmmdd-HHMMSS.pt`` in ``folder`` (a suffix ``-N`` if that exists): where a
+    training run writes when it is not told where, so it never replaces other weights."""
+    stem = time.strftime("promptable-%Y%m%d-%H%M%S")
+    path, n = folder / f"{stem}.pt", 1
+    while path.exists():
+        n += 1
+        path = folder / f"{stem}-{n}.pt"
+    return path
+
 
 TRAIN_SEED_BASE = 10_000
 HELDOUT_SEED_BASE = 900_000
@@ -36,7 +50,9 @@ HELDOUT_SEED_BASE = 900_000
 
 @dataclass(frozen=True, kw_only=True)
 class TrainOptions:
-    out: Path | None = None  # weights file (default perception/weights/promptable.pt)
+    # weights file; None: a new file in the current folder (new_weights_path), never the shipped
+    # weights (point the promptable segmenter's `weights` at the result to use it)
+    out: Path | None = None
     scenes: int = 160  # training scenes
     heldout: int = 8  # held-out scenes for the report
     steps: int = 1500  # optimiser steps
@@ -93,7 +109,7 @@ def render_scenes(seeds: list[int]) -> tuple[np.ndarray, np.ndarray]:
     from polyhop.perception.scene import SceneRenderer
 
     imgs, labs = [], []
-    for s in seeds:
+    for s in progress(seeds, "rendering scenes", unit="scene"):
         with SceneRenderer(_random_scene(s)) as r:
             imgs.append(r.render())
             labs.append(r.render_labels().astype(np.int16))
@@ -234,13 +250,12 @@ def train(opts: TrainOptions) -> dict:
     from torch.nn import functional as F
 
     from polyhop.perception.promptable import (
-        DEFAULT_WEIGHTS,
         PromptableSegmenter,
         PromptableSegmenterConfig,
     )
     from polyhop.perception.promptable_model import MODEL_CONFIG, PromptableNet
 
-    out = Path(opts.out) if opts.out is not None else DEFAULT_WEIGHTS
+    out = Path(opts.out) if opts.out is not None else new_weights_path()
     torch.manual_seed(opts.seed)
     torch.set_num_threads(opts.threads)
     dev = torch.device(opts.device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -273,7 +288,7 @@ def train(opts: TrainOptions) -> dict:
     t1 = time.perf_counter()
     net.train()
     losses = []
-    for step in range(opts.steps):
+    for step in progress(range(opts.steps), "training", unit="step"):
         x, m, p, lb = _make_batch(rng, small, small_lab, samples, opts.batch, opts.crop)
         x, m = torch.from_numpy(x).to(dev), torch.from_numpy(m).to(dev)
         p, lb = torch.from_numpy(p).to(dev), torch.from_numpy(lb).to(dev)

@@ -5,7 +5,8 @@ Examples:
     polyhop perception detect frame.png --out obstacles.json --overlay overlay.png
     polyhop perception detect run/video.mkv --calib run/calib.yaml --frame 10 --out obs.json
     polyhop perception detect frame.png --segmenter promptable --prompt 320,240 --out obs.json
-    polyhop perception train --out perception/weights/promptable.pt --scenes 200
+    polyhop perception train --scenes 200            # writes ./promptable-<time>.pt
+    polyhop perception train --out my.pt --overwrite
 
 ``detect`` prints one line per obstacle and writes the obstacles as JSON: world coordinates in
 metres with ``--calib``, pixel coordinates ``(u, v)`` without (for tuning the segmenter).
@@ -19,7 +20,11 @@ Exit status:
 * ``train``: 0 the weights were written; 2 bad arguments, checked before anything is rendered:
   a ``--device`` that is not cpu, cuda, cuda:N or mps or is not available here, a
   ``--scenes``, ``--steps``, ``--batch`` or ``--threads`` below 1, a negative ``--seed``, an
-  ``--out`` or ``--cache`` that cannot be written.
+  ``--out`` or ``--cache`` that cannot be written, an ``--out`` that exists (without
+  ``--overwrite``).
+
+``train`` writes to a new file unless told otherwise (``./promptable-<time>.pt``; the shipped
+weights are never replaced by default) and shows its progress on a terminal.
 """
 
 from __future__ import annotations
@@ -128,7 +133,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--out",
         type=Path,
         default=None,
-        help="weights file (default perception/weights/promptable.pt)",
+        help="weights file to write (default: a new ./promptable-<time>.pt)",
+    )
+    t.add_argument(
+        "--overwrite", action="store_true", help="replace --out if it exists (else an error)"
     )
     t.add_argument("--scenes", type=_at_least(1), default=160, help="rendered training scenes")
     t.add_argument("--steps", type=_at_least(1), default=1500, help="optimiser steps")
@@ -256,6 +264,12 @@ def run_train(args: argparse.Namespace) -> int:
 
     why = (
         (args.out is not None and output_problem(args.out, "--out"))
+        or (
+            args.out is not None
+            and args.out.exists()
+            and not args.overwrite
+            and f"--out {args.out}: exists (pass --overwrite to replace it)"
+        )
         or (args.cache is not None and output_problem(args.cache, "--cache", folder=True))
         or _device_problem(args.device)
     )
