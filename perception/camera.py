@@ -19,11 +19,14 @@ import dataclasses
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any, ClassVar, Literal
+from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 import numpy as np
 
 from polyhop.perception.errors import CameraError, NotOpenError
+
+if TYPE_CHECKING:
+    from polyhop.perception.synthetic import SyntheticScene
 
 __all__ = ["Frame", "Camera", "CameraConfig", "FakeCameraConfig", "FakeCamera", "as_bgr"]
 
@@ -211,14 +214,16 @@ class FakeCamera(Camera):
     def __init__(self, config: FakeCameraConfig) -> None:
         super().__init__(config)
         self.polygons_px: list[np.ndarray] = []
-        self._scene = None
+        self._scene: SyntheticScene | None = None
 
     def _open(self) -> None:
         from polyhop.perception.synthetic import SyntheticScene
 
         c = self.config
-        self._scene = SyntheticScene.random((c.width_px, c.height_px), c.n_obstacles, seed=c.seed)
-        self.polygons_px = list(self._scene.polygons_px)
+        scene = self._scene = SyntheticScene.random(
+            (c.width_px, c.height_px), c.n_obstacles, seed=c.seed
+        )
+        self.polygons_px = list(scene.polygons_px)
 
     def _close(self) -> None:
         self._scene = None
@@ -228,5 +233,6 @@ class FakeCamera(Camera):
         if c.n_frames and self._index >= c.n_frames:
             self.finished = True
             return None
+        assert self._scene is not None  # read() only reads an open camera
         image = self._scene.draw(light_phase=0.05 * self._index)
         return image, self._index / c.fps

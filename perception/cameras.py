@@ -19,12 +19,15 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
 from polyhop.perception.camera import Camera, CameraConfig, as_bgr
 from polyhop.perception.errors import CameraError
+
+if TYPE_CHECKING:
+    import cv2
 
 __all__ = [
     "DeviceCameraConfig",
@@ -70,7 +73,7 @@ class DeviceCamera(Camera):
 
     def __init__(self, config: DeviceCameraConfig) -> None:
         super().__init__(config)
-        self._cap = None
+        self._cap: cv2.VideoCapture | None = None
         self._t0 = 0.0
         self._failures = 0
 
@@ -99,6 +102,7 @@ class DeviceCamera(Camera):
             self._cap = None
 
     def _read(self) -> tuple[np.ndarray, float] | None:
+        assert self._cap is not None  # read() only reads an open camera
         ok, img = self._cap.read()
         if not ok or img is None:
             self.counters["lost"] += 1
@@ -140,7 +144,7 @@ class VideoCamera(Camera):
 
     def __init__(self, config: VideoCameraConfig) -> None:
         super().__init__(config)
-        self._cap = None
+        self._cap: cv2.VideoCapture | None = None
         self._first: np.ndarray | None = None
         self._times: list[float] | None = None
         self._fps = 0.0
@@ -184,6 +188,7 @@ class VideoCamera(Camera):
         if self._first is not None:
             img, self._first = self._first, None
         else:
+            assert self._cap is not None  # read() only reads an open video
             ok, img = self._cap.read()
             if not ok or img is None:
                 if self.config.loop and self._index > 0:

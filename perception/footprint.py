@@ -35,6 +35,7 @@ tolerance read as pixels and no height correction (``polyhop perception detect``
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -112,7 +113,7 @@ def height_aware(
     polygon: np.ndarray,
     camera_m: np.ndarray,
     height_m: float,
-    open_sides: list[tuple[np.ndarray, np.ndarray]] = (),
+    open_sides: Sequence[tuple[np.ndarray, np.ndarray]] = (),
 ) -> np.ndarray:
     """Footprint of a prism of height >= ``height_m`` from its floor-plane silhouette.
 

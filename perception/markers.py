@@ -61,6 +61,8 @@ class Intrinsics:
         """``(3, 3)`` float64 K for an image of ``size = (width, height)``."""
         if self.matrix is not None:
             return np.array(self.matrix, dtype=float)
+        if self.fovy_deg is None:
+            raise CalibrationError("intrinsics need fovy_deg or matrix, got neither")
         w, h = size
         f = 0.5 * h / math.tan(math.radians(self.fovy_deg) / 2.0)
         return np.array([[f, 0.0, (w - 1) / 2.0], [0.0, f, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
@@ -300,9 +302,10 @@ def detect_markers(image: np.ndarray, dictionary: str) -> dict[int, np.ndarray]:
     if ids is None:
         return out
     for c, i in zip(corners, ids.ravel().tolist()):
-        if i in out:
-            dup.add(i)
-        out[int(i)] = np.asarray(c, dtype=float).reshape(4, 2)
-    for i in dup:
-        out.pop(i)
+        marker = int(i)
+        if marker in out:
+            dup.add(marker)
+        out[marker] = np.asarray(c, dtype=float).reshape(4, 2)
+    for marker in dup:
+        out.pop(marker)
     return out

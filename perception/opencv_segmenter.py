@@ -174,8 +174,8 @@ class FloorModel:
             sel = floorish & (r <= np.quantile(r[floorish], light_keep))
         # Evaluate the surfaces on a coarse grid and upsample (smooth, cheap).
         ch, cw = max(h // 8, 2), max(w // 8, 2)
-        cu, cv_ = np.meshgrid(np.linspace(-1, 1, cw), np.linspace(-1, 1, ch))
-        cu, cv_ = cu.ravel(), cv_.ravel()
+        gu, gv = np.meshgrid(np.linspace(-1, 1, cw), np.linspace(-1, 1, ch))
+        cu, cv_ = gu.ravel(), gv.ravel()
         surf = np.empty((ch * cw, 3))
         surf[:, 0] = np.expm1(_basis(cu, cv_, degree) @ coef_l)
         surf[:, 1:3] = _basis(cu, cv_, min(degree, 2)) @ coef_c

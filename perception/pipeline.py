@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from polyhop.perception.calibration import Calibration, load_calibration
 from polyhop.perception.camera import Frame
@@ -146,7 +147,11 @@ class Perception:
 
     # -- per frame ----------------------------------------------------------------------------
     def process(
-        self, frame: Frame, prompts: list[Prompt] | None = None, *, robot_pose=None
+        self,
+        frame: Frame,
+        prompts: list[Prompt] | None = None,
+        *,
+        robot_pose: tuple[ArrayLike, ArrayLike] | None = None,
     ) -> PerceptionResult:
         """Obstacles of one frame.
 
@@ -178,6 +183,7 @@ class Perception:
                 prompts = [Prompt(float(u), float(v)) for u, v in self.config.prompts_px]
         if prompts:
             self._prompted = True
+        assert self.segmenter is not None  # open() made one
         instances = self.segmenter.segment(frame, prompts)
         t1 = time.perf_counter()
         instances = self._mask_markers(instances, size)
@@ -250,8 +256,7 @@ def _marker_mask(cal: Calibration, size: tuple[int, int], margin: float) -> np.n
         big = c + (corners - c) * (1.0 + 2.0 * margin)
         px = cal.world_to_pixel(big)
         cv2.fillPoly(m, [np.round(px * 16).astype(np.int32)], 1, cv2.LINE_8, shift=4)
-    m = cv2.dilate(m, np.ones((5, 5), np.uint8))
-    return m.astype(bool)
+    return cv2.dilate(m, np.ones((5, 5), np.uint8)).astype(bool)
 
 
 def draw_overlay(
@@ -273,7 +278,12 @@ def draw_overlay(
         roi = out[y0:y1, x0:x1]
         roi[inst.mask] = (0.55 * roi[inst.mask] + 0.45 * col).astype(np.uint8)
     for i, p in zip(result.ids, result.polygons):
-        px = p if result.frame == "pixel" else calibration.world_to_pixel(p)
+        if result.frame == "pixel":
+            px = p
+        elif calibration is None:
+            raise ValueError("drawing world-frame polygons needs the calibration")
+        else:
+            px = calibration.world_to_pixel(p)
         cv2.polylines(
             out, [np.round(px * 16).astype(np.int32)], True, (255, 255, 255), 1, cv2.LINE_AA, 4
         )

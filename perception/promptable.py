@@ -24,12 +24,17 @@ import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from polyhop.perception.errors import SegmenterError
+from polyhop.perception.errors import NotOpenError, SegmenterError
 from polyhop.perception.segmenter import Instance, Prompt, Segmenter, SegmenterConfig
+
+if TYPE_CHECKING:
+    import torch
+
+    from polyhop.perception.promptable_model import PromptableNet
 
 __all__ = ["PromptableSegmenterConfig", "PromptableSegmenter", "DEFAULT_WEIGHTS", "interior_point"]
 
@@ -83,14 +88,14 @@ class PromptableSegmenter(Segmenter):
 
     def __init__(self, config: PromptableSegmenterConfig) -> None:
         super().__init__(config)
-        self._net = None
-        self._torch = None
-        self._device = None
+        self._net: PromptableNet | None = None
+        self._torch: Any = None  # the torch module, imported by open()
+        self._device: torch.device | None = None
         self._objects: list[_Object] = []
         self._negative: list[tuple[float, float]] = []
         self._next_id = 0
         self._prompted = False
-        self._proposer = None
+        self._proposer: Segmenter | None = None
         self.input_size = (320, 240)
 
     # -- lifecycle ----------------------------------------------------------------------------
@@ -122,7 +127,8 @@ class PromptableSegmenter(Segmenter):
         if want == "cpu":
             torch.set_num_threads(c.threads)
         self._device = torch.device(want)
-        self._net = net.to(self._device).eval()
+        net.to(self._device).eval()  # (both in place)
+        self._net = net
         self._torch = torch
         self.input_size = tuple(blob.get("input_size", (320, 240)))
         if c.auto_prompt == "opencv":
@@ -162,7 +168,9 @@ class PromptableSegmenter(Segmenter):
         """
         import cv2
 
-        torch = self._torch
+        torch, net = self._torch, self._net
+        if net is None:
+            raise NotOpenError(self)
         h, w = image.shape[:2]
         iw, ih = self.input_size
         small = cv2.resize(image, (iw, ih), interpolation=cv2.INTER_AREA)[:, :, ::-1]
@@ -180,8 +188,8 @@ class PromptableSegmenter(Segmenter):
                 pts[i, j] = ((p.u_px + 0.5) * sx - 0.5, (p.v_px + 0.5) * sy - 0.5)
                 lab[i, j] = p.label
         with torch.inference_mode():
-            feats = self._net.encode(x)
-            logits = self._net.decode(
+            feats = net.encode(x)
+            logits = net.decode(
                 feats,
                 torch.from_numpy(pts).to(self._device),
                 torch.from_numpy(lab).to(self._device),
@@ -249,6 +257,7 @@ class PromptableSegmenter(Segmenter):
 
     def _propose(self, image: np.ndarray) -> None:
         """New objects at the floor-model blobs not covered by a tracked object."""
+        assert self._proposer is not None  # called only with a proposer
         blobs = self._proposer.segment(image)
         for b in blobs:
             u, v = interior_point(b.mask)

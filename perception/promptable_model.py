@@ -58,6 +58,8 @@ class ImageEncoder(nn.Module):
 class PositionEncoding(nn.Module):
     """Random Fourier features of positions normalised to ``[0, 1]`` (fixed, not learned)."""
 
+    B: torch.Tensor  # (2, n) the buffer of frequencies
+
     def __init__(self, n: int, dim: int) -> None:
         super().__init__()
         self.register_buffer("B", torch.randn(2, n) * 6.0)

@@ -19,12 +19,21 @@ from __future__ import annotations
 import dataclasses
 import re
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, ClassVar, Protocol
 
 from polyhop.config import ConfigError, load_dataclass
 from polyhop.plugins import lookup, resolve
 
 __all__ = ["REGISTRY", "implementation", "config_class", "config_from_dict", "create", "kinds"]
+
+
+class Implementation(Protocol):
+    """What a registered camera or segmenter class offers the registry."""
+
+    CONFIG: ClassVar[type]  # its typed config dataclass
+
+    def __init__(self, config: Any, **kwargs: Any) -> None: ...
+
 
 REGISTRY: dict[str, dict[str, str]] = {
     "camera": {
@@ -49,7 +58,7 @@ def kinds(kind: str) -> list[str]:
     return sorted(lookup(REGISTRY, kind, what="device kind"))
 
 
-def implementation(kind: str, type_name: str) -> type:
+def implementation(kind: str, type_name: str) -> type[Implementation]:
     """The class registered for ``type_name`` (imports its module on first use).
 
     Raises:
@@ -58,7 +67,8 @@ def implementation(kind: str, type_name: str) -> type:
             the cause).
     """
     table = lookup(REGISTRY, kind, what="device kind")
-    return resolve(table, type_name, what=f"{kind} type")
+    cls: type[Implementation] = resolve(table, type_name, what=f"{kind} type")
+    return cls
 
 
 def config_class(kind: str, type_name: str) -> type:
@@ -121,7 +131,7 @@ def create(kind: str, config: Any, **kwargs: Any) -> Any:
         config: A config built by :func:`config_from_dict` (or directly).
         **kwargs: Passed to the constructor (e.g. ``bus=`` for the topic camera).
     """
-    if not dataclasses.is_dataclass(config):
+    if not dataclasses.is_dataclass(type(config)):  # an instance (a class is no config)
         raise TypeError(f"create({kind!r}, ...) needs a config dataclass, got {config!r}")
     cls = implementation(kind, config.type)
     if not isinstance(config, cls.CONFIG):

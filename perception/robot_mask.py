@@ -174,7 +174,7 @@ def robot_pixel_mask(
         px = calibration.world_to_pixel(poly)
         cv2.fillPoly(m, [np.round(px * 16).astype(np.int32)], 1, cv2.LINE_8, shift=4)
     if dilate_px > 0:
-        m = cv2.dilate(m, np.ones((2 * dilate_px + 1, 2 * dilate_px + 1), np.uint8))
+        return cv2.dilate(m, np.ones((2 * dilate_px + 1, 2 * dilate_px + 1), np.uint8)).astype(bool)
     return m.astype(bool)
 
 

@@ -33,7 +33,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -90,10 +90,12 @@ class Sam2Segmenter(Segmenter):
 
     def __init__(self, config: Sam2SegmenterConfig) -> None:
         super().__init__(config)
-        self._predictor = None
-        self._torch = None
+        # sam2's predictor and its video state (sam2 has no type information), and the torch
+        # module: all set by open()
+        self._predictor: Any = None
+        self._torch: Any = None
         self._device = "cpu"
-        self._state = None
+        self._state: Any = None
         self._masklets: dict[int, dict[int, np.ndarray]] | None = None
         self._tracks: list[_Track] = []
         self._next_id = 0

@@ -172,16 +172,14 @@ class SyntheticScene:
         bu, bv, bru, brv = self.big_shadow
         big = np.zeros((h, w), np.float32)
         cv2.ellipse(big, (int(bu), int(bv)), (int(bru), int(brv)), 0, 0, 360, 1.0, -1)
-        big = cv2.GaussianBlur(big, (0, 0), 25)
-        shadow *= 1.0 - 0.35 * big
+        shadow *= 1.0 - 0.35 * cv2.GaussianBlur(big, (0, 0), 25)
         cast = np.zeros((h, w), np.float32)
         du, dv = self.shadow_offset_px
         for p in self.polygons_px:
             cv2.fillPoly(
                 cast, [np.round((p + (du, dv)) * 16).astype(np.int32)], 1.0, cv2.LINE_AA, shift=4
             )
-        cast = cv2.GaussianBlur(cast, (0, 0), 2.5)
-        shadow *= 1.0 - 0.4 * cast
+        shadow *= 1.0 - 0.4 * cv2.GaussianBlur(cast, (0, 0), 2.5)
         img = self.floor * (gain * shadow)[:, :, None]
         gain = gain * (1.0 - 0.35 * big)  # objects under the big occluder are shadowed too
         # objects (drawn anti-aliased at 4x, top face with a gentle gradient)
@@ -238,7 +236,8 @@ def _floor(kind: str, w: int, h: int, rng: np.random.Generator) -> np.ndarray:
         img = wood[None, None, :] * (shade * streak)[:, :, None]
     else:
         noise = rng.normal(0, 1, (h, w)).astype(np.float32)
-        noise = cv2.GaussianBlur(noise, (0, 0), 1.5)
+        # (cv2's stub types the result as any int or float array: it is float32, as given)
+        noise = np.asarray(cv2.GaussianBlur(noise, (0, 0), 1.5), dtype=np.float32)
         noise /= noise.std() + 1e-6
         img = base[None, None, :] * (1.0 + 0.06 * noise)[:, :, None]
     return np.clip(img, 0, 1).astype(np.float32)

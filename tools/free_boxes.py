@@ -254,11 +254,11 @@ def _blocked_cells(
     cells = np.concatenate(cb)
     owner = np.concatenate(ob)
     for i0 in range(0, cells.size, _CHUNK):
-        c, o = cells[i0 : i0 + _CHUNK], owner[i0 : i0 + _CHUNK]
+        c, own = cells[i0 : i0 + _CHUNK], owner[i0 : i0 + _CHUNK]
         iy, ix = np.divmod(c, nx)
         lo = np.column_stack([xs[ix], ys[iy]])
         hi = np.column_stack([xs[ix + 1], ys[iy + 1]])
-        d = box_polygon_distance(lo, hi, polys[o])
+        d = box_polygon_distance(lo, hi, polys[own])
         blocked.ravel()[c[d < margin + _EPS_M]] = True
     return blocked
 
@@ -375,7 +375,7 @@ def _link_touching(lower: _F64, upper: _F64) -> tuple[_F64, _F64]:
             i = int(parent[i])
         return i
 
-    touching = []
+    touching: list[tuple[int, int]] = []
     for i0, side in _pair_sides(lower, upper):
         over = np.all(side > MIN_OVERLAP_M, axis=2)
         for a, j in zip(*np.nonzero(over)):
@@ -479,7 +479,7 @@ def free_boxes(
             if cov[c]:
                 continue
             iy, ix = divmod(c, nx)
-            best, gain = None, -1
+            best, gain = [ix, iy, ix + 1, iy + 1], -1
             for how in ("xy", "yx"):
                 r = grid.grow([ix, iy, ix + 1, iy + 1], how)
                 g = (r[2] - r[0]) * (r[3] - r[1]) - int(covered[r[1] : r[3], r[0] : r[2]].sum())
@@ -521,21 +521,21 @@ def free_boxes(
 
     # 4. prune contained boxes, snap to the exact free limit
     if rects:
-        r = np.unique(np.asarray(rects, dtype=np.int64), axis=0)
-        keep = np.ones(len(r), dtype=bool)
-        for i0 in range(0, len(r), 512):
-            a = r[i0 : i0 + 512, None, :]
+        rb = np.unique(np.asarray(rects, dtype=np.int64), axis=0)
+        keep = np.ones(len(rb), dtype=bool)
+        for i0 in range(0, len(rb), 512):
+            a = rb[i0 : i0 + 512, None, :]
             inside = (
-                (r[None, :, 0] <= a[..., 0])
-                & (r[None, :, 1] <= a[..., 1])
-                & (r[None, :, 2] >= a[..., 2])
-                & (r[None, :, 3] >= a[..., 3])
+                (rb[None, :, 0] <= a[..., 0])
+                & (rb[None, :, 1] <= a[..., 1])
+                & (rb[None, :, 2] >= a[..., 2])
+                & (rb[None, :, 3] >= a[..., 3])
             )
             inside[np.arange(a.shape[0]), np.arange(i0, i0 + a.shape[0])] = False
             keep[i0 : i0 + 512] = ~inside.any(axis=1)
-        r = r[keep]
-        lower = np.column_stack([xs[r[:, 0]], ys[r[:, 1]]])
-        upper = np.column_stack([xs[r[:, 2]], ys[r[:, 3]]])
+        rb = rb[keep]
+        lower = np.column_stack([xs[rb[:, 0]], ys[rb[:, 1]]])
+        upper = np.column_stack([xs[rb[:, 2]], ys[rb[:, 3]]])
     else:
         lower = upper = np.empty((0, 2))
     reach = np.array([hx, hy])
