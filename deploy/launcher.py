@@ -94,6 +94,8 @@ RUN_FILES = (
     "summary.json",
     "robot.npz",
     "obstacles.jsonl",
+    "paths.jsonl",
+    "run.png",
     "recording.rrd",
     "launch.json",
     "zenoh.json5",

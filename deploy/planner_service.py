@@ -628,6 +628,34 @@ class PlannerService(Service):
         if msg.ok and msg is not self._good:
             if self._good is None or msg.plan_id != self._good.plan_id:
                 self._good, self._good_traj = msg, msg.trajectory()
+                self._log_path(msg)
+
+    _paths_log = None
+
+    def _log_path(self, msg: GraphPath) -> None:
+        """With a run directory: every new good path to ``paths.jsonl`` (one JSON object per
+        line: ``plan_id``, ``t0_s`` robot clock, ``durations_s``, ``control_points_m``), the
+        plans drawn in the run's ``run.png``."""
+        if self.ctx.run_dir is None:
+            return
+        import json
+
+        if self._paths_log is None:
+            self._paths_log = open(self.ctx.output_path("paths.jsonl"), "w")
+        doc = {
+            "plan_id": int(msg.plan_id),
+            "t0_s": float(msg.t0_s),
+            "durations_s": np.round(msg.durations_s, 6).tolist(),
+            "control_points_m": np.round(msg.control_points_m, 5).tolist(),
+        }
+        self._paths_log.write(json.dumps(doc) + "\n")
+        self._paths_log.flush()
+
+    def shutdown(self) -> None:
+        if self._paths_log is not None:
+            self._paths_log.close()
+            self._paths_log = None
+        super().shutdown()
 
     def report(self) -> dict:
         return {

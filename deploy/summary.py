@@ -46,6 +46,7 @@ __all__ = [
     "verdict",
     "verdict_line",
     "instances",
+    "plot_run",
 ]
 
 log = logging.getLogger(__name__)
@@ -418,4 +419,95 @@ def _merged_counters(reports: list[dict[str, Any]], prefix: str) -> dict[str, in
         for k, v in (r.get("counters") or {}).items():
             if k.startswith(prefix):
                 out[k[len(prefix) :]] = out.get(k[len(prefix) :], 0) + int(v)
+    return out
+
+
+def _load_paths(run_dir: Path) -> list[dict[str, Any]]:
+    """The planner's ``paths.jsonl`` (every instance), in the order written."""
+    out = []
+    for f in instances(run_dir, "paths.jsonl"):
+        for line in f.read_text().splitlines():
+            if line.strip():
+                try:
+                    out.append(json.loads(line))
+                except ValueError:  # a line cut short by a killed planner
+                    continue
+    return out
+
+
+def plot_run(run_dir: Path, scenario: Any = None, out: Optional[Path] = None) -> Optional[Path]:
+    """Draw ``run_dir/run.png``: the obstacles (at the start, and at the end where they moved),
+    the first and the last graph path, the reference control tracked and the robot's trail,
+    start and goal. Reads only the run directory (also after the fact).
+
+    Returns:
+        The picture's path, or None when the run left nothing to draw (no trail, no paths).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from polyhop.planning.bezier import bernstein
+
+    run_dir = Path(run_dir)
+    out = Path(out) if out is not None else run_dir / "run.png"
+    obstacles: list[tuple[float, list[np.ndarray]]] = []
+    for f in instances(run_dir, "obstacles.jsonl") + instances(
+        run_dir, "obstacles_perception.jsonl"
+    ):
+        obstacles += load_obstacle_log(f)
+    obstacles.sort(key=lambda o: o[0])
+    truth = _truth(run_dir)
+    trail = np.asarray(truth.get("torso_pos", np.zeros((0, 3))))[:, :2]
+    ref = np.zeros((0, 2))
+    for f in instances(run_dir, "control.npz"):
+        try:
+            with np.load(f) as z:
+                r = z["ref_pos"] if "ref_pos" in z.files else np.zeros((0, 2))
+                if not len(trail) and "torso_pos" in z.files:  # no sim: control's measured
+                    trail = z["torso_pos"][:, :2]
+        except (OSError, ValueError, KeyError):
+            continue
+        ref = np.concatenate([ref, r[np.all(np.isfinite(r), axis=1)]])
+    trail = trail[np.all(np.isfinite(trail), axis=1)] if len(trail) else trail
+    paths = _load_paths(run_dir)
+    if not len(trail) and not paths:
+        return None
+    s = np.linspace(0.0, 1.0, 16)
+    z = bernstein(3, s)
+
+    def curve(doc: dict[str, Any]) -> np.ndarray:
+        cp = np.asarray(doc["control_points_m"], dtype=float)  # (S, 4, 2)
+        return np.einsum("nj,sjd->snd", z, cp).reshape(-1, 2)
+
+    fig, ax = plt.subplots(figsize=(7, 7), dpi=110)
+    if scenario is not None:
+        x0, y0, x1, y1 = scenario.workspace
+        ax.add_patch(plt.Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, color="0.6", lw=1))
+    shown = [(obstacles[0][1], "0.35", "obstacles at the start")] if obstacles else []
+    if len(obstacles) > 1:
+        shown.append((obstacles[-1][1], "tab:red", "obstacles at the end"))
+    for polys, color, label in shown:
+        for k, p in enumerate(polys):
+            ax.fill(*np.asarray(p).T, color=color, alpha=0.45, lw=0, label=label if not k else None)
+    if paths:
+        ax.plot(*curve(paths[0]).T, color="tab:blue", lw=1.2, ls="--", label="first plan")
+        if len(paths) > 1:
+            ax.plot(*curve(paths[-1]).T, color="tab:purple", lw=1.0, ls=":", label="last plan")
+    if len(ref):
+        ax.plot(*ref[:: max(1, len(ref) // 4000)].T, color="tab:orange", lw=1.0, label="reference")
+    if len(trail):
+        ax.plot(*trail.T, color="k", lw=1.0, label="robot")
+    if scenario is not None:
+        ax.plot(*scenario.start[:2], "go", ms=7, label="start")
+        ax.plot(*scenario.goal[:2], "r*", ms=11, label="goal")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(f"{getattr(scenario, 'name', '') or run_dir.name}: {len(paths)} plans")
+    ax.legend(loc="upper left", fontsize=7, framealpha=0.8)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
     return out

@@ -44,7 +44,7 @@ def _run_files(run_dir: Path) -> list[Path]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from polyhop.deploy.summary import summarize, verdict_line
+    from polyhop.deploy.summary import plot_run, summarize, verdict_line
     from polyhop.planning.scenario import ScenarioError, load_scenario
     from polyhop.robot import load_robot
 
@@ -96,5 +96,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {args.run_dir}: cannot write summary.json: {e.strerror or e}")
         return 2
     print(f"wrote {args.run_dir / 'summary.json'}")
+    try:
+        png = plot_run(args.run_dir, scenario)
+    except OSError as e:
+        print(f"warning: run.png: {e.strerror or e}")
+    else:
+        if png is not None:
+            print(f"wrote {png}")
     print(verdict_line(s).replace("polyhop up:", "polyhop summary:"))
     return 0 if s["verdict"]["ok"] else 1

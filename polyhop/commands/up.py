@@ -235,7 +235,7 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace, state: dict) -> int:
     from polyhop.deploy.graph import GRAPH_PATH, GraphError, load_graph
     from polyhop.deploy.launcher import Launcher, LaunchError, LaunchOptions
-    from polyhop.deploy.summary import summarize, verdict_line
+    from polyhop.deploy.summary import plot_run, summarize, verdict_line
     from polyhop.planning.scenario import ScenarioError, load_scenario
     from polyhop.robot import load_robot
 
@@ -328,6 +328,13 @@ def _run(args: argparse.Namespace, state: dict) -> int:
     )
     rrd = Path(run_dir) / "recording.rrd"
     print(f"run directory: {run_dir} (summary.json)")
+    try:
+        png = plot_run(Path(run_dir), scenario)
+    except Exception as e:  # the picture must not cost the verdict
+        log.warning("run.png: %s", e)
+        png = None
+    if png is not None:
+        print(f"picture: {png}  (obstacles, plans, reference, the robot's trail)")
     if rrd.is_file():
         print(f"recording: {rrd}  (view it with: rerun {rrd})")
     print(verdict_line(summary), flush=True)

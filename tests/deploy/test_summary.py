@@ -110,3 +110,33 @@ def test_tracking_error_against_the_tube_from_controls_record(tmp_path) -> None:
     s = tracking_summary(tmp_path / "none", {"tracking_error_m": {"p99": 0.02, "max": 0.03}}, 0.07)
     assert s["source"] == "metrics" and s["max_m"] == 0.03 and s["within_tube"]
     assert tracking_summary(tmp_path / "none", {}, 0.07)["source"] is None
+
+
+def test_run_png_draws_what_the_run_left(tmp_path) -> None:
+    """run.png from the run directory alone: obstacles, the planner's paths.jsonl, control's
+    reference and the robot's trail; the picture's pixels change where each is drawn."""
+    import matplotlib.image
+
+    from polyhop.deploy.summary import plot_run
+    from polyhop.planning.generators import forest
+
+    assert plot_run(tmp_path) is None  # nothing to draw yet
+    sc = forest(5, seed=1, size_m=3.0)
+    (tmp_path / "obstacles.jsonl").write_text(
+        json.dumps({"t_s": 0.0, "polygons": [p.tolist() for p in sc.obstacles]}) + "\n"
+    )
+    line = np.linspace(sc.start[:2], sc.goal[:2], 4)  # a straight cubic from start to goal
+    (tmp_path / "paths.jsonl").write_text(
+        json.dumps(
+            {"plan_id": 1, "t0_s": 0.0, "durations_s": [5.0], "control_points_m": [line.tolist()]}
+        )
+        + "\n"
+    )
+    t = np.linspace(0.0, 1.0, 50)[:, None]
+    xy = sc.start[:2] + t * (np.asarray(sc.goal[:2]) - sc.start[:2])
+    np.savez(tmp_path / "robot.npz", t=t[:, 0], torso_pos=np.c_[xy, np.full(50, 0.4)])
+    np.savez(tmp_path / "control.npz", ref_pos=xy, torso_pos=np.c_[xy, np.full(50, 0.4)])
+    out = plot_run(tmp_path, sc)
+    assert out == tmp_path / "run.png" and out.is_file()
+    img = matplotlib.image.imread(out)
+    assert img.shape[0] > 300 and img[..., :3].std() > 0.05  # a drawing, not a blank canvas
