@@ -243,7 +243,7 @@ CASES = [
     (["scenario", "check", "{ok}", "{bad}"], 1, "missing required key 'goal'"),
     (["scenario", "check", "{tmp}/none.yaml"], 1, "file not found"),
     (["scenario", "forest", "--obstacles", "5", "--out", "{tmp}/f.yaml"], 0, "wrote"),
-    (["scenario", "forest", "--size", "1", "--out", "{tmp}/f.yaml"], 2, "size_m"),
+    (["scenario", "forest", "--size", "1", "--out", "{tmp}/f.yaml"], 2, "--size must be"),
     (["scenario", "boxes", "--out", "{tmp}/no/b.yaml"], 2, "does not exist"),
     (
         [

@@ -139,6 +139,23 @@ def _add_limits(
     )
 
 
+#: The generators' messages name their Python parameters; the command line says the flags the
+#: user typed (a parameter without a flag: what to change instead).
+_FLAG_WORDS = (
+    ("reduce side_m or clearance_m", "use fewer --obstacles or a larger --size"),
+    ("pass a larger size_m", "pass a larger --size"),
+    ("size_m", "--size"),
+    ("cell_m", "--cell"),
+    ("wall_m", "--wall"),
+)
+
+
+def _in_flags(message: str) -> str:
+    for python, flag in _FLAG_WORDS:
+        message = message.replace(python, flag)
+    return message
+
+
 def _limits(args: argparse.Namespace) -> Limits:
     return Limits(vmax_mps=args.vmax, amax_mps2=args.amax, margin_m=args.margin)
 
@@ -331,7 +348,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         scenario = _GENERATORS[args.scenario_command](args)
     except (OSError, ValueError) as e:  # refused parameters; a missing or malformed Moving AI file
-        print(f"polyhop scenario {args.scenario_command}: error: {e}", file=sys.stderr)
+        print(
+            f"polyhop scenario {args.scenario_command}: error: {_in_flags(str(e))}", file=sys.stderr
+        )
         return 2
     try:
         save_scenario(scenario, args.out)
