@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Callable, Optional, Union
 
 from polyhop.deploy.messages import Header, Message, MessageError, decode, encode, kind_of
+from polyhop.resources import shipped_config
 
 __all__ = [
     "BusError",
@@ -49,7 +50,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-PROFILE_DIR = Path(__file__).resolve().parents[1] / "configs" / "zenoh"
+PROFILE_DIR = shipped_config("zenoh")  # the built-in profiles (package data)
 _NAME = re.compile(r"^[A-Za-z0-9_-]+$")
 
 

@@ -19,8 +19,8 @@ import yaml
 
 from polyhop.config import DuplicateKeyError, parse_yaml
 from polyhop.deploy.messages import MESSAGE_TYPES
-from polyhop.deploy.registry import REPO_ROOT
 from polyhop.priority import Priority
+from polyhop.resources import package_file, resolve_path
 
 __all__ = [
     "GraphError",
@@ -40,7 +40,7 @@ __all__ = [
     "EXTERNAL",
 ]
 
-GRAPH_PATH = Path(__file__).resolve().parent / "graph.yaml"
+GRAPH_PATH = package_file("polyhop.deploy", "graph.yaml")  # package data
 MODES = ("sim", "hardware", "replay")  # replay: recorded video -> perception, MuJoCo robot
 EXTERNAL = {"user": {"goal": "Goal"}}
 """Producers outside the stack and what they publish (``polyhop goal``)."""
@@ -393,7 +393,7 @@ def _check_configs(graph: Graph) -> list[str]:
             continue  # a warning (graph_warnings), not an error: the graph may run ahead
         cls = service_class(s.name).CONFIG
         for mode, cfg_path in sorted(set((m, c) for m, c in s.configs.items() if c)):
-            p = REPO_ROOT / cfg_path
+            p = resolve_path(cfg_path)
             if not p.is_file():
                 problems.append(f"{s.name} [{mode}]: config {cfg_path} does not exist")
                 continue

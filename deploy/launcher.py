@@ -46,8 +46,9 @@ from pathlib import Path
 from typing import IO, Optional
 
 from polyhop.deploy.graph import Graph, ServiceSpec, check_graph
-from polyhop.deploy.registry import REPO_ROOT, SERVICES
+from polyhop.deploy.registry import SERVICES
 from polyhop.priority import apply_to_pid
+from polyhop.resources import resolve_path
 from polyhop.signals import SignalStop
 
 __all__ = ["LaunchOptions", "Launcher", "LaunchError", "free_ports"]
@@ -327,7 +328,7 @@ class Launcher:
             )
         cfg = spec.config(self.opt.mode)
         if cfg:
-            cmd += ["--config", str(REPO_ROOT / cfg)]
+            cmd += ["--config", str(resolve_path(cfg))]
         if spec.scenario:
             if self.opt.scenario is None:
                 raise LaunchError(f"service {spec.name} needs a scenario: pass --scenario")
@@ -400,7 +401,7 @@ class Launcher:
             try:
                 load_config(
                     service_class(spec.command[2]).CONFIG,
-                    REPO_ROOT / path if path else None,
+                    resolve_path(path) if path else None,
                     overrides=routed.get(spec.name, []),
                 )
             except (ConfigError, ValueError) as e:

@@ -64,7 +64,8 @@ class PerceptionServiceConfig:
     """``configs/services/perception.yaml``."""
 
     rate_hz: float = 30.0  # loop rate: an upper bound on frames processed per second
-    perception_config: str = "configs/perception/default.yaml"  # repo-relative or absolute
+    # absolute, relative to the current directory, or a shipped configs/... file
+    perception_config: str = "configs/perception/default.yaml"
     perception_overrides: tuple[str, ...] = ()  # edits of that file, e.g. ["camera.index=1"]
     exit_at_end: bool = True  # a video or folder source that ends stops the service
     log_obstacles: bool = True  # with a run dir: append each message to obstacles_perception.jsonl

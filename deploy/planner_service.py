@@ -54,7 +54,8 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True, kw_only=True)
 class PlannerServiceConfig:
     rate_hz: float = 20.0  # replans driven by new states happen at most this often
-    planner_config: str = "configs/planner/default.yaml"  # graph / cut settings (repo-relative)
+    # graph / cut settings; relative: to the current directory, or a shipped configs/... file
+    planner_config: str = "configs/planner/default.yaml"
     planner_overrides: tuple[str, ...] = ()  # "graph.n_nodes=1500"-style edits of that file
     state_timeout_s: float = 0.5  # a state older than this is stale: no plan
     obstacles_timeout_s: float = 2.0  # obstacles older than this are stale: no plan

@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from polyhop.plugins import resolve
+from polyhop.resources import resolve_path, shipped_config
 
 __all__ = ["SERVICES", "service_class", "default_config_path", "REPO_ROOT", "resolve_path"]
 
@@ -21,7 +22,9 @@ SERVICES: dict[str, str] = {
     "perception": "polyhop.deploy.perception_service:PerceptionService",
 }
 
-#: Repository root (configs/ and deploy/graph.yaml are used from the checkout).
+#: The source checkout this module runs from, for the tests and dev tools that use the
+#: checkout's own files (tests/, tests/data/): meaningful in an editable install only. Nothing
+#: that ships reads through it: shipped files come from :mod:`polyhop.resources`.
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -37,10 +40,5 @@ def service_class(name: str) -> type:
 
 
 def default_config_path(name: str) -> Path:
-    return REPO_ROOT / "configs" / "services" / f"{name}.yaml"
-
-
-def resolve_path(p: str | Path) -> Path:
-    """A config-file path: absolute as given, relative to the repository root otherwise."""
-    p = Path(p)
-    return p if p.is_absolute() else REPO_ROOT / p
+    """The shipped config of service ``name`` (``configs/services/<name>.yaml``)."""
+    return shipped_config("services", f"{name}.yaml")

@@ -29,10 +29,11 @@ from polyhop.perception.footprint import GeometryConfig
 from polyhop.perception.registry import config_from_dict
 from polyhop.perception.robot_mask import RobotMaskConfig
 from polyhop.perception.segmenter import SegmenterConfig
+from polyhop.resources import shipped_config
 
 __all__ = ["PerceptionConfig", "load_perception_config", "DEFAULT_CONFIG", "perception_from_dict"]
 
-DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "perception" / "default.yaml"
+DEFAULT_CONFIG = shipped_config("perception", "default.yaml")  # package data
 
 
 def _default_segmenter() -> SegmenterConfig:

@@ -30,6 +30,7 @@ import numpy as np
 
 from polyhop.perception.errors import NotOpenError, SegmenterError
 from polyhop.perception.segmenter import Instance, Prompt, Segmenter, SegmenterConfig
+from polyhop.resources import package_file
 
 if TYPE_CHECKING:
     import torch
@@ -40,7 +41,7 @@ __all__ = ["PromptableSegmenterConfig", "PromptableSegmenter", "DEFAULT_WEIGHTS"
 
 log = logging.getLogger(__name__)
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "promptable.pt"
+DEFAULT_WEIGHTS = package_file("polyhop.perception", "weights", "promptable.pt")  # package data
 
 
 @dataclass(frozen=True, kw_only=True)

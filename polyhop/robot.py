@@ -23,6 +23,7 @@ from polyhop.hardware import (
     SimConfig,
     WheelsConfig,
 )
+from polyhop.resources import config_dir
 
 __all__ = [
     "ReducedOrderConfig",
@@ -36,8 +37,8 @@ __all__ = [
     "CONFIG_DIR",
 ]
 
-#: Repository ``configs/`` folder (the package is used from its checkout; see README).
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+#: The shipped ``configs/`` folder (package data ``polyhop.configs``; :mod:`polyhop.resources`).
+CONFIG_DIR = config_dir()
 
 
 def _positive(name: str, value: float) -> None:

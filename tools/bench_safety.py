@@ -37,8 +37,8 @@ from typing import Any
 
 import numpy as np
 
-from polyhop.deploy.registry import REPO_ROOT
 from polyhop.progress import progress
+from polyhop.resources import resolve_path
 from polyhop.signals import process_alive
 
 __all__ = ["bench_safety", "FAULTS", "TARGETS"]
@@ -66,8 +66,8 @@ TARGETS = {
     "brake_reaction_ms": 50.0,
 }
 _SCENES = {
-    "forest": ("deploy/scenarios/forest-small.yaml", "configs/services/planner-small.yaml"),
-    "maze": ("deploy/scenarios/maze-small.yaml", "configs/services/planner-maze-small.yaml"),
+    "forest": ("configs/scenarios/forest-small.yaml", "configs/services/planner-small.yaml"),
+    "maze": ("configs/scenarios/maze-small.yaml", "configs/services/planner-maze-small.yaml"),
 }
 
 
@@ -85,7 +85,7 @@ def _scene(kind: str, seed: int, out: Path) -> tuple[Path, Path, int]:
     from polyhop.planning import generators
     from polyhop.planning.scenario import load_scenario, save_scenario
 
-    path, planner = (REPO_ROOT / p for p in _SCENES[kind])
+    path, planner = (resolve_path(p) for p in _SCENES[kind])
     base = load_scenario(path)
     polys = list(base.obstacles)
     if kind == "forest":  # a seeded forest on the small forest's field and endpoints
@@ -268,9 +268,7 @@ def _one_run(k: int, seed: int, out: Path, duration_s: float, fault: str) -> dic
     if fault.startswith("stop:"):
         row["freeze_s"] = round(freeze, 2)
     with open(str(run_dir) + "-up.log", "w") as logf:
-        proc = subprocess.Popen(
-            argv, stdout=logf, stderr=subprocess.STDOUT, cwd=REPO_ROOT, start_new_session=True
-        )
+        proc = subprocess.Popen(argv, stdout=logf, stderr=subprocess.STDOUT, start_new_session=True)
         beats = None
         done = threading.Event()
         try:
@@ -306,7 +304,6 @@ def _one_run(k: int, seed: int, out: Path, duration_s: float, fault: str) -> dic
     if fault == "kill:launcher" or not (run_dir / "summary.json").is_file():
         subprocess.run(
             [sys.executable, "-m", "polyhop.cli", "summary", str(run_dir)],
-            cwd=REPO_ROOT,
             capture_output=True,
             timeout=120,
         )

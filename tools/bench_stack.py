@@ -4,7 +4,7 @@ Two runs of ``polyhop up --mode sim --isolated`` (the launcher in this process),
 sim nudging one far-away obstacle before every obstacle publication (``sim.jitter_m``), so
 that every obstacle message is a *change* that has to travel planner → mpc → control:
 
-* ``forest-small`` (deploy/scenarios, 5 obstacles): achieved rate and CPU of each service and
+* ``forest-small`` (configs/scenarios, 5 obstacles): achieved rate and CPU of each service and
   the obstacle-change → new-reference-at-control latency (p50/p99, split into its stages);
 * ``forest-500`` (the forest generator, 500 obstacles on 20 × 20 m, ``configs/planner/
   forest.yaml``): the same, plus the planner's cut + search time per replan with 500
@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 from typing import Any, Optional
 
-from polyhop.deploy.registry import REPO_ROOT
+from polyhop.resources import shipped_config
 
 __all__ = ["bench_stack", "TARGETS"]
 
@@ -148,11 +148,11 @@ def bench_stack(
     if "forest-small" in runs:
         report["runs"]["forest-small"] = _run(
             "forest-small",
-            REPO_ROOT / "deploy" / "scenarios" / "forest-small.yaml",
+            shipped_config("scenarios", "forest-small.yaml"),
             out_dir / "forest-small",
             duration_s,
             jitter,
-            {"planner": str(REPO_ROOT / "configs" / "services" / "planner-small.yaml")},
+            {"planner": str(shipped_config("services", "planner-small.yaml"))},
         )
     if "forest-500" in runs:
         scenario = save_scenario(forest(500, seed=0), out_dir / "forest-500-s0.yaml")

@@ -1,4 +1,4 @@
-# polyhop service planner for deploy/scenarios/maze-small.yaml (1 m cells): the maze planner
+# polyhop service planner for configs/scenarios/maze-small.yaml (1 m cells): the maze planner
 # (rest grid aligned with the cell centres) with 1.5 s edges and sampled moving states.
 rate_hz: 10.0
 planner_config: configs/planner/maze.yaml

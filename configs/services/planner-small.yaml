@@ -1,4 +1,4 @@
-# polyhop service planner for the small stack scenarios (deploy/scenarios/forest-small.yaml):
+# polyhop service planner for the small stack scenarios (configs/scenarios/forest-small.yaml):
 # the default planner with 1.5 s edges, so that rest-to-rest steps (amax T^2 / 6, ~0.5-0.8 m at
 # the hopper's characterised amax) keep the graph path near the robot's vmax; the rest grid
 # spacing follows the limits (auto), so the file survives a re-characterised tube.

@@ -1,6 +1,6 @@
 # polyhop service planner: the fixed graph, cut + searched on every new input.
 rate_hz: 10.0                 # state-driven replans (replan_on_state) at most this often (obstacles/goal: at once)
-planner_config: configs/planner/default.yaml   # graph and cut settings (repo-relative path)
+planner_config: configs/planner/default.yaml   # graph and cut settings (a shipped configs/... file)
 # objective=weighted: the stack drives the re-timed plan (time + length); objective=length
 # drives the graph path on its own clock (about 1.4x slower to the goal on the small scenarios)
 planner_overrides: [objective=weighted]   # edits of that file, e.g. ["graph.n_nodes=1500"]

@@ -32,6 +32,7 @@ import time
 from pathlib import Path
 
 from polyhop.commands.service import add_stack_args
+from polyhop.resources import shipped_config
 
 log = logging.getLogger(__name__)
 
@@ -68,7 +69,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=Path,
         default=None,
         help="scenario file (default: the built-in demo, "
-        "deploy/scenarios/forest-small.yaml, with its planner config)",
+        "configs/scenarios/forest-small.yaml, with its planner config)",
     )
     p.add_argument(
         "--duration",
@@ -130,9 +131,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run, zenoh=None)
 
 
-_ROOT = Path(__file__).resolve().parents[2]
-DEMO_SCENARIO = _ROOT / "deploy" / "scenarios" / "forest-small.yaml"  # the built-in demo
-DEMO_PLANNER = _ROOT / "configs" / "services" / "planner-small.yaml"  # and its planner
+DEMO_SCENARIO = shipped_config("scenarios", "forest-small.yaml")  # the built-in demo
+DEMO_PLANNER = shipped_config("services", "planner-small.yaml")  # and its planner
 
 
 def _with_configs(graph, pairs: list[str], mode: str):

@@ -40,7 +40,7 @@ from polyhop.planning.limits import resolve_limits
 from polyhop.planning.scenario import load_scenario
 from polyhop.robot import load_robot
 
-SCENARIO = REPO_ROOT / "deploy" / "scenarios" / "forest-small.yaml"
+SCENARIO = REPO_ROOT / "configs" / "scenarios" / "forest-small.yaml"
 SC = load_scenario(SCENARIO)
 POLYS = [np.asarray(p, dtype=float) for p in SC.obstacles]
 LIMITS = resolve_limits(load_robot(), SC)

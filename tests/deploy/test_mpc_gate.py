@@ -23,7 +23,7 @@ from polyhop.planning.scenario import load_scenario
 from polyhop.planning.trajectory import BezierTrajectory
 from polyhop.robot import load_robot
 
-SCENARIO = REPO_ROOT / "deploy" / "scenarios" / "forest-small.yaml"
+SCENARIO = REPO_ROOT / "configs" / "scenarios" / "forest-small.yaml"
 POLYS = [np.asarray(p) for p in load_scenario(SCENARIO).obstacles]
 
 

@@ -14,7 +14,7 @@ from polyhop.deploy.registry import REPO_ROOT
 from polyhop.deploy.service import ServiceContext
 from polyhop.planning.scenario import load_scenario
 
-SCENARIO = REPO_ROOT / "deploy" / "scenarios" / "forest-small.yaml"
+SCENARIO = REPO_ROOT / "configs" / "scenarios" / "forest-small.yaml"
 
 
 @pytest.fixture

@@ -25,7 +25,7 @@ import pytest
 from polyhop.deploy.bus import load_profile
 from polyhop.deploy.registry import REPO_ROOT
 
-SCENARIOS = REPO_ROOT / "deploy" / "scenarios"
+SCENARIOS = REPO_ROOT / "configs" / "scenarios"
 
 
 @dataclass

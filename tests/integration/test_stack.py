@@ -1,6 +1,6 @@
 """The running stack end to end: every service a real process, zenoh on loopback, MuJoCo HIL.
 
-Each test runs ``polyhop up --mode sim`` on a small built-in scenario (``deploy/scenarios``)
+Each test runs ``polyhop up --mode sim`` on a small built-in scenario (``configs/scenarios``)
 and reads the run directory it leaves behind. Runtime: about 25-35 s per test on 2 cores.
 """
 
@@ -16,7 +16,7 @@ from polyhop.deploy.registry import REPO_ROOT
 pytestmark = pytest.mark.slow
 
 SMALL = ("--config", "planner=configs/services/planner-small.yaml")
-SCENARIOS_USED = REPO_ROOT / "deploy" / "scenarios"
+SCENARIOS_USED = REPO_ROOT / "configs" / "scenarios"
 MAZE = ("--config", "planner=configs/services/planner-maze-small.yaml")
 
 

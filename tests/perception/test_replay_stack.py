@@ -20,7 +20,7 @@ from polyhop.deploy.service import ServiceContext
 from polyhop.planning.scenario import load_scenario
 from polyhop.tools.perception_metrics import match_obstacles
 
-SCENARIO = REPO_ROOT / "deploy" / "scenarios" / "forest-small.yaml"
+SCENARIO = REPO_ROOT / "configs" / "scenarios" / "forest-small.yaml"
 
 
 @pytest.fixture(scope="module")

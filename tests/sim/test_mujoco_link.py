@@ -21,7 +21,7 @@ from polyhop.deploy.registry import REPO_ROOT
 from polyhop.planning.scenario import load_scenario, scenario_from_dict
 from polyhop.sim.link import MujocoLink
 
-SCENARIO = REPO_ROOT / "deploy" / "scenarios" / "forest-small.yaml"
+SCENARIO = REPO_ROOT / "configs" / "scenarios" / "forest-small.yaml"
 
 
 @pytest.fixture
