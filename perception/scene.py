@@ -18,8 +18,9 @@ obstacle-index images. Its :meth:`SceneRenderer.camera_matrix` and
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -178,7 +179,7 @@ def random_style(
     base = rng.uniform(0.45, 0.85) * np.array([1.0, rng.uniform(0.9, 1.0), rng.uniform(0.75, 1.0)])
     other = np.clip(base * rng.uniform(0.8, 1.1), 0, 1)
     floor_lab = [_rgb_to_lab(base), _rgb_to_lab(other)]
-    cols = []
+    cols: list[tuple[float, float, float]] = []
     while len(cols) < max(n_obstacles, 1):
         if rng.random() < 0.75:  # saturated
             rgb = _hsv_to_rgb(rng.uniform(0, 360), rng.uniform(0.5, 1.0), rng.uniform(0.35, 0.95))
@@ -189,7 +190,7 @@ def random_style(
                 float(rng.choice([rng.uniform(0.05, 0.15), rng.uniform(0.45, 0.95)])),
             )
         if min(np.linalg.norm(_rgb_to_lab(rgb) - f) for f in floor_lab) >= min_delta_e:
-            cols.append(tuple(float(c) for c in rgb))
+            cols.append((float(rgb[0]), float(rgb[1]), float(rgb[2])))
     n_lights = int(rng.integers(1, 4))
     total = rng.uniform(0.7, 1.0)
     shares = rng.dirichlet(np.ones(n_lights)) * total
@@ -208,8 +209,8 @@ def random_style(
         lights.append((d, float(shares[k]), bool(k == 0 and shadow)))
     return SceneStyle(
         floor=str(kind),
-        floor_rgb1=tuple(float(c) for c in base),
-        floor_rgb2=tuple(float(c) for c in other),
+        floor_rgb1=(float(base[0]), float(base[1]), float(base[2])),
+        floor_rgb2=(float(other[0]), float(other[1]), float(other[2])),
         floor_repeat_per_m=float(rng.uniform(0.5, 4.0)),
         obstacle_rgb=tuple(cols),
         lights=tuple(lights),
@@ -243,7 +244,7 @@ def bench_scene(
     workspace: Sequence[float],
     polygons: Sequence[np.ndarray],
     *,
-    heights_m: Sequence[float] | float = 0.3,
+    heights_m: Iterable[float] | float = 0.3,
     style: SceneStyle | None = None,
     markers: bool = True,
     width_px: int = 640,
@@ -265,7 +266,9 @@ def bench_scene(
     style = style or SceneStyle()
     polys = [np.asarray(p, dtype=float) for p in polygons]
     hs = (
-        [float(heights_m)] * len(polys) if np.isscalar(heights_m) else [float(h) for h in heights_m]
+        [float(heights_m)] * len(polys)
+        if isinstance(heights_m, (int, float, np.generic))  # a scalar
+        else [float(h) for h in heights_m]
     )
     if len(hs) != len(polys):
         raise ValueError(f"heights_m has {len(hs)} values for {len(polys)} polygons")
@@ -360,10 +363,11 @@ class SceneRenderer:
 
     scene: Scene
     shadows: bool = True
-    _model: object = field(default=None, init=False, repr=False)
-    _data: object = field(default=None, init=False, repr=False)
-    _renderer: object = field(default=None, init=False, repr=False)
-    _seg: object = field(default=None, init=False, repr=False)
+    # mujoco's model, data and renderers (Any: mujoco has no type information), set by open()
+    _model: Any = field(default=None, init=False, repr=False)
+    _data: Any = field(default=None, init=False, repr=False)
+    _renderer: Any = field(default=None, init=False, repr=False)
+    _seg: Any = field(default=None, init=False, repr=False)
 
     def open(self) -> "SceneRenderer":
         if self._renderer is not None:

@@ -115,7 +115,7 @@ class PlanResult:
         return self.status is PlanStatus.OK
 
 
-def _finite_state(name: str, x: Sequence[float]) -> np.ndarray:
+def _finite_state(name: str, x: ArrayLike) -> np.ndarray:
     a = np.asarray(x, dtype=float)
     if a.shape != (4,):
         raise ValueError(f"{name} must be [x, y, vx, vy], got shape {a.shape}")
@@ -199,8 +199,8 @@ class Planner:
     # -- per tick ---------------------------------------------------------------------------
     def plan(
         self,
-        start: Sequence[float],
-        goal: Sequence[float],
+        start: ArrayLike,
+        goal: ArrayLike,
         obstacles: ObstacleSet | Sequence[np.ndarray],
     ) -> PlanResult:
         """Cut the graph against ``obstacles`` and search from ``start`` to ``goal``.
@@ -328,7 +328,7 @@ class Planner:
         return t + w * lb
 
     def goal_problem(
-        self, goal: Sequence[float], obstacles: ObstacleSet | Sequence[ArrayLike]
+        self, goal: ArrayLike, obstacles: ObstacleSet | Sequence[ArrayLike]
     ) -> Optional[tuple[PlanStatus, str]]:
         """Why ``goal`` cannot be planned to at all, whatever the start: ``(status, message)``
         (``invalid_input``: not finite, outside the plannable box, too fast;

@@ -32,7 +32,7 @@ import numbers
 import re
 import types
 import typing
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -511,7 +511,9 @@ def _convert(tp: Any, value: Any, path: str, source: str) -> Any:
     raise TypeError(f"{path or '<root>'}: unsupported config annotation {tp!r}")
 
 
-def _convert_enum(tp: type[enum.Enum], value: Any, fail: Any) -> enum.Enum:
+def _convert_enum(
+    tp: type[enum.Enum], value: Any, fail: Callable[[str], typing.NoReturn]
+) -> enum.Enum:
     if isinstance(value, tp):
         return value
     for member in tp:

@@ -91,6 +91,7 @@ class Priority:
 
 def _fifo_or_raise(tid: int, prio: Priority) -> None:
     """The one ``SCHED_FIFO`` call (``tid`` 0: the calling thread)."""
+    assert prio.rt_priority is not None  # callers ask only for a set priority
     os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio.rt_priority))
 
 
@@ -146,9 +147,9 @@ def apply_process_priority(prio: Priority) -> Optional[str]:
     if not refused:
         return None
     parts = []
-    for what, (n, e) in refused.items():
+    for what, (n, err) in refused.items():
         hint = "; needs CAP_SYS_NICE or an rtprio limit" if "FIFO" in what else ""
-        parts.append(f"{what} refused for {n} of {len(done)} threads ({e}{hint})")
+        parts.append(f"{what} refused for {n} of {len(done)} threads ({err}{hint})")
     return "; ".join(parts) + "; those threads keep the priority they had"
 
 

@@ -91,6 +91,7 @@ class SignalStop:
         for s, h in self._old.items():
             signal.signal(s, h)
         signal.set_wakeup_fd(self._old_fd)
+        assert self._fds is not None  # set when active
         r, w = self._fds
         os.close(w)  # the watcher reads end-of-file and returns
         if self._thread is not None:

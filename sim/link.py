@@ -32,6 +32,7 @@ class MujocoLink(RobotLink):
     """
 
     lockstep = True
+    config: MujocoLinkConfig
 
     def __init__(
         self,
@@ -70,14 +71,17 @@ class MujocoLink(RobotLink):
 
     def time_s(self) -> float:
         self._require_open()
+        assert self.sim is not None  # set by open
         return self.sim.time_s
 
     def _read(self) -> RobotState | None:
         self.stats.states_received += 1
+        assert self.robot_side is not None  # set by open
         return self.robot_side.state()
 
     def _send(self, cmd: RobotCommand) -> bool:
-        rs = self.robot_side
-        rs.offer(cmd, self.sim.time_s)
-        rs.tick(self.sim.time_s, self._n)
+        rs, sim = self.robot_side, self.sim
+        assert rs is not None and sim is not None  # set by open
+        rs.offer(cmd, sim.time_s)
+        rs.tick(sim.time_s, self._n)
         return True

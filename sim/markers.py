@@ -103,9 +103,9 @@ def marker_layout(
     if max(lr, bt) * 0.8 / quiet >= 0.04:
         if lr >= bt:
             size = min(max_size_m, 0.8 * lr / quiet, (wy1 - wy0) / (per_side + 1))
-            ys = np.linspace(wy0 + size, wy1 - size, per_side)
-            xs = ((wx0 + vx0) / 2.0, (wx1 + vx1) / 2.0)
-            pts = [(x, y) for x in xs for y in ys]
+            ys_ = np.linspace(wy0 + size, wy1 - size, per_side)
+            xs_ = ((wx0 + vx0) / 2.0, (wx1 + vx1) / 2.0)
+            pts = [(x, y) for x in xs_ for y in ys_]
         else:
             size = min(max_size_m, 0.8 * bt / quiet, (wx1 - wx0) / (per_side + 1))
             xs = np.linspace(wx0 + size, wx1 - size, per_side)

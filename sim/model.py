@@ -22,7 +22,7 @@ positive foot-motor force compresses it too.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 
@@ -45,7 +45,7 @@ with the floor or the robot's own geoms."""
 WHEEL_NAMES = ("wheel_0", "wheel_1", "wheel_2")
 
 
-def _f(values: Sequence[float]) -> str:
+def _f(values: Iterable[float]) -> str:
     return " ".join(f"{float(v):.9g}" for v in values)
 
 

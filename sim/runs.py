@@ -20,6 +20,7 @@ from polyhop.planning.scenario import Scenario
 from polyhop.planning.trajectory import BezierTrajectory
 from polyhop.robot import RobotConfig
 from polyhop.sim.evaluate import hop_stats, min_clearance, tracking_errors
+from polyhop.sim.link import MujocoLink
 from polyhop.sim.simulator import ObstacleMove
 
 __all__ = ["RunOutcome", "run_hop", "run_track"]
@@ -83,12 +84,14 @@ def run_track(
     """
     start_xy = trajectory.control_points[0, 0]
     link = make_link(MujocoLinkConfig(), robot, scenario=scenario)
+    assert isinstance(link, MujocoLink)  # what a MujocoLinkConfig makes
     contact_steps = 0
     episodes: dict[int, int] = {}
     onset_xy: list[np.ndarray] = []
     active: set[tuple[int, str]] = set()
     with link:
         sim = link.sim
+        assert sim is not None  # set by open
         sim.reset(start_xy=start_xy)
         if moves:
             sim.schedule(moves)

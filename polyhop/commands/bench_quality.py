@@ -117,17 +117,17 @@ def run(args: argparse.Namespace) -> int:
             f"{j['min_clearance_m']:.3f} m, |v| {j['max_speed_mps']:.3f}, |a| "
             f"{j['max_accel_mps2']:.3f})"
         )
-        for peer, e in c.get("peers", {}).items():
-            if e["status"] == "skipped":
+        for peer, pe in c.get("peers", {}).items():
+            if pe["status"] == "skipped":
                 continue
-            if "judge" not in e:
-                print(f"  {peer}: {e['status']}: {e['message']}")
+            if "judge" not in pe:
+                print(f"  {peer}: {pe['status']}: {pe['message']}")
                 continue
-            pj = e["judge"]
+            pj = pe["judge"]
             print(
-                f"  {peer}: {e['length_m']:.2f} m, {e['duration_s']:.1f} s | online "
-                f"{e['online_ms']:.0f} ms, preprocessing "
-                f"{sum(e['preprocessing_ms'].values()):.0f} ms | judge "
+                f"  {peer}: {pe['length_m']:.2f} m, {pe['duration_s']:.1f} s | online "
+                f"{pe['online_ms']:.0f} ms, preprocessing "
+                f"{sum(pe['preprocessing_ms'].values()):.0f} ms | judge "
                 f"{'ok' if pj['ok'] else 'FAILED: ' + '; '.join(pj['failures'])}"
             )
     for name, note in rep["peers"].items():

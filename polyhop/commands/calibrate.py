@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     )
     from polyhop.perception.cameras import camera_for_source
     from polyhop.perception.errors import CalibrationError, CameraError
-    from polyhop.perception.markers import load_marker_file, load_points_file
+    from polyhop.perception.markers import MarkerSet, load_marker_file, load_points_file
 
     limit = DEFAULT_MAX_ERROR_PX if args.max_error_px is None else args.max_error_px
     if not limit > 0:
@@ -97,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
                     break
                 continue
             try:
-                if args.markers:
+                if isinstance(spec, MarkerSet):  # --markers
                     calib = calibrate_markers(frame.image, spec, max_error_px=limit)
                 else:
                     calib = calibrate_points(spec, frame.size, max_error_px=limit)
@@ -112,8 +112,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         cam.close()
     if calib is None:
-        why = last or CalibrationError(f"no frame could be read from {args.source!r}")
-        print(f"polyhop calibrate: refused: {why}", file=sys.stderr)
+        refusal = last or CalibrationError(f"no frame could be read from {args.source!r}")
+        print(f"polyhop calibrate: refused: {refusal}", file=sys.stderr)
         return 1
     try:
         calib.save(args.out)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import secrets
 import time
+from typing import Any
 
 from polyhop.commands.service import add_stack_args
 from polyhop.commands.stack_client import add_target_args
@@ -49,11 +50,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from polyhop.commands.stack_client import StackError, listen_heartbeats, one_run, target_of
     from polyhop.deploy.bus import Bus, BusError, load_profile
-    from polyhop.deploy.messages import Goal, GraphPath, MessageError
+    from polyhop.deploy.messages import Goal, GraphPath, Message, MessageError
 
     goal_id = secrets.randbits(62) + 1
     try:
-        goal = dict(pos_m=[args.x, args.y], vel_mps=[args.vx, args.vy], goal_id=goal_id)
+        goal: dict[str, Any] = dict(
+            pos_m=[args.x, args.y], vel_mps=[args.vx, args.vy], goal_id=goal_id
+        )
         Goal(**goal)  # validate before touching the network
         target = target_of(args)
         profile = load_profile(target.profile)  # a bad profile is a bad argument
@@ -79,6 +82,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {e}")
         return 1
     answers: list[GraphPath] = []
+
+    def on_path(m: Message, _ns: int) -> None:
+        if isinstance(m, GraphPath) and m.goal_id == goal_id:  # (a GraphPath: subscribed so)
+            answers.append(m)
+
     try:
         inbox = bus.inbox("goal")
         bus.subscribe(
@@ -86,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
             "graph_path",
             GraphPath,
             timeout_s=5.0,
-            on_message=lambda m, _ns: answers.append(m) if m.goal_id == goal_id else None,
+            on_message=on_path,
         )
         pub = bus.publisher(Goal)
         while not pub.matched and time.monotonic() < deadline:

@@ -103,11 +103,18 @@ def run(args: argparse.Namespace) -> int:
         f"calibration='{args.calib}'",
     ] + list(args.overrides)
     try:
-        from polyhop.perception.cameras import VideoCamera
+        from polyhop.perception.cameras import VideoCamera, VideoCameraConfig
         from polyhop.perception.config import load_perception_config
 
         cfg = load_perception_config(cfg_path, overrides=overrides)
         load_calibration(args.calib)
+        if not isinstance(cfg.camera, VideoCameraConfig):  # an override replaced the video
+            print(
+                f"polyhop replay: error: the camera is the replayed video; an override made it "
+                f"{cfg.camera.type!r}",
+                file=sys.stderr,
+            )
+            return 2
         VideoCamera(cfg.camera).open().close()  # a missing or corrupt video fails here, clearly
     except (ConfigError, PerceptionError) as e:
         print(f"polyhop replay: error: {e}", file=sys.stderr)

@@ -310,11 +310,11 @@ def run_track(args: argparse.Namespace) -> int:
             stop=stop,
         )
     s = out.summary
-    e = s["tracking"]
+    err = s["tracking"]
     print(
         f"track: {s['reference_duration_s']:.1f} s reference; max |e_p| "
-        f"{max(e['max_abs_pos_m']):.3f} m (tube {s['tube']['position_m']}), max |e_v| "
-        f"{max(e['max_abs_vel_mps']):.3f} m/s (tube {s['tube']['velocity_mps']}); "
+        f"{max(err['max_abs_pos_m']):.3f} m (tube {s['tube']['position_m']}), max |e_v| "
+        f"{max(err['max_abs_vel_mps']):.3f} m/s (tube {s['tube']['velocity_mps']}); "
         f"contacts {s['contacts']['count']}; min clearance {s['min_clearance_m']} m; "
         f"goal reached {s['goal_reached']} ({s['final_goal_distance_m']:.3f} m)"
     )
