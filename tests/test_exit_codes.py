@@ -470,10 +470,27 @@ def _case_id(case) -> str:
 
 @pytest.mark.parametrize("argv, code, word", CASES, ids=[_case_id(c) for c in CASES])
 def test_exit_status(argv, code, word, inputs, capsys, caplog):
+    from pathlib import Path
+
+    tmp = Path(inputs["tmp"])
+    before = {p: p.stat().st_mtime_ns for p in tmp.rglob("*") if p.is_file()}
     got, text = _exit_status([a.format(**inputs) for a in argv], capsys, caplog)
     assert "Traceback" not in text
     assert got == code, text
     assert word in text, text
+    # every output a successful command writes is announced (its path, or the folder it wrote)
+    if code == 0:
+        written = [
+            p
+            for p in tmp.rglob("*")
+            if p.is_file() and before.get(p) != p.stat().st_mtime_ns and "cache" not in p.parts
+        ]
+        silent = [  # the file, or a folder of it below tmp (a command that writes a folder)
+            p
+            for p in written
+            if not any(str(q) in text for q in (p, *p.parents) if tmp in q.parents)
+        ]
+        assert not silent, f"written without a word: {silent}\n{text}"
 
 
 def test_plan_check_failure_exits_1(inputs, capsys, monkeypatch):

@@ -41,7 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
         "service",
-        help="run one stack service (planner, mpc, control, sim, viz)",
+        help=f"run one stack service ({', '.join(SERVICES)})",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
