@@ -46,30 +46,15 @@ def progress(
         unit: what one item is (``"scene"``, ``"step"``).
         leave: keep the finished bar on screen (False for an inner loop).
     """
-    return iter(
-        tqdm(
-            items,
-            desc=desc,
-            total=total,
-            unit=unit,
-            leave=leave,
-            file=sys.stderr,
-            disable=not enabled(),
-            dynamic_ncols=True,
-        )
-    )
+    return iter(_bar(items, desc=desc, total=total, unit=unit, leave=leave))
 
 
 def counter(desc: str, total: int, *, unit: str = "it", leave: bool = True) -> tqdm:
     """A bar to advance by hand (``bar.update(n)``, then ``bar.close()`` or use it as a context
     manager) for work done in chunks rather than items (the graph build's edge tests)."""
-    return tqdm(
-        total=total,
-        desc=desc,
-        unit=unit,
-        unit_scale=True,
-        leave=leave,
-        file=sys.stderr,
-        disable=not enabled(),
-        dynamic_ncols=True,
-    )
+    return _bar(None, desc=desc, total=total, unit=unit, leave=leave, unit_scale=True)
+
+
+def _bar(items: Iterable[T] | None, **kw: object) -> tqdm:
+    """A tqdm bar with polyhop's policy (stderr, only when :func:`enabled`)."""
+    return tqdm(items, file=sys.stderr, disable=not enabled(), dynamic_ncols=True, **kw)
