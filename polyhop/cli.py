@@ -28,6 +28,7 @@ from polyhop.commands import (
     bench,
     bus,
     calibrate,
+    config,
     goal,
     graph,
     link,
@@ -60,6 +61,7 @@ COMMANDS = (
     replay,
     link,
     bus,
+    config,
 )
 
 
