@@ -95,7 +95,7 @@ class ServiceSpec:
     command: tuple[str, ...]
     configs: dict[str, str]  # mode -> config path (repo-relative)
     modes: tuple[str, ...]
-    scenario: bool
+    scenario: tuple[str, ...]  # the modes in which it needs --scenario (the scenario file)
     inputs: dict[str, InputSpec]
     outputs: dict[str, OutputSpec]
     restart: RestartSpec
@@ -104,6 +104,7 @@ class ServiceSpec:
     # stops and fails (the sim: the robot's physical state cannot be restored).
     critical: bool = False
     liveness: LivenessSpec = LivenessSpec()
+    site: tuple[str, ...] = ()  # the modes in which it needs --site (the site config)
 
     def config(self, mode: str) -> Optional[str]:
         return self.configs.get(mode)
@@ -153,6 +154,18 @@ def _per_mode(where: str, value: Any, modes: tuple[str, ...]) -> dict[str, str]:
     return dict(d)
 
 
+def _modes_of(where: str, value: Any, modes: tuple[str, ...]) -> tuple[str, ...]:
+    """``true`` (every mode of the service), ``false`` (none) or a list of its modes."""
+    if isinstance(value, bool):
+        return modes if value else ()
+    if not (isinstance(value, list) and all(isinstance(m, str) for m in value)):
+        raise GraphError(f"{where}: must be true, false or a list of modes, got {value!r}")
+    for m in value:
+        if m not in modes:
+            raise GraphError(f"{where}: {m!r} is not a mode of the service ({', '.join(modes)})")
+    return tuple(value)
+
+
 def _number(where: str, v: Any, *, positive: bool = False) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise GraphError(f"{where}: must be a number, got {v!r}")
@@ -188,6 +201,7 @@ def load_graph(path: Path | str = GRAPH_PATH) -> Graph:
                 "config",
                 "modes",
                 "scenario",
+                "site",
                 "inputs",
                 "outputs",
                 "restart",
@@ -277,13 +291,14 @@ def load_graph(path: Path | str = GRAPH_PATH) -> Graph:
             tuple(cmd),
             _per_mode(f"{w}.config", s.get("config", ""), modes),
             modes,
-            bool(s.get("scenario", False)),
+            _modes_of(f"{w}.scenario", s.get("scenario", False), modes),
             inputs,
             outputs,
             restart,
             priority,
             critical,
             liveness,
+            _modes_of(f"{w}.site", s.get("site", False), modes),
         )
     link = None
     if top.get("robot_link") is not None:

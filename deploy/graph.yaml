@@ -9,7 +9,9 @@
 #             --ns, --mode and any --set overrides)
 #   config    service config file, or one per mode ({sim: ..., hardware: ...})
 #   modes     the modes the service runs in
-#   scenario  whether it needs --scenario
+#   scenario  whether it needs --scenario: true (in all its modes), false, or a list of modes
+#   site      whether it needs --site (the site config: workspace, goal, camera calibration;
+#             docs/hardware.md): the same forms; hardware mode has no scenario file
 #   inputs    name -> {from: producer/output (or one per mode), type, delivery, timeout_s}
 #             delivery "latest": the newest value is kept with its receive time; older than
 #             timeout_s it is stale (.inf: never)
@@ -68,6 +70,7 @@ services:
     config: configs/services/perception.yaml
     modes: [hardware, replay]
     scenario: false
+    site: [hardware]         # the calibration and the camera source
     inputs:
       state: {from: control/state, type: State, delivery: latest,
               timeout_s: 0.2}    # where the robot is: it is dropped from the obstacles (hardware)
@@ -101,7 +104,8 @@ services:
     command: [polyhop, service, planner]
     config: configs/services/planner.yaml
     modes: [sim, hardware, replay]
-    scenario: true
+    scenario: [sim, replay]
+    site: [hardware]         # the workspace and the initial goal
     inputs:
       obstacles: {from: {sim: sim/obstacles, hardware: perception/obstacles, replay: perception/obstacles}, type: Obstacles,
                   delivery: latest, timeout_s: 2.0}
@@ -118,7 +122,8 @@ services:
     command: [polyhop, service, mpc]
     config: configs/services/mpc.yaml
     modes: [sim, hardware, replay]
-    scenario: true
+    scenario: [sim, replay]
+    site: [hardware]         # the workspace
     inputs:
       graph_path: {from: planner/graph_path, type: GraphPath, delivery: latest, timeout_s: .inf}
       state: {from: control/state, type: State, delivery: latest, timeout_s: 0.5}

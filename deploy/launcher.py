@@ -65,8 +65,11 @@ class LaunchOptions:
     """What ``polyhop up`` was asked for.
 
     Attributes:
-        mode: ``sim`` or ``hardware``.
-        scenario: scenario file (needed by services with ``scenario: true``).
+        mode: ``sim``, ``hardware`` or ``replay``.
+        scenario: scenario file (needed by the services whose graph ``scenario`` names the
+            mode: sim and replay).
+        site: site config (needed by the services whose graph ``site`` names the mode:
+            hardware; :mod:`polyhop.deploy.site`).
         run_dir: run directory (created).
         duration_s: stop after this long (``None``: until Ctrl-C).
         stop_at_goal: stop once the sim reports the goal reached (held ``goal_hold_s``).
@@ -78,6 +81,7 @@ class LaunchOptions:
 
     mode: str = "sim"
     scenario: Optional[Path] = None
+    site: Optional[Path] = None
     run_dir: Path = Path("runs/latest")
     duration_s: Optional[float] = None
     stop_at_goal: bool = False
@@ -329,10 +333,14 @@ class Launcher:
         cfg = spec.config(self.opt.mode)
         if cfg:
             cmd += ["--config", str(resolve_path(cfg))]
-        if spec.scenario:
-            if self.opt.scenario is None:
+        if self.opt.mode in spec.scenario:
+            if self.opt.scenario is None:  # preflight says so first (_check_world)
                 raise LaunchError(f"service {spec.name} needs a scenario: pass --scenario")
             cmd += ["--scenario", str(Path(self.opt.scenario).resolve())]
+        if self.opt.mode in spec.site:
+            if self.opt.site is None:
+                raise LaunchError(f"service {spec.name} needs a site config: pass --site")
+            cmd += ["--site", str(Path(self.opt.site).resolve())]
         if _is_polyhop(cmd):
             cmd += ["--exit-with-parent", "--run-id", self.run_id_hex]
         cmd += [
@@ -383,10 +391,15 @@ class Launcher:
                 f"{end}.link.controller_port={controller_port}",
             ] + list(self.opt.overrides)
 
-    def check_configs(self, routed: dict[str, list[str]]) -> None:
-        """Load every active service's config with the run's overrides, as the service will:
-        an unknown key or a bad value is a :class:`LaunchError` (``up`` exits 2) before any
-        process starts, not a service that fails seconds later.
+    def check_configs(self, routed: dict[str, list[str]]) -> dict[str, object]:
+        """Load every active service's config with the run's overrides, as the service will,
+        and run the service's own preflight on it (``Service.check``: what its ``configure``
+        would refuse, e.g. perception's calibration and camera source, the site for the robot):
+        an unknown key, a bad value or an unusable input is a :class:`LaunchError` (``up``
+        exits 2) before any process starts, not a service that fails seconds later.
+
+        Returns:
+            service name → its loaded config.
 
         Raises:
             LaunchError: naming the service and the problem.
@@ -394,18 +407,96 @@ class Launcher:
         from polyhop.config import ConfigError, load_config
         from polyhop.deploy.registry import service_class
 
-        for spec in self.graph.active(self.opt.mode):
+        configs: dict[str, object] = {}
+        mode = self.opt.mode
+        for spec in self.graph.active(mode):
             if spec.command[:2] != ("polyhop", "service") or spec.command[2] not in SERVICES:
                 continue
-            path = spec.config(self.opt.mode)
+            path = spec.config(mode)
+            cls = service_class(spec.command[2])
             try:
-                load_config(
-                    service_class(spec.command[2]).CONFIG,
+                cfg = load_config(
+                    cls.CONFIG,
                     resolve_path(path) if path else None,
                     overrides=routed.get(spec.name, []),
                 )
+                cls.check(
+                    cfg,
+                    mode=mode,
+                    scenario=self.opt.scenario if mode in spec.scenario else None,
+                    site=self.opt.site if mode in spec.site else None,
+                )
             except (ConfigError, ValueError) as e:
                 raise LaunchError(f"service {spec.name}: {e}") from None
+            configs[spec.name] = cfg
+        return configs
+
+    def _check_world(self, active: list[ServiceSpec]) -> None:
+        """The scenario or site config the mode's services need (graph ``scenario``, ``site``)
+        is given, and nothing is given that no service of the mode reads.
+
+        Raises:
+            LaunchError: one message naming the option.
+        """
+        mode = self.opt.mode
+        for what, option, given, needs in (
+            (
+                "scenario",
+                "--scenario",
+                self.opt.scenario,
+                [s.name for s in active if mode in s.scenario],
+            ),
+            ("site config", "--site", self.opt.site, [s.name for s in active if mode in s.site]),
+        ):
+            if needs and given is None:
+                hint = (
+                    " (the workspace, the optional goal and the overhead camera's calibration; "
+                    "e.g. configs/sites/example.yaml, docs/hardware.md)"
+                    if option == "--site"
+                    else ""
+                )
+                raise LaunchError(
+                    f"mode {mode} needs a {what} for {', '.join(needs)}: pass {option} FILE{hint}"
+                )
+            if given is not None and not needs:
+                raise LaunchError(
+                    f"{option} {given}: no service of mode {mode} reads a {what}"
+                    + (
+                        " (hardware mode takes the workspace and goal from --site)"
+                        if option == "--scenario"
+                        else " (it is for hardware mode)"
+                    )
+                )
+
+    def _check_link_key(self, configs: dict[str, object]) -> None:
+        """Where this run does not start the robot end (hardware: the robot's firmware), the
+        controller's configured link key must exist and be usable (:meth:`link_key` makes one
+        for the ends this run starts).
+
+        Raises:
+            LaunchError: naming ``link.key_file`` and what to do.
+        """
+        from polyhop.control.protocol import KeyFileError, load_key
+
+        lk = self.graph.link
+        active = {s.name for s in self.graph.active(self.opt.mode)}
+        if lk is None or lk.controller not in active or lk.robots.get(self.opt.mode) in active:
+            return
+        link = getattr(configs.get(lk.controller), "link", None)
+        if link is None or not hasattr(link, "key_file"):
+            return
+        cfg = self.graph.services[lk.controller].config(self.opt.mode)
+        where = f"{cfg} or --set {lk.controller}.link.key_file=FILE"
+        if link.key_file is None:
+            raise LaunchError(
+                f"service {lk.controller}: link.key_file is not set: the robot link "
+                f"authenticates every packet with the key the robot's firmware holds "
+                f"(`polyhop link keygen FILE`, docs/robot-link.md); set it in {where}"
+            )
+        try:
+            load_key(link.key_file)
+        except KeyFileError as e:
+            raise LaunchError(f"service {lk.controller}: link.key_file: {e}") from None
 
     def link_key(self) -> None:
         """Where this run starts the robot end itself (sim, replay), a fresh link key for the
@@ -491,9 +582,11 @@ class Launcher:
                 f"mode {self.opt.mode} needs {', '.join(missing)}, which this "
                 f"build does not implement yet"
             )
-        self.check_configs(self._routed_overrides())  # exit 2 at once, nothing started
+        self._check_world(active)
+        configs = self.check_configs(self._routed_overrides())  # exit 2 at once, nothing started
+        self._check_link_key(configs)
         if not self.opt.isolated:  # before touching the run directory (it may be the other's)
-            busy = self._busy_ports(self._routed_overrides())
+            busy = self._busy_ports(configs)
             if busy:
                 foreign = [b for b in busy if b.endswith("(not an address of this machine)")]
                 if foreign:
@@ -543,6 +636,7 @@ class Launcher:
                 {
                     "mode": self.opt.mode,
                     "scenario": str(self.opt.scenario),
+                    "site": str(self.opt.site) if self.opt.site is not None else None,
                     "run_id": self.run_id_hex,
                     "zenoh": str(self.opt.zenoh or self.graph.zenoh),
                     "robot": self.graph.robot,

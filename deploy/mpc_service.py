@@ -280,9 +280,9 @@ class MpcService(Service):
         c = self.config
         robot = load_robot(self.ctx.robot_config)
         limits, workspace = robot.reference_limits(), None
-        if self.ctx.scenario is not None:
-            scenario, limits = self.ctx.scenario_and_limits(robot)
-            workspace = scenario.workspace
+        if self.ctx.scenario is not None or self.ctx.site is not None:
+            world = self.ctx.world(robot)  # the scenario's (sim, replay) or the site's (hardware)
+            limits, workspace = world.limits, world.workspace
         box = None
         if workspace is not None:
             e = limits.tube_position_m

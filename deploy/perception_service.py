@@ -19,6 +19,15 @@ the frame unmasked: the robot may then appear as an obstacle on itself and the p
 it, which is safe. That is counted as ``robot_mask.no_state``, with health ``degraded`` and the
 reason in ``last_error``. Replayed videos were recorded with the robot out of view: no mask.
 
+In hardware mode the camera's calibration (and, when it names one, the camera source) come from
+the site config (``--site``, :mod:`polyhop.deploy.site`): its edits go before
+``perception_overrides``. Before the run (:meth:`PerceptionService.check`, the launcher's
+preflight) and at ``configure`` the service refuses, as a configuration error, what would make
+every frame useless: no calibration or an unreadable one, a ``fake`` or ``topic`` camera in
+hardware mode, a robot mask it cannot draw, a site workspace the camera does not see; the
+preflight also refuses a camera source that is not there (no ``/dev/videoN``, a missing or
+undecodable video, frames of another size than the calibration's).
+
 A file source (video, folder) that ends stops the service (exit 0) unless ``exit_at_end`` is
 false; ``report()`` adds the latency samples to ``metrics/perception.json``. With a run
 directory, every published obstacle set is also appended to ``obstacles_perception.jsonl``.
@@ -89,9 +98,181 @@ class PerceptionServiceConfig:
             raise ValueError(f"camera_latency_s must be in [0, 1), got {self.camera_latency_s!r}")
 
 
+def _calibration(cfg, config: PerceptionServiceConfig, site_path=None):
+    """The calibration the config names (the site config's, with ``--site``), loaded.
+
+    Raises:
+        ConfigError: none named, or the file cannot be used.
+    """
+    from polyhop.perception.calibration import load_calibration
+    from polyhop.perception.errors import CalibrationError
+
+    if cfg.calibration is None:
+        raise ConfigError(
+            "the perception service needs a calibration (set calibration: in the site config, "
+            f"in {config.perception_config} or perception_overrides)",
+            source=str(config.perception_config),
+            path="calibration",
+        )
+    try:
+        return load_calibration(cfg.calibration)
+    except CalibrationError as e:
+        raise ConfigError(
+            f"{e} (make one with `polyhop calibrate`, docs/perception.md)",
+            source=str(site_path or config.perception_config),
+            path="calibration",
+        ) from None
+
+
+def site_overrides(site) -> list[str]:
+    """The perception-config edits a site config makes (``calibration=...``, and
+    ``camera={...}`` when the site names a camera), applied before the service's own
+    ``perception_overrides``."""
+    out = [f"calibration={json.dumps(str(site.calibration))}"]
+    if site.camera is not None:
+        out.append(f"camera={json.dumps(site.camera)}")
+    return out
+
+
+def perception_config(config: PerceptionServiceConfig, site_path=None):
+    """The :class:`~polyhop.perception.config.PerceptionConfig` the service runs with: its
+    ``perception_config`` file, the site config's calibration and camera (``--site``), then its
+    ``perception_overrides``.
+
+    Raises:
+        ConfigError: naming the file or override.
+    """
+    from polyhop.deploy.registry import resolve_path
+    from polyhop.perception.config import load_perception_config
+
+    edits = []
+    if site_path is not None:
+        from polyhop.deploy.site import load_site
+
+        edits = site_overrides(load_site(site_path))
+    return load_perception_config(
+        resolve_path(config.perception_config),
+        overrides=edits + list(config.perception_overrides),
+    )
+
+
+def _check_for_the_run(cfg, calibration, config, *, mode: str, site_path) -> bool:
+    """What would make every frame of this run useless or unsafe; returns whether the robot is
+    masked. A camera that is not a camera in hardware mode (``fake``, the sim's ``topic``), a
+    robot mask that cannot be drawn (no camera centre and no ``lean_m``), a site workspace the
+    camera does not see (obstacles there would never be reported).
+
+    Raises:
+        ConfigError: naming the key.
+    """
+    source = str(site_path or config.perception_config)
+    if mode == "hardware" and cfg.camera.type in ("fake", "topic"):
+        what = (
+            "a synthetic scene drawn by OpenCV"
+            if cfg.camera.type == "fake"
+            else "the simulator's camera topic, which nothing publishes in hardware mode"
+        )
+        raise ConfigError(
+            f"camera.type {cfg.camera.type}: {what}, not the overhead camera; hardware mode needs "
+            f"a device (or a recorded video): set camera: in the site config",
+            source=source,
+            path="camera.type",
+        )
+    mask = config.robot_mask == "on" or (config.robot_mask == "auto" and mode == "hardware")
+    if mask:
+        from polyhop.perception.robot_mask import robot_silhouettes
+
+        try:
+            robot_silhouettes(
+                (0.0, 0.0, 0.45),
+                (1.0, 0.0, 0.0, 0.0),
+                cfg.robot_mask,
+                calibration.camera_position_m,
+            )
+        except ValueError as e:
+            raise ConfigError(
+                str(e), source=str(config.perception_config), path="robot_mask"
+            ) from None
+    if site_path is not None:
+        from polyhop.deploy.site import load_site, workspace_outside_view
+
+        site = load_site(site_path)
+        out = workspace_outside_view(site.workspace, calibration)
+        if out is not None:
+            w, h = calibration.image_size
+            raise ConfigError(
+                f"workspace {list(site.workspace)}: its point ({out[0]:.3g}, {out[1]:.3g}) is "
+                f"outside the camera's view (calibration {site.calibration}, {w}x{h} px): "
+                f"obstacles there would never be seen; shrink the workspace to what the camera "
+                f"sees, or move the camera and calibrate again",
+                source=str(site_path),
+                path="workspace",
+            )
+    return mask
+
+
+def _check_camera_source(cfg, calibration, source: str) -> None:
+    """The camera source exists: a device file (``/dev/videoN`` for ``index`` N on Linux), a
+    video or image folder that opens and whose frames have the calibration's size. A device is
+    not opened (the service does that); a stream URL is not checked.
+
+    Raises:
+        ConfigError: naming ``camera.*``.
+    """
+    import sys
+    from pathlib import Path
+
+    from polyhop.perception.errors import PerceptionError
+    from polyhop.perception.registry import create
+
+    cam = cfg.camera
+    if cam.type == "device":
+        if cam.path is not None:
+            if "://" not in cam.path and not Path(cam.path).exists():
+                raise ConfigError(
+                    f"camera.path {cam.path}: no such camera device",
+                    source=source,
+                    path="camera.path",
+                )
+        elif sys.platform.startswith("linux") and not Path(f"/dev/video{cam.index}").exists():
+            raise ConfigError(
+                f"camera.index {cam.index}: no camera device /dev/video{cam.index} on this "
+                f"machine (is the camera plugged in? `ls /dev/video*`)",
+                source=source,
+                path="camera.index",
+            )
+        return
+    if cam.type not in ("video", "folder"):
+        return
+    camera = create("camera", cam)
+    try:
+        camera.open()
+        frame = camera.read()
+        if frame is None:
+            raise ConfigError(
+                f"camera.path {cam.path}: no frame to read", source=source, path="camera.path"
+            )
+        h, w = frame.image.shape[:2]
+        calibration.check_image((w, h), f"camera {cam.type} {cam.path}")
+    except PerceptionError as e:
+        raise ConfigError(str(e), source=source, path="camera.path") from None
+    finally:
+        camera.close()
+
+
 class PerceptionService(Service):
     NAME = "perception"
     CONFIG = PerceptionServiceConfig
+
+    @classmethod
+    def check(cls, config, *, mode, scenario, site) -> None:
+        """Before the run: the perception config (with the site's calibration and camera), the
+        calibration file, the camera source (:func:`_check_camera_source`) and
+        :func:`_check_for_the_run`."""
+        cfg = perception_config(config, site)
+        calibration = _calibration(cfg, config, site)
+        _check_camera_source(cfg, calibration, str(site or config.perception_config))
+        _check_for_the_run(cfg, calibration, config, mode=mode, site_path=site)
 
     def __init__(self, config: PerceptionServiceConfig, ctx: ServiceContext) -> None:
         super().__init__(config, ctx)
@@ -108,22 +289,16 @@ class PerceptionService(Service):
         self._mask_degraded = False
 
     def configure(self) -> None:
-        from polyhop.deploy.registry import resolve_path
-        from polyhop.perception.config import load_perception_config
         from polyhop.perception.pipeline import Perception
         from polyhop.perception.registry import create
 
-        cfg = load_perception_config(
-            resolve_path(self.config.perception_config),
-            overrides=list(self.config.perception_overrides),
+        cfg = perception_config(self.config, self.ctx.site)  # the site's calibration, camera
+        calibration = _calibration(cfg, self.config, self.ctx.site)
+        # refuse at start what would fail every frame (no camera centre and no lean_m for the
+        # robot mask) or what the camera cannot see
+        self.mask_robot = _check_for_the_run(
+            cfg, calibration, self.config, mode=self.ctx.mode, site_path=self.ctx.site
         )
-        if cfg.calibration is None:
-            raise ConfigError(
-                "the perception service needs a calibration (set calibration: in "
-                f"{self.config.perception_config} or perception_overrides)",
-                source=str(self.config.perception_config),
-                path="calibration",
-            )
         self.pcfg = cfg
         kw = {"bus": self.ctx.bus} if cfg.camera.type == "topic" else {}
         self.camera = create("camera", cfg.camera, **kw)
@@ -131,25 +306,9 @@ class PerceptionService(Service):
         self.camera.open()
         self.pub = self.ctx.bus.publisher(Obstacles, realtime=True)
         c = self.config
-        self.mask_robot = c.robot_mask == "on" or (
-            c.robot_mask == "auto" and self.ctx.mode == "hardware"
-        )
         if self.mask_robot:
             from polyhop.deploy.messages import State
-            from polyhop.perception.robot_mask import robot_silhouettes
 
-            # refuse at start what would fail every frame (no camera centre and no lean_m)
-            try:
-                robot_silhouettes(
-                    (0.0, 0.0, 0.45),
-                    (1.0, 0.0, 0.0, 0.0),
-                    cfg.robot_mask,
-                    self.perception.calibration.camera_position_m,
-                )
-            except ValueError as e:
-                raise ConfigError(
-                    str(e), source=str(self.config.perception_config), path="robot_mask"
-                ) from None
             self.ctx.bus.subscribe(self.inbox, "state", State, timeout_s=c.state_timeout_s)
         if self.config.wait_for_subscriber_s > 0:  # a one-shot replay must not talk to nobody
             deadline = time.monotonic() + self.config.wait_for_subscriber_s

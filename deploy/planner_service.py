@@ -1,8 +1,10 @@
 """``polyhop service planner``: the fixed Bézier graph, cut and searched on every new input.
 
 Inputs (latest value): ``obstacles`` (perception or the sim's ground truth), ``state`` (control),
-``goal`` (user / launcher; the scenario's goal until one arrives), ``reference`` (mpc: what
-control tracks, for stitching). Output: ``graph_path``.
+``goal`` (user / launcher; the scenario's or the site config's goal until one arrives; a site
+without a goal: ``no_goal`` answers until the first), ``reference`` (mpc: what control tracks,
+for stitching). Output: ``graph_path``. The workspace is the scenario's (sim, replay) or the
+site config's (hardware, ``--site``).
 
 It replans when something changed: an obstacle set whose content differs from the previous one,
 or a new goal, wakes the loop at once (urgent: this dominates the obstacle-change → reference
@@ -116,6 +118,13 @@ def _prepend(
     )
 
 
+def _keeping(goal: Optional[np.ndarray]) -> str:
+    """The end of a goal rejection's message: the goal planned to instead."""
+    if goal is None:
+        return "no goal until one is accepted"
+    return f"keeping goal ({goal[0]:.2f}, {goal[1]:.2f})"
+
+
 def _knot_states(traj: BezierTrajectory) -> np.ndarray:
     """``(S + 1, 4)`` states ``[x, y, vx, vy]`` at the piece boundaries of a cubic chain."""
     t = np.r_[traj.start_times_s, traj.end_s]
@@ -168,17 +177,31 @@ class PlannerService(Service):
         self._cut_ms: list[float] = []
         self._cut_search_ms: list[float] = []
 
+    @classmethod
+    def check(cls, config, *, mode, scenario, site) -> None:
+        """The planner config with its overrides, and the site for the robot
+        (:func:`polyhop.deploy.site.check_site_for_robot`): what ``configure`` refuses before
+        its graph is built."""
+        from polyhop.planning.planner import PlannerConfig
+        from polyhop.robot import load_robot
+
+        load_config(
+            PlannerConfig,
+            resolve_path(config.planner_config),
+            overrides=list(config.planner_overrides),
+        )
+        if site is not None:
+            from polyhop.deploy.site import check_site_for_robot, load_site
+
+            check_site_for_robot(load_site(site), load_robot(), source=str(site))
+
     def configure(self) -> None:
         from polyhop.planning.planner import Planner, PlannerConfig
         from polyhop.robot import load_robot
 
-        if self.ctx.scenario is None:
-            raise ConfigError(
-                "the planner needs --scenario (workspace, limits, initial goal)",
-                source="polyhop service planner",
-            )
         robot = load_robot(self.ctx.robot_config)
-        scenario, limits = self.ctx.scenario_and_limits(robot)
+        world = self.ctx.world(robot)  # the scenario's (sim, replay) or the site's (hardware)
+        limits = world.limits
         pcfg = load_config(
             PlannerConfig,
             resolve_path(self.config.planner_config),
@@ -186,16 +209,17 @@ class PlannerService(Service):
         )
         t0 = time.perf_counter()
         try:
-            self.planner = Planner(scenario.workspace, limits, pcfg)
+            self.planner = Planner(world.workspace, limits, pcfg)
         except ValueError as e:  # e.g. a workspace whose graph exceeds graph.max_nodes
-            raise ConfigError(str(e), source=str(self.ctx.scenario)) from None
+            raise ConfigError(str(e), source=str(self.ctx.scenario or self.ctx.site)) from None
         log.info(
             "planner: graph of %d nodes, %d edges ready in %.0f ms",
             self.planner.graph.n_nodes,
             self.planner.graph.n_edges,
             1e3 * (time.perf_counter() - t0),
         )
-        self.goal = np.asarray(scenario.goal, dtype=float)
+        # the scenario's goal, the site's, or none (a site without one: `polyhop goal X Y`)
+        self.goal = np.asarray(world.goal, dtype=float) if world.goal is not None else None
         self.tube = (float(robot.tube.position_m), float(robot.tube.velocity_mps))
         self.vmax = limits.vmax_mps if pcfg.polytope == "robot" else pcfg.paper.vmax_mps
         # the lead's cubic is checked against the robot's F (the paper polytope has others)
@@ -256,6 +280,23 @@ class PlannerService(Service):
         )
         if not changed and now_s - self._last_pub < self.config.republish_s:
             return
+        if self.goal is None and self._candidate is None:
+            # nothing to plan to yet (a site config without a goal): said every republish_s
+            # (a change cannot be planned either); control hops in place
+            if now_s - self._last_pub < self.config.republish_s:
+                return
+            self.health = "ok"
+            self._publish(
+                GraphPath(
+                    header=self.pub.header(),
+                    plan_id=self._plan_id,
+                    status="no_goal",
+                    message="no goal yet: give one with `polyhop goal X Y`",
+                    goal_id=self._goal_id,
+                ),
+                now_s,
+            )
+            return
         if not (st.fresh and obs.fresh):
             missing = [n for n, x in (("state", st), ("obstacles", obs)) if not x.fresh]
             self.health = "degraded"
@@ -266,7 +307,7 @@ class PlannerService(Service):
                     status="stale_input",
                     message=f"waiting for fresh {' and '.join(missing)}",
                     goal_id=self._goal_id,
-                    goal_m=self.goal,
+                    goal_m=self.goal if self.goal is not None else np.zeros(0),
                 ),
                 now_s,
             )
@@ -334,11 +375,7 @@ class PlannerService(Service):
 
     def _reject(self, g, status: str, why: str, now_s: float) -> None:
         self.counters["goals.rejected"] += 1
-        keep = self.goal if self.goal is not None else np.zeros(4)
-        text = (
-            f"goal ({g.pos_m[0]:.2f}, {g.pos_m[1]:.2f}) rejected: {why}; keeping goal "
-            f"({keep[0]:.2f}, {keep[1]:.2f})"
-        )
+        text = f"goal ({g.pos_m[0]:.2f}, {g.pos_m[1]:.2f}) rejected: {why}; {_keeping(self.goal)}"
         log.warning("planner: %s", text)
         msg = GraphPath(
             header=self.pub.header(),
@@ -533,13 +570,12 @@ class PlannerService(Service):
             accepted = False
             self.counters["goals.rejected"] += 1
             log.warning(
-                "planner: goal (%.2f, %.2f) rejected (%s): %s; keeping goal (%.2f, %.2f)",
+                "planner: goal (%.2f, %.2f) rejected (%s): %s; %s",
                 candidate[0][0],
                 candidate[0][1],
                 result.status.value,
                 result.message,
-                previous[0][0],
-                previous[0][1],
+                _keeping(previous[0]),
             )
         elif candidate is not None:
             self.counters["goals.accepted"] += 1
@@ -591,7 +627,7 @@ class PlannerService(Service):
                 msg,
                 message=(
                     f"goal ({self.goal[0]:.2f}, {self.goal[1]:.2f}) rejected: {result.message}; "
-                    f"keeping goal ({previous[0][0]:.2f}, {previous[0][1]:.2f})"
+                    f"{_keeping(previous[0])}"
                 )[:4000],
             )
             self.goal, self._goal_id = previous

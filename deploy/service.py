@@ -42,6 +42,7 @@ from polyhop.signals import SignalStop
 
 __all__ = [
     "ServiceContext",
+    "World",
     "Service",
     "Runner",
     "RunnerConfig",
@@ -93,6 +94,8 @@ class ServiceContext:
         bus: the open bus of this process.
         robot_config: path of the robot config YAML (``None``: the default archer.yaml).
         scenario: path of the scenario file (``None`` where the service needs none).
+        site: path of the site config (hardware mode: workspace, goal, camera calibration;
+            :mod:`polyhop.deploy.site`), ``None`` where there is none.
         run_dir: run directory for final reports and logs (``None``: write nothing).
         mode: ``sim`` or ``hardware``.
         instance: how many times the launcher restarted this service before (0: the first
@@ -108,6 +111,7 @@ class ServiceContext:
     mode: str = "sim"
     drops: DropLog = field(default=None)  # type: ignore[assignment]
     instance: int = 0
+    site: Optional[Path] = None
 
     def __post_init__(self) -> None:
         if self.drops is None:
@@ -134,6 +138,39 @@ class ServiceContext:
         except ScenarioError as e:
             raise ConfigError(e.problem, source=str(self.scenario), path=e.field) from None
 
+    def world(self, robot) -> "World":
+        """Where the robot plans: the workspace, the initial goal and the limits, from the
+        scenario (sim, replay) or the site config (hardware: no start, no obstacles; the limits
+        are the robot's own).
+
+        Raises:
+            ConfigError: neither given, both given, or one that cannot be used (permanent: the
+                launcher does not restart the service for it).
+        """
+        if self.scenario is not None and self.site is not None:
+            raise ConfigError(
+                "give --scenario or --site, not both (the scenario's workspace and goal, or "
+                "the site's)",
+                source=f"polyhop service {self.name}",
+            )
+        if self.scenario is not None:
+            scenario, limits = self.scenario_and_limits(robot)
+            return World(
+                scenario.workspace, tuple(scenario.goal), limits, f"scenario {scenario.name}"
+            )
+        if self.site is not None:
+            from polyhop.deploy.site import check_site_for_robot, load_site
+
+            site = load_site(self.site)
+            check_site_for_robot(site, robot, source=str(self.site))
+            return World(
+                site.workspace, site.goal_state, robot.reference_limits(), f"site {site.name}"
+            )
+        raise ConfigError(
+            f"the {self.name} needs --scenario or --site (the workspace, the initial goal)",
+            source=f"polyhop service {self.name}",
+        )
+
     def output_path(self, name: str) -> Path:
         """``run_dir / name`` for the first instance, ``run_dir / "stem.N.suffix"`` for the
         N-th restart (``control.npz``, ``control.1.npz``, ...; also under a sub-folder such as
@@ -149,6 +186,18 @@ class ServiceContext:
             suffix = "".join(p.suffixes)
             p = p.with_name(f"{p.name[: len(p.name) - len(suffix)]}.{self.instance}{suffix}")
         return p
+
+
+@dataclass(frozen=True)
+class World:
+    """:meth:`ServiceContext.world`: ``workspace`` (xmin, ymin, xmax, ymax) m; ``goal``
+    (x, y, vx, vy) or ``None`` (none until a ``goal`` message); the reference ``limits``;
+    ``source`` for messages (``"scenario forest-small"``, ``"site lab"``)."""
+
+    workspace: tuple[float, float, float, float]
+    goal: Optional[tuple[float, float, float, float]]
+    limits: Any
+    source: str
 
 
 class Service:
@@ -178,6 +227,18 @@ class Service:
     @property
     def rate_hz(self) -> float:
         return float(self.config.rate_hz)
+
+    @classmethod
+    def check(
+        cls, config: Any, *, mode: str, scenario: Optional[Path], site: Optional[Path]
+    ) -> None:
+        """What ``configure()`` would refuse, found without a bus or a process: the launcher's
+        preflight calls it for every service of the run before anything starts or is written
+        (``polyhop up --check`` too). Default: nothing.
+
+        Raises:
+            ConfigError: the reason, naming the file and key.
+        """
 
     def configure(self) -> None:
         """Load, allocate, open. Default: nothing."""

@@ -7,7 +7,9 @@ reason), hands the accepted ones to the firmware stand-in (:class:`~polyhop.sim.
 wheel speed limit, 20 ms watchdog → safe command), steps the physics by one period and sends
 one state packet to ``controller_host:controller_port``. Until the first valid RUN command the
 physics is paused (the robot hangs on its stand) but states are streamed, so a controller can
-connect at leisure. A controller cannot tell this from the robot.
+connect at leisure. A controller cannot tell this from the robot. The stats :meth:`HilServer.run`
+returns (``polyhop sim hil --stats``) include the robot-obstacle contacts (MuJoCo's contact
+list, checked every tick) and the torso's final position: what the robot did, for a test.
 """
 
 from __future__ import annotations
@@ -128,6 +130,9 @@ class HilServer:
         loop = FixedRateLoop(rate, WallClock(spin_s=self.robot.control.spin_s))
 
         done = [0]  # control periods simulated so far
+        sim = self.sim
+        touching = [False]  # robot-obstacle contact at the end of the previous tick
+        contacts: dict = {"events": 0, "ticks": 0, "first": []}
 
         def tick(k: int, due: float) -> None:
             self._drain(due)
@@ -139,6 +144,22 @@ class HilServer:
                 behind = max(1, min(k + 1 - done[0], 50))
                 rs.tick(due, n_steps * behind)
                 done[0] = k + 1
+                now = sim.contacts()  # robot-obstacle only (MuJoCo's list; the floor ignored)
+                if now:
+                    contacts["ticks"] += 1
+                    if not touching[0]:
+                        contacts["events"] += 1
+                        if len(contacts["first"]) < 10:
+                            c = now[0]
+                            contacts["first"].append(
+                                {
+                                    "t_s": sim.time_s,
+                                    "obstacle": c.obstacle,
+                                    "robot_geom": c.robot_geom,
+                                    "depth_m": c.depth_m,
+                                }
+                            )
+                touching[0] = bool(now)
             port.send(rs.state())
 
         log.info(
@@ -156,4 +177,9 @@ class HilServer:
             "send_errors": port.stats.send_errors,
             "commands_rejected": dict(port.stats.commands_rejected),
             "sim_time_s": self.sim.time_s,
+            # robot-obstacle contacts (events: ticks that start one), and where the robot ended
+            "contacts": contacts["events"],
+            "contact_ticks": contacts["ticks"],
+            "contacts_first": contacts["first"],
+            "final_torso_pos_m": [float(v) for v in self.sim.data.qpos[0:3]],
         }

@@ -507,6 +507,74 @@ def test_exit_status(argv, code, word, inputs, capsys, caplog):
         assert not silent, f"written without a word: {silent}\n{text}"
 
 
+# up --mode hardware: every refusal is one message, exit 2, before anything is written; {site*}:
+# the site files of tests/deploy/test_site.py (a 640 x 480 calibration, a grey video), {tmp}/run
+# the run directory that must not appear
+_HW = ["up", "--mode", "hardware", "--run-dir", "{tmp}/run"]
+_LOCAL_LINK = [
+    "--set",
+    "control.link.robot_host=127.0.0.1",
+    "--set",
+    "control.link.bind_host=127.0.0.1",
+]
+HARDWARE_CASES = [
+    (_HW, 2, "--mode hardware needs --site FILE"),
+    ([*_HW, "--check"], 2, "--mode hardware needs --site FILE"),
+    ([*_HW, "--site", "{tmp}/none.yaml"], 2, "no such site file"),
+    ([*_HW, "--site", "{site_typo}"], 2, "did you mean 'goal'"),
+    ([*_HW, "--site", "{site_tiny}"], 2, "twice its tracking tube"),
+    ([*_HW, "--site", "{site_edge_goal}"], 2, "outside the plannable box"),
+    ([*_HW, "--site", "{site_no_calib}"], 2, "none.yaml' does not exist"),
+    ([*_HW, "--site", "{site_no_video}"], 2, "none.mkv' does not exist"),
+    ([*_HW, "--site", "{site_small_frames}"], 2, "the calibration is for 640x480 px"),
+    ([*_HW, "--site", "{site_no_device}"], 2, "no camera device /dev/video97"),
+    ([*_HW, "--site", "{site_fake_camera}"], 2, "not the overhead camera"),
+    ([*_HW, "--site", "{site_out_of_view}"], 2, "outside the camera's view"),
+    ([*_HW, "--site", "{site}"], 2, "link.key_file is not set"),
+    ([*_HW, "--site", "{site}", "--set", "control.link.key_file={open}"], 2, "chmod 600"),
+    (  # the shipped control-hardware.yaml binds the robot network's address, not this machine's
+        [*_HW, "--site", "{site}", "--set", "control.link.key_file={good}"],
+        2,
+        "not an address of this machine",
+    ),
+    ([*_HW, "--site", "{site}", "--scenario", "{ok}"], 2, "--scenario is not used in hardware"),
+    ([*_HW, "--site", "{site}", "--stop-at-goal"], 2, "--stop-at-goal needs the simulator"),
+    ([*_HW, "--site", "{site}", "--video", "{tmp}/v.mkv"], 2, "--video is for --mode replay"),
+    (["up", "--site", "{site}", "--run-dir", "{tmp}/run"], 2, "--site is for --mode hardware"),
+    (
+        [
+            *_HW,
+            "--site",
+            "{site_goal}",
+            "--check",
+            "--isolated",
+            "--set",
+            "control.link.key_file={good}",
+            *_LOCAL_LINK,
+        ],
+        0,
+        "ready: mode hardware, site site_goal",
+    ),
+]
+
+
+@pytest.mark.parametrize(
+    "argv, code, word", HARDWARE_CASES, ids=[_case_id(c) for c in HARDWARE_CASES]
+)
+def test_up_hardware_refuses_what_it_cannot_run(argv, code, word, inputs, capsys, caplog):
+    from tests.deploy.test_site import write_site_files
+
+    files = {**inputs, **write_site_files(Path(inputs["tmp"]) / "sites")}
+    got, text = _exit_status([a.format(**files) for a in argv], capsys, caplog)
+    assert "Traceback" not in text
+    assert got == code, text
+    assert word in text, text
+    if code:
+        errors = [r for r in caplog.records if r.levelname == "ERROR"]
+        assert len(errors) == 1, text  # one message
+    assert not (Path(inputs["tmp"]) / "run").exists()  # nothing written, not even the run dir
+
+
 def test_plan_check_failure_exits_1(inputs, capsys, monkeypatch):
     class Broken:  # check_plan's report of a trajectory that breaks the contract
         def problems(self, limits):

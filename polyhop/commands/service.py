@@ -68,6 +68,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--scenario", type=Path, default=None, help="scenario file (planner, sim)")
     p.add_argument(
+        "--site",
+        type=Path,
+        default=None,
+        help="site config (hardware mode: workspace, goal, camera calibration; planner, mpc, "
+        "perception; docs/hardware.md)",
+    )
+    p.add_argument(
         "--run-dir",
         type=Path,
         default=None,
@@ -177,6 +184,7 @@ def run(args: argparse.Namespace) -> int:
             bus=bus,
             robot_config=args.robot_config,
             scenario=args.scenario,
+            site=args.site,
             run_dir=args.run_dir,
             mode=args.mode,
             instance=args.instance,

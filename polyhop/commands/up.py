@@ -18,8 +18,17 @@ configuration once started, e.g. a workspace too large for the planner's graph),
 robot cannot run
 (limits beyond its own, a start or goal inside an obstacle), missing bus certificates, or the
 ports it needs are taken (another stack is running: ``polyhop status``; or pass
-``--isolated``); 130 interrupted before the stack started. ``--check`` runs every one of those
-checks and exits 0 (ready) or 2 without starting or writing anything.
+``--isolated``); in hardware mode also no ``--site``, a site config that is malformed or that
+the robot cannot use (a workspace its tracking tube leaves no room in, a goal outside it, a
+workspace the camera does not see), no calibration, no camera source (no such device or video),
+or no usable ``link.key_file`` for the robot link; 130 interrupted before the stack started.
+``--check`` runs every one of those checks and exits 0 (ready) or 2 without starting or writing
+anything.
+
+Hardware mode (docs/hardware.md): ``polyhop up --mode hardware --site SITE.yaml`` runs the
+stack against the real robot with no scenario file: the obstacles come from the overhead
+camera, the start is the robot's measured state, the workspace (and an optional first goal)
+from the site config; give goals with ``polyhop goal X Y``.
 """
 
 from __future__ import annotations
@@ -49,8 +58,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         choices=("sim", "hardware", "replay"),
         default="sim",
         help="sim: MuJoCo robot and ground-truth obstacles; hardware: the real robot "
-        "link and the camera; replay: a recorded video through perception, "
-        "the MuJoCo robot (with the recording's --scenario)",
+        "link and the camera, in the --site config's workspace; replay: a recorded video "
+        "through perception, the MuJoCo robot (with the recording's --scenario)",
     )
     p.add_argument(
         "--video",
@@ -68,8 +77,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--scenario",
         type=Path,
         default=None,
-        help="scenario file (default: the built-in demo, "
+        help="sim and replay modes: the scenario file (default: the built-in demo, "
         "configs/scenarios/forest-small.yaml, with its planner config)",
+    )
+    p.add_argument(
+        "--site",
+        type=Path,
+        default=None,
+        help="hardware mode (required): the site config, i.e. the workspace, the optional "
+        "goal, the overhead camera's calibration and source (configs/sites/example.yaml, "
+        "docs/hardware.md)",
     )
     p.add_argument(
         "--duration",
@@ -232,6 +249,61 @@ def run(args: argparse.Namespace) -> int:
         return _run(args, state)
 
 
+def _site_of(args: argparse.Namespace):
+    """The run's site config (hardware mode), loaded strictly and checked for the robot; the
+    options that do not belong to the mode refused, each with the one reason.
+
+    Raises:
+        ValueError: the message for the user.
+    """
+    from polyhop.config import ConfigError
+    from polyhop.deploy.site import check_site_for_robot, load_site
+    from polyhop.robot import load_robot
+
+    mode = args.mode
+    if mode != "replay":
+        for flag, value in (("--video", args.video), ("--calib", args.calib)):
+            if value is not None:
+                raise ValueError(
+                    f"{flag} is for --mode replay"
+                    + (
+                        " (in hardware mode the camera and its calibration are the --site "
+                        "config's camera: and calibration:)"
+                        if mode == "hardware"
+                        else ""
+                    )
+                )
+    if mode != "hardware":
+        if args.site is not None:
+            raise ValueError(
+                f"--site is for --mode hardware (mode {mode} takes its workspace and goal "
+                f"from the scenario)"
+            )
+        return None
+    if args.scenario is not None:
+        raise ValueError(
+            "--scenario is not used in hardware mode: the obstacles come from the camera, the "
+            "start from the robot's measured state, the workspace and goal from --site"
+        )
+    if args.site is None:
+        raise ValueError(
+            "--mode hardware needs --site FILE: the site config (workspace, optional goal, the "
+            "overhead camera's calibration and source), e.g. configs/sites/example.yaml; see "
+            "docs/hardware.md"
+        )
+    if args.stop_at_goal:
+        raise ValueError(
+            "--stop-at-goal needs the simulator's goal test (sim and replay modes); in hardware "
+            "mode stop with Ctrl-C or --duration"
+        )
+    try:
+        site = load_site(args.site)
+        check_site_for_robot(site, load_robot(), source=str(args.site))
+    except ConfigError as e:
+        raise ValueError(f"--site: {e}") from None
+    return site
+
+
 def _run(args: argparse.Namespace, state: dict) -> int:
     from polyhop.deploy.graph import GRAPH_PATH, GraphError, load_graph
     from polyhop.deploy.launcher import Launcher, LaunchError, LaunchOptions
@@ -239,6 +311,11 @@ def _run(args: argparse.Namespace, state: dict) -> int:
     from polyhop.planning.scenario import ScenarioError, load_scenario
     from polyhop.robot import load_robot
 
+    try:
+        site = _site_of(args)
+    except ValueError as e:
+        log.error("%s", e)
+        return 2
     scenario_path = args.scenario
     if scenario_path is None and args.mode == "sim":  # the built-in demo
         scenario_path = DEMO_SCENARIO
@@ -276,11 +353,13 @@ def _run(args: argparse.Namespace, state: dict) -> int:
     if args.duration is not None and not args.duration > 0:
         log.error("--duration %r: must be > 0 seconds", args.duration)
         return 2
-    name = scenario.name if scenario is not None else args.mode
+    name = scenario.name if scenario is not None else site.name if site is not None else args.mode
+    world = "site" if site is not None else "scenario"
     run_dir = args.run_dir or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{name}"
     opts = LaunchOptions(
         mode=args.mode,
         scenario=Path(scenario_path) if scenario else None,
+        site=Path(args.site) if site is not None else None,
         run_dir=Path(run_dir),
         duration_s=args.duration,
         stop_at_goal=args.stop_at_goal,
@@ -297,7 +376,7 @@ def _run(args: argparse.Namespace, state: dict) -> int:
             log.error("%s", e)
             return 2
         print(
-            f"polyhop up --check: ready: mode {args.mode}, scenario {name}, services "
+            f"polyhop up --check: ready: mode {args.mode}, {world} {name}, services "
             f"{', '.join(names)}",
             flush=True,
         )
@@ -307,7 +386,7 @@ def _run(args: argparse.Namespace, state: dict) -> int:
         print("polyhop up: interrupted before the stack started", flush=True)
         return 130
     print(
-        f"polyhop up: mode {args.mode}, scenario {name}, run {launcher.run_id_hex}, run "
+        f"polyhop up: mode {args.mode}, {world} {name}, run {launcher.run_id_hex}, run "
         f"directory {run_dir}",
         flush=True,
     )
