@@ -126,6 +126,7 @@ def bench_control(
     from polyhop.control.protocol import write_key
     from polyhop.control.reference import HoldReference
     from polyhop.control.session import ControlSession
+    from polyhop.control.udp import UdpLink
     from polyhop.priority import prepare_realtime
     from polyhop.sim.evaluate import hop_stats
     from polyhop.sim.runs import run_hop
@@ -151,6 +152,7 @@ def bench_control(
             link = make_link(
                 UdpLinkConfig(robot_port=robot_port, bind_port=ctl_port, key_file=key_file), robot
             )
+            assert isinstance(link, UdpLink)  # what a UdpLinkConfig makes
             with link:
                 t0 = time.monotonic()
                 while link.read_state() is None:
@@ -176,7 +178,7 @@ def bench_control(
                 finally:
                     if prio:  # back to normal for the lockstep part and the rest
                         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-                    if pinned:
+                    if pinned and affinity is not None:  # (pinned: there were cpus)
                         os.sched_setaffinity(0, affinity)
                     if locked:
                         ctypes.CDLL(None).munlockall()

@@ -174,12 +174,12 @@ def bench_cut(
         _variants(include_paper, numpy_threads), "bench cut", unit="variant"
     ):
         n = paper_ticks if kwargs["method"] == "paper" else ticks
-        restore = None
+        restore = threads = None
         if kwargs.get("device") == "cpu" and torch_cpu_threads is not None:
             import torch
 
-            restore = torch.get_num_threads()
-            torch.set_num_threads(int(torch_cpu_threads))
+            restore, threads = torch.get_num_threads(), int(torch_cpu_threads)
+            torch.set_num_threads(threads)
         try:
             with Cutter(geometry, **kwargs) as cutter:
                 cutter.cut(scenes[0])  # warm-up: allocations, caches, torch kernels
@@ -193,9 +193,9 @@ def bench_cut(
                 torch.set_num_threads(restore)
         if not reference:
             reference = [o.keep for o in outs]
-        entry: dict[str, object] = _stats(samples)
-        if restore is not None:
-            entry["torch_threads"] = int(torch_cpu_threads)
+        entry: dict[str, object] = {**_stats(samples)}
+        if threads is not None:
+            entry["torch_threads"] = threads
         entry["stage_median_ms"] = {
             k: round(float(np.median([o.stage_ms[k] for o in outs])), 3) for k in outs[0].stage_ms
         }

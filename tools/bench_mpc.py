@@ -21,7 +21,7 @@ import dataclasses
 import logging
 import os
 import time
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -30,7 +30,7 @@ from polyhop.planning import generators
 from polyhop.planning.mpc import Mpc
 from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.planfile import resolve_limits
-from polyhop.planning.planner import Planner, PlannerConfig
+from polyhop.planning.planner import Planner, PlannerConfig, PlanResult
 from polyhop.planning.receding import (
     RecedingHorizon,
     arc_length,
@@ -68,7 +68,9 @@ def _closed_loop(
     """Run the receding horizon on the exact double integrator; time every step."""
     rh = RecedingHorizon(mpc, resolve_within_step=False)
     rh.set_path(graph)
-    wall, cpu, parts, iters, statuses, lines_n, warm_cps = [], [], {}, [], {}, [], []
+    wall, cpu, iters, lines_n, warm_cps = [], [], [], [], []
+    parts: dict[str, list[float]] = {}
+    statuses: dict[str, int] = {}
     applied = []
     for k in range(ticks + warmup):
         now = k * mpc.dt
@@ -90,8 +92,10 @@ def _closed_loop(
         iters.append(res.iterations)
         statuses[res.status.value] = statuses.get(res.status.value, 0) + 1
         lines_n.append(res.n_lines)
-        warm_cps.append(mpc.control_points(rh.chain_states))  # the next solve's warm start
-        if rh.anchor_index(now + mpc.dt) >= rh.window.steps:
+        chain, window = rh.chain_states, rh.window
+        assert chain is not None and window is not None  # a path is set and stepped
+        warm_cps.append(mpc.control_points(chain))  # the next solve's warm start
+        if rh.anchor_index(now + mpc.dt) >= window.steps:
             break
     executed = BezierTrajectory(np.array(applied), np.full(len(applied), mpc.dt))
     return {
@@ -128,7 +132,7 @@ def _time_lines(
     return out
 
 
-def _planner(scenario, cfg_path, robot: RobotConfig) -> tuple[Planner, object]:
+def _planner(scenario, cfg_path, robot: RobotConfig) -> tuple[Planner, PlanResult]:
     limits = resolve_limits(robot, scenario, point_mass=True)  # the field's own limits
     planner = Planner(scenario.workspace, limits, load_config(PlannerConfig, cfg_path))
     return planner, planner.plan(scenario.start, scenario.goal, list(scenario.obstacles))
@@ -137,7 +141,7 @@ def _planner(scenario, cfg_path, robot: RobotConfig) -> tuple[Planner, object]:
 def bench_forest(robot: RobotConfig, ticks: int = 300, warmup: int = 20) -> dict:
     scenario, cfg_path = CASES["forest-500"]()
     planner, plan = _planner(scenario, cfg_path, robot)
-    out = {
+    out: dict[str, Any] = {
         "case": "forest-500",
         "scenario": scenario.name,
         "obstacles": len(scenario.obstacles),
@@ -147,15 +151,17 @@ def bench_forest(robot: RobotConfig, ticks: int = 300, warmup: int = 20) -> dict
     if not plan.ok:
         out["error"] = plan.message
         return out
+    graph = plan.graph_trajectory
+    assert graph is not None  # an ok plan has its path
     obs = ObstacleSet.from_polygons(list(scenario.obstacles), planner.limits.margin_m)
     mpc = Mpc(robot.mpc, planner.limits, planner.node_box)
-    loop = _closed_loop(mpc, plan.graph_trajectory, obs, ticks, warmup)
+    loop = _closed_loop(mpc, graph, obs, ticks, warmup)
     warm_cps = loop.pop("_warm_cps")
     out["horizon_steps"], out["dt_s"] = mpc.N, mpc.dt
     out["mpc_step"] = loop
     out["separating_lines"] = _time_lines(warm_cps, obs, robot.mpc.near_m, mpc.K)
     ref = refine_trajectory(
-        plan.graph_trajectory, Mpc(offline_config(robot.mpc), planner.limits, planner.node_box), obs
+        graph, Mpc(offline_config(robot.mpc), planner.limits, planner.node_box), obs
     )
     out["refine"] = {
         "graph_length_m": round(ref.graph_length_m, 4),
@@ -180,8 +186,9 @@ def bench_quality(robot: RobotConfig, seeds: Sequence[int]) -> dict:
     for seed in progress(seeds, "bench quality", unit="seed"):
         scenario = generators.boxes(50, seed=int(seed), vmax_mps=2.0, amax_mps2=3.0)
         planner, plan = _planner(scenario, CONFIG_DIR / "planner" / "default.yaml", robot)
-        row = {"seed": int(seed), "status": plan.status.value}
+        row: dict[str, Any] = {"seed": int(seed), "status": plan.status.value}
         if plan.ok:
+            assert plan.graph_trajectory is not None  # an ok plan has its path
             obs = ObstacleSet.from_polygons(list(scenario.obstacles), planner.limits.margin_m)
             mpc = Mpc(offline_config(robot.mpc), planner.limits, planner.node_box)
             ref = refine_trajectory(plan.graph_trajectory, mpc, obs)
@@ -196,7 +203,7 @@ def bench_quality(robot: RobotConfig, seeds: Sequence[int]) -> dict:
             )
         rows.append(row)
     ok = [r for r in rows if "refined_length_m" in r]
-    summary = {}
+    summary: dict[str, float] = {}
     if ok:
         for key in ("graph_length_m", "refined_length_m", "duration_s"):
             summary[f"mean_{key}"] = round(float(np.mean([r[key] for r in ok])), 3)

@@ -308,6 +308,7 @@ def _run_isolated(
         pass_fds=(wfd,),
     )
     os.close(wfd)
+    assert proc.stdin is not None  # stdin=PIPE
     prep: dict = {}
     buf = b""
     stage = "setup"
@@ -430,7 +431,8 @@ def _gcs_child(
             "info": info,
             "message": f"SolvePath: {result.get_solution_result()}",
         }
-    breaks, pts = [], []
+    breaks: list[float] = []
+    pts: list[np.ndarray] = []
     for i in range(traj.get_number_of_segments()):
         seg = traj.segment(i)
         cp = np.asarray(seg.control_points(), dtype=float).T
@@ -467,7 +469,7 @@ def _fpp_child(
     zero = np.zeros(2)
     # the total time only scales the answer (one cost term): any value, retimed afterwards
     total = max(1.0, 2.0 * float(np.hypot(*(p1 - p0))) / vmax)
-    info = {
+    info: dict[str, object] = {
         "boxes": int(len(lower)),
         "line_graph_vertices": int(safe.G.number_of_nodes()),
         "line_graph_edges": int(safe.G.number_of_edges()),
@@ -628,6 +630,14 @@ def _boxes_usable(scenario: Scenario, boxes: Optional[FreeBoxes]) -> Optional[st
     return None
 
 
+def _set(limits: Limits) -> tuple[float, float, float]:
+    """``(vmax, amax, margin)``: the peers plan to the limits given, every one of them set."""
+    v, a, m = limits.vmax_mps, limits.amax_mps2, limits.margin_m
+    if v is None or a is None or m is None:
+        raise ValueError(f"the peers need vmax, amax and margin set, got {limits}")
+    return v, a, m
+
+
 def drake_gcs(
     scenario: Scenario,
     limits: Limits,
@@ -642,6 +652,7 @@ def drake_gcs(
     bad = _boxes_usable(scenario, boxes)
     if bad:
         return PeerResult("failed", bad, preprocessing_ms={"free_boxes": round(boxes.build_ms, 1)})
+    vmax, amax, _ = _set(limits)
     t0 = time.perf_counter()
     edges = boxes.overlaps()
     overlap_ms = 1e3 * (time.perf_counter() - t0)
@@ -653,8 +664,8 @@ def drake_gcs(
             lower=boxes.lower,
             upper=boxes.upper,
             edges=edges,
-            vmax=float(limits.vmax_mps),
-            amax=float(limits.amax_mps2),
+            vmax=float(vmax),
+            amax=float(amax),
         ),
         time_limit_s=time_limit_s,
     )
@@ -684,6 +695,7 @@ def fastpathplanning(
     bad = _boxes_usable(scenario, boxes)
     if bad:
         return PeerResult("failed", bad, preprocessing_ms={"free_boxes": round(boxes.build_ms, 1)})
+    vmax, amax, _ = _set(limits)
     out = _run_isolated(
         "_fpp_child",
         dict(
@@ -691,13 +703,13 @@ def fastpathplanning(
             goal=list(scenario.goal),
             lower=boxes.lower,
             upper=boxes.upper,
-            vmax=float(limits.vmax_mps),
+            vmax=float(vmax),
         ),
         time_limit_s=time_limit_s,
     )
     r = _result(out, boxes)
     if r.trajectory is not None:
-        k = _limits_scale(r.trajectory, limits.vmax_mps, limits.amax_mps2) * _RETIME_SAFETY
+        k = _limits_scale(r.trajectory, vmax, amax) * _RETIME_SAFETY
         r.info["retimed_by"] = round(k, 4)
         r.info["duration_before_retiming_s"] = round(r.trajectory.duration_s, 3)
         r.trajectory = r.trajectory.retimed(k)
@@ -717,6 +729,7 @@ def ompl_bitstar(
     skip = missing("ompl_bitstar")
     if skip:
         return PeerResult("skipped", skip)
+    vmax, amax, margin = _set(limits)
     out = _run_isolated(
         "_ompl_child",
         dict(
@@ -724,14 +737,14 @@ def ompl_bitstar(
             obstacles=[np.asarray(o) for o in scenario.obstacles],
             start=list(scenario.start),
             goal=list(scenario.goal),
-            margin=float(limits.margin_m),
+            margin=float(margin),
             budget_s=float(budget_s),
         ),
         time_limit_s=max(time_limit_s, budget_s + 30.0),
     )
     r = _result(out, None)
     if r.status == "ok":
-        r.trajectory = rest_to_rest(out["polyline"], limits.vmax_mps, limits.amax_mps2)
+        r.trajectory = rest_to_rest(out["polyline"], vmax, amax)
         r.info["timing"] = "rest to rest per segment, per-axis bang-bang at the limits"
     return r
 

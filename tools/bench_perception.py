@@ -94,9 +94,12 @@ def _run_segmenter(name: str, seg_cfg, rec: Path, frames: int, prompted: bool) -
             from polyhop.tools.record import load_ground_truth
 
             gt = load_ground_truth(rec)[0]["polygons"]
-            prompts = [
-                Prompt(*map(float, per.calibration.world_to_pixel(p).mean(axis=0))) for p in gt
-            ]
+            cal = per.calibration
+            assert cal is not None  # the recording's perception.yaml names its calibration
+            prompts = []
+            for p in gt:
+                u, v = cal.world_to_pixel(p).mean(axis=0)
+                prompts.append(Prompt(float(u), float(v)))
         per.process(images[0], prompts)  # warm-up (and the prompts)
         per.process(images[1])
         seg_ms, poly_ms, total = [], [], []

@@ -12,14 +12,15 @@ import shutil
 import tempfile
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable, TypeVar
 
 import numpy as np
 
 from polyhop.config import load_config
 from polyhop.machine import machine_info
 from polyhop.planning import generators
-from polyhop.planning.cut import Cutter
+from polyhop.planning.cut import Backend, Cutter, Method
+from polyhop.planning.cut_incremental import IncrementalCutter
 from polyhop.planning.graph import BezierGraph
 from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.planfile import resolve_limits
@@ -52,8 +53,12 @@ def _stats(samples_ms: list[float], cpu_ms: list[float] | None = None) -> dict:
     return out
 
 
-def _time(fn: Callable[[], object], ticks: int) -> tuple[list[float], object]:
-    out, last = [], None
+_R = TypeVar("_R")
+
+
+def _time(fn: Callable[[], _R], ticks: int) -> tuple[list[float], _R | None]:
+    out: list[float] = []
+    last: _R | None = None
     for _ in range(ticks):
         t0 = time.perf_counter()
         last = fn()
@@ -61,7 +66,7 @@ def _time(fn: Callable[[], object], ticks: int) -> tuple[list[float], object]:
     return out, last
 
 
-def _timed(fn: Callable[[], object]) -> tuple[float, float, object]:
+def _timed(fn: Callable[[], _R]) -> tuple[float, float, _R]:
     """``(wall_ms, cpu_ms, result)`` of one call (CPU = ``time.thread_time``)."""
     c0, t0 = time.thread_time(), time.perf_counter()
     r = fn()
@@ -93,10 +98,10 @@ def bench_incremental(planner: Planner, scenario: Scenario, margin_m: float, tic
     and ``search`` are the planner's own stage timings (wall); ``replan`` is the whole
     :meth:`Planner.plan`, wall and this thread's CPU time.
     """
-    full = getattr(planner.cutter, "cutter", planner.cutter)
     inc = planner.cutter
-    if full is inc:  # not an incremental planner: nothing to compare
+    if not isinstance(inc, IncrementalCutter):  # not an incremental planner: nothing to compare
         return {}
+    full = inc.cutter
     seq = [ObstacleSet.from_polygons(p, margin_m) for p in _one_moved(scenario, ticks + 1)]
     start, goal = np.asarray(scenario.start, float), np.asarray(scenario.goal, float)
     out: dict = {"ticks": ticks, "moved_per_tick": 1, "step_m": 0.02}
@@ -172,8 +177,8 @@ CASES: dict[str, Callable[[], tuple[Scenario, Path]]] = {
 }
 
 
-def _cut_variants(include_paper: bool) -> list[tuple[str, str, str | None]]:
-    variants = [("exact", "numpy", None)]
+def _cut_variants(include_paper: bool) -> list[tuple[Method, Backend, str | None]]:
+    variants: list[tuple[Method, Backend, str | None]] = [("exact", "numpy", None)]
     try:
         import torch
 
@@ -285,7 +290,7 @@ def bench_planning(
 ) -> dict:
     """Run the named cases (default all) and return the JSON-ready report."""
     robot = robot or load_robot()
-    out = {"machine": machine_info(), "ticks": ticks, "cases": []}
+    out: dict[str, Any] = {"machine": machine_info(), "ticks": ticks, "cases": []}
     for name in progress(cases or list(CASES), "bench planning", unit="case"):
         if name not in CASES:
             raise ValueError(f"unknown bench case {name!r}; choose from {sorted(CASES)}")

@@ -263,7 +263,9 @@ def _path_valid(entry: dict) -> bool:
     sampling, position continuity, start and goal): only speed, acceleration or velocity
     continuity may have failed, which do not change a path's length."""
     j = entry.get("judge")
-    return bool(j) and all(f.startswith(_TIMING_FAILURES) for f in j["failures"])
+    if not j:
+        return False
+    return all(f.startswith(_TIMING_FAILURES) for f in j["failures"])
 
 
 def _peer_targets(case: dict) -> dict:
@@ -377,6 +379,7 @@ def bench_one(
     }
     if not r.ok:
         return entry
+    assert r.trajectory is not None and r.graph_trajectory is not None  # an ok plan has both
     j = judge(
         r.trajectory,
         obstacles=scenario.obstacles,

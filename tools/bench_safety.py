@@ -125,9 +125,15 @@ class _Beats:
 
     def __init__(self, profile: str, run_id: int) -> None:
         from polyhop.deploy.bus import Bus, load_profile
+        from polyhop.deploy.messages import Message, Status
 
         self.bus = Bus(load_profile(profile), None, run_id=run_id).open()
         self.latest: dict[str, Any] = {}
+
+        def on_status(st: Message, _ns: int) -> None:
+            if isinstance(st, Status):  # (subscribed to status only)
+                self.latest[st.service] = st
+
         inbox = self.bus.inbox("bench")
         self.bus.subscribe(
             inbox,
@@ -135,7 +141,7 @@ class _Beats:
             "status",
             sub="*",
             timeout_s=5.0,
-            on_message=lambda st, _ns: self.latest.__setitem__(st.service, st),
+            on_message=on_status,
         )
 
     def running(self, service: str):
@@ -374,7 +380,7 @@ def bench_safety(
         for r in rows
         if r.get("injected", {}).get("children_gone_s") is not None
     ]
-    agg = {
+    agg: dict[str, Any] = {
         "runs": len(rows),
         "contacts": int(sum(r["contacts"] for r in rows)),
         "falls": int(sum(bool(r["fallen"]) for r in rows)),

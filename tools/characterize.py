@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from polyhop.control.link import MujocoLinkConfig, make_link
-from polyhop.control.reference import HoldReference, TrajectoryReference
+from polyhop.control.reference import HoldReference, ReferenceSignal, TrajectoryReference
 from polyhop.control.session import ControlSession
 from polyhop.planning.trajectory import BezierTrajectory, states_to_control_points
 from polyhop.progress import progress
@@ -133,12 +133,13 @@ def retimed_plans(limits: ReferenceLimits, seed: int = 0) -> list[tuple[str, Bez
     if not (first.ok and first.retime is not None and first.retime.retimed):
         raise RuntimeError(f"characterisation forest: no re-timed plan ({first.message})")
     t = first.trajectory
+    assert t is not None  # an ok plan has one
     half = 0.5 * t.duration_s
     cut = int(np.searchsorted(np.cumsum(t.durations_s), half - 1e-9)) + 1  # whole pieces
     head = BezierTrajectory(t.control_points[:cut], t.durations_s[:cut])
     x = np.concatenate([head.evaluate(head.duration_s), head.evaluate(head.duration_s, 1)])
     back = planner.plan(x, sc.start, obs)  # back to where it came from
-    if not back.ok:
+    if not back.ok or back.trajectory is None:
         raise RuntimeError(f"characterisation forest: no plan back ({back.message})")
     rev = BezierTrajectory(
         np.concatenate([head.control_points, back.trajectory.control_points]),
@@ -195,6 +196,7 @@ def _run_case(
     with link:
         session = ControlSession(robot, link)
         session.controller.reset(0.0, hold_xy=np.zeros(2))
+        ref: ReferenceSignal
         if traj is None:
             ref, dur = HoldReference(np.zeros(2)), hold_s
         else:

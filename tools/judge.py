@@ -39,9 +39,9 @@ class Sampleable(Protocol):
     @property
     def duration_s(self) -> float: ...
 
-    def evaluate(self, t: ArrayLike, derivative: int = 0) -> _F64:
-        """``(n, 2)`` (or ``(2,)`` for a scalar ``t``) derivative of the position at ``t``,
-        seconds from the trajectory's start."""
+    def evaluate(self, t: NDArray[np.float64], derivative: int = 0) -> _F64:
+        """``(n, 2)`` derivative of the position at the times ``t`` (the judge's are
+        ``(n,)`` float64), seconds from the trajectory's start."""
         ...
 
 

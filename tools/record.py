@@ -49,7 +49,7 @@ def open_writer(path: Path, codec: str, fps: float, size: tuple[int, int]):
     if codec not in CODECS:
         raise CameraError(f"unknown codec {codec!r} (choose {', '.join(CODECS)})")
     fourcc, _ = CODECS[codec]
-    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), float(fps), size)
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*fourcc), float(fps), size)
     if not w.isOpened():
         raise CameraError(
             f"cannot write {str(path)!r} with codec {codec} ({fourcc}): this "
@@ -182,6 +182,7 @@ def record_sim(opts: RecordOptions) -> dict:
     writer.release()
     if not video.is_file() or video.stat().st_size == 0:
         raise CameraError(f"the video writer produced no file at {str(video)!r}")
+    assert calib is not None  # calibrated on the first frame (the video has one)
     calib.save(out / "calib.yaml")
     (out / "markers.yaml").write_text(
         "# floor markers of the recorded sim scene (polyhop calibrate --markers)\n"
