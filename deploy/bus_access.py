@@ -194,6 +194,7 @@ def keygen(folder: Path, hosts: Mapping[str, Iterable[str]], *, days: int = _DAY
         )
     folder.mkdir(parents=True, exist_ok=True)
     folder.chmod(0o700)
+    at = folder.absolute()  # openssl runs in the temporary folder: a relative DIR means ours
     ec = ("-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes")
     written = []
     with tempfile.TemporaryDirectory(prefix="polyhop-ca-") as tmp:
@@ -205,7 +206,7 @@ def keygen(folder: Path, hosts: Mapping[str, Iterable[str]], *, days: int = _DAY
             "-keyout",
             "ca.key",
             "-out",
-            str(folder / CA_FILE),
+            str(at / CA_FILE),
             "-days",
             str(days),
             "-subj",
@@ -222,7 +223,15 @@ def keygen(folder: Path, hosts: Mapping[str, Iterable[str]], *, days: int = _DAY
             ext.write_text("\n".join(lines) + "\n")
             key = folder / f"{who}.key"
             _openssl(
-                "req", *ec, "-keyout", str(key), "-out", f"{who}.csr", "-subj", f"/CN={who}", cwd=t
+                "req",
+                *ec,
+                "-keyout",
+                str(at / key.name),
+                "-out",
+                f"{who}.csr",
+                "-subj",
+                f"/CN={who}",
+                cwd=t,
             )
             key.chmod(0o600)
             _openssl(
@@ -231,14 +240,14 @@ def keygen(folder: Path, hosts: Mapping[str, Iterable[str]], *, days: int = _DAY
                 "-in",
                 f"{who}.csr",
                 "-CA",
-                str(folder / CA_FILE),
+                str(at / CA_FILE),
                 "-CAkey",
                 "ca.key",
                 "-CAserial",
                 "ca.srl",
                 "-CAcreateserial",
                 "-out",
-                str(folder / f"{who}.pem"),
+                str(at / f"{who}.pem"),
                 "-days",
                 str(days),
                 "-extfile",
