@@ -18,13 +18,16 @@ import logging
 import threading
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 from polyhop.control.loop import FixedRateLoop, WallClock
 from polyhop.planning.scenario import Scenario
 from polyhop.robot import RobotConfig
 from polyhop.sim.robot import SimRobot
 from polyhop.sim.simulator import HopperSim
+
+if TYPE_CHECKING:
+    from polyhop.control.udp import RobotPort
 
 __all__ = ["HilConfig", "HilServer"]
 
@@ -67,7 +70,7 @@ class HilServer:
         self.config = config
         self.sim: HopperSim | None = None
         self.robot_side: SimRobot | None = None
-        self._port = None  # RobotPort once open
+        self._port: RobotPort | None = None  # once open
 
     def open(self) -> "HilServer":
         if self._port is None:
@@ -114,8 +117,10 @@ class HilServer:
         return self._port
 
     def _drain(self, now_s: float) -> None:
-        for cmd in self._port.receive(_MAX_DRAIN, on_reject=self.robot_side.note_rejected):
-            self.robot_side.offer(cmd, now_s)
+        port, robot_side = self._port, self.robot_side
+        assert port is not None and robot_side is not None  # run() checked it is open
+        for cmd in port.receive(_MAX_DRAIN, on_reject=robot_side.note_rejected):
+            robot_side.offer(cmd, now_s)
 
     def run(self, *, duration_s: float | None = None, stop: threading.Event | None = None) -> dict:
         """Serve in real time until ``duration_s`` or ``stop``. Returns a stats dict."""
@@ -126,11 +131,11 @@ class HilServer:
         rate = self.robot.control.rate_hz
         n_steps = max(1, round(1.0 / (rate * self.robot.sim.timestep_s)))
         dest = (self.config.controller_host, self.config.controller_port)
-        rs, port = self.robot_side, self._port
+        rs, port, sim = self.robot_side, self._port, self.sim
+        assert rs is not None and sim is not None  # made with the port by open()
         loop = FixedRateLoop(rate, WallClock(spin_s=self.robot.control.spin_s))
 
         done = [0]  # control periods simulated so far
-        sim = self.sim
         touching = [False]  # robot-obstacle contact at the end of the previous tick
         contacts: dict = {"events": 0, "ticks": 0, "first": []}
 
@@ -176,10 +181,10 @@ class HilServer:
             "states_sent": port.stats.states_sent,
             "send_errors": port.stats.send_errors,
             "commands_rejected": dict(port.stats.commands_rejected),
-            "sim_time_s": self.sim.time_s,
+            "sim_time_s": sim.time_s,
             # robot-obstacle contacts (events: ticks that start one), and where the robot ended
             "contacts": contacts["events"],
             "contact_ticks": contacts["ticks"],
             "contacts_first": contacts["first"],
-            "final_torso_pos_m": [float(v) for v in self.sim.data.qpos[0:3]],
+            "final_torso_pos_m": [float(v) for v in sim.data.qpos[0:3]],
         }

@@ -332,7 +332,7 @@ def _own_notes(cls: type) -> dict[str, str]:
         if not (isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name)):
             group, previous_end = "", 0
             continue
-        above = []
+        above: list[str] = []
         n = stmt.lineno - 1
         while n >= 1 and lines[n - 1].strip().startswith("#"):
             above.insert(0, comments.get(n, ""))
@@ -456,17 +456,20 @@ def documents() -> tuple[Document, ...]:
     :data:`polyhop.control.link.LINK_TYPES`."""
     from polyhop.control.link import LINK_TYPES
     from polyhop.deploy.registry import SERVICES, service_class
+    from polyhop.deploy.service import Service
 
     docs = [
         Document(kind, title, _load(target), files, about)
         for kind, title, target, files, about in FILE_KINDS
     ]
     for name in SERVICES:
+        cls = service_class(name)
+        assert issubclass(cls, Service)  # what the registry holds (its CONFIG typed there)
         docs.append(
             Document(
                 f"service {name}",
                 f"Service `{name}`",
-                service_class(name).CONFIG,
+                cls.CONFIG,
                 (f"configs/services/{name}.yaml", f"configs/services/{name}-*.yaml"),
                 f"`polyhop service {name} --config FILE --set KEY=V`; `polyhop up --config "
                 f"{name}=FILE --set {name}.KEY=V`.",

@@ -136,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
     from polyhop.config import ConfigError, load_config
     from polyhop.deploy.bus import Bus, BusError, load_profile
     from polyhop.deploy.registry import default_config_path, service_class
-    from polyhop.deploy.service import Runner, RunnerConfig, ServiceContext
+    from polyhop.deploy.service import Runner, RunnerConfig, Service, ServiceContext
     from polyhop.priority import Priority, apply_process_priority
     from polyhop.signals import die_with_parent
 
@@ -160,9 +160,10 @@ def run(args: argparse.Namespace) -> int:
     if refused:
         log.warning("%s: %s", args.name, refused)
     cls = service_class(args.name)
+    assert issubclass(cls, Service)  # what the registry holds (its CONFIG typed there)
     path = args.config or default_config_path(args.name)
     try:
-        config = load_config(
+        config: object = load_config(
             cls.CONFIG, path if Path(path).exists() else None, overrides=args.overrides
         )
         profile = load_profile(args.zenoh)
