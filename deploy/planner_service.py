@@ -276,7 +276,10 @@ class PlannerService(Service):
         if obs.msg is not None:
             self._pending |= self._update_obstacles(obs.msg, obs.received_ns)
         changed = self._pending or (
-            st.new and now_s - self._last_plan >= self._period and self._state_wants_plan(st.msg)
+            st.new
+            # a step exactly one period later is due (1e-9: 10.2 - 10.1 < 0.1 in floats)
+            and now_s - self._last_plan >= self._period - 1e-9
+            and self._state_wants_plan(st.msg)
         )
         if not changed and now_s - self._last_pub < self.config.republish_s:
             return
