@@ -58,8 +58,11 @@ def test_every_schema_is_a_valid_2020_12_schema_its_defaults_pass(kind):
     schema = ref.json_schema(kind)
     assert schema["$schema"] == "https://json-schema.org/draft/2020-12/schema"
     Draft202012Validator.check_schema(schema)
-    cls = ref.document(kind).cls
-    errors = [e.message for e in _validator(kind).iter_errors(config_to_dict(cls()))]
+    try:
+        defaults = config_to_dict(ref.document(kind).cls())
+    except TypeError:  # required keys (a site's workspace): no defaults to check
+        return
+    errors = [e.message for e in _validator(kind).iter_errors(defaults)]
     assert not errors, errors
 
 
@@ -116,6 +119,8 @@ WRONG = [
     ("service control", "link:\n  type: mujoco\n", "the control link is udp only"),
     ("service control", "link:\n  robot_port: '47001'\n", "a string for a port"),
     ("service viz", "live: yes\n", "a bool for a Literal of strings"),
+    ("site", "calibration: calib.yaml\n", "a site without its workspace"),
+    ("site", "workspace: [0, 0, 3]\ncalibration: c.yaml\n", "a workspace of three numbers"),
     ("service planner", "planner_overrides: objective=weighted\n", "a string for a list"),
 ]
 
@@ -142,6 +147,7 @@ ACCEPTED = [
     ("service sim", "moves:\n  - {t_s: 5, onto_path_ahead_m: 1.0}\n"),
     ("service control", "link:\n  type: udp\n  key_file: null\n"),
     ("service planner", "planner_overrides: [objective=weighted]\nlead_s: 0\n"),
+    ("site", "workspace: [0, 0, 3, 2]\ncalibration: calib.yaml\ngoal: [1, 1]\n"),
 ]
 
 

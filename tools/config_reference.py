@@ -441,6 +441,14 @@ FILE_KINDS: tuple[tuple[str, str, str, tuple[str, ...], str], ...] = (
         "--config FILE --set KEY=V`, `polyhop replay --config FILE`; the perception "
         "service's `perception_config` and `perception_overrides`.",
     ),
+    (
+        "site",
+        "Site",
+        "polyhop.deploy.site:SiteConfig",
+        ("configs/sites/*.yaml",),
+        "Where the robot hops in hardware mode, which has no scenario file: `polyhop up --mode "
+        "hardware --site FILE` (docs/hardware.md).",
+    ),
 )
 
 
