@@ -9,6 +9,7 @@ flowchart. The launcher (:mod:`polyhop.deploy.launcher`) reads nothing else.
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import math
 from dataclasses import dataclass, field
@@ -105,6 +106,8 @@ class ServiceSpec:
     critical: bool = False
     liveness: LivenessSpec = LivenessSpec()
     site: tuple[str, ...] = ()  # the modes in which it needs --site (the site config)
+    # off unless the run asks for it (Graph.enabling: `polyhop up --record-bus` for record)
+    optional: bool = False
 
     def config(self, mode: str) -> Optional[str]:
         return self.configs.get(mode)
@@ -126,8 +129,23 @@ class Graph:
     link: Optional[RobotLinkSpec] = None
 
     def active(self, mode: str) -> list[ServiceSpec]:
-        """Services of ``mode`` in file order (the launcher's start order)."""
-        return [s for s in self.services.values() if mode in s.modes]
+        """Services of ``mode`` in file order (the launcher's start order); an ``optional``
+        one only once :meth:`enabling` turned it on."""
+        return [s for s in self.services.values() if mode in s.modes and not s.optional]
+
+    def enabling(self, *names: str) -> "Graph":
+        """The graph with the optional services ``names`` on (e.g. ``record``).
+
+        Raises:
+            GraphError: a name that is not an optional service of the graph.
+        """
+        services = dict(self.services)
+        for n in names:
+            s = services.get(n)
+            if s is None or not s.optional:
+                raise GraphError(f"{self.path}: no optional service {n!r} to turn on")
+            services[n] = dataclasses.replace(s, optional=False)
+        return dataclasses.replace(self, services=services)
 
 
 # ------------------------------------------------------------------------------ loading
@@ -208,6 +226,7 @@ def load_graph(path: Path | str = GRAPH_PATH) -> Graph:
                 "sched",
                 "critical",
                 "liveness",
+                "optional",
             ),
             ("command", "modes"),
         )
@@ -279,6 +298,9 @@ def load_graph(path: Path | str = GRAPH_PATH) -> Graph:
                 f"{w}.liveness.startup_timeout_s", lv.get("startup_timeout_s", 60.0), positive=True
             ),
         )
+        optional = s.get("optional", False)
+        if not isinstance(optional, bool):
+            raise GraphError(f"{w}.optional: must be true or false, got {optional!r}")
         critical = s.get("critical", False)
         if not isinstance(critical, bool):
             raise GraphError(f"{w}.critical: must be true or false, got {critical!r}")
@@ -299,6 +321,7 @@ def load_graph(path: Path | str = GRAPH_PATH) -> Graph:
             critical,
             liveness,
             _modes_of(f"{w}.site", s.get("site", False), modes),
+            optional,
         )
     link = None
     if top.get("robot_link") is not None:

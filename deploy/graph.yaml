@@ -37,6 +37,7 @@
 #             (docs/benchmarks.md, "The running stack": on 2 cores, latency p99 143-194 ->
 #             26-31 ms from the priorities alone; 16-19 ms with the rest of that section).
 #             Control's own loop thread may go higher (control-hardware.yaml: 50).
+#   optional  true: not started unless the run turns it on (record: `polyhop up --record-bus`)
 #
 # Every service also publishes its heartbeat on status/<name> (type Status, 4 Hz).
 # The producer "user" is outside the stack (polyhop goal X Y).
@@ -47,6 +48,18 @@ zenoh: local
 robot_link: {controller: control, robot: {sim: sim, hardware: robot, replay: sim}, rate_hz: 1000}
 
 services:
+  # first in the file: started first and stopped last, so it sees the others' first and last
+  # messages. No inputs of its own: one raw subscription to polyhop/<robot>/** (every key)
+  record:
+    command: [polyhop, service, record]
+    config: configs/services/record.yaml
+    modes: [sim, hardware, replay]
+    optional: true          # polyhop up --record-bus
+    scenario: false
+    outputs: {}             # <run-dir>/bus.mcap (docs/deploy.md, "Recording the bus")
+    restart: {policy: on-failure, max_restarts: 2, backoff_s: 0.1}
+    liveness: {heartbeat_timeout_s: 15.0}    # normal scheduling, like viz: a busy machine starves it
+
   sim:
     command: [polyhop, service, sim]
     config: {sim: configs/services/sim.yaml, replay: configs/services/sim-replay.yaml}

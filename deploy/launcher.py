@@ -102,6 +102,7 @@ RUN_FILES = (
     "paths.jsonl",
     "run.png",
     "recording.rrd",
+    "bus.mcap",
     "launch.json",
     "zenoh.json5",
     "MUJOCO_LOG.TXT",

@@ -20,6 +20,7 @@ SERVICES: dict[str, str] = {
     "sim": "polyhop.deploy.sim_service:SimService",
     "viz": "polyhop.deploy.viz_service:VizService",
     "perception": "polyhop.deploy.perception_service:PerceptionService",
+    "record": "polyhop.deploy.record_service:RecordService",
 }
 
 #: The source checkout this module runs from, for the tests and dev tools that use the

@@ -4,7 +4,8 @@ Starts every service of the mode (``deploy/graph.yaml``) as its own process, pre
 logs, restarts a crashed one with back-off (and gives up after a few tries), stops everything
 on Ctrl-C, and writes the run directory: ``summary.json``, ``robot.npz``, ``obstacles.jsonl``,
 ``recording.rrd`` (view with ``rerun recording.rrd``), ``logs/<service>.log`` and
-``metrics/<service>.json``.
+``metrics/<service>.json``; with ``--record-bus`` also ``bus.mcap``, every message of the bus
+(``polyhop replay --bus``).
 
 Every run has an identity (``run_id``, printed and written to ``launch.json``): its services
 ignore other runs' messages, and ``polyhop status --run DIR`` / ``polyhop goal --run DIR``
@@ -143,6 +144,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--quiet",
         action="store_true",
         help="do not echo the services' output (it is still in logs/)",
+    )
+    p.add_argument(
+        "--record-bus",
+        action="store_true",
+        help="also run the record service: every message of polyhop/<robot>/** to "
+        "RUN_DIR/bus.mcap (MCAP; `polyhop replay --bus RUN_DIR/bus.mcap` plays it back; "
+        "docs/deploy.md, Recording the bus)",
     )
     add_stack_args(p)
     p.set_defaults(func=run, zenoh=None)
@@ -345,7 +353,9 @@ def _run(args: argparse.Namespace, state: dict) -> int:
         return 2
     try:
         graph = _with_configs(graph, args.configs, args.mode)
-    except ValueError as e:
+        if args.record_bus:
+            graph = graph.enabling("record")
+    except (ValueError, GraphError) as e:
         log.error("%s", e)
         return 2
     if args.ns != "archer":
@@ -416,6 +426,9 @@ def _run(args: argparse.Namespace, state: dict) -> int:
         print(f"picture: {png}  (obstacles, plans, reference, the robot's trail)")
     if rrd.is_file():
         print(f"recording: {rrd}  (view it with: rerun {rrd})")
+    bus_rec = Path(run_dir) / "bus.mcap"
+    if args.record_bus and bus_rec.is_file():
+        print(f"bus recording: {bus_rec}  (play it back with: polyhop replay --bus {bus_rec})")
     print(verdict_line(summary), flush=True)
     if code == 2:  # a service refused its configuration (e.g. a workspace too large to plan)
         return 2

@@ -106,3 +106,22 @@ def test_strict_keys(tmp_path, doc) -> None:
     d["services"]["mpc"]["inputs"]["state"]["delivery"] = "queue"
     with pytest.raises(GraphError, match="only 'latest'"):
         load_graph(_write(tmp_path, d))
+
+
+def test_an_optional_service_runs_only_when_turned_on(tmp_path, doc) -> None:
+    from polyhop.deploy.graph import MODES
+
+    g = load_graph()
+    assert g.services["record"].optional
+    for mode in MODES:
+        assert "record" not in [s.name for s in g.active(mode)]
+        on = [s.name for s in g.enabling("record").active(mode)]
+        assert on[0] == "record"  # started first, stopped last
+    assert check_graph(g.enabling("record")) == []
+    for name in ("planner", "ghost"):
+        with pytest.raises(GraphError, match=f"no optional service '{name}'"):
+            g.enabling(name)
+    d = copy.deepcopy(doc)
+    d["services"]["record"]["optional"] = "yes"
+    with pytest.raises(GraphError, match="optional: must be true or false"):
+        load_graph(_write(tmp_path, d))
