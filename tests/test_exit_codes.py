@@ -195,6 +195,16 @@ def inputs(tmp_path, monkeypatch):
         .with_listen({"mpc": [f"tcp/127.0.0.1:{taken.getsockname()[1]}"]})
         .save(tmp_path / "busy.json5")
     )
+    # a bus recording (polyhop replay --bus): a few states
+    from polyhop.deploy.bus_mcap import BusMcapWriter
+    from polyhop.deploy.messages import Header, State, encode
+
+    rec = BusMcapWriter(tmp_path / "bus.mcap", robot="archer", key_expr="polyhop/archer/**")
+    for i in range(3):
+        state = State(header=Header(seq=i), t_s=0.01 * i, reduced=np.zeros(4))
+        rec.write("polyhop/archer/state", 1_000_000_000 + 10_000_000 * i, encode(state))
+    rec.close()
+    f["bus_rec"] = str(tmp_path / "bus.mcap")
     # a UDP port in use (sim hil --port)
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     udp.bind(("127.0.0.1", 0))
@@ -411,6 +421,25 @@ CASES = [
         "calibration",
     ),
     (["replay", "{grey}", "--calib", "{tmp}/none.yaml", "--no-bus"], 2, "--no-bus needs --out"),
+    (["replay", "{grey}", "--no-bus", "--out", "{tmp}/r.jsonl"], 2, "needs --calib"),
+    (["replay"], 2, "give a VIDEO"),
+    # replay --bus: 0 played (onto a bus nobody is on), 2 what it cannot play
+    (
+        ["replay", "--bus", "{bus_rec}", "--speed", "max", "--zenoh", "{profile}"]
+        + ["--wait-subscriber", "0"],
+        0,
+        "replayed 3 messages (state 3)",
+    ),
+    (["replay", "--bus", "{tmp}/none.mcap"], 2, "no such file"),
+    (["replay", "--bus", "{ok}"], 2, "not an MCAP file"),
+    (["replay", "--bus", "{bus_rec}", "--kinds", "state,pose"], 2, "unknown message kind 'pose'"),
+    (["replay", "--bus", "{bus_rec}", "--speed", "0"], 2, "--speed '0'"),
+    (["replay", "--bus", "{bus_rec}", "--run-id", "xyz"], 2, "--run-id 'xyz'"),
+    (["replay", "--bus", "{bus_rec}", "--calib", "{tmp}/c.yaml"], 2, "is for a video replay"),
+    (["replay", "--bus", "{bus_rec}", "--zenoh", "nowhere"], 2, "nowhere"),
+    (["replay", "--bus", "{bus_rec}", "--zenoh", "multihost"], 2, "authenticates the bus"),
+    (["replay", "{grey}", "--bus", "{bus_rec}"], 2, "not allowed with argument"),
+    (["replay", "{grey}", "--calib", "{tmp}/c.yaml", "--kinds", "state"], 2, "is for --bus"),
     # link: 0 / 1
     (["link", "keygen", "{tmp}/new.key"], 0, "fingerprint"),
     (["link", "keygen", "{good}"], 1, "exists"),
@@ -474,6 +503,7 @@ CASES = [
     # up: 2 before anything starts
     (["up", "--mode", "replay", "--video", "{tmp}/none.mkv"], 2, "no such file"),
     (["up", "--scenario", "{bad}", "--run-dir", "{tmp}/run"], 2, "goal"),
+    (["up", "--check", "--isolated", "--record-bus"], 0, "services record, sim, control"),
 ]
 
 

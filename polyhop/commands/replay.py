@@ -1,16 +1,34 @@
-"""``polyhop replay VIDEO --calib C [--realtime | --fast]``: a recording through perception.
+"""``polyhop replay VIDEO --calib C [--realtime | --fast]``: a recording through perception;
+``polyhop replay --bus FILE.mcap [--speed X | --speed max] [--kinds K,...]``: a bus recording
+back onto the bus.
 
-Runs the perception service in this process with the video as its camera and publishes the
-``obstacles`` on the bus (zenoh profile ``--zenoh``, namespace ``--ns``), exactly as the live
-service would — the planner and the rest of the stack cannot tell the difference. ``--realtime``
-(default) paces frames to the video's clock; ``--fast`` processes them back to back. The
-perception config defaults to ``perception.yaml`` next to the video (``polyhop record`` writes
-one), else ``configs/perception/default.yaml``. ``--out FILE.jsonl`` also writes every frame's
-obstacles; ``--no-bus`` only does that (no zenoh).
+**A video** (``polyhop record``): runs the perception service in this process with the video as
+its camera and publishes the ``obstacles`` on the bus (zenoh profile ``--zenoh``, namespace
+``--ns``), exactly as the live service would — the planner and the rest of the stack cannot tell
+the difference. ``--realtime`` (default) paces frames to the video's clock; ``--fast`` processes
+them back to back. The perception config defaults to ``perception.yaml`` next to the video
+(``polyhop record`` writes one), else ``configs/perception/default.yaml``. ``--out FILE.jsonl``
+also writes every frame's obstacles; ``--no-bus`` only does that (no zenoh).
 
-Exit status: 0 the video was replayed; 1 the bus cannot be opened, or the perception service
-failed while replaying; 2 a missing or corrupt video, a bad calibration, config or zenoh
-profile, ``--no-bus`` without ``--out``, or bad arguments.
+**A bus recording** (``--bus``, from ``polyhop up --record-bus``: ``RUN_DIR/bus.mcap``): puts its
+messages back on the bus as the very bytes recorded (header, run id, ``seq``, stamps), in
+receive-time order, at the recorded pace times ``--speed`` (``max``: back to back), so a
+planner or an MPC started on its own (``polyhop service planner --scenario S``) runs against a
+recorded session without the sim. ``--kinds obstacles,state,goal`` replays only those (default:
+every kind but ``status``, the recorded services' heartbeats). The services accept the
+recording's run id when started without ``--run-id``; ``--run-id HEX`` stamps another on every
+message. It first waits up to ``--wait-subscriber`` seconds (default 2) until every key it
+replays has a subscriber. Note that ``--speed max`` can exceed a service's input rate limit
+(1000 messages/s per input; the excess is dropped, counted ``dropped.rate.<input>``).
+
+Exit status (a video): 0 the video was replayed; 1 the bus cannot be opened, or the perception
+service failed while replaying; 2 a missing or corrupt video, no or a bad calibration, config or
+zenoh profile, ``--no-bus`` without ``--out``, or bad arguments.
+Exit status (``--bus``): 0 every selected message was put back; 1 the bus cannot be opened;
+2 a missing file, a file that is not MCAP or not a polyhop bus recording, an unknown kind in
+``--kinds``, a bad ``--speed`` or ``--run-id``, an unknown or authenticated zenoh profile (its
+access rules let no one identity publish every key), an option of the video replay, or bad
+arguments; 130 interrupted (Ctrl-C, SIGTERM) before the end.
 """
 
 from __future__ import annotations
@@ -18,6 +36,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 from pathlib import Path
 
@@ -29,12 +48,25 @@ __all__ = ["register", "run"]
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "replay",
-        help="feed a recorded video through perception, publish obstacles",
+        help="feed a recorded video through perception, publish obstacles; or play a bus "
+        "recording (--bus) back onto the bus",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("video", type=Path)
-    p.add_argument("--calib", type=Path, required=True, metavar="C", help="calibration YAML")
+    source = p.add_mutually_exclusive_group()
+    source.add_argument(
+        "video", type=Path, nargs="?", default=None, help="a recorded video (`polyhop record`)"
+    )
+    source.add_argument(
+        "--bus",
+        type=Path,
+        default=None,
+        metavar="FILE.mcap",
+        help="a bus recording (`polyhop up --record-bus`: RUN_DIR/bus.mcap) to play back",
+    )
+    p.add_argument(
+        "--calib", type=Path, default=None, metavar="C", help="a video's calibration YAML"
+    )
     pace = p.add_mutually_exclusive_group()
     pace.add_argument(
         "--realtime",
@@ -65,14 +97,39 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-bus", action="store_true", help="do not publish (with --out)")
     p.add_argument("--run-dir", type=Path, default=None, help="write metrics/perception.json")
     p.add_argument(
+        "--speed",
+        default=None,
+        metavar="X|max",
+        help="--bus: play at X times the recorded pace (default 1), or max: back to back",
+    )
+    p.add_argument(
+        "--kinds",
+        default=None,
+        metavar="K,...",
+        help="--bus: replay only these message kinds, e.g. obstacles,state,goal (default: "
+        "every kind but status)",
+    )
+    p.add_argument(
+        "--run-id",
+        default=None,
+        metavar="HEX",
+        help="--bus: stamp this run id (64-bit hex) on every message instead of the recorded one",
+    )
+    p.add_argument(
         "--wait-subscriber",
         type=float,
-        default=0.0,
+        default=None,
         metavar="S",
-        help="wait up to S seconds for a subscriber of obstacles before starting",
+        help="wait up to S seconds for subscribers before starting: of obstacles (a video; "
+        "default 0), of every replayed key (--bus; default 2)",
     )
     p.add_argument("--zenoh", default="local", metavar="PROFILE")
-    p.add_argument("--ns", default="archer", metavar="ROBOT")
+    p.add_argument(
+        "--ns",
+        default=None,
+        metavar="ROBOT",
+        help="robot namespace (default: archer; --bus: the recorded one)",
+    )
     p.set_defaults(func=run)
 
 
@@ -88,7 +145,37 @@ def _config_path(args: argparse.Namespace) -> Path:
     return DEFAULT_CONFIG
 
 
+def _refuse(what: str) -> int:
+    print(f"polyhop replay: error: {what}", file=sys.stderr)
+    return 2
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.bus is not None:
+        return _replay_recording(args)
+    if args.video is None:
+        return _refuse("give a VIDEO (through perception) or --bus FILE.mcap (a bus recording)")
+    given = [
+        flag
+        for flag, value in (
+            ("--speed", args.speed),
+            ("--kinds", args.kinds),
+            ("--run-id", args.run_id),
+        )
+        if value is not None
+    ]
+    if given:
+        return _refuse(f"{given[0]} is for --bus (a bus recording), not a video")
+    if args.calib is None:
+        return _refuse("a VIDEO needs --calib C (its calibration YAML)")
+    if args.ns is None:
+        args.ns = "archer"
+    if args.wait_subscriber is None:
+        args.wait_subscriber = 0.0
+    return _replay_video(args)
+
+
+def _replay_video(args: argparse.Namespace) -> int:
     from polyhop.config import ConfigError
     from polyhop.perception.calibration import load_calibration
     from polyhop.perception.errors import PerceptionError
@@ -204,3 +291,116 @@ def _tee(service, out) -> None:
 
     configure = service.configure
     service.configure = configure_and_wrap
+
+
+# ----------------------------------------------------------------------------- a bus recording
+def _speed(text) -> float:
+    """``--speed``: a number > 0 (finite) or ``max`` (``inf``).
+
+    Raises:
+        ValueError: anything else.
+    """
+    if text is None:
+        return 1.0
+    if str(text).strip().lower() == "max":
+        return math.inf
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not (math.isfinite(v) and v > 0):
+        raise ValueError(f"--speed {text!r}: must be a number > 0 or max")
+    return v
+
+
+def _replay_recording(args: argparse.Namespace) -> int:
+    """``--bus FILE``: check everything, open the bus, play (see the module docstring)."""
+    from polyhop.deploy.bus import Bus, BusError, key_for, load_profile
+    from polyhop.deploy.bus_mcap import RecordingError, open_recording, parse_kinds, play
+    from polyhop.signals import SignalStop
+
+    video_only = [
+        flag
+        for flag, given in (
+            ("--calib", args.calib is not None),
+            ("--fast", not args.realtime),
+            ("--config", args.config is not None),
+            ("--set", bool(args.overrides)),
+            ("--out", args.out is not None),
+            ("--no-bus", args.no_bus),
+            ("--run-dir", args.run_dir is not None),
+        )
+        if given
+    ]
+    if video_only:
+        return _refuse(f"{video_only[0]} is for a video replay, not --bus")
+    try:
+        speed = _speed(args.speed)
+        kinds = parse_kinds(args.kinds)
+        run_id = None
+        if args.run_id is not None:
+            try:
+                run_id = int(args.run_id, 16)
+            except ValueError:
+                run_id = -1
+            if not 0 <= run_id < 1 << 64:
+                raise ValueError(f"--run-id {args.run_id!r}: not a 64-bit hexadecimal run id")
+        wait = 2.0 if args.wait_subscriber is None else args.wait_subscriber
+        if not (math.isfinite(wait) and wait >= 0):
+            raise ValueError(f"--wait-subscriber {wait!r}: must be >= 0 seconds")
+        info = open_recording(args.bus)
+        robot = args.ns or info.metadata.get("robot") or "archer"
+        key_for(robot, "x")  # a valid namespace
+    except (ValueError, RecordingError) as e:
+        return _refuse(str(e))
+    missing = [k for k in kinds if k not in info.kinds]
+    if args.kinds is not None and missing:
+        log.warning("replay: %s has no %s messages", args.bus, ", ".join(missing))
+    try:
+        profile = load_profile(args.zenoh)
+    except BusError as e:
+        return _refuse(str(e))
+    if profile.tls_dir is not None:
+        return _refuse(
+            f"zenoh profile {args.zenoh!r} authenticates the bus: its access rules let each "
+            f"process publish only its own keys, so no one identity may replay them all; "
+            f"replay on a profile without TLS (e.g. local, or a copy of the run's zenoh.json5)"
+        )
+    bus = Bus(profile, None, robot)
+    try:
+        bus.open()
+    except BusError as e:
+        print(f"polyhop replay: error: {e}", file=sys.stderr)
+        return 1
+    import threading
+
+    stop = threading.Event()
+    n = sum(c for t, c in (info.counts or {}).items() if info.channels.get(t) in kinds)
+    print(
+        f"polyhop replay: {args.bus}: {n if info.counts is not None else 'unindexed, ?'} "
+        f"messages of {', '.join(k for k in kinds if k in info.kinds) or 'no selected kind'}, "
+        f"{info.duration_s:.1f} s recorded, at "
+        f"{'max speed' if math.isinf(speed) else f'{speed:g}x'} onto polyhop/{robot}/...",
+        flush=True,
+    )
+    try:
+        with SignalStop(lambda _s: stop.set()):
+            result = play(
+                args.bus,
+                bus,
+                kinds=kinds,
+                speed=speed,
+                robot=robot if args.ns else None,
+                run_id=run_id,
+                wait_subscriber_s=wait,
+                stop=stop,
+            )
+    finally:
+        bus.close()
+    per_kind = ", ".join(f"{k} {c}" for k, c in result.counts.items() if c)
+    print(
+        f"replayed {result.total} messages ({per_kind or 'none'}) in {result.wall_s:.1f} s "
+        f"({result.recorded_s:.1f} s recorded)" + ("; interrupted" if result.interrupted else ""),
+        flush=True,
+    )
+    return 130 if result.interrupted else 0
