@@ -133,6 +133,12 @@ RUN: dict[str, Run] = {
     ),
     "polyhop graph --check": Run(says="ok"),
     "polyhop graph --mermaid": Run(values={"M": "replay"}, says="flowchart"),
+    "polyhop config schema": Run(
+        values={"KIND": "service", "NAME": "planner", "FILE": "planner.schema.json"}, says="wrote"
+    ),
+    "polyhop config docs": Run(
+        values={"FILE": "configuration.md"}, optional={"[--check]": None}, says="wrote"
+    ),
     "polyhop sim hop": Run(set={"--duration": "0.3"}, says="hops"),
     "polyhop sim track": Run(
         values={"PLAN.json": "plan.json", "S": "{tiny}", "P.png": "track.png"}
