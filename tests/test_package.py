@@ -48,10 +48,36 @@ def _source_copy(dest: Path) -> Path:
     return dest
 
 
+#: ``python -m polyhop ARGS`` with the editable install's import hook taken out (a module the
+#: wheel lacks must fail to import, not come from the checkout), then every polyhop module that
+#: was loaded checked to come from the install folder (exit 99 naming the others).
+_RUNNER = """
+import os, runpy, sys
+target = os.path.realpath(sys.argv[1])
+sys.meta_path[:] = [f for f in sys.meta_path if "__editable__" not in getattr(f, "__module__", "")]
+sys.argv = ["polyhop", *sys.argv[2:]]
+try:
+    runpy.run_module("polyhop", run_name="__main__", alter_sys=True)
+    code = 0
+except SystemExit as e:
+    code = e.code
+foreign = sorted(
+    n for n, m in list(sys.modules.items())
+    if n.split(".")[0] == "polyhop" and getattr(m, "__file__", None)
+    and not os.path.realpath(m.__file__).startswith(target + os.sep)
+)
+if foreign:
+    print("polyhop modules from outside", target, ":", foreign, file=sys.stderr)
+    sys.exit(99)
+sys.exit(code)
+"""
+
+
 def _run(argv: list[str], *, cwd: Path, env: dict[str, str], timeout: float = 120) -> str:
     r = subprocess.run(argv, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
     assert r.returncode == 0, (
-        f"{argv[2:]} exit {r.returncode}\n{r.stdout[-2000:]}{r.stderr[-3000:]}"
+        f"{[a if a != _RUNNER else '<runner>' for a in argv[1:]]} exit {r.returncode}\n"
+        f"{r.stdout[-2000:]}{r.stderr[-3000:]}"
     )
     return r.stdout
 
@@ -78,6 +104,12 @@ def test_the_wheel_runs_from_any_directory(tmp_path: Path) -> None:
     )
     (wheel,) = dist.glob("polyhop-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())
+    for package, folder in project["tool"]["setuptools"]["package-dir"].items():
+        for init in sorted((src / folder).rglob("__init__.py")):  # every package of the sources
+            sub = init.parent.relative_to(src / folder).parts
+            inside = "/".join([*package.split("."), *sub, "__init__.py"])
+            assert inside in names, f"{inside} is not in {wheel.name} (pyproject.toml's packages)"
     for shipped in (
         "polyhop/configs/robots/archer.yaml",
         "polyhop/configs/planner/default.yaml",
@@ -110,6 +142,7 @@ def test_the_wheel_runs_from_any_directory(tmp_path: Path) -> None:
         "XDG_CACHE_HOME": str(tmp_path / "cache"),  # the graph cache, fresh
     }
     py = [sys.executable]
+    polyhop = py + ["-c", _RUNNER, str(target)]  # python -m polyhop, from the wheel only
 
     where = json.loads(
         _run(
@@ -126,17 +159,17 @@ def test_the_wheel_runs_from_any_directory(tmp_path: Path) -> None:
     for path in where:  # the import is the wheel's, not the editable install's checkout
         assert Path(path).resolve().is_relative_to(target.resolve()), (path, target)
 
+    # the real `python -m polyhop` once (the editable install's hook left in place), then the runner
     version = _run(py + ["-m", "polyhop", "--version"], cwd=cwd, env=env).strip()
+    assert _run(polyhop + ["--version"], cwd=cwd, env=env).strip() == version
     (info,) = target.glob("polyhop-*.dist-info")
     meta = (info / "METADATA").read_text()
     assert f"polyhop {re.search(r'^Version: (.+)$', meta, re.M).group(1)}" == version
     assert re.search(r"^License-Expression: Apache-2.0$", meta, re.M)
 
     scenario = target / "polyhop" / "configs" / "scenarios" / "forest-small.yaml"
-    out = _run(
-        py + ["-m", "polyhop", "plan", str(scenario), "--out", "plan.json"], cwd=cwd, env=env
-    )
+    out = _run(polyhop + ["plan", str(scenario), "--out", "plan.json"], cwd=cwd, env=env)
     doc = json.loads((cwd / "plan.json").read_text())
     assert doc["status"] == "ok", out
     # the graph's service configs, spelled configs/..., resolve to the wheel's from here
-    _run(py + ["-m", "polyhop", "graph", "--check"], cwd=cwd, env=env)
+    _run(polyhop + ["graph", "--check"], cwd=cwd, env=env)
