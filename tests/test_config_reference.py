@@ -17,7 +17,7 @@ import json
 from pathlib import Path
 
 import pytest
-from jsonschema import Draft202012Validator
+from jsonschema import Draft7Validator, Draft202012Validator
 
 from polyhop.cli import main
 from polyhop.config import ConfigError, config_to_dict, load_dataclass, parse_yaml
@@ -84,6 +84,7 @@ def test_every_shipped_config_file_validates_against_its_schema(path):
         )
         return
     data = parse_yaml(path.read_text(encoding="utf-8"))
+    assert not list(Draft7Validator(ref.json_schema(doc.kind)).iter_errors(data)), "draft-07"
     errors = [
         f"{list(e.absolute_path)}: {e.message}" for e in _validator(doc.kind).iter_errors(data)
     ]
@@ -157,6 +158,8 @@ def test_what_the_loader_accepts_the_schema_accepts(kind, text):
     _load(kind, data)
     errors = [e.message for e in _validator(kind).iter_errors(data)]
     assert not errors, errors
+    # an editor that reads the schema by draft-07's rules (VS Code's YAML extension) agrees
+    assert not [e.message for e in Draft7Validator(ref.json_schema(kind)).iter_errors(data)]
 
 
 # ------------------------------------------------------------------------------ the walk
@@ -210,6 +213,14 @@ def test_the_docs_name_every_key():
 
 
 # ------------------------------------------------------------------------------ the CLI
+
+
+def test_config_schema_help_names_every_kind_of_file(capsys):
+    with pytest.raises(SystemExit):
+        main(["config", "schema", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for d in ref.documents():  # the names of services and link types: in the error message
+        assert d.kind.split()[0] in text, f"`polyhop config schema --help` lacks {d.kind!r}"
 
 
 def test_config_schema_writes_the_schema(tmp_path, capsys):

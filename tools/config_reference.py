@@ -583,9 +583,11 @@ source, the unit follows from the field name's suffix (the code's naming rule: `
 default is the one in context (a section's defaults as its parent sets them).
 
 **Editors.** `polyhop config schema --kind KIND --out FILE` writes a JSON Schema (draft 2020-12)
-of a file kind (`robot`, `planner`, `perception`, `service NAME`, `link TYPE`), generated from
-the same dataclasses, for completion and validation, e.g. in VS Code with the YAML extension
-(`.vscode/settings.json`; write the schemas there first):
+of a kind of file, generated from the same dataclasses, for completion and validation, e.g. in
+VS Code with the YAML extension (`.vscode/settings.json`; write the schemas there first). Kinds:
+{kinds}. The extension reads schemas by draft-07's rules; these use no keyword whose meaning
+differs between the two drafts, so it checks the same (it skips only `prefixItems`, the item
+types of a fixed-length list of mixed types).
 
 ```json
 "yaml.schemas": {{
@@ -695,7 +697,9 @@ def render_markdown() -> str:
     """The text of ``docs/configuration.md``."""
     docs = documents()
     contents = "\n".join(f"* [{d.title}](#{_anchor(d.title)}): `{d.kind}`" for d in docs)
-    out = [HEADER.format(regenerate=REGENERATE, contents=contents).rstrip("\n")]
+    heads = (d.kind.split()[0] + (" NAME" if " " in d.kind else "") for d in docs)
+    kinds = ", ".join(f"`{k}`" for k in dict.fromkeys(heads))
+    out = [HEADER.format(regenerate=REGENERATE, contents=contents, kinds=kinds).rstrip("\n")]
     for d in docs:
         section = walk(d.cls)
         out += ["", f"## {d.title}", ""]
@@ -744,12 +748,13 @@ def _plain_schema(tp: Any) -> dict[str, Any]:
     if origin is tuple or tp is tuple:
         if not args or (len(args) == 2 and args[1] is Ellipsis):
             return {"type": "array", "items": _hint_schema(args[0]) if args else {}}
-        return {
-            "type": "array",
-            "prefixItems": [_hint_schema(a) for a in args],
-            "items": False,
-            "minItems": len(args),
-        }
+        # maxItems, not `items: false`: draft-07 readers (VS Code's YAML extension) take a
+        # boolean `items` as "no items" and skip prefixItems; the lengths mean the same to both
+        prefix = [_hint_schema(a) for a in args]
+        s: dict[str, Any] = {"type": "array", "prefixItems": prefix}
+        if all(p == prefix[0] for p in prefix):  # [float, float, float]: draft-07 checks them
+            s["items"] = prefix[0]
+        return {**s, "minItems": len(args), "maxItems": len(args)}
     if origin is list or tp is list:
         return {"type": "array", "items": _hint_schema(args[0]) if args else {}}
     if origin is dict or tp is dict:

@@ -20,8 +20,9 @@ from pathlib import Path
 
 SCHEMA_DOC = """Write the JSON Schema (draft 2020-12) of one kind of config file to --out (or
 stdout), generated from its dataclass: every key with its type, default and meaning; unknown
-keys are refused, as the loader refuses them. Kinds: robot, planner, perception, service NAME
-(planner, mpc, control, sim, viz, perception), link TYPE (fake, udp, mujoco).
+keys are refused, as the loader refuses them. Kinds: robot, planner, perception, site,
+service NAME (a `polyhop service` name), link TYPE (a robot link type: udp, ...); an unknown
+kind's message lists them all.
 
   polyhop config schema --kind robot --out .vscode/robot.schema.json
   polyhop config schema --kind service planner
@@ -59,7 +60,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         nargs="+",
         required=True,
         metavar=("KIND", "NAME"),
-        help="robot | planner | perception | service NAME | link TYPE",
+        help="robot | planner | perception | site | service NAME | link TYPE",
     )
     s.add_argument("--out", type=Path, default=None, help="schema file to write (default stdout)")
     s.set_defaults(func=run_schema)
