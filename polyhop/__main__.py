@@ -3,9 +3,10 @@ environment without the ``polyhop`` script on ``PATH``."""
 
 import signal
 import sys
+from types import FrameType
 
 
-def _quiet_interrupt(signum, frame) -> None:
+def _quiet_interrupt(signum: int, frame: FrameType | None) -> None:
     """Ctrl-C during the imports: exit 130 with one line, not a traceback."""
     print("polyhop: interrupted", file=sys.stderr)
     sys.exit(130)
