@@ -9,7 +9,7 @@ OUT    ?= out
 # Headless rendering for MuJoCo (used by the sim parts); harmless elsewhere.
 export MUJOCO_GL ?= egl
 
-.PHONY: venv demo demo-plan test lint bench clean
+.PHONY: venv demo demo-plan test lint typecheck bench clean
 
 venv: $(STAMP)
 
@@ -37,11 +37,17 @@ test: venv
 	$(PY) -m pytest -q -n 2 tests --ignore=tests/integration
 	$(PY) -m pytest -q tests/integration
 
-# ruff's lint rules and format, and the import layers (pyproject.toml); all also run in `make test`
+# ruff's lint rules and format, the import layers and the types (mypy: the package, planning and
+# control strict; pyproject.toml); all also run in `make test`. import-linter and mypy run on a
+# copy of the sources in the installed layout (tests/test_architecture.py), which they need.
 lint: venv
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(PY) -m pytest -q tests/test_architecture.py
+
+# mypy alone (its cache in .pytest_cache: the first run takes about a minute, later ones seconds)
+typecheck: venv
+	$(PY) -m pytest -q tests/test_architecture.py -k mypy
 
 bench: venv
 	mkdir -p $(OUT)
