@@ -41,7 +41,8 @@ class Sampleable(Protocol):
 
     def evaluate(self, t: NDArray[np.float64], derivative: int = 0) -> _F64:
         """``(n, 2)`` derivative of the position at the times ``t`` (the judge's are
-        ``(n,)`` float64), seconds from the trajectory's start."""
+        ``(n,)`` float64), seconds on the trajectory's clock: from its start, plus its
+        ``t0_s`` where it has one (:class:`~polyhop.planning.trajectory.BezierTrajectory`)."""
         ...
 
 
@@ -119,6 +120,11 @@ def judge(
     import shapely  # the bench and dev extras; see the module docstring
 
     T = float(trajectory.duration_s)
+    t0 = float(getattr(trajectory, "t0_s", 0.0))  # a trajectory that knows its start time
+
+    def at(times: _F64, derivative: int = 0) -> _F64:
+        return trajectory.evaluate(t0 + times, derivative)
+
     failures: list[str] = []
     if not np.isfinite(T) or T <= 0:
         return Judgement(
@@ -138,12 +144,10 @@ def judge(
         )
     # sample times: first coarse, to find the speed, then fine enough for max_step_m
     coarse = np.linspace(0.0, T, 2001)
-    speed = float(np.abs(trajectory.evaluate(coarse, 1)).max()) * np.sqrt(2.0)
+    speed = float(np.abs(at(coarse, 1)).max()) * np.sqrt(2.0)
     n = int(min(max(2001, np.ceil(1.5 * speed * T / max_step_m) + 1), 2_000_000))
     t = np.linspace(0.0, T, n)
-    p = trajectory.evaluate(t)
-    v = trajectory.evaluate(t, 1)
-    a = trajectory.evaluate(t, 2)
+    p, v, a = at(t), at(t, 1), at(t, 2)
     steps = np.hypot(*np.diff(p, axis=0).T)
     length = float(steps.sum())
     if steps.max(initial=0.0) > max_step_m * 1.0001:  # the speed estimate missed a peak
@@ -189,8 +193,8 @@ def judge(
     if b.size:
         eps = 1e-11 * max(T, 1.0)
         lo, hi = np.clip(b - eps, 0, T), np.clip(b + eps, 0, T)
-        pj = float(np.abs(trajectory.evaluate(hi) - trajectory.evaluate(lo)).max())
-        vj = float(np.abs(trajectory.evaluate(hi, 1) - trajectory.evaluate(lo, 1)).max())
+        pj = float(np.abs(at(hi) - at(lo)).max())
+        vj = float(np.abs(at(hi, 1) - at(lo, 1)).max())
         # what the derivatives themselves move over 2 eps is far below tol
         if pj > tol:
             failures.append(f"position jumps {pj:.3g} m at a piece boundary")

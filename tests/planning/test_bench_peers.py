@@ -286,3 +286,15 @@ def test_peer_time_limits():
     for bad in ("x", "gcs=3", "0"):
         with pytest.raises(ValueError):
             f(bad)
+
+
+def test_the_judge_reads_a_trajectory_on_its_own_clock():
+    """A BezierTrajectory started at t0_s is judged exactly as the same curve from 0."""
+    from polyhop.planning.trajectory import BezierTrajectory
+
+    x = np.array([[0.5, 0.5, 0.0, 0.0], [1.5, 1.0, 0.3, 0.1], [3.5, 3.5, 0.0, 0.0]])
+    curve = BezierTrajectory.from_states(x, 8.0)
+    at_zero, later = _judge(curve), _judge(curve.starting_at(123.4))
+    assert at_zero.length_m == pytest.approx(later.length_m, rel=1e-9)
+    assert at_zero.failures == later.failures
+    assert later.max_speed_mps == pytest.approx(at_zero.max_speed_mps, rel=1e-9)
