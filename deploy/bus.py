@@ -10,6 +10,20 @@
 * **Keys**: ``polyhop/<robot>/<kind>`` and ``polyhop/<robot>/status/<service>``.
 * **Publishing**: :class:`TypedPublisher` numbers its messages (``Header.seq``), encodes them and
   puts with congestion control *drop*, so a slow subscriber can never block a loop.
+* **Encodings**: every put carries an explicit zenoh encoding that names the message kind and
+  its schema version, ``application/octet-stream;polyhop/<kind>/v<VERSION>``
+  (:func:`encoding_for`: zenoh's predefined ``application/octet-stream`` with the schema
+  ``polyhop/state/v2``, so what is on the wire is one id and a short string). It says before
+  any byte is parsed what the payload is, to a receiver and to anything that only looks at the
+  bus (a recorder, ``z_sub``, a zenoh storage). The payload's own header says the same
+  (``CODE``, ``VERSION``; :mod:`polyhop.deploy.messages`) and stays the authority: the
+  encoding is checked before the payload is parsed, the header while it is, and a message
+  has to pass both. :meth:`Inbox.feed` drops a message whose encoding names another kind, a
+  version this build does not read, or is not a polyhop encoding at all (counted in
+  ``dropped.<kind>`` and, by reason, ``drop_reason.<kind>.encoding_kind`` /
+  ``.encoding_version`` / ``.encoding``; logged once per kind and reason). A put with no
+  encoding (zenoh's default ``zenoh/bytes``: a raw ``session.put``) is checked by its header
+  alone and counted ``unlabelled.<kind>``.
 * **Receiving**: :class:`Inbox` decodes on zenoh's thread and keeps the latest value of each
   input with its receive time. A service reads it at its own rate and never waits. A bad
   payload is dropped, counted (``dropped.<kind>``) and logged once per kind.
@@ -22,6 +36,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import re
@@ -40,6 +55,9 @@ __all__ = [
     "load_profile",
     "load_profile_text",
     "key_for",
+    "encoding_for",
+    "check_encoding",
+    "DEFAULT_ENCODING",
     "Bus",
     "TypedPublisher",
     "Inbox",
@@ -213,6 +231,56 @@ def load_profile_text(text: str, name: str, where: str = "<text>") -> BusProfile
     return BusProfile(name=name, text=text, listen=listen, tls_dir=tls_dir)
 
 
+#: The zenoh encoding every polyhop message is put with: zenoh's predefined
+#: ``application/octet-stream`` and, as its schema, ``polyhop/<kind>/v<VERSION>``.
+ENCODING_MIME = "application/octet-stream"
+SCHEMA_PREFIX = "polyhop/"
+#: What zenoh reports for a put that gave no encoding (``str(zenoh.Encoding.ZENOH_BYTES)``).
+DEFAULT_ENCODING = "zenoh/bytes"
+
+
+@functools.cache
+def encoding_for(kind: Union[str, type[Message]]) -> str:
+    """The encoding of ``kind``'s messages on the bus, e.g.
+    ``application/octet-stream;polyhop/state/v2`` (``zenoh.Encoding(text)`` of it is
+    ``Encoding.APPLICATION_OCTET_STREAM.with_schema("polyhop/state/v2")``)."""
+    cls = kind_of(kind)
+    return f"{ENCODING_MIME};{SCHEMA_PREFIX}{cls.KIND}/v{cls.VERSION}"
+
+
+def check_encoding(kind: Union[str, type[Message]], encoding: str) -> Optional[MessageError]:
+    """Whether a sample's encoding (its text, ``str(sample.encoding)``) may carry a ``kind``
+    message: ``None`` if it is ``kind``'s (or the encoding-less default), else the
+    :class:`~polyhop.deploy.messages.MessageError` to drop it with (``reason``
+    ``encoding_kind``: it names another kind; ``encoding_version``: a schema version this
+    build does not read; ``encoding``: not a polyhop encoding)."""
+    cls = kind_of(kind)
+    if encoding == DEFAULT_ENCODING or encoding == encoding_for(cls):
+        return None
+    mime, _, schema = encoding.partition(";")
+    if mime != ENCODING_MIME or not schema.startswith(SCHEMA_PREFIX):
+        return MessageError(
+            cls.KIND,
+            "encoding",
+            f"encoding {encoding!r} is not a polyhop message's ({encoding_for(cls)!r})",
+            "encoding",
+        )
+    named, _, version = schema[len(SCHEMA_PREFIX) :].partition("/v")
+    if named != cls.KIND:
+        return MessageError(
+            cls.KIND,
+            "encoding_kind",
+            f"encoding {encoding!r} says it is a {named!r} message, not {cls.KIND!r}",
+            "encoding",
+        )
+    return MessageError(
+        cls.KIND,
+        "encoding_version",
+        f"encoding {encoding!r}: schema version {version!r}, this build reads {cls.VERSION}",
+        "encoding",
+    )
+
+
 def key_for(robot: str, kind: str, sub: Optional[str] = None) -> str:
     """``polyhop/<robot>/<kind>[/<sub>]``; ``sub`` may be ``*`` for a subscription."""
     for what, v in (("robot", robot), ("kind", kind)):
@@ -224,43 +292,60 @@ def key_for(robot: str, kind: str, sub: Optional[str] = None) -> str:
 
 
 class DropLog:
-    """Counts dropped messages per kind and logs the first of each kind (then only counts)."""
+    """Counts dropped messages per kind and logs the first of each kind (then only counts).
+
+    A drop given a ``reason`` (the encoding checks) is also counted per reason
+    (``drop_reason.<kind>.<reason>``, outside ``dropped.*`` so that a sum of those stays the
+    number of messages) and logged once per kind and reason.
+    """
 
     def __init__(self, owner: str) -> None:
         self.owner = owner
         self.counts: dict[str, int] = {}
+        self.reasons: dict[tuple[str, str], int] = {}
+        self._logged: set[tuple[str, Optional[str]]] = set()
         self._lock = threading.Lock()
 
-    def drop(self, kind: str, err: Exception) -> None:
+    def drop(self, kind: str, err: Exception, reason: Optional[str] = None) -> None:
         with self._lock:
-            n = self.counts.get(kind, 0) + 1
-            self.counts[kind] = n
-        if n == 1:
+            self.counts[kind] = self.counts.get(kind, 0) + 1
+            if reason is not None:
+                self.reasons[(kind, reason)] = self.reasons.get((kind, reason), 0) + 1
+            first = (kind, reason) not in self._logged
+            self._logged.add((kind, reason))
+        if first:
             log.warning(
                 "%s: dropped a bad %s message (%s); further ones are only counted "
-                "(status counter dropped.%s)",
+                "(status counter dropped.%s%s)",
                 self.owner,
                 kind,
                 err,
                 kind,
+                f", drop_reason.{kind}.{reason}" if reason is not None else "",
             )
 
     def counters(self) -> dict[str, int]:
         with self._lock:
-            return {f"dropped.{k}": v for k, v in self.counts.items()}
+            out = {f"dropped.{k}": v for k, v in self.counts.items()}
+            out.update({f"drop_reason.{k}.{r}": v for (k, r), v in self.reasons.items()})
+            return out
 
 
 class TypedPublisher:
     """Publishes one message kind on one key; assigns ``Header.seq``, ``stamp_ns`` and
     ``run_id``."""
 
-    def __init__(self, publisher, key: str, kind: type[Message], run_id: int = 0) -> None:
+    def __init__(
+        self, publisher, key: str, kind: type[Message], run_id: int = 0, encoding=None
+    ) -> None:
         self._pub = publisher
         self.key = key
         self.kind = kind
         self.run_id = int(run_id)
         self.seq = 0
         self.sent = 0
+        #: what every put carries (a ``zenoh.Encoding``; its text is :func:`encoding_for`)
+        self.encoding = encoding if encoding is not None else encoding_for(kind)
 
     def header(self) -> Header:
         """The header for the next message (call once per message)."""
@@ -279,7 +364,7 @@ class TypedPublisher:
     def put(self, msg: Message) -> None:
         if not isinstance(msg, self.kind):
             raise TypeError(f"{self.key} publishes {self.kind.__name__}, got {type(msg).__name__}")
-        self._pub.put(encode(msg))
+        self._pub.put(encode(msg), encoding=self.encoding)
         self.sent += 1
 
     def close(self) -> None:
@@ -354,6 +439,7 @@ class Inbox:
         self._bucket: dict[str, list[float]] = {}  # input -> [tokens, last refill (monotonic)]
         self._rate: dict[str, float] = {}
         self.rate_dropped: dict[str, int] = {}
+        self.unlabelled: dict[str, int] = {}  # input -> messages put without an encoding
 
     def _admit(self, name: str, now: float) -> bool:
         """Token bucket of one input: whether one more message may be decoded now."""
@@ -392,8 +478,15 @@ class Inbox:
         if on_message is not None:
             self._hooks[name] = on_message
 
-    def feed(self, name: str, payload: bytes, subkey: str = "") -> Optional[Message]:
+    def feed(
+        self, name: str, payload: bytes, subkey: str = "", encoding: Optional[str] = None
+    ) -> Optional[Message]:
         """Decode and store one payload (the zenoh callback; also used by tests).
+
+        Args:
+            encoding: the sample's zenoh encoding as text (``str(sample.encoding)``), checked
+                with :func:`check_encoding` before the payload is decoded; ``None``: not
+                checked (a payload handed over directly, not from the bus).
 
         Returns:
             The message, or ``None`` if it was dropped. Never raises for bad bytes.
@@ -401,8 +494,15 @@ class Inbox:
         kind = self._kind[name]
         with self._lock:
             admitted = self._admit(name, time.monotonic())
+            if admitted and encoding == DEFAULT_ENCODING:
+                self.unlabelled[name] = self.unlabelled.get(name, 0) + 1
         if not admitted:
             return None
+        if encoding is not None:
+            bad = check_encoding(kind, encoding)
+            if bad is not None:
+                self.drops.drop(kind.KIND, bad, bad.reason)
+                return None
         try:
             msg = decode(kind, payload)
         except MessageError as e:
@@ -463,6 +563,7 @@ class Inbox:
             }
         out.update(self.drops.counters())
         out.update({f"dropped.rate.{n}": c for n, c in self.rate_dropped.items()})
+        out.update({f"unlabelled.{n}": c for n, c in self.unlabelled.items()})
         return out
 
 
@@ -579,7 +680,7 @@ class Bus:
             priority=zenoh.Priority.REAL_TIME if realtime else zenoh.Priority.DATA,
             express=realtime,
         )
-        tp = TypedPublisher(pub, key, cls, self.run_id)
+        tp = TypedPublisher(pub, key, cls, self.run_id, zenoh.Encoding(encoding_for(cls)))
         self._pubs.append(tp)
         return tp
 
@@ -608,9 +709,10 @@ class Bus:
             subkey = k[len(prefix) :] if sub == "*" and k.startswith(prefix) else ""
             try:
                 payload = sample.payload.to_bytes()
-            except Exception as e:  # pragma: no cover - zenoh always gives bytes
+                encoding = str(sample.encoding)
+            except Exception as e:  # pragma: no cover - zenoh always gives both
                 inbox.drops.drop(cls.KIND, e)
                 return
-            inbox.feed(name, payload, subkey)
+            inbox.feed(name, payload, subkey, encoding)
 
         self._subs.append(self.session.declare_subscriber(key, callback))

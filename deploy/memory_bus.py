@@ -7,9 +7,12 @@ that numbers, stamps and encodes every message, the :class:`Inbox` that decodes,
 (rate limit), validates, filters by run and keeps the latest value, the wildcard sub-key logic
 of ``subscribe`` and ``close`` are the real bus's own code, unchanged. Only :meth:`Bus.open`
 differs: instead of a zenoh session it attaches a :class:`MemorySession` of a
-:class:`MemoryNetwork`, which carries the encoded bytes from every ``put`` to every subscriber
-whose key expression matches (zenoh's ``*`` and ``**`` chunk wildcards), like a zenoh
-network of peers with nothing on the wire.
+:class:`MemoryNetwork`, which carries the encoded bytes and the zenoh encoding of every ``put``
+(its text, e.g. ``application/octet-stream;polyhop/state/v2``; ``zenoh/bytes`` for a put
+without one, as zenoh reports it) to every subscriber whose key expression matches (zenoh's
+``*`` and ``**`` chunk wildcards), like a zenoh network of peers with nothing on the wire. A
+subscriber's sample has ``key_expr``, ``payload`` and ``encoding``, so the inbox's encoding
+check runs on the memory bus as on zenoh.
 
 Why it lives in ``deploy/`` and not among the tests: it is the second transport of one
 interface, not a stub. It is small, has no test-only dependency, uses the bus's one private
@@ -39,7 +42,7 @@ import logging
 import threading
 from typing import Callable, Optional, Union
 
-from polyhop.deploy.bus import Bus, BusError, BusProfile
+from polyhop.deploy.bus import DEFAULT_ENCODING, Bus, BusError, BusProfile
 from polyhop.deploy.messages import Message, decode, kind_of
 
 __all__ = ["MemoryNetwork", "MemorySession", "MemoryBus", "Recorder", "key_matches"]
@@ -79,13 +82,20 @@ class _Payload:
 
 
 class _Sample:
-    """What a subscriber callback gets (the two attributes of a ``zenoh.Sample`` the bus reads)."""
+    """What a subscriber callback gets (the attributes of a ``zenoh.Sample`` the bus reads;
+    ``encoding`` as its text, what ``str(sample.encoding)`` gives on zenoh)."""
 
-    __slots__ = ("key_expr", "payload")
+    __slots__ = ("key_expr", "payload", "encoding")
 
-    def __init__(self, key: str, data: bytes) -> None:
+    def __init__(self, key: str, data: bytes, encoding: str = DEFAULT_ENCODING) -> None:
         self.key_expr = key
         self.payload = _Payload(data)
+        self.encoding = encoding
+
+
+def _encoding_text(encoding) -> Optional[str]:
+    """A ``zenoh.Encoding`` or its text as text (``None`` stays ``None``)."""
+    return None if encoding is None else str(encoding)
 
 
 class _Matching:
@@ -106,18 +116,25 @@ class _Subscriber:
 
 
 class _Publisher:
-    """A declared publisher: ``put(bytes)``, ``matching_status``, ``undeclare()``."""
+    """A declared publisher: ``put(bytes, encoding=...)``, ``matching_status``,
+    ``undeclare()``."""
 
     def __init__(self, session: "MemorySession", key: str, qos: dict) -> None:
         self.session = session
         self.key = key
-        self.qos = qos  # congestion_control, priority, express as the bus asked for them
+        # congestion_control, priority, express (and an encoding) as the bus asked for them
+        self.qos = qos
         self.closed = False
 
-    def put(self, payload: bytes) -> None:
+    def put(self, payload: bytes, *, encoding=None) -> None:
+        """As zenoh's: the put's own encoding, else the publisher's, else ``zenoh/bytes``."""
         if self.closed:
             raise BusError(f"publisher {self.key} is undeclared")
-        self.session.put(self.key, payload)
+        self.session.put(
+            self.key,
+            payload,
+            encoding=encoding if encoding is not None else self.qos.get("encoding"),
+        )
 
     @property
     def matching_status(self) -> _Matching:
@@ -152,10 +169,12 @@ class MemorySession:
         self.network._add(sub)
         return sub
 
-    def put(self, key: str, payload: Union[bytes, bytearray, memoryview]) -> None:
-        """Put raw bytes on ``key`` (also what a misbehaving or foreign sender would do)."""
+    def put(self, key: str, payload: Union[bytes, bytearray, memoryview], *, encoding=None) -> None:
+        """Put raw bytes on ``key`` (also what a misbehaving or foreign sender would do), with
+        ``encoding`` (a ``zenoh.Encoding`` or its text; ``None``: zenoh's default
+        ``zenoh/bytes``)."""
         self._require_open()
-        self.network.deliver(key, bytes(payload))
+        self.network.deliver(key, bytes(payload), _encoding_text(encoding) or DEFAULT_ENCODING)
 
     def close(self) -> None:
         if not self.closed:
@@ -175,7 +194,7 @@ class MemoryNetwork:
         self.immediate = immediate
         self._lock = threading.RLock()
         self._subs: list[_Subscriber] = []
-        self._queue: collections.deque[tuple[str, bytes]] = collections.deque()
+        self._queue: collections.deque[tuple[str, bytes, str]] = collections.deque()
         self.puts = 0  # payloads put
         self.deliveries = 0  # callbacks run
         self.callback_errors = 0  # callbacks that raised (logged, never seen by the publisher)
@@ -193,13 +212,13 @@ class MemoryNetwork:
         with self._lock:
             return any(key_matches(s.expr, key) for s in self._subs)
 
-    def deliver(self, key: str, payload: bytes) -> None:
+    def deliver(self, key: str, payload: bytes, encoding: str = DEFAULT_ENCODING) -> None:
         with self._lock:
             self.puts += 1
             if not self.immediate:
-                self._queue.append((key, payload))
+                self._queue.append((key, payload, encoding))
                 return
-        self._deliver(key, payload)
+        self._deliver(key, payload, encoding)
 
     def flush(self) -> int:
         """Deliver every queued put, in order (also those put by the callbacks meanwhile);
@@ -209,8 +228,8 @@ class MemoryNetwork:
             with self._lock:
                 if not self._queue:
                     return n
-                key, payload = self._queue.popleft()
-            self._deliver(key, payload)
+                key, payload, encoding = self._queue.popleft()
+            self._deliver(key, payload, encoding)
             n += 1
 
     @property
@@ -219,7 +238,7 @@ class MemoryNetwork:
         with self._lock:
             return len(self._queue)
 
-    def _deliver(self, key: str, payload: bytes) -> None:
+    def _deliver(self, key: str, payload: bytes, encoding: str) -> None:
         with self._lock:
             targets = [s for s in self._subs if key_matches(s.expr, key)]
         for s in targets:
@@ -228,7 +247,7 @@ class MemoryNetwork:
                     continue
                 self.deliveries += 1
             try:
-                s.callback(_Sample(key, payload))
+                s.callback(_Sample(key, payload, encoding))
             except Exception:  # zenoh logs a callback's exception; the publisher never sees it
                 with self._lock:
                     self.callback_errors += 1
@@ -255,17 +274,20 @@ class Recorder:
 
     Attributes:
         samples: ``(key, payload bytes)`` in delivery order.
+        encodings: each sample's encoding (its text), in the same order.
     """
 
     def __init__(self, expr: str) -> None:
         self.expr = expr
         self.samples: list[tuple[str, bytes]] = []
+        self.encodings: list[str] = []
         self._decoded: dict[type[Message], list[Message]] = {}  # kind -> samples decoded so far
         self._lock = threading.Lock()
 
     def _on_sample(self, sample) -> None:
         with self._lock:
             self.samples.append((str(sample.key_expr), sample.payload.to_bytes()))
+            self.encodings.append(str(sample.encoding))
 
     def __len__(self) -> int:
         with self._lock:
@@ -284,6 +306,7 @@ class Recorder:
     def clear(self) -> None:
         with self._lock:
             self.samples.clear()
+            self.encodings.clear()
             self._decoded.clear()
 
 
