@@ -312,8 +312,7 @@ def argv_for(command: str, run: Run, files: dict[str, str]) -> list[str]:
     """The argument list a README command line runs as (see the module docstring).
 
     Raises:
-        ValueError: a placeholder without a value, or an optional part with ``|`` or ``...``
-            that the entry does not decide.
+        ValueError: a placeholder the entry gives no value, an unclosed ``[``.
     """
     words: list[str] = []
     for item in _items(command.split()[1:]):
@@ -600,7 +599,11 @@ def test_every_readme_command_runs(tmp_path, monkeypatch, capsys, caplog):
         if run.needs and shutil.which(run.needs) is None:
             timings.append(f"  skipped (no {run.needs}): {c.text}")
             continue
-        argv = argv_for(c.text, run, files)
+        try:
+            argv = argv_for(c.text, run, files)
+        except ValueError as e:
+            failures.append(f"README.md:{c.line}: `{c.text}`: {e}")
+            continue
         t0 = time.monotonic()
         if run.process:
             code, out = _in_a_process(argv, TIMEOUT_S)
