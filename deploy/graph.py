@@ -94,7 +94,7 @@ class LivenessSpec:
 class ServiceSpec:
     name: str
     command: tuple[str, ...]
-    configs: dict[str, str]  # mode -> config path (repo-relative)
+    configs: dict[str, str]  # mode -> config path (configs/...: resources.resolve_path)
     modes: tuple[str, ...]
     scenario: tuple[str, ...]  # the modes in which it needs --scenario (the scenario file)
     inputs: dict[str, InputSpec]
