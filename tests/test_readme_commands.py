@@ -17,7 +17,9 @@ command must match an entry (the longest command prefix wins) of
 * :data:`HELP_ONLY`: ``--help`` must work and the README's line must parse; each says why it
   is not run (a benchmark or a training run that takes minutes, the real robot).
 
-A README command with no entry fails, and so does an entry that matches no README command
+The README is read with a few regular expressions (fenced blocks, pipe tables, code spans: the
+subset it uses) rather than a Markdown parser such as markdown-it-py, which the project does not
+otherwise need. A README command with no entry fails, and so does an entry that matches no README command
 (renamed in the README: update the entry). The inline ``polyhop ...`` spans of the prose and the
 options named in a table row's other cells are checked too: the command exists and has every
 option named. The whole-stack runs (``polyhop up`` without ``--check``) are
@@ -330,13 +332,13 @@ def argv_for(command: str, run: Run, files: dict[str, str]) -> list[str]:
             if w not in run.values:
                 raise ValueError(f"placeholder {w}: give it a value in the RUN entry")
             w = run.values[w]
-        argv.append(w.format(**files))
+        argv.append(w.format_map(files))
     for option, value in run.set.items():
         if option in argv:
             argv[argv.index(option) + 1] = value
         else:
             argv += [option, value]
-    return argv + [a.format(**files) for a in run.extra]
+    return argv + [a.format_map(files) for a in run.extra]
 
 
 def _help_argv(command: str) -> list[str]:
@@ -450,6 +452,23 @@ def test_the_readme_names_only_files_that_exist():
             if not (list(REPO.glob(w)) if "*" in w else (REPO / w).exists()):
                 missing.append(f"README.md:{n}: {w}")
     assert not missing, "\n".join(missing)
+
+
+@pytest.fixture(scope="module")
+def names(tmp_path_factory) -> dict[str, str]:
+    """The entries' ``{name}`` values, for parsing only."""
+    return _inputs(tmp_path_factory.mktemp("names"))
+
+
+@pytest.mark.parametrize("command", COMMANDS, ids=[c.text for c in COMMANDS])
+def test_every_readme_command_takes_v_as_the_readme_says(command, names):
+    """ "All commands accept `-v` / `-vv`": after the command's own arguments too."""
+    from polyhop.cli import verbosity
+
+    entry = _entry(command.text, RUN)
+    argv = argv_for(command.text, RUN[entry], names) if entry else _help_argv(command.text)
+    args = _parser().parse_args([*argv, "-vv"])
+    assert verbosity(args) == 2
 
 
 HELP_COMMANDS = [c for c in COMMANDS if _entry(c.text, HELP_ONLY) and not _entry(c.text, RUN)]
