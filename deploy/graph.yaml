@@ -162,3 +162,22 @@ services:
     outputs: {}
     restart: {policy: on-failure, max_restarts: 2, backoff_s: 0.1}
     liveness: {heartbeat_timeout_s: 15.0}    # below the FIFO services: a busy machine starves it
+
+  # ROS 2 topics over rmw_zenoh (docs/ros2.md): odometry, tf, obstacles as markers, the graph
+  # path and the reference as paths, to a ROS 2 machine's zenoh router; rviz goals back in
+  ros2:
+    command: [polyhop, service, ros2]
+    config: configs/services/ros2.yaml
+    modes: [sim, hardware, replay]
+    optional: true          # polyhop up --ros2 (or any --set ros2.KEY=VALUE)
+    scenario: false
+    inputs:
+      state: {from: control/state, type: State, delivery: latest, timeout_s: 2.0}
+      obstacles: {from: {sim: sim/obstacles, hardware: perception/obstacles, replay: perception/obstacles}, type: Obstacles,
+                  delivery: latest, timeout_s: 2.0}
+      graph_path: {from: planner/graph_path, type: GraphPath, delivery: latest, timeout_s: 2.0}
+      reference: {from: mpc/reference, type: Reference, delivery: latest, timeout_s: 2.0}
+    outputs:
+      goal: {type: Goal, rate_hz: 0}    # a goal from rviz (goal_pose), repeated until answered
+    restart: {policy: on-failure, max_restarts: 2, backoff_s: 0.1}
+    liveness: {heartbeat_timeout_s: 15.0}    # normal scheduling, like viz: below the chain

@@ -21,6 +21,7 @@ SERVICES: dict[str, str] = {
     "viz": "polyhop.deploy.viz_service:VizService",
     "perception": "polyhop.deploy.perception_service:PerceptionService",
     "record": "polyhop.deploy.record_service:RecordService",
+    "ros2": "polyhop.deploy.ros2_service:Ros2Service",
 }
 
 #: The source checkout this module runs from, for the tests and dev tools that use the

@@ -152,6 +152,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "RUN_DIR/bus.mcap (MCAP; `polyhop replay --bus RUN_DIR/bus.mcap` plays it back; "
         "docs/deploy.md, Recording the bus)",
     )
+    p.add_argument(
+        "--ros2",
+        action="store_true",
+        help="also run the ros2 service: odometry, tf, obstacles and paths as ROS 2 topics over "
+        "rmw_zenoh, goals from rviz's goal_pose (docs/ros2.md); any --set ros2.KEY=VALUE or "
+        "--config ros2=PATH turns it on too",
+    )
     add_stack_args(p)
     p.set_defaults(func=run, zenoh=None)
 
@@ -355,6 +362,12 @@ def _run(args: argparse.Namespace, state: dict) -> int:
         graph = _with_configs(graph, args.configs, args.mode)
         if args.record_bus:
             graph = graph.enabling("record")
+        if (
+            args.ros2
+            or any(o.startswith("ros2.") for o in args.overrides)
+            or any(c.startswith("ros2=") for c in args.configs)
+        ):
+            graph = graph.enabling("ros2")
     except (ValueError, GraphError) as e:
         log.error("%s", e)
         return 2
