@@ -284,8 +284,9 @@ class PlannerService(Service):
         if not changed and now_s - self._last_pub < self.config.republish_s:
             return
         if self.goal is None and self._candidate is None:
-            # nothing to plan to yet (a site config without a goal): said every republish_s
-            # (a change cannot be planned either); control hops in place
+            # nothing to plan to yet (a site config without a goal): said every republish_s;
+            # nothing is pending (states would wake the loop for it), a goal plans at once
+            self._pending = False
             if now_s - self._last_pub < self.config.republish_s:
                 return
             self.health = "ok"

@@ -262,3 +262,59 @@ def test_the_mpc_keeps_to_the_sites_workspace(tmp_path, make_profile) -> None:
         np.testing.assert_allclose(svc.envelope.position_box, (e, e, 3.5 - e, 2.5 - e))
     finally:
         b.close()
+
+
+# ----------------------------------------------------------------------------- graph, launcher
+
+
+def test_the_graph_says_which_services_read_the_site(tmp_path) -> None:
+    import yaml
+
+    from polyhop.deploy.graph import GRAPH_PATH, GraphError, load_graph
+    from polyhop.deploy.launcher import Launcher, LaunchOptions
+
+    g = load_graph()
+    assert g.services["planner"].scenario == ("sim", "replay")
+    assert g.services["planner"].site == g.services["mpc"].site == ("hardware",)
+    assert g.services["perception"].site == ("hardware",) and not g.services["perception"].scenario
+    assert g.services["sim"].scenario == ("sim", "replay") and not g.services["sim"].site
+    site = tmp_path / "site.yaml"
+    launcher = Launcher(g, LaunchOptions(mode="hardware", site=site, run_dir=tmp_path / "run"))
+    for name in ("perception", "control", "planner", "mpc", "viz"):
+        argv = launcher.argv(g.services[name], [])
+        assert "--scenario" not in argv
+        assert ("--site" in argv) == (name in ("perception", "planner", "mpc")), name
+        if "--site" in argv:
+            assert argv[argv.index("--site") + 1] == str(site.resolve())
+    doc = yaml.safe_load(GRAPH_PATH.read_text())
+    doc["services"]["perception"]["site"] = ["sim"]  # not a mode of perception
+    bad = tmp_path / "graph.yaml"
+    bad.write_text(yaml.safe_dump(doc))
+    with pytest.raises(GraphError, match="site: 'sim' is not a mode of the service"):
+        load_graph(bad)
+    doc["services"]["perception"]["site"] = "yes"
+    bad.write_text(yaml.safe_dump(doc))
+    with pytest.raises(GraphError, match="must be true, false or a list of modes"):
+        load_graph(bad)
+
+
+def test_the_launcher_refuses_a_missing_site_before_touching_the_run_dir(tmp_path) -> None:
+    from polyhop.deploy.graph import load_graph
+    from polyhop.deploy.launcher import Launcher, LaunchError, LaunchOptions
+
+    run = tmp_path / "run"
+    for opts, words in (
+        (
+            LaunchOptions(mode="hardware", run_dir=run),
+            "needs a site config for perception, planner, mpc",
+        ),
+        (
+            LaunchOptions(
+                mode="sim", scenario=tmp_path / "sc.yaml", site=tmp_path / "s.yaml", run_dir=run
+            ),
+            "no service of mode sim reads a site config",
+        ),
+    ):
+        with pytest.raises(LaunchError, match=words):
+            Launcher(load_graph(), opts).run()
+        assert not run.exists()
