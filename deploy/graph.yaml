@@ -180,4 +180,8 @@ services:
     outputs:
       goal: {type: Goal, rate_hz: 0}    # a goal from rviz (goal_pose), repeated until answered
     restart: {policy: on-failure, max_restarts: 2, backoff_s: 0.1}
-    liveness: {heartbeat_timeout_s: 15.0}    # normal scheduling, like viz: below the chain
+    liveness: {heartbeat_timeout_s: 15.0}
+    # the lowest FIFO priority, as the recorder's: at normal scheduling a loaded 2-core machine
+    # starved it (and viz) through a whole 40 s run, its start-up done only as the run ended.
+    # What it takes is bounded by its rates (paths_hz, obstacles_hz; docs/ros2.md, Cost)
+    sched: {rt_priority: 1}

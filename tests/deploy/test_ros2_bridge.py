@@ -594,3 +594,20 @@ def test_polyhop_up_turns_the_bridge_on_with_ros2_or_a_ros2_setting(tmp_path, ca
         assert line.startswith("polyhop up --check: ready")
         assert ("ros2" in line.split("services ")[1].split(", ")) is on, (extra, line)
     assert main(run + ["--ros2", "--set", "ros2.domain_id=300"]) == 2  # checked before a start
+
+
+def test_the_graph_has_the_bridge_in_every_mode_off_until_turned_on() -> None:
+    from polyhop.deploy.bus_access import key_owners
+    from polyhop.deploy.graph import MODES, check_graph, load_graph
+
+    g = load_graph()
+    spec = g.services["ros2"]
+    assert spec.optional and set(spec.modes) == set(MODES)
+    assert set(spec.inputs) == {"state", "obstacles", "graph_path", "reference"}
+    for mode in MODES:
+        assert "ros2" not in [s.name for s in g.active(mode)]
+        assert "ros2" in [s.name for s in g.enabling("ros2").active(mode)]
+    assert check_graph(g.enabling("ros2")) == []
+    # on an authenticated bus the bridge may put goals, as the operator's tools may
+    owners = key_owners(g, "sim")
+    assert "goal" in owners["ros2"] and "goal" in owners["operator"]
