@@ -64,10 +64,19 @@ class DeviceCameraConfig(CameraConfig):
     height_px: int | None = None
     fps: float | None = None  # requested frame rate
     max_failures: int = 30  # consecutive failed reads before the device counts as lost
+    # a lost device is reopened, first after this long, then twice as long each failed try
+    reconnect_s: float = 0.5
+    reconnect_max_s: float = 5.0  # ... up to this long between tries
 
 
 class DeviceCamera(Camera):
-    """A live camera. A failed read returns ``None`` and counts ``lost`` (never raises)."""
+    """A live camera. A failed read returns ``None`` and counts ``lost`` (never raises).
+
+    After ``max_failures`` failed reads in a row the device is lost (:attr:`connected` false,
+    counted as ``disconnects``): it is released and reopened on later reads, ``reconnect_s``
+    after the loss, then with the wait doubled after each failed try up to ``reconnect_max_s``
+    (never blocking a read longer than one open); a successful reopen counts ``reconnects``.
+    """
 
     CONFIG = DeviceCameraConfig
 
@@ -76,8 +85,17 @@ class DeviceCamera(Camera):
         self._cap: cv2.VideoCapture | None = None
         self._t0 = 0.0
         self._failures = 0
+        self.connected = True
+        self._retry_at = 0.0
+        self._retry_s = 0.0
 
     def _open(self) -> None:
+        self._cap = self._capture()
+        self._t0 = time.monotonic()
+        self._failures = 0
+        self.connected = True
+
+    def _capture(self) -> "cv2.VideoCapture":
         import cv2
 
         c = self.config
@@ -92,9 +110,7 @@ class DeviceCamera(Camera):
             cap.set(cv2.CAP_PROP_FRAME_HEIGHT, c.height_px)
         if c.fps:
             cap.set(cv2.CAP_PROP_FPS, c.fps)
-        self._cap = cap
-        self._t0 = time.monotonic()
-        self._failures = 0
+        return cap
 
     def _close(self) -> None:
         if self._cap is not None:
@@ -102,20 +118,45 @@ class DeviceCamera(Camera):
             self._cap = None
 
     def _read(self) -> tuple[np.ndarray, float] | None:
+        if not self.connected and not self._reconnect():
+            self.counters["lost"] += 1
+            return None
         assert self._cap is not None  # read() only reads an open camera
         ok, img = self._cap.read()
         if not ok or img is None:
             self.counters["lost"] += 1
             self._failures += 1
-            if self._failures == self.config.max_failures:
+            if self._failures >= self.config.max_failures:
                 log.error(
-                    "camera device %s: %d reads failed in a row",
+                    "camera device %s: %d reads failed in a row; reconnecting",
                     self.config.path or self.config.index,
                     self._failures,
                 )
+                self.counters["disconnects"] += 1
+                self._cap.release()
+                self._cap, self.connected = None, False
+                self._retry_s = self.config.reconnect_s
+                self._retry_at = time.monotonic() + self._retry_s
             return None
         self._failures = 0
         return as_bgr(img), time.monotonic() - self._t0
+
+    def _reconnect(self) -> bool:
+        """One reopen try when its time has come; whether the device is back."""
+        now = time.monotonic()
+        if now < self._retry_at:
+            return False
+        try:
+            self._cap = self._capture()
+        except CameraError as e:
+            self._retry_s = min(2 * self._retry_s, self.config.reconnect_max_s)
+            self._retry_at = now + self._retry_s
+            log.warning("camera device: %s; next try in %.1f s", e, self._retry_s)
+            return False
+        self.connected, self._failures = True, 0
+        self.counters["reconnects"] += 1
+        log.warning("camera device %s reconnected", self.config.path or self.config.index)
+        return True
 
 
 # ----------------------------------------------------------------------------- video file

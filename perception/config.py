@@ -26,6 +26,7 @@ from typing import Any
 from polyhop.config import ConfigError, apply_overrides, load_dataclass, load_yaml
 from polyhop.perception.camera import CameraConfig, FakeCameraConfig
 from polyhop.perception.footprint import GeometryConfig
+from polyhop.perception.frame_health import FrameHealthConfig
 from polyhop.perception.registry import config_from_dict
 from polyhop.perception.robot_mask import RobotMaskConfig
 from polyhop.perception.segmenter import SegmenterConfig
@@ -59,6 +60,9 @@ class PerceptionConfig:
     # the robot's own silhouette, removed where the caller gives its position (the service
     # does in hardware mode, from control's state: polyhop.perception.robot_mask)
     robot_mask: RobotMaskConfig = field(default_factory=RobotMaskConfig)
+    # the frame checks (black, saturated, frozen, lighting change, dropped frames) run before
+    # a frame is segmented: polyhop.perception.frame_health
+    health: FrameHealthConfig = field(default_factory=FrameHealthConfig)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):

@@ -1,0 +1,158 @@
+"""Camera faults, frame by frame (polyhop.perception.frame_health): each on synthetic frames,
+and none on a good stream; a lost device is reopened with backoff (DeviceCamera)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from polyhop.perception.frame_health import FrameHealth, FrameHealthConfig
+from polyhop.perception.synthetic import SyntheticScene
+
+SIZE = (640, 480)
+
+
+@pytest.fixture(scope="module")
+def base() -> np.ndarray:
+    return SyntheticScene.random(SIZE, 4, seed=3).draw()
+
+
+def _noisy(base: np.ndarray, rng, sigma: float = 2.0) -> np.ndarray:
+    """``base`` with sensor noise (a real camera's frames never repeat exactly)."""
+    return np.clip(base + rng.normal(0.0, sigma, base.shape), 0, 255).astype(np.uint8)
+
+
+def _stream(h: FrameHealth, frames, t0: float = 0.0, dt: float = 0.1) -> list[str]:
+    return [h.check(f, t0 + k * dt).status for k, f in enumerate(frames)]
+
+
+def test_a_good_noisy_stream_is_ok(base) -> None:
+    rng = np.random.default_rng(0)
+    h = FrameHealth(FrameHealthConfig(), check_frozen=True)
+    assert set(_stream(h, [_noisy(base, rng) for _ in range(30)])) == {"ok"}
+
+
+def test_frozen_camera_identical_and_near_identical(base) -> None:
+    rng = np.random.default_rng(1)
+    c = FrameHealthConfig(frozen_frames=5)
+    # identical, then near-identical (one level on a few pixels: a compressed stream's jitter,
+    # far below sensor noise's ~1.3 levels of mean absolute difference)
+    for stuck in (_noisy(base, rng), None):
+        h = FrameHealth(c, check_frozen=True)
+        good = [_noisy(base, rng) for _ in range(5)]
+        img = good[-1]
+        if stuck is None:
+            same = [
+                np.clip(img.astype(int) + (rng.random(img.shape) < 0.15), 0, 255).astype(np.uint8)
+                for k in range(8)
+            ]
+        else:
+            same = [stuck] * 8
+        s = _stream(h, good + same)
+        assert s[:5] == ["ok"] * 5
+        assert "frozen" in s and s[-1] == "frozen", s
+        assert s.index("frozen") <= 5 + 5
+        # a frame with sensor noise again: ok
+        assert h.check(_noisy(base, rng), 1.3).status == "ok"
+
+
+def test_frozen_is_not_checked_for_noiseless_sources_by_default(base) -> None:
+    h = FrameHealth(FrameHealthConfig())  # frozen: auto; the caller did not say "device"
+    assert set(_stream(h, [base] * 20)) == {"ok"}  # a still rendered scene repeats exactly
+
+
+def test_black_and_saturated_frames(base) -> None:
+    rng = np.random.default_rng(2)
+    h = FrameHealth(FrameHealthConfig(), check_frozen=True)
+    _stream(h, [_noisy(base, rng) for _ in range(5)])
+    black = _noisy(np.zeros_like(base), rng, 3.0)
+    check = h.check(black, 0.5)
+    assert check.status == "black" and not check.usable and "black" in check.detail
+    white = np.full_like(base, 255)
+    assert h.check(white, 0.6).status == "saturated"
+    # back to the scene: ok (the lighting reference is the one before the fault)
+    assert h.check(_noisy(base, rng), 0.7).status == "ok"
+
+
+def test_sudden_lighting_change_is_held_then_accepted(base) -> None:
+    rng = np.random.default_rng(3)
+    c = FrameHealthConfig(lighting_hold_frames=3)
+    h = FrameHealth(c, check_frozen=True)
+    _stream(h, [_noisy(base, rng) for _ in range(5)])
+    dim = (base * 0.5).astype(np.uint8)
+    s = _stream(h, [_noisy(dim, rng) for _ in range(6)], t0=0.5)
+    assert s == ["lighting_change"] * 4 + ["ok", "ok"], s
+    # slow drift is no lighting change
+    h = FrameHealth(c, check_frozen=True)
+    s = _stream(h, [_noisy((base * (1 - 0.02 * k)).astype(np.uint8), rng) for k in range(20)])
+    assert set(s) == {"ok"}, s
+
+
+def test_dropped_frames_are_counted_and_the_frame_used(base) -> None:
+    rng = np.random.default_rng(4)
+    h = FrameHealth(FrameHealthConfig(), check_frozen=True)
+    _stream(h, [_noisy(base, rng) for _ in range(6)])  # t = 0 .. 0.5 at 10 Hz
+    check = h.check(_noisy(base, rng), 0.5 + 0.4)  # 3 frames missing
+    assert check.status == "dropped_frames" and check.dropped == 3 and check.usable
+    assert h.check(_noisy(base, rng), 1.0).status == "ok"
+    # a clock that restarts (a looped video) is no gap
+    assert h.check(_noisy(base, rng), 0.0).status == "ok"
+
+
+def test_the_checks_cost_under_a_millisecond_at_640x480(base) -> None:
+    rng = np.random.default_rng(5)
+    frames = [_noisy(base, rng) for _ in range(4)]
+    h = FrameHealth(FrameHealthConfig(), check_frozen=True)
+    ts = []
+    for k in range(200):
+        t = time.perf_counter()
+        h.check(frames[k % 4], k / 30)
+        ts.append(time.perf_counter() - t)
+    # the median (the machine may be shared); measured ~0.5 ms on a loaded 2-core box
+    assert np.median(ts) < 1e-3, np.median(ts)
+
+
+def test_device_camera_reconnects_with_backoff(monkeypatch) -> None:
+    import cv2
+
+    from polyhop.perception.cameras import DeviceCamera, DeviceCameraConfig
+
+    state = {"plugged": True, "opens": 0}
+
+    class Cap:
+        def __init__(self, _target):
+            state["opens"] += 1
+            self.ok = state["plugged"]
+
+        def isOpened(self):
+            return self.ok
+
+        def set(self, *a):
+            return True
+
+        def read(self):
+            if state["plugged"] and self.ok:
+                return True, np.zeros((8, 8, 3), np.uint8)
+            return False, None
+
+        def release(self):
+            self.ok = False
+
+    monkeypatch.setattr(cv2, "VideoCapture", Cap)
+    cam = DeviceCamera(DeviceCameraConfig(max_failures=3, reconnect_s=0.05, reconnect_max_s=0.1))
+    cam.open()
+    assert cam.read() is not None
+    state["plugged"] = False
+    assert [cam.read() for _ in range(3)] == [None] * 3
+    assert not cam.connected and cam.counters["disconnects"] == 1
+    opens = state["opens"]
+    assert cam.read() is None and state["opens"] == opens  # backoff: no try yet
+    time.sleep(0.06)
+    assert cam.read() is None and state["opens"] == opens + 1  # tried, still unplugged
+    state["plugged"] = True
+    time.sleep(0.12)
+    assert cam.read() is not None
+    assert cam.connected and cam.counters["reconnects"] == 1
+    cam.close()
