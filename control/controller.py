@@ -15,6 +15,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import NDArray
 
 from polyhop.control.attitude import AttitudeController, tilt_of
 from polyhop.control.hop import LegController, Phase
@@ -32,6 +33,8 @@ from polyhop.robot import RobotConfig
 __all__ = ["HopperController", "ControlOutput"]
 
 log = logging.getLogger(__name__)
+
+_F64 = NDArray[np.float64]
 
 
 @dataclass(frozen=True, slots=True)
@@ -53,9 +56,9 @@ class ControlOutput:
     status: str
     phase: int
     ref: RefSample
-    lean: np.ndarray
-    q_d: np.ndarray
-    att_err: np.ndarray
+    lean: _F64
+    q_d: _F64
+    att_err: _F64
 
 
 _ZERO3 = np.zeros(3)
@@ -66,8 +69,8 @@ _QI = np.array([1.0, 0.0, 0.0, 0.0])
 @dataclass
 class _Counters:
     ticks: int = 0
-    bad_state: collections.Counter = field(default_factory=collections.Counter)
-    rejected_reference: collections.Counter = field(default_factory=collections.Counter)
+    bad_state: collections.Counter[str] = field(default_factory=collections.Counter)
+    rejected_reference: collections.Counter[str] = field(default_factory=collections.Counter)
     lean_clipped: int = 0
     reference_errors: int = 0
     tick_errors: int = 0  # ticks whose computation raised: the safe command was sent
@@ -92,7 +95,7 @@ class HopperController:
         self._seq = 0
         self.fallen: str | None = None  # why the robot fell (latched), None while upright
 
-    def reset(self, t0_s: float = 0.0, hold_xy: np.ndarray | None = None) -> None:
+    def reset(self, t0_s: float = 0.0, hold_xy: _F64 | None = None) -> None:
         """Start over: flight phase, nominal preload, hold ``hold_xy`` (m, world) if given."""
         self.leg.reset(t0_s)
         self.counters = _Counters()
@@ -108,7 +111,7 @@ class HopperController:
             self.counters.rejected_reference[status.value] += 1
         return status
 
-    def _feed_forward(self, t_s: float, ref: RefSample) -> np.ndarray:
+    def _feed_forward(self, t_s: float, ref: RefSample) -> _F64:
         """``u_d`` for the feed-forward: read ``preview_s`` ahead, averaged over
         ``ff_window_s`` (the mean of u_d over a window is ``Δv_d / window``, still within the
         reference's acceleration bound).
@@ -171,11 +174,11 @@ class HopperController:
                 log.exception("reference raised; holding zero reference (counted from now on)")
             ref = RefSample(_ZERO2, _ZERO2, _ZERO2)
             acc_ff = _ZERO2
-        problem = "no_state" if state is None else state_problem(state)
+        if state is None:
+            return self._unusable_state("no_state", ref, t_s)
+        problem = state_problem(state)
         if problem is not None:
-            self.counters.bad_state[problem] += 1
-            cmd = RobotCommand.safe(seq=self._next_seq(), stamp_s=t_s)
-            return ControlOutput(cmd, problem, -1, ref, _ZERO2, _QI, _ZERO3)
+            return self._unusable_state(problem, ref, t_s)
         q = state.quat_wxyz
         q = q / math.sqrt(float(q @ q))
         pos, vel = state.pos_m, state.vel_mps
@@ -210,7 +213,13 @@ class HopperController:
         )
         return ControlOutput(cmd, "ok", int(phase), ref, lean, q_d, err)
 
-    def _check_fall(self, q: np.ndarray, z_m: float, t_s: float) -> None:
+    def _unusable_state(self, problem: str, ref: RefSample, t_s: float) -> ControlOutput:
+        """The safe command for a state the controller cannot use (``problem``: why), counted."""
+        self.counters.bad_state[problem] += 1
+        cmd = RobotCommand.safe(seq=self._next_seq(), stamp_s=t_s)
+        return ControlOutput(cmd, problem, -1, ref, _ZERO2, _QI, _ZERO3)
+
+    def _check_fall(self, q: _F64, z_m: float, t_s: float) -> None:
         c = self.robot.control
         tilt = tilt_of(q)
         if tilt > c.fall_tilt_rad:

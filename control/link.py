@@ -28,7 +28,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -74,7 +74,7 @@ class LinkStats:
     """Counters of one link (since open)."""
 
     states_received: int = 0  # valid states taken in
-    states_rejected: collections.Counter = field(default_factory=collections.Counter)
+    states_rejected: collections.Counter[str] = field(default_factory=collections.Counter)
     link_down: bool = False  # currently no valid state for longer than the watchdog
     link_down_events: int = 0  # transitions up → down
     link_down_reads: int = 0  # read_state calls that returned None
@@ -85,7 +85,7 @@ class LinkStats:
     handshakes_sent: int = 0  # SAFE commands that answered a robot not yet in session
     handshakes_received: int = 0  # states of a robot not yet in session (never acted on)
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return {
             "states_received": self.states_received,
             "states_rejected": dict(self.states_rejected),
@@ -300,7 +300,7 @@ def make_link(config: LinkConfig, robot: RobotConfig, **kwargs: object) -> Robot
         raise ValueError(
             f"link type {type_name!r} needs a {cfg_cls.__name__}, got {type(config).__name__}"
         )
-    cls = plugins.load(target, what=f"link type {type_name!r}")
+    cls: Callable[..., RobotLink] = plugins.load(target, what=f"link type {type_name!r}")
     if "robot" in inspect.signature(cls).parameters:  # the simulator needs the whole model
         kwargs.setdefault("robot", robot)
     return cls(config, LinkLimits.of(robot), **kwargs)
@@ -323,6 +323,8 @@ class FakeLink(RobotLink):
         clock: Time source in seconds (tests pass a fake clock).
     """
 
+    config: FakeLinkConfig
+
     def __init__(
         self,
         config: FakeLinkConfig,
@@ -332,7 +334,7 @@ class FakeLink(RobotLink):
         super().__init__(config, limits)
         self._clock = clock
         self.sent: list[RobotCommand] = []
-        self._queue: collections.deque = collections.deque()
+        self._queue: collections.deque[RobotState] = collections.deque()
         self._last: RobotState | None = None
         self._last_s = 0.0
         self._severed = False

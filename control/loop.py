@@ -20,8 +20,10 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from polyhop.priority import set_timer_slack
 from polyhop.rate import Schedule
@@ -29,6 +31,8 @@ from polyhop.rate import Schedule
 __all__ = ["WallClock", "LockstepClock", "FixedRateLoop", "LoopStats"]
 
 log = logging.getLogger(__name__)
+
+_F64 = NDArray[np.float64]
 
 
 class WallClock:
@@ -107,7 +111,7 @@ class LoopStats:
     realtime_factor: float
     realtime: bool
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return asdict(self)
 
 
@@ -128,8 +132,8 @@ class FixedRateLoop:
         self.rate_hz = float(rate_hz)
         self.period_s = 1.0 / self.rate_hz
         self.clock = clock
-        self._jitter = np.zeros(max_samples)
-        self._compute = np.zeros(max_samples)
+        self._jitter: _F64 = np.zeros(max_samples)
+        self._compute: _F64 = np.zeros(max_samples)
 
     def run(
         self,
@@ -203,7 +207,6 @@ class FixedRateLoop:
         n = min(ticks, cap)
         jit = self._jitter[:n] * 1e6
         cmp_ = self._compute[:n] * 1e6
-        pct = lambda a, q: float(np.percentile(a, q)) if a.size else 0.0
         return LoopStats(
             rate_hz=self.rate_hz,
             ticks=ticks,
@@ -213,12 +216,17 @@ class FixedRateLoop:
             wall_s=wall,
             achieved_rate_hz=ticks / duration if duration > 0 else 0.0,
             miss_fraction=misses / ticks if ticks else 0.0,
-            jitter_p50_us=pct(jit, 50),
-            jitter_p99_us=pct(jit, 99),
+            jitter_p50_us=_percentile(jit, 50),
+            jitter_p99_us=_percentile(jit, 99),
             jitter_max_us=float(jit.max()) if n else 0.0,
-            compute_p50_us=pct(cmp_, 50),
-            compute_p99_us=pct(cmp_, 99),
+            compute_p50_us=_percentile(cmp_, 50),
+            compute_p99_us=_percentile(cmp_, 99),
             compute_max_us=float(cmp_.max()) if n else 0.0,
             realtime_factor=duration / wall if wall > 0 else 0.0,
             realtime=clock.realtime,
         )
+
+
+def _percentile(a: _F64, q: float) -> float:
+    """The ``q``-th percentile of the samples ``a`` (0 for none)."""
+    return float(np.percentile(a, q)) if a.size else 0.0

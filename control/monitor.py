@@ -30,9 +30,11 @@ import logging
 import math
 import threading
 import time
-from typing import Optional
+from collections.abc import Callable
+from typing import Any, Optional
 
 import numpy as np
+from numpy.typing import NDArray
 
 from polyhop.control.reference import ReferenceSignal, TrajectoryReference
 from polyhop.planning.obstacles import ObstacleSet
@@ -41,6 +43,8 @@ from polyhop.planning.safety import Envelope, certified_stop, check, state_at, t
 __all__ = ["MonitorConfig", "CollisionMonitor", "Decision"]
 
 log = logging.getLogger(__name__)
+
+_F64 = NDArray[np.float64]
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -104,7 +108,7 @@ class CollisionMonitor:
         envelope: Envelope,
         margin_m: float,
         tube: tuple[float, float],
-        clock=time.monotonic,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.config = config
         self.envelope = envelope
@@ -127,7 +131,10 @@ class CollisionMonitor:
 
     # -- obstacles (zenoh's thread) --------------------------------------------------------
     def set_obstacles(
-        self, vertices_m: np.ndarray, counts: np.ndarray, received_s: Optional[float] = None
+        self,
+        vertices_m: _F64,
+        counts: NDArray[np.integer[Any]],
+        received_s: Optional[float] = None,
     ) -> bool:
         """A new obstacle message (flat layout, raw polygons). Returns whether its content
         changed (then the set is rebuilt and the tracked reference re-checked next tick)."""
@@ -155,7 +162,7 @@ class CollisionMonitor:
 
     # -- a new reference -------------------------------------------------------------------
     def refuse(
-        self, ref: TrajectoryReference, now_s: float, state: Optional[np.ndarray]
+        self, ref: TrajectoryReference, now_s: float, state: Optional[_F64]
     ) -> Optional[str]:
         """Why a new reference may not replace the tracked one (``None``: it may)."""
         obs = self._obstacles
@@ -207,8 +214,10 @@ class CollisionMonitor:
                 f"reference expired {1e3 * (now_s - ref.expires_s):.0f} ms ago",
                 1e3 * (now_s - ref.expires_s),
             )
-        with self._lock:
-            obs, gen, changed_s = self._obstacles, self._generation, self._changed_s
+        with self._lock:  # the set and its generation together (set_obstacles' thread)
+            latest, gen, changed_s = self._obstacles, self._generation, self._changed_s
+        if latest is not None:  # always: a set once received is only ever replaced
+            obs = latest
         if now_s < self._last_now_s:  # the robot clock went back (a reset): check at once
             self._next_check_s = -math.inf
         self._last_now_s = now_s

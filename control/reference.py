@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import Any, Mapping
 
 import numpy as np
+from numpy.typing import NDArray
 
 from polyhop.planning.bezier import bernstein
 from polyhop.planning.trajectory import BezierTrajectory
@@ -33,6 +34,8 @@ __all__ = [
     "REST_TOL_MPS",
 ]
 
+_F64 = NDArray[np.float64]
+
 
 @dataclass(frozen=True, slots=True)
 class RefSample:
@@ -44,9 +47,9 @@ class RefSample:
         acc_mps2: Reference acceleration (the reduced-order input ``u_d``), m/s².
     """
 
-    pos_m: np.ndarray
-    vel_mps: np.ndarray
-    acc_mps2: np.ndarray
+    pos_m: _F64
+    vel_mps: _F64
+    acc_mps2: _F64
 
 
 #: A curve starting slower than this (per axis, m/s) starts at rest: the hold before it is
@@ -76,7 +79,7 @@ class ReferenceSignal:
 class HoldReference(ReferenceSignal):
     """Stay at ``pos_m`` ``(2,)`` (m, world) with zero velocity: hopping in place."""
 
-    def __init__(self, pos_m: np.ndarray, end_s: float = math.inf) -> None:
+    def __init__(self, pos_m: _F64, end_s: float = math.inf) -> None:
         self._s = RefSample(np.asarray(pos_m, dtype=float).copy(), np.zeros(2), np.zeros(2))
         self.end_s = end_s
 
@@ -145,7 +148,7 @@ class ReferenceStatus(enum.Enum):
     IN_PAST = "in_past"  # ends before now: nothing of it is left to track
 
 
-def check_reference(ref: Any, now_s: float) -> ReferenceStatus:
+def check_reference(ref: object, now_s: float) -> ReferenceStatus:
     """Whether ``ref`` may replace the current reference at controller time ``now_s``."""
     if isinstance(ref, HoldReference):
         s = ref.sample(now_s)

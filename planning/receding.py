@@ -135,7 +135,7 @@ class ReferenceWindow:
     @property
     def steps(self) -> int:
         """``M``, grid steps of the path."""
-        return self.knots.shape[0] - 1
+        return int(self.knots.shape[0]) - 1
 
     def states(self, j: int, count: int) -> Optional[_F64]:
         """Knots ``j .. j + count - 1`` (``(count, 4)``), padded with the goal at rest.
@@ -256,19 +256,22 @@ class RecedingHorizon:
             The reference (a checked chain, or the graph path while none is certified yet),
             or None before any path was set.
         """
-        if self.window is None:
+        window = self.window
+        if window is None:
             return None
         mpc, n = self.mpc, self.mpc.N
         j = self.anchor_index(now_s)
         shift = j - self._j if self._states is not None else None
         if shift == 0 and not self.resolve_within_step and self._last is not None:
             return self._last
-        warm, prefix = self._warm(j, shift)
-        ref = self.window.states(j, n + 1)
+        warm, prefix = self._warm(window, j, shift)
+        ref = window.states(j, n + 1)
         if warm is None or ref is None:
-            return self._keep(j, "the window passes the end of a path whose goal is not at rest")
+            return self._keep(
+                window, j, "the window passes the end of a path whose goal is not at rest"
+            )
         if prefix is not None and self._states is None and not self._feasible(prefix, obstacles):
-            return self._keep(j, "the graph step being tracked now is not feasible")
+            return self._keep(window, j, "the graph step being tracked now is not feasible")
         res = None
         x_init, box = self._initial_box(j, measured)
         if x_init is not None:
@@ -290,35 +293,42 @@ class RecedingHorizon:
             res = mpc.solve(warm[0], ref, warm, obstacles, dual_shift=shift)
         self.counts[res.status.value] = self.counts.get(res.status.value, 0) + 1
         if res.trajectory is None:
-            return self._keep(j, f"MPC input infeasible ({res.message})", res)
+            return self._keep(window, j, f"MPC input infeasible ({res.message})", res)
         self._j, self._states, self._prefix = j, res.states, prefix
         status = "ok" if res.status is MpcStatus.OK else "fallback"
-        self._last = self._output(status, res.message, res)
+        self._last = self._output(status, res.message, res, res.trajectory)
         return self._last
 
     def _count(self, what: str) -> None:
         self.counts[what] = self.counts.get(what, 0) + 1
 
-    def _warm(self, j: int, shift: Optional[int]) -> tuple[Optional[_F64], Optional[_F64]]:
-        """Warm start ``(N + 1, 4)`` for anchor ``j`` and the step ``(2, 4)`` before it."""
+    def _warm(
+        self, window: ReferenceWindow, j: int, shift: Optional[int]
+    ) -> tuple[Optional[_F64], Optional[_F64]]:
+        """Warm start ``(N + 1, 4)`` for anchor ``j`` and the step ``(2, 4)`` before it
+        (``shift``: grid steps since the last anchor, None when there is no chain yet)."""
         n = self.mpc.N
-        if shift is None or shift > n:
-            warm = self.window.states(j, n + 1)
-            prefix = self.window.states(j - 1, 2) if j > 0 else None
+        states = self._states
+        if shift is None or states is None or shift > n:
+            warm = window.states(j, n + 1)
+            prefix = window.states(j - 1, 2) if j > 0 else None
             return warm, prefix
-        tail = self.window.states(self._j + n + 1, shift) if shift else np.empty((0, 4))
+        tail = window.states(self._j + n + 1, shift) if shift else np.empty((0, 4))
         if tail is None:
             return None, None
-        warm = np.concatenate([self._states[shift:], tail])
-        prefix = self._states[shift - 1 : shift + 1] if shift else self._prefix
+        warm = np.concatenate([states[shift:], tail])
+        prefix = states[shift - 1 : shift + 1] if shift else self._prefix
         return warm, prefix
 
     def _feasible(self, states: _F64, obstacles: ObstacleSet) -> bool:
         """Whether the chain through ``states`` meets ``F_dt`` and misses every obstacle."""
         return self.mpc.feasible(states, obstacles)
 
-    def _output(self, status: str, message: str, res: MpcResult) -> DriverReference:
-        cp = res.trajectory.control_points
+    def _output(
+        self, status: str, message: str, res: MpcResult, trajectory: BezierTrajectory
+    ) -> DriverReference:
+        """The reference of a solve (``trajectory``: its chain, ``res.trajectory``)."""
+        cp = trajectory.control_points
         t_anchor = self.path_t0_s + self._j * self.mpc.dt
         if self._prefix is not None:
             cp = np.concatenate([self.mpc.control_points(self._prefix), cp])
@@ -330,7 +340,9 @@ class RecedingHorizon:
             mpc=res,
         )
 
-    def _keep(self, j: int, why: str, res: Optional[MpcResult] = None) -> DriverReference:
+    def _keep(
+        self, window: ReferenceWindow, j: int, why: str, res: Optional[MpcResult] = None
+    ) -> DriverReference:
         """No new certified chain: the last reference of this path stays valid (it was
         checked); before there is one (the first solve after :meth:`set_path` failed), the
         graph path itself from the step containing ``now`` (anchor ``j``), which is feasible and
@@ -343,7 +355,7 @@ class RecedingHorizon:
                 self._last, status="fallback", message=f"{why}; keeping the last reference", mpc=res
             )
         self.counts["graph"] = self.counts.get("graph", 0) + 1
-        knots = self.window.knots
+        knots = window.knots
         k = min(max(j - 1, 0), knots.shape[0] - 2)  # the step being tracked now
         cp = self.mpc.control_points(knots[k:])
         return DriverReference(
@@ -421,6 +433,8 @@ def refine_trajectory(
     j, j_prev, states, solves, status, res = 0, 0, None, 0, "ok", None
     while True:
         ref = window.states(j, n + 1)
+        # never None: n <= m and j <= m - n, so the window ends at or before the path's end
+        assert ref is not None
         if states is None:
             warm = ref
         else:  # the previous solution from this anchor on, then the graph (exactly feasible)
@@ -548,7 +562,7 @@ class MpcDriver:
     def __init__(self, horizon: RecedingHorizon, margin_m: float) -> None:
         self.horizon = horizon
         self.margin_m = float(margin_m)
-        self._path_key: Optional[tuple] = None
+        self._path_key: Optional[tuple[object, float, int]] = None
         self._obstacles: Optional[ObstacleSet] = None
 
     def update(

@@ -41,7 +41,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Optional
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Optional
 
 import numpy as np
 from numpy.typing import NDArray
@@ -51,6 +52,9 @@ from polyhop.planning.cut import hit_matrix
 from polyhop.planning.obstacles import ObstacleSet
 from polyhop.planning.separating import collisions
 from polyhop.planning.trajectory import BezierTrajectory
+
+if TYPE_CHECKING:
+    from polyhop.robot import ReferenceLimits
 
 __all__ = [
     "Envelope",
@@ -103,13 +107,17 @@ class Envelope:
             raise ValueError(f"position_box {b!r} must be (xmin, ymin, xmax, ymax), non-empty")
 
     @classmethod
-    def from_limits(cls, limits, position_box=None) -> "Envelope":
+    def from_limits(
+        cls, limits: ReferenceLimits, position_box: Optional[Sequence[float]] = None
+    ) -> "Envelope":
         """From :class:`~polyhop.robot.ReferenceLimits` (and a position box, default none)."""
-        return cls(
-            float(limits.vmax_mps),
-            float(limits.amax_mps2),
-            tuple(float(v) for v in position_box) if position_box is not None else _UNBOUNDED,
-        )
+        box = _UNBOUNDED
+        if position_box is not None:
+            b = tuple(float(v) for v in position_box)
+            if len(b) != 4:
+                raise ValueError(f"position_box {b!r} must be (xmin, ymin, xmax, ymax), non-empty")
+            box = b
+        return cls(float(limits.vmax_mps), float(limits.amax_mps2), box)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -359,7 +367,7 @@ def _pieces_ok(
     envelope: Envelope,
     dyn_cp: Optional[_F64] = None,
     dyn_du: Optional[_F64] = None,
-) -> NDArray:
+) -> NDArray[np.bool_]:
     """``(S,)`` bool: each piece within the dynamics rows (of ``dyn_cp``/``dyn_du``, the whole
     segments the pieces were cut from, when given) and free of every obstacle."""
     if cp.shape[0] == 0:

@@ -7,15 +7,18 @@ from dataclasses import dataclass
 from typing import Any, Mapping
 
 import numpy as np
+from numpy.typing import NDArray
 
 from polyhop.planning import bezier
 
 __all__ = ["BezierTrajectory", "states_to_control_points"]
 
+_F64 = NDArray[np.float64]
+
 
 def states_to_control_points(
-    x0: np.ndarray, x1: np.ndarray, duration_s: float, relative_degree: int = 2
-) -> np.ndarray:
+    x0: _F64, x1: _F64, duration_s: float, relative_degree: int = 2
+) -> _F64:
     """Lemma 1 for a batch of boundary-state pairs.
 
     Args:
@@ -38,7 +41,8 @@ def states_to_control_points(
     beta = np.concatenate(
         [x0.reshape(x0.shape[:-1] + (g, m)), x1.reshape(x1.shape[:-1] + (g, m))], axis=-2
     )  # (..., 2γ, m)
-    return np.einsum("ij,...jm->...im", d, beta)
+    cp: _F64 = np.einsum("ij,...jm->...im", d, beta)
+    return cp
 
 
 @dataclass(frozen=True)
@@ -56,8 +60,8 @@ class BezierTrajectory:
         t0_s: clock time at which the first segment starts, seconds (default 0).
     """
 
-    control_points: np.ndarray
-    durations_s: np.ndarray
+    control_points: _F64
+    durations_s: _F64
     t0_s: float = 0.0
 
     def __post_init__(self) -> None:
@@ -83,7 +87,7 @@ class BezierTrajectory:
     @classmethod
     def from_states(
         cls,
-        states: np.ndarray,
+        states: _F64,
         duration_s: float,
         relative_degree: int = 2,
         *,
@@ -123,21 +127,22 @@ class BezierTrajectory:
     # -- properties -------------------------------------------------------------------------
     @property
     def degree(self) -> int:
-        return self.control_points.shape[1] - 1
+        return int(self.control_points.shape[1]) - 1
 
     @property
     def n_segments(self) -> int:
-        return self.control_points.shape[0]
+        return int(self.control_points.shape[0])
 
     @property
-    def start_times_s(self) -> np.ndarray:
+    def start_times_s(self) -> _F64:
         """``(S,)`` clock time at which each segment starts (the first at ``t0_s``)."""
         cache = self.__dict__
         if "_starts" not in cache:
             starts = self.t0_s + np.concatenate([[0.0], np.cumsum(self.durations_s)[:-1]])
             starts.setflags(write=False)
             cache["_starts"] = starts
-        return cache["_starts"]
+        out: _F64 = cache["_starts"]
+        return out
 
     @property
     def duration_s(self) -> float:
@@ -153,7 +158,7 @@ class BezierTrajectory:
         return float(bezier.path_length_bound(self.control_points).sum())
 
     # -- evaluation -------------------------------------------------------------------------
-    def locate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def locate(self, t: _F64) -> tuple[NDArray[np.intp], _F64]:
         """Segment index and time into it for clock times ``t`` (clamped to the ends)."""
         t = np.asarray(t, dtype=float)
         starts = self.start_times_s
@@ -161,10 +166,10 @@ class BezierTrajectory:
         local = np.clip(t - starts[idx], 0.0, self.durations_s[idx])
         return idx, local
 
-    def derivative_points(self, order: int) -> np.ndarray:
+    def derivative_points(self, order: int) -> _F64:
         """``(S, p - order + 1, dim)`` control points of every segment's ``order``-th derivative
         in its natural degree (zeros of degree 0 beyond the curve's degree); computed once."""
-        cache = self.__dict__.setdefault("_derivatives", {})
+        cache: dict[int, _F64] = self.__dict__.setdefault("_derivatives", {})
         if order not in cache:
             cp = self.control_points
             du = self.durations_s[:, None, None]
@@ -176,7 +181,7 @@ class BezierTrajectory:
             cache[order] = cp
         return cache[order]
 
-    def evaluate(self, t: np.ndarray | float, derivative: int = 0) -> np.ndarray:
+    def evaluate(self, t: _F64 | float, derivative: int = 0) -> _F64:
         """Value (or derivative) at clock times ``t`` (s): ``(S, dim)`` or ``(dim,)``.
 
         Times outside ``[t0_s, end_s]`` are held at the end points (derivatives of the end
@@ -188,17 +193,15 @@ class BezierTrajectory:
         idx, local = self.locate(tt)
         cp = self.derivative_points(derivative)
         z = bezier.bernstein(cp.shape[1] - 1, local / self.durations_s[idx])
-        out = np.einsum("nj,njd->nd", z, cp[idx])
+        out: _F64 = np.einsum("nj,njd->nd", z, cp[idx])
         return out[0] if scalar else out
 
-    def state(self, t_s: float) -> np.ndarray:
+    def state(self, t_s: float) -> _F64:
         """``(2 dim,)`` position and velocity ``[x, y, vx, vy]`` at clock time ``t_s`` (held at
         the end points' values outside the time span, velocity included)."""
         return np.concatenate([self.evaluate(t_s), self.evaluate(t_s, 1)])
 
-    def sample(
-        self, per_segment: int = 50
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def sample(self, per_segment: int = 50) -> tuple[_F64, _F64, _F64, _F64]:
         """Dense samples of every segment including both ends.
 
         Returns:
