@@ -137,7 +137,11 @@ class Ros2ServiceConfig:
     # the zenoh router of the ROS 2 side (`ros2 run rmw_zenoh_cpp rmw_zenohd` listens on
     # tcp/[::]:7447); retried in the background, the stack never waits for it
     connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
-    listen: tuple[str, ...] = ()  # endpoints this session listens on (none: via the router)
+    listen: tuple[str, ...] = ()  # endpoints this session listens on (peer mode only)
+    # peer: as an rmw_zenoh session (gossip, direct links to the ROS nodes the router names):
+    # for a router on this machine; client: everything through the router, for a router on
+    # another machine (its nodes listen on loopback only); the session opens once it answers
+    mode: Literal["peer", "client"] = "peer"
     # type hashes in keys and tokens: rihs01 (Iron, Jazzy, Kilted, Rolling) or none (the
     # placeholder rmw_zenoh writes on Humble, which has no type hashes)
     type_hash: Literal["rihs01", "none"] = "rihs01"
@@ -182,6 +186,8 @@ class Ros2ServiceConfig:
         for e in self.connect + self.listen:
             if "/" not in e:
                 raise ValueError(f"zenoh endpoint {e!r} must look like tcp/HOST:PORT")
+        if self.mode == "client" and (self.listen or not self.connect):
+            raise ValueError("mode client listens nowhere and needs the router in connect")
 
     def topic(self, what: str) -> str:
         """The fully qualified name of topic ``what`` (a :data:`TOPIC_TYPES` key)."""
@@ -506,8 +512,11 @@ class Ros2Service(Service):
         super().__init__(config, ctx)
         self.inbox = ctx.inbox()
         self.types: Optional[RosTypes] = None
-        self.session: Any = None
+        self.session: Any = None  # the ROS side's zenoh session, once open
         self.zid = ""
+        self._opening: Optional[threading.Thread] = None
+        self._opened: list = []  # what the opening thread produced: [session] or [error]
+        self._closed = False
         self.endpoints: dict[str, _Endpoint] = {}
         self._node_token: Any = None
         self._goal_pub: Any = None
@@ -542,43 +551,97 @@ class Ros2Service(Service):
         )
         self._goal_pub = bus.publisher(Goal)
         self.warm_up()
-        self.session = self._open_session()
-        self.zid = str(self.session.zid())
+        cfg = self._session_config()  # a bad endpoint is a ConfigError here, not in a thread
+        self._opening = threading.Thread(
+            target=self._open, args=(cfg,), name="ros2-session", daemon=True
+        )
+        self._opening.start()
+        self._opening.join(timeout=2.0)  # a peer opens at once; a client once the router answers
+        self._attach()
+        if self.session is None:
+            log.info(
+                "ros2: waiting for the ROS side's zenoh router at %s (mode client)",
+                ", ".join(c.connect),
+            )
+
+    def _session_config(self) -> Any:
+        """rmw_zenoh's session settings (no multicast scouting, gossip on), connected to the ROS
+        side's router and retrying in the background, in ``mode``."""
+        import zenoh
+
+        c = self.config
+        settings: list[tuple[str, Any]] = [
+            ("mode", c.mode),
+            ("connect/endpoints", list(c.connect)),
+            ("scouting/multicast/enabled", False),
+            ("connect/timeout_ms", -1),
+            ("connect/exit_on_failure", False),
+        ]
+        if c.mode == "peer":
+            settings += [
+                ("listen/endpoints", list(c.listen)),
+                ("scouting/gossip/enabled", True),
+                ("open/return_conditions/connect_scouted", False),
+            ]
+        try:
+            cfg = zenoh.Config()
+            for path, value in settings:
+                cfg.insert_json5(path, json.dumps(value))
+        except Exception as e:
+            raise ConfigError(
+                f"not a usable zenoh session for the ROS side (mode {c.mode}, connect "
+                f"{list(c.connect)}, listen {list(c.listen)}): {e}",
+                source="polyhop service ros2",
+            ) from None
+        return cfg
+
+    def _open(self, cfg: Any) -> None:
+        """The opening thread (a client's open waits for its router)."""
+        import zenoh
+
+        try:
+            session = zenoh.open(cfg)
+        except Exception as e:
+            self._opened.append(e)
+            return
+        with self._lock:
+            closed = self._closed
+            if not closed:
+                self._opened.append(session)
+        if closed:  # the service stopped meanwhile
+            session.close()
+
+    def _attach(self) -> None:
+        """Take the session the thread opened, if it did: declare the node and its endpoints.
+
+        Raises:
+            ConfigError: the session could not be opened (an endpoint zenoh cannot use).
+        """
+        if self.session is not None:
+            return
+        with self._lock:
+            got = self._opened[0] if self._opened else None
+        if got is None:
+            return
+        c = self.config
+        if isinstance(got, Exception):
+            raise ConfigError(
+                f"cannot open the ROS 2 side's zenoh session (mode {c.mode}, connect "
+                f"{list(c.connect)}, listen {list(c.listen)}): {got}",
+                source="polyhop service ros2",
+            )
+        self.session = got
+        self.zid = str(got.zid())
         self._declare()
         log.info(
-            "ros2: node %s on ROS domain %d (zenoh %s, connecting to %s): %s",
+            "ros2: node %s on ROS domain %d (zenoh %s %s, connecting to %s): %s",
             qualified_name(c.namespace, c.node_name),
             c.domain_id,
+            c.mode,
             self.zid,
             ", ".join(c.connect) or "nobody",
             ", ".join(f"{e.topic} [{e.ros_type}]" for e in self.endpoints.values()),
         )
-
-    def _open_session(self) -> Any:
-        """A zenoh peer as rmw_zenoh's sessions are (no multicast scouting), connected to the
-        ROS side's router, retrying in the background."""
-        import zenoh
-
-        c = self.config
-        cfg = zenoh.Config()
-        for path, value in (
-            ("mode", "peer"),
-            ("connect/endpoints", list(c.connect)),
-            ("listen/endpoints", list(c.listen)),
-            ("scouting/multicast/enabled", False),
-            ("connect/timeout_ms", -1),
-            ("connect/exit_on_failure", False),
-            ("open/return_conditions/connect_scouted", False),
-        ):
-            cfg.insert_json5(path, json.dumps(value))
-        try:
-            return zenoh.open(cfg)
-        except Exception as e:
-            raise ConfigError(
-                f"cannot open the ROS 2 side's zenoh session (connect {list(c.connect)}, "
-                f"listen {list(c.listen)}): {e}",
-                source="polyhop service ros2",
-            ) from None
 
     def _declare(self) -> None:
         import zenoh
@@ -636,6 +699,8 @@ class Ros2Service(Service):
             except Exception:
                 pass
             self._node_token = None
+        with self._lock:
+            self._closed = True
         s, self.session = self.session, None
         if s is not None:
             try:
@@ -781,6 +846,11 @@ class Ros2Service(Service):
     def step(self, now_s: float) -> None:
         c = self.config
         assert self.types is not None
+        if self.session is None:
+            self._attach()
+            if self.session is None:  # a client waiting for its router
+                self._check_link()
+                return
         self._forward_goal(now_s)
         st = self._latest("state", now_s)
         if st is not None:
@@ -830,8 +900,10 @@ class Ros2Service(Service):
     def _check_link(self) -> None:
         """Health: ``degraded`` while this session reaches no other zenoh node (the ROS side's
         router not running or not reachable)."""
-        info = self.session.info
-        links = len(list(info.routers_zid())) + len(list(info.peers_zid()))
+        links = 0
+        if self.session is not None:
+            info = self.session.info
+            links = len(list(info.routers_zid())) + len(list(info.peers_zid()))
         self.metrics["ros_zenoh_links"] = float(links)
         if links:
             self.health, self.last_error = "ok", ""

@@ -17,7 +17,8 @@ plan_topic: plan              # nav_msgs/msg/Path: the graph path
 local_plan_topic: local_plan  # nav_msgs/msg/Path: the MPC reference
 goal_topic: goal_pose         # geometry_msgs/msg/PoseStamped in: rviz's 2D Goal Pose
 connect: ["tcp/127.0.0.1:7447"]   # the ROS side's zenoh router (ros2 run rmw_zenoh_cpp rmw_zenohd)
-listen: []
+listen: []                    # peer mode only
+mode: peer                    # peer (a router on this machine) | client (a router elsewhere)
 type_hash: rihs01             # rihs01 (Iron and later) | none (Humble's rmw_zenoh)
 depth: 10
 line_width_m: 0.03

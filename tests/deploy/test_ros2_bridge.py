@@ -611,3 +611,43 @@ def test_the_graph_has_the_bridge_in_every_mode_off_until_turned_on() -> None:
     # on an authenticated bus the bridge may put goals, as the operator's tools may
     owners = key_owners(g, "sim")
     assert "goal" in owners["ros2"] and "goal" in owners["operator"]
+
+
+def test_in_client_mode_the_bridge_waits_for_the_router_without_holding_the_stack() -> None:
+    """A router on another machine: the bridge is a zenoh client, its session opens once the
+    router answers (configure and step never wait for it), then the ROS side sees it through
+    the router."""
+    (port,) = free_ports(1)
+    net = MemoryNetwork()
+    cfg = r2.Ros2ServiceConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
+    svc = r2.Ros2Service(cfg, ServiceContext(name="ros2", bus=net.bus("ros2")))
+    router = ros = None
+    try:
+        t0 = time.monotonic()
+        svc.configure()
+        assert svc.session is None and time.monotonic() - t0 < 30.0
+        svc.step(time.monotonic())
+        assert svc.health == "degraded" and "rmw_zenohd" in svc.last_error
+        rc = zenoh.Config()
+        rc.insert_json5("mode", '"router"')
+        rc.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+        rc.insert_json5("scouting/multicast/enabled", "false")
+        router = zenoh.open(rc)
+        _until(lambda: (svc.step(time.monotonic()), svc.session is not None)[-1], "the session")
+        assert len(svc.endpoints) == 6
+        zc = zenoh.Config()
+        zc.insert_json5("mode", '"peer"')
+        zc.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+        zc.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')  # as rmw_zenoh's sessions
+        zc.insert_json5("scouting/multicast/enabled", "false")
+        ros = zenoh.open(zc)
+        _until(lambda: len(_tokens(ros)) == 7, "the bridge's tokens through the router")
+        svc.step(time.monotonic() + 2.0)
+        assert svc.health == "ok" and svc.metrics["ros_zenoh_links"] >= 1
+    finally:
+        svc.shutdown()
+        for s in (ros, router):
+            if s is not None:
+                s.close()
+    with pytest.raises(ValueError, match="mode client"):
+        r2.Ros2ServiceConfig(mode="client", listen=("tcp/127.0.0.1:0",))
