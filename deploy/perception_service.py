@@ -86,6 +86,8 @@ class PerceptionServiceConfig:
     # exposure -> read() of a frame (the camera's own latency: measure it, e.g. by filming a
     # clock); the robot is placed where it was at the exposure
     camera_latency_s: float = 0.0
+    # no frame for this long from a live source: status no_frame (health degraded)
+    no_frame_s: float = 0.5
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
@@ -287,6 +289,10 @@ class PerceptionService(Service):
         self.mask_robot = False
         self._robot_t = (-math.inf, -math.inf)  # (newest robot clock seen, monotonic when)
         self._mask_degraded = False
+        self.frame_health = None
+        self.camera_status = "ok"  # the newest frame's or the source's (frame_health module)
+        self._camera_fault = False
+        self._last_frame_at = time.monotonic()
 
     def configure(self) -> None:
         from polyhop.perception.pipeline import Perception
@@ -303,7 +309,15 @@ class PerceptionService(Service):
         kw = {"bus": self.ctx.bus} if cfg.camera.type == "topic" else {}
         self.camera = create("camera", cfg.camera, **kw)
         self.perception = Perception(cfg).open()
+        if cfg.health.enabled:
+            from polyhop.perception.frame_health import FrameHealth
+
+            frozen = cfg.health.frozen == "always" or (
+                cfg.health.frozen == "auto" and cfg.camera.type == "device"
+            )
+            self.frame_health = FrameHealth(cfg.health, check_frozen=frozen)
         self.camera.open()
+        self._last_frame_at = time.monotonic()
         self.pub = self.ctx.bus.publisher(Obstacles, realtime=True)
         c = self.config
         if self.mask_robot:
@@ -331,12 +345,35 @@ class PerceptionService(Service):
 
     def step(self, now_s: float) -> None:
         frame = self.camera.read()
+        self.counters["lost"] = int(self.camera.counters.get("lost", 0))
         if frame is None:
             self.counters["no_frame"] += 1
             if self.camera.finished:
                 self._finished()
+            elif getattr(self.camera, "connected", True) is False:
+                self._camera_status("disconnected", "camera disconnected: reconnecting")
+            elif time.monotonic() - self._last_frame_at > self.config.no_frame_s:
+                self._camera_status(
+                    "no_frame", f"no frame from the camera for {self.config.no_frame_s:g} s"
+                )
             return
+        self._last_frame_at = time.monotonic()
         self.counters["frames"] += 1
+        if self.camera_status in ("disconnected", "no_frame"):  # the stream is back: anew
+            self.counters["camera.reconnected"] += 1
+            log.warning("perception: camera frames again after %s", self.camera_status)
+            if self.frame_health is not None:
+                self.frame_health.reset()
+        if self.frame_health is not None:
+            check = self.frame_health.check(frame.image, frame.t_s)
+            if check.dropped:
+                self.counters["camera.dropped_frames"] += check.dropped
+            if not check.usable:  # no obstacles from it: the last good set ages downstream
+                self._camera_status(check.status, check.detail)
+                return
+            self._camera_status(check.status, check.detail)
+        elif self.camera_status != "ok":
+            self._camera_status("ok", "")
         pose = self._robot_pose(frame) if self.mask_robot else None
         result = self.perception.process(frame, robot_pose=pose)
         self.counters["robot_mask.dropped"] += result.robot_instances
@@ -369,7 +406,32 @@ class PerceptionService(Service):
                     "obstacles": len(result.polygons),
                 }
             )
-        self.counters["lost"] = int(self.camera.counters.get("lost", 0))
+
+    def _camera_status(self, status: str, detail: str) -> None:
+        """Note the camera's status (:data:`~polyhop.perception.frame_health.FRAME_STATUSES`):
+        the ``camera_status`` metric (its index there), a ``camera.<status>`` counter per frame
+        or tick with a fault, and a fault as health ``degraded`` with ``last_error`` starting
+        ``camera <status>:`` (logged once per change). ``ok`` clears only what a camera fault
+        set."""
+        from polyhop.perception.frame_health import FRAME_STATUSES, USABLE
+
+        changed = status != self.camera_status
+        self.camera_status = status
+        self.metrics["camera_status"] = float(FRAME_STATUSES.index(status))
+        if status in USABLE and status != "dropped_frames":
+            if self._camera_fault:
+                self.health, self.last_error, self._camera_fault = "ok", "", False
+                log.info("perception: camera ok again; obstacles published")
+            return
+        self.counters[f"camera.{status}"] += 1
+        self.health, self._camera_fault = "degraded", True
+        self.last_error = f"camera {status}: {detail}"
+        if changed:
+            log.warning(
+                "perception: %s%s",
+                self.last_error,
+                "" if status == "dropped_frames" else "; no obstacles published",
+            )
 
     def _robot_pose(self, frame) -> Optional[tuple[np.ndarray, np.ndarray]]:
         """``(pos_m, quat_wxyz)`` of the robot at ``frame``'s exposure, or ``None`` when no

@@ -156,3 +156,85 @@ def test_device_camera_reconnects_with_backoff(monkeypatch) -> None:
     assert cam.read() is not None
     assert cam.connected and cam.counters["reconnects"] == 1
     cam.close()
+
+
+def test_the_service_publishes_nothing_from_a_bad_frame_and_says_why(base, make_profile) -> None:
+    """A bad frame gives no obstacle set (the last good one is not re-stamped: it ages out
+    downstream), a status (health degraded, last_error ``camera <status>: ...``, the
+    ``camera_status`` metric, ``camera.<status>`` counters); a good frame clears it."""
+    from types import SimpleNamespace
+
+    from polyhop.deploy.bus import Bus
+    from polyhop.deploy.perception_service import PerceptionService, PerceptionServiceConfig
+    from polyhop.deploy.service import ServiceContext
+    from polyhop.perception.camera import Frame
+    from polyhop.perception.frame_health import FRAME_STATUSES
+    from polyhop.perception.pipeline import PerceptionResult
+
+    rng = np.random.default_rng(6)
+    queue: list = []
+
+    class Cam:
+        finished = False
+        connected = True
+        counters: dict = {}
+
+        def read(self):
+            return queue.pop(0) if queue else None
+
+    class Pipe:
+        def process(self, frame, robot_pose=None):
+            sq = np.array([[1.0, 1.0], [1.2, 1.0], [1.2, 1.2], [1.0, 1.2]])
+            return PerceptionResult(
+                frame.index,
+                frame.t_s,
+                frame.stamp_ns,
+                [1],
+                [sq],
+                "world",
+                [],
+                {"total": 1.0},
+                SIZE,
+            )
+
+    bus = Bus(make_profile(["perception"]), "perception").open()
+    try:
+        svc = PerceptionService(
+            PerceptionServiceConfig(log_obstacles=False, no_frame_s=0.05),
+            ServiceContext(name="perception", bus=bus, mode="replay"),
+        )
+        svc.camera, svc.perception = Cam(), Pipe()
+        svc.pcfg = SimpleNamespace(source="perception", camera=SimpleNamespace(type="video"))
+        svc.frame_health = FrameHealth(FrameHealthConfig())
+        out: list = []
+        svc.pub = SimpleNamespace(put=out.append, header=lambda: None)
+
+        def feed(image, k):
+            queue.append(Frame(image=image, t_s=0.1 * k, index=k))
+            svc.step(0.1 * k)
+
+        for k in range(3):
+            feed(_noisy(base, rng), k)
+        assert len(out) == 3 and svc.health == "ok" and svc.camera_status == "ok"
+        for k in range(3, 6):
+            feed(np.zeros_like(base), k)
+        assert len(out) == 3, "a black frame made obstacles"
+        assert svc.camera_status == "black" and svc.health == "degraded"
+        assert svc.last_error.startswith("camera black:")
+        assert svc.counters["camera.black"] == 3
+        assert svc.metrics["camera_status"] == FRAME_STATUSES.index("black")
+        feed(_noisy(base, rng), 6)
+        assert len(out) == 4 and svc.health == "ok" and svc.last_error == ""
+        # the source gives nothing: no_frame after no_frame_s; a disconnected device says so
+        time.sleep(0.06)
+        svc.step(0.7)
+        assert svc.camera_status == "no_frame" and svc.counters["camera.no_frame"] == 1
+        svc.camera.connected = False
+        svc.step(0.8)
+        assert svc.camera_status == "disconnected" and len(out) == 4
+        svc.camera.connected = True
+        feed(_noisy(base, rng), 9)  # back: counted, the history forgotten, published
+        assert svc.counters["camera.reconnected"] == 1 and len(out) == 5
+        assert svc.camera_status == "ok" and svc.health == "ok"
+    finally:
+        bus.close()
