@@ -244,7 +244,7 @@ def blueprint(*, workspace=None, camera: bool = True):
         plots.insert(0, rrb.Spatial2DView(origin="/camera", name="Camera"))
     return rrb.Blueprint(
         rrb.Horizontal(world, rrb.Vertical(*plots), column_shares=[3, 2]),
-        rrb.TimePanel(timeline="robot_time"),
+        rrb.TimePanel(timeline="robot_time", state="collapsed"),
         collapse_panels=True,
     )
 
@@ -459,7 +459,7 @@ class VizService(Service):
             ring = _z([[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]], 0.003)
             self._static(
                 "world/workspace",
-                rr.LineStrips3D([ring], colors=[WORKSPACE], radii=0.008, labels=["workspace"]),
+                rr.LineStrips3D([ring], colors=[WORKSPACE], radii=0.008),
             )
         start = self.world["start"] if self.world else None
         if start is not None:
@@ -742,7 +742,11 @@ class VizService(Service):
                 self._log(
                     "world/reference",
                     rr.LineStrips3D(
-                        [_z(pts, 0.012)], colors=[color], radii=0.008, labels=[m.status]
+                        [_z(pts, 0.012)],
+                        colors=[color],
+                        radii=0.008,
+                        labels=[m.status],
+                        show_labels=m.status != "ok",  # a fallback, hold or stop is named
                     ),
                 )
                 self._log(
