@@ -186,6 +186,20 @@ def _quat_matrix(q_wxyz: np.ndarray) -> np.ndarray:
     )
 
 
+def _to_image(cal, xy: np.ndarray) -> np.ndarray:
+    """Floor points → pixels of the image as the camera took it: the calibration's homography
+    gives undistorted pixels, its lens distortion (if any) is applied on top."""
+    uv = cal.world_to_pixel(xy)
+    if not cal.distortion or cal.camera_matrix is None:
+        return uv
+    import cv2
+
+    K = np.asarray(cal.camera_matrix, float)
+    rays = np.c_[uv, np.ones(len(uv))] @ np.linalg.inv(K).T  # normalised camera coordinates
+    out, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), K, np.asarray(cal.distortion))
+    return out.reshape(-1, 2)
+
+
 def _advertised(host: str) -> str:
     """A host for a URL: IPv6 in brackets."""
     return f"[{host}]" if ":" in host else host
@@ -797,13 +811,13 @@ class VizService(Service):
             return
         ob = self.inbox.get("obstacles", mark=False).msg
         if ob is not None and self._obstacles_px is None:
-            self._obstacles_px = [cal.world_to_pixel(_ring(p)) for p in ob.polygons]
+            self._obstacles_px = [_to_image(cal, _ring(p)) for p in ob.polygons]
             self._log(
                 "camera/obstacles",
                 rr.LineStrips2D(self._obstacles_px, colors=[OBSTACLE], radii=1.5, draw_order=10),
             )
         if state is not None:
-            uv = cal.world_to_pixel(np.asarray(state.reduced[:2], float).reshape(1, 2))
+            uv = _to_image(cal, np.asarray(state.reduced[:2], float).reshape(1, 2))
             self._log(
                 "camera/robot",
                 rr.Points2D(uv, colors=[TRAIL], radii=5.0, labels=["robot"], draw_order=11),

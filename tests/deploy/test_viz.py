@@ -369,3 +369,25 @@ def test_live_connect_streams_to_a_running_viewer(tmp_path) -> None:
     assert {"/world/robot", "/world/obstacles", "/world/robot/model/origin"} <= entities
     assert _rows(chunks, "/world/robot", static=False) == 3
     assert r.blueprints(), "the live viewer gets the same blueprint"
+
+
+def test_camera_overlay_lands_where_perception_saw_it() -> None:
+    """Obstacles drawn over the frame go through the calibration's lens distortion: a pixel
+    perception maps to the floor maps back onto itself."""
+    pytest.importorskip("cv2")
+    from polyhop.deploy.viz_service import _to_image
+    from polyhop.perception.calibration import Calibration
+
+    K = np.array([[300.0, 0, 320], [0, 300.0, 240], [0, 0, 1]])
+    cal = Calibration(
+        world_from_pixel=np.array([[0.01, 0, -3.2], [0, -0.01, 2.4], [0, 0, 1]]),
+        image_size=(640, 480),
+        rms_error_px=0.0,
+        max_point_error_px=0.0,
+        n_points=4,
+        method="manual",
+        camera_matrix=K,
+        distortion=(-0.2, 0.05, 0.0, 0.0, 0.0),
+    )
+    uv = np.array([[100.0, 50.0], [600.0, 400.0], [320.0, 240.0], [20.0, 460.0]])
+    np.testing.assert_allclose(_to_image(cal, cal.pixel_to_world(uv)), uv, atol=0.1)
