@@ -377,6 +377,8 @@ class PerceptionService(Service):
         pose = self._robot_pose(frame) if self.mask_robot else None
         result = self.perception.process(frame, robot_pose=pose)
         self.counters["robot_mask.dropped"] += result.robot_instances
+        if pose is not None:
+            self._check_robot_clear(pose[0], result.polygons)
         msg = obstacles_message(result, source=self.pcfg.source, header=self.pub.header())
         self.pub.put(msg)
         lat = (time.time_ns() - frame.stamp_ns) / 1e6
@@ -430,7 +432,24 @@ class PerceptionService(Service):
             log.warning(
                 "perception: %s%s",
                 self.last_error,
-                "" if status == "dropped_frames" else "; no obstacles published",
+                ""
+                if status in ("dropped_frames", "obstacle_on_robot")
+                else "; no obstacles published",
+            )
+
+    def _check_robot_clear(self, pos_m, polygons) -> None:
+        """An obstacle over the robot's position after the mask (the mask missed part of the
+        robot, or something lies on it): status ``obstacle_on_robot``. The set is published
+        all the same: the planner answers it as ``start_in_collision`` (no new path) and the
+        MPC vets what it tracks against it."""
+        from polyhop.perception.geometry import point_polygon_distance
+
+        xy = np.asarray(pos_m, float)[None, :2]
+        if any(point_polygon_distance(xy, p)[0] <= 0.0 for p in polygons):
+            self._camera_status(
+                "obstacle_on_robot",
+                f"an obstacle covers the robot at ({xy[0, 0]:.2f}, {xy[0, 1]:.2f}) m after the "
+                f"robot mask (planner: start_in_collision)",
             )
 
     def _robot_pose(self, frame) -> Optional[tuple[np.ndarray, np.ndarray]]:

@@ -28,7 +28,8 @@ A frame whose status is not ``ok`` or ``dropped_frames`` must not make obstacles
 (:attr:`FrameCheck.usable` false): the service then publishes nothing for it, so the last good
 obstacle set ages and the planner, the MPC and control stop on it (docs/perception.md, "Camera
 faults"). Faults of the source itself (``disconnected``, ``no_frame``, ``reconnected``) are the
-service's, which sees the camera return nothing.
+service's, which sees the camera return nothing, and so is ``obstacle_on_robot`` (an obstacle
+left over the robot's position after the robot mask: published, and said).
 """
 
 from __future__ import annotations
@@ -52,6 +53,7 @@ FRAME_STATUSES = (
     "no_frame",
     "disconnected",
     "reconnected",
+    "obstacle_on_robot",
 )
 """Every camera / perception status; its index is the ``camera_status`` metric's value."""
 

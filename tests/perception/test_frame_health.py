@@ -236,5 +236,14 @@ def test_the_service_publishes_nothing_from_a_bad_frame_and_says_why(base, make_
         feed(_noisy(base, rng), 9)  # back: counted, the history forgotten, published
         assert svc.counters["camera.reconnected"] == 1 and len(out) == 5
         assert svc.camera_status == "ok" and svc.health == "ok"
+        # an obstacle left over the robot after the mask: published, and said
+        svc.mask_robot = True
+        svc._robot_pose = lambda frame: (np.array([1.1, 1.1, 0.45]), np.array([1.0, 0, 0, 0]))
+        feed(_noisy(base, rng), 10)
+        assert len(out) == 6 and svc.camera_status == "obstacle_on_robot"
+        assert svc.counters["camera.obstacle_on_robot"] == 1 and svc.health == "degraded"
+        svc._robot_pose = lambda frame: (np.array([3.0, 3.0, 0.45]), np.array([1.0, 0, 0, 0]))
+        feed(_noisy(base, rng), 11)
+        assert svc.camera_status == "ok" and svc.health == "ok"
     finally:
         bus.close()
