@@ -121,8 +121,14 @@ class DevTools:
                 "--remote-debugging-pipe",
                 "--use-angle=swiftshader",  # WebGL without a GPU
                 "--enable-unsafe-swiftshader",
+                # the viewer's WebAssembly compiled once (baseline), not again in the background
+                "--js-flags=--no-wasm-tier-up",
                 "--no-first-run",
                 "--mute-audio",
+                "--disable-extensions",
+                "--disable-background-networking",
+                "--disable-component-update",
+                "--disable-sync",
                 f"--user-data-dir={self.profile}",
                 f"--window-size={size[0]},{size[1]}",
                 "about:blank",
