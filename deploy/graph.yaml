@@ -30,10 +30,10 @@
 #             (30) -> mpc (20) -> control (10), then the sim (5: the robot end and, in sim
 #             mode, the obstacle source), perception (3: the obstacle source in the other
 #             modes; at normal priority a loaded machine gave it 7 % of a core and the obstacles
-#             went stale), the visualiser last (normal scheduling, below
-#             every FIFO service; at nice 10 a busy machine starved it past its liveness limit
-#             and its recording was lost): with fewer cores than services an obstacle change
-#             otherwise queues behind every busy process
+#             went stale), the bus recorder (1: below them all), the visualiser last (normal
+#             scheduling, below every FIFO service; at nice 10 a busy machine starved it past
+#             its liveness limit and its recording was lost): with fewer cores than services
+#             an obstacle change otherwise queues behind every busy process
 #             (docs/benchmarks.md, "The running stack": on 2 cores, latency p99 143-194 ->
 #             26-31 ms from the priorities alone; 16-19 ms with the rest of that section).
 #             Control's own loop thread may go higher (control-hardware.yaml: 50).
@@ -58,7 +58,11 @@ services:
     scenario: false
     outputs: {}             # <run-dir>/bus.mcap (docs/deploy.md, "Recording the bus")
     restart: {policy: on-failure, max_restarts: 2, backoff_s: 0.1}
-    liveness: {heartbeat_timeout_s: 15.0}    # normal scheduling, like viz: a busy machine starves it
+    liveness: {heartbeat_timeout_s: 15.0}
+    # the lowest FIFO priority: below every service of the stack, above normal processes. At
+    # normal scheduling the others' start-up starved it on 2 cores: it was up 9 s after them
+    # and missed the run's first seconds. It takes 4-6 % of a core (docs/deploy.md)
+    sched: {rt_priority: 1}
 
   sim:
     command: [polyhop, service, sim]
@@ -87,6 +91,8 @@ services:
     inputs:
       state: {from: control/state, type: State, delivery: latest,
               timeout_s: 0.2}    # where the robot is: it is dropped from the obstacles (hardware)
+      graph_path: {from: planner/graph_path, type: GraphPath, delivery: latest,
+                   timeout_s: .inf}   # its goal_m: an obstacle on the goal is goal_blocked
     outputs:
       obstacles: {type: Obstacles, rate_hz: 4}
     restart: {policy: on-failure, max_restarts: 3, backoff_s: 0.1}
