@@ -293,6 +293,7 @@ class PerceptionService(Service):
         self.camera_status = "ok"  # the newest frame's or the source's (frame_health module)
         self._camera_fault = False
         self._last_frame_at = time.monotonic()
+        self._goal_input = False  # subscribed to the planner's graph_path (configure)
 
     def configure(self) -> None:
         from polyhop.perception.pipeline import Perception
@@ -320,6 +321,11 @@ class PerceptionService(Service):
         self._last_frame_at = time.monotonic()
         self.pub = self.ctx.bus.publisher(Obstacles, realtime=True)
         c = self.config
+        from polyhop.deploy.messages import GraphPath
+
+        # the planner's goal (goal_m of its answers): an obstacle on it is goal_blocked
+        self.ctx.bus.subscribe(self.inbox, "graph_path", GraphPath, timeout_s=math.inf)
+        self._goal_input = True
         if self.mask_robot:
             from polyhop.deploy.messages import State
 
@@ -379,6 +385,7 @@ class PerceptionService(Service):
         self.counters["robot_mask.dropped"] += result.robot_instances
         if pose is not None:
             self._check_robot_clear(pose[0], result.polygons)
+        self._check_goal_clear(result.polygons)
         msg = obstacles_message(result, source=self.pcfg.source, header=self.pub.header())
         self.pub.put(msg)
         lat = (time.time_ns() - frame.stamp_ns) / 1e6
@@ -450,6 +457,23 @@ class PerceptionService(Service):
                 "obstacle_on_robot",
                 f"an obstacle covers the robot at ({xy[0, 0]:.2f}, {xy[0, 1]:.2f}) m after the "
                 f"robot mask (planner: start_in_collision)",
+            )
+
+    def _check_goal_clear(self, polygons) -> None:
+        """An obstacle over the goal the planner plans to (``goal_m`` of its newest answer):
+        status ``goal_blocked``. The set is published: the planner answers it as
+        ``goal_in_collision``."""
+        from polyhop.perception.geometry import point_polygon_distance
+
+        gp = self.inbox.get("graph_path", mark=False).msg if self._goal_input else None
+        if gp is None or gp.goal_m.shape[0] < 2:
+            return
+        xy = np.asarray(gp.goal_m[:2], float)[None]
+        if any(point_polygon_distance(xy, p)[0] <= 0.0 for p in polygons):
+            self._camera_status(
+                "goal_blocked",
+                f"an obstacle covers the goal ({xy[0, 0]:.2f}, {xy[0, 1]:.2f}) m "
+                f"(planner: goal_in_collision)",
             )
 
     def _robot_pose(self, frame) -> Optional[tuple[np.ndarray, np.ndarray]]:

@@ -29,7 +29,8 @@ A frame whose status is not ``ok`` or ``dropped_frames`` must not make obstacles
 obstacle set ages and the planner, the MPC and control stop on it (docs/perception.md, "Camera
 faults"). Faults of the source itself (``disconnected``, ``no_frame``, ``reconnected``) are the
 service's, which sees the camera return nothing, and so is ``obstacle_on_robot`` (an obstacle
-left over the robot's position after the robot mask: published, and said).
+left over the robot's position after the robot mask: published, and said) and
+``goal_blocked`` (one over the planner's goal: the same).
 """
 
 from __future__ import annotations
@@ -54,6 +55,7 @@ FRAME_STATUSES = (
     "disconnected",
     "reconnected",
     "obstacle_on_robot",
+    "goal_blocked",
 )
 """Every camera / perception status; its index is the ``camera_status`` metric's value."""
 

@@ -3,6 +3,7 @@ and none on a good stream; a lost device is reopened with backoff (DeviceCamera)
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -165,6 +166,7 @@ def test_the_service_publishes_nothing_from_a_bad_frame_and_says_why(base, make_
     from types import SimpleNamespace
 
     from polyhop.deploy.bus import Bus
+    from polyhop.deploy.messages import GraphPath, encode
     from polyhop.deploy.perception_service import PerceptionService, PerceptionServiceConfig
     from polyhop.deploy.service import ServiceContext
     from polyhop.perception.camera import Frame
@@ -244,6 +246,20 @@ def test_the_service_publishes_nothing_from_a_bad_frame_and_says_why(base, make_
         assert svc.counters["camera.obstacle_on_robot"] == 1 and svc.health == "degraded"
         svc._robot_pose = lambda frame: (np.array([3.0, 3.0, 0.45]), np.array([1.0, 0, 0, 0]))
         feed(_noisy(base, rng), 11)
+        assert svc.camera_status == "ok" and svc.health == "ok"
+        # an obstacle on the planner's goal: published, and said
+        svc.ctx.bus.subscribe(svc.inbox, "graph_path", GraphPath, timeout_s=math.inf)
+        svc._goal_input = True
+        gp = GraphPath(plan_id=1, status="no_path", goal_m=np.array([1.1, 1.1, 0.0, 0.0]))
+        svc.inbox.feed("graph_path", encode(gp))
+        feed(_noisy(base, rng), 12)
+        assert len(out) == 8 and svc.camera_status == "goal_blocked"
+        assert svc.counters["camera.goal_blocked"] == 1 and "goal" in svc.last_error
+        svc.inbox.feed(
+            "graph_path",
+            encode(GraphPath(plan_id=2, status="no_path", goal_m=np.array([3.0, 3.0, 0, 0]))),
+        )
+        feed(_noisy(base, rng), 13)
         assert svc.camera_status == "ok" and svc.health == "ok"
     finally:
         bus.close()
