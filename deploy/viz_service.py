@@ -426,9 +426,6 @@ class VizService(Service):
     def _load_calibration(self):
         """The camera calibration for the overlay: the config's, the site's, or the one the
         run's perception service uses (its command line in ``launch.json``); ``None``."""
-        from polyhop.perception.calibration import load_calibration
-        from polyhop.perception.errors import CalibrationError
-
         path = self.config.calibration
         site = self.ctx.site
         argv = _launch_argv(self.ctx.run_dir).get("perception")
@@ -437,7 +434,11 @@ class VizService(Service):
         if path is None and site is not None:
             from polyhop.deploy.site import load_site
 
-            path = str(load_site(site).calibration)
+            try:
+                path = str(load_site(site).calibration)
+            except ConfigError as e:  # the planner and perception refuse it too
+                log.warning("viz: no camera overlay: %s", e)
+                return None
         if path is None and argv:
             from polyhop.config import load_config
             from polyhop.deploy.perception_service import (
@@ -457,6 +458,9 @@ class VizService(Service):
                 log.warning("viz: the perception config gives no calibration: %s", e)
         if path is None:
             return None
+        from polyhop.perception.calibration import load_calibration
+        from polyhop.perception.errors import CalibrationError
+
         try:
             return load_calibration(path)
         except CalibrationError as e:
