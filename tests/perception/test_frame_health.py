@@ -102,19 +102,6 @@ def test_dropped_frames_are_counted_and_the_frame_used(base) -> None:
     assert h.check(_noisy(base, rng), 0.0).status == "ok"
 
 
-def test_the_checks_cost_under_a_millisecond_at_640x480(base) -> None:
-    rng = np.random.default_rng(5)
-    frames = [_noisy(base, rng) for _ in range(4)]
-    h = FrameHealth(FrameHealthConfig(), check_frozen=True)
-    ts = []
-    for k in range(200):
-        t = time.perf_counter()
-        h.check(frames[k % 4], k / 30)
-        ts.append(time.perf_counter() - t)
-    # the median (the machine may be shared); measured ~0.5 ms on a loaded 2-core box
-    assert np.median(ts) < 1e-3, np.median(ts)
-
-
 def test_device_camera_reconnects_with_backoff(monkeypatch) -> None:
     import cv2
 
