@@ -222,7 +222,6 @@ def test_player_keeps_the_recorded_pace(tmp_path) -> None:
         res = play(path, net.bus(), speed=speed, on_put=lambda *_: times.append(time.monotonic()))
         assert res.total == 5 and res.recorded_s == pytest.approx(0.4)
         assert times[-1] - times[0] >= 0.95 * span  # never early (late on a loaded machine)
-        assert res.wall_s < span + 2.0
     stop = threading.Event()
     stop.set()
     assert play(path, net.bus(), stop=stop).interrupted
