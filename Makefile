@@ -18,7 +18,10 @@ $(STAMP): pyproject.toml
 	$(PIP) install --upgrade pip >/dev/null
 	# torch: the CPU build, pinned (an unpinned torch pulls a multi-GB CUDA build)
 	$(PIP) install "torch==2.13.0"
-	$(PIP) install -e ".[dev,sim,stack,gpu]"
+	$(PIP) install -e ".[dev,sim,stack,gpu,sam2]"
+	# Meta's sam2 (pyproject.toml's sam2 extra has its dependencies): no deps, no build isolation
+	# (either would bring another torch), no CUDA extension
+	SAM2_BUILD_CUDA=0 $(PIP) install --no-deps --no-build-isolation "sam2==1.1.0"
 	touch $(STAMP)
 
 # The whole sim stack, headless, on the built-in small forest: until the goal is reached or

@@ -1,8 +1,9 @@
 """``sam2``: an adapter to Meta's official SAM 2 for users who install it (optional).
 
-SAM 2 is **not** a polyhop dependency and nothing downloads it: install it yourself
-(``pip install git+https://github.com/facebookresearch/sam2``, which needs a matching torch) and
-point the config at your checkpoint and its model config::
+SAM 2 is an optional extra and no weights are downloaded: ``make venv`` installs it (the
+``sam2`` extra, then ``SAM2_BUILD_CUDA=0 pip install --no-deps --no-build-isolation sam2``, which
+keeps the CPU torch: docs/perception.md) and you point the config at your checkpoint and its
+model config::
 
     segmenter:
       type: sam2
@@ -19,10 +20,13 @@ Two modes:
   (``build_sam2_video_predictor``), calls ``init_state`` on the video file, adds each click with
   ``add_new_points_or_box`` at that frame and runs ``propagate_in_video`` once; later frames are
   served from those masklets by frame index. Needs a file (``video``) — the video predictor
-  reads the whole video.
+  reads the whole video. sam2 itself reads only a folder of JPEG frames or an ``.mp4`` (through
+  ``decord``), so the adapter decodes the file with OpenCV into a temporary folder of JPEGs
+  (``00000.jpg``, ...) and gives sam2 that folder: ``.mkv`` recordings work, no ``decord``.
 * ``image`` — streaming (a live camera): the official image predictor (``build_sam2`` +
   ``SAM2ImagePredictor``) on each frame, each object prompted again at the most interior point
-  of its previous mask, like the ``promptable`` segmenter.
+  of its previous mask, like the ``promptable`` segmenter. sam2's image predictor imports
+  ``torchvision`` (its transforms), which the video predictor does not.
 
 Without ``sam2`` importable, ``open()`` raises :class:`SegmenterError` saying how to install it;
 the tests in ``tests/perception/test_sam2_adapter.py`` are skipped with that reason.
@@ -46,8 +50,9 @@ log = logging.getLogger(__name__)
 
 INSTALL_HINT = (
     "the sam2 segmenter needs Meta's `sam2` package, which is optional and not "
-    "installed: pip install 'git+https://github.com/facebookresearch/sam2' and give "
-    "segmenter.checkpoint and segmenter.model_cfg"
+    "installed: pip install -e '.[sam2]' then SAM2_BUILD_CUDA=0 pip install --no-deps "
+    "--no-build-isolation sam2 (keeps your torch), and give segmenter.checkpoint and "
+    "segmenter.model_cfg"
 )
 
 
@@ -96,6 +101,7 @@ class Sam2Segmenter(Segmenter):
         self._torch: Any = None
         self._device = "cpu"
         self._state: Any = None
+        self._frames: Any = None  # tempfile.TemporaryDirectory of the video's JPEG frames
         self._masklets: dict[int, dict[int, np.ndarray]] | None = None
         self._tracks: list[_Track] = []
         self._next_id = 0
@@ -139,6 +145,38 @@ class Sam2Segmenter(Segmenter):
         self._predictor = None
         self._state = None
         self._masklets = None
+        if self._frames is not None:
+            self._frames.cleanup()
+            self._frames = None
+
+    def _video_frames(self) -> str:
+        """The video as sam2 reads it: a folder of ``00000.jpg``, ... (decoded once, here)."""
+        if self._frames is None:
+            import tempfile
+
+            import cv2
+
+            d = tempfile.TemporaryDirectory(prefix="polyhop-sam2-")
+            cap = cv2.VideoCapture(str(self.config.video))
+            n = 0
+            try:
+                while True:
+                    ok, img = cap.read()
+                    if not ok:
+                        break
+                    cv2.imwrite(
+                        str(Path(d.name) / f"{n:05d}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 95]
+                    )
+                    n += 1
+            finally:
+                cap.release()
+            if n == 0:
+                d.cleanup()
+                raise SegmenterError(
+                    f"sam2: no frames could be read from {str(self.config.video)!r}"
+                )
+            self._frames = d
+        return str(self._frames.name)
 
     def reset(self) -> None:
         self._state = None
@@ -159,7 +197,7 @@ class Sam2Segmenter(Segmenter):
             p = self._predictor
             with torch.inference_mode(), self._autocast():
                 if self._state is None:
-                    self._state = p.init_state(video_path=str(self.config.video))
+                    self._state = p.init_state(video_path=self._video_frames())
                 else:
                     p.reset_state(self._state)
                 positives = [q for q in prompts if q.label == 1]
