@@ -6,8 +6,8 @@ Chromium, driven over the DevTools protocol on a pipe (no extra Python package),
 the test waits until the viewer replaced its loading screen with its canvas and checks from
 screenshots that it drew the world: not a blank page (pixel variance, not one colour) and the
 obstacles' colour on screen. Chromium is Debian's ``chromium`` (``.ci/run`` installs it); without
-it the test is skipped. On 2 busy cores the viewer's WebAssembly and software rendering take
-20-150 s.
+it the test is skipped. The viz sends 3 s of a run, then nothing: a viewer that follows a live
+stream redraws all the time, which on a loaded 2-core box took the test from 22 s to 200 s.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from polyhop.deploy.registry import REPO_ROOT
 pytestmark = pytest.mark.slow
 
 BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
-READY_TIMEOUT_S = 240.0  # the viewer's start-up in a software-rendered browser on a loaded CI box
+READY_TIMEOUT_S = 300.0  # the viewer's start-up in a software-rendered browser on a loaded CI box
 OBSTACLE = np.array([200, 70, 50])  # polyhop.deploy.viz_service.OBSTACLE
 
 # The viz service alone, as `polyhop service viz --set live=web` builds it, fed over the
@@ -71,15 +71,13 @@ put(GraphPath(plan_id=1, status="ok", nodes=s, control_points_m=cp, durations_s=
 put(Reference(status="ok", t0_s=0.0, control_points_m=cp, durations_s=du))
 done = threading.Event()
 threading.Thread(target=lambda: (sys.stdin.read(), done.set()), daemon=True).start()
-i = 0
-while not done.is_set():
-    x = 0.5 + 0.02 * min(i, 100)
+for i in range(30):  # 3 s of a run, then nothing new: the viewer need not redraw all the time
+    x = 0.5 + 0.02 * i
     put(State(t_s=0.1 * i, reduced=[x, 1.25, 0.2, 0], pos_m=[x, 1.25, 0.45],
               joint_pos=[0.02], in_contact=i % 4 < 2))
     put(Status(service="mpc", health="ok", rate_hz=100.0), "mpc")
     viz.step(1.0 + 0.1 * i)
-    i += 1
-    done.wait(0.1)
+done.wait()
 viz.shutdown()
 """
 
