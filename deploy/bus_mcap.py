@@ -25,9 +25,12 @@ every field in wire order with its codec, dtype, shape and bounds, the byte layo
 the file alone (:func:`decode_record` does it with polyhop's own decoder).
 
 **Channels**: one per key that carried traffic (``polyhop/archer/state``,
-``polyhop/archer/status/planner``, ...), its topic the key, metadata ``kind`` and ``sub``. A key
-whose kind this build does not know gets the schema ``polyhop.Unknown`` (opaque bytes): every
-channel has a schema. **Times** (ns since the Unix epoch): ``log_time`` when the recorder
+``polyhop/archer/status/planner``, ...), its topic the key, metadata ``kind``, ``sub`` and
+``zenoh_encoding`` (the encoding the messages were put with, e.g.
+``application/octet-stream;polyhop/state/v2``: :func:`polyhop.deploy.bus.encoding_for`; a key
+that also carried puts of another encoding gets a second channel of the same topic), so a
+replay puts each message with its own encoding too. A key whose kind this build does not know
+gets the schema ``polyhop.Unknown`` (opaque bytes): every channel has a schema. **Times** (ns since the Unix epoch): ``log_time`` when the recorder
 received the message (its wall clock), ``publish_time`` the sender's ``Header.stamp_ns``
 (``log_time`` for a payload without a readable header), ``sequence`` the sender's
 ``Header.seq`` (modulo 2^32, MCAP's width). A ``polyhop`` metadata record names the robot,
@@ -46,7 +49,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Callable, Iterable, Iterator, Optional
+from typing import IO, Any, Callable, Iterable, Iterator, Optional
 
 from polyhop.deploy.messages import MESSAGE_TYPES, Message, decode
 from polyhop.deploy.messages import _codec_fields as codec_fields
@@ -204,7 +207,7 @@ class BusMcapWriter:
         meta.update(extra_metadata or {})
         self._writer.add_metadata("polyhop", meta)
         self._schemas: dict[str, int] = {}
-        self._channels: dict[str, int] = {}
+        self._channels: dict[tuple[str, str], int] = {}
         self.messages = 0
         self.bytes = 0
         self.closed = False
@@ -218,19 +221,19 @@ class BusMcapWriter:
             sid = self._schemas[name] = self._writer.register_schema(name, SCHEMA_ENCODING, doc)
         return sid
 
-    def _channel(self, key: str) -> int:
+    def _channel(self, key: str, encoding: str) -> int:
         robot, kind, sub = _key_parts(key)
-        cid = self._writer.register_channel(
-            key, MESSAGE_ENCODING, self._schema(kind), {"kind": kind, "sub": sub, "robot": robot}
-        )
-        self._channels[key] = cid
+        meta = {"kind": kind, "sub": sub, "robot": robot, "zenoh_encoding": encoding}
+        cid = self._writer.register_channel(key, MESSAGE_ENCODING, self._schema(kind), meta)
+        self._channels[(key, encoding)] = cid
         return cid
 
-    def write(self, key: str, log_time_ns: int, payload: bytes) -> None:
-        """One message as received on ``key`` at ``log_time_ns`` (wall clock)."""
-        cid = self._channels.get(key)
+    def write(self, key: str, log_time_ns: int, payload: bytes, encoding: str = "") -> None:
+        """One message as received on ``key`` at ``log_time_ns`` (wall clock), with the zenoh
+        encoding it was put with (its text; ``""``: unknown)."""
+        cid = self._channels.get((key, encoding))
         if cid is None:
-            cid = self._channel(key)
+            cid = self._channel(key, encoding)
         stamp, seq = log_time_ns, 0
         if len(payload) >= _PRE.size and payload[:2] == b"PH":
             _, _, _, _, seq, stamp = _PRE.unpack_from(payload)
@@ -268,6 +271,8 @@ class RecordingInfo:
     Attributes:
         path: the file.
         channels: topic (key) → kind (``""``: not a polyhop key).
+        streams: ``(topic, kind, zenoh encoding)`` of every channel (a key put with two
+            encodings has two channels).
         counts: topic → messages (``None`` when the file has no summary: a recorder that was
             killed; :func:`play` still reads it, front to back).
         start_ns, end_ns: first and last log time (0 when unknown).
@@ -282,6 +287,7 @@ class RecordingInfo:
     end_ns: int = 0
     metadata: dict[str, str] = field(default_factory=dict)
     stats: dict[str, str] = field(default_factory=dict)
+    streams: list[tuple[str, str, str]] = field(default_factory=list)
 
     @property
     def kinds(self) -> set[str]:
@@ -353,21 +359,24 @@ def open_recording(path: Path) -> RecordingInfo:
                 for m in _tolerant(iter(NonSeekingReader(f).iter_metadata()), path)
             }
         if summary is not None:
-            channels = {c.topic: c for c in summary.channels.values()}
+            every = list(summary.channels.values())
             stats = summary.statistics
-            counts = (
-                {summary.channels[cid].topic: n for cid, n in stats.channel_message_counts.items()}
-                if stats is not None
-                else None
-            )
+            counts: Optional[dict[str, int]] = None
+            if stats is not None:
+                counts = {}
+                for cid, n in stats.channel_message_counts.items():
+                    t = summary.channels[cid].topic
+                    counts[t] = counts.get(t, 0) + n
             start, end = (stats.message_start_time, stats.message_end_time) if stats else (0, 0)
         else:  # no summary (the recorder was killed): the channels from a scan
-            channels, start, end = {}, 0, 0
+            seen: dict[int, Any] = {}
+            start, end = 0, 0
             for _, ch, msg in _scan(path):
-                channels.setdefault(ch.topic, ch)
+                seen.setdefault(ch.id, ch)
                 start = msg.log_time if not start else min(start, msg.log_time)
                 end = max(end, msg.log_time)
-            counts = None
+            every, counts = list(seen.values()), None
+        channels = {c.topic: c for c in every}
     except RecordingError:
         raise
     except Exception as e:  # McapError, a bad record or chunk: not readable
@@ -384,24 +393,31 @@ def open_recording(path: Path) -> RecordingInfo:
         raise RecordingError(f"{path}: not a polyhop bus recording (no polyhop metadata)")
     return RecordingInfo(
         path,
-        {t: c.metadata.get("kind") or _key_parts(t)[1] for t, c in channels.items()},
+        {t: _kind_of(c) for t, c in channels.items()},
         counts,
         start,
         end,
         meta.get("polyhop", {}),
         meta.get("polyhop.stats", {}),
+        [(c.topic, _kind_of(c), c.metadata.get("zenoh_encoding", "")) for c in every],
     )
+
+
+def _kind_of(channel) -> str:
+    return channel.metadata.get("kind") or _key_parts(channel.topic)[1]
 
 
 @dataclass(frozen=True)
 class Record:
-    """One recorded message: its key, the two times (ns) and the wire bytes."""
+    """One recorded message: its key, the two times (ns), the wire bytes and the zenoh
+    encoding it was put with (``""``: not recorded)."""
 
     key: str
     kind: str
     log_time_ns: int
     publish_time_ns: int
     payload: bytes
+    encoding: str = ""
 
 
 def iter_records(path: Path, kinds: Optional[Iterable[str]] = None) -> Iterator[Record]:
@@ -415,10 +431,17 @@ def iter_records(path: Path, kinds: Optional[Iterable[str]] = None) -> Iterator[
         else:  # a killed recorder's file: in the order written (receipt order)
             items = _scan(path)
         for _, ch, msg in items:
-            kind = ch.metadata.get("kind") or _key_parts(ch.topic)[1]
+            kind = _kind_of(ch)
             if want is not None and kind not in want:
                 continue
-            yield Record(ch.topic, kind, msg.log_time, msg.publish_time, bytes(msg.data))
+            yield Record(
+                ch.topic,
+                kind,
+                msg.log_time,
+                msg.publish_time,
+                bytes(msg.data),
+                ch.metadata.get("zenoh_encoding", ""),
+            )
 
 
 def decode_record(rec: Record) -> Message:
@@ -489,7 +512,8 @@ def play(
     Args:
         path: the recording (checked with :func:`open_recording` first).
         bus: an open :class:`~polyhop.deploy.bus.Bus` (or memory bus); raw publishers are
-            declared on its session, one per key.
+            declared on its session, one per key and recorded zenoh encoding (each message is
+            put with the encoding it was recorded with).
         kinds: which message kinds.
         speed: pace: message *i* goes out ``(log_time_i - log_time_0) / speed`` after the
             first; ``math.inf``: back to back.
@@ -508,10 +532,15 @@ def play(
         raise ValueError(f"speed must be > 0, got {speed!r}")
     info = open_recording(path)
     kinds = tuple(kinds)
-    keys = sorted(t for t, k in info.channels.items() if k in kinds)
+    streams = sorted({(t, e) for t, k, e in info.streams if k in kinds})
     session = bus.session
-    pubs = {}
+    pubs: dict[tuple[str, str], Any] = {}
     qos = _qos()
+
+    def publisher(key: str, encoding: str):
+        extra = {"encoding": encoding} if encoding else {}
+        pub = pubs[(key, encoding)] = session.declare_publisher(target(key), **qos, **extra)
+        return pub
 
     def target(key: str) -> str:
         if robot is None:
@@ -519,8 +548,8 @@ def play(
         parts = key.split("/")
         return "/".join(parts[:1] + [robot] + parts[2:]) if len(parts) > 2 else key
 
-    for k in keys:
-        pubs[k] = session.declare_publisher(target(k), **qos)
+    for k, e in streams:
+        publisher(k, e)
     stop = stop or threading.Event()
     if wait_subscriber_s > 0 and pubs:
         deadline = time.monotonic() + wait_subscriber_s
@@ -528,7 +557,7 @@ def play(
             if all(_matched(p) for p in pubs.values()):
                 break
             stop.wait(0.05)
-        missing = [target(k) for k, p in pubs.items() if not _matched(p)]
+        missing = sorted({target(k) for (k, _), p in pubs.items() if not _matched(p)})
         if missing:
             log.warning("replay: no subscriber for %s yet; replaying anyway", ", ".join(missing))
     rid = None if run_id is None else _RUN_ID.pack(int(run_id))
@@ -554,9 +583,9 @@ def play(
             data = rec.payload
             if rid is not None and len(data) >= _PRE.size and data[:2] == b"PH":
                 data = data[:_RUN_ID_AT] + rid + data[_RUN_ID_AT + _RUN_ID.size :]
-            pub = pubs.get(rec.key)
+            pub = pubs.get((rec.key, rec.encoding))
             if pub is None:  # a key only a scan of an unindexed file finds late
-                pub = pubs[rec.key] = session.declare_publisher(target(rec.key), **qos)
+                pub = publisher(rec.key, rec.encoding)
             pub.put(data)
             counts[rec.kind] = counts.get(rec.kind, 0) + 1
             if on_put is not None:

@@ -6,9 +6,9 @@ run filter, nothing decoded) and writes each message, as the bytes it travelled 
 file (:mod:`polyhop.deploy.bus_mcap`: channels, schemas and times, and why raw bytes rather than
 JSON). ``polyhop replay --bus`` plays it back; Foxglove and the ``mcap`` CLI open it.
 
-Threads: zenoh's callback only stamps the receive time and appends ``(time, key, bytes)`` to a
-queue (a deque: no lock, no allocation beyond the sample's bytes); the loop (``rate_hz``)
-writes the queue to the file and hands completed chunks to the OS. A queue longer than
+Threads: zenoh's callback only stamps the receive time and appends ``(time, key, bytes,
+encoding)`` to a queue (a deque: no lock, no allocation beyond the sample's bytes); the loop
+(``rate_hz``) writes the queue to the file and hands completed chunks to the OS. A queue longer than
 ``max_queue`` (the loop starved for seconds) drops the newest messages, counted
 (``dropped.queue_full``); a sender's message the recorder never received shows as a gap in that
 sender's ``seq`` (counted ``gaps``; a sender that restarted, counted ``senders_restarted``,
@@ -111,7 +111,10 @@ class RecordService(Service):
         if len(self._queue) >= self.config.max_queue:
             self._dropped += 1
             return
-        self._queue.append((t, str(sample.key_expr), sample.payload.to_bytes()))
+        enc = sample.encoding
+        self._queue.append(
+            (t, str(sample.key_expr), sample.payload.to_bytes(), str(enc) if enc else "")
+        )
 
     def step(self, now_s: float) -> None:
         self._drain()
@@ -126,8 +129,8 @@ class RecordService(Service):
         n = nbytes = 0
         last = self._last_seq
         while q:
-            t, key, payload = q.popleft()
-            w.write(key, t, payload)
+            t, key, payload, encoding = q.popleft()
+            w.write(key, t, payload, encoding)
             n += 1
             nbytes += len(payload)
             if len(payload) >= _SEQ_AT + 8 and payload[:2] == b"PH":

@@ -16,6 +16,7 @@ import time
 import numpy as np
 import pytest
 
+from polyhop.deploy.bus import DEFAULT_ENCODING, encoding_for
 from polyhop.deploy.bus_mcap import (
     DEFAULT_KINDS,
     MESSAGE_ENCODING,
@@ -117,18 +118,20 @@ def test_recorder_writes_every_message_with_its_schema(tmp_path) -> None:
         reader = make_reader(f)
         summary = reader.get_summary()
         assert summary is not None  # finished: indexed, with statistics
-        channels = {c.topic: c for c in summary.channels.values()}
-        # one channel per key; every one has a schema describing the wire layout
-        assert set(channels) == {
-            "polyhop/archer/state",
-            "polyhop/archer/obstacles",
-            "polyhop/archer/goal",
-            "polyhop/archer/graph_path",
-            "polyhop/archer/reference",
-            "polyhop/archer/status/control",
-            "polyhop/archer/mystery/x",
-        } - {"polyhop/archer/status/control"}  # no runner here: no heartbeats
-        for c in channels.values():
+        # one channel per key and zenoh encoding (the raw puts of garbage have none: zenoh's
+        # default); every one has a schema describing the wire layout
+        streams = {(c.topic, c.metadata["zenoh_encoding"]) for c in summary.channels.values()}
+        assert streams == {
+            *((f"polyhop/archer/{k}", encoding_for(k)) for k in sent),
+            ("polyhop/archer/state", DEFAULT_ENCODING),
+            ("polyhop/archer/mystery/x", DEFAULT_ENCODING),
+        }
+        channels = {
+            c.topic: c
+            for c in summary.channels.values()
+            if c.metadata["zenoh_encoding"] != DEFAULT_ENCODING or c.topic.endswith("/x")
+        }
+        for c in summary.channels.values():
             assert c.schema_id != 0 and c.message_encoding == MESSAGE_ENCODING
             sch = summary.schemas[c.schema_id]
             assert sch.encoding == SCHEMA_ENCODING
@@ -143,7 +146,7 @@ def test_recorder_writes_every_message_with_its_schema(tmp_path) -> None:
             "polyhop.Unknown"
         )
         counts = summary.statistics.channel_message_counts
-        assert counts[channels["polyhop/archer/state"].id] == len(sent["state"]) + 1  # garbage
+        assert counts[channels["polyhop/archer/state"].id] == len(sent["state"])
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
         assert meta["polyhop"]["robot"] == "archer"
         assert meta["polyhop"]["key_expr"] == "polyhop/archer/**"
@@ -174,6 +177,10 @@ def test_player_puts_the_same_bytes_back(tmp_path) -> None:
     res = play(path, net.bus(), kinds=("obstacles", "state", "goal"), speed=math.inf)
     assert res.counts == {"obstacles": 1, "state": len(sent["state"]) + 1, "goal": 1}
     assert [p for _, p in recs["state"].samples] == sent["state"] + [b"garbage"]
+    # each put with the encoding it was recorded with (the garbage had none)
+    assert recs["state"].encodings == [encoding_for("state")] * len(sent["state"]) + [
+        DEFAULT_ENCODING
+    ]
     assert [p for _, p in recs["obstacles"].samples] == sent["obstacles"]
     assert recs["graph_path"].samples == []  # not selected
     # decoded: equal to what was sent, empty shapes and +inf included
@@ -329,6 +336,7 @@ def test_sigterm_leaves_a_valid_file(tmp_path, make_profile) -> None:
     assert info.counts["polyhop/archer/state"] == 500
     assert info.stats["gaps"] == "0"
     assert "polyhop/archer/status/record" in info.channels  # its own heartbeats too
+    assert ("polyhop/archer/state", "state", encoding_for("state")) in info.streams
     metrics = json.loads((tmp_path / "run" / "metrics" / "record.json").read_text())
     assert metrics["exit_code"] == 0 and metrics["counters"]["recorded"] >= 500
     seqs = [
