@@ -38,9 +38,11 @@ def _wait_until_stepping(profile, service: str, timeout_s: float) -> None:
 
 
 def test_graph_check_and_mermaid(capsys) -> None:
+    from polyhop.deploy.registry import SERVICES
+
     assert main(["graph", "--check"]) == 0
     out = capsys.readouterr().out
-    assert "ok (6 services" in out
+    assert f"ok ({len(SERVICES)} services" in out  # every registered service is in the graph
     assert main(["graph", "--mermaid", "--mode", "hardware"]) == 0
     assert "perception -- obstacles --> planner" in capsys.readouterr().out
 
