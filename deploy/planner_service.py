@@ -107,7 +107,8 @@ def _prepend(
     traj: BezierTrajectory, nodes: np.ndarray, a: np.ndarray, b: np.ndarray, duration_s: float
 ) -> tuple[BezierTrajectory, np.ndarray]:
     """``traj`` after one cubic from state ``a`` to ``b`` (``b`` its start) over ``duration_s``,
-    and its node states ``(K + 2, 4)``."""
+    and its node states ``(K + 2, 4)``. The result is a plan: it starts at plan time 0 (the
+    message's ``t0_s`` places it on the robot clock), whatever ``traj.t0_s`` was."""
     first = states_to_control_points(a, b, duration_s)[None]
     return (
         BezierTrajectory(

@@ -544,7 +544,7 @@ def time_scale(traj: BezierTrajectory, limits: ReferenceLimits) -> tuple[BezierT
     sigma = float(sigma * (1.0 - 1e-12))
     if not np.isfinite(sigma) or sigma <= 1.0:
         return traj, 1.0
-    return BezierTrajectory(cp, traj.durations_s / sigma), sigma
+    return BezierTrajectory(cp, traj.durations_s / sigma, traj.t0_s), sigma
 
 
 # ------------------------------------------------------------------------ the MPC service
@@ -553,7 +553,7 @@ class MpcDriver:
 
     Implements ``update(now_s, state, path, obstacles)`` of
     :class:`polyhop.deploy.mpc_service.RecedingDriver`: ``path`` is the latest good
-    ``GraphPath`` message (``control_points_m``, ``durations_s``, ``t0_s``), ``obstacles`` the
+    ``GraphPath`` message (its ``trajectory()``, on the robot clock), ``obstacles`` the
     set inflated by the limits' margin when a new one arrived, or None (the last set is kept).
     The measured state is not fed back (tube MPC: the tracker keeps the robot within its
     tube of the reference; the planner replans from the measured state).

@@ -309,3 +309,28 @@ def test_a_reference_at_the_acceleration_limit_passes_at_any_instant():
     for now in (0.0999, 0.999, 1.4999):
         stop = certified_stop(traj, now, none, env, step_s=0.05)
         assert stop.certified, (now, stop.detail)
+
+
+@given(st.integers(0, 2**32 - 1), st.sampled_from([1e4, 1e6, 3e7]), st.floats(-0.5, 3.5))
+@settings(**SETTINGS)
+def test_robot_scale_clocks_give_the_same_verdicts_and_stops(seed, t0, dt) -> None:
+    """The kernel on a reference started at a robot clock of days (t0 up to 3e7 s) decides as
+    on the same reference started at 0: same verdict and failure time, same certified flag,
+    braking instant and stop curve (shifted), to the clock's rounding."""
+    rng = np.random.default_rng(seed)
+    traj = reference(rng)
+    polys = [box(*rng.uniform(0.0, 2.5, 2), rng.uniform(0.03, 0.2)) for _ in range(6)]
+    obs = ObstacleSet.from_polygons(polys, MARGIN)
+    late = traj.starting_at(t0)
+    dt = (t0 + dt) - t0  # the offset both clocks can represent (no sub-ulp difference)
+    a, b = check(traj, dt, obs, ENV), check(late, t0 + dt, obs, ENV)
+    assert (a.ok, a.reason) == (b.ok, b.reason)
+    if not a.ok:
+        assert b.t_fail_s - t0 == pytest.approx(a.t_fail_s, abs=1e-6)
+    s0, s1 = certified_stop(traj, dt, obs, ENV), certified_stop(late, t0 + dt, obs, ENV)
+    assert s0.certified == s1.certified
+    assert s1.brake_s - t0 == pytest.approx(s0.brake_s, abs=1e-6)
+    tt = np.linspace(0.0, s0.trajectory.duration_s, 41)
+    np.testing.assert_allclose(
+        s1.trajectory.evaluate(s1.trajectory.t0_s + tt), s0.trajectory.evaluate(dt + tt), atol=1e-6
+    )
