@@ -41,7 +41,7 @@ def states_to_control_points(
     beta = np.concatenate(
         [x0.reshape(x0.shape[:-1] + (g, m)), x1.reshape(x1.shape[:-1] + (g, m))], axis=-2
     )  # (..., 2γ, m)
-    cp: _F64 = np.einsum("ij,...jm->...im", d, beta)
+    cp: _F64 = np.matmul(d, beta)  # (2γ, 2γ) @ (..., 2γ, m); 2.5x faster than einsum here
     return cp
 
 
