@@ -52,7 +52,11 @@ def test_sim_render_works_with_no_screen_and_no_mujoco_gl(tmp_path):
     """`polyhop sim render` on this headless machine, with MUJOCO_GL unset: a real frame."""
     import os
 
-    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY", "PYOPENGL_PLATFORM")}
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("MUJOCO_GL", "DISPLAY", "PYOPENGL_PLATFORM")
+    }
     out = tmp_path / "frame.png"
     done = subprocess.run(
         [sys.executable, "-m", "polyhop.cli", "sim", "render", "--out", str(out)],
