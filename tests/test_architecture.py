@@ -68,14 +68,11 @@ def test_ruff_finds_nothing() -> None:
     ruff = shutil.which("ruff", path=str(Path(sys.executable).parent)) or shutil.which("ruff")
     if ruff is None:
         pytest.skip("the dev extra's ruff lints the code")
-    r = subprocess.run(
-        [ruff, "check", "--output-format", "concise", str(REPO)],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-1000:]
+    for args in (["check", "--output-format", "concise"], ["format", "--check"]):
+        r = subprocess.run(
+            [ruff, *args, str(REPO)], cwd=REPO, capture_output=True, text=True, timeout=120
+        )
+        assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-1000:]
 
 
 def _mypy(root: Path, cache: Path) -> subprocess.CompletedProcess:
