@@ -30,9 +30,9 @@
 #             (30) -> mpc (20) -> control (10), then the sim (5: the robot end and, in sim
 #             mode, the obstacle source), perception (3: the obstacle source in the other
 #             modes; at normal priority a loaded machine gave it 7 % of a core and the obstacles
-#             went stale), the bus recorder, the ROS 2 bridge and the visualiser (1: below them all; at normal
-#             scheduling the FIFO services starved the visualiser past its liveness limit and
-#             its recording was lost): with fewer cores than services
+#             went stale), the bus recorder (1: below them all), the visualiser last (normal
+#             scheduling, below every FIFO service; at nice 10 a busy machine starved it past
+#             its liveness limit and its recording was lost): with fewer cores than services
 #             an obstacle change otherwise queues behind every busy process
 #             (docs/benchmarks.md, "The running stack": on 2 cores, latency p99 143-194 ->
 #             26-31 ms from the priorities alone; 16-19 ms with the rest of that section).
@@ -167,11 +167,7 @@ services:
       reference: {from: mpc/reference, type: Reference, delivery: latest, timeout_s: 2.0}
     outputs: {}
     restart: {policy: on-failure, max_restarts: 2, backoff_s: 0.1}
-    liveness: {heartbeat_timeout_s: 15.0}
-    # the lowest FIFO priority, as the recorder and the bridge: at normal scheduling the FIFO
-    # services starved it on 2 cores once the recording grew a blueprint and the hopper's MJCF
-    # (its start-up alone ~2.6 s of CPU): killed as hung, no final report, in 2 of 5 stack runs
-    sched: {rt_priority: 1}
+    liveness: {heartbeat_timeout_s: 15.0}    # below the FIFO services: a busy machine starves it
 
   # ROS 2 topics over rmw_zenoh (docs/ros2.md): odometry, tf, obstacles as markers, the graph
   # path and the reference as paths, to a ROS 2 machine's zenoh router; rviz goals back in
