@@ -10,12 +10,29 @@ physics is paused (the robot hangs on its stand) but states are streamed, so a c
 connect at leisure. A controller cannot tell this from the robot. The stats :meth:`HilServer.run`
 returns (``polyhop sim hil --stats``) include the robot-obstacle contacts (MuJoCo's contact
 list, checked every tick) and the torso's final position: what the robot did, for a test.
+
+Two paces (``HilConfig.pace``):
+
+* ``wall`` (default, the robot): physics keeps up with the wall clock whatever the controller
+  does; a late or silent controller is met by the watchdog, exactly as on the real robot.
+* ``commands`` (a test bench on a machine too small for two real-time processes): the physics
+  advances one control period per accepted command, so simulated time is the count of commands
+  and a controller that is starved for a while pauses the world instead of dropping the robot.
+  Between commands the robot repeats its state once per period (a controller's link watchdog
+  sees a live robot), unchanged. The command watchdog then runs on simulated time and cannot
+  trip (every period has its command); the session's lapse (``watchdog_s`` of wall clock without
+  a command: the controller must handshake again) still applies. Everything the controller sees
+  is the protocol; only the world's clock differs, which is why the real-time pace is the
+  default and the one ``docs/robot-link.md`` describes.
 """
 
 from __future__ import annotations
 
 import logging
+import math
+import select
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Optional
@@ -29,11 +46,12 @@ from polyhop.sim.simulator import HopperSim
 if TYPE_CHECKING:
     from polyhop.control.udp import RobotPort
 
-__all__ = ["HilConfig", "HilServer"]
+__all__ = ["PACES", "HilConfig", "HilServer"]
 
 log = logging.getLogger(__name__)
 
 _MAX_DRAIN = 64
+PACES = ("wall", "commands")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -45,8 +63,11 @@ class HilConfig:
     watchdog_s: float = 0.02  # no valid command for this long → safe command
     wait_for_command: bool = True  # physics paused until the first valid RUN command
     key_file: Optional[Path] = None  # the link key (docs/robot-link.md): required
+    pace: str = "wall"  # "wall": real time; "commands": one control period per command
 
     def __post_init__(self) -> None:
+        if self.pace not in PACES:
+            raise ValueError(f"pace must be one of {', '.join(PACES)}, got {self.pace!r}")
         for name in ("bind_port", "controller_port"):
             p = getattr(self, name)
             if not 0 <= p <= 65535:
@@ -123,7 +144,13 @@ class HilServer:
             robot_side.offer(cmd, now_s)
 
     def run(self, *, duration_s: float | None = None, stop: threading.Event | None = None) -> dict:
-        """Serve in real time until ``duration_s`` or ``stop``. Returns a stats dict."""
+        """Serve at the configured pace until ``duration_s`` (wall clock) or ``stop``.
+
+        Returns:
+            Stats: ``loop`` (ticks, achieved rate; the fixed-rate loop's figures at the wall
+            pace), the robot side's counters, link counters, ``sim_time_s``, robot-obstacle
+            ``contacts`` (events: ticks that start one) and the torso's final position.
+        """
         if self._port is None:
             raise RuntimeError("HilServer is not open. Call .open() first.")
         if stop is None:
@@ -133,58 +160,124 @@ class HilServer:
         dest = (self.config.controller_host, self.config.controller_port)
         rs, port, sim = self.robot_side, self._port, self.sim
         assert rs is not None and sim is not None  # made with the port by open()
-        loop = FixedRateLoop(rate, WallClock(spin_s=self.robot.control.spin_s))
-
-        done = [0]  # control periods simulated so far
-        touching = [False]  # robot-obstacle contact at the end of the previous tick
-        contacts: dict = {"events": 0, "ticks": 0, "first": []}
-
-        def tick(k: int, due: float) -> None:
-            self._drain(due)
-            # Physics does not wait: after skipped ticks (a late loop) simulate the missed
-            # periods too, so simulated time keeps up with the wall clock (at most 50 ms).
-            if rs.waiting:  # on its stand: no physics, nothing to catch up later
-                done[0] = k + 1
-            else:
-                behind = max(1, min(k + 1 - done[0], 50))
-                rs.tick(due, n_steps * behind)
-                done[0] = k + 1
-                now = sim.contacts()  # robot-obstacle only (MuJoCo's list; the floor ignored)
-                if now:
-                    contacts["ticks"] += 1
-                    if not touching[0]:
-                        contacts["events"] += 1
-                        if len(contacts["first"]) < 10:
-                            c = now[0]
-                            contacts["first"].append(
-                                {
-                                    "t_s": sim.time_s,
-                                    "obstacle": c.obstacle,
-                                    "robot_geom": c.robot_geom,
-                                    "depth_m": c.depth_m,
-                                }
-                            )
-                touching[0] = bool(now)
-            port.send(rs.state())
-
+        contacts = _ContactLog(sim)
         log.info(
-            "hil: commands on %s:%d, states to %s:%d, %.0f Hz",
+            "hil: commands on %s:%d, states to %s:%d, %.0f Hz, %s pace",
             self.config.bind_host,
             self.port,
             *dest,
             rate,
+            self.config.pace,
         )
-        stats = loop.run(tick, duration_s=duration_s, stop=stop)
+        if self.config.pace == "commands":
+            loop_stats = self._run_command_paced(rate, n_steps, contacts, duration_s, stop)
+        else:
+            loop = FixedRateLoop(rate, WallClock(spin_s=self.robot.control.spin_s))
+            done = [0]  # control periods simulated so far
+
+            def tick(k: int, due: float) -> None:
+                self._drain(due)
+                # Physics does not wait: after skipped ticks (a late loop) simulate the missed
+                # periods too, so simulated time keeps up with the wall clock (at most 50 ms).
+                if rs.waiting:  # on its stand: no physics, nothing to catch up later
+                    done[0] = k + 1
+                else:
+                    behind = max(1, min(k + 1 - done[0], 50))
+                    rs.tick(due, n_steps * behind)
+                    done[0] = k + 1
+                    contacts.check()
+                port.send(rs.state())
+
+            loop_stats = loop.run(tick, duration_s=duration_s, stop=stop).as_dict()
         return {
-            "loop": stats.as_dict(),
+            "pace": self.config.pace,
+            "loop": loop_stats,
             "robot_side": rs.counters.as_dict(),
             "states_sent": port.stats.states_sent,
             "send_errors": port.stats.send_errors,
             "commands_rejected": dict(port.stats.commands_rejected),
             "sim_time_s": sim.time_s,
-            # robot-obstacle contacts (events: ticks that start one), and where the robot ended
-            "contacts": contacts["events"],
-            "contact_ticks": contacts["ticks"],
-            "contacts_first": contacts["first"],
+            "contacts": contacts.events,
+            "contact_ticks": contacts.ticks,
+            "contacts_first": contacts.first,
             "final_torso_pos_m": [float(v) for v in sim.data.qpos[0:3]],
         }
+
+    def _run_command_paced(
+        self,
+        rate: float,
+        n_steps: int,
+        contacts: "_ContactLog",
+        duration_s: float | None,
+        stop: threading.Event,
+    ) -> dict:
+        """The ``commands`` pace: one control period of physics per accepted command, and the
+        unchanged state again after a period of wall clock without one."""
+        rs, port, sim = self.robot_side, self._port, self.sim
+        assert rs is not None and port is not None and sim is not None
+        period = 1.0 / rate
+        t_start = time.monotonic()
+        end = math.inf if duration_s is None else t_start + duration_s
+        steps = repeats = 0
+        last_sent = -math.inf
+        while not stop.is_set():
+            now = time.monotonic()
+            if now >= end:
+                break
+            select.select([port.sock], [], [], max(0.0, min(period, end - now)))
+            stepped = False
+            for cmd in port.receive(_MAX_DRAIN, on_reject=rs.note_rejected):
+                # the robot's clock is simulated time here: the command watchdog never trips
+                if not rs.offer(cmd, sim.time_s) or rs.waiting:
+                    continue
+                rs.tick(sim.time_s, n_steps)
+                contacts.check()
+                port.send(rs.state())  # every period's state, as at the wall pace
+                steps += 1
+                stepped = True
+            now = time.monotonic()
+            if stepped:
+                last_sent = now
+            elif now - last_sent >= period:  # no command for a period: the state again
+                port.send(rs.state())
+                repeats += 1
+                last_sent = now
+        wall = time.monotonic() - t_start
+        return {
+            "ticks": steps,
+            "repeated_states": repeats,
+            "wall_s": wall,
+            "achieved_rate_hz": steps / wall if wall > 0 else 0.0,
+            "misses": 0,  # nothing is due at this pace
+            "jitter_p99_us": 0.0,
+        }
+
+
+class _ContactLog:
+    """Robot-obstacle contacts (MuJoCo's list; the floor ignored), checked after each tick:
+    ``events`` counts ticks that start one, ``first`` keeps the first ten."""
+
+    def __init__(self, sim: HopperSim) -> None:
+        self.sim = sim
+        self.events = 0
+        self.ticks = 0
+        self.first: list[dict] = []
+        self._touching = False
+
+    def check(self) -> None:
+        now = self.sim.contacts()
+        if now:
+            self.ticks += 1
+            if not self._touching:
+                self.events += 1
+                if len(self.first) < 10:
+                    c = now[0]
+                    self.first.append(
+                        {
+                            "t_s": self.sim.time_s,
+                            "obstacle": c.obstacle,
+                            "robot_geom": c.robot_geom,
+                            "depth_m": c.depth_m,
+                        }
+                    )
+        self._touching = bool(now)

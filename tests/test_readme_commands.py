@@ -147,6 +147,7 @@ RUN: dict[str, Run] = {
     ),
     "polyhop sim hil": Run(
         values={"K": "link.key", "S": "{tiny}"},
+        optional={"[--pace wall|commands]": ["--pace", "commands"]},
         extra=(
             "--duration",
             "0.5",

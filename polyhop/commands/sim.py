@@ -126,6 +126,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="start the physics at once (default: on the first command)",
     )
+    hil.add_argument(
+        "--pace",
+        choices=("wall", "commands"),
+        default="wall",
+        help="wall: physics in real time (the robot); commands: one control period per "
+        "command, for a test bench too small for two real-time processes",
+    )
     hil.add_argument("--duration", type=float, default=None, help="stop after this many s")
     hil.add_argument("--stats", type=Path, default=None, help="write loop/link stats (JSON)")
     hil.add_argument(
@@ -357,6 +364,7 @@ def run_hil(args: argparse.Namespace) -> int:
             watchdog_s=args.watchdog,
             wait_for_command=not args.no_wait,
             key_file=args.key_file,
+            pace=args.pace,
         )
         from polyhop.control.protocol import load_key
         from polyhop.control.udp import resolve_host
@@ -388,9 +396,14 @@ def run_hil(args: argparse.Namespace) -> int:
         )
         stats = server.run(duration_s=args.duration, stop=stop)
     lp = stats["loop"]
+    timing = (
+        f"misses {lp['misses']}, jitter p99 {lp['jitter_p99_us']:.0f} us"
+        if args.pace == "wall"
+        else f"{lp['repeated_states']} states repeated while no command came"
+    )
     print(
-        f"hil: {lp['ticks']} ticks at {lp['achieved_rate_hz']:.1f} Hz, misses {lp['misses']}, "
-        f"jitter p99 {lp['jitter_p99_us']:.0f} us; robot side {stats['robot_side']}",
+        f"hil: {lp['ticks']} ticks at {lp['achieved_rate_hz']:.1f} Hz ({args.pace} pace), "
+        f"{timing}; robot side {stats['robot_side']}",
         flush=True,
     )
     if args.stats:

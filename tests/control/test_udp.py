@@ -272,3 +272,60 @@ def test_wait_blocks_until_a_state_arrives(robot, fake_robot, key_file):
         fake_robot.to = ("127.0.0.1", link.local_port)
         fake_robot.send(RobotState(seq=1))
         assert link.wait(1.0) is True
+
+
+def test_command_paced_hil_steps_one_period_per_command_and_holds_when_silent(robot, key_file):
+    """``pace="commands"``: every accepted command is one control period of physics (simulated
+    time is the count of commands, whatever the wall clock did), and a controller that goes
+    silent finds the world paused with the robot's state repeated unchanged, never its
+    watchdog tripped; the wall pace under the same silence trips it (the test above)."""
+    cmd_port, state_port = free_udp_port(), free_udp_port()
+    config = HilConfig(
+        bind_port=cmd_port, controller_port=state_port, key_file=key_file, pace="commands"
+    )
+    server = HilServer(robot, None, config)
+    period = 1.0 / robot.control.rate_hz
+    stop = threading.Event()
+    out: dict = {}
+    link = make_link(
+        UdpLinkConfig(robot_port=cmd_port, bind_port=state_port, key_file=key_file), robot
+    )
+    with server, link:
+        th = threading.Thread(
+            target=lambda: out.update(server.run(duration_s=10.0, stop=stop)), daemon=True
+        )
+        th.start()
+        try:
+            s = _wait_state(link, 3.0)
+            assert s is not None and s.flags & StateFlag.WAITING  # on its stand, states streamed
+            n = 25
+            for k in range(1, n + 1):
+                link.send_command(RobotCommand(seq=k, wheel_torque_nm=[0.2, 0, 0], mode=Mode.RUN))
+                time.sleep(0.004)  # 4 ms of wall clock per command: 4x slower than real time
+            time.sleep(0.1)  # silence: 100 ms, five times the 20 ms watchdog
+            seen = []
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 0.5 and len(seen) < 5:
+                s = link.read_state()
+                if s is not None:
+                    seen.append(s)
+                time.sleep(0.002)
+        finally:
+            stop.set()
+            th.join(5.0)
+    assert not th.is_alive()
+    assert len(seen) == 5  # the robot still speaks while no command comes ...
+    assert {st.stamp_s for st in seen} == {seen[0].stamp_s}  # ... and its world stands still
+    assert not any(st.flags & StateFlag.WATCHDOG for st in seen)
+    assert out["pace"] == "commands" and out["loop"]["ticks"] == 25
+    assert out["sim_time_s"] == pytest.approx(25 * period)  # not the ~0.2 s of wall clock
+    assert seen[0].stamp_s == pytest.approx(25 * period)
+    assert out["loop"]["repeated_states"] >= 5
+    c = server.robot_side.counters
+    # every RUN command stepped (the link's opening SAFE command is accepted on the stand)
+    assert c.commands_accepted >= 25 and (c.watchdog_trips, c.safe_ticks) == (0, 0), c
+
+
+def test_hil_config_refuses_an_unknown_pace(key_file):
+    with pytest.raises(ValueError, match="pace must be one of wall, commands, got 'fast'"):
+        HilConfig(key_file=key_file, pace="fast")

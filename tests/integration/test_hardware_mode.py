@@ -9,12 +9,16 @@ perception's obstacles against the scene's, the planner's answers, the HIL's own
 (MuJoCo's) and the torso's final position, control's per-tick record against the obstacles
 (the project's clearance figure).
 
-The HIL runs at SCHED_FIFO above the stack (the robot's physics is the real world here: it must
-not be starved by the stack it is testing, which on the real robot runs on other processors),
-without the busy-wait before each tick (``control.spin_s`` 0: it would take 40 % of one of the
-two cores), and starts once the stack's services run (the robot hangs on its stand until the
-first command anyway). Two more concessions to the robot sharing 2 cores with the stack, each
-said where it is made: both ends' link watchdogs at the sim's 50 ms instead of 20 ms, and the MPC
+The HIL runs at SCHED_FIFO above the stack and at the ``commands`` pace (``polyhop sim hil
+--pace commands``: one control period of physics per command received, the state repeated
+unchanged while none comes), and starts once the stack's services run (the robot hangs on its
+stand until the first command anyway). On the real robot the firmware has processors of its own;
+here the robot shares 2 cores with the stack it is testing, and at the wall pace a control tick
+that came late let the physics run on without its command (it passed alone, then failed 3 times
+in a row on CPU starvation alone: the robot fell). At the commands pace a late tick pauses the
+world instead, so what is tested is the stack's behaviour, not the machine's size; the wall pace
+and its watchdog are tested by tests/sim/test_hil_process.py. Two more concessions, each said
+where it is made: both ends' link watchdogs at the sim's 50 ms instead of 20 ms, and the MPC
 at 25 Hz; the services lower in the priorities may still be starved into a restart (killed as
 hung), which the test reports and allows (never control, never a crash). Everything
 else is the shipped hardware configuration (control-hardware.yaml: the loop at FIFO 50, memory
@@ -39,20 +43,7 @@ from polyhop.deploy.registry import REPO_ROOT
 
 from .conftest import Stack
 
-pytestmark = [
-    pytest.mark.slow,
-    # A real-time HIL robot (FIFO 60, 1 kHz over UDP) beside the whole stack (seven processes,
-    # five of them FIFO) and a perception loop needs more than two cores: on the 2-core VM it
-    # passed alone, then failed 3 times in a row on CPU starvation alone (the robot fell when
-    # control's ticks came late; perception published 7 sets where 10 are due; services killed
-    # as hung). Runs where there are 4 or more CPUs; the refusals and the site config are
-    # tested everywhere (tests/deploy/test_site.py, tests/test_exit_codes.py).
-    pytest.mark.skipif(
-        (os.cpu_count() or 1) < 4,
-        reason="hardware mode against the real-time HIL needs >= 4 CPUs (2-core machine: the "
-        "HIL and the stack starve each other)",
-    ),
-]
+pytestmark = pytest.mark.slow
 
 SCENARIO = REPO_ROOT / "configs" / "scenarios" / "forest-small.yaml"
 GOAL = (3.0, 1.25)  # the scenario's goal; the robot starts at (0.5, 1.25), the HIL's start
@@ -234,8 +225,10 @@ def test_hardware_mode_takes_the_hil_robot_to_a_goal_from_the_camera(one_stack, 
                 "0.05",
                 "--rt-priority",
                 "60",
-                "--set",
-                "robot.control.spin_s=0",
+                # the world advances one control period per command: on 2 cores a control
+                # tick that comes late pauses the robot's physics instead of dropping it
+                "--pace",
+                "commands",
             ],
             stdout=hil_log,
             stderr=subprocess.STDOUT,
