@@ -108,6 +108,9 @@ class ServiceSpec:
     site: tuple[str, ...] = ()  # the modes in which it needs --site (the site config)
     # off unless the run asks for it (Graph.enabling: `polyhop up --record-bus` for record)
     optional: bool = False
+    # > 0: the launcher starts the services after this one once it runs (its heartbeat says
+    # so), or after this many seconds: its start-up gets the machine before the others' loops
+    wait_running_s: float = 0.0
 
     def config(self, mode: str) -> Optional[str]:
         return self.configs.get(mode)
@@ -227,6 +230,7 @@ def load_graph(path: Path | str = GRAPH_PATH) -> Graph:
                 "critical",
                 "liveness",
                 "optional",
+                "wait_running_s",
             ),
             ("command", "modes"),
         )
@@ -298,6 +302,9 @@ def load_graph(path: Path | str = GRAPH_PATH) -> Graph:
                 f"{w}.liveness.startup_timeout_s", lv.get("startup_timeout_s", 60.0), positive=True
             ),
         )
+        wait_running_s = _number(f"{w}.wait_running_s", s.get("wait_running_s", 0.0))
+        if not math.isfinite(wait_running_s):
+            raise GraphError(f"{w}.wait_running_s: must be finite, got {wait_running_s!r}")
         optional = s.get("optional", False)
         if not isinstance(optional, bool):
             raise GraphError(f"{w}.optional: must be true or false, got {optional!r}")
@@ -322,6 +329,7 @@ def load_graph(path: Path | str = GRAPH_PATH) -> Graph:
             liveness,
             _modes_of(f"{w}.site", s.get("site", False), modes),
             optional,
+            wait_running_s,
         )
     link = None
     if top.get("robot_link") is not None:

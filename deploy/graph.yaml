@@ -38,6 +38,8 @@
 #             26-31 ms from the priorities alone; 16-19 ms with the rest of that section).
 #             Control's own loop thread may go higher (control-hardware.yaml: 50).
 #   optional  true: not started unless the run turns it on (record: `polyhop up --record-bus`)
+#   wait_running_s  > 0: the services after it start once it runs (its heartbeat says so), or
+#             after this many seconds (viz: its start-up gets the machine to itself)
 #
 # Every service also publishes its heartbeat on status/<name> (type Status, 4 Hz).
 # The producer "user" is outside the stack (polyhop goal X Y).
@@ -63,6 +65,29 @@ services:
     # normal scheduling the others' start-up starved it on 2 cores: it was up 9 s after them
     # and missed the run's first seconds. It takes 4-6 % of a core (docs/deploy.md)
     sched: {rt_priority: 1}
+
+  viz:
+    command: [polyhop, service, viz]
+    config: configs/services/viz.yaml
+    modes: [sim, hardware, replay]
+    scenario: false
+    inputs:
+      state: {from: control/state, type: State, delivery: latest, timeout_s: 2.0}
+      obstacles: {from: {sim: sim/obstacles, hardware: perception/obstacles, replay: perception/obstacles}, type: Obstacles,
+                  delivery: latest, timeout_s: 2.0}
+      goal: {from: user/goal, type: Goal, delivery: latest, timeout_s: 2.0}
+      graph_path: {from: planner/graph_path, type: GraphPath, delivery: latest, timeout_s: 2.0}
+      reference: {from: mpc/reference, type: Reference, delivery: latest, timeout_s: 2.0}
+      camera: {from: {sim: sim/camera, hardware: perception/camera, replay: perception/camera},
+               type: Camera, delivery: latest, timeout_s: 2.0}   # the camera view
+    outputs: {}
+    restart: {policy: on-failure, max_restarts: 2, backoff_s: 0.1}
+    liveness: {heartbeat_timeout_s: 15.0}    # below the FIFO services: a busy machine starves it
+    # started before the stack, which starts once it runs: its start-up (rerun, the robot's
+    # MJCF, the blueprint: 2-3 s of CPU) beside the FIFO services' loops got at most the 5 % of
+    # a core the kernel keeps for normal processes, and short runs on 2 cores ended before it
+    # ran (no final report, or a recording without the run). Stopped last, it flushes in peace
+    wait_running_s: 30
 
   sim:
     command: [polyhop, service, sim]
@@ -95,6 +120,7 @@ services:
                    timeout_s: .inf}   # its goal_m: an obstacle on the goal is goal_blocked
     outputs:
       obstacles: {type: Obstacles, rate_hz: 4}
+      camera: {type: Camera, rate_hz: 2}    # what it sees, JPEG, for watching (viz's camera view)
     restart: {policy: on-failure, max_restarts: 3, backoff_s: 0.1}
     liveness: {heartbeat_timeout_s: 5.0}
     sched: {rt_priority: 3}    # the obstacle source: above every normal process, below the robot end
@@ -152,22 +178,6 @@ services:
       reference: {type: Reference, rate_hz: 100}
     restart: {policy: on-failure, max_restarts: 3, backoff_s: 0.1}
     sched: {rt_priority: 20}
-
-  viz:
-    command: [polyhop, service, viz]
-    config: configs/services/viz.yaml
-    modes: [sim, hardware, replay]
-    scenario: false
-    inputs:
-      state: {from: control/state, type: State, delivery: latest, timeout_s: 2.0}
-      obstacles: {from: {sim: sim/obstacles, hardware: perception/obstacles, replay: perception/obstacles}, type: Obstacles,
-                  delivery: latest, timeout_s: 2.0}
-      goal: {from: user/goal, type: Goal, delivery: latest, timeout_s: 2.0}
-      graph_path: {from: planner/graph_path, type: GraphPath, delivery: latest, timeout_s: 2.0}
-      reference: {from: mpc/reference, type: Reference, delivery: latest, timeout_s: 2.0}
-    outputs: {}
-    restart: {policy: on-failure, max_restarts: 2, backoff_s: 0.1}
-    liveness: {heartbeat_timeout_s: 15.0}    # below the FIFO services: a busy machine starves it
 
   # ROS 2 topics over rmw_zenoh (docs/ros2.md): odometry, tf, obstacles as markers, the graph
   # path and the reference as paths, to a ROS 2 machine's zenoh router; rviz goals back in

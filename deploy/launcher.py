@@ -661,12 +661,32 @@ class Launcher:
                         break
                     c.start()
                     log.info("started %s (pid %d)", c.name, c.proc.pid)
+                    if c.spec.wait_running_s > 0:
+                        self._wait_running(c, watch)
                 code = self._supervise(t0, watch)
             finally:
                 self._stop_all()
                 watch.close()
         self.wall_s = time.monotonic() - t0
         return code
+
+    def _wait_running(self, c: _Child, watch: "_Watch") -> None:
+        """Hold the next start until ``c`` runs (graph ``wait_running_s``), it exits, the run
+        is stopped, or the time is up (then the others start all the same, and supervision
+        judges ``c`` as usual)."""
+        deadline = time.monotonic() + c.spec.wait_running_s
+        while not watch.running(c.name, c.proc.pid):
+            if c.proc.poll() is not None or self._stop.is_set():
+                return
+            if time.monotonic() > deadline:
+                log.warning(
+                    "%s is not running %.0f s after its start: starting the others",
+                    c.name,
+                    c.spec.wait_running_s,
+                )
+                return
+            time.sleep(0.05)
+        log.info("%s runs: starting the next services", c.name)
 
     def _give_up(self, c: _Child, why: str, code: int = 1) -> int:
         self.gave_up = f"{why}. See {c.log_path}"

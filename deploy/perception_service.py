@@ -5,8 +5,10 @@ sim's ``camera`` topic in sim mode, a video in replay), runs the
 :class:`~polyhop.perception.pipeline.Perception` pipeline and publishes the ``obstacles``
 message stamped with the frame's time (``t_s``) — so the planner sees obstacles "as of" the
 frame, not as of their arrival. No new frame, no message (the planner's input timeout notices a
-dead camera). The heartbeat carries ``frames``, ``published``, ``lost`` and the latency from
-frame acquisition to publication (``latency_ms_p50/p99``).
+dead camera). At most ``camera_out_hz`` (2 Hz) it also republishes what it sees on ``camera``
+(JPEG, scaled to ``camera_out_width``) for the visualiser's camera view; not for a ``topic``
+camera, whose frames are on the bus already. The heartbeat carries ``frames``, ``published``,
+``lost`` and the latency from frame acquisition to publication (``latency_ms_p50/p99``).
 
 The robot itself is in the camera's view on the real robot: in hardware mode (``robot_mask:
 auto``) the service takes its pose from control's ``state`` (position moved back by the
@@ -88,6 +90,11 @@ class PerceptionServiceConfig:
     camera_latency_s: float = 0.0
     # no frame for this long from a live source: status no_frame (health degraded)
     no_frame_s: float = 0.5
+    # frames republished on `camera` for watching (viz's camera view), as JPEG, at most this
+    # often (0: none); not with a `topic` camera, whose frames are on the bus already
+    camera_out_hz: float = 2.0
+    camera_out_width: int = 640  # px: wider frames are scaled down to this (aspect kept)
+    camera_out_quality: int = 80  # JPEG quality, 1..100
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
@@ -98,6 +105,16 @@ class PerceptionServiceConfig:
             )
         if not (math.isfinite(self.camera_latency_s) and 0 <= self.camera_latency_s < 1):
             raise ValueError(f"camera_latency_s must be in [0, 1), got {self.camera_latency_s!r}")
+        if not (math.isfinite(self.camera_out_hz) and self.camera_out_hz >= 0):
+            raise ValueError(f"camera_out_hz must be finite and >= 0, got {self.camera_out_hz!r}")
+        if not 16 <= self.camera_out_width <= 4096:
+            raise ValueError(
+                f"camera_out_width must be in [16, 4096] px, got {self.camera_out_width!r}"
+            )
+        if not 1 <= self.camera_out_quality <= 100:
+            raise ValueError(
+                f"camera_out_quality must be in [1, 100], got {self.camera_out_quality!r}"
+            )
 
 
 def _calibration(cfg, config: PerceptionServiceConfig, site_path=None):
@@ -291,6 +308,8 @@ class PerceptionService(Service):
         self._mask_degraded = False
         self.frame_health = None
         self.camera_status = "ok"  # the newest frame's or the source's (frame_health module)
+        self._camera_pub = None  # frames republished for watching (camera_out_hz)
+        self._next_camera_out = 0.0
         self._camera_fault = False
         self._last_frame_at = time.monotonic()
         self._goal_input = False  # subscribed to the planner's graph_path (configure)
@@ -321,7 +340,14 @@ class PerceptionService(Service):
         self._last_frame_at = time.monotonic()
         self.pub = self.ctx.bus.publisher(Obstacles, realtime=True)
         c = self.config
-        from polyhop.deploy.messages import GraphPath
+        from polyhop.deploy.messages import Camera, GraphPath
+
+        if c.camera_out_hz > 0 and cfg.camera.type != "topic":
+            self._camera_pub = self.ctx.bus.publisher(Camera)
+        elif c.camera_out_hz > 0:
+            log.info(
+                "perception: topic camera: its frames are on the bus already, none republished"
+            )
 
         # the planner's goal (goal_m of its answers): an obstacle on it is goal_blocked
         self.ctx.bus.subscribe(self.inbox, "graph_path", GraphPath, timeout_s=math.inf)
@@ -365,6 +391,7 @@ class PerceptionService(Service):
             return
         self._last_frame_at = time.monotonic()
         self.counters["frames"] += 1
+        self._publish_frame(frame)
         if self.camera_status in ("disconnected", "no_frame"):  # the stream is back: anew
             self.counters["camera.reconnected"] += 1
             log.warning("perception: camera frames again after %s", self.camera_status)
@@ -415,6 +442,40 @@ class PerceptionService(Service):
                     "obstacles": len(result.polygons),
                 }
             )
+
+    def _publish_frame(self, frame) -> None:
+        """The frame on ``camera`` for watching (at most ``camera_out_hz``; a black or frozen one
+        too: what the camera sees is what an operator needs), scaled to ``camera_out_width``,
+        JPEG. Overlays scale the calibration's pixels by the width ratio."""
+        c = self.config
+        now = time.monotonic()
+        if self._camera_pub is None or now < self._next_camera_out:
+            return
+        import cv2
+
+        from polyhop.deploy.messages import Camera
+
+        self._next_camera_out = now + 1.0 / c.camera_out_hz
+        img = frame.image
+        h, w = img.shape[:2]
+        if w > c.camera_out_width:
+            size = (c.camera_out_width, max(1, round(h * c.camera_out_width / w)))
+            img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, c.camera_out_quality])
+        if not ok:  # pragma: no cover - OpenCV encodes any uint8 BGR image
+            self.counters["camera_out.encode_failed"] += 1
+            return
+        self._camera_pub.put(
+            Camera(
+                header=self._camera_pub.header(),
+                format="jpeg",
+                width=img.shape[1],
+                height=img.shape[0],
+                data=buf.tobytes(),
+                t_s=frame.t_s,
+            )
+        )
+        self.counters["camera_out.published"] += 1
 
     def _camera_status(self, status: str, detail: str) -> None:
         """Note the camera's status (:data:`~polyhop.perception.frame_health.FRAME_STATUSES`):

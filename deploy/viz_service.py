@@ -15,9 +15,9 @@ default blueprint sent with the recording, so the viewer opens on the same layou
 * **Camera** (2-D, ``/camera``; replay and hardware modes, or ``camera_view: on``): the newest
   frame on the ``camera`` topic (at most ``camera_hz``), the obstacles projected into it with
   the perception calibration (``calibration``, else the site config's, else the one the run's
-  perception service uses) and the robot's floor point. Only what is on the bus is drawn:
-  perception reads its camera itself and publishes no frames today, so this view stays empty
-  until a ``camera`` publisher exists in that mode (the sim's, ``camera_hz > 0``, in sim mode).
+  perception service uses; scaled with frames that come scaled down) and the robot's floor
+  point. The frames are perception's (``camera_out_hz``, 2 Hz JPEG, in replay and hardware
+  modes) or the sim's (``camera_hz > 0``, in sim mode).
 * **Time series**: ``tracking/*`` (the robot's position and velocity error to the newest
   reference at the state's robot time, per-axis maximum, against the tube of the robot
   config), ``robot/*`` (velocity, tilt, foot compression, contact), ``rates/<service>`` (the
@@ -804,24 +804,31 @@ class VizService(Service):
         cal = self.calibration
         if cal is None:
             return
-        if tuple(cal.image_size) != (m.width, m.height):
+        # frames may come scaled down (perception's camera_out_width): the calibration's pixels
+        # scale with them when the aspect ratio is the calibration's (to a pixel of rounding)
+        cw, ch = cal.image_size
+        scale = np.array([m.width / cw, m.height / ch])
+        if abs(m.height - round(ch * scale[0])) > 1:
             if self._changed("camera_size", (m.width, m.height)):
                 log.warning(
-                    "viz: camera frames are %dx%d px, the calibration's %dx%d: no overlay",
+                    "viz: camera frames are %dx%d px, the calibration's %dx%d (another aspect "
+                    "ratio): no overlay",
                     m.width,
                     m.height,
                     *cal.image_size,
                 )
             return
+        if self._changed("camera_scale", tuple(np.round(scale, 6))):
+            self._obstacles_px = None  # drawn again at the new scale
         ob = self.inbox.get("obstacles", mark=False).msg
         if ob is not None and self._obstacles_px is None:
-            self._obstacles_px = [_to_image(cal, _ring(p)) for p in ob.polygons]
+            self._obstacles_px = [_to_image(cal, _ring(p)) * scale for p in ob.polygons]
             self._log(
                 "camera/obstacles",
                 rr.LineStrips2D(self._obstacles_px, colors=[OBSTACLE], radii=1.5, draw_order=10),
             )
         if state is not None:
-            uv = _to_image(cal, np.asarray(state.reduced[:2], float).reshape(1, 2))
+            uv = _to_image(cal, np.asarray(state.reduced[:2], float).reshape(1, 2)) * scale
             self._log(
                 "camera/robot",
                 rr.Points2D(uv, colors=[TRAIL], radii=5.0, labels=["robot"], draw_order=11),

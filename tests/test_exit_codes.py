@@ -503,7 +503,7 @@ CASES = [
     # up: 2 before anything starts
     (["up", "--mode", "replay", "--video", "{tmp}/none.mkv"], 2, "no such file"),
     (["up", "--scenario", "{bad}", "--run-dir", "{tmp}/run"], 2, "goal"),
-    (["up", "--check", "--isolated", "--record-bus"], 0, "services record, sim, control"),
+    (["up", "--check", "--isolated", "--record-bus"], 0, "services record, viz, sim, control"),
 ]
 
 

@@ -116,3 +116,45 @@ def test_a_configuration_error_is_not_restarted(tmp_path) -> None:
     assert "needs --scenario" in launcher.gave_up and "not restarted" in launcher.gave_up
     assert time.monotonic() - t0 < 50
     assert os.path.exists(tmp_path / "run" / "logs" / "planner.log")
+
+
+def test_wait_running_holds_the_next_start_until_its_limit_or_the_exit(tmp_path, caplog) -> None:
+    """``wait_running_s``: the services after it start once it runs; a stand-in that never
+    says so holds them for the limit (then they start, with a warning), and one that exits
+    holds them no longer."""
+    doc = {"version": 1, "robot": "archer", "zenoh": "local", "services": {}}
+    for name, code, wait in (
+        ("first", SLEEP, 1.0),  # no heartbeat: never "running"
+        ("quitter", "import sys; sys.exit(0)", 30.0),  # exits at once: no 30 s wait
+        ("last", SLEEP, 0.0),
+    ):
+        doc["services"][name] = {
+            "command": [PY, "-c", code],
+            "modes": ["sim"],
+            "restart": {"policy": "never"},
+            "wait_running_s": wait,
+        }
+    p = tmp_path / "graph.yaml"
+    p.write_text(yaml.safe_dump(doc))
+    g = load_graph(p)
+    assert g.services["first"].wait_running_s == 1.0 and g.services["last"].wait_running_s == 0
+    launcher = Launcher(g, _opts(tmp_path, duration_s=3.0))
+    with caplog.at_level("WARNING", logger="polyhop.deploy.launcher"):
+        launcher.run()
+    first, quitter, last = launcher.children
+    assert quitter.started_at - first.started_at >= 1.0  # held for the limit
+    assert last.started_at - quitter.started_at < 10.0  # not for the quitter's 30 s
+    assert "first is not running 1 s after its start: starting the others" in caplog.text
+
+
+def test_wait_running_must_be_a_number(tmp_path) -> None:
+    import pytest
+
+    from polyhop.deploy.graph import GraphError
+
+    doc = {"version": 1, "robot": "archer", "zenoh": "local", "services": {}}
+    doc["services"]["x"] = {"command": [PY, "-c", SLEEP], "modes": ["sim"], "wait_running_s": "5"}
+    p = tmp_path / "graph.yaml"
+    p.write_text(yaml.safe_dump(doc))
+    with pytest.raises(GraphError, match="services.x.wait_running_s: must be a number"):
+        load_graph(p)

@@ -391,3 +391,51 @@ def test_camera_overlay_lands_where_perception_saw_it() -> None:
     )
     uv = np.array([[100.0, 50.0], [600.0, 400.0], [320.0, 240.0], [20.0, 460.0]])
     np.testing.assert_allclose(_to_image(cal, cal.pixel_to_world(uv)), uv, atol=0.1)
+
+
+def _overlay_run(tmp_path: Path, size: tuple[int, int]):
+    """A replay-mode viz with the 64 x 48 px calibration, fed perception's frames at ``size``
+    (JPEG, as perception republishes them); the recording's chunks."""
+    import cv2
+
+    net = MemoryNetwork()
+    tool = _Tool(net)
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    viz = _viz(net, run_dir, f"calibration={_calibration(tmp_path)}", mode="replay")
+    viz.configure()
+    poly = np.array([[1.0, 1.0], [1.5, 1.0], [1.5, 1.5], [1.0, 1.5]])
+    ok, jpg = cv2.imencode(".jpg", np.full((size[1], size[0], 3), 90, np.uint8))
+    assert ok
+    try:
+        for i in range(3):
+            tool.put(Obstacles.from_polygons([poly], source="test"))
+            tool.put(_state(0.1 * i, 0.5))
+            tool.put(Camera(format="jpeg", width=size[0], height=size[1], data=jpg.tobytes()))
+            viz.step(1.0 + i)
+    finally:
+        viz.shutdown()
+    return poly, _chunks(run_dir / "recording.rrd")[1]
+
+
+def test_camera_overlay_scales_with_frames_scaled_down(tmp_path) -> None:
+    """Perception republishes its frames scaled down (camera_out_width): the obstacles are drawn
+    at the frame's scale, where they lie in it, not at the calibration's pixel size."""
+    from polyhop.perception.calibration import load_calibration
+
+    poly, chunks = _overlay_run(tmp_path, (W // 2, H // 2))
+    assert _rows(chunks, "/camera/image") >= 1
+    (strip,) = _values(chunks, "/camera/obstacles", "LineStrips2D:strips")[0]
+    cal = load_calibration(tmp_path / "calib.yaml")
+    full = np.array([cal.world_to_pixel(p) for p in poly]).reshape(-1, 2)
+    np.testing.assert_allclose(np.asarray(strip)[:4], full * 0.5, atol=1e-3)
+    (robot,) = _values(chunks, "/camera/robot", "Points2D:positions")[0]
+    assert 0 <= robot[0] <= W // 2 and 0 <= robot[1] <= H // 2
+
+
+def test_camera_overlay_is_refused_for_another_aspect_ratio(tmp_path, caplog) -> None:
+    with caplog.at_level("WARNING", logger="polyhop.deploy.viz_service"):
+        _, chunks = _overlay_run(tmp_path, (W, H // 2))
+    assert _rows(chunks, "/camera/image") >= 1  # the frame is shown ...
+    assert _rows(chunks, "/camera/obstacles") == 0  # ... without an overlay that would lie
+    assert "another aspect ratio" in caplog.text

@@ -250,3 +250,53 @@ def test_the_service_publishes_nothing_from_a_bad_frame_and_says_why(base, make_
         assert svc.camera_status == "ok" and svc.health == "ok"
     finally:
         bus.close()
+
+
+def test_the_service_republishes_what_the_camera_sees_scaled_and_rate_limited(
+    base, make_profile
+) -> None:
+    """Every frame, good or bad (a black one is what an operator must see), goes out on
+    ``camera`` as JPEG scaled to ``camera_out_width`` with the aspect kept, at most
+    ``camera_out_hz``; the frame's own time travels with it."""
+
+    import cv2
+
+    from polyhop.deploy.bus import Bus
+    from polyhop.deploy.perception_service import PerceptionService, PerceptionServiceConfig
+    from polyhop.deploy.service import ServiceContext
+    from polyhop.perception.camera import Frame
+
+    bus = Bus(make_profile(["perception"]), "perception").open()
+    svc = PerceptionService(
+        PerceptionServiceConfig(camera_out_hz=0.5, camera_out_width=320),
+        ServiceContext(name="perception", bus=bus, mode="replay"),
+    )
+    out: list = []
+    svc._camera_pub = bus.publisher("camera")
+    svc._camera_pub.put = out.append  # what it would send
+    big = cv2.resize(base, (1280, 960))
+    svc._publish_frame(Frame(image=big, t_s=1.5, index=0))
+    svc._publish_frame(Frame(image=big, t_s=1.6, index=1))  # within 2 s: not again
+    assert len(out) == 1 and svc.counters["camera_out.published"] == 1
+    (m,) = out
+    assert (m.format, m.width, m.height, m.t_s) == ("jpeg", 320, 240, 1.5)
+    img = cv2.imdecode(np.frombuffer(m.data, np.uint8), cv2.IMREAD_COLOR)
+    ref = cv2.resize(big, (320, 240), interpolation=cv2.INTER_AREA).astype(float)
+    assert img.shape == (240, 320, 3) and np.abs(img - ref).mean() < 4.0  # the same picture
+    svc._next_camera_out = 0.0
+    small = np.zeros((120, 160, 3), np.uint8)  # narrower than the width: as it is; black too
+    svc._publish_frame(Frame(image=small, t_s=2.0, index=2))
+    bus.close()
+    assert (out[-1].width, out[-1].height) == (160, 120)
+
+
+def test_camera_out_settings_are_checked() -> None:
+    from polyhop.deploy.perception_service import PerceptionServiceConfig
+
+    for kw, what in (
+        ({"camera_out_hz": -1.0}, "camera_out_hz"),
+        ({"camera_out_width": 8}, "camera_out_width"),
+        ({"camera_out_quality": 0}, "camera_out_quality"),
+    ):
+        with pytest.raises(ValueError, match=what):
+            PerceptionServiceConfig(**kw)
