@@ -336,6 +336,16 @@ def test_hardware_mode_takes_the_hil_robot_to_a_goal_from_the_camera(one_stack, 
     assert stats["contacts"] == 0, stats["contacts_first"]
     final = np.array(stats["final_torso_pos_m"])
     assert np.hypot(*(final[:2] - GOAL)) < 0.1 and final[2] > 0.3, final  # there, upright
+    # what the camera saw is in the recording, the obstacles drawn over it (perception's frames;
+    # viz, at normal priority below this FIFO stack and robot, made 32 of its 177 steps in one
+    # run here, so one frame is what it may manage)
+    if "viz" not in restarted:
+        from rerun.chunk import RrdReader
+
+        rows: dict = {}
+        for c in RrdReader(run / "recording.rrd").stream().to_chunks():
+            rows[str(c.entity_path)] = rows.get(str(c.entity_path), 0) + c.num_rows
+        assert rows.get("/camera/image", 0) >= 1 and rows.get("/camera/obstacles", 0) >= 1, rows
     # ... and as control measured it, every tick, against the obstacles (the summary's figure)
     with np.load(run / "control.npz") as z:
         t, pos = z["t"], z["torso_pos"]
