@@ -293,6 +293,10 @@ CASES = [
     (["bench", "perception", "--frames", "5", "--out", "{tmp}/b.json"], 2, "--frames"),
     (["bench", "perception", "--segmenters", "bogus", "--out", "{tmp}/b.json"], 2, "'bogus'"),
     (["bench", "perception", "--out", "{unwritable}/b.json"], 2, "--out"),
+    (["bench", "perception", "--real", "--out", "{unwritable}/b.json"], 2, "--out"),
+    (["bench", "perception", "--real", "--images", "{tmp}", "--out", "{tmp}/b.json"], 2, "labels"),
+    (["bench", "perception", "--images", "{tmp}", "--out", "{tmp}/b.json"], 2, "needs --real"),
+    (["bench", "perception", "--real", "--segmenters", "bogus"], 2, "'bogus'"),
     (["bench", "quality", "--repeats", "0", "--out", "{tmp}/b.json"], 2, "--repeats"),
     (["bench", "quality", "--scenarios", "nowhere", "--out", "{tmp}/b.json"], 2, "unknown"),
     (["bench", "quality", "--peers", "nobody", "--out", "{tmp}/b.json"], 2, "unknown peers"),
@@ -682,6 +686,10 @@ BEFORE_THE_WORK = [
     (
         ["bench", "perception", "--segmenters", "opencv,bogus"],
         "polyhop.tools.bench_perception._frames",
+    ),
+    (
+        ["bench", "perception", "--real", "--images", "{tmp}"],
+        "polyhop.tools.bench_perception_real.bench_perception_real",
     ),
     (["bench", "stack", "--runs", "bogus"], "polyhop.tools.bench_stack.bench_stack"),
     (["bench", "stack", "--duration", "0"], "polyhop.tools.bench_stack.bench_stack"),

@@ -2,9 +2,18 @@
 
 See :mod:`polyhop.tools.bench_perception`; the figures are quoted in ``docs/benchmarks.md``.
 
-Exit status: 0 the report was written (a segmenter that cannot run here is reported skipped);
-2 ``--frames`` below 20, an unknown name in ``--segmenters``, an ``--out`` that cannot be
-written (each checked before any frame is rendered, the message printed), or bad arguments.
+``polyhop bench perception --real [--out real.json]``: accuracy instead of speed, on the real
+photographs labelled by hand in ``tests/data/real/`` of the checkout (``--images DIR`` for
+another set of the same format): per image and segmenter the detections, the matches at mask
+IoU >= 0.5, false positives (and those on the frame's border), misses and the median IoU, and
+whether the default segmenter meets its targets. See
+:mod:`polyhop.tools.bench_perception_real` and ``docs/perception.md`` ("Real photographs").
+
+Exit status: 0 the report was written (a segmenter that cannot run here is reported skipped;
+``--real``: targets met or not, the printed table says); 2 ``--frames`` below 20, an unknown
+name in ``--segmenters``, an ``--out`` that cannot be written, ``--real`` with a missing or
+malformed ``labels.json`` (each checked before any frame is segmented, the message printed),
+or bad arguments.
 """
 
 from __future__ import annotations
@@ -27,8 +36,28 @@ def register(which: argparse._SubParsersAction) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    b.add_argument("--out", type=Path, default=Path("bench-perception.json"))
+    b.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="the JSON report (default bench-perception.json; with --real "
+        "bench-perception-real.json)",
+    )
     b.add_argument("--frames", type=int, default=60, help="timed frames per segmenter (>= 20)")
+    b.add_argument(
+        "--real",
+        action="store_true",
+        help="accuracy on real photographs labelled by hand (tests/data/real) "
+        "instead of speed on rendered frames",
+    )
+    b.add_argument(
+        "--images",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="with --real: the folder of photographs and labels.json (default: the "
+        "checkout's tests/data/real)",
+    )
     b.add_argument(
         "--segmenters",
         default=None,
@@ -58,9 +87,15 @@ def run(args: argparse.Namespace) -> int:
                 else f"{args.segmenters!r} names no segmenter"
             )
             return error("perception", f"--segmenters: {what}; choose from {', '.join(SEGMENTERS)}")
+    if args.images is not None and not args.real:
+        return error("perception", "--images needs --real")
+    if args.out is None:
+        args.out = Path("bench-perception-real.json" if args.real else "bench-perception.json")
     why = output_problem(args.out, "--out")
     if why:
         return error("perception", why)
+    if args.real:
+        return _run_real(args, which)
     from polyhop.tools.bench_perception import bench_perception
 
     report = bench_perception(which, frames=args.frames)
@@ -81,5 +116,30 @@ def run(args: argparse.Namespace) -> int:
             f"service (opencv, over zenoh): camera frame → obstacles published p50 "
             f"{s['latency_ms']['p50']:.1f} ms, p99 {s['latency_ms']['p99']:.1f} ms"
         )
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _run_real(args: argparse.Namespace, which: list[str] | None) -> int:
+    import json
+
+    from polyhop.commands.bench import error, write_report
+    from polyhop.tools.bench_perception_real import (
+        DEFAULT_SET,
+        LabelError,
+        bench_perception_real,
+        format_table,
+        load_labels,
+    )
+
+    folder = args.images if args.images is not None else DEFAULT_SET
+    try:
+        load_labels(folder)  # refused before any segmenter is opened
+    except LabelError as e:
+        return error("perception", f"--real: {e}")
+    report = bench_perception_real(which, folder)
+    if write_report("perception", args.out, json.dumps(report, indent=1) + "\n"):
+        return 2
+    print(format_table(report))
     print(f"wrote {args.out}")
     return 0
