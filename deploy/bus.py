@@ -39,6 +39,7 @@ from __future__ import annotations
 import functools
 import json
 import logging
+import math
 import re
 import threading
 import time
@@ -440,9 +441,20 @@ class Inbox:
         self._rate: dict[str, float] = {}
         self.rate_dropped: dict[str, int] = {}
         self.unlabelled: dict[str, int] = {}  # input -> messages put without an encoding
+        # inputs a service samples on purpose (declare's sample_hz): input -> [period, last]
+        self._sample: dict[str, list[float]] = {}
+        self.sampled_out: dict[str, int] = {}  # input -> messages skipped by that sampling
 
     def _admit(self, name: str, now: float) -> bool:
-        """Token bucket of one input: whether one more message may be decoded now."""
+        """Whether one more message of an input may be decoded now: its sampling (at most one
+        per ``1 / sample_hz``, the rest skipped undecoded and counted, no warning: the service
+        asked for it), then the flood guard (a token bucket)."""
+        sample = self._sample.get(name)
+        if sample is not None:
+            if now - sample[1] < sample[0]:
+                self.sampled_out[name] = self.sampled_out.get(name, 0) + 1
+                return False
+            sample[1] = now
         b = self._bucket[name]
         rate = self._rate[name]
         b[0] = min(RATE_BURST, b[0] + (now - b[1]) * rate)
@@ -468,8 +480,19 @@ class Inbox:
         kind: Union[str, type[Message]],
         timeout_s: float,
         on_message: Optional[Callable[[Message, int], None]] = None,
+        sample_hz: Optional[float] = None,
     ) -> None:
-        """Register an input (before subscribing it with :meth:`Bus.subscribe`)."""
+        """Register an input (before subscribing it with :meth:`Bus.subscribe`).
+
+        Args:
+            sample_hz: decode at most this many messages per second, skipping the others
+                before they are decoded (counted as ``sampled_out.<input>``): for a consumer
+                that needs less than the producer sends (the visualiser). ``None``: every one.
+        """
+        if sample_hz is not None:
+            if not (math.isfinite(sample_hz) and sample_hz > 0):
+                raise ValueError(f"sample_hz of input {name} must be > 0, got {sample_hz!r}")
+            self._sample[name] = [1.0 / sample_hz, -math.inf]
         self._kind[name] = kind_of(kind)
         self._timeout[name] = float(timeout_s)
         self._slots[name] = {}
@@ -563,6 +586,7 @@ class Inbox:
             }
         out.update(self.drops.counters())
         out.update({f"dropped.rate.{n}": c for n, c in self.rate_dropped.items()})
+        out.update({f"sampled_out.{n}": c for n, c in self.sampled_out.items()})
         out.update({f"unlabelled.{n}": c for n, c in self.unlabelled.items()})
         return out
 
@@ -697,10 +721,12 @@ class Bus:
         *,
         timeout_s: float = 1.0,
         on_message: Optional[Callable[[Message, int], None]] = None,
+        sample_hz: Optional[float] = None,
     ) -> None:
-        """Deliver ``kind`` (optionally ``kind/sub``, ``sub="*"``) into ``inbox[name]``."""
+        """Deliver ``kind`` (optionally ``kind/sub``, ``sub="*"``) into ``inbox[name]``;
+        ``sample_hz``: see :meth:`Inbox.declare`."""
         cls = kind_of(kind)
-        inbox.declare(name, cls, timeout_s, on_message)
+        inbox.declare(name, cls, timeout_s, on_message, sample_hz)
         key = self.key(cls.KIND, sub)
         prefix = self.key(cls.KIND) + "/"
 

@@ -30,9 +30,9 @@
 #             (30) -> mpc (20) -> control (10), then the sim (5: the robot end and, in sim
 #             mode, the obstacle source), perception (3: the obstacle source in the other
 #             modes; at normal priority a loaded machine gave it 7 % of a core and the obstacles
-#             went stale), the bus recorder (1: below them all), the visualiser last (normal
-#             scheduling, below every FIFO service; at nice 10 a busy machine starved it past
-#             its liveness limit and its recording was lost): with fewer cores than services
+#             went stale), the bus recorder, the ROS 2 bridge and the visualiser (1: below them
+#             all; at normal scheduling or nice 10 the FIFO services starved the visualiser
+#             past its liveness limit and its recording was lost): with fewer cores than services
 #             an obstacle change otherwise queues behind every busy process
 #             (docs/benchmarks.md, "The running stack": on 2 cores, latency p99 143-194 ->
 #             26-31 ms from the priorities alone; 16-19 ms with the rest of that section).
@@ -88,6 +88,11 @@ services:
     # a core the kernel keeps for normal processes, and short runs on 2 cores ended before it
     # ran (no final report, or a recording without the run). Stopped last, it flushes in peace
     wait_running_s: 30
+    # the lowest FIFO priority, as the recorder and the bridge: at normal scheduling, once
+    # running, the FIFO services' start-up and loops left its loop no step for 15 s (killed as
+    # hung) in most stack runs on 2 cores. Its demand is bounded by its rates (10 Hz steps,
+    # inputs decoded at most at their timeouts' rates)
+    sched: {rt_priority: 1}
 
   sim:
     command: [polyhop, service, sim]

@@ -29,6 +29,7 @@ stops the children in order). It
 
 from __future__ import annotations
 
+import collections
 import errno
 import json
 import logging
@@ -135,6 +136,44 @@ def free_ports(n: int, kind: int = socket.SOCK_STREAM) -> list[int]:
             sk.close()
 
 
+#: CPU samples kept per child (twice a second): the longest liveness window and some
+STARVE_SAMPLES = 128
+
+
+def _proc_sample(pid: int) -> Optional[tuple[bool, float]]:
+    """``(runnable, cpu_s)`` of a process from ``/proc/<pid>/stat``: whether its main thread
+    is on the run queue (state R: it wants a CPU) and the CPU time of all its threads.
+    ``None`` where there is no such file (not Linux, or the process is gone)."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            text = f.read().decode(errors="replace")
+    except OSError:
+        return None
+    fields = text[text.rindex(")") + 2 :].split()  # after "pid (comm) ": state, ppid, ...
+    ticks = os.sysconf("SC_CLK_TCK")
+    return fields[0] == "R", (int(fields[11]) + int(fields[12])) / ticks
+
+
+def starved(samples, now: float, window_s: float) -> Optional[tuple[float, float]]:
+    """Whether a service that made no progress for ``window_s`` was starved of CPU rather than
+    hung: over the window its main thread was runnable (waiting for a CPU) in at least half
+    the samples, yet the process got less than 10 % of one core. A deadlock sleeps (not
+    runnable); a busy loop gets the CPU it asks for. Returns ``(runnable fraction, share of a
+    core)`` when starved, else ``None`` (also with too few samples to tell).
+
+    Args:
+        samples: ``(t_s, runnable, cpu_s)`` tuples, oldest first (:func:`_proc_sample`).
+    """
+    recent = [x for x in samples if x[0] >= now - window_s]
+    if len(recent) < 4 or recent[-1][0] - recent[0][0] < 0.5 * window_s:
+        return None
+    runnable = sum(1 for x in recent if x[1]) / len(recent)
+    share = (recent[-1][2] - recent[0][2]) / (recent[-1][0] - recent[0][0])
+    if runnable >= 0.5 and share < 0.1:
+        return runnable, share
+    return None
+
+
 class _Child:
     """One supervised service process."""
 
@@ -158,6 +197,9 @@ class _Child:
         self.started_at = 0.0  # monotonic time of the last start
         self.died_at: Optional[float] = None  # when the previous instance was found dead
         self.hung = ""  # why the launcher killed it ("" if it did not)
+        self.starving = False  # overdue but starved of CPU (not killed): one warning per episode
+        # (monotonic s, main thread runnable, process CPU s), twice a second (cpu_samples)
+        self.samples: collections.deque = collections.deque(maxlen=STARVE_SAMPLES)
         self._reader: Optional[threading.Thread] = None
         self._log: Optional[IO[str]] = None
 
@@ -185,6 +227,8 @@ class _Child:
         if self.restarts and _is_polyhop(argv):
             argv += ["--instance", str(self.restarts)]
         self.hung = ""
+        self.starving = False
+        self.samples.clear()
         self.started_at = time.monotonic()
         self.proc = subprocess.Popen(
             argv,
@@ -301,6 +345,7 @@ class Launcher:
         self.gave_up: Optional[str] = None
         self.critical_failure: Optional[str] = None
         self.hung: dict[str, int] = {}  # service -> times killed as hung
+        self.starved: dict[str, int] = {}  # service -> overdue episodes found starved of CPU
         self.restart_to_running_s: dict[str, list[float]] = {}
         self.wall_s = 0.0
 
@@ -704,6 +749,10 @@ class Launcher:
         lv = c.spec.liveness
         hb = watch.last(c.name, c.proc.pid)
         why = ""
+        if c.starving and hb is not None and now - hb.received_s <= lv.heartbeat_timeout_s:
+            if not (hb.running and now - hb.steps_changed_s > lv.heartbeat_timeout_s):
+                c.starving = False  # progress again: a later stall is a new episode
+                log.info("%s runs again after being starved", c.name)
         if hb is None:
             if now - c.started_at > lv.startup_timeout_s:
                 why = f"no heartbeat {now - c.started_at:.1f} s after its start"
@@ -712,6 +761,20 @@ class Launcher:
         elif hb.running and now - hb.steps_changed_s > lv.heartbeat_timeout_s:
             why = f"its loop made no step for {now - hb.steps_changed_s:.1f} s"
         if why:
+            cpu = starved(c.samples, now, lv.heartbeat_timeout_s)
+            if cpu is not None:  # killing it would not give it a CPU: say so, and wait
+                if not c.starving:
+                    c.starving = True
+                    self.starved[c.name] = self.starved.get(c.name, 0) + 1
+                    log.warning(
+                        "%s is starved, not hung (%s; it waited for a CPU %.0f %% of the time "
+                        "and got %.0f %% of a core): not killed; the machine is overloaded",
+                        c.name,
+                        why,
+                        100 * cpu[0],
+                        100 * cpu[1],
+                    )
+                return
             c.hung = why
             self.hung[c.name] = self.hung.get(c.name, 0) + 1
             log.error(
@@ -721,8 +784,16 @@ class Launcher:
 
     def _supervise(self, t0: float, watch: "_Watch") -> int:
         goal_since = None
+        next_sample = 0.0
         while not self._stop.wait(0.05):
             now = time.monotonic()
+            if now >= next_sample:  # who waits for a CPU (starved, not hung: _check_liveness)
+                next_sample = now + 0.5
+                for c in self.children:
+                    if c.proc is not None and c.proc.poll() is None:
+                        x = _proc_sample(c.proc.pid)
+                        if x is not None:
+                            c.samples.append((now, *x))
             if self.opt.duration_s is not None and now - t0 >= self.opt.duration_s:
                 self.stop(f"duration {self.opt.duration_s:g} s")
                 break
@@ -833,6 +904,7 @@ class Launcher:
             "run_id": self.run_id_hex,
             "restarts": self.restarts,
             "hung": dict(self.hung),
+            "starved": dict(self.starved),
             "gave_up": self.gave_up,
             "critical_failure": self.critical_failure,
             "restart_to_running_s": {

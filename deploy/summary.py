@@ -256,6 +256,9 @@ def verdict_line(summary: dict[str, Any]) -> str:
         parts.append(f"worst tracking error {tr['max_m']:.3f} m")
     restarts = sum((summary.get("restarts") or {}).values())
     parts.append(f"{restarts} restarts")
+    starved = summary.get("starved") or {}
+    if starved:  # the machine was too small for the stack: worth saying in the one line
+        parts.append("starved of CPU: " + ", ".join(sorted(starved)))
     return "polyhop up: " + ", ".join(parts)
 
 
@@ -366,6 +369,8 @@ def summarize(
         "restarts": restarts,
         "instances": {k: len(v) for k, v in by_service.items()},
         "hung": launcher.get("hung", {}),
+        # overdue but starved of CPU, not killed (the machine was overloaded): episodes
+        "starved": launcher.get("starved", {}),
         "restart_to_running_s": launcher.get("restart_to_running_s", {}),
         "exit_codes": {name: [m.get("exit_code") for m in v] for name, v in by_service.items()},
         "stopped_by": launcher.get("stopped_by"),

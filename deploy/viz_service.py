@@ -32,6 +32,13 @@ when their content changes (compared with what was last logged; obstacles within
 newest state; the world is drawn from the first state on) and ``wall_time`` (seconds since the
 viz started).
 
+It decodes only what it draws: states at :data:`STATE_HZ` (the trail's samples), obstacles,
+paths and the reference at its step rate, camera frames at twice ``camera_hz``; the others are
+skipped before decoding (``sampled_out.<input>`` counters; ``input_sampling: false`` decodes
+every message). Decoding everything (control's
+200 Hz states, the MPC's 100 Hz references) took most of its CPU, which a machine running the
+real-time stack does not leave it.
+
 The workspace, start, goal and margin come from ``--scenario`` / ``--site`` when given, else
 from the run's ``launch.json`` (the planner's ``--scenario`` / ``--site``): the viz does not
 need either to run, it then draws what the bus carries.
@@ -87,6 +94,8 @@ START = (120, 60, 200)
 GOAL = (0, 180, 0)
 TRAIL = (40, 120, 255)
 STANCE, FLIGHT = (0, 200, 0), (150, 150, 150)
+#: states decoded per second (the trail's samples; the pose is drawn at the step rate)
+STATE_HZ = 25.0
 ROBOT_FRAMES = "robot/"  # prefix of the hopper's transform frames (rerun's MJCF loader)
 
 
@@ -112,6 +121,8 @@ class VizServiceConfig:
     camera_view: Literal["auto", "on", "off"] = "auto"  # auto: in replay and hardware modes
     camera_hz: float = 2.0  # camera frames logged at most this often (0: none)
     calibration: Optional[str] = None  # camera calibration for the overlay (null: the run's)
+    # decode only what is drawn (states at 25 Hz, the rest at rate_hz); false: every message
+    input_sampling: bool = True
 
     def __post_init__(self) -> None:
         if not self.rate_hz > 0:
@@ -520,16 +531,28 @@ class VizService(Service):
         self._joints = {j.name: j for j in tree.joints()}
 
     def _subscribe(self) -> None:
+        """Every input sampled at what the drawing uses (module docstring), the rest skipped
+        before it is decoded: decoding all of control's 200 Hz states and the MPC's 100 Hz
+        references took most of the viz's CPU, which a loaded machine does not have."""
         c, bus = self.config, self.ctx.bus
-        bus.subscribe(self.inbox, "state", State, timeout_s=c.timeout_s, on_message=self._on_state)
-        for name, kind in (
-            ("obstacles", Obstacles),
-            ("goal", "goal"),
-            ("graph_path", GraphPath),
-            ("reference", Reference),
-            ("camera", Camera),
+        step = c.rate_hz if c.input_sampling else None
+        bus.subscribe(
+            self.inbox,
+            "state",
+            State,
+            timeout_s=c.timeout_s,
+            on_message=self._on_state,
+            sample_hz=max(STATE_HZ, c.rate_hz) if c.input_sampling else None,
+        )
+        for name, kind, hz in (
+            ("obstacles", Obstacles, step),
+            ("goal", "goal", None),  # rare, and each one is an event
+            ("graph_path", GraphPath, step),
+            ("reference", Reference, step),
+            ("camera", Camera, 2 * max(c.camera_hz, 0.05) if c.input_sampling else None),
         ):
-            bus.subscribe(self.inbox, name, kind, timeout_s=c.timeout_s)
+            bus.subscribe(self.inbox, name, kind, timeout_s=c.timeout_s, sample_hz=hz)
+        # every service's heartbeats on one input: not sampled (one rate for all of them)
         bus.subscribe(self.inbox, "status", Status, sub="*", timeout_s=c.timeout_s)
 
     # ------------------------------------------------------------------------ logging helpers
@@ -615,7 +638,7 @@ class VizService(Service):
         )
         if now_s >= self._next_trail:  # the trail is the costly entity: 2 Hz is plenty
             self._next_trail = now_s + 0.5
-            trail = np.array([t[1:] for t in list(self._trail)[::10]] + [list(pos)])
+            trail = np.array([t[1:] for t in list(self._trail)[::2]] + [list(pos)])
             if len(trail) >= 2:
                 self._log("world/trail", rr.LineStrips3D([trail], colors=[TRAIL], radii=0.006))
         self._log("robot/vx", rr.Scalars(float(msg.reduced[2])))

@@ -146,6 +146,29 @@ def test_a_flood_of_one_input_is_dropped_before_decoding(monkeypatch) -> None:
     np.testing.assert_array_equal(inbox.get("goal").msg.pos_m, [1.0, 1.0])
 
 
+def test_a_sampled_input_decodes_one_message_per_period(monkeypatch, caplog) -> None:
+    """``sample_hz``: at most one message per ``1 / sample_hz`` is decoded, the others are
+    skipped before decoding and counted as ``sampled_out`` (no flood warning: asked for)."""
+    import polyhop.deploy.bus as bus_mod
+
+    clock = [100.0]
+    monkeypatch.setattr(bus_mod.time, "monotonic", lambda: clock[0])
+    decoded = []
+    real = bus_mod.decode
+    monkeypatch.setattr(bus_mod, "decode", lambda k, p: decoded.append(1) or real(k, p))
+    inbox = Inbox("t")
+    inbox.declare("state", "state", timeout_s=10.0, sample_hz=32.0)
+    dt = 1 / 256  # 1 s of a 256 Hz producer (binary fractions: exact sums)
+    for k in range(256):
+        clock[0] += dt
+        inbox.feed("state", encode(State(t_s=dt * k, reduced=[0.0, 0.0, 0.0, 0.0])))
+    assert len(decoded) == 32 and inbox.counters()["sampled_out.state"] == 224
+    assert inbox.get("state").msg.t_s == dt * 248  # the newest admitted: one every 8th
+    assert "dropped" not in caplog.text and "dropped.rate.state" not in inbox.counters()
+    with pytest.raises(ValueError, match="sample_hz of input goal must be > 0"):
+        inbox.declare("goal", "goal", timeout_s=1.0, sample_hz=0.0)
+
+
 def test_profiles_bound_the_message_size() -> None:
     """max_message_size fits the largest legal message (a full camera frame; 2,000 obstacles of
     64 vertices) and not much more: zenoh's default would let a peer send 1 GiB."""

@@ -158,3 +158,44 @@ def test_wait_running_must_be_a_number(tmp_path) -> None:
     p.write_text(yaml.safe_dump(doc))
     with pytest.raises(GraphError, match="services.x.wait_running_s: must be a number"):
         load_graph(p)
+
+
+def test_starved_is_told_from_hung_by_the_run_queue_and_the_cpu_it_got() -> None:
+    """Overdue and runnable most of the time but given almost no CPU: starved (killing it would
+    not give it a CPU); sleeping (a deadlock) or busy (a loop that spins): hung."""
+    from polyhop.deploy.launcher import starved
+
+    def run(runnable: bool, share: float, n: int = 31) -> list:
+        return [(0.5 * k, runnable, share * 0.5 * k) for k in range(n)]
+
+    assert starved(run(True, 0.02), 15.0, 15.0) == (1.0, 0.02)  # waited, got 2 % of a core
+    assert starved(run(False, 0.0), 15.0, 15.0) is None  # asleep: deadlocked
+    assert starved(run(True, 0.9), 15.0, 15.0) is None  # busy: a loop that never steps
+    assert starved(run(True, 0.02, n=3), 1.0, 15.0) is None  # too few samples to tell
+    half = [(t, k % 2 == 0, c) for k, (t, _, c) in enumerate(run(True, 0.05))]
+    assert starved(half, 15.0, 15.0) is not None  # runnable in half the samples is enough
+
+
+def test_a_process_sample_reads_its_state_and_cpu() -> None:
+    import os
+    import subprocess
+
+    from polyhop.deploy.launcher import _proc_sample
+
+    if not os.path.exists("/proc/self/stat"):
+        import pytest
+
+        pytest.skip("no /proc")
+    spin = subprocess.Popen([PY, "-c", "import time\nt=time.time()\nwhile time.time()-t<3: pass"])
+    sleep = subprocess.Popen([PY, "-c", "import time; time.sleep(3)"])
+    try:
+        time.sleep(1.0)
+        runnable, cpu = _proc_sample(spin.pid)
+        assert runnable and cpu > 0.0  # computing: running or waiting for a CPU (state R)
+        assert _proc_sample(sleep.pid)[0] is False  # asleep: S
+    finally:
+        spin.kill()
+        sleep.kill()
+        spin.wait()
+        sleep.wait()
+    assert _proc_sample(spin.pid) is None  # gone

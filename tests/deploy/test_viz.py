@@ -79,7 +79,9 @@ def _viz(net, run_dir, *overrides, mode="sim", **ctx) -> VizService:
     cfg = load_config(
         VizServiceConfig,
         REPO_ROOT / "configs" / "services" / "viz.yaml",
-        overrides=["timeout_s=60", *overrides],  # inputs never go stale within a test
+        # inputs never go stale within a test, and every message sent is drawn (the messages
+        # come faster than the service samples them: test_inputs_are_sampled_before_decoding)
+        overrides=["timeout_s=60", "input_sampling=false", *overrides],
     )
     bus = MemoryBus(net, "viz", run_id=RUN).open()
     return VizService(cfg, ServiceContext(name="viz", bus=bus, run_dir=run_dir, mode=mode, **ctx))
@@ -439,3 +441,34 @@ def test_camera_overlay_is_refused_for_another_aspect_ratio(tmp_path, caplog) ->
     assert _rows(chunks, "/camera/image") >= 1  # the frame is shown ...
     assert _rows(chunks, "/camera/obstacles") == 0  # ... without an overlay that would lie
     assert "another aspect ratio" in caplog.text
+
+
+def test_inputs_are_sampled_before_decoding(tmp_path) -> None:
+    """With ``input_sampling`` (the default) a burst of states and references is decoded at
+    most at the drawing rates; the rest is skipped undecoded and counted."""
+    net = MemoryNetwork()
+    tool = _Tool(net)
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    viz = _viz(net, run_dir, "input_sampling=true")
+    viz.configure()
+    _, cp, du = _path()
+    import math
+    import time
+
+    t0 = time.monotonic()
+    try:
+        for i in range(50):  # 50 of each at once: far above 25 Hz and 10 Hz
+            tool.put(_state(0.005 * i, 0.5))
+            tool.put(Reference(status="ok", t0_s=0.0, control_points_m=cp, durations_s=du))
+        elapsed = time.monotonic() - t0
+        viz.step(1.0)
+    finally:
+        viz.shutdown()
+    c = viz.inbox.counters()
+    # at most one per period of the burst's own duration (a loaded machine stretches it)
+    for name, hz in (("state", 25.0), ("reference", 10.0)):
+        got = c[f"received.{name}"]
+        assert 1 <= got <= 1 + math.ceil(elapsed * hz), (name, c, elapsed)
+        assert got + c[f"sampled_out.{name}"] == 50, c
+    assert len(viz._trail) == c["received.state"]  # the trail is fed by what was decoded only

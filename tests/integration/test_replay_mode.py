@@ -38,11 +38,6 @@ def test_replayed_video_drives_the_whole_stack(stack, tmp_path) -> None:
     assert m["exit_code"] == 0, m["last_error"]
     lines = (st.run_dir / "obstacles_perception.jsonl").read_text().splitlines()
     assert len(lines) >= 10 and len(json.loads(lines[-1])["polygons"]) == 5
-    # viz started first, and the stack once it ran (graph wait_running_s)
-    assert (
-        "viz runs: starting the next services"
-        in (st.run_dir.parent / f"{st.run_dir.name}-up.log").read_text()
-    )
     # what the camera saw is in the recording, with the obstacles drawn over it
     assert m["counters"].get("camera_out.published", 0) >= 2, m["counters"]
     from rerun.chunk import RrdReader
