@@ -351,7 +351,7 @@ def evaluate(
     if h and w:
         ring[[0, -1], :] = ring[:, [0, -1]] = True
         near[:band, :] = near[-band:, :] = near[:, :band] = near[:, -band:] = True
-    det_rows = []
+    det_rows: list[dict[str, Any]] = []
     for j in range(n):
         m = dets[j]
         area = int(m.sum())

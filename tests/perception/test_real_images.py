@@ -1,5 +1,6 @@
 """The real-photograph set (tests/data/real): its labels, the bench's metric, and the default
-segmenter's targets (:data:`~polyhop.tools.bench_perception_real.TARGETS`)."""
+segmenter's targets on it (issue #17: recall >= 95 %, at most one false positive per image,
+median IoU >= 0.85, no detection that is mostly the frame's border)."""
 
 from __future__ import annotations
 
@@ -16,7 +17,9 @@ from polyhop.tools.bench_perception_real import (
     TARGETS,
     LabelError,
     LabelledObject,
+    bench_perception_real,
     evaluate,
+    format_table,
     iou_matrix,
     load_labels,
     match,
@@ -215,3 +218,20 @@ def test_targets_are_checked_in_words() -> None:
     miss = meets_targets(bad)
     assert len(miss) == 4 and "recall 90.0 %" in miss[0] and "mostly frame border" in miss[3]
     assert TARGETS == {"recall": 0.95, "max_false_positives_per_image": 1, "median_iou": 0.85}
+
+
+# --------------------------------------------------------------- the default segmenter
+
+
+def test_the_default_segmenter_meets_the_targets_on_the_real_photographs() -> None:
+    """Accuracy, not speed: the opencv segmenter's default config on every labelled photograph."""
+    report = bench_perception_real(["opencv"])
+    row = report["segmenters"][0]
+    table = format_table(report)
+    assert row["recall"] >= TARGETS["recall"], table
+    assert row["max_false_positives_per_image"] <= TARGETS["max_false_positives_per_image"], table
+    assert row["median_iou"] >= TARGETS["median_iou"], table
+    assert row["fp_mostly_border"] == 0, table
+    assert row["misses_targets"] == [] and "targets" in table and ": met" in table
+    for img in row["images"]:  # and on each photograph on its own
+        assert img["median_iou"] >= TARGETS["median_iou"], (img["image"], table)
