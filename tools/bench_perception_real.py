@@ -469,9 +469,14 @@ def meets_targets(row: dict) -> list[str]:
 
 
 def bench_perception_real(
-    which: Sequence[str] | None = None, folder: str | Path = DEFAULT_SET
+    which: Sequence[str] | None = None,
+    folder: str | Path = DEFAULT_SET,
+    *,
+    promptable_weights: Path | None = None,
 ) -> dict:
     """Runs the real-image bench (module docstring) and returns its report.
+
+    ``promptable_weights``: the promptable model's weights file (None: the shipped ones).
 
     Raises:
         LabelError: The set's ``labels.json`` is missing or malformed.
@@ -504,13 +509,15 @@ def bench_perception_real(
             row["misses_targets"] = meets_targets(row)
             report["segmenters"].append(row)
         elif name == "promptable":
-            why = _promptable_problem()
+            why = _promptable_problem(promptable_weights)
             if why:
                 report["segmenters"].append({"segmenter": name, "skipped": why})
                 continue
             from polyhop.perception.promptable import PromptableSegmenter, PromptableSegmenterConfig
 
-            cfg = PromptableSegmenterConfig(device="cpu", auto_prompt="none")
+            cfg = PromptableSegmenterConfig(
+                weights=promptable_weights, device="cpu", auto_prompt="none"
+            )
             try:
                 with PromptableSegmenter(cfg) as pseg:
                     report["segmenters"].append(_run(name, pseg, images, prompted=True))
@@ -523,15 +530,16 @@ def bench_perception_real(
     return report
 
 
-def _promptable_problem() -> str:
+def _promptable_problem(weights: Path | None = None) -> str:
     import importlib.util
 
     from polyhop.perception.promptable import DEFAULT_WEIGHTS
 
     if importlib.util.find_spec("torch") is None:
         return "torch is not installed (the stack extra)"
-    if not DEFAULT_WEIGHTS.is_file():
-        return f"no weights at {DEFAULT_WEIGHTS}"
+    path = DEFAULT_WEIGHTS if weights is None else Path(weights)
+    if not path.is_file():
+        return f"no weights at {path}"
     return ""
 
 

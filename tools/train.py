@@ -1,19 +1,30 @@
-"""``polyhop perception train``: the promptable model, trained on randomised rendered scenes.
+"""``polyhop perception train``: the promptable model, trained on randomised rendered scenes
+and on composites over real-texture floors, through a camera model.
 
-Data: ``scenes`` bench scenes (:func:`polyhop.perception.scene.bench_scene`) with a random
-workspace size (so obstacles span 15–120 px), 4–11 convex prisms of random size, height and
-colour on random floors under random lights (shadows included), rendered at 640×480 with their
-ground-truth obstacle-index images; the network sees them at half resolution. Held-out scenes
-use seeds the training never sees.
+Data, two pools drawn from equally:
 
-Training: each sample is one object of one scene, a click inside it (sampled away from its
-edge; sometimes a second positive click or a negative click on a neighbour), cropped to
-128×128 around it, flipped/rotated (an overhead view has no up) and jittered in brightness,
-contrast, colour and noise. Loss: binary cross-entropy + Dice on the logits upsampled to the
-input. Adam with cosine decay; a few minutes on two CPU threads, seconds on a GPU.
+* ``scenes`` rendered bench scenes (:func:`polyhop.perception.scene.bench_scene`) with a random
+  workspace size (so obstacles span 15–120 px), 4–11 convex prisms of random size, height and
+  colour on random floors under random lights (shadows included), rendered at 640×480 with
+  their ground-truth obstacle-index images; the network sees them at half resolution;
+* ``composites`` 2-D composites at the network's resolution (:mod:`polyhop.tools.composite`):
+  ellipses, rounded boxes, polygons, bars and propeller-like shapes, light or dark, on floors
+  cut from CC0 photographs of brick, grass and gravel (``textures/``) or flat, with cast
+  shadows, rims, highlights and sometimes a dark frame along the edges.
 
-The report (held-out IoU at full resolution, one click per object at its most interior
-point) is stored in the weights file next to the state dict.
+Held-out scenes use render seeds the training never sees.
+
+Training: each sample is one object of one scene in a ``crop``-square crop around it, turned
+and flipped (an overhead view has no up), lens-distorted and put through the camera effects of
+:class:`~polyhop.tools.camera_augment.CameraAugment` (exposure, white balance, tone curve,
+contrast, light ramp, vignetting, blur, noise, JPEG, greyscale); then a click inside the object
+(away from its edge; sometimes a second positive click or a negative click on a neighbour).
+Loss: binary cross-entropy + Dice on the logits upsampled to the input. AdamW with a one-cycle
+schedule; about 15 minutes on two CPU threads, a minute on a GPU.
+
+The report (held-out IoU at full resolution, one click per object at its most interior point;
+and, in a checkout, recall and false positives on the real photographs of ``tests/data/real``
+with one click per object) is stored in the weights file next to the state dict.
 """
 
 from __future__ import annotations
@@ -46,6 +57,7 @@ def new_weights_path(folder: Path = Path(".")) -> Path:
 
 TRAIN_SEED_BASE = 10_000
 HELDOUT_SEED_BASE = 900_000
+COMPOSITE_SEED_BASE = 50_000
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -55,14 +67,20 @@ class TrainOptions:
     out: Path | None = None
     scenes: int = 160  # training scenes
     heldout: int = 8  # held-out scenes for the report
-    steps: int = 1500  # optimiser steps
-    batch: int = 8
+    steps: int = 4000  # optimiser steps
+    batch: int = 16
     lr: float = 2e-3
-    crop: int = 128  # training crop side at the network's input resolution
+    # training crop side at the network's input resolution (320 x 240): large enough for an
+    # object spanning half the view (128 taught masks that stop 60 px from the click)
+    crop: int = 160
     threads: int = 2
     device: str | None = None  # None: cuda when present
     seed: int = 0
     cache: Path | None = None  # keep the rendered data set here (npz)
+    # composite scenes on real-texture floors (polyhop.tools.composite), drawn from as often as
+    # the renders; 0: renders only
+    composites: int = 600
+    augment: bool = True  # camera effects (polyhop.tools.camera_augment); False: light jitter
 
 
 def _random_scene(seed: int):
@@ -132,40 +150,53 @@ def _samples(labels: np.ndarray, min_area: int = 12) -> list[tuple[int, int]]:
     return out
 
 
-def _make_batch(rng, images, labels, samples, batch: int, crop: int):
+def _crop_origin(rng, lo: int, hi: int, size: int, crop: int) -> int:
+    """A crop start along one axis that keeps ``[lo, hi]`` (an object's extent) inside the crop
+    with an 8-pixel margin where it fits, else centres it."""
+    a, b = max(hi - crop + 8, 0), min(lo - 8, size - crop)
+    start = int(rng.integers(a, b + 1)) if a <= b else (lo + hi) // 2 - crop // 2
+    return int(np.clip(start, 0, size - crop))
+
+
+def _make_batch(rng, images, labels, samples, batch: int, crop: int, augment=None):
+    """A training batch: for each of ``batch`` samples (``(image index, object index)`` drawn
+    from ``samples``, a list of such lists drawn from with equal weight) a ``crop``-square crop
+    around the object, turned and flipped (an overhead view has no up), lens-distorted and
+    camera-augmented (``augment``, a :class:`~polyhop.tools.camera_augment.CameraAugment`;
+    None: a light brightness, colour and noise jitter only), then clicks drawn on the
+    transformed mask: one inside, sometimes a second inside or one on a neighbour
+    (negative)."""
     import cv2
+
+    from polyhop.tools.camera_augment import distort
 
     xs, ms, pts, lbs = [], [], [], []
     h, w = labels.shape[1:]
     for _ in range(batch):
-        i, k = samples[int(rng.integers(len(samples)))]
+        pool = samples[int(rng.integers(len(samples)))]
+        i, k = pool[int(rng.integers(len(pool)))]
         lab = labels[i]
-        mask = lab == k
-        ys, xx = np.nonzero(mask)
-        y0, y1, x0, x1 = ys.min(), ys.max(), xx.min(), xx.max()
-        cy = int(
-            np.clip(
-                rng.integers(max(y1 - crop + 8, 0), min(y0 - 8, h - crop) + 1)
-                if max(y1 - crop + 8, 0) <= min(y0 - 8, h - crop)
-                else (y0 + y1) // 2 - crop // 2,
-                0,
-                h - crop,
-            )
-        )
-        cx = int(
-            np.clip(
-                rng.integers(max(x1 - crop + 8, 0), min(x0 - 8, w - crop) + 1)
-                if max(x1 - crop + 8, 0) <= min(x0 - 8, w - crop)
-                else (x0 + x1) // 2 - crop // 2,
-                0,
-                w - crop,
-            )
-        )
+        ys, xx = np.nonzero(lab == k)
+        cy = _crop_origin(rng, int(ys.min()), int(ys.max()), h, crop)
+        cx = _crop_origin(rng, int(xx.min()), int(xx.max()), w, crop)
         img = images[i, cy : cy + crop, cx : cx + crop].astype(np.float32) / 255.0
-        m = mask[cy : cy + crop, cx : cx + crop]
         lab_c = lab[cy : cy + crop, cx : cx + crop]
+        for _ in range(int(rng.integers(4))):
+            img, lab_c = np.rot90(img), np.rot90(lab_c)
+        if rng.random() < 0.5:
+            img, lab_c = img[:, ::-1], lab_c[:, ::-1]
+        img, lab_c = np.ascontiguousarray(img), np.ascontiguousarray(lab_c)
+        if augment is not None and rng.random() < 0.4:
+            img, lab_c = distort(rng, img, lab_c)
+        m = lab_c == k
+        if not m.any():  # distorted out of the crop (never in practice): undo
+            img = images[i, cy : cy + crop, cx : cx + crop].astype(np.float32) / 255.0
+            lab_c = lab[cy : cy + crop, cx : cx + crop]
+            m = lab_c == k
         d = cv2.distanceTransform(np.pad(m.astype(np.uint8), 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
         cand = np.argwhere(d >= max(0.35 * d.max(), 1.0))
+        if not len(cand):
+            cand = np.argwhere(m)
         p = cand[int(rng.integers(len(cand)))]
         clicks = [(float(p[1]), float(p[0]), 1)]
         if rng.random() < 0.25:
@@ -176,22 +207,15 @@ def _make_batch(rng, images, labels, samples, batch: int, crop: int):
             if len(other):
                 q = other[int(rng.integers(len(other)))]
                 clicks.append((float(q[1]), float(q[0]), 0))
-        # augment: flips and 90° turns (points follow), photometric jitter
-        kk = int(rng.integers(4))
-        flip = bool(rng.random() < 0.5)
-        pts_c = np.array([(u, v) for u, v, _ in clicks], np.float32)
-        for _ in range(kk):
-            img, m = np.rot90(img), np.rot90(m)
-            pts_c = np.c_[pts_c[:, 1], crop - 1 - pts_c[:, 0]]
-        if flip:
-            img, m = img[:, ::-1], m[:, ::-1]
-            pts_c[:, 0] = crop - 1 - pts_c[:, 0]
-        img = img * rng.uniform(0.7, 1.3) * rng.uniform(0.9, 1.1, 3)
-        img = (img - img.mean()) * rng.uniform(0.8, 1.2) + img.mean()
-        img = img + rng.normal(0, rng.uniform(0, 0.02), img.shape)
+        if augment is not None:
+            img = augment(rng, img)
+        else:
+            img = img * rng.uniform(0.7, 1.3) * rng.uniform(0.9, 1.1, 3)
+            img = (img - img.mean()) * rng.uniform(0.8, 1.2) + img.mean()
+            img = img + rng.normal(0, rng.uniform(0, 0.02), img.shape)
         xs.append(np.clip(img, 0, 1).transpose(2, 0, 1))
         ms.append(m.astype(np.float32))
-        pts.append(pts_c)
+        pts.append(np.array([(u, v) for u, v, _ in clicks], np.float32))
         lbs.append([c[2] for c in clicks])
     n = max(len(p) for p in pts)
     P = np.zeros((batch, n, 2), np.float32)
@@ -240,6 +264,25 @@ def evaluate(
     return np.array(ious)
 
 
+def _real_set_report(weights: Path) -> dict:
+    """The new weights on the real photographs of the checkout (``tests/data/real``), one click
+    per object: ``real_recall`` (matches at IoU >= 0.5), ``real_false_positives``,
+    ``real_median_iou``; empty where the set is not there (an installed package)."""
+    from polyhop.tools.bench_perception_real import DEFAULT_SET, bench_perception_real
+
+    if not (DEFAULT_SET / "labels.json").is_file():
+        return {}
+    row = bench_perception_real(["promptable"], promptable_weights=weights)["segmenters"][0]
+    if "skipped" in row:
+        return {}
+    return {
+        "real_objects": row["labelled"],
+        "real_recall": row["recall"],
+        "real_false_positives": row["false_positives"],
+        "real_median_iou": row["median_iou"],
+    }
+
+
 def train(opts: TrainOptions) -> dict:
     """Renders the data, trains, evaluates on held-out scenes, writes the weights.
 
@@ -278,7 +321,16 @@ def train(opts: TrainOptions) -> dict:
     render_s = time.perf_counter() - t0
     log.info("rendered %d + %d scenes in %.0f s", len(images), len(h_images), render_s)
     small, small_lab = _half(images, labels)
-    samples = _samples(small_lab)
+    pools = [_samples(small_lab)]
+    if opts.composites:
+        from polyhop.tools.composite import composite_scenes
+
+        c_img, c_lab = composite_scenes(opts.composites, COMPOSITE_SEED_BASE + opts.seed)
+        pools.append([(i + len(small), k) for i, k in _samples(c_lab)])
+        small, small_lab = np.concatenate([small, c_img]), np.concatenate([small_lab, c_lab])
+    from polyhop.tools.camera_augment import CameraAugment
+
+    augment = CameraAugment() if opts.augment else None
     net = PromptableNet(**MODEL_CONFIG).to(dev)
     optim = torch.optim.AdamW(net.parameters(), lr=opts.lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(
@@ -289,7 +341,7 @@ def train(opts: TrainOptions) -> dict:
     net.train()
     losses = []
     for step in progress(range(opts.steps), "training", unit="step"):
-        x, m, p, lb = _make_batch(rng, small, small_lab, samples, opts.batch, opts.crop)
+        x, m, p, lb = _make_batch(rng, small, small_lab, pools, opts.batch, opts.crop, augment)
         x, m = torch.from_numpy(x).to(dev), torch.from_numpy(m).to(dev)
         p, lb = torch.from_numpy(p).to(dev), torch.from_numpy(lb).to(dev)
         logits = net.decode(net.encode(x), p, lb, (opts.crop, opts.crop))
@@ -328,6 +380,7 @@ def train(opts: TrainOptions) -> dict:
         )
     ) as seg:
         ious = evaluate(seg, h_images, h_labels)
+    real = _real_set_report(out)
     report = {
         "steps": opts.steps,
         "batch": opts.batch,
@@ -337,6 +390,9 @@ def train(opts: TrainOptions) -> dict:
         "heldout_iou_mean": float(ious.mean()),
         "heldout_iou_min": float(ious.min()),
         "heldout_iou_p10": float(np.percentile(ious, 10)),
+        **real,
+        "composites": opts.composites,
+        "augment": opts.augment,
         "final_loss": float(np.mean(losses[-100:])),
         "render_s": render_s,
         "train_s": train_s,

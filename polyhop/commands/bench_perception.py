@@ -59,6 +59,14 @@ def register(which: argparse._SubParsersAction) -> None:
         "checkout's tests/data/real)",
     )
     b.add_argument(
+        "--weights",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="with --real: the promptable model's weights (default: the shipped ones), "
+        "e.g. a `polyhop perception train` result",
+    )
+    b.add_argument(
         "--segmenters",
         default=None,
         help=f"comma-separated subset of {', '.join(SEGMENTERS)} (default: all usable)",
@@ -89,6 +97,8 @@ def run(args: argparse.Namespace) -> int:
             return error("perception", f"--segmenters: {what}; choose from {', '.join(SEGMENTERS)}")
     if args.images is not None and not args.real:
         return error("perception", "--images needs --real")
+    if args.weights is not None and not args.real:
+        return error("perception", "--weights needs --real")
     if args.out is None:
         args.out = Path("bench-perception-real.json" if args.real else "bench-perception.json")
     why = output_problem(args.out, "--out")
@@ -137,7 +147,9 @@ def _run_real(args: argparse.Namespace, which: list[str] | None) -> int:
         load_labels(folder)  # refused before any segmenter is opened
     except LabelError as e:
         return error("perception", f"--real: {e}")
-    report = bench_perception_real(which, folder)
+    if args.weights is not None and not args.weights.is_file():
+        return error("perception", f"--weights {args.weights}: no such file")
+    report = bench_perception_real(which, folder, promptable_weights=args.weights)
     if write_report("perception", args.out, json.dumps(report, indent=1) + "\n"):
         return 2
     print(format_table(report))

@@ -35,6 +35,8 @@ import re
 import sys
 from pathlib import Path
 
+from polyhop.tools.train import TrainOptions
+
 log = logging.getLogger(__name__)
 
 __all__ = ["register", "run_detect", "run_train"]
@@ -47,12 +49,18 @@ missing or unreadable source or calibration, no frame --frame, an --out or --ove
 cannot be written (checked before segmenting), or bad arguments.
 """
 
-TRAIN_DOC = """Train the promptable segmentation model on rendered sim scenes.
+TRAIN_DOC = """Train the promptable segmentation model on rendered sim scenes and on composites
+of shapes over real-texture floors, with the camera's effects (exposure, white balance, blur,
+noise, vignetting, lens distortion, JPEG, greyscale) drawn on every sample. Reports the IoU on
+held-out renders and, in a checkout, the recall on the real photographs of tests/data/real.
 
 Exit status: 0 the weights were written; 2 bad arguments, checked before anything is rendered:
 a --device that is not cpu, cuda, cuda:N or mps or is not available here, a --scenes, --steps,
---batch or --threads below 1, a negative --seed, an --out or --cache that cannot be written.
+--batch or --threads below 1, a negative --seed or --composites, an --out or --cache that
+cannot be written.
 """
+
+_TRAIN = TrainOptions()  # the defaults of `perception train`
 
 _DEVICE = re.compile(r"cpu|cuda(:\d+)?|mps")
 
@@ -138,10 +146,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument(
         "--overwrite", action="store_true", help="replace --out if it exists (else an error)"
     )
-    t.add_argument("--scenes", type=_at_least(1), default=160, help="rendered training scenes")
-    t.add_argument("--steps", type=_at_least(1), default=1500, help="optimiser steps")
-    t.add_argument("--batch", type=_at_least(1), default=8)
-    t.add_argument("--threads", type=_at_least(1), default=2, help="torch CPU threads")
+    t.add_argument(
+        "--scenes", type=_at_least(1), default=_TRAIN.scenes, help="rendered training scenes"
+    )
+    t.add_argument(
+        "--composites",
+        type=_at_least(0),
+        default=_TRAIN.composites,
+        help="composite scenes on real-texture floors, drawn from as often as the renders "
+        "(0: renders only)",
+    )
+    t.add_argument(
+        "--no-augment",
+        action="store_true",
+        help="no camera effects (exposure, white balance, blur, noise, vignetting, lens "
+        "distortion, JPEG, greyscale): a light jitter only",
+    )
+    t.add_argument("--steps", type=_at_least(1), default=_TRAIN.steps, help="optimiser steps")
+    t.add_argument("--batch", type=_at_least(1), default=_TRAIN.batch)
+    t.add_argument("--threads", type=_at_least(1), default=_TRAIN.threads, help="torch CPU threads")
     t.add_argument(
         "--device",
         type=_device,
@@ -276,7 +299,7 @@ def run_train(args: argparse.Namespace) -> int:
     if why:
         print(f"polyhop perception train: error: {why}", file=sys.stderr)
         return 2
-    from polyhop.tools.train import TrainOptions, train
+    from polyhop.tools.train import train
 
     opts = TrainOptions(
         out=args.out,
@@ -287,11 +310,19 @@ def run_train(args: argparse.Namespace) -> int:
         device=args.device,
         seed=args.seed,
         cache=args.cache,
+        composites=args.composites,
+        augment=not args.no_augment,
     )
     report = train(opts)
     print(
         f"trained {report['steps']} steps in {report['train_s']:.0f} s on {report['device']}; "
         f"held-out IoU mean {report['heldout_iou_mean']:.3f} (min {report['heldout_iou_min']:.3f})"
-        f"; wrote {report['weights']} ({report['weights_bytes'] / 1e6:.2f} MB)"
+        + (
+            f"; real photographs: recall {report['real_recall']:.1%} of {report['real_objects']}"
+            f", {report['real_false_positives']} false positives"
+            if "real_recall" in report
+            else ""
+        )
+        + f"; wrote {report['weights']} ({report['weights_bytes'] / 1e6:.2f} MB)"
     )
     return 0
