@@ -1,7 +1,8 @@
 """``promptable``: polyhop's own small SAM-style model as a segmenter (CPU, CUDA when present).
 
-The network (:mod:`polyhop.perception.promptable_model`) takes the frame at half resolution and
-one set of clicks per object, and returns each object's mask logits; the masks are brought back
+The network (:mod:`polyhop.perception.promptable_model`) takes the frame scaled to fit its
+``320 × 240`` input with the aspect ratio kept (half resolution for a 640×480 camera; other
+shapes padded, never stretched) and one set of clicks per object, and returns each object's mask logits; the masks are brought back
 to full resolution and their edges re-decided by colour mix (the same sub-pixel edge step as the
 opencv segmenter) — a cheap, prompt-free post-process that the network would need four times
 the pixels to match.
@@ -14,7 +15,8 @@ a positive click per object, negatives to exclude) or, when no click has been gi
 blob's interior point) — a detector proposing, the promptable model delineating.
 
 Weights: ``perception/weights/promptable.pt`` (trained by ``polyhop perception train`` on
-rendered sim scenes; a few hundred kB). A missing or unreadable weights file is a
+rendered sim scenes and composites over real-texture floors, through a camera model; a few
+hundred kB). A missing or unreadable weights file is a
 :class:`SegmenterError` at ``open()``; torch is imported only then.
 """
 
@@ -174,7 +176,15 @@ class PromptableSegmenter(Segmenter):
             raise NotOpenError(self)
         h, w = image.shape[:2]
         iw, ih = self.input_size
-        small = cv2.resize(image, (iw, ih), interpolation=cv2.INTER_AREA)[:, :, ::-1]
+        # the frame scaled to fit the input with its aspect kept, the rest padded by repeating
+        # its last row and column (letterbox): the network learnt square pixels, and a 16:9
+        # or square frame stretched to 4:3 makes every object a third wider or narrower
+        scale = min(iw / w, ih / h)
+        rw, rh = min(iw, max(1, round(w * scale))), min(ih, max(1, round(h * scale)))
+        small = cv2.resize(image, (rw, rh), interpolation=cv2.INTER_AREA)
+        if (rw, rh) != (iw, ih):
+            small = cv2.copyMakeBorder(small, 0, ih - rh, 0, iw - rw, cv2.BORDER_REPLICATE)
+        small = small[:, :, ::-1]
         x = torch.from_numpy(np.ascontiguousarray(small)).to(self._device)
         x = x.permute(2, 0, 1)[None].float() / 255.0
         k = len(prompts)
@@ -183,7 +193,7 @@ class PromptableSegmenter(Segmenter):
         n = max(len(p) for p in prompts)
         pts = np.zeros((k, n, 2), np.float32)
         lab = np.full((k, n), 2, np.int64)
-        sx, sy = iw / w, ih / h
+        sx, sy = rw / w, rh / h
         for i, ps in enumerate(prompts):
             for j, p in enumerate(ps):
                 pts[i, j] = ((p.u_px + 0.5) * sx - 0.5, (p.v_px + 0.5) * sy - 0.5)
@@ -196,8 +206,12 @@ class PromptableSegmenter(Segmenter):
                 torch.from_numpy(lab).to(self._device),
                 (ih, iw),
             )
+            if logits.shape[-2:] != (ih, iw):
+                logits = torch.nn.functional.interpolate(
+                    logits, size=(ih, iw), mode="bilinear", align_corners=False
+                )
             logits = torch.nn.functional.interpolate(
-                logits, size=(h, w), mode="bilinear", align_corners=False
+                logits[:, :, :rh, :rw], size=(h, w), mode="bilinear", align_corners=False
             )
         return logits[:, 0].float().cpu().numpy()
 

@@ -191,7 +191,7 @@ HELP_ONLY: dict[str, str] = {
     "polyhop bench control": "~10 s: a real-time loop against a HIL process it starts "
     "(tests/sim/test_cli.py runs it)",
     "polyhop bench perception": "~15 s for 20 frames of one segmenter",
-    "polyhop perception train": "~20 s for one step (torch, rendered training scenes)",
+    "polyhop perception train": "~20 s for three steps (tests/perception/test_promptable.py runs it)",
 }
 
 # --------------------------------------------------------------------- reading the README

@@ -73,14 +73,11 @@ def _colour(rng, *, lightness: float | None = None) -> np.ndarray:
 
 def _shape(rng, cx: float, cy: float, r: float) -> np.ndarray:
     """Polygon vertices (pixels of the supersampled image) of a random shape around (cx, cy)."""
-    kind = rng.choice(
-        ["ellipse", "rrect", "convex", "bar", "blade", "star"],
-        p=[0.25, 0.15, 0.2, 0.12, 0.13, 0.15],
-    )
+    kind = rng.choice(["ellipse", "rrect", "convex", "bar", "star"], p=[0.3, 0.15, 0.25, 0.1, 0.2])
     th = rng.uniform(0, np.pi)
     if kind == "ellipse":
         a = np.linspace(0, 2 * np.pi, 64, endpoint=False)
-        ax = np.c_[np.cos(a), rng.uniform(0.3, 1.0) * np.sin(a)] * r
+        ax = np.c_[np.cos(a), rng.uniform(0.55, 1.0) * np.sin(a)] * r
     elif kind == "rrect":
         a = np.linspace(0, 2 * np.pi, 64, endpoint=False)
         e = 2.0 / rng.uniform(0.15, 0.6)  # superellipse exponent: rounded corners
@@ -98,16 +95,9 @@ def _shape(rng, cx: float, cy: float, r: float) -> np.ndarray:
         import cv2
 
         ax = cv2.convexHull(ax.astype(np.float32))[:, 0]
-    elif kind == "bar":  # a pencil, a ruler: up to 1.6 r long
-        L, t = r * rng.uniform(1.0, 1.6), r * rng.uniform(0.05, 0.2)
+    elif kind == "bar":  # a pencil, a ruler
+        L, t = r, r * rng.uniform(0.06, 0.2)
         ax = np.array([[-L, -t], [L, -t], [L, t], [-L, t]])
-    elif kind == "blade":  # a propeller or a spanner: long, a waist or a hub in the middle
-        L = r * rng.uniform(1.2, 2.2)
-        s_ = np.linspace(-1, 1, 41)
-        tip, waist = rng.uniform(0.08, 0.22), rng.uniform(0.04, 0.3)
-        half = L * (tip + (waist - tip) * np.exp(-((s_ / rng.uniform(0.08, 0.3)) ** 2))) / 2
-        half = half * (1 - 0.5 * np.abs(s_) ** 8)  # rounded tips
-        ax = np.r_[np.c_[s_ * L / 2, half], np.c_[s_[::-1] * L / 2, -half[::-1]]]
     else:
         a = np.linspace(0, 2 * np.pi, 96, endpoint=False)
         k = int(rng.integers(2, 7))
@@ -143,7 +133,7 @@ def composite_scene(rng: np.random.Generator, textures: list[np.ndarray]):
     ramp = 1 + rng.uniform(0, 0.4) * (np.cos(a) * (xx - W / 2) + np.sin(a) * (yy - H / 2)) / W
     labels = np.full((H, W), -1, np.int16)
     n = int(rng.integers(2, 13))
-    r_hi = float(rng.uniform(14, 85))
+    r_hi = float(rng.uniform(14, 60))
     centres: list[tuple[float, float, float]] = []
     shade_all = np.ones((H, W), np.float32)
     k = 0

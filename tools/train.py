@@ -70,9 +70,9 @@ class TrainOptions:
     steps: int = 4000  # optimiser steps
     batch: int = 16
     lr: float = 2e-3
-    # training crop side at the network's input resolution (320 x 240): large enough for an
-    # object spanning half the view (128 taught masks that stop 60 px from the click)
-    crop: int = 160
+    # training crop side at the network's input resolution (320 x 240); 160 and 192 (with larger
+    # and longer composite shapes) were tried and did worse on the real photographs
+    crop: int = 128
     threads: int = 2
     device: str | None = None  # None: cuda when present
     seed: int = 0
@@ -392,6 +392,7 @@ def train(opts: TrainOptions) -> dict:
         "heldout_iou_p10": float(np.percentile(ious, 10)),
         **real,
         "composites": opts.composites,
+        "crop": opts.crop,
         "augment": opts.augment,
         "final_loss": float(np.mean(losses[-100:])),
         "render_s": render_s,

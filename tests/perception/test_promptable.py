@@ -114,3 +114,32 @@ def test_runs_on_cuda() -> None:  # pragma: no cover - needs a GPU
     with PromptableSegmenter(PromptableSegmenterConfig(device="cuda", auto_prompt="none")) as seg:
         got = seg.segment(scene.draw(), [Prompt(*p.mean(axis=0)) for p in scene.polygons_px])
         assert seg.device.startswith("cuda") and len(got) == 4
+
+
+def test_the_committed_weights_find_real_objects_from_one_click_each() -> None:
+    # issue #17's target for the learned model off the renderer: recall >= 90 % at IoU >= 0.5
+    # on the real photographs of tests/data/real, one click per object at its interior point
+    from polyhop.tools.bench_perception_real import bench_perception_real
+
+    row = bench_perception_real(["promptable"])["segmenters"][0]
+    assert "skipped" not in row, row
+    assert row["recall"] >= 0.9, (row["matched"], row["labelled"], row["false_positives"])
+    assert row["median_iou"] >= 0.85, row["median_iou"]
+
+
+def test_training_runs_end_to_end_and_reports_on_renders_and_real_photographs(tmp_path) -> None:
+    import torch
+
+    from polyhop.tools.train import TrainOptions, train
+
+    out = tmp_path / "w.pt"
+    r = train(TrainOptions(out=out, scenes=2, heldout=1, steps=3, batch=4, composites=4, threads=1))
+    assert out.is_file() and out.with_suffix(".json").is_file()
+    assert r["steps"] == 3 and r["composites"] == 4 and r["augment"] is True
+    assert 0.0 <= r["heldout_iou_mean"] <= 1.0 and r["heldout_objects"] >= 1
+    assert r["real_objects"] == 49 and 0.0 <= r["real_recall"] <= 1.0
+    blob = torch.load(out, map_location="cpu", weights_only=True)
+    assert blob["train_report"]["real_objects"] == 49 and "state_dict" in blob
+    # the weights it wrote load as a segmenter
+    with PromptableSegmenter(PromptableSegmenterConfig(weights=out, device="cpu")) as seg:
+        assert seg.device == "cpu"
