@@ -296,7 +296,11 @@ CASES = [
     (["bench", "perception", "--real", "--out", "{unwritable}/b.json"], 2, "--out"),
     (["bench", "perception", "--real", "--images", "{tmp}", "--out", "{tmp}/b.json"], 2, "labels"),
     (["bench", "perception", "--images", "{tmp}", "--out", "{tmp}/b.json"], 2, "needs --real"),
-    (["bench", "perception", "--weights", "{tmp}/w.pt", "--out", "{tmp}/b.json"], 2, "needs --real"),
+    (
+        ["bench", "perception", "--weights", "{tmp}/w.pt", "--out", "{tmp}/b.json"],
+        2,
+        "needs --real",
+    ),
     (
         ["bench", "perception", "--real", "--weights", "{tmp}/w.pt", "--out", "{tmp}/b.json"],
         2,

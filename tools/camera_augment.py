@@ -65,7 +65,7 @@ class CameraAugment:
         import cv2
 
         h, w = img.shape[:2]
-        x = img.astype(np.float32, copy=True)
+        x: np.ndarray = img.astype(np.float32, copy=True)
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
         if rng.random() < self.p_ramp:
             a = rng.uniform(0, 2 * np.pi)
@@ -90,11 +90,12 @@ class CameraAugment:
             x = cv2.GaussianBlur(x, (0, 0), float(rng.uniform(*self.blur_sigma_px)))
         if rng.random() < self.p_motion:
             n = int(rng.integers(self.motion_px[0], self.motion_px[1] + 1))
-            k = np.zeros((n, n), np.float32)
+            k: np.ndarray = np.zeros((n, n), np.float32)
             k[n // 2, :] = 1.0 / n
             rot = cv2.getRotationMatrix2D(((n - 1) / 2, (n - 1) / 2), rng.uniform(0, 180), 1.0)
             k = cv2.warpAffine(k, rot, (n, n))
-            x = cv2.filter2D(x, -1, k / max(float(k.sum()), 1e-6))
+            k = (k / max(float(k.sum()), 1e-6)).astype(np.float32)
+            x = cv2.filter2D(x, -1, k)
         if rng.random() < self.p_noise:
             sd = rng.uniform(*self.shot) * np.sqrt(np.clip(x, 0, 1)) + rng.uniform(*self.read)
             x = x + sd * rng.standard_normal(x.shape).astype(np.float32)
@@ -103,8 +104,9 @@ class CameraAugment:
             q = int(rng.integers(self.jpeg_quality[0], self.jpeg_quality[1] + 1))
             bgr = (x[:, :, ::-1] * 255 + 0.5).astype(np.uint8)
             ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, q])
-            if ok:
-                x = cv2.imdecode(buf, cv2.IMREAD_COLOR)[:, :, ::-1].astype(np.float32) / 255.0
+            dec = cv2.imdecode(buf, cv2.IMREAD_COLOR) if ok else None
+            if dec is not None:
+                x = dec[:, :, ::-1].astype(np.float32) / 255.0
         if rng.random() < self.p_grey:
             x = np.repeat(x @ np.array([0.299, 0.587, 0.114], np.float32), 3).reshape(x.shape)
         return np.ascontiguousarray(x, np.float32)

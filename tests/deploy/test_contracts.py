@@ -733,7 +733,11 @@ def test_viz_contract_records_what_it_receives(net, tool, tmp_path) -> None:
 
     from polyhop.deploy.viz_service import VizService, VizServiceConfig
 
-    viz = VizService(VizServiceConfig(timeout_s=60.0), _ctx(net, "viz", run_dir=tmp_path))
+    # every message decoded (input_sampling off: a burst of states in one millisecond would be
+    # sampled to one; the sampling has its own test in tests/deploy/test_viz.py)
+    viz = VizService(
+        VizServiceConfig(timeout_s=60.0, input_sampling=False), _ctx(net, "viz", run_dir=tmp_path)
+    )
     viz.configure()
     try:
         tool.put(_obstacles())

@@ -93,12 +93,14 @@ def test_graph_sched_is_strict_and_reaches_the_service_argv(tmp_path) -> None:
         for n in ("planner", "mpc", "control", "sim", "perception")
     ]
     assert all(p is not None for p in chain) and chain == sorted(chain, reverse=True)
-    assert g.services["viz"].priority.default  # below every FIFO service
+    # the visualiser (and the recorder and the bridge) at the lowest FIFO priority: below
+    # every service of the chain, above normal processes
+    assert g.services["viz"].priority.rt_priority == 1 < min(chain)
     launcher = Launcher(
         g, LaunchOptions(mode="sim", scenario=tmp_path / "s.yaml", run_dir=tmp_path / "run")
     )
     viz = launcher.argv(g.services["viz"], [])
-    assert "--rt-priority" not in viz and "--nice" not in viz
+    assert viz[viz.index("--rt-priority") + 1] == "1" and "--nice" not in viz
     mpc = launcher.argv(g.services["mpc"], [])
     assert mpc[mpc.index("--rt-priority") + 1] == str(g.services["mpc"].priority.rt_priority)
     d = copy.deepcopy(doc)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from polyhop.planning.cut import hit_matrix, pair_hits, segments_hit
@@ -92,7 +92,9 @@ def test_collisions_is_the_exact_cut_on_both_broad_phases(seed, margin, dyadic, 
     cp, polys = scene(seed, n_obs=40, n_seg=n_seg, field=6.0, dyadic=dyadic)
     obs = ObstacleSet.from_polygons(polys, margin)
     ref = hit_matrix(cp, obs).any(axis=1)
-    assert ref.any() and not ref.all()
+    # a scene where no segment (or every one) is hit says nothing about the broad phases: a
+    # rare draw (seed 1094 with 30 segments), skipped rather than failed
+    assume(ref.any() and not ref.all())
     assert np.array_equal(collisions(cp, obs), ref)
     only = np.random.default_rng(seed).random(n_seg) < 0.5
     assert np.array_equal(collisions(cp, obs, only), ref & only)
