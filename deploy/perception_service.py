@@ -383,7 +383,7 @@ class PerceptionService(Service):
             if self.camera.finished:
                 self._finished()
             elif getattr(self.camera, "connected", True) is False:
-                self._camera_status("disconnected", "camera disconnected: reconnecting")
+                self._camera_status("disconnected", "the device is lost; reopening it")
             elif time.monotonic() - self._last_frame_at > self.config.no_frame_s:
                 self._camera_status(
                     "no_frame", f"no frame from the camera for {self.config.no_frame_s:g} s"

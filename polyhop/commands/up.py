@@ -338,7 +338,8 @@ def _run(args: argparse.Namespace, state: dict) -> int:
             args.configs.append(f"planner={DEMO_PLANNER}")
     if args.mode == "replay":
         try:
-            args.overrides += _replay_overrides(args)
+            # the mode's settings first: the user's own --set edits win over them
+            args.overrides = _replay_overrides(args) + args.overrides
         except ValueError as e:
             log.error("%s", e)
             return 2

@@ -168,3 +168,58 @@ def test_every_camera_fault_has_its_status_and_the_robot_stops_certified(stack, 
     mm = json.loads((st.run_dir / "metrics" / "mpc.json").read_text())
     assert mm["counters"].get("stop.stale_obstacles", 0) >= 1, mm["counters"]
     assert mm["counters"].get("stop.uncertified", 0) == 0, mm["counters"]
+
+
+def test_a_camera_disconnect_and_reconnect_stops_certified_then_goes_on(stack, tmp_path) -> None:
+    """The recorded video read as a live device (``camera.type: device`` on the file): its end
+    is a lost device — reads fail, after ``max_failures`` (90, 3 s at the service's 30 Hz) the
+    device counts as disconnected, and 0.5 s later it is reopened (a reconnect) and its frames
+    come again. Each outage is 3.5 s without a frame: the perception status says
+    ``disconnected``, the obstacles go stale and the MPC stops, certified; the robot reaches
+    the goal over the reconnects without contact."""
+    import cv2
+
+    rec = tmp_path / "rec"
+    record_sim(
+        RecordOptions(
+            scenario=SCENARIOS_USED / "forest-small.yaml", out=rec, duration_s=0.2, fps=10.0
+        )
+    )
+    cap = cv2.VideoCapture(str(rec / "video.mkv"))
+    ok, base = cap.read()
+    cap.release()
+    assert ok
+    rng = np.random.default_rng(3)
+    video = tmp_path / "live.mkv"
+    wr = open_writer(video, "ffv1", FPS, (base.shape[1], base.shape[0]))
+    for _ in range(30):  # 1 s at the service's 30 Hz; noisy, as a live camera's frames are
+        wr.write(np.clip(base + rng.normal(0.0, 2.0, base.shape), 0, 255).astype(np.uint8))
+    wr.release()
+    camera = f"camera={{type: device, path: '{video}', max_failures: 90, reconnect_s: 0.5}}"
+    st = stack(
+        "forest-small.yaml",
+        "--mode",
+        "replay",
+        "--video",
+        str(video),
+        "--calib",
+        str(rec / "calib.yaml"),
+        "--set",
+        f"perception.perception_config={rec / 'perception.yaml'}",
+        "--set",
+        f'perception.perception_overrides=["{camera}", "calibration=\'{rec / "calib.yaml"}\'"]',
+        "--stop-at-goal",
+        *SMALL,
+        duration_s=90.0,
+    )
+    assert st.wait(120) == 0
+    s = st.summary()
+    _reached(s, list(GOAL), tracking_in_tube=False)
+    pm = json.loads((st.run_dir / "metrics" / "perception.json").read_text())
+    c = pm["counters"]
+    assert c.get("camera.disconnected", 0) >= 1, c
+    assert c.get("camera.reconnected", 0) >= 1, c
+    assert c.get("published", 0) >= 30, c  # frames before and after the outages were used
+    mm = json.loads((st.run_dir / "metrics" / "mpc.json").read_text())
+    assert mm["counters"].get("stop.stale_obstacles", 0) >= 1, mm["counters"]
+    assert mm["counters"].get("stop.uncertified", 0) == 0, mm["counters"]
