@@ -680,15 +680,17 @@ def _contrasts(lab: np.ndarray, mask: np.ndarray, dets: list[Instance]) -> np.nd
     touch = cv2.dilate(blobs.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
     ring = (near > 0) & ~touch & ~blobs
     n = len(dets) + 1
-    pix = lab.reshape(-1, 3)
-    inner_n = np.bincount(lbl.ravel(), minlength=n).astype(float)
-    ring_l = np.where(ring, near, 0).ravel()
-    ring_n = np.bincount(ring_l, minlength=n).astype(float)
-    out = np.zeros((n, 3))
-    for ch in range(3):
-        inner = np.bincount(lbl.ravel(), weights=pix[:, ch], minlength=n)
-        around = np.bincount(ring_l, weights=pix[:, ch], minlength=n)
-        out[:, ch] = inner / np.maximum(inner_n, 1) - around / np.maximum(ring_n, 1)
+    # only the blobs' and rings' pixels (a few per cent of the image): blob k is key k, its
+    # ring key n + k, one bincount per channel over both
+    lbl_f = lbl.ravel()
+    ring_f = np.where(ring, near, 0).ravel()
+    sel_in, sel_ring = np.flatnonzero(lbl_f), np.flatnonzero(ring_f)
+    keys = np.concatenate([lbl_f[sel_in], n + ring_f[sel_ring]]).astype(np.intp)
+    vals = lab.reshape(-1, 3)[np.concatenate([sel_in, sel_ring])].astype(np.float64)
+    counts = np.bincount(keys, minlength=2 * n).astype(float)
+    sums = np.stack([np.bincount(keys, weights=vals[:, ch], minlength=2 * n) for ch in range(3)], 1)
+    inner_n, ring_n = counts[:n], counts[n:]
+    out = sums[:n] / np.maximum(inner_n, 1)[:, None] - sums[n:] / np.maximum(ring_n, 1)[:, None]
     dist = np.linalg.norm(out, axis=1)
     dist[(ring_n < 4) | (inner_n < 1)] = np.nan
     return dist[1:]
