@@ -2,10 +2,10 @@
 
 The network (:mod:`polyhop.perception.promptable_model`) takes the frame scaled to fit its
 ``320 × 240`` input with the aspect ratio kept (half resolution for a 640×480 camera; other
-shapes padded, never stretched) and one set of clicks per object, and returns each object's mask logits; the masks are brought back
-to full resolution and their edges re-decided by colour mix (the same sub-pixel edge step as the
-opencv segmenter) — a cheap, prompt-free post-process that the network would need four times
-the pixels to match.
+shapes padded, never stretched) and one set of clicks per object, and returns each object's
+mask logits; the masks are brought back to full resolution and their edges re-decided by colour
+mix (the same sub-pixel edge step as the opencv segmenter) — a cheap, prompt-free post-process
+that the network would need four times the pixels to match.
 
 Video: each object keeps its id; on the next frame it is prompted again with the most interior
 point of its previous mask (the distance-transform maximum), so a slowly moving object is

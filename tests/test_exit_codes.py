@@ -306,6 +306,11 @@ CASES = [
         2,
         "no such file",
     ),
+    (
+        ["bench", "perception", "--real", "--weights", "{ok}", "--segmenters", "opencv"],
+        2,
+        "--weights is for the promptable segmenter",
+    ),
     (["bench", "perception", "--real", "--segmenters", "bogus"], 2, "'bogus'"),
     (["bench", "quality", "--repeats", "0", "--out", "{tmp}/b.json"], 2, "--repeats"),
     (["bench", "quality", "--scenarios", "nowhere", "--out", "{tmp}/b.json"], 2, "unknown"),

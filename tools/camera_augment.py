@@ -2,12 +2,15 @@
 
 The promptable model learns from renders (:mod:`polyhop.tools.train`) and from composites on
 real textures (:mod:`polyhop.tools.composite`); both are clean, evenly exposed, sharp and
-noise-free. A real overhead camera adds, in the order light meets it:
+noise-free. A real overhead camera adds the effects below. They are applied in this order, a
+simplified pipeline on display-encoded values (not linear light: an exposure of ±1 "stop" here
+is a factor 2 on the encoded value, about 2.2 stops of light, and noise comes after the tone
+curve rather than before it) — good enough for augmentation, not a sensor simulation:
 
 * **lighting** across the view: a smooth ramp (a window, one lamp) and **vignetting** (a radial
   fall-off towards the corners, centred anywhere near the middle);
-* **lens distortion**: radial barrel or pincushion (``k1``, ``k2`` of the Brown model) —
-  geometric, so the mask and the label image follow the image (:func:`distort`);
+* **lens distortion**: radial barrel or pincushion (``k1``, ``k2``, :func:`distort`) —
+  geometric, so the mask and the label image follow the image;
 * **exposure** (over- and under-exposure, highlights clipped), **white balance** (per-channel
   gains), a **tone curve** (gamma) and **contrast**;
 * **blur**: defocus (Gaussian) or motion (a line kernel at a random angle);
@@ -52,10 +55,10 @@ class CameraAugment:
     p_blur: float = 0.4
     blur_sigma_px: tuple[float, float] = (0.4, 1.4)
     p_motion: float = 0.1
-    motion_px: tuple[int, int] = (3, 7)
+    motion_px: tuple[int, int] = (3, 7)  # kernel length, odd values in this range
     p_noise: float = 0.7
-    shot: tuple[float, float] = (0.0, 0.02)  # noise sd at full signal (sd = shot * sqrt(I))
-    read: tuple[float, float] = (0.0, 0.02)  # signal-independent sd
+    shot: tuple[float, float] = (0.0, 0.02)  # shot-noise sd at full signal (var = shot² I)
+    read: tuple[float, float] = (0.0, 0.02)  # signal-independent sd (var = read²)
     p_jpeg: float = 0.5
     jpeg_quality: tuple[int, int] = (25, 95)
     p_grey: float = 0.15
@@ -89,7 +92,9 @@ class CameraAugment:
         if rng.random() < self.p_blur:
             x = cv2.GaussianBlur(x, (0, 0), float(rng.uniform(*self.blur_sigma_px)))
         if rng.random() < self.p_motion:
-            n = int(rng.integers(self.motion_px[0], self.motion_px[1] + 1))
+            # an odd length: the kernel's centre is its anchor (an even one shifts the image
+            # half a pixel against its labels)
+            n = 2 * int(rng.integers(self.motion_px[0] // 2, (self.motion_px[1] - 1) // 2 + 1)) + 1
             k: np.ndarray = np.zeros((n, n), np.float32)
             k[n // 2, :] = 1.0 / n
             rot = cv2.getRotationMatrix2D(((n - 1) / 2, (n - 1) / 2), rng.uniform(0, 180), 1.0)
@@ -97,7 +102,9 @@ class CameraAugment:
             k = (k / max(float(k.sum()), 1e-6)).astype(np.float32)
             x = cv2.filter2D(x, -1, k)
         if rng.random() < self.p_noise:
-            sd = rng.uniform(*self.shot) * np.sqrt(np.clip(x, 0, 1)) + rng.uniform(*self.read)
+            # independent shot and read noise: their variances add
+            shot, read = rng.uniform(*self.shot), rng.uniform(*self.read)
+            sd = np.sqrt(shot * shot * np.clip(x, 0, 1) + read * read)
             x = x + sd * rng.standard_normal(x.shape).astype(np.float32)
         x = np.clip(x, 0, 1)
         if rng.random() < self.p_jpeg:
@@ -122,8 +129,10 @@ def distort(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Radial lens distortion of an image and its label image, the same map for both.
 
-    A pixel at normalised radius ``r`` (1 at the crop's half-diagonal, from its centre) is read
-    from ``r (1 + k1 r² + k2 r⁴)``: ``k1 < 0`` barrel, ``> 0`` pincushion.
+    The output pixel at normalised radius ``r`` (1 at the crop's half-diagonal, from its
+    centre) shows the input at ``r (1 + k1 r² + k2 r⁴)`` — the inverse of the Brown model's
+    forward map, so ``k1 > 0`` is barrel (the middle shrinks, straight lines bow outwards) and
+    ``k1 < 0`` pincushion (the middle is magnified).
 
     Args:
         rng: Random generator (draws ``k1``, ``k2``).

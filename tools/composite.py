@@ -135,7 +135,6 @@ def composite_scene(rng: np.random.Generator, textures: list[np.ndarray]):
     n = int(rng.integers(2, 13))
     r_hi = float(rng.uniform(14, 60))
     centres: list[tuple[float, float, float]] = []
-    shade_all = np.ones((H, W), np.float32)
     k = 0
     for _ in range(n * 4):
         if k >= n:
@@ -157,7 +156,9 @@ def composite_scene(rng: np.random.Generator, textures: list[np.ndarray]):
             off = rng.uniform(0, 0.35 * r, 2) * rng.choice([-1, 1], 2)
             sh = _mask(poly + off * SS)
             sh = cv2.GaussianBlur(sh, (0, 0), float(rng.uniform(1.0, 0.25 * r + 1.5)))
-            shade_all *= 1 - float(rng.uniform(0.15, 0.55)) * sh * (labels < 0)
+            # on what lies below (the floor and earlier objects), never on the object itself:
+            # it is drawn over its own shadow just below
+            img = img * (1 - float(rng.uniform(0.15, 0.55)) * sh)[:, :, None]
         # appearance
         if rng.random() < 0.25:  # close to the floor's lightness (a grey coin on grey cloth)
             col = _colour(
@@ -189,7 +190,7 @@ def composite_scene(rng: np.random.Generator, textures: list[np.ndarray]):
         labels[cov >= 0.5] = k
         centres.append((cx, cy, r))
         k += 1
-    img = img * (shade_all * ramp)[:, :, None]
+    img = img * ramp[:, :, None]
     if rng.random() < 0.2:  # a frame's band along some edges: floor, not an object
         band = np.zeros((H, W), np.float32)
         for side in range(4):

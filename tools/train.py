@@ -20,7 +20,7 @@ and flipped (an overhead view has no up), lens-distorted and put through the cam
 contrast, light ramp, vignetting, blur, noise, JPEG, greyscale); then a click inside the object
 (away from its edge; sometimes a second positive click or a negative click on a neighbour).
 Loss: binary cross-entropy + Dice on the logits upsampled to the input. AdamW with a one-cycle
-schedule; about 15 minutes on two CPU threads, a minute on a GPU.
+schedule; about 12 minutes on two CPU threads (CUDA not measured).
 
 The report (held-out IoU at full resolution, one click per object at its most interior point;
 and, in a checkout, recall and false positives on the real photographs of ``tests/data/real``
@@ -170,9 +170,12 @@ def _make_batch(rng, images, labels, samples, batch: int, crop: int, augment=Non
 
     from polyhop.tools.camera_augment import distort
 
-    xs, ms, pts, lbs = [], [], [], []
+    xs: list[np.ndarray] = []
+    ms: list[np.ndarray] = []
+    pts: list[np.ndarray] = []
+    lbs: list[list[int]] = []
     h, w = labels.shape[1:]
-    for _ in range(batch):
+    while len(xs) < batch:
         pool = samples[int(rng.integers(len(samples)))]
         i, k = pool[int(rng.integers(len(pool)))]
         lab = labels[i]
@@ -189,10 +192,8 @@ def _make_batch(rng, images, labels, samples, batch: int, crop: int, augment=Non
         if augment is not None and rng.random() < 0.4:
             img, lab_c = distort(rng, img, lab_c)
         m = lab_c == k
-        if not m.any():  # distorted out of the crop (never in practice): undo
-            img = images[i, cy : cy + crop, cx : cx + crop].astype(np.float32) / 255.0
-            lab_c = lab[cy : cy + crop, cx : cx + crop]
-            m = lab_c == k
+        if not m.any():  # none of it in the crop (distorted out, or a ring round the centre)
+            continue
         d = cv2.distanceTransform(np.pad(m.astype(np.uint8), 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
         cand = np.argwhere(d >= max(0.35 * d.max(), 1.0))
         if not len(cand):

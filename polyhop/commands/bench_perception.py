@@ -147,11 +147,20 @@ def _run_real(args: argparse.Namespace, which: list[str] | None) -> int:
         load_labels(folder)  # refused before any segmenter is opened
     except LabelError as e:
         return error("perception", f"--real: {e}")
-    if args.weights is not None and not args.weights.is_file():
-        return error("perception", f"--weights {args.weights}: no such file")
+    if args.weights is not None:
+        if not args.weights.is_file():
+            return error("perception", f"--weights {args.weights}: no such file")
+        if which is not None and "promptable" not in which:
+            return error(
+                "perception", "--weights is for the promptable segmenter: add it to --segmenters"
+            )
     report = bench_perception_real(which, folder, promptable_weights=args.weights)
     if write_report("perception", args.out, json.dumps(report, indent=1) + "\n"):
         return 2
     print(format_table(report))
     print(f"wrote {args.out}")
+    if args.weights is not None:  # asked for: a skip is a failure, not a row
+        row = next(r for r in report["segmenters"] if r["segmenter"] == "promptable")
+        if "skipped" in row:
+            return error("perception", f"--weights {args.weights}: {row['skipped']}")
     return 0

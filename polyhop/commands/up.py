@@ -225,11 +225,19 @@ def _recorded_scenario(video: Path) -> Path | None:
 
 
 def _replay_overrides(args: argparse.Namespace) -> list[str]:
-    """``--set`` lines that point the perception service at the recorded video.
+    """The run's ``--set`` lines for replay mode: the mode's, pointing the perception service at
+    the recorded video, then the user's, which win. A user's ``perception.perception_overrides``
+    list is appended to the mode's (its edits apply after the video camera and calibration, so
+    ``["segmenter.type=promptable"]`` keeps the video, and ``["camera={...}"]`` replaces it).
 
     Raises:
-        ValueError: no ``--video``, or a video / calibration file that does not exist.
+        ValueError: no ``--video``, a video / calibration file that does not exist, or a
+            ``perception.perception_overrides`` value that is not a list of strings.
     """
+    import json
+
+    import yaml
+
     if args.video is None:
         raise ValueError("--mode replay needs --video VIDEO (a `polyhop record` video)")
     video = args.video.resolve()
@@ -241,8 +249,24 @@ def _replay_overrides(args: argparse.Namespace) -> list[str]:
     base = [f"perception.perception_config={side}"] if side.is_file() else []
     # YAML inside YAML: the service's list holds `camera={...}` edits of the perception config
     # paced like the camera it was, and looped so a short recording keeps the stack fed
-    camera = f"camera={{type: video, path: '{video}', realtime: true, loop: true}}"
-    return base + [f'perception.perception_overrides=["{camera}", "calibration=\'{calib}\'"]']
+    edits = [
+        f"camera={{type: video, path: '{video}', realtime: true, loop: true}}",
+        f"calibration='{calib}'",
+    ]
+    key = "perception.perception_overrides="
+    rest = []
+    for o in args.overrides:
+        if not o.startswith(key):
+            rest.append(o)
+            continue
+        try:
+            more = yaml.safe_load(o[len(key) :])
+        except yaml.YAMLError as e:
+            raise ValueError(f"--set {o}: not YAML ({e})") from None
+        if not (isinstance(more, list) and all(isinstance(x, str) for x in more)):
+            raise ValueError(f"--set {o}: expected a list of KEY=VALUE strings")
+        edits += more
+    return base + [key + json.dumps(edits)] + rest
 
 
 def run(args: argparse.Namespace) -> int:
@@ -339,7 +363,7 @@ def _run(args: argparse.Namespace, state: dict) -> int:
     if args.mode == "replay":
         try:
             # the mode's settings first: the user's own --set edits win over them
-            args.overrides = _replay_overrides(args) + args.overrides
+            args.overrides = _replay_overrides(args)
         except ValueError as e:
             log.error("%s", e)
             return 2

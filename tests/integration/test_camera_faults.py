@@ -7,8 +7,9 @@ the goal before the last fault (it drives about 3 s before the black segment end
 ==========  =======  =====================================================================
 segment     frames   what perception must do
 ==========  =======  =====================================================================
-goal        15       a dark square drawn over the goal: ``goal_blocked`` (the set is
-                     published; the planner answers ``goal_in_collision`` and waits)
+goal        40       a dark square drawn over the goal: ``goal_blocked`` (the set is
+                     published; the planner answers ``goal_in_collision`` and waits; 4 s,
+                     so a slow start of the planner on a loaded machine still sees it)
 goal_dim    20       the same with the light down to 60 % at once: ``lighting_change``,
                      the change and 5 frames held, then the new light is accepted
 good        10       full light, goal free: ``lighting_change`` again (held 6 frames),
@@ -45,7 +46,7 @@ FPS = 10.0
 GOAL = (3.0, 1.25)  # forest-small's goal
 # (name, frames): the video's segments, in order
 SEGMENTS = (
-    ("goal", 15),
+    ("goal", 40),
     ("goal_dim", 20),
     ("good", 10),
     ("frozen", 40),
@@ -207,7 +208,7 @@ def test_a_camera_disconnect_and_reconnect_stops_certified_then_goes_on(stack, t
         "--set",
         f"perception.perception_config={rec / 'perception.yaml'}",
         "--set",
-        f'perception.perception_overrides=["{camera}", "calibration=\'{rec / "calib.yaml"}\'"]',
+        f'perception.perception_overrides=["{camera}"]',  # after the mode's video camera
         "--stop-at-goal",
         *SMALL,
         duration_s=90.0,

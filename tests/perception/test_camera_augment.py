@@ -104,7 +104,7 @@ def test_lens_distortion_moves_image_and_labels_together() -> None:
     assert np.array_equal(same_lab, lab)
     assert np.abs(same_img - img).max() < 0.05  # cv2.remap's 1/32-pixel fixed point
     area = (lab >= 0).sum()
-    for k1, grows in ((-0.3, True), (0.3, False)):  # barrel enlarges the middle
+    for k1, grows in ((-0.3, True), (0.3, False)):  # pincushion (k1 < 0) magnifies the middle
         out, lb = distort(np.random.default_rng(0), img, lab, k1=(k1, k1), k2=(0, 0))
         assert set(np.unique(lb)) <= {-1, 3}  # nearest: never a blended label
         assert ((lb >= 0).sum() > area) == grows

@@ -133,7 +133,7 @@ def test_training_runs_end_to_end_and_reports_on_renders_and_real_photographs(tm
     from polyhop.tools.train import TrainOptions, train
 
     out = tmp_path / "w.pt"
-    r = train(TrainOptions(out=out, scenes=2, heldout=1, steps=3, batch=4, composites=4, threads=1))
+    r = train(TrainOptions(out=out, scenes=2, heldout=1, steps=3, batch=4, composites=4, threads=2))
     assert out.is_file() and out.with_suffix(".json").is_file()
     assert r["steps"] == 3 and r["composites"] == 4 and r["augment"] is True
     assert 0.0 <= r["heldout_iou_mean"] <= 1.0 and r["heldout_objects"] >= 1
@@ -143,3 +143,36 @@ def test_training_runs_end_to_end_and_reports_on_renders_and_real_photographs(tm
     # the weights it wrote load as a segmenter
     with PromptableSegmenter(PromptableSegmenterConfig(weights=out, device="cpu")) as seg:
         assert seg.device == "cpu"
+
+
+@pytest.mark.parametrize("size", [(1280, 720), (480, 640), (600, 200)])
+def test_frames_of_any_shape_are_fitted_not_stretched(model, size) -> None:
+    # the frame is scaled to fit the 320 x 240 input with its aspect kept (padded): a disk
+    # stays a disk, and each click's mask lands on its own disk at the frame's own resolution
+    import cv2
+
+    w, h = size
+    img = np.full((h, w, 3), (150, 160, 165), np.uint8)
+    r = max(8, min(w, h) // 8)
+    centres = [(w // 4, h // 2), (w // 2, h // 3), (3 * w // 4, 2 * h // 3)]
+    colours = [(40, 40, 200), (40, 160, 40), (180, 60, 30)]
+    for c, col in zip(centres, colours):
+        cv2.circle(img, c, r, col, -1, cv2.LINE_AA)
+    model.reset()
+    assert model.predict(img, [[Prompt(float(u), float(v), 1)] for u, v in centres]).shape == (
+        3,
+        h,
+        w,
+    )
+    model.reset()
+    insts = model.segment(
+        img, [Prompt(float(u), float(v), 1, obj_id=i) for i, (u, v) in enumerate(centres)]
+    )
+    assert len(insts) == 3
+    yy, xx = np.mgrid[0:h, 0:w]
+    for d in insts:
+        u, v = centres[d.id]
+        gt = (xx - u) ** 2 + (yy - v) ** 2 <= r * r
+        m = d.full_mask((w, h))
+        iou = (m & gt).sum() / max((m | gt).sum(), 1)
+        assert iou >= 0.85, (size, (u, v), iou)

@@ -235,3 +235,18 @@ def test_the_default_segmenter_meets_the_targets_on_the_real_photographs() -> No
     assert row["misses_targets"] == [] and "targets" in table and ": met" in table
     for img in row["images"]:  # and on each photograph on its own
         assert img["median_iou"] >= TARGETS["median_iou"], (img["image"], table)
+
+
+def test_bench_with_unreadable_weights_fails_instead_of_skipping(tmp_path, capsys) -> None:
+    from polyhop.cli import main
+
+    bad = tmp_path / "w.pt"
+    bad.write_bytes(b"not a torch file")
+    rc = main(
+        ["bench", "perception", "--real", "--weights", str(bad), "--segmenters", "promptable",
+         "--out", str(tmp_path / "r.json")]
+    )  # fmt: skip
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert f"--weights {bad}" in err, err
+    assert (tmp_path / "r.json").is_file()  # the report still says what happened
