@@ -225,7 +225,6 @@ class FloorModel:
         med = cv2.medianBlur(q, ksz).astype(np.float64).ravel() * (np.log1p(100.0) / 255.0)
         r = np.abs(log_l - med)
         sel = floorish & (r <= np.quantile(r[floorish], trim))
-        coef_l = np.zeros(basis_l.shape[1])
         # a plane, a quadric and the full degree on the closest `trim` samples, then two
         # rounds on those within `light_clip` robust sigmas (at most the closest `light_keep`)
         rounds = [(min(d, degree), False) for d in (1, 2, degree)] + [(degree, True)] * 2
@@ -315,6 +314,12 @@ def _local_correction(
     return FloorModel(
         l_new.astype(np.float32), floor.ab + up[:, :, 1:3], floor.sigma_ab, floor.sigma_l
     )
+
+
+def _chroma2(lab: np.ndarray, floor: FloorModel) -> np.ndarray:
+    """``(H, W)`` squared CIELAB distance in ``(a, b)`` between the image and the floor model."""
+    dab = lab[:, :, 1:3] - floor.ab
+    return dab[:, :, 0] * dab[:, :, 0] + dab[:, :, 1] * dab[:, :, 1]
 
 
 def _sorted_quantile(a: np.ndarray, q: float) -> float:
@@ -434,8 +439,7 @@ class OpenCVSegmenter(Segmenter):
         """Obstacle pixels (module docstring, step 3)."""
         thr, dark, bright = self._thresholds(floor)
         light = lab[:, :, 0]
-        dab = lab[:, :, 1:3] - floor.ab
-        chroma2 = dab[:, :, 0] * dab[:, :, 0] + dab[:, :, 1] * dab[:, :, 1]
+        chroma2 = _chroma2(lab, floor)
         return (chroma2 > thr * thr) | (light < dark * floor.l) | (light > bright * floor.l)
 
     def _sure_floor(self, lab: np.ndarray, floor: FloorModel, margin: float) -> np.ndarray:
@@ -445,10 +449,8 @@ class OpenCVSegmenter(Segmenter):
         thresholds."""
         thr, dark, bright = self._thresholds(floor)
         t = margin * min(math.log(bright), -math.log(dark))
-        dab = lab[:, :, 1:3] - floor.ab
-        chroma2 = dab[:, :, 0] * dab[:, :, 0] + dab[:, :, 1] * dab[:, :, 1]
         lr = np.abs(np.log((lab[:, :, 0] + 1.0) / (floor.l + 1.0)))
-        return (chroma2 <= (margin * thr) ** 2) & (lr <= t)
+        return (_chroma2(lab, floor) <= (margin * thr) ** 2) & (lr <= t)
 
     def _drop_artefacts(self, mask: np.ndarray, dets: list[Instance]) -> list[Instance]:
         """Drops the blobs that are not objects (module docstring, step 5): strips and slivers
@@ -491,8 +493,7 @@ class OpenCVSegmenter(Segmenter):
                 inst = Instance.from_full_mask(-1, part)
                 if inst is not None:
                     x0, y0, x1, y1 = inst.bbox
-                    inst = Instance(-1, inst.mask, (x0 + x, y0 + y, x1 + x, y1 + y))
-                    dets.append(inst)
+                    dets.append(Instance(-1, inst.mask, (x0 + x, y0 + y, x1 + x, y1 + y)))
         dets = self._drop_artefacts(mask, dets)
         positive = [p for p in prompts if p.label == 1]
         self._negative += [p for p in prompts if p.label == 0]

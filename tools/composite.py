@@ -73,6 +73,8 @@ def _colour(rng, *, lightness: float | None = None) -> np.ndarray:
 
 def _shape(rng, cx: float, cy: float, r: float) -> np.ndarray:
     """Polygon vertices (pixels of the supersampled image) of a random shape around (cx, cy)."""
+    import cv2
+
     kind = rng.choice(["ellipse", "rrect", "convex", "bar", "star"], p=[0.3, 0.15, 0.25, 0.1, 0.2])
     th = rng.uniform(0, np.pi)
     if kind == "ellipse":
@@ -92,8 +94,6 @@ def _shape(rng, cx: float, cy: float, r: float) -> np.ndarray:
     elif kind == "convex":
         a = np.sort(rng.uniform(0, 2 * np.pi, int(rng.integers(3, 9))))
         ax = np.c_[np.cos(a), np.sin(a)] * r * rng.uniform(0.6, 1.0, (len(a), 1))
-        import cv2
-
         ax = cv2.convexHull(ax.astype(np.float32))[:, 0]
     elif kind == "bar":  # a pencil, a ruler
         L, t = r, r * rng.uniform(0.06, 0.2)

@@ -119,17 +119,27 @@ def test_live_round_trip_over_loopback(make_profile) -> None:
             pub.put(Goal(pos_m=[0.0, 0.0]))
 
 
-def test_a_flood_of_one_input_is_dropped_before_decoding(monkeypatch) -> None:
+@pytest.fixture
+def counted_decodes(monkeypatch):
+    """``(clock, decoded)``: the bus module's monotonic clock set from ``clock[0]``, and one
+    entry in ``decoded`` per message the inbox decodes."""
+    import polyhop.deploy.bus as bus_mod
+
+    clock = [100.0]
+    monkeypatch.setattr(bus_mod.time, "monotonic", lambda: clock[0])
+    decoded: list[int] = []
+    real = bus_mod.decode
+    monkeypatch.setattr(bus_mod, "decode", lambda k, p: decoded.append(1) or real(k, p))
+    return clock, decoded
+
+
+def test_a_flood_of_one_input_is_dropped_before_decoding(counted_decodes) -> None:
     """A token bucket per input (MAX_RATE_HZ, a burst of RATE_BURST): a flood far above any
     producer's rate is dropped before it is decoded, counted, and the latest admitted message
     is kept; the input recovers once the flood stops. Other inputs are not affected."""
     import polyhop.deploy.bus as bus_mod
 
-    clock = [100.0]
-    monkeypatch.setattr(bus_mod.time, "monotonic", lambda: clock[0])
-    decoded = []
-    real = bus_mod.decode
-    monkeypatch.setattr(bus_mod, "decode", lambda k, p: decoded.append(1) or real(k, p))
+    clock, decoded = counted_decodes
     inbox = Inbox("t")
     inbox.declare("goal", "goal", timeout_s=10.0)
     inbox.declare("state", "state", timeout_s=10.0)
@@ -146,16 +156,10 @@ def test_a_flood_of_one_input_is_dropped_before_decoding(monkeypatch) -> None:
     np.testing.assert_array_equal(inbox.get("goal").msg.pos_m, [1.0, 1.0])
 
 
-def test_a_sampled_input_decodes_one_message_per_period(monkeypatch, caplog) -> None:
+def test_a_sampled_input_decodes_one_message_per_period(counted_decodes, caplog) -> None:
     """``sample_hz``: at most one message per ``1 / sample_hz`` is decoded, the others are
     skipped before decoding and counted as ``sampled_out`` (no flood warning: asked for)."""
-    import polyhop.deploy.bus as bus_mod
-
-    clock = [100.0]
-    monkeypatch.setattr(bus_mod.time, "monotonic", lambda: clock[0])
-    decoded = []
-    real = bus_mod.decode
-    monkeypatch.setattr(bus_mod, "decode", lambda k, p: decoded.append(1) or real(k, p))
+    clock, decoded = counted_decodes
     inbox = Inbox("t")
     inbox.declare("state", "state", timeout_s=10.0, sample_hz=32.0)
     dt = 1 / 256  # 1 s of a 256 Hz producer (binary fractions: exact sums)

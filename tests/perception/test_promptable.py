@@ -159,11 +159,8 @@ def test_frames_of_any_shape_are_fitted_not_stretched(model, size) -> None:
     for c, col in zip(centres, colours):
         cv2.circle(img, c, r, col, -1, cv2.LINE_AA)
     model.reset()
-    assert model.predict(img, [[Prompt(float(u), float(v), 1)] for u, v in centres]).shape == (
-        3,
-        h,
-        w,
-    )
+    logits = model.predict(img, [[Prompt(float(u), float(v), 1)] for u, v in centres])
+    assert logits.shape == (3, h, w)
     model.reset()
     insts = model.segment(
         img, [Prompt(float(u), float(v), 1, obj_id=i) for i, (u, v) in enumerate(centres)]
